@@ -1,0 +1,26 @@
+"""fxtgen: adaptive fixed-time neural-network backstepping controllers, derived and generated.
+
+Imports are lazy so that light modules (``fxtgen.reference``, ``fxtgen.expr``) load without
+CasADi.
+"""
+
+from __future__ import annotations
+
+__version__ = "0.1.0"
+
+_LAZY = {
+    "load_spec": ("fxtgen.spec", "load_spec"),
+    "analyze": ("fxtgen.analysis", "analyze"),
+    "Plant": ("fxtgen.api", "Plant"),
+    "Controller": ("fxtgen.api", "Controller"),
+    "load": ("fxtgen.binding_loader", "load"),
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        import importlib
+
+        module, attr = _LAZY[name]
+        return getattr(importlib.import_module(module), attr)
+    raise AttributeError(f"module 'fxtgen' has no attribute {name!r}")

@@ -1,0 +1,134 @@
+"""Plain data describing a control problem: the parsed spec and the resolved chain.
+
+``Spec`` is what a front end (YAML file or Python) produces: the user's words, unresolved.
+``Chain`` is what :func:`fxtgen.analysis.analyze` makes of it: chain length N, input handling,
+one fully resolved :class:`Step` per backstepping step. Both hold only Python data and
+:mod:`fxtgen.expr` trees, so the numpy reference can consume a ``Chain`` without CasADi.
+Equation numbers refer to the paper (Entropy 2022, 24(5), 737); section numbers to
+docs/control-law.md.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from .expr import Expr
+
+#: Controller settings that may be given per step (a scalar or one value per step).
+PER_STEP_KEYS = ("k", "kp", "kq", "kb", "mu", "rho_p", "rho_q", "eps", "a", "theta0",
+                 "nodes", "width")
+
+
+@dataclass(frozen=True)
+class Where:
+    """A place in a spec, for error messages: ``file:line:col: key``."""
+
+    file: str = "<python>"
+    line: int = 0
+    col: int = 0
+    key: str = ""
+
+    def __str__(self) -> str:
+        loc = f"{self.file}:{self.line}:{self.col}" if self.line else self.file
+        return f"{loc}: {self.key}" if self.key else loc
+
+
+@dataclass(frozen=True)
+class Spec:
+    """The user's problem statement, as written (see docs/spec.md)."""
+
+    name: str
+    states: tuple[str, ...]
+    input: str
+    parameters: dict[str, float]
+    dynamics: tuple[Expr, ...]              # nominal model f_i, one per state (eq. 1)
+    plant: tuple[Expr, ...] | None          # true plant for simulation (None: = dynamics)
+    plant_parameters: dict[str, float]      # parameter overrides for the true plant
+    reference: Expr | None                  # y_d(t); None means `reference: input`
+    initial_state: tuple[float, ...]
+    box: dict[str, tuple[float, float]]     # operating box per state name (and optionally yd)
+    controller: dict[str, object]           # the `controller:` mapping, values validated
+    simulation: dict[str, object]           # the `simulation:` mapping, values validated
+    source: str = "<python>"                # file the spec came from
+    text_hash: str = ""                     # sha256 of the spec text (or of its canonical dump)
+    where: dict[str, Where] = field(default_factory=dict, compare=False)
+    # where["dynamics.x2"], where["controller.kb"], ... : places for later error messages
+
+
+@dataclass(frozen=True)
+class Step:
+    """Everything step i of the chain needs (docs/control-law.md section 2)."""
+
+    index: int                  # i, 1-based
+    state: str                  # x_i (chain state name; under `extend` x_{n+1} is the input)
+    next: str                   # last argument of f_i: x_{i+1}, the input u, or "v" (extend)
+    f: Expr                     # f_i of the nominal model, parameters inlined
+    affine: bool                # f_i affine in `next` (closed-form inversion)
+    k: float
+    kp: float
+    kq: float
+    kb: float
+    mu: float
+    rho_p: float
+    rho_q: float
+    eps: float                  # tanh robust term smoothing
+    a: float                    # young robust term constant
+    theta0: float
+    width: float                # RBF width b_i
+    features: tuple[str, ...]   # names of Z_i: chain states x_1..x_min(i,n) and "yd"
+    grid: tuple[tuple[float, ...], ...] | None     # tensor-grid nodes per feature, or
+    centres: tuple[tuple[float, ...], ...] | None  # an explicit list of centres
+    robust: str                 # tanh | young | sign
+    patched: bool               # S_p, S_q patched near 0 at this step (section 4)
+
+
+@dataclass(frozen=True)
+class Chain:
+    """A resolved backstepping chain, ready for derivation, reference and code generation."""
+
+    name: str
+    source: str
+    spec_hash: str
+    plant_states: tuple[str, ...]          # x_1..x_n as the user named them
+    input: str                             # u
+    chain_states: tuple[str, ...]          # x_1..x_N (x_{n+1} = u under `extend`)
+    mode: str                              # affine | extend | invert
+    steps: tuple[Step, ...]                # N steps
+    p: float
+    q: float
+    coupling: str                          # exact | paper
+    compensation: str                      # model | none | filter
+    nonsingular_eps: float | None          # None: raw S_a (`nonsingular: none`)
+    quad_nodes: int                        # Gauss-Legendre nodes of the exact coupling
+    ramp: float                            # adaptation ramp duration, 0 = off
+    reference: Expr | None                 # y_d(t) or None for `reference: input`
+    nominal: tuple[Expr, ...]              # f_1..f_n of the model, parameters inlined
+    plant: tuple[Expr, ...]                # f_1..f_n of the true plant, parameters inlined
+    initial_state: tuple[float, ...]       # x(0) of the plant (n values)
+    u0: float                              # initial input (state x_{n+1} under `extend`)
+    sample_time: float
+    t_final: float
+    newton_max_iter: int
+    newton_tol: float
+    filter_omega: float
+    filter_damping: float
+    box: dict[str, tuple[float, float]]
+
+    @property
+    def N(self) -> int:
+        return len(self.steps)
+
+    @property
+    def n(self) -> int:
+        return len(self.plant_states)
+
+    @property
+    def extended(self) -> bool:
+        return self.mode == "extend"
+
+    @property
+    def implicit_steps(self) -> tuple[int, ...]:
+        """1-based indices of the steps whose virtual control needs a Newton solve."""
+        if self.compensation == "none":
+            return ()
+        return tuple(s.index for s in self.steps if not s.affine)
