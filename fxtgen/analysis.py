@@ -1,0 +1,251 @@
+"""Plant analysis: from a :class:`Spec` to a resolved :class:`Chain` (contract section 1).
+
+Checks (A1) pure-feedback structure, (A2) controllability on the operating box, (A3)
+smoothness of what gets differentiated, the gain ranges, the robust option, the feasibility
+of the initial state (|z_i(0)| < kb_i, with ``kb: auto``), and computes both settling-time
+bounds (section 5).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import casadi as ca
+import numpy as np
+
+from .errors import SpecError
+from .expr import NONSMOOTH, Expr, Num, Var, calls, names, substitute
+from .problem import PER_STEP_KEYS, Chain, Spec, Step, Where
+from .symbolic import to_sx
+
+G_MIN = 1e-6                 # |g_i| below this on the box counts as loss of controllability
+BOX_SAMPLES = 4096
+DEFAULT_INPUT_RANGE = (-10.0, 10.0)
+
+
+@dataclass
+class Analysis:
+    """What `fxtgen check` reports."""
+
+    chain: Chain
+    slopes: list[tuple[float, float]]         # (min, max) of g_i over the sampled box
+    z0: np.ndarray                            # z_i(0) at the initial state
+    bounds: dict[str, float]                  # settling-time bounds (section 5)
+    warnings: list[str] = field(default_factory=list)
+
+
+def _where(spec: Spec, key: str) -> Where:
+    return spec.where.get(key, Where(spec.source, key=key))
+
+
+def _inline(e: Expr, params: dict[str, float]) -> Expr:
+    return substitute(e, {k: Num(float(v)) for k, v in params.items()})
+
+
+def settling_bounds(p: float, q: float, kp: float, kq: float, n_steps: int) -> dict[str, float]:
+    """T_max of the paper (eq. 63) and of the exact-coupling Lyapunov function (section 5)."""
+    paper = 2 ** ((3 - p) / 2) / (kp * (1 - p)) + 2 / (kq * (q - 1))
+    exact = (2 ** ((1 - p) / 2) / (kp * (1 - p))
+             + n_steps ** ((q - 1) / 2) * 2 ** ((1 - q) / 2) / (kq * (q - 1)))
+    return {"paper": paper, "exact": exact}
+
+
+def _per_step(spec: Spec, key: str, n_steps: int) -> list:
+    value = spec.controller[key]
+    if isinstance(value, (list, tuple)):
+        if len(value) != n_steps:
+            raise SpecError(_where(spec, f"controller.{key}"),
+                            f"{len(value)} values given but the chain has N = {n_steps} steps "
+                            f"(give one value, or exactly {n_steps})")
+        return list(value)
+    return [value] * n_steps
+
+
+def _sample_box(lo: np.ndarray, hi: np.ndarray, count: int) -> np.ndarray:
+    rng = np.random.default_rng(0)
+    pts = lo + (hi - lo) * rng.random((count, lo.size))
+    corners = np.array(np.meshgrid(*[[a, b] for a, b in zip(lo, hi, strict=True)]))
+    return np.vstack([pts, corners.reshape(lo.size, -1).T])
+
+
+def analyze(spec: Spec) -> Analysis:
+    """Resolve ``spec`` into a chain, checking everything the contract asks for."""
+    ctl = spec.controller
+    states, u = list(spec.states), spec.input
+    n = len(states)
+    nominal = [_inline(f, spec.parameters) for f in spec.dynamics]
+    plant_params = {**spec.parameters, **spec.plant_parameters}
+    plant = [_inline(f, plant_params) for f in (spec.plant or spec.dynamics)]
+    warnings: list[str] = []
+
+    # (A1) structure ------------------------------------------------------------------------
+    for i, f in enumerate(nominal, start=1):
+        allowed = set(states[:i + 1]) | ({u} if i == n else set())
+        bad = sorted(names(f) - allowed)
+        if bad:
+            raise SpecError(_where(spec, f"dynamics.{states[i - 1]}"),
+                            f"f_{i} depends on {', '.join(bad)}; in pure-feedback form "
+                            f"d{states[i - 1]}/dt may depend only on "
+                            f"{', '.join(states[:i + 1] + ([u] if i == n else []))}")
+    syms = {name: ca.SX.sym(name) for name in states + [u]}
+    sx = [to_sx(f, syms) for f in nominal]
+    nexts = states[1:] + [u]
+    affine = [not ca.depends_on(ca.jacobian(f, syms[nx]), syms[nx])
+              for f, nx in zip(sx, nexts, strict=True)]
+
+    mode = ctl["input_mode"]
+    if mode == "auto":
+        mode = "affine" if affine[-1] else "extend"
+    chain_states = tuple(states + ([u] if mode == "extend" else []))
+    N = len(chain_states)
+
+    # (A2) controllability on the box ---------------------------------------------------------
+    ranges = [spec.box[s] for s in states] + [spec.box.get(u, DEFAULT_INPUT_RANGE)]
+    slopes: list[tuple[float, float]] = []
+    for i, (f, nx) in enumerate(zip(sx, nexts, strict=True), start=1):
+        g = ca.jacobian(f, syms[nx])
+        key = f"dynamics.{states[i - 1]}"
+        if g.is_zero():
+            raise SpecError(_where(spec, key), f"g_{i} = d f_{i}/d {nx} is identically zero: "
+                            f"{nx} does not enter d{states[i - 1]}/dt, so the chain breaks")
+        args = states[:i] + [nx]
+        pts = _sample_box(np.array([ranges[states.index(a)] if a in states else ranges[-1]
+                                    for a in args])[:, 0],
+                          np.array([ranges[states.index(a)] if a in states else ranges[-1]
+                                    for a in args])[:, 1], BOX_SAMPLES)
+        gf = ca.Function("g", [ca.vertcat(*[syms[a] for a in args])], [g])
+        vals = np.asarray(gf.map(pts.shape[0])(pts.T)).ravel()
+        lo_k, hi_k = int(np.argmin(vals)), int(np.argmax(vals))
+
+        def at(k: int, args=args, pts=pts) -> str:
+            return "(" + ", ".join(f"{a}={v:.3g}" for a, v in zip(args, pts[k], strict=True)) + ")"
+        if not np.all(np.isfinite(vals)):
+            k = int(np.argmax(~np.isfinite(vals)))
+            raise SpecError(_where(spec, key), f"g_{i} = d f_{i}/d {nx} is not finite at {at(k)}")
+        if vals[lo_k] < 0 < vals[hi_k]:
+            raise SpecError(_where(spec, key),
+                            f"g_{i} = d f_{i}/d {nx} changes sign on the box: {vals[lo_k]:.3g} "
+                            f"at {at(lo_k)} and {vals[hi_k]:.3g} at {at(hi_k)}; the contract "
+                            "needs one sign (shrink the box or change the model)")
+        k_min = int(np.argmin(np.abs(vals)))
+        if abs(vals[k_min]) < G_MIN:
+            raise SpecError(_where(spec, key),
+                            f"|g_{i}| = |d f_{i}/d {nx}| = {abs(vals[k_min]):.3g} < {G_MIN} at "
+                            f"{at(k_min)}: controllability is lost there")
+        slopes.append((float(vals[lo_k]), float(vals[hi_k])))
+
+    # steps -------------------------------------------------------------------------------------
+    per = {key: _per_step(spec, key, N) for key in PER_STEP_KEYS}
+    comp = ctl["compensation"]
+    if ctl["robust"] == "sign" and comp == "model" and N > 1:
+        raise SpecError(_where(spec, "controller.robust"),
+                        "'sign' is discontinuous, and with compensation 'model' steps 1.."
+                        f"{N - 1} are differentiated to form alpha'; use robust 'tanh' or "
+                        "'young', or compensation 'none' or 'filter'")
+    for i, f in enumerate(nominal[:N - 1], start=1):
+        bad = sorted(calls(f) & NONSMOOTH)
+        if bad and comp == "model":
+            warnings.append(f"{_where(spec, f'dynamics.{states[i - 1]}')}: f_{i} uses "
+                            f"{', '.join(bad)}, which is not smooth, and is differentiated "
+                            "along the closed loop (A3)")
+    yd_box = spec.box.get("yd", spec.box[states[0]])
+    feature_box = [spec.box[s] for s in states] + [yd_box]
+    centres = ctl["centres"]
+    steps = []
+    for i in range(1, N + 1):
+        dim = min(i, n)
+        feats = tuple(chain_states[:dim]) + ("yd",)
+        cols = list(range(dim)) + [n]
+        if centres is not None:
+            for c in centres:
+                if len(c) != n + 1:
+                    raise SpecError(_where(spec, "controller.nn.centres"),
+                                    f"each centre needs {n + 1} coordinates "
+                                    f"({', '.join(states)}, yd); got {len(c)}")
+            grid, cen = None, tuple(tuple(float(c[j]) for j in cols) for c in centres)
+        else:
+            nodes = int(per["nodes"][i - 1])
+            grid = tuple(tuple(float(v) for v in np.linspace(*feature_box[j], nodes))
+                         for j in cols)
+            cen = None
+        if i <= n:
+            f_i, nxt = nominal[i - 1], nexts[i - 1]
+        else:
+            f_i, nxt = Var("v"), "v"
+        steps.append(Step(
+            index=i, state=chain_states[i - 1], next=nxt, f=f_i,
+            affine=affine[i - 1] if i <= n else True,
+            **{key: float(per[key][i - 1]) if per[key][i - 1] != "auto" else math.nan
+               for key in ("k", "kp", "kq", "kb", "mu", "rho_p", "rho_q", "eps", "a",
+                           "theta0", "width")},
+            features=feats, grid=grid, centres=cen, robust=ctl["robust"],
+            patched=ctl["nonsingular_eps"] is not None and comp == "model" and i < N))
+    chain = Chain(
+        name=spec.name, source=spec.source, spec_hash=spec.text_hash,
+        plant_states=tuple(states), input=u, chain_states=chain_states, mode=mode,
+        steps=tuple(steps), p=float(ctl["p"]), q=float(ctl["q"]), coupling=ctl["coupling"],
+        compensation=comp, nonsingular_eps=ctl["nonsingular_eps"],
+        quad_nodes=int(ctl["quad_nodes"]), ramp=float(ctl["ramp"]),
+        reference=spec.reference, nominal=tuple(nominal), plant=tuple(plant),
+        initial_state=tuple(float(v) for v in spec.initial_state), u0=float(ctl["u0"]),
+        sample_time=float(ctl["sample_time"]), t_final=float(spec.simulation["t_final"]),
+        newton_max_iter=int(ctl["newton_max_iter"]), newton_tol=float(ctl["newton_tol"]),
+        filter_omega=float(ctl["filter_omega"]), filter_damping=float(ctl["filter_damping"]),
+        box=dict(spec.box))
+
+    chain, z0 = _resolve_kb(spec, chain, float(ctl["kb_floor"]))
+    bounds = settling_bounds(chain.p, chain.q, min(s.kp for s in chain.steps),
+                             min(s.kq for s in chain.steps), N)
+    return Analysis(chain, slopes, z0, bounds, warnings)
+
+
+def initial_point(chain: Chain) -> dict:
+    """The augmented state at t = 0 (reference input: y_d and its derivatives taken as 0)."""
+    X = list(chain.initial_state) + ([chain.u0] if chain.extended else [])
+    return {"t": 0.0, "X": X, "theta": [s.theta0 for s in chain.steps],
+            "yd": np.zeros(chain.N + 1) if chain.reference is None else None,
+            "filt": np.zeros(2 * (chain.N - 1)) if chain.compensation == "filter" else None}
+
+
+def initial_errors(chain: Chain, upto: int | None = None) -> np.ndarray:
+    """z_1(0)..z_upto(0) with the chain's final settings (Newton included)."""
+    from .law import derive
+
+    law = derive(chain)
+    pt = initial_point(chain)
+    s = law.state_vector(pt["t"], pt["X"], pt["theta"], pt["yd"], pt["filt"])
+    upto = chain.N if upto is None else upto
+    with np.errstate(all="ignore"):
+        # stages give z before each Newton solve; the output kernel gives all z at the end
+        z = _z_sequence(law, s)
+    return z[:upto]
+
+
+def _z_sequence(law, s: np.ndarray) -> np.ndarray:
+    """All z_i at s, computing through infeasible steps (kb temporarily relaxed)."""
+    status, a, _, zpart = law.solve(s, None)
+    if status != 0:
+        return np.concatenate([zpart, np.full(law.N - zpart.size, np.nan)])
+    return law.split_output(law.output(s, a))["z"]
+
+
+def _resolve_kb(spec: Spec, chain: Chain, floor: float) -> tuple[Chain, np.ndarray]:
+    """Pick kb_i for `kb: auto` in turn (z_i(0) depends only on kb_<i); check feasibility."""
+    steps = list(chain.steps)
+    for i, st in enumerate(steps):
+        if math.isnan(st.kb):
+            trial = [replace(s, kb=1e6 if math.isnan(s.kb) else s.kb) for s in steps]
+            z = initial_errors(replace(chain, steps=tuple(trial)), i + 1)
+            steps[i] = replace(st, kb=max(floor, 2 * abs(float(z[i]))))
+    chain = replace(chain, steps=tuple(steps))
+    z0 = initial_errors(chain)
+    for i, st in enumerate(chain.steps):
+        if not abs(z0[i]) < st.kb:
+            zi = "undefined (an earlier step failed)" if math.isnan(z0[i]) else f"{z0[i]:.6g}"
+            hint = (f"; kb_{i + 1} = {2 * abs(z0[i]):.3g} would do (or kb: auto)"
+                    if math.isfinite(z0[i]) else "")
+            raise SpecError(_where(spec, "controller.kb"),
+                            f"infeasible start: |z_{i + 1}(0)| = {zi} is not < kb_{i + 1} = "
+                            f"{st.kb:.6g}{hint}")
+    return chain, z0

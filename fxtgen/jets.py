@@ -1,0 +1,339 @@
+"""Lazy truncated Taylor series over CasADi SX (docs/control-law.md section 3).
+
+A :class:`Series` stands for q(t0 + tau) = sum_k q_k tau^k along the nominal closed loop. Its
+coefficient k is an SX expression built the first time it is asked for and memoised, so every
+coefficient exists once in the final graph: the derivation costs O(K^2) per operation for K
+time derivatives, instead of the exponential growth of nesting forward-mode products.
+
+User expressions enter through :func:`interpret`, which runs a CasADi SX Function's instruction
+list with Taylor arithmetic.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Callable, Sequence
+
+import casadi as ca
+
+Coef = ca.SX | float
+sys.setrecursionlimit(max(sys.getrecursionlimit(), 100_000))
+
+
+class Series:
+    """A lazily expanded Taylor series; ``s[k]`` is the k-th normalised coefficient."""
+
+    def __init__(self, rule: Callable[[int], Coef], const: bool = False):
+        self._c: list[Coef] = []
+        self._rule = rule
+        self.const = const  # known to be constant in time (exact, not detected)
+
+    def __getitem__(self, k: int) -> Coef:
+        while len(self._c) <= k:
+            self._c.append(self._rule(len(self._c)))
+        return self._c[k]
+
+    # arithmetic ---------------------------------------------------------------------------
+    def __add__(self, o: Series | float) -> Series:
+        o = lift(o)
+        return Series(lambda k: self[k] + o[k])
+
+    __radd__ = __add__
+
+    def __sub__(self, o: Series | float) -> Series:
+        o = lift(o)
+        return Series(lambda k: self[k] - o[k])
+
+    def __rsub__(self, o: float) -> Series:
+        return lift(o) - self
+
+    def __neg__(self) -> Series:
+        return Series(lambda k: -self[k])
+
+    def __mul__(self, o: Series | float) -> Series:
+        if isinstance(o, (int, float)):
+            return Series(lambda k: self[k] * o)
+        return Series(lambda k: _cauchy(self, o, k))
+
+    __rmul__ = __mul__
+
+    def __truediv__(self, o: Series | float) -> Series:
+        if isinstance(o, (int, float)):
+            return self * (1.0 / o)
+        out = Series(lambda k: (self[k] - sum_(o[j] * out[k - j] for j in range(1, k + 1)))
+                     / o[0])
+        return out
+
+    def __rtruediv__(self, o: float) -> Series:
+        return lift(o) / self
+
+
+def sum_(terms) -> Coef:
+    total: Coef = 0.0
+    for t in terms:
+        total = total + t
+    return total
+
+
+def _cauchy(a: Series, b: Series, k: int) -> Coef:
+    return sum_(a[j] * b[k - j] for j in range(k + 1))
+
+
+def constant(value: Coef) -> Series:
+    """A time-constant series."""
+    return Series(lambda k: value if k == 0 else 0.0, const=True)
+
+
+def lift(v: Series | Coef) -> Series:
+    return v if isinstance(v, Series) else constant(v)
+
+
+def time(t: ca.SX) -> Series:
+    """The series of t itself: t + tau."""
+    return Series(lambda k: t if k == 0 else (1.0 if k == 1 else 0.0))
+
+
+class Flow(Series):
+    """A state of the flow: value given, q_{k+1} = rhs_k / (k + 1) once ``rhs`` is set."""
+
+    def __init__(self, value: Coef, label: str):
+        self.rhs: Series | None = None
+        self.label = label
+        self._value = value
+        super().__init__(self._coef)
+
+    def _coef(self, k: int) -> Coef:
+        if k == 0:
+            return self._value
+        if self.rhs is None:
+            raise RuntimeError(f"internal: derivative of {self.label} requested but undefined")
+        return self.rhs[k - 1] / k
+
+
+def derivative(s: Series) -> Series:
+    """d/dt of a series: (s')_k = (k + 1) s_{k+1}."""
+    return Series(lambda k: (k + 1) * s[k + 1])
+
+
+# elementary functions ---------------------------------------------------------------------
+def _integral(fn0: Callable[[Coef], Coef], a: Series, slope: Callable[[], Series]) -> Series:
+    """y = F(a) from y_0 = F(a_0) and y' = F'(a) a'."""
+    g: list[Series] = []
+
+    def rule(k: int) -> Coef:
+        if k == 0:
+            return fn0(a[0])
+        if not g:
+            g.append(slope())
+        return sum_(j * a[j] * g[0][k - j] for j in range(1, k + 1)) / k
+
+    return Series(rule)
+
+
+def exp(a: Series) -> Series:
+    out = Series(lambda k: ca.exp(a[0]) if k == 0 else
+                 sum_(j * a[j] * out[k - j] for j in range(1, k + 1)) / k)
+    return out
+
+
+def _sincos(a: Series) -> tuple[Series, Series]:
+    s = Series(lambda k: ca.sin(a[0]) if k == 0 else
+               sum_(j * a[j] * c[k - j] for j in range(1, k + 1)) / k)
+    c = Series(lambda k: ca.cos(a[0]) if k == 0 else
+               -sum_(j * a[j] * s[k - j] for j in range(1, k + 1)) / k)
+    return s, c
+
+
+def sin(a: Series) -> Series:
+    return _sincos(a)[0]
+
+
+def cos(a: Series) -> Series:
+    return _sincos(a)[1]
+
+
+def _sinhcosh(a: Series) -> tuple[Series, Series]:
+    s = Series(lambda k: ca.sinh(a[0]) if k == 0 else
+               sum_(j * a[j] * c[k - j] for j in range(1, k + 1)) / k)
+    c = Series(lambda k: ca.cosh(a[0]) if k == 0 else
+               sum_(j * a[j] * s[k - j] for j in range(1, k + 1)) / k)
+    return s, c
+
+
+def sinh(a: Series) -> Series:
+    return _sinhcosh(a)[0]
+
+
+def cosh(a: Series) -> Series:
+    return _sinhcosh(a)[1]
+
+
+def tan(a: Series) -> Series:
+    out = _integral(ca.tan, a, lambda: 1.0 + out * out)
+    return out
+
+
+def tanh(a: Series) -> Series:
+    out = _integral(ca.tanh, a, lambda: 1.0 - out * out)
+    return out
+
+
+def log(a: Series) -> Series:
+    return _integral(ca.log, a, lambda: 1.0 / a)
+
+
+def atanh(a: Series) -> Series:
+    return _integral(ca.atanh, a, lambda: 1.0 / (1.0 - a * a))
+
+
+def asin(a: Series) -> Series:
+    return _integral(ca.asin, a, lambda: 1.0 / sqrt(1.0 - a * a))
+
+
+def acos(a: Series) -> Series:
+    return _integral(ca.acos, a, lambda: -1.0 / sqrt(1.0 - a * a))
+
+
+def atan(a: Series) -> Series:
+    return _integral(ca.atan, a, lambda: 1.0 / (1.0 + a * a))
+
+
+def asinh(a: Series) -> Series:
+    return _integral(ca.asinh, a, lambda: 1.0 / sqrt(1.0 + a * a))
+
+
+def acosh(a: Series) -> Series:
+    return _integral(ca.acosh, a, lambda: 1.0 / sqrt(a * a - 1.0))
+
+
+def erf(a: Series) -> Series:
+    return _integral(ca.erf, a, lambda: (2.0 / math.sqrt(math.pi)) * exp(-(a * a)))
+
+
+def atan2(y: Series, x: Series) -> Series:
+    g: list[Series] = []
+
+    def rule(k: int) -> Coef:
+        if k == 0:
+            return ca.atan2(y[0], x[0])
+        if not g:
+            g.append((x * derivative(y) - y * derivative(x)) / (x * x + y * y))
+        return g[0][k - 1] / k
+
+    return Series(rule)
+
+
+def sqrt(a: Series) -> Series:
+    out = Series(lambda k: ca.sqrt(a[0]) if k == 0 else
+                 (a[k] - sum_(out[j] * out[k - j] for j in range(1, k))) / (2.0 * out[0]))
+    return out
+
+
+def powc(a: Series, r: Coef) -> Series:
+    """a^r for a time-constant exponent r (recurrence a y' = r a' y; needs a_0 != 0)."""
+    if isinstance(r, (int, float)) or (isinstance(r, ca.SX) and r.is_constant()):
+        rv = float(r)
+        if rv.is_integer() and abs(rv) <= 16:
+            return _ipow(a, int(rv))
+    out = Series(lambda k: a[0] ** r if k == 0 else
+                 sum_((r * j - (k - j)) * a[j] * out[k - j] for j in range(1, k + 1))
+                 / (k * a[0]))
+    return out
+
+
+def _ipow(a: Series, n: int) -> Series:
+    if n < 0:
+        return 1.0 / _ipow(a, -n)
+    result: Series = constant(1.0)
+    base = a
+    first = True
+    while n:
+        if n & 1:
+            result = base if first else result * base
+            first = False
+        n >>= 1
+        if n:
+            base = base * base
+    return result
+
+
+def select(cond: Coef, a: Series, b: Series) -> Series:
+    """Series of ``a`` where cond (evaluated at tau = 0) holds, else of ``b``."""
+    return Series(lambda k: ca.if_else(cond, a[k], b[k]))
+
+
+def fabs(a: Series) -> Series:
+    return Series(lambda k: ca.sign(a[0]) * a[k])
+
+
+def step_const(fn: Callable[..., Coef], *args: Series) -> Series:
+    """Piecewise-constant functions (sign, floor, comparisons): value only."""
+    return constant(fn(*(x[0] for x in args)))
+
+
+def minmax(a: Series, b: Series, use_min: bool) -> Series:
+    c = a[0] <= b[0] if use_min else a[0] >= b[0]
+    return select(c, a, b)
+
+
+# SX interpreter ---------------------------------------------------------------------------
+_UNARY: dict[int, Callable[[Series], Series]] = {
+    ca.OP_EXP: exp, ca.OP_LOG: log, ca.OP_SQRT: sqrt, ca.OP_SIN: sin, ca.OP_COS: cos,
+    ca.OP_TAN: tan, ca.OP_ASIN: asin, ca.OP_ACOS: acos, ca.OP_ATAN: atan, ca.OP_SINH: sinh,
+    ca.OP_COSH: cosh, ca.OP_TANH: tanh, ca.OP_ASINH: asinh, ca.OP_ACOSH: acosh,
+    ca.OP_ATANH: atanh, ca.OP_ERF: erf, ca.OP_FABS: fabs,
+    ca.OP_NEG: lambda a: -a, ca.OP_SQ: lambda a: a * a, ca.OP_TWICE: lambda a: 2.0 * a,
+    ca.OP_INV: lambda a: 1.0 / a, ca.OP_ASSIGN: lambda a: a,
+    ca.OP_SIGN: lambda a: step_const(ca.sign, a),
+    ca.OP_FLOOR: lambda a: step_const(ca.floor, a),
+    ca.OP_CEIL: lambda a: step_const(ca.ceil, a),
+    ca.OP_NOT: lambda a: step_const(ca.logic_not, a),
+}
+_BINARY: dict[int, Callable[[Series, Series], Series]] = {
+    ca.OP_ADD: lambda a, b: a + b, ca.OP_SUB: lambda a, b: a - b,
+    ca.OP_MUL: lambda a, b: a * b, ca.OP_DIV: lambda a, b: a / b,
+    ca.OP_ATAN2: atan2,
+    ca.OP_FMIN: lambda a, b: minmax(a, b, True), ca.OP_FMAX: lambda a, b: minmax(a, b, False),
+    ca.OP_IF_ELSE_ZERO: lambda c, x: Series(lambda k: ca.if_else_zero(c[0], x[k])),
+    ca.OP_LT: lambda a, b: step_const(lambda x, y: x < y, a, b),
+    ca.OP_LE: lambda a, b: step_const(lambda x, y: x <= y, a, b),
+    ca.OP_EQ: lambda a, b: step_const(lambda x, y: x == y, a, b),
+    ca.OP_NE: lambda a, b: step_const(lambda x, y: x != y, a, b),
+    ca.OP_AND: lambda a, b: step_const(ca.logic_and, a, b),
+    ca.OP_OR: lambda a, b: step_const(ca.logic_or, a, b),
+    ca.OP_COPYSIGN: lambda a, b: Series(lambda k: ca.sign(a[0]) * ca.sign(b[0]) * a[k]),
+}
+
+
+def _pow(a: Series, b: Series) -> Series:
+    return powc(a, b[0]) if b.const else exp(b * log(a))
+
+
+def interpret(f: ca.Function, args: Sequence[Series]) -> list[Series]:
+    """Evaluate the scalar-input, scalar-output SX Function ``f`` on series.
+
+    ``f`` must have one vector input and one vector output (dense); ``args`` gives one series
+    per input entry; one series per output entry is returned.
+    """
+    work: dict[int, Series] = {}
+    out: list[Series | None] = [None] * f.nnz_out(0)
+    for k in range(f.n_instructions()):
+        op = f.instruction_id(k)
+        i = f.instruction_input(k)
+        o = f.instruction_output(k)
+        if op == ca.OP_INPUT:
+            work[o[0]] = args[i[1]]
+        elif op == ca.OP_OUTPUT:
+            out[o[1]] = work[i[0]]
+        elif op == ca.OP_CONST:
+            work[o[0]] = constant(float(f.instruction_constant(k)))
+        elif op in (ca.OP_POW, ca.OP_CONSTPOW):
+            work[o[0]] = _pow(work[i[0]], work[i[1]])
+        elif op in _UNARY:
+            work[o[0]] = _UNARY[op](work[i[0]])
+        elif op in _BINARY:
+            work[o[0]] = _BINARY[op](work[i[0]], work[i[1]])
+        else:
+            raise NotImplementedError(f"operation {op} of {f.name()} has no Taylor rule")
+    return [s if s is not None else constant(0.0) for s in out]

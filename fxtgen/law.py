@@ -1,0 +1,338 @@
+"""The adaptive fixed-time NN backstepping chain, derived in CasADi (docs/control-law.md).
+
+:func:`derive` turns a :class:`~fxtgen.problem.Chain` into a :class:`Law`: a handful of SX
+Functions (kernels) with one calling convention, ``kernel(s, a)``:
+
+- ``s`` the augmented state ``(t, X_1..X_N, theta_1..theta_N[, yd_0..yd_N][, af_2, afd_2, ..])``
+- ``a`` the Newton solutions of the implicit steps (in step order),
+
+namely ``stage_i`` (w_i and z_1..z_i, before step i's Newton solve), ``residual_i``
+(f_i(x_1..x_i, a_i) and its slope in a_i) and ``output`` (control, theta', filter', z, zeta,
+alpha). The same kernels are evaluated from Python (:meth:`Law.evaluate`) and printed as C.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from fractions import Fraction
+
+import casadi as ca
+import numpy as np
+
+from . import jets as J
+from .jets import Series
+from .problem import Chain, Step
+from .symbolic import to_sx
+
+STATUS_OK, STATUS_NONFINITE, STATUS_CONSTRAINT, STATUS_NEWTON = 0, 1, 2, 3
+NEWTON_FAIL = 1e-8          # |G| <= NEWTON_FAIL (1 + |w|) after the last iteration
+TANH_RATIO_SWITCH = 0.5     # |zeta| below which tanh(zeta)/zeta uses its power series
+
+
+# ---------------------------------------------------------------- building blocks (section 2)
+def patch_coefficients(a: float, n: int) -> np.ndarray:
+    """b_0..b_{n-1} of the odd polynomial of degree 2n-1 matching s^a at s = eps (section 4)."""
+    def ff(x: float, j: int) -> float:
+        return math.prod(x - r for r in range(j))
+    mat = np.array([[ff(2 * m + 1, j) for m in range(n)] for j in range(n)])
+    return np.linalg.solve(mat, np.array([ff(a, j) for j in range(n)]))
+
+
+def spow(s: Series, a: float, eps: float | None, n: int) -> Series:
+    """S_a(s) = sign(s)|s|^a, patched by the odd polynomial inside |s| < eps when eps is set."""
+    if eps is None:
+        return J.step_const(ca.sign, s) * J.powc(J.fabs(s), a)
+    small = ca.fabs(s[0]) < eps
+    safe = J.select(small, J.constant(eps), s)
+    raw = J.step_const(ca.sign, safe) * J.powc(J.fabs(safe), a)
+    u = s * (1.0 / eps)
+    u2 = u * u
+    b = patch_coefficients(a, n)
+    poly: Series = J.constant(float(b[-1]))
+    for bm in b[-2::-1]:
+        poly = poly * u2 + float(bm)
+    return J.select(small, (eps ** a) * (poly * u), raw)
+
+
+def _tanh_ratio_coefficients(terms: int) -> list[float]:
+    """Power series of tanh(x)/x = sum_n c_n x^(2n): c_n = 4^(n+1)(4^(n+1)-1) B_(2n+2)/(2n+2)!."""
+    bern = [Fraction(0)] * (2 * terms + 3)
+    a = [Fraction(0)] * (2 * terms + 3)
+    for m in range(2 * terms + 3):          # Akiyama-Tanigawa: B_m (B_1 = +1/2)
+        a[m] = Fraction(1, m + 1)
+        for j in range(m, 0, -1):
+            a[j - 1] = j * (a[j - 1] - a[j])
+        bern[m] = a[0]
+    return [float(4 ** (n + 1) * (4 ** (n + 1) - 1) * bern[2 * n + 2]
+                  / math.factorial(2 * n + 2)) for n in range(terms)]
+
+
+def tanh_ratio(zeta: Series, n: int) -> Series:
+    """T(zeta) = tanh(zeta)/zeta, smooth through 0 (coupling term, section 2)."""
+    small = ca.fabs(zeta[0]) < TANH_RATIO_SWITCH
+    safe = J.select(small, J.constant(TANH_RATIO_SWITCH), zeta)
+    z2 = zeta * zeta
+    coefs = _tanh_ratio_coefficients(16 + 2 * n)
+    poly: Series = J.constant(coefs[-1])
+    for c in coefs[-2::-1]:
+        poly = poly * z2 + c
+    return J.select(small, poly, J.tanh(safe) / safe)
+
+
+def ramp(ts: Series, duration: float) -> Series:
+    """R(t): C-infinity rise from 0 at t = 0 to 1 at t = duration (section 2)."""
+    if duration == 0:
+        return J.constant(1.0)
+    tau = ts * (1.0 / duration)
+    inside = ca.logic_and(tau[0] > 0, tau[0] < 1)
+    safe = J.select(inside, tau, J.constant(0.5))
+    e0 = J.exp(-1.0 / safe)
+    e1 = J.exp(-1.0 / (1.0 - safe))
+    outside = J.constant(ca.if_else(tau[0] >= 1, 1.0, 0.0))
+    return J.select(inside, e0 / (e0 + e1), outside)
+
+
+def rbf_energy(step: Step, features: list[Series]) -> Series:
+    """P_i = ||Psi_i||^2 = sum_c exp(-2 |Z_i - c|^2 / b^2), factorised on a tensor grid."""
+    g = -2.0 / step.width ** 2
+    if step.grid is not None:
+        total: Series | None = None
+        for zd, nodes in zip(features, step.grid, strict=True):
+            dim: Series = J.constant(0.0)
+            for c in nodes:
+                d = zd - c
+                dim = dim + J.exp(g * (d * d))
+            total = dim if total is None else total * dim
+        return total
+    total = J.constant(0.0)
+    for centre in step.centres:
+        dist: Series = J.constant(0.0)
+        for zd, c in zip(features, centre, strict=True):
+            d = zd - c
+            dist = dist + d * d
+        total = total + J.exp(g * dist)
+    return total
+
+
+def robust_terms(step: Step, zeta: Series, theta: Series, energy: Series):
+    """(r_i, phi_i) of the robust option (section 2)."""
+    if step.robust == "young":
+        c = 1.0 / (2.0 * step.a ** 2)
+        return zeta * theta * energy * c, zeta * zeta * energy * c
+    norm = J.sqrt(energy)
+    if step.robust == "sign":
+        return J.step_const(ca.sign, zeta) * theta * norm, J.fabs(zeta) * norm
+    th = J.tanh(zeta * norm * (1.0 / step.eps))
+    return theta * norm * th, zeta * norm * th
+
+
+# --------------------------------------------------------------------------- the law
+@dataclass
+class Law:
+    """The derived chain: kernels plus the layout of their inputs and outputs."""
+
+    chain: Chain
+    stages: list[ca.Function]       # per implicit step: (s, a) -> [w_i, z_1..z_i]
+    residuals: list[ca.Function]    # per implicit step: (s, a) -> [f_i, df_i/da_i]
+    output: ca.Function             # (s, a) -> [control, theta'(N), filter'(2N-2), z, zeta, alpha]
+    ns: int
+    na: int
+
+    @property
+    def N(self) -> int:
+        return self.chain.N
+
+    def state_vector(self, t: float, X, theta, yd=None, filt=None) -> np.ndarray:
+        parts = [[t], X, theta]
+        if self.chain.reference is None:
+            parts.append(yd)
+        if self.chain.compensation == "filter":
+            parts.append(filt)
+        return np.concatenate([np.asarray(p, dtype=float).ravel() for p in parts])
+
+    def split_output(self, out: np.ndarray) -> dict[str, np.ndarray | float]:
+        N, nf = self.N, 2 * (self.N - 1) if self.chain.compensation == "filter" else 0
+        o = np.asarray(out, dtype=float).ravel()
+        return {"control": float(o[0]), "theta_dot": o[1:1 + N],
+                "filter_dot": o[1 + N:1 + N + nf], "z": o[1 + N + nf:1 + 2 * N + nf],
+                "zeta": o[1 + 2 * N + nf:1 + 3 * N + nf], "alpha": o[1 + 3 * N + nf:]}
+
+    def solve(self, s: np.ndarray, warm) -> tuple[int, np.ndarray, float, np.ndarray]:
+        """Newton for every implicit step in turn (section 4 of docs/control-law.md).
+
+        Returns (status, a, max residual, z of the last stage evaluated).
+        """
+        ch = self.chain
+        a = np.array(warm if warm is not None else np.zeros(self.na), dtype=float)
+        worst = 0.0
+        z = np.zeros(0)
+        for j, (stage, res) in enumerate(zip(self.stages, self.residuals, strict=True)):
+            o = np.asarray(stage(s, a), dtype=float).ravel()
+            w, z = o[0], o[1:]
+            kb = np.array([st.kb for st in ch.steps[:len(z)]])
+            if not np.all(np.abs(z) < kb):
+                return STATUS_CONSTRAINT, a, worst, z
+            g = math.inf
+            for _ in range(ch.newton_max_iter):
+                fv, slope = np.asarray(res(s, a), dtype=float).ravel()
+                g = fv - w
+                if not (math.isfinite(g) and math.isfinite(slope)) or slope == 0:
+                    return STATUS_NEWTON, a, math.inf, z
+                if abs(g) <= ch.newton_tol * (1 + abs(w)):
+                    break
+                lim = 10 * (1 + abs(a[j]))
+                a[j] -= min(max(g / slope, -lim), lim)
+            else:
+                fv, _ = np.asarray(res(s, a), dtype=float).ravel()
+                g = fv - w
+            if not abs(g) <= NEWTON_FAIL * (1 + abs(w)):
+                return STATUS_NEWTON, a, abs(g), z
+            worst = max(worst, abs(g))
+        return STATUS_OK, a, worst, z
+
+    def evaluate(self, t: float, X, theta, *, yd=None, filt=None, warm=None) -> dict:
+        """Control and internal derivatives at one point (Newton included)."""
+        s = self.state_vector(t, X, theta, yd, filt)
+        if not np.all(np.isfinite(s)):
+            return {"status": STATUS_NONFINITE}
+        status, a, residual, _ = self.solve(s, warm)
+        result = {"status": status, "a": a, "residual": residual}
+        if status == STATUS_OK:
+            result.update(self.split_output(self.output(s, a)))
+            kb = np.array([st.kb for st in self.chain.steps])
+            if not np.all(np.abs(result["z"]) < kb):
+                result["status"] = STATUS_CONSTRAINT
+        return result
+
+
+def _step_function(chain: Chain, step: Step) -> ca.Function:
+    """f_i and its gradient in (x_1..x_i, next) as one SX Function (for Taylor interpretation)."""
+    args = [ca.SX.sym(name) for name in chain.chain_states[:step.index]] + [ca.SX.sym(step.next)]
+    env: dict[str, ca.SX] = dict(zip(chain.chain_states[:step.index], args, strict=False))
+    env[step.next] = args[-1]
+    f = to_sx(step.f, env)
+    v = ca.vertcat(*args)
+    return ca.Function(f"f{step.index}", [v], [ca.vertcat(f, ca.jacobian(f, v).T)])
+
+
+def derive(chain: Chain) -> Law:
+    """Derive every kernel of the chain (docs/control-law.md sections 2-3)."""
+    N = chain.N
+    t = ca.SX.sym("t")
+    X = ca.SX.sym("X", N)
+    theta = ca.SX.sym("theta", N)
+    parts = [t, X, theta]
+    yd_in = ca.SX.sym("yd", N + 1) if chain.reference is None else None
+    filt = ca.SX.sym("filt", 2 * (N - 1)) if chain.compensation == "filter" else None
+    parts += [p for p in (yd_in, filt) if p is not None]
+    s = ca.vertcat(*parts)
+    implicit = chain.implicit_steps
+    a = ca.SX.sym("a", len(implicit))
+
+    ts = J.time(t)
+    if chain.reference is not None:
+        yd = J.interpret(ca.Function("yd", [t], [to_sx(chain.reference, {"t": t})]), [ts])[0]
+    else:
+        flows = [J.Flow(yd_in[k], f"yd{k}") for k in range(N + 1)]
+        for k in range(N):
+            flows[k].rhs = flows[k + 1]
+        yd = flows[0]
+    xs = [J.Flow(X[j], chain.chain_states[j]) for j in range(N)]
+    thetas = [J.Flow(theta[j], f"theta{j + 1}") for j in range(N)]
+    fns = [_step_function(chain, st) for st in chain.steps]
+    for j in range(N - 1):                      # x_j' = f_j(x_1..x_{j+1}): the nominal flow
+        xs[j].rhs = J.interpret(fns[j], xs[:j + 2])[0]
+    mu_ramp = ramp(ts, chain.ramp)
+
+    alphas: list[Series] = []
+    ws: dict[int, Series] = {}
+    zs: list[Series] = []
+    zetas: list[Series] = []
+    m_invs: list[Series] = []
+    for step in chain.steps:
+        i = step.index
+        n_patch = N if step.patched else 0
+        eps_s = chain.nonsingular_eps if step.patched else None
+        alpha_prev = yd if i == 1 else alphas[-1]
+        z = xs[i - 1] - alpha_prev
+        zeta = J.atanh(z * (1.0 / step.kb))
+        m_inv = (step.kb ** 2 - z * z) * (1.0 / step.kb)
+        features = [xs[j] for j in range(min(i, chain.n))] + [yd]
+        r, phi = robust_terms(step, zeta, thetas[i - 1], rbf_energy(step, features))
+        if i == 1:
+            c: Series | float = 0.0
+        elif chain.coupling == "paper":
+            c = zetas[-1]
+        else:
+            c = (_secant_slope(chain, fns[i - 2], xs[:i - 1], alpha_prev, z, chain.steps[i - 2])
+                 * zetas[-1] / m_invs[-1] * (step.kb * tanh_ratio(zeta, N)))
+        nu = (-step.k * zeta - step.kp * spow(zeta, chain.p, eps_s, n_patch)
+              - step.kq * spow(zeta, chain.q, eps_s, n_patch) - c - r)
+        th = thetas[i - 1]
+        thetas[i - 1].rhs = (step.mu * mu_ramp) * (
+            phi - step.rho_p * spow(th, chain.p, eps_s, n_patch)
+            - step.rho_q * spow(th, chain.q, eps_s, n_patch))
+        if chain.compensation == "none":
+            alpha = nu * m_inv
+        else:
+            if chain.compensation == "model":
+                lead = J.derivative(alpha_prev)
+            elif i == 1:
+                lead = J.constant(J.derivative(yd)[0])
+            else:
+                lead = J.constant(filt[2 * (i - 2) + 1])
+            w = lead + nu * m_inv
+            ws[i] = w
+            if step.affine:
+                vals = J.interpret(fns[i - 1], xs[:i] + [J.constant(0.0)])
+                alpha = (w - vals[0]) / vals[-1]
+            else:
+                alpha = J.Flow(a[implicit.index(i)], f"alpha{i}")
+                if chain.compensation == "model":
+                    vals = J.interpret(fns[i - 1], xs[:i] + [alpha])
+                    along = J.derivative(w)
+                    for j in range(i):
+                        along = along - vals[1 + j] * J.derivative(xs[j])
+                    alpha.rhs = along / vals[-1]
+        alphas.append(alpha)
+        zs.append(z)
+        zetas.append(zeta)
+        m_invs.append(m_inv)
+
+    filter_dot = []
+    if filt is not None:
+        om, dm = chain.filter_omega, chain.filter_damping
+        for i in range(2, N + 1):
+            af, afd = filt[2 * (i - 2)], filt[2 * (i - 2) + 1]
+            filter_dot += [afd, om ** 2 * (alphas[i - 2][0] - af) - 2 * dm * om * afd]
+
+    opts = {"cse": True}
+    stages, residuals = [], []
+    for j, i in enumerate(implicit):
+        stages.append(ca.Function(f"stage{i}", [s, a],
+                                  [ca.vertcat(ws[i][0], *[zz[0] for zz in zs[:i]])], opts))
+        st = chain.steps[i - 1]
+        env = dict(zip(chain.chain_states[:i], [X[q] for q in range(i)], strict=False))
+        env[st.next] = a[j]
+        f = to_sx(st.f, env)
+        residuals.append(ca.Function(f"residual{i}", [s, a],
+                                     [ca.vertcat(f, ca.jacobian(f, a[j]))], opts))
+    out = ca.vertcat(alphas[-1][0], *[th.rhs[0] for th in thetas], *filter_dot,
+                     *[zz[0] for zz in zs], *[ze[0] for ze in zetas],
+                     *[al[0] for al in alphas])
+    output = ca.Function("output", [s, a], [out], opts)
+    return Law(chain, stages, residuals, output, s.numel(), a.numel())
+
+
+def _secant_slope(chain: Chain, fn: ca.Function, xs_prev: list[Series], alpha_prev: Series,
+                  z: Series, prev: Step) -> Series:
+    """gbar_{i-1}: mean of d f_{i-1}/d x_i between alpha_{i-1} and x_i (Gauss-Legendre)."""
+    if prev.affine:
+        return J.interpret(fn, xs_prev + [alpha_prev])[-1]
+    nodes, weights = np.polynomial.legendre.leggauss(chain.quad_nodes)
+    total: Series = J.constant(0.0)
+    for node, weight in zip(nodes, weights, strict=True):
+        sq = 0.5 * (node + 1.0)
+        total = total + (0.5 * weight) * J.interpret(fn, xs_prev + [alpha_prev + sq * z])[-1]
+    return total
