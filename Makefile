@@ -1,0 +1,28 @@
+PYTHON ?= python3
+VENV := .venv
+STAMP := $(VENV)/.fxtgen-installed
+
+.PHONY: venv test lint demo clean
+
+venv: $(STAMP)
+
+$(STAMP): pyproject.toml
+	test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
+	$(VENV)/bin/python -m pip install -q -e '.[dev]'
+	touch $(STAMP)
+
+test: venv
+	$(VENV)/bin/python -m pytest -q
+
+lint: venv
+	$(VENV)/bin/ruff check fxtgen tests benchmarks
+
+demo: venv
+	mkdir -p out
+	$(VENV)/bin/fxtgen check examples/paper_example_a.yaml
+	$(VENV)/bin/fxtgen simulate examples/paper_example_a.yaml --plot out/paper_example_a \
+		--json out/paper_example_a.json --csv out/paper_example_a.csv
+
+clean:
+	rm -rf out build *.egg-info .pytest_cache .ruff_cache $(STAMP)
+	find . -path ./$(VENV) -prune -o -name __pycache__ -type d -exec rm -rf {} +

@@ -1,0 +1,36 @@
+# The paper's eq. 69 example (Entropy 2022, 24(5), 737): a third-order pure-feedback plant,
+# non-affine in x3 at step 2 (x3 + x3^3/7, solved by Newton), tracking y_d = sin t from
+# x(0) = (1, 0, 0) as in the paper.
+# The paper's kb = 1 is infeasible here since z_1(0) = x1(0) - y_d(0) = 1 = kb, so
+# kb = [1.5, 5, 50] as in the contract's trials. The other gains are the paper's.
+# The true plant scales the three equations by 0.8, 1.2 and 0.9 (s1, s2, s3) to show robustness
+# to model error.
+name: paper_example_a
+states: [x1, x2, x3]
+input: u
+parameters: {s1: 1.0, s2: 1.0, s3: 1.0}
+dynamics:
+  x1: s1*(x2*sin(x1) + (3 + x1^2)*(x2 + x2^3))
+  x2: s2*(2*x1*x2*(sin(x1) + x2^2) + x3 + x3^3/7)
+  x3: s3*(x1 + x1*x2 + x3 + u)
+plant:
+  parameters: {s1: 0.8, s2: 1.2, s3: 0.9}
+reference: sin(t)
+initial_state: [1, 0, 0]
+box: {x1: [-2, 2], x2: [-2, 2], x3: [-6, 6]}
+controller:
+  p: 0.6
+  q: 1.6666666666666667
+  k: 1
+  kp: 1
+  kq: 1
+  kb: [1.5, 5, 50]
+  coupling: exact
+  compensation: model
+  robust: tanh
+  nonsingular: {eps: 0.05}
+  nn: {nodes: 5, width: 1.0}
+  adaptation: {mu: 10, rho_p: 0.001, rho_q: 0.001, eps: 0.01, ramp: 2, theta0: 0}
+  input: auto
+  sample_time: 0.001
+simulation: {t_final: 20}
