@@ -92,7 +92,7 @@ class _Parser:
                 continue
             m = _NAME.match(text, i)
             if m:
-                self._name(m.group(), i)
+                self._reject_keyword(m.group(), i)
                 out.append(_Token("name", m.group(), i))
                 i = m.end()
                 continue
@@ -140,7 +140,7 @@ class _Parser:
         out.append(_Token("num", m.group(), i))
         return end
 
-    def _name(self, name: str, offset: int) -> None:
+    def _reject_keyword(self, name: str, offset: int) -> None:
         if keyword.iskeyword(name) or keyword.issoftkeyword(name):
             raise self._error(offset, f"'{name}' is not allowed in an expression (Python "
                               f"keywords are not part of the spec language); use "

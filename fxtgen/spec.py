@@ -26,7 +26,7 @@ import yaml
 from yaml.constructor import SafeConstructor
 
 from .errors import SpecError
-from .expr import FUNCTIONS, Binary, Call, Expr, Neg, Num, Var, names, to_text
+from .expr import FUNCTIONS, Expr, Num, names, to_text
 from .parser import constant_value, parse_expr
 from .problem import PER_STEP_KEYS, Spec, Where
 
@@ -42,7 +42,6 @@ _RESERVED = {"t": "time", "v": "the derivative of an extended input", "yd": "the
 _TOP_KEYS = ("name", "states", "input", "parameters", "dynamics", "plant", "reference",
              "initial_state", "box", "controller", "simulation")
 _REQUIRED = ("name", "states", "input", "dynamics", "reference", "initial_state", "box")
-_EXPR_TYPES = (Num, Var, Neg, Binary, Call)
 
 
 @dataclass(frozen=True)
@@ -342,7 +341,8 @@ class _Checker:
         if leaf.integer and not value.is_integer():
             self.err(item.where, f"expected an integer, got {shown}")
             return None
-        reason = leaf.why or f"{item.where.key.rsplit('.', 1)[-1]} must be {leaf.describe()}"
+        short = item.where.key.rsplit(".", 1)[-1].split("[")[0]
+        reason = leaf.why or f"{short} must be {leaf.describe()}"
         if leaf.lo is not None and (value <= leaf.lo if leaf.lo_open else value < leaf.lo):
             op = ">" if leaf.lo_open else ">="
             self.err(item.where, f"{shown} is not {op} {leaf.lo_text or _fmt(leaf.lo)} "
@@ -367,7 +367,8 @@ class _Checker:
 
     def identifier(self, item: _Item, what: str, c_only: bool = False) -> str | None:
         """A name usable in expressions and in generated C (``c_only``: C rules only)."""
-        if not isinstance(item.raw, str) or isinstance(item.value, (list, dict)):
+        if not isinstance(item.raw, str) or item.value is None \
+                or isinstance(item.value, (list, dict)):
             self.err(item.where, f"expected {what} (a name such as x1), got {_kind(item)}")
             return None
         name = item.raw.strip()
@@ -382,7 +383,7 @@ class _Checker:
                    hints: dict[str, str] | None = None) -> Expr | None:
         """An expression tree using only ``allowed`` names."""
         value = item.value
-        if isinstance(value, _EXPR_TYPES):
+        if isinstance(value, Expr):
             bad = sorted(names(value) - allowed)
             if bad:
                 self.err(item.where, f"unknown name '{bad[0]}'; valid names here: "
@@ -746,7 +747,7 @@ def load_spec(path: str | Path) -> Spec:
 
 
 def _json_default(value: object) -> object:
-    if isinstance(value, _EXPR_TYPES):
+    if isinstance(value, Expr):
         return to_text(value)
     if isinstance(value, numbers.Real):
         return float(value)
