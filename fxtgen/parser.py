@@ -34,6 +34,7 @@ _REJECTED = {
     ";": "statement separator", "!": "negation", "#": "comment", "\\": "backslash",
     "$": "dollar sign", "`": "backquote", "?": "question mark", "\u2212": "use ASCII '-'",
 }
+_REJECTED_LONGEST_FIRST = sorted(_REJECTED, key=len, reverse=True)
 _ALLOWED_SYNTAX = "numbers, names, + - * / ^ (or **), parentheses and function calls"
 _INFIX = {"+": 10, "-": 10, "*": 20, "/": 20, "^": 40, "**": 40}
 _UNARY = 30
@@ -109,8 +110,7 @@ class _Parser:
                 raise self._error(i, f"string {literal} is not allowed in an expression; "
                                   f"use {_ALLOWED_SYNTAX}")
             op = next((o for o in _OPERATORS if text.startswith(o, i)), None)
-            bad = next((r for r in sorted(_REJECTED, key=len, reverse=True)
-                        if text.startswith(r, i)), None)
+            bad = next((r for r in _REJECTED_LONGEST_FIRST if text.startswith(r, i)), None)
             if bad is not None and (op is None or len(bad) > len(op)):
                 raise self._error(i, f"'{bad}' ({_REJECTED[bad]}) is not allowed in an "
                                   f"expression; use {_ALLOWED_SYNTAX}")
