@@ -1,0 +1,117 @@
+"""C99 printer for CasADi SX Functions (the kernels of :mod:`fxtgen.law`).
+
+Prints a Function's instruction list (after CasADi's common-subexpression elimination) as one
+straight-line C function over a stack work array, in double or float: float builds get
+``f``-suffixed literals and the float variants of every math call, so nothing is promoted to
+double. Output depends only on the Function, hence the same spec gives the same bytes.
+"""
+
+from __future__ import annotations
+
+import math
+
+import casadi as ca
+
+_CALL = {
+    ca.OP_SIN: "sin", ca.OP_COS: "cos", ca.OP_TAN: "tan", ca.OP_ASIN: "asin",
+    ca.OP_ACOS: "acos", ca.OP_ATAN: "atan", ca.OP_SINH: "sinh", ca.OP_COSH: "cosh",
+    ca.OP_TANH: "tanh", ca.OP_ASINH: "asinh", ca.OP_ACOSH: "acosh", ca.OP_ATANH: "atanh",
+    ca.OP_EXP: "exp", ca.OP_LOG: "log", ca.OP_SQRT: "sqrt", ca.OP_FABS: "fabs",
+    ca.OP_FLOOR: "floor", ca.OP_CEIL: "ceil", ca.OP_ERF: "erf",
+    ca.OP_POW: "pow", ca.OP_CONSTPOW: "pow", ca.OP_ATAN2: "atan2", ca.OP_FMIN: "fmin",
+    ca.OP_FMAX: "fmax", ca.OP_FMOD: "fmod", ca.OP_COPYSIGN: "copysign",
+}
+_INFIX = {ca.OP_ADD: "+", ca.OP_SUB: "-", ca.OP_MUL: "*", ca.OP_DIV: "/"}
+_COMPARE = {ca.OP_LT: "<", ca.OP_LE: "<=", ca.OP_EQ: "==", ca.OP_NE: "!="}
+
+
+def literal(value: float, precision: str) -> str:
+    """A C floating literal that round-trips ``value`` (f-suffixed for float)."""
+    if not math.isfinite(value):
+        raise ValueError(f"non-finite constant {value} in a kernel")
+    text = repr(float(value))
+    if "e" not in text and "." not in text:
+        text += ".0"
+    if precision == "float":
+        text += "f"
+    return f"({text})" if value < 0 else text
+
+
+def function_name(op: int, precision: str) -> str:
+    base = _CALL[op]
+    return base + "f" if precision == "float" else base
+
+
+def count_flops(f: ca.Function) -> dict[str, int]:
+    """Arithmetic operations of a kernel by kind (for the arithmetic-limit estimate)."""
+    counts = {"add/sub/mul": 0, "div": 0, "call": 0, "other": 0}
+    for k in range(f.n_instructions()):
+        op = f.instruction_id(k)
+        if op in (ca.OP_ADD, ca.OP_SUB, ca.OP_MUL, ca.OP_NEG, ca.OP_SQ, ca.OP_TWICE):
+            counts["add/sub/mul"] += 1
+        elif op in (ca.OP_DIV, ca.OP_INV):
+            counts["div"] += 1
+        elif op in _CALL:
+            counts["call"] += 1
+        elif op not in (ca.OP_INPUT, ca.OP_OUTPUT, ca.OP_CONST, ca.OP_ASSIGN):
+            counts["other"] += 1
+    return counts
+
+
+def print_kernel(f: ca.Function, cname: str, real: str, precision: str) -> str:
+    """``static void cname(const real *s, const real *a, real *out)`` computing ``f``."""
+    lines = [f"static void {cname}(const {real} *s, const {real} *a, {real} *out)", "{"]
+    one, zero = literal(1.0, precision), literal(0.0, precision)
+    lines.append(f"    {real} w[{max(f.sz_w(), 1)}];")
+    args = ("s", "a")
+    body = []
+    used_args = set()
+    for k in range(f.n_instructions()):
+        op = f.instruction_id(k)
+        i = f.instruction_input(k)
+        o = f.instruction_output(k)
+        x = [f"w[{j}]" for j in i]
+        if op == ca.OP_INPUT:
+            used_args.add(i[0])
+            body.append(f"w[{o[0]}] = {args[i[0]]}[{i[1]}];")
+            continue
+        if op == ca.OP_OUTPUT:
+            body.append(f"out[{o[1]}] = w[{i[0]}];")
+            continue
+        if op == ca.OP_CONST:
+            rhs = literal(float(f.instruction_constant(k)), precision)
+        elif op in _INFIX:
+            rhs = f"{x[0]} {_INFIX[op]} {x[1]}"
+        elif op == ca.OP_NEG:
+            rhs = f"-{x[0]}"
+        elif op == ca.OP_SQ:
+            rhs = f"{x[0]} * {x[0]}"
+        elif op == ca.OP_TWICE:
+            rhs = f"{x[0]} + {x[0]}"
+        elif op == ca.OP_INV:
+            rhs = f"{one} / {x[0]}"
+        elif op == ca.OP_ASSIGN:
+            rhs = x[0]
+        elif op in _CALL:
+            rhs = f"{function_name(op, precision)}({', '.join(x)})"
+        elif op == ca.OP_SIGN:
+            rhs = f"({x[0]} > {zero} ? {one} : ({x[0]} < {zero} ? -{one} : {x[0]}))"
+        elif op == ca.OP_IF_ELSE_ZERO:
+            rhs = f"({x[0]} != {zero} ? {x[1]} : {zero})"
+        elif op in _COMPARE:
+            rhs = f"({x[0]} {_COMPARE[op]} {x[1]} ? {one} : {zero})"
+        elif op == ca.OP_NOT:
+            rhs = f"({x[0]} == {zero} ? {one} : {zero})"
+        elif op == ca.OP_AND:
+            rhs = f"({x[0]} != {zero} && {x[1]} != {zero} ? {one} : {zero})"
+        elif op == ca.OP_OR:
+            rhs = f"({x[0]} != {zero} || {x[1]} != {zero} ? {one} : {zero})"
+        else:
+            raise NotImplementedError(f"no C printer for CasADi operation {op} in {f.name()}")
+        body.append(f"w[{o[0]}] = {rhs};")
+    for j, name in enumerate(args):
+        if j not in used_args:
+            lines.append(f"    (void){name};")
+    lines += ["    " + b for b in body]
+    lines.append("}")
+    return "\n".join(lines) + "\n"
