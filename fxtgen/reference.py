@@ -756,8 +756,8 @@ class Reference:
 
     def _theta_series(self, st: Step, theta0: float, phi: Series, R: Series) -> Series:
         """theta_i(t0 + tau) by the Taylor method on its adaptive law."""
-        th = Series([theta0])
-        for k in range(len(phi)):  # coefficient k+1 = (rhs)_k / (k+1), rhs needs th up to k
+        th = Series([theta0])  # as many coefficients as phi_i (what r_i needs)
+        for k in range(len(phi) - 1):  # coefficient k+1 = (rhs)_k / (k+1), needs th up to k
             rhs = self._theta_rhs(st, th, phi.truncate(k + 1), R)
             th = Series(np.append(th.c, rhs.c[k] / (k + 1)))
         return th
@@ -929,7 +929,8 @@ class Reference:
 
         alpha_values = np.array([float(al.c[0]) for al in alphas])
         filter_dot = np.zeros(len(filt))
-        for i in range(2, N + 1):  # af_i' = afd_i, afd_i' = omega^2 (alpha_{i-1} - af_i) - ...
+        # af_i' = afd_i, afd_i' = omega^2 (alpha_{i-1} - af_i) - 2 damping omega afd_i
+        for i in range(2, N + 1 if len(filt) else 2):
             af, afd = filt[2 * (i - 2)], filt[2 * (i - 2) + 1]
             om, dz = ch.filter_omega, ch.filter_damping
             filter_dot[2 * (i - 2)] = afd
