@@ -12,6 +12,7 @@ import math
 import casadi as ca
 import numpy as np
 
+from .errors import FxtError
 from .law import STATUS_CONSTRAINT, STATUS_NONFINITE, STATUS_OK, Law
 from .problem import Chain
 from .symbolic import to_sx
@@ -57,6 +58,41 @@ class LawController:
         ev = self.law.evaluate(t, X, self.theta, yd=yd, filt=filt, warm=self.warm)
         ev["filt"] = filt
         return ev
+
+    @property
+    def z(self) -> np.ndarray:
+        return self.last["z"]
+
+    @property
+    def zeta(self) -> np.ndarray:
+        return self.last["zeta"]
+
+    def internal_state(self) -> np.ndarray:
+        """The integrated internal states (theta[, u][, filter]) as one vector."""
+        return np.concatenate([self.theta, [self.u_ext] if self.chain.extended else [],
+                               self.filt])
+
+    def set_internal_state(self, values) -> None:
+        v = np.asarray(values, dtype=float)
+        N = self.chain.N
+        self.theta = v[:N].copy()
+        if self.chain.extended:
+            self.u_ext = float(v[N])
+        self.filt = v[N + (1 if self.chain.extended else 0):].copy()
+
+    def derivative(self, t: float, x, yd=None) -> tuple[np.ndarray, float]:
+        """(d/dt of the internal states, applied input); updates only the warm starts."""
+        ev = self.evaluate(t, x, yd)
+        self.status, self.last = ev["status"], ev
+        if ev["status"] != STATUS_OK:
+            return np.zeros(0), self.last_u
+        self.warm = ev["a"]
+        if self.chain.compensation == "filter" and not self.primed:
+            self.filt, self.primed = ev["filt"], True
+        u = self.u_ext if self.chain.extended else ev["control"]
+        d = np.concatenate([ev["theta_dot"], [ev["control"]] if self.chain.extended else [],
+                            ev["filter_dot"]])
+        return d, u
 
     def step(self, t: float, x, yd=None) -> float:
         """One sample: the applied input; internal states advanced by forward Euler."""
@@ -109,42 +145,38 @@ def yd_value(chain: Chain) -> ca.Function:
 
 
 def simulate(law: Law, t_final: float | None = None, mode: str = "sampled",
-             bounds: dict[str, float] | None = None) -> Trajectory:
-    """Run the closed loop from the spec's initial state; stops early on a fault."""
+             bounds: dict[str, float] | None = None, controller=None) -> Trajectory:
+    """Run the closed loop of the true plant from the spec's initial state.
+
+    ``controller`` is anything with the step/derivative protocol of :class:`LawController`
+    (the generated C binding has it too); default: the CasADi kernels. Stops early, keeping
+    what it has, on a fault or a non-finite plant state.
+    """
     ch = law.chain
     if ch.reference is None:
-        raise ValueError("simulation needs a reference expression (`reference: input` "
-                         "supplies y_d only at run time)")
+        raise FxtError("simulation needs a reference expression (`reference: input` "
+                       "supplies y_d only at run time)")
+    ctrl = controller if controller is not None else LawController(law)
+    ctrl.reset()
     h = ch.sample_time
     steps = int(round((t_final if t_final is not None else ch.t_final) / h))
     rk4 = plant_rk4(ch, h)
     plant_f = plant_rhs(ch)
     ydf = yd_value(ch)
-    ctrl = LawController(law)
-    N, n = ch.N, ch.n
-    T = np.zeros(steps + 1)
-    Xs = np.zeros((steps + 1, n))
-    U = np.zeros(steps + 1)
-    YD = np.zeros(steps + 1)
-    Z = np.zeros((steps + 1, N))
-    ZE = np.zeros((steps + 1, N))
-    TH = np.zeros((steps + 1, N))
+    rows: list[tuple] = []
     x = np.array(ch.initial_state, dtype=float)
     message = None
-    k_end = steps
     for k in range(steps + 1):
         t = k * h
-        theta_k = ctrl.theta.copy()
+        theta_k = np.array(ctrl.theta, dtype=float)
         if mode == "continuous":
-            u = _continuous_input(ctrl, t, x)
+            _, u = ctrl.derivative(t, x)
         else:
             u = ctrl.step(t, x)
         if ctrl.status != STATUS_OK:
             message = f"stopped at t = {t:.4f} s: {STATUS_TEXT[ctrl.status]}"
-            k_end = k - 1
             break
-        T[k], Xs[k], U[k], YD[k] = t, x, u, float(ydf(t))
-        Z[k], ZE[k], TH[k] = ctrl.last["z"], ctrl.last["zeta"], theta_k
+        rows.append((t, x, u, float(ydf(t)), np.array(ctrl.z), np.array(ctrl.zeta), theta_k))
         if k == steps:
             break
         if mode == "continuous":
@@ -153,58 +185,39 @@ def simulate(law: Law, t_final: float | None = None, mode: str = "sampled",
             x = np.asarray(rk4(t, x, u), dtype=float).ravel()
         if not np.all(np.isfinite(x)):
             message = f"stopped at t = {t + h:.4f} s: the plant state became non-finite"
-            k_end = k
             break
-    sl = slice(0, k_end + 1)
-    return Trajectory(name=ch.name, state_names=ch.plant_states, t=T[sl], x=Xs[sl], u=U[sl],
-                      yd=YD[sl], z=Z[sl], zeta=ZE[sl], theta=TH[sl],
+    cols = list(zip(*rows, strict=True)) if rows else [[]] * 7
+    N, n = ch.N, ch.n
+    return Trajectory(name=ch.name, state_names=ch.plant_states, t=np.array(cols[0]),
+                      x=np.array(cols[1]).reshape(-1, n), u=np.array(cols[2]),
+                      yd=np.array(cols[3]), z=np.array(cols[4]).reshape(-1, N),
+                      zeta=np.array(cols[5]).reshape(-1, N),
+                      theta=np.array(cols[6]).reshape(-1, N),
                       kb=np.array([s.kb for s in ch.steps]),
                       settle_eps=ch.nonsingular_eps or 0.05, bounds=dict(bounds or {}),
                       message=message)
 
 
-def _continuous_input(ctrl: LawController, t: float, x) -> float:
-    ev = ctrl.evaluate(t, x)
-    ctrl.status, ctrl.last = ev["status"], ev
-    if ev["status"] != STATUS_OK:
-        return ctrl.last_u
-    ctrl.warm, ctrl.filt, ctrl.primed = ev["a"], ev["filt"], True
-    return ctrl.u_ext if ctrl.chain.extended else ev["control"]
+def _continuous_advance(ctrl, plant_f: ca.Function, t: float, x, h: float) -> np.ndarray:
+    """One RK4 step of (plant, controller internal states) together."""
+    n = x.size
 
+    def rhs(tt, w):
+        ctrl.set_internal_state(w[n:])
+        d, u = ctrl.derivative(tt, w[:n])
+        if ctrl.status != STATUS_OK:
+            raise FloatingPointError
+        return np.concatenate([np.asarray(plant_f(tt, w[:n], u), dtype=float).ravel(), d])
 
-def _continuous_advance(ctrl: LawController, plant_f: ca.Function, t: float, x, h: float):
-    """RK4 on (plant, theta, u, filter) jointly."""
-    ch = ctrl.chain
-
-    def rhs(tt, z):
-        xx, th = z[:ch.n], z[ch.n:ch.n + ch.N]
-        rest = z[ch.n + ch.N:]
-        u_ext = rest[0] if ch.extended else 0.0
-        filt = rest[1:] if ch.extended else rest
-        X = np.append(xx, u_ext) if ch.extended else xx
-        ev = ctrl.law.evaluate(tt, X, th, filt=filt if filt.size else None, warm=ctrl.warm)
-        if ev["status"] != STATUS_OK:
-            raise FloatingPointError(STATUS_TEXT[ev["status"]])
-        ctrl.warm = ev["a"]
-        u = u_ext if ch.extended else ev["control"]
-        parts = [np.asarray(plant_f(tt, xx, u)).ravel(), ev["theta_dot"]]
-        if ch.extended:
-            parts.append([ev["control"]])
-        parts.append(ev["filter_dot"])
-        return np.concatenate(parts)
-
-    z0 = np.concatenate([x, ctrl.theta, [ctrl.u_ext] if ch.extended else [], ctrl.filt])
+    w0 = np.concatenate([x, ctrl.internal_state()])
     try:
-        k1 = rhs(t, z0)
-        k2 = rhs(t + h / 2, z0 + h / 2 * k1)
-        k3 = rhs(t + h / 2, z0 + h / 2 * k2)
-        k4 = rhs(t + h, z0 + h * k3)
+        k1 = rhs(t, w0)
+        k2 = rhs(t + h / 2, w0 + h / 2 * k1)
+        k3 = rhs(t + h / 2, w0 + h / 2 * k2)
+        k4 = rhs(t + h, w0 + h * k3)
     except FloatingPointError:
-        return np.full_like(x, np.nan)
-    z1 = z0 + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
-    ctrl.theta = z1[ch.n:ch.n + ch.N]
-    rest = z1[ch.n + ch.N:]
-    if ch.extended:
-        ctrl.u_ext, rest = rest[0], rest[1:]
-    ctrl.filt = rest
-    return z1[:ch.n]
+        ctrl.set_internal_state(w0[n:])
+        return np.full(n, np.nan)
+    w1 = w0 + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    ctrl.set_internal_state(w1[n:])
+    return w1[:n]

@@ -1,0 +1,154 @@
+"""The `fxtgen` command: check, simulate, build, verify."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from .errors import FxtError
+
+
+def prepare(spec_path: str, *, nominal: bool = False, adaptation: bool = True):
+    """Spec -> (spec, analysis, law) for a command; options change the chain, not the spec."""
+    from .analysis import analyze
+    from .law import derive
+    from .spec import load_spec
+
+    spec = load_spec(spec_path)
+    analysis = analyze(spec)
+    chain = analysis.chain
+    if nominal:
+        chain = replace(chain, plant=chain.nominal)
+    if not adaptation:
+        chain = replace(chain, steps=tuple(replace(s, mu=0.0) for s in chain.steps))
+    analysis.chain = chain
+    return spec, analysis, derive(chain)
+
+
+def cmd_check(args) -> int:
+    _, an, _ = prepare(args.spec)
+    ch = an.chain
+    print(f"{ch.name}: states {', '.join(ch.plant_states)}, input {ch.input}")
+    print(f"chain length N = {ch.N}, input handling: {ch.mode} "
+          f"(compensation {ch.compensation}, coupling {ch.coupling}, robust {ch.steps[0].robust})")
+    print(f"{'step':>4} {'state':>8} {'next':>6} {'affine':>7} {'g range on box':>22} "
+          f"{'z_i(0)':>12} {'kb_i':>10} {'|z|/kb':>7}")
+    for st, z0 in zip(ch.steps, an.z0, strict=True):
+        g = an.slopes[st.index - 1] if st.index <= len(an.slopes) else (1.0, 1.0)
+        print(f"{st.index:>4} {st.state:>8} {st.next:>6} {'yes' if st.affine else 'Newton':>7} "
+              f"{f'[{g[0]:.3g}, {g[1]:.3g}]':>22} {z0:>12.6g} {st.kb:>10.4g} "
+              f"{abs(z0) / st.kb:>7.3f}")
+    print(f"gains: p = {ch.p:.6g}, q = {ch.q:.6g} (0 < p < 1 < q); k, kp, kq, mu, rho, kb in range")
+    print(f"settling-time bound, paper eq. 63: {an.bounds['paper']:.4g} s; "
+          f"exact coupling (docs section 5): {an.bounds['exact']:.4g} s")
+    for w in an.warnings:
+        print(f"warning: {w}")
+    print("spec is usable")
+    return 0
+
+
+def cmd_simulate(args) -> int:
+    from .report import format_metrics, metrics, write_csv, write_json
+    from .simulate import simulate
+
+    _, an, law = prepare(args.spec, nominal=args.nominal, adaptation=not args.no_adaptation)
+    controller = None
+    if args.engine == "c":
+        from .binding_loader import build_temporary
+
+        controller = build_temporary(law, "double", Path(args.spec).name).Controller()
+    traj = simulate(law, t_final=args.t_final, mode=args.mode, bounds=an.bounds,
+                    controller=controller)
+    m = metrics(traj)
+    print(format_metrics(m))
+    if args.csv:
+        write_csv(traj, args.csv)
+    if args.json:
+        write_json(m, args.json)
+    if args.plot:
+        from .plots import plot_trajectory
+
+        for p in plot_trajectory(traj, args.plot):
+            print(f"wrote {p}")
+    if traj.message:
+        print(f"error: {traj.message}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_build(args) -> int:
+    from .codegen import Codegen, write_atomically
+
+    _, _, law = prepare(args.spec)
+    gen = Codegen(law, args.precision, Path(args.spec).name)
+    target = Path(args.output) / law.chain.name
+    write_atomically(gen.render(), target, not args.no_compile, law.chain.name)
+    print(f"wrote {target}/ ({law.chain.name}.c, {law.chain.name}.h, {law.chain.name}.py, "
+          f"Makefile, CMakeLists.txt, manifest.json)")
+    return 0
+
+
+def cmd_verify(args) -> int:
+    from .report import write_json
+    from .verify import format_table, verify
+
+    _, _, law = prepare(args.spec)
+    rows = verify(law, Path(args.spec).name, precision=args.precision, points=args.points,
+                  t_final=args.t_final)
+    print(format_table(rows))
+    if args.json:
+        write_json({"checks": rows, "passed": all(r["pass"] for r in rows)}, args.json)
+    return 0 if all(r["pass"] for r in rows) else 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="fxtgen", description=__doc__)
+    sub = ap.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("check", help="analyse a spec: chain, feasibility, bounds")
+    p.add_argument("spec")
+    p.set_defaults(func=cmd_check)
+
+    p = sub.add_parser("simulate", help="closed loop of the true plant")
+    p.add_argument("spec")
+    p.add_argument("--t-final", type=float, default=None)
+    p.add_argument("--mode", choices=("sampled", "continuous"), default="sampled")
+    p.add_argument("--nominal", action="store_true", help="simulate the nominal model")
+    p.add_argument("--no-adaptation", action="store_true",
+                   help="NN off: mu_i = 0, theta_i stays at theta0_i")
+    p.add_argument("--engine", choices=("c", "casadi"), default="c",
+                   help="controller evaluated by the generated C (fast) or the CasADi kernels")
+    p.add_argument("--csv")
+    p.add_argument("--json")
+    p.add_argument("--plot", metavar="DIR")
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("build", help="generate the C controller and Python binding")
+    p.add_argument("spec")
+    p.add_argument("-o", "--output", default="generated")
+    p.add_argument("--precision", choices=("double", "float"), default="double")
+    p.add_argument("--no-compile", action="store_true")
+    p.set_defaults(func=cmd_build)
+
+    p = sub.add_parser("verify", help="compare the generated C with the numpy reference")
+    p.add_argument("spec")
+    p.add_argument("--precision", choices=("double", "float"), default="double")
+    p.add_argument("--points", type=int, default=1000)
+    p.add_argument("--t-final", type=float, default=None)
+    p.add_argument("--json")
+    p.set_defaults(func=cmd_verify)
+
+    args = ap.parse_args(argv)
+    try:
+        with np.errstate(all="ignore"):
+            return args.func(args)
+    except FxtError as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,202 @@
+"""`fxtgen verify`: the generated C against the independent numpy reference.
+
+Three families of checks (issue: C controller verified against the reference):
+pointwise (random admissible augmented states), closed loop (the same plant integrator driven
+once by the C and once by the reference), and faults (NaN input, constraint violation, Newton
+failure: the right code, a defined output, untouched internal states).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+
+import numpy as np
+
+from .binding_loader import build_temporary
+from .law import Law
+from .reference import Reference, ReferenceController
+from .simulate import plant_rk4
+
+#: Tolerances per precision: (pointwise relative, closed-loop du relative, closed-loop dy).
+#: Relative errors are |c - r| / max(1, |r|). Float values: see docs/verification.md.
+TOLERANCES = {"double": (1e-10, 1e-8, 1e-8), "float": (2e-3, 5e-2, 5e-3)}
+KEYS = ("control", "theta_dot", "filter_dot", "z", "zeta", "alpha")
+
+
+def _rel(a, b) -> float:
+    a, b = np.atleast_1d(np.asarray(a, float)), np.atleast_1d(np.asarray(b, float))
+    if a.size == 0:
+        return 0.0
+    return float(np.max(np.abs(a - b) / np.maximum(1.0, np.abs(b))))
+
+
+def admissible_points(law: Law, count: int, seed: int = 0) -> list[dict]:
+    """Random augmented states with |z_i| <= 0.9 kb_i, built step by step through alpha_{i-1}."""
+    ch = law.chain
+    rng = np.random.default_rng(seed)
+    lo, hi = ch.box[ch.plant_states[0]]
+    t_final = ch.t_final
+    pts = []
+    while len(pts) < count:
+        t = float(rng.uniform(0, t_final))
+        theta = rng.uniform(0, 1, ch.N)
+        yd = rng.uniform(-1, 1, ch.N + 1) if ch.reference is None else None
+        filt = rng.uniform(-1, 1, 2 * (ch.N - 1)) if ch.compensation == "filter" else None
+        X = np.zeros(ch.N)
+        X[0] = rng.uniform(lo, hi)
+        ok = True
+        for i in range(2, ch.N + 1):
+            alpha = _alpha_before(law, t, X, theta, yd, filt, i)
+            if alpha is None:
+                ok = False
+                break
+            X[i - 1] = alpha + rng.uniform(-0.9, 0.9) * ch.steps[i - 1].kb
+        if not ok:
+            continue
+        ev = law.evaluate(t, X, theta, yd=yd, filt=filt)
+        if ev["status"] == 0:
+            pts.append({"t": t, "X": X.copy(), "theta": theta, "yd": yd, "filt": filt,
+                        "warm": ev["a"] * (1 + 0.01 * rng.standard_normal(ev["a"].size))})
+    return pts
+
+
+def _alpha_before(law: Law, t, X, theta, yd, filt, i: int) -> float | None:
+    """alpha_{i-1} at a point whose first i-1 errors are admissible (later entries ignored)."""
+    ch = law.chain
+    s = law.state_vector(t, X, theta, yd, filt)
+    a = np.zeros(law.na)
+    for j, step in enumerate(ch.implicit_steps):
+        if step >= i:
+            break
+        o = np.asarray(law.stages[j](s, a), float).ravel()
+        for _ in range(60):
+            fv, slope = np.asarray(law.residuals[j](s, a), float).ravel()
+            if not (math.isfinite(fv) and math.isfinite(slope)) or slope == 0:
+                return None
+            a[j] -= (fv - o[0]) / slope
+        if abs(fv - o[0]) > 1e-9 * (1 + abs(o[0])):
+            return None
+    with np.errstate(all="ignore"):
+        alpha = float(np.asarray(law.output(s, a), float).ravel()[-ch.N + i - 2])
+    return alpha if math.isfinite(alpha) else None
+
+
+def _pointwise(law, binding, ref: Reference, points: int) -> tuple[float, str]:
+    ctrl = binding.Controller()
+    worst, where = 0.0, ""
+    for pt in admissible_points(law, points):
+        s = law.state_vector(pt["t"], pt["X"], pt["theta"], pt["yd"], pt["filt"])
+        c = ctrl.evaluate(s, pt["warm"])
+        r = ref.evaluate(pt["t"], pt["X"], pt["theta"], yd=pt["yd"], filt=pt["filt"],
+                         warm=pt["warm"])
+        if c["status"] != r.status:
+            return math.inf, f"status C {c['status']} vs reference {r.status} at t={pt['t']:.4g}"
+        for key in KEYS:
+            e = _rel(c[key], getattr(r, key))
+            if e > worst:
+                worst, where = e, f"{key} at t={pt['t']:.4g}, X={np.round(pt['X'], 4).tolist()}"
+    return worst, where
+
+
+def _closed_loop(law, binding, t_final: float) -> tuple[float, float, str]:
+    ch = law.chain
+    h = ch.sample_time
+    rk4 = plant_rk4(ch, h)
+    c = binding.Controller()
+    r = ReferenceController(ch)
+    xc = np.array(ch.initial_state, float)
+    xr = xc.copy()
+    du = dy = 0.0
+    for k in range(int(round(t_final / h)) + 1):
+        t = k * h
+        yd = np.array([math.sin(t + j * math.pi / 2) for j in range(ch.N + 1)]) \
+            if ch.reference is None else None
+        uc = c.step(t, xc, yd) if yd is not None else c.step(t, xc)
+        ur = r.step(t, xr, yd)
+        if c.status != 0 or r.status != 0:
+            if c.status != r.status:
+                return math.inf, math.inf, f"status C {c.status} vs reference {r.status} at t={t}"
+            return du, dy, f"both stopped at t = {t:.4g} s with status {c.status}"
+        du = max(du, abs(uc - ur) / max(1.0, abs(ur)))
+        dy = max(dy, abs(xc[0] - xr[0]))
+        xc = np.asarray(rk4(t, xc, uc), float).ravel()
+        xr = np.asarray(rk4(t, xr, ur), float).ravel()
+    return du, dy, f"{int(round(t_final / h))} samples over {t_final:g} s"
+
+
+def _faults(law, binding) -> list[dict]:
+    """NaN input, constraint violation and Newton failure on a controller that has run."""
+    ch = law.chain
+    rows = []
+    x0 = np.array(ch.initial_state, float)
+    yd = np.zeros(ch.N + 1) if ch.reference is None else None
+
+    def fresh():
+        c = binding.Controller()
+        for k in range(5):
+            c.step(k * ch.sample_time, x0, yd) if yd is not None else c.step(k * ch.sample_time,
+                                                                              x0)
+        return c
+
+    def attempt(name: str, expect: int, x, corrupt=None):
+        c = fresh()
+        if corrupt:
+            corrupt(c)
+        before = bytes(memoryview(c.state))
+        last = c.last_u
+        t = 5 * ch.sample_time
+        u = c.step(t, x, yd) if yd is not None else c.step(t, x)
+        after = bytes(memoryview(c.state))
+        same = before[:-ctypes.sizeof(ctypes.c_int)] == after[:-ctypes.sizeof(ctypes.c_int)]
+        ok = c.status == expect and u == last and math.isfinite(u) and same
+        rows.append({"check": f"fault: {name}", "max_error": 0.0 if ok else 1.0,
+                     "tolerance": 0.0, "pass": ok,
+                     "detail": f"status {binding.STATUS_NAMES.get(c.status)}, u = {u:.6g} "
+                               f"(last good {last:.6g}), states {'untouched' if same else 'CHANGED'}"})
+
+    bad = x0.copy()
+    bad[0] = math.nan
+    attempt("NaN input", binding.NONFINITE, bad)
+    out = x0.copy()
+    ydv = 0.0 if yd is not None else float(_reference_value(ch, 5 * ch.sample_time))
+    out[0] = ydv + 1.5 * ch.steps[0].kb
+    attempt("state outside the constraint", binding.CONSTRAINT, out)
+    if law.na:
+        def corrupt(c):
+            for j in range(law.na):
+                c.state.a[j] = 1e300
+        attempt("Newton cannot converge (warm start 1e300)", binding.NEWTON, x0, corrupt)
+    return rows
+
+
+def _reference_value(chain, t: float) -> float:
+    return Reference(chain).yd_derivatives(t)[0]
+
+
+def verify(law: Law, spec_file: str, precision: str = "double", points: int = 1000,
+           t_final: float | None = None) -> list[dict]:
+    """Build into a temporary directory, load the binding, run every check."""
+    tol_point, tol_du, tol_dy = TOLERANCES[precision]
+    ch = law.chain
+    binding = build_temporary(law, precision, spec_file)
+    ref = Reference(ch)
+    rows = []
+    worst, where = _pointwise(law, binding, ref, points)
+    rows.append({"check": f"pointwise ({points} admissible points)", "max_error": worst,
+                 "tolerance": tol_point, "pass": worst <= tol_point, "detail": where})
+    du, dy, detail = _closed_loop(law, binding, t_final if t_final is not None else ch.t_final)
+    rows.append({"check": "closed loop: max |du| / max(1, |u|)", "max_error": du,
+                 "tolerance": tol_du, "pass": du <= tol_du, "detail": detail})
+    rows.append({"check": "closed loop: max |dy|", "max_error": dy, "tolerance": tol_dy,
+                 "pass": dy <= tol_dy, "detail": detail})
+    rows += _faults(law, binding)
+    return rows
+
+
+def format_table(rows: list[dict]) -> str:
+    lines = [f"{'check':<46} {'max error':>11} {'tolerance':>10}  result"]
+    for r in rows:
+        lines.append(f"{r['check']:<46} {r['max_error']:>11.3g} {r['tolerance']:>10.3g}  "
+                     f"{'pass' if r['pass'] else 'FAIL'}  {r['detail']}")
+    return "\n".join(lines)
