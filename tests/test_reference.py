@@ -419,6 +419,9 @@ def test_lyapunov_identity_exact_coupling_invert(small):
     assert chain.N == 3 and [s.affine for s in chain.steps] == [False, True, False]
     worst = lyapunov_check(chain, f_nonlin_py, seed=2 + small, small=small)
     assert worst < 1e-11
+    # the check discriminates: the paper's coupling does not cancel the cross terms
+    paper = lyapunov_check(nonlin_chain(coupling="paper"), f_nonlin_py, seed=2, n_points=3)
+    assert paper > 1e-3
 
 
 def test_lyapunov_identity_extend_and_grid_factorised(monkeypatch):
