@@ -1,0 +1,34 @@
+# One-link robot manipulator, the paper's second example (eq. 75):
+#   M q'' + (1/2) m g l sin(q) = u,  x1 = q, x2 = q',  y_d = 0.1 sin t.
+# The paper does not print numeric values for M, m, l, g; M = 0.5, m = 1, l = 1, g = 9.8 are the
+# values commonly used with this model in the NN-backstepping literature (an assumption, not
+# the paper's). x(0) = (0, 0) so that y(0) = y_d(0); kb: auto then picks kb = (0.1, 0.2)
+# (floor 0.1 for z_1(0) = 0, and 2 |z_2(0)| = 0.2), as in the contract's first trials.
+# True plant: a 20 % heavier link (m = 1.2) and a 10 % larger inertia (M = 0.55).
+name: robot_link
+states: [x1, x2]
+input: u
+parameters: {M: 0.5, m: 1.0, l: 1.0, g: 9.8}
+dynamics:
+  x1: x2
+  x2: u/M - 0.5*m*g*l*sin(x1)/M
+plant:
+  parameters: {M: 0.55, m: 1.2}
+reference: 0.1*sin(t)
+initial_state: [0, 0]
+box: {x1: [-0.5, 0.5], x2: [-1, 1], u: [-5, 5]}
+controller:
+  p: 0.6
+  q: 1.6666666666666667
+  k: 1
+  kp: 1
+  kq: 1
+  kb: auto
+  coupling: exact
+  compensation: model
+  robust: tanh
+  nonsingular: {eps: 0.05}
+  nn: {nodes: 5, width: 0.5}
+  adaptation: {mu: 10, rho_p: 0.001, rho_q: 0.001, eps: 0.01, ramp: 2, theta0: 0}
+  sample_time: 0.001
+simulation: {t_final: 20}
