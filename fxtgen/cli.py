@@ -94,14 +94,14 @@ def cmd_build(args) -> int:
 
 def cmd_verify(args) -> int:
     from .report import write_json
-    from .verify import format_table, verify
+    from .verify import format_table, json_rows, verify
 
     _, _, law = prepare(args.spec)
     rows = verify(law, Path(args.spec).name, precision=args.precision, points=args.points,
                   t_final=args.t_final)
     print(format_table(rows))
     if args.json:
-        write_json({"checks": rows, "passed": all(r["pass"] for r in rows)}, args.json)
+        write_json({"checks": json_rows(rows), "passed": all(r["pass"] for r in rows)}, args.json)
     return 0 if all(r["pass"] for r in rows) else 1
 
 

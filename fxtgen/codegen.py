@@ -168,26 +168,35 @@ def compile_shared(directory: Path, name: str, cc: str | None = None,
     return lib
 
 
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def write_atomically(files: dict[str, str], target: Path, compile_lib: bool, name: str) -> Path:
     """Write ``files`` to a temporary sibling of ``target``, compile, then swap it in."""
     target = Path(target)
     target.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
+    old = target.with_name(f".{target.name}.old")
+    moved = False
     try:
+        os.chmod(tmp, 0o777 & ~_umask())
         for fname, text in files.items():
             (tmp / fname).write_text(text)
         if compile_lib:
             compile_shared(tmp, name)
-        old = None
-        if target.exists():
-            old = target.with_name(f".{target.name}.old")
-            if old.exists():
-                shutil.rmtree(old)
-            os.replace(target, old)
-        os.replace(tmp, target)
-        if old is not None:
+        if old.exists():
             shutil.rmtree(old)
+        if target.exists():
+            os.replace(target, old)
+            moved = True
+        os.replace(tmp, target)
     except BaseException:
+        if moved and not target.exists():
+            os.replace(old, target)
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    shutil.rmtree(old, ignore_errors=True)
     return target

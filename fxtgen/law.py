@@ -213,7 +213,7 @@ def _step_function(chain: Chain, step: Step) -> ca.Function:
     env[step.next] = args[-1]
     f = to_sx(step.f, env)
     v = ca.vertcat(*args)
-    return ca.Function(f"f{step.index}", [v], [ca.vertcat(f, ca.jacobian(f, v).T)])
+    return ca.Function(f"f{step.index}", [v], [ca.densify(ca.vertcat(f, ca.jacobian(f, v).T))])
 
 
 def derive(chain: Chain) -> Law:
@@ -232,7 +232,8 @@ def derive(chain: Chain) -> Law:
 
     ts = J.time(t)
     if chain.reference is not None:
-        yd = J.interpret(ca.Function("yd", [t], [to_sx(chain.reference, {"t": t})]), [ts])[0]
+        yd = J.interpret(ca.Function("yd", [t], [ca.densify(to_sx(chain.reference, {"t": t}))]),
+                         [ts])[0]
     else:
         flows = [J.Flow(yd_in[k], f"yd{k}") for k in range(N + 1)]
         for k in range(N):

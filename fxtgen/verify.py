@@ -151,7 +151,7 @@ def _faults(law, binding) -> list[dict]:
         same = before[:-ctypes.sizeof(ctypes.c_int)] == after[:-ctypes.sizeof(ctypes.c_int)]
         ok = c.status == expect and u == last and math.isfinite(u) and same
         rows.append({"check": f"fault: {name}", "max_error": 0.0 if ok else 1.0,
-                     "tolerance": 0.0, "pass": ok,
+                     "tolerance": 0.0, "pass": bool(ok),
                      "detail": f"status {binding.STATUS_NAMES.get(c.status)}, u = {u:.6g} "
                                f"(last good {last:.6g}), states {'untouched' if same else 'CHANGED'}"})
 
@@ -184,14 +184,20 @@ def verify(law: Law, spec_file: str, precision: str = "double", points: int = 10
     rows = []
     worst, where = _pointwise(law, binding, ref, points)
     rows.append({"check": f"pointwise ({points} admissible points)", "max_error": worst,
-                 "tolerance": tol_point, "pass": worst <= tol_point, "detail": where})
+                 "tolerance": tol_point, "pass": bool(worst <= tol_point), "detail": where})
     du, dy, detail = _closed_loop(law, binding, t_final if t_final is not None else ch.t_final)
     rows.append({"check": "closed loop: max |du| / max(1, |u|)", "max_error": du,
-                 "tolerance": tol_du, "pass": du <= tol_du, "detail": detail})
+                 "tolerance": tol_du, "pass": bool(du <= tol_du), "detail": detail})
     rows.append({"check": "closed loop: max |dy|", "max_error": dy, "tolerance": tol_dy,
-                 "pass": dy <= tol_dy, "detail": detail})
+                 "pass": bool(dy <= tol_dy), "detail": detail})
     rows += _faults(law, binding)
     return rows
+
+
+def json_rows(rows: list[dict]) -> list[dict]:
+    """Rows with plain floats (an infinite error, from a status mismatch, becomes None)."""
+    return [{**r, "max_error": float(r["max_error"]) if math.isfinite(r["max_error"]) else None,
+             "tolerance": float(r["tolerance"])} for r in rows]
 
 
 def format_table(rows: list[dict]) -> str:

@@ -176,9 +176,6 @@ def test_interrupt_while_rendering_keeps_previous(previous, monkeypatch):
     assert strays(out, "robot_link") == []
 
 
-@pytest.mark.xfail(strict=True, reason="write_atomically: an interrupt between moving the old "
-                   "build aside and moving the new one in leaves no build at the target "
-                   "(the old one stays in .robot_link.old)")
 def test_interrupt_during_swap_keeps_previous(previous, monkeypatch):
     out, target, before = previous
     real = os.replace
@@ -212,9 +209,6 @@ def test_successful_rebuild_replaces_previous(previous, capsys):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(raises=TypeError, strict=True,
-                   reason="BUG: verify rows hold numpy bools/floats ('pass': worst <= tol), which "
-                   "report.write_json (strict JSON) rejects: `fxtgen verify --json` crashes")
 def test_verify_cli_json(tmp_path, capsys):
     out = tmp_path / "out.json"
     rc = main(["verify", str(ROBOT), "--points", "100", "--t-final", "1", "--json", str(out)])
