@@ -224,10 +224,10 @@ def initial_errors(chain: Chain, upto: int | None = None) -> np.ndarray:
 
 def _z_sequence(law, s: np.ndarray) -> np.ndarray:
     """All z_i at s, computing through infeasible steps (kb temporarily relaxed)."""
-    status, a, _, zpart = law.solve(s, None)
+    status, a, _, zpart, m = law.solve(s, None)
     if status != 0:
         return np.concatenate([zpart, np.full(law.N - zpart.size, np.nan)])
-    return law.split_output(law.output(s, a))["z"]
+    return law.split_output(law.output(s, a, m))["z"]
 
 
 def _resolve_kb(spec: Spec, chain: Chain, floor: float) -> tuple[Chain, np.ndarray]:

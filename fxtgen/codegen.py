@@ -97,9 +97,12 @@ class Codegen:
         s_yd = 1 + 2 * N
         lit = self.env.filters["lit"]
         tol, fail = (ch.newton_tol, NEWTON_FAIL) if p == "double" else FLOAT_NEWTON
-        kernels = [print_kernel(f, f.name(), f"{self.name}_real", p)
-                   for pair in zip(law.stages, law.residuals, strict=True) for f in pair]
-        kernels.append(print_kernel(law.output, "output", f"{self.name}_real", p))
+        real = f"{self.name}_real"
+        kernels = []
+        for stage, res in zip(law.stages, law.residuals, strict=True):
+            kernels.append(print_kernel(stage, stage.name(), real, p, results=("out", "mw")))
+            kernels.append(print_kernel(res, res.name(), real, p))
+        kernels.append(print_kernel(law.output, "output", real, p))
         return {
             "banner": self.banner("c"), "name": self.name, "NAME": self.name.upper(),
             "real": f"{self.name}_real", "ctype": p, "precision": p, "mode": ch.mode,
@@ -113,7 +116,9 @@ class Codegen:
             "s_yd": s_yd, "s_filt": s_yd + (N + 1 if ch.reference is None else 0),
             "o_filt": 1 + N, "o_z": 1 + N + nf, "o_zeta": 1 + 2 * N + nf,
             "o_alpha": 1 + 3 * N + nf,
-            "implicit": [{"index": i, "j": j} for j, i in enumerate(ch.implicit_steps)],
+            "implicit": [{"index": i, "j": j, "offset": law.memo_offsets[j]}
+                         for j, i in enumerate(ch.implicit_steps)],
+            "NM": law.nm,
             "max_iter": ch.newton_max_iter, "tol": lit(tol), "fail": lit(fail),
             "kernels": kernels, "fields": self.fields(),
         }
@@ -142,7 +147,7 @@ class Codegen:
                         "nonsingular_eps": ch.nonsingular_eps, "p": ch.p, "q": ch.q,
                         "kb": [s.kb for s in ch.steps], "sample_time": ch.sample_time},
             "sizes": {"nx": ch.n, "N": ch.N, "ns": self.law.ns, "na": self.law.na,
-                      "nout": self.law.output.nnz_out(0),
+                      "nout": self.law.output.nnz_out(0), "memo": self.law.nm,
                       "instructions": {f.name(): f.n_instructions() for f in self.kernels()},
                       "flops": {f.name(): count_flops(f) for f in self.kernels()}},
             "files": {k: hashlib.sha256(v.encode()).hexdigest() for k, v in sorted(files.items())},

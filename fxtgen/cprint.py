@@ -58,12 +58,15 @@ def count_flops(f: ca.Function) -> dict[str, int]:
     return counts
 
 
-def print_kernel(f: ca.Function, cname: str, real: str, precision: str) -> str:
-    """``static void cname(const real *s, const real *a, real *out)`` computing ``f``."""
-    lines = [f"static void {cname}(const {real} *s, const {real} *a, {real} *out)", "{"]
+def print_kernel(f: ca.Function, cname: str, real: str, precision: str,
+                 args: tuple[str, ...] = ("s", "a", "m"),
+                 results: tuple[str, ...] = ("out",)) -> str:
+    """``static void cname(const real *s, .., real *out, ..)`` computing ``f``: one pointer per
+    input (``args``) and output (``results``) of the Function."""
+    params = [f"const {real} *{a}" for a in args] + [f"{real} *{r}" for r in results]
+    lines = [f"static void {cname}({', '.join(params)})", "{"]
     one, zero = literal(1.0, precision), literal(0.0, precision)
     lines.append(f"    {real} w[{max(f.sz_w(), 1)}];")
-    args = ("s", "a")
     body = []
     used_args = set()
     for k in range(f.n_instructions()):
@@ -76,7 +79,7 @@ def print_kernel(f: ca.Function, cname: str, real: str, precision: str) -> str:
             body.append(f"w[{o[0]}] = {args[i[0]]}[{i[1]}];")
             continue
         if op == ca.OP_OUTPUT:
-            body.append(f"out[{o[1]}] = w[{i[0]}];")
+            body.append(f"{results[o[0]]}[{o[1]}] = w[{i[0]}];")
             continue
         if op == ca.OP_CONST:
             rhs = literal(float(f.instruction_constant(k)), precision)

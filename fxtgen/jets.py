@@ -20,6 +20,9 @@ import casadi as ca
 Coef = ca.SX | float
 sys.setrecursionlimit(max(sys.getrecursionlimit(), 100_000))
 
+#: Series created while a :class:`Tape` is recording (so their memos can be cut, see freeze).
+_recording: list[list[Series]] = []
+
 
 class Series:
     """A lazily expanded Taylor series; ``s[k]`` is the k-th normalised coefficient."""
@@ -28,6 +31,8 @@ class Series:
         self._c: list[Coef] = []
         self._rule = rule
         self.const = const  # known to be constant in time (exact, not detected)
+        if _recording:
+            _recording[-1].append(self)
 
     def __getitem__(self, k: int) -> Coef:
         while len(self._c) <= k:
@@ -258,9 +263,9 @@ def _ipow(a: Series, n: int) -> Series:
     return result
 
 
-def select(cond: Coef, a: Series, b: Series) -> Series:
-    """Series of ``a`` where cond (evaluated at tau = 0) holds, else of ``b``."""
-    return Series(lambda k: ca.if_else(cond, a[k], b[k]))
+def select(cond: Series, a: Series, b: Series) -> Series:
+    """Series of ``a`` where ``cond`` (a value-only series, true at tau = 0) holds, else ``b``."""
+    return Series(lambda k: ca.if_else(cond[0], a[k], b[k]))
 
 
 def fabs(a: Series) -> Series:
@@ -273,8 +278,40 @@ def step_const(fn: Callable[..., Coef], *args: Series) -> Series:
 
 
 def minmax(a: Series, b: Series, use_min: bool) -> Series:
-    c = a[0] <= b[0] if use_min else a[0] >= b[0]
-    return select(c, a, b)
+    return select(step_const(lambda x, y: x <= y if use_min else x >= y, a, b), a, b)
+
+
+class Tape:
+    """Records every Series built inside ``with Tape() as tape:`` so that :meth:`freeze` can cut
+    the graph: each coefficient built so far becomes a fresh SX symbol for what is built next
+    (one kernel's outputs become the next kernel's inputs, nothing is recomputed)."""
+
+    def __init__(self) -> None:
+        self.series: list[Series] = []
+
+    def __enter__(self) -> Tape:
+        _recording.append(self.series)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        _recording.pop()
+
+    def freeze(self, name: str) -> tuple[ca.SX, ca.SX]:
+        """(symbols, values): every memoised non-constant, non-leaf coefficient is replaced by
+        a symbol; ``values`` are the expressions they stand for."""
+        syms, vals = [], []
+        seen: dict[int, ca.SX] = {}
+        for s in self.series:
+            for k, c in enumerate(s._c):
+                if not isinstance(c, ca.SX) or c.is_constant() or c.is_symbolic():
+                    continue
+                key = id(c)
+                if key not in seen:
+                    seen[key] = ca.SX.sym(f"{name}_{len(syms)}")
+                    syms.append(seen[key])
+                    vals.append(c)
+                s._c[k] = seen[key]
+        return ca.vertcat(*syms), ca.vertcat(*vals)
 
 
 # SX interpreter ---------------------------------------------------------------------------
@@ -295,7 +332,7 @@ _BINARY: dict[int, Callable[[Series, Series], Series]] = {
     ca.OP_MUL: lambda a, b: a * b, ca.OP_DIV: lambda a, b: a / b,
     ca.OP_ATAN2: atan2,
     ca.OP_FMIN: lambda a, b: minmax(a, b, True), ca.OP_FMAX: lambda a, b: minmax(a, b, False),
-    ca.OP_IF_ELSE_ZERO: lambda c, x: Series(lambda k: ca.if_else_zero(c[0], x[k])),
+    ca.OP_IF_ELSE_ZERO: lambda c, x: Series(lambda k: ca.if_else(c[0], x[k], 0.0)),
     ca.OP_LT: lambda a, b: step_const(lambda x, y: x < y, a, b),
     ca.OP_LE: lambda a, b: step_const(lambda x, y: x <= y, a, b),
     ca.OP_EQ: lambda a, b: step_const(lambda x, y: x == y, a, b),

@@ -43,7 +43,7 @@ def spow(s: Series, a: float, eps: float | None, n: int) -> Series:
     """S_a(s) = sign(s)|s|^a, patched by the odd polynomial inside |s| < eps when eps is set."""
     if eps is None:
         return J.step_const(ca.sign, s) * J.powc(J.fabs(s), a)
-    small = ca.fabs(s[0]) < eps
+    small = J.step_const(lambda v: ca.fabs(v) < eps, s)
     safe = J.select(small, J.constant(eps), s)
     raw = J.step_const(ca.sign, safe) * J.powc(J.fabs(safe), a)
     u = s * (1.0 / eps)
@@ -70,7 +70,7 @@ def _tanh_ratio_coefficients(terms: int) -> list[float]:
 
 def tanh_ratio(zeta: Series, n: int) -> Series:
     """T(zeta) = tanh(zeta)/zeta, smooth through 0 (coupling term, section 2)."""
-    small = ca.fabs(zeta[0]) < TANH_RATIO_SWITCH
+    small = J.step_const(lambda v: ca.fabs(v) < TANH_RATIO_SWITCH, zeta)
     safe = J.select(small, J.constant(TANH_RATIO_SWITCH), zeta)
     z2 = zeta * zeta
     coefs = _tanh_ratio_coefficients(16 + 2 * n)
@@ -85,11 +85,11 @@ def ramp(ts: Series, duration: float) -> Series:
     if duration == 0:
         return J.constant(1.0)
     tau = ts * (1.0 / duration)
-    inside = ca.logic_and(tau[0] > 0, tau[0] < 1)
+    inside = J.step_const(lambda v: ca.logic_and(v > 0, v < 1), tau)
     safe = J.select(inside, tau, J.constant(0.5))
     e0 = J.exp(-1.0 / safe)
     e1 = J.exp(-1.0 / (1.0 - safe))
-    outside = J.constant(ca.if_else(tau[0] >= 1, 1.0, 0.0))
+    outside = J.step_const(lambda v: ca.if_else(v >= 1, 1.0, 0.0), tau)
     return J.select(inside, e0 / (e0 + e1), outside)
 
 
@@ -133,11 +133,13 @@ class Law:
     """The derived chain: kernels plus the layout of their inputs and outputs."""
 
     chain: Chain
-    stages: list[ca.Function]       # per implicit step: (s, a) -> [w_i, z_1..z_i]
-    residuals: list[ca.Function]    # per implicit step: (s, a) -> [f_i, df_i/da_i]
-    output: ca.Function             # (s, a) -> [control, theta'(N), filter'(2N-2), z, zeta, alpha]
+    stages: list[ca.Function]       # per implicit step: (s, a, m) -> ([w_i, z_1..z_i], memo)
+    residuals: list[ca.Function]    # per implicit step: (s, a, m) -> [f_i, df_i/da_i]
+    output: ca.Function             # (s, a, m) -> [control, theta'(N), filter', z, zeta, alpha]
     ns: int
     na: int
+    nm: int                         # memo: stage values passed on to later kernels
+    memo_offsets: list[int]         # where stage j writes its memo values
 
     @property
     def N(self) -> int:
@@ -158,48 +160,68 @@ class Law:
                 "filter_dot": o[1 + N:1 + N + nf], "z": o[1 + N + nf:1 + 2 * N + nf],
                 "zeta": o[1 + 2 * N + nf:1 + 3 * N + nf], "alpha": o[1 + 3 * N + nf:]}
 
-    def solve(self, s: np.ndarray, warm) -> tuple[int, np.ndarray, float, np.ndarray]:
+    def symbolic(self, s: ca.SX, a: ca.SX) -> tuple[list[ca.SX], ca.SX]:
+        """The kernels composed symbolically: ([w_i, z_1..z_i] per implicit step, output)."""
+        vals: list[ca.SX] = []
+        outs = []
+        for stage in self.stages:
+            used = ca.vertcat(*vals) if vals else ca.SX(0, 1)
+            m = ca.vertcat(used, ca.SX.zeros(self.nm - used.numel()))
+            o, v = stage(s, a, m)
+            outs.append(o)
+            vals.append(v)
+        m = ca.vertcat(*vals) if vals else ca.SX(0, 1)
+        return outs, self.output(s, a, m)
+
+    def solve(self, s: np.ndarray, warm, upto: int | None = None) -> tuple[int, np.ndarray, float, np.ndarray, np.ndarray]:
         """Newton for every implicit step in turn (section 4 of docs/control-law.md).
 
-        Returns (status, a, max residual, z of the last stage evaluated).
+        Returns (status, a, max residual, z of the last stage evaluated, memo); with ``upto``,
+        only the implicit steps before step ``upto`` are solved.
         """
         ch = self.chain
         a = np.array(warm if warm is not None else np.zeros(self.na), dtype=float)
+        m = np.zeros(self.nm)
         worst = 0.0
         z = np.zeros(0)
         for j, (stage, res) in enumerate(zip(self.stages, self.residuals, strict=True)):
-            o = np.asarray(stage(s, a), dtype=float).ravel()
+            if upto is not None and ch.implicit_steps[j] >= upto:
+                break
+            o, vals = stage(s, a, m)
+            o = np.asarray(o, dtype=float).ravel()
+            vals = np.asarray(vals, dtype=float).ravel()
+            m[self.memo_offsets[j]:self.memo_offsets[j] + vals.size] = vals
             w, z = o[0], o[1:]
             kb = np.array([st.kb for st in ch.steps[:len(z)]])
             if not np.all(np.abs(z) < kb):
-                return STATUS_CONSTRAINT, a, worst, z
+                return STATUS_CONSTRAINT, a, worst, z, m
             g = math.inf
             for _ in range(ch.newton_max_iter):
-                fv, slope = np.asarray(res(s, a), dtype=float).ravel()
+                fv, slope = np.asarray(res(s, a, m), dtype=float).ravel()
                 g = fv - w
                 if not (math.isfinite(g) and math.isfinite(slope)) or slope == 0:
-                    return STATUS_NEWTON, a, math.inf, z
+                    return STATUS_NEWTON, a, math.inf, z, m
                 if abs(g) <= ch.newton_tol * (1 + abs(w)):
                     break
                 lim = 10 * (1 + abs(a[j]))
                 a[j] -= min(max(g / slope, -lim), lim)
             else:
-                fv, _ = np.asarray(res(s, a), dtype=float).ravel()
+                fv, _ = np.asarray(res(s, a, m), dtype=float).ravel()
                 g = fv - w
             if not abs(g) <= NEWTON_FAIL * (1 + abs(w)):
-                return STATUS_NEWTON, a, abs(g), z
+                return STATUS_NEWTON, a, abs(g), z, m
             worst = max(worst, abs(g))
-        return STATUS_OK, a, worst, z
+        return STATUS_OK, a, worst, z, m
 
     def evaluate(self, t: float, X, theta, *, yd=None, filt=None, warm=None) -> dict:
         """Control and internal derivatives at one point (Newton included)."""
         s = self.state_vector(t, X, theta, yd, filt)
         if not np.all(np.isfinite(s)):
             return {"status": STATUS_NONFINITE}
-        status, a, residual, _ = self.solve(s, warm)
+        status, a, residual, _, m = self.solve(s, warm)
         result = {"status": status, "a": a, "residual": residual}
         if status == STATUS_OK:
-            result.update(self.split_output(self.output(s, a)))
+            result.update(self.split_output(self.output(s, a, m)))
             kb = np.array([st.kb for st in self.chain.steps])
             if not np.all(np.abs(result["z"]) < kb):
                 result["status"] = STATUS_CONSTRAINT
@@ -230,6 +252,14 @@ def derive(chain: Chain) -> Law:
     implicit = chain.implicit_steps
     a = ca.SX.sym("a", len(implicit))
 
+    tape = J.Tape()
+    with tape:
+        return _derive(chain, tape, t, X, theta, yd_in, filt, s, a)
+
+
+def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, s, a) -> Law:
+    N = chain.N
+    implicit = chain.implicit_steps
     ts = J.time(t)
     if chain.reference is not None:
         yd = J.interpret(ca.Function("yd", [t], [ca.densify(to_sx(chain.reference, {"t": t}))]),
@@ -247,6 +277,8 @@ def derive(chain: Chain) -> Law:
     mu_ramp = ramp(ts, chain.ramp)
 
     alphas: list[Series] = []
+    stage_out: dict[int, ca.SX] = {}
+    segments: list[tuple[ca.SX, ca.SX]] = []
     ws: dict[int, Series] = {}
     zs: list[Series] = []
     zetas: list[Series] = []
@@ -289,6 +321,9 @@ def derive(chain: Chain) -> Law:
                 vals = J.interpret(fns[i - 1], xs[:i] + [J.constant(0.0)])
                 alpha = (w - vals[0]) / vals[-1]
             else:
+                # cut the graph: the stage kernel ends here, Newton solves step i in between
+                stage_out[i] = ca.vertcat(w[0], *[zz[0] for zz in zs], z[0])
+                segments.append(tape.freeze(f"m{i}"))
                 alpha = J.Flow(a[implicit.index(i)], f"alpha{i}")
                 if chain.compensation == "model":
                     vals = J.interpret(fns[i - 1], xs[:i] + [alpha])
@@ -308,22 +343,41 @@ def derive(chain: Chain) -> Law:
             af, afd = filt[2 * (i - 2)], filt[2 * (i - 2) + 1]
             filter_dot += [afd, om ** 2 * (alphas[i - 2][0] - af) - 2 * dm * om * afd]
 
+    out = ca.vertcat(alphas[-1][0], *[th.rhs[0] for th in thetas], *filter_dot,
+                     *[zz[0] for zz in zs], *[ze[0] for ze in zetas],
+                     *[al[0] for al in alphas])
+    used = _used_memo([*stage_out.values(), out], segments)
+    kept = [[k for k in range(seg[0].numel()) if seg[0][k].name() in used] for seg in segments]
+    memo = ca.vertcat(*[seg[0][k] for seg, ks in zip(segments, kept, strict=True) for k in ks])
+    offsets = np.cumsum([0] + [len(ks) for ks in kept]).tolist()
+
     opts = {"cse": True}
     stages, residuals = [], []
     for j, i in enumerate(implicit):
-        stages.append(ca.Function(f"stage{i}", [s, a],
-                                  [ca.vertcat(ws[i][0], *[zz[0] for zz in zs[:i]])], opts))
+        vals = ca.vertcat(*[segments[j][1][k] for k in kept[j]])
+        stages.append(ca.Function(f"stage{i}", [s, a, memo], [stage_out[i], vals], opts))
         st = chain.steps[i - 1]
         env = dict(zip(chain.chain_states[:i], [X[q] for q in range(i)], strict=False))
         env[st.next] = a[j]
         f = to_sx(st.f, env)
-        residuals.append(ca.Function(f"residual{i}", [s, a],
+        residuals.append(ca.Function(f"residual{i}", [s, a, memo],
                                      [ca.vertcat(f, ca.jacobian(f, a[j]))], opts))
-    out = ca.vertcat(alphas[-1][0], *[th.rhs[0] for th in thetas], *filter_dot,
-                     *[zz[0] for zz in zs], *[ze[0] for ze in zetas],
-                     *[al[0] for al in alphas])
-    output = ca.Function("output", [s, a], [out], opts)
-    return Law(chain, stages, residuals, output, s.numel(), a.numel())
+    output = ca.Function("output", [s, a, memo], [out], opts)
+    return Law(chain, stages, residuals, output, s.numel(), a.numel(), memo.numel(),
+               offsets[:-1])
+
+
+def _used_memo(outputs: list[ca.SX], segments: list[tuple[ca.SX, ca.SX]]) -> set[str]:
+    """Names of the memo symbols the kernels need (transitively through other memo values)."""
+    value = {seg[0][k].name(): seg[1][k] for seg in segments for k in range(seg[0].numel())}
+    used: set[str] = set()
+    frontier = [v.name() for o in outputs for v in ca.symvar(o) if v.name() in value]
+    while frontier:
+        name = frontier.pop()
+        if name not in used:
+            used.add(name)
+            frontier += [v.name() for v in ca.symvar(value[name]) if v.name() in value]
+    return used
 
 
 def _secant_slope(chain: Chain, fn: ca.Function, xs_prev: list[Series], alpha_prev: Series,

@@ -63,23 +63,13 @@ def admissible_points(law: Law, count: int, seed: int = 0) -> list[dict]:
 
 def _alpha_before(law: Law, t, X, theta, yd, filt, i: int) -> float | None:
     """alpha_{i-1} at a point whose first i-1 errors are admissible (later entries ignored)."""
-    ch = law.chain
     s = law.state_vector(t, X, theta, yd, filt)
-    a = np.zeros(law.na)
-    for j, step in enumerate(ch.implicit_steps):
-        if step >= i:
-            break
-        o = np.asarray(law.stages[j](s, a), float).ravel()
-        for _ in range(60):
-            fv, slope = np.asarray(law.residuals[j](s, a), float).ravel()
-            if not (math.isfinite(fv) and math.isfinite(slope)) or slope == 0:
-                return None
-            a[j] -= (fv - o[0]) / slope
-        if abs(fv - o[0]) > 1e-9 * (1 + abs(o[0])):
-            return None
+    status, a, _, _, m = law.solve(s, None, upto=i)
+    if status != 0:
+        return None
     with np.errstate(all="ignore"):
-        alpha = float(np.asarray(law.output(s, a), float).ravel()[-ch.N + i - 2])
-    return alpha if math.isfinite(alpha) else None
+        alpha = law.split_output(law.output(s, a, m))["alpha"][i - 2]
+    return float(alpha) if math.isfinite(alpha) else None
 
 
 def _pointwise(law, binding, ref: Reference, points: int) -> tuple[float, str]:

@@ -70,15 +70,8 @@ CASES = {
 }
 
 
-IF_ELSE_BUG = ("jets.py's OP_IF_ELSE_ZERO rule calls ca.if_else_zero, which CasADi 3.8 does "
-               "not provide (AttributeError); see test_if_else_with_the_missing_function")
-
-
 @pytest.mark.parametrize("t0", [0.1, 0.4, 2.1])
-@pytest.mark.parametrize("name", [
-    pytest.param(n, marks=pytest.mark.xfail(raises=AttributeError, strict=True,
-                                            reason=IF_ELSE_BUG)) if n == "if_else" else n
-    for n in CASES])
+@pytest.mark.parametrize("name", list(CASES))
 def test_interpret_matches_nested_jacobians(name, t0):
     check_case(name, t0)
 
@@ -94,15 +87,6 @@ def check_case(name, t0):
     assert rel(got, want) <= TOL, (got, want)
     # not vacuous: the higher coefficients are there
     assert np.max(np.abs(want[1:])) > 1e-3
-
-
-@pytest.mark.parametrize("t0", [0.1, 0.4, 2.1])
-def test_if_else_with_the_missing_function(monkeypatch, t0):
-    """With ca.if_else_zero supplied (what jets.py assumes exists), the if_else rule is right:
-    the xfail above is only the missing CasADi function."""
-    assert not hasattr(ca, "if_else_zero")
-    monkeypatch.setattr(ca, "if_else_zero", lambda c, x: ca.if_else(c, x, 0), raising=False)
-    check_case("if_else", t0)
 
 
 def test_kinks_chosen_away_and_both_branches_hit():

@@ -8,13 +8,15 @@
 #define O_ZETA 5
 #define O_ALPHA 7
 #define NA_ALLOC 1
+#define NM_ALLOC 1  /* values a stage kernel hands on to later kernels */
 
 /* ---- kernels: CasADi SX Functions of fxtgen.law printed by fxtgen.cprint ---- */
 
-static void output(const robot_link_real *s, const robot_link_real *a, robot_link_real *out)
+static void output(const robot_link_real *s, const robot_link_real *a, const robot_link_real *m, robot_link_real *out)
 {
     robot_link_real w[66];
     (void)a;
+    (void)m;
     w[0] = 0.1;
     w[1] = s[0];
     w[2] = sin(w[1]);
@@ -459,17 +461,19 @@ static const robot_link_real kb[2] = { 0.1, 0.2 };
 
 /* Newton on G(a) = f_i(x_1..x_i, a) - w_i for every implicit step in turn (docs/control-law.md
  * section 4): step clipped to 10 (1 + |a|), stop at |G| <= tol (1 + |w|). */
-static int solve(const robot_link_real *s, robot_link_real *a, robot_link_real *residual)
+static int solve(const robot_link_real *s, robot_link_real *a, robot_link_real *m, robot_link_real *residual)
 {
     *residual = 0.0;
     (void)s;
     (void)a;
+    (void)m;
     return ROBOT_LINK_OK;
 }
 
 int robot_link_evaluate(const robot_link_real s[ROBOT_LINK_NS], robot_link_real *a, robot_link_real out[ROBOT_LINK_NOUT],
                  robot_link_real *residual)
 {
+    robot_link_real m[NM_ALLOC];
     int k;
     int status;
 
@@ -478,11 +482,12 @@ int robot_link_evaluate(const robot_link_real s[ROBOT_LINK_NS], robot_link_real 
             return ROBOT_LINK_NONFINITE;
         }
     }
-    status = solve(s, a, residual);
+    m[0] = 0.0;
+    status = solve(s, a, m, residual);
     if (status != ROBOT_LINK_OK) {
         return status;
     }
-    output(s, a, out);
+    output(s, a, m, out);
     for (k = 0; k < 2; ++k) {
         if (!(fabs(out[O_Z + k]) < kb[k])) {
             return ROBOT_LINK_CONSTRAINT;
