@@ -29,7 +29,8 @@ def load(directory: str | Path) -> ModuleType:
     name = json.loads((directory / "manifest.json").read_text())["name"]
     if not (directory / f"lib{name}.so").exists():
         compile_shared(directory, name)
-    spec = importlib.util.spec_from_file_location(f"fxtgen_binding_{name}", directory / f"{name}.py")
+    spec = importlib.util.spec_from_file_location(f"fxtgen_binding_{name}",
+                                                  directory / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module

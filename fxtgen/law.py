@@ -173,7 +173,8 @@ class Law:
         m = ca.vertcat(*vals) if vals else ca.SX(0, 1)
         return outs, self.output(s, a, m)
 
-    def solve(self, s: np.ndarray, warm, upto: int | None = None) -> tuple[int, np.ndarray, float, np.ndarray, np.ndarray]:
+    def solve(self, s: np.ndarray, warm, upto: int | None = None
+              ) -> tuple[int, np.ndarray, float, np.ndarray, np.ndarray]:
         """Newton for every implicit step in turn (section 4 of docs/control-law.md).
 
         Returns (status, a, max residual, z of the last stage evaluated, memo); with ``upto``,

@@ -140,10 +140,11 @@ def _faults(law, binding) -> list[dict]:
         after = bytes(memoryview(c.state))
         same = before[:-ctypes.sizeof(ctypes.c_int)] == after[:-ctypes.sizeof(ctypes.c_int)]
         ok = c.status == expect and u == last and math.isfinite(u) and same
+        states = "untouched" if same else "CHANGED"
         rows.append({"check": f"fault: {name}", "max_error": 0.0 if ok else 1.0,
                      "tolerance": 0.0, "pass": bool(ok),
                      "detail": f"status {binding.STATUS_NAMES.get(c.status)}, u = {u:.6g} "
-                               f"(last good {last:.6g}), states {'untouched' if same else 'CHANGED'}"})
+                               f"(last good {last:.6g}), states {states}"})
 
     bad = x0.copy()
     bad[0] = math.nan
