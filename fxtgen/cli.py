@@ -80,6 +80,45 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+def cmd_sweep(args) -> int:
+    from .analysis import analyze
+    from .binding_loader import build_temporary
+    from .law import derive
+    from .report import settling_time
+    from .simulate import simulate
+    from .spec import load_spec
+
+    spec = load_spec(args.spec)
+    if args.kb_auto:
+        spec = replace(spec, controller={**spec.controller, "kb": "auto"})
+    print(f"{'x1(0)':>8} {'settled (s)':>12} {'bound (s)':>10} {'max |z|/kb':>11} "
+          f"{'peak |u|':>10}  kb")
+    ok, rows = True, []
+    for x1 in np.linspace(args.x1[0], args.x1[1], int(args.x1[2])):
+        try:
+            an = analyze(replace(spec, initial_state=(float(x1), *spec.initial_state[1:])))
+        except FxtError as err:
+            print(f"{x1:>8.3f} infeasible: {str(err).splitlines()[0]}")
+            ok = False
+            continue
+        chain = an.chain if args.true_plant else replace(an.chain, plant=an.chain.nominal)
+        law = derive(chain)
+        ctrl = build_temporary(law, "double", Path(args.spec).name).Controller()
+        traj = simulate(law, t_final=args.t_final, controller=ctrl, bounds=an.bounds)
+        ts = settling_time(traj) if traj.message is None else None
+        kb = ", ".join(f"{s.kb:.3g}" for s in an.chain.steps)
+        print(f"{x1:>8.3f} {'never' if ts is None else f'{ts:.3f}':>12} "
+              f"{an.bounds['exact']:>10.3g} {np.max(np.abs(traj.z) / traj.kb):>11.3f} "
+              f"{np.max(np.abs(traj.u)):>10.3g}  [{kb}]{'  ' + traj.message if traj.message else ''}")
+        ok = ok and ts is not None and ts <= an.bounds["exact"]
+        rows.append((float(x1), ts, an.bounds["exact"], an.bounds["paper"]))
+    if args.plot:
+        from .plots import plot_sweep
+
+        print(f"wrote {plot_sweep(rows, args.plot)}")
+    return 0 if ok else 1
+
+
 def cmd_build(args) -> int:
     from .codegen import Codegen, write_atomically
 
@@ -105,6 +144,19 @@ def cmd_verify(args) -> int:
     return 0 if all(r["pass"] for r in rows) else 1
 
 
+def cmd_pil(args) -> int:
+    from .pil import format_report, json_ready, pil
+    from .report import write_json
+
+    _, _, law = prepare(args.spec)
+    result = pil(law, Path(args.spec).name, precision=args.precision, board=args.board,
+                 t_final=args.t_final, keep=args.keep, timeout=args.timeout)
+    print(format_report(result))
+    if args.json:
+        write_json(json_ready(result), args.json)
+    return 0 if result["passed"] else 1
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="fxtgen", description=__doc__)
     sub = ap.add_subparsers(dest="command", required=True)
@@ -126,6 +178,18 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--plot", metavar="DIR")
     p.set_defaults(func=cmd_simulate)
 
+    p = sub.add_parser("sweep", help="settling time against the initial state x1(0)")
+    p.add_argument("spec")
+    p.add_argument("--x1", type=float, nargs=3, metavar=("LO", "HI", "COUNT"),
+                   default=(-1.2, 1.4, 14))
+    p.add_argument("--t-final", type=float, default=10.0)
+    p.add_argument("--kb-auto", action="store_true",
+                   help="pick kb afresh for every start (kb: auto) instead of the spec's")
+    p.add_argument("--true-plant", action="store_true",
+                   help="simulate the spec's true plant (default: the nominal model)")
+    p.add_argument("--plot", metavar="PNG")
+    p.set_defaults(func=cmd_sweep)
+
     p = sub.add_parser("build", help="generate the C controller and Python binding")
     p.add_argument("spec")
     p.add_argument("-o", "--output", default="generated")
@@ -140,6 +204,17 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--t-final", type=float, default=None)
     p.add_argument("--json")
     p.set_defaults(func=cmd_verify)
+
+    p = sub.add_parser("pil", help="processor-in-the-loop: the C on an emulated Cortex-M4F")
+    p.add_argument("spec")
+    p.add_argument("--precision", choices=("double", "float"), default="double")
+    p.add_argument("--board", choices=("mps2-an386",), default="mps2-an386")
+    p.add_argument("--t-final", type=float, default=None)
+    p.add_argument("--json")
+    p.add_argument("--keep", metavar="DIR", help="build and run in DIR and keep it")
+    p.add_argument("--timeout", type=float, default=None,
+                   help="seconds for the QEMU run (default 60 + 5 ms per sample)")
+    p.set_defaults(func=cmd_pil)
 
     args = ap.parse_args(argv)
     try:

@@ -221,3 +221,4 @@ def _continuous_advance(ctrl, plant_f: ca.Function, t: float, x, h: float) -> np
     w1 = w0 + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     ctrl.set_internal_state(w1[n:])
     return w1[:n]
+
