@@ -107,9 +107,10 @@ def cmd_sweep(args) -> int:
         traj = simulate(law, t_final=args.t_final, controller=ctrl, bounds=an.bounds)
         ts = settling_time(traj) if traj.message is None else None
         kb = ", ".join(f"{s.kb:.3g}" for s in an.chain.steps)
+        note = f"  {traj.message}" if traj.message else ""
         print(f"{x1:>8.3f} {'never' if ts is None else f'{ts:.3f}':>12} "
               f"{an.bounds['exact']:>10.3g} {np.max(np.abs(traj.z) / traj.kb):>11.3f} "
-              f"{np.max(np.abs(traj.u)):>10.3g}  [{kb}]{'  ' + traj.message if traj.message else ''}")
+              f"{np.max(np.abs(traj.u)):>10.3g}  [{kb}]{note}")
         ok = ok and ts is not None and ts <= an.bounds["exact"]
         rows.append((float(x1), ts, an.bounds["exact"], an.bounds["paper"]))
     if args.plot:
