@@ -45,7 +45,7 @@ def test_python_door_matches_yaml_door():
 
 def test_python_door_validates_like_yaml():
     with pytest.raises(SpecError, match="controller.k"):
-        robot(k=0.2).spec
+        _ = robot(k=0.2).spec
 
 
 def test_python_door_builds(tmp_path):
