@@ -1,4 +1,4 @@
-"""Derivation cost against chain length N (docs/control-law.md section 3).
+"""Derivation cost against chain length N (docs/control-law.md section 3), fxtgen vs naive.
 
 A synthetic pure-feedback chain of order N with non-affine middle steps (Newton + implicit
 function theorem) and the full law (exact coupling, patched powers, tanh NN terms, ramp):
@@ -6,17 +6,21 @@ function theorem) and the full law (exact coupling, patched powers, tanh NN term
     x_i' = x_{i+1} + x_{i+1}^3 / 5 + 0.1 x_i sin(x_1)     (i < N)
     x_N' = x_1 x_N + u
 
-For each N: derivation time (analysis excluded), CasADi instructions of all kernels, generated
-C lines, gcc -O2 compile time and ns per controller step in a tight C loop.
+For each N and each derivation (fxtgen: lazy Taylor series + graph cut + CSE; naive: nested
+``jtimes`` along the flow, no cut, no CSE, see benchmarks/naive.py): derivation time (analysis
+excluded), CasADi instructions of all kernels, generated C lines, gcc -O2 compile time, build time
+(derive + render + compile) and ns per controller step in a tight C loop. Each (N, derivation) runs
+in a child process with a time limit; the naive sweep stops at the first N over the limit.
+Fits instructions(N) with a power law and an exponential and plots both derivations.
 
-    python benchmarks/scaling.py [--max-order 12] [--out benchmarks/scaling.md]
+    python benchmarks/scaling.py [--max-order 12] [--naive-max 12] [--limit 120]
+                                 [--out benchmarks/scaling.md] [--plot benchmarks/scaling.png]
 """
 
 from __future__ import annotations
 
 import argparse
-import os
-import platform
+import json
 import statistics
 import subprocess
 import sys
@@ -26,10 +30,13 @@ from pathlib import Path
 
 import numpy as np
 
-from fxtgen.analysis import analyze
-from fxtgen.codegen import Codegen, write_atomically
-from fxtgen.law import derive
-from fxtgen.spec import spec_from_dict
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import machine_line, table  # noqa: E402
+
+from fxtgen.analysis import analyze  # noqa: E402
+from fxtgen.codegen import Codegen, write_atomically  # noqa: E402
+from fxtgen.law import derive  # noqa: E402
+from fxtgen.spec import spec_from_dict  # noqa: E402
 
 
 def synthetic_spec(order: int) -> dict:
@@ -47,6 +54,7 @@ def synthetic_spec(order: int) -> dict:
 
 
 HARNESS = r"""
+#define _POSIX_C_SOURCE 199309L
 #include <stdio.h>
 #include <time.h>
 #include "{name}.h"
@@ -67,64 +75,222 @@ int main(void) {{
 """
 
 
-def measure(order: int, reps: int) -> dict:
+def measure(order: int, reps: int, engine: str = "fxtgen", compile_limit: float = 120.0) -> dict:
+    """One (N, derivation) in this process; the C part is skipped past ``compile_limit``."""
     chain = analyze(spec_from_dict(synthetic_spec(order))).chain
     t0 = time.perf_counter()
-    law = derive(chain)
+    if engine == "naive":
+        from naive import derive_naive
+        law = derive_naive(chain)
+    else:
+        law = derive(chain)
     t_derive = time.perf_counter() - t0
+    t0 = time.perf_counter()
     gen = Codegen(law, "double", f"synthetic order {order}")
     files = gen.render()
+    t_render = time.perf_counter() - t0
     instructions = sum(f.n_instructions() for f in gen.kernels())
+    row = {"N": order, "engine": engine, "derive_s": t_derive, "render_s": t_render,
+           "instructions": instructions, "c_lines": files[f"{chain.name}.c"].count("\n"),
+           "implicit": len(chain.implicit_steps), "compile_s": None, "ns_per_step": None,
+           "build_s": None}
     with tempfile.TemporaryDirectory() as tmp:
         d = write_atomically(files, Path(tmp) / chain.name, False, chain.name)
         (d / "bench.c").write_text(HARNESS.format(name=chain.name, nx=order, reps=reps))
         t0 = time.perf_counter()
-        subprocess.run(["gcc", "-std=c99", "-O2", "-c", str(d / f"{chain.name}.c"), "-o",
-                        str(d / "c.o")], check=True)
-        t_compile = time.perf_counter() - t0
+        try:
+            subprocess.run(["gcc", "-std=c99", "-O2", "-c", str(d / f"{chain.name}.c"), "-o",
+                            str(d / "c.o")], check=True, timeout=compile_limit)
+        except subprocess.TimeoutExpired:
+            row["compile_s"] = f"> {compile_limit:.0f}"
+            return row
+        row["compile_s"] = time.perf_counter() - t0
+        row["build_s"] = t_derive + t_render + row["compile_s"]
         subprocess.run(["gcc", "-O2", "-o", str(d / "bench"), str(d / "bench.c"), str(d / "c.o"),
                         "-I", str(d), "-lm"], check=True)
         runs = [float(subprocess.run([str(d / "bench")], capture_output=True, text=True,
                                      check=True).stdout.split()[0]) for _ in range(3)]
-    return {"N": order, "derive_s": t_derive, "instructions": instructions,
-            "c_lines": files[f"{chain.name}.c"].count("\n"), "compile_s": t_compile,
-            "ns_per_step": statistics.median(runs), "implicit": len(chain.implicit_steps)}
+    row["ns_per_step"] = statistics.median(runs)
+    return row
 
 
-def main() -> None:
+def measure_child(order: int, reps: int, engine: str, limit: float) -> dict | None:
+    """``measure`` in a child process (fresh memory, killed after ``limit`` s: None)."""
+    cmd = [sys.executable, __file__, "--one", str(order), "--engine", engine,
+           "--reps", str(reps), "--limit", str(limit)]
+    try:
+        out = subprocess.run(cmd, capture_output=True, text=True, check=True,
+                             timeout=limit + 30).stdout
+    except subprocess.TimeoutExpired:
+        return None
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def fits(rows: list[dict]) -> dict:
+    """Least squares in log space: power law log y = a + b log N, exponential log y = a + c N."""
+    n = np.array([r["N"] for r in rows], float)
+    y = np.log(np.array([r["instructions"] for r in rows], float))
+    out = {}
+    for kind, xvar in (("power", np.log(n)), ("exp", n)):
+        coef = np.polyfit(xvar, y, 1)
+        resid = y - np.polyval(coef, xvar)
+        ss = float(np.sum((y - y.mean()) ** 2)) or 1.0
+        out[kind] = {"slope": float(coef[0]), "intercept": float(coef[1]),
+                     "rms": float(np.sqrt(np.mean(resid ** 2))),
+                     "r2": 1.0 - float(np.sum(resid ** 2)) / ss}
+    out["best"] = "power" if out["power"]["rms"] < out["exp"]["rms"] else "exp"
+    return out
+
+
+def fit_text(label: str, f: dict) -> str:
+    p, e = f["power"], f["exp"]
+    best = "power law" if f["best"] == "power" else "exponential"
+    return (f"{label}: power law instructions ~ N^{p['slope']:.2f} (rms log residual "
+            f"{p['rms']:.3f}, R^2 {p['r2']:.4f}); exponential ~ {np.exp(e['slope']):.2f}^N "
+            f"(rms {e['rms']:.3f}, R^2 {e['r2']:.4f}): the {best} fits better.")
+
+
+def plot(ours: list[dict], naive: list[dict], path: str) -> None:
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
+    for rows, label, mk in ((ours, "fxtgen (Taylor jets + cut + CSE)", "o"),
+                            (naive, "naive (nested jtimes, no CSE)", "s")):
+        if not rows:
+            continue
+        n = np.array([r["N"] for r in rows], float)
+        ins = np.array([r["instructions"] for r in rows], float)
+        ax1.semilogy(n, ins, mk, label=label)
+        f = fits(rows)
+        nn = np.linspace(n.min(), n.max(), 100)
+        ax1.semilogy(nn, np.exp(f["power"]["intercept"]) * nn ** f["power"]["slope"], "--",
+                     lw=0.8, label=f"  power fit N^{f['power']['slope']:.2f}")
+        ax1.semilogy(nn, np.exp(f["exp"]["intercept"] + f["exp"]["slope"] * nn), ":",
+                     lw=0.8, label=f"  exp fit {np.exp(f['exp']['slope']):.2f}^N")
+        built = [r for r in rows if isinstance(r["build_s"], float)]
+        ax2.semilogy([r["N"] for r in rows], [r["derive_s"] for r in rows], mk + "-",
+                     label=f"{label.split()[0]} derive")
+        ax2.semilogy([r["N"] for r in built], [r["build_s"] for r in built], mk + "--",
+                     label=f"{label.split()[0]} derive + render + gcc -O2")
+    ax1.set_xlabel("chain length N")
+    ax1.set_ylabel("CasADi instructions (all kernels)")
+    ax1.legend(fontsize=7)
+    ax1.grid(True, which="both", alpha=0.3)
+    ax2.set_xlabel("chain length N")
+    ax2.set_ylabel("seconds")
+    ax2.legend(fontsize=7)
+    ax2.grid(True, which="both", alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def _fmt(v, spec: str) -> str:
+    if v is None:
+        return "-"
+    return format(v, spec) if isinstance(v, float) else str(v)
+
+
+def report(ours: list[dict], naive: list[dict], naive_stop: str | None,
+           limit: float) -> list[str]:
+    lines = ["## 2. Derivation and code size against chain length", "",
+             "Synthetic pure-feedback chain (benchmarks/scaling.py docstring). fxtgen: "
+             "`fxtgen.law.derive`; naive: the same law with alpha_{i-1}' by nested forward-mode "
+             "products (`ca.jtimes` along the nominal flow), no graph cut, no CSE "
+             "(benchmarks/naive.py). build = derive + render + gcc -O2 -c. ns/step: tight C "
+             "loop over synthetic states.", ""]
+    naive_by = {r["N"]: r for r in naive}
+    rows = []
+    for r in ours:
+        nv = naive_by.get(r["N"])
+        rows.append([r["N"], r["implicit"], _fmt(r["derive_s"], ".3f"), _fmt(r["build_s"], ".2f"),
+                     r["instructions"], r["c_lines"], _fmt(r["compile_s"], ".2f"),
+                     _fmt(r["ns_per_step"], ".0f"),
+                     _fmt(nv["derive_s"], ".3f") if nv else "-",
+                     _fmt(nv["build_s"], ".2f") if nv else "-",
+                     nv["instructions"] if nv else "-",
+                     _fmt(nv["compile_s"], ".2f") if nv else "-",
+                     _fmt(nv["ns_per_step"], ".0f") if nv else "-",
+                     f"{nv['instructions'] / r['instructions']:.1f}x" if nv else "-"])
+    lines += table(["N", "Newton steps", "derive (s)", "build (s)", "instructions", "C lines",
+                    "gcc -O2 (s)", "ns/step", "naive derive (s)", "naive build (s)",
+                    "naive instructions", "naive gcc (s)", "naive ns/step",
+                    "naive / fxtgen instr."], rows)
+    lines.append("")
+    if naive_stop:
+        lines += [naive_stop, ""]
+    lines.append(fit_text("fxtgen", fits(ours)))
+    if len(naive) >= 3:
+        lines += ["", fit_text("naive", fits(naive))]
+    by = {r["N"]: r for r in ours}
+    for n, target in ((8, 2.0), (12, 20.0)):
+        if n in by and isinstance(by[n]["build_s"], float):
+            b = by[n]["build_s"]
+            lines += ["", f"Target N = {n} build under {target:.0f} s: {b:.2f} s "
+                          f"(derive {by[n]['derive_s']:.2f} s) -> "
+                          f"{'met' if b < target else 'MISSED'}."]
+    return lines + [""]
+
+
+def main(argv=None) -> list[str]:
     ap = argparse.ArgumentParser()
     ap.add_argument("--min-order", type=int, default=2)
     ap.add_argument("--max-order", type=int, default=12)
+    ap.add_argument("--naive-max", type=int, default=None, help="default: --max-order")
     ap.add_argument("--reps", type=int, default=20000)
+    ap.add_argument("--limit", type=float, default=120.0, help="seconds per (N, derivation)")
     ap.add_argument("--out", default=None)
-    args = ap.parse_args()
-    rows = []
+    ap.add_argument("--plot", default=None)
+    ap.add_argument("--json", default=None)
+    ap.add_argument("--one", type=int, default=None, help=argparse.SUPPRESS)
+    ap.add_argument("--engine", default="fxtgen", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.one is not None:
+        print(json.dumps(measure(args.one, args.reps, args.engine, args.limit)))
+        return []
+    print(machine_line(), flush=True)
+    ours, naive, stop = [], [], None
+    naive_max = args.max_order if args.naive_max is None else args.naive_max
     for order in range(args.min_order, args.max_order + 1):
-        rows.append(measure(order, args.reps))
-        r = rows[-1]
-        print(f"N={r['N']:2d} derive {r['derive_s']:7.3f} s  instr {r['instructions']:8d}  "
-              f"C lines {r['c_lines']:7d}  compile {r['compile_s']:6.2f} s  "
-              f"{r['ns_per_step']:10.0f} ns/step", flush=True)
-    ns = np.array([r["N"] for r in rows], float)
-    ins = np.array([r["instructions"] for r in rows], float)
-    slope, _ = np.polyfit(np.log(ns), np.log(ins), 1)
-    ratio = (ins[1:] / ins[:-1]).tolist()
-    lines = [
-        "# Derivation cost against chain length", "",
-        f"Machine: {platform.machine()}, {os.cpu_count()} cores, {platform.processor() or ''} "
-        f"Python {sys.version.split()[0]}. Produced by `python benchmarks/scaling.py`.", "",
-        "| N | Newton steps | derive (s) | instructions | C lines | gcc -O2 (s) | ns/step |",
-        "|---|---|---|---|---|---|---|",
-    ]
-    lines += [f"| {r['N']} | {r['implicit']} | {r['derive_s']:.3f} | {r['instructions']} | "
-              f"{r['c_lines']} | {r['compile_s']:.2f} | {r['ns_per_step']:.0f} |" for r in rows]
-    lines += ["", f"Fitted growth: instructions ~ N^{slope:.2f} (log-log least squares); "
-              f"ratio per order {ratio[0]:.2f} at N = {rows[1]['N']} falling to {ratio[-1]:.2f} "
-              f"at N = {rows[-1]['N']} (exponential growth would keep it constant).", ""]
-    text = "\n".join(lines)
-    print(text)
+        for engine, rows in (("fxtgen", ours), ("naive", naive)):
+            if engine == "naive" and (stop or order > naive_max):
+                continue
+            t0 = time.perf_counter()
+            r = measure_child(order, args.reps, engine, args.limit)
+            wall = time.perf_counter() - t0
+            if r is None:
+                if engine == "naive":
+                    stop = (f"Naive sweep stopped at N = {order}: over the {args.limit:.0f} s "
+                            f"limit for one N (killed after {wall:.0f} s).")
+                    print(stop, flush=True)
+                    continue
+                raise SystemExit(f"fxtgen N = {order} exceeded {args.limit} s")
+            rows.append(r)
+            print(f"{engine:6s} N={r['N']:2d} derive {r['derive_s']:7.3f} s  instr "
+                  f"{r['instructions']:9d}  C lines {r['c_lines']:8d}  compile "
+                  f"{_fmt(r['compile_s'], '.2f')} s  {_fmt(r['ns_per_step'], '.0f')} ns/step",
+                  flush=True)
+            if engine == "naive" and not stop and (wall > args.limit
+                                                   or not isinstance(r["compile_s"], float)):
+                stop = (f"Naive sweep stopped after N = {order}: {wall:.0f} s for that N "
+                        f"(derive {r['derive_s']:.0f} s, gcc {_fmt(r['compile_s'], '.0f')} s) "
+                        f"against the {args.limit:.0f} s limit per N.")
+                print(stop, flush=True)
+    if naive and not stop and naive[-1]["N"] < args.max_order:
+        stop = f"Naive sweep capped at N = {naive[-1]['N']} (--naive-max)."
+    lines = report(ours, naive, stop, args.limit)
+    print("\n".join(lines))
+    if args.plot:
+        plot(ours, naive, args.plot)
+    if args.json:
+        Path(args.json).write_text(json.dumps({"fxtgen": ours, "naive": naive, "stop": stop},
+                                              indent=1))
     if args.out:
-        Path(args.out).write_text(text)
+        Path(args.out).write_text("\n".join(["# Derivation cost against chain length", "",
+                                             machine_line(), ""] + lines))
+    return lines
 
 
 if __name__ == "__main__":

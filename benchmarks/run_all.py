@@ -1,0 +1,86 @@
+"""`make bench`: every benchmark in one run, written to benchmarks/results.md.
+
+    python benchmarks/run_all.py [--quick] [--out benchmarks/results.md]
+
+--quick: tiny sizes (the smoke test of tests/test_benchmarks.py), not for the committed results.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import scaling  # noqa: E402
+import sim_throughput  # noqa: E402
+import step_cost  # noqa: E402
+from common import machine, machine_line  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+
+
+def verdict(ok: bool) -> str:
+    return "met" if ok else "MISSED"
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--quick", action="store_true")
+    ap.add_argument("--out", default=str(HERE / "results.md"))
+    ap.add_argument("--plot", default=str(HERE / "scaling.png"))
+    args = ap.parse_args(argv)
+    t_start = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        sj, cj = Path(tmp) / "step.json", Path(tmp) / "scaling.json"
+        if args.quick:
+            step_args = ["--examples", "robot_link.yaml", "--rows", "60", "--reps", "1",
+                         "--passes", "1", "--throughput-n", "200000"]
+            scale_args = ["--max-order", "3", "--reps", "200", "--limit", "60"]
+            sim_args = ["--t-final", "0.05", "--reps", "1"]
+        else:
+            step_args, scale_args, sim_args = [], [], ["--t-final", "5", "--reps", "3"]
+        s1 = step_cost.main(step_args + ["--json", str(sj)])
+        s2 = scaling.main(scale_args + ["--json", str(cj), "--plot", args.plot])
+        s3 = sim_throughput.main(sim_args)
+        step = json.loads(sj.read_text())["results"]
+        scal = json.loads(cj.read_text())
+
+    m = machine()
+    quick = " --quick" if args.quick else ""
+    head = ["# fxtgen benchmarks", "",
+            f"Produced by `make bench` (`python benchmarks/run_all.py{quick}`) in "
+            f"{time.perf_counter() - t_start:.0f} s on:", "",
+            f"- CPU: {m['cpu']} ({m['arch']}), {m['cores']} cores, Linux {m['kernel']}",
+            f"- Python {m['python']}, {m['gcc']}, CasADi {m['casadi']}, numpy {m['numpy']}",
+            "", "All timings are medians of repetitions in one run; ratios are against the "
+            "generated C unless stated.", "", "## Targets", ""]
+    pa = next((r for r in step if r["name"] == "paper_example_a"), step[0])
+    targets = [
+        f"- C step of {pa['name']} < 1 us: {pa['c_ns']:.0f} ns -> {verdict(pa['c_ns'] < 1000)}",
+        f"- >= 50x faster than CasADi from Python: {pa['casadi_ns'] / pa['c_ns']:.0f}x -> "
+        f"{verdict(pa['casadi_ns'] / pa['c_ns'] >= 50)}",
+        f"- within 3x of the arithmetic limit (throughput bound {pa['limit_ind_ns']:.0f} ns): "
+        f"{pa['c_ns'] / pa['limit_ind_ns']:.2f}x -> "
+        f"{verdict(pa['c_ns'] / pa['limit_ind_ns'] <= 3)}",
+    ]
+    by = {r["N"]: r for r in scal["fxtgen"]}
+    for n, lim in ((8, 2.0), (12, 20.0)):
+        if n in by:
+            r = by[n]
+            b = r["build_s"] if isinstance(r["build_s"], float) else None
+            targets.append(
+                f"- N = {n} under {lim:.0f} s to build: derive {r['derive_s']:.2f} s -> "
+                f"{verdict(r['derive_s'] < lim)}; derive + render + gcc -O2 "
+                f"{'-' if b is None else f'{b:.1f} s'} -> {verdict(b is not None and b < lim)}")
+    print("\n".join(targets))
+    text = "\n".join(head + targets + [""] + s1 + s2 + ["![scaling](scaling.png)", ""] + s3)
+    Path(args.out).write_text(text)
+    print(f"wrote {args.out}  ({machine_line()})")
+
+
+if __name__ == "__main__":
+    main()
