@@ -126,9 +126,18 @@ def cmd_build(args) -> int:
     _, _, law = prepare(args.spec)
     gen = Codegen(law, args.precision, Path(args.spec).name)
     target = Path(args.output) / law.chain.name
-    write_atomically(gen.render(), target, not args.no_compile, law.chain.name)
+    files = gen.render()
+    if args.misra:
+        from . import misra
+
+        result = misra.check_files(files, gen.name, gen.context()["kernels"])
+        files[misra.REPORT] = misra.format_report(result)
+    write_atomically(files, target, not args.no_compile, law.chain.name)
     print(f"wrote {target}/ ({law.chain.name}.c, {law.chain.name}.h, {law.chain.name}.py, "
-          f"Makefile, CMakeLists.txt, manifest.json)")
+          f"Makefile, CMakeLists.txt, manifest.json{', ' + misra.REPORT if args.misra else ''})")
+    if args.misra:
+        print(f"MISRA C 2012 (cppcheck): {len(result.of('template'))} findings in the template "
+              f"parts, {len(result.of('kernel'))} in the printed kernels")
     return 0
 
 
@@ -196,6 +205,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("-o", "--output", default="generated")
     p.add_argument("--precision", choices=("double", "float"), default="double")
     p.add_argument("--no-compile", action="store_true")
+    p.add_argument("--misra", action="store_true",
+                   help="also write misra-report.txt (cppcheck MISRA C 2012 addon)")
     p.set_defaults(func=cmd_build)
 
     p = sub.add_parser("verify", help="compare the generated C with the numpy reference")

@@ -98,17 +98,17 @@ def print_kernel(f: ca.Function, cname: str, real: str, precision: str,
         elif op in _CALL:
             rhs = f"{function_name(op, precision)}({', '.join(x)})"
         elif op == ca.OP_SIGN:
-            rhs = f"({x[0]} > {zero} ? {one} : ({x[0]} < {zero} ? -{one} : {x[0]}))"
+            rhs = f"(({x[0]} > {zero}) ? {one} : (({x[0]} < {zero}) ? -{one} : {x[0]}))"
         elif op == ca.OP_IF_ELSE_ZERO:
-            rhs = f"({x[0]} != {zero} ? {x[1]} : {zero})"
+            rhs = f"(({x[0]} != {zero}) ? {x[1]} : {zero})"
         elif op in _COMPARE:
-            rhs = f"({x[0]} {_COMPARE[op]} {x[1]} ? {one} : {zero})"
+            rhs = f"(({x[0]} {_COMPARE[op]} {x[1]}) ? {one} : {zero})"
         elif op == ca.OP_NOT:
-            rhs = f"({x[0]} == {zero} ? {one} : {zero})"
+            rhs = f"(({x[0]} == {zero}) ? {one} : {zero})"
         elif op == ca.OP_AND:
-            rhs = f"({x[0]} != {zero} && {x[1]} != {zero} ? {one} : {zero})"
+            rhs = f"((({x[0]} != {zero}) && ({x[1]} != {zero})) ? {one} : {zero})"
         elif op == ca.OP_OR:
-            rhs = f"({x[0]} != {zero} || {x[1]} != {zero} ? {one} : {zero})"
+            rhs = f"((({x[0]} != {zero}) || ({x[1]} != {zero})) ? {one} : {zero})"
         else:
             raise NotImplementedError(f"no C printer for CasADi operation {op} in {f.name()}")
         body.append(f"w[{o[0]}] = {rhs};")

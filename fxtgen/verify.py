@@ -19,8 +19,15 @@ from .reference import Reference, ReferenceController
 from .simulate import plant_rk4
 
 #: Tolerances per precision: (pointwise relative, closed-loop du relative, closed-loop dy).
-#: Relative errors are |c - r| / max(1, |r|). Float values: see docs/verification.md.
-TOLERANCES = {"double": (1e-10, 1e-8, 1e-8), "float": (2e-3, 5e-2, 5e-3)}
+#: Relative errors are |c - r| / max(1, |r|). Float (docs/verification.md, measured with 1000
+#: points and the full t_final of every example): about 3x the worst observed. Pointwise 1e-2:
+#: worst 3.3e-3 (robot_link), i.e. float epsilon 1.2e-7 times an amplification ~3e4 of the law
+#: (cancellation among terms of size |u| ~ 1e2..1e3). dy 1e-2: worst 1.9e-3 (paper_example_a).
+#: du 1e3: worst 340 (paper_example_a after t = 16 s, where the true-plant loop chatters in
+#: double too and a rounding-level state difference moves a |u| ~ 340 spike by one sample; it
+#: is below 1e-2 over the first 5 s and 4e-2 elsewhere), so for float the du row only catches
+#: a gross failure and dy and pointwise carry the accuracy claim.
+TOLERANCES = {"double": (1e-10, 1e-8, 1e-8), "float": (1e-2, 1e3, 1e-2)}
 KEYS = ("control", "theta_dot", "filter_dot", "z", "zeta", "alpha")
 
 

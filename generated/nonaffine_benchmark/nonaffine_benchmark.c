@@ -6,8 +6,7 @@
 #define S_THETA 4
 #define O_Z 4
 #define O_ZETA 7
-#define O_ALPHA 10
-#define NA_ALLOC 2
+#define NA_ALLOC (NONAFFINE_BENCHMARK_NA + 1)  /* at least one element */
 #define NM_ALLOC 238  /* values a stage kernel hands on to later kernels */
 
 /* ---- kernels: CasADi SX Functions of fxtgen.law printed by fxtgen.cprint ---- */
@@ -25,7 +24,7 @@ static void stage1(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[5] = atanh(w[4]);
     w[6] = fabs(w[5]);
     w[7] = 0.05;
-    w[6] = (w[6] < w[7] ? 1.0 : 0.0);
+    w[6] = ((w[6] < w[7]) ? 1.0 : 0.0);
     w[8] = 0.16572270086699936;
     w[9] = 0.12000000000000002;
     w[10] = 20.0;
@@ -39,17 +38,17 @@ static void stage1(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[12] = w[12] + w[13];
     w[13] = w[12] * w[10];
     w[8] = w[8] * w[13];
-    w[8] = (w[6] != 0.0 ? w[8] : 0.0);
-    w[13] = (w[6] == 0.0 ? 1.0 : 0.0);
-    w[14] = (w[6] != 0.0 ? w[7] : 0.0);
-    w[15] = (w[13] != 0.0 ? w[5] : 0.0);
+    w[8] = ((w[6] != 0.0) ? w[8] : 0.0);
+    w[13] = ((w[6] == 0.0) ? 1.0 : 0.0);
+    w[14] = ((w[6] != 0.0) ? w[7] : 0.0);
+    w[15] = ((w[13] != 0.0) ? w[5] : 0.0);
     w[14] = w[14] + w[15];
-    w[15] = (w[14] > 0.0 ? 1.0 : (w[14] < 0.0 ? -1.0 : w[14]));
+    w[15] = ((w[14] > 0.0) ? 1.0 : ((w[14] < 0.0) ? -1.0 : w[14]));
     w[16] = w[15] * w[14];
     w[17] = 0.6;
     w[17] = pow(w[16], w[17]);
     w[18] = w[15] * w[17];
-    w[18] = (w[13] != 0.0 ? w[18] : 0.0);
+    w[18] = ((w[13] != 0.0) ? w[18] : 0.0);
     w[8] = w[8] + w[18];
     w[8] = w[5] + w[8];
     w[18] = 0.006786044041487266;
@@ -62,11 +61,11 @@ static void stage1(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[20] = w[20] + w[21];
     w[21] = w[20] * w[10];
     w[18] = w[18] * w[21];
-    w[18] = (w[6] != 0.0 ? w[18] : 0.0);
+    w[18] = ((w[6] != 0.0) ? w[18] : 0.0);
     w[21] = 1.6666666666666667;
     w[21] = pow(w[16], w[21]);
     w[22] = w[15] * w[21];
-    w[13] = (w[13] != 0.0 ? w[22] : 0.0);
+    w[13] = ((w[13] != 0.0) ? w[22] : 0.0);
     w[18] = w[18] + w[13];
     w[8] = w[8] + w[18];
     w[18] = s[4];
@@ -189,11 +188,11 @@ static void stage1(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[8] = -w[8];
     mw[49] = w[8];
     w[8] = fabs(w[18]);
-    w[8] = (w[8] < w[7] ? 1.0 : 0.0);
+    w[8] = ((w[8] < w[7]) ? 1.0 : 0.0);
     mw[50] = w[8];
-    w[7] = (w[8] != 0.0 ? w[7] : 0.0);
-    w[20] = (w[8] == 0.0 ? 1.0 : 0.0);
-    w[20] = (w[20] != 0.0 ? w[18] : 0.0);
+    w[7] = ((w[8] != 0.0) ? w[7] : 0.0);
+    w[20] = ((w[8] == 0.0) ? 1.0 : 0.0);
+    w[20] = ((w[20] != 0.0) ? w[18] : 0.0);
     w[7] = w[7] + w[20];
     mw[51] = w[7];
     mw[52] = w[8];
@@ -270,21 +269,21 @@ static void stage2(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[22] = w[21] * w[22];
     w[18] = w[18] + w[22];
     w[18] = w[17] * w[18];
-    w[18] = (w[16] != 0.0 ? w[18] : 0.0);
-    w[16] = (w[16] == 0.0 ? 1.0 : 0.0);
+    w[18] = ((w[16] != 0.0) ? w[18] : 0.0);
+    w[16] = ((w[16] == 0.0) ? 1.0 : 0.0);
     w[22] = m[33];
     w[23] = 0.6;
     w[26] = m[32];
-    w[26] = (w[26] > 0.0 ? 1.0 : (w[26] < 0.0 ? -1.0 : w[26]));
+    w[26] = ((w[26] > 0.0) ? 1.0 : ((w[26] < 0.0) ? -1.0 : w[26]));
     w[26] = w[26] * w[15];
     w[27] = w[23] * w[26];
     w[28] = m[35];
     w[27] = w[27] * w[28];
-    w[27] = (w[16] != 0.0 ? w[27] : 0.0);
+    w[27] = ((w[16] != 0.0) ? w[27] : 0.0);
     w[28] = m[34];
     w[27] = w[27] / w[28];
     w[22] = w[22] * w[27];
-    w[22] = (w[16] != 0.0 ? w[22] : 0.0);
+    w[22] = ((w[16] != 0.0) ? w[22] : 0.0);
     w[18] = w[18] + w[22];
     w[18] = w[15] + w[18];
     w[22] = m[40];
@@ -304,21 +303,21 @@ static void stage2(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[31] = w[30] * w[31];
     w[29] = w[29] + w[31];
     w[29] = w[28] * w[29];
-    w[29] = (w[22] != 0.0 ? w[29] : 0.0);
-    w[22] = (w[22] == 0.0 ? 1.0 : 0.0);
+    w[29] = ((w[22] != 0.0) ? w[29] : 0.0);
+    w[22] = ((w[22] == 0.0) ? 1.0 : 0.0);
     w[31] = m[42];
     w[32] = 1.6666666666666667;
     w[35] = m[41];
-    w[35] = (w[35] > 0.0 ? 1.0 : (w[35] < 0.0 ? -1.0 : w[35]));
+    w[35] = ((w[35] > 0.0) ? 1.0 : ((w[35] < 0.0) ? -1.0 : w[35]));
     w[35] = w[35] * w[15];
     w[36] = w[32] * w[35];
     w[37] = m[44];
     w[36] = w[36] * w[37];
-    w[36] = (w[22] != 0.0 ? w[36] : 0.0);
+    w[36] = ((w[22] != 0.0) ? w[36] : 0.0);
     w[37] = m[43];
     w[36] = w[36] / w[37];
     w[31] = w[31] * w[36];
-    w[31] = (w[22] != 0.0 ? w[31] : 0.0);
+    w[31] = ((w[22] != 0.0) ? w[31] : 0.0);
     w[29] = w[29] + w[31];
     w[18] = w[18] + w[29];
     w[29] = m[30];
@@ -406,14 +405,14 @@ static void stage2(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[69] = 0.5;
     w[70] = s[0];
     w[70] = w[69] * w[70];
-    w[68] = (w[68] < w[70] ? 1.0 : 0.0);
-    w[71] = (w[70] < w[13] ? 1.0 : 0.0);
-    w[68] = (w[68] != 0.0 && w[71] != 0.0 ? 1.0 : 0.0);
+    w[68] = ((w[68] < w[70]) ? 1.0 : 0.0);
+    w[71] = ((w[70] < w[13]) ? 1.0 : 0.0);
+    w[68] = (((w[68] != 0.0) && (w[71] != 0.0)) ? 1.0 : 0.0);
     w[71] = (-1.0);
     w[72] = m[2];
-    w[72] = (w[68] != 0.0 ? w[72] : 0.0);
-    w[73] = (w[68] == 0.0 ? 1.0 : 0.0);
-    w[74] = (w[73] != 0.0 ? w[69] : 0.0);
+    w[72] = ((w[68] != 0.0) ? w[72] : 0.0);
+    w[73] = ((w[68] == 0.0) ? 1.0 : 0.0);
+    w[74] = ((w[73] != 0.0) ? w[69] : 0.0);
     w[72] = w[72] + w[74];
     w[74] = w[71] / w[72];
     w[75] = exp(w[74]);
@@ -422,10 +421,10 @@ static void stage2(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[78] = exp(w[77]);
     w[79] = w[75] + w[78];
     w[80] = w[75] / w[79];
-    w[81] = (w[68] != 0.0 ? w[80] : 0.0);
-    w[70] = (w[13] <= w[70] ? 1.0 : 0.0);
-    w[70] = (w[70] != 0.0 ? w[13] : 0.0);
-    w[73] = (w[73] != 0.0 ? w[70] : 0.0);
+    w[81] = ((w[68] != 0.0) ? w[80] : 0.0);
+    w[70] = ((w[13] <= w[70]) ? 1.0 : 0.0);
+    w[70] = ((w[70] != 0.0) ? w[13] : 0.0);
+    w[73] = ((w[73] != 0.0) ? w[70] : 0.0);
     w[81] = w[81] + w[73];
     w[67] = w[67] * w[81];
     w[73] = w[37] * w[60];
@@ -443,22 +442,22 @@ static void stage2(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[89] = w[89] + w[90];
     w[91] = w[89] * w[85];
     w[91] = w[17] * w[91];
-    w[91] = (w[83] != 0.0 ? w[91] : 0.0);
-    w[83] = (w[83] == 0.0 ? 1.0 : 0.0);
+    w[91] = ((w[83] != 0.0) ? w[91] : 0.0);
+    w[83] = ((w[83] == 0.0) ? 1.0 : 0.0);
     w[92] = fabs(w[65]);
     w[93] = 0.05;
-    w[92] = (w[92] < w[93] ? 1.0 : 0.0);
-    w[94] = (w[92] != 0.0 ? w[93] : 0.0);
-    w[92] = (w[92] == 0.0 ? 1.0 : 0.0);
-    w[92] = (w[92] != 0.0 ? w[65] : 0.0);
+    w[92] = ((w[92] < w[93]) ? 1.0 : 0.0);
+    w[94] = ((w[92] != 0.0) ? w[93] : 0.0);
+    w[92] = ((w[92] == 0.0) ? 1.0 : 0.0);
+    w[92] = ((w[92] != 0.0) ? w[65] : 0.0);
     w[94] = w[94] + w[92];
-    w[94] = (w[94] > 0.0 ? 1.0 : (w[94] < 0.0 ? -1.0 : w[94]));
+    w[94] = ((w[94] > 0.0) ? 1.0 : ((w[94] < 0.0) ? -1.0 : w[94]));
     w[92] = m[51];
-    w[65] = (w[92] > 0.0 ? 1.0 : (w[92] < 0.0 ? -1.0 : w[92]));
+    w[65] = ((w[92] > 0.0) ? 1.0 : ((w[92] < 0.0) ? -1.0 : w[92]));
     w[65] = w[65] * w[92];
     w[92] = pow(w[65], w[23]);
     w[95] = w[94] * w[92];
-    w[83] = (w[83] != 0.0 ? w[95] : 0.0);
+    w[83] = ((w[83] != 0.0) ? w[95] : 0.0);
     w[91] = w[91] + w[83];
     w[91] = w[82] * w[91];
     w[70] = w[70] - w[91];
@@ -472,14 +471,14 @@ static void stage2(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[97] = w[97] + w[98];
     w[99] = w[97] * w[85];
     w[99] = w[28] * w[99];
-    w[99] = (w[91] != 0.0 ? w[99] : 0.0);
-    w[91] = (w[91] == 0.0 ? 1.0 : 0.0);
+    w[99] = ((w[91] != 0.0) ? w[99] : 0.0);
+    w[91] = ((w[91] == 0.0) ? 1.0 : 0.0);
     w[100] = m[53];
-    w[101] = (w[100] > 0.0 ? 1.0 : (w[100] < 0.0 ? -1.0 : w[100]));
+    w[101] = ((w[100] > 0.0) ? 1.0 : ((w[100] < 0.0) ? -1.0 : w[100]));
     w[101] = w[101] * w[100];
     w[100] = pow(w[101], w[32]);
     w[102] = w[94] * w[100];
-    w[91] = (w[91] != 0.0 ? w[102] : 0.0);
+    w[91] = ((w[91] != 0.0) ? w[102] : 0.0);
     w[99] = w[99] + w[91];
     w[82] = w[82] * w[99];
     w[70] = w[70] - w[82];
@@ -508,7 +507,7 @@ static void stage2(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[103] = w[91] * w[102];
     w[104] = atanh(w[103]);
     w[105] = fabs(w[104]);
-    w[106] = (w[105] < w[93] ? 1.0 : 0.0);
+    w[106] = ((w[105] < w[93]) ? 1.0 : 0.0);
     w[19] = w[19] * w[104];
     w[107] = w[19] * w[19];
     w[84] = w[84] * w[107];
@@ -517,16 +516,16 @@ static void stage2(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[88] = w[88] + w[90];
     w[90] = w[88] * w[19];
     w[17] = w[17] * w[90];
-    w[17] = (w[106] != 0.0 ? w[17] : 0.0);
-    w[90] = (w[106] == 0.0 ? 1.0 : 0.0);
-    w[108] = (w[106] != 0.0 ? w[93] : 0.0);
-    w[109] = (w[90] != 0.0 ? w[104] : 0.0);
+    w[17] = ((w[106] != 0.0) ? w[17] : 0.0);
+    w[90] = ((w[106] == 0.0) ? 1.0 : 0.0);
+    w[108] = ((w[106] != 0.0) ? w[93] : 0.0);
+    w[109] = ((w[90] != 0.0) ? w[104] : 0.0);
     w[108] = w[108] + w[109];
-    w[109] = (w[108] > 0.0 ? 1.0 : (w[108] < 0.0 ? -1.0 : w[108]));
+    w[109] = ((w[108] > 0.0) ? 1.0 : ((w[108] < 0.0) ? -1.0 : w[108]));
     w[110] = w[109] * w[108];
     w[23] = pow(w[110], w[23]);
     w[111] = w[109] * w[23];
-    w[111] = (w[90] != 0.0 ? w[111] : 0.0);
+    w[111] = ((w[90] != 0.0) ? w[111] : 0.0);
     w[17] = w[17] + w[111];
     w[17] = w[104] + w[17];
     w[83] = w[83] * w[107];
@@ -535,10 +534,10 @@ static void stage2(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[96] = w[96] + w[98];
     w[98] = w[96] * w[19];
     w[28] = w[28] * w[98];
-    w[28] = (w[106] != 0.0 ? w[28] : 0.0);
+    w[28] = ((w[106] != 0.0) ? w[28] : 0.0);
     w[32] = pow(w[110], w[32]);
     w[98] = w[109] * w[32];
-    w[90] = (w[90] != 0.0 ? w[98] : 0.0);
+    w[90] = ((w[90] != 0.0) ? w[98] : 0.0);
     w[28] = w[28] + w[90];
     w[17] = w[17] + w[28];
     w[28] = 0.17392742256872679;
@@ -589,7 +588,7 @@ static void stage2(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[37] = w[98] * w[37];
     w[37] = w[37] / w[29];
     w[29] = 1.5;
-    w[105] = (w[105] < w[69] ? 1.0 : 0.0);
+    w[105] = ((w[105] < w[69]) ? 1.0 : 0.0);
     w[28] = (-4.6962953982309016e-09);
     w[4] = w[104] * w[104];
     w[28] = w[28] * w[4];
@@ -654,14 +653,14 @@ static void stage2(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[135] = w[135] + w[136];
     w[136] = w[135] * w[4];
     w[136] = w[136] + w[13];
-    w[136] = (w[105] != 0.0 ? w[136] : 0.0);
-    w[137] = (w[105] == 0.0 ? 1.0 : 0.0);
-    w[69] = (w[105] != 0.0 ? w[69] : 0.0);
-    w[138] = (w[137] != 0.0 ? w[104] : 0.0);
+    w[136] = ((w[105] != 0.0) ? w[136] : 0.0);
+    w[137] = ((w[105] == 0.0) ? 1.0 : 0.0);
+    w[69] = ((w[105] != 0.0) ? w[69] : 0.0);
+    w[138] = ((w[137] != 0.0) ? w[104] : 0.0);
     w[69] = w[69] + w[138];
     w[138] = tanh(w[69]);
     w[139] = w[138] / w[69];
-    w[137] = (w[137] != 0.0 ? w[139] : 0.0);
+    w[137] = ((w[137] != 0.0) ? w[139] : 0.0);
     w[136] = w[136] + w[137];
     w[136] = w[29] * w[136];
     w[137] = w[37] * w[136];
@@ -808,14 +807,14 @@ static void stage2(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     mw[47] = w[64];
     mw[48] = w[66];
     mw[49] = w[73];
-    w[16] = (w[16] != 0.0 ? w[26] : 0.0);
+    w[16] = ((w[16] != 0.0) ? w[26] : 0.0);
     mw[50] = w[16];
     mw[51] = w[27];
     mw[52] = w[20];
     mw[53] = w[24];
     mw[54] = w[25];
     mw[55] = w[21];
-    w[22] = (w[22] != 0.0 ? w[35] : 0.0);
+    w[22] = ((w[22] != 0.0) ? w[35] : 0.0);
     mw[56] = w[22];
     mw[57] = w[36];
     mw[58] = w[20];
@@ -940,11 +939,11 @@ static void stage2(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[17] = -w[17];
     mw[176] = w[17];
     w[17] = fabs(w[137]);
-    w[17] = (w[17] < w[93] ? 1.0 : 0.0);
+    w[17] = ((w[17] < w[93]) ? 1.0 : 0.0);
     mw[177] = w[17];
-    w[93] = (w[17] != 0.0 ? w[93] : 0.0);
-    w[96] = (w[17] == 0.0 ? 1.0 : 0.0);
-    w[96] = (w[96] != 0.0 ? w[137] : 0.0);
+    w[93] = ((w[17] != 0.0) ? w[93] : 0.0);
+    w[96] = ((w[17] == 0.0) ? 1.0 : 0.0);
+    w[96] = ((w[96] != 0.0) ? w[137] : 0.0);
     w[93] = w[93] + w[96];
     mw[178] = w[93];
     mw[179] = w[17];
@@ -1063,8 +1062,8 @@ static void output(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[20] = w[20] * w[22];
     w[16] = w[16] + w[20];
     w[16] = w[17] * w[16];
-    w[16] = (w[15] != 0.0 ? w[16] : 0.0);
-    w[15] = (w[15] == 0.0 ? 1.0 : 0.0);
+    w[16] = ((w[15] != 0.0) ? w[16] : 0.0);
+    w[15] = ((w[15] == 0.0) ? 1.0 : 0.0);
     w[20] = m[33];
     w[22] = (-0.4);
     w[23] = m[104];
@@ -1073,18 +1072,18 @@ static void output(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[22] = w[22] * w[23];
     w[23] = 1.2;
     w[24] = m[32];
-    w[24] = (w[24] > 0.0 ? 1.0 : (w[24] < 0.0 ? -1.0 : w[24]));
+    w[24] = ((w[24] > 0.0) ? 1.0 : ((w[24] < 0.0) ? -1.0 : w[24]));
     w[24] = w[24] * w[2];
     w[23] = w[23] * w[24];
     w[24] = m[35];
     w[23] = w[23] * w[24];
-    w[23] = (w[15] != 0.0 ? w[23] : 0.0);
+    w[23] = ((w[15] != 0.0) ? w[23] : 0.0);
     w[22] = w[22] + w[23];
     w[23] = m[34];
     w[23] = w[23] + w[23];
     w[22] = w[22] / w[23];
     w[20] = w[20] * w[22];
-    w[15] = (w[15] != 0.0 ? w[20] : 0.0);
+    w[15] = ((w[15] != 0.0) ? w[20] : 0.0);
     w[16] = w[16] + w[15];
     w[16] = w[2] + w[16];
     w[15] = m[40];
@@ -1115,8 +1114,8 @@ static void output(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[23] = w[23] * w[25];
     w[22] = w[22] + w[23];
     w[22] = w[20] * w[22];
-    w[22] = (w[15] != 0.0 ? w[22] : 0.0);
-    w[15] = (w[15] == 0.0 ? 1.0 : 0.0);
+    w[22] = ((w[15] != 0.0) ? w[22] : 0.0);
+    w[15] = ((w[15] == 0.0) ? 1.0 : 0.0);
     w[23] = m[42];
     w[25] = 0.6666666666666667;
     w[26] = m[110];
@@ -1125,18 +1124,18 @@ static void output(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[25] = w[25] * w[26];
     w[26] = 3.3333333333333335;
     w[24] = m[41];
-    w[24] = (w[24] > 0.0 ? 1.0 : (w[24] < 0.0 ? -1.0 : w[24]));
+    w[24] = ((w[24] > 0.0) ? 1.0 : ((w[24] < 0.0) ? -1.0 : w[24]));
     w[24] = w[24] * w[2];
     w[26] = w[26] * w[24];
     w[24] = m[44];
     w[26] = w[26] * w[24];
-    w[26] = (w[15] != 0.0 ? w[26] : 0.0);
+    w[26] = ((w[15] != 0.0) ? w[26] : 0.0);
     w[25] = w[25] + w[26];
     w[26] = m[43];
     w[26] = w[26] + w[26];
     w[25] = w[25] / w[26];
     w[23] = w[23] * w[25];
-    w[15] = (w[15] != 0.0 ? w[23] : 0.0);
+    w[15] = ((w[15] != 0.0) ? w[23] : 0.0);
     w[22] = w[22] + w[15];
     w[16] = w[16] + w[22];
     w[22] = m[30];
@@ -1359,21 +1358,21 @@ static void output(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[33] = w[33] * w[34];
     w[30] = w[30] + w[33];
     w[30] = w[17] * w[30];
-    w[30] = (w[28] != 0.0 ? w[30] : 0.0);
-    w[28] = (w[28] == 0.0 ? 1.0 : 0.0);
+    w[30] = ((w[28] != 0.0) ? w[30] : 0.0);
+    w[28] = ((w[28] == 0.0) ? 1.0 : 0.0);
     w[33] = m[118];
     w[34] = 0.6;
     w[35] = m[51];
-    w[35] = (w[35] > 0.0 ? 1.0 : (w[35] < 0.0 ? -1.0 : w[35]));
+    w[35] = ((w[35] > 0.0) ? 1.0 : ((w[35] < 0.0) ? -1.0 : w[35]));
     w[35] = w[35] * w[25];
     w[35] = w[34] * w[35];
     w[37] = m[120];
     w[35] = w[35] * w[37];
-    w[35] = (w[28] != 0.0 ? w[35] : 0.0);
+    w[35] = ((w[28] != 0.0) ? w[35] : 0.0);
     w[37] = m[119];
     w[35] = w[35] / w[37];
     w[33] = w[33] * w[35];
-    w[28] = (w[28] != 0.0 ? w[33] : 0.0);
+    w[28] = ((w[28] != 0.0) ? w[33] : 0.0);
     w[30] = w[30] + w[28];
     w[30] = w[26] * w[30];
     w[31] = w[31] - w[30];
@@ -1393,21 +1392,21 @@ static void output(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[33] = w[33] * w[35];
     w[28] = w[28] + w[33];
     w[28] = w[20] * w[28];
-    w[28] = (w[30] != 0.0 ? w[28] : 0.0);
-    w[30] = (w[30] == 0.0 ? 1.0 : 0.0);
+    w[28] = ((w[30] != 0.0) ? w[28] : 0.0);
+    w[30] = ((w[30] == 0.0) ? 1.0 : 0.0);
     w[33] = m[125];
     w[35] = 1.6666666666666667;
     w[32] = m[53];
-    w[32] = (w[32] > 0.0 ? 1.0 : (w[32] < 0.0 ? -1.0 : w[32]));
+    w[32] = ((w[32] > 0.0) ? 1.0 : ((w[32] < 0.0) ? -1.0 : w[32]));
     w[32] = w[32] * w[25];
     w[32] = w[35] * w[32];
     w[25] = m[127];
     w[32] = w[32] * w[25];
-    w[32] = (w[30] != 0.0 ? w[32] : 0.0);
+    w[32] = ((w[30] != 0.0) ? w[32] : 0.0);
     w[25] = m[126];
     w[32] = w[32] / w[25];
     w[33] = w[33] * w[32];
-    w[30] = (w[30] != 0.0 ? w[33] : 0.0);
+    w[30] = ((w[30] != 0.0) ? w[33] : 0.0);
     w[28] = w[28] + w[30];
     w[28] = w[26] * w[28];
     w[31] = w[31] - w[28];
@@ -1417,14 +1416,14 @@ static void output(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[30] = 0.5;
     w[33] = m[60];
     w[33] = w[30] * w[33];
-    w[33] = (w[31] != 0.0 ? w[33] : 0.0);
+    w[33] = ((w[31] != 0.0) ? w[33] : 0.0);
     w[32] = m[59];
     w[33] = w[33] / w[32];
     w[32] = m[61];
     w[33] = w[33] * w[32];
     w[32] = m[63];
     w[32] = w[30] * w[32];
-    w[32] = (w[31] != 0.0 ? w[32] : 0.0);
+    w[32] = ((w[31] != 0.0) ? w[32] : 0.0);
     w[25] = m[62];
     w[32] = w[32] / w[25];
     w[25] = m[64];
@@ -1439,7 +1438,7 @@ static void output(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[32] = m[132];
     w[33] = w[33] * w[32];
     w[33] = -w[33];
-    w[31] = (w[31] != 0.0 ? w[33] : 0.0);
+    w[31] = ((w[31] != 0.0) ? w[33] : 0.0);
     w[14] = w[14] + w[31];
     w[14] = w[14] / w[12];
     w[14] = w[14] * w[27];
@@ -1501,20 +1500,20 @@ static void output(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[38] = w[38] * w[39];
     w[32] = w[32] + w[38];
     w[32] = w[17] * w[32];
-    w[32] = (w[33] != 0.0 ? w[32] : 0.0);
-    w[33] = (w[33] == 0.0 ? 1.0 : 0.0);
+    w[32] = ((w[33] != 0.0) ? w[32] : 0.0);
+    w[33] = ((w[33] == 0.0) ? 1.0 : 0.0);
     w[38] = m[214];
     w[39] = m[213];
-    w[39] = (w[39] > 0.0 ? 1.0 : (w[39] < 0.0 ? -1.0 : w[39]));
+    w[39] = ((w[39] > 0.0) ? 1.0 : ((w[39] < 0.0) ? -1.0 : w[39]));
     w[39] = w[39] * w[2];
     w[39] = w[34] * w[39];
     w[36] = m[216];
     w[39] = w[39] * w[36];
-    w[39] = (w[33] != 0.0 ? w[39] : 0.0);
+    w[39] = ((w[33] != 0.0) ? w[39] : 0.0);
     w[36] = m[215];
     w[39] = w[39] / w[36];
     w[38] = w[38] * w[39];
-    w[33] = (w[33] != 0.0 ? w[38] : 0.0);
+    w[33] = ((w[33] != 0.0) ? w[38] : 0.0);
     w[32] = w[32] + w[33];
     w[32] = w[2] + w[32];
     w[33] = m[221];
@@ -1532,20 +1531,20 @@ static void output(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[39] = w[39] * w[36];
     w[38] = w[38] + w[39];
     w[38] = w[20] * w[38];
-    w[38] = (w[33] != 0.0 ? w[38] : 0.0);
-    w[33] = (w[33] == 0.0 ? 1.0 : 0.0);
+    w[38] = ((w[33] != 0.0) ? w[38] : 0.0);
+    w[33] = ((w[33] == 0.0) ? 1.0 : 0.0);
     w[39] = m[223];
     w[36] = m[222];
-    w[36] = (w[36] > 0.0 ? 1.0 : (w[36] < 0.0 ? -1.0 : w[36]));
+    w[36] = ((w[36] > 0.0) ? 1.0 : ((w[36] < 0.0) ? -1.0 : w[36]));
     w[36] = w[36] * w[2];
     w[36] = w[35] * w[36];
     w[37] = m[225];
     w[36] = w[36] * w[37];
-    w[36] = (w[33] != 0.0 ? w[36] : 0.0);
+    w[36] = ((w[33] != 0.0) ? w[36] : 0.0);
     w[37] = m[224];
     w[36] = w[36] / w[37];
     w[39] = w[39] * w[36];
-    w[33] = (w[33] != 0.0 ? w[39] : 0.0);
+    w[33] = ((w[33] != 0.0) ? w[39] : 0.0);
     w[38] = w[38] + w[33];
     w[32] = w[32] + w[38];
     w[38] = m[185];
@@ -1637,20 +1636,20 @@ static void output(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[41] = w[41] + w[42];
     w[41] = w[41] * w[25];
     w[36] = w[36] + w[41];
-    w[36] = (w[39] != 0.0 ? w[36] : 0.0);
-    w[39] = (w[39] == 0.0 ? 1.0 : 0.0);
+    w[36] = ((w[39] != 0.0) ? w[36] : 0.0);
+    w[39] = ((w[39] == 0.0) ? 1.0 : 0.0);
     w[41] = m[209];
     w[41] = w[41] * w[41];
     w[41] = w[31] - w[41];
     w[41] = w[2] * w[41];
-    w[41] = (w[39] != 0.0 ? w[41] : 0.0);
+    w[41] = ((w[39] != 0.0) ? w[41] : 0.0);
     w[25] = m[210];
     w[25] = w[2] * w[25];
-    w[25] = (w[39] != 0.0 ? w[25] : 0.0);
+    w[25] = ((w[39] != 0.0) ? w[25] : 0.0);
     w[41] = w[41] - w[25];
     w[25] = m[187];
     w[41] = w[41] / w[25];
-    w[39] = (w[39] != 0.0 ? w[41] : 0.0);
+    w[39] = ((w[39] != 0.0) ? w[41] : 0.0);
     w[36] = w[36] + w[39];
     w[36] = w[33] * w[36];
     w[36] = w[38] * w[36];
@@ -1847,22 +1846,22 @@ static void output(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[21] = w[21] + w[13];
     w[21] = w[21] * w[18];
     w[17] = w[17] * w[21];
-    w[17] = (w[11] != 0.0 ? w[17] : 0.0);
-    w[11] = (w[11] == 0.0 ? 1.0 : 0.0);
+    w[17] = ((w[11] != 0.0) ? w[17] : 0.0);
+    w[11] = ((w[11] == 0.0) ? 1.0 : 0.0);
     w[21] = fabs(w[43]);
     w[13] = 0.05;
-    w[21] = (w[21] < w[13] ? 1.0 : 0.0);
-    w[13] = (w[21] != 0.0 ? w[13] : 0.0);
-    w[21] = (w[21] == 0.0 ? 1.0 : 0.0);
-    w[21] = (w[21] != 0.0 ? w[43] : 0.0);
+    w[21] = ((w[21] < w[13]) ? 1.0 : 0.0);
+    w[13] = ((w[21] != 0.0) ? w[13] : 0.0);
+    w[21] = ((w[21] == 0.0) ? 1.0 : 0.0);
+    w[21] = ((w[21] != 0.0) ? w[43] : 0.0);
     w[13] = w[13] + w[21];
-    w[13] = (w[13] > 0.0 ? 1.0 : (w[13] < 0.0 ? -1.0 : w[13]));
+    w[13] = ((w[13] > 0.0) ? 1.0 : ((w[13] < 0.0) ? -1.0 : w[13]));
     w[21] = m[232];
-    w[43] = (w[21] > 0.0 ? 1.0 : (w[21] < 0.0 ? -1.0 : w[21]));
+    w[43] = ((w[21] > 0.0) ? 1.0 : ((w[21] < 0.0) ? -1.0 : w[21]));
     w[43] = w[43] * w[21];
     w[43] = pow(w[43], w[34]);
     w[43] = w[13] * w[43];
-    w[11] = (w[11] != 0.0 ? w[43] : 0.0);
+    w[11] = ((w[11] != 0.0) ? w[43] : 0.0);
     w[17] = w[17] + w[11];
     w[17] = w[26] * w[17];
     w[24] = w[24] - w[17];
@@ -1875,14 +1874,14 @@ static void output(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[19] = w[19] + w[29];
     w[19] = w[19] * w[18];
     w[20] = w[20] * w[19];
-    w[20] = (w[17] != 0.0 ? w[20] : 0.0);
-    w[17] = (w[17] == 0.0 ? 1.0 : 0.0);
+    w[20] = ((w[17] != 0.0) ? w[20] : 0.0);
+    w[17] = ((w[17] == 0.0) ? 1.0 : 0.0);
     w[19] = m[234];
-    w[18] = (w[19] > 0.0 ? 1.0 : (w[19] < 0.0 ? -1.0 : w[19]));
+    w[18] = ((w[19] > 0.0) ? 1.0 : ((w[19] < 0.0) ? -1.0 : w[19]));
     w[18] = w[18] * w[19];
     w[18] = pow(w[18], w[35]);
     w[13] = w[13] * w[18];
-    w[17] = (w[17] != 0.0 ? w[13] : 0.0);
+    w[17] = ((w[17] != 0.0) ? w[13] : 0.0);
     w[20] = w[20] + w[17];
     w[20] = w[26] * w[20];
     w[24] = w[24] - w[20];
@@ -1913,7 +1912,7 @@ static void output(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[8] = w[8] - w[7];
     w[10] = w[4] * w[8];
     w[10] = atanh(w[10]);
-    w[32] = (w[10] > 0.0 ? 1.0 : (w[10] < 0.0 ? -1.0 : w[10]));
+    w[32] = ((w[10] > 0.0) ? 1.0 : ((w[10] < 0.0) ? -1.0 : w[10]));
     w[22] = w[32] * w[10];
     w[2] = pow(w[22], w[34]);
     w[2] = w[32] * w[2];
@@ -1970,7 +1969,7 @@ static void output(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[22] = w[22] / w[36];
     w[36] = 6.0;
     w[32] = fabs(w[10]);
-    w[32] = (w[32] < w[30] ? 1.0 : 0.0);
+    w[32] = ((w[32] < w[30]) ? 1.0 : 0.0);
     w[1] = (-4.6962953982309016e-09);
     w[25] = w[10] * w[10];
     w[1] = w[1] * w[25];
@@ -2035,14 +2034,14 @@ static void output(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[1] = w[1] + w[9];
     w[1] = w[1] * w[25];
     w[1] = w[1] + w[31];
-    w[1] = (w[32] != 0.0 ? w[1] : 0.0);
-    w[25] = (w[32] == 0.0 ? 1.0 : 0.0);
-    w[32] = (w[32] != 0.0 ? w[30] : 0.0);
-    w[30] = (w[25] != 0.0 ? w[10] : 0.0);
+    w[1] = ((w[32] != 0.0) ? w[1] : 0.0);
+    w[25] = ((w[32] == 0.0) ? 1.0 : 0.0);
+    w[32] = ((w[32] != 0.0) ? w[30] : 0.0);
+    w[30] = ((w[25] != 0.0) ? w[10] : 0.0);
     w[32] = w[32] + w[30];
     w[30] = tanh(w[32]);
     w[30] = w[30] / w[32];
-    w[25] = (w[25] != 0.0 ? w[30] : 0.0);
+    w[25] = ((w[25] != 0.0) ? w[30] : 0.0);
     w[1] = w[1] + w[25];
     w[36] = w[36] * w[1];
     w[22] = w[22] * w[36];
@@ -2142,7 +2141,7 @@ static void output(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     out[1] = w[2];
     out[2] = w[24];
     w[1] = w[1] * w[39];
-    w[39] = (w[22] > 0.0 ? 1.0 : (w[22] < 0.0 ? -1.0 : w[22]));
+    w[39] = ((w[22] > 0.0) ? 1.0 : ((w[22] < 0.0) ? -1.0 : w[22]));
     w[22] = w[39] * w[22];
     w[34] = pow(w[22], w[34]);
     w[34] = w[39] * w[34];
@@ -2166,137 +2165,183 @@ static void output(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
 }
 
 
-/* constraint bounds kb_i (eq. 5) */
-static const nonaffine_benchmark_real kb[3] = { 1.0, 1.5, 6.0 };
+/* The output on a fault: the last good output, or the safe value when the state holds a
+ * non-finite last_u (a corrupted or never initialised state), so that *u is always finite. */
+static const nonaffine_benchmark_real safe_u = 0.0;
 
-/* Newton on G(a) = f_i(x_1..x_i, a) - w_i for every implicit step in turn (docs/control-law.md
+/* 1 when |z_k| < kb_k (eq. 5) for k < count, else 0 (also for a NaN z_k). */
+static int inside(const nonaffine_benchmark_real *z, int count)
+{
+    static const nonaffine_benchmark_real kb[NONAFFINE_BENCHMARK_N] = { 1.0, 1.5, 6.0 };
+    int k;
+    int ok = 1;
+
+    for (k = 0; k < count; ++k) {
+        if (!(fabs(z[k]) < kb[k])) {
+            ok = 0;
+        }
+    }
+    return ok;
+}
+
+/* Newton on G(a) = f_1(x_1..x_1, a) - w_1 for implicit step 1 (docs/control-law.md
  * section 4): step clipped to 10 (1 + |a|), stop at |G| <= tol (1 + |w|). */
-static int solve(const nonaffine_benchmark_real *s, nonaffine_benchmark_real *a, nonaffine_benchmark_real *m, nonaffine_benchmark_real *residual)
+static int newton1(const nonaffine_benchmark_real *s, nonaffine_benchmark_real *a, nonaffine_benchmark_real *m, nonaffine_benchmark_real *residual)
 {
     nonaffine_benchmark_real o[4];
     nonaffine_benchmark_real r[2];
-    nonaffine_benchmark_real g;
+    nonaffine_benchmark_real g = 0.0;
     nonaffine_benchmark_real w;
     nonaffine_benchmark_real lim;
     nonaffine_benchmark_real step;
-    int it;
-    int k;
+    int it = 0;
+    int converged = 0;
+    int status = NONAFFINE_BENCHMARK_OK;
+
+    stage1(s, a, m, o, &m[0]);
+    w = o[0];
+    if (inside(&o[1], 1) == 0) {
+        status = NONAFFINE_BENCHMARK_CONSTRAINT;
+    }
+    while ((status == NONAFFINE_BENCHMARK_OK) && (converged == 0) && (it < 20)) {
+        residual1(s, a, m, r);
+        g = r[0] - w;
+        if (!isfinite(g) || !isfinite(r[1]) || (r[1] == 0.0)) {
+            status = NONAFFINE_BENCHMARK_NEWTON;
+        } else if (fabs(g) <= (1e-12 * (1.0 + fabs(w)))) {
+            converged = 1;
+        } else {
+            lim = 10.0 * (1.0 + fabs(a[0]));
+            step = g / r[1];
+            if (step > lim) {
+                step = lim;
+            }
+            if (step < -lim) {
+                step = -lim;
+            }
+            a[0] -= step;
+            ++it;
+        }
+    }
+    if ((status == NONAFFINE_BENCHMARK_OK) && (converged == 0)) {
+        residual1(s, a, m, r);
+        g = r[0] - w;
+    }
+    if ((status == NONAFFINE_BENCHMARK_OK) && !(fabs(g) <= (1e-08 * (1.0 + fabs(w))))) {
+        status = NONAFFINE_BENCHMARK_NEWTON;
+    }
+    if ((status == NONAFFINE_BENCHMARK_OK) && (fabs(g) > *residual)) {
+        *residual = fabs(g);
+    }
+    return status;
+}
+
+/* Newton on G(a) = f_2(x_1..x_2, a) - w_2 for implicit step 2 (docs/control-law.md
+ * section 4): step clipped to 10 (1 + |a|), stop at |G| <= tol (1 + |w|). */
+static int newton2(const nonaffine_benchmark_real *s, nonaffine_benchmark_real *a, nonaffine_benchmark_real *m, nonaffine_benchmark_real *residual)
+{
+    nonaffine_benchmark_real o[4];
+    nonaffine_benchmark_real r[2];
+    nonaffine_benchmark_real g = 0.0;
+    nonaffine_benchmark_real w;
+    nonaffine_benchmark_real lim;
+    nonaffine_benchmark_real step;
+    int it = 0;
+    int converged = 0;
+    int status = NONAFFINE_BENCHMARK_OK;
+
+    stage2(s, a, m, o, &m[54]);
+    w = o[0];
+    if (inside(&o[1], 2) == 0) {
+        status = NONAFFINE_BENCHMARK_CONSTRAINT;
+    }
+    while ((status == NONAFFINE_BENCHMARK_OK) && (converged == 0) && (it < 20)) {
+        residual2(s, a, m, r);
+        g = r[0] - w;
+        if (!isfinite(g) || !isfinite(r[1]) || (r[1] == 0.0)) {
+            status = NONAFFINE_BENCHMARK_NEWTON;
+        } else if (fabs(g) <= (1e-12 * (1.0 + fabs(w)))) {
+            converged = 1;
+        } else {
+            lim = 10.0 * (1.0 + fabs(a[1]));
+            step = g / r[1];
+            if (step > lim) {
+                step = lim;
+            }
+            if (step < -lim) {
+                step = -lim;
+            }
+            a[1] -= step;
+            ++it;
+        }
+    }
+    if ((status == NONAFFINE_BENCHMARK_OK) && (converged == 0)) {
+        residual2(s, a, m, r);
+        g = r[0] - w;
+    }
+    if ((status == NONAFFINE_BENCHMARK_OK) && !(fabs(g) <= (1e-08 * (1.0 + fabs(w))))) {
+        status = NONAFFINE_BENCHMARK_NEWTON;
+    }
+    if ((status == NONAFFINE_BENCHMARK_OK) && (fabs(g) > *residual)) {
+        *residual = fabs(g);
+    }
+    return status;
+}
+
+/* Every implicit step in turn; *residual = largest Newton residual. */
+static int solve(const nonaffine_benchmark_real *s, nonaffine_benchmark_real *a, nonaffine_benchmark_real *m, nonaffine_benchmark_real *residual)
+{
+    int status;
 
     *residual = 0.0;
+    status = newton1(s, a, m, residual);
+    if (status == NONAFFINE_BENCHMARK_OK) {
+        status = newton2(s, a, m, residual);
+    }
+    return status;
+}
 
-    /* step 1 */
-    stage1(s, a, m, o, m + 0);
-    w = o[0];
-    for (k = 0; k < 1; ++k) {
-        if (!(fabs(o[1 + k]) < kb[k])) {
-            return NONAFFINE_BENCHMARK_CONSTRAINT;
-        }
-    }
-    g = 0.0;
-    for (it = 0; it < 20; ++it) {
-        residual1(s, a, m, r);
-        g = r[0] - w;
-        if (!isfinite(g) || !isfinite(r[1]) || r[1] == 0.0) {
-            return NONAFFINE_BENCHMARK_NEWTON;
-        }
-        if (fabs(g) <= 1e-12 * (1.0 + fabs(w))) {
-            break;
-        }
-        lim = 10.0 * (1.0 + fabs(a[0]));
-        step = g / r[1];
-        if (step > lim) {
-            step = lim;
-        } else if (step < -lim) {
-            step = -lim;
-        }
-        a[0] -= step;
-    }
-    if (it == 20) {
-        residual1(s, a, m, r);
-        g = r[0] - w;
-    }
-    if (!(fabs(g) <= 1e-08 * (1.0 + fabs(w)))) {
-        return NONAFFINE_BENCHMARK_NEWTON;
-    }
-    if (fabs(g) > *residual) {
-        *residual = fabs(g);
-    }
+static int evaluate_law(const nonaffine_benchmark_real *s, nonaffine_benchmark_real *a, nonaffine_benchmark_real *out, nonaffine_benchmark_real *residual)
+{
+    nonaffine_benchmark_real m[NM_ALLOC];
+    int k;
+    int status = NONAFFINE_BENCHMARK_OK;
 
-    /* step 2 */
-    stage2(s, a, m, o, m + 54);
-    w = o[0];
-    for (k = 0; k < 2; ++k) {
-        if (!(fabs(o[1 + k]) < kb[k])) {
-            return NONAFFINE_BENCHMARK_CONSTRAINT;
+    for (k = 0; k < NONAFFINE_BENCHMARK_NS; ++k) {
+        if (!isfinite(s[k])) {
+            status = NONAFFINE_BENCHMARK_NONFINITE;
         }
     }
-    g = 0.0;
-    for (it = 0; it < 20; ++it) {
-        residual2(s, a, m, r);
-        g = r[0] - w;
-        if (!isfinite(g) || !isfinite(r[1]) || r[1] == 0.0) {
-            return NONAFFINE_BENCHMARK_NEWTON;
+    if (status == NONAFFINE_BENCHMARK_OK) {
+        status = solve(s, a, m, residual);
+    }
+    if (status == NONAFFINE_BENCHMARK_OK) {
+        output(s, a, m, out);
+        if (inside(&out[O_Z], NONAFFINE_BENCHMARK_N) == 0) {
+            status = NONAFFINE_BENCHMARK_CONSTRAINT;
         }
-        if (fabs(g) <= 1e-12 * (1.0 + fabs(w))) {
-            break;
+    }
+    if (status == NONAFFINE_BENCHMARK_OK) {
+        for (k = 0; k < NONAFFINE_BENCHMARK_NOUT; ++k) {
+            if (!isfinite(out[k])) {
+                status = NONAFFINE_BENCHMARK_NONFINITE;
+            }
         }
-        lim = 10.0 * (1.0 + fabs(a[1]));
-        step = g / r[1];
-        if (step > lim) {
-            step = lim;
-        } else if (step < -lim) {
-            step = -lim;
-        }
-        a[1] -= step;
     }
-    if (it == 20) {
-        residual2(s, a, m, r);
-        g = r[0] - w;
-    }
-    if (!(fabs(g) <= 1e-08 * (1.0 + fabs(w)))) {
-        return NONAFFINE_BENCHMARK_NEWTON;
-    }
-    if (fabs(g) > *residual) {
-        *residual = fabs(g);
-    }
-    return NONAFFINE_BENCHMARK_OK;
+    return status;
 }
 
 int nonaffine_benchmark_evaluate(const nonaffine_benchmark_real s[NONAFFINE_BENCHMARK_NS], nonaffine_benchmark_real *a, nonaffine_benchmark_real out[NONAFFINE_BENCHMARK_NOUT],
                  nonaffine_benchmark_real *residual)
 {
-    nonaffine_benchmark_real m[NM_ALLOC];
-    int k;
-    int status;
-
-    for (k = 0; k < NONAFFINE_BENCHMARK_NS; ++k) {
-        if (!isfinite(s[k])) {
-            return NONAFFINE_BENCHMARK_NONFINITE;
-        }
-    }
-    status = solve(s, a, m, residual);
-    if (status != NONAFFINE_BENCHMARK_OK) {
-        return status;
-    }
-    output(s, a, m, out);
-    for (k = 0; k < 3; ++k) {
-        if (!(fabs(out[O_Z + k]) < kb[k])) {
-            return NONAFFINE_BENCHMARK_CONSTRAINT;
-        }
-    }
-    for (k = 0; k < NONAFFINE_BENCHMARK_NOUT; ++k) {
-        if (!isfinite(out[k])) {
-            return NONAFFINE_BENCHMARK_NONFINITE;
-        }
-    }
-    return NONAFFINE_BENCHMARK_OK;
+    return evaluate_law(s, a, out, residual);
 }
 
 int nonaffine_benchmark_init(nonaffine_benchmark_state *st)
 {
     int k;
 
-    for (k = 0; k < 3; ++k) {
+    for (k = 0; k < NONAFFINE_BENCHMARK_N; ++k) {
         st->z[k] = 0.0;
         st->zeta[k] = 0.0;
     }
@@ -2304,14 +2349,24 @@ int nonaffine_benchmark_init(nonaffine_benchmark_state *st)
     st->theta[1] = 0.0;
     st->theta[2] = 0.0;
     st->u = 0.0;
-    for (k = 0; k < 2; ++k) {
+    for (k = 0; k < NONAFFINE_BENCHMARK_NA; ++k) {
         st->a[k] = 0.0;
     }
-    st->last_u = 0.0;
+    st->last_u = safe_u;
     st->residual = 0.0;
     st->primed = 0;
     st->status = NONAFFINE_BENCHMARK_OK;
     return NONAFFINE_BENCHMARK_OK;
+}
+
+static nonaffine_benchmark_real fault_output(const nonaffine_benchmark_state *st)
+{
+    nonaffine_benchmark_real u = safe_u;
+
+    if (isfinite(st->last_u) != 0) {
+        u = st->last_u;
+    }
+    return u;
 }
 
 /* Fill s[] from (t, x) and the internal states, priming the command filter on first use, and
@@ -2323,50 +2378,50 @@ static int load_and_evaluate(const nonaffine_benchmark_state *st, nonaffine_benc
     int k;
 
     s[0] = t;
-    for (k = 0; k < 2; ++k) {
+    for (k = 0; k < NONAFFINE_BENCHMARK_NX; ++k) {
         s[1 + k] = x[k];
     }
     s[3] = st->u;
-    for (k = 0; k < 3; ++k) {
+    for (k = 0; k < NONAFFINE_BENCHMARK_N; ++k) {
         s[S_THETA + k] = st->theta[k];
     }
-    for (k = 0; k < 2; ++k) {
+    for (k = 0; k < NONAFFINE_BENCHMARK_NA; ++k) {
         a[k] = st->a[k];
     }
-    return nonaffine_benchmark_evaluate(s, a, out, residual);
+    return evaluate_law(s, a, out, residual);
 }
 
 static int advance(nonaffine_benchmark_state *st, nonaffine_benchmark_real t, const nonaffine_benchmark_real *x,
                    nonaffine_benchmark_real *u)
 {
-    nonaffine_benchmark_real s[7];
+    nonaffine_benchmark_real s[NONAFFINE_BENCHMARK_NS];
     nonaffine_benchmark_real a[NA_ALLOC];
-    nonaffine_benchmark_real out[13];
-    nonaffine_benchmark_real residual;
+    nonaffine_benchmark_real out[NONAFFINE_BENCHMARK_NOUT];
+    nonaffine_benchmark_real residual = 0.0;
     const nonaffine_benchmark_real h = NONAFFINE_BENCHMARK_SAMPLE_TIME;
-    int k;
     int status;
 
-    *u = st->last_u;
+    *u = fault_output(st);
     status = load_and_evaluate(st, t, x, s, a, out, &residual);
     st->status = status;
-    if (status != NONAFFINE_BENCHMARK_OK) {
-        return status;
+    if (status == NONAFFINE_BENCHMARK_OK) {
+        int k;
+
+        *u = st->u;
+        st->u += h * out[0];
+        for (k = 0; k < NONAFFINE_BENCHMARK_N; ++k) {
+            st->theta[k] += h * out[1 + k];
+            st->z[k] = out[O_Z + k];
+            st->zeta[k] = out[O_ZETA + k];
+        }
+        for (k = 0; k < NONAFFINE_BENCHMARK_NA; ++k) {
+            st->a[k] = a[k];
+        }
+        st->primed = 1;
+        st->residual = residual;
+        st->last_u = *u;
     }
-    *u = st->u;
-    st->u += h * out[0];
-    for (k = 0; k < 3; ++k) {
-        st->theta[k] += h * out[1 + k];
-        st->z[k] = out[O_Z + k];
-        st->zeta[k] = out[O_ZETA + k];
-    }
-    for (k = 0; k < 2; ++k) {
-        st->a[k] = a[k];
-    }
-    st->primed = 1;
-    st->residual = residual;
-    st->last_u = *u;
-    return NONAFFINE_BENCHMARK_OK;
+    return status;
 }
 
 int nonaffine_benchmark_step(nonaffine_benchmark_state *st, nonaffine_benchmark_real t, const nonaffine_benchmark_real x[NONAFFINE_BENCHMARK_NX], nonaffine_benchmark_real *u)
@@ -2377,28 +2432,28 @@ int nonaffine_benchmark_step(nonaffine_benchmark_state *st, nonaffine_benchmark_
 int nonaffine_benchmark_derivative(nonaffine_benchmark_state *st, nonaffine_benchmark_real t,
                  const nonaffine_benchmark_real x[NONAFFINE_BENCHMARK_NX], nonaffine_benchmark_real dstate[NONAFFINE_BENCHMARK_NI], nonaffine_benchmark_real *u)
 {
-    nonaffine_benchmark_real s[7];
+    nonaffine_benchmark_real s[NONAFFINE_BENCHMARK_NS];
     nonaffine_benchmark_real a[NA_ALLOC];
-    nonaffine_benchmark_real out[13];
-    nonaffine_benchmark_real residual;
-    int k;
+    nonaffine_benchmark_real out[NONAFFINE_BENCHMARK_NOUT];
+    nonaffine_benchmark_real residual = 0.0;
     int status;
 
-    *u = st->last_u;
+    *u = fault_output(st);
     status = load_and_evaluate(st, t, x, s, a, out, &residual);
     st->status = status;
-    if (status != NONAFFINE_BENCHMARK_OK) {
-        return status;
+    if (status == NONAFFINE_BENCHMARK_OK) {
+        int k;
+
+        for (k = 0; k < NONAFFINE_BENCHMARK_N; ++k) {
+            dstate[k] = out[1 + k];
+            st->z[k] = out[O_Z + k];
+            st->zeta[k] = out[O_ZETA + k];
+        }
+        dstate[3] = out[0];
+        *u = st->u;
+        for (k = 0; k < NONAFFINE_BENCHMARK_NA; ++k) {
+            st->a[k] = a[k];
+        }
     }
-    for (k = 0; k < 3; ++k) {
-        dstate[k] = out[1 + k];
-        st->z[k] = out[O_Z + k];
-        st->zeta[k] = out[O_ZETA + k];
-    }
-    dstate[3] = out[0];
-    *u = st->u;
-    for (k = 0; k < 2; ++k) {
-        st->a[k] = a[k];
-    }
-    return NONAFFINE_BENCHMARK_OK;
+    return status;
 }

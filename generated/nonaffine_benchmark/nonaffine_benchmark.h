@@ -16,8 +16,10 @@ typedef double nonaffine_benchmark_real;
 #define NONAFFINE_BENCHMARK_NI 4            /* internal states integrated by nonaffine_benchmark_step */
 #define NONAFFINE_BENCHMARK_SAMPLE_TIME 0.001
 
-/* Return codes. On any code but OK the output is the last good output (initially 0.0),
- * and the internal states are left untouched. */
+/* Return codes. On any code but OK the output is the last good output st->last_u (initially
+ * 0.0), and the internal states are left untouched (but for st->status). The output is
+ * always finite: should st->last_u itself not be finite (a corrupted or never initialised
+ * state), the output on a fault is the safe value 0.0 instead. */
 #define NONAFFINE_BENCHMARK_OK 0
 #define NONAFFINE_BENCHMARK_NONFINITE 1   /* non-finite t, x or intermediate value */
 #define NONAFFINE_BENCHMARK_CONSTRAINT 2  /* some |z_i| >= kb_i: outside the constrained set */

@@ -6,8 +6,7 @@
 #define S_THETA 4
 #define O_Z 4
 #define O_ZETA 7
-#define O_ALPHA 10
-#define NA_ALLOC 2
+#define NA_ALLOC (PAPER_EXAMPLE_A_NA + 1)  /* at least one element */
 #define NM_ALLOC 257  /* values a stage kernel hands on to later kernels */
 
 /* ---- kernels: CasADi SX Functions of fxtgen.law printed by fxtgen.cprint ---- */
@@ -27,7 +26,7 @@ static void stage1(const paper_example_a_real *s, const paper_example_a_real *a,
     w[7] = atanh(w[6]);
     w[8] = fabs(w[7]);
     w[9] = 0.05;
-    w[8] = (w[8] < w[9] ? 1.0 : 0.0);
+    w[8] = ((w[8] < w[9]) ? 1.0 : 0.0);
     w[10] = 0.16572270086699936;
     w[11] = 0.12000000000000002;
     w[12] = 20.0;
@@ -41,17 +40,17 @@ static void stage1(const paper_example_a_real *s, const paper_example_a_real *a,
     w[14] = w[14] + w[15];
     w[15] = w[14] * w[12];
     w[10] = w[10] * w[15];
-    w[10] = (w[8] != 0.0 ? w[10] : 0.0);
-    w[15] = (w[8] == 0.0 ? 1.0 : 0.0);
-    w[16] = (w[8] != 0.0 ? w[9] : 0.0);
-    w[17] = (w[15] != 0.0 ? w[7] : 0.0);
+    w[10] = ((w[8] != 0.0) ? w[10] : 0.0);
+    w[15] = ((w[8] == 0.0) ? 1.0 : 0.0);
+    w[16] = ((w[8] != 0.0) ? w[9] : 0.0);
+    w[17] = ((w[15] != 0.0) ? w[7] : 0.0);
     w[16] = w[16] + w[17];
-    w[17] = (w[16] > 0.0 ? 1.0 : (w[16] < 0.0 ? -1.0 : w[16]));
+    w[17] = ((w[16] > 0.0) ? 1.0 : ((w[16] < 0.0) ? -1.0 : w[16]));
     w[18] = w[17] * w[16];
     w[19] = 0.6;
     w[19] = pow(w[18], w[19]);
     w[20] = w[17] * w[19];
-    w[20] = (w[15] != 0.0 ? w[20] : 0.0);
+    w[20] = ((w[15] != 0.0) ? w[20] : 0.0);
     w[10] = w[10] + w[20];
     w[10] = w[7] + w[10];
     w[20] = 0.006786044041487266;
@@ -64,11 +63,11 @@ static void stage1(const paper_example_a_real *s, const paper_example_a_real *a,
     w[22] = w[22] + w[23];
     w[23] = w[22] * w[12];
     w[20] = w[20] * w[23];
-    w[20] = (w[8] != 0.0 ? w[20] : 0.0);
+    w[20] = ((w[8] != 0.0) ? w[20] : 0.0);
     w[23] = 1.6666666666666667;
     w[23] = pow(w[18], w[23]);
     w[24] = w[17] * w[23];
-    w[15] = (w[15] != 0.0 ? w[24] : 0.0);
+    w[15] = ((w[15] != 0.0) ? w[24] : 0.0);
     w[20] = w[20] + w[15];
     w[10] = w[10] + w[20];
     w[20] = s[4];
@@ -193,11 +192,11 @@ static void stage1(const paper_example_a_real *s, const paper_example_a_real *a,
     w[10] = -w[10];
     mw[49] = w[10];
     w[10] = fabs(w[20]);
-    w[10] = (w[10] < w[9] ? 1.0 : 0.0);
+    w[10] = ((w[10] < w[9]) ? 1.0 : 0.0);
     mw[50] = w[10];
-    w[9] = (w[10] != 0.0 ? w[9] : 0.0);
-    w[22] = (w[10] == 0.0 ? 1.0 : 0.0);
-    w[22] = (w[22] != 0.0 ? w[20] : 0.0);
+    w[9] = ((w[10] != 0.0) ? w[9] : 0.0);
+    w[22] = ((w[10] == 0.0) ? 1.0 : 0.0);
+    w[22] = ((w[22] != 0.0) ? w[20] : 0.0);
     w[9] = w[9] + w[22];
     mw[51] = w[9];
     mw[52] = w[10];
@@ -285,21 +284,21 @@ static void stage2(const paper_example_a_real *s, const paper_example_a_real *a,
     w[27] = w[26] * w[27];
     w[23] = w[23] + w[27];
     w[23] = w[22] * w[23];
-    w[23] = (w[21] != 0.0 ? w[23] : 0.0);
-    w[21] = (w[21] == 0.0 ? 1.0 : 0.0);
+    w[23] = ((w[21] != 0.0) ? w[23] : 0.0);
+    w[21] = ((w[21] == 0.0) ? 1.0 : 0.0);
     w[27] = m[33];
     w[28] = 0.6;
     w[31] = m[32];
-    w[31] = (w[31] > 0.0 ? 1.0 : (w[31] < 0.0 ? -1.0 : w[31]));
+    w[31] = ((w[31] > 0.0) ? 1.0 : ((w[31] < 0.0) ? -1.0 : w[31]));
     w[31] = w[31] * w[20];
     w[32] = w[28] * w[31];
     w[33] = m[35];
     w[32] = w[32] * w[33];
-    w[32] = (w[21] != 0.0 ? w[32] : 0.0);
+    w[32] = ((w[21] != 0.0) ? w[32] : 0.0);
     w[33] = m[34];
     w[32] = w[32] / w[33];
     w[27] = w[27] * w[32];
-    w[27] = (w[21] != 0.0 ? w[27] : 0.0);
+    w[27] = ((w[21] != 0.0) ? w[27] : 0.0);
     w[23] = w[23] + w[27];
     w[23] = w[20] + w[23];
     w[27] = m[40];
@@ -319,21 +318,21 @@ static void stage2(const paper_example_a_real *s, const paper_example_a_real *a,
     w[36] = w[35] * w[36];
     w[34] = w[34] + w[36];
     w[34] = w[33] * w[34];
-    w[34] = (w[27] != 0.0 ? w[34] : 0.0);
-    w[27] = (w[27] == 0.0 ? 1.0 : 0.0);
+    w[34] = ((w[27] != 0.0) ? w[34] : 0.0);
+    w[27] = ((w[27] == 0.0) ? 1.0 : 0.0);
     w[36] = m[42];
     w[37] = 1.6666666666666667;
     w[40] = m[41];
-    w[40] = (w[40] > 0.0 ? 1.0 : (w[40] < 0.0 ? -1.0 : w[40]));
+    w[40] = ((w[40] > 0.0) ? 1.0 : ((w[40] < 0.0) ? -1.0 : w[40]));
     w[40] = w[40] * w[20];
     w[41] = w[37] * w[40];
     w[42] = m[44];
     w[41] = w[41] * w[42];
-    w[41] = (w[27] != 0.0 ? w[41] : 0.0);
+    w[41] = ((w[27] != 0.0) ? w[41] : 0.0);
     w[42] = m[43];
     w[41] = w[41] / w[42];
     w[36] = w[36] * w[41];
-    w[36] = (w[27] != 0.0 ? w[36] : 0.0);
+    w[36] = ((w[27] != 0.0) ? w[36] : 0.0);
     w[34] = w[34] + w[36];
     w[23] = w[23] + w[34];
     w[34] = m[30];
@@ -421,14 +420,14 @@ static void stage2(const paper_example_a_real *s, const paper_example_a_real *a,
     w[74] = 0.5;
     w[75] = s[0];
     w[75] = w[74] * w[75];
-    w[73] = (w[73] < w[75] ? 1.0 : 0.0);
-    w[76] = (w[75] < w[18] ? 1.0 : 0.0);
-    w[73] = (w[73] != 0.0 && w[76] != 0.0 ? 1.0 : 0.0);
+    w[73] = ((w[73] < w[75]) ? 1.0 : 0.0);
+    w[76] = ((w[75] < w[18]) ? 1.0 : 0.0);
+    w[73] = (((w[73] != 0.0) && (w[76] != 0.0)) ? 1.0 : 0.0);
     w[76] = (-1.0);
     w[77] = m[2];
-    w[77] = (w[73] != 0.0 ? w[77] : 0.0);
-    w[78] = (w[73] == 0.0 ? 1.0 : 0.0);
-    w[79] = (w[78] != 0.0 ? w[74] : 0.0);
+    w[77] = ((w[73] != 0.0) ? w[77] : 0.0);
+    w[78] = ((w[73] == 0.0) ? 1.0 : 0.0);
+    w[79] = ((w[78] != 0.0) ? w[74] : 0.0);
     w[77] = w[77] + w[79];
     w[79] = w[76] / w[77];
     w[80] = exp(w[79]);
@@ -437,10 +436,10 @@ static void stage2(const paper_example_a_real *s, const paper_example_a_real *a,
     w[83] = exp(w[82]);
     w[84] = w[80] + w[83];
     w[85] = w[80] / w[84];
-    w[86] = (w[73] != 0.0 ? w[85] : 0.0);
-    w[75] = (w[18] <= w[75] ? 1.0 : 0.0);
-    w[75] = (w[75] != 0.0 ? w[18] : 0.0);
-    w[78] = (w[78] != 0.0 ? w[75] : 0.0);
+    w[86] = ((w[73] != 0.0) ? w[85] : 0.0);
+    w[75] = ((w[18] <= w[75]) ? 1.0 : 0.0);
+    w[75] = ((w[75] != 0.0) ? w[18] : 0.0);
+    w[78] = ((w[78] != 0.0) ? w[75] : 0.0);
     w[86] = w[86] + w[78];
     w[72] = w[72] * w[86];
     w[78] = w[42] * w[65];
@@ -458,22 +457,22 @@ static void stage2(const paper_example_a_real *s, const paper_example_a_real *a,
     w[94] = w[94] + w[95];
     w[96] = w[94] * w[90];
     w[96] = w[22] * w[96];
-    w[96] = (w[88] != 0.0 ? w[96] : 0.0);
-    w[88] = (w[88] == 0.0 ? 1.0 : 0.0);
+    w[96] = ((w[88] != 0.0) ? w[96] : 0.0);
+    w[88] = ((w[88] == 0.0) ? 1.0 : 0.0);
     w[97] = fabs(w[70]);
     w[98] = 0.05;
-    w[97] = (w[97] < w[98] ? 1.0 : 0.0);
-    w[99] = (w[97] != 0.0 ? w[98] : 0.0);
-    w[97] = (w[97] == 0.0 ? 1.0 : 0.0);
-    w[97] = (w[97] != 0.0 ? w[70] : 0.0);
+    w[97] = ((w[97] < w[98]) ? 1.0 : 0.0);
+    w[99] = ((w[97] != 0.0) ? w[98] : 0.0);
+    w[97] = ((w[97] == 0.0) ? 1.0 : 0.0);
+    w[97] = ((w[97] != 0.0) ? w[70] : 0.0);
     w[99] = w[99] + w[97];
-    w[99] = (w[99] > 0.0 ? 1.0 : (w[99] < 0.0 ? -1.0 : w[99]));
+    w[99] = ((w[99] > 0.0) ? 1.0 : ((w[99] < 0.0) ? -1.0 : w[99]));
     w[97] = m[51];
-    w[70] = (w[97] > 0.0 ? 1.0 : (w[97] < 0.0 ? -1.0 : w[97]));
+    w[70] = ((w[97] > 0.0) ? 1.0 : ((w[97] < 0.0) ? -1.0 : w[97]));
     w[70] = w[70] * w[97];
     w[97] = pow(w[70], w[28]);
     w[100] = w[99] * w[97];
-    w[88] = (w[88] != 0.0 ? w[100] : 0.0);
+    w[88] = ((w[88] != 0.0) ? w[100] : 0.0);
     w[96] = w[96] + w[88];
     w[96] = w[87] * w[96];
     w[75] = w[75] - w[96];
@@ -487,14 +486,14 @@ static void stage2(const paper_example_a_real *s, const paper_example_a_real *a,
     w[102] = w[102] + w[103];
     w[104] = w[102] * w[90];
     w[104] = w[33] * w[104];
-    w[104] = (w[96] != 0.0 ? w[104] : 0.0);
-    w[96] = (w[96] == 0.0 ? 1.0 : 0.0);
+    w[104] = ((w[96] != 0.0) ? w[104] : 0.0);
+    w[96] = ((w[96] == 0.0) ? 1.0 : 0.0);
     w[105] = m[53];
-    w[106] = (w[105] > 0.0 ? 1.0 : (w[105] < 0.0 ? -1.0 : w[105]));
+    w[106] = ((w[105] > 0.0) ? 1.0 : ((w[105] < 0.0) ? -1.0 : w[105]));
     w[106] = w[106] * w[105];
     w[105] = pow(w[106], w[37]);
     w[107] = w[99] * w[105];
-    w[96] = (w[96] != 0.0 ? w[107] : 0.0);
+    w[96] = ((w[96] != 0.0) ? w[107] : 0.0);
     w[104] = w[104] + w[96];
     w[87] = w[87] * w[104];
     w[75] = w[75] - w[87];
@@ -531,7 +530,7 @@ static void stage2(const paper_example_a_real *s, const paper_example_a_real *a,
     w[113] = w[111] * w[112];
     w[114] = atanh(w[113]);
     w[115] = fabs(w[114]);
-    w[116] = (w[115] < w[98] ? 1.0 : 0.0);
+    w[116] = ((w[115] < w[98]) ? 1.0 : 0.0);
     w[24] = w[24] * w[114];
     w[117] = w[24] * w[24];
     w[89] = w[89] * w[117];
@@ -540,16 +539,16 @@ static void stage2(const paper_example_a_real *s, const paper_example_a_real *a,
     w[93] = w[93] + w[95];
     w[95] = w[93] * w[24];
     w[22] = w[22] * w[95];
-    w[22] = (w[116] != 0.0 ? w[22] : 0.0);
-    w[95] = (w[116] == 0.0 ? 1.0 : 0.0);
-    w[118] = (w[116] != 0.0 ? w[98] : 0.0);
-    w[119] = (w[95] != 0.0 ? w[114] : 0.0);
+    w[22] = ((w[116] != 0.0) ? w[22] : 0.0);
+    w[95] = ((w[116] == 0.0) ? 1.0 : 0.0);
+    w[118] = ((w[116] != 0.0) ? w[98] : 0.0);
+    w[119] = ((w[95] != 0.0) ? w[114] : 0.0);
     w[118] = w[118] + w[119];
-    w[119] = (w[118] > 0.0 ? 1.0 : (w[118] < 0.0 ? -1.0 : w[118]));
+    w[119] = ((w[118] > 0.0) ? 1.0 : ((w[118] < 0.0) ? -1.0 : w[118]));
     w[120] = w[119] * w[118];
     w[28] = pow(w[120], w[28]);
     w[121] = w[119] * w[28];
-    w[121] = (w[95] != 0.0 ? w[121] : 0.0);
+    w[121] = ((w[95] != 0.0) ? w[121] : 0.0);
     w[22] = w[22] + w[121];
     w[22] = w[114] + w[22];
     w[88] = w[88] * w[117];
@@ -558,10 +557,10 @@ static void stage2(const paper_example_a_real *s, const paper_example_a_real *a,
     w[101] = w[101] + w[103];
     w[103] = w[101] * w[24];
     w[33] = w[33] * w[103];
-    w[33] = (w[116] != 0.0 ? w[33] : 0.0);
+    w[33] = ((w[116] != 0.0) ? w[33] : 0.0);
     w[37] = pow(w[120], w[37]);
     w[103] = w[119] * w[37];
-    w[95] = (w[95] != 0.0 ? w[103] : 0.0);
+    w[95] = ((w[95] != 0.0) ? w[103] : 0.0);
     w[33] = w[33] + w[95];
     w[22] = w[22] + w[33];
     w[33] = 0.17392742256872679;
@@ -616,7 +615,7 @@ static void stage2(const paper_example_a_real *s, const paper_example_a_real *a,
     w[42] = w[122] * w[42];
     w[42] = w[42] / w[34];
     w[34] = 5.0;
-    w[115] = (w[115] < w[74] ? 1.0 : 0.0);
+    w[115] = ((w[115] < w[74]) ? 1.0 : 0.0);
     w[33] = (-4.6962953982309016e-09);
     w[131] = w[114] * w[114];
     w[33] = w[33] * w[131];
@@ -681,14 +680,14 @@ static void stage2(const paper_example_a_real *s, const paper_example_a_real *a,
     w[150] = w[150] + w[151];
     w[151] = w[150] * w[131];
     w[151] = w[151] + w[18];
-    w[151] = (w[115] != 0.0 ? w[151] : 0.0);
-    w[152] = (w[115] == 0.0 ? 1.0 : 0.0);
-    w[74] = (w[115] != 0.0 ? w[74] : 0.0);
-    w[153] = (w[152] != 0.0 ? w[114] : 0.0);
+    w[151] = ((w[115] != 0.0) ? w[151] : 0.0);
+    w[152] = ((w[115] == 0.0) ? 1.0 : 0.0);
+    w[74] = ((w[115] != 0.0) ? w[74] : 0.0);
+    w[153] = ((w[152] != 0.0) ? w[114] : 0.0);
     w[74] = w[74] + w[153];
     w[153] = tanh(w[74]);
     w[154] = w[153] / w[74];
-    w[152] = (w[152] != 0.0 ? w[154] : 0.0);
+    w[152] = ((w[152] != 0.0) ? w[154] : 0.0);
     w[151] = w[151] + w[152];
     w[34] = w[34] * w[151];
     w[151] = w[42] * w[34];
@@ -834,14 +833,14 @@ static void stage2(const paper_example_a_real *s, const paper_example_a_real *a,
     mw[50] = w[69];
     mw[51] = w[71];
     mw[52] = w[78];
-    w[21] = (w[21] != 0.0 ? w[31] : 0.0);
+    w[21] = ((w[21] != 0.0) ? w[31] : 0.0);
     mw[53] = w[21];
     mw[54] = w[32];
     mw[55] = w[25];
     mw[56] = w[29];
     mw[57] = w[30];
     mw[58] = w[26];
-    w[27] = (w[27] != 0.0 ? w[40] : 0.0);
+    w[27] = ((w[27] != 0.0) ? w[40] : 0.0);
     mw[59] = w[27];
     mw[60] = w[41];
     mw[61] = w[25];
@@ -982,11 +981,11 @@ static void stage2(const paper_example_a_real *s, const paper_example_a_real *a,
     w[22] = -w[22];
     mw[195] = w[22];
     w[22] = fabs(w[151]);
-    w[22] = (w[22] < w[98] ? 1.0 : 0.0);
+    w[22] = ((w[22] < w[98]) ? 1.0 : 0.0);
     mw[196] = w[22];
-    w[98] = (w[22] != 0.0 ? w[98] : 0.0);
-    w[101] = (w[22] == 0.0 ? 1.0 : 0.0);
-    w[101] = (w[101] != 0.0 ? w[151] : 0.0);
+    w[98] = ((w[22] != 0.0) ? w[98] : 0.0);
+    w[101] = ((w[22] == 0.0) ? 1.0 : 0.0);
+    w[101] = ((w[101] != 0.0) ? w[151] : 0.0);
     w[98] = w[98] + w[101];
     mw[197] = w[98];
     mw[198] = w[22];
@@ -1130,8 +1129,8 @@ static void output(const paper_example_a_real *s, const paper_example_a_real *a,
     w[29] = w[29] * w[31];
     w[25] = w[25] + w[29];
     w[25] = w[26] * w[25];
-    w[25] = (w[3] != 0.0 ? w[25] : 0.0);
-    w[3] = (w[3] == 0.0 ? 1.0 : 0.0);
+    w[25] = ((w[3] != 0.0) ? w[25] : 0.0);
+    w[3] = ((w[3] == 0.0) ? 1.0 : 0.0);
     w[29] = m[33];
     w[31] = (-0.4);
     w[32] = m[107];
@@ -1140,18 +1139,18 @@ static void output(const paper_example_a_real *s, const paper_example_a_real *a,
     w[31] = w[31] * w[32];
     w[32] = 1.2;
     w[33] = m[32];
-    w[33] = (w[33] > 0.0 ? 1.0 : (w[33] < 0.0 ? -1.0 : w[33]));
+    w[33] = ((w[33] > 0.0) ? 1.0 : ((w[33] < 0.0) ? -1.0 : w[33]));
     w[33] = w[33] * w[2];
     w[32] = w[32] * w[33];
     w[33] = m[35];
     w[32] = w[32] * w[33];
-    w[32] = (w[3] != 0.0 ? w[32] : 0.0);
+    w[32] = ((w[3] != 0.0) ? w[32] : 0.0);
     w[31] = w[31] + w[32];
     w[32] = m[34];
     w[32] = w[32] + w[32];
     w[31] = w[31] / w[32];
     w[29] = w[29] * w[31];
-    w[3] = (w[3] != 0.0 ? w[29] : 0.0);
+    w[3] = ((w[3] != 0.0) ? w[29] : 0.0);
     w[25] = w[25] + w[3];
     w[25] = w[2] + w[25];
     w[3] = m[40];
@@ -1182,8 +1181,8 @@ static void output(const paper_example_a_real *s, const paper_example_a_real *a,
     w[32] = w[32] * w[34];
     w[31] = w[31] + w[32];
     w[31] = w[29] * w[31];
-    w[31] = (w[3] != 0.0 ? w[31] : 0.0);
-    w[3] = (w[3] == 0.0 ? 1.0 : 0.0);
+    w[31] = ((w[3] != 0.0) ? w[31] : 0.0);
+    w[3] = ((w[3] == 0.0) ? 1.0 : 0.0);
     w[32] = m[42];
     w[34] = 0.6666666666666667;
     w[35] = m[113];
@@ -1192,18 +1191,18 @@ static void output(const paper_example_a_real *s, const paper_example_a_real *a,
     w[34] = w[34] * w[35];
     w[35] = 3.3333333333333335;
     w[33] = m[41];
-    w[33] = (w[33] > 0.0 ? 1.0 : (w[33] < 0.0 ? -1.0 : w[33]));
+    w[33] = ((w[33] > 0.0) ? 1.0 : ((w[33] < 0.0) ? -1.0 : w[33]));
     w[33] = w[33] * w[2];
     w[35] = w[35] * w[33];
     w[33] = m[44];
     w[35] = w[35] * w[33];
-    w[35] = (w[3] != 0.0 ? w[35] : 0.0);
+    w[35] = ((w[3] != 0.0) ? w[35] : 0.0);
     w[34] = w[34] + w[35];
     w[35] = m[43];
     w[35] = w[35] + w[35];
     w[34] = w[34] / w[35];
     w[32] = w[32] * w[34];
-    w[3] = (w[3] != 0.0 ? w[32] : 0.0);
+    w[3] = ((w[3] != 0.0) ? w[32] : 0.0);
     w[31] = w[31] + w[3];
     w[25] = w[25] + w[31];
     w[31] = m[30];
@@ -1426,21 +1425,21 @@ static void output(const paper_example_a_real *s, const paper_example_a_real *a,
     w[42] = w[42] * w[43];
     w[39] = w[39] + w[42];
     w[39] = w[26] * w[39];
-    w[39] = (w[37] != 0.0 ? w[39] : 0.0);
-    w[37] = (w[37] == 0.0 ? 1.0 : 0.0);
+    w[39] = ((w[37] != 0.0) ? w[39] : 0.0);
+    w[37] = ((w[37] == 0.0) ? 1.0 : 0.0);
     w[42] = m[121];
     w[43] = 0.6;
     w[44] = m[51];
-    w[44] = (w[44] > 0.0 ? 1.0 : (w[44] < 0.0 ? -1.0 : w[44]));
+    w[44] = ((w[44] > 0.0) ? 1.0 : ((w[44] < 0.0) ? -1.0 : w[44]));
     w[44] = w[44] * w[34];
     w[44] = w[43] * w[44];
     w[46] = m[123];
     w[44] = w[44] * w[46];
-    w[44] = (w[37] != 0.0 ? w[44] : 0.0);
+    w[44] = ((w[37] != 0.0) ? w[44] : 0.0);
     w[46] = m[122];
     w[44] = w[44] / w[46];
     w[42] = w[42] * w[44];
-    w[37] = (w[37] != 0.0 ? w[42] : 0.0);
+    w[37] = ((w[37] != 0.0) ? w[42] : 0.0);
     w[39] = w[39] + w[37];
     w[39] = w[35] * w[39];
     w[40] = w[40] - w[39];
@@ -1460,21 +1459,21 @@ static void output(const paper_example_a_real *s, const paper_example_a_real *a,
     w[42] = w[42] * w[44];
     w[37] = w[37] + w[42];
     w[37] = w[29] * w[37];
-    w[37] = (w[39] != 0.0 ? w[37] : 0.0);
-    w[39] = (w[39] == 0.0 ? 1.0 : 0.0);
+    w[37] = ((w[39] != 0.0) ? w[37] : 0.0);
+    w[39] = ((w[39] == 0.0) ? 1.0 : 0.0);
     w[42] = m[128];
     w[44] = 1.6666666666666667;
     w[41] = m[53];
-    w[41] = (w[41] > 0.0 ? 1.0 : (w[41] < 0.0 ? -1.0 : w[41]));
+    w[41] = ((w[41] > 0.0) ? 1.0 : ((w[41] < 0.0) ? -1.0 : w[41]));
     w[41] = w[41] * w[34];
     w[41] = w[44] * w[41];
     w[34] = m[130];
     w[41] = w[41] * w[34];
-    w[41] = (w[39] != 0.0 ? w[41] : 0.0);
+    w[41] = ((w[39] != 0.0) ? w[41] : 0.0);
     w[34] = m[129];
     w[41] = w[41] / w[34];
     w[42] = w[42] * w[41];
-    w[39] = (w[39] != 0.0 ? w[42] : 0.0);
+    w[39] = ((w[39] != 0.0) ? w[42] : 0.0);
     w[37] = w[37] + w[39];
     w[37] = w[35] * w[37];
     w[40] = w[40] - w[37];
@@ -1484,14 +1483,14 @@ static void output(const paper_example_a_real *s, const paper_example_a_real *a,
     w[39] = 0.5;
     w[42] = m[63];
     w[42] = w[39] * w[42];
-    w[42] = (w[40] != 0.0 ? w[42] : 0.0);
+    w[42] = ((w[40] != 0.0) ? w[42] : 0.0);
     w[41] = m[62];
     w[42] = w[42] / w[41];
     w[41] = m[64];
     w[42] = w[42] * w[41];
     w[41] = m[66];
     w[41] = w[39] * w[41];
-    w[41] = (w[40] != 0.0 ? w[41] : 0.0);
+    w[41] = ((w[40] != 0.0) ? w[41] : 0.0);
     w[34] = m[65];
     w[41] = w[41] / w[34];
     w[34] = m[67];
@@ -1506,7 +1505,7 @@ static void output(const paper_example_a_real *s, const paper_example_a_real *a,
     w[41] = m[135];
     w[42] = w[42] * w[41];
     w[42] = -w[42];
-    w[40] = (w[40] != 0.0 ? w[42] : 0.0);
+    w[40] = ((w[40] != 0.0) ? w[42] : 0.0);
     w[24] = w[24] + w[40];
     w[24] = w[24] / w[19];
     w[24] = w[24] * w[36];
@@ -1594,20 +1593,20 @@ static void output(const paper_example_a_real *s, const paper_example_a_real *a,
     w[34] = w[34] * w[47];
     w[42] = w[42] + w[34];
     w[42] = w[26] * w[42];
-    w[42] = (w[40] != 0.0 ? w[42] : 0.0);
-    w[40] = (w[40] == 0.0 ? 1.0 : 0.0);
+    w[42] = ((w[40] != 0.0) ? w[42] : 0.0);
+    w[40] = ((w[40] == 0.0) ? 1.0 : 0.0);
     w[34] = m[233];
     w[47] = m[232];
-    w[47] = (w[47] > 0.0 ? 1.0 : (w[47] < 0.0 ? -1.0 : w[47]));
+    w[47] = ((w[47] > 0.0) ? 1.0 : ((w[47] < 0.0) ? -1.0 : w[47]));
     w[47] = w[47] * w[24];
     w[47] = w[43] * w[47];
     w[45] = m[235];
     w[47] = w[47] * w[45];
-    w[47] = (w[40] != 0.0 ? w[47] : 0.0);
+    w[47] = ((w[40] != 0.0) ? w[47] : 0.0);
     w[45] = m[234];
     w[47] = w[47] / w[45];
     w[34] = w[34] * w[47];
-    w[40] = (w[40] != 0.0 ? w[34] : 0.0);
+    w[40] = ((w[40] != 0.0) ? w[34] : 0.0);
     w[42] = w[42] + w[40];
     w[42] = w[24] + w[42];
     w[40] = m[240];
@@ -1625,20 +1624,20 @@ static void output(const paper_example_a_real *s, const paper_example_a_real *a,
     w[47] = w[47] * w[45];
     w[34] = w[34] + w[47];
     w[34] = w[29] * w[34];
-    w[34] = (w[40] != 0.0 ? w[34] : 0.0);
-    w[40] = (w[40] == 0.0 ? 1.0 : 0.0);
+    w[34] = ((w[40] != 0.0) ? w[34] : 0.0);
+    w[40] = ((w[40] == 0.0) ? 1.0 : 0.0);
     w[47] = m[242];
     w[45] = m[241];
-    w[45] = (w[45] > 0.0 ? 1.0 : (w[45] < 0.0 ? -1.0 : w[45]));
+    w[45] = ((w[45] > 0.0) ? 1.0 : ((w[45] < 0.0) ? -1.0 : w[45]));
     w[45] = w[45] * w[24];
     w[45] = w[44] * w[45];
     w[46] = m[244];
     w[45] = w[45] * w[46];
-    w[45] = (w[40] != 0.0 ? w[45] : 0.0);
+    w[45] = ((w[40] != 0.0) ? w[45] : 0.0);
     w[46] = m[243];
     w[45] = w[45] / w[46];
     w[47] = w[47] * w[45];
-    w[40] = (w[40] != 0.0 ? w[47] : 0.0);
+    w[40] = ((w[40] != 0.0) ? w[47] : 0.0);
     w[34] = w[34] + w[40];
     w[42] = w[42] + w[34];
     w[34] = m[204];
@@ -1730,20 +1729,20 @@ static void output(const paper_example_a_real *s, const paper_example_a_real *a,
     w[49] = w[49] + w[50];
     w[49] = w[49] * w[41];
     w[45] = w[45] + w[49];
-    w[45] = (w[47] != 0.0 ? w[45] : 0.0);
-    w[47] = (w[47] == 0.0 ? 1.0 : 0.0);
+    w[45] = ((w[47] != 0.0) ? w[45] : 0.0);
+    w[47] = ((w[47] == 0.0) ? 1.0 : 0.0);
     w[49] = m[228];
     w[49] = w[49] * w[49];
     w[49] = w[36] - w[49];
     w[49] = w[24] * w[49];
-    w[49] = (w[47] != 0.0 ? w[49] : 0.0);
+    w[49] = ((w[47] != 0.0) ? w[49] : 0.0);
     w[41] = m[229];
     w[41] = w[24] * w[41];
-    w[41] = (w[47] != 0.0 ? w[41] : 0.0);
+    w[41] = ((w[47] != 0.0) ? w[41] : 0.0);
     w[49] = w[49] - w[41];
     w[41] = m[206];
     w[49] = w[49] / w[41];
-    w[47] = (w[47] != 0.0 ? w[49] : 0.0);
+    w[47] = ((w[47] != 0.0) ? w[49] : 0.0);
     w[45] = w[45] + w[47];
     w[40] = w[40] * w[45];
     w[40] = w[34] * w[40];
@@ -1963,22 +1962,22 @@ static void output(const paper_example_a_real *s, const paper_example_a_real *a,
     w[30] = w[30] + w[38];
     w[30] = w[30] * w[27];
     w[26] = w[26] * w[30];
-    w[26] = (w[21] != 0.0 ? w[26] : 0.0);
-    w[21] = (w[21] == 0.0 ? 1.0 : 0.0);
+    w[26] = ((w[21] != 0.0) ? w[26] : 0.0);
+    w[21] = ((w[21] == 0.0) ? 1.0 : 0.0);
     w[30] = fabs(w[47]);
     w[38] = 0.05;
-    w[30] = (w[30] < w[38] ? 1.0 : 0.0);
-    w[38] = (w[30] != 0.0 ? w[38] : 0.0);
-    w[30] = (w[30] == 0.0 ? 1.0 : 0.0);
-    w[30] = (w[30] != 0.0 ? w[47] : 0.0);
+    w[30] = ((w[30] < w[38]) ? 1.0 : 0.0);
+    w[38] = ((w[30] != 0.0) ? w[38] : 0.0);
+    w[30] = ((w[30] == 0.0) ? 1.0 : 0.0);
+    w[30] = ((w[30] != 0.0) ? w[47] : 0.0);
     w[38] = w[38] + w[30];
-    w[38] = (w[38] > 0.0 ? 1.0 : (w[38] < 0.0 ? -1.0 : w[38]));
+    w[38] = ((w[38] > 0.0) ? 1.0 : ((w[38] < 0.0) ? -1.0 : w[38]));
     w[30] = m[251];
-    w[47] = (w[30] > 0.0 ? 1.0 : (w[30] < 0.0 ? -1.0 : w[30]));
+    w[47] = ((w[30] > 0.0) ? 1.0 : ((w[30] < 0.0) ? -1.0 : w[30]));
     w[47] = w[47] * w[30];
     w[47] = pow(w[47], w[43]);
     w[47] = w[38] * w[47];
-    w[21] = (w[21] != 0.0 ? w[47] : 0.0);
+    w[21] = ((w[21] != 0.0) ? w[47] : 0.0);
     w[26] = w[26] + w[21];
     w[26] = w[35] * w[26];
     w[33] = w[33] - w[26];
@@ -1991,14 +1990,14 @@ static void output(const paper_example_a_real *s, const paper_example_a_real *a,
     w[28] = w[28] + w[20];
     w[28] = w[28] * w[27];
     w[29] = w[29] * w[28];
-    w[29] = (w[26] != 0.0 ? w[29] : 0.0);
-    w[26] = (w[26] == 0.0 ? 1.0 : 0.0);
+    w[29] = ((w[26] != 0.0) ? w[29] : 0.0);
+    w[26] = ((w[26] == 0.0) ? 1.0 : 0.0);
     w[28] = m[253];
-    w[27] = (w[28] > 0.0 ? 1.0 : (w[28] < 0.0 ? -1.0 : w[28]));
+    w[27] = ((w[28] > 0.0) ? 1.0 : ((w[28] < 0.0) ? -1.0 : w[28]));
     w[27] = w[27] * w[28];
     w[27] = pow(w[27], w[44]);
     w[38] = w[38] * w[27];
-    w[26] = (w[26] != 0.0 ? w[38] : 0.0);
+    w[26] = ((w[26] != 0.0) ? w[38] : 0.0);
     w[29] = w[29] + w[26];
     w[29] = w[35] * w[29];
     w[33] = w[33] - w[29];
@@ -2038,7 +2037,7 @@ static void output(const paper_example_a_real *s, const paper_example_a_real *a,
     w[15] = w[17] - w[16];
     w[12] = w[11] * w[15];
     w[12] = atanh(w[12]);
-    w[6] = (w[12] > 0.0 ? 1.0 : (w[12] < 0.0 ? -1.0 : w[12]));
+    w[6] = ((w[12] > 0.0) ? 1.0 : ((w[12] < 0.0) ? -1.0 : w[12]));
     w[25] = w[6] * w[12];
     w[42] = pow(w[25], w[43]);
     w[42] = w[6] * w[42];
@@ -2093,7 +2092,7 @@ static void output(const paper_example_a_real *s, const paper_example_a_real *a,
     w[6] = w[6] / w[40];
     w[40] = 50.0;
     w[23] = fabs(w[12]);
-    w[23] = (w[23] < w[39] ? 1.0 : 0.0);
+    w[23] = ((w[23] < w[39]) ? 1.0 : 0.0);
     w[51] = (-4.6962953982309016e-09);
     w[25] = w[12] * w[12];
     w[51] = w[51] * w[25];
@@ -2158,14 +2157,14 @@ static void output(const paper_example_a_real *s, const paper_example_a_real *a,
     w[51] = w[51] + w[8];
     w[51] = w[51] * w[25];
     w[51] = w[51] + w[36];
-    w[51] = (w[23] != 0.0 ? w[51] : 0.0);
-    w[25] = (w[23] == 0.0 ? 1.0 : 0.0);
-    w[23] = (w[23] != 0.0 ? w[39] : 0.0);
-    w[39] = (w[25] != 0.0 ? w[12] : 0.0);
+    w[51] = ((w[23] != 0.0) ? w[51] : 0.0);
+    w[25] = ((w[23] == 0.0) ? 1.0 : 0.0);
+    w[23] = ((w[23] != 0.0) ? w[39] : 0.0);
+    w[39] = ((w[25] != 0.0) ? w[12] : 0.0);
     w[23] = w[23] + w[39];
     w[39] = tanh(w[23]);
     w[39] = w[39] / w[23];
-    w[25] = (w[25] != 0.0 ? w[39] : 0.0);
+    w[25] = ((w[25] != 0.0) ? w[39] : 0.0);
     w[51] = w[51] + w[25];
     w[40] = w[40] * w[51];
     w[6] = w[6] * w[40];
@@ -2292,7 +2291,7 @@ static void output(const paper_example_a_real *s, const paper_example_a_real *a,
     out[1] = w[7];
     out[2] = w[33];
     w[51] = w[51] * w[45];
-    w[45] = (w[6] > 0.0 ? 1.0 : (w[6] < 0.0 ? -1.0 : w[6]));
+    w[45] = ((w[6] > 0.0) ? 1.0 : ((w[6] < 0.0) ? -1.0 : w[6]));
     w[6] = w[45] * w[6];
     w[43] = pow(w[6], w[43]);
     w[43] = w[45] * w[43];
@@ -2316,151 +2315,207 @@ static void output(const paper_example_a_real *s, const paper_example_a_real *a,
 }
 
 
-/* constraint bounds kb_i (eq. 5) */
-static const paper_example_a_real kb[3] = { 1.5, 5.0, 50.0 };
+/* The output on a fault: the last good output, or the safe value when the state holds a
+ * non-finite last_u (a corrupted or never initialised state), so that *u is always finite. */
+static const paper_example_a_real safe_u = 0.0;
 
-/* Newton on G(a) = f_i(x_1..x_i, a) - w_i for every implicit step in turn (docs/control-law.md
+/* 1 when |z_k| < kb_k (eq. 5) for k < count, else 0 (also for a NaN z_k). */
+static int inside(const paper_example_a_real *z, int count)
+{
+    static const paper_example_a_real kb[PAPER_EXAMPLE_A_N] = { 1.5, 5.0, 50.0 };
+    int k;
+    int ok = 1;
+
+    for (k = 0; k < count; ++k) {
+        if (!(fabs(z[k]) < kb[k])) {
+            ok = 0;
+        }
+    }
+    return ok;
+}
+
+/* Newton on G(a) = f_1(x_1..x_1, a) - w_1 for implicit step 1 (docs/control-law.md
  * section 4): step clipped to 10 (1 + |a|), stop at |G| <= tol (1 + |w|). */
-static int solve(const paper_example_a_real *s, paper_example_a_real *a, paper_example_a_real *m, paper_example_a_real *residual)
+static int newton1(const paper_example_a_real *s, paper_example_a_real *a, paper_example_a_real *m, paper_example_a_real *residual)
 {
     paper_example_a_real o[4];
     paper_example_a_real r[2];
-    paper_example_a_real g;
+    paper_example_a_real g = 0.0;
     paper_example_a_real w;
     paper_example_a_real lim;
     paper_example_a_real step;
-    int it;
-    int k;
+    int it = 0;
+    int converged = 0;
+    int status = PAPER_EXAMPLE_A_OK;
+
+    stage1(s, a, m, o, &m[0]);
+    w = o[0];
+    if (inside(&o[1], 1) == 0) {
+        status = PAPER_EXAMPLE_A_CONSTRAINT;
+    }
+    while ((status == PAPER_EXAMPLE_A_OK) && (converged == 0) && (it < 20)) {
+        residual1(s, a, m, r);
+        g = r[0] - w;
+        if (!isfinite(g) || !isfinite(r[1]) || (r[1] == 0.0)) {
+            status = PAPER_EXAMPLE_A_NEWTON;
+        } else if (fabs(g) <= (1e-12 * (1.0 + fabs(w)))) {
+            converged = 1;
+        } else {
+            lim = 10.0 * (1.0 + fabs(a[0]));
+            step = g / r[1];
+            if (step > lim) {
+                step = lim;
+            }
+            if (step < -lim) {
+                step = -lim;
+            }
+            a[0] -= step;
+            ++it;
+        }
+    }
+    if ((status == PAPER_EXAMPLE_A_OK) && (converged == 0)) {
+        residual1(s, a, m, r);
+        g = r[0] - w;
+    }
+    if ((status == PAPER_EXAMPLE_A_OK) && !(fabs(g) <= (1e-08 * (1.0 + fabs(w))))) {
+        status = PAPER_EXAMPLE_A_NEWTON;
+    }
+    if ((status == PAPER_EXAMPLE_A_OK) && (fabs(g) > *residual)) {
+        *residual = fabs(g);
+    }
+    return status;
+}
+
+/* Newton on G(a) = f_2(x_1..x_2, a) - w_2 for implicit step 2 (docs/control-law.md
+ * section 4): step clipped to 10 (1 + |a|), stop at |G| <= tol (1 + |w|). */
+static int newton2(const paper_example_a_real *s, paper_example_a_real *a, paper_example_a_real *m, paper_example_a_real *residual)
+{
+    paper_example_a_real o[4];
+    paper_example_a_real r[2];
+    paper_example_a_real g = 0.0;
+    paper_example_a_real w;
+    paper_example_a_real lim;
+    paper_example_a_real step;
+    int it = 0;
+    int converged = 0;
+    int status = PAPER_EXAMPLE_A_OK;
+
+    stage2(s, a, m, o, &m[54]);
+    w = o[0];
+    if (inside(&o[1], 2) == 0) {
+        status = PAPER_EXAMPLE_A_CONSTRAINT;
+    }
+    while ((status == PAPER_EXAMPLE_A_OK) && (converged == 0) && (it < 20)) {
+        residual2(s, a, m, r);
+        g = r[0] - w;
+        if (!isfinite(g) || !isfinite(r[1]) || (r[1] == 0.0)) {
+            status = PAPER_EXAMPLE_A_NEWTON;
+        } else if (fabs(g) <= (1e-12 * (1.0 + fabs(w)))) {
+            converged = 1;
+        } else {
+            lim = 10.0 * (1.0 + fabs(a[1]));
+            step = g / r[1];
+            if (step > lim) {
+                step = lim;
+            }
+            if (step < -lim) {
+                step = -lim;
+            }
+            a[1] -= step;
+            ++it;
+        }
+    }
+    if ((status == PAPER_EXAMPLE_A_OK) && (converged == 0)) {
+        residual2(s, a, m, r);
+        g = r[0] - w;
+    }
+    if ((status == PAPER_EXAMPLE_A_OK) && !(fabs(g) <= (1e-08 * (1.0 + fabs(w))))) {
+        status = PAPER_EXAMPLE_A_NEWTON;
+    }
+    if ((status == PAPER_EXAMPLE_A_OK) && (fabs(g) > *residual)) {
+        *residual = fabs(g);
+    }
+    return status;
+}
+
+/* Every implicit step in turn; *residual = largest Newton residual. */
+static int solve(const paper_example_a_real *s, paper_example_a_real *a, paper_example_a_real *m, paper_example_a_real *residual)
+{
+    int status;
 
     *residual = 0.0;
+    status = newton1(s, a, m, residual);
+    if (status == PAPER_EXAMPLE_A_OK) {
+        status = newton2(s, a, m, residual);
+    }
+    return status;
+}
 
-    /* step 1 */
-    stage1(s, a, m, o, m + 0);
-    w = o[0];
-    for (k = 0; k < 1; ++k) {
-        if (!(fabs(o[1 + k]) < kb[k])) {
-            return PAPER_EXAMPLE_A_CONSTRAINT;
-        }
-    }
-    g = 0.0;
-    for (it = 0; it < 20; ++it) {
-        residual1(s, a, m, r);
-        g = r[0] - w;
-        if (!isfinite(g) || !isfinite(r[1]) || r[1] == 0.0) {
-            return PAPER_EXAMPLE_A_NEWTON;
-        }
-        if (fabs(g) <= 1e-12 * (1.0 + fabs(w))) {
-            break;
-        }
-        lim = 10.0 * (1.0 + fabs(a[0]));
-        step = g / r[1];
-        if (step > lim) {
-            step = lim;
-        } else if (step < -lim) {
-            step = -lim;
-        }
-        a[0] -= step;
-    }
-    if (it == 20) {
-        residual1(s, a, m, r);
-        g = r[0] - w;
-    }
-    if (!(fabs(g) <= 1e-08 * (1.0 + fabs(w)))) {
-        return PAPER_EXAMPLE_A_NEWTON;
-    }
-    if (fabs(g) > *residual) {
-        *residual = fabs(g);
-    }
+static int evaluate_law(const paper_example_a_real *s, paper_example_a_real *a, paper_example_a_real *out, paper_example_a_real *residual)
+{
+    paper_example_a_real m[NM_ALLOC];
+    int k;
+    int status = PAPER_EXAMPLE_A_OK;
 
-    /* step 2 */
-    stage2(s, a, m, o, m + 54);
-    w = o[0];
-    for (k = 0; k < 2; ++k) {
-        if (!(fabs(o[1 + k]) < kb[k])) {
-            return PAPER_EXAMPLE_A_CONSTRAINT;
+    for (k = 0; k < PAPER_EXAMPLE_A_NS; ++k) {
+        if (!isfinite(s[k])) {
+            status = PAPER_EXAMPLE_A_NONFINITE;
         }
     }
-    g = 0.0;
-    for (it = 0; it < 20; ++it) {
-        residual2(s, a, m, r);
-        g = r[0] - w;
-        if (!isfinite(g) || !isfinite(r[1]) || r[1] == 0.0) {
-            return PAPER_EXAMPLE_A_NEWTON;
+    if (status == PAPER_EXAMPLE_A_OK) {
+        status = solve(s, a, m, residual);
+    }
+    if (status == PAPER_EXAMPLE_A_OK) {
+        output(s, a, m, out);
+        if (inside(&out[O_Z], PAPER_EXAMPLE_A_N) == 0) {
+            status = PAPER_EXAMPLE_A_CONSTRAINT;
         }
-        if (fabs(g) <= 1e-12 * (1.0 + fabs(w))) {
-            break;
+    }
+    if (status == PAPER_EXAMPLE_A_OK) {
+        for (k = 0; k < PAPER_EXAMPLE_A_NOUT; ++k) {
+            if (!isfinite(out[k])) {
+                status = PAPER_EXAMPLE_A_NONFINITE;
+            }
         }
-        lim = 10.0 * (1.0 + fabs(a[1]));
-        step = g / r[1];
-        if (step > lim) {
-            step = lim;
-        } else if (step < -lim) {
-            step = -lim;
-        }
-        a[1] -= step;
     }
-    if (it == 20) {
-        residual2(s, a, m, r);
-        g = r[0] - w;
-    }
-    if (!(fabs(g) <= 1e-08 * (1.0 + fabs(w)))) {
-        return PAPER_EXAMPLE_A_NEWTON;
-    }
-    if (fabs(g) > *residual) {
-        *residual = fabs(g);
-    }
-    return PAPER_EXAMPLE_A_OK;
+    return status;
 }
 
 int paper_example_a_evaluate(const paper_example_a_real s[PAPER_EXAMPLE_A_NS], paper_example_a_real *a, paper_example_a_real out[PAPER_EXAMPLE_A_NOUT],
                  paper_example_a_real *residual)
 {
-    paper_example_a_real m[NM_ALLOC];
-    int k;
-    int status;
-
-    for (k = 0; k < PAPER_EXAMPLE_A_NS; ++k) {
-        if (!isfinite(s[k])) {
-            return PAPER_EXAMPLE_A_NONFINITE;
-        }
-    }
-    status = solve(s, a, m, residual);
-    if (status != PAPER_EXAMPLE_A_OK) {
-        return status;
-    }
-    output(s, a, m, out);
-    for (k = 0; k < 3; ++k) {
-        if (!(fabs(out[O_Z + k]) < kb[k])) {
-            return PAPER_EXAMPLE_A_CONSTRAINT;
-        }
-    }
-    for (k = 0; k < PAPER_EXAMPLE_A_NOUT; ++k) {
-        if (!isfinite(out[k])) {
-            return PAPER_EXAMPLE_A_NONFINITE;
-        }
-    }
-    return PAPER_EXAMPLE_A_OK;
+    return evaluate_law(s, a, out, residual);
 }
 
 int paper_example_a_init(paper_example_a_state *st)
 {
     int k;
 
-    for (k = 0; k < 3; ++k) {
+    for (k = 0; k < PAPER_EXAMPLE_A_N; ++k) {
         st->z[k] = 0.0;
         st->zeta[k] = 0.0;
     }
     st->theta[0] = 0.0;
     st->theta[1] = 0.0;
     st->theta[2] = 0.0;
-    for (k = 0; k < 2; ++k) {
+    for (k = 0; k < PAPER_EXAMPLE_A_NA; ++k) {
         st->a[k] = 0.0;
     }
-    st->last_u = 0.0;
+    st->last_u = safe_u;
     st->residual = 0.0;
     st->primed = 0;
     st->status = PAPER_EXAMPLE_A_OK;
     return PAPER_EXAMPLE_A_OK;
+}
+
+static paper_example_a_real fault_output(const paper_example_a_state *st)
+{
+    paper_example_a_real u = safe_u;
+
+    if (isfinite(st->last_u) != 0) {
+        u = st->last_u;
+    }
+    return u;
 }
 
 /* Fill s[] from (t, x) and the internal states, priming the command filter on first use, and
@@ -2472,48 +2527,48 @@ static int load_and_evaluate(const paper_example_a_state *st, paper_example_a_re
     int k;
 
     s[0] = t;
-    for (k = 0; k < 3; ++k) {
+    for (k = 0; k < PAPER_EXAMPLE_A_NX; ++k) {
         s[1 + k] = x[k];
     }
-    for (k = 0; k < 3; ++k) {
+    for (k = 0; k < PAPER_EXAMPLE_A_N; ++k) {
         s[S_THETA + k] = st->theta[k];
     }
-    for (k = 0; k < 2; ++k) {
+    for (k = 0; k < PAPER_EXAMPLE_A_NA; ++k) {
         a[k] = st->a[k];
     }
-    return paper_example_a_evaluate(s, a, out, residual);
+    return evaluate_law(s, a, out, residual);
 }
 
 static int advance(paper_example_a_state *st, paper_example_a_real t, const paper_example_a_real *x,
                    paper_example_a_real *u)
 {
-    paper_example_a_real s[7];
+    paper_example_a_real s[PAPER_EXAMPLE_A_NS];
     paper_example_a_real a[NA_ALLOC];
-    paper_example_a_real out[13];
-    paper_example_a_real residual;
+    paper_example_a_real out[PAPER_EXAMPLE_A_NOUT];
+    paper_example_a_real residual = 0.0;
     const paper_example_a_real h = PAPER_EXAMPLE_A_SAMPLE_TIME;
-    int k;
     int status;
 
-    *u = st->last_u;
+    *u = fault_output(st);
     status = load_and_evaluate(st, t, x, s, a, out, &residual);
     st->status = status;
-    if (status != PAPER_EXAMPLE_A_OK) {
-        return status;
+    if (status == PAPER_EXAMPLE_A_OK) {
+        int k;
+
+        *u = out[0];
+        for (k = 0; k < PAPER_EXAMPLE_A_N; ++k) {
+            st->theta[k] += h * out[1 + k];
+            st->z[k] = out[O_Z + k];
+            st->zeta[k] = out[O_ZETA + k];
+        }
+        for (k = 0; k < PAPER_EXAMPLE_A_NA; ++k) {
+            st->a[k] = a[k];
+        }
+        st->primed = 1;
+        st->residual = residual;
+        st->last_u = *u;
     }
-    *u = out[0];
-    for (k = 0; k < 3; ++k) {
-        st->theta[k] += h * out[1 + k];
-        st->z[k] = out[O_Z + k];
-        st->zeta[k] = out[O_ZETA + k];
-    }
-    for (k = 0; k < 2; ++k) {
-        st->a[k] = a[k];
-    }
-    st->primed = 1;
-    st->residual = residual;
-    st->last_u = *u;
-    return PAPER_EXAMPLE_A_OK;
+    return status;
 }
 
 int paper_example_a_step(paper_example_a_state *st, paper_example_a_real t, const paper_example_a_real x[PAPER_EXAMPLE_A_NX], paper_example_a_real *u)
@@ -2524,27 +2579,27 @@ int paper_example_a_step(paper_example_a_state *st, paper_example_a_real t, cons
 int paper_example_a_derivative(paper_example_a_state *st, paper_example_a_real t,
                  const paper_example_a_real x[PAPER_EXAMPLE_A_NX], paper_example_a_real dstate[PAPER_EXAMPLE_A_NI], paper_example_a_real *u)
 {
-    paper_example_a_real s[7];
+    paper_example_a_real s[PAPER_EXAMPLE_A_NS];
     paper_example_a_real a[NA_ALLOC];
-    paper_example_a_real out[13];
-    paper_example_a_real residual;
-    int k;
+    paper_example_a_real out[PAPER_EXAMPLE_A_NOUT];
+    paper_example_a_real residual = 0.0;
     int status;
 
-    *u = st->last_u;
+    *u = fault_output(st);
     status = load_and_evaluate(st, t, x, s, a, out, &residual);
     st->status = status;
-    if (status != PAPER_EXAMPLE_A_OK) {
-        return status;
+    if (status == PAPER_EXAMPLE_A_OK) {
+        int k;
+
+        for (k = 0; k < PAPER_EXAMPLE_A_N; ++k) {
+            dstate[k] = out[1 + k];
+            st->z[k] = out[O_Z + k];
+            st->zeta[k] = out[O_ZETA + k];
+        }
+        *u = out[0];
+        for (k = 0; k < PAPER_EXAMPLE_A_NA; ++k) {
+            st->a[k] = a[k];
+        }
     }
-    for (k = 0; k < 3; ++k) {
-        dstate[k] = out[1 + k];
-        st->z[k] = out[O_Z + k];
-        st->zeta[k] = out[O_ZETA + k];
-    }
-    *u = out[0];
-    for (k = 0; k < 2; ++k) {
-        st->a[k] = a[k];
-    }
-    return PAPER_EXAMPLE_A_OK;
+    return status;
 }

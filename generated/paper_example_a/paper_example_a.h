@@ -16,8 +16,10 @@ typedef double paper_example_a_real;
 #define PAPER_EXAMPLE_A_NI 3            /* internal states integrated by paper_example_a_step */
 #define PAPER_EXAMPLE_A_SAMPLE_TIME 0.001
 
-/* Return codes. On any code but OK the output is the last good output (initially 0.0),
- * and the internal states are left untouched. */
+/* Return codes. On any code but OK the output is the last good output st->last_u (initially
+ * 0.0), and the internal states are left untouched (but for st->status). The output is
+ * always finite: should st->last_u itself not be finite (a corrupted or never initialised
+ * state), the output on a fault is the safe value 0.0 instead. */
 #define PAPER_EXAMPLE_A_OK 0
 #define PAPER_EXAMPLE_A_NONFINITE 1   /* non-finite t, x or intermediate value */
 #define PAPER_EXAMPLE_A_CONSTRAINT 2  /* some |z_i| >= kb_i: outside the constrained set */

@@ -6,8 +6,7 @@
 #define S_THETA 3
 #define O_Z 3
 #define O_ZETA 5
-#define O_ALPHA 7
-#define NA_ALLOC 1
+#define NA_ALLOC (ROBOT_LINK_NA + 1)  /* at least one element */
 #define NM_ALLOC 1  /* values a stage kernel hands on to later kernels */
 
 /* ---- kernels: CasADi SX Functions of fxtgen.law printed by fxtgen.cprint ---- */
@@ -33,7 +32,7 @@ static void output(const robot_link_real *s, const robot_link_real *a, const rob
     w[9] = atanh(w[8]);
     w[10] = fabs(w[9]);
     w[11] = 0.05;
-    w[10] = (w[10] < w[11] ? 1.0 : 0.0);
+    w[10] = ((w[10] < w[11]) ? 1.0 : 0.0);
     w[12] = 0.16572270086699936;
     w[13] = (-0.2);
     w[14] = 20.0;
@@ -44,17 +43,17 @@ static void output(const robot_link_real *s, const robot_link_real *a, const rob
     w[17] = w[17] + w[18];
     w[19] = w[17] * w[15];
     w[19] = w[12] * w[19];
-    w[19] = (w[10] != 0.0 ? w[19] : 0.0);
-    w[20] = (w[10] == 0.0 ? 1.0 : 0.0);
-    w[21] = (w[10] != 0.0 ? w[11] : 0.0);
-    w[22] = (w[20] != 0.0 ? w[9] : 0.0);
+    w[19] = ((w[10] != 0.0) ? w[19] : 0.0);
+    w[20] = ((w[10] == 0.0) ? 1.0 : 0.0);
+    w[21] = ((w[10] != 0.0) ? w[11] : 0.0);
+    w[22] = ((w[20] != 0.0) ? w[9] : 0.0);
     w[21] = w[21] + w[22];
-    w[22] = (w[21] > 0.0 ? 1.0 : (w[21] < 0.0 ? -1.0 : w[21]));
+    w[22] = ((w[21] > 0.0) ? 1.0 : ((w[21] < 0.0) ? -1.0 : w[21]));
     w[21] = w[22] * w[21];
     w[23] = 0.6;
     w[24] = pow(w[21], w[23]);
     w[25] = w[22] * w[24];
-    w[25] = (w[20] != 0.0 ? w[25] : 0.0);
+    w[25] = ((w[20] != 0.0) ? w[25] : 0.0);
     w[19] = w[19] + w[25];
     w[19] = w[9] + w[19];
     w[25] = 0.006786044041487266;
@@ -64,11 +63,11 @@ static void output(const robot_link_real *s, const robot_link_real *a, const rob
     w[16] = w[16] + w[27];
     w[28] = w[16] * w[15];
     w[28] = w[25] * w[28];
-    w[28] = (w[10] != 0.0 ? w[28] : 0.0);
+    w[28] = ((w[10] != 0.0) ? w[28] : 0.0);
     w[29] = 1.6666666666666667;
     w[30] = pow(w[21], w[29]);
     w[31] = w[22] * w[30];
-    w[31] = (w[20] != 0.0 ? w[31] : 0.0);
+    w[31] = ((w[20] != 0.0) ? w[31] : 0.0);
     w[28] = w[28] + w[31];
     w[19] = w[19] + w[28];
     w[28] = s[3];
@@ -152,14 +151,14 @@ static void output(const robot_link_real *s, const robot_link_real *a, const rob
     w[63] = w[63] * w[15];
     w[17] = w[17] + w[63];
     w[17] = w[12] * w[17];
-    w[17] = (w[10] != 0.0 ? w[17] : 0.0);
+    w[17] = ((w[10] != 0.0) ? w[17] : 0.0);
     w[63] = w[22] * w[60];
     w[65] = w[23] * w[63];
     w[65] = w[65] * w[24];
-    w[65] = (w[20] != 0.0 ? w[65] : 0.0);
+    w[65] = ((w[20] != 0.0) ? w[65] : 0.0);
     w[65] = w[65] / w[21];
     w[65] = w[22] * w[65];
-    w[65] = (w[20] != 0.0 ? w[65] : 0.0);
+    w[65] = ((w[20] != 0.0) ? w[65] : 0.0);
     w[17] = w[17] + w[65];
     w[17] = w[60] + w[17];
     w[16] = w[16] * w[8];
@@ -168,13 +167,13 @@ static void output(const robot_link_real *s, const robot_link_real *a, const rob
     w[8] = w[8] * w[15];
     w[16] = w[16] + w[8];
     w[16] = w[25] * w[16];
-    w[10] = (w[10] != 0.0 ? w[16] : 0.0);
+    w[10] = ((w[10] != 0.0) ? w[16] : 0.0);
     w[63] = w[29] * w[63];
     w[63] = w[63] * w[30];
-    w[63] = (w[20] != 0.0 ? w[63] : 0.0);
+    w[63] = ((w[20] != 0.0) ? w[63] : 0.0);
     w[63] = w[63] / w[21];
     w[22] = w[22] * w[63];
-    w[20] = (w[20] != 0.0 ? w[22] : 0.0);
+    w[20] = ((w[20] != 0.0) ? w[22] : 0.0);
     w[10] = w[10] + w[20];
     w[17] = w[17] + w[10];
     w[10] = (-16.0);
@@ -232,13 +231,13 @@ static void output(const robot_link_real *s, const robot_link_real *a, const rob
     w[46] = w[28] * w[46];
     w[33] = 0.0;
     w[1] = w[43] * w[1];
-    w[33] = (w[33] < w[1] ? 1.0 : 0.0);
-    w[60] = (w[1] < w[62] ? 1.0 : 0.0);
-    w[33] = (w[33] != 0.0 && w[60] != 0.0 ? 1.0 : 0.0);
+    w[33] = ((w[33] < w[1]) ? 1.0 : 0.0);
+    w[60] = ((w[1] < w[62]) ? 1.0 : 0.0);
+    w[33] = (((w[33] != 0.0) && (w[60] != 0.0)) ? 1.0 : 0.0);
     w[60] = (-1.0);
-    w[10] = (w[33] != 0.0 ? w[1] : 0.0);
-    w[45] = (w[33] == 0.0 ? 1.0 : 0.0);
-    w[44] = (w[45] != 0.0 ? w[43] : 0.0);
+    w[10] = ((w[33] != 0.0) ? w[1] : 0.0);
+    w[45] = ((w[33] == 0.0) ? 1.0 : 0.0);
+    w[44] = ((w[45] != 0.0) ? w[43] : 0.0);
     w[10] = w[10] + w[44];
     w[44] = w[60] / w[10];
     w[44] = exp(w[44]);
@@ -247,32 +246,32 @@ static void output(const robot_link_real *s, const robot_link_real *a, const rob
     w[10] = exp(w[10]);
     w[10] = w[44] + w[10];
     w[44] = w[44] / w[10];
-    w[33] = (w[33] != 0.0 ? w[44] : 0.0);
-    w[1] = (w[62] <= w[1] ? 1.0 : 0.0);
-    w[1] = (w[1] != 0.0 ? w[62] : 0.0);
-    w[45] = (w[45] != 0.0 ? w[1] : 0.0);
+    w[33] = ((w[33] != 0.0) ? w[44] : 0.0);
+    w[1] = ((w[62] <= w[1]) ? 1.0 : 0.0);
+    w[1] = ((w[1] != 0.0) ? w[62] : 0.0);
+    w[45] = ((w[45] != 0.0) ? w[1] : 0.0);
     w[33] = w[33] + w[45];
     w[33] = w[5] * w[33];
     w[57] = w[57] * w[58];
     w[45] = 0.001;
     w[1] = fabs(w[28]);
-    w[1] = (w[1] < w[11] ? 1.0 : 0.0);
+    w[1] = ((w[1] < w[11]) ? 1.0 : 0.0);
     w[14] = w[14] * w[28];
     w[44] = w[14] * w[14];
     w[13] = w[13] * w[44];
     w[13] = w[13] + w[18];
     w[13] = w[13] * w[14];
     w[12] = w[12] * w[13];
-    w[12] = (w[1] != 0.0 ? w[12] : 0.0);
-    w[13] = (w[1] == 0.0 ? 1.0 : 0.0);
-    w[11] = (w[1] != 0.0 ? w[11] : 0.0);
-    w[28] = (w[13] != 0.0 ? w[28] : 0.0);
+    w[12] = ((w[1] != 0.0) ? w[12] : 0.0);
+    w[13] = ((w[1] == 0.0) ? 1.0 : 0.0);
+    w[11] = ((w[1] != 0.0) ? w[11] : 0.0);
+    w[28] = ((w[13] != 0.0) ? w[28] : 0.0);
     w[11] = w[11] + w[28];
-    w[28] = (w[11] > 0.0 ? 1.0 : (w[11] < 0.0 ? -1.0 : w[11]));
+    w[28] = ((w[11] > 0.0) ? 1.0 : ((w[11] < 0.0) ? -1.0 : w[11]));
     w[11] = w[28] * w[11];
     w[18] = pow(w[11], w[23]);
     w[18] = w[28] * w[18];
-    w[18] = (w[13] != 0.0 ? w[18] : 0.0);
+    w[18] = ((w[13] != 0.0) ? w[18] : 0.0);
     w[12] = w[12] + w[18];
     w[12] = w[45] * w[12];
     w[57] = w[57] - w[12];
@@ -280,10 +279,10 @@ static void output(const robot_link_real *s, const robot_link_real *a, const rob
     w[26] = w[26] + w[27];
     w[26] = w[26] * w[14];
     w[25] = w[25] * w[26];
-    w[1] = (w[1] != 0.0 ? w[25] : 0.0);
+    w[1] = ((w[1] != 0.0) ? w[25] : 0.0);
     w[11] = pow(w[11], w[29]);
     w[28] = w[28] * w[11];
-    w[13] = (w[13] != 0.0 ? w[28] : 0.0);
+    w[13] = ((w[13] != 0.0) ? w[28] : 0.0);
     w[1] = w[1] + w[13];
     w[1] = w[45] * w[1];
     w[57] = w[57] - w[1];
@@ -306,7 +305,7 @@ static void output(const robot_link_real *s, const robot_link_real *a, const rob
     w[19] = w[59] - w[0];
     w[17] = w[61] * w[19];
     w[17] = atanh(w[17]);
-    w[55] = (w[17] > 0.0 ? 1.0 : (w[17] < 0.0 ? -1.0 : w[17]));
+    w[55] = ((w[17] > 0.0) ? 1.0 : ((w[17] < 0.0) ? -1.0 : w[17]));
     w[46] = w[55] * w[17];
     w[58] = pow(w[46], w[23]);
     w[58] = w[55] * w[58];
@@ -317,7 +316,7 @@ static void output(const robot_link_real *s, const robot_link_real *a, const rob
     w[5] = w[9] / w[5];
     w[55] = 0.2;
     w[46] = fabs(w[17]);
-    w[46] = (w[46] < w[43] ? 1.0 : 0.0);
+    w[46] = ((w[46] < w[43]) ? 1.0 : 0.0);
     w[54] = (-2.859136662305254e-08);
     w[1] = w[17] * w[17];
     w[54] = w[54] * w[1];
@@ -376,14 +375,14 @@ static void output(const robot_link_real *s, const robot_link_real *a, const rob
     w[54] = w[54] + w[13];
     w[54] = w[54] * w[1];
     w[54] = w[54] + w[62];
-    w[54] = (w[46] != 0.0 ? w[54] : 0.0);
-    w[1] = (w[46] == 0.0 ? 1.0 : 0.0);
-    w[46] = (w[46] != 0.0 ? w[43] : 0.0);
-    w[13] = (w[1] != 0.0 ? w[17] : 0.0);
+    w[54] = ((w[46] != 0.0) ? w[54] : 0.0);
+    w[1] = ((w[46] == 0.0) ? 1.0 : 0.0);
+    w[46] = ((w[46] != 0.0) ? w[43] : 0.0);
+    w[13] = ((w[1] != 0.0) ? w[17] : 0.0);
     w[46] = w[46] + w[13];
     w[13] = tanh(w[46]);
     w[13] = w[13] / w[46];
-    w[1] = (w[1] != 0.0 ? w[13] : 0.0);
+    w[1] = ((w[1] != 0.0) ? w[13] : 0.0);
     w[54] = w[54] + w[1];
     w[55] = w[55] * w[54];
     w[5] = w[5] * w[55];
@@ -435,7 +434,7 @@ static void output(const robot_link_real *s, const robot_link_real *a, const rob
     out[0] = w[4];
     out[1] = w[57];
     w[38] = w[38] * w[56];
-    w[56] = (w[5] > 0.0 ? 1.0 : (w[5] < 0.0 ? -1.0 : w[5]));
+    w[56] = ((w[5] > 0.0) ? 1.0 : ((w[5] < 0.0) ? -1.0 : w[5]));
     w[5] = w[56] * w[5];
     w[23] = pow(w[5], w[23]);
     w[23] = w[56] * w[23];
@@ -456,66 +455,97 @@ static void output(const robot_link_real *s, const robot_link_real *a, const rob
 }
 
 
-/* constraint bounds kb_i (eq. 5) */
-static const robot_link_real kb[2] = { 0.1, 0.2 };
+/* The output on a fault: the last good output, or the safe value when the state holds a
+ * non-finite last_u (a corrupted or never initialised state), so that *u is always finite. */
+static const robot_link_real safe_u = 0.0;
 
-/* Newton on G(a) = f_i(x_1..x_i, a) - w_i for every implicit step in turn (docs/control-law.md
- * section 4): step clipped to 10 (1 + |a|), stop at |G| <= tol (1 + |w|). */
+/* 1 when |z_k| < kb_k (eq. 5) for k < count, else 0 (also for a NaN z_k). */
+static int inside(const robot_link_real *z, int count)
+{
+    static const robot_link_real kb[ROBOT_LINK_N] = { 0.1, 0.2 };
+    int k;
+    int ok = 1;
+
+    for (k = 0; k < count; ++k) {
+        if (!(fabs(z[k]) < kb[k])) {
+            ok = 0;
+        }
+    }
+    return ok;
+}
+
+/* Every implicit step in turn; *residual = largest Newton residual. */
 static int solve(const robot_link_real *s, robot_link_real *a, robot_link_real *m, robot_link_real *residual)
 {
-    *residual = 0.0;
     (void)s;
     (void)a;
     (void)m;
+    *residual = 0.0;
     return ROBOT_LINK_OK;
+}
+
+static int evaluate_law(const robot_link_real *s, robot_link_real *a, robot_link_real *out, robot_link_real *residual)
+{
+    robot_link_real m[NM_ALLOC];
+    int k;
+    int status = ROBOT_LINK_OK;
+
+    for (k = 0; k < ROBOT_LINK_NS; ++k) {
+        if (!isfinite(s[k])) {
+            status = ROBOT_LINK_NONFINITE;
+        }
+    }
+    m[0] = 0.0;
+    if (status == ROBOT_LINK_OK) {
+        status = solve(s, a, m, residual);
+    }
+    if (status == ROBOT_LINK_OK) {
+        output(s, a, m, out);
+        if (inside(&out[O_Z], ROBOT_LINK_N) == 0) {
+            status = ROBOT_LINK_CONSTRAINT;
+        }
+    }
+    if (status == ROBOT_LINK_OK) {
+        for (k = 0; k < ROBOT_LINK_NOUT; ++k) {
+            if (!isfinite(out[k])) {
+                status = ROBOT_LINK_NONFINITE;
+            }
+        }
+    }
+    return status;
 }
 
 int robot_link_evaluate(const robot_link_real s[ROBOT_LINK_NS], robot_link_real *a, robot_link_real out[ROBOT_LINK_NOUT],
                  robot_link_real *residual)
 {
-    robot_link_real m[NM_ALLOC];
-    int k;
-    int status;
-
-    for (k = 0; k < ROBOT_LINK_NS; ++k) {
-        if (!isfinite(s[k])) {
-            return ROBOT_LINK_NONFINITE;
-        }
-    }
-    m[0] = 0.0;
-    status = solve(s, a, m, residual);
-    if (status != ROBOT_LINK_OK) {
-        return status;
-    }
-    output(s, a, m, out);
-    for (k = 0; k < 2; ++k) {
-        if (!(fabs(out[O_Z + k]) < kb[k])) {
-            return ROBOT_LINK_CONSTRAINT;
-        }
-    }
-    for (k = 0; k < ROBOT_LINK_NOUT; ++k) {
-        if (!isfinite(out[k])) {
-            return ROBOT_LINK_NONFINITE;
-        }
-    }
-    return ROBOT_LINK_OK;
+    return evaluate_law(s, a, out, residual);
 }
 
 int robot_link_init(robot_link_state *st)
 {
     int k;
 
-    for (k = 0; k < 2; ++k) {
+    for (k = 0; k < ROBOT_LINK_N; ++k) {
         st->z[k] = 0.0;
         st->zeta[k] = 0.0;
     }
     st->theta[0] = 0.0;
     st->theta[1] = 0.0;
-    st->last_u = 0.0;
+    st->last_u = safe_u;
     st->residual = 0.0;
     st->primed = 0;
     st->status = ROBOT_LINK_OK;
     return ROBOT_LINK_OK;
+}
+
+static robot_link_real fault_output(const robot_link_state *st)
+{
+    robot_link_real u = safe_u;
+
+    if (isfinite(st->last_u) != 0) {
+        u = st->last_u;
+    }
+    return u;
 }
 
 /* Fill s[] from (t, x) and the internal states, priming the command filter on first use, and
@@ -527,43 +557,43 @@ static int load_and_evaluate(const robot_link_state *st, robot_link_real t,
     int k;
 
     s[0] = t;
-    for (k = 0; k < 2; ++k) {
+    for (k = 0; k < ROBOT_LINK_NX; ++k) {
         s[1 + k] = x[k];
     }
-    for (k = 0; k < 2; ++k) {
+    for (k = 0; k < ROBOT_LINK_N; ++k) {
         s[S_THETA + k] = st->theta[k];
     }
     a[0] = 0.0;
-    return robot_link_evaluate(s, a, out, residual);
+    return evaluate_law(s, a, out, residual);
 }
 
 static int advance(robot_link_state *st, robot_link_real t, const robot_link_real *x,
                    robot_link_real *u)
 {
-    robot_link_real s[5];
+    robot_link_real s[ROBOT_LINK_NS];
     robot_link_real a[NA_ALLOC];
-    robot_link_real out[9];
-    robot_link_real residual;
+    robot_link_real out[ROBOT_LINK_NOUT];
+    robot_link_real residual = 0.0;
     const robot_link_real h = ROBOT_LINK_SAMPLE_TIME;
-    int k;
     int status;
 
-    *u = st->last_u;
+    *u = fault_output(st);
     status = load_and_evaluate(st, t, x, s, a, out, &residual);
     st->status = status;
-    if (status != ROBOT_LINK_OK) {
-        return status;
+    if (status == ROBOT_LINK_OK) {
+        int k;
+
+        *u = out[0];
+        for (k = 0; k < ROBOT_LINK_N; ++k) {
+            st->theta[k] += h * out[1 + k];
+            st->z[k] = out[O_Z + k];
+            st->zeta[k] = out[O_ZETA + k];
+        }
+        st->primed = 1;
+        st->residual = residual;
+        st->last_u = *u;
     }
-    *u = out[0];
-    for (k = 0; k < 2; ++k) {
-        st->theta[k] += h * out[1 + k];
-        st->z[k] = out[O_Z + k];
-        st->zeta[k] = out[O_ZETA + k];
-    }
-    st->primed = 1;
-    st->residual = residual;
-    st->last_u = *u;
-    return ROBOT_LINK_OK;
+    return status;
 }
 
 int robot_link_step(robot_link_state *st, robot_link_real t, const robot_link_real x[ROBOT_LINK_NX], robot_link_real *u)
@@ -574,24 +604,24 @@ int robot_link_step(robot_link_state *st, robot_link_real t, const robot_link_re
 int robot_link_derivative(robot_link_state *st, robot_link_real t,
                  const robot_link_real x[ROBOT_LINK_NX], robot_link_real dstate[ROBOT_LINK_NI], robot_link_real *u)
 {
-    robot_link_real s[5];
+    robot_link_real s[ROBOT_LINK_NS];
     robot_link_real a[NA_ALLOC];
-    robot_link_real out[9];
-    robot_link_real residual;
-    int k;
+    robot_link_real out[ROBOT_LINK_NOUT];
+    robot_link_real residual = 0.0;
     int status;
 
-    *u = st->last_u;
+    *u = fault_output(st);
     status = load_and_evaluate(st, t, x, s, a, out, &residual);
     st->status = status;
-    if (status != ROBOT_LINK_OK) {
-        return status;
+    if (status == ROBOT_LINK_OK) {
+        int k;
+
+        for (k = 0; k < ROBOT_LINK_N; ++k) {
+            dstate[k] = out[1 + k];
+            st->z[k] = out[O_Z + k];
+            st->zeta[k] = out[O_ZETA + k];
+        }
+        *u = out[0];
     }
-    for (k = 0; k < 2; ++k) {
-        dstate[k] = out[1 + k];
-        st->z[k] = out[O_Z + k];
-        st->zeta[k] = out[O_ZETA + k];
-    }
-    *u = out[0];
-    return ROBOT_LINK_OK;
+    return status;
 }

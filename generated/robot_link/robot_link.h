@@ -16,12 +16,14 @@ typedef double robot_link_real;
 #define ROBOT_LINK_NI 2            /* internal states integrated by robot_link_step */
 #define ROBOT_LINK_SAMPLE_TIME 0.001
 
-/* Return codes. On any code but OK the output is the last good output (initially 0.0),
- * and the internal states are left untouched. */
+/* Return codes. On any code but OK the output is the last good output st->last_u (initially
+ * 0.0), and the internal states are left untouched (but for st->status). The output is
+ * always finite: should st->last_u itself not be finite (a corrupted or never initialised
+ * state), the output on a fault is the safe value 0.0 instead. */
 #define ROBOT_LINK_OK 0
 #define ROBOT_LINK_NONFINITE 1   /* non-finite t, x or intermediate value */
 #define ROBOT_LINK_CONSTRAINT 2  /* some |z_i| >= kb_i: outside the constrained set */
-#define ROBOT_LINK_NEWTON 3      /* an implicit virtual control did not converge */
+/* (code 3, NEWTON, is never returned: this controller has no implicit step) */
 
 typedef struct {
     robot_link_real theta[2]; /* adaptive parameters theta_i (eq. 19, 39, 58) */
