@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import ctypes
 import math
+from dataclasses import replace
 
 import numpy as np
 
@@ -28,6 +29,9 @@ from .simulate import plant_rk4
 #: is below 1e-2 over the first 5 s and 4e-2 elsewhere), so for float the du row only catches
 #: a gross failure and dy and pointwise carry the accuracy claim.
 TOLERANCES = {"double": (1e-10, 1e-8, 1e-8), "float": (1e-2, 1e3, 1e-2)}
+#: (du, dy) of the closed loop on the nominal model, where nothing chatters, so that float gets
+#: a real du check: float worst over 5 s 0.037 (paper_example_a, transient |u| ~ 460), dy 1.8e-6.
+NOMINAL_TOLERANCES = {"double": (1e-8, 1e-8), "float": (0.1, 1e-4)}
 KEYS = ("control", "theta_dot", "filter_dot", "z", "zeta", "alpha")
 
 
@@ -183,11 +187,18 @@ def verify(law: Law, spec_file: str, precision: str = "double", points: int = 10
     worst, where = _pointwise(law, binding, ref, points)
     rows.append({"check": f"pointwise ({points} admissible points)", "max_error": worst,
                  "tolerance": tol_point, "pass": bool(worst <= tol_point), "detail": where})
-    du, dy, detail = _closed_loop(law, binding, t_final if t_final is not None else ch.t_final)
-    rows.append({"check": "closed loop: max |du| / max(1, |u|)", "max_error": du,
-                 "tolerance": tol_du, "pass": bool(du <= tol_du), "detail": detail})
-    rows.append({"check": "closed loop: max |dy|", "max_error": dy, "tolerance": tol_dy,
-                 "pass": bool(dy <= tol_dy), "detail": detail})
+    horizon = t_final if t_final is not None else ch.t_final
+    nominal = replace(ch, plant=ch.nominal)
+    for label, chain, (tdu, tdy) in (("true plant", ch, (tol_du, tol_dy)),
+                                     ("nominal model", nominal, NOMINAL_TOLERANCES[precision])):
+        if label == "nominal model" and ch.plant == ch.nominal:
+            continue
+        du, dy, detail = _closed_loop(replace(law, chain=chain), binding, horizon)
+        rows.append({"check": f"closed loop ({label}): max |du| / max(1, |u|)",
+                     "max_error": du, "tolerance": tdu, "pass": bool(du <= tdu),
+                     "detail": detail})
+        rows.append({"check": f"closed loop ({label}): max |dy|", "max_error": dy,
+                     "tolerance": tdy, "pass": bool(dy <= tdy), "detail": detail})
     rows += _faults(law, binding)
     return rows
 
@@ -199,8 +210,8 @@ def json_rows(rows: list[dict]) -> list[dict]:
 
 
 def format_table(rows: list[dict]) -> str:
-    lines = [f"{'check':<46} {'max error':>11} {'tolerance':>10}  result"]
+    lines = [f"{'check':<52} {'max error':>11} {'tolerance':>10}  result"]
     for r in rows:
-        lines.append(f"{r['check']:<46} {r['max_error']:>11.3g} {r['tolerance']:>10.3g}  "
+        lines.append(f"{r['check']:<52} {r['max_error']:>11.3g} {r['tolerance']:>10.3g}  "
                      f"{'pass' if r['pass'] else 'FAIL'}  {r['detail']}")
     return "\n".join(lines)

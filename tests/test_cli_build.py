@@ -218,7 +218,8 @@ def test_verify_cli_json(tmp_path, capsys):
     checks = report["checks"]
     names = [c["check"] for c in checks]
     assert any(n.startswith("pointwise (100 ") for n in names), names
-    assert sum(n.startswith("closed loop") for n in names) == 2
+    assert sum(n.startswith("closed loop (true plant)") for n in names) == 2
+    assert sum(n.startswith("closed loop (nominal model)") for n in names) == 2
     assert sum(n.startswith("fault") for n in names) >= 2
     for c in checks:
         assert c["pass"] is True, c
