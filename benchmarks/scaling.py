@@ -266,7 +266,11 @@ def main(argv=None) -> list[str]:
                             f"limit for one N (killed after {wall:.0f} s).")
                     print(stop, flush=True)
                     continue
-                raise SystemExit(f"fxtgen N = {order} exceeded {args.limit} s")
+                note = (f"fxtgen N = {order}: over the {args.limit:.0f} s limit (killed after "
+                        f"{wall:.0f} s; gcc -O2 on the generated C dominates).")
+                print(note, flush=True)
+                stop = stop or None
+                continue
             rows.append(r)
             print(f"{engine:6s} N={r['N']:2d} derive {r['derive_s']:7.3f} s  instr "
                   f"{r['instructions']:9d}  C lines {r['c_lines']:8d}  compile "

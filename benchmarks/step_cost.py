@@ -287,6 +287,8 @@ def main(argv=None) -> list[str]:
         tp = machine_throughput(tmp, args.throughput_n)
         results = []
         for ex in args.examples:
+            # per operation, the fastest of the measurements: robust to other load on the host
+            tp = {k: min(v, tp[k]) for k, v in machine_throughput(tmp, args.throughput_n).items()}
             p = Path(ex) if Path(ex).exists() else EXAMPLES / ex
             results.append(measure_example(p, args.rows, args.reps, args.passes, tmp, tp))
             r = results[-1]
