@@ -30,11 +30,21 @@ derivatives 0..N-i), as the law needs.
 Derivatives of the user's f_i in their last argument (the g_i of the affine closed form, the
 Newton slope, the secant gbar of the exact coupling) come from a small symbolic
 differentiator on the :mod:`fxtgen.expr` trees (:func:`diff`), evaluated like any expression.
+
+Cost. Each expression tree is compiled once per chain (:func:`compile_expr`) into Python
+closures, over Series for the Taylor coefficients and over plain numbers for Newton, with
+subtrees free of variables folded to numbers. A Series holds its coefficients as a plain
+list (floats, or arrays over a batch); the exact-coupling quadrature and the RBF sum run as
+batches. All of this reorganises the arithmetic without changing it: each value is produced
+by the same floating-point operations, in the same order, as a plain walk of the tree over
+numpy arrays would produce it (tests/test_reference.py checks this bit for bit).
 """
 
 from __future__ import annotations
 
+import functools
 import math
+import operator
 from dataclasses import dataclass, field
 from fractions import Fraction
 
@@ -59,108 +69,139 @@ PLAIN_RBF_LIMIT = 20000
 
 
 class Series:
-    """Truncated Taylor series: ``c[..., k]`` is q^(k)(t0)/k!, k = 0..len-1.
+    """Truncated Taylor series: coefficient k is q^(k)(t0)/k!, k = 0..len-1.
 
-    Leading axes (if any) are a batch (used for the RBF centres); the coefficient axis is last.
-    Binary operations keep the shorter length of their operands.
+    A series is the list ``co`` of its coefficients c_0, c_1, ..: plain floats, or arrays over
+    a batch (the RBF centres, the Gauss-Legendre nodes of the exact coupling), so that every
+    recurrence below is written once, order by order, for both. ``c`` is the same as a numpy
+    array (batch axes first, the coefficient axis last), made when asked for.
+
+    Binary operations keep the shorter length of their operands. A plain number in an
+    operation stands for its constant series (c_0 = the number, the other coefficients 0): + and
+    - with a number change c_0 only, * and / scale every coefficient, which is exactly what the
+    constant series would give.
     """
 
-    __slots__ = ("c",)
+    __slots__ = ("co", "_c")
     __array_priority__ = 1000  # ndarray (op) Series defers to Series
 
     def __init__(self, coeffs: ArrayLike) -> None:
         c = np.array(coeffs, dtype=float)
-        self.c = c.reshape(1) if c.ndim == 0 else c
+        c = c.reshape(1) if c.ndim == 0 else c
+        self.co = c.tolist() if c.ndim == 1 else list(np.moveaxis(c, -1, 0))
+        self._c = c
+
+    @classmethod
+    def _of(cls, co: list) -> Series:
+        """The series with coefficient list ``co`` (taken as it is; internal)."""
+        s = object.__new__(cls)
+        s.co = co
+        s._c = None
+        return s
+
+    @property
+    def c(self) -> np.ndarray:
+        """The coefficients as an array, ``c[..., k]`` = c_k."""
+        if self._c is None:
+            shape = self._batch_shape()
+            if shape is None:
+                self._c = np.array(self.co, dtype=float)
+            else:
+                self._c = np.empty(shape + (len(self.co),))
+                for k, x in enumerate(self.co):
+                    self._c[..., k] = x  # a number is the same for the whole batch
+        return self._c
+
+    def _batch_shape(self) -> tuple | None:
+        return next((x.shape for x in self.co if isinstance(x, np.ndarray) and x.ndim), None)
+
+    @property
+    def batched(self) -> bool:
+        return self._batch_shape() is not None
 
     @staticmethod
     def constant(value: float, length: int) -> Series:
-        c = np.zeros(length)
-        c[0] = value
-        return Series(c)
+        return Series._of([float(value)] + [0.0] * (length - 1))
 
     @staticmethod
     def variable(value: float, length: int) -> Series:
         """The series of the time itself: t0 + tau."""
-        c = np.zeros(length)
-        c[0] = value
-        if length > 1:
-            c[1] = 1.0
-        return Series(c)
+        return Series._of(([float(value), 1.0] + [0.0] * (length - 2))[:length])
 
     def __len__(self) -> int:
-        return self.c.shape[-1]
+        return len(self.co)
 
     @property
-    def value(self) -> float:
-        return self.c[..., 0]
+    def value(self):
+        return self.co[0]
 
     def derivatives(self) -> np.ndarray:
         """q, q', q'', ... (not normalised: c_k k!)."""
-        k = np.arange(len(self))
-        return self.c * np.array([math.factorial(int(j)) for j in k], dtype=float)
+        return self.c * _factorials(len(self))
 
     def truncate(self, length: int) -> Series:
-        return Series(self.c[..., :length])
+        return Series._of(self.co[:length])
 
     def deriv(self) -> Series:
         """The series of q' (one coefficient shorter)."""
-        return Series(self.c[..., 1:] * np.arange(1, len(self)))
+        return Series._of([x * k for k, x in enumerate(self.co[1:], start=1)])
 
     def integral(self, value: float) -> Series:
         """The series of value + integral_0^tau q (one coefficient longer)."""
-        out = np.zeros(self.c.shape[:-1] + (len(self) + 1,))
-        out[..., 0] = value
-        out[..., 1:] = self.c / np.arange(1, len(self) + 1)
-        return Series(out)
+        return Series._of([value] + [x / k for k, x in enumerate(self.co, start=1)])
 
     def is_constant(self) -> bool:
-        return not np.any(self.c[..., 1:])
+        return not any(np.any(x) for x in self.co[1:])
 
     def __repr__(self) -> str:
         return f"Series({self.c!r})"
 
     # arithmetic ------------------------------------------------------------------------------
     def __neg__(self) -> Series:
-        return Series(-self.c)
+        return Series._of([-x for x in self.co])
 
     def __add__(self, other) -> Series:
-        a, b, _ = _common(self, other)
-        return Series(a + b)
+        if isinstance(other, Series):
+            return Series._of([x + y for x, y in zip(self.co, other.co, strict=False)])
+        co = self.co.copy()
+        co[0] = co[0] + float(other)
+        return Series._of(co)
 
     __radd__ = __add__
 
     def __sub__(self, other) -> Series:
-        a, b, _ = _common(self, other)
-        return Series(a - b)
+        if isinstance(other, Series):
+            return Series._of([x - y for x, y in zip(self.co, other.co, strict=False)])
+        co = self.co.copy()
+        co[0] = co[0] - float(other)
+        return Series._of(co)
 
-    def __rsub__(self, other) -> Series:
-        a, b, _ = _common(self, other)
-        return Series(b - a)
+    def __rsub__(self, other) -> Series:  # other - self, other a number
+        co = [-x for x in self.co]
+        co[0] = co[0] + float(other)
+        return Series._of(co)
 
     def __mul__(self, other) -> Series:
-        if not isinstance(other, Series):
-            return Series(self.c * float(other))
-        a, b, n = _common(self, other)
-        out = _zeros(n, a, b)
-        for k in range(n):  # Cauchy product
-            out[..., k] = sum(a[..., j] * b[..., k - j] for j in range(k + 1))
-        return Series(out)
+        if isinstance(other, Series):
+            return Series._of(_cauchy(self.co, other.co, min(len(self.co), len(other.co))))
+        v = float(other)
+        return Series._of([x * v for x in self.co])
 
     __rmul__ = __mul__
 
     def __truediv__(self, other) -> Series:
-        if not isinstance(other, Series):
-            return Series(self.c / float(other))
-        return _divide(*_common(self, other))
+        if isinstance(other, Series):
+            return _divide(self, other)
+        v = float(other)
+        return Series._of([_numpy_div(x, v) for x in self.co])
 
-    def __rtruediv__(self, other) -> Series:
-        b, a, n = _common(self, other)
-        return _divide(a, b, n)
+    def __rtruediv__(self, other) -> Series:  # other / self, other a number
+        return _divide(Series.constant(float(other), len(self)), self)
 
     def __pow__(self, other) -> Series:
         if isinstance(other, Series):
-            if other.c.ndim == 1 and other.is_constant():
-                return _pow_const(self, float(other.c[0]))
+            if not other.batched and other.is_constant():
+                return _pow_const(self, float(other.co[0]))
             return exp(other * log(self))
         return _pow_const(self, float(other))
 
@@ -168,82 +209,129 @@ class Series:
         return exp(self * math.log(float(other)))
 
 
-def _lift(x, like: Series) -> Series:
-    return x if isinstance(x, Series) else Series.constant(float(x), len(like))
+@functools.cache
+def _factorials(n: int) -> np.ndarray:
+    return np.array([math.factorial(k) for k in range(n)], dtype=float)
 
 
-def _common(a: Series, b) -> tuple[np.ndarray, np.ndarray, int]:
-    b = _lift(b, a)
-    n = min(len(a), len(b))
-    return a.c[..., :n], b.c[..., :n], n
+def _numpy_div(x, d):
+    """x / d by numpy's rules: inf or nan for d = 0, where Python floats would raise."""
+    try:
+        return x / d
+    except ZeroDivisionError:
+        return np.float64(x) / d
 
 
-def _zeros(n: int, *arrays: np.ndarray) -> np.ndarray:
-    shape = np.broadcast_shapes(*(x.shape[:-1] for x in arrays))
-    return np.zeros(shape + (n,))
+def _plain(x):
+    """A numpy scalar as the Python float of the same value (cheaper arithmetic); arrays and
+    floats as they are."""
+    return float(x) if isinstance(x, np.floating) else x
 
 
-def _divide(a: np.ndarray, b: np.ndarray, n: int) -> Series:
-    # y = a / b  <=>  b y = a:  y_k = (a_k - sum_{j=1..k} b_j y_{k-j}) / b_0
-    y = _zeros(n, a, b)
+def _cauchy(a: list, b: list, n: int) -> list:
+    """Coefficients 0..n-1 of the product: sum_{j=0..k} a_j b_{k-j}."""
+    out = []
     for k in range(n):
-        acc = a[..., k] - sum(b[..., j] * y[..., k - j] for j in range(1, k + 1))
-        y[..., k] = acc / b[..., 0]
-    return Series(y)
+        acc = 0.0
+        for j in range(k + 1):
+            acc = acc + a[j] * b[k - j]
+        out.append(acc)
+    return out
+
+
+def _horner(coeffs, x: Series) -> Series:
+    """sum_m coeffs[m] x^m by Horner's rule, as ``p = p * x + coeffs[m]`` from the constant
+    series of the last coefficient (coefficient lists only, no intermediate Series)."""
+    n = len(x)
+    p = [float(coeffs[-1])] + [0.0] * (n - 1)
+    for cm in coeffs[-2::-1]:
+        p = _cauchy(p, x.co, n)
+        p[0] = p[0] + float(cm)
+    return Series._of(p)
+
+
+def _divide(a: Series, b: Series) -> Series:
+    # y = a / b  <=>  b y = a:  y_k = (a_k - sum_{j=1..k} b_j y_{k-j}) / b_0
+    n = min(len(a), len(b))
+    a, b = a.co, b.co
+    b0 = b[0]
+    y = []
+    for k in range(n):
+        acc = 0.0
+        for j in range(1, k + 1):
+            acc = acc + b[j] * y[k - j]
+        y.append(_numpy_div(a[k] - acc, b0))
+    return Series._of(y)
+
+
+def _int_power(base, m: int):
+    """base^m for an integer m >= 1 by repeated squaring (Series or plain numbers)."""
+    result = None
+    while True:
+        if m & 1:
+            result = base if result is None else result * base
+        m >>= 1
+        if not m:
+            return result
+        base = base * base
+
+
+def _is_small_integer(a: float) -> bool:
+    return a == round(a) and abs(a) <= 64
 
 
 def _pow_const(u: Series, a: float) -> Series:
     """u^a for a constant exponent a."""
-    if a == round(a) and abs(a) <= 64:  # integer power: repeated squaring (any sign of u)
+    if _is_small_integer(a):  # integer power: repeated squaring (any sign of u)
         m = abs(int(round(a)))
-        result = Series(np.ones_like(u.c) * (np.arange(len(u)) == 0))
-        base = u
-        while m:
-            if m & 1:
-                result = result * base
-            m >>= 1
-            if m:
-                base = base * base
+        result = _int_power(u, m) if m else Series.constant(1.0, len(u))
         return result if a >= 0 else 1.0 / result
     # y = u^a  <=>  u y' = a y u':  y_k = sum_{j=1..k} (a j - (k - j)) u_j y_{k-j} / (k u_0)
-    c = u.c
-    y = np.zeros_like(c)
-    y[..., 0] = np.power(c[..., 0], a)
+    c = u.co
+    y = [_plain(np.power(c[0], a))]
     for k in range(1, len(u)):
-        acc = sum((a * j - (k - j)) * c[..., j] * y[..., k - j] for j in range(1, k + 1))
-        y[..., k] = acc / (k * c[..., 0])
-    return Series(y)
+        acc = 0.0
+        for j in range(1, k + 1):
+            acc = acc + (a * j - (k - j)) * c[j] * y[k - j]
+        y.append(_numpy_div(acc, k * c[0]))
+    return Series._of(y)
 
 
 def _by_chain_rule(u: Series, value, gprime) -> Series:
     """y(u) from y(u0) = value and y' = g(u) u', g given as a function of the series u."""
     if len(u) == 1:
-        return Series(np.asarray(value, dtype=float)[..., None])
+        return Series._of([value])
     ut = u.truncate(len(u) - 1)  # g is multiplied by u' (one shorter)
     return (gprime(ut) * u.deriv()).integral(value)
 
 
 def exp(u: Series) -> Series:
     # y' = y u':  y_k = sum_{j=1..k} j u_j y_{k-j} / k
-    c = u.c
-    y = np.zeros_like(c)
-    y[..., 0] = np.exp(c[..., 0])
+    c = u.co
+    y = [_plain(np.exp(c[0]))]
     for k in range(1, len(u)):
-        y[..., k] = sum(j * c[..., j] * y[..., k - j] for j in range(1, k + 1)) / k
-    return Series(y)
+        acc = 0.0
+        for j in range(1, k + 1):
+            acc = acc + j * c[j] * y[k - j]
+        y.append(acc / k)
+    return Series._of(y)
 
 
 def _sincos(u: Series, hyperbolic: bool) -> tuple[Series, Series]:
     # s' = c u', c' = -s u' (trigonometric) or +s u' (hyperbolic)
-    c = u.c
-    s, co = np.zeros_like(c), np.zeros_like(c)
-    s[..., 0] = np.sinh(c[..., 0]) if hyperbolic else np.sin(c[..., 0])
-    co[..., 0] = np.cosh(c[..., 0]) if hyperbolic else np.cos(c[..., 0])
+    c = u.co
+    s = [_plain(np.sinh(c[0]) if hyperbolic else np.sin(c[0]))]
+    co = [_plain(np.cosh(c[0]) if hyperbolic else np.cos(c[0]))]
     sgn = 1.0 if hyperbolic else -1.0
     for k in range(1, len(u)):
-        s[..., k] = sum(j * c[..., j] * co[..., k - j] for j in range(1, k + 1)) / k
-        co[..., k] = sgn * sum(j * c[..., j] * s[..., k - j] for j in range(1, k + 1)) / k
-    return Series(s), Series(co)
+        acc_s = acc_c = 0.0
+        for j in range(1, k + 1):
+            acc_s = acc_s + j * c[j] * co[k - j]
+        s.append(acc_s / k)
+        for j in range(1, k + 1):
+            acc_c = acc_c + j * c[j] * s[k - j]
+        co.append(sgn * acc_c / k)
+    return Series._of(s), Series._of(co)
 
 
 def sin(u: Series) -> Series:
@@ -269,26 +357,32 @@ def cosh(u: Series) -> Series:
 
 def tanh(u: Series) -> Series:
     # y' = (1 - y^2) u', built order by order (no overflow for large |u|)
-    c = u.c
-    y = np.zeros_like(c)
-    g = np.zeros_like(c)  # g = 1 - y^2
-    y[..., 0] = np.tanh(c[..., 0])
+    c = u.co
+    y = [_plain(np.tanh(c[0]))]
+    g = []  # g = 1 - y^2
     for k in range(1, len(u)):
         m = k - 1
-        g[..., m] = (1.0 if m == 0 else 0.0) - sum(y[..., q] * y[..., m - q] for q in range(m + 1))
-        y[..., k] = sum(j * c[..., j] * g[..., k - j] for j in range(1, k + 1)) / k
-    return Series(y)
+        acc = 0.0
+        for q in range(m + 1):
+            acc = acc + y[q] * y[m - q]
+        g.append((1.0 if m == 0 else 0.0) - acc)
+        acc = 0.0
+        for j in range(1, k + 1):
+            acc = acc + j * c[j] * g[k - j]
+        y.append(acc / k)
+    return Series._of(y)
 
 
 def sqrt(u: Series) -> Series:
     # y^2 = u:  y_k = (u_k - sum_{j=1..k-1} y_j y_{k-j}) / (2 y_0)
-    c = u.c
-    y = np.zeros_like(c)
-    y[..., 0] = np.sqrt(c[..., 0])
+    c = u.co
+    y = [_plain(np.sqrt(c[0]))]
     for k in range(1, len(u)):
-        y[..., k] = (c[..., k] - sum(y[..., j] * y[..., k - j] for j in range(1, k))) / (
-            2.0 * y[..., 0])
-    return Series(y)
+        acc = 0.0
+        for j in range(1, k):
+            acc = acc + y[j] * y[k - j]
+        y.append(_numpy_div(c[k] - acc, 2.0 * y[0]))
+    return Series._of(y)
 
 
 def log(u: Series) -> Series:
@@ -324,7 +418,7 @@ def atan2(y: Series, x: Series) -> Series:
     n = min(len(x), len(y))
     value = np.arctan2(y.value, x.value)
     if n == 1:
-        return Series(np.asarray(value, dtype=float)[..., None])
+        return Series._of([value])
     xt, yt = x.truncate(n - 1), y.truncate(n - 1)
     d = (xt * y.truncate(n).deriv() - yt * x.truncate(n).deriv()) / (xt * xt + yt * yt)
     return d.integral(value)
@@ -332,24 +426,29 @@ def atan2(y: Series, x: Series) -> Series:
 
 def abs_(u: Series) -> Series:
     """|u| = sign(u_0) u (derivative 0 where u_0 = 0, as sign(0) = 0)."""
-    return Series(u.c * np.sign(u.c[..., :1]))
+    s = _plain(np.sign(u.co[0]))
+    return Series._of([x * s for x in u.co])
 
 
 def sign(u: Series) -> Series:
-    out = np.zeros_like(u.c)
-    out[..., 0] = np.sign(u.c[..., 0])
-    return Series(out)
+    return Series._of([np.sign(u.co[0])] + [0.0] * (len(u) - 1))
+
+
+def _branch(take_a, a: Series, b: Series) -> Series:
+    """a where take_a (decided on the values), else b; of the shorter length."""
+    n = min(len(a), len(b))
+    if np.ndim(take_a) == 0:
+        return (a if take_a else b).truncate(n)
+    return Series._of([np.where(take_a, x, y) for x, y in zip(a.co[:n], b.co[:n], strict=True)])
 
 
 def min_(a: Series, b: Series) -> Series:
     """The branch with the smaller value (a at a tie)."""
-    ca, cb, _ = _common(a, b)
-    return Series(np.where(ca[..., :1] <= cb[..., :1], ca, cb))
+    return _branch(a.value <= b.value, a, b)
 
 
 def max_(a: Series, b: Series) -> Series:
-    ca, cb, _ = _common(a, b)
-    return Series(np.where(ca[..., :1] >= cb[..., :1], ca, cb))
+    return _branch(a.value >= b.value, a, b)
 
 
 FUNCTIONS = {
@@ -360,47 +459,136 @@ FUNCTIONS = {
 }
 
 
+# Values only: what each function above gives as coefficient 0, computed on plain numbers (a
+# Series of length 1, operation for operation: tan = sin / cos, |u| = u sign(u), ...). Newton
+# and constant folding use these.
+
+
+def _pow_value(u, a):
+    """u^a on numbers, as :func:`_pow_const` computes c_0 (also for a Series exponent, which
+    is constant at length 1)."""
+    u, a = np.float64(u), float(a)
+    if _is_small_integer(a):
+        m = abs(int(round(a)))
+        result = _int_power(u, m) if m else np.float64(1.0)
+        return result if a >= 0 else 1.0 / result
+    return np.power(u, a)
+
+
+VALUE_FUNCTIONS = {
+    "sin": np.sin, "cos": np.cos, "tan": lambda u: np.sin(u) / np.cos(u), "exp": np.exp,
+    "log": np.log, "sqrt": np.sqrt, "sinh": np.sinh, "cosh": np.cosh, "tanh": np.tanh,
+    "asin": np.arcsin, "acos": np.arccos, "atan": np.arctan, "asinh": np.arcsinh,
+    "acosh": np.arccosh, "atanh": np.arctanh, "abs": lambda u: u * np.sign(u),
+    "sign": np.sign, "atan2": np.arctan2,
+    "min": lambda a, b: a if a <= b else b, "max": lambda a, b: a if a >= b else b,
+}
+
+
 # ---------------------------------------------------------------------------------------------
-# Expression trees: evaluation over Series, symbolic first derivative
+# Expression trees: compiled once into Python closures; symbolic first derivative
 # ---------------------------------------------------------------------------------------------
+
+
+def _series_power(a, b):
+    """a^b over Series. A number base is lifted to its constant series first (number ** Series
+    would take the exp/log route even for a constant exponent)."""
+    return a ** b if isinstance(a, Series) else Series.constant(float(a), len(b)) ** b
+
+
+@dataclass(frozen=True)
+class Numbers:
+    """What a compiled expression computes with: Series (Taylor) or plain numbers (values)."""
+
+    functions: dict
+    power: object      # (base, exponent) -> base^exponent
+    lift: object       # (number, like) -> the number as an operand next to ``like``
+
+
+SERIES = Numbers(FUNCTIONS, _series_power, lambda v, like: Series.constant(float(v), len(like)))
+VALUES = Numbers(VALUE_FUNCTIONS, _pow_value, lambda v, like: v)
+
+_OPERATORS = {"+": operator.add, "-": operator.sub, "*": operator.mul, "/": operator.truediv}
+
+
+def compile_expr(e: Expr, numbers: Numbers = SERIES):
+    """``e`` as a Python function of an environment {name: Series} (or {name: number} for
+    ``numbers=VALUES``), so that evaluating it does not walk the tree again.
+
+    A subtree without variables is folded to its value at compile time, computed on numbers:
+    that is coefficient 0 of its constant series, whose other coefficients are 0. The function
+    may therefore return a plain number (a constant expression); see :func:`_as_series`.
+    """
+    with np.errstate(all="ignore"):
+        value, fn = _compile(e, numbers)
+    return fn if fn is not None else (lambda env: value)
+
+
+def _compile(e: Expr, nb: Numbers):
+    """(value, None) for a subtree without variables, else (None, function of env)."""
+    if isinstance(e, Num):
+        return np.float64(e.value), None
+    if isinstance(e, Var):
+        name = e.name
+
+        def var(env):
+            try:
+                return env[name]
+            except KeyError:
+                raise ValueError(f"reference: no value for name {name!r}") from None
+        return None, var
+    if isinstance(e, Neg):
+        v, f = _compile(e.operand, nb)
+        return (-v, None) if f is None else (None, lambda env: -f(env))
+    if isinstance(e, Binary):
+        if e.op not in _OPERATORS and e.op != "^":
+            raise ValueError(f"reference: unknown operator {e.op!r}")
+        va, fa = _compile(e.left, nb)
+        vb, fb = _compile(e.right, nb)
+        if fa is None and fb is None:
+            return (_pow_value if e.op == "^" else _OPERATORS[e.op])(va, vb), None
+        op = nb.power if e.op == "^" else _OPERATORS[e.op]
+        if fa is None:
+            a = float(va)
+            return None, lambda env: op(a, fb(env))
+        if fb is None:
+            b = float(vb)
+            return None, lambda env: op(fa(env), b)
+        return None, lambda env: op(fa(env), fb(env))
+    if isinstance(e, Call):
+        parts = [_compile(arg, nb) for arg in e.args]
+        if all(f is None for _, f in parts):
+            return VALUE_FUNCTIONS[e.fn](*(v for v, _ in parts)), None
+        fn = nb.functions[e.fn]
+        if len(parts) == 1:
+            f = parts[0][1]
+            return None, lambda env: fn(f(env))
+        (va, fa), (vb, fb) = parts  # atan2, min, max: a number argument is lifted
+        lift = nb.lift
+        if fa is None:
+            a = float(va)
+            return None, lambda env: (lambda b: fn(lift(a, b), b))(fb(env))
+        if fb is None:
+            b = float(vb)
+            return None, lambda env: (lambda a: fn(a, lift(b, a)))(fa(env))
+        return None, lambda env: fn(fa(env), fb(env))
+    raise TypeError(f"reference: not an expression: {e!r}")
+
+
+def _as_series(x, env: dict[str, Series]) -> Series:
+    """A compiled expression's result as a Series (a number: constant, longest length in env)."""
+    if isinstance(x, Series):
+        return x
+    return Series.constant(float(x), max((len(v) for v in env.values()), default=1))
 
 
 def eval_expr(e: Expr, env: dict[str, Series]) -> Series:
     """Value (as a Series) of an :mod:`fxtgen.expr` tree; constants get the longest length."""
-    length = max((len(v) for v in env.values()), default=1)
-    return _eval(e, env, length)
-
-
-def _eval(e: Expr, env: dict[str, Series], length: int) -> Series:
-    if isinstance(e, Num):
-        return Series.constant(e.value, length)
-    if isinstance(e, Var):
-        try:
-            return env[e.name]
-        except KeyError:
-            raise ValueError(f"reference: no value for name {e.name!r}") from None
-    if isinstance(e, Neg):
-        return -_eval(e.operand, env, length)
-    if isinstance(e, Binary):
-        a, b = _eval(e.left, env, length), _eval(e.right, env, length)
-        if e.op == "+":
-            return a + b
-        if e.op == "-":
-            return a - b
-        if e.op == "*":
-            return a * b
-        if e.op == "/":
-            return a / b
-        if e.op == "^":
-            return a ** b
-        raise ValueError(f"reference: unknown operator {e.op!r}")
-    if isinstance(e, Call):
-        return FUNCTIONS[e.fn](*(_eval(arg, env, length) for arg in e.args))
-    raise TypeError(f"reference: not an expression: {e!r}")
+    return _as_series(compile_expr(e)(env), env)
 
 
 def eval_float(e: Expr, values: dict[str, float]) -> float:
-    return float(eval_expr(e, {k: Series.constant(v, 1) for k, v in values.items()}).c[0])
+    return float(compile_expr(e, VALUES)({k: np.float64(v) for k, v in values.items()}))
 
 
 _ZERO, _ONE = Num(0.0), Num(1.0)
@@ -547,7 +735,7 @@ def patch_coefficients(a: float, N: int) -> np.ndarray:
 def spow(s: Series, a: float) -> Series:
     """S_a(s) = sign(s) |s|^a, raw. At s_0 = 0 the value is 0 and the derivatives are NaN
     (undefined) unless s is constant."""
-    s0 = float(s.c[0])
+    s0 = float(s.co[0])
     if s0 > 0.0:
         return s ** a
     if s0 < 0.0:
@@ -560,14 +748,10 @@ def spow(s: Series, a: float) -> Series:
 
 def patched_spow(s: Series, a: float, e: float, b: np.ndarray) -> Series:
     """S_a with the odd polynomial P_a inside |s| < e (raw branch at |s| = e)."""
-    if not abs(float(s.c[0])) < e:
+    if not abs(float(s.co[0])) < e:
         return spow(s, a)
     u = s / e
-    u2 = u * u
-    poly = Series.constant(b[-1], len(s))
-    for bm in b[-2::-1]:  # Horner in u^2
-        poly = poly * u2 + bm
-    return u * poly * (e ** a)
+    return u * _horner(b, u * u) * (e ** a)  # polynomial in u^2
 
 
 def _bernoulli_numbers(n: int) -> list[Fraction]:
@@ -589,13 +773,9 @@ _T_SERIES_BELOW = 0.5
 
 def tanh_over(s: Series) -> Series:
     """T(s) = tanh(s)/s, T(0) = 1 (the z_i/zeta_i factor of the exact coupling, / kb_i)."""
-    if abs(float(s.c[0])) >= _T_SERIES_BELOW:
+    if abs(float(s.co[0])) >= _T_SERIES_BELOW:
         return tanh(s) / s
-    s2 = s * s
-    out = Series.constant(_T_COEFFS[-1], len(s))
-    for tj in _T_COEFFS[-2::-1]:  # Horner in s^2
-        out = out * s2 + tj
-    return out
+    return _horner(_T_COEFFS, s * s)  # series in s^2
 
 
 def ramp_series(t: Series, ramp: float) -> Series:
@@ -605,7 +785,7 @@ def ramp_series(t: Series, ramp: float) -> Series:
     if ramp == 0.0:
         return Series.constant(1.0, n)
     tau = t / ramp
-    tau0 = float(tau.c[0])
+    tau0 = float(tau.co[0])
     if tau0 <= 0.0:
         return Series.constant(0.0, n)
     if tau0 >= 1.0:
@@ -645,7 +825,9 @@ class Evaluation:
 
 
 def _finite(*values) -> bool:
-    return all(bool(np.all(np.isfinite(np.asarray(v, dtype=float)))) for v in values)
+    """Every entry of every value (numbers, arrays, lists) is finite."""
+    return all(map(math.isfinite,
+                   [x for v in values for x in np.asarray(v, dtype=float).ravel().tolist()]))
 
 
 class Reference:
@@ -659,6 +841,12 @@ class Reference:
         self.model = chain.compensation == "model"
         # d f_i / d next_i, symbolic (affine closed form, Newton slope, gbar of step i+1)
         self._dfdnext = [diff(st.f, st.next) for st in chain.steps]
+        # every expression compiled once: over Series (Taylor) and over numbers (Newton)
+        self._f = [compile_expr(st.f) for st in chain.steps]
+        self._g = [compile_expr(d) for d in self._dfdnext]
+        self._f_value = [compile_expr(st.f, VALUES) for st in chain.steps]
+        self._g_value = [compile_expr(d, VALUES) for d in self._dfdnext]
+        self._yd = None if chain.reference is None else compile_expr(chain.reference)
         eps = chain.nonsingular_eps
         self._patch = ({} if eps is None else
                        {chain.p: patch_coefficients(chain.p, self.N),
@@ -675,8 +863,9 @@ class Reference:
                 raise ValueError("reference: `reference: input` needs yd = (y_d, .., y_d^(N))")
             yd = np.asarray(yd, dtype=float).reshape(n)
             return Series(yd / np.array([math.factorial(k) for k in range(n)], dtype=float))
-        out = eval_expr(self.chain.reference, {"t": Series.variable(t, n)})
-        return out if len(out) == n else Series.constant(float(out.c[0]), n)
+        env = {"t": Series.variable(t, n)}
+        out = _as_series(self._yd(env), env)
+        return out if len(out) == n else Series.constant(float(out.co[0]), n)
 
     def yd_derivatives(self, t: float) -> np.ndarray:
         """y_d(t), y_d'(t), .., y_d^(N)(t) from the reference expression."""
@@ -707,21 +896,25 @@ class Reference:
         scale = -2.0 / self.chain.steps[i].width ** 2
         n = min(len(z) for z in Z)
 
-        def offsets(z: Series, nodes: np.ndarray) -> Series:  # z - node, batch over nodes
-            c = np.broadcast_to(z.c[:n], (len(nodes), n)).copy()
-            c[:, 0] -= nodes
-            return Series(c)
+        def squared_offsets(z: Series, nodes: np.ndarray) -> list:
+            """(z - node)^2 order by order, batch over the nodes (only c_0 of z - node
+            depends on the node)."""
+            dz = z.co[:n]
+            dz[0] = dz[0] - nodes
+            return _cauchy(dz, dz, n)
+
+        def summed_exp(sq: list) -> Series:  # sum over the batch of exp(scale sq)
+            return Series(exp(Series._of([x * scale for x in sq])).c.sum(axis=0))
 
         if kind == "plain":  # the plain sum over all centres
             sq = None
             for d, z in enumerate(Z):
-                dz = offsets(z, data[:, d])
-                sq = dz * dz if sq is None else sq + dz * dz
-            return Series(exp(sq * scale).c.sum(axis=0))
+                dz2 = squared_offsets(z, data[:, d])
+                sq = dz2 if sq is None else [a + b for a, b in zip(sq, dz2, strict=True)]
+            return summed_exp(sq)
         P = None  # factorised: prod_d sum_j exp(-2 (Z_d - g_dj)^2 / b^2)
         for d, z in enumerate(Z):
-            dz = offsets(z, data[d])
-            factor = Series(exp(dz * dz * scale).c.sum(axis=0))
+            factor = summed_exp(squared_offsets(z, data[d]))
             P = factor if P is None else P * factor
         return P
 
@@ -732,19 +925,21 @@ class Reference:
             return patched_spow(s, a, self.chain.nonsingular_eps, self._patch[a])
         return spow(s, a)
 
-    def _robust(self, st: Step, zeta: Series, theta: Series, psi: Series | None):
-        """(r_i, phi_i) by the robust option (docs section 2)."""
+    def _robust(self, st: Step, zeta: Series, psi: Series | None):
+        """(phi_i, theta_i -> r_i) by the robust option (docs section 2). phi_i does not
+        depend on theta_i (whose adaptive law it drives); r_i does."""
         if psi is None:  # no centres: no NN term
             zero = Series.constant(0.0, len(zeta))
-            return zero, zero
+            return zero, lambda theta: zero
         if st.robust == "tanh":
             th = tanh(zeta * psi / st.eps)
-            return theta * psi * th, zeta * psi * th
+            return zeta * psi * th, lambda theta: theta * psi * th
         if st.robust == "young":
             P = psi * psi
-            return zeta * theta * P / (2.0 * st.a ** 2), zeta * zeta * P / (2.0 * st.a ** 2)
+            return (zeta * zeta * P / (2.0 * st.a ** 2),
+                    lambda theta: zeta * theta * P / (2.0 * st.a ** 2))
         if st.robust == "sign":
-            return sign(zeta) * theta * psi, abs_(zeta) * psi
+            return abs_(zeta) * psi, lambda theta: sign(zeta) * theta * psi
         raise ValueError(f"reference: unknown robust option {st.robust!r}")
 
     def _theta_rhs(self, st: Step, theta: Series, phi: Series, R: Series) -> Series:
@@ -754,13 +949,19 @@ class Reference:
         return st.mu * R * (phi - st.rho_p * self._S(st, theta, ch.p)
                             - st.rho_q * self._S(st, theta, ch.q))
 
-    def _theta_series(self, st: Step, theta0: float, phi: Series, R: Series) -> Series:
-        """theta_i(t0 + tau) by the Taylor method on its adaptive law."""
-        th = Series([theta0])  # as many coefficients as phi_i (what r_i needs)
-        for k in range(len(phi) - 1):  # coefficient k+1 = (rhs)_k / (k+1), needs th up to k
-            rhs = self._theta_rhs(st, th, phi.truncate(k + 1), R)
-            th = Series(np.append(th.c, rhs.c[k] / (k + 1)))
-        return th
+    def _theta_series(self, st: Step, theta0: float, phi: Series, R: Series
+                      ) -> tuple[Series, float]:
+        """theta_i(t0 + tau) by the Taylor method on its adaptive law, with as many
+        coefficients as phi_i (what r_i needs), and theta_i'(t0) (the value of the first
+        right-hand side)."""
+        th = Series._of([float(theta0)])
+        rhs = self._theta_rhs(st, th, phi.truncate(1), R)
+        theta_dot = float(rhs.co[0])
+        for k in range(1, len(phi)):  # coefficient k = (rhs)_{k-1} / k, needs th up to k-1
+            if k > 1:
+                rhs = self._theta_rhs(st, th, phi.truncate(k), R)
+            th = Series._of(th.co + [rhs.co[k - 1] / k])
+        return th, theta_dot
 
     def _state_series(self, X: np.ndarray) -> list[Series]:
         """x_1..x_N along x_j' = f_j(x_1..x_{j+1}) (Taylor method; x_j gets N - j + 1
@@ -771,17 +972,34 @@ class Reference:
             for k in range(1, N):           # order k
                 for j in range(N - k):      # x_{j+1} (1-based) needs x_{j+2} up to order k-1
                     env = {self.names[m]: Series(xs[m][:k]) for m in range(j + 2)}
-                    xs[j].append(float(eval_expr(self.chain.steps[j].f, env).c[k - 1]) / k)
+                    xs[j].append(float(_as_series(self._f[j](env), env).co[k - 1]) / k)
         return [Series(c) for c in xs]
+
+    def _gbar(self, i: int, env: dict[str, Series], alpha_prev: Series, z: Series
+              ) -> Series | float:
+        """Secant slope of f_{i-1} in its last argument between alpha_{i-1} and x_i
+        (exact coupling): gbar = sum_q w_q df_{i-1}/dnext (.., alpha_{i-1} + s_q z_i), with the
+        Gauss-Legendre nodes s_q, weights w_q on [0, 1]. df/dnext is evaluated once, on a batch
+        of series over the nodes; the weighted sum runs node by node. A number if df/dnext is
+        constant."""
+        s_q, w_q = self._quad
+        nodes = alpha_prev + Series._of([s_q * x for x in z.co])  # alpha_{i-1} + s_q z_i
+        g = self._g[i - 1]({**env, self.chain.steps[i - 1].next: nodes})
+        gbar = None
+        for q, wq in enumerate(w_q.tolist()):
+            gq = Series._of([x[q] if np.ndim(x) else x for x in g.co]) if isinstance(
+                g, Series) else g                                   # g at node q
+            gbar = gq * wq if gbar is None else gbar + gq * wq
+        return gbar
 
     # Newton and the implicit function theorem ---------------------------------------------------
     def _newton(self, i: int, env0: dict[str, float], w: float, a: float):
         """Solve G(a) = f_i(x_1..x_i, a) - w = 0 (docs section 4). Returns (a, |G|, ok, iters)."""
         ch, st = self.chain, self.chain.steps[i]
-        f, g = st.f, self._dfdnext[i]
+        f, g = self._f_value[i], self._g_value[i]  # on numbers (env0: numpy floats)
 
         def G(a):
-            return eval_float(f, {**env0, st.next: a}) - w
+            return float(f({**env0, st.next: np.float64(a)})) - w
 
         tol = ch.newton_tol * (1.0 + abs(w))
         iters = 0
@@ -791,7 +1009,7 @@ class Reference:
                 return a, abs(r), False, iters
             if abs(r) <= tol:
                 return a, abs(r), True, iters
-            slope = eval_float(g, {**env0, st.next: a})
+            slope = float(g({**env0, st.next: np.float64(a)}))
             if slope == 0.0 or not math.isfinite(slope):
                 return a, abs(r), False, iters
             limit = 10.0 * (1.0 + abs(a))
@@ -810,15 +1028,15 @@ class Reference:
         st = self.chain.steps[i]
         own = self.names[: i + 1]  # x_1..x_i
         n = min([len(w)] + [len(env[nm]) for nm in own])
-        base = {nm: float(env[nm].c[0]) for nm in own}
-        slope = eval_float(self._dfdnext[i], {**base, st.next: a0})
+        base = {nm: np.float64(env[nm].co[0]) for nm in own}
+        slope = float(self._g_value[i]({**base, st.next: np.float64(a0)}))
         a = np.zeros(n)
         a[0] = a0
         for k in range(1, n):
             env_k = {nm: env[nm].truncate(k + 1) for nm in own}
             env_k[st.next] = Series(a[: k + 1])
-            F = eval_expr(st.f, env_k)
-            a[k] = (w.c[k] - F.c[k]) / slope
+            F = _as_series(self._f[i](env_k), env_k)
+            a[k] = _numpy_div(w.co[k] - F.co[k], slope)
         return Series(a)
 
     # the law --------------------------------------------------------------------------------
@@ -864,14 +1082,14 @@ class Reference:
             m = st.kb / (st.kb ** 2 - z * z)                          # d zeta / d z
             P = self._rbf_P(i, [features[name] for name in st.features])
             psi = None if P is None else sqrt(P)                      # ||Psi_i||
-            if status == STATUS_OK and not abs(float(z.c[0])) < st.kb:
+            if status == STATUS_OK and not abs(float(z.co[0])) < st.kb:
                 status = STATUS_CONSTRAINT
 
             # adaptive law first: r_i needs the series of theta_i
-            _, phi = self._robust(st, zeta, Series.constant(0.0, len(zeta)), psi)
-            th = self._theta_series(st, float(theta[i]), phi, R)
-            r, phi = self._robust(st, zeta, th, psi)
-            thdots.append(float(self._theta_rhs(st, th.truncate(1), phi.truncate(1), R).c[0]))
+            phi, r_of = self._robust(st, zeta, psi)
+            th, theta_dot = self._theta_series(st, float(theta[i]), phi, R)
+            r = r_of(th)
+            thdots.append(theta_dot)
 
             # coupling c_i
             if i == 0:
@@ -879,13 +1097,8 @@ class Reference:
             elif ch.coupling == "paper":                              # eq. 31, 52
                 c = zeta_prev
             elif ch.coupling == "exact":
-                prev = steps[i - 1]
-                s_q, w_q = self._quad
-                gbar = None                                           # secant slope of f_{i-1}
-                for sq, wq in zip(s_q, w_q, strict=True):
-                    g = eval_expr(self._dfdnext[i - 1], {**env, prev.next: alpha_prev + sq * z})
-                    gbar = g * wq if gbar is None else gbar + g * wq
-                c = m_prev * gbar * zeta_prev * (st.kb * tanh_over(zeta))
+                c = m_prev * self._gbar(i, env, alpha_prev, z) * zeta_prev * (
+                    st.kb * tanh_over(zeta))
             else:
                 raise ValueError(f"reference: unknown coupling {ch.coupling!r}")
 
@@ -905,11 +1118,11 @@ class Reference:
                     raise ValueError(f"reference: unknown compensation {ch.compensation!r}")
                 if st.affine:  # alpha = (w - f|next=0) / (df/dnext)
                     env0 = {**env, st.next: Series.constant(0.0, len(w))}
-                    alpha = (w - eval_expr(st.f, env0)) / eval_expr(self._dfdnext[i], env0)
+                    alpha = (w - self._f[i](env0)) / self._g[i](env0)  # (numbers if constant)
                 else:
                     j = self.implicit.index(st.index)
-                    base = {nm: float(env[nm].c[0]) for nm in self.names[: i + 1]}
-                    w0 = float(w.c[0])
+                    base = {nm: np.float64(env[nm].co[0]) for nm in self.names[: i + 1]}
+                    w0 = float(w.co[0])
                     a, res, ok, it = self._newton(i, base, w0, float(warm[j]))
                     a_sol.append(a)
                     residuals.append(res)
@@ -919,15 +1132,15 @@ class Reference:
                     alpha = self._implicit_series(i, env, w, a)
 
             alphas.append(alpha)
-            zs.append(float(z.c[0]))
-            zetas.append(float(zeta.c[0]))
-            rs.append(float(r.c[0]))
-            cs.append(float(c.c[0]))
-            nus.append(float(nu.c[0]))
-            ws.append(np.nan if w is None else float(w.c[0]))
+            zs.append(float(z.co[0]))
+            zetas.append(float(zeta.co[0]))
+            rs.append(float(r.co[0]))
+            cs.append(float(c.co[0]))
+            nus.append(float(nu.co[0]))
+            ws.append(np.nan if w is None else float(w.co[0]))
             alpha_prev, zeta_prev, m_prev = alpha, zeta, m
 
-        alpha_values = np.array([float(al.c[0]) for al in alphas])
+        alpha_values = np.array([float(al.co[0]) for al in alphas])
         filter_dot = np.zeros(len(filt))
         # af_i' = afd_i, afd_i' = omega^2 (alpha_{i-1} - af_i) - 2 damping omega afd_i
         for i in range(2, N + 1 if len(filt) else 2):

@@ -304,6 +304,84 @@ def test_symbolic_diff_against_series():
             assert abs(ref.eval_float(d, vals) - want) <= 1e-13 * (1 + abs(want))
 
 
+def _walk(e: Expr, env: dict, length: int) -> Series:
+    """Plain recursive evaluation over Series, every number its constant series (what the
+    compiled closures of fxtgen.reference must reproduce exactly)."""
+    if isinstance(e, Num):
+        return Series.constant(e.value, length)
+    if isinstance(e, Var):
+        return env[e.name]
+    if isinstance(e, Neg):
+        return -_walk(e.operand, env, length)
+    if isinstance(e, Binary):
+        a, b = _walk(e.left, env, length), _walk(e.right, env, length)
+        return {"+": lambda: a + b, "-": lambda: a - b, "*": lambda: a * b,
+                "/": lambda: a / b, "^": lambda: a ** b}[e.op]()
+    return ref.FUNCTIONS[e.fn](*(_walk(arg, env, length) for arg in e.args))
+
+
+def _compile_cases():
+    a, b = V("a"), V("b")
+    return [
+        (E(2.0) * 3.0) * a + (E(1.0) / 7.0) * b ** 3 - (E(0.5) * 9.8) * fn("sin", a),
+        E(3.0) - a / 0.5 + E(2.0) / b - (-E(4.0)) * a, a ** 2 + b ** 3.0 + a ** -2 + b ** 0.6,
+        E(2.0) ** a + a ** b + a ** (E(1.0) + 1.0) + E(0.0) ** E(0.0) * a,
+        fn("tan", a) + fn("exp", b) + fn("log", b * b + 0.5) + fn("sqrt", a * a + 0.2),
+        fn("sinh", a) * fn("cosh", b) + fn("tanh", a - b) + fn("asin", 0.3 * a)
+        + fn("acos", 0.2 * b) + fn("atan", a * b),
+        fn("asinh", a) + fn("acosh", a * a + 1.5) + fn("atanh", 0.4 * b) + fn("abs", a - b)
+        + fn("sign", b) * a,
+        fn("atan2", a, b) + fn("atan2", 1.5, a) + fn("atan2", b, 2.0) + fn("min", a, 0.5)
+        + fn("max", 0.2, b) + fn("min", a, b) + fn("max", a * b, a),
+        fn("sin", E(0.3) * 2.0) * a + fn("max", E(1.0), 2.0) * b,  # folded calls
+    ]
+
+
+def test_compiled_expressions_equal_the_tree_walk():
+    rng = np.random.default_rng(3)
+    for e in _compile_cases():
+        for _ in range(5):
+            for n in (1, 2, 4):
+                env = {"a": Series(np.r_[rng.uniform(0.2, 1.2), rng.normal(size=n - 1)]),
+                       "b": Series(np.r_[rng.uniform(-1.5, -0.3), rng.normal(size=n - 1)])}
+                with np.errstate(all="ignore"):
+                    want = _walk(e.node, env, n)
+                    got = ref.eval_expr(e.node, env)
+                np.testing.assert_array_equal(got.c, want.c)
+    assert ref.eval_expr(Num(2.5), {"a": Series([1.0, 2.0, 3.0])}).c.tolist() == [2.5, 0, 0]
+
+
+def test_values_path_equals_length_one_series():
+    """Newton evaluates f on plain numbers: bitwise coefficient 0 of the Series evaluation."""
+    rng = np.random.default_rng(4)
+    for e in _compile_cases():
+        for _ in range(20):
+            vals = {"a": rng.uniform(0.2, 1.2), "b": rng.uniform(-1.5, -0.3)}
+            with np.errstate(all="ignore"):
+                want = _walk(e.node, {k: Series.constant(v, 1) for k, v in vals.items()}, 1)
+                got = ref.eval_float(e.node, vals)
+            assert got == want.c[0] or (math.isnan(got) and math.isnan(want.c[0]))
+    with np.errstate(all="ignore"):  # numpy's rules at 0, not ZeroDivisionError
+        assert ref.eval_float((E(1.0) / V("a")).node, {"a": 0.0}) == math.inf
+        assert (Series([1.0, 2.0]) / 0.0).c.tolist() == [math.inf, math.inf]
+        assert ref.eval_expr((V("a") / V("b")).node,
+                             {"a": Series([1.0, 1.0]), "b": Series([0.0, 1.0])}).c[0] == math.inf
+
+
+def test_batched_series_equal_row_by_row():
+    """A batch (the quadrature nodes of the exact coupling, the RBF centres) gives bitwise what
+    each of its rows gives alone."""
+    rng = np.random.default_rng(5)
+    for e in _compile_cases()[:-1]:
+        batch = np.c_[rng.uniform(0.2, 1.2, 4), rng.normal(size=(4, 2))]
+        b = Series([-0.7, 0.3, 0.1])
+        with np.errstate(all="ignore"):
+            got = ref.eval_expr(e.node, {"a": Series(batch), "b": b})
+            for q in range(4):
+                row = ref.eval_expr(e.node, {"a": Series(batch[q]), "b": b})
+                np.testing.assert_array_equal(np.broadcast_to(got.c, (4, 3))[q], row.c)
+
+
 # --------------------------------------------------------------------------------------------
 # N = 2 linear chain: hand-derived closed form of alpha_1, alpha_1', alpha_2
 # --------------------------------------------------------------------------------------------
