@@ -370,15 +370,24 @@ def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, s, a) -> Law:
 
 def _used_memo(outputs: list[ca.SX], segments: list[tuple[ca.SX, ca.SX]]) -> set[str]:
     """Names of the memo symbols the kernels need (transitively through other memo values)."""
-    value = {seg[0][k].name(): seg[1][k] for seg in segments for k in range(seg[0].numel())}
-    used: set[str] = set()
-    frontier = [v.name() for o in outputs for v in ca.symvar(o) if v.name() in value]
+    syms = ca.vertcat(*[seg[0] for seg in segments]) if segments else ca.SX(0, 1)
+    vals = ca.vertcat(*[seg[1] for seg in segments]) if segments else ca.SX(0, 1)
+    if syms.numel() == 0:
+        return set()
+    real = ca.vertcat(*outputs)
+    rows, cols = ca.jacobian_sparsity(ca.vertcat(real, vals), syms).get_triplet()
+    needs: dict[int, list[int]] = {}
+    for r, c in zip(rows, cols, strict=True):
+        needs.setdefault(r, []).append(c)
+    n_real = real.numel()
+    frontier = [c for r in range(n_real) for c in needs.get(r, [])]
+    used: set[int] = set()
     while frontier:
-        name = frontier.pop()
-        if name not in used:
-            used.add(name)
-            frontier += [v.name() for v in ca.symvar(value[name]) if v.name() in value]
-    return used
+        c = frontier.pop()
+        if c not in used:
+            used.add(c)
+            frontier += needs.get(n_real + c, [])
+    return {syms[c].name() for c in used}
 
 
 def _secant_slope(chain: Chain, fn: ca.Function, xs_prev: list[Series], alpha_prev: Series,
