@@ -30,8 +30,12 @@ from .simulate import plant_rk4
 #: a gross failure and dy and pointwise carry the accuracy claim.
 TOLERANCES = {"double": (1e-10, 1e-8, 1e-8), "float": (1e-2, 1e3, 1e-2)}
 #: (du, dy) of the closed loop on the nominal model, where nothing chatters, so that float gets
-#: a real du check: float worst over 5 s 0.037 (paper_example_a, transient |u| ~ 460), dy 1.8e-6.
-NOMINAL_TOLERANCES = {"double": (1e-8, 1e-8), "float": (0.1, 1e-4)}
+#: a real du check: float worst over 20 s 0.037 (paper_example_a, transient |u| ~ 460), dy
+#: 1.8e-6. Double du 1e-5: once the nominal loop has converged, zeta_N is ~1e-12 and the
+#: unpatched S_p(zeta_N) = |zeta_N|^p of the last step (nothing differentiates it, so it is not
+#: patched) amplifies rounding-level differences by p |zeta_N|^(p-1) ~ 1e5: paper_example_a
+#: 2.9e-6 from t = 1.61 s on while dy stays 8.7e-14; the other examples 3e-14.
+NOMINAL_TOLERANCES = {"double": (1e-5, 1e-8), "float": (0.1, 1e-4)}
 KEYS = ("control", "theta_dot", "filter_dot", "z", "zeta", "alpha")
 
 

@@ -2184,9 +2184,21 @@ static int inside(const nonaffine_benchmark_real *z, int count)
     return ok;
 }
 
-/* Newton on G(a) = f_1(x_1..x_1, a) - w_1 for implicit step 1 (docs/control-law.md
+/* An implicit step: its stage kernel (w_i, z_1..z_i and the values handed on in the memo m)
+ * and its residual kernel (f_i(x_1..x_i, a_i) and the slope in a_i). */
+typedef struct {
+    void (*stage)(const nonaffine_benchmark_real *s, const nonaffine_benchmark_real *a, const nonaffine_benchmark_real *m, nonaffine_benchmark_real *out,
+                  nonaffine_benchmark_real *mw);
+    void (*residual)(const nonaffine_benchmark_real *s, const nonaffine_benchmark_real *a, const nonaffine_benchmark_real *m,
+                     nonaffine_benchmark_real *out);
+    int index;   /* i: the stage also gives z_1..z_i */
+    int offset;  /* where the stage writes into m */
+} implicit_step;
+
+/* Newton on G(a) = f_i(x_1..x_i, a) - w_i for the j-th implicit step (docs/control-law.md
  * section 4): step clipped to 10 (1 + |a|), stop at |G| <= tol (1 + |w|). */
-static int newton1(const nonaffine_benchmark_real *s, nonaffine_benchmark_real *a, nonaffine_benchmark_real *m, nonaffine_benchmark_real *residual)
+static int newton(const implicit_step *st, int j, const nonaffine_benchmark_real *s, nonaffine_benchmark_real *a, nonaffine_benchmark_real *m,
+                  nonaffine_benchmark_real *residual)
 {
     nonaffine_benchmark_real o[4];
     nonaffine_benchmark_real r[2];
@@ -2198,20 +2210,20 @@ static int newton1(const nonaffine_benchmark_real *s, nonaffine_benchmark_real *
     int converged = 0;
     int status = NONAFFINE_BENCHMARK_OK;
 
-    stage1(s, a, m, o, &m[0]);
+    st->stage(s, a, m, o, &m[st->offset]);
     w = o[0];
-    if (inside(&o[1], 1) == 0) {
+    if (inside(&o[1], st->index) == 0) {
         status = NONAFFINE_BENCHMARK_CONSTRAINT;
     }
     while ((status == NONAFFINE_BENCHMARK_OK) && (converged == 0) && (it < 20)) {
-        residual1(s, a, m, r);
+        st->residual(s, a, m, r);
         g = r[0] - w;
         if (!isfinite(g) || !isfinite(r[1]) || (r[1] == 0.0)) {
             status = NONAFFINE_BENCHMARK_NEWTON;
         } else if (fabs(g) <= (1e-12 * (1.0 + fabs(w)))) {
             converged = 1;
         } else {
-            lim = 10.0 * (1.0 + fabs(a[0]));
+            lim = 10.0 * (1.0 + fabs(a[j]));
             step = g / r[1];
             if (step > lim) {
                 step = lim;
@@ -2219,64 +2231,12 @@ static int newton1(const nonaffine_benchmark_real *s, nonaffine_benchmark_real *
             if (step < -lim) {
                 step = -lim;
             }
-            a[0] -= step;
+            a[j] -= step;
             ++it;
         }
     }
     if ((status == NONAFFINE_BENCHMARK_OK) && (converged == 0)) {
-        residual1(s, a, m, r);
-        g = r[0] - w;
-    }
-    if ((status == NONAFFINE_BENCHMARK_OK) && !(fabs(g) <= (1e-08 * (1.0 + fabs(w))))) {
-        status = NONAFFINE_BENCHMARK_NEWTON;
-    }
-    if ((status == NONAFFINE_BENCHMARK_OK) && (fabs(g) > *residual)) {
-        *residual = fabs(g);
-    }
-    return status;
-}
-
-/* Newton on G(a) = f_2(x_1..x_2, a) - w_2 for implicit step 2 (docs/control-law.md
- * section 4): step clipped to 10 (1 + |a|), stop at |G| <= tol (1 + |w|). */
-static int newton2(const nonaffine_benchmark_real *s, nonaffine_benchmark_real *a, nonaffine_benchmark_real *m, nonaffine_benchmark_real *residual)
-{
-    nonaffine_benchmark_real o[4];
-    nonaffine_benchmark_real r[2];
-    nonaffine_benchmark_real g = 0.0;
-    nonaffine_benchmark_real w;
-    nonaffine_benchmark_real lim;
-    nonaffine_benchmark_real step;
-    int it = 0;
-    int converged = 0;
-    int status = NONAFFINE_BENCHMARK_OK;
-
-    stage2(s, a, m, o, &m[54]);
-    w = o[0];
-    if (inside(&o[1], 2) == 0) {
-        status = NONAFFINE_BENCHMARK_CONSTRAINT;
-    }
-    while ((status == NONAFFINE_BENCHMARK_OK) && (converged == 0) && (it < 20)) {
-        residual2(s, a, m, r);
-        g = r[0] - w;
-        if (!isfinite(g) || !isfinite(r[1]) || (r[1] == 0.0)) {
-            status = NONAFFINE_BENCHMARK_NEWTON;
-        } else if (fabs(g) <= (1e-12 * (1.0 + fabs(w)))) {
-            converged = 1;
-        } else {
-            lim = 10.0 * (1.0 + fabs(a[1]));
-            step = g / r[1];
-            if (step > lim) {
-                step = lim;
-            }
-            if (step < -lim) {
-                step = -lim;
-            }
-            a[1] -= step;
-            ++it;
-        }
-    }
-    if ((status == NONAFFINE_BENCHMARK_OK) && (converged == 0)) {
-        residual2(s, a, m, r);
+        st->residual(s, a, m, r);
         g = r[0] - w;
     }
     if ((status == NONAFFINE_BENCHMARK_OK) && !(fabs(g) <= (1e-08 * (1.0 + fabs(w))))) {
@@ -2291,12 +2251,16 @@ static int newton2(const nonaffine_benchmark_real *s, nonaffine_benchmark_real *
 /* Every implicit step in turn; *residual = largest Newton residual. */
 static int solve(const nonaffine_benchmark_real *s, nonaffine_benchmark_real *a, nonaffine_benchmark_real *m, nonaffine_benchmark_real *residual)
 {
-    int status;
+    static const implicit_step implicit_steps[NONAFFINE_BENCHMARK_NA] = {
+        { stage1, residual1, 1, 0 },
+        { stage2, residual2, 2, 54 }
+    };
+    int j;
+    int status = NONAFFINE_BENCHMARK_OK;
 
     *residual = 0.0;
-    status = newton1(s, a, m, residual);
-    if (status == NONAFFINE_BENCHMARK_OK) {
-        status = newton2(s, a, m, residual);
+    for (j = 0; (j < NONAFFINE_BENCHMARK_NA) && (status == NONAFFINE_BENCHMARK_OK); ++j) {
+        status = newton(&implicit_steps[j], j, s, a, m, residual);
     }
     return status;
 }

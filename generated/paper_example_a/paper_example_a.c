@@ -2334,9 +2334,21 @@ static int inside(const paper_example_a_real *z, int count)
     return ok;
 }
 
-/* Newton on G(a) = f_1(x_1..x_1, a) - w_1 for implicit step 1 (docs/control-law.md
+/* An implicit step: its stage kernel (w_i, z_1..z_i and the values handed on in the memo m)
+ * and its residual kernel (f_i(x_1..x_i, a_i) and the slope in a_i). */
+typedef struct {
+    void (*stage)(const paper_example_a_real *s, const paper_example_a_real *a, const paper_example_a_real *m, paper_example_a_real *out,
+                  paper_example_a_real *mw);
+    void (*residual)(const paper_example_a_real *s, const paper_example_a_real *a, const paper_example_a_real *m,
+                     paper_example_a_real *out);
+    int index;   /* i: the stage also gives z_1..z_i */
+    int offset;  /* where the stage writes into m */
+} implicit_step;
+
+/* Newton on G(a) = f_i(x_1..x_i, a) - w_i for the j-th implicit step (docs/control-law.md
  * section 4): step clipped to 10 (1 + |a|), stop at |G| <= tol (1 + |w|). */
-static int newton1(const paper_example_a_real *s, paper_example_a_real *a, paper_example_a_real *m, paper_example_a_real *residual)
+static int newton(const implicit_step *st, int j, const paper_example_a_real *s, paper_example_a_real *a, paper_example_a_real *m,
+                  paper_example_a_real *residual)
 {
     paper_example_a_real o[4];
     paper_example_a_real r[2];
@@ -2348,20 +2360,20 @@ static int newton1(const paper_example_a_real *s, paper_example_a_real *a, paper
     int converged = 0;
     int status = PAPER_EXAMPLE_A_OK;
 
-    stage1(s, a, m, o, &m[0]);
+    st->stage(s, a, m, o, &m[st->offset]);
     w = o[0];
-    if (inside(&o[1], 1) == 0) {
+    if (inside(&o[1], st->index) == 0) {
         status = PAPER_EXAMPLE_A_CONSTRAINT;
     }
     while ((status == PAPER_EXAMPLE_A_OK) && (converged == 0) && (it < 20)) {
-        residual1(s, a, m, r);
+        st->residual(s, a, m, r);
         g = r[0] - w;
         if (!isfinite(g) || !isfinite(r[1]) || (r[1] == 0.0)) {
             status = PAPER_EXAMPLE_A_NEWTON;
         } else if (fabs(g) <= (1e-12 * (1.0 + fabs(w)))) {
             converged = 1;
         } else {
-            lim = 10.0 * (1.0 + fabs(a[0]));
+            lim = 10.0 * (1.0 + fabs(a[j]));
             step = g / r[1];
             if (step > lim) {
                 step = lim;
@@ -2369,64 +2381,12 @@ static int newton1(const paper_example_a_real *s, paper_example_a_real *a, paper
             if (step < -lim) {
                 step = -lim;
             }
-            a[0] -= step;
+            a[j] -= step;
             ++it;
         }
     }
     if ((status == PAPER_EXAMPLE_A_OK) && (converged == 0)) {
-        residual1(s, a, m, r);
-        g = r[0] - w;
-    }
-    if ((status == PAPER_EXAMPLE_A_OK) && !(fabs(g) <= (1e-08 * (1.0 + fabs(w))))) {
-        status = PAPER_EXAMPLE_A_NEWTON;
-    }
-    if ((status == PAPER_EXAMPLE_A_OK) && (fabs(g) > *residual)) {
-        *residual = fabs(g);
-    }
-    return status;
-}
-
-/* Newton on G(a) = f_2(x_1..x_2, a) - w_2 for implicit step 2 (docs/control-law.md
- * section 4): step clipped to 10 (1 + |a|), stop at |G| <= tol (1 + |w|). */
-static int newton2(const paper_example_a_real *s, paper_example_a_real *a, paper_example_a_real *m, paper_example_a_real *residual)
-{
-    paper_example_a_real o[4];
-    paper_example_a_real r[2];
-    paper_example_a_real g = 0.0;
-    paper_example_a_real w;
-    paper_example_a_real lim;
-    paper_example_a_real step;
-    int it = 0;
-    int converged = 0;
-    int status = PAPER_EXAMPLE_A_OK;
-
-    stage2(s, a, m, o, &m[54]);
-    w = o[0];
-    if (inside(&o[1], 2) == 0) {
-        status = PAPER_EXAMPLE_A_CONSTRAINT;
-    }
-    while ((status == PAPER_EXAMPLE_A_OK) && (converged == 0) && (it < 20)) {
-        residual2(s, a, m, r);
-        g = r[0] - w;
-        if (!isfinite(g) || !isfinite(r[1]) || (r[1] == 0.0)) {
-            status = PAPER_EXAMPLE_A_NEWTON;
-        } else if (fabs(g) <= (1e-12 * (1.0 + fabs(w)))) {
-            converged = 1;
-        } else {
-            lim = 10.0 * (1.0 + fabs(a[1]));
-            step = g / r[1];
-            if (step > lim) {
-                step = lim;
-            }
-            if (step < -lim) {
-                step = -lim;
-            }
-            a[1] -= step;
-            ++it;
-        }
-    }
-    if ((status == PAPER_EXAMPLE_A_OK) && (converged == 0)) {
-        residual2(s, a, m, r);
+        st->residual(s, a, m, r);
         g = r[0] - w;
     }
     if ((status == PAPER_EXAMPLE_A_OK) && !(fabs(g) <= (1e-08 * (1.0 + fabs(w))))) {
@@ -2441,12 +2401,16 @@ static int newton2(const paper_example_a_real *s, paper_example_a_real *a, paper
 /* Every implicit step in turn; *residual = largest Newton residual. */
 static int solve(const paper_example_a_real *s, paper_example_a_real *a, paper_example_a_real *m, paper_example_a_real *residual)
 {
-    int status;
+    static const implicit_step implicit_steps[PAPER_EXAMPLE_A_NA] = {
+        { stage1, residual1, 1, 0 },
+        { stage2, residual2, 2, 54 }
+    };
+    int j;
+    int status = PAPER_EXAMPLE_A_OK;
 
     *residual = 0.0;
-    status = newton1(s, a, m, residual);
-    if (status == PAPER_EXAMPLE_A_OK) {
-        status = newton2(s, a, m, residual);
+    for (j = 0; (j < PAPER_EXAMPLE_A_NA) && (status == PAPER_EXAMPLE_A_OK); ++j) {
+        status = newton(&implicit_steps[j], j, s, a, m, residual);
     }
     return status;
 }
