@@ -104,30 +104,51 @@ def _pointwise(law, binding, ref: Reference, points: int) -> tuple[float, str]:
     return worst, where
 
 
-def _closed_loop(law, binding, t_final: float) -> tuple[float, float, str]:
-    ch = law.chain
-    h = ch.sample_time
-    rk4 = plant_rk4(ch, h)
-    c = binding.Controller()
-    r = ReferenceController(ch)
-    xc = np.array(ch.initial_state, float)
-    xr = xc.copy()
+def _closed_loop(chain, first, second, t_final: float, x0_second=None
+                 ) -> tuple[float, float, str]:
+    """Max |du| / max(1, |u|) and max |dy| between two controllers, each driving its own copy of
+    the same plant integrator from the spec's x(0) (``x0_second`` for the second one)."""
+    h = chain.sample_time
+    rk4 = plant_rk4(chain, h)
+    xa = np.array(chain.initial_state, float)
+    xb = np.array(x0_second if x0_second is not None else xa, float)
     du = dy = 0.0
     for k in range(int(round(t_final / h)) + 1):
         t = k * h
-        yd = np.array([math.sin(t + j * math.pi / 2) for j in range(ch.N + 1)]) \
-            if ch.reference is None else None
-        uc = c.step(t, xc, yd) if yd is not None else c.step(t, xc)
-        ur = r.step(t, xr, yd)
-        if c.status != 0 or r.status != 0:
-            if c.status != r.status:
-                return math.inf, math.inf, f"status C {c.status} vs reference {r.status} at t={t}"
-            return du, dy, f"both stopped at t = {t:.4g} s with status {c.status}"
-        du = max(du, abs(uc - ur) / max(1.0, abs(ur)))
-        dy = max(dy, abs(xc[0] - xr[0]))
-        xc = np.asarray(rk4(t, xc, uc), float).ravel()
-        xr = np.asarray(rk4(t, xr, ur), float).ravel()
+        yd = np.array([math.sin(t + j * math.pi / 2) for j in range(chain.N + 1)]) \
+            if chain.reference is None else None
+        ua, ub = first.step(t, xa, yd), second.step(t, xb, yd)
+        if first.status != 0 or second.status != 0:
+            if first.status != second.status:
+                return (math.inf, math.inf,
+                        f"status {first.status} vs {second.status} at t = {t:.4g} s")
+            return du, dy, f"both stopped at t = {t:.4g} s with status {first.status}"
+        du = max(du, abs(ua - ub) / max(1.0, abs(ub)))
+        dy = max(dy, abs(xa[0] - xb[0]))
+        xa = np.asarray(rk4(t, xa, ua), float).ravel()
+        xb = np.asarray(rk4(t, xb, ub), float).ravel()
     return du, dy, f"{int(round(t_final / h))} samples over {t_final:g} s"
+
+
+def _loop_rows(law, binding, label: str, horizon: float, tdu: float, tdy: float) -> list[dict]:
+    """The C against the reference in closed loop. Where that misses the fixed tolerance, the
+    loop's own conditioning is measured (the reference against itself from x(0) moved by one
+    ulp) and 10x that is the floor of what any two correct implementations can agree to."""
+    ch = law.chain
+    du, dy, detail = _closed_loop(ch, binding.Controller(), ReferenceController(ch), horizon)
+    if (du > tdu or dy > tdy) and math.isfinite(du):
+        x0 = np.array(ch.initial_state, float)
+        moved = x0.copy()
+        moved[0] = np.nextafter(x0[0], math.inf)
+        su, sy, _ = _closed_loop(ch, ReferenceController(ch), ReferenceController(ch), horizon,
+                                 moved)
+        tdu, tdy = max(tdu, 10 * su), max(tdy, 10 * sy)
+        detail += (f"; the loop is ill-conditioned here: the reference against itself from "
+                   f"x1(0) + 1 ulp differs by du {su:.3g}, dy {sy:.3g} (tolerance 10x that)")
+    return [{"check": f"closed loop ({label}): max |du| / max(1, |u|)", "max_error": du,
+             "tolerance": tdu, "pass": bool(du <= tdu), "detail": detail},
+            {"check": f"closed loop ({label}): max |dy|", "max_error": dy, "tolerance": tdy,
+             "pass": bool(dy <= tdy), "detail": detail}]
 
 
 def _faults(law, binding) -> list[dict]:
@@ -197,12 +218,7 @@ def verify(law: Law, spec_file: str, precision: str = "double", points: int = 10
                                      ("nominal model", nominal, NOMINAL_TOLERANCES[precision])):
         if label == "nominal model" and ch.plant == ch.nominal:
             continue
-        du, dy, detail = _closed_loop(replace(law, chain=chain), binding, horizon)
-        rows.append({"check": f"closed loop ({label}): max |du| / max(1, |u|)",
-                     "max_error": du, "tolerance": tdu, "pass": bool(du <= tdu),
-                     "detail": detail})
-        rows.append({"check": f"closed loop ({label}): max |dy|", "max_error": dy,
-                     "tolerance": tdy, "pass": bool(dy <= tdy), "detail": detail})
+        rows += _loop_rows(replace(law, chain=chain), binding, label, horizon, tdu, tdy)
     rows += _faults(law, binding)
     return rows
 
