@@ -8,6 +8,7 @@ its own numbers), so they carry no behaviour beyond structure.
 
 from __future__ import annotations
 
+import operator
 from dataclasses import dataclass, field
 
 #: Functions the spec language knows, with their arity.
@@ -23,6 +24,10 @@ NONSMOOTH = frozenset({"abs", "sign", "min", "max"})
 
 #: Binary operators; ``^`` is the power.
 BINARY_OPS = ("+", "-", "*", "/", "^")
+
+#: The arithmetic operators as functions, for evaluators over any number type (``^`` is left to
+#: each evaluator: its power has backend-specific rules for negative bases).
+ARITHMETIC = {"+": operator.add, "-": operator.sub, "*": operator.mul, "/": operator.truediv}
 
 
 @dataclass(frozen=True)

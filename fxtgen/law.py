@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from fractions import Fraction
+from functools import cache
 
 import casadi as ca
 import numpy as np
@@ -55,6 +56,7 @@ def spow(s: Series, a: float, eps: float | None, n: int) -> Series:
     return J.select(small, (eps ** a) * (poly * u), raw)
 
 
+@cache
 def _tanh_ratio_coefficients(terms: int) -> list[float]:
     """Power series of tanh(x)/x = sum_n c_n x^(2n): c_n = 4^(n+1)(4^(n+1)-1) B_(2n+2)/(2n+2)!."""
     bern = [Fraction(0)] * (2 * terms + 3)

@@ -18,7 +18,7 @@ from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
 from .errors import SpecError
-from .expr import FUNCTIONS, Binary, Call, Expr, Neg, Num, Var, to_text
+from .expr import ARITHMETIC, FUNCTIONS, Binary, Call, Expr, Neg, Num, Var, to_text
 from .problem import Where
 
 _NUMBER = re.compile(r"(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
@@ -305,15 +305,7 @@ def _value(e: Expr) -> float:
         return -_value(e.operand)
     if isinstance(e, Binary):
         a, b = _value(e.left), _value(e.right)
-        if e.op == "+":
-            return a + b
-        if e.op == "-":
-            return a - b
-        if e.op == "*":
-            return a * b
-        if e.op == "/":
-            return a / b
-        return math.pow(a, b)
+        return math.pow(a, b) if e.op == "^" else ARITHMETIC[e.op](a, b)
     return float(_MATH[e.fn](*(_value(a) for a in e.args)))
 
 

@@ -6,7 +6,7 @@ from collections.abc import Mapping
 
 import casadi as ca
 
-from .expr import Binary, Call, Expr, Neg, Num, Var
+from .expr import ARITHMETIC, Binary, Call, Expr, Neg, Num, Var
 
 _SX_FUNCTIONS = {
     "sin": ca.sin, "cos": ca.cos, "tan": ca.tan, "exp": ca.exp, "log": ca.log,
@@ -26,15 +26,7 @@ def to_sx(e: Expr, env: Mapping[str, ca.SX | float]) -> ca.SX:
         return -to_sx(e.operand, env)
     if isinstance(e, Binary):
         a, b = to_sx(e.left, env), to_sx(e.right, env)
-        if e.op == "+":
-            return a + b
-        if e.op == "-":
-            return a - b
-        if e.op == "*":
-            return a * b
-        if e.op == "/":
-            return a / b
-        return a ** b
+        return a ** b if e.op == "^" else ARITHMETIC[e.op](a, b)
     return _SX_FUNCTIONS[e.fn](*(to_sx(a, env) for a in e.args))
 
 
