@@ -110,10 +110,9 @@ def analyze(spec: Spec) -> Analysis:
             raise SpecError(_where(spec, key), f"g_{i} = d f_{i}/d {nx} is identically zero: "
                             f"{nx} does not enter d{states[i - 1]}/dt, so the chain breaks")
         args = states[:i] + [nx]
-        pts = _sample_box(np.array([ranges[states.index(a)] if a in states else ranges[-1]
-                                    for a in args])[:, 0],
-                          np.array([ranges[states.index(a)] if a in states else ranges[-1]
-                                    for a in args])[:, 1], BOX_SAMPLES)
+        bounds = np.array([ranges[states.index(a)] if a in states else ranges[-1]
+                           for a in args])
+        pts = _sample_box(bounds[:, 0], bounds[:, 1], BOX_SAMPLES)
         gf = ca.Function("g", [ca.vertcat(*[syms[a] for a in args])], [g])
         vals = np.asarray(gf.map(pts.shape[0])(pts.T)).ravel()
         lo_k, hi_k = int(np.argmin(vals)), int(np.argmax(vals))

@@ -16,7 +16,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from fractions import Fraction
-from functools import cache
+from functools import cache, cached_property
 
 import casadi as ca
 import numpy as np
@@ -147,6 +147,11 @@ class Law:
     def N(self) -> int:
         return self.chain.N
 
+    @cached_property
+    def kb(self) -> np.ndarray:
+        """kb_1..kb_N (eq. 5)."""
+        return np.array([st.kb for st in self.chain.steps])
+
     def state_vector(self, t: float, X, theta, yd=None, filt=None) -> np.ndarray:
         parts = [[t], X, theta]
         if self.chain.reference is None:
@@ -195,8 +200,7 @@ class Law:
             vals = np.asarray(vals, dtype=float).ravel()
             m[self.memo_offsets[j]:self.memo_offsets[j] + vals.size] = vals
             w, z = o[0], o[1:]
-            kb = np.array([st.kb for st in ch.steps[:len(z)]])
-            if not np.all(np.abs(z) < kb):
+            if not np.all(np.abs(z) < self.kb[:z.size]):
                 return STATUS_CONSTRAINT, a, worst, z, m
             g = math.inf
             for _ in range(ch.newton_max_iter):
@@ -225,8 +229,7 @@ class Law:
         result = {"status": status, "a": a, "residual": residual}
         if status == STATUS_OK:
             result.update(self.split_output(self.output(s, a, m)))
-            kb = np.array([st.kb for st in self.chain.steps])
-            if not np.all(np.abs(result["z"]) < kb):
+            if not np.all(np.abs(result["z"]) < self.kb):
                 result["status"] = STATUS_CONSTRAINT
         return result
 
