@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
+from . import __version__, progress
 from .errors import FxtError
 
 
@@ -169,6 +170,9 @@ def cmd_pil(args) -> int:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="fxtgen", description=__doc__)
+    ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
+    ap.add_argument("-q", "--quiet", action="store_true",
+                    help="no progress bars (they go to stderr, and only on a terminal)")
     sub = ap.add_subparsers(dest="command", required=True)
     p = sub.add_parser("check", help="analyse a spec: chain, feasibility, bounds")
     p.add_argument("spec")
@@ -229,6 +233,7 @@ def main(argv: list[str] | None = None) -> int:
     p.set_defaults(func=cmd_pil)
 
     args = ap.parse_args(argv)
+    progress.set_quiet(args.quiet)
     try:
         with np.errstate(all="ignore"):
             return args.func(args)
