@@ -1,7 +1,9 @@
-"""The adaptive fixed-time NN backstepping chain, derived in CasADi (docs/control-law.md).
+"""The backstepping chain, derived in CasADi (docs/control-law.md).
 
-:func:`derive` turns a :class:`~fxtgen.problem.Chain` into a :class:`Law`: a handful of SX
-Functions (kernels) with one calling convention, ``kernel(s, a)``:
+The chain is shared by every law family (:mod:`fxtgen.laws`); a family supplies the per-step
+hook (:class:`StepInput` -> :class:`StepTerms`). :func:`derive` turns a
+:class:`~fxtgen.problem.Chain` into a :class:`Law`: a handful of SX Functions (kernels) with one
+calling convention, ``kernel(s, a)``:
 
 - ``s`` the augmented state ``(t, X_1..X_N, theta_1..theta_N[, yd_0..yd_N][, af_2, afd_2, ..])``
 - ``a`` the Newton solutions of the implicit steps (in step order),
@@ -14,119 +16,44 @@ alpha). The same kernels are evaluated from Python (:meth:`Law.evaluate`) and pr
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
-from fractions import Fraction
-from functools import cache, cached_property
+from functools import cached_property, partial
 
 import casadi as ca
 import numpy as np
 
 from . import jets as J
 from .jets import Series
+from .laws import symbolic_terms
 from .problem import Chain, Step
 from .symbolic import to_sx
 
 STATUS_OK, STATUS_NONFINITE, STATUS_CONSTRAINT, STATUS_NEWTON = 0, 1, 2, 3
 NEWTON_FAIL = 1e-8          # |G| <= NEWTON_FAIL (1 + |w|) after the last iteration
-TANH_RATIO_SWITCH = 0.5     # |zeta| below which tanh(zeta)/zeta uses its power series
 
 
-# ---------------------------------------------------------------- building blocks (section 2)
-def patch_coefficients(a: float, n: int) -> np.ndarray:
-    """b_0..b_{n-1} of the odd polynomial of degree 2n-1 matching s^a at s = eps (section 4)."""
-    def ff(x: float, j: int) -> float:
-        return math.prod(x - r for r in range(j))
-    mat = np.array([[ff(2 * m + 1, j) for m in range(n)] for j in range(n)])
-    return np.linalg.solve(mat, np.array([ff(a, j) for j in range(n)]))
+# ---------------------------------------------------------------- the per-step hook
+@dataclass
+class StepInput:
+    """What the chain hands a law family at step i (docs/control-law.md section 2)."""
+
+    step: Step
+    z: Series                           # z_i = x_i - alpha_{i-1} (eq. 4)
+    xs: list[Series]                    # x_1..x_N along the nominal flow
+    yd: Series
+    theta: J.Flow | None                # theta_i (the family sets its rhs), None if not adaptive
+    gbar: Callable[[], Series] | None   # secant slope of f_{i-1} in x_i (None at i = 1)
+    prev: object                        # the family's carry from step i-1 (None at i = 1)
 
 
-def spow(s: Series, a: float, eps: float | None, n: int) -> Series:
-    """S_a(s) = sign(s)|s|^a, patched by the odd polynomial inside |s| < eps when eps is set."""
-    if eps is None:
-        return J.step_const(ca.sign, s) * J.powc(J.fabs(s), a)
-    small = J.step_const(lambda v: ca.fabs(v) < eps, s)
-    safe = J.select(small, J.constant(eps), s)
-    raw = J.step_const(ca.sign, safe) * J.powc(J.fabs(safe), a)
-    u = s * (1.0 / eps)
-    u2 = u * u
-    b = patch_coefficients(a, n)
-    poly: Series = J.constant(float(b[-1]))
-    for bm in b[-2::-1]:
-        poly = poly * u2 + float(bm)
-    return J.select(small, (eps ** a) * (poly * u), raw)
+@dataclass
+class StepTerms:
+    """A family's answer at step i."""
 
-
-@cache
-def _tanh_ratio_coefficients(terms: int) -> list[float]:
-    """Power series of tanh(x)/x = sum_n c_n x^(2n): c_n = 4^(n+1)(4^(n+1)-1) B_(2n+2)/(2n+2)!."""
-    bern = [Fraction(0)] * (2 * terms + 3)
-    a = [Fraction(0)] * (2 * terms + 3)
-    for m in range(2 * terms + 3):          # Akiyama-Tanigawa: B_m (B_1 = +1/2)
-        a[m] = Fraction(1, m + 1)
-        for j in range(m, 0, -1):
-            a[j - 1] = j * (a[j - 1] - a[j])
-        bern[m] = a[0]
-    return [float(4 ** (n + 1) * (4 ** (n + 1) - 1) * bern[2 * n + 2]
-                  / math.factorial(2 * n + 2)) for n in range(terms)]
-
-
-def tanh_ratio(zeta: Series, n: int) -> Series:
-    """T(zeta) = tanh(zeta)/zeta, smooth through 0 (coupling term, section 2)."""
-    small = J.step_const(lambda v: ca.fabs(v) < TANH_RATIO_SWITCH, zeta)
-    safe = J.select(small, J.constant(TANH_RATIO_SWITCH), zeta)
-    z2 = zeta * zeta
-    coefs = _tanh_ratio_coefficients(16 + 2 * n)
-    poly: Series = J.constant(coefs[-1])
-    for c in coefs[-2::-1]:
-        poly = poly * z2 + c
-    return J.select(small, poly, J.tanh(safe) / safe)
-
-
-def ramp(ts: Series, duration: float) -> Series:
-    """R(t): C-infinity rise from 0 at t = 0 to 1 at t = duration (section 2)."""
-    if duration == 0:
-        return J.constant(1.0)
-    tau = ts * (1.0 / duration)
-    inside = J.step_const(lambda v: ca.logic_and(v > 0, v < 1), tau)
-    safe = J.select(inside, tau, J.constant(0.5))
-    e0 = J.exp(-1.0 / safe)
-    e1 = J.exp(-1.0 / (1.0 - safe))
-    outside = J.step_const(lambda v: ca.if_else(v >= 1, 1.0, 0.0), tau)
-    return J.select(inside, e0 / (e0 + e1), outside)
-
-
-def rbf_energy(step: Step, features: list[Series]) -> Series:
-    """P_i = ||Psi_i||^2 = sum_c exp(-2 |Z_i - c|^2 / b^2), factorised on a tensor grid."""
-    g = -2.0 / step.width ** 2
-    if step.grid is not None:
-        total: Series | None = None
-        for zd, nodes in zip(features, step.grid, strict=True):
-            dim: Series = J.constant(0.0)
-            for c in nodes:
-                d = zd - c
-                dim = dim + J.exp(g * (d * d))
-            total = dim if total is None else total * dim
-        return total
-    total = J.constant(0.0)
-    for centre in step.centres:
-        dist: Series = J.constant(0.0)
-        for zd, c in zip(features, centre, strict=True):
-            d = zd - c
-            dist = dist + d * d
-        total = total + J.exp(g * dist)
-    return total
-
-
-def robust_terms(step: Step, zeta: Series, theta: Series, energy: Series):
-    """(r_i, phi_i) of the robust option (section 2)."""
-    if step.robust == "young":
-        c = 1.0 / (2.0 * step.a ** 2)
-        return zeta * theta * energy * c, zeta * zeta * energy * c
-    norm = J.sqrt(energy)
-    if step.robust == "sign":
-        return J.step_const(ca.sign, zeta) * theta * norm, J.fabs(zeta) * norm
-    th = J.tanh(zeta * norm * (1.0 / step.eps))
-    return theta * norm * th, zeta * norm * th
+    v: Series        # w_i = alpha_{i-1}' + v_i (alpha_i = v_i under compensation `none`)
+    zeta: Series     # reported as zeta_i
+    carry: object    # handed to step i+1 as StepInput.prev
 
 
 # --------------------------------------------------------------------------- the law
@@ -280,7 +207,7 @@ def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, s, a) -> Law:
     fns = [_step_function(chain, st) for st in chain.steps]
     for j in range(N - 1):                      # x_j' = f_j(x_1..x_{j+1}): the nominal flow
         xs[j].rhs = J.interpret(fns[j], xs[:j + 2])[0]
-    mu_ramp = ramp(ts, chain.ramp)
+    terms = symbolic_terms(chain.law)(chain, ts)
 
     alphas: list[Series] = []
     stage_out: dict[int, ca.SX] = {}
@@ -288,32 +215,17 @@ def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, s, a) -> Law:
     ws: dict[int, Series] = {}
     zs: list[Series] = []
     zetas: list[Series] = []
-    m_invs: list[Series] = []
+    carry = None
     for step in chain.steps:
         i = step.index
-        n_patch = N if step.patched else 0
-        eps_s = chain.nonsingular_eps if step.patched else None
         alpha_prev = yd if i == 1 else alphas[-1]
         z = xs[i - 1] - alpha_prev
-        zeta = J.atanh(z * (1.0 / step.kb))
-        m_inv = (step.kb ** 2 - z * z) * (1.0 / step.kb)
-        features = [xs[j] for j in range(min(i, chain.n))] + [yd]
-        r, phi = robust_terms(step, zeta, thetas[i - 1], rbf_energy(step, features))
-        if i == 1:
-            c: Series | float = 0.0
-        elif chain.coupling == "paper":
-            c = zetas[-1]
-        else:
-            c = (_secant_slope(chain, fns[i - 2], xs[:i - 1], alpha_prev, z, chain.steps[i - 2])
-                 * zetas[-1] / m_invs[-1] * (step.kb * tanh_ratio(zeta, N)))
-        nu = (-step.k * zeta - step.kp * spow(zeta, chain.p, eps_s, n_patch)
-              - step.kq * spow(zeta, chain.q, eps_s, n_patch) - c - r)
-        th = thetas[i - 1]
-        thetas[i - 1].rhs = (step.mu * mu_ramp) * (
-            phi - step.rho_p * spow(th, chain.p, eps_s, n_patch)
-            - step.rho_q * spow(th, chain.q, eps_s, n_patch))
+        gbar = None if i == 1 else partial(_secant_slope, chain, fns[i - 2], xs[:i - 1],
+                                           alpha_prev, z, chain.steps[i - 2])
+        out_i = terms.step(StepInput(step, z, xs, yd, thetas[i - 1], gbar, carry))
+        zeta, carry = out_i.zeta, out_i.carry
         if chain.compensation == "none":
-            alpha = nu * m_inv
+            alpha = out_i.v
         else:
             if chain.compensation == "model":
                 lead = J.derivative(alpha_prev)
@@ -321,7 +233,7 @@ def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, s, a) -> Law:
                 lead = J.constant(J.derivative(yd)[0])
             else:
                 lead = J.constant(filt[2 * (i - 2) + 1])
-            w = lead + nu * m_inv
+            w = lead + out_i.v
             ws[i] = w
             if step.affine:
                 vals = J.interpret(fns[i - 1], xs[:i] + [J.constant(0.0)])
@@ -340,7 +252,6 @@ def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, s, a) -> Law:
         alphas.append(alpha)
         zs.append(z)
         zetas.append(zeta)
-        m_invs.append(m_inv)
 
     filter_dot = []
     if filt is not None:

@@ -113,6 +113,7 @@ class Chain:
     filter_omega: float
     filter_damping: float
     box: dict[str, tuple[float, float]]
+    law: str = "fxt"                       # law family (fxtgen.laws.FAMILIES)
 
     @property
     def N(self) -> int:

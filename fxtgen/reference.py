@@ -46,21 +46,18 @@ import functools
 import math
 import operator
 from dataclasses import dataclass, field
-from fractions import Fraction
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from .expr import Binary, Call, Expr, Neg, Num, Var, names
+from .laws import reference_terms
 from .problem import Chain, Step
 
 STATUS_OK = 0
 STATUS_NONFINITE = 1
 STATUS_CONSTRAINT = 2
 STATUS_NEWTON = 3
-
-#: A grid with more centres than this uses the factorised RBF sum (docs section 2).
-PLAIN_RBF_LIMIT = 20000
 
 
 # ---------------------------------------------------------------------------------------------
@@ -712,90 +709,6 @@ def diff(e: Expr, x: str) -> Expr:
 
 
 # ---------------------------------------------------------------------------------------------
-# Pieces of the law (docs section 2)
-# ---------------------------------------------------------------------------------------------
-
-
-def _falling(x: float, j: int) -> float:
-    """ff(x, j) = x (x-1) .. (x-j+1), ff(x, 0) = 1."""
-    out = 1.0
-    for m in range(j):
-        out *= x - m
-    return out
-
-
-def patch_coefficients(a: float, N: int) -> np.ndarray:
-    """b_0..b_{N-1} of P_a(s) = e^a sum_m b_m (s/e)^(2m+1) (docs section 2, "Fractional powers"):
-    sum_m b_m ff(2m+1, j) = ff(a, j), j = 0..N-1."""
-    A = np.array([[_falling(2 * m + 1, j) for m in range(N)] for j in range(N)])
-    rhs = np.array([_falling(a, j) for j in range(N)])
-    return np.linalg.solve(A, rhs)
-
-
-def spow(s: Series, a: float) -> Series:
-    """S_a(s) = sign(s) |s|^a, raw. At s_0 = 0 the value is 0 and the derivatives are NaN
-    (undefined) unless s is constant."""
-    s0 = float(s.co[0])
-    if s0 > 0.0:
-        return s ** a
-    if s0 < 0.0:
-        return -((-s) ** a)
-    out = np.zeros(len(s))
-    if not s.is_constant():
-        out[1:] = np.nan
-    return Series(out)
-
-
-def patched_spow(s: Series, a: float, e: float, b: np.ndarray) -> Series:
-    """S_a with the odd polynomial P_a inside |s| < e (raw branch at |s| = e)."""
-    if not abs(float(s.co[0])) < e:
-        return spow(s, a)
-    u = s / e
-    return u * _horner(b, u * u) * (e ** a)  # polynomial in u^2
-
-
-def _bernoulli_numbers(n: int) -> list[Fraction]:
-    """B_0..B_n from sum_{k=0..m} C(m+1, k) B_k = 0 (m >= 1), B_0 = 1."""
-    B = [Fraction(1)]
-    for m in range(1, n + 1):
-        B.append(-sum(math.comb(m + 1, k) * B[k] for k in range(m)) / (m + 1))
-    return B
-
-
-#: T(s) = tanh(s)/s = sum_j T_j s^(2j),  T_j = 2^(2n) (2^(2n) - 1) B_(2n) / (2n)!,  n = j + 1.
-_B = _bernoulli_numbers(60)
-_T_COEFFS = [float(2 ** (2 * n) * (2 ** (2 * n) - 1) * _B[2 * n] / math.factorial(2 * n))
-             for n in range(1, 31)]
-#: Below this |s| the series of T is used: tanh(s)/s by series division would lose ~|s|^-k
-#: relative accuracy in the k-th coefficient. Truncation error at 0.5 is below 1e-16.
-_T_SERIES_BELOW = 0.5
-
-
-def tanh_over(s: Series) -> Series:
-    """T(s) = tanh(s)/s, T(0) = 1 (the z_i/zeta_i factor of the exact coupling, / kb_i)."""
-    if abs(float(s.co[0])) >= _T_SERIES_BELOW:
-        return tanh(s) / s
-    return _horner(_T_COEFFS, s * s)  # series in s^2
-
-
-def ramp_series(t: Series, ramp: float) -> Series:
-    """R(t) (docs section 2, "Ramp"): 1 if ramp = 0, else E(tau)/(E(tau) + E(1-tau)),
-    tau = t/ramp, E(x) = exp(-1/x), flat 0 for tau <= 0 and 1 for tau >= 1."""
-    n = len(t)
-    if ramp == 0.0:
-        return Series.constant(1.0, n)
-    tau = t / ramp
-    tau0 = float(tau.co[0])
-    if tau0 <= 0.0:
-        return Series.constant(0.0, n)
-    if tau0 >= 1.0:
-        return Series.constant(1.0, n)
-    e1 = exp(-1.0 / tau)
-    e2 = exp(-1.0 / (1.0 - tau))
-    return e1 / (e1 + e2)
-
-
-# ---------------------------------------------------------------------------------------------
 # The reference
 # ---------------------------------------------------------------------------------------------
 
@@ -824,6 +737,33 @@ class Evaluation:
     newton_iters: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
 
 
+@dataclass
+class StepInput:
+    """What the chain hands a law family at step i (docs section 2, fxtgen.laws)."""
+
+    step: Step
+    z: Series                           # z_i = x_i - alpha_{i-1}
+    features: dict[str, Series]         # x_1..x_N and yd, by name
+    theta: float                        # theta_i at the sample (0 when not adaptive)
+    gbar: object                        # () -> secant slope of f_{i-1} in x_i; None at i = 1
+    prev: object                        # the family's carry from step i-1 (None at i = 1)
+
+
+@dataclass
+class StepTerms:
+    """A family's answer at step i: v_i with w_i = alpha_{i-1}' + v_i (alpha_i = v_i under
+    compensation `none`), the reported zeta_i, theta_i' (None when not adaptive), the values of
+    r_i, c_i, nu_i for Evaluation, and what step i+1 gets as ``prev``."""
+
+    v: Series
+    zeta: Series
+    theta_dot: float | None
+    r: float
+    c: float
+    nu: float
+    carry: object
+
+
 def _finite(*values) -> bool:
     """Every entry of every value (numbers, arrays, lists) is finite."""
     return all(map(math.isfinite,
@@ -847,13 +787,10 @@ class Reference:
         self._f_value = [compile_expr(st.f, VALUES) for st in chain.steps]
         self._g_value = [compile_expr(d, VALUES) for d in self._dfdnext]
         self._yd = None if chain.reference is None else compile_expr(chain.reference)
-        eps = chain.nonsingular_eps
-        self._patch = ({} if eps is None else
-                       {chain.p: patch_coefficients(chain.p, self.N),
-                        chain.q: patch_coefficients(chain.q, self.N)})
         s, w = np.polynomial.legendre.leggauss(chain.quad_nodes)
         self._quad = ((s + 1.0) / 2.0, w / 2.0)  # Gauss-Legendre on [0, 1]
-        self._rbf = [self._rbf_setup(st) for st in chain.steps]
+        #: the law family's step terms (fxtgen.laws): nu_i, zeta_i, theta_i', ...
+        self.terms = reference_terms(chain.law)(chain)
 
     # reference ---------------------------------------------------------------------------------
     def _yd_series(self, t: float, yd: ArrayLike | None) -> Series:
@@ -873,95 +810,6 @@ class Reference:
             raise ValueError("reference: the chain has `reference: input`")
         with np.errstate(all="ignore"):
             return self._yd_series(t, None).derivatives()
-
-    # RBF -----------------------------------------------------------------------------------------
-    @staticmethod
-    def _rbf_setup(st: Step):
-        if st.centres is not None:
-            return ("plain", np.array(st.centres, dtype=float).reshape(len(st.centres), -1))
-        if st.grid is not None:
-            count = int(np.prod([len(g) for g in st.grid]))
-            if count <= PLAIN_RBF_LIMIT:
-                mesh = np.meshgrid(*[np.asarray(g, dtype=float) for g in st.grid], indexing="ij")
-                return ("plain", np.stack([m.ravel() for m in mesh], axis=1))
-            return ("factorised", [np.asarray(g, dtype=float) for g in st.grid])
-        return None
-
-    def _rbf_P(self, i: int, Z: list[Series]) -> Series | None:
-        """P_i = sum over centres c of exp(-2 |Z_i - c|^2 / b_i^2) (= ||Psi_i||^2)."""
-        setup = self._rbf[i]
-        if setup is None:
-            return None
-        kind, data = setup
-        scale = -2.0 / self.chain.steps[i].width ** 2
-        n = min(len(z) for z in Z)
-
-        def squared_offsets(z: Series, nodes: np.ndarray) -> list:
-            """(z - node)^2 order by order, batch over the nodes (only c_0 of z - node
-            depends on the node)."""
-            dz = z.co[:n]
-            dz[0] = dz[0] - nodes
-            return _cauchy(dz, dz, n)
-
-        def summed_exp(sq: list) -> Series:  # sum over the batch of exp(scale sq)
-            return Series(exp(Series._of([x * scale for x in sq])).c.sum(axis=0))
-
-        if kind == "plain":  # the plain sum over all centres
-            sq = None
-            for d, z in enumerate(Z):
-                dz2 = squared_offsets(z, data[:, d])
-                sq = dz2 if sq is None else [a + b for a, b in zip(sq, dz2, strict=True)]
-            return summed_exp(sq)
-        P = None  # factorised: prod_d sum_j exp(-2 (Z_d - g_dj)^2 / b^2)
-        for d, z in enumerate(Z):
-            factor = summed_exp(squared_offsets(z, data[d]))
-            P = factor if P is None else P * factor
-        return P
-
-    # small pieces ------------------------------------------------------------------------------
-    def _S(self, st: Step, s: Series, a: float) -> Series:
-        """S_a at step st: patched at patched steps (docs section 2), raw otherwise."""
-        if st.patched and self.chain.nonsingular_eps is not None:
-            return patched_spow(s, a, self.chain.nonsingular_eps, self._patch[a])
-        return spow(s, a)
-
-    def _robust(self, st: Step, zeta: Series, psi: Series | None):
-        """(phi_i, theta_i -> r_i) by the robust option (docs section 2). phi_i does not
-        depend on theta_i (whose adaptive law it drives); r_i does."""
-        if psi is None:  # no centres: no NN term
-            zero = Series.constant(0.0, len(zeta))
-            return zero, lambda theta: zero
-        if st.robust == "tanh":
-            th = tanh(zeta * psi / st.eps)
-            return zeta * psi * th, lambda theta: theta * psi * th
-        if st.robust == "young":
-            P = psi * psi
-            return (zeta * zeta * P / (2.0 * st.a ** 2),
-                    lambda theta: zeta * theta * P / (2.0 * st.a ** 2))
-        if st.robust == "sign":
-            return abs_(zeta) * psi, lambda theta: sign(zeta) * theta * psi
-        raise ValueError(f"reference: unknown robust option {st.robust!r}")
-
-    def _theta_rhs(self, st: Step, theta: Series, phi: Series, R: Series) -> Series:
-        """theta_i' = mu_i R(t) (phi_i - rho_p,i S_p(theta_i) - rho_q,i S_q(theta_i))
-        (eq. 19, 39, 58)."""
-        ch = self.chain
-        return st.mu * R * (phi - st.rho_p * self._S(st, theta, ch.p)
-                            - st.rho_q * self._S(st, theta, ch.q))
-
-    def _theta_series(self, st: Step, theta0: float, phi: Series, R: Series
-                      ) -> tuple[Series, float]:
-        """theta_i(t0 + tau) by the Taylor method on its adaptive law, with as many
-        coefficients as phi_i (what r_i needs), and theta_i'(t0) (the value of the first
-        right-hand side)."""
-        th = Series._of([float(theta0)])
-        rhs = self._theta_rhs(st, th, phi.truncate(1), R)
-        theta_dot = float(rhs.co[0])
-        for k in range(1, len(phi)):  # coefficient k = (rhs)_{k-1} / k, needs th up to k-1
-            if k > 1:
-                rhs = self._theta_rhs(st, th, phi.truncate(k), R)
-            th = Series._of(th.co + [rhs.co[k - 1] / k])
-        return th, theta_dot
 
     def _state_series(self, X: np.ndarray) -> list[Series]:
         """x_1..x_N along x_j' = f_j(x_1..x_{j+1}) (Taylor method; x_j gets N - j + 1
@@ -1067,7 +915,7 @@ class Reference:
     def _evaluate(self, t, X, theta, yd, filt, warm, status) -> Evaluation:
         ch, N, steps = self.chain, self.N, self.chain.steps
         yds = self._yd_series(t, yd)
-        R = ramp_series(Series.variable(t, N + 1), ch.ramp)
+        step_terms = self.terms.sample(t)
         xs = self._state_series(X)
         env = dict(zip(self.names, xs, strict=True))
         features = dict(env, yd=yds)
@@ -1075,45 +923,26 @@ class Reference:
         alphas, zs, zetas, thdots, rs, cs, nus, ws = [], [], [], [], [], [], [], []
         a_sol, residuals, iters = [], [], []
         alpha_prev = yds                                  # alpha_0 = y_d
-        zeta_prev = m_prev = None
+        carry = None
         for i, st in enumerate(steps):
             z = xs[i] - alpha_prev                                    # eq. 4, 24, 44
-            zeta = atanh(z / st.kb)                                   # eq. 5, 25, 46
-            m = st.kb / (st.kb ** 2 - z * z)                          # d zeta / d z
-            P = self._rbf_P(i, [features[name] for name in st.features])
-            psi = None if P is None else sqrt(P)                      # ||Psi_i||
             if status == STATUS_OK and not abs(float(z.co[0])) < st.kb:
                 status = STATUS_CONSTRAINT
-
-            # adaptive law first: r_i needs the series of theta_i
-            phi, r_of = self._robust(st, zeta, psi)
-            th, theta_dot = self._theta_series(st, float(theta[i]), phi, R)
-            r = r_of(th)
-            thdots.append(theta_dot)
-
-            # coupling c_i
-            if i == 0:
-                c = Series.constant(0.0, len(z))
-            elif ch.coupling == "paper":                              # eq. 31, 52
-                c = zeta_prev
-            elif ch.coupling == "exact":
-                c = m_prev * self._gbar(i, env, alpha_prev, z) * zeta_prev * (
-                    st.kb * tanh_over(zeta))
-            else:
-                raise ValueError(f"reference: unknown coupling {ch.coupling!r}")
-
-            nu = (-st.k * zeta - st.kp * self._S(st, zeta, ch.p) - st.kq * self._S(st, zeta, ch.q)
-                  - c - r)
+            gbar = None if i == 0 else functools.partial(self._gbar, i, env, alpha_prev, z)
+            terms = step_terms(StepInput(st, z, features, float(theta[i]), gbar, carry))
+            if terms.theta_dot is not None:
+                thdots.append(terms.theta_dot)
+            zeta, carry = terms.zeta, terms.carry
 
             # virtual control alpha_i by the compensation option
             if ch.compensation == "none":
-                alpha = nu / m
+                alpha = terms.v
                 w = None
             else:
                 if ch.compensation == "model" or i == 0:
-                    w = alpha_prev.deriv() + nu / m                   # alpha_{i-1}' + nu_i/m_i
+                    w = alpha_prev.deriv() + terms.v                  # alpha_{i-1}' + v_i
                 elif ch.compensation == "filter":
-                    w = Series([filt[2 * (i - 1) + 1]]) + nu / m      # afd_i + nu_i/m_i
+                    w = Series([filt[2 * (i - 1) + 1]]) + terms.v     # afd_i + v_i
                 else:
                     raise ValueError(f"reference: unknown compensation {ch.compensation!r}")
                 if st.affine:  # alpha = (w - f|next=0) / (df/dnext)
@@ -1134,11 +963,11 @@ class Reference:
             alphas.append(alpha)
             zs.append(float(z.co[0]))
             zetas.append(float(zeta.co[0]))
-            rs.append(float(r.co[0]))
-            cs.append(float(c.co[0]))
-            nus.append(float(nu.co[0]))
+            rs.append(terms.r)
+            cs.append(terms.c)
+            nus.append(terms.nu)
             ws.append(np.nan if w is None else float(w.co[0]))
-            alpha_prev, zeta_prev, m_prev = alpha, zeta, m
+            alpha_prev = alpha
 
         alpha_values = np.array([float(al.co[0]) for al in alphas])
         filter_dot = np.zeros(len(filt))

@@ -27,6 +27,7 @@ from yaml.constructor import SafeConstructor
 
 from .errors import SpecError
 from .expr import FUNCTIONS, Expr, Num, names, to_text
+from .laws import FAMILIES
 from .parser import constant_value, parse_expr
 from .problem import PER_STEP_KEYS, Spec, Where
 
@@ -85,6 +86,7 @@ def _pos(default: object, words: tuple[str, ...] = ()) -> _Num:
 
 #: controller schema: key -> (flattened key, leaf) or a nested mapping of the same.
 _CONTROLLER: dict[str, object] = {
+    "law": ("law", _Choice("fxt", tuple(FAMILIES))),
     "p": ("p", _Num(0.6, lo=0.0, hi=1.0, why="need 0 < p < 1 < q")),
     "q": ("q", _Num(5 / 3, lo=1.0, why="need 0 < p < 1 < q")),
     "k": ("k", _Num(1.0, lo=0.5, lo_text="1/2", why="the contract requires k_i > 1/2")),
@@ -125,7 +127,7 @@ _CONTROLLER: dict[str, object] = {
                                       integer=True)),
 }
 #: Order of the flattened controller dict.
-CONTROLLER_KEYS = ("p", "q", "k", "kp", "kq", "kb", "kb_floor", "coupling", "compensation",
+CONTROLLER_KEYS = ("law", "p", "q", "k", "kp", "kq", "kb", "kb_floor", "coupling", "compensation",
                    "robust", "nonsingular_eps", "nodes", "width", "centres", "mu", "rho_p",
                    "rho_q", "eps", "a", "ramp", "theta0", "input_mode", "sample_time", "u0",
                    "newton_max_iter", "newton_tol", "filter_omega", "filter_damping",

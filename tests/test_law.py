@@ -310,7 +310,7 @@ def test_nonsingular_none_away_from_zero():
 # ------------------------------------------------------------------- the Lyapunov identity
 def S(st, s: float, a: float, eps, N: int) -> float:
     """S_a, patched like the law at a patched step (docs section 4)."""
-    from fxtgen.law import patch_coefficients
+    from fxtgen.laws.fxt import patch_coefficients
 
     if st.patched and abs(s) < eps:
         b = patch_coefficients(a, N)

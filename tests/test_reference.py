@@ -12,6 +12,7 @@ import pytest
 
 from fxtgen import reference as ref
 from fxtgen.expr import Binary, Call, Expr, Neg, Num, Var
+from fxtgen.laws import fxt_reference as fxt
 from fxtgen.problem import Chain, Step
 from fxtgen.reference import (
     STATUS_CONSTRAINT,
@@ -177,7 +178,7 @@ def test_import_without_casadi():
 
 @pytest.mark.parametrize("a", [0.6, 0.7, 1.4, 5.0 / 3.0])
 def test_patch_n3_closed_form(a):
-    b = ref.patch_coefficients(a, 3)
+    b = fxt.patch_coefficients(a, 3)
     b5 = (a - 1) * (a - 3) / 8
     b3 = (a - 1) * (5 - a) / 4
     np.testing.assert_allclose(b, [1 - b3 - b5, b3, b5], rtol=0, atol=1e-14)
@@ -187,22 +188,22 @@ def test_patch_n3_closed_form(a):
 @pytest.mark.parametrize("a", [0.6, 5.0 / 3.0])
 def test_patch_matches_at_eps(N, a):
     e = 0.05
-    b = ref.patch_coefficients(a, N)
+    b = fxt.patch_coefficients(a, N)
     coef = np.zeros(2 * N)
     coef[1::2] = b * e ** a / e ** np.arange(1, 2 * N, 2)
     P = np.polynomial.Polynomial(coef)
     for j in range(N):  # value and derivatives 0..N-1 (at least 2) match s^a at s = e
-        want = ref._falling(a, j) * e ** (a - j)
+        want = fxt._falling(a, j) * e ** (a - j)
         assert abs(P.deriv(j)(e) - want) <= 1e-11 * abs(want) + 1e-14
     # odd: P(-s) = -P(s), and the Series version agrees with the numpy polynomial inside
     s = Series([0.02, 0.3, -0.1])
-    got = ref.patched_spow(s, a, e, b)
+    got = fxt.patched_spow(s, a, e, b)
     want = [P(0.02), P.deriv(1)(0.02) * 0.3,
             0.5 * P.deriv(2)(0.02) * 0.09 + P.deriv(1)(0.02) * -0.1]
     np.testing.assert_allclose(got.c, want, rtol=1e-12)
     # continuity of the Series across |s| = e: coefficients 0..N-1 (in the variable) agree
-    inside = ref.patched_spow(Series([e * (1 - 1e-13), 1.0] + [0.0] * (N - 1)), a, e, b)
-    outside = ref.patched_spow(Series([e, 1.0] + [0.0] * (N - 1)), a, e, b)
+    inside = fxt.patched_spow(Series([e * (1 - 1e-13), 1.0] + [0.0] * (N - 1)), a, e, b)
+    outside = fxt.patched_spow(Series([e, 1.0] + [0.0] * (N - 1)), a, e, b)
     np.testing.assert_allclose(inside.c[:N], outside.c[:N], rtol=1e-9)
 
 
@@ -246,13 +247,13 @@ def test_series_tanh_atanh_log_pow():
     np.testing.assert_allclose(ref.log(tvar(t0)).derivatives(), want, rtol=1e-12)
     # pow, non-integer and negative integer exponents, also on a negative base
     for a in (0.6, 5.0 / 3.0, -3.0, 2.0):
-        want = [ref._falling(a, k) * t0 ** (a - k) for k in range(K + 1)]
+        want = [fxt._falling(a, k) * t0 ** (a - k) for k in range(K + 1)]
         np.testing.assert_allclose((tvar(t0) ** a).derivatives(), want, rtol=1e-12)
-    want = [ref._falling(-3.0, k) * (-t0) ** (-3.0 - k) for k in range(K + 1)]
+    want = [fxt._falling(-3.0, k) * (-t0) ** (-3.0 - k) for k in range(K + 1)]
     np.testing.assert_allclose((tvar(-t0) ** -3.0).derivatives(), want, rtol=1e-12)
     # S_a on a negative argument: odd extension
-    s = ref.spow(tvar(-t0), 0.6).derivatives()
-    want = [-ref._falling(0.6, k) * t0 ** (0.6 - k) * (-1) ** k for k in range(K + 1)]
+    s = fxt.spow(tvar(-t0), 0.6).derivatives()
+    want = [-fxt._falling(0.6, k) * t0 ** (0.6 - k) * (-1) ** k for k in range(K + 1)]
     np.testing.assert_allclose(s, want, rtol=1e-12)
 
 
@@ -280,12 +281,12 @@ def test_series_inverse_identities():
 
 def test_tanh_over_branches():
     for s0 in (0.5, -0.5):
-        lo = ref.tanh_over(Series([s0 * (1 - 1e-15), 1.0, 0.3, -0.2, 0.1, 0.05, 0.0]))
-        hi = ref.tanh_over(Series([s0, 1.0, 0.3, -0.2, 0.1, 0.05, 0.0]))
+        lo = fxt.tanh_over(Series([s0 * (1 - 1e-15), 1.0, 0.3, -0.2, 0.1, 0.05, 0.0]))
+        hi = fxt.tanh_over(Series([s0, 1.0, 0.3, -0.2, 0.1, 0.05, 0.0]))
         np.testing.assert_allclose(lo.c, hi.c, rtol=1e-13, atol=1e-14)
-    assert ref.tanh_over(Series([0.0, 1.0])).c[0] == 1.0
+    assert fxt.tanh_over(Series([0.0, 1.0])).c[0] == 1.0
     s = Series([0.2, 1.0, 0.0, 0.0])  # T(0.2 + tau) = tanh/s, derivatives vs big-branch formula
-    np.testing.assert_allclose(ref.tanh_over(s).c, (ref.tanh(s) / s).c, rtol=1e-12)
+    np.testing.assert_allclose(fxt.tanh_over(s).c, (ref.tanh(s) / s).c, rtol=1e-12)
 
 
 def test_symbolic_diff_against_series():
@@ -454,7 +455,7 @@ def test_linear_chain_closed_form():
 def S_np(R: Reference, st: Step, s: float, a: float) -> float:
     e = R.chain.nonsingular_eps
     if st.patched and abs(s) < e:
-        b = ref.patch_coefficients(a, R.N)
+        b = fxt.patch_coefficients(a, R.N)
         return e ** a * sum(bm * (s / e) ** (2 * m + 1) for m, bm in enumerate(b))
     return math.copysign(abs(s) ** a, s)
 
@@ -504,10 +505,10 @@ def test_lyapunov_identity_exact_coupling_invert(small):
 
 def test_lyapunov_identity_extend_and_grid_factorised(monkeypatch):
     # the same plant with `input: extend` (N = 4, x4 = u, f4 = v); factorised RBF sum
-    monkeypatch.setattr(ref, "PLAIN_RBF_LIMIT", 0)
+    monkeypatch.setattr(fxt, "PLAIN_RBF_LIMIT", 0)
     chain = nonlin_chain(mode="extend", kb=(0.8, 2.0, 5.0, 20.0))
     assert chain.N == 4 and chain.implicit_steps == (1, 3)
-    assert Reference(chain)._rbf[0][0] == "factorised"
+    assert Reference(chain).terms._rbf[0][0] == "factorised"
 
     def f_py(X, v):
         return np.append(f_nonlin_py(X[:3], X[3]), v)
@@ -518,13 +519,13 @@ def test_lyapunov_identity_extend_and_grid_factorised(monkeypatch):
 def test_rbf_plain_equals_factorised(monkeypatch):
     chain = nonlin_chain(nodes=4)
     R_plain = Reference(chain)
-    monkeypatch.setattr(ref, "PLAIN_RBF_LIMIT", 0)
+    monkeypatch.setattr(fxt, "PLAIN_RBF_LIMIT", 0)
     R_fact = Reference(chain)
     assert chain.steps[2].features == ("x1", "x2", "x3", "yd")
     Z = [Series([0.3, 0.2, -0.1]), Series([-0.7, 0.5, 0.2]), Series([0.1, 1.0, 0.0]),
          Series([0.4, -0.3, 0.05])]
-    P1 = R_plain._rbf_P(2, Z)
-    P2 = R_fact._rbf_P(2, Z)
+    P1 = R_plain.terms._rbf_P(2, Z)
+    P2 = R_fact.terms._rbf_P(2, Z)
     np.testing.assert_allclose(P1.c, P2.c, rtol=1e-13)
     # and against the brute-force sum (values only)
     g = np.array(chain.steps[2].grid[0])

@@ -197,7 +197,7 @@ def test_example_spec_parses() -> None:
     assert to_text(spec.dynamics[1]) == \
         "(s2 * (((((2.0 * x1) * x2) * (sin(x1) + (x2 ^ 2.0))) + x3) + ((x3 ^ 3.0) / 7.0)))"
     assert spec.controller == {
-        "p": 0.6, "q": 1.6666666666666667, "k": 1.0, "kp": 1.0, "kq": 1.0,
+        "law": "fxt", "p": 0.6, "q": 1.6666666666666667, "k": 1.0, "kp": 1.0, "kq": 1.0,
         "kb": [1.5, 5.0, 50.0], "kb_floor": 0.1, "coupling": "exact", "compensation": "model",
         "robust": "tanh", "nonsingular_eps": 0.05, "nodes": 5, "width": 1.0, "centres": None,
         "mu": 10.0, "rho_p": 0.001, "rho_q": 0.001, "eps": 0.01, "a": 1.0, "ramp": 2.0,

@@ -1,0 +1,155 @@
+"""The fixed-time NN step terms, CasADi side (docs/control-law.md section 2).
+
+The per-step hook of the `fxt` family on the chain of :mod:`fxtgen.law`: the homeomorphism
+zeta_i = atanh(z_i/kb_i) (eq. 5), nu_i with the fixed-time powers, the coupling c_i and the NN
+robust term r_i, and the adaptive law theta_i' (eq. 19, 39, 58).
+"""
+
+from __future__ import annotations
+
+import math
+from fractions import Fraction
+from functools import cache
+
+import casadi as ca
+import numpy as np
+
+from .. import jets as J
+from ..jets import Series
+from ..law import StepInput, StepTerms
+from ..problem import Chain, Step
+
+TANH_RATIO_SWITCH = 0.5     # |zeta| below which tanh(zeta)/zeta uses its power series
+
+
+def patch_coefficients(a: float, n: int) -> np.ndarray:
+    """b_0..b_{n-1} of the odd polynomial of degree 2n-1 matching s^a at s = eps (section 4)."""
+    def ff(x: float, j: int) -> float:
+        return math.prod(x - r for r in range(j))
+    mat = np.array([[ff(2 * m + 1, j) for m in range(n)] for j in range(n)])
+    return np.linalg.solve(mat, np.array([ff(a, j) for j in range(n)]))
+
+
+def spow(s: Series, a: float, eps: float | None, n: int) -> Series:
+    """S_a(s) = sign(s)|s|^a, patched by the odd polynomial inside |s| < eps when eps is set."""
+    if eps is None:
+        return J.step_const(ca.sign, s) * J.powc(J.fabs(s), a)
+    small = J.step_const(lambda v: ca.fabs(v) < eps, s)
+    safe = J.select(small, J.constant(eps), s)
+    raw = J.step_const(ca.sign, safe) * J.powc(J.fabs(safe), a)
+    u = s * (1.0 / eps)
+    u2 = u * u
+    b = patch_coefficients(a, n)
+    poly: Series = J.constant(float(b[-1]))
+    for bm in b[-2::-1]:
+        poly = poly * u2 + float(bm)
+    return J.select(small, (eps ** a) * (poly * u), raw)
+
+
+@cache
+def _tanh_ratio_coefficients(terms: int) -> list[float]:
+    """Power series of tanh(x)/x = sum_n c_n x^(2n): c_n = 4^(n+1)(4^(n+1)-1) B_(2n+2)/(2n+2)!."""
+    bern = [Fraction(0)] * (2 * terms + 3)
+    a = [Fraction(0)] * (2 * terms + 3)
+    for m in range(2 * terms + 3):          # Akiyama-Tanigawa: B_m (B_1 = +1/2)
+        a[m] = Fraction(1, m + 1)
+        for j in range(m, 0, -1):
+            a[j - 1] = j * (a[j - 1] - a[j])
+        bern[m] = a[0]
+    return [float(4 ** (n + 1) * (4 ** (n + 1) - 1) * bern[2 * n + 2]
+                  / math.factorial(2 * n + 2)) for n in range(terms)]
+
+
+def tanh_ratio(zeta: Series, n: int) -> Series:
+    """T(zeta) = tanh(zeta)/zeta, smooth through 0 (coupling term, section 2)."""
+    small = J.step_const(lambda v: ca.fabs(v) < TANH_RATIO_SWITCH, zeta)
+    safe = J.select(small, J.constant(TANH_RATIO_SWITCH), zeta)
+    z2 = zeta * zeta
+    coefs = _tanh_ratio_coefficients(16 + 2 * n)
+    poly: Series = J.constant(coefs[-1])
+    for c in coefs[-2::-1]:
+        poly = poly * z2 + c
+    return J.select(small, poly, J.tanh(safe) / safe)
+
+
+def ramp(ts: Series, duration: float) -> Series:
+    """R(t): C-infinity rise from 0 at t = 0 to 1 at t = duration (section 2)."""
+    if duration == 0:
+        return J.constant(1.0)
+    tau = ts * (1.0 / duration)
+    inside = J.step_const(lambda v: ca.logic_and(v > 0, v < 1), tau)
+    safe = J.select(inside, tau, J.constant(0.5))
+    e0 = J.exp(-1.0 / safe)
+    e1 = J.exp(-1.0 / (1.0 - safe))
+    outside = J.step_const(lambda v: ca.if_else(v >= 1, 1.0, 0.0), tau)
+    return J.select(inside, e0 / (e0 + e1), outside)
+
+
+def rbf_energy(step: Step, features: list[Series]) -> Series:
+    """P_i = ||Psi_i||^2 = sum_c exp(-2 |Z_i - c|^2 / b^2), factorised on a tensor grid."""
+    g = -2.0 / step.width ** 2
+    if step.grid is not None:
+        total: Series | None = None
+        for zd, nodes in zip(features, step.grid, strict=True):
+            dim: Series = J.constant(0.0)
+            for c in nodes:
+                d = zd - c
+                dim = dim + J.exp(g * (d * d))
+            total = dim if total is None else total * dim
+        return total
+    total = J.constant(0.0)
+    for centre in step.centres:
+        dist: Series = J.constant(0.0)
+        for zd, c in zip(features, centre, strict=True):
+            d = zd - c
+            dist = dist + d * d
+        total = total + J.exp(g * dist)
+    return total
+
+
+def robust_terms(step: Step, zeta: Series, theta: Series, energy: Series):
+    """(r_i, phi_i) of the robust option (section 2)."""
+    if step.robust == "young":
+        c = 1.0 / (2.0 * step.a ** 2)
+        return zeta * theta * energy * c, zeta * zeta * energy * c
+    norm = J.sqrt(energy)
+    if step.robust == "sign":
+        return J.step_const(ca.sign, zeta) * theta * norm, J.fabs(zeta) * norm
+    th = J.tanh(zeta * norm * (1.0 / step.eps))
+    return theta * norm * th, zeta * norm * th
+
+
+class Terms:
+    """nu_i, zeta_i and theta_i' of step i (section 2); one instance per derivation."""
+
+    adaptive = True
+
+    def __init__(self, chain: Chain, ts: Series) -> None:
+        self.chain = chain
+        self.mu_ramp = ramp(ts, chain.ramp)
+
+    def step(self, inp: StepInput) -> StepTerms:
+        """v_i = nu_i / m_i with m_i = d zeta_i / d z_i; sets theta_i' on ``inp.theta``."""
+        ch, step = self.chain, inp.step
+        N, i, z = ch.N, step.index, inp.z
+        n_patch = N if step.patched else 0
+        eps_s = ch.nonsingular_eps if step.patched else None
+        zeta = J.atanh(z * (1.0 / step.kb))
+        m_inv = (step.kb ** 2 - z * z) * (1.0 / step.kb)
+        features = [inp.xs[j] for j in range(min(i, ch.n))] + [inp.yd]
+        r, phi = robust_terms(step, zeta, inp.theta, rbf_energy(step, features))
+        if i == 1:
+            c: Series | float = 0.0
+        else:
+            zeta_prev, m_inv_prev = inp.prev
+            if ch.coupling == "paper":
+                c = zeta_prev
+            else:
+                c = inp.gbar() * zeta_prev / m_inv_prev * (step.kb * tanh_ratio(zeta, N))
+        nu = (-step.k * zeta - step.kp * spow(zeta, ch.p, eps_s, n_patch)
+              - step.kq * spow(zeta, ch.q, eps_s, n_patch) - c - r)
+        th = inp.theta
+        th.rhs = (step.mu * self.mu_ramp) * (
+            phi - step.rho_p * spow(th, ch.p, eps_s, n_patch)
+            - step.rho_q * spow(th, ch.q, eps_s, n_patch))
+        return StepTerms(nu * m_inv, zeta, (zeta, m_inv))
