@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__, progress
-from .errors import FxtError
+from .errors import FxtError, SpecError
 
 
 def prepare(spec_path: str, *, nominal: bool = False, adaptation: bool = True):
@@ -173,6 +173,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     ap.add_argument("-q", "--quiet", action="store_true",
                     help="no progress bars (they go to stderr, and only on a terminal)")
+    ap.add_argument("--debug", action="store_true",
+                    help="show the Python traceback of an error instead of one line")
     sub = ap.add_subparsers(dest="command", required=True)
     p = sub.add_parser("check", help="analyse a spec: chain, feasibility, bounds")
     p.add_argument("spec")
@@ -237,9 +239,27 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with np.errstate(all="ignore"):
             return args.func(args)
-    except FxtError as err:
-        print(f"error: {err}", file=sys.stderr)
+    except Exception as err:
+        if args.debug:
+            raise
+        print(error_text(err), file=sys.stderr)
         return 1
+
+
+def error_text(err: Exception) -> str:
+    """What the user sees for ``err``: spec mistakes as ``file:line:col: key: message`` lines,
+    everything else as one ``fxtgen: error: ...`` line (the traceback only with --debug)."""
+    if isinstance(err, SpecError):
+        return str(err)
+    if isinstance(err, FxtError):
+        return f"fxtgen: error: {err}"
+    if isinstance(err, OSError):
+        where = f"{err.filename}: " if err.filename else ""
+        return f"fxtgen: error: {where}{err.strerror or err}"
+    if isinstance(err, MemoryError):
+        return "fxtgen: error: out of memory"
+    return (f"fxtgen: error: internal error ({type(err).__name__}: {err}); rerun with --debug "
+            "for the traceback and please report it")
 
 
 if __name__ == "__main__":

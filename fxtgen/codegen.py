@@ -2,18 +2,25 @@
 
 A :class:`Codegen` renders the kernels of a derived :class:`~fxtgen.law.Law` through the jinja2
 templates in ``templates/``; :func:`build` writes the result into a temporary directory,
-optionally compiles the host shared library there, and only then moves it into place, so an
-interrupted or failing build leaves the previous output untouched.
+optionally compiles the host shared library there, and only then swaps it into place (one
+atomic exchange, under a lock on the output folder), so an interrupted or failing build leaves
+the previous output untouched; a folder that is not an fxtgen build is never replaced.
 """
 
 from __future__ import annotations
 
+import ctypes
+import errno
+import fcntl
 import hashlib
 import json
 import os
 import shutil
 import subprocess
+import sys
 import tempfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -179,29 +186,153 @@ def _umask() -> int:
     return mask
 
 
-def write_atomically(files: dict[str, str], target: Path, compile_lib: bool, name: str) -> Path:
-    """Write ``files`` to a temporary sibling of ``target``, compile, then swap it in."""
-    target = Path(target)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}.", dir=target.parent))
-    old = target.with_name(f".{target.name}.old")
-    moved = False
+#: Prefix of a build's temporary folder next to its target: ``.<name>.tmp-XXXXXXXX``.
+TMP_INFIX = ".tmp-"
+_RENAME_EXCHANGE = 2  # renameat2 flag (Linux >= 3.15): swap two paths atomically
+
+
+def owned_names(name: str) -> frozenset[str]:
+    """Every entry fxtgen (or the generated Makefile) may put in a build folder ``<name>/``."""
+    from .misra import REPORT
+
+    return frozenset({f"{name}.c", f"{name}.h", f"{name}.py", "Makefile", "CMakeLists.txt",
+                      "manifest.json", REPORT, f"lib{name}.so", f"lib{name}.a", f"{name}.o",
+                      f"{name}.pic.o", "__pycache__"})
+
+
+def _foreign(folder: Path, name: str) -> list[str]:
+    """Entries of ``folder`` that are not fxtgen's (``__pycache__`` may hold only the
+    binding's bytecode)."""
+    owned = owned_names(name)
+    out = []
+    for entry in sorted(folder.iterdir()):
+        if entry.name not in owned or entry.is_symlink() or (
+                entry.name == "__pycache__" and (not entry.is_dir() or any(
+                    not (c.name.startswith(f"{name}.") and c.name.endswith(".pyc"))
+                    for c in entry.iterdir()))):
+            out.append(entry.name + ("/" if entry.is_dir() else ""))
+    return out
+
+
+def replace_refusal(target: Path, name: str) -> str | None:
+    """Why the existing ``target`` must not be replaced by a build of ``name`` (None: it may:
+    it does not exist, is empty, or is a build fxtgen wrote and holds nothing else)."""
+    if target.is_symlink():
+        return "it is a symbolic link, not a build folder fxtgen wrote"
+    if not target.exists():
+        return None
+    if not target.is_dir():
+        return "it is a file, not a build folder fxtgen wrote"
+    if not any(target.iterdir()):
+        return None
     try:
-        os.chmod(tmp, 0o777 & ~_umask())
-        for fname, text in files.items():
-            (tmp / fname).write_text(text)
-        if compile_lib:
-            compile_shared(tmp, name)
-        if old.exists():
-            shutil.rmtree(old)
-        if target.exists():
-            os.replace(target, old)
-            moved = True
-        os.replace(tmp, target)
-    except BaseException:
-        if moved and not target.exists():
-            os.replace(old, target)
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
-    shutil.rmtree(old, ignore_errors=True)
+        manifest = json.loads((target / "manifest.json").read_text())
+        ours = str(manifest["generated_by"]).startswith("fxtgen ") and manifest["name"] == name
+    except (OSError, ValueError, KeyError, TypeError):
+        ours = False
+    if not ours:
+        return (f"it has no manifest.json of an fxtgen build of '{name}', so it holds somebody "
+                "else's files")
+    foreign = _foreign(target, name)
+    if foreign:
+        shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5
+                                          else "")
+        return f"it holds files fxtgen did not write: {shown}"
+    return None
+
+
+@contextmanager
+def _folder_lock(folder: Path) -> Iterator[None]:
+    """Exclusive flock on ``folder`` itself: one build at a time swaps into it (released by
+    the kernel when the holder dies, so a killed build never wedges the next)."""
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            print(f"fxtgen: waiting for another build in {folder}/", file=sys.stderr)
+            fcntl.flock(fd, fcntl.LOCK_EX)
+        yield
+    finally:
+        os.close(fd)
+
+
+def _clean_leftovers(parent: Path) -> None:
+    """Remove temporaries of dead builds (every live build holds the folder lock, so under it
+    any ``.<name>.tmp-*`` is a leftover); only folders holding nothing but fxtgen's files."""
+    for entry in parent.iterdir():
+        stem, infix, _ = entry.name[1:].rpartition(TMP_INFIX)
+        if (entry.name.startswith(".") and infix and stem and entry.is_dir()
+                and not entry.is_symlink() and not _foreign(entry, stem)):
+            shutil.rmtree(entry, ignore_errors=True)
+
+
+def _exchange(a: Path, b: Path) -> bool:
+    """Atomically swap the existing paths ``a`` and ``b`` (False: not supported here)."""
+    try:
+        renameat2 = ctypes.CDLL(None, use_errno=True).renameat2
+    except (OSError, AttributeError):
+        return False
+    renameat2.argtypes = [ctypes.c_int, ctypes.c_char_p, ctypes.c_int, ctypes.c_char_p,
+                          ctypes.c_uint]
+    at_cwd = -100
+    if renameat2(at_cwd, os.fsencode(a), at_cwd, os.fsencode(b), _RENAME_EXCHANGE) == 0:
+        return True
+    err = ctypes.get_errno()
+    if err in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP):
+        return False
+    raise OSError(err, os.strerror(err), str(b))
+
+
+def _swap_in(tmp: Path, target: Path) -> None:
+    """Put ``tmp`` at ``target``; afterwards ``tmp`` holds the previous build (or is gone).
+
+    An atomic exchange where the kernel has one; else two renames, the previous build parked
+    at ``tmp`` in between (a build killed there leaves it for :func:`_restore`)."""
+    if not target.exists():
+        os.rename(tmp, target)
+    elif not _exchange(tmp, target):
+        parked = tmp.with_name(tmp.name + "-previous")
+        os.rename(target, parked)
+        os.rename(tmp, target)
+        os.rename(parked, tmp)
+
+
+def _restore(parent: Path, target: Path) -> None:
+    """Put back a previous build parked by a two-rename swap that was killed halfway."""
+    for parked in parent.glob(f".{target.name}{TMP_INFIX}*-previous"):
+        if not target.exists() and replace_refusal(parked, target.name) is None:
+            os.rename(parked, target)
+
+
+def write_atomically(files: dict[str, str], target: Path, compile_lib: bool, name: str) -> Path:
+    """Write ``files`` to a temporary sibling of ``target``, compile, then swap it in.
+
+    Refuses (:class:`BuildError`) to replace a ``target`` that is not an fxtgen build of
+    ``name`` (see :func:`replace_refusal`). Builds into one folder are serialised by a lock on
+    it; the swap is one atomic exchange, so ``target`` is at every instant either the previous
+    build or the new one; temporaries left by killed builds are removed by the next one.
+    """
+    target = Path(target)
+    parent = target.parent
+    if parent.exists() and not parent.is_dir():
+        raise BuildError(f"cannot write into {parent}: it is a file, not a folder")
+    parent.mkdir(parents=True, exist_ok=True)
+    with _folder_lock(parent):
+        _restore(parent, target)
+        _clean_leftovers(parent)
+        why = replace_refusal(target, name)
+        if why:
+            raise BuildError(f"refusing to replace {target}: {why}; move it away or choose "
+                             "another output folder (-o)")
+        tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}{TMP_INFIX}", dir=parent))
+        try:
+            os.chmod(tmp, 0o777 & ~_umask())
+            for fname, text in files.items():
+                (tmp / fname).write_text(text)
+            if compile_lib:
+                compile_shared(tmp, name)
+            _swap_in(tmp, target)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
     return target

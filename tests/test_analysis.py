@@ -314,7 +314,7 @@ def test_cli_check_bad_spec(tmp_path):
     assert out.returncode == 1
     assert "Traceback" not in out.stderr and "Traceback" not in out.stdout
     line = line_of(text, "  x1: x2 + x3")
-    assert out.stderr.startswith(f"error: {path}:{line}:")
+    assert out.stderr.startswith(f"{path}:{line}:")
     assert "dynamics.x1: f_1 depends on x3" in out.stderr
 
 

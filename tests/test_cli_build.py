@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import re
 import subprocess
 import sys
@@ -178,19 +177,24 @@ def test_interrupt_while_rendering_keeps_previous(previous, monkeypatch):
 
 def test_interrupt_during_swap_keeps_previous(previous, monkeypatch):
     out, target, before = previous
-    real = os.replace
-    calls = []
 
-    def replace(src, dst):
-        calls.append((src, dst))
-        if len(calls) == 2:  # old build moved aside; now moving the new one in
-            raise KeyboardInterrupt
-        return real(src, dst)
+    def exchange(a, b):
+        raise KeyboardInterrupt
 
-    monkeypatch.setattr(codegen.os, "replace", replace)
+    monkeypatch.setattr(codegen, "_exchange", exchange)
     with pytest.raises(KeyboardInterrupt):
         main(["build", str(ROBOT), "-o", str(out), "--no-compile"])
     assert target.is_dir() and snapshot(target) == before
+    assert strays(out, "robot_link") == []
+
+
+def test_two_rename_swap_without_exchange(previous, monkeypatch, capsys):
+    """Where the kernel has no atomic exchange: two renames, and the result is the same."""
+    out, target, before = previous
+    monkeypatch.setattr(codegen, "_exchange", lambda a, b: False)
+    assert main(["build", str(ROBOT), "-o", str(out), "--no-compile"]) == 0, \
+        capsys.readouterr().err
+    assert "/* old */" not in (target / "robot_link.c").read_text()
     assert strays(out, "robot_link") == []
 
 

@@ -1,0 +1,145 @@
+"""Hostile and careless inputs (issue 10): one test per family, each asserting the exact
+behaviour of the real command line: exit status, the message and the key it names, no
+traceback, a time bound (the subprocess timeout) and, where files are at stake, that nothing
+fxtgen did not write was touched."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+#: The smallest usable spec (N = 1); tests change one line of it.
+TINY = """\
+name: tiny
+states: [x1]
+input: u
+dynamics:
+  x1: -x1 + (1 + 0.5*x1^2)*u
+reference: 0.5*sin(t)
+initial_state: [0.2]
+box: {x1: [-2, 2], u: [-10, 10]}
+controller: {kb: 1.5, nn: {nodes: 3}}
+simulation: {t_final: 1}
+"""
+
+
+def fxtgen(*args: str, cwd: Path, timeout: float = 60, env: dict | None = None,
+           ) -> subprocess.CompletedProcess:
+    """The real command line, bounded in time; never a traceback."""
+    proc = subprocess.run([sys.executable, "-m", "fxtgen.cli", *args], capture_output=True,
+                          text=True, cwd=cwd, timeout=timeout,
+                          env={**os.environ, **(env or {})})
+    assert "Traceback" not in proc.stderr + proc.stdout, proc.stderr
+    return proc
+
+
+def write(path: Path, text: str) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+    return path
+
+
+def snapshot(directory: Path) -> dict[str, bytes]:
+    return {p.relative_to(directory).as_posix(): p.read_bytes()
+            for p in sorted(directory.rglob("*")) if p.is_file()}
+
+
+def leftovers(parent: Path) -> list[str]:
+    return sorted(p.name for p in parent.iterdir() if ".tmp-" in p.name)
+
+
+def one_error(proc: subprocess.CompletedProcess, start: str) -> str:
+    """The single stderr line, which starts with ``start``; exit status 1."""
+    assert proc.returncode == 1, proc.stdout + proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(start), proc.stderr
+    return lines[0]
+
+
+# ---------------------------------------------------------------- 1: a build deletes user data
+
+
+def test_1_build_never_replaces_what_fxtgen_did_not_write(tmp_path):
+    user = write(tmp_path / "docs" / "notes.md", "my notes\n").parent
+    write(user / "sub" / "data.csv", "1,2\n")
+    spec = write(tmp_path / "s.yaml", TINY.replace("name: tiny", "name: docs"))
+    before = snapshot(user)
+    err = one_error(fxtgen("build", str(spec), "-o", ".", "--no-compile", cwd=tmp_path,
+                           timeout=30), "fxtgen: error: refusing to replace docs:")
+    assert "no manifest.json of an fxtgen build of 'docs'" in err
+    assert snapshot(user) == before and leftovers(tmp_path) == []
+
+    # a real build of it is replaced; one with a user's file added is not
+    spec = write(tmp_path / "t.yaml", TINY)
+    assert fxtgen("build", str(spec), "-o", "out", "--no-compile", cwd=tmp_path).returncode == 0
+    write(tmp_path / "out" / "tiny" / "mine.txt", "keep\n")
+    before = snapshot(tmp_path / "out")
+    err = one_error(fxtgen("build", str(spec), "-o", "out", "--no-compile", cwd=tmp_path),
+                    "fxtgen: error: refusing to replace out/tiny:")
+    assert err.endswith("it holds files fxtgen did not write: mine.txt; move it away or choose "
+                        "another output folder (-o)")
+    assert snapshot(tmp_path / "out") == before
+    (tmp_path / "out" / "tiny" / "mine.txt").unlink()
+    assert fxtgen("build", str(spec), "-o", "out", "--no-compile", cwd=tmp_path).returncode == 0
+
+
+# ------------------------------------------------------------------ 6: an unsafe swap of builds
+
+
+def test_6_swap_survives_kills_races_and_odd_targets(tmp_path):
+    spec = write(tmp_path / "t.yaml", TINY)
+    out = tmp_path / "out"
+    assert fxtgen("build", str(spec), "-o", "out", cwd=tmp_path).returncode == 0
+    good = snapshot(out / "tiny")
+
+    # killed mid-compile (SIGKILL: no cleanup runs): the previous build stays whole, and the
+    # next build removes the dead one's temporary
+    cc = write(tmp_path / "slowcc", "#!/bin/sh\nsleep 30\n")
+    cc.chmod(0o755)
+    proc = subprocess.Popen([sys.executable, "-m", "fxtgen.cli", "build", str(spec), "-o", "out"],
+                            cwd=tmp_path, env={**os.environ, "CC": str(cc)},
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                            start_new_session=True)
+    deadline = time.monotonic() + 30
+    while not leftovers(out) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    while not any((out / t / "tiny.c").exists() for t in leftovers(out)):
+        assert time.monotonic() < deadline
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait(10)
+    assert leftovers(out) and snapshot(out / "tiny") == good
+
+    # a build killed between the two renames of the fallback swap (no atomic exchange): the
+    # previous build is parked; the next build, even a failing one, puts it back
+    parked = out / ".tiny.tmp-dead-previous"
+    (out / "tiny").rename(parked)
+    one_error(fxtgen("build", str(spec), "-o", "out", cwd=tmp_path, env={"CC": "false"}),
+              "fxtgen: error: compiling tiny.c failed")
+    assert snapshot(out / "tiny") == good and leftovers(out) == []
+
+    # three builders racing, twice: every build succeeds, one whole build remains
+    for _ in range(2):
+        procs = [subprocess.Popen([sys.executable, "-m", "fxtgen.cli", "build", str(spec), "-o",
+                                   "out"], cwd=tmp_path, stdout=subprocess.PIPE,
+                                  stderr=subprocess.PIPE, text=True) for _ in range(3)]
+        results = [p.communicate(timeout=60) for p in procs]
+        assert [p.returncode for p in procs] == [0, 0, 0], results
+        assert snapshot(out / "tiny") == good and leftovers(out) == []
+
+    # a regular file where the build goes, and -o naming a file: refused, nothing touched
+    write(tmp_path / "o2" / "tiny", "a file\n")
+    one_error(fxtgen("build", str(spec), "-o", "o2", "--no-compile", cwd=tmp_path),
+              "fxtgen: error: refusing to replace o2/tiny: it is a file, not a build folder")
+    assert (tmp_path / "o2" / "tiny").read_text() == "a file\n"
+    one_error(fxtgen("build", str(spec), "-o", "t.yaml", "--no-compile", cwd=tmp_path),
+              "fxtgen: error: cannot write into t.yaml: it is a file, not a folder")
+    one_error(fxtgen("build", str(spec), "-o", "/proc/fxtgen-no", "--no-compile", cwd=tmp_path),
+              "fxtgen: error: /proc/fxtgen-no: ")
+    assert spec.read_text() == TINY
