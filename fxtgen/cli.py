@@ -168,7 +168,12 @@ def cmd_pil(args) -> int:
     return 0 if result["passed"] else 1
 
 
-def main(argv: list[str] | None = None) -> int:
+SPEC_HELP = "the plant spec (YAML, docs/spec.md)"
+PRECISION_HELP = "C floating-point type of the generated controller (default double)"
+
+
+def parser() -> argparse.ArgumentParser:
+    """The whole command line (every flag with its help text)."""
     ap = argparse.ArgumentParser(prog="fxtgen", description=__doc__)
     ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     ap.add_argument("-q", "--quiet", action="store_true",
@@ -177,64 +182,82 @@ def main(argv: list[str] | None = None) -> int:
                     help="show the Python traceback of an error instead of one line")
     sub = ap.add_subparsers(dest="command", required=True)
     p = sub.add_parser("check", help="analyse a spec: chain, feasibility, bounds")
-    p.add_argument("spec")
+    p.add_argument("spec", help=SPEC_HELP)
     p.set_defaults(func=cmd_check)
 
     p = sub.add_parser("simulate", help="closed loop of the true plant")
-    p.add_argument("spec")
-    p.add_argument("--t-final", type=float, default=None)
-    p.add_argument("--mode", choices=("sampled", "continuous"), default="sampled")
+    p.add_argument("spec", help=SPEC_HELP)
+    p.add_argument("--t-final", type=float, default=None, metavar="S",
+                   help="simulated seconds (default: the spec's simulation.t_final)")
+    p.add_argument("--mode", choices=("sampled", "continuous"), default="sampled",
+                   help="sampled: the C step's semantics, input held over each sample "
+                        "(default); continuous: plant and controller states integrated together")
     p.add_argument("--nominal", action="store_true", help="simulate the nominal model")
     p.add_argument("--no-adaptation", action="store_true",
                    help="NN off: mu_i = 0, theta_i stays at theta0_i")
     p.add_argument("--engine", choices=("c", "casadi"), default="c",
                    help="controller evaluated by the generated C (fast) or the CasADi kernels")
-    p.add_argument("--csv")
-    p.add_argument("--json")
-    p.add_argument("--plot", metavar="DIR")
+    p.add_argument("--csv", metavar="FILE",
+                   help="write the trajectory (t, y, y_d, x, u, z, zeta, theta per sample)")
+    p.add_argument("--json", metavar="FILE", help="write the metrics as JSON")
+    p.add_argument("--plot", metavar="DIR", help="write the paper-style figures (PNG) into DIR")
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("sweep", help="settling time against the initial state x1(0)")
-    p.add_argument("spec")
+    p.add_argument("spec", help=SPEC_HELP)
     p.add_argument("--x1", type=float, nargs=3, metavar=("LO", "HI", "COUNT"),
-                   default=(-1.2, 1.4, 14))
-    p.add_argument("--t-final", type=float, default=10.0)
+                   default=(-1.2, 1.4, 14), help="COUNT starts x1(0) evenly in [LO, HI] "
+                                                 "(default -1.2 1.4 14)")
+    p.add_argument("--t-final", type=float, default=10.0, metavar="S",
+                   help="simulated seconds per start (default 10)")
     p.add_argument("--kb-auto", action="store_true",
                    help="pick kb afresh for every start (kb: auto) instead of the spec's")
     p.add_argument("--true-plant", action="store_true",
                    help="simulate the spec's true plant (default: the nominal model)")
-    p.add_argument("--plot", metavar="PNG")
+    p.add_argument("--plot", metavar="PNG", help="write settling time vs x1(0) as a figure")
     p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("build", help="generate the C controller and Python binding")
-    p.add_argument("spec")
-    p.add_argument("-o", "--output", default="generated")
-    p.add_argument("--precision", choices=("double", "float"), default="double")
-    p.add_argument("--no-compile", action="store_true")
+    p.add_argument("spec", help=SPEC_HELP)
+    p.add_argument("-o", "--output", default="generated", metavar="DIR",
+                   help="write DIR/<name>/ (default: generated); replaced atomically")
+    p.add_argument("--precision", choices=("double", "float"), default="double",
+                   help=PRECISION_HELP)
+    p.add_argument("--no-compile", action="store_true",
+                   help="only write the files; do not compile lib<name>.so for the binding")
     p.add_argument("--misra", action="store_true",
                    help="also write misra-report.txt (cppcheck MISRA C 2012 addon)")
     p.set_defaults(func=cmd_build)
 
     p = sub.add_parser("verify", help="compare the generated C with the numpy reference")
-    p.add_argument("spec")
-    p.add_argument("--precision", choices=("double", "float"), default="double")
-    p.add_argument("--points", type=int, default=1000)
-    p.add_argument("--t-final", type=float, default=None)
-    p.add_argument("--json")
+    p.add_argument("spec", help=SPEC_HELP)
+    p.add_argument("--precision", choices=("double", "float"), default="double",
+                   help=PRECISION_HELP)
+    p.add_argument("--points", type=int, default=1000, metavar="N",
+                   help="random admissible points of the pointwise check (default 1000)")
+    p.add_argument("--t-final", type=float, default=None, metavar="S",
+                   help="closed-loop seconds (default: the spec's simulation.t_final)")
+    p.add_argument("--json", metavar="FILE", help="write the checks as JSON")
     p.set_defaults(func=cmd_verify)
 
     p = sub.add_parser("pil", help="processor-in-the-loop: the C on an emulated Cortex-M4F")
-    p.add_argument("spec")
-    p.add_argument("--precision", choices=("double", "float"), default="double")
-    p.add_argument("--board", choices=("mps2-an386",), default="mps2-an386")
-    p.add_argument("--t-final", type=float, default=None)
-    p.add_argument("--json")
+    p.add_argument("spec", help=SPEC_HELP)
+    p.add_argument("--precision", choices=("double", "float"), default="double",
+                   help=PRECISION_HELP)
+    p.add_argument("--board", choices=("mps2-an386",), default="mps2-an386",
+                   help="QEMU machine (mps2-an386: Cortex-M4F with FPU)")
+    p.add_argument("--t-final", type=float, default=None, metavar="S",
+                   help="replayed seconds (default: the spec's simulation.t_final)")
+    p.add_argument("--json", metavar="FILE", help="write the report as JSON")
     p.add_argument("--keep", metavar="DIR", help="build and run in DIR and keep it")
-    p.add_argument("--timeout", type=float, default=None,
+    p.add_argument("--timeout", type=float, default=None, metavar="S",
                    help="seconds for the QEMU run (default 60 + 5 ms per sample)")
     p.set_defaults(func=cmd_pil)
+    return ap
 
-    args = ap.parse_args(argv)
+
+def main(argv: list[str] | None = None) -> int:
+    args = parser().parse_args(argv)
     progress.set_quiet(args.quiet)
     try:
         with np.errstate(all="ignore"):

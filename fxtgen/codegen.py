@@ -1,7 +1,7 @@
 """C controller + Python binding generation (`fxtgen build`).
 
 A :class:`Codegen` renders the kernels of a derived :class:`~fxtgen.law.Law` through the jinja2
-templates in ``templates/``; :func:`build` writes the result into a temporary directory,
+templates (:mod:`fxtgen.templating`); :func:`build` writes the result into a temporary directory,
 optionally compiles the host shared library there, and only then swaps it into place (one
 atomic exchange, under a lock on the output folder), so an interrupted or failing build leaves
 the previous output untouched; a folder that is not an fxtgen build is never replaced.
@@ -25,14 +25,13 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import casadi as ca
-import jinja2
 
 from . import __version__
 from .cprint import count_flops, function_name, literal, print_kernel
 from .errors import FxtError
 from .law import NEWTON_FAIL, Law
+from .templating import environment
 
-TEMPLATES = Path(__file__).resolve().parent.parent / "templates"
 #: Newton tolerances (stop, fail) of float builds: double's 1e-12 is below float resolution.
 FLOAT_NEWTON = (1e-5, 1e-3)
 STRICT_FLAGS = ["-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror"]
@@ -61,8 +60,7 @@ class Codegen:
         self.chain = law.chain
         self.precision = precision
         self.spec_file = spec_file
-        self.env = jinja2.Environment(loader=jinja2.FileSystemLoader(TEMPLATES),
-                                      keep_trailing_newline=True, undefined=jinja2.StrictUndefined)
+        self.env = environment()
         self.env.filters["lit"] = lambda v: literal(float(v), precision)
         self.env.filters["fn"] = lambda op: function_name(getattr(ca, "OP_" + op.upper()),
                                                           precision)
