@@ -130,7 +130,7 @@ def test_compile_failure_keeps_previous(previous, monkeypatch, capsys):
     assert strays(out, "robot_link") == []
 
 
-def test_unexpected_compile_exception_keeps_previous(previous, monkeypatch):
+def test_unexpected_compile_exception_keeps_previous(previous, monkeypatch, capsys):
     out, target, before = previous
 
     def boom(*args, **kwargs):
@@ -138,7 +138,13 @@ def test_unexpected_compile_exception_keeps_previous(previous, monkeypatch):
 
     monkeypatch.setattr(codegen, "compile_shared", boom)
     with pytest.raises(RuntimeError, match="toolchain exploded"):
-        main(["build", str(ROBOT), "-o", str(out)])
+        main(["--debug", "build", str(ROBOT), "-o", str(out)])
+    assert snapshot(target) == before
+    assert strays(out, "robot_link") == []
+    assert main(["build", str(ROBOT), "-o", str(out)]) == 1  # without --debug: one line
+    assert capsys.readouterr().err == ("fxtgen: error: internal error (RuntimeError: toolchain "
+                                       "exploded); rerun with --debug for the traceback and "
+                                       "please report it\n")
     assert snapshot(target) == before
     assert strays(out, "robot_link") == []
 
