@@ -14,6 +14,7 @@ from dataclasses import dataclass, field, replace
 import casadi as ca
 import numpy as np
 
+from . import progress
 from .errors import SpecError
 from .expr import NONSMOOTH, Expr, Num, Var, calls, names, substitute
 from .problem import PER_STEP_KEYS, Chain, Spec, Step, Where
@@ -232,7 +233,7 @@ def _z_sequence(law, s: np.ndarray) -> np.ndarray:
 def _resolve_kb(spec: Spec, chain: Chain, floor: float) -> tuple[Chain, np.ndarray]:
     """Pick kb_i for `kb: auto` in turn (z_i(0) depends only on kb_<i); check feasibility."""
     steps = list(chain.steps)
-    for i, st in enumerate(steps):
+    for i, st in enumerate(progress.bar(steps, "kb: auto", unit="step")):
         if math.isnan(st.kb):
             trial = [replace(s, kb=1e6 if math.isnan(s.kb) else s.kb) for s in steps]
             z = initial_errors(replace(chain, steps=tuple(trial)), i + 1)

@@ -95,7 +95,8 @@ def cmd_sweep(args) -> int:
     print(f"{'x1(0)':>8} {'settled (s)':>12} {'bound (s)':>10} {'max |z|/kb':>11} "
           f"{'peak |u|':>10}  kb")
     ok, rows = True, []
-    for x1 in np.linspace(args.x1[0], args.x1[1], int(args.x1[2])):
+    for x1 in progress.bar(np.linspace(args.x1[0], args.x1[1], int(args.x1[2])), "sweep",
+                           unit="start"):
         try:
             an = analyze(replace(spec, initial_state=(float(x1), *spec.initial_state[1:])))
         except FxtError as err:

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import casadi as ca
 
-from . import __version__
+from . import __version__, progress
 from .cprint import count_flops, function_name, literal, print_kernel
 from .errors import FxtError
 from .law import NEWTON_FAIL, Law
@@ -172,7 +172,8 @@ def compile_shared(directory: Path, name: str, cc: str | None = None,
     lib = directory / f"lib{name}.so"
     cmd = [cc, *(flags or STRICT_FLAGS), "-O2", "-fPIC", "-shared", "-o", str(lib),
            str(directory / f"{name}.c"), "-lm"]
-    proc = subprocess.run(cmd, capture_output=True, text=True)
+    with progress.stage(f"compile {name}.c"):
+        proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         raise BuildError(f"compiling {name}.c failed ({' '.join(cmd)}):\n{proc.stderr}")
     return lib

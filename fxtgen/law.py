@@ -24,6 +24,7 @@ import casadi as ca
 import numpy as np
 
 from . import jets as J
+from . import progress
 from .jets import Series
 from .laws import symbolic_terms
 from .problem import Chain, Step
@@ -186,7 +187,7 @@ def derive(chain: Chain) -> Law:
     a = ca.SX.sym("a", len(implicit))
 
     tape = J.Tape()
-    with tape:
+    with tape, progress.stage(f"derive {chain.name}"):
         return _derive(chain, tape, t, X, theta, yd_in, filt, s, a)
 
 

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from . import __version__
+from . import __version__, progress
 from .codegen import STRICT_FLAGS, BuildError, Codegen
 from .errors import FxtError
 from .law import Law
@@ -114,7 +114,7 @@ def record_closed_loop(law: Law, binding, t_final: float) -> dict:
     x = np.array(ch.initial_state, float)
     ts, xs, yds, us, sts = [], [], [], [], []
     message = None
-    for k in range(int(round(t_final / h)) + 1):
+    for k in progress.bar(range(int(round(t_final / h)) + 1), "pil: host loop", unit="sample"):
         t = k * h
         yd = _yd(ch, t)
         u = c.step(t, x, yd) if yd is not None else c.step(t, x)
@@ -140,7 +140,7 @@ def reference_replay(law: Law, rec: dict) -> tuple[np.ndarray, np.ndarray]:
     r = ReferenceController(law.chain)
     u = np.zeros(rec["t"].size)
     st = np.zeros(rec["t"].size, dtype=int)
-    for k, t in enumerate(rec["t"]):
+    for k, t in enumerate(progress.bar(rec["t"], "pil: reference", unit="sample")):
         yd = rec["yd"][k] if rec["yd"].shape[1] else None
         u[k] = r.step(float(t), rec["x"][k], yd)
         st[k] = r.status
@@ -150,6 +150,11 @@ def reference_replay(law: Law, rec: dict) -> tuple[np.ndarray, np.ndarray]:
 # ---- cross build --------------------------------------------------------------------------
 
 def _run(cmd: list[str], cwd: Path, what: str, timeout: float = 300) -> str:
+    with progress.stage(f"pil: {what}"):
+        return _run_quietly(cmd, cwd, what, timeout)
+
+
+def _run_quietly(cmd: list[str], cwd: Path, what: str, timeout: float) -> str:
     try:
         proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=timeout)
     except subprocess.TimeoutExpired as err:
@@ -273,8 +278,9 @@ def run_target(board: Board, work: Path, rec: dict, qemu: str, timeout: float) -
            "-semihosting-config", "enable=on,target=native", "-kernel", "pil.elf"]
     t0 = time.perf_counter()
     try:
-        proc = subprocess.run(cmd, cwd=work, stdin=subprocess.DEVNULL, capture_output=True,
-                              text=True, timeout=timeout)
+        with progress.stage(f"pil: {n} samples on QEMU {board.machine}"):
+            proc = subprocess.run(cmd, cwd=work, stdin=subprocess.DEVNULL, capture_output=True,
+                                  text=True, timeout=timeout)
     except subprocess.TimeoutExpired as err:
         raise PilError(f"target run timed out after {timeout:g} s ({' '.join(cmd)} in "
                        f"{work})") from err

@@ -19,12 +19,15 @@ from __future__ import annotations
 
 import os
 import sys
+import threading
 from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 
 from tqdm import tqdm
 
 _quiet = False
+#: seconds before anything is drawn: quick work stays silent
+DELAY = 0.5
 
 
 def set_quiet(quiet: bool = True) -> None:
@@ -43,14 +46,32 @@ def enabled() -> bool:
 
 def bar(iterable: Iterable | None = None, desc: str = "", total: float | None = None,
         unit: str = "it", **kw) -> tqdm:
-    """A tqdm bar on stderr (a no-op pass-through when progress is off); transient."""
+    """A tqdm bar on stderr (a no-op pass-through when progress is off); transient, drawn
+    only once the work has taken DELAY seconds."""
+    kw.setdefault("leave", False)
+    kw.setdefault("delay", DELAY)
     return tqdm(iterable, desc=desc, total=total, unit=unit, file=sys.stderr,
-                disable=not enabled(), leave=kw.pop("leave", False), dynamic_ncols=True, **kw)
+                disable=not enabled(), dynamic_ncols=True, **kw)
 
 
 @contextmanager
 def stage(desc: str) -> Iterator[None]:
-    """One indivisible piece of work (a compile, a derivation stage): its name while it runs."""
+    """One indivisible piece of work (a compile, a derivation stage): once it has taken DELAY
+    seconds, its name and the time so far, redrawn every DELAY seconds until it ends."""
     with bar(total=1, desc=desc, bar_format="{desc}: {elapsed}") as b:
-        yield
+        done = threading.Event()
+        ticker = threading.Thread(target=_tick, args=(b, done), daemon=True)
+        if not b.disable:
+            ticker.start()
+        try:
+            yield
+        finally:
+            done.set()
+            if ticker.is_alive():
+                ticker.join()
         b.update()
+
+
+def _tick(b: tqdm, done: threading.Event) -> None:
+    while not done.wait(max(DELAY, 0.1)):
+        b.refresh()

@@ -12,6 +12,7 @@ import math
 import casadi as ca
 import numpy as np
 
+from . import progress
 from .errors import FxtError
 from .law import STATUS_CONSTRAINT, STATUS_NONFINITE, STATUS_OK, Law
 from .problem import Chain
@@ -166,7 +167,7 @@ def simulate(law: Law, t_final: float | None = None, mode: str = "sampled",
     rows: list[tuple] = []
     x = np.array(ch.initial_state, dtype=float)
     message = None
-    for k in range(steps + 1):
+    for k in progress.bar(range(steps + 1), f"simulate {ch.name}", unit="sample"):
         t = k * h
         theta_k = np.array(ctrl.theta, dtype=float)
         if mode == "continuous":

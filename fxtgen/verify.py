@@ -14,6 +14,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from . import progress
 from .binding_loader import build_temporary
 from .law import Law
 from .reference import Reference, ReferenceController
@@ -90,7 +91,7 @@ def _alpha_before(law: Law, t, X, theta, yd, filt, i: int) -> float | None:
 def _pointwise(law, binding, ref: Reference, points: int) -> tuple[float, str]:
     ctrl = binding.Controller()
     worst, where = 0.0, ""
-    for pt in admissible_points(law, points):
+    for pt in progress.bar(admissible_points(law, points), "verify: pointwise", unit="point"):
         s = law.state_vector(pt["t"], pt["X"], pt["theta"], pt["yd"], pt["filt"])
         c = ctrl.evaluate(s, pt["warm"])
         r = ref.evaluate(pt["t"], pt["X"], pt["theta"], yd=pt["yd"], filt=pt["filt"],
@@ -113,7 +114,8 @@ def _closed_loop(chain, first, second, t_final: float, x0_second=None
     xa = np.array(chain.initial_state, float)
     xb = np.array(x0_second if x0_second is not None else xa, float)
     du = dy = 0.0
-    for k in range(int(round(t_final / h)) + 1):
+    for k in progress.bar(range(int(round(t_final / h)) + 1), "verify: closed loop",
+                          unit="sample"):
         t = k * h
         yd = np.array([math.sin(t + j * math.pi / 2) for j in range(chain.N + 1)]) \
             if chain.reference is None else None

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import io
 import sys
+import time
+from pathlib import Path
 
 import pytest
 
@@ -27,6 +29,11 @@ def tty(monkeypatch):
     progress.set_quiet(False)
 
 
+@pytest.fixture(autouse=True)
+def no_delay(monkeypatch):
+    monkeypatch.setattr(progress, "DELAY", 0.0)
+
+
 def run(n: int = 7) -> int:
     total = 0
     for k in progress.bar(range(n), "sum", unit="term"):
@@ -34,6 +41,15 @@ def run(n: int = 7) -> int:
     with progress.stage("compile thing.c"):
         total += 1
     return total
+
+
+def test_quick_work_draws_nothing_slow_stage_ticks(tty, monkeypatch):
+    tty = tty()
+    monkeypatch.setattr(progress, "DELAY", 0.2)
+    assert run() == 22 and tty.getvalue() == ""
+    with progress.stage("slow"):
+        time.sleep(0.5)
+    assert tty.getvalue().count("slow: 00:00") >= 2
 
 
 def test_bar_on_a_terminal(tty, monkeypatch):
@@ -73,3 +89,20 @@ def test_cli_quiet_flag(tty, tmp_path):
     assert not progress.enabled()
     progress.set_quiet(False)
     assert progress.enabled()
+
+
+def test_simulate_reports_derive_compile_and_samples(tty, monkeypatch, tmp_path):
+    tty = tty()
+    out = io.StringIO()
+    monkeypatch.setattr(sys, "stdout", out)
+    spec = Path(__file__).resolve().parent.parent / "examples" / "robot_link.yaml"
+    assert main(["simulate", str(spec), "--t-final", "0.05"]) == 0
+    err = tty.getvalue()
+    for what in ("derive robot_link", "compile robot_link.c", "simulate robot_link", "/51",
+                 "sample"):
+        assert what in err, what
+    assert "derive" not in out.getvalue() and "max" in out.getvalue()
+    progress.set_quiet(True)
+    tty.truncate(0)
+    assert main(["--quiet", "simulate", str(spec), "--t-final", "0.05"]) == 0
+    assert tty.getvalue() == ""
