@@ -140,6 +140,23 @@ def cmd_build(args) -> int:
     if args.misra:
         print(f"MISRA C 2012 (cppcheck): {len(result.of('template'))} findings in the template "
               f"parts, {len(result.of('kernel'))} in the printed kernels")
+    if args.fmu:
+        write_fmus(law, target, Path(args.spec).name, plant=True)
+    return 0
+
+
+def write_fmus(law, directory: Path, spec_file: str, plant: bool) -> None:
+    from .targets.fmu import export
+
+    print(f"fxtgen: building the FMI 2.0 co-simulation FMUs of {law.chain.name} (compiling)",
+          file=sys.stderr)
+    for path in export(law, directory, spec_file, plant=plant):
+        print(f"wrote {path}")
+
+
+def cmd_fmu(args) -> int:
+    _, _, law = prepare(args.spec)
+    write_fmus(law, Path(args.output), Path(args.spec).name, plant=not args.no_plant)
     return 0
 
 
@@ -228,7 +245,16 @@ def parser() -> argparse.ArgumentParser:
                    help="only write the files; do not compile lib<name>.so for the binding")
     p.add_argument("--misra", action="store_true",
                    help="also write misra-report.txt (cppcheck MISRA C 2012 addon)")
+    p.add_argument("--fmu", action="store_true",
+                   help="also write <name>.fmu and <name>_plant.fmu there (docs/fmu.md)")
     p.set_defaults(func=cmd_build)
+
+    p = sub.add_parser("fmu", help="FMI 2.0 co-simulation FMUs of the controller and the plant")
+    p.add_argument("spec")
+    p.add_argument("-o", "--output", default=".", metavar="DIR",
+                   help="directory for <name>.fmu and <name>_plant.fmu (default: .)")
+    p.add_argument("--no-plant", action="store_true", help="only the controller FMU")
+    p.set_defaults(func=cmd_fmu)
 
     p = sub.add_parser("verify", help="compare the generated C with the numpy reference")
     p.add_argument("spec", help=SPEC_HELP)

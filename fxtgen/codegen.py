@@ -163,15 +163,16 @@ class Codegen:
 
 
 def compile_shared(directory: Path, name: str, cc: str | None = None,
-                   flags: list[str] | None = None) -> Path:
-    """Compile ``name.c`` in ``directory`` into ``lib<name>.so`` (host)."""
+                   flags: list[str] | None = None, extra: tuple[str, ...] = ()) -> Path:
+    """Compile ``name.c`` in ``directory`` into ``lib<name>.so`` (host); ``extra``: further
+    sources and options appended to the command line."""
     cc = cc or os.environ.get("CC", "cc")
     if shutil.which(cc) is None:
         raise BuildError(f"C compiler {cc!r} not found; install gcc (Debian: apt-get install gcc) "
                          "or set CC, or use --no-compile")
     lib = directory / f"lib{name}.so"
     cmd = [cc, *(flags or STRICT_FLAGS), "-O2", "-fPIC", "-shared", "-o", str(lib),
-           str(directory / f"{name}.c"), "-lm"]
+           str(directory / f"{name}.c"), *extra, "-lm"]
     with progress.stage(f"compile {name}.c"):
         proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:

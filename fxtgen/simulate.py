@@ -127,17 +127,22 @@ def plant_rhs(chain: Chain) -> ca.Function:
     return ca.Function("plant", [t, x, u], [ca.vertcat(*[to_sx(f, env) for f in chain.plant])])
 
 
-def plant_rk4(chain: Chain, h: float) -> ca.Function:
-    """One RK4 step of the true plant over h with the input held: (t, x, u) -> x+."""
+def plant_rk4(chain: Chain, h: float | None = None) -> ca.Function:
+    """One RK4 step of the true plant over h with the input held: (t, x, u) -> x+, or
+    (t, x, u, h) -> x+ when ``h`` is None (the step size a run-time input)."""
     f = plant_rhs(chain)
     x = ca.SX.sym("x", chain.n)
     u = ca.SX.sym("u")
     t = ca.SX.sym("t")
+    args = [t, x, u]
+    if h is None:
+        h = ca.SX.sym("h")
+        args.append(h)
     k1 = f(t, x, u)
     k2 = f(t + h / 2, x + h / 2 * k1, u)
     k3 = f(t + h / 2, x + h / 2 * k2, u)
     k4 = f(t + h, x + h * k3, u)
-    return ca.Function("plant_rk4", [t, x, u], [x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)])
+    return ca.Function("plant_rk4", args, [x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)])
 
 
 def yd_value(chain: Chain) -> ca.Function:

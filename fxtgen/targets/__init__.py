@@ -1,0 +1,1 @@
+"""Targets beyond the C library and its binding: packagings of the generated code."""
