@@ -250,7 +250,7 @@ def parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_build)
 
     p = sub.add_parser("fmu", help="FMI 2.0 co-simulation FMUs of the controller and the plant")
-    p.add_argument("spec")
+    p.add_argument("spec", help=SPEC_HELP)
     p.add_argument("-o", "--output", default=".", metavar="DIR",
                    help="directory for <name>.fmu and <name>_plant.fmu (default: .)")
     p.add_argument("--no-plant", action="store_true", help="only the controller FMU")

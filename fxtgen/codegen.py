@@ -197,7 +197,7 @@ def owned_names(name: str) -> frozenset[str]:
 
     return frozenset({f"{name}.c", f"{name}.h", f"{name}.py", "Makefile", "CMakeLists.txt",
                       "manifest.json", REPORT, f"lib{name}.so", f"lib{name}.a", f"{name}.o",
-                      f"{name}.pic.o", "__pycache__"})
+                      f"{name}.pic.o", "__pycache__", f"{name}.fmu", f"{name}_plant.fmu"})
 
 
 def _foreign(folder: Path, name: str) -> list[str]:

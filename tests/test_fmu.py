@@ -383,3 +383,7 @@ def test_cli_fmu_and_build_fmu(tmp_path, capsys):
     assert sorted(p.name for p in out.iterdir()) == ["one.fmu", "one_plant.fmu"]  # no temp
     assert main(["build", str(spec), "-o", str(tmp_path / "gen"), "--fmu", "--no-compile"]) == 0
     assert validate_fmu(str(tmp_path / "gen" / "one" / "one.fmu")) == []
+    assert (tmp_path / "gen" / "one" / "one_plant.fmu").exists()
+    # the FMUs are fxtgen's files of the build folder: a rebuild replaces it (and drops them)
+    assert main(["build", str(spec), "-o", str(tmp_path / "gen"), "--no-compile"]) == 0
+    assert not (tmp_path / "gen" / "one" / "one.fmu").exists()

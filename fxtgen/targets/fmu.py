@@ -12,7 +12,6 @@ from __future__ import annotations
 
 import hashlib
 import os
-import shutil
 import tempfile
 import uuid
 import zipfile
@@ -22,7 +21,7 @@ from pathlib import Path
 import casadi as ca
 
 from .. import __version__
-from ..codegen import STRICT_FLAGS, Codegen, _umask, compile_shared
+from ..codegen import STRICT_FLAGS, TMP_INFIX, Codegen, _umask, compile_shared
 from ..cprint import print_kernel
 from ..errors import FxtError
 from ..law import Law
@@ -206,7 +205,8 @@ def zip_entries(unit: Unit, binary: bytes, platform: str, suffix: str) -> list[t
 
 
 def write_fmu(unit: Unit, directory: Path, cc: str | None = None) -> Path:
-    """Compile ``unit`` and write ``directory/<ident>.fmu`` atomically (temp dir, then move)."""
+    """Compile ``unit`` (in a temporary folder) and write ``directory/<ident>.fmu`` atomically
+    (a temporary file beside it, then a rename)."""
     directory = Path(directory)
     try:
         directory.mkdir(parents=True, exist_ok=True)
@@ -214,25 +214,28 @@ def write_fmu(unit: Unit, directory: Path, cc: str | None = None) -> Path:
         raise FxtError(f"cannot write the FMU into {directory}: {err.strerror}") from err
     target = _target(directory, unit.ident)
     platform, suffix, include = fmi_platform()
-    tmp = Path(tempfile.mkdtemp(prefix=f".{unit.ident}.", dir=directory))
-    try:
+    with tempfile.TemporaryDirectory(prefix=f"fxtgen-{unit.ident}-") as tmp_name:
+        tmp = Path(tmp_name)
         for fname, text in unit.sources.items():
             (tmp / fname).write_text(text)
         main, *rest = unit.compiled
         lib = compile_shared(tmp, Path(main).stem, cc=cc,
                              flags=[*STRICT_FLAGS, "-fvisibility=hidden", f"-I{include}"],
                              extra=tuple(str(tmp / f) for f in rest))
-        archive = tmp / target.name
-        with zipfile.ZipFile(archive, "w", zipfile.ZIP_DEFLATED) as z:
-            for arcname, data in zip_entries(unit, lib.read_bytes(), platform, suffix):
+        entries = zip_entries(unit, lib.read_bytes(), platform, suffix)
+    fd, part = tempfile.mkstemp(prefix=f".{target.name}{TMP_INFIX}", dir=directory)
+    try:
+        with os.fdopen(fd, "wb") as f, zipfile.ZipFile(f, "w", zipfile.ZIP_DEFLATED) as z:
+            for arcname, data in entries:
                 info = zipfile.ZipInfo(arcname, ZIP_TIME)
                 info.compress_type = zipfile.ZIP_DEFLATED
                 info.external_attr = 0o644 << 16
                 z.writestr(info, data)
-        os.chmod(archive, 0o666 & ~_umask())
-        os.replace(archive, target)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
+        os.chmod(part, 0o666 & ~_umask())
+        os.replace(part, target)
+    except BaseException:
+        os.unlink(part)
+        raise
     return target
 
 
