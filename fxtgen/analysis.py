@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, replace
 import casadi as ca
 import numpy as np
 
-from . import progress
+from . import limits, progress
 from .errors import SpecError
 from .expr import NONSMOOTH, Expr, Num, Var, calls, names, substitute
 from .problem import PER_STEP_KEYS, Chain, Spec, Step, Where
@@ -166,6 +166,12 @@ def analyze(spec: Spec) -> Analysis:
             grid, cen = None, tuple(tuple(float(c[j]) for j in cols) for c in centres)
         else:
             nodes = int(per["nodes"][i - 1])
+            if nodes ** len(cols) > limits.CENTRES:
+                raise SpecError(_where(spec, "controller.nn.nodes"),
+                                f"step {i}: a grid of {nodes} nodes on each of its {len(cols)} "
+                                f"features has {nodes ** len(cols)} centres, beyond the limit "
+                                f"of {limits.CENTRES} (docs/spec.md, Limits); use fewer nodes "
+                                "or list centres")
             grid = tuple(tuple(float(v) for v in np.linspace(*feature_box[j], nodes))
                          for j in cols)
             cen = None

@@ -5,7 +5,8 @@ Grammar (loosest first): ``+ -`` (left), ``* /`` (left), unary ``- +``, ``^`` or
 operand may start with a sign: ``2^-1``), then atoms: numbers (``1``, ``1.5``, ``.5``,
 ``1e-3``), names, ``( expr )`` and calls ``fn(a, b)`` of :data:`fxtgen.expr.FUNCTIONS`.
 Nothing else is accepted; user text is never handed to ``eval``. Errors are
-:class:`~fxtgen.errors.SpecError` at the file position of the offending token.
+:class:`~fxtgen.errors.SpecError` at the file position of the offending token. Size and nesting
+are bounded (:mod:`fxtgen.limits`), so no text can exhaust the stack or the clock.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ import re
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
+from . import limits
 from .errors import SpecError
 from .expr import ARITHMETIC, FUNCTIONS, Binary, Call, Expr, Neg, Num, Var, to_text
 from .problem import Where
@@ -59,6 +61,7 @@ class _Parser:
         self.hints = hints
         self.tokens = self._tokenize()
         self.i = 0
+        self.level = 0
 
     # -- positions and errors -------------------------------------------------------------
 
@@ -175,6 +178,16 @@ class _Parser:
                           "the expression")
 
     def _expr(self, rbp: int) -> Expr:
+        self.level += 1
+        if self.level > limits.EXPR_NESTING:
+            raise self._error(self._peek().offset, f"parentheses, calls, signs and powers nest "
+                              f"deeper than the limit of {limits.EXPR_NESTING} here")
+        try:
+            return self._operand(rbp)
+        finally:
+            self.level -= 1
+
+    def _operand(self, rbp: int) -> Expr:
         left = self._prefix()
         while True:
             tok = self._peek()
@@ -280,7 +293,35 @@ def parse_expr(text: str, allowed: set[str], where: Where,
     position, errors then quote the column inside the text). ``hints`` maps names that are
     deliberately not allowed to the explanation an error should give.
     """
-    return _Parser(text, allowed, where, hints or {}).parse()
+    if len(text) > limits.EXPR_CHARS:
+        raise _Parser("", allowed, where, {})._error(0, f"the expression has {len(text)} "
+                                                     f"characters, more than the limit of "
+                                                     f"{limits.EXPR_CHARS}")
+    parser = _Parser(text, allowed, where, hints or {})
+    tree = parser.parse()
+    count, depth = _size(tree)
+    if count > limits.EXPR_NODES or depth > limits.EXPR_DEPTH:
+        raise parser._error(0, f"the expression has {count} nodes nested {depth} deep; the "
+                            f"limits are {limits.EXPR_NODES} nodes and depth "
+                            f"{limits.EXPR_DEPTH}")
+    return tree
+
+
+def _size(e: Expr) -> tuple[int, int]:
+    """(number of nodes, depth) of ``e``, without recursion (left-deep sums are deep)."""
+    count = depth = 0
+    todo = [(e, 1)]
+    while todo:
+        node, d = todo.pop()
+        count += 1
+        depth = max(depth, d)
+        if isinstance(node, Neg):
+            todo.append((node.operand, d + 1))
+        elif isinstance(node, Binary):
+            todo += [(node.left, d + 1), (node.right, d + 1)]
+        elif isinstance(node, Call):
+            todo += [(a, d + 1) for a in node.args]
+    return count, depth
 
 
 def _sign(x: float) -> float:

@@ -25,6 +25,7 @@ from pathlib import Path
 import yaml
 from yaml.constructor import SafeConstructor
 
+from . import limits
 from .errors import SpecError
 from .expr import FUNCTIONS, Expr, Num, names, to_text
 from .laws import FAMILIES
@@ -58,6 +59,8 @@ class _Num:
     why: str = ""                  # reason quoted by range errors (default: the range)
     lo_text: str = ""              # how to print lo ("1/2")
     words: tuple[str, ...] = ()    # words accepted instead of a number
+    floor: float | None = None     # smallest admissible |value| (docs/spec.md, Limits)
+    cap: float | None = None       # largest admissible |value| (docs/spec.md, Limits)
 
     def describe(self) -> str:
         kind = "an integer" if self.integer else "a number"
@@ -79,28 +82,33 @@ class _Choice:
     options: tuple[str, ...]
 
 
-def _pos(default: object, words: tuple[str, ...] = ()) -> _Num:
-    """A leaf that must be > 0."""
-    return _Num(default, lo=0.0, words=words)
+def _pos(default: object, words: tuple[str, ...] = (), cap: float = limits.GAIN,
+         floor: float | None = None) -> _Num:
+    """A leaf that must be > 0 (and at most ``cap``, at least ``floor``: the limits)."""
+    return _Num(default, lo=0.0, words=words, cap=cap, floor=floor)
+
+
+_SIZE = _Num(None, cap=limits.MAGNITUDE)  # box bounds, x(0), centre coordinates
 
 
 #: controller schema: key -> (flattened key, leaf) or a nested mapping of the same.
 _CONTROLLER: dict[str, object] = {
     "law": ("law", _Choice("fxt", tuple(FAMILIES))),
     "p": ("p", _Num(0.6, lo=0.0, hi=1.0, why="need 0 < p < 1 < q")),
-    "q": ("q", _Num(5 / 3, lo=1.0, why="need 0 < p < 1 < q")),
-    "k": ("k", _Num(1.0, lo=0.5, lo_text="1/2", why="the contract requires k_i > 1/2")),
+    "q": ("q", _Num(5 / 3, lo=1.0, why="need 0 < p < 1 < q", cap=limits.Q_MAX)),
+    "k": ("k", _Num(1.0, lo=0.5, lo_text="1/2", why="the contract requires k_i > 1/2",
+                    cap=limits.GAIN)),
     "kp": ("kp", _pos(1.0)),
     "kq": ("kq", _pos(1.0)),
-    "kb": ("kb", _pos("auto", words=("auto",))),
-    "kb_floor": ("kb_floor", _pos(0.1)),
+    "kb": ("kb", _pos("auto", words=("auto",), cap=limits.MAGNITUDE)),
+    "kb_floor": ("kb_floor", _pos(0.1, cap=limits.MAGNITUDE)),
     "coupling": ("coupling", _Choice("exact", ("exact", "paper"))),
     "compensation": ("compensation", _Choice("model", ("model", "none", "filter"))),
     "robust": ("robust", _Choice("tanh", ("tanh", "young", "sign"))),
     "nonsingular": None,  # {eps: e} or the word none: handled by _Checker._nonsingular
     "nn": {
-        "nodes": ("nodes", _Num(5, lo=2.0, lo_open=False, integer=True)),
-        "width": ("width", _pos(1.0)),
+        "nodes": ("nodes", _Num(5, lo=2.0, lo_open=False, integer=True, cap=limits.NODES)),
+        "width": ("width", _pos(1.0, floor=limits.WIDTH_MIN)),
         "centres": None,  # list of lists: handled by _Checker._centres
     },
     "adaptation": {
@@ -109,15 +117,16 @@ _CONTROLLER: dict[str, object] = {
         "rho_q": ("rho_q", _pos(0.001)),
         "eps": ("eps", _pos(0.01)),
         "a": ("a", _pos(1.0)),
-        "ramp": ("ramp", _Num(2.0, lo=0.0, lo_open=False)),
-        "theta0": ("theta0", _Num(0.0, lo=0.0, lo_open=False)),
+        "ramp": ("ramp", _Num(2.0, lo=0.0, lo_open=False, cap=limits.GAIN)),
+        "theta0": ("theta0", _Num(0.0, lo=0.0, lo_open=False, cap=limits.GAIN)),
     },
     "input": ("input_mode", _Choice("auto", ("auto", "extend", "invert"))),
-    "sample_time": ("sample_time", _pos(0.001)),
-    "u0": ("u0", _Num(0.0)),
+    "sample_time": ("sample_time", _pos(0.001, floor=limits.SAMPLE_TIME_MIN)),
+    "u0": ("u0", _Num(0.0, cap=limits.MAGNITUDE)),
     "newton": {
-        "max_iter": ("newton_max_iter", _Num(20, lo=1.0, lo_open=False, integer=True)),
-        "tol": ("newton_tol", _pos(1e-12)),
+        "max_iter": ("newton_max_iter", _Num(20, lo=1.0, lo_open=False, integer=True,
+                                             cap=limits.NEWTON_ITER)),
+        "tol": ("newton_tol", _pos(1e-12, floor=limits.NEWTON_TOL_MIN)),
     },
     "filter": {
         "omega": ("filter_omega", _pos(50.0)),
@@ -354,6 +363,15 @@ class _Checker:
             op = "<" if leaf.hi_open else "<="
             self.err(item.where, f"{shown} is not {op} {_fmt(leaf.hi)} ({reason})")
             return None
+        if leaf.cap is not None and abs(value) > leaf.cap:
+            size = short if leaf.lo is not None and leaf.lo >= 0 else f"|{short}|"
+            self.err(item.where, f"{shown} is beyond the limit {size} <= {_fmt(leaf.cap)} "
+                                 "(docs/spec.md, Limits)")
+            return None
+        if leaf.floor is not None and abs(value) < leaf.floor:
+            self.err(item.where, f"{shown} is below the limit {short} >= {_fmt(leaf.floor)} "
+                                 "(docs/spec.md, Limits)")
+            return None
         self.at(item.where.key, item.where)
         return int(value) if leaf.integer else value
 
@@ -486,7 +504,7 @@ class _Checker:
             got = f"{len(item.value)} values" if isinstance(item.value, list) else _kind(item)
             self.err(item.where, f"expected {count} numbers ({what}), got {got}")
             return None
-        values = [self.number(child) for child in item.value]
+        values = [self.number(child, _SIZE) for child in item.value]
         self.at(item.where.key, item.where)
         return None if any(v is None for v in values) else [float(v) for v in values]
 
@@ -550,7 +568,7 @@ class _Checker:
         return self.number(item, leaf)
 
     def _nonsingular(self, item: _Item | None, flat: dict[str, object]) -> None:
-        leaf = _pos(0.05)
+        leaf = _pos(0.05, cap=limits.NONSINGULAR_EPS)
         flat["nonsingular_eps"] = leaf.default
         if item is None or item.value is None:
             return
@@ -585,7 +603,7 @@ class _Checker:
             if len(row.value) != width:
                 self.err(row.where, f"this centre has {len(row.value)} coordinates, the first "
                                     f"has {width}: all centres need the same number")
-            centres.append([self.number(c) for c in row.value])
+            centres.append([self.number(c, _SIZE) for c in row.value])
         self.at(item.where.key, item.where)
         if not any(v is None for row in centres for v in row):
             flat["centres"] = centres
@@ -667,6 +685,7 @@ def _check(root: _Item, problems: list[tuple[Where, str]], source: str,
             ck.at("reference", ref.where)
     controller = ck.controller(get("controller"))
     simulation = ck.simulation(get("simulation"))
+    _sampling(ck, controller, simulation)
     if problems:
         raise SpecError.many(problems)
     assert name and states and inp and dynamics is not None and initial is not None
@@ -677,6 +696,23 @@ def _check(root: _Item, problems: list[tuple[Where, str]], source: str,
                 plant_parameters=plant_params, reference=reference,
                 initial_state=tuple(initial), box=box, controller=controller,
                 simulation=simulation, source=source, text_hash=text_hash, where=ck.where)
+
+
+def _sampling(ck: _Checker, controller: dict[str, object],
+              simulation: dict[str, object]) -> None:
+    """The closed loop has at least one and at most :data:`limits.SAMPLES` samples."""
+    h, t_final = controller["sample_time"], simulation["t_final"]
+    if not isinstance(h, float | int) or not isinstance(t_final, float | int):
+        return
+    where = ck.where["controller.sample_time"]
+    if not where.line:
+        where = ck.where["simulation.t_final"]
+    if h > t_final:
+        ck.err(where, f"sample_time = {_fmt(h)} is longer than simulation.t_final = "
+                      f"{_fmt(t_final)}: not one sample would be simulated")
+    elif t_final / h > limits.SAMPLES:
+        ck.err(where, f"simulation.t_final / sample_time = {t_final / h:.3g} samples, beyond "
+                      f"the limit of {limits.SAMPLES:g} (docs/spec.md, Limits)")
 
 
 def _plant(ck: _Checker, item: _Item, states: list[str], allowed: set[str],
@@ -719,9 +755,53 @@ def _plant(ck: _Checker, item: _Item, states: list[str], allowed: set[str],
 # -- public entry points -------------------------------------------------------------------
 
 
+def _yaml_bounds(text: str, source: str) -> None:
+    """Refuse YAML nesting deeper than :data:`limits.YAML_DEPTH` or expanding (aliases
+    counted as the node they name) to more than :data:`limits.YAML_NODES` nodes, from the
+    event stream, before anything is built."""
+    open_sizes: list[list] = []   # [anchor, expanded size] of each open collection
+    sizes: dict[str, int] = {}    # anchor -> expanded size of the node it names
+    expanded = 0
+
+    def add(size: int, mark: yaml.Mark) -> None:
+        nonlocal expanded
+        expanded += size
+        if open_sizes:
+            open_sizes[-1][1] += size
+        if expanded > limits.YAML_NODES:
+            raise SpecError(Where(source, mark.line + 1, mark.column + 1),
+                            f"the YAML expands to more than {limits.YAML_NODES} nodes (aliases "
+                            "count as the node they name), the limit")
+
+    for ev in yaml.parse(text, Loader=yaml.SafeLoader):
+        if isinstance(ev, yaml.CollectionStartEvent):
+            if len(open_sizes) >= limits.YAML_DEPTH:
+                raise SpecError(Where(source, ev.start_mark.line + 1, ev.start_mark.column + 1),
+                                f"the YAML nests deeper than the limit of {limits.YAML_DEPTH} "
+                                "levels")
+            add(1, ev.start_mark)
+            open_sizes.append([ev.anchor, 1])
+        elif isinstance(ev, yaml.CollectionEndEvent):
+            anchor, size = open_sizes.pop()
+            if open_sizes:
+                open_sizes[-1][1] += size - 1
+            if anchor:
+                sizes[anchor] = size
+        elif isinstance(ev, yaml.ScalarEvent):
+            add(1, ev.start_mark)
+            if ev.anchor:
+                sizes[ev.anchor] = 1
+        elif isinstance(ev, yaml.AliasEvent):
+            add(sizes.get(ev.anchor, 1), ev.start_mark)
+
+
 def spec_from_text(text: str, source: str = "<string>") -> Spec:
     """Parse and validate spec ``text``; ``source`` names the file in messages."""
+    if len(text) > limits.SPEC_BYTES:
+        raise SpecError(Where(source), f"the spec has {len(text)} characters, more than the "
+                                       f"limit of {limits.SPEC_BYTES}")
     try:
+        _yaml_bounds(text, source)
         node = yaml.compose(text, Loader=yaml.SafeLoader)
     except yaml.MarkedYAMLError as exc:
         mark = exc.problem_mark or exc.context_mark
@@ -742,7 +822,12 @@ def spec_from_text(text: str, source: str = "<string>") -> Spec:
 def load_spec(path: str | Path) -> Spec:
     """Read and validate the YAML spec file at ``path``."""
     try:
-        text = Path(path).read_text(encoding="utf-8")
+        with open(path, "rb") as f:
+            data = f.read(limits.SPEC_BYTES + 1)
+        if len(data) > limits.SPEC_BYTES:
+            raise SpecError(Where(str(path)), f"the spec is larger than the limit of "
+                                              f"{limits.SPEC_BYTES} bytes")
+        text = data.decode("utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise SpecError(Where(str(path)), f"cannot read the spec: {exc}") from None
     return spec_from_text(text, str(path))

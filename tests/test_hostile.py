@@ -143,3 +143,83 @@ def test_6_swap_survives_kills_races_and_odd_targets(tmp_path):
     one_error(fxtgen("build", str(spec), "-o", "/proc/fxtgen-no", "--no-compile", cwd=tmp_path),
               "fxtgen: error: /proc/fxtgen-no: ")
     assert spec.read_text() == TINY
+
+
+# ------------------------------------------------------ 2: crashes and hangs from small files
+
+
+def test_2_huge_deep_and_exploding_inputs_stop_at_the_limits(tmp_path):
+    x1 = "  x1: -x1 + (1 + 0.5*x1^2)*u"
+    cases = {
+        # 20 000 nested sin( (100 KB): segfaulted; 150 nested: under the size limits
+        "sin.yaml": (TINY.replace(x1, "  x1: " + "sin(" * 20_000 + "x1" + ")" * 20_000 + "*u"),
+                     "s.yaml:5:7: dynamics.x1: the expression has 100004 characters, more "
+                     "than the limit of 20000"),
+        "nest.yaml": (TINY.replace(x1, "  x1: " + "sin(" * 150 + "x1" + ")" * 150 + "*u"),
+                      "s.yaml:5:407: dynamics.x1: parentheses, calls, signs and powers nest "
+                      "deeper than the limit of 100 here"),
+        "sum.yaml": (TINY.replace(x1, "  x1: " + "+".join(["x1"] * 1500) + "+u"),
+                     "s.yaml:5:7: dynamics.x1: the expression has 3001 nodes nested 1501 deep; "
+                     "the limits are 2000 nodes and depth 500"),
+        "bomb.yaml": (TINY + "extra:\n  a: &a [x, x, x, x, x, x, x, x, x]\n" + "".join(
+            f"  {c}: &{c} [{', '.join(['*' + p] * 9)}]\n"
+            for p, c in zip("abcde", "bcdef", strict=True)),
+            "s.yaml:16:10: the YAML expands to more than 10000 nodes (aliases count as the "
+            "node they name), the limit"),
+        "deep.yaml": (TINY + "extra: " + "[" * 100_000 + "]" * 100_000 + "\n",
+                      "s.yaml:11:39: the YAML nests deeper than the limit of 32 levels"),
+        "big.yaml": (TINY + "#" * (1 << 20) + "\n", "s.yaml: the spec is larger than the "
+                                                     "limit of 1048576 bytes"),
+    }
+    for name, (text, message) in cases.items():
+        spec = write(tmp_path / name / "s.yaml", text)
+        t0 = time.monotonic()
+        line = one_error(fxtgen("check", "s.yaml", cwd=spec.parent, timeout=20), "s.yaml:")
+        assert line == message, name
+        assert time.monotonic() - t0 < 20
+    line = one_error(fxtgen("check", "/dev/zero", cwd=tmp_path, timeout=20), "/dev/zero: ")
+    assert line == "/dev/zero: the spec is larger than the limit of 1048576 bytes"
+
+
+# ------------------------------------------------------------------- 5: unbounded options
+
+
+def test_5_options_beyond_their_limits_are_spec_errors(tmp_path):
+    ctl = "controller: {kb: 1.5, nn: {nodes: 3}}"
+    write(tmp_path / "bad.yaml", TINY.replace(ctl, """controller:
+  kb: 1e308
+  q: 1e300
+  nonsingular: {eps: 1e300}
+  nn: {nodes: 1e6, width: 1e-300}
+  newton: {max_iter: 2e9, tol: 1e-300}
+  sample_time: 1e-300"""))
+    proc = fxtgen("check", "bad.yaml", cwd=tmp_path, timeout=20)
+    assert proc.returncode == 1 and proc.stdout == ""
+    assert proc.stderr.splitlines() == [
+        "bad.yaml:11:6: controller.q: 1e300 is beyond the limit q <= 10 "
+        "(docs/spec.md, Limits)",
+        "bad.yaml:10:7: controller.kb: 1e308 is beyond the limit kb <= 1e+12 "
+        "(docs/spec.md, Limits)",
+        "bad.yaml:12:22: controller.nonsingular.eps: 1e300 is beyond the limit eps <= 10 "
+        "(docs/spec.md, Limits)",
+        "bad.yaml:13:15: controller.nn.nodes: 1e6 is beyond the limit nodes <= 50 "
+        "(docs/spec.md, Limits)",
+        "bad.yaml:13:27: controller.nn.width: 1e-300 is below the limit width >= 1e-06 "
+        "(docs/spec.md, Limits)",
+        "bad.yaml:15:16: controller.sample_time: 1e-300 is below the limit sample_time >= 1e-06 "
+        "(docs/spec.md, Limits)",
+        "bad.yaml:14:22: controller.newton.max_iter: 2e9 is beyond the limit max_iter <= 1000 "
+        "(docs/spec.md, Limits)",
+        "bad.yaml:14:32: controller.newton.tol: 1e-300 is below the limit tol >= 1e-15 "
+        "(docs/spec.md, Limits)"]
+    for h, message in (("100", "sample_time = 100 is longer than simulation.t_final = 1: not "
+                               "one sample would be simulated"),
+                       ("1e-6", "")):
+        spec = write(tmp_path / "h.yaml", TINY.replace(ctl, f"controller: {{kb: 1.5, "
+                                                            f"sample_time: {h}}}").replace(
+            "t_final: 1}", "t_final: 20}" if message == "" else "t_final: 1}"))
+        line = one_error(fxtgen("check", "h.yaml", cwd=tmp_path, timeout=20), "h.yaml:9:")
+        assert line.endswith(message or "controller.sample_time: simulation.t_final / "
+                             "sample_time = 2e+07 samples, beyond the limit of 1e+07 "
+                             "(docs/spec.md, Limits)"), line
+    assert spec.exists()
