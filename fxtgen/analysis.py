@@ -198,7 +198,8 @@ def analyze(spec: Spec) -> Analysis:
         sample_time=float(ctl["sample_time"]), t_final=float(spec.simulation["t_final"]),
         newton_max_iter=int(ctl["newton_max_iter"]), newton_tol=float(ctl["newton_tol"]),
         filter_omega=float(ctl["filter_omega"]), filter_damping=float(ctl["filter_damping"]),
-        box=dict(spec.box), law=ctl["law"])
+        box=dict(spec.box), law=ctl["law"],
+        fallback=None if ctl["fallback"] == "hold" else float(ctl["fallback"]))
 
     chain, z0 = _resolve_kb(spec, chain, float(ctl["kb_floor"]))
     bounds = settling_bounds(chain.p, chain.q, min(s.kp for s in chain.steps),

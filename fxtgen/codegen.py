@@ -87,10 +87,10 @@ class Codegen:
         if ch.compensation == "filter":
             out.append(Field("filt", real, 2 * (ch.N - 1), True,
                              "command filter states af_i, afd_i, i = 2..N"))
-        out += [Field("last_u", real, 1, False, "last good output (returned on any fault)"),
+        out += [Field("last_u", real, 1, False, "last output (returned on a fault)"),
                 Field("residual", real, 1, False, "largest Newton residual of the last step"),
-                Field("z", real, ch.N, True, "z_i of the last good step (eq. 4)"),
-                Field("zeta", real, ch.N, True, "zeta_i of the last good step (eq. 5)"),
+                Field("z", real, ch.N, True, "z_i of the last step with an output (eq. 4)"),
+                Field("zeta", real, ch.N, True, "zeta_i of the last step with an output (eq. 5)"),
                 Field("primed", "int", 1, False, "command filter primed (first step done)"),
                 Field("status", "int", 1, False, "return code of the last call")]
         return out
@@ -117,6 +117,7 @@ class Codegen:
             "safe_u": lit(ch.u0 if ch.extended else 0.0),
             "theta0": [lit(s.theta0) for s in ch.steps], "kb": [lit(s.kb) for s in ch.steps],
             "extended": ch.extended, "filter": ch.compensation == "filter",
+            "fallback": ch.fallback is not None, "fallback_delta": f"{ch.fallback or 0:g}",
             "reference_input": ch.reference is None,
             "s_yd": s_yd, "s_filt": s_yd + (N + 1 if ch.reference is None else 0),
             "o_filt": 1 + N, "o_z": 1 + N + nf, "o_zeta": 1 + 2 * N + nf,

@@ -108,18 +108,21 @@ class Law:
         m = ca.vertcat(*vals) if vals else ca.SX(0, 1)
         return outs, self.output(s, a, m)
 
-    def solve(self, s: np.ndarray, warm, upto: int | None = None
+    def solve(self, s: np.ndarray, warm, upto: int | None = None, fallback: bool = False
               ) -> tuple[int, np.ndarray, float, np.ndarray, np.ndarray]:
         """Newton for every implicit step in turn (section 4 of docs/control-law.md).
 
         Returns (status, a, max residual, z of the last stage evaluated, memo); with ``upto``,
-        only the implicit steps before step ``upto`` are solved.
+        only the implicit steps before step ``upto`` are solved. A violated constraint stops
+        at that stage, unless ``fallback`` (the kernels clip z_i/kb_i, so they stay finite):
+        then every step is solved and CONSTRAINT is returned with a complete solution.
         """
         ch = self.chain
         a = np.array(warm if warm is not None else np.zeros(self.na), dtype=float)
         m = np.zeros(self.nm)
         worst = 0.0
         z = np.zeros(0)
+        outside = False
         for j, (stage, res) in enumerate(zip(self.stages, self.residuals, strict=True)):
             if upto is not None and ch.implicit_steps[j] >= upto:
                 break
@@ -129,7 +132,9 @@ class Law:
             m[self.memo_offsets[j]:self.memo_offsets[j] + vals.size] = vals
             w, z = o[0], o[1:]
             if not np.all(np.abs(z) < self.kb[:z.size]):
-                return STATUS_CONSTRAINT, a, worst, z, m
+                if not fallback:
+                    return STATUS_CONSTRAINT, a, worst, z, m
+                outside = True
             g = math.inf
             for _ in range(ch.newton_max_iter):
                 fv, slope = np.asarray(res(s, a, m), dtype=float).ravel()
@@ -146,19 +151,30 @@ class Law:
             if not abs(g) <= NEWTON_FAIL * (1 + abs(w)):
                 return STATUS_NEWTON, a, abs(g), z, m
             worst = max(worst, abs(g))
-        return STATUS_OK, a, worst, z, m
+        return STATUS_CONSTRAINT if outside else STATUS_OK, a, worst, z, m
 
     def evaluate(self, t: float, X, theta, *, yd=None, filt=None, warm=None) -> dict:
-        """Control and internal derivatives at one point (Newton included)."""
+        """Control and internal derivatives at one point (Newton included).
+
+        ``complete`` tells whether the outputs are there: always with OK; with CONSTRAINT under
+        a clipping fallback (the best-effort output of section 4), when Newton converged and
+        every output is finite.
+        """
         s = self.state_vector(t, X, theta, yd, filt)
         if not np.all(np.isfinite(s)):
-            return {"status": STATUS_NONFINITE}
-        status, a, residual, _, m = self.solve(s, warm)
-        result = {"status": status, "a": a, "residual": residual}
-        if status == STATUS_OK:
+            return {"status": STATUS_NONFINITE, "complete": False}
+        fallback = self.chain.fallback is not None
+        status, a, residual, _, m = self.solve(s, warm, fallback=fallback)
+        result = {"status": status, "a": a, "residual": residual, "complete": False}
+        if status == STATUS_OK or (status == STATUS_CONSTRAINT and fallback):
             result.update(self.split_output(self.output(s, a, m)))
             if not np.all(np.abs(result["z"]) < self.kb):
                 result["status"] = STATUS_CONSTRAINT
+            finite = all(np.all(np.isfinite(result[k])) for k in
+                         ("control", "theta_dot", "filter_dot", "z", "zeta", "alpha"))
+            result["complete"] = bool(finite) and (fallback or status == STATUS_OK)
+            if not finite and result["status"] == STATUS_OK:
+                result["status"] = STATUS_NONFINITE
         return result
 
 
@@ -223,7 +239,8 @@ def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, s, a) -> Law:
         z = xs[i - 1] - alpha_prev
         gbar = None if i == 1 else partial(_secant_slope, chain, fns[i - 2], xs[:i - 1],
                                            alpha_prev, z, chain.steps[i - 2])
-        out_i = terms.step(StepInput(step, z, xs, yd, thetas[i - 1], gbar, carry))
+        zc = clip_error(z, step.kb, chain.fallback)     # = z inside the fallback margin
+        out_i = terms.step(StepInput(step, zc, xs, yd, thetas[i - 1], gbar, carry))
         zeta, carry = out_i.zeta, out_i.carry
         if chain.compensation == "none":
             alpha = out_i.v
@@ -305,6 +322,17 @@ def _used_memo(outputs: list[ca.SX], segments: list[tuple[ca.SX, ca.SX]]) -> set
             used.add(c)
             frontier += needs.get(n_real + c, [])
     return {syms[c].name() for c in used}
+
+
+def clip_error(z: Series, kb: float, delta: float | None) -> Series:
+    """z_i with |z_i| clipped to (1 - delta) kb_i (the fallback of section 4); z_i when delta
+    is None. Inside |z_i| < (1 - delta) kb_i it is z_i itself, so the law is unchanged there;
+    beyond, the constant (1 - delta) kb_i sign(z_i), so every family's terms stay finite."""
+    if delta is None:
+        return z
+    edge = (1.0 - delta) * kb
+    inside = J.step_const(lambda v: ca.fabs(v) < edge, z)
+    return J.select(inside, z, J.step_const(lambda v: edge * ca.sign(v), z))
 
 
 def _secant_slope(chain: Chain, fn: ca.Function, xs_prev: list[Series], alpha_prev: Series,

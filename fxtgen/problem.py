@@ -114,6 +114,7 @@ class Chain:
     filter_damping: float
     box: dict[str, tuple[float, float]]
     law: str = "fxt"                       # law family (fxtgen.laws.FAMILIES)
+    fallback: float | None = None          # clipping margin delta of the fallback, None: hold
 
     @property
     def N(self) -> int:

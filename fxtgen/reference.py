@@ -713,6 +713,18 @@ def diff(e: Expr, x: str) -> Expr:
 # ---------------------------------------------------------------------------------------------
 
 
+def clipped_error(z: Series, kb: float, delta: float | None) -> Series:
+    """z_i, or the constant (1 - delta) kb_i sign(z_i) where |z_i| >= (1 - delta) kb_i (the
+    fallback of docs/control-law.md section 4: the law stays finite). delta None: z_i."""
+    if delta is None:
+        return z
+    edge = (1.0 - delta) * kb
+    z0 = float(z.co[0])
+    if abs(z0) < edge:
+        return z
+    return Series.constant(math.copysign(edge, z0), len(z))
+
+
 @dataclass
 class Evaluation:
     """The law at one sample. ``alpha_derivs[i-1]`` holds alpha_i, alpha_i', ..., i.e. actual
@@ -720,6 +732,7 @@ class Evaluation:
     N - i + 1 entries under compensation `model`, only the value otherwise."""
 
     status: int
+    complete: bool                # the outputs hold: OK, or CONSTRAINT with a fallback output
     control: float                # alpha_N: u (modes affine/invert) or v (extend)
     alpha: np.ndarray             # (N,) alpha_1..alpha_N
     z: np.ndarray                 # (N,)
@@ -922,6 +935,7 @@ class Reference:
 
         alphas, zs, zetas, thdots, rs, cs, nus, ws = [], [], [], [], [], [], [], []
         a_sol, residuals, iters = [], [], []
+        newton_ok = True
         alpha_prev = yds                                  # alpha_0 = y_d
         carry = None
         for i, st in enumerate(steps):
@@ -929,7 +943,8 @@ class Reference:
             if status == STATUS_OK and not abs(float(z.co[0])) < st.kb:
                 status = STATUS_CONSTRAINT
             gbar = None if i == 0 else functools.partial(self._gbar, i, env, alpha_prev, z)
-            terms = step_terms(StepInput(st, z, features, float(theta[i]), gbar, carry))
+            zc = clipped_error(z, st.kb, ch.fallback)                 # = z inside the margin
+            terms = step_terms(StepInput(st, zc, features, float(theta[i]), gbar, carry))
             if terms.theta_dot is not None:
                 thdots.append(terms.theta_dot)
             zeta, carry = terms.zeta, terms.carry
@@ -958,6 +973,7 @@ class Reference:
                     iters.append(it)
                     if status == STATUS_OK and not ok:
                         status = STATUS_NEWTON
+                    newton_ok = newton_ok and ok
                     alpha = self._implicit_series(i, env, w, a)
 
             alphas.append(alpha)
@@ -979,10 +995,14 @@ class Reference:
             filter_dot[2 * (i - 2) + 1] = om ** 2 * (alpha_values[i - 2] - af) - 2 * dz * om * afd
         alpha_derivs = [al.derivatives() for al in alphas]
         thdots = np.array(thdots)
-        if status == STATUS_OK and not _finite(alpha_values, thdots, filter_dot, *alpha_derivs):
+        finite = _finite(alpha_values, thdots, filter_dot, *alpha_derivs)
+        if status == STATUS_OK and not finite:
             status = STATUS_NONFINITE
+        complete = status == STATUS_OK or (
+            status == STATUS_CONSTRAINT and ch.fallback is not None and finite
+            and len(a_sol) == len(self.implicit) and newton_ok)
         return Evaluation(
-            status=status, control=float(alpha_values[-1]), alpha=alpha_values,
+            status=status, complete=complete, control=float(alpha_values[-1]), alpha=alpha_values,
             z=np.array(zs), zeta=np.array(zetas), theta_dot=thdots, filter_dot=filter_dot,
             a=np.array(a_sol, dtype=float), residual=float(max(residuals, default=0.0)),
             alpha_derivs=alpha_derivs, r=np.array(rs), c=np.array(cs), nu=np.array(nus),
@@ -1052,24 +1072,24 @@ class ReferenceController:
             return self.last_u
         X = self._chain_state(x)                                              # 2.
         filt, probe = self._primed_filter(t, X, yd)
-        if probe is not None and probe.status != STATUS_OK:
+        if probe is not None and not probe.complete:
             self.status = probe.status
             return self.last_u
         ev = self.reference.evaluate(t, X, self.theta, yd=yd, filt=filt, warm=self.warm)  # 3.
         self.last_evaluation = ev
-        if ev.status != STATUS_OK:
-            self.status = ev.status
+        self.status = ev.status
+        if not ev.complete:
             return self.last_u
         out = self.u_ext if self.chain.extended else ev.control               # 4.
         h = self.chain.sample_time                                            # 5.
-        self.theta = self.theta + h * ev.theta_dot
+        if ev.status == STATUS_OK:          # the fallback (CONSTRAINT) holds theta
+            self.theta = self.theta + h * ev.theta_dot
         if self.chain.extended:
             self.u_ext = self.u_ext + h * ev.control
         self.filt = filt + h * ev.filter_dot
         self.warm = ev.a.copy()
         self.primed = True
         self.last_u = float(out)
-        self.status = STATUS_OK
         return self.last_u
 
     def internal_derivative(self, t: float, x: ArrayLike, yd: ArrayLike | None = None
@@ -1086,7 +1106,8 @@ class ReferenceController:
         ev = self.reference.evaluate(t, X, self.theta, yd=yd, filt=self.filt, warm=self.warm)
         self.last_evaluation = ev
         self.status = ev.status
-        if ev.status == STATUS_OK:
+        if ev.complete:
             self.warm = ev.a.copy()
-        return np.concatenate([ev.theta_dot, [ev.control] if self.chain.extended else [],
+        theta_dot = ev.theta_dot if ev.status == STATUS_OK else np.zeros(self.chain.N)
+        return np.concatenate([theta_dot, [ev.control] if self.chain.extended else [],
                                ev.filter_dot])

@@ -52,7 +52,7 @@ class LawController:
         filt = self.filt
         if self.chain.compensation == "filter" and not self.primed:
             first = self.law.evaluate(t, X, self.theta, yd=yd, filt=filt, warm=self.warm)
-            if first["status"] != STATUS_OK:
+            if not first["complete"]:
                 return first
             filt = np.zeros_like(filt)
             filt[0::2] = first["alpha"][:-1]
@@ -85,23 +85,24 @@ class LawController:
         """(d/dt of the internal states, applied input); updates only the warm starts."""
         ev = self.evaluate(t, x, yd)
         self.status, self.last = ev["status"], ev
-        if ev["status"] != STATUS_OK:
+        if not ev["complete"]:
             return np.zeros(0), self.last_u
         self.warm = ev["a"]
         if self.chain.compensation == "filter" and not self.primed:
             self.filt, self.primed = ev["filt"], True
         u = self.u_ext if self.chain.extended else ev["control"]
-        d = np.concatenate([ev["theta_dot"], [ev["control"]] if self.chain.extended else [],
+        theta_dot = ev["theta_dot"] if self.status == STATUS_OK else np.zeros(self.chain.N)
+        d = np.concatenate([theta_dot, [ev["control"]] if self.chain.extended else [],
                             ev["filter_dot"]])
         return d, u
 
     def step(self, t: float, x, yd=None) -> float:
         """One sample: the applied input; internal states advanced by forward Euler."""
         ev = self.evaluate(t, x, yd) if np.all(np.isfinite(x)) and math.isfinite(t) else {
-            "status": STATUS_NONFINITE}
+            "status": STATUS_NONFINITE, "complete": False}
         self.status = ev["status"]
         self.last = ev
-        if self.status != STATUS_OK:
+        if not ev["complete"]:
             return self.last_u
         h = self.chain.sample_time
         if self.chain.extended:
@@ -109,7 +110,8 @@ class LawController:
             self.u_ext += h * ev["control"]
         else:
             u = ev["control"]
-        self.theta = self.theta + h * ev["theta_dot"]
+        if self.status == STATUS_OK:        # the fallback (CONSTRAINT) holds theta
+            self.theta = self.theta + h * ev["theta_dot"]
         self.filt = ev["filt"] + h * ev["filter_dot"]
         self.warm = ev["a"]
         self.primed = True
@@ -179,7 +181,11 @@ def simulate(law: Law, t_final: float | None = None, mode: str = "sampled",
             _, u = ctrl.derivative(t, x)
         else:
             u = ctrl.step(t, x)
-        if ctrl.status != STATUS_OK:
+        if ctrl.status == STATUS_CONSTRAINT and ch.fallback is not None and mode == "sampled":
+            if message is None:     # the fallback output keeps the loop going (section 8)
+                message = (f"constraint violated at t = {t:.4f} s (|z_i| >= kb_i): "
+                           f"fallback output while outside")
+        elif ctrl.status != STATUS_OK:
             message = f"stopped at t = {t:.4f} s: {STATUS_TEXT[ctrl.status]}"
             break
         rows.append((t, x, u, float(ydf(t)), np.array(ctrl.z), np.array(ctrl.zeta), theta_k))

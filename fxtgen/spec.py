@@ -132,6 +132,7 @@ _CONTROLLER: dict[str, object] = {
         "omega": ("filter_omega", _pos(50.0)),
         "damping": ("filter_damping", _pos(0.9)),
     },
+    "fallback": ("fallback", _Num(0.1, lo=0.0, hi=1.0, words=("hold",))),
     "quad_nodes": ("quad_nodes", _Num(4, lo=1.0, hi=10.0, lo_open=False, hi_open=False,
                                       integer=True)),
 }
@@ -140,7 +141,7 @@ CONTROLLER_KEYS = ("law", "p", "q", "k", "kp", "kq", "kb", "kb_floor", "coupling
                    "robust", "nonsingular_eps", "nodes", "width", "centres", "mu", "rho_p",
                    "rho_q", "eps", "a", "ramp", "theta0", "input_mode", "sample_time", "u0",
                    "newton_max_iter", "newton_tol", "filter_omega", "filter_damping",
-                   "quad_nodes")
+                   "quad_nodes", "fallback")
 _SIMULATION = {"t_final": _pos(20.0), "mode": _Choice("sampled", ("sampled",
                                                                         "continuous"))}
 

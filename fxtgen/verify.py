@@ -48,7 +48,8 @@ def _rel(a, b) -> float:
 
 
 def admissible_points(law: Law, count: int, seed: int = 0) -> list[dict]:
-    """Random augmented states with |z_i| <= 0.9 kb_i, built step by step through alpha_{i-1}."""
+    """Random augmented states with |z_i| <= 0.85 kb_i (inside the fallback margin), built step
+    by step through alpha_{i-1}."""
     ch = law.chain
     rng = np.random.default_rng(seed)
     lo, hi = ch.box[ch.plant_states[0]]
@@ -71,7 +72,7 @@ def admissible_points(law: Law, count: int, seed: int = 0) -> list[dict]:
         if not ok:
             continue
         ev = law.evaluate(t, X, theta, yd=yd, filt=filt)
-        if ev["status"] == 0:
+        if ev["status"] == 0 and np.all(np.abs(ev["z"]) <= 0.85 * law.kb):
             pts.append({"t": t, "X": X.copy(), "theta": theta, "yd": yd, "filt": filt,
                         "warm": ev["a"] * (1 + 0.01 * rng.standard_normal(ev["a"].size))})
     return pts
@@ -153,7 +154,7 @@ def _loop_rows(law, binding, label: str, horizon: float, tdu: float, tdy: float)
              "pass": bool(dy <= tdy), "detail": detail}]
 
 
-def _faults(law, binding) -> list[dict]:
+def _faults(law, binding, tol: float) -> list[dict]:
     """NaN input, constraint violation and Newton failure on a controller that has run."""
     ch = law.chain
     rows = []
@@ -190,13 +191,36 @@ def _faults(law, binding) -> list[dict]:
     out = x0.copy()
     ydv = 0.0 if yd is not None else float(_reference_value(ch, 5 * ch.sample_time))
     out[0] = ydv + 1.5 * ch.steps[0].kb
-    attempt("state outside the constraint", binding.CONSTRAINT, out)
+    if ch.fallback is None:
+        attempt("state outside the constraint", binding.CONSTRAINT, out)
+    else:
+        rows.append(_fallback_row(ch, fresh(), out, yd, tol))
     if law.na:
         def corrupt(c):
             for j in range(law.na):
                 c.state.a[j] = 1e300
         attempt("Newton cannot converge (warm start 1e300)", binding.NEWTON, x0, corrupt)
     return rows
+
+
+def _fallback_row(ch, c, x, yd, tol: float) -> dict:
+    """Outside the constraint: the C's fallback output (z_i/kb_i clipped, theta held) against
+    the reference controller's after the same five samples from x(0)."""
+    ref = ReferenceController(ch)
+    x0 = np.array(ch.initial_state, float)
+    for k in range(5):
+        ref.step(k * ch.sample_time, x0, yd)
+    t = 5 * ch.sample_time
+    theta = c.theta
+    u = c.step(t, x, yd) if yd is not None else c.step(t, x)
+    ur = ref.step(t, x, yd)
+    err = abs(u - ur) / max(1.0, abs(ur))
+    ok = (c.status == ref.status == 2 and math.isfinite(u) and err <= tol
+          and np.array_equal(theta, c.theta))
+    return {"check": "fault: state outside the constraint (fallback output)",
+            "max_error": err if ok else max(err, 1.0), "tolerance": tol, "pass": bool(ok),
+            "detail": f"status {c.status} vs reference {ref.status}, u = {u:.6g} vs {ur:.6g}, "
+                      f"theta {'held' if np.array_equal(theta, c.theta) else 'CHANGED'}"}
 
 
 def _reference_value(chain, t: float) -> float:
@@ -221,7 +245,7 @@ def verify(law: Law, spec_file: str, precision: str = "double", points: int = 10
         if label == "nominal model" and ch.plant == ch.nominal:
             continue
         rows += _loop_rows(replace(law, chain=chain), binding, label, horizon, tdu, tdy)
-    rows += _faults(law, binding)
+    rows += _faults(law, binding, tol_point)
     return rows
 
 

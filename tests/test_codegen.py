@@ -17,6 +17,7 @@ import shutil
 import subprocess
 import sys
 import textwrap
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -481,22 +482,85 @@ def test_fault_nonfinite_time(example, bindings, t_bad):
     assert c.status == NONFINITE and u == last and _fields(c) == before
 
 
+def _reference_after(example: str, chain, steps: int, t: float, x):
+    """The reference controller after `steps` samples from x(0), then one at (t, x)."""
+    from fxtgen.reference import ReferenceController
+
+    r = ReferenceController(chain)
+    x0 = np.array(chain.initial_state, float)
+    for k in range(steps):
+        r.step(k * chain.sample_time, x0)
+    return r, r.step(t, x)
+
+
 @pytest.mark.parametrize("sign", [1.0, -1.0])
 @pytest.mark.parametrize("example", EXAMPLES)
 def test_fault_constraint(example, bindings, sign):
+    """Outside the constrained set the output is the fallback of docs/control-law.md section 8:
+    the law with z_i/kb_i clipped to 1 - delta, as the reference computes it; theta is held."""
     ch = law_of(example).chain
+    assert ch.fallback is not None  # the default
     c, x0, t = _warm(example, bindings[example])
     before, last = _fields(c), c.last_u
     x = x0.copy()
     x[0] = _reference_y(example, t) + sign * 1.5 * ch.steps[0].kb
     u = c.step(t, x)
-    assert c.status == CONSTRAINT and u == last and _fields(c) == before
+    r, ur = _reference_after(example, ch, 20, t, x)
+    assert c.status == CONSTRAINT and r.status == CONSTRAINT
+    assert math.isfinite(u) and u != last
+    assert u == pytest.approx(ur, rel=1e-9, abs=1e-9)
+    assert _fields(c)["theta"] == before["theta"]
+    assert c.z[0] == pytest.approx(x[0] - _reference_y(example, t), rel=1e-12)
     # just inside the bound is admissible for step 1 (the run continues from x0 afterwards)
     x[0] = _reference_y(example, t) + sign * 0.5 * ch.steps[0].kb
     c.step(t, x)
     assert c.status in (OK, CONSTRAINT)
     if c.status == CONSTRAINT:  # then a later z_i is violated, never z_1
         assert abs(c.z[0]) < ch.steps[0].kb
+
+
+def test_fallback_brings_the_loop_back(bindings):
+    """Robot link started outside the constrained set (z_1(0) = 0.2 = 2 kb_1): the fallback
+    output steers it back inside, after which the law runs normally (hold stays at u = 0)."""
+    from fxtgen.simulate import plant_rk4
+
+    ch = law_of("robot_link").chain
+    c = bindings["robot_link"].Controller()
+    rk4 = plant_rk4(ch, ch.sample_time)
+    x = np.array([0.2, 0.0])
+    codes = []
+    for k in range(3000):
+        t = k * ch.sample_time
+        u = c.step(t, x)
+        codes.append(c.status)
+        assert math.isfinite(u)
+        x = np.asarray(rk4(t, x, u), float).ravel()
+    assert codes[0] == CONSTRAINT
+    first_ok = codes.index(OK)
+    assert all(code == OK for code in codes[first_ok:]), "left the set again"
+    assert abs(x[0] - _reference_y("robot_link", 3.0)) < 1e-2
+
+
+def test_fault_constraint_hold():
+    """`fallback: hold` keeps the old semantics: last output, internal states untouched."""
+    from fxtgen.binding_loader import build_temporary
+    from fxtgen.law import derive
+
+    ex = "robot_link"
+    ch = replace(law_of(ex).chain, fallback=None)
+    b = build_temporary(derive(ch))
+    c = b.Controller()
+    x0 = np.array(ch.initial_state, float)
+    for k in range(20):
+        c.step(k * ch.sample_time, x0)
+    t = 20 * ch.sample_time
+    before, last = _fields(c), c.last_u
+    x = x0.copy()
+    x[0] = _reference_y(ex, t) + 1.5 * ch.steps[0].kb
+    u = c.step(t, x)
+    assert c.status == CONSTRAINT and u == last and _fields(c) == before
+    _, ur = _reference_after(ex, ch, 20, t, x)
+    assert ur == pytest.approx(last, rel=1e-9, abs=1e-12)
 
 
 @pytest.mark.parametrize("example", EXAMPLES)

@@ -16,10 +16,16 @@ typedef double nonaffine_benchmark_real;
 #define NONAFFINE_BENCHMARK_NI 4            /* internal states integrated by nonaffine_benchmark_step */
 #define NONAFFINE_BENCHMARK_SAMPLE_TIME 0.001
 
-/* Return codes. On any code but OK the output is the last good output st->last_u (initially
- * 0.0), and the internal states are left untouched (but for st->status). The output is
- * always finite: should st->last_u itself not be finite (a corrupted or never initialised
- * state), the output on a fault is the safe value 0.0 instead. */
+/* Return codes and the output *u on each:
+ * OK: the law's output (the integrated input state u); every internal state advanced.
+ * CONSTRAINT: the best-effort fallback: the law evaluated with every z_i / kb_i clipped to
+ *   +-(1 - 0.1) (finite, and steering back into the constrained set); theta is held,
+ *   u, the warm starts and z, zeta advance. Only when that evaluation itself fails
+ *   (Newton, or a non-finite value) is the output the last one, as for the other codes.
+ * NONFINITE, NEWTON: the last output st->last_u (initially 0.0), the internal states
+ *   untouched (but for st->status).
+ * The output is always finite: should st->last_u itself not be finite (a corrupted or never
+ * initialised state), the output on a fault is the safe value 0.0 instead. */
 #define NONAFFINE_BENCHMARK_OK 0
 #define NONAFFINE_BENCHMARK_NONFINITE 1   /* non-finite t, x or intermediate value */
 #define NONAFFINE_BENCHMARK_CONSTRAINT 2  /* some |z_i| >= kb_i: outside the constrained set */
@@ -29,10 +35,10 @@ typedef struct {
     nonaffine_benchmark_real theta[3]; /* adaptive parameters theta_i (eq. 19, 39, 58) */
     nonaffine_benchmark_real u; /* the input, a controller state under extend */
     nonaffine_benchmark_real a[2]; /* Newton warm starts, implicit steps */
-    nonaffine_benchmark_real last_u; /* last good output (returned on any fault) */
+    nonaffine_benchmark_real last_u; /* last output (returned on a fault) */
     nonaffine_benchmark_real residual; /* largest Newton residual of the last step */
-    nonaffine_benchmark_real z[3]; /* z_i of the last good step (eq. 4) */
-    nonaffine_benchmark_real zeta[3]; /* zeta_i of the last good step (eq. 5) */
+    nonaffine_benchmark_real z[3]; /* z_i of the last step with an output (eq. 4) */
+    nonaffine_benchmark_real zeta[3]; /* zeta_i of the last step with an output (eq. 5) */
     int primed; /* command filter primed (first step done) */
     int status; /* return code of the last call */
 } nonaffine_benchmark_state;
