@@ -31,7 +31,7 @@ def prepare(spec_path: str, *, nominal: bool = False, adaptation: bool = True):
 
 
 def cmd_check(args) -> int:
-    _, an, _ = prepare(args.spec)
+    _, an, law = prepare(args.spec)
     ch = an.chain
     print(f"{ch.name}: states {', '.join(ch.plant_states)}, input {ch.input}")
     print(f"chain length N = {ch.N}, input handling: {ch.mode} "
@@ -48,8 +48,36 @@ def cmd_check(args) -> int:
           f"exact coupling (docs section 5): {an.bounds['exact']:.4g} s")
     for w in an.warnings:
         print(f"warning: {w}")
+    if not args.no_margin:
+        _print_margins(an, law, args.spec)
     print("spec is usable")
     return 0
+
+
+def _print_margins(an, law, spec_path: str) -> None:
+    """The sample-time margins (nominal loop, true-plant loop), warning when the spec's h is
+    above half the nominal loop's."""
+    from .codegen import BuildError
+    from .margin import describe, warning
+    from .robustness import margins
+
+    if an.chain.reference is None:
+        print("sample-time margin: not computed (`reference: input`: nothing to simulate)")
+        return
+    try:
+        found = margins(law, Path(spec_path).name, _progress)
+    except BuildError as err:
+        print(f"sample-time margin: not computed ({str(err).splitlines()[0]})")
+        return
+    for m in found:
+        print(f"sample-time margin, {m['plant']} loop: {describe(m)}")
+    w = warning(found[0])
+    if w:
+        print(f"warning: {w}")
+
+
+def _progress(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
 
 
 def cmd_simulate(args) -> int:
@@ -120,6 +148,31 @@ def cmd_sweep(args) -> int:
 
         print(f"wrote {plot_sweep(rows, args.plot)}")
     return 0 if ok else 1
+
+
+def cmd_robustness(args) -> int:
+    from .report import atomic_write, write_json
+    from .robustness import battery, format_table, markdown_table, write_outputs
+    from .spec import load_spec
+
+    spec = load_spec(args.spec)
+    laws = ["fxt", "blf"] if args.law == "both" else [args.law]
+    cases = [c.strip() for c in args.cases.split(",") if c.strip()] if args.cases else None
+    trajs: dict = {}
+    keep = None
+    if args.csv_dir or args.plot:
+        def keep(law, label, traj):
+            trajs[(law, label)] = traj
+    result = battery(spec, laws, Path(args.spec).name, cases, progress=_progress, keep=keep,
+                     margin=not args.no_margin)
+    print(format_table(result))
+    if args.json:
+        write_json(result, args.json)
+    if args.markdown:
+        atomic_write(args.markdown, markdown_table(result))
+    for path in write_outputs(result, trajs, args.csv_dir, args.plot):
+        print(f"wrote {path}")
+    return 0
 
 
 def cmd_build(args) -> int:
@@ -199,8 +252,10 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--debug", action="store_true",
                     help="show the Python traceback of an error instead of one line")
     sub = ap.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("check", help="analyse a spec: chain, feasibility, bounds")
+    p = sub.add_parser("check", help="analyse a spec: chain, feasibility, bounds, h margin")
     p.add_argument("spec", help=SPEC_HELP)
+    p.add_argument("--no-margin", action="store_true",
+                   help="skip the sample-time margin (simulations through the generated C)")
     p.set_defaults(func=cmd_check)
 
     p = sub.add_parser("simulate", help="closed loop of the true plant")
@@ -234,6 +289,18 @@ def parser() -> argparse.ArgumentParser:
                    help="simulate the spec's true plant (default: the nominal model)")
     p.add_argument("--plot", metavar="PNG", help="write settling time vs x1(0) as a figure")
     p.set_defaults(func=cmd_sweep)
+
+    p = sub.add_parser("robustness", help="battery of perturbed sampled loops through the C")
+    p.add_argument("spec", help=SPEC_HELP)
+    p.add_argument("--law", choices=("fxt", "blf", "both"), default="fxt",
+                   help="the law(s) under test; both: fxt and the BLF baseline side by side")
+    p.add_argument("--cases", metavar="NAMES", help="comma-separated case names (default all)")
+    p.add_argument("--json", metavar="FILE", help="write every number as JSON")
+    p.add_argument("--markdown", metavar="F", help="the table as markdown (docs/robustness.md)")
+    p.add_argument("--csv-dir", metavar="D", help="one CSV per run: D/<law>_<case>.csv")
+    p.add_argument("--plot", metavar="DIR", help="u and |y - y_d| per case: DIR/<case>.png")
+    p.add_argument("--no-margin", action="store_true", help="skip the sample-time margin")
+    p.set_defaults(func=cmd_robustness)
 
     p = sub.add_parser("build", help="generate the C controller and Python binding")
     p.add_argument("spec", help=SPEC_HELP)

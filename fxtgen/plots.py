@@ -192,6 +192,25 @@ def plot_trajectory(traj: Trajectory, outdir: str | os.PathLike) -> list[Path]:
         ]
 
 
+def plot_inputs(runs: dict[str, Trajectory], title: str, path: str | os.PathLike) -> Path:
+    """The applied u (symmetric-log axis: bursts and divergence stay readable) and |y - y_d|
+    of one robustness case, one line per law."""
+    with matplotlib.style.context("default"):
+        fig, axes = _figure(2)
+        for k, (label, traj) in enumerate(runs.items()):
+            t = _finite(traj.t)
+            axes[0, 0].plot(t, _finite(traj.u), color=f"C{k}", lw=0.8, label=label)
+            e = np.abs(_finite(traj.y) - _finite(traj.yd))
+            axes[1, 0].semilogy(t, np.where(e > 0, e, np.nan), color=f"C{k}", lw=0.8,
+                                label=label)
+        axes[0, 0].set_yscale("symlog", linthresh=1.0)
+        axes[0, 0].set_ylabel("$u$")
+        axes[1, 0].set_ylabel("$|y - y_d|$")
+        axes[0, 0].legend(loc="upper right")
+        _finish(fig, axes, title)
+        return _save(fig, Path(path))
+
+
 def plot_sweep(rows: Sequence[tuple[float, float | None, float | None, float | None]],
                path: str | os.PathLike) -> Path:
     """Measured settling time vs x1(0) with the exact and paper bounds.

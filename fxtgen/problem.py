@@ -11,8 +11,12 @@ docs/control-law.md.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 from .expr import Expr
+
+if TYPE_CHECKING:
+    from .cases import Settings
 
 #: Controller settings that may be given per step (a scalar or one value per step).
 PER_STEP_KEYS = ("k", "kp", "kq", "kb", "mu", "rho_p", "rho_q", "eps", "a", "theta0",
@@ -53,6 +57,7 @@ class Spec:
     text_hash: str = ""                     # sha256 of the spec text (or of its canonical dump)
     where: dict[str, Where] = field(default_factory=dict, compare=False)
     # where["dynamics.x2"], where["controller.kb"], ... : places for later error messages
+    robustness: Settings | None = None      # the `robustness:` section (None: the defaults)
 
 
 @dataclass(frozen=True)

@@ -83,6 +83,26 @@ def max_abs_error_window(traj: Trajectory, t0: float, t1: float = math.inf) -> f
     return _max_abs(e)
 
 
+def input_activity(traj: Trajectory, t0: float) -> dict:
+    """The applied input over the samples with t >= t0 (uniformly spaced): ``peak_abs_u``,
+    ``tv_u_per_s`` (total variation sum |u_(k+1) - u_k| over the window's duration) and
+    ``freq_u_hz`` (dominant frequency: the largest non-DC bin of |FFT(u - mean u)|; 0 for a
+    constant u). Values are None when the window has fewer than three samples or u is
+    non-finite there."""
+    t = np.asarray(traj.t, dtype=float)
+    u = np.asarray(traj.u, dtype=float).ravel()[t >= t0]
+    t = t[t >= t0]
+    out = {"peak_abs_u": _max_abs(u), "tv_u_per_s": None, "freq_u_hz": None}
+    if u.size < 3 or not np.all(np.isfinite(u)):
+        return out
+    out["tv_u_per_s"] = _float(np.sum(np.abs(np.diff(u))) / (t[-1] - t[0]))
+    spectrum = np.abs(np.fft.rfft(u - np.mean(u)))
+    freqs = np.fft.rfftfreq(u.size, d=(t[-1] - t[0]) / (u.size - 1))
+    constant = np.all(u == u[0])
+    out["freq_u_hz"] = 0.0 if constant else _float(freqs[1 + int(np.argmax(spectrum[1:]))])
+    return out
+
+
 def _settled_within(measured: float | None, bound, completed: bool) -> bool | None:
     """True/False whether the measured settling time is within ``bound``; None when it cannot
     be decided: the run stopped early (so "stays below" is unknown) or the bound is not a

@@ -8,6 +8,7 @@ states integrated together by RK4 (the ideal against which the sample time is ju
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
@@ -129,22 +130,46 @@ def plant_rhs(chain: Chain) -> ca.Function:
     return ca.Function("plant", [t, x, u], [ca.vertcat(*[to_sx(f, env) for f in chain.plant])])
 
 
-def plant_rk4(chain: Chain, h: float | None = None) -> ca.Function:
-    """One RK4 step of the true plant over h with the input held: (t, x, u) -> x+, or
-    (t, x, u, h) -> x+ when ``h`` is None (the step size a run-time input)."""
+def plant_rk4(chain: Chain, h: float | None = None, substeps: int = 1) -> ca.Function:
+    """``substeps`` RK4 steps of the true plant over h with the input held: (t, x, u) -> x+,
+    or (t, x, u, h) -> x+ when ``h`` is None (the step size a run-time input)."""
     f = plant_rhs(chain)
-    x = ca.SX.sym("x", chain.n)
+    x0 = ca.SX.sym("x", chain.n)
     u = ca.SX.sym("u")
-    t = ca.SX.sym("t")
-    args = [t, x, u]
+    t0 = ca.SX.sym("t")
+    args = [t0, x0, u]
     if h is None:
         h = ca.SX.sym("h")
         args.append(h)
-    k1 = f(t, x, u)
-    k2 = f(t + h / 2, x + h / 2 * k1, u)
-    k3 = f(t + h / 2, x + h / 2 * k2, u)
-    k4 = f(t + h, x + h * k3, u)
-    return ca.Function("plant_rk4", args, [x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)])
+    x, d = x0, h / substeps
+    for j in range(substeps):
+        t = t0 + j * d
+        k1 = f(t, x, u)
+        k2 = f(t + d / 2, x + d / 2 * k1, u)
+        k3 = f(t + d / 2, x + d / 2 * k2, u)
+        k4 = f(t + d, x + d * k3, u)
+        x = x + d / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    return ca.Function("plant_rk4", args, [x])
+
+
+def buffered(fn: ca.Function):
+    """``fn`` (scalar/vector inputs, one vector output) as a plain Python callable through
+    CasADi's buffer interface: ~2 us per call instead of ~60 us for ``fn(...)``."""
+    args = [np.zeros(fn.nnz_in(i)) for i in range(fn.n_in())]
+    res = np.zeros(fn.nnz_out(0))
+    buf, trigger = fn.buffer()
+    for i, a in enumerate(args):
+        buf.set_arg(i, memoryview(a))
+    buf.set_res(0, memoryview(res))
+
+    def call(*values) -> np.ndarray:
+        for a, v in zip(args, values, strict=True):
+            a[:] = v
+        trigger()
+        return res.copy()
+
+    call.keep = (fn, buf, trigger)  # the buffer points into these arrays: keep all alive
+    return call
 
 
 def yd_value(chain: Chain) -> ca.Function:
@@ -152,53 +177,94 @@ def yd_value(chain: Chain) -> ca.Function:
     return ca.Function("yd", [t], [to_sx(chain.reference, {"t": t})])
 
 
+@dataclass(frozen=True)
+class Conditions:
+    """How a sampled loop departs from the ideal one (the robustness battery, docs/robustness.md).
+
+    ``noise``: sensor noise, standard deviation per plant state (absolute), drawn from a
+    generator seeded with ``seed``; the controller sees x + noise, the plant keeps x.
+    ``u_limit``: the applied input is clipped to [-u_limit, u_limit]. ``substeps``: RK4 steps
+    of the plant per sample. ``hold``: on a controller fault keep going with the output the
+    controller returns (its last good u, as the generated C does) instead of stopping.
+    ``escape``: stop (diverged) once some |x_j| exceeds escape[j].
+    """
+
+    noise: tuple[float, ...] | None = None
+    seed: int = 0
+    u_limit: float | None = None
+    substeps: int = 1
+    hold: bool = False
+    escape: tuple[float, ...] | None = None
+
+
+IDEAL = Conditions()
+
+
 def simulate(law: Law, t_final: float | None = None, mode: str = "sampled",
-             bounds: dict[str, float] | None = None, controller=None) -> Trajectory:
+             bounds: dict[str, float] | None = None, controller=None,
+             conditions: Conditions = IDEAL) -> Trajectory:
     """Run the closed loop of the true plant from the spec's initial state.
 
     ``controller`` is anything with the step/derivative protocol of :class:`LawController`
     (the generated C binding has it too); default: the CasADi kernels. Stops early, keeping
-    what it has, on a fault or a non-finite plant state.
+    what it has, on a fault (unless ``conditions.hold``) or a non-finite or escaped plant
+    state. ``conditions`` apply to the sampled mode only.
     """
     ch = law.chain
     if ch.reference is None:
         raise FxtError("simulation needs a reference expression (`reference: input` "
                        "supplies y_d only at run time)")
+    if mode == "continuous" and conditions != IDEAL:
+        raise ValueError("conditions apply to the sampled loop only")
+    cond = conditions
     ctrl = controller if controller is not None else LawController(law)
     ctrl.reset()
     h = ch.sample_time
     steps = int(round((t_final if t_final is not None else ch.t_final) / h))
-    rk4 = plant_rk4(ch, h)
+    rk4 = buffered(plant_rk4(ch, h, cond.substeps))
     plant_f = plant_rhs(ch)
-    ydf = yd_value(ch)
+    times = np.arange(steps + 1) * h
+    yd = np.asarray(yd_value(ch).map(steps + 1)(times), dtype=float).ravel()
+    noise = (np.random.default_rng(cond.seed).standard_normal((steps + 1, ch.n))
+             * np.asarray(cond.noise, dtype=float) if cond.noise is not None else None)
+    escape = None if cond.escape is None else np.asarray(cond.escape, dtype=float)
     rows: list[tuple] = []
     x = np.array(ch.initial_state, dtype=float)
     message = None
     for k in progress.bar(range(steps + 1), f"simulate {ch.name}", unit="sample"):
-        t = k * h
+        t = float(times[k])
         theta_k = np.array(ctrl.theta, dtype=float)
         if mode == "continuous":
             _, u = ctrl.derivative(t, x)
         else:
-            u = ctrl.step(t, x)
-        if ctrl.status == STATUS_CONSTRAINT and ch.fallback is not None and mode == "sampled":
+            u = ctrl.step(t, x if noise is None else x + noise[k])
+        if (ctrl.status == STATUS_CONSTRAINT and ch.fallback is not None and mode == "sampled"
+                and not cond.hold):
             if message is None:     # the fallback output keeps the loop going (section 8)
                 message = (f"constraint violated at t = {t:.4f} s (|z_i| >= kb_i): "
                            f"fallback output while outside")
-        elif ctrl.status != STATUS_OK:
+        elif ctrl.status != STATUS_OK and not (cond.hold and mode == "sampled"):
             message = f"stopped at t = {t:.4f} s: {STATUS_TEXT[ctrl.status]}"
             break
-        rows.append((t, x, u, float(ydf(t)), np.array(ctrl.z), np.array(ctrl.zeta), theta_k))
+        if cond.u_limit is not None:
+            u = min(max(u, -cond.u_limit), cond.u_limit)
+        rows.append((t, x, u, yd[k], np.array(ctrl.z), np.array(ctrl.zeta), theta_k,
+                     ctrl.status))
         if k == steps:
             break
         if mode == "continuous":
             x = _continuous_advance(ctrl, plant_f, t, x, h)
         else:
-            x = np.asarray(rk4(t, x, u), dtype=float).ravel()
+            x = rk4(t, x, u)
         if not np.all(np.isfinite(x)):
             message = f"stopped at t = {t + h:.4f} s: the plant state became non-finite"
             break
-    cols = list(zip(*rows, strict=True)) if rows else [[]] * 7
+        if escape is not None and np.any(np.abs(x) > escape):
+            j = int(np.argmax(np.abs(x) > escape))
+            message = (f"stopped at t = {t + h:.4f} s: diverged, |{ch.plant_states[j]}| > "
+                       f"{escape[j]:.4g}")
+            break
+    cols = list(zip(*rows, strict=True)) if rows else [[]] * 8
     N, n = ch.N, ch.n
     return Trajectory(name=ch.name, state_names=ch.plant_states, t=np.array(cols[0]),
                       x=np.array(cols[1]).reshape(-1, n), u=np.array(cols[2]),
@@ -207,7 +273,7 @@ def simulate(law: Law, t_final: float | None = None, mode: str = "sampled",
                       theta=np.array(cols[6]).reshape(-1, N),
                       kb=np.array([s.kb for s in ch.steps]),
                       settle_eps=ch.nonsingular_eps or 0.05, bounds=dict(bounds or {}),
-                      message=message)
+                      message=message, status=np.array(cols[7], dtype=int))
 
 
 def _continuous_advance(ctrl, plant_f: ca.Function, t: float, x, h: float) -> np.ndarray:

@@ -26,6 +26,7 @@ import yaml
 from yaml.constructor import SafeConstructor
 
 from . import limits
+from .cases import CASE_KEYS, PRESETS, Case, Settings
 from .errors import SpecError
 from .expr import FUNCTIONS, Expr, Num, names, to_text
 from .laws import FAMILIES
@@ -42,7 +43,7 @@ _C_KEYWORDS = frozenset("""
 """.split())
 _RESERVED = {"t": "time", "v": "the derivative of an extended input", "yd": "the reference"}
 _TOP_KEYS = ("name", "states", "input", "parameters", "dynamics", "plant", "reference",
-             "initial_state", "box", "controller", "simulation")
+             "initial_state", "box", "controller", "simulation", "robustness")
 _REQUIRED = ("name", "states", "input", "dynamics", "reference", "initial_state", "box")
 
 
@@ -144,6 +145,14 @@ CONTROLLER_KEYS = ("law", "p", "q", "k", "kp", "kq", "kb", "kb_floor", "coupling
                    "quad_nodes", "fallback")
 _SIMULATION = {"t_final": _pos(20.0), "mode": _Choice("sampled", ("sampled",
                                                                         "continuous"))}
+#: robustness: section (docs/spec.md, docs/robustness.md): settings and case keys
+_ROBUSTNESS = {"window": _Num(10.0, lo=0.0, lo_open=False), "plant_step": _pos(None),
+               "seed": _Num(0, lo=0.0, lo_open=False, integer=True), "t_final": _pos(None)}
+_CASE = {"sample_time": _pos(None), "saturation": _pos(None), "saturation_factor": _pos(None),
+         "params": _pos(None)}
+_NOISE = _Num(None, lo=0.0, lo_open=False)
+_SWEEP = {"count": _Num(13, lo=1.0, lo_open=False, integer=True),
+          "span": _Num(0.95, lo=0.0, hi=1.0, hi_open=False)}
 
 
 @dataclass
@@ -624,6 +633,96 @@ class _Checker:
                 out[key] = self.number(child, leaf)
         return out
 
+    def robustness(self, item: _Item | None, states: list[str]) -> Settings | None:
+        """The `robustness:` section: settings, and optionally the list of cases."""
+        if item is None:
+            return None
+        found = self.mapping(item, [*_ROBUSTNESS, "cases"]) or {}
+        values = {key: self.number(found[key], leaf) if key in found else leaf.default
+                  for key, leaf in _ROBUSTNESS.items()}
+        settings = Settings(**values)
+        if "cases" not in found:
+            return settings
+        cases_item = found["cases"]
+        if not isinstance(cases_item.value, list) or not cases_item.value:
+            self.err(cases_item.where, f"expected a non-empty list of cases (names of the "
+                                       f"defaults: {', '.join(PRESETS)}, or mappings with "
+                                       f"name: and {', '.join(CASE_KEYS)}), got "
+                                       f"{_kind(cases_item)}")
+            return settings
+        cases: list[Case] = []
+        for child in cases_item.value:
+            case = self._case(child, states)
+            if case is not None and case.name in [c.name for c in cases]:
+                self.err(child.where, f"duplicate case name '{case.name}'")
+            elif case is not None:
+                cases.append(case)
+        self.at(cases_item.where.key, cases_item.where)
+        return Settings(**{**values, "cases": tuple(cases)})
+
+    def _case(self, item: _Item, states: list[str]) -> Case | None:
+        """A default case by name, or a mapping {name, <departures>} (fields of Case)."""
+        if not isinstance(item.value, (dict, list)):
+            word = str(item.raw if item.raw is not None else item.value).strip()
+            if word not in PRESETS:
+                self.err(item.where, f"unknown case '{word}'{_suggest(word, PRESETS)}; the "
+                                     f"default cases: {', '.join(PRESETS)} (or a mapping with "
+                                     f"name: and {', '.join(CASE_KEYS)})")
+                return None
+            return PRESETS[word]
+        found = self.mapping(item, ["name", *CASE_KEYS], ["name"])
+        if found is None or "name" not in found:
+            return None
+        name_item = found["name"]
+        name = str(name_item.raw if name_item.raw is not None else name_item.value).strip()
+        if isinstance(name_item.value, (dict, list)) or not re.fullmatch(r"[A-Za-z0-9_.+-]+",
+                                                                         name):
+            self.err(name_item.where, "a case name is letters, digits and _ . + - (it names "
+                                      "files)")
+            return None
+        out: dict[str, object] = {"name": name}
+        ok = True
+        for key, child in found.items():
+            if key == "name":
+                continue
+            if key in _CASE:
+                value = self.number(child, _CASE[key])
+            elif key == "plant":
+                value = self.choice(child, _Choice("true", ("true", "nominal")))
+            elif key == "noise":
+                value = self._noise(child, states)
+            elif key == "disturbance":
+                value = self.expression(child, {"t"}, {s: "a disturbance depends on t only"
+                                                       for s in states})
+            else:
+                value = self._sweep(child)
+            ok = ok and value is not None
+            out[key] = value
+        if "saturation" in out and "saturation_factor" in out:
+            self.err(item.where, "give saturation (a level) or saturation_factor, not both")
+            ok = False
+        return Case(**out) if ok else None
+
+    def _noise(self, item: _Item, states: list[str]) -> float | tuple[float, ...] | None:
+        if not isinstance(item.value, list):
+            value = self.number(item, _NOISE)
+            return None if value is None else float(value)
+        if len(item.value) != len(states):
+            self.err(item.where, f"expected one sigma per state ({', '.join(states)}), got "
+                                 f"{len(item.value)} values")
+            return None
+        values = [self.number(child, _NOISE) for child in item.value]
+        self.at(item.where.key, item.where)
+        return None if any(v is None for v in values) else tuple(float(v) for v in values)
+
+    def _sweep(self, item: _Item) -> tuple[int, float] | None:
+        found = self.mapping(item, _SWEEP)
+        if found is None:
+            return None
+        values = [self.number(found[k], leaf) if k in found else leaf.default
+                  for k, leaf in _SWEEP.items()]
+        return None if None in values else (int(values[0]), float(values[1]))
+
 
 def _name_problem(name: str, c_only: bool) -> str | None:
     """Why ``name`` cannot name a state, input or parameter (or the problem: ``c_only``)."""
@@ -687,6 +786,7 @@ def _check(root: _Item, problems: list[tuple[Where, str]], source: str,
     controller = ck.controller(get("controller"))
     simulation = ck.simulation(get("simulation"))
     _sampling(ck, controller, simulation)
+    robustness = ck.robustness(get("robustness"), states or [])
     if problems:
         raise SpecError.many(problems)
     assert name and states and inp and dynamics is not None and initial is not None
@@ -696,7 +796,8 @@ def _check(root: _Item, problems: list[tuple[Where, str]], source: str,
                                                        for s in states),
                 plant_parameters=plant_params, reference=reference,
                 initial_state=tuple(initial), box=box, controller=controller,
-                simulation=simulation, source=source, text_hash=text_hash, where=ck.where)
+                simulation=simulation, source=source, text_hash=text_hash, where=ck.where,
+                robustness=robustness)
 
 
 def _sampling(ck: _Checker, controller: dict[str, object],

@@ -13,7 +13,8 @@ class Trajectory:
 
     ``x`` holds the plant states, ``u`` the applied input, ``z``/``zeta``/``theta`` the chain's
     error, homeomorphism (eq. 5) and adaptive-parameter values per step. ``message`` is None
-    for a run that reached t_final, otherwise why and when it stopped early.
+    for a run that reached t_final, otherwise why and when it stopped early. ``status`` is the
+    controller's return code per sample (nonzero only in a run that holds through faults).
     """
 
     name: str
@@ -29,6 +30,7 @@ class Trajectory:
     settle_eps: float        # threshold on max_i |zeta_i| for the measured settling time
     bounds: dict[str, float] = field(default_factory=dict)  # {"paper": T, "exact": T} (s)
     message: str | None = None
+    status: np.ndarray | None = None  # (K,) controller status per sample (0 = OK), if recorded
 
     @property
     def y(self) -> np.ndarray:

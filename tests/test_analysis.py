@@ -300,7 +300,7 @@ def run_cli(*args):
 
 @pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.stem)
 def test_cli_check_examples(path):
-    out = run_cli("check", str(path))
+    out = run_cli("check", "--no-margin", str(path))
     assert out.returncode == 0, out.stderr
     assert "spec is usable" in out.stdout
     assert "settling-time bound, paper eq. 63: 8.743 s" in out.stdout
@@ -310,7 +310,7 @@ def test_cli_check_examples(path):
 def test_cli_check_bad_spec(tmp_path):
     text = plant(f1="x2 + x3")
     path = write_spec(tmp_path, text, "bad.yaml")
-    out = run_cli("check", str(path))
+    out = run_cli("check", "--no-margin", str(path))
     assert out.returncode == 1
     assert "Traceback" not in out.stderr and "Traceback" not in out.stdout
     line = line_of(text, "  x1: x2 + x3")
@@ -322,7 +322,7 @@ def test_cli_check_infeasible_and_entry_point(tmp_path):
     path = write_spec(tmp_path, plant(kb="[0.1, 5, 50]"), "infeasible.yaml")
     exe = Path(sys.executable).with_name("fxtgen")
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "fxtgen.cli"]
-    out = subprocess.run(cmd + ["check", str(path)], capture_output=True, text=True,
+    out = subprocess.run(cmd + ["check", "--no-margin", str(path)], capture_output=True, text=True,
                          timeout=120)
     assert out.returncode == 1
     assert "infeasible start: |z_1(0)| = 0.2 is not < kb_1 = 0.1; kb_1 = 0.4 would do" \
@@ -332,7 +332,7 @@ def test_cli_check_infeasible_and_entry_point(tmp_path):
 
 def test_cli_check_report_lines(tmp_path):
     path = write_spec(tmp_path, plant(f1="x2 + 0.1*abs(x1)"), "warn.yaml")
-    out = run_cli("check", str(path))
+    out = run_cli("check", "--no-margin", str(path))
     assert out.returncode == 0
     assert f"warning: {path}:5:" in out.stdout
     assert "chain length N = 3, input handling: affine" in out.stdout

@@ -1,0 +1,370 @@
+"""`fxtgen robustness`: the battery of sampled closed loops through the generated C.
+
+Every case (:mod:`fxtgen.cases`) is a sampled loop of the true plant (or the nominal model) with
+the generated C controller, built into a temporary directory and loaded through its binding,
+the plant integrated by RK4 substeps with the input held (:func:`fxtgen.simulate.simulate`
+with :class:`~fxtgen.simulate.Conditions`). The loop keeps going through controller faults with
+the output the C returns, as a deployed controller would, and stops only when the plant state
+diverges (leaves ten times its box). Definitions of every number: docs/robustness.md.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+
+import numpy as np
+
+from .analysis import _inline, analyze
+from .binding_loader import build_temporary
+from .cases import Case, Settings
+from .errors import FxtError
+from .expr import Binary
+from .law import STATUS_CONSTRAINT, STATUS_NEWTON, STATUS_NONFINITE, Law, derive
+from .problem import Chain, Spec
+from .report import _max_abs, input_activity, max_abs_error_window
+from .simulate import Conditions, simulate
+from .trajectory import Trajectory
+
+FAULT_NAMES = {STATUS_NONFINITE: "NONFINITE", STATUS_CONSTRAINT: "CONSTRAINT",
+               STATUS_NEWTON: "NEWTON"}
+#: a run diverged once some |x_j| exceeds ESCAPE times the larger end of x_j's box
+ESCAPE = 10.0
+#: the nominal loop's peak |u| over [SAT_FROM s, t_final] is the reference of saturation_factor
+SAT_FROM = 5.0
+#: the fine plant step (s) when the robustness section does not set plant_step
+PLANT_STEP = 1e-3
+
+
+def escape_bounds(chain: Chain) -> tuple[float, ...]:
+    """ESCAPE x max(|lo|, |hi|) of each plant state's box."""
+    return tuple(ESCAPE * max(abs(v) for v in chain.box[s]) for s in chain.plant_states)
+
+
+def substeps(h: float, plant_step: float) -> int:
+    """RK4 substeps per sample so that the plant step is at most ``plant_step``."""
+    return max(1, math.ceil(h / plant_step - 1e-9))
+
+
+def available_laws() -> tuple[str, ...]:
+    """The words `controller.law` accepts (just fxt while the spec has no such key)."""
+    from .spec import _CONTROLLER
+
+    entry = _CONTROLLER.get("law")
+    return entry[1].options if entry else ("fxt",)
+
+
+def law_spec(spec: Spec, law: str) -> Spec:
+    """The spec with ``controller.law`` set to ``law`` (a clear error for an unknown law)."""
+    if law == spec.controller.get("law", "fxt"):
+        return spec
+    known = available_laws()
+    if law not in known:
+        raise FxtError(f"law '{law}' is not available in this version of fxtgen (known: "
+                       f"{', '.join(known)})")
+    return replace(spec, controller={**spec.controller, "law": law})
+
+
+@dataclass
+class LawUnderTest:
+    """One law of the battery: its derivation and its C builds, one per sample time."""
+
+    name: str
+    spec: Spec
+    law: Law
+    spec_file: str
+    builds: dict[float, object] = field(default_factory=dict)
+
+    def controller(self, h: float):
+        if h not in self.builds:
+            chain = replace(self.law.chain, sample_time=h)
+            self.builds[h] = build_temporary(replace(self.law, chain=chain), "double",
+                                             self.spec_file)
+        return self.builds[h].Controller()
+
+
+def prepare_law(spec: Spec, law: str, spec_file: str) -> LawUnderTest:
+    s = law_spec(spec, law)
+    return LawUnderTest(law, s, derive(analyze(s).chain), spec_file)
+
+
+def case_plant(spec: Spec, chain: Chain, case: Case) -> tuple:
+    """The plant equations of a case: true plant or model, parameters scaled, disturbance."""
+    nominal = case.plant == "nominal"
+    plant = list(chain.nominal if nominal else chain.plant)
+    if case.params is not None:
+        exprs = spec.dynamics if nominal else (spec.plant or spec.dynamics)
+        values = dict(spec.parameters) if nominal else {**spec.parameters,
+                                                        **spec.plant_parameters}
+        scaled = spec.plant_parameters if spec.plant_parameters and not nominal else values
+        if not scaled:
+            raise FxtError(f"case {case.name}: params needs parameters in the spec")
+        values.update({k: case.params * v for k, v in scaled.items()})
+        plant = [_inline(f, values) for f in exprs]
+    if case.disturbance is not None:
+        plant[-1] = Binary("+", plant[-1], case.disturbance)
+    return tuple(plant)
+
+
+def sweep_starts(chain: Chain, count: int, span: float) -> list[float]:
+    """x_1(0) = y_d(0) + s kb_1, s evenly over [-span, span], kept strictly inside the box."""
+    from .simulate import yd_value
+
+    yd0 = float(yd_value(chain)(0.0))
+    kb1 = chain.steps[0].kb
+    lo, hi = chain.box[chain.plant_states[0]]
+    s = np.linspace(-span, span, count) if count > 1 else np.zeros(1)
+    return [float(min(max(yd0 + v * kb1, lo), hi)) for v in s]
+
+
+def loop_row(traj: Trajectory, window: float) -> dict:
+    """The figures of one run (docs/robustness.md): completed, constraint held, first fault,
+    errors and input activity overall and over [window, t_final]."""
+    t = np.asarray(traj.t, dtype=float)
+    status = np.zeros(t.size, int) if traj.status is None else np.asarray(traj.status)
+    bad = np.flatnonzero(status != 0)
+    e1 = np.abs(traj.y - traj.yd)
+    z_ratio = np.abs(traj.z) / traj.kb if t.size else np.zeros((0, 1))
+    held = bool(t.size and traj.message is None and np.all(e1 < traj.kb[0])
+                and np.all(z_ratio < 1) and not np.any(status == STATUS_CONSTRAINT))
+    if bad.size:
+        fault = {"t": float(t[bad[0]]), "kind": FAULT_NAMES[int(status[bad[0]])]}
+    elif traj.message is not None:
+        fault = {"t": float(t[-1]) if t.size else 0.0, "kind": "diverged"}
+    else:
+        fault = None
+    late = input_activity(traj, window)
+    return {"completed": traj.message is None, "constraint_held": held, "first_fault": fault,
+            "fault_samples": int(bad.size), "message": traj.message,
+            "t_end": float(t[-1]) if t.size else None,
+            "max_error_late": max_abs_error_window(traj, window) if traj.message is None
+            else None,
+            "peak_u": _max_abs(traj.u), "peak_u_late": late["peak_abs_u"],
+            "tv_u_late": late["tv_u_per_s"], "freq_u_late": late["freq_u_hz"]}
+
+
+def _worst(values: list) -> float | None:
+    """max of the values, None if any is None (a run that has no such number)."""
+    return None if any(v is None for v in values) or not values else max(values)
+
+
+def sweep_row(rows: list[dict]) -> dict:
+    """The x0-sweep's starts folded into one row: all must pass; worst numbers; earliest
+    fault."""
+    faults = [r["first_fault"] for r in rows if r["first_fault"]]
+    return {"completed": all(r["completed"] for r in rows),
+            "constraint_held": all(r["constraint_held"] for r in rows),
+            "first_fault": min(faults, key=lambda f: f["t"]) if faults else None,
+            "fault_samples": sum(r["fault_samples"] for r in rows),
+            "message": f"{sum(r['completed'] for r in rows)} of {len(rows)} starts completed, "
+                       f"{sum(r['constraint_held'] for r in rows)} held the constraint",
+            "t_end": min(r["t_end"] or 0.0 for r in rows),
+            **{k: _worst([r[k] for r in rows]) for k in (
+                "max_error_late", "peak_u", "peak_u_late", "tv_u_late", "freq_u_late")}}
+
+
+@dataclass
+class Run:
+    """What a case needs besides the law: horizon, late window, plant step, seed, the
+    saturation reference level."""
+
+    t_final: float
+    window: float
+    plant_step: float
+    seed: int
+    sat_reference: float | None = None
+
+
+def run_case(lut: LawUnderTest, case: Case, run: Run,
+             keep: Callable[[str, Trajectory], None] | None = None) -> dict:
+    """One row of the battery for one law (``keep`` receives every trajectory)."""
+    ch = lut.law.chain
+    h = case.sample_time or ch.sample_time
+    limit = case.saturation
+    if case.saturation_factor is not None:
+        limit = case.saturation_factor * run.sat_reference
+    noise = None
+    if case.noise is not None:
+        noise = case.noise if isinstance(case.noise, tuple) else (case.noise,) * ch.n
+    cond = Conditions(noise=noise, seed=run.seed, u_limit=limit,
+                      substeps=substeps(h, run.plant_step), hold=True,
+                      escape=escape_bounds(ch))
+    chain = replace(ch, plant=case_plant(lut.spec, ch, case), sample_time=h)
+    starts = [None] if case.x0_sweep is None else sweep_starts(chain, *case.x0_sweep)
+    rows = []
+    for k, x1 in enumerate(starts):
+        c = chain if x1 is None else replace(chain, initial_state=(x1, *ch.initial_state[1:]))
+        traj = simulate(replace(lut.law, chain=c), t_final=run.t_final,
+                        controller=lut.controller(h), conditions=cond)
+        if keep:
+            keep(case.name if x1 is None else f"{case.name}_{k + 1:02d}", traj)
+        rows.append({**loop_row(traj, run.window), **({} if x1 is None else {"x1_0": x1})})
+    out = rows[0] if case.x0_sweep is None else {**sweep_row(rows), "starts": rows}
+    return {"case": case.name, "sample_time": h, "u_limit": limit, **out}
+
+
+def battery(spec: Spec, laws: list[str], spec_file: str, cases: list[str] | None = None,
+            progress: Callable[[str], None] | None = None,
+            keep: Callable[[str, str, Trajectory], None] | None = None,
+            margin: bool = True) -> dict:
+    """Run the battery for each law; returns the JSON-ready result (docs/robustness.md)."""
+    settings = spec.robustness or Settings()
+    selected = list(settings.cases)
+    if cases:
+        known = {c.name: c for c in selected}
+        unknown = [n for n in cases if n not in known]
+        if unknown:
+            raise FxtError(f"unknown case {', '.join(unknown)}; cases of this spec: "
+                           f"{', '.join(known)}")
+        selected = [known[n] for n in cases]
+    say = progress or (lambda _msg: None)
+    t_final = float(settings.t_final or spec.simulation["t_final"])
+    luts = {name: prepare_law(spec, name, spec_file) for name in laws}
+    h0 = next(iter(luts.values())).law.chain.sample_time
+    run = Run(t_final=t_final, window=min(settings.window, t_final / 2),
+              plant_step=settings.plant_step or min(h0, PLANT_STEP), seed=settings.seed)
+    if any(c.saturation_factor is not None for c in selected):
+        run.sat_reference = saturation_reference(spec, spec_file, luts, run, say)
+    result = {"spec": spec.name, "t_final": t_final, "window": run.window,
+              "plant_step": run.plant_step, "seed": run.seed,
+              "sat_reference": run.sat_reference, "laws": {}}
+    for name, lut in luts.items():
+        rows = []
+        for k, case in enumerate(selected, 1):
+            start = time.perf_counter()
+            row = run_case(lut, case, run, None if keep is None
+                           else lambda label, traj, name=name: keep(name, label, traj))
+            rows.append(row)
+            say(f"robustness: {name} {case.name} ({k}/{len(selected)}): {_verdict(row)} "
+                f"[{time.perf_counter() - start:.1f} s]")
+        entry = {"rows": rows}
+        if margin:
+            entry["margins"] = margins(lut.law, spec_file, say, run.plant_step)
+        result["laws"][name] = entry
+    return result
+
+
+def margins(law: Law, spec_file: str, progress: Callable[[str], None] | None = None,
+            plant_step: float | None = None) -> list[dict]:
+    """The sample-time margins of the nominal loop and, when the spec has a different true
+    plant, of the true-plant loop (:mod:`fxtgen.margin`)."""
+    from .margin import sample_time_margin
+
+    plants = ["nominal"] + (["true"] if law.chain.plant != law.chain.nominal else [])
+    return [sample_time_margin(law, spec_file, plant=p, progress=progress,
+                               plant_step=plant_step) for p in plants]
+
+
+def saturation_reference(spec: Spec, spec_file: str, luts: dict[str, LawUnderTest], run: Run,
+                         say: Callable[[str], None]) -> float:
+    """The reference level of saturation_factor: the spec's own law's nominal loop, peak |u|
+    over [SAT_FROM s, t_final], the same for every law under test."""
+    own = spec.controller.get("law", "fxt")
+    lut = luts.get(own) or prepare_law(spec, own, spec_file)
+    ch = replace(lut.law.chain, plant=lut.law.chain.nominal)
+    cond = Conditions(substeps=substeps(ch.sample_time, run.plant_step), hold=True,
+                      escape=escape_bounds(ch))
+    traj = simulate(replace(lut.law, chain=ch), t_final=run.t_final,
+                    controller=lut.controller(ch.sample_time), conditions=cond)
+    peak = input_activity(traj, min(SAT_FROM, run.t_final / 2))["peak_abs_u"]
+    if not peak:
+        raise FxtError("the nominal loop gives no peak |u| to scale the saturation cases by "
+                       "(it diverged or u is 0): set saturation: levels in robustness.cases")
+    say(f"robustness: saturation reference: the nominal loop's peak |u| over "
+        f"[{min(SAT_FROM, run.t_final / 2):g}, {run.t_final:g}] s = {peak:.4g}")
+    return peak
+
+
+def _verdict(row: dict) -> str:
+    fault = row["first_fault"]
+    text = "completed" if row["completed"] else "DIVERGED"
+    text += ", constraint held" if row["constraint_held"] else ", constraint VIOLATED"
+    if fault:
+        text += f", first fault {fault['kind']} at {fault['t']:.3g} s"
+    return text
+
+
+# ------------------------------------------------------------------------------------ output
+
+COLUMNS = (("done", "completed"), ("held", "constraint_held"), ("fault", "first_fault"),
+           ("err late", "max_error_late"), ("peak|u|", "peak_u"), ("|u| late", "peak_u_late"),
+           ("TV(u)/s", "tv_u_late"), ("f(u) Hz", "freq_u_late"))
+
+
+def cell(row: dict, key: str) -> str:
+    v = row[key]
+    if key == "first_fault":
+        return "-" if v is None else f"{v['kind']} {v['t']:.3g}"
+    if key == "completed" and "starts" in row:
+        return f"{sum(r['completed'] for r in row['starts'])}/{len(row['starts'])}"
+    if key == "constraint_held" and "starts" in row:
+        return f"{sum(r['constraint_held'] for r in row['starts'])}/{len(row['starts'])}"
+    if isinstance(v, bool):
+        return "yes" if v else "NO"
+    if v is None:
+        return "-"
+    return f"{v:.3g}"
+
+
+def format_table(result: dict) -> str:
+    """The battery as a text table, the laws side by side, then the sample-time margins."""
+    laws = list(result["laws"])
+    widths = (5, 5, 17, 9, 9, 9, 9, 8)
+    head = " | ".join(" ".join(f"{c[0]:>{w}}" for c, w in zip(COLUMNS, widths, strict=True))
+                      for _ in laws)
+    lines = [f"{result['spec']}: {result['t_final']:g} s, late window [{result['window']:g}, "
+             f"{result['t_final']:g}] s, plant RK4 step {result['plant_step']:g} s; "
+             f"laws: {' | '.join(laws)}",
+             f"{'case':<12} {head}"]
+    for k, row in enumerate(result["laws"][laws[0]]["rows"]):
+        cells = [" ".join(f"{cell(result['laws'][law]['rows'][k], key):>{w}}"
+                          for (_, key), w in zip(COLUMNS, widths, strict=True)) for law in laws]
+        lines.append(f"{row['case']:<12} {' | '.join(cells)}")
+    from .margin import describe
+
+    for law in laws:
+        for m in result["laws"][law].get("margins", []):
+            lines.append(f"sample-time margin ({law}, {m['plant']} loop): {describe(m)}")
+    return "\n".join(lines)
+
+
+def markdown_table(result: dict) -> str:
+    """The battery as a markdown table (laws side by side), then the margins."""
+    laws = list(result["laws"])
+    tag = (lambda law: f" ({law})") if len(laws) > 1 else (lambda law: "")
+    head = ["case", *[f"{c[0]}{tag(law)}" for law in laws for c in COLUMNS]]
+    lines = ["| " + " | ".join(h.replace("|", "\\|") for h in head) + " |",
+             "|" + "---|" * len(head)]
+    for k, row in enumerate(result["laws"][laws[0]]["rows"]):
+        cells = [cell(result["laws"][law]["rows"][k], key) for law in laws for _, key in COLUMNS]
+        lines.append(f"| {row['case']} | " + " | ".join(cells) + " |")
+    from .margin import describe
+
+    lines.append("")
+    for law in laws:
+        for m in result["laws"][law].get("margins", []):
+            lines.append(f"- sample-time margin ({law}, {m['plant']} loop): {describe(m)}")
+    return "\n".join(lines) + "\n"
+
+
+def write_outputs(result: dict, trajs: dict[tuple[str, str], Trajectory], csv_dir: str | None,
+                  plot_dir: str | None) -> list[Path]:
+    """CSV of every run (``<law>_<case>.csv``) and a plot of u per case (laws overlaid)."""
+    from .report import write_csv
+
+    written = []
+    if csv_dir:
+        for (law, label), traj in trajs.items():
+            written.append(write_csv(traj, Path(csv_dir) / f"{law}_{label}.csv"))
+    if plot_dir:
+        from .plots import plot_inputs
+
+        labels = dict.fromkeys(label for _, label in trajs)
+        for label in labels:
+            runs = {law: traj for (law, lab), traj in trajs.items() if lab == label}
+            written.append(plot_inputs(runs, f"{result['spec']}: {label}",
+                                       Path(plot_dir) / f"{label}.png"))
+    return written
