@@ -201,8 +201,6 @@ def cmd_build(args) -> int:
 def write_fmus(law, directory: Path, spec_file: str, plant: bool) -> None:
     from .targets.fmu import export
 
-    print(f"fxtgen: building the FMI 2.0 co-simulation FMUs of {law.chain.name} (compiling)",
-          file=sys.stderr)
     for path in export(law, directory, spec_file, plant=plant):
         print(f"wrote {path}")
 

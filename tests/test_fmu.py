@@ -371,7 +371,6 @@ def test_cli_fmu_and_build_fmu(tmp_path, capsys):
     out = tmp_path / "fmus"
     assert main(["fmu", str(spec), "-o", str(out)]) == 0
     assert sorted(p.name for p in out.iterdir()) == ["one.fmu", "one_plant.fmu"]
-    assert "building the FMI 2.0" in capsys.readouterr().err
     assert main(["fmu", str(spec), "-o", str(out), "--no-plant"]) == 0  # replaces its own
     (out / "one_plant.fmu").write_text("not ours")
     before = (out / "one.fmu").read_bytes()
