@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import math
+import re
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -117,6 +119,11 @@ def cmd_sweep(args) -> int:
     from .simulate import simulate
     from .spec import load_spec
 
+    lo, hi, count = args.x1
+    if not (math.isfinite(lo) and math.isfinite(hi) and count.is_integer() and
+            1 <= count <= 1000):
+        raise FxtError(f"--x1 LO HI COUNT: need finite LO, HI and a whole COUNT in 1..1000, got "
+                       f"{lo:g} {hi:g} {count:g}")
     spec = load_spec(args.spec)
     if args.kb_auto:
         spec = replace(spec, controller={**spec.controller, "kb": "auto"})
@@ -241,9 +248,32 @@ SPEC_HELP = "the plant spec (YAML, docs/spec.md)"
 PRECISION_HELP = "C floating-point type of the generated controller (default double)"
 
 
+class _Parser(argparse.ArgumentParser):
+    """Usage mistakes as one ``fxtgen: error: ...`` line and exit 1, like every other error."""
+
+    def error(self, message: str):
+        self.exit(1, f"fxtgen: error: {message} (see {self.prog} --help)\n")
+
+
+def _seconds(text: str) -> float:
+    """A command-line duration: a finite number > 0."""
+    value = float(text) if re.fullmatch(r"[-+0-9.eE]+", text.strip()) else math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number of seconds > 0, got "
+                                         f"{text!r}")
+    return value
+
+
+def _count(text: str) -> int:
+    """A command-line count: an integer in 1..1e6."""
+    if not re.fullmatch(r"\s*\+?[0-9]+\s*", text) or not 1 <= int(text) <= 1_000_000:
+        raise argparse.ArgumentTypeError(f"expected a whole number in 1..1000000, got {text!r}")
+    return int(text)
+
+
 def parser() -> argparse.ArgumentParser:
     """The whole command line (every flag with its help text)."""
-    ap = argparse.ArgumentParser(prog="fxtgen", description=__doc__)
+    ap = _Parser(prog="fxtgen", description=__doc__)
     ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     ap.add_argument("-q", "--quiet", action="store_true",
                     help="no progress bars (they go to stderr, and only on a terminal)")
@@ -258,7 +288,7 @@ def parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("simulate", help="closed loop of the true plant")
     p.add_argument("spec", help=SPEC_HELP)
-    p.add_argument("--t-final", type=float, default=None, metavar="S",
+    p.add_argument("--t-final", type=_seconds, default=None, metavar="S",
                    help="simulated seconds (default: the spec's simulation.t_final)")
     p.add_argument("--mode", choices=("sampled", "continuous"), default="sampled",
                    help="sampled: the C step's semantics, input held over each sample "
@@ -279,7 +309,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--x1", type=float, nargs=3, metavar=("LO", "HI", "COUNT"),
                    default=(-1.2, 1.4, 14), help="COUNT starts x1(0) evenly in [LO, HI] "
                                                  "(default -1.2 1.4 14)")
-    p.add_argument("--t-final", type=float, default=10.0, metavar="S",
+    p.add_argument("--t-final", type=_seconds, default=10.0, metavar="S",
                    help="simulated seconds per start (default 10)")
     p.add_argument("--kb-auto", action="store_true",
                    help="pick kb afresh for every start (kb: auto) instead of the spec's")
@@ -325,9 +355,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("spec", help=SPEC_HELP)
     p.add_argument("--precision", choices=("double", "float"), default="double",
                    help=PRECISION_HELP)
-    p.add_argument("--points", type=int, default=1000, metavar="N",
+    p.add_argument("--points", type=_count, default=1000, metavar="N",
                    help="random admissible points of the pointwise check (default 1000)")
-    p.add_argument("--t-final", type=float, default=None, metavar="S",
+    p.add_argument("--t-final", type=_seconds, default=None, metavar="S",
                    help="closed-loop seconds (default: the spec's simulation.t_final)")
     p.add_argument("--json", metavar="FILE", help="write the checks as JSON")
     p.set_defaults(func=cmd_verify)
@@ -338,11 +368,11 @@ def parser() -> argparse.ArgumentParser:
                    help=PRECISION_HELP)
     p.add_argument("--board", choices=("mps2-an386",), default="mps2-an386",
                    help="QEMU machine (mps2-an386: Cortex-M4F with FPU)")
-    p.add_argument("--t-final", type=float, default=None, metavar="S",
+    p.add_argument("--t-final", type=_seconds, default=None, metavar="S",
                    help="replayed seconds (default: the spec's simulation.t_final)")
     p.add_argument("--json", metavar="FILE", help="write the report as JSON")
     p.add_argument("--keep", metavar="DIR", help="build and run in DIR and keep it")
-    p.add_argument("--timeout", type=float, default=None, metavar="S",
+    p.add_argument("--timeout", type=_seconds, default=None, metavar="S",
                    help="seconds for the QEMU run (default 60 + 5 ms per sample)")
     p.set_defaults(func=cmd_pil)
     return ap

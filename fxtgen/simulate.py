@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from . import progress
+from . import limits, progress
 from .errors import FxtError
 from .law import STATUS_CONSTRAINT, STATUS_NONFINITE, STATUS_OK, Law
 from .problem import Chain
@@ -200,6 +200,17 @@ class Conditions:
 IDEAL = Conditions()
 
 
+def sample_count(chain: Chain, t_final: float) -> int:
+    """Samples after t = 0 of a closed loop over ``t_final`` (at least 1, at most
+    :data:`limits.SAMPLES`), or FxtError."""
+    steps = round(t_final / chain.sample_time) if math.isfinite(t_final) and t_final > 0 else 0
+    if not 1 <= steps <= limits.SAMPLES:
+        raise FxtError(f"a closed loop over {t_final:g} s with sample time "
+                       f"{chain.sample_time:g} s has {steps:g} samples; it needs 1.."
+                       f"{limits.SAMPLES:g} (docs/spec.md, Limits)")
+    return int(steps)
+
+
 def simulate(law: Law, t_final: float | None = None, mode: str = "sampled",
              bounds: dict[str, float] | None = None, controller=None,
              conditions: Conditions = IDEAL) -> Trajectory:
@@ -220,7 +231,7 @@ def simulate(law: Law, t_final: float | None = None, mode: str = "sampled",
     ctrl = controller if controller is not None else LawController(law)
     ctrl.reset()
     h = ch.sample_time
-    steps = int(round((t_final if t_final is not None else ch.t_final) / h))
+    steps = sample_count(ch, t_final if t_final is not None else ch.t_final)
     rk4 = buffered(plant_rk4(ch, h, cond.substeps))
     plant_f = plant_rhs(ch)
     times = np.arange(steps + 1) * h

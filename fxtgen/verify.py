@@ -18,7 +18,7 @@ from . import progress
 from .binding_loader import build_temporary
 from .law import Law
 from .reference import Reference, ReferenceController
-from .simulate import plant_rk4
+from .simulate import plant_rk4, sample_count
 
 #: Tolerances per precision: (pointwise relative, closed-loop du relative, closed-loop dy).
 #: Relative errors are |c - r| / max(1, |r|). Float (docs/verification.md, measured with 1000
@@ -37,6 +37,8 @@ TOLERANCES = {"double": (1e-10, 1e-8, 1e-8), "float": (1e-2, 1e3, 1e-2)}
 #: patched) amplifies rounding-level differences by p |zeta_N|^(p-1) ~ 1e5: paper_example_a
 #: 2.9e-6 from t = 1.61 s on while dy stays 8.7e-14; the other examples 3e-14.
 NOMINAL_TOLERANCES = {"double": (1e-5, 1e-8), "float": (0.1, 1e-4)}
+#: Random draws per admissible point before the pointwise check gives up (and fails).
+ATTEMPTS = 100
 KEYS = ("control", "theta_dot", "filter_dot", "z", "zeta", "alpha")
 
 
@@ -49,13 +51,16 @@ def _rel(a, b) -> float:
 
 def admissible_points(law: Law, count: int, seed: int = 0) -> list[dict]:
     """Random augmented states with |z_i| <= 0.85 kb_i (inside the fallback margin), built step
-    by step through alpha_{i-1}."""
+    by step through alpha_{i-1} (fewer than ``count`` when :data:`ATTEMPTS` draws per point do
+    not find them)."""
     ch = law.chain
     rng = np.random.default_rng(seed)
     lo, hi = ch.box[ch.plant_states[0]]
     t_final = ch.t_final
     pts = []
-    while len(pts) < count:
+    for _ in range(ATTEMPTS * count):
+        if len(pts) == count:
+            break
         t = float(rng.uniform(0, t_final))
         theta = rng.uniform(0, 1, ch.N)
         yd = rng.uniform(-1, 1, ch.N + 1) if ch.reference is None else None
@@ -89,69 +94,80 @@ def _alpha_before(law: Law, t, X, theta, yd, filt, i: int) -> float | None:
     return float(alpha) if math.isfinite(alpha) else None
 
 
-def _pointwise(law, binding, ref: Reference, points: int) -> tuple[float, str]:
+def _pointwise(law, binding, ref: Reference, points: int) -> tuple[float, str, int]:
+    """Worst relative error, where, and how many points were compared."""
     ctrl = binding.Controller()
     worst, where = 0.0, ""
-    for pt in progress.bar(admissible_points(law, points), "verify: pointwise", unit="point"):
+    found = admissible_points(law, points)
+    for pt in progress.bar(found, "verify: pointwise", unit="point"):
         s = law.state_vector(pt["t"], pt["X"], pt["theta"], pt["yd"], pt["filt"])
         c = ctrl.evaluate(s, pt["warm"])
         r = ref.evaluate(pt["t"], pt["X"], pt["theta"], yd=pt["yd"], filt=pt["filt"],
                          warm=pt["warm"])
         if c["status"] != r.status:
-            return math.inf, f"status C {c['status']} vs reference {r.status} at t={pt['t']:.4g}"
+            return (math.inf, f"status C {c['status']} vs reference {r.status} at "
+                              f"t={pt['t']:.4g}", len(found))
         for key in KEYS:
             e = _rel(c[key], getattr(r, key))
             if e > worst:
                 worst, where = e, f"{key} at t={pt['t']:.4g}, X={np.round(pt['X'], 4).tolist()}"
-    return worst, where
+    return worst, where, len(found)
 
 
 def _closed_loop(chain, first, second, t_final: float, x0_second=None
-                 ) -> tuple[float, float, str]:
+                 ) -> tuple[float, float, int, str]:
     """Max |du| / max(1, |u|) and max |dy| between two controllers, each driving its own copy of
-    the same plant integrator from the spec's x(0) (``x0_second`` for the second one)."""
+    the same plant integrator from the spec's x(0) (``x0_second`` for the second one), the
+    number of samples compared and, where a loop stopped early, why."""
     h = chain.sample_time
     rk4 = plant_rk4(chain, h)
     xa = np.array(chain.initial_state, float)
     xb = np.array(x0_second if x0_second is not None else xa, float)
     du = dy = 0.0
-    for k in progress.bar(range(int(round(t_final / h)) + 1), "verify: closed loop",
-                          unit="sample"):
+    total = sample_count(chain, t_final) + 1
+    for k in progress.bar(range(total), "verify: closed loop", unit="sample"):
         t = k * h
         yd = np.array([math.sin(t + j * math.pi / 2) for j in range(chain.N + 1)]) \
             if chain.reference is None else None
         ua, ub = first.step(t, xa, yd), second.step(t, xb, yd)
         if first.status != 0 or second.status != 0:
             if first.status != second.status:
-                return (math.inf, math.inf,
+                return (math.inf, math.inf, k,
                         f"status {first.status} vs {second.status} at t = {t:.4g} s")
-            return du, dy, f"both stopped at t = {t:.4g} s with status {first.status}"
+            return du, dy, k, f"both stopped at t = {t:.4g} s with status {first.status}"
         du = max(du, abs(ua - ub) / max(1.0, abs(ub)))
         dy = max(dy, abs(xa[0] - xb[0]))
         xa = np.asarray(rk4(t, xa, ua), float).ravel()
         xb = np.asarray(rk4(t, xb, ub), float).ravel()
-    return du, dy, f"{int(round(t_final / h))} samples over {t_final:g} s"
+    return du, dy, total, ""
 
 
 def _loop_rows(law, binding, label: str, horizon: float, tdu: float, tdy: float) -> list[dict]:
     """The C against the reference in closed loop. Where that misses the fixed tolerance, the
     loop's own conditioning is measured (the reference against itself from x(0) moved by one
-    ulp) and 10x that is the floor of what any two correct implementations can agree to."""
+    ulp) and 10x that is the floor of what any two correct implementations can agree to. A
+    loop that stops before ``horizon`` fails: what was not compared was not verified."""
     ch = law.chain
-    du, dy, detail = _closed_loop(ch, binding.Controller(), ReferenceController(ch), horizon)
+    du, dy, compared, stop = _closed_loop(ch, binding.Controller(), ReferenceController(ch),
+                                          horizon)
+    total = sample_count(ch, horizon) + 1
+    detail = f"{compared} of {total} samples compared over {horizon:g} s"
+    if stop:
+        detail += f"; FAILED to compare the rest: {stop}"
     if (du > tdu or dy > tdy) and math.isfinite(du):
         x0 = np.array(ch.initial_state, float)
         moved = x0.copy()
         moved[0] = np.nextafter(x0[0], math.inf)
-        su, sy, _ = _closed_loop(ch, ReferenceController(ch), ReferenceController(ch), horizon,
-                                 moved)
+        su, sy, _, _ = _closed_loop(ch, ReferenceController(ch), ReferenceController(ch),
+                                    horizon, moved)
         tdu, tdy = max(tdu, 10 * su), max(tdy, 10 * sy)
         detail += (f"; the loop is ill-conditioned here: the reference against itself from "
                    f"x1(0) + 1 ulp differs by du {su:.3g}, dy {sy:.3g} (tolerance 10x that)")
+    whole = compared == total
     return [{"check": f"closed loop ({label}): max |du| / max(1, |u|)", "max_error": du,
-             "tolerance": tdu, "pass": bool(du <= tdu), "detail": detail},
+             "tolerance": tdu, "pass": bool(du <= tdu and whole), "detail": detail},
             {"check": f"closed loop ({label}): max |dy|", "max_error": dy, "tolerance": tdy,
-             "pass": bool(dy <= tdy), "detail": detail}]
+             "pass": bool(dy <= tdy and whole), "detail": detail}]
 
 
 def _faults(law, binding, tol: float) -> list[dict]:
@@ -235,9 +251,15 @@ def verify(law: Law, spec_file: str, precision: str = "double", points: int = 10
     binding = build_temporary(law, precision, spec_file)
     ref = Reference(ch)
     rows = []
-    worst, where = _pointwise(law, binding, ref, points)
-    rows.append({"check": f"pointwise ({points} admissible points)", "max_error": worst,
-                 "tolerance": tol_point, "pass": bool(worst <= tol_point), "detail": where})
+    if points < 1:
+        raise ValueError(f"points must be >= 1, not {points}")
+    worst, where, found = _pointwise(law, binding, ref, points)
+    if found < points:
+        where = (f"FAILED to find {points} admissible points in {ATTEMPTS * points} draws "
+                 f"(found {found}); {where}")
+    rows.append({"check": f"pointwise ({found} of {points} admissible points)",
+                 "max_error": worst, "tolerance": tol_point,
+                 "pass": bool(worst <= tol_point and found == points), "detail": where})
     horizon = t_final if t_final is not None else ch.t_final
     nominal = replace(ch, plant=ch.nominal)
     for label, chain, (tdu, tdy) in (("true plant", ch, (tol_du, tol_dy)),

@@ -227,7 +227,7 @@ def test_verify_cli_json(tmp_path, capsys):
     report = json.loads(out.read_text())
     checks = report["checks"]
     names = [c["check"] for c in checks]
-    assert any(n.startswith("pointwise (100 ") for n in names), names
+    assert "pointwise (100 of 100 admissible points)" in names, names
     assert sum(n.startswith("closed loop (true plant)") for n in names) == 2
     assert sum(n.startswith("closed loop (nominal model)") for n in names) == 2
     assert sum(n.startswith("fault") for n in names) >= 2
@@ -236,7 +236,7 @@ def test_verify_cli_json(tmp_path, capsys):
         assert math.isfinite(c["max_error"]) and c["max_error"] <= c["tolerance"], c
         assert c["check"] in text
     assert report["passed"] is True
-    assert "1000 samples over 1 s" in json.dumps(checks)
+    assert "1001 of 1001 samples compared over 1 s" in json.dumps(checks)
 
 
 def test_load_compiles_and_steps(tmp_path, capsys):

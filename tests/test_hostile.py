@@ -223,3 +223,35 @@ def test_5_options_beyond_their_limits_are_spec_errors(tmp_path):
                              "sample_time = 2e+07 samples, beyond the limit of 1e+07 "
                              "(docs/spec.md, Limits)"), line
     assert spec.exists()
+
+
+# --------------------------------------------------------- 7: verify passes what it did not see
+
+
+def test_7_verify_fails_what_it_did_not_compare_and_counts_are_checked(tmp_path):
+    # the true plant leaves the constraint at t = 0.054 s: both sides stop there
+    spec = write(tmp_path / "stop.yaml", TINY.replace(
+        "simulation:", "plant: {x1: -x1 + (1 + 0.5*x1^2)*u + 40*sin(30*t)}\nsimulation:"))
+    proc = fxtgen("verify", "stop.yaml", "--points", "20", cwd=tmp_path, timeout=60)
+    assert proc.returncode == 1
+    rows = {ln[:52].strip(): ln[52:] for ln in proc.stdout.splitlines()[1:]}
+    assert rows["pointwise (20 of 20 admissible points)"].split()[2] == "pass"
+    stopped = rows["closed loop (true plant): max |dy|"]
+    assert stopped.split()[2] == "FAIL"
+    assert stopped.endswith("54 of 1001 samples compared over 1 s; FAILED to compare the rest: "
+                            "both stopped at t = 0.054 s with status 2")
+    assert "1001 of 1001 samples compared" in rows["closed loop (nominal model): max |dy|"]
+    for args, message in (
+            (("verify", "stop.yaml", "--points", "-5"), "argument --points: expected a whole "
+             "number in 1..1000000, got '-5' (see fxtgen verify --help)"),
+            (("simulate", "stop.yaml", "--t-final", "-5"), "argument --t-final: expected a "
+             "finite number of seconds > 0, got '-5' (see fxtgen simulate --help)"),
+            (("simulate", "stop.yaml", "--t-final", "nan"), "argument --t-final: expected a "
+             "finite number of seconds > 0, got 'nan' (see fxtgen simulate --help)"),
+            (("verify", "stop.yaml", "--t-final", "inf"), "argument --t-final: expected a "
+             "finite number of seconds > 0, got 'inf' (see fxtgen verify --help)"),
+            (("simulate", "stop.yaml", "--t-final", "1e-9"), "a closed loop over 1e-09 s with "
+             "sample time 0.001 s has 0 samples; it needs 1..1e+07 (docs/spec.md, Limits)")):
+        assert one_error(fxtgen(*args, cwd=tmp_path, timeout=30), "fxtgen: error: ") == \
+            f"fxtgen: error: {message}"
+    assert spec.exists()
