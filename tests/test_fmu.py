@@ -311,19 +311,27 @@ def test_wrong_step_size_refused_state_unchanged(example_fmus, recorded):
     assert np.array_equal(rows[:, 0], recorded.u[:20])
 
 
-def test_nan_input_holds_last_good_output(example_fmus, recorded):
+def test_faults_nan_and_constraint_as_the_binding(example_fmus, recorded):
+    """A NaN input holds the last output and every internal state; a state outside the
+    constrained set gives the fallback (theta held); both logged, doStep -> fmi2Warning, and
+    the run equals the binding fed the same inputs."""
     ch = law_of(EXAMPLE).chain
-    N, k_bad = ch.N, 10
+    N, k_nan, k_out = ch.N, 10, 15
     xs = recorded.x[:20].copy()
-    xs[k_bad, 1] = np.nan
+    xs[k_nan, 1] = np.nan
+    xs[k_out, 0] = 5.0  # |z_1| = |x1 - y_d| > kb_1 = 1.5
     s = Slave(example_fmus[0])
     rows = drive(s, ch, xs)
-    assert rows[k_bad, -1] == 1 and np.all(np.delete(rows[:, -1], k_bad) == 0)
-    assert rows[k_bad, 0] == rows[k_bad - 1, 0] == recorded.u[k_bad - 1]
-    # the faulty sample advanced no internal state: theta after it is theta before it
-    assert np.array_equal(rows[k_bad + 1, 1 + 2 * N:1 + 3 * N], rows[k_bad, 1 + 2 * N:1 + 3 * N])
+    assert rows[k_nan, -1] == 1 and rows[k_out, -1] == 2
+    assert np.all(np.delete(rows[:, -1], [k_nan, k_out]) == 0)
+    assert rows[k_nan, 0] == rows[k_nan - 1, 0] == recorded.u[k_nan - 1]
+    theta = rows[:, 1 + 2 * N:1 + 3 * N]
+    assert np.array_equal(theta[k_nan + 1], theta[k_nan])  # no state advanced
+    assert np.array_equal(theta[k_out + 1], theta[k_out])  # theta held on the fallback
+    assert np.isfinite(rows[k_out, 0]) and rows[k_out, 0] != rows[k_out - 1, 0]
     warnings = [m for st, m in s.messages if st == 1]
-    assert len(warnings) == 1 and "status 1" in warnings[0] and "NONFINITE" in warnings[0]
+    assert len(warnings) == 2 and "status 1" in warnings[0] and "NONFINITE" in warnings[0]
+    assert "status 2" in warnings[1] and "fallback" in warnings[1]
     binding = build_temporary(law_of(EXAMPLE), "double", EXAMPLE.name).Controller()
     ref = [binding.step(k * ch.sample_time, x) for k, x in enumerate(xs)]
     assert np.array_equal(rows[:, 0], ref)

@@ -107,11 +107,11 @@ def controller_unit(gen: Codegen) -> Unit:
                    for k, y in enumerate(reference_inputs(N))]
     n_in = len(inputs)
     outs = [Variable(ch.input, n_in, "output", "continuous",
-                     "control input applied over [t_k, t_k + h) (last good output on a fault)")]
+                     "control input for [t_k, t_k + h) (on a fault: as the status says)")]
     outs += [Variable(f"z_{i}", n_in + i, "output", "continuous",
-                      f"z_{i} of the last good sample (eq. 4)") for i in range(1, N + 1)]
+                      f"z_{i} of the sample at t_k (eq. 4)") for i in range(1, N + 1)]
     outs += [Variable(f"zeta_{i}", n_in + N + i, "output", "continuous",
-                      f"zeta_{i} of the last good sample (eq. 5)") for i in range(1, N + 1)]
+                      f"zeta_{i} of the sample at t_k (eq. 5)") for i in range(1, N + 1)]
     outs += [Variable(f"theta_{i}", n_in + 2 * N + i, "output", "discrete",
                       f"adaptive parameter theta_{i} at t_k (eq. 19, 39, 58)")
              for i in range(1, N + 1)]
@@ -127,7 +127,8 @@ def controller_unit(gen: Codegen) -> Unit:
     lit = gen.env.filters["lit"]
     text = gen.env.get_template("fmu/controller.c.j2").render(
         banner=gen.banner("c"), name=name, NAME=name.upper(), N=N, h=lit(ch.sample_time),
-        reference_input=ch.reference is None, n_in=n_in, vr_u=n_in,
+        reference_input=ch.reference is None, fallback=ch.fallback is not None, n_in=n_in,
+        vr_u=n_in,
         input_start=[lit(float(v.start)) for v in inputs], guid=_guid(name, gen), ident=name)
     files = {f"{name}.h": sources[f"{name}.h"], f"{name}.c": sources[f"{name}.c"], wrapper: text}
     description = (f"fxtgen controller {name}: adaptive fixed-time NN backstepping (Entropy "
