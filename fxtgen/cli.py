@@ -86,14 +86,20 @@ def cmd_simulate(args) -> int:
     from .report import format_metrics, metrics, write_csv, write_json
     from .simulate import simulate
 
-    _, an, law = prepare(args.spec, nominal=args.nominal, adaptation=not args.no_adaptation)
-    controller = None
-    if args.engine == "c":
-        from .binding_loader import build_temporary
+    if args.scenario:
+        from .campaign import replay_command
 
-        controller = build_temporary(law, "double", Path(args.spec).name).Controller()
-    traj = simulate(law, t_final=args.t_final, mode=args.mode, bounds=an.bounds,
-                    controller=controller)
+        traj = replay_command(args)
+    else:
+        _, an, law = prepare(args.spec, nominal=args.nominal,
+                             adaptation=not args.no_adaptation)
+        controller = None
+        if args.engine == "c":
+            from .binding_loader import build_temporary
+
+            controller = build_temporary(law, "double", Path(args.spec).name).Controller()
+        traj = simulate(law, t_final=args.t_final, mode=args.mode, bounds=an.bounds,
+                        controller=controller)
     m = metrics(traj)
     print(format_metrics(m))
     if args.csv:
@@ -180,6 +186,10 @@ def cmd_robustness(args) -> int:
     for path in write_outputs(result, trajs, args.csv_dir, args.plot):
         print(f"wrote {path}")
     return 0
+def cmd_campaign(args) -> int:
+    from .campaign import campaign_command
+
+    return campaign_command(args)
 
 
 def cmd_build(args) -> int:
@@ -302,7 +312,28 @@ def parser() -> argparse.ArgumentParser:
                    help="write the trajectory (t, y, y_d, x, u, z, zeta, theta per sample)")
     p.add_argument("--json", metavar="FILE", help="write the metrics as JSON")
     p.add_argument("--plot", metavar="DIR", help="write the paper-style figures (PNG) into DIR")
+    p.add_argument("--scenario", metavar="DIR:K",
+                   help="replay scenario K of the campaign in DIR exactly (C simulator)")
     p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("campaign", help="Monte-Carlo closed loops in C on Dask")
+    p.add_argument("spec")
+    p.add_argument("--samples", type=int, help="scenarios (default: campaign.samples, 100)")
+    p.add_argument("--vary", action="append", default=[], metavar="NAME=LAW",
+                   help="e.g. x1=uniform(0.5, 1.5), s1=normal(0.8, 0.05), noise=1e-3 "
+                        "(repeatable; adds to / overrides the spec's campaign.vary)")
+    p.add_argument("--seed", type=int)
+    p.add_argument("--t-final", type=float)
+    p.add_argument("--model", choices=("true", "nominal"))
+    p.add_argument("--substeps", type=int, help="RK4 steps per sample (default 1)")
+    p.add_argument("--chunk", type=int, help="scenarios per Dask task (default: automatic)")
+    group = p.add_mutually_exclusive_group()
+    group.add_argument("--workers", type=int, default=None,
+                       help="local worker processes (default: the CPU count; 0: no Dask)")
+    group.add_argument("--scheduler", metavar="ADDR", help="an existing Dask scheduler")
+    p.add_argument("--out", metavar="DIR", help="results directory (default <name>-campaign)")
+    p.add_argument("--plot", metavar="DIR")
+    p.set_defaults(func=cmd_campaign)
 
     p = sub.add_parser("sweep", help="settling time against the initial state x1(0)")
     p.add_argument("spec", help=SPEC_HELP)

@@ -58,6 +58,8 @@ class Spec:
     where: dict[str, Where] = field(default_factory=dict, compare=False)
     # where["dynamics.x2"], where["controller.kb"], ... : places for later error messages
     robustness: Settings | None = None      # the `robustness:` section (None: the defaults)
+    campaign: dict[str, object] = field(default_factory=dict)
+    # the optional `campaign:` section (fxtgen campaign): samples, seed, ..., vary
 
 
 @dataclass(frozen=True)

@@ -43,7 +43,7 @@ _C_KEYWORDS = frozenset("""
 """.split())
 _RESERVED = {"t": "time", "v": "the derivative of an extended input", "yd": "the reference"}
 _TOP_KEYS = ("name", "states", "input", "parameters", "dynamics", "plant", "reference",
-             "initial_state", "box", "controller", "simulation", "robustness")
+             "initial_state", "box", "controller", "simulation", "robustness", "campaign")
 _REQUIRED = ("name", "states", "input", "dynamics", "reference", "initial_state", "box")
 
 
@@ -153,6 +153,11 @@ _CASE = {"sample_time": _pos(None), "saturation": _pos(None), "saturation_factor
 _NOISE = _Num(None, lo=0.0, lo_open=False)
 _SWEEP = {"count": _Num(13, lo=1.0, lo_open=False, integer=True),
           "span": _Num(0.95, lo=0.0, hi=1.0, hi_open=False)}
+_CAMPAIGN = {"samples": _Num(100, lo=1.0, lo_open=False, integer=True),
+             "seed": _Num(0, lo=0.0, lo_open=False, integer=True),
+             "t_final": _pos(None), "model": _Choice("true", ("true", "nominal")),
+             "substeps": _Num(1, lo=1.0, lo_open=False, integer=True),
+             "chunk": _Num(None, lo=1.0, lo_open=False, integer=True)}
 
 
 @dataclass
@@ -618,15 +623,16 @@ class _Checker:
         if not any(v is None for row in centres for v in row):
             flat["centres"] = centres
 
-    def simulation(self, item: _Item | None) -> dict[str, object]:
-        found = {} if item is None else self.mapping(item, _SIMULATION) or {}
+    def simulation(self, item: _Item | None, schema: dict = _SIMULATION,
+                   path: str = "simulation", extra: tuple[str, ...] = ()) -> dict[str, object]:
+        found = {} if item is None else self.mapping(item, [*schema, *extra]) or {}
         out: dict[str, object] = {}
-        for key, leaf in _SIMULATION.items():
+        for key, leaf in schema.items():
             child = found.get(key)
             if child is None:
                 out[key] = leaf.default
-                self.where.setdefault(f"simulation.{key}", Where(self.source, 0, 0,
-                                                                 f"simulation.{key}"))
+                self.where.setdefault(f"{path}.{key}", Where(self.source, 0, 0,
+                                                             f"{path}.{key}"))
             elif isinstance(leaf, _Choice):
                 out[key] = self.choice(child, leaf)
             else:
@@ -722,6 +728,42 @@ class _Checker:
         values = [self.number(found[k], leaf) if k in found else leaf.default
                   for k, leaf in _SWEEP.items()]
         return None if None in values else (int(values[0]), float(values[1]))
+    def campaign(self, item: _Item, states: list[str], params: dict[str, float],
+                 initial: list[float] | None, plant_params: dict[str, float]
+                 ) -> dict[str, object]:
+        """The `campaign:` section: the settings of _CAMPAIGN and `vary: {name: law}`."""
+        from .scenarios import check_varied, parse_distribution
+
+        out = self.simulation(item, _CAMPAIGN, "campaign", ("vary",))
+        vary_item = item.value.get("vary") if isinstance(item.value, dict) else None
+        out["vary"] = {}
+        if vary_item is None or vary_item.value is None:
+            return out
+        if not isinstance(vary_item.value, dict):
+            self.err(vary_item.where, f"expected a mapping name -> distribution, got "
+                                      f"{_kind(vary_item)}")
+            return out
+        values = {**params, **plant_params} if out["model"] == "true" else params
+        for key, child in vary_item.value.items():
+            text = child.raw if isinstance(child.raw, str) else None
+            if text is None and isinstance(child.value, numbers.Real) \
+                    and not isinstance(child.value, bool):
+                text = repr(float(child.value))
+            where = child.text_where or child.where
+            try:
+                if text is None:
+                    raise SpecError(child.where, f"expected a distribution such as "
+                                                 f"uniform(0, 1) or a number, got "
+                                                 f"{_kind(child)}")
+                dist = parse_distribution(text, where)
+                check_varied(key, dist, states, params, initial or [0.0] * len(states),
+                             values, child.key_where or child.where)
+            except SpecError as exc:
+                self.problems.extend(exc.problems)
+                continue
+            self.at(child.where.key, child.where)
+            out["vary"][key] = dist
+        return out
 
 
 def _name_problem(name: str, c_only: bool) -> str | None:
@@ -787,6 +829,8 @@ def _check(root: _Item, problems: list[tuple[Where, str]], source: str,
     simulation = ck.simulation(get("simulation"))
     _sampling(ck, controller, simulation)
     robustness = ck.robustness(get("robustness"), states or [])
+    campaign = ck.campaign(get("campaign"), states, params, initial, plant_params) \
+        if get("campaign") and states else {}
     if problems:
         raise SpecError.many(problems)
     assert name and states and inp and dynamics is not None and initial is not None
@@ -797,7 +841,7 @@ def _check(root: _Item, problems: list[tuple[Where, str]], source: str,
                 plant_parameters=plant_params, reference=reference,
                 initial_state=tuple(initial), box=box, controller=controller,
                 simulation=simulation, source=source, text_hash=text_hash, where=ck.where,
-                robustness=robustness)
+                robustness=robustness, campaign=campaign)
 
 
 def _sampling(ck: _Checker, controller: dict[str, object],

@@ -1,0 +1,217 @@
+"""The closed-loop simulator target: ``<name>_sim.c/.h/.py`` beside the controller.
+
+The true plant and the nominal model (their parameters left as inputs, so that a scenario can
+override them) and y_d(t) are printed to C by :func:`fxtgen.cprint.print_kernel`, the printer of
+the controller; ``templates/sim.c.j2`` closes the loop around the generated ``<name>_step``:
+RK4 with the input held over each sample (substeps configurable), measurement noise from a
+seeded xoshiro256** generator, sample-time jitter, input saturation and an input disturbance,
+all per scenario, and the figures of merit of :func:`fxtgen.report.metrics` computed on the fly.
+``lib<name>_sim.so`` links ``<name>_sim.c`` with ``<name>.c``; the firmware library never sees
+the simulator.
+
+:class:`Engine` is the Python API (what ``fxtgen campaign`` and the robustness tools use)::
+
+    eng = Engine.build(law, spec)          # render, compile (cached by content), load
+    sc = eng.scenarios(1000)               # structured array: spec defaults, true plant
+    sc["x0"][:, 0] = np.linspace(-1, 1, 1000)
+    m = eng.run(sc)                        # structured array of metrics, one row per scenario
+    traj, m0 = eng.trajectory(sc[0])       # one run with every sample (a Trajectory)
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import json
+import os
+import shutil
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+from types import ModuleType
+
+import casadi as ca
+import numpy as np
+
+from ..codegen import Codegen, compile_shared
+from ..cprint import print_kernel
+from ..errors import FxtError
+from ..law import Law
+from ..problem import Spec
+from ..report import ERROR_AFTER_TIMES
+from ..simulate import STATUS_TEXT as CONTROLLER_STATUS
+from ..symbolic import to_sx
+from ..trajectory import Trajectory
+
+#: Status codes of a run beyond the controller's 0..3 (templates/sim.h.j2).
+PLANT_NONFINITE, BAD_SCENARIO = 4, 5
+STATUS_TEXT = {**CONTROLLER_STATUS, PLANT_NONFINITE: "the plant state became non-finite",
+               BAD_SCENARIO: "invalid scenario (t_final, substeps or jitter)"}
+MODELS = {"true": 0, "nominal": 1}
+
+
+def _plant_function(spec: Spec, exprs, name: str) -> ca.Function:
+    """(t, x, u, p) -> x' of ``exprs`` with the spec's parameters as the inputs p."""
+    t, u = ca.SX.sym("t"), ca.SX.sym("u")
+    x = ca.SX.sym("x", len(spec.states))
+    p = ca.SX.sym("p", max(len(spec.parameters), 1))
+    env: dict[str, ca.SX] = {s: x[j] for j, s in enumerate(spec.states)}
+    env.update({k: p[j] for j, k in enumerate(spec.parameters)})
+    env.update({spec.input: u, "t": t})
+    return ca.Function(name, [t, x, u, p], [ca.vertcat(*[to_sx(f, env) for f in exprs])])
+
+
+class SimCodegen(Codegen):
+    """The controller's files plus ``<name>_sim.c``, ``<name>_sim.h`` and ``<name>_sim.py``."""
+
+    def __init__(self, law: Law, spec: Spec, spec_file: str = "<python>"):
+        super().__init__(law, "double", spec_file)
+        if law.chain.reference is None:
+            raise FxtError("the simulator needs a reference expression (`reference: input` "
+                           "supplies y_d only at run time)")
+        self.spec = spec
+
+    def sim_context(self) -> dict:
+        ch, spec = self.chain, self.spec
+        real = "double"
+        t = ca.SX.sym("t")
+        yd = ca.Function("reference", [t], [to_sx(ch.reference, {"t": t})])
+        kernels = [print_kernel(_plant_function(spec, spec.plant or spec.dynamics, "plant_true"),
+                                "plant_true", real, "double", ("t", "x", "u", "p"), ("dx",)),
+                   print_kernel(_plant_function(spec, spec.dynamics, "plant_nominal"),
+                                "plant_nominal", real, "double", ("t", "x", "u", "p"), ("dx",)),
+                   print_kernel(yd, "reference", real, "double", ("t",), ("yd",))]
+        lit = self.env.filters["lit"]
+        return {**self.context(), "kernels": kernels, "NP": len(spec.parameters),
+                "parameter_names": list(spec.parameters),
+                "true_parameters": {**spec.parameters, **spec.plant_parameters},
+                "nominal_parameters": dict(spec.parameters),
+                "error_after": list(ERROR_AFTER_TIMES),
+                "settle_eps": lit(ch.nonsingular_eps or 0.05),
+                "settle_eps_value": ch.nonsingular_eps or 0.05,
+                "kb_values": [s.kb for s in ch.steps], "states": list(ch.plant_states),
+                "x0": list(ch.initial_state), "h_value": ch.sample_time,
+                "t_final": ch.t_final}
+
+    def render(self) -> dict[str, str]:
+        out = super().render()
+        ctx = self.sim_context()
+        for suffix, template in (("_sim.h", "sim.h.j2"), ("_sim.c", "sim.c.j2"),
+                                 ("_sim.py", "sim_binding.py.j2")):
+            c = ctx if suffix != "_sim.py" else {**ctx, "banner": self.banner("#")}
+            out[self.name + suffix] = self.env.get_template(template).render(**c)
+        out.pop("manifest.json")
+        out["manifest.json"] = json.dumps(self.manifest(out), indent=2, sort_keys=True) + "\n"
+        return out
+
+
+def compile_sim(directory: Path, name: str) -> Path:
+    """``lib<name>_sim.so`` from ``<name>.c`` and ``<name>_sim.c`` in ``directory``."""
+    return compile_shared(directory, f"{name}_sim", extra=(str(directory / f"{name}.c"),))
+
+
+@dataclass(frozen=True)
+class Sources:
+    """The rendered files of one simulator, keyed by their content hash: what a Dask worker
+    needs to compile and load its own copy."""
+
+    name: str
+    files: dict[str, str]
+
+    @property
+    def key(self) -> str:
+        h = hashlib.sha256()
+        for fname in sorted(self.files):
+            h.update(fname.encode() + b"\0" + self.files[fname].encode() + b"\0")
+        return h.hexdigest()[:20]
+
+
+def _cache_root() -> Path:
+    return Path(os.environ.get("FXTGEN_SIM_CACHE") or
+                Path(tempfile.gettempdir()) / f"fxtgen-sim-{os.getuid()}")
+
+
+def materialize(src: Sources) -> Path:
+    """The directory holding ``src`` compiled: a content-addressed cache entry, created
+    atomically (a half-built entry is never visible; concurrent builders agree)."""
+    target = _cache_root() / src.key
+    if (target / f"lib{src.name}_sim.so").exists():
+        return target
+    target.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{src.key}.", dir=target.parent))
+    try:
+        for fname, text in src.files.items():
+            (tmp / fname).write_text(text)
+        compile_sim(tmp, src.name)
+        try:
+            os.replace(tmp, target)
+        except OSError:  # another process got there first: its copy is the same
+            if not (target / f"lib{src.name}_sim.so").exists():
+                raise
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    return target
+
+
+def load_module(directory: Path, name: str) -> ModuleType:
+    """Import ``<name>_sim.py`` of a build directory."""
+    spec = importlib.util.spec_from_file_location(f"fxtgen_sim_{name}_{directory.name}",
+                                                  directory / f"{name}_sim.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+_ENGINES: dict[str, Engine] = {}
+
+
+class Engine:
+    """One compiled closed-loop simulator (see the module docstring)."""
+
+    def __init__(self, module: ModuleType, sources: Sources | None = None):
+        self.module = module
+        self.sim = module.Simulator()
+        self.sources = sources
+
+    @classmethod
+    def build(cls, law: Law, spec: Spec, spec_file: str = "<python>") -> Engine:
+        files = SimCodegen(law, spec, spec_file).render()
+        return cls.from_sources(Sources(law.chain.name, files))
+
+    @classmethod
+    def from_sources(cls, src: Sources) -> Engine:
+        """Compile (once per machine and content) and load; cached per process."""
+        if src.key not in _ENGINES:
+            _ENGINES[src.key] = cls(load_module(materialize(src), src.name), src)
+        return _ENGINES[src.key]
+
+    @property
+    def name(self) -> str:
+        return self.module.NAME
+
+    def scenarios(self, count: int, model: str = "true") -> np.ndarray:
+        """``count`` scenarios at the spec's defaults on ``model`` ("true" or "nominal")."""
+        return self.sim.scenarios(count, MODELS[model])
+
+    def run(self, scenarios: np.ndarray) -> np.ndarray:
+        """Metrics of every scenario (one C call; the GIL is released while it runs)."""
+        return self.sim.run(scenarios)
+
+    def trajectory(self, scenario, bounds: dict[str, float] | None = None
+                   ) -> tuple[Trajectory, np.void]:
+        """One scenario with every sample: (Trajectory as :func:`fxtgen.simulate.simulate`
+        records it, the C's metrics)."""
+        m, rows = self.sim.trajectory(scenario)
+        mod = self.module
+        nx, n = mod.NX, mod.N
+        status = int(m["status"])
+        message = None
+        if status != 0:  # a fault at sample k, or the plant lost after sample k - 1
+            message = (f"stopped at t = {int(m['samples']) * mod.SAMPLE_TIME:.4f} s: "
+                       f"{STATUS_TEXT.get(status, f'status {status}')}")
+        return Trajectory(name=mod.NAME, state_names=tuple(mod.STATES), t=rows[:, 0],
+                          x=rows[:, 1:1 + nx], u=rows[:, 1 + nx], yd=rows[:, 2 + nx],
+                          z=rows[:, 3 + nx:3 + nx + n], zeta=rows[:, 3 + nx + n:3 + nx + 2 * n],
+                          theta=rows[:, 3 + nx + 2 * n:], kb=np.array(mod.KB),
+                          settle_eps=mod.SETTLE_EPS, bounds=dict(bounds or {}),
+                          message=message), m
