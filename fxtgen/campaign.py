@@ -192,9 +192,10 @@ def columns(engine: Engine, sc: np.ndarray, m: np.ndarray) -> dict[str, np.ndarr
         out[f"err_after_{T:g}"] = m["err_after"][:, j]
     for i in range(mod.N):
         out[f"max_z_over_kb_{i + 1}"] = m["max_z_over_kb"][:, i]
-    for key in ("peak_u", "peak_u_after_1s", "tv_u"):
+    for key in ("peak_u", "peak_u_after_1s", "tv_u", "violations", "t_violation"):
         out[key] = m[key]
-    out["violation"] = (m["status"] == CONSTRAINT) | np.any(m["max_z_over_kb"] >= 1, axis=1)
+    out["violation"] = ((m["status"] == CONSTRAINT) | (m["violations"] > 0)
+                        | np.any(m["max_z_over_kb"] >= 1, axis=1))
     out["fault"] = ~np.isin(m["status"], (0, CONSTRAINT))
     return {k: np.ascontiguousarray(v) for k, v in out.items()}
 
@@ -274,7 +275,7 @@ def read_results(directory: Path) -> dict[str, np.ndarray]:
             out[n] = np.array([c == "1" for c in col])
         elif n == "seed":
             out[n] = np.array([int(c) for c in col], dtype=np.uint64)
-        elif n in ("index", "model", "status", "samples", "substeps"):
+        elif n in ("index", "model", "status", "samples", "substeps", "violations"):
             out[n] = np.array([int(c) for c in col], dtype=np.int64)
         else:
             out[n] = np.array([float(c) for c in col])
@@ -353,7 +354,7 @@ def summarize(cols: dict[str, np.ndarray], t_final: float) -> dict:
                axis=1)
     metrics = {"settling_time": cols["settling_time"], "peak_u": cols["peak_u"],
                "tv_u": cols["tv_u"],  # a run stopped by the constraint: z/kb >= 1 unrecorded
-               "max_z_over_kb": np.where(cols["status"] == CONSTRAINT, np.inf, z)}
+               "max_z_over_kb": np.where(cols["violation"], np.inf, z)}
     if T is not None:
         metrics[f"err_after_{T:g}"] = cols[f"err_after_{T:g}"]
     out["quantiles"], out["worst"] = {}, {}

@@ -22,6 +22,7 @@ import pytest
 from fxtgen.binding_loader import build_temporary
 from fxtgen.cli import prepare
 from fxtgen.codegen import STRICT_FLAGS
+from fxtgen.law import derive
 from fxtgen.report import metrics
 from fxtgen.simulate import simulate
 from fxtgen.targets.sim import BAD_SCENARIO, Engine, SimCodegen, _plant_function
@@ -60,7 +61,7 @@ def test_nominal_loop_equals_python_closed_loop_over_20s():
     sc["t_final"] = 20.0
     traj, m = eng.trajectory(sc[0])
     assert traj.message is None and ref.message is None and traj.t.size == 20001
-    for key in ("t", "x", "u", "yd", "z", "zeta", "theta"):
+    for key in ("t", "x", "u", "yd", "z", "zeta", "theta", "status"):
         a, b = getattr(traj, key), getattr(ref, key)
         assert np.max(np.abs(a - b) / np.maximum(1, np.abs(b))) <= 1e-9, key
     _metrics_match(m, metrics(ref))
@@ -144,9 +145,9 @@ def _python_loop(spec, law, binding, sc) -> tuple[np.ndarray, np.ndarray]:
         y = x + np.array([s * g.normal() if s else 0.0 for s in sc["noise"]])
         u = ctrl.step(t, y)
         assert ctrl.status == 0
-        xs.append(x.copy())
-        us.append(u)
         held = min(max(u, sc["u_min"]), sc["u_max"])
+        xs.append(x.copy())
+        us.append(held)
         x = integrate(t + delay, h - delay, held, x)
     return np.array(xs), np.array(us)
 
@@ -169,12 +170,12 @@ def test_noise_jitter_saturation_disturbance_overrides_against_python_loop():
     assert traj.x.shape == xs.shape
     assert np.max(np.abs(traj.x - xs)) <= 1e-9
     assert np.max(np.abs(traj.u - us) / np.maximum(1, np.abs(us))) <= 1e-9
-    assert np.max(np.abs(traj.u)) > 60  # the saturation acted on the plant, not on u
+    assert np.max(traj.u) == 60.0  # the saturation acted
     _metrics_match(m, metrics(traj))
     # another seed draws other noise; the same seed the same
     other = sc.copy()
     other["seed"] = 1
-    assert eng.run(other)[0]["tv_u"] != m["tv_u"]
+    assert np.max(np.abs(eng.trajectory(other[0])[0].x - traj.x)) > 1e-6
     assert eng.run(sc)[0].tobytes() == m.tobytes()
 
 
@@ -187,12 +188,17 @@ def test_early_stops_and_invalid_scenarios():
     sc["d_amp"][1], sc["d_omega"][1] = 400.0, 50.0   # violent disturbance: stops early
     sc["substeps"][2] = 0
     m = eng.run(sc)
-    assert m["status"][0] == 2 and m["samples"][0] == 0 and math.isnan(m["peak_u"][0])
+    assert law.chain.fallback is not None  # the example's controller has the fallback:
+    assert m["violations"][0] > 0 and m["t_violation"][0] == 0.0 and m["samples"][0] > 0
     assert m["status"][1] in (1, 2, 3, 4) and 0 < m["samples"][1] < 2001
     assert m["status"][2] == BAD_SCENARIO
-    traj, m1 = eng.trajectory(sc[1])
-    assert traj.message.startswith(f"stopped at t = {m1['samples'] * 0.001:.4f} s")
-    _metrics_match(m1, metrics(traj))
+    for k in (0, 1):
+        traj, mk = eng.trajectory(sc[k])
+        _metrics_match(mk, metrics(traj))
+    assert traj.message.startswith(f"stopped at t = {mk['samples'] * 0.001:.4f} s")
+    # without it the first violation stops the run at the first sample
+    m2 = Engine.build(derive(replace(law.chain, fallback=None)), spec).run(sc[:1])
+    assert m2["status"][0] == 2 and m2["samples"][0] == 0 and math.isnan(m2["peak_u"][0])
 
 
 @pytest.mark.parametrize("cc", ["gcc", "clang"])

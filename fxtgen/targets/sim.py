@@ -209,9 +209,13 @@ class Engine:
         if status != 0:  # a fault at sample k, or the plant lost after sample k - 1
             message = (f"stopped at t = {int(m['samples']) * mod.SAMPLE_TIME:.4f} s: "
                        f"{STATUS_TEXT.get(status, f'status {status}')}")
+        elif int(m["violations"]):  # the words of fxtgen.simulate for the fallback
+            message = (f"constraint violated at t = {float(m['t_violation']):.4f} s "
+                       f"(|z_i| >= kb_i): fallback output while outside")
         return Trajectory(name=mod.NAME, state_names=tuple(mod.STATES), t=rows[:, 0],
                           x=rows[:, 1:1 + nx], u=rows[:, 1 + nx], yd=rows[:, 2 + nx],
                           z=rows[:, 3 + nx:3 + nx + n], zeta=rows[:, 3 + nx + n:3 + nx + 2 * n],
-                          theta=rows[:, 3 + nx + 2 * n:], kb=np.array(mod.KB),
+                          theta=rows[:, 3 + nx + 2 * n:3 + nx + 3 * n], kb=np.array(mod.KB),
                           settle_eps=mod.SETTLE_EPS, bounds=dict(bounds or {}),
+                          status=rows[:, -1].astype(int),
                           message=message), m
