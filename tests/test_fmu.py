@@ -179,8 +179,8 @@ def test_contents_deterministic_and_sources_are_the_build(example_fmus, tmp_path
 
 @pytest.mark.parametrize("compiler", ["gcc", "clang"])
 def test_rebuild_from_sources_strict(example_fmus, compiler, tmp_path):
-    """The sources inside each FMU are complete: they build with the FMI headers alone,
-    strictly, and the library exports all 34 FMI 2.0 co-simulation functions."""
+    """The sources inside each FMU are complete: they build with the FMI headers alone (and
+    math.h), strictly, and the library exports all 34 FMI 2.0 co-simulation functions."""
     if shutil.which(compiler) is None:
         pytest.skip(f"{compiler} not installed")
     include = Path(fmpy.__file__).parent / "c-code"
@@ -190,8 +190,13 @@ def test_rebuild_from_sources_strict(example_fmus, compiler, tmp_path):
             z.extractall(out)
         sources = sorted(str(p) for p in (out / "sources").glob("*.c"))
         lib = out / "rebuilt.so"
+        includes = {line for p in (out / "sources").iterdir()
+                    for line in p.read_text().splitlines() if line.startswith("#include")}
+        assert includes <= {"#include <math.h>", '#include "fmi2Functions.h"',
+                            '#include "paper_example_a.h"'}, includes
         cmd = [compiler, "-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror", "-Wshadow",
-               "-O2", "-fPIC", "-shared", "-fvisibility=hidden", f"-I{include}",
+               "-Wconversion", "-Wcast-qual", "-Wmissing-prototypes", "-O2", "-fPIC", "-shared",
+               "-fvisibility=hidden", f"-I{include}",
                f"-I{out / 'sources'}", "-o", str(lib), *sources, "-lm"]
         proc = subprocess.run(cmd, capture_output=True, text=True)
         assert proc.returncode == 0, proc.stderr
