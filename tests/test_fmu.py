@@ -8,8 +8,10 @@ from __future__ import annotations
 
 import ctypes
 import functools
+import os
 import shutil
 import subprocess
+import sys
 import zipfile
 from pathlib import Path
 
@@ -399,3 +401,90 @@ def test_cli_fmu_and_build_fmu(tmp_path, capsys):
     # the FMUs are fxtgen's files of the build folder: a rebuild replaces it (and drops them)
     assert main(["build", str(spec), "-o", str(tmp_path / "gen"), "--no-compile"]) == 0
     assert not (tmp_path / "gen" / "one" / "one.fmu").exists()
+
+
+SANITIZED_RUN = """
+import sys
+import numpy as np
+from fmpy import read_model_description
+from fmpy.fmi1 import FMICallException
+from fmpy.fmi2 import FMU2Slave
+
+def start(directory):
+    md = read_model_description(directory + "/modelDescription.xml")
+    fmu = FMU2Slave(guid=md.guid, unzipDirectory=directory,
+                    modelIdentifier=md.coSimulation.modelIdentifier, instanceName="x" * 100)
+    fmu.instantiate()
+    fmu.setupExperiment(startTime=0.0)
+    fmu.enterInitializationMode()
+    fmu.exitInitializationMode()
+    return fmu, {v.name: v.valueReference for v in md.modelVariables}
+
+(ctrl, cv), (plant, pv) = start(sys.argv[1]), start(sys.argv[2])
+X, h = ["x1", "x2", "x3"], float(sys.argv[3])
+outs = [cv[n] for n in ("u", "z_1", "zeta_3", "theta_3")]
+for k in range(60):
+    x = plant.getReal([pv[s] for s in X])
+    if k == 20:
+        x[1] = float("nan")
+    ctrl.setReal([cv[s] for s in X], x)
+    u = ctrl.getReal(outs)[0]
+    ctrl.getInteger([cv["status"]])
+    plant.setReal([pv["u"]], [u])
+    for step in (2 * h, h / 3):
+        try:
+            ctrl.doStep(k * h, step)
+        except FMICallException:
+            pass
+    ctrl.doStep(k * h, h)
+    plant.doStep(k * h, h)
+    if k == 30:
+        for fmu in (ctrl, plant):
+            state = fmu.getFMUstate()
+            blob = fmu.serializeFMUstate(state)
+            fmu.setFMUstate(fmu.deSerializeFMUstate(blob, state))
+            for bad in (blob[:-1], blob + b"x", b"{" * len(blob)):
+                try:
+                    fmu.deSerializeFMUstate(bad)
+                except FMICallException:
+                    pass
+            fmu.freeFMUstate(state)
+plant.doStep(60 * h, 7.5 * h)
+for fmu in (ctrl, plant):
+    fmu.reset()
+    fmu.terminate()
+    fmu.freeInstance()
+print("clean")
+"""
+
+
+@pytest.mark.slow
+def test_sanitized_run(example_fmus, tmp_path):
+    """Both FMUs rebuilt with AddressSanitizer and UBSan (aborting on the first report) and run
+    through faults, refused steps, FMU state round trips, reset and free, under FMPy."""
+    libs = [subprocess.run(["gcc", f"-print-file-name={n}"], capture_output=True,
+                           text=True).stdout.strip() for n in ("libasan.so", "libubsan.so")]
+    if shutil.which("gcc") is None or not all(Path(p).is_absolute() for p in libs):
+        pytest.skip("gcc with libasan and libubsan needed")
+    include = Path(fmpy.__file__).parent / "c-code"
+    dirs = []
+    for path in example_fmus:
+        out = tmp_path / path.stem
+        with zipfile.ZipFile(path) as z:
+            z.extractall(out)
+        (lib,) = (out / "binaries").glob("*/*")
+        cmd = ["gcc", "-std=c99", "-g", "-O1", "-fPIC", "-shared", "-fvisibility=hidden",
+               "-fsanitize=address,undefined", "-fno-sanitize-recover=undefined",
+               "-fno-omit-frame-pointer", f"-I{include}", f"-I{out / 'sources'}", "-o",
+               str(lib), *sorted(str(p) for p in (out / "sources").glob("*.c")), "-lm"]
+        subprocess.run(cmd, check=True, capture_output=True)
+        dirs.append(str(out))
+    # PYTHONMALLOC=malloc: FMPy's buffers (the serialized state) from malloc, seen by ASan
+    env = {**os.environ, "LD_PRELOAD": ":".join(libs), "ASAN_OPTIONS": "detect_leaks=0",
+           "PYTHONMALLOC": "malloc",
+           "UBSAN_OPTIONS": "halt_on_error=1:print_stacktrace=1"}
+    h = law_of(EXAMPLE).chain.sample_time
+    proc = subprocess.run([sys.executable, "-c", SANITIZED_RUN, *dirs, repr(h)],
+                          capture_output=True, text=True, env=env, timeout=120)
+    assert proc.returncode == 0 and proc.stdout.strip().endswith("clean"), proc.stderr[-3000:]
+    assert "AddressSanitizer" not in proc.stderr and "runtime error" not in proc.stderr
