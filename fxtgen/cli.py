@@ -51,12 +51,12 @@ def cmd_check(args) -> int:
     for w in an.warnings:
         print(f"warning: {w}")
     if not args.no_margin:
-        _print_margins(an, law, args.spec)
+        _print_margins(an, law, args.spec, None if args.quiet else _progress)
     print("spec is usable")
     return 0
 
 
-def _print_margins(an, law, spec_path: str) -> None:
+def _print_margins(an, law, spec_path: str, say) -> None:
     """The sample-time margins (nominal loop, true-plant loop), warning when the spec's h is
     above half the nominal loop's."""
     from .codegen import BuildError
@@ -67,7 +67,7 @@ def _print_margins(an, law, spec_path: str) -> None:
         print("sample-time margin: not computed (`reference: input`: nothing to simulate)")
         return
     try:
-        found = margins(law, Path(spec_path).name, _progress)
+        found = margins(law, Path(spec_path).name, say)
     except BuildError as err:
         print(f"sample-time margin: not computed ({str(err).splitlines()[0]})")
         return
@@ -176,7 +176,8 @@ def cmd_robustness(args) -> int:
     if args.csv_dir or args.plot:
         def keep(law, label, traj):
             trajs[(law, label)] = traj
-    result = battery(spec, laws, Path(args.spec).name, cases, progress=_progress, keep=keep,
+    result = battery(spec, laws, Path(args.spec).name, cases,
+                     progress=None if args.quiet else _progress, keep=keep,
                      margin=not args.no_margin)
     print(format_table(result))
     if args.json:

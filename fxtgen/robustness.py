@@ -24,9 +24,10 @@ from .cases import Case, Settings
 from .errors import FxtError
 from .expr import Binary
 from .law import STATUS_CONSTRAINT, STATUS_NEWTON, STATUS_NONFINITE, Law, derive
+from .laws import FAMILIES
 from .problem import Chain, Spec
 from .report import _max_abs, input_activity, max_abs_error_window
-from .simulate import Conditions, simulate
+from .simulate import Conditions, simulate, yd_value
 from .trajectory import Trajectory
 
 FAULT_NAMES = {STATUS_NONFINITE: "NONFINITE", STATUS_CONSTRAINT: "CONSTRAINT",
@@ -49,22 +50,13 @@ def substeps(h: float, plant_step: float) -> int:
     return max(1, math.ceil(h / plant_step - 1e-9))
 
 
-def available_laws() -> tuple[str, ...]:
-    """The words `controller.law` accepts (just fxt while the spec has no such key)."""
-    from .spec import _CONTROLLER
-
-    entry = _CONTROLLER.get("law")
-    return entry[1].options if entry else ("fxt",)
-
-
 def law_spec(spec: Spec, law: str) -> Spec:
     """The spec with ``controller.law`` set to ``law`` (a clear error for an unknown law)."""
     if law == spec.controller.get("law", "fxt"):
         return spec
-    known = available_laws()
-    if law not in known:
+    if law not in FAMILIES:
         raise FxtError(f"law '{law}' is not available in this version of fxtgen (known: "
-                       f"{', '.join(known)})")
+                       f"{', '.join(FAMILIES)})")
     return replace(spec, controller={**spec.controller, "law": law})
 
 
@@ -100,8 +92,6 @@ def case_plant(spec: Spec, chain: Chain, case: Case) -> tuple:
         values = dict(spec.parameters) if nominal else {**spec.parameters,
                                                         **spec.plant_parameters}
         scaled = spec.plant_parameters if spec.plant_parameters and not nominal else values
-        if not scaled:
-            raise FxtError(f"case {case.name}: params needs parameters in the spec")
         values.update({k: case.params * v for k, v in scaled.items()})
         plant = [_inline(f, values) for f in exprs]
     if case.disturbance is not None:
@@ -111,13 +101,15 @@ def case_plant(spec: Spec, chain: Chain, case: Case) -> tuple:
 
 def sweep_starts(chain: Chain, count: int, span: float) -> list[float]:
     """x_1(0) = y_d(0) + s kb_1, s evenly over [-span, span], kept strictly inside the box."""
-    from .simulate import yd_value
-
     yd0 = float(yd_value(chain)(0.0))
     kb1 = chain.steps[0].kb
     lo, hi = chain.box[chain.plant_states[0]]
     s = np.linspace(-span, span, count) if count > 1 else np.zeros(1)
     return [float(min(max(yd0 + v * kb1, lo), hi)) for v in s]
+
+
+ROW_KEYS = ("completed", "constraint_held", "first_fault", "fault_samples", "message", "t_end",
+            "max_error_late", "peak_u", "peak_u_late", "tv_u_late", "freq_u_late")
 
 
 def loop_row(traj: Trajectory, window: float) -> dict:
@@ -183,6 +175,10 @@ def run_case(lut: LawUnderTest, case: Case, run: Run,
     """One row of the battery for one law (``keep`` receives every trajectory)."""
     ch = lut.law.chain
     h = case.sample_time or ch.sample_time
+    if case.params is not None and not lut.spec.parameters:
+        return {"case": case.name, "sample_time": h, "u_limit": None,
+                "skipped": "the spec has no parameters to scale",
+                **dict.fromkeys(ROW_KEYS)}
     limit = case.saturation
     if case.saturation_factor is not None:
         limit = case.saturation_factor * run.sat_reference
@@ -279,6 +275,8 @@ def saturation_reference(spec: Spec, spec_file: str, luts: dict[str, LawUnderTes
 
 
 def _verdict(row: dict) -> str:
+    if row.get("skipped"):
+        return f"skipped: {row['skipped']}"
     fault = row["first_fault"]
     text = "completed" if row["completed"] else "DIVERGED"
     text += ", constraint held" if row["constraint_held"] else ", constraint VIOLATED"
@@ -295,6 +293,8 @@ COLUMNS = (("done", "completed"), ("held", "constraint_held"), ("fault", "first_
 
 
 def cell(row: dict, key: str) -> str:
+    if row.get("skipped"):
+        return "n/a"
     v = row[key]
     if key == "first_fault":
         return "-" if v is None else f"{v['kind']} {v['t']:.3g}"

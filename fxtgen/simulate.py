@@ -238,7 +238,8 @@ def simulate(law: Law, t_final: float | None = None, mode: str = "sampled",
     yd = np.asarray(yd_value(ch).map(steps + 1)(times), dtype=float).ravel()
     noise = (np.random.default_rng(cond.seed).standard_normal((steps + 1, ch.n))
              * np.asarray(cond.noise, dtype=float) if cond.noise is not None else None)
-    escape = None if cond.escape is None else np.asarray(cond.escape, dtype=float)
+    escape = np.asarray(cond.escape if cond.escape is not None else np.finfo(float).max,
+                        dtype=float)  # |x| <= escape fails for inf and NaN
     rows: list[tuple] = []
     x = np.array(ch.initial_state, dtype=float)
     message = None
@@ -267,13 +268,8 @@ def simulate(law: Law, t_final: float | None = None, mode: str = "sampled",
             x = _continuous_advance(ctrl, plant_f, t, x, h)
         else:
             x = rk4(t, x, u)
-        if not np.all(np.isfinite(x)):
-            message = f"stopped at t = {t + h:.4f} s: the plant state became non-finite"
-            break
-        if escape is not None and np.any(np.abs(x) > escape):
-            j = int(np.argmax(np.abs(x) > escape))
-            message = (f"stopped at t = {t + h:.4f} s: diverged, |{ch.plant_states[j]}| > "
-                       f"{escape[j]:.4g}")
+        if not (np.abs(x) <= escape).all():  # also False for NaN
+            message = f"stopped at t = {t + h:.4f} s: " + _escaped(ch, x, escape)
             break
     cols = list(zip(*rows, strict=True)) if rows else [[]] * 8
     N, n = ch.N, ch.n
@@ -285,6 +281,13 @@ def simulate(law: Law, t_final: float | None = None, mode: str = "sampled",
                       kb=np.array([s.kb for s in ch.steps]),
                       settle_eps=ch.nonsingular_eps or 0.05, bounds=dict(bounds or {}),
                       message=message, status=np.array(cols[7], dtype=int))
+
+
+def _escaped(ch: Chain, x: np.ndarray, escape: np.ndarray) -> str:
+    if not np.all(np.isfinite(x)):
+        return "the plant state became non-finite"
+    j = int(np.argmax(np.abs(x) > escape))
+    return f"diverged, |{ch.plant_states[j]}| > {escape[j]:.4g}"
 
 
 def _continuous_advance(ctrl, plant_f: ca.Function, t: float, x, h: float) -> np.ndarray:

@@ -249,6 +249,27 @@ def test_margin_warning():
                                                 "unstable": 0.01 / 16})
 
 
+def test_params_rows_without_parameters_are_skipped():
+    text = spec_text("scalar1", t_final=0.2)
+    spec = spec_from_text(text.replace("controller:", "robustness: {cases: [params+50, \"true\"]}"
+                                       "\ncontroller:"), "s.yaml")
+    rows = battery(spec, ["fxt"], "s.yaml", margin=False)["laws"]["fxt"]["rows"]
+    assert rows[0]["skipped"] == "the spec has no parameters to scale"
+    assert rows[0]["completed"] is None and rows[1]["completed"]
+
+
+def test_cli_check_reports_the_margin(tmp_path):
+    text = spec_text("scalar1", t_final=2.0, k=20, kp=10, kq=10, sample_time=0.02)
+    out = subprocess.run([sys.executable, "-m", "fxtgen.cli", "check",
+                          str(write_spec(tmp_path, text))], capture_output=True, text=True,
+                         cwd=ROOT, timeout=120)
+    assert out.returncode == 0, out.stderr
+    _, m = margin_case()
+    assert f"sample-time margin, nominal loop: stable up to {m['stable'] * 1e3:.4g} ms" \
+        in out.stdout
+    assert "margin (nominal loop): h = 20 ms: stable" in out.stderr
+
+
 def test_law_selection():
     spec = spec_from_text(tiny_text(), "t.yaml")
     assert law_spec(spec, "fxt") is spec
