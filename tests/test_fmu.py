@@ -280,6 +280,7 @@ def test_reference_input_extended_matches_binding(tmp_path):
     law = prepare(str(write_spec(tmp_path, text, "refin.yaml")))[2]
     ch = law.chain
     (path,) = export(law, tmp_path, "refin.yaml", plant=False)
+    assert validate_fmu(str(path)) == []
     md = read_model_description(str(path))
     assert [v.name for v in md.modelVariables if v.causality == "input"] == [
         "x1", "x2", "y_d", "y_d_der1", "y_d_der2", "y_d_der3"]
@@ -395,6 +396,10 @@ def test_cli_fmu_and_build_fmu(tmp_path, capsys):
     assert (out / "one_plant.fmu").read_text() == "not ours"
     assert (out / "one.fmu").read_bytes() == before
     assert sorted(p.name for p in out.iterdir()) == ["one.fmu", "one_plant.fmu"]  # no temp
+    clash = write_spec(tmp_path, spec_text("scalar1", name="clash").replace("x1", "theta_1"),
+                       "clash.yaml")
+    assert main(["fmu", str(clash), "-o", str(out)]) == 1
+    assert "two variables named 'theta_1'" in capsys.readouterr().err
     assert main(["build", str(spec), "-o", str(tmp_path / "gen"), "--fmu", "--no-compile"]) == 0
     assert validate_fmu(str(tmp_path / "gen" / "one" / "one.fmu")) == []
     assert (tmp_path / "gen" / "one" / "one_plant.fmu").exists()
