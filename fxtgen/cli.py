@@ -235,7 +235,7 @@ def cmd_verify(args) -> int:
 
     _, _, law = prepare(args.spec)
     rows = verify(law, Path(args.spec).name, precision=args.precision, points=args.points,
-                  t_final=args.t_final)
+                  t_final=args.t_final, full=args.full)
     print(format_table(rows))
     if args.json:
         write_json({"checks": json_rows(rows), "passed": all(r["pass"] for r in rows)}, args.json)
@@ -390,7 +390,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--points", type=_count, default=1000, metavar="N",
                    help="random admissible points of the pointwise check (default 1000)")
     p.add_argument("--t-final", type=_seconds, default=None, metavar="S",
-                   help="closed-loop seconds (default: the spec's simulation.t_final)")
+                   help="closed-loop seconds (default: the first 5 s, or the spec's "
+                        "simulation.t_final if shorter)")
+    p.add_argument("--full", action="store_true",
+                   help="closed loops over the spec's whole simulation.t_final")
     p.add_argument("--json", metavar="FILE", help="write the checks as JSON")
     p.set_defaults(func=cmd_verify)
 

@@ -1,9 +1,11 @@
 """`fxtgen verify`: the generated C against the independent numpy reference.
 
 Three families of checks (issue: C controller verified against the reference):
-pointwise (random admissible augmented states), closed loop (the same plant integrator driven
-once by the C and once by the reference), and faults (NaN input, constraint violation, Newton
-failure: the right code, a defined output, untouched internal states).
+pointwise (random admissible augmented states inside the box), closed loop (the same plant
+integrator driven once by the C and once by the reference, over the first WINDOW seconds by
+default), and faults (NaN input, constraint violation, Newton failure: the right code, a
+defined output, untouched internal states). Tolerances and their measurements:
+docs/verification.md.
 """
 
 from __future__ import annotations
@@ -20,16 +22,17 @@ from .law import Law
 from .reference import Reference, ReferenceController
 from .simulate import plant_rk4, sample_count
 
-#: Tolerances per precision: (pointwise relative, closed-loop du relative, closed-loop dy).
-#: Relative errors are |c - r| / max(1, |r|). Float (docs/verification.md, measured with 1000
-#: points and the full t_final of every example): about 3x the worst observed. Pointwise 1e-2:
-#: worst 3.3e-3 (robot_link), i.e. float epsilon 1.2e-7 times an amplification ~3e4 of the law
-#: (cancellation among terms of size |u| ~ 1e2..1e3). dy 1e-2: worst 1.9e-3 (paper_example_a).
-#: du 1e3: worst 340 (paper_example_a after t = 16 s, where the true-plant loop chatters in
+#: Tolerances per precision: (pointwise, closed-loop du relative, closed-loop dy); measurements
+#: in docs/verification.md. Pointwise errors are mixed absolute/relative, |c - r| / (|r| + S_q)
+#: with S_q the largest |r| of that quantity over the points (:func:`_pointwise`); 1000 points
+#: in the box, worst of the three examples: double 4.8e-15 (1e-12 leaves 200x for plants with
+#: more cancellation), float 5.3e-5 (robot_link's control). Closed-loop du is |du| / max(1, |u|).
+#: Float closed loop, full t_final: dy 1e-2 against a worst 1.9e-3 (paper_example_a); du 1e3
+#: against a worst 340 (paper_example_a after t = 16 s, where the true-plant loop chatters in
 #: double too and a rounding-level state difference moves a |u| ~ 340 spike by one sample; it
 #: is below 1e-2 over the first 5 s and 4e-2 elsewhere), so for float the du row only catches
 #: a gross failure and dy and pointwise carry the accuracy claim.
-TOLERANCES = {"double": (1e-10, 1e-8, 1e-8), "float": (1e-2, 1e3, 1e-2)}
+TOLERANCES = {"double": (1e-12, 1e-8, 1e-8), "float": (1e-3, 1e3, 1e-2)}
 #: (du, dy) of the closed loop on the nominal model, where nothing chatters, so that float gets
 #: a real du check: float worst over 20 s 0.037 (paper_example_a, transient |u| ~ 460), dy
 #: 1.8e-6. Double du 1e-5: once the nominal loop has converged, zeta_N is ~1e-12 and the
@@ -40,22 +43,21 @@ NOMINAL_TOLERANCES = {"double": (1e-5, 1e-8), "float": (0.1, 1e-4)}
 #: Random draws per admissible point before the pointwise check gives up (and fails).
 ATTEMPTS = 100
 KEYS = ("control", "theta_dot", "filter_dot", "z", "zeta", "alpha")
-
-
-def _rel(a, b) -> float:
-    a, b = np.atleast_1d(np.asarray(a, float)), np.atleast_1d(np.asarray(b, float))
-    if a.size == 0:
-        return 0.0
-    return float(np.max(np.abs(a - b) / np.maximum(1.0, np.abs(b))))
+#: default closed-loop seconds (or the spec's t_final if shorter); verify(full=True) / --full:
+#: the spec's whole t_final
+WINDOW = 5.0
 
 
 def admissible_points(law: Law, count: int, seed: int = 0) -> list[dict]:
-    """Random augmented states with |z_i| <= 0.85 kb_i (inside the fallback margin), built step
-    by step through alpha_{i-1} (fewer than ``count`` when :data:`ATTEMPTS` draws per point do
-    not find them)."""
+    """Random augmented states inside the box with |z_i| <= 0.85 kb_i (eq. 4; inside the
+    fallback margin), built step by step: x_i uniform on the box's [lo_i, hi_i] intersected
+    with alpha_{i-1} +- 0.85 kb_i (alpha_0 = y_d; a start whose intersection is empty is drawn
+    again). States without a box entry (an extended input u) are bounded by the constraint
+    alone. Fewer than ``count`` when :data:`ATTEMPTS` draws per point do not find them."""
     ch = law.chain
     rng = np.random.default_rng(seed)
-    lo, hi = ch.box[ch.plant_states[0]]
+    box = [ch.box.get(name, (-math.inf, math.inf)) for name in ch.chain_states]
+    ref = Reference(ch)
     t_final = ch.t_final
     pts = []
     for _ in range(ATTEMPTS * count):
@@ -66,14 +68,19 @@ def admissible_points(law: Law, count: int, seed: int = 0) -> list[dict]:
         yd = rng.uniform(-1, 1, ch.N + 1) if ch.reference is None else None
         filt = rng.uniform(-1, 1, 2 * (ch.N - 1)) if ch.compensation == "filter" else None
         X = np.zeros(ch.N)
-        X[0] = rng.uniform(lo, hi)
         ok = True
-        for i in range(2, ch.N + 1):
-            alpha = _alpha_before(law, t, X, theta, yd, filt, i)
+        for i in range(1, ch.N + 1):
+            alpha = (_alpha_before(law, t, X, theta, yd, filt, i) if i > 1 else
+                     float(yd[0]) if yd is not None else ref.yd_derivatives(t)[0])
             if alpha is None:
                 ok = False
                 break
-            X[i - 1] = alpha + rng.uniform(-0.9, 0.9) * ch.steps[i - 1].kb
+            half = 0.85 * ch.steps[i - 1].kb
+            lo, hi = max(box[i - 1][0], alpha - half), min(box[i - 1][1], alpha + half)
+            if not lo < hi:
+                ok = False
+                break
+            X[i - 1] = rng.uniform(lo, hi)
         if not ok:
             continue
         ev = law.evaluate(t, X, theta, yd=yd, filt=filt)
@@ -94,24 +101,74 @@ def _alpha_before(law: Law, t, X, theta, yd, filt, i: int) -> float | None:
     return float(alpha) if math.isfinite(alpha) else None
 
 
-def _pointwise(law, binding, ref: Reference, points: int) -> tuple[float, str, int]:
-    """Worst relative error, where, and how many points were compared."""
+def _pointwise(law, binding, ref: Reference, points: int, tol: float) -> dict:
+    """The C's output kernel (after its Newton solves) against the reference at every point.
+
+    Error of component j of quantity q at a point: |c - r| / (|r| + S_q), S_q = max over all
+    points of |r| of that quantity (its scale on the box): relative where |r| is large, and
+    absolute (relative to the quantity's own scale) where it crosses zero, since a rounding
+    error is relative to the magnitudes the value is computed from, not to the value itself.
+    The row names the worst component, its point and the magnitudes."""
     ctrl = binding.Controller()
-    worst, where = 0.0, ""
-    found = admissible_points(law, points)
-    for pt in progress.bar(found, "verify: pointwise", unit="point"):
+    pts = admissible_points(law, points)
+    if len(pts) < points:
+        return _point_row(points, len(pts), 0.0, tol, f"FAILED to find {points} admissible "
+                          f"points in {ATTEMPTS * points} draws (found {len(pts)})")
+    pairs = []
+    for pt in progress.bar(pts, "verify: pointwise", unit="point"):
         s = law.state_vector(pt["t"], pt["X"], pt["theta"], pt["yd"], pt["filt"])
         c = ctrl.evaluate(s, pt["warm"])
         r = ref.evaluate(pt["t"], pt["X"], pt["theta"], yd=pt["yd"], filt=pt["filt"],
                          warm=pt["warm"])
         if c["status"] != r.status:
-            return (math.inf, f"status C {c['status']} vs reference {r.status} at "
-                              f"t={pt['t']:.4g}", len(found))
-        for key in KEYS:
-            e = _rel(c[key], getattr(r, key))
-            if e > worst:
-                worst, where = e, f"{key} at t={pt['t']:.4g}, X={np.round(pt['X'], 4).tolist()}"
-    return worst, where, len(found)
+            return _point_row(points, points, math.inf, tol, f"status C {c['status']} vs reference "
+                              f"{r.status} at {_where(pt)}")
+        pairs.append({key: (np.atleast_1d(np.asarray(c[key], float)),
+                            np.atleast_1d(np.asarray(getattr(r, key), float))) for key in KEYS})
+    scale = {key: max((float(np.max(np.abs(p[key][1]))) for p in pairs if p[key][1].size),
+                      default=0.0) for key in KEYS}
+    worst, detail = 0.0, "every quantity equal"
+    for pt, p in zip(pts, pairs, strict=False):
+        for key, (c, r) in p.items():
+            if not r.size:
+                continue
+            e = mixed_errors(c, r, scale[key])
+            j = int(np.argmax(e))
+            if e[j] > worst:
+                name = key if r.size == 1 else f"{key}[{j + 1}]"
+                worst = float(e[j])
+                detail = (f"{name} (output kernel) at {_where(pt)}: C {c[j]:.17g}, reference "
+                          f"{r[j]:.17g}, |diff| {abs(c[j] - r[j]):.3g}, scale of {key} on the "
+                          f"box {scale[key]:.3g}")
+    return _point_row(points, points, worst, tol, detail)
+
+
+def mixed_errors(c: np.ndarray, r: np.ndarray, scale: float) -> np.ndarray:
+    """|c - r| / (|r| + scale) per component; 0 where equal, inf where not finite or where a
+    quantity that is zero at every point (scale 0) is not zero in the C."""
+    diff = np.abs(c - r)
+    with np.errstate(all="ignore"):
+        e = np.where(diff == 0, 0.0, diff / (np.abs(r) + scale))
+    return np.where(np.isnan(e), math.inf, e)
+
+
+def horizon(chain, t_final: float | None = None, full: bool = False) -> float:
+    """Closed-loop seconds: ``t_final`` if given, the spec's t_final if ``full``, else the
+    first min(WINDOW, t_final) seconds."""
+    if t_final is not None:
+        return float(t_final)
+    return chain.t_final if full else min(WINDOW, chain.t_final)
+
+
+def _where(pt: dict) -> str:
+    def vec(v) -> str:
+        return "[" + ", ".join(f"{x:.6g}" for x in v) + "]"
+    return f"t={pt['t']:.6g}, X={vec(pt['X'])}, theta={vec(pt['theta'])}"
+
+
+def _point_row(points: int, found: int, worst: float, tol: float, detail: str) -> dict:
+    return {"check": f"pointwise ({found} of {points} admissible points)", "max_error": worst,
+            "tolerance": tol, "pass": bool(worst <= tol and found == points), "detail": detail}
 
 
 def _closed_loop(chain, first, second, t_final: float, x0_second=None
@@ -244,29 +301,23 @@ def _reference_value(chain, t: float) -> float:
 
 
 def verify(law: Law, spec_file: str, precision: str = "double", points: int = 1000,
-           t_final: float | None = None) -> list[dict]:
-    """Build into a temporary directory, load the binding, run every check."""
+           t_final: float | None = None, full: bool = False) -> list[dict]:
+    """Build into a temporary directory, load the binding, run every check (closed loops over
+    :func:`horizon` seconds)."""
     tol_point, tol_du, tol_dy = TOLERANCES[precision]
     ch = law.chain
     binding = build_temporary(law, precision, spec_file)
     ref = Reference(ch)
-    rows = []
     if points < 1:
         raise ValueError(f"points must be >= 1, not {points}")
-    worst, where, found = _pointwise(law, binding, ref, points)
-    if found < points:
-        where = (f"FAILED to find {points} admissible points in {ATTEMPTS * points} draws "
-                 f"(found {found}); {where}")
-    rows.append({"check": f"pointwise ({found} of {points} admissible points)",
-                 "max_error": worst, "tolerance": tol_point,
-                 "pass": bool(worst <= tol_point and found == points), "detail": where})
-    horizon = t_final if t_final is not None else ch.t_final
+    rows = [_pointwise(law, binding, ref, points, tol_point)]
+    seconds = horizon(ch, t_final, full)
     nominal = replace(ch, plant=ch.nominal)
     for label, chain, (tdu, tdy) in (("true plant", ch, (tol_du, tol_dy)),
                                      ("nominal model", nominal, NOMINAL_TOLERANCES[precision])):
         if label == "nominal model" and ch.plant == ch.nominal:
             continue
-        rows += _loop_rows(replace(law, chain=chain), binding, label, horizon, tdu, tdy)
+        rows += _loop_rows(replace(law, chain=chain), binding, label, seconds, tdu, tdy)
     rows += _faults(law, binding, tol_point)
     return rows
 
