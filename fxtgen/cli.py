@@ -318,14 +318,18 @@ def parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("campaign", help="Monte-Carlo closed loops in C on Dask")
-    p.add_argument("spec")
+    p.add_argument("spec", help=SPEC_HELP)
     p.add_argument("--samples", type=int, help="scenarios (default: campaign.samples, 100)")
     p.add_argument("--vary", action="append", default=[], metavar="NAME=LAW",
                    help="e.g. x1=uniform(0.5, 1.5), s1=normal(0.8, 0.05), noise=1e-3 "
                         "(repeatable; adds to / overrides the spec's campaign.vary)")
-    p.add_argument("--seed", type=int)
-    p.add_argument("--t-final", type=float)
-    p.add_argument("--model", choices=("true", "nominal"))
+    p.add_argument("--seed", type=int, help="seed of the scenario draws (default: campaign.seed, 0)")
+    p.add_argument("--t-final", type=float, metavar="S",
+                   help="simulated seconds per scenario (default: campaign.t_final, else "
+                        "simulation.t_final)")
+    p.add_argument("--model", choices=("true", "nominal"),
+                   help="simulate the true plant or the nominal model (default: campaign.model, "
+                        "true)")
     p.add_argument("--substeps", type=int, help="RK4 steps per sample (default 1)")
     p.add_argument("--chunk", type=int, help="scenarios per Dask task (default: automatic)")
     group = p.add_mutually_exclusive_group()
@@ -333,7 +337,8 @@ def parser() -> argparse.ArgumentParser:
                        help="local worker processes (default: the CPU count; 0: no Dask)")
     group.add_argument("--scheduler", metavar="ADDR", help="an existing Dask scheduler")
     p.add_argument("--out", metavar="DIR", help="results directory (default <name>-campaign)")
-    p.add_argument("--plot", metavar="DIR")
+    p.add_argument("--plot", metavar="DIR", help="write the histograms and scatter plots "
+                                                 "(PNG) into DIR")
     p.set_defaults(func=cmd_campaign)
 
     p = sub.add_parser("sweep", help="settling time against the initial state x1(0)")
