@@ -31,4 +31,5 @@ controller:
   nn: {nodes: 5, width: 0.5}
   adaptation: {mu: 10, rho_p: 0.001, rho_q: 0.001, eps: 0.01, ramp: 2, theta0: 0}
   sample_time: 0.001
+actuator: {max: 5}   # |u| <= 5 in the C (the box's u range), anti-windup while limited
 simulation: {t_final: 20}

@@ -199,7 +199,11 @@ def analyze(spec: Spec) -> Analysis:
         newton_max_iter=int(ctl["newton_max_iter"]), newton_tol=float(ctl["newton_tol"]),
         filter_omega=float(ctl["filter_omega"]), filter_damping=float(ctl["filter_damping"]),
         box=dict(spec.box), law=ctl["law"],
-        fallback=None if ctl["fallback"] == "hold" else float(ctl["fallback"]))
+        fallback=None if ctl["fallback"] == "hold" else float(ctl["fallback"]),
+        u_max=spec.actuator.get("max"), u_rate=spec.actuator.get("rate"))
+    if chain.u_max is not None and chain.extended and not abs(chain.u0) <= chain.u_max:
+        raise SpecError(_where(spec, "controller.u0"),
+                        f"u0 = {chain.u0:g} is outside the actuator limit |u| <= {chain.u_max:g}")
 
     chain, z0 = _resolve_kb(spec, chain, float(ctl["kb_floor"]))
     bounds = settling_bounds(chain.p, chain.q, min(s.kp for s in chain.steps),
@@ -235,6 +239,32 @@ def _z_sequence(law, s: np.ndarray) -> np.ndarray:
     if status != 0:
         return np.concatenate([zpart, np.full(law.N - zpart.size, np.nan)])
     return law.split_output(law.output(s, a, m))["z"]
+
+
+def steady_state_need(law, count: int = 401) -> float | None:
+    """max |u| the plant needs to follow y_d exactly (every z_i = 0, theta = 0) over
+    [0, t_final]: X_1 = y_d, X_i = alpha_{i-1} in turn, u = alpha_N (the state X_N = alpha_{N-1}
+    under extend). None where that is not defined (`reference: input`, compensation other
+    than `model`: alpha_{i-1}' then is not the exact derivative)."""
+    from .reference import Reference
+
+    ch = law.chain
+    if ch.reference is None or ch.compensation != "model":
+        return None
+    ref = Reference(ch)
+    theta = np.zeros(ch.N)
+    worst = 0.0
+    for t in np.linspace(0.0, ch.t_final, count):
+        X = np.zeros(ch.N)
+        X[0] = ref.yd_derivatives(float(t))[0]
+        for i in range(2, ch.N + 2):
+            alpha = law.alpha_before(float(t), X, theta, None, None, i)
+            if alpha is None:
+                return None
+            if i <= ch.N:
+                X[i - 1] = alpha
+        worst = max(worst, abs(X[-1] if ch.extended else alpha))
+    return worst
 
 
 def _resolve_kb(spec: Spec, chain: Chain, floor: float) -> tuple[Chain, np.ndarray]:

@@ -48,6 +48,7 @@ def cmd_check(args) -> int:
     print(f"gains: p = {ch.p:.6g}, q = {ch.q:.6g} (0 < p < 1 < q); k, kp, kq, mu, rho, kb in range")
     print(f"settling-time bound, paper eq. 63: {an.bounds['paper']:.4g} s; "
           f"exact coupling (docs section 5): {an.bounds['exact']:.4g} s")
+    _print_actuator(ch, law)
     for w in an.warnings:
         print(f"warning: {w}")
     if not args.no_margin:
@@ -80,6 +81,26 @@ def _print_margins(an, law, spec_path: str, say) -> None:
 
 def _progress(msg: str) -> None:
     print(msg, file=sys.stderr, flush=True)
+
+
+def _print_actuator(ch, law) -> None:
+    """The reference's steady-state need against the actuator limit (docs/spec.md)."""
+    from .analysis import steady_state_need
+
+    need = steady_state_need(law)
+    limit = f"actuator.max = {ch.u_max:g}" if ch.u_max is not None else "no actuator.max"
+    if need is None:
+        print(f"actuator: {limit}; steady-state need not defined for this chain")
+        return
+    verdict = ""
+    if ch.u_max is not None:
+        verdict = (": feasible" if need <= ch.u_max else
+                   ": INFEASIBLE, the reference cannot be followed under the limit")
+    print(f"actuator: steady-state need max |u| = {need:.4g} over [0, {ch.t_final:g}] s "
+          f"(every z_i = 0), {limit}{verdict}")
+    if ch.u_max is not None and need > ch.u_max:
+        print(f"warning: the reference needs |u| up to {need:.4g} > actuator.max = "
+              f"{ch.u_max:g}")
 
 
 def cmd_simulate(args) -> int:
@@ -323,7 +344,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--vary", action="append", default=[], metavar="NAME=LAW",
                    help="e.g. x1=uniform(0.5, 1.5), s1=normal(0.8, 0.05), noise=1e-3 "
                         "(repeatable; adds to / overrides the spec's campaign.vary)")
-    p.add_argument("--seed", type=int, help="seed of the scenario draws (default: campaign.seed, 0)")
+    p.add_argument("--seed", type=int,
+                   help="seed of the scenario draws (default: campaign.seed, 0)")
     p.add_argument("--t-final", type=float, metavar="S",
                    help="simulated seconds per scenario (default: campaign.t_final, else "
                         "simulation.t_final)")

@@ -153,6 +153,16 @@ class Law:
             worst = max(worst, abs(g))
         return STATUS_CONSTRAINT if outside else STATUS_OK, a, worst, z, m
 
+    def alpha_before(self, t: float, X, theta, yd, filt, i: int) -> float | None:
+        """alpha_{i-1} at a point whose first i-1 errors are admissible (later X ignored)."""
+        s = self.state_vector(t, X, theta, yd, filt)
+        status, a, _, _, m = self.solve(s, None, upto=i)
+        if status != 0:
+            return None
+        with np.errstate(all="ignore"):
+            alpha = self.split_output(self.output(s, a, m))["alpha"][i - 2]
+        return float(alpha) if math.isfinite(alpha) else None
+
     def evaluate(self, t: float, X, theta, *, yd=None, filt=None, warm=None) -> dict:
         """Control and internal derivatives at one point (Newton included).
 

@@ -60,6 +60,7 @@ class Spec:
     robustness: Settings | None = None      # the `robustness:` section (None: the defaults)
     campaign: dict[str, object] = field(default_factory=dict)
     # the optional `campaign:` section (fxtgen campaign): samples, seed, ..., vary
+    actuator: dict[str, float | None] = field(default_factory=dict)  # {max, rate} or None
 
 
 @dataclass(frozen=True)
@@ -122,6 +123,8 @@ class Chain:
     box: dict[str, tuple[float, float]]
     law: str = "fxt"                       # law family (fxtgen.laws.FAMILIES)
     fallback: float | None = None          # clipping margin delta of the fallback, None: hold
+    u_max: float | None = None             # actuator: |u| <= u_max (None: no limit)
+    u_rate: float | None = None            # actuator: |du/dt| <= u_rate (None: no limit)
 
     @property
     def N(self) -> int:

@@ -50,6 +50,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike
 
+from . import actuator
 from .expr import Binary, Call, Expr, Neg, Num, Var, names
 from .laws import reference_terms
 from .problem import Chain, Step
@@ -1031,6 +1032,7 @@ class ReferenceController:
         self.filt = np.zeros(2 * (ch.N - 1) if ch.compensation == "filter" else 0)
         self.primed = False
         self.last_u = float(ch.u0) if ch.extended else 0.0
+        self.applied_u = self.last_u
         self.status = STATUS_OK
 
     # internal state vector (theta, [u], [filter]) for continuous-time simulation ----------------
@@ -1080,12 +1082,14 @@ class ReferenceController:
         self.status = ev.status
         if not ev.complete:
             return self.last_u
-        out = self.u_ext if self.chain.extended else ev.control               # 4.
-        h = self.chain.sample_time                                            # 5.
-        if ev.status == STATUS_OK:          # the fallback (CONSTRAINT) holds theta
+        ch, h = self.chain, self.chain.sample_time
+        if ch.extended:                                                       # 4. (limits)
+            out = actuator.applied(ch, self.u_ext)
+            self.u_ext, saturated = actuator.sampled_input_state(ch, self.u_ext, ev.control)
+        else:
+            out, saturated = actuator.sampled_output(ch, ev.control, self.last_u)
+        if ev.status == STATUS_OK and not saturated:  # 5. anti-windup; fallback holds theta
             self.theta = self.theta + h * ev.theta_dot
-        if self.chain.extended:
-            self.u_ext = self.u_ext + h * ev.control
         self.filt = filt + h * ev.filter_dot
         self.warm = ev.a.copy()
         self.primed = True
@@ -1097,7 +1101,8 @@ class ReferenceController:
         """d/dt of (theta, [u], [filter]) at the current internal state, for continuous-time
         simulation. Primes the filter on first use; updates the warm starts when Newton
         succeeded. ``status`` and ``last_evaluation`` tell how it went; the applied input is
-        ``last_evaluation.control`` (modes affine/invert) or ``u_ext`` (extend)."""
+        ``applied_u`` (``last_evaluation.control`` or ``u_ext`` within the actuator limits;
+        while a limit is active theta' is 0, the anti-windup of docs section 4)."""
         X = self._chain_state(x)
         filt, _ = self._primed_filter(t, X, yd)
         if not self.primed and self.chain.compensation == "filter":
@@ -1108,6 +1113,12 @@ class ReferenceController:
         self.status = ev.status
         if ev.complete:
             self.warm = ev.a.copy()
-        theta_dot = ev.theta_dot if ev.status == STATUS_OK else np.zeros(self.chain.N)
-        return np.concatenate([theta_dot, [ev.control] if self.chain.extended else [],
-                               ev.filter_dot])
+        ch = self.chain
+        if ch.extended:
+            rate, saturated = actuator.continuous_input_rate(ch, self.u_ext, ev.control)
+            self.applied_u = actuator.applied(ch, self.u_ext)
+        else:
+            self.applied_u, saturated = actuator.continuous_output(ch, ev.control)
+        adapt = ev.status == STATUS_OK and not saturated
+        theta_dot = ev.theta_dot if adapt else np.zeros(ch.N)
+        return np.concatenate([theta_dot, [rate] if ch.extended else [], ev.filter_dot])

@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from . import limits, progress
+from . import actuator, limits, progress
 from .errors import FxtError
 from .law import STATUS_CONSTRAINT, STATUS_NONFINITE, STATUS_OK, Law
 from .problem import Chain
@@ -89,12 +89,17 @@ class LawController:
         if not ev["complete"]:
             return np.zeros(0), self.last_u
         self.warm = ev["a"]
-        if self.chain.compensation == "filter" and not self.primed:
+        ch = self.chain
+        if ch.compensation == "filter" and not self.primed:
             self.filt, self.primed = ev["filt"], True
-        u = self.u_ext if self.chain.extended else ev["control"]
-        theta_dot = ev["theta_dot"] if self.status == STATUS_OK else np.zeros(self.chain.N)
-        d = np.concatenate([theta_dot, [ev["control"]] if self.chain.extended else [],
-                            ev["filter_dot"]])
+        if ch.extended:
+            u = actuator.applied(ch, self.u_ext)
+            rate, saturated = actuator.continuous_input_rate(ch, self.u_ext, ev["control"])
+        else:
+            u, saturated = actuator.continuous_output(ch, ev["control"])
+        adapt = self.status == STATUS_OK and not saturated
+        theta_dot = ev["theta_dot"] if adapt else np.zeros(ch.N)
+        d = np.concatenate([theta_dot, [rate] if ch.extended else [], ev["filter_dot"]])
         return d, u
 
     def step(self, t: float, x, yd=None) -> float:
@@ -105,13 +110,13 @@ class LawController:
         self.last = ev
         if not ev["complete"]:
             return self.last_u
-        h = self.chain.sample_time
-        if self.chain.extended:
-            u = self.u_ext
-            self.u_ext += h * ev["control"]
+        ch, h = self.chain, self.chain.sample_time
+        if ch.extended:
+            u = actuator.applied(ch, self.u_ext)
+            self.u_ext, saturated = actuator.sampled_input_state(ch, self.u_ext, ev["control"])
         else:
-            u = ev["control"]
-        if self.status == STATUS_OK:        # the fallback (CONSTRAINT) holds theta
+            u, saturated = actuator.sampled_output(ch, ev["control"], self.last_u)
+        if self.status == STATUS_OK and not saturated:  # anti-windup; the fallback holds theta
             self.theta = self.theta + h * ev["theta_dot"]
         self.filt = ev["filt"] + h * ev["filter_dot"]
         self.warm = ev["a"]

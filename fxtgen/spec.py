@@ -43,7 +43,8 @@ _C_KEYWORDS = frozenset("""
 """.split())
 _RESERVED = {"t": "time", "v": "the derivative of an extended input", "yd": "the reference"}
 _TOP_KEYS = ("name", "states", "input", "parameters", "dynamics", "plant", "reference",
-             "initial_state", "box", "controller", "simulation", "robustness", "campaign")
+             "initial_state", "box", "controller", "simulation", "robustness", "campaign",
+             "actuator")
 _REQUIRED = ("name", "states", "input", "dynamics", "reference", "initial_state", "box")
 
 
@@ -143,6 +144,8 @@ CONTROLLER_KEYS = ("law", "p", "q", "k", "kp", "kq", "kb", "kb_floor", "coupling
                    "rho_q", "eps", "a", "ramp", "theta0", "input_mode", "sample_time", "u0",
                    "newton_max_iter", "newton_tol", "filter_omega", "filter_damping",
                    "quad_nodes", "fallback")
+#: actuator: section (docs/spec.md): magnitude and rate limits known to the law
+_ACTUATOR = {"max": _pos(None), "rate": _pos(None)}
 _SIMULATION = {"t_final": _pos(20.0), "mode": _Choice("sampled", ("sampled",
                                                                         "continuous"))}
 #: robustness: section (docs/spec.md, docs/robustness.md): settings and case keys
@@ -623,6 +626,13 @@ class _Checker:
         if not any(v is None for row in centres for v in row):
             flat["centres"] = centres
 
+    def actuator(self, item: _Item | None) -> dict[str, float | None]:
+        """The `actuator:` section: {max: U, rate: R}, both optional (None: no limit)."""
+        found = {} if item is None or item.value is None else (
+            self.mapping(item, _ACTUATOR) or {})
+        return {key: None if key not in found else self.number(found[key], leaf)
+                for key, leaf in _ACTUATOR.items()}
+
     def simulation(self, item: _Item | None, schema: dict = _SIMULATION,
                    path: str = "simulation", extra: tuple[str, ...] = ()) -> dict[str, object]:
         found = {} if item is None else self.mapping(item, [*schema, *extra]) or {}
@@ -827,6 +837,7 @@ def _check(root: _Item, problems: list[tuple[Where, str]], source: str,
             ck.at("reference", ref.where)
     controller = ck.controller(get("controller"))
     simulation = ck.simulation(get("simulation"))
+    actuator = ck.actuator(get("actuator"))
     _sampling(ck, controller, simulation)
     robustness = ck.robustness(get("robustness"), states or [])
     campaign = ck.campaign(get("campaign"), states, params, initial, plant_params) \
@@ -841,7 +852,7 @@ def _check(root: _Item, problems: list[tuple[Where, str]], source: str,
                 plant_parameters=plant_params, reference=reference,
                 initial_state=tuple(initial), box=box, controller=controller,
                 simulation=simulation, source=source, text_hash=text_hash, where=ck.where,
-                robustness=robustness, campaign=campaign)
+                robustness=robustness, campaign=campaign, actuator=actuator)
 
 
 def _sampling(ck: _Checker, controller: dict[str, object],

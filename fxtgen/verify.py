@@ -70,7 +70,7 @@ def admissible_points(law: Law, count: int, seed: int = 0) -> list[dict]:
         X = np.zeros(ch.N)
         ok = True
         for i in range(1, ch.N + 1):
-            alpha = (_alpha_before(law, t, X, theta, yd, filt, i) if i > 1 else
+            alpha = (law.alpha_before(t, X, theta, yd, filt, i) if i > 1 else
                      float(yd[0]) if yd is not None else ref.yd_derivatives(t)[0])
             if alpha is None:
                 ok = False
@@ -88,17 +88,6 @@ def admissible_points(law: Law, count: int, seed: int = 0) -> list[dict]:
             pts.append({"t": t, "X": X.copy(), "theta": theta, "yd": yd, "filt": filt,
                         "warm": ev["a"] * (1 + 0.01 * rng.standard_normal(ev["a"].size))})
     return pts
-
-
-def _alpha_before(law: Law, t, X, theta, yd, filt, i: int) -> float | None:
-    """alpha_{i-1} at a point whose first i-1 errors are admissible (later entries ignored)."""
-    s = law.state_vector(t, X, theta, yd, filt)
-    status, a, _, _, m = law.solve(s, None, upto=i)
-    if status != 0:
-        return None
-    with np.errstate(all="ignore"):
-        alpha = law.split_output(law.output(s, a, m))["alpha"][i - 2]
-    return float(alpha) if math.isfinite(alpha) else None
 
 
 def _pointwise(law, binding, ref: Reference, points: int, tol: float) -> dict:

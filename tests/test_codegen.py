@@ -521,7 +521,7 @@ def test_fault_constraint(example, bindings, sign):
 
 def test_fallback_brings_the_loop_back(bindings):
     """Robot link started outside the constrained set (z_1(0) = 0.2 = 2 kb_1): the fallback
-    output steers it back inside, after which the law runs normally (hold stays at u = 0)."""
+    output, limited to actuator.max = 5, steers it back inside (hold stays at u = 0)."""
     from fxtgen.simulate import plant_rk4
 
     ch = law_of("robot_link").chain
@@ -536,8 +536,7 @@ def test_fallback_brings_the_loop_back(bindings):
         assert math.isfinite(u)
         x = np.asarray(rk4(t, x, u), float).ravel()
     assert codes[0] == CONSTRAINT
-    first_ok = codes.index(OK)
-    assert all(code == OK for code in codes[first_ok:]), "left the set again"
+    assert codes[-500:] == [OK] * 500, "not back inside the set for the last 0.5 s"
     assert abs(x[0] - _reference_y("robot_link", 3.0)) < 1e-2
 
 

@@ -203,7 +203,8 @@ def test_example_spec_parses() -> None:
         "mu": 10.0, "rho_p": 0.001, "rho_q": 0.001, "eps": 0.01, "a": 1.0, "ramp": 2.0,
         "theta0": 0.0, "input_mode": "auto", "sample_time": 0.001, "u0": 0.0,
         "newton_max_iter": 20, "newton_tol": 1e-12, "filter_omega": 50.0,
-        "filter_damping": 0.9, "quad_nodes": 4}
+        "filter_damping": 0.9, "quad_nodes": 4, "fallback": 0.1}
+    assert spec.actuator == {"max": None, "rate": None}
     assert spec.simulation == {"t_final": 20.0, "mode": "sampled"}
     assert spec.text_hash == hashlib.sha256(path.read_bytes()).hexdigest()
     assert spec.source == str(path)
@@ -317,7 +318,7 @@ def test_yaml_syntax_error(tmp_path: Path) -> None:
 def test_empty_and_non_mapping_spec(tmp_path: Path) -> None:
     assert error(tmp_path, "") == "F:1:1: the spec is empty: expected a mapping with keys " \
         "name, states, input, parameters, dynamics, plant, reference, initial_state, box, " \
-        "controller, simulation, robustness, campaign"
+        "controller, simulation, robustness, campaign, actuator"
     assert error(tmp_path, "- 1\n").startswith("F:1:1: expected a mapping with keys name,")
 
 
