@@ -17,6 +17,7 @@ import numpy as np
 from . import limits, progress
 from .errors import SpecError
 from .expr import NONSMOOTH, Expr, Num, Var, calls, names, substitute
+from .law import Law, derive_parametric
 from .problem import PER_STEP_KEYS, Chain, Spec, Step, Where
 from .symbolic import to_sx
 
@@ -33,6 +34,7 @@ class Analysis:
     slopes: list[tuple[float, float]]         # (min, max) of g_i over the sampled box
     z0: np.ndarray                            # z_i(0) at the initial state
     bounds: dict[str, float]                  # settling-time bounds (section 5)
+    law: Law                                  # the derived kernels of ``chain``
     warnings: list[str] = field(default_factory=list)
 
 
@@ -158,6 +160,11 @@ def analyze(spec: Spec) -> Analysis:
         feats = tuple(chain_states[:dim]) + ("yd",)
         cols = list(range(dim)) + [n]
         if centres is not None:
+            if len(centres) > limits.CENTRES:
+                raise SpecError(_where(spec, "controller.nn.centres"),
+                                f"{len(centres)} centres, beyond the limit of {limits.CENTRES} "
+                                "(docs/spec.md, Limits); a grid (nn.nodes) costs nodes x "
+                                "features, not one term per centre")
             for c in centres:
                 if len(c) != n + 1:
                     raise SpecError(_where(spec, "controller.nn.centres"),
@@ -166,12 +173,6 @@ def analyze(spec: Spec) -> Analysis:
             grid, cen = None, tuple(tuple(float(c[j]) for j in cols) for c in centres)
         else:
             nodes = int(per["nodes"][i - 1])
-            if nodes ** len(cols) > limits.CENTRES:
-                raise SpecError(_where(spec, "controller.nn.nodes"),
-                                f"step {i}: a grid of {nodes} nodes on each of its {len(cols)} "
-                                f"features has {nodes ** len(cols)} centres, beyond the limit "
-                                f"of {limits.CENTRES} (docs/spec.md, Limits); use fewer nodes "
-                                "or list centres")
             grid = tuple(tuple(float(v) for v in np.linspace(*feature_box[j], nodes))
                          for j in cols)
             cen = None
@@ -205,10 +206,10 @@ def analyze(spec: Spec) -> Analysis:
         raise SpecError(_where(spec, "controller.u0"),
                         f"u0 = {chain.u0:g} is outside the actuator limit |u| <= {chain.u_max:g}")
 
-    chain, z0 = _resolve_kb(spec, chain, float(ctl["kb_floor"]))
+    chain, z0, law = _resolve_kb(spec, chain, float(ctl["kb_floor"]))
     bounds = settling_bounds(chain.p, chain.q, min(s.kp for s in chain.steps),
                              min(s.kq for s in chain.steps), N)
-    return Analysis(chain, slopes, z0, bounds, warnings)
+    return Analysis(chain, slopes, z0, bounds, law, warnings)
 
 
 def initial_point(chain: Chain) -> dict:
@@ -219,14 +220,11 @@ def initial_point(chain: Chain) -> dict:
             "filt": np.zeros(2 * (chain.N - 1)) if chain.compensation == "filter" else None}
 
 
-def initial_errors(chain: Chain, upto: int | None = None) -> np.ndarray:
-    """z_1(0)..z_upto(0) with the chain's final settings (Newton included)."""
-    from .law import derive
-
-    law = derive(chain)
-    pt = initial_point(chain)
+def initial_errors(law: Law, upto: int | None = None) -> np.ndarray:
+    """z_1(0)..z_upto(0) of ``law`` (Newton included)."""
+    pt = initial_point(law.chain)
     s = law.state_vector(pt["t"], pt["X"], pt["theta"], pt["yd"], pt["filt"])
-    upto = chain.N if upto is None else upto
+    upto = law.N if upto is None else upto
     with np.errstate(all="ignore"):
         # stages give z before each Newton solve; the output kernel gives all z at the end
         z = _z_sequence(law, s)
@@ -267,16 +265,19 @@ def steady_state_need(law, count: int = 401) -> float | None:
     return worst
 
 
-def _resolve_kb(spec: Spec, chain: Chain, floor: float) -> tuple[Chain, np.ndarray]:
-    """Pick kb_i for `kb: auto` in turn (z_i(0) depends only on kb_<i); check feasibility."""
+def _resolve_kb(spec: Spec, chain: Chain, floor: float) -> tuple[Chain, np.ndarray, Law]:
+    """Pick kb_i for `kb: auto` in turn (z_i(0) depends only on kb_<i); check feasibility.
+
+    One derivation with kb as parameters serves every trial and the final kernels."""
+    parametric = derive_parametric(chain)
     steps = list(chain.steps)
     for i, st in enumerate(progress.bar(steps, "kb: auto", unit="step")):
         if math.isnan(st.kb):
             trial = [replace(s, kb=1e6 if math.isnan(s.kb) else s.kb) for s in steps]
-            z = initial_errors(replace(chain, steps=tuple(trial)), i + 1)
+            z = initial_errors(parametric.evaluator(replace(chain, steps=tuple(trial))), i + 1)
             steps[i] = replace(st, kb=max(floor, 2 * abs(float(z[i]))))
     chain = replace(chain, steps=tuple(steps))
-    z0 = initial_errors(chain)
+    z0 = initial_errors(parametric.evaluator(chain))
     for i, st in enumerate(chain.steps):
         if not abs(z0[i]) < st.kb:
             zi = "undefined (an earlier step failed)" if math.isnan(z0[i]) else f"{z0[i]:.6g}"
@@ -285,4 +286,4 @@ def _resolve_kb(spec: Spec, chain: Chain, floor: float) -> tuple[Chain, np.ndarr
             raise SpecError(_where(spec, "controller.kb"),
                             f"infeasible start: |z_{i + 1}(0)| = {zi} is not < kb_{i + 1} = "
                             f"{st.kb:.6g}{hint}")
-    return chain, z0
+    return chain, z0, parametric.bind(chain)

@@ -83,9 +83,7 @@ class Controller:
         return analyze(self.spec)
 
     def derive(self):
-        from .law import derive
-
-        return derive(self.analyze().chain)
+        return self.analyze().law
 
     def build(self, directory: str | Path = "generated", precision: str = "double",
               compile_lib: bool = True) -> Path:

@@ -25,11 +25,13 @@ def prepare(spec_path: str, *, nominal: bool = False, adaptation: bool = True):
     analysis = analyze(spec)
     chain = analysis.chain
     if nominal:
-        chain = replace(chain, plant=chain.nominal)
+        chain = replace(chain, plant=chain.nominal)     # the kernels stay the same
+    law = replace(analysis.law, chain=chain)
     if not adaptation:
         chain = replace(chain, steps=tuple(replace(s, mu=0.0) for s in chain.steps))
+        law = derive(chain)
     analysis.chain = chain
-    return spec, analysis, derive(chain)
+    return spec, analysis, law
 
 
 def cmd_check(args) -> int:
@@ -141,7 +143,6 @@ def cmd_simulate(args) -> int:
 def cmd_sweep(args) -> int:
     from .analysis import analyze
     from .binding_loader import build_temporary
-    from .law import derive
     from .report import settling_time
     from .simulate import simulate
     from .spec import load_spec
@@ -166,7 +167,7 @@ def cmd_sweep(args) -> int:
             ok = False
             continue
         chain = an.chain if args.true_plant else replace(an.chain, plant=an.chain.nominal)
-        law = derive(chain)
+        law = replace(an.law, chain=chain)
         ctrl = build_temporary(law, "double", Path(args.spec).name).Controller()
         traj = simulate(law, t_final=args.t_final, controller=ctrl, bounds=an.bounds)
         ts = settling_time(traj) if traj.message is None else None

@@ -167,19 +167,40 @@ class Codegen:
         return [*self.law.stages, *self.law.residuals, self.law.output]
 
 
+#: Generated C beyond this many lines is compiled at -O1, with link-time optimisation spread
+#: over the machine's cores (gcc): gcc's time at -O2 grows faster than the code (N = 12 chain,
+#: 166k lines: -O2 66-78 s, -O1 in kernel parts 36 s, +4 % instructions per step).
+LARGE_C_LINES = 20_000
+
+
+def compile_plan(lines: int) -> tuple[str, int]:
+    """(optimisation flag, parallel jobs) for a generated C file of ``lines`` lines."""
+    if lines <= LARGE_C_LINES:
+        return "-O2", 1
+    return "-O1", max(1, len(os.sched_getaffinity(0)))
+
+
 def compile_shared(directory: Path, name: str, cc: str | None = None,
                    flags: list[str] | None = None, extra: tuple[str, ...] = ()) -> Path:
     """Compile ``name.c`` in ``directory`` into ``lib<name>.so`` (host); ``extra``: further
-    sources and options appended to the command line."""
+    sources and options appended to the command line. Large files: see :func:`compile_plan`
+    (a compiler without gcc's ``-flto=jobs`` compiles them in one process)."""
     cc = cc or os.environ.get("CC", "cc")
     if shutil.which(cc) is None:
         raise BuildError(f"C compiler {cc!r} not found; install gcc (Debian: apt-get install gcc) "
                          "or set CC, or use --no-compile")
     lib = directory / f"lib{name}.so"
-    cmd = [cc, *(flags or STRICT_FLAGS), "-O2", "-fPIC", "-shared", "-o", str(lib),
-           str(directory / f"{name}.c"), *extra, "-lm"]
-    with progress.stage(f"compile {name}.c"):
-        proc = subprocess.run(cmd, capture_output=True, text=True)
+    source = directory / f"{name}.c"
+    with open(source, "rb") as f:
+        opt, jobs = compile_plan(sum(1 for _ in f))
+    cmd = [cc, *(flags or STRICT_FLAGS), opt, "-fPIC", "-shared", "-o", str(lib), str(source),
+           *extra, "-lm"]
+    parallel = [*cmd[:1], f"-flto={jobs}", *cmd[1:]] if jobs > 1 else None
+    how = f"{opt}, {jobs} jobs" if parallel else opt
+    with progress.stage(f"compile {name}.c ({how})"):
+        proc = subprocess.run(parallel or cmd, capture_output=True, text=True)
+        if proc.returncode != 0 and parallel:
+            proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
         raise BuildError(f"compiling {name}.c failed ({' '.join(cmd)}):\n{proc.stderr}")
     return lib

@@ -23,6 +23,8 @@ _CALL = {
 }
 _INFIX = {ca.OP_ADD: "+", ca.OP_SUB: "-", ca.OP_MUL: "*", ca.OP_DIV: "/"}
 _COMPARE = {ca.OP_LT: "<", ca.OP_LE: "<=", ca.OP_EQ: "==", ca.OP_NE: "!="}
+#: Statements per printed function (a longer kernel is printed in parts).
+PART_SIZE = 2000
 
 
 def literal(value: float, precision: str) -> str:
@@ -60,27 +62,67 @@ def count_flops(f: ca.Function) -> dict[str, int]:
 
 def print_kernel(f: ca.Function, cname: str, real: str, precision: str,
                  args: tuple[str, ...] = ("s", "a", "m"),
-                 results: tuple[str, ...] = ("out",)) -> str:
+                 results: tuple[str, ...] = ("out",), part_size: int = PART_SIZE) -> str:
     """``static void cname(const real *s, .., real *out, ..)`` computing ``f``: one pointer per
-    input (``args``) and output (``results``) of the Function."""
+    input (``args``) and output (``results``) of the Function.
+
+    A kernel of more than ``part_size`` statements is printed as consecutive parts of at most
+    that many, ``cname_0``, ``cname_1``, .., each a function over the kernel's work array, called
+    in turn by ``cname``: the same operations in the same order, in functions small enough for
+    the compiler's time to stay linear in the code (and to compile on several cores, see
+    fxtgen.codegen.compile_plan).
+    """
     params = [f"const {real} *{a}" for a in args] + [f"{real} *{r}" for r in results]
+    body, used = _statements(f, args, results, precision)
+    work = f"{real} w[{max(f.sz_w(), 1)}];"
+    if len(body) <= part_size:
+        return _function(cname, params, [work], body, set().union(*used), args) + "\n"
+    texts, calls = [], []
+    for start in range(0, len(body), part_size):
+        part = range(start, min(start + part_size, len(body)))
+        names = set().union(*(used[k] for k in part))
+        mine = [(p, n) for p, n in zip(params, (*args, *results), strict=True) if n in names]
+        pname = f"{cname}_{len(calls)}"
+        writes = any(body[k].startswith("w[") for k in part)
+        texts.append(_function(pname, [p for p, _ in mine] + [f"{'' if writes else 'const '}"
+                                                              f"{real} *w"], [],
+                               [body[k] for k in part], names, ()))
+        calls.append(f"{pname}(" + ", ".join([n for _, n in mine] + ["w"]) + ");")
+    texts.append(_function(cname, params, [work], calls, set().union(*used), args))
+    return "\n".join(texts) + "\n"
+
+
+def _function(cname: str, params: list[str], decls: list[str], body: list[str],
+              names: set[str], args: tuple[str, ...]) -> str:
+    """A C function; ``(void)`` for each of ``args`` not in ``names`` (unused)."""
     lines = [f"static void {cname}({', '.join(params)})", "{"]
+    lines += ["    " + d for d in decls]
+    lines += [f"    (void){a};" for a in args if a not in names]
+    lines += ["    " + b for b in body]
+    lines.append("}")
+    return "\n".join(lines)
+
+
+def _statements(f: ca.Function, args: tuple[str, ...], results: tuple[str, ...],
+                precision: str) -> tuple[list[str], list[set[str]]]:
+    """The C statements of ``f``'s instructions, with the argument/result names each uses."""
     one, zero = literal(1.0, precision), literal(0.0, precision)
-    lines.append(f"    {real} w[{max(f.sz_w(), 1)}];")
-    body = []
-    used_args = set()
+    body: list[str] = []
+    used: list[set[str]] = []
     for k in range(f.n_instructions()):
         op = f.instruction_id(k)
         i = f.instruction_input(k)
         o = f.instruction_output(k)
         x = [f"w[{j}]" for j in i]
         if op == ca.OP_INPUT:
-            used_args.add(i[0])
+            used.append({args[i[0]]})
             body.append(f"w[{o[0]}] = {args[i[0]]}[{i[1]}];")
             continue
         if op == ca.OP_OUTPUT:
+            used.append({results[o[0]]})
             body.append(f"{results[o[0]]}[{o[1]}] = w[{i[0]}];")
             continue
+        used.append(set())
         if op == ca.OP_CONST:
             rhs = literal(float(f.instruction_constant(k)), precision)
         elif op in _INFIX:
@@ -112,9 +154,4 @@ def print_kernel(f: ca.Function, cname: str, real: str, precision: str,
         else:
             raise NotImplementedError(f"no C printer for CasADi operation {op} in {f.name()}")
         body.append(f"w[{o[0]}] = {rhs};")
-    for j, name in enumerate(args):
-        if j not in used_args:
-            lines.append(f"    (void){name};")
-    lines += ["    " + b for b in body]
-    lines.append("}")
-    return "\n".join(lines) + "\n"
+    return body, used

@@ -56,15 +56,15 @@ class Series:
     def __neg__(self) -> Series:
         return Series(lambda k: -self[k])
 
-    def __mul__(self, o: Series | float) -> Series:
-        if isinstance(o, (int, float)):
+    def __mul__(self, o: Series | Coef) -> Series:
+        if _factor(o):
             return Series(lambda k: self[k] * o)
         return Series(lambda k: _cauchy(self, o, k))
 
     __rmul__ = __mul__
 
-    def __truediv__(self, o: Series | float) -> Series:
-        if isinstance(o, (int, float)):
+    def __truediv__(self, o: Series | Coef) -> Series:
+        if _factor(o):
             return self * (1.0 / o)
         out = Series(lambda k: (self[k] - sum_(o[j] * out[k - j] for j in range(1, k + 1)))
                      / o[0])
@@ -72,6 +72,11 @@ class Series:
 
     def __rtruediv__(self, o: float) -> Series:
         return lift(o) / self
+
+
+def _factor(o) -> bool:
+    """A time-constant factor: a number, an SX scalar or something CasADi converts to one."""
+    return isinstance(o, (int, float, ca.SX)) or hasattr(o, "__SX__")
 
 
 def sum_(terms) -> Coef:

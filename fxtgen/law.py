@@ -16,8 +16,9 @@ alpha). The same kernels are evaluated from Python (:meth:`Law.evaluate`) and pr
 from __future__ import annotations
 
 import math
+import operator
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cached_property, partial
 
 import casadi as ca
@@ -200,6 +201,12 @@ def _step_function(chain: Chain, step: Step) -> ca.Function:
 
 def derive(chain: Chain) -> Law:
     """Derive every kernel of the chain (docs/control-law.md sections 2-3)."""
+    return derive_parametric(chain).bind(chain)
+
+
+def derive_parametric(chain: Chain) -> ParametricLaw:
+    """The kernels of ``chain`` with kb_1..kb_N left as parameters (the steps' kb are not read):
+    one derivation for every choice of kb (``kb: auto`` tries N of them, fxtgen.analysis)."""
     N = chain.N
     t = ca.SX.sym("t")
     X = ca.SX.sym("X", N)
@@ -209,15 +216,178 @@ def derive(chain: Chain) -> Law:
     filt = ca.SX.sym("filt", 2 * (N - 1)) if chain.compensation == "filter" else None
     parts += [p for p in (yd_in, filt) if p is not None]
     s = ca.vertcat(*parts)
-    implicit = chain.implicit_steps
-    a = ca.SX.sym("a", len(implicit))
+    a = ca.SX.sym("a", len(chain.implicit_steps))
+    table = Parameters()
+    traced = replace(chain, steps=tuple(replace(st, kb=table.entry(j))
+                                        for j, st in enumerate(chain.steps)))
 
     tape = J.Tape()
     with tape, progress.stage(f"derive {chain.name}"):
-        return _derive(chain, tape, t, X, theta, yd_in, filt, s, a)
+        return _derive(traced, tape, t, X, theta, yd_in, filt, s, a, table)
 
 
-def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, s, a) -> Law:
+class Parameters:
+    """Numbers a derivation keeps symbolic (kb_1..kb_N): entry j stands for kb_j. Arithmetic of
+    entries with plain numbers is recorded, not done, so that each constant a law family computes
+    from kb (1/kb_i, kb_i^2, ..) becomes one SX symbol whose value is later computed by the same
+    float operations as with a numeric kb; the bound kernels are then the numeric derivation's."""
+
+    def __init__(self) -> None:
+        self.symbols: list[ca.SX] = []
+        self._rules: list[Callable[[list[float]], float]] = []
+
+    def entry(self, j: int) -> Parameter:
+        return Parameter(self, lambda kb: kb[j])
+
+    def vector(self) -> ca.SX:
+        return ca.vertcat(*self.symbols) if self.symbols else ca.SX(0, 1)
+
+    def values(self, kb: list[float]) -> np.ndarray:
+        return np.array([rule(kb) for rule in self._rules], dtype=float)
+
+    def symbol(self, rule: Callable[[list[float]], float]) -> ca.SX:
+        self.symbols.append(ca.SX.sym(f"kb_{len(self.symbols)}"))
+        self._rules.append(rule)
+        return self.symbols[-1]
+
+
+class Parameter:
+    """A recorded number of :class:`Parameters`: with numbers it stays recorded, with SX (or a
+    Series, through CasADi's ``__SX__`` conversion) it becomes its symbol."""
+
+    def __init__(self, table: Parameters, rule: Callable[[list[float]], float]):
+        self._table, self._rule, self._sym = table, rule, None
+
+    def __SX__(self) -> ca.SX:  # noqa: N802 (CasADi's conversion hook)
+        if self._sym is None:
+            self._sym = self._table.symbol(self._rule)
+        return self._sym
+
+    def _apply(self, other, op, flip: bool = False):
+        if isinstance(other, Parameter):
+            r1, r2 = (other._rule, self._rule) if flip else (self._rule, other._rule)
+            return Parameter(self._table, lambda kb: op(r1(kb), r2(kb)))
+        if isinstance(other, (int, float)):
+            rule = self._rule
+            return Parameter(self._table, (lambda kb: op(other, rule(kb))) if flip else
+                             (lambda kb: op(rule(kb), other)))
+        if isinstance(other, ca.SX):
+            return op(other, self.__SX__()) if flip else op(self.__SX__(), other)
+        return NotImplemented
+
+    def __add__(self, o):
+        return self._apply(o, operator.add)
+
+    def __radd__(self, o):
+        return self._apply(o, operator.add, True)
+
+    def __sub__(self, o):
+        return self._apply(o, operator.sub)
+
+    def __rsub__(self, o):
+        return self._apply(o, operator.sub, True)
+
+    def __mul__(self, o):
+        return self._apply(o, operator.mul)
+
+    def __rmul__(self, o):
+        return self._apply(o, operator.mul, True)
+
+    def __truediv__(self, o):
+        return self._apply(o, operator.truediv)
+
+    def __rtruediv__(self, o):
+        return self._apply(o, operator.truediv, True)
+
+    def __pow__(self, o):
+        return self._apply(o, operator.pow)
+
+    def __neg__(self):
+        return self._apply(-1.0, operator.mul)
+
+
+@dataclass
+class ParametricLaw:
+    """The derived chain with kb as parameters: SX expressions over (s, a, memo, parameters)."""
+
+    s: ca.SX
+    a: ca.SX
+    params: Parameters
+    memo: list[ca.SX]           # per implicit step: the memo symbols its stage defines
+    values: list[ca.SX]         # ... and their values
+    stage_out: list[ca.SX]      # per implicit step: [w_i, z_1..z_i]
+    residuals: list[ca.SX]      # per implicit step: [f_i, df_i/da_i]
+    out: ca.SX                  # the output kernel's vector
+
+    def _parameter_values(self, chain: Chain) -> np.ndarray:
+        return self.params.values([st.kb for st in chain.steps])
+
+    def bind(self, chain: Chain) -> Law:
+        """The kernels at the kb of ``chain``'s steps: parameters substituted, constants folded
+        (a memo value that becomes a constant is folded into the kernels that read it)."""
+        known = [self.params.vector()]
+        folded = [ca.SX(ca.DM(self._parameter_values(chain)))]
+        outs, memo, values = [], [], []
+        for syms, vals, o in zip(self.memo, self.values, self.stage_out, strict=True):
+            o, vals = ca.substitute([o, vals], known, folded)
+            const = [k for k in range(vals.numel()) if vals[k].is_constant()]
+            if const:
+                known.append(ca.vertcat(*[syms[k] for k in const]))
+                folded.append(ca.vertcat(*[vals[k] for k in const]))
+            keep = [k for k in range(vals.numel()) if k not in set(const)]
+            outs.append(o)
+            memo.append(_pick(syms, keep))
+            values.append(_pick(vals, keep))
+        out = ca.substitute([self.out], known, folded)[0]
+        m = ca.vertcat(*memo) if memo else ca.SX(0, 1)
+        offsets = np.cumsum([0] + [v.numel() for v in values]).tolist()
+        opts = {"cse": True}
+        args = [self.s, self.a, m]
+        stages = [ca.Function(f"stage{i}", args, [o, v], opts)
+                  for i, o, v in zip(chain.implicit_steps, outs, values, strict=True)]
+        residuals = [ca.Function(f"residual{i}", args, [r], opts)
+                     for i, r in zip(chain.implicit_steps, self.residuals, strict=True)]
+        output = ca.Function("output", args, [out], opts)
+        return Law(chain, stages, residuals, output, self.s.numel(), self.a.numel(), m.numel(),
+                   offsets[:-1])
+
+    def evaluator(self, chain: Chain) -> Law:
+        """A Law for numerical evaluation only, at the kb of ``chain``: the parametric kernels
+        called with the parameter values as one more input (nothing is built per kb)."""
+        p = self._parameter_values(chain)
+        fns = self._functions
+        nm = sum(m.numel() for m in self.memo)
+        offsets = np.cumsum([0] + [m.numel() for m in self.memo]).tolist()
+        return Law(chain, [_At(f, p) for f in fns["stages"]],
+                   [_At(f, p) for f in fns["residuals"]], _At(fns["output"], p),
+                   self.s.numel(), self.a.numel(), nm, offsets[:-1])
+
+    @cached_property
+    def _functions(self) -> dict:
+        m = ca.vertcat(*self.memo) if self.memo else ca.SX(0, 1)
+        args = [self.s, self.a, m, self.params.vector()]
+        return {"stages": [ca.Function("stage", args, [o, v])
+                           for o, v in zip(self.stage_out, self.values, strict=True)],
+                "residuals": [ca.Function("residual", args, [r]) for r in self.residuals],
+                "output": ca.Function("output", args, [self.out])}
+
+
+class _At:
+    """A parametric kernel at fixed parameter values, called like a Law kernel: f(s, a, m)."""
+
+    def __init__(self, f: ca.Function, p: np.ndarray):
+        self.f, self.p = f, p
+
+    def __call__(self, s, a, m):
+        return self.f(s, a, m, self.p)
+
+
+def _pick(v: ca.SX, rows: list[int]) -> ca.SX:
+    return ca.vertcat(*[v[k] for k in rows]) if rows else ca.SX(0, 1)
+
+
+def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, s, a,
+            params: Parameters) -> ParametricLaw:
     N = chain.N
     implicit = chain.implicit_steps
     ts = J.time(t)
@@ -293,23 +463,17 @@ def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, s, a) -> Law:
                      *[al[0] for al in alphas])
     used = _used_memo([*stage_out.values(), out], segments)
     kept = [[k for k in range(seg[0].numel()) if seg[0][k].name() in used] for seg in segments]
-    memo = ca.vertcat(*[seg[0][k] for seg, ks in zip(segments, kept, strict=True) for k in ks])
-    offsets = np.cumsum([0] + [len(ks) for ks in kept]).tolist()
-
-    opts = {"cse": True}
-    stages, residuals = [], []
+    residuals = []
     for j, i in enumerate(implicit):
-        vals = ca.vertcat(*[segments[j][1][k] for k in kept[j]])
-        stages.append(ca.Function(f"stage{i}", [s, a, memo], [stage_out[i], vals], opts))
         st = chain.steps[i - 1]
         env = dict(zip(chain.chain_states[:i], [X[q] for q in range(i)], strict=False))
         env[st.next] = a[j]
         f = to_sx(st.f, env)
-        residuals.append(ca.Function(f"residual{i}", [s, a, memo],
-                                     [ca.vertcat(f, ca.jacobian(f, a[j]))], opts))
-    output = ca.Function("output", [s, a, memo], [out], opts)
-    return Law(chain, stages, residuals, output, s.numel(), a.numel(), memo.numel(),
-               offsets[:-1])
+        residuals.append(ca.vertcat(f, ca.jacobian(f, a[j])))
+    pairs = list(zip(segments, kept, strict=True))
+    return ParametricLaw(s, a, params, [_pick(seg[0], ks) for seg, ks in pairs],
+                         [_pick(seg[1], ks) for seg, ks in pairs],
+                         [stage_out[i] for i in implicit], residuals, out)
 
 
 def _used_memo(outputs: list[ca.SX], segments: list[tuple[ca.SX, ca.SX]]) -> set[str]:

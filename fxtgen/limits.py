@@ -40,6 +40,6 @@ SAMPLES = 10_000_000
 #: Newton iterations per implicit step and per sample, and the smallest tolerance.
 NEWTON_ITER = 1_000
 NEWTON_TOL_MIN = 1e-15
-#: RBF grid nodes per feature, and centres per step (nodes^(features) for a grid).
+#: RBF grid nodes per feature, and listed centres (a grid is summed factorised, see law.py).
 NODES = 50
 CENTRES = 10_000

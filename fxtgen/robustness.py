@@ -23,7 +23,7 @@ from .binding_loader import build_temporary
 from .cases import Case, Settings
 from .errors import FxtError
 from .expr import Binary
-from .law import STATUS_CONSTRAINT, STATUS_NEWTON, STATUS_NONFINITE, Law, derive
+from .law import STATUS_CONSTRAINT, STATUS_NEWTON, STATUS_NONFINITE, Law
 from .laws import FAMILIES
 from .problem import Chain, Spec
 from .report import _max_abs, input_activity, max_abs_error_window
@@ -80,7 +80,7 @@ class LawUnderTest:
 
 def prepare_law(spec: Spec, law: str, spec_file: str) -> LawUnderTest:
     s = law_spec(spec, law)
-    return LawUnderTest(law, s, derive(analyze(s).chain), spec_file)
+    return LawUnderTest(law, s, analyze(s).law, spec_file)
 
 
 def case_plant(spec: Spec, chain: Chain, case: Case) -> tuple:

@@ -1,0 +1,198 @@
+"""Build-time machinery (issue 14): one derivation for `kb: auto` (fxtgen.law.ParametricLaw),
+kernels printed in parts (fxtgen.cprint), large files compiled at -O1 on several cores
+(fxtgen.codegen.compile_plan). Each is checked against the plain way of doing the same thing:
+the same bits, the same kb, the same controller output."""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+from specs import analyze_text, spec_text
+
+from fxtgen import codegen, cprint, misra
+from fxtgen import law as law_module
+from fxtgen.analysis import analyze, initial_errors, initial_point
+from fxtgen.binding_loader import load
+from fxtgen.cli import prepare
+from fxtgen.codegen import Codegen, compile_plan, write_atomically
+from fxtgen.spec import load_spec
+
+ROOT = Path(__file__).resolve().parent.parent
+PAPER = ROOT / "examples" / "paper_example_a.yaml"
+STRICT = ["-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror", "-Wconversion", "-Wshadow"]
+
+
+@functools.cache
+def paper_law():
+    return prepare(str(PAPER))[2]
+
+
+# ------------------------------------------------------------------ one derivation, kb: auto
+@pytest.mark.parametrize("text", [
+    spec_text("mixed3", kb="auto"),
+    spec_text("nonaffine2", kb="auto", reference="input"),
+])
+def test_kb_auto_derives_once(text, monkeypatch):
+    calls = []
+    real = law_module._derive
+    monkeypatch.setattr(law_module, "_derive", lambda *a: calls.append(1) or real(*a))
+    an = analyze_text(text)
+    assert len(calls) == 1
+    # the bound kernels give exactly the z(0) the trials were judged with
+    np.testing.assert_array_equal(initial_errors(an.law), an.z0)
+    assert [s.kb for s in an.law.chain.steps] == [s.kb for s in an.chain.steps]
+
+
+def test_bound_kernels_are_the_numeric_derivation():
+    """kb substituted into the parametric kernels = the kernels derived with kb as plain numbers
+    (the family given the float kb directly): the same instructions and constants."""
+    ca = law_module.ca
+    chain = analyze(load_spec(PAPER)).chain
+    bound = law_module.derive_parametric(chain).bind(chain)
+    table, tape = law_module.Parameters(), law_module.J.Tape()
+    N = chain.N
+    t, X, theta = ca.SX.sym("t"), ca.SX.sym("X", N), ca.SX.sym("theta", N)
+    a = ca.SX.sym("a", len(chain.implicit_steps))
+    with tape:
+        plain = law_module._derive(chain, tape, t, X, theta, None, None,
+                                   ca.vertcat(t, X, theta), a, table)
+    assert table.symbols == []                    # numbers stay numbers: nothing recorded
+    numeric = plain.bind(chain)
+    for f, g in zip([*bound.stages, *bound.residuals, bound.output],
+                    [*numeric.stages, *numeric.residuals, numeric.output], strict=True):
+        assert _program(f) == _program(g), f.name()
+
+
+def _program(f) -> list[tuple]:
+    ca = law_module.ca
+    return [(f.instruction_id(k), tuple(f.instruction_input(k)), tuple(f.instruction_output(k)),
+             f.instruction_constant(k) if f.instruction_id(k) == ca.OP_CONST else None)
+            for k in range(f.n_instructions())]
+
+
+def test_parameter_arithmetic_is_recorded_as_floats():
+    table = law_module.Parameters()
+    kb = [table.entry(0), table.entry(1)]
+    x = law_module.ca.SX.sym("x")
+    exprs = [x * (1.0 / kb[0]), kb[1] ** 2 - x, (2.0 - kb[0]) * kb[1] / 3.0 + x, -kb[1] * x]
+    f = law_module.ca.Function("f", [x, table.vector()], [law_module.ca.vertcat(*exprs)])
+    k0, k1 = 0.7, 3.1
+    got = np.asarray(f(0.3, table.values([k0, k1]))).ravel()
+    want = [0.3 * (1.0 / k0), k1 ** 2 - 0.3, (2.0 - k0) * k1 / 3.0 + 0.3, -k1 * 0.3]
+    assert got.tolist() == want                   # bit for bit
+    assert len(table.symbols) == 4                # one symbol per constant met by an SX
+
+
+# ------------------------------------------------------------------ kernels printed in parts
+HARNESS = """
+#include <math.h>
+#include <stdio.h>
+#include <string.h>
+typedef double real;
+{kernels}
+int main(void)
+{{
+    real s[{ns}], a[{na}], m[{nm}], o1[{no}], o2[{no}], w1[{nw}], w2[{nw}];
+    unsigned long seed = 12345UL;
+    int k, r, bad = 0;
+    for (r = 0; r < 200; ++r) {{
+        for (k = 0; k < {ns}; ++k) {{
+            seed = seed * 6364136223846793005UL + 1442695040888963407UL;
+            s[k] = (double)(seed >> 11) / 9007199254740992.0 * 1.6 - 0.8;
+        }}
+        for (k = 0; k < {na}; ++k) {{ a[k] = 0.1 * (double)k; }}
+        for (k = 0; k < {nm}; ++k) {{ m[k] = 0.0; }}
+        whole(s, a, m, o1, w1);
+        parts(s, a, m, o2, w2);
+        bad += memcmp(o1, o2, sizeof o1) != 0 || memcmp(w1, w2, sizeof w1) != 0;
+    }}
+    printf("%d\\n", bad);
+    return 0;
+}}
+"""
+
+
+@pytest.mark.parametrize("compiler", ("gcc", "clang"))
+def test_kernel_parts_compute_the_same_bits(compiler, tmp_path):
+    if shutil.which(compiler) is None:
+        pytest.skip(f"{compiler} not installed")
+    law = paper_law()
+    f = law.stages[1]                               # stage2: out and mw, ~760 statements
+    whole = cprint.print_kernel(f, "whole", "real", "double", results=("out", "mw"))
+    parts = cprint.print_kernel(f, "parts", "real", "double", results=("out", "mw"),
+                                part_size=37)
+    assert parts.count("static void parts_") > 10 and "static void whole_" not in whole
+    src = tmp_path / "k.c"
+    src.write_text(HARNESS.format(kernels=whole + parts, ns=law.ns, na=law.na, nm=law.nm,
+                                  no=f.nnz_out(0), nw=f.nnz_out(1)))
+    exe = tmp_path / "k"
+    proc = subprocess.run([compiler, *STRICT, "-O2", str(src), "-o", str(exe), "-lm"],
+                          capture_output=True, text=True)
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+    assert subprocess.run([str(exe)], capture_output=True, text=True,
+                          check=True).stdout.split() == ["0"]
+
+
+def test_kernel_parts_misra_clean(monkeypatch):
+    if shutil.which("cppcheck") is None:
+        pytest.skip("cppcheck not installed (.ci/run installs it)")
+    monkeypatch.setattr(codegen, "print_kernel",
+                        functools.partial(cprint.print_kernel, part_size=40))
+    gen = Codegen(prepare(str(ROOT / "examples" / "robot_link.yaml"))[2], "double",
+                  "robot_link.yaml")
+    assert any("static void output_3(" in k for k in gen.context()["kernels"])
+    res = misra.check_codegen(gen)
+    report = misra.format_report(res)
+    assert res.of("template") == [], report
+    assert res.undocumented() == [], report
+
+
+# ------------------------------------------------------------------ compile plan
+def test_compile_plan_by_size():
+    assert compile_plan(codegen.LARGE_C_LINES) == ("-O2", 1)
+    opt, jobs = compile_plan(codegen.LARGE_C_LINES + 1)
+    assert opt == "-O1" and jobs == max(1, len(os.sched_getaffinity(0)))
+
+
+def _steps(binding, count: int = 300) -> np.ndarray:
+    ctrl = binding.Controller()
+    x = np.array([1.0, 0.0, 0.0])
+    return np.array([ctrl.step(0.001 * k, x + 1e-3 * np.sin(0.01 * k)) for k in range(count)])
+
+
+@pytest.mark.parametrize("cc", ("lto", "no-lto"))
+def test_large_file_path_gives_the_same_controller(cc, tmp_path, monkeypatch):
+    """The -O1 (parallel LTO, or one process when the compiler refuses -flto=jobs) library
+    steps bit for bit like the -O2 one."""
+    if shutil.which("gcc") is None:
+        pytest.skip("gcc not installed")
+    files = Codegen(paper_law(), "double", "paper_example_a.yaml").render()
+    small = load(write_atomically(files, tmp_path / "a" / "paper_example_a", True,
+                                  "paper_example_a"))
+    monkeypatch.setattr(codegen, "compile_plan", lambda lines: ("-O1", 2))
+    if cc == "no-lto":           # a compiler without -flto=N: the fallback compiles without it
+        fake = tmp_path / "cc"
+        fake.write_text('#!/bin/sh\nfor a in "$@"; do case "$a" in -flto=*) exit 1;; esac; '
+                        'done\nexec gcc "$@"\n')
+        fake.chmod(0o755)
+        monkeypatch.setenv("CC", str(fake))
+    big = load(write_atomically(files, tmp_path / "b" / "paper_example_a", True,
+                                "paper_example_a"))
+    np.testing.assert_array_equal(_steps(small), _steps(big))
+    assert isinstance(ctypes.CDLL(str(tmp_path / "b" / "paper_example_a" /
+                                      "libpaper_example_a.so")), ctypes.CDLL)
+
+
+def test_initial_point_unchanged_by_parametric_path():
+    """z(0) of the paper example from the bound kernels equals the pointwise evaluation."""
+    law = paper_law()
+    pt = initial_point(law.chain)
+    res = law.evaluate(pt["t"], pt["X"], pt["theta"], yd=pt["yd"], filt=pt["filt"])
+    np.testing.assert_array_equal(res["z"], initial_errors(law))
