@@ -28,14 +28,30 @@ HALVINGS = 4
 REFINE = 3
 
 
-def trial(law: Law, h: float, spec_file: str, horizon: float, plant_step: float) -> dict:
+Controllers = Callable[[float], object]
+
+
+def fresh_controllers(law: Law, spec_file: str) -> Controllers:
+    """h -> a new controller of the generated C rebuilt at sample time h (one build per h)."""
+    builds: dict[float, object] = {}
+
+    def controller(h: float):
+        if h not in builds:
+            lw = replace(law, chain=replace(law.chain, sample_time=h))
+            builds[h] = build_temporary(lw, "double", spec_file)
+        return builds[h].Controller()
+
+    return controller
+
+
+def trial(law: Law, h: float, controllers: Controllers, horizon: float,
+          plant_step: float) -> dict:
     """One sampled loop of ``law.chain.plant`` at sample time h: {"h", "stable", "why"}."""
     from .robustness import escape_bounds, substeps
 
     ch = replace(law.chain, sample_time=h)
     lw = replace(law, chain=ch)
-    ctrl = build_temporary(lw, "double", spec_file).Controller()
-    traj = simulate(lw, t_final=horizon, controller=ctrl, conditions=Conditions(
+    traj = simulate(lw, t_final=horizon, controller=controllers(h), conditions=Conditions(
         substeps=substeps(h, plant_step), escape=escape_bounds(ch)))
     return {"h": h, "stable": traj.message is None,
             "why": traj.message or f"{horizon:g} s without a fault"}
@@ -43,12 +59,14 @@ def trial(law: Law, h: float, spec_file: str, horizon: float, plant_step: float)
 
 def sample_time_margin(law: Law, spec_file: str, *, plant: str = "nominal",
                        horizon: float | None = None, plant_step: float | None = None,
-                       progress: Callable[[str], None] | None = None) -> dict:
+                       progress: Callable[[str], None] | None = None,
+                       controllers: Controllers | None = None) -> dict:
     """Bracket and bisect the largest stable sample time (see the module docstring) of the
     loop with the nominal model (``plant="nominal"``) or the spec's true plant (``"true"``).
 
     Returns {"method", "plant", "horizon", "spec_h", "stable" (largest h found stable, None if
     none), "unstable" (smallest h found unstable, None if none up to H_MAX), "trials"}.
+    ``controllers`` (h -> controller) lets callers share C builds; default: fresh ones.
     """
     from .robustness import PLANT_STEP
 
@@ -58,10 +76,11 @@ def sample_time_margin(law: Law, spec_file: str, *, plant: str = "nominal",
     h0 = ch.sample_time
     horizon = horizon or ch.t_final
     step = plant_step or min(h0, PLANT_STEP)
+    controllers = controllers or fresh_controllers(law, spec_file)
     trials: list[dict] = []
 
     def run(h: float) -> bool:
-        r = trial(law, h, spec_file, horizon, step)
+        r = trial(law, h, controllers, horizon, step)
         trials.append(r)
         if progress:
             progress(f"margin ({plant} loop): h = {h * 1e3:.4g} ms: "

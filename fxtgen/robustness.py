@@ -19,12 +19,12 @@ from pathlib import Path
 import numpy as np
 
 from .analysis import _inline, analyze
-from .binding_loader import build_temporary
 from .cases import Case, Settings
 from .errors import FxtError
 from .expr import Binary
 from .law import STATUS_CONSTRAINT, STATUS_NEWTON, STATUS_NONFINITE, Law
 from .laws import FAMILIES
+from .margin import Controllers, fresh_controllers
 from .problem import Chain, Spec
 from .report import _max_abs, input_activity, max_abs_error_window
 from .simulate import Conditions, simulate, yd_value
@@ -62,20 +62,17 @@ def law_spec(spec: Spec, law: str) -> Spec:
 
 @dataclass
 class LawUnderTest:
-    """One law of the battery: its derivation and its C builds, one per sample time."""
+    """One law of the battery: its derivation and its C builds (``controller(h)``: a new
+    controller of the C built at sample time h, one build per h, shared with the margins)."""
 
     name: str
     spec: Spec
     law: Law
     spec_file: str
-    builds: dict[float, object] = field(default_factory=dict)
+    controller: Controllers = field(init=False)
 
-    def controller(self, h: float):
-        if h not in self.builds:
-            chain = replace(self.law.chain, sample_time=h)
-            self.builds[h] = build_temporary(replace(self.law, chain=chain), "double",
-                                             self.spec_file)
-        return self.builds[h].Controller()
+    def __post_init__(self) -> None:
+        self.controller = fresh_controllers(self.law, self.spec_file)
 
 
 def prepare_law(spec: Spec, law: str, spec_file: str) -> LawUnderTest:
@@ -238,20 +235,23 @@ def battery(spec: Spec, laws: list[str], spec_file: str, cases: list[str] | None
                 f"[{time.perf_counter() - start:.1f} s]")
         entry = {"rows": rows}
         if margin:
-            entry["margins"] = margins(lut.law, spec_file, say, run.plant_step)
+            entry["margins"] = margins(lut.law, spec_file, say, run.plant_step, lut.controller)
         result["laws"][name] = entry
     return result
 
 
 def margins(law: Law, spec_file: str, progress: Callable[[str], None] | None = None,
-            plant_step: float | None = None) -> list[dict]:
+            plant_step: float | None = None, controllers: Controllers | None = None
+            ) -> list[dict]:
     """The sample-time margins of the nominal loop and, when the spec has a different true
-    plant, of the true-plant loop (:mod:`fxtgen.margin`)."""
+    plant, of the true-plant loop (:mod:`fxtgen.margin`), sharing the C builds."""
     from .margin import sample_time_margin
 
+    controllers = controllers or fresh_controllers(law, spec_file)
     plants = ["nominal"] + (["true"] if law.chain.plant != law.chain.nominal else [])
     return [sample_time_margin(law, spec_file, plant=p, progress=progress,
-                               plant_step=plant_step) for p in plants]
+                               plant_step=plant_step, controllers=controllers)
+            for p in plants]
 
 
 def saturation_reference(spec: Spec, spec_file: str, luts: dict[str, LawUnderTest], run: Run,
