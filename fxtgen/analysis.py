@@ -14,7 +14,7 @@ from dataclasses import dataclass, field, replace
 import casadi as ca
 import numpy as np
 
-from . import limits, progress
+from . import domain, limits, progress
 from .errors import SpecError
 from .expr import NONSMOOTH, Expr, Num, Var, calls, names, substitute
 from .law import Law, derive_parametric
@@ -24,6 +24,7 @@ from .symbolic import to_sx
 G_MIN = 1e-6                 # |g_i| below this on the box counts as loss of controllability
 BOX_SAMPLES = 4096
 DEFAULT_INPUT_RANGE = (-10.0, 10.0)
+KB_WIDTHS = 100.0            # kb_i beyond this many box widths of x_i: warned as meaningless
 
 
 @dataclass
@@ -91,6 +92,23 @@ def analyze(spec: Spec) -> Analysis:
                             f"f_{i} depends on {', '.join(bad)}; in pure-feedback form "
                             f"d{states[i - 1]}/dt may depend only on "
                             f"{', '.join(states[:i + 1] + ([u] if i == n else []))}")
+    # (A0) where the model is defined: the parsed trees on the whole box, and at x(0)
+    box = {s: spec.box[s] for s in states} | {u: spec.box.get(u, DEFAULT_INPUT_RANGE)}
+    x0 = dict(zip(states, spec.initial_state, strict=True)) | {u: float(ctl["u0"])}
+    for j, s in enumerate(states):
+        lo, hi = box[s]
+        if not lo <= x0[s] <= hi:
+            warnings.append(f"{_where(spec, f'initial_state[{j + 1}]')}: x(0) has {s} = "
+                            f"{x0[s]:g}, outside its box [{lo:g}, {hi:g}]: the checks on the box "
+                            "do not cover where the loop starts")
+    env = domain.box_points(box, x0)
+    domain.check_model([(_where(spec, f"dynamics.{s}"), f"f_{i}", f)
+                        for i, (s, f) in enumerate(zip(states, nominal, strict=True), 1)], env)
+    if spec.plant is not None:
+        env["t"] = np.linspace(0.0, float(spec.simulation["t_final"]), env[u].size)
+        domain.check_model([(_where(spec, f"plant.{s}" if f"plant.{s}" in spec.where
+                                    else "plant"), f"the true plant's f_{i}", f)
+                            for i, (s, f) in enumerate(zip(states, plant, strict=True), 1)], env)
     syms = {name: ca.SX.sym(name) for name in states + [u]}
     sx = [to_sx(f, syms) for f in nominal]
     nexts = states[1:] + [u]
@@ -206,10 +224,31 @@ def analyze(spec: Spec) -> Analysis:
         raise SpecError(_where(spec, "controller.u0"),
                         f"u0 = {chain.u0:g} is outside the actuator limit |u| <= {chain.u_max:g}")
 
+    if spec.reference is not None:
+        domain.check_reference(_inline(spec.reference, spec.parameters), chain.t_final, N,
+                               _where(spec, "reference"))
     chain, z0, law = _resolve_kb(spec, chain, float(ctl["kb_floor"]))
+    for st in chain.steps:
+        lo, hi = box[st.state]
+        if st.kb > KB_WIDTHS * (hi - lo):
+            warnings.append(f"{_where(spec, 'controller.kb')}: kb_{st.index} = {st.kb:.3g} is "
+                            f"more than {KB_WIDTHS:g} times the width of the box of {st.state} "
+                            f"([{lo:g}, {hi:g}]): |z_{st.index}| < kb_{st.index} constrains "
+                            "nothing there; the chain is badly scaled (check the model, the box "
+                            "and x(0))")
     bounds = settling_bounds(chain.p, chain.q, min(s.kp for s in chain.steps),
                              min(s.kq for s in chain.steps), N)
     return Analysis(chain, slopes, z0, bounds, law, warnings)
+
+
+def check_chain(spec: Spec, law) -> None:
+    """The derived chain finite on the box (:func:`fxtgen.domain.check_chain`), blamed on the
+    dynamics of the step where it first is not."""
+    ch = law.chain
+    ranges = {s: ch.box.get(s, DEFAULT_INPUT_RANGE) for s in ch.chain_states}
+    states = ch.plant_states
+    domain.check_chain(law, ranges,
+                       lambda i: _where(spec, f"dynamics.{states[min(i, len(states)) - 1]}"))
 
 
 def initial_point(chain: Chain) -> dict:
@@ -280,7 +319,8 @@ def _resolve_kb(spec: Spec, chain: Chain, floor: float) -> tuple[Chain, np.ndarr
     z0 = initial_errors(parametric.evaluator(chain))
     for i, st in enumerate(chain.steps):
         if not abs(z0[i]) < st.kb:
-            zi = "undefined (an earlier step failed)" if math.isnan(z0[i]) else f"{z0[i]:.6g}"
+            zi = ("undefined (an earlier step failed)" if math.isnan(z0[i])
+                  else f"{abs(z0[i]):.6g}")
             hint = (f"; kb_{i + 1} = {2 * abs(z0[i]):.3g} would do (or kb: auto)"
                     if math.isfinite(z0[i]) else "")
             raise SpecError(_where(spec, "controller.kb"),

@@ -17,7 +17,7 @@ from .errors import FxtError, SpecError
 
 def prepare(spec_path: str, *, nominal: bool = False, adaptation: bool = True):
     """Spec -> (spec, analysis, law) for a command; options change the chain, not the spec."""
-    from .analysis import analyze
+    from .analysis import analyze, check_chain
     from .law import derive
     from .spec import load_spec
 
@@ -31,6 +31,7 @@ def prepare(spec_path: str, *, nominal: bool = False, adaptation: bool = True):
         chain = replace(chain, steps=tuple(replace(s, mu=0.0) for s in chain.steps))
         law = derive(chain)
     analysis.chain = chain
+    check_chain(spec, law)
     return spec, analysis, law
 
 

@@ -107,8 +107,11 @@ def test_g_tiny_at_a_box_corner():
 
 
 def test_g_not_finite():
+    """Found before the controllability check: f_1 itself is NaN on the box (fxtgen/domain.py)."""
     err = error_of(plant(f1="sqrt(x1)*x2"))
-    assert err.message.startswith("g_1 = d f_1/d x2 is not finite at (x1=-")
+    assert err.where.key == "dynamics.x1"
+    assert err.message == ("f_1 = (sqrt(x1) * x2) is nan on the box, at (x1=-2, x2=-2): the "
+                           "model must be finite, with finite derivatives, on the whole box")
 
 
 def test_slopes_reported():
@@ -137,7 +140,7 @@ def test_infeasible_start_later_step():
     z2 = an_ok.z0[1]
     assert abs(z2) > 0.01
     err = error_of(text)
-    assert f"infeasible start: |z_2(0)| = {z2:.6g} is not < kb_2 = 0.01; kb_2 = " \
+    assert f"infeasible start: |z_2(0)| = {abs(z2):.6g} is not < kb_2 = 0.01; kb_2 = " \
            f"{2 * abs(z2):.3g} would do (or kb: auto)" == err.message
 
 

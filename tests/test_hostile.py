@@ -255,3 +255,55 @@ def test_7_verify_fails_what_it_did_not_compare_and_counts_are_checked(tmp_path)
         assert one_error(fxtgen(*args, cwd=tmp_path, timeout=30), "fxtgen: error: ") == \
             f"fxtgen: error: {message}"
     assert spec.exists()
+
+
+# ------------------------------------------------ 3: check passed what was not usable
+
+
+def variant(tmp_path: Path, name: str, **lines: str) -> Path:
+    """TINY with whole top-level lines replaced: variant(..., reference="reference: t")."""
+    text = TINY
+    for key, line in lines.items():
+        old = next(ln for ln in TINY.splitlines() if ln.startswith(f"{key}:") or
+                   ln.startswith(f"  {key}:"))
+        text = text.replace(old, line)
+    return write(tmp_path / name, text)
+
+
+def test_3_check_evaluates_the_model_and_reference_on_the_box(tmp_path):
+    refused = {
+        "sqrt.yaml": ({"x1": "  x1: sqrt(x1) + u"}, "sqrt.yaml:5:7: dynamics.x1: f_1 = "
+                      "(sqrt(x1) + u) is nan on the box, at (x1=-2, u=-10)"),
+        "log.yaml": ({"x1": "  x1: log(x1 + 2) + u"}, "log.yaml:5:7: dynamics.x1: f_1 = "
+                     "(log((x1 + 2.0)) + u) is -inf on the box, at (x1=-2, u=-10)"),
+        "pole.yaml": ({"x1": "  x1: 0.01/x1 + u"}, "pole.yaml:5:7: dynamics.x1: f_1 = "
+                      "((0.01 / x1) + u) is inf on the box, at (x1=0, u="),
+        # CasADi simplifies 0*sqrt(x1 - 3) away; the parsed tree is NaN at x(0)
+        "zero.yaml": ({"x1": "  x1: -x1 + u + 0*sqrt(x1 - 3)"}, "zero.yaml:5:7: dynamics.x1: "
+                      "f_1 = (((-x1) + u) + (0.0 * sqrt((x1 - 3.0)))) is nan at x(0) = "
+                      "(x1=0.2, u=0)"),
+        "jac.yaml": ({"x1": "  x1: -x1 + u + x1^0.5", "box": "box: {x1: [0, 2], u: [-10, 10]}"},
+                     "jac.yaml:5:7: dynamics.x1: df_1/dx1 is inf on the box, at (x1=0, u="),
+        "kink.yaml": ({"reference": "reference: 0.5*abs(t - 0.5)"}, "kink.yaml:6:12: "
+                      "reference: y_d is not smooth: abs((t - 0.5)) has a kink near t = 0.5 s, "
+                      "and the chain needs y_d and its first 1 derivatives continuous"),
+        "sign.yaml": ({"reference": "reference: 0.1*sign(t - 0.3)"}, "sign.yaml:6:12: "
+                      "reference: y_d is not smooth: sign((t - 0.3)) has a kink near t = "
+                      "0.3008 s"),
+    }
+    for name, (lines, start) in refused.items():
+        variant(tmp_path, name, **lines)
+        line = one_error(fxtgen("check", name, cwd=tmp_path, timeout=30), start)
+        assert line.startswith(start), (name, line)
+    # usable, but warned: x(0) outside the box, and a kb that constrains nothing
+    variant(tmp_path, "warn.yaml", initial_state="initial_state: [2.5]",
+            controller="controller: {kb: 1e9, nn: {nodes: 3}}")
+    proc = fxtgen("check", "warn.yaml", cwd=tmp_path, timeout=60)
+    assert proc.returncode == 0 and "spec is usable" in proc.stdout, proc.stderr
+    warnings = [ln for ln in proc.stdout.splitlines() if ln.startswith("warning: warn.yaml")]
+    assert warnings[:2] == [
+        "warning: warn.yaml:7:17: initial_state[1]: x(0) has x1 = 2.5, outside its box [-2, 2]: "
+        "the checks on the box do not cover where the loop starts",
+        "warning: warn.yaml:9:18: controller.kb: kb_1 = 1e+09 is more than 100 times the width "
+        "of the box of x1 ([-2, 2]): |z_1| < kb_1 constrains nothing there; the chain is badly "
+        "scaled (check the model, the box and x(0))"]
