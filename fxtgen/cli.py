@@ -342,22 +342,22 @@ def parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("campaign", help="Monte-Carlo closed loops in C on Dask")
     p.add_argument("spec", help=SPEC_HELP)
-    p.add_argument("--samples", type=int, help="scenarios (default: campaign.samples, 100)")
+    p.add_argument("--samples", type=_count, help="scenarios (default: campaign.samples, 100)")
     p.add_argument("--vary", action="append", default=[], metavar="NAME=LAW",
                    help="e.g. x1=uniform(0.5, 1.5), s1=normal(0.8, 0.05), noise=1e-3 "
                         "(repeatable; adds to / overrides the spec's campaign.vary)")
     p.add_argument("--seed", type=int,
                    help="seed of the scenario draws (default: campaign.seed, 0)")
-    p.add_argument("--t-final", type=float, metavar="S",
+    p.add_argument("--t-final", type=_seconds, metavar="S",
                    help="simulated seconds per scenario (default: campaign.t_final, else "
                         "simulation.t_final)")
     p.add_argument("--model", choices=("true", "nominal"),
                    help="simulate the true plant or the nominal model (default: campaign.model, "
                         "true)")
-    p.add_argument("--substeps", type=int, help="RK4 steps per sample (default 1)")
-    p.add_argument("--chunk", type=int, help="scenarios per Dask task (default: automatic)")
+    p.add_argument("--substeps", type=_count, help="RK4 steps per sample (default 1)")
+    p.add_argument("--chunk", type=_count, help="scenarios per Dask task (default: automatic)")
     group = p.add_mutually_exclusive_group()
-    group.add_argument("--workers", type=int, default=None,
+    group.add_argument("--workers", type=_count, default=None,
                        help="local worker processes (default: the CPU count; 0: no Dask)")
     group.add_argument("--scheduler", metavar="ADDR", help="an existing Dask scheduler")
     p.add_argument("--out", metavar="DIR", help="results directory (default <name>-campaign)")
