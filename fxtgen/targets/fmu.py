@@ -52,7 +52,7 @@ class Unit:
     ident: str
     model_description: str
     sources: dict[str, str]
-    compiled: tuple[str, ...]
+    compiled: tuple[str, ...]  # the first one names the library and sets the compile plan
 
 
 def _real(value: float) -> str:
@@ -135,7 +135,7 @@ def controller_unit(gen: Codegen) -> Unit:
                    f"2022, 24(5), 737), N = {N}, fixed communication step {ch.sample_time} s")
     md = _model_description(gen, name, description, variables, outputs,
                             (f"{name}.c", wrapper), variable_step=False)
-    return Unit(name, md, files, (wrapper, f"{name}.c"))
+    return Unit(name, md, files, (f"{name}.c", wrapper))  # the compile plan follows <name>.c
 
 
 def plant_unit(gen: Codegen) -> Unit:
