@@ -22,8 +22,9 @@ class Case:
     ``plant``: ``true`` (the spec's plant) or ``nominal`` (the controller's model).
     ``noise``: sensor noise sigma, one number for every state or one per state (absolute).
     ``sample_time``: the controller rebuilt at this h. ``saturation``: applied |u| clipped at
-    this level; ``saturation_factor``: at this multiple of the reference level (``actuator.max``
-    when the spec has one, else the nominal loop's peak |u| over [5 s, t_final]).
+    this level; ``saturation_factor``: at this multiple of the nominal loop's peak |u| over
+    [5 s, t_final]; ``actuator_factor``: at this multiple of ``actuator.max`` (taking precedence
+    over saturation_factor when the spec has an actuator.max).
     ``params``: every parameter the true plant sets (the model's, without a plant) scaled by this
     factor. ``disturbance``: an expression in t added to the last state equation.
     ``x0_sweep``: (count, span): x_1(0) = y_d(0) + s kb_1 for ``count`` values of s evenly over
@@ -36,14 +37,15 @@ class Case:
     sample_time: float | None = None
     saturation: float | None = None
     saturation_factor: float | None = None
+    actuator_factor: float | None = None
     params: float | None = None
     disturbance: Expr | None = None
     x0_sweep: tuple[int, float] | None = None
 
 
 #: keys of a case mapping in the spec besides ``name`` (the fields of :class:`Case`)
-CASE_KEYS = ("plant", "noise", "sample_time", "saturation", "saturation_factor", "params",
-             "disturbance", "x0_sweep")
+CASE_KEYS = ("plant", "noise", "sample_time", "saturation", "saturation_factor",
+             "actuator_factor", "params", "disturbance", "x0_sweep")
 
 PRESETS: dict[str, Case] = {c.name: c for c in (
     Case("nominal", plant="nominal"),
@@ -53,8 +55,8 @@ PRESETS: dict[str, Case] = {c.name: c for c in (
     Case("h5", sample_time=0.005),
     Case("h10", sample_time=0.010),
     Case("h20", sample_time=0.020),
-    Case("sat-hi", saturation_factor=10.0),
-    Case("sat-lo", saturation_factor=3.0),
+    Case("sat-hi", saturation_factor=10.0, actuator_factor=1.0),
+    Case("sat-lo", saturation_factor=3.0, actuator_factor=0.3),
     Case("params+50", params=1.5),
     Case("params-50", params=0.5),
     Case("disturbance", disturbance=parse_expr("0.5*sin(3*t)", {"t"}, Where())),

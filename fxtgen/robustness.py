@@ -167,6 +167,19 @@ class Run:
     sat_reference: float | None = None
 
 
+def clip_level(case: Case, chain: Chain, run: Run) -> float | None:
+    """The case's |u| clip: actuator_factor x actuator.max when the spec has one, else
+    saturation_factor x the nominal loop's peak |u| over [SAT_FROM s, t_final], else the
+    absolute saturation (None: no clip)."""
+    if case.actuator_factor is not None and chain.u_max is not None:
+        return case.actuator_factor * chain.u_max
+    if case.saturation_factor is not None:
+        return case.saturation_factor * run.sat_reference
+    if case.actuator_factor is not None:
+        raise FxtError(f"case {case.name}: actuator_factor needs actuator: {{max: ...}}")
+    return case.saturation
+
+
 def run_case(lut: LawUnderTest, case: Case, run: Run,
              keep: Callable[[str, Trajectory], None] | None = None) -> dict:
     """One row of the battery for one law (``keep`` receives every trajectory)."""
@@ -176,9 +189,7 @@ def run_case(lut: LawUnderTest, case: Case, run: Run,
         return {"case": case.name, "sample_time": h, "u_limit": None,
                 "skipped": "the spec has no parameters to scale",
                 **dict.fromkeys(ROW_KEYS)}
-    limit = case.saturation
-    if case.saturation_factor is not None:
-        limit = case.saturation_factor * run.sat_reference
+    limit = clip_level(case, ch, run)
     noise = None
     if case.noise is not None:
         noise = case.noise if isinstance(case.noise, tuple) else (case.noise,) * ch.n
@@ -219,7 +230,9 @@ def battery(spec: Spec, laws: list[str], spec_file: str, cases: list[str] | None
     h0 = next(iter(luts.values())).law.chain.sample_time
     run = Run(t_final=t_final, window=min(settings.window, t_final / 2),
               plant_step=settings.plant_step or min(h0, PLANT_STEP), seed=settings.seed)
-    if any(c.saturation_factor is not None for c in selected):
+    u_max = next(iter(luts.values())).law.chain.u_max
+    if any(c.saturation_factor is not None and (c.actuator_factor is None or u_max is None)
+           for c in selected):
         run.sat_reference = saturation_reference(spec, spec_file, luts, run, say)
     result = {"spec": spec.name, "t_final": t_final, "window": run.window,
               "plant_step": run.plant_step, "seed": run.seed,
@@ -323,12 +336,20 @@ def format_table(result: dict) -> str:
         cells = [" ".join(f"{cell(result['laws'][law]['rows'][k], key):>{w}}"
                           for (_, key), w in zip(COLUMNS, widths, strict=True)) for law in laws]
         lines.append(f"{row['case']:<12} {' | '.join(cells)}")
+    return "\n".join(lines + footer(result))
+
+
+def footer(result: dict) -> list[str]:
+    """The clip levels of the saturation cases and the sample-time margins."""
     from .margin import describe
 
-    for law in laws:
-        for m in result["laws"][law].get("margins", []):
+    rows = next(iter(result["laws"].values()))["rows"]
+    clips = [f"{r['case']} |u| <= {r['u_limit']:.4g}" for r in rows if r.get("u_limit")]
+    lines = [f"clipped: {', '.join(clips)}"] if clips else []
+    for law, entry in result["laws"].items():
+        for m in entry.get("margins", []):
             lines.append(f"sample-time margin ({law}, {m['plant']} loop): {describe(m)}")
-    return "\n".join(lines)
+    return lines
 
 
 def markdown_table(result: dict) -> str:
@@ -341,13 +362,7 @@ def markdown_table(result: dict) -> str:
     for k, row in enumerate(result["laws"][laws[0]]["rows"]):
         cells = [cell(result["laws"][law]["rows"][k], key) for law in laws for _, key in COLUMNS]
         lines.append(f"| {row['case']} | " + " | ".join(cells) + " |")
-    from .margin import describe
-
-    lines.append("")
-    for law in laws:
-        for m in result["laws"][law].get("margins", []):
-            lines.append(f"- sample-time margin ({law}, {m['plant']} loop): {describe(m)}")
-    return "\n".join(lines) + "\n"
+    return "\n".join([*lines, "", *(f"- {f}" for f in footer(result))]) + "\n"
 
 
 def write_outputs(result: dict, trajs: dict[tuple[str, str], Trajectory], csv_dir: str | None,

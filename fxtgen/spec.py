@@ -152,7 +152,7 @@ _SIMULATION = {"t_final": _pos(20.0), "mode": _Choice("sampled", ("sampled",
 _ROBUSTNESS = {"window": _Num(10.0, lo=0.0, lo_open=False), "plant_step": _pos(None),
                "seed": _Num(0, lo=0.0, lo_open=False, integer=True), "t_final": _pos(None)}
 _CASE = {"sample_time": _pos(None), "saturation": _pos(None), "saturation_factor": _pos(None),
-         "params": _pos(None)}
+         "actuator_factor": _pos(None), "params": _pos(None)}
 _NOISE = _Num(None, lo=0.0, lo_open=False)
 _SWEEP = {"count": _Num(13, lo=1.0, lo_open=False, integer=True),
           "span": _Num(0.95, lo=0.0, hi=1.0, hi_open=False)}
@@ -714,8 +714,10 @@ class _Checker:
                 value = self._sweep(child)
             ok = ok and value is not None
             out[key] = value
-        if "saturation" in out and "saturation_factor" in out:
-            self.err(item.where, "give saturation (a level) or saturation_factor, not both")
+        given = [k for k in ("saturation", "saturation_factor", "actuator_factor") if k in out]
+        if "saturation" in given and len(given) > 1:
+            self.err(item.where, f"give saturation (a level) or a factor, not both "
+                                 f"({', '.join(given)})")
             ok = False
         return Case(**out) if ok else None
 

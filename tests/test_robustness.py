@@ -132,6 +132,18 @@ def test_noise_and_saturation_rows():
     np.testing.assert_array_equal(kept["silent"].u, trajs["true"].u)
 
 
+def test_saturation_from_actuator_max():
+    doc = tiny_doc(cases=["sat-hi", "sat-lo", {"name": "half", "actuator_factor": 0.5}])
+    doc["actuator"] = {"max": 2.0}
+    spec = spec_from_text(yaml.safe_dump(doc, sort_keys=False), "a.yaml")
+    result = battery(spec, ["fxt"], "a.yaml", margin=False)
+    assert result["sat_reference"] is None  # no nominal run needed
+    assert [r["u_limit"] for r in result["laws"]["fxt"]["rows"]] == [2.0, 0.6, 1.0]
+    nolimit = spec_from_text(tiny_text(cases=[{"name": "half", "actuator_factor": 0.5}]), "b")
+    with pytest.raises(FxtError, match="case half: actuator_factor needs actuator"):
+        battery(nolimit, ["fxt"], "b", margin=False)
+
+
 def test_sweep_starts_and_rows():
     spec, _, rows, _ = tiny_battery()
     chain = analyze(spec).chain
@@ -288,7 +300,8 @@ def test_robustness_section_errors():
     assert f"t.yaml:{row}:" in msg and "robustness.window: -1 is not >= 0" in msg
     assert "robustness.cases[1]: unknown case 'tru' (did you mean 'true'?)" in msg
     assert "robustness.cases[2].noise: expected one sigma per state (x1, x2), got 3" in msg
-    assert "robustness.cases[3]: give saturation (a level) or saturation_factor" in msg
+    assert "robustness.cases[3]: give saturation (a level) or a factor, not both " \
+           "(saturation, saturation_factor)" in msg
     assert spec_from_text(spec_text("affine2"), "t.yaml").robustness is None
     assert spec_from_text(tiny_text(cases=["true", "h5"]),
                           "t.yaml").robustness.cases == (PRESETS["true"], PRESETS["h5"])
