@@ -15,6 +15,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+import campaign_bench  # noqa: E402
 import scaling  # noqa: E402
 import sim_throughput  # noqa: E402
 import step_cost  # noqa: E402
@@ -46,6 +47,7 @@ def main(argv=None) -> None:
         s1 = step_cost.main(step_args + ["--json", str(sj)])
         s2 = scaling.main(scale_args + ["--json", str(cj), "--plot", args.plot])
         s3 = sim_throughput.main(sim_args)
+        s4 = campaign_bench.main(["--quick"] if args.quick else [])
         step = json.loads(sj.read_text())["results"]
         scal = json.loads(cj.read_text())
 
@@ -77,7 +79,7 @@ def main(argv=None) -> None:
                 f"{verdict(r['derive_s'] < lim)}; derive + render + gcc -O2 "
                 f"{'-' if b is None else f'{b:.1f} s'} -> {verdict(b is not None and b < lim)}")
     print("\n".join(targets))
-    text = "\n".join(head + targets + [""] + s1 + s2 + ["![scaling](scaling.png)", ""] + s3)
+    text = "\n".join(head + targets + [""] + s1 + s2 + ["![scaling](scaling.png)", ""] + s3 + s4)
     Path(args.out).write_text(text)
     print(f"wrote {args.out}  ({machine_line()})")
 

@@ -97,12 +97,19 @@ class Campaign:
 
 def run_chunk(src: Sources, cfg: Campaign, start: int, stop: int) -> tuple:
     """Scenarios start..stop-1 drawn and run (a Dask task; also usable in-process)."""
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     eng = Engine.from_sources(src)
     sc = draw(eng, cfg.seed, start, stop, cfg.vary, model=cfg.model, t_final=cfg.t_final,
               substeps=cfg.substeps)
     m = eng.run(sc)
-    return start, sc, m, time.perf_counter() - t0
+    return start, sc, m, (time.perf_counter() - t0, time.process_time() - c0)
+
+
+def warm_up(src: Sources) -> None:
+    """Compile or load the simulator and import what drawing needs (once per worker)."""
+    from scipy import special, stats  # noqa: F401
+
+    Engine.from_sources(src)
 
 
 def _chunks(samples: int, workers: int, chunk: int | None) -> list[tuple[int, int]]:
@@ -131,41 +138,49 @@ def run(engine: Engine, cfg: Campaign, workers: int | None = None,
         scheduler: str | None = None) -> tuple[dict[str, np.ndarray], dict]:
     """Every scenario of ``cfg`` on Dask: (result columns in index order, timing).
 
-    ``workers=0`` runs in this process without Dask (for small campaigns and tools)."""
+    ``workers=0`` runs in this process without Dask (for small campaigns and tools). Timing:
+    ``startup_s`` (cluster start, sources sent, every worker's simulator loaded), then
+    ``wall_s`` of the campaign proper, ``compute_s`` (wall) and ``cpu_s`` (CPU) summed inside
+    the tasks."""
     if engine.sources is None:
         raise FxtError("the engine has no sources to send to Dask workers")
-    t0 = time.perf_counter()
+    t0 = t_ready = time.perf_counter()
     sc = np.zeros(cfg.samples, dtype=engine.module.SCENARIO)
     m = np.zeros(cfg.samples, dtype=engine.module.METRICS)
-    compute = 0.0
+    compute = cpu = 0.0
     with progress.bar(total=cfg.samples, desc="campaign", unit="scenario") as bar:
         if workers == 0:
             nworkers = 1
             for a, b in _chunks(cfg.samples, 1, cfg.chunk):
-                _, sc[a:b], m[a:b], dt = run_chunk(engine.sources, cfg, a, b)
-                compute += dt
+                _, sc[a:b], m[a:b], (dt, dc) = run_chunk(engine.sources, cfg, a, b)
+                compute, cpu = compute + dt, cpu + dc
                 bar.update(b - a)
         else:
             from distributed import as_completed
 
             client, cluster = _client(workers, scheduler)
             try:
-                nworkers = max(1, len(client.nthreads()))
+                addresses = list(client.nthreads())
+                nworkers = max(1, len(addresses))
                 src = client.scatter(engine.sources, broadcast=True)
+                client.gather([client.submit(warm_up, src, workers=[a], pure=False)
+                               for a in addresses])
+                t_ready = time.perf_counter()
                 futures = [client.submit(run_chunk, src, cfg, a, b, pure=False)
                            for a, b in _chunks(cfg.samples, nworkers, cfg.chunk)]
                 for fut in as_completed(futures):
-                    a, s_chunk, m_chunk, dt = fut.result()
+                    a, s_chunk, m_chunk, (dt, dc) = fut.result()
                     sc[a:a + s_chunk.size], m[a:a + m_chunk.size] = s_chunk, m_chunk
-                    compute += dt
+                    compute, cpu = compute + dt, cpu + dc
                     bar.update(s_chunk.size)
             finally:
                 client.close()
                 if cluster is not None:
                     cluster.close()
-    wall = time.perf_counter() - t0
+    wall = time.perf_counter() - t_ready
     simulated = float(np.sum(m["t_end"][np.isfinite(m["t_end"])]))
-    timing = {"wall_s": wall, "compute_s": compute, "workers": nworkers,
+    timing = {"wall_s": wall, "startup_s": t_ready - t0, "compute_s": compute, "cpu_s": cpu,
+              "workers": nworkers,
               "simulated_s": simulated, "simulated_per_wall_s": simulated / wall,
               "overhead_per_scenario_ms": 1e3 * max(0.0, wall * nworkers - compute)
               / cfg.samples}
@@ -385,7 +400,8 @@ def format_summary(s: dict, timing: dict | None = None) -> str:
         worst = ", ".join(f"{w['index']}: {_num(w['value'])}" for w in s["worst"][name][:3])
         lines.append(f"{name:<16}{cells}   {worst}")
     if timing:
-        lines.append(f"{timing['wall_s']:.1f} s wall on {timing['workers']} worker(s): "
+        lines.append(f"{timing['wall_s']:.1f} s wall on {timing['workers']} worker(s) (after "
+                     f"{timing['startup_s']:.1f} s to start): "
                      f"{timing['simulated_per_wall_s']:.0f} simulated s per wall s, "
                      f"scheduling overhead {timing['overhead_per_scenario_ms']:.2f} ms per "
                      f"scenario")

@@ -143,10 +143,9 @@ def cmd_simulate(args) -> int:
 
 def cmd_sweep(args) -> int:
     from .analysis import analyze
-    from .binding_loader import build_temporary
     from .report import settling_time
-    from .simulate import simulate
     from .spec import load_spec
+    from .targets.sim import Engine
 
     lo, hi, count = args.x1
     if not (math.isfinite(lo) and math.isfinite(hi) and count.is_integer() and
@@ -167,10 +166,11 @@ def cmd_sweep(args) -> int:
             print(f"{x1:>8.3f} infeasible: {str(err).splitlines()[0]}")
             ok = False
             continue
-        chain = an.chain if args.true_plant else replace(an.chain, plant=an.chain.nominal)
-        law = replace(an.law, chain=chain)
-        ctrl = build_temporary(law, "double", Path(args.spec).name).Controller()
-        traj = simulate(law, t_final=args.t_final, controller=ctrl, bounds=an.bounds)
+        law = an.law  # the loop in C: one compile for all starts unless kb: auto
+        engine = Engine.build(law, spec, Path(args.spec).name)
+        sc = engine.scenarios(1, "true" if args.true_plant else "nominal")
+        sc["x0"], sc["t_final"] = an.chain.initial_state, args.t_final
+        traj = engine.trajectory(sc[0], an.bounds)[0]
         ts = settling_time(traj) if traj.message is None else None
         kb = ", ".join(f"{s.kb:.3g}" for s in an.chain.steps)
         note = f"  {traj.message}" if traj.message else ""

@@ -20,7 +20,7 @@ import numpy as np
 import pytest
 
 from fxtgen.binding_loader import build_temporary
-from fxtgen.cli import prepare
+from fxtgen.cli import main, prepare
 from fxtgen.codegen import STRICT_FLAGS
 from fxtgen.law import derive
 from fxtgen.report import metrics
@@ -216,3 +216,21 @@ def test_sim_c_is_strict_c99(cc, tmp_path):
     # the firmware controller does not depend on the simulator
     assert "_sim" not in files["paper_example_a.c"]
     assert files == SimCodegen(law, spec, SPEC.name).render()  # deterministic bytes
+
+
+def test_sweep_runs_on_the_c_simulator(capsys):
+    """`fxtgen sweep` (now the loop in C) prints what the binding-driven loop measures."""
+    from fxtgen.analysis import analyze
+    from fxtgen.report import settling_time
+    from fxtgen.spec import load_spec
+
+    assert main(["sweep", str(SPEC), "--x1", "0.8", "1.0", "2", "--t-final", "2"]) == 0
+    lines = capsys.readouterr().out.splitlines()[1:]
+    spec = load_spec(SPEC)
+    for line, x1 in zip(lines, (0.8, 1.0), strict=True):
+        an = analyze(replace(spec, initial_state=(x1, *spec.initial_state[1:])))
+        law = derive(replace(an.chain, plant=an.chain.nominal))
+        ref = simulate(law, t_final=2.0, controller=build_temporary(law).Controller())
+        cells = line.split()
+        assert float(cells[0]) == x1 and float(cells[1]) == round(settling_time(ref), 3)
+        assert float(cells[4]) == float(f"{np.max(np.abs(ref.u)):.3g}")
