@@ -305,6 +305,11 @@ def _count(text: str) -> int:
     return int(text)
 
 
+def _workers(text: str) -> int:
+    """--workers: a count, or 0 (no Dask: in this process)."""
+    return 0 if text.strip() == "0" else _count(text)
+
+
 def parser() -> argparse.ArgumentParser:
     """The whole command line (every flag with its help text)."""
     ap = _Parser(prog="fxtgen", description=__doc__)
@@ -357,7 +362,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--substeps", type=_count, help="RK4 steps per sample (default 1)")
     p.add_argument("--chunk", type=_count, help="scenarios per Dask task (default: automatic)")
     group = p.add_mutually_exclusive_group()
-    group.add_argument("--workers", type=_count, default=None,
+    group.add_argument("--workers", type=_workers, default=None,
                        help="local worker processes (default: the CPU count; 0: no Dask)")
     group.add_argument("--scheduler", metavar="ADDR", help="an existing Dask scheduler")
     p.add_argument("--out", metavar="DIR", help="results directory (default <name>-campaign)")
