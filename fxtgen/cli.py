@@ -219,18 +219,30 @@ def cmd_campaign(args) -> int:
 def cmd_build(args) -> int:
     from .codegen import Codegen, write_atomically
 
-    _, _, law = prepare(args.spec)
+    spec, _, law = prepare(args.spec)
     gen = Codegen(law, args.precision, Path(args.spec).name)
     target = Path(args.output) / law.chain.name
+    also = None
+    if args.sim:
+        from .targets.sim import SimCodegen, compile_sim
+
+        if args.precision != "double":
+            raise FxtError("--sim: the closed-loop simulator is built in double precision only")
+        gen = SimCodegen(law, spec, Path(args.spec).name)
+
+        def also(tmp):
+            return compile_sim(tmp, law.chain.name)
     files = gen.render()
     if args.misra:
         from . import misra
 
         result = misra.check_files(files, gen.name, gen.context()["kernels"])
         files[misra.REPORT] = misra.format_report(result)
-    write_atomically(files, target, not args.no_compile, law.chain.name)
+    write_atomically(files, target, not args.no_compile, law.chain.name, also)
+    sim = f", {law.chain.name}_sim.c/.h/.py (closed-loop simulator)" if args.sim else ""
     print(f"wrote {target}/ ({law.chain.name}.c, {law.chain.name}.h, {law.chain.name}.py, "
-          f"Makefile, CMakeLists.txt, manifest.json{', ' + misra.REPORT if args.misra else ''})")
+          f"Makefile, CMakeLists.txt, manifest.json{', ' + misra.REPORT if args.misra else ''}"
+          f"{sim})")
     if args.misra:
         print(f"MISRA C 2012 (cppcheck): {len(result.of('template'))} findings in the template "
               f"parts, {len(result.of('kernel'))} in the printed kernels")
@@ -408,6 +420,9 @@ def parser() -> argparse.ArgumentParser:
                    help="also write misra-report.txt (cppcheck MISRA C 2012 addon)")
     p.add_argument("--fmu", action="store_true",
                    help="also write <name>.fmu and <name>_plant.fmu there (docs/fmu.md)")
+    p.add_argument("--sim", action="store_true",
+                   help="also <name>_sim.c/.h/.py and lib<name>_sim.so: the closed-loop "
+                        "simulator of fxtgen campaign (docs/campaign.md)")
     p.set_defaults(func=cmd_build)
 
     p = sub.add_parser("fmu", help="FMI 2.0 co-simulation FMUs of the controller and the plant")

@@ -19,7 +19,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -331,8 +331,10 @@ def _restore(parent: Path, target: Path) -> None:
             os.rename(parked, target)
 
 
-def write_atomically(files: dict[str, str], target: Path, compile_lib: bool, name: str) -> Path:
-    """Write ``files`` to a temporary sibling of ``target``, compile, then swap it in.
+def write_atomically(files: dict[str, str], target: Path, compile_lib: bool, name: str,
+                     also: Callable[[Path], object] | None = None) -> Path:
+    """Write ``files`` to a temporary sibling of ``target``, compile (then ``also(tmp)``: e.g.
+    a further library), then swap it in.
 
     Refuses (:class:`BuildError`) to replace a ``target`` that is not an fxtgen build of
     ``name`` (see :func:`replace_refusal`). Builds into one folder are serialised by a lock on
@@ -358,6 +360,8 @@ def write_atomically(files: dict[str, str], target: Path, compile_lib: bool, nam
                 (tmp / fname).write_text(text)
             if compile_lib:
                 compile_shared(tmp, name)
+                if also is not None:
+                    also(tmp)
             _swap_in(tmp, target)
         finally:
             shutil.rmtree(tmp, ignore_errors=True)

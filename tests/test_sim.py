@@ -234,3 +234,19 @@ def test_sweep_runs_on_the_c_simulator(capsys):
         cells = line.split()
         assert float(cells[0]) == x1 and float(cells[1]) == round(settling_time(ref), 3)
         assert float(cells[4]) == float(f"{np.max(np.abs(ref.u)):.3g}")
+
+
+def test_build_sim_writes_a_loadable_simulator(tmp_path, capsys):
+    from fxtgen.targets.sim import load_module
+
+    assert main(["build", str(SPEC), "-o", str(tmp_path), "--sim"]) == 0
+    assert "paper_example_a_sim.c/.h/.py" in capsys.readouterr().out
+    d = tmp_path / "paper_example_a"
+    assert (d / "libpaper_example_a.so").exists() and (d / "libpaper_example_a_sim.so").exists()
+    sim = load_module(d, "paper_example_a").Simulator()  # the binding alone, as a user has it
+    sc = sim.scenarios(2)
+    sc["t_final"] = 0.2
+    sc["x0"][1, 0] = 0.9
+    spec, an, law, eng, binding = setup()
+    assert sim.run(sc).tobytes() == eng.run(sc).tobytes()
+    assert main(["build", str(SPEC), "-o", str(tmp_path), "--sim", "--precision", "float"]) == 1
