@@ -346,6 +346,14 @@ def write_atomically(files: dict[str, str], target: Path, compile_lib: bool, nam
     if parent.exists() and not parent.is_dir():
         raise BuildError(f"cannot write into {parent}: it is a file, not a folder")
     parent.mkdir(parents=True, exist_ok=True)
+    longest = os.fsencode(f".{target.name}{TMP_INFIX}XXXXXXXX-previous")
+    try:
+        name_max = os.pathconf(parent, "PC_NAME_MAX")
+    except (OSError, ValueError):
+        name_max = 255
+    if len(longest) > name_max:
+        raise BuildError(f"the name {target.name!r} is too long for the file system of {parent} "
+                         f"(its temporaries need {len(longest)} bytes, the limit is {name_max})")
     with _folder_lock(parent):
         _restore(parent, target)
         _clean_leftovers(parent)

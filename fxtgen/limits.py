@@ -10,6 +10,8 @@ SPEC_BYTES = 1 << 20
 YAML_DEPTH = 32
 #: YAML nodes after alias expansion (`*a` counts the whole node it names: no alias bombs).
 YAML_NODES = 10_000
+#: Characters of the spec's name (it names files: .<name>.tmp-XXXXXXXX-previous, lib<name>.so).
+NAME_CHARS = 64
 #: Characters of one expression.
 EXPR_CHARS = 20_000
 #: Nodes (numbers, names, operators, calls) of one expression.

@@ -30,6 +30,7 @@ from .cases import CASE_KEYS, PRESETS, Case, Settings
 from .errors import SpecError
 from .expr import FUNCTIONS, Expr, Num, names, to_text
 from .laws import FAMILIES
+from .names import controller_name_problem
 from .parser import constant_value, parse_expr
 from .problem import PER_STEP_KEYS, Spec, Where
 
@@ -803,6 +804,9 @@ def _check(root: _Item, problems: list[tuple[Where, str]], source: str,
         raise SpecError.many(problems)
     get = top.get
     name = ck.identifier(get("name"), "name", c_only=True) if get("name") else None
+    if name and controller_name_problem(name):
+        ck.err(get("name").where, f"name: {controller_name_problem(name)}")
+        name = None
     states = ck.names_list(get("states")) if get("states") else None
     inp = ck.identifier(get("input"), "input name") if get("input") else None
     if states and inp in states:

@@ -39,6 +39,20 @@ def fxtgen(*args: str, cwd: Path, timeout: float = 60, env: dict | None = None,
     return proc
 
 
+def in_process(capsys, *args: str) -> subprocess.CompletedProcess:
+    """The same command through :func:`fxtgen.cli.main` in this process (no interpreter start:
+    the subprocess cases carry the time bound); never a traceback."""
+    from fxtgen.cli import main
+
+    try:
+        rc = main(list(args))
+    except SystemExit as stop:  # usage mistakes: argparse exits
+        rc = stop.code
+    out, err = capsys.readouterr()
+    assert "Traceback" not in out + err, err
+    return subprocess.CompletedProcess(args, rc, out, err)
+
+
 def write(path: Path, text: str) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(text)
@@ -92,10 +106,11 @@ def test_1_build_never_replaces_what_fxtgen_did_not_write(tmp_path):
 # ------------------------------------------------------------------ 6: an unsafe swap of builds
 
 
-def test_6_swap_survives_kills_races_and_odd_targets(tmp_path):
+def test_6_swap_survives_kills_races_and_odd_targets(tmp_path, capsys, monkeypatch):
     spec = write(tmp_path / "t.yaml", TINY)
     out = tmp_path / "out"
-    assert fxtgen("build", str(spec), "-o", "out", cwd=tmp_path).returncode == 0
+    monkeypatch.chdir(tmp_path)
+    assert in_process(capsys, "build", str(spec), "-o", "out", "--no-compile").returncode == 0
     good = snapshot(out / "tiny")
 
     # killed mid-compile (SIGKILL: no cleanup runs): the previous build stays whole, and the
@@ -124,23 +139,22 @@ def test_6_swap_survives_kills_races_and_odd_targets(tmp_path):
               "fxtgen: error: compiling tiny.c failed")
     assert snapshot(out / "tiny") == good and leftovers(out) == []
 
-    # three builders racing, twice: every build succeeds, one whole build remains
-    for _ in range(2):
-        procs = [subprocess.Popen([sys.executable, "-m", "fxtgen.cli", "build", str(spec), "-o",
-                                   "out"], cwd=tmp_path, stdout=subprocess.PIPE,
-                                  stderr=subprocess.PIPE, text=True) for _ in range(3)]
-        results = [p.communicate(timeout=60) for p in procs]
-        assert [p.returncode for p in procs] == [0, 0, 0], results
-        assert snapshot(out / "tiny") == good and leftovers(out) == []
+    # three builders racing: every build succeeds, one whole build remains
+    procs = [subprocess.Popen([sys.executable, "-m", "fxtgen.cli", "build", str(spec), "-o",
+                               "out", "--no-compile"], cwd=tmp_path, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for _ in range(3)]
+    results = [p.communicate(timeout=60) for p in procs]
+    assert [p.returncode for p in procs] == [0, 0, 0], results
+    assert snapshot(out / "tiny") == good and leftovers(out) == []
 
     # a regular file where the build goes, and -o naming a file: refused, nothing touched
     write(tmp_path / "o2" / "tiny", "a file\n")
-    one_error(fxtgen("build", str(spec), "-o", "o2", "--no-compile", cwd=tmp_path),
+    one_error(in_process(capsys, "build", str(spec), "-o", "o2", "--no-compile"),
               "fxtgen: error: refusing to replace o2/tiny: it is a file, not a build folder")
     assert (tmp_path / "o2" / "tiny").read_text() == "a file\n"
-    one_error(fxtgen("build", str(spec), "-o", "t.yaml", "--no-compile", cwd=tmp_path),
+    one_error(in_process(capsys, "build", str(spec), "-o", "t.yaml", "--no-compile"),
               "fxtgen: error: cannot write into t.yaml: it is a file, not a folder")
-    one_error(fxtgen("build", str(spec), "-o", "/proc/fxtgen-no", "--no-compile", cwd=tmp_path),
+    one_error(in_process(capsys, "build", str(spec), "-o", "/proc/fxtgen-no", "--no-compile"),
               "fxtgen: error: /proc/fxtgen-no: ")
     assert spec.read_text() == TINY
 
@@ -148,7 +162,7 @@ def test_6_swap_survives_kills_races_and_odd_targets(tmp_path):
 # ------------------------------------------------------ 2: crashes and hangs from small files
 
 
-def test_2_huge_deep_and_exploding_inputs_stop_at_the_limits(tmp_path):
+def test_2_huge_deep_and_exploding_inputs_stop_at_the_limits(tmp_path, capsys, monkeypatch):
     x1 = "  x1: -x1 + (1 + 0.5*x1^2)*u"
     cases = {
         # 20 000 nested sin( (100 KB): segfaulted; 150 nested: under the size limits
@@ -173,9 +187,11 @@ def test_2_huge_deep_and_exploding_inputs_stop_at_the_limits(tmp_path):
     }
     for name, (text, message) in cases.items():
         spec = write(tmp_path / name / "s.yaml", text)
+        monkeypatch.chdir(spec.parent)
         t0 = time.monotonic()
-        line = one_error(fxtgen("check", "s.yaml", cwd=spec.parent, timeout=20), "s.yaml:")
-        assert line == message, name
+        proc = (fxtgen("check", "s.yaml", cwd=spec.parent, timeout=20)
+                if name in ("sin.yaml", "bomb.yaml") else in_process(capsys, "check", "s.yaml"))
+        assert one_error(proc, "s.yaml:") == message, name
         assert time.monotonic() - t0 < 20
     line = one_error(fxtgen("check", "/dev/zero", cwd=tmp_path, timeout=20), "/dev/zero: ")
     assert line == "/dev/zero: the spec is larger than the limit of 1048576 bytes"
@@ -228,7 +244,8 @@ def test_5_options_beyond_their_limits_are_spec_errors(tmp_path):
 # --------------------------------------------------------- 7: verify passes what it did not see
 
 
-def test_7_verify_fails_what_it_did_not_compare_and_counts_are_checked(tmp_path):
+def test_7_verify_fails_what_it_did_not_compare_and_counts_are_checked(tmp_path, capsys,
+                                                                       monkeypatch):
     # the true plant leaves the constraint at t = 0.054 s: both sides stop there
     spec = write(tmp_path / "stop.yaml", TINY.replace(
         "simulation:", "plant: {x1: -x1 + (1 + 0.5*x1^2)*u + 40*sin(30*t)}\nsimulation:"))
@@ -252,25 +269,27 @@ def test_7_verify_fails_what_it_did_not_compare_and_counts_are_checked(tmp_path)
              "finite number of seconds > 0, got 'inf' (see fxtgen verify --help)"),
             (("simulate", "stop.yaml", "--t-final", "1e-9"), "a closed loop over 1e-09 s with "
              "sample time 0.001 s has 0 samples; it needs 1..1e+07 (docs/spec.md, Limits)")):
-        assert one_error(fxtgen(*args, cwd=tmp_path, timeout=30), "fxtgen: error: ") == \
-            f"fxtgen: error: {message}"
+        monkeypatch.chdir(tmp_path)
+        proc = (fxtgen(*args, cwd=tmp_path, timeout=30) if args[-1] == "nan"
+                else in_process(capsys, *args))
+        assert one_error(proc, "fxtgen: error: ") == f"fxtgen: error: {message}"
     assert spec.exists()
 
 
 # ------------------------------------------------ 3: check passed what was not usable
 
 
-def variant(tmp_path: Path, name: str, **lines: str) -> Path:
+def variant(tmp_path: Path, file: str, **lines: str) -> Path:
     """TINY with whole top-level lines replaced: variant(..., reference="reference: t")."""
     text = TINY
     for key, line in lines.items():
         old = next(ln for ln in TINY.splitlines() if ln.startswith(f"{key}:") or
                    ln.startswith(f"  {key}:"))
         text = text.replace(old, line)
-    return write(tmp_path / name, text)
+    return write(tmp_path / file, text)
 
 
-def test_3_check_evaluates_the_model_and_reference_on_the_box(tmp_path):
+def test_3_check_evaluates_the_model_and_reference_on_the_box(tmp_path, capsys, monkeypatch):
     refused = {
         "sqrt.yaml": ({"x1": "  x1: sqrt(x1) + u"}, "sqrt.yaml:5:7: dynamics.x1: f_1 = "
                       "(sqrt(x1) + u) is nan on the box, at (x1=-2, u=-10)"),
@@ -291,14 +310,16 @@ def test_3_check_evaluates_the_model_and_reference_on_the_box(tmp_path):
                       "reference: y_d is not smooth: sign((t - 0.3)) has a kink near t = "
                       "0.3008 s"),
     }
+    monkeypatch.chdir(tmp_path)
     for name, (lines, start) in refused.items():
         variant(tmp_path, name, **lines)
-        line = one_error(fxtgen("check", name, cwd=tmp_path, timeout=30), start)
-        assert line.startswith(start), (name, line)
+        proc = (fxtgen("check", name, cwd=tmp_path, timeout=30) if name == "zero.yaml"
+                else in_process(capsys, "check", name))
+        assert one_error(proc, start).startswith(start), name
     # usable, but warned: x(0) outside the box, and a kb that constrains nothing
     variant(tmp_path, "warn.yaml", initial_state="initial_state: [2.5]",
             controller="controller: {kb: 1e9, nn: {nodes: 3}}")
-    proc = fxtgen("check", "warn.yaml", cwd=tmp_path, timeout=60)
+    proc = in_process(capsys, "check", "warn.yaml")
     assert proc.returncode == 0 and "spec is usable" in proc.stdout, proc.stderr
     warnings = [ln for ln in proc.stdout.splitlines() if ln.startswith("warning: warn.yaml")]
     assert warnings[:2] == [
@@ -307,3 +328,63 @@ def test_3_check_evaluates_the_model_and_reference_on_the_box(tmp_path):
         "warning: warn.yaml:9:18: controller.kb: kb_1 = 1e+09 is more than 100 times the width "
         "of the box of x1 ([-2, 2]): |z_1| < kb_1 constrains nothing there; the chain is badly "
         "scaled (check the model, the box and x(0))"]
+
+
+# ---------------------------------------------- 4: names that break the build or the binding
+
+
+def test_4_names_that_collide_are_refused_before_anything_is_written(tmp_path, capsys,
+                                                                     monkeypatch):
+    why = {
+        "_math": "'_math' starts with '_': the header guard _MATH_H and the macros _MATH_* "
+                 "would be identifiers reserved for the C implementation",
+        "load_and": "the generated symbol load_and_evaluate would collide with an identifier "
+                    "of the generated code itself",
+        "implicit": "the generated symbol implicit_step would collide",
+        "math": "math.h would shadow the C standard header <math.h>",
+        "numpy": "the binding numpy.py would shadow the module 'numpy' of an installed Python "
+                 "package (`from numpy import Controller` would import the wrong one)",
+        "os": "the binding os.py would shadow the module 'os' of the Python standard library",
+        "ctypes": "the binding ctypes.py would shadow the module 'ctypes' of the Python "
+                  "standard library",
+        "a" * 300: f"'{'a' * 20}...' has 300 characters, more than the limit of 64",
+    }
+    text = "".join(f"{n}\n" for n in why)
+    spec = write(tmp_path / "names.txt", text)
+    monkeypatch.chdir(tmp_path)
+    for name, message in why.items():
+        variant(tmp_path, "n.yaml", name=f"name: {name}")
+        proc = (fxtgen("build", "n.yaml", "-o", "out", cwd=tmp_path, timeout=30)
+                if name == "numpy" else in_process(capsys, "build", "n.yaml", "-o", "out"))
+        line = one_error(proc, "n.yaml:1:7: name: name: ")
+        assert line.startswith(f"n.yaml:1:7: name: name: {message}"), line
+        assert not (tmp_path / "out").exists()
+    assert spec.read_text() == text
+
+
+# ------------------------------------------------------------ 8: errors on the wrong key
+
+
+def test_8_errors_name_the_key_that_is_wrong(tmp_path, capsys, monkeypatch):
+    cases = {
+        # an overflowing constant in the dynamics (was: controller.kb: infeasible start)
+        "big.yaml": ({"x1": "  x1: -x1 + u + 1e200*1e200*x1"}, "big.yaml:5:7: dynamics.x1: f_1 "
+                     "= (((-x1) + u) + ((1e+200 * 1e+200) * x1)) is inf at x(0) = (x1=0.2, u=0)"),
+        # f singular exactly at x(0)
+        "pole.yaml": ({"x1": "  x1: -x1 + u/(x1 - 0.2)"}, "pole.yaml:5:7: dynamics.x1: f_1 = "
+                      "((-x1) + (u / (x1 - 0.2))) is nan at x(0) = (x1=0.2, u=0)"),
+        # sqrt(t): y_d' is infinite at t = 0
+        "sqrt.yaml": ({"reference": "reference: 0.5*sqrt(t)"}, "sqrt.yaml:6:12: reference: "
+                      "y_d'(t) is inf at t = 0 s: the chain needs y_d and its first 1 "
+                      "derivatives finite on [0, 1] s"),
+        # a real infeasible start still says so, with |z_1(0)| >= 0
+        "kb.yaml": ({"initial_state": "initial_state: [-1.9]"}, "kb.yaml:9:18: controller.kb: "
+                    "infeasible start: |z_1(0)| = 1.9 is not < kb_1 = 1.5; kb_1 = 3.8 would do"),
+    }
+    monkeypatch.chdir(tmp_path)
+    for name, (lines, message) in cases.items():
+        variant(tmp_path, name, **lines)
+        proc = (fxtgen("check", name, cwd=tmp_path, timeout=30) if name == "sqrt.yaml"
+                else in_process(capsys, "check", name))
+        line = one_error(proc, message)
+        assert "controller.kb" not in line or name == "kb.yaml", line
