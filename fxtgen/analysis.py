@@ -18,6 +18,7 @@ from . import domain, limits, progress
 from .errors import SpecError
 from .expr import NONSMOOTH, Expr, Num, Var, calls, names, substitute
 from .law import Law, derive_parametric
+from .laws import FAMILIES
 from .problem import PER_STEP_KEYS, Chain, Spec, Step, Where
 from .symbolic import to_sx
 
@@ -25,6 +26,8 @@ G_MIN = 1e-6                 # |g_i| below this on the box counts as loss of con
 BOX_SAMPLES = 4096
 DEFAULT_INPUT_RANGE = (-10.0, 10.0)
 KB_WIDTHS = 100.0            # kb_i beyond this many box widths of x_i: warned as meaningless
+#: `blf: {k: auto}`: k_1, then k_i for i >= 2 (docs/control-law.md, "The `blf` law": gains)
+BLF_K_AUTO = (3.0, 10.0)
 
 
 @dataclass
@@ -34,7 +37,8 @@ class Analysis:
     chain: Chain
     slopes: list[tuple[float, float]]         # (min, max) of g_i over the sampled box
     z0: np.ndarray                            # z_i(0) at the initial state
-    bounds: dict[str, float]                  # settling-time bounds (section 5)
+    bounds: dict[str, float]                  # settling-time bounds (section 5); {} for an
+    #                                           asymptotic law family (blf)
     law: Law                                  # the derived kernels of ``chain``
     warnings: list[str] = field(default_factory=list)
 
@@ -157,6 +161,8 @@ def analyze(spec: Spec) -> Analysis:
 
     # steps -------------------------------------------------------------------------------------
     per = {key: _per_step(spec, key, N) for key in PER_STEP_KEYS}
+    if ctl["law"] == "blf":
+        per["k"] = [BLF_K_AUTO[min(i, 1)] if k == "auto" else k for i, k in enumerate(per["blf_k"])]
     comp = ctl["compensation"]
     if ctl["robust"] == "sign" and comp == "model" and N > 1:
         raise SpecError(_where(spec, "controller.robust"),
@@ -236,8 +242,9 @@ def analyze(spec: Spec) -> Analysis:
                             f"([{lo:g}, {hi:g}]): |z_{st.index}| < kb_{st.index} constrains "
                             "nothing there; the chain is badly scaled (check the model, the box "
                             "and x(0))")
-    bounds = settling_bounds(chain.p, chain.q, min(s.kp for s in chain.steps),
-                             min(s.kq for s in chain.steps), N)
+    bounds = (settling_bounds(chain.p, chain.q, min(s.kp for s in chain.steps),
+                              min(s.kq for s in chain.steps), N)
+              if FAMILIES[chain.law].fixed_time else {})
     return Analysis(chain, slopes, z0, bounds, law, warnings)
 
 

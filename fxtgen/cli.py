@@ -13,6 +13,7 @@ import numpy as np
 
 from . import __version__, progress
 from .errors import FxtError, SpecError
+from .laws import FAMILIES
 
 
 def prepare(spec_path: str, *, nominal: bool = False, adaptation: bool = True):
@@ -28,6 +29,8 @@ def prepare(spec_path: str, *, nominal: bool = False, adaptation: bool = True):
         chain = replace(chain, plant=chain.nominal)     # the kernels stay the same
     law = replace(analysis.law, chain=chain)
     if not adaptation:
+        if not FAMILIES[chain.law].adaptive:
+            raise FxtError(f"--no-adaptation: law {chain.law} has no adaptation to switch off")
         chain = replace(chain, steps=tuple(replace(s, mu=0.0) for s in chain.steps))
         law = derive(chain)
     analysis.chain = chain
@@ -39,8 +42,11 @@ def cmd_check(args) -> int:
     _, an, law = prepare(args.spec)
     ch = an.chain
     print(f"{ch.name}: states {', '.join(ch.plant_states)}, input {ch.input}")
-    print(f"chain length N = {ch.N}, input handling: {ch.mode} "
-          f"(compensation {ch.compensation}, coupling {ch.coupling}, robust {ch.steps[0].robust})")
+    family = FAMILIES[ch.law]
+    print(f"law {ch.law}: {family.summary}")
+    options = (f"compensation {ch.compensation}, coupling {ch.coupling}, robust "
+               f"{ch.steps[0].robust}" if family.fixed_time else f"compensation {ch.compensation}")
+    print(f"chain length N = {ch.N}, input handling: {ch.mode} ({options})")
     print(f"{'step':>4} {'state':>8} {'next':>6} {'affine':>7} {'g range on box':>22} "
           f"{'z_i(0)':>12} {'kb_i':>10} {'|z|/kb':>7}")
     for st, z0 in zip(ch.steps, an.z0, strict=True):
@@ -48,9 +54,14 @@ def cmd_check(args) -> int:
         print(f"{st.index:>4} {st.state:>8} {st.next:>6} {'yes' if st.affine else 'Newton':>7} "
               f"{f'[{g[0]:.3g}, {g[1]:.3g}]':>22} {z0:>12.6g} {st.kb:>10.4g} "
               f"{abs(z0) / st.kb:>7.3f}")
-    print(f"gains: p = {ch.p:.6g}, q = {ch.q:.6g} (0 < p < 1 < q); k, kp, kq, mu, rho, kb in range")
-    print(f"settling-time bound, paper eq. 63: {an.bounds['paper']:.4g} s; "
-          f"exact coupling (docs section 5): {an.bounds['exact']:.4g} s")
+    if family.fixed_time:
+        print(f"gains: p = {ch.p:.6g}, q = {ch.q:.6g} (0 < p < 1 < q); k, kp, kq, mu, rho, kb in "
+              "range")
+        print(f"settling-time bound, paper eq. 63: {an.bounds['paper']:.4g} s; "
+              f"exact coupling (docs section 5): {an.bounds['exact']:.4g} s")
+    else:
+        print(f"gains: k = {', '.join(f'{st.k:.6g}' for st in ch.steps)}")
+        print(f"law {ch.law} is asymptotic: the fixed-time settling-time bounds do not apply")
     _print_actuator(ch, law)
     for w in an.warnings:
         print(f"warning: {w}")
@@ -153,6 +164,9 @@ def cmd_sweep(args) -> int:
         raise FxtError(f"--x1 LO HI COUNT: need finite LO, HI and a whole COUNT in 1..1000, got "
                        f"{lo:g} {hi:g} {count:g}")
     spec = load_spec(args.spec)
+    if not FAMILIES[spec.controller["law"]].fixed_time:
+        raise FxtError(f"sweep measures the settling time against the fixed-time bounds; law "
+                       f"{spec.controller['law']} is asymptotic and has none")
     if args.kb_auto:
         spec = replace(spec, controller={**spec.controller, "kb": "auto"})
     print(f"{'x1(0)':>8} {'settled (s)':>12} {'bound (s)':>10} {'max |z|/kb':>11} "

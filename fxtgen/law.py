@@ -44,7 +44,7 @@ class StepInput:
     z: Series                           # z_i = x_i - alpha_{i-1} (eq. 4)
     xs: list[Series]                    # x_1..x_N along the nominal flow
     yd: Series
-    theta: J.Flow | None                # theta_i (the family sets its rhs), None if not adaptive
+    theta: J.Flow                       # theta_i (the family sets its rhs theta_i')
     gbar: Callable[[], Series] | None   # secant slope of f_{i-1} in x_i (None at i = 1)
     prev: object                        # the family's carry from step i-1 (None at i = 1)
 

@@ -20,7 +20,7 @@ if TYPE_CHECKING:
 
 #: Controller settings that may be given per step (a scalar or one value per step).
 PER_STEP_KEYS = ("k", "kp", "kq", "kb", "mu", "rho_p", "rho_q", "eps", "a", "theta0",
-                 "nodes", "width")
+                 "nodes", "width", "blf_k")
 
 
 @dataclass(frozen=True)
@@ -72,7 +72,7 @@ class Step:
     next: str                   # last argument of f_i: x_{i+1}, the input u, or "v" (extend)
     f: Expr                     # f_i of the nominal model, parameters inlined
     affine: bool                # f_i affine in `next` (closed-form inversion)
-    k: float
+    k: float                    # k_i of the chain's law family (blf: controller.blf.k)
     kp: float
     kq: float
     kb: float

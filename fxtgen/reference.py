@@ -758,7 +758,7 @@ class StepInput:
     step: Step
     z: Series                           # z_i = x_i - alpha_{i-1}
     features: dict[str, Series]         # x_1..x_N and yd, by name
-    theta: float                        # theta_i at the sample (0 when not adaptive)
+    theta: float                        # theta_i at the sample
     gbar: object                        # () -> secant slope of f_{i-1} in x_i; None at i = 1
     prev: object                        # the family's carry from step i-1 (None at i = 1)
 
@@ -766,12 +766,12 @@ class StepInput:
 @dataclass
 class StepTerms:
     """A family's answer at step i: v_i with w_i = alpha_{i-1}' + v_i (alpha_i = v_i under
-    compensation `none`), the reported zeta_i, theta_i' (None when not adaptive), the values of
-    r_i, c_i, nu_i for Evaluation, and what step i+1 gets as ``prev``."""
+    compensation `none`), the reported zeta_i, theta_i' (0 when the family does not adapt), the
+    values of r_i, c_i, nu_i for Evaluation, and what step i+1 gets as ``prev``."""
 
     v: Series
     zeta: Series
-    theta_dot: float | None
+    theta_dot: float
     r: float
     c: float
     nu: float
@@ -946,8 +946,7 @@ class Reference:
             gbar = None if i == 0 else functools.partial(self._gbar, i, env, alpha_prev, z)
             zc = clipped_error(z, st.kb, ch.fallback)                 # = z inside the margin
             terms = step_terms(StepInput(st, zc, features, float(theta[i]), gbar, carry))
-            if terms.theta_dot is not None:
-                thdots.append(terms.theta_dot)
+            thdots.append(terms.theta_dot)
             zeta, carry = terms.zeta, terms.carry
 
             # virtual control alpha_i by the compensation option

@@ -138,13 +138,16 @@ _CONTROLLER: dict[str, object] = {
     "fallback": ("fallback", _Num(0.1, lo=0.0, hi=1.0, words=("hold",))),
     "quad_nodes": ("quad_nodes", _Num(4, lo=1.0, hi=10.0, lo_open=False, hi_open=False,
                                       integer=True)),
+    "blf": {  # the gains of law blf (kept apart from fxt's, so one spec serves both laws)
+        "k": ("blf_k", _pos("auto", words=("auto",))),
+    },
 }
 #: Order of the flattened controller dict.
 CONTROLLER_KEYS = ("law", "p", "q", "k", "kp", "kq", "kb", "kb_floor", "coupling", "compensation",
                    "robust", "nonsingular_eps", "nodes", "width", "centres", "mu", "rho_p",
                    "rho_q", "eps", "a", "ramp", "theta0", "input_mode", "sample_time", "u0",
                    "newton_max_iter", "newton_tol", "filter_omega", "filter_damping",
-                   "quad_nodes", "fallback")
+                   "quad_nodes", "fallback", "blf_k")
 #: actuator: section (docs/spec.md): magnitude and rate limits known to the law
 _ACTUATOR = {"max": _pos(None), "rate": _pos(None)}
 _SIMULATION = {"t_final": _pos(20.0), "mode": _Choice("sampled", ("sampled",
@@ -553,7 +556,23 @@ class _Checker:
         for key in CONTROLLER_KEYS:
             self.where.setdefault(f"controller.{key}", Where(self.source, 0, 0,
                                                              f"controller.{key}"))
+        if item is not None and flat["law"] is not None:
+            self._law_options(item, flat)
         return {key: flat[key] for key in CONTROLLER_KEYS}
+
+    def _law_options(self, item: _Item, flat: dict[str, object]) -> None:
+        """Keys the chosen law family has no use for are errors, not silently ignored."""
+        family = FAMILIES[flat["law"]]
+        given = item.value if isinstance(item.value, dict) else {}
+        for key, why in family.excluded.items():
+            if key in given:
+                self.err(given[key].key_where or given[key].where,
+                         f"does not apply to law {family.name}: {why}")
+        comp = flat["compensation"]
+        if comp is not None and comp not in family.compensations:
+            self.err(self.where["controller.compensation"],
+                     f"{comp!r} is not available with law {family.name} (use "
+                     f"{', '.join(family.compensations)})")
 
     def _section(self, item: _Item | None, schema: dict[str, object], path: str,
                  flat: dict[str, object]) -> None:

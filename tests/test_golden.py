@@ -14,7 +14,7 @@ from fxtgen.cli import main
 
 ROOT = Path(__file__).resolve().parent.parent
 GOLDEN = ROOT / "generated"
-EXAMPLES = ("paper_example_a", "robot_link", "nonaffine_benchmark")
+EXAMPLES = ("paper_example_a", "robot_link", "nonaffine_benchmark", "robot_link_blf")
 #: Build products next to the sources: never compared, never committed.
 IGNORED = ("lib*.so", "*.o", "*.a")
 

@@ -12,22 +12,40 @@ module is plain Python (no CasADi): spec checking and the reference import it.
 from __future__ import annotations
 
 import importlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 
 @dataclass(frozen=True)
 class Family:
-    """A law family: its name and where its two implementations live."""
+    """A law family: its name, where its two implementations live, what applies to it."""
 
     name: str
     summary: str
-    symbolic: str       # module with the CasADi step hook (class Terms)
-    reference: str      # module with the numpy step hook (class Terms)
+    symbolic: str                   # module with the CasADi step hook (class Terms)
+    reference: str                  # module with the numpy step hook (class Terms)
+    fixed_time: bool                # the settling-time bounds (section 5) apply
+    adaptive: bool                  # theta_i' is not identically 0 (NN on/off makes sense)
+    compensations: tuple[str, ...]  # admissible `compensation` options
+    #: `controller:` keys (as written in the spec) that mean nothing for this family: a spec
+    #: giving one is an error naming it, with the reason
+    excluded: dict[str, str] = field(default_factory=dict)
 
 
+_NOT_FIXED_TIME = "the fixed-time terms (S_p, S_q powers) are not part of the law"
+_NO_NN = "the law has no NN and no adaptation"
 FAMILIES: dict[str, Family] = {
     "fxt": Family("fxt", "adaptive fixed-time NN backstepping (Entropy 2022, 24(5), 737)",
-                  "fxtgen.laws.fxt", "fxtgen.laws.fxt_reference"),
+                  "fxtgen.laws.fxt", "fxtgen.laws.fxt_reference", fixed_time=True,
+                  adaptive=True, compensations=("model", "none", "filter")),
+    "blf": Family("blf", "asymptotic log-barrier Lyapunov backstepping (Tee, Ge, Tay 2009)",
+                  "fxtgen.laws.blf", "fxtgen.laws.blf_reference", fixed_time=False,
+                  adaptive=False, compensations=("model",),
+                  excluded={"k": "its gains are `blf: {k: ..}`, apart from fxt's k",
+                            "p": _NOT_FIXED_TIME, "q": _NOT_FIXED_TIME, "kp": _NOT_FIXED_TIME,
+                            "kq": _NOT_FIXED_TIME, "nonsingular": _NOT_FIXED_TIME,
+                            "coupling": "its coupling is fixed: c_i = gbar_{i-1} d_{i-1} "
+                                        "(kb_i^2 - z_i^2), the exact cancellation",
+                            "robust": _NO_NN, "nn": _NO_NN, "adaptation": _NO_NN}),
 }
 
 

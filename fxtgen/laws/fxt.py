@@ -122,8 +122,6 @@ def robust_terms(step: Step, zeta: Series, theta: Series, energy: Series):
 class Terms:
     """nu_i, zeta_i and theta_i' of step i (section 2); one instance per derivation."""
 
-    adaptive = True
-
     def __init__(self, chain: Chain, ts: Series) -> None:
         self.chain = chain
         self.mu_ramp = ramp(ts, chain.ramp)

@@ -115,8 +115,6 @@ def ramp_series(t: Series, ramp: float) -> Series:
 class Terms:
     """nu_i, zeta_i and theta_i' of step i (docs section 2); one instance per chain."""
 
-    adaptive = True
-
     def __init__(self, chain: Chain) -> None:
         self.chain = chain
         self.N = chain.N
