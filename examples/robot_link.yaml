@@ -5,6 +5,8 @@
 # the paper's). x(0) = (0, 0) so that y(0) = y_d(0); kb: auto then picks kb = (0.1, 0.2)
 # (floor 0.1 for z_1(0) = 0, and 2 |z_2(0)| = 0.2), as in the contract's first trials.
 # True plant: a 20 % heavier link (m = 1.2) and a 10 % larger inertia (M = 0.55).
+# blf: {k: 10} are the gains of the baseline law when this spec is run with law blf
+# (`fxtgen robustness --law both`, examples/robot_link_blf.yaml); law fxt ignores them.
 name: robot_link
 states: [x1, x2]
 input: u
@@ -31,5 +33,6 @@ controller:
   nn: {nodes: 5, width: 0.5}
   adaptation: {mu: 10, rho_p: 0.001, rho_q: 0.001, eps: 0.01, ramp: 2, theta0: 0}
   sample_time: 0.001
+  blf: {k: 10}
 actuator: {max: 5}   # |u| <= 5 in the C (the box's u range), anti-windup while limited
 simulation: {t_final: 20}

@@ -43,7 +43,7 @@ def cmd_check(args) -> int:
     ch = an.chain
     print(f"{ch.name}: states {', '.join(ch.plant_states)}, input {ch.input}")
     family = FAMILIES[ch.law]
-    print(f"law {ch.law}: {family.summary}")
+    print(f"law {ch.law}: {family.title}")
     options = (f"compensation {ch.compensation}, coupling {ch.coupling}, robust "
                f"{ch.steps[0].robust}" if family.fixed_time else f"compensation {ch.compensation}")
     print(f"chain length N = {ch.N}, input handling: {ch.mode} ({options})")
@@ -159,7 +159,7 @@ def cmd_sweep(args) -> int:
     from .targets.sim import Engine
 
     lo, hi, count = args.x1
-    if not (math.isfinite(lo) and math.isfinite(hi) and count.is_integer() and
+    if not (math.isfinite(lo) and math.isfinite(hi) and float(count).is_integer() and
             1 <= count <= 1000):
         raise FxtError(f"--x1 LO HI COUNT: need finite LO, HI and a whole COUNT in 1..1000, got "
                        f"{lo:g} {hi:g} {count:g}")

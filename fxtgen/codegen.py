@@ -30,6 +30,7 @@ from . import __version__, progress
 from .cprint import count_flops, function_name, literal, print_kernel
 from .errors import FxtError
 from .law import NEWTON_FAIL, Law
+from .laws import FAMILIES
 from .templating import environment
 
 #: Newton tolerances (stop, fail) of float builds: double's 1e-12 is below float resolution.
@@ -79,7 +80,9 @@ class Codegen:
 
     def fields(self) -> list[Field]:
         ch, real = self.chain, f"{self.name}_real"
-        out = [Field("theta", real, ch.N, True, "adaptive parameters theta_i (eq. 19, 39, 58)")]
+        theta_doc = ("adaptive parameters theta_i (eq. 19, 39, 58)" if FAMILIES[ch.law].adaptive
+                     else f"theta_i: unused by law {ch.law} (theta' = 0, one layout for all laws)")
+        out = [Field("theta", real, ch.N, True, theta_doc)]
         if ch.extended:
             out.append(Field("u", real, 1, False, "the input, a controller state under extend"))
         if self.law.na:
@@ -110,6 +113,7 @@ class Codegen:
         kernels.append(print_kernel(law.output, "output", real, p))
         return {
             "banner": self.banner("c"), "name": self.name, "NAME": self.name.upper(),
+            "title": FAMILIES[ch.law].title,
             "real": f"{self.name}_real", "ctype": p, "precision": p, "mode": ch.mode,
             "N": N, "NX": NX, "NS": law.ns, "NA": law.na, "NF": nf,
             "NOUT": law.output.nnz_out(0), "NI": N + (1 if ch.extended else 0) + nf,
@@ -152,7 +156,7 @@ class Codegen:
             "generated_by": f"fxtgen {__version__}", "casadi": ca.__version__,
             "spec": self.spec_file, "spec_sha256": ch.spec_hash, "name": self.name,
             "precision": self.precision,
-            "options": {"mode": ch.mode, "coupling": ch.coupling,
+            "options": {"law": ch.law, "mode": ch.mode, "coupling": ch.coupling,
                         "compensation": ch.compensation, "robust": ch.steps[0].robust,
                         "nonsingular_eps": ch.nonsingular_eps, "p": ch.p, "q": ch.q,
                         "kb": [s.kb for s in ch.steps], "sample_time": ch.sample_time},

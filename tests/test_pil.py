@@ -23,7 +23,8 @@ needs_tools = pytest.mark.skipif(not HAVE_TOOLS, reason="arm-none-eabi-gcc / qem
                                  "missing: apt-get install " + " ".join(pilmod.PACKAGES))
 
 CASES = [("paper_example_a", "double", 1.0), ("paper_example_a", "float", 1.0),
-         ("robot_link", "double", 2.0), ("robot_link", "float", 2.0)]
+         ("robot_link", "double", 2.0), ("robot_link", "float", 2.0),
+         ("robot_link_blf", "double", 2.0)]
 
 
 @pytest.mark.slow

@@ -20,7 +20,7 @@ class Family:
     """A law family: its name, where its two implementations live, what applies to it."""
 
     name: str
-    summary: str
+    title: str                      # what the generated header and `fxtgen check` call it
     symbolic: str                   # module with the CasADi step hook (class Terms)
     reference: str                  # module with the numpy step hook (class Terms)
     fixed_time: bool                # the settling-time bounds (section 5) apply
@@ -34,10 +34,12 @@ class Family:
 _NOT_FIXED_TIME = "the fixed-time terms (S_p, S_q powers) are not part of the law"
 _NO_NN = "the law has no NN and no adaptation"
 FAMILIES: dict[str, Family] = {
-    "fxt": Family("fxt", "adaptive fixed-time NN backstepping (Entropy 2022, 24(5), 737)",
+    "fxt": Family("fxt", "Adaptive fixed-time NN backstepping controller (Entropy 2022, 24(5), "
+                  "737)",
                   "fxtgen.laws.fxt", "fxtgen.laws.fxt_reference", fixed_time=True,
                   adaptive=True, compensations=("model", "none", "filter")),
-    "blf": Family("blf", "asymptotic log-barrier Lyapunov backstepping (Tee, Ge, Tay 2009)",
+    "blf": Family("blf", "Asymptotic log-barrier Lyapunov backstepping controller (Tee, Ge, "
+                  "Tay, Automatica 2009)",
                   "fxtgen.laws.blf", "fxtgen.laws.blf_reference", fixed_time=False,
                   adaptive=False, compensations=("model",),
                   excluded={"k": "its gains are `blf: {k: ..}`, apart from fxt's k",
