@@ -192,7 +192,7 @@ def test_blf_spec_errors(ctl, key, needle):
 def test_check_reports_law(capsys):
     assert main(["check", str(EXAMPLES / "robot_link_blf.yaml")]) == 0
     out = capsys.readouterr().out
-    assert "law blf: asymptotic" in out and "gains: k = 10, 10" in out
+    assert "law blf: Asymptotic log-barrier" in out and "gains: k = 10, 10" in out
     assert "settling-time bounds do not apply" in out and "eq. 63" not in out
     assert main(["check", str(EXAMPLES / "robot_link.yaml")]) == 0
     out = capsys.readouterr().out
