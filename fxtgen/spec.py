@@ -139,7 +139,7 @@ _CONTROLLER: dict[str, object] = {
     "quad_nodes": ("quad_nodes", _Num(4, lo=1.0, hi=10.0, lo_open=False, hi_open=False,
                                       integer=True)),
     "blf": {  # the gains of law blf (kept apart from fxt's, so one spec serves both laws)
-        "k": ("blf_k", _pos("auto", words=("auto",))),
+        "k": ("blf_k", _pos("auto", words=("auto",), cap=limits.GAIN)),
     },
 }
 #: Order of the flattened controller dict.
