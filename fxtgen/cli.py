@@ -246,7 +246,7 @@ def cmd_build(args) -> int:
 
         def also(tmp):
             return compile_sim(tmp, law.chain.name)
-    files = gen.render()
+    files = gen.render(measure=not args.no_compile)
     if args.misra:
         from . import misra
 

@@ -29,6 +29,7 @@ import casadi as ca
 from . import __version__, progress
 from .cprint import count_flops, function_name, literal, print_kernel
 from .errors import FxtError
+from .expr import to_text
 from .law import NEWTON_FAIL, Law
 from .laws import FAMILIES
 from .templating import environment
@@ -135,10 +136,15 @@ class Codegen:
             "NM": law.nm,
             "max_iter": ch.newton_max_iter, "tol": lit(tol), "fail": lit(fail),
             "kernels": kernels, "fields": self.fields(),
+            "states": list(ch.plant_states), "input": ch.input, "ramp": f"{ch.ramp:g}",
+            "reference_text": "" if ch.reference is None else
+            to_text(ch.reference).replace("*/", "* /"),
+            "stack": None,
         }
 
-    def render(self) -> dict[str, str]:
-        """File name -> text of every generated file."""
+    def render(self, measure: bool = False) -> dict[str, str]:
+        """File name -> text of every generated file; ``measure``: the header quotes the step's
+        stack as compiled by the host compiler (:mod:`fxtgen.budget`)."""
         ctx = self.context()
         files = {f"{self.name}.h": "controller.h.j2", f"{self.name}.c": "controller.c.j2",
                  "Makefile": "Makefile.j2", "CMakeLists.txt": "CMakeLists.txt.j2",
@@ -147,6 +153,13 @@ class Codegen:
         for fname, tname in files.items():
             c = ctx if fname.endswith((".h", ".c")) else {**ctx, "banner": self.banner("#")}
             out[fname] = self.env.get_template(tname).render(**c)
+        if measure:
+            from .budget import measure_stack
+
+            step = f"{self.name}_step_ref" if self.chain.reference is None else f"{self.name}_step"
+            with progress.stage(f"measure the stack of {step}"):
+                ctx["stack"] = measure_stack(out, self.name, step)
+            out[f"{self.name}.h"] = self.env.get_template("controller.h.j2").render(**ctx)
         out["manifest.json"] = json.dumps(self.manifest(out), indent=2, sort_keys=True) + "\n"
         return out
 

@@ -134,7 +134,9 @@ def strip_comments_and_strings(code: str) -> str:
 
 
 def file_scope(code: str) -> tuple[list[str], list[str]]:
-    """(file-scope declarations, function bodies) of C source, preprocessor lines removed."""
+    """(file-scope declarations, function bodies) of C source, preprocessor lines removed
+    (and what only a C++ compiler sees: the header's extern "C" guards)."""
+    code = re.sub(r"^#ifdef __cplusplus\n.*?^#endif\n", "", code, flags=re.S | re.M)
     code = strip_comments_and_strings(code)
     code = "\n".join(ln for ln in code.splitlines() if not ln.lstrip().startswith("#"))
     decls, bodies, acc = [], [], ""

@@ -2285,7 +2285,7 @@ static int newton(const implicit_step *st, int j, const nonaffine_benchmark_real
     if (inside(&o[1], st->index) == 0) {
         *outside = 1;  /* the kernels clip z_i / kb_i: carry on (fallback) */
     }
-    while ((status == NONAFFINE_BENCHMARK_OK) && (converged == 0) && (it < 20)) {
+    while ((status == NONAFFINE_BENCHMARK_OK) && (converged == 0) && (it < NONAFFINE_BENCHMARK_NEWTON_MAX_ITER)) {
         st->residual(s, a, m, r);
         g = r[0] - w;
         if (!isfinite(g) || !isfinite(r[1]) || (r[1] == 0.0)) {

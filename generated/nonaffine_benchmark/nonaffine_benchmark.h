@@ -6,7 +6,30 @@
  * input handling: extend, precision: double. C99, no dynamic memory, no globals:
  * every internal state lives in the caller-owned nonaffine_benchmark_state. */
 
+/* How to call it.
+ * States: x[] in the spec's order: x[0] = x1, x[1] = x2
+ *   (NONAFFINE_BENCHMARK_NX of them); the controlled output is y = x[0] = x1.
+ *   The input u is a controller state (st->u).
+ * Reference: baked in, y_d(t) = sin(t)
+ *   (the spec's; rebuild to change it).
+ * Time: t is absolute time in seconds from 0; y_d(t) and the adaptation
+ *   ramp (first 2 s) are evaluated at it. Call the step exactly once every
+ *   NONAFFINE_BENCHMARK_SAMPLE_TIME seconds, t_k = k * SAMPLE_TIME from k = 0 after nonaffine_benchmark_init:
+ *   the internal states advance by forward Euler over SAMPLE_TIME whatever t says, so
+ *   another rate changes the adaptation's time scale, not only its resolution.
+ * Newton: at most NONAFFINE_BENCHMARK_NEWTON_MAX_ITER = 20 iterations per implicit step,
+ *   2 implicit step(s): at most 40 iterations per call (the loop bound in nonaffine_benchmark.c).
+ * Stack: not measured (built with --no-compile): `fxtgen build` without it measures the
+ *   step's call chain with the host compiler, `fxtgen pil` on a Cortex-M4F.
+ */
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
 typedef double nonaffine_benchmark_real;
+
+#define NONAFFINE_BENCHMARK_NEWTON_MAX_ITER 20   /* Newton iterations per implicit step, at most */
 
 #define NONAFFINE_BENCHMARK_NX 2            /* plant states x[] */
 #define NONAFFINE_BENCHMARK_N 3             /* backstepping steps (theta[], z[], zeta[]) */
@@ -62,5 +85,9 @@ int nonaffine_benchmark_derivative(nonaffine_benchmark_state *st, nonaffine_benc
  * Newton warm starts on entry and the solutions on return. out = (control, theta'[N], z[N], zeta[N], alpha[N]); *residual = largest Newton residual. */
 int nonaffine_benchmark_evaluate(const nonaffine_benchmark_real s[NONAFFINE_BENCHMARK_NS], nonaffine_benchmark_real *a, nonaffine_benchmark_real out[NONAFFINE_BENCHMARK_NOUT],
                  nonaffine_benchmark_real *residual);
+
+#ifdef __cplusplus
+}
+#endif
 
 #endif /* NONAFFINE_BENCHMARK_H */

@@ -2436,7 +2436,7 @@ static int newton(const implicit_step *st, int j, const paper_example_a_real *s,
     if (inside(&o[1], st->index) == 0) {
         *outside = 1;  /* the kernels clip z_i / kb_i: carry on (fallback) */
     }
-    while ((status == PAPER_EXAMPLE_A_OK) && (converged == 0) && (it < 20)) {
+    while ((status == PAPER_EXAMPLE_A_OK) && (converged == 0) && (it < PAPER_EXAMPLE_A_NEWTON_MAX_ITER)) {
         st->residual(s, a, m, r);
         g = r[0] - w;
         if (!isfinite(g) || !isfinite(r[1]) || (r[1] == 0.0)) {

@@ -6,7 +6,29 @@
  * input handling: affine, precision: double. C99, no dynamic memory, no globals:
  * every internal state lives in the caller-owned paper_example_a_state. */
 
+/* How to call it.
+ * States: x[] in the spec's order: x[0] = x1, x[1] = x2, x[2] = x3
+ *   (PAPER_EXAMPLE_A_NX of them); the controlled output is y = x[0] = x1.
+ * Reference: baked in, y_d(t) = sin(t)
+ *   (the spec's; rebuild to change it).
+ * Time: t is absolute time in seconds from 0; y_d(t) and the adaptation
+ *   ramp (first 2 s) are evaluated at it. Call the step exactly once every
+ *   PAPER_EXAMPLE_A_SAMPLE_TIME seconds, t_k = k * SAMPLE_TIME from k = 0 after paper_example_a_init:
+ *   the internal states advance by forward Euler over SAMPLE_TIME whatever t says, so
+ *   another rate changes the adaptation's time scale, not only its resolution.
+ * Newton: at most PAPER_EXAMPLE_A_NEWTON_MAX_ITER = 20 iterations per implicit step,
+ *   2 implicit step(s): at most 40 iterations per call (the loop bound in paper_example_a.c).
+ * Stack: not measured (built with --no-compile): `fxtgen build` without it measures the
+ *   step's call chain with the host compiler, `fxtgen pil` on a Cortex-M4F.
+ */
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
 typedef double paper_example_a_real;
+
+#define PAPER_EXAMPLE_A_NEWTON_MAX_ITER 20   /* Newton iterations per implicit step, at most */
 
 #define PAPER_EXAMPLE_A_NX 3            /* plant states x[] */
 #define PAPER_EXAMPLE_A_N 3             /* backstepping steps (theta[], z[], zeta[]) */
@@ -58,5 +80,9 @@ int paper_example_a_derivative(paper_example_a_state *st, paper_example_a_real t
  * Newton warm starts on entry and the solutions on return. out = (control, theta'[N], z[N], zeta[N], alpha[N]); *residual = largest Newton residual. */
 int paper_example_a_evaluate(const paper_example_a_real s[PAPER_EXAMPLE_A_NS], paper_example_a_real *a, paper_example_a_real out[PAPER_EXAMPLE_A_NOUT],
                  paper_example_a_real *residual);
+
+#ifdef __cplusplus
+}
+#endif
 
 #endif /* PAPER_EXAMPLE_A_H */
