@@ -6,7 +6,27 @@
  * input handling: affine, precision: double. C99, no dynamic memory, no globals:
  * every internal state lives in the caller-owned robot_link_blf_state. */
 
+/* How to call it.
+ * States: x[] in the spec's order: x[0] = x1, x[1] = x2
+ *   (ROBOT_LINK_BLF_NX of them); the controlled output is y = x[0] = x1.
+ * Reference: baked in, y_d(t) = (0.1 * sin(t))
+ *   (the spec's; rebuild to change it).
+ * Time: t is absolute time in seconds from 0; y_d(t) and the adaptation
+ *   ramp (first 2 s) are evaluated at it. Call the step exactly once every
+ *   ROBOT_LINK_BLF_SAMPLE_TIME seconds, t_k = k * SAMPLE_TIME from k = 0 after robot_link_blf_init:
+ *   the internal states advance by forward Euler over SAMPLE_TIME whatever t says, so
+ *   another rate changes the adaptation's time scale, not only its resolution.
+ * Newton: none (every step is solved in closed form).
+ * Stack: not measured (built with --no-compile): `fxtgen build` without it measures the
+ *   step's call chain with the host compiler, `fxtgen pil` on a Cortex-M4F.
+ */
+
+#ifdef __cplusplus
+extern "C" {
+#endif
+
 typedef double robot_link_blf_real;
+
 
 #define ROBOT_LINK_BLF_NX 2            /* plant states x[] */
 #define ROBOT_LINK_BLF_N 2             /* backstepping steps (theta[], z[], zeta[]) */
@@ -57,5 +77,9 @@ int robot_link_blf_derivative(robot_link_blf_state *st, robot_link_blf_real t,
  * Newton warm starts on entry and the solutions on return. out = (control, theta'[N], z[N], zeta[N], alpha[N]); *residual = largest Newton residual. */
 int robot_link_blf_evaluate(const robot_link_blf_real s[ROBOT_LINK_BLF_NS], robot_link_blf_real *a, robot_link_blf_real out[ROBOT_LINK_BLF_NOUT],
                  robot_link_blf_real *residual);
+
+#ifdef __cplusplus
+}
+#endif
 
 #endif /* ROBOT_LINK_BLF_H */
