@@ -16,9 +16,11 @@ Taylor method, order by order:
 1. the chain states: x_j' = f_j(x_1..x_{j+1}) (j < N), so coefficient k+1 of x_j is
    coefficient k of f_j / (k+1), which needs x_1..x_{j+1} only up to order k. x_j gets
    N - j + 1 coefficients (x_N only its value: x_N' is never needed);
-2. step by step, i = 1..N: z_i, zeta_i, m_i, ||Psi_i|| from x_i and alpha_{i-1}; theta_i from
-   its own adaptive law theta_i' = mu_i R(t) (phi_i - ...) (again order by order, since the
-   right-hand side contains S_p(theta_i)); then alpha_i, with alpha_{i-1}' the shifted series
+2. step by step, i = 1..N: z_i from x_i and alpha_{i-1}; the law family's step terms
+   (:mod:`fxtgen.laws.fxt_reference`: zeta_i, m_i, ||Psi_i||, theta_i from its own adaptive law
+   theta_i' = mu_i R(t) (phi_i - ...), order by order since the right-hand side contains
+   S_p(theta_i); :mod:`fxtgen.laws.blf_reference`: the barrier terms); then alpha_i from
+   w_i = alpha_{i-1}' + v_i, with alpha_{i-1}' the shifted series
    of alpha_{i-1}. An implicit alpha_i (Newton) gets its value from Newton and its
    coefficients from the implicit function theorem, order by order (see
    :meth:`Reference._implicit_series`).
