@@ -97,3 +97,56 @@ def test_header_contract(build, tmp_path):
     assert main(["build", str(ROBOT), "-o", str(tmp_path / "nc"), "--no-compile"]) == 0
     assert "Stack: not measured (built with --no-compile)" in (
         tmp_path / "nc" / "robot_link" / "robot_link.h").read_text()
+
+
+MAIN_C = r"""
+#include <stdio.h>
+#include "robot_link.h"
+int main(void) {
+    robot_link_state st;
+    robot_link_real x[ROBOT_LINK_NX] = {0.01, -0.02};
+    robot_link_real u = 0.0;
+    int k, status = robot_link_init(&st);
+    for (k = 0; k < 3; ++k) {
+        status = robot_link_step(&st, k * ROBOT_LINK_SAMPLE_TIME, x, &u);
+    }
+    printf("%d %.17g\n", status, u);
+    return status;
+}
+"""
+
+
+def _cmake(*args: str, cwd: Path) -> None:
+    proc = subprocess.run(["cmake", *args], cwd=cwd, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def test_cmake_install_and_find_package(build, tmp_path):
+    if shutil.which("cmake") is None:
+        pytest.skip("cmake not installed (Debian: apt-get install cmake)")
+    prefix = tmp_path / "prefix"
+    _cmake("-S", str(build), "-B", "b", f"-DCMAKE_INSTALL_PREFIX={prefix}", cwd=tmp_path)
+    _cmake("--build", "b", cwd=tmp_path)
+    _cmake("--install", "b", cwd=tmp_path)
+    assert (prefix / "include" / "robot_link.h").is_file()
+    assert list(prefix.rglob("robot_linkConfig.cmake")) and list(prefix.rglob("librobot_link.a"))
+    c = fxtgen.load(build).Controller()
+    for k in range(3):
+        expect = c.step(k * 0.001, [0.01, -0.02])
+    for how, line in (("find_package", "find_package(robot_link REQUIRED)"),
+                      ("add_subdirectory", f'add_subdirectory("{build}" robot_link)')):
+        app = tmp_path / how
+        app.mkdir()
+        (app / "main.c").write_text(MAIN_C)
+        (app / "CMakeLists.txt").write_text(
+            "cmake_minimum_required(VERSION 3.13)\nproject(app C)\n" + line + "\n"
+            "add_executable(app main.c)\ntarget_link_libraries(app PRIVATE fxtgen::robot_link)\n")
+        _cmake("-S", ".", "-B", "b", f"-DCMAKE_PREFIX_PATH={prefix}", cwd=app)
+        _cmake("--build", "b", cwd=app)
+        run = subprocess.run([str(app / "b" / "app")], capture_output=True, text=True)
+        status, u = run.stdout.split()
+        assert int(status) == 0 and float(u) == expect, (how, run.stdout)
+    # a firmware project that add_subdirectory()s the build installs nothing of it by default
+    sub = (tmp_path / "add_subdirectory" / "b" / "robot_link" / "cmake_install.cmake").read_text()
+    assert "librobot_link.a" not in sub and "librobot_link.a" in (tmp_path / "b" /
+                                                                  "cmake_install.cmake").read_text()
