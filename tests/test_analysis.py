@@ -306,7 +306,10 @@ def test_cli_check_examples(path):
     out = run_cli("check", "--no-margin", str(path))
     assert out.returncode == 0, out.stderr
     assert "spec is usable" in out.stdout
-    assert "settling-time bound, paper eq. 63: 8.743 s" in out.stdout
+    if "law: blf" in path.read_text():  # asymptotic: no bound (tests/test_blf.py)
+        assert "the fixed-time settling-time bounds do not apply" in out.stdout
+    else:
+        assert "settling-time bound, paper eq. 63: 8.743 s" in out.stdout
     assert out.stderr == ""
 
 
