@@ -9,6 +9,9 @@
                   box={"x1": (-0.5, 0.5), "x2": (-1, 1)}, initial_state=[0, 0])
     ctrl = Controller(plant, reference=lambda t: 0.1 * ca.sin(t), kb="auto")
     ctrl.build("generated")          # same output as `fxtgen build` on the equivalent YAML
+    report = ctrl.check()            # what `fxtgen check` prints, as data
+    run = ctrl.simulate(t_final=5, noise=1e-4, saturation=5)   # trajectory + metrics
+    result = ctrl.verify(points=200)                            # rows + passed
 
 The SX expressions are turned into the spec language's trees and validated by the same code as
 a YAML file (:func:`fxtgen.spec.spec_from_dict`), so both doors produce the same ``Spec``.
@@ -22,9 +25,11 @@ from pathlib import Path
 
 import casadi as ca
 
+from .analysis import Analysis
 from .problem import Spec
 from .spec import spec_from_dict
 from .symbolic import from_sx
+from .trajectory import Trajectory
 
 
 @dataclass
@@ -77,7 +82,11 @@ class Controller:
             data["plant"] = dict(zip(names, from_sx(list(p.true_dynamics), syms), strict=True))
         return spec_from_dict(data, source=f"<python: {p.name}>")
 
-    def analyze(self):
+    @property
+    def source(self) -> str:
+        return f"<python: {self.plant.name}>"
+
+    def analyze(self) -> Analysis:
         from .analysis import analyze
 
         return analyze(self.spec)
@@ -85,11 +94,118 @@ class Controller:
     def derive(self):
         return self.analyze().law
 
+    def check(self) -> CheckReport:
+        """What `fxtgen check` reports (without the sample-time margins); a spec mistake
+        raises :class:`fxtgen.errors.SpecError`."""
+        an = self.analyze()
+        ch = an.chain
+        return CheckReport(name=ch.name, states=tuple(ch.plant_states), input=ch.input,
+                           law=ch.law, N=ch.N, mode=ch.mode, steps=step_rows(an),
+                           bounds=dict(an.bounds), warnings=list(an.warnings), analysis=an)
+
+    def simulate(self, t_final: float | None = None, *, model: str = "true",
+                 mode: str = "sampled", adaptation: bool = True,
+                 noise: float | Sequence[float] | None = None, seed: int = 0,
+                 saturation: float | None = None, engine: str = "c") -> Simulation:
+        """The closed loop (`fxtgen simulate`): ``model`` "true" (the plant's true_dynamics,
+        if given) or "nominal"; sensor ``noise`` (std, one value or one per state, seeded by
+        ``seed``) and input ``saturation`` (|u| clipped) as in the robustness battery
+        (:class:`fxtgen.simulate.Conditions`); ``engine`` "c" (the generated C) or "casadi"."""
+        from .cli import prepare_spec
+        from .report import metrics
+        from .simulate import Conditions, simulate
+
+        if model not in ("true", "nominal"):
+            raise ValueError(f"model must be 'true' or 'nominal', not {model!r}")
+        if engine not in ("c", "casadi"):
+            raise ValueError(f"engine must be 'c' or 'casadi', not {engine!r}")
+        _, an, law = prepare_spec(self.spec, nominal=model == "nominal", adaptation=adaptation)
+        n = len(self.plant.states)
+        if noise is not None:
+            noise = tuple(float(v) for v in (noise if isinstance(noise, Sequence) else
+                                             [noise] * n))
+            if len(noise) != n:
+                raise ValueError(f"noise needs 1 or {n} values, not {len(noise)}")
+        conditions = Conditions(noise=noise, seed=seed, u_limit=saturation)
+        controller = None
+        if engine == "c":
+            from .binding_loader import build_temporary
+
+            controller = build_temporary(law, "double", self.source).Controller()
+        traj = simulate(law, t_final=t_final, mode=mode, bounds=an.bounds,
+                        controller=controller, conditions=conditions)
+        return Simulation(traj, metrics(traj))
+
+    def verify(self, precision: str = "double", points: int = 1000,
+               t_final: float | None = None, full: bool = False) -> Verification:
+        """The generated C against the numpy reference (`fxtgen verify`, docs/verification.md)."""
+        from .verify import verify
+
+        rows = verify(self.derive(), self.source, precision=precision, points=points,
+                      t_final=t_final, full=full)
+        return Verification(rows, all(r["pass"] for r in rows))
+
+    def robustness(self, cases: Sequence[str] | None = None, law: str = "fxt",
+                   margin: bool = False) -> dict:
+        """The robustness battery (`fxtgen robustness`, docs/robustness.md) for one law family
+        (``law``: "fxt", "blf"); its JSON-ready result. ``margin``: also the sample-time
+        margins (slow)."""
+        from .robustness import battery
+
+        return battery(self.spec, [law], self.source, cases=list(cases) if cases else None,
+                       margin=margin)
+
     def build(self, directory: str | Path = "generated", precision: str = "double",
               compile_lib: bool = True) -> Path:
         """Generate (and compile) the controller into ``directory/<name>/``."""
         from .codegen import Codegen, write_atomically
 
         law = self.derive()
-        return write_atomically(Codegen(law, precision, f"<python: {self.plant.name}>").render(),
+        return write_atomically(Codegen(law, precision, self.source).render(measure=compile_lib),
                                 Path(directory) / law.chain.name, compile_lib, law.chain.name)
+
+
+@dataclass(frozen=True)
+class CheckReport:
+    """:meth:`Controller.check`: the chain, the step table, the settling-time bounds
+    (paper eq. 63 and exact coupling; empty for an asymptotic law) and the warnings."""
+
+    name: str
+    states: tuple[str, ...]
+    input: str
+    law: str
+    N: int
+    mode: str
+    steps: list[dict]
+    bounds: dict[str, float]
+    warnings: list[str]
+    analysis: Analysis
+
+
+@dataclass(frozen=True)
+class Simulation:
+    """:meth:`Controller.simulate`: the trajectory and its metrics (fxtgen.report.metrics)."""
+
+    trajectory: Trajectory
+    metrics: dict
+
+
+@dataclass(frozen=True)
+class Verification:
+    """:meth:`Controller.verify`: one dict per check (check, max_error, tolerance, pass,
+    detail) and whether all passed."""
+
+    rows: list[dict]
+    passed: bool
+
+
+def step_rows(an: Analysis) -> list[dict]:
+    """One row per backstepping step: index, state, next, affine, g_range (min, max of g_i over
+    the box), z0 = z_i(0), kb, |z_i(0)| / kb_i."""
+    rows = []
+    for st, z0 in zip(an.chain.steps, an.z0, strict=True):
+        g = an.slopes[st.index - 1] if st.index <= len(an.slopes) else (1.0, 1.0)
+        rows.append({"index": st.index, "state": st.state, "next": st.next,
+                     "affine": st.affine, "g_range": (float(g[0]), float(g[1])),
+                     "z0": float(z0), "kb": float(st.kb), "z0_over_kb": abs(float(z0)) / st.kb})
+    return rows

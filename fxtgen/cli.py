@@ -17,12 +17,18 @@ from .laws import FAMILIES
 
 
 def prepare(spec_path: str, *, nominal: bool = False, adaptation: bool = True):
-    """Spec -> (spec, analysis, law) for a command; options change the chain, not the spec."""
-    from .analysis import analyze, check_chain
-    from .law import derive
+    """Spec file -> (spec, analysis, law) for a command (see :func:`prepare_spec`)."""
     from .spec import load_spec
 
     spec = load_spec(spec_path)
+    return prepare_spec(spec, nominal=nominal, adaptation=adaptation)
+
+
+def prepare_spec(spec, *, nominal: bool = False, adaptation: bool = True):
+    """Spec -> (spec, analysis, law); options change the chain, not the spec."""
+    from .analysis import analyze, check_chain
+    from .law import derive
+
     analysis = analyze(spec)
     chain = analysis.chain
     if nominal:
@@ -39,6 +45,8 @@ def prepare(spec_path: str, *, nominal: bool = False, adaptation: bool = True):
 
 
 def cmd_check(args) -> int:
+    from .api import step_rows
+
     _, an, law = prepare(args.spec)
     ch = an.chain
     print(f"{ch.name}: states {', '.join(ch.plant_states)}, input {ch.input}")
@@ -49,11 +57,11 @@ def cmd_check(args) -> int:
     print(f"chain length N = {ch.N}, input handling: {ch.mode} ({options})")
     print(f"{'step':>4} {'state':>8} {'next':>6} {'affine':>7} {'g range on box':>22} "
           f"{'z_i(0)':>12} {'kb_i':>10} {'|z|/kb':>7}")
-    for st, z0 in zip(ch.steps, an.z0, strict=True):
-        g = an.slopes[st.index - 1] if st.index <= len(an.slopes) else (1.0, 1.0)
-        print(f"{st.index:>4} {st.state:>8} {st.next:>6} {'yes' if st.affine else 'Newton':>7} "
-              f"{f'[{g[0]:.3g}, {g[1]:.3g}]':>22} {z0:>12.6g} {st.kb:>10.4g} "
-              f"{abs(z0) / st.kb:>7.3f}")
+    for r in step_rows(an):
+        g = r["g_range"]
+        print(f"{r['index']:>4} {r['state']:>8} {r['next']:>6} "
+              f"{'yes' if r['affine'] else 'Newton':>7} {f'[{g[0]:.3g}, {g[1]:.3g}]':>22} "
+              f"{r['z0']:>12.6g} {r['kb']:>10.4g} {r['z0_over_kb']:>7.3f}")
     if family.fixed_time:
         print(f"gains: p = {ch.p:.6g}, q = {ch.q:.6g} (0 < p < 1 < q); k, kp, kq, mu, rho, kb in "
               "range")
