@@ -10,11 +10,8 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
-import sys
 from dataclasses import replace
 from functools import cache
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,6 +21,7 @@ from specs import spec_text, write_spec
 from fxtgen.analysis import analyze
 from fxtgen.binding_loader import build_temporary
 from fxtgen.cases import DEFAULT_CASES, PRESETS
+from fxtgen.cli import main
 from fxtgen.errors import FxtError, SpecError
 from fxtgen.law import derive
 from fxtgen.margin import sample_time_margin, warning
@@ -33,7 +31,6 @@ from fxtgen.simulate import Conditions, plant_rk4, simulate
 from fxtgen.spec import spec_from_text
 from fxtgen.trajectory import Trajectory
 
-ROOT = Path(__file__).resolve().parent.parent
 T_FINAL = 1.0
 
 
@@ -261,6 +258,23 @@ def test_margin_warning():
                                                 "unstable": 0.01 / 16})
 
 
+def test_both_laws_side_by_side():
+    """--law both: the same cases for fxt and blf, each law through its own generated C; the
+    blf rows are the plain loops of the spec with controller.law: blf."""
+    spec = spec_from_text(tiny_text(cases=["true", "h5"]), "t.yaml")
+    kept = {}
+    result = battery(spec, ["fxt", "blf"], "t.yaml", margin=False,
+                     keep=lambda law, lab, tr: kept.__setitem__((law, lab), tr))
+    assert list(result["laws"]) == ["fxt", "blf"]
+    doc = tiny_doc()
+    doc["controller"] = {"law": "blf", "kb": doc["controller"]["kb"]}  # nn, adaptation: fxt's
+    ref = ideal(yaml.safe_dump(doc, sort_keys=False))
+    np.testing.assert_array_equal(kept[("blf", "true")].u, ref.u)
+    assert not np.array_equal(kept[("fxt", "true")].u, ref.u)
+    header = format_table(result).splitlines()[0]
+    assert header.endswith("laws: fxt | blf")
+
+
 def test_params_rows_without_parameters_are_skipped():
     text = spec_text("scalar1", t_final=0.2)
     spec = spec_from_text(text.replace("controller:", "robustness: {cases: [params+50, \"true\"]}"
@@ -270,21 +284,20 @@ def test_params_rows_without_parameters_are_skipped():
     assert rows[0]["completed"] is None and rows[1]["completed"]
 
 
-def test_cli_check_reports_the_margin(tmp_path):
+def test_cli_check_reports_the_margin(tmp_path, capsys):
     text = spec_text("scalar1", t_final=2.0, k=20, kp=10, kq=10, sample_time=0.02)
-    out = subprocess.run([sys.executable, "-m", "fxtgen.cli", "check",
-                          str(write_spec(tmp_path, text))], capture_output=True, text=True,
-                         cwd=ROOT, timeout=120)
-    assert out.returncode == 0, out.stderr
+    assert main(["check", str(write_spec(tmp_path, text))]) == 0
+    out = capsys.readouterr()
     _, m = margin_case()
     assert f"sample-time margin, nominal loop: stable up to {m['stable'] * 1e3:.4g} ms" \
-        in out.stdout
-    assert "margin (nominal loop): h = 20 ms: stable" in out.stderr
+        in out.out
+    assert "margin (nominal loop): h = 20 ms: stable" in out.err
 
 
 def test_law_selection():
     spec = spec_from_text(tiny_text(), "t.yaml")
     assert law_spec(spec, "fxt") is spec
+    assert law_spec(spec, "blf").controller["law"] == "blf"
     with pytest.raises(FxtError, match="law 'nonexistent' is not available"):
         law_spec(spec, "nonexistent")
 
@@ -307,22 +320,18 @@ def test_robustness_section_errors():
                           "t.yaml").robustness.cases == (PRESETS["true"], PRESETS["h5"])
 
 
-def test_cli_robustness_files(tmp_path):
+def test_cli_robustness_files(tmp_path, capsys):
     path = write_spec(tmp_path, tiny_text(), "tiny.yaml")
-    out = subprocess.run([sys.executable, "-m", "fxtgen.cli", "robustness", str(path),
-                          "--cases", "true,sat-lo", "--no-margin", "--json",
-                          str(tmp_path / "r.json"), "--csv-dir", str(tmp_path / "csv"),
-                          "--plot", str(tmp_path / "png")], capture_output=True, text=True,
-                         cwd=ROOT, timeout=120)
-    assert out.returncode == 0, out.stderr
-    assert "robustness: fxt true (1/2)" in out.stderr
+    assert main(["robustness", str(path), "--cases", "true,sat-lo", "--no-margin", "--json",
+                 str(tmp_path / "r.json"), "--markdown", str(tmp_path / "r.md"), "--csv-dir",
+                 str(tmp_path / "csv"), "--plot", str(tmp_path / "png")]) == 0
+    assert "robustness: fxt true (1/2)" in capsys.readouterr().err
     data = json.loads((tmp_path / "r.json").read_text())
     assert [r["case"] for r in data["laws"]["fxt"]["rows"]] == ["true", "sat-lo"]
+    assert (tmp_path / "r.md").read_text().startswith("| case | done | held |")
     assert sorted(p.name for p in (tmp_path / "csv").iterdir()) == ["fxt_sat-lo.csv",
                                                                      "fxt_true.csv"]
     assert sorted(p.name for p in (tmp_path / "png").iterdir()) == ["sat-lo.png", "true.png"]
-    bad = subprocess.run([sys.executable, "-m", "fxtgen.cli", "robustness", str(path),
-                          "--cases", "nope"], capture_output=True, text=True, cwd=ROOT,
-                         timeout=120)
-    assert bad.returncode == 1 and "Traceback" not in bad.stderr
-    assert "error: unknown case nope" in bad.stderr
+    assert main(["robustness", str(path), "--cases", "nope"]) == 1
+    err = capsys.readouterr().err
+    assert "error: unknown case nope" in err and "Traceback" not in err
