@@ -23,7 +23,7 @@ controller:
   kb: [1.0, 1.5, 6]
   input: auto
   nn: {nodes: 5, width: 1.0}
-  adaptation: {mu: 10, rho_p: 0.001, rho_q: 0.001, eps: 0.01, ramp: 2, theta0: 0}
+  adaptation: {mu: 10, rho_p: 0.003, rho_q: 0.003, eps: 0.01, ramp: 2, theta0: 0}
   sample_time: 0.001
 actuator: {max: 10}  # |u| <= 10 in the C (the box's u range), anti-windup while limited
 simulation: {t_final: 20}

@@ -30,7 +30,7 @@ controller:
   robust: tanh
   nonsingular: {eps: 0.05}
   nn: {nodes: 5, width: 1.0}
-  adaptation: {mu: 10, rho_p: 0.001, rho_q: 0.001, eps: 0.01, ramp: 2, theta0: 0}
+  adaptation: {mu: 10, rho_p: 0.003, rho_q: 0.003, eps: 0.01, ramp: 2, theta0: 0}
   input: auto
   sample_time: 0.001
 simulation: {t_final: 20}

@@ -31,7 +31,7 @@ controller:
   robust: tanh
   nonsingular: {eps: 0.05}
   nn: {nodes: 5, width: 0.5}
-  adaptation: {mu: 10, rho_p: 0.001, rho_q: 0.001, eps: 0.01, ramp: 2, theta0: 0}
+  adaptation: {mu: 10, rho_p: 0.003, rho_q: 0.003, eps: 0.01, ramp: 2, theta0: 0}
   sample_time: 0.001
   blf: {k: 10}
 actuator: {max: 5}   # |u| <= 5 in the C (the box's u range), anti-windup while limited

@@ -225,7 +225,8 @@ def analyze(spec: Spec) -> Analysis:
         filter_omega=float(ctl["filter_omega"]), filter_damping=float(ctl["filter_damping"]),
         box=dict(spec.box), law=ctl["law"],
         fallback=None if ctl["fallback"] == "hold" else float(ctl["fallback"]),
-        u_max=spec.actuator.get("max"), u_rate=spec.actuator.get("rate"))
+        u_max=spec.actuator.get("max"), u_rate=spec.actuator.get("rate"),
+        **_transition(spec, float(ctl["transition"])))
     if chain.u_max is not None and chain.extended and not abs(chain.u0) <= chain.u_max:
         raise SpecError(_where(spec, "controller.u0"),
                         f"u0 = {chain.u0:g} is outside the actuator limit |u| <= {chain.u_max:g}")
@@ -283,6 +284,19 @@ def _z_sequence(law, s: np.ndarray) -> np.ndarray:
     if status != 0:
         return np.concatenate([zpart, np.full(law.N - zpart.size, np.nan)])
     return law.split_output(law.output(s, a, m))["z"]
+
+
+def _transition(spec: Spec, duration: float) -> dict[str, float]:
+    """The smooth start (docs/control-law.md section 2): the chain tracks
+    y_d + (1 - R(t/T)) (x_1(0) - y_d(0)), so z_1(0) = 0. Off for `reference: input` (y_d(0) is
+    not known before run time) and when the start is already on the reference."""
+    from .reference import eval_float
+
+    if spec.reference is None or duration == 0.0:
+        return {"transition": 0.0, "transition_offset": 0.0}
+    offset = float(spec.initial_state[0]) - eval_float(spec.reference,
+                                                        {"t": 0.0, **spec.parameters})
+    return {"transition": duration if offset != 0.0 else 0.0, "transition_offset": offset}
 
 
 def steady_state_need(law, count: int = 401) -> float | None:

@@ -394,6 +394,10 @@ def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, s, a,
     if chain.reference is not None:
         yd = J.interpret(ca.Function("yd", [t], [ca.densify(to_sx(chain.reference, {"t": t}))]),
                          [ts])[0]
+        if chain.transition > 0.0:      # smooth start: blend from x_1(0) into y_d over T
+            from .laws.fxt import ramp
+
+            yd = yd + (1.0 - ramp(ts, chain.transition)) * chain.transition_offset
     else:
         flows = [J.Flow(yd_in[k], f"yd{k}") for k in range(N + 1)]
         for k in range(N):

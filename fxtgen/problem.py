@@ -125,6 +125,8 @@ class Chain:
     fallback: float | None = None          # clipping margin delta of the fallback, None: hold
     u_max: float | None = None             # actuator: |u| <= u_max (None: no limit)
     u_rate: float | None = None            # actuator: |du/dt| <= u_rate (None: no limit)
+    transition: float = 0.0                # smooth start: blend duration T (0: off)
+    transition_offset: float = 0.0         # x_1(0) - y_d(0), blended out over T
 
     @property
     def N(self) -> int:

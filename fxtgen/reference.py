@@ -818,10 +818,17 @@ class Reference:
             return Series(yd / np.array([math.factorial(k) for k in range(n)], dtype=float))
         env = {"t": Series.variable(t, n)}
         out = _as_series(self._yd(env), env)
-        return out if len(out) == n else Series.constant(float(out.co[0]), n)
+        out = out if len(out) == n else Series.constant(float(out.co[0]), n)
+        ch = self.chain
+        if ch.transition > 0.0:  # smooth start: y_d + (1 - R(t/T)) (x_1(0) - y_d(0))
+            from .laws.fxt_reference import ramp_series
+
+            out = out + (1.0 - ramp_series(env["t"], ch.transition)) * ch.transition_offset
+        return out
 
     def yd_derivatives(self, t: float) -> np.ndarray:
-        """y_d(t), y_d'(t), .., y_d^(N)(t) from the reference expression."""
+        """y_d(t), y_d'(t), .., y_d^(N)(t) of the reference the chain tracks (the expression,
+        blended from x_1(0) over the transition)."""
         if self.chain.reference is None:
             raise ValueError("reference: the chain has `reference: input`")
         with np.errstate(all="ignore"):

@@ -116,8 +116,8 @@ _CONTROLLER: dict[str, object] = {
     },
     "adaptation": {
         "mu": ("mu", _pos(10.0)),
-        "rho_p": ("rho_p", _pos(0.001)),
-        "rho_q": ("rho_q", _pos(0.001)),
+        "rho_p": ("rho_p", _pos(0.003)),
+        "rho_q": ("rho_q", _pos(0.003)),
         "eps": ("eps", _pos(0.01)),
         "a": ("a", _pos(1.0)),
         "ramp": ("ramp", _Num(2.0, lo=0.0, lo_open=False, cap=limits.GAIN)),
@@ -136,6 +136,7 @@ _CONTROLLER: dict[str, object] = {
         "damping": ("filter_damping", _pos(0.9)),
     },
     "fallback": ("fallback", _Num(0.1, lo=0.0, hi=1.0, words=("hold",))),
+    "transition": ("transition", _Num(2.0, lo=0.0, lo_open=False)),
     "quad_nodes": ("quad_nodes", _Num(4, lo=1.0, hi=10.0, lo_open=False, hi_open=False,
                                       integer=True)),
     "blf": {  # the gains of law blf (kept apart from fxt's, so one spec serves both laws)
@@ -147,7 +148,7 @@ CONTROLLER_KEYS = ("law", "p", "q", "k", "kp", "kq", "kb", "kb_floor", "coupling
                    "robust", "nonsingular_eps", "nodes", "width", "centres", "mu", "rho_p",
                    "rho_q", "eps", "a", "ramp", "theta0", "input_mode", "sample_time", "u0",
                    "newton_max_iter", "newton_tol", "filter_omega", "filter_damping",
-                   "quad_nodes", "fallback", "blf_k")
+                   "quad_nodes", "fallback", "blf_k", "transition")
 #: actuator: section (docs/spec.md): magnitude and rate limits known to the law
 _ACTUATOR = {"max": _pos(None), "rate": _pos(None)}
 _SIMULATION = {"t_final": _pos(20.0), "mode": _Choice("sampled", ("sampled",

@@ -69,9 +69,11 @@ def test_limits_hold_in_c(case, precision):
 
 
 def test_check_reports_feasibility():
+    from dataclasses import replace
+
     from fxtgen.analysis import steady_state_need
 
-    chain = _chain("affine2", {"max": 1.5})
+    chain = replace(_chain("affine2", {"max": 1.5}), transition=0.0)  # y_r = y_d = sin t
     need = steady_state_need(derive(chain))
     # affine2 tracking sin t with x1 = sin t, x2 = cos t - 0.3 sin(sin t):
     # u = (x2' - x1 x2) / (2 + cos x1) along the exact trajectory

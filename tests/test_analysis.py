@@ -125,8 +125,8 @@ def test_slopes_reported():
 
 # ------------------------------------------------------------------------ feasibility / kb
 def test_infeasible_start_fixed_kb():
-    text = plant(kb="[0.15, 5, 50]").replace("initial_state: [0.2, 0, 0]",
-                                              "initial_state: [0.3, 0, 0]")
+    text = plant(kb="[0.15, 5, 50]", extra="  transition: 0\n").replace(
+        "initial_state: [0.2, 0, 0]", "initial_state: [0.3, 0, 0]")
     err = error_of(text)
     assert err.where.key == "controller.kb"
     assert err.where.line == line_of(text, "kb: [0.15")
@@ -325,7 +325,8 @@ def test_cli_check_bad_spec(tmp_path):
 
 
 def test_cli_check_infeasible_and_entry_point(tmp_path):
-    path = write_spec(tmp_path, plant(kb="[0.1, 5, 50]"), "infeasible.yaml")
+    path = write_spec(tmp_path, plant(kb="[0.1, 5, 50]", extra="  transition: 0\n"),
+                      "infeasible.yaml")
     exe = Path(sys.executable).with_name("fxtgen")
     cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "fxtgen.cli"]
     out = subprocess.run(cmd + ["check", "--no-margin", str(path)], capture_output=True, text=True,

@@ -26,9 +26,11 @@ NAMES = ["paper_example_a", "robot_link", "nonaffine_benchmark"]
 
 
 @cache
-def setup(name: str, nominal: bool, adaptation: bool = True):
+def setup(name: str, nominal: bool, adaptation: bool = True, smooth_start: bool = True):
     an = analyze(load_spec(EXAMPLES / f"{name}.yaml"))
     chain = an.chain
+    if not smooth_start:  # the paper's setting: the chain tracks y_d from the first sample
+        chain = replace(chain, transition=0.0, transition_offset=0.0)
     if nominal:
         chain = replace(chain, plant=chain.nominal)
     if not adaptation:
@@ -38,18 +40,25 @@ def setup(name: str, nominal: bool, adaptation: bool = True):
 
 
 @cache
-def run(name: str, nominal: bool, adaptation: bool = True, t_final: float = 20.0):
-    an, law, binding = setup(name, nominal, adaptation)
+def run(name: str, nominal: bool, adaptation: bool = True, t_final: float = 20.0,
+        smooth_start: bool = True):
+    an, law, binding = setup(name, nominal, adaptation, smooth_start)
     return simulate(law, t_final=t_final, controller=binding.Controller(), bounds=an.bounds)
 
 
 @pytest.mark.parametrize("name", NAMES)
 def test_nominal_tracking_constraints_and_settling(name):
+    """Default (smooth start): tracks y_d after 5 s within the constraints. Fixed-time
+    settling below the bound is the paper's claim for tracking y_d from the first sample, so
+    it is measured with `transition: 0` (with the smooth start the chain settles onto the
+    blended reference, which reaches y_d at T = 2 s)."""
     traj = run(name, nominal=True)
     assert traj.message is None
     m = metrics(traj)
     assert m["max_abs_error_after"]["5"] < 1e-3
     assert max(m["max_z_over_kb"]) < 1.0
+    traj = run(name, nominal=True, smooth_start=False)
+    assert traj.message is None
     ts = settling_time(traj)
     assert ts is not None and 0 < ts < traj.bounds["exact"] < traj.bounds["paper"]
     # fixed time: far below the bound (trials: 0.65-0.8 s)
@@ -104,10 +113,17 @@ def test_continuous_mode_is_the_limit_of_sampled():
 
 
 def test_constraint_violation_stops_with_message():
-    """A start outside the constraint set of a tightened kb_2 stops the run with a message."""
+    """A start outside the constraint set of a tightened kb_2: with `fallback: hold` the run
+    stops with a message; with the default fallback it goes on (message noting the violation)
+    and comes back inside."""
     an, law, binding = setup("robot_link", nominal=True)
     tight = replace(an.chain, steps=(an.chain.steps[0], replace(an.chain.steps[1], kb=0.0999)))
+    hold = derive(replace(tight, fallback=None))
+    traj = simulate(hold, t_final=1.0, controller=build_temporary(hold).Controller())
+    assert traj.message is not None and "t = 0.0000 s" in traj.message
+    assert "constraint" in traj.message and traj.t.size == 0
     law = derive(tight)
     traj = simulate(law, t_final=1.0, controller=build_temporary(law).Controller())
     assert traj.message is not None and "t = 0.0000 s" in traj.message
-    assert "constraint" in traj.message and traj.t.size == 0
+    assert "fallback" in traj.message and traj.t.size == 1001
+    assert traj.status[0] == 2 and traj.status[-1] == 0

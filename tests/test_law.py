@@ -144,7 +144,7 @@ OPTIONS = {
     "robust-sign-filter": ("nonaffine2", {"robust": "sign", "compensation": "filter",
                                           "input": "invert"}),
     "robust-sign-N1-model": ("scalar1", {"robust": "sign", "compensation": "model"}),
-    "nonsingular-none": ("mixed3", {"nonsingular": "none"}),
+    "nonsingular-none": ("mixed3", {"nonsingular": "none", "transition": 0}),
     "nonsingular-patched": ("mixed3", {"nonsingular": {"eps": 0.3}}),
     "input-invert": ("nonaffine2", {"input": "invert"}),
     "input-extend": ("nonaffine2", {"input": "extend"}),
