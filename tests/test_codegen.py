@@ -27,7 +27,7 @@ from fxtgen.cli import prepare
 from fxtgen.codegen import Codegen, write_atomically
 
 ROOT = Path(__file__).resolve().parent.parent
-EXAMPLES = ("paper_example_a", "robot_link", "nonaffine_benchmark")
+EXAMPLES = ("paper_example_a", "robot_link", "nonaffine_benchmark", "robot_link_blf")
 PRECISIONS = ("double", "float")
 COMPILERS = ("gcc", "clang")
 STRICT = ["-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror", "-Wconversion", "-Wshadow"]
@@ -443,7 +443,10 @@ def test_binding_standalone_without_fxtgen(example, built, tmp_path):
     assert any(u != 0.0 for u in res["us"])
     expected0 = [s.theta0 for s in ch.steps]
     assert res["theta0"] == pytest.approx(expected0, abs=0)
-    assert res["moved"] != res["theta0"], "theta did not adapt: reset check would be vacuous"
+    if ch.law == "blf":  # theta' = 0 (docs/control-law.md section 8): theta never moves
+        assert res["moved"] == res["theta0"]
+    else:
+        assert res["moved"] != res["theta0"], "theta did not adapt: reset check would be vacuous"
     assert res["after_reset"] == pytest.approx(expected0, abs=0)
     assert res["status"] == OK
     assert res["last_u"] == (ch.u0 if ch.extended else 0.0)

@@ -34,7 +34,7 @@ from fxtgen.codegen import Codegen
 
 ROOT = Path(__file__).resolve().parent.parent
 FUZZ = ROOT / "tests" / "fuzz"
-EXAMPLES = ("paper_example_a", "robot_link", "nonaffine_benchmark")
+EXAMPLES = ("paper_example_a", "robot_link", "nonaffine_benchmark", "robot_link_blf")
 PRECISIONS = ("double", "float")
 SANITIZE = ["-fsanitize=address,undefined", "-fno-sanitize-recover=all",
             "-fno-omit-frame-pointer"]
