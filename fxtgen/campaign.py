@@ -297,14 +297,20 @@ def read_results(directory: Path) -> dict[str, np.ndarray]:
     return out
 
 
-def write_campaign(directory: Path, files: dict[str, bytes]) -> Path:
-    """Replace ``directory`` by one holding ``files``, atomically; refuses a directory that
-    is not empty and was not written by `fxtgen campaign` (no campaign.json)."""
+def check_out(directory: Path) -> None:
+    """FxtError unless ``directory`` is absent, empty or an earlier campaign's."""
     directory = Path(directory)
     if directory.exists() and (not directory.is_dir() or (
             any(directory.iterdir()) and not (directory / "campaign.json").exists())):
         raise FxtError(f"{directory} exists and is not a campaign directory: refusing to "
                        f"overwrite it (choose another --out)")
+
+
+def write_campaign(directory: Path, files: dict[str, bytes]) -> Path:
+    """Replace ``directory`` by one holding ``files``, atomically; refuses a directory that
+    is not empty and was not written by `fxtgen campaign` (no campaign.json)."""
+    directory = Path(directory)
+    check_out(directory)
     directory.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=directory.parent))
     old = directory.with_name(f".{directory.name}.old")
@@ -461,13 +467,12 @@ def campaign_command(args) -> int:
     cfg = Campaign.from_spec(spec, samples=args.samples, seed=args.seed, vary=args.vary,
                              model=args.model, t_final=args.t_final, substeps=args.substeps,
                              chunk=args.chunk)
-    if args.workers is not None and args.workers < 0:
-        raise FxtError(f"--workers {args.workers}: must be >= 0")
+    out = Path(args.out or f"{spec.name}-campaign")
+    check_out(out)
     engine = _engine(spec, law, args.spec)
     t_final = cfg.t_final if cfg.t_final is not None else law.chain.t_final
     cols, timing = run(engine, cfg, workers=args.workers, scheduler=args.scheduler)
     summary = summarize(cols, t_final)
-    out = Path(args.out or f"{spec.name}-campaign")
     write_campaign(out, campaign_files(spec, cfg, cols, summary, t_final))
     print(format_summary(summary, timing))
     print(f"wrote {out}/ ({next(n for n in RESULTS if (out / n).exists())}, summary.json, "

@@ -137,7 +137,7 @@ def test_summary_quantiles_and_worst():
     json.dumps(s, allow_nan=False)
 
 
-def test_campaign_replay_and_csv_fallback(spec_file, tmp_path, capsys, monkeypatch):
+def test_campaign_replay_and_csv_fallback(engine, spec_file, tmp_path, capsys, monkeypatch):
     out = tmp_path / "run"
     assert main(["campaign", str(spec_file), "--workers", "0", "--out", str(out),
                  "--plot", str(tmp_path / "plots")]) == 0
@@ -158,7 +158,10 @@ def test_campaign_replay_and_csv_fallback(spec_file, tmp_path, capsys, monkeypat
     # without pyarrow: CSV, read back to the same columns, replayable too
     monkeypatch.setattr(C, "_have_pyarrow", lambda: False)
     out2 = tmp_path / "run_csv"
-    assert main(["campaign", str(spec_file), "--workers", "0", "--out", str(out2)]) == 0
+    meta = json.loads((out / "campaign.json").read_text())
+    spec, eng = engine
+    C.write_campaign(out2, C.campaign_files(spec, C.Campaign.from_spec(spec), cols, summary,
+                                            meta["t_final"]))
     assert (out2 / "results.csv").exists() and not (out2 / "results.parquet").exists()
     cols2 = C.read_results(out2)
     for key, v in cols.items():
