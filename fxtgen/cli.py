@@ -14,6 +14,7 @@ import numpy as np
 from . import __version__, progress
 from .errors import FxtError, SpecError
 from .laws import FAMILIES
+from .report import OUTPUT_TOL
 
 
 def prepare(spec_path: str, *, nominal: bool = False, adaptation: bool = True):
@@ -126,7 +127,7 @@ def _print_actuator(ch, law) -> None:
 
 
 def cmd_simulate(args) -> int:
-    from .report import format_metrics, metrics, write_csv, write_json
+    from .report import box_warnings, format_metrics, metrics, write_csv, write_json
     from .simulate import simulate
 
     if args.scenario:
@@ -143,8 +144,10 @@ def cmd_simulate(args) -> int:
             controller = build_temporary(law, "double", Path(args.spec).name).Controller()
         traj = simulate(law, t_final=args.t_final, mode=args.mode, bounds=an.bounds,
                         controller=controller)
-    m = metrics(traj)
+    m = metrics(traj, args.output_tol)
     print(format_metrics(m))
+    for w in box_warnings(m):
+        print(f"fxtgen: warning: {w}", file=sys.stderr)
     if args.csv:
         write_csv(traj, args.csv)
     if args.json:
@@ -152,7 +155,7 @@ def cmd_simulate(args) -> int:
     if args.plot:
         from .plots import plot_trajectory
 
-        for p in plot_trajectory(traj, args.plot):
+        for p in plot_trajectory(traj, args.plot, args.output_tol):
             print(f"wrote {p}")
     if traj.message:
         print(f"error: {traj.message}", file=sys.stderr)
@@ -332,6 +335,14 @@ def _seconds(text: str) -> float:
     return value
 
 
+def _positive(text: str) -> float:
+    """A command-line tolerance: a finite number > 0."""
+    value = float(text) if re.fullmatch(r"[-+0-9.eE]+", text.strip()) else math.nan
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return value
+
+
 def _count(text: str) -> int:
     """A command-line count: an integer in 1..1e6."""
     if not re.fullmatch(r"\s*\+?[0-9]+\s*", text) or not 1 <= int(text) <= 1_000_000:
@@ -374,6 +385,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--csv", metavar="FILE",
                    help="write the trajectory (t, y, y_d, x, u, z, zeta, theta per sample)")
     p.add_argument("--json", metavar="FILE", help="write the metrics as JSON")
+    p.add_argument("--output-tol", type=_positive, default=OUTPUT_TOL, metavar="TOL",
+                   help="output settling time: |y - y_d| < TOL from then on (default "
+                        f"{OUTPUT_TOL:g}, units of y)")
     p.add_argument("--plot", metavar="DIR", help="write the paper-style figures (PNG) into DIR")
     p.add_argument("--scenario", metavar="DIR:K",
                    help="replay scenario K of the campaign in DIR exactly (C simulator)")

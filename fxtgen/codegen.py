@@ -32,6 +32,7 @@ from .errors import FxtError
 from .expr import to_text
 from .law import NEWTON_FAIL, Law
 from .laws import FAMILIES
+from .report import current_umask as _umask
 from .templating import environment
 
 #: Newton tolerances (stop, fail) of float builds: double's 1e-12 is below float resolution.
@@ -221,12 +222,6 @@ def compile_shared(directory: Path, name: str, cc: str | None = None,
     if proc.returncode != 0:
         raise BuildError(f"compiling {name}.c failed ({' '.join(cmd)}):\n{proc.stderr}")
     return lib
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
 
 
 #: Prefix of a build's temporary folder next to its target: ``.<name>.tmp-XXXXXXXX``.

@@ -20,7 +20,7 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from .report import atomic_write, settling_time
+from .report import OUTPUT_TOL, atomic_write, output_settling_time, settling_time
 from .trajectory import Trajectory
 
 DPI = 120
@@ -78,12 +78,13 @@ def _finish(fig: Figure, axes, title: str, *, xlabel_all: bool = False) -> None:
     fig.tight_layout()
 
 
-def _mark_settling(ax, ts: float | None) -> None:
+def _mark_settling(ax, ts: float | None, label: str = "zeta settled",
+                   color: str = "0.4") -> None:
     if ts is not None:
-        ax.axvline(ts, color="0.4", lw=0.8, ls=":")
+        ax.axvline(ts, color=color, lw=0.8, ls=":", label=f"{label} ({ts:.3g} s)")
 
 
-def plot_output(traj: Trajectory, path: Path) -> Path:
+def plot_output(traj: Trajectory, path: Path, output_tol: float = OUTPUT_TOL) -> Path:
     t = _finite(traj.t)
     y, yd = _finite(traj.y), _finite(traj.yd)
     fig, axes = _figure(2)
@@ -100,7 +101,11 @@ def plot_output(traj: Trajectory, path: Path) -> Path:
     else:  # identically zero (or nothing finite): a log axis has nothing to show
         ax.plot(t, e, color="C3")
     ax.set_ylabel("$|y - y_d|$")
-    _mark_settling(ax, settling_time(traj))
+    ax.axhline(output_tol, color="C2", lw=0.8, ls="--", label=f"tolerance {output_tol:g}")
+    _mark_settling(ax, output_settling_time(traj, output_tol),
+                   rf"output settled, $|y - y_d| < {output_tol:g}$", "C2")
+    _mark_settling(ax, settling_time(traj), rf"zeta settled, all $|\zeta_i| < {traj.settle_eps:g}$")
+    ax.legend(loc="upper right", fontsize="small")
     title = f"{traj.name}: output tracking"
     if traj.message:
         title += f"\n{traj.message}"
@@ -122,6 +127,8 @@ def plot_homeomorphism(traj: Trajectory, path: Path) -> Path:
             ax.axhline(s * traj.settle_eps, color="0.5", lw=0.8, ls=":")
         _mark_settling(ax, ts)
         ax.set_ylabel(rf"$\zeta_{{{i + 1}}}$")
+        if i == 0 and ts is not None:
+            ax.legend(loc="upper right", fontsize="small")
         ax = axes[i, 1]
         ax.plot(t, z[:, i], color="C1")
         for s in (1, -1):
@@ -142,7 +149,14 @@ def plot_states(traj: Trajectory, path: Path) -> Path:
         ax.plot(t, x[:, j], color=f"C{j % 10}")
         name = traj.state_names[j] if j < len(traj.state_names) else f"x{j + 1}"
         ax.set_ylabel(_mathname(name))
-    _finish(fig, axes, f"{traj.name}: plant states")
+        if name in traj.box:
+            lo, hi = traj.box[name]
+            for v in (lo, hi):
+                ax.axhline(v, color="C3", lw=1.0, ls="--")
+            if not np.all((x[:, j] >= lo) & (x[:, j] <= hi)):
+                ax.set_title(f"{name} leaves the box [{lo:g}, {hi:g}]", color="C3",
+                             fontsize="small")
+    _finish(fig, axes, f"{traj.name}: plant states (dashed: the spec's box)")
     return _save(fig, path)
 
 
@@ -178,13 +192,14 @@ def plot_theta(traj: Trajectory, path: Path) -> Path:
     return _save(fig, path)
 
 
-def plot_trajectory(traj: Trajectory, outdir: str | os.PathLike) -> list[Path]:
+def plot_trajectory(traj: Trajectory, outdir: str | os.PathLike,
+                    output_tol: float = OUTPUT_TOL) -> list[Path]:
     """Write the five figures of a run into ``outdir`` (created if missing); returns their
     paths in the order of ``FIGURE_NAMES``."""
     outdir = Path(outdir)
     with matplotlib.style.context("default"):
         return [
-            plot_output(traj, outdir / "output.png"),
+            plot_output(traj, outdir / "output.png", output_tol),
             plot_homeomorphism(traj, outdir / "homeomorphism.png"),
             plot_states(traj, outdir / "states.png"),
             plot_control(traj, outdir / "control.png"),

@@ -20,6 +20,8 @@ from .trajectory import Trajectory
 
 #: the times T (s) for ``max_abs_error_after``: max |y - y_d| over t >= T
 ERROR_AFTER_TIMES = (1.0, 2.0, 5.0, 10.0)
+#: default tolerance of the output settling time: |y - y_d| < OUTPUT_TOL (units of y)
+OUTPUT_TOL = 1e-3
 
 
 # ---------------------------------------------------------------------------------------------
@@ -72,6 +74,46 @@ def settling_time(traj: Trajectory) -> float | None:
     return float(t[bad[-1] + 1])
 
 
+def output_settling_time(traj: Trajectory, tol: float = OUTPUT_TOL) -> float | None:
+    """First sample time after which |y - y_d| < ``tol`` for the rest of the run (t[0] if from
+    the start, None if the last sample is not below or there are no samples): what "settled"
+    means for the output, unlike :func:`settling_time`, which is about every zeta_i."""
+    t = np.asarray(traj.t, dtype=float)
+    if t.size == 0:
+        return None
+    below = np.abs(np.asarray(traj.y, float) - np.asarray(traj.yd, float)) < tol  # NaN: False
+    if not below[-1]:
+        return None
+    bad = np.flatnonzero(~below)
+    return float(t[0]) if bad.size == 0 else float(t[bad[-1] + 1])
+
+
+def box_exits(traj: Trajectory) -> list[dict]:
+    """The states that left the spec's box: name, box, first time outside, extreme value."""
+    out = []
+    x = _2d(traj.x)
+    t = np.asarray(traj.t, dtype=float)
+    for j, name in enumerate(traj.state_names):
+        if name not in traj.box or j >= x.shape[1]:
+            continue
+        lo, hi = traj.box[name]
+        outside = ~((x[:, j] >= lo) & (x[:, j] <= hi))
+        if np.any(outside):
+            k = int(np.argmax(outside))
+            worst = x[outside, j]
+            extreme = worst[np.argmax(np.abs(worst))] if np.all(np.isfinite(worst)) else math.nan
+            out.append({"state": name, "box": [float(lo), float(hi)], "first_t": float(t[k]),
+                        "extreme": _float(extreme)})
+    return out
+
+
+def box_warnings(m: dict) -> list[str]:
+    """One line per state of a :func:`metrics` dict that left the box."""
+    return [f"{e['state']} left the box [{e['box'][0]:g}, {e['box'][1]:g}] at t = "
+            f"{e['first_t']:.4g} s (extreme {_fmt(e['extreme'])}): the controller's feasibility "
+            "and g_i checks (fxtgen check) covered the box only" for e in m.get("box_exits", [])]
+
+
 def max_abs_error_window(traj: Trajectory, t0: float, t1: float = math.inf) -> float | None:
     """max |y - y_d| over the samples with t0 <= t <= t1; None when there are none (or the
     error is non-finite there)."""
@@ -116,15 +158,19 @@ def _settled_within(measured: float | None, bound, completed: bool) -> bool | No
     return measured is not None and measured <= b
 
 
-def metrics(traj: Trajectory) -> dict:
+def metrics(traj: Trajectory, output_tol: float = OUTPUT_TOL) -> dict:
     """The run's figures of merit as a JSON-ready dict (see module docstring).
 
     Keys: ``name``, ``settle_eps``, ``t_final`` (last sample time reached), ``completed``,
     ``message``, ``max_abs_error_after`` ({"1", "2", "5", "10"} -> max |y - y_d| over t >= T,
     None when the run ends before T), ``max_z_over_kb`` (per step, max over time of
-    |z_i|/kb_i), ``settling_time`` (measured, :func:`settling_time`), ``settling_bounds``
-    (``traj.bounds``), ``settled_within_bound`` (per bound: measured <= bound, None when the
-    run stopped early or the bound is not finite), ``peak_abs_u``, ``peak_abs_u_after_1s``.
+    |z_i|/kb_i), ``output_settling_time`` (|y - y_d| < ``output_tol`` from then on,
+    :func:`output_settling_time`) with ``output_tol``, ``zeta_settling_time`` (every |zeta_i|
+    < settle_eps from then on, :func:`settling_time`; also under its old key
+    ``settling_time``), ``settling_bounds`` (``traj.bounds``: bounds on the zeta settling
+    time), ``settled_within_bound`` (per bound: zeta settling time <= bound, None when the run
+    stopped early or the bound is not finite), ``box_exits`` (:func:`box_exits`),
+    ``peak_abs_u``, ``peak_abs_u_after_1s``.
     """
     t = np.asarray(traj.t, dtype=float)
     t_end = float(t[-1]) if t.size else None
@@ -146,12 +192,16 @@ def metrics(traj: Trajectory) -> dict:
         "message": None if traj.message is None else str(traj.message),
         "max_abs_error_after": err_after,
         "max_z_over_kb": z_over_kb,
+        "output_tol": float(output_tol),
+        "output_settling_time": output_settling_time(traj, output_tol),
+        "zeta_settling_time": ts,
         "settling_time": ts,
         "settling_bounds": {str(k): _float(v) for k, v in traj.bounds.items()},
         "settled_within_bound": {str(k): _settled_within(ts, v, completed)
                                  for k, v in traj.bounds.items()},
         "peak_abs_u": _max_abs(u),
         "peak_abs_u_after_1s": _max_abs(u[t >= 1.0]) if u.size else None,
+        "box_exits": box_exits(traj),
     }
 
 
@@ -174,15 +224,19 @@ def format_metrics(m: dict) -> str:
     rows.append(("completed", _fmt(m.get("completed"))))
     if m.get("message"):
         rows.append(("message", str(m["message"])))
+    if "output_settling_time" in m:
+        ts = m["output_settling_time"]
+        rows.append((f"output settled (s), |y - y_d| < {m['output_tol']:g}",
+                     "not settled" if ts is None else _fmt(ts)))
     eps = m.get("settle_eps")
-    label = "settling time (s)" if eps is None else f"settling time (s), eps={eps:g}"
-    ts = m.get("settling_time")
+    label = "zeta settled (s)" if eps is None else f"zeta settled (s), all |zeta_i| < {eps:g}"
+    ts = m.get("zeta_settling_time", m.get("settling_time"))
     rows.append((label, "not settled" if ts is None else _fmt(ts)))
     within = m.get("settled_within_bound", {})
     for k, b in sorted(m.get("settling_bounds", {}).items()):
         ok = within.get(k)
         flag = "" if ok is None else ("  (met)" if ok else "  (NOT met)")
-        rows.append((f"  bound {k} (s)", _fmt(b) + flag))
+        rows.append((f"  bound {k} on zeta settling (s)", _fmt(b) + flag))
     for k, v in m.get("max_abs_error_after", {}).items():
         rows.append((f"max |y - y_d|, t >= {k} s", _fmt(v)))
     for i, v in enumerate(m.get("max_z_over_kb", []), start=1):
@@ -197,9 +251,17 @@ def format_metrics(m: dict) -> str:
 # files
 
 
+def current_umask() -> int:
+    """The process umask (read without changing it for longer than the call)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
 def atomic_write(path: str | os.PathLike, data: bytes | str) -> Path:
     """Write ``data`` to ``path`` via a temp file in the same directory and ``os.replace``
-    (readers never see a half-written file); parent directories are created."""
+    (readers never see a half-written file); parent directories are created. The file gets
+    the mode a plain open() would give it (0666 less the umask), not mkstemp's 0600."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if isinstance(data, str):
@@ -211,6 +273,7 @@ def atomic_write(path: str | os.PathLike, data: bytes | str) -> Path:
         os.fchmod(fd, 0o666 & ~mask)  # mkstemp's 0600 would make every output private
         with os.fdopen(fd, "wb") as f:
             f.write(data)
+            os.fchmod(f.fileno(), 0o666 & ~current_umask())
         os.replace(tmp, path)
     except BaseException:
         try:

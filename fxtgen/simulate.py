@@ -258,10 +258,12 @@ def simulate(law: Law, t_final: float | None = None, mode: str = "sampled",
         if (ctrl.status == STATUS_CONSTRAINT and ch.fallback is not None and mode == "sampled"
                 and not cond.hold):
             if message is None:     # the fallback output keeps the loop going (section 8)
-                message = (f"constraint violated at t = {t:.4f} s (|z_i| >= kb_i): "
+                message = (f"constraint violated at t = {t:.4f} s ({_violation(ch, ctrl.z)}): "
                            f"fallback output while outside")
         elif ctrl.status != STATUS_OK and not (cond.hold and mode == "sampled"):
             message = f"stopped at t = {t:.4f} s: {STATUS_TEXT[ctrl.status]}"
+            if ctrl.status == STATUS_CONSTRAINT:
+                message += f" ({_violation(ch, ctrl.z)})"
             break
         if cond.u_limit is not None:
             u = min(max(u, -cond.u_limit), cond.u_limit)
@@ -278,7 +280,8 @@ def simulate(law: Law, t_final: float | None = None, mode: str = "sampled",
             break
     cols = list(zip(*rows, strict=True)) if rows else [[]] * 8
     N, n = ch.N, ch.n
-    return Trajectory(name=ch.name, state_names=ch.plant_states, t=np.array(cols[0]),
+    return Trajectory(box={k: tuple(v) for k, v in ch.box.items() if k in ch.plant_states},
+                      name=ch.name, state_names=ch.plant_states, t=np.array(cols[0]),
                       x=np.array(cols[1]).reshape(-1, n), u=np.array(cols[2]),
                       yd=np.array(cols[3]), z=np.array(cols[4]).reshape(-1, N),
                       zeta=np.array(cols[5]).reshape(-1, N),
@@ -286,6 +289,18 @@ def simulate(law: Law, t_final: float | None = None, mode: str = "sampled",
                       kb=np.array([s.kb for s in ch.steps]),
                       settle_eps=ch.nonsingular_eps or 0.05, bounds=dict(bounds or {}),
                       message=message, status=np.array(cols[7], dtype=int))
+
+
+def _violation(ch: Chain, z) -> str:
+    """Which |z_i| >= kb_i (eq. 4), from the controller's z of this sample, if it has them."""
+    z = np.asarray(z, dtype=float).ravel()
+    kb = np.array([s.kb for s in ch.steps])
+    over = np.flatnonzero(~(np.abs(z) < kb)) if z.size == kb.size else np.zeros(0, int)
+    if over.size == 0:
+        return "z_i not reported by the controller"
+    i = int(over[0])
+    return (f"step {i + 1} ({ch.steps[i].state}): |z_{i + 1}| = {abs(z[i]):.6g} >= kb_{i + 1} = "
+            f"{kb[i]:.6g}")
 
 
 def _escaped(ch: Chain, x: np.ndarray, escape: np.ndarray) -> str:

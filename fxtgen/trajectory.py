@@ -31,6 +31,7 @@ class Trajectory:
     bounds: dict[str, float] = field(default_factory=dict)  # {"paper": T, "exact": T} (s)
     message: str | None = None
     status: np.ndarray | None = None  # (K,) controller status per sample (0 = OK), if recorded
+    box: dict[str, tuple[float, float]] = field(default_factory=dict)  # spec box per state
 
     @property
     def y(self) -> np.ndarray:

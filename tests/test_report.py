@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import math
+import os
+import stat
 
 import numpy as np
 import pytest
@@ -149,7 +151,7 @@ def test_metrics_json_ready_and_write_json(tmp_path):
 
 def test_format_metrics():
     s = format_metrics(metrics(make_traj()))
-    assert "settling time" in s and "3.703" in s and "NOT met" in s
+    assert "zeta settled" in s and "output settled" in s and "3.703" in s and "NOT met" in s
     assert len(s.splitlines()) < 30
 
 
@@ -209,3 +211,51 @@ def test_plot_sweep(tmp_path):
     q = plot_sweep(rows, tmp_path / "sweep2.png")
     assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert p.read_bytes() == q.read_bytes()
+
+
+# --------------------------------------------------------------------------------------------
+# output vs zeta settling, the box, constraint stops, file modes (issue 11)
+# --------------------------------------------------------------------------------------------
+
+
+def test_output_settling_time_and_box_exits():
+    from fxtgen.report import box_exits, box_warnings, output_settling_time
+
+    tr = make_traj()                          # |y - y_d| = e^-t
+    t = tr.t
+    expect = t[np.argmax(np.exp(-t) < 1e-3)]  # first sample with e^-t < 1e-3, t > ln 1000
+    assert 6.9 < expect < 6.9 + 2 * H
+    assert output_settling_time(tr, 1e-3) == expect
+    assert output_settling_time(tr, 2.0) == t[0] and output_settling_time(tr, 1e-9) is None
+    m = metrics(tr, output_tol=1e-3)
+    assert m["output_settling_time"] == expect and m["output_tol"] == 1e-3
+    assert m["zeta_settling_time"] == m["settling_time"] == settling_time(tr)
+    assert m["box_exits"] == [] and box_exits(tr) == []
+    tr.box = {"x2": (-0.5, 0.5), "x3": (0.0, 2.0)}   # x2 = cos t leaves at once, x3 = t/10 never
+    exits = box_exits(tr)
+    assert exits == [{"state": "x2", "box": [-0.5, 0.5], "first_t": 0.0, "extreme": 1.0}]
+    assert "x2 left the box [-0.5, 0.5] at t = 0 s" in box_warnings(metrics(tr))[0]
+    text = format_metrics(m)
+    assert "output settled (s), |y - y_d| < 0.001" in text and "zeta settled (s)" in text
+
+
+def test_constraint_stop_names_the_step():
+    from fxtgen.simulate import _violation
+
+    class Ch:
+        steps = [type("S", (), {"kb": 1.0, "state": "x1"})(),
+                 type("S", (), {"kb": 2.0, "state": "x2"})()]
+
+    assert _violation(Ch, [0.5, -2.5]) == "step 2 (x2): |z_2| = 2.5 >= kb_2 = 2"
+    assert _violation(Ch, [1.0, 0.0]).startswith("step 1 (x1): |z_1| = 1 >= kb_1 = 1")
+    assert _violation(Ch, []) == "z_i not reported by the controller"
+
+
+def test_written_files_honour_the_umask(tmp_path):
+    old = os.umask(0o027)
+    try:
+        p = write_json({"a": 1}, tmp_path / "m.json")
+        q = write_csv(make_traj(), tmp_path / "t.csv")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(p.stat().st_mode) == 0o640 == stat.S_IMODE(q.stat().st_mode)
