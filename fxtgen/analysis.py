@@ -210,6 +210,7 @@ def analyze(spec: Spec) -> Analysis:
             **{key: float(per[key][i - 1]) if per[key][i - 1] != "auto" else math.nan
                for key in ("k", "kp", "kq", "kb", "mu", "rho_p", "rho_q", "eps", "a",
                            "theta0", "width")},
+            theta_max=None if per["theta_max"][i - 1] == "none" else float(per["theta_max"][i - 1]),
             features=feats, grid=grid, centres=cen, robust=ctl["robust"],
             patched=ctl["nonsingular_eps"] is not None and comp == "model" and i < N))
     chain = Chain(

@@ -20,7 +20,7 @@ if TYPE_CHECKING:
 
 #: Controller settings that may be given per step (a scalar or one value per step).
 PER_STEP_KEYS = ("k", "kp", "kq", "kb", "mu", "rho_p", "rho_q", "eps", "a", "theta0",
-                 "nodes", "width", "blf_k")
+                 "nodes", "width", "blf_k", "theta_max")
 
 
 @dataclass(frozen=True)
@@ -88,6 +88,7 @@ class Step:
     centres: tuple[tuple[float, ...], ...] | None  # an explicit list of centres
     robust: str                 # tanh | young | sign
     patched: bool               # S_p, S_q patched near 0 at this step (section 4)
+    theta_max: float | None = None  # smooth projection of theta_i onto [0, theta_max] (None: off)
 
 
 @dataclass(frozen=True)

@@ -122,6 +122,7 @@ _CONTROLLER: dict[str, object] = {
         "a": ("a", _pos(1.0)),
         "ramp": ("ramp", _Num(2.0, lo=0.0, lo_open=False, cap=limits.GAIN)),
         "theta0": ("theta0", _Num(0.0, lo=0.0, lo_open=False, cap=limits.GAIN)),
+        "theta_max": ("theta_max", _pos("none", words=("none",))),
     },
     "input": ("input_mode", _Choice("auto", ("auto", "extend", "invert"))),
     "sample_time": ("sample_time", _pos(0.001, floor=limits.SAMPLE_TIME_MIN)),
@@ -148,7 +149,7 @@ CONTROLLER_KEYS = ("law", "p", "q", "k", "kp", "kq", "kb", "kb_floor", "coupling
                    "robust", "nonsingular_eps", "nodes", "width", "centres", "mu", "rho_p",
                    "rho_q", "eps", "a", "ramp", "theta0", "input_mode", "sample_time", "u0",
                    "newton_max_iter", "newton_tol", "filter_omega", "filter_damping",
-                   "quad_nodes", "fallback", "blf_k", "transition")
+                   "quad_nodes", "fallback", "blf_k", "transition", "theta_max")
 #: actuator: section (docs/spec.md): magnitude and rate limits known to the law
 _ACTUATOR = {"max": _pos(None), "rate": _pos(None)}
 _SIMULATION = {"t_final": _pos(20.0), "mode": _Choice("sampled", ("sampled",

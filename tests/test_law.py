@@ -160,6 +160,7 @@ OPTIONS = {
                                                  "eps": [0.1, 0.2, 0.3],
                                                  "theta0": [0, 0.5, 1]}}),
     "ramp-0": ("mixed3", {"adaptation": {"ramp": 0}}),
+    "theta-max": ("mixed3", {"adaptation": {"theta_max": 0.5, "mu": 20}}),
     "ramp-2": ("mixed3", {"adaptation": {"ramp": 2}}),
     "newton-few-iterations": ("nonaffine2", {"newton": {"max_iter": 8, "tol": 1e-13}}),
     "quad-nodes-1": ("nonaffine2", {"quad_nodes": 1}),
@@ -402,3 +403,29 @@ def test_lyapunov_identity_discriminates_paper_coupling():
 
 def test_lyapunov_identity_on_example():
     assert lyapunov_residual(example_law("paper_example_a"), 8, seed=6) <= 1e-9
+
+
+def test_projection_keeps_theta_below_theta_max():
+    """`adaptation.theta_max`: the smooth projection holds theta_i near theta_max in a closed
+    loop where the unprojected theta grows past it (numpy reference step semantics)."""
+    from fxtgen.reference import ReferenceController
+    from fxtgen.simulate import plant_rk4
+
+    grown = []
+    for theta_max in (None, 0.05):
+        extra = {} if theta_max is None else {"theta_max": theta_max}
+        chain = analyze_text(spec_text("affine2", adaptation={"mu": 50, **extra})).chain
+        ctl = ReferenceController(chain)
+        rk4 = plant_rk4(chain, chain.sample_time)
+        x = np.array(chain.initial_state, float)
+        peak = 0.0
+        for k in range(1500):
+            t = k * chain.sample_time
+            u = ctl.step(t, x)
+            x = np.asarray(rk4(t, x, u), float).ravel()
+            peak = max(peak, float(np.max(ctl.theta)))
+        grown.append(peak)
+    assert grown[0] > 0.1, "theta never reached the bound: the test would be vacuous"
+    # continuous time stops at theta_max; the forward-Euler step (h mu phi here ~5e-3) can
+    # carry theta at most one step into [theta_max, 1.1 theta_max]
+    assert grown[1] <= 0.05 * 1.1

@@ -22,6 +22,9 @@ from ..problem import Chain, Step
 TANH_RATIO_SWITCH = 0.5     # |zeta| below which tanh(zeta)/zeta uses its power series
 
 
+PROJECTION_BAND = 0.1       # the projection's fade-out band, as a fraction of theta_max
+
+
 def patch_coefficients(a: float, n: int) -> np.ndarray:
     """b_0..b_{n-1} of the odd polynomial of degree 2n-1 matching s^a at s = eps (section 4)."""
     def ff(x: float, j: int) -> float:
@@ -119,6 +122,17 @@ def robust_terms(step: Step, zeta: Series, theta: Series, energy: Series):
     return theta * norm * th, zeta * norm * th
 
 
+def project(tau: Series, theta: Series, theta_max: float | None) -> Series:
+    """Smooth projection of theta_i onto [0, theta_max] (contract section 8): an increasing
+    update is scaled by 1 - R((theta - theta_max + w) / w), w = theta_max / 10 (R the ramp), so
+    it fades out C-infinity over the top band; decreasing updates pass unchanged."""
+    if theta_max is None:
+        return tau
+    band = PROJECTION_BAND * theta_max
+    up = J.step_const(lambda v: v > 0, tau)
+    return J.select(up, tau * (1.0 - ramp(theta - (theta_max - band), band)), tau)
+
+
 class Terms:
     """nu_i, zeta_i and theta_i' of step i (section 2); one instance per derivation."""
 
@@ -147,7 +161,8 @@ class Terms:
         nu = (-step.k * zeta - step.kp * spow(zeta, ch.p, eps_s, n_patch)
               - step.kq * spow(zeta, ch.q, eps_s, n_patch) - c - r)
         th = inp.theta
-        th.rhs = (step.mu * self.mu_ramp) * (
+        tau = (step.mu * self.mu_ramp) * (
             phi - step.rho_p * spow(th, ch.p, eps_s, n_patch)
             - step.rho_q * spow(th, ch.q, eps_s, n_patch))
+        th.rhs = project(tau, th, step.theta_max)
         return StepTerms(nu * m_inv, zeta, (zeta, m_inv))

@@ -232,8 +232,13 @@ class Terms:
         """theta_i' = mu_i R(t) (phi_i - rho_p,i S_p(theta_i) - rho_q,i S_q(theta_i))
         (eq. 19, 39, 58)."""
         ch = self.chain
-        return st.mu * R * (phi - st.rho_p * self._S(st, theta, ch.p)
-                            - st.rho_q * self._S(st, theta, ch.q))
+        tau = st.mu * R * (phi - st.rho_p * self._S(st, theta, ch.p)
+                           - st.rho_q * self._S(st, theta, ch.q))
+        if st.theta_max is None or not float(tau.co[0]) > 0.0:
+            return tau
+        # smooth projection: an increasing update fades out over [0.9, 1] theta_max
+        band = 0.1 * st.theta_max
+        return tau * (1.0 - ramp_series(theta - (st.theta_max - band), band))
 
     def _theta_series(self, st: Step, theta0: float, phi: Series, R: Series
                       ) -> tuple[Series, float]:
