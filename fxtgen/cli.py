@@ -191,7 +191,7 @@ def cmd_sweep(args) -> int:
             print(f"{x1:>8.3f} infeasible: {str(err).splitlines()[0]}")
             ok = False
             continue
-        law = an.law  # the loop in C: one compile for all starts unless kb: auto
+        law = an.law  # the loop in C (a build per distinct controller, cached)
         engine = Engine.build(law, spec, Path(args.spec).name)
         sc = engine.scenarios(1, "true" if args.true_plant else "nominal")
         sc["x0"], sc["t_final"] = an.chain.initial_state, args.t_final
