@@ -89,4 +89,5 @@ def test_full_length_verify_robot_link():
     rows = V.verify(law_of("robot_link"), "robot_link.yaml", points=100, full=True)
     assert all(r["pass"] for r in rows), V.format_table(rows)
     loops = [r for r in rows if r["check"].startswith("closed loop")]
-    assert len(loops) == 4 and all("20001 of 20001 samples compared over 20 s" in r["detail"] for r in loops)
+    full_length = "20001 of 20001 samples compared over 20 s"
+    assert len(loops) == 4 and all(full_length in r["detail"] for r in loops)
