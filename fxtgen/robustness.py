@@ -19,7 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from .analysis import _inline, analyze
-from .cases import Case, Settings
+from .cases import PRESETS, Case, Settings
 from .errors import FxtError
 from .expr import Binary
 from .law import STATUS_CONSTRAINT, STATUS_NEWTON, STATUS_NONFINITE, Law
@@ -349,7 +349,33 @@ def footer(result: dict) -> list[str]:
     for law, entry in result["laws"].items():
         for m in entry.get("margins", []):
             lines.append(f"sample-time margin ({law}, {m['plant']} loop): {describe(m)}")
+        check = margin_agreement(entry)
+        if check:
+            lines.append(f"sample-time rows vs margin ({law}): {check}")
     return lines
+
+
+def margin_agreement(entry: dict) -> str | None:
+    """Whether the rows that only change the sample time agree with the margin of the same
+    plant: held at h <= the stable end, not held at h >= the unstable end."""
+    margins = {m["plant"]: m for m in entry.get("margins", [])}
+    said = []
+    for row in entry["rows"]:
+        case = PRESETS.get(row["case"])
+        if case is None or case.sample_time is None or row.get("skipped"):
+            continue
+        m = margins.get(case.plant) or margins.get("nominal")
+        if m is None:
+            continue
+        h = row["sample_time"]
+        expect = (True if m["stable"] is not None and h <= m["stable"] else
+                  False if m["unstable"] is not None and h >= m["unstable"] else None)
+        if expect is None:
+            continue
+        verdict = "held" if row["constraint_held"] else "not held"
+        ok = "agrees" if expect == row["constraint_held"] else "DISAGREES"
+        said.append(f"{row['case']} {verdict} ({ok})")
+    return ", ".join(said) or None
 
 
 def markdown_table(result: dict) -> str:

@@ -26,7 +26,14 @@ from fxtgen.errors import FxtError, SpecError
 from fxtgen.law import derive
 from fxtgen.margin import sample_time_margin, warning
 from fxtgen.report import input_activity
-from fxtgen.robustness import battery, format_table, law_spec, loop_row, sweep_starts
+from fxtgen.robustness import (
+    battery,
+    format_table,
+    law_spec,
+    loop_row,
+    margin_agreement,
+    sweep_starts,
+)
 from fxtgen.simulate import Conditions, plant_rk4, simulate
 from fxtgen.spec import spec_from_text
 from fxtgen.trajectory import Trajectory
@@ -247,6 +254,18 @@ def test_margin_agrees_with_an_independent_sampled_loop():
         traj = simulate(replace(law, chain=ch))
         assert (traj.message is None) == stable, (h, traj.message)
     assert warning(m) is None if m["stable"] >= 0.04 else warning(m) is not None
+
+
+def test_margin_agreement_of_the_h_rows():
+    margins = [{"plant": "nominal", "stable": 0.03, "unstable": 0.032},
+               {"plant": "true", "stable": 0.006, "unstable": 0.007}]
+    rows = [{"case": "true", "sample_time": 0.001, "constraint_held": True},
+            {"case": "h5", "sample_time": 0.005, "constraint_held": True},
+            {"case": "h10", "sample_time": 0.01, "constraint_held": True},
+            {"case": "h20", "sample_time": 0.02, "constraint_held": False}]
+    assert margin_agreement({"rows": rows, "margins": margins}) == \
+        "h5 held (agrees), h10 held (DISAGREES), h20 not held (agrees)"
+    assert margin_agreement({"rows": rows}) is None
 
 
 def test_margin_warning():
