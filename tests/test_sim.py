@@ -144,7 +144,7 @@ def _python_loop(spec, law, binding, sc) -> tuple[np.ndarray, np.ndarray]:
             x = integrate(t, delay, held, x)
         y = x + np.array([s * g.normal() if s else 0.0 for s in sc["noise"]])
         u = ctrl.step(t, y)
-        assert ctrl.status == 0
+        assert ctrl.status in (0, 2)  # OK, or the fallback's output (CONSTRAINT): go on
         held = min(max(u, sc["u_min"]), sc["u_max"])
         xs.append(x.copy())
         us.append(held)
@@ -156,7 +156,7 @@ def test_noise_jitter_saturation_disturbance_overrides_against_python_loop():
     spec, an, law, eng, binding = setup()
     sc = eng.scenarios(1)
     sc["t_final"] = 0.3
-    sc["x0"] = [0.9, 0.05, -0.1]
+    sc["x0"] = [1.02, 0.05, -0.1]
     sc["p"] = [0.85, 1.1, 0.95]
     sc["noise"] = [1e-3, 0.0, 2e-3]
     sc["jitter"] = 0.4
@@ -183,7 +183,7 @@ def test_early_stops_and_invalid_scenarios():
     spec, an, law, eng, binding = setup()
     sc = eng.scenarios(3)
     sc["t_final"] = 2.0
-    sc["x0"][0] = [2.3, 0, 0]        # z_1(0) = 2.3 > kb_1 = 1.5: constraint at the first sample
+    sc["x0"][0] = [2.8, 0, 0]  # z_1(0) = 2.8 - 1 > kb_1 = 1.5 (reference blended from x1 = 1)
     sc["x0"][1] = [1.0, 0, 0]
     sc["d_amp"][1], sc["d_omega"][1] = 400.0, 50.0   # violent disturbance: stops early
     sc["substeps"][2] = 0
