@@ -2,8 +2,11 @@
 #   M q'' + (1/2) m g l sin(q) = u,  x1 = q, x2 = q',  y_d = 0.1 sin t.
 # The paper does not print numeric values for M, m, l, g; M = 0.5, m = 1, l = 1, g = 9.8 are the
 # values commonly used with this model in the NN-backstepping literature (an assumption, not
-# the paper's). x(0) = (0, 0) so that y(0) = y_d(0); kb: auto then picks kb = (0.1, 0.2)
-# (floor 0.1 for z_1(0) = 0, and 2 |z_2(0)| = 0.2), as in the contract's first trials.
+# the paper's). x(0) = (0, 0) so that y(0) = y_d(0); kb = (0.1, 0.2), as in the contract's
+# first trials (what the first `kb: auto` rule, max(0.1, 2 |z_i(0)|), picked). Today's
+# `kb: auto` (at least one box width, docs/control-law.md section 6) gives (1, 2): the same
+# nominal tracking (2.8e-7 after 10 s), but the looser bounds give the NN term less gain under
+# model error (true plant, error on [10, 20] s 2.5e-4 vs 8.7e-6 with (0.1, 0.2)).
 # True plant: a 20 % heavier link (m = 1.2) and a 10 % larger inertia (M = 0.55).
 # blf: {k: 10} are the gains of the baseline law when this spec is run with law blf
 # (`fxtgen robustness --law both`, examples/robot_link_blf.yaml); law fxt ignores them.
@@ -25,7 +28,7 @@ controller:
   k: 1
   kp: 1
   kq: 1
-  kb: auto
+  kb: [0.1, 0.2]
   coupling: exact
   compensation: model
   robust: tanh

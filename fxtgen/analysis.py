@@ -235,7 +235,9 @@ def analyze(spec: Spec) -> Analysis:
     if spec.reference is not None:
         domain.check_reference(_inline(spec.reference, spec.parameters), chain.t_final, N,
                                _where(spec, "reference"))
-    chain, z0, law = _resolve_kb(spec, chain, float(ctl["kb_floor"]))
+    chain, z0, law = _resolve_kb(spec, chain, KbRule(float(ctl["kb_floor"]),
+                                                     float(ctl["kb_box"]),
+                                                     float(ctl["kb_ratio"])))
     for st in chain.steps:
         lo, hi = box[st.state]
         if st.kb > KB_WIDTHS * (hi - lo):
@@ -326,7 +328,21 @@ def steady_state_need(law, count: int = 401) -> float | None:
     return worst
 
 
-def _resolve_kb(spec: Spec, chain: Chain, floor: float) -> tuple[Chain, np.ndarray, Law]:
+@dataclass(frozen=True)
+class KbRule:
+    """`kb: auto` (docs/control-law.md section 6): kb_i = max(floor, box x width of the box of
+    the step's state, ratio x |z_i(0)|)."""
+
+    floor: float
+    box: float
+    ratio: float
+
+    def kb(self, chain: Chain, i: int, z0: float) -> float:
+        lo, hi = chain.box.get(chain.chain_states[i], DEFAULT_INPUT_RANGE)
+        return max(self.floor, self.box * (hi - lo), self.ratio * abs(z0))
+
+
+def _resolve_kb(spec: Spec, chain: Chain, rule: KbRule) -> tuple[Chain, np.ndarray, Law]:
     """Pick kb_i for `kb: auto` in turn (z_i(0) depends only on kb_<i); check feasibility.
 
     One derivation with kb as parameters serves every trial and the final kernels."""
@@ -336,7 +352,7 @@ def _resolve_kb(spec: Spec, chain: Chain, floor: float) -> tuple[Chain, np.ndarr
         if math.isnan(st.kb):
             trial = [replace(s, kb=1e6 if math.isnan(s.kb) else s.kb) for s in steps]
             z = initial_errors(parametric.evaluator(replace(chain, steps=tuple(trial))), i + 1)
-            steps[i] = replace(st, kb=max(floor, 2 * abs(float(z[i]))))
+            steps[i] = replace(st, kb=rule.kb(chain, i, float(z[i])))
     chain = replace(chain, steps=tuple(steps))
     z0 = initial_errors(parametric.evaluator(chain))
     for i, st in enumerate(chain.steps):

@@ -125,12 +125,12 @@ class Law:
         z = np.zeros(0)
         outside = False
         for j, (stage, res) in enumerate(zip(self.stages, self.residuals, strict=True)):
-            if upto is not None and ch.implicit_steps[j] >= upto:
-                break
             o, vals = stage(s, a, m)
             o = np.asarray(o, dtype=float).ravel()
             vals = np.asarray(vals, dtype=float).ravel()
             m[self.memo_offsets[j]:self.memo_offsets[j] + vals.size] = vals
+            if upto is not None and ch.implicit_steps[j] >= upto:
+                break   # its memo holds alpha_<upto (the output kernel reads them from there)
             w, z = o[0], o[1:]
             if not np.all(np.abs(z) < self.kb[:z.size]):
                 if not fallback:

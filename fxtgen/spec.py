@@ -105,6 +105,9 @@ _CONTROLLER: dict[str, object] = {
     "kq": ("kq", _pos(1.0)),
     "kb": ("kb", _pos("auto", words=("auto",), cap=limits.MAGNITUDE)),
     "kb_floor": ("kb_floor", _pos(0.1, cap=limits.MAGNITUDE)),
+    "kb_box": ("kb_box", _Num(1.0, lo=0.0, lo_open=False, cap=limits.GAIN)),
+    "kb_ratio": ("kb_ratio", _Num(4.0, lo=1.0, why="kb_i must exceed |z_i(0)|",
+                                  cap=limits.GAIN)),
     "coupling": ("coupling", _Choice("exact", ("exact", "paper"))),
     "compensation": ("compensation", _Choice("model", ("model", "none", "filter"))),
     "robust": ("robust", _Choice("tanh", ("tanh", "young", "sign"))),
@@ -145,7 +148,8 @@ _CONTROLLER: dict[str, object] = {
     },
 }
 #: Order of the flattened controller dict.
-CONTROLLER_KEYS = ("law", "p", "q", "k", "kp", "kq", "kb", "kb_floor", "coupling", "compensation",
+CONTROLLER_KEYS = ("law", "p", "q", "k", "kp", "kq", "kb", "kb_floor", "kb_box",
+                   "kb_ratio", "coupling", "compensation",
                    "robust", "nonsingular_eps", "nodes", "width", "centres", "mu", "rho_p",
                    "rho_q", "eps", "a", "ramp", "theta0", "input_mode", "sample_time", "u0",
                    "newton_max_iter", "newton_tol", "filter_omega", "filter_damping",

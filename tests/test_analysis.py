@@ -146,16 +146,17 @@ def test_infeasible_start_later_step():
 
 @pytest.mark.parametrize("text", [
     plant(kb="auto"),
-    plant(kb="auto", f2="x3 + x3^3/7 + x1*x2", extra="  kb_floor: 0.05\n"),
+    plant(kb="auto", f2="x3 + x3^3/7 + x1*x2", extra="  kb_floor: 0.05\n  kb_box: 0\n"),
+    plant(kb="auto", extra="  kb_box: 0.01\n  kb_ratio: 2\n"),
     plant(kb="[auto, 3, auto]", extra="  compensation: filter\n")
     .replace("kb: [auto, 3, auto]", "kb: [0.5, auto, auto]"),
     spec_text("nonaffine2", kb="auto"),
     spec_text("nonaffine2", kb="auto", reference="input"),
 ])
-def test_kb_auto_is_max_floor_twice_z0(text):
+def test_kb_auto_is_max_floor_box_width_ratio_z0(text):
     an = analyze_text(text)
     spec = spec_from_text(text)
-    floor = float(spec.controller["kb_floor"])
+    floor, box, ratio = (float(spec.controller[k]) for k in ("kb_floor", "kb_box", "kb_ratio"))
     fixed = spec.controller["kb"]
     ch = an.chain
     pt = initial_point(ch)
@@ -164,18 +165,24 @@ def test_kb_auto_is_max_floor_twice_z0(text):
     np.testing.assert_allclose(an.z0, ref.z, rtol=1e-12, atol=1e-14)
     for i, st in enumerate(ch.steps):
         if fixed == "auto" or (isinstance(fixed, list) and fixed[i] == "auto"):
-            want = max(floor, 2 * abs(ref.z[i]))
+            lo, hi = spec.box.get(st.state, (-10.0, 10.0))
+            want = max(floor, box * (hi - lo), ratio * abs(ref.z[i]))
             assert st.kb == pytest.approx(want, rel=1e-12, abs=0)
-            assert st.kb == max(floor, 2 * abs(float(an.z0[i])))
         else:
             assert st.kb == float(fixed[i] if isinstance(fixed, list) else fixed)
     assert np.all(np.abs(an.z0) < [s.kb for s in ch.steps])
 
 
-def test_kb_auto_floor_and_robot_link():
-    an = analyze(load_spec(ROOT / "examples" / "robot_link.yaml"))
-    assert [s.kb for s in an.chain.steps] == pytest.approx([0.1, 0.2], rel=1e-12)
-    assert an.z0[0] == 0.0                        # floor 0.1 used
+@pytest.mark.parametrize("extra, kb", [("", [1.0, 2.0]),                  # the box widths
+                                       ("  kb_box: 0\n  kb_ratio: 2\n", [0.1, 0.2])])
+def test_kb_auto_on_robot_link(extra, kb):
+    """Box widths (1, 2) by default; the former rule max(0.1, 2 |z_i(0)|) gives the example's
+    explicit kb = (0.1, 0.2): floor 0.1 for z_1(0) = 0, and 2 |z_2(0)| = 0.2."""
+    text = (ROOT / "examples" / "robot_link.yaml").read_text()
+    text = text.replace("  kb: [0.1, 0.2]\n", "  kb: auto\n" + extra)
+    an = analyze_text(text)
+    assert [s.kb for s in an.chain.steps] == pytest.approx(kb, rel=1e-12)
+    assert an.z0[0] == 0.0
     assert an.z0[1] == pytest.approx(-0.1, rel=1e-12)
 
 

@@ -198,7 +198,8 @@ def test_example_spec_parses() -> None:
         "(s2 * (((((2.0 * x1) * x2) * (sin(x1) + (x2 ^ 2.0))) + x3) + ((x3 ^ 3.0) / 7.0)))"
     assert spec.controller == {
         "law": "fxt", "p": 0.6, "q": 1.6666666666666667, "k": 1.0, "kp": 1.0, "kq": 1.0,
-        "kb": [1.5, 5.0, 50.0], "kb_floor": 0.1, "coupling": "exact", "compensation": "model",
+        "kb": [1.5, 5.0, 50.0], "kb_floor": 0.1, "kb_box": 1.0, "kb_ratio": 4.0,
+        "coupling": "exact", "compensation": "model",
         "robust": "tanh", "nonsingular_eps": 0.05, "nodes": 5, "width": 1.0, "centres": None,
         "mu": 10.0, "rho_p": 0.003, "rho_q": 0.003, "eps": 0.01, "a": 1.0, "ramp": 2.0,
         "theta0": 0.0, "input_mode": "auto", "sample_time": 0.001, "u0": 0.0,
