@@ -28,7 +28,7 @@ static void output(const robot_link_blf_real *s, const robot_link_blf_real *a, c
     w[2] = w[0] * w[2];
     w[2] = w[5] - w[2];
     w[6] = fabs(w[2]);
-    w[7] = 0.09000000000000001;
+    w[7] = 0.9;
     w[6] = ((w[6] < w[7]) ? 1.0 : 0.0);
     w[8] = (-10.0);
     w[9] = s[2];
@@ -48,7 +48,7 @@ static void output(const robot_link_blf_real *s, const robot_link_blf_real *a, c
     w[0] = w[0] + w[6];
     w[9] = w[9] - w[0];
     w[6] = fabs(w[9]);
-    w[7] = 0.18000000000000002;
+    w[7] = 1.8;
     w[6] = ((w[6] < w[7]) ? 1.0 : 0.0);
     w[10] = ((w[6] != 0.0) ? w[9] : 0.0);
     w[6] = ((w[6] == 0.0) ? 1.0 : 0.0);
@@ -57,11 +57,11 @@ static void output(const robot_link_blf_real *s, const robot_link_blf_real *a, c
     w[6] = ((w[6] != 0.0) ? w[7] : 0.0);
     w[10] = w[10] + w[6];
     w[8] = w[8] * w[10];
-    w[6] = 0.010000000000000002;
+    w[6] = 1.0;
     w[7] = w[1] * w[1];
     w[6] = w[6] - w[7];
     w[6] = w[1] / w[6];
-    w[7] = 0.04000000000000001;
+    w[7] = 4.0;
     w[11] = w[10] * w[10];
     w[7] = w[7] - w[11];
     w[6] = w[6] * w[7];
@@ -78,14 +78,12 @@ static void output(const robot_link_blf_real *s, const robot_link_blf_real *a, c
     out[2] = w[3];
     out[3] = w[2];
     out[4] = w[9];
-    w[9] = 10.0;
-    w[9] = w[9] * w[1];
-    w[9] = atanh(w[9]);
-    out[5] = w[9];
-    w[9] = 5.0;
-    w[9] = w[9] * w[10];
-    w[9] = atanh(w[9]);
-    out[6] = w[9];
+    w[1] = atanh(w[1]);
+    out[5] = w[1];
+    w[1] = 0.5;
+    w[1] = w[1] * w[10];
+    w[1] = atanh(w[1]);
+    out[6] = w[1];
     out[7] = w[0];
     out[8] = w[4];
 }
@@ -98,7 +96,7 @@ static const robot_link_blf_real safe_u = 0.0;
 /* 1 when |z_k| < kb_k (eq. 5) for k < count, else 0 (also for a NaN z_k). */
 static int inside(const robot_link_blf_real *z, int count)
 {
-    static const robot_link_blf_real kb[ROBOT_LINK_BLF_N] = { 0.1, 0.2 };
+    static const robot_link_blf_real kb[ROBOT_LINK_BLF_N] = { 1.0, 2.0 };
     int k;
     int ok = 1;
 
