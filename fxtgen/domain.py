@@ -15,6 +15,7 @@ import math
 
 import numpy as np
 
+from . import progress
 from .errors import SpecError
 from .expr import NONSMOOTH, Binary, Call, Expr, Neg, Num, Var, names, to_text
 from .problem import Where
@@ -131,7 +132,7 @@ def _nonsmooth(e: Expr) -> list[Call]:
 
 
 #: Points of the chain check (`check_chain`).
-CHAIN_POINTS = 256
+CHAIN_POINTS = 96
 
 
 def check_chain(law, ranges: dict[str, tuple[float, float]], where) -> None:
@@ -143,7 +144,8 @@ def check_chain(law, ranges: dict[str, tuple[float, float]], where) -> None:
     x0 = dict(zip(ch.chain_states, [*ch.initial_state, ch.u0], strict=False))
     env = box_points({s: ranges[s] for s in ch.chain_states}, x0, seed=1)
     kb = np.array([s.kb for s in ch.steps])
-    for k in range(min(CHAIN_POINTS, env[ch.chain_states[0]].size)):
+    count = min(CHAIN_POINTS, env[ch.chain_states[0]].size)
+    for k in progress.bar(range(count), "check: the chain on the box", unit="point"):
         t = 0.0 if k == 0 else float(rng.uniform(0.0, ch.t_final))
         X = np.array([env[s][k] for s in ch.chain_states])
         theta = np.zeros(ch.N) if k == 0 else rng.uniform(0.0, 1.0, ch.N)

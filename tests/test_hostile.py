@@ -316,6 +316,15 @@ def test_3_check_evaluates_the_model_and_reference_on_the_box(tmp_path, capsys, 
         proc = (fxtgen("check", name, cwd=tmp_path, timeout=30) if name == "zero.yaml"
                 else in_process(capsys, "check", name))
         assert one_error(proc, start).startswith(start), name
+    # f_1 and its Jacobian are finite on the box, but x1^1.5 has no second derivative at 0:
+    # the chain (alpha_2 differentiates f_1) is not finite there
+    write(tmp_path / "chain.yaml", TINY.replace("states: [x1]", "states: [x1, x2]").replace(
+        "  x1: -x1 + (1 + 0.5*x1^2)*u", "  x1: x2 + 0.1*x1^1.5\n  x2: u").replace(
+        "[0.2]", "[0.2, 0]").replace("{x1: [-2, 2],", "{x1: [0, 2], x2: [-3, 3],").replace(
+        "kb: 1.5", "kb: auto"))
+    line = one_error(in_process(capsys, "check", "chain.yaml"), "chain.yaml:6:7: dynamics.x2: "
+                     "the chain is not finite at t = ")
+    assert "alpha_2 = nan (alpha_2 differentiates f_1..f_2" in line
     # usable, but warned: x(0) outside the box, and a kb that constrains nothing
     variant(tmp_path, "warn.yaml", initial_state="initial_state: [2.5]",
             controller="controller: {kb: 1e9, nn: {nodes: 3}}")
