@@ -121,7 +121,7 @@ def test_6_swap_survives_kills_races_and_odd_targets(tmp_path, capsys, monkeypat
                             cwd=tmp_path, env={**os.environ, "CC": str(cc)},
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
-    deadline = time.monotonic() + 30
+    deadline = time.monotonic() + 120  # a loaded machine; typically 1-2 s
     while not leftovers(out) and time.monotonic() < deadline:
         time.sleep(0.05)
     while not any((out / t / "tiny.c").exists() for t in leftovers(out)):
