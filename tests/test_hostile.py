@@ -115,8 +115,13 @@ def test_6_swap_survives_kills_races_and_odd_targets(tmp_path, capsys, monkeypat
 
     # killed mid-compile (SIGKILL: no cleanup runs): the previous build stays whole, and the
     # next build removes the dead one's temporary
-    cc = write(tmp_path / "slowcc", "#!/bin/sh\nsleep 30\n")
+    # compilers that hang or fail on the library only (the stack measurement compiles first)
+    cc = write(tmp_path / "slowcc", '#!/bin/sh\ncase "$*" in *-shared*) sleep 30;; esac\n'
+                                    'exec cc "$@"\n')
+    bad_cc = write(tmp_path / "badcc", '#!/bin/sh\ncase "$*" in *-shared*) exit 1;; esac\n'
+                                       'exec cc "$@"\n')
     cc.chmod(0o755)
+    bad_cc.chmod(0o755)
     proc = subprocess.Popen([sys.executable, "-m", "fxtgen.cli", "build", str(spec), "-o", "out"],
                             cwd=tmp_path, env={**os.environ, "CC": str(cc)},
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
@@ -135,7 +140,7 @@ def test_6_swap_survives_kills_races_and_odd_targets(tmp_path, capsys, monkeypat
     # previous build is parked; the next build, even a failing one, puts it back
     parked = out / ".tiny.tmp-dead-previous"
     (out / "tiny").rename(parked)
-    one_error(fxtgen("build", str(spec), "-o", "out", cwd=tmp_path, env={"CC": "false"}),
+    one_error(fxtgen("build", str(spec), "-o", "out", cwd=tmp_path, env={"CC": str(bad_cc)}),
               "fxtgen: error: compiling tiny.c failed")
     assert snapshot(out / "tiny") == good and leftovers(out) == []
 
