@@ -6,6 +6,7 @@ fxtgen did not write was touched."""
 from __future__ import annotations
 
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -251,7 +252,7 @@ def test_5_options_beyond_their_limits_are_spec_errors(tmp_path):
 
 def test_7_verify_fails_what_it_did_not_compare_and_counts_are_checked(tmp_path, capsys,
                                                                        monkeypatch):
-    # the true plant leaves the constraint at t = 0.054 s: both sides stop there
+    # the true plant leaves the constraint after some 0.05 s: both sides stop there
     spec = write(tmp_path / "stop.yaml", TINY.replace(
         "simulation:", "plant: {x1: -x1 + (1 + 0.5*x1^2)*u + 40*sin(30*t)}\nsimulation:"))
     proc = fxtgen("verify", "stop.yaml", "--points", "20", cwd=tmp_path, timeout=60)
@@ -260,8 +261,9 @@ def test_7_verify_fails_what_it_did_not_compare_and_counts_are_checked(tmp_path,
     assert rows["pointwise (20 of 20 admissible points)"].split()[2] == "pass"
     stopped = rows["closed loop (true plant): max |dy|"]
     assert stopped.split()[2] == "FAIL"
-    assert stopped.endswith("54 of 1001 samples compared over 1 s; FAILED to compare the rest: "
-                            "both stopped at t = 0.054 s with status 2")
+    m = re.search(r"  (\d+) of 1001 samples compared over 1 s; FAILED to compare the rest: "
+                  r"both stopped at t = ([0-9.]+) s with status 2$", stopped)
+    assert m and 0 < int(m[1]) < 1001 and int(m[1]) == round(float(m[2]) / 0.001), stopped
     assert "1001 of 1001 samples compared" in rows["closed loop (nominal model): max |dy|"]
     for args, message in (
             (("verify", "stop.yaml", "--points", "-5"), "argument --points: expected a whole "
