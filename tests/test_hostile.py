@@ -328,7 +328,7 @@ def test_3_check_evaluates_the_model_and_reference_on_the_box(tmp_path, capsys, 
     write(tmp_path / "chain.yaml", TINY.replace("states: [x1]", "states: [x1, x2]").replace(
         "  x1: -x1 + (1 + 0.5*x1^2)*u", "  x1: x2 + 0.1*x1^1.5\n  x2: u").replace(
         "[0.2]", "[0.2, 0]").replace("{x1: [-2, 2],", "{x1: [0, 2], x2: [-3, 3],").replace(
-        "kb: 1.5", "kb: auto"))
+        "kb: 1.5", "kb: [3, 20]"))
     line = one_error(in_process(capsys, "check", "chain.yaml"), "chain.yaml:6:7: dynamics.x2: "
                      "the chain is not finite at t = ")
     assert "alpha_2 = nan (alpha_2 differentiates f_1..f_2" in line
