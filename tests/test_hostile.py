@@ -394,7 +394,8 @@ def test_8_errors_name_the_key_that_is_wrong(tmp_path, capsys, monkeypatch):
                       "y_d'(t) is inf at t = 0 s: the chain needs y_d and its first 1 "
                       "derivatives finite on [0, 1] s"),
         # a real infeasible start still says so, with |z_1(0)| >= 0
-        "kb.yaml": ({"initial_state": "initial_state: [-1.9]"}, "kb.yaml:9:18: controller.kb: "
+        "kb.yaml": ({"initial_state": "initial_state: [-1.9]", "controller": "controller: "
+                     "{kb: 1.5, nn: {nodes: 3}, transition: 0}"}, "kb.yaml:9:18: controller.kb: "
                     "infeasible start: |z_1(0)| = 1.9 is not < kb_1 = 1.5; kb_1 = 3.8 would do"),
     }
     monkeypatch.chdir(tmp_path)
