@@ -201,7 +201,7 @@ def columns(engine: Engine, sc: np.ndarray, m: np.ndarray) -> dict[str, np.ndarr
     for key in ("u_min", "u_max", "d_bias", "d_amp", "d_omega", "d_phase", "jitter",
                 "t_final", "substeps"):
         out[key] = sc[key]
-    for key in ("status", "samples", "t_end", "settling_time"):
+    for key in ("status", "samples", "t_end", "settling_time", "output_settling_time"):
         out[key] = m[key]
     for j, T in enumerate(mod.ERROR_AFTER):
         out[f"err_after_{T:g}"] = m["err_after"][:, j]
@@ -373,9 +373,10 @@ def summarize(cols: dict[str, np.ndarray], t_final: float) -> dict:
     T = error_time(t_final)
     z = np.max(np.column_stack([v for k, v in cols.items() if k.startswith("max_z_over_kb_")]),
                axis=1)
-    metrics = {"settling_time": cols["settling_time"], "peak_u": cols["peak_u"],
-               "tv_u": cols["tv_u"],  # a run stopped by the constraint: z/kb >= 1 unrecorded
-               "max_z_over_kb": np.where(cols["violation"], np.inf, z)}
+    metrics = {k: cols[k] for k in ("settling_time", "output_settling_time", "peak_u", "tv_u")
+               if k in cols}
+    # a violation: its z/kb >= 1 samples are not recorded (stop) or clipped (fallback)
+    metrics["max_z_over_kb"] = np.where(cols["violation"], np.inf, z)
     if T is not None:
         metrics[f"err_after_{T:g}"] = cols[f"err_after_{T:g}"]
     out["quantiles"], out["worst"] = {}, {}
@@ -400,11 +401,11 @@ def format_summary(s: dict, timing: dict | None = None) -> str:
                      f"95 % upper bound {v['upper_95']:.4g}")
     lines.append(f"never settled: {s['never_settled']}")
     head = "".join(f"{'q' + q:>11}" for q in s["quantiles"]["settling_time"])
-    lines.append(f"{'metric':<16}{head}   worst (index: value)")
+    lines.append(f"{'metric':<21}{head}   worst (index: value)")
     for name, qs in s["quantiles"].items():
         cells = "".join(f"{_num(v):>11}" for v in qs.values())
         worst = ", ".join(f"{w['index']}: {_num(w['value'])}" for w in s["worst"][name][:3])
-        lines.append(f"{name:<16}{cells}   {worst}")
+        lines.append(f"{name:<21}{cells}   {worst}")
     if timing:
         lines.append(f"{timing['wall_s']:.1f} s wall on {timing['workers']} worker(s) (after "
                      f"{timing['startup_s']:.1f} s to start): "

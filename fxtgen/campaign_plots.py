@@ -15,8 +15,9 @@ import numpy as np
 from .plots import _figure, _mathname, _save
 
 #: (column, axis label) of the histogrammed metrics.
-HISTOGRAMS = (("settling_time", "settling time (s)"), ("peak_u", "peak |u|"),
-              ("tv_u", "total variation of u"))
+HISTOGRAMS = (("settling_time", "settling time of zeta (s)"),
+              ("output_settling_time", "output settling time (s), |y - y_d| < 1e-3"),
+              ("peak_u", "peak |u|"), ("tv_u", "total variation of u"))
 SCATTERS = (("settling_time", "settling time (s)"), ("peak_u", "peak |u|"))
 
 
@@ -31,7 +32,7 @@ def plot_campaign(cols: dict[str, np.ndarray], outdir: str | os.PathLike,
     if error_key:
         hists.append((error_key, f"max |y - y_d|, t >= {error_key.rsplit('_', 1)[1]} s"))
     with matplotlib.style.context("default"):
-        for key, label in hists:
+        for key, label in (h for h in hists if h[0] in cols):
             v = np.asarray(cols[key], dtype=float)
             ok = np.isfinite(v)
             fig, axes = _figure(1, height=3.6)

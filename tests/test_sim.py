@@ -44,7 +44,8 @@ def _metrics_match(c, py: dict) -> None:
         return (b is None and math.isnan(a)) or a == b
 
     assert int(c["samples"]) == 0 or same(float(c["t_end"]), py["t_final"])
-    assert same(float(c["settling_time"]), py["settling_time"])
+    assert same(float(c["settling_time"]), py["zeta_settling_time"])
+    assert same(float(c["output_settling_time"]), py["output_settling_time"])
     for j, key in enumerate(py["max_abs_error_after"]):
         assert same(float(c["err_after"][j]), py["max_abs_error_after"][key]), key
     assert list(c["max_z_over_kb"]) == py["max_z_over_kb"]

@@ -38,7 +38,7 @@ from ..cprint import print_kernel
 from ..errors import FxtError
 from ..law import Law
 from ..problem import Spec
-from ..report import ERROR_AFTER_TIMES
+from ..report import ERROR_AFTER_TIMES, OUTPUT_TOL
 from ..simulate import STATUS_TEXT as CONTROLLER_STATUS
 from ..symbolic import to_sx
 from ..trajectory import Trajectory
@@ -89,6 +89,8 @@ class SimCodegen(Codegen):
                 "error_after": list(ERROR_AFTER_TIMES),
                 "settle_eps": lit(ch.nonsingular_eps or 0.05),
                 "settle_eps_value": ch.nonsingular_eps or 0.05,
+                "output_tol": lit(OUTPUT_TOL), "output_tol_value": OUTPUT_TOL,
+                "box": {k: list(v) for k, v in ch.box.items() if k in ch.plant_states},
                 "kb_values": [s.kb for s in ch.steps], "states": list(ch.plant_states),
                 "x0": list(ch.initial_state), "h_value": ch.sample_time,
                 "t_final": ch.t_final}
@@ -218,4 +220,5 @@ class Engine:
                           theta=rows[:, 3 + nx + 2 * n:3 + nx + 3 * n], kb=np.array(mod.KB),
                           settle_eps=mod.SETTLE_EPS, bounds=dict(bounds or {}),
                           status=rows[:, -1].astype(int),
+                          box={k: tuple(v) for k, v in mod.BOX.items()},
                           message=message), m
