@@ -157,6 +157,13 @@ def test_sweep_starts_and_rows():
     assert [s["x1_0"] for s in sweep["starts"]] == pytest.approx([-0.95 * kb1, 0, 0.95 * kb1])
     assert sweep["completed"] == all(s["completed"] for s in sweep["starts"])
     assert sweep["peak_u"] == max(s["peak_u"] for s in sweep["starts"])
+    # each start is the plain loop of the spec started there (kb as given; the smooth start
+    # blends from that start, so its controller is rebuilt)
+    _, _, _, trajs = tiny_battery()
+    doc = tiny_doc()
+    doc["initial_state"] = [float(sweep["starts"][0]["x1_0"]), 0.0]
+    ref = ideal(yaml.safe_dump(doc, sort_keys=False))
+    np.testing.assert_array_equal(trajs["x0-sweep_01"].u, ref.u)
 
 
 def test_fault_rows_hold_the_last_output():
