@@ -180,7 +180,7 @@ def cmd_sweep(args) -> int:
                        f"{spec.controller['law']} is asymptotic and has none")
     if args.kb_auto:
         spec = replace(spec, controller={**spec.controller, "kb": "auto"})
-    print(f"{'x1(0)':>8} {'settled (s)':>12} {'bound (s)':>10} {'max |z|/kb':>11} "
+    print(f"{'x1(0)':>8} {'zeta settled':>12} {'bound (s)':>10} {'max |z|/kb':>11} "
           f"{'peak |u|':>10}  kb")
     ok, rows = True, []
     for x1 in progress.bar(np.linspace(args.x1[0], args.x1[1], int(args.x1[2])), "sweep",

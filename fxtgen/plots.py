@@ -270,8 +270,8 @@ def plot_sweep(rows: Sequence[tuple[float, float | None, float | None, float | N
         else:
             ax.text(0.5, 0.5, "no runs", transform=ax.transAxes, ha="center")
         ax.set_xlabel("$x_1(0)$")
-        ax.set_ylabel("settling time (s)")
-        ax.set_title("settling time vs initial condition")
+        ax.set_ylabel(r"zeta settling time (s): all $|\zeta_i| < \varepsilon$")
+        ax.set_title("zeta settling time vs initial condition")
         ax.grid(True, alpha=0.3)
         fig.tight_layout()
         return _save(fig, Path(path))
