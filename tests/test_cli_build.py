@@ -51,7 +51,8 @@ def unknown_name_spec(tmp_path: Path) -> tuple[Path, int, int, str]:
 def infeasible_kb_spec(tmp_path: Path) -> tuple[Path, int, int, str]:
     text = PAPER.read_text()
     assert "kb: [1.5, 5, 50]" in text
-    text = text.replace("kb: [1.5, 5, 50]", "kb: [1, 5, 50]")  # z_1(0) = 1 = kb_1
+    # z_1(0) = 1 = kb_1 (without the smooth start, which makes z_1(0) = 0)
+    text = text.replace("kb: [1.5, 5, 50]", "kb: [1, 5, 50]\n  transition: 0")
     lines = text.splitlines()
     line = next(i for i, ln in enumerate(lines) if ln.strip().startswith("kb: [1, 5, 50]"))
     path = tmp_path / "infeasible_kb.yaml"
@@ -171,7 +172,7 @@ def test_interrupt_while_writing_keeps_previous(previous, monkeypatch):
 def test_interrupt_while_rendering_keeps_previous(previous, monkeypatch):
     out, target, before = previous
 
-    def render(self):
+    def render(self, *args, **kwargs):
         raise KeyboardInterrupt
 
     monkeypatch.setattr(codegen.Codegen, "render", render)
