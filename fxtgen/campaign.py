@@ -6,10 +6,12 @@ task carries only (sources, settings, start, stop) and the scheduler is not the 
 Results come back per chunk and are put in index order, so they are identical whatever the
 number of workers. Python API::
 
-    from fxtgen.campaign import Campaign, run
+    from fxtgen.campaign import Campaign, run, summarize
+    from fxtgen.targets.sim import Engine
+    engine = Engine.build(law, spec)                    # spec, _, law = fxtgen.cli.prepare(path)
     cfg = Campaign.from_spec(spec, samples=2000, vary=["x1=uniform(0.5, 1.5)"])
     columns, timing = run(engine, cfg, workers=2)       # or scheduler="tcp://host:8786"
-    summary = summarize(columns, cfg)
+    summary = summarize(columns, t_final=20.0)
 """
 
 from __future__ import annotations
@@ -155,6 +157,7 @@ def run(engine: Engine, cfg: Campaign, workers: int | None = None,
                 _, sc[a:b], m[a:b], (dt, dc) = run_chunk(engine.sources, cfg, a, b)
                 compute, cpu = compute + dt, cpu + dc
                 bar.update(b - a)
+            t_done = time.perf_counter()
         else:
             from distributed import as_completed
 
@@ -173,11 +176,12 @@ def run(engine: Engine, cfg: Campaign, workers: int | None = None,
                     sc[a:a + s_chunk.size], m[a:a + m_chunk.size] = s_chunk, m_chunk
                     compute, cpu = compute + dt, cpu + dc
                     bar.update(s_chunk.size)
+                t_done = time.perf_counter()  # before the cluster's shutdown
             finally:
                 client.close()
                 if cluster is not None:
                     cluster.close()
-    wall = time.perf_counter() - t_ready
+    wall = t_done - t_ready
     simulated = float(np.sum(m["t_end"][np.isfinite(m["t_end"])]))
     timing = {"wall_s": wall, "startup_s": t_ready - t0, "compute_s": compute, "cpu_s": cpu,
               "workers": nworkers,
