@@ -251,3 +251,17 @@ def test_build_sim_writes_a_loadable_simulator(tmp_path, capsys):
     spec, an, law, eng, binding = setup()
     assert sim.run(sc).tobytes() == eng.run(sc).tobytes()
     assert main(["build", str(SPEC), "-o", str(tmp_path), "--sim", "--precision", "float"]) == 1
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("example", ["nonaffine_benchmark", "robot_link_blf"])
+def test_other_examples_equal_python_loop(example):
+    """The extended-input mode (u a controller state) and the blf law through the same loop."""
+    spec, an, law = prepare(str(EXAMPLES / f"{example}.yaml"))
+    sc = Engine.build(law, spec).scenarios(1, "nominal")
+    sc["t_final"] = 1.0
+    traj, _ = Engine.build(law, spec).trajectory(sc[0])
+    nominal = replace(law, chain=replace(law.chain, plant=law.chain.nominal))
+    ref = simulate(nominal, t_final=1.0, controller=build_temporary(law).Controller())
+    assert traj.t.size == ref.t.size == 1001
+    assert np.max(np.abs(traj.x - ref.x)) <= 1e-9 and np.max(np.abs(traj.u - ref.u)) <= 1e-9
