@@ -261,11 +261,17 @@ def current_umask() -> int:
 def atomic_write(path: str | os.PathLike, data: bytes | str) -> Path:
     """Write ``data`` to ``path`` via a temp file in the same directory and ``os.replace``
     (readers never see a half-written file); parent directories are created. The file gets
-    the mode a plain open() would give it (0666 less the umask), not mkstemp's 0600."""
-    path = Path(path)
+    the mode a plain open() would give it (0666 less the umask), not mkstemp's 0600. A path
+    that is not a regular file (a device, a FIFO) is written into, never replaced; a symbolic
+    link is followed."""
+    path = Path(path).resolve()  # through a symbolic link, not over it
     path.parent.mkdir(parents=True, exist_ok=True)
     if isinstance(data, str):
         data = data.encode("utf-8")
+    if path.exists() and not path.is_file():  # /dev/stdout, a FIFO: written, never replaced
+        with open(path, "wb") as f:
+            f.write(data)
+        return path
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     try:
         mask = os.umask(0)

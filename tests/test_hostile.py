@@ -8,6 +8,7 @@ from __future__ import annotations
 import os
 import re
 import signal
+import stat
 import subprocess
 import sys
 import time
@@ -162,6 +163,15 @@ def test_6_swap_survives_kills_races_and_odd_targets(tmp_path, capsys, monkeypat
               "fxtgen: error: cannot write into t.yaml: it is a file, not a folder")
     one_error(in_process(capsys, "build", str(spec), "-o", "/proc/fxtgen-no", "--no-compile"),
               "fxtgen: error: /proc/fxtgen-no: ")
+    # a full disk: one line; the device is written into, never replaced by a file (nor is a
+    # symbolic link replaced: its target gets the report)
+    one_error(in_process(capsys, "simulate", str(spec), "--t-final", "0.01", "--json",
+                         "/dev/full"), "fxtgen: error: ")
+    assert stat.S_ISCHR(os.stat("/dev/full").st_mode)
+    (tmp_path / "link.json").symlink_to("real.json")
+    assert in_process(capsys, "simulate", str(spec), "--t-final", "0.01", "--json",
+                      "link.json").returncode == 0
+    assert (tmp_path / "link.json").is_symlink() and (tmp_path / "real.json").stat().st_size
     assert spec.read_text() == TINY
 
 
