@@ -31,7 +31,7 @@ def robot(**kw) -> Controller:
 
 
 def test_python_door_matches_yaml_door():
-    py = analyze(robot().spec).chain
+    py = analyze(robot(kb=[0.1, 0.2]).spec).chain      # robot_link.yaml pins kb
     yml = analyze(load_spec(EXAMPLES / "robot_link.yaml")).chain
     assert [s.kb for s in py.steps] == pytest.approx([s.kb for s in yml.steps], abs=1e-15)
     assert py.mode == yml.mode and py.N == yml.N
@@ -62,7 +62,7 @@ def test_python_door_builds(tmp_path):
 
 
 def test_check_report_matches_the_yaml_door():
-    report = robot().check()
+    report = robot(kb=[0.1, 0.2]).check()          # robot_link.yaml pins kb
     an = analyze(load_spec(EXAMPLES / "robot_link.yaml"))
     assert report.N == 2 and report.states == ("x1", "x2") and report.input == "u"
     assert [r["kb"] for r in report.steps] == pytest.approx([s.kb for s in an.chain.steps])
