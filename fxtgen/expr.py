@@ -103,6 +103,30 @@ def substitute(e: Expr, values: dict[str, Expr]) -> Expr:
     return Call(e.fn, tuple(substitute(a, values) for a in e.args), e.pos)
 
 
+def hoist(e: Expr, var: str) -> tuple[Expr, list[Expr]]:
+    """``e`` with each largest subtree that does not contain ``var`` (and is more than a number
+    or a name) replaced by a variable ``#0``, ``#1``, .. (no spec name starts with ``#``), and
+    those subtrees in that order: what stays the same while only ``var`` changes."""
+    parts: list[Expr] = []
+
+    def walk(x: Expr) -> Expr:
+        free = names(x)
+        if var not in free:
+            if not free or isinstance(x, Var):
+                return x
+            parts.append(x)
+            return Var(f"#{len(parts) - 1}", x.pos)
+        if isinstance(x, Neg):
+            return Neg(walk(x.operand), x.pos)
+        if isinstance(x, Binary):
+            return Binary(x.op, walk(x.left), walk(x.right), x.pos)
+        if isinstance(x, Call):
+            return Call(x.fn, tuple(walk(a) for a in x.args), x.pos)
+        return x
+
+    return walk(e), parts
+
+
 def to_text(e: Expr) -> str:
     """Fully parenthesised text of ``e`` (parsable again)."""
     if isinstance(e, Num):

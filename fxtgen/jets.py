@@ -240,13 +240,15 @@ def sqrt(a: Series) -> Series:
     return out
 
 
-def powc(a: Series, r: Coef) -> Series:
-    """a^r for a time-constant exponent r (recurrence a y' = r a' y; needs a_0 != 0)."""
+def powc(a: Series, r: Coef, by_log: bool = False) -> Series:
+    """a^r for a time-constant exponent r (recurrence a y' = r a' y; needs a_0 != 0). With
+    ``by_log`` the value is exp(r log a_0): powers of one base then share the log (CSE), two
+    exp and one log instead of two pow."""
     if isinstance(r, (int, float)) or (isinstance(r, ca.SX) and r.is_constant()):
         rv = float(r)
         if rv.is_integer() and abs(rv) <= 16:
             return _ipow(a, int(rv))
-    out = Series(lambda k: a[0] ** r if k == 0 else
+    out = Series(lambda k: (ca.exp(r * ca.log(a[0])) if by_log else a[0] ** r) if k == 0 else
                  sum_((r * j - (k - j)) * a[j] * out[k - j] for j in range(1, k + 1))
                  / (k * a[0]))
     return out

@@ -26,6 +26,7 @@ import numpy as np
 
 from . import jets as J
 from . import progress
+from .expr import hoist
 from .jets import Series
 from .laws import symbolic_terms
 from .problem import Chain, Step
@@ -96,8 +97,9 @@ class Law:
                 "filter_dot": o[1 + N:1 + N + nf], "z": o[1 + N + nf:1 + 2 * N + nf],
                 "zeta": o[1 + 2 * N + nf:1 + 3 * N + nf], "alpha": o[1 + 3 * N + nf:]}
 
-    def symbolic(self, s: ca.SX, a: ca.SX) -> tuple[list[ca.SX], ca.SX]:
-        """The kernels composed symbolically: ([w_i, z_1..z_i] per implicit step, output)."""
+    def symbolic(self, s: ca.SX, a: ca.SX) -> tuple[list[ca.SX], ca.SX, ca.SX]:
+        """The kernels composed symbolically: ([w_i, z_1..z_i] per implicit step, output, the
+        memo the stages fill, which the residuals read too)."""
         vals: list[ca.SX] = []
         outs = []
         for stage in self.stages:
@@ -107,7 +109,7 @@ class Law:
             outs.append(o)
             vals.append(v)
         m = ca.vertcat(*vals) if vals else ca.SX(0, 1)
-        return outs, self.output(s, a, m)
+        return outs, self.output(s, a, m), m
 
     def solve(self, s: np.ndarray, warm, upto: int | None = None, fallback: bool = False
               ) -> tuple[int, np.ndarray, float, np.ndarray, np.ndarray]:
@@ -467,16 +469,19 @@ def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, s, a,
                      *[al[0] for al in alphas])
     used = _used_memo([*stage_out.values(), out], segments)
     kept = [[k for k in range(seg[0].numel()) if seg[0][k].name() in used] for seg in segments]
-    residuals = []
+    residuals, memo, values = [], [], []
     for j, i in enumerate(implicit):
         st = chain.steps[i - 1]
         env = dict(zip(chain.chain_states[:i], [X[q] for q in range(i)], strict=False))
         env[st.next] = a[j]
-        f = to_sx(st.f, env)
+        # the parts of f_i free of a_i: computed once by the stage, read by every Newton step
+        body, free = hoist(st.f, st.next)
+        held = [ca.SX.sym(f"h{i}_{k}") for k in range(len(free))]
+        f = to_sx(body, {**env, **{f"#{k}": h for k, h in enumerate(held)}})
         residuals.append(ca.vertcat(f, ca.jacobian(f, a[j])))
-    pairs = list(zip(segments, kept, strict=True))
-    return ParametricLaw(s, a, params, [_pick(seg[0], ks) for seg, ks in pairs],
-                         [_pick(seg[1], ks) for seg, ks in pairs],
+        memo.append(ca.vertcat(_pick(segments[j][0], kept[j]), *held))
+        values.append(ca.vertcat(_pick(segments[j][1], kept[j]), *[to_sx(e, env) for e in free]))
+    return ParametricLaw(s, a, params, memo, values,
                          [stage_out[i] for i in implicit], residuals, out)
 
 

@@ -251,7 +251,8 @@ def test_invert_and_extend_outputs():
         ev = inv.evaluate(pt["t"], pt["X"], pt["theta"], warm=pt["warm"])
         x1, x2 = pt["X"]
         u = ev["control"]
-        stage_outs, _ = inv.symbolic(inv.state_vector(pt["t"], pt["X"], pt["theta"]), ev["a"])
+        stage_outs, _, _ = inv.symbolic(inv.state_vector(pt["t"], pt["X"], pt["theta"]),
+                                        ev["a"])
         w2 = float(ca.DM(stage_outs[1])[0])
         assert abs(x1 * x2 + u + u ** 3 / 7 - w2) <= 1e-10 * (1 + abs(w2))
         assert ev["a"][1] == pytest.approx(u, abs=1e-12)
@@ -325,9 +326,9 @@ def _flow_derivatives(law):
     s = ca.SX.sym("s", law.ns)
     a = ca.SX.sym("a", law.na)
     sdot = ca.SX.sym("sdot", law.ns)
-    stage_outs, out = law.symbolic(s, a)
+    stage_outs, out, m = law.symbolic(s, a)
     if law.na:
-        G = ca.vertcat(*[res(s, a, ca.SX.zeros(law.nm))[0] - st[0]
+        G = ca.vertcat(*[res(s, a, m)[0] - st[0]
                          for st, res in zip(stage_outs, law.residuals, strict=True)])
         adot = -ca.solve(ca.jacobian(G, a), ca.jtimes(G, s, sdot))
         d = ca.jtimes(out, s, sdot) + ca.jtimes(out, a, adot)

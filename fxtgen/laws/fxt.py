@@ -34,12 +34,13 @@ def patch_coefficients(a: float, n: int) -> np.ndarray:
 
 
 def spow(s: Series, a: float, eps: float | None, n: int) -> Series:
-    """S_a(s) = sign(s)|s|^a, patched by the odd polynomial inside |s| < eps when eps is set."""
+    """S_a(s) = sign(s)|s|^a, patched by the odd polynomial inside |s| < eps when eps is set;
+    |s|^a as exp(a log|s|), so that S_p(s) and S_q(s) share the log."""
     if eps is None:
-        return J.step_const(ca.sign, s) * J.powc(J.fabs(s), a)
+        return J.step_const(ca.sign, s) * J.powc(J.fabs(s), a, by_log=True)
     small = J.step_const(lambda v: ca.fabs(v) < eps, s)
     safe = J.select(small, J.constant(eps), s)
-    raw = J.step_const(ca.sign, safe) * J.powc(J.fabs(safe), a)
+    raw = J.step_const(ca.sign, safe) * J.powc(J.fabs(safe), a, by_log=True)
     u = s * (1.0 / eps)
     u2 = u * u
     b = patch_coefficients(a, n)
@@ -88,16 +89,68 @@ def ramp(ts: Series, duration: float) -> Series:
     return J.select(inside, e0 / (e0 + e1), outside)
 
 
-def rbf_energy(step: Step, features: list[Series]) -> Series:
-    """P_i = ||Psi_i||^2 = sum_c exp(-2 |Z_i - c|^2 / b^2), factorised on a tensor grid."""
+#: |g| d^2 beyond which exp(g d^2) is 0 in float (and negligible in double).
+NEGLIGIBLE = 106.0
+#: |g| d^2 below which a Gaussian counts (exp(-40) = 4e-18).
+SIGNIFICANT = 40.0
+#: -log of float's smallest normal number (1.2e-38).
+FLOAT_NORMAL = 87.0
+#: Largest exponent of the grid recurrence's ratio exp(-2 g h d) (float's exp overflows at 88.7).
+RATIO_MAX = 80.0
+
+
+def grid_gaussians(zd: Series, nodes: tuple[float, ...], g: float) -> list[Series]:
+    """exp(g (zd - c)^2) for every node c of one feature's grid (section 2).
+
+    On an equally spaced grid (spacing h), two exponentials instead of one per node: from the
+    middle node c_m, with d = zd - c_m, E_m = exp(g d^2) and the neighbour ratios
+    E_{m+j+1} = E_{m+j} exp(-2 g h d) exp(g h^2 (2j + 1)),
+    E_{m-j-1} = E_{m-j} exp(2 g h d) exp(g h^2 (2j + 1)).
+    d is clamped to the radius beyond which every E_k is 0 in float (negligible in double), so
+    the ratio stays finite. The grid must be narrow enough for its width that, in float too,
+    the ratio does not overflow and E_m is a normal number wherever some node's Gaussian counts
+    (> exp(-SIGNIFICANT)): else one exp per node. The chosen form depends only on the grid."""
+    n = len(nodes)
+    span = nodes[-1] - nodes[0]
+    h = span / (n - 1) if n > 1 else 0.0
+    reach = span / 2 + math.sqrt(NEGLIGIBLE / -g)
+    even = n >= 3 and all(abs(nodes[k + 1] - nodes[k] - h) <= 1e-12 * span for k in range(n - 1))
+    narrow = (-2.0 * g * h * reach <= RATIO_MAX and
+              math.sqrt(-g) * span / 2 + math.sqrt(SIGNIFICANT) <= math.sqrt(FLOAT_NORMAL))
+    if not (even and narrow):
+        out = []
+        for c in nodes:
+            d = zd - c
+            out.append(J.exp(g * (d * d)))
+        return out
+    m = (n - 1) // 2
+    d = zd - nodes[m]
+    near = J.step_const(lambda v: ca.fabs(v) < reach, d)
+    d = J.select(near, d, J.step_const(lambda v: reach * ca.sign(v), d))
+    up = J.exp((-2.0 * g * h) * d)
+    down = 1.0 / up
+    out = [J.exp(g * (d * d))] * n
+    for j in range(n - 1 - m):
+        out[m + j + 1] = out[m + j] * (up * math.exp(g * h * h * (2 * j + 1)))
+    for j in range(m):
+        out[m - j - 1] = out[m - j] * (down * math.exp(g * h * h * (2 * j + 1)))
+    return out
+
+
+def rbf_energy(step: Step, features: list[Series], shared: dict | None = None) -> Series:
+    """P_i = ||Psi_i||^2 = sum_c exp(-2 |Z_i - c|^2 / b^2), factorised on a tensor grid; the
+    Gaussians of a (feature, grid, width) are computed once for all steps through ``shared``."""
     g = -2.0 / step.width ** 2
     if step.grid is not None:
+        shared = {} if shared is None else shared
         total: Series | None = None
         for zd, nodes in zip(features, step.grid, strict=True):
+            key = (id(zd), nodes, g)
+            if key not in shared:
+                shared[key] = (zd, grid_gaussians(zd, nodes, g))   # zd kept: its id stays
             dim: Series = J.constant(0.0)
-            for c in nodes:
-                d = zd - c
-                dim = dim + J.exp(g * (d * d))
+            for e in shared[key][1]:
+                dim = dim + e
             total = dim if total is None else total * dim
         return total
     total = J.constant(0.0)
@@ -139,6 +192,7 @@ class Terms:
     def __init__(self, chain: Chain, ts: Series) -> None:
         self.chain = chain
         self.mu_ramp = ramp(ts, chain.ramp)
+        self.gaussians: dict = {}           # shared by the steps' RBF sums
 
     def step(self, inp: StepInput) -> StepTerms:
         """v_i = nu_i / m_i with m_i = d zeta_i / d z_i; sets theta_i' on ``inp.theta``."""
@@ -149,7 +203,7 @@ class Terms:
         zeta = J.atanh(z * (1.0 / step.kb))
         m_inv = (step.kb ** 2 - z * z) * (1.0 / step.kb)
         features = [inp.xs[j] for j in range(min(i, ch.n))] + [inp.yd]
-        r, phi = robust_terms(step, zeta, inp.theta, rbf_energy(step, features))
+        r, phi = robust_terms(step, zeta, inp.theta, rbf_energy(step, features, self.gaussians))
         if i == 1:
             c: Series | float = 0.0
         else:
