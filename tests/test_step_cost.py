@@ -108,8 +108,9 @@ def test_paper_example_call_counts():
     c = Codegen(law, "double", "paper_example_a.yaml").render()["paper_example_a.c"]
     kernels = c[:c.index("static const paper_example_a_real safe_u")]
     assert re.findall(r"\bpow\(", kernels) == []
-    # Gaussians: x1, x2, y_d by recurrence (2 each), x3 directly (5); ramp 2; 6 pairs of powers
-    assert len(re.findall(r"\bexp\(", kernels)) == 3 * 2 + 5 + 2 + 6 * 2
+    # Gaussians: x1, x2, y_d by recurrence (2 each), x3 directly (5); the adaptation ramp and
+    # the smooth start's blend 2 each; 6 pairs of powers 2 each
+    assert len(re.findall(r"\bexp\(", kernels)) == 3 * 2 + 5 + 2 + 2 + 6 * 2
     residuals = re.findall(r"static void residual\d\(.*?\n\}", kernels, flags=re.S)
     assert len(residuals) == 2 and not any(re.search(r"\b(sin|cos)\(", r) for r in residuals)
 

@@ -126,7 +126,6 @@ static int solve(const robot_link_blf_real *s, robot_link_blf_real *a, robot_lin
 static int evaluate_law(const robot_link_blf_real *s, robot_link_blf_real *a, robot_link_blf_real *out, robot_link_blf_real *residual,
                         int *complete)
 {
-    robot_link_blf_real m[NM_ALLOC];
     int k;
     int outside = 0;
     int status = ROBOT_LINK_BLF_OK;
@@ -136,22 +135,22 @@ static int evaluate_law(const robot_link_blf_real *s, robot_link_blf_real *a, ro
             status = ROBOT_LINK_BLF_NONFINITE;
         }
     }
-    m[0] = 0.0;
     *complete = 0;
     if (status == ROBOT_LINK_BLF_OK) {
+        robot_link_blf_real m[NM_ALLOC];
+
+        m[0] = 0.0;
         status = solve(s, a, m, residual, &outside);
-    }
-    if (outside != 0) {
         if (status == ROBOT_LINK_BLF_OK) {
+            /* on OK the stages have filled m; the output kernel reads it */
+            output(s, a, m, out);
             *complete = 1;
         }
+    }
+    if (outside != 0) {
         status = ROBOT_LINK_BLF_CONSTRAINT;
     }
-    if (status == ROBOT_LINK_BLF_OK) {
-        *complete = 1;
-    }
     if (*complete != 0) {
-        output(s, a, m, out);
         if (inside(&out[O_Z], ROBOT_LINK_BLF_N) == 0) {
             status = ROBOT_LINK_BLF_CONSTRAINT;
         }
