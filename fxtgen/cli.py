@@ -75,7 +75,7 @@ def cmd_check(args) -> int:
     for w in an.warnings:
         print(f"warning: {w}")
     if not args.no_margin:
-        _print_margins(an, law, args.spec, None if args.quiet else _progress)
+        _print_margins(an, law, args.spec, None if args.quiet else progress.note)
     print("spec is usable")
     return 0
 
@@ -100,10 +100,6 @@ def _print_margins(an, law, spec_path: str, say) -> None:
     w = warning(found[0])
     if w:
         print(f"warning: {w}")
-
-
-def _progress(msg: str) -> None:
-    print(msg, file=sys.stderr, flush=True)
 
 
 def _print_actuator(ch, law) -> None:
@@ -225,7 +221,7 @@ def cmd_robustness(args) -> int:
         def keep(law, label, traj):
             trajs[(law, label)] = traj
     result = battery(spec, laws, Path(args.spec).name, cases,
-                     progress=None if args.quiet else _progress, keep=keep,
+                     progress=None if args.quiet else progress.note, keep=keep,
                      margin=not args.no_margin)
     print(format_table(result))
     if args.json:

@@ -72,6 +72,13 @@ def stage(desc: str) -> Iterator[None]:
         b.update()
 
 
+def note(msg: str) -> None:
+    """One line of progress (a finished trial, a case) on stderr, under the same rule as the
+    bars: only while progress is shown, and without breaking a bar that is drawn."""
+    if enabled():
+        tqdm.write(msg, file=sys.stderr)
+
+
 def _tick(b: tqdm, done: threading.Event) -> None:
     while not done.wait(max(DELAY, 0.1)):
         b.refresh()

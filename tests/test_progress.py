@@ -72,6 +72,15 @@ def test_quiet_and_not_a_terminal(tty, monkeypatch):
     assert run() == 22 and plain.getvalue() == ""
 
 
+def test_note_follows_the_same_rule(tty, monkeypatch):
+    tty = tty()
+    progress.note("case noise: done")
+    assert tty.getvalue() == "case noise: done\n"
+    progress.set_quiet(True)
+    progress.note("hidden")
+    assert tty.getvalue() == "case noise: done\n"
+
+
 def test_forced_by_environment(tty, monkeypatch):
     tty = tty()
     monkeypatch.setenv("FXTGEN_PROGRESS", "0")

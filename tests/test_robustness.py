@@ -310,7 +310,8 @@ def test_params_rows_without_parameters_are_skipped():
     assert rows[0]["completed"] is None and rows[1]["completed"]
 
 
-def test_cli_check_reports_the_margin(tmp_path, capsys):
+def test_cli_check_reports_the_margin(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("FXTGEN_PROGRESS", "1")    # the trial lines are progress (stderr)
     text = spec_text("scalar1", t_final=2.0, k=20, kp=10, kq=10, sample_time=0.02)
     assert main(["check", str(write_spec(tmp_path, text))]) == 0
     out = capsys.readouterr()
