@@ -75,7 +75,7 @@ def test_cpp_links_and_agrees_with_the_binding(build, tmp_path):
     assert proc.returncode != 0 and "undefined reference" in proc.stderr
 
 
-def test_header_contract(build, tmp_path):
+def test_header_contract(build, tmp_path, monkeypatch):
     h = (build / "robot_link.h").read_text()
     assert "x[0] = x1, x[1] = x2" in h
     assert "y_d(t) = (0.1 * sin(t))" in h and "absolute time in seconds from 0" in h
@@ -93,6 +93,13 @@ def test_header_contract(build, tmp_path):
                     "robot_link.c"], cwd=work, check=True)
     assert static_stack(work / "robot_link.su", work / "robot_link.ci",
                         "robot_link_step")["bytes"] == int(m.group(1))
+    # a compiler without GCC's stack options: the build goes on and the header says so
+    if shutil.which("clang"):
+        monkeypatch.setenv("CC", "clang")
+        assert main(["build", str(ROBOT), "-o", str(tmp_path / "clang")]) == 0
+        monkeypatch.delenv("CC")
+        assert "Stack: not measured: clang " in (
+            tmp_path / "clang" / "robot_link" / "robot_link.h").read_text()
     # --no-compile builds do not measure and say so
     assert main(["build", str(ROBOT), "-o", str(tmp_path / "nc"), "--no-compile"]) == 0
     assert "Stack: not measured (built with --no-compile)" in (
