@@ -1,6 +1,6 @@
 # The robot link of robot_link.yaml (the paper's eq. 75, same model, plant, reference, box and
 # start) under the classical baseline law: asymptotic log-barrier Lyapunov backstepping
-# (law: blf; docs/control-law.md, "The `blf` law"). Same kb (auto: 0.1, 0.2). No NN, no
+# (law: blf; docs/control-law.md section 8). Same kb = (0.1, 0.2). No NN, no
 # adaptation; gains k = (10, 10): the model error (m, M 20 % / 10 % off) leaves a tracking
 # error of about 1.7e-3 that only larger gains shrink.
 name: robot_link_blf
@@ -18,7 +18,7 @@ box: {x1: [-0.5, 0.5], x2: [-1, 1], u: [-5, 5]}
 controller:
   law: blf
   blf: {k: 10}
-  kb: auto
+  kb: [0.1, 0.2]
   compensation: model
   sample_time: 0.001
 simulation: {t_final: 20}
