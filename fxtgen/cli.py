@@ -76,6 +76,8 @@ def cmd_check(args) -> int:
         print(f"warning: {w}")
     if not args.no_margin:
         _print_margins(an, law, args.spec, None if args.quiet else progress.note)
+    if args.gains:
+        _print_gains(args.spec, ch, None if args.quiet else progress.note)
     print("spec is usable")
     return 0
 
@@ -100,6 +102,18 @@ def _print_margins(an, law, spec_path: str, say) -> None:
     w = warning(found[0])
     if w:
         print(f"warning: {w}")
+
+
+def _print_gains(spec_path: str, ch, say) -> None:
+    """`check --gains`: the fixed-time gains for a sample-time margin >= 2 h (fxtgen.gains)."""
+    from .gains import choose_gains, describe
+    from .spec import load_spec
+
+    if not FAMILIES[ch.law].fixed_time or ch.reference is None:
+        raise FxtError(f"--gains: needs law fxt and a reference expression (law {ch.law}"
+                       f"{', reference: input' if ch.reference is None else ''})")
+    print(describe(choose_gains(load_spec(spec_path), Path(spec_path).name, say),
+                   ch.sample_time))
 
 
 def _print_actuator(ch, law) -> None:
@@ -364,6 +378,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("spec", help=SPEC_HELP)
     p.add_argument("--no-margin", action="store_true",
                    help="skip the sample-time margin (simulations through the generated C)")
+    p.add_argument("--gains", action="store_true",
+                   help="choose k, kp, kq (a common scale) so that the sample-time margin is at "
+                        "least 2x the spec's sample_time, and print them")
     p.set_defaults(func=cmd_check)
 
     p = sub.add_parser("simulate", help="closed loop of the true plant")
