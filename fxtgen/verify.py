@@ -114,10 +114,9 @@ def _pointwise(law, binding, ref: Reference, points: int, tol: float) -> dict:
                               f"{r.status} at {_where(pt)}")
         pairs.append({key: (np.atleast_1d(np.asarray(c[key], float)),
                             np.atleast_1d(np.asarray(getattr(r, key), float))) for key in KEYS})
-    scale = {key: max((float(np.max(np.abs(p[key][1]))) for p in pairs if p[key][1].size),
-                      default=0.0) for key in KEYS}
+    scale = {key: _scale([p[key][1] for p in pairs]) for key in KEYS}
     worst, detail = 0.0, "every quantity equal"
-    for pt, p in zip(pts, pairs, strict=False):
+    for pt, p in zip(pts, pairs, strict=True):
         for key, (c, r) in p.items():
             if not r.size:
                 continue
@@ -130,6 +129,14 @@ def _pointwise(law, binding, ref: Reference, points: int, tol: float) -> dict:
                           f"{r[j]:.17g}, |diff| {abs(c[j] - r[j]):.3g}, scale of {key} on the "
                           f"box {scale[key]:.3g}")
     return _point_row(points, points, worst, tol, detail)
+
+
+def _scale(values: list[np.ndarray]) -> float:
+    """S_q: the largest finite |r| of one quantity over the points (0 if there is none; a
+    non-finite r is then an error of its own, see :func:`mixed_errors`)."""
+    flat = np.abs(np.concatenate([np.ravel(v) for v in values])) if values else np.zeros(0)
+    flat = flat[np.isfinite(flat)]
+    return float(np.max(flat)) if flat.size else 0.0
 
 
 def mixed_errors(c: np.ndarray, r: np.ndarray, scale: float) -> np.ndarray:

@@ -91,3 +91,8 @@ def test_full_length_verify_robot_link():
     loops = [r for r in rows if r["check"].startswith("closed loop")]
     full_length = "20001 of 20001 samples compared over 20 s"
     assert len(loops) == 4 and all(full_length in r["detail"] for r in loops)
+
+
+def test_scale_ignores_non_finite_values():
+    assert V._scale([np.array([1.0, -3.0]), np.array([math.inf]), np.array([])]) == 3.0
+    assert V._scale([np.array([math.nan])]) == 0.0 and V._scale([]) == 0.0
