@@ -92,11 +92,15 @@ class Codegen:
         if ch.compensation == "filter":
             out.append(Field("filt", real, 2 * (ch.N - 1), True,
                              "command filter states af_i, afd_i, i = 2..N"))
+        if ch.transition > 0.0:
+            out.append(Field("x10", real, 1, False,
+                             "x_1 at the first step: the smooth start's blend (section 2)"))
         out += [Field("last_u", real, 1, False, "last output (returned on a fault)"),
                 Field("residual", real, 1, False, "largest Newton residual of the last step"),
                 Field("z", real, ch.N, True, "z_i of the last step with an output (eq. 4)"),
                 Field("zeta", real, ch.N, True, "zeta_i of the last step with an output (eq. 5)"),
-                Field("primed", "int", 1, False, "command filter primed (first step done)"),
+                Field("primed", "int", 1, False,
+                      "first step with an output done (filter primed, x10 taken)"),
                 Field("status", "int", 1, False, "return code of the last call")]
         return out
 
@@ -124,6 +128,7 @@ class Codegen:
             "theta0": [lit(s.theta0) for s in ch.steps], "kb": [lit(s.kb) for s in ch.steps],
             "extended": ch.extended, "filter": ch.compensation == "filter",
             "fallback": ch.fallback is not None,
+            "transition": ch.transition > 0.0, "s_x10": law.ns - 1, "x10": lit(ch.x1_start),
             "limited": ch.u_max is not None or ch.u_rate is not None,
             "u_max": None if ch.u_max is None else lit(ch.u_max),
             "u_rate": None if ch.u_rate is None else lit(ch.u_rate),

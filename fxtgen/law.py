@@ -82,12 +82,14 @@ class Law:
         """kb_1..kb_N (eq. 5)."""
         return np.array([st.kb for st in self.chain.steps])
 
-    def state_vector(self, t: float, X, theta, yd=None, filt=None) -> np.ndarray:
+    def state_vector(self, t: float, X, theta, yd=None, filt=None, x10=None) -> np.ndarray:
         parts = [[t], X, theta]
         if self.chain.reference is None:
             parts.append(yd)
         if self.chain.compensation == "filter":
             parts.append(filt)
+        if self.chain.transition > 0.0:      # x_1 at the first step (smooth start)
+            parts.append([self.chain.x1_start if x10 is None else x10])
         return np.concatenate([np.asarray(p, dtype=float).ravel() for p in parts])
 
     def split_output(self, out: np.ndarray) -> dict[str, np.ndarray | float]:
@@ -166,14 +168,15 @@ class Law:
             alpha = self.split_output(self.output(s, a, m))["alpha"][i - 2]
         return float(alpha) if math.isfinite(alpha) else None
 
-    def evaluate(self, t: float, X, theta, *, yd=None, filt=None, warm=None) -> dict:
+    def evaluate(self, t: float, X, theta, *, yd=None, filt=None, warm=None, x10=None) -> dict:
         """Control and internal derivatives at one point (Newton included).
 
         ``complete`` tells whether the outputs are there: always with OK; with CONSTRAINT under
         a clipping fallback (the best-effort output of section 4), when Newton converged and
-        every output is finite.
+        every output is finite. ``x10``: x_1 at the first step (smooth start; default the
+        spec's x_1(0)).
         """
-        s = self.state_vector(t, X, theta, yd, filt)
+        s = self.state_vector(t, X, theta, yd, filt, x10)
         if not np.all(np.isfinite(s)):
             return {"status": STATUS_NONFINITE, "complete": False}
         fallback = self.chain.fallback is not None
@@ -216,7 +219,8 @@ def derive_parametric(chain: Chain) -> ParametricLaw:
     parts = [t, X, theta]
     yd_in = ca.SX.sym("yd", N + 1) if chain.reference is None else None
     filt = ca.SX.sym("filt", 2 * (N - 1)) if chain.compensation == "filter" else None
-    parts += [p for p in (yd_in, filt) if p is not None]
+    x10 = ca.SX.sym("x10") if chain.transition > 0.0 else None
+    parts += [p for p in (yd_in, filt, x10) if p is not None]
     s = ca.vertcat(*parts)
     a = ca.SX.sym("a", len(chain.implicit_steps))
     table = Parameters()
@@ -225,7 +229,7 @@ def derive_parametric(chain: Chain) -> ParametricLaw:
 
     tape = J.Tape()
     with tape, progress.stage(f"derive {chain.name}"):
-        return _derive(traced, tape, t, X, theta, yd_in, filt, s, a, table)
+        return _derive(traced, tape, t, X, theta, yd_in, filt, s, a, table, x10)
 
 
 class Parameters:
@@ -389,7 +393,7 @@ def _pick(v: ca.SX, rows: list[int]) -> ca.SX:
 
 
 def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, s, a,
-            params: Parameters) -> ParametricLaw:
+            params: Parameters, x10=None) -> ParametricLaw:
     N = chain.N
     implicit = chain.implicit_steps
     ts = J.time(t)
@@ -399,7 +403,8 @@ def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, s, a,
         if chain.transition > 0.0:      # smooth start: blend from x_1(0) into y_d over T
             from .laws.fxt import ramp
 
-            yd = yd + (1.0 - ramp(ts, chain.transition)) * chain.transition_offset
+            offset = J.constant(x10 - chain.transition_yd0)
+            yd = yd + (1.0 - ramp(ts, chain.transition)) * offset
     else:
         flows = [J.Flow(yd_in[k], f"yd{k}") for k in range(N + 1)]
         for k in range(N):

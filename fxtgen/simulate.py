@@ -39,6 +39,7 @@ class LawController:
         self.warm = np.zeros(self.law.na)
         self.filt = np.zeros(2 * (ch.N - 1) if ch.compensation == "filter" else 0)
         self.primed = False
+        self.x10: float | None = None   # x_1 at the first step with an output (smooth start)
         self.last_u = ch.u0 if ch.extended else 0.0
         self.status = STATUS_OK
         self.last: dict = {}
@@ -51,14 +52,20 @@ class LawController:
         """Evaluate the law at (t, x) with the current internal states (priming the filter)."""
         X = self.chain_state(x)
         filt = self.filt
+        x10 = None
+        if self.chain.transition > 0.0:
+            x10 = self.x10 if self.x10 is not None else float(X[0])
         if self.chain.compensation == "filter" and not self.primed:
-            first = self.law.evaluate(t, X, self.theta, yd=yd, filt=filt, warm=self.warm)
+            first = self.law.evaluate(t, X, self.theta, yd=yd, filt=filt, warm=self.warm,
+                                      x10=x10)
             if not first["complete"]:
                 return first
             filt = np.zeros_like(filt)
             filt[0::2] = first["alpha"][:-1]
-        ev = self.law.evaluate(t, X, self.theta, yd=yd, filt=filt, warm=self.warm)
+        ev = self.law.evaluate(t, X, self.theta, yd=yd, filt=filt, warm=self.warm, x10=x10)
         ev["filt"] = filt
+        if ev["complete"] and x10 is not None:
+            self.x10 = x10
         return ev
 
     @property

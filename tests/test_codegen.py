@@ -525,14 +525,14 @@ def test_fault_constraint(example, bindings, sign):
 
 
 def test_fallback_brings_the_loop_back(bindings):
-    """Robot link started outside the constrained set (z_1(0) = 0.2 = 2 kb_1): the fallback
+    """Robot link started outside the constrained set (|z_2(0)| = 2 kb_2): the fallback
     output, limited to actuator.max = 5, steers it back inside (hold stays at u = 0)."""
     from fxtgen.simulate import plant_rk4
 
     ch = law_of("robot_link").chain
     c = bindings["robot_link"].Controller()
     rk4 = plant_rk4(ch, ch.sample_time)
-    x = np.array([0.2, 0.0])
+    x = np.array([0.2, 0.4])  # z_1(0) = 0 by the smooth start; z_2(0) ~ 0.4 > kb_2 = 0.2
     codes = []
     for k in range(3000):
         t = k * ch.sample_time
@@ -543,6 +543,27 @@ def test_fallback_brings_the_loop_back(bindings):
     assert codes[0] == CONSTRAINT
     assert codes[-500:] == [OK] * 500, "not back inside the set for the last 0.5 s"
     assert abs(x[0] - _reference_y("robot_link", 3.0)) < 1e-2
+
+
+def test_smooth_start_takes_x1_at_the_first_step(bindings):
+    """The blend starts from the x_1 the controller sees first, not the spec's x_1(0): from
+    x_1 = 0.5 (spec: 1) z_1 = 0 at the first sample, and the C follows the reference."""
+    from fxtgen.reference import ReferenceController
+    from fxtgen.simulate import plant_rk4
+
+    ch = law_of("paper_example_a").chain
+    assert ch.transition > 0.0
+    c, r = bindings["paper_example_a"].Controller(), ReferenceController(ch)
+    rk4 = plant_rk4(ch, ch.sample_time)
+    x = np.array([0.5, 0.0, 0.0])
+    for k in range(300):
+        t = k * ch.sample_time
+        u, ur = c.step(t, x), r.step(t, x)
+        assert c.status == OK == r.status
+        if k == 0:
+            assert c.z[0] == 0.0 and c.state.x10 == 0.5 and r.x10 == 0.5
+        assert u == pytest.approx(ur, rel=1e-9, abs=1e-9)
+        x = np.asarray(rk4(t, x, u), float).ravel()
 
 
 def test_fault_constraint_hold():

@@ -190,7 +190,7 @@ def test_option_layouts():
     ch = {k: _options_law(k).chain for k in OPTIONS}
     assert ch["coupling-paper"].coupling == "paper" and ch["coupling-exact"].coupling == "exact"
     assert ch["comp-filter"].compensation == "filter"
-    assert _options_law("comp-filter").ns == 1 + 3 + 3 + 4
+    assert _options_law("comp-filter").ns == 1 + 3 + 3 + 4 + 1  # .. filter, x10
     assert ch["comp-none"].implicit_steps == () and ch["comp-model"].implicit_steps == (2,)
     assert [s.robust for s in ch["robust-sign-N1-model"].steps] == ["sign"]
     assert ch["robust-sign-filter"].implicit_steps == (1, 2)
@@ -360,7 +360,8 @@ def lyapunov_residual(law, count: int, seed: int) -> float:
         assert ev["status"] == 0
         s = law.state_vector(pt["t"], pt["X"], pt["theta"])
         Xdot = np.asarray(flow(pt["X"], ev["control"]), float).ravel()
-        sdot = np.concatenate([[1.0], Xdot, ev["theta_dot"]])
+        sdot = np.concatenate([[1.0], Xdot, ev["theta_dot"],
+                               np.zeros(law.ns - 1 - 2 * N)])  # x10 (smooth start) is constant
         dout = law.split_output(np.asarray(dfun(s, ev["a"], sdot), float).ravel())
         dalpha = dout["alpha"]
         r = ref.evaluate(pt["t"], pt["X"], pt["theta"], warm=pt["warm"]).r

@@ -33,7 +33,7 @@ typedef double nonaffine_benchmark_real;
 
 #define NONAFFINE_BENCHMARK_NX 2            /* plant states x[] */
 #define NONAFFINE_BENCHMARK_N 3             /* backstepping steps (theta[], z[], zeta[]) */
-#define NONAFFINE_BENCHMARK_NS 7            /* augmented state of nonaffine_benchmark_evaluate */
+#define NONAFFINE_BENCHMARK_NS 8            /* augmented state of nonaffine_benchmark_evaluate */
 #define NONAFFINE_BENCHMARK_NA 2            /* implicit steps (Newton solves) */
 #define NONAFFINE_BENCHMARK_NOUT 13          /* outputs of nonaffine_benchmark_evaluate */
 #define NONAFFINE_BENCHMARK_NI 4            /* internal states integrated by nonaffine_benchmark_step */
@@ -61,11 +61,12 @@ typedef struct {
     nonaffine_benchmark_real theta[3]; /* adaptive parameters theta_i (eq. 19, 39, 58) */
     nonaffine_benchmark_real u; /* the input, a controller state under extend */
     nonaffine_benchmark_real a[2]; /* Newton warm starts, implicit steps */
+    nonaffine_benchmark_real x10; /* x_1 at the first step: the smooth start's blend (section 2) */
     nonaffine_benchmark_real last_u; /* last output (returned on a fault) */
     nonaffine_benchmark_real residual; /* largest Newton residual of the last step */
     nonaffine_benchmark_real z[3]; /* z_i of the last step with an output (eq. 4) */
     nonaffine_benchmark_real zeta[3]; /* zeta_i of the last step with an output (eq. 5) */
-    int primed; /* command filter primed (first step done) */
+    int primed; /* first step with an output done (filter primed, x10 taken) */
     int status; /* return code of the last call */
 } nonaffine_benchmark_state;
 
@@ -81,7 +82,7 @@ int nonaffine_benchmark_step(nonaffine_benchmark_state *st, nonaffine_benchmark_
 int nonaffine_benchmark_derivative(nonaffine_benchmark_state *st, nonaffine_benchmark_real t,
                  const nonaffine_benchmark_real x[NONAFFINE_BENCHMARK_NX], nonaffine_benchmark_real dstate[NONAFFINE_BENCHMARK_NI], nonaffine_benchmark_real *u);
 
-/* The law at one augmented state s = (t, X[N], theta[N]); a[] holds the
+/* The law at one augmented state s = (t, X[N], theta[N], x10); a[] holds the
  * Newton warm starts on entry and the solutions on return. out = (control, theta'[N], z[N], zeta[N], alpha[N]); *residual = largest Newton residual. */
 int nonaffine_benchmark_evaluate(const nonaffine_benchmark_real s[NONAFFINE_BENCHMARK_NS], nonaffine_benchmark_real *a, nonaffine_benchmark_real out[NONAFFINE_BENCHMARK_NOUT],
                  nonaffine_benchmark_real *residual);

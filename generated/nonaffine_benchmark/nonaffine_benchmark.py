@@ -15,7 +15,7 @@ import numpy as np
 
 NAME = "nonaffine_benchmark"
 PRECISION = "double"
-NX, N, NS, NA, NOUT, NI = 2, 3, 7, 2, 13, 4
+NX, N, NS, NA, NOUT, NI = 2, 3, 8, 2, 13, 4
 NF = 0
 EXTENDED = True
 REFERENCE_INPUT = False
@@ -35,6 +35,7 @@ class State(ctypes.Structure):
         ("theta", _real * 3),
         ("u", _real),
         ("a", _real * 2),
+        ("x10", _real),
         ("last_u", _real),
         ("residual", _real),
         ("z", _real * 3),

@@ -4,6 +4,7 @@
 #include <math.h>
 
 #define S_THETA 4
+#define S_X10 7
 #define O_Z 4
 #define O_ZETA 7
 #define NA_ALLOC (PAPER_EXAMPLE_A_NA + 1)  /* at least one element */
@@ -49,38 +50,41 @@ static void stage1(const paper_example_a_real *s, const paper_example_a_real *a,
     w[18] = w[15] * w[17];
     w[18] = w[11] + w[18];
     w[18] = w[18] / w[16];
-    w[18] = -w[18];
-    w[19] = ((w[2] != 0.0) ? w[18] : 0.0);
-    w[19] = w[1] - w[19];
-    w[20] = 0.6666666666666666;
-    w[21] = s[1];
+    w[19] = s[7];
+    w[20] = w[18] * w[19];
+    w[20] = -w[20];
+    w[20] = ((w[2] != 0.0) ? w[20] : 0.0);
+    w[20] = w[1] - w[20];
+    w[21] = 0.6666666666666666;
+    w[22] = s[1];
     w[0] = sin(w[0]);
-    w[22] = ((w[2] != 0.0) ? w[17] : 0.0);
-    w[23] = ((w[5] <= w[4]) ? 1.0 : 0.0);
-    w[23] = ((w[23] != 0.0) ? w[5] : 0.0);
-    w[8] = ((w[8] != 0.0) ? w[23] : 0.0);
-    w[22] = w[22] + w[8];
-    w[5] = w[5] - w[22];
+    w[23] = ((w[2] != 0.0) ? w[17] : 0.0);
+    w[24] = ((w[5] <= w[4]) ? 1.0 : 0.0);
+    w[24] = ((w[24] != 0.0) ? w[5] : 0.0);
+    w[8] = ((w[8] != 0.0) ? w[24] : 0.0);
+    w[23] = w[23] + w[8];
+    w[5] = w[5] - w[23];
+    w[5] = w[5] * w[19];
     w[5] = w[0] + w[5];
-    w[22] = w[21] - w[5];
-    w[8] = fabs(w[22]);
-    w[23] = 1.35;
-    w[8] = ((w[8] < w[23]) ? 1.0 : 0.0);
-    w[24] = ((w[8] != 0.0) ? w[22] : 0.0);
-    w[25] = ((w[8] == 0.0) ? 1.0 : 0.0);
-    w[26] = ((w[22] > 0.0) ? 1.0 : ((w[22] < 0.0) ? -1.0 : w[22]));
-    w[23] = w[23] * w[26];
-    w[25] = ((w[25] != 0.0) ? w[23] : 0.0);
+    w[19] = w[22] - w[5];
+    w[23] = fabs(w[19]);
+    w[8] = 1.35;
+    w[23] = ((w[23] < w[8]) ? 1.0 : 0.0);
+    w[24] = ((w[23] != 0.0) ? w[19] : 0.0);
+    w[25] = ((w[23] == 0.0) ? 1.0 : 0.0);
+    w[26] = ((w[19] > 0.0) ? 1.0 : ((w[19] < 0.0) ? -1.0 : w[19]));
+    w[8] = w[8] * w[26];
+    w[25] = ((w[25] != 0.0) ? w[8] : 0.0);
     w[24] = w[24] + w[25];
-    w[25] = w[20] * w[24];
-    w[23] = atanh(w[25]);
-    w[26] = fabs(w[23]);
+    w[25] = w[21] * w[24];
+    w[8] = atanh(w[25]);
+    w[26] = fabs(w[8]);
     w[27] = 0.05;
     w[26] = ((w[26] < w[27]) ? 1.0 : 0.0);
     w[28] = 0.16572270086699936;
     w[29] = 0.12000000000000002;
     w[30] = 20.0;
-    w[30] = w[30] * w[23];
+    w[30] = w[30] * w[8];
     w[31] = w[30] * w[30];
     w[29] = w[29] * w[31];
     w[32] = (-0.4400000000000001);
@@ -93,7 +97,7 @@ static void stage1(const paper_example_a_real *s, const paper_example_a_real *a,
     w[28] = ((w[26] != 0.0) ? w[28] : 0.0);
     w[33] = ((w[26] == 0.0) ? 1.0 : 0.0);
     w[34] = ((w[26] != 0.0) ? w[27] : 0.0);
-    w[35] = ((w[33] != 0.0) ? w[23] : 0.0);
+    w[35] = ((w[33] != 0.0) ? w[8] : 0.0);
     w[34] = w[34] + w[35];
     w[35] = ((w[34] > 0.0) ? 1.0 : ((w[34] < 0.0) ? -1.0 : w[34]));
     w[36] = 0.6;
@@ -104,7 +108,7 @@ static void stage1(const paper_example_a_real *s, const paper_example_a_real *a,
     w[39] = w[35] * w[36];
     w[39] = ((w[33] != 0.0) ? w[39] : 0.0);
     w[28] = w[28] + w[39];
-    w[28] = w[23] + w[28];
+    w[28] = w[8] + w[28];
     w[39] = 0.006786044041487266;
     w[40] = (-0.11111111111111113);
     w[40] = w[40] * w[31];
@@ -125,12 +129,12 @@ static void stage1(const paper_example_a_real *s, const paper_example_a_real *a,
     w[28] = w[28] + w[39];
     w[39] = s[4];
     w[33] = (-2.0);
-    w[38] = fabs(w[21]);
+    w[38] = fabs(w[22]);
     w[43] = 9.280109889280517;
     w[38] = ((w[38] < w[43]) ? 1.0 : 0.0);
-    w[44] = ((w[38] != 0.0) ? w[21] : 0.0);
+    w[44] = ((w[38] != 0.0) ? w[22] : 0.0);
     w[45] = ((w[38] == 0.0) ? 1.0 : 0.0);
-    w[46] = ((w[21] > 0.0) ? 1.0 : ((w[21] < 0.0) ? -1.0 : w[21]));
+    w[46] = ((w[22] > 0.0) ? 1.0 : ((w[22] < 0.0) ? -1.0 : w[22]));
     w[46] = w[43] * w[46];
     w[45] = ((w[45] != 0.0) ? w[46] : 0.0);
     w[44] = w[44] + w[45];
@@ -183,7 +187,7 @@ static void stage1(const paper_example_a_real *s, const paper_example_a_real *a,
     w[66] = sqrt(w[66]);
     w[67] = w[39] * w[66];
     w[68] = 100.0;
-    w[69] = w[23] * w[66];
+    w[69] = w[8] * w[66];
     w[68] = w[68] * w[69];
     w[68] = tanh(w[68]);
     w[69] = w[67] * w[68];
@@ -191,11 +195,11 @@ static void stage1(const paper_example_a_real *s, const paper_example_a_real *a,
     w[69] = 2.25;
     w[70] = w[24] * w[24];
     w[69] = w[69] - w[70];
-    w[20] = w[20] * w[69];
-    w[69] = w[28] * w[20];
-    w[69] = w[19] - w[69];
+    w[21] = w[21] * w[69];
+    w[69] = w[28] * w[21];
+    w[69] = w[20] - w[69];
     out[0] = w[69];
-    out[1] = w[22];
+    out[1] = w[19];
     mw[0] = w[0];
     mw[1] = w[1];
     mw[2] = w[2];
@@ -216,15 +220,16 @@ static void stage1(const paper_example_a_real *s, const paper_example_a_real *a,
     mw[13] = w[16];
     mw[14] = w[15];
     mw[15] = w[17];
+    w[18] = -w[18];
     mw[16] = w[18];
-    mw[17] = w[19];
+    mw[17] = w[20];
     mw[18] = w[4];
-    mw[19] = w[22];
-    mw[20] = w[8];
+    mw[19] = w[19];
+    mw[20] = w[23];
     mw[21] = w[24];
     mw[22] = w[25];
-    mw[23] = w[23];
-    mw[24] = w[20];
+    mw[23] = w[8];
+    mw[24] = w[21];
     mw[25] = w[38];
     mw[26] = w[44];
     mw[27] = w[48];
@@ -288,11 +293,11 @@ static void stage1(const paper_example_a_real *s, const paper_example_a_real *a,
     mw[76] = w[27];
     mw[77] = w[28];
     mw[78] = w[27];
-    w[27] = sin(w[21]);
+    w[27] = sin(w[22]);
     mw[79] = w[27];
     w[27] = 3.0;
-    w[21] = w[21] * w[21];
-    w[27] = w[27] + w[21];
+    w[22] = w[22] * w[22];
+    w[27] = w[27] + w[22];
     mw[80] = w[27];
 }
 
@@ -363,7 +368,9 @@ static void stage2(const paper_example_a_real *s, const paper_example_a_real *a,
     w[3] = w[4] - w[3];
     w[6] = m[13];
     w[3] = w[3] / w[6];
-    w[2] = ((w[2] != 0.0) ? w[3] : 0.0);
+    w[6] = s[7];
+    w[6] = w[3] * w[6];
+    w[2] = ((w[2] != 0.0) ? w[6] : 0.0);
     w[0] = w[0] + w[2];
     w[0] = -w[0];
     w[2] = w[0] + w[0];
@@ -1756,6 +1763,8 @@ static void output(const paper_example_a_real *s, const paper_example_a_real *a,
     w[2] = w[2] - w[43];
     w[43] = m[13];
     w[2] = w[2] / w[43];
+    w[43] = s[7];
+    w[2] = w[2] * w[43];
     w[19] = ((w[19] != 0.0) ? w[2] : 0.0);
     w[4] = w[4] + w[19];
     w[4] = w[24] * w[4];
@@ -2700,6 +2709,7 @@ int paper_example_a_init(paper_example_a_state *st)
         st->a[k] = 0.0;
     }
     st->last_u = safe_u;
+    st->x10 = 1.0;
     st->residual = 0.0;
     st->primed = 0;
     st->status = PAPER_EXAMPLE_A_OK;
@@ -2731,6 +2741,8 @@ static int load_and_evaluate(const paper_example_a_state *st, paper_example_a_re
     for (k = 0; k < PAPER_EXAMPLE_A_N; ++k) {
         s[S_THETA + k] = st->theta[k];
     }
+    /* smooth start: x_1 at the first step with an output */
+    s[S_X10] = (st->primed != 0) ? st->x10 : x[0];
     for (k = 0; k < PAPER_EXAMPLE_A_NA; ++k) {
         a[k] = st->a[k];
     }
@@ -2766,6 +2778,7 @@ static int advance(paper_example_a_state *st, paper_example_a_real t, const pape
         for (k = 0; k < PAPER_EXAMPLE_A_NA; ++k) {
             st->a[k] = a[k];
         }
+        st->x10 = s[S_X10];
         st->primed = 1;
         st->residual = residual;
         st->last_u = *u;
@@ -2804,6 +2817,8 @@ int paper_example_a_derivative(paper_example_a_state *st, paper_example_a_real t
         for (k = 0; k < PAPER_EXAMPLE_A_NA; ++k) {
             st->a[k] = a[k];
         }
+        st->x10 = s[S_X10];
+        st->primed = 1;
     }
     return status;
 }

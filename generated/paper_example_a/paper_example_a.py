@@ -15,7 +15,7 @@ import numpy as np
 
 NAME = "paper_example_a"
 PRECISION = "double"
-NX, N, NS, NA, NOUT, NI = 3, 3, 7, 2, 13, 3
+NX, N, NS, NA, NOUT, NI = 3, 3, 8, 2, 13, 3
 NF = 0
 EXTENDED = False
 REFERENCE_INPUT = False
@@ -34,6 +34,7 @@ class State(ctypes.Structure):
     _fields_ = [
         ("theta", _real * 3),
         ("a", _real * 2),
+        ("x10", _real),
         ("last_u", _real),
         ("residual", _real),
         ("z", _real * 3),
