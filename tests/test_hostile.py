@@ -306,6 +306,18 @@ def variant(tmp_path: Path, file: str, **lines: str) -> Path:
     return write(tmp_path / file, text)
 
 
+def check_refuses(tmp_path: Path, capsys, cases: dict, real: str) -> list[str]:
+    """`fxtgen check` on each variant {file: (lines, start of the one error line)}: in this
+    process, and ``real`` also through the real command line; the error lines."""
+    out = []
+    for name, (lines, start) in cases.items():
+        variant(tmp_path, name, **lines)
+        proc = (fxtgen("check", name, cwd=tmp_path, timeout=30) if name == real
+                else in_process(capsys, "check", name))
+        out.append(one_error(proc, start))
+    return out
+
+
 def test_3_check_evaluates_the_model_and_reference_on_the_box(tmp_path, capsys, monkeypatch):
     refused = {
         "sqrt.yaml": ({"x1": "  x1: sqrt(x1) + u"}, "sqrt.yaml:5:7: dynamics.x1: f_1 = "
@@ -328,11 +340,7 @@ def test_3_check_evaluates_the_model_and_reference_on_the_box(tmp_path, capsys, 
                       "0.3008 s"),
     }
     monkeypatch.chdir(tmp_path)
-    for name, (lines, start) in refused.items():
-        variant(tmp_path, name, **lines)
-        proc = (fxtgen("check", name, cwd=tmp_path, timeout=30) if name == "zero.yaml"
-                else in_process(capsys, "check", name))
-        assert one_error(proc, start).startswith(start), name
+    check_refuses(tmp_path, capsys, refused, real="zero.yaml")
     # f_1 and its Jacobian are finite on the box, but x1^1.5 has no second derivative at 0:
     # the chain (alpha_2 differentiates f_1) is not finite there
     write(tmp_path / "chain.yaml", TINY.replace("states: [x1]", "states: [x1, x2]").replace(
@@ -409,9 +417,5 @@ def test_8_errors_name_the_key_that_is_wrong(tmp_path, capsys, monkeypatch):
                     "infeasible start: |z_1(0)| = 1.9 is not < kb_1 = 1.5; kb_1 = 3.8 would do"),
     }
     monkeypatch.chdir(tmp_path)
-    for name, (lines, message) in cases.items():
-        variant(tmp_path, name, **lines)
-        proc = (fxtgen("check", name, cwd=tmp_path, timeout=30) if name == "sqrt.yaml"
-                else in_process(capsys, "check", name))
-        line = one_error(proc, message)
-        assert "controller.kb" not in line or name == "kb.yaml", line
+    lines = check_refuses(tmp_path, capsys, cases, real="sqrt.yaml")
+    assert [ln for ln in lines if "controller.kb" in ln] == [lines[-1]]
