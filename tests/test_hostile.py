@@ -374,7 +374,7 @@ def test_4_names_that_collide_are_refused_before_anything_is_written(tmp_path, c
                  "would be identifiers reserved for the C implementation",
         "load_and": "the generated symbol load_and_evaluate would collide with an identifier "
                     "of the generated code itself",
-        "implicit": "the generated symbol implicit_step would collide",
+        "start": "the generated symbol start_metrics would collide",  # sim.c's own
         "math": "math.h would shadow the C standard header <math.h>",
         "numpy": "the binding numpy.py would shadow the module 'numpy' of an installed Python "
                  "package (`from numpy import Controller` would import the wrong one)",
