@@ -229,9 +229,9 @@ def run_case(lut: LawUnderTest, case: Case, run: Run,
     own = own_builds(lut, chains)
     rows = []
     for k, (x1, c) in enumerate(zip(starts, chains, strict=True)):
-        law, controller = own.get(k, (lut.law, None))
+        law, binding = own.get(k, (lut.law, None))
         traj = simulate(replace(law, chain=c), t_final=run.t_final,
-                        controller=controller.Controller() if controller else lut.controller(h),
+                        controller=binding.Controller() if binding else lut.controller(h),
                         conditions=cond)
         if keep:
             keep(case.name if x1 is None else f"{case.name}_{k + 1:02d}", traj)
