@@ -347,7 +347,8 @@ def test_robustness_section_errors():
                           "t.yaml").robustness.cases == (PRESETS["true"], PRESETS["h5"])
 
 
-def test_cli_robustness_files(tmp_path, capsys):
+def test_cli_robustness_files(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("FXTGEN_PROGRESS", "1")    # the per-case lines are progress (stderr)
     path = write_spec(tmp_path, tiny_text(), "tiny.yaml")
     assert main(["robustness", str(path), "--cases", "true,sat-lo", "--no-margin", "--json",
                  str(tmp_path / "r.json"), "--markdown", str(tmp_path / "r.md"), "--csv-dir",
