@@ -24,6 +24,10 @@ from common import machine, machine_line  # noqa: E402
 HERE = Path(__file__).resolve().parent
 
 
+#: issue 14: speed-up over CasADi's C of the same kernels, per example
+PEER_TARGETS = {"paper_example_a": 1.4, "robot_link": 1.1, "nonaffine_benchmark": 1.4}
+
+
 def verdict(ok: bool) -> str:
     return "met" if ok else "MISSED"
 
@@ -59,7 +63,10 @@ def main(argv=None) -> None:
             f"- CPU: {m['cpu']} ({m['arch']}), {m['cores']} cores, Linux {m['kernel']}",
             f"- Python {m['python']}, {m['gcc']}, CasADi {m['casadi']}, numpy {m['numpy']}",
             "", "All timings are medians of repetitions in one run; ratios are against the "
-            "generated C unless stated.", "", "## Targets", ""]
+            "generated C unless stated. This host is shared and loaded (other jobs on its "
+            "cores during the run): wall times and time ratios carry that noise; callgrind "
+            "instruction counts do not (they are the same on an idle host).", "",
+            "## Targets", ""]
     pa = next((r for r in step if r["name"] == "paper_example_a"), step[0])
     targets = [
         f"- C step of {pa['name']} < 1 us: {pa['c_ns']:.0f} ns -> {verdict(pa['c_ns'] < 1000)}",
@@ -69,15 +76,21 @@ def main(argv=None) -> None:
         f"{pa['c_ns'] / pa['limit_ind_ns']:.2f}x -> "
         f"{verdict(pa['c_ns'] / pa['limit_ind_ns'] <= 3)}",
     ]
-    by = {r["N"]: r for r in scal["fxtgen"]}
-    for n, lim in ((8, 2.0), (12, 20.0)):
-        if n in by:
-            r = by[n]
-            b = r["build_s"] if isinstance(r["build_s"], float) else None
-            targets.append(
-                f"- N = {n} under {lim:.0f} s to build: derive {r['derive_s']:.2f} s -> "
-                f"{verdict(r['derive_s'] < lim)}; derive + render + gcc -O2 "
-                f"{'-' if b is None else f'{b:.1f} s'} -> {verdict(b is not None and b < lim)}")
+    # issue 14: against CasADi's C of the baseline kernels (time ratio, double; instructions too)
+    for r in step:
+        want = PEER_TARGETS.get(r["name"])
+        if want is None:
+            continue
+        p = r["peer"]["double"]
+        ratio, iratio = p["ns_cg"] / p["ns"], p["ir_cg"] / p["ir"]
+        targets.append(f"- {r['name']} >= {want}x faster than CasADi's C of the baseline kernels: "
+                       f"{ratio:.2f}x in time (one run, loaded host) -> {verdict(ratio >= want)}; "
+                       f"{iratio:.2f}x in instructions (callgrind) -> {verdict(iratio >= want)}")
+    if pa["name"] == "paper_example_a":
+        ir = pa["peer"]["double"]["ir"]
+        targets.append(f"- paper example <= 6000 instructions per step: {ir:.0f} -> "
+                       f"{verdict(ir <= 6000)}")
+    targets += scaling.target_lines(scal["fxtgen"])
     print("\n".join(targets))
     text = "\n".join(head + targets + [""] + s1 + s2 + ["![scaling](scaling.png)", ""] + s3 + s4)
     Path(args.out).write_text(text)

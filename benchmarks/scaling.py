@@ -8,8 +8,10 @@ function theorem) and the full law (exact coupling, patched powers, tanh NN term
 
 For each N and each derivation (fxtgen: lazy Taylor series + graph cut + CSE; naive: nested
 ``jtimes`` along the flow, no cut, no CSE, see benchmarks/naive.py): derivation time (analysis
-excluded), CasADi instructions of all kernels, generated C lines, gcc -O2 compile time, build time
-(derive + render + compile) and ns per controller step in a tight C loop. Each (N, derivation) runs
+excluded), CasADi instructions of all kernels, generated C lines, build time (fxtgen: the whole
+`fxtgen build` in a subprocess, wall and CPU; naive: derive + render + gcc -O2 -c) and ns per
+successful controller step in a tight C loop (with the count of steps that returned OK). Each
+(N, derivation) runs
 in a child process with a time limit; the naive sweep stops at the first N over the limit.
 Fits instructions(N) with a power law and an exponential and plots both derivations.
 
@@ -21,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import resource
 import statistics
 import subprocess
 import sys
@@ -29,6 +32,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine_line, table  # noqa: E402
@@ -60,19 +64,32 @@ HARNESS = r"""
 #include "{name}.h"
 int main(void) {{
     {name}_state st; {name}_real x[{nx}] = {{0}}; {name}_real u = 0; double acc = 0;
-    long k, reps = {reps}; struct timespec a, b;
+    long k, ok = 0, reps = {reps}; struct timespec a, b;
     {name}_init(&st);
     clock_gettime(CLOCK_MONOTONIC, &a);
     for (k = 0; k < reps; ++k) {{
-        x[0] = 0.001 * (double)(k % 100);
-        {name}_step(&st, 0.001 * (double)k, x, &u);
+        x[0] = 1e-9 * (double)(k % 10);   /* near the start state: every step can succeed */
+        ok += {name}_step(&st, 0.0, x, &u) == {NAME}_OK;
         acc += u;
     }}
     clock_gettime(CLOCK_MONOTONIC, &b);
-    printf("%.3f %g\n", ((b.tv_sec - a.tv_sec) * 1e9 + (b.tv_nsec - a.tv_nsec)) / reps, acc);
+    printf("%.3f %ld %ld %g\n", ((b.tv_sec - a.tv_sec) * 1e9 + (b.tv_nsec - a.tv_nsec)) / reps,
+           ok, reps, acc);
     return 0;
 }}
 """
+
+
+def fxtgen_build(spec: Path, out: Path) -> tuple[float, float]:
+    """(wall s, CPU s of the process and its children) of `fxtgen build SPEC -o OUT`, as a user
+    runs it (check, kb: auto, derive, render, compile)."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
+    t0 = time.perf_counter()
+    subprocess.run([sys.executable, "-m", "fxtgen.cli", "--quiet", "build", str(spec), "-o",
+                    str(out)], check=True, capture_output=True)
+    wall = time.perf_counter() - t0
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
 
 
 def measure(order: int, reps: int, engine: str = "fxtgen", compile_limit: float = 120.0) -> dict:
@@ -93,24 +110,35 @@ def measure(order: int, reps: int, engine: str = "fxtgen", compile_limit: float 
     row = {"N": order, "engine": engine, "derive_s": t_derive, "render_s": t_render,
            "instructions": instructions, "c_lines": files[f"{chain.name}.c"].count("\n"),
            "implicit": len(chain.implicit_steps), "compile_s": None, "ns_per_step": None,
-           "build_s": None}
+           "build_s": None, "build_cpu_s": None, "steps_ok": None, "steps": None}
+    name = chain.name
     with tempfile.TemporaryDirectory() as tmp:
-        d = write_atomically(files, Path(tmp) / chain.name, False, chain.name)
-        (d / "bench.c").write_text(HARNESS.format(name=chain.name, nx=order, reps=reps))
-        t0 = time.perf_counter()
-        try:
-            subprocess.run(["gcc", "-std=c99", "-O2", "-c", str(d / f"{chain.name}.c"), "-o",
-                            str(d / "c.o")], check=True, timeout=compile_limit)
-        except subprocess.TimeoutExpired:
-            row["compile_s"] = f"> {compile_limit:.0f}"
-            return row
-        row["compile_s"] = time.perf_counter() - t0
-        row["build_s"] = t_derive + t_render + row["compile_s"]
-        subprocess.run(["gcc", "-O2", "-o", str(d / "bench"), str(d / "bench.c"), str(d / "c.o"),
-                        "-I", str(d), "-lm"], check=True)
-        runs = [float(subprocess.run([str(d / "bench")], capture_output=True, text=True,
-                                     check=True).stdout.split()[0]) for _ in range(3)]
-    row["ns_per_step"] = statistics.median(runs)
+        if engine == "naive":       # no `fxtgen build` for it: derive + render + gcc -O2 -c
+            d = write_atomically(files, Path(tmp) / name, False, name)
+            t0 = time.perf_counter()
+            try:
+                subprocess.run(["gcc", "-std=c99", "-O2", "-c", str(d / f"{name}.c"), "-o",
+                                str(d / "c.o")], check=True, timeout=compile_limit)
+            except subprocess.TimeoutExpired:
+                row["compile_s"] = f"> {compile_limit:.0f}"
+                return row
+            row["compile_s"] = time.perf_counter() - t0
+            row["build_s"] = t_derive + t_render + row["compile_s"]
+            link = [str(d / "c.o")]
+        else:
+            spec = Path(tmp) / f"{name}.yaml"
+            spec.write_text(yaml.safe_dump(synthetic_spec(order)))
+            row["build_s"], row["build_cpu_s"] = fxtgen_build(spec, Path(tmp) / "out")
+            d = Path(tmp) / "out" / name
+            link = [f"-L{d}", f"-Wl,-rpath,{d}", f"-l{name}"]
+        (d / "bench.c").write_text(HARNESS.format(name=name, NAME=name.upper(), nx=order,
+                                                  reps=reps))
+        subprocess.run(["gcc", "-O2", "-o", str(d / "bench"), str(d / "bench.c"), *link, "-I",
+                        str(d), "-lm"], check=True)
+        runs = [subprocess.run([str(d / "bench")], capture_output=True, text=True,
+                               check=True).stdout.split() for _ in range(3)]
+    row["ns_per_step"] = statistics.median(float(r[0]) for r in runs)
+    row["steps_ok"], row["steps"] = int(runs[0][1]), int(runs[0][2])
     return row
 
 
@@ -173,7 +201,7 @@ def plot(ours: list[dict], naive: list[dict], path: str) -> None:
         ax2.semilogy([r["N"] for r in rows], [r["derive_s"] for r in rows], mk + "-",
                      label=f"{label.split()[0]} derive")
         ax2.semilogy([r["N"] for r in built], [r["build_s"] for r in built], mk + "--",
-                     label=f"{label.split()[0]} derive + render + gcc -O2")
+                     label=f"{label.split()[0]} build")
     ax1.set_xlabel("chain length N")
     ax1.set_ylabel("CasADi instructions (all kernels)")
     ax1.legend(fontsize=7)
@@ -193,45 +221,67 @@ def _fmt(v, spec: str) -> str:
     return format(v, spec) if isinstance(v, float) else str(v)
 
 
+#: whole `fxtgen build` targets (issue 14): N -> seconds
+BUILD_TARGETS = {8: 8.0, 12: 30.0}
+
+
+def _ok(r: dict) -> str:
+    return "-" if r["steps"] is None else f"{r['steps_ok']}/{r['steps']}"
+
+
 def report(ours: list[dict], naive: list[dict], naive_stop: str | None,
            limit: float) -> list[str]:
     lines = ["## 2. Derivation and code size against chain length", "",
              "Synthetic pure-feedback chain (benchmarks/scaling.py docstring). fxtgen: "
-             "`fxtgen.law.derive`; naive: the same law with alpha_{i-1}' by nested forward-mode "
-             "products (`ca.jtimes` along the nominal flow), no graph cut, no CSE "
-             "(benchmarks/naive.py). build = derive + render + gcc -O2 -c. ns/step: tight C "
-             "loop over synthetic states.", ""]
+             "`fxtgen.law.derive` (timed alone), and the whole `fxtgen build SPEC` as a user runs "
+             "it (check, kb: auto, derive, render, compile: a subprocess; wall time and CPU time "
+             "of the process and its compilers; on a loaded host the CPU time is the steadier "
+             "number). naive: the same law with alpha_{i-1}' by nested forward-mode products "
+             "(`ca.jtimes` along the nominal flow), no graph cut, no CSE (benchmarks/naive.py), "
+             "built as derive + render + gcc -O2 -c. ns/step: tight C loop (the library as built) "
+             "at t = 0 with x = (1e-9 (k mod 10), 0, ..): steps ok counts the steps that returned "
+             "OK (all timed steps are successful steps when it is complete).", ""]
     naive_by = {r["N"]: r for r in naive}
     rows = []
     for r in ours:
         nv = naive_by.get(r["N"])
         rows.append([r["N"], r["implicit"], _fmt(r["derive_s"], ".3f"), _fmt(r["build_s"], ".2f"),
-                     r["instructions"], r["c_lines"], _fmt(r["compile_s"], ".2f"),
-                     _fmt(r["ns_per_step"], ".0f"),
+                     _fmt(r["build_cpu_s"], ".2f"), r["instructions"], r["c_lines"],
+                     _fmt(r["ns_per_step"], ".0f"), _ok(r),
                      _fmt(nv["derive_s"], ".3f") if nv else "-",
                      _fmt(nv["build_s"], ".2f") if nv else "-",
                      nv["instructions"] if nv else "-",
-                     _fmt(nv["compile_s"], ".2f") if nv else "-",
                      _fmt(nv["ns_per_step"], ".0f") if nv else "-",
                      f"{nv['instructions'] / r['instructions']:.1f}x" if nv else "-"])
-    lines += table(["N", "Newton steps", "derive (s)", "build (s)", "instructions", "C lines",
-                    "gcc -O2 (s)", "ns/step", "naive derive (s)", "naive build (s)",
-                    "naive instructions", "naive gcc (s)", "naive ns/step",
-                    "naive / fxtgen instr."], rows)
+    lines += table(["N", "Newton steps", "derive (s)", "fxtgen build wall (s)",
+                    "fxtgen build CPU (s)", "instructions", "C lines", "ns/step", "steps ok",
+                    "naive derive (s)", "naive build (s)", "naive instructions",
+                    "naive ns/step", "naive / fxtgen instr."], rows)
     lines.append("")
     if naive_stop:
         lines += [naive_stop, ""]
     lines.append(fit_text("fxtgen", fits(ours)))
     if len(naive) >= 3:
         lines += ["", fit_text("naive", fits(naive))]
-    by = {r["N"]: r for r in ours}
-    for n, target in ((8, 2.0), (12, 20.0)):
-        if n in by and isinstance(by[n]["build_s"], float):
-            b = by[n]["build_s"]
-            lines += ["", f"Target N = {n} build under {target:.0f} s: {b:.2f} s "
-                          f"(derive {by[n]['derive_s']:.2f} s) -> "
-                          f"{'met' if b < target else 'MISSED'}."]
+    lines += ["", *target_lines(ours)]
     return lines + [""]
+
+
+def target_lines(ours: list[dict]) -> list[str]:
+    by = {r["N"]: r for r in ours}
+    out = []
+    for n, target in BUILD_TARGETS.items():
+        if n in by and isinstance(by[n]["build_s"], float):
+            r = by[n]
+            out.append(f"- whole `fxtgen build` of the N = {n} chain under {target:.0f} s: "
+                       f"{r['build_s']:.1f} s wall, {r['build_cpu_s']:.1f} s CPU -> "
+                       f"{'met' if r['build_s'] < target else 'MISSED'} (wall), "
+                       f"{'met' if r['build_cpu_s'] < target else 'MISSED'} (CPU)")
+    f = fits(ours)["power"]["slope"] if len(ours) >= 3 else None
+    if f is not None:
+        out.append(f"- instructions growing no faster than N^3.1: N^{f:.2f} -> "
+                   f"{'met' if f <= 3.15 else 'MISSED'}")
+    return out
 
 
 def main(argv=None) -> list[str]:
@@ -273,8 +323,9 @@ def main(argv=None) -> list[str]:
                 continue
             rows.append(r)
             print(f"{engine:6s} N={r['N']:2d} derive {r['derive_s']:7.3f} s  instr "
-                  f"{r['instructions']:9d}  C lines {r['c_lines']:8d}  compile "
-                  f"{_fmt(r['compile_s'], '.2f')} s  {_fmt(r['ns_per_step'], '.0f')} ns/step",
+                  f"{r['instructions']:9d}  C lines {r['c_lines']:8d}  build "
+                  f"{_fmt(r['build_s'], '.2f')} s  {_fmt(r['ns_per_step'], '.0f')} ns/step "
+                  f"ok {_ok(r)}",
                   flush=True)
             if engine == "naive" and not stop and (wall > args.limit
                                                    or not isinstance(r["compile_s"], float)):

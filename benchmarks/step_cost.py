@@ -32,6 +32,7 @@ import casadi as ca
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
+from casadi_peer import baseline_law, casadi_variant  # noqa: E402
 from common import CFLAGS, EXAMPLES, compile_c, machine_line, median, table  # noqa: E402
 
 from fxtgen.binding_loader import load  # noqa: E402
@@ -126,11 +127,12 @@ def run_c(exe: Path, traj: Path, rows: int, passes: int, start: int = 0
     return ns, calls
 
 
-def callgrind(exe: Path, traj: Path, rows: int, name: str, tmp: Path) -> dict:
+def callgrind(exe: Path, traj: Path, rows: int, name: str, tmp: Path,
+              extra: tuple[str, ...] = ()) -> dict:
     out_file = tmp / f"callgrind.{name}.out"
     proc = subprocess.run(["valgrind", "--tool=callgrind", f"--callgrind-out-file={out_file}",
-                           str(exe), str(traj), str(rows), "1"], capture_output=True, text=True,
-                          check=True)
+                           str(exe), str(traj), str(rows), "1", *extra], capture_output=True,
+                          text=True, check=True)
     calls = int(next(line for line in proc.stdout.split("\n")
                      if line.startswith("calls")).split()[1])
     incl = subprocess.run(["callgrind_annotate", "--inclusive=yes", str(out_file)],
@@ -147,6 +149,51 @@ def callgrind(exe: Path, traj: Path, rows: int, name: str, tmp: Path) -> dict:
             fn = m.group(3).split(":", 1)[1]
             funcs.append((fn, int(m.group(1).replace(",", "")) / calls))
     return {"ir_per_step": step_ir / calls, "functions": funcs[:8], "calls": calls}
+
+
+def _pair(law, kernels_law, precision: str, spec_name: str, tmp: Path, tag: str) -> Path:
+    """The pair executable: fxtgen's C of ``law`` and CasADi's C of ``kernels_law``."""
+    name = law.chain.name
+    gen = Codegen(law, precision, spec_name)
+    d = write_atomically(gen.render(), tmp / f"pair-{tag}-{precision}" / name, False, name)
+    for fname, text in casadi_variant(gen, kernels_law).items():
+        (d / fname).write_text(text)
+    harness = (HERE / "pair_harness.c").read_text().replace("NAME_UPPER", name.upper()) \
+        .replace("NAME", name)
+    (d / "pair.c").write_text(harness)
+    exe = d / "pair"
+    compile_c([d / "pair.c", d / f"{name}.c", d / f"{name}_cg.c"], exe, include=d,
+              flags=[*CFLAGS, "-g"])
+    return exe
+
+
+def against_casadi_codegen(law, spec_name: str, traj_file: Path, rows: int, start: int,
+                           end: int, passes: int, tmp: Path) -> dict:
+    """fxtgen's C vs CasADi's C of the baseline kernels (casadi_peer.baseline_law) in the same
+    template, per precision: both in one executable, alternating passes over the window
+    [start, end) of the recorded loop (median ns per step), callgrind instructions per step over
+    the whole loop, largest |du|; plus (double) CasADi's C of fxtgen's own kernels."""
+    name = law.chain.name
+    base = baseline_law(law.chain)
+    out = {}
+    for precision in ("double", "float"):
+        exe = _pair(law, base, precision, spec_name, tmp, "base")
+        lines = subprocess.run([str(exe), str(traj_file), str(end), str(passes), str(start),
+                                "both"], capture_output=True, text=True,
+                               check=True).stdout.splitlines()
+        ns = {w: median([float(ln.split()[2]) for ln in lines if ln.startswith(f"pass {w}")])
+              for w in ("fx", "cg")}
+        whole = subprocess.run([str(exe), str(traj_file), str(rows), "1", "0", "both"],
+                               capture_output=True, text=True, check=True).stdout
+        maxdu = float(next(ln for ln in whole.splitlines() if ln.startswith("maxdu")).split()[1])
+        ir = {w: callgrind(exe, traj_file, rows, cname, tmp, ("0", w))["ir_per_step"]
+              for w, cname in (("fx", name), ("cg", f"{name}_cg"))}
+        out[precision] = {"ns": ns["fx"], "ns_cg": ns["cg"], "ir": ir["fx"], "ir_cg": ir["cg"],
+                          "maxdu": maxdu}
+    same = _pair(law, law, "double", spec_name, tmp, "same")
+    out["double"]["ir_same"] = callgrind(same, traj_file, rows, f"{name}_cg", tmp,
+                                         ("0", "cg"))["ir_per_step"]
+    return out
 
 
 def measure_example(spec: Path, rows: int, reps: int, passes: int, tmp: Path,
@@ -176,6 +223,7 @@ def measure_example(spec: Path, rows: int, reps: int, passes: int, tmp: Path,
     tw, xw = ts[:end], xs[:end]
     c_full, _ = run_c(exe, traj_file, len(ts), passes)
     c_win, _ = run_c(exe, traj_file, end, passes, start)
+    peer = against_casadi_codegen(law, spec.name, traj_file, len(ts), start, end, passes, tmp)
 
     bind = binding.Controller()
     law_ctrl = LawController(law)
@@ -219,7 +267,7 @@ def measure_example(spec: Path, rows: int, reps: int, passes: int, tmp: Path,
         "flops": total, "ops": sum(total.values()), "calls": calls,
         "limit_ind_ns": limit_ns(total, calls, tp, "ind"),
         "limit_dep_ns": limit_ns(total, calls, tp, "dep"),
-        "ir_per_step": cg["ir_per_step"], "profile": cg["functions"],
+        "ir_per_step": cg["ir_per_step"], "profile": cg["functions"], "peer": peer,
     }
 
 
@@ -242,6 +290,26 @@ def report(results: list[dict], tp: dict[str, float]) -> list[str]:
                      f"{r['numpy_ns']:.0f} ({r['numpy_ns'] / r['c_ns']:.0f}x)"])
     lines += table(["example", "N", "C ns/step", "C ns/step (whole run)",
                     "binding ns (x C)", "CasADi ns (x C)", "numpy ns (x C)"], rows)
+    lines += ["", "fxtgen's C against the fair peer: CasADi's own C code generator applied to the "
+              "kernel Functions of the same law derived without the step-cost economies of "
+              "issue 14 (one exp per RBF node and step, pow for S_p and S_q, f_i whole in every "
+              "Newton residual: benchmarks/casadi_peer.py), wrapped in the same template "
+              "(Newton, faults, state) and linked into the same executable as `<name>_cg` "
+              "(pair_harness.c); alternating passes over the same window, median ns per step; "
+              "instructions per step by callgrind over the whole recorded loop (independent of "
+              "the load on the host); max |du| between the two over the whole loop. Last "
+              "column: CasADi's C of fxtgen's own kernels (the printers on equal work).", ""]
+    rows = []
+    for r in results:
+        for prec, p in r["peer"].items():
+            same = p.get("ir_same")
+            rows.append([r["name"], prec, f"{p['ir']:.0f}", f"{p['ir_cg']:.0f}",
+                         f"{p['ir_cg'] / p['ir']:.2f}x", f"{p['ns']:.0f}", f"{p['ns_cg']:.0f}",
+                         f"{p['ns_cg'] / p['ns']:.2f}x", f"{p['maxdu']:.2g}",
+                         "-" if same is None else f"{same:.0f}"])
+    lines += table(["example", "precision", "fxtgen instr/step", "CasADi-codegen instr/step",
+                    "instr ratio", "fxtgen ns/step", "CasADi-codegen ns/step", "time ratio",
+                    "max |du|", "CasADi's C of fxtgen's kernels, instr/step"], rows)
     lines += ["", "Work per step and the arithmetic limit (limit = every operation at the "
               "measured machine cost, independent operands = throughput bound; chained = latency "
               "bound):", ""]
