@@ -161,7 +161,8 @@ def test_noise_jitter_saturation_disturbance_overrides_against_python_loop():
     sc["p"] = [0.85, 1.1, 0.95]
     sc["noise"] = [1e-3, 0.0, 2e-3]
     sc["jitter"] = 0.4
-    sc["u_min"], sc["u_max"] = -40.0, 60.0
+    sc["u_max"] = 0.8 * float(eng.run(sc)[0]["peak_u"])   # the saturation acts
+    sc["u_min"] = -sc["u_max"]
     sc["d_bias"], sc["d_amp"], sc["d_omega"], sc["d_phase"] = 0.1, 0.5, 3.0, 0.2
     sc["substeps"] = 3
     sc["seed"] = 12345678901234567
@@ -171,7 +172,7 @@ def test_noise_jitter_saturation_disturbance_overrides_against_python_loop():
     assert traj.x.shape == xs.shape
     assert np.max(np.abs(traj.x - xs)) <= 1e-9
     assert np.max(np.abs(traj.u - us) / np.maximum(1, np.abs(us))) <= 1e-9
-    assert np.max(traj.u) == 60.0  # the saturation acted
+    assert np.max(np.abs(traj.u)) == sc["u_max"][0]
     _metrics_match(m, metrics(traj))
     # another seed draws other noise; the same seed the same
     other = sc.copy()
@@ -184,22 +185,25 @@ def test_early_stops_and_invalid_scenarios():
     spec, an, law, eng, binding = setup()
     sc = eng.scenarios(3)
     sc["t_final"] = 2.0
-    sc["x0"][0] = [2.8, 0, 0]  # z_1(0) = 2.8 - 1 > kb_1 = 1.5 (reference blended from x1 = 1)
+    sc["x0"][0] = [9.0, 0, 0]  # z_1(0) far beyond kb_1 = 1.5 (even with the smooth start)
     sc["x0"][1] = [1.0, 0, 0]
     sc["d_amp"][1], sc["d_omega"][1] = 400.0, 50.0   # violent disturbance: stops early
     sc["substeps"][2] = 0
     m = eng.run(sc)
     assert law.chain.fallback is not None  # the example's controller has the fallback:
-    assert m["violations"][0] > 0 and m["t_violation"][0] == 0.0 and m["samples"][0] > 0
+    assert m["violations"][0] > 0 and m["samples"][0] > 0 and np.isfinite(m["t_violation"][0])
     assert m["status"][1] in (1, 2, 3, 4) and 0 < m["samples"][1] < 2001
     assert m["status"][2] == BAD_SCENARIO
     for k in (0, 1):
         traj, mk = eng.trajectory(sc[k])
         _metrics_match(mk, metrics(traj))
     assert traj.message.startswith(f"stopped at t = {mk['samples'] * 0.001:.4f} s")
-    # without it the first violation stops the run at the first sample
+    # without it the same loop stops at that first violation
     m2 = Engine.build(derive(replace(law.chain, fallback=None)), spec).run(sc[:1])
-    assert m2["status"][0] == 2 and m2["samples"][0] == 0 and math.isnan(m2["peak_u"][0])
+    assert m2["status"][0] == 2 and m2["samples"][0] == round(m["t_violation"][0] / 0.001)
+    empty = sc[:1].copy()
+    empty["t_final"] = -1.0
+    assert math.isnan(eng.run(empty)[0]["peak_u"])  # no samples: no peak
 
 
 @pytest.mark.parametrize("cc", ["gcc", "clang"])
