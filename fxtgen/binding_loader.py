@@ -9,15 +9,13 @@ from pathlib import Path
 from types import ModuleType
 
 
-def build_temporary(law, precision: str = "double", spec_file: str = "<python>",
-                    files: dict[str, str] | None = None) -> ModuleType:
-    """Generate, compile and load a controller in a throw-away directory (``files``: the
-    already rendered ``Codegen(law, precision, spec_file).render()``)."""
+def build_temporary(law, precision: str = "double", spec_file: str = "<python>") -> ModuleType:
+    """Generate, compile and load a controller in a throw-away directory."""
     from .codegen import Codegen, write_atomically
 
-    files = files or Codegen(law, precision, spec_file).render()
     with tempfile.TemporaryDirectory(prefix="fxtgen-") as tmp:
-        target = write_atomically(files, Path(tmp) / law.chain.name, True, law.chain.name)
+        target = write_atomically(Codegen(law, precision, spec_file).render(),
+                                  Path(tmp) / law.chain.name, True, law.chain.name)
         module = load(target)
         module.load_library()  # keep the library mapped once the directory is gone
         return module

@@ -11,22 +11,18 @@ diverges (leaves ten times its box). Definitions of every number: docs/robustnes
 from __future__ import annotations
 
 import math
-import os
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
-from .analysis import _inline, _transition, analyze
-from .binding_loader import build_temporary
+from .analysis import _inline, analyze
 from .cases import PRESETS, Case, Settings
-from .codegen import Codegen
 from .errors import FxtError
 from .expr import Binary
-from .law import STATUS_CONSTRAINT, STATUS_NEWTON, STATUS_NONFINITE, Law, derive
+from .law import STATUS_CONSTRAINT, STATUS_NEWTON, STATUS_NONFINITE, Law
 from .laws import FAMILIES
 from .margin import Controllers, fresh_controllers
 from .problem import Chain, Spec
@@ -107,29 +103,6 @@ def sweep_starts(chain: Chain, count: int, span: float) -> list[float]:
     lo, hi = chain.box[chain.plant_states[0]]
     s = np.linspace(-span, span, count) if count > 1 else np.zeros(1)
     return [float(min(max(yd0 + v * kb1, lo), hi)) for v in s]
-
-
-def start_chain(spec: Spec, chain: Chain, x1: float) -> Chain:
-    """``chain`` started from x_1(0) = x1 (other states, kb unchanged), with the smooth start's
-    blend (controller.transition) from that start."""
-    x0 = (x1, *chain.initial_state[1:])
-    blend = _transition(replace(spec, initial_state=x0), float(spec.controller["transition"]))
-    return replace(chain, initial_state=x0, **blend)
-
-
-def own_builds(lut: LawUnderTest, chains: list[Chain]) -> dict[int, tuple[Law, object]]:
-    """The starts whose controller differs from the spec's (the smooth start's offset
-    x_1(0) - y_d(0) is compiled in): index -> (law, binding), derived here and compiled in
-    parallel, one C compiler per core."""
-    base = lut.law.chain
-    todo = {k: c for k, c in enumerate(chains)
-            if (c.transition, c.transition_offset) != (base.transition, base.transition_offset)}
-    laws = {k: derive(c) for k, c in todo.items()}
-    files = {k: Codegen(law, "double", lut.spec_file).render() for k, law in laws.items()}
-    with ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
-        built = pool.map(lambda k: build_temporary(laws[k], "double", lut.spec_file, files[k]),
-                         list(laws))
-        return {k: (laws[k], b) for k, b in zip(laws, built, strict=True)}
 
 
 ROW_KEYS = ("completed", "constraint_held", "first_fault", "fault_samples", "message", "t_end",
@@ -225,14 +198,11 @@ def run_case(lut: LawUnderTest, case: Case, run: Run,
                       escape=escape_bounds(ch))
     chain = replace(ch, plant=case_plant(lut.spec, ch, case), sample_time=h)
     starts = [None] if case.x0_sweep is None else sweep_starts(chain, *case.x0_sweep)
-    chains = [chain if x1 is None else start_chain(lut.spec, chain, x1) for x1 in starts]
-    own = own_builds(lut, chains)
     rows = []
-    for k, (x1, c) in enumerate(zip(starts, chains, strict=True)):
-        law, binding = own.get(k, (lut.law, None))
-        traj = simulate(replace(law, chain=c), t_final=run.t_final,
-                        controller=binding.Controller() if binding else lut.controller(h),
-                        conditions=cond)
+    for k, x1 in enumerate(starts):
+        c = chain if x1 is None else replace(chain, initial_state=(x1, *ch.initial_state[1:]))
+        traj = simulate(replace(lut.law, chain=c), t_final=run.t_final,
+                        controller=lut.controller(h), conditions=cond)
         if keep:
             keep(case.name if x1 is None else f"{case.name}_{k + 1:02d}", traj)
         rows.append({**loop_row(traj, run.window), **({} if x1 is None else {"x1_0": x1})})

@@ -158,7 +158,7 @@ def test_sweep_starts_and_rows():
     assert sweep["completed"] == all(s["completed"] for s in sweep["starts"])
     assert sweep["peak_u"] == max(s["peak_u"] for s in sweep["starts"])
     # each start is the plain loop of the spec started there (kb as given; the smooth start
-    # blends from that start, so its controller is rebuilt)
+    # blends from the x_1 the C measures first, so one build serves every start)
     _, _, _, trajs = tiny_battery()
     doc = tiny_doc()
     doc["initial_state"] = [float(sweep["starts"][0]["x1_0"]), 0.0]
