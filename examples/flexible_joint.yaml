@@ -10,7 +10,7 @@
 # True plant: a 20 % heavier link (m g l and I), a 10 % softer spring, 10 % more resistance.
 # kb: auto gives (2, 4, 3, 29.2, 55.9) (docs/control-law.md section 6; the former rule gave
 # kb_5 = 1658 and a constraint fault at 2 ms). mu = 1: with the default 10 the true plant's loop
-# diverges at 5.65 s (theta grows, |u| bursts); mu = 1: error on [10, 20] s 0.011.
+# diverges at 8.06 s (theta grows, |u| bursts); mu = 1: error on [10, 20] s 0.011.
 name: flexible_joint
 states: [x1, x2, x3, x4, x5]
 input: u

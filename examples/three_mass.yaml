@@ -10,7 +10,7 @@
 # True plant: cart 3 20 % heavier, the springs 10 % stiffer, twice the damping.
 # kb: auto gives (2, 4, 3, 21.4, 4.61, 28) (docs/control-law.md section 6; the former rule gave
 # kb_6 = 3.1e4 and a fault at 1 ms). mu = 1: with the default 10 the true plant's loop diverges
-# at 3.7 s; mu = 1: error on [10, 20] s 0.0051.
+# at 3.72 s; mu = 1: error on [10, 20] s 0.0051.
 name: three_mass
 states: [x1, x2, x3, x4, x5, x6]
 input: u
