@@ -180,14 +180,24 @@ def clip_level(case: Case, chain: Chain, run: Run) -> float | None:
     return case.saturation
 
 
+def skip_reason(case: Case, lut: LawUnderTest, run: Run) -> str | None:
+    """Why a case cannot run on this spec (its row is then n/a), or None."""
+    if case.params is not None and not lut.spec.parameters:
+        return "the spec has no parameters to scale"
+    if (case.saturation_factor is not None and run.sat_reference is None
+            and (case.actuator_factor is None or lut.law.chain.u_max is None)):
+        return "the nominal loop diverged: no peak |u| to scale the clip by"
+    return None
+
+
 def run_case(lut: LawUnderTest, case: Case, run: Run,
              keep: Callable[[str, Trajectory], None] | None = None) -> dict:
     """One row of the battery for one law (``keep`` receives every trajectory)."""
     ch = lut.law.chain
     h = case.sample_time or ch.sample_time
-    if case.params is not None and not lut.spec.parameters:
-        return {"case": case.name, "sample_time": h, "u_limit": None,
-                "skipped": "the spec has no parameters to scale",
+    why = skip_reason(case, lut, run)
+    if why:
+        return {"case": case.name, "sample_time": h, "u_limit": None, "skipped": why,
                 **dict.fromkeys(ROW_KEYS)}
     limit = clip_level(case, ch, run)
     noise = None
@@ -268,7 +278,7 @@ def margins(law: Law, spec_file: str, progress: Callable[[str], None] | None = N
 
 
 def saturation_reference(spec: Spec, spec_file: str, luts: dict[str, LawUnderTest], run: Run,
-                         say: Callable[[str], None]) -> float:
+                         say: Callable[[str], None]) -> float | None:
     """The reference level of saturation_factor: the spec's own law's nominal loop, peak |u|
     over [SAT_FROM s, t_final], the same for every law under test."""
     own = spec.controller.get("law", "fxt")
@@ -279,9 +289,10 @@ def saturation_reference(spec: Spec, spec_file: str, luts: dict[str, LawUnderTes
     traj = simulate(replace(lut.law, chain=ch), t_final=run.t_final,
                     controller=lut.controller(ch.sample_time), conditions=cond)
     peak = input_activity(traj, min(SAT_FROM, run.t_final / 2))["peak_abs_u"]
-    if not peak:
-        raise FxtError("the nominal loop gives no peak |u| to scale the saturation cases by "
-                       "(it diverged or u is 0): set saturation: levels in robustness.cases")
+    if not peak or traj.message is not None:
+        say("robustness: the nominal loop diverged or its u is 0: no peak |u| to scale the "
+            "saturation cases by (they are skipped; give saturation: levels instead)")
+        return None
     say(f"robustness: saturation reference: the nominal loop's peak |u| over "
         f"[{min(SAT_FROM, run.t_final / 2):g}, {run.t_final:g}] s = {peak:.4g}")
     return peak

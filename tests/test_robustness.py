@@ -148,6 +148,17 @@ def test_saturation_from_actuator_max():
         battery(nolimit, ["fxt"], "b", margin=False)
 
 
+def test_saturation_rows_skipped_when_the_nominal_loop_diverges():
+    doc = tiny_doc(cases=["sat-hi", "true"])
+    doc["box"]["x2"] = [-0.05, 0.05]       # the loop needs |x2| ~ 1: it leaves 10x this box
+    spec = spec_from_text(yaml.safe_dump(doc, sort_keys=False), "d.yaml")
+    result = battery(spec, ["fxt"], "d.yaml", margin=False)
+    sat, true = result["laws"]["fxt"]["rows"]
+    assert result["sat_reference"] is None and sat["completed"] is None
+    assert sat["skipped"] == "the nominal loop diverged: no peak |u| to scale the clip by"
+    assert not true["completed"] and "diverged, |x2| > 0.5" in true["message"]
+
+
 def test_sweep_starts_and_rows():
     spec, _, rows, _ = tiny_battery()
     chain = analyze(spec).chain
