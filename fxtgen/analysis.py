@@ -291,16 +291,16 @@ def _z_sequence(law, s: np.ndarray) -> np.ndarray:
 
 def _transition(spec: Spec, duration: float) -> dict[str, float]:
     """The smooth start (docs/control-law.md section 2): the chain tracks
-    y_d + (1 - R(t/T)) (x_1(0) - y_d(0)), so z_1(0) = 0. Off for `reference: input` (y_d(0) is
-    not known before run time). The controller measures x_1 at its first step (the spec's
-    x_1(0) is the default of the layout)."""
+    y_d + (1 - R((t - t0)/T)) c, with (t0, c = x_1(t0) - y_d(t0)) captured by the controller's
+    first step, so z_1(t0) = 0 from any start. Off for `reference: input`. The offset of the
+    spec's own x(0) (t0 = 0) is kept as the start `check` judges and point evaluations use."""
     from .reference import eval_float
 
     if spec.reference is None or duration == 0.0:
-        return {"transition": 0.0, "transition_offset": 0.0, "transition_yd0": 0.0}
-    yd0 = eval_float(spec.reference, {"t": 0.0, **spec.parameters})
-    return {"transition": duration, "transition_offset": float(spec.initial_state[0]) - yd0,
-            "transition_yd0": yd0}
+        return {"transition": 0.0, "transition_offset": 0.0}
+    offset = float(spec.initial_state[0]) - eval_float(spec.reference,
+                                                        {"t": 0.0, **spec.parameters})
+    return {"transition": duration, "transition_offset": offset}
 
 
 def steady_state_need(law, count: int = 401) -> float | None:

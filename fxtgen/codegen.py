@@ -85,6 +85,9 @@ class Codegen:
         theta_doc = ("adaptive parameters theta_i (eq. 19, 39, 58)" if FAMILIES[ch.law].adaptive
                      else f"theta_i: unused by law {ch.law} (theta' = 0, one layout for all laws)")
         out = [Field("theta", real, ch.N, True, theta_doc)]
+        if self.law.start is not None:
+            out.append(Field("start", real, 2, True, "smooth start (t0, x_1(t0) - y_d(t0)), "
+                             "captured by the first step after init"))
         if ch.extended:
             out.append(Field("u", real, 1, False, "the input, a controller state under extend"))
         if self.law.na:
@@ -92,15 +95,12 @@ class Codegen:
         if ch.compensation == "filter":
             out.append(Field("filt", real, 2 * (ch.N - 1), True,
                              "command filter states af_i, afd_i, i = 2..N"))
-        if ch.transition > 0.0:
-            out.append(Field("x10", real, 1, False,
-                             "x_1 at the first step: the smooth start's blend (section 2)"))
         out += [Field("last_u", real, 1, False, "last output (returned on a fault)"),
                 Field("residual", real, 1, False, "largest Newton residual of the last step"),
                 Field("z", real, ch.N, True, "z_i of the last step with an output (eq. 4)"),
                 Field("zeta", real, ch.N, True, "zeta_i of the last step with an output (eq. 5)"),
-                Field("primed", "int", 1, False,
-                      "first step with an output done (filter primed, x10 taken)"),
+                Field("primed", "int", 1, False, "first step with an output done (filter primed"
+                      ", smooth start captured)"),
                 Field("status", "int", 1, False, "return code of the last call")]
         return out
 
@@ -117,6 +117,8 @@ class Codegen:
             kernels.append(print_kernel(stage, stage.name(), real, p, results=("out", "mw")))
             kernels.append(print_kernel(res, res.name(), real, p))
         kernels.append(print_kernel(law.output, "output", real, p))
+        if law.start is not None:
+            kernels.append(print_kernel(law.start, "start_offset", real, p, ("s",), ("c",)))
         return {
             "banner": self.banner("c"), "name": self.name, "NAME": self.name.upper(),
             "title": FAMILIES[ch.law].title,
@@ -128,7 +130,8 @@ class Codegen:
             "theta0": [lit(s.theta0) for s in ch.steps], "kb": [lit(s.kb) for s in ch.steps],
             "extended": ch.extended, "filter": ch.compensation == "filter",
             "fallback": ch.fallback is not None,
-            "transition": ch.transition > 0.0, "s_x10": law.ns - 1, "x10": lit(ch.x1_start),
+            "transition": None if law.start is None else lit(ch.transition),
+            "s_start": law.ns - 2,
             "limited": ch.u_max is not None or ch.u_rate is not None,
             "u_max": None if ch.u_max is None else lit(ch.u_max),
             "u_rate": None if ch.u_rate is None else lit(ch.u_rate),
@@ -187,7 +190,8 @@ class Codegen:
         }
 
     def kernels(self) -> list[ca.Function]:
-        return [*self.law.stages, *self.law.residuals, self.law.output]
+        return [*self.law.stages, *self.law.residuals, self.law.output,
+                *([self.law.start] if self.law.start is not None else [])]
 
 
 #: Generated C beyond this many lines is compiled at -O1, with link-time optimisation spread

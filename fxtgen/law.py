@@ -5,10 +5,12 @@ hook (:class:`StepInput` -> :class:`StepTerms`). :func:`derive` turns a
 :class:`~fxtgen.problem.Chain` into a :class:`Law`: a handful of SX Functions (kernels) with one
 calling convention, ``kernel(s, a)``:
 
-- ``s`` the augmented state ``(t, X_1..X_N, theta_1..theta_N[, yd_0..yd_N][, af_2, afd_2, ..])``
+- ``s`` the augmented state ``(t, X_1..X_N, theta_1..theta_N[, yd_0..yd_N][, af_2, afd_2, ..]
+  [, t0, c])``, the last two the smooth start's (start time, offset x_1(t0) - y_d(t0)),
 - ``a`` the Newton solutions of the implicit steps (in step order),
 
-namely ``stage_i`` (w_i and z_1..z_i, before step i's Newton solve), ``residual_i``
+namely ``start`` (with the smooth start: x_1 - y_d(t) at s, the offset a controller captures at its
+first step), ``stage_i`` (w_i and z_1..z_i, before step i's Newton solve), ``residual_i``
 (f_i(x_1..x_i, a_i) and its slope in a_i) and ``output`` (control, theta', filter', z, zeta,
 alpha). The same kernels are evaluated from Python (:meth:`Law.evaluate`) and printed as C.
 """
@@ -72,6 +74,7 @@ class Law:
     na: int
     nm: int                         # memo: stage values passed on to later kernels
     memo_offsets: list[int]         # where stage j writes its memo values
+    start: ca.Function | None = None  # smooth start: s -> x_1 - y_d(t) (the offset c)
 
     @property
     def N(self) -> int:
@@ -82,14 +85,16 @@ class Law:
         """kb_1..kb_N (eq. 5)."""
         return np.array([st.kb for st in self.chain.steps])
 
-    def state_vector(self, t: float, X, theta, yd=None, filt=None, x10=None) -> np.ndarray:
+    def state_vector(self, t: float, X, theta, yd=None, filt=None, start=None) -> np.ndarray:
+        """s at a point; ``start`` = (t0, c) of the smooth start, by default the spec's start
+        (t0 = 0, c = x_1(0) - y_d(0) of its initial_state: what `check` judges)."""
         parts = [[t], X, theta]
         if self.chain.reference is None:
             parts.append(yd)
         if self.chain.compensation == "filter":
             parts.append(filt)
-        if self.chain.transition > 0.0:      # x_1 at the first step (smooth start)
-            parts.append([self.chain.x1_start if x10 is None else x10])
+        if self.start is not None:
+            parts.append((0.0, self.chain.transition_offset) if start is None else start)
         return np.concatenate([np.asarray(p, dtype=float).ravel() for p in parts])
 
     def split_output(self, out: np.ndarray) -> dict[str, np.ndarray | float]:
@@ -158,9 +163,9 @@ class Law:
             worst = max(worst, abs(g))
         return STATUS_CONSTRAINT if outside else STATUS_OK, a, worst, z, m
 
-    def alpha_before(self, t: float, X, theta, yd, filt, i: int) -> float | None:
+    def alpha_before(self, t: float, X, theta, yd, filt, i: int, start=None) -> float | None:
         """alpha_{i-1} at a point whose first i-1 errors are admissible (later X ignored)."""
-        s = self.state_vector(t, X, theta, yd, filt)
+        s = self.state_vector(t, X, theta, yd, filt, start)
         status, a, _, _, m = self.solve(s, None, upto=i)
         if status != 0:
             return None
@@ -168,15 +173,25 @@ class Law:
             alpha = self.split_output(self.output(s, a, m))["alpha"][i - 2]
         return float(alpha) if math.isfinite(alpha) else None
 
-    def evaluate(self, t: float, X, theta, *, yd=None, filt=None, warm=None, x10=None) -> dict:
+    def start_at(self, t: float, X) -> np.ndarray | None:
+        """The smooth start captured at (t, X): (t0, c) = (t, x_1(t) - y_d(t)); None when the
+        chain has none (docs/control-law.md section 2)."""
+        if self.start is None:
+            return None
+        s = self.state_vector(t, X, np.zeros(self.N), None,
+                              np.zeros(2 * (self.N - 1)) if self.chain.compensation == "filter"
+                              else None, (t, 0.0))
+        return np.array([t, float(self.start(s))])
+
+    def evaluate(self, t: float, X, theta, *, yd=None, filt=None, warm=None, start=None
+                 ) -> dict:
         """Control and internal derivatives at one point (Newton included).
 
         ``complete`` tells whether the outputs are there: always with OK; with CONSTRAINT under
         a clipping fallback (the best-effort output of section 4), when Newton converged and
-        every output is finite. ``x10``: x_1 at the first step (smooth start; default the
-        spec's x_1(0)).
+        every output is finite.
         """
-        s = self.state_vector(t, X, theta, yd, filt, x10)
+        s = self.state_vector(t, X, theta, yd, filt, start)
         if not np.all(np.isfinite(s)):
             return {"status": STATUS_NONFINITE, "complete": False}
         fallback = self.chain.fallback is not None
@@ -219,8 +234,8 @@ def derive_parametric(chain: Chain) -> ParametricLaw:
     parts = [t, X, theta]
     yd_in = ca.SX.sym("yd", N + 1) if chain.reference is None else None
     filt = ca.SX.sym("filt", 2 * (N - 1)) if chain.compensation == "filter" else None
-    x10 = ca.SX.sym("x10") if chain.transition > 0.0 else None
-    parts += [p for p in (yd_in, filt, x10) if p is not None]
+    start = ca.SX.sym("start", 2) if chain.transition > 0.0 else None
+    parts += [p for p in (yd_in, filt, start) if p is not None]
     s = ca.vertcat(*parts)
     a = ca.SX.sym("a", len(chain.implicit_steps))
     table = Parameters()
@@ -229,7 +244,7 @@ def derive_parametric(chain: Chain) -> ParametricLaw:
 
     tape = J.Tape()
     with tape, progress.stage(f"derive {chain.name}"):
-        return _derive(traced, tape, t, X, theta, yd_in, filt, s, a, table, x10)
+        return _derive(traced, tape, t, X, theta, yd_in, filt, start, s, a, table)
 
 
 class Parameters:
@@ -324,6 +339,7 @@ class ParametricLaw:
     stage_out: list[ca.SX]      # per implicit step: [w_i, z_1..z_i]
     residuals: list[ca.SX]      # per implicit step: [f_i, df_i/da_i]
     out: ca.SX                  # the output kernel's vector
+    start: ca.Function | None   # smooth start: s -> x_1 - y_d(t) (no kb in it)
 
     def _parameter_values(self, chain: Chain) -> np.ndarray:
         return self.params.values([st.kb for st in chain.steps])
@@ -355,7 +371,7 @@ class ParametricLaw:
                      for i, r in zip(chain.implicit_steps, self.residuals, strict=True)]
         output = ca.Function("output", args, [out], opts)
         return Law(chain, stages, residuals, output, self.s.numel(), self.a.numel(), m.numel(),
-                   offsets[:-1])
+                   offsets[:-1], self.start)
 
     def evaluator(self, chain: Chain) -> Law:
         """A Law for numerical evaluation only, at the kb of ``chain``: the parametric kernels
@@ -366,7 +382,7 @@ class ParametricLaw:
         offsets = np.cumsum([0] + [m.numel() for m in self.memo]).tolist()
         return Law(chain, [_At(f, p) for f in fns["stages"]],
                    [_At(f, p) for f in fns["residuals"]], _At(fns["output"], p),
-                   self.s.numel(), self.a.numel(), nm, offsets[:-1])
+                   self.s.numel(), self.a.numel(), nm, offsets[:-1], self.start)
 
     @cached_property
     def _functions(self) -> dict:
@@ -392,19 +408,20 @@ def _pick(v: ca.SX, rows: list[int]) -> ca.SX:
     return ca.vertcat(*[v[k] for k in rows]) if rows else ca.SX(0, 1)
 
 
-def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, s, a,
-            params: Parameters, x10=None) -> ParametricLaw:
+def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, start, s, a,
+            params: Parameters) -> ParametricLaw:
     N = chain.N
     implicit = chain.implicit_steps
     ts = J.time(t)
+    start_kernel = None
     if chain.reference is not None:
-        yd = J.interpret(ca.Function("yd", [t], [ca.densify(to_sx(chain.reference, {"t": t}))]),
-                         [ts])[0]
-        if chain.transition > 0.0:      # smooth start: blend from x_1(0) into y_d over T
+        expr = ca.densify(to_sx(chain.reference, {"t": t}))
+        yd = J.interpret(ca.Function("yd", [t], [expr]), [ts])[0]
+        if start is not None:   # smooth start: blend from x_1(t0) into y_d over [t0, t0 + T]
             from .laws.fxt import ramp
 
-            offset = J.constant(x10 - chain.transition_yd0)
-            yd = yd + (1.0 - ramp(ts, chain.transition)) * offset
+            start_kernel = ca.Function("start", [s], [X[0] - expr], {"cse": True})
+            yd = yd + (1.0 - ramp(J.time(t - start[0]), chain.transition)) * start[1]
     else:
         flows = [J.Flow(yd_in[k], f"yd{k}") for k in range(N + 1)]
         for k in range(N):
@@ -487,7 +504,7 @@ def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, s, a,
         memo.append(ca.vertcat(_pick(segments[j][0], kept[j]), *held))
         values.append(ca.vertcat(_pick(segments[j][1], kept[j]), *[to_sx(e, env) for e in free]))
     return ParametricLaw(s, a, params, memo, values,
-                         [stage_out[i] for i in implicit], residuals, out)
+                         [stage_out[i] for i in implicit], residuals, out, start_kernel)
 
 
 def _used_memo(outputs: list[ca.SX], segments: list[tuple[ca.SX, ca.SX]]) -> set[str]:

@@ -127,13 +127,8 @@ class Chain:
     u_max: float | None = None             # actuator: |u| <= u_max (None: no limit)
     u_rate: float | None = None            # actuator: |du/dt| <= u_rate (None: no limit)
     transition: float = 0.0                # smooth start: blend duration T (0: off)
-    transition_offset: float = 0.0         # x_1(0) - y_d(0) of the spec's initial state
-    transition_yd0: float = 0.0            # y_d(0): the blend starts from x_1 at the first step
-
-    @property
-    def x1_start(self) -> float:
-        """x_1 at the first step when none is measured yet: the spec's initial state."""
-        return float(self.initial_state[0])
+    transition_offset: float = 0.0         # x_1(0) - y_d(0) of the spec's initial state (the
+    #                                        start `check` judges; the controller captures its own)
 
     @property
     def N(self) -> int:

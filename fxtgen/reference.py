@@ -809,7 +809,23 @@ class Reference:
         self.terms = reference_terms(chain.law)(chain)
 
     # reference ---------------------------------------------------------------------------------
-    def _yd_series(self, t: float, yd: ArrayLike | None, x10: float | None = None) -> Series:
+    def start(self, start: ArrayLike | None) -> tuple[float, float]:
+        """The smooth start (t0, c): given, or the spec's (0, x_1(0) - y_d(0))."""
+        if start is None:
+            return 0.0, self.chain.transition_offset
+        t0, c = np.asarray(start, dtype=float).reshape(2)
+        return float(t0), float(c)
+
+    def start_at(self, t: float, X: ArrayLike) -> tuple[float, float] | None:
+        """(t0, c) = (t, x_1(t) - y_d(t)): what the first step after a reset captures; None
+        without a smooth start."""
+        if self.chain.transition == 0.0:
+            return None
+        env = {"t": Series.variable(t, 1)}
+        return float(t), float(X[0]) - float(_as_series(self._yd(env), env).co[0])
+
+    def _yd_series(self, t: float, yd: ArrayLike | None, start: ArrayLike | None = None
+                   ) -> Series:
         n = self.N + 1
         if self.chain.reference is None:
             if yd is None:
@@ -820,20 +836,20 @@ class Reference:
         out = _as_series(self._yd(env), env)
         out = out if len(out) == n else Series.constant(float(out.co[0]), n)
         ch = self.chain
-        if ch.transition > 0.0:  # smooth start: y_d + (1 - R(t/T)) (x_1 at start - y_d(0))
+        if ch.transition > 0.0:  # smooth start: y_d + (1 - R((t - t0)/T)) c
             from .laws.fxt_reference import ramp_series
 
-            offset = (ch.x1_start if x10 is None else float(x10)) - ch.transition_yd0
-            out = out + (1.0 - ramp_series(env["t"], ch.transition)) * offset
+            t0, c = self.start(start)
+            out = out + (1.0 - ramp_series(env["t"] - t0, ch.transition)) * c
         return out
 
-    def yd_derivatives(self, t: float, x10: float | None = None) -> np.ndarray:
+    def yd_derivatives(self, t: float, start: ArrayLike | None = None) -> np.ndarray:
         """y_d(t), y_d'(t), .., y_d^(N)(t) of the reference the chain tracks (the expression,
-        blended from x_1 at the first step, default the spec's x_1(0), over the transition)."""
+        blended from x_1(t0) over the transition of ``start``, by default the spec's)."""
         if self.chain.reference is None:
             raise ValueError("reference: the chain has `reference: input`")
         with np.errstate(all="ignore"):
-            return self._yd_series(t, None, x10).derivatives()
+            return self._yd_series(t, None, start).derivatives()
 
     def _state_series(self, X: np.ndarray) -> list[Series]:
         """x_1..x_N along x_j' = f_j(x_1..x_{j+1}) (Taylor method; x_j gets N - j + 1
@@ -914,15 +930,15 @@ class Reference:
     # the law --------------------------------------------------------------------------------
     def evaluate(self, t: float, X: ArrayLike, theta: ArrayLike, *, yd: ArrayLike | None = None,
                  filt: ArrayLike | None = None, warm: ArrayLike | None = None,
-                 x10: float | None = None) -> Evaluation:
+                 start: ArrayLike | None = None) -> Evaluation:
         """The law at (t, X, theta): docs sections 2 and 3.
 
         X: chain states x_1..x_N (plant states, plus u under extend); theta: (N,);
         yd: (y_d, .., y_d^(N)) for `reference: input`; filt: (af_2, afd_2, af_3, ..) for
-        compensation `filter` (default zeros); warm: Newton starts, one per implicit step
-        (default zeros); x10: x_1 at the first step (smooth start, default the spec's x_1(0)).
-        Computes everything it can; status is the first failure in step
-        order (CONSTRAINT when |z_i| >= kb_i, checked before the Newton solve of step i; NEWTON),
+        compensation `filter` (default zeros); warm: Newton starts, one per implicit step (default
+        zeros); start: the smooth start's (t0, c) (default: the spec's). Computes everything it can;
+        status is the first failure in step order (CONSTRAINT when |z_i| >= kb_i, checked before the
+        Newton solve of step i; NEWTON),
         NONFINITE for non-finite inputs or results.
         """
         ch, N = self.chain, self.N
@@ -933,15 +949,14 @@ class Reference:
         nimp = len(self.implicit)
         warm = np.zeros(nimp) if warm is None else np.asarray(warm, float).reshape(nimp)
         status = STATUS_OK
-        if not _finite(t, X, theta, filt, warm, [] if yd is None else yd,
-                       [] if x10 is None else x10):
+        if not _finite(t, X, theta, filt, warm, [] if yd is None else yd):
             status = STATUS_NONFINITE
         with np.errstate(all="ignore"):
-            return self._evaluate(t, X, theta, yd, filt, warm, status, x10)
+            return self._evaluate(t, X, theta, yd, filt, warm, status, start)
 
-    def _evaluate(self, t, X, theta, yd, filt, warm, status, x10=None) -> Evaluation:
+    def _evaluate(self, t, X, theta, yd, filt, warm, status, start) -> Evaluation:
         ch, N, steps = self.chain, self.N, self.chain.steps
-        yds = self._yd_series(t, yd, x10)
+        yds = self._yd_series(t, yd, start)
         step_terms = self.terms.sample(t)
         xs = self._state_series(X)
         env = dict(zip(self.names, xs, strict=True))
@@ -1043,7 +1058,7 @@ class ReferenceController:
         self.warm = np.zeros(len(ch.implicit_steps))
         self.filt = np.zeros(2 * (ch.N - 1) if ch.compensation == "filter" else 0)
         self.primed = False
-        self.x10: float | None = None   # x_1 at the first step with an output (smooth start)
+        self.start: tuple[float, float] | None = None    # smooth start, captured when primed
         self.last_u = float(ch.u0) if ch.extended else 0.0
         self.applied_u = self.last_u
         self.status = STATUS_OK
@@ -1067,12 +1082,6 @@ class ReferenceController:
         x = np.asarray(x, dtype=float).reshape(self.chain.n)
         return np.append(x, self.u_ext) if self.chain.extended else x
 
-    def _x10(self, X: np.ndarray) -> float | None:
-        """x_1 at the first step (captured once an evaluation completes), else this x_1."""
-        if self.chain.transition == 0.0:
-            return None
-        return self.x10 if self.x10 is not None else float(X[0])
-
     def _primed_filter(self, t, X, yd) -> tuple[np.ndarray, Evaluation | None]:
         """Filter states to use at this sample: primed (af_i = alpha_{i-1}, afd_i = 0) on the
         first sample after a reset. alpha does not depend on af, so one evaluation with af = 0
@@ -1080,10 +1089,14 @@ class ReferenceController:
         if self.chain.compensation != "filter" or self.primed:
             return self.filt, None
         probe = self.reference.evaluate(t, X, self.theta, yd=yd, filt=np.zeros(len(self.filt)),
-                                        warm=self.warm, x10=self._x10(X))
+                                        warm=self.warm, start=self._start(t, X))
         filt = np.zeros(len(self.filt))
         filt[0::2] = probe.alpha[:-1]
         return filt, probe
+
+    def _start(self, t: float, X: np.ndarray) -> tuple[float, float] | None:
+        """The smooth start at this sample: captured from (t, x_1, y_d(t)) until primed."""
+        return self.start if self.primed else self.reference.start_at(t, X)
 
     def step(self, t: float, x: ArrayLike, yd: ArrayLike | None = None) -> float:
         """One sample: returns the applied input u (docs section 4, items 1-5)."""
@@ -1096,14 +1109,13 @@ class ReferenceController:
         if probe is not None and not probe.complete:
             self.status = probe.status
             return self.last_u
-        x10 = self._x10(X)
-        ev = self.reference.evaluate(t, X, self.theta, yd=yd, filt=filt, warm=self.warm,
-                                     x10=x10)                                 # 3.
+        start = self._start(t, X)
+        ev = self.reference.evaluate(t, X, self.theta, yd=yd, filt=filt, warm=self.warm,  # 3.
+                                     start=start)
         self.last_evaluation = ev
         self.status = ev.status
         if not ev.complete:
             return self.last_u
-        self.x10 = x10
         ch, h = self.chain, self.chain.sample_time
         if ch.extended:                                                       # 4. (limits)
             out = actuator.applied(ch, self.u_ext)
@@ -1114,7 +1126,7 @@ class ReferenceController:
             self.theta = self.theta + h * ev.theta_dot
         self.filt = filt + h * ev.filter_dot
         self.warm = ev.a.copy()
-        self.primed = True
+        self.primed, self.start = True, start
         self.last_u = float(out)
         return self.last_u
 
@@ -1129,15 +1141,14 @@ class ReferenceController:
         filt, _ = self._primed_filter(t, X, yd)
         if not self.primed and self.chain.compensation == "filter":
             self.filt = filt
+        self.start = self._start(t, X)
         self.primed = True
-        x10 = self._x10(X)
         ev = self.reference.evaluate(t, X, self.theta, yd=yd, filt=self.filt, warm=self.warm,
-                                     x10=x10)
+                                     start=self.start)
         self.last_evaluation = ev
         self.status = ev.status
         if ev.complete:
             self.warm = ev.a.copy()
-            self.x10 = x10
         ch = self.chain
         if ch.extended:
             rate, saturated = actuator.continuous_input_rate(ch, self.u_ext, ev.control)

@@ -39,7 +39,7 @@ class LawController:
         self.warm = np.zeros(self.law.na)
         self.filt = np.zeros(2 * (ch.N - 1) if ch.compensation == "filter" else 0)
         self.primed = False
-        self.x10: float | None = None   # x_1 at the first step with an output (smooth start)
+        self.start = None       # smooth start (t0, c), captured by the first step with an output
         self.last_u = ch.u0 if ch.extended else 0.0
         self.status = STATUS_OK
         self.last: dict = {}
@@ -49,23 +49,20 @@ class LawController:
         return np.append(x, self.u_ext) if self.chain.extended else x
 
     def evaluate(self, t: float, x, yd=None) -> dict:
-        """Evaluate the law at (t, x) with the current internal states (priming the filter)."""
+        """Evaluate the law at (t, x) with the current internal states (priming the filter and
+        capturing the smooth start until primed)."""
         X = self.chain_state(x)
         filt = self.filt
-        x10 = None
-        if self.chain.transition > 0.0:
-            x10 = self.x10 if self.x10 is not None else float(X[0])
+        start = self.start if self.primed else self.law.start_at(t, X)
         if self.chain.compensation == "filter" and not self.primed:
             first = self.law.evaluate(t, X, self.theta, yd=yd, filt=filt, warm=self.warm,
-                                      x10=x10)
+                                      start=start)
             if not first["complete"]:
                 return first
             filt = np.zeros_like(filt)
             filt[0::2] = first["alpha"][:-1]
-        ev = self.law.evaluate(t, X, self.theta, yd=yd, filt=filt, warm=self.warm, x10=x10)
-        ev["filt"] = filt
-        if ev["complete"] and x10 is not None:
-            self.x10 = x10
+        ev = self.law.evaluate(t, X, self.theta, yd=yd, filt=filt, warm=self.warm, start=start)
+        ev["filt"], ev["start"] = filt, start
         return ev
 
     @property
@@ -97,8 +94,8 @@ class LawController:
             return np.zeros(0), self.last_u
         self.warm = ev["a"]
         ch = self.chain
-        if ch.compensation == "filter" and not self.primed:
-            self.filt, self.primed = ev["filt"], True
+        if not self.primed:
+            self.filt, self.start, self.primed = ev["filt"], ev["start"], True
         if ch.extended:
             u = actuator.applied(ch, self.u_ext)
             rate, saturated = actuator.continuous_input_rate(ch, self.u_ext, ev["control"])
@@ -127,7 +124,7 @@ class LawController:
             self.theta = self.theta + h * ev["theta_dot"]
         self.filt = ev["filt"] + h * ev["filter_dot"]
         self.warm = ev["a"]
-        self.primed = True
+        self.primed, self.start = True, ev["start"]
         self.last_u = u
         return u
 

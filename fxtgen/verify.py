@@ -48,12 +48,14 @@ KEYS = ("control", "theta_dot", "filter_dot", "z", "zeta", "alpha")
 WINDOW = 5.0
 
 
-def admissible_points(law: Law, count: int, seed: int = 0) -> list[dict]:
-    """Random augmented states inside the box with |z_i| <= 0.85 kb_i (eq. 4; inside the
-    fallback margin), built step by step: x_i uniform on the box's [lo_i, hi_i] intersected
-    with alpha_{i-1} +- 0.85 kb_i (alpha_0 = y_d; a start whose intersection is empty is drawn
-    again). States without a box entry (an extended input u) are bounded by the constraint
-    alone. Fewer than ``count`` when :data:`ATTEMPTS` draws per point do not find them."""
+def admissible_points(law: Law, count: int, seed: int = 0, starts: bool = False) -> list[dict]:
+    """Random augmented states inside the box with |z_i| <= 0.85 kb_i (eq. 4; inside the fallback
+    margin), built step by step: x_i uniform on the box's [lo_i, hi_i] intersected with alpha_{i-1}
+    +- 0.85 kb_i (alpha_0 = y_d; a start whose intersection is empty is drawn again). States without
+    a box entry (an extended input u) are bounded by the constraint alone. With ``starts`` and a
+    smooth start, its (t0, c) is drawn too (else the spec's): t0 up to 1.2 T before t (inside the
+    blend and after it), c uniform on +-kb_1. Fewer than ``count`` when :data:`ATTEMPTS` draws per
+    point do not find them."""
     ch = law.chain
     rng = np.random.default_rng(seed)
     box = [ch.box.get(name, (-math.inf, math.inf)) for name in ch.chain_states]
@@ -67,11 +69,13 @@ def admissible_points(law: Law, count: int, seed: int = 0) -> list[dict]:
         theta = rng.uniform(0, 1, ch.N)
         yd = rng.uniform(-1, 1, ch.N + 1) if ch.reference is None else None
         filt = rng.uniform(-1, 1, 2 * (ch.N - 1)) if ch.compensation == "filter" else None
+        start = None if law.start is None or not starts else np.array(
+            [t - rng.uniform(0, 1.2 * ch.transition), rng.uniform(-1, 1) * ch.steps[0].kb])
         X = np.zeros(ch.N)
         ok = True
         for i in range(1, ch.N + 1):
-            alpha = (law.alpha_before(t, X, theta, yd, filt, i) if i > 1 else
-                     float(yd[0]) if yd is not None else ref.yd_derivatives(t)[0])
+            alpha = (law.alpha_before(t, X, theta, yd, filt, i, start) if i > 1 else
+                     float(yd[0]) if yd is not None else ref.yd_derivatives(t, start)[0])
             if alpha is None:
                 ok = False
                 break
@@ -83,9 +87,10 @@ def admissible_points(law: Law, count: int, seed: int = 0) -> list[dict]:
             X[i - 1] = rng.uniform(lo, hi)
         if not ok:
             continue
-        ev = law.evaluate(t, X, theta, yd=yd, filt=filt)
+        ev = law.evaluate(t, X, theta, yd=yd, filt=filt, start=start)
         if ev["status"] == 0 and np.all(np.abs(ev["z"]) <= 0.85 * law.kb):
             pts.append({"t": t, "X": X.copy(), "theta": theta, "yd": yd, "filt": filt,
+                        "start": start,
                         "warm": ev["a"] * (1 + 0.01 * rng.standard_normal(ev["a"].size))})
     return pts
 
@@ -99,16 +104,16 @@ def _pointwise(law, binding, ref: Reference, points: int, tol: float) -> dict:
     error is relative to the magnitudes the value is computed from, not to the value itself.
     The row names the worst component, its point and the magnitudes."""
     ctrl = binding.Controller()
-    pts = admissible_points(law, points)
+    pts = admissible_points(law, points, starts=True)
     if len(pts) < points:
         return _point_row(points, len(pts), 0.0, tol, f"FAILED to find {points} admissible "
                           f"points in {ATTEMPTS * points} draws (found {len(pts)})")
     pairs = []
     for pt in progress.bar(pts, "verify: pointwise", unit="point"):
-        s = law.state_vector(pt["t"], pt["X"], pt["theta"], pt["yd"], pt["filt"])
+        s = law.state_vector(pt["t"], pt["X"], pt["theta"], pt["yd"], pt["filt"], pt["start"])
         c = ctrl.evaluate(s, pt["warm"])
         r = ref.evaluate(pt["t"], pt["X"], pt["theta"], yd=pt["yd"], filt=pt["filt"],
-                         warm=pt["warm"])
+                         warm=pt["warm"], start=pt["start"])
         if c["status"] != r.status:
             return _point_row(points, points, math.inf, tol, f"status C {c['status']} vs reference "
                               f"{r.status} at {_where(pt)}")
@@ -159,7 +164,8 @@ def horizon(chain, t_final: float | None = None, full: bool = False) -> float:
 def _where(pt: dict) -> str:
     def vec(v) -> str:
         return "[" + ", ".join(f"{x:.6g}" for x in v) + "]"
-    return f"t={pt['t']:.6g}, X={vec(pt['X'])}, theta={vec(pt['theta'])}"
+    start = "" if pt.get("start") is None else f", start={vec(pt['start'])}"
+    return f"t={pt['t']:.6g}, X={vec(pt['X'])}, theta={vec(pt['theta'])}{start}"
 
 
 def _point_row(points: int, found: int, worst: float, tol: float, detail: str) -> dict:

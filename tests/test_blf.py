@@ -116,7 +116,7 @@ def _blf_residual(law, count: int, seed: int, k_scale: float = 1.0) -> float:
         ev = law.evaluate(pt["t"], pt["X"], pt["theta"], warm=pt["warm"])
         Xdot = np.asarray(flow(pt["X"], ev["control"]), float).ravel()
         sdot = np.concatenate([[1.0], Xdot, ev["theta_dot"],
-                               np.zeros(law.ns - 1 - 2 * N)])  # x10 (smooth start) is constant
+                               np.zeros(law.ns - 1 - 2 * N)])  # the smooth start's (t0, c)
         s = law.state_vector(pt["t"], pt["X"], pt["theta"])
         dalpha = law.split_output(np.asarray(dfun(s, ev["a"], sdot), float).ravel())["alpha"]
         Vdot = rhs = scale = 0.0

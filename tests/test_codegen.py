@@ -525,14 +525,16 @@ def test_fault_constraint(example, bindings, sign):
 
 
 def test_fallback_brings_the_loop_back(bindings):
-    """Robot link started outside the constrained set (|z_2(0)| = 2 kb_2): the fallback
+    """Robot link, its smooth start captured on y_d, then outside the constrained set (z_1 = 0.2
+    = 2 kb_1): the fallback
     output, limited to actuator.max = 5, steers it back inside (hold stays at u = 0)."""
     from fxtgen.simulate import plant_rk4
 
     ch = law_of("robot_link").chain
     c = bindings["robot_link"].Controller()
-    rk4 = plant_rk4(ch, ch.sample_time)
-    x = np.array([0.2, 0.4])  # z_1(0) = 0 by the smooth start; z_2(0) ~ 0.4 > kb_2 = 0.2
+    c.step(0.0, np.array([_reference_y("robot_link", 0.0), 0.0]))  # smooth start captured on
+    rk4 = plant_rk4(ch, ch.sample_time)                            # y_d, then the plant is off
+    x = np.array([0.2, 0.0])
     codes = []
     for k in range(3000):
         t = k * ch.sample_time
@@ -543,27 +545,6 @@ def test_fallback_brings_the_loop_back(bindings):
     assert codes[0] == CONSTRAINT
     assert codes[-500:] == [OK] * 500, "not back inside the set for the last 0.5 s"
     assert abs(x[0] - _reference_y("robot_link", 3.0)) < 1e-2
-
-
-def test_smooth_start_takes_x1_at_the_first_step(bindings):
-    """The blend starts from the x_1 the controller sees first, not the spec's x_1(0): from
-    x_1 = 0.5 (spec: 1) z_1 = 0 at the first sample, and the C follows the reference."""
-    from fxtgen.reference import ReferenceController
-    from fxtgen.simulate import plant_rk4
-
-    ch = law_of("paper_example_a").chain
-    assert ch.transition > 0.0
-    c, r = bindings["paper_example_a"].Controller(), ReferenceController(ch)
-    rk4 = plant_rk4(ch, ch.sample_time)
-    x = np.array([0.5, 0.0, 0.0])
-    for k in range(300):
-        t = k * ch.sample_time
-        u, ur = c.step(t, x), r.step(t, x)
-        assert c.status == OK == r.status
-        if k == 0:
-            assert c.z[0] == 0.0 and c.state.x10 == 0.5 and r.x10 == 0.5
-        assert u == pytest.approx(ur, rel=1e-9, abs=1e-9)
-        x = np.asarray(rk4(t, x, u), float).ravel()
 
 
 def test_fault_constraint_hold():
@@ -655,3 +636,50 @@ def test_make_builds_and_binding_loads_it(example, tmp_path):
     proc = subprocess.run(["make", "-C", str(d), "clean"], capture_output=True, text=True)
     assert proc.returncode == 0
     assert not list(d.glob("*.o")) and not list(d.glob("lib*"))
+
+
+@pytest.mark.parametrize("x0, t0", [((1.8, 0.0, 0.0), 0.0), ((-0.6, 0.5, 0.0), 0.25)])
+def test_smooth_start_captured_from_the_measurement(bindings, x0, t0):
+    """One build, started from x(0) other than the spec's (1.8 is beyond kb_1 = 1.5 from y_d)
+    and late (t0 = 0.25): the first step captures (t0, x_1 - y_d(t0)), so z_1 = 0 there, and
+    the loop matches the reference controller's sample by sample; init re-captures."""
+    from fxtgen.reference import ReferenceController
+    from fxtgen.simulate import plant_rk4
+
+    ch = replace(law_of("paper_example_a").chain, initial_state=x0)
+    assert ch.transition == 2.0
+    c, r = bindings["paper_example_a"].Controller(), ReferenceController(ch)
+    rk4 = plant_rk4(ch, ch.sample_time)
+    x, worst = np.array(x0), 0.0
+    for k in range(400):
+        t = t0 + k * ch.sample_time
+        u, ur = c.step(t, x), r.step(t, x)
+        assert c.status == r.status == OK
+        worst = max(worst, abs(u - ur) / max(1.0, abs(ur)))
+        if k == 0:
+            yd = math.sin(t0)
+            np.testing.assert_array_equal(c.start, [t0, x0[0] - yd])
+            assert r.start == pytest.approx((t0, x0[0] - yd), abs=1e-15)
+            assert abs(c.z[0]) <= 1e-15
+        x = np.asarray(rk4(t, x, u), float).ravel()
+    assert worst <= 1e-8
+    assert np.array_equal(c.start, [t0, x0[0] - math.sin(t0)])  # held after the first step
+    c.reset()                                   # init: the next step captures again
+    assert c.start is None
+    c.step(3.0, np.array([0.2, 0.0, 0.0]))
+    np.testing.assert_array_equal(c.start, [3.0, 0.2 - math.sin(3.0)])
+    assert abs(c.z[0]) <= 1e-15
+
+
+def test_transition_0_compiles_no_smooth_start():
+    """`transition: 0`: s, the state struct and the kernels are the paper's (nothing captured)."""
+    from fxtgen.law import derive
+
+    law = derive(replace(law_of("robot_link").chain, transition=0.0))
+    files = Codegen(law, "double", "robot_link.yaml").render()
+    assert law.start is None and law.ns == 1 + 2 + 2
+    assert "S_START" not in files["robot_link.c"] and "start_offset" not in files["robot_link.c"]
+    assert "start[2]" not in files["robot_link.h"]
+    assert "start = property" not in files["robot_link.py"]
+    smooth = rendered("robot_link", "double")
+    assert "start_offset(s, &s[S_START + 1]);" in smooth["robot_link.c"]

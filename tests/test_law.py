@@ -49,9 +49,9 @@ def law_of(plant="affine2", **opts):
 
 def evaluate_both(law, ref: Reference, pt: dict):
     c = law.evaluate(pt["t"], pt["X"], pt["theta"], yd=pt["yd"], filt=pt["filt"],
-                     warm=pt["warm"])
+                     warm=pt["warm"], start=pt.get("start"))
     r = ref.evaluate(pt["t"], pt["X"], pt["theta"], yd=pt["yd"], filt=pt["filt"],
-                     warm=pt["warm"])
+                     warm=pt["warm"], start=pt.get("start"))
     return c, r
 
 
@@ -59,7 +59,7 @@ def compare(law, count: int, seed: int = 0, points=None) -> dict:
     """Worst relative error per output key over ``count`` admissible points."""
     ref = Reference(law.chain)
     worst = dict.fromkeys(KEYS, 0.0)
-    pts = admissible_points(law, count, seed) if points is None else points
+    pts = admissible_points(law, count, seed, starts=True) if points is None else points
     assert len(pts) == count
     for pt in pts:
         c, r = evaluate_both(law, ref, pt)
@@ -190,13 +190,15 @@ def test_option_layouts():
     ch = {k: _options_law(k).chain for k in OPTIONS}
     assert ch["coupling-paper"].coupling == "paper" and ch["coupling-exact"].coupling == "exact"
     assert ch["comp-filter"].compensation == "filter"
-    assert _options_law("comp-filter").ns == 1 + 3 + 3 + 4 + 1  # .. filter, x10
+    assert _options_law("comp-filter").ns == 1 + 3 + 3 + 4 + 2  # + (t0, c) of the smooth start
     assert ch["comp-none"].implicit_steps == () and ch["comp-model"].implicit_steps == (2,)
     assert [s.robust for s in ch["robust-sign-N1-model"].steps] == ["sign"]
     assert ch["robust-sign-filter"].implicit_steps == (1, 2)
     assert [s.patched for s in ch["nonsingular-patched"].steps] == [True, True, False]
     assert [s.patched for s in ch["nonsingular-none"].steps] == [False] * 3
     assert ch["nonsingular-none"].nonsingular_eps is None
+    plain = _options_law("nonsingular-none")    # transition: 0: no smooth start compiled in
+    assert plain.start is None and plain.ns == 1 + 3 + 3
     patched = _options_law("nonsingular-patched")       # both branches of the patch are hit
     zeta = np.array([patched.evaluate(p["t"], p["X"], p["theta"], warm=p["warm"])["zeta"]
                      for p in admissible_points(patched, 100, seed=3)])
@@ -361,7 +363,7 @@ def lyapunov_residual(law, count: int, seed: int) -> float:
         s = law.state_vector(pt["t"], pt["X"], pt["theta"])
         Xdot = np.asarray(flow(pt["X"], ev["control"]), float).ravel()
         sdot = np.concatenate([[1.0], Xdot, ev["theta_dot"],
-                               np.zeros(law.ns - 1 - 2 * N)])  # x10 (smooth start) is constant
+                               np.zeros(law.ns - 1 - 2 * N)])  # the smooth start's (t0, c)
         dout = law.split_output(np.asarray(dfun(s, ev["a"], sdot), float).ravel())
         dalpha = dout["alpha"]
         r = ref.evaluate(pt["t"], pt["X"], pt["theta"], warm=pt["warm"]).r

@@ -29,15 +29,19 @@ def test_points_inside_the_box_and_admissible(example):
     law = law_of(example)
     ch = law.chain
     ref = Reference(ch)
-    pts = V.admissible_points(law, 80, seed=4)
+    pts = V.admissible_points(law, 80, seed=4, starts=True)
     assert len(pts) == 80
     for pt in pts:
         for name, x in zip(ch.chain_states, pt["X"], strict=True):
             lo, hi = ch.box.get(name, (-math.inf, math.inf))
             assert lo <= x <= hi, (name, x, lo, hi)
-        r = ref.evaluate(pt["t"], pt["X"], pt["theta"], yd=pt["yd"], filt=pt["filt"])
+        r = ref.evaluate(pt["t"], pt["X"], pt["theta"], yd=pt["yd"], filt=pt["filt"],
+                         start=pt["start"])
         assert r.status == 0
         assert np.all(np.abs(r.z) <= 0.85 * np.array([s.kb for s in ch.steps]) * (1 + 1e-12))
+    # the smooth start's (t0, c) is drawn too: inside the blend and after it
+    t0 = np.array([p["t"] - p["start"][0] for p in pts]) / ch.transition
+    assert np.all((t0 >= 0) & (t0 <= 1.2)) and 0 < np.mean(t0 < 1) < 1
     # the points explore the box, not one corner of it
     spread = np.ptp(np.array([p["X"] for p in pts]), axis=0)
     widths = np.array([np.subtract(*ch.box[n][::-1]) for n in ch.plant_states])

@@ -4,7 +4,8 @@
 #include <math.h>
 
 #define S_THETA 4
-#define S_X10 7
+#define S_START 7  /* (t0, c) of the smooth start */
+#define O_FILT 4
 #define O_Z 4
 #define O_ZETA 7
 #define NA_ALLOC (NONAFFINE_BENCHMARK_NA + 1)  /* at least one element */
@@ -21,7 +22,9 @@ static void stage1(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[1] = cos(w[0]);
     w[2] = 0.0;
     w[3] = 0.5;
-    w[4] = w[3] * w[0];
+    w[4] = s[7];
+    w[4] = w[0] - w[4];
+    w[4] = w[3] * w[4];
     w[2] = ((w[2] < w[4]) ? 1.0 : 0.0);
     w[5] = 1.0;
     w[6] = ((w[4] < w[5]) ? 1.0 : 0.0);
@@ -50,35 +53,35 @@ static void stage1(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[18] = w[15] * w[17];
     w[18] = w[11] + w[18];
     w[18] = w[18] / w[16];
-    w[19] = s[7];
+    w[19] = s[8];
     w[20] = w[18] * w[19];
     w[20] = -w[20];
     w[20] = ((w[2] != 0.0) ? w[20] : 0.0);
     w[20] = w[1] - w[20];
     w[21] = s[1];
-    w[0] = sin(w[0]);
-    w[22] = ((w[2] != 0.0) ? w[17] : 0.0);
-    w[23] = ((w[5] <= w[4]) ? 1.0 : 0.0);
-    w[23] = ((w[23] != 0.0) ? w[5] : 0.0);
-    w[8] = ((w[8] != 0.0) ? w[23] : 0.0);
-    w[22] = w[22] + w[8];
-    w[22] = w[5] - w[22];
-    w[22] = w[22] * w[19];
-    w[22] = w[0] + w[22];
-    w[19] = w[21] - w[22];
+    w[22] = sin(w[0]);
+    w[23] = ((w[2] != 0.0) ? w[17] : 0.0);
+    w[4] = ((w[5] <= w[4]) ? 1.0 : 0.0);
+    w[4] = ((w[4] != 0.0) ? w[5] : 0.0);
+    w[8] = ((w[8] != 0.0) ? w[4] : 0.0);
+    w[23] = w[23] + w[8];
+    w[23] = w[5] - w[23];
+    w[23] = w[23] * w[19];
+    w[23] = w[22] + w[23];
+    w[19] = w[21] - w[23];
     w[8] = fabs(w[19]);
-    w[23] = 0.9;
-    w[8] = ((w[8] < w[23]) ? 1.0 : 0.0);
+    w[4] = 0.9;
+    w[8] = ((w[8] < w[4]) ? 1.0 : 0.0);
     w[24] = ((w[8] != 0.0) ? w[19] : 0.0);
     w[25] = ((w[8] == 0.0) ? 1.0 : 0.0);
     w[26] = ((w[19] > 0.0) ? 1.0 : ((w[19] < 0.0) ? -1.0 : w[19]));
-    w[23] = w[23] * w[26];
-    w[25] = ((w[25] != 0.0) ? w[23] : 0.0);
+    w[4] = w[4] * w[26];
+    w[25] = ((w[25] != 0.0) ? w[4] : 0.0);
     w[24] = w[24] + w[25];
     w[25] = atanh(w[24]);
-    w[23] = fabs(w[25]);
+    w[4] = fabs(w[25]);
     w[26] = 0.05;
-    w[23] = ((w[23] < w[26]) ? 1.0 : 0.0);
+    w[4] = ((w[4] < w[26]) ? 1.0 : 0.0);
     w[27] = 0.16572270086699936;
     w[28] = 0.12000000000000002;
     w[29] = 20.0;
@@ -92,9 +95,9 @@ static void stage1(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[31] = w[31] + w[32];
     w[32] = w[31] * w[29];
     w[27] = w[27] * w[32];
-    w[27] = ((w[23] != 0.0) ? w[27] : 0.0);
-    w[32] = ((w[23] == 0.0) ? 1.0 : 0.0);
-    w[33] = ((w[23] != 0.0) ? w[26] : 0.0);
+    w[27] = ((w[4] != 0.0) ? w[27] : 0.0);
+    w[32] = ((w[4] == 0.0) ? 1.0 : 0.0);
+    w[33] = ((w[4] != 0.0) ? w[26] : 0.0);
     w[34] = ((w[32] != 0.0) ? w[25] : 0.0);
     w[33] = w[33] + w[34];
     w[34] = ((w[33] > 0.0) ? 1.0 : ((w[33] < 0.0) ? -1.0 : w[33]));
@@ -117,7 +120,7 @@ static void stage1(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[40] = w[40] + w[41];
     w[41] = w[40] * w[29];
     w[38] = w[38] * w[41];
-    w[38] = ((w[23] != 0.0) ? w[38] : 0.0);
+    w[38] = ((w[4] != 0.0) ? w[38] : 0.0);
     w[41] = 1.6666666666666667;
     w[41] = w[41] * w[37];
     w[41] = exp(w[41]);
@@ -156,12 +159,12 @@ static void stage1(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[56] = w[50] * w[47];
     w[57] = w[55] * w[56];
     w[53] = w[53] + w[57];
-    w[58] = fabs(w[22]);
+    w[58] = fabs(w[23]);
     w[58] = ((w[58] < w[42]) ? 1.0 : 0.0);
-    w[59] = ((w[58] != 0.0) ? w[22] : 0.0);
+    w[59] = ((w[58] != 0.0) ? w[23] : 0.0);
     w[60] = ((w[58] == 0.0) ? 1.0 : 0.0);
-    w[22] = ((w[22] > 0.0) ? 1.0 : ((w[22] < 0.0) ? -1.0 : w[22]));
-    w[42] = w[42] * w[22];
+    w[23] = ((w[23] > 0.0) ? 1.0 : ((w[23] < 0.0) ? -1.0 : w[23]));
+    w[42] = w[42] * w[23];
     w[60] = ((w[60] != 0.0) ? w[42] : 0.0);
     w[59] = w[59] + w[60];
     w[60] = w[59] * w[59];
@@ -171,8 +174,8 @@ static void stage1(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[46] = exp(w[46]);
     w[60] = w[45] / w[46];
     w[42] = w[32] * w[60];
-    w[22] = w[50] / w[46];
-    w[61] = w[42] * w[22];
+    w[23] = w[50] / w[46];
+    w[61] = w[42] * w[23];
     w[62] = w[61] + w[42];
     w[62] = w[62] + w[32];
     w[45] = w[45] * w[46];
@@ -196,7 +199,7 @@ static void stage1(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[68] = w[20] - w[68];
     out[0] = w[68];
     out[1] = w[19];
-    mw[0] = w[0];
+    mw[0] = w[22];
     mw[1] = w[1];
     mw[2] = w[2];
     mw[3] = w[7];
@@ -219,7 +222,8 @@ static void stage1(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[18] = -w[18];
     mw[16] = w[18];
     mw[17] = w[20];
-    mw[18] = w[4];
+    w[3] = w[3] * w[0];
+    mw[18] = w[3];
     mw[19] = w[19];
     mw[20] = w[8];
     mw[21] = w[24];
@@ -253,13 +257,13 @@ static void stage1(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     mw[47] = w[64];
     mw[48] = w[60];
     mw[49] = w[42];
-    mw[50] = w[22];
+    mw[50] = w[23];
     mw[51] = w[61];
     mw[52] = w[62];
     mw[53] = w[65];
     mw[54] = w[67];
     mw[55] = w[66];
-    mw[56] = w[23];
+    mw[56] = w[4];
     mw[57] = w[33];
     mw[58] = w[34];
     mw[59] = w[36];
@@ -268,7 +272,7 @@ static void stage1(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     mw[62] = w[30];
     mw[63] = w[28];
     mw[64] = w[31];
-    mw[65] = w[23];
+    mw[65] = w[4];
     mw[66] = w[33];
     mw[67] = w[34];
     mw[68] = w[36];
@@ -358,7 +362,7 @@ static void stage2(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[3] = w[4] - w[3];
     w[6] = m[13];
     w[3] = w[3] / w[6];
-    w[6] = s[7];
+    w[6] = s[8];
     w[6] = w[3] * w[6];
     w[2] = ((w[2] != 0.0) ? w[6] : 0.0);
     w[0] = w[0] + w[2];
@@ -1686,7 +1690,7 @@ static void output(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[2] = w[2] - w[27];
     w[27] = m[13];
     w[2] = w[2] / w[27];
-    w[27] = s[7];
+    w[27] = s[8];
     w[2] = w[2] * w[27];
     w[13] = ((w[13] != 0.0) ? w[2] : 0.0);
     w[3] = w[3] + w[13];
@@ -2335,6 +2339,16 @@ static void output(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     out[12] = w[0];
 }
 
+static void start_offset(const nonaffine_benchmark_real *s, nonaffine_benchmark_real *c)
+{
+    nonaffine_benchmark_real w[2];
+    w[0] = s[1];
+    w[1] = s[0];
+    w[1] = sin(w[1]);
+    w[0] = w[0] - w[1];
+    c[0] = w[0];
+}
+
 
 /* The output on a fault: the last good output, or the safe value when the state holds a
  * non-finite last_u (a corrupted or never initialised state), so that *u is always finite. */
@@ -2525,8 +2539,9 @@ int nonaffine_benchmark_init(nonaffine_benchmark_state *st)
     for (k = 0; k < NONAFFINE_BENCHMARK_NA; ++k) {
         st->a[k] = 0.0;
     }
+    st->start[0] = 0.0;
+    st->start[1] = 0.0;
     st->last_u = safe_u;
-    st->x10 = 0.5;
     st->residual = 0.0;
     st->primed = 0;
     st->status = NONAFFINE_BENCHMARK_OK;
@@ -2557,8 +2572,9 @@ static nonaffine_benchmark_real fault_output(const nonaffine_benchmark_state *st
     return u;
 }
 
-/* Fill s[] from (t, x) and the internal states, priming the command filter on first use, and
- * evaluate the law with a copy of the warm starts. */
+/* Fill s[] from (t, x) and the internal states, priming the command filter and capturing the
+ * smooth start (t0, c) = (t, x_1 - y_d(t)) on first use, and evaluate the law with a copy of the
+ * warm starts. */
 static int load_and_evaluate(const nonaffine_benchmark_state *st, nonaffine_benchmark_real t,
                              const nonaffine_benchmark_real *x, nonaffine_benchmark_real *s, nonaffine_benchmark_real *a, nonaffine_benchmark_real *out,
                              nonaffine_benchmark_real *residual, int *complete)
@@ -2573,8 +2589,13 @@ static int load_and_evaluate(const nonaffine_benchmark_state *st, nonaffine_benc
     for (k = 0; k < NONAFFINE_BENCHMARK_N; ++k) {
         s[S_THETA + k] = st->theta[k];
     }
-    /* smooth start: x_1 at the first step with an output */
-    s[S_X10] = (st->primed != 0) ? st->x10 : x[0];
+    if (st->primed != 0) {
+        s[S_START] = st->start[0];
+        s[S_START + 1] = st->start[1];
+    } else {
+        s[S_START] = t;
+        start_offset(s, &s[S_START + 1]);
+    }
     for (k = 0; k < NONAFFINE_BENCHMARK_NA; ++k) {
         a[k] = st->a[k];
     }
@@ -2624,7 +2645,8 @@ static int advance(nonaffine_benchmark_state *st, nonaffine_benchmark_real t, co
         for (k = 0; k < NONAFFINE_BENCHMARK_NA; ++k) {
             st->a[k] = a[k];
         }
-        st->x10 = s[S_X10];
+        st->start[0] = s[S_START];
+        st->start[1] = s[S_START + 1];
         st->primed = 1;
         st->residual = residual;
         st->last_u = *u;
@@ -2673,7 +2695,8 @@ int nonaffine_benchmark_derivative(nonaffine_benchmark_state *st, nonaffine_benc
         for (k = 0; k < NONAFFINE_BENCHMARK_NA; ++k) {
             st->a[k] = a[k];
         }
-        st->x10 = s[S_X10];
+        st->start[0] = s[S_START];
+        st->start[1] = s[S_START + 1];
         st->primed = 1;
     }
     return status;

@@ -15,7 +15,7 @@ import numpy as np
 
 NAME = "nonaffine_benchmark"
 PRECISION = "double"
-NX, N, NS, NA, NOUT, NI = 2, 3, 8, 2, 13, 4
+NX, N, NS, NA, NOUT, NI = 2, 3, 9, 2, 13, 4
 NF = 0
 EXTENDED = True
 REFERENCE_INPUT = False
@@ -33,9 +33,9 @@ class State(ctypes.Structure):
 
     _fields_ = [
         ("theta", _real * 3),
+        ("start", _real * 2),
         ("u", _real),
         ("a", _real * 2),
-        ("x10", _real),
         ("last_u", _real),
         ("residual", _real),
         ("z", _real * 3),
@@ -129,6 +129,8 @@ class Controller:
     residual = property(lambda self: float(self.state.residual))
     u_ext = property(lambda self: float(self.state.u))
     warm = property(lambda self: self._array("a"))
+    #: the smooth start (t0, x_1(t0) - y_d(t0)) captured by the first step after init (primed)
+    start = property(lambda self: self._array("start") if self.state.primed else None)
 
     def internal_state(self) -> np.ndarray:
         """The integrated internal states (theta[, u][, filter]) as one vector."""

@@ -4,7 +4,8 @@
 #include <math.h>
 
 #define S_THETA 4
-#define S_X10 7
+#define S_START 7  /* (t0, c) of the smooth start */
+#define O_FILT 4
 #define O_Z 4
 #define O_ZETA 7
 #define NA_ALLOC (PAPER_EXAMPLE_A_NA + 1)  /* at least one element */
@@ -21,7 +22,9 @@ static void stage1(const paper_example_a_real *s, const paper_example_a_real *a,
     w[1] = cos(w[0]);
     w[2] = 0.0;
     w[3] = 0.5;
-    w[4] = w[3] * w[0];
+    w[4] = s[7];
+    w[4] = w[0] - w[4];
+    w[4] = w[3] * w[4];
     w[2] = ((w[2] < w[4]) ? 1.0 : 0.0);
     w[5] = 1.0;
     w[6] = ((w[4] < w[5]) ? 1.0 : 0.0);
@@ -50,33 +53,33 @@ static void stage1(const paper_example_a_real *s, const paper_example_a_real *a,
     w[18] = w[15] * w[17];
     w[18] = w[11] + w[18];
     w[18] = w[18] / w[16];
-    w[19] = s[7];
+    w[19] = s[8];
     w[20] = w[18] * w[19];
     w[20] = -w[20];
     w[20] = ((w[2] != 0.0) ? w[20] : 0.0);
     w[20] = w[1] - w[20];
     w[21] = 0.6666666666666666;
     w[22] = s[1];
-    w[0] = sin(w[0]);
-    w[23] = ((w[2] != 0.0) ? w[17] : 0.0);
-    w[24] = ((w[5] <= w[4]) ? 1.0 : 0.0);
-    w[24] = ((w[24] != 0.0) ? w[5] : 0.0);
-    w[8] = ((w[8] != 0.0) ? w[24] : 0.0);
-    w[23] = w[23] + w[8];
-    w[5] = w[5] - w[23];
+    w[23] = sin(w[0]);
+    w[24] = ((w[2] != 0.0) ? w[17] : 0.0);
+    w[4] = ((w[5] <= w[4]) ? 1.0 : 0.0);
+    w[4] = ((w[4] != 0.0) ? w[5] : 0.0);
+    w[8] = ((w[8] != 0.0) ? w[4] : 0.0);
+    w[24] = w[24] + w[8];
+    w[5] = w[5] - w[24];
     w[5] = w[5] * w[19];
-    w[5] = w[0] + w[5];
+    w[5] = w[23] + w[5];
     w[19] = w[22] - w[5];
-    w[23] = fabs(w[19]);
+    w[24] = fabs(w[19]);
     w[8] = 1.35;
-    w[23] = ((w[23] < w[8]) ? 1.0 : 0.0);
-    w[24] = ((w[23] != 0.0) ? w[19] : 0.0);
-    w[25] = ((w[23] == 0.0) ? 1.0 : 0.0);
+    w[24] = ((w[24] < w[8]) ? 1.0 : 0.0);
+    w[4] = ((w[24] != 0.0) ? w[19] : 0.0);
+    w[25] = ((w[24] == 0.0) ? 1.0 : 0.0);
     w[26] = ((w[19] > 0.0) ? 1.0 : ((w[19] < 0.0) ? -1.0 : w[19]));
     w[8] = w[8] * w[26];
     w[25] = ((w[25] != 0.0) ? w[8] : 0.0);
-    w[24] = w[24] + w[25];
-    w[25] = w[21] * w[24];
+    w[4] = w[4] + w[25];
+    w[25] = w[21] * w[4];
     w[8] = atanh(w[25]);
     w[26] = fabs(w[8]);
     w[27] = 0.05;
@@ -193,14 +196,14 @@ static void stage1(const paper_example_a_real *s, const paper_example_a_real *a,
     w[69] = w[67] * w[68];
     w[28] = w[28] + w[69];
     w[69] = 2.25;
-    w[70] = w[24] * w[24];
+    w[70] = w[4] * w[4];
     w[69] = w[69] - w[70];
     w[21] = w[21] * w[69];
     w[69] = w[28] * w[21];
     w[69] = w[20] - w[69];
     out[0] = w[69];
     out[1] = w[19];
-    mw[0] = w[0];
+    mw[0] = w[23];
     mw[1] = w[1];
     mw[2] = w[2];
     mw[3] = w[7];
@@ -223,10 +226,11 @@ static void stage1(const paper_example_a_real *s, const paper_example_a_real *a,
     w[18] = -w[18];
     mw[16] = w[18];
     mw[17] = w[20];
-    mw[18] = w[4];
+    w[3] = w[3] * w[0];
+    mw[18] = w[3];
     mw[19] = w[19];
-    mw[20] = w[23];
-    mw[21] = w[24];
+    mw[20] = w[24];
+    mw[21] = w[4];
     mw[22] = w[25];
     mw[23] = w[8];
     mw[24] = w[21];
@@ -368,7 +372,7 @@ static void stage2(const paper_example_a_real *s, const paper_example_a_real *a,
     w[3] = w[4] - w[3];
     w[6] = m[13];
     w[3] = w[3] / w[6];
-    w[6] = s[7];
+    w[6] = s[8];
     w[6] = w[3] * w[6];
     w[2] = ((w[2] != 0.0) ? w[6] : 0.0);
     w[0] = w[0] + w[2];
@@ -1763,7 +1767,7 @@ static void output(const paper_example_a_real *s, const paper_example_a_real *a,
     w[2] = w[2] - w[43];
     w[43] = m[13];
     w[2] = w[2] / w[43];
-    w[43] = s[7];
+    w[43] = s[8];
     w[2] = w[2] * w[43];
     w[19] = ((w[19] != 0.0) ? w[2] : 0.0);
     w[4] = w[4] + w[19];
@@ -2519,6 +2523,16 @@ static void output(const paper_example_a_real *s, const paper_example_a_real *a,
     out[12] = w[0];
 }
 
+static void start_offset(const paper_example_a_real *s, paper_example_a_real *c)
+{
+    paper_example_a_real w[2];
+    w[0] = s[1];
+    w[1] = s[0];
+    w[1] = sin(w[1]);
+    w[0] = w[0] - w[1];
+    c[0] = w[0];
+}
+
 
 /* The output on a fault: the last good output, or the safe value when the state holds a
  * non-finite last_u (a corrupted or never initialised state), so that *u is always finite. */
@@ -2708,8 +2722,9 @@ int paper_example_a_init(paper_example_a_state *st)
     for (k = 0; k < PAPER_EXAMPLE_A_NA; ++k) {
         st->a[k] = 0.0;
     }
+    st->start[0] = 0.0;
+    st->start[1] = 0.0;
     st->last_u = safe_u;
-    st->x10 = 1.0;
     st->residual = 0.0;
     st->primed = 0;
     st->status = PAPER_EXAMPLE_A_OK;
@@ -2726,8 +2741,9 @@ static paper_example_a_real fault_output(const paper_example_a_state *st)
     return u;
 }
 
-/* Fill s[] from (t, x) and the internal states, priming the command filter on first use, and
- * evaluate the law with a copy of the warm starts. */
+/* Fill s[] from (t, x) and the internal states, priming the command filter and capturing the
+ * smooth start (t0, c) = (t, x_1 - y_d(t)) on first use, and evaluate the law with a copy of the
+ * warm starts. */
 static int load_and_evaluate(const paper_example_a_state *st, paper_example_a_real t,
                              const paper_example_a_real *x, paper_example_a_real *s, paper_example_a_real *a, paper_example_a_real *out,
                              paper_example_a_real *residual, int *complete)
@@ -2741,8 +2757,13 @@ static int load_and_evaluate(const paper_example_a_state *st, paper_example_a_re
     for (k = 0; k < PAPER_EXAMPLE_A_N; ++k) {
         s[S_THETA + k] = st->theta[k];
     }
-    /* smooth start: x_1 at the first step with an output */
-    s[S_X10] = (st->primed != 0) ? st->x10 : x[0];
+    if (st->primed != 0) {
+        s[S_START] = st->start[0];
+        s[S_START + 1] = st->start[1];
+    } else {
+        s[S_START] = t;
+        start_offset(s, &s[S_START + 1]);
+    }
     for (k = 0; k < PAPER_EXAMPLE_A_NA; ++k) {
         a[k] = st->a[k];
     }
@@ -2778,7 +2799,8 @@ static int advance(paper_example_a_state *st, paper_example_a_real t, const pape
         for (k = 0; k < PAPER_EXAMPLE_A_NA; ++k) {
             st->a[k] = a[k];
         }
-        st->x10 = s[S_X10];
+        st->start[0] = s[S_START];
+        st->start[1] = s[S_START + 1];
         st->primed = 1;
         st->residual = residual;
         st->last_u = *u;
@@ -2817,7 +2839,8 @@ int paper_example_a_derivative(paper_example_a_state *st, paper_example_a_real t
         for (k = 0; k < PAPER_EXAMPLE_A_NA; ++k) {
             st->a[k] = a[k];
         }
-        st->x10 = s[S_X10];
+        st->start[0] = s[S_START];
+        st->start[1] = s[S_START + 1];
         st->primed = 1;
     }
     return status;

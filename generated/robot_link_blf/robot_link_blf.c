@@ -4,7 +4,8 @@
 #include <math.h>
 
 #define S_THETA 3
-#define S_X10 5
+#define S_START 5  /* (t0, c) of the smooth start */
+#define O_FILT 3
 #define O_Z 3
 #define O_ZETA 5
 #define NA_ALLOC (ROBOT_LINK_BLF_NA + 1)  /* at least one element */
@@ -25,7 +26,9 @@ static void output(const robot_link_blf_real *s, const robot_link_blf_real *a, c
     w[4] = w[0] * w[4];
     w[5] = 0.0;
     w[6] = 0.5;
-    w[7] = w[6] * w[1];
+    w[7] = s[5];
+    w[7] = w[1] - w[7];
+    w[7] = w[6] * w[7];
     w[8] = ((w[5] < w[7]) ? 1.0 : 0.0);
     w[9] = 1.0;
     w[10] = ((w[7] < w[9]) ? 1.0 : 0.0);
@@ -78,7 +81,7 @@ static void output(const robot_link_blf_real *s, const robot_link_blf_real *a, c
     w[18] = w[18] - w[17];
     w[16] = w[16] - w[18];
     w[16] = w[16] / w[10];
-    w[10] = s[5];
+    w[10] = s[6];
     w[16] = w[16] * w[10];
     w[16] = ((w[8] != 0.0) ? w[16] : 0.0);
     w[4] = w[4] + w[16];
@@ -159,6 +162,18 @@ static void output(const robot_link_blf_real *s, const robot_link_blf_real *a, c
     out[6] = w[7];
     out[7] = w[0];
     out[8] = w[4];
+}
+
+static void start_offset(const robot_link_blf_real *s, robot_link_blf_real *c)
+{
+    robot_link_blf_real w[3];
+    w[0] = s[1];
+    w[1] = 0.1;
+    w[2] = s[0];
+    w[2] = sin(w[2]);
+    w[1] = w[1] * w[2];
+    w[0] = w[0] - w[1];
+    c[0] = w[0];
 }
 
 
@@ -257,8 +272,9 @@ int robot_link_blf_init(robot_link_blf_state *st)
     }
     st->theta[0] = 0.0;
     st->theta[1] = 0.0;
+    st->start[0] = 0.0;
+    st->start[1] = 0.0;
     st->last_u = safe_u;
-    st->x10 = 0.0;
     st->residual = 0.0;
     st->primed = 0;
     st->status = ROBOT_LINK_BLF_OK;
@@ -275,8 +291,9 @@ static robot_link_blf_real fault_output(const robot_link_blf_state *st)
     return u;
 }
 
-/* Fill s[] from (t, x) and the internal states, priming the command filter on first use, and
- * evaluate the law with a copy of the warm starts. */
+/* Fill s[] from (t, x) and the internal states, priming the command filter and capturing the
+ * smooth start (t0, c) = (t, x_1 - y_d(t)) on first use, and evaluate the law with a copy of the
+ * warm starts. */
 static int load_and_evaluate(const robot_link_blf_state *st, robot_link_blf_real t,
                              const robot_link_blf_real *x, robot_link_blf_real *s, robot_link_blf_real *a, robot_link_blf_real *out,
                              robot_link_blf_real *residual, int *complete)
@@ -290,8 +307,13 @@ static int load_and_evaluate(const robot_link_blf_state *st, robot_link_blf_real
     for (k = 0; k < ROBOT_LINK_BLF_N; ++k) {
         s[S_THETA + k] = st->theta[k];
     }
-    /* smooth start: x_1 at the first step with an output */
-    s[S_X10] = (st->primed != 0) ? st->x10 : x[0];
+    if (st->primed != 0) {
+        s[S_START] = st->start[0];
+        s[S_START + 1] = st->start[1];
+    } else {
+        s[S_START] = t;
+        start_offset(s, &s[S_START + 1]);
+    }
     a[0] = 0.0;
     return evaluate_law(s, a, out, residual, complete);
 }
@@ -322,7 +344,8 @@ static int advance(robot_link_blf_state *st, robot_link_blf_real t, const robot_
             st->z[k] = out[O_Z + k];
             st->zeta[k] = out[O_ZETA + k];
         }
-        st->x10 = s[S_X10];
+        st->start[0] = s[S_START];
+        st->start[1] = s[S_START + 1];
         st->primed = 1;
         st->residual = residual;
         st->last_u = *u;
@@ -358,7 +381,8 @@ int robot_link_blf_derivative(robot_link_blf_state *st, robot_link_blf_real t,
             st->zeta[k] = out[O_ZETA + k];
         }
         *u = out[0];
-        st->x10 = s[S_X10];
+        st->start[0] = s[S_START];
+        st->start[1] = s[S_START + 1];
         st->primed = 1;
     }
     return status;
