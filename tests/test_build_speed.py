@@ -59,10 +59,11 @@ def test_bound_kernels_are_the_numeric_derivation():
     table, tape = law_module.Parameters(), law_module.J.Tape()
     N = chain.N
     t, X, theta = ca.SX.sym("t"), ca.SX.sym("X", N), ca.SX.sym("theta", N)
+    start = ca.SX.sym("start", 2)                 # the smooth start's (t0, c), as derive's
     a = ca.SX.sym("a", len(chain.implicit_steps))
     with tape:
-        plain = law_module._derive(chain, tape, t, X, theta, None, None,
-                                   ca.vertcat(t, X, theta), a, table)
+        plain = law_module._derive(chain, tape, t, X, theta, None, None, start,
+                                   ca.vertcat(t, X, theta, start), a, table)
     assert table.symbols == []                    # numbers stay numbers: nothing recorded
     numeric = plain.bind(chain)
     for f, g in zip([*bound.stages, *bound.residuals, bound.output],

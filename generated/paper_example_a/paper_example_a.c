@@ -5,7 +5,6 @@
 
 #define S_THETA 4
 #define S_START 7  /* (t0, c) of the smooth start */
-#define O_FILT 4
 #define O_Z 4
 #define O_ZETA 7
 #define NA_ALLOC (PAPER_EXAMPLE_A_NA + 1)  /* at least one element */

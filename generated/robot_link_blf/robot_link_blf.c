@@ -5,7 +5,6 @@
 
 #define S_THETA 3
 #define S_START 5  /* (t0, c) of the smooth start */
-#define O_FILT 3
 #define O_Z 3
 #define O_ZETA 5
 #define NA_ALLOC (ROBOT_LINK_BLF_NA + 1)  /* at least one element */
