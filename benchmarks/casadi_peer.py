@@ -47,16 +47,19 @@ KERNELS_START = "/* ---- kernels:"
 KERNELS_END = "/* The output on a fault"
 
 
-def _wrapper(f: ca.Function, cname: str, real: str, results: tuple[str, ...]) -> str:
-    """``static void cname(const real *s, const real *a, const real *m, real *out..)`` calling
-    CasADi's generated ``cg_<cname>``."""
+def _wrapper(f: ca.Function, cname: str, real: str, results: tuple[str, ...],
+             args: tuple[str, ...] = ("s", "a", "m"), printed: str | None = None) -> str:
+    """``static void printed(const real *s, const real *a, const real *m, real *out..)`` (the
+    printed kernel's signature: ``args`` in, ``results`` out) calling CasADi's ``cg_<cname>``."""
+    ins = ", ".join(f"const {real} *{x}" for x in args)
     outs = ", ".join(f"{real} *{r}" for r in results)
+    arg = " ".join(f"arg[{k}] = {x};" for k, x in enumerate(args))
     res = " ".join(f"res[{k}] = {r};" for k, r in enumerate(results))
-    return (f"static void {cname}(const {real} *s, const {real} *a, const {real} *m, {outs})\n"
+    return (f"static void {printed or cname}({ins}, {outs})\n"
             "{\n"
-            f"    const {real} *arg[3];\n    {real} *res[{len(results)}];\n"
+            f"    const {real} *arg[{len(args)}];\n    {real} *res[{len(results)}];\n"
             f"    casadi_int iw[{max(f.sz_iw(), 1)}];\n    {real} w[{max(f.sz_w(), 1)}];\n"
-            f"    arg[0] = s; arg[1] = a; arg[2] = m; {res}\n"
+            f"    {arg} {res}\n"
             f"    (void)cg_{cname}(arg, res, iw, w, 0);\n}}\n")
 
 
@@ -76,6 +79,10 @@ def casadi_variant(gen: Codegen, law=None) -> dict[str, str]:
         renamed = ca.Function(f"cg_{cname}", f.sx_in(), f.call(f.sx_in()))
         cg.add(renamed)
         wrappers.append(_wrapper(renamed, cname, real, results))
+    if law.start is not None:       # the smooth start's offset kernel (fxtgen.codegen's name)
+        renamed = ca.Function("cg_start", law.start.sx_in(), law.start.call(law.start.sx_in()))
+        cg.add(renamed)
+        wrappers.append(_wrapper(renamed, "start", real, ("c",), ("s",), "start_offset"))
     c = files[f"{name}.c"]
     head, rest = c.split(KERNELS_START, 1)
     tail = rest[rest.index(KERNELS_END):]

@@ -421,7 +421,7 @@ def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, start, s, a,
             from .laws.fxt import ramp
 
             start_kernel = ca.Function("start", [s], [X[0] - expr], {"cse": True})
-            yd = yd + (1.0 - ramp(J.time(t - start[0]), chain.transition)) * start[1]
+            yd = yd + (1.0 - ramp(ts - J.constant(start[0]), chain.transition)) * start[1]
     else:
         flows = [J.Flow(yd_in[k], f"yd{k}") for k in range(N + 1)]
         for k in range(N):
