@@ -58,8 +58,11 @@ def test_pil_example(tmp_path, capsys, example, precision, t_final):
     assert st["static_bytes"] > 0 and st["measured_bytes"] > 0 and st["static_bounded"]
     assert st["static_path"][0].startswith(f"{example}_step")
     assert st["measured_bytes"] < pilmod.PAINT_BYTES
-    # painted (includes libm/libgcc) >= static chain (controller frames only) on these examples
-    assert st["measured_bytes"] >= st["static_bytes"]
+    # painted (the path the run took, with libm/libgcc frames) and the static chain (the
+    # deepest path through the controller's own frames) bound different things, so neither
+    # dominates (paper float: painted 2296, static 2304 bytes; robot_link_blf double: 512, 408,
+    # libm's frames on top of a small controller): painted within [0.75, 1.5] x static
+    assert 0.75 * st["static_bytes"] <= st["measured_bytes"] <= 1.5 * st["static_bytes"]
     assert "controller object: text" in text and "step stack: static call chain" in text
 
 
