@@ -79,6 +79,7 @@ def main(argv=None) -> list[str]:
         args.samples, args.big, args.t_final, args.reps = 8, 8, 0.05, 1
     print(machine_line(), flush=True)
     load = os.getloadavg()
+    busy = load[0] > 0.5 * (os.cpu_count() or 1)    # other jobs on the cores at the start
     spec, _, law = prepare(args.spec)
     engine = Engine.build(law, spec, Path(args.spec).name)
     binding = build_temporary(law, "double", Path(args.spec).name)
@@ -87,15 +88,17 @@ def main(argv=None) -> list[str]:
              f"`benchmarks/campaign_bench.py` on {law.chain.name} (true plant, h = "
              f"{law.chain.sample_time:g} s, RK4 one step per sample). Load average when it "
              f"started: {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (1 / 5 / 15 min) on "
-             f"{os.cpu_count()} cores: other jobs were running, so wall-clock rates are lower "
-             f"than on a quiet machine and the CPU-second rates are the per-core figures.", "",
+             f"{os.cpu_count()} cores"
+             + (": other jobs were running, so wall-clock rates are lower than on a quiet "
+                "machine and the CPU-second rates are the per-core figures." if busy else
+                " (otherwise idle).") + "", "",
              "Closed-loop throughput (one scenario from the spec's x(0), median of "
              f"{args.reps}):", ""]
     lines += table(["loop", "simulated s", "simulated s / wall s", "simulated s / CPU s",
                     "vs the C simulator"], rows)
     target = r["c_cpu"] >= 500
     lines += ["", f"- target >= 500 simulated s per wall s per core: {r['c_cpu']:.0f} per CPU "
-              f"second ({r['c_wall']:.0f} per wall second under the load) -> "
+              f"second ({r['c_wall']:.0f} per wall second) -> "
               f"{_verdict(target)}; {r['c_cpu'] / r['b_cpu']:.0f}x the binding-driven loop",
               ""]
     cfg = C.Campaign.from_spec(spec, samples=args.samples, seed=1, vary=VARY,
@@ -121,7 +124,8 @@ def main(argv=None) -> list[str]:
                      f"{res[w][1]['compute_s']:.1f}",
                      f"{res[w][1]['overhead_per_scenario_ms']:.2f}"] for w in (1, 2)])
     lines += ["", f"- 2 workers vs 1: {speed:.2f}x (target >= 1.7x -> {_verdict(speed >= 1.7)}"
-              f"; the 2 cores are shared with the other jobs); results identical: "
+              + ("; the cores are shared with other jobs" if busy else "")
+              + "); results identical: "
               f"{'yes' if same else 'NO'}",
               f"- scheduler overhead: {t2['overhead_per_scenario_ms']:.2f} ms per scenario "
               f"in the campaign above (2 workers); a campaign of {args.samples} one-sample "
