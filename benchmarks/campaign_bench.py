@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import EXAMPLES, machine_line, median, table  # noqa: E402
+from common import EXAMPLES, machine_line, median, table, write_report  # noqa: E402
 
 from fxtgen import campaign as C  # noqa: E402
 from fxtgen.binding_loader import build_temporary  # noqa: E402
@@ -142,8 +142,7 @@ def main(argv=None) -> list[str]:
               f"-> {_verdict(total < 600)}); the tasks used {tb['cpu_s']:.0f} CPU s, i.e. "
               f"{tb['cpu_s'] / 2 + tb['startup_s']:.0f} s on two otherwise idle cores", ""]
     print("\n".join(lines))
-    if args.out:
-        Path(args.out).write_text("\n".join([machine_line(), ""] + lines))
+    write_report(args.out, lines)
     return lines
 
 

@@ -47,6 +47,13 @@ def machine_line() -> str:
             f"Python {m['python']}, {m['gcc']}, CasADi {m['casadi']}, numpy {m['numpy']}.")
 
 
+def write_report(out: str | None, lines: list[str], title: str | None = None) -> None:
+    """Write a section's markdown ``lines`` to ``out`` (if given) under the machine line."""
+    if out:
+        head = [title, ""] if title else []
+        Path(out).write_text("\n".join(head + [machine_line(), ""] + lines))
+
+
 def median(values) -> float:
     return float(statistics.median(values))
 

@@ -35,7 +35,7 @@ import numpy as np
 import yaml
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import machine_line, table  # noqa: E402
+from common import machine_line, table, write_report  # noqa: E402
 
 from fxtgen.analysis import analyze  # noqa: E402
 from fxtgen.codegen import Codegen, write_atomically  # noqa: E402
@@ -342,9 +342,7 @@ def main(argv=None) -> list[str]:
     if args.json:
         Path(args.json).write_text(json.dumps({"fxtgen": ours, "naive": naive, "stop": stop},
                                               indent=1))
-    if args.out:
-        Path(args.out).write_text("\n".join(["# Derivation cost against chain length", "",
-                                             machine_line(), ""] + lines))
+    write_report(args.out, lines, "# Derivation cost against chain length")
     return lines
 
 

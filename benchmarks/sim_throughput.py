@@ -17,7 +17,7 @@ import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import EXAMPLES, machine_line, median, table  # noqa: E402
+from common import EXAMPLES, machine_line, median, table, write_report  # noqa: E402
 
 from fxtgen.binding_loader import build_temporary  # noqa: E402
 from fxtgen.cli import prepare  # noqa: E402
@@ -72,8 +72,7 @@ def main(argv=None) -> list[str]:
                     "u at t_final", "run"], rows)
     lines.append("")
     print("\n".join(lines))
-    if args.out:
-        Path(args.out).write_text("\n".join([machine_line(), ""] + lines))
+    write_report(args.out, lines)
     return lines
 
 

@@ -33,7 +33,15 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from casadi_peer import baseline_law, casadi_variant  # noqa: E402
-from common import CFLAGS, EXAMPLES, compile_c, machine_line, median, table  # noqa: E402
+from common import (  # noqa: E402
+    CFLAGS,
+    EXAMPLES,
+    compile_c,
+    machine_line,
+    median,
+    table,
+    write_report,
+)
 
 from fxtgen.binding_loader import load  # noqa: E402
 from fxtgen.cli import prepare  # noqa: E402
@@ -369,8 +377,7 @@ def main(argv=None) -> list[str]:
     print("\n".join(lines))
     if args.json:
         Path(args.json).write_text(json.dumps({"results": results, "throughput": tp}, indent=1))
-    if args.out:
-        Path(args.out).write_text("\n".join([machine_line(), ""] + lines))
+    write_report(args.out, lines)
     return lines
 
 
