@@ -47,7 +47,8 @@ def _where(spec: Spec, key: str) -> Where:
     return spec.where.get(key, Where(spec.source, key=key))
 
 
-def _inline(e: Expr, params: dict[str, float]) -> Expr:
+def inline_parameters(e: Expr, params: dict[str, float]) -> Expr:
+    """``e`` with every parameter name replaced by its value (the model's or the true plant's)."""
     return substitute(e, {k: Num(float(v)) for k, v in params.items()})
 
 
@@ -82,9 +83,9 @@ def analyze(spec: Spec) -> Analysis:
     ctl = spec.controller
     states, u = list(spec.states), spec.input
     n = len(states)
-    nominal = [_inline(f, spec.parameters) for f in spec.dynamics]
+    nominal = [inline_parameters(f, spec.parameters) for f in spec.dynamics]
     plant_params = {**spec.parameters, **spec.plant_parameters}
-    plant = [_inline(f, plant_params) for f in (spec.plant or spec.dynamics)]
+    plant = [inline_parameters(f, plant_params) for f in (spec.plant or spec.dynamics)]
     warnings: list[str] = []
 
     # (A1) structure ------------------------------------------------------------------------
@@ -233,7 +234,7 @@ def analyze(spec: Spec) -> Analysis:
                         f"u0 = {chain.u0:g} is outside the actuator limit |u| <= {chain.u_max:g}")
 
     if spec.reference is not None:
-        domain.check_reference(_inline(spec.reference, spec.parameters), chain.t_final, N,
+        domain.check_reference(inline_parameters(spec.reference, spec.parameters), chain.t_final, N,
                                _where(spec, "reference"))
     chain, z0, law = _resolve_kb(spec, chain, KbRule(float(ctl["kb_floor"]),
                                                      float(ctl["kb_box"]),

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import re
 import sys
 from dataclasses import replace
@@ -517,6 +518,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with np.errstate(all="ignore"):
             return args.func(args)
+    except BrokenPipeError:
+        raise  # the reader went away: nothing to tell it (run())
     except Exception as err:
         if args.debug:
             raise
@@ -540,5 +543,29 @@ def error_text(err: Exception) -> str:
             "for the traceback and please report it")
 
 
+def run() -> None:
+    """The ``fxtgen`` command: :func:`main`, plus the two ways a shell ends a command early.
+
+    Ctrl-C prints ``fxtgen: interrupted`` and exits 130 (128 + SIGINT) without a traceback
+    (builds in progress leave the previous output in place: codegen's temp dir and swap); a
+    reader that closes the pipe (``fxtgen check spec | head``) ends the command quietly with
+    the shell's 141 (128 + SIGPIPE). :func:`main` itself lets both propagate, for callers and
+    tests that want them.
+    """
+    try:
+        code = main()
+        sys.stdout.flush()
+    except KeyboardInterrupt:
+        if "--debug" in sys.argv[1:]:
+            raise
+        print("fxtgen: interrupted", file=sys.stderr)
+        code = 130
+    except BrokenPipeError:
+        # Python flushes stdout again at exit: point it at /dev/null so that cannot fail too
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        code = 141
+    sys.exit(code)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .analysis import _inline, analyze
+from .analysis import analyze, inline_parameters
 from .cases import PRESETS, Case, Settings
 from .errors import FxtError
 from .expr import Binary
@@ -90,7 +90,7 @@ def case_plant(spec: Spec, chain: Chain, case: Case) -> tuple:
                                                         **spec.plant_parameters}
         scaled = spec.plant_parameters if spec.plant_parameters and not nominal else values
         values.update({k: case.params * v for k, v in scaled.items()})
-        plant = [_inline(f, values) for f in exprs]
+        plant = [inline_parameters(f, values) for f in exprs]
     if case.disturbance is not None:
         plant[-1] = Binary("+", plant[-1], case.disturbance)
     return tuple(plant)
