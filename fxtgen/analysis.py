@@ -17,7 +17,7 @@ import numpy as np
 from . import domain, limits, progress
 from .errors import SpecError
 from .expr import NONSMOOTH, Expr, Num, Var, calls, names, substitute
-from .law import Law, derive_parametric
+from .law import Law, derive_parametric, numeric
 from .laws import FAMILIES
 from .problem import PER_STEP_KEYS, Chain, Spec, Step, Where
 from .symbolic import to_sx
@@ -287,7 +287,7 @@ def _z_sequence(law, s: np.ndarray) -> np.ndarray:
     status, a, _, zpart, m = law.solve(s, None)
     if status != 0:
         return np.concatenate([zpart, np.full(law.N - zpart.size, np.nan)])
-    return law.split_output(law.output(s, a, m))["z"]
+    return law.split_output(numeric(law.output)(s, a, m)[0])["z"]
 
 
 def _transition(spec: Spec, duration: float) -> dict[str, float]:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import operator
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from functools import cached_property, partial
@@ -134,7 +135,7 @@ class Law:
         z = np.zeros(0)
         outside = False
         for j, (stage, res) in enumerate(zip(self.stages, self.residuals, strict=True)):
-            o, vals = stage(s, a, m)
+            o, vals = numeric(stage)(s, a, m)
             o = np.asarray(o, dtype=float).ravel()
             vals = np.asarray(vals, dtype=float).ravel()
             m[self.memo_offsets[j]:self.memo_offsets[j] + vals.size] = vals
@@ -147,7 +148,7 @@ class Law:
                 outside = True
             g = math.inf
             for _ in range(ch.newton_max_iter):
-                fv, slope = np.asarray(res(s, a, m), dtype=float).ravel()
+                fv, slope = numeric(res)(s, a, m)[0]
                 g = fv - w
                 if not (math.isfinite(g) and math.isfinite(slope)) or slope == 0:
                     return STATUS_NEWTON, a, math.inf, z, m
@@ -156,7 +157,7 @@ class Law:
                 lim = 10 * (1 + abs(a[j]))
                 a[j] -= min(max(g / slope, -lim), lim)
             else:
-                fv, _ = np.asarray(res(s, a, m), dtype=float).ravel()
+                fv, _ = numeric(res)(s, a, m)[0]
                 g = fv - w
             if not abs(g) <= NEWTON_FAIL * (1 + abs(w)):
                 return STATUS_NEWTON, a, abs(g), z, m
@@ -170,7 +171,7 @@ class Law:
         if status != 0:
             return None
         with np.errstate(all="ignore"):
-            alpha = self.split_output(self.output(s, a, m))["alpha"][i - 2]
+            alpha = self.split_output(numeric(self.output)(s, a, m)[0])["alpha"][i - 2]
         return float(alpha) if math.isfinite(alpha) else None
 
     def start_at(self, t: float, X) -> np.ndarray | None:
@@ -181,7 +182,7 @@ class Law:
         s = self.state_vector(t, X, np.zeros(self.N), None,
                               np.zeros(2 * (self.N - 1)) if self.chain.compensation == "filter"
                               else None, (t, 0.0))
-        return np.array([t, float(self.start(s))])
+        return np.array([t, float(numeric(self.start)(s)[0])])
 
     def evaluate(self, t: float, X, theta, *, yd=None, filt=None, warm=None, start=None
                  ) -> dict:
@@ -198,7 +199,7 @@ class Law:
         status, a, residual, _, m = self.solve(s, warm, fallback=fallback)
         result = {"status": status, "a": a, "residual": residual, "complete": False}
         if status == STATUS_OK or (status == STATUS_CONSTRAINT and fallback):
-            result.update(self.split_output(self.output(s, a, m)))
+            result.update(self.split_output(numeric(self.output)(s, a, m)[0]))
             if not np.all(np.abs(result["z"]) < self.kb):
                 result["status"] = STATUS_CONSTRAINT
             finite = all(np.all(np.isfinite(result[k])) for k in
@@ -401,7 +402,50 @@ class _At:
         self.f, self.p = f, p
 
     def __call__(self, s, a, m):
-        return self.f(s, a, m, self.p)
+        return numeric(self.f)(s, a, m, self.p)
+
+
+class _Buffers:
+    """A kernel evaluated on float arrays through CasADi's zero-copy buffers: converting an
+    array to a DM costs ~0.1 us per entry, 0.4 ms per call of a kernel reading the 3580-entry
+    memo of the N = 8 chain (issue 14), against ~10 us for the evaluation itself."""
+
+    def __init__(self, f: ca.Function):
+        self.sizes = [f.nnz_in(k) for k in range(f.n_in())]
+        self.buffer, self.run = f.buffer()
+        self.out = [np.zeros(f.nnz_out(k)) for k in range(f.n_out())]
+        for k, o in enumerate(self.out):
+            self.buffer.set_res(k, memoryview(o))
+
+    def __call__(self, *args) -> tuple[np.ndarray, ...]:
+        arrays = [np.ascontiguousarray(x, dtype=float).ravel() for x in args]
+        if [x.size for x in arrays] != self.sizes:
+            raise ValueError(f"kernel inputs of sizes {[x.size for x in arrays]}, "
+                             f"not {self.sizes}")
+        for k, x in enumerate(arrays):
+            self.buffer.set_arg(k, memoryview(x))
+        self.run()
+        return tuple(o.copy() for o in self.out)
+
+
+def numeric(f: Callable) -> Callable[..., tuple[np.ndarray, ...]]:
+    """``f(*arrays)`` -> its outputs as flat float arrays (one tuple entry per output): a dense
+    SX kernel through :class:`_Buffers` (one set per kernel and thread), anything else (a
+    wrapped kernel) called as it is."""
+    if not (isinstance(f, ca.Function)
+            and all(f.sparsity_in(k).is_dense() for k in range(f.n_in()))):
+        return lambda *args: tuple(np.asarray(o, dtype=float).ravel()
+                                   for o in _outputs(f(*args)))
+    local = f.__dict__.get("_fxtgen_buffers")
+    if local is None:
+        local = f.__dict__.setdefault("_fxtgen_buffers", threading.local())
+    if not hasattr(local, "kernel"):
+        local.kernel = _Buffers(f)
+    return local.kernel
+
+
+def _outputs(result) -> tuple:
+    return tuple(result) if isinstance(result, (tuple, list)) else (result,)
 
 
 def _pick(v: ca.SX, rows: list[int]) -> ca.SX:

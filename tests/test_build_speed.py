@@ -197,3 +197,41 @@ def test_initial_point_unchanged_by_parametric_path():
     pt = initial_point(law.chain)
     res = law.evaluate(pt["t"], pt["X"], pt["theta"], yd=pt["yd"], filt=pt["filt"])
     np.testing.assert_array_equal(res["z"], initial_errors(law))
+
+
+# ------------------------------------------------------------------ numeric kernel calls
+def test_numeric_buffers_give_the_dm_path_bits():
+    """law.numeric (CasADi's zero-copy buffers) = the plain DM call, bit for bit, every kernel,
+    every output; the outputs are copies (a later call does not change them)."""
+    law = paper_law()
+    rng = np.random.default_rng(3)
+    for f in [*law.stages, *law.residuals, law.output]:
+        got = []
+        for _ in range(3):
+            args = (rng.uniform(-1, 1, law.ns), rng.uniform(-1, 1, law.na),
+                    rng.uniform(-1, 1, law.nm))
+            fast = law_module.numeric(f)(*args)
+            plain = f(*args)
+            plain = plain if isinstance(plain, tuple) else (plain,)
+            assert len(fast) == f.n_out()
+            for x, y in zip(fast, plain, strict=True):
+                np.testing.assert_array_equal(x, np.asarray(y, float).ravel())
+            got.append(fast)
+        assert not np.array_equal(got[0][0], got[1][0])
+    with pytest.raises(ValueError, match="sizes"):
+        law_module.numeric(law.output)(np.zeros(law.ns), np.zeros(law.na), np.zeros(1))
+
+
+def test_numeric_buffers_per_thread():
+    """Two threads evaluating one kernel at once each get their own buffers."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    law = paper_law()
+    f = law.output
+    points = [np.full(law.ns, 0.01 * k) for k in range(40)]
+    a, m = np.zeros(law.na), np.zeros(law.nm)
+    want = [np.asarray(f(s, a, m), float).ravel() for s in points]
+    with ThreadPoolExecutor(2) as pool:
+        got = list(pool.map(lambda s: law_module.numeric(f)(s, a, m)[0], points * 5))
+    for k, g in enumerate(got):
+        np.testing.assert_array_equal(g, want[k % len(points)])
