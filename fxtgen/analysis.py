@@ -239,6 +239,8 @@ def analyze(spec: Spec) -> Analysis:
     chain, z0, law = _resolve_kb(spec, chain, KbRule(float(ctl["kb_floor"]),
                                                      float(ctl["kb_box"]),
                                                      float(ctl["kb_ratio"])))
+    if spec.sensors.get("noise") and FAMILIES[chain.law].adaptive:
+        chain, z0, law = _with_noise(spec, chain, law)
     for st in chain.steps:
         lo, hi = box[st.state]
         if st.kb > KB_WIDTHS * (hi - lo):
@@ -357,6 +359,24 @@ def _resolve_kb(spec: Spec, chain: Chain, rule: KbRule) -> tuple[Chain, np.ndarr
             steps[i] = replace(st, kb=rule.kb(chain, i, float(z[i])))
     chain = replace(chain, steps=tuple(steps))
     z0 = initial_errors(parametric.evaluator(chain))
+    _check_start(spec, chain, z0)
+    return chain, z0, parametric.bind(chain)
+
+
+def _with_noise(spec: Spec, chain: Chain, law: Law) -> tuple[Chain, np.ndarray, Law]:
+    """The chain with the noise bands of `sensors.noise` (fxtgen.noise, docs/control-law.md
+    section 4), derived again; the start checked again (the bands change alpha)."""
+    from .noise import with_noise
+
+    chain = with_noise(replace(chain, noise=tuple(spec.sensors["noise"])), law)
+    law = derive_parametric(chain).bind(chain)
+    z0 = initial_errors(law)
+    _check_start(spec, chain, z0)
+    return chain, z0, law
+
+
+def _check_start(spec: Spec, chain: Chain, z0: np.ndarray) -> None:
+    """|z_i(0)| < kb_i at the spec's start, else a spec error at controller.kb."""
     for i, st in enumerate(chain.steps):
         if not abs(z0[i]) < st.kb:
             zi = ("undefined (an earlier step failed)" if math.isnan(z0[i])
@@ -366,4 +386,3 @@ def _resolve_kb(spec: Spec, chain: Chain, rule: KbRule) -> tuple[Chain, np.ndarr
             raise SpecError(_where(spec, "controller.kb"),
                             f"infeasible start: |z_{i + 1}(0)| = {zi} is not < kb_{i + 1} = "
                             f"{st.kb:.6g}{hint}")
-    return chain, z0, parametric.bind(chain)

@@ -61,6 +61,7 @@ class Spec:
     campaign: dict[str, object] = field(default_factory=dict)
     # the optional `campaign:` section (fxtgen campaign): samples, seed, ..., vary
     actuator: dict[str, float | None] = field(default_factory=dict)  # {max, rate} or None
+    sensors: dict[str, object] = field(default_factory=dict)  # {noise: (sigma_1..sigma_n)}
 
 
 @dataclass(frozen=True)
@@ -89,6 +90,9 @@ class Step:
     robust: str                 # tanh | young | sign
     patched: bool               # S_p, S_q patched near 0 at this step (section 4)
     theta_max: float | None = None  # smooth projection of theta_i onto [0, theta_max] (None: off)
+    noise: float | None = None      # sensors.noise: std of the measured z_i (section 4, noise)
+    dead_zone: float | None = None  # delta_i: theta_i adapts only where |z_i| > delta_i (None: off)
+    patch_eps: float | None = None  # S_p, S_q of zeta_i patched at this width (None: the chain's)
 
 
 @dataclass(frozen=True)
@@ -129,6 +133,7 @@ class Chain:
     transition: float = 0.0                # smooth start: blend duration T (0: off)
     transition_offset: float = 0.0         # x_1(0) - y_d(0) of the spec's initial state (the
     #                                        start `check` judges; the controller captures its own)
+    noise: tuple[float, ...] | None = None  # sensors.noise: std of x_1..x_n as measured
 
     @property
     def N(self) -> int:

@@ -71,8 +71,21 @@ class LawUnderTest:
     spec_file: str
     controller: Controllers = field(init=False)
 
+    variants: dict = field(init=False, default_factory=dict)
+
     def __post_init__(self) -> None:
         self.controller = fresh_controllers(self.law, self.spec_file)
+
+    def declaring(self, noise: tuple[float, ...] | None) -> LawUnderTest:
+        """The law rebuilt for a row that injects sensor noise, with the row's sigma declared
+        as `sensors.noise` (docs/robustness.md); itself when the row has none or the family
+        has no noise bands (fxtgen.noise: only adaptive families)."""
+        if noise is None or not FAMILIES[self.name].adaptive:
+            return self
+        if noise not in self.variants:
+            self.variants[noise] = prepare_law(replace(self.spec, sensors={"noise": noise}),
+                                               self.name, self.spec_file)
+        return self.variants[noise]
 
 
 def prepare_law(spec: Spec, law: str, spec_file: str) -> LawUnderTest:
@@ -206,6 +219,8 @@ def run_case(lut: LawUnderTest, case: Case, run: Run,
     cond = Conditions(noise=noise, seed=run.seed, u_limit=limit,
                       substeps=substeps(h, run.plant_step), hold=True,
                       escape=escape_bounds(ch))
+    declared = lut.declaring(noise)
+    lut, ch = declared, declared.law.chain
     chain = replace(ch, plant=case_plant(lut.spec, ch, case), sample_time=h)
     starts = [None] if case.x0_sweep is None else sweep_starts(chain, *case.x0_sweep)
     rows = []
@@ -217,7 +232,8 @@ def run_case(lut: LawUnderTest, case: Case, run: Run,
             keep(case.name if x1 is None else f"{case.name}_{k + 1:02d}", traj)
         rows.append({**loop_row(traj, run.window), **({} if x1 is None else {"x1_0": x1})})
     out = rows[0] if case.x0_sweep is None else {**sweep_row(rows), "starts": rows}
-    return {"case": case.name, "sample_time": h, "u_limit": limit, **out}
+    return {"case": case.name, "sample_time": h, "u_limit": limit,
+            "sensors_noise": list(ch.noise) if ch.noise else None, **out}
 
 
 def battery(spec: Spec, laws: list[str], spec_file: str, cases: list[str] | None = None,

@@ -45,7 +45,7 @@ _C_KEYWORDS = frozenset("""
 _RESERVED = {"t": "time", "v": "the derivative of an extended input", "yd": "the reference"}
 _TOP_KEYS = ("name", "states", "input", "parameters", "dynamics", "plant", "reference",
              "initial_state", "box", "controller", "simulation", "robustness", "campaign",
-             "actuator")
+             "actuator", "sensors")
 _REQUIRED = ("name", "states", "input", "dynamics", "reference", "initial_state", "box")
 
 
@@ -659,6 +659,19 @@ class _Checker:
         return {key: None if key not in found else self.number(found[key], leaf)
                 for key, leaf in _ACTUATOR.items()}
 
+    def sensors(self, item: _Item | None, states: list[str]) -> dict[str, object]:
+        """The `sensors:` section: {noise: sigma or [sigma_1..sigma_n]} (absolute std of each
+        measured state); {} when absent."""
+        if item is None or item.value is None:
+            return {}
+        found = self.mapping(item, ["noise"]) or {}
+        if "noise" not in found:
+            return {}
+        noise = self._noise(found["noise"], states)
+        if noise is None or not any(noise if isinstance(noise, tuple) else (noise,)):
+            return {}   # every sigma 0: no noise, the law of a spec without the section
+        return {"noise": noise if isinstance(noise, tuple) else (noise,) * len(states)}
+
     def simulation(self, item: _Item | None, schema: dict = _SIMULATION,
                    path: str = "simulation", extra: tuple[str, ...] = ()) -> dict[str, object]:
         found = {} if item is None else self.mapping(item, [*schema, *extra]) or {}
@@ -869,6 +882,7 @@ def _check(root: _Item, problems: list[tuple[Where, str]], source: str,
     controller = ck.controller(get("controller"))
     simulation = ck.simulation(get("simulation"))
     actuator = ck.actuator(get("actuator"))
+    sensors = ck.sensors(get("sensors"), states or [])
     _sampling(ck, controller, simulation)
     robustness = ck.robustness(get("robustness"), states or [])
     campaign = ck.campaign(get("campaign"), states, params, initial, plant_params) \
@@ -883,7 +897,7 @@ def _check(root: _Item, problems: list[tuple[Where, str]], source: str,
                 plant_parameters=plant_params, reference=reference,
                 initial_state=tuple(initial), box=box, controller=controller,
                 simulation=simulation, source=source, text_hash=text_hash, where=ck.where,
-                robustness=robustness, campaign=campaign, actuator=actuator)
+                robustness=robustness, campaign=campaign, actuator=actuator, sensors=sensors)
 
 
 def _sampling(ck: _Checker, controller: dict[str, object],

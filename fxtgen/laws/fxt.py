@@ -175,6 +175,14 @@ def robust_terms(step: Step, zeta: Series, theta: Series, energy: Series):
     return theta * norm * th, zeta * norm * th
 
 
+def dead_zone(z: Series, delta: float | None) -> Series | float:
+    """D(z_i) = R((z_i^2 / delta_i^2 - 1) / 3) (section 4, sensor noise): 0 for |z_i| <= delta_i,
+    1 for |z_i| >= 2 delta_i, C-infinity in z_i (R the ramp, on z_i^2: no |z_i|); 1 when off."""
+    if delta is None:
+        return 1.0
+    return ramp(z * z * (1.0 / delta ** 2) - 1.0, 3.0)
+
+
 def project(tau: Series, theta: Series, theta_max: float | None) -> Series:
     """Smooth projection of theta_i onto [0, theta_max] (contract section 8): an increasing
     update is scaled by 1 - R((theta - theta_max + w) / w), w = theta_max / 10 (R the ramp), so
@@ -198,8 +206,9 @@ class Terms:
         """v_i = nu_i / m_i with m_i = d zeta_i / d z_i; sets theta_i' on ``inp.theta``."""
         ch, step = self.chain, inp.step
         N, i, z = ch.N, step.index, inp.z
-        n_patch = N if step.patched else 0
-        eps_s = ch.nonsingular_eps if step.patched else None
+        n_patch = N if step.patched or step.patch_eps is not None else 0
+        eps_s = ch.nonsingular_eps if step.patched else None      # S_p, S_q of theta_i
+        eps_z = eps_s if step.patch_eps is None else step.patch_eps  # ... of zeta_i
         zeta = J.atanh(z * (1.0 / step.kb))
         m_inv = (step.kb ** 2 - z * z) * (1.0 / step.kb)
         features = [inp.xs[j] for j in range(min(i, ch.n))] + [inp.yd]
@@ -212,11 +221,11 @@ class Terms:
                 c = zeta_prev
             else:
                 c = inp.gbar() * zeta_prev / m_inv_prev * (step.kb * tanh_ratio(zeta, N))
-        nu = (-step.k * zeta - step.kp * spow(zeta, ch.p, eps_s, n_patch)
-              - step.kq * spow(zeta, ch.q, eps_s, n_patch) - c - r)
+        nu = (-step.k * zeta - step.kp * spow(zeta, ch.p, eps_z, n_patch)
+              - step.kq * spow(zeta, ch.q, eps_z, n_patch) - c - r)
         th = inp.theta
         tau = (step.mu * self.mu_ramp) * (
-            phi - step.rho_p * spow(th, ch.p, eps_s, n_patch)
+            dead_zone(z, step.dead_zone) * phi - step.rho_p * spow(th, ch.p, eps_s, n_patch)
             - step.rho_q * spow(th, ch.q, eps_s, n_patch))
         th.rhs = project(tau, th, step.theta_max)
         return StepTerms(nu * m_inv, zeta, (zeta, m_inv))

@@ -118,10 +118,8 @@ class Terms:
     def __init__(self, chain: Chain) -> None:
         self.chain = chain
         self.N = chain.N
-        eps = chain.nonsingular_eps
-        self._patch = ({} if eps is None else
-                       {chain.p: patch_coefficients(chain.p, self.N),
-                        chain.q: patch_coefficients(chain.q, self.N)})
+        self._patch = {chain.p: patch_coefficients(chain.p, self.N),
+                       chain.q: patch_coefficients(chain.q, self.N)}
         self._rbf = [self._rbf_setup(st) for st in chain.steps]
 
     def sample(self, t: float):
@@ -140,6 +138,8 @@ class Terms:
 
         # adaptive law first: r_i needs the series of theta_i
         phi, r_of = self._robust(st, zeta, psi)
+        if st.dead_zone is not None:  # phi_i weighted by D(z_i): 0 inside the noise band
+            phi = phi * ramp_series(z * z / st.dead_zone ** 2 - 1.0, 3.0)
         th, theta_dot = self._theta_series(st, inp.theta, phi, R)
         r = r_of(th)
 
@@ -155,8 +155,8 @@ class Terms:
             else:
                 raise ValueError(f"reference: unknown coupling {ch.coupling!r}")
 
-        nu = (-st.k * zeta - st.kp * self._S(st, zeta, ch.p) - st.kq * self._S(st, zeta, ch.q)
-              - c - r)
+        e = st.patch_eps if st.patch_eps is not None else self._width(st)  # patch of zeta_i
+        nu = -st.k * zeta - st.kp * self._S(zeta, ch.p, e) - st.kq * self._S(zeta, ch.q, e) - c - r
         return StepTerms(nu / m, zeta, theta_dot, float(r.co[0]), float(c.co[0]),
                          float(nu.co[0]), (zeta, m))
 
@@ -205,11 +205,13 @@ class Terms:
         return P
 
     # small pieces ------------------------------------------------------------------------------
-    def _S(self, st: Step, s: Series, a: float) -> Series:
-        """S_a at step st: patched at patched steps (docs section 2), raw otherwise."""
-        if st.patched and self.chain.nonsingular_eps is not None:
-            return patched_spow(s, a, self.chain.nonsingular_eps, self._patch[a])
-        return spow(s, a)
+    def _width(self, st: Step) -> float | None:
+        """The chain's patch width at step st: `nonsingular.eps` at patched steps, else None."""
+        return self.chain.nonsingular_eps if st.patched else None
+
+    def _S(self, s: Series, a: float, e: float | None) -> Series:
+        """S_a patched inside |s| < e (docs section 2), raw when e is None."""
+        return spow(s, a) if e is None else patched_spow(s, a, e, self._patch[a])
 
     def _robust(self, st: Step, zeta: Series, psi: Series | None):
         """(phi_i, theta_i -> r_i) by the robust option (docs section 2). phi_i does not
@@ -232,8 +234,9 @@ class Terms:
         """theta_i' = mu_i R(t) (phi_i - rho_p,i S_p(theta_i) - rho_q,i S_q(theta_i))
         (eq. 19, 39, 58)."""
         ch = self.chain
-        tau = st.mu * R * (phi - st.rho_p * self._S(st, theta, ch.p)
-                           - st.rho_q * self._S(st, theta, ch.q))
+        e = self._width(st)
+        tau = st.mu * R * (phi - st.rho_p * self._S(theta, ch.p, e)
+                           - st.rho_q * self._S(theta, ch.q, e))
         if st.theta_max is None or not float(tau.co[0]) > 0.0:
             return tau
         # smooth projection: an increasing update fades out over [0.9, 1] theta_max
