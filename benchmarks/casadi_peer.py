@@ -4,7 +4,8 @@ that one executable can step both (benchmarks/pair_harness.c).
 
 The kernels are either fxtgen's own (the printers compared on equal work) or the baseline: the
 same law derived without the step-cost economies of issue 14 (each step's RBF Gaussians by one
-exp per node, pow for S_p and S_q, f_i evaluated whole in every Newton residual), i.e. what
+exp per node, pow for S_p and S_q, f_i evaluated whole in every Newton residual, the smooth
+start's blend computed in the first kernel at every step), i.e. what
 CasADi's code generator gives for the law written plainly in CasADi.
 """
 
@@ -41,6 +42,8 @@ def baseline_law(chain):
         stack.enter_context(mock.patch.object(
             jets, "powc", lambda a, r, by_log=False: plain_pow(a, r)))
         stack.enter_context(mock.patch.object(law_module, "hoist", lambda e, var: (e, [])))
+        stack.enter_context(mock.patch.object(
+            law_module, "cut_series", lambda make, name: (make(), lambda: None)))
         return law_module.derive(chain)
 
 KERNELS_START = "/* ---- kernels:"
@@ -72,17 +75,19 @@ def casadi_variant(gen: Codegen, law=None) -> dict[str, str]:
     cg = ca.CodeGenerator(f"{name}_cg_kernels.c",
                           {"with_header": False, "casadi_real": real, "prefix": "cg_"})
     wrappers = []
-    kernels = [(f, ("out", "mw")) for f in law.stages] + [(f, ("out",)) for f in law.residuals]
-    kernels.append((law.output, ("out",)))
-    for f, results in kernels:
-        cname = f.name()
-        renamed = ca.Function(f"cg_{cname}", f.sx_in(), f.call(f.sx_in()))
+    sam = ("s", "a", "m")
+    kernels = [(f, sam, ("out", "mw"), f.name()) for f in law.stages]
+    kernels += [(f, sam, ("out",), f.name()) for f in law.residuals]
+    kernels.append((law.output, sam, ("out",), "output"))
+    # the smooth start's kernels, under fxtgen.codegen's names
+    if law.blend is not None:
+        kernels.insert(0, (law.blend, ("s",), ("m",), "blend"))
+    if law.start is not None:
+        kernels.append((law.start, ("s",), ("c",), "start_offset"))
+    for f, args, results, printed in kernels:
+        renamed = ca.Function(f"cg_{f.name()}", f.sx_in(), f.call(f.sx_in()))
         cg.add(renamed)
-        wrappers.append(_wrapper(renamed, cname, real, results))
-    if law.start is not None:       # the smooth start's offset kernel (fxtgen.codegen's name)
-        renamed = ca.Function("cg_start", law.start.sx_in(), law.start.call(law.start.sx_in()))
-        cg.add(renamed)
-        wrappers.append(_wrapper(renamed, "start", real, ("c",), ("s",), "start_offset"))
+        wrappers.append(_wrapper(renamed, f.name(), real, results, args, printed))
     c = files[f"{name}.c"]
     head, rest = c.split(KERNELS_START, 1)
     tail = rest[rest.index(KERNELS_END):]

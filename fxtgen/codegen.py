@@ -113,6 +113,8 @@ class Codegen:
         tol, fail = (ch.newton_tol, NEWTON_FAIL) if p == "double" else FLOAT_NEWTON
         real = f"{self.name}_real"
         kernels = []
+        if law.blend is not None:
+            kernels.append(print_kernel(law.blend, "blend", real, p, ("s",), ("m",)))
         for stage, res in zip(law.stages, law.residuals, strict=True):
             kernels.append(print_kernel(stage, stage.name(), real, p, results=("out", "mw")))
             kernels.append(print_kernel(res, res.name(), real, p))
@@ -132,6 +134,8 @@ class Codegen:
             "fallback": ch.fallback is not None,
             "transition": None if law.start is None else lit(ch.transition),
             "s_start": law.ns - 2,
+            "NB": law.nb,
+            "blend_rate": None if law.blend is None else lit(1.0 / ch.transition),
             "limited": ch.u_max is not None or ch.u_rate is not None,
             "u_max": None if ch.u_max is None else lit(ch.u_max),
             "u_rate": None if ch.u_rate is None else lit(ch.u_rate),
@@ -190,8 +194,9 @@ class Codegen:
         }
 
     def kernels(self) -> list[ca.Function]:
-        return [*self.law.stages, *self.law.residuals, self.law.output,
-                *([self.law.start] if self.law.start is not None else [])]
+        law = self.law
+        return [*([law.blend] if law.blend is not None else []), *law.stages, *law.residuals,
+                law.output, *([law.start] if law.start is not None else [])]
 
 
 #: Generated C beyond this many lines is compiled at -O1, with link-time optimisation spread

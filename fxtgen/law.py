@@ -10,7 +10,9 @@ calling convention, ``kernel(s, a)``:
 - ``a`` the Newton solutions of the implicit steps (in step order),
 
 namely ``start`` (with the smooth start: x_1 - y_d(t) at s, the offset a controller captures at its
-first step), ``stage_i`` (w_i and z_1..z_i, before step i's Newton solve), ``residual_i``
+first step), ``blend`` (with the smooth start: the Taylor coefficients of the blend
+(1 - R_T(t - t0)) c, the first entries of the memo; all 0 from t0 + T on, where the C skips it),
+``stage_i`` (w_i and z_1..z_i, before step i's Newton solve), ``residual_i``
 (f_i(x_1..x_i, a_i) and its slope in a_i) and ``output`` (control, theta', filter', z, zeta,
 alpha). The same kernels are evaluated from Python (:meth:`Law.evaluate`) and printed as C.
 """
@@ -76,6 +78,12 @@ class Law:
     nm: int                         # memo: stage values passed on to later kernels
     memo_offsets: list[int]         # where stage j writes its memo values
     start: ca.Function | None = None  # smooth start: s -> x_1 - y_d(t) (the offset c)
+    blend: ca.Function | None = None  # smooth start: s -> the blend's coefficients, memo[:nb]
+
+    @property
+    def nb(self) -> int:
+        """Memo entries the blend kernel fills (before the stages' values)."""
+        return 0 if self.blend is None else self.blend.nnz_out(0)
 
     @property
     def N(self) -> int:
@@ -108,7 +116,7 @@ class Law:
     def symbolic(self, s: ca.SX, a: ca.SX) -> tuple[list[ca.SX], ca.SX, ca.SX]:
         """The kernels composed symbolically: ([w_i, z_1..z_i] per implicit step, output, the
         memo the stages fill, which the residuals read too)."""
-        vals: list[ca.SX] = []
+        vals: list[ca.SX] = [] if self.blend is None else [self.blend(s)]
         outs = []
         for stage in self.stages:
             used = ca.vertcat(*vals) if vals else ca.SX(0, 1)
@@ -131,6 +139,8 @@ class Law:
         ch = self.chain
         a = np.array(warm if warm is not None else np.zeros(self.na), dtype=float)
         m = np.zeros(self.nm)
+        if self.blend is not None:
+            m[:self.nb] = np.asarray(self.blend(s), dtype=float).ravel()
         worst = 0.0
         z = np.zeros(0)
         outside = False
@@ -248,6 +258,27 @@ def derive_parametric(chain: Chain) -> ParametricLaw:
         return _derive(traced, tape, t, X, theta, yd_in, filt, start, s, a, table)
 
 
+def cut_series(make: Callable[[], Series], name: str
+               ) -> tuple[Series, Callable[[], tuple[ca.SX, ca.SX]]]:
+    """The series ``make()`` as kernel inputs: a series whose coefficient k is the symbol
+    ``name_k``, made when first asked for; the returned callable gives (the symbols made, the
+    coefficients of ``make()`` they stand for), for a kernel of its own that the C may skip
+    where it knows the values (the smooth start's blend: 0 from t0 + T on). Call it after the
+    last cut of the tape: ``make()`` is built then, so no cut replaces its values."""
+    syms: list[ca.SX] = []
+
+    def coefficient(k: int) -> ca.SX:
+        syms.append(ca.SX.sym(f"{name}_{k}"))
+        return syms[-1]
+
+    def kernel() -> tuple[ca.SX, ca.SX]:
+        series = make()
+        return (ca.vertcat(*syms) if syms else ca.SX(0, 1),
+                ca.vertcat(*[series[k] for k in range(len(syms))]) if syms else ca.SX(0, 1))
+
+    return J.Series(coefficient), kernel
+
+
 class Parameters:
     """Numbers a derivation keeps symbolic (kb_1..kb_N): entry j stands for kb_j. Arithmetic of
     entries with plain numbers is recorded, not done, so that each constant a law family computes
@@ -341,9 +372,15 @@ class ParametricLaw:
     residuals: list[ca.SX]      # per implicit step: [f_i, df_i/da_i]
     out: ca.SX                  # the output kernel's vector
     start: ca.Function | None   # smooth start: s -> x_1 - y_d(t) (no kb in it)
+    blend: tuple[ca.SX, ca.SX] | None = None  # smooth start: (memo symbols, their values in s)
 
     def _parameter_values(self, chain: Chain) -> np.ndarray:
         return self.params.values([st.kb for st in chain.steps])
+
+    @property
+    def _head(self) -> ca.SX:
+        """The memo's first entries: the blend's symbols (empty without the smooth start)."""
+        return ca.SX(0, 1) if self.blend is None else self.blend[0]
 
     def bind(self, chain: Chain) -> Law:
         """The kernels at the kb of ``chain``'s steps: parameters substituted, constants folded
@@ -351,6 +388,7 @@ class ParametricLaw:
         known = [self.params.vector()]
         folded = [ca.SX(ca.DM(self._parameter_values(chain)))]
         outs, memo, values = [], [], []
+        head = self._head
         for syms, vals, o in zip(self.memo, self.values, self.stage_out, strict=True):
             o, vals = ca.substitute([o, vals], known, folded)
             const = [k for k in range(vals.numel()) if vals[k].is_constant()]
@@ -362,8 +400,8 @@ class ParametricLaw:
             memo.append(_pick(syms, keep))
             values.append(_pick(vals, keep))
         out = ca.substitute([self.out], known, folded)[0]
-        m = ca.vertcat(*memo) if memo else ca.SX(0, 1)
-        offsets = np.cumsum([0] + [v.numel() for v in values]).tolist()
+        m = ca.vertcat(head, *memo)
+        offsets = np.cumsum([head.numel()] + [v.numel() for v in values]).tolist()
         opts = {"cse": True}
         args = [self.s, self.a, m]
         stages = [ca.Function(f"stage{i}", args, [o, v], opts)
@@ -372,22 +410,30 @@ class ParametricLaw:
                      for i, r in zip(chain.implicit_steps, self.residuals, strict=True)]
         output = ca.Function("output", args, [out], opts)
         return Law(chain, stages, residuals, output, self.s.numel(), self.a.numel(), m.numel(),
-                   offsets[:-1], self.start)
+                   offsets[:-1], self.start, self._blend_kernel)
+
+    @cached_property
+    def _blend_kernel(self) -> ca.Function | None:
+        if self.blend is None:
+            return None
+        return ca.Function("blend", [self.s], [self.blend[1]], {"cse": True})
 
     def evaluator(self, chain: Chain) -> Law:
         """A Law for numerical evaluation only, at the kb of ``chain``: the parametric kernels
         called with the parameter values as one more input (nothing is built per kb)."""
         p = self._parameter_values(chain)
         fns = self._functions
-        nm = sum(m.numel() for m in self.memo)
-        offsets = np.cumsum([0] + [m.numel() for m in self.memo]).tolist()
+        nb = self._head.numel()
+        nm = nb + sum(m.numel() for m in self.memo)
+        offsets = np.cumsum([nb] + [m.numel() for m in self.memo]).tolist()
         return Law(chain, [_At(f, p) for f in fns["stages"]],
                    [_At(f, p) for f in fns["residuals"]], _At(fns["output"], p),
-                   self.s.numel(), self.a.numel(), nm, offsets[:-1], self.start)
+                   self.s.numel(), self.a.numel(), nm, offsets[:-1], self.start,
+                   self._blend_kernel)
 
     @cached_property
     def _functions(self) -> dict:
-        m = ca.vertcat(*self.memo) if self.memo else ca.SX(0, 1)
+        m = ca.vertcat(self._head, *self.memo)
         args = [self.s, self.a, m, self.params.vector()]
         return {"stages": [ca.Function("stage", args, [o, v])
                            for o, v in zip(self.stage_out, self.values, strict=True)],
@@ -457,7 +503,7 @@ def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, start, s, a,
     N = chain.N
     implicit = chain.implicit_steps
     ts = J.time(t)
-    start_kernel = None
+    start_kernel = blend = None
     if chain.reference is not None:
         expr = ca.densify(to_sx(chain.reference, {"t": t}))
         yd = J.interpret(ca.Function("yd", [t], [expr]), [ts])[0]
@@ -465,7 +511,9 @@ def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, start, s, a,
             from .laws.fxt import ramp
 
             start_kernel = ca.Function("start", [s], [X[0] - expr], {"cse": True})
-            yd = yd + (1.0 - ramp(ts - J.constant(start[0]), chain.transition)) * start[1]
+            offset, blend = cut_series(lambda: (1.0 - ramp(ts - J.constant(start[0]),
+                                                           chain.transition)) * start[1], "blend")
+            yd = yd + offset
     else:
         flows = [J.Flow(yd_in[k], f"yd{k}") for k in range(N + 1)]
         for k in range(N):
@@ -548,7 +596,8 @@ def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, start, s, a,
         memo.append(ca.vertcat(_pick(segments[j][0], kept[j]), *held))
         values.append(ca.vertcat(_pick(segments[j][1], kept[j]), *[to_sx(e, env) for e in free]))
     return ParametricLaw(s, a, params, memo, values,
-                         [stage_out[i] for i in implicit], residuals, out, start_kernel)
+                         [stage_out[i] for i in implicit], residuals, out, start_kernel,
+                         None if blend is None else blend())
 
 
 def _used_memo(outputs: list[ca.SX], segments: list[tuple[ca.SX, ca.SX]]) -> set[str]:

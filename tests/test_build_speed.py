@@ -66,8 +66,9 @@ def test_bound_kernels_are_the_numeric_derivation():
                                    ca.vertcat(t, X, theta, start), a, table)
     assert table.symbols == []                    # numbers stay numbers: nothing recorded
     numeric = plain.bind(chain)
-    for f, g in zip([*bound.stages, *bound.residuals, bound.output],
-                    [*numeric.stages, *numeric.residuals, numeric.output], strict=True):
+    for f, g in zip([bound.blend, *bound.stages, *bound.residuals, bound.output],
+                    [numeric.blend, *numeric.stages, *numeric.residuals, numeric.output],
+                    strict=True):
         assert _program(f) == _program(g), f.name()
 
 
