@@ -140,7 +140,7 @@ class Law:
         a = np.array(warm if warm is not None else np.zeros(self.na), dtype=float)
         m = np.zeros(self.nm)
         if self.blend is not None:
-            m[:self.nb] = np.asarray(self.blend(s), dtype=float).ravel()
+            m[:self.nb] = numeric(self.blend)(s)[0]
         worst = 0.0
         z = np.zeros(0)
         outside = False
