@@ -12,13 +12,11 @@ list with Taylor arithmetic.
 from __future__ import annotations
 
 import math
-import sys
 from collections.abc import Callable, Sequence
 
 import casadi as ca
 
 Coef = ca.SX | float
-sys.setrecursionlimit(max(sys.getrecursionlimit(), 100_000))
 
 #: Series created while a :class:`Tape` is recording (so their memos can be cut, see freeze).
 _recording: list[list[Series]] = []

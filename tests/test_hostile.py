@@ -419,3 +419,21 @@ def test_8_errors_name_the_key_that_is_wrong(tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)
     lines = check_refuses(tmp_path, capsys, cases, real="sqrt.yaml")
     assert [ln for ln in lines if "controller.kb" in ln] == [lines[-1]]
+
+
+def test_deepest_allowed_expressions_need_no_recursion_limit(tmp_path):
+    """Expressions at the parser's nesting and depth limits go through check and a build with
+    Python's default recursion limit: fxtgen does not raise it behind its users' backs."""
+    sum_chain = "+".join(["x1"] * 480)              # 959 nodes nested ~480 deep
+    nested = "sin(" * 95 + "x1" + ")" * 95          # 95 nested calls
+    spec = write(tmp_path / "deep.yaml", TINY.replace(
+        "  x1: -x1 + (1 + 0.5*x1^2)*u",
+        f"  x1: -x1 + (1 + 0.5*x1^2)*u + 0*({sum_chain}) + 0.01*{nested}"))
+    probe = ("import sys; from fxtgen.cli import main; "
+             f"rc = main(['build', {str(spec)!r}, '-o', 'out']); "
+             "assert sys.getrecursionlimit() == 1000, sys.getrecursionlimit(); sys.exit(rc)")
+    proc = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                          cwd=tmp_path, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert (tmp_path / "out" / "tiny" / "tiny.c").is_file()
