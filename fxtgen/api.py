@@ -54,16 +54,20 @@ class Plant:
 
 @dataclass
 class Controller:
-    """Controller settings for a :class:`Plant` (keys as under `controller:` in YAML)."""
+    """Controller settings for a :class:`Plant` (keys as under `controller:` in YAML;
+    ``sensors`` as the `sensors:` section, e.g. {"noise": 1e-3})."""
 
     plant: Plant
     reference: Callable[[ca.SX], ca.SX] | str
     settings: dict = field(default_factory=dict)
     t_final: float = 20.0
+    sensors: Mapping | None = None
 
-    def __init__(self, plant: Plant, reference, t_final: float = 20.0, **settings):
+    def __init__(self, plant: Plant, reference, t_final: float = 20.0,
+                 sensors: Mapping | None = None, **settings):
         self.plant, self.reference, self.t_final, self.settings = (plant, reference, t_final,
                                                                    settings)
+        self.sensors = sensors
 
     @property
     def spec(self) -> Spec:
@@ -78,6 +82,8 @@ class Controller:
                 "initial_state": list(p.initial_state),
                 "box": {k: list(v) for k, v in p.box.items()},
                 "controller": dict(self.settings), "simulation": {"t_final": self.t_final}}
+        if self.sensors is not None:
+            data["sensors"] = dict(self.sensors)
         if p.true_dynamics is not None:
             data["plant"] = dict(zip(names, from_sx(list(p.true_dynamics), syms), strict=True))
         return spec_from_dict(data, source=f"<python: {p.name}>")

@@ -11,11 +11,12 @@ the manifold being the points where every z_i = 0 (x_1 = y_d(t), x_i = alpha_{i-
 theta0) at t on a grid over [0, t_final], where the loop spends its time once converged and
 where the noise bands act; the gradient by central differences of the derived law without noise
 terms (larger gains than with them, so s_i errs high). Under `extend` the controller's own u is
-not measured (sigma = 0). From s_i, with B = :data:`BAND`:
+not measured (sigma = 0). From s_i:
 
-    dead zone   delta_i = B s_i                 (theta_i adapts only where |z_i| > delta_i)
-    patch       eps_i   = max(nonsingular.eps, B s_i / kb_i)   (S_p, S_q of zeta_i, every step)
-    tanh width  eps_i   = max(adaptation.eps, B s_i / kb_i)
+    dead zone   delta_i = DEAD_BAND s_i         (theta_i adapts only where |z_i| > delta_i)
+    patch       eps_i   = max(nonsingular.eps, PATCH_BAND s_i / kb_i)  (S_p, S_q of zeta_i,
+                                                                        every step)
+    tanh width  eps_i   = max(adaptation.eps, TANH_BAND s_i / kb_i)
 
 (s_i / kb_i: the std of zeta_i = atanh(z_i / kb_i) near z_i = 0.)
 """
@@ -29,8 +30,10 @@ import numpy as np
 
 from .problem import Chain, Step
 
-#: the dead zone, the patch and the tanh width, in standard deviations of z_i
-DEAD_BAND = 3.0
+#: where the dead zone starts (it is complete at twice that), in standard deviations of z_i
+#: (measured, docs/robustness.md "Declared sensor noise": 2.5 against 2 and 3)
+DEAD_BAND = 2.5
+#: the patch and the tanh width, in standard deviations of zeta_i
 PATCH_BAND = 3.0
 TANH_BAND = 3.0
 #: time points of the reference manifold on which the gradients are measured

@@ -55,6 +55,20 @@ def test_sensors_section_values_and_errors():
         spec_from_text(text, "p.yaml")
 
 
+def test_python_door_declares_noise():
+    import casadi as ca
+
+    from fxtgen import Controller, Plant
+
+    x1, x2, u = ca.SX.sym("x1"), ca.SX.sym("x2"), ca.SX.sym("u")
+    plant = Plant("robot", states=[x1, x2], input=u, dynamics=[x2, 2 * u - 9.8 * ca.sin(x1)],
+                  box={"x1": (-0.5, 0.5), "x2": (-1, 1)}, initial_state=[0, 0])
+    ctrl = Controller(plant, reference=lambda t: 0.1 * ca.sin(t), sensors={"noise": [1e-3, 0]})
+    assert ctrl.spec.sensors == {"noise": (1e-3, 0.0)}
+    with pytest.raises(SpecError, match="sensors.noise: expected one sigma per state"):
+        _ = Controller(plant, reference=lambda t: 0.1 * ca.sin(t), sensors={"noise": [1]}).spec
+
+
 def _manifold_gradients(ref: Reference) -> np.ndarray:
     """max |d alpha_{i-1}/d x_j| over z = 0 at 41 times, central differences on the numpy
     reference (written here, independently of fxtgen.noise)."""
@@ -81,7 +95,7 @@ def _manifold_gradients(ref: Reference) -> np.ndarray:
 
 
 def test_noise_bands_closed_form():
-    """s_1 = sigma_1, s_i = sqrt(sigma_i^2 + sum_j (G_ij sigma_j)^2); delta_i = 3 s_i, the
+    """s_1 = sigma_1, s_i = sqrt(sigma_i^2 + sum_j (G_ij sigma_j)^2); delta_i = 2.5 s_i, the
     patch max(nonsingular.eps, 3 s_i / kb_i), the tanh width max(eps, 3 s_i / kb_i)."""
     plain = analyze(spec_from_text(PAPER, "paper.yaml")).chain
     G = _manifold_gradients(Reference(plain))
@@ -91,7 +105,7 @@ def test_noise_bands_closed_form():
     for i, st in enumerate(chain.steps):
         s = math.sqrt(SIGMA[i] ** 2 + sum((G[i, j] * SIGMA[j]) ** 2 for j in range(i)))
         assert st.noise == pytest.approx(s, rel=1e-5)
-        assert st.dead_zone == pytest.approx(3 * s, rel=1e-5)
+        assert st.dead_zone == pytest.approx(2.5 * s, rel=1e-5)
         assert st.patch_eps == pytest.approx(max(0.05, 3 * s / st.kb), rel=1e-5)
         assert st.eps == pytest.approx(max(0.01, 3 * s / st.kb), rel=1e-5)
     assert chain.steps[2].eps > 0.01      # the noise of z_3 widens its tanh
