@@ -192,7 +192,7 @@ class Law:
         s = self.state_vector(t, X, np.zeros(self.N), None,
                               np.zeros(2 * (self.N - 1)) if self.chain.compensation == "filter"
                               else None, (t, 0.0))
-        return np.array([t, float(numeric(self.start)(s)[0])])
+        return np.array([t, numeric(self.start)(s)[0][0]])
 
     def evaluate(self, t: float, X, theta, *, yd=None, filt=None, warm=None, start=None
                  ) -> dict:
