@@ -49,7 +49,7 @@ def prepare_spec(spec, *, nominal: bool = False, adaptation: bool = True):
 def cmd_check(args) -> int:
     from .api import step_rows
 
-    _, an, law = prepare(args.spec)
+    spec, an, law = prepare(args.spec)
     ch = an.chain
     print(f"{ch.name}: states {', '.join(ch.plant_states)}, input {ch.input}")
     family = FAMILIES[ch.law]
@@ -73,6 +73,7 @@ def cmd_check(args) -> int:
         print(f"gains: k = {', '.join(f'{st.k:.6g}' for st in ch.steps)}")
         print(f"law {ch.law} is asymptotic: the fixed-time settling-time bounds do not apply")
     _print_actuator(ch, law)
+    _print_noise(spec.sensors.get("noise"), ch)
     for w in an.warnings:
         print(f"warning: {w}")
     if not args.no_margin:
@@ -135,6 +136,24 @@ def _print_actuator(ch, law) -> None:
     if ch.u_max is not None and need > ch.u_max:
         print(f"warning: the reference needs |u| up to {need:.4g} > actuator.max = "
               f"{ch.u_max:g}")
+
+
+def _print_noise(declared, ch) -> None:
+    """The noise bands derived from `sensors.noise` (docs/control-law.md section 4)."""
+    if not declared:
+        return
+    sigma = ", ".join(f"{v:g}" for v in declared)
+    if ch.noise is None:
+        print(f"sensors: noise ({sigma}) declared; law {ch.law} has no noise bands (ignored)")
+        return
+    print(f"sensors: noise ({sigma}); noise bands per step (std of z_i, dead zone delta_i, "
+          "patch width, tanh width):")
+    for st in ch.steps:
+        if st.dead_zone is None:
+            print(f"  step {st.index}: std 0 (not measured): no bands")
+        else:
+            print(f"  step {st.index}: std {st.noise:.3g}, dead zone {st.dead_zone:.3g}, patch "
+                  f"{st.patch_eps:.3g}, tanh {st.eps:.3g}")
 
 
 def cmd_simulate(args) -> int:

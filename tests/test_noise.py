@@ -204,3 +204,20 @@ def test_noise_row_declares_its_noise_and_holds():
     assert row["sensors_noise"] == [1e-3, 1e-3]
     assert row["completed"] and row["constraint_held"], row
     assert row["max_error_late"] < 2e-3
+
+
+def test_check_prints_the_bands(tmp_path, capsys):
+    from fxtgen.cli import main
+
+    path = tmp_path / "paper_noise.yaml"
+    path.write_text(with_sensors(PAPER, list(SIGMA)), encoding="utf-8")
+    assert main(["check", "--no-margin", str(path)]) == 0
+    out = capsys.readouterr().out
+    st = noisy_paper().chain.steps[2]
+    assert "sensors: noise (0.01, 0.005, 0.02); noise bands per step" in out
+    assert (f"step 3: std {st.noise:.3g}, dead zone {st.dead_zone:.3g}, patch "
+            f"{st.patch_eps:.3g}, tanh {st.eps:.3g}") in out
+    blf = tmp_path / "blf_noise.yaml"
+    blf.write_text(with_sensors((EXAMPLES / "robot_link_blf.yaml").read_text(), 1e-3))
+    assert main(["check", "--no-margin", str(blf)]) == 0
+    assert "law blf has no noise bands (ignored)" in capsys.readouterr().out
