@@ -17,7 +17,7 @@ import numpy as np
 from . import domain, limits, progress
 from .errors import SpecError
 from .expr import NONSMOOTH, Expr, Num, Var, calls, names, substitute
-from .law import Law, derive_parametric, numeric
+from .law import Law, ParametricLaw, derive_parametric, numeric
 from .laws import FAMILIES
 from .problem import PER_STEP_KEYS, Chain, Spec, Step, Where
 from .symbolic import to_sx
@@ -41,6 +41,7 @@ class Analysis:
     #                                           asymptotic law family (blf)
     law: Law                                  # the derived kernels of ``chain``
     warnings: list[str] = field(default_factory=list)
+    transition: str = ""                      # how `transition: auto` chose T ("": not auto)
 
 
 def _where(spec: Spec, key: str) -> Where:
@@ -228,7 +229,8 @@ def analyze(spec: Spec) -> Analysis:
         box=dict(spec.box), law=ctl["law"],
         fallback=None if ctl["fallback"] == "hold" else float(ctl["fallback"]),
         u_max=spec.actuator.get("max"), u_rate=spec.actuator.get("rate"),
-        **_transition(spec, float(ctl["transition"])))
+        **_transition(spec, ctl["transition"]))
+    chain = with_spec_start(chain)
     if chain.u_max is not None and chain.extended and not abs(chain.u0) <= chain.u_max:
         raise SpecError(_where(spec, "controller.u0"),
                         f"u0 = {chain.u0:g} is outside the actuator limit |u| <= {chain.u_max:g}")
@@ -236,9 +238,13 @@ def analyze(spec: Spec) -> Analysis:
     if spec.reference is not None:
         domain.check_reference(inline_parameters(spec.reference, spec.parameters), chain.t_final, N,
                                _where(spec, "reference"))
-    chain, z0, law = _resolve_kb(spec, chain, KbRule(float(ctl["kb_floor"]),
-                                                     float(ctl["kb_box"]),
-                                                     float(ctl["kb_ratio"])))
+    chain, z0, parametric = _resolve_kb(spec, chain, KbRule(float(ctl["kb_floor"]),
+                                                            float(ctl["kb_box"]),
+                                                            float(ctl["kb_ratio"])))
+    choice = ""
+    if ctl["transition"] == "auto" and chain.transition > 0.0:
+        chain, choice, parametric = auto_transition(parametric, chain)
+    law = parametric.bind(chain)
     if spec.sensors.get("noise") and FAMILIES[chain.law].adaptive:
         chain, z0, law = _with_noise(spec, chain, law)
     for st in chain.steps:
@@ -252,7 +258,7 @@ def analyze(spec: Spec) -> Analysis:
     bounds = (settling_bounds(chain.p, chain.q, min(s.kp for s in chain.steps),
                               min(s.kq for s in chain.steps), N)
               if FAMILIES[chain.law].fixed_time else {})
-    return Analysis(chain, slopes, z0, bounds, law, warnings)
+    return Analysis(chain, slopes, z0, bounds, law, warnings, choice)
 
 
 def check_chain(spec: Spec, law) -> None:
@@ -273,10 +279,11 @@ def initial_point(chain: Chain) -> dict:
             "filt": np.zeros(2 * (chain.N - 1)) if chain.compensation == "filter" else None}
 
 
-def initial_errors(law: Law, upto: int | None = None) -> np.ndarray:
-    """z_1(0)..z_upto(0) of ``law`` (Newton included)."""
+def initial_errors(law: Law, upto: int | None = None, start=None) -> np.ndarray:
+    """z_1(0)..z_upto(0) of ``law`` (Newton included), at the smooth start ``start`` (default:
+    the spec's)."""
     pt = initial_point(law.chain)
-    s = law.state_vector(pt["t"], pt["X"], pt["theta"], pt["yd"], pt["filt"])
+    s = law.state_vector(pt["t"], pt["X"], pt["theta"], pt["yd"], pt["filt"], start)
     upto = law.N if upto is None else upto
     with np.errstate(all="ignore"):
         # stages give z before each Newton solve; the output kernel gives all z at the end
@@ -292,25 +299,86 @@ def _z_sequence(law, s: np.ndarray) -> np.ndarray:
     return law.split_output(numeric(law.output)(s, a, m)[0])["z"]
 
 
-def _transition(spec: Spec, duration: float) -> dict[str, float]:
-    """The smooth start (docs/control-law.md section 2): the chain tracks
-    y_d + (1 - R((t - t0)/T)) c, with (t0, c = x_1(t0) - y_d(t0)) captured by the controller's
-    first step, so z_1(t0) = 0 from any start. Off for `reference: input`. The offset of the
-    spec's own x(0) (t0 = 0) is kept as the start `check` judges and point evaluations use."""
-    from .reference import eval_float
-
-    if spec.reference is None or duration == 0.0:
-        return {"transition": 0.0, "transition_offset": 0.0}
-    offset = float(spec.initial_state[0]) - eval_float(spec.reference,
-                                                        {"t": 0.0, **spec.parameters})
-    return {"transition": duration, "transition_offset": offset}
+#: `transition: auto`: the durations tried, shortest first (2 s: the measured default of
+#: docs/control-law.md section 6), and the share of the actuator limit the predicted need may take
+TRANSITION_LADDER = (2.0, 3.0, 4.0, 6.0, 8.0)
+NEED_SHARE = 0.5
+#: samples per second of the predicted need over [0, T + 1 s] (the blend varies on ~T/10)
+NEED_RATE = 50
 
 
-def steady_state_need(law, count: int = 401) -> float | None:
-    """max |u| the plant needs to follow y_d exactly (every z_i = 0, theta = 0) over
-    [0, t_final]: X_1 = y_d, X_i = alpha_{i-1} in turn, u = alpha_N (the state X_N = alpha_{N-1}
-    under extend). None where that is not defined (`reference: input`, compensation other
-    than `model`: alpha_{i-1}' then is not the exact derivative)."""
+def _transition(spec: Spec, duration: float | str) -> dict[str, float]:
+    """The smooth start's duration (docs/control-law.md section 2): the chain tracks
+    y_d + (1 - R((t - t0)/T)) P(t - t0), P the Taylor polynomial of x_1 - y_d at t0 captured
+    by the controller's first step, so z_i(t0) = 0 from any start. Off for `reference: input`;
+    `auto` starts from the shortest duration of :data:`TRANSITION_LADDER`."""
+    if spec.reference is None:
+        return {"transition": 0.0}
+    return {"transition": TRANSITION_LADDER[0] if duration == "auto" else float(duration)}
+
+
+def input_limit(chain: Chain) -> float | None:
+    """The |u| the law must stay within: actuator.max, else the box of u, else None."""
+    if chain.u_max is not None:
+        return chain.u_max
+    if chain.input in chain.box:
+        return max(abs(v) for v in chain.box[chain.input])
+    return None
+
+
+def auto_transition(parametric: ParametricLaw, chain: Chain
+                    ) -> tuple[Chain, str, ParametricLaw]:
+    """`transition: auto`: the shortest T of :data:`TRANSITION_LADDER` whose predicted peak need
+    (:func:`steady_state_need` along the blend from the spec's x(0), over [0, T + 1 s]) is at most
+    NEED_SHARE x the input limit; without a limit the first T; when none fits, the T of the
+    smallest need. One derivation per T beyond the first (the chain's own)."""
+    limit = input_limit(chain)
+    if limit is None or chain.compensation != "model":
+        why = (f"transition: auto = {chain.transition:g} s (no actuator.max or box of "
+               f"{chain.input} to fit the start under)" if limit is None else "")
+        return chain, why, parametric
+    needs, laws = {}, {chain.transition: parametric}
+    for T in TRANSITION_LADDER:
+        trial = with_spec_start(replace(chain, transition=T))
+        end = min(chain.t_final, T + 1.0)
+        if T not in laws:                       # T is a constant of the kernels
+            laws[T] = derive_parametric(trial)
+        needs[T] = steady_state_need(laws[T].evaluator(trial), int(NEED_RATE * end) + 1, end)
+        if needs[T] is not None and needs[T] <= NEED_SHARE * limit:
+            break
+    finite = {T: v for T, v in needs.items() if v is not None}
+    if not finite:
+        return (chain, "transition: auto: the predicted need is not defined; T = 2 s kept",
+                parametric)
+    fits = [T for T, v in finite.items() if v <= NEED_SHARE * limit]
+    best = fits[0] if fits else min(finite, key=lambda T: (finite[T] > 1.01 * min(
+        finite.values()), T))
+    tried = ", ".join(f"T = {T:g} s: {v:.3g}" for T, v in finite.items())
+    verdict = "fits" if fits else "none fits; the smallest need"
+    return (with_spec_start(replace(chain, transition=best)),
+            f"transition: auto = {best:g} s (predicted peak need |u| {tried}; limit "
+            f"{limit:g}, share {NEED_SHARE:g}: {verdict})", laws[best])
+
+
+def with_spec_start(chain: Chain) -> Chain:
+    """``chain`` with the smooth start of its own x(0) at t0 = 0 (the start `check` judges and
+    point evaluations use by default)."""
+    from .reference import Reference
+
+    if chain.start_order == 0:
+        return chain
+    X0 = np.array(chain.initial_state + ((chain.u0,) if chain.extended else ()), dtype=float)
+    with np.errstate(all="ignore"):
+        start = Reference(chain).start_at(0.0, X0)
+    return replace(chain, transition_offset=tuple(float(c) for c in start[1:]))
+
+
+def steady_state_need(law, count: int = 401, t_end: float | None = None) -> float | None:
+    """max |u| the plant needs to follow the chain's reference exactly (every z_i = 0, theta =
+    0) over [0, t_end] (default t_final): X_1 = y_r, X_i = alpha_{i-1} in turn, u = alpha_N (the
+    state X_N = alpha_{N-1} under extend); y_r the smooth start's blend from the spec's x(0).
+    None where that is not defined (`reference: input`, compensation other than `model`:
+    alpha_{i-1}' then is not the exact derivative)."""
     from .reference import Reference
 
     ch = law.chain
@@ -319,7 +387,7 @@ def steady_state_need(law, count: int = 401) -> float | None:
     ref = Reference(ch)
     theta = np.zeros(ch.N)
     worst = 0.0
-    for t in np.linspace(0.0, ch.t_final, count):
+    for t in np.linspace(0.0, ch.t_final if t_end is None else t_end, count):
         X = np.zeros(ch.N)
         X[0] = ref.yd_derivatives(float(t))[0]
         for i in range(2, ch.N + 2):
@@ -346,21 +414,27 @@ class KbRule:
         return max(self.floor, self.box * (hi - lo), self.ratio * abs(z0))
 
 
-def _resolve_kb(spec: Spec, chain: Chain, rule: KbRule) -> tuple[Chain, np.ndarray, Law]:
+def _resolve_kb(spec: Spec, chain: Chain, rule: KbRule
+                ) -> tuple[Chain, np.ndarray, ParametricLaw]:
     """Pick kb_i for `kb: auto` in turn (z_i(0) depends only on kb_<i); check feasibility.
 
     One derivation with kb as parameters serves every trial and the final kernels."""
     parametric = derive_parametric(chain)
     steps = list(chain.steps)
+    # z_i(0) sized by the blend of the value only (c_1.. = 0): the derivative-matched start
+    # has z_i(0) = 0, the mismatch of the derivatives is the scale kb must leave room for
+    value_start = (None if chain.start_order == 0 else
+                   (0.0, chain.transition_offset[0], *[0.0] * (chain.start_order - 1)))
     for i, st in enumerate(progress.bar(steps, "kb: auto", unit="step")):
         if math.isnan(st.kb):
             trial = [replace(s, kb=1e6 if math.isnan(s.kb) else s.kb) for s in steps]
-            z = initial_errors(parametric.evaluator(replace(chain, steps=tuple(trial))), i + 1)
+            z = initial_errors(parametric.evaluator(replace(chain, steps=tuple(trial))), i + 1,
+                               value_start)
             steps[i] = replace(st, kb=rule.kb(chain, i, float(z[i])))
     chain = replace(chain, steps=tuple(steps))
     z0 = initial_errors(parametric.evaluator(chain))
     _check_start(spec, chain, z0)
-    return chain, z0, parametric.bind(chain)
+    return chain, z0, parametric
 
 
 def _with_noise(spec: Spec, chain: Chain, law: Law) -> tuple[Chain, np.ndarray, Law]:

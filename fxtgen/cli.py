@@ -74,6 +74,8 @@ def cmd_check(args) -> int:
         print(f"law {ch.law} is asymptotic: the fixed-time settling-time bounds do not apply")
     _print_actuator(ch, law)
     _print_noise(spec.sensors.get("noise"), ch)
+    if an.transition:
+        print(an.transition)
     for w in an.warnings:
         print(f"warning: {w}")
     if not args.no_margin:

@@ -6,15 +6,17 @@ hook (:class:`StepInput` -> :class:`StepTerms`). :func:`derive` turns a
 calling convention, ``kernel(s, a)``:
 
 - ``s`` the augmented state ``(t, X_1..X_N, theta_1..theta_N[, yd_0..yd_N][, af_2, afd_2, ..]
-  [, t0, c])``, the last two the smooth start's (start time, offset x_1(t0) - y_d(t0)),
+  [, t0, c_0..c_(K-1)])``, the last 1 + K the smooth start's (start time, the Taylor
+  coefficients of x_1 - y_d at t0 along the nominal flow: c_k = (y - y_d)^(k)(t0) / k!),
 - ``a`` the Newton solutions of the implicit steps (in step order),
 
-namely ``start`` (with the smooth start: x_1 - y_d(t) at s, the offset a controller captures at its
-first step), ``blend`` (with the smooth start: the Taylor coefficients of the blend
-(1 - R_T(t - t0)) c, the first entries of the memo; all 0 from t0 + T on, where the C skips it),
-``stage_i`` (w_i and z_1..z_i, before step i's Newton solve), ``residual_i``
-(f_i(x_1..x_i, a_i) and its slope in a_i) and ``output`` (control, theta', filter', z, zeta,
-alpha). The same kernels are evaluated from Python (:meth:`Law.evaluate`) and printed as C.
+namely ``start`` (with the smooth start: c_0..c_(K-1) of x_1 - y_d(t) at s, the offsets a
+controller captures at its first step), ``blend`` (with the smooth start: the Taylor
+coefficients of the blend (1 - R_T(t - t0)) P(t - t0), the first entries of the memo; all 0 from
+t0 + T on, where the C skips it), ``stage_i`` (w_i and z_1..z_i, before step i's Newton solve),
+``residual_i`` (f_i(x_1..x_i, a_i) and its slope in a_i) and ``output`` (control, theta',
+filter', z, zeta, alpha). The same kernels are evaluated from Python (:meth:`Law.evaluate`) and
+printed as C.
 """
 
 from __future__ import annotations
@@ -77,7 +79,7 @@ class Law:
     na: int
     nm: int                         # memo: stage values passed on to later kernels
     memo_offsets: list[int]         # where stage j writes its memo values
-    start: ca.Function | None = None  # smooth start: s -> x_1 - y_d(t) (the offset c)
+    start: ca.Function | None = None  # smooth start: s -> c_0..c_(K-1) of x_1 - y_d(t)
     blend: ca.Function | None = None  # smooth start: s -> the blend's coefficients, memo[:nb]
 
     @property
@@ -95,15 +97,15 @@ class Law:
         return np.array([st.kb for st in self.chain.steps])
 
     def state_vector(self, t: float, X, theta, yd=None, filt=None, start=None) -> np.ndarray:
-        """s at a point; ``start`` = (t0, c) of the smooth start, by default the spec's start
-        (t0 = 0, c = x_1(0) - y_d(0) of its initial_state: what `check` judges)."""
+        """s at a point; ``start`` = (t0, c_0..c_(K-1)) of the smooth start, by default the
+        spec's start (t0 = 0, c of its initial_state: what `check` judges)."""
         parts = [[t], X, theta]
         if self.chain.reference is None:
             parts.append(yd)
         if self.chain.compensation == "filter":
             parts.append(filt)
         if self.start is not None:
-            parts.append((0.0, self.chain.transition_offset) if start is None else start)
+            parts.append((0.0, *self.chain.transition_offset) if start is None else start)
         return np.concatenate([np.asarray(p, dtype=float).ravel() for p in parts])
 
     def split_output(self, out: np.ndarray) -> dict[str, np.ndarray | float]:
@@ -185,14 +187,15 @@ class Law:
         return float(alpha) if math.isfinite(alpha) else None
 
     def start_at(self, t: float, X) -> np.ndarray | None:
-        """The smooth start captured at (t, X): (t0, c) = (t, x_1(t) - y_d(t)); None when the
-        chain has none (docs/control-law.md section 2)."""
+        """The smooth start captured at (t, X): (t0, c_0..c_(K-1)), c_k the Taylor coefficients
+        of x_1 - y_d at t along the nominal flow; None when the chain has none
+        (docs/control-law.md section 2)."""
         if self.start is None:
             return None
         s = self.state_vector(t, X, np.zeros(self.N), None,
                               np.zeros(2 * (self.N - 1)) if self.chain.compensation == "filter"
-                              else None, (t, 0.0))
-        return np.array([t, numeric(self.start)(s)[0][0]])
+                              else None, np.zeros(1 + self.chain.start_order))
+        return np.concatenate([[t], numeric(self.start)(s)[0]])
 
     def evaluate(self, t: float, X, theta, *, yd=None, filt=None, warm=None, start=None
                  ) -> dict:
@@ -245,7 +248,7 @@ def derive_parametric(chain: Chain) -> ParametricLaw:
     parts = [t, X, theta]
     yd_in = ca.SX.sym("yd", N + 1) if chain.reference is None else None
     filt = ca.SX.sym("filt", 2 * (N - 1)) if chain.compensation == "filter" else None
-    start = ca.SX.sym("start", 2) if chain.transition > 0.0 else None
+    start = ca.SX.sym("start", 1 + chain.start_order) if chain.transition > 0.0 else None
     parts += [p for p in (yd_in, filt, start) if p is not None]
     s = ca.vertcat(*parts)
     a = ca.SX.sym("a", len(chain.implicit_steps))
@@ -371,7 +374,7 @@ class ParametricLaw:
     stage_out: list[ca.SX]      # per implicit step: [w_i, z_1..z_i]
     residuals: list[ca.SX]      # per implicit step: [f_i, df_i/da_i]
     out: ca.SX                  # the output kernel's vector
-    start: ca.Function | None   # smooth start: s -> x_1 - y_d(t) (no kb in it)
+    start: ca.Function | None   # smooth start: s -> c_0..c_(K-1) (no kb in it)
     blend: tuple[ca.SX, ca.SX] | None = None  # smooth start: (memo symbols, their values in s)
 
     def _parameter_values(self, chain: Chain) -> np.ndarray:
@@ -503,27 +506,26 @@ def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, start, s, a,
     N = chain.N
     implicit = chain.implicit_steps
     ts = J.time(t)
+    xs = [J.Flow(X[j], chain.chain_states[j]) for j in range(N)]
+    thetas = [J.Flow(theta[j], f"theta{j + 1}") for j in range(N)]
+    fns = [_step_function(chain, st) for st in chain.steps]
+    for j in range(N - 1):                      # x_j' = f_j(x_1..x_{j+1}): the nominal flow
+        xs[j].rhs = J.interpret(fns[j], xs[:j + 2])[0]
     start_kernel = blend = None
     if chain.reference is not None:
         expr = ca.densify(to_sx(chain.reference, {"t": t}))
         yd = J.interpret(ca.Function("yd", [t], [expr]), [ts])[0]
-        if start is not None:   # smooth start: blend from x_1(t0) into y_d over [t0, t0 + T]
-            from .laws.fxt import ramp
-
-            start_kernel = ca.Function("start", [s], [X[0] - expr], {"cse": True})
-            offset, blend = cut_series(lambda: (1.0 - ramp(ts - J.constant(start[0]),
-                                                           chain.transition)) * start[1], "blend")
+        if start is not None:
+            start_kernel = ca.Function("start", [s], [ca.vertcat(*[
+                xs[0][k] - yd[k] for k in range(chain.start_order)])], {"cse": True})
+            offset, blend = cut_series(lambda: smooth_start(ts, start, chain.transition),
+                                       "blend")
             yd = yd + offset
     else:
         flows = [J.Flow(yd_in[k], f"yd{k}") for k in range(N + 1)]
         for k in range(N):
             flows[k].rhs = flows[k + 1]
         yd = flows[0]
-    xs = [J.Flow(X[j], chain.chain_states[j]) for j in range(N)]
-    thetas = [J.Flow(theta[j], f"theta{j + 1}") for j in range(N)]
-    fns = [_step_function(chain, st) for st in chain.steps]
-    for j in range(N - 1):                      # x_j' = f_j(x_1..x_{j+1}): the nominal flow
-        xs[j].rhs = J.interpret(fns[j], xs[:j + 2])[0]
     terms = symbolic_terms(chain.law)(chain, ts)
 
     alphas: list[Series] = []
@@ -620,6 +622,23 @@ def _used_memo(outputs: list[ca.SX], segments: list[tuple[ca.SX, ca.SX]]) -> set
             used.add(c)
             frontier += needs.get(n_real + c, [])
     return {syms[c].name() for c in used}
+
+
+def smooth_start(ts: Series, start: ca.SX, duration: float) -> Series:
+    """The smooth start's offset y_r - y_d = (1 - R((t - t0) / T)) P(t - t0), P(tau) =
+    sum_k c_k tau^k the Taylor polynomial of x_1 - y_d at t0, start = (t0, c_0..c_(K-1))
+    (docs/control-law.md section 2): every derivative of R vanishes at 0, so y_r matches x_1
+    and its first K - 1 derivatives at t0; y_r = y_d from t0 + T on."""
+    from .laws.fxt import ramp
+
+    tau = ts - J.constant(start[0])
+    blend = 1.0 - ramp(tau, duration)
+    if start.numel() == 2:      # value only: P = c_0
+        return blend * start[1]
+    poly: Series = J.constant(start[start.numel() - 1])
+    for k in range(start.numel() - 2, 0, -1):
+        poly = poly * tau + start[k]
+    return blend * poly
 
 
 def clip_error(z: Series, kb: float, delta: float | None) -> Series:

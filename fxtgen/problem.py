@@ -131,7 +131,7 @@ class Chain:
     u_max: float | None = None             # actuator: |u| <= u_max (None: no limit)
     u_rate: float | None = None            # actuator: |du/dt| <= u_rate (None: no limit)
     transition: float = 0.0                # smooth start: blend duration T (0: off)
-    transition_offset: float = 0.0         # x_1(0) - y_d(0) of the spec's initial state (the
+    transition_offset: tuple[float, ...] = ()  # c_0..c_(K-1) of the spec's initial state (the
     #                                        start `check` judges; the controller captures its own)
     noise: tuple[float, ...] | None = None  # sensors.noise: std of x_1..x_n as measured
 
@@ -146,6 +146,15 @@ class Chain:
     @property
     def extended(self) -> bool:
         return self.mode == "extend"
+
+    @property
+    def start_order(self) -> int:
+        """K, the Taylor coefficients of y - y_d the smooth start matches (docs/control-law.md
+        section 2): y, y', .., y^(N-1) under compensation `model` (x_1's series along the nominal
+        flow, a function of X), the value only otherwise; 0 without a smooth start."""
+        if self.transition == 0.0:
+            return 0
+        return self.N if self.compensation == "model" else 1
 
     @property
     def implicit_steps(self) -> tuple[int, ...]:

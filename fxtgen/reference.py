@@ -809,20 +809,25 @@ class Reference:
         self.terms = reference_terms(chain.law)(chain)
 
     # reference ---------------------------------------------------------------------------------
-    def start(self, start: ArrayLike | None) -> tuple[float, float]:
-        """The smooth start (t0, c): given, or the spec's (0, x_1(0) - y_d(0))."""
+    def start(self, start: ArrayLike | None) -> tuple[float, np.ndarray]:
+        """The smooth start (t0, c_0..c_(K-1)): given, or the spec's (0, c of its x(0))."""
         if start is None:
-            return 0.0, self.chain.transition_offset
-        t0, c = np.asarray(start, dtype=float).reshape(2)
-        return float(t0), float(c)
+            return 0.0, np.array(self.chain.transition_offset, dtype=float)
+        v = np.asarray(start, dtype=float).reshape(1 + self.chain.start_order)
+        return float(v[0]), v[1:]
 
-    def start_at(self, t: float, X: ArrayLike) -> tuple[float, float] | None:
-        """(t0, c) = (t, x_1(t) - y_d(t)): what the first step after a reset captures; None
-        without a smooth start."""
-        if self.chain.transition == 0.0:
+    def start_at(self, t: float, X: ArrayLike) -> np.ndarray | None:
+        """(t0, c_0..c_(K-1)) with t0 = t and c_k the k-th Taylor coefficient of x_1 - y_d at t
+        (x_1's along x_j' = f_j, a function of X): what the first step after a reset captures;
+        None without a smooth start."""
+        K = self.chain.start_order
+        if K == 0:
             return None
-        env = {"t": Series.variable(t, 1)}
-        return float(t), float(X[0]) - float(_as_series(self._yd(env), env).co[0])
+        x1 = self._state_series(np.asarray(X, dtype=float).reshape(self.N))[0]
+        env = {"t": Series.variable(t, K)}
+        yd = _as_series(self._yd(env), env)
+        yd = yd if len(yd) == K else Series.constant(float(yd.co[0]), K)
+        return np.array([float(t)] + [float(x1.co[k]) - float(yd.co[k]) for k in range(K)])
 
     def _yd_series(self, t: float, yd: ArrayLike | None, start: ArrayLike | None = None
                    ) -> Series:
@@ -836,11 +841,17 @@ class Reference:
         out = _as_series(self._yd(env), env)
         out = out if len(out) == n else Series.constant(float(out.co[0]), n)
         ch = self.chain
-        if ch.transition > 0.0:  # smooth start: y_d + (1 - R((t - t0)/T)) c
+        if ch.transition > 0.0:  # smooth start: y_d + (1 - R((t - t0)/T)) sum_k c_k (t - t0)^k
             from .laws.fxt_reference import ramp_series
 
             t0, c = self.start(start)
-            out = out + (1.0 - ramp_series(env["t"] - t0, ch.transition)) * c
+            tau = env["t"] - t0
+            poly = Series.constant(0.0, n)
+            power = Series.constant(1.0, n)
+            for ck in c.tolist():
+                poly = poly + power * ck
+                power = power * tau
+            out = out + (1.0 - ramp_series(tau, ch.transition)) * poly
         return out
 
     def yd_derivatives(self, t: float, start: ArrayLike | None = None) -> np.ndarray:
@@ -1058,7 +1069,7 @@ class ReferenceController:
         self.warm = np.zeros(len(ch.implicit_steps))
         self.filt = np.zeros(2 * (ch.N - 1) if ch.compensation == "filter" else 0)
         self.primed = False
-        self.start: tuple[float, float] | None = None    # smooth start, captured when primed
+        self.start: np.ndarray | None = None    # smooth start (t0, c), captured when primed
         self.last_u = float(ch.u0) if ch.extended else 0.0
         self.applied_u = self.last_u
         self.status = STATUS_OK
@@ -1094,8 +1105,8 @@ class ReferenceController:
         filt[0::2] = probe.alpha[:-1]
         return filt, probe
 
-    def _start(self, t: float, X: np.ndarray) -> tuple[float, float] | None:
-        """The smooth start at this sample: captured from (t, x_1, y_d(t)) until primed."""
+    def _start(self, t: float, X: np.ndarray) -> np.ndarray | None:
+        """The smooth start at this sample: captured from (t, X) until primed."""
         return self.start if self.primed else self.reference.start_at(t, X)
 
     def step(self, t: float, x: ArrayLike, yd: ArrayLike | None = None) -> float:

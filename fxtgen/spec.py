@@ -140,7 +140,7 @@ _CONTROLLER: dict[str, object] = {
         "damping": ("filter_damping", _pos(0.9)),
     },
     "fallback": ("fallback", _Num(0.1, lo=0.0, hi=1.0, words=("hold",))),
-    "transition": ("transition", _Num(2.0, lo=0.0, lo_open=False)),
+    "transition": ("transition", _Num("auto", lo=0.0, lo_open=False, words=("auto",))),
     "quad_nodes": ("quad_nodes", _Num(4, lo=1.0, hi=10.0, lo_open=False, hi_open=False,
                                       integer=True)),
     "blf": {  # the gains of law blf (kept apart from fxt's, so one spec serves both laws)

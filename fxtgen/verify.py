@@ -53,9 +53,9 @@ def admissible_points(law: Law, count: int, seed: int = 0, starts: bool = False)
     margin), built step by step: x_i uniform on the box's [lo_i, hi_i] intersected with alpha_{i-1}
     +- 0.85 kb_i (alpha_0 = y_d; a start whose intersection is empty is drawn again). States without
     a box entry (an extended input u) are bounded by the constraint alone. With ``starts`` and a
-    smooth start, its (t0, c) is drawn too (else the spec's): t0 up to 1.2 T before t (inside the
-    blend and after it), c uniform on +-kb_1. Fewer than ``count`` when :data:`ATTEMPTS` draws per
-    point do not find them."""
+    smooth start, its (t0, c_0..c_(K-1)) is drawn too (else the spec's): t0 up to 1.2 T before t
+    (inside the blend and after it), each c_k uniform on +-kb_1. Fewer than ``count`` when
+    :data:`ATTEMPTS` draws per point do not find them."""
     ch = law.chain
     rng = np.random.default_rng(seed)
     box = [ch.box.get(name, (-math.inf, math.inf)) for name in ch.chain_states]
@@ -70,7 +70,8 @@ def admissible_points(law: Law, count: int, seed: int = 0, starts: bool = False)
         yd = rng.uniform(-1, 1, ch.N + 1) if ch.reference is None else None
         filt = rng.uniform(-1, 1, 2 * (ch.N - 1)) if ch.compensation == "filter" else None
         start = None if law.start is None or not starts else np.array(
-            [t - rng.uniform(0, 1.2 * ch.transition), rng.uniform(-1, 1) * ch.steps[0].kb])
+            [t - rng.uniform(0, 1.2 * ch.transition),
+             *rng.uniform(-1, 1, ch.start_order) * ch.steps[0].kb])
         X = np.zeros(ch.N)
         ok = True
         for i in range(1, ch.N + 1):

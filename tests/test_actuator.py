@@ -25,7 +25,8 @@ CASES = {"affine": ("affine2", {"max": 1.5, "rate": 20.0}),
 
 
 def _chain(plant: str, actuator: dict):
-    doc = yaml.safe_load(spec_text(plant, t_final=2.0))
+    # transition: 0: the initial error (y_d'(0) against the plant at rest) drives the limits
+    doc = yaml.safe_load(spec_text(plant, t_final=2.0, transition=0))
     doc["actuator"] = actuator
     return analyze(spec_from_text(yaml.safe_dump(doc), "tiny.yaml")).chain
 

@@ -135,8 +135,9 @@ def test_infeasible_start_fixed_kb():
 
 
 def test_infeasible_start_later_step():
-    text = plant(kb="[1, 0.01, 50]")
-    an_ok = analyze_text(plant(kb="[1, 5, 50]"))
+    # transition: 0 (the smooth start matches y' and y'' as well: every z_i(0) = 0)
+    text = plant(kb="[1, 0.01, 50]", extra="  transition: 0\n")
+    an_ok = analyze_text(plant(kb="[1, 5, 50]", extra="  transition: 0\n"))
     z2 = an_ok.z0[1]
     assert abs(z2) > 0.01
     err = error_of(text)
@@ -163,6 +164,11 @@ def test_kb_auto_is_max_floor_box_width_ratio_z0(text):
     ref = Reference(ch).evaluate(pt["t"], pt["X"], pt["theta"], yd=pt["yd"], filt=pt["filt"])
     assert ref.status == 0
     np.testing.assert_allclose(an.z0, ref.z, rtol=1e-12, atol=1e-14)
+    if ch.start_order > 1:   # the smooth start matches y', ..: kb is sized by the value blend's
+        assert np.all(np.abs(an.z0) <= 1e-12)
+        ref = Reference(ch).evaluate(pt["t"], pt["X"], pt["theta"], yd=pt["yd"], filt=pt["filt"],
+                                     start=[0.0, ch.transition_offset[0]]
+                                     + [0.0] * (ch.start_order - 1))
     for i, st in enumerate(ch.steps):
         if fixed == "auto" or (isinstance(fixed, list) and fixed[i] == "auto"):
             lo, hi = spec.box.get(st.state, (-10.0, 10.0))
@@ -177,13 +183,13 @@ def test_kb_auto_is_max_floor_box_width_ratio_z0(text):
                                        ("  kb_box: 0\n  kb_ratio: 2\n", [0.1, 0.2])])
 def test_kb_auto_on_robot_link(extra, kb):
     """Box widths (1, 2) by default; the former rule max(0.1, 2 |z_i(0)|) gives the example's
-    explicit kb = (0.1, 0.2): floor 0.1 for z_1(0) = 0, and 2 |z_2(0)| = 0.2."""
+    explicit kb = (0.1, 0.2): floor 0.1 for z_1(0) = 0, and 2 |z_2(0)| = 0.2, z_2(0) = -0.1 of
+    the blend of the value only (the smooth start, matching y' too, starts at z = 0)."""
     text = (ROOT / "examples" / "robot_link.yaml").read_text()
     text = text.replace("  kb: [0.1, 0.2]\n", "  kb: auto\n" + extra)
     an = analyze_text(text)
     assert [s.kb for s in an.chain.steps] == pytest.approx(kb, rel=1e-12)
-    assert an.z0[0] == 0.0
-    assert an.z0[1] == pytest.approx(-0.1, rel=1e-12)
+    assert np.all(np.abs(an.z0) <= 1e-15)
 
 
 # -------------------------------------------------------------------------- gains, options

@@ -70,7 +70,7 @@ def test_check_report_matches_the_yaml_door():
     assert report.steps[1]["g_range"] == pytest.approx((2.0, 2.0))
     assert report.bounds == pytest.approx(an.bounds)
     with pytest.raises(SpecError):
-        robot(kb=[1.0, 0.05]).check()     # |z_2(0)| = 0.1 > kb_2
+        robot(kb=[1.0, 0.05], transition=0).check()     # |z_2(0)| = 0.1 > kb_2
 
 
 def test_simulate_engines_agree_and_conditions_apply():
@@ -80,8 +80,9 @@ def test_simulate_engines_agree_and_conditions_apply():
     assert c.trajectory.t.size == 301 and c.metrics["completed"]
     assert np.max(np.abs(c.trajectory.u - py.trajectory.u)) < 1e-9 * max(
         1.0, np.max(np.abs(py.trajectory.u)))
-    sat = ctrl.simulate(t_final=0.3, saturation=0.2)
-    assert np.max(np.abs(sat.trajectory.u)) <= 0.2 < np.max(np.abs(c.trajectory.u))
+    level = 0.5 * float(np.max(np.abs(c.trajectory.u)))
+    sat = ctrl.simulate(t_final=0.3, saturation=level)
+    assert np.max(np.abs(sat.trajectory.u)) <= level < np.max(np.abs(c.trajectory.u))
     a = ctrl.simulate(t_final=0.2, noise=1e-3, seed=4)
     b = ctrl.simulate(t_final=0.2, noise=[1e-3, 1e-3], seed=4)
     assert np.array_equal(a.trajectory.u, b.trajectory.u)

@@ -30,7 +30,7 @@ def setup(name: str, nominal: bool, adaptation: bool = True, smooth_start: bool 
     an = analyze(load_spec(EXAMPLES / f"{name}.yaml"))
     chain = an.chain
     if not smooth_start:  # the paper's setting: the chain tracks y_d from the first sample
-        chain = replace(chain, transition=0.0, transition_offset=0.0)
+        chain = replace(chain, transition=0.0, transition_offset=())
     if nominal:
         chain = replace(chain, plant=chain.nominal)
     if not adaptation:
@@ -117,7 +117,9 @@ def test_constraint_violation_stops_with_message():
     stops with a message; with the default fallback it goes on (message noting the violation)
     and comes back inside."""
     an, law, binding = setup("robot_link", nominal=True)
-    tight = replace(an.chain, steps=(an.chain.steps[0], replace(an.chain.steps[1], kb=0.0999)))
+    # transition: 0: z_2(0) = -y_d'(0) = -0.1 (the smooth start would match it: z_2(0) = 0)
+    tight = replace(an.chain, steps=(an.chain.steps[0], replace(an.chain.steps[1], kb=0.0999)),
+                    transition=0.0, transition_offset=())
     hold = derive(replace(tight, fallback=None))
     traj = simulate(hold, t_final=1.0, controller=build_temporary(hold).Controller())
     assert traj.message is not None and "t = 0.0000 s" in traj.message

@@ -638,37 +638,44 @@ def test_make_builds_and_binding_loads_it(example, tmp_path):
     assert not list(d.glob("*.o")) and not list(d.glob("lib*"))
 
 
-@pytest.mark.parametrize("x0, t0", [((1.8, 0.0, 0.0), 0.0), ((-0.6, 0.5, 0.0), 0.25)])
+@pytest.mark.parametrize("x0, t0", [((1.8, 0.0, 0.0), 0.0), ((-0.6, 0.5, 0.0), 0.25),
+                                    ((0.4, -0.8, 2.5), 1.1)])
 def test_smooth_start_captured_from_the_measurement(bindings, x0, t0):
-    """One build, started from x(0) other than the spec's (1.8 is beyond kb_1 = 1.5 from y_d)
-    and late (t0 = 0.25): the first step captures (t0, x_1 - y_d(t0)), so z_1 = 0 there, and
-    the loop matches the reference controller's sample by sample; init re-captures."""
+    """One build, started from x(0) other than the spec's (1.8 is beyond kb_1 = 1.5 from y_d),
+    late (t0 = 0.25, 1.1) and off rest: the first step captures (t0, c_0, c_1, c_2), the Taylor
+    coefficients of x_1 - y_d at t0 along the nominal flow (c_1 = f_1(x) - y_d'(t0), computed
+    here by hand), so every z_i = 0 there, and the loop matches the reference controller's
+    sample by sample; init re-captures."""
     from fxtgen.reference import ReferenceController
     from fxtgen.simulate import plant_rk4
 
     ch = replace(law_of("paper_example_a").chain, initial_state=x0)
-    assert ch.transition == 2.0
+    assert ch.transition == 2.0 and ch.start_order == 3
     c, r = bindings["paper_example_a"].Controller(), ReferenceController(ch)
     rk4 = plant_rk4(ch, ch.sample_time)
     x, worst = np.array(x0), 0.0
+    x1, x2 = x0[0], x0[1]
+    f1 = x2 * math.sin(x1) + (3 + x1 ** 2) * (x2 + x2 ** 3)    # the spec's f_1 (s1 = 1)
     for k in range(400):
-        t = t0 + k * ch.sample_time
+        t = k * ch.sample_time + t0
         u, ur = c.step(t, x), r.step(t, x)
         assert c.status == r.status == OK
         worst = max(worst, abs(u - ur) / max(1.0, abs(ur)))
         if k == 0:
-            yd = math.sin(t0)
-            np.testing.assert_array_equal(c.start, [t0, x0[0] - yd])
-            assert r.start == pytest.approx((t0, x0[0] - yd), abs=1e-15)
-            assert abs(c.z[0]) <= 1e-15
+            np.testing.assert_allclose(c.start, r.start, rtol=1e-14, atol=1e-14)
+            np.testing.assert_allclose(c.start[:3], [t0, x1 - math.sin(t0), f1 - math.cos(t0)],
+                                       rtol=1e-14, atol=1e-14)
+            assert np.max(np.abs(c.z / law_of("paper_example_a").kb)) <= 1e-12
         x = np.asarray(rk4(t, x, u), float).ravel()
     assert worst <= 1e-8
-    assert np.array_equal(c.start, [t0, x0[0] - math.sin(t0)])  # held after the first step
+    first = c.start
+    c.step(t0 + 0.5, x)
+    np.testing.assert_array_equal(c.start, first)   # held after the first step
     c.reset()                                   # init: the next step captures again
     assert c.start is None
     c.step(3.0, np.array([0.2, 0.0, 0.0]))
-    np.testing.assert_array_equal(c.start, [3.0, 0.2 - math.sin(3.0)])
-    assert abs(c.z[0]) <= 1e-15
+    assert c.start[0] == 3.0 and c.start[1] == pytest.approx(0.2 - math.sin(3.0), abs=1e-15)
+    assert np.max(np.abs(c.z)) <= 1e-12
 
 
 def test_transition_0_compiles_no_smooth_start():
@@ -683,3 +690,4 @@ def test_transition_0_compiles_no_smooth_start():
     assert "start = property" not in files["robot_link.py"]
     smooth = rendered("robot_link", "double")
     assert "start_offset(s, &s[S_START + 1]);" in smooth["robot_link.c"]
+    assert "start[3]" in smooth["robot_link.h"]     # (t0, c_0, c_1): value and slope matched

@@ -418,7 +418,8 @@ def test_projection_keeps_theta_below_theta_max():
     grown = []
     for theta_max in (None, 0.05):
         extra = {} if theta_max is None else {"theta_max": theta_max}
-        chain = analyze_text(spec_text("affine2", adaptation={"mu": 50, **extra})).chain
+        chain = analyze_text(spec_text("affine2", adaptation={"mu": 50, **extra},
+                                       transition=0)).chain   # the initial error drives theta
         ctl = ReferenceController(chain)
         rk4 = plant_rk4(chain, chain.sample_time)
         x = np.array(chain.initial_state, float)

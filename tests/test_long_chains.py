@@ -18,6 +18,7 @@ import pytest
 
 from fxtgen.analysis import analyze
 from fxtgen.binding_loader import build_temporary
+from fxtgen.law import derive
 from fxtgen.report import max_abs_error_window
 from fxtgen.simulate import simulate
 from fxtgen.spec import load_spec, spec_from_text
@@ -31,7 +32,8 @@ def analysis(name: str, old_rule: bool = False):
     path = EXAMPLES / f"{name}.yaml"
     if not old_rule:
         return analyze(load_spec(path))
-    text = path.read_text().replace("  kb: auto\n", "  kb: auto\n  kb_box: 0\n  kb_ratio: 2\n")
+    text = path.read_text().replace(   # and the start of the time: the value blended only
+        "  kb: auto\n", "  kb: auto\n  kb_box: 0\n  kb_ratio: 2\n  transition: 0\n")
     return analyze(spec_from_text(text, source=str(path)))
 
 
@@ -47,12 +49,14 @@ def loop(name: str, plant: str, t_final: float = T_FINAL, old_rule: bool = False
 def test_long_chain_completes_within_its_constraints(name, n, goal):
     an = analysis(name)
     assert an.chain.N == n and len(an.chain.implicit_steps) == 1   # one non-affine step
+    settled = an.chain.transition + 0.5    # the smooth start reaches y_d at T (auto: 2 / 3 s)
+    t_final = settled + 1.5
     for plant, tol in (("nominal", 1e-3), ("true", goal)):
-        traj = loop(name, plant)
+        traj = loop(name, plant, t_final)
         assert traj.message is None, (plant, traj.message)
-        assert traj.t[-1] == pytest.approx(T_FINAL)
+        assert traj.t[-1] == pytest.approx(t_final)
         assert np.max(np.abs(traj.z) / traj.kb) < 0.9, plant
-        assert max_abs_error_window(traj, T_FINAL / 2, T_FINAL) < tol, plant
+        assert max_abs_error_window(traj, settled, t_final) < tol, plant
 
 
 def test_former_kb_auto_rule_faults_on_the_flexible_joint():
@@ -87,4 +91,5 @@ def test_steady_state_need_through_an_implicit_step():
     x5 = (p["J"] * np.gradient(x4, dt) + p["K"] * d + p["K3"] * d ** 3 + p["B"] * x4) / p["Kt"]
     u = p["L"] * np.gradient(x5, dt) + p["R"] * x5 + p["Ke"] * x4
     at = np.interp(np.linspace(0.0, an.chain.t_final, 401), t, u)
-    assert steady_state_need(an.law) == pytest.approx(float(np.max(np.abs(at))), rel=1e-4)
+    flat = replace(an.chain, transition=0.0, transition_offset=())    # y_r = y_d
+    assert steady_state_need(derive(flat)) == pytest.approx(float(np.max(np.abs(at))), rel=1e-4)
