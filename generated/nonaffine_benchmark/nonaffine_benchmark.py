@@ -15,7 +15,7 @@ import numpy as np
 
 NAME = "nonaffine_benchmark"
 PRECISION = "double"
-NX, N, NS, NA, NOUT, NI = 2, 3, 9, 2, 13, 4
+NX, N, NS, NA, NOUT, NI = 2, 3, 11, 2, 13, 4
 NF = 0
 EXTENDED = True
 REFERENCE_INPUT = False
@@ -33,7 +33,7 @@ class State(ctypes.Structure):
 
     _fields_ = [
         ("theta", _real * 3),
-        ("start", _real * 2),
+        ("start", _real * 4),
         ("u", _real),
         ("a", _real * 2),
         ("last_u", _real),
@@ -129,7 +129,7 @@ class Controller:
     residual = property(lambda self: float(self.state.residual))
     u_ext = property(lambda self: float(self.state.u))
     warm = property(lambda self: self._array("a"))
-    #: the smooth start (t0, x_1(t0) - y_d(t0)) captured by the first step after init (primed)
+    #: the smooth start (t0, c_0..c_(K-1)) captured by the first step after init (primed)
     start = property(lambda self: self._array("start") if self.state.primed else None)
 
     def internal_state(self) -> np.ndarray:

@@ -32,7 +32,7 @@ typedef double paper_example_a_real;
 
 #define PAPER_EXAMPLE_A_NX 3            /* plant states x[] */
 #define PAPER_EXAMPLE_A_N 3             /* backstepping steps (theta[], z[], zeta[]) */
-#define PAPER_EXAMPLE_A_NS 9            /* augmented state of paper_example_a_evaluate */
+#define PAPER_EXAMPLE_A_NS 11            /* augmented state of paper_example_a_evaluate */
 #define PAPER_EXAMPLE_A_NA 2            /* implicit steps (Newton solves) */
 #define PAPER_EXAMPLE_A_NOUT 13          /* outputs of paper_example_a_evaluate */
 #define PAPER_EXAMPLE_A_NI 3            /* internal states integrated by paper_example_a_step */
@@ -55,7 +55,7 @@ typedef double paper_example_a_real;
 
 typedef struct {
     paper_example_a_real theta[3]; /* adaptive parameters theta_i (eq. 19, 39, 58) */
-    paper_example_a_real start[2]; /* smooth start (t0, x_1(t0) - y_d(t0)), captured by the first step after init */
+    paper_example_a_real start[4]; /* smooth start (t0, c_k = (x_1 - y_d)^(k)(t0) / k!), captured by the first step after init */
     paper_example_a_real a[2]; /* Newton warm starts, implicit steps */
     paper_example_a_real last_u; /* last output (returned on a fault) */
     paper_example_a_real residual; /* largest Newton residual of the last step */
@@ -66,10 +66,12 @@ typedef struct {
 } paper_example_a_state;
 
 /* Reset the internal states (theta_i(0) = theta0_i). Returns OK.
- * Smooth start: the first step with an output after init captures t0 = t and the offset
- * c = x_1(t0) - y_d(t0) from the measurement (st->start); the chain then tracks
- * y_d(t) + (1 - R((t - t0) / 2.0)) c, R a C-infinity rise from 0 to 1, so z_1(t0) = 0
- * from whatever state the plant is in. Call init again to re-capture. */
+ * Smooth start: the first step with an output after init captures t0 = t and the offsets
+ * c_k = (x_1 - y_d)^(k)(t0) / k!, k = 0..2, from the measurement (st->start; the
+ * derivatives of x_1 along the nominal model); the chain then tracks
+ * y_d(t) + (1 - R((t - t0) / 2.0)) sum_k c_k (t - t0)^k, R a C-infinity rise from 0
+ * to 1, so every z_i(t0) = 0 from whatever state the plant is in. Call init again to
+ * re-capture. */
 int paper_example_a_init(paper_example_a_state *st);
 
 /* One sample at time t: computes *u from x and the internal states, then advances them by
@@ -81,7 +83,7 @@ int paper_example_a_step(paper_example_a_state *st, paper_example_a_real t, cons
 int paper_example_a_derivative(paper_example_a_state *st, paper_example_a_real t,
                  const paper_example_a_real x[PAPER_EXAMPLE_A_NX], paper_example_a_real dstate[PAPER_EXAMPLE_A_NI], paper_example_a_real *u);
 
-/* The law at one augmented state s = (t, X[N], theta[N], t0, c); a[] holds the
+/* The law at one augmented state s = (t, X[N], theta[N], t0, c[3]); a[] holds the
  * Newton warm starts on entry and the solutions on return. out = (control, theta'[N], z[N], zeta[N], alpha[N]); *residual = largest Newton residual. */
 int paper_example_a_evaluate(const paper_example_a_real s[PAPER_EXAMPLE_A_NS], paper_example_a_real *a, paper_example_a_real out[PAPER_EXAMPLE_A_NOUT],
                  paper_example_a_real *residual);

@@ -15,7 +15,7 @@ import numpy as np
 
 NAME = "paper_example_a"
 PRECISION = "double"
-NX, N, NS, NA, NOUT, NI = 3, 3, 9, 2, 13, 3
+NX, N, NS, NA, NOUT, NI = 3, 3, 11, 2, 13, 3
 NF = 0
 EXTENDED = False
 REFERENCE_INPUT = False
@@ -33,7 +33,7 @@ class State(ctypes.Structure):
 
     _fields_ = [
         ("theta", _real * 3),
-        ("start", _real * 2),
+        ("start", _real * 4),
         ("a", _real * 2),
         ("last_u", _real),
         ("residual", _real),
@@ -127,7 +127,7 @@ class Controller:
     last_u = property(lambda self: float(self.state.last_u))
     residual = property(lambda self: float(self.state.residual))
     warm = property(lambda self: self._array("a"))
-    #: the smooth start (t0, x_1(t0) - y_d(t0)) captured by the first step after init (primed)
+    #: the smooth start (t0, c_0..c_(K-1)) captured by the first step after init (primed)
     start = property(lambda self: self._array("start") if self.state.primed else None)
 
     def internal_state(self) -> np.ndarray:

@@ -4,7 +4,8 @@
 #include <math.h>
 
 #define S_THETA 3
-#define S_START 5  /* (t0, c) of the smooth start */
+#define S_START 5  /* (t0, c_0..c_1) of the smooth start */
+#define NSTART 3
 #define O_Z 3
 #define O_ZETA 5
 #define NA_ALLOC (ROBOT_LINK_NA + 1)  /* at least one element */
@@ -14,82 +15,88 @@
 
 static void blend(const robot_link_real *s, robot_link_real *m)
 {
-    robot_link_real w[16];
+    robot_link_real w[18];
     w[0] = 1.0;
     w[1] = 0.0;
     w[2] = 0.5;
     w[3] = s[0];
     w[4] = s[5];
     w[3] = w[3] - w[4];
-    w[3] = w[2] * w[3];
-    w[1] = ((w[1] < w[3]) ? 1.0 : 0.0);
-    w[4] = ((w[3] < w[0]) ? 1.0 : 0.0);
-    w[1] = (((w[1] != 0.0) && (w[4] != 0.0)) ? 1.0 : 0.0);
-    w[4] = (-1.0);
-    w[5] = ((w[1] != 0.0) ? w[3] : 0.0);
-    w[6] = ((w[1] == 0.0) ? 1.0 : 0.0);
-    w[7] = ((w[6] != 0.0) ? w[2] : 0.0);
-    w[5] = w[5] + w[7];
-    w[7] = w[4] / w[5];
-    w[8] = exp(w[7]);
-    w[9] = w[0] - w[5];
-    w[4] = w[4] / w[9];
-    w[10] = exp(w[4]);
-    w[11] = w[8] + w[10];
-    w[12] = w[8] / w[11];
-    w[13] = ((w[1] != 0.0) ? w[12] : 0.0);
-    w[3] = ((w[0] <= w[3]) ? 1.0 : 0.0);
-    w[3] = ((w[3] != 0.0) ? w[0] : 0.0);
-    w[6] = ((w[6] != 0.0) ? w[3] : 0.0);
-    w[13] = w[13] + w[6];
-    w[0] = w[0] - w[13];
-    w[13] = s[6];
-    w[0] = w[0] * w[13];
-    m[0] = w[0];
-    w[7] = w[2] * w[7];
-    w[7] = ((w[1] != 0.0) ? w[7] : 0.0);
-    w[7] = w[7] / w[5];
-    w[0] = w[7] * w[8];
-    w[4] = w[2] * w[4];
-    w[4] = ((w[1] != 0.0) ? w[4] : 0.0);
-    w[4] = w[4] / w[9];
-    w[6] = w[4] * w[10];
-    w[3] = w[6] - w[0];
-    w[14] = w[3] * w[12];
-    w[14] = w[0] + w[14];
-    w[14] = w[14] / w[11];
-    w[15] = w[14] * w[13];
-    w[15] = -w[15];
-    w[15] = ((w[1] != 0.0) ? w[15] : 0.0);
-    w[15] = -w[15];
-    m[1] = w[15];
-    w[0] = w[7] * w[0];
-    w[7] = w[2] * w[7];
-    w[7] = -w[7];
-    w[7] = ((w[1] != 0.0) ? w[7] : 0.0);
-    w[7] = w[7] / w[5];
-    w[7] = -w[7];
-    w[7] = w[7] + w[7];
-    w[7] = w[7] * w[8];
-    w[0] = w[0] + w[7];
-    w[7] = 2.0;
-    w[0] = w[0] / w[7];
-    w[6] = w[4] * w[6];
-    w[2] = w[2] * w[4];
+    w[4] = w[2] * w[3];
+    w[1] = ((w[1] < w[4]) ? 1.0 : 0.0);
+    w[5] = ((w[4] < w[0]) ? 1.0 : 0.0);
+    w[1] = (((w[1] != 0.0) && (w[5] != 0.0)) ? 1.0 : 0.0);
+    w[5] = (-1.0);
+    w[6] = ((w[1] != 0.0) ? w[4] : 0.0);
+    w[7] = ((w[1] == 0.0) ? 1.0 : 0.0);
+    w[8] = ((w[7] != 0.0) ? w[2] : 0.0);
+    w[6] = w[6] + w[8];
+    w[8] = w[5] / w[6];
+    w[9] = exp(w[8]);
+    w[10] = w[0] - w[6];
+    w[5] = w[5] / w[10];
+    w[11] = exp(w[5]);
+    w[12] = w[9] + w[11];
+    w[13] = w[9] / w[12];
+    w[14] = ((w[1] != 0.0) ? w[13] : 0.0);
+    w[4] = ((w[0] <= w[4]) ? 1.0 : 0.0);
+    w[4] = ((w[4] != 0.0) ? w[0] : 0.0);
+    w[7] = ((w[7] != 0.0) ? w[4] : 0.0);
+    w[14] = w[14] + w[7];
+    w[0] = w[0] - w[14];
+    w[14] = s[7];
+    w[3] = w[14] * w[3];
+    w[7] = s[6];
+    w[3] = w[3] + w[7];
+    w[7] = w[0] * w[3];
+    m[0] = w[7];
+    w[0] = w[0] * w[14];
+    w[8] = w[2] * w[8];
+    w[8] = ((w[1] != 0.0) ? w[8] : 0.0);
+    w[8] = w[8] / w[6];
+    w[7] = w[8] * w[9];
+    w[5] = w[2] * w[5];
+    w[5] = ((w[1] != 0.0) ? w[5] : 0.0);
+    w[5] = w[5] / w[10];
+    w[4] = w[5] * w[11];
+    w[15] = w[4] - w[7];
+    w[16] = w[15] * w[13];
+    w[16] = w[7] + w[16];
+    w[16] = w[16] / w[12];
+    w[17] = w[16] * w[3];
+    w[17] = -w[17];
+    w[17] = ((w[1] != 0.0) ? w[17] : 0.0);
+    w[0] = w[0] - w[17];
+    m[1] = w[0];
+    w[7] = w[8] * w[7];
+    w[8] = w[2] * w[8];
+    w[8] = -w[8];
+    w[8] = ((w[1] != 0.0) ? w[8] : 0.0);
+    w[8] = w[8] / w[6];
+    w[8] = -w[8];
+    w[8] = w[8] + w[8];
+    w[8] = w[8] * w[9];
+    w[7] = w[7] + w[8];
+    w[8] = 2.0;
+    w[7] = w[7] / w[8];
+    w[4] = w[5] * w[4];
+    w[2] = w[2] * w[5];
     w[2] = ((w[1] != 0.0) ? w[2] : 0.0);
-    w[2] = w[2] / w[9];
+    w[2] = w[2] / w[10];
     w[2] = w[2] + w[2];
-    w[2] = w[2] * w[10];
-    w[6] = w[6] + w[2];
-    w[6] = w[6] / w[7];
-    w[6] = w[0] + w[6];
-    w[6] = w[6] * w[12];
-    w[3] = w[3] * w[14];
-    w[6] = w[6] - w[3];
-    w[0] = w[0] - w[6];
-    w[0] = w[0] / w[11];
-    w[0] = w[0] * w[13];
-    w[1] = ((w[1] != 0.0) ? w[0] : 0.0);
+    w[2] = w[2] * w[11];
+    w[4] = w[4] + w[2];
+    w[4] = w[4] / w[8];
+    w[4] = w[7] + w[4];
+    w[4] = w[4] * w[13];
+    w[15] = w[15] * w[16];
+    w[4] = w[4] - w[15];
+    w[7] = w[7] - w[4];
+    w[7] = w[7] / w[12];
+    w[7] = w[7] * w[3];
+    w[16] = w[16] * w[14];
+    w[7] = w[7] - w[16];
+    w[1] = ((w[1] != 0.0) ? w[7] : 0.0);
     w[1] = -w[1];
     m[2] = w[1];
 }
@@ -616,14 +623,19 @@ static void output(const robot_link_real *s, const robot_link_real *a, const rob
 
 static void start_offset(const robot_link_real *s, robot_link_real *c)
 {
-    robot_link_real w[3];
+    robot_link_real w[4];
     w[0] = s[1];
     w[1] = 0.1;
     w[2] = s[0];
-    w[2] = sin(w[2]);
+    w[3] = sin(w[2]);
+    w[3] = w[1] * w[3];
+    w[0] = w[0] - w[3];
+    c[0] = w[0];
+    w[0] = s[2];
+    w[2] = cos(w[2]);
     w[1] = w[1] * w[2];
     w[0] = w[0] - w[1];
-    c[0] = w[0];
+    c[1] = w[0];
 }
 
 
@@ -730,8 +742,9 @@ int robot_link_init(robot_link_state *st)
     }
     st->theta[0] = 0.0;
     st->theta[1] = 0.0;
-    st->start[0] = 0.0;
-    st->start[1] = 0.0;
+    for (k = 0; k < NSTART; ++k) {
+        st->start[k] = 0.0;
+    }
     st->last_u = safe_u;
     st->residual = 0.0;
     st->primed = 0;
@@ -764,7 +777,7 @@ static robot_link_real fault_output(const robot_link_state *st)
 }
 
 /* Fill s[] from (t, x) and the internal states, priming the command filter and capturing the
- * smooth start (t0, c) = (t, x_1 - y_d(t)) on first use, and evaluate the law with a copy of the
+ * smooth start (t0, c) = (t, Taylor coefficients of x_1 - y_d(t)) on first use, and evaluate the law with a copy of the
  * warm starts. */
 static int load_and_evaluate(const robot_link_state *st, robot_link_real t,
                              const robot_link_real *x, robot_link_real *s, robot_link_real *a, robot_link_real *out,
@@ -780,8 +793,9 @@ static int load_and_evaluate(const robot_link_state *st, robot_link_real t,
         s[S_THETA + k] = st->theta[k];
     }
     if (st->primed != 0) {
-        s[S_START] = st->start[0];
-        s[S_START + 1] = st->start[1];
+        for (k = 0; k < NSTART; ++k) {
+            s[S_START + k] = st->start[k];
+        }
     } else {
         s[S_START] = t;
         start_offset(s, &s[S_START + 1]);
@@ -825,8 +839,9 @@ static int advance(robot_link_state *st, robot_link_real t, const robot_link_rea
             st->z[k] = out[O_Z + k];
             st->zeta[k] = out[O_ZETA + k];
         }
-        st->start[0] = s[S_START];
-        st->start[1] = s[S_START + 1];
+        for (k = 0; k < NSTART; ++k) {
+            st->start[k] = s[S_START + k];
+        }
         st->primed = 1;
         st->residual = residual;
         st->last_u = *u;
@@ -866,8 +881,9 @@ int robot_link_derivative(robot_link_state *st, robot_link_real t,
             st->z[k] = out[O_Z + k];
             st->zeta[k] = out[O_ZETA + k];
         }
-        st->start[0] = s[S_START];
-        st->start[1] = s[S_START + 1];
+        for (k = 0; k < NSTART; ++k) {
+            st->start[k] = s[S_START + k];
+        }
         st->primed = 1;
     }
     return status;

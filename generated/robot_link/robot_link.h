@@ -30,7 +30,7 @@ typedef double robot_link_real;
 
 #define ROBOT_LINK_NX 2            /* plant states x[] */
 #define ROBOT_LINK_N 2             /* backstepping steps (theta[], z[], zeta[]) */
-#define ROBOT_LINK_NS 7            /* augmented state of robot_link_evaluate */
+#define ROBOT_LINK_NS 8            /* augmented state of robot_link_evaluate */
 #define ROBOT_LINK_NA 0            /* implicit steps (Newton solves) */
 #define ROBOT_LINK_NOUT 9          /* outputs of robot_link_evaluate */
 #define ROBOT_LINK_NI 2            /* internal states integrated by robot_link_step */
@@ -56,7 +56,7 @@ typedef double robot_link_real;
 
 typedef struct {
     robot_link_real theta[2]; /* adaptive parameters theta_i (eq. 19, 39, 58) */
-    robot_link_real start[2]; /* smooth start (t0, x_1(t0) - y_d(t0)), captured by the first step after init */
+    robot_link_real start[3]; /* smooth start (t0, c_k = (x_1 - y_d)^(k)(t0) / k!), captured by the first step after init */
     robot_link_real last_u; /* last output (returned on a fault) */
     robot_link_real residual; /* largest Newton residual of the last step */
     robot_link_real z[2]; /* z_i of the last step with an output (eq. 4) */
@@ -66,10 +66,12 @@ typedef struct {
 } robot_link_state;
 
 /* Reset the internal states (theta_i(0) = theta0_i). Returns OK.
- * Smooth start: the first step with an output after init captures t0 = t and the offset
- * c = x_1(t0) - y_d(t0) from the measurement (st->start); the chain then tracks
- * y_d(t) + (1 - R((t - t0) / 2.0)) c, R a C-infinity rise from 0 to 1, so z_1(t0) = 0
- * from whatever state the plant is in. Call init again to re-capture. */
+ * Smooth start: the first step with an output after init captures t0 = t and the offsets
+ * c_k = (x_1 - y_d)^(k)(t0) / k!, k = 0..1, from the measurement (st->start; the
+ * derivatives of x_1 along the nominal model); the chain then tracks
+ * y_d(t) + (1 - R((t - t0) / 2.0)) sum_k c_k (t - t0)^k, R a C-infinity rise from 0
+ * to 1, so every z_i(t0) = 0 from whatever state the plant is in. Call init again to
+ * re-capture. */
 int robot_link_init(robot_link_state *st);
 
 /* One sample at time t: computes *u from x and the internal states, then advances them by
@@ -81,7 +83,7 @@ int robot_link_step(robot_link_state *st, robot_link_real t, const robot_link_re
 int robot_link_derivative(robot_link_state *st, robot_link_real t,
                  const robot_link_real x[ROBOT_LINK_NX], robot_link_real dstate[ROBOT_LINK_NI], robot_link_real *u);
 
-/* The law at one augmented state s = (t, X[N], theta[N], t0, c); a[] holds the
+/* The law at one augmented state s = (t, X[N], theta[N], t0, c[2]); a[] holds the
  * Newton warm starts on entry and the solutions on return. out = (control, theta'[N], z[N], zeta[N], alpha[N]); *residual = largest Newton residual. */
 int robot_link_evaluate(const robot_link_real s[ROBOT_LINK_NS], robot_link_real *a, robot_link_real out[ROBOT_LINK_NOUT],
                  robot_link_real *residual);

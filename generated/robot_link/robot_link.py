@@ -15,7 +15,7 @@ import numpy as np
 
 NAME = "robot_link"
 PRECISION = "double"
-NX, N, NS, NA, NOUT, NI = 2, 2, 7, 0, 9, 2
+NX, N, NS, NA, NOUT, NI = 2, 2, 8, 0, 9, 2
 NF = 0
 EXTENDED = False
 REFERENCE_INPUT = False
@@ -33,7 +33,7 @@ class State(ctypes.Structure):
 
     _fields_ = [
         ("theta", _real * 2),
-        ("start", _real * 2),
+        ("start", _real * 3),
         ("last_u", _real),
         ("residual", _real),
         ("z", _real * 2),
@@ -125,7 +125,7 @@ class Controller:
     zeta = property(lambda self: self._array("zeta"))
     last_u = property(lambda self: float(self.state.last_u))
     residual = property(lambda self: float(self.state.residual))
-    #: the smooth start (t0, x_1(t0) - y_d(t0)) captured by the first step after init (primed)
+    #: the smooth start (t0, c_0..c_(K-1)) captured by the first step after init (primed)
     start = property(lambda self: self._array("start") if self.state.primed else None)
 
     def internal_state(self) -> np.ndarray:
