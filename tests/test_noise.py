@@ -221,3 +221,38 @@ def test_check_prints_the_bands(tmp_path, capsys):
     blf.write_text(with_sensors((EXAMPLES / "robot_link_blf.yaml").read_text(), 1e-3))
     assert main(["check", "--no-margin", str(blf)]) == 0
     assert "law blf has no noise bands (ignored)" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("plant,opts", [
+    ("affine2", {}),
+    ("nonaffine2", {}),                                  # extend: u not measured
+    ("nonaffine2", {"input": "invert"}),
+    ("mixed3", {"compensation": "filter", "filter": {"omega": 200}}),
+    ("mixed3", {"robust": "young", "coupling": "paper"}),
+    ("affine2", {"reference_input": True}),
+])
+def test_options_with_noise_match_reference(plant, opts):
+    """The CasADi law against the reference with wide bands (sigma 0.2: the dead zone's blend
+    covers much of |z_i| <= 0.85 kb_i) over every option the bands touch."""
+    from specs import analyze_text, spec_text
+
+    from fxtgen.verify import KEYS, admissible_points
+
+    opts = dict(opts)
+    reference = "input" if opts.pop("reference_input", False) else "sin(t)"
+    doc = yaml.safe_load(spec_text(plant, reference=reference, **opts))
+    doc["sensors"] = {"noise": 0.2}
+    an = analyze_text(yaml.safe_dump(doc, sort_keys=False))
+    law, ref = an.law, Reference(an.chain)
+    assert all(st.dead_zone is not None and st.patch_eps is not None for st in an.chain.steps)
+    blended = 0
+    for pt in admissible_points(law, 25, seed=2):
+        c = law.evaluate(pt["t"], pt["X"], pt["theta"], yd=pt["yd"], filt=pt["filt"])
+        r = ref.evaluate(pt["t"], pt["X"], pt["theta"], yd=pt["yd"], filt=pt["filt"])
+        assert c["status"] == r.status == 0
+        for key in KEYS:
+            a, b = np.atleast_1d(c[key]), np.atleast_1d(getattr(r, key))
+            assert np.max(np.abs(a - b) / np.maximum(1.0, np.abs(b)), initial=0.0) <= 1e-10, key
+        blended += sum(0.0 < _ramp(((z / st.dead_zone) ** 2 - 1) / 3) < 1.0
+                       for z, st in zip(r.z, an.chain.steps, strict=True))
+    assert blended >= 5
