@@ -167,8 +167,9 @@ class Controller:
         from .codegen import Codegen, write_atomically
 
         law = self.derive()
-        return write_atomically(Codegen(law, precision, self.source).render(measure=compile_lib),
-                                Path(directory) / law.chain.name, compile_lib, law.chain.name)
+        gen = Codegen(law, precision, self.source)
+        return write_atomically(gen.render(), Path(directory) / law.chain.name, compile_lib,
+                                law.chain.name, measure=gen)
 
 
 @dataclass(frozen=True)

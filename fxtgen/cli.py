@@ -289,13 +289,13 @@ def cmd_build(args) -> int:
 
         def also(tmp):
             return compile_sim(tmp, law.chain.name)
-    files = gen.render(measure=not args.no_compile)
+    files = gen.render()
     if args.misra:
         from . import misra
 
         result = misra.check_files(files, gen.name, gen.context()["kernels"])
         files[misra.REPORT] = misra.format_report(result)
-    write_atomically(files, target, not args.no_compile, law.chain.name, also)
+    write_atomically(files, target, not args.no_compile, law.chain.name, also, measure=gen)
     sim = f", {law.chain.name}_sim.c/.h/.py (closed-loop simulator)" if args.sim else ""
     print(f"wrote {target}/ ({law.chain.name}.c, {law.chain.name}.h, {law.chain.name}.py, "
           f"Makefile, CMakeLists.txt, manifest.json{', ' + misra.REPORT if args.misra else ''}"

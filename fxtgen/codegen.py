@@ -63,6 +63,7 @@ class Codegen:
         self.chain = law.chain
         self.precision = precision
         self.spec_file = spec_file
+        self._context: dict | None = None
         self.env = environment()
         self.env.filters["lit"] = lambda v: literal(float(v), precision)
         self.env.filters["fn"] = lambda op: function_name(getattr(ca, "OP_" + op.upper()),
@@ -106,6 +107,12 @@ class Codegen:
         return out
 
     def context(self) -> dict:
+        """The templates' variables (the kernels printed once per Codegen)."""
+        if self._context is None:
+            self._context = self._make_context()
+        return dict(self._context)
+
+    def _make_context(self) -> dict:
         ch, law, p = self.chain, self.law, self.precision
         N, NX = ch.N, ch.n
         nf = 2 * (N - 1) if ch.compensation == "filter" else 0
@@ -156,9 +163,9 @@ class Codegen:
             "stack": None,
         }
 
-    def render(self, measure: bool = False) -> dict[str, str]:
-        """File name -> text of every generated file; ``measure``: the header quotes the step's
-        stack as compiled by the host compiler (:mod:`fxtgen.budget`)."""
+    def render(self) -> dict[str, str]:
+        """File name -> text of every generated file (the header's stack quote: not measured;
+        :meth:`stamp` puts in what the library's compile measured)."""
         ctx = self.context()
         files = {f"{self.name}.h": "controller.h.j2", f"{self.name}.c": "controller.c.j2",
                  "Makefile": "Makefile.j2", "CMakeLists.txt": "CMakeLists.txt.j2",
@@ -167,14 +174,25 @@ class Codegen:
         for fname, tname in files.items():
             c = ctx if fname.endswith((".h", ".c")) else {**ctx, "banner": self.banner("#")}
             out[fname] = self.env.get_template(tname).render(**c)
-        if measure:
-            from .budget import measure_stack
-
-            step = f"{self.name}_step_ref" if self.chain.reference is None else f"{self.name}_step"
-            with progress.stage(f"measure the stack of {step}"):
-                ctx["stack"] = measure_stack(out, self.name, step)
-            out[f"{self.name}.h"] = self.env.get_template("controller.h.j2").render(**ctx)
         out["manifest.json"] = json.dumps(self.manifest(out), indent=2, sort_keys=True) + "\n"
+        return out
+
+    @property
+    def step_function(self) -> str:
+        """The C function one sample calls (its stack is quoted in the header)."""
+        return f"{self.name}_step_ref" if self.chain.reference is None else f"{self.name}_step"
+
+    def stamp(self, files: dict[str, str], stack: dict) -> dict[str, str]:
+        """``files`` of :meth:`render` with the header quoting ``stack`` (the step's stack as
+        the library's compile measured it, :func:`compile_controller`) and the manifest's
+        hashes of the same files updated. Only a comment of the header changes, so the
+        library compiled before the stamp is the one its final sources give."""
+        out = dict(files)
+        out[f"{self.name}.h"] = self.env.get_template("controller.h.j2").render(
+            **{**self.context(), "stack": stack})
+        hashed = json.loads(files["manifest.json"])["files"]
+        out["manifest.json"] = json.dumps(self.manifest({k: out[k] for k in hashed}), indent=2,
+                                          sort_keys=True) + "\n"
         return out
 
     def manifest(self, files: dict[str, str]) -> dict:
@@ -204,13 +222,55 @@ class Codegen:
 #: over the machine's cores (gcc): gcc's time at -O2 grows faster than the code (N = 12 chain,
 #: 166k lines: -O2 66-78 s, -O1 in kernel parts 36 s, +4 % instructions per step).
 LARGE_C_LINES = 20_000
+#: ... and with fewer alias queries per memory access in GCC's value numbering (default 1000):
+#: the kernels' work arrays are reached through pointers, and FRE walked them for 20-30 % of
+#: gcc's time. Measured on the N = 8 / N = 12 chains (gcc 12, -O1): compile CPU 6.3 -> 4.0 s /
+#: 21.6 -> 17.2 s, instructions per step 80.5k -> 74.9k / 289k -> 271k, the same u bit for bit.
+LARGE_C_TUNING = ("--param", "sccvn-max-alias-queries-per-access=30")
 
 
-def compile_plan(lines: int) -> tuple[str, int]:
-    """(optimisation flag, parallel jobs) for a generated C file of ``lines`` lines."""
+def compile_plan(lines: int) -> tuple[str, int, tuple[str, ...]]:
+    """(optimisation flag, parallel jobs, GCC-only tuning) for a generated C file of ``lines``
+    lines."""
     if lines <= LARGE_C_LINES:
-        return "-O2", 1
-    return "-O1", max(1, len(os.sched_getaffinity(0)))
+        return "-O2", 1, ()
+    return "-O1", max(1, len(os.sched_getaffinity(0))), LARGE_C_TUNING
+
+
+#: GCC's per-function stack frames (.su) and call graph (.ci), written by the library's compile.
+STACK_FLAGS = ["-fstack-usage", "-fcallgraph-info=su"]
+
+
+def _compiler(cc: str | None) -> str:
+    cc = cc or os.environ.get("CC", "cc")
+    if shutil.which(cc) is None:
+        raise BuildError(f"C compiler {cc!r} not found; install gcc (Debian: apt-get install gcc) "
+                         "or set CC, or use --no-compile")
+    return cc
+
+
+def _compile(directory: Path, name: str, cc: str, flags: list[str] | None,
+             extra: tuple[str, ...], aux: Path | None) -> tuple[str, bool]:
+    """Compile ``name.c`` (and ``extra``) in ``directory`` into ``lib<name>.so``; ``aux``: also
+    write GCC's stack files there (:data:`STACK_FLAGS`). Tries the fast command first and drops
+    what the compiler refuses (GCC's ``-flto=jobs`` and tuning, then the stack options).
+    Returns (optimisation flag, whether the stack files were written)."""
+    with open(directory / f"{name}.c", "rb") as f:
+        opt, jobs, tuning = compile_plan(sum(1 for _ in f))
+    cmd = [cc, *(flags or STRICT_FLAGS), opt, "-fPIC", "-shared", "-o", f"lib{name}.so",
+           f"{name}.c", *extra, "-lm"]
+    gcc = [*([f"-flto={jobs}"] if jobs > 1 else []), *tuning]
+    stack = [*STACK_FLAGS, "-dumpdir", f"{aux}{os.sep}"] if aux is not None else []
+    attempts = list(dict.fromkeys((tuple(a), tuple(b)) for a, b in
+                                  ((gcc, stack), ([], stack), (gcc, []), ([], []))))
+    how = f"{opt}, {jobs} jobs" if jobs > 1 else opt
+    with progress.stage(f"compile {name}.c ({how})"):
+        for fast, measure in attempts:
+            proc = subprocess.run([cc, *fast, *measure, *cmd[1:]], cwd=directory,
+                                  capture_output=True, text=True)
+            if proc.returncode == 0:
+                return opt, bool(measure)
+    raise BuildError(f"compiling {name}.c failed ({' '.join(cmd)}):\n{proc.stderr}")
 
 
 def compile_shared(directory: Path, name: str, cc: str | None = None,
@@ -218,25 +278,24 @@ def compile_shared(directory: Path, name: str, cc: str | None = None,
     """Compile ``name.c`` in ``directory`` into ``lib<name>.so`` (host); ``extra``: further
     sources and options appended to the command line. Large files: see :func:`compile_plan`
     (a compiler without gcc's ``-flto=jobs`` compiles them in one process)."""
-    cc = cc or os.environ.get("CC", "cc")
-    if shutil.which(cc) is None:
-        raise BuildError(f"C compiler {cc!r} not found; install gcc (Debian: apt-get install gcc) "
-                         "or set CC, or use --no-compile")
-    lib = directory / f"lib{name}.so"
-    source = directory / f"{name}.c"
-    with open(source, "rb") as f:
-        opt, jobs = compile_plan(sum(1 for _ in f))
-    cmd = [cc, *(flags or STRICT_FLAGS), opt, "-fPIC", "-shared", "-o", str(lib), str(source),
-           *extra, "-lm"]
-    parallel = [*cmd[:1], f"-flto={jobs}", *cmd[1:]] if jobs > 1 else None
-    how = f"{opt}, {jobs} jobs" if parallel else opt
-    with progress.stage(f"compile {name}.c ({how})"):
-        proc = subprocess.run(parallel or cmd, capture_output=True, text=True)
-        if proc.returncode != 0 and parallel:
-            proc = subprocess.run(cmd, capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise BuildError(f"compiling {name}.c failed ({' '.join(cmd)}):\n{proc.stderr}")
-    return lib
+    _compile(directory, name, _compiler(cc), flags, extra, None)
+    return directory / f"lib{name}.so"
+
+
+def compile_controller(directory: Path, name: str, step: str) -> dict:
+    """:func:`compile_shared` of the controller, measuring the stack of its ``step`` function
+    in the same compile (:func:`fxtgen.budget.stack_of`): {bytes, path, compiler}, or {note}
+    saying why not (a compiler without GCC's stack options)."""
+    from .budget import compiler_text, stack_of
+
+    cc = _compiler(None)
+    with tempfile.TemporaryDirectory(prefix="fxtgen-stack-") as aux:
+        opt, measured = _compile(directory, name, cc, None, (), Path(aux))
+        compiler = compiler_text(cc, opt)
+        if not measured:
+            return {"note": f"{compiler} did not compile it with {' '.join(STACK_FLAGS)} "
+                            "(GCC's options)"}
+        return stack_of(Path(aux), step, compiler)
 
 
 #: Prefix of a build's temporary folder next to its target: ``.<name>.tmp-XXXXXXXX``.
@@ -359,9 +418,11 @@ def _restore(parent: Path, target: Path) -> None:
 
 
 def write_atomically(files: dict[str, str], target: Path, compile_lib: bool, name: str,
-                     also: Callable[[Path], object] | None = None) -> Path:
+                     also: Callable[[Path], object] | None = None,
+                     measure: Codegen | None = None) -> Path:
     """Write ``files`` to a temporary sibling of ``target``, compile (then ``also(tmp)``: e.g.
-    a further library), then swap it in.
+    a further library), then swap it in. ``measure``: the Codegen of ``files``; the compile
+    measures the step's stack and the header quotes it (:meth:`Codegen.stamp`).
 
     Refuses (:class:`BuildError`) to replace a ``target`` that is not an fxtgen build of
     ``name`` (see :func:`replace_refusal`). Builds into one folder are serialised by a lock on
@@ -393,10 +454,15 @@ def write_atomically(files: dict[str, str], target: Path, compile_lib: bool, nam
             os.chmod(tmp, 0o777 & ~_umask())
             for fname, text in files.items():
                 (tmp / fname).write_text(text)
-            if compile_lib:
+            if compile_lib and measure is not None:
+                stack = compile_controller(tmp, name, measure.step_function)
+                for fname, text in measure.stamp(files, stack).items():
+                    if text != files[fname]:
+                        (tmp / fname).write_text(text)
+            elif compile_lib:
                 compile_shared(tmp, name)
-                if also is not None:
-                    also(tmp)
+            if compile_lib and also is not None:
+                also(tmp)
             _swap_in(tmp, target)
         finally:
             shutil.rmtree(tmp, ignore_errors=True)

@@ -584,7 +584,8 @@ def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, start, s, a,
                      *[zz[0] for zz in zs], *[ze[0] for ze in zetas],
                      *[al[0] for al in alphas])
     used = _used_memo([*stage_out.values(), out], segments)
-    kept = [[k for k in range(seg[0].numel()) if seg[0][k].name() in used] for seg in segments]
+    ends = np.cumsum([0] + [seg[0].numel() for seg in segments])
+    kept = [np.flatnonzero(used[a:b]).tolist() for a, b in zip(ends[:-1], ends[1:], strict=True)]
     residuals, memo, values = [], [], []
     for j, i in enumerate(implicit):
         st = chain.steps[i - 1]
@@ -602,26 +603,26 @@ def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, start, s, a,
                          None if blend is None else blend())
 
 
-def _used_memo(outputs: list[ca.SX], segments: list[tuple[ca.SX, ca.SX]]) -> set[str]:
-    """Names of the memo symbols the kernels need (transitively through other memo values)."""
+def _used_memo(outputs: list[ca.SX], segments: list[tuple[ca.SX, ca.SX]]) -> np.ndarray:
+    """Which memo symbols (all segments in order) the kernels need, transitively through other
+    memo values: a mask (the Jacobian's sparsity walked as arrays; a Python loop over its
+    entries took 4 s of the N = 12 chain's derivation)."""
     syms = ca.vertcat(*[seg[0] for seg in segments]) if segments else ca.SX(0, 1)
     vals = ca.vertcat(*[seg[1] for seg in segments]) if segments else ca.SX(0, 1)
+    used = np.zeros(syms.numel(), dtype=bool)
     if syms.numel() == 0:
-        return set()
+        return used
     real = ca.vertcat(*outputs)
-    rows, cols = ca.jacobian_sparsity(ca.vertcat(real, vals), syms).get_triplet()
-    needs: dict[int, list[int]] = {}
-    for r, c in zip(rows, cols, strict=True):
-        needs.setdefault(r, []).append(c)
+    rowind, col = (np.asarray(v, dtype=np.int64) for v in
+                   ca.jacobian_sparsity(ca.vertcat(real, vals), syms).get_crs())
     n_real = real.numel()
-    frontier = [c for r in range(n_real) for c in needs.get(r, [])]
-    used: set[int] = set()
-    while frontier:
-        c = frontier.pop()
-        if c not in used:
-            used.add(c)
-            frontier += needs.get(n_real + c, [])
-    return {syms[c].name() for c in used}
+    frontier = col[rowind[0]:rowind[n_real]]
+    while frontier.size:
+        new = np.unique(frontier[~used[frontier]])
+        used[new] = True
+        frontier = np.concatenate([col[rowind[n_real + c]:rowind[n_real + c + 1]] for c in new]
+                                  ) if new.size else new
+    return used
 
 
 def smooth_start(ts: Series, start: ca.SX, duration: float) -> Series:

@@ -7,7 +7,10 @@ from __future__ import annotations
 
 import ctypes
 import functools
+import hashlib
+import json
 import os
+import re
 import shutil
 import subprocess
 from pathlib import Path
@@ -16,7 +19,7 @@ import numpy as np
 import pytest
 from specs import analyze_text, spec_text
 
-from fxtgen import codegen, cprint, misra
+from fxtgen import budget, codegen, cprint, misra
 from fxtgen import law as law_module
 from fxtgen.analysis import analyze, initial_errors, initial_point
 from fxtgen.binding_loader import load
@@ -158,9 +161,10 @@ def test_kernel_parts_misra_clean(monkeypatch):
 
 # ------------------------------------------------------------------ compile plan
 def test_compile_plan_by_size():
-    assert compile_plan(codegen.LARGE_C_LINES) == ("-O2", 1)
-    opt, jobs = compile_plan(codegen.LARGE_C_LINES + 1)
+    assert compile_plan(codegen.LARGE_C_LINES) == ("-O2", 1, ())
+    opt, jobs, tuning = compile_plan(codegen.LARGE_C_LINES + 1)
     assert opt == "-O1" and jobs == max(1, len(os.sched_getaffinity(0)))
+    assert tuning == codegen.LARGE_C_TUNING
 
 
 def _steps(binding, count: int = 300) -> np.ndarray:
@@ -178,7 +182,8 @@ def test_large_file_path_gives_the_same_controller(cc, tmp_path, monkeypatch):
     files = Codegen(paper_law(), "double", "paper_example_a.yaml").render()
     small = load(write_atomically(files, tmp_path / "a" / "paper_example_a", True,
                                   "paper_example_a"))
-    monkeypatch.setattr(codegen, "compile_plan", lambda lines: ("-O1", 2))
+    monkeypatch.setattr(codegen, "compile_plan",
+                        lambda lines: ("-O1", 2, codegen.LARGE_C_TUNING))
     if cc == "no-lto":           # a compiler without -flto=N: the fallback compiles without it
         fake = tmp_path / "cc"
         fake.write_text('#!/bin/sh\nfor a in "$@"; do case "$a" in -flto=*) exit 1;; esac; '
@@ -190,6 +195,44 @@ def test_large_file_path_gives_the_same_controller(cc, tmp_path, monkeypatch):
     np.testing.assert_array_equal(_steps(small), _steps(big))
     assert isinstance(ctypes.CDLL(str(tmp_path / "b" / "paper_example_a" /
                                       "libpaper_example_a.so")), ctypes.CDLL)
+
+
+@pytest.mark.parametrize("plan", [("-O2", 1, ()), ("-O1", 2, codegen.LARGE_C_TUNING)])
+def test_one_compile_builds_and_measures(plan, tmp_path, monkeypatch):
+    """The controller is compiled once (one process, or parallel LTO): the library and the
+    header's stack quote come from that compile, and the library is the one the final
+    (stamped) sources give with the same command, byte for byte."""
+    if shutil.which("gcc") is None:
+        pytest.skip("gcc not installed")
+    monkeypatch.setenv("CC", "gcc")
+    monkeypatch.setattr(codegen, "compile_plan", lambda lines: plan)
+    runs, real = [], subprocess.run
+    monkeypatch.setattr(subprocess, "run", lambda cmd, *a, **k: runs.append(cmd) or
+                        real(cmd, *a, **k))
+    name = "paper_example_a"
+    gen = Codegen(paper_law(), "double", f"{name}.yaml")
+    files = gen.render()
+    assert "Stack: not measured" in files[f"{name}.h"]
+    d = write_atomically(files, tmp_path / "a" / name, True, name, measure=gen)
+    monkeypatch.setattr(subprocess, "run", real)
+    compiles = [c for c in runs if f"{name}.c" in c]
+    assert len(compiles) == 1 and ("-flto=2" in compiles[0]) == (plan[1] == 2)
+    header = (d / f"{name}.h").read_text()
+    m = re.search(rf"Stack: (\d+) bytes for the deepest call chain of {name}_step\n", header)
+    assert m and 256 <= int(m.group(1)) < 65536, header
+    manifest = json.loads((d / "manifest.json").read_text())
+    assert manifest["files"][f"{name}.h"] == hashlib.sha256(header.encode()).hexdigest()
+    assert sorted(os.listdir(d)) == sorted([*files, f"lib{name}.so"])
+    work, aux = tmp_path / "again", tmp_path / "aux"
+    work.mkdir()
+    aux.mkdir()
+    for f in (f"{name}.c", f"{name}.h"):
+        shutil.copy(d / f, work)
+    cmd = list(compiles[0])
+    cmd[cmd.index("-dumpdir") + 1] = f"{aux}/"
+    subprocess.run(cmd, cwd=work, check=True)
+    assert (work / f"lib{name}.so").read_bytes() == (d / f"lib{name}.so").read_bytes()
+    assert budget.stack_of(aux, f"{name}_step", "gcc")["bytes"] == int(m.group(1))
 
 
 def test_initial_point_unchanged_by_parametric_path():
@@ -206,11 +249,12 @@ def test_numeric_buffers_give_the_dm_path_bits():
     every output; the outputs are copies (a later call does not change them)."""
     law = paper_law()
     rng = np.random.default_rng(3)
-    for f in [*law.stages, *law.residuals, law.output]:
+    assert law.start is not None
+    for f in [*law.stages, *law.residuals, law.output, law.start]:
         got = []
         for _ in range(3):
             args = (rng.uniform(-1, 1, law.ns), rng.uniform(-1, 1, law.na),
-                    rng.uniform(-1, 1, law.nm))
+                    rng.uniform(-1, 1, law.nm))[:f.n_in()]
             fast = law_module.numeric(f)(*args)
             plain = f(*args)
             plain = plain if isinstance(plain, tuple) else (plain,)
@@ -221,6 +265,9 @@ def test_numeric_buffers_give_the_dm_path_bits():
         assert not np.array_equal(got[0][0], got[1][0])
     with pytest.raises(ValueError, match="sizes"):
         law_module.numeric(law.output)(np.zeros(law.ns), np.zeros(law.na), np.zeros(1))
+    X = [0.4, -0.2, 0.1]
+    s = law.state_vector(0.3, X, np.zeros(law.N), None, None, (0.3, 0.0))
+    assert law.start_at(0.3, X).tolist() == [0.3, float(law.start(s))]
 
 
 def test_numeric_buffers_per_thread():

@@ -123,7 +123,7 @@ def test_compile_failure_keeps_previous(previous, monkeypatch, capsys):
     def boom(*args, **kwargs):
         raise codegen.BuildError("compiling robot_link.c failed: simulated")
 
-    monkeypatch.setattr(codegen, "compile_shared", boom)
+    monkeypatch.setattr(codegen, "_compile", boom)
     rc = main(["build", str(ROBOT), "-o", str(out)])
     err = capsys.readouterr().err
     assert rc == 1 and "simulated" in err and "Traceback" not in err
@@ -137,7 +137,7 @@ def test_unexpected_compile_exception_keeps_previous(previous, monkeypatch, caps
     def boom(*args, **kwargs):
         raise RuntimeError("toolchain exploded")
 
-    monkeypatch.setattr(codegen, "compile_shared", boom)
+    monkeypatch.setattr(codegen, "_compile", boom)
     with pytest.raises(RuntimeError, match="toolchain exploded"):
         main(["--debug", "build", str(ROBOT), "-o", str(out)])
     assert snapshot(target) == before

@@ -95,8 +95,8 @@ class SimCodegen(Codegen):
                 "x0": list(ch.initial_state), "h_value": ch.sample_time,
                 "t_final": ch.t_final}
 
-    def render(self, measure: bool = False) -> dict[str, str]:
-        out = super().render(measure)
+    def render(self) -> dict[str, str]:
+        out = super().render()
         ctx = self.sim_context()
         for suffix, template in (("_sim.h", "sim.h.j2"), ("_sim.c", "sim.c.j2"),
                                  ("_sim.py", "sim_binding.py.j2")):
