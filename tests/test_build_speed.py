@@ -266,8 +266,9 @@ def test_numeric_buffers_give_the_dm_path_bits():
     with pytest.raises(ValueError, match="sizes"):
         law_module.numeric(law.output)(np.zeros(law.ns), np.zeros(law.na), np.zeros(1))
     X = [0.4, -0.2, 0.1]
-    s = law.state_vector(0.3, X, np.zeros(law.N), None, None, (0.3, 0.0))
-    assert law.start_at(0.3, X).tolist() == [0.3, float(law.start(s))]
+    s = law.state_vector(0.3, X, np.zeros(law.N), None, None,
+                         np.zeros(1 + law.chain.start_order))
+    assert law.start_at(0.3, X).tolist() == [0.3, *np.asarray(law.start(s), float).ravel()]
 
 
 def test_numeric_buffers_per_thread():
