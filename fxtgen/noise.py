@@ -28,6 +28,7 @@ from dataclasses import replace
 
 import numpy as np
 
+from . import progress
 from .problem import Chain, Step
 
 #: where the dead zone starts (it is complete at twice that), in standard deviations of z_i
@@ -71,7 +72,8 @@ def manifold_gradients(law) -> np.ndarray:
     theta = np.array([st.theta0 for st in ch.steps])
     filt = np.zeros(2 * (N - 1)) if ch.compensation == "filter" else None
     G = np.zeros((N, N))
-    for t, yd in _reference_points(ch, Reference(ch)):
+    for t, yd in progress.bar(_reference_points(ch, Reference(ch)), "noise bands",
+                              unit="point"):
         X = np.zeros(N)
         X[0] = yd[0]
         ok = True
