@@ -5,7 +5,8 @@ that one executable can step both (benchmarks/pair_harness.c).
 The kernels are either fxtgen's own (the printers compared on equal work) or the baseline: the
 same law derived without the step-cost economies of issue 14 (each step's RBF Gaussians by one
 exp per node, pow for S_p and S_q, f_i evaluated whole in every Newton residual, the smooth
-start's blend computed in the first kernel at every step), i.e. what
+start's blend computed in the first kernel at every step, a value two kernels need computed by
+both), i.e. what
 CasADi's code generator gives for the law written plainly in CasADi.
 """
 
@@ -16,6 +17,7 @@ from contextlib import ExitStack
 from unittest import mock
 
 import casadi as ca
+from common import uncut
 
 from fxtgen import jets
 from fxtgen import law as law_module
@@ -42,8 +44,9 @@ def baseline_law(chain):
         stack.enter_context(mock.patch.object(
             jets, "powc", lambda a, r, by_log=False: plain_pow(a, r)))
         stack.enter_context(mock.patch.object(law_module, "hoist", lambda e, var: (e, [])))
+        stack.enter_context(mock.patch.object(law_module, "cut_series", uncut))
         stack.enter_context(mock.patch.object(
-            law_module, "cut_series", lambda make, name: (make(), lambda: None)))
+            law_module, "share", lambda s, a, head, stages, res, out: (stages, res, out)))
         return law_module.derive(chain)
 
 KERNELS_START = "/* ---- kernels:"

@@ -14,6 +14,12 @@ EXAMPLES = ROOT / "examples"
 CFLAGS = ["-std=c99", "-O2"]
 
 
+def uncut(make, name):
+    """``fxtgen.law.cut_series`` without the cut, for the baseline derivations: the series
+    itself (the smooth start's blend computed inline, by the first kernel at every step)."""
+    return make(), lambda: None
+
+
 def _cpu_model() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():

@@ -13,7 +13,8 @@ Newton steps, exact coupling, NN terms, patched powers, ramp) with three changes
 - ``jets.derivative(s)`` becomes ``constant(jtimes(s[0], v, v'))``: only value coefficients are
   ever built, every derivative is a fresh forward-mode product (the implicit-function rule of a
   Newton step still gives a_j' through the same products);
-- no graph cut (``Tape.freeze`` is a no-op: each kernel recomputes what it needs);
+- no graph cut (``Tape.freeze`` is a no-op: each kernel recomputes what it needs; the smooth
+  start's blend inline, not a kernel of its own);
 - no CSE (``ca.Function`` without the ``cse`` option).
 """
 
@@ -23,6 +24,7 @@ import contextlib
 import types
 
 import casadi as ca
+from common import uncut
 
 import fxtgen.jets as J
 import fxtgen.law as L
@@ -48,7 +50,7 @@ class _NoCse(types.ModuleType):
 @contextlib.contextmanager
 def _naive_jets():
     flows: list[tuple[ca.SX, J.Flow | None]] = []
-    orig = (J.derivative, J.Flow, J.time, J.Tape.freeze, L.ca)
+    orig = (J.derivative, J.Flow, J.time, J.Tape.freeze, L.ca, L.cut_series)
 
     class Flow(orig[1]):
         def __init__(self, value, label):
@@ -69,10 +71,11 @@ def _naive_jets():
         return ca.SX(0, 1), ca.SX(0, 1)
 
     J.derivative, J.Flow, J.time, J.Tape.freeze, L.ca = derivative, Flow, time, freeze, _NoCse()
+    L.cut_series = uncut
     try:
         yield
     finally:
-        J.derivative, J.Flow, J.time, J.Tape.freeze, L.ca = orig
+        J.derivative, J.Flow, J.time, J.Tape.freeze, L.ca, L.cut_series = orig
 
 
 def derive_naive(chain: Chain) -> Law:

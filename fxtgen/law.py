@@ -37,6 +37,7 @@ from .expr import hoist
 from .jets import Series
 from .laws import symbolic_terms
 from .problem import Chain, Step
+from .share import Stage, share
 from .symbolic import to_sx
 
 STATUS_OK, STATUS_NONFINITE, STATUS_CONSTRAINT, STATUS_NEWTON = 0, 1, 2, 3
@@ -403,6 +404,12 @@ class ParametricLaw:
             memo.append(_pick(syms, keep))
             values.append(_pick(vals, keep))
         out = ca.substitute([self.out], known, folded)[0]
+        shared, res, out = share(self.s, self.a, head,
+                                 [Stage(o, y, v) for o, y, v in zip(outs, memo, values,
+                                                                    strict=True)],
+                                 list(self.residuals), out)
+        outs, memo, values = ([st.out for st in shared], [st.syms for st in shared],
+                              [st.vals for st in shared])
         m = ca.vertcat(head, *memo)
         offsets = np.cumsum([head.numel()] + [v.numel() for v in values]).tolist()
         opts = {"cse": True}
@@ -410,7 +417,7 @@ class ParametricLaw:
         stages = [ca.Function(f"stage{i}", args, [o, v], opts)
                   for i, o, v in zip(chain.implicit_steps, outs, values, strict=True)]
         residuals = [ca.Function(f"residual{i}", args, [r], opts)
-                     for i, r in zip(chain.implicit_steps, self.residuals, strict=True)]
+                     for i, r in zip(chain.implicit_steps, res, strict=True)]
         output = ca.Function("output", args, [out], opts)
         return Law(chain, stages, residuals, output, self.s.numel(), self.a.numel(), m.numel(),
                    offsets[:-1], self.start, self._blend_kernel)

@@ -17,6 +17,7 @@ import pytest
 from fxtgen import jets as J
 from fxtgen.cli import prepare
 from fxtgen.codegen import Codegen
+from fxtgen.cprint import count_flops
 from fxtgen.expr import Binary, Num, Var, hoist, names, to_text
 from fxtgen.laws import fxt
 from fxtgen.parser import parse_expr
@@ -142,3 +143,56 @@ def test_hoist_splits_off_what_does_not_depend_on_the_variable():
     # a number or a bare name is not worth a memo slot; nothing free: nothing hoisted
     assert hoist(Binary("+", Var("x3"), Num(2.0)), "x3") == (Binary("+", Var("x3"), Num(2.0)), [])
     assert hoist(Binary("*", Var("x1"), Var("x3")), "x3")[1] == []
+
+
+def test_values_shared_across_kernels_bit_identical(monkeypatch):
+    """fxtgen.share: a value a later kernel computes again (sin(x1), cos(x1) of f_2 at alpha_2,
+    the RBF sums, ..) is read from the memo; the law's values are bit-identical to the kernels
+    without sharing, and each sin and cos is evaluated once per step."""
+    from fxtgen import law as law_module
+
+    spec = str(ROOT / "examples" / "paper_example_a.yaml")
+    shared = prepare(spec)[2]
+    monkeypatch.setattr(law_module, "share", lambda s, a, head, st, res, out: (st, res, out))
+    plain = prepare(spec)[2]
+    assert shared.nm > plain.nm
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        X = rng.uniform([-1, -2, -5], [1, 2, 5])
+        theta = rng.uniform(0, 2, 3)
+        t = rng.uniform(0, 4)
+        start = (rng.uniform(0, 1), *rng.uniform(-1, 1, shared.chain.start_order))
+        a = shared.evaluate(t, X, theta, start=start)
+        b = plain.evaluate(t, X, theta, start=start)
+        assert a["status"] == b["status"]
+        if a["complete"]:
+            for key in ("control", "theta_dot", "z", "zeta", "alpha"):
+                assert np.array_equal(a[key], b[key]), key
+    c = Codegen(shared, "double", "paper_example_a.yaml").render()["paper_example_a.c"]
+    kernels = c[:c.index("static void start_offset")]     # the first step's c: sin(t) too
+    # sin(x1), sin(t), cos(t) in stage 1, cos(x1) (first needed by x1'') in stage 2, once each
+    assert len(re.findall(r"\b(sin|cos)\(", kernels)) == 4
+    ops = sum(sum(count_flops(f).values()) for f in [*shared.stages, shared.output])
+    plain_ops = sum(sum(count_flops(f).values()) for f in [*plain.stages, plain.output])
+    assert ops <= plain_ops - 40
+
+
+def test_smooth_start_blend_is_its_own_kernel_and_zero_after_the_start():
+    """The smooth start's offset (1 - R_T(t - t0)) P(t - t0) is computed by its own kernel (the
+    first memo entries), which the C skips from t0 + T on: there the kernel gives exactly 0 in
+    every Taylor coefficient, so the skip changes nothing; before, it is the blend."""
+    law = prepare(str(ROOT / "examples" / "paper_example_a.yaml"))[2]
+    T, K = law.chain.transition, law.chain.start_order
+    assert law.blend is not None and law.nb == law.memo_offsets[0] >= 2
+    start = (0.25, *np.linspace(-0.8, 0.4, K))
+    X, theta = [0.3, -0.2, 0.1], [0.1, 0.2, 0.3]
+    for t in [start[0] + T, start[0] + T + 1e-9, start[0] + T + 7.0]:
+        b = np.asarray(law.blend(law.state_vector(t, X, theta, start=start))).ravel()
+        assert np.all(b == 0.0), t
+    b = np.asarray(law.blend(law.state_vector(start[0], X, theta, start=start))).ravel()
+    assert b[0] == start[1] and np.any(b[1:] != 0.0)      # at t0: the offset itself
+    c = Codegen(law, "double", "paper_example_a.yaml").render()["paper_example_a.c"]
+    assert "blend(s, m);" in c
+    stages = re.findall(r"static void stage\d\(.*?\n\}", c, flags=re.S)
+    t0 = rf"\bs\[{law.ns - 1 - K}\]"                      # t0 is read by the blend only
+    assert len(stages) == 2 and not any(re.search(t0, st) for st in stages)
