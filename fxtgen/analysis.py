@@ -229,6 +229,7 @@ def analyze(spec: Spec) -> Analysis:
         box=dict(spec.box), law=ctl["law"],
         fallback=None if ctl["fallback"] == "hold" else float(ctl["fallback"]),
         u_max=spec.actuator.get("max"), u_rate=spec.actuator.get("rate"),
+        flow=ctl["flow"] if comp == "model" and FAMILIES[ctl["law"]].adaptive else "nominal",
         **_transition(spec, ctl["transition"]))
     chain = with_spec_start(chain)
     if chain.u_max is not None and chain.extended and not abs(chain.u0) <= chain.u_max:

@@ -65,6 +65,9 @@ class StepTerms:
     v: Series        # w_i = alpha_{i-1}' + v_i (alpha_i = v_i under compensation `none`)
     zeta: Series     # reported as zeta_i
     carry: object    # handed to step i+1 as StepInput.prev
+    #: the family's estimate of the model's error in x_i' (added to the flow x_i' = f_i along
+    #: which alpha_i' is taken, `flow: compensated`); None: the nominal flow
+    estimate: Series | None = None
 
 
 # --------------------------------------------------------------------------- the law
@@ -508,23 +511,30 @@ def _pick(v: ca.SX, rows: list[int]) -> ca.SX:
     return ca.vertcat(*[v[k] for k in rows]) if rows else ca.SX(0, 1)
 
 
+def _nominal_flow(chain: Chain, X: ca.SX, fns: list[ca.Function]) -> list[J.Flow]:
+    """x_1..x_N along x_j' = f_j(x_1..x_{j+1}) (j < N; x_N' is never needed): section 3."""
+    xs = [J.Flow(X[j], chain.chain_states[j]) for j in range(chain.N)]
+    for j in range(chain.N - 1):
+        xs[j].rhs = J.interpret(fns[j], xs[:j + 2])[0]
+    return xs
+
+
 def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, start, s, a,
             params: Parameters) -> ParametricLaw:
     N = chain.N
     implicit = chain.implicit_steps
     ts = J.time(t)
-    xs = [J.Flow(X[j], chain.chain_states[j]) for j in range(N)]
     thetas = [J.Flow(theta[j], f"theta{j + 1}") for j in range(N)]
     fns = [_step_function(chain, st) for st in chain.steps]
-    for j in range(N - 1):                      # x_j' = f_j(x_1..x_{j+1}): the nominal flow
-        xs[j].rhs = J.interpret(fns[j], xs[:j + 2])[0]
+    xs = _nominal_flow(chain, X, fns)           # flow: compensated adds the estimates below
     start_kernel = blend = None
     if chain.reference is not None:
         expr = ca.densify(to_sx(chain.reference, {"t": t}))
         yd = J.interpret(ca.Function("yd", [t], [expr]), [ts])[0]
-        if start is not None:
+        if start is not None:   # the start matches x_1's derivatives along the nominal flow
+            x1 = (xs if chain.flow == "nominal" else _nominal_flow(chain, X, fns))[0]
             start_kernel = ca.Function("start", [s], [ca.vertcat(*[
-                xs[0][k] - yd[k] for k in range(chain.start_order)])], {"cse": True})
+                x1[k] - yd[k] for k in range(chain.start_order)])], {"cse": True})
             offset, blend = cut_series(lambda: smooth_start(ts, start, chain.transition),
                                        "blend")
             yd = yd + offset
@@ -551,6 +561,8 @@ def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, start, s, a,
         zc = clip_error(z, step.kb, chain.fallback)     # = z inside the fallback margin
         out_i = terms.step(StepInput(step, zc, xs, yd, thetas[i - 1], gbar, carry))
         zeta, carry = out_i.zeta, out_i.carry
+        if out_i.estimate is not None and i < N:    # flow: compensated (section 3)
+            xs[i - 1].rhs = xs[i - 1].rhs + out_i.estimate
         if chain.compensation == "none":
             alpha = out_i.v
         else:

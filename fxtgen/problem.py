@@ -134,6 +134,8 @@ class Chain:
     transition_offset: tuple[float, ...] = ()  # c_0..c_(K-1) of the spec's initial state (the
     #                                        start `check` judges; the controller captures its own)
     noise: tuple[float, ...] | None = None  # sensors.noise: std of x_1..x_n as measured
+    flow: str = "nominal"                  # alpha' along: nominal | compensated (model plus
+    #                                        the robust terms' estimate of its error)
 
     @property
     def N(self) -> int:

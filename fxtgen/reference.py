@@ -778,6 +778,9 @@ class StepTerms:
     c: float
     nu: float
     carry: object
+    #: the family's estimate of the model's error in x_i' (`flow: compensated`, docs section
+    #: 3), added to x_i' = f_i in the Taylor method; None: the nominal flow
+    estimate: Series | None = None
 
 
 def _finite(*values) -> bool:
@@ -862,16 +865,20 @@ class Reference:
         with np.errstate(all="ignore"):
             return self._yd_series(t, None, start).derivatives()
 
-    def _state_series(self, X: np.ndarray) -> list[Series]:
+    def _state_series(self, X: np.ndarray, estimates: list | None = None) -> list[Series]:
         """x_1..x_N along x_j' = f_j(x_1..x_{j+1}) (Taylor method; x_j gets N - j + 1
-        coefficients under `model`, only its value otherwise)."""
+        coefficients under `model`, only its value otherwise); with ``estimates`` (one Series
+        or None per step, `flow: compensated`) along x_j' = f_j + estimate_j."""
         N = self.N
         xs = [[float(X[j])] for j in range(N)]
         if self.model:
             for k in range(1, N):           # order k
                 for j in range(N - k):      # x_{j+1} (1-based) needs x_{j+2} up to order k-1
                     env = {self.names[m]: Series(xs[m][:k]) for m in range(j + 2)}
-                    xs[j].append(float(_as_series(self._f[j](env), env).co[k - 1]) / k)
+                    rhs = float(_as_series(self._f[j](env), env).co[k - 1])
+                    if estimates is not None and estimates[j] is not None:
+                        rhs = rhs + float(estimates[j].co[k - 1])
+                    xs[j].append(rhs / k)
         return [Series(c) for c in xs]
 
     def _gbar(self, i: int, env: dict[str, Series], alpha_prev: Series, z: Series
@@ -966,15 +973,31 @@ class Reference:
             return self._evaluate(t, X, theta, yd, filt, warm, status, start)
 
     def _evaluate(self, t, X, theta, yd, filt, warm, status, start) -> Evaluation:
-        ch, N, steps = self.chain, self.N, self.chain.steps
+        ch, N = self.chain, self.N
         yds = self._yd_series(t, yd, start)
         step_terms = self.terms.sample(t)
         xs = self._state_series(X)
+        # flow: compensated: x_j' = f_j + estimate_j, and estimate_j depends on the series of
+        # x_1..x_j. Coefficient k of estimate_j needs estimates of a lower index + order, so
+        # each pass of the chain makes one more index + order exact: N - 1 passes (docs
+        # section 3), then the final one.
+        for _ in range(N - 1 if self.model and ch.flow == "compensated" else 0):
+            xs = self._state_series(X, self._steps(yds, step_terms, xs, theta, filt, warm,
+                                                   status)[-1])
+        (status, alphas, zs, zetas, thdots, rs, cs, nus, ws, a_sol, residuals, iters,
+         newton_ok, _) = self._steps(yds, step_terms, xs, theta, filt, warm, status)
+        return self._evaluation(status, alphas, zs, zetas, thdots, rs, cs, nus, ws, a_sol,
+                                residuals, iters, newton_ok, filt)
+
+    def _steps(self, yds: Series, step_terms, xs: list[Series], theta, filt, warm, status):
+        """Steps 1..N along the state series ``xs``: (status, alphas, z, zeta, theta', r, c,
+        nu, w, Newton solutions, residuals, iterations, Newton ok, the steps' estimates)."""
+        ch, steps = self.chain, self.chain.steps
         env = dict(zip(self.names, xs, strict=True))
         features = dict(env, yd=yds)
 
         alphas, zs, zetas, thdots, rs, cs, nus, ws = [], [], [], [], [], [], [], []
-        a_sol, residuals, iters = [], [], []
+        a_sol, residuals, iters, estimates = [], [], [], []
         newton_ok = True
         alpha_prev = yds                                  # alpha_0 = y_d
         carry = None
@@ -986,6 +1009,7 @@ class Reference:
             zc = clipped_error(z, st.kb, ch.fallback)                 # = z inside the margin
             terms = step_terms(StepInput(st, zc, features, float(theta[i]), gbar, carry))
             thdots.append(terms.theta_dot)
+            estimates.append(terms.estimate)
             zeta, carry = terms.zeta, terms.carry
 
             # virtual control alpha_i by the compensation option
@@ -1023,7 +1047,13 @@ class Reference:
             nus.append(terms.nu)
             ws.append(np.nan if w is None else float(w.co[0]))
             alpha_prev = alpha
+        return (status, alphas, zs, zetas, thdots, rs, cs, nus, ws, a_sol, residuals, iters,
+                newton_ok, estimates)
 
+    def _evaluation(self, status, alphas, zs, zetas, thdots, rs, cs, nus, ws, a_sol, residuals,
+                    iters, newton_ok, filt) -> Evaluation:
+        """The Evaluation of the final pass (filter derivatives, finiteness, completeness)."""
+        ch, N = self.chain, self.N
         alpha_values = np.array([float(al.co[0]) for al in alphas])
         filter_dot = np.zeros(len(filt))
         # af_i' = afd_i, afd_i' = omega^2 (alpha_{i-1} - af_i) - 2 damping omega afd_i

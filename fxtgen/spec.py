@@ -141,6 +141,7 @@ _CONTROLLER: dict[str, object] = {
     },
     "fallback": ("fallback", _Num(0.1, lo=0.0, hi=1.0, words=("hold",))),
     "transition": ("transition", _Num("auto", lo=0.0, lo_open=False, words=("auto",))),
+    "flow": ("flow", _Choice("compensated", ("compensated", "nominal"))),
     "quad_nodes": ("quad_nodes", _Num(4, lo=1.0, hi=10.0, lo_open=False, hi_open=False,
                                       integer=True)),
     "blf": {  # the gains of law blf (kept apart from fxt's, so one spec serves both laws)
@@ -153,7 +154,7 @@ CONTROLLER_KEYS = ("law", "p", "q", "k", "kp", "kq", "kb", "kb_floor", "kb_box",
                    "robust", "nonsingular_eps", "nodes", "width", "centres", "mu", "rho_p",
                    "rho_q", "eps", "a", "ramp", "theta0", "input_mode", "sample_time", "u0",
                    "newton_max_iter", "newton_tol", "filter_omega", "filter_damping",
-                   "quad_nodes", "fallback", "blf_k", "transition", "theta_max")
+                   "quad_nodes", "fallback", "blf_k", "transition", "theta_max", "flow")
 #: actuator: section (docs/spec.md): magnitude and rate limits known to the law
 _ACTUATOR = {"max": _pos(None), "rate": _pos(None)}
 _SIMULATION = {"t_final": _pos(20.0), "mode": _Choice("sampled", ("sampled",

@@ -362,11 +362,16 @@ def lyapunov_residual(law, count: int, seed: int) -> float:
         assert ev["status"] == 0
         s = law.state_vector(pt["t"], pt["X"], pt["theta"])
         Xdot = np.asarray(flow(pt["X"], ev["control"]), float).ravel()
+        r = ref.evaluate(pt["t"], pt["X"], pt["theta"], warm=pt["warm"]).r
+        # flow: compensated: x_i' = f_i + r_i / m_i (i < N), and r_i cancels in V'
+        cancelled = [ch.flow == "compensated" and i < N - 1 for i in range(N)]
+        for i, st in enumerate(ch.steps):
+            if cancelled[i]:
+                Xdot[i] += r[i] * (st.kb ** 2 - ev["z"][i] ** 2) / st.kb
         sdot = np.concatenate([[1.0], Xdot, ev["theta_dot"],
                                np.zeros(law.ns - 1 - 2 * N)])  # the smooth start's (t0, c)
         dout = law.split_output(np.asarray(dfun(s, ev["a"], sdot), float).ravel())
         dalpha = dout["alpha"]
-        r = ref.evaluate(pt["t"], pt["X"], pt["theta"], warm=pt["warm"]).r
         yd1 = ref.yd_derivatives(pt["t"])[1]
         Vdot = rhs = scale = 0.0
         for i, st in enumerate(ch.steps):
@@ -376,7 +381,8 @@ def lyapunov_residual(law, count: int, seed: int) -> float:
             # the jacobian route agrees with the chain rule through z: zeta' = m z'
             assert abs(dout["zeta"][i] - dzeta) <= 1e-8 * (1 + abs(dzeta))
             term = zeta * (st.k * zeta + st.kp * S(st, zeta, ch.p, ch.nonsingular_eps, N)
-                           + st.kq * S(st, zeta, ch.q, ch.nonsingular_eps, N) + r[i])
+                           + st.kq * S(st, zeta, ch.q, ch.nonsingular_eps, N)
+                           + (0.0 if cancelled[i] else r[i]))
             Vdot += zeta * dzeta
             rhs -= term
             scale += abs(zeta * dzeta) + abs(term)
@@ -389,6 +395,7 @@ LYAP = {
     "mixed3-patched-wide": ("mixed3", {"nonsingular": {"eps": 0.6}}),
     "nonaffine2-extend": ("nonaffine2", {}),
     "nonaffine2-invert": ("nonaffine2", {"input": "invert", "robust": "young"}),
+    "mixed3-nominal-flow": ("mixed3", {"flow": "nominal"}),
 }
 
 

@@ -79,7 +79,7 @@ def build_chain(f, states, inp, *, mode="affine", reference=None, coupling="exac
                 compensation="model", eps=0.05, ramp=0.0, kb=None, k=1.0, kp=1.0, kq=1.0,
                 mu=2.0, rho=0.01, tanh_eps=0.5, theta0=0.0, width=1.0, nodes=3, robust="tanh",
                 centres=None, p=0.6, q=5.0 / 3.0, newton_max_iter=20, sample_time=1e-3,
-                box=(-2.0, 2.0)) -> Chain:
+                box=(-2.0, 2.0), flow="nominal") -> Chain:
     """A Chain from fxtgen.problem dataclasses, as fxtgen.analysis would resolve it."""
     f = tuple(e.node if isinstance(e, E) else e for e in f)
     n = len(states)
@@ -111,7 +111,7 @@ def build_chain(f, states, inp, *, mode="affine", reference=None, coupling="exac
         reference=None if reference is None else E._n(reference), nominal=f, plant=f,
         initial_state=(0.0,) * n, u0=0.1, sample_time=sample_time, t_final=1.0,
         newton_max_iter=newton_max_iter, newton_tol=1e-12, filter_omega=50.0,
-        filter_damping=0.9, box={s: box for s in states})
+        filter_damping=0.9, box={s: box for s in states}, flow=flow)
 
 
 x1, x2, x3, u, t = V("x1"), V("x2"), V("x3"), V("u"), V("t")
@@ -472,7 +472,8 @@ def lyapunov_check(chain: Chain, f_py, seed: int, n_points: int = 6, small=False
         ev = R.evaluate(tt, X, th)
         assert ev.status == STATUS_OK, ev.status
         yd1 = R.yd_derivatives(tt)[1]
-        # nominal closed loop: x_i' = f_i(x, x_{i+1}), x_N' = f_N(x, control) (or = v)
+        # nominal closed loop: x_i' = f_i(x, x_{i+1}), x_N' = f_N(x, control) (or = v);
+        # flow: compensated adds r_i / m_i to x_i' (i < N), which cancels r_i in V'
         Xdot = f_py(X, ev.control)
         Vdot = 0.0
         rhs = 0.0
@@ -481,19 +482,21 @@ def lyapunov_check(chain: Chain, f_py, seed: int, n_points: int = 6, small=False
             dalpha_prev = yd1 if i == 0 else ev.alpha_derivs[i - 1][1]
             zeta = ev.zeta[i]
             m = st.kb / (st.kb ** 2 - ev.z[i] ** 2)
-            dzeta = m * (Xdot[i] - dalpha_prev)
+            cancelled = chain.flow == "compensated" and i < N - 1
+            dzeta = m * (Xdot[i] + (ev.r[i] / m if cancelled else 0.0) - dalpha_prev)
             Vdot += zeta * dzeta
             term = zeta * (st.k * zeta + st.kp * S_np(R, st, zeta, chain.p)
-                           + st.kq * S_np(R, st, zeta, chain.q) + ev.r[i])
+                           + st.kq * S_np(R, st, zeta, chain.q) + (0.0 if cancelled else ev.r[i]))
             rhs -= term
             scale += abs(zeta * dzeta) + abs(term)
         worst = max(worst, abs(Vdot - rhs) / scale)
     return worst
 
 
-@pytest.mark.parametrize("small", [False, True])
-def test_lyapunov_identity_exact_coupling_invert(small):
-    chain = nonlin_chain()
+@pytest.mark.parametrize("small,flow", [(False, "nominal"), (True, "nominal"),
+                                        (False, "compensated")])
+def test_lyapunov_identity_exact_coupling_invert(small, flow):
+    chain = nonlin_chain(flow=flow)
     assert chain.implicit_steps == (1, 3)
     assert chain.N == 3 and [s.affine for s in chain.steps] == [False, True, False]
     worst = lyapunov_check(chain, f_nonlin_py, seed=2 + small, small=small)

@@ -47,7 +47,9 @@ FAMILIES: dict[str, Family] = {
                             "kq": _NOT_FIXED_TIME, "nonsingular": _NOT_FIXED_TIME,
                             "coupling": "its coupling is fixed: c_i = gbar_{i-1} d_{i-1} "
                                         "(kb_i^2 - z_i^2), the exact cancellation",
-                            "robust": _NO_NN, "nn": _NO_NN, "adaptation": _NO_NN}),
+                            "robust": _NO_NN, "nn": _NO_NN, "adaptation": _NO_NN,
+                            "flow": "the law has no robust terms to estimate the model error "
+                                    "with"}),
 }
 
 

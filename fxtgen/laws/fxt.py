@@ -228,4 +228,7 @@ class Terms:
             dead_zone(z, step.dead_zone) * phi - step.rho_p * spow(th, ch.p, eps_s, n_patch)
             - step.rho_q * spow(th, ch.q, eps_s, n_patch))
         th.rhs = project(tau, th, step.theta_max)
-        return StepTerms(nu * m_inv, zeta, (zeta, m_inv))
+        # flow: compensated: r_i / m_i is what the robust term cancels, the estimate of the
+        # model's error in x_i' (section 3)
+        estimate = r * m_inv if ch.flow == "compensated" and i < N else None
+        return StepTerms(nu * m_inv, zeta, (zeta, m_inv), estimate)

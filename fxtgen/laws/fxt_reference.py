@@ -157,8 +157,11 @@ class Terms:
 
         e = st.patch_eps if st.patch_eps is not None else self._width(st)  # patch of zeta_i
         nu = -st.k * zeta - st.kp * self._S(zeta, ch.p, e) - st.kq * self._S(zeta, ch.q, e) - c - r
+        # flow: compensated: r_i / m_i, what the robust term cancels, estimates the model's
+        # error in x_i' (docs section 3); step N is never differentiated
+        estimate = r / m if ch.flow == "compensated" and st.index < self.N else None
         return StepTerms(nu / m, zeta, theta_dot, float(r.co[0]), float(c.co[0]),
-                         float(nu.co[0]), (zeta, m))
+                         float(nu.co[0]), (zeta, m), estimate)
 
     # RBF -----------------------------------------------------------------------------------------
     @staticmethod
