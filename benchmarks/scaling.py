@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import statistics
 import subprocess
@@ -80,16 +81,17 @@ int main(void) {{
 """
 
 
-def fxtgen_build(spec: Path, out: Path) -> tuple[float, float]:
-    """(wall s, CPU s of the process and its children) of `fxtgen build SPEC -o OUT`, as a user
-    runs it (check, kb: auto, derive, render, compile)."""
+def fxtgen_build(spec: Path, out: Path) -> tuple[float, float, float]:
+    """(wall s, CPU s of the process and its children, 1-minute load average before it) of
+    `fxtgen build SPEC -o OUT`, as a user runs it (check, kb: auto, derive, render, compile)."""
+    load = os.getloadavg()[0]
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     subprocess.run([sys.executable, "-m", "fxtgen.cli", "--quiet", "build", str(spec), "-o",
                     str(out)], check=True, capture_output=True)
     wall = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime), load
 
 
 def measure(order: int, reps: int, engine: str = "fxtgen", compile_limit: float = 120.0) -> dict:
@@ -110,7 +112,8 @@ def measure(order: int, reps: int, engine: str = "fxtgen", compile_limit: float 
     row = {"N": order, "engine": engine, "derive_s": t_derive, "render_s": t_render,
            "instructions": instructions, "c_lines": files[f"{chain.name}.c"].count("\n"),
            "implicit": len(chain.implicit_steps), "compile_s": None, "ns_per_step": None,
-           "build_s": None, "build_cpu_s": None, "steps_ok": None, "steps": None}
+           "build_s": None, "build_cpu_s": None, "load": None, "steps_ok": None,
+           "steps": None}
     name = chain.name
     with tempfile.TemporaryDirectory() as tmp:
         if engine == "naive":       # no `fxtgen build` for it: derive + render + gcc -O2 -c
@@ -128,7 +131,8 @@ def measure(order: int, reps: int, engine: str = "fxtgen", compile_limit: float 
         else:
             spec = Path(tmp) / f"{name}.yaml"
             spec.write_text(yaml.safe_dump(synthetic_spec(order)))
-            row["build_s"], row["build_cpu_s"] = fxtgen_build(spec, Path(tmp) / "out")
+            row["build_s"], row["build_cpu_s"], row["load"] = fxtgen_build(spec,
+                                                                            Path(tmp) / "out")
             d = Path(tmp) / "out" / name
             link = [f"-L{d}", f"-Wl,-rpath,{d}", f"-l{name}"]
         (d / "bench.c").write_text(HARNESS.format(name=name, NAME=name.upper(), nx=order,
@@ -246,7 +250,8 @@ def report(ours: list[dict], naive: list[dict], naive_stop: str | None,
     for r in ours:
         nv = naive_by.get(r["N"])
         rows.append([r["N"], r["implicit"], _fmt(r["derive_s"], ".3f"), _fmt(r["build_s"], ".2f"),
-                     _fmt(r["build_cpu_s"], ".2f"), r["instructions"], r["c_lines"],
+                     _fmt(r["build_cpu_s"], ".2f"), _fmt(r.get("load"), ".1f"),
+                     r["instructions"], r["c_lines"],
                      _fmt(r["ns_per_step"], ".0f"), _ok(r),
                      _fmt(nv["derive_s"], ".3f") if nv else "-",
                      _fmt(nv["build_s"], ".2f") if nv else "-",
@@ -254,7 +259,8 @@ def report(ours: list[dict], naive: list[dict], naive_stop: str | None,
                      _fmt(nv["ns_per_step"], ".0f") if nv else "-",
                      f"{nv['instructions'] / r['instructions']:.1f}x" if nv else "-"])
     lines += table(["N", "Newton steps", "derive (s)", "fxtgen build wall (s)",
-                    "fxtgen build CPU (s)", "instructions", "C lines", "ns/step", "steps ok",
+                    "fxtgen build CPU (s)", "load (1 min, 2 cores)", "instructions", "C lines",
+                    "ns/step", "steps ok",
                     "naive derive (s)", "naive build (s)", "naive instructions",
                     "naive ns/step", "naive / fxtgen instr."], rows)
     lines.append("")
@@ -274,7 +280,8 @@ def target_lines(ours: list[dict]) -> list[str]:
         if n in by and isinstance(by[n]["build_s"], float):
             r = by[n]
             out.append(f"- whole `fxtgen build` of the N = {n} chain under {target:.0f} s: "
-                       f"{r['build_s']:.1f} s wall, {r['build_cpu_s']:.1f} s CPU -> "
+                       f"{r['build_s']:.1f} s wall, {r['build_cpu_s']:.1f} s CPU (load average "
+                       f"{_fmt(r.get('load'), '.1f')} on 2 cores) -> "
                        f"{'met' if r['build_s'] < target else 'MISSED'} (wall), "
                        f"{'met' if r['build_cpu_s'] < target else 'MISSED'} (CPU)")
     f = fits(ours)["power"]["slope"] if len(ours) >= 3 else None

@@ -222,11 +222,12 @@ class Codegen:
 #: over the machine's cores (gcc): gcc's time at -O2 grows faster than the code (N = 12 chain,
 #: 166k lines: -O2 66-78 s, -O1 in kernel parts 36 s, +4 % instructions per step).
 LARGE_C_LINES = 20_000
-#: ... and with fewer alias queries per memory access in GCC's value numbering (default 1000):
-#: the kernels' work arrays are reached through pointers, and FRE walked them for 20-30 % of
-#: gcc's time. Measured on the N = 8 / N = 12 chains (gcc 12, -O1): compile CPU 6.3 -> 4.0 s /
-#: 21.6 -> 17.2 s, instructions per step 80.5k -> 74.9k / 289k -> 271k, the same u bit for bit.
-LARGE_C_TUNING = ("--param", "sccvn-max-alias-queries-per-access=30")
+#: ... and with GCC's value numbering limited to 30 alias queries per memory access (default
+#: 1000) and no points-to analysis: the kernels' work arrays are reached through pointers that
+#: PTA cannot tell apart anyway, and FRE walked them for 20-30 % of gcc's time. Measured (gcc 12,
+#: -O1, one process): N = 8 chain compile CPU 6.3 -> 4.2 s, N = 12 18.8 -> 13.8 s; instructions
+#: per step -5 % (N = 12: 283k -> 268k); u bit for bit the same.
+LARGE_C_TUNING = ("--param", "sccvn-max-alias-queries-per-access=30", "-fno-tree-pta")
 
 
 def compile_plan(lines: int) -> tuple[str, int, tuple[str, ...]]:
