@@ -2333,6 +2333,53 @@ static void start_offset(const nonaffine_benchmark_real *s, nonaffine_benchmark_
  * non-finite last_u (a corrupted or never initialised state), so that *u is always finite. */
 static const nonaffine_benchmark_real safe_u = 0.0;
 
+/* 1 when every entry of s[] (out[]) is finite, else 0: 0 * v[k] is (+-)0 for a finite v[k]
+ * and NaN for an infinite or NaN one, so the sum is 0 exactly when every entry is finite (one
+ * test for the whole vector instead of a branch per entry). */
+static int finite_s(const nonaffine_benchmark_real s[11])
+{
+    nonaffine_benchmark_real sum = 0.0 * s[0];
+    int ok = 1;
+
+    sum += 0.0 * s[1];
+    sum += 0.0 * s[2];
+    sum += 0.0 * s[3];
+    sum += 0.0 * s[4];
+    sum += 0.0 * s[5];
+    sum += 0.0 * s[6];
+    sum += 0.0 * s[7];
+    sum += 0.0 * s[8];
+    sum += 0.0 * s[9];
+    sum += 0.0 * s[10];
+    if (!(sum == 0.0)) {
+        ok = 0;
+    }
+    return ok;
+}
+
+static int finite_out(const nonaffine_benchmark_real out[13])
+{
+    nonaffine_benchmark_real sum = 0.0 * out[0];
+    int ok = 1;
+
+    sum += 0.0 * out[1];
+    sum += 0.0 * out[2];
+    sum += 0.0 * out[3];
+    sum += 0.0 * out[4];
+    sum += 0.0 * out[5];
+    sum += 0.0 * out[6];
+    sum += 0.0 * out[7];
+    sum += 0.0 * out[8];
+    sum += 0.0 * out[9];
+    sum += 0.0 * out[10];
+    sum += 0.0 * out[11];
+    sum += 0.0 * out[12];
+    if (!(sum == 0.0)) {
+        ok = 0;
+    }
+    return ok;
+}
+
 /* 1 when |z_k| < kb_k (eq. 5) for k < count, else 0 (also for a NaN z_k). */
 static int inside(const nonaffine_benchmark_real *z, int count)
 {
@@ -2456,14 +2503,11 @@ static int solve(const nonaffine_benchmark_real *s, nonaffine_benchmark_real *a,
 static int evaluate_law(const nonaffine_benchmark_real *s, nonaffine_benchmark_real *a, nonaffine_benchmark_real *out, nonaffine_benchmark_real *residual,
                         int *complete)
 {
-    int k;
     int outside = 0;
     int status = NONAFFINE_BENCHMARK_OK;
 
-    for (k = 0; k < NONAFFINE_BENCHMARK_NS; ++k) {
-        if (!isfinite(s[k])) {
-            status = NONAFFINE_BENCHMARK_NONFINITE;
-        }
+    if (finite_s(s) == 0) {
+        status = NONAFFINE_BENCHMARK_NONFINITE;
     }
     *complete = 0;
     if (status == NONAFFINE_BENCHMARK_OK) {
@@ -2474,6 +2518,8 @@ static int evaluate_law(const nonaffine_benchmark_real *s, nonaffine_benchmark_r
         if (((s[0] - s[S_START]) * 0.5) < 1.0) {
             blend(s, m);
         } else {
+            int k;
+
             for (k = 0; k < 4; ++k) {
                 m[k] = 0.0;
             }
@@ -2492,12 +2538,10 @@ static int evaluate_law(const nonaffine_benchmark_real *s, nonaffine_benchmark_r
         if (inside(&out[O_Z], NONAFFINE_BENCHMARK_N) == 0) {
             status = NONAFFINE_BENCHMARK_CONSTRAINT;
         }
-        for (k = 0; k < NONAFFINE_BENCHMARK_NOUT; ++k) {
-            if (!isfinite(out[k])) {
-                *complete = 0;
-                if (status == NONAFFINE_BENCHMARK_OK) {
-                    status = NONAFFINE_BENCHMARK_NONFINITE;
-                }
+        if (finite_out(out) == 0) {
+            *complete = 0;
+            if (status == NONAFFINE_BENCHMARK_OK) {
+                status = NONAFFINE_BENCHMARK_NONFINITE;
             }
         }
     }

@@ -2537,6 +2537,53 @@ static void start_offset(const paper_example_a_real *s, paper_example_a_real *c)
  * non-finite last_u (a corrupted or never initialised state), so that *u is always finite. */
 static const paper_example_a_real safe_u = 0.0;
 
+/* 1 when every entry of s[] (out[]) is finite, else 0: 0 * v[k] is (+-)0 for a finite v[k]
+ * and NaN for an infinite or NaN one, so the sum is 0 exactly when every entry is finite (one
+ * test for the whole vector instead of a branch per entry). */
+static int finite_s(const paper_example_a_real s[11])
+{
+    paper_example_a_real sum = 0.0 * s[0];
+    int ok = 1;
+
+    sum += 0.0 * s[1];
+    sum += 0.0 * s[2];
+    sum += 0.0 * s[3];
+    sum += 0.0 * s[4];
+    sum += 0.0 * s[5];
+    sum += 0.0 * s[6];
+    sum += 0.0 * s[7];
+    sum += 0.0 * s[8];
+    sum += 0.0 * s[9];
+    sum += 0.0 * s[10];
+    if (!(sum == 0.0)) {
+        ok = 0;
+    }
+    return ok;
+}
+
+static int finite_out(const paper_example_a_real out[13])
+{
+    paper_example_a_real sum = 0.0 * out[0];
+    int ok = 1;
+
+    sum += 0.0 * out[1];
+    sum += 0.0 * out[2];
+    sum += 0.0 * out[3];
+    sum += 0.0 * out[4];
+    sum += 0.0 * out[5];
+    sum += 0.0 * out[6];
+    sum += 0.0 * out[7];
+    sum += 0.0 * out[8];
+    sum += 0.0 * out[9];
+    sum += 0.0 * out[10];
+    sum += 0.0 * out[11];
+    sum += 0.0 * out[12];
+    if (!(sum == 0.0)) {
+        ok = 0;
+    }
+    return ok;
+}
+
 /* 1 when |z_k| < kb_k (eq. 5) for k < count, else 0 (also for a NaN z_k). */
 static int inside(const paper_example_a_real *z, int count)
 {
@@ -2660,14 +2707,11 @@ static int solve(const paper_example_a_real *s, paper_example_a_real *a, paper_e
 static int evaluate_law(const paper_example_a_real *s, paper_example_a_real *a, paper_example_a_real *out, paper_example_a_real *residual,
                         int *complete)
 {
-    int k;
     int outside = 0;
     int status = PAPER_EXAMPLE_A_OK;
 
-    for (k = 0; k < PAPER_EXAMPLE_A_NS; ++k) {
-        if (!isfinite(s[k])) {
-            status = PAPER_EXAMPLE_A_NONFINITE;
-        }
+    if (finite_s(s) == 0) {
+        status = PAPER_EXAMPLE_A_NONFINITE;
     }
     *complete = 0;
     if (status == PAPER_EXAMPLE_A_OK) {
@@ -2678,6 +2722,8 @@ static int evaluate_law(const paper_example_a_real *s, paper_example_a_real *a, 
         if (((s[0] - s[S_START]) * 0.5) < 1.0) {
             blend(s, m);
         } else {
+            int k;
+
             for (k = 0; k < 4; ++k) {
                 m[k] = 0.0;
             }
@@ -2696,12 +2742,10 @@ static int evaluate_law(const paper_example_a_real *s, paper_example_a_real *a, 
         if (inside(&out[O_Z], PAPER_EXAMPLE_A_N) == 0) {
             status = PAPER_EXAMPLE_A_CONSTRAINT;
         }
-        for (k = 0; k < PAPER_EXAMPLE_A_NOUT; ++k) {
-            if (!isfinite(out[k])) {
-                *complete = 0;
-                if (status == PAPER_EXAMPLE_A_OK) {
-                    status = PAPER_EXAMPLE_A_NONFINITE;
-                }
+        if (finite_out(out) == 0) {
+            *complete = 0;
+            if (status == PAPER_EXAMPLE_A_OK) {
+                status = PAPER_EXAMPLE_A_NONFINITE;
             }
         }
     }

@@ -206,6 +206,46 @@ static void start_offset(const robot_link_blf_real *s, robot_link_blf_real *c)
  * non-finite last_u (a corrupted or never initialised state), so that *u is always finite. */
 static const robot_link_blf_real safe_u = 0.0;
 
+/* 1 when every entry of s[] (out[]) is finite, else 0: 0 * v[k] is (+-)0 for a finite v[k]
+ * and NaN for an infinite or NaN one, so the sum is 0 exactly when every entry is finite (one
+ * test for the whole vector instead of a branch per entry). */
+static int finite_s(const robot_link_blf_real s[8])
+{
+    robot_link_blf_real sum = 0.0 * s[0];
+    int ok = 1;
+
+    sum += 0.0 * s[1];
+    sum += 0.0 * s[2];
+    sum += 0.0 * s[3];
+    sum += 0.0 * s[4];
+    sum += 0.0 * s[5];
+    sum += 0.0 * s[6];
+    sum += 0.0 * s[7];
+    if (!(sum == 0.0)) {
+        ok = 0;
+    }
+    return ok;
+}
+
+static int finite_out(const robot_link_blf_real out[9])
+{
+    robot_link_blf_real sum = 0.0 * out[0];
+    int ok = 1;
+
+    sum += 0.0 * out[1];
+    sum += 0.0 * out[2];
+    sum += 0.0 * out[3];
+    sum += 0.0 * out[4];
+    sum += 0.0 * out[5];
+    sum += 0.0 * out[6];
+    sum += 0.0 * out[7];
+    sum += 0.0 * out[8];
+    if (!(sum == 0.0)) {
+        ok = 0;
+    }
+    return ok;
+}
+
 /* 1 when |z_k| < kb_k (eq. 5) for k < count, else 0 (also for a NaN z_k). */
 static int inside(const robot_link_blf_real *z, int count)
 {
@@ -239,14 +279,11 @@ static int solve(const robot_link_blf_real *s, robot_link_blf_real *a, robot_lin
 static int evaluate_law(const robot_link_blf_real *s, robot_link_blf_real *a, robot_link_blf_real *out, robot_link_blf_real *residual,
                         int *complete)
 {
-    int k;
     int outside = 0;
     int status = ROBOT_LINK_BLF_OK;
 
-    for (k = 0; k < ROBOT_LINK_BLF_NS; ++k) {
-        if (!isfinite(s[k])) {
-            status = ROBOT_LINK_BLF_NONFINITE;
-        }
+    if (finite_s(s) == 0) {
+        status = ROBOT_LINK_BLF_NONFINITE;
     }
     *complete = 0;
     if (status == ROBOT_LINK_BLF_OK) {
@@ -257,6 +294,8 @@ static int evaluate_law(const robot_link_blf_real *s, robot_link_blf_real *a, ro
         if (((s[0] - s[S_START]) * 0.5) < 1.0) {
             blend(s, m);
         } else {
+            int k;
+
             for (k = 0; k < 3; ++k) {
                 m[k] = 0.0;
             }
@@ -275,12 +314,10 @@ static int evaluate_law(const robot_link_blf_real *s, robot_link_blf_real *a, ro
         if (inside(&out[O_Z], ROBOT_LINK_BLF_N) == 0) {
             status = ROBOT_LINK_BLF_CONSTRAINT;
         }
-        for (k = 0; k < ROBOT_LINK_BLF_NOUT; ++k) {
-            if (!isfinite(out[k])) {
-                *complete = 0;
-                if (status == ROBOT_LINK_BLF_OK) {
-                    status = ROBOT_LINK_BLF_NONFINITE;
-                }
+        if (finite_out(out) == 0) {
+            *complete = 0;
+            if (status == ROBOT_LINK_BLF_OK) {
+                status = ROBOT_LINK_BLF_NONFINITE;
             }
         }
     }
