@@ -34,3 +34,9 @@ controller:
   input: auto
   sample_time: 0.001
 simulation: {t_final: 20}
+# The default battery, with the saturation rows at issue 9's level: the C rebuilt with
+# actuator.max = 50 / 15 declared (and the applied u clipped there). The other rows have no limit.
+robustness:
+  cases: [nominal, "true", noise1e-3, noise1e-2, h5, h10, h20,
+          {name: sat-hi, saturation: 50}, {name: sat-lo, saturation: 15},
+          params+50, params-50, disturbance, x0-sweep]

@@ -424,15 +424,16 @@ def _resolve_kb(spec: Spec, chain: Chain, rule: KbRule
     steps = list(chain.steps)
     # z_i(0) sized by the blend of the value only (c_1.. = 0): the derivative-matched start
     # has z_i(0) = 0, the mismatch of the derivatives is the scale kb must leave room for
-    value_start = (None if chain.start_order == 0 else
-                   (0.0, chain.transition_offset[0], *[0.0] * (chain.start_order - 1)))
+    K = chain.start_order
+    value_start = (None if K == 0 else (0.0, chain.transition_offset[0], *[0.0] * (K - 1),
+                                        *[1.0 / chain.transition] * (K > 1)))
     for i, st in enumerate(progress.bar(steps, "kb: auto", unit="step")):
         if math.isnan(st.kb):
             trial = [replace(s, kb=1e6 if math.isnan(s.kb) else s.kb) for s in steps]
             z = initial_errors(parametric.evaluator(replace(chain, steps=tuple(trial))), i + 1,
                                value_start)
             steps[i] = replace(st, kb=rule.kb(chain, i, float(z[i])))
-    chain = replace(chain, steps=tuple(steps))
+    chain = with_spec_start(replace(chain, steps=tuple(steps)))   # its rates read kb_1
     z0 = initial_errors(parametric.evaluator(chain))
     _check_start(spec, chain, z0)
     return chain, z0, parametric

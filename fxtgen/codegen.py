@@ -87,9 +87,9 @@ class Codegen:
                      else f"theta_i: unused by law {ch.law} (theta' = 0, one layout for all laws)")
         out = [Field("theta", real, ch.N, True, theta_doc)]
         if self.law.start is not None:
-            out.append(Field("start", real, 1 + ch.start_order, True,
-                             "smooth start (t0, c_k = (x_1 - y_d)^(k)(t0) / k!), captured by "
-                             "the first step after init"))
+            out.append(Field("start", real, ch.start_size, True,
+                             "smooth start (t0, c_k = (x_1 - y_d)^(k)(t0) / k!, rates r_k of "
+                             "the terms k >= 1), captured by the first step after init"))
         if ch.extended:
             out.append(Field("u", real, 1, False, "the input, a controller state under extend"))
         if self.law.na:
@@ -141,7 +141,7 @@ class Codegen:
             "extended": ch.extended, "filter": ch.compensation == "filter",
             "fallback": ch.fallback is not None,
             "transition": None if law.start is None else lit(ch.transition),
-            "s_start": law.ns - 1 - ch.start_order, "nstart": 1 + ch.start_order,
+            "s_start": law.ns - ch.start_size, "nstart": ch.start_size,
             "NB": law.nb,
             "blend_rate": None if law.blend is None else lit(1.0 / ch.transition),
             "limited": ch.u_max is not None or ch.u_rate is not None,

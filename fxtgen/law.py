@@ -36,7 +36,15 @@ from . import progress
 from .expr import hoist
 from .jets import Series
 from .laws import symbolic_terms
-from .problem import Chain, Step
+from .problem import (
+    START_BISECTIONS,
+    START_FLOOR,
+    START_MAX_RATE,
+    START_SHARE,
+    Chain,
+    Step,
+    fade_peak,
+)
 from .share import Stage, share
 from .symbolic import to_sx
 
@@ -198,7 +206,7 @@ class Law:
             return None
         s = self.state_vector(t, X, np.zeros(self.N), None,
                               np.zeros(2 * (self.N - 1)) if self.chain.compensation == "filter"
-                              else None, np.zeros(1 + self.chain.start_order))
+                              else None, np.zeros(self.chain.start_size))
         return np.concatenate([[t], numeric(self.start)(s)[0]])
 
     def evaluate(self, t: float, X, theta, *, yd=None, filt=None, warm=None, start=None
@@ -252,7 +260,7 @@ def derive_parametric(chain: Chain) -> ParametricLaw:
     parts = [t, X, theta]
     yd_in = ca.SX.sym("yd", N + 1) if chain.reference is None else None
     filt = ca.SX.sym("filt", 2 * (N - 1)) if chain.compensation == "filter" else None
-    start = ca.SX.sym("start", 1 + chain.start_order) if chain.transition > 0.0 else None
+    start = ca.SX.sym("start", chain.start_size) if chain.transition > 0.0 else None
     parts += [p for p in (yd_in, filt, start) if p is not None]
     s = ca.vertcat(*parts)
     a = ca.SX.sym("a", len(chain.implicit_steps))
@@ -378,7 +386,7 @@ class ParametricLaw:
     stage_out: list[ca.SX]      # per implicit step: [w_i, z_1..z_i]
     residuals: list[ca.SX]      # per implicit step: [f_i, df_i/da_i]
     out: ca.SX                  # the output kernel's vector
-    start: ca.Function | None   # smooth start: s -> c_0..c_(K-1) (no kb in it)
+    start: ca.SX | None         # smooth start: c_0..c_(K-1), r_1..r_(K-1) at s (r reads kb_1)
     blend: tuple[ca.SX, ca.SX] | None = None  # smooth start: (memo symbols, their values in s)
 
     def _parameter_values(self, chain: Chain) -> np.ndarray:
@@ -422,8 +430,11 @@ class ParametricLaw:
         residuals = [ca.Function(f"residual{i}", args, [r], opts)
                      for i, r in zip(chain.implicit_steps, res, strict=True)]
         output = ca.Function("output", args, [out], opts)
+        start = None if self.start is None else ca.Function(
+            "start", [self.s], [ca.substitute([self.start], known[:1], folded[:1])[0]],
+            {"cse": True})
         return Law(chain, stages, residuals, output, self.s.numel(), self.a.numel(), m.numel(),
-                   offsets[:-1], self.start, self._blend_kernel)
+                   offsets[:-1], start, self._blend_kernel)
 
     @cached_property
     def _blend_kernel(self) -> ca.Function | None:
@@ -439,9 +450,10 @@ class ParametricLaw:
         nb = self._head.numel()
         nm = nb + sum(m.numel() for m in self.memo)
         offsets = np.cumsum([nb] + [m.numel() for m in self.memo]).tolist()
+        start = None if self.start is None else _At(fns["start"], p)
         return Law(chain, [_At(f, p) for f in fns["stages"]],
                    [_At(f, p) for f in fns["residuals"]], _At(fns["output"], p),
-                   self.s.numel(), self.a.numel(), nm, offsets[:-1], self.start,
+                   self.s.numel(), self.a.numel(), nm, offsets[:-1], start,
                    self._blend_kernel)
 
     @cached_property
@@ -451,17 +463,20 @@ class ParametricLaw:
         return {"stages": [ca.Function("stage", args, [o, v])
                            for o, v in zip(self.stage_out, self.values, strict=True)],
                 "residuals": [ca.Function("residual", args, [r]) for r in self.residuals],
-                "output": ca.Function("output", args, [self.out])}
+                "output": ca.Function("output", args, [self.out]),
+                **({} if self.start is None else {"start": ca.Function(
+                    "start", [self.s, self.params.vector()], [self.start])})}
 
 
 class _At:
-    """A parametric kernel at fixed parameter values, called like a Law kernel: f(s, a, m)."""
+    """A parametric kernel at fixed parameter values, called like a Law kernel: f(s, a, m)
+    (the start kernel: f(s))."""
 
     def __init__(self, f: ca.Function, p: np.ndarray):
         self.f, self.p = f, p
 
-    def __call__(self, s, a, m):
-        return numeric(self.f)(s, a, m, self.p)
+    def __call__(self, *args):
+        return numeric(self.f)(*args, self.p)
 
 
 class _Buffers:
@@ -533,8 +548,8 @@ def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, start, s, a,
         yd = J.interpret(ca.Function("yd", [t], [expr]), [ts])[0]
         if start is not None:   # the start matches x_1's derivatives along the nominal flow
             x1 = (xs if chain.flow == "nominal" else _nominal_flow(chain, X, fns))[0]
-            start_kernel = ca.Function("start", [s], [ca.vertcat(*[
-                x1[k] - yd[k] for k in range(chain.start_order)])], {"cse": True})
+            start_kernel = start_offsets([x1[k] - yd[k] for k in range(chain.start_order)],
+                                         chain.steps[0].kb, chain.transition)
             offset, blend = cut_series(lambda: smooth_start(ts, start, chain.transition),
                                        "blend")
             yd = yd + offset
@@ -644,21 +659,47 @@ def _used_memo(outputs: list[ca.SX], segments: list[tuple[ca.SX, ca.SX]]) -> np.
     return used
 
 
+def start_offsets(c: list[ca.SX], kb: float, duration: float) -> ca.SX:
+    """What the first step captures besides t0: c_0..c_(K-1) and, for K > 1, the rate r = 1 / T_d
+    of the terms k >= 1 (docs/control-law.md section 2): T_d the largest in [T / START_MAX_RATE,
+    T] with sum_k m_k |c_k| T_d^k <= A, m_k = fade_peak(k), A = START_SHARE (kb_1 - |c_0|) (at
+    least START_FLOOR kb_1), by START_BISECTIONS bisections of log T_d."""
+    K = len(c)
+    if K == 1:
+        return ca.vertcat(*c)
+    room = ca.fmax(kb - ca.fabs(c[0]), START_FLOOR * kb) * START_SHARE
+
+    def excess(span):        # sum_k m_k |c_k| span^k - A, increasing in span
+        total = fade_peak(K - 1) * ca.fabs(c[K - 1])
+        for k in range(K - 2, 0, -1):
+            total = total * span + fade_peak(k) * ca.fabs(c[k])
+        return total * span - room
+
+    lo, hi = math.log(duration / START_MAX_RATE), math.log(duration)
+    for _ in range(START_BISECTIONS):
+        mid = 0.5 * (lo + hi)
+        fits = excess(ca.exp(mid)) <= 0.0
+        lo, hi = ca.if_else(fits, mid, lo), ca.if_else(fits, hi, mid)
+    span = ca.if_else(excess(duration) <= 0.0, duration, ca.exp(lo))
+    return ca.vertcat(*c, 1.0 / span)
+
+
 def smooth_start(ts: Series, start: ca.SX, duration: float) -> Series:
-    """The smooth start's offset y_r - y_d = (1 - R((t - t0) / T)) P(t - t0), P(tau) =
-    sum_k c_k tau^k the Taylor polynomial of x_1 - y_d at t0, start = (t0, c_0..c_(K-1))
-    (docs/control-law.md section 2): every derivative of R vanishes at 0, so y_r matches x_1
-    and its first K - 1 derivatives at t0; y_r = y_d from t0 + T on."""
-    from .laws.fxt import ramp
+    """The smooth start's offset y_r - y_d = (1 - R((t - t0) / T)) c_0 + (1 - R(r (t - t0)))
+    sum_k>=1 c_k (t - t0)^k, start = (t0, c_0..c_(K-1)[, r]) (docs/control-law.md section 2):
+    every derivative of R vanishes at 0, so y_r matches x_1 and its first K - 1 derivatives at
+    t0; y_r = y_d from t0 + T on (r >= 1 / T)."""
+    from .laws.fxt import ramp, rise
 
     tau = ts - J.constant(start[0])
-    blend = 1.0 - ramp(tau, duration)
-    if start.numel() == 2:      # value only: P = c_0
-        return blend * start[1]
-    poly: Series = J.constant(start[start.numel() - 1])
-    for k in range(start.numel() - 2, 0, -1):
+    offset = (1.0 - ramp(tau, duration)) * start[1]
+    K = start.numel() - 2
+    if K <= 0:
+        return offset
+    poly: Series = J.constant(start[K])
+    for k in range(K - 1, 1, -1):          # start[k] = c_(k-1)
         poly = poly * tau + start[k]
-    return blend * poly
+    return offset + (1.0 - rise(tau * start[K + 1])) * (poly * tau)
 
 
 def clip_error(z: Series, kb: float, delta: float | None) -> Series:

@@ -10,6 +10,8 @@ docs/control-law.md.
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
@@ -95,6 +97,27 @@ class Step:
     patch_eps: float | None = None  # S_p, S_q of zeta_i patched at this width (None: the chain's)
 
 
+#: The smooth start's terms k >= 1, c_k (t - t0)^k, fade out together over T_d = 1 / r <= T
+#: (docs/control-law.md section 2): the largest T_d in [T / START_MAX_RATE, T] (START_BISECTIONS
+#: bisections of log T_d) with sum_k fade_peak(k) |c_k| T_d^k <= START_SHARE (kb_1 - |c_0|), the
+#: room left by the offset c_0 (at least START_FLOOR kb_1), so that y_r stays within kb_1 of y_d.
+START_SHARE = 0.5
+START_FLOOR = 0.05
+START_MAX_RATE = 20.0
+START_BISECTIONS = 20
+
+
+@functools.cache
+def fade_peak(k: int) -> float:
+    """max over [0, 1] of tau^k (1 - R(tau)), R the ramp's rise (docs/control-law.md section 2;
+    0.279 for k = 1, 1/8 for k = 2): term k of the smooth start is at most |c_k| T_k^k fade_peak(k).
+    On a grid of 4001 points (the maximum is smooth: relative error below 1e-6)."""
+    def value(tau: float) -> float:
+        e0, e1 = math.exp(-1.0 / tau), math.exp(-1.0 / (1.0 - tau))
+        return tau ** k * e1 / (e0 + e1)
+    return max(value(j / 4000) for j in range(1, 4000))
+
+
 @dataclass(frozen=True)
 class Chain:
     """A resolved backstepping chain, ready for derivation, reference and code generation."""
@@ -157,6 +180,12 @@ class Chain:
         if self.transition == 0.0:
             return 0
         return self.N if self.compensation == "model" else 1
+
+    @property
+    def start_size(self) -> int:
+        """Entries of the smooth start's state: (t0, c_0..c_(K-1)[, r]), r only for K > 1."""
+        K = self.start_order
+        return 0 if K == 0 else (2 if K == 1 else K + 2)
 
     @property
     def implicit_steps(self) -> tuple[int, ...]:

@@ -55,7 +55,15 @@ from numpy.typing import ArrayLike
 from . import actuator
 from .expr import Binary, Call, Expr, Neg, Num, Var, names
 from .laws import reference_terms
-from .problem import Chain, Step
+from .problem import (
+    START_BISECTIONS,
+    START_FLOOR,
+    START_MAX_RATE,
+    START_SHARE,
+    Chain,
+    Step,
+    fade_peak,
+)
 
 STATUS_OK = 0
 STATUS_NONFINITE = 1
@@ -812,25 +820,44 @@ class Reference:
         self.terms = reference_terms(chain.law)(chain)
 
     # reference ---------------------------------------------------------------------------------
-    def start(self, start: ArrayLike | None) -> tuple[float, np.ndarray]:
-        """The smooth start (t0, c_0..c_(K-1)): given, or the spec's (0, c of its x(0))."""
+    def start(self, start: ArrayLike | None) -> tuple[float, np.ndarray, float]:
+        """The smooth start (t0, c_0..c_(K-1), r): given, or the spec's (t0 = 0); r = 1 / T when
+        K = 1 (no terms k >= 1)."""
         if start is None:
-            return 0.0, np.array(self.chain.transition_offset, dtype=float)
-        v = np.asarray(start, dtype=float).reshape(1 + self.chain.start_order)
-        return float(v[0]), v[1:]
+            start = (0.0, *self.chain.transition_offset)
+        v = np.asarray(start, dtype=float).reshape(self.chain.start_size)
+        K = self.chain.start_order
+        return float(v[0]), v[1:K + 1], float(v[K + 1]) if K > 1 else 1.0 / self.chain.transition
 
     def start_at(self, t: float, X: ArrayLike) -> np.ndarray | None:
-        """(t0, c_0..c_(K-1)) with t0 = t and c_k the k-th Taylor coefficient of x_1 - y_d at t
-        (x_1's along x_j' = f_j, a function of X): what the first step after a reset captures;
-        None without a smooth start."""
-        K = self.chain.start_order
+        """(t0, c[, r]) with t0 = t, c_k the k-th Taylor coefficient of x_1 - y_d at t (x_1's along
+        x_j' = f_j, a function of X) and r = 1 / T_d the rate at which the terms k >= 1 fade:
+        T_d the largest in [T / START_MAX_RATE, T] with sum_k m_k |c_k| T_d^k <= A, m_k =
+        fade_peak(k) (max of tau^k (1 - R(tau))), A = START_SHARE max(kb_1 - |c_0|, START_FLOOR
+        kb_1), by bisection of log T_d (docs section 2): what the first step after a reset
+        captures; None without a smooth start."""
+        ch, K = self.chain, self.chain.start_order
         if K == 0:
             return None
         x1 = self._state_series(np.asarray(X, dtype=float).reshape(self.N))[0]
         env = {"t": Series.variable(t, K)}
         yd = _as_series(self._yd(env), env)
         yd = yd if len(yd) == K else Series.constant(float(yd.co[0]), K)
-        return np.array([float(t)] + [float(x1.co[k]) - float(yd.co[k]) for k in range(K)])
+        c = [float(x1.co[k]) - float(yd.co[k]) for k in range(K)]
+        if K == 1:
+            return np.array([float(t), *c])
+        kb, T = ch.steps[0].kb, ch.transition
+        room = START_SHARE * max(kb - abs(c[0]), START_FLOOR * kb)
+
+        def excess(span: float) -> float:
+            return sum(fade_peak(k) * abs(c[k]) * span ** k for k in range(1, K)) - room
+
+        lo, hi = math.log(T / START_MAX_RATE), math.log(T)
+        for _ in range(START_BISECTIONS):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if excess(math.exp(mid)) <= 0.0 else (lo, mid)
+        span = T if excess(T) <= 0.0 else math.exp(lo)
+        return np.array([float(t), *c, 1.0 / span])
 
     def _yd_series(self, t: float, yd: ArrayLike | None, start: ArrayLike | None = None
                    ) -> Series:
@@ -844,17 +871,18 @@ class Reference:
         out = _as_series(self._yd(env), env)
         out = out if len(out) == n else Series.constant(float(out.co[0]), n)
         ch = self.chain
-        if ch.transition > 0.0:  # smooth start: y_d + (1 - R((t - t0)/T)) sum_k c_k (t - t0)^k
+        if ch.transition > 0.0:  # smooth start: y_d + (1 - R((t - t0)/T)) c_0
+            #                      + (1 - R(r (t - t0))) sum_k>=1 c_k (t - t0)^k
             from .laws.fxt_reference import ramp_series
 
-            t0, c = self.start(start)
+            t0, c, r = self.start(start)
             tau = env["t"] - t0
-            poly = Series.constant(0.0, n)
-            power = Series.constant(1.0, n)
-            for ck in c.tolist():
-                poly = poly + power * ck
+            out = out + (1.0 - ramp_series(tau, ch.transition)) * float(c[0])
+            power, poly = tau, Series.constant(0.0, n)
+            for k in range(1, len(c)):
+                poly = poly + power * float(c[k])
                 power = power * tau
-            out = out + (1.0 - ramp_series(tau, ch.transition)) * poly
+            out = out + (1.0 - ramp_series(tau, 1.0 / r)) * poly
         return out
 
     def yd_derivatives(self, t: float, start: ArrayLike | None = None) -> np.ndarray:

@@ -76,16 +76,24 @@ class LawUnderTest:
     def __post_init__(self) -> None:
         self.controller = fresh_controllers(self.law, self.spec_file)
 
-    def declaring(self, noise: tuple[float, ...] | None) -> LawUnderTest:
+    def declaring(self, noise: tuple[float, ...] | None, u_max: float | None = None
+                  ) -> LawUnderTest:
         """The law rebuilt for a row that injects sensor noise, with the row's sigma declared
-        as `sensors.noise` (docs/robustness.md); itself when the row has none or the family
-        has no noise bands (fxtgen.noise: only adaptive families)."""
-        if noise is None or not FAMILIES[self.name].adaptive:
+        as `sensors.noise` (only adaptive families have noise bands, fxtgen.noise), and for a
+        saturation row, with its clip level declared as `actuator.max` (docs/robustness.md);
+        itself when the row declares nothing new."""
+        if noise is not None and not FAMILIES[self.name].adaptive:
+            noise = None
+        if u_max == self.law.chain.u_max:
+            u_max = None
+        if noise is None and u_max is None:
             return self
-        if noise not in self.variants:
-            self.variants[noise] = prepare_law(replace(self.spec, sensors={"noise": noise}),
-                                               self.name, self.spec_file)
-        return self.variants[noise]
+        if (noise, u_max) not in self.variants:
+            spec = self.spec if noise is None else replace(self.spec, sensors={"noise": noise})
+            if u_max is not None:
+                spec = replace(spec, actuator={**spec.actuator, "max": u_max})
+            self.variants[noise, u_max] = prepare_law(spec, self.name, self.spec_file)
+        return self.variants[noise, u_max]
 
 
 def prepare_law(spec: Spec, law: str, spec_file: str) -> LawUnderTest:
@@ -219,7 +227,7 @@ def run_case(lut: LawUnderTest, case: Case, run: Run,
     cond = Conditions(noise=noise, seed=run.seed, u_limit=limit,
                       substeps=substeps(h, run.plant_step), hold=True,
                       escape=escape_bounds(ch))
-    declared = lut.declaring(noise)
+    declared = lut.declaring(noise, limit)
     lut, ch = declared, declared.law.chain
     chain = replace(ch, plant=case_plant(lut.spec, ch, case), sample_time=h)
     starts = [None] if case.x0_sweep is None else sweep_starts(chain, *case.x0_sweep)
@@ -233,7 +241,8 @@ def run_case(lut: LawUnderTest, case: Case, run: Run,
         rows.append({**loop_row(traj, run.window), **({} if x1 is None else {"x1_0": x1})})
     out = rows[0] if case.x0_sweep is None else {**sweep_row(rows), "starts": rows}
     return {"case": case.name, "sample_time": h, "u_limit": limit,
-            "sensors_noise": list(ch.noise) if ch.noise else None, **out}
+            "sensors_noise": list(ch.noise) if ch.noise else None, "actuator_max": ch.u_max,
+            "transition": ch.transition, **out}
 
 
 def battery(spec: Spec, laws: list[str], spec_file: str, cases: list[str] | None = None,

@@ -19,6 +19,7 @@ import numpy as np
 from . import progress
 from .binding_loader import build_temporary
 from .law import Law
+from .problem import START_MAX_RATE
 from .reference import Reference, ReferenceController
 from .simulate import plant_rk4, sample_count
 
@@ -53,8 +54,9 @@ def admissible_points(law: Law, count: int, seed: int = 0, starts: bool = False)
     margin), built step by step: x_i uniform on the box's [lo_i, hi_i] intersected with alpha_{i-1}
     +- 0.85 kb_i (alpha_0 = y_d; a start whose intersection is empty is drawn again). States without
     a box entry (an extended input u) are bounded by the constraint alone. With ``starts`` and a
-    smooth start, its (t0, c_0..c_(K-1)) is drawn too (else the spec's): t0 up to 1.2 T before t
-    (inside the blend and after it), each c_k uniform on +-kb_1. Fewer than ``count`` when
+    smooth start, its (t0, c_0..c_(K-1), r) is drawn too (else the spec's): t0 up to 1.2 T before
+    t (inside the blend and after it), each c_k uniform on +-kb_1, the rate r on
+    [1, START_MAX_RATE] / T. Fewer than ``count`` when
     :data:`ATTEMPTS` draws per point do not find them."""
     ch = law.chain
     rng = np.random.default_rng(seed)
@@ -71,7 +73,9 @@ def admissible_points(law: Law, count: int, seed: int = 0, starts: bool = False)
         filt = rng.uniform(-1, 1, 2 * (ch.N - 1)) if ch.compensation == "filter" else None
         start = None if law.start is None or not starts else np.array(
             [t - rng.uniform(0, 1.2 * ch.transition),
-             *rng.uniform(-1, 1, ch.start_order) * ch.steps[0].kb])
+             *rng.uniform(-1, 1, ch.start_order) * ch.steps[0].kb,
+             *rng.uniform(1, START_MAX_RATE, ch.start_size - ch.start_order - 1)
+             / ch.transition])   # the rate r (K > 1)
         X = np.zeros(ch.N)
         ok = True
         for i in range(1, ch.N + 1):

@@ -98,3 +98,52 @@ def test_actuator_spec_errors():
     with pytest.raises(SpecError) as err:
         spec_from_text(yaml.safe_dump(doc), "tiny.yaml")
     assert "actuator.max" in str(err.value) and "unknown key 'rat'" in str(err.value)
+
+
+def _smooth_chain(actuator: dict, x0=(1.3, 0.0), t_final: float = 3.0):
+    """affine2 with the default smooth start (transition: auto) and its limit."""
+    doc = yaml.safe_load(spec_text("affine2", t_final=t_final))
+    doc["initial_state"] = list(x0)
+    doc["actuator"] = actuator
+    return analyze(spec_from_text(yaml.safe_dump(doc), "tiny.yaml"))
+
+
+@pytest.mark.parametrize("precision", ["double", "float"])
+def test_limit_holds_through_the_smooth_start(precision):
+    """A start the limit cannot follow (x1(0) = 1.3 against kb_1 = 1.5: the derivative terms
+    fade fast to keep y_r within kb_1, predicted need 5.9 > max = 3): the C never outputs
+    |u| > max while the limit acts, every z_i = 0 at the first sample (the start matches y and
+    y'), and it agrees with the reference controller (double)."""
+    an = _smooth_chain({"max": 3.0})
+    chain = an.chain
+    assert chain.start_order == 2 and chain.transition == 4.0
+    binding = build_temporary(derive(chain), precision)
+    ctrl = binding.Controller()
+    us, _ = _loop(chain, ctrl)
+    umax = float(np.float32(3.0)) if precision == "float" else 3.0
+    assert np.max(np.abs(us)) <= umax
+    assert (np.abs(us) >= umax * (1 - 1e-6)).sum() >= 5, "the limit never acted"
+    if precision == "double":
+        ref_us, _ = _loop(chain, ReferenceController(chain))
+        assert np.max(np.abs(us - ref_us) / np.maximum(1.0, np.abs(ref_us))) <= 1e-8
+        first = binding.Controller()
+        first.step(0.0, np.array(chain.initial_state))
+        assert np.max(np.abs(first.z)) <= 1e-12
+
+
+def test_transition_auto_from_the_limit():
+    """`transition: auto`: the shortest T of the ladder whose predicted need fits half the limit
+    (affine2 from x(0) = (0.2, 0): 1.45 at T = 2 s), else the T of the smallest need (limit 1:
+    T = 3 s, 1.16); the need printed is steady_state_need over [0, T + 1 s]."""
+    from fxtgen.analysis import NEED_RATE, steady_state_need
+
+    fits = _smooth_chain({"max": 3.0}, x0=(0.2, 0.0), t_final=6.0)
+    assert fits.chain.transition == 2.0 and "fits" in fits.transition
+    tight = _smooth_chain({"max": 1.0}, x0=(0.2, 0.0), t_final=6.0)
+    assert tight.chain.transition == 3.0 and "none fits" in tight.transition
+    need = steady_state_need(tight.law, int(NEED_RATE * 4.0) + 1, 4.0)
+    assert f"T = 3 s: {need:.3g}" in tight.transition
+    doc = yaml.safe_load(spec_text("affine2", t_final=6.0, transition=2.5))
+    doc["actuator"] = {"max": 1.0}
+    explicit = analyze(spec_from_text(yaml.safe_dump(doc), "t.yaml"))    # a number: kept
+    assert explicit.chain.transition == 2.5 and explicit.transition == ""

@@ -168,7 +168,8 @@ def test_kb_auto_is_max_floor_box_width_ratio_z0(text):
         assert np.all(np.abs(an.z0) <= 1e-12)
         ref = Reference(ch).evaluate(pt["t"], pt["X"], pt["theta"], yd=pt["yd"], filt=pt["filt"],
                                      start=[0.0, ch.transition_offset[0]]
-                                     + [0.0] * (ch.start_order - 1))
+                                     + [0.0] * (ch.start_order - 1)
+                                     + [1.0 / ch.transition])
     for i, st in enumerate(ch.steps):
         if fixed == "auto" or (isinstance(fixed, list) and fixed[i] == "auto"):
             lo, hi = spec.box.get(st.state, (-10.0, 10.0))

@@ -62,7 +62,7 @@ def test_bound_kernels_are_the_numeric_derivation():
     table, tape = law_module.Parameters(), law_module.J.Tape()
     N = chain.N
     t, X, theta = ca.SX.sym("t"), ca.SX.sym("X", N), ca.SX.sym("theta", N)
-    start = ca.SX.sym("start", 1 + chain.start_order)   # (t0, c_0..c_(K-1)), as derive's
+    start = ca.SX.sym("start", chain.start_size)   # (t0, c_0..c_(K-1), r_1..), as derive's
     a = ca.SX.sym("a", len(chain.implicit_steps))
     with tape:
         plain = law_module._derive(chain, tape, t, X, theta, None, None, start,

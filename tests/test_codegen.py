@@ -690,4 +690,4 @@ def test_transition_0_compiles_no_smooth_start():
     assert "start = property" not in files["robot_link.py"]
     smooth = rendered("robot_link", "double")
     assert "start_offset(s, &s[S_START + 1]);" in smooth["robot_link.c"]
-    assert "start[3]" in smooth["robot_link.h"]     # (t0, c_0, c_1): value and slope matched
+    assert "start[4]" in smooth["robot_link.h"]     # (t0, c_0, c_1, r): value and slope matched

@@ -12,6 +12,7 @@ import json
 import math
 from dataclasses import replace
 from functools import cache
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -142,7 +143,9 @@ def test_saturation_from_actuator_max():
     spec = spec_from_text(yaml.safe_dump(doc, sort_keys=False), "a.yaml")
     result = battery(spec, ["fxt"], "a.yaml", margin=False)
     assert result["sat_reference"] is None  # no nominal run needed
-    assert [r["u_limit"] for r in result["laws"]["fxt"]["rows"]] == [2.0, 0.6, 1.0]
+    rows = result["laws"]["fxt"]["rows"]
+    assert [r["u_limit"] for r in rows] == [2.0, 0.6, 1.0]
+    assert [r["actuator_max"] for r in rows] == [2.0, 0.6, 1.0]   # declared: the C rebuilt
     nolimit = spec_from_text(tiny_text(cases=[{"name": "half", "actuator_factor": 0.5}]), "b")
     with pytest.raises(FxtError, match="case half: actuator_factor needs actuator"):
         battery(nolimit, ["fxt"], "b", margin=False)
@@ -374,3 +377,20 @@ def test_cli_robustness_files(tmp_path, capsys, monkeypatch):
     assert main(["robustness", str(path), "--cases", "nope"]) == 1
     err = capsys.readouterr().err
     assert "error: unknown case nope" in err and "Traceback" not in err
+
+
+def test_saturation_row_declares_the_limit_and_holds():
+    """Issue 9's robot-link row: actuator.max = 2 (the example's), sat-lo clips at 0.6 and the
+    C is rebuilt with that limit declared: the row holds every constraint with a late error
+    within 1e-2 and below the blf law's in the same row, |u| never above 0.6."""
+    examples = Path(__file__).resolve().parent.parent / "examples"
+    text = (examples / "robot_link.yaml").read_text() + "robustness: {t_final: 12}\n"
+    spec = spec_from_text(text, "robot_link.yaml")
+    kept = {}
+    result = battery(spec, ["fxt", "blf"], "robot_link.yaml", cases=["sat-lo"], margin=False,
+                     keep=lambda law, label, tr: kept.__setitem__(law, tr))
+    fxt, blf = (result["laws"][law]["rows"][0] for law in ("fxt", "blf"))
+    assert fxt["u_limit"] == fxt["actuator_max"] == pytest.approx(0.6)
+    assert fxt["completed"] and fxt["constraint_held"] and blf["constraint_held"]
+    assert fxt["max_error_late"] <= min(1e-2, blf["max_error_late"])
+    assert np.max(np.abs(kept["fxt"].u)) <= 0.6

@@ -80,7 +80,11 @@ def ramp(ts: Series, duration: float) -> Series:
     """R(t): C-infinity rise from 0 at t = 0 to 1 at t = duration (section 2)."""
     if duration == 0:
         return J.constant(1.0)
-    tau = ts * (1.0 / duration)
+    return rise(ts * (1.0 / duration))
+
+
+def rise(tau: Series) -> Series:
+    """R = E(tau) / (E(tau) + E(1 - tau)), E(x) = exp(-1/x): 0 for tau <= 0, 1 for tau >= 1."""
     inside = J.step_const(lambda v: ca.logic_and(v > 0, v < 1), tau)
     safe = J.select(inside, tau, J.constant(0.5))
     e0 = J.exp(-1.0 / safe)
