@@ -33,7 +33,7 @@ typedef double nonaffine_benchmark_real;
 
 #define NONAFFINE_BENCHMARK_NX 2            /* plant states x[] */
 #define NONAFFINE_BENCHMARK_N 3             /* backstepping steps (theta[], z[], zeta[]) */
-#define NONAFFINE_BENCHMARK_NS 11            /* augmented state of nonaffine_benchmark_evaluate */
+#define NONAFFINE_BENCHMARK_NS 12            /* augmented state of nonaffine_benchmark_evaluate */
 #define NONAFFINE_BENCHMARK_NA 2            /* implicit steps (Newton solves) */
 #define NONAFFINE_BENCHMARK_NOUT 13          /* outputs of nonaffine_benchmark_evaluate */
 #define NONAFFINE_BENCHMARK_NI 4            /* internal states integrated by nonaffine_benchmark_step */
@@ -59,7 +59,7 @@ typedef double nonaffine_benchmark_real;
 
 typedef struct {
     nonaffine_benchmark_real theta[3]; /* adaptive parameters theta_i (eq. 19, 39, 58) */
-    nonaffine_benchmark_real start[4]; /* smooth start (t0, c_k = (x_1 - y_d)^(k)(t0) / k!), captured by the first step after init */
+    nonaffine_benchmark_real start[5]; /* smooth start (t0, c_k = (x_1 - y_d)^(k)(t0) / k!, rates r_k of the terms k >= 1), captured by the first step after init */
     nonaffine_benchmark_real u; /* the input, a controller state under extend */
     nonaffine_benchmark_real a[2]; /* Newton warm starts, implicit steps */
     nonaffine_benchmark_real last_u; /* last output (returned on a fault) */
@@ -72,7 +72,7 @@ typedef struct {
 
 /* Reset the internal states (theta_i(0) = theta0_i, u(0) = u0). Returns OK.
  * Smooth start: the first step with an output after init captures t0 = t and the offsets
- * c_k = (x_1 - y_d)^(k)(t0) / k!, k = 0..2, from the measurement (st->start; the
+ * c_k = (x_1 - y_d)^(k)(t0) / k!, k = 0..3, from the measurement (st->start; the
  * derivatives of x_1 along the nominal model); the chain then tracks
  * y_d(t) + (1 - R((t - t0) / 2.0)) sum_k c_k (t - t0)^k, R a C-infinity rise from 0
  * to 1, so every z_i(t0) = 0 from whatever state the plant is in. Call init again to
@@ -88,7 +88,7 @@ int nonaffine_benchmark_step(nonaffine_benchmark_state *st, nonaffine_benchmark_
 int nonaffine_benchmark_derivative(nonaffine_benchmark_state *st, nonaffine_benchmark_real t,
                  const nonaffine_benchmark_real x[NONAFFINE_BENCHMARK_NX], nonaffine_benchmark_real dstate[NONAFFINE_BENCHMARK_NI], nonaffine_benchmark_real *u);
 
-/* The law at one augmented state s = (t, X[N], theta[N], t0, c[3]); a[] holds the
+/* The law at one augmented state s = (t, X[N], theta[N], t0, c[4]); a[] holds the
  * Newton warm starts on entry and the solutions on return. out = (control, theta'[N], z[N], zeta[N], alpha[N]); *residual = largest Newton residual. */
 int nonaffine_benchmark_evaluate(const nonaffine_benchmark_real s[NONAFFINE_BENCHMARK_NS], nonaffine_benchmark_real *a, nonaffine_benchmark_real out[NONAFFINE_BENCHMARK_NOUT],
                  nonaffine_benchmark_real *residual);

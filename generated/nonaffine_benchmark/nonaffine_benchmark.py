@@ -15,7 +15,7 @@ import numpy as np
 
 NAME = "nonaffine_benchmark"
 PRECISION = "double"
-NX, N, NS, NA, NOUT, NI = 2, 3, 11, 2, 13, 4
+NX, N, NS, NA, NOUT, NI = 2, 3, 12, 2, 13, 4
 NF = 0
 EXTENDED = True
 REFERENCE_INPUT = False
@@ -33,7 +33,7 @@ class State(ctypes.Structure):
 
     _fields_ = [
         ("theta", _real * 3),
-        ("start", _real * 4),
+        ("start", _real * 5),
         ("u", _real),
         ("a", _real * 2),
         ("last_u", _real),

@@ -30,7 +30,7 @@ typedef double robot_link_blf_real;
 
 #define ROBOT_LINK_BLF_NX 2            /* plant states x[] */
 #define ROBOT_LINK_BLF_N 2             /* backstepping steps (theta[], z[], zeta[]) */
-#define ROBOT_LINK_BLF_NS 8            /* augmented state of robot_link_blf_evaluate */
+#define ROBOT_LINK_BLF_NS 9            /* augmented state of robot_link_blf_evaluate */
 #define ROBOT_LINK_BLF_NA 0            /* implicit steps (Newton solves) */
 #define ROBOT_LINK_BLF_NOUT 9          /* outputs of robot_link_blf_evaluate */
 #define ROBOT_LINK_BLF_NI 2            /* internal states integrated by robot_link_blf_step */
@@ -53,7 +53,7 @@ typedef double robot_link_blf_real;
 
 typedef struct {
     robot_link_blf_real theta[2]; /* theta_i: unused by law blf (theta' = 0, one layout for all laws) */
-    robot_link_blf_real start[3]; /* smooth start (t0, c_k = (x_1 - y_d)^(k)(t0) / k!), captured by the first step after init */
+    robot_link_blf_real start[4]; /* smooth start (t0, c_k = (x_1 - y_d)^(k)(t0) / k!, rates r_k of the terms k >= 1), captured by the first step after init */
     robot_link_blf_real last_u; /* last output (returned on a fault) */
     robot_link_blf_real residual; /* largest Newton residual of the last step */
     robot_link_blf_real z[2]; /* z_i of the last step with an output (eq. 4) */
@@ -64,7 +64,7 @@ typedef struct {
 
 /* Reset the internal states (theta_i(0) = theta0_i). Returns OK.
  * Smooth start: the first step with an output after init captures t0 = t and the offsets
- * c_k = (x_1 - y_d)^(k)(t0) / k!, k = 0..1, from the measurement (st->start; the
+ * c_k = (x_1 - y_d)^(k)(t0) / k!, k = 0..2, from the measurement (st->start; the
  * derivatives of x_1 along the nominal model); the chain then tracks
  * y_d(t) + (1 - R((t - t0) / 2.0)) sum_k c_k (t - t0)^k, R a C-infinity rise from 0
  * to 1, so every z_i(t0) = 0 from whatever state the plant is in. Call init again to
@@ -80,7 +80,7 @@ int robot_link_blf_step(robot_link_blf_state *st, robot_link_blf_real t, const r
 int robot_link_blf_derivative(robot_link_blf_state *st, robot_link_blf_real t,
                  const robot_link_blf_real x[ROBOT_LINK_BLF_NX], robot_link_blf_real dstate[ROBOT_LINK_BLF_NI], robot_link_blf_real *u);
 
-/* The law at one augmented state s = (t, X[N], theta[N], t0, c[2]); a[] holds the
+/* The law at one augmented state s = (t, X[N], theta[N], t0, c[3]); a[] holds the
  * Newton warm starts on entry and the solutions on return. out = (control, theta'[N], z[N], zeta[N], alpha[N]); *residual = largest Newton residual. */
 int robot_link_blf_evaluate(const robot_link_blf_real s[ROBOT_LINK_BLF_NS], robot_link_blf_real *a, robot_link_blf_real out[ROBOT_LINK_BLF_NOUT],
                  robot_link_blf_real *residual);

@@ -15,7 +15,7 @@ import numpy as np
 
 NAME = "robot_link_blf"
 PRECISION = "double"
-NX, N, NS, NA, NOUT, NI = 2, 2, 8, 0, 9, 2
+NX, N, NS, NA, NOUT, NI = 2, 2, 9, 0, 9, 2
 NF = 0
 EXTENDED = False
 REFERENCE_INPUT = False
@@ -33,7 +33,7 @@ class State(ctypes.Structure):
 
     _fields_ = [
         ("theta", _real * 2),
-        ("start", _real * 3),
+        ("start", _real * 4),
         ("last_u", _real),
         ("residual", _real),
         ("z", _real * 2),
