@@ -267,7 +267,7 @@ def test_numeric_buffers_give_the_dm_path_bits():
         law_module.numeric(law.output)(np.zeros(law.ns), np.zeros(law.na), np.zeros(1))
     X = [0.4, -0.2, 0.1]
     s = law.state_vector(0.3, X, np.zeros(law.N), None, None,
-                         np.zeros(1 + law.chain.start_order))
+                         np.zeros(law.chain.start_size))
     assert law.start_at(0.3, X).tolist() == [0.3, *np.asarray(law.start(s), float).ravel()]
 
 
