@@ -20,8 +20,13 @@ from .expr import NONSMOOTH, Expr, Num, Var, calls, names, substitute
 from .law import Law, ParametricLaw, derive_parametric, numeric
 from .laws import FAMILIES
 from .problem import PER_STEP_KEYS, Chain, Spec, Step, Where
+from .sampled_gains import auto_k, auto_steps, coupling_rates
 from .symbolic import to_sx
 
+#: `gains: auto`: the reference path's points for the coupling rates, and the one-point
+#: test's margin (docs/spec.md)
+PATH_POINTS = 41
+AUTO_GATE = 4.0
 G_MIN = 1e-6                 # |g_i| below this on the box counts as loss of controllability
 BOX_SAMPLES = 4096
 DEFAULT_INPUT_RANGE = (-10.0, 10.0)
@@ -215,6 +220,9 @@ def analyze(spec: Spec) -> Analysis:
             theta_max=None if per["theta_max"][i - 1] == "none" else float(per["theta_max"][i - 1]),
             features=feats, grid=grid, centres=cen, robust=ctl["robust"],
             patched=ctl["nonsingular_eps"] is not None and comp == "model" and i < N))
+    gains_auto: list[str] = []
+    if ctl["gains"] == "auto" and FAMILIES[ctl["law"]].adaptive:
+        steps, gains_auto = auto_steps(tuple(steps), float(ctl["sample_time"]))
     chain = Chain(
         name=spec.name, source=spec.source, spec_hash=spec.text_hash,
         plant_states=tuple(states), input=u, chain_states=chain_states, mode=mode,
@@ -230,7 +238,7 @@ def analyze(spec: Spec) -> Analysis:
         fallback=None if ctl["fallback"] == "hold" else float(ctl["fallback"]),
         u_max=spec.actuator.get("max"), u_rate=spec.actuator.get("rate"),
         flow=ctl["flow"] if comp == "model" and FAMILIES[ctl["law"]].adaptive else "nominal",
-        **_transition(spec, ctl["transition"]))
+        gains_auto=tuple(gains_auto), **_transition(spec, ctl["transition"]))
     chain = with_spec_start(chain)
     if chain.u_max is not None and chain.extended and not abs(chain.u0) <= chain.u_max:
         raise SpecError(_where(spec, "controller.u0"),
@@ -239,9 +247,17 @@ def analyze(spec: Spec) -> Analysis:
     if spec.reference is not None:
         domain.check_reference(inline_parameters(spec.reference, spec.parameters), chain.t_final, N,
                                _where(spec, "reference"))
-    chain, z0, parametric = _resolve_kb(spec, chain, KbRule(float(ctl["kb_floor"]),
-                                                            float(ctl["kb_box"]),
-                                                            float(ctl["kb_ratio"])))
+    rule = KbRule(float(ctl["kb_floor"]), float(ctl["kb_box"]), float(ctl["kb_ratio"]))
+    unresolved = chain
+    chain, z0, parametric = _resolve_kb(spec, unresolved, rule)
+    raised = (_auto_k(parametric.evaluator(chain))
+              if ctl["gains"] == "auto" and FAMILIES[ctl["law"]].adaptive else None)
+    if raised is not None:      # kb: auto chosen again with the raised k_i
+        ks, notes = raised
+        chain, z0, parametric = _resolve_kb(spec, replace(
+            unresolved, steps=tuple(replace(s, k=k) for s, k in zip(unresolved.steps, ks,
+                                                                      strict=True)),
+            gains_auto=unresolved.gains_auto + tuple(notes)), rule)
     choice = ""
     if ctl["transition"] == "auto" and chain.transition > 0.0:
         chain, choice, parametric = auto_transition(parametric, chain)
@@ -376,10 +392,20 @@ def with_spec_start(chain: Chain) -> Chain:
 
 def steady_state_need(law, count: int = 401, t_end: float | None = None) -> float | None:
     """max |u| the plant needs to follow the chain's reference exactly (every z_i = 0, theta =
-    0) over [0, t_end] (default t_final): X_1 = y_r, X_i = alpha_{i-1} in turn, u = alpha_N (the
-    state X_N = alpha_{N-1} under extend); y_r the smooth start's blend from the spec's x(0).
-    None where that is not defined (`reference: input`, compensation other than `model`:
-    alpha_{i-1}' then is not the exact derivative)."""
+    0) over [0, t_end] (default t_final), along :func:`steady_state_path` (u = alpha_N, the
+    state X_N = alpha_{N-1} under extend). None where that path is not defined."""
+    end = law.chain.t_final if t_end is None else t_end
+    path = steady_state_path(law, np.linspace(0.0, end, count))
+    if path is None:
+        return None
+    return max(abs(X[-1] if law.chain.extended else control) for X, control in path)
+
+
+def steady_state_path(law, times) -> list[tuple[np.ndarray, float]] | None:
+    """(X, control) at each t of ``times`` along the chain's reference with every z_i = 0 and
+    theta = 0: X_1 = y_r, X_i = alpha_{i-1} in turn, control = alpha_N; y_r the smooth start's
+    blend from the spec's x(0). None where that is not defined (`reference: input`,
+    compensation other than `model`: alpha_{i-1}' then is not the exact derivative)."""
     from .reference import Reference
 
     ch = law.chain
@@ -387,8 +413,8 @@ def steady_state_need(law, count: int = 401, t_end: float | None = None) -> floa
         return None
     ref = Reference(ch)
     theta = np.zeros(ch.N)
-    worst = 0.0
-    for t in np.linspace(0.0, ch.t_final if t_end is None else t_end, count):
+    path = []
+    for t in times:
         X = np.zeros(ch.N)
         X[0] = ref.yd_derivatives(float(t))[0]
         for i in range(2, ch.N + 2):
@@ -397,8 +423,26 @@ def steady_state_need(law, count: int = 401, t_end: float | None = None) -> floa
                 return None
             if i <= ch.N:
                 X[i - 1] = alpha
-        worst = max(worst, abs(X[-1] if ch.extended else alpha))
-    return worst
+        path.append((X, alpha))
+    return path
+
+
+def _auto_k(law: Law) -> tuple[tuple[float, ...], list[str]] | None:
+    """`gains: auto`, the coupling part (fxtgen.sampled_gains.auto_k): k_i for the coupling
+    rates along the reference (None: no k_i changes). A one-point test at t = 0 with
+    AUTO_GATE times the sample time spares the path on fast sample times."""
+    chain = law.chain
+    h = chain.sample_time
+    first = steady_state_path(law, [0.0])
+    if first is None:
+        return None
+    _, notes = auto_k(chain.steps, coupling_rates(chain, first[0][0]), AUTO_GATE * h)
+    if not notes:
+        return None
+    path = steady_state_path(law, np.linspace(0.0, chain.t_final, PATH_POINTS))
+    rates = np.max([coupling_rates(chain, X) for X, _ in path], axis=0).tolist()
+    steps, notes = auto_k(chain.steps, rates, h)
+    return (tuple(s.k for s in steps), notes) if notes else None
 
 
 @dataclass(frozen=True)

@@ -69,6 +69,7 @@ def cmd_check(args) -> int:
               "range")
         print(f"settling-time bound, paper eq. 63: {an.bounds['paper']:.4g} s; "
               f"exact coupling (docs section 5): {an.bounds['exact']:.4g} s")
+        _print_auto_gains(ch)
     else:
         print(f"gains: k = {', '.join(f'{st.k:.6g}' for st in ch.steps)}")
         print(f"law {ch.law} is asymptotic: the fixed-time settling-time bounds do not apply")
@@ -84,6 +85,17 @@ def cmd_check(args) -> int:
         _print_gains(args.spec, ch, None if args.quiet else progress.note)
     print("spec is usable")
     return 0
+
+
+def _print_auto_gains(ch) -> None:
+    """What `gains: auto` chose for the spec's sample time (fxtgen.sampled_gains)."""
+    if not ch.gains_auto:
+        print("gains: as in the spec (`gains: spec`, or nothing to limit)")
+        return
+    print(f"gains: auto for h = {ch.sample_time * 1e3:.4g} ms (sample-time limits, "
+          "docs/spec.md):")
+    for line in ch.gains_auto:
+        print(f"  {line}")
 
 
 def _print_margins(an, law, spec_path: str, say) -> None:

@@ -37,6 +37,8 @@ from .templating import environment
 
 #: Newton tolerances (stop, fail) of float builds: double's 1e-12 is below float resolution.
 FLOAT_NEWTON = (1e-5, 1e-3)
+#: theta_cap of a step without one when another step has one (fits a float)
+UNCAPPED = 1e30
 STRICT_FLAGS = ["-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror"]
 
 
@@ -161,7 +163,23 @@ class Codegen:
             "reference_text": "" if ch.reference is None else
             to_text(ch.reference).replace("*/", "* /"),
             "stack": None,
+            "gains": self.gain_lines(),
+            "theta_cap": None if all(s.theta_cap is None for s in ch.steps) else [
+                lit(UNCAPPED if s.theta_cap is None else s.theta_cap) for s in ch.steps],
         }
+
+    def gain_lines(self) -> list[str]:
+        """The header's statement of the gains per step and of what `gains: auto` chose."""
+        ch = self.chain
+        if not FAMILIES[ch.law].adaptive:
+            return [f"k_{s.index} = {s.k:.6g}" for s in ch.steps]
+        def bound(v: float | None) -> str:
+            return "none" if v is None else f"{v:.6g}"
+        lines = [f"step {s.index}: k {s.k:.6g}, kp {s.kp:.6g}, kq {s.kq:.6g}, mu {s.mu:.6g}, "
+                 f"theta_max {bound(s.theta_max)}, theta cap {bound(s.theta_cap)}"
+                 for s in ch.steps]
+        return lines + (["gains: auto, for this SAMPLE_TIME (docs/spec.md):", *ch.gains_auto]
+                        if ch.gains_auto else ["gains: as in the spec"])
 
     def render(self) -> dict[str, str]:
         """File name -> text of every generated file (the header's stack quote: not measured;

@@ -92,6 +92,7 @@ class Step:
     robust: str                 # tanh | young | sign
     patched: bool               # S_p, S_q patched near 0 at this step (section 4)
     theta_max: float | None = None  # smooth projection of theta_i onto [0, theta_max] (None: off)
+    theta_cap: float | None = None  # `gains: auto`: theta_i clipped to it after each update
     noise: float | None = None      # sensors.noise: std of the measured z_i (section 4, noise)
     dead_zone: float | None = None  # delta_i: theta_i adapts only where |z_i| > delta_i (None: off)
     patch_eps: float | None = None  # S_p, S_q of zeta_i patched at this width (None: the chain's)
@@ -159,6 +160,7 @@ class Chain:
     noise: tuple[float, ...] | None = None  # sensors.noise: std of x_1..x_n as measured
     flow: str = "nominal"                  # alpha' along: nominal | compensated (model plus
     #                                        the robust terms' estimate of its error)
+    gains_auto: tuple[str, ...] = ()       # what `gains: auto` changed (fxtgen.sampled_gains)
 
     @property
     def N(self) -> int:

@@ -64,6 +64,7 @@ from .problem import (
     Step,
     fade_peak,
 )
+from .sampled_gains import capped_rate, capped_update
 
 STATUS_OK = 0
 STATUS_NONFINITE = 1
@@ -1192,7 +1193,7 @@ class ReferenceController:
         else:
             out, saturated = actuator.sampled_output(ch, ev.control, self.last_u)
         if ev.status == STATUS_OK and not saturated:  # 5. anti-windup; fallback holds theta
-            self.theta = self.theta + h * ev.theta_dot
+            self.theta = capped_update(ch.steps, self.theta, h * ev.theta_dot)
         self.filt = filt + h * ev.filter_dot
         self.warm = ev.a.copy()
         self.primed, self.start = True, start
@@ -1225,5 +1226,5 @@ class ReferenceController:
         else:
             self.applied_u, saturated = actuator.continuous_output(ch, ev.control)
         adapt = ev.status == STATUS_OK and not saturated
-        theta_dot = ev.theta_dot if adapt else np.zeros(ch.N)
+        theta_dot = capped_rate(ch.steps, self.theta, ev.theta_dot) if adapt else np.zeros(ch.N)
         return np.concatenate([theta_dot, [rate] if ch.extended else [], ev.filter_dot])

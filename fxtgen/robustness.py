@@ -75,6 +75,18 @@ class LawUnderTest:
 
     def __post_init__(self) -> None:
         self.controller = fresh_controllers(self.law, self.spec_file)
+        self._rebuilt: dict[float, LawUnderTest] = {}
+
+    def at(self, h: float) -> LawUnderTest:
+        """The law for a row at sample time h: the spec re-analysed at h when `gains: auto`
+        makes the gains depend on h (docs/spec.md), else this one (rebuilt in C at h)."""
+        if h == self.law.chain.sample_time or self.spec.controller.get("gains") != "auto" \
+                or not FAMILIES[self.name].adaptive:
+            return self
+        if h not in self._rebuilt:
+            spec = replace(self.spec, controller={**self.spec.controller, "sample_time": h})
+            self._rebuilt[h] = LawUnderTest(self.name, spec, analyze(spec).law, self.spec_file)
+        return self._rebuilt[h]
 
     def declaring(self, noise: tuple[float, ...] | None, u_max: float | None = None
                   ) -> LawUnderTest:
@@ -214,8 +226,9 @@ def skip_reason(case: Case, lut: LawUnderTest, run: Run) -> str | None:
 def run_case(lut: LawUnderTest, case: Case, run: Run,
              keep: Callable[[str, Trajectory], None] | None = None) -> dict:
     """One row of the battery for one law (``keep`` receives every trajectory)."""
+    h = case.sample_time or lut.law.chain.sample_time
+    lut = lut.at(h)
     ch = lut.law.chain
-    h = case.sample_time or ch.sample_time
     why = skip_reason(case, lut, run)
     if why:
         return {"case": case.name, "sample_time": h, "u_limit": None, "skipped": why,

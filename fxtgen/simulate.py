@@ -17,6 +17,7 @@ from . import actuator, limits, progress
 from .errors import FxtError
 from .law import STATUS_CONSTRAINT, STATUS_NONFINITE, STATUS_OK, Law
 from .problem import Chain
+from .sampled_gains import capped_rate, capped_update
 from .symbolic import to_sx
 from .trajectory import Trajectory
 
@@ -102,7 +103,8 @@ class LawController:
         else:
             u, saturated = actuator.continuous_output(ch, ev["control"])
         adapt = self.status == STATUS_OK and not saturated
-        theta_dot = ev["theta_dot"] if adapt else np.zeros(ch.N)
+        theta_dot = capped_rate(ch.steps, self.theta, ev["theta_dot"]) if adapt else np.zeros(
+            ch.N)
         d = np.concatenate([theta_dot, [rate] if ch.extended else [], ev["filter_dot"]])
         return d, u
 
@@ -121,7 +123,7 @@ class LawController:
         else:
             u, saturated = actuator.sampled_output(ch, ev["control"], self.last_u)
         if self.status == STATUS_OK and not saturated:  # anti-windup; the fallback holds theta
-            self.theta = self.theta + h * ev["theta_dot"]
+            self.theta = capped_update(ch.steps, self.theta, h * ev["theta_dot"])
         self.filt = ev["filt"] + h * ev["filter_dot"]
         self.warm = ev["a"]
         self.primed, self.start = True, ev["start"]

@@ -103,6 +103,7 @@ _CONTROLLER: dict[str, object] = {
                     cap=limits.GAIN)),
     "kp": ("kp", _pos(1.0)),
     "kq": ("kq", _pos(1.0)),
+    "gains": ("gains", _Choice("auto", ("auto", "spec"))),
     "kb": ("kb", _pos("auto", words=("auto",), cap=limits.MAGNITUDE)),
     "kb_floor": ("kb_floor", _pos(0.1, cap=limits.MAGNITUDE)),
     "kb_box": ("kb_box", _Num(1.0, lo=0.0, lo_open=False, cap=limits.GAIN)),
@@ -154,7 +155,8 @@ CONTROLLER_KEYS = ("law", "p", "q", "k", "kp", "kq", "kb", "kb_floor", "kb_box",
                    "robust", "nonsingular_eps", "nodes", "width", "centres", "mu", "rho_p",
                    "rho_q", "eps", "a", "ramp", "theta0", "input_mode", "sample_time", "u0",
                    "newton_max_iter", "newton_tol", "filter_omega", "filter_damping",
-                   "quad_nodes", "fallback", "blf_k", "transition", "theta_max", "flow")
+                   "quad_nodes", "fallback", "blf_k", "transition", "theta_max", "flow",
+                   "gains")
 #: actuator: section (docs/spec.md): magnitude and rate limits known to the law
 _ACTUATOR = {"max": _pos(None), "rate": _pos(None)}
 _SIMULATION = {"t_final": _pos(20.0), "mode": _Choice("sampled", ("sampled",

@@ -49,7 +49,9 @@ FAMILIES: dict[str, Family] = {
                                         "(kb_i^2 - z_i^2), the exact cancellation",
                             "robust": _NO_NN, "nn": _NO_NN, "adaptation": _NO_NN,
                             "flow": "the law has no robust terms to estimate the model error "
-                                    "with"}),
+                                    "with",
+                            "gains": "its gains are `blf: {k: ..}` as written (the sample-time "
+                                     "limits of `gains: auto` are the fxt law's)"}),
 }
 
 

@@ -2806,6 +2806,11 @@ static int finite_out(const nonaffine_benchmark_real out[13])
     return ok;
 }
 
+
+/* gains: auto (docs/spec.md): theta_k is clipped to theta_cap[k] after each update, so that
+ * the robust term's gain theta P / eps stays within what SAMPLE_TIME can carry. */
+static const nonaffine_benchmark_real theta_cap[NONAFFINE_BENCHMARK_N] = { 3.09347, 3.02623, 3.02623 };
+
 /* 1 when |z_k| < kb_k (eq. 5) for k < count, else 0 (also for a NaN z_k). */
 static int inside(const nonaffine_benchmark_real *z, int count)
 {
@@ -3098,7 +3103,12 @@ static int advance(nonaffine_benchmark_state *st, nonaffine_benchmark_real t, co
             adapt = 0.0;
         }
         for (k = 0; k < NONAFFINE_BENCHMARK_N; ++k) {
-            st->theta[k] += adapt * out[1 + k];
+            const nonaffine_benchmark_real next = st->theta[k] + (adapt * out[1 + k]);
+            if ((next > theta_cap[k]) && (next > st->theta[k])) {   /* at most max(cap, theta) */
+                st->theta[k] = (st->theta[k] > theta_cap[k]) ? st->theta[k] : theta_cap[k];
+            } else {
+                st->theta[k] = next;
+            }
             st->z[k] = out[O_Z + k];
             st->zeta[k] = out[O_ZETA + k];
         }
@@ -3150,6 +3160,9 @@ int nonaffine_benchmark_derivative(nonaffine_benchmark_state *st, nonaffine_benc
         *u = limit(st->u, -NONAFFINE_BENCHMARK_U_MAX, NONAFFINE_BENCHMARK_U_MAX);
         for (k = 0; k < NONAFFINE_BENCHMARK_N; ++k) {
             dstate[k] = (adapt != 0) ? out[1 + k] : 0.0;
+            if ((st->theta[k] >= theta_cap[k]) && (dstate[k] > 0.0)) {
+                dstate[k] = 0.0;
+            }
             st->z[k] = out[O_Z + k];
             st->zeta[k] = out[O_ZETA + k];
         }

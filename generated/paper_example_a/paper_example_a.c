@@ -3010,6 +3010,11 @@ static int finite_out(const paper_example_a_real out[13])
     return ok;
 }
 
+
+/* gains: auto (docs/spec.md): theta_k is clipped to theta_cap[k] after each update, so that
+ * the robust term's gain theta P / eps stays within what SAMPLE_TIME can carry. */
+static const paper_example_a_real theta_cap[PAPER_EXAMPLE_A_N] = { 3.09347, 2.43323, 2.43323 };
+
 /* 1 when |z_k| < kb_k (eq. 5) for k < count, else 0 (also for a NaN z_k). */
 static int inside(const paper_example_a_real *z, int count)
 {
@@ -3272,7 +3277,12 @@ static int advance(paper_example_a_state *st, paper_example_a_real t, const pape
 
         *u = out[0];
         for (k = 0; k < PAPER_EXAMPLE_A_N; ++k) {
-            st->theta[k] += adapt * out[1 + k];
+            const paper_example_a_real next = st->theta[k] + (adapt * out[1 + k]);
+            if ((next > theta_cap[k]) && (next > st->theta[k])) {   /* at most max(cap, theta) */
+                st->theta[k] = (st->theta[k] > theta_cap[k]) ? st->theta[k] : theta_cap[k];
+            } else {
+                st->theta[k] = next;
+            }
             st->z[k] = out[O_Z + k];
             st->zeta[k] = out[O_ZETA + k];
         }
@@ -3313,6 +3323,9 @@ int paper_example_a_derivative(paper_example_a_state *st, paper_example_a_real t
 
         for (k = 0; k < PAPER_EXAMPLE_A_N; ++k) {
             dstate[k] = (status == PAPER_EXAMPLE_A_OK) ? out[1 + k] : 0.0;
+            if ((st->theta[k] >= theta_cap[k]) && (dstate[k] > 0.0)) {
+                dstate[k] = 0.0;
+            }
             st->z[k] = out[O_Z + k];
             st->zeta[k] = out[O_ZETA + k];
         }

@@ -22,6 +22,15 @@
  *   step's call chain with the host compiler, `fxtgen pil` on a Cortex-M4F.
  */
 
+/* Gains
+ *   step 1: k 1, kp 1, kq 1, mu 10, theta_max none, theta cap 3.09347
+ *   step 2: k 1, kp 1, kq 1, mu 10, theta_max none, theta cap 2.43323
+ *   step 3: k 1, kp 1, kq 1, mu 10, theta_max none, theta cap 2.43323
+ *   gains: auto, for this SAMPLE_TIME (docs/spec.md):
+ *   theta_1 <= 3.093 (robust-term gain theta P/eps <= 1/(2 h), P <= 1.616)
+ *   theta_2 <= 2.433 (robust-term gain theta P/eps <= 1/(2 h), P <= 2.055)
+ *   theta_3 <= 2.433 (robust-term gain theta P/eps <= 1/(2 h), P <= 2.055) */
+
 #ifdef __cplusplus
 extern "C" {
 #endif

@@ -1032,6 +1032,11 @@ static int finite_out(const robot_link_real out[9])
     return ok;
 }
 
+
+/* gains: auto (docs/spec.md): theta_k is clipped to theta_cap[k] after each update, so that
+ * the robust term's gain theta P / eps stays within what SAMPLE_TIME can carry. */
+static const robot_link_real theta_cap[ROBOT_LINK_N] = { 0.810514, 0.637527 };
+
 /* 1 when |z_k| < kb_k (eq. 5) for k < count, else 0 (also for a NaN z_k). */
 static int inside(const robot_link_real *z, int count)
 {
@@ -1221,7 +1226,12 @@ static int advance(robot_link_state *st, robot_link_real t, const robot_link_rea
             adapt = 0.0;
         }
         for (k = 0; k < ROBOT_LINK_N; ++k) {
-            st->theta[k] += adapt * out[1 + k];
+            const robot_link_real next = st->theta[k] + (adapt * out[1 + k]);
+            if ((next > theta_cap[k]) && (next > st->theta[k])) {   /* at most max(cap, theta) */
+                st->theta[k] = (st->theta[k] > theta_cap[k]) ? st->theta[k] : theta_cap[k];
+            } else {
+                st->theta[k] = next;
+            }
             st->z[k] = out[O_Z + k];
             st->zeta[k] = out[O_ZETA + k];
         }
@@ -1264,6 +1274,9 @@ int robot_link_derivative(robot_link_state *st, robot_link_real t,
         }
         for (k = 0; k < ROBOT_LINK_N; ++k) {
             dstate[k] = (adapt != 0) ? out[1 + k] : 0.0;
+            if ((st->theta[k] >= theta_cap[k]) && (dstate[k] > 0.0)) {
+                dstate[k] = 0.0;
+            }
             st->z[k] = out[O_Z + k];
             st->zeta[k] = out[O_ZETA + k];
         }

@@ -21,6 +21,13 @@
  *   step's call chain with the host compiler, `fxtgen pil` on a Cortex-M4F.
  */
 
+/* Gains
+ *   step 1: k 1, kp 1, kq 1, mu 10, theta_max none, theta cap 0.810514
+ *   step 2: k 1, kp 1, kq 1, mu 10, theta_max none, theta cap 0.637527
+ *   gains: auto, for this SAMPLE_TIME (docs/spec.md):
+ *   theta_1 <= 0.8105 (robust-term gain theta P/eps <= 1/(2 h), P <= 6.169)
+ *   theta_2 <= 0.6375 (robust-term gain theta P/eps <= 1/(2 h), P <= 7.843) */
+
 #ifdef __cplusplus
 extern "C" {
 #endif

@@ -593,6 +593,7 @@ static int finite_out(const robot_link_blf_real out[9])
     return ok;
 }
 
+
 /* 1 when |z_k| < kb_k (eq. 5) for k < count, else 0 (also for a NaN z_k). */
 static int inside(const robot_link_blf_real *z, int count)
 {

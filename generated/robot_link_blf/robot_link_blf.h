@@ -21,6 +21,10 @@
  *   step's call chain with the host compiler, `fxtgen pil` on a Cortex-M4F.
  */
 
+/* Gains
+ *   k_1 = 10
+ *   k_2 = 10 */
+
 #ifdef __cplusplus
 extern "C" {
 #endif
