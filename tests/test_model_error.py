@@ -1,0 +1,67 @@
+"""`flow: compensated` under model error (docs/control-law.md sections 3 and 6): the loop
+that used to leave its constraint holds it (issue 9, the params+-50 rows of the battery)."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from fxtgen.analysis import analyze
+from fxtgen.cases import PRESETS
+from fxtgen.reference import Reference
+from fxtgen.robustness import case_plant
+from fxtgen.simulate import Conditions, simulate
+from fxtgen.spec import load_spec
+
+SPEC = Path(__file__).resolve().parents[1] / "examples" / "nonaffine_benchmark.yaml"
+
+
+def params_run(flow: str, t_final: float):
+    """The battery's params+50 row of the non-affine benchmark through the CasADi kernels."""
+    spec = load_spec(SPEC)
+    spec = replace(spec, controller={**spec.controller, "flow": flow})
+    law = analyze(spec).law
+    ch = law.chain
+    ch = replace(ch, plant=case_plant(spec, ch, PRESETS["params+50"]))
+    return simulate(replace(law, chain=ch), t_final=t_final, conditions=Conditions(hold=True))
+
+
+def test_params_plus_50_holds_with_the_compensated_flow_only():
+    before = params_run("nominal", 2.2)
+    after = params_run("compensated", 2.2)
+    # nominal flow: z_3 leaves kb_3 at 1.86 s (measured in C), the run keeps going on the
+    # fallback output
+    assert np.any(before.status != 0)
+    assert (np.abs(before.z) / before.kb).max() > 1.0
+    # compensated flow: every |z_i| stays below 0.5 kb_i, theta stays small
+    assert np.all(after.status == 0)
+    assert (np.abs(after.z) / after.kb).max() < 0.5
+    assert after.theta.max() < 1.0
+
+
+def test_reference_and_casadi_agree_on_the_compensated_flow():
+    """N = 3 with two estimates (x_1', x_2') and the extended input: the reference's passes
+    against the lazy CasADi series, and both against the nominal flow (which must differ)."""
+    spec = load_spec(SPEC)
+    laws = {flow: analyze(replace(spec, controller={**spec.controller, "flow": flow})).law
+            for flow in ("compensated", "nominal")}
+    ref = Reference(laws["compensated"].chain)
+    rng = np.random.default_rng(3)
+    x0 = np.array([0.5, 0.0, 0.0])
+    worst, apart = 0.0, 0.0
+    for _ in range(12):
+        t = rng.uniform(0.3, 3.0)           # inside the adaptation ramp: R(t) has derivatives
+        X = x0 + rng.normal(0.0, 0.05, 3)
+        theta = rng.uniform(0.0, 2.0, 3)
+        ev = laws["compensated"].evaluate(t, X, theta)
+        r = ref.evaluate(t, X, theta)
+        nom = laws["nominal"].evaluate(t, X, theta)
+        if ev["status"] or r.status or nom["status"]:
+            continue
+        for got, want in ((ev["control"], r.control), *zip(ev["alpha"], r.alpha, strict=True)):
+            worst = max(worst, abs(got - want) / (1.0 + abs(want)))
+        apart = max(apart, abs(ev["control"] - nom["control"]) / (1.0 + abs(nom["control"])))
+    assert worst <= 1e-12
+    assert apart > 1e-3
