@@ -66,6 +66,18 @@ def settling_bounds(p: float, q: float, kp: float, kq: float, n_steps: int) -> d
     return {"paper": paper, "exact": exact}
 
 
+def _open_loop_rates(sx: list[ca.SX], syms: dict[str, ca.SX], states: list[str]
+                     ) -> list[float]:
+    """|d f_i / d x_i| of the model where it is a constant (a linear time constant of step i,
+    such as R/L of a current loop), else 0 (i = 1..n): the floor of k_i under `k_rate`
+    (docs/control-law.md section 6)."""
+    rates = []
+    for f, s in zip(sx, states, strict=True):
+        d = ca.jacobian(f, syms[s])
+        rates.append(abs(float(ca.evalf(d))) if d.is_constant() else 0.0)
+    return rates
+
+
 def _per_step(spec: Spec, key: str, n_steps: int) -> list:
     value = spec.controller[key]
     if isinstance(value, (list, tuple)):
@@ -168,6 +180,10 @@ def analyze(spec: Spec) -> Analysis:
 
     # steps -------------------------------------------------------------------------------------
     per = {key: _per_step(spec, key, N) for key in PER_STEP_KEYS}
+    if FAMILIES[ctl["law"]].fixed_time:     # k_i >= k_rate |df_i/dx_i| at x(0) (section 6)
+        rates = _open_loop_rates(sx, syms, states) + [0.0] * (N - n)
+        per["k"] = [max(float(k), float(ctl["k_rate"]) * r)
+                    for k, r in zip(per["k"], rates, strict=True)]
     if ctl["law"] == "blf":
         per["k"] = [BLF_K_AUTO[min(i, 1)] if k == "auto" else k for i, k in enumerate(per["blf_k"])]
     comp = ctl["compensation"]

@@ -102,6 +102,7 @@ _CONTROLLER: dict[str, object] = {
     "k": ("k", _Num(1.0, lo=0.5, lo_text="1/2", why="the contract requires k_i > 1/2",
                     cap=limits.GAIN)),
     "kp": ("kp", _pos(1.0)),
+    "k_rate": ("k_rate", _Num(1.0, lo=0.0, lo_open=False, cap=limits.GAIN)),
     "kq": ("kq", _pos(1.0)),
     "gains": ("gains", _Choice("auto", ("auto", "spec"))),
     "kb": ("kb", _pos("auto", words=("auto",), cap=limits.MAGNITUDE)),
@@ -156,7 +157,7 @@ CONTROLLER_KEYS = ("law", "p", "q", "k", "kp", "kq", "kb", "kb_floor", "kb_box",
                    "rho_q", "eps", "a", "ramp", "theta0", "input_mode", "sample_time", "u0",
                    "newton_max_iter", "newton_tol", "filter_omega", "filter_damping",
                    "quad_nodes", "fallback", "blf_k", "transition", "theta_max", "flow",
-                   "gains")
+                   "gains", "k_rate")
 #: actuator: section (docs/spec.md): magnitude and rate limits known to the law
 _ACTUATOR = {"max": _pos(None), "rate": _pos(None)}
 _SIMULATION = {"t_final": _pos(20.0), "mode": _Choice("sampled", ("sampled",

@@ -7,6 +7,7 @@ from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from fxtgen.analysis import analyze
 from fxtgen.cases import PRESETS
@@ -65,3 +66,33 @@ def test_reference_and_casadi_agree_on_the_compensated_flow():
         apart = max(apart, abs(ev["control"] - nom["control"]) / (1.0 + abs(nom["control"])))
     assert worst <= 1e-12
     assert apart > 1e-3
+
+
+FLEX = SPEC.parent / "flexible_joint.yaml"
+
+
+def flex_params_minus_50(k_rate: float, t_final: float):
+    """The flexible joint's params-50 row (resistance halved) through the CasADi kernels."""
+    spec = load_spec(FLEX)
+    spec = replace(spec, controller={**spec.controller, "k_rate": k_rate})
+    law = analyze(spec).law
+    ch = law.chain
+    ch = replace(ch, plant=case_plant(spec, ch, PRESETS["params-50"]))
+    return [st.k for st in ch.steps], simulate(replace(law, chain=ch), t_final=t_final,
+                                               conditions=Conditions(hold=True))
+
+
+def test_k_rate_floors_the_current_loop_gain_and_holds_the_resistance_error():
+    k_off, before = flex_params_minus_50(0.0, 0.6)
+    k_on, after = flex_params_minus_50(1.0, 0.6)
+    assert k_off == [1.0] * 5
+    assert k_on == [1.0, 1.0, 1.0, 1.0, pytest.approx(100.0)]   # R / L of the current step
+    # k_5 = 1: z_5 leaves kb_5 at 0.51 s (measured in C); k_5 = R/L: well inside
+    assert np.any(before.status != 0)
+    assert np.all(after.status == 0)
+    assert (np.abs(after.z) / after.kb).max() < 0.5
+
+
+def test_k_rate_leaves_state_dependent_slopes_alone():
+    spec = load_spec(SPEC.parent / "paper_example_a.yaml")   # d f_2/d x_2 = 2 sin(1) at x(0)
+    assert [st.k for st in analyze(spec).law.chain.steps] == [1.0, 1.0, 1.0]

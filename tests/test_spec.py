@@ -206,7 +206,7 @@ def test_example_spec_parses() -> None:
         "newton_max_iter": 20, "newton_tol": 1e-12, "filter_omega": 50.0,
         "filter_damping": 0.9, "quad_nodes": 4, "fallback": 0.1, "blf_k": "auto",
         "transition": "auto", "theta_max": "none", "flow": "compensated",
-        "gains": "auto"}
+        "gains": "auto", "k_rate": 1.0}
     assert spec.actuator == {"max": None, "rate": None}
     assert spec.simulation == {"t_final": 20.0, "mode": "sampled"}
     assert spec.text_hash == hashlib.sha256(path.read_bytes()).hexdigest()

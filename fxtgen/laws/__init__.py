@@ -43,6 +43,7 @@ FAMILIES: dict[str, Family] = {
                   "fxtgen.laws.blf", "fxtgen.laws.blf_reference", fixed_time=False,
                   adaptive=False, compensations=("model",),
                   excluded={"k": "its gains are `blf: {k: ..}`, apart from fxt's k",
+                            "k_rate": "its gains are `blf: {k: ..}`, apart from fxt's k",
                             "p": _NOT_FIXED_TIME, "q": _NOT_FIXED_TIME, "kp": _NOT_FIXED_TIME,
                             "kq": _NOT_FIXED_TIME, "nonsingular": _NOT_FIXED_TIME,
                             "coupling": "its coupling is fixed: c_i = gbar_{i-1} d_{i-1} "
