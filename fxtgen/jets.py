@@ -78,14 +78,24 @@ def _factor(o) -> bool:
 
 
 def sum_(terms) -> Coef:
+    """The sum, leaving out terms that are the number 0.0 (an SX operation with a Python number
+    costs ~2x one between SX; CasADi drops the zero anyway: the same graph)."""
     total: Coef = 0.0
     for t in terms:
-        total = total + t
+        if not (isinstance(t, float) and t == 0.0):
+            total = t if isinstance(total, float) and total == 0.0 else total + t
     return total
 
 
 def _cauchy(a: Series, b: Series, k: int) -> Coef:
-    return sum_(a[j] * b[k - j] for j in range(k + 1))
+    return sum_(_product(a[j], b[k - j]) for j in range(k + 1))
+
+
+def _product(x: Coef, y: Coef) -> Coef:
+    """x y, 0.0 without an operation when either is the number 0.0."""
+    if (isinstance(x, float) and x == 0.0) or (isinstance(y, float) and y == 0.0):
+        return 0.0
+    return x * y
 
 
 def constant(value: Coef) -> Series:
