@@ -228,3 +228,20 @@ def test_interpret_multiple_outputs_and_zero_output():
     assert len(outs) == 3
     zero = series_coefficients(outs[1])(0.3)
     np.testing.assert_array_equal(np.asarray(zero).ravel(), 0.0)
+
+
+def test_zero_numbers_left_out_give_the_same_graph():
+    """sum_/_cauchy skip the number 0.0 (constants' higher coefficients, time's t^2..): the
+    coefficients are the very graph the plain sum of products builds (CasADi drops x*0, 0+x)."""
+    ts = J.time(T)
+    x = J.Flow(V[0], "x")
+    x.rhs = J.sin(x) * ts + J.constant(V[1])
+    for a, b in ((x, ts * x), (ts, x), (J.constant(V[1]), x), (x, x)):
+        for k in range(5):
+            plain = 0.0
+            for j in range(k + 1):
+                plain = plain + a[j] * b[k - j]
+            fast = J._cauchy(a, b, k)
+            assert ca.is_equal(ca.SX(fast), ca.SX(plain), 1000), (k, fast, plain)
+    assert J.sum_([0.0, 0.0]) == 0.0 and J.sum_([]) == 0.0
+    assert J._product(0.0, V[0]) == 0.0 and ca.is_equal(J._product(2.0, V[0]), 2.0 * V[0], 10)
