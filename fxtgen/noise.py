@@ -8,10 +8,13 @@ and through alpha_{i-1}:
     G_ij = max |d alpha_{i-1} / d x_j| over the reference manifold,
 
 the manifold being the points where every z_i = 0 (x_1 = y_d(t), x_i = alpha_{i-1}, theta =
-theta0) at t on a grid over [0, t_final], where the loop spends its time once converged and
-where the noise bands act; the gradient by central differences of the derived law without noise
-terms (larger gains than with them, so s_i errs high). Under `extend` the controller's own u is
-not measured (sigma = 0). From s_i:
+theta_ref) at t on a grid over [0, t_final], where the loop spends its time once converged and
+where the noise bands act; theta_ref,i = `adaptation.theta_max` of step i where the spec sets
+one, else theta0_i. The gains of alpha grow with theta, so under the projection the gradients
+at theta_max bound those the loop meets; at theta0 they are the smallest (docs/control-law.md
+section 4). The gradient by central differences of the derived law without noise terms (larger
+gains than with them). Under `extend` the controller's own u is not measured (sigma = 0).
+From s_i:
 
     dead zone   delta_i = DEAD_BAND s_i         (theta_i adapts only where |z_i| > delta_i)
     patch       eps_i   = max(nonsingular.eps, PATCH_BAND s_i / kb_i)  (S_p, S_q of zeta_i,
@@ -62,6 +65,11 @@ def propagate(sigma: tuple[float, ...], gradients: np.ndarray) -> list[float]:
     return out
 
 
+def reference_theta(chain: Chain) -> np.ndarray:
+    """theta_ref of the module docstring: theta_max_i where set, else theta0_i."""
+    return np.array([st.theta0 if st.theta_max is None else st.theta_max for st in chain.steps])
+
+
 def manifold_gradients(law) -> np.ndarray:
     """G of the module docstring, measured on the reference manifold of ``law`` (a CasADi
     :class:`fxtgen.law.Law`; points where some alpha fails are skipped)."""
@@ -69,7 +77,7 @@ def manifold_gradients(law) -> np.ndarray:
 
     ch = law.chain
     N = ch.N
-    theta = np.array([st.theta0 for st in ch.steps])
+    theta = reference_theta(ch)
     filt = np.zeros(2 * (N - 1)) if ch.compensation == "filter" else None
     G = np.zeros((N, N))
     for t, yd in progress.bar(_reference_points(ch, Reference(ch)), "noise bands",

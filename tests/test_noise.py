@@ -69,12 +69,12 @@ def test_python_door_declares_noise():
         _ = Controller(plant, reference=lambda t: 0.1 * ca.sin(t), sensors={"noise": [1]}).spec
 
 
-def _manifold_gradients(ref: Reference) -> np.ndarray:
-    """max |d alpha_{i-1}/d x_j| over z = 0 at 41 times, central differences on the numpy
-    reference (written here, independently of fxtgen.noise)."""
+def _manifold_gradients(ref: Reference, theta: np.ndarray | None = None) -> np.ndarray:
+    """max |d alpha_{i-1}/d x_j| over z = 0 at 41 times (theta = theta0 unless given), central
+    differences on the numpy reference (written here, independently of fxtgen.noise)."""
     ch = ref.chain
     N = ch.N
-    theta = np.array([st.theta0 for st in ch.steps])
+    theta = np.array([st.theta0 for st in ch.steps]) if theta is None else theta
     G = np.zeros((N, N))
 
     def alpha(t, X, i):
@@ -109,6 +109,50 @@ def test_noise_bands_closed_form():
         assert st.patch_eps == pytest.approx(max(0.05, 3 * s / st.kb), rel=1e-5)
         assert st.eps == pytest.approx(max(0.01, 3 * s / st.kb), rel=1e-5)
     assert chain.steps[2].eps > 0.01      # the noise of z_3 widens its tanh
+
+
+def with_theta_max(text: str, theta_max) -> str:
+    doc = yaml.safe_load(text)
+    doc["controller"]["adaptation"]["theta_max"] = theta_max
+    return yaml.safe_dump(doc, default_flow_style=None, sort_keys=False)
+
+
+def test_noise_bands_at_theta_max():
+    """With `adaptation.theta_max` the gradients are taken at theta = theta_max (the largest
+    theta the projection lets the loop reach, where alpha's gains are the largest): s_i against
+    the independent computation at that theta, wider than at theta0 where they grow with it."""
+    theta_max = [1.0, 0.5, 2.0]
+    text = with_theta_max(PAPER, theta_max)
+    plain = analyze(spec_from_text(text, "paper.yaml")).chain
+    G = _manifold_gradients(Reference(plain), np.array(theta_max))
+    chain = analyze(spec_from_text(with_sensors(text, list(SIGMA)), "paper.yaml")).chain
+    at_theta0 = noisy_paper().chain
+    for i, st in enumerate(chain.steps):
+        s = math.sqrt(SIGMA[i] ** 2 + sum((G[i, j] * SIGMA[j]) ** 2 for j in range(i)))
+        assert st.noise == pytest.approx(s, rel=1e-5)
+        assert st.dead_zone == pytest.approx(2.5 * s, rel=1e-5)
+        assert st.theta_max == theta_max[i]
+    assert chain.steps[0].noise == at_theta0.steps[0].noise == SIGMA[0]
+    assert chain.steps[1].noise > 3 * at_theta0.steps[1].noise    # theta_1 = 1: 18 x the slope
+    assert chain.steps[2].noise > 10 * at_theta0.steps[2].noise
+
+
+def test_paper_noise_row_with_theta_max_chatters_less():
+    """The paper's example under noise 1e-3 (declared), 8 s: bands at theta_max = 1 stop the
+    noise driving theta_2, theta_3 (docs/robustness.md, "Declared sensor noise": at theta0 the
+    bands see a tenth of z_3's noise) and the input's activity over [4, 8] s drops (measured
+    |u| 36, TV 1.0e4 /s against 53, 1.7e4 /s), the error staying below 1e-2."""
+    from fxtgen.robustness import battery
+
+    rows = {}
+    for name, text in (("theta0", PAPER), ("theta_max", with_theta_max(PAPER, 1.0))):
+        spec = replace(spec_from_text(text, "paper.yaml"), robustness=Settings(
+            t_final=8.0, window=4.0, cases=(Case("noise1e-3", noise=1e-3),)))
+        rows[name] = battery(spec, ["fxt"], "paper.yaml", margin=False)["laws"]["fxt"]["rows"][0]
+    row = rows["theta_max"]
+    assert row["constraint_held"] and row["max_error_late"] < 1e-2, row
+    assert row["peak_u_late"] < 42 and row["tv_u_late"] < 1.2e4, row
+    assert row["tv_u_late"] < 0.75 * rows["theta0"]["tv_u_late"], rows
 
 
 def _ramp(x: float) -> float:
