@@ -171,20 +171,21 @@ def test_sweep_starts_and_rows():
     assert [s["x1_0"] for s in sweep["starts"]] == pytest.approx([-0.95 * kb1, 0, 0.95 * kb1])
     assert sweep["completed"] == all(s["completed"] for s in sweep["starts"])
     assert sweep["peak_u"] == max(s["peak_u"] for s in sweep["starts"])
-    # each start is the plain loop of the spec started there (kb as given; the smooth start
-    # blends from the x_1 the C measures first, so one build serves every start)
+    # each start is the plain loop of the spec's controller started there (kb and T as chosen
+    # at the spec's x(0); the smooth start blends from the state the C measures first, so one
+    # build serves every start)
     _, _, _, trajs = tiny_battery()
-    doc = tiny_doc()
-    doc["initial_state"] = [float(sweep["starts"][0]["x1_0"]), 0.0]
-    ref = ideal(yaml.safe_dump(doc, sort_keys=False))
+    law = derive(replace(chain, initial_state=(float(sweep["starts"][0]["x1_0"]), 0.0)))
+    ref = simulate(law, controller=build_temporary(law).Controller())
     np.testing.assert_array_equal(trajs["x0-sweep_01"].u, ref.u)
 
 
 def test_fault_rows_hold_the_last_output():
     """A loop clipped far below what it needs faults (CONSTRAINT); the row names the first
     faulty sample, and from there the C keeps returning its last good output."""
-    spec = spec_from_text(tiny_text(t_final=3.0, cases=[{"name": "choke", "saturation": 0.05}]),
-                          "t.yaml")
+    doc = tiny_doc(t_final=3.0, cases=[{"name": "choke", "saturation": 0.05}])
+    doc["controller"]["transition"] = 0    # y_d from t = 0: the start's error needs far more
+    spec = spec_from_text(yaml.safe_dump(doc, sort_keys=False), "t.yaml")
     kept = {}
     result = battery(spec, ["fxt"], "t.yaml", keep=lambda law, lab, tr:
                      kept.__setitem__(lab, tr), margin=False)
