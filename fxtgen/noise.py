@@ -17,8 +17,8 @@ gains than with them). Under `extend` the controller's own u is not measured (si
 From s_i:
 
     dead zone   delta_i = DEAD_BAND s_i         (theta_i adapts only where |z_i| > delta_i)
-    patch       eps_i   = max(nonsingular.eps, PATCH_BAND s_i / kb_i)  (S_p, S_q of zeta_i,
-                                                                        every step)
+    patch       eps_i   = max(nonsingular.eps, min(PATCH_MAX, PATCH_BAND s_i / kb_i))
+                                                      (S_p, S_q of zeta_i, every step)
     tanh width  eps_i   = max(adaptation.eps, TANH_BAND s_i / kb_i)
 
 (s_i / kb_i: the std of zeta_i = atanh(z_i / kb_i) near z_i = 0.)
@@ -39,6 +39,10 @@ from .problem import Chain, Step
 DEAD_BAND = 2.5
 #: the patch and the tanh width, in standard deviations of zeta_i
 PATCH_BAND = 3.0
+#: the widest noise patch, in zeta_i: beyond 1 the patch of S_q (q > 1) has the slope
+#: eps^(q-1) b_0 at 0, above S_q's own (bands sized at a large theta_max: flexible joint,
+#: theta_max 1, noise1e-2: |u| late 190 at 432 Hz with widths up to 7.7e4, 3.8 with the cap)
+PATCH_MAX = 1.0
 TANH_BAND = 3.0
 #: time points of the reference manifold on which the gradients are measured
 MANIFOLD_POINTS = 41
@@ -51,7 +55,7 @@ def step_widths(step: Step, s: float, nonsingular_eps: float | None) -> Step:
     if s <= 0.0:
         return replace(step, noise=0.0)
     return replace(step, noise=s, dead_zone=DEAD_BAND * s,
-                   patch_eps=max(nonsingular_eps or 0.0, PATCH_BAND * s / step.kb),
+                   patch_eps=max(nonsingular_eps or 0.0, min(PATCH_MAX, PATCH_BAND * s / step.kb)),
                    eps=max(step.eps, TANH_BAND * s / step.kb))
 
 

@@ -131,7 +131,10 @@ def test_noise_bands_at_theta_max():
         s = math.sqrt(SIGMA[i] ** 2 + sum((G[i, j] * SIGMA[j]) ** 2 for j in range(i)))
         assert st.noise == pytest.approx(s, rel=1e-5)
         assert st.dead_zone == pytest.approx(2.5 * s, rel=1e-5)
+        assert st.patch_eps == pytest.approx(max(0.05, min(1.0, 3 * s / st.kb)), rel=1e-5)
+        assert st.eps == pytest.approx(max(0.01, 3 * s / st.kb), rel=1e-5)
         assert st.theta_max == theta_max[i]
+    assert chain.steps[2].patch_eps == 1.0 < 3 * chain.steps[2].noise / chain.steps[2].kb
     assert chain.steps[0].noise == at_theta0.steps[0].noise == SIGMA[0]
     assert chain.steps[1].noise > 3 * at_theta0.steps[1].noise    # theta_1 = 1: 18 x the slope
     assert chain.steps[2].noise > 10 * at_theta0.steps[2].noise
