@@ -55,7 +55,10 @@ def _naive_jets():
     class Flow(orig[1]):
         def __init__(self, value, label):
             super().__init__(value, label)
-            flows.append((value, self))
+            # one flow per symbol: the first (the chain's; the smooth start's nominal copy
+            # under `flow: compensated` reads its coefficients, never a derivative)
+            if not any(ca.is_equal(value, sym) for sym, _ in flows):
+                flows.append((value, self))
 
     def time(t):
         flows.append((t, None))

@@ -237,8 +237,10 @@ def analyze(spec: Spec) -> Analysis:
             features=feats, grid=grid, centres=cen, robust=ctl["robust"],
             patched=ctl["nonsingular_eps"] is not None and comp == "model" and i < N))
     gains_auto: list[str] = []
+    flow = ctl["flow"] if comp == "model" and FAMILIES[ctl["law"]].adaptive else "nominal"
     if ctl["gains"] == "auto" and FAMILIES[ctl["law"]].adaptive:
-        steps, gains_auto = auto_steps(tuple(steps), float(ctl["sample_time"]))
+        steps, gains_auto = auto_steps(tuple(steps), float(ctl["sample_time"]),
+                                       estimated=flow == "compensated")
     chain = Chain(
         name=spec.name, source=spec.source, spec_hash=spec.text_hash,
         plant_states=tuple(states), input=u, chain_states=chain_states, mode=mode,
@@ -253,7 +255,7 @@ def analyze(spec: Spec) -> Analysis:
         box=dict(spec.box), law=ctl["law"],
         fallback=None if ctl["fallback"] == "hold" else float(ctl["fallback"]),
         u_max=spec.actuator.get("max"), u_rate=spec.actuator.get("rate"),
-        flow=ctl["flow"] if comp == "model" and FAMILIES[ctl["law"]].adaptive else "nominal",
+        flow=flow,
         gains_auto=tuple(gains_auto), **_transition(spec, ctl["transition"]))
     chain = with_spec_start(chain)
     if chain.u_max is not None and chain.extended and not abs(chain.u0) <= chain.u_max:

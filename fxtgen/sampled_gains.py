@@ -32,6 +32,10 @@ from .problem import Step
 
 #: the sampled loop must stay stable at this multiple of the spec's h (issue 9 item 6)
 AUTO_TARGET = 2.0
+#: under `flow: compensated`, the theta cap of steps i < N at this multiple of AUTO_TARGET x h
+#: (measured, h = 20 ms: 1 -> the non-affine benchmark faults at 8.1 s; 1.2, 1.4, 2 -> 0.0083,
+#: 0.0059, 0.0088 there and 0.0100, 0.0111, 0.0136 on the paper's example)
+ESTIMATE_CAP = 1.4
 #: points per feature at which the 1-D RBF sums are maximised
 PEAK_POINTS = 401
 #: k_i is at least this many per second times h (measured, docs/control-law.md section 6)
@@ -67,18 +71,23 @@ def theta_cap(step: Step, h: float) -> float | None:
     return width / (feature_peak(step) * h)
 
 
-def auto_steps(steps: tuple[Step, ...], h: float) -> tuple[tuple[Step, ...], list[str]]:
+def auto_steps(steps: tuple[Step, ...], h: float, estimated: bool = False
+               ) -> tuple[tuple[Step, ...], list[str]]:
     """`gains: auto`, first part (before the derivation): each theta_i capped at
     :func:`theta_cap` at AUTO_TARGET x h (no cap where the spec's own theta_max_i is lower),
     and the last step's k_N at least K_RATE x h (the spec's kept where higher; only the last
-    step: its z_N(0) sets no kb, so `kb: auto` and the coupling rates are unchanged). Returns
-    the steps and one line per change."""
+    step: its z_N(0) sets no kb, so `kb: auto` and the coupling rates are unchanged). With
+    ``estimated`` (`flow: compensated`) the robust term of a step i < N acts twice, in v_i and
+    as the estimate r_i/m_i in the flow: its cap is taken at ESTIMATE_CAP x the target
+    (measured: docs/control-law.md section 6, `flow` row). Returns the steps and one line
+    per change."""
     out, notes = [], []
     for st in steps:
-        cap = theta_cap(st, AUTO_TARGET * h)
+        target = AUTO_TARGET * (ESTIMATE_CAP if estimated and st.index < len(steps) else 1.0)
+        cap = theta_cap(st, target * h)
         if cap is not None and (st.theta_max is None or cap < st.theta_max):
             notes.append(f"theta_{st.index} <= {cap:.4g} (robust-term gain theta P/eps "
-                         f"<= 1/({AUTO_TARGET:g} h), P <= {feature_peak(st):.4g})")
+                         f"<= 1/({target:g} h), P <= {feature_peak(st):.4g})")
             st = replace(st, theta_cap=float(f"{cap:.6g}"))
         if st.index == len(steps) and st.mu != 0.0 and K_RATE * h > st.k:
             notes.append(f"k_{st.index} = {K_RATE * h:.4g} (at least {K_RATE:g}/s x h: the "

@@ -33,12 +33,16 @@ def test_feature_peak_is_the_maximum_of_P_over_the_feature_box():
         assert P.max() >= 0.97 * peak
 
 
-def test_theta_cap_bounds_the_robust_term_slope_at_twice_h():
-    an = analyze_text(spec_text("affine2", kb="auto", sample_time=0.01))
+@pytest.mark.parametrize("flow", ["nominal", "compensated"])
+def test_theta_cap_bounds_the_robust_term_slope_at_twice_h(flow):
+    an = analyze_text(spec_text("affine2", kb="auto", sample_time=0.01, flow=flow))
+    N = len(an.chain.steps)
     for st in an.chain.steps:
-        # slope of theta ||Psi|| tanh(zeta ||Psi|| / eps) in zeta at 0 is theta P / eps
+        # slope of theta ||Psi|| tanh(zeta ||Psi|| / eps) in zeta at 0 is theta P / eps; under
+        # flow: compensated a step i < N acts twice (v_i and the estimate): lowered
+        twice = S.ESTIMATE_CAP if flow == "compensated" and st.index < N else 1.0
         assert st.theta_cap * S.feature_peak(st) / st.eps == pytest.approx(
-            1 / (S.AUTO_TARGET * 0.01), rel=1e-5)
+            1 / (twice * S.AUTO_TARGET * 0.01), rel=1e-5)
         assert st.theta_max is None
     own = analyze_text(spec_text("affine2", kb="auto", sample_time=0.01,
                                  adaptation={"theta_max": 1e-3}))
