@@ -160,8 +160,11 @@ def _print_noise(declared, ch) -> None:
     if ch.noise is None:
         print(f"sensors: noise ({sigma}) declared; law {ch.law} has no noise bands (ignored)")
         return
+    from .noise import reference_theta
+
+    theta = ", ".join(f"{v:g}" for v in reference_theta(ch))
     print(f"sensors: noise ({sigma}); noise bands per step (std of z_i, dead zone delta_i, "
-          "patch width, tanh width):")
+          f"patch width, tanh width), sized at theta = ({theta}):")
     for st in ch.steps:
         if st.dead_zone is None:
             print(f"  step {st.index}: std 0 (not measured): no bands")

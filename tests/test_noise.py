@@ -117,7 +117,7 @@ def with_theta_max(text: str, theta_max) -> str:
     return yaml.safe_dump(doc, default_flow_style=None, sort_keys=False)
 
 
-def test_noise_bands_at_theta_max():
+def test_noise_bands_at_theta_max(capsys):
     """With `adaptation.theta_max` the gradients are taken at theta = theta_max (the largest
     theta the projection lets the loop reach, where alpha's gains are the largest): s_i against
     the independent computation at that theta, wider than at theta0 where they grow with it."""
@@ -135,6 +135,10 @@ def test_noise_bands_at_theta_max():
         assert st.eps == pytest.approx(max(0.01, 3 * s / st.kb), rel=1e-5)
         assert st.theta_max == theta_max[i]
     assert chain.steps[2].patch_eps == 1.0 < 3 * chain.steps[2].noise / chain.steps[2].kb
+    from fxtgen.cli import _print_noise
+
+    _print_noise(SIGMA, chain)
+    assert "sized at theta = (1, 0.5, 2):" in capsys.readouterr().out
     assert chain.steps[0].noise == at_theta0.steps[0].noise == SIGMA[0]
     assert chain.steps[1].noise > 3 * at_theta0.steps[1].noise    # theta_1 = 1: 18 x the slope
     assert chain.steps[2].noise > 10 * at_theta0.steps[2].noise
@@ -262,6 +266,7 @@ def test_check_prints_the_bands(tmp_path, capsys):
     out = capsys.readouterr().out
     st = noisy_paper().chain.steps[2]
     assert "sensors: noise (0.01, 0.005, 0.02); noise bands per step" in out
+    assert "tanh width), sized at theta = (0, 0, 0):" in out
     assert (f"step 3: std {st.noise:.3g}, dead zone {st.dead_zone:.3g}, patch "
             f"{st.patch_eps:.3g}, tanh {st.eps:.3g}") in out
     blf = tmp_path / "blf_noise.yaml"
