@@ -639,23 +639,28 @@ def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, start, s, a,
 
 def _used_memo(outputs: list[ca.SX], segments: list[tuple[ca.SX, ca.SX]]) -> np.ndarray:
     """Which memo symbols (all segments in order) the kernels need, transitively through other
-    memo values: a mask (the Jacobian's sparsity walked as arrays; a Python loop over its
-    entries took 4 s of the N = 12 chain's derivation)."""
-    syms = ca.vertcat(*[seg[0] for seg in segments]) if segments else ca.SX(0, 1)
-    vals = ca.vertcat(*[seg[1] for seg in segments]) if segments else ca.SX(0, 1)
-    used = np.zeros(syms.numel(), dtype=bool)
-    if syms.numel() == 0:
+    memo values: a mask. A segment's values read only the symbols of earlier segments (they
+    were built before its own symbols existed), so one pass from the last segment back, each
+    needed value's symbols found once (``ca.symvar``), closes the set (the Jacobian sparsity of
+    all values against all symbols took 2 s of CPU at N = 12)."""
+    ends = np.cumsum([0] + [seg[0].numel() for seg in segments])
+    used = np.zeros(ends[-1], dtype=bool)
+    if ends[-1] == 0:
         return used
-    real = ca.vertcat(*outputs)
-    rowind, col = (np.asarray(v, dtype=np.int64) for v in
-                   ca.jacobian_sparsity(ca.vertcat(real, vals), syms).get_crs())
-    n_real = real.numel()
-    frontier = col[rowind[0]:rowind[n_real]]
-    while frontier.size:
-        new = np.unique(frontier[~used[frontier]])
-        used[new] = True
-        frontier = np.concatenate([col[rowind[n_real + c]:rowind[n_real + c + 1]] for c in new]
-                                  ) if new.size else new
+    index = {seg[0][k].name(): ends[j] + k for j, seg in enumerate(segments)
+             for k in range(seg[0].numel())}
+
+    def mark(expr: ca.SX) -> None:
+        for sym in ca.symvar(expr):
+            c = index.get(sym.name())
+            if c is not None:
+                used[c] = True
+
+    mark(ca.vertcat(*outputs))
+    for j in reversed(range(len(segments))):
+        need = np.flatnonzero(used[ends[j]:ends[j + 1]])
+        if need.size:
+            mark(ca.vertcat(*[segments[j][1][int(k)] for k in need]))
     return used
 
 

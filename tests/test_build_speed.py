@@ -284,3 +284,58 @@ def test_numeric_buffers_per_thread():
         got = list(pool.map(lambda s: law_module.numeric(f)(s, a, m)[0], points * 5))
     for k, g in enumerate(got):
         np.testing.assert_array_equal(g, want[k % len(points)])
+
+
+def _chain_spec(order: int) -> str:
+    """The synthetic chain of benchmarks/scaling.py (non-affine middle steps), as YAML."""
+    xs = [f"x{i}" for i in range(1, order + 1)]
+    dyn = "".join(f"  x{i}: x{i + 1} + x{i + 1}^3/5 + 0.1*x{i}*sin(x1)\n" for i in range(1, order))
+    return (f"name: chain{order}\nstates: [{', '.join(xs)}]\ninput: u\ndynamics:\n{dyn}"
+            f"  x{order}: x1*x{order} + u\nreference: 0.5*sin(t)\n"
+            f"initial_state: [{', '.join(['0.0'] * order)}]\n"
+            f"box: {{{', '.join(f'{x}: [-2, 2]' for x in xs)}}}\n"
+            "controller: {kb: auto, nn: {nodes: 3}}\n")
+
+
+@pytest.mark.parametrize("text", [spec_text("mixed3", kb="auto"), _chain_spec(4)])
+def test_used_memo_is_the_jacobian_closure(text, monkeypatch):
+    """The memo symbols kept (one symvar pass back over the segments) = the closure of the
+    Jacobian sparsity of every output and memo value against every memo symbol."""
+    ca = law_module.ca
+    seen = []
+    real = law_module._used_memo
+    monkeypatch.setattr(law_module, "_used_memo",
+                        lambda o, s: seen.append((o, s, real(o, s))) or seen[-1][2])
+    analyze_text(text)
+    assert seen
+    for outputs, segments, got in seen:
+        syms = ca.vertcat(*[seg[0] for seg in segments])
+        vals = ca.vertcat(*[seg[1] for seg in segments])
+        out = ca.vertcat(*outputs)
+        jac = ca.jacobian_sparsity(ca.vertcat(out, vals), syms)
+        rows, cols = jac.get_triplet()
+        needs: dict[int, set[int]] = {}
+        for r, c in zip(rows, cols, strict=True):
+            needs.setdefault(r, set()).add(c)
+        want, frontier = set(), [c for r in range(out.numel()) for c in needs.get(r, ())]
+        while frontier:
+            c = frontier.pop()
+            if c not in want:
+                want.add(c)
+                frontier += needs.get(out.numel() + c, ())
+        assert set(np.flatnonzero(got).tolist()) == want
+        assert 0 < len(want) < syms.numel() or syms.numel() == 0
+
+
+def test_used_memo_follows_memo_values_back():
+    """A value kept because a later memo value reads it (b0 = a1 + 1, output b0): a1 kept,
+    a0, a2 and b1 dropped."""
+    ca = law_module.ca
+    x = ca.SX.sym("x")
+    a = ca.vertcat(*[ca.SX.sym(f"a_{k}") for k in range(3)])
+    b = ca.vertcat(*[ca.SX.sym(f"b_{k}") for k in range(2)])
+    segments = [(a, ca.vertcat(x, 2 * x, ca.sin(x))), (b, ca.vertcat(a[1] + 1, a[2] * a[0]))]
+    got = law_module._used_memo([ca.vertcat(b[0] * x)], segments)
+    assert got.tolist() == [False, True, False, True, False]
+    got = law_module._used_memo([b[1]], segments)
+    assert got.tolist() == [True, False, True, False, True]
