@@ -103,6 +103,7 @@ def snapshot(binding_ctrl) -> dict:
     """The internal states of the binding's controller (to start another engine from them)."""
     c = binding_ctrl
     return {"theta": np.array(c.theta, float), "warm": np.array(getattr(c, "warm", []), float),
+            "warm_prev": np.array(getattr(c, "warm_prev", []), float),
             "u_ext": float(getattr(c, "u_ext", 0.0)),
             "filt": np.array(getattr(c, "filt", []), float), "primed": bool(c.state.primed),
             "last_u": float(c.last_u)}
@@ -117,6 +118,7 @@ def replay(ctrl, ts, xs, start: int, snap: dict | None) -> float:
             ctrl.step(t, x)
     else:
         ctrl.theta, ctrl.warm = snap["theta"].copy(), snap["warm"].copy()
+        ctrl.warm_prev = snap["warm_prev"].copy()
         ctrl.u_ext, ctrl.filt = snap["u_ext"], snap["filt"].copy()
         ctrl.primed, ctrl.last_u = snap["primed"], snap["last_u"]
     t0 = time.perf_counter()

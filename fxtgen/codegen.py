@@ -95,7 +95,10 @@ class Codegen:
         if ch.extended:
             out.append(Field("u", real, 1, False, "the input, a controller state under extend"))
         if self.law.na:
-            out.append(Field("a", real, self.law.na, True, "Newton warm starts, implicit steps"))
+            out.append(Field("a", real, self.law.na, True, "Newton solutions of the last step "
+                             "(implicit steps)"))
+            out.append(Field("a_prev", real, self.law.na, True, "... and of the step before: "
+                             "the warm start is 2 a - a_prev"))
         if ch.compensation == "filter":
             out.append(Field("filt", real, 2 * (ch.N - 1), True,
                              "command filter states af_i, afd_i, i = 2..N"))

@@ -192,8 +192,23 @@ def tan(a: Series) -> Series:
     return out
 
 
+def tanh_value(x: Coef) -> Coef:
+    """tanh(x) = -e / (e + 2), e = expm1(-2|x|), with the sign of x: one expm1 (the argument is
+    <= 0, nothing overflows), within a few ulp of tanh everywhere, and cheaper than libm's
+    tanh, which calls expm1 itself (issue 14)."""
+    e = ca.expm1(-2.0 * ca.fabs(x))
+    return ca.copysign(-e / (e + 2.0), x)
+
+
+def atanh_value(x: Coef) -> Coef:
+    """atanh(x) = log1p(2|x| / (1 - |x|)) / 2 with the sign of x: one log1p, within a few ulp
+    of atanh (libm's atanh computes the same log1p behind a wrapper; issue 14)."""
+    ax = ca.fabs(x)
+    return ca.copysign(0.5 * ca.log1p((2.0 * ax) / (1.0 - ax)), x)
+
+
 def tanh(a: Series) -> Series:
-    out = _integral(ca.tanh, a, lambda: 1.0 - out * out)
+    out = _integral(tanh_value, a, lambda: 1.0 - out * out)
     return out
 
 
@@ -202,7 +217,7 @@ def log(a: Series) -> Series:
 
 
 def atanh(a: Series) -> Series:
-    return _integral(ca.atanh, a, lambda: 1.0 / (1.0 - a * a))
+    return _integral(atanh_value, a, lambda: 1.0 / (1.0 - a * a))
 
 
 def asin(a: Series) -> Series:

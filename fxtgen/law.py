@@ -174,10 +174,10 @@ class Law:
             for _ in range(ch.newton_max_iter):
                 fv, slope = numeric(res)(s, a, m)[0]
                 g = fv - w
+                if abs(g) <= ch.newton_tol * (1 + abs(w)):
+                    break                       # (a converged G needs no slope)
                 if not (math.isfinite(g) and math.isfinite(slope)) or slope == 0:
                     return STATUS_NEWTON, a, math.inf, z, m
-                if abs(g) <= ch.newton_tol * (1 + abs(w)):
-                    break
                 lim = 10 * (1 + abs(a[j]))
                 a[j] -= min(max(g / slope, -lim), lim)
             else:

@@ -33,11 +33,17 @@ class LawController:
         self.chain: Chain = law.chain
         self.reset()
 
+    @property
+    def warm_start(self) -> np.ndarray:
+        """Newton's start: the last two solutions extrapolated, 2 a_k - a_(k-1) (as the C)."""
+        return self.warm + (self.warm - self.warm_prev)
+
     def reset(self) -> None:
         ch = self.chain
         self.theta = np.array([s.theta0 for s in ch.steps])
         self.u_ext = ch.u0
-        self.warm = np.zeros(self.law.na)
+        self.warm = np.zeros(self.law.na)        # Newton solutions of the last step
+        self.warm_prev = np.zeros(self.law.na)   # .. of the step before (2 warm - warm_prev)
         self.filt = np.zeros(2 * (ch.N - 1) if ch.compensation == "filter" else 0)
         self.primed = False
         self.start = None       # smooth start (t0, c), captured by the first step with an output
@@ -56,13 +62,14 @@ class LawController:
         filt = self.filt
         start = self.start if self.primed else self.law.start_at(t, X)
         if self.chain.compensation == "filter" and not self.primed:
-            first = self.law.evaluate(t, X, self.theta, yd=yd, filt=filt, warm=self.warm,
+            first = self.law.evaluate(t, X, self.theta, yd=yd, filt=filt, warm=self.warm_start,
                                       start=start)
             if not first["complete"]:
                 return first
             filt = np.zeros_like(filt)
             filt[0::2] = first["alpha"][:-1]
-        ev = self.law.evaluate(t, X, self.theta, yd=yd, filt=filt, warm=self.warm, start=start)
+        ev = self.law.evaluate(t, X, self.theta, yd=yd, filt=filt, warm=self.warm_start,
+                               start=start)
         ev["filt"], ev["start"] = filt, start
         return ev
 
@@ -93,7 +100,7 @@ class LawController:
         self.status, self.last = ev["status"], ev
         if not ev["complete"]:
             return np.zeros(0), self.last_u
-        self.warm = ev["a"]
+        self.warm = self.warm_prev = ev["a"]    # no extrapolation between these calls
         ch = self.chain
         if not self.primed:
             self.filt, self.start, self.primed = ev["filt"], ev["start"], True
@@ -125,7 +132,7 @@ class LawController:
         if self.status == STATUS_OK and not saturated:  # anti-windup; the fallback holds theta
             self.theta = capped_update(ch.steps, self.theta, h * ev["theta_dot"])
         self.filt = ev["filt"] + h * ev["filter_dot"]
-        self.warm = ev["a"]
+        self.warm_prev, self.warm = self.warm, ev["a"]
         self.primed, self.start = True, ev["start"]
         self.last_u = u
         return u
