@@ -70,7 +70,8 @@ typedef struct {
     nonaffine_benchmark_real theta[3]; /* adaptive parameters theta_i (eq. 19, 39, 58) */
     nonaffine_benchmark_real start[5]; /* smooth start (t0, c_k = (x_1 - y_d)^(k)(t0) / k!, rates r_k of the terms k >= 1), captured by the first step after init */
     nonaffine_benchmark_real u; /* the input, a controller state under extend */
-    nonaffine_benchmark_real a[2]; /* Newton warm starts, implicit steps */
+    nonaffine_benchmark_real a[2]; /* Newton solutions of the last step (implicit steps) */
+    nonaffine_benchmark_real a_prev[2]; /* ... and of the step before: the warm start is 2 a - a_prev */
     nonaffine_benchmark_real last_u; /* last output (returned on a fault) */
     nonaffine_benchmark_real residual; /* largest Newton residual of the last step */
     nonaffine_benchmark_real z[3]; /* z_i of the last step with an output (eq. 4) */

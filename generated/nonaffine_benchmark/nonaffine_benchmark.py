@@ -36,6 +36,7 @@ class State(ctypes.Structure):
         ("start", _real * 5),
         ("u", _real),
         ("a", _real * 2),
+        ("a_prev", _real * 2),
         ("last_u", _real),
         ("residual", _real),
         ("z", _real * 3),
@@ -129,6 +130,7 @@ class Controller:
     residual = property(lambda self: float(self.state.residual))
     u_ext = property(lambda self: float(self.state.u))
     warm = property(lambda self: self._array("a"))
+    warm_prev = property(lambda self: self._array("a_prev"))
     #: the smooth start (t0, c_0..c_(K-1)) captured by the first step after init (primed)
     start = property(lambda self: self._array("start") if self.state.primed else None)
 

@@ -65,7 +65,8 @@ typedef double paper_example_a_real;
 typedef struct {
     paper_example_a_real theta[3]; /* adaptive parameters theta_i (eq. 19, 39, 58) */
     paper_example_a_real start[5]; /* smooth start (t0, c_k = (x_1 - y_d)^(k)(t0) / k!, rates r_k of the terms k >= 1), captured by the first step after init */
-    paper_example_a_real a[2]; /* Newton warm starts, implicit steps */
+    paper_example_a_real a[2]; /* Newton solutions of the last step (implicit steps) */
+    paper_example_a_real a_prev[2]; /* ... and of the step before: the warm start is 2 a - a_prev */
     paper_example_a_real last_u; /* last output (returned on a fault) */
     paper_example_a_real residual; /* largest Newton residual of the last step */
     paper_example_a_real z[3]; /* z_i of the last step with an output (eq. 4) */

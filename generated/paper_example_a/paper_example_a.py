@@ -35,6 +35,7 @@ class State(ctypes.Structure):
         ("theta", _real * 3),
         ("start", _real * 5),
         ("a", _real * 2),
+        ("a_prev", _real * 2),
         ("last_u", _real),
         ("residual", _real),
         ("z", _real * 3),
@@ -127,6 +128,7 @@ class Controller:
     last_u = property(lambda self: float(self.state.last_u))
     residual = property(lambda self: float(self.state.residual))
     warm = property(lambda self: self._array("a"))
+    warm_prev = property(lambda self: self._array("a_prev"))
     #: the smooth start (t0, c_0..c_(K-1)) captured by the first step after init (primed)
     start = property(lambda self: self._array("start") if self.state.primed else None)
 

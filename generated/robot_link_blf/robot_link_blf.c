@@ -238,13 +238,27 @@ static void output(const robot_link_blf_real *s, const robot_link_blf_real *a, c
     out[2] = w[4];
     out[3] = w[3];
     out[4] = w[9];
-    w[9] = 10.0;
-    w[9] = w[9] * w[2];
-    w[9] = atanh(w[9]);
-    out[5] = w[9];
-    w[9] = 5.0;
-    w[9] = w[9] * w[10];
-    w[9] = atanh(w[9]);
+    w[9] = 0.5;
+    w[3] = 10.0;
+    w[3] = w[3] * w[2];
+    w[2] = fabs(w[3]);
+    w[4] = w[2] + w[2];
+    w[8] = 1.0;
+    w[2] = w[8] - w[2];
+    w[4] = w[4] / w[2];
+    w[4] = log1p(w[4]);
+    w[4] = w[9] * w[4];
+    w[4] = copysign(w[4], w[3]);
+    out[5] = w[4];
+    w[4] = 5.0;
+    w[4] = w[4] * w[10];
+    w[10] = fabs(w[4]);
+    w[3] = w[10] + w[10];
+    w[8] = w[8] - w[10];
+    w[3] = w[3] / w[8];
+    w[3] = log1p(w[3]);
+    w[9] = w[9] * w[3];
+    w[9] = copysign(w[9], w[4]);
     out[6] = w[9];
     out[7] = w[1];
     out[8] = w[0];
@@ -727,9 +741,10 @@ static int load_and_evaluate(const robot_link_blf_state *st, robot_link_blf_real
         s[S_THETA + k] = st->theta[k];
     }
     if (st->primed != 0) {
-        for (k = 0; k < NSTART; ++k) {
-            s[S_START + k] = st->start[k];
-        }
+        s[S_START] = st->start[0];
+        s[S_START + 1] = st->start[1];
+        s[S_START + 2] = st->start[2];
+        s[S_START + 3] = st->start[3];
     } else {
         s[S_START] = t;
         start_offset(s, &s[S_START + 1]);
@@ -764,8 +779,10 @@ static int advance(robot_link_blf_state *st, robot_link_blf_real t, const robot_
             st->z[k] = out[O_Z + k];
             st->zeta[k] = out[O_ZETA + k];
         }
-        for (k = 0; k < NSTART; ++k) {
-            st->start[k] = s[S_START + k];
+        if (st->primed == 0) {  /* captured now; once primed, s holds st->start */
+            for (k = 0; k < NSTART; ++k) {
+                st->start[k] = s[S_START + k];
+            }
         }
         st->primed = 1;
         st->residual = residual;
@@ -802,8 +819,10 @@ int robot_link_blf_derivative(robot_link_blf_state *st, robot_link_blf_real t,
             st->zeta[k] = out[O_ZETA + k];
         }
         *u = out[0];
-        for (k = 0; k < NSTART; ++k) {
-            st->start[k] = s[S_START + k];
+        if (st->primed == 0) {  /* captured now; once primed, s holds st->start */
+            for (k = 0; k < NSTART; ++k) {
+                st->start[k] = s[S_START + k];
+            }
         }
         st->primed = 1;
     }
