@@ -107,11 +107,12 @@ def test_paper_example_call_counts():
     the four grids recur, and each S_p, S_q pair is one log and two exp."""
     law = prepare(str(ROOT / "examples" / "paper_example_a.yaml"))[2]
     c = Codegen(law, "double", "paper_example_a.yaml").render()["paper_example_a.c"]
-    kernels = c[:c.index("static const paper_example_a_real safe_u")]
+    kernels = c[:c.index("static void start_offset")]    # per step (not the first step's c)
     assert re.findall(r"\bpow\(", kernels) == []
-    # Gaussians: x1, x2, y_d by recurrence (2 each), x3 directly (5); the adaptation ramp and
-    # the smooth start's blend 2 each; 6 pairs of powers 2 each
-    assert len(re.findall(r"\bexp\(", kernels)) == 3 * 2 + 5 + 2 + 2 + 6 * 2
+    # Gaussians: x1, x2, y_d by recurrence (2 each), x3 directly (5); the adaptation ramp 2;
+    # the smooth start's blend (skipped after t0 + T) 4: its ramp and its fade; 6 pairs of
+    # powers 2 each
+    assert len(re.findall(r"\bexp\(", kernels)) == 3 * 2 + 5 + 2 + 4 + 6 * 2
     residuals = re.findall(r"static void residual\d\(.*?\n\}", kernels, flags=re.S)
     assert len(residuals) == 2 and not any(re.search(r"\b(sin|cos)\(", r) for r in residuals)
 
@@ -161,7 +162,7 @@ def test_values_shared_across_kernels_bit_identical(monkeypatch):
         X = rng.uniform([-1, -2, -5], [1, 2, 5])
         theta = rng.uniform(0, 2, 3)
         t = rng.uniform(0, 4)
-        start = (rng.uniform(0, 1), *rng.uniform(-1, 1, shared.chain.start_order))
+        start = shared.start_at(rng.uniform(0, 1), rng.uniform([-1, -2, -5], [1, 2, 5]))
         a = shared.evaluate(t, X, theta, start=start)
         b = plain.evaluate(t, X, theta, start=start)
         assert a["status"] == b["status"]
@@ -182,10 +183,10 @@ def test_smooth_start_blend_is_its_own_kernel_and_zero_after_the_start():
     first memo entries), which the C skips from t0 + T on: there the kernel gives exactly 0 in
     every Taylor coefficient, so the skip changes nothing; before, it is the blend."""
     law = prepare(str(ROOT / "examples" / "paper_example_a.yaml"))[2]
-    T, K = law.chain.transition, law.chain.start_order
+    T = law.chain.transition
     assert law.blend is not None and law.nb == law.memo_offsets[0] >= 2
-    start = (0.25, *np.linspace(-0.8, 0.4, K))
     X, theta = [0.3, -0.2, 0.1], [0.1, 0.2, 0.3]
+    start = law.start_at(0.25, [-0.5, 0.8, 1.0])
     for t in [start[0] + T, start[0] + T + 1e-9, start[0] + T + 7.0]:
         b = np.asarray(law.blend(law.state_vector(t, X, theta, start=start))).ravel()
         assert np.all(b == 0.0), t
@@ -194,5 +195,5 @@ def test_smooth_start_blend_is_its_own_kernel_and_zero_after_the_start():
     c = Codegen(law, "double", "paper_example_a.yaml").render()["paper_example_a.c"]
     assert "blend(s, m);" in c
     stages = re.findall(r"static void stage\d\(.*?\n\}", c, flags=re.S)
-    t0 = rf"\bs\[{law.ns - 1 - K}\]"                      # t0 is read by the blend only
+    t0 = rf"\bs\[{law.ns - law.chain.start_size}\]"     # t0 is read by the blend only
     assert len(stages) == 2 and not any(re.search(t0, st) for st in stages)
