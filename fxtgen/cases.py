@@ -28,7 +28,8 @@ class Case:
     ``params``: every parameter the true plant sets (the model's, without a plant) scaled by this
     factor. ``disturbance``: an expression in t added to the last state equation.
     ``x0_sweep``: (count, span): x_1(0) = y_d(0) + s kb_1 for ``count`` values of s evenly over
-    [-span, span] (inside the box), the spec's kb kept.
+    [-span, span] (inside the box), the other plant states at rest through it
+    (:func:`fxtgen.robustness.rest_state`), the spec's kb kept.
     """
 
     name: str

@@ -138,6 +138,30 @@ def sweep_starts(chain: Chain, count: int, span: float) -> list[float]:
     return [float(min(max(yd0 + v * kb1, lo), hi)) for v in s]
 
 
+def rest_state(chain: Chain, x1: float) -> tuple[float, ...]:
+    """The plant at rest through x_1(0) = x1 (docs/robustness.md, x0-sweep): x_(i+1) solves the
+    model's f_i(x_1..x_(i+1)) = 0, i = 1..n-1, in step order (g_i = d f_i/d x_(i+1) has one
+    sign on the box, which `check` ensures, so f_i is monotone there: one root, found by
+    bisection on x_(i+1)'s box; the nearer end of the box when f_i has no root in it)."""
+    from scipy.optimize import brentq
+
+    from .reference import eval_float
+
+    names = chain.plant_states
+    x = [float(x1), *chain.initial_state[1:]]
+    for i in range(1, len(names)):
+        def f(v: float, i: int = i) -> float:
+            values = dict(zip(names, x[:i] + [v] + x[i + 1:], strict=True))
+            return eval_float(chain.nominal[i - 1], {**values, chain.input: chain.u0, "t": 0.0})
+        lo, hi = chain.box[names[i]]
+        f_lo, f_hi = f(lo), f(hi)
+        if f_lo * f_hi <= 0.0:
+            x[i] = float(brentq(f, lo, hi, xtol=1e-12))
+        else:
+            x[i] = lo if abs(f_lo) < abs(f_hi) else hi
+    return tuple(x)
+
+
 ROW_KEYS = ("completed", "constraint_held", "first_fault", "fault_samples", "message", "t_end",
             "max_error_late", "peak_u", "peak_u_late", "tv_u_late", "freq_u_late")
 
@@ -246,7 +270,7 @@ def run_case(lut: LawUnderTest, case: Case, run: Run,
     starts = [None] if case.x0_sweep is None else sweep_starts(chain, *case.x0_sweep)
     rows = []
     for k, x1 in enumerate(starts):
-        c = chain if x1 is None else replace(chain, initial_state=(x1, *ch.initial_state[1:]))
+        c = chain if x1 is None else replace(chain, initial_state=rest_state(chain, x1))
         traj = simulate(replace(lut.law, chain=c), t_final=run.t_final,
                         controller=lut.controller(h), conditions=cond)
         if keep:

@@ -96,3 +96,21 @@ def test_k_rate_floors_the_current_loop_gain_and_holds_the_resistance_error():
 def test_k_rate_leaves_state_dependent_slopes_alone():
     spec = load_spec(SPEC.parent / "paper_example_a.yaml")   # d f_2/d x_2 = 2 sin(1) at x(0)
     assert [st.k for st in analyze(spec).law.chain.steps] == [1.0, 1.0, 1.0]
+
+
+def test_rest_state_is_the_models_equilibrium_through_x1():
+    """x0-sweep starts (docs/robustness.md): the flexible joint at rest through x_1(0), against
+    the closed form (link at rest: spring torque = m g l sin x_1; motor at rest: K_t x_5 =
+    spring torque), and the spec's zeros where they are already at rest."""
+    from fxtgen.robustness import rest_state
+
+    ch = analyze(load_spec(FLEX)).law.chain
+    x1 = 0.8
+    x = rest_state(ch, x1)
+    d = x[2] - x1
+    tau = 0.4 * d + 0.4 * d ** 3
+    assert tau == pytest.approx(0.1 * np.sin(x1), abs=1e-10)
+    assert x[4] == pytest.approx(tau / 0.05, abs=1e-8)
+    assert x[1] == x[3] == 0.0
+    paper = analyze(load_spec(SPEC.parent / "paper_example_a.yaml")).law.chain
+    assert rest_state(paper, -1.2) == (-1.2, 0.0, 0.0)

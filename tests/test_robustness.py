@@ -33,6 +33,7 @@ from fxtgen.robustness import (
     law_spec,
     loop_row,
     margin_agreement,
+    rest_state,
     sweep_starts,
 )
 from fxtgen.simulate import Conditions, plant_rk4, simulate
@@ -171,11 +172,14 @@ def test_sweep_starts_and_rows():
     assert [s["x1_0"] for s in sweep["starts"]] == pytest.approx([-0.95 * kb1, 0, 0.95 * kb1])
     assert sweep["completed"] == all(s["completed"] for s in sweep["starts"])
     assert sweep["peak_u"] == max(s["peak_u"] for s in sweep["starts"])
-    # each start is the plain loop of the spec's controller started there (kb and T as chosen
-    # at the spec's x(0); the smooth start blends from the state the C measures first, so one
-    # build serves every start)
+    # each start is the plain loop of the spec's controller started there, at rest (x2 from the
+    # model's x2 + a sin(x1) = 0, a = 0.3; kb and T as chosen at the spec's x(0); the smooth
+    # start blends from the state the C measures first, so one build serves every start)
     _, _, _, trajs = tiny_battery()
-    law = derive(replace(chain, initial_state=(float(sweep["starts"][0]["x1_0"]), 0.0)))
+    x1 = float(sweep["starts"][0]["x1_0"])
+    x0 = rest_state(chain, x1)
+    assert x0 == pytest.approx((x1, -0.3 * math.sin(x1)), abs=1e-11)
+    law = derive(replace(chain, initial_state=x0))
     ref = simulate(law, controller=build_temporary(law).Controller())
     np.testing.assert_array_equal(trajs["x0-sweep_01"].u, ref.u)
 
