@@ -251,6 +251,7 @@ def run_case(lut: LawUnderTest, case: Case, run: Run,
              keep: Callable[[str, Trajectory], None] | None = None) -> dict:
     """One row of the battery for one law (``keep`` receives every trajectory)."""
     h = case.sample_time or lut.law.chain.sample_time
+    own = lut.at(h) is not lut          # `gains: auto` re-chose the gains for this h
     lut = lut.at(h)
     ch = lut.law.chain
     why = skip_reason(case, lut, run)
@@ -279,7 +280,8 @@ def run_case(lut: LawUnderTest, case: Case, run: Run,
     out = rows[0] if case.x0_sweep is None else {**sweep_row(rows), "starts": rows}
     return {"case": case.name, "sample_time": h, "u_limit": limit,
             "sensors_noise": list(ch.noise) if ch.noise else None, "actuator_max": ch.u_max,
-            "transition": ch.transition, **out}
+            "transition": ch.transition, "gains_auto": list(ch.gains_auto),
+            "own_gains": own, **out}
 
 
 def battery(spec: Spec, laws: list[str], spec_file: str, cases: list[str] | None = None,
@@ -439,6 +441,9 @@ def margin_agreement(entry: dict) -> str | None:
             continue
         m = margins.get(case.plant) or margins.get("nominal")
         if m is None:
+            continue
+        if row.get("own_gains"):        # `gains: auto` chose this row's gains for its h
+            said.append(f"{row['case']} not judged (gains: auto for its h)")
             continue
         h = row["sample_time"]
         expect = (True if m["stable"] is not None and h <= m["stable"] else

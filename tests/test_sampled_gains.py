@@ -141,3 +141,24 @@ def test_the_limits_make_the_robot_link_stable_at_20_ms():
         held[gains] = trial(law, 0.02, fresh_controllers(law, "robot_link.yaml"), 20.0,
                             1e-3)["stable"]
     assert held == {"spec": False, "auto": True}
+
+
+def test_battery_h_rows_get_the_gains_of_their_own_h():
+    """`fxtgen robustness`: a row at another sample time re-analyses the spec at that h (its
+    own caps and k), and is then not judged against the margin of the spec's h."""
+    from fxtgen.cases import Case
+    from fxtgen.robustness import Run, margin_agreement, prepare_law, run_case
+    from fxtgen.spec import spec_from_text
+
+    spec = spec_from_text(spec_text("affine2", kb="auto", t_final=1.0), "tiny.yaml")
+    lut = prepare_law(spec, "fxt", "tiny.yaml")
+    run = Run(t_final=1.0, window=0.5, plant_step=1e-3, seed=0)
+    own = run_case(lut, Case("h20", sample_time=0.02), run)
+    same = run_case(lut, Case("true"), run)
+    want = analyze_text(spec_text("affine2", kb="auto", t_final=1.0, sample_time=0.02))
+    assert own["own_gains"] and own["gains_auto"] == list(want.chain.gains_auto)
+    assert not same["own_gains"] and same["gains_auto"] == list(lut.law.chain.gains_auto)
+    assert own["gains_auto"] != same["gains_auto"]
+    margins = [{"plant": "true", "stable": 0.003, "unstable": 0.004}]
+    assert margin_agreement({"rows": [own], "margins": margins}) == \
+        "h20 not judged (gains: auto for its h)"
