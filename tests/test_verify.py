@@ -100,3 +100,23 @@ def test_full_length_verify_robot_link():
 def test_scale_ignores_non_finite_values():
     assert V._scale([np.array([1.0, -3.0]), np.array([math.inf]), np.array([])]) == 3.0
     assert V._scale([np.array([math.nan])]) == 0.0 and V._scale([]) == 0.0
+
+
+def test_conditioning_probe_moves_the_measurement_by_one_ulp():
+    """The ill-conditioning estimate's second probe: the wrapped controller sees x moved by
+    exactly one ulp per sample, up and down in turn, and passes output and status through."""
+    seen = []
+
+    class Echo:
+        status = 3
+
+        def step(self, t, x, yd=None):
+            seen.append(np.array(x))
+            return 0.5
+
+    probe = V._Jittered(Echo())
+    x = np.array([1.0, -2.0, 0.0])
+    assert probe.step(0.0, x) == 0.5 and probe.step(0.001, x) == 0.5 and probe.status == 3
+    np.testing.assert_array_equal(seen[0], np.nextafter(x, np.inf))
+    np.testing.assert_array_equal(seen[1], np.nextafter(x, -np.inf))
+    assert np.all(seen[0] != x) and np.all(seen[1] != x)
