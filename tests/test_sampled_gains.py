@@ -143,6 +143,21 @@ def test_the_limits_make_the_robot_link_stable_at_20_ms():
     assert held == {"spec": False, "auto": True}
 
 
+def test_the_gains_for_10_ms_keep_the_robot_link_stable_at_twice_that():
+    """The margin asked for: the C built with the gains `gains: auto` chooses for h = 10 ms,
+    run at 2 h = 20 ms (true plant, 20 s), completes without a fault; the spec's own gains
+    run at 20 ms do not (CONSTRAINT, the test above)."""
+    from fxtgen.analysis import analyze
+    from fxtgen.margin import fresh_controllers, trial
+    from fxtgen.spec import load_spec
+
+    spec = load_spec(str(ROOT / "examples" / "robot_link.yaml"))
+    sp = replace(spec, controller={**spec.controller, "sample_time": 0.01})
+    law = analyze(sp).law
+    assert law.chain.gains_auto                       # the 10 ms limits are in
+    assert trial(law, 0.02, fresh_controllers(law, "robot_link.yaml"), 20.0, 1e-3)["stable"]
+
+
 def test_battery_h_rows_get_the_gains_of_their_own_h():
     """`fxtgen robustness`: a row at another sample time re-analyses the spec at that h (its
     own caps and k), and is then not judged against the margin of the spec's h."""
