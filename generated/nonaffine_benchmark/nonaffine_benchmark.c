@@ -3097,13 +3097,12 @@ static int load_and_evaluate(const nonaffine_benchmark_state *st, nonaffine_benc
     int k;
 
     s[0] = t;
-    for (k = 0; k < NONAFFINE_BENCHMARK_NX; ++k) {
-        s[1 + k] = x[k];
-    }
+    s[1] = x[0];
+    s[2] = x[1];
     s[3] = st->u;
-    for (k = 0; k < NONAFFINE_BENCHMARK_N; ++k) {
-        s[S_THETA + k] = st->theta[k];
-    }
+    s[S_THETA] = st->theta[0];
+    s[S_THETA + 1] = st->theta[1];
+    s[S_THETA + 2] = st->theta[2];
     if (st->primed != 0) {
         s[S_START] = st->start[0];
         s[S_START + 1] = st->start[1];

@@ -1205,15 +1205,11 @@ static int load_and_evaluate(const robot_link_state *st, robot_link_real t,
                              const robot_link_real *x, robot_link_real *s, robot_link_real *a, robot_link_real *out,
                              robot_link_real *residual, int *complete)
 {
-    int k;
-
     s[0] = t;
-    for (k = 0; k < ROBOT_LINK_NX; ++k) {
-        s[1 + k] = x[k];
-    }
-    for (k = 0; k < ROBOT_LINK_N; ++k) {
-        s[S_THETA + k] = st->theta[k];
-    }
+    s[1] = x[0];
+    s[2] = x[1];
+    s[S_THETA] = st->theta[0];
+    s[S_THETA + 1] = st->theta[1];
     if (st->primed != 0) {
         s[S_START] = st->start[0];
         s[S_START + 1] = st->start[1];
