@@ -34,8 +34,9 @@ from .problem import Step
 AUTO_TARGET = 2.0
 #: under `flow: compensated`, the theta cap of steps i < N at this multiple of AUTO_TARGET x h
 #: (measured, h = 20 ms: 1 -> the non-affine benchmark faults at 8.1 s; 1.2, 1.4, 2 -> 0.0083,
-#: 0.0059, 0.0088 there and 0.0100, 0.0111, 0.0136 on the paper's example)
-ESTIMATE_CAP = 1.4
+#: 0.0059, 0.0088 there and 0.0100, 0.0111, 0.0136 on the paper's example: only 1.2 keeps both
+#: within issue 9's 1e-2)
+ESTIMATE_CAP = 1.2
 #: points per feature at which the 1-D RBF sums are maximised
 PEAK_POINTS = 401
 #: k_i is at least this many per second times h (measured, docs/control-law.md section 6)

@@ -177,3 +177,20 @@ def test_battery_h_rows_get_the_gains_of_their_own_h():
     margins = [{"plant": "true", "stable": 0.003, "unstable": 0.004}]
     assert margin_agreement({"rows": [own], "margins": margins}) == \
         "h20 not judged (gains: auto for its h)"
+
+
+@pytest.mark.slow
+def test_the_estimate_cap_keeps_the_paper_example_at_20_ms_within_1e_2():
+    """Issue 9: the paper example's h20 row (the law rebuilt by `gains: auto` for 20 ms) keeps
+    max |y - y_d| on [10, 20] s <= 1e-2 with every constraint held (ESTIMATE_CAP 1.2; at the
+    earlier 1.4 it was 0.0111, docs/robustness.md "Paper example: params-50 and h20")."""
+    from fxtgen.cases import Case
+    from fxtgen.robustness import Run, prepare_law, run_case
+    from fxtgen.spec import load_spec
+
+    path = ROOT / "examples" / "paper_example_a.yaml"
+    lut = prepare_law(load_spec(path), "fxt", str(path))
+    row = run_case(lut, Case("h20", sample_time=0.02), Run(t_final=20.0, window=10.0,
+                                                           plant_step=1e-3, seed=0))
+    assert row["own_gains"] and row["constraint_held"]
+    assert row["max_error_late"] <= 1e-2
