@@ -2859,7 +2859,7 @@ static int finite_out(const nonaffine_benchmark_real out[13])
 
 /* gains: auto (docs/spec.md): theta_k is clipped to theta_cap[k] after each update, so that
  * the robust term's gain theta P / eps stays within what SAMPLE_TIME can carry. */
-static const nonaffine_benchmark_real theta_cap[NONAFFINE_BENCHMARK_N] = { 2.20962, 2.16159, 3.02623 };
+static const nonaffine_benchmark_real theta_cap[NONAFFINE_BENCHMARK_N] = { 2.57789, 2.52186, 3.02623 };
 
 /* 1 when |z_k| < kb_k (eq. 5) for k < count, else 0 (also for a NaN z_k). */
 static int inside(const nonaffine_benchmark_real *z, int count)

@@ -24,12 +24,12 @@
  */
 
 /* Gains
- *   step 1: k 1, kp 1, kq 1, mu 10, theta_max none, theta cap 2.20962
- *   step 2: k 1, kp 1, kq 1, mu 10, theta_max none, theta cap 2.16159
+ *   step 1: k 1, kp 1, kq 1, mu 10, theta_max none, theta cap 2.57789
+ *   step 2: k 1, kp 1, kq 1, mu 10, theta_max none, theta cap 2.52186
  *   step 3: k 1, kp 1, kq 1, mu 10, theta_max none, theta cap 3.02623
  *   gains: auto, for this SAMPLE_TIME (docs/spec.md):
- *   theta_1 <= 2.21 (robust-term gain theta P/eps <= 1/(2.8 h), P <= 1.616)
- *   theta_2 <= 2.162 (robust-term gain theta P/eps <= 1/(2.8 h), P <= 1.652)
+ *   theta_1 <= 2.578 (robust-term gain theta P/eps <= 1/(2.4 h), P <= 1.616)
+ *   theta_2 <= 2.522 (robust-term gain theta P/eps <= 1/(2.4 h), P <= 1.652)
  *   theta_3 <= 3.026 (robust-term gain theta P/eps <= 1/(2 h), P <= 1.652) */
 
 #ifdef __cplusplus

@@ -3063,7 +3063,7 @@ static int finite_out(const paper_example_a_real out[13])
 
 /* gains: auto (docs/spec.md): theta_k is clipped to theta_cap[k] after each update, so that
  * the robust term's gain theta P / eps stays within what SAMPLE_TIME can carry. */
-static const paper_example_a_real theta_cap[PAPER_EXAMPLE_A_N] = { 2.20962, 1.73802, 2.43323 };
+static const paper_example_a_real theta_cap[PAPER_EXAMPLE_A_N] = { 2.57789, 2.02769, 2.43323 };
 
 /* 1 when |z_k| < kb_k (eq. 5) for k < count, else 0 (also for a NaN z_k). */
 static int inside(const paper_example_a_real *z, int count)

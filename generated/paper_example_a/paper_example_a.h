@@ -23,12 +23,12 @@
  */
 
 /* Gains
- *   step 1: k 1, kp 1, kq 1, mu 10, theta_max none, theta cap 2.20962
- *   step 2: k 1, kp 1, kq 1, mu 10, theta_max none, theta cap 1.73802
+ *   step 1: k 1, kp 1, kq 1, mu 10, theta_max none, theta cap 2.57789
+ *   step 2: k 1, kp 1, kq 1, mu 10, theta_max none, theta cap 2.02769
  *   step 3: k 1, kp 1, kq 1, mu 10, theta_max none, theta cap 2.43323
  *   gains: auto, for this SAMPLE_TIME (docs/spec.md):
- *   theta_1 <= 2.21 (robust-term gain theta P/eps <= 1/(2.8 h), P <= 1.616)
- *   theta_2 <= 1.738 (robust-term gain theta P/eps <= 1/(2.8 h), P <= 2.055)
+ *   theta_1 <= 2.578 (robust-term gain theta P/eps <= 1/(2.4 h), P <= 1.616)
+ *   theta_2 <= 2.028 (robust-term gain theta P/eps <= 1/(2.4 h), P <= 2.055)
  *   theta_3 <= 2.433 (robust-term gain theta P/eps <= 1/(2 h), P <= 2.055) */
 
 #ifdef __cplusplus

@@ -1066,7 +1066,7 @@ static int finite_out(const robot_link_real out[9])
 
 /* gains: auto (docs/spec.md): theta_k is clipped to theta_cap[k] after each update, so that
  * the robust term's gain theta P / eps stays within what SAMPLE_TIME can carry. */
-static const robot_link_real theta_cap[ROBOT_LINK_N] = { 0.578939, 0.637527 };
+static const robot_link_real theta_cap[ROBOT_LINK_N] = { 0.675428, 0.637527 };
 
 /* 1 when |z_k| < kb_k (eq. 5) for k < count, else 0 (also for a NaN z_k). */
 static int inside(const robot_link_real *z, int count)

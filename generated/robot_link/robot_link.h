@@ -22,10 +22,10 @@
  */
 
 /* Gains
- *   step 1: k 1, kp 1, kq 1, mu 10, theta_max none, theta cap 0.578939
+ *   step 1: k 1, kp 1, kq 1, mu 10, theta_max none, theta cap 0.675428
  *   step 2: k 1, kp 1, kq 1, mu 10, theta_max none, theta cap 0.637527
  *   gains: auto, for this SAMPLE_TIME (docs/spec.md):
- *   theta_1 <= 0.5789 (robust-term gain theta P/eps <= 1/(2.8 h), P <= 6.169)
+ *   theta_1 <= 0.6754 (robust-term gain theta P/eps <= 1/(2.4 h), P <= 6.169)
  *   theta_2 <= 0.6375 (robust-term gain theta P/eps <= 1/(2 h), P <= 7.843) */
 
 #ifdef __cplusplus
