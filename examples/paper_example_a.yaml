@@ -30,7 +30,11 @@ controller:
   robust: tanh
   nonsingular: {eps: 0.05}
   nn: {nodes: 5, width: 1.0}
-  adaptation: {mu: 10, rho_p: 0.003, rho_q: 0.003, eps: 0.01, ramp: 2, theta0: 0}
+  # mu 30, leakage 3e-4 (defaults 10, 0.003): under -50 % model error theta_1 must reach ~1.4;
+  # at rho 0.003 it balances the leakage at 0.85 and the error after 10 s is 0.0157, here
+  # 0.0075 (docs/robustness.md "Paper example: params-50 and h20"). The noise rows declare
+  # sensors.noise, which raises the leakage to 0.005 (fxtgen/noise.py).
+  adaptation: {mu: 30, rho_p: 0.0003, rho_q: 0.0003, eps: 0.01, ramp: 2, theta0: 0}
   input: auto
   sample_time: 0.001
 simulation: {t_final: 20}

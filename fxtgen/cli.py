@@ -164,13 +164,13 @@ def _print_noise(declared, ch) -> None:
 
     theta = ", ".join(f"{v:g}" for v in reference_theta(ch))
     print(f"sensors: noise ({sigma}); noise bands per step (std of z_i, dead zone delta_i, "
-          f"patch width, tanh width), sized at theta = ({theta}):")
+          f"patch width, tanh width, leakage rho_p = rho_q), sized at theta = ({theta}):")
     for st in ch.steps:
         if st.dead_zone is None:
             print(f"  step {st.index}: std 0 (not measured): no bands")
         else:
             print(f"  step {st.index}: std {st.noise:.3g}, dead zone {st.dead_zone:.3g}, patch "
-                  f"{st.patch_eps:.3g}, tanh {st.eps:.3g}")
+                  f"{st.patch_eps:.3g}, tanh {st.eps:.3g}, leakage {st.rho_p:.3g}")
 
 
 def cmd_simulate(args) -> int:

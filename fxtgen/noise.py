@@ -20,6 +20,8 @@ From s_i:
     patch       eps_i   = max(nonsingular.eps, min(PATCH_MAX, PATCH_BAND s_i / kb_i))
                                                       (S_p, S_q of zeta_i, every step)
     tanh width  eps_i   = max(adaptation.eps, TANH_BAND s_i / kb_i)
+    leakage     rho_p,i = max(adaptation.rho_p, RHO_NOISE), rho_q,i the same
+                          (the noise keeps phi_i from vanishing: the leakage bounds the drift)
 
 (s_i / kb_i: the std of zeta_i = atanh(z_i / kb_i) near z_i = 0.)
 """
@@ -44,6 +46,10 @@ PATCH_BAND = 3.0
 #: theta_max 1, noise1e-2: |u| late 190 at 432 Hz with widths up to 7.7e4, 3.8 with the cap)
 PATCH_MAX = 1.0
 TANH_BAND = 3.0
+#: the smallest leakage rho_p, rho_q of a step with noise (measured, docs/robustness.md "Paper
+#: example: params-50 and h20": the paper's example at rho 3e-4, noise1e-3: |u| late 476 at
+#: rho 3e-4, 140 at 0.003, 69.9 at 0.005; 0.01 costs the 1e-2 there, 0.011)
+RHO_NOISE = 0.005
 #: time points of the reference manifold on which the gradients are measured
 MANIFOLD_POINTS = 41
 #: relative step of the central differences
@@ -56,7 +62,8 @@ def step_widths(step: Step, s: float, nonsingular_eps: float | None) -> Step:
         return replace(step, noise=0.0)
     return replace(step, noise=s, dead_zone=DEAD_BAND * s,
                    patch_eps=max(nonsingular_eps or 0.0, min(PATCH_MAX, PATCH_BAND * s / step.kb)),
-                   eps=max(step.eps, TANH_BAND * s / step.kb))
+                   eps=max(step.eps, TANH_BAND * s / step.kb),
+                   rho_p=max(step.rho_p, RHO_NOISE), rho_q=max(step.rho_q, RHO_NOISE))
 
 
 def propagate(sigma: tuple[float, ...], gradients: np.ndarray) -> list[float]:

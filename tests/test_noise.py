@@ -96,7 +96,8 @@ def _manifold_gradients(ref: Reference, theta: np.ndarray | None = None) -> np.n
 
 def test_noise_bands_closed_form():
     """s_1 = sigma_1, s_i = sqrt(sigma_i^2 + sum_j (G_ij sigma_j)^2); delta_i = 2.5 s_i, the
-    patch max(nonsingular.eps, 3 s_i / kb_i), the tanh width max(eps, 3 s_i / kb_i)."""
+    patch max(nonsingular.eps, 3 s_i / kb_i), the tanh width max(eps, 3 s_i / kb_i), the
+    leakage max(rho, 0.005)."""
     plain = analyze(spec_from_text(PAPER, "paper.yaml")).chain
     G = _manifold_gradients(Reference(plain))
     assert G[1, 0] > 1.0 and G[2, 0] > 10.0           # the gradients count
@@ -108,6 +109,8 @@ def test_noise_bands_closed_form():
         assert st.dead_zone == pytest.approx(2.5 * s, rel=1e-5)
         assert st.patch_eps == pytest.approx(max(0.05, 3 * s / st.kb), rel=1e-5)
         assert st.eps == pytest.approx(max(0.01, 3 * s / st.kb), rel=1e-5)
+        # the leakage floor of a noisy step (the example's own rho is below it)
+        assert st.rho_p == st.rho_q == max(plain.steps[i].rho_p, 0.005) == 0.005
     assert chain.steps[2].eps > 0.01      # the noise of z_3 widens its tanh
 
 
@@ -266,9 +269,9 @@ def test_check_prints_the_bands(tmp_path, capsys):
     out = capsys.readouterr().out
     st = noisy_paper().chain.steps[2]
     assert "sensors: noise (0.01, 0.005, 0.02); noise bands per step" in out
-    assert "tanh width), sized at theta = (0, 0, 0):" in out
+    assert "tanh width, leakage rho_p = rho_q), sized at theta = (0, 0, 0):" in out
     assert (f"step 3: std {st.noise:.3g}, dead zone {st.dead_zone:.3g}, patch "
-            f"{st.patch_eps:.3g}, tanh {st.eps:.3g}") in out
+            f"{st.patch_eps:.3g}, tanh {st.eps:.3g}, leakage {st.rho_p:.3g}") in out
     blf = tmp_path / "blf_noise.yaml"
     blf.write_text(with_sensors((EXAMPLES / "robot_link_blf.yaml").read_text(), 1e-3))
     assert main(["check", "--no-margin", str(blf)]) == 0

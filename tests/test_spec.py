@@ -201,7 +201,7 @@ def test_example_spec_parses() -> None:
         "kb": [1.5, 5.0, 50.0], "kb_floor": 0.1, "kb_box": 1.0, "kb_ratio": 4.0,
         "coupling": "exact", "compensation": "model",
         "robust": "tanh", "nonsingular_eps": 0.05, "nodes": 5, "width": 1.0, "centres": None,
-        "mu": 10.0, "rho_p": 0.003, "rho_q": 0.003, "eps": 0.01, "a": 1.0, "ramp": 2.0,
+        "mu": 30.0, "rho_p": 0.0003, "rho_q": 0.0003, "eps": 0.01, "a": 1.0, "ramp": 2.0,
         "theta0": 0.0, "input_mode": "auto", "sample_time": 0.001, "u0": 0.0,
         "newton_max_iter": 20, "newton_tol": 1e-12, "filter_omega": 50.0,
         "filter_damping": 0.9, "quad_nodes": 4, "fallback": 0.1, "blf_k": "auto",
