@@ -8,9 +8,12 @@
 #   m1 x5'' = u - F1 - c x6
 # Scaled values: m1 = m2 = m3 = 1 kg, k1 = k2 = 10 N/m, k1c = 10 N/m^3, c = 0.2 N s/m.
 # True plant: cart 3 20 % heavier, the springs 10 % stiffer, twice the damping.
-# kb: auto gives (2, 4, 3, 21.4, 4.61, 28) (docs/control-law.md section 6; the former rule gave
-# kb_6 = 3.1e4 and a fault at 1 ms). mu = 1: with the default 10 the true plant's loop diverges
-# at 3.72 s; mu = 1: error on [10, 20] s 0.0051.
+# kb: auto (docs/control-law.md section 6; the former rule gave kb_6 = 3.1e4 and a fault at
+# 1 ms). mu = 1: with the default 10 the true plant's loop diverges at 3.72 s; mu = 1: error on
+# [10, 20] s 0.0051. k = 10 on steps 4-6 (cart 2's velocity and cart 1, the inner loops that
+# carry the spring k1 whose error is the model's largest: g_4 = k1/m2 off by 65 % under
+# params+-50): with k = 1 there the fxt loop diverges at params+50 (7.96 s) and params-50
+# (3.72 s), where blf (k = 10 from step 2) holds (docs/robustness.md, "Three-mass params+-50").
 name: three_mass
 states: [x1, x2, x3, x4, x5, x6]
 input: u
@@ -29,6 +32,7 @@ initial_state: [0, 0, 0, 0, 0, 0]
 box: {x1: [-1, 1], x2: [-2, 2], x3: [-1.5, 1.5], x4: [-3, 3], x5: [-2, 2], x6: [-4, 4], u: [-50, 50]}
 controller:
   kb: auto
+  k: [1, 1, 1, 10, 10, 10]
   nn: {nodes: 3}
   adaptation: {mu: 1}
 simulation: {t_final: 20}
