@@ -26,7 +26,7 @@ controller:
   p: 0.6
   q: 1.6666666666666667
   k: 1
-  kp: 1
+  kp: 2   # 1 gave nominal 1.34e-6 after the derivative-matching start (docs/robustness.md)
   kq: 1
   kb: [0.1, 0.2]
   coupling: exact

@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 from specs import analyze_text, line_of, spec_text, write_spec
 
 from fxtgen.analysis import G_MIN, analyze, initial_point, settling_bounds
@@ -323,7 +324,11 @@ def test_cli_check_examples(path):
     if "law: blf" in path.read_text():  # asymptotic: no bound (tests/test_blf.py)
         assert "the fixed-time settling-time bounds do not apply" in out.stdout
     else:
-        assert "settling-time bound, paper eq. 63: 8.743 s" in out.stdout
+        ctl = yaml.safe_load(path.read_text()).get("controller") or {}
+        p, q = ctl.get("p", 0.6), ctl.get("q", 5 / 3)
+        kp, kq = np.min(ctl.get("kp", 1.0)), np.min(ctl.get("kq", 1.0))
+        bound = 2 ** ((3 - p) / 2) / (kp * (1 - p)) + 2 / (kq * (q - 1))  # eq. 63, by hand
+        assert f"settling-time bound, paper eq. 63: {bound:.3f} s" in out.stdout
     assert out.stderr == ""
 
 

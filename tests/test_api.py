@@ -25,7 +25,7 @@ def robot(**kw) -> Controller:
     plant = Plant("robot_link", states=[x1, x2], input=u,
                   dynamics=[x2, u / M - 0.5 * m * g * length * ca.sin(x1) / M],
                   box={"x1": (-0.5, 0.5), "x2": (-1, 1), "u": (-5, 5)}, initial_state=[0, 0])
-    settings = {"kb": "auto", "nn": {"nodes": 5, "width": 0.5}}
+    settings = {"kb": "auto", "kp": 2, "nn": {"nodes": 5, "width": 0.5}}  # as robot_link.yaml
     settings.update(kw)
     return Controller(plant, reference=lambda t: 0.1 * ca.sin(t), **settings)
 

@@ -61,5 +61,5 @@ def test_check_gains_on_the_robot_link():
                           "--gains", "examples/robot_link.yaml"], capture_output=True,
                          text=True, cwd=ROOT, timeout=300)
     assert out.returncode == 0, out.stderr
-    assert ("gains for h = 1 ms (sample-time margin >= 2 h): x 1 of the spec's: k: 1, kp: 1, "
+    assert ("gains for h = 1 ms (sample-time margin >= 2 h): x 1 of the spec's: k: 1, kp: 2, "
             "kq: 1\n") in out.stdout
