@@ -75,7 +75,12 @@ class LawUnderTest:
 
     def __post_init__(self) -> None:
         self.controller = fresh_controllers(self.law, self.spec_file)
-        self._rebuilt: dict[float, LawUnderTest] = {}
+
+    def _rebuilt(self, key: tuple, spec: Spec) -> LawUnderTest:
+        """This law re-analysed from ``spec``, once per distinct ``key``."""
+        if key not in self.variants:
+            self.variants[key] = prepare_law(spec, self.name, self.spec_file)
+        return self.variants[key]
 
     def at(self, h: float) -> LawUnderTest:
         """The law for a row at sample time h: the spec re-analysed at h when `gains: auto`
@@ -83,10 +88,8 @@ class LawUnderTest:
         if h == self.law.chain.sample_time or self.spec.controller.get("gains") != "auto" \
                 or not FAMILIES[self.name].adaptive:
             return self
-        if h not in self._rebuilt:
-            spec = replace(self.spec, controller={**self.spec.controller, "sample_time": h})
-            self._rebuilt[h] = LawUnderTest(self.name, spec, analyze(spec).law, self.spec_file)
-        return self._rebuilt[h]
+        return self._rebuilt(("h", h), replace(self.spec, controller={**self.spec.controller,
+                                                                      "sample_time": h}))
 
     def declaring(self, noise: tuple[float, ...] | None, u_max: float | None = None
                   ) -> LawUnderTest:
@@ -100,12 +103,10 @@ class LawUnderTest:
             u_max = None
         if noise is None and u_max is None:
             return self
-        if (noise, u_max) not in self.variants:
-            spec = self.spec if noise is None else replace(self.spec, sensors={"noise": noise})
-            if u_max is not None:
-                spec = replace(spec, actuator={**spec.actuator, "max": u_max})
-            self.variants[noise, u_max] = prepare_law(spec, self.name, self.spec_file)
-        return self.variants[noise, u_max]
+        spec = self.spec if noise is None else replace(self.spec, sensors={"noise": noise})
+        if u_max is not None:
+            spec = replace(spec, actuator={**spec.actuator, "max": u_max})
+        return self._rebuilt(("declared", noise, u_max), spec)
 
 
 def prepare_law(spec: Spec, law: str, spec_file: str) -> LawUnderTest:
