@@ -2,7 +2,7 @@
 
 On the paper example (h = 1 ms), all in one run:
 
-1. throughput: ``Engine.run`` (the whole loop in C) against ``fxtgen.simulate.simulate`` with
+1. throughput: ``Engine.run`` (the whole loop in C) against ``fxtgen.sim.closed_loop.simulate`` with
    the generated C through its binding (the plant by CasADi), simulated seconds per wall
    second and per CPU second of this process (one core);
 2. Dask: the same campaign (``--samples`` scenarios of ``--t-final`` s, x1(0), s1 and noise
@@ -27,9 +27,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import EXAMPLES, machine_line, median, table, write_report  # noqa: E402
 
 from fxtgen import campaign as C  # noqa: E402
-from fxtgen.binding_loader import build_temporary  # noqa: E402
-from fxtgen.cli import prepare  # noqa: E402
-from fxtgen.simulate import simulate  # noqa: E402
+from fxtgen.codegen.loader import build_temporary  # noqa: E402
+from fxtgen.cli.main import prepare  # noqa: E402
+from fxtgen.sim.closed_loop import simulate  # noqa: E402
 from fxtgen.targets.sim import Engine  # noqa: E402
 
 VARY = ["x1=uniform(0.6, 1.4)", "s1=normal(0.8, 0.05, 0.7, 0.9)", "noise=1e-4"]

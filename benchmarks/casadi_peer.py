@@ -19,9 +19,9 @@ from unittest import mock
 import casadi as ca
 from common import uncut
 
-from fxtgen import jets
-from fxtgen import law as law_module
-from fxtgen.codegen import Codegen
+from fxtgen.derive import jets
+from fxtgen.derive import law as law_module
+from fxtgen.codegen.build import Codegen
 from fxtgen.laws import fxt
 
 
@@ -82,7 +82,7 @@ def casadi_variant(gen: Codegen, law=None) -> dict[str, str]:
     kernels = [(f, sam, ("out", "mw"), f.name()) for f in law.stages]
     kernels += [(f, sam, ("out",), f.name()) for f in law.residuals]
     kernels.append((law.output, sam, ("out",), "output"))
-    # the smooth start's kernels, under fxtgen.codegen's names
+    # the smooth start's kernels, under fxtgen.codegen.build's names
     if law.blend is not None:
         kernels.insert(0, (law.blend, ("s",), ("m",), "blend"))
     if law.start is not None:

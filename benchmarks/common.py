@@ -15,7 +15,7 @@ CFLAGS = ["-std=c99", "-O2"]
 
 
 def uncut(make, name):
-    """``fxtgen.law.cut_series`` without the cut, for the baseline derivations: the series
+    """``fxtgen.derive.law.cut_series`` without the cut, for the baseline derivations: the series
     itself (the smooth start's blend computed inline, by the first kernel at every step)."""
     return make(), lambda: None
 

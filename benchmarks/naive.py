@@ -1,13 +1,13 @@
 """The naive baseline of the scaling benchmark: the same law, alpha' by nested forward mode.
 
 fxtgen derives the time derivatives of the virtual controls with lazily memoised Taylor series
-(:mod:`fxtgen.jets`), cuts the graph at each Newton solve (stage values handed on through a memo)
+(:mod:`fxtgen.derive.jets`), cuts the graph at each Newton solve (stage values handed on through a memo)
 and lets CasADi eliminate common subexpressions. The textbook alternative differentiates each
 virtual control's SX expression along the nominal flow vector with one forward-mode product,
 ``alpha_{i-1}' = jtimes(alpha_{i-1}, v, v')`` over v = (t, X, theta, a, yd), where the expression
 of alpha_{i-1} already contains the product nested for alpha_{i-2}', and so on.
 
-:func:`derive_naive` runs fxtgen's own :func:`fxtgen.law.derive` (so the law is the same: affine and
+:func:`derive_naive` runs fxtgen's own :func:`fxtgen.derive.law.derive` (so the law is the same: affine and
 Newton steps, exact coupling, NN terms, patched powers, ramp) with three changes:
 
 - ``jets.derivative(s)`` becomes ``constant(jtimes(s[0], v, v'))``: only value coefficients are
@@ -26,10 +26,10 @@ import types
 import casadi as ca
 from common import uncut
 
-import fxtgen.jets as J
-import fxtgen.law as L
-from fxtgen.law import Law
-from fxtgen.problem import Chain
+import fxtgen.derive.jets as J
+import fxtgen.derive.law as L
+from fxtgen.derive.law import Law
+from fxtgen.model.problem import Chain
 
 
 class _NoCse(types.ModuleType):
@@ -82,6 +82,6 @@ def _naive_jets():
 
 
 def derive_naive(chain: Chain) -> Law:
-    """The law of :func:`fxtgen.law.derive`, derived the naive way (see the module docstring)."""
+    """The law of :func:`fxtgen.derive.law.derive`, derived the naive way (see the module docstring)."""
     with _naive_jets():
         return L.derive(chain)

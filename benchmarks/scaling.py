@@ -38,10 +38,10 @@ import yaml
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import machine_line, table, write_report  # noqa: E402
 
-from fxtgen.analysis import analyze  # noqa: E402
-from fxtgen.codegen import Codegen, write_atomically  # noqa: E402
-from fxtgen.law import derive  # noqa: E402
-from fxtgen.spec import spec_from_dict  # noqa: E402
+from fxtgen.analysis.analyze import analyze  # noqa: E402
+from fxtgen.codegen.build import Codegen, write_atomically  # noqa: E402
+from fxtgen.derive.law import derive  # noqa: E402
+from fxtgen.spec.load import spec_from_dict  # noqa: E402
 
 
 def synthetic_spec(order: int) -> dict:
@@ -237,7 +237,7 @@ def report(ours: list[dict], naive: list[dict], naive_stop: str | None,
            limit: float) -> list[str]:
     lines = ["## 2. Derivation and code size against chain length", "",
              "Synthetic pure-feedback chain (benchmarks/scaling.py docstring). fxtgen: "
-             "`fxtgen.law.derive` (timed alone), and the whole `fxtgen build SPEC` as a user runs "
+             "`fxtgen.derive.law.derive` (timed alone), and the whole `fxtgen build SPEC` as a user runs "
              "it (check, kb: auto, derive, render, compile: a subprocess; wall time and CPU time "
              "of the process and its compilers; on a loaded host the CPU time is the steadier "
              "number). naive: the same law with alpha_{i-1}' by nested forward-mode products "

@@ -1,6 +1,6 @@
 """Closed-loop simulation throughput: simulated seconds per wall-clock second.
 
-``fxtgen.simulate.simulate`` (sampled mode: controller step + RK4 of the true plant per sample,
+``fxtgen.sim.closed_loop.simulate`` (sampled mode: controller step + RK4 of the true plant per sample,
 h = the spec's sample time) on the paper example with three controllers driving the same plant:
 the generated C through its ctypes binding, the numpy reference (ReferenceController) and the
 CasADi kernels (LawController). Median of the repetitions; ratios against the binding.
@@ -19,10 +19,10 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import EXAMPLES, machine_line, median, table, write_report  # noqa: E402
 
-from fxtgen.binding_loader import build_temporary  # noqa: E402
-from fxtgen.cli import prepare  # noqa: E402
+from fxtgen.codegen.loader import build_temporary  # noqa: E402
+from fxtgen.cli.main import prepare  # noqa: E402
 from fxtgen.reference import ReferenceController  # noqa: E402
-from fxtgen.simulate import LawController, simulate  # noqa: E402
+from fxtgen.sim.closed_loop import LawController, simulate  # noqa: E402
 
 
 class _Reference(ReferenceController):
@@ -65,7 +65,7 @@ def main(argv=None) -> list[str]:
         rows.append([e, f"{median(wall[e]):.3f}", f"{rate:.3g}", f"{base / rate:.1f}x",
                      f"{final[e][2]:.6g}", final[e][0] or "completed"])
     lines = ["## 3. Closed-loop simulation throughput", "",
-             f"`fxtgen.simulate.simulate` of {law.chain.name} (sampled, h = "
+             f"`fxtgen.sim.closed_loop.simulate` of {law.chain.name} (sampled, h = "
              f"{law.chain.sample_time:g} s, RK4 true plant via CasADi), {args.t_final:g} "
              f"simulated seconds, median of {args.reps}.", ""]
     lines += table(["controller", "wall (s)", "simulated s / wall s", "slower than binding",

@@ -43,12 +43,12 @@ from common import (  # noqa: E402
     write_report,
 )
 
-from fxtgen.binding_loader import load  # noqa: E402
-from fxtgen.cli import prepare  # noqa: E402
-from fxtgen.codegen import Codegen, write_atomically  # noqa: E402
-from fxtgen.cprint import _CALL  # noqa: E402
+from fxtgen.codegen.loader import load  # noqa: E402
+from fxtgen.cli.main import prepare  # noqa: E402
+from fxtgen.codegen.build import Codegen, write_atomically  # noqa: E402
+from fxtgen.codegen.printer import _CALL  # noqa: E402
 from fxtgen.reference import ReferenceController  # noqa: E402
-from fxtgen.simulate import LawController, simulate  # noqa: E402
+from fxtgen.sim.closed_loop import LawController, simulate  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_EXAMPLES = ["paper_example_a.yaml", "robot_link.yaml", "nonaffine_benchmark.yaml"]
@@ -306,7 +306,7 @@ def report(results: list[dict], tp: dict[str, float]) -> list[str]:
               "Newton residual, the smooth start's blend in the first kernel at every step, no "
               "value handed from kernel to kernel beyond the memo of the Taylor series: "
               "benchmarks/casadi_peer.py; the template's Newton and finiteness tests and the "
-              "tanh/atanh forms of fxtgen.jets are shared by both), wrapped in the same template "
+              "tanh/atanh forms of fxtgen.derive.jets are shared by both), wrapped in the same template "
               "(Newton, faults, state) and linked into the same executable as `<name>_cg` "
               "(pair_harness.c); alternating passes over the same window, median ns per step; "
               "instructions per step by callgrind over the whole recorded loop (independent of "

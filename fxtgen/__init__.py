@@ -1,6 +1,6 @@
 """fxtgen: adaptive fixed-time neural-network backstepping controllers, derived and generated.
 
-Imports are lazy so that light modules (``fxtgen.reference``, ``fxtgen.expr``) load without
+Imports are lazy so that light modules (``fxtgen.reference``, ``fxtgen.model.expr``) load without
 CasADi.
 """
 
@@ -9,11 +9,11 @@ from __future__ import annotations
 __version__ = "0.1.0"
 
 _LAZY = {
-    "load_spec": ("fxtgen.spec", "load_spec"),
-    "analyze": ("fxtgen.analysis", "analyze"),
+    "load_spec": ("fxtgen.spec.load", "load_spec"),
+    "analyze": ("fxtgen.analysis.analyze", "analyze"),
     "Plant": ("fxtgen.api", "Plant"),
     "Controller": ("fxtgen.api", "Controller"),
-    "load": ("fxtgen.binding_loader", "load"),
+    "load": ("fxtgen.codegen.loader", "load"),
 }
 
 

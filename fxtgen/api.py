@@ -14,7 +14,7 @@
     result = ctrl.verify(points=200)                            # rows + passed
 
 The SX expressions are turned into the spec language's trees and validated by the same code as
-a YAML file (:func:`fxtgen.spec.spec_from_dict`), so both doors produce the same ``Spec``.
+a YAML file (:func:`fxtgen.spec.load.spec_from_dict`), so both doors produce the same ``Spec``.
 """
 
 from __future__ import annotations
@@ -25,11 +25,11 @@ from pathlib import Path
 
 import casadi as ca
 
-from .analysis import Analysis
-from .problem import Spec
-from .spec import spec_from_dict
-from .symbolic import from_sx
-from .trajectory import Trajectory
+from fxtgen.analysis.analyze import Analysis
+from fxtgen.model.problem import Spec
+from fxtgen.spec.load import spec_from_dict
+from fxtgen.derive.symbolic import from_sx
+from fxtgen.model.trajectory import Trajectory
 
 
 @dataclass
@@ -93,7 +93,7 @@ class Controller:
         return f"<python: {self.plant.name}>"
 
     def analyze(self) -> Analysis:
-        from .analysis import analyze
+        from fxtgen.analysis.analyze import analyze
 
         return analyze(self.spec)
 
@@ -116,10 +116,10 @@ class Controller:
         """The closed loop (`fxtgen simulate`): ``model`` "true" (the plant's true_dynamics,
         if given) or "nominal"; sensor ``noise`` (std, one value or one per state, seeded by
         ``seed``) and input ``saturation`` (|u| clipped) as in the robustness battery
-        (:class:`fxtgen.simulate.Conditions`); ``engine`` "c" (the generated C) or "casadi"."""
-        from .cli import prepare_spec
-        from .report import metrics
-        from .simulate import Conditions, simulate
+        (:class:`fxtgen.sim.closed_loop.Conditions`); ``engine`` "c" (the generated C) or "casadi"."""
+        from fxtgen.cli.main import prepare_spec
+        from fxtgen.report.metrics import metrics
+        from fxtgen.sim.closed_loop import Conditions, simulate
 
         if model not in ("true", "nominal"):
             raise ValueError(f"model must be 'true' or 'nominal', not {model!r}")
@@ -135,7 +135,7 @@ class Controller:
         conditions = Conditions(noise=noise, seed=seed, u_limit=saturation)
         controller = None
         if engine == "c":
-            from .binding_loader import build_temporary
+            from fxtgen.codegen.loader import build_temporary
 
             controller = build_temporary(law, "double", self.source).Controller()
         traj = simulate(law, t_final=t_final, mode=mode, bounds=an.bounds,
@@ -145,7 +145,7 @@ class Controller:
     def verify(self, precision: str = "double", points: int = 1000,
                t_final: float | None = None, full: bool = False) -> Verification:
         """The generated C against the numpy reference (`fxtgen verify`, docs/verification.md)."""
-        from .verify import verify
+        from fxtgen.evaluate.verify import verify
 
         rows = verify(self.derive(), self.source, precision=precision, points=points,
                       t_final=t_final, full=full)
@@ -156,7 +156,7 @@ class Controller:
         """The robustness battery (`fxtgen robustness`, docs/robustness.md) for one law family
         (``law``: "fxt", "blf"); its JSON-ready result. ``margin``: also the sample-time
         margins (slow)."""
-        from .robustness import battery
+        from fxtgen.evaluate.robustness import battery
 
         return battery(self.spec, [law], self.source, cases=list(cases) if cases else None,
                        margin=margin)
@@ -164,7 +164,7 @@ class Controller:
     def build(self, directory: str | Path = "generated", precision: str = "double",
               compile_lib: bool = True) -> Path:
         """Generate (and compile) the controller into ``directory/<name>/``."""
-        from .codegen import Codegen, write_atomically
+        from fxtgen.codegen.build import Codegen, write_atomically
 
         law = self.derive()
         gen = Codegen(law, precision, self.source)
@@ -191,7 +191,7 @@ class CheckReport:
 
 @dataclass(frozen=True)
 class Simulation:
-    """:meth:`Controller.simulate`: the trajectory and its metrics (fxtgen.report.metrics)."""
+    """:meth:`Controller.simulate`: the trajectory and its metrics (fxtgen.report.metrics.metrics)."""
 
     trajectory: Trajectory
     metrics: dict

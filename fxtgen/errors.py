@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .problem import Where
+from fxtgen.model.problem import Where
 
 
 class FxtError(Exception):

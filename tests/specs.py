@@ -101,8 +101,8 @@ def write_spec(tmp_path: Path, text: str, name: str = "spec.yaml") -> Path:
 
 def analyze_text(text: str, source: str = "tiny.yaml"):
     """spec_from_text + analyze (imports deferred so that collection stays light)."""
-    from fxtgen.analysis import analyze
-    from fxtgen.spec import spec_from_text
+    from fxtgen.analysis.analyze import analyze
+    from fxtgen.spec.load import spec_from_text
 
     return analyze(spec_from_text(text, source))
 

@@ -12,12 +12,12 @@ import pytest
 import yaml
 from specs import spec_text
 
-from fxtgen.analysis import analyze
-from fxtgen.binding_loader import build_temporary
-from fxtgen.law import derive
+from fxtgen.analysis.analyze import analyze
+from fxtgen.codegen.loader import build_temporary
+from fxtgen.derive.law import derive
 from fxtgen.reference import ReferenceController
-from fxtgen.simulate import plant_rk4
-from fxtgen.spec import spec_from_text
+from fxtgen.sim.closed_loop import plant_rk4
+from fxtgen.spec.load import spec_from_text
 
 #: (plant, actuator): limits that are active in the first second of the tiny loops
 CASES = {"affine": ("affine2", {"max": 1.5, "rate": 20.0}),
@@ -72,7 +72,7 @@ def test_limits_hold_in_c(case, precision):
 def test_check_reports_feasibility():
     from dataclasses import replace
 
-    from fxtgen.analysis import steady_state_need
+    from fxtgen.analysis.analyze import steady_state_need
 
     chain = replace(_chain("affine2", {"max": 1.5}), transition=0.0)  # y_r = y_d = sin t
     need = steady_state_need(derive(chain))
@@ -135,7 +135,7 @@ def test_transition_auto_from_the_limit():
     """`transition: auto`: the shortest T of the ladder whose predicted need fits half the limit
     (affine2 from x(0) = (0.2, 0): 1.45 at T = 2 s), else the T of the smallest need (limit 1:
     T = 3 s, 1.16); the need printed is steady_state_need over [0, T + 1 s]."""
-    from fxtgen.analysis import NEED_RATE, steady_state_need
+    from fxtgen.analysis.analyze import NEED_RATE, steady_state_need
 
     fits = _smooth_chain({"max": 3.0}, x0=(0.2, 0.0), t_final=6.0)
     assert fits.chain.transition == 2.0 and "fits" in fits.transition

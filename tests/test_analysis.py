@@ -12,10 +12,10 @@ import pytest
 import yaml
 from specs import analyze_text, line_of, spec_text, write_spec
 
-from fxtgen.analysis import G_MIN, analyze, initial_point, settling_bounds
+from fxtgen.analysis.analyze import G_MIN, analyze, initial_point, settling_bounds
 from fxtgen.errors import SpecError
 from fxtgen.reference import Reference
-from fxtgen.spec import load_spec, spec_from_text
+from fxtgen.spec.load import load_spec, spec_from_text
 
 ROOT = Path(__file__).resolve().parents[1]
 EXAMPLES = sorted((ROOT / "examples").glob("*.yaml"))
@@ -312,7 +312,7 @@ def test_affine_detection_sees_through_forms():
 
 # --------------------------------------------------------------------------------- the CLI
 def run_cli(*args):
-    return subprocess.run([sys.executable, "-m", "fxtgen.cli", *args], capture_output=True,
+    return subprocess.run([sys.executable, "-m", "fxtgen.cli.main", *args], capture_output=True,
                           text=True, cwd=ROOT, timeout=120)
 
 
@@ -347,7 +347,7 @@ def test_cli_check_infeasible_and_entry_point(tmp_path):
     path = write_spec(tmp_path, plant(kb="[0.1, 5, 50]", extra="  transition: 0\n"),
                       "infeasible.yaml")
     exe = Path(sys.executable).with_name("fxtgen")
-    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "fxtgen.cli"]
+    cmd = [str(exe)] if exe.exists() else [sys.executable, "-m", "fxtgen.cli.main"]
     out = subprocess.run(cmd + ["check", "--no-margin", str(path)], capture_output=True, text=True,
                          timeout=120)
     assert out.returncode == 1

@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 
 from fxtgen import Controller, Plant
-from fxtgen.analysis import analyze
+from fxtgen.analysis.analyze import analyze
 from fxtgen.errors import SpecError
-from fxtgen.law import derive
-from fxtgen.spec import load_spec
+from fxtgen.derive.law import derive
+from fxtgen.spec.load import load_spec
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 

@@ -30,8 +30,8 @@ def test_naive_baseline_is_the_same_law():
         sys.path.remove(str(BENCH))
     import numpy as np
 
-    from fxtgen.cli import prepare
-    from fxtgen.simulate import LawController
+    from fxtgen.cli.main import prepare
+    from fxtgen.sim.closed_loop import LawController
 
     _, an, law = prepare(str(ROOT / "examples" / "nonaffine_benchmark.yaml"))
     naive = derive_naive(an.chain)

@@ -18,14 +18,14 @@ from specs import PLANTS, write_spec
 from test_law import _flow_derivatives, compare
 from test_reference import f_nonlin_py, feasible_point, nonlin_chain
 
-from fxtgen.analysis import BLF_K_AUTO, analyze
-from fxtgen.cli import main
+from fxtgen.analysis.analyze import BLF_K_AUTO, analyze
+from fxtgen.cli.main import main
 from fxtgen.errors import SpecError
-from fxtgen.law import derive
+from fxtgen.derive.law import derive
 from fxtgen.reference import STATUS_OK, Reference
-from fxtgen.spec import load_spec, spec_from_text
-from fxtgen.symbolic import to_sx
-from fxtgen.verify import admissible_points
+from fxtgen.spec.load import load_spec, spec_from_text
+from fxtgen.derive.symbolic import to_sx
+from fxtgen.evaluate.verify import admissible_points
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ROOT / "examples"

@@ -1,6 +1,6 @@
-"""Build-time machinery (issue 14): one derivation for `kb: auto` (fxtgen.law.ParametricLaw),
-kernels printed in parts (fxtgen.cprint), large files compiled at -O1 on several cores
-(fxtgen.codegen.compile_plan). Each is checked against the plain way of doing the same thing:
+"""Build-time machinery (issue 14): one derivation for `kb: auto` (fxtgen.derive.law.ParametricLaw),
+kernels printed in parts (fxtgen.codegen.printer), large files compiled at -O1 on several cores
+(fxtgen.codegen.build.compile_plan). Each is checked against the plain way of doing the same thing:
 the same bits, the same kb, the same controller output."""
 
 from __future__ import annotations
@@ -19,13 +19,13 @@ import numpy as np
 import pytest
 from specs import analyze_text, spec_text
 
-from fxtgen import budget, codegen, cprint, misra
-from fxtgen import law as law_module
-from fxtgen.analysis import analyze, initial_errors, initial_point
-from fxtgen.binding_loader import load
-from fxtgen.cli import prepare
-from fxtgen.codegen import Codegen, compile_plan, write_atomically
-from fxtgen.spec import load_spec
+from fxtgen.codegen import stack as budget, build as codegen, printer as cprint, misra
+from fxtgen.derive import law as law_module
+from fxtgen.analysis.analyze import analyze, initial_errors, initial_point
+from fxtgen.codegen.loader import load
+from fxtgen.cli.main import prepare
+from fxtgen.codegen.build import Codegen, compile_plan, write_atomically
+from fxtgen.spec.load import load_spec
 
 ROOT = Path(__file__).resolve().parent.parent
 PAPER = ROOT / "examples" / "paper_example_a.yaml"

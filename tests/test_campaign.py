@@ -18,12 +18,12 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from fxtgen import campaign as C
-from fxtgen.cli import main, prepare
+from fxtgen.evaluate import campaign as C
+from fxtgen.cli.main import main, prepare
 from fxtgen.errors import FxtError, SpecError
-from fxtgen.problem import Where
-from fxtgen.scenarios import draw, parse_distribution
-from fxtgen.spec import spec_from_text
+from fxtgen.model.problem import Where
+from fxtgen.spec.scenarios import draw, parse_distribution
+from fxtgen.spec.load import spec_from_text
 from fxtgen.targets.sim import Engine
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"

@@ -14,8 +14,8 @@ from pathlib import Path
 import pytest
 
 import fxtgen
-import fxtgen.codegen as codegen
-from fxtgen.cli import main
+import fxtgen.codegen.build as codegen
+from fxtgen.cli.main import main
 
 ROOT = Path(__file__).resolve().parent.parent
 ROBOT = ROOT / "examples" / "robot_link.yaml"
@@ -81,7 +81,7 @@ def test_build_bad_spec_subprocess(kind, tmp_path):
     """The real command line: exit status 1, one located message, nothing written."""
     spec, line, col, message = BAD_SPECS[kind](tmp_path)
     out = tmp_path / "out"
-    proc = subprocess.run([sys.executable, "-m", "fxtgen.cli", "build", str(spec), "-o",
+    proc = subprocess.run([sys.executable, "-m", "fxtgen.cli.main", "build", str(spec), "-o",
                            str(out)], capture_output=True, text=True, cwd=tmp_path)
     assert proc.returncode == 1, proc.stderr
     assert re.search(rf"{re.escape(str(spec.name))}:{line}:{col}: .*{re.escape(message)}",

@@ -13,7 +13,7 @@ EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
 def _fxtgen(*args: str, **kwargs) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "fxtgen.cli", *args], stderr=subprocess.PIPE,
+    return subprocess.Popen([sys.executable, "-m", "fxtgen.cli.main", *args], stderr=subprocess.PIPE,
                             text=True, **kwargs)
 
 

@@ -14,12 +14,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fxtgen.analysis import analyze
-from fxtgen.binding_loader import build_temporary
-from fxtgen.law import derive
-from fxtgen.report import max_abs_error_window, metrics, settling_time
-from fxtgen.simulate import LawController, simulate
-from fxtgen.spec import load_spec
+from fxtgen.analysis.analyze import analyze
+from fxtgen.codegen.loader import build_temporary
+from fxtgen.derive.law import derive
+from fxtgen.report.metrics import max_abs_error_window, metrics, settling_time
+from fxtgen.sim.closed_loop import LawController, simulate
+from fxtgen.spec.load import load_spec
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 NAMES = ["paper_example_a", "robot_link", "nonaffine_benchmark"]

@@ -1,6 +1,6 @@
 """Tests of the generated C controller and its ctypes binding (fxtgen/codegen.py, cprint.py,
 templates/*.j2): strict compilation with gcc and clang, structural rules (includes, no mutable
-globals, no heap, banner), determinism, agreement with the numpy reference (fxtgen.verify),
+globals, no heap, banner), determinism, agreement with the numpy reference (fxtgen.evaluate.verify),
 the binding standalone (without fxtgen), the fault semantics of docs/control-law.md section 4
 and the Makefile / CMake builds."""
 
@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fxtgen.cli import prepare
-from fxtgen.codegen import Codegen, write_atomically
+from fxtgen.cli.main import prepare
+from fxtgen.codegen.build import Codegen, write_atomically
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ("paper_example_a", "robot_link", "nonaffine_benchmark", "robot_link_blf")
@@ -286,8 +286,8 @@ def test_render_is_deterministic_across_processes():
     """Another interpreter with another hash seed renders the same bytes."""
     script = textwrap.dedent("""\
         import hashlib, json, sys
-        from fxtgen.cli import prepare
-        from fxtgen.codegen import Codegen
+        from fxtgen.cli.main import prepare
+        from fxtgen.codegen.build import Codegen
         out = {}
         for ex in sys.argv[2:]:
             law = prepare(sys.argv[1] + "/" + ex + ".yaml")[2]
@@ -312,7 +312,7 @@ def test_render_is_deterministic_across_processes():
 
 
 def _rows(example: str, precision: str) -> list[dict]:
-    from fxtgen.verify import format_table, verify
+    from fxtgen.evaluate.verify import format_table, verify
 
     rows = verify(law_of(example), f"{example}.yaml", precision=precision, points=200,
                   t_final=2.0)
@@ -528,7 +528,7 @@ def test_fallback_brings_the_loop_back(bindings):
     """Robot link, its smooth start captured on y_d, then outside the constrained set (z_1 = 0.2
     = 2 kb_1): the fallback
     output, limited to actuator.max = 5, steers it back inside (hold stays at u = 0)."""
-    from fxtgen.simulate import plant_rk4
+    from fxtgen.sim.closed_loop import plant_rk4
 
     ch = law_of("robot_link").chain
     c = bindings["robot_link"].Controller()
@@ -549,8 +549,8 @@ def test_fallback_brings_the_loop_back(bindings):
 
 def test_fault_constraint_hold():
     """`fallback: hold` keeps the old semantics: last output, internal states untouched."""
-    from fxtgen.binding_loader import build_temporary
-    from fxtgen.law import derive
+    from fxtgen.codegen.loader import build_temporary
+    from fxtgen.derive.law import derive
 
     ex = "robot_link"
     ch = replace(law_of(ex).chain, fallback=None)
@@ -647,7 +647,7 @@ def test_smooth_start_captured_from_the_measurement(bindings, x0, t0):
     here by hand), so every z_i = 0 there, and the loop matches the reference controller's
     sample by sample; init re-captures."""
     from fxtgen.reference import ReferenceController
-    from fxtgen.simulate import plant_rk4
+    from fxtgen.sim.closed_loop import plant_rk4
 
     ch = replace(law_of("paper_example_a").chain, initial_state=x0)
     assert ch.transition == 2.0 and ch.start_order == 3
@@ -680,7 +680,7 @@ def test_smooth_start_captured_from_the_measurement(bindings, x0, t0):
 
 def test_transition_0_compiles_no_smooth_start():
     """`transition: 0`: s, the state struct and the kernels are the paper's (nothing captured)."""
-    from fxtgen.law import derive
+    from fxtgen.derive.law import derive
 
     law = derive(replace(law_of("robot_link").chain, transition=0.0))
     files = Codegen(law, "double", "robot_link.yaml").render()

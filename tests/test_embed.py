@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 import fxtgen
-from fxtgen.cli import main
+from fxtgen.cli.main import main
 
 ROOT = Path(__file__).resolve().parent.parent
 ROBOT = ROOT / "examples" / "robot_link.yaml"
@@ -83,7 +83,7 @@ def test_header_contract(build, tmp_path, monkeypatch):
     m = re.search(r"Stack: (\d+) bytes for the deepest call chain of robot_link_step", h)
     assert m and 64 <= int(m.group(1)) < 65536, h
     # the build's own measurement: the same analysis on a fresh -fstack-usage compile
-    from fxtgen.pil import static_stack
+    from fxtgen.targets.pil import static_stack
 
     work = tmp_path / "su"
     work.mkdir()

@@ -31,10 +31,10 @@ from fmpy.logging import addLoggerProxy
 from fmpy.validation import validate_fmu
 from specs import analyze_text, spec_text, write_spec
 
-from fxtgen.binding_loader import build_temporary
-from fxtgen.cli import main, prepare
-from fxtgen.codegen import Codegen
-from fxtgen.simulate import plant_rk4, simulate
+from fxtgen.codegen.loader import build_temporary
+from fxtgen.cli.main import main, prepare
+from fxtgen.codegen.build import Codegen
+from fxtgen.sim.closed_loop import plant_rk4, simulate
 from fxtgen.targets.fmu import export
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -9,8 +9,8 @@ from pathlib import Path
 
 from specs import spec_text
 
-from fxtgen import gains as G
-from fxtgen.spec import spec_from_text
+from fxtgen.evaluate import gain_search as G
+from fxtgen.spec.load import spec_from_text
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -57,7 +57,7 @@ def test_k_is_floored_and_none_met_keeps_the_spec():
 
 def test_check_gains_on_the_robot_link():
     """h = 1 ms: the spec's gains already give a margin >= 2 ms (measured 22.6 ms)."""
-    out = subprocess.run([sys.executable, "-m", "fxtgen.cli", "-q", "check", "--no-margin",
+    out = subprocess.run([sys.executable, "-m", "fxtgen.cli.main", "-q", "check", "--no-margin",
                           "--gains", "examples/robot_link.yaml"], capture_output=True,
                          text=True, cwd=ROOT, timeout=300)
     assert out.returncode == 0, out.stderr

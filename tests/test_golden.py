@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from fxtgen.cli import main
+from fxtgen.cli.main import main
 
 ROOT = Path(__file__).resolve().parent.parent
 GOLDEN = ROOT / "generated"

@@ -34,7 +34,7 @@ simulation: {t_final: 1}
 def fxtgen(*args: str, cwd: Path, timeout: float = 60, env: dict | None = None,
            ) -> subprocess.CompletedProcess:
     """The real command line, bounded in time; never a traceback."""
-    proc = subprocess.run([sys.executable, "-m", "fxtgen.cli", *args], capture_output=True,
+    proc = subprocess.run([sys.executable, "-m", "fxtgen.cli.main", *args], capture_output=True,
                           text=True, cwd=cwd, timeout=timeout,
                           env={**os.environ, **(env or {})})
     assert "Traceback" not in proc.stderr + proc.stdout, proc.stderr
@@ -42,9 +42,9 @@ def fxtgen(*args: str, cwd: Path, timeout: float = 60, env: dict | None = None,
 
 
 def in_process(capsys, *args: str) -> subprocess.CompletedProcess:
-    """The same command through :func:`fxtgen.cli.main` in this process (no interpreter start:
+    """The same command through :func:`fxtgen.cli.main.main` in this process (no interpreter start:
     the subprocess cases carry the time bound); never a traceback."""
-    from fxtgen.cli import main
+    from fxtgen.cli.main import main
 
     try:
         rc = main(list(args))
@@ -124,7 +124,7 @@ def test_6_swap_survives_kills_races_and_odd_targets(tmp_path, capsys, monkeypat
                                        'exec cc "$@"\n')
     cc.chmod(0o755)
     bad_cc.chmod(0o755)
-    proc = subprocess.Popen([sys.executable, "-m", "fxtgen.cli", "build", str(spec), "-o", "out"],
+    proc = subprocess.Popen([sys.executable, "-m", "fxtgen.cli.main", "build", str(spec), "-o", "out"],
                             cwd=tmp_path, env={**os.environ, "CC": str(cc)},
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
                             start_new_session=True)
@@ -147,7 +147,7 @@ def test_6_swap_survives_kills_races_and_odd_targets(tmp_path, capsys, monkeypat
     assert snapshot(out / "tiny") == good and leftovers(out) == []
 
     # three builders racing: every build succeeds, one whole build remains
-    procs = [subprocess.Popen([sys.executable, "-m", "fxtgen.cli", "build", str(spec), "-o",
+    procs = [subprocess.Popen([sys.executable, "-m", "fxtgen.cli.main", "build", str(spec), "-o",
                                "out", "--no-compile"], cwd=tmp_path, stdout=subprocess.PIPE,
                               stderr=subprocess.PIPE, text=True) for _ in range(3)]
     results = [p.communicate(timeout=60) for p in procs]
@@ -429,7 +429,7 @@ def test_deepest_allowed_expressions_need_no_recursion_limit(tmp_path):
     spec = write(tmp_path / "deep.yaml", TINY.replace(
         "  x1: -x1 + (1 + 0.5*x1^2)*u",
         f"  x1: -x1 + (1 + 0.5*x1^2)*u + 0*({sum_chain}) + 0.01*{nested}"))
-    probe = ("import sys; from fxtgen.cli import main; "
+    probe = ("import sys; from fxtgen.cli.main import main; "
              f"rc = main(['build', {str(spec)!r}, '-o', 'out']); "
              "assert sys.getrecursionlimit() == 1000, sys.getrecursionlimit(); sys.exit(rc)")
     proc = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,

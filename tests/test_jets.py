@@ -8,7 +8,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from fxtgen import jets as J
+from fxtgen.derive import jets as J
 
 ORDER = 6
 TOL = 1e-12

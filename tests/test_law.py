@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 from specs import analyze_text, spec_text
 
-from fxtgen.analysis import analyze
-from fxtgen.law import derive
+from fxtgen.analysis.analyze import analyze
+from fxtgen.derive.law import derive
 from fxtgen.reference import Reference
-from fxtgen.spec import load_spec
-from fxtgen.verify import KEYS, admissible_points
+from fxtgen.spec.load import load_spec
+from fxtgen.evaluate.verify import KEYS, admissible_points
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 TOL = 1e-10
@@ -314,7 +314,7 @@ def test_nonsingular_none_away_from_zero():
 # ------------------------------------------------------------------- the Lyapunov identity
 def S(st, s: float, a: float, eps, N: int) -> float:
     """S_a, patched like the law at a patched step (docs section 4)."""
-    from fxtgen.laws.fxt import patch_coefficients
+    from fxtgen.laws.fxt.symbolic import patch_coefficients
 
     if st.patched and abs(s) < eps:
         b = patch_coefficients(a, N)
@@ -347,7 +347,7 @@ def lyapunov_residual(law, count: int, seed: int) -> float:
     dfun = _flow_derivatives(law)
     fx = ca.SX.sym("x", N)
     ctl = ca.SX.sym("c")
-    from fxtgen.symbolic import to_sx
+    from fxtgen.derive.symbolic import to_sx
 
     env = dict(zip(ch.chain_states, [fx[j] for j in range(N)], strict=True))
     rhs_flow = []
@@ -420,7 +420,7 @@ def test_projection_keeps_theta_below_theta_max():
     """`adaptation.theta_max`: the smooth projection holds theta_i near theta_max in a closed
     loop where the unprojected theta grows past it (numpy reference step semantics)."""
     from fxtgen.reference import ReferenceController
-    from fxtgen.simulate import plant_rk4
+    from fxtgen.sim.closed_loop import plant_rk4
 
     grown = []
     for theta_max in (None, 0.05):

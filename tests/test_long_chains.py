@@ -16,12 +16,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fxtgen.analysis import analyze
-from fxtgen.binding_loader import build_temporary
-from fxtgen.law import derive
-from fxtgen.report import max_abs_error_window
-from fxtgen.simulate import simulate
-from fxtgen.spec import load_spec, spec_from_text
+from fxtgen.analysis.analyze import analyze
+from fxtgen.codegen.loader import build_temporary
+from fxtgen.derive.law import derive
+from fxtgen.report.metrics import max_abs_error_window
+from fxtgen.sim.closed_loop import simulate
+from fxtgen.spec.load import load_spec, spec_from_text
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 T_FINAL = 4.0
@@ -77,7 +77,7 @@ def test_steady_state_need_through_an_implicit_step():
     inverse: x1 = y_d, spring deflection d from K d + K3 d^3 = I y_d'' + m g l sin y_d,
     x3 = y_d + d, x5 = (J x3'' + K d + K3 d^3 + B x3') / Kt, u = L x5' + R x5 + Ke x3'
     (derivatives by central differences on a 1e-3 s grid)."""
-    from fxtgen.analysis import steady_state_need
+    from fxtgen.analysis.analyze import steady_state_need
 
     an = analysis("flexible_joint")
     p = load_spec(EXAMPLES / "flexible_joint.yaml").parameters

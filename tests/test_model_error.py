@@ -9,12 +9,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fxtgen.analysis import analyze
-from fxtgen.cases import PRESETS
+from fxtgen.analysis.analyze import analyze
+from fxtgen.model.cases import PRESETS
 from fxtgen.reference import Reference
-from fxtgen.robustness import case_plant
-from fxtgen.simulate import Conditions, simulate
-from fxtgen.spec import load_spec
+from fxtgen.evaluate.robustness import case_plant
+from fxtgen.sim.closed_loop import Conditions, simulate
+from fxtgen.spec.load import load_spec
 
 SPEC = Path(__file__).resolve().parents[1] / "examples" / "nonaffine_benchmark.yaml"
 
@@ -102,7 +102,7 @@ def test_rest_state_is_the_models_equilibrium_through_x1():
     """x0-sweep starts (docs/robustness.md): the flexible joint at rest through x_1(0), against
     the closed form (link at rest: spring torque = m g l sin x_1; motor at rest: K_t x_5 =
     spring torque), and the spec's zeros where they are already at rest."""
-    from fxtgen.robustness import rest_state
+    from fxtgen.evaluate.robustness import rest_state
 
     ch = analyze(load_spec(FLEX)).law.chain
     x1 = 0.8

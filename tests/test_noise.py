@@ -15,11 +15,11 @@ import pytest
 import yaml
 from specs import line_of
 
-from fxtgen.analysis import analyze
-from fxtgen.cases import Case, Settings
+from fxtgen.analysis.analyze import analyze
+from fxtgen.model.cases import Case, Settings
 from fxtgen.errors import SpecError
 from fxtgen.reference import Reference
-from fxtgen.spec import spec_from_text
+from fxtgen.spec.load import spec_from_text
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 PAPER = (EXAMPLES / "paper_example_a.yaml").read_text(encoding="utf-8")
@@ -71,7 +71,7 @@ def test_python_door_declares_noise():
 
 def _manifold_gradients(ref: Reference, theta: np.ndarray | None = None) -> np.ndarray:
     """max |d alpha_{i-1}/d x_j| over z = 0 at 41 times (theta = theta0 unless given), central
-    differences on the numpy reference (written here, independently of fxtgen.noise)."""
+    differences on the numpy reference (written here, independently of fxtgen.analysis.noise)."""
     ch = ref.chain
     N = ch.N
     theta = np.array([st.theta0 for st in ch.steps]) if theta is None else theta
@@ -138,7 +138,7 @@ def test_noise_bands_at_theta_max(capsys):
         assert st.eps == pytest.approx(max(0.01, 3 * s / st.kb), rel=1e-5)
         assert st.theta_max == theta_max[i]
     assert chain.steps[2].patch_eps == 1.0 < 3 * chain.steps[2].noise / chain.steps[2].kb
-    from fxtgen.cli import _print_noise
+    from fxtgen.cli.main import _print_noise
 
     _print_noise(SIGMA, chain)
     assert "sized at theta = (1, 0.5, 2):" in capsys.readouterr().out
@@ -152,7 +152,7 @@ def test_paper_noise_row_with_theta_max_chatters_less():
     noise driving theta_2, theta_3 (docs/robustness.md, "Declared sensor noise": at theta0 the
     bands see a tenth of z_3's noise) and the input's activity over [4, 8] s drops (measured
     |u| 36, TV 1.0e4 /s against 53, 1.7e4 /s), the error staying below 1e-2."""
-    from fxtgen.robustness import battery
+    from fxtgen.evaluate.robustness import battery
 
     rows = {}
     for name, text in (("theta0", PAPER), ("theta_max", with_theta_max(PAPER, 1.0))):
@@ -219,7 +219,7 @@ def test_dead_zone_weighs_phi():
     two laws."""
     an = noisy_paper()
     law = an.law
-    from fxtgen.law import derive
+    from fxtgen.derive.law import derive
 
     free = derive(replace(an.chain, steps=tuple(replace(st, dead_zone=None)
                                                 for st in an.chain.steps)))
@@ -248,8 +248,8 @@ def test_noise_row_declares_its_noise_and_holds():
     """The robot link under sensor noise 1e-3: without the bands its theta_2 drifts and z_2
     leaves kb_2 at 3.4 s (docs/robustness.md); the row rebuilds the law with sensors.noise =
     its sigma and holds over 5 s."""
-    from fxtgen.robustness import battery
-    from fxtgen.spec import load_spec
+    from fxtgen.evaluate.robustness import battery
+    from fxtgen.spec.load import load_spec
 
     path = EXAMPLES / "robot_link.yaml"
     spec = replace(load_spec(path), robustness=Settings(t_final=5.0, window=2.5, cases=(
@@ -261,7 +261,7 @@ def test_noise_row_declares_its_noise_and_holds():
 
 
 def test_check_prints_the_bands(tmp_path, capsys):
-    from fxtgen.cli import main
+    from fxtgen.cli.main import main
 
     path = tmp_path / "paper_noise.yaml"
     path.write_text(with_sensors(PAPER, list(SIGMA)), encoding="utf-8")
@@ -291,7 +291,7 @@ def test_options_with_noise_match_reference(plant, opts):
     covers much of |z_i| <= 0.85 kb_i) over every option the bands touch."""
     from specs import analyze_text, spec_text
 
-    from fxtgen.verify import KEYS, admissible_points
+    from fxtgen.evaluate.verify import KEYS, admissible_points
 
     opts = dict(opts)
     reference = "input" if opts.pop("reference_input", False) else "sin(t)"

@@ -12,8 +12,8 @@ from pathlib import Path
 import pytest
 
 import fxtgen
-from fxtgen import templating
-from fxtgen.cli import main, parser
+from fxtgen.codegen import templating
+from fxtgen.cli.main import main, parser
 
 ROOT = Path(__file__).resolve().parent.parent
 

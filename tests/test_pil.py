@@ -14,8 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from fxtgen import pil as pilmod
-from fxtgen.cli import main
+from fxtgen.targets import pil as pilmod
+from fxtgen.cli.main import main
 
 ROOT = Path(__file__).resolve().parent.parent
 HAVE_TOOLS = all(shutil.which(t) for t in pilmod.TOOLS)

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from fxtgen import progress
-from fxtgen.cli import main
+from fxtgen.cli.main import main
 
 
 class FakeTty(io.StringIO):

@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 
 from fxtgen import reference as ref
-from fxtgen.expr import Binary, Call, Expr, Neg, Num, Var
+from fxtgen.model.expr import Binary, Call, Expr, Neg, Num, Var
 from fxtgen.laws import fxt_reference as fxt
-from fxtgen.problem import Chain, Step
+from fxtgen.model.problem import Chain, Step
 from fxtgen.reference import (
     STATUS_CONSTRAINT,
     STATUS_NEWTON,
@@ -30,7 +30,7 @@ from fxtgen.reference import (
 
 
 class E:
-    """Operator sugar producing fxtgen.expr nodes."""
+    """Operator sugar producing fxtgen.model.expr nodes."""
 
     def __init__(self, node):
         self.node = node if not isinstance(node, (int, float)) else Num(float(node))
@@ -80,7 +80,7 @@ def build_chain(f, states, inp, *, mode="affine", reference=None, coupling="exac
                 mu=2.0, rho=0.01, tanh_eps=0.5, theta0=0.0, width=1.0, nodes=3, robust="tanh",
                 centres=None, p=0.6, q=5.0 / 3.0, newton_max_iter=20, sample_time=1e-3,
                 box=(-2.0, 2.0), flow="nominal") -> Chain:
-    """A Chain from fxtgen.problem dataclasses, as fxtgen.analysis would resolve it."""
+    """A Chain from fxtgen.model.problem dataclasses, as fxtgen.analysis.analyze would resolve it."""
     f = tuple(e.node if isinstance(e, E) else e for e in f)
     n = len(states)
     chain_states = tuple(states) + ((inp,) if mode == "extend" else ())
@@ -161,7 +161,7 @@ def test_import_without_casadi():
     code = (
         "import sys; sys.modules['casadi'] = None\n"
         "import fxtgen.reference\n"
-        "bad = [m for m in ('fxtgen.law', 'fxtgen.jets', 'fxtgen.symbolic', 'fxtgen.analysis',"
+        "bad = [m for m in ('fxtgen.derive.law', 'fxtgen.derive.jets', 'fxtgen.derive.symbolic', 'fxtgen.analysis.analyze',"
         " 'scipy') if m in sys.modules]\n"
         "assert not bad, bad\n"
         "print('ok')\n")

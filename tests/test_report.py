@@ -1,4 +1,4 @@
-"""fxtgen.report / fxtgen.plots on hand-built trajectories with closed-form signals."""
+"""fxtgen.report.metrics / fxtgen.report.plots on hand-built trajectories with closed-form signals."""
 
 from __future__ import annotations
 
@@ -10,8 +10,8 @@ import stat
 import numpy as np
 import pytest
 
-from fxtgen.plots import FIGURE_NAMES, plot_sweep, plot_trajectory
-from fxtgen.report import (
+from fxtgen.report.plots import FIGURE_NAMES, plot_sweep, plot_trajectory
+from fxtgen.report.metrics import (
     format_metrics,
     max_abs_error_window,
     metrics,
@@ -19,7 +19,7 @@ from fxtgen.report import (
     write_csv,
     write_json,
 )
-from fxtgen.trajectory import Trajectory
+from fxtgen.model.trajectory import Trajectory
 
 H = 1.0 / 64  # exact in binary: every sample time k*H is exact, so t >= T masks are exact
 EPS = 0.05
@@ -219,7 +219,7 @@ def test_plot_sweep(tmp_path):
 
 
 def test_output_settling_time_and_box_exits():
-    from fxtgen.report import box_exits, box_warnings, output_settling_time
+    from fxtgen.report.metrics import box_exits, box_warnings, output_settling_time
 
     tr = make_traj()                          # |y - y_d| = e^-t
     t = tr.t
@@ -240,7 +240,7 @@ def test_output_settling_time_and_box_exits():
 
 
 def test_constraint_stop_names_the_step():
-    from fxtgen.simulate import _violation
+    from fxtgen.sim.closed_loop import _violation
 
     class Ch:
         steps = [type("S", (), {"kb": 1.0, "state": "x1"})(),

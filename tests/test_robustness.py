@@ -19,15 +19,15 @@ import pytest
 import yaml
 from specs import spec_text, write_spec
 
-from fxtgen.analysis import analyze
-from fxtgen.binding_loader import build_temporary
-from fxtgen.cases import DEFAULT_CASES, PRESETS
-from fxtgen.cli import main
+from fxtgen.analysis.analyze import analyze
+from fxtgen.codegen.loader import build_temporary
+from fxtgen.model.cases import DEFAULT_CASES, PRESETS
+from fxtgen.cli.main import main
 from fxtgen.errors import FxtError, SpecError
-from fxtgen.law import derive
-from fxtgen.margin import sample_time_margin, warning
-from fxtgen.report import input_activity
-from fxtgen.robustness import (
+from fxtgen.derive.law import derive
+from fxtgen.evaluate.margin import sample_time_margin, warning
+from fxtgen.report.metrics import input_activity
+from fxtgen.evaluate.robustness import (
     battery,
     format_table,
     law_spec,
@@ -36,9 +36,9 @@ from fxtgen.robustness import (
     rest_state,
     sweep_starts,
 )
-from fxtgen.simulate import Conditions, plant_rk4, simulate
-from fxtgen.spec import spec_from_text
-from fxtgen.trajectory import Trajectory
+from fxtgen.sim.closed_loop import Conditions, plant_rk4, simulate
+from fxtgen.spec.load import spec_from_text
+from fxtgen.model.trajectory import Trajectory
 
 T_FINAL = 1.0
 

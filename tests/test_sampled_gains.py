@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from specs import analyze_text, spec_text
 
-from fxtgen import sampled_gains as S
+from fxtgen.laws.fxt import gains as S
 from fxtgen.errors import SpecError
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -54,9 +54,9 @@ def test_theta_cap_bounds_the_robust_term_slope_at_twice_h(flow):
 def test_the_cap_clips_the_update_in_c_as_in_the_reference():
     """A loop whose theta runs into the cap: the generated C, the numpy reference and the
     CasADi driver clip it alike (and it does reach the cap)."""
-    from fxtgen.binding_loader import build_temporary
+    from fxtgen.codegen.loader import build_temporary
     from fxtgen.reference import ReferenceController
-    from fxtgen.simulate import Conditions, LawController, simulate
+    from fxtgen.sim.closed_loop import Conditions, LawController, simulate
 
     an = analyze_text(spec_text("affine2", kb="auto", sample_time=0.01, t_final=3.0,
                                 adaptation={"mu": 200}, nn={"nodes": 3, "width": 0.3}))
@@ -115,7 +115,7 @@ def test_spec_errors_are_located():
 
 
 def test_the_choice_is_stated_in_the_header():
-    from fxtgen.codegen import Codegen
+    from fxtgen.codegen.build import Codegen
 
     an = analyze_text(spec_text("affine2", kb="auto", sample_time=0.01))
     header = Codegen(an.law, "double").render()["tiny.h"]
@@ -129,9 +129,9 @@ def test_the_choice_is_stated_in_the_header():
 def test_the_limits_make_the_robot_link_stable_at_20_ms():
     """Robot link, true plant, h = 20 ms, 20 s in C: the spec's gains lose the constraint
     (measured: CONSTRAINT at 4.3 s), gains: auto holds it (docs/robustness.md)."""
-    from fxtgen.analysis import analyze
-    from fxtgen.margin import fresh_controllers, trial
-    from fxtgen.spec import load_spec
+    from fxtgen.analysis.analyze import analyze
+    from fxtgen.evaluate.margin import fresh_controllers, trial
+    from fxtgen.spec.load import load_spec
 
     spec = load_spec(str(ROOT / "examples" / "robot_link.yaml"))
     held = {}
@@ -147,9 +147,9 @@ def test_the_gains_for_10_ms_keep_the_robot_link_stable_at_twice_that():
     """The margin asked for: the C built with the gains `gains: auto` chooses for h = 10 ms,
     run at 2 h = 20 ms (true plant, 20 s), completes without a fault; the spec's own gains
     run at 20 ms do not (CONSTRAINT, the test above)."""
-    from fxtgen.analysis import analyze
-    from fxtgen.margin import fresh_controllers, trial
-    from fxtgen.spec import load_spec
+    from fxtgen.analysis.analyze import analyze
+    from fxtgen.evaluate.margin import fresh_controllers, trial
+    from fxtgen.spec.load import load_spec
 
     spec = load_spec(str(ROOT / "examples" / "robot_link.yaml"))
     sp = replace(spec, controller={**spec.controller, "sample_time": 0.01})
@@ -161,9 +161,9 @@ def test_the_gains_for_10_ms_keep_the_robot_link_stable_at_twice_that():
 def test_battery_h_rows_get_the_gains_of_their_own_h():
     """`fxtgen robustness`: a row at another sample time re-analyses the spec at that h (its
     own caps and k), and is then not judged against the margin of the spec's h."""
-    from fxtgen.cases import Case
-    from fxtgen.robustness import Run, margin_agreement, prepare_law, run_case
-    from fxtgen.spec import spec_from_text
+    from fxtgen.model.cases import Case
+    from fxtgen.evaluate.robustness import Run, margin_agreement, prepare_law, run_case
+    from fxtgen.spec.load import spec_from_text
 
     spec = spec_from_text(spec_text("affine2", kb="auto", t_final=1.0), "tiny.yaml")
     lut = prepare_law(spec, "fxt", "tiny.yaml")
@@ -184,9 +184,9 @@ def test_the_estimate_cap_keeps_the_paper_example_at_20_ms_within_1e_2():
     """Issue 9: the paper example's h20 row (the law rebuilt by `gains: auto` for 20 ms) keeps
     max |y - y_d| on [10, 20] s <= 1e-2 with every constraint held (ESTIMATE_CAP 1.2; at the
     earlier 1.4 it was 0.0111, docs/robustness.md "Paper example: params-50 and h20")."""
-    from fxtgen.cases import Case
-    from fxtgen.robustness import Run, prepare_law, run_case
-    from fxtgen.spec import load_spec
+    from fxtgen.model.cases import Case
+    from fxtgen.evaluate.robustness import Run, prepare_law, run_case
+    from fxtgen.spec.load import load_spec
 
     path = ROOT / "examples" / "paper_example_a.yaml"
     lut = prepare_law(load_spec(path), "fxt", str(path))

@@ -1,10 +1,10 @@
 """The closed-loop simulator in C (fxtgen.targets.sim) against independent Python loops.
 
-Nominal model, no noise: the C loop against fxtgen.simulate (the binding driving CasADi's RK4)
+Nominal model, no noise: the C loop against fxtgen.sim.closed_loop (the binding driving CasADi's RK4)
 over 20 s. Noise, jitter, saturation, disturbance, substeps and parameter overrides: against a
 Python re-implementation here (splitmix64/xoshiro256** and Box-Muller in Python integers and
 floats, RK4 over CasADi's evaluation of the plant, the compiled controller through its binding).
-The metrics computed on the fly in C against fxtgen.report.metrics of the recorded trajectory.
+The metrics computed on the fly in C against fxtgen.report.metrics.metrics of the recorded trajectory.
 """
 
 from __future__ import annotations
@@ -19,12 +19,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fxtgen.binding_loader import build_temporary
-from fxtgen.cli import main, prepare
-from fxtgen.codegen import STRICT_FLAGS
-from fxtgen.law import derive
-from fxtgen.report import metrics
-from fxtgen.simulate import simulate
+from fxtgen.codegen.loader import build_temporary
+from fxtgen.cli.main import main, prepare
+from fxtgen.codegen.build import STRICT_FLAGS
+from fxtgen.derive.law import derive
+from fxtgen.report.metrics import metrics
+from fxtgen.sim.closed_loop import simulate
 from fxtgen.targets.sim import BAD_SCENARIO, Engine, SimCodegen, _plant_function
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
@@ -39,7 +39,7 @@ def setup():
 
 
 def _metrics_match(c, py: dict) -> None:
-    """The C's metrics against fxtgen.report.metrics (None <-> NaN), exactly."""
+    """The C's metrics against fxtgen.report.metrics.metrics (None <-> NaN), exactly."""
     def same(a, b):
         return (b is None and math.isnan(a)) or a == b
 
@@ -225,9 +225,9 @@ def test_sim_c_is_strict_c99(cc, tmp_path):
 
 def test_sweep_runs_on_the_c_simulator(capsys):
     """`fxtgen sweep` (now the loop in C) prints what the binding-driven loop measures."""
-    from fxtgen.analysis import analyze
-    from fxtgen.report import settling_time
-    from fxtgen.spec import load_spec
+    from fxtgen.analysis.analyze import analyze
+    from fxtgen.report.metrics import settling_time
+    from fxtgen.spec.load import load_spec
 
     assert main(["sweep", str(SPEC), "--x1", "0.8", "1.0", "2", "--t-final", "2"]) == 0
     lines = capsys.readouterr().out.splitlines()[1:]

@@ -8,10 +8,10 @@ from pathlib import Path
 import pytest
 
 from fxtgen.errors import FxtError, SpecError
-from fxtgen.expr import Binary, Call, Neg, Num, Var, to_text
-from fxtgen.parser import constant_value, parse_expr
-from fxtgen.problem import Where
-from fxtgen.spec import CONTROLLER_KEYS, load_spec, spec_from_dict, spec_from_text
+from fxtgen.model.expr import Binary, Call, Neg, Num, Var, to_text
+from fxtgen.spec.parser import constant_value, parse_expr
+from fxtgen.model.problem import Where
+from fxtgen.spec.load import CONTROLLER_KEYS, load_spec, spec_from_dict, spec_from_text
 
 ROOT = Path(__file__).resolve().parents[1]
 HERE = Where("f.yaml", 3, 7, "dynamics.x1")

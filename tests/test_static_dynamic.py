@@ -28,9 +28,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fxtgen import misra
-from fxtgen.cli import main, prepare
-from fxtgen.codegen import Codegen
+from fxtgen.codegen import misra
+from fxtgen.cli.main import main, prepare
+from fxtgen.codegen.build import Codegen
 
 ROOT = Path(__file__).resolve().parent.parent
 FUZZ = ROOT / "tests" / "fuzz"
@@ -149,9 +149,9 @@ def _script(example: str) -> tuple[str, list[tuple[int, float | None]]]:
     """A sanitizer script: the closed loop recorded through the double binding, then faults.
 
     Returns (script, expected [(status, u or None)] per sample line)."""
-    from fxtgen.binding_loader import build_temporary
+    from fxtgen.codegen.loader import build_temporary
     from fxtgen.reference import Reference
-    from fxtgen.simulate import plant_rk4
+    from fxtgen.sim.closed_loop import plant_rk4
 
     law = law_of(example)
     ch = law.chain
@@ -286,9 +286,9 @@ def test_float_paper_example_tracks():
     """The float controller in closed loop, criteria of tests/test_closed_loop.py: nominal
     model max |y - y_d| over t >= 5 s below 1e-3; true plant (model error) below 1e-2 on
     [10, 20] s."""
-    from fxtgen.binding_loader import build_temporary
-    from fxtgen.report import max_abs_error_window
-    from fxtgen.simulate import simulate
+    from fxtgen.codegen.loader import build_temporary
+    from fxtgen.report.metrics import max_abs_error_window
+    from fxtgen.sim.closed_loop import simulate
 
     spec = str(ROOT / "examples" / "paper_example_a.yaml")
     nominal = prepare(spec, nominal=True)[2]

@@ -14,15 +14,15 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from fxtgen import jets as J
-from fxtgen.cli import prepare
-from fxtgen.codegen import Codegen
-from fxtgen.cprint import count_flops
-from fxtgen.expr import Binary, Num, Var, hoist, names, to_text
+from fxtgen.derive import jets as J
+from fxtgen.cli.main import prepare
+from fxtgen.codegen.build import Codegen
+from fxtgen.codegen.printer import count_flops
+from fxtgen.model.expr import Binary, Num, Var, hoist, names, to_text
 from fxtgen.laws import fxt
-from fxtgen.parser import parse_expr
-from fxtgen.problem import Where
-from fxtgen.symbolic import to_sx
+from fxtgen.spec.parser import parse_expr
+from fxtgen.model.problem import Where
+from fxtgen.derive.symbolic import to_sx
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -147,10 +147,10 @@ def test_hoist_splits_off_what_does_not_depend_on_the_variable():
 
 
 def test_values_shared_across_kernels_bit_identical(monkeypatch):
-    """fxtgen.share: a value a later kernel computes again (sin(x1), cos(x1) of f_2 at alpha_2,
+    """fxtgen.derive.share: a value a later kernel computes again (sin(x1), cos(x1) of f_2 at alpha_2,
     the RBF sums, ..) is read from the memo; the law's values are bit-identical to the kernels
     without sharing, and each sin and cos is evaluated once per step."""
-    from fxtgen import law as law_module
+    from fxtgen.derive import law as law_module
 
     spec = str(ROOT / "examples" / "paper_example_a.yaml")
     shared = prepare(spec)[2]

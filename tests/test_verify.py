@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fxtgen import verify as V
-from fxtgen.binding_loader import build_temporary
-from fxtgen.cli import prepare
+from fxtgen.evaluate import verify as V
+from fxtgen.codegen.loader import build_temporary
+from fxtgen.cli.main import prepare
 from fxtgen.reference import Reference
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"

@@ -1,11 +1,11 @@
 """Law families: what a backstepping step feeds back, on the shared chain (docs/control-law.md).
 
 The chain machinery (z_i = x_i - alpha_{i-1}, alpha_{i-1}' by Taylor series, the inversion
-f_i(x_1..x_i, alpha_i) = w_i in closed form or by Newton, codegen) lives in :mod:`fxtgen.law`
+f_i(x_1..x_i, alpha_i) = w_i in closed form or by Newton, codegen) lives in :mod:`fxtgen.derive.law`
 and, independently, in :mod:`fxtgen.reference`. A family supplies the per-step hook: the
 feedback v_i in w_i = alpha_{i-1}' + v_i, the reported zeta_i and, when it adapts, theta_i'.
 Each family has two implementations that share no code: ``symbolic`` (CasADi, over
-:mod:`fxtgen.jets`) and ``reference`` (numpy, over :class:`fxtgen.reference.Series`). This
+:mod:`fxtgen.derive.jets`) and ``reference`` (numpy, over :class:`fxtgen.reference.Series`). This
 module is plain Python (no CasADi): spec checking and the reference import it.
 """
 
@@ -36,11 +36,11 @@ _NO_NN = "the law has no NN and no adaptation"
 FAMILIES: dict[str, Family] = {
     "fxt": Family("fxt", "Adaptive fixed-time NN backstepping controller (Entropy 2022, 24(5), "
                   "737)",
-                  "fxtgen.laws.fxt", "fxtgen.laws.fxt_reference", fixed_time=True,
+                  "fxtgen.laws.fxt.symbolic", "fxtgen.laws.fxt.reference", fixed_time=True,
                   adaptive=True, compensations=("model", "none", "filter")),
     "blf": Family("blf", "Asymptotic log-barrier Lyapunov backstepping controller (Tee, Ge, "
                   "Tay, Automatica 2009)",
-                  "fxtgen.laws.blf", "fxtgen.laws.blf_reference", fixed_time=False,
+                  "fxtgen.laws.blf.symbolic", "fxtgen.laws.blf.reference", fixed_time=False,
                   adaptive=False, compensations=("model",),
                   excluded={"k": "its gains are `blf: {k: ..}`, apart from fxt's k",
                             "k_rate": "its gains are `blf: {k: ..}`, apart from fxt's k",

@@ -1,10 +1,10 @@
 """FMI 2.0 co-simulation FMUs of a controller and of its true plant (`fxtgen fmu`, docs/fmu.md).
 
-The controller FMU wraps the generated C of :mod:`fxtgen.codegen` unchanged: at the FMU's time
+The controller FMU wraps the generated C of :mod:`fxtgen.codegen.build` unchanged: at the FMU's time
 t_k = t0 + k h its outputs are those of one controller sample (docs/control-law.md section 4)
 at the current inputs (direct feedthrough), and ``fmi2DoStep`` over exactly h commits it. The
-plant FMU integrates the spec's true plant by the RK4 step of :func:`fxtgen.simulate.plant_rk4`
-printed by :mod:`fxtgen.cprint`. Each ``.fmu`` holds the model description, the binary for
+plant FMU integrates the spec's true plant by the RK4 step of :func:`fxtgen.sim.closed_loop.plant_rk4`
+printed by :mod:`fxtgen.codegen.printer`. Each ``.fmu`` holds the model description, the binary for
 this host and the sources; zip entries and texts are byte-for-byte deterministic.
 """
 
@@ -20,12 +20,12 @@ from pathlib import Path
 
 import casadi as ca
 
-from .. import __version__
-from ..codegen import STRICT_FLAGS, TMP_INFIX, Codegen, _umask, compile_shared
-from ..cprint import print_kernel
-from ..errors import FxtError
-from ..law import Law
-from ..simulate import plant_rk4
+from fxtgen import __version__
+from fxtgen.codegen.build import STRICT_FLAGS, TMP_INFIX, Codegen, _umask, compile_shared
+from fxtgen.codegen.printer import print_kernel
+from fxtgen.errors import FxtError
+from fxtgen.derive.law import Law
+from fxtgen.sim.closed_loop import plant_rk4
 
 #: Fixed zip entry time (the earliest a zip can hold), so that equal contents give equal bytes.
 ZIP_TIME = (1980, 1, 1, 0, 0, 0)

@@ -1,11 +1,11 @@
 """The closed-loop simulator target: ``<name>_sim.c/.h/.py`` beside the controller.
 
 The true plant and the nominal model (their parameters left as inputs, so that a scenario can
-override them) and y_d(t) are printed to C by :func:`fxtgen.cprint.print_kernel`, the printer of
+override them) and y_d(t) are printed to C by :func:`fxtgen.codegen.printer.print_kernel`, the printer of
 the controller; ``templates/sim.c.j2`` closes the loop around the generated ``<name>_step``:
 RK4 with the input held over each sample (substeps configurable), measurement noise from a
 seeded xoshiro256** generator, sample-time jitter, input saturation and an input disturbance,
-all per scenario, and the figures of merit of :func:`fxtgen.report.metrics` computed on the fly.
+all per scenario, and the figures of merit of :func:`fxtgen.report.metrics.metrics` computed on the fly.
 ``lib<name>_sim.so`` links ``<name>_sim.c`` with ``<name>.c``; the firmware library never sees
 the simulator.
 
@@ -33,15 +33,15 @@ from types import ModuleType
 import casadi as ca
 import numpy as np
 
-from ..codegen import Codegen, compile_shared
-from ..cprint import print_kernel
-from ..errors import FxtError
-from ..law import Law
-from ..problem import Spec
-from ..report import ERROR_AFTER_TIMES, OUTPUT_TOL
-from ..simulate import STATUS_TEXT as CONTROLLER_STATUS
-from ..symbolic import to_sx
-from ..trajectory import Trajectory
+from fxtgen.codegen.build import Codegen, compile_shared
+from fxtgen.codegen.printer import print_kernel
+from fxtgen.errors import FxtError
+from fxtgen.derive.law import Law
+from fxtgen.model.problem import Spec
+from fxtgen.report.metrics import ERROR_AFTER_TIMES, OUTPUT_TOL
+from fxtgen.sim.closed_loop import STATUS_TEXT as CONTROLLER_STATUS
+from fxtgen.derive.symbolic import to_sx
+from fxtgen.model.trajectory import Trajectory
 
 #: Status codes of a run beyond the controller's 0..3 (templates/sim.h.j2).
 PLANT_NONFINITE, BAD_SCENARIO = 4, 5
@@ -201,7 +201,7 @@ class Engine:
 
     def trajectory(self, scenario, bounds: dict[str, float] | None = None
                    ) -> tuple[Trajectory, np.void]:
-        """One scenario with every sample: (Trajectory as :func:`fxtgen.simulate.simulate`
+        """One scenario with every sample: (Trajectory as :func:`fxtgen.sim.closed_loop.simulate`
         records it, the C's metrics)."""
         m, rows = self.sim.trajectory(scenario)
         mod = self.module
@@ -211,7 +211,7 @@ class Engine:
         if status != 0:  # a fault at sample k, or the plant lost after sample k - 1
             message = (f"stopped at t = {int(m['samples']) * mod.SAMPLE_TIME:.4f} s: "
                        f"{STATUS_TEXT.get(status, f'status {status}')}")
-        elif int(m["violations"]):  # the words of fxtgen.simulate for the fallback
+        elif int(m["violations"]):  # the words of fxtgen.sim.closed_loop for the fallback
             message = (f"constraint violated at t = {float(m['t_violation']):.4f} s "
                        f"(|z_i| >= kb_i): fallback output while outside")
         return Trajectory(name=mod.NAME, state_names=tuple(mod.STATES), t=rows[:, 0],

@@ -1,0 +1,5 @@
+"""`python -m fxtgen`: the `fxtgen` command."""
+
+from fxtgen.cli.main import run
+
+run()

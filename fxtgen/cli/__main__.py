@@ -1,0 +1,5 @@
+"""`python -m fxtgen.cli`: the `fxtgen` command."""
+
+from fxtgen.cli.main import run
+
+run()

@@ -1,0 +1,723 @@
+"""The backstepping chain, derived in CasADi (docs/control-law.md).
+
+The chain is shared by every law family (:mod:`fxtgen.laws`); a family supplies the per-step
+hook (:class:`StepInput` -> :class:`StepTerms`). :func:`derive` turns a
+:class:`~fxtgen.model.problem.Chain` into a :class:`Law`: a handful of SX Functions (kernels) with one
+calling convention, ``kernel(s, a)``:
+
+- ``s`` the augmented state ``(t, X_1..X_N, theta_1..theta_N[, yd_0..yd_N][, af_2, afd_2, ..]
+  [, t0, c_0..c_(K-1)])``, the last 1 + K the smooth start's (start time, the Taylor
+  coefficients of x_1 - y_d at t0 along the nominal flow: c_k = (y - y_d)^(k)(t0) / k!),
+- ``a`` the Newton solutions of the implicit steps (in step order),
+
+namely ``start`` (with the smooth start: c_0..c_(K-1) of x_1 - y_d(t) at s, the offsets a
+controller captures at its first step), ``blend`` (with the smooth start: the Taylor
+coefficients of the blend (1 - R_T(t - t0)) P(t - t0), the first entries of the memo; all 0 from
+t0 + T on, where the C skips it), ``stage_i`` (w_i and z_1..z_i, before step i's Newton solve),
+``residual_i`` (f_i(x_1..x_i, a_i) and its slope in a_i) and ``output`` (control, theta',
+filter', z, zeta, alpha). The same kernels are evaluated from Python (:meth:`Law.evaluate`) and
+printed as C.
+"""
+
+from __future__ import annotations
+
+import math
+import operator
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from functools import cached_property, partial
+
+import casadi as ca
+import numpy as np
+
+from fxtgen.derive import jets as J
+from fxtgen import progress
+from fxtgen.model.expr import hoist
+from fxtgen.derive.jets import Series
+from fxtgen.laws import symbolic_terms
+from fxtgen.model.problem import START_BISECTIONS, START_FLOOR, START_MAX_RATE, START_SHARE, Chain, Step, fade_peak
+from fxtgen.derive.share import Stage, share
+from fxtgen.derive.symbolic import to_sx
+
+STATUS_OK, STATUS_NONFINITE, STATUS_CONSTRAINT, STATUS_NEWTON = 0, 1, 2, 3
+NEWTON_FAIL = 1e-8          # |G| <= NEWTON_FAIL (1 + |w|) after the last iteration
+
+
+# ---------------------------------------------------------------- the per-step hook
+@dataclass
+class StepInput:
+    """What the chain hands a law family at step i (docs/control-law.md section 2)."""
+
+    step: Step
+    z: Series                           # z_i = x_i - alpha_{i-1} (eq. 4)
+    xs: list[Series]                    # x_1..x_N along the nominal flow
+    yd: Series
+    theta: J.Flow                       # theta_i (the family sets its rhs theta_i')
+    gbar: Callable[[], Series] | None   # secant slope of f_{i-1} in x_i (None at i = 1)
+    prev: object                        # the family's carry from step i-1 (None at i = 1)
+
+
+@dataclass
+class StepTerms:
+    """A family's answer at step i."""
+
+    v: Series        # w_i = alpha_{i-1}' + v_i (alpha_i = v_i under compensation `none`)
+    zeta: Series     # reported as zeta_i
+    carry: object    # handed to step i+1 as StepInput.prev
+    #: the family's estimate of the model's error in x_i' (added to the flow x_i' = f_i along
+    #: which alpha_i' is taken, `flow: compensated`); None: the nominal flow
+    estimate: Series | None = None
+
+
+# --------------------------------------------------------------------------- the law
+@dataclass
+class Law:
+    """The derived chain: kernels plus the layout of their inputs and outputs."""
+
+    chain: Chain
+    stages: list[ca.Function]       # per implicit step: (s, a, m) -> ([w_i, z_1..z_i], memo)
+    residuals: list[ca.Function]    # per implicit step: (s, a, m) -> [f_i, df_i/da_i]
+    output: ca.Function             # (s, a, m) -> [control, theta'(N), filter', z, zeta, alpha]
+    ns: int
+    na: int
+    nm: int                         # memo: stage values passed on to later kernels
+    memo_offsets: list[int]         # where stage j writes its memo values
+    start: ca.Function | None = None  # smooth start: s -> c_0..c_(K-1) of x_1 - y_d(t)
+    blend: ca.Function | None = None  # smooth start: s -> the blend's coefficients, memo[:nb]
+
+    @property
+    def nb(self) -> int:
+        """Memo entries the blend kernel fills (before the stages' values)."""
+        return 0 if self.blend is None else self.blend.nnz_out(0)
+
+    @property
+    def N(self) -> int:
+        return self.chain.N
+
+    @cached_property
+    def kb(self) -> np.ndarray:
+        """kb_1..kb_N (eq. 5)."""
+        return np.array([st.kb for st in self.chain.steps])
+
+    def state_vector(self, t: float, X, theta, yd=None, filt=None, start=None) -> np.ndarray:
+        """s at a point; ``start`` = (t0, c_0..c_(K-1)) of the smooth start, by default the
+        spec's start (t0 = 0, c of its initial_state: what `check` judges)."""
+        parts = [[t], X, theta]
+        if self.chain.reference is None:
+            parts.append(yd)
+        if self.chain.compensation == "filter":
+            parts.append(filt)
+        if self.start is not None:
+            parts.append((0.0, *self.chain.transition_offset) if start is None else start)
+        return np.concatenate([np.asarray(p, dtype=float).ravel() for p in parts])
+
+    def split_output(self, out: np.ndarray) -> dict[str, np.ndarray | float]:
+        N, nf = self.N, 2 * (self.N - 1) if self.chain.compensation == "filter" else 0
+        o = np.asarray(out, dtype=float).ravel()
+        return {"control": float(o[0]), "theta_dot": o[1:1 + N],
+                "filter_dot": o[1 + N:1 + N + nf], "z": o[1 + N + nf:1 + 2 * N + nf],
+                "zeta": o[1 + 2 * N + nf:1 + 3 * N + nf], "alpha": o[1 + 3 * N + nf:]}
+
+    def symbolic(self, s: ca.SX, a: ca.SX) -> tuple[list[ca.SX], ca.SX, ca.SX]:
+        """The kernels composed symbolically: ([w_i, z_1..z_i] per implicit step, output, the
+        memo the stages fill, which the residuals read too)."""
+        vals: list[ca.SX] = [] if self.blend is None else [self.blend(s)]
+        outs = []
+        for stage in self.stages:
+            used = ca.vertcat(*vals) if vals else ca.SX(0, 1)
+            m = ca.vertcat(used, ca.SX.zeros(self.nm - used.numel()))
+            o, v = stage(s, a, m)
+            outs.append(o)
+            vals.append(v)
+        m = ca.vertcat(*vals) if vals else ca.SX(0, 1)
+        return outs, self.output(s, a, m), m
+
+    def solve(self, s: np.ndarray, warm, upto: int | None = None, fallback: bool = False
+              ) -> tuple[int, np.ndarray, float, np.ndarray, np.ndarray]:
+        """Newton for every implicit step in turn (section 4 of docs/control-law.md).
+
+        Returns (status, a, max residual, z of the last stage evaluated, memo); with ``upto``,
+        only the implicit steps before step ``upto`` are solved. A violated constraint stops
+        at that stage, unless ``fallback`` (the kernels clip z_i/kb_i, so they stay finite):
+        then every step is solved and CONSTRAINT is returned with a complete solution.
+        """
+        ch = self.chain
+        a = np.array(warm if warm is not None else np.zeros(self.na), dtype=float)
+        m = np.zeros(self.nm)
+        if self.blend is not None:
+            m[:self.nb] = numeric(self.blend)(s)[0]
+        worst = 0.0
+        z = np.zeros(0)
+        outside = False
+        for j, (stage, res) in enumerate(zip(self.stages, self.residuals, strict=True)):
+            o, vals = numeric(stage)(s, a, m)
+            o = np.asarray(o, dtype=float).ravel()
+            vals = np.asarray(vals, dtype=float).ravel()
+            m[self.memo_offsets[j]:self.memo_offsets[j] + vals.size] = vals
+            if upto is not None and ch.implicit_steps[j] >= upto:
+                break   # its memo holds alpha_<upto (the output kernel reads them from there)
+            w, z = o[0], o[1:]
+            if not np.all(np.abs(z) < self.kb[:z.size]):
+                if not fallback:
+                    return STATUS_CONSTRAINT, a, worst, z, m
+                outside = True
+            g = math.inf
+            for _ in range(ch.newton_max_iter):
+                fv, slope = numeric(res)(s, a, m)[0]
+                g = fv - w
+                if abs(g) <= ch.newton_tol * (1 + abs(w)):
+                    break                       # (a converged G needs no slope)
+                if not (math.isfinite(g) and math.isfinite(slope)) or slope == 0:
+                    return STATUS_NEWTON, a, math.inf, z, m
+                lim = 10 * (1 + abs(a[j]))
+                a[j] -= min(max(g / slope, -lim), lim)
+            else:
+                fv, _ = numeric(res)(s, a, m)[0]
+                g = fv - w
+            if not abs(g) <= NEWTON_FAIL * (1 + abs(w)):
+                return STATUS_NEWTON, a, abs(g), z, m
+            worst = max(worst, abs(g))
+        return STATUS_CONSTRAINT if outside else STATUS_OK, a, worst, z, m
+
+    def alpha_before(self, t: float, X, theta, yd, filt, i: int, start=None) -> float | None:
+        """alpha_{i-1} at a point whose first i-1 errors are admissible (later X ignored)."""
+        s = self.state_vector(t, X, theta, yd, filt, start)
+        status, a, _, _, m = self.solve(s, None, upto=i)
+        if status != 0:
+            return None
+        with np.errstate(all="ignore"):
+            alpha = self.split_output(numeric(self.output)(s, a, m)[0])["alpha"][i - 2]
+        return float(alpha) if math.isfinite(alpha) else None
+
+    def start_at(self, t: float, X) -> np.ndarray | None:
+        """The smooth start captured at (t, X): (t0, c_0..c_(K-1)), c_k the Taylor coefficients
+        of x_1 - y_d at t along the nominal flow; None when the chain has none
+        (docs/control-law.md section 2)."""
+        if self.start is None:
+            return None
+        s = self.state_vector(t, X, np.zeros(self.N), None,
+                              np.zeros(2 * (self.N - 1)) if self.chain.compensation == "filter"
+                              else None, np.zeros(self.chain.start_size))
+        return np.concatenate([[t], numeric(self.start)(s)[0]])
+
+    def evaluate(self, t: float, X, theta, *, yd=None, filt=None, warm=None, start=None
+                 ) -> dict:
+        """Control and internal derivatives at one point (Newton included).
+
+        ``complete`` tells whether the outputs are there: always with OK; with CONSTRAINT under
+        a clipping fallback (the best-effort output of section 4), when Newton converged and
+        every output is finite.
+        """
+        s = self.state_vector(t, X, theta, yd, filt, start)
+        if not np.all(np.isfinite(s)):
+            return {"status": STATUS_NONFINITE, "complete": False}
+        fallback = self.chain.fallback is not None
+        status, a, residual, _, m = self.solve(s, warm, fallback=fallback)
+        result = {"status": status, "a": a, "residual": residual, "complete": False}
+        if status == STATUS_OK or (status == STATUS_CONSTRAINT and fallback):
+            result.update(self.split_output(numeric(self.output)(s, a, m)[0]))
+            if not np.all(np.abs(result["z"]) < self.kb):
+                result["status"] = STATUS_CONSTRAINT
+            finite = all(np.all(np.isfinite(result[k])) for k in
+                         ("control", "theta_dot", "filter_dot", "z", "zeta", "alpha"))
+            result["complete"] = bool(finite) and (fallback or status == STATUS_OK)
+            if not finite and result["status"] == STATUS_OK:
+                result["status"] = STATUS_NONFINITE
+        return result
+
+
+def _step_function(chain: Chain, step: Step) -> ca.Function:
+    """f_i and its gradient in (x_1..x_i, next) as one SX Function (for Taylor interpretation)."""
+    args = [ca.SX.sym(name) for name in chain.chain_states[:step.index]] + [ca.SX.sym(step.next)]
+    env: dict[str, ca.SX] = dict(zip(chain.chain_states[:step.index], args, strict=False))
+    env[step.next] = args[-1]
+    f = to_sx(step.f, env)
+    v = ca.vertcat(*args)
+    return ca.Function(f"f{step.index}", [v], [ca.densify(ca.vertcat(f, ca.jacobian(f, v).T))])
+
+
+def derive(chain: Chain) -> Law:
+    """Derive every kernel of the chain (docs/control-law.md sections 2-3)."""
+    return derive_parametric(chain).bind(chain)
+
+
+def derive_parametric(chain: Chain) -> ParametricLaw:
+    """The kernels of ``chain`` with kb_1..kb_N left as parameters (the steps' kb are not read):
+    one derivation for every choice of kb (``kb: auto`` tries N of them, fxtgen.analysis.analyze)."""
+    N = chain.N
+    t = ca.SX.sym("t")
+    X = ca.SX.sym("X", N)
+    theta = ca.SX.sym("theta", N)
+    parts = [t, X, theta]
+    yd_in = ca.SX.sym("yd", N + 1) if chain.reference is None else None
+    filt = ca.SX.sym("filt", 2 * (N - 1)) if chain.compensation == "filter" else None
+    start = ca.SX.sym("start", chain.start_size) if chain.transition > 0.0 else None
+    parts += [p for p in (yd_in, filt, start) if p is not None]
+    s = ca.vertcat(*parts)
+    a = ca.SX.sym("a", len(chain.implicit_steps))
+    table = Parameters()
+    traced = replace(chain, steps=tuple(replace(st, kb=table.entry(j))
+                                        for j, st in enumerate(chain.steps)))
+
+    tape = J.Tape()
+    with tape, progress.stage(f"derive {chain.name}"):
+        return _derive(traced, tape, t, X, theta, yd_in, filt, start, s, a, table)
+
+
+def cut_series(make: Callable[[], Series], name: str
+               ) -> tuple[Series, Callable[[], tuple[ca.SX, ca.SX]]]:
+    """The series ``make()`` as kernel inputs: a series whose coefficient k is the symbol
+    ``name_k``, made when first asked for; the returned callable gives (the symbols made, the
+    coefficients of ``make()`` they stand for), for a kernel of its own that the C may skip
+    where it knows the values (the smooth start's blend: 0 from t0 + T on). Call it after the
+    last cut of the tape: ``make()`` is built then, so no cut replaces its values."""
+    syms: list[ca.SX] = []
+
+    def coefficient(k: int) -> ca.SX:
+        syms.append(ca.SX.sym(f"{name}_{k}"))
+        return syms[-1]
+
+    def kernel() -> tuple[ca.SX, ca.SX]:
+        series = make()
+        return (ca.vertcat(*syms) if syms else ca.SX(0, 1),
+                ca.vertcat(*[series[k] for k in range(len(syms))]) if syms else ca.SX(0, 1))
+
+    return J.Series(coefficient), kernel
+
+
+class Parameters:
+    """Numbers a derivation keeps symbolic (kb_1..kb_N): entry j stands for kb_j. Arithmetic of
+    entries with plain numbers is recorded, not done, so that each constant a law family computes
+    from kb (1/kb_i, kb_i^2, ..) becomes one SX symbol whose value is later computed by the same
+    float operations as with a numeric kb; the bound kernels are then the numeric derivation's."""
+
+    def __init__(self) -> None:
+        self.symbols: list[ca.SX] = []
+        self._rules: list[Callable[[list[float]], float]] = []
+
+    def entry(self, j: int) -> Parameter:
+        return Parameter(self, lambda kb: kb[j])
+
+    def vector(self) -> ca.SX:
+        return ca.vertcat(*self.symbols) if self.symbols else ca.SX(0, 1)
+
+    def values(self, kb: list[float]) -> np.ndarray:
+        return np.array([rule(kb) for rule in self._rules], dtype=float)
+
+    def symbol(self, rule: Callable[[list[float]], float]) -> ca.SX:
+        self.symbols.append(ca.SX.sym(f"kb_{len(self.symbols)}"))
+        self._rules.append(rule)
+        return self.symbols[-1]
+
+
+class Parameter:
+    """A recorded number of :class:`Parameters`: with numbers it stays recorded, with SX (or a
+    Series, through CasADi's ``__SX__`` conversion) it becomes its symbol."""
+
+    def __init__(self, table: Parameters, rule: Callable[[list[float]], float]):
+        self._table, self._rule, self._sym = table, rule, None
+
+    def __SX__(self) -> ca.SX:  # noqa: N802 (CasADi's conversion hook)
+        if self._sym is None:
+            self._sym = self._table.symbol(self._rule)
+        return self._sym
+
+    def _apply(self, other, op, flip: bool = False):
+        if isinstance(other, Parameter):
+            r1, r2 = (other._rule, self._rule) if flip else (self._rule, other._rule)
+            return Parameter(self._table, lambda kb: op(r1(kb), r2(kb)))
+        if isinstance(other, (int, float)):
+            rule = self._rule
+            return Parameter(self._table, (lambda kb: op(other, rule(kb))) if flip else
+                             (lambda kb: op(rule(kb), other)))
+        if isinstance(other, ca.SX):
+            return op(other, self.__SX__()) if flip else op(self.__SX__(), other)
+        return NotImplemented
+
+    def __add__(self, o):
+        return self._apply(o, operator.add)
+
+    def __radd__(self, o):
+        return self._apply(o, operator.add, True)
+
+    def __sub__(self, o):
+        return self._apply(o, operator.sub)
+
+    def __rsub__(self, o):
+        return self._apply(o, operator.sub, True)
+
+    def __mul__(self, o):
+        return self._apply(o, operator.mul)
+
+    def __rmul__(self, o):
+        return self._apply(o, operator.mul, True)
+
+    def __truediv__(self, o):
+        return self._apply(o, operator.truediv)
+
+    def __rtruediv__(self, o):
+        return self._apply(o, operator.truediv, True)
+
+    def __pow__(self, o):
+        return self._apply(o, operator.pow)
+
+    def __neg__(self):
+        return self._apply(-1.0, operator.mul)
+
+
+@dataclass
+class ParametricLaw:
+    """The derived chain with kb as parameters: SX expressions over (s, a, memo, parameters)."""
+
+    s: ca.SX
+    a: ca.SX
+    params: Parameters
+    memo: list[ca.SX]           # per implicit step: the memo symbols its stage defines
+    values: list[ca.SX]         # ... and their values
+    stage_out: list[ca.SX]      # per implicit step: [w_i, z_1..z_i]
+    residuals: list[ca.SX]      # per implicit step: [f_i, df_i/da_i]
+    out: ca.SX                  # the output kernel's vector
+    start: ca.SX | None         # smooth start: c_0..c_(K-1), r_1..r_(K-1) at s (r reads kb_1)
+    blend: tuple[ca.SX, ca.SX] | None = None  # smooth start: (memo symbols, their values in s)
+
+    def _parameter_values(self, chain: Chain) -> np.ndarray:
+        return self.params.values([st.kb for st in chain.steps])
+
+    @property
+    def _head(self) -> ca.SX:
+        """The memo's first entries: the blend's symbols (empty without the smooth start)."""
+        return ca.SX(0, 1) if self.blend is None else self.blend[0]
+
+    def bind(self, chain: Chain) -> Law:
+        """The kernels at the kb of ``chain``'s steps: parameters substituted, constants folded
+        (a memo value that becomes a constant is folded into the kernels that read it)."""
+        known = [self.params.vector()]
+        folded = [ca.SX(ca.DM(self._parameter_values(chain)))]
+        outs, memo, values = [], [], []
+        head = self._head
+        for syms, vals, o in zip(self.memo, self.values, self.stage_out, strict=True):
+            o, vals = ca.substitute([o, vals], known, folded)
+            const = [k for k in range(vals.numel()) if vals[k].is_constant()]
+            if const:
+                known.append(ca.vertcat(*[syms[k] for k in const]))
+                folded.append(ca.vertcat(*[vals[k] for k in const]))
+            keep = [k for k in range(vals.numel()) if k not in set(const)]
+            outs.append(o)
+            memo.append(_pick(syms, keep))
+            values.append(_pick(vals, keep))
+        out = ca.substitute([self.out], known, folded)[0]
+        shared, res, out = share(self.s, self.a, head,
+                                 [Stage(o, y, v) for o, y, v in zip(outs, memo, values,
+                                                                    strict=True)],
+                                 list(self.residuals), out)
+        outs, memo, values = ([st.out for st in shared], [st.syms for st in shared],
+                              [st.vals for st in shared])
+        m = ca.vertcat(head, *memo)
+        offsets = np.cumsum([head.numel()] + [v.numel() for v in values]).tolist()
+        opts = {"cse": True}
+        args = [self.s, self.a, m]
+        stages = [ca.Function(f"stage{i}", args, [o, v], opts)
+                  for i, o, v in zip(chain.implicit_steps, outs, values, strict=True)]
+        residuals = [ca.Function(f"residual{i}", args, [r], opts)
+                     for i, r in zip(chain.implicit_steps, res, strict=True)]
+        output = ca.Function("output", args, [out], opts)
+        start = None if self.start is None else ca.Function(
+            "start", [self.s], [ca.substitute([self.start], known[:1], folded[:1])[0]],
+            {"cse": True})
+        return Law(chain, stages, residuals, output, self.s.numel(), self.a.numel(), m.numel(),
+                   offsets[:-1], start, self._blend_kernel)
+
+    @cached_property
+    def _blend_kernel(self) -> ca.Function | None:
+        if self.blend is None:
+            return None
+        return ca.Function("blend", [self.s], [self.blend[1]], {"cse": True})
+
+    def evaluator(self, chain: Chain) -> Law:
+        """A Law for numerical evaluation only, at the kb of ``chain``: the parametric kernels
+        called with the parameter values as one more input (nothing is built per kb)."""
+        p = self._parameter_values(chain)
+        fns = self._functions
+        nb = self._head.numel()
+        nm = nb + sum(m.numel() for m in self.memo)
+        offsets = np.cumsum([nb] + [m.numel() for m in self.memo]).tolist()
+        start = None if self.start is None else _At(fns["start"], p)
+        return Law(chain, [_At(f, p) for f in fns["stages"]],
+                   [_At(f, p) for f in fns["residuals"]], _At(fns["output"], p),
+                   self.s.numel(), self.a.numel(), nm, offsets[:-1], start,
+                   self._blend_kernel)
+
+    @cached_property
+    def _functions(self) -> dict:
+        m = ca.vertcat(self._head, *self.memo)
+        args = [self.s, self.a, m, self.params.vector()]
+        return {"stages": [ca.Function("stage", args, [o, v])
+                           for o, v in zip(self.stage_out, self.values, strict=True)],
+                "residuals": [ca.Function("residual", args, [r]) for r in self.residuals],
+                "output": ca.Function("output", args, [self.out]),
+                **({} if self.start is None else {"start": ca.Function(
+                    "start", [self.s, self.params.vector()], [self.start])})}
+
+
+class _At:
+    """A parametric kernel at fixed parameter values, called like a Law kernel: f(s, a, m)
+    (the start kernel: f(s))."""
+
+    def __init__(self, f: ca.Function, p: np.ndarray):
+        self.f, self.p = f, p
+
+    def __call__(self, *args):
+        return numeric(self.f)(*args, self.p)
+
+
+class _Buffers:
+    """A kernel evaluated on float arrays through CasADi's zero-copy buffers: converting an
+    array to a DM costs ~0.1 us per entry, 0.4 ms per call of a kernel reading the 3580-entry
+    memo of the N = 8 chain (issue 14), against ~10 us for the evaluation itself."""
+
+    def __init__(self, f: ca.Function):
+        self.sizes = [f.nnz_in(k) for k in range(f.n_in())]
+        self.buffer, self.run = f.buffer()
+        self.out = [np.zeros(f.nnz_out(k)) for k in range(f.n_out())]
+        for k, o in enumerate(self.out):
+            self.buffer.set_res(k, memoryview(o))
+
+    def __call__(self, *args) -> tuple[np.ndarray, ...]:
+        arrays = [np.ascontiguousarray(x, dtype=float).ravel() for x in args]
+        if [x.size for x in arrays] != self.sizes:
+            raise ValueError(f"kernel inputs of sizes {[x.size for x in arrays]}, "
+                             f"not {self.sizes}")
+        for k, x in enumerate(arrays):
+            self.buffer.set_arg(k, memoryview(x))
+        self.run()
+        return tuple(o.copy() for o in self.out)
+
+
+def numeric(f: Callable) -> Callable[..., tuple[np.ndarray, ...]]:
+    """``f(*arrays)`` -> its outputs as flat float arrays (one tuple entry per output): a dense
+    SX kernel through :class:`_Buffers` (one set per kernel and thread), anything else (a
+    wrapped kernel) called as it is."""
+    if not (isinstance(f, ca.Function)
+            and all(f.sparsity_in(k).is_dense() for k in range(f.n_in()))):
+        return lambda *args: tuple(np.asarray(o, dtype=float).ravel()
+                                   for o in _outputs(f(*args)))
+    local = f.__dict__.get("_fxtgen_buffers")
+    if local is None:
+        local = f.__dict__.setdefault("_fxtgen_buffers", threading.local())
+    if not hasattr(local, "kernel"):
+        local.kernel = _Buffers(f)
+    return local.kernel
+
+
+def _outputs(result) -> tuple:
+    return tuple(result) if isinstance(result, (tuple, list)) else (result,)
+
+
+def _pick(v: ca.SX, rows: list[int]) -> ca.SX:
+    return ca.vertcat(*[v[k] for k in rows]) if rows else ca.SX(0, 1)
+
+
+def _nominal_flow(chain: Chain, X: ca.SX, fns: list[ca.Function]) -> list[J.Flow]:
+    """x_1..x_N along x_j' = f_j(x_1..x_{j+1}) (j < N; x_N' is never needed): section 3."""
+    xs = [J.Flow(X[j], chain.chain_states[j]) for j in range(chain.N)]
+    for j in range(chain.N - 1):
+        xs[j].rhs = J.interpret(fns[j], xs[:j + 2])[0]
+    return xs
+
+
+def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, start, s, a,
+            params: Parameters) -> ParametricLaw:
+    N = chain.N
+    implicit = chain.implicit_steps
+    ts = J.time(t)
+    thetas = [J.Flow(theta[j], f"theta{j + 1}") for j in range(N)]
+    fns = [_step_function(chain, st) for st in chain.steps]
+    xs = _nominal_flow(chain, X, fns)           # flow: compensated adds the estimates below
+    start_kernel = blend = None
+    if chain.reference is not None:
+        expr = ca.densify(to_sx(chain.reference, {"t": t}))
+        yd = J.interpret(ca.Function("yd", [t], [expr]), [ts])[0]
+        if start is not None:   # the start matches x_1's derivatives along the nominal flow
+            x1 = (xs if chain.flow == "nominal" else _nominal_flow(chain, X, fns))[0]
+            start_kernel = start_offsets([x1[k] - yd[k] for k in range(chain.start_order)],
+                                         chain.steps[0].kb, chain.transition)
+            offset, blend = cut_series(lambda: smooth_start(ts, start, chain.transition),
+                                       "blend")
+            yd = yd + offset
+    else:
+        flows = [J.Flow(yd_in[k], f"yd{k}") for k in range(N + 1)]
+        for k in range(N):
+            flows[k].rhs = flows[k + 1]
+        yd = flows[0]
+    terms = symbolic_terms(chain.law)(chain, ts)
+
+    alphas: list[Series] = []
+    stage_out: dict[int, ca.SX] = {}
+    segments: list[tuple[ca.SX, ca.SX]] = []
+    ws: dict[int, Series] = {}
+    zs: list[Series] = []
+    zetas: list[Series] = []
+    carry = None
+    for step in chain.steps:
+        i = step.index
+        alpha_prev = yd if i == 1 else alphas[-1]
+        z = xs[i - 1] - alpha_prev
+        gbar = None if i == 1 else partial(_secant_slope, chain, fns[i - 2], xs[:i - 1],
+                                           alpha_prev, z, chain.steps[i - 2])
+        zc = clip_error(z, step.kb, chain.fallback)     # = z inside the fallback margin
+        out_i = terms.step(StepInput(step, zc, xs, yd, thetas[i - 1], gbar, carry))
+        zeta, carry = out_i.zeta, out_i.carry
+        if out_i.estimate is not None and i < N:    # flow: compensated (section 3)
+            xs[i - 1].rhs = xs[i - 1].rhs + out_i.estimate
+        if chain.compensation == "none":
+            alpha = out_i.v
+        else:
+            if chain.compensation == "model":
+                lead = J.derivative(alpha_prev)
+            elif i == 1:
+                lead = J.constant(J.derivative(yd)[0])
+            else:
+                lead = J.constant(filt[2 * (i - 2) + 1])
+            w = lead + out_i.v
+            ws[i] = w
+            if step.affine:
+                vals = J.interpret(fns[i - 1], xs[:i] + [J.constant(0.0)])
+                alpha = (w - vals[0]) / vals[-1]
+            else:
+                # cut the graph: the stage kernel ends here, Newton solves step i in between
+                stage_out[i] = ca.vertcat(w[0], *[zz[0] for zz in zs], z[0])
+                segments.append(tape.freeze(f"m{i}"))
+                alpha = J.Flow(a[implicit.index(i)], f"alpha{i}")
+                if chain.compensation == "model":
+                    vals = J.interpret(fns[i - 1], xs[:i] + [alpha])
+                    along = J.derivative(w)
+                    for j in range(i):
+                        along = along - vals[1 + j] * J.derivative(xs[j])
+                    alpha.rhs = along / vals[-1]
+        alphas.append(alpha)
+        zs.append(z)
+        zetas.append(zeta)
+
+    filter_dot = []
+    if filt is not None:
+        om, dm = chain.filter_omega, chain.filter_damping
+        for i in range(2, N + 1):
+            af, afd = filt[2 * (i - 2)], filt[2 * (i - 2) + 1]
+            filter_dot += [afd, om ** 2 * (alphas[i - 2][0] - af) - 2 * dm * om * afd]
+
+    out = ca.vertcat(alphas[-1][0], *[th.rhs[0] for th in thetas], *filter_dot,
+                     *[zz[0] for zz in zs], *[ze[0] for ze in zetas],
+                     *[al[0] for al in alphas])
+    used = _used_memo([*stage_out.values(), out], segments)
+    ends = np.cumsum([0] + [seg[0].numel() for seg in segments])
+    kept = [np.flatnonzero(used[a:b]).tolist() for a, b in zip(ends[:-1], ends[1:], strict=True)]
+    residuals, memo, values = [], [], []
+    for j, i in enumerate(implicit):
+        st = chain.steps[i - 1]
+        env = dict(zip(chain.chain_states[:i], [X[q] for q in range(i)], strict=False))
+        env[st.next] = a[j]
+        # the parts of f_i free of a_i: computed once by the stage, read by every Newton step
+        body, free = hoist(st.f, st.next)
+        held = [ca.SX.sym(f"h{i}_{k}") for k in range(len(free))]
+        f = to_sx(body, {**env, **{f"#{k}": h for k, h in enumerate(held)}})
+        residuals.append(ca.vertcat(f, ca.jacobian(f, a[j])))
+        memo.append(ca.vertcat(_pick(segments[j][0], kept[j]), *held))
+        values.append(ca.vertcat(_pick(segments[j][1], kept[j]), *[to_sx(e, env) for e in free]))
+    return ParametricLaw(s, a, params, memo, values,
+                         [stage_out[i] for i in implicit], residuals, out, start_kernel,
+                         None if blend is None else blend())
+
+
+def _used_memo(outputs: list[ca.SX], segments: list[tuple[ca.SX, ca.SX]]) -> np.ndarray:
+    """Which memo symbols (all segments in order) the kernels need, transitively through other
+    memo values: a mask. A segment's values read only the symbols of earlier segments (they
+    were built before its own symbols existed), so one pass from the last segment back, each
+    needed value's symbols found once (``ca.symvar``), closes the set (the Jacobian sparsity of
+    all values against all symbols took 2 s of CPU at N = 12)."""
+    ends = np.cumsum([0] + [seg[0].numel() for seg in segments])
+    used = np.zeros(ends[-1], dtype=bool)
+    if ends[-1] == 0:
+        return used
+    index = {seg[0][k].name(): ends[j] + k for j, seg in enumerate(segments)
+             for k in range(seg[0].numel())}
+
+    def mark(expr: ca.SX) -> None:
+        for sym in ca.symvar(expr):
+            c = index.get(sym.name())
+            if c is not None:
+                used[c] = True
+
+    mark(ca.vertcat(*outputs))
+    for j in reversed(range(len(segments))):
+        need = np.flatnonzero(used[ends[j]:ends[j + 1]])
+        if need.size:
+            mark(ca.vertcat(*[segments[j][1][int(k)] for k in need]))
+    return used
+
+
+def start_offsets(c: list[ca.SX], kb: float, duration: float) -> ca.SX:
+    """What the first step captures besides t0: c_0..c_(K-1) and, for K > 1, the rate r = 1 / T_d
+    of the terms k >= 1 (docs/control-law.md section 2): T_d the largest in [T / START_MAX_RATE,
+    T] with sum_k m_k |c_k| T_d^k <= A, m_k = fade_peak(k), A = START_SHARE (kb_1 - |c_0|) (at
+    least START_FLOOR kb_1), by START_BISECTIONS bisections of log T_d."""
+    K = len(c)
+    if K == 1:
+        return ca.vertcat(*c)
+    room = ca.fmax(kb - ca.fabs(c[0]), START_FLOOR * kb) * START_SHARE
+
+    def excess(span):        # sum_k m_k |c_k| span^k - A, increasing in span
+        total = fade_peak(K - 1) * ca.fabs(c[K - 1])
+        for k in range(K - 2, 0, -1):
+            total = total * span + fade_peak(k) * ca.fabs(c[k])
+        return total * span - room
+
+    lo, hi = math.log(duration / START_MAX_RATE), math.log(duration)
+    for _ in range(START_BISECTIONS):
+        mid = 0.5 * (lo + hi)
+        fits = excess(ca.exp(mid)) <= 0.0
+        lo, hi = ca.if_else(fits, mid, lo), ca.if_else(fits, hi, mid)
+    span = ca.if_else(excess(duration) <= 0.0, duration, ca.exp(lo))
+    return ca.vertcat(*c, 1.0 / span)
+
+
+def smooth_start(ts: Series, start: ca.SX, duration: float) -> Series:
+    """The smooth start's offset y_r - y_d = (1 - R((t - t0) / T)) c_0 + (1 - R(r (t - t0)))
+    sum_k>=1 c_k (t - t0)^k, start = (t0, c_0..c_(K-1)[, r]) (docs/control-law.md section 2):
+    every derivative of R vanishes at 0, so y_r matches x_1 and its first K - 1 derivatives at
+    t0; y_r = y_d from t0 + T on (r >= 1 / T)."""
+    from fxtgen.laws.fxt.symbolic import ramp, rise
+
+    tau = ts - J.constant(start[0])
+    offset = (1.0 - ramp(tau, duration)) * start[1]
+    K = start.numel() - 2
+    if K <= 0:
+        return offset
+    poly: Series = J.constant(start[K])
+    for k in range(K - 1, 1, -1):          # start[k] = c_(k-1)
+        poly = poly * tau + start[k]
+    return offset + (1.0 - rise(tau * start[K + 1])) * (poly * tau)
+
+
+def clip_error(z: Series, kb: float, delta: float | None) -> Series:
+    """z_i with |z_i| clipped to (1 - delta) kb_i (the fallback of section 4); z_i when delta
+    is None. Inside |z_i| < (1 - delta) kb_i it is z_i itself, so the law is unchanged there;
+    beyond, the constant (1 - delta) kb_i sign(z_i), so every family's terms stay finite."""
+    if delta is None:
+        return z
+    edge = (1.0 - delta) * kb
+    inside = J.step_const(lambda v: ca.fabs(v) < edge, z)
+    return J.select(inside, z, J.step_const(lambda v: edge * ca.sign(v), z))
+
+
+def _secant_slope(chain: Chain, fn: ca.Function, xs_prev: list[Series], alpha_prev: Series,
+                  z: Series, prev: Step) -> Series:
+    """gbar_{i-1}: mean of d f_{i-1}/d x_i between alpha_{i-1} and x_i (Gauss-Legendre)."""
+    if prev.affine:
+        return J.interpret(fn, xs_prev + [alpha_prev])[-1]
+    nodes, weights = np.polynomial.legendre.leggauss(chain.quad_nodes)
+    total: Series = J.constant(0.0)
+    for node, weight in zip(nodes, weights, strict=True):
+        sq = 0.5 * (node + 1.0)
+        total = total + (0.5 * weight) * J.interpret(fn, xs_prev + [alpha_prev + sq * z])[-1]
+    return total

@@ -1,0 +1,1 @@
+"""Evaluation: verify against the reference, the robustness battery, margins, gains, campaigns."""

@@ -1,0 +1,520 @@
+"""`fxtgen campaign`: Monte-Carlo closed loops on Dask, results as Parquet, a summary.
+
+The closed loop runs in C (:mod:`fxtgen.targets.sim`); scenarios are drawn from the campaign's
+distributions (:mod:`fxtgen.spec.scenarios`) on the workers, in chunks of consecutive indices, so a
+task carries only (sources, settings, start, stop) and the scheduler is not the bottleneck.
+Results come back per chunk and are put in index order, so they are identical whatever the
+number of workers. Python API::
+
+    from fxtgen.evaluate.campaign import Campaign, run, summarize
+    from fxtgen.targets.sim import Engine
+    engine = Engine.build(law, spec)                    # spec, _, law = fxtgen.cli.main.prepare(path)
+    cfg = Campaign.from_spec(spec, samples=2000, vary=["x1=uniform(0.5, 1.5)"])
+    columns, timing = run(engine, cfg, workers=2)       # or scheduler="tcp://host:8786"
+    summary = summarize(columns, t_final=20.0)
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from fxtgen import __version__, progress
+from fxtgen.errors import FxtError, SpecError
+from fxtgen.model.problem import Spec, Where
+from fxtgen.report.metrics import ERROR_AFTER_TIMES
+from fxtgen.spec.scenarios import Distribution, check_varied, draw, parse_distribution
+from fxtgen.targets.sim import BAD_SCENARIO, PLANT_NONFINITE, Engine, Sources
+
+CONSTRAINT = 2
+RESULTS = ("results.parquet", "results.csv")
+QUANTILES = (0.5, 0.9, 0.95, 0.99, 1.0)
+WORST = 5
+
+
+@dataclass(frozen=True)
+class Campaign:
+    """What to run: ``samples`` scenarios drawn with ``seed`` from ``vary``."""
+
+    samples: int
+    seed: int = 0
+    vary: dict[str, Distribution] = field(default_factory=dict)
+    model: str = "true"
+    t_final: float | None = None
+    substeps: int = 1
+    chunk: int | None = None
+
+    @classmethod
+    def from_spec(cls, spec: Spec, *, samples: int | None = None, seed: int | None = None,
+                  vary: list[str] = (), model: str | None = None,
+                  t_final: float | None = None, substeps: int | None = None,
+                  chunk: int | None = None) -> Campaign:
+        """The spec's `campaign:` section, overridden by the command line's values and
+        ``--vary NAME=LAW`` flags."""
+        c = spec.campaign or {}
+        laws = dict(c.get("vary", {}))
+        values = {**spec.parameters, **spec.plant_parameters} \
+            if (model or c.get("model", "true")) == "true" else spec.parameters
+        for flag in vary:
+            name, sep, text = flag.partition("=")
+            where = Where(f"--vary {flag}")
+            if not sep or not name.strip():
+                raise FxtError(f"--vary {flag}: expected NAME=LAW, e.g. x1=uniform(0.5, 1.5)")
+            try:
+                law = parse_distribution(text, where)
+                check_varied(name.strip(), law, spec.states, spec.parameters,
+                             spec.initial_state, values, where)
+            except SpecError as exc:
+                raise FxtError(str(exc)) from None
+            laws[name.strip()] = law
+
+        def pick(given, key, default):
+            return given if given is not None else (c.get(key) if c.get(key) is not None
+                                                    else default)
+
+        cfg = cls(samples=int(pick(samples, "samples", 100)), seed=int(pick(seed, "seed", 0)),
+                  vary=laws, model=pick(model, "model", "true"),
+                  t_final=pick(t_final, "t_final", None),
+                  substeps=int(pick(substeps, "substeps", 1)), chunk=pick(chunk, "chunk", None))
+        if cfg.samples < 1 or cfg.substeps < 1 or cfg.seed < 0 or (cfg.chunk or 1) < 1:
+            raise FxtError("--samples, --substeps and --chunk must be >= 1, --seed >= 0")
+        if cfg.t_final is not None and not (math.isfinite(cfg.t_final) and cfg.t_final > 0):
+            raise FxtError(f"--t-final {cfg.t_final}: must be a number > 0")
+        return cfg
+
+    def settings(self) -> dict:
+        """JSON-ready description (campaign.json)."""
+        return {"samples": self.samples, "seed": self.seed, "model": self.model,
+                "t_final": self.t_final, "substeps": self.substeps,
+                "vary": {k: v.text for k, v in sorted(self.vary.items())}}
+
+
+def run_chunk(src: Sources, cfg: Campaign, start: int, stop: int) -> tuple:
+    """Scenarios start..stop-1 drawn and run (a Dask task; also usable in-process)."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    eng = Engine.from_sources(src)
+    sc = draw(eng, cfg.seed, start, stop, cfg.vary, model=cfg.model, t_final=cfg.t_final,
+              substeps=cfg.substeps)
+    m = eng.run(sc)
+    return start, sc, m, (time.perf_counter() - t0, time.process_time() - c0)
+
+
+def warm_up(src: Sources) -> None:
+    """Compile or load the simulator and import what drawing needs (once per worker)."""
+    from scipy import special, stats  # noqa: F401
+
+    Engine.from_sources(src)
+
+
+def _chunks(samples: int, workers: int, chunk: int | None) -> list[tuple[int, int]]:
+    size = chunk or max(1, min(250, math.ceil(samples / (8 * max(1, workers)))))
+    return [(a, min(a + size, samples)) for a in range(0, samples, size)]
+
+
+def _client(workers: int | None, scheduler: str | None, timeout: float = 20):
+    """(client, cluster or None): a LocalCluster of worker processes, or the scheduler's."""
+    import logging
+
+    from distributed import Client, LocalCluster
+
+    if scheduler:
+        try:
+            return Client(scheduler, timeout=timeout), None
+        except (OSError, TimeoutError) as exc:
+            raise FxtError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
+    cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
+                           processes=True, dashboard_address=None,
+                           silence_logs=logging.ERROR)
+    return Client(cluster), cluster
+
+
+def run(engine: Engine, cfg: Campaign, workers: int | None = None,
+        scheduler: str | None = None) -> tuple[dict[str, np.ndarray], dict]:
+    """Every scenario of ``cfg`` on Dask: (result columns in index order, timing).
+
+    ``workers=0`` runs in this process without Dask (for small campaigns and tools). Timing:
+    ``startup_s`` (cluster start, sources sent, every worker's simulator loaded), then
+    ``wall_s`` of the campaign proper, ``compute_s`` (wall) and ``cpu_s`` (CPU) summed inside
+    the tasks."""
+    if engine.sources is None:
+        raise FxtError("the engine has no sources to send to Dask workers")
+    t0 = t_ready = time.perf_counter()
+    sc = np.zeros(cfg.samples, dtype=engine.module.SCENARIO)
+    m = np.zeros(cfg.samples, dtype=engine.module.METRICS)
+    compute = cpu = 0.0
+    with progress.bar(total=cfg.samples, desc="campaign", unit="scenario") as bar:
+        if workers == 0:
+            nworkers = 1
+            for a, b in _chunks(cfg.samples, 1, cfg.chunk):
+                _, sc[a:b], m[a:b], (dt, dc) = run_chunk(engine.sources, cfg, a, b)
+                compute, cpu = compute + dt, cpu + dc
+                bar.update(b - a)
+            t_done = time.perf_counter()
+        else:
+            from distributed import as_completed
+
+            client, cluster = _client(workers, scheduler)
+            try:
+                addresses = list(client.nthreads())
+                nworkers = max(1, len(addresses))
+                src = client.scatter(engine.sources, broadcast=True)
+                client.gather([client.submit(warm_up, src, workers=[a], pure=False)
+                               for a in addresses])
+                t_ready = time.perf_counter()
+                futures = [client.submit(run_chunk, src, cfg, a, b, pure=False)
+                           for a, b in _chunks(cfg.samples, nworkers, cfg.chunk)]
+                for fut in as_completed(futures):
+                    a, s_chunk, m_chunk, (dt, dc) = fut.result()
+                    sc[a:a + s_chunk.size], m[a:a + m_chunk.size] = s_chunk, m_chunk
+                    compute, cpu = compute + dt, cpu + dc
+                    bar.update(s_chunk.size)
+                t_done = time.perf_counter()  # before the cluster's shutdown
+            finally:
+                client.close()
+                if cluster is not None:
+                    cluster.close()
+    wall = t_done - t_ready
+    simulated = float(np.sum(m["t_end"][np.isfinite(m["t_end"])]))
+    timing = {"wall_s": wall, "startup_s": t_ready - t0, "compute_s": compute, "cpu_s": cpu,
+              "workers": nworkers,
+              "simulated_s": simulated, "simulated_per_wall_s": simulated / wall,
+              "overhead_per_scenario_ms": 1e3 * max(0.0, wall * nworkers - compute)
+              / cfg.samples}
+    return columns(engine, sc, m), timing
+
+
+def columns(engine: Engine, sc: np.ndarray, m: np.ndarray) -> dict[str, np.ndarray]:
+    """Flat named columns: index, the scenario's inputs, its metrics, violation and fault."""
+    mod = engine.module
+    out: dict[str, np.ndarray] = {"index": np.arange(sc.size, dtype=np.int64),
+                                  "seed": sc["seed"], "model": sc["model"]}
+    for j, s in enumerate(mod.STATES):
+        out[f"x0_{s}"] = sc["x0"][:, j]
+    for j, p in enumerate(mod.PARAMETERS):
+        out[f"p_{p}"] = sc["p"][:, j]
+    for j, s in enumerate(mod.STATES):
+        out[f"noise_{s}"] = sc["noise"][:, j]
+    for key in ("u_min", "u_max", "d_bias", "d_amp", "d_omega", "d_phase", "jitter",
+                "t_final", "substeps"):
+        out[key] = sc[key]
+    for key in ("status", "samples", "t_end", "settling_time", "output_settling_time"):
+        out[key] = m[key]
+    for j, T in enumerate(mod.ERROR_AFTER):
+        out[f"err_after_{T:g}"] = m["err_after"][:, j]
+    for i in range(mod.N):
+        out[f"max_z_over_kb_{i + 1}"] = m["max_z_over_kb"][:, i]
+    for key in ("peak_u", "peak_u_after_1s", "tv_u", "violations", "t_violation"):
+        out[key] = m[key]
+    out["violation"] = ((m["status"] == CONSTRAINT) | (m["violations"] > 0)
+                        | np.any(m["max_z_over_kb"] >= 1, axis=1))
+    out["fault"] = ~np.isin(m["status"], (0, CONSTRAINT))
+    return {k: np.ascontiguousarray(v) for k, v in out.items()}
+
+
+def scenario_from_row(engine: Engine, cols: dict[str, np.ndarray], k: int) -> np.ndarray:
+    """The scenario of row ``k`` of result columns (inverse of :func:`columns`)."""
+    mod = engine.module
+    sc = np.zeros(1, dtype=mod.SCENARIO)
+    sc["seed"], sc["model"] = cols["seed"][k], cols["model"][k]
+    sc["x0"][0] = [cols[f"x0_{s}"][k] for s in mod.STATES]
+    if mod.PARAMETERS:
+        sc["p"][0] = [cols[f"p_{p}"][k] for p in mod.PARAMETERS]
+    sc["noise"][0] = [cols[f"noise_{s}"][k] for s in mod.STATES]
+    for key in ("u_min", "u_max", "d_bias", "d_amp", "d_omega", "d_phase", "jitter",
+                "t_final", "substeps"):
+        sc[key] = cols[key][k]
+    return sc[0]
+
+
+# -- results files ----------------------------------------------------------------------------
+
+
+def _have_pyarrow() -> bool:
+    try:
+        import pyarrow  # noqa: F401
+        import pyarrow.parquet  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def results_bytes(cols: dict[str, np.ndarray]) -> tuple[str, bytes]:
+    """(file name, content): Parquet when pyarrow is installed, else CSV ('%.17g' floats)."""
+    if _have_pyarrow():
+        import io
+
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        buf = io.BytesIO()
+        pq.write_table(pa.table(cols), buf)
+        return RESULTS[0], buf.getvalue()
+    names = list(cols)
+    lines = [",".join(names)]
+    for k in range(len(cols["index"])):
+        lines.append(",".join(_csv_cell(cols[n][k]) for n in names))
+    return RESULTS[1], ("\n".join(lines) + "\n").encode()
+
+
+def _csv_cell(v) -> str:
+    if isinstance(v, (bool, np.bool_)):
+        return "1" if v else "0"
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    return f"{float(v):.17g}"
+
+
+def read_results(directory: Path) -> dict[str, np.ndarray]:
+    """The columns of a campaign directory's results file."""
+    directory = Path(directory)
+    if (directory / RESULTS[0]).exists():
+        import pyarrow.parquet as pq
+
+        table = pq.read_table(directory / RESULTS[0])
+        return {n: table.column(n).to_numpy() for n in table.column_names}
+    path = directory / RESULTS[1]
+    if not path.exists():
+        raise FxtError(f"{directory}: no {RESULTS[0]} or {RESULTS[1]} (not a campaign "
+                       f"directory?)")
+    lines = path.read_text().splitlines()
+    names = lines[0].split(",")
+    cells = [line.split(",") for line in lines[1:]]
+    out = {}
+    for j, n in enumerate(names):
+        col = [row[j] for row in cells]
+        if n in ("violation", "fault"):
+            out[n] = np.array([c == "1" for c in col])
+        elif n == "seed":
+            out[n] = np.array([int(c) for c in col], dtype=np.uint64)
+        elif n in ("index", "model", "status", "samples", "substeps", "violations"):
+            out[n] = np.array([int(c) for c in col], dtype=np.int64)
+        else:
+            out[n] = np.array([float(c) for c in col])
+    return out
+
+
+def check_out(directory: Path) -> None:
+    """FxtError unless ``directory`` is absent, empty or an earlier campaign's."""
+    directory = Path(directory)
+    if directory.exists() and (not directory.is_dir() or (
+            any(directory.iterdir()) and not (directory / "campaign.json").exists())):
+        raise FxtError(f"{directory} exists and is not a campaign directory: refusing to "
+                       f"overwrite it (choose another --out)")
+
+
+def write_campaign(directory: Path, files: dict[str, bytes]) -> Path:
+    """Replace ``directory`` by one holding ``files``, atomically; refuses a directory that
+    is not empty and was not written by `fxtgen campaign` (no campaign.json)."""
+    directory = Path(directory)
+    check_out(directory)
+    directory.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=directory.parent))
+    old = directory.with_name(f".{directory.name}.old")
+    try:
+        for fname, data in files.items():
+            (tmp / fname).write_bytes(data)
+        os.chmod(tmp, 0o755)
+        if directory.exists():
+            shutil.rmtree(old, ignore_errors=True)
+            os.replace(directory, old)
+        os.replace(tmp, directory)
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+        shutil.rmtree(old, ignore_errors=True)
+    return directory
+
+
+# -- summary ----------------------------------------------------------------------------------
+
+
+def clopper_pearson_upper(k: int, n: int, confidence: float = 0.95) -> float:
+    """One-sided upper confidence bound on a probability seen k times in n trials."""
+    from scipy.stats import beta
+
+    return 1.0 if k >= n else float(beta.ppf(confidence, k + 1, n - k))
+
+
+def error_time(cfg_t_final: float) -> float | None:
+    """The error metric's T: 10 s, or the largest of ERROR_AFTER_TIMES within t_final."""
+    ok = [T for T in ERROR_AFTER_TIMES if T <= cfg_t_final + 1e-12]
+    return max(ok) if ok else None
+
+
+def _worst(values: np.ndarray, cols: dict, count: int = WORST) -> list[dict]:
+    order = sorted(range(values.size), key=lambda k: (-values[k], k))[:count]
+    return [{"index": int(cols["index"][k]), "seed": int(cols["seed"][k]),
+             "value": _json_float(values[k])} for k in order]
+
+
+def _json_float(v) -> float | None:
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def summarize(cols: dict[str, np.ndarray], t_final: float) -> dict:
+    """Probabilities (with 95 % Clopper-Pearson upper bounds), quantiles, worst scenarios.
+
+    Quantiles are empirical (inverted CDF); a run that never settled, stopped before T or has
+    no samples counts as +inf (listed as null in JSON) so that it is never hidden."""
+    n = int(cols["index"].size)
+    out: dict = {"samples": n}
+    for key in ("violation", "fault"):
+        k = int(np.sum(cols[key]))
+        out[key] = {"count": k, "probability": k / n,
+                    "upper_95": clopper_pearson_upper(k, n)}
+    out["completed"] = int(np.sum(cols["status"] == 0))
+    status = {str(s): int(c) for s, c in zip(*np.unique(cols["status"], return_counts=True),
+                                              strict=True)}
+    out["status_counts"] = status
+    T = error_time(t_final)
+    z = np.max(np.column_stack([v for k, v in cols.items() if k.startswith("max_z_over_kb_")]),
+               axis=1)
+    metrics = {k: cols[k] for k in ("settling_time", "output_settling_time", "peak_u", "tv_u")
+               if k in cols}
+    # a violation: its z/kb >= 1 samples are not recorded (stop) or clipped (fallback)
+    metrics["max_z_over_kb"] = np.where(cols["violation"], np.inf, z)
+    if T is not None:
+        metrics[f"err_after_{T:g}"] = cols[f"err_after_{T:g}"]
+    out["quantiles"], out["worst"] = {}, {}
+    for name, v in metrics.items():
+        v = np.where(np.isfinite(v), v, np.inf)
+        out["quantiles"][name] = {f"{q:g}": _json_float(np.quantile(v, q,
+                                                                    method="inverted_cdf"))
+                                  for q in QUANTILES}
+        out["worst"][name] = _worst(v, cols)
+    out["never_settled"] = int(np.sum(~np.isfinite(cols["settling_time"])))
+    return out
+
+
+def format_summary(s: dict, timing: dict | None = None) -> str:
+    lines = [f"{s['samples']} scenarios: {s['completed']} completed; status counts "
+             f"{s['status_counts']} (0 done, 1 non-finite, 2 constraint, 3 Newton, "
+             f"{PLANT_NONFINITE} plant non-finite, {BAD_SCENARIO} invalid)"]
+    for key, what in (("violation", "constraint violation (some |z_i| >= kb_i)"),
+                      ("fault", "fault (non-finite, Newton, plant lost)")):
+        v = s[key]
+        lines.append(f"P({what}) = {v['count']}/{s['samples']} = {v['probability']:.4g}, "
+                     f"95 % upper bound {v['upper_95']:.4g}")
+    lines.append(f"never settled: {s['never_settled']}")
+    head = "".join(f"{'q' + q:>11}" for q in s["quantiles"]["settling_time"])
+    lines.append(f"{'metric':<21}{head}   worst (index: value)")
+    for name, qs in s["quantiles"].items():
+        cells = "".join(f"{_num(v):>11}" for v in qs.values())
+        worst = ", ".join(f"{w['index']}: {_num(w['value'])}" for w in s["worst"][name][:3])
+        lines.append(f"{name:<21}{cells}   {worst}")
+    if timing:
+        lines.append(f"{timing['wall_s']:.1f} s wall on {timing['workers']} worker(s) (after "
+                     f"{timing['startup_s']:.1f} s to start): "
+                     f"{timing['simulated_per_wall_s']:.0f} simulated s per wall s, "
+                     f"scheduling overhead {timing['overhead_per_scenario_ms']:.2f} ms per "
+                     f"scenario")
+    return "\n".join(lines)
+
+
+def _num(v: float | None) -> str:
+    return "inf" if v is None else f"{v:.4g}"
+
+
+def campaign_files(spec: Spec, cfg: Campaign, cols: dict, summary: dict,
+                   t_final: float) -> dict[str, bytes]:
+    name, data = results_bytes(cols)
+    meta = {"generated_by": f"fxtgen {__version__}", "spec": spec.source,
+            "spec_sha256": spec.text_hash, "name": spec.name, "t_final": t_final,
+            "results": name, **cfg.settings()}
+    return {name: data,
+            "campaign.json": (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode(),
+            "summary.json": (json.dumps(summary, indent=2, sort_keys=True,
+                                        allow_nan=False) + "\n").encode()}
+
+
+def replay(engine: Engine, spec: Spec, ref: str, bounds: dict | None = None):
+    """(trajectory, C metrics, stored columns, K) of scenario K of the campaign ``DIR:K``."""
+    directory, sep, k_text = ref.rpartition(":")
+    if not sep or not directory or not k_text.strip().isdigit():
+        raise FxtError(f"--scenario {ref}: expected DIR:K, e.g. out/campaign:17")
+    meta_path = Path(directory) / "campaign.json"
+    if not meta_path.exists():
+        raise FxtError(f"--scenario {ref}: {meta_path} not found (not a campaign directory)")
+    meta = json.loads(meta_path.read_text())
+    if meta.get("spec_sha256") != spec.text_hash:
+        raise FxtError(f"--scenario {ref}: the campaign was run on another version of the spec "
+                       f"(sha256 {meta.get('spec_sha256', '?')[:12]}.., this one "
+                       f"{spec.text_hash[:12]}..)")
+    cols = read_results(Path(directory))
+    k = int(k_text)
+    if k >= cols["index"].size:
+        raise FxtError(f"--scenario {ref}: the campaign has scenarios 0..{cols['index'].size - 1}")
+    traj, m = engine.trajectory(scenario_from_row(engine, cols, k), bounds)
+    return traj, m, cols, k
+
+
+# -- commands ---------------------------------------------------------------------------------
+
+
+def _engine(spec: Spec, law, spec_path: str) -> Engine:
+    with progress.stage(f"build the simulator of {law.chain.name}"):
+        return Engine.build(law, spec, Path(spec_path).name)
+
+
+def campaign_command(args) -> int:
+    """`fxtgen campaign SPEC ...` (arguments: see fxtgen.cli.main)."""
+    from fxtgen.cli.main import prepare
+
+    spec, _, law = prepare(args.spec)
+    cfg = Campaign.from_spec(spec, samples=args.samples, seed=args.seed, vary=args.vary,
+                             model=args.model, t_final=args.t_final, substeps=args.substeps,
+                             chunk=args.chunk)
+    out = Path(args.out or f"{spec.name}-campaign")
+    check_out(out)
+    engine = _engine(spec, law, args.spec)
+    t_final = cfg.t_final if cfg.t_final is not None else law.chain.t_final
+    cols, timing = run(engine, cfg, workers=args.workers, scheduler=args.scheduler)
+    summary = summarize(cols, t_final)
+    write_campaign(out, campaign_files(spec, cfg, cols, summary, t_final))
+    print(format_summary(summary, timing))
+    print(f"wrote {out}/ ({next(n for n in RESULTS if (out / n).exists())}, summary.json, "
+          f"campaign.json)")
+    if args.plot:
+        from fxtgen.report.campaign_plots import plot_campaign
+
+        T = error_time(t_final)
+        for p in plot_campaign(cols, args.plot, spec.states[0],
+                               None if T is None else f"err_after_{T:g}"):
+            print(f"wrote {p}")
+    return 0
+
+
+def replay_command(args):
+    """`fxtgen simulate SPEC --scenario DIR:K`: the trajectory, checked against the row."""
+    given = [f for f, on in (("--nominal", args.nominal), ("--no-adaptation", args.no_adaptation),
+                             ("--t-final", args.t_final is not None),
+                             ("--mode continuous", args.mode != "sampled"),
+                             ("--engine casadi", args.engine != "c")) if on]
+    if given:
+        raise FxtError(f"--scenario replays the campaign's own settings; drop {', '.join(given)}")
+    from fxtgen.cli.main import prepare
+
+    spec, an, law = prepare(args.spec)
+    engine = _engine(spec, law, args.spec)
+    traj, m, cols, k = replay(engine, spec, args.scenario, an.bounds)
+    same = all(_same(m[key], cols[key][k]) for key in ("status", "samples", "settling_time",
+                                                       "peak_u", "tv_u"))
+    verdict = "the same numbers as" if same else "DIFFERENT numbers than"
+    print(f"scenario {k} of {args.scenario.rpartition(':')[0]} (seed {int(cols['seed'][k])}): "
+          f"{verdict} the campaign")
+    if not same:
+        raise FxtError("the replay does not reproduce the campaign's row (another build?)")
+    return traj
+
+
+def _same(a, b) -> bool:
+    a, b = float(a), float(b)
+    return a == b or (math.isnan(a) and math.isnan(b))

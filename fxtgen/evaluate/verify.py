@@ -1,0 +1,371 @@
+"""`fxtgen verify`: the generated C against the independent numpy reference.
+
+Three families of checks (issue: C controller verified against the reference):
+pointwise (random admissible augmented states inside the box), closed loop (the same plant
+integrator driven once by the C and once by the reference, over the first WINDOW seconds by
+default), and faults (NaN input, constraint violation, Newton failure: the right code, a
+defined output, untouched internal states). Tolerances and their measurements:
+docs/verification.md.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import math
+from dataclasses import replace
+
+import numpy as np
+
+from fxtgen import progress
+from fxtgen.codegen.loader import build_temporary
+from fxtgen.derive.law import Law
+from fxtgen.model.problem import START_MAX_RATE
+from fxtgen.reference import Reference, ReferenceController
+from fxtgen.sim.closed_loop import plant_rk4, sample_count
+
+#: Tolerances per precision: (pointwise, closed-loop du relative, closed-loop dy); measurements
+#: in docs/verification.md. Pointwise errors are mixed absolute/relative, |c - r| / (|r| + S_q)
+#: with S_q the largest |r| of that quantity over the points (:func:`_pointwise`); 1000 points
+#: in the box, worst of the three examples: double 4.8e-15 (1e-12 leaves 200x for plants with
+#: more cancellation), float 5.3e-5 (robot_link's control). Closed-loop du is |du| / max(1, |u|).
+#: Float closed loop, full t_final: dy 1e-2 against a worst 1.9e-3 (paper_example_a); du 1e3
+#: against a worst 340 (paper_example_a after t = 16 s, where the true-plant loop chatters in
+#: double too and a rounding-level state difference moves a |u| ~ 340 spike by one sample; it
+#: is below 1e-2 over the first 5 s and 4e-2 elsewhere), so for float the du row only catches
+#: a gross failure and dy and pointwise carry the accuracy claim.
+TOLERANCES = {"double": (1e-12, 1e-8, 1e-8), "float": (1e-3, 1e3, 1e-2)}
+#: (du, dy) of the closed loop on the nominal model, where nothing chatters, so that float gets
+#: a real du check: float worst over 20 s 0.037 (paper_example_a, transient |u| ~ 460), dy
+#: 1.8e-6. Double du 1e-5: once the nominal loop has converged, zeta_N is ~1e-12 and the
+#: unpatched S_p(zeta_N) = |zeta_N|^p of the last step (nothing differentiates it, so it is not
+#: patched) amplifies rounding-level differences by p |zeta_N|^(p-1) ~ 1e5: paper_example_a
+#: 2.9e-6 from t = 1.61 s on while dy stays 8.7e-14; the other examples 3e-14.
+NOMINAL_TOLERANCES = {"double": (1e-5, 1e-8), "float": (0.1, 1e-4)}
+#: Random draws per admissible point before the pointwise check gives up (and fails).
+ATTEMPTS = 100
+KEYS = ("control", "theta_dot", "filter_dot", "z", "zeta", "alpha")
+#: default closed-loop seconds (or the spec's t_final if shorter); verify(full=True) / --full:
+#: the spec's whole t_final
+WINDOW = 5.0
+
+
+def admissible_points(law: Law, count: int, seed: int = 0, starts: bool = False) -> list[dict]:
+    """Random augmented states inside the box with |z_i| <= 0.85 kb_i (eq. 4; inside the fallback
+    margin), built step by step: x_i uniform on the box's [lo_i, hi_i] intersected with alpha_{i-1}
+    +- 0.85 kb_i (alpha_0 = y_d; a start whose intersection is empty is drawn again). States without
+    a box entry (an extended input u) are bounded by the constraint alone. With ``starts`` and a
+    smooth start, its (t0, c_0..c_(K-1), r) is drawn too (else the spec's): t0 up to 1.2 T before
+    t (inside the blend and after it), each c_k uniform on +-kb_1, the rate r on
+    [1, START_MAX_RATE] / T. Fewer than ``count`` when
+    :data:`ATTEMPTS` draws per point do not find them."""
+    ch = law.chain
+    rng = np.random.default_rng(seed)
+    box = [ch.box.get(name, (-math.inf, math.inf)) for name in ch.chain_states]
+    ref = Reference(ch)
+    t_final = ch.t_final
+    pts = []
+    for _ in range(ATTEMPTS * count):
+        if len(pts) == count:
+            break
+        t = float(rng.uniform(0, t_final))
+        theta = rng.uniform(0, 1, ch.N)
+        yd = rng.uniform(-1, 1, ch.N + 1) if ch.reference is None else None
+        filt = rng.uniform(-1, 1, 2 * (ch.N - 1)) if ch.compensation == "filter" else None
+        start = None if law.start is None or not starts else np.array(
+            [t - rng.uniform(0, 1.2 * ch.transition),
+             *rng.uniform(-1, 1, ch.start_order) * ch.steps[0].kb,
+             *rng.uniform(1, START_MAX_RATE, ch.start_size - ch.start_order - 1)
+             / ch.transition])   # the rate r (K > 1)
+        X = np.zeros(ch.N)
+        ok = True
+        for i in range(1, ch.N + 1):
+            alpha = (law.alpha_before(t, X, theta, yd, filt, i, start) if i > 1 else
+                     float(yd[0]) if yd is not None else ref.yd_derivatives(t, start)[0])
+            if alpha is None:
+                ok = False
+                break
+            half = 0.85 * ch.steps[i - 1].kb
+            lo, hi = max(box[i - 1][0], alpha - half), min(box[i - 1][1], alpha + half)
+            if not lo < hi:
+                ok = False
+                break
+            X[i - 1] = rng.uniform(lo, hi)
+        if not ok:
+            continue
+        ev = law.evaluate(t, X, theta, yd=yd, filt=filt, start=start)
+        if ev["status"] == 0 and np.all(np.abs(ev["z"]) <= 0.85 * law.kb):
+            pts.append({"t": t, "X": X.copy(), "theta": theta, "yd": yd, "filt": filt,
+                        "start": start,
+                        "warm": ev["a"] * (1 + 0.01 * rng.standard_normal(ev["a"].size))})
+    return pts
+
+
+def _pointwise(law, binding, ref: Reference, points: int, tol: float) -> dict:
+    """The C's output kernel (after its Newton solves) against the reference at every point.
+
+    Error of component j of quantity q at a point: |c - r| / (|r| + S_q), S_q = max over all
+    points of |r| of that quantity (its scale on the box): relative where |r| is large, and
+    absolute (relative to the quantity's own scale) where it crosses zero, since a rounding
+    error is relative to the magnitudes the value is computed from, not to the value itself.
+    The row names the worst component, its point and the magnitudes."""
+    ctrl = binding.Controller()
+    pts = admissible_points(law, points, starts=True)
+    if len(pts) < points:
+        return _point_row(points, len(pts), 0.0, tol, f"FAILED to find {points} admissible "
+                          f"points in {ATTEMPTS * points} draws (found {len(pts)})")
+    pairs = []
+    for pt in progress.bar(pts, "verify: pointwise", unit="point"):
+        s = law.state_vector(pt["t"], pt["X"], pt["theta"], pt["yd"], pt["filt"], pt["start"])
+        c = ctrl.evaluate(s, pt["warm"])
+        r = ref.evaluate(pt["t"], pt["X"], pt["theta"], yd=pt["yd"], filt=pt["filt"],
+                         warm=pt["warm"], start=pt["start"])
+        if c["status"] != r.status:
+            return _point_row(points, points, math.inf, tol, f"status C {c['status']} vs reference "
+                              f"{r.status} at {_where(pt)}")
+        pairs.append({key: (np.atleast_1d(np.asarray(c[key], float)),
+                            np.atleast_1d(np.asarray(getattr(r, key), float))) for key in KEYS})
+    scale = {key: _scale([p[key][1] for p in pairs]) for key in KEYS}
+    worst, detail = 0.0, "every quantity equal"
+    for pt, p in zip(pts, pairs, strict=True):
+        for key, (c, r) in p.items():
+            if not r.size:
+                continue
+            e = mixed_errors(c, r, scale[key])
+            j = int(np.argmax(e))
+            if e[j] > worst:
+                name = key if r.size == 1 else f"{key}[{j + 1}]"
+                worst = float(e[j])
+                detail = (f"{name} (output kernel) at {_where(pt)}: C {c[j]:.17g}, reference "
+                          f"{r[j]:.17g}, |diff| {abs(c[j] - r[j]):.3g}, scale of {key} on the "
+                          f"box {scale[key]:.3g}")
+    return _point_row(points, points, worst, tol, detail)
+
+
+def _scale(values: list[np.ndarray]) -> float:
+    """S_q: the largest finite |r| of one quantity over the points (0 if there is none; a
+    non-finite r is then an error of its own, see :func:`mixed_errors`)."""
+    flat = np.abs(np.concatenate([np.ravel(v) for v in values])) if values else np.zeros(0)
+    flat = flat[np.isfinite(flat)]
+    return float(np.max(flat)) if flat.size else 0.0
+
+
+def mixed_errors(c: np.ndarray, r: np.ndarray, scale: float) -> np.ndarray:
+    """|c - r| / (|r| + scale) per component; 0 where equal, inf where not finite or where a
+    quantity that is zero at every point (scale 0) is not zero in the C."""
+    diff = np.abs(c - r)
+    with np.errstate(all="ignore"):
+        e = np.where(diff == 0, 0.0, diff / (np.abs(r) + scale))
+    return np.where(np.isnan(e), math.inf, e)
+
+
+def horizon(chain, t_final: float | None = None, full: bool = False) -> float:
+    """Closed-loop seconds: ``t_final`` if given, the spec's t_final if ``full``, else the
+    first min(WINDOW, t_final) seconds."""
+    if t_final is not None:
+        return float(t_final)
+    return chain.t_final if full else min(WINDOW, chain.t_final)
+
+
+def _where(pt: dict) -> str:
+    def vec(v) -> str:
+        return "[" + ", ".join(f"{x:.6g}" for x in v) + "]"
+    start = "" if pt.get("start") is None else f", start={vec(pt['start'])}"
+    return f"t={pt['t']:.6g}, X={vec(pt['X'])}, theta={vec(pt['theta'])}{start}"
+
+
+def _point_row(points: int, found: int, worst: float, tol: float, detail: str) -> dict:
+    return {"check": f"pointwise ({found} of {points} admissible points)", "max_error": worst,
+            "tolerance": tol, "pass": bool(worst <= tol and found == points), "detail": detail}
+
+
+def _closed_loop(chain, first, second, t_final: float, x0_second=None
+                 ) -> tuple[float, float, int, str]:
+    """Max |du| / max(1, |u|) and max |dy| between two controllers, each driving its own copy of
+    the same plant integrator from the spec's x(0) (``x0_second`` for the second one), the
+    number of samples compared and, where a loop stopped early, why."""
+    h = chain.sample_time
+    rk4 = plant_rk4(chain, h)
+    xa = np.array(chain.initial_state, float)
+    xb = np.array(x0_second if x0_second is not None else xa, float)
+    du = dy = 0.0
+    total = sample_count(chain, t_final) + 1
+    for k in progress.bar(range(total), "verify: closed loop", unit="sample"):
+        t = k * h
+        yd = np.array([math.sin(t + j * math.pi / 2) for j in range(chain.N + 1)]) \
+            if chain.reference is None else None
+        ua, ub = first.step(t, xa, yd), second.step(t, xb, yd)
+        if first.status != 0 or second.status != 0:
+            if first.status != second.status:
+                return (math.inf, math.inf, k,
+                        f"status {first.status} vs {second.status} at t = {t:.4g} s")
+            return du, dy, k, f"both stopped at t = {t:.4g} s with status {first.status}"
+        du = max(du, abs(ua - ub) / max(1.0, abs(ub)))
+        dy = max(dy, abs(xa[0] - xb[0]))
+        xa = np.asarray(rk4(t, xa, ua), float).ravel()
+        xb = np.asarray(rk4(t, xb, ub), float).ravel()
+    return du, dy, total, ""
+
+
+class _Jittered:
+    """A controller that reads its measurement moved by one ulp every sample, alternately up and
+    down: the rounding-level difference two correct implementations make in the errors z_i at
+    every step (not only in x(0)), for the conditioning estimate of :func:`_loop_rows`."""
+
+    def __init__(self, ctrl) -> None:
+        self.ctrl, self.k = ctrl, 0
+
+    @property
+    def status(self) -> int:
+        return self.ctrl.status
+
+    def step(self, t, x, yd=None) -> float:
+        self.k += 1
+        x = np.asarray(x, dtype=float)
+        return self.ctrl.step(t, np.nextafter(x, math.inf if self.k % 2 else -math.inf), yd)
+
+
+def _loop_rows(law, binding, label: str, horizon: float, tdu: float, tdy: float) -> list[dict]:
+    """The C against the reference in closed loop. Where that misses the fixed tolerance, the
+    loop's own conditioning is measured (the reference against itself from x(0) moved by one
+    ulp, and with its measurement moved by one ulp at every sample, a stronger perturbation than
+    two implementations' rounding); 10x the larger of the two is the floor of what any two
+    correct implementations can agree to (each probe is one pattern of one-ulp differences,
+    while C and reference differ by up to ~16 ulp per evaluation: paper example's nominal
+    loop, where the smooth start leaves zeta_N ~ 1e-9 from t = 0 and the unpatched S_p(zeta_N)
+    amplifies: C vs reference 1.4e-4 at zeta_N's zero crossings, 1 ulp per sample 7.7e-5;
+    pointwise they agree to 3.5e-15). A
+    loop that stops before ``horizon`` fails: what was not compared was not verified."""
+    ch = law.chain
+    du, dy, compared, stop = _closed_loop(ch, binding.Controller(), ReferenceController(ch),
+                                          horizon)
+    total = sample_count(ch, horizon) + 1
+    detail = f"{compared} of {total} samples compared over {horizon:g} s"
+    if stop:
+        detail += f"; FAILED to compare the rest: {stop}"
+    if (du > tdu or dy > tdy) and math.isfinite(du):
+        x0 = np.array(ch.initial_state, float)
+        moved = x0.copy()
+        moved[0] = np.nextafter(x0[0], math.inf)
+        su, sy, _, _ = _closed_loop(ch, ReferenceController(ch), ReferenceController(ch),
+                                    horizon, moved)
+        ju, jy, _, _ = _closed_loop(ch, ReferenceController(ch),
+                                    _Jittered(ReferenceController(ch)), horizon)
+        tdu, tdy = max(tdu, 10 * su, 10 * ju), max(tdy, 10 * sy, 10 * jy)
+        detail += (f"; the loop is ill-conditioned here: the reference against itself from "
+                   f"x1(0) + 1 ulp differs by du {su:.3g}, dy {sy:.3g}, with its measurement "
+                   f"moved by 1 ulp every sample by du {ju:.3g}, dy {jy:.3g} (tolerance: 10x "
+                   "the larger)")
+    whole = compared == total
+    return [{"check": f"closed loop ({label}): max |du| / max(1, |u|)", "max_error": du,
+             "tolerance": tdu, "pass": bool(du <= tdu and whole), "detail": detail},
+            {"check": f"closed loop ({label}): max |dy|", "max_error": dy, "tolerance": tdy,
+             "pass": bool(dy <= tdy and whole), "detail": detail}]
+
+
+def _faults(law, binding, tol: float) -> list[dict]:
+    """NaN input, constraint violation and Newton failure on a controller that has run."""
+    ch = law.chain
+    rows = []
+    x0 = np.array(ch.initial_state, float)
+    yd = np.zeros(ch.N + 1) if ch.reference is None else None
+
+    def fresh():
+        c = binding.Controller()
+        for k in range(5):
+            c.step(k * ch.sample_time, x0, yd) if yd is not None else c.step(k * ch.sample_time,
+                                                                              x0)
+        return c
+
+    def attempt(name: str, expect: int, x, corrupt=None):
+        c = fresh()
+        if corrupt:
+            corrupt(c)
+        before = bytes(memoryview(c.state))
+        last = c.last_u
+        t = 5 * ch.sample_time
+        u = c.step(t, x, yd) if yd is not None else c.step(t, x)
+        after = bytes(memoryview(c.state))
+        same = before[:-ctypes.sizeof(ctypes.c_int)] == after[:-ctypes.sizeof(ctypes.c_int)]
+        ok = c.status == expect and u == last and math.isfinite(u) and same
+        states = "untouched" if same else "CHANGED"
+        rows.append({"check": f"fault: {name}", "max_error": 0.0 if ok else 1.0,
+                     "tolerance": 0.0, "pass": bool(ok),
+                     "detail": f"status {binding.STATUS_NAMES.get(c.status)}, u = {u:.6g} "
+                               f"(last good {last:.6g}), states {states}"})
+
+    bad = x0.copy()
+    bad[0] = math.nan
+    attempt("NaN input", binding.NONFINITE, bad)
+    out = x0.copy()
+    ydv = 0.0 if yd is not None else float(_reference_value(ch, 5 * ch.sample_time))
+    out[0] = ydv + 1.5 * ch.steps[0].kb
+    if ch.fallback is None:
+        attempt("state outside the constraint", binding.CONSTRAINT, out)
+    else:
+        rows.append(_fallback_row(ch, fresh(), out, yd, tol))
+    if law.na:
+        def corrupt(c):
+            for j in range(law.na):
+                c.state.a[j] = 1e300
+        attempt("Newton cannot converge (warm start 1e300)", binding.NEWTON, x0, corrupt)
+    return rows
+
+
+def _fallback_row(ch, c, x, yd, tol: float) -> dict:
+    """Outside the constraint: the C's fallback output (z_i/kb_i clipped, theta held) against
+    the reference controller's after the same five samples from x(0)."""
+    ref = ReferenceController(ch)
+    x0 = np.array(ch.initial_state, float)
+    for k in range(5):
+        ref.step(k * ch.sample_time, x0, yd)
+    t = 5 * ch.sample_time
+    theta = c.theta
+    u = c.step(t, x, yd) if yd is not None else c.step(t, x)
+    ur = ref.step(t, x, yd)
+    err = abs(u - ur) / max(1.0, abs(ur))
+    ok = (c.status == ref.status == 2 and math.isfinite(u) and err <= tol
+          and np.array_equal(theta, c.theta))
+    return {"check": "fault: state outside the constraint (fallback output)",
+            "max_error": err if ok else max(err, 1.0), "tolerance": tol, "pass": bool(ok),
+            "detail": f"status {c.status} vs reference {ref.status}, u = {u:.6g} vs {ur:.6g}, "
+                      f"theta {'held' if np.array_equal(theta, c.theta) else 'CHANGED'}"}
+
+
+def _reference_value(chain, t: float) -> float:
+    return Reference(chain).yd_derivatives(t)[0]
+
+
+def verify(law: Law, spec_file: str, precision: str = "double", points: int = 1000,
+           t_final: float | None = None, full: bool = False) -> list[dict]:
+    """Build into a temporary directory, load the binding, run every check (closed loops over
+    :func:`horizon` seconds)."""
+    tol_point, tol_du, tol_dy = TOLERANCES[precision]
+    ch = law.chain
+    binding = build_temporary(law, precision, spec_file)
+    ref = Reference(ch)
+    if points < 1:
+        raise ValueError(f"points must be >= 1, not {points}")
+    rows = [_pointwise(law, binding, ref, points, tol_point)]
+    seconds = horizon(ch, t_final, full)
+    nominal = replace(ch, plant=ch.nominal)
+    for label, chain, (tdu, tdy) in (("true plant", ch, (tol_du, tol_dy)),
+                                     ("nominal model", nominal, NOMINAL_TOLERANCES[precision])):
+        if label == "nominal model" and ch.plant == ch.nominal:
+            continue
+        rows += _loop_rows(replace(law, chain=chain), binding, label, seconds, tdu, tdy)
+    rows += _faults(law, binding, tol_point)
+    return rows
+
+
+def json_rows(rows: list[dict]) -> list[dict]:
+    """Rows with plain floats (an infinite error, from a status mismatch, becomes None)."""
+    return [{**r, "max_error": float(r["max_error"]) if math.isfinite(r["max_error"]) else None,
+             "tolerance": float(r["tolerance"])} for r in rows]
+
+
+def format_table(rows: list[dict]) -> str:
+    lines = [f"{'check':<52} {'max error':>11} {'tolerance':>10}  result"]
+    for r in rows:
+        lines.append(f"{r['check']:<52} {r['max_error']:>11.3g} {r['tolerance']:>10.3g}  "
+                     f"{'pass' if r['pass'] else 'FAIL'}  {r['detail']}")
+    return "\n".join(lines)

@@ -1,0 +1,1 @@
+"""The classical log-barrier Lyapunov backstepping law (Tee, Ge, Tay 2009)."""

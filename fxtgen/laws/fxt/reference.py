@@ -1,0 +1,249 @@
+"""The fixed-time NN step terms, numpy reference side (docs/control-law.md section 2).
+
+The `fxt` family's hook on the chain of :class:`fxtgen.reference.Reference`, written against
+the docs independently of :mod:`fxtgen.laws.fxt.symbolic` (no CasADi): zeta_i = atanh(z_i/kb_i)
+(eq. 5), nu_i with the fixed-time powers S_p, S_q (patched near 0), the coupling c_i, the RBF
+robust term r_i and the adaptive law theta_i' (eq. 19, 39, 58), on Taylor series.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from fractions import Fraction
+
+import numpy as np
+
+from fxtgen.model.problem import Chain, Step
+from fxtgen.reference import Series, StepInput, StepTerms, _cauchy, _horner, abs_, atanh, exp, sign, sqrt, tanh
+
+#: A grid with more centres than this uses the factorised RBF sum (docs section 2).
+PLAIN_RBF_LIMIT = 20000
+
+
+def _falling(x: float, j: int) -> float:
+    """ff(x, j) = x (x-1) .. (x-j+1), ff(x, 0) = 1."""
+    out = 1.0
+    for m in range(j):
+        out *= x - m
+    return out
+
+
+def patch_coefficients(a: float, N: int) -> np.ndarray:
+    """b_0..b_{N-1} of P_a(s) = e^a sum_m b_m (s/e)^(2m+1) (docs section 2, "Fractional powers"):
+    sum_m b_m ff(2m+1, j) = ff(a, j), j = 0..N-1."""
+    A = np.array([[_falling(2 * m + 1, j) for m in range(N)] for j in range(N)])
+    rhs = np.array([_falling(a, j) for j in range(N)])
+    return np.linalg.solve(A, rhs)
+
+
+def spow(s: Series, a: float) -> Series:
+    """S_a(s) = sign(s) |s|^a, raw. At s_0 = 0 the value is 0 and the derivatives are NaN
+    (undefined) unless s is constant."""
+    s0 = float(s.co[0])
+    if s0 > 0.0:
+        return s ** a
+    if s0 < 0.0:
+        return -((-s) ** a)
+    out = np.zeros(len(s))
+    if not s.is_constant():
+        out[1:] = np.nan
+    return Series(out)
+
+
+def patched_spow(s: Series, a: float, e: float, b: np.ndarray) -> Series:
+    """S_a with the odd polynomial P_a inside |s| < e (raw branch at |s| = e)."""
+    if not abs(float(s.co[0])) < e:
+        return spow(s, a)
+    u = s / e
+    return u * _horner(b, u * u) * (e ** a)  # polynomial in u^2
+
+
+def _bernoulli_numbers(n: int) -> list[Fraction]:
+    """B_0..B_n from sum_{k=0..m} C(m+1, k) B_k = 0 (m >= 1), B_0 = 1."""
+    B = [Fraction(1)]
+    for m in range(1, n + 1):
+        B.append(-sum(math.comb(m + 1, k) * B[k] for k in range(m)) / (m + 1))
+    return B
+
+
+#: T(s) = tanh(s)/s = sum_j T_j s^(2j),  T_j = 2^(2n) (2^(2n) - 1) B_(2n) / (2n)!,  n = j + 1.
+_B = _bernoulli_numbers(60)
+_T_COEFFS = [float(2 ** (2 * n) * (2 ** (2 * n) - 1) * _B[2 * n] / math.factorial(2 * n))
+             for n in range(1, 31)]
+#: Below this |s| the series of T is used: tanh(s)/s by series division would lose ~|s|^-k
+#: relative accuracy in the k-th coefficient. Truncation error at 0.5 is below 1e-16.
+_T_SERIES_BELOW = 0.5
+
+
+def tanh_over(s: Series) -> Series:
+    """T(s) = tanh(s)/s, T(0) = 1 (the z_i/zeta_i factor of the exact coupling, / kb_i)."""
+    if abs(float(s.co[0])) >= _T_SERIES_BELOW:
+        return tanh(s) / s
+    return _horner(_T_COEFFS, s * s)  # series in s^2
+
+
+def ramp_series(t: Series, ramp: float) -> Series:
+    """R(t) (docs section 2, "Ramp"): 1 if ramp = 0, else E(tau)/(E(tau) + E(1-tau)),
+    tau = t/ramp, E(x) = exp(-1/x), flat 0 for tau <= 0 and 1 for tau >= 1."""
+    n = len(t)
+    if ramp == 0.0:
+        return Series.constant(1.0, n)
+    tau = t / ramp
+    tau0 = float(tau.co[0])
+    if tau0 <= 0.0:
+        return Series.constant(0.0, n)
+    if tau0 >= 1.0:
+        return Series.constant(1.0, n)
+    e1 = exp(-1.0 / tau)
+    e2 = exp(-1.0 / (1.0 - tau))
+    return e1 / (e1 + e2)
+
+
+class Terms:
+    """nu_i, zeta_i and theta_i' of step i (docs section 2); one instance per chain."""
+
+    def __init__(self, chain: Chain) -> None:
+        self.chain = chain
+        self.N = chain.N
+        self._patch = {chain.p: patch_coefficients(chain.p, self.N),
+                       chain.q: patch_coefficients(chain.q, self.N)}
+        self._rbf = [self._rbf_setup(st) for st in chain.steps]
+
+    def sample(self, t: float):
+        """The step hook at time t: StepInput -> StepTerms (R(t) computed once)."""
+        return functools.partial(self.step, ramp_series(Series.variable(t, self.N + 1),
+                                                        self.chain.ramp))
+
+    def step(self, R: Series, inp: StepInput) -> StepTerms:
+        """v_i = nu_i / m_i with m_i = d zeta_i / d z_i (docs section 2)."""
+        ch, st, z = self.chain, inp.step, inp.z
+        i = st.index - 1
+        zeta = atanh(z / st.kb)                                   # eq. 5, 25, 46
+        m = st.kb / (st.kb ** 2 - z * z)                          # d zeta / d z
+        P = self._rbf_P(i, [inp.features[name] for name in st.features])
+        psi = None if P is None else sqrt(P)                      # ||Psi_i||
+
+        # adaptive law first: r_i needs the series of theta_i
+        phi, r_of = self._robust(st, zeta, psi)
+        if st.dead_zone is not None:  # phi_i weighted by D(z_i): 0 inside the noise band
+            phi = phi * ramp_series(z * z / st.dead_zone ** 2 - 1.0, 3.0)
+        th, theta_dot = self._theta_series(st, inp.theta, phi, R)
+        r = r_of(th)
+
+        # coupling c_i
+        if i == 0:
+            c = Series.constant(0.0, len(z))
+        else:
+            zeta_prev, m_prev = inp.prev
+            if ch.coupling == "paper":                            # eq. 31, 52
+                c = zeta_prev
+            elif ch.coupling == "exact":
+                c = m_prev * inp.gbar() * zeta_prev * (st.kb * tanh_over(zeta))
+            else:
+                raise ValueError(f"reference: unknown coupling {ch.coupling!r}")
+
+        e = st.patch_eps if st.patch_eps is not None else self._width(st)  # patch of zeta_i
+        nu = -st.k * zeta - st.kp * self._S(zeta, ch.p, e) - st.kq * self._S(zeta, ch.q, e) - c - r
+        # flow: compensated: r_i / m_i, what the robust term cancels, estimates the model's
+        # error in x_i' (docs section 3); step N is never differentiated
+        estimate = r / m if ch.flow == "compensated" and st.index < self.N else None
+        return StepTerms(nu / m, zeta, theta_dot, float(r.co[0]), float(c.co[0]),
+                         float(nu.co[0]), (zeta, m), estimate)
+
+    # RBF -----------------------------------------------------------------------------------------
+    @staticmethod
+    def _rbf_setup(st: Step):
+        if st.centres is not None:
+            return ("plain", np.array(st.centres, dtype=float).reshape(len(st.centres), -1))
+        if st.grid is not None:
+            count = int(np.prod([len(g) for g in st.grid]))
+            if count <= PLAIN_RBF_LIMIT:
+                mesh = np.meshgrid(*[np.asarray(g, dtype=float) for g in st.grid], indexing="ij")
+                return ("plain", np.stack([m.ravel() for m in mesh], axis=1))
+            return ("factorised", [np.asarray(g, dtype=float) for g in st.grid])
+        return None
+
+    def _rbf_P(self, i: int, Z: list[Series]) -> Series | None:
+        """P_i = sum over centres c of exp(-2 |Z_i - c|^2 / b_i^2) (= ||Psi_i||^2)."""
+        setup = self._rbf[i]
+        if setup is None:
+            return None
+        kind, data = setup
+        scale = -2.0 / self.chain.steps[i].width ** 2
+        n = min(len(z) for z in Z)
+
+        def squared_offsets(z: Series, nodes: np.ndarray) -> list:
+            """(z - node)^2 order by order, batch over the nodes (only c_0 of z - node
+            depends on the node)."""
+            dz = z.co[:n]
+            dz[0] = dz[0] - nodes
+            return _cauchy(dz, dz, n)
+
+        def summed_exp(sq: list) -> Series:  # sum over the batch of exp(scale sq)
+            return Series(exp(Series._of([x * scale for x in sq])).c.sum(axis=0))
+
+        if kind == "plain":  # the plain sum over all centres
+            sq = None
+            for d, z in enumerate(Z):
+                dz2 = squared_offsets(z, data[:, d])
+                sq = dz2 if sq is None else [a + b for a, b in zip(sq, dz2, strict=True)]
+            return summed_exp(sq)
+        P = None  # factorised: prod_d sum_j exp(-2 (Z_d - g_dj)^2 / b^2)
+        for d, z in enumerate(Z):
+            factor = summed_exp(squared_offsets(z, data[d]))
+            P = factor if P is None else P * factor
+        return P
+
+    # small pieces ------------------------------------------------------------------------------
+    def _width(self, st: Step) -> float | None:
+        """The chain's patch width at step st: `nonsingular.eps` at patched steps, else None."""
+        return self.chain.nonsingular_eps if st.patched else None
+
+    def _S(self, s: Series, a: float, e: float | None) -> Series:
+        """S_a patched inside |s| < e (docs section 2), raw when e is None."""
+        return spow(s, a) if e is None else patched_spow(s, a, e, self._patch[a])
+
+    def _robust(self, st: Step, zeta: Series, psi: Series | None):
+        """(phi_i, theta_i -> r_i) by the robust option (docs section 2). phi_i does not
+        depend on theta_i (whose adaptive law it drives); r_i does."""
+        if psi is None:  # no centres: no NN term
+            zero = Series.constant(0.0, len(zeta))
+            return zero, lambda theta: zero
+        if st.robust == "tanh":
+            th = tanh(zeta * psi / st.eps)
+            return zeta * psi * th, lambda theta: theta * psi * th
+        if st.robust == "young":
+            P = psi * psi
+            return (zeta * zeta * P / (2.0 * st.a ** 2),
+                    lambda theta: zeta * theta * P / (2.0 * st.a ** 2))
+        if st.robust == "sign":
+            return abs_(zeta) * psi, lambda theta: sign(zeta) * theta * psi
+        raise ValueError(f"reference: unknown robust option {st.robust!r}")
+
+    def _theta_rhs(self, st: Step, theta: Series, phi: Series, R: Series) -> Series:
+        """theta_i' = mu_i R(t) (phi_i - rho_p,i S_p(theta_i) - rho_q,i S_q(theta_i))
+        (eq. 19, 39, 58)."""
+        ch = self.chain
+        e = self._width(st)
+        tau = st.mu * R * (phi - st.rho_p * self._S(theta, ch.p, e)
+                           - st.rho_q * self._S(theta, ch.q, e))
+        if st.theta_max is None or not float(tau.co[0]) > 0.0:
+            return tau
+        # smooth projection: an increasing update fades out over [0.9, 1] theta_max
+        band = 0.1 * st.theta_max
+        return tau * (1.0 - ramp_series(theta - (st.theta_max - band), band))
+
+    def _theta_series(self, st: Step, theta0: float, phi: Series, R: Series
+                      ) -> tuple[Series, float]:
+        """theta_i(t0 + tau) by the Taylor method on its adaptive law, with as many
+        coefficients as phi_i (what r_i needs), and theta_i'(t0) (the value of the first
+        right-hand side)."""
+        th = Series._of([float(theta0)])
+        rhs = self._theta_rhs(st, th, phi.truncate(1), R)
+        theta_dot = float(rhs.co[0])
+        for k in range(1, len(phi)):  # coefficient k = (rhs)_{k-1} / k, needs th up to k-1
+            if k > 1:
+                rhs = self._theta_rhs(st, th, phi.truncate(k), R)
+            th = Series._of(th.co + [rhs.co[k - 1] / k])
+        return th, theta_dot

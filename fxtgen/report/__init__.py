@@ -1,0 +1,1 @@
+"""Reports of runs: metrics, CSV/JSON, and PNG figures."""

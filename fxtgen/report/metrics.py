@@ -1,0 +1,320 @@
+"""Numbers, CSV and JSON made from a :class:`~fxtgen.model.trajectory.Trajectory`.
+
+Everything here reads only the trajectory's arrays; nothing is re-simulated. Metrics are plain
+Python values (float, int, bool, str, None, list, dict) so they go straight into JSON; a
+non-finite number (a run that blew up) is reported as None rather than NaN/inf, which JSON
+cannot hold.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from fxtgen.model.trajectory import Trajectory
+
+#: the times T (s) for ``max_abs_error_after``: max |y - y_d| over t >= T
+ERROR_AFTER_TIMES = (1.0, 2.0, 5.0, 10.0)
+#: default tolerance of the output settling time: |y - y_d| < OUTPUT_TOL (units of y)
+OUTPUT_TOL = 1e-3
+
+
+# ---------------------------------------------------------------------------------------------
+# metrics
+
+
+def _float(v) -> float | None:
+    """A plain float, or None for a non-finite / missing value."""
+    if v is None:
+        return None
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def _max_abs(a: np.ndarray) -> float | None:
+    """max |a| as a plain float; None for no samples or if any sample is non-finite."""
+    a = np.asarray(a, dtype=float)
+    if a.size == 0:
+        return None
+    return _float(np.max(np.abs(a)))
+
+
+def _2d(a) -> np.ndarray:
+    """A float array with samples along axis 0 and one column per signal."""
+    a = np.asarray(a, dtype=float)
+    return a[:, None] if a.ndim == 1 else a
+
+
+def settling_time(traj: Trajectory) -> float | None:
+    """First sample time after which max_i |zeta_i| < ``traj.settle_eps`` for the rest of the run.
+
+    Returns ``t[0]`` (0.0 for a run starting at 0) if it is below from the first sample, and
+    None if the last sample is not below (never settles) or there are no samples. A non-finite
+    zeta counts as not below. This is the definition of docs/control-law.md section 5 applied
+    to the samples as they are: for a run that stopped early (``traj.message`` set) "the rest
+    of the run" ends at the stop, see ``metrics``' ``settled_within_bound``.
+    """
+    t = np.asarray(traj.t, dtype=float)
+    if t.size == 0:
+        return None
+    zeta = _2d(traj.zeta)
+    if zeta.shape[1] == 0:
+        return float(t[0])
+    below = np.all(np.abs(zeta) < traj.settle_eps, axis=1)  # False for NaN
+    if not below[-1]:
+        return None
+    bad = np.flatnonzero(~below)
+    if bad.size == 0:
+        return float(t[0])
+    return float(t[bad[-1] + 1])
+
+
+def output_settling_time(traj: Trajectory, tol: float = OUTPUT_TOL) -> float | None:
+    """First sample time after which |y - y_d| < ``tol`` for the rest of the run (t[0] if from
+    the start, None if the last sample is not below or there are no samples): what "settled"
+    means for the output, unlike :func:`settling_time`, which is about every zeta_i."""
+    t = np.asarray(traj.t, dtype=float)
+    if t.size == 0:
+        return None
+    below = np.abs(np.asarray(traj.y, float) - np.asarray(traj.yd, float)) < tol  # NaN: False
+    if not below[-1]:
+        return None
+    bad = np.flatnonzero(~below)
+    return float(t[0]) if bad.size == 0 else float(t[bad[-1] + 1])
+
+
+def box_exits(traj: Trajectory) -> list[dict]:
+    """The states that left the spec's box: name, box, first time outside, extreme value."""
+    out = []
+    x = _2d(traj.x)
+    t = np.asarray(traj.t, dtype=float)
+    for j, name in enumerate(traj.state_names):
+        if name not in traj.box or j >= x.shape[1]:
+            continue
+        lo, hi = traj.box[name]
+        outside = ~((x[:, j] >= lo) & (x[:, j] <= hi))
+        if np.any(outside):
+            k = int(np.argmax(outside))
+            worst = x[outside, j]
+            extreme = worst[np.argmax(np.abs(worst))] if np.all(np.isfinite(worst)) else math.nan
+            out.append({"state": name, "box": [float(lo), float(hi)], "first_t": float(t[k]),
+                        "extreme": _float(extreme)})
+    return out
+
+
+def box_warnings(m: dict) -> list[str]:
+    """One line per state of a :func:`metrics` dict that left the box."""
+    return [f"{e['state']} left the box [{e['box'][0]:g}, {e['box'][1]:g}] at t = "
+            f"{e['first_t']:.4g} s (extreme {_fmt(e['extreme'])}): the controller's feasibility "
+            "and g_i checks (fxtgen check) covered the box only" for e in m.get("box_exits", [])]
+
+
+def max_abs_error_window(traj: Trajectory, t0: float, t1: float = math.inf) -> float | None:
+    """max |y - y_d| over the samples with t0 <= t <= t1; None when there are none (or the
+    error is non-finite there)."""
+    t = np.asarray(traj.t, dtype=float)
+    mask = (t >= t0) & (t <= t1)
+    if not np.any(mask):
+        return None
+    e = np.asarray(traj.y, dtype=float)[mask] - np.asarray(traj.yd, dtype=float)[mask]
+    return _max_abs(e)
+
+
+def input_activity(traj: Trajectory, t0: float) -> dict:
+    """The applied input over the samples with t >= t0 (uniformly spaced): ``peak_abs_u``,
+    ``tv_u_per_s`` (total variation sum |u_(k+1) - u_k| over the window's duration) and
+    ``freq_u_hz`` (dominant frequency: the largest non-DC bin of |FFT(u - mean u)|; 0 for a
+    constant u). Values are None when the window has fewer than three samples or u is
+    non-finite there."""
+    t = np.asarray(traj.t, dtype=float)
+    u = np.asarray(traj.u, dtype=float).ravel()[t >= t0]
+    t = t[t >= t0]
+    out = {"peak_abs_u": _max_abs(u), "tv_u_per_s": None, "freq_u_hz": None}
+    if u.size < 3 or not np.all(np.isfinite(u)):
+        return out
+    out["tv_u_per_s"] = _float(np.sum(np.abs(np.diff(u))) / (t[-1] - t[0]))
+    spectrum = np.abs(np.fft.rfft(u - np.mean(u)))
+    freqs = np.fft.rfftfreq(u.size, d=(t[-1] - t[0]) / (u.size - 1))
+    constant = np.all(u == u[0])
+    out["freq_u_hz"] = 0.0 if constant else _float(freqs[1 + int(np.argmax(spectrum[1:]))])
+    return out
+
+
+def _settled_within(measured: float | None, bound, completed: bool) -> bool | None:
+    """True/False whether the measured settling time is within ``bound``; None when it cannot
+    be decided: the run stopped early (so "stays below" is unknown) or the bound is not a
+    finite number."""
+    try:
+        b = _float(bound)
+    except (TypeError, ValueError):
+        b = None
+    if b is None or not completed:
+        return None
+    return measured is not None and measured <= b
+
+
+def metrics(traj: Trajectory, output_tol: float = OUTPUT_TOL) -> dict:
+    """The run's figures of merit as a JSON-ready dict (see module docstring).
+
+    Keys: ``name``, ``settle_eps``, ``t_final`` (last sample time reached), ``completed``,
+    ``message``, ``max_abs_error_after`` ({"1", "2", "5", "10"} -> max |y - y_d| over t >= T,
+    None when the run ends before T), ``max_z_over_kb`` (per step, max over time of
+    |z_i|/kb_i), ``output_settling_time`` (|y - y_d| < ``output_tol`` from then on,
+    :func:`output_settling_time`) with ``output_tol``, ``zeta_settling_time`` (every |zeta_i|
+    < settle_eps from then on, :func:`settling_time`; also under its old key
+    ``settling_time``), ``settling_bounds`` (``traj.bounds``: bounds on the zeta settling
+    time), ``settled_within_bound`` (per bound: zeta settling time <= bound, None when the run
+    stopped early or the bound is not finite), ``box_exits`` (:func:`box_exits`),
+    ``peak_abs_u``, ``peak_abs_u_after_1s``.
+    """
+    t = np.asarray(traj.t, dtype=float)
+    t_end = float(t[-1]) if t.size else None
+    completed = traj.message is None
+    err_after = {}
+    for T in ERROR_AFTER_TIMES:
+        key = f"{T:g}"
+        err_after[key] = None if t_end is None or t_end < T else max_abs_error_window(traj, T)
+    z = _2d(traj.z)
+    kb = np.asarray(traj.kb, dtype=float).ravel()
+    z_over_kb = [_max_abs(z[:, i] / kb[i]) for i in range(z.shape[1])]
+    ts = settling_time(traj)
+    u = np.asarray(traj.u, dtype=float).ravel()
+    return {
+        "name": str(traj.name),
+        "settle_eps": _float(traj.settle_eps),
+        "t_final": _float(t_end),
+        "completed": bool(completed),
+        "message": None if traj.message is None else str(traj.message),
+        "max_abs_error_after": err_after,
+        "max_z_over_kb": z_over_kb,
+        "output_tol": float(output_tol),
+        "output_settling_time": output_settling_time(traj, output_tol),
+        "zeta_settling_time": ts,
+        "settling_time": ts,
+        "settling_bounds": {str(k): _float(v) for k, v in traj.bounds.items()},
+        "settled_within_bound": {str(k): _settled_within(ts, v, completed)
+                                 for k, v in traj.bounds.items()},
+        "peak_abs_u": _max_abs(u),
+        "peak_abs_u_after_1s": _max_abs(u[t >= 1.0]) if u.size else None,
+        "box_exits": box_exits(traj),
+    }
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "-"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, float):
+        return f"{v:.4g}"
+    return str(v)
+
+
+def format_metrics(m: dict) -> str:
+    """A short two-column table of a :func:`metrics` dict for the terminal."""
+    rows: list[tuple[str, str]] = []
+    if m.get("name"):
+        rows.append(("run", str(m["name"])))
+    rows.append(("t_final reached (s)", _fmt(m.get("t_final"))))
+    rows.append(("completed", _fmt(m.get("completed"))))
+    if m.get("message"):
+        rows.append(("message", str(m["message"])))
+    if "output_settling_time" in m:
+        ts = m["output_settling_time"]
+        rows.append((f"output settled (s), |y - y_d| < {m['output_tol']:g}",
+                     "not settled" if ts is None else _fmt(ts)))
+    eps = m.get("settle_eps")
+    label = "zeta settled (s)" if eps is None else f"zeta settled (s), all |zeta_i| < {eps:g}"
+    ts = m.get("zeta_settling_time", m.get("settling_time"))
+    rows.append((label, "not settled" if ts is None else _fmt(ts)))
+    within = m.get("settled_within_bound", {})
+    for k, b in sorted(m.get("settling_bounds", {}).items()):
+        ok = within.get(k)
+        flag = "" if ok is None else ("  (met)" if ok else "  (NOT met)")
+        rows.append((f"  bound {k} on zeta settling (s)", _fmt(b) + flag))
+    for k, v in m.get("max_abs_error_after", {}).items():
+        rows.append((f"max |y - y_d|, t >= {k} s", _fmt(v)))
+    for i, v in enumerate(m.get("max_z_over_kb", []), start=1):
+        rows.append((f"max |z_{i}|/kb_{i}", _fmt(v)))
+    rows.append(("peak |u|", _fmt(m.get("peak_abs_u"))))
+    rows.append(("peak |u|, t >= 1 s", _fmt(m.get("peak_abs_u_after_1s"))))
+    w = max(len(k) for k, _ in rows)
+    return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
+
+
+# ---------------------------------------------------------------------------------------------
+# files
+
+
+def current_umask() -> int:
+    """The process umask (read without changing it for longer than the call)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def atomic_write(path: str | os.PathLike, data: bytes | str) -> Path:
+    """Write ``data`` to ``path`` via a temp file in the same directory and ``os.replace``
+    (readers never see a half-written file); parent directories are created. The file gets
+    the mode a plain open() would give it (0666 less the umask), not mkstemp's 0600. A path
+    that is not a regular file (a device, a FIFO) is written into, never replaced; a symbolic
+    link is followed."""
+    path = Path(path).resolve()  # through a symbolic link, not over it
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if isinstance(data, str):
+        data = data.encode("utf-8")
+    if path.exists() and not path.is_file():  # /dev/stdout, a FIFO: written, never replaced
+        with open(path, "wb") as f:
+            f.write(data)
+        return path
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        mask = os.umask(0)
+        os.umask(mask)
+        os.fchmod(fd, 0o666 & ~mask)  # mkstemp's 0600 would make every output private
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            os.fchmod(f.fileno(), 0o666 & ~current_umask())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    return path
+
+
+def csv_columns(traj: Trajectory) -> list[str]:
+    """``t, y, y_d, <state names>, u, z_1..z_N, zeta_1..zeta_N, theta_1..theta_N``."""
+    N = _2d(traj.z).shape[1]
+    steps = range(1, N + 1)
+    return (["t", "y", "y_d", *traj.state_names, "u"] + [f"z_{i}" for i in steps]
+            + [f"zeta_{i}" for i in steps] + [f"theta_{i}" for i in steps])
+
+
+def write_csv(traj: Trajectory, path: str | os.PathLike) -> Path:
+    """All samples as CSV: a header row of :func:`csv_columns`, then one row per sample with
+    every value at full precision ('%.17g', round-trips exactly; 'nan'/'inf' as such)."""
+    cols = [_2d(a) for a in (traj.t, traj.y, traj.yd, traj.x, traj.u, traj.z, traj.zeta,
+                              traj.theta)]
+    data = np.hstack(cols)
+    names = csv_columns(traj)
+    if data.shape[1] != len(names):
+        raise ValueError(f"trajectory has {data.shape[1]} columns but {len(names)} names "
+                         f"(state_names {traj.state_names!r} vs x of width {traj.x.shape[1]})")
+    lines = [",".join(names)]
+    lines.extend(",".join(f"{v:.17g}" for v in row) for row in data.tolist())
+    return atomic_write(path, "\n".join(lines) + "\n")
+
+
+def write_json(obj, path: str | os.PathLike) -> Path:
+    """``obj`` as JSON: indent 2, sorted keys, trailing newline. Strict JSON: NaN/inf (and any
+    non-JSON type, e.g. numpy scalars) raise instead of being written."""
+    text = json.dumps(obj, indent=2, sort_keys=True, allow_nan=False)
+    return atomic_write(path, text + "\n")

@@ -1,0 +1,184 @@
+"""Scenario distributions of a Monte-Carlo campaign, and drawing scenarios from them.
+
+A distribution is written ``uniform(lo, hi)``, ``normal(mean, std)``, ``normal(mean, std, lo,
+hi)`` (truncated to [lo, hi]), ``around(delta)`` (uniform within +-delta of the spec's value) or
+a constant; every argument is a constant expression of the spec language (parsed by
+:mod:`fxtgen.spec.parser`, never evaluated by Python). What it varies is named by a state (x_i(0)), a
+parameter of the plant, ``noise`` / ``noise.<state>`` (standard deviation of the measurement
+noise), ``jitter`` (measurement delay, fraction of h), ``disturbance`` (amplitude of the input
+disturbance), ``disturbance.omega|phase|bias``, or ``saturation`` (|u| <= value).
+
+Scenario k of a campaign with seed S depends only on (S, k): its own generator
+``numpy.random.default_rng([S, k])`` gives one uniform per varied name in sorted order (a
+distribution maps it through its inverse CDF), then the seed of the C's noise generator. So the
+scenarios are the same whatever the chunking or the number of workers.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+
+import numpy as np
+
+from fxtgen.errors import SpecError
+from fxtgen.model.expr import FUNCTIONS
+from fxtgen.spec.parser import constant_value, parse_expr
+from fxtgen.model.problem import Where
+
+_FORM = re.compile(r"\s*([A-Za-z_]+)\s*\((.*)\)\s*\Z", re.S)
+_ARITY = {"uniform": (2,), "normal": (2, 4), "around": (1,)}
+#: Names that are not states or parameters: (what, support lo, support hi, hi open).
+_SPECIAL = {"noise": ("the measurement noise std (all states)", 0.0, math.inf, False),
+            "jitter": ("the measurement delay as a fraction of h", 0.0, 1.0, True),
+            "disturbance": ("the input disturbance amplitude", -math.inf, math.inf, False),
+            "disturbance.omega": ("the disturbance frequency (rad/s)", -math.inf, math.inf,
+                                  False),
+            "disturbance.phase": ("the disturbance phase (rad)", -math.inf, math.inf, False),
+            "disturbance.bias": ("the disturbance bias", -math.inf, math.inf, False),
+            "saturation": ("the input saturation |u| <= value", 0.0, math.inf, False)}
+
+
+@dataclass(frozen=True)
+class Distribution:
+    """One varied quantity's law; ``text`` is how it was written (canonical form)."""
+
+    kind: str                      # constant | uniform | normal | around
+    args: tuple[float, ...]
+    text: str
+
+    def support(self, nominal: float) -> tuple[float, float]:
+        a = self.args
+        if self.kind == "constant":
+            return a[0], a[0]
+        if self.kind == "uniform":
+            return a[0], a[1]
+        if self.kind == "around":
+            return nominal - a[0], nominal + a[0]
+        return (a[2], a[3]) if len(a) == 4 else (-math.inf, math.inf)
+
+    def value(self, r: np.ndarray, nominal: float) -> np.ndarray:
+        """The quantity at uniform draws r in [0, 1) (inverse CDF)."""
+        from scipy import special, stats
+
+        a, r = self.args, np.asarray(r, dtype=float)
+        if self.kind == "constant":
+            return np.full(r.shape, a[0])
+        if self.kind == "uniform":
+            return a[0] + (a[1] - a[0]) * r
+        if self.kind == "around":
+            return nominal - a[0] + 2 * a[0] * r
+        if len(a) == 2:
+            return a[0] + a[1] * special.ndtri(np.maximum(r, 1e-300))
+        lo, hi = (a[2] - a[0]) / a[1], (a[3] - a[0]) / a[1]
+        return np.clip(stats.truncnorm.ppf(r, lo, hi, loc=a[0], scale=a[1]), a[2], a[3])
+
+
+def _split_args(text: str) -> list[str]:
+    depth, start, out = 0, 0, []
+    for i, ch in enumerate(text):
+        depth += (ch == "(") - (ch == ")")
+        if ch == "," and depth == 0:
+            out.append(text[start:i])
+            start = i + 1
+    out.append(text[start:])
+    return out
+
+
+def parse_distribution(text: str, where: Where) -> Distribution:
+    """A :class:`Distribution` from its text, or SpecError at ``where``."""
+    text = str(text).strip()
+    m = _FORM.match(text)
+    if m is None or m.group(1) in FUNCTIONS:
+        value = constant_value(parse_expr(text, set(), where), where)
+        return Distribution("constant", (value,), text)
+    kind, body = m.group(1), m.group(2)
+    if kind not in _ARITY:
+        raise SpecError(where, f"unknown distribution '{kind}': write uniform(lo, hi), "
+                               f"normal(mean, std), normal(mean, std, lo, hi), around(delta) "
+                               f"or a number")
+    args = tuple(constant_value(parse_expr(a, set(), where), where) for a in _split_args(body))
+    if len(args) not in _ARITY[kind]:
+        raise SpecError(where, f"{kind} takes {' or '.join(map(str, _ARITY[kind]))} "
+                               f"arguments, got {len(args)}")
+    if kind == "uniform" and not args[0] < args[1]:
+        raise SpecError(where, f"{text}: need lo < hi")
+    if kind == "normal" and not args[1] > 0:
+        raise SpecError(where, f"{text}: the standard deviation must be > 0")
+    if kind == "normal" and len(args) == 4 and not args[2] < args[3]:
+        raise SpecError(where, f"{text}: need lo < hi")
+    if kind == "around" and not args[0] >= 0:
+        raise SpecError(where, f"{text}: delta must be >= 0")
+    return Distribution(kind, args, text)
+
+
+def varied_names(states, parameters) -> list[str]:
+    """Every name a campaign can vary, for messages."""
+    return [*states, *parameters, *_SPECIAL, *(f"noise.{s}" for s in states)]
+
+
+def check_varied(name: str, dist: Distribution, states, parameters, x0, values,
+                 where: Where) -> None:
+    """SpecError unless ``name`` can be varied and ``dist`` stays in its admissible range."""
+    import difflib
+
+    valid = varied_names(states, parameters)
+    if name not in valid:
+        close = difflib.get_close_matches(name, valid, n=1)
+        hint = f" (did you mean '{close[0]}'?)" if close else ""
+        raise SpecError(where, f"cannot vary '{name}'{hint}; valid names: {', '.join(valid)}")
+    special = _SPECIAL.get("noise" if name.startswith("noise.") else name)
+    if special is None:
+        return
+    what, lo, hi, hi_open = special
+    a, b = dist.support(nominal_value(name, states, parameters, x0, values))
+    if a < lo or b > hi or (hi_open and b >= hi):
+        raise SpecError(where, f"{dist.text} leaves the range of {what}: "
+                               f"[{lo:g}, {hi:g}{')' if hi_open else ']'}")
+
+
+def nominal_value(name: str, states, parameters, x0, values) -> float:
+    """The spec's value of a varied quantity (what ``around`` is centred on)."""
+    if name in states:
+        return float(x0[list(states).index(name)])
+    if name in parameters:
+        return float(values[name])
+    return {"disturbance.omega": 1.0, "saturation": math.inf}.get(name, 0.0)
+
+
+def draw(sim, seed: int, start: int, stop: int, vary: dict[str, Distribution], *,
+         model: str = "true", t_final: float | None = None, substeps: int = 1) -> np.ndarray:
+    """Scenarios ``start..stop-1`` of a campaign as the simulator's structured array."""
+    mod = sim.module
+    sc = sim.scenarios(stop - start, model)
+    if t_final is not None:
+        sc["t_final"] = t_final
+    sc["substeps"] = substeps
+    params = mod.TRUE_PARAMETERS if model == "true" else mod.NOMINAL_PARAMETERS
+    names = sorted(vary)
+    r = np.zeros((stop - start, len(names)))
+    for row, k in enumerate(range(start, stop)):
+        rng = np.random.default_rng([seed, k])
+        r[row] = rng.random(len(names))
+        sc["seed"][row] = rng.integers(0, 2 ** 64, dtype=np.uint64)
+    for j, name in enumerate(names):
+        nominal = nominal_value(name, mod.STATES, mod.PARAMETERS, mod.X0, params)
+        _assign(sc, name, vary[name].value(r[:, j], nominal), mod)
+    return sc
+
+
+def _assign(sc: np.ndarray, name: str, values: np.ndarray, mod) -> None:
+    if name in mod.STATES:
+        sc["x0"][:, mod.STATES.index(name)] = values
+    elif name in mod.PARAMETERS:
+        sc["p"][:, mod.PARAMETERS.index(name)] = values
+    elif name == "noise":
+        sc["noise"][:] = values[:, None]
+    elif name.startswith("noise."):
+        sc["noise"][:, mod.STATES.index(name[6:])] = values
+    elif name == "saturation":
+        sc["u_min"], sc["u_max"] = -values, values
+    else:
+        sc[{"jitter": "jitter", "disturbance": "d_amp", "disturbance.omega": "d_omega",
+            "disturbance.phase": "d_phase", "disturbance.bias": "d_bias"}[name]] = values
