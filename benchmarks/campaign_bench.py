@@ -26,9 +26,9 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import EXAMPLES, machine_line, median, table, write_report  # noqa: E402
 
-from fxtgen import campaign as C  # noqa: E402
 from fxtgen.codegen.loader import build_temporary  # noqa: E402
-from fxtgen.cli.main import prepare  # noqa: E402
+from fxtgen.evaluate import campaign as C  # noqa: E402
+from fxtgen.pipeline import prepare  # noqa: E402
 from fxtgen.sim.closed_loop import simulate  # noqa: E402
 from fxtgen.targets.sim import Engine  # noqa: E402
 
@@ -55,13 +55,29 @@ def throughput(law, engine, binding, t_final: float, reps: int) -> tuple[list, d
         simulate(law, t_final=t_bind, controller=binding.Controller())
         b_wall.append(time.perf_counter() - w)
         b_cpu.append(time.process_time() - c)
-    r = {"c_wall": t_final / median(c_wall), "c_cpu": t_final / median(c_cpu),
-         "b_wall": t_bind / median(b_wall), "b_cpu": t_bind / median(b_cpu),
-         "status": int(m["status"][0])}
-    rows = [["C simulator (`Engine.run`)", f"{t_final:g}", f"{r['c_wall']:.0f}",
-             f"{r['c_cpu']:.0f}", "1.0x"],
-            ["binding-driven loop (`simulate`)", f"{t_bind:g}", f"{r['b_wall']:.1f}",
-             f"{r['b_cpu']:.1f}", f"{r['c_cpu'] / r['b_cpu']:.0f}x slower"]]
+    r = {
+        "c_wall": t_final / median(c_wall),
+        "c_cpu": t_final / median(c_cpu),
+        "b_wall": t_bind / median(b_wall),
+        "b_cpu": t_bind / median(b_cpu),
+        "status": int(m["status"][0]),
+    }
+    rows = [
+        [
+            "C simulator (`Engine.run`)",
+            f"{t_final:g}",
+            f"{r['c_wall']:.0f}",
+            f"{r['c_cpu']:.0f}",
+            "1.0x",
+        ],
+        [
+            "binding-driven loop (`simulate`)",
+            f"{t_bind:g}",
+            f"{r['b_wall']:.1f}",
+            f"{r['b_cpu']:.1f}",
+            f"{r['c_cpu'] / r['b_cpu']:.0f}x slower",
+        ],
+    ]
     return rows, r
 
 
@@ -79,30 +95,48 @@ def main(argv=None) -> list[str]:
         args.samples, args.big, args.t_final, args.reps = 8, 8, 0.05, 1
     print(machine_line(), flush=True)
     load = os.getloadavg()
-    busy = load[0] > 0.5 * (os.cpu_count() or 1)    # other jobs on the cores at the start
+    busy = load[0] > 0.5 * (os.cpu_count() or 1)  # other jobs on the cores at the start
     spec, _, law = prepare(args.spec)
     engine = Engine.build(law, spec, Path(args.spec).name)
     binding = build_temporary(law, "double", Path(args.spec).name)
     rows, r = throughput(law, engine, binding, args.t_final, args.reps)
-    lines = ["## 4. Monte-Carlo campaigns (the closed loop in C, Dask)", "",
-             f"`benchmarks/campaign_bench.py` on {law.chain.name} (true plant, h = "
-             f"{law.chain.sample_time:g} s, RK4 one step per sample). Load average when it "
-             f"started: {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (1 / 5 / 15 min) on "
-             f"{os.cpu_count()} cores"
-             + (": other jobs were running, so wall-clock rates are lower than on a quiet "
-                "machine and the CPU-second rates are the per-core figures." if busy else
-                " (otherwise idle).") + "", "",
-             "Closed-loop throughput (one scenario from the spec's x(0), median of "
-             f"{args.reps}):", ""]
-    lines += table(["loop", "simulated s", "simulated s / wall s", "simulated s / CPU s",
-                    "vs the C simulator"], rows)
+    lines = [
+        "## 4. Monte-Carlo campaigns (the closed loop in C, Dask)",
+        "",
+        f"`benchmarks/campaign_bench.py` on {law.chain.name} (true plant, h = "
+        f"{law.chain.sample_time:g} s, RK4 one step per sample). Load average when it "
+        f"started: {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (1 / 5 / 15 min) on "
+        f"{os.cpu_count()} cores"
+        + (
+            ": other jobs were running, so wall-clock rates are lower than on a quiet "
+            "machine and the CPU-second rates are the per-core figures."
+            if busy
+            else " (otherwise idle)."
+        )
+        + "",
+        "",
+        f"Closed-loop throughput (one scenario from the spec's x(0), median of {args.reps}):",
+        "",
+    ]
+    lines += table(
+        [
+            "loop",
+            "simulated s",
+            "simulated s / wall s",
+            "simulated s / CPU s",
+            "vs the C simulator",
+        ],
+        rows,
+    )
     target = r["c_cpu"] >= 500
-    lines += ["", f"- target >= 500 simulated s per wall s per core: {r['c_cpu']:.0f} per CPU "
-              f"second ({r['c_wall']:.0f} per wall second) -> "
-              f"{_verdict(target)}; {r['c_cpu'] / r['b_cpu']:.0f}x the binding-driven loop",
-              ""]
-    cfg = C.Campaign.from_spec(spec, samples=args.samples, seed=1, vary=VARY,
-                               t_final=args.t_final)
+    lines += [
+        "",
+        f"- target >= 500 simulated s per wall s per core: {r['c_cpu']:.0f} per CPU "
+        f"second ({r['c_wall']:.0f} per wall second) -> "
+        f"{_verdict(target)}; {r['c_cpu'] / r['b_cpu']:.0f}x the binding-driven loop",
+        "",
+    ]
+    cfg = C.Campaign.from_spec(spec, samples=args.samples, seed=1, vary=VARY, t_final=args.t_final)
     res = {}
     for w in (1, 2):
         cols, timing = C.run(engine, cfg, workers=w)
@@ -110,37 +144,63 @@ def main(argv=None) -> list[str]:
     same = res[1][0] == res[2][0]
     t1, t2 = res[1][1], res[2][1]
     speed = t1["wall_s"] / t2["wall_s"]
-    tiny = C.Campaign.from_spec(spec, samples=args.samples, seed=1, vary=VARY,
-                                t_final=law.chain.sample_time)
+    tiny = C.Campaign.from_spec(
+        spec, samples=args.samples, seed=1, vary=VARY, t_final=law.chain.sample_time
+    )
     _, t_tiny = C.run(engine, tiny, workers=2)
-    lines += [f"Dask LocalCluster, {args.samples} scenarios of {args.t_final:g} s (x1(0) "
-              f"uniform, s1 truncated normal, noise 1e-4), chunks of "
-              f"{C._chunks(args.samples, 2, None)[0][1]} (2 workers) / "
-              f"{C._chunks(args.samples, 1, None)[0][1]} (1 worker):", ""]
-    lines += table(["workers", "campaign wall (s)", "cluster start + warm-up (s)",
-                    "simulated s / wall s", "time in tasks (s)", "overhead / scenario (ms)"],
-                   [[str(w), f"{res[w][1]['wall_s']:.1f}", f"{res[w][1]['startup_s']:.1f}",
-                     f"{res[w][1]['simulated_per_wall_s']:.0f}",
-                     f"{res[w][1]['compute_s']:.1f}",
-                     f"{res[w][1]['overhead_per_scenario_ms']:.2f}"] for w in (1, 2)])
-    lines += ["", f"- 2 workers vs 1: {speed:.2f}x (target >= 1.7x -> {_verdict(speed >= 1.7)}"
-              + ("; the cores are shared with other jobs" if busy else "")
-              + "); results identical: "
-              f"{'yes' if same else 'NO'}",
-              f"- scheduler overhead: {t2['overhead_per_scenario_ms']:.2f} ms per scenario "
-              f"in the campaign above (2 workers); a campaign of {args.samples} one-sample "
-              f"scenarios takes {t_tiny['wall_s']:.2f} s, "
-              f"{1e3 * t_tiny['wall_s'] / args.samples:.2f} ms per scenario, all overhead "
-              f"(draws, tasks, transfer)", ""]
+    lines += [
+        f"Dask LocalCluster, {args.samples} scenarios of {args.t_final:g} s (x1(0) "
+        f"uniform, s1 truncated normal, noise 1e-4), chunks of "
+        f"{C._chunks(args.samples, 2, None)[0][1]} (2 workers) / "
+        f"{C._chunks(args.samples, 1, None)[0][1]} (1 worker):",
+        "",
+    ]
+    lines += table(
+        [
+            "workers",
+            "campaign wall (s)",
+            "cluster start + warm-up (s)",
+            "simulated s / wall s",
+            "time in tasks (s)",
+            "overhead / scenario (ms)",
+        ],
+        [
+            [
+                str(w),
+                f"{res[w][1]['wall_s']:.1f}",
+                f"{res[w][1]['startup_s']:.1f}",
+                f"{res[w][1]['simulated_per_wall_s']:.0f}",
+                f"{res[w][1]['compute_s']:.1f}",
+                f"{res[w][1]['overhead_per_scenario_ms']:.2f}",
+            ]
+            for w in (1, 2)
+        ],
+    )
+    lines += [
+        "",
+        f"- 2 workers vs 1: {speed:.2f}x (target >= 1.7x -> {_verdict(speed >= 1.7)}"
+        + ("; the cores are shared with other jobs" if busy else "")
+        + "); results identical: "
+        f"{'yes' if same else 'NO'}",
+        f"- scheduler overhead: {t2['overhead_per_scenario_ms']:.2f} ms per scenario "
+        f"in the campaign above (2 workers); a campaign of {args.samples} one-sample "
+        f"scenarios takes {t_tiny['wall_s']:.2f} s, "
+        f"{1e3 * t_tiny['wall_s'] / args.samples:.2f} ms per scenario, all overhead "
+        f"(draws, tasks, transfer)",
+        "",
+    ]
     big = C.Campaign.from_spec(spec, samples=args.big, seed=2, vary=VARY, t_final=args.t_final)
     t0 = time.perf_counter()
     _, tb = C.run(engine, big, workers=2)
     total = time.perf_counter() - t0
-    lines += [f"- {args.big} scenarios of {args.t_final:g} s on 2 workers: {total:.0f} s "
-              f"including the cluster's start ({tb['startup_s']:.0f} s) and the draws; "
-              f"{tb['simulated_per_wall_s']:.0f} simulated s per wall s (target under 10 min "
-              f"-> {_verdict(total < 600)}); the tasks used {tb['cpu_s']:.0f} CPU s, i.e. "
-              f"{tb['cpu_s'] / 2 + tb['startup_s']:.0f} s on two otherwise idle cores", ""]
+    lines += [
+        f"- {args.big} scenarios of {args.t_final:g} s on 2 workers: {total:.0f} s "
+        f"including the cluster's start ({tb['startup_s']:.0f} s) and the draws; "
+        f"{tb['simulated_per_wall_s']:.0f} simulated s per wall s (target under 10 min "
+        f"-> {_verdict(total < 600)}); the tasks used {tb['cpu_s']:.0f} CPU s, i.e. "
+        f"{tb['cpu_s'] / 2 + tb['startup_s']:.0f} s on two otherwise idle cores",
+        "",
+    ]
     print("\n".join(lines))
     write_report(args.out, lines)
     return lines

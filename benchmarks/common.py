@@ -42,15 +42,24 @@ def machine() -> dict[str, str]:
     import casadi
     import numpy
 
-    return {"cpu": _cpu_model(), "cores": str(os.cpu_count()), "arch": platform.machine(),
-            "kernel": platform.release(), "python": sys.version.split()[0],
-            "gcc": _gcc_version(), "casadi": casadi.__version__, "numpy": numpy.__version__}
+    return {
+        "cpu": _cpu_model(),
+        "cores": str(os.cpu_count()),
+        "arch": platform.machine(),
+        "kernel": platform.release(),
+        "python": sys.version.split()[0],
+        "gcc": _gcc_version(),
+        "casadi": casadi.__version__,
+        "numpy": numpy.__version__,
+    }
 
 
 def machine_line() -> str:
     m = machine()
-    return (f"Machine: {m['cpu']} ({m['arch']}, {m['cores']} cores, Linux {m['kernel']}); "
-            f"Python {m['python']}, {m['gcc']}, CasADi {m['casadi']}, numpy {m['numpy']}.")
+    return (
+        f"Machine: {m['cpu']} ({m['arch']}, {m['cores']} cores, Linux {m['kernel']}); "
+        f"Python {m['python']}, {m['gcc']}, CasADi {m['casadi']}, numpy {m['numpy']}."
+    )
 
 
 def write_report(out: str | None, lines: list[str], title: str | None = None) -> None:
@@ -64,8 +73,9 @@ def median(values) -> float:
     return float(statistics.median(values))
 
 
-def compile_c(sources: list[Path], output: Path, include: Path | None = None,
-              flags: list[str] | None = None) -> None:
+def compile_c(
+    sources: list[Path], output: Path, include: Path | None = None, flags: list[str] | None = None
+) -> None:
     cmd = ["gcc", *(flags or CFLAGS), "-o", str(output), *map(str, sources)]
     if include is not None:
         cmd += ["-I", str(include)]

@@ -1,13 +1,15 @@
 """The naive baseline of the scaling benchmark: the same law, alpha' by nested forward mode.
 
 fxtgen derives the time derivatives of the virtual controls with lazily memoised Taylor series
-(:mod:`fxtgen.derive.jets`), cuts the graph at each Newton solve (stage values handed on through a memo)
+(:mod:`fxtgen.derive.jets`), cuts the graph at each Newton solve (stage values handed on through a
+memo)
 and lets CasADi eliminate common subexpressions. The textbook alternative differentiates each
 virtual control's SX expression along the nominal flow vector with one forward-mode product,
 ``alpha_{i-1}' = jtimes(alpha_{i-1}, v, v')`` over v = (t, X, theta, a, yd), where the expression
 of alpha_{i-1} already contains the product nested for alpha_{i-2}', and so on.
 
-:func:`derive_naive` runs fxtgen's own :func:`fxtgen.derive.law.derive` (so the law is the same: affine and
+:func:`derive_naive` runs fxtgen's own :func:`fxtgen.derive.law.derive` (so the law is the same:
+affine and
 Newton steps, exact coupling, NN terms, patched powers, ramp) with three changes:
 
 - ``jets.derivative(s)`` becomes ``constant(jtimes(s[0], v, v'))``: only value coefficients are
@@ -66,8 +68,9 @@ def _naive_jets():
 
     def derivative(s: J.Series) -> J.Series:
         v = ca.vertcat(*[sym for sym, _ in flows])
-        d = ca.vertcat(*[1.0 if f is None else (f.rhs[0] if f.rhs is not None else 0.0)
-                         for _, f in flows])
+        d = ca.vertcat(
+            *[1.0 if f is None else (f.rhs[0] if f.rhs is not None else 0.0) for _, f in flows]
+        )
         return J.constant(ca.jtimes(s[0], v, d))
 
     def freeze(self, name):
@@ -82,6 +85,7 @@ def _naive_jets():
 
 
 def derive_naive(chain: Chain) -> Law:
-    """The law of :func:`fxtgen.derive.law.derive`, derived the naive way (see the module docstring)."""
+    """The law of :func:`fxtgen.derive.law.derive`, derived the naive way (see the module
+    docstring)."""
     with _naive_jets():
         return L.derive(chain)

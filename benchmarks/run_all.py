@@ -42,8 +42,18 @@ def main(argv=None) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         sj, cj = Path(tmp) / "step.json", Path(tmp) / "scaling.json"
         if args.quick:
-            step_args = ["--examples", "robot_link.yaml", "--rows", "60", "--reps", "1",
-                         "--passes", "1", "--throughput-n", "200000"]
+            step_args = [
+                "--examples",
+                "robot_link.yaml",
+                "--rows",
+                "60",
+                "--reps",
+                "1",
+                "--passes",
+                "1",
+                "--throughput-n",
+                "200000",
+            ]
             scale_args = ["--max-order", "3", "--reps", "200", "--limit", "60"]
             sim_args = ["--t-final", "0.05", "--reps", "1"]
         else:
@@ -57,16 +67,23 @@ def main(argv=None) -> None:
 
     m = machine()
     quick = " --quick" if args.quick else ""
-    head = ["# fxtgen benchmarks", "",
-            f"Produced by `make bench` (`python benchmarks/run_all.py{quick}`) in "
-            f"{time.perf_counter() - t_start:.0f} s on:", "",
-            f"- CPU: {m['cpu']} ({m['arch']}), {m['cores']} cores, Linux {m['kernel']}",
-            f"- Python {m['python']}, {m['gcc']}, CasADi {m['casadi']}, numpy {m['numpy']}",
-            "", "All timings are medians of repetitions in one run; ratios are against the "
-            "generated C unless stated. This host is shared and loaded (other jobs on its "
-            "cores during the run): wall times and time ratios carry that noise; callgrind "
-            "instruction counts do not (they are the same on an idle host).", "",
-            "## Targets", ""]
+    head = [
+        "# fxtgen benchmarks",
+        "",
+        f"Produced by `make bench` (`python benchmarks/run_all.py{quick}`) in "
+        f"{time.perf_counter() - t_start:.0f} s on:",
+        "",
+        f"- CPU: {m['cpu']} ({m['arch']}), {m['cores']} cores, Linux {m['kernel']}",
+        f"- Python {m['python']}, {m['gcc']}, CasADi {m['casadi']}, numpy {m['numpy']}",
+        "",
+        "All timings are medians of repetitions in one run; ratios are against the "
+        "generated C unless stated. This host is shared and loaded (other jobs on its "
+        "cores during the run): wall times and time ratios carry that noise; callgrind "
+        "instruction counts do not (they are the same on an idle host).",
+        "",
+        "## Targets",
+        "",
+    ]
     pa = next((r for r in step if r["name"] == "paper_example_a"), step[0])
     targets = [
         f"- C step of {pa['name']} < 1 us: {pa['c_ns']:.0f} ns -> {verdict(pa['c_ns'] < 1000)}",
@@ -83,13 +100,16 @@ def main(argv=None) -> None:
             continue
         p = r["peer"]["double"]
         ratio, iratio = p["ns_cg"] / p["ns"], p["ir_cg"] / p["ir"]
-        targets.append(f"- {r['name']} >= {want}x faster than CasADi's C of the baseline kernels: "
-                       f"{ratio:.2f}x in time (one run, loaded host) -> {verdict(ratio >= want)}; "
-                       f"{iratio:.2f}x in instructions (callgrind) -> {verdict(iratio >= want)}")
+        targets.append(
+            f"- {r['name']} >= {want}x faster than CasADi's C of the baseline kernels: "
+            f"{ratio:.2f}x in time (one run, loaded host) -> {verdict(ratio >= want)}; "
+            f"{iratio:.2f}x in instructions (callgrind) -> {verdict(iratio >= want)}"
+        )
     if pa["name"] == "paper_example_a":
         ir = pa["peer"]["double"]["ir"]
-        targets.append(f"- paper example <= 6000 instructions per step: {ir:.0f} -> "
-                       f"{verdict(ir <= 6000)}")
+        targets.append(
+            f"- paper example <= 6000 instructions per step: {ir:.0f} -> {verdict(ir <= 6000)}"
+        )
     targets += scaling.target_lines(scal["fxtgen"])
     print("\n".join(targets))
     text = "\n".join(head + targets + [""] + s1 + s2 + ["![scaling](scaling.png)", ""] + s3 + s4)

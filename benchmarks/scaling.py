@@ -40,7 +40,7 @@ from common import machine_line, table, write_report  # noqa: E402
 
 from fxtgen.analysis.analyze import analyze  # noqa: E402
 from fxtgen.codegen.build import Codegen, write_atomically  # noqa: E402
-from fxtgen.derive.law import derive  # noqa: E402
+from fxtgen.derive.law import derive
 from fxtgen.spec.load import spec_from_dict  # noqa: E402
 
 
@@ -51,8 +51,12 @@ def synthetic_spec(order: int) -> dict:
         dyn[f"x{i}"] = f"x{i + 1} + x{i + 1}^3/5 + 0.1*x{i}*sin(x1)"
     dyn[f"x{order}"] = f"x1*x{order} + u"
     return {
-        "name": f"chain{order}", "states": states, "input": "u", "dynamics": dyn,
-        "reference": "0.5*sin(t)", "initial_state": [0.0] * order,
+        "name": f"chain{order}",
+        "states": states,
+        "input": "u",
+        "dynamics": dyn,
+        "reference": "0.5*sin(t)",
+        "initial_state": [0.0] * order,
         "box": {s: [-2, 2] for s in states},
         "controller": {"kb": "auto", "nn": {"nodes": 3}},
     }
@@ -87,8 +91,11 @@ def fxtgen_build(spec: Path, out: Path) -> tuple[float, float, float]:
     load = os.getloadavg()[0]
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
-    subprocess.run([sys.executable, "-m", "fxtgen.cli", "--quiet", "build", str(spec), "-o",
-                    str(out)], check=True, capture_output=True)
+    subprocess.run(
+        [sys.executable, "-m", "fxtgen.cli", "--quiet", "build", str(spec), "-o", str(out)],
+        check=True,
+        capture_output=True,
+    )
     wall = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime), load
@@ -100,6 +107,7 @@ def measure(order: int, reps: int, engine: str = "fxtgen", compile_limit: float 
     t0 = time.perf_counter()
     if engine == "naive":
         from naive import derive_naive
+
         law = derive_naive(chain)
     else:
         law = derive(chain)
@@ -109,19 +117,33 @@ def measure(order: int, reps: int, engine: str = "fxtgen", compile_limit: float 
     files = gen.render()
     t_render = time.perf_counter() - t0
     instructions = sum(f.n_instructions() for f in gen.kernels())
-    row = {"N": order, "engine": engine, "derive_s": t_derive, "render_s": t_render,
-           "instructions": instructions, "c_lines": files[f"{chain.name}.c"].count("\n"),
-           "implicit": len(chain.implicit_steps), "compile_s": None, "ns_per_step": None,
-           "build_s": None, "build_cpu_s": None, "load": None, "steps_ok": None,
-           "steps": None}
+    row = {
+        "N": order,
+        "engine": engine,
+        "derive_s": t_derive,
+        "render_s": t_render,
+        "instructions": instructions,
+        "c_lines": files[f"{chain.name}.c"].count("\n"),
+        "implicit": len(chain.implicit_steps),
+        "compile_s": None,
+        "ns_per_step": None,
+        "build_s": None,
+        "build_cpu_s": None,
+        "load": None,
+        "steps_ok": None,
+        "steps": None,
+    }
     name = chain.name
     with tempfile.TemporaryDirectory() as tmp:
-        if engine == "naive":       # no `fxtgen build` for it: derive + render + gcc -O2 -c
+        if engine == "naive":  # no `fxtgen build` for it: derive + render + gcc -O2 -c
             d = write_atomically(files, Path(tmp) / name, False, name)
             t0 = time.perf_counter()
             try:
-                subprocess.run(["gcc", "-std=c99", "-O2", "-c", str(d / f"{name}.c"), "-o",
-                                str(d / "c.o")], check=True, timeout=compile_limit)
+                subprocess.run(
+                    ["gcc", "-std=c99", "-O2", "-c", str(d / f"{name}.c"), "-o", str(d / "c.o")],
+                    check=True,
+                    timeout=compile_limit,
+                )
             except subprocess.TimeoutExpired:
                 row["compile_s"] = f"> {compile_limit:.0f}"
                 return row
@@ -131,16 +153,22 @@ def measure(order: int, reps: int, engine: str = "fxtgen", compile_limit: float 
         else:
             spec = Path(tmp) / f"{name}.yaml"
             spec.write_text(yaml.safe_dump(synthetic_spec(order)))
-            row["build_s"], row["build_cpu_s"], row["load"] = fxtgen_build(spec,
-                                                                            Path(tmp) / "out")
+            row["build_s"], row["build_cpu_s"], row["load"] = fxtgen_build(spec, Path(tmp) / "out")
             d = Path(tmp) / "out" / name
             link = [f"-L{d}", f"-Wl,-rpath,{d}", f"-l{name}"]
-        (d / "bench.c").write_text(HARNESS.format(name=name, NAME=name.upper(), nx=order,
-                                                  reps=reps))
-        subprocess.run(["gcc", "-O2", "-o", str(d / "bench"), str(d / "bench.c"), *link, "-I",
-                        str(d), "-lm"], check=True)
-        runs = [subprocess.run([str(d / "bench")], capture_output=True, text=True,
-                               check=True).stdout.split() for _ in range(3)]
+        (d / "bench.c").write_text(
+            HARNESS.format(name=name, NAME=name.upper(), nx=order, reps=reps)
+        )
+        subprocess.run(
+            ["gcc", "-O2", "-o", str(d / "bench"), str(d / "bench.c"), *link, "-I", str(d), "-lm"],
+            check=True,
+        )
+        runs = [
+            subprocess.run(
+                [str(d / "bench")], capture_output=True, text=True, check=True
+            ).stdout.split()
+            for _ in range(3)
+        ]
     row["ns_per_step"] = statistics.median(float(r[0]) for r in runs)
     row["steps_ok"], row["steps"] = int(runs[0][1]), int(runs[0][2])
     return row
@@ -148,11 +176,22 @@ def measure(order: int, reps: int, engine: str = "fxtgen", compile_limit: float 
 
 def measure_child(order: int, reps: int, engine: str, limit: float) -> dict | None:
     """``measure`` in a child process (fresh memory, killed after ``limit`` s: None)."""
-    cmd = [sys.executable, __file__, "--one", str(order), "--engine", engine,
-           "--reps", str(reps), "--limit", str(limit)]
+    cmd = [
+        sys.executable,
+        __file__,
+        "--one",
+        str(order),
+        "--engine",
+        engine,
+        "--reps",
+        str(reps),
+        "--limit",
+        str(limit),
+    ]
     try:
-        out = subprocess.run(cmd, capture_output=True, text=True, check=True,
-                             timeout=limit + 30).stdout
+        out = subprocess.run(
+            cmd, capture_output=True, text=True, check=True, timeout=limit + 30
+        ).stdout
     except subprocess.TimeoutExpired:
         return None
     return json.loads(out.strip().splitlines()[-1])
@@ -167,9 +206,12 @@ def fits(rows: list[dict]) -> dict:
         coef = np.polyfit(xvar, y, 1)
         resid = y - np.polyval(coef, xvar)
         ss = float(np.sum((y - y.mean()) ** 2)) or 1.0
-        out[kind] = {"slope": float(coef[0]), "intercept": float(coef[1]),
-                     "rms": float(np.sqrt(np.mean(resid ** 2))),
-                     "r2": 1.0 - float(np.sum(resid ** 2)) / ss}
+        out[kind] = {
+            "slope": float(coef[0]),
+            "intercept": float(coef[1]),
+            "rms": float(np.sqrt(np.mean(resid**2))),
+            "r2": 1.0 - float(np.sum(resid**2)) / ss,
+        }
     out["best"] = "power" if out["power"]["rms"] < out["exp"]["rms"] else "exp"
     return out
 
@@ -177,19 +219,24 @@ def fits(rows: list[dict]) -> dict:
 def fit_text(label: str, f: dict) -> str:
     p, e = f["power"], f["exp"]
     best = "power law" if f["best"] == "power" else "exponential"
-    return (f"{label}: power law instructions ~ N^{p['slope']:.2f} (rms log residual "
-            f"{p['rms']:.3f}, R^2 {p['r2']:.4f}); exponential ~ {np.exp(e['slope']):.2f}^N "
-            f"(rms {e['rms']:.3f}, R^2 {e['r2']:.4f}): the {best} fits better.")
+    return (
+        f"{label}: power law instructions ~ N^{p['slope']:.2f} (rms log residual "
+        f"{p['rms']:.3f}, R^2 {p['r2']:.4f}); exponential ~ {np.exp(e['slope']):.2f}^N "
+        f"(rms {e['rms']:.3f}, R^2 {e['r2']:.4f}): the {best} fits better."
+    )
 
 
 def plot(ours: list[dict], naive: list[dict], path: str) -> None:
     import matplotlib
+
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2))
-    for rows, label, mk in ((ours, "fxtgen (Taylor jets + cut + CSE)", "o"),
-                            (naive, "naive (nested jtimes, no CSE)", "s")):
+    for rows, label, mk in (
+        (ours, "fxtgen (Taylor jets + cut + CSE)", "o"),
+        (naive, "naive (nested jtimes, no CSE)", "s"),
+    ):
         if not rows:
             continue
         n = np.array([r["N"] for r in rows], float)
@@ -197,15 +244,33 @@ def plot(ours: list[dict], naive: list[dict], path: str) -> None:
         ax1.semilogy(n, ins, mk, label=label)
         f = fits(rows)
         nn = np.linspace(n.min(), n.max(), 100)
-        ax1.semilogy(nn, np.exp(f["power"]["intercept"]) * nn ** f["power"]["slope"], "--",
-                     lw=0.8, label=f"  power fit N^{f['power']['slope']:.2f}")
-        ax1.semilogy(nn, np.exp(f["exp"]["intercept"] + f["exp"]["slope"] * nn), ":",
-                     lw=0.8, label=f"  exp fit {np.exp(f['exp']['slope']):.2f}^N")
+        ax1.semilogy(
+            nn,
+            np.exp(f["power"]["intercept"]) * nn ** f["power"]["slope"],
+            "--",
+            lw=0.8,
+            label=f"  power fit N^{f['power']['slope']:.2f}",
+        )
+        ax1.semilogy(
+            nn,
+            np.exp(f["exp"]["intercept"] + f["exp"]["slope"] * nn),
+            ":",
+            lw=0.8,
+            label=f"  exp fit {np.exp(f['exp']['slope']):.2f}^N",
+        )
         built = [r for r in rows if isinstance(r["build_s"], float)]
-        ax2.semilogy([r["N"] for r in rows], [r["derive_s"] for r in rows], mk + "-",
-                     label=f"{label.split()[0]} derive")
-        ax2.semilogy([r["N"] for r in built], [r["build_s"] for r in built], mk + "--",
-                     label=f"{label.split()[0]} build")
+        ax2.semilogy(
+            [r["N"] for r in rows],
+            [r["derive_s"] for r in rows],
+            mk + "-",
+            label=f"{label.split()[0]} derive",
+        )
+        ax2.semilogy(
+            [r["N"] for r in built],
+            [r["build_s"] for r in built],
+            mk + "--",
+            label=f"{label.split()[0]} build",
+        )
     ax1.set_xlabel("chain length N")
     ax1.set_ylabel("CasADi instructions (all kernels)")
     ax1.legend(fontsize=7)
@@ -233,36 +298,64 @@ def _ok(r: dict) -> str:
     return "-" if r["steps"] is None else f"{r['steps_ok']}/{r['steps']}"
 
 
-def report(ours: list[dict], naive: list[dict], naive_stop: str | None,
-           limit: float) -> list[str]:
-    lines = ["## 2. Derivation and code size against chain length", "",
-             "Synthetic pure-feedback chain (benchmarks/scaling.py docstring). fxtgen: "
-             "`fxtgen.derive.law.derive` (timed alone), and the whole `fxtgen build SPEC` as a user runs "
-             "it (check, kb: auto, derive, render, compile: a subprocess; wall time and CPU time "
-             "of the process and its compilers; on a loaded host the CPU time is the steadier "
-             "number). naive: the same law with alpha_{i-1}' by nested forward-mode products "
-             "(`ca.jtimes` along the nominal flow), no graph cut, no CSE (benchmarks/naive.py), "
-             "built as derive + render + gcc -O2 -c. ns/step: tight C loop (the library as built) "
-             "at t = 0 with x = (1e-9 (k mod 10), 0, ..): steps ok counts the steps that returned "
-             "OK (all timed steps are successful steps when it is complete).", ""]
+def report(ours: list[dict], naive: list[dict], naive_stop: str | None, limit: float) -> list[str]:
+    lines = [
+        "## 2. Derivation and code size against chain length",
+        "",
+        "Synthetic pure-feedback chain (benchmarks/scaling.py docstring). fxtgen: "
+        "`fxtgen.derive.law.derive` (timed alone), and the whole `fxtgen build SPEC` as a user "
+        "runs it (check, kb: auto, derive, render, compile: a subprocess; wall time and CPU time "
+        "of the process and its compilers; on a loaded host the CPU time is the steadier "
+        "number). naive: the same law with alpha_{i-1}' by nested forward-mode products "
+        "(`ca.jtimes` along the nominal flow), no graph cut, no CSE (benchmarks/naive.py), "
+        "built as derive + render + gcc -O2 -c. ns/step: tight C loop (the library as built) "
+        "at t = 0 with x = (1e-9 (k mod 10), 0, ..): steps ok counts the steps that returned "
+        "OK (all timed steps are successful steps when it is complete).",
+        "",
+    ]
     naive_by = {r["N"]: r for r in naive}
     rows = []
     for r in ours:
         nv = naive_by.get(r["N"])
-        rows.append([r["N"], r["implicit"], _fmt(r["derive_s"], ".3f"), _fmt(r["build_s"], ".2f"),
-                     _fmt(r["build_cpu_s"], ".2f"), _fmt(r.get("load"), ".1f"),
-                     r["instructions"], r["c_lines"],
-                     _fmt(r["ns_per_step"], ".0f"), _ok(r),
-                     _fmt(nv["derive_s"], ".3f") if nv else "-",
-                     _fmt(nv["build_s"], ".2f") if nv else "-",
-                     nv["instructions"] if nv else "-",
-                     _fmt(nv["ns_per_step"], ".0f") if nv else "-",
-                     f"{nv['instructions'] / r['instructions']:.1f}x" if nv else "-"])
-    lines += table(["N", "Newton steps", "derive (s)", "fxtgen build wall (s)",
-                    "fxtgen build CPU (s)", "load (1 min, 2 cores)", "instructions", "C lines",
-                    "ns/step", "steps ok",
-                    "naive derive (s)", "naive build (s)", "naive instructions",
-                    "naive ns/step", "naive / fxtgen instr."], rows)
+        rows.append(
+            [
+                r["N"],
+                r["implicit"],
+                _fmt(r["derive_s"], ".3f"),
+                _fmt(r["build_s"], ".2f"),
+                _fmt(r["build_cpu_s"], ".2f"),
+                _fmt(r.get("load"), ".1f"),
+                r["instructions"],
+                r["c_lines"],
+                _fmt(r["ns_per_step"], ".0f"),
+                _ok(r),
+                _fmt(nv["derive_s"], ".3f") if nv else "-",
+                _fmt(nv["build_s"], ".2f") if nv else "-",
+                nv["instructions"] if nv else "-",
+                _fmt(nv["ns_per_step"], ".0f") if nv else "-",
+                f"{nv['instructions'] / r['instructions']:.1f}x" if nv else "-",
+            ]
+        )
+    lines += table(
+        [
+            "N",
+            "Newton steps",
+            "derive (s)",
+            "fxtgen build wall (s)",
+            "fxtgen build CPU (s)",
+            "load (1 min, 2 cores)",
+            "instructions",
+            "C lines",
+            "ns/step",
+            "steps ok",
+            "naive derive (s)",
+            "naive build (s)",
+            "naive instructions",
+            "naive ns/step",
+            "naive / fxtgen instr.",
+        ],
+        rows,
+    )
     lines.append("")
     if naive_stop:
         lines += [naive_stop, ""]
@@ -279,15 +372,19 @@ def target_lines(ours: list[dict]) -> list[str]:
     for n, target in BUILD_TARGETS.items():
         if n in by and isinstance(by[n]["build_s"], float):
             r = by[n]
-            out.append(f"- whole `fxtgen build` of the N = {n} chain under {target:.0f} s: "
-                       f"{r['build_s']:.1f} s wall, {r['build_cpu_s']:.1f} s CPU (load average "
-                       f"{_fmt(r.get('load'), '.1f')} on 2 cores) -> "
-                       f"{'met' if r['build_s'] < target else 'MISSED'} (wall), "
-                       f"{'met' if r['build_cpu_s'] < target else 'MISSED'} (CPU)")
+            out.append(
+                f"- whole `fxtgen build` of the N = {n} chain under {target:.0f} s: "
+                f"{r['build_s']:.1f} s wall, {r['build_cpu_s']:.1f} s CPU (load average "
+                f"{_fmt(r.get('load'), '.1f')} on 2 cores) -> "
+                f"{'met' if r['build_s'] < target else 'MISSED'} (wall), "
+                f"{'met' if r['build_cpu_s'] < target else 'MISSED'} (CPU)"
+            )
     f = fits(ours)["power"]["slope"] if len(ours) >= 3 else None
     if f is not None:
-        out.append(f"- instructions growing no faster than N^3.1: N^{f:.2f} -> "
-                   f"{'met' if f <= 3.15 else 'MISSED'}")
+        out.append(
+            f"- instructions growing no faster than N^3.1: N^{f:.2f} -> "
+            f"{'met' if f <= 3.15 else 'MISSED'}"
+        )
     return out
 
 
@@ -319,26 +416,37 @@ def main(argv=None) -> list[str]:
             wall = time.perf_counter() - t0
             if r is None:
                 if engine == "naive":
-                    stop = (f"Naive sweep stopped at N = {order}: over the {args.limit:.0f} s "
-                            f"limit for one N (killed after {wall:.0f} s).")
+                    stop = (
+                        f"Naive sweep stopped at N = {order}: over the {args.limit:.0f} s "
+                        f"limit for one N (killed after {wall:.0f} s)."
+                    )
                     print(stop, flush=True)
                     continue
-                note = (f"fxtgen N = {order}: over the {args.limit:.0f} s limit (killed after "
-                        f"{wall:.0f} s; gcc -O2 on the generated C dominates).")
+                note = (
+                    f"fxtgen N = {order}: over the {args.limit:.0f} s limit (killed after "
+                    f"{wall:.0f} s; gcc -O2 on the generated C dominates)."
+                )
                 print(note, flush=True)
                 stop = stop or None
                 continue
             rows.append(r)
-            print(f"{engine:6s} N={r['N']:2d} derive {r['derive_s']:7.3f} s  instr "
-                  f"{r['instructions']:9d}  C lines {r['c_lines']:8d}  build "
-                  f"{_fmt(r['build_s'], '.2f')} s  {_fmt(r['ns_per_step'], '.0f')} ns/step "
-                  f"ok {_ok(r)}",
-                  flush=True)
-            if engine == "naive" and not stop and (wall > args.limit
-                                                   or not isinstance(r["compile_s"], float)):
-                stop = (f"Naive sweep stopped after N = {order}: {wall:.0f} s for that N "
-                        f"(derive {r['derive_s']:.0f} s, gcc {_fmt(r['compile_s'], '.0f')} s) "
-                        f"against the {args.limit:.0f} s limit per N.")
+            print(
+                f"{engine:6s} N={r['N']:2d} derive {r['derive_s']:7.3f} s  instr "
+                f"{r['instructions']:9d}  C lines {r['c_lines']:8d}  build "
+                f"{_fmt(r['build_s'], '.2f')} s  {_fmt(r['ns_per_step'], '.0f')} ns/step "
+                f"ok {_ok(r)}",
+                flush=True,
+            )
+            if (
+                engine == "naive"
+                and not stop
+                and (wall > args.limit or not isinstance(r["compile_s"], float))
+            ):
+                stop = (
+                    f"Naive sweep stopped after N = {order}: {wall:.0f} s for that N "
+                    f"(derive {r['derive_s']:.0f} s, gcc {_fmt(r['compile_s'], '.0f')} s) "
+                    f"against the {args.limit:.0f} s limit per N."
+                )
                 print(stop, flush=True)
     if naive and not stop and naive[-1]["N"] < args.max_order:
         stop = f"Naive sweep capped at N = {naive[-1]['N']} (--naive-max)."
@@ -347,8 +455,9 @@ def main(argv=None) -> list[str]:
     if args.plot:
         plot(ours, naive, args.plot)
     if args.json:
-        Path(args.json).write_text(json.dumps({"fxtgen": ours, "naive": naive, "stop": stop},
-                                              indent=1))
+        Path(args.json).write_text(
+            json.dumps({"fxtgen": ours, "naive": naive, "stop": stop}, indent=1)
+        )
     write_report(args.out, lines, "# Derivation cost against chain length")
     return lines
 

@@ -1,6 +1,7 @@
 """Closed-loop simulation throughput: simulated seconds per wall-clock second.
 
-``fxtgen.sim.closed_loop.simulate`` (sampled mode: controller step + RK4 of the true plant per sample,
+``fxtgen.sim.closed_loop.simulate`` (sampled mode: controller step + RK4 of the true plant per
+sample,
 h = the spec's sample time) on the paper example with three controllers driving the same plant:
 the generated C through its ctypes binding, the numpy reference (ReferenceController) and the
 CasADi kernels (LawController). Median of the repetitions; ratios against the binding.
@@ -20,8 +21,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import EXAMPLES, machine_line, median, table, write_report  # noqa: E402
 
 from fxtgen.codegen.loader import build_temporary  # noqa: E402
-from fxtgen.cli.main import prepare  # noqa: E402
-from fxtgen.reference import ReferenceController  # noqa: E402
+from fxtgen.pipeline import prepare  # noqa: E402
+from fxtgen.reference import ReferenceController
 from fxtgen.sim.closed_loop import LawController, simulate  # noqa: E402
 
 
@@ -48,8 +49,11 @@ def main(argv=None) -> list[str]:
     _, _, law = prepare(args.spec)
     with tempfile.TemporaryDirectory():
         binding = build_temporary(law, "double", Path(args.spec).name)
-    engines = {"C binding": binding.Controller(), "numpy reference": _Reference(law.chain),
-               "CasADi LawController": LawController(law)}
+    engines = {
+        "C binding": binding.Controller(),
+        "numpy reference": _Reference(law.chain),
+        "CasADi LawController": LawController(law),
+    }
     wall: dict[str, list[float]] = {e: [] for e in engines}
     final = {}
     for _ in range(args.reps):
@@ -62,14 +66,35 @@ def main(argv=None) -> list[str]:
     rows = []
     for e in engines:
         rate = args.t_final / median(wall[e])
-        rows.append([e, f"{median(wall[e]):.3f}", f"{rate:.3g}", f"{base / rate:.1f}x",
-                     f"{final[e][2]:.6g}", final[e][0] or "completed"])
-    lines = ["## 3. Closed-loop simulation throughput", "",
-             f"`fxtgen.sim.closed_loop.simulate` of {law.chain.name} (sampled, h = "
-             f"{law.chain.sample_time:g} s, RK4 true plant via CasADi), {args.t_final:g} "
-             f"simulated seconds, median of {args.reps}.", ""]
-    lines += table(["controller", "wall (s)", "simulated s / wall s", "slower than binding",
-                    "u at t_final", "run"], rows)
+        rows.append(
+            [
+                e,
+                f"{median(wall[e]):.3f}",
+                f"{rate:.3g}",
+                f"{base / rate:.1f}x",
+                f"{final[e][2]:.6g}",
+                final[e][0] or "completed",
+            ]
+        )
+    lines = [
+        "## 3. Closed-loop simulation throughput",
+        "",
+        f"`fxtgen.sim.closed_loop.simulate` of {law.chain.name} (sampled, h = "
+        f"{law.chain.sample_time:g} s, RK4 true plant via CasADi), {args.t_final:g} "
+        f"simulated seconds, median of {args.reps}.",
+        "",
+    ]
+    lines += table(
+        [
+            "controller",
+            "wall (s)",
+            "simulated s / wall s",
+            "slower than binding",
+            "u at t_final",
+            "run",
+        ],
+        rows,
+    )
     lines.append("")
     print("\n".join(lines))
     write_report(args.out, lines)

@@ -43,11 +43,11 @@ from common import (  # noqa: E402
     write_report,
 )
 
-from fxtgen.codegen.loader import load  # noqa: E402
-from fxtgen.cli.main import prepare  # noqa: E402
 from fxtgen.codegen.build import Codegen, write_atomically  # noqa: E402
+from fxtgen.codegen.loader import load  # noqa: E402
 from fxtgen.codegen.printer import _CALL  # noqa: E402
-from fxtgen.reference import ReferenceController  # noqa: E402
+from fxtgen.pipeline import prepare  # noqa: E402
+from fxtgen.reference import ReferenceController
 from fxtgen.sim.closed_loop import LawController, simulate  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
@@ -73,15 +73,16 @@ def call_histogram(f: ca.Function) -> dict[str, int]:
     return hist
 
 
-def limit_ns(counts: dict[str, float], calls: dict[str, float], tp: dict[str, float],
-             kind: str) -> float:
+def limit_ns(
+    counts: dict[str, float], calls: dict[str, float], tp: dict[str, float], kind: str
+) -> float:
     """Arithmetic limit: every operation at the measured ``kind`` (ind/dep) cost."""
     t = (counts["add/sub/mul"] + counts["other"]) * tp[f"{kind}_muladd"]
     t += counts["div"] * tp[f"{kind}_div"]
     for name, c in calls.items():
         key = f"{kind}_{name}"
         if name in ("fabs", "fmin", "fmax", "copysign", "floor", "ceil"):
-            t += c * tp[f"{kind}_muladd"]        # single instructions after inlining
+            t += c * tp[f"{kind}_muladd"]  # single instructions after inlining
         else:
             t += c * tp.get(key, tp[f"{kind}_exp"])  # unmeasured libm: priced like exp
     return t
@@ -102,11 +103,15 @@ class Counting:
 def snapshot(binding_ctrl) -> dict:
     """The internal states of the binding's controller (to start another engine from them)."""
     c = binding_ctrl
-    return {"theta": np.array(c.theta, float), "warm": np.array(getattr(c, "warm", []), float),
-            "warm_prev": np.array(getattr(c, "warm_prev", []), float),
-            "u_ext": float(getattr(c, "u_ext", 0.0)),
-            "filt": np.array(getattr(c, "filt", []), float), "primed": bool(c.state.primed),
-            "last_u": float(c.last_u)}
+    return {
+        "theta": np.array(c.theta, float),
+        "warm": np.array(getattr(c, "warm", []), float),
+        "warm_prev": np.array(getattr(c, "warm_prev", []), float),
+        "u_ext": float(getattr(c, "u_ext", 0.0)),
+        "filt": np.array(getattr(c, "filt", []), float),
+        "primed": bool(c.state.primed),
+        "last_u": float(c.last_u),
+    }
 
 
 def replay(ctrl, ts, xs, start: int, snap: dict | None) -> float:
@@ -127,31 +132,53 @@ def replay(ctrl, ts, xs, start: int, snap: dict | None) -> float:
     return time.perf_counter() - t0
 
 
-def run_c(exe: Path, traj: Path, rows: int, passes: int, start: int = 0
-          ) -> tuple[list[float], int]:
-    out = subprocess.run([str(exe), str(traj), str(rows), str(passes), str(start)],
-                         capture_output=True,
-                         text=True, check=True).stdout.split("\n")
+def run_c(exe: Path, traj: Path, rows: int, passes: int, start: int = 0) -> tuple[list[float], int]:
+    out = subprocess.run(
+        [str(exe), str(traj), str(rows), str(passes), str(start)],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.split("\n")
     ns = [float(line.split()[1]) for line in out if line.startswith("pass")]
     calls = int(next(line for line in out if line.startswith("calls")).split()[1])
     return ns, calls
 
 
-def callgrind(exe: Path, traj: Path, rows: int, name: str, tmp: Path,
-              extra: tuple[str, ...] = ()) -> dict:
+def callgrind(
+    exe: Path, traj: Path, rows: int, name: str, tmp: Path, extra: tuple[str, ...] = ()
+) -> dict:
     out_file = tmp / f"callgrind.{name}.out"
-    proc = subprocess.run(["valgrind", "--tool=callgrind", f"--callgrind-out-file={out_file}",
-                           str(exe), str(traj), str(rows), "1", *extra], capture_output=True,
-                          text=True, check=True)
-    calls = int(next(line for line in proc.stdout.split("\n")
-                     if line.startswith("calls")).split()[1])
-    incl = subprocess.run(["callgrind_annotate", "--inclusive=yes", str(out_file)],
-                          capture_output=True, text=True, check=True).stdout
+    proc = subprocess.run(
+        [
+            "valgrind",
+            "--tool=callgrind",
+            f"--callgrind-out-file={out_file}",
+            str(exe),
+            str(traj),
+            str(rows),
+            "1",
+            *extra,
+        ],
+        capture_output=True,
+        text=True,
+        check=True,
+    )
+    calls = int(
+        next(line for line in proc.stdout.split("\n") if line.startswith("calls")).split()[1]
+    )
+    incl = subprocess.run(
+        ["callgrind_annotate", "--inclusive=yes", str(out_file)],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
     pat = re.compile(rf"^\s*([\d,]+)\s.*[:\s]{name}_step(\s|$)")
-    step_ir = next(int(m.group(1).replace(",", "")) for line in incl.splitlines()
-                   if (m := pat.match(line)))
-    excl = subprocess.run(["callgrind_annotate", str(out_file)], capture_output=True, text=True,
-                          check=True).stdout
+    step_ir = next(
+        int(m.group(1).replace(",", "")) for line in incl.splitlines() if (m := pat.match(line))
+    )
+    excl = subprocess.run(
+        ["callgrind_annotate", str(out_file)], capture_output=True, text=True, check=True
+    ).stdout
     funcs = []
     for line in excl.splitlines():
         m = re.match(r"^\s*([\d,]+)\s+\(\s*([\d.]+)%\)\s+(\S+)", line)
@@ -168,17 +195,23 @@ def _pair(law, kernels_law, precision: str, spec_name: str, tmp: Path, tag: str)
     d = write_atomically(gen.render(), tmp / f"pair-{tag}-{precision}" / name, False, name)
     for fname, text in casadi_variant(gen, kernels_law).items():
         (d / fname).write_text(text)
-    harness = (HERE / "pair_harness.c").read_text().replace("NAME_UPPER", name.upper()) \
+    harness = (
+        (HERE / "pair_harness.c")
+        .read_text()
+        .replace("NAME_UPPER", name.upper())
         .replace("NAME", name)
+    )
     (d / "pair.c").write_text(harness)
     exe = d / "pair"
-    compile_c([d / "pair.c", d / f"{name}.c", d / f"{name}_cg.c"], exe, include=d,
-              flags=[*CFLAGS, "-g"])
+    compile_c(
+        [d / "pair.c", d / f"{name}.c", d / f"{name}_cg.c"], exe, include=d, flags=[*CFLAGS, "-g"]
+    )
     return exe
 
 
-def against_casadi_codegen(law, spec_name: str, traj_file: Path, rows: int, start: int,
-                           end: int, passes: int, tmp: Path) -> dict:
+def against_casadi_codegen(
+    law, spec_name: str, traj_file: Path, rows: int, start: int, end: int, passes: int, tmp: Path
+) -> dict:
     """fxtgen's C vs CasADi's C of the baseline kernels (casadi_peer.baseline_law) in the same
     template, per precision: both in one executable, alternating passes over the window
     [start, end) of the recorded loop (median ns per step), callgrind instructions per step over
@@ -188,26 +221,44 @@ def against_casadi_codegen(law, spec_name: str, traj_file: Path, rows: int, star
     out = {}
     for precision in ("double", "float"):
         exe = _pair(law, base, precision, spec_name, tmp, "base")
-        lines = subprocess.run([str(exe), str(traj_file), str(end), str(passes), str(start),
-                                "both"], capture_output=True, text=True,
-                               check=True).stdout.splitlines()
-        ns = {w: median([float(ln.split()[2]) for ln in lines if ln.startswith(f"pass {w}")])
-              for w in ("fx", "cg")}
-        whole = subprocess.run([str(exe), str(traj_file), str(rows), "1", "0", "both"],
-                               capture_output=True, text=True, check=True).stdout
+        lines = subprocess.run(
+            [str(exe), str(traj_file), str(end), str(passes), str(start), "both"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.splitlines()
+        ns = {
+            w: median([float(ln.split()[2]) for ln in lines if ln.startswith(f"pass {w}")])
+            for w in ("fx", "cg")
+        }
+        whole = subprocess.run(
+            [str(exe), str(traj_file), str(rows), "1", "0", "both"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout
         maxdu = float(next(ln for ln in whole.splitlines() if ln.startswith("maxdu")).split()[1])
-        ir = {w: callgrind(exe, traj_file, rows, cname, tmp, ("0", w))["ir_per_step"]
-              for w, cname in (("fx", name), ("cg", f"{name}_cg"))}
-        out[precision] = {"ns": ns["fx"], "ns_cg": ns["cg"], "ir": ir["fx"], "ir_cg": ir["cg"],
-                          "maxdu": maxdu}
+        ir = {
+            w: callgrind(exe, traj_file, rows, cname, tmp, ("0", w))["ir_per_step"]
+            for w, cname in (("fx", name), ("cg", f"{name}_cg"))
+        }
+        out[precision] = {
+            "ns": ns["fx"],
+            "ns_cg": ns["cg"],
+            "ir": ir["fx"],
+            "ir_cg": ir["cg"],
+            "maxdu": maxdu,
+        }
     same = _pair(law, law, "double", spec_name, tmp, "same")
-    out["double"]["ir_same"] = callgrind(same, traj_file, rows, f"{name}_cg", tmp,
-                                         ("0", "cg"))["ir_per_step"]
+    out["double"]["ir_same"] = callgrind(same, traj_file, rows, f"{name}_cg", tmp, ("0", "cg"))[
+        "ir_per_step"
+    ]
     return out
 
 
-def measure_example(spec: Path, rows: int, reps: int, passes: int, tmp: Path,
-                    tp: dict[str, float]) -> dict:
+def measure_example(
+    spec: Path, rows: int, reps: int, passes: int, tmp: Path, tp: dict[str, float]
+) -> dict:
     _, _, law = prepare(str(spec))
     gen = Codegen(law, "double", spec.name)
     files = gen.render()
@@ -221,14 +272,18 @@ def measure_example(spec: Path, rows: int, reps: int, passes: int, tmp: Path,
     ts, xs = traj.t, traj.x
     traj_file = tmp / f"{name}.bin"
     np.column_stack([ts, xs]).astype(np.float64).tofile(traj_file)
-    harness = (HERE / "step_harness.c").read_text().replace("NAME_UPPER", name.upper()) \
+    harness = (
+        (HERE / "step_harness.c")
+        .read_text()
+        .replace("NAME_UPPER", name.upper())
         .replace("NAME", name)
+    )
     (d / "bench.c").write_text(harness)
     exe = d / "bench"
     compile_c([d / "bench.c", d / f"{name}.c"], exe, include=d, flags=[*CFLAGS, "-g"])
 
     k = min(rows, len(ts))
-    start = (len(ts) - k) // 2              # a window in the middle of the run
+    start = (len(ts) - k) // 2  # a window in the middle of the run
     end = start + k
     tw, xw = ts[:end], xs[:end]
     c_full, _ = run_c(exe, traj_file, len(ts), passes)
@@ -244,10 +299,9 @@ def measure_example(spec: Path, rows: int, reps: int, passes: int, tmp: Path,
     for t, x in zip(ts[:start], xs[:start], strict=True):
         bind.step(t, x)
     snap = snapshot(bind)
-    for _ in range(reps):                       # interleaved: same conditions for every engine
+    for _ in range(reps):  # interleaved: same conditions for every engine
         for e, ctrl in engines.items():
-            times[e].append(replay(ctrl, tw, xw, start, None if e == "binding" else snap)
-                            / k * 1e9)
+            times[e].append(replay(ctrl, tw, xw, start, None if e == "binding" else snap) / k * 1e9)
 
     # Newton work: residual evaluations per step along the same window (CasADi driver)
     counters = [Counting(f) for f in law.residuals]
@@ -268,85 +322,173 @@ def measure_example(spec: Path, rows: int, reps: int, passes: int, tmp: Path,
     cg = callgrind(exe, traj_file, len(ts), name, tmp)
     c_ns = median(c_win)
     return {
-        "name": name, "N": law.chain.N, "samples": len(ts), "window": k, "start": start,
+        "name": name,
+        "N": law.chain.N,
+        "samples": len(ts),
+        "window": k,
+        "start": start,
         "traj_ok": traj.message is None,
-        "c_ns_full": median(c_full), "c_ns": c_ns,
-        "binding_ns": median(times["binding"]), "casadi_ns": median(times["casadi"]),
+        "c_ns_full": median(c_full),
+        "c_ns": c_ns,
+        "binding_ns": median(times["binding"]),
+        "casadi_ns": median(times["casadi"]),
         "numpy_ns": median(times["numpy"]),
         "residual_evals_per_step": res_per_step,
-        "flops": total, "ops": sum(total.values()), "calls": calls,
+        "flops": total,
+        "ops": sum(total.values()),
+        "calls": calls,
         "limit_ind_ns": limit_ns(total, calls, tp, "ind"),
         "limit_dep_ns": limit_ns(total, calls, tp, "dep"),
-        "ir_per_step": cg["ir_per_step"], "profile": cg["functions"], "peer": peer,
+        "ir_per_step": cg["ir_per_step"],
+        "profile": cg["functions"],
+        "peer": peer,
     }
 
 
 def report(results: list[dict], tp: dict[str, float]) -> list[str]:
     lines = ["## 1. Step cost per example", ""]
-    lines += [f"Each engine replays the same recorded closed loop (the binding driving the true "
-              f"plant from the spec's initial state, h = 1 ms). Ratios on a window of "
-              f"{results[0]['window']} consecutive samples in the middle of the run (the C loop "
-              f"replays the samples before it untimed; the Python engines start from the "
-              f"binding's internal states there), all measured in one process, interleaved, "
-              f"median of the repetitions; the whole-run C column is every sample from t = 0. "
-              f"C: gcc {' '.join(CFLAGS)}, tight loop, `<name>_step` per sample. Instructions: "
-              f"callgrind over the whole run.",
-              ""]
+    lines += [
+        f"Each engine replays the same recorded closed loop (the binding driving the true "
+        f"plant from the spec's initial state, h = 1 ms). Ratios on a window of "
+        f"{results[0]['window']} consecutive samples in the middle of the run (the C loop "
+        f"replays the samples before it untimed; the Python engines start from the "
+        f"binding's internal states there), all measured in one process, interleaved, "
+        f"median of the repetitions; the whole-run C column is every sample from t = 0. "
+        f"C: gcc {' '.join(CFLAGS)}, tight loop, `<name>_step` per sample. Instructions: "
+        f"callgrind over the whole run.",
+        "",
+    ]
     rows = []
     for r in results:
-        rows.append([r["name"], r["N"], f"{r['c_ns']:.0f}", f"{r['c_ns_full']:.0f}",
-                     f"{r['binding_ns']:.0f} ({r['binding_ns'] / r['c_ns']:.1f}x)",
-                     f"{r['casadi_ns']:.0f} ({r['casadi_ns'] / r['c_ns']:.0f}x)",
-                     f"{r['numpy_ns']:.0f} ({r['numpy_ns'] / r['c_ns']:.0f}x)"])
-    lines += table(["example", "N", "C ns/step", "C ns/step (whole run)",
-                    "binding ns (x C)", "CasADi ns (x C)", "numpy ns (x C)"], rows)
-    lines += ["", "fxtgen's C against the fair peer: CasADi's own C code generator applied to the "
-              "kernel Functions of the same law derived without the step-cost economies of "
-              "issue 14 (one exp per RBF node and step, pow for S_p and S_q, f_i whole in every "
-              "Newton residual, the smooth start's blend in the first kernel at every step, no "
-              "value handed from kernel to kernel beyond the memo of the Taylor series: "
-              "benchmarks/casadi_peer.py; the template's Newton and finiteness tests and the "
-              "tanh/atanh forms of fxtgen.derive.jets are shared by both), wrapped in the same template "
-              "(Newton, faults, state) and linked into the same executable as `<name>_cg` "
-              "(pair_harness.c); alternating passes over the same window, median ns per step; "
-              "instructions per step by callgrind over the whole recorded loop (independent of "
-              "the load on the host); max |du| between the two over the whole loop. Last "
-              "column: CasADi's C of fxtgen's own kernels (the printers on equal work).", ""]
+        rows.append(
+            [
+                r["name"],
+                r["N"],
+                f"{r['c_ns']:.0f}",
+                f"{r['c_ns_full']:.0f}",
+                f"{r['binding_ns']:.0f} ({r['binding_ns'] / r['c_ns']:.1f}x)",
+                f"{r['casadi_ns']:.0f} ({r['casadi_ns'] / r['c_ns']:.0f}x)",
+                f"{r['numpy_ns']:.0f} ({r['numpy_ns'] / r['c_ns']:.0f}x)",
+            ]
+        )
+    lines += table(
+        [
+            "example",
+            "N",
+            "C ns/step",
+            "C ns/step (whole run)",
+            "binding ns (x C)",
+            "CasADi ns (x C)",
+            "numpy ns (x C)",
+        ],
+        rows,
+    )
+    lines += [
+        "",
+        "fxtgen's C against the fair peer: CasADi's own C code generator applied to the "
+        "kernel Functions of the same law derived without the step-cost economies of "
+        "issue 14 (one exp per RBF node and step, pow for S_p and S_q, f_i whole in every "
+        "Newton residual, the smooth start's blend in the first kernel at every step, no "
+        "value handed from kernel to kernel beyond the memo of the Taylor series: "
+        "benchmarks/casadi_peer.py; the template's Newton and finiteness tests and the "
+        "tanh/atanh forms of fxtgen.derive.jets are shared by both), wrapped in the same template "
+        "(Newton, faults, state) and linked into the same executable as `<name>_cg` "
+        "(pair_harness.c); alternating passes over the same window, median ns per step; "
+        "instructions per step by callgrind over the whole recorded loop (independent of "
+        "the load on the host); max |du| between the two over the whole loop. Last "
+        "column: CasADi's C of fxtgen's own kernels (the printers on equal work).",
+        "",
+    ]
     rows = []
     for r in results:
         for prec, p in r["peer"].items():
             same = p.get("ir_same")
-            rows.append([r["name"], prec, f"{p['ir']:.0f}", f"{p['ir_cg']:.0f}",
-                         f"{p['ir_cg'] / p['ir']:.2f}x", f"{p['ns']:.0f}", f"{p['ns_cg']:.0f}",
-                         f"{p['ns_cg'] / p['ns']:.2f}x", f"{p['maxdu']:.2g}",
-                         "-" if same is None else f"{same:.0f}"])
-    lines += table(["example", "precision", "fxtgen instr/step", "CasADi-codegen instr/step",
-                    "instr ratio", "fxtgen ns/step", "CasADi-codegen ns/step", "time ratio",
-                    "max |du|", "CasADi's C of fxtgen's kernels, instr/step"], rows)
-    lines += ["", "Work per step and the arithmetic limit (limit = every operation at the "
-              "measured machine cost, independent operands = throughput bound; chained = latency "
-              "bound):", ""]
+            rows.append(
+                [
+                    r["name"],
+                    prec,
+                    f"{p['ir']:.0f}",
+                    f"{p['ir_cg']:.0f}",
+                    f"{p['ir_cg'] / p['ir']:.2f}x",
+                    f"{p['ns']:.0f}",
+                    f"{p['ns_cg']:.0f}",
+                    f"{p['ns_cg'] / p['ns']:.2f}x",
+                    f"{p['maxdu']:.2g}",
+                    "-" if same is None else f"{same:.0f}",
+                ]
+            )
+    lines += table(
+        [
+            "example",
+            "precision",
+            "fxtgen instr/step",
+            "CasADi-codegen instr/step",
+            "instr ratio",
+            "fxtgen ns/step",
+            "CasADi-codegen ns/step",
+            "time ratio",
+            "max |du|",
+            "CasADi's C of fxtgen's kernels, instr/step",
+        ],
+        rows,
+    )
+    lines += [
+        "",
+        "Work per step and the arithmetic limit (limit = every operation at the "
+        "measured machine cost, independent operands = throughput bound; chained = latency "
+        "bound):",
+        "",
+    ]
     rows = []
     for r in results:
         f = r["flops"]
         res = ", ".join(f"{k} {v:.2f}" for k, v in r["residual_evals_per_step"].items()) or "-"
-        rows.append([r["name"], f"{r['ir_per_step']:.0f}", res,
-                     f"{f['add/sub/mul']:.0f} / {f['div']:.0f} / {f['call']:.0f} / "
-                     f"{f['other']:.0f}", f"{r['ops']:.0f}",
-                     f"{r['limit_ind_ns']:.0f}", f"{r['limit_dep_ns']:.0f}",
-                     f"{r['c_ns'] / r['limit_ind_ns']:.2f}x"])
-    lines += table(["example", "instructions/step (callgrind)", "residual evals/step",
-                    "ops add-mul / div / call / other", "ops total", "limit ns (throughput)",
-                    "limit ns (latency)", "C / limit"], rows)
-    lines += ["", "libm calls per step (weighted by the Newton evaluations): " + "; ".join(
-        f"{r['name']}: " + ", ".join(f"{k} {v:.0f}" for k, v in sorted(r["calls"].items()))
-        for r in results), ""]
+        rows.append(
+            [
+                r["name"],
+                f"{r['ir_per_step']:.0f}",
+                res,
+                f"{f['add/sub/mul']:.0f} / {f['div']:.0f} / {f['call']:.0f} / {f['other']:.0f}",
+                f"{r['ops']:.0f}",
+                f"{r['limit_ind_ns']:.0f}",
+                f"{r['limit_dep_ns']:.0f}",
+                f"{r['c_ns'] / r['limit_ind_ns']:.2f}x",
+            ]
+        )
+    lines += table(
+        [
+            "example",
+            "instructions/step (callgrind)",
+            "residual evals/step",
+            "ops add-mul / div / call / other",
+            "ops total",
+            "limit ns (throughput)",
+            "limit ns (latency)",
+            "C / limit",
+        ],
+        rows,
+    )
+    lines += [
+        "",
+        "libm calls per step (weighted by the Newton evaluations): "
+        + "; ".join(
+            f"{r['name']}: " + ", ".join(f"{k} {v:.0f}" for k, v in sorted(r["calls"].items()))
+            for r in results
+        ),
+        "",
+    ]
     lines += ["Machine throughput (`benchmarks/throughput.c`, ns per operation, median of 5):", ""]
     keys = sorted({k.split("_", 1)[1] for k in tp})
-    lines += table(["operation", "independent (throughput)", "chained (latency)"],
-                   [[k, f"{tp['ind_' + k]:.2f}", f"{tp['dep_' + k]:.2f}"] for k in keys])
-    lines += ["", "Callgrind profile of the C loop (exclusive instructions per step, top "
-              "functions; kernels are inlined into `<name>_step` at -O2):", ""]
+    lines += table(
+        ["operation", "independent (throughput)", "chained (latency)"],
+        [[k, f"{tp['ind_' + k]:.2f}", f"{tp['dep_' + k]:.2f}"] for k in keys],
+    )
+    lines += [
+        "",
+        "Callgrind profile of the C loop (exclusive instructions per step, top "
+        "functions; kernels are inlined into `<name>_step` at -O2):",
+        "",
+    ]
     for r in results:
         lines.append(f"- {r['name']}: " + ", ".join(f"{fn} {ir:.0f}" for fn, ir in r["profile"]))
     return lines + [""]
@@ -373,9 +515,12 @@ def main(argv=None) -> list[str]:
             p = Path(ex) if Path(ex).exists() else EXAMPLES / ex
             results.append(measure_example(p, args.rows, args.reps, args.passes, tmp, tp))
             r = results[-1]
-            print(f"{r['name']}: C {r['c_ns']:.0f} ns, binding {r['binding_ns']:.0f}, CasADi "
-                  f"{r['casadi_ns']:.0f}, numpy {r['numpy_ns']:.0f}; {r['ir_per_step']:.0f} "
-                  f"instr/step, limit {r['limit_ind_ns']:.0f} ns", flush=True)
+            print(
+                f"{r['name']}: C {r['c_ns']:.0f} ns, binding {r['binding_ns']:.0f}, CasADi "
+                f"{r['casadi_ns']:.0f}, numpy {r['numpy_ns']:.0f}; {r['ir_per_step']:.0f} "
+                f"instr/step, limit {r['limit_ind_ns']:.0f} ns",
+                flush=True,
+            )
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     lines = report(results, tp)

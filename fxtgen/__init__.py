@@ -6,7 +6,9 @@ CasADi.
 
 from __future__ import annotations
 
-__version__ = "0.1.0"
+from fxtgen.version import __version__
+
+__all__ = ["__version__"]
 
 _LAZY = {
     "load_spec": ("fxtgen.spec.load", "load_spec"),

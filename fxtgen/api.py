@@ -26,10 +26,10 @@ from pathlib import Path
 import casadi as ca
 
 from fxtgen.analysis.analyze import Analysis
-from fxtgen.model.problem import Spec
-from fxtgen.spec.load import spec_from_dict
 from fxtgen.derive.symbolic import from_sx
+from fxtgen.model.problem import Spec
 from fxtgen.model.trajectory import Trajectory
+from fxtgen.spec.load import spec_from_dict
 
 
 @dataclass
@@ -42,7 +42,7 @@ class Plant:
     dynamics: Sequence[ca.SX]
     box: Mapping[str, tuple[float, float]]
     initial_state: Sequence[float]
-    true_dynamics: Sequence[ca.SX] | None = None   # true plant for simulation (may use t)
+    true_dynamics: Sequence[ca.SX] | None = None  # true plant for simulation (may use t)
     t: ca.SX = field(default_factory=lambda: ca.SX.sym("t"))
 
     def symbols(self) -> dict[str, ca.SX]:
@@ -63,10 +63,20 @@ class Controller:
     t_final: float = 20.0
     sensors: Mapping | None = None
 
-    def __init__(self, plant: Plant, reference, t_final: float = 20.0,
-                 sensors: Mapping | None = None, **settings):
-        self.plant, self.reference, self.t_final, self.settings = (plant, reference, t_final,
-                                                                   settings)
+    def __init__(
+        self,
+        plant: Plant,
+        reference,
+        t_final: float = 20.0,
+        sensors: Mapping | None = None,
+        **settings,
+    ):
+        self.plant, self.reference, self.t_final, self.settings = (
+            plant,
+            reference,
+            t_final,
+            settings,
+        )
         self.sensors = sensors
 
     @property
@@ -75,13 +85,22 @@ class Controller:
         syms = p.symbols()
         names = [s.name() for s in p.states]
         dyn = from_sx(list(p.dynamics), syms)
-        ref = self.reference if isinstance(self.reference, str) else \
-            from_sx([self.reference(p.t)], syms)[0]
-        data = {"name": p.name, "states": names, "input": p.input.name(),
-                "dynamics": dict(zip(names, dyn, strict=True)), "reference": ref,
-                "initial_state": list(p.initial_state),
-                "box": {k: list(v) for k, v in p.box.items()},
-                "controller": dict(self.settings), "simulation": {"t_final": self.t_final}}
+        ref = (
+            self.reference
+            if isinstance(self.reference, str)
+            else from_sx([self.reference(p.t)], syms)[0]
+        )
+        data = {
+            "name": p.name,
+            "states": names,
+            "input": p.input.name(),
+            "dynamics": dict(zip(names, dyn, strict=True)),
+            "reference": ref,
+            "initial_state": list(p.initial_state),
+            "box": {k: list(v) for k, v in p.box.items()},
+            "controller": dict(self.settings),
+            "simulation": {"t_final": self.t_final},
+        }
         if self.sensors is not None:
             data["sensors"] = dict(self.sensors)
         if p.true_dynamics is not None:
@@ -105,19 +124,37 @@ class Controller:
         raises :class:`fxtgen.errors.SpecError`."""
         an = self.analyze()
         ch = an.chain
-        return CheckReport(name=ch.name, states=tuple(ch.plant_states), input=ch.input,
-                           law=ch.law, N=ch.N, mode=ch.mode, steps=step_rows(an),
-                           bounds=dict(an.bounds), warnings=list(an.warnings), analysis=an)
+        return CheckReport(
+            name=ch.name,
+            states=tuple(ch.plant_states),
+            input=ch.input,
+            law=ch.law,
+            N=ch.N,
+            mode=ch.mode,
+            steps=step_rows(an),
+            bounds=dict(an.bounds),
+            warnings=list(an.warnings),
+            analysis=an,
+        )
 
-    def simulate(self, t_final: float | None = None, *, model: str = "true",
-                 mode: str = "sampled", adaptation: bool = True,
-                 noise: float | Sequence[float] | None = None, seed: int = 0,
-                 saturation: float | None = None, engine: str = "c") -> Simulation:
+    def simulate(
+        self,
+        t_final: float | None = None,
+        *,
+        model: str = "true",
+        mode: str = "sampled",
+        adaptation: bool = True,
+        noise: float | Sequence[float] | None = None,
+        seed: int = 0,
+        saturation: float | None = None,
+        engine: str = "c",
+    ) -> Simulation:
         """The closed loop (`fxtgen simulate`): ``model`` "true" (the plant's true_dynamics,
         if given) or "nominal"; sensor ``noise`` (std, one value or one per state, seeded by
         ``seed``) and input ``saturation`` (|u| clipped) as in the robustness battery
-        (:class:`fxtgen.sim.closed_loop.Conditions`); ``engine`` "c" (the generated C) or "casadi"."""
-        from fxtgen.cli.main import prepare_spec
+        (:class:`fxtgen.sim.closed_loop.Conditions`); ``engine`` "c" (the generated C) or
+        "casadi"."""
+        from fxtgen.pipeline import prepare_spec
         from fxtgen.report.metrics import metrics
         from fxtgen.sim.closed_loop import Conditions, simulate
 
@@ -128,8 +165,7 @@ class Controller:
         _, an, law = prepare_spec(self.spec, nominal=model == "nominal", adaptation=adaptation)
         n = len(self.plant.states)
         if noise is not None:
-            noise = tuple(float(v) for v in (noise if isinstance(noise, Sequence) else
-                                             [noise] * n))
+            noise = tuple(float(v) for v in (noise if isinstance(noise, Sequence) else [noise] * n))
             if len(noise) != n:
                 raise ValueError(f"noise needs 1 or {n} values, not {len(noise)}")
         conditions = Conditions(noise=noise, seed=seed, u_limit=saturation)
@@ -138,38 +174,62 @@ class Controller:
             from fxtgen.codegen.loader import build_temporary
 
             controller = build_temporary(law, "double", self.source).Controller()
-        traj = simulate(law, t_final=t_final, mode=mode, bounds=an.bounds,
-                        controller=controller, conditions=conditions)
+        traj = simulate(
+            law,
+            t_final=t_final,
+            mode=mode,
+            bounds=an.bounds,
+            controller=controller,
+            conditions=conditions,
+        )
         return Simulation(traj, metrics(traj))
 
-    def verify(self, precision: str = "double", points: int = 1000,
-               t_final: float | None = None, full: bool = False) -> Verification:
+    def verify(
+        self,
+        precision: str = "double",
+        points: int = 1000,
+        t_final: float | None = None,
+        full: bool = False,
+    ) -> Verification:
         """The generated C against the numpy reference (`fxtgen verify`, docs/verification.md)."""
         from fxtgen.evaluate.verify import verify
 
-        rows = verify(self.derive(), self.source, precision=precision, points=points,
-                      t_final=t_final, full=full)
+        rows = verify(
+            self.derive(),
+            self.source,
+            precision=precision,
+            points=points,
+            t_final=t_final,
+            full=full,
+        )
         return Verification(rows, all(r["pass"] for r in rows))
 
-    def robustness(self, cases: Sequence[str] | None = None, law: str = "fxt",
-                   margin: bool = False) -> dict:
+    def robustness(
+        self, cases: Sequence[str] | None = None, law: str = "fxt", margin: bool = False
+    ) -> dict:
         """The robustness battery (`fxtgen robustness`, docs/robustness.md) for one law family
         (``law``: "fxt", "blf"); its JSON-ready result. ``margin``: also the sample-time
         margins (slow)."""
         from fxtgen.evaluate.robustness import battery
 
-        return battery(self.spec, [law], self.source, cases=list(cases) if cases else None,
-                       margin=margin)
+        return battery(
+            self.spec, [law], self.source, cases=list(cases) if cases else None, margin=margin
+        )
 
-    def build(self, directory: str | Path = "generated", precision: str = "double",
-              compile_lib: bool = True) -> Path:
+    def build(
+        self,
+        directory: str | Path = "generated",
+        precision: str = "double",
+        compile_lib: bool = True,
+    ) -> Path:
         """Generate (and compile) the controller into ``directory/<name>/``."""
         from fxtgen.codegen.build import Codegen, write_atomically
 
         law = self.derive()
         gen = Codegen(law, precision, self.source)
-        return write_atomically(gen.render(), Path(directory) / law.chain.name, compile_lib,
-                                law.chain.name, measure=gen)
+        return write_atomically(
+            gen.render(), Path(directory) / law.chain.name, compile_lib, law.chain.name, measure=gen
+        )
 
 
 @dataclass(frozen=True)
@@ -191,7 +251,8 @@ class CheckReport:
 
 @dataclass(frozen=True)
 class Simulation:
-    """:meth:`Controller.simulate`: the trajectory and its metrics (fxtgen.report.metrics.metrics)."""
+    """:meth:`Controller.simulate`: the trajectory and its metrics
+    (fxtgen.report.metrics.metrics)."""
 
     trajectory: Trajectory
     metrics: dict
@@ -212,7 +273,16 @@ def step_rows(an: Analysis) -> list[dict]:
     rows = []
     for st, z0 in zip(an.chain.steps, an.z0, strict=True):
         g = an.slopes[st.index - 1] if st.index <= len(an.slopes) else (1.0, 1.0)
-        rows.append({"index": st.index, "state": st.state, "next": st.next,
-                     "affine": st.affine, "g_range": (float(g[0]), float(g[1])),
-                     "z0": float(z0), "kb": float(st.kb), "z0_over_kb": abs(float(z0)) / st.kb})
+        rows.append(
+            {
+                "index": st.index,
+                "state": st.state,
+                "next": st.next,
+                "affine": st.affine,
+                "g_range": (float(g[0]), float(g[1])),
+                "z0": float(z0),
+                "kb": float(st.kb),
+                "z0_over_kb": abs(float(z0)) / st.kb,
+            }
+        )
     return rows

@@ -44,14 +44,27 @@ def enabled() -> bool:
     return not _quiet and sys.stderr.isatty()
 
 
-def bar(iterable: Iterable | None = None, desc: str = "", total: float | None = None,
-        unit: str = "it", **kw) -> tqdm:
+def bar(
+    iterable: Iterable | None = None,
+    desc: str = "",
+    total: float | None = None,
+    unit: str = "it",
+    **kw,
+) -> tqdm:
     """A tqdm bar on stderr (a no-op pass-through when progress is off); transient, drawn
     only once the work has taken DELAY seconds."""
     kw.setdefault("leave", False)
     kw.setdefault("delay", DELAY)
-    return tqdm(iterable, desc=desc, total=total, unit=unit, file=sys.stderr,
-                disable=not enabled(), dynamic_ncols=True, **kw)
+    return tqdm(
+        iterable,
+        desc=desc,
+        total=total,
+        unit=unit,
+        file=sys.stderr,
+        disable=not enabled(),
+        dynamic_ncols=True,
+        **kw,
+    )
 
 
 @contextmanager

@@ -5,5 +5,9 @@ from __future__ import annotations
 
 def pytest_addoption(parser):
     # tests/test_golden.py: rewrite generated/<name>/ from the current code instead of comparing
-    parser.addoption("--update-golden", action="store_true", default=False,
-                     help="rewrite the committed golden builds in generated/ (test_golden.py)")
+    parser.addoption(
+        "--update-golden",
+        action="store_true",
+        default=False,
+        help="rewrite the committed golden builds in generated/ (test_golden.py)",
+    )

@@ -20,8 +20,10 @@ from fxtgen.sim.closed_loop import plant_rk4
 from fxtgen.spec.load import spec_from_text
 
 #: (plant, actuator): limits that are active in the first second of the tiny loops
-CASES = {"affine": ("affine2", {"max": 1.5, "rate": 20.0}),
-         "extend": ("nonaffine2", {"max": 0.6, "rate": 5.0})}
+CASES = {
+    "affine": ("affine2", {"max": 1.5, "rate": 20.0}),
+    "extend": ("nonaffine2", {"max": 0.6, "rate": 5.0}),
+}
 
 
 def _chain(plant: str, actuator: dict):
@@ -145,5 +147,5 @@ def test_transition_auto_from_the_limit():
     assert f"T = 3 s: {need:.3g}" in tight.transition
     doc = yaml.safe_load(spec_text("affine2", t_final=6.0, transition=2.5))
     doc["actuator"] = {"max": 1.0}
-    explicit = analyze(spec_from_text(yaml.safe_dump(doc), "t.yaml"))    # a number: kept
+    explicit = analyze(spec_from_text(yaml.safe_dump(doc), "t.yaml"))  # a number: kept
     assert explicit.chain.transition == 2.5 and explicit.transition == ""

@@ -12,8 +12,8 @@ import pytest
 
 from fxtgen import Controller, Plant
 from fxtgen.analysis.analyze import analyze
-from fxtgen.errors import SpecError
 from fxtgen.derive.law import derive
+from fxtgen.errors import SpecError
 from fxtgen.spec.load import load_spec
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
@@ -22,16 +22,21 @@ EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 def robot(**kw) -> Controller:
     x1, x2, u = ca.SX.sym("x1"), ca.SX.sym("x2"), ca.SX.sym("u")
     M, m, g, length = 0.5, 1.0, 9.8, 1.0
-    plant = Plant("robot_link", states=[x1, x2], input=u,
-                  dynamics=[x2, u / M - 0.5 * m * g * length * ca.sin(x1) / M],
-                  box={"x1": (-0.5, 0.5), "x2": (-1, 1), "u": (-5, 5)}, initial_state=[0, 0])
+    plant = Plant(
+        "robot_link",
+        states=[x1, x2],
+        input=u,
+        dynamics=[x2, u / M - 0.5 * m * g * length * ca.sin(x1) / M],
+        box={"x1": (-0.5, 0.5), "x2": (-1, 1), "u": (-5, 5)},
+        initial_state=[0, 0],
+    )
     settings = {"kb": "auto", "kp": 2, "nn": {"nodes": 5, "width": 0.5}}  # as robot_link.yaml
     settings.update(kw)
     return Controller(plant, reference=lambda t: 0.1 * ca.sin(t), **settings)
 
 
 def test_python_door_matches_yaml_door():
-    py = analyze(robot(kb=[0.1, 0.2]).spec).chain      # robot_link.yaml pins kb
+    py = analyze(robot(kb=[0.1, 0.2]).spec).chain  # robot_link.yaml pins kb
     yml = analyze(load_spec(EXAMPLES / "robot_link.yaml")).chain
     assert [s.kb for s in py.steps] == pytest.approx([s.kb for s in yml.steps], abs=1e-15)
     assert py.mode == yml.mode and py.N == yml.N
@@ -62,7 +67,7 @@ def test_python_door_builds(tmp_path):
 
 
 def test_check_report_matches_the_yaml_door():
-    report = robot(kb=[0.1, 0.2]).check()          # robot_link.yaml pins kb
+    report = robot(kb=[0.1, 0.2]).check()  # robot_link.yaml pins kb
     an = analyze(load_spec(EXAMPLES / "robot_link.yaml"))
     assert report.N == 2 and report.states == ("x1", "x2") and report.input == "u"
     assert [r["kb"] for r in report.steps] == pytest.approx([s.kb for s in an.chain.steps])
@@ -70,7 +75,7 @@ def test_check_report_matches_the_yaml_door():
     assert report.steps[1]["g_range"] == pytest.approx((2.0, 2.0))
     assert report.bounds == pytest.approx(an.bounds)
     with pytest.raises(SpecError):
-        robot(kb=[1.0, 0.05], transition=0).check()     # |z_2(0)| = 0.1 > kb_2
+        robot(kb=[1.0, 0.05], transition=0).check()  # |z_2(0)| = 0.1 > kb_2
 
 
 def test_simulate_engines_agree_and_conditions_apply():
@@ -79,7 +84,8 @@ def test_simulate_engines_agree_and_conditions_apply():
     py = ctrl.simulate(t_final=0.3, engine="casadi")
     assert c.trajectory.t.size == 301 and c.metrics["completed"]
     assert np.max(np.abs(c.trajectory.u - py.trajectory.u)) < 1e-9 * max(
-        1.0, np.max(np.abs(py.trajectory.u)))
+        1.0, np.max(np.abs(py.trajectory.u))
+    )
     level = 0.5 * float(np.max(np.abs(c.trajectory.u)))
     sat = ctrl.simulate(t_final=0.3, saturation=level)
     assert np.max(np.abs(sat.trajectory.u)) <= level < np.max(np.abs(c.trajectory.u))
@@ -103,8 +109,9 @@ def test_docs_example_runs(tmp_path):
     text = (EXAMPLES.parent / "docs" / "api.md").read_text()
     code = text.split("```python\n", 1)[1].split("```", 1)[0]
     (tmp_path / "example.py").write_text(code.replace("t_final=5.0", "t_final=0.5"))
-    proc = subprocess.run([sys.executable, "example.py"], cwd=tmp_path, capture_output=True,
-                          text=True)
+    proc = subprocess.run(
+        [sys.executable, "example.py"], cwd=tmp_path, capture_output=True, text=True
+    )
     assert proc.returncode == 0, proc.stderr
     out = proc.stdout.splitlines()
     assert out[0].startswith("2 [") and out[3].startswith("True [")

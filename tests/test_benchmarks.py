@@ -11,13 +11,19 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 BENCH = ROOT / "benchmarks"
 
-pytestmark = pytest.mark.skipif(subprocess.run(["which", "gcc"], capture_output=True).returncode,
-                                reason="needs gcc")
+pytestmark = pytest.mark.skipif(
+    subprocess.run(["which", "gcc"], capture_output=True).returncode, reason="needs gcc"
+)
 
 
 def run(script: str, *args: str, timeout: float = 60) -> str:
-    proc = subprocess.run([sys.executable, str(BENCH / script), *args], capture_output=True,
-                          text=True, cwd=ROOT, timeout=timeout)
+    proc = subprocess.run(
+        [sys.executable, str(BENCH / script), *args],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=timeout,
+    )
     assert proc.returncode == 0, proc.stderr
     return proc.stdout
 
@@ -30,7 +36,7 @@ def test_naive_baseline_is_the_same_law():
         sys.path.remove(str(BENCH))
     import numpy as np
 
-    from fxtgen.cli.main import prepare
+    from fxtgen.pipeline import prepare
     from fxtgen.sim.closed_loop import LawController
 
     _, an, law = prepare(str(ROOT / "examples" / "nonaffine_benchmark.yaml"))
@@ -46,8 +52,19 @@ def test_naive_baseline_is_the_same_law():
 
 
 def test_scaling_tiny(tmp_path):
-    out = run("scaling.py", "--max-order", "3", "--reps", "100", "--limit", "50",
-              "--out", str(tmp_path / "s.md"), "--plot", str(tmp_path / "s.png"))
+    out = run(
+        "scaling.py",
+        "--max-order",
+        "3",
+        "--reps",
+        "100",
+        "--limit",
+        "50",
+        "--out",
+        str(tmp_path / "s.md"),
+        "--plot",
+        str(tmp_path / "s.png"),
+    )
     assert "Machine:" in out
     for n in (2, 3):
         assert f"\n| {n} | " in out
@@ -55,11 +72,23 @@ def test_scaling_tiny(tmp_path):
     assert (tmp_path / "s.png").stat().st_size > 0
 
 
-@pytest.mark.skipif(subprocess.run(["which", "valgrind"], capture_output=True).returncode,
-                    reason="needs valgrind")
+@pytest.mark.skipif(
+    subprocess.run(["which", "valgrind"], capture_output=True).returncode, reason="needs valgrind"
+)
 def test_step_cost_tiny():
-    out = run("step_cost.py", "--examples", "robot_link.yaml", "--rows", "40", "--reps", "1",
-              "--passes", "1", "--throughput-n", "100000")
+    out = run(
+        "step_cost.py",
+        "--examples",
+        "robot_link.yaml",
+        "--rows",
+        "40",
+        "--reps",
+        "1",
+        "--passes",
+        "1",
+        "--throughput-n",
+        "100000",
+    )
     assert "Machine:" in out
     assert "| robot_link | 2 |" in out
     assert "instructions/step (callgrind)" in out and "| muladd |" in out

@@ -19,13 +19,14 @@ from test_law import _flow_derivatives, compare
 from test_reference import f_nonlin_py, feasible_point, nonlin_chain
 
 from fxtgen.analysis.analyze import BLF_K_AUTO, analyze
-from fxtgen.cli.main import main
-from fxtgen.errors import SpecError
+from fxtgen.cli import main
 from fxtgen.derive.law import derive
-from fxtgen.reference import STATUS_OK, Reference
-from fxtgen.spec.load import load_spec, spec_from_text
 from fxtgen.derive.symbolic import to_sx
+from fxtgen.errors import SpecError
 from fxtgen.evaluate.verify import admissible_points
+from fxtgen.model.status import STATUS_OK
+from fxtgen.reference import Reference
+from fxtgen.spec.load import load_spec, spec_from_text
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ROOT / "examples"
@@ -33,10 +34,17 @@ EXAMPLES = ROOT / "examples"
 
 def blf_text(plant: str, **controller) -> str:
     p = PLANTS[plant]
-    doc = {"name": "tinyblf", "states": p["states"], "input": p["input"],
-           "dynamics": p["dynamics"], "reference": "sin(t)", "initial_state": p["initial_state"],
-           "box": p["box"], "controller": {"law": "blf", **controller},
-           "simulation": {"t_final": 5.0}}
+    doc = {
+        "name": "tinyblf",
+        "states": p["states"],
+        "input": p["input"],
+        "dynamics": p["dynamics"],
+        "reference": "sin(t)",
+        "initial_state": p["initial_state"],
+        "box": p["box"],
+        "controller": {"law": "blf", **controller},
+        "simulation": {"t_final": 5.0},
+    }
     return yaml.safe_dump(doc, default_flow_style=None, sort_keys=False)
 
 
@@ -69,8 +77,9 @@ def test_blf_kernels_agree_with_reference(key):
     assert max(compare(law, 60, seed=3).values()) <= 1e-10
 
 
-@pytest.mark.parametrize("name", ["paper_example_a", "robot_link", "nonaffine_benchmark",
-                                  "robot_link_blf"])
+@pytest.mark.parametrize(
+    "name", ["paper_example_a", "robot_link", "nonaffine_benchmark", "robot_link_blf"]
+)
 def test_blf_examples_agree_with_reference(name):
     assert max(compare(example_law(name), 60, seed=4).values()) <= 1e-10
 
@@ -115,14 +124,15 @@ def _blf_residual(law, count: int, seed: int, k_scale: float = 1.0) -> float:
     for pt in admissible_points(law, count, seed):
         ev = law.evaluate(pt["t"], pt["X"], pt["theta"], warm=pt["warm"])
         Xdot = np.asarray(flow(pt["X"], ev["control"]), float).ravel()
-        sdot = np.concatenate([[1.0], Xdot, ev["theta_dot"],
-                               np.zeros(law.ns - 1 - 2 * N)])  # the smooth start's (t0, c)
+        sdot = np.concatenate(
+            [[1.0], Xdot, ev["theta_dot"], np.zeros(law.ns - 1 - 2 * N)]
+        )  # the smooth start's (t0, c)
         s = law.state_vector(pt["t"], pt["X"], pt["theta"])
         dalpha = law.split_output(np.asarray(dfun(s, ev["a"], sdot), float).ravel())["alpha"]
         Vdot = rhs = scale = 0.0
         for i, st in enumerate(ch.steps):
             z = ev["z"][i]
-            d = z / (st.kb ** 2 - z ** 2)
+            d = z / (st.kb**2 - z**2)
             dz = Xdot[i] - (yd1(pt["t"])[1] if i == 0 else dalpha[i - 1])
             Vdot += d * dz
             rhs -= k_scale * st.k * z * d
@@ -159,7 +169,7 @@ def test_blf_lyapunov_identity_on_reference():
         Vdot = rhs = scale = 0.0
         for i, st in enumerate(chain.steps):
             z = ev.z[i]
-            d = z / (st.kb ** 2 - z ** 2)
+            d = z / (st.kb**2 - z**2)
             dz = Xdot[i] - (R.yd_derivatives(t)[1] if i == 0 else ev.alpha_derivs[i - 1][1])
             Vdot += d * dz
             rhs -= st.k * z * d
@@ -169,14 +179,17 @@ def test_blf_lyapunov_identity_on_reference():
 
 
 # ------------------------------------------------------------------------ spec and commands
-@pytest.mark.parametrize(("ctl", "key", "needle"), [
-    ({"law": "blb"}, "controller.law", "'blb' is not one of fxt, blf"),
-    ({"kp": 2}, "controller.kp", "does not apply to law blf"),
-    ({"nn": {"nodes": 3}}, "controller.nn", "no NN and no adaptation"),
-    ({"coupling": "paper"}, "controller.coupling", "does not apply to law blf"),
-    ({"k": 2}, "controller.k", "blf: {k: ..}"),
-    ({"compensation": "filter"}, "controller.compensation", "not available with law blf"),
-])
+@pytest.mark.parametrize(
+    ("ctl", "key", "needle"),
+    [
+        ({"law": "blb"}, "controller.law", "'blb' is not one of fxt, blf"),
+        ({"kp": 2}, "controller.kp", "does not apply to law blf"),
+        ({"nn": {"nodes": 3}}, "controller.nn", "no NN and no adaptation"),
+        ({"coupling": "paper"}, "controller.coupling", "does not apply to law blf"),
+        ({"k": 2}, "controller.k", "blf: {k: ..}"),
+        ({"compensation": "filter"}, "controller.compensation", "not available with law blf"),
+    ],
+)
 def test_blf_spec_errors(ctl, key, needle):
     text = blf_text("affine2", kb=[1.5, 4], **ctl)
     if ctl.get("law") == "blb":
@@ -185,8 +198,11 @@ def test_blf_spec_errors(ctl, key, needle):
         spec_from_text(text, "s.yaml")
     msg = str(info.value)
     assert f": {key}: " in msg and needle in msg, msg
-    line = next(k for k, ln in enumerate(text.splitlines(), 1) if ln.strip().startswith(
-        key.split(".")[1] + ":") or f" {key.split('.')[1]}:" in ln)
+    line = next(
+        k
+        for k, ln in enumerate(text.splitlines(), 1)
+        if ln.strip().startswith(key.split(".")[1] + ":") or f" {key.split('.')[1]}:" in ln
+    )
     assert f"s.yaml:{line}:" in msg, (msg, line)
 
 

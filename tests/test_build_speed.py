@@ -19,12 +19,15 @@ import numpy as np
 import pytest
 from specs import analyze_text, spec_text
 
-from fxtgen.codegen import stack as budget, build as codegen, printer as cprint, misra
-from fxtgen.derive import law as law_module
 from fxtgen.analysis.analyze import analyze, initial_errors, initial_point
-from fxtgen.codegen.loader import load
-from fxtgen.cli.main import prepare
+from fxtgen.codegen import build as codegen
+from fxtgen.codegen import misra
+from fxtgen.codegen import printer as cprint
+from fxtgen.codegen import stack as budget
 from fxtgen.codegen.build import Codegen, compile_plan, write_atomically
+from fxtgen.codegen.loader import load
+from fxtgen.derive import law as law_module
+from fxtgen.pipeline import prepare
 from fxtgen.spec.load import load_spec
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -38,10 +41,13 @@ def paper_law():
 
 
 # ------------------------------------------------------------------ one derivation, kb: auto
-@pytest.mark.parametrize("text", [
-    spec_text("mixed3", kb="auto"),
-    spec_text("nonaffine2", kb="auto", reference="input"),
-])
+@pytest.mark.parametrize(
+    "text",
+    [
+        spec_text("mixed3", kb="auto"),
+        spec_text("nonaffine2", kb="auto", reference="input"),
+    ],
+)
 def test_kb_auto_derives_once(text, monkeypatch):
     calls = []
     real = law_module._derive
@@ -62,24 +68,33 @@ def test_bound_kernels_are_the_numeric_derivation():
     table, tape = law_module.Parameters(), law_module.J.Tape()
     N = chain.N
     t, X, theta = ca.SX.sym("t"), ca.SX.sym("X", N), ca.SX.sym("theta", N)
-    start = ca.SX.sym("start", chain.start_size)   # (t0, c_0..c_(K-1), r_1..), as derive's
+    start = ca.SX.sym("start", chain.start_size)  # (t0, c_0..c_(K-1), r_1..), as derive's
     a = ca.SX.sym("a", len(chain.implicit_steps))
     with tape:
-        plain = law_module._derive(chain, tape, t, X, theta, None, None, start,
-                                   ca.vertcat(t, X, theta, start), a, table)
-    assert table.symbols == []                    # numbers stay numbers: nothing recorded
+        plain = law_module._derive(
+            chain, tape, t, X, theta, None, None, start, ca.vertcat(t, X, theta, start), a, table
+        )
+    assert table.symbols == []  # numbers stay numbers: nothing recorded
     numeric = plain.bind(chain)
-    for f, g in zip([bound.blend, *bound.stages, *bound.residuals, bound.output],
-                    [numeric.blend, *numeric.stages, *numeric.residuals, numeric.output],
-                    strict=True):
+    for f, g in zip(
+        [bound.blend, *bound.stages, *bound.residuals, bound.output],
+        [numeric.blend, *numeric.stages, *numeric.residuals, numeric.output],
+        strict=True,
+    ):
         assert _program(f) == _program(g), f.name()
 
 
 def _program(f) -> list[tuple]:
     ca = law_module.ca
-    return [(f.instruction_id(k), tuple(f.instruction_input(k)), tuple(f.instruction_output(k)),
-             f.instruction_constant(k) if f.instruction_id(k) == ca.OP_CONST else None)
-            for k in range(f.n_instructions())]
+    return [
+        (
+            f.instruction_id(k),
+            tuple(f.instruction_input(k)),
+            tuple(f.instruction_output(k)),
+            f.instruction_constant(k) if f.instruction_id(k) == ca.OP_CONST else None,
+        )
+        for k in range(f.n_instructions())
+    ]
 
 
 def test_parameter_arithmetic_is_recorded_as_floats():
@@ -90,9 +105,9 @@ def test_parameter_arithmetic_is_recorded_as_floats():
     f = law_module.ca.Function("f", [x, table.vector()], [law_module.ca.vertcat(*exprs)])
     k0, k1 = 0.7, 3.1
     got = np.asarray(f(0.3, table.values([k0, k1]))).ravel()
-    want = [0.3 * (1.0 / k0), k1 ** 2 - 0.3, (2.0 - k0) * k1 / 3.0 + 0.3, -k1 * 0.3]
-    assert got.tolist() == want                   # bit for bit
-    assert len(table.symbols) == 4                # one symbol per constant met by an SX
+    want = [0.3 * (1.0 / k0), k1**2 - 0.3, (2.0 - k0) * k1 / 3.0 + 0.3, -k1 * 0.3]
+    assert got.tolist() == want  # bit for bit
+    assert len(table.symbols) == 4  # one symbol per constant met by an SX
 
 
 # ------------------------------------------------------------------ kernels printed in parts
@@ -129,29 +144,35 @@ def test_kernel_parts_compute_the_same_bits(compiler, tmp_path):
     if shutil.which(compiler) is None:
         pytest.skip(f"{compiler} not installed")
     law = paper_law()
-    f = law.stages[1]                               # stage2: out and mw, ~760 statements
+    f = law.stages[1]  # stage2: out and mw, ~760 statements
     whole = cprint.print_kernel(f, "whole", "real", "double", results=("out", "mw"))
-    parts = cprint.print_kernel(f, "parts", "real", "double", results=("out", "mw"),
-                                part_size=37)
+    parts = cprint.print_kernel(f, "parts", "real", "double", results=("out", "mw"), part_size=37)
     assert parts.count("static void parts_") > 10 and "static void whole_" not in whole
     src = tmp_path / "k.c"
-    src.write_text(HARNESS.format(kernels=whole + parts, ns=law.ns, na=law.na, nm=law.nm,
-                                  no=f.nnz_out(0), nw=f.nnz_out(1)))
+    src.write_text(
+        HARNESS.format(
+            kernels=whole + parts, ns=law.ns, na=law.na, nm=law.nm, no=f.nnz_out(0), nw=f.nnz_out(1)
+        )
+    )
     exe = tmp_path / "k"
-    proc = subprocess.run([compiler, *STRICT, "-O2", str(src), "-o", str(exe), "-lm"],
-                          capture_output=True, text=True)
+    proc = subprocess.run(
+        [compiler, *STRICT, "-O2", str(src), "-o", str(exe), "-lm"], capture_output=True, text=True
+    )
     assert proc.returncode == 0 and proc.stderr == "", proc.stderr
-    assert subprocess.run([str(exe)], capture_output=True, text=True,
-                          check=True).stdout.split() == ["0"]
+    assert subprocess.run(
+        [str(exe)], capture_output=True, text=True, check=True
+    ).stdout.split() == ["0"]
 
 
 def test_kernel_parts_misra_clean(monkeypatch):
     if shutil.which("cppcheck") is None:
         pytest.skip("cppcheck not installed (.ci/run installs it)")
-    monkeypatch.setattr(codegen, "print_kernel",
-                        functools.partial(cprint.print_kernel, part_size=40))
-    gen = Codegen(prepare(str(ROOT / "examples" / "robot_link.yaml"))[2], "double",
-                  "robot_link.yaml")
+    monkeypatch.setattr(
+        codegen, "print_kernel", functools.partial(cprint.print_kernel, part_size=40)
+    )
+    gen = Codegen(
+        prepare(str(ROOT / "examples" / "robot_link.yaml"))[2], "double", "robot_link.yaml"
+    )
     assert any("static void output_3(" in k for k in gen.context()["kernels"])
     res = misra.check_codegen(gen)
     report = misra.format_report(res)
@@ -180,21 +201,23 @@ def test_large_file_path_gives_the_same_controller(cc, tmp_path, monkeypatch):
     if shutil.which("gcc") is None:
         pytest.skip("gcc not installed")
     files = Codegen(paper_law(), "double", "paper_example_a.yaml").render()
-    small = load(write_atomically(files, tmp_path / "a" / "paper_example_a", True,
-                                  "paper_example_a"))
-    monkeypatch.setattr(codegen, "compile_plan",
-                        lambda lines: ("-O1", 2, codegen.LARGE_C_TUNING))
-    if cc == "no-lto":           # a compiler without -flto=N: the fallback compiles without it
+    small = load(
+        write_atomically(files, tmp_path / "a" / "paper_example_a", True, "paper_example_a")
+    )
+    monkeypatch.setattr(codegen, "compile_plan", lambda lines: ("-O1", 2, codegen.LARGE_C_TUNING))
+    if cc == "no-lto":  # a compiler without -flto=N: the fallback compiles without it
         fake = tmp_path / "cc"
-        fake.write_text('#!/bin/sh\nfor a in "$@"; do case "$a" in -flto=*) exit 1;; esac; '
-                        'done\nexec gcc "$@"\n')
+        fake.write_text(
+            '#!/bin/sh\nfor a in "$@"; do case "$a" in -flto=*) exit 1;; esac; '
+            'done\nexec gcc "$@"\n'
+        )
         fake.chmod(0o755)
         monkeypatch.setenv("CC", str(fake))
-    big = load(write_atomically(files, tmp_path / "b" / "paper_example_a", True,
-                                "paper_example_a"))
+    big = load(write_atomically(files, tmp_path / "b" / "paper_example_a", True, "paper_example_a"))
     np.testing.assert_array_equal(_steps(small), _steps(big))
-    assert isinstance(ctypes.CDLL(str(tmp_path / "b" / "paper_example_a" /
-                                      "libpaper_example_a.so")), ctypes.CDLL)
+    assert isinstance(
+        ctypes.CDLL(str(tmp_path / "b" / "paper_example_a" / "libpaper_example_a.so")), ctypes.CDLL
+    )
 
 
 @pytest.mark.parametrize("plan", [("-O2", 1, ()), ("-O1", 2, codegen.LARGE_C_TUNING)])
@@ -207,8 +230,9 @@ def test_one_compile_builds_and_measures(plan, tmp_path, monkeypatch):
     monkeypatch.setenv("CC", "gcc")
     monkeypatch.setattr(codegen, "compile_plan", lambda lines: plan)
     runs, real = [], subprocess.run
-    monkeypatch.setattr(subprocess, "run", lambda cmd, *a, **k: runs.append(cmd) or
-                        real(cmd, *a, **k))
+    monkeypatch.setattr(
+        subprocess, "run", lambda cmd, *a, **k: runs.append(cmd) or real(cmd, *a, **k)
+    )
     name = "paper_example_a"
     gen = Codegen(paper_law(), "double", f"{name}.yaml")
     files = gen.render()
@@ -253,8 +277,11 @@ def test_numeric_buffers_give_the_dm_path_bits():
     for f in [*law.stages, *law.residuals, law.output, law.start]:
         got = []
         for _ in range(3):
-            args = (rng.uniform(-1, 1, law.ns), rng.uniform(-1, 1, law.na),
-                    rng.uniform(-1, 1, law.nm))[:f.n_in()]
+            args = (
+                rng.uniform(-1, 1, law.ns),
+                rng.uniform(-1, 1, law.na),
+                rng.uniform(-1, 1, law.nm),
+            )[: f.n_in()]
             fast = law_module.numeric(f)(*args)
             plain = f(*args)
             plain = plain if isinstance(plain, tuple) else (plain,)
@@ -266,8 +293,7 @@ def test_numeric_buffers_give_the_dm_path_bits():
     with pytest.raises(ValueError, match="sizes"):
         law_module.numeric(law.output)(np.zeros(law.ns), np.zeros(law.na), np.zeros(1))
     X = [0.4, -0.2, 0.1]
-    s = law.state_vector(0.3, X, np.zeros(law.N), None, None,
-                         np.zeros(law.chain.start_size))
+    s = law.state_vector(0.3, X, np.zeros(law.N), None, None, np.zeros(law.chain.start_size))
     assert law.start_at(0.3, X).tolist() == [0.3, *np.asarray(law.start(s), float).ravel()]
 
 
@@ -290,11 +316,13 @@ def _chain_spec(order: int) -> str:
     """The synthetic chain of benchmarks/scaling.py (non-affine middle steps), as YAML."""
     xs = [f"x{i}" for i in range(1, order + 1)]
     dyn = "".join(f"  x{i}: x{i + 1} + x{i + 1}^3/5 + 0.1*x{i}*sin(x1)\n" for i in range(1, order))
-    return (f"name: chain{order}\nstates: [{', '.join(xs)}]\ninput: u\ndynamics:\n{dyn}"
-            f"  x{order}: x1*x{order} + u\nreference: 0.5*sin(t)\n"
-            f"initial_state: [{', '.join(['0.0'] * order)}]\n"
-            f"box: {{{', '.join(f'{x}: [-2, 2]' for x in xs)}}}\n"
-            "controller: {kb: auto, nn: {nodes: 3}}\n")
+    return (
+        f"name: chain{order}\nstates: [{', '.join(xs)}]\ninput: u\ndynamics:\n{dyn}"
+        f"  x{order}: x1*x{order} + u\nreference: 0.5*sin(t)\n"
+        f"initial_state: [{', '.join(['0.0'] * order)}]\n"
+        f"box: {{{', '.join(f'{x}: [-2, 2]' for x in xs)}}}\n"
+        "controller: {kb: auto, nn: {nodes: 3}}\n"
+    )
 
 
 @pytest.mark.parametrize("text", [spec_text("mixed3", kb="auto"), _chain_spec(4)])
@@ -304,8 +332,9 @@ def test_used_memo_is_the_jacobian_closure(text, monkeypatch):
     ca = law_module.ca
     seen = []
     real = law_module._used_memo
-    monkeypatch.setattr(law_module, "_used_memo",
-                        lambda o, s: seen.append((o, s, real(o, s))) or seen[-1][2])
+    monkeypatch.setattr(
+        law_module, "_used_memo", lambda o, s: seen.append((o, s, real(o, s))) or seen[-1][2]
+    )
     analyze_text(text)
     assert seen
     for outputs, segments, got in seen:

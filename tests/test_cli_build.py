@@ -15,7 +15,7 @@ import pytest
 
 import fxtgen
 import fxtgen.codegen.build as codegen
-from fxtgen.cli.main import main
+from fxtgen.cli import main
 
 ROOT = Path(__file__).resolve().parent.parent
 ROBOT = ROOT / "examples" / "robot_link.yaml"
@@ -23,8 +23,11 @@ PAPER = ROOT / "examples" / "paper_example_a.yaml"
 
 
 def snapshot(directory: Path) -> dict[str, bytes]:
-    return {p.relative_to(directory).as_posix(): p.read_bytes()
-            for p in sorted(directory.rglob("*")) if p.is_file()}
+    return {
+        p.relative_to(directory).as_posix(): p.read_bytes()
+        for p in sorted(directory.rglob("*"))
+        if p.is_file()
+    }
 
 
 def strays(parent: Path, name: str) -> list[str]:
@@ -81,11 +84,16 @@ def test_build_bad_spec_subprocess(kind, tmp_path):
     """The real command line: exit status 1, one located message, nothing written."""
     spec, line, col, message = BAD_SPECS[kind](tmp_path)
     out = tmp_path / "out"
-    proc = subprocess.run([sys.executable, "-m", "fxtgen.cli.main", "build", str(spec), "-o",
-                           str(out)], capture_output=True, text=True, cwd=tmp_path)
+    proc = subprocess.run(
+        [sys.executable, "-m", "fxtgen.cli.main", "build", str(spec), "-o", str(out)],
+        capture_output=True,
+        text=True,
+        cwd=tmp_path,
+    )
     assert proc.returncode == 1, proc.stderr
-    assert re.search(rf"{re.escape(str(spec.name))}:{line}:{col}: .*{re.escape(message)}",
-                     proc.stderr), proc.stderr
+    assert re.search(
+        rf"{re.escape(str(spec.name))}:{line}:{col}: .*{re.escape(message)}", proc.stderr
+    ), proc.stderr
     assert "Traceback" not in proc.stderr and "Traceback" not in proc.stdout
     assert proc.stdout == ""
     assert not out.exists()
@@ -143,9 +151,11 @@ def test_unexpected_compile_exception_keeps_previous(previous, monkeypatch, caps
     assert snapshot(target) == before
     assert strays(out, "robot_link") == []
     assert main(["build", str(ROBOT), "-o", str(out)]) == 1  # without --debug: one line
-    assert capsys.readouterr().err == ("fxtgen: error: internal error (RuntimeError: toolchain "
-                                       "exploded); rerun with --debug for the traceback and "
-                                       "please report it\n")
+    assert capsys.readouterr().err == (
+        "fxtgen: error: internal error (RuntimeError: toolchain "
+        "exploded); rerun with --debug for the traceback and "
+        "please report it\n"
+    )
     assert snapshot(target) == before
     assert strays(out, "robot_link") == []
 
@@ -199,8 +209,7 @@ def test_two_rename_swap_without_exchange(previous, monkeypatch, capsys):
     """Where the kernel has no atomic exchange: two renames, and the result is the same."""
     out, target, before = previous
     monkeypatch.setattr(codegen, "_exchange", lambda a, b: False)
-    assert main(["build", str(ROBOT), "-o", str(out), "--no-compile"]) == 0, \
-        capsys.readouterr().err
+    assert main(["build", str(ROBOT), "-o", str(out), "--no-compile"]) == 0, capsys.readouterr().err
     assert "/* old */" not in (target / "robot_link.c").read_text()
     assert strays(out, "robot_link") == []
 

@@ -13,8 +13,12 @@ EXAMPLES = Path(__file__).resolve().parents[1] / "examples"
 
 
 def _fxtgen(*args: str, **kwargs) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "fxtgen.cli.main", *args], stderr=subprocess.PIPE,
-                            text=True, **kwargs)
+    return subprocess.Popen(
+        [sys.executable, "-m", "fxtgen.cli.main", *args],
+        stderr=subprocess.PIPE,
+        text=True,
+        **kwargs,
+    )
 
 
 def _working(proc: subprocess.Popen, limit: float = 120.0) -> bool:
@@ -31,8 +35,13 @@ def _working(proc: subprocess.Popen, limit: float = 120.0) -> bool:
 
 
 def test_ctrl_c_ends_without_traceback(tmp_path):
-    proc = _fxtgen("robustness", str(EXAMPLES / "paper_example_a.yaml"), "--no-margin",
-                   stdout=subprocess.DEVNULL, cwd=tmp_path)
+    proc = _fxtgen(
+        "robustness",
+        str(EXAMPLES / "paper_example_a.yaml"),
+        "--no-margin",
+        stdout=subprocess.DEVNULL,
+        cwd=tmp_path,
+    )
     assert _working(proc)
     time.sleep(0.5)
     assert proc.poll() is None  # the battery takes tens of seconds: still running
@@ -44,8 +53,13 @@ def test_ctrl_c_ends_without_traceback(tmp_path):
 
 
 def test_closed_pipe_ends_quietly(tmp_path):
-    proc = _fxtgen("check", str(EXAMPLES / "robot_link.yaml"), "--no-margin",
-                   stdout=subprocess.PIPE, cwd=tmp_path)
+    proc = _fxtgen(
+        "check",
+        str(EXAMPLES / "robot_link.yaml"),
+        "--no-margin",
+        stdout=subprocess.PIPE,
+        cwd=tmp_path,
+    )
     proc.stdout.close()  # the reader is gone before the first line is written (`| head -0`)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 141, err

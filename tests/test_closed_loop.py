@@ -40,8 +40,13 @@ def setup(name: str, nominal: bool, adaptation: bool = True, smooth_start: bool 
 
 
 @cache
-def run(name: str, nominal: bool, adaptation: bool = True, t_final: float = 20.0,
-        smooth_start: bool = True):
+def run(
+    name: str,
+    nominal: bool,
+    adaptation: bool = True,
+    t_final: float = 20.0,
+    smooth_start: bool = True,
+):
     an, law, binding = setup(name, nominal, adaptation, smooth_start)
     return simulate(law, t_final=t_final, controller=binding.Controller(), bounds=an.bounds)
 
@@ -65,8 +70,9 @@ def test_nominal_tracking_constraints_and_settling(name):
     assert ts < 1.5
 
 
-@pytest.mark.parametrize("name, goal", [("paper_example_a", 1e-2), ("robot_link", 1e-3),
-                                        ("nonaffine_benchmark", 1e-2)])
+@pytest.mark.parametrize(
+    "name, goal", [("paper_example_a", 1e-2), ("robot_link", 1e-3), ("nonaffine_benchmark", 1e-2)]
+)
 def test_model_error_nn_on_beats_off(name, goal):
     on = run(name, nominal=False)
     off = run(name, nominal=False, adaptation=False)
@@ -118,8 +124,12 @@ def test_constraint_violation_stops_with_message():
     and comes back inside."""
     an, law, binding = setup("robot_link", nominal=True)
     # transition: 0: z_2(0) = -y_d'(0) = -0.1 (the smooth start would match it: z_2(0) = 0)
-    tight = replace(an.chain, steps=(an.chain.steps[0], replace(an.chain.steps[1], kb=0.0999)),
-                    transition=0.0, transition_offset=())
+    tight = replace(
+        an.chain,
+        steps=(an.chain.steps[0], replace(an.chain.steps[1], kb=0.0999)),
+        transition=0.0,
+        transition_offset=(),
+    )
     hold = derive(replace(tight, fallback=None))
     traj = simulate(hold, t_final=1.0, controller=build_temporary(hold).Controller())
     assert traj.message is not None and "t = 0.0000 s" in traj.message

@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fxtgen.cli.main import prepare
 from fxtgen.codegen.build import Codegen, write_atomically
+from fxtgen.pipeline import prepare
 
 ROOT = Path(__file__).resolve().parent.parent
 EXAMPLES = ("paper_example_a", "robot_link", "nonaffine_benchmark", "robot_link_blf")
@@ -89,7 +89,8 @@ def test_header_usable_from_strict_c99_program(precision, compiler, tmp_path):
     d = write_files(rendered(ex, precision), tmp_path / ex)
     real = "double" if precision == "double" else "float"
     nan = "NAN" if precision == "double" else "(float)NAN"
-    (d / "main.c").write_text(textwrap.dedent(f"""\
+    (d / "main.c").write_text(
+        textwrap.dedent(f"""\
         #include <math.h>
         #include <stdio.h>
         #include "{ex}.h"
@@ -110,11 +111,21 @@ def test_header_usable_from_strict_c99_program(precision, compiler, tmp_path):
             printf("%d %d %d\\n", bad, code, st.status);
             return 0;
         }}
-        """))
+        """)
+    )
     exe = tmp_path / "main"
     flags = STRICT + (FLOAT_EXTRA if precision == "float" else [])
-    cmd = [compiler, *flags, "-I", str(d), str(d / "main.c"), str(d / f"{ex}.c"), "-o", str(exe),
-           "-lm"]
+    cmd = [
+        compiler,
+        *flags,
+        "-I",
+        str(d),
+        str(d / "main.c"),
+        str(d / f"{ex}.c"),
+        "-o",
+        str(exe),
+        "-lm",
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     assert proc.returncode == 0, f"{' '.join(cmd)} failed:\n{proc.stderr}"
     run = subprocess.run([str(exe)], capture_output=True, text=True, check=True)
@@ -178,8 +189,9 @@ def mutable_data(code: str) -> list[str]:
         if d.endswith("{...}") or d.startswith("typedef"):
             continue
         words = re.findall(r"[A-Za-z_]\w*", d.split("=")[0])
-        is_function_prototype = "=" not in d and re.search(r"\w\s*\([^()]*(\([^()]*\))*[^()]*\)$",
-                                                             d)
+        is_function_prototype = "=" not in d and re.search(
+            r"\w\s*\([^()]*(\([^()]*\))*[^()]*\)$", d
+        )
         if is_function_prototype:
             continue
         if "const" not in words:
@@ -244,11 +256,13 @@ def test_c_structure(example, precision):
         body = strip_comments_and_strings(c)
         # no double literal (digits without an f suffix) and no double math call
         lits = re.findall(r"(?<![\w.])(\d+\.\d*(?:e[-+]?\d+)?|\d+e[-+]?\d+)(f?)(?![\w.])", body)
-        assert lits and all(suffix == "f" for _, suffix in lits), \
-            [v for v, s in lits if s != "f"][:5]
+        assert lits and all(suffix == "f" for _, suffix in lits), [v for v, s in lits if s != "f"][
+            :5
+        ]
         assert not re.search(r"\bdouble\b", body)
-        calls = set(re.findall(r"\b(sin|cos|tan|exp|log|sqrt|fabs|pow|tanh|atan2|fmin|fmax)\s*\(",
-                               body))
+        calls = set(
+            re.findall(r"\b(sin|cos|tan|exp|log|sqrt|fabs|pow|tanh|atan2|fmin|fmax)\s*\(", body)
+        )
         assert calls == set(), calls
 
 
@@ -286,7 +300,7 @@ def test_render_is_deterministic_across_processes():
     """Another interpreter with another hash seed renders the same bytes."""
     script = textwrap.dedent("""\
         import hashlib, json, sys
-        from fxtgen.cli.main import prepare
+        from fxtgen.pipeline import prepare
         from fxtgen.codegen.build import Codegen
         out = {}
         for ex in sys.argv[2:]:
@@ -297,12 +311,21 @@ def test_render_is_deterministic_across_processes():
         print(json.dumps(out, sort_keys=True))
         """)
     env = {**os.environ, "PYTHONHASHSEED": "12345"}
-    proc = subprocess.run([sys.executable, "-c", script, str(ROOT / "examples"), *EXAMPLES],
-                          capture_output=True, text=True, env=env, cwd=ROOT)
+    proc = subprocess.run(
+        [sys.executable, "-c", script, str(ROOT / "examples"), *EXAMPLES],
+        capture_output=True,
+        text=True,
+        env=env,
+        cwd=ROOT,
+    )
     assert proc.returncode == 0, proc.stderr
     theirs = json.loads(proc.stdout)
-    ours = {f"{ex}/{p}/{name}": hashlib.sha256(text.encode()).hexdigest()
-            for ex in EXAMPLES for p in PRECISIONS for name, text in rendered(ex, p).items()}
+    ours = {
+        f"{ex}/{p}/{name}": hashlib.sha256(text.encode()).hexdigest()
+        for ex in EXAMPLES
+        for p in PRECISIONS
+        for name, text in rendered(ex, p).items()
+    }
     assert theirs == ours
 
 
@@ -314,8 +337,7 @@ def test_render_is_deterministic_across_processes():
 def _rows(example: str, precision: str) -> list[dict]:
     from fxtgen.evaluate.verify import format_table, verify
 
-    rows = verify(law_of(example), f"{example}.yaml", precision=precision, points=200,
-                  t_final=2.0)
+    rows = verify(law_of(example), f"{example}.yaml", precision=precision, points=200, t_final=2.0)
     print(f"\n{example} ({precision}):\n{format_table(rows)}")
     return rows
 
@@ -339,8 +361,11 @@ def test_verify_float_errors_bounded(example):
     point = next(r for c, r in by.items() if c.startswith("pointwise"))
     du = next(r for c, r in by.items() if "du" in c)
     dy = next(r for c, r in by.items() if "dy" in c)
-    observed = {"pointwise": float(point["max_error"]), "du": float(du["max_error"]),
-                "dy": float(dy["max_error"])}
+    observed = {
+        "pointwise": float(point["max_error"]),
+        "du": float(du["max_error"]),
+        "dy": float(dy["max_error"]),
+    }
     print(f"float {example}: observed max errors {observed} (bounds {FLOAT_BOUNDS})")
     for key, bound in FLOAT_BOUNDS.items():
         assert math.isfinite(observed[key]) and observed[key] < bound, (key, observed, by)
@@ -433,8 +458,9 @@ def test_binding_standalone_without_fxtgen(example, built, tmp_path):
                                          and sys.modules[k] is not None)}}))
         """)
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-    proc = subprocess.run([sys.executable, "-I", "-c", script], capture_output=True, text=True,
-                          cwd=tmp_path, env=env)
+    proc = subprocess.run(
+        [sys.executable, "-I", "-c", script], capture_output=True, text=True, cwd=tmp_path, env=env
+    )
     assert proc.returncode == 0, proc.stderr
     res = json.loads(proc.stdout)
     assert res["mods"] == []
@@ -533,7 +559,7 @@ def test_fallback_brings_the_loop_back(bindings):
     ch = law_of("robot_link").chain
     c = bindings["robot_link"].Controller()
     c.step(0.0, np.array([_reference_y("robot_link", 0.0), 0.0]))  # smooth start captured on
-    rk4 = plant_rk4(ch, ch.sample_time)                            # y_d, then the plant is off
+    rk4 = plant_rk4(ch, ch.sample_time)  # y_d, then the plant is off
     x = np.array([0.2, 0.0])
     codes = []
     for k in range(3000):
@@ -638,8 +664,9 @@ def test_make_builds_and_binding_loads_it(example, tmp_path):
     assert not list(d.glob("*.o")) and not list(d.glob("lib*"))
 
 
-@pytest.mark.parametrize("x0, t0", [((1.8, 0.0, 0.0), 0.0), ((-0.6, 0.5, 0.0), 0.25),
-                                    ((0.4, -0.8, 2.5), 1.1)])
+@pytest.mark.parametrize(
+    "x0, t0", [((1.8, 0.0, 0.0), 0.0), ((-0.6, 0.5, 0.0), 0.25), ((0.4, -0.8, 2.5), 1.1)]
+)
 def test_smooth_start_captured_from_the_measurement(bindings, x0, t0):
     """One build, started from x(0) other than the spec's (1.8 is beyond kb_1 = 1.5 from y_d),
     late (t0 = 0.25, 1.1) and off rest: the first step captures (t0, c_0, c_1, c_2), the Taylor
@@ -655,7 +682,7 @@ def test_smooth_start_captured_from_the_measurement(bindings, x0, t0):
     rk4 = plant_rk4(ch, ch.sample_time)
     x, worst = np.array(x0), 0.0
     x1, x2 = x0[0], x0[1]
-    f1 = x2 * math.sin(x1) + (3 + x1 ** 2) * (x2 + x2 ** 3)    # the spec's f_1 (s1 = 1)
+    f1 = x2 * math.sin(x1) + (3 + x1**2) * (x2 + x2**3)  # the spec's f_1 (s1 = 1)
     for k in range(400):
         t = k * ch.sample_time + t0
         u, ur = c.step(t, x), r.step(t, x)
@@ -663,15 +690,16 @@ def test_smooth_start_captured_from_the_measurement(bindings, x0, t0):
         worst = max(worst, abs(u - ur) / max(1.0, abs(ur)))
         if k == 0:
             np.testing.assert_allclose(c.start, r.start, rtol=1e-14, atol=1e-14)
-            np.testing.assert_allclose(c.start[:3], [t0, x1 - math.sin(t0), f1 - math.cos(t0)],
-                                       rtol=1e-14, atol=1e-14)
+            np.testing.assert_allclose(
+                c.start[:3], [t0, x1 - math.sin(t0), f1 - math.cos(t0)], rtol=1e-14, atol=1e-14
+            )
             assert np.max(np.abs(c.z / law_of("paper_example_a").kb)) <= 1e-12
         x = np.asarray(rk4(t, x, u), float).ravel()
     assert worst <= 1e-8
     first = c.start
     c.step(t0 + 0.5, x)
-    np.testing.assert_array_equal(c.start, first)   # held after the first step
-    c.reset()                                   # init: the next step captures again
+    np.testing.assert_array_equal(c.start, first)  # held after the first step
+    c.reset()  # init: the next step captures again
     assert c.start is None
     c.step(3.0, np.array([0.2, 0.0, 0.0]))
     assert c.start[0] == 3.0 and c.start[1] == pytest.approx(0.2 - math.sin(3.0), abs=1e-15)
@@ -690,4 +718,4 @@ def test_transition_0_compiles_no_smooth_start():
     assert "start = property" not in files["robot_link.py"]
     smooth = rendered("robot_link", "double")
     assert "start_offset(s, &s[S_START + 1]);" in smooth["robot_link.c"]
-    assert "start[4]" in smooth["robot_link.h"]     # (t0, c_0, c_1, r): value and slope matched
+    assert "start[4]" in smooth["robot_link.h"]  # (t0, c_0, c_1, r): value and slope matched

@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 import fxtgen
-from fxtgen.cli.main import main
+from fxtgen.cli import main
 
 ROOT = Path(__file__).resolve().parent.parent
 ROBOT = ROOT / "examples" / "robot_link.yaml"
@@ -50,12 +50,28 @@ def _link_cpp(d: Path, header: str, work: Path) -> subprocess.CompletedProcess:
     work.mkdir()
     (work / "robot_link.h").write_text(header)
     shutil.copy(d / "robot_link.c", work)
-    subprocess.run(["gcc", "-std=c99", "-O2", "-c", "robot_link.c", "-o", "robot_link.o"],
-                   cwd=work, check=True)
+    subprocess.run(
+        ["gcc", "-std=c99", "-O2", "-c", "robot_link.c", "-o", "robot_link.o"], cwd=work, check=True
+    )
     (work / "main.cpp").write_text(CPP)
-    return subprocess.run(["g++", "-std=c++11", "-Wall", "-Wextra", "-Wpedantic", "-Werror",
-                           "main.cpp", "robot_link.o", "-lm", "-o", "main"], cwd=work,
-                          capture_output=True, text=True)
+    return subprocess.run(
+        [
+            "g++",
+            "-std=c++11",
+            "-Wall",
+            "-Wextra",
+            "-Wpedantic",
+            "-Werror",
+            "main.cpp",
+            "robot_link.o",
+            "-lm",
+            "-o",
+            "main",
+        ],
+        cwd=work,
+        capture_output=True,
+        text=True,
+    )
 
 
 def test_cpp_links_and_agrees_with_the_binding(build, tmp_path):
@@ -83,27 +99,35 @@ def test_header_contract(build, tmp_path, monkeypatch):
     m = re.search(r"Stack: (\d+) bytes for the deepest call chain of robot_link_step", h)
     assert m and 64 <= int(m.group(1)) < 65536, h
     # the build's own measurement: the same analysis on a fresh -fstack-usage compile
-    from fxtgen.targets.pil import static_stack
+    from fxtgen.codegen.stack import static_stack
 
     work = tmp_path / "su"
     work.mkdir()
     for f in ("robot_link.c", "robot_link.h"):
         shutil.copy(build / f, work)
-    subprocess.run(["cc", "-std=c99", "-O2", "-fstack-usage", "-fcallgraph-info=su", "-c",
-                    "robot_link.c"], cwd=work, check=True)
-    assert static_stack(work / "robot_link.su", work / "robot_link.ci",
-                        "robot_link_step")["bytes"] == int(m.group(1))
+    subprocess.run(
+        ["cc", "-std=c99", "-O2", "-fstack-usage", "-fcallgraph-info=su", "-c", "robot_link.c"],
+        cwd=work,
+        check=True,
+    )
+    assert static_stack(work / "robot_link.su", work / "robot_link.ci", "robot_link_step")[
+        "bytes"
+    ] == int(m.group(1))
     # a compiler without GCC's stack options: the build goes on and the header says so
     if shutil.which("clang"):
         monkeypatch.setenv("CC", "clang")
         assert main(["build", str(ROBOT), "-o", str(tmp_path / "clang")]) == 0
         monkeypatch.delenv("CC")
-        assert "Stack: not measured: clang " in (
-            tmp_path / "clang" / "robot_link" / "robot_link.h").read_text()
+        assert (
+            "Stack: not measured: clang "
+            in (tmp_path / "clang" / "robot_link" / "robot_link.h").read_text()
+        )
     # --no-compile builds do not measure and say so
     assert main(["build", str(ROBOT), "-o", str(tmp_path / "nc"), "--no-compile"]) == 0
-    assert "Stack: not measured (built with --no-compile)" in (
-        tmp_path / "nc" / "robot_link" / "robot_link.h").read_text()
+    assert (
+        "Stack: not measured (built with --no-compile)"
+        in (tmp_path / "nc" / "robot_link" / "robot_link.h").read_text()
+    )
 
 
 MAIN_C = r"""
@@ -140,14 +164,17 @@ def test_cmake_install_and_find_package(build, tmp_path):
     c = fxtgen.load(build).Controller()
     for k in range(3):
         expect = c.step(k * 0.001, [0.01, -0.02])
-    for how, line in (("find_package", "find_package(robot_link REQUIRED)"),
-                      ("add_subdirectory", f'add_subdirectory("{build}" robot_link)')):
+    for how, line in (
+        ("find_package", "find_package(robot_link REQUIRED)"),
+        ("add_subdirectory", f'add_subdirectory("{build}" robot_link)'),
+    ):
         app = tmp_path / how
         app.mkdir()
         (app / "main.c").write_text(MAIN_C)
         (app / "CMakeLists.txt").write_text(
             "cmake_minimum_required(VERSION 3.13)\nproject(app C)\n" + line + "\n"
-            "add_executable(app main.c)\ntarget_link_libraries(app PRIVATE fxtgen::robot_link)\n")
+            "add_executable(app main.c)\ntarget_link_libraries(app PRIVATE fxtgen::robot_link)\n"
+        )
         _cmake("-S", ".", "-B", "b", f"-DCMAKE_PREFIX_PATH={prefix}", cwd=app)
         _cmake("--build", "b", cwd=app)
         run = subprocess.run([str(app / "b" / "app")], capture_output=True, text=True)
@@ -155,5 +182,7 @@ def test_cmake_install_and_find_package(build, tmp_path):
         assert int(status) == 0 and float(u) == expect, (how, run.stdout)
     # a firmware project that add_subdirectory()s the build installs nothing of it by default
     sub = (tmp_path / "add_subdirectory" / "b" / "robot_link" / "cmake_install.cmake").read_text()
-    assert "librobot_link.a" not in sub and "librobot_link.a" in (tmp_path / "b" /
-                                                                  "cmake_install.cmake").read_text()
+    assert (
+        "librobot_link.a" not in sub
+        and "librobot_link.a" in (tmp_path / "b" / "cmake_install.cmake").read_text()
+    )

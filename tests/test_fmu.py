@@ -31,9 +31,10 @@ from fmpy.logging import addLoggerProxy
 from fmpy.validation import validate_fmu
 from specs import analyze_text, spec_text, write_spec
 
-from fxtgen.codegen.loader import build_temporary
-from fxtgen.cli.main import main, prepare
+from fxtgen.cli import main
 from fxtgen.codegen.build import Codegen
+from fxtgen.codegen.loader import build_temporary
+from fxtgen.pipeline import prepare
 from fxtgen.sim.closed_loop import plant_rk4, simulate
 from fxtgen.targets.fmu import export
 
@@ -84,8 +85,12 @@ class Slave:
         self.callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(fmpy.calloc)
         self.callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(fmpy.free)
         addLoggerProxy(ctypes.byref(self.callbacks))
-        self.fmu = FMU2Slave(guid=self.md.guid, unzipDirectory=self.unzipped,
-                             modelIdentifier=ident, instanceName=ident)
+        self.fmu = FMU2Slave(
+            guid=self.md.guid,
+            unzipDirectory=self.unzipped,
+            modelIdentifier=ident,
+            instanceName=ident,
+        )
         self.fmu.instantiate(callbacks=self.callbacks)
         self.start()
 
@@ -118,8 +123,10 @@ def drive(slave: Slave, chain, xs, t0: float = 0.0, k0: int = 0, yds=None) -> np
     for k, x in enumerate(xs):
         slave.set(chain.plant_states, x)
         if yds is not None:
-            slave.set([v.name for v in slave.md.modelVariables
-                       if v.causality == "input"][chain.n:], yds[k])
+            slave.set(
+                [v.name for v in slave.md.modelVariables if v.causality == "input"][chain.n :],
+                yds[k],
+            )
         rows.append([*slave.get(*controller_outputs(chain)), slave.status()])
         slave.fmu.doStep(t0 + (k0 + k) * h, h)
     return np.array(rows)
@@ -142,7 +149,9 @@ def test_model_descriptions_valid(example_fmus, capsys):
     by = {v.name: v for v in md.modelVariables}
     assert [v.name for v in md.modelVariables if v.causality == "input"] == ["x1", "x2", "x3"]
     assert [v.name for v in md.modelVariables if v.causality == "output"] == [
-        *controller_outputs(ch), "status"]
+        *controller_outputs(ch),
+        "status",
+    ]
     assert not [v for v in md.modelVariables if v.causality == "parameter"]
     assert by["status"].type == "Integer"
     for m in (md, read_model_description(str(plant))):  # no aliases: one reference each
@@ -154,8 +163,7 @@ def test_model_descriptions_valid(example_fmus, capsys):
     feed = {o.variable.name: {d.name for d in o.dependencies} for o in md.outputs}
     assert feed["u"] == {"x1", "x2", "x3"} and feed["theta_1"] == set()
     pmd = read_model_description(str(plant))
-    assert [v.name for v in pmd.modelVariables] == ["u", "x1", "x2", "x3",
-                                                    "x1_0", "x2_0", "x3_0"]
+    assert [v.name for v in pmd.modelVariables] == ["u", "x1", "x2", "x3", "x1_0", "x2_0", "x3_0"]
     assert pmd.coSimulation.canHandleVariableCommunicationStepSize
     assert all(not o.dependencies for o in pmd.outputs)  # no direct feedthrough of u
 
@@ -175,8 +183,9 @@ def test_contents_deterministic_and_sources_are_the_build(example_fmus, tmp_path
     with zipfile.ZipFile(ctrl) as z:
         for n in ("paper_example_a.c", "paper_example_a.h"):
             assert z.read(f"sources/{n}").decode() == built[n]
-        assert f"binaries/{fmpy.platform}/paper_example_a{fmpy.sharedLibraryExtension}" in \
-            z.namelist()
+        assert (
+            f"binaries/{fmpy.platform}/paper_example_a{fmpy.sharedLibraryExtension}" in z.namelist()
+        )
 
 
 @pytest.mark.parametrize("compiler", ["gcc", "clang"])
@@ -192,14 +201,39 @@ def test_rebuild_from_sources_strict(example_fmus, compiler, tmp_path):
             z.extractall(out)
         sources = sorted(str(p) for p in (out / "sources").glob("*.c"))
         lib = out / "rebuilt.so"
-        includes = {line for p in (out / "sources").iterdir()
-                    for line in p.read_text().splitlines() if line.startswith("#include")}
-        assert includes <= {"#include <math.h>", '#include "fmi2Functions.h"',
-                            '#include "paper_example_a.h"'}, includes
-        cmd = [compiler, "-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror", "-Wshadow",
-               "-Wconversion", "-Wcast-qual", "-Wmissing-prototypes", "-O2", "-fPIC", "-shared",
-               "-fvisibility=hidden", f"-I{include}",
-               f"-I{out / 'sources'}", "-o", str(lib), *sources, "-lm"]
+        includes = {
+            line
+            for p in (out / "sources").iterdir()
+            for line in p.read_text().splitlines()
+            if line.startswith("#include")
+        }
+        assert includes <= {
+            "#include <math.h>",
+            '#include "fmi2Functions.h"',
+            '#include "paper_example_a.h"',
+        }, includes
+        cmd = [
+            compiler,
+            "-std=c99",
+            "-Wall",
+            "-Wextra",
+            "-Wpedantic",
+            "-Werror",
+            "-Wshadow",
+            "-Wconversion",
+            "-Wcast-qual",
+            "-Wmissing-prototypes",
+            "-O2",
+            "-fPIC",
+            "-shared",
+            "-fvisibility=hidden",
+            f"-I{include}",
+            f"-I{out / 'sources'}",
+            "-o",
+            str(lib),
+            *sources,
+            "-lm",
+        ]
         proc = subprocess.run(cmd, capture_output=True, text=True)
         assert proc.returncode == 0, proc.stderr
         so = ctypes.CDLL(str(lib))
@@ -218,9 +252,9 @@ def test_controller_fmu_equals_binding(example_fmus, recorded):
     rows = drive(Slave(example_fmus[0]), ch, recorded.x)
     N = ch.N
     assert np.max(np.abs(rows[:, 0] - recorded.u)) <= 1e-12
-    assert np.max(np.abs(rows[:, 1:1 + N] - recorded.z)) <= 1e-12
-    assert np.max(np.abs(rows[:, 1 + N:1 + 2 * N] - recorded.zeta)) <= 1e-12
-    assert np.max(np.abs(rows[:, 1 + 2 * N:1 + 3 * N] - recorded.theta)) <= 1e-12
+    assert np.max(np.abs(rows[:, 1 : 1 + N] - recorded.z)) <= 1e-12
+    assert np.max(np.abs(rows[:, 1 + N : 1 + 2 * N] - recorded.zeta)) <= 1e-12
+    assert np.max(np.abs(rows[:, 1 + 2 * N : 1 + 3 * N] - recorded.theta)) <= 1e-12
     assert np.all(rows[:, -1] == 0)
     assert np.ptp(recorded.theta[:, 0]) > 1e-6  # the adaptation does move theta
 
@@ -245,8 +279,7 @@ def cosimulate(ctrl: Slave, plant: Slave, chain, steps: int) -> tuple[np.ndarray
 
 def test_cosimulation_reproduces_simulate(example_fmus, recorded):
     ch = law_of(EXAMPLE).chain
-    us, xs = cosimulate(Slave(example_fmus[0]), Slave(example_fmus[1]), ch,
-                        len(recorded.t) - 1)
+    us, xs = cosimulate(Slave(example_fmus[0]), Slave(example_fmus[1]), ch, len(recorded.t) - 1)
     assert np.max(np.abs(us - recorded.u)) <= 1e-9
     assert np.max(np.abs(xs - recorded.x)) <= 1e-9
     assert np.max(np.abs(recorded.x[-1] - recorded.x[0])) > 0.05  # the plant did move
@@ -283,7 +316,13 @@ def test_reference_input_extended_matches_binding(tmp_path):
     assert validate_fmu(str(path)) == []
     md = read_model_description(str(path))
     assert [v.name for v in md.modelVariables if v.causality == "input"] == [
-        "x1", "x2", "y_d", "y_d_der1", "y_d_der2", "y_d_der3"]
+        "x1",
+        "x2",
+        "y_d",
+        "y_d_der1",
+        "y_d_der2",
+        "y_d_der3",
+    ]
     assert ch.extended and analyze_text(text).chain.N == 3
     t = np.arange(200) * ch.sample_time
     yds = np.stack([0.3 * np.sin(t), 0.3 * np.cos(t), -0.3 * np.sin(t), -0.3 * np.cos(t)], 1)
@@ -293,8 +332,7 @@ def test_reference_input_extended_matches_binding(tmp_path):
     ref = []
     for k in range(len(t)):
         theta = np.array(ctrl.theta)
-        ref.append([ctrl.step(t[k], xs[k], yd=yds[k]), *ctrl.z, *ctrl.zeta, *theta,
-                    ctrl.status])
+        ref.append([ctrl.step(t[k], xs[k], yd=yds[k]), *ctrl.z, *ctrl.zeta, *theta, ctrl.status])
     assert np.max(np.abs(rows - np.array(ref))) <= 1e-12
     assert np.all(rows[:, -1] == 0)
 
@@ -333,7 +371,7 @@ def test_faults_nan_and_constraint_as_the_binding(example_fmus, recorded):
     assert rows[k_nan, -1] == 1 and rows[k_out, -1] == 2
     assert np.all(np.delete(rows[:, -1], [k_nan, k_out]) == 0)
     assert rows[k_nan, 0] == rows[k_nan - 1, 0] == recorded.u[k_nan - 1]
-    theta = rows[:, 1 + 2 * N:1 + 3 * N]
+    theta = rows[:, 1 + 2 * N : 1 + 3 * N]
     assert np.array_equal(theta[k_nan + 1], theta[k_nan])  # no state advanced
     assert np.array_equal(theta[k_out + 1], theta[k_out])  # theta held on the fallback
     assert np.isfinite(rows[k_out, 0]) and rows[k_out, 0] != rows[k_out - 1, 0]
@@ -396,8 +434,9 @@ def test_cli_fmu_and_build_fmu(tmp_path, capsys):
     assert (out / "one_plant.fmu").read_text() == "not ours"
     assert (out / "one.fmu").read_bytes() == before
     assert sorted(p.name for p in out.iterdir()) == ["one.fmu", "one_plant.fmu"]  # no temp
-    clash = write_spec(tmp_path, spec_text("scalar1", name="clash").replace("x1", "theta_1"),
-                       "clash.yaml")
+    clash = write_spec(
+        tmp_path, spec_text("scalar1", name="clash").replace("x1", "theta_1"), "clash.yaml"
+    )
     assert main(["fmu", str(clash), "-o", str(out)]) == 1
     assert "two variables named 'theta_1'" in capsys.readouterr().err
     assert main(["build", str(spec), "-o", str(tmp_path / "gen"), "--fmu", "--no-compile"]) == 0
@@ -467,8 +506,12 @@ print("clean")
 def test_sanitized_run(example_fmus, tmp_path):
     """Both FMUs rebuilt with AddressSanitizer and UBSan (aborting on the first report) and run
     through faults, refused steps, FMU state round trips, reset and free, under FMPy."""
-    libs = [subprocess.run(["gcc", f"-print-file-name={n}"], capture_output=True,
-                           text=True).stdout.strip() for n in ("libasan.so", "libubsan.so")]
+    libs = [
+        subprocess.run(
+            ["gcc", f"-print-file-name={n}"], capture_output=True, text=True
+        ).stdout.strip()
+        for n in ("libasan.so", "libubsan.so")
+    ]
     if shutil.which("gcc") is None or not all(Path(p).is_absolute() for p in libs):
         pytest.skip("gcc with libasan and libubsan needed")
     include = Path(fmpy.__file__).parent / "c-code"
@@ -478,18 +521,41 @@ def test_sanitized_run(example_fmus, tmp_path):
         with zipfile.ZipFile(path) as z:
             z.extractall(out)
         (lib,) = (out / "binaries").glob("*/*")
-        cmd = ["gcc", "-std=c99", "-g", "-O1", "-fPIC", "-shared", "-fvisibility=hidden",
-               "-fsanitize=address,undefined", "-fno-sanitize-recover=undefined",
-               "-fno-omit-frame-pointer", f"-I{include}", f"-I{out / 'sources'}", "-o",
-               str(lib), *sorted(str(p) for p in (out / "sources").glob("*.c")), "-lm"]
+        cmd = [
+            "gcc",
+            "-std=c99",
+            "-g",
+            "-O1",
+            "-fPIC",
+            "-shared",
+            "-fvisibility=hidden",
+            "-fsanitize=address,undefined",
+            "-fno-sanitize-recover=undefined",
+            "-fno-omit-frame-pointer",
+            f"-I{include}",
+            f"-I{out / 'sources'}",
+            "-o",
+            str(lib),
+            *sorted(str(p) for p in (out / "sources").glob("*.c")),
+            "-lm",
+        ]
         subprocess.run(cmd, check=True, capture_output=True)
         dirs.append(str(out))
     # PYTHONMALLOC=malloc: FMPy's buffers (the serialized state) from malloc, seen by ASan
-    env = {**os.environ, "LD_PRELOAD": ":".join(libs), "ASAN_OPTIONS": "detect_leaks=0",
-           "PYTHONMALLOC": "malloc",
-           "UBSAN_OPTIONS": "halt_on_error=1:print_stacktrace=1"}
+    env = {
+        **os.environ,
+        "LD_PRELOAD": ":".join(libs),
+        "ASAN_OPTIONS": "detect_leaks=0",
+        "PYTHONMALLOC": "malloc",
+        "UBSAN_OPTIONS": "halt_on_error=1:print_stacktrace=1",
+    }
     h = law_of(EXAMPLE).chain.sample_time
-    proc = subprocess.run([sys.executable, "-c", SANITIZED_RUN, *dirs, repr(h)],
-                          capture_output=True, text=True, env=env, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-c", SANITIZED_RUN, *dirs, repr(h)],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
     assert proc.returncode == 0 and proc.stdout.strip().endswith("clean"), proc.stderr[-3000:]
     assert "AddressSanitizer" not in proc.stderr and "runtime error" not in proc.stderr

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from fxtgen.cli.main import main
+from fxtgen.cli import main
 
 ROOT = Path(__file__).resolve().parent.parent
 GOLDEN = ROOT / "generated"
@@ -24,8 +24,11 @@ def ignored(name: str) -> bool:
 
 
 def tree(directory: Path) -> dict[str, bytes]:
-    return {p.relative_to(directory).as_posix(): p.read_bytes()
-            for p in sorted(directory.rglob("*")) if p.is_file() and not ignored(p.name)}
+    return {
+        p.relative_to(directory).as_posix(): p.read_bytes()
+        for p in sorted(directory.rglob("*"))
+        if p.is_file() and not ignored(p.name)
+    }
 
 
 def test_ignore_patterns():
@@ -36,8 +39,9 @@ def test_ignore_patterns():
 
 @pytest.mark.parametrize("example", EXAMPLES)
 def test_golden(example, tmp_path, request, capsys):
-    rc = main(["build", str(ROOT / "examples" / f"{example}.yaml"), "-o", str(tmp_path),
-               "--no-compile"])
+    rc = main(
+        ["build", str(ROOT / "examples" / f"{example}.yaml"), "-o", str(tmp_path), "--no-compile"]
+    )
     assert rc == 0, capsys.readouterr().err
     fresh = tree(tmp_path / example)
     assert f"{example}.c" in fresh and "manifest.json" in fresh
@@ -63,8 +67,9 @@ def test_golden(example, tmp_path, request, capsys):
             pairs = enumerate(zip(a, b, strict=False))
             first = next((i for i, (x, y) in pairs if x != y), min(len(a), len(b)))
             differ.append(f"{name}: first difference at line {first + 1}")
-    assert not differ, f"{example}: generated output differs from {golden_dir}: " \
-                       f"{'; '.join(differ)}; {hint}"
+    assert not differ, (
+        f"{example}: generated output differs from {golden_dir}: {'; '.join(differ)}; {hint}"
+    )
 
 
 def test_golden_gitignore():

@@ -56,14 +56,14 @@ CASES = {
     "asin-acos-atan": ca.asin(a) + ca.acos(a * b) * ca.atan(b - 2),
     "asinh-acosh-atanh": ca.asinh(b - 1) + ca.acosh(1 + b) * ca.atanh(a),
     "atan2": ca.atan2(a, b - 1.2) + ca.atan2(-b, a),
-    "pow-integer": a ** 3 + b ** 5 - 2 * a ** 2,
-    "pow-negative": a ** -2 + (b + a) ** -3,
-    "pow-fractional": a ** 0.5 + b ** 1.7 + a ** -0.3 + b ** -2.5,
-    "pow-variable": a ** b + b ** (a * a),
+    "pow-integer": a**3 + b**5 - 2 * a**2,
+    "pow-negative": a**-2 + (b + a) ** -3,
+    "pow-fractional": a**0.5 + b**1.7 + a**-0.3 + b**-2.5,
+    "pow-variable": a**b + b ** (a * a),
     "division": (a + 1) / (b * b - a) + 1 / a,
     "abs": ca.fabs(a - 1) * b + ca.fabs(b) * ca.sin(a),
     "min-max": ca.fmin(a, 0.35) * b + ca.fmax(b, 1.25) + ca.fmin(a, b),
-    "sign": ca.sign(a - 0.35) * b ** 2 + ca.sign(b) * a,
+    "sign": ca.sign(a - 0.35) * b**2 + ca.sign(b) * a,
     "if_else": ca.if_else(a < 0.35, ca.sin(b), ca.exp(a)) + ca.if_else(b > a, a * b, b),
     "erf-sq-twice": ca.erf(a) + ca.sin(b) ** 2 + 2 * a,
     "deep": ca.exp(ca.sin(ca.log(b) * ca.sqrt(a))) / (1 + ca.tanh(a * b) ** 2),
@@ -96,12 +96,42 @@ def test_kinks_chosen_away_and_both_branches_hit():
 
 def test_cases_cover_the_operations():
     seen = set().union(*(ops_of(ca.Function("f", [V], [e])) for e in CASES.values()))
-    needed = {ca.OP_SIN, ca.OP_COS, ca.OP_TAN, ca.OP_EXP, ca.OP_LOG, ca.OP_SQRT, ca.OP_SINH,
-              ca.OP_COSH, ca.OP_TANH, ca.OP_ASIN, ca.OP_ACOS, ca.OP_ATAN, ca.OP_ASINH,
-              ca.OP_ACOSH, ca.OP_ATANH, ca.OP_ATAN2, ca.OP_POW, ca.OP_CONSTPOW, ca.OP_DIV,
-              ca.OP_INV, ca.OP_SQ, ca.OP_TWICE, ca.OP_FABS, ca.OP_FMIN, ca.OP_FMAX,
-              ca.OP_SIGN, ca.OP_IF_ELSE_ZERO, ca.OP_LT, ca.OP_NOT, ca.OP_ERF, ca.OP_MUL,
-              ca.OP_ADD, ca.OP_SUB, ca.OP_NEG}
+    needed = {
+        ca.OP_SIN,
+        ca.OP_COS,
+        ca.OP_TAN,
+        ca.OP_EXP,
+        ca.OP_LOG,
+        ca.OP_SQRT,
+        ca.OP_SINH,
+        ca.OP_COSH,
+        ca.OP_TANH,
+        ca.OP_ASIN,
+        ca.OP_ACOS,
+        ca.OP_ATAN,
+        ca.OP_ASINH,
+        ca.OP_ACOSH,
+        ca.OP_ATANH,
+        ca.OP_ATAN2,
+        ca.OP_POW,
+        ca.OP_CONSTPOW,
+        ca.OP_DIV,
+        ca.OP_INV,
+        ca.OP_SQ,
+        ca.OP_TWICE,
+        ca.OP_FABS,
+        ca.OP_FMIN,
+        ca.OP_FMAX,
+        ca.OP_SIGN,
+        ca.OP_IF_ELSE_ZERO,
+        ca.OP_LT,
+        ca.OP_NOT,
+        ca.OP_ERF,
+        ca.OP_MUL,
+        ca.OP_ADD,
+        ca.OP_SUB,
+        ca.OP_NEG,
+    }
     assert needed <= seen, needed - seen
 
 
@@ -115,7 +145,7 @@ def test_constpow_and_pow_of_nonconstant_exponent():
     av, bv = inner_series()
     outs = J.interpret(f, [av, bv, J.constant(p)])
     a_sx, b_sx = inner_sx(T)
-    truths = [a_sx ** 1.7, a_sx ** p, a_sx ** b_sx]
+    truths = [a_sx**1.7, a_sx**p, a_sx**b_sx]
     for s, truth in zip([outs[0], outs[1], outs[2]], truths, strict=True):
         got = ca.Function("g", [T, p], [ca.vertcat(*[ca.SX(s[k]) for k in range(ORDER + 1)])])
         d, cols = truth, []
@@ -130,11 +160,11 @@ def test_constpow_and_pow_of_nonconstant_exponent():
 @pytest.mark.parametrize("n", [3, 5, -1, -3, 16, -16])
 def test_powc_integer_exponents_on_negative_base(n):
     ts = J.time(T)
-    base = -1.5 + 0.4 * J.sin(ts)                   # negative: the recurrence would need a_0 != 0
+    base = -1.5 + 0.4 * J.sin(ts)  # negative: the recurrence would need a_0 != 0
     s = J.powc(base, n)
     truth = nested_coefficients((-1.5 + 0.4 * ca.sin(T)) ** n)
     assert rel(series_coefficients(s)(0.7), truth(0.7)) <= TOL
-    s_sx = J.powc(base, ca.SX(float(n)))            # constant SX exponent takes the same route
+    s_sx = J.powc(base, ca.SX(float(n)))  # constant SX exponent takes the same route
     assert rel(series_coefficients(s_sx)(0.7), truth(0.7)) <= TOL
 
 
@@ -161,8 +191,9 @@ def test_flow_quadratic_closed_form():
     x = J.Flow(x0, "x")
     sq = ca.Function("sq", [V[0]], [V[0] ** 2])
     x.rhs = J.interpret(sq, [x])[0]
-    got = np.asarray(ca.Function("c", [x0], [ca.vertcat(*[ca.SX(x[k]) for k in range(9)])])
-                     (-0.8)).ravel()
+    got = np.asarray(
+        ca.Function("c", [x0], [ca.vertcat(*[ca.SX(x[k]) for k in range(9)])])(-0.8)
+    ).ravel()
     np.testing.assert_allclose(got, [(-0.8) ** (k + 1) for k in range(9)], rtol=1e-14, atol=0)
 
 
@@ -171,11 +202,15 @@ def test_flow_coupled_oscillator_and_time():
     x, y = J.Flow(ca.SX(1.0), "x"), J.Flow(ca.SX(0.0), "y")
     x.rhs, y.rhs = y, -x
     got = np.array([float(ca.evalf(ca.SX(x[k]))) for k in range(8)])
-    np.testing.assert_allclose(got, [math.cos(k * math.pi / 2) / math.factorial(k)
-                                     for k in range(8)], atol=1e-16)
+    np.testing.assert_allclose(
+        got, [math.cos(k * math.pi / 2) / math.factorial(k) for k in range(8)], atol=1e-16
+    )
     ts = J.time(T)
-    assert [float(ca.evalf(ca.substitute(ca.SX(ts[k]), T, 3.0))) for k in range(3)] \
-        == [3.0, 1.0, 0.0]
+    assert [float(ca.evalf(ca.substitute(ca.SX(ts[k]), T, 3.0))) for k in range(3)] == [
+        3.0,
+        1.0,
+        0.0,
+    ]
 
 
 def test_flow_without_rhs_raises():
@@ -191,8 +226,8 @@ def test_derivative_is_shifted_series():
     c = J.cos(ts)
     got = series_coefficients(d)(0.9)
     assert rel(got, series_coefficients(c)(0.9)) <= 1e-15
-    dd = J.derivative(J.derivative(J.exp(2.0 * ts)))      # 4 exp(2t)
-    want = [4 * math.exp(1.8) * 2 ** k / math.factorial(k) for k in range(ORDER + 1)]
+    dd = J.derivative(J.derivative(J.exp(2.0 * ts)))  # 4 exp(2t)
+    want = [4 * math.exp(1.8) * 2**k / math.factorial(k) for k in range(ORDER + 1)]
     assert rel(series_coefficients(dd)(0.9), want) <= TOL
 
 

@@ -16,9 +16,9 @@ from specs import analyze_text, spec_text
 
 from fxtgen.analysis.analyze import analyze
 from fxtgen.derive.law import derive
+from fxtgen.evaluate.verify import KEYS, admissible_points
 from fxtgen.reference import Reference
 from fxtgen.spec.load import load_spec
-from fxtgen.evaluate.verify import KEYS, admissible_points
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
 TOL = 1e-10
@@ -48,10 +48,24 @@ def law_of(plant="affine2", **opts):
 
 
 def evaluate_both(law, ref: Reference, pt: dict):
-    c = law.evaluate(pt["t"], pt["X"], pt["theta"], yd=pt["yd"], filt=pt["filt"],
-                     warm=pt["warm"], start=pt.get("start"))
-    r = ref.evaluate(pt["t"], pt["X"], pt["theta"], yd=pt["yd"], filt=pt["filt"],
-                     warm=pt["warm"], start=pt.get("start"))
+    c = law.evaluate(
+        pt["t"],
+        pt["X"],
+        pt["theta"],
+        yd=pt["yd"],
+        filt=pt["filt"],
+        warm=pt["warm"],
+        start=pt.get("start"),
+    )
+    r = ref.evaluate(
+        pt["t"],
+        pt["X"],
+        pt["theta"],
+        yd=pt["yd"],
+        filt=pt["filt"],
+        warm=pt["warm"],
+        start=pt.get("start"),
+    )
     return c, r
 
 
@@ -117,15 +131,14 @@ def max_difference(law_a, law_b, key: str, count: int = 30) -> float:
     """max |a - b| of output ``key`` over points admissible for ``law_a`` where both succeed."""
     diff, both = 0.0, 0
     for pt in admissible_points(law_a, count, seed=7):
-        ea = law_a.evaluate(pt["t"], pt["X"], pt["theta"], yd=pt["yd"], filt=pt["filt"],
-                            warm=pt["warm"])
+        ea = law_a.evaluate(
+            pt["t"], pt["X"], pt["theta"], yd=pt["yd"], filt=pt["filt"], warm=pt["warm"]
+        )
         q = _point_for(law_b, pt)
-        eb = law_b.evaluate(q["t"], q["X"], q["theta"], yd=q["yd"], filt=q["filt"],
-                            warm=q["warm"])
+        eb = law_b.evaluate(q["t"], q["X"], q["theta"], yd=q["yd"], filt=q["filt"], warm=q["warm"])
         if ea["status"] == 0 and eb["status"] == 0:
             both += 1
-            diff = max(diff, float(np.max(np.abs(np.atleast_1d(ea[key])
-                                                 - np.atleast_1d(eb[key])))))
+            diff = max(diff, float(np.max(np.abs(np.atleast_1d(ea[key]) - np.atleast_1d(eb[key])))))
     assert both >= count // 3, f"only {both} common admissible points"
     return diff
 
@@ -135,14 +148,15 @@ OPTIONS = {
     "coupling-paper": ("mixed3", {"coupling": "paper"}),
     "coupling-exact": ("mixed3", {"coupling": "exact"}),
     "comp-none": ("mixed3", {"compensation": "none"}),
-    "comp-filter": ("mixed3", {"compensation": "filter",
-                               "filter": {"omega": 20, "damping": 0.7}}),
+    "comp-filter": ("mixed3", {"compensation": "filter", "filter": {"omega": 20, "damping": 0.7}}),
     "comp-model": ("mixed3", {"compensation": "model"}),
     "robust-young": ("mixed3", {"robust": "young", "adaptation": {"a": 0.7}}),
     "robust-tanh": ("mixed3", {"robust": "tanh", "adaptation": {"eps": 0.3}}),
     "robust-sign-none": ("affine2", {"robust": "sign", "compensation": "none"}),
-    "robust-sign-filter": ("nonaffine2", {"robust": "sign", "compensation": "filter",
-                                          "input": "invert"}),
+    "robust-sign-filter": (
+        "nonaffine2",
+        {"robust": "sign", "compensation": "filter", "input": "invert"},
+    ),
     "robust-sign-N1-model": ("scalar1", {"robust": "sign", "compensation": "model"}),
     "nonsingular-none": ("mixed3", {"nonsingular": "none", "transition": 0}),
     "nonsingular-patched": ("mixed3", {"nonsingular": {"eps": 0.3}}),
@@ -151,14 +165,26 @@ OPTIONS = {
     "input-extend-affine": ("affine2", {"input": "extend"}),
     "reference-input": ("mixed3", {"reference": "input"}),
     "reference-input-extend": ("nonaffine2", {"reference": "input"}),
-    "centres-listed": ("mixed3", {"nn": {"centres": [[0, 0, 0, 0], [0.5, -0.5, 1, 0.3],
-                                                     [-1, 1, -2, -0.5]], "width": 1.3}}),
-    "per-step-lists": ("mixed3", {"k": [1, 2, 1.5], "kp": [0.5, 1, 2], "kq": [2, 1, 0.5],
-                                  "nn": {"nodes": [2, 3, 4], "width": [0.8, 1.0, 1.5]},
-                                  "adaptation": {"mu": [1, 2, 3], "rho_p": [0.1, 0.01, 0.2],
-                                                 "rho_q": [0.05, 0.2, 0.01],
-                                                 "eps": [0.1, 0.2, 0.3],
-                                                 "theta0": [0, 0.5, 1]}}),
+    "centres-listed": (
+        "mixed3",
+        {"nn": {"centres": [[0, 0, 0, 0], [0.5, -0.5, 1, 0.3], [-1, 1, -2, -0.5]], "width": 1.3}},
+    ),
+    "per-step-lists": (
+        "mixed3",
+        {
+            "k": [1, 2, 1.5],
+            "kp": [0.5, 1, 2],
+            "kq": [2, 1, 0.5],
+            "nn": {"nodes": [2, 3, 4], "width": [0.8, 1.0, 1.5]},
+            "adaptation": {
+                "mu": [1, 2, 3],
+                "rho_p": [0.1, 0.01, 0.2],
+                "rho_q": [0.05, 0.2, 0.01],
+                "eps": [0.1, 0.2, 0.3],
+                "theta0": [0, 0.5, 1],
+            },
+        },
+    ),
     "ramp-0": ("mixed3", {"adaptation": {"ramp": 0}}),
     "theta-max": ("mixed3", {"adaptation": {"theta_max": 0.5, "mu": 20}}),
     "ramp-2": ("mixed3", {"adaptation": {"ramp": 2}}),
@@ -197,11 +223,15 @@ def test_option_layouts():
     assert [s.patched for s in ch["nonsingular-patched"].steps] == [True, True, False]
     assert [s.patched for s in ch["nonsingular-none"].steps] == [False] * 3
     assert ch["nonsingular-none"].nonsingular_eps is None
-    plain = _options_law("nonsingular-none")    # transition: 0: no smooth start compiled in
+    plain = _options_law("nonsingular-none")  # transition: 0: no smooth start compiled in
     assert plain.start is None and plain.ns == 1 + 3 + 3
-    patched = _options_law("nonsingular-patched")       # both branches of the patch are hit
-    zeta = np.array([patched.evaluate(p["t"], p["X"], p["theta"], warm=p["warm"])["zeta"]
-                     for p in admissible_points(patched, 100, seed=3)])
+    patched = _options_law("nonsingular-patched")  # both branches of the patch are hit
+    zeta = np.array(
+        [
+            patched.evaluate(p["t"], p["X"], p["theta"], warm=p["warm"])["zeta"]
+            for p in admissible_points(patched, 100, seed=3)
+        ]
+    )
     inside = (np.abs(zeta[:, :2]) < 0.3).sum(axis=0)
     assert np.all(inside >= 10) and np.all(inside <= 90)
     assert (ch["input-invert"].mode, ch["input-invert"].N) == ("invert", 2)
@@ -220,21 +250,24 @@ def test_option_layouts():
     assert ch["quad-nodes-1"].quad_nodes == 1
 
 
-@pytest.mark.parametrize("a, b, key", [
-    ("coupling-paper", "coupling-exact", "control"),
-    ("comp-none", "comp-model", "control"),
-    ("comp-filter", "comp-model", "control"),
-    ("comp-filter", "comp-none", "control"),
-    ("robust-young", "robust-tanh", "theta_dot"),
-    ("robust-young", "robust-tanh", "control"),
-    ("nonsingular-none", "nonsingular-patched", "control"),
-    ("centres-listed", "comp-model", "theta_dot"),
-    ("per-step-lists", "comp-model", "control"),
-    ("ramp-2", "ramp-0", "theta_dot"),
-    ("reference-input", "comp-model", "control"),
-    ("quad-nodes-1", "input-extend", "control"),
-    ("p-q", "comp-model", "control"),
-])
+@pytest.mark.parametrize(
+    "a, b, key",
+    [
+        ("coupling-paper", "coupling-exact", "control"),
+        ("comp-none", "comp-model", "control"),
+        ("comp-filter", "comp-model", "control"),
+        ("comp-filter", "comp-none", "control"),
+        ("robust-young", "robust-tanh", "theta_dot"),
+        ("robust-young", "robust-tanh", "control"),
+        ("nonsingular-none", "nonsingular-patched", "control"),
+        ("centres-listed", "comp-model", "theta_dot"),
+        ("per-step-lists", "comp-model", "control"),
+        ("ramp-2", "ramp-0", "theta_dot"),
+        ("reference-input", "comp-model", "control"),
+        ("quad-nodes-1", "input-extend", "control"),
+        ("p-q", "comp-model", "control"),
+    ],
+)
 def test_options_change_the_result(a, b, key):
     assert max_difference(_options_law(a), _options_law(b), key) > 1e-6
 
@@ -253,10 +286,9 @@ def test_invert_and_extend_outputs():
         ev = inv.evaluate(pt["t"], pt["X"], pt["theta"], warm=pt["warm"])
         x1, x2 = pt["X"]
         u = ev["control"]
-        stage_outs, _, _ = inv.symbolic(inv.state_vector(pt["t"], pt["X"], pt["theta"]),
-                                        ev["a"])
+        stage_outs, _, _ = inv.symbolic(inv.state_vector(pt["t"], pt["X"], pt["theta"]), ev["a"])
         w2 = float(ca.DM(stage_outs[1])[0])
-        assert abs(x1 * x2 + u + u ** 3 / 7 - w2) <= 1e-10 * (1 + abs(w2))
+        assert abs(x1 * x2 + u + u**3 / 7 - w2) <= 1e-10 * (1 + abs(w2))
         assert ev["a"][1] == pytest.approx(u, abs=1e-12)
 
 
@@ -264,7 +296,7 @@ def test_ramp_inside_and_outside():
     law = _options_law("ramp-2")
     pts = admissible_points(law, 100, seed=3)
     ts = np.array([p["t"] for p in pts])
-    assert np.any(ts < 2.0) and np.any(ts > 2.0)      # both branches of R(t) are compared
+    assert np.any(ts < 2.0) and np.any(ts > 2.0)  # both branches of R(t) are compared
     # outside the ramp R = 1: theta' equals that of the ramp-free law; inside it is smaller
     flat = _options_law("ramp-0")
     inside = outside = 0
@@ -286,8 +318,9 @@ def test_ramp_inside_and_outside():
     assert all(p["t"] == 0.0 for p in pts0)
     compare(at0, 10, points=pts0)
     for pt in pts0:
-        np.testing.assert_array_equal(at0.evaluate(0.0, pt["X"], pt["theta"],
-                                                   warm=pt["warm"])["theta_dot"], 0.0)
+        np.testing.assert_array_equal(
+            at0.evaluate(0.0, pt["X"], pt["theta"], warm=pt["warm"])["theta_dot"], 0.0
+        )
 
 
 def test_newton_failure_status_agrees():
@@ -307,8 +340,13 @@ def test_newton_failure_status_agrees():
 def test_nonsingular_none_away_from_zero():
     law = _options_law("nonsingular-none")
     pts = admissible_points(law, 100, seed=3)
-    assert min(float(np.min(np.abs(law.evaluate(p["t"], p["X"], p["theta"],
-                                                warm=p["warm"])["zeta"]))) for p in pts) > 0
+    assert (
+        min(
+            float(np.min(np.abs(law.evaluate(p["t"], p["X"], p["theta"], warm=p["warm"])["zeta"])))
+            for p in pts
+        )
+        > 0
+    )
 
 
 # ------------------------------------------------------------------- the Lyapunov identity
@@ -318,7 +356,7 @@ def S(st, s: float, a: float, eps, N: int) -> float:
 
     if st.patched and abs(s) < eps:
         b = patch_coefficients(a, N)
-        return eps ** a * sum(bm * (s / eps) ** (2 * m + 1) for m, bm in enumerate(b))
+        return eps**a * sum(bm * (s / eps) ** (2 * m + 1) for m, bm in enumerate(b))
     return math.copysign(abs(s) ** a, s)
 
 
@@ -330,8 +368,9 @@ def _flow_derivatives(law):
     sdot = ca.SX.sym("sdot", law.ns)
     stage_outs, out, m = law.symbolic(s, a)
     if law.na:
-        G = ca.vertcat(*[res(s, a, m)[0] - st[0]
-                         for st, res in zip(stage_outs, law.residuals, strict=True)])
+        G = ca.vertcat(
+            *[res(s, a, m)[0] - st[0] for st, res in zip(stage_outs, law.residuals, strict=True)]
+        )
         adot = -ca.solve(ca.jacobian(G, a), ca.jtimes(G, s, sdot))
         d = ca.jtimes(out, s, sdot) + ca.jtimes(out, a, adot)
     else:
@@ -367,22 +406,26 @@ def lyapunov_residual(law, count: int, seed: int) -> float:
         cancelled = [ch.flow == "compensated" and i < N - 1 for i in range(N)]
         for i, st in enumerate(ch.steps):
             if cancelled[i]:
-                Xdot[i] += r[i] * (st.kb ** 2 - ev["z"][i] ** 2) / st.kb
-        sdot = np.concatenate([[1.0], Xdot, ev["theta_dot"],
-                               np.zeros(law.ns - 1 - 2 * N)])  # the smooth start's (t0, c)
+                Xdot[i] += r[i] * (st.kb**2 - ev["z"][i] ** 2) / st.kb
+        sdot = np.concatenate(
+            [[1.0], Xdot, ev["theta_dot"], np.zeros(law.ns - 1 - 2 * N)]
+        )  # the smooth start's (t0, c)
         dout = law.split_output(np.asarray(dfun(s, ev["a"], sdot), float).ravel())
         dalpha = dout["alpha"]
         yd1 = ref.yd_derivatives(pt["t"])[1]
         Vdot = rhs = scale = 0.0
         for i, st in enumerate(ch.steps):
             z, zeta = ev["z"][i], ev["zeta"][i]
-            m = st.kb / (st.kb ** 2 - z ** 2)
+            m = st.kb / (st.kb**2 - z**2)
             dzeta = m * (Xdot[i] - (yd1 if i == 0 else dalpha[i - 1]))
             # the jacobian route agrees with the chain rule through z: zeta' = m z'
             assert abs(dout["zeta"][i] - dzeta) <= 1e-8 * (1 + abs(dzeta))
-            term = zeta * (st.k * zeta + st.kp * S(st, zeta, ch.p, ch.nonsingular_eps, N)
-                           + st.kq * S(st, zeta, ch.q, ch.nonsingular_eps, N)
-                           + (0.0 if cancelled[i] else r[i]))
+            term = zeta * (
+                st.k * zeta
+                + st.kp * S(st, zeta, ch.p, ch.nonsingular_eps, N)
+                + st.kq * S(st, zeta, ch.q, ch.nonsingular_eps, N)
+                + (0.0 if cancelled[i] else r[i])
+            )
             Vdot += zeta * dzeta
             rhs -= term
             scale += abs(zeta * dzeta) + abs(term)
@@ -402,8 +445,7 @@ LYAP = {
 @pytest.mark.parametrize("key", list(LYAP))
 def test_lyapunov_identity_on_casadi_law(key):
     plant, opts = LYAP[key]
-    law = text_law(spec_text(plant, coupling="exact", compensation="model", t_final=4.0,
-                             **opts))
+    law = text_law(spec_text(plant, coupling="exact", compensation="model", t_final=4.0, **opts))
     assert lyapunov_residual(law, 12, seed=5) <= 1e-9
 
 
@@ -425,8 +467,9 @@ def test_projection_keeps_theta_below_theta_max():
     grown = []
     for theta_max in (None, 0.05):
         extra = {} if theta_max is None else {"theta_max": theta_max}
-        chain = analyze_text(spec_text("affine2", adaptation={"mu": 50, **extra},
-                                       transition=0)).chain   # the initial error drives theta
+        chain = analyze_text(
+            spec_text("affine2", adaptation={"mu": 50, **extra}, transition=0)
+        ).chain  # the initial error drives theta
         ctl = ReferenceController(chain)
         rk4 = plant_rk4(chain, chain.sample_time)
         x = np.array(chain.initial_state, float)

@@ -32,9 +32,10 @@ def analysis(name: str, old_rule: bool = False):
     path = EXAMPLES / f"{name}.yaml"
     if not old_rule:
         return analyze(load_spec(path))
-    text = path.read_text().replace(   # the start and the gains of that time too
+    text = path.read_text().replace(  # the start and the gains of that time too
         "  kb: auto\n",
-        "  kb: auto\n  kb_box: 0\n  kb_ratio: 2\n  transition: 0\n  k_rate: 0\n  gains: spec\n")
+        "  kb: auto\n  kb_box: 0\n  kb_ratio: 2\n  transition: 0\n  k_rate: 0\n  gains: spec\n",
+    )
     return analyze(spec_from_text(text, source=str(path)))
 
 
@@ -49,8 +50,8 @@ def loop(name: str, plant: str, t_final: float = T_FINAL, old_rule: bool = False
 @pytest.mark.parametrize("name, n, goal", [("flexible_joint", 5, 0.03), ("three_mass", 6, 0.03)])
 def test_long_chain_completes_within_its_constraints(name, n, goal):
     an = analysis(name)
-    assert an.chain.N == n and len(an.chain.implicit_steps) == 1   # one non-affine step
-    settled = an.chain.transition + 0.5    # the smooth start reaches y_d at T (auto: 2 / 3 s)
+    assert an.chain.N == n and len(an.chain.implicit_steps) == 1  # one non-affine step
+    settled = an.chain.transition + 0.5  # the smooth start reaches y_d at T (auto: 2 / 3 s)
     t_final = settled + 1.5
     for plant, tol in (("nominal", 1e-3), ("true", goal)):
         traj = loop(name, plant, t_final)
@@ -85,12 +86,16 @@ def test_steady_state_need_through_an_implicit_step():
     t = np.arange(-0.01, an.chain.t_final + 0.01, dt)
     yd, ydd = 0.5 * np.sin(t), -0.5 * np.sin(t)
     torque = p["I"] * ydd + p["mgl"] * np.sin(yd)
-    d = np.array([np.real(r[np.abs(r.imag) < 1e-9][0]) for r in
-                  (np.roots([p["K3"], 0.0, p["K"], -q]) for q in torque)])
+    d = np.array(
+        [
+            np.real(r[np.abs(r.imag) < 1e-9][0])
+            for r in (np.roots([p["K3"], 0.0, p["K"], -q]) for q in torque)
+        ]
+    )
     x3 = yd + d
     x4 = np.gradient(x3, dt)
-    x5 = (p["J"] * np.gradient(x4, dt) + p["K"] * d + p["K3"] * d ** 3 + p["B"] * x4) / p["Kt"]
+    x5 = (p["J"] * np.gradient(x4, dt) + p["K"] * d + p["K3"] * d**3 + p["B"] * x4) / p["Kt"]
     u = p["L"] * np.gradient(x5, dt) + p["R"] * x5 + p["Ke"] * x4
     at = np.interp(np.linspace(0.0, an.chain.t_final, 401), t, u)
-    flat = replace(an.chain, transition=0.0, transition_offset=())    # y_r = y_d
+    flat = replace(an.chain, transition=0.0, transition_offset=())  # y_r = y_d
     assert steady_state_need(derive(flat)) == pytest.approx(float(np.max(np.abs(at))), rel=1e-4)

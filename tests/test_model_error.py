@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from fxtgen.analysis.analyze import analyze
+from fxtgen.evaluate.robustness import case_plant
 from fxtgen.model.cases import PRESETS
 from fxtgen.reference import Reference
-from fxtgen.evaluate.robustness import case_plant
 from fxtgen.sim.closed_loop import Conditions, simulate
 from fxtgen.spec.load import load_spec
 
@@ -46,14 +46,16 @@ def test_reference_and_casadi_agree_on_the_compensated_flow():
     """N = 3 with two estimates (x_1', x_2') and the extended input: the reference's passes
     against the lazy CasADi series, and both against the nominal flow (which must differ)."""
     spec = load_spec(SPEC)
-    laws = {flow: analyze(replace(spec, controller={**spec.controller, "flow": flow})).law
-            for flow in ("compensated", "nominal")}
+    laws = {
+        flow: analyze(replace(spec, controller={**spec.controller, "flow": flow})).law
+        for flow in ("compensated", "nominal")
+    }
     ref = Reference(laws["compensated"].chain)
     rng = np.random.default_rng(3)
     x0 = np.array([0.5, 0.0, 0.0])
     worst, apart = 0.0, 0.0
     for _ in range(12):
-        t = rng.uniform(0.3, 3.0)           # inside the adaptation ramp: R(t) has derivatives
+        t = rng.uniform(0.3, 3.0)  # inside the adaptation ramp: R(t) has derivatives
         X = x0 + rng.normal(0.0, 0.05, 3)
         theta = rng.uniform(0.0, 2.0, 3)
         ev = laws["compensated"].evaluate(t, X, theta)
@@ -78,15 +80,16 @@ def flex_params_minus_50(k_rate: float, t_final: float):
     law = analyze(spec).law
     ch = law.chain
     ch = replace(ch, plant=case_plant(spec, ch, PRESETS["params-50"]))
-    return [st.k for st in ch.steps], simulate(replace(law, chain=ch), t_final=t_final,
-                                               conditions=Conditions(hold=True))
+    return [st.k for st in ch.steps], simulate(
+        replace(law, chain=ch), t_final=t_final, conditions=Conditions(hold=True)
+    )
 
 
 def test_k_rate_floors_the_current_loop_gain_and_holds_the_resistance_error():
     k_off, before = flex_params_minus_50(0.0, 0.6)
     k_on, after = flex_params_minus_50(1.0, 0.6)
     assert k_off == [1.0] * 5
-    assert k_on == [1.0, 1.0, 1.0, 1.0, pytest.approx(100.0)]   # R / L of the current step
+    assert k_on == [1.0, 1.0, 1.0, 1.0, pytest.approx(100.0)]  # R / L of the current step
     # k_5 = 1: z_5 leaves kb_5 at 0.51 s (measured in C); k_5 = R/L: well inside
     assert np.any(before.status != 0)
     assert np.all(after.status == 0)
@@ -94,7 +97,7 @@ def test_k_rate_floors_the_current_loop_gain_and_holds_the_resistance_error():
 
 
 def test_k_rate_leaves_state_dependent_slopes_alone():
-    spec = load_spec(SPEC.parent / "paper_example_a.yaml")   # d f_2/d x_2 = 2 sin(1) at x(0)
+    spec = load_spec(SPEC.parent / "paper_example_a.yaml")  # d f_2/d x_2 = 2 sin(1) at x(0)
     assert [st.k for st in analyze(spec).law.chain.steps] == [1.0, 1.0, 1.0]
 
 
@@ -108,7 +111,7 @@ def test_rest_state_is_the_models_equilibrium_through_x1():
     x1 = 0.8
     x = rest_state(ch, x1)
     d = x[2] - x1
-    tau = 0.4 * d + 0.4 * d ** 3
+    tau = 0.4 * d + 0.4 * d**3
     assert tau == pytest.approx(0.1 * np.sin(x1), abs=1e-10)
     assert x[4] == pytest.approx(tau / 0.05, abs=1e-8)
     assert x[1] == x[3] == 0.0

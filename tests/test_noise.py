@@ -16,8 +16,8 @@ import yaml
 from specs import line_of
 
 from fxtgen.analysis.analyze import analyze
-from fxtgen.model.cases import Case, Settings
 from fxtgen.errors import SpecError
+from fxtgen.model.cases import Case, Settings
 from fxtgen.reference import Reference
 from fxtgen.spec.load import spec_from_text
 
@@ -42,16 +42,22 @@ def test_sensors_section_values_and_errors():
     assert spec.sensors == {"noise": (0.01, 0.01, 0.01)}
     assert spec_from_text(with_sensors(PAPER, [0.0, 0.0, 0.0]), "p.yaml").sensors == {}
     assert spec_from_text(PAPER, "p.yaml").sensors == {}
-    for bad, message in ((-1, "is not >= 0"), ([0.1, 0.2], "expected one sigma per state"),
-                         ({"sigma": 1}, "expected a number >= 0")):
+    for bad, message in (
+        (-1, "is not >= 0"),
+        ([0.1, 0.2], "expected one sigma per state"),
+        ({"sigma": 1}, "expected a number >= 0"),
+    ):
         text = with_sensors(PAPER, bad)
         with pytest.raises(SpecError) as exc:
             spec_from_text(text, "p.yaml")
         assert f"p.yaml:{line_of(text, 'noise:')}:" in str(exc.value)
         assert "sensors.noise: " in str(exc.value) and message in str(exc.value)
     text = PAPER + "sensors: {nois: 0.1}\n"
-    with pytest.raises(SpecError, match=r"p.yaml:\d+:\d+: sensors.nois: unknown key 'nois' "
-                                        r"\(did you mean 'noise'\?\)"):
+    with pytest.raises(
+        SpecError,
+        match=r"p.yaml:\d+:\d+: sensors.nois: unknown key 'nois' "
+        r"\(did you mean 'noise'\?\)",
+    ):
         spec_from_text(text, "p.yaml")
 
 
@@ -61,8 +67,14 @@ def test_python_door_declares_noise():
     from fxtgen import Controller, Plant
 
     x1, x2, u = ca.SX.sym("x1"), ca.SX.sym("x2"), ca.SX.sym("u")
-    plant = Plant("robot", states=[x1, x2], input=u, dynamics=[x2, 2 * u - 9.8 * ca.sin(x1)],
-                  box={"x1": (-0.5, 0.5), "x2": (-1, 1)}, initial_state=[0, 0])
+    plant = Plant(
+        "robot",
+        states=[x1, x2],
+        input=u,
+        dynamics=[x2, 2 * u - 9.8 * ca.sin(x1)],
+        box={"x1": (-0.5, 0.5), "x2": (-1, 1)},
+        initial_state=[0, 0],
+    )
     ctrl = Controller(plant, reference=lambda t: 0.1 * ca.sin(t), sensors={"noise": [1e-3, 0]})
     assert ctrl.spec.sensors == {"noise": (1e-3, 0.0)}
     with pytest.raises(SpecError, match="sensors.noise: expected one sigma per state"):
@@ -89,8 +101,9 @@ def _manifold_gradients(ref: Reference, theta: np.ndarray | None = None) -> np.n
             for j in range(i - 1):
                 h = 1e-6 * max(1.0, abs(X[j]))
                 e = np.eye(N)[j] * h
-                G[i - 1, j] = max(G[i - 1, j], abs(alpha(t, X + e, i) - alpha(t, X - e, i))
-                                  / (2 * h))
+                G[i - 1, j] = max(
+                    G[i - 1, j], abs(alpha(t, X + e, i) - alpha(t, X - e, i)) / (2 * h)
+                )
     return G
 
 
@@ -100,7 +113,7 @@ def test_noise_bands_closed_form():
     leakage max(rho, 0.005)."""
     plain = analyze(spec_from_text(PAPER, "paper.yaml")).chain
     G = _manifold_gradients(Reference(plain))
-    assert G[1, 0] > 1.0 and G[2, 0] > 10.0           # the gradients count
+    assert G[1, 0] > 1.0 and G[2, 0] > 10.0  # the gradients count
     chain = noisy_paper().chain
     assert chain.noise == SIGMA
     for i, st in enumerate(chain.steps):
@@ -111,7 +124,7 @@ def test_noise_bands_closed_form():
         assert st.eps == pytest.approx(max(0.01, 3 * s / st.kb), rel=1e-5)
         # the leakage floor of a noisy step (the example's own rho is below it)
         assert st.rho_p == st.rho_q == max(plain.steps[i].rho_p, 0.005) == 0.005
-    assert chain.steps[2].eps > 0.01      # the noise of z_3 widens its tanh
+    assert chain.steps[2].eps > 0.01  # the noise of z_3 widens its tanh
 
 
 def with_theta_max(text: str, theta_max) -> str:
@@ -143,7 +156,7 @@ def test_noise_bands_at_theta_max(capsys):
     _print_noise(SIGMA, chain)
     assert "sized at theta = (1, 0.5, 2):" in capsys.readouterr().out
     assert chain.steps[0].noise == at_theta0.steps[0].noise == SIGMA[0]
-    assert chain.steps[1].noise > 3 * at_theta0.steps[1].noise    # theta_1 = 1: 18 x the slope
+    assert chain.steps[1].noise > 3 * at_theta0.steps[1].noise  # theta_1 = 1: 18 x the slope
     assert chain.steps[2].noise > 10 * at_theta0.steps[2].noise
 
 
@@ -156,8 +169,10 @@ def test_paper_noise_row_with_theta_max_chatters_less():
 
     rows = {}
     for name, text in (("theta0", PAPER), ("theta_max", with_theta_max(PAPER, 1.0))):
-        spec = replace(spec_from_text(text, "paper.yaml"), robustness=Settings(
-            t_final=8.0, window=4.0, cases=(Case("noise1e-3", noise=1e-3),)))
+        spec = replace(
+            spec_from_text(text, "paper.yaml"),
+            robustness=Settings(t_final=8.0, window=4.0, cases=(Case("noise1e-3", noise=1e-3),)),
+        )
         rows[name] = battery(spec, ["fxt"], "paper.yaml", margin=False)["laws"]["fxt"]["rows"][0]
     row = rows["theta_max"]
     assert row["constraint_held"] and row["max_error_late"] < 1e-2, row
@@ -185,8 +200,11 @@ def _points(law, rng, count: int, adapted: bool = True) -> list[dict]:
         c = rng.uniform(0.3, 2.6, ch.N) * rng.choice([-1.0, 1.0], ch.N)
         ok = True
         for i in range(1, ch.N + 1):
-            base = (Reference(ch).yd_derivatives(t)[0] if i == 1
-                    else law.alpha_before(t, X, theta, None, None, i))
+            base = (
+                Reference(ch).yd_derivatives(t)[0]
+                if i == 1
+                else law.alpha_before(t, X, theta, None, None, i)
+            )
             if base is None:
                 ok = False
                 break
@@ -209,7 +227,7 @@ def test_casadi_law_matches_reference_with_noise_declared():
             a, b = np.atleast_1d(c[key]), np.atleast_1d(getattr(r, key))
             assert np.max(np.abs(a - b) / np.maximum(1.0, np.abs(b))) <= 1e-10, key
         blended += sum(0.0 < _ramp((ci * ci - 1) / 3) < 1.0 for ci in pt["c"])
-    assert blended >= 20                 # the blend of the dead zone is exercised
+    assert blended >= 20  # the blend of the dead zone is exercised
 
 
 def test_dead_zone_weighs_phi():
@@ -221,8 +239,9 @@ def test_dead_zone_weighs_phi():
     law = an.law
     from fxtgen.derive.law import derive
 
-    free = derive(replace(an.chain, steps=tuple(replace(st, dead_zone=None)
-                                                for st in an.chain.steps)))
+    free = derive(
+        replace(an.chain, steps=tuple(replace(st, dead_zone=None) for st in an.chain.steps))
+    )
     rng = np.random.default_rng(5)
     seen = set()
     for pt in _points(law, rng, 30, adapted=False):
@@ -252,8 +271,10 @@ def test_noise_row_declares_its_noise_and_holds():
     from fxtgen.spec.load import load_spec
 
     path = EXAMPLES / "robot_link.yaml"
-    spec = replace(load_spec(path), robustness=Settings(t_final=5.0, window=2.5, cases=(
-        Case("noise1e-3", noise=1e-3),)))
+    spec = replace(
+        load_spec(path),
+        robustness=Settings(t_final=5.0, window=2.5, cases=(Case("noise1e-3", noise=1e-3),)),
+    )
     row = battery(spec, ["fxt"], str(path), margin=False)["laws"]["fxt"]["rows"][0]
     assert row["sensors_noise"] == [1e-3, 1e-3]
     assert row["completed"] and row["constraint_held"], row
@@ -261,7 +282,7 @@ def test_noise_row_declares_its_noise_and_holds():
 
 
 def test_check_prints_the_bands(tmp_path, capsys):
-    from fxtgen.cli.main import main
+    from fxtgen.cli import main
 
     path = tmp_path / "paper_noise.yaml"
     path.write_text(with_sensors(PAPER, list(SIGMA)), encoding="utf-8")
@@ -270,22 +291,27 @@ def test_check_prints_the_bands(tmp_path, capsys):
     st = noisy_paper().chain.steps[2]
     assert "sensors: noise (0.01, 0.005, 0.02); noise bands per step" in out
     assert "tanh width, leakage rho_p = rho_q), sized at theta = (0, 0, 0):" in out
-    assert (f"step 3: std {st.noise:.3g}, dead zone {st.dead_zone:.3g}, patch "
-            f"{st.patch_eps:.3g}, tanh {st.eps:.3g}, leakage {st.rho_p:.3g}") in out
+    assert (
+        f"step 3: std {st.noise:.3g}, dead zone {st.dead_zone:.3g}, patch "
+        f"{st.patch_eps:.3g}, tanh {st.eps:.3g}, leakage {st.rho_p:.3g}"
+    ) in out
     blf = tmp_path / "blf_noise.yaml"
     blf.write_text(with_sensors((EXAMPLES / "robot_link_blf.yaml").read_text(), 1e-3))
     assert main(["check", "--no-margin", str(blf)]) == 0
     assert "law blf has no noise bands (ignored)" in capsys.readouterr().out
 
 
-@pytest.mark.parametrize("plant,opts", [
-    ("affine2", {}),
-    ("nonaffine2", {}),                                  # extend: u not measured
-    ("nonaffine2", {"input": "invert"}),
-    ("mixed3", {"compensation": "filter", "filter": {"omega": 200}}),
-    ("mixed3", {"robust": "young", "coupling": "paper"}),
-    ("affine2", {"reference_input": True}),
-])
+@pytest.mark.parametrize(
+    "plant,opts",
+    [
+        ("affine2", {}),
+        ("nonaffine2", {}),  # extend: u not measured
+        ("nonaffine2", {"input": "invert"}),
+        ("mixed3", {"compensation": "filter", "filter": {"omega": 200}}),
+        ("mixed3", {"robust": "young", "coupling": "paper"}),
+        ("affine2", {"reference_input": True}),
+    ],
+)
 def test_options_with_noise_match_reference(plant, opts):
     """The CasADi law against the reference with wide bands (sigma 0.2: the dead zone's blend
     covers much of |z_i| <= 0.85 kb_i) over every option the bands touch."""
@@ -308,6 +334,8 @@ def test_options_with_noise_match_reference(plant, opts):
         for key in KEYS:
             a, b = np.atleast_1d(c[key]), np.atleast_1d(getattr(r, key))
             assert np.max(np.abs(a - b) / np.maximum(1.0, np.abs(b)), initial=0.0) <= 1e-10, key
-        blended += sum(0.0 < _ramp(((z / st.dead_zone) ** 2 - 1) / 3) < 1.0
-                       for z, st in zip(r.z, an.chain.steps, strict=True))
+        blended += sum(
+            0.0 < _ramp(((z / st.dead_zone) ** 2 - 1) / 3) < 1.0
+            for z, st in zip(r.z, an.chain.steps, strict=True)
+        )
     assert blended >= 5

@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 
 import fxtgen
-from fxtgen.codegen import templating
+from fxtgen import templating
 from fxtgen.cli.main import main, parser
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -25,33 +25,48 @@ def test_package_data_covers_every_template():
     shipped = set()
     for pkg in conf["packages"]:
         base = dirs.get(pkg) or next(
-            (dirs[p] / pkg[len(p) + 1:].replace(".", "/") for p in dirs if pkg.startswith(p + ".")),
-            ROOT / pkg.replace(".", "/"))
+            (
+                dirs[p] / pkg[len(p) + 1 :].replace(".", "/")
+                for p in dirs
+                if pkg.startswith(p + ".")
+            ),
+            ROOT / pkg.replace(".", "/"),
+        )
         for pattern in conf["package-data"].get(pkg, []):
-            shipped |= {f for f in base.iterdir() if f.is_file() and fnmatch.fnmatch(f.name,
-                                                                                    pattern)}
+            shipped |= {
+                f for f in base.iterdir() if f.is_file() and fnmatch.fnmatch(f.name, pattern)
+            }
         if (base / "__init__.py").is_file():
             shipped.add(base / "__init__.py")
-    files = {f for f in (ROOT / "templates").rglob("*") if f.is_file()
-             and "__pycache__" not in f.parts}
-    assert files and files <= shipped, ("not in the wheel: add to [tool.setuptools] packages / "
-                                        f"package-data: {sorted(map(str, files - shipped))}")
+    files = {
+        f for f in (ROOT / "templates").rglob("*") if f.is_file() and "__pycache__" not in f.parts
+    }
+    assert files and files <= shipped, (
+        "not in the wheel: add to [tool.setuptools] packages / "
+        f"package-data: {sorted(map(str, files - shipped))}"
+    )
 
 
 def test_every_subpackage_is_listed():
     tomllib = pytest.importorskip("tomllib")
-    listed = set(tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
-                 ["packages"])
-    found = {".".join(p.parent.relative_to(ROOT).parts) for p in (ROOT / "fxtgen").rglob(
-        "__init__.py")}
+    listed = set(
+        tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"]
+    )
+    found = {
+        ".".join(p.parent.relative_to(ROOT).parts) for p in (ROOT / "fxtgen").rglob("__init__.py")
+    }
     assert found <= listed, f"add to [tool.setuptools] packages: {sorted(found - listed)}"
 
 
 def test_templates_resolve_installed_and_from_a_bare_checkout(monkeypatch):
     root = templating.template_root()
     assert root.joinpath("controller.h.j2").is_file()
-    assert templating.environment("pil").get_template("startup.c.j2").render(
-        banner_text="x", paint=16).count("16")
+    assert (
+        templating.environment("pil")
+        .get_template("startup.c.j2")
+        .render(banner_text="x", paint=16)
+        .count("16")
+    )
 
     def missing(name):
         raise ModuleNotFoundError(name)

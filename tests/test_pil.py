@@ -14,17 +14,25 @@ from pathlib import Path
 
 import pytest
 
+from fxtgen.cli import main
+from fxtgen.codegen.stack import StackError, static_stack
 from fxtgen.targets import pil as pilmod
-from fxtgen.cli.main import main
 
 ROOT = Path(__file__).resolve().parent.parent
 HAVE_TOOLS = all(shutil.which(t) for t in pilmod.TOOLS)
-needs_tools = pytest.mark.skipif(not HAVE_TOOLS, reason="arm-none-eabi-gcc / qemu-system-arm "
-                                 "missing: apt-get install " + " ".join(pilmod.PACKAGES))
+needs_tools = pytest.mark.skipif(
+    not HAVE_TOOLS,
+    reason="arm-none-eabi-gcc / qemu-system-arm "
+    "missing: apt-get install " + " ".join(pilmod.PACKAGES),
+)
 
-CASES = [("paper_example_a", "double", 1.0), ("paper_example_a", "float", 1.0),
-         ("robot_link", "double", 2.0), ("robot_link", "float", 2.0),
-         ("robot_link_blf", "double", 2.0)]
+CASES = [
+    ("paper_example_a", "double", 1.0),
+    ("paper_example_a", "float", 1.0),
+    ("robot_link", "double", 2.0),
+    ("robot_link", "float", 2.0),
+    ("robot_link_blf", "double", 2.0),
+]
 
 
 @pytest.mark.slow
@@ -32,8 +40,18 @@ CASES = [("paper_example_a", "double", 1.0), ("paper_example_a", "float", 1.0),
 @pytest.mark.parametrize(("example", "precision", "t_final"), CASES)
 def test_pil_example(tmp_path, capsys, example, precision, t_final):
     out = tmp_path / "pil.json"
-    rc = main(["pil", str(ROOT / "examples" / f"{example}.yaml"), "--precision", precision,
-               "--t-final", str(t_final), "--json", str(out)])
+    rc = main(
+        [
+            "pil",
+            str(ROOT / "examples" / f"{example}.yaml"),
+            "--precision",
+            precision,
+            "--t-final",
+            str(t_final),
+            "--json",
+            str(out),
+        ]
+    )
     text = capsys.readouterr().out
     r = json.loads(out.read_text())
     assert rc == 0, text
@@ -72,10 +90,21 @@ def test_pil_example(tmp_path, capsys, example, precision, t_final):
 @pytest.mark.slow
 @needs_tools
 def test_pil_tolerance_failure_exits_nonzero(tmp_path, capsys, monkeypatch):
-    monkeypatch.setitem(pilmod.TOLERANCES, "float",
-                        {"target_vs_host": 0.0, "target_vs_reference": 0.0})
-    rc = main(["pil", str(ROOT / "examples" / "robot_link.yaml"), "--precision", "float",
-               "--t-final", "0.3", "--json", str(tmp_path / "r.json")])
+    monkeypatch.setitem(
+        pilmod.TOLERANCES, "float", {"target_vs_host": 0.0, "target_vs_reference": 0.0}
+    )
+    rc = main(
+        [
+            "pil",
+            str(ROOT / "examples" / "robot_link.yaml"),
+            "--precision",
+            "float",
+            "--t-final",
+            "0.3",
+            "--json",
+            str(tmp_path / "r.json"),
+        ]
+    )
     out = capsys.readouterr().out
     assert rc == 1
     assert "FAIL" in out
@@ -85,8 +114,16 @@ def test_pil_tolerance_failure_exits_nonzero(tmp_path, capsys, monkeypatch):
 @pytest.mark.slow
 @needs_tools
 def test_pil_timeout_is_an_error(capsys):
-    rc = main(["pil", str(ROOT / "examples" / "robot_link.yaml"), "--t-final", "0.2",
-               "--timeout", "0.001"])
+    rc = main(
+        [
+            "pil",
+            str(ROOT / "examples" / "robot_link.yaml"),
+            "--t-final",
+            "0.2",
+            "--timeout",
+            "0.001",
+        ]
+    )
     err = capsys.readouterr().err
     assert rc == 1
     assert "timed out" in err and "Traceback" not in err
@@ -121,23 +158,41 @@ def test_missing_toolchain_with_empty_path(capsys, monkeypatch, tmp_path):
 def _write_graph(tmp_path, frames, edges):
     """GCC-style .su and .ci files; clone suffixes (".isra.0") as GCC writes them in .ci."""
     su = tmp_path / "c.su"
-    su.write_text("".join(f"c.c:{j}:1:{f}\t{b}\tstatic\n" for j, (f, b) in
-                          enumerate(frames.items())))
+    su.write_text(
+        "".join(f"c.c:{j}:1:{f}\t{b}\tstatic\n" for j, (f, b) in enumerate(frames.items()))
+    )
     title = {f: f"c.c:{f}.isra.0" if f.startswith("k") else f"c.c:{f}" for f in frames}
-    nodes = "".join(f'node: {{ title: "{title[f]}" label: "{f}\\nc.c:{j}:1\\n{b} bytes '
-                    f'(static)" }}\n' for j, (f, b) in enumerate(frames.items()))
+    nodes = "".join(
+        f'node: {{ title: "{title[f]}" label: "{f}\\nc.c:{j}:1\\n{b} bytes (static)" }}\n'
+        for j, (f, b) in enumerate(frames.items())
+    )
     ci = tmp_path / "c.ci"
-    ci.write_text('graph: { title: "c.c"\n' + nodes + "".join(
-        f'edge: {{ sourcename: "{title[a]}" targetname: "{title.get(b, b)}" }}\n'
-        for a, b in edges) + "}\n")
+    ci.write_text(
+        'graph: { title: "c.c"\n'
+        + nodes
+        + "".join(
+            f'edge: {{ sourcename: "{title[a]}" targetname: "{title.get(b, b)}" }}\n'
+            for a, b in edges
+        )
+        + "}\n"
+    )
     return su, ci
 
 
 def test_static_stack_sums_the_deepest_chain(tmp_path):
-    su, ci = _write_graph(tmp_path, {"step": 100, "eval": 50, "k1": 400, "k2": 30, "k3": 500},
-                          [("step", "eval"), ("eval", "k1"), ("eval", "k2"), ("k2", "k3"),
-                           ("k1", "sin"), ("k3", "__aeabi_dmul")])
-    r = pilmod.static_stack(su, ci, "step")
+    su, ci = _write_graph(
+        tmp_path,
+        {"step": 100, "eval": 50, "k1": 400, "k2": 30, "k3": 500},
+        [
+            ("step", "eval"),
+            ("eval", "k1"),
+            ("eval", "k2"),
+            ("k2", "k3"),
+            ("k1", "sin"),
+            ("k3", "__aeabi_dmul"),
+        ],
+    )
+    r = static_stack(su, ci, "step")
     assert r["bytes"] == 100 + 50 + 30 + 500
     assert r["path"] == ["step (100)", "eval (50)", "k2 (30)", "k3 (500)"]
     assert r["external"] == ["__aeabi_dmul", "sin"]
@@ -145,7 +200,8 @@ def test_static_stack_sums_the_deepest_chain(tmp_path):
 
 
 def test_static_stack_rejects_recursion(tmp_path):
-    su, ci = _write_graph(tmp_path, {"step": 8, "a": 8, "b": 8},
-                          [("step", "a"), ("a", "b"), ("b", "a")])
-    with pytest.raises(pilmod.PilError, match="recursion"):
-        pilmod.static_stack(su, ci, "step")
+    su, ci = _write_graph(
+        tmp_path, {"step": 8, "a": 8, "b": 8}, [("step", "a"), ("a", "b"), ("b", "a")]
+    )
+    with pytest.raises(StackError, match="recursion"):
+        static_stack(su, ci, "step")

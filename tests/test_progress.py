@@ -11,7 +11,7 @@ from pathlib import Path
 import pytest
 
 from fxtgen import progress
-from fxtgen.cli.main import main
+from fxtgen.cli import main
 
 
 class FakeTty(io.StringIO):
@@ -107,8 +107,13 @@ def test_simulate_reports_derive_compile_and_samples(tty, monkeypatch, tmp_path)
     spec = Path(__file__).resolve().parent.parent / "examples" / "robot_link.yaml"
     assert main(["simulate", str(spec), "--t-final", "0.05"]) == 0
     err = tty.getvalue()
-    for what in ("derive robot_link", "compile robot_link.c", "simulate robot_link", "/51",
-                 "sample"):
+    for what in (
+        "derive robot_link",
+        "compile robot_link.c",
+        "simulate robot_link",
+        "/51",
+        "sample",
+    ):
         assert what in err, what
     assert "derive" not in out.getvalue() and "max" in out.getvalue()
     progress.set_quiet(True)

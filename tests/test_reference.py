@@ -10,19 +10,14 @@ import sys
 import numpy as np
 import pytest
 
-from fxtgen import reference as ref
+from fxtgen.laws.fxt import reference as fxt
 from fxtgen.model.expr import Binary, Call, Expr, Neg, Num, Var
-from fxtgen.laws import fxt_reference as fxt
 from fxtgen.model.problem import Chain, Step
-from fxtgen.reference import (
-    STATUS_CONSTRAINT,
-    STATUS_NEWTON,
-    STATUS_NONFINITE,
-    STATUS_OK,
-    Reference,
-    ReferenceController,
-    Series,
-)
+from fxtgen.model.status import STATUS_CONSTRAINT, STATUS_NEWTON, STATUS_NONFINITE, STATUS_OK
+from fxtgen.numeric import expressions as num
+from fxtgen.numeric import series as ser
+from fxtgen.numeric.series import Series
+from fxtgen.reference import Reference, ReferenceController
 
 # --------------------------------------------------------------------------------------------
 # building expressions and chains by hand
@@ -75,12 +70,38 @@ def fn(name, *args):
     return E(Call(name, tuple(E._n(a) for a in args)))
 
 
-def build_chain(f, states, inp, *, mode="affine", reference=None, coupling="exact",
-                compensation="model", eps=0.05, ramp=0.0, kb=None, k=1.0, kp=1.0, kq=1.0,
-                mu=2.0, rho=0.01, tanh_eps=0.5, theta0=0.0, width=1.0, nodes=3, robust="tanh",
-                centres=None, p=0.6, q=5.0 / 3.0, newton_max_iter=20, sample_time=1e-3,
-                box=(-2.0, 2.0), flow="nominal") -> Chain:
-    """A Chain from fxtgen.model.problem dataclasses, as fxtgen.analysis.analyze would resolve it."""
+def build_chain(
+    f,
+    states,
+    inp,
+    *,
+    mode="affine",
+    reference=None,
+    coupling="exact",
+    compensation="model",
+    eps=0.05,
+    ramp=0.0,
+    kb=None,
+    k=1.0,
+    kp=1.0,
+    kq=1.0,
+    mu=2.0,
+    rho=0.01,
+    tanh_eps=0.5,
+    theta0=0.0,
+    width=1.0,
+    nodes=3,
+    robust="tanh",
+    centres=None,
+    p=0.6,
+    q=5.0 / 3.0,
+    newton_max_iter=20,
+    sample_time=1e-3,
+    box=(-2.0, 2.0),
+    flow="nominal",
+) -> Chain:
+    """A Chain from fxtgen.model.problem dataclasses, as fxtgen.analysis.analyze would resolve
+    it."""
     f = tuple(e.node if isinstance(e, E) else e for e in f)
     n = len(states)
     chain_states = tuple(states) + ((inp,) if mode == "extend" else ())
@@ -93,41 +114,90 @@ def build_chain(f, states, inp, *, mode="affine", reference=None, coupling="exac
         else:
             nxt = "v" if mode == "extend" else inp
         fi = f[i - 1] if i <= n else Var("v")
-        d2 = ref.diff(ref.diff(fi, nxt), nxt)
+        d2 = num.diff(num.diff(fi, nxt), nxt)
         feats = tuple(chain_states[: min(i, n)]) + ("yd",)
-        grid = None if centres is not None else tuple(
-            tuple(np.linspace(box[0], box[1], nodes)) for _ in feats)
-        steps.append(Step(
-            index=i, state=chain_states[i - 1], next=nxt, f=fi,
-            affine=isinstance(d2, Num) and d2.value == 0.0,
-            k=k, kp=kp, kq=kq, kb=kb[i - 1], mu=mu, rho_p=rho, rho_q=rho, eps=tanh_eps, a=1.0,
-            theta0=theta0, width=width, features=feats, grid=grid,
-            centres=None if centres is None else centres[i - 1], robust=robust,
-            patched=(compensation == "model" and eps is not None and i < N)))
+        grid = (
+            None
+            if centres is not None
+            else tuple(tuple(np.linspace(box[0], box[1], nodes)) for _ in feats)
+        )
+        steps.append(
+            Step(
+                index=i,
+                state=chain_states[i - 1],
+                next=nxt,
+                f=fi,
+                affine=isinstance(d2, Num) and d2.value == 0.0,
+                k=k,
+                kp=kp,
+                kq=kq,
+                kb=kb[i - 1],
+                mu=mu,
+                rho_p=rho,
+                rho_q=rho,
+                eps=tanh_eps,
+                a=1.0,
+                theta0=theta0,
+                width=width,
+                features=feats,
+                grid=grid,
+                centres=None if centres is None else centres[i - 1],
+                robust=robust,
+                patched=(compensation == "model" and eps is not None and i < N),
+            )
+        )
     return Chain(
-        name="test", source="<test>", spec_hash="", plant_states=tuple(states), input=inp,
-        chain_states=chain_states, mode=mode, steps=tuple(steps), p=p, q=q, coupling=coupling,
-        compensation=compensation, nonsingular_eps=eps, quad_nodes=4, ramp=ramp,
-        reference=None if reference is None else E._n(reference), nominal=f, plant=f,
-        initial_state=(0.0,) * n, u0=0.1, sample_time=sample_time, t_final=1.0,
-        newton_max_iter=newton_max_iter, newton_tol=1e-12, filter_omega=50.0,
-        filter_damping=0.9, box={s: box for s in states}, flow=flow)
+        name="test",
+        source="<test>",
+        spec_hash="",
+        plant_states=tuple(states),
+        input=inp,
+        chain_states=chain_states,
+        mode=mode,
+        steps=tuple(steps),
+        p=p,
+        q=q,
+        coupling=coupling,
+        compensation=compensation,
+        nonsingular_eps=eps,
+        quad_nodes=4,
+        ramp=ramp,
+        reference=None if reference is None else E._n(reference),
+        nominal=f,
+        plant=f,
+        initial_state=(0.0,) * n,
+        u0=0.1,
+        sample_time=sample_time,
+        t_final=1.0,
+        newton_max_iter=newton_max_iter,
+        newton_tol=1e-12,
+        filter_omega=50.0,
+        filter_damping=0.9,
+        box={s: box for s in states},
+        flow=flow,
+    )
 
 
 x1, x2, x3, u, t = V("x1"), V("x2"), V("x3"), V("u"), V("t")
 
 # N = 3 nonlinear pure-feedback plant: step 1 non-affine (Newton), step 2 affine,
 # step 3 non-affine in u (mode invert: Newton for u).
-F_NONLIN = (0.5 * fn("sin", x1) + x2 + 0.2 * x2 ** 3,
-            x1 * x2 + (2.0 + fn("cos", x1)) * x3,
-            x1 * x3 + (1.5 + 0.5 * fn("tanh", x2)) * u + u ** 3 / 7.0)
+F_NONLIN = (
+    0.5 * fn("sin", x1) + x2 + 0.2 * x2**3,
+    x1 * x2 + (2.0 + fn("cos", x1)) * x3,
+    x1 * x3 + (1.5 + 0.5 * fn("tanh", x2)) * u + u**3 / 7.0,
+)
 
 
 def f_nonlin_py(X, uu):
     a, b, c = X
-    return np.array([0.5 * math.sin(a) + b + 0.2 * b ** 3,
-                     a * b + (2.0 + math.cos(a)) * c,
-                     a * c + (1.5 + 0.5 * math.tanh(b)) * uu + uu ** 3 / 7.0])
+    return np.array(
+        [
+            0.5 * math.sin(a) + b + 0.2 * b**3,
+            a * b + (2.0 + math.cos(a)) * c,
+            a * c + (1.5 + 0.5 * math.tanh(b)) * uu + uu**3 / 7.0,
+        ]
+    )
 
 
 def nonlin_chain(**kw) -> Chain:
@@ -161,12 +231,17 @@ def test_import_without_casadi():
     code = (
         "import sys; sys.modules['casadi'] = None\n"
         "import fxtgen.reference\n"
-        "bad = [m for m in ('fxtgen.derive.law', 'fxtgen.derive.jets', 'fxtgen.derive.symbolic', 'fxtgen.analysis.analyze',"
-        " 'scipy') if m in sys.modules]\n"
+        "bad = [m for m in ('fxtgen.derive.law', 'fxtgen.derive.jets', 'fxtgen.derive.symbolic',"
+        " 'fxtgen.analysis.analyze', 'scipy') if m in sys.modules]\n"
         "assert not bad, bad\n"
-        "print('ok')\n")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         cwd=str(__import__("pathlib").Path(__file__).resolve().parents[1]))
+        "print('ok')\n"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        cwd=str(__import__("pathlib").Path(__file__).resolve().parents[1]),
+    )
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "ok"
 
@@ -190,7 +265,7 @@ def test_patch_matches_at_eps(N, a):
     e = 0.05
     b = fxt.patch_coefficients(a, N)
     coef = np.zeros(2 * N)
-    coef[1::2] = b * e ** a / e ** np.arange(1, 2 * N, 2)
+    coef[1::2] = b * e**a / e ** np.arange(1, 2 * N, 2)
     P = np.polynomial.Polynomial(coef)
     for j in range(N):  # value and derivatives 0..N-1 (at least 2) match s^a at s = e
         want = fxt._falling(a, j) * e ** (a - j)
@@ -198,8 +273,11 @@ def test_patch_matches_at_eps(N, a):
     # odd: P(-s) = -P(s), and the Series version agrees with the numpy polynomial inside
     s = Series([0.02, 0.3, -0.1])
     got = fxt.patched_spow(s, a, e, b)
-    want = [P(0.02), P.deriv(1)(0.02) * 0.3,
-            0.5 * P.deriv(2)(0.02) * 0.09 + P.deriv(1)(0.02) * -0.1]
+    want = [
+        P(0.02),
+        P.deriv(1)(0.02) * 0.3,
+        0.5 * P.deriv(2)(0.02) * 0.09 + P.deriv(1)(0.02) * -0.1,
+    ]
     np.testing.assert_allclose(got.c, want, rtol=1e-12)
     # continuity of the Series across |s| = e: coefficients 0..N-1 (in the variable) agree
     inside = fxt.patched_spow(Series([e * (1 - 1e-13), 1.0] + [0.0] * (N - 1)), a, e, b)
@@ -221,7 +299,7 @@ def tvar(t0):
 
 def test_series_sin_exp():
     t0 = 0.37
-    got = (ref.sin(tvar(t0)) * ref.exp(tvar(t0))).derivatives()
+    got = (ser.sin(tvar(t0)) * ser.exp(tvar(t0))).derivatives()
     want = [2 ** (k / 2) * math.exp(t0) * math.sin(t0 + k * math.pi / 4) for k in range(K + 1)]
     np.testing.assert_allclose(got, want, rtol=1e-12)
 
@@ -236,15 +314,18 @@ def test_series_tanh_atanh_log_pow():
     for _ in range(K + 1):
         want.append(Pk(y))
         Pk = one_minus * Pk.deriv()
-    np.testing.assert_allclose(ref.tanh(tvar(t0)).derivatives(), want, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(ser.tanh(tvar(t0)).derivatives(), want, rtol=1e-12, atol=1e-12)
     # atanh: d^k = (k-1)!/2 ((1-t)^-k + (-1)^(k-1) (1+t)^-k)
-    want = [math.atanh(t0)] + [math.factorial(k - 1) / 2 * ((1 - t0) ** -k
-                               + (-1) ** (k - 1) * (1 + t0) ** -k) for k in range(1, K + 1)]
-    np.testing.assert_allclose(ref.atanh(tvar(t0)).derivatives(), want, rtol=1e-12)
+    want = [math.atanh(t0)] + [
+        math.factorial(k - 1) / 2 * ((1 - t0) ** -k + (-1) ** (k - 1) * (1 + t0) ** -k)
+        for k in range(1, K + 1)
+    ]
+    np.testing.assert_allclose(ser.atanh(tvar(t0)).derivatives(), want, rtol=1e-12)
     # log: (-1)^(k-1) (k-1)! / t^k
-    want = [math.log(t0)] + [(-1) ** (k - 1) * math.factorial(k - 1) / t0 ** k
-                             for k in range(1, K + 1)]
-    np.testing.assert_allclose(ref.log(tvar(t0)).derivatives(), want, rtol=1e-12)
+    want = [math.log(t0)] + [
+        (-1) ** (k - 1) * math.factorial(k - 1) / t0**k for k in range(1, K + 1)
+    ]
+    np.testing.assert_allclose(ser.log(tvar(t0)).derivatives(), want, rtol=1e-12)
     # pow, non-integer and negative integer exponents, also on a negative base
     for a in (0.6, 5.0 / 3.0, -3.0, 2.0):
         want = [fxt._falling(a, k) * t0 ** (a - k) for k in range(K + 1)]
@@ -260,23 +341,34 @@ def test_series_tanh_atanh_log_pow():
 def test_series_inverse_identities():
     # a smooth non-polynomial u(tau); forward function of inverse function = identity
     base = Series([0.3, 0.7, -0.4, 0.25, 0.1, -0.05, 0.02, 0.01, -0.003])
-    pairs = [(ref.tan, ref.atan), (ref.sin, ref.asin), (ref.cos, ref.acos),
-             (ref.sinh, ref.asinh), (ref.tanh, ref.atanh), (ref.exp, ref.log),
-             (lambda v: v * v, ref.sqrt)]
+    pairs = [
+        (ser.tan, ser.atan),
+        (ser.sin, ser.asin),
+        (ser.cos, ser.acos),
+        (ser.sinh, ser.asinh),
+        (ser.tanh, ser.atanh),
+        (ser.exp, ser.log),
+        (lambda v: v * v, ser.sqrt),
+    ]
     for fwd, inv in pairs:
         np.testing.assert_allclose(fwd(inv(base)).c, base.c, rtol=1e-12, atol=1e-13)
     big = base + 1.5
-    np.testing.assert_allclose(ref.cosh(ref.acosh(big)).c, big.c, rtol=1e-12, atol=1e-13)
-    np.testing.assert_allclose(ref.atan2(ref.sin(base), ref.cos(base)).c, base.c,
-                               rtol=1e-12, atol=1e-13)
-    np.testing.assert_allclose(ref.atan2(2.0 * ref.sin(base + 2.5), 2.0 * ref.cos(base + 2.5)).c,
-                               (base + 2.5).c, rtol=1e-12, atol=1e-13)
-    np.testing.assert_allclose((base / ref.exp(base) * ref.exp(base)).c, base.c, rtol=1e-13)
-    np.testing.assert_allclose(ref.abs_(-base).c, base.c)
-    np.testing.assert_allclose(ref.min_(base, base + 1).c, base.c)
-    np.testing.assert_allclose(ref.max_(base, base + 1).c, (base + 1).c)
-    np.testing.assert_allclose((base ** (base * 0 + 2.5)).c, (base ** 2.5).c, rtol=1e-13)
-    np.testing.assert_allclose((base ** (base + 1)).c, ref.exp((base + 1) * ref.log(base)).c)
+    np.testing.assert_allclose(ser.cosh(ser.acosh(big)).c, big.c, rtol=1e-12, atol=1e-13)
+    np.testing.assert_allclose(
+        ser.atan2(ser.sin(base), ser.cos(base)).c, base.c, rtol=1e-12, atol=1e-13
+    )
+    np.testing.assert_allclose(
+        ser.atan2(2.0 * ser.sin(base + 2.5), 2.0 * ser.cos(base + 2.5)).c,
+        (base + 2.5).c,
+        rtol=1e-12,
+        atol=1e-13,
+    )
+    np.testing.assert_allclose((base / ser.exp(base) * ser.exp(base)).c, base.c, rtol=1e-13)
+    np.testing.assert_allclose(ser.abs_(-base).c, base.c)
+    np.testing.assert_allclose(ser.min_(base, base + 1).c, base.c)
+    np.testing.assert_allclose(ser.max_(base, base + 1).c, (base + 1).c)
+    np.testing.assert_allclose((base ** (base * 0 + 2.5)).c, (base**2.5).c, rtol=1e-13)
+    np.testing.assert_allclose((base ** (base + 1)).c, ser.exp((base + 1) * ser.log(base)).c)
 
 
 def test_tanh_over_branches():
@@ -286,23 +378,29 @@ def test_tanh_over_branches():
         np.testing.assert_allclose(lo.c, hi.c, rtol=1e-13, atol=1e-14)
     assert fxt.tanh_over(Series([0.0, 1.0])).c[0] == 1.0
     s = Series([0.2, 1.0, 0.0, 0.0])  # T(0.2 + tau) = tanh/s, derivatives vs big-branch formula
-    np.testing.assert_allclose(fxt.tanh_over(s).c, (ref.tanh(s) / s).c, rtol=1e-12)
+    np.testing.assert_allclose(fxt.tanh_over(s).c, (ser.tanh(s) / s).c, rtol=1e-12)
 
 
 def test_symbolic_diff_against_series():
     a, b = V("a"), V("b")
-    exprs = [fn("sin", a * b) + a ** 3 / (1 + b * b), fn("atan2", a, b) * fn("exp", -a),
-             fn("sqrt", 1 + a * a) * fn("tanh", b - a) - fn("log", 2 + a), a ** b,
-             fn("asinh", a) + fn("acos", a / 3) + fn("atanh", a / 2) + fn("cosh", a * b),
-             fn("min", a * a, b) + fn("max", a, b * b) + fn("abs", a - b)]
+    exprs = [
+        fn("sin", a * b) + a**3 / (1 + b * b),
+        fn("atan2", a, b) * fn("exp", -a),
+        fn("sqrt", 1 + a * a) * fn("tanh", b - a) - fn("log", 2 + a),
+        a**b,
+        fn("asinh", a) + fn("acos", a / 3) + fn("atanh", a / 2) + fn("cosh", a * b),
+        fn("min", a * a, b) + fn("max", a, b * b) + fn("abs", a - b),
+    ]
     for e in exprs:
         for x in ("a", "b"):
-            d = ref.diff(e.node, x)
+            d = num.diff(e.node, x)
             vals = {"a": 0.6, "b": 1.3}
-            env = {k: Series.variable(v, 2) if k == x else Series.constant(v, 2)
-                   for k, v in vals.items()}
-            want = ref.eval_expr(e.node, env).c[1]
-            assert abs(ref.eval_float(d, vals) - want) <= 1e-13 * (1 + abs(want))
+            env = {
+                k: Series.variable(v, 2) if k == x else Series.constant(v, 2)
+                for k, v in vals.items()
+            }
+            want = num.eval_expr(e.node, env).c[1]
+            assert abs(num.eval_float(d, vals) - want) <= 1e-13 * (1 + abs(want))
 
 
 def _walk(e: Expr, env: dict, length: int) -> Series:
@@ -316,24 +414,41 @@ def _walk(e: Expr, env: dict, length: int) -> Series:
         return -_walk(e.operand, env, length)
     if isinstance(e, Binary):
         a, b = _walk(e.left, env, length), _walk(e.right, env, length)
-        return {"+": lambda: a + b, "-": lambda: a - b, "*": lambda: a * b,
-                "/": lambda: a / b, "^": lambda: a ** b}[e.op]()
-    return ref.FUNCTIONS[e.fn](*(_walk(arg, env, length) for arg in e.args))
+        return {
+            "+": lambda: a + b,
+            "-": lambda: a - b,
+            "*": lambda: a * b,
+            "/": lambda: a / b,
+            "^": lambda: a**b,
+        }[e.op]()
+    return ser.FUNCTIONS[e.fn](*(_walk(arg, env, length) for arg in e.args))
 
 
 def _compile_cases():
     a, b = V("a"), V("b")
     return [
-        (E(2.0) * 3.0) * a + (E(1.0) / 7.0) * b ** 3 - (E(0.5) * 9.8) * fn("sin", a),
-        E(3.0) - a / 0.5 + E(2.0) / b - (-E(4.0)) * a, a ** 2 + b ** 3.0 + a ** -2 + b ** 0.6,
-        E(2.0) ** a + a ** b + a ** (E(1.0) + 1.0) + E(0.0) ** E(0.0) * a,
+        (E(2.0) * 3.0) * a + (E(1.0) / 7.0) * b**3 - (E(0.5) * 9.8) * fn("sin", a),
+        E(3.0) - a / 0.5 + E(2.0) / b - (-E(4.0)) * a,
+        a**2 + b**3.0 + a**-2 + b**0.6,
+        E(2.0) ** a + a**b + a ** (E(1.0) + 1.0) + E(0.0) ** E(0.0) * a,
         fn("tan", a) + fn("exp", b) + fn("log", b * b + 0.5) + fn("sqrt", a * a + 0.2),
-        fn("sinh", a) * fn("cosh", b) + fn("tanh", a - b) + fn("asin", 0.3 * a)
-        + fn("acos", 0.2 * b) + fn("atan", a * b),
-        fn("asinh", a) + fn("acosh", a * a + 1.5) + fn("atanh", 0.4 * b) + fn("abs", a - b)
+        fn("sinh", a) * fn("cosh", b)
+        + fn("tanh", a - b)
+        + fn("asin", 0.3 * a)
+        + fn("acos", 0.2 * b)
+        + fn("atan", a * b),
+        fn("asinh", a)
+        + fn("acosh", a * a + 1.5)
+        + fn("atanh", 0.4 * b)
+        + fn("abs", a - b)
         + fn("sign", b) * a,
-        fn("atan2", a, b) + fn("atan2", 1.5, a) + fn("atan2", b, 2.0) + fn("min", a, 0.5)
-        + fn("max", 0.2, b) + fn("min", a, b) + fn("max", a * b, a),
+        fn("atan2", a, b)
+        + fn("atan2", 1.5, a)
+        + fn("atan2", b, 2.0)
+        + fn("min", a, 0.5)
+        + fn("max", 0.2, b)
+        + fn("min", a, b)
+        + fn("max", a * b, a),
         fn("sin", E(0.3) * 2.0) * a + fn("max", E(1.0), 2.0) * b,  # folded calls
     ]
 
@@ -343,13 +458,15 @@ def test_compiled_expressions_equal_the_tree_walk():
     for e in _compile_cases():
         for _ in range(5):
             for n in (1, 2, 4):
-                env = {"a": Series(np.r_[rng.uniform(0.2, 1.2), rng.normal(size=n - 1)]),
-                       "b": Series(np.r_[rng.uniform(-1.5, -0.3), rng.normal(size=n - 1)])}
+                env = {
+                    "a": Series(np.r_[rng.uniform(0.2, 1.2), rng.normal(size=n - 1)]),
+                    "b": Series(np.r_[rng.uniform(-1.5, -0.3), rng.normal(size=n - 1)]),
+                }
                 with np.errstate(all="ignore"):
                     want = _walk(e.node, env, n)
-                    got = ref.eval_expr(e.node, env)
+                    got = num.eval_expr(e.node, env)
                 np.testing.assert_array_equal(got.c, want.c)
-    assert ref.eval_expr(Num(2.5), {"a": Series([1.0, 2.0, 3.0])}).c.tolist() == [2.5, 0, 0]
+    assert num.eval_expr(Num(2.5), {"a": Series([1.0, 2.0, 3.0])}).c.tolist() == [2.5, 0, 0]
 
 
 def test_values_path_equals_length_one_series():
@@ -360,13 +477,17 @@ def test_values_path_equals_length_one_series():
             vals = {"a": rng.uniform(0.2, 1.2), "b": rng.uniform(-1.5, -0.3)}
             with np.errstate(all="ignore"):
                 want = _walk(e.node, {k: Series.constant(v, 1) for k, v in vals.items()}, 1)
-                got = ref.eval_float(e.node, vals)
+                got = num.eval_float(e.node, vals)
             assert got == want.c[0] or (math.isnan(got) and math.isnan(want.c[0]))
     with np.errstate(all="ignore"):  # numpy's rules at 0, not ZeroDivisionError
-        assert ref.eval_float((E(1.0) / V("a")).node, {"a": 0.0}) == math.inf
+        assert num.eval_float((E(1.0) / V("a")).node, {"a": 0.0}) == math.inf
         assert (Series([1.0, 2.0]) / 0.0).c.tolist() == [math.inf, math.inf]
-        assert ref.eval_expr((V("a") / V("b")).node,
-                             {"a": Series([1.0, 1.0]), "b": Series([0.0, 1.0])}).c[0] == math.inf
+        assert (
+            num.eval_expr(
+                (V("a") / V("b")).node, {"a": Series([1.0, 1.0]), "b": Series([0.0, 1.0])}
+            ).c[0]
+            == math.inf
+        )
 
 
 def test_batched_series_equal_row_by_row():
@@ -377,9 +498,9 @@ def test_batched_series_equal_row_by_row():
         batch = np.c_[rng.uniform(0.2, 1.2, 4), rng.normal(size=(4, 2))]
         b = Series([-0.7, 0.3, 0.1])
         with np.errstate(all="ignore"):
-            got = ref.eval_expr(e.node, {"a": Series(batch), "b": b})
+            got = num.eval_expr(e.node, {"a": Series(batch), "b": b})
             for q in range(4):
-                row = ref.eval_expr(e.node, {"a": Series(batch[q]), "b": b})
+                row = num.eval_expr(e.node, {"a": Series(batch[q]), "b": b})
                 np.testing.assert_array_equal(np.broadcast_to(got.c, (4, 3))[q], row.c)
 
 
@@ -392,10 +513,25 @@ def test_linear_chain_closed_form():
     centre = (0.3, -0.2)
     kb, k, kp, kq, p, q = 1.2, 1.1, 0.9, 0.8, 0.6, 5.0 / 3.0
     mu, rho, eps_r, b = 0.7, 0.05, 0.4, 1.5
-    chain = build_chain((x2, u), ("x1", "x2"), "u", reference=fn("sin", t), coupling="paper",
-                        eps=None, kb=(kb, 3.0), k=k, kp=kp, kq=kq, mu=mu, rho=rho,
-                        tanh_eps=eps_r, width=b, centres=[(centre,), ((0.1, 0.2, 0.0),)],
-                        p=p, q=q)
+    chain = build_chain(
+        (x2, u),
+        ("x1", "x2"),
+        "u",
+        reference=fn("sin", t),
+        coupling="paper",
+        eps=None,
+        kb=(kb, 3.0),
+        k=k,
+        kp=kp,
+        kq=kq,
+        mu=mu,
+        rho=rho,
+        tanh_eps=eps_r,
+        width=b,
+        centres=[(centre,), ((0.1, 0.2, 0.0),)],
+        p=p,
+        q=q,
+    )
     R = Reference(chain)
     S = lambda s, a: math.copysign(abs(s) ** a, s)  # noqa: E731
     rng = np.random.default_rng(1)
@@ -410,8 +546,8 @@ def test_linear_chain_closed_form():
         yd, yd1, yd2 = math.sin(tt), math.cos(tt), -math.sin(tt)
         z = X1 - yd
         zeta = math.atanh(z / kb)
-        m = kb / (kb ** 2 - z ** 2)
-        P = math.exp(-2 * ((X1 - centre[0]) ** 2 + (yd - centre[1]) ** 2) / b ** 2)
+        m = kb / (kb**2 - z**2)
+        P = math.exp(-2 * ((X1 - centre[0]) ** 2 + (yd - centre[1]) ** 2) / b**2)
         psi = math.sqrt(P)
         T = math.tanh(zeta * psi / eps_r)
         r = th1 * psi * T
@@ -420,15 +556,15 @@ def test_linear_chain_closed_form():
         # derivative along x1' = x2, theta' = mu (phi - rho S_p(theta) - rho S_q(theta))
         dz = X2 - yd1
         dzeta = m * dz
-        dm = 2 * kb * z * dz / (kb ** 2 - z ** 2) ** 2
-        dP = P * (-4 / b ** 2) * ((X1 - centre[0]) * X2 + (yd - centre[1]) * yd1)
+        dm = 2 * kb * z * dz / (kb**2 - z**2) ** 2
+        dP = P * (-4 / b**2) * ((X1 - centre[0]) * X2 + (yd - centre[1]) * yd1)
         dpsi = dP / (2 * psi)
         phi = zeta * psi * T
         dth = mu * (phi - rho * S(th1, p) - rho * S(th1, q))
-        dT = (1 - T ** 2) * (dzeta * psi + zeta * dpsi) / eps_r
+        dT = (1 - T**2) * (dzeta * psi + zeta * dpsi) / eps_r
         dr = dth * psi * T + th1 * dpsi * T + th1 * psi * dT
         dnu = -(k + kp * p * abs(zeta) ** (p - 1) + kq * q * abs(zeta) ** (q - 1)) * dzeta - dr
-        dalpha1 = yd2 + (dnu * m - nu * dm) / m ** 2
+        dalpha1 = yd2 + (dnu * m - nu * dm) / m**2
         assert ev.alpha_derivs[0].shape == (2,)
         np.testing.assert_allclose(ev.alpha_derivs[0], [alpha1, dalpha1], rtol=1e-12)
         assert abs(ev.theta_dot[0] - dth) <= 1e-13 * (1 + abs(dth))
@@ -436,9 +572,9 @@ def test_linear_chain_closed_form():
         z2 = X2 - alpha1
         kb2 = 3.0
         zeta2 = math.atanh(z2 / kb2)
-        m2 = kb2 / (kb2 ** 2 - z2 ** 2)
+        m2 = kb2 / (kb2**2 - z2**2)
         c2 = (0.1, 0.2, 0.0)
-        P2 = math.exp(-2 * ((X1 - c2[0]) ** 2 + (X2 - c2[1]) ** 2 + (yd - c2[2]) ** 2) / b ** 2)
+        P2 = math.exp(-2 * ((X1 - c2[0]) ** 2 + (X2 - c2[1]) ** 2 + (yd - c2[2]) ** 2) / b**2)
         # step 2 features: x1, x2 (min(i, n) = 2 states) and yd
         assert chain.steps[1].features == ("x1", "x2", "yd")
         psi2 = math.sqrt(P2)
@@ -456,7 +592,7 @@ def S_np(R: Reference, st: Step, s: float, a: float) -> float:
     e = R.chain.nonsingular_eps
     if st.patched and abs(s) < e:
         b = fxt.patch_coefficients(a, R.N)
-        return e ** a * sum(bm * (s / e) ** (2 * m + 1) for m, bm in enumerate(b))
+        return e**a * sum(bm * (s / e) ** (2 * m + 1) for m, bm in enumerate(b))
     return math.copysign(abs(s) ** a, s)
 
 
@@ -481,20 +617,25 @@ def lyapunov_check(chain: Chain, f_py, seed: int, n_points: int = 6, small=False
         for i, st in enumerate(chain.steps):
             dalpha_prev = yd1 if i == 0 else ev.alpha_derivs[i - 1][1]
             zeta = ev.zeta[i]
-            m = st.kb / (st.kb ** 2 - ev.z[i] ** 2)
+            m = st.kb / (st.kb**2 - ev.z[i] ** 2)
             cancelled = chain.flow == "compensated" and i < N - 1
             dzeta = m * (Xdot[i] + (ev.r[i] / m if cancelled else 0.0) - dalpha_prev)
             Vdot += zeta * dzeta
-            term = zeta * (st.k * zeta + st.kp * S_np(R, st, zeta, chain.p)
-                           + st.kq * S_np(R, st, zeta, chain.q) + (0.0 if cancelled else ev.r[i]))
+            term = zeta * (
+                st.k * zeta
+                + st.kp * S_np(R, st, zeta, chain.p)
+                + st.kq * S_np(R, st, zeta, chain.q)
+                + (0.0 if cancelled else ev.r[i])
+            )
             rhs -= term
             scale += abs(zeta * dzeta) + abs(term)
         worst = max(worst, abs(Vdot - rhs) / scale)
     return worst
 
 
-@pytest.mark.parametrize("small,flow", [(False, "nominal"), (True, "nominal"),
-                                        (False, "compensated")])
+@pytest.mark.parametrize(
+    "small,flow", [(False, "nominal"), (True, "nominal"), (False, "compensated")]
+)
 def test_lyapunov_identity_exact_coupling_invert(small, flow):
     chain = nonlin_chain(flow=flow)
     assert chain.implicit_steps == (1, 3)
@@ -525,22 +666,32 @@ def test_rbf_plain_equals_factorised(monkeypatch):
     monkeypatch.setattr(fxt, "PLAIN_RBF_LIMIT", 0)
     R_fact = Reference(chain)
     assert chain.steps[2].features == ("x1", "x2", "x3", "yd")
-    Z = [Series([0.3, 0.2, -0.1]), Series([-0.7, 0.5, 0.2]), Series([0.1, 1.0, 0.0]),
-         Series([0.4, -0.3, 0.05])]
+    Z = [
+        Series([0.3, 0.2, -0.1]),
+        Series([-0.7, 0.5, 0.2]),
+        Series([0.1, 1.0, 0.0]),
+        Series([0.4, -0.3, 0.05]),
+    ]
     P1 = R_plain.terms._rbf_P(2, Z)
     P2 = R_fact.terms._rbf_P(2, Z)
     np.testing.assert_allclose(P1.c, P2.c, rtol=1e-13)
     # and against the brute-force sum (values only)
     g = np.array(chain.steps[2].grid[0])
     vals = [z.c[0] for z in Z]
-    want = sum(math.exp(-2 * sum((v - c) ** 2 for v, c in zip(vals, cs, strict=True)))
-               for cs in __import__("itertools").product(g, repeat=4))
+    want = sum(
+        math.exp(-2 * sum((v - c) ** 2 for v, c in zip(vals, cs, strict=True)))
+        for cs in __import__("itertools").product(g, repeat=4)
+    )
     assert abs(P1.c[0] - want) <= 1e-13 * want
 
 
 def test_paper_coupling_and_filter_and_none_run():
-    for kw in ({"coupling": "paper"}, {"compensation": "filter", "eps": None},
-               {"compensation": "none", "eps": None}, {"robust": "young"}):
+    for kw in (
+        {"coupling": "paper"},
+        {"compensation": "filter", "eps": None},
+        {"compensation": "none", "eps": None},
+        {"robust": "young"},
+    ):
         chain = nonlin_chain(**kw)
         R = Reference(chain)
         X = np.array([0.3, 0.1, -0.2])
@@ -551,8 +702,12 @@ def test_paper_coupling_and_filter_and_none_run():
         assert np.all(np.isfinite(ev.alpha))
         if kw.get("compensation") == "filter":
             om, dz = chain.filter_omega, chain.filter_damping
-            want = [filt[1], om ** 2 * (ev.alpha[0] - filt[0]) - 2 * dz * om * filt[1],
-                    filt[3], om ** 2 * (ev.alpha[1] - filt[2]) - 2 * dz * om * filt[3]]
+            want = [
+                filt[1],
+                om**2 * (ev.alpha[0] - filt[0]) - 2 * dz * om * filt[1],
+                filt[3],
+                om**2 * (ev.alpha[1] - filt[2]) - 2 * dz * om * filt[3],
+            ]
             np.testing.assert_allclose(ev.filter_dot, want, rtol=1e-14)
             # w_2 = afd_2 + nu_2/m_2
             m2 = chain.steps[1].kb / (chain.steps[1].kb ** 2 - ev.z[1] ** 2)
@@ -580,8 +735,7 @@ def test_newton_solution_and_residual():
         a1, u_sol = ev.a
         assert a1 == ev.alpha[0] and u_sol == ev.control
         f = f_nonlin_py([X[0], a1, X[2]], u_sol)
-        assert abs(0.5 * math.sin(X[0]) + a1 + 0.2 * a1 ** 3 - ev.w[0]) <= 1e-12 * (
-            1 + abs(ev.w[0]))
+        assert abs(0.5 * math.sin(X[0]) + a1 + 0.2 * a1**3 - ev.w[0]) <= 1e-12 * (1 + abs(ev.w[0]))
         assert abs(f_nonlin_py(X, u_sol)[2] - ev.w[2]) <= 1e-12 * (1 + abs(ev.w[2]))
         assert f.shape == (3,) and ev.residual <= 1e-12 * (1 + np.max(np.abs(ev.w[[0, 2]])))
         # warm start at the solution: no iteration needed
@@ -624,7 +778,7 @@ def test_ift_derivatives_against_finite_differences_along_the_flow():
         sm = rk4(R, t0, s0, -H / 8, 8)
         ap = R.evaluate(t0 + H, sp[:3], sp[3:]).alpha
         am = R.evaluate(t0 - H, sm[:3], sm[3:]).alpha
-        return (ap - am) / (2 * H), (ap - 2 * ev.alpha + am) / H ** 2
+        return (ap - am) / (2 * H), (ap - 2 * ev.alpha + am) / H**2
 
     # central differences along the RK4 closed loop, Richardson-extrapolated (O(H^4))
     (d1a, d2a), (d1b, d2b) = differences(1e-3), differences(5e-4)

@@ -1,4 +1,5 @@
-"""fxtgen.report.metrics / fxtgen.report.plots on hand-built trajectories with closed-form signals."""
+"""fxtgen.report.metrics / fxtgen.report.plots on hand-built trajectories with closed-form
+signals."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ import stat
 import numpy as np
 import pytest
 
-from fxtgen.report.plots import FIGURE_NAMES, plot_sweep, plot_trajectory
+from fxtgen.model.trajectory import Trajectory
 from fxtgen.report.metrics import (
     format_metrics,
     max_abs_error_window,
@@ -19,7 +20,7 @@ from fxtgen.report.metrics import (
     write_csv,
     write_json,
 )
-from fxtgen.model.trajectory import Trajectory
+from fxtgen.report.plots import FIGURE_NAMES, plot_sweep, plot_trajectory
 
 H = 1.0 / 64  # exact in binary: every sample time k*H is exact, so t >= T masks are exact
 EPS = 0.05
@@ -33,14 +34,24 @@ def make_traj(t_end: float = 12.0, message: str | None = None, bounds=None) -> T
     t = np.arange(K) * H
     x = np.column_stack([np.sin(t) + np.exp(-t), np.cos(t), t / 10])
     u = -5 * np.exp(-3 * t) + t / 120
-    z = np.column_stack([0.3 * np.exp(-t), -0.9 * np.exp(-(t - 2) ** 2), 1.5 * t / 12])
+    z = np.column_stack([0.3 * np.exp(-t), -0.9 * np.exp(-((t - 2) ** 2)), 1.5 * t / 12])
     zeta = np.column_stack([2 * np.exp(-t), -np.exp(-2 * t), 0.01 * np.cos(t)])
     theta = np.column_stack([1 - np.exp(-t), 0.5 * t, np.full(K, 0.25)])
-    return Trajectory(name="synthetic", state_names=("x1", "x2", "x3"), t=t, x=x, u=u,
-                      yd=np.sin(t), z=z, zeta=zeta, theta=theta, kb=KB.copy(), settle_eps=EPS,
-                      bounds=dict(bounds if bounds is not None else {"paper": 5.0,
-                                                                     "exact": 3.0}),
-                      message=message)
+    return Trajectory(
+        name="synthetic",
+        state_names=("x1", "x2", "x3"),
+        t=t,
+        x=x,
+        u=u,
+        yd=np.sin(t),
+        z=z,
+        zeta=zeta,
+        theta=theta,
+        kb=KB.copy(),
+        settle_eps=EPS,
+        bounds=dict(bounds if bounds is not None else {"paper": 5.0, "exact": 3.0}),
+        message=message,
+    )
 
 
 # --------------------------------------------------------------------------- settling time
@@ -163,8 +174,7 @@ def test_csv_header_and_round_trip(tmp_path):
     tr.theta[3, 1] = 1 / 3  # needs all 17 digits
     p = write_csv(tr, tmp_path / "a" / "run.csv")
     header = p.read_text().splitlines()[0]
-    assert header == ("t,y,y_d,x1,x2,x3,u,z_1,z_2,z_3,zeta_1,zeta_2,zeta_3,"
-                      "theta_1,theta_2,theta_3")
+    assert header == ("t,y,y_d,x1,x2,x3,u,z_1,z_2,z_3,zeta_1,zeta_2,zeta_3,theta_1,theta_2,theta_3")
     data = np.loadtxt(p, delimiter=",", skiprows=1)
     assert data.shape == (len(tr.t), 16)
     expect = np.column_stack([tr.t, tr.y, tr.yd, tr.x, tr.u, tr.z, tr.zeta, tr.theta])
@@ -221,7 +231,7 @@ def test_plot_sweep(tmp_path):
 def test_output_settling_time_and_box_exits():
     from fxtgen.report.metrics import box_exits, box_warnings, output_settling_time
 
-    tr = make_traj()                          # |y - y_d| = e^-t
+    tr = make_traj()  # |y - y_d| = e^-t
     t = tr.t
     expect = t[np.argmax(np.exp(-t) < 1e-3)]  # first sample with e^-t < 1e-3, t > ln 1000
     assert 6.9 < expect < 6.9 + 2 * H
@@ -231,7 +241,7 @@ def test_output_settling_time_and_box_exits():
     assert m["output_settling_time"] == expect and m["output_tol"] == 1e-3
     assert m["zeta_settling_time"] == m["settling_time"] == settling_time(tr)
     assert m["box_exits"] == [] and box_exits(tr) == []
-    tr.box = {"x2": (-0.5, 0.5), "x3": (0.0, 2.0)}   # x2 = cos t leaves at once, x3 = t/10 never
+    tr.box = {"x2": (-0.5, 0.5), "x3": (0.0, 2.0)}  # x2 = cos t leaves at once, x3 = t/10 never
     exits = box_exits(tr)
     assert exits == [{"state": "x2", "box": [-0.5, 0.5], "first_t": 0.0, "extreme": 1.0}]
     assert "x2 left the box [-0.5, 0.5] at t = 0 s" in box_warnings(metrics(tr))[0]
@@ -243,8 +253,10 @@ def test_constraint_stop_names_the_step():
     from fxtgen.sim.closed_loop import _violation
 
     class Ch:
-        steps = [type("S", (), {"kb": 1.0, "state": "x1"})(),
-                 type("S", (), {"kb": 2.0, "state": "x2"})()]
+        steps = [
+            type("S", (), {"kb": 1.0, "state": "x1"})(),
+            type("S", (), {"kb": 2.0, "state": "x2"})(),
+        ]
 
     assert _violation(Ch, [0.5, -2.5]) == "step 2 (x2): |z_2| = 2.5 >= kb_2 = 2"
     assert _violation(Ch, [1.0, 0.0]).startswith("step 1 (x1): |z_1| = 1 >= kb_1 = 1")

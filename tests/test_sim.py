@@ -1,10 +1,12 @@
 """The closed-loop simulator in C (fxtgen.targets.sim) against independent Python loops.
 
-Nominal model, no noise: the C loop against fxtgen.sim.closed_loop (the binding driving CasADi's RK4)
+Nominal model, no noise: the C loop against fxtgen.sim.closed_loop (the binding driving CasADi's
+RK4)
 over 20 s. Noise, jitter, saturation, disturbance, substeps and parameter overrides: against a
 Python re-implementation here (splitmix64/xoshiro256** and Box-Muller in Python integers and
 floats, RK4 over CasADi's evaluation of the plant, the compiled controller through its binding).
-The metrics computed on the fly in C against fxtgen.report.metrics.metrics of the recorded trajectory.
+The metrics computed on the fly in C against fxtgen.report.metrics.metrics of the recorded
+trajectory.
 """
 
 from __future__ import annotations
@@ -19,10 +21,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fxtgen.codegen.loader import build_temporary
-from fxtgen.cli.main import main, prepare
+from fxtgen.cli import main
 from fxtgen.codegen.build import STRICT_FLAGS
+from fxtgen.codegen.loader import build_temporary
 from fxtgen.derive.law import derive
+from fxtgen.pipeline import prepare
 from fxtgen.report.metrics import metrics
 from fxtgen.sim.closed_loop import simulate
 from fxtgen.targets.sim import BAD_SCENARIO, Engine, SimCodegen, _plant_function
@@ -40,6 +43,7 @@ def setup():
 
 def _metrics_match(c, py: dict) -> None:
     """The C's metrics against fxtgen.report.metrics.metrics (None <-> NaN), exactly."""
+
     def same(a, b):
         return (b is None and math.isnan(a)) or a == b
 
@@ -101,7 +105,7 @@ class _Xoshiro:
         return result
 
     def uniform(self) -> float:
-        return (self.bits() >> 11) * 2.0 ** -53
+        return (self.bits() >> 11) * 2.0**-53
 
     def normal(self) -> float:
         u1 = 1.0 - self.uniform()
@@ -161,7 +165,7 @@ def test_noise_jitter_saturation_disturbance_overrides_against_python_loop():
     sc["p"] = [0.85, 1.1, 0.95]
     sc["noise"] = [1e-3, 0.0, 2e-3]
     sc["jitter"] = 0.4
-    sc["u_max"] = 0.8 * float(eng.run(sc)[0]["peak_u"])   # the saturation acts
+    sc["u_max"] = 0.8 * float(eng.run(sc)[0]["peak_u"])  # the saturation acts
     sc["u_min"] = -sc["u_max"]
     sc["d_bias"], sc["d_amp"], sc["d_omega"], sc["d_phase"] = 0.1, 0.5, 3.0, 0.2
     sc["substeps"] = 3
@@ -187,7 +191,7 @@ def test_early_stops_and_invalid_scenarios():
     sc["t_final"] = 2.0
     sc["x0"][0] = [9.0, 0, 0]  # z_1(0) far beyond kb_1 = 1.5 (even with the smooth start)
     sc["x0"][1] = [1.0, 0, 0]
-    sc["d_amp"][1], sc["d_omega"][1] = 400.0, 50.0   # violent disturbance: stops early
+    sc["d_amp"][1], sc["d_omega"][1] = 400.0, 50.0  # violent disturbance: stops early
     sc["substeps"][2] = 0
     m = eng.run(sc)
     assert law.chain.fallback is not None  # the example's controller has the fallback:
@@ -215,8 +219,12 @@ def test_sim_c_is_strict_c99(cc, tmp_path):
     for name, text in files.items():
         (tmp_path / name).write_text(text)
     for src in ("paper_example_a_sim.c", "paper_example_a.c"):
-        proc = subprocess.run([cc, *STRICT_FLAGS, "-O2", "-c", src, "-o", src + ".o"],
-                              cwd=tmp_path, capture_output=True, text=True)
+        proc = subprocess.run(
+            [cc, *STRICT_FLAGS, "-O2", "-c", src, "-o", src + ".o"],
+            cwd=tmp_path,
+            capture_output=True,
+            text=True,
+        )
         assert proc.returncode == 0, proc.stderr
     # the firmware controller does not depend on the simulator
     assert "_sim" not in files["paper_example_a.c"]

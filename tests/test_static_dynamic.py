@@ -28,19 +28,21 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from fxtgen.cli import main
 from fxtgen.codegen import misra
-from fxtgen.cli.main import main, prepare
 from fxtgen.codegen.build import Codegen
+from fxtgen.pipeline import prepare
 
 ROOT = Path(__file__).resolve().parent.parent
 FUZZ = ROOT / "tests" / "fuzz"
 EXAMPLES = ("paper_example_a", "robot_link", "nonaffine_benchmark", "robot_link_blf")
 PRECISIONS = ("double", "float")
-SANITIZE = ["-fsanitize=address,undefined", "-fno-sanitize-recover=all",
-            "-fno-omit-frame-pointer"]
+SANITIZE = ["-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-fno-omit-frame-pointer"]
 FUZZ_SECONDS = int(os.environ.get("FXT_FUZZ_SECONDS", "20"))
-SAN_ENV = {"ASAN_OPTIONS": "detect_leaks=1:abort_on_error=1",
-           "UBSAN_OPTIONS": "print_stacktrace=1:halt_on_error=1"}
+SAN_ENV = {
+    "ASAN_OPTIONS": "detect_leaks=1:abort_on_error=1",
+    "UBSAN_OPTIONS": "print_stacktrace=1:halt_on_error=1",
+}
 
 
 @functools.cache
@@ -69,8 +71,15 @@ def need(tool: str) -> str:
 
 def glue_flags(example: str, directory: Path) -> list[str]:
     law = law_of(example)
-    flags = ["-I", str(directory), "-I", str(FUZZ), f"-DCTRL={example}",
-             f"-DCTRL_UP={example.upper()}", f'-DCTRL_HEADER="{example}.h"']
+    flags = [
+        "-I",
+        str(directory),
+        "-I",
+        str(FUZZ),
+        f"-DCTRL={example}",
+        f"-DCTRL_UP={example.upper()}",
+        f'-DCTRL_HEADER="{example}.h"',
+    ]
     if law.na:
         flags.append("-DCTRL_NA=1")
     if law.chain.reference is None:
@@ -79,8 +88,11 @@ def glue_flags(example: str, directory: Path) -> list[str]:
 
 
 def sanitizer_findings(text: str) -> list[str]:
-    return [ln for ln in text.splitlines()
-            if re.search(r"AddressSanitizer|LeakSanitizer|runtime error:|UndefinedBehavior", ln)]
+    return [
+        ln
+        for ln in text.splitlines()
+        if re.search(r"AddressSanitizer|LeakSanitizer|runtime error:|UndefinedBehavior", ln)
+    ]
 
 
 # --------------------------------------------------------------------------------------------
@@ -110,7 +122,8 @@ def test_misra_kernel_attribution_can_fail(tmp_path):
     planted = first.replace("{\n", "{\n    goto done;\ndone:\n", 1)  # rule 15.1 in a kernel
     files["robot_link.c"] = c.replace(first, planted).replace(
         "int robot_link_init(robot_link_state *st)\n{\n",
-        "int robot_link_init(robot_link_state *st)\n{\n    goto start;\nstart:\n")
+        "int robot_link_init(robot_link_state *st)\n{\n    goto start;\nstart:\n",
+    )
     kernels = [planted, *kernels[1:]]
     res = misra.check_files(files, "robot_link", kernels)
     rules = {(f.part, f.id) for f in res.findings}
@@ -188,10 +201,21 @@ def _script(example: str) -> tuple[str, list[tuple[int, float | None]]]:
         lines.append("W 0")
     lines.append(f"D {t!r} {good}")
     expect.append((0, None))
-    lines += ["T nan", f"S {t!r} {good}", "L nan", f"S {t!r} {good}", f"D {t!r} {good}", "R",
-              f"S {t!r} {good}"]
-    expect += [(1, None), (1, 0.0 if not ch.extended else ch.u0),
-               (1, 0.0 if not ch.extended else ch.u0), (0, None)]
+    lines += [
+        "T nan",
+        f"S {t!r} {good}",
+        "L nan",
+        f"S {t!r} {good}",
+        f"D {t!r} {good}",
+        "R",
+        f"S {t!r} {good}",
+    ]
+    expect += [
+        (1, None),
+        (1, 0.0 if not ch.extended else ch.u0),
+        (1, 0.0 if not ch.extended else ch.u0),
+        (0, None),
+    ]
     return "\n".join(lines) + "\n", expect
 
 
@@ -201,15 +225,33 @@ def test_sanitizers_closed_loop_and_faults(example, precision, tmp_path):
     cc = shutil.which("clang") or need("gcc")
     d = write_build(example, precision, tmp_path / example)
     exe = tmp_path / "driver"
-    cmd = [cc, "-std=c99", "-g", "-O1", *SANITIZE, "-Wall", "-Wextra", "-Werror",
-           *glue_flags(example, d), str(FUZZ / "sanitize_driver.c"), str(d / f"{example}.c"),
-           "-lm", "-o", str(exe)]
+    cmd = [
+        cc,
+        "-std=c99",
+        "-g",
+        "-O1",
+        *SANITIZE,
+        "-Wall",
+        "-Wextra",
+        "-Werror",
+        *glue_flags(example, d),
+        str(FUZZ / "sanitize_driver.c"),
+        str(d / f"{example}.c"),
+        "-lm",
+        "-o",
+        str(exe),
+    ]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     assert proc.returncode == 0, f"{' '.join(cmd)}:\n{proc.stderr}"
     script, expect = _script(example)
     (tmp_path / "script.txt").write_text(script)
-    run = subprocess.run([str(exe), str(tmp_path / "script.txt")], capture_output=True,
-                         text=True, env={**os.environ, **SAN_ENV}, timeout=300)
+    run = subprocess.run(
+        [str(exe), str(tmp_path / "script.txt")],
+        capture_output=True,
+        text=True,
+        env={**os.environ, **SAN_ENV},
+        timeout=300,
+    )
     assert sanitizer_findings(run.stderr) == [], run.stderr[-4000:]
     assert run.returncode == 0, run.stderr[-4000:]
     got = [(int(a), float(b)) for a, b in (ln.split() for ln in run.stdout.splitlines())]
@@ -236,12 +278,17 @@ def test_sanitizers_closed_loop_and_faults(example, precision, tmp_path):
 
 def _libfuzzer_works(tmp_path: Path) -> bool:
     src = tmp_path / "probe.c"
-    src.write_text("#include <stddef.h>\n#include <stdint.h>\n"
-                   "int LLVMFuzzerTestOneInput(const uint8_t *d, size_t n);\n"
-                   "int LLVMFuzzerTestOneInput(const uint8_t *d, size_t n)"
-                   "{ (void)d; (void)n; return 0; }\n")
-    proc = subprocess.run(["clang", "-fsanitize=fuzzer", str(src), "-o", str(tmp_path / "p")],
-                          capture_output=True, text=True)
+    src.write_text(
+        "#include <stddef.h>\n#include <stdint.h>\n"
+        "int LLVMFuzzerTestOneInput(const uint8_t *d, size_t n);\n"
+        "int LLVMFuzzerTestOneInput(const uint8_t *d, size_t n)"
+        "{ (void)d; (void)n; return 0; }\n"
+    )
+    proc = subprocess.run(
+        ["clang", "-fsanitize=fuzzer", str(src), "-o", str(tmp_path / "p")],
+        capture_output=True,
+        text=True,
+    )
     return proc.returncode == 0
 
 
@@ -254,24 +301,55 @@ def test_fuzz_step(example, precision, tmp_path):
     exe = tmp_path / "fuzz"
     env = {**os.environ, **SAN_ENV}
     if shutil.which("clang") and _libfuzzer_works(tmp_path):
-        cmd = ["clang", "-std=c99", "-g", "-O1", "-fsanitize=fuzzer,address,undefined",
-               "-fno-sanitize-recover=all", *glue_flags(example, d), str(FUZZ / "fuzz_step.c"),
-               str(d / f"{example}.c"), "-lm", "-o", str(exe)]
-        run_cmd = [str(exe), f"-max_total_time={FUZZ_SECONDS}", "-print_final_stats=1",
-                   f"-artifact_prefix={tmp_path}/", "-timeout=10", "-rss_limit_mb=2048"]
+        cmd = [
+            "clang",
+            "-std=c99",
+            "-g",
+            "-O1",
+            "-fsanitize=fuzzer,address,undefined",
+            "-fno-sanitize-recover=all",
+            *glue_flags(example, d),
+            str(FUZZ / "fuzz_step.c"),
+            str(d / f"{example}.c"),
+            "-lm",
+            "-o",
+            str(exe),
+        ]
+        run_cmd = [
+            str(exe),
+            f"-max_total_time={FUZZ_SECONDS}",
+            "-print_final_stats=1",
+            f"-artifact_prefix={tmp_path}/",
+            "-timeout=10",
+            "-rss_limit_mb=2048",
+        ]
     else:
         cc = shutil.which("clang") or need("gcc")
-        cmd = [cc, "-std=c99", "-g", "-O1", *SANITIZE, "-DFXT_RANDOM_DRIVER",
-               *glue_flags(example, d), str(FUZZ / "fuzz_step.c"), str(d / f"{example}.c"),
-               "-lm", "-o", str(exe)]
+        cmd = [
+            cc,
+            "-std=c99",
+            "-g",
+            "-O1",
+            *SANITIZE,
+            "-DFXT_RANDOM_DRIVER",
+            *glue_flags(example, d),
+            str(FUZZ / "fuzz_step.c"),
+            str(d / f"{example}.c"),
+            "-lm",
+            "-o",
+            str(exe),
+        ]
         run_cmd = [str(exe)]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     assert proc.returncode == 0, f"{' '.join(cmd)}:\n{proc.stderr}"
-    run = subprocess.run(run_cmd, capture_output=True, text=True, env=env,
-                         timeout=FUZZ_SECONDS + 300)
+    run = subprocess.run(
+        run_cmd, capture_output=True, text=True, env=env, timeout=FUZZ_SECONDS + 300
+    )
     execs = re.search(r"stat::number_of_executed_units:\s*(\d+)", run.stderr)
-    print(f"\nfuzz {example} {precision}: {execs.group(1) if execs else 'random driver'} "
-          f"executions in {FUZZ_SECONDS} s")
+    print(
+        f"\nfuzz {example} {precision}: {execs.group(1) if execs else 'random driver'} "
+        f"executions in {FUZZ_SECONDS} s"
+    )
     assert run.returncode == 0 and sanitizer_findings(run.stderr) == [], run.stderr[-6000:]
     assert not list(tmp_path.glob("crash-*")), run.stderr[-6000:]
 
@@ -300,7 +378,9 @@ def test_float_paper_example_tracks():
     traj_true = simulate(true, controller=build_temporary(true, "float").Controller())
     assert traj_true.message is None, traj_true.message
     err_true = max_abs_error_window(traj_true, 10, 20)
-    print(f"\nfloat paper_example_a: nominal max |y - y_d| over t >= 5 s = {err:.3g}; "
-          f"true plant on [10, 20] s = {err_true:.3g}")
+    print(
+        f"\nfloat paper_example_a: nominal max |y - y_d| over t >= 5 s = {err:.3g}; "
+        f"true plant on [10, 20] s = {err_true:.3g}"
+    )
     assert err < 1e-3
     assert err_true < 1e-2

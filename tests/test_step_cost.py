@@ -14,28 +14,28 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from fxtgen.derive import jets as J
-from fxtgen.cli.main import prepare
 from fxtgen.codegen.build import Codegen
 from fxtgen.codegen.printer import count_flops
-from fxtgen.model.expr import Binary, Num, Var, hoist, names, to_text
-from fxtgen.laws import fxt
-from fxtgen.spec.parser import parse_expr
-from fxtgen.model.problem import Where
+from fxtgen.derive import jets as J
 from fxtgen.derive.symbolic import to_sx
+from fxtgen.laws.fxt import symbolic as fxt
+from fxtgen.model.expr import Binary, Num, Var, hoist, names, to_text
+from fxtgen.model.problem import Where
+from fxtgen.pipeline import prepare
+from fxtgen.spec.parser import parse_expr
 
 ROOT = Path(__file__).resolve().parent.parent
 
 #: (nodes, width) of the examples' grids and two more; recurrence: whether it qualifies
 GRIDS = [
-    (tuple(np.linspace(-2, 2, 5)), 1.0, True),      # paper x1, x2, yd
-    (tuple(np.linspace(-6, 6, 5)), 1.0, False),     # paper x3: 3 widths apart, too wide
+    (tuple(np.linspace(-2, 2, 5)), 1.0, True),  # paper x1, x2, yd
+    (tuple(np.linspace(-6, 6, 5)), 1.0, False),  # paper x3: 3 widths apart, too wide
     (tuple(np.linspace(-0.5, 0.5, 5)), 0.5, True),  # robot x1
-    (tuple(np.linspace(-1, 1, 5)), 0.5, True),      # robot x2
-    (tuple(np.linspace(-3, 3, 5)), 1.0, False),     # nonaffine x2
+    (tuple(np.linspace(-1, 1, 5)), 0.5, True),  # robot x2
+    (tuple(np.linspace(-3, 3, 5)), 1.0, False),  # nonaffine x2
     (tuple(np.linspace(-1, 1, 9)), 0.5, True),
-    (tuple(np.linspace(-1, 1, 9)), 0.4, False),     # 2.5 widths from the middle: too wide
-    ((-1.0, 0.0, 0.5, 1.0), 1.0, False),            # not equally spaced
+    (tuple(np.linspace(-1, 1, 9)), 0.4, False),  # 2.5 widths from the middle: too wide
+    ((-1.0, 0.0, 0.5, 1.0), 1.0, False),  # not equally spaced
 ]
 X = np.concatenate([np.linspace(-12, 12, 241), [-1e3, -40.0, 40.0, 1e3, 1e300]])
 
@@ -48,7 +48,7 @@ def _series(x: ca.SX, v: ca.SX) -> J.Series:
 @functools.cache
 def _gaussians(nodes, width, recurrence: bool) -> ca.Function:
     x, v = ca.SX.sym("x"), ca.SX.sym("v")
-    g = -2.0 / width ** 2
+    g = -2.0 / width**2
     if recurrence:
         es = fxt.grid_gaussians(_series(x, v), nodes, g)
     else:
@@ -68,7 +68,7 @@ def test_grid_gaussians_match_the_direct_exponentials(nodes, width, qualifies):
         a = np.asarray(fast(x, 0.7)).ravel().reshape(len(nodes), 4)
         b = np.asarray(direct(x, 0.7)).ravel().reshape(len(nodes), 4)
         assert np.all(np.isfinite(a)), x
-        scale = np.max(np.abs(b), axis=0)               # per Taylor order, over the grid
+        scale = np.max(np.abs(b), axis=0)  # per Taylor order, over the grid
         # beyond the clamp radius every Gaussian is below exp(-NEGLIGIBLE) = 1e-46 (0 in float),
         # its Taylor coefficients below 1e-40 here
         assert np.all(np.abs(a - b) <= 1e-12 * scale + 1e-40), (x, a - b)
@@ -79,7 +79,7 @@ def test_grid_recurrence_is_safe_in_float(nodes, width, qualifies):
     """The value recurrence in float32 (as a float build computes it): finite for any state and
     within float precision of the Gaussians wherever they count."""
     f32 = np.float32
-    g = -2.0 / width ** 2
+    g = -2.0 / width**2
     n = len(nodes)
     h = (nodes[-1] - nodes[0]) / (n - 1)
     m = (n - 1) // 2
@@ -107,7 +107,7 @@ def test_paper_example_call_counts():
     the four grids recur, and each S_p, S_q pair is one log and two exp."""
     law = prepare(str(ROOT / "examples" / "paper_example_a.yaml"))[2]
     c = Codegen(law, "double", "paper_example_a.yaml").render()["paper_example_a.c"]
-    kernels = c[:c.index("static void start_offset")]    # per step (not the first step's c)
+    kernels = c[: c.index("static void start_offset")]  # per step (not the first step's c)
     assert re.findall(r"\bpow\(", kernels) == []
     # Gaussians: x1, x2, y_d by recurrence (2 each), x3 directly (5); the adaptation ramp 2;
     # the smooth start's blend (skipped after t0 + T) 4: its ramp and its fade; 6 pairs of
@@ -131,11 +131,16 @@ def test_powers_by_log(a):
 
 
 def test_hoist_splits_off_what_does_not_depend_on_the_variable():
-    e = parse_expr("2*x1*x2*(sin(x1) + x2^2) + x3 + x3^3/7 + 0.5*x3*cos(x1)",
-                   {"x1", "x2", "x3"}, Where("t.yaml"))
+    e = parse_expr(
+        "2*x1*x2*(sin(x1) + x2^2) + x3 + x3^3/7 + 0.5*x3*cos(x1)",
+        {"x1", "x2", "x3"},
+        Where("t.yaml"),
+    )
     body, parts = hoist(e, "x3")
-    assert [to_text(p) for p in parts] == ["(((2.0 * x1) * x2) * (sin(x1) + (x2 ^ 2.0)))",
-                                           "cos(x1)"]
+    assert [to_text(p) for p in parts] == [
+        "(((2.0 * x1) * x2) * (sin(x1) + (x2 ^ 2.0)))",
+        "cos(x1)",
+    ]
     assert "x3" not in set().union(*(names(p) for p in parts))
     env = {"x1": 0.3, "x2": -1.2, "x3": 0.7}
     sym = {k: ca.SX(v) for k, v in env.items()}
@@ -147,7 +152,8 @@ def test_hoist_splits_off_what_does_not_depend_on_the_variable():
 
 
 def test_values_shared_across_kernels_bit_identical(monkeypatch):
-    """fxtgen.derive.share: a value a later kernel computes again (sin(x1), cos(x1) of f_2 at alpha_2,
+    """fxtgen.derive.share: a value a later kernel computes again (sin(x1), cos(x1) of f_2 at
+    alpha_2,
     the RBF sums, ..) is read from the memo; the law's values are bit-identical to the kernels
     without sharing, and each sin and cos is evaluated once per step."""
     from fxtgen.derive import law as law_module
@@ -170,7 +176,7 @@ def test_values_shared_across_kernels_bit_identical(monkeypatch):
             for key in ("control", "theta_dot", "z", "zeta", "alpha"):
                 assert np.array_equal(a[key], b[key]), key
     c = Codegen(shared, "double", "paper_example_a.yaml").render()["paper_example_a.c"]
-    kernels = c[:c.index("static void start_offset")]     # the first step's c: sin(t) too
+    kernels = c[: c.index("static void start_offset")]  # the first step's c: sin(t) too
     # sin(x1), sin(t), cos(t) in stage 1, cos(x1) (first needed by x1'') in stage 2, once each
     assert len(re.findall(r"\b(sin|cos)\(", kernels)) == 4
     ops = sum(sum(count_flops(f).values()) for f in [*shared.stages, shared.output])
@@ -191,9 +197,9 @@ def test_smooth_start_blend_is_its_own_kernel_and_zero_after_the_start():
         b = np.asarray(law.blend(law.state_vector(t, X, theta, start=start))).ravel()
         assert np.all(b == 0.0), t
     b = np.asarray(law.blend(law.state_vector(start[0], X, theta, start=start))).ravel()
-    assert b[0] == start[1] and np.any(b[1:] != 0.0)      # at t0: the offset itself
+    assert b[0] == start[1] and np.any(b[1:] != 0.0)  # at t0: the offset itself
     c = Codegen(law, "double", "paper_example_a.yaml").render()["paper_example_a.c"]
     assert "blend(s, m);" in c
     stages = re.findall(r"static void stage\d\(.*?\n\}", c, flags=re.S)
-    t0 = rf"\bs\[{law.ns - law.chain.start_size}\]"     # t0 is read by the blend only
+    t0 = rf"\bs\[{law.ns - law.chain.start_size}\]"  # t0 is read by the blend only
     assert len(stages) == 2 and not any(re.search(t0, st) for st in stages)

@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fxtgen.evaluate import verify as V
 from fxtgen.codegen.loader import build_temporary
-from fxtgen.cli.main import prepare
+from fxtgen.evaluate import verify as V
+from fxtgen.pipeline import prepare
 from fxtgen.reference import Reference
 
 EXAMPLES = Path(__file__).resolve().parent.parent / "examples"
@@ -35,8 +35,9 @@ def test_points_inside_the_box_and_admissible(example):
         for name, x in zip(ch.chain_states, pt["X"], strict=True):
             lo, hi = ch.box.get(name, (-math.inf, math.inf))
             assert lo <= x <= hi, (name, x, lo, hi)
-        r = ref.evaluate(pt["t"], pt["X"], pt["theta"], yd=pt["yd"], filt=pt["filt"],
-                         start=pt["start"])
+        r = ref.evaluate(
+            pt["t"], pt["X"], pt["theta"], yd=pt["yd"], filt=pt["filt"], start=pt["start"]
+        )
         assert r.status == 0
         assert np.all(np.abs(r.z) <= 0.85 * np.array([s.kb for s in ch.steps]) * (1 + 1e-12))
     # the smooth start's (t0, c) is drawn too: inside the blend and after it
@@ -45,7 +46,7 @@ def test_points_inside_the_box_and_admissible(example):
     # the points explore the box, not one corner of it
     spread = np.ptp(np.array([p["X"] for p in pts]), axis=0)
     widths = np.array([np.subtract(*ch.box[n][::-1]) for n in ch.plant_states])
-    assert np.all(spread[:ch.n] > 0.3 * widths)
+    assert np.all(spread[: ch.n] > 0.3 * widths)
 
 
 def test_mixed_errors():
@@ -68,13 +69,18 @@ def test_failure_row_names_quantity_point_and_magnitude():
             out["control"] = out["control"] * (1 + 1e-9)
             return out
 
-    row = V._pointwise(law, type("B", (), {"Controller": Skewed}), Reference(law.chain), 30,
-                       1e-12)
+    row = V._pointwise(law, type("B", (), {"Controller": Skewed}), Reference(law.chain), 30, 1e-12)
     assert not row["pass"] and 1e-10 < row["max_error"] < 1e-9, row
     assert row["check"] == "pointwise (30 of 30 admissible points)"
     d = row["detail"]
-    for part in ("control (output kernel)", "t=", "X=[", "theta=[", "|diff|",
-                 "scale of control on the box"):
+    for part in (
+        "control (output kernel)",
+        "t=",
+        "X=[",
+        "theta=[",
+        "|diff|",
+        "scale of control on the box",
+    ):
         assert part in d, d
     good = V._pointwise(law, binding, Reference(law.chain), 30, 1e-12)
     assert good["pass"] and good["max_error"] < 1e-14, good

@@ -1,1 +1,2 @@
-"""Analysis: a :class:`~fxtgen.model.problem.Spec` -> a resolved :class:`~fxtgen.model.problem.Chain`."""
+"""Analysis: a :class:`~fxtgen.model.problem.Spec` -> a resolved
+:class:`~fxtgen.model.problem.Chain`."""

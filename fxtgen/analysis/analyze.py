@@ -14,25 +14,25 @@ from dataclasses import dataclass, field, replace
 import casadi as ca
 import numpy as np
 
-from fxtgen.analysis import definedness as domain
-from fxtgen.spec import limits
 from fxtgen import progress
-from fxtgen.errors import SpecError
-from fxtgen.model.expr import NONSMOOTH, Expr, Num, Var, calls, names, substitute
+from fxtgen.analysis import definedness as domain
 from fxtgen.derive.law import Law, ParametricLaw, derive_parametric, numeric
-from fxtgen.laws import FAMILIES
-from fxtgen.model.problem import PER_STEP_KEYS, Chain, Spec, Step, Where
-from fxtgen.laws.fxt.gains import auto_k, auto_steps, coupling_rates
 from fxtgen.derive.symbolic import to_sx
+from fxtgen.errors import SpecError
+from fxtgen.laws import FAMILIES
+from fxtgen.laws.fxt.gains import auto_k, auto_steps, coupling_rates
+from fxtgen.model.expr import NONSMOOTH, Expr, Num, Var, calls, names, substitute
+from fxtgen.model.problem import PER_STEP_KEYS, Chain, Spec, Step, Where
+from fxtgen.spec import limits
 
 #: `gains: auto`: the reference path's points for the coupling rates, and the one-point
 #: test's margin (docs/spec.md)
 PATH_POINTS = 41
 AUTO_GATE = 4.0
-G_MIN = 1e-6                 # |g_i| below this on the box counts as loss of controllability
+G_MIN = 1e-6  # |g_i| below this on the box counts as loss of controllability
 BOX_SAMPLES = 4096
 DEFAULT_INPUT_RANGE = (-10.0, 10.0)
-KB_WIDTHS = 100.0            # kb_i beyond this many box widths of x_i: warned as meaningless
+KB_WIDTHS = 100.0  # kb_i beyond this many box widths of x_i: warned as meaningless
 #: `blf: {k: auto}`: k_1, then k_i for i >= 2 (docs/control-law.md, "The `blf` law": gains)
 BLF_K_AUTO = (3.0, 10.0)
 
@@ -42,13 +42,13 @@ class Analysis:
     """What `fxtgen check` reports."""
 
     chain: Chain
-    slopes: list[tuple[float, float]]         # (min, max) of g_i over the sampled box
-    z0: np.ndarray                            # z_i(0) at the initial state
-    bounds: dict[str, float]                  # settling-time bounds (section 5); {} for an
+    slopes: list[tuple[float, float]]  # (min, max) of g_i over the sampled box
+    z0: np.ndarray  # z_i(0) at the initial state
+    bounds: dict[str, float]  # settling-time bounds (section 5); {} for an
     #                                           asymptotic law family (blf)
-    law: Law                                  # the derived kernels of ``chain``
+    law: Law  # the derived kernels of ``chain``
     warnings: list[str] = field(default_factory=list)
-    transition: str = ""                      # how `transition: auto` chose T ("": not auto)
+    transition: str = ""  # how `transition: auto` chose T ("": not auto)
 
 
 def _where(spec: Spec, key: str) -> Where:
@@ -63,13 +63,13 @@ def inline_parameters(e: Expr, params: dict[str, float]) -> Expr:
 def settling_bounds(p: float, q: float, kp: float, kq: float, n_steps: int) -> dict[str, float]:
     """T_max of the paper (eq. 63) and of the exact-coupling Lyapunov function (section 5)."""
     paper = 2 ** ((3 - p) / 2) / (kp * (1 - p)) + 2 / (kq * (q - 1))
-    exact = (2 ** ((1 - p) / 2) / (kp * (1 - p))
-             + n_steps ** ((q - 1) / 2) * 2 ** ((1 - q) / 2) / (kq * (q - 1)))
+    exact = 2 ** ((1 - p) / 2) / (kp * (1 - p)) + n_steps ** ((q - 1) / 2) * 2 ** ((1 - q) / 2) / (
+        kq * (q - 1)
+    )
     return {"paper": paper, "exact": exact}
 
 
-def _open_loop_rates(sx: list[ca.SX], syms: dict[str, ca.SX], states: list[str]
-                     ) -> list[float]:
+def _open_loop_rates(sx: list[ca.SX], syms: dict[str, ca.SX], states: list[str]) -> list[float]:
     """|d f_i / d x_i| of the model where it is a constant (a linear time constant of step i,
     such as R/L of a current loop), else 0 (i = 1..n): the floor of k_i under `k_rate`
     (docs/control-law.md section 6)."""
@@ -84,9 +84,11 @@ def _per_step(spec: Spec, key: str, n_steps: int) -> list:
     value = spec.controller[key]
     if isinstance(value, (list, tuple)):
         if len(value) != n_steps:
-            raise SpecError(_where(spec, f"controller.{key}"),
-                            f"{len(value)} values given but the chain has N = {n_steps} steps "
-                            f"(give one value, or exactly {n_steps})")
+            raise SpecError(
+                _where(spec, f"controller.{key}"),
+                f"{len(value)} values given but the chain has N = {n_steps} steps "
+                f"(give one value, or exactly {n_steps})",
+            )
         return list(value)
     return [value] * n_steps
 
@@ -110,35 +112,54 @@ def analyze(spec: Spec) -> Analysis:
 
     # (A1) structure ------------------------------------------------------------------------
     for i, f in enumerate(nominal, start=1):
-        allowed = set(states[:i + 1]) | ({u} if i == n else set())
+        allowed = set(states[: i + 1]) | ({u} if i == n else set())
         bad = sorted(names(f) - allowed)
         if bad:
-            raise SpecError(_where(spec, f"dynamics.{states[i - 1]}"),
-                            f"f_{i} depends on {', '.join(bad)}; in pure-feedback form "
-                            f"d{states[i - 1]}/dt may depend only on "
-                            f"{', '.join(states[:i + 1] + ([u] if i == n else []))}")
+            raise SpecError(
+                _where(spec, f"dynamics.{states[i - 1]}"),
+                f"f_{i} depends on {', '.join(bad)}; in pure-feedback form "
+                f"d{states[i - 1]}/dt may depend only on "
+                f"{', '.join(states[: i + 1] + ([u] if i == n else []))}",
+            )
     # (A0) where the model is defined: the parsed trees on the whole box, and at x(0)
     box = {s: spec.box[s] for s in states} | {u: spec.box.get(u, DEFAULT_INPUT_RANGE)}
     x0 = dict(zip(states, spec.initial_state, strict=True)) | {u: float(ctl["u0"])}
     for j, s in enumerate(states):
         lo, hi = box[s]
         if not lo <= x0[s] <= hi:
-            warnings.append(f"{_where(spec, f'initial_state[{j + 1}]')}: x(0) has {s} = "
-                            f"{x0[s]:g}, outside its box [{lo:g}, {hi:g}]: the checks on the box "
-                            "do not cover where the loop starts")
+            warnings.append(
+                f"{_where(spec, f'initial_state[{j + 1}]')}: x(0) has {s} = "
+                f"{x0[s]:g}, outside its box [{lo:g}, {hi:g}]: the checks on the box "
+                "do not cover where the loop starts"
+            )
     env = domain.box_points(box, x0)
-    domain.check_model([(_where(spec, f"dynamics.{s}"), f"f_{i}", f)
-                        for i, (s, f) in enumerate(zip(states, nominal, strict=True), 1)], env)
+    domain.check_model(
+        [
+            (_where(spec, f"dynamics.{s}"), f"f_{i}", f)
+            for i, (s, f) in enumerate(zip(states, nominal, strict=True), 1)
+        ],
+        env,
+    )
     if spec.plant is not None:
         env["t"] = np.linspace(0.0, float(spec.simulation["t_final"]), env[u].size)
-        domain.check_model([(_where(spec, f"plant.{s}" if f"plant.{s}" in spec.where
-                                    else "plant"), f"the true plant's f_{i}", f)
-                            for i, (s, f) in enumerate(zip(states, plant, strict=True), 1)], env)
+        domain.check_model(
+            [
+                (
+                    _where(spec, f"plant.{s}" if f"plant.{s}" in spec.where else "plant"),
+                    f"the true plant's f_{i}",
+                    f,
+                )
+                for i, (s, f) in enumerate(zip(states, plant, strict=True), 1)
+            ],
+            env,
+        )
     syms = {name: ca.SX.sym(name) for name in states + [u]}
     sx = [to_sx(f, syms) for f in nominal]
     nexts = states[1:] + [u]
-    affine = [not ca.depends_on(ca.jacobian(f, syms[nx]), syms[nx])
-              for f, nx in zip(sx, nexts, strict=True)]
+    affine = [
+        not ca.depends_on(ca.jacobian(f, syms[nx]), syms[nx])
+        for f, nx in zip(sx, nexts, strict=True)
+    ]
 
     mode = ctl["input_mode"]
     if mode == "auto":
@@ -153,11 +174,13 @@ def analyze(spec: Spec) -> Analysis:
         g = ca.jacobian(f, syms[nx])
         key = f"dynamics.{states[i - 1]}"
         if g.is_zero():
-            raise SpecError(_where(spec, key), f"g_{i} = d f_{i}/d {nx} is identically zero: "
-                            f"{nx} does not enter d{states[i - 1]}/dt, so the chain breaks")
+            raise SpecError(
+                _where(spec, key),
+                f"g_{i} = d f_{i}/d {nx} is identically zero: "
+                f"{nx} does not enter d{states[i - 1]}/dt, so the chain breaks",
+            )
         args = states[:i] + [nx]
-        bounds = np.array([ranges[states.index(a)] if a in states else ranges[-1]
-                           for a in args])
+        bounds = np.array([ranges[states.index(a)] if a in states else ranges[-1] for a in args])
         pts = _sample_box(bounds[:, 0], bounds[:, 1], BOX_SAMPLES)
         gf = ca.Function("g", [ca.vertcat(*[syms[a] for a in args])], [g])
         vals = np.asarray(gf.map(pts.shape[0])(pts.T)).ravel()
@@ -165,41 +188,51 @@ def analyze(spec: Spec) -> Analysis:
 
         def at(k: int, args=args, pts=pts) -> str:
             return "(" + ", ".join(f"{a}={v:.3g}" for a, v in zip(args, pts[k], strict=True)) + ")"
+
         if not np.all(np.isfinite(vals)):
             k = int(np.argmax(~np.isfinite(vals)))
             raise SpecError(_where(spec, key), f"g_{i} = d f_{i}/d {nx} is not finite at {at(k)}")
         if vals[lo_k] < 0 < vals[hi_k]:
-            raise SpecError(_where(spec, key),
-                            f"g_{i} = d f_{i}/d {nx} changes sign on the box: {vals[lo_k]:.3g} "
-                            f"at {at(lo_k)} and {vals[hi_k]:.3g} at {at(hi_k)}; the contract "
-                            "needs one sign (shrink the box or change the model)")
+            raise SpecError(
+                _where(spec, key),
+                f"g_{i} = d f_{i}/d {nx} changes sign on the box: {vals[lo_k]:.3g} "
+                f"at {at(lo_k)} and {vals[hi_k]:.3g} at {at(hi_k)}; the contract "
+                "needs one sign (shrink the box or change the model)",
+            )
         k_min = int(np.argmin(np.abs(vals)))
         if abs(vals[k_min]) < G_MIN:
-            raise SpecError(_where(spec, key),
-                            f"|g_{i}| = |d f_{i}/d {nx}| = {abs(vals[k_min]):.3g} < {G_MIN} at "
-                            f"{at(k_min)}: controllability is lost there")
+            raise SpecError(
+                _where(spec, key),
+                f"|g_{i}| = |d f_{i}/d {nx}| = {abs(vals[k_min]):.3g} < {G_MIN} at "
+                f"{at(k_min)}: controllability is lost there",
+            )
         slopes.append((float(vals[lo_k]), float(vals[hi_k])))
 
     # steps -------------------------------------------------------------------------------------
     per = {key: _per_step(spec, key, N) for key in PER_STEP_KEYS}
-    if FAMILIES[ctl["law"]].fixed_time:     # k_i >= k_rate |df_i/dx_i| at x(0) (section 6)
+    if FAMILIES[ctl["law"]].fixed_time:  # k_i >= k_rate |df_i/dx_i| at x(0) (section 6)
         rates = _open_loop_rates(sx, syms, states) + [0.0] * (N - n)
-        per["k"] = [max(float(k), float(ctl["k_rate"]) * r)
-                    for k, r in zip(per["k"], rates, strict=True)]
+        per["k"] = [
+            max(float(k), float(ctl["k_rate"]) * r) for k, r in zip(per["k"], rates, strict=True)
+        ]
     if ctl["law"] == "blf":
         per["k"] = [BLF_K_AUTO[min(i, 1)] if k == "auto" else k for i, k in enumerate(per["blf_k"])]
     comp = ctl["compensation"]
     if ctl["robust"] == "sign" and comp == "model" and N > 1:
-        raise SpecError(_where(spec, "controller.robust"),
-                        "'sign' is discontinuous, and with compensation 'model' steps 1.."
-                        f"{N - 1} are differentiated to form alpha'; use robust 'tanh' or "
-                        "'young', or compensation 'none' or 'filter'")
-    for i, f in enumerate(nominal[:N - 1], start=1):
+        raise SpecError(
+            _where(spec, "controller.robust"),
+            "'sign' is discontinuous, and with compensation 'model' steps 1.."
+            f"{N - 1} are differentiated to form alpha'; use robust 'tanh' or "
+            "'young', or compensation 'none' or 'filter'",
+        )
+    for i, f in enumerate(nominal[: N - 1], start=1):
         bad = sorted(calls(f) & NONSMOOTH)
         if bad and comp == "model":
-            warnings.append(f"{_where(spec, f'dynamics.{states[i - 1]}')}: f_{i} uses "
-                            f"{', '.join(bad)}, which is not smooth, and is differentiated "
-                            "along the closed loop (A3)")
+            warnings.append(
+                f"{_where(spec, f'dynamics.{states[i - 1]}')}: f_{i} uses "
+                f"{', '.join(bad)}, which is not smooth, and is differentiated "
+                "along the closed loop (A3)"
+            )
     yd_box = spec.box.get("yd", spec.box[states[0]])
     feature_box = [spec.box[s] for s in states] + [yd_box]
     centres = ctl["centres"]
@@ -210,74 +243,136 @@ def analyze(spec: Spec) -> Analysis:
         cols = list(range(dim)) + [n]
         if centres is not None:
             if len(centres) > limits.CENTRES:
-                raise SpecError(_where(spec, "controller.nn.centres"),
-                                f"{len(centres)} centres, beyond the limit of {limits.CENTRES} "
-                                "(docs/spec.md, Limits); a grid (nn.nodes) costs nodes x "
-                                "features, not one term per centre")
+                raise SpecError(
+                    _where(spec, "controller.nn.centres"),
+                    f"{len(centres)} centres, beyond the limit of {limits.CENTRES} "
+                    "(docs/spec.md, Limits); a grid (nn.nodes) costs nodes x "
+                    "features, not one term per centre",
+                )
             for c in centres:
                 if len(c) != n + 1:
-                    raise SpecError(_where(spec, "controller.nn.centres"),
-                                    f"each centre needs {n + 1} coordinates "
-                                    f"({', '.join(states)}, yd); got {len(c)}")
+                    raise SpecError(
+                        _where(spec, "controller.nn.centres"),
+                        f"each centre needs {n + 1} coordinates "
+                        f"({', '.join(states)}, yd); got {len(c)}",
+                    )
             grid, cen = None, tuple(tuple(float(c[j]) for j in cols) for c in centres)
         else:
             nodes = int(per["nodes"][i - 1])
-            grid = tuple(tuple(float(v) for v in np.linspace(*feature_box[j], nodes))
-                         for j in cols)
+            grid = tuple(tuple(float(v) for v in np.linspace(*feature_box[j], nodes)) for j in cols)
             cen = None
         if i <= n:
             f_i, nxt = nominal[i - 1], nexts[i - 1]
         else:
             f_i, nxt = Var("v"), "v"
-        steps.append(Step(
-            index=i, state=chain_states[i - 1], next=nxt, f=f_i,
-            affine=affine[i - 1] if i <= n else True,
-            **{key: float(per[key][i - 1]) if per[key][i - 1] != "auto" else math.nan
-               for key in ("k", "kp", "kq", "kb", "mu", "rho_p", "rho_q", "eps", "a",
-                           "theta0", "width")},
-            theta_max=None if per["theta_max"][i - 1] == "none" else float(per["theta_max"][i - 1]),
-            features=feats, grid=grid, centres=cen, robust=ctl["robust"],
-            patched=ctl["nonsingular_eps"] is not None and comp == "model" and i < N))
+        steps.append(
+            Step(
+                index=i,
+                state=chain_states[i - 1],
+                next=nxt,
+                f=f_i,
+                affine=affine[i - 1] if i <= n else True,
+                **{
+                    key: float(per[key][i - 1]) if per[key][i - 1] != "auto" else math.nan
+                    for key in (
+                        "k",
+                        "kp",
+                        "kq",
+                        "kb",
+                        "mu",
+                        "rho_p",
+                        "rho_q",
+                        "eps",
+                        "a",
+                        "theta0",
+                        "width",
+                    )
+                },
+                theta_max=None
+                if per["theta_max"][i - 1] == "none"
+                else float(per["theta_max"][i - 1]),
+                features=feats,
+                grid=grid,
+                centres=cen,
+                robust=ctl["robust"],
+                patched=ctl["nonsingular_eps"] is not None and comp == "model" and i < N,
+            )
+        )
     gains_auto: list[str] = []
     flow = ctl["flow"] if comp == "model" and FAMILIES[ctl["law"]].adaptive else "nominal"
     if ctl["gains"] == "auto" and FAMILIES[ctl["law"]].adaptive:
-        steps, gains_auto = auto_steps(tuple(steps), float(ctl["sample_time"]),
-                                       estimated=flow == "compensated")
+        steps, gains_auto = auto_steps(
+            tuple(steps), float(ctl["sample_time"]), estimated=flow == "compensated"
+        )
     chain = Chain(
-        name=spec.name, source=spec.source, spec_hash=spec.text_hash,
-        plant_states=tuple(states), input=u, chain_states=chain_states, mode=mode,
-        steps=tuple(steps), p=float(ctl["p"]), q=float(ctl["q"]), coupling=ctl["coupling"],
-        compensation=comp, nonsingular_eps=ctl["nonsingular_eps"],
-        quad_nodes=int(ctl["quad_nodes"]), ramp=float(ctl["ramp"]),
-        reference=spec.reference, nominal=tuple(nominal), plant=tuple(plant),
-        initial_state=tuple(float(v) for v in spec.initial_state), u0=float(ctl["u0"]),
-        sample_time=float(ctl["sample_time"]), t_final=float(spec.simulation["t_final"]),
-        newton_max_iter=int(ctl["newton_max_iter"]), newton_tol=float(ctl["newton_tol"]),
-        filter_omega=float(ctl["filter_omega"]), filter_damping=float(ctl["filter_damping"]),
-        box=dict(spec.box), law=ctl["law"],
+        name=spec.name,
+        source=spec.source,
+        spec_hash=spec.text_hash,
+        plant_states=tuple(states),
+        input=u,
+        chain_states=chain_states,
+        mode=mode,
+        steps=tuple(steps),
+        p=float(ctl["p"]),
+        q=float(ctl["q"]),
+        coupling=ctl["coupling"],
+        compensation=comp,
+        nonsingular_eps=ctl["nonsingular_eps"],
+        quad_nodes=int(ctl["quad_nodes"]),
+        ramp=float(ctl["ramp"]),
+        reference=spec.reference,
+        nominal=tuple(nominal),
+        plant=tuple(plant),
+        initial_state=tuple(float(v) for v in spec.initial_state),
+        u0=float(ctl["u0"]),
+        sample_time=float(ctl["sample_time"]),
+        t_final=float(spec.simulation["t_final"]),
+        newton_max_iter=int(ctl["newton_max_iter"]),
+        newton_tol=float(ctl["newton_tol"]),
+        filter_omega=float(ctl["filter_omega"]),
+        filter_damping=float(ctl["filter_damping"]),
+        box=dict(spec.box),
+        law=ctl["law"],
         fallback=None if ctl["fallback"] == "hold" else float(ctl["fallback"]),
-        u_max=spec.actuator.get("max"), u_rate=spec.actuator.get("rate"),
+        u_max=spec.actuator.get("max"),
+        u_rate=spec.actuator.get("rate"),
         flow=flow,
-        gains_auto=tuple(gains_auto), **_transition(spec, ctl["transition"]))
+        gains_auto=tuple(gains_auto),
+        **_transition(spec, ctl["transition"]),
+    )
     chain = with_spec_start(chain)
     if chain.u_max is not None and chain.extended and not abs(chain.u0) <= chain.u_max:
-        raise SpecError(_where(spec, "controller.u0"),
-                        f"u0 = {chain.u0:g} is outside the actuator limit |u| <= {chain.u_max:g}")
+        raise SpecError(
+            _where(spec, "controller.u0"),
+            f"u0 = {chain.u0:g} is outside the actuator limit |u| <= {chain.u_max:g}",
+        )
 
     if spec.reference is not None:
-        domain.check_reference(inline_parameters(spec.reference, spec.parameters), chain.t_final, N,
-                               _where(spec, "reference"))
+        domain.check_reference(
+            inline_parameters(spec.reference, spec.parameters),
+            chain.t_final,
+            N,
+            _where(spec, "reference"),
+        )
     rule = KbRule(float(ctl["kb_floor"]), float(ctl["kb_box"]), float(ctl["kb_ratio"]))
     unresolved = chain
     chain, z0, parametric = _resolve_kb(spec, unresolved, rule)
-    raised = (_auto_k(parametric.evaluator(chain))
-              if ctl["gains"] == "auto" and FAMILIES[ctl["law"]].adaptive else None)
-    if raised is not None:      # kb: auto chosen again with the raised k_i
+    raised = (
+        _auto_k(parametric.evaluator(chain))
+        if ctl["gains"] == "auto" and FAMILIES[ctl["law"]].adaptive
+        else None
+    )
+    if raised is not None:  # kb: auto chosen again with the raised k_i
         ks, notes = raised
-        chain, z0, parametric = _resolve_kb(spec, replace(
-            unresolved, steps=tuple(replace(s, k=k) for s, k in zip(unresolved.steps, ks,
-                                                                      strict=True)),
-            gains_auto=unresolved.gains_auto + tuple(notes)), rule)
+        chain, z0, parametric = _resolve_kb(
+            spec,
+            replace(
+                unresolved,
+                steps=tuple(replace(s, k=k) for s, k in zip(unresolved.steps, ks, strict=True)),
+                gains_auto=unresolved.gains_auto + tuple(notes),
+            ),
+            rule,
+        )
     choice = ""
     if ctl["transition"] == "auto" and chain.transition > 0.0:
         chain, choice, parametric = auto_transition(parametric, chain)
@@ -287,33 +382,45 @@ def analyze(spec: Spec) -> Analysis:
     for st in chain.steps:
         lo, hi = box[st.state]
         if st.kb > KB_WIDTHS * (hi - lo):
-            warnings.append(f"{_where(spec, 'controller.kb')}: kb_{st.index} = {st.kb:.3g} is "
-                            f"more than {KB_WIDTHS:g} times the width of the box of {st.state} "
-                            f"([{lo:g}, {hi:g}]): |z_{st.index}| < kb_{st.index} constrains "
-                            "nothing there; the chain is badly scaled (check the model, the box "
-                            "and x(0))")
-    bounds = (settling_bounds(chain.p, chain.q, min(s.kp for s in chain.steps),
-                              min(s.kq for s in chain.steps), N)
-              if FAMILIES[chain.law].fixed_time else {})
+            warnings.append(
+                f"{_where(spec, 'controller.kb')}: kb_{st.index} = {st.kb:.3g} is "
+                f"more than {KB_WIDTHS:g} times the width of the box of {st.state} "
+                f"([{lo:g}, {hi:g}]): |z_{st.index}| < kb_{st.index} constrains "
+                "nothing there; the chain is badly scaled (check the model, the box "
+                "and x(0))"
+            )
+    bounds = (
+        settling_bounds(
+            chain.p, chain.q, min(s.kp for s in chain.steps), min(s.kq for s in chain.steps), N
+        )
+        if FAMILIES[chain.law].fixed_time
+        else {}
+    )
     return Analysis(chain, slopes, z0, bounds, law, warnings, choice)
 
 
 def check_chain(spec: Spec, law) -> None:
-    """The derived chain finite on the box (:func:`fxtgen.analysis.definedness.check_chain`), blamed on the
+    """The derived chain finite on the box (:func:`fxtgen.analysis.definedness.check_chain`),
+    blamed on the
     dynamics of the step where it first is not."""
     ch = law.chain
     ranges = {s: ch.box.get(s, DEFAULT_INPUT_RANGE) for s in ch.chain_states}
     states = ch.plant_states
-    domain.check_chain(law, ranges,
-                       lambda i: _where(spec, f"dynamics.{states[min(i, len(states)) - 1]}"))
+    domain.check_chain(
+        law, ranges, lambda i: _where(spec, f"dynamics.{states[min(i, len(states)) - 1]}")
+    )
 
 
 def initial_point(chain: Chain) -> dict:
     """The augmented state at t = 0 (reference input: y_d and its derivatives taken as 0)."""
     X = list(chain.initial_state) + ([chain.u0] if chain.extended else [])
-    return {"t": 0.0, "X": X, "theta": [s.theta0 for s in chain.steps],
-            "yd": np.zeros(chain.N + 1) if chain.reference is None else None,
-            "filt": np.zeros(2 * (chain.N - 1)) if chain.compensation == "filter" else None}
+    return {
+        "t": 0.0,
+        "X": X,
+        "theta": [s.theta0 for s in chain.steps],
+        "yd": np.zeros(chain.N + 1) if chain.reference is None else None,
+        "filt": np.zeros(2 * (chain.N - 1)) if chain.compensation == "filter" else None,
+    }
 
 
 def initial_errors(law: Law, upto: int | None = None, start=None) -> np.ndarray:
@@ -363,38 +470,48 @@ def input_limit(chain: Chain) -> float | None:
     return None
 
 
-def auto_transition(parametric: ParametricLaw, chain: Chain
-                    ) -> tuple[Chain, str, ParametricLaw]:
+def auto_transition(parametric: ParametricLaw, chain: Chain) -> tuple[Chain, str, ParametricLaw]:
     """`transition: auto`: the shortest T of :data:`TRANSITION_LADDER` whose predicted peak need
     (:func:`steady_state_need` along the blend from the spec's x(0), over [0, T + 1 s]) is at most
     NEED_SHARE x the input limit; without a limit the first T; when none fits, the T of the
     smallest need. One derivation per T beyond the first (the chain's own)."""
     limit = input_limit(chain)
     if limit is None or chain.compensation != "model":
-        why = (f"transition: auto = {chain.transition:g} s (no actuator.max or box of "
-               f"{chain.input} to fit the start under)" if limit is None else "")
+        why = (
+            f"transition: auto = {chain.transition:g} s (no actuator.max or box of "
+            f"{chain.input} to fit the start under)"
+            if limit is None
+            else ""
+        )
         return chain, why, parametric
     needs, laws = {}, {chain.transition: parametric}
     for T in TRANSITION_LADDER:
         trial = with_spec_start(replace(chain, transition=T))
         end = min(chain.t_final, T + 1.0)
-        if T not in laws:                       # T is a constant of the kernels
+        if T not in laws:  # T is a constant of the kernels
             laws[T] = derive_parametric(trial)
         needs[T] = steady_state_need(laws[T].evaluator(trial), int(NEED_RATE * end) + 1, end)
         if needs[T] is not None and needs[T] <= NEED_SHARE * limit:
             break
     finite = {T: v for T, v in needs.items() if v is not None}
     if not finite:
-        return (chain, "transition: auto: the predicted need is not defined; T = 2 s kept",
-                parametric)
+        return (
+            chain,
+            "transition: auto: the predicted need is not defined; T = 2 s kept",
+            parametric,
+        )
     fits = [T for T, v in finite.items() if v <= NEED_SHARE * limit]
-    best = fits[0] if fits else min(finite, key=lambda T: (finite[T] > 1.01 * min(
-        finite.values()), T))
+    best = (
+        fits[0] if fits else min(finite, key=lambda T: (finite[T] > 1.01 * min(finite.values()), T))
+    )
     tried = ", ".join(f"T = {T:g} s: {v:.3g}" for T, v in finite.items())
     verdict = "fits" if fits else "none fits; the smallest need"
-    return (with_spec_start(replace(chain, transition=best)),
-            f"transition: auto = {best:g} s (predicted peak need |u| {tried}; limit "
-            f"{limit:g}, share {NEED_SHARE:g}: {verdict})", laws[best])
+    return (
+        with_spec_start(replace(chain, transition=best)),
+        f"transition: auto = {best:g} s (predicted peak need |u| {tried}; limit "
+        f"{limit:g}, share {NEED_SHARE:g}: {verdict})",
+        laws[best],
+    )
 
 
 def with_spec_start(chain: Chain) -> Chain:
@@ -479,8 +596,7 @@ class KbRule:
         return max(self.floor, self.box * (hi - lo), self.ratio * abs(z0))
 
 
-def _resolve_kb(spec: Spec, chain: Chain, rule: KbRule
-                ) -> tuple[Chain, np.ndarray, ParametricLaw]:
+def _resolve_kb(spec: Spec, chain: Chain, rule: KbRule) -> tuple[Chain, np.ndarray, ParametricLaw]:
     """Pick kb_i for `kb: auto` in turn (z_i(0) depends only on kb_<i); check feasibility.
 
     One derivation with kb as parameters serves every trial and the final kernels."""
@@ -489,15 +605,24 @@ def _resolve_kb(spec: Spec, chain: Chain, rule: KbRule
     # z_i(0) sized by the blend of the value only (c_1.. = 0): the derivative-matched start
     # has z_i(0) = 0, the mismatch of the derivatives is the scale kb must leave room for
     K = chain.start_order
-    value_start = (None if K == 0 else (0.0, chain.transition_offset[0], *[0.0] * (K - 1),
-                                        *[1.0 / chain.transition] * (K > 1)))
+    value_start = (
+        None
+        if K == 0
+        else (
+            0.0,
+            chain.transition_offset[0],
+            *[0.0] * (K - 1),
+            *[1.0 / chain.transition] * (K > 1),
+        )
+    )
     for i, st in enumerate(progress.bar(steps, "kb: auto", unit="step")):
         if math.isnan(st.kb):
             trial = [replace(s, kb=1e6 if math.isnan(s.kb) else s.kb) for s in steps]
-            z = initial_errors(parametric.evaluator(replace(chain, steps=tuple(trial))), i + 1,
-                               value_start)
+            z = initial_errors(
+                parametric.evaluator(replace(chain, steps=tuple(trial))), i + 1, value_start
+            )
             steps[i] = replace(st, kb=rule.kb(chain, i, float(z[i])))
-    chain = with_spec_start(replace(chain, steps=tuple(steps)))   # its rates read kb_1
+    chain = with_spec_start(replace(chain, steps=tuple(steps)))  # its rates read kb_1
     z0 = initial_errors(parametric.evaluator(chain))
     _check_start(spec, chain, z0)
     return chain, z0, parametric
@@ -519,10 +644,13 @@ def _check_start(spec: Spec, chain: Chain, z0: np.ndarray) -> None:
     """|z_i(0)| < kb_i at the spec's start, else a spec error at controller.kb."""
     for i, st in enumerate(chain.steps):
         if not abs(z0[i]) < st.kb:
-            zi = ("undefined (an earlier step failed)" if math.isnan(z0[i])
-                  else f"{abs(z0[i]):.6g}")
-            hint = (f"; kb_{i + 1} = {2 * abs(z0[i]):.3g} would do (or kb: auto)"
-                    if math.isfinite(z0[i]) else "")
-            raise SpecError(_where(spec, "controller.kb"),
-                            f"infeasible start: |z_{i + 1}(0)| = {zi} is not < kb_{i + 1} = "
-                            f"{st.kb:.6g}{hint}")
+            zi = "undefined (an earlier step failed)" if math.isnan(z0[i]) else f"{abs(z0[i]):.6g}"
+            hint = (
+                f"; kb_{i + 1} = {2 * abs(z0[i]):.3g} would do (or kb: auto)"
+                if math.isfinite(z0[i])
+                else ""
+            )
+            raise SpecError(
+                _where(spec, "controller.kb"),
+                f"infeasible start: |z_{i + 1}(0)| = {zi} is not < kb_{i + 1} = {st.kb:.6g}{hint}",
+            )

@@ -19,7 +19,8 @@ from fxtgen import progress
 from fxtgen.errors import SpecError
 from fxtgen.model.expr import NONSMOOTH, Binary, Call, Expr, Neg, Num, Var, names, to_text
 from fxtgen.model.problem import Where
-from fxtgen.reference import VALUE_FUNCTIONS, Numbers, Series, compile_expr, diff, eval_expr
+from fxtgen.numeric.expressions import VALUE_FUNCTIONS, Numbers, compile_expr, diff, eval_expr
+from fxtgen.numeric.series import Series
 
 #: Random points of the box per check, besides the special ones (corners, 0, +-1, x(0)).
 SAMPLES = 2048
@@ -27,8 +28,11 @@ SAMPLES = 2048
 TIMES = 257
 
 #: The numpy evaluator on arrays of points (min and max elementwise).
-ARRAYS = Numbers({**VALUE_FUNCTIONS, "min": np.minimum, "max": np.maximum},
-                 lambda u, a: np.power(u, a), lambda v, like: v)
+ARRAYS = Numbers(
+    {**VALUE_FUNCTIONS, "min": np.minimum, "max": np.maximum},
+    lambda u, a: np.power(u, a),
+    lambda v, like: v,
+)
 
 
 def evaluate(e: Expr, env: dict[str, np.ndarray]) -> np.ndarray:
@@ -39,8 +43,9 @@ def evaluate(e: Expr, env: dict[str, np.ndarray]) -> np.ndarray:
     return np.broadcast_to(np.asarray(value, dtype=float), (size,))
 
 
-def box_points(ranges: dict[str, tuple[float, float]], x0: dict[str, float],
-               seed: int = 0) -> dict[str, np.ndarray]:
+def box_points(
+    ranges: dict[str, tuple[float, float]], x0: dict[str, float], seed: int = 0
+) -> dict[str, np.ndarray]:
     """Points of the box: x(0), the corners, and random points whose coordinates are, each with
     probability 1/2, one of the special values lo, hi, midpoint, 0, +-1, +-1/2 (where inside)."""
     rng = np.random.default_rng(seed)
@@ -49,8 +54,13 @@ def box_points(ranges: dict[str, tuple[float, float]], x0: dict[str, float],
     hi = np.array([ranges[n][1] for n in names])
     pts = lo + (hi - lo) * rng.random((SAMPLES, len(names)))
     for j in range(len(names)):
-        special = np.array([v for v in (lo[j], hi[j], (lo[j] + hi[j]) / 2, 0.0, 1.0, -1.0, 0.5,
-                                        -0.5) if lo[j] <= v <= hi[j]])
+        special = np.array(
+            [
+                v
+                for v in (lo[j], hi[j], (lo[j] + hi[j]) / 2, 0.0, 1.0, -1.0, 0.5, -0.5)
+                if lo[j] <= v <= hi[j]
+            ]
+        )
         pick = rng.random(SAMPLES) < 0.5
         pts[pick, j] = special[rng.integers(0, special.size, int(pick.sum()))]
     k = min(len(names), 10)
@@ -70,8 +80,9 @@ def _first_bad(values: np.ndarray) -> int | None:
     return int(bad[0]) if bad.size else None
 
 
-def check_model(equations: list[tuple[Where, str, Expr]], env: dict[str, np.ndarray],
-                start: str = "x(0)") -> None:
+def check_model(
+    equations: list[tuple[Where, str, Expr]], env: dict[str, np.ndarray], start: str = "x(0)"
+) -> None:
     """Every (place, label, f) finite with finite first derivatives at every point of ``env``
     (point 0 is named ``start``); SpecError at the place otherwise."""
     for where, label, f in equations:
@@ -83,10 +94,13 @@ def check_model(equations: list[tuple[Where, str, Expr]], env: dict[str, np.ndar
             if k is None:
                 continue
             at = f"at {start} = " if k == 0 else "on the box, at "
-            value = evaluate(e, {n: env[n][k:k + 1] for n in env})[0]
-            raise SpecError(where, f"{what} is {value:g} {at}{point_text(env, k, used)}: the "
-                                   "model must be finite, with finite derivatives, on the whole "
-                                   "box")
+            value = evaluate(e, {n: env[n][k : k + 1] for n in env})[0]
+            raise SpecError(
+                where,
+                f"{what} is {value:g} {at}{point_text(env, k, used)}: the "
+                "model must be finite, with finite derivatives, on the whole "
+                "box",
+            )
 
 
 def check_reference(reference: Expr, t_final: float, order: int, where: Where) -> None:
@@ -99,24 +113,30 @@ def check_reference(reference: Expr, t_final: float, order: int, where: Where) -
         flips = np.flatnonzero((np.sign(s[:-1]) != np.sign(s[1:])) | (s[:-1] == 0))
         if flips.size:
             t_kink = times[flips[0] + (0 if s[flips[0]] == 0 else 1)]
-            raise SpecError(where, f"y_d is not smooth: {call.fn}({_short(arg)}) has a kink "
-                                   f"near t = {t_kink:.4g} s, and the chain needs y_d and its "
-                                   f"first {order} derivatives continuous (contract A3)")
+            raise SpecError(
+                where,
+                f"y_d is not smooth: {call.fn}({_short(arg)}) has a kink "
+                f"near t = {t_kink:.4g} s, and the chain needs y_d and its "
+                f"first {order} derivatives continuous (contract A3)",
+            )
     for t in times:
         with np.errstate(all="ignore"):
             d = eval_expr(reference, {"t": Series.variable(float(t), order + 1)}).derivatives()
-        bad = np.flatnonzero(~np.isfinite(d[:order + 1]))
+        bad = np.flatnonzero(~np.isfinite(d[: order + 1]))
         if bad.size:
             j = int(bad[0])
             what = "y_d" if j == 0 else f"y_d^({j})" if j > 2 else "y_d" + "'" * j
-            raise SpecError(where, f"{what}(t) is {d[j]:g} at t = {t:.4g} s: the chain needs "
-                                   f"y_d and its first {order} derivatives finite on "
-                                   f"[0, {t_final:g}] s")
+            raise SpecError(
+                where,
+                f"{what}(t) is {d[j]:g} at t = {t:.4g} s: the chain needs "
+                f"y_d and its first {order} derivatives finite on "
+                f"[0, {t_final:g}] s",
+            )
 
 
 def _short(e: Expr, limit: int = 60) -> str:
     text = to_text(e)
-    return text if len(text) <= limit else text[:limit - 3] + "..."
+    return text if len(text) <= limit else text[: limit - 3] + "..."
 
 
 def _nonsmooth(e: Expr) -> list[Call]:
@@ -159,10 +179,13 @@ def check_chain(law, ranges: dict[str, tuple[float, float]], where) -> None:
         for i in range(ch.N):
             if not (math.isfinite(z[i]) and math.isfinite(alpha[i])):
                 at = ", ".join(f"{s}={v:.6g}" for s, v in zip(ch.chain_states, X, strict=True))
-                raise SpecError(where(i + 1), f"the chain is not finite at t = {t:.4g} s, "
-                                              f"({at}): z_{i + 1} = {z[i]:g}, alpha_{i + 1} = "
-                                              f"{alpha[i]:g} (alpha_{i + 1} differentiates "
-                                              f"f_1..f_{min(i + 1, ch.n)}; one of them is not "
-                                              "smooth enough there)")
+                raise SpecError(
+                    where(i + 1),
+                    f"the chain is not finite at t = {t:.4g} s, "
+                    f"({at}): z_{i + 1} = {z[i]:g}, alpha_{i + 1} = "
+                    f"{alpha[i]:g} (alpha_{i + 1} differentiates "
+                    f"f_1..f_{min(i + 1, ch.n)}; one of them is not "
+                    "smooth enough there)",
+                )
             if not abs(z[i]) < kb[i]:
                 break

@@ -60,10 +60,15 @@ def step_widths(step: Step, s: float, nonsingular_eps: float | None) -> Step:
     """Step ``step`` with its noise bands for the z_i std ``s`` (module docstring)."""
     if s <= 0.0:
         return replace(step, noise=0.0)
-    return replace(step, noise=s, dead_zone=DEAD_BAND * s,
-                   patch_eps=max(nonsingular_eps or 0.0, min(PATCH_MAX, PATCH_BAND * s / step.kb)),
-                   eps=max(step.eps, TANH_BAND * s / step.kb),
-                   rho_p=max(step.rho_p, RHO_NOISE), rho_q=max(step.rho_q, RHO_NOISE))
+    return replace(
+        step,
+        noise=s,
+        dead_zone=DEAD_BAND * s,
+        patch_eps=max(nonsingular_eps or 0.0, min(PATCH_MAX, PATCH_BAND * s / step.kb)),
+        eps=max(step.eps, TANH_BAND * s / step.kb),
+        rho_p=max(step.rho_p, RHO_NOISE),
+        rho_q=max(step.rho_q, RHO_NOISE),
+    )
 
 
 def propagate(sigma: tuple[float, ...], gradients: np.ndarray) -> list[float]:
@@ -91,8 +96,7 @@ def manifold_gradients(law) -> np.ndarray:
     theta = reference_theta(ch)
     filt = np.zeros(2 * (N - 1)) if ch.compensation == "filter" else None
     G = np.zeros((N, N))
-    for t, yd in progress.bar(_reference_points(ch, Reference(ch)), "noise bands",
-                              unit="point"):
+    for t, yd in progress.bar(_reference_points(ch, Reference(ch)), "noise bands", unit="point"):
         X = np.zeros(N)
         X[0] = yd[0]
         ok = True
@@ -124,8 +128,9 @@ def _reference_points(ch: Chain, ref) -> list[tuple[float, np.ndarray | None]]:
     if ch.reference is not None:
         return [(float(t), ref.yd_derivatives(float(t))) for t in ts]
     lo, hi = ch.box.get("yd", ch.box[ch.plant_states[0]])
-    return [(0.0, np.concatenate([[v], np.zeros(ch.N)]))
-            for v in np.linspace(lo, hi, MANIFOLD_POINTS)]
+    return [
+        (0.0, np.concatenate([[v], np.zeros(ch.N)])) for v in np.linspace(lo, hi, MANIFOLD_POINTS)
+    ]
 
 
 def with_noise(chain: Chain, law) -> Chain:
@@ -134,5 +139,10 @@ def with_noise(chain: Chain, law) -> Chain:
         return chain
     sigma = tuple(chain.noise) + ((0.0,) if chain.extended else ())
     s = propagate(sigma, manifold_gradients(law))
-    return replace(chain, steps=tuple(step_widths(st, si, chain.nonsingular_eps)
-                                      for st, si in zip(chain.steps, s, strict=True)))
+    return replace(
+        chain,
+        steps=tuple(
+            step_widths(st, si, chain.nonsingular_eps)
+            for st, si in zip(chain.steps, s, strict=True)
+        ),
+    )

@@ -12,38 +12,12 @@ from pathlib import Path
 
 import numpy as np
 
-from fxtgen import __version__, progress
+from fxtgen import progress
 from fxtgen.errors import FxtError, SpecError
 from fxtgen.laws import FAMILIES
+from fxtgen.pipeline import prepare
 from fxtgen.report.metrics import OUTPUT_TOL
-
-
-def prepare(spec_path: str, *, nominal: bool = False, adaptation: bool = True):
-    """Spec file -> (spec, analysis, law) for a command (see :func:`prepare_spec`)."""
-    from fxtgen.spec.load import load_spec
-
-    spec = load_spec(spec_path)
-    return prepare_spec(spec, nominal=nominal, adaptation=adaptation)
-
-
-def prepare_spec(spec, *, nominal: bool = False, adaptation: bool = True):
-    """Spec -> (spec, analysis, law); options change the chain, not the spec."""
-    from fxtgen.analysis.analyze import analyze, check_chain
-    from fxtgen.derive.law import derive
-
-    analysis = analyze(spec)
-    chain = analysis.chain
-    if nominal:
-        chain = replace(chain, plant=chain.nominal)     # the kernels stay the same
-    law = replace(analysis.law, chain=chain)
-    if not adaptation:
-        if not FAMILIES[chain.law].adaptive:
-            raise FxtError(f"--no-adaptation: law {chain.law} has no adaptation to switch off")
-        chain = replace(chain, steps=tuple(replace(s, mu=0.0) for s in chain.steps))
-        law = derive(chain)
-    analysis.chain = chain
-    check_chain(spec, law)
-    return spec, analysis, law
+from fxtgen.version import __version__
 
 
 def cmd_check(args) -> int:
@@ -54,21 +28,32 @@ def cmd_check(args) -> int:
     print(f"{ch.name}: states {', '.join(ch.plant_states)}, input {ch.input}")
     family = FAMILIES[ch.law]
     print(f"law {ch.law}: {family.title}")
-    options = (f"compensation {ch.compensation}, coupling {ch.coupling}, robust "
-               f"{ch.steps[0].robust}" if family.fixed_time else f"compensation {ch.compensation}")
+    options = (
+        f"compensation {ch.compensation}, coupling {ch.coupling}, robust {ch.steps[0].robust}"
+        if family.fixed_time
+        else f"compensation {ch.compensation}"
+    )
     print(f"chain length N = {ch.N}, input handling: {ch.mode} ({options})")
-    print(f"{'step':>4} {'state':>8} {'next':>6} {'affine':>7} {'g range on box':>22} "
-          f"{'z_i(0)':>12} {'kb_i':>10} {'|z|/kb':>7}")
+    print(
+        f"{'step':>4} {'state':>8} {'next':>6} {'affine':>7} {'g range on box':>22} "
+        f"{'z_i(0)':>12} {'kb_i':>10} {'|z|/kb':>7}"
+    )
     for r in step_rows(an):
         g = r["g_range"]
-        print(f"{r['index']:>4} {r['state']:>8} {r['next']:>6} "
-              f"{'yes' if r['affine'] else 'Newton':>7} {f'[{g[0]:.3g}, {g[1]:.3g}]':>22} "
-              f"{r['z0']:>12.6g} {r['kb']:>10.4g} {r['z0_over_kb']:>7.3f}")
+        print(
+            f"{r['index']:>4} {r['state']:>8} {r['next']:>6} "
+            f"{'yes' if r['affine'] else 'Newton':>7} {f'[{g[0]:.3g}, {g[1]:.3g}]':>22} "
+            f"{r['z0']:>12.6g} {r['kb']:>10.4g} {r['z0_over_kb']:>7.3f}"
+        )
     if family.fixed_time:
-        print(f"gains: p = {ch.p:.6g}, q = {ch.q:.6g} (0 < p < 1 < q); k, kp, kq, mu, rho, kb in "
-              "range")
-        print(f"settling-time bound, paper eq. 63: {an.bounds['paper']:.4g} s; "
-              f"exact coupling (docs section 5): {an.bounds['exact']:.4g} s")
+        print(
+            f"gains: p = {ch.p:.6g}, q = {ch.q:.6g} (0 < p < 1 < q); k, kp, kq, mu, rho, kb in "
+            "range"
+        )
+        print(
+            f"settling-time bound, paper eq. 63: {an.bounds['paper']:.4g} s; "
+            f"exact coupling (docs section 5): {an.bounds['exact']:.4g} s"
+        )
         _print_auto_gains(ch)
     else:
         print(f"gains: k = {', '.join(f'{st.k:.6g}' for st in ch.steps)}")
@@ -92,8 +77,7 @@ def _print_auto_gains(ch) -> None:
     if not ch.gains_auto:
         print("gains: as in the spec (`gains: spec`, or nothing to limit)")
         return
-    print(f"gains: auto for h = {ch.sample_time * 1e3:.4g} ms (sample-time limits, "
-          "docs/spec.md):")
+    print(f"gains: auto for h = {ch.sample_time * 1e3:.4g} ms (sample-time limits, docs/spec.md):")
     for line in ch.gains_auto:
         print(f"  {line}")
 
@@ -121,15 +105,17 @@ def _print_margins(an, law, spec_path: str, say) -> None:
 
 
 def _print_gains(spec_path: str, ch, say) -> None:
-    """`check --gains`: the fixed-time gains for a sample-time margin >= 2 h (fxtgen.evaluate.gain_search)."""
+    """`check --gains`: the fixed-time gains for a sample-time margin >= 2 h
+    (fxtgen.evaluate.gain_search)."""
     from fxtgen.evaluate.gain_search import choose_gains, describe
     from fxtgen.spec.load import load_spec
 
     if not FAMILIES[ch.law].fixed_time or ch.reference is None:
-        raise FxtError(f"--gains: needs law fxt and a reference expression (law {ch.law}"
-                       f"{', reference: input' if ch.reference is None else ''})")
-    print(describe(choose_gains(load_spec(spec_path), Path(spec_path).name, say),
-                   ch.sample_time))
+        raise FxtError(
+            f"--gains: needs law fxt and a reference expression (law {ch.law}"
+            f"{', reference: input' if ch.reference is None else ''})"
+        )
+    print(describe(choose_gains(load_spec(spec_path), Path(spec_path).name, say), ch.sample_time))
 
 
 def _print_actuator(ch, law) -> None:
@@ -143,13 +129,17 @@ def _print_actuator(ch, law) -> None:
         return
     verdict = ""
     if ch.u_max is not None:
-        verdict = (": feasible" if need <= ch.u_max else
-                   ": INFEASIBLE, the reference cannot be followed under the limit")
-    print(f"actuator: steady-state need max |u| = {need:.4g} over [0, {ch.t_final:g}] s "
-          f"(every z_i = 0), {limit}{verdict}")
+        verdict = (
+            ": feasible"
+            if need <= ch.u_max
+            else ": INFEASIBLE, the reference cannot be followed under the limit"
+        )
+    print(
+        f"actuator: steady-state need max |u| = {need:.4g} over [0, {ch.t_final:g}] s "
+        f"(every z_i = 0), {limit}{verdict}"
+    )
     if ch.u_max is not None and need > ch.u_max:
-        print(f"warning: the reference needs |u| up to {need:.4g} > actuator.max = "
-              f"{ch.u_max:g}")
+        print(f"warning: the reference needs |u| up to {need:.4g} > actuator.max = {ch.u_max:g}")
 
 
 def _print_noise(declared, ch) -> None:
@@ -163,14 +153,18 @@ def _print_noise(declared, ch) -> None:
     from fxtgen.analysis.noise import reference_theta
 
     theta = ", ".join(f"{v:g}" for v in reference_theta(ch))
-    print(f"sensors: noise ({sigma}); noise bands per step (std of z_i, dead zone delta_i, "
-          f"patch width, tanh width, leakage rho_p = rho_q), sized at theta = ({theta}):")
+    print(
+        f"sensors: noise ({sigma}); noise bands per step (std of z_i, dead zone delta_i, "
+        f"patch width, tanh width, leakage rho_p = rho_q), sized at theta = ({theta}):"
+    )
     for st in ch.steps:
         if st.dead_zone is None:
             print(f"  step {st.index}: std 0 (not measured): no bands")
         else:
-            print(f"  step {st.index}: std {st.noise:.3g}, dead zone {st.dead_zone:.3g}, patch "
-                  f"{st.patch_eps:.3g}, tanh {st.eps:.3g}, leakage {st.rho_p:.3g}")
+            print(
+                f"  step {st.index}: std {st.noise:.3g}, dead zone {st.dead_zone:.3g}, patch "
+                f"{st.patch_eps:.3g}, tanh {st.eps:.3g}, leakage {st.rho_p:.3g}"
+            )
 
 
 def cmd_simulate(args) -> int:
@@ -178,19 +172,19 @@ def cmd_simulate(args) -> int:
     from fxtgen.sim.closed_loop import simulate
 
     if args.scenario:
-        from fxtgen.evaluate.campaign import replay_command
+        from fxtgen.cli.campaign import replay_command
 
         traj = replay_command(args)
     else:
-        _, an, law = prepare(args.spec, nominal=args.nominal,
-                             adaptation=not args.no_adaptation)
+        _, an, law = prepare(args.spec, nominal=args.nominal, adaptation=not args.no_adaptation)
         controller = None
         if args.engine == "c":
             from fxtgen.codegen.loader import build_temporary
 
             controller = build_temporary(law, "double", Path(args.spec).name).Controller()
-        traj = simulate(law, t_final=args.t_final, mode=args.mode, bounds=an.bounds,
-                        controller=controller)
+        traj = simulate(
+            law, t_final=args.t_final, mode=args.mode, bounds=an.bounds, controller=controller
+        )
     m = metrics(traj, args.output_tol)
     print(format_metrics(m))
     for w in box_warnings(m):
@@ -217,21 +211,29 @@ def cmd_sweep(args) -> int:
     from fxtgen.targets.sim import Engine
 
     lo, hi, count = args.x1
-    if not (math.isfinite(lo) and math.isfinite(hi) and float(count).is_integer() and
-            1 <= count <= 1000):
-        raise FxtError(f"--x1 LO HI COUNT: need finite LO, HI and a whole COUNT in 1..1000, got "
-                       f"{lo:g} {hi:g} {count:g}")
+    if not (
+        math.isfinite(lo) and math.isfinite(hi) and float(count).is_integer() and 1 <= count <= 1000
+    ):
+        raise FxtError(
+            f"--x1 LO HI COUNT: need finite LO, HI and a whole COUNT in 1..1000, got "
+            f"{lo:g} {hi:g} {count:g}"
+        )
     spec = load_spec(args.spec)
     if not FAMILIES[spec.controller["law"]].fixed_time:
-        raise FxtError(f"sweep measures the settling time against the fixed-time bounds; law "
-                       f"{spec.controller['law']} is asymptotic and has none")
+        raise FxtError(
+            f"sweep measures the settling time against the fixed-time bounds; law "
+            f"{spec.controller['law']} is asymptotic and has none"
+        )
     if args.kb_auto:
         spec = replace(spec, controller={**spec.controller, "kb": "auto"})
-    print(f"{'x1(0)':>8} {'zeta settled':>12} {'bound (s)':>10} {'max |z|/kb':>11} "
-          f"{'peak |u|':>10}  kb")
+    print(
+        f"{'x1(0)':>8} {'zeta settled':>12} {'bound (s)':>10} {'max |z|/kb':>11} "
+        f"{'peak |u|':>10}  kb"
+    )
     ok, rows = True, []
-    for x1 in progress.bar(np.linspace(args.x1[0], args.x1[1], int(args.x1[2])), "sweep",
-                           unit="start"):
+    for x1 in progress.bar(
+        np.linspace(args.x1[0], args.x1[1], int(args.x1[2])), "sweep", unit="start"
+    ):
         try:
             an = analyze(replace(spec, initial_state=(float(x1), *spec.initial_state[1:])))
         except FxtError as err:
@@ -246,9 +248,11 @@ def cmd_sweep(args) -> int:
         ts = settling_time(traj) if traj.message is None else None
         kb = ", ".join(f"{s.kb:.3g}" for s in an.chain.steps)
         note = f"  {traj.message}" if traj.message else ""
-        print(f"{x1:>8.3f} {'never' if ts is None else f'{ts:.3f}':>12} "
-              f"{an.bounds['exact']:>10.3g} {np.max(np.abs(traj.z) / traj.kb):>11.3f} "
-              f"{np.max(np.abs(traj.u)):>10.3g}  [{kb}]{note}")
+        print(
+            f"{x1:>8.3f} {'never' if ts is None else f'{ts:.3f}':>12} "
+            f"{an.bounds['exact']:>10.3g} {np.max(np.abs(traj.z) / traj.kb):>11.3f} "
+            f"{np.max(np.abs(traj.u)):>10.3g}  [{kb}]{note}"
+        )
         ok = ok and ts is not None and ts <= an.bounds["exact"]
         rows.append((float(x1), ts, an.bounds["exact"], an.bounds["paper"]))
     if args.plot:
@@ -259,8 +263,8 @@ def cmd_sweep(args) -> int:
 
 
 def cmd_robustness(args) -> int:
-    from fxtgen.report.metrics import atomic_write, write_json
     from fxtgen.evaluate.robustness import battery, format_table, markdown_table, write_outputs
+    from fxtgen.report.metrics import atomic_write, write_json
     from fxtgen.spec.load import load_spec
 
     spec = load_spec(args.spec)
@@ -269,11 +273,19 @@ def cmd_robustness(args) -> int:
     trajs: dict = {}
     keep = None
     if args.csv_dir or args.plot:
+
         def keep(law, label, traj):
             trajs[(law, label)] = traj
-    result = battery(spec, laws, Path(args.spec).name, cases,
-                     progress=None if args.quiet else progress.note, keep=keep,
-                     margin=not args.no_margin)
+
+    result = battery(
+        spec,
+        laws,
+        Path(args.spec).name,
+        cases,
+        progress=None if args.quiet else progress.note,
+        keep=keep,
+        margin=not args.no_margin,
+    )
     print(format_table(result))
     if args.json:
         write_json(result, args.json)
@@ -282,8 +294,10 @@ def cmd_robustness(args) -> int:
     for path in write_outputs(result, trajs, args.csv_dir, args.plot):
         print(f"wrote {path}")
     return 0
+
+
 def cmd_campaign(args) -> int:
-    from fxtgen.evaluate.campaign import campaign_command
+    from fxtgen.cli.campaign import campaign_command
 
     return campaign_command(args)
 
@@ -304,6 +318,7 @@ def cmd_build(args) -> int:
 
         def also(tmp):
             return compile_sim(tmp, law.chain.name)
+
     files = gen.render()
     if args.misra:
         from fxtgen.codegen import misra
@@ -312,12 +327,16 @@ def cmd_build(args) -> int:
         files[misra.REPORT] = misra.format_report(result)
     write_atomically(files, target, not args.no_compile, law.chain.name, also, measure=gen)
     sim = f", {law.chain.name}_sim.c/.h/.py (closed-loop simulator)" if args.sim else ""
-    print(f"wrote {target}/ ({law.chain.name}.c, {law.chain.name}.h, {law.chain.name}.py, "
-          f"Makefile, CMakeLists.txt, manifest.json{', ' + misra.REPORT if args.misra else ''}"
-          f"{sim})")
+    print(
+        f"wrote {target}/ ({law.chain.name}.c, {law.chain.name}.h, {law.chain.name}.py, "
+        f"Makefile, CMakeLists.txt, manifest.json{', ' + misra.REPORT if args.misra else ''}"
+        f"{sim})"
+    )
     if args.misra:
-        print(f"MISRA C 2012 (cppcheck): {len(result.of('template'))} findings in the template "
-              f"parts, {len(result.of('kernel'))} in the printed kernels")
+        print(
+            f"MISRA C 2012 (cppcheck): {len(result.of('template'))} findings in the template "
+            f"parts, {len(result.of('kernel'))} in the printed kernels"
+        )
     if args.fmu:
         write_fmus(law, target, Path(args.spec).name, plant=True)
     return 0
@@ -337,12 +356,18 @@ def cmd_fmu(args) -> int:
 
 
 def cmd_verify(args) -> int:
-    from fxtgen.report.metrics import write_json
     from fxtgen.evaluate.verify import format_table, json_rows, verify
+    from fxtgen.report.metrics import write_json
 
     _, _, law = prepare(args.spec)
-    rows = verify(law, Path(args.spec).name, precision=args.precision, points=args.points,
-                  t_final=args.t_final, full=args.full)
+    rows = verify(
+        law,
+        Path(args.spec).name,
+        precision=args.precision,
+        points=args.points,
+        t_final=args.t_final,
+        full=args.full,
+    )
     print(format_table(rows))
     if args.json:
         write_json({"checks": json_rows(rows), "passed": all(r["pass"] for r in rows)}, args.json)
@@ -350,12 +375,19 @@ def cmd_verify(args) -> int:
 
 
 def cmd_pil(args) -> int:
-    from fxtgen.targets.pil import format_report, json_ready, pil
     from fxtgen.report.metrics import write_json
+    from fxtgen.targets.pil import format_report, json_ready, pil
 
     _, _, law = prepare(args.spec)
-    result = pil(law, Path(args.spec).name, precision=args.precision, board=args.board,
-                 t_final=args.t_final, keep=args.keep, timeout=args.timeout)
+    result = pil(
+        law,
+        Path(args.spec).name,
+        precision=args.precision,
+        board=args.board,
+        t_final=args.t_final,
+        keep=args.keep,
+        timeout=args.timeout,
+    )
     print(format_report(result))
     if args.json:
         write_json(json_ready(result), args.json)
@@ -377,8 +409,7 @@ def _seconds(text: str) -> float:
     """A command-line duration: a finite number > 0."""
     value = float(text) if re.fullmatch(r"[-+0-9.eE]+", text.strip()) else math.nan
     if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected a finite number of seconds > 0, got "
-                                         f"{text!r}")
+        raise argparse.ArgumentTypeError(f"expected a finite number of seconds > 0, got {text!r}")
     return value
 
 
@@ -406,86 +437,160 @@ def parser() -> argparse.ArgumentParser:
     """The whole command line (every flag with its help text)."""
     ap = _Parser(prog="fxtgen", description=__doc__)
     ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
-    ap.add_argument("-q", "--quiet", action="store_true",
-                    help="no progress bars (they go to stderr, and only on a terminal)")
-    ap.add_argument("--debug", action="store_true",
-                    help="show the Python traceback of an error instead of one line")
+    ap.add_argument(
+        "-q",
+        "--quiet",
+        action="store_true",
+        help="no progress bars (they go to stderr, and only on a terminal)",
+    )
+    ap.add_argument(
+        "--debug",
+        action="store_true",
+        help="show the Python traceback of an error instead of one line",
+    )
     sub = ap.add_subparsers(dest="command", required=True)
     p = sub.add_parser("check", help="analyse a spec: chain, feasibility, bounds, h margin")
     p.add_argument("spec", help=SPEC_HELP)
-    p.add_argument("--no-margin", action="store_true",
-                   help="skip the sample-time margin (simulations through the generated C)")
-    p.add_argument("--gains", action="store_true",
-                   help="choose k, kp, kq (a common scale) so that the sample-time margin is at "
-                        "least 2x the spec's sample_time, and print them")
+    p.add_argument(
+        "--no-margin",
+        action="store_true",
+        help="skip the sample-time margin (simulations through the generated C)",
+    )
+    p.add_argument(
+        "--gains",
+        action="store_true",
+        help="choose k, kp, kq (a common scale) so that the sample-time margin is at "
+        "least 2x the spec's sample_time, and print them",
+    )
     p.set_defaults(func=cmd_check)
 
     p = sub.add_parser("simulate", help="closed loop of the true plant")
     p.add_argument("spec", help=SPEC_HELP)
-    p.add_argument("--t-final", type=_seconds, default=None, metavar="S",
-                   help="simulated seconds (default: the spec's simulation.t_final)")
-    p.add_argument("--mode", choices=("sampled", "continuous"), default="sampled",
-                   help="sampled: the C step's semantics, input held over each sample "
-                        "(default); continuous: plant and controller states integrated together")
+    p.add_argument(
+        "--t-final",
+        type=_seconds,
+        default=None,
+        metavar="S",
+        help="simulated seconds (default: the spec's simulation.t_final)",
+    )
+    p.add_argument(
+        "--mode",
+        choices=("sampled", "continuous"),
+        default="sampled",
+        help="sampled: the C step's semantics, input held over each sample "
+        "(default); continuous: plant and controller states integrated together",
+    )
     p.add_argument("--nominal", action="store_true", help="simulate the nominal model")
-    p.add_argument("--no-adaptation", action="store_true",
-                   help="NN off: mu_i = 0, theta_i stays at theta0_i")
-    p.add_argument("--engine", choices=("c", "casadi"), default="c",
-                   help="controller evaluated by the generated C (fast) or the CasADi kernels")
-    p.add_argument("--csv", metavar="FILE",
-                   help="write the trajectory (t, y, y_d, x, u, z, zeta, theta per sample)")
+    p.add_argument(
+        "--no-adaptation", action="store_true", help="NN off: mu_i = 0, theta_i stays at theta0_i"
+    )
+    p.add_argument(
+        "--engine",
+        choices=("c", "casadi"),
+        default="c",
+        help="controller evaluated by the generated C (fast) or the CasADi kernels",
+    )
+    p.add_argument(
+        "--csv",
+        metavar="FILE",
+        help="write the trajectory (t, y, y_d, x, u, z, zeta, theta per sample)",
+    )
     p.add_argument("--json", metavar="FILE", help="write the metrics as JSON")
-    p.add_argument("--output-tol", type=_positive, default=OUTPUT_TOL, metavar="TOL",
-                   help="output settling time: |y - y_d| < TOL from then on (default "
-                        f"{OUTPUT_TOL:g}, units of y)")
+    p.add_argument(
+        "--output-tol",
+        type=_positive,
+        default=OUTPUT_TOL,
+        metavar="TOL",
+        help="output settling time: |y - y_d| < TOL from then on (default "
+        f"{OUTPUT_TOL:g}, units of y)",
+    )
     p.add_argument("--plot", metavar="DIR", help="write the paper-style figures (PNG) into DIR")
-    p.add_argument("--scenario", metavar="DIR:K",
-                   help="replay scenario K of the campaign in DIR exactly (C simulator)")
+    p.add_argument(
+        "--scenario",
+        metavar="DIR:K",
+        help="replay scenario K of the campaign in DIR exactly (C simulator)",
+    )
     p.set_defaults(func=cmd_simulate)
 
     p = sub.add_parser("campaign", help="Monte-Carlo closed loops in C on Dask")
     p.add_argument("spec", help=SPEC_HELP)
     p.add_argument("--samples", type=_count, help="scenarios (default: campaign.samples, 100)")
-    p.add_argument("--vary", action="append", default=[], metavar="NAME=LAW",
-                   help="e.g. x1=uniform(0.5, 1.5), s1=normal(0.8, 0.05), noise=1e-3 "
-                        "(repeatable; adds to / overrides the spec's campaign.vary)")
-    p.add_argument("--seed", type=int,
-                   help="seed of the scenario draws (default: campaign.seed, 0)")
-    p.add_argument("--t-final", type=_seconds, metavar="S",
-                   help="simulated seconds per scenario (default: campaign.t_final, else "
-                        "simulation.t_final)")
-    p.add_argument("--model", choices=("true", "nominal"),
-                   help="simulate the true plant or the nominal model (default: campaign.model, "
-                        "true)")
+    p.add_argument(
+        "--vary",
+        action="append",
+        default=[],
+        metavar="NAME=LAW",
+        help="e.g. x1=uniform(0.5, 1.5), s1=normal(0.8, 0.05), noise=1e-3 "
+        "(repeatable; adds to / overrides the spec's campaign.vary)",
+    )
+    p.add_argument(
+        "--seed", type=int, help="seed of the scenario draws (default: campaign.seed, 0)"
+    )
+    p.add_argument(
+        "--t-final",
+        type=_seconds,
+        metavar="S",
+        help="simulated seconds per scenario (default: campaign.t_final, else simulation.t_final)",
+    )
+    p.add_argument(
+        "--model",
+        choices=("true", "nominal"),
+        help="simulate the true plant or the nominal model (default: campaign.model, true)",
+    )
     p.add_argument("--substeps", type=_count, help="RK4 steps per sample (default 1)")
     p.add_argument("--chunk", type=_count, help="scenarios per Dask task (default: automatic)")
     group = p.add_mutually_exclusive_group()
-    group.add_argument("--workers", type=_workers, default=None,
-                       help="local worker processes (default: the CPU count; 0: no Dask)")
+    group.add_argument(
+        "--workers",
+        type=_workers,
+        default=None,
+        help="local worker processes (default: the CPU count; 0: no Dask)",
+    )
     group.add_argument("--scheduler", metavar="ADDR", help="an existing Dask scheduler")
     p.add_argument("--out", metavar="DIR", help="results directory (default <name>-campaign)")
-    p.add_argument("--plot", metavar="DIR", help="write the histograms and scatter plots "
-                                                 "(PNG) into DIR")
+    p.add_argument(
+        "--plot", metavar="DIR", help="write the histograms and scatter plots (PNG) into DIR"
+    )
     p.set_defaults(func=cmd_campaign)
 
     p = sub.add_parser("sweep", help="settling time against the initial state x1(0)")
     p.add_argument("spec", help=SPEC_HELP)
-    p.add_argument("--x1", type=float, nargs=3, metavar=("LO", "HI", "COUNT"),
-                   default=(-1.2, 1.4, 14), help="COUNT starts x1(0) evenly in [LO, HI] "
-                                                 "(default -1.2 1.4 14)")
-    p.add_argument("--t-final", type=_seconds, default=10.0, metavar="S",
-                   help="simulated seconds per start (default 10)")
-    p.add_argument("--kb-auto", action="store_true",
-                   help="pick kb afresh for every start (kb: auto) instead of the spec's")
-    p.add_argument("--true-plant", action="store_true",
-                   help="simulate the spec's true plant (default: the nominal model)")
+    p.add_argument(
+        "--x1",
+        type=float,
+        nargs=3,
+        metavar=("LO", "HI", "COUNT"),
+        default=(-1.2, 1.4, 14),
+        help="COUNT starts x1(0) evenly in [LO, HI] (default -1.2 1.4 14)",
+    )
+    p.add_argument(
+        "--t-final",
+        type=_seconds,
+        default=10.0,
+        metavar="S",
+        help="simulated seconds per start (default 10)",
+    )
+    p.add_argument(
+        "--kb-auto",
+        action="store_true",
+        help="pick kb afresh for every start (kb: auto) instead of the spec's",
+    )
+    p.add_argument(
+        "--true-plant",
+        action="store_true",
+        help="simulate the spec's true plant (default: the nominal model)",
+    )
     p.add_argument("--plot", metavar="PNG", help="write settling time vs x1(0) as a figure")
     p.set_defaults(func=cmd_sweep)
 
     p = sub.add_parser("robustness", help="battery of perturbed sampled loops through the C")
     p.add_argument("spec", help=SPEC_HELP)
-    p.add_argument("--law", choices=("fxt", "blf", "both"), default="fxt",
-                   help="the law(s) under test; both: fxt and the BLF baseline side by side")
+    p.add_argument(
+        "--law",
+        choices=("fxt", "blf", "both"),
+        default="fxt",
+        help="the law(s) under test; both: fxt and the BLF baseline side by side",
+    )
     p.add_argument("--cases", metavar="NAMES", help="comma-separated case names (default all)")
     p.add_argument("--json", metavar="FILE", help="write every number as JSON")
     p.add_argument("--markdown", metavar="F", help="the table as markdown (docs/robustness.md)")
@@ -496,54 +601,104 @@ def parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("build", help="generate the C controller and Python binding")
     p.add_argument("spec", help=SPEC_HELP)
-    p.add_argument("-o", "--output", default="generated", metavar="DIR",
-                   help="write DIR/<name>/ (default: generated); replaced atomically")
-    p.add_argument("--precision", choices=("double", "float"), default="double",
-                   help=PRECISION_HELP)
-    p.add_argument("--no-compile", action="store_true",
-                   help="only write the files; do not compile lib<name>.so for the binding")
-    p.add_argument("--misra", action="store_true",
-                   help="also write misra-report.txt (cppcheck MISRA C 2012 addon)")
-    p.add_argument("--fmu", action="store_true",
-                   help="also write <name>.fmu and <name>_plant.fmu there (docs/fmu.md)")
-    p.add_argument("--sim", action="store_true",
-                   help="also <name>_sim.c/.h/.py and lib<name>_sim.so: the closed-loop "
-                        "simulator of fxtgen campaign (docs/campaign.md)")
+    p.add_argument(
+        "-o",
+        "--output",
+        default="generated",
+        metavar="DIR",
+        help="write DIR/<name>/ (default: generated); replaced atomically",
+    )
+    p.add_argument(
+        "--precision", choices=("double", "float"), default="double", help=PRECISION_HELP
+    )
+    p.add_argument(
+        "--no-compile",
+        action="store_true",
+        help="only write the files; do not compile lib<name>.so for the binding",
+    )
+    p.add_argument(
+        "--misra",
+        action="store_true",
+        help="also write misra-report.txt (cppcheck MISRA C 2012 addon)",
+    )
+    p.add_argument(
+        "--fmu",
+        action="store_true",
+        help="also write <name>.fmu and <name>_plant.fmu there (docs/fmu.md)",
+    )
+    p.add_argument(
+        "--sim",
+        action="store_true",
+        help="also <name>_sim.c/.h/.py and lib<name>_sim.so: the closed-loop "
+        "simulator of fxtgen campaign (docs/campaign.md)",
+    )
     p.set_defaults(func=cmd_build)
 
     p = sub.add_parser("fmu", help="FMI 2.0 co-simulation FMUs of the controller and the plant")
     p.add_argument("spec", help=SPEC_HELP)
-    p.add_argument("-o", "--output", default=".", metavar="DIR",
-                   help="directory for <name>.fmu and <name>_plant.fmu (default: .)")
+    p.add_argument(
+        "-o",
+        "--output",
+        default=".",
+        metavar="DIR",
+        help="directory for <name>.fmu and <name>_plant.fmu (default: .)",
+    )
     p.add_argument("--no-plant", action="store_true", help="only the controller FMU")
     p.set_defaults(func=cmd_fmu)
 
     p = sub.add_parser("verify", help="compare the generated C with the numpy reference")
     p.add_argument("spec", help=SPEC_HELP)
-    p.add_argument("--precision", choices=("double", "float"), default="double",
-                   help=PRECISION_HELP)
-    p.add_argument("--points", type=_count, default=1000, metavar="N",
-                   help="random admissible points of the pointwise check (default 1000)")
-    p.add_argument("--t-final", type=_seconds, default=None, metavar="S",
-                   help="closed-loop seconds (default: the first 5 s, or the spec's "
-                        "simulation.t_final if shorter)")
-    p.add_argument("--full", action="store_true",
-                   help="closed loops over the spec's whole simulation.t_final")
+    p.add_argument(
+        "--precision", choices=("double", "float"), default="double", help=PRECISION_HELP
+    )
+    p.add_argument(
+        "--points",
+        type=_count,
+        default=1000,
+        metavar="N",
+        help="random admissible points of the pointwise check (default 1000)",
+    )
+    p.add_argument(
+        "--t-final",
+        type=_seconds,
+        default=None,
+        metavar="S",
+        help="closed-loop seconds (default: the first 5 s, or the spec's "
+        "simulation.t_final if shorter)",
+    )
+    p.add_argument(
+        "--full", action="store_true", help="closed loops over the spec's whole simulation.t_final"
+    )
     p.add_argument("--json", metavar="FILE", help="write the checks as JSON")
     p.set_defaults(func=cmd_verify)
 
     p = sub.add_parser("pil", help="processor-in-the-loop: the C on an emulated Cortex-M4F")
     p.add_argument("spec", help=SPEC_HELP)
-    p.add_argument("--precision", choices=("double", "float"), default="double",
-                   help=PRECISION_HELP)
-    p.add_argument("--board", choices=("mps2-an386",), default="mps2-an386",
-                   help="QEMU machine (mps2-an386: Cortex-M4F with FPU)")
-    p.add_argument("--t-final", type=_seconds, default=None, metavar="S",
-                   help="replayed seconds (default: the spec's simulation.t_final)")
+    p.add_argument(
+        "--precision", choices=("double", "float"), default="double", help=PRECISION_HELP
+    )
+    p.add_argument(
+        "--board",
+        choices=("mps2-an386",),
+        default="mps2-an386",
+        help="QEMU machine (mps2-an386: Cortex-M4F with FPU)",
+    )
+    p.add_argument(
+        "--t-final",
+        type=_seconds,
+        default=None,
+        metavar="S",
+        help="replayed seconds (default: the spec's simulation.t_final)",
+    )
     p.add_argument("--json", metavar="FILE", help="write the report as JSON")
     p.add_argument("--keep", metavar="DIR", help="build and run in DIR and keep it")
-    p.add_argument("--timeout", type=_seconds, default=None, metavar="S",
-                   help="seconds for the QEMU run (default 60 + 5 ms per sample)")
+    p.add_argument(
+        "--timeout",
+        type=_seconds,
+        default=None,
+        metavar="S",
+        help="seconds for the QEMU run (default 60 + 5 ms per sample)",
+    )
     p.set_defaults(func=cmd_pil)
     return ap
 
@@ -575,8 +730,10 @@ def error_text(err: Exception) -> str:
         return f"fxtgen: error: {where}{err.strerror or err}"
     if isinstance(err, MemoryError):
         return "fxtgen: error: out of memory"
-    return (f"fxtgen: error: internal error ({type(err).__name__}: {err}); rerun with --debug "
-            "for the traceback and please report it")
+    return (
+        f"fxtgen: error: internal error ({type(err).__name__}: {err}); rerun with --debug "
+        "for the traceback and please report it"
+    )
 
 
 def run() -> None:
@@ -601,5 +758,3 @@ def run() -> None:
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         code = 141
     sys.exit(code)
-
-

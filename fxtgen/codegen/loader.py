@@ -14,8 +14,12 @@ def build_temporary(law, precision: str = "double", spec_file: str = "<python>")
     from fxtgen.codegen.build import Codegen, write_atomically
 
     with tempfile.TemporaryDirectory(prefix="fxtgen-") as tmp:
-        target = write_atomically(Codegen(law, precision, spec_file).render(),
-                                  Path(tmp) / law.chain.name, True, law.chain.name)
+        target = write_atomically(
+            Codegen(law, precision, spec_file).render(),
+            Path(tmp) / law.chain.name,
+            True,
+            law.chain.name,
+        )
         module = load(target)
         module.load_library()  # keep the library mapped once the directory is gone
         return module
@@ -29,8 +33,9 @@ def load(directory: str | Path) -> ModuleType:
     name = json.loads((directory / "manifest.json").read_text())["name"]
     if not (directory / f"lib{name}.so").exists():
         compile_shared(directory, name)
-    spec = importlib.util.spec_from_file_location(f"fxtgen_binding_{name}",
-                                                  directory / f"{name}.py")
+    spec = importlib.util.spec_from_file_location(
+        f"fxtgen_binding_{name}", directory / f"{name}.py"
+    )
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module

@@ -7,7 +7,8 @@ portability and performance checks. Without the (copyrighted, not distributed) r
 the addon names rules by number only, which is all the report needs.
 
 Every finding is attributed to the hand-written template parts or to a printed kernel: the
-kernels are the exact texts :func:`fxtgen.codegen.printer.print_kernel` produced, located in the .c by
+kernels are the exact texts :func:`fxtgen.codegen.printer.print_kernel` produced, located in the .c
+by
 line range. The templates are kept free of findings; the kernels' findings are deviations
 recorded by rule in ``docs/misra-deviations.md``.
 """
@@ -25,10 +26,16 @@ from pathlib import Path
 from fxtgen.errors import FxtError
 
 REPORT = "misra-report.txt"
-CPPCHECK_ARGS = ["--std=c99", "--language=c", "--addon=misra",
-                 "--enable=style,warning,portability,performance", "--inline-suppr", "-q",
-                 "--error-exitcode=0",
-                 "--template={file}\t{line}\t{column}\t{severity}\t{id}\t{message}"]
+CPPCHECK_ARGS = [
+    "--std=c99",
+    "--language=c",
+    "--addon=misra",
+    "--enable=style,warning,portability,performance",
+    "--inline-suppr",
+    "-q",
+    "--error-exitcode=0",
+    "--template={file}\t{line}\t{column}\t{severity}\t{id}\t{message}",
+]
 #: Addon rules the printed kernels may deviate from (each recorded in docs/misra-deviations.md).
 #: Empty: with the parenthesised conditionals of fxtgen.codegen.printer the kernels have no addon
 #: finding; a finding in a kernel is then new, to be fixed in fxtgen/cprint.py or recorded.
@@ -76,8 +83,10 @@ class MisraResult:
 def cppcheck() -> str:
     exe = shutil.which("cppcheck")
     if exe is None:
-        raise MisraError("cppcheck not found; install it (Debian: apt-get install cppcheck) "
-                         "or build without --misra")
+        raise MisraError(
+            "cppcheck not found; install it (Debian: apt-get install cppcheck) "
+            "or build without --misra"
+        )
     return exe
 
 
@@ -103,8 +112,17 @@ def _parse(stderr: str, name: str, ranges: list[tuple[int, int]]) -> list[Findin
         fname = Path(parts[0]).name
         line = int(parts[1])
         in_kernel = fname == f"{name}.c" and any(a <= line <= b for a, b in ranges)
-        out.append(Finding(fname, line, int(parts[2]) if parts[2].isdigit() else 0, parts[3],
-                           parts[4], parts[5], "kernel" if in_kernel else "template"))
+        out.append(
+            Finding(
+                fname,
+                line,
+                int(parts[2]) if parts[2].isdigit() else 0,
+                parts[3],
+                parts[4],
+                parts[5],
+                "kernel" if in_kernel else "template",
+            )
+        )
     return sorted(out, key=lambda f: (f.file, f.line, f.column, f.id))
 
 
@@ -133,19 +151,24 @@ def check_codegen(gen) -> MisraResult:
 def format_report(result: MisraResult) -> str:
     tmpl, kern = result.of("template"), result.of("kernel")
     ranges = ", ".join(f"{a}-{b}" for a, b in result.kernel_lines)
-    lines = [f"MISRA C:2012 check of {result.name}.c / {result.name}.h",
-             f"tool: {result.version}, misra addon (no rule texts file: rules by number only)",
-             f"command: {' '.join(result.command)}",
-             f"printed kernels (fxtgen.codegen.printer) at lines {ranges} of {result.name}.c",
-             "",
-             f"hand-written template parts: {len(tmpl)} findings",
-             f"printed kernels: {len(kern)} findings (deviations: docs/misra-deviations.md)"]
+    lines = [
+        f"MISRA C:2012 check of {result.name}.c / {result.name}.h",
+        f"tool: {result.version}, misra addon (no rule texts file: rules by number only)",
+        f"command: {' '.join(result.command)}",
+        f"printed kernels (fxtgen.codegen.printer) at lines {ranges} of {result.name}.c",
+        "",
+        f"hand-written template parts: {len(tmpl)} findings",
+        f"printed kernels: {len(kern)} findings (deviations: docs/misra-deviations.md)",
+    ]
     for rule, n in sorted(result.by_rule("kernel").items(), key=lambda kv: _rule_key(kv[0])):
         mark = "" if rule in KERNEL_DEVIATIONS else "  NOT IN THE DEVIATION RECORD"
         lines.append(f"  {rule:<22} {n:>6}{mark}")
     lines += ["", "all findings (file:line:column part id severity):"]
-    lines += [f"{f.file}:{f.line}:{f.column} {f.part} {f.id} {f.severity}"
-              + ("" if f.id.startswith("misra-") else f" {f.message}") for f in result.findings]
+    lines += [
+        f"{f.file}:{f.line}:{f.column} {f.part} {f.id} {f.severity}"
+        + ("" if f.id.startswith("misra-") else f" {f.message}")
+        for f in result.findings
+    ]
     return "\n".join(lines) + "\n"
 
 

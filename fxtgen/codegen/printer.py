@@ -12,16 +12,8 @@ import math
 
 import casadi as ca
 
-_CALL = {
-    ca.OP_SIN: "sin", ca.OP_COS: "cos", ca.OP_TAN: "tan", ca.OP_ASIN: "asin",
-    ca.OP_ACOS: "acos", ca.OP_ATAN: "atan", ca.OP_SINH: "sinh", ca.OP_COSH: "cosh",
-    ca.OP_TANH: "tanh", ca.OP_ASINH: "asinh", ca.OP_ACOSH: "acosh", ca.OP_ATANH: "atanh",
-    ca.OP_EXP: "exp", ca.OP_LOG: "log", ca.OP_SQRT: "sqrt", ca.OP_FABS: "fabs",
-    ca.OP_FLOOR: "floor", ca.OP_CEIL: "ceil", ca.OP_ERF: "erf",
-    ca.OP_POW: "pow", ca.OP_CONSTPOW: "pow", ca.OP_ATAN2: "atan2", ca.OP_FMIN: "fmin",
-    ca.OP_FMAX: "fmax", ca.OP_FMOD: "fmod", ca.OP_COPYSIGN: "copysign",
-    ca.OP_EXPM1: "expm1", ca.OP_LOG1P: "log1p",
-}
+from fxtgen.derive.symbolic import LIBM_CALLS
+
 _INFIX = {ca.OP_ADD: "+", ca.OP_SUB: "-", ca.OP_MUL: "*", ca.OP_DIV: "/"}
 _COMPARE = {ca.OP_LT: "<", ca.OP_LE: "<=", ca.OP_EQ: "==", ca.OP_NE: "!="}
 #: Statements per printed function (a longer kernel is printed in parts).
@@ -41,7 +33,7 @@ def literal(value: float, precision: str) -> str:
 
 
 def function_name(op: int, precision: str) -> str:
-    base = _CALL[op]
+    base = LIBM_CALLS[op]
     return base + "f" if precision == "float" else base
 
 
@@ -54,16 +46,22 @@ def count_flops(f: ca.Function) -> dict[str, int]:
             counts["add/sub/mul"] += 1
         elif op in (ca.OP_DIV, ca.OP_INV):
             counts["div"] += 1
-        elif op in _CALL:
+        elif op in LIBM_CALLS:
             counts["call"] += 1
         elif op not in (ca.OP_INPUT, ca.OP_OUTPUT, ca.OP_CONST, ca.OP_ASSIGN):
             counts["other"] += 1
     return counts
 
 
-def print_kernel(f: ca.Function, cname: str, real: str, precision: str,
-                 args: tuple[str, ...] = ("s", "a", "m"),
-                 results: tuple[str, ...] = ("out",), part_size: int = PART_SIZE) -> str:
+def print_kernel(
+    f: ca.Function,
+    cname: str,
+    real: str,
+    precision: str,
+    args: tuple[str, ...] = ("s", "a", "m"),
+    results: tuple[str, ...] = ("out",),
+    part_size: int = PART_SIZE,
+) -> str:
     """``static void cname(const real *s, .., real *out, ..)`` computing ``f``: one pointer per
     input (``args``) and output (``results``) of the Function.
 
@@ -85,16 +83,29 @@ def print_kernel(f: ca.Function, cname: str, real: str, precision: str,
         mine = [(p, n) for p, n in zip(params, (*args, *results), strict=True) if n in names]
         pname = f"{cname}_{len(calls)}"
         writes = any(body[k].startswith("w[") for k in part)
-        texts.append(_function(pname, [p for p, _ in mine] + [f"{'' if writes else 'const '}"
-                                                              f"{real} *w"], [],
-                               [body[k] for k in part], names, ()))
+        texts.append(
+            _function(
+                pname,
+                [p for p, _ in mine] + [f"{'' if writes else 'const '}{real} *w"],
+                [],
+                [body[k] for k in part],
+                names,
+                (),
+            )
+        )
         calls.append(f"{pname}(" + ", ".join([n for _, n in mine] + ["w"]) + ");")
     texts.append(_function(cname, params, [work], calls, set().union(*used), args))
     return "\n".join(texts) + "\n"
 
 
-def _function(cname: str, params: list[str], decls: list[str], body: list[str],
-              names: set[str], args: tuple[str, ...]) -> str:
+def _function(
+    cname: str,
+    params: list[str],
+    decls: list[str],
+    body: list[str],
+    names: set[str],
+    args: tuple[str, ...],
+) -> str:
     """A C function; ``(void)`` for each of ``args`` not in ``names`` (unused)."""
     lines = [f"static void {cname}({', '.join(params)})", "{"]
     lines += ["    " + d for d in decls]
@@ -104,8 +115,9 @@ def _function(cname: str, params: list[str], decls: list[str], body: list[str],
     return "\n".join(lines)
 
 
-def _statements(f: ca.Function, args: tuple[str, ...], results: tuple[str, ...],
-                precision: str) -> tuple[list[str], list[set[str]]]:
+def _statements(
+    f: ca.Function, args: tuple[str, ...], results: tuple[str, ...], precision: str
+) -> tuple[list[str], list[set[str]]]:
     """The C statements of ``f``'s instructions, with the argument/result names each uses."""
     one, zero = literal(1.0, precision), literal(0.0, precision)
     body: list[str] = []
@@ -138,7 +150,7 @@ def _statements(f: ca.Function, args: tuple[str, ...], results: tuple[str, ...],
             rhs = f"{one} / {x[0]}"
         elif op == ca.OP_ASSIGN:
             rhs = x[0]
-        elif op in _CALL:
+        elif op in LIBM_CALLS:
             rhs = f"{function_name(op, precision)}({', '.join(x)})"
         elif op == ca.OP_SIGN:
             rhs = f"(({x[0]} > {zero}) ? {one} : (({x[0]} < {zero}) ? -{one} : {x[0]}))"

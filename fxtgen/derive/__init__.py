@@ -1,1 +1,2 @@
-"""Derivation: a resolved chain -> the CasADi law (lazy Taylor series, sharing, the smooth start)."""
+"""Derivation: a resolved chain -> the CasADi law (lazy Taylor series, sharing, the smooth
+start)."""

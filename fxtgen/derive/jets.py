@@ -64,8 +64,7 @@ class Series:
     def __truediv__(self, o: Series | Coef) -> Series:
         if _factor(o):
             return self * (1.0 / o)
-        out = Series(lambda k: (self[k] - sum_(o[j] * out[k - j] for j in range(1, k + 1)))
-                     / o[0])
+        out = Series(lambda k: (self[k] - sum_(o[j] * out[k - j] for j in range(1, k + 1))) / o[0])
         return out
 
     def __rtruediv__(self, o: float) -> Series:
@@ -150,16 +149,23 @@ def _integral(fn0: Callable[[Coef], Coef], a: Series, slope: Callable[[], Series
 
 
 def exp(a: Series) -> Series:
-    out = Series(lambda k: ca.exp(a[0]) if k == 0 else
-                 sum_(j * a[j] * out[k - j] for j in range(1, k + 1)) / k)
+    out = Series(
+        lambda k: (
+            ca.exp(a[0]) if k == 0 else sum_(j * a[j] * out[k - j] for j in range(1, k + 1)) / k
+        )
+    )
     return out
 
 
 def _sincos(a: Series) -> tuple[Series, Series]:
-    s = Series(lambda k: ca.sin(a[0]) if k == 0 else
-               sum_(j * a[j] * c[k - j] for j in range(1, k + 1)) / k)
-    c = Series(lambda k: ca.cos(a[0]) if k == 0 else
-               -sum_(j * a[j] * s[k - j] for j in range(1, k + 1)) / k)
+    s = Series(
+        lambda k: ca.sin(a[0]) if k == 0 else sum_(j * a[j] * c[k - j] for j in range(1, k + 1)) / k
+    )
+    c = Series(
+        lambda k: (
+            ca.cos(a[0]) if k == 0 else -sum_(j * a[j] * s[k - j] for j in range(1, k + 1)) / k
+        )
+    )
     return s, c
 
 
@@ -172,10 +178,16 @@ def cos(a: Series) -> Series:
 
 
 def _sinhcosh(a: Series) -> tuple[Series, Series]:
-    s = Series(lambda k: ca.sinh(a[0]) if k == 0 else
-               sum_(j * a[j] * c[k - j] for j in range(1, k + 1)) / k)
-    c = Series(lambda k: ca.cosh(a[0]) if k == 0 else
-               sum_(j * a[j] * s[k - j] for j in range(1, k + 1)) / k)
+    s = Series(
+        lambda k: (
+            ca.sinh(a[0]) if k == 0 else sum_(j * a[j] * c[k - j] for j in range(1, k + 1)) / k
+        )
+    )
+    c = Series(
+        lambda k: (
+            ca.cosh(a[0]) if k == 0 else sum_(j * a[j] * s[k - j] for j in range(1, k + 1)) / k
+        )
+    )
     return s, c
 
 
@@ -258,8 +270,13 @@ def atan2(y: Series, x: Series) -> Series:
 
 
 def sqrt(a: Series) -> Series:
-    out = Series(lambda k: ca.sqrt(a[0]) if k == 0 else
-                 (a[k] - sum_(out[j] * out[k - j] for j in range(1, k))) / (2.0 * out[0]))
+    out = Series(
+        lambda k: (
+            ca.sqrt(a[0])
+            if k == 0
+            else (a[k] - sum_(out[j] * out[k - j] for j in range(1, k))) / (2.0 * out[0])
+        )
+    )
     return out
 
 
@@ -271,9 +288,13 @@ def powc(a: Series, r: Coef, by_log: bool = False) -> Series:
         rv = float(r)
         if rv.is_integer() and abs(rv) <= 16:
             return _ipow(a, int(rv))
-    out = Series(lambda k: (ca.exp(r * ca.log(a[0])) if by_log else a[0] ** r) if k == 0 else
-                 sum_((r * j - (k - j)) * a[j] * out[k - j] for j in range(1, k + 1))
-                 / (k * a[0]))
+    out = Series(
+        lambda k: (
+            (ca.exp(r * ca.log(a[0])) if by_log else a[0] ** r)
+            if k == 0
+            else sum_((r * j - (k - j)) * a[j] * out[k - j] for j in range(1, k + 1)) / (k * a[0])
+        )
+    )
     return out
 
 
@@ -305,6 +326,23 @@ def fabs(a: Series) -> Series:
 def step_const(fn: Callable[..., Coef], *args: Series) -> Series:
     """Piecewise-constant functions (sign, floor, comparisons): value only."""
     return constant(fn(*(x[0] for x in args)))
+
+
+def ramp(ts: Series, duration: float) -> Series:
+    """R(t): C-infinity rise from 0 at t = 0 to 1 at t = duration (section 2)."""
+    if duration == 0:
+        return constant(1.0)
+    return rise(ts * (1.0 / duration))
+
+
+def rise(tau: Series) -> Series:
+    """R = E(tau) / (E(tau) + E(1 - tau)), E(x) = exp(-1/x): 0 for tau <= 0, 1 for tau >= 1."""
+    inside = step_const(lambda v: ca.logic_and(v > 0, v < 1), tau)
+    safe = select(inside, tau, constant(0.5))
+    e0 = exp(-1.0 / safe)
+    e1 = exp(-1.0 / (1.0 - safe))
+    outside = step_const(lambda v: ca.if_else(v >= 1, 1.0, 0.0), tau)
+    return select(inside, e0 / (e0 + e1), outside)
 
 
 def minmax(a: Series, b: Series, use_min: bool) -> Series:
@@ -346,22 +384,41 @@ class Tape:
 
 # SX interpreter ---------------------------------------------------------------------------
 _UNARY: dict[int, Callable[[Series], Series]] = {
-    ca.OP_EXP: exp, ca.OP_LOG: log, ca.OP_SQRT: sqrt, ca.OP_SIN: sin, ca.OP_COS: cos,
-    ca.OP_TAN: tan, ca.OP_ASIN: asin, ca.OP_ACOS: acos, ca.OP_ATAN: atan, ca.OP_SINH: sinh,
-    ca.OP_COSH: cosh, ca.OP_TANH: tanh, ca.OP_ASINH: asinh, ca.OP_ACOSH: acosh,
-    ca.OP_ATANH: atanh, ca.OP_ERF: erf, ca.OP_FABS: fabs,
-    ca.OP_NEG: lambda a: -a, ca.OP_SQ: lambda a: a * a, ca.OP_TWICE: lambda a: 2.0 * a,
-    ca.OP_INV: lambda a: 1.0 / a, ca.OP_ASSIGN: lambda a: a,
+    ca.OP_EXP: exp,
+    ca.OP_LOG: log,
+    ca.OP_SQRT: sqrt,
+    ca.OP_SIN: sin,
+    ca.OP_COS: cos,
+    ca.OP_TAN: tan,
+    ca.OP_ASIN: asin,
+    ca.OP_ACOS: acos,
+    ca.OP_ATAN: atan,
+    ca.OP_SINH: sinh,
+    ca.OP_COSH: cosh,
+    ca.OP_TANH: tanh,
+    ca.OP_ASINH: asinh,
+    ca.OP_ACOSH: acosh,
+    ca.OP_ATANH: atanh,
+    ca.OP_ERF: erf,
+    ca.OP_FABS: fabs,
+    ca.OP_NEG: lambda a: -a,
+    ca.OP_SQ: lambda a: a * a,
+    ca.OP_TWICE: lambda a: 2.0 * a,
+    ca.OP_INV: lambda a: 1.0 / a,
+    ca.OP_ASSIGN: lambda a: a,
     ca.OP_SIGN: lambda a: step_const(ca.sign, a),
     ca.OP_FLOOR: lambda a: step_const(ca.floor, a),
     ca.OP_CEIL: lambda a: step_const(ca.ceil, a),
     ca.OP_NOT: lambda a: step_const(ca.logic_not, a),
 }
 _BINARY: dict[int, Callable[[Series, Series], Series]] = {
-    ca.OP_ADD: lambda a, b: a + b, ca.OP_SUB: lambda a, b: a - b,
-    ca.OP_MUL: lambda a, b: a * b, ca.OP_DIV: lambda a, b: a / b,
+    ca.OP_ADD: lambda a, b: a + b,
+    ca.OP_SUB: lambda a, b: a - b,
+    ca.OP_MUL: lambda a, b: a * b,
+    ca.OP_DIV: lambda a, b: a / b,
     ca.OP_ATAN2: atan2,
-    ca.OP_FMIN: lambda a, b: minmax(a, b, True), ca.OP_FMAX: lambda a, b: minmax(a, b, False),
+    ca.OP_FMIN: lambda a, b: minmax(a, b, True),
+    ca.OP_FMAX: lambda a, b: minmax(a, b, False),
     ca.OP_IF_ELSE_ZERO: lambda c, x: Series(lambda k: ca.if_else(c[0], x[k], 0.0)),
     ca.OP_LT: lambda a, b: step_const(lambda x, y: x < y, a, b),
     ca.OP_LE: lambda a, b: step_const(lambda x, y: x <= y, a, b),

@@ -2,7 +2,8 @@
 
 The chain is shared by every law family (:mod:`fxtgen.laws`); a family supplies the per-step
 hook (:class:`StepInput` -> :class:`StepTerms`). :func:`derive` turns a
-:class:`~fxtgen.model.problem.Chain` into a :class:`Law`: a handful of SX Functions (kernels) with one
+:class:`~fxtgen.model.problem.Chain` into a :class:`Law`: a handful of SX Functions (kernels) with
+one
 calling convention, ``kernel(s, a)``:
 
 - ``s`` the augmented state ``(t, X_1..X_N, theta_1..theta_N[, yd_0..yd_N][, af_2, afd_2, ..]
@@ -31,17 +32,25 @@ from functools import cached_property, partial
 import casadi as ca
 import numpy as np
 
-from fxtgen.derive import jets as J
 from fxtgen import progress
-from fxtgen.model.expr import hoist
+from fxtgen.derive import jets as J
 from fxtgen.derive.jets import Series
-from fxtgen.laws import symbolic_terms
-from fxtgen.model.problem import START_BISECTIONS, START_FLOOR, START_MAX_RATE, START_SHARE, Chain, Step, fade_peak
 from fxtgen.derive.share import Stage, share
 from fxtgen.derive.symbolic import to_sx
+from fxtgen.laws import symbolic_terms
+from fxtgen.model.expr import hoist
+from fxtgen.model.problem import (
+    START_BISECTIONS,
+    START_FLOOR,
+    START_MAX_RATE,
+    START_SHARE,
+    Chain,
+    Step,
+    fade_peak,
+)
+from fxtgen.model.status import STATUS_CONSTRAINT, STATUS_NEWTON, STATUS_NONFINITE, STATUS_OK
 
-STATUS_OK, STATUS_NONFINITE, STATUS_CONSTRAINT, STATUS_NEWTON = 0, 1, 2, 3
-NEWTON_FAIL = 1e-8          # |G| <= NEWTON_FAIL (1 + |w|) after the last iteration
+NEWTON_FAIL = 1e-8  # |G| <= NEWTON_FAIL (1 + |w|) after the last iteration
 
 
 # ---------------------------------------------------------------- the per-step hook
@@ -50,21 +59,21 @@ class StepInput:
     """What the chain hands a law family at step i (docs/control-law.md section 2)."""
 
     step: Step
-    z: Series                           # z_i = x_i - alpha_{i-1} (eq. 4)
-    xs: list[Series]                    # x_1..x_N along the nominal flow
+    z: Series  # z_i = x_i - alpha_{i-1} (eq. 4)
+    xs: list[Series]  # x_1..x_N along the nominal flow
     yd: Series
-    theta: J.Flow                       # theta_i (the family sets its rhs theta_i')
-    gbar: Callable[[], Series] | None   # secant slope of f_{i-1} in x_i (None at i = 1)
-    prev: object                        # the family's carry from step i-1 (None at i = 1)
+    theta: J.Flow  # theta_i (the family sets its rhs theta_i')
+    gbar: Callable[[], Series] | None  # secant slope of f_{i-1} in x_i (None at i = 1)
+    prev: object  # the family's carry from step i-1 (None at i = 1)
 
 
 @dataclass
 class StepTerms:
     """A family's answer at step i."""
 
-    v: Series        # w_i = alpha_{i-1}' + v_i (alpha_i = v_i under compensation `none`)
-    zeta: Series     # reported as zeta_i
-    carry: object    # handed to step i+1 as StepInput.prev
+    v: Series  # w_i = alpha_{i-1}' + v_i (alpha_i = v_i under compensation `none`)
+    zeta: Series  # reported as zeta_i
+    carry: object  # handed to step i+1 as StepInput.prev
     #: the family's estimate of the model's error in x_i' (added to the flow x_i' = f_i along
     #: which alpha_i' is taken, `flow: compensated`); None: the nominal flow
     estimate: Series | None = None
@@ -76,13 +85,13 @@ class Law:
     """The derived chain: kernels plus the layout of their inputs and outputs."""
 
     chain: Chain
-    stages: list[ca.Function]       # per implicit step: (s, a, m) -> ([w_i, z_1..z_i], memo)
-    residuals: list[ca.Function]    # per implicit step: (s, a, m) -> [f_i, df_i/da_i]
-    output: ca.Function             # (s, a, m) -> [control, theta'(N), filter', z, zeta, alpha]
+    stages: list[ca.Function]  # per implicit step: (s, a, m) -> ([w_i, z_1..z_i], memo)
+    residuals: list[ca.Function]  # per implicit step: (s, a, m) -> [f_i, df_i/da_i]
+    output: ca.Function  # (s, a, m) -> [control, theta'(N), filter', z, zeta, alpha]
     ns: int
     na: int
-    nm: int                         # memo: stage values passed on to later kernels
-    memo_offsets: list[int]         # where stage j writes its memo values
+    nm: int  # memo: stage values passed on to later kernels
+    memo_offsets: list[int]  # where stage j writes its memo values
     start: ca.Function | None = None  # smooth start: s -> c_0..c_(K-1) of x_1 - y_d(t)
     blend: ca.Function | None = None  # smooth start: s -> the blend's coefficients, memo[:nb]
 
@@ -115,9 +124,14 @@ class Law:
     def split_output(self, out: np.ndarray) -> dict[str, np.ndarray | float]:
         N, nf = self.N, 2 * (self.N - 1) if self.chain.compensation == "filter" else 0
         o = np.asarray(out, dtype=float).ravel()
-        return {"control": float(o[0]), "theta_dot": o[1:1 + N],
-                "filter_dot": o[1 + N:1 + N + nf], "z": o[1 + N + nf:1 + 2 * N + nf],
-                "zeta": o[1 + 2 * N + nf:1 + 3 * N + nf], "alpha": o[1 + 3 * N + nf:]}
+        return {
+            "control": float(o[0]),
+            "theta_dot": o[1 : 1 + N],
+            "filter_dot": o[1 + N : 1 + N + nf],
+            "z": o[1 + N + nf : 1 + 2 * N + nf],
+            "zeta": o[1 + 2 * N + nf : 1 + 3 * N + nf],
+            "alpha": o[1 + 3 * N + nf :],
+        }
 
     def symbolic(self, s: ca.SX, a: ca.SX) -> tuple[list[ca.SX], ca.SX, ca.SX]:
         """The kernels composed symbolically: ([w_i, z_1..z_i] per implicit step, output, the
@@ -133,8 +147,9 @@ class Law:
         m = ca.vertcat(*vals) if vals else ca.SX(0, 1)
         return outs, self.output(s, a, m), m
 
-    def solve(self, s: np.ndarray, warm, upto: int | None = None, fallback: bool = False
-              ) -> tuple[int, np.ndarray, float, np.ndarray, np.ndarray]:
+    def solve(
+        self, s: np.ndarray, warm, upto: int | None = None, fallback: bool = False
+    ) -> tuple[int, np.ndarray, float, np.ndarray, np.ndarray]:
         """Newton for every implicit step in turn (section 4 of docs/control-law.md).
 
         Returns (status, a, max residual, z of the last stage evaluated, memo); with ``upto``,
@@ -146,7 +161,7 @@ class Law:
         a = np.array(warm if warm is not None else np.zeros(self.na), dtype=float)
         m = np.zeros(self.nm)
         if self.blend is not None:
-            m[:self.nb] = numeric(self.blend)(s)[0]
+            m[: self.nb] = numeric(self.blend)(s)[0]
         worst = 0.0
         z = np.zeros(0)
         outside = False
@@ -154,11 +169,11 @@ class Law:
             o, vals = numeric(stage)(s, a, m)
             o = np.asarray(o, dtype=float).ravel()
             vals = np.asarray(vals, dtype=float).ravel()
-            m[self.memo_offsets[j]:self.memo_offsets[j] + vals.size] = vals
+            m[self.memo_offsets[j] : self.memo_offsets[j] + vals.size] = vals
             if upto is not None and ch.implicit_steps[j] >= upto:
-                break   # its memo holds alpha_<upto (the output kernel reads them from there)
+                break  # its memo holds alpha_<upto (the output kernel reads them from there)
             w, z = o[0], o[1:]
-            if not np.all(np.abs(z) < self.kb[:z.size]):
+            if not np.all(np.abs(z) < self.kb[: z.size]):
                 if not fallback:
                     return STATUS_CONSTRAINT, a, worst, z, m
                 outside = True
@@ -167,7 +182,7 @@ class Law:
                 fv, slope = numeric(res)(s, a, m)[0]
                 g = fv - w
                 if abs(g) <= ch.newton_tol * (1 + abs(w)):
-                    break                       # (a converged G needs no slope)
+                    break  # (a converged G needs no slope)
                 if not (math.isfinite(g) and math.isfinite(slope)) or slope == 0:
                     return STATUS_NEWTON, a, math.inf, z, m
                 lim = 10 * (1 + abs(a[j]))
@@ -196,13 +211,17 @@ class Law:
         (docs/control-law.md section 2)."""
         if self.start is None:
             return None
-        s = self.state_vector(t, X, np.zeros(self.N), None,
-                              np.zeros(2 * (self.N - 1)) if self.chain.compensation == "filter"
-                              else None, np.zeros(self.chain.start_size))
+        s = self.state_vector(
+            t,
+            X,
+            np.zeros(self.N),
+            None,
+            np.zeros(2 * (self.N - 1)) if self.chain.compensation == "filter" else None,
+            np.zeros(self.chain.start_size),
+        )
         return np.concatenate([[t], numeric(self.start)(s)[0]])
 
-    def evaluate(self, t: float, X, theta, *, yd=None, filt=None, warm=None, start=None
-                 ) -> dict:
+    def evaluate(self, t: float, X, theta, *, yd=None, filt=None, warm=None, start=None) -> dict:
         """Control and internal derivatives at one point (Newton included).
 
         ``complete`` tells whether the outputs are there: always with OK; with CONSTRAINT under
@@ -219,8 +238,10 @@ class Law:
             result.update(self.split_output(numeric(self.output)(s, a, m)[0]))
             if not np.all(np.abs(result["z"]) < self.kb):
                 result["status"] = STATUS_CONSTRAINT
-            finite = all(np.all(np.isfinite(result[k])) for k in
-                         ("control", "theta_dot", "filter_dot", "z", "zeta", "alpha"))
+            finite = all(
+                np.all(np.isfinite(result[k]))
+                for k in ("control", "theta_dot", "filter_dot", "z", "zeta", "alpha")
+            )
             result["complete"] = bool(finite) and (fallback or status == STATUS_OK)
             if not finite and result["status"] == STATUS_OK:
                 result["status"] = STATUS_NONFINITE
@@ -229,8 +250,8 @@ class Law:
 
 def _step_function(chain: Chain, step: Step) -> ca.Function:
     """f_i and its gradient in (x_1..x_i, next) as one SX Function (for Taylor interpretation)."""
-    args = [ca.SX.sym(name) for name in chain.chain_states[:step.index]] + [ca.SX.sym(step.next)]
-    env: dict[str, ca.SX] = dict(zip(chain.chain_states[:step.index], args, strict=False))
+    args = [ca.SX.sym(name) for name in chain.chain_states[: step.index]] + [ca.SX.sym(step.next)]
+    env: dict[str, ca.SX] = dict(zip(chain.chain_states[: step.index], args, strict=False))
     env[step.next] = args[-1]
     f = to_sx(step.f, env)
     v = ca.vertcat(*args)
@@ -244,7 +265,8 @@ def derive(chain: Chain) -> Law:
 
 def derive_parametric(chain: Chain) -> ParametricLaw:
     """The kernels of ``chain`` with kb_1..kb_N left as parameters (the steps' kb are not read):
-    one derivation for every choice of kb (``kb: auto`` tries N of them, fxtgen.analysis.analyze)."""
+    one derivation for every choice of kb (``kb: auto`` tries N of them,
+    fxtgen.analysis.analyze)."""
     N = chain.N
     t = ca.SX.sym("t")
     X = ca.SX.sym("X", N)
@@ -257,16 +279,18 @@ def derive_parametric(chain: Chain) -> ParametricLaw:
     s = ca.vertcat(*parts)
     a = ca.SX.sym("a", len(chain.implicit_steps))
     table = Parameters()
-    traced = replace(chain, steps=tuple(replace(st, kb=table.entry(j))
-                                        for j, st in enumerate(chain.steps)))
+    traced = replace(
+        chain, steps=tuple(replace(st, kb=table.entry(j)) for j, st in enumerate(chain.steps))
+    )
 
     tape = J.Tape()
     with tape, progress.stage(f"derive {chain.name}"):
         return _derive(traced, tape, t, X, theta, yd_in, filt, start, s, a, table)
 
 
-def cut_series(make: Callable[[], Series], name: str
-               ) -> tuple[Series, Callable[[], tuple[ca.SX, ca.SX]]]:
+def cut_series(
+    make: Callable[[], Series], name: str
+) -> tuple[Series, Callable[[], tuple[ca.SX, ca.SX]]]:
     """The series ``make()`` as kernel inputs: a series whose coefficient k is the symbol
     ``name_k``, made when first asked for; the returned callable gives (the symbols made, the
     coefficients of ``make()`` they stand for), for a kernel of its own that the C may skip
@@ -280,8 +304,10 @@ def cut_series(make: Callable[[], Series], name: str
 
     def kernel() -> tuple[ca.SX, ca.SX]:
         series = make()
-        return (ca.vertcat(*syms) if syms else ca.SX(0, 1),
-                ca.vertcat(*[series[k] for k in range(len(syms))]) if syms else ca.SX(0, 1))
+        return (
+            ca.vertcat(*syms) if syms else ca.SX(0, 1),
+            ca.vertcat(*[series[k] for k in range(len(syms))]) if syms else ca.SX(0, 1),
+        )
 
     return J.Series(coefficient), kernel
 
@@ -329,8 +355,10 @@ class Parameter:
             return Parameter(self._table, lambda kb: op(r1(kb), r2(kb)))
         if isinstance(other, (int, float)):
             rule = self._rule
-            return Parameter(self._table, (lambda kb: op(other, rule(kb))) if flip else
-                             (lambda kb: op(rule(kb), other)))
+            return Parameter(
+                self._table,
+                (lambda kb: op(other, rule(kb))) if flip else (lambda kb: op(rule(kb), other)),
+            )
         if isinstance(other, ca.SX):
             return op(other, self.__SX__()) if flip else op(self.__SX__(), other)
         return NotImplemented
@@ -373,12 +401,12 @@ class ParametricLaw:
     s: ca.SX
     a: ca.SX
     params: Parameters
-    memo: list[ca.SX]           # per implicit step: the memo symbols its stage defines
-    values: list[ca.SX]         # ... and their values
-    stage_out: list[ca.SX]      # per implicit step: [w_i, z_1..z_i]
-    residuals: list[ca.SX]      # per implicit step: [f_i, df_i/da_i]
-    out: ca.SX                  # the output kernel's vector
-    start: ca.SX | None         # smooth start: c_0..c_(K-1), r_1..r_(K-1) at s (r reads kb_1)
+    memo: list[ca.SX]  # per implicit step: the memo symbols its stage defines
+    values: list[ca.SX]  # ... and their values
+    stage_out: list[ca.SX]  # per implicit step: [w_i, z_1..z_i]
+    residuals: list[ca.SX]  # per implicit step: [f_i, df_i/da_i]
+    out: ca.SX  # the output kernel's vector
+    start: ca.SX | None  # smooth start: c_0..c_(K-1), r_1..r_(K-1) at s (r reads kb_1)
     blend: tuple[ca.SX, ca.SX] | None = None  # smooth start: (memo symbols, their values in s)
 
     def _parameter_values(self, chain: Chain) -> np.ndarray:
@@ -407,26 +435,54 @@ class ParametricLaw:
             memo.append(_pick(syms, keep))
             values.append(_pick(vals, keep))
         out = ca.substitute([self.out], known, folded)[0]
-        shared, res, out = share(self.s, self.a, head,
-                                 [Stage(o, y, v) for o, y, v in zip(outs, memo, values,
-                                                                    strict=True)],
-                                 list(self.residuals), out)
-        outs, memo, values = ([st.out for st in shared], [st.syms for st in shared],
-                              [st.vals for st in shared])
+        shared, res, out = share(
+            self.s,
+            self.a,
+            head,
+            [Stage(o, y, v) for o, y, v in zip(outs, memo, values, strict=True)],
+            list(self.residuals),
+            out,
+        )
+        outs, memo, values = (
+            [st.out for st in shared],
+            [st.syms for st in shared],
+            [st.vals for st in shared],
+        )
         m = ca.vertcat(head, *memo)
         offsets = np.cumsum([head.numel()] + [v.numel() for v in values]).tolist()
         opts = {"cse": True}
         args = [self.s, self.a, m]
-        stages = [ca.Function(f"stage{i}", args, [o, v], opts)
-                  for i, o, v in zip(chain.implicit_steps, outs, values, strict=True)]
-        residuals = [ca.Function(f"residual{i}", args, [r], opts)
-                     for i, r in zip(chain.implicit_steps, res, strict=True)]
+        stages = [
+            ca.Function(f"stage{i}", args, [o, v], opts)
+            for i, o, v in zip(chain.implicit_steps, outs, values, strict=True)
+        ]
+        residuals = [
+            ca.Function(f"residual{i}", args, [r], opts)
+            for i, r in zip(chain.implicit_steps, res, strict=True)
+        ]
         output = ca.Function("output", args, [out], opts)
-        start = None if self.start is None else ca.Function(
-            "start", [self.s], [ca.substitute([self.start], known[:1], folded[:1])[0]],
-            {"cse": True})
-        return Law(chain, stages, residuals, output, self.s.numel(), self.a.numel(), m.numel(),
-                   offsets[:-1], start, self._blend_kernel)
+        start = (
+            None
+            if self.start is None
+            else ca.Function(
+                "start",
+                [self.s],
+                [ca.substitute([self.start], known[:1], folded[:1])[0]],
+                {"cse": True},
+            )
+        )
+        return Law(
+            chain,
+            stages,
+            residuals,
+            output,
+            self.s.numel(),
+            self.a.numel(),
+            m.numel(),
+            offsets[:-1],
+            start,
+            self._blend_kernel,
+        )
 
     @cached_property
     def _blend_kernel(self) -> ca.Function | None:
@@ -443,21 +499,36 @@ class ParametricLaw:
         nm = nb + sum(m.numel() for m in self.memo)
         offsets = np.cumsum([nb] + [m.numel() for m in self.memo]).tolist()
         start = None if self.start is None else _At(fns["start"], p)
-        return Law(chain, [_At(f, p) for f in fns["stages"]],
-                   [_At(f, p) for f in fns["residuals"]], _At(fns["output"], p),
-                   self.s.numel(), self.a.numel(), nm, offsets[:-1], start,
-                   self._blend_kernel)
+        return Law(
+            chain,
+            [_At(f, p) for f in fns["stages"]],
+            [_At(f, p) for f in fns["residuals"]],
+            _At(fns["output"], p),
+            self.s.numel(),
+            self.a.numel(),
+            nm,
+            offsets[:-1],
+            start,
+            self._blend_kernel,
+        )
 
     @cached_property
     def _functions(self) -> dict:
         m = ca.vertcat(self._head, *self.memo)
         args = [self.s, self.a, m, self.params.vector()]
-        return {"stages": [ca.Function("stage", args, [o, v])
-                           for o, v in zip(self.stage_out, self.values, strict=True)],
-                "residuals": [ca.Function("residual", args, [r]) for r in self.residuals],
-                "output": ca.Function("output", args, [self.out]),
-                **({} if self.start is None else {"start": ca.Function(
-                    "start", [self.s, self.params.vector()], [self.start])})}
+        return {
+            "stages": [
+                ca.Function("stage", args, [o, v])
+                for o, v in zip(self.stage_out, self.values, strict=True)
+            ],
+            "residuals": [ca.Function("residual", args, [r]) for r in self.residuals],
+            "output": ca.Function("output", args, [self.out]),
+            **(
+                {}
+                if self.start is None
+                else {"start": ca.Function("start", [self.s, self.params.vector()], [self.start])}
+            ),
+        }
 
 
 class _At:
@@ -486,8 +557,7 @@ class _Buffers:
     def __call__(self, *args) -> tuple[np.ndarray, ...]:
         arrays = [np.ascontiguousarray(x, dtype=float).ravel() for x in args]
         if [x.size for x in arrays] != self.sizes:
-            raise ValueError(f"kernel inputs of sizes {[x.size for x in arrays]}, "
-                             f"not {self.sizes}")
+            raise ValueError(f"kernel inputs of sizes {[x.size for x in arrays]}, not {self.sizes}")
         for k, x in enumerate(arrays):
             self.buffer.set_arg(k, memoryview(x))
         self.run()
@@ -498,10 +568,10 @@ def numeric(f: Callable) -> Callable[..., tuple[np.ndarray, ...]]:
     """``f(*arrays)`` -> its outputs as flat float arrays (one tuple entry per output): a dense
     SX kernel through :class:`_Buffers` (one set per kernel and thread), anything else (a
     wrapped kernel) called as it is."""
-    if not (isinstance(f, ca.Function)
-            and all(f.sparsity_in(k).is_dense() for k in range(f.n_in()))):
-        return lambda *args: tuple(np.asarray(o, dtype=float).ravel()
-                                   for o in _outputs(f(*args)))
+    if not (
+        isinstance(f, ca.Function) and all(f.sparsity_in(k).is_dense() for k in range(f.n_in()))
+    ):
+        return lambda *args: tuple(np.asarray(o, dtype=float).ravel() for o in _outputs(f(*args)))
     local = f.__dict__.get("_fxtgen_buffers")
     if local is None:
         local = f.__dict__.setdefault("_fxtgen_buffers", threading.local())
@@ -522,28 +592,31 @@ def _nominal_flow(chain: Chain, X: ca.SX, fns: list[ca.Function]) -> list[J.Flow
     """x_1..x_N along x_j' = f_j(x_1..x_{j+1}) (j < N; x_N' is never needed): section 3."""
     xs = [J.Flow(X[j], chain.chain_states[j]) for j in range(chain.N)]
     for j in range(chain.N - 1):
-        xs[j].rhs = J.interpret(fns[j], xs[:j + 2])[0]
+        xs[j].rhs = J.interpret(fns[j], xs[: j + 2])[0]
     return xs
 
 
-def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, start, s, a,
-            params: Parameters) -> ParametricLaw:
+def _derive(
+    chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, start, s, a, params: Parameters
+) -> ParametricLaw:
     N = chain.N
     implicit = chain.implicit_steps
     ts = J.time(t)
     thetas = [J.Flow(theta[j], f"theta{j + 1}") for j in range(N)]
     fns = [_step_function(chain, st) for st in chain.steps]
-    xs = _nominal_flow(chain, X, fns)           # flow: compensated adds the estimates below
+    xs = _nominal_flow(chain, X, fns)  # flow: compensated adds the estimates below
     start_kernel = blend = None
     if chain.reference is not None:
         expr = ca.densify(to_sx(chain.reference, {"t": t}))
         yd = J.interpret(ca.Function("yd", [t], [expr]), [ts])[0]
-        if start is not None:   # the start matches x_1's derivatives along the nominal flow
+        if start is not None:  # the start matches x_1's derivatives along the nominal flow
             x1 = (xs if chain.flow == "nominal" else _nominal_flow(chain, X, fns))[0]
-            start_kernel = start_offsets([x1[k] - yd[k] for k in range(chain.start_order)],
-                                         chain.steps[0].kb, chain.transition)
-            offset, blend = cut_series(lambda: smooth_start(ts, start, chain.transition),
-                                       "blend")
+            start_kernel = start_offsets(
+                [x1[k] - yd[k] for k in range(chain.start_order)],
+                chain.steps[0].kb,
+                chain.transition,
+            )
+            offset, blend = cut_series(lambda: smooth_start(ts, start, chain.transition), "blend")
             yd = yd + offset
     else:
         flows = [J.Flow(yd_in[k], f"yd{k}") for k in range(N + 1)]
@@ -563,12 +636,17 @@ def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, start, s, a,
         i = step.index
         alpha_prev = yd if i == 1 else alphas[-1]
         z = xs[i - 1] - alpha_prev
-        gbar = None if i == 1 else partial(_secant_slope, chain, fns[i - 2], xs[:i - 1],
-                                           alpha_prev, z, chain.steps[i - 2])
-        zc = clip_error(z, step.kb, chain.fallback)     # = z inside the fallback margin
+        gbar = (
+            None
+            if i == 1
+            else partial(
+                _secant_slope, chain, fns[i - 2], xs[: i - 1], alpha_prev, z, chain.steps[i - 2]
+            )
+        )
+        zc = clip_error(z, step.kb, chain.fallback)  # = z inside the fallback margin
         out_i = terms.step(StepInput(step, zc, xs, yd, thetas[i - 1], gbar, carry))
         zeta, carry = out_i.zeta, out_i.carry
-        if out_i.estimate is not None and i < N:    # flow: compensated (section 3)
+        if out_i.estimate is not None and i < N:  # flow: compensated (section 3)
             xs[i - 1].rhs = xs[i - 1].rhs + out_i.estimate
         if chain.compensation == "none":
             alpha = out_i.v
@@ -604,11 +682,16 @@ def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, start, s, a,
         om, dm = chain.filter_omega, chain.filter_damping
         for i in range(2, N + 1):
             af, afd = filt[2 * (i - 2)], filt[2 * (i - 2) + 1]
-            filter_dot += [afd, om ** 2 * (alphas[i - 2][0] - af) - 2 * dm * om * afd]
+            filter_dot += [afd, om**2 * (alphas[i - 2][0] - af) - 2 * dm * om * afd]
 
-    out = ca.vertcat(alphas[-1][0], *[th.rhs[0] for th in thetas], *filter_dot,
-                     *[zz[0] for zz in zs], *[ze[0] for ze in zetas],
-                     *[al[0] for al in alphas])
+    out = ca.vertcat(
+        alphas[-1][0],
+        *[th.rhs[0] for th in thetas],
+        *filter_dot,
+        *[zz[0] for zz in zs],
+        *[ze[0] for ze in zetas],
+        *[al[0] for al in alphas],
+    )
     used = _used_memo([*stage_out.values(), out], segments)
     ends = np.cumsum([0] + [seg[0].numel() for seg in segments])
     kept = [np.flatnonzero(used[a:b]).tolist() for a, b in zip(ends[:-1], ends[1:], strict=True)]
@@ -624,9 +707,18 @@ def _derive(chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, start, s, a,
         residuals.append(ca.vertcat(f, ca.jacobian(f, a[j])))
         memo.append(ca.vertcat(_pick(segments[j][0], kept[j]), *held))
         values.append(ca.vertcat(_pick(segments[j][1], kept[j]), *[to_sx(e, env) for e in free]))
-    return ParametricLaw(s, a, params, memo, values,
-                         [stage_out[i] for i in implicit], residuals, out, start_kernel,
-                         None if blend is None else blend())
+    return ParametricLaw(
+        s,
+        a,
+        params,
+        memo,
+        values,
+        [stage_out[i] for i in implicit],
+        residuals,
+        out,
+        start_kernel,
+        None if blend is None else blend(),
+    )
 
 
 def _used_memo(outputs: list[ca.SX], segments: list[tuple[ca.SX, ca.SX]]) -> np.ndarray:
@@ -639,8 +731,11 @@ def _used_memo(outputs: list[ca.SX], segments: list[tuple[ca.SX, ca.SX]]) -> np.
     used = np.zeros(ends[-1], dtype=bool)
     if ends[-1] == 0:
         return used
-    index = {seg[0][k].name(): ends[j] + k for j, seg in enumerate(segments)
-             for k in range(seg[0].numel())}
+    index = {
+        seg[0][k].name(): ends[j] + k
+        for j, seg in enumerate(segments)
+        for k in range(seg[0].numel())
+    }
 
     def mark(expr: ca.SX) -> None:
         for sym in ca.symvar(expr):
@@ -650,7 +745,7 @@ def _used_memo(outputs: list[ca.SX], segments: list[tuple[ca.SX, ca.SX]]) -> np.
 
     mark(ca.vertcat(*outputs))
     for j in reversed(range(len(segments))):
-        need = np.flatnonzero(used[ends[j]:ends[j + 1]])
+        need = np.flatnonzero(used[ends[j] : ends[j + 1]])
         if need.size:
             mark(ca.vertcat(*[segments[j][1][int(k)] for k in need]))
     return used
@@ -666,7 +761,7 @@ def start_offsets(c: list[ca.SX], kb: float, duration: float) -> ca.SX:
         return ca.vertcat(*c)
     room = ca.fmax(kb - ca.fabs(c[0]), START_FLOOR * kb) * START_SHARE
 
-    def excess(span):        # sum_k m_k |c_k| span^k - A, increasing in span
+    def excess(span):  # sum_k m_k |c_k| span^k - A, increasing in span
         total = fade_peak(K - 1) * ca.fabs(c[K - 1])
         for k in range(K - 2, 0, -1):
             total = total * span + fade_peak(k) * ca.fabs(c[k])
@@ -686,17 +781,16 @@ def smooth_start(ts: Series, start: ca.SX, duration: float) -> Series:
     sum_k>=1 c_k (t - t0)^k, start = (t0, c_0..c_(K-1)[, r]) (docs/control-law.md section 2):
     every derivative of R vanishes at 0, so y_r matches x_1 and its first K - 1 derivatives at
     t0; y_r = y_d from t0 + T on (r >= 1 / T)."""
-    from fxtgen.laws.fxt.symbolic import ramp, rise
 
     tau = ts - J.constant(start[0])
-    offset = (1.0 - ramp(tau, duration)) * start[1]
+    offset = (1.0 - J.ramp(tau, duration)) * start[1]
     K = start.numel() - 2
     if K <= 0:
         return offset
     poly: Series = J.constant(start[K])
-    for k in range(K - 1, 1, -1):          # start[k] = c_(k-1)
+    for k in range(K - 1, 1, -1):  # start[k] = c_(k-1)
         poly = poly * tau + start[k]
-    return offset + (1.0 - rise(tau * start[K + 1])) * (poly * tau)
+    return offset + (1.0 - J.rise(tau * start[K + 1])) * (poly * tau)
 
 
 def clip_error(z: Series, kb: float, delta: float | None) -> Series:
@@ -710,8 +804,9 @@ def clip_error(z: Series, kb: float, delta: float | None) -> Series:
     return J.select(inside, z, J.step_const(lambda v: edge * ca.sign(v), z))
 
 
-def _secant_slope(chain: Chain, fn: ca.Function, xs_prev: list[Series], alpha_prev: Series,
-                  z: Series, prev: Step) -> Series:
+def _secant_slope(
+    chain: Chain, fn: ca.Function, xs_prev: list[Series], alpha_prev: Series, z: Series, prev: Step
+) -> Series:
     """gbar_{i-1}: mean of d f_{i-1}/d x_i between alpha_{i-1} and x_i (Gauss-Legendre)."""
     if prev.affine:
         return J.interpret(fn, xs_prev + [alpha_prev])[-1]

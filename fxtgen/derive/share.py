@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 
 import casadi as ca
 
-from fxtgen.codegen.printer import _CALL
+from fxtgen.derive.symbolic import LIBM_CALLS
 
 _COMMUTATIVE = {ca.OP_ADD, ca.OP_MUL}
 _LEAF = {ca.OP_INPUT, ca.OP_CONST}
@@ -41,14 +41,15 @@ class _Graph:
     args: list[tuple[int, ...]] = field(default_factory=list)
     const: dict[int, float] = field(default_factory=dict)
     key: list[int] = field(default_factory=list)
-    outputs: list[list[int]] = field(default_factory=list)       # per output: node per nonzero
+    outputs: list[list[int]] = field(default_factory=list)  # per output: node per nonzero
     match: dict[int, tuple[int, int]] = field(default_factory=dict)  # node -> (stage, node)
-    reads: dict[int, ca.SX] = field(default_factory=dict)        # node -> memo symbol read
-    exports: dict[int, ca.SX] = field(default_factory=dict)      # node -> memo symbol written
+    reads: dict[int, ca.SX] = field(default_factory=dict)  # node -> memo symbol read
+    exports: dict[int, ca.SX] = field(default_factory=dict)  # node -> memo symbol written
 
 
-def share(s: ca.SX, a: ca.SX, head: ca.SX, stages: list[Stage], residuals: list[ca.SX],
-          out: ca.SX) -> tuple[list[Stage], list[ca.SX], ca.SX]:
+def share(
+    s: ca.SX, a: ca.SX, head: ca.SX, stages: list[Stage], residuals: list[ca.SX], out: ca.SX
+) -> tuple[list[Stage], list[ca.SX], ca.SX]:
     """``stages``, ``residuals`` and ``out`` (SX over s, a and the memo [head, the stages'
     symbols]) with every value that a stage computes and a later kernel computes again read
     from the memo: appended to the values (and symbols) of the first stage computing it."""
@@ -70,7 +71,7 @@ def share(s: ca.SX, a: ca.SX, head: ca.SX, stages: list[Stage], residuals: list[
         stage_graphs.append(g)
         graphs += [g, r]
     graphs.append(_graph(ca.Function("output", args, [out], _CSE), interned, memo_key, first))
-    for g in reversed(graphs):      # a later kernel's reads are exports of earlier stages
+    for g in reversed(graphs):  # a later kernel's reads are exports of earlier stages
         for k, (j, jk) in _reads(g).items():
             src = stage_graphs[j]
             if jk not in src.exports:
@@ -81,10 +82,10 @@ def share(s: ca.SX, a: ca.SX, head: ca.SX, stages: list[Stage], residuals: list[
     for st, g in zip(stages, stage_graphs, strict=True):
         w, vals = _rebuild(g, scalars, [st.out, st.vals])
         extra = _values(g, scalars, list(g.exports))
-        new_stages.append(Stage(w, ca.vertcat(st.syms, *g.exports.values()),
-                                ca.vertcat(vals, *extra)))
-    new_res = [_rebuild(g, scalars, [r])[0] for g, r in zip(graphs[1:-1:2], residuals,
-                                                           strict=True)]
+        new_stages.append(
+            Stage(w, ca.vertcat(st.syms, *g.exports.values()), ca.vertcat(vals, *extra))
+        )
+    new_res = [_rebuild(g, scalars, [r])[0] for g, r in zip(graphs[1:-1:2], residuals, strict=True)]
     return new_stages, new_res, _rebuild(graphs[-1], scalars, [out])[0]
 
 
@@ -92,13 +93,17 @@ def _intern(table: dict[tuple, int], key: tuple) -> int:
     return table.setdefault(key, len(table))
 
 
-def _graph(f: ca.Function, interned: dict[tuple, int], memo_key: dict[int, int],
-           first: dict[int, tuple[int, int]]) -> _Graph:
+def _graph(
+    f: ca.Function,
+    interned: dict[tuple, int],
+    memo_key: dict[int, int],
+    first: dict[int, tuple[int, int]],
+) -> _Graph:
     """The nodes of ``f``; those an earlier stage computes (``first``) are marked where a memo
     read saves work (a call, or an operation on computed operands)."""
     g = _Graph(f)
     g.outputs = [[-1] * f.nnz_out(i) for i in range(f.n_out())]
-    writer: dict[int, int] = {}                 # work slot -> node that last wrote it
+    writer: dict[int, int] = {}  # work slot -> node that last wrote it
     for k in range(f.n_instructions()):
         op, ins, outs = f.instruction_id(k), f.instruction_input(k), f.instruction_output(k)
         if op == ca.OP_OUTPUT:
@@ -116,7 +121,7 @@ def _graph(f: ca.Function, interned: dict[tuple, int], memo_key: dict[int, int],
             operands = tuple(writer[i] for i in ins)
             ks = [g.key[i] for i in operands]
             key = _intern(interned, (op, *(sorted(ks) if op in _COMMUTATIVE else ks)))
-            if key in first and (op in _CALL or any(g.op[i] not in _LEAF for i in operands)):
+            if key in first and (op in LIBM_CALLS or any(g.op[i] not in _LEAF for i in operands)):
                 g.match[node] = first[key]
         writer[outs[0]] = node
         g.op.append(op)
@@ -179,6 +184,6 @@ def _rebuild(g: _Graph, scalars: list[list[ca.SX]], given: list[ca.SX]) -> list[
     out, at = [], 0
     for i, nodes in enumerate(g.outputs):
         sp = g.f.sparsity_out(i)
-        out.append(ca.SX(sp, ca.vertcat(*flat[at:at + len(nodes)])) if nodes else ca.SX(sp))
+        out.append(ca.SX(sp, ca.vertcat(*flat[at : at + len(nodes)])) if nodes else ca.SX(sp))
         at += len(nodes)
     return out

@@ -8,7 +8,8 @@ number of workers. Python API::
 
     from fxtgen.evaluate.campaign import Campaign, run, summarize
     from fxtgen.targets.sim import Engine
-    engine = Engine.build(law, spec)                    # spec, _, law = fxtgen.cli.main.prepare(path)
+    engine = Engine.build(law, spec)                    # spec, _, law =
+    fxtgen.pipeline.prepare(path)
     cfg = Campaign.from_spec(spec, samples=2000, vary=["x1=uniform(0.5, 1.5)"])
     columns, timing = run(engine, cfg, workers=2)       # or scheduler="tcp://host:8786"
     summary = summarize(columns, t_final=20.0)
@@ -27,12 +28,13 @@ from pathlib import Path
 
 import numpy as np
 
-from fxtgen import __version__, progress
+from fxtgen import progress
 from fxtgen.errors import FxtError, SpecError
 from fxtgen.model.problem import Spec, Where
 from fxtgen.report.metrics import ERROR_AFTER_TIMES
 from fxtgen.spec.scenarios import Distribution, check_varied, draw, parse_distribution
 from fxtgen.targets.sim import BAD_SCENARIO, PLANT_NONFINITE, Engine, Sources
+from fxtgen.version import __version__
 
 CONSTRAINT = 2
 RESULTS = ("results.parquet", "results.csv")
@@ -53,16 +55,27 @@ class Campaign:
     chunk: int | None = None
 
     @classmethod
-    def from_spec(cls, spec: Spec, *, samples: int | None = None, seed: int | None = None,
-                  vary: list[str] = (), model: str | None = None,
-                  t_final: float | None = None, substeps: int | None = None,
-                  chunk: int | None = None) -> Campaign:
+    def from_spec(
+        cls,
+        spec: Spec,
+        *,
+        samples: int | None = None,
+        seed: int | None = None,
+        vary: list[str] = (),
+        model: str | None = None,
+        t_final: float | None = None,
+        substeps: int | None = None,
+        chunk: int | None = None,
+    ) -> Campaign:
         """The spec's `campaign:` section, overridden by the command line's values and
         ``--vary NAME=LAW`` flags."""
         c = spec.campaign or {}
         laws = dict(c.get("vary", {}))
-        values = {**spec.parameters, **spec.plant_parameters} \
-            if (model or c.get("model", "true")) == "true" else spec.parameters
+        values = (
+            {**spec.parameters, **spec.plant_parameters}
+            if (model or c.get("model", "true")) == "true"
+            else spec.parameters
+        )
         for flag in vary:
             name, sep, text = flag.partition("=")
             where = Where(f"--vary {flag}")
@@ -70,20 +83,33 @@ class Campaign:
                 raise FxtError(f"--vary {flag}: expected NAME=LAW, e.g. x1=uniform(0.5, 1.5)")
             try:
                 law = parse_distribution(text, where)
-                check_varied(name.strip(), law, spec.states, spec.parameters,
-                             spec.initial_state, values, where)
+                check_varied(
+                    name.strip(),
+                    law,
+                    spec.states,
+                    spec.parameters,
+                    spec.initial_state,
+                    values,
+                    where,
+                )
             except SpecError as exc:
                 raise FxtError(str(exc)) from None
             laws[name.strip()] = law
 
         def pick(given, key, default):
-            return given if given is not None else (c.get(key) if c.get(key) is not None
-                                                    else default)
+            return (
+                given if given is not None else (c.get(key) if c.get(key) is not None else default)
+            )
 
-        cfg = cls(samples=int(pick(samples, "samples", 100)), seed=int(pick(seed, "seed", 0)),
-                  vary=laws, model=pick(model, "model", "true"),
-                  t_final=pick(t_final, "t_final", None),
-                  substeps=int(pick(substeps, "substeps", 1)), chunk=pick(chunk, "chunk", None))
+        cfg = cls(
+            samples=int(pick(samples, "samples", 100)),
+            seed=int(pick(seed, "seed", 0)),
+            vary=laws,
+            model=pick(model, "model", "true"),
+            t_final=pick(t_final, "t_final", None),
+            substeps=int(pick(substeps, "substeps", 1)),
+            chunk=pick(chunk, "chunk", None),
+        )
         if cfg.samples < 1 or cfg.substeps < 1 or cfg.seed < 0 or (cfg.chunk or 1) < 1:
             raise FxtError("--samples, --substeps and --chunk must be >= 1, --seed >= 0")
         if cfg.t_final is not None and not (math.isfinite(cfg.t_final) and cfg.t_final > 0):
@@ -92,17 +118,30 @@ class Campaign:
 
     def settings(self) -> dict:
         """JSON-ready description (campaign.json)."""
-        return {"samples": self.samples, "seed": self.seed, "model": self.model,
-                "t_final": self.t_final, "substeps": self.substeps,
-                "vary": {k: v.text for k, v in sorted(self.vary.items())}}
+        return {
+            "samples": self.samples,
+            "seed": self.seed,
+            "model": self.model,
+            "t_final": self.t_final,
+            "substeps": self.substeps,
+            "vary": {k: v.text for k, v in sorted(self.vary.items())},
+        }
 
 
 def run_chunk(src: Sources, cfg: Campaign, start: int, stop: int) -> tuple:
     """Scenarios start..stop-1 drawn and run (a Dask task; also usable in-process)."""
     t0, c0 = time.perf_counter(), time.process_time()
     eng = Engine.from_sources(src)
-    sc = draw(eng, cfg.seed, start, stop, cfg.vary, model=cfg.model, t_final=cfg.t_final,
-              substeps=cfg.substeps)
+    sc = draw(
+        eng,
+        cfg.seed,
+        start,
+        stop,
+        cfg.vary,
+        model=cfg.model,
+        t_final=cfg.t_final,
+        substeps=cfg.substeps,
+    )
     m = eng.run(sc)
     return start, sc, m, (time.perf_counter() - t0, time.process_time() - c0)
 
@@ -130,14 +169,19 @@ def _client(workers: int | None, scheduler: str | None, timeout: float = 20):
             return Client(scheduler, timeout=timeout), None
         except (OSError, TimeoutError) as exc:
             raise FxtError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
-    cluster = LocalCluster(n_workers=workers or os.cpu_count() or 1, threads_per_worker=1,
-                           processes=True, dashboard_address=None,
-                           silence_logs=logging.ERROR)
+    cluster = LocalCluster(
+        n_workers=workers or os.cpu_count() or 1,
+        threads_per_worker=1,
+        processes=True,
+        dashboard_address=None,
+        silence_logs=logging.ERROR,
+    )
     return Client(cluster), cluster
 
 
-def run(engine: Engine, cfg: Campaign, workers: int | None = None,
-        scheduler: str | None = None) -> tuple[dict[str, np.ndarray], dict]:
+def run(
+    engine: Engine, cfg: Campaign, workers: int | None = None, scheduler: str | None = None
+) -> tuple[dict[str, np.ndarray], dict]:
     """Every scenario of ``cfg`` on Dask: (result columns in index order, timing).
 
     ``workers=0`` runs in this process without Dask (for small campaigns and tools). Timing:
@@ -166,14 +210,17 @@ def run(engine: Engine, cfg: Campaign, workers: int | None = None,
                 addresses = list(client.nthreads())
                 nworkers = max(1, len(addresses))
                 src = client.scatter(engine.sources, broadcast=True)
-                client.gather([client.submit(warm_up, src, workers=[a], pure=False)
-                               for a in addresses])
+                client.gather(
+                    [client.submit(warm_up, src, workers=[a], pure=False) for a in addresses]
+                )
                 t_ready = time.perf_counter()
-                futures = [client.submit(run_chunk, src, cfg, a, b, pure=False)
-                           for a, b in _chunks(cfg.samples, nworkers, cfg.chunk)]
+                futures = [
+                    client.submit(run_chunk, src, cfg, a, b, pure=False)
+                    for a, b in _chunks(cfg.samples, nworkers, cfg.chunk)
+                ]
                 for fut in as_completed(futures):
                     a, s_chunk, m_chunk, (dt, dc) = fut.result()
-                    sc[a:a + s_chunk.size], m[a:a + m_chunk.size] = s_chunk, m_chunk
+                    sc[a : a + s_chunk.size], m[a : a + m_chunk.size] = s_chunk, m_chunk
                     compute, cpu = compute + dt, cpu + dc
                     bar.update(s_chunk.size)
                 t_done = time.perf_counter()  # before the cluster's shutdown
@@ -183,27 +230,44 @@ def run(engine: Engine, cfg: Campaign, workers: int | None = None,
                     cluster.close()
     wall = t_done - t_ready
     simulated = float(np.sum(m["t_end"][np.isfinite(m["t_end"])]))
-    timing = {"wall_s": wall, "startup_s": t_ready - t0, "compute_s": compute, "cpu_s": cpu,
-              "workers": nworkers,
-              "simulated_s": simulated, "simulated_per_wall_s": simulated / wall,
-              "overhead_per_scenario_ms": 1e3 * max(0.0, wall * nworkers - compute)
-              / cfg.samples}
+    timing = {
+        "wall_s": wall,
+        "startup_s": t_ready - t0,
+        "compute_s": compute,
+        "cpu_s": cpu,
+        "workers": nworkers,
+        "simulated_s": simulated,
+        "simulated_per_wall_s": simulated / wall,
+        "overhead_per_scenario_ms": 1e3 * max(0.0, wall * nworkers - compute) / cfg.samples,
+    }
     return columns(engine, sc, m), timing
 
 
 def columns(engine: Engine, sc: np.ndarray, m: np.ndarray) -> dict[str, np.ndarray]:
     """Flat named columns: index, the scenario's inputs, its metrics, violation and fault."""
     mod = engine.module
-    out: dict[str, np.ndarray] = {"index": np.arange(sc.size, dtype=np.int64),
-                                  "seed": sc["seed"], "model": sc["model"]}
+    out: dict[str, np.ndarray] = {
+        "index": np.arange(sc.size, dtype=np.int64),
+        "seed": sc["seed"],
+        "model": sc["model"],
+    }
     for j, s in enumerate(mod.STATES):
         out[f"x0_{s}"] = sc["x0"][:, j]
     for j, p in enumerate(mod.PARAMETERS):
         out[f"p_{p}"] = sc["p"][:, j]
     for j, s in enumerate(mod.STATES):
         out[f"noise_{s}"] = sc["noise"][:, j]
-    for key in ("u_min", "u_max", "d_bias", "d_amp", "d_omega", "d_phase", "jitter",
-                "t_final", "substeps"):
+    for key in (
+        "u_min",
+        "u_max",
+        "d_bias",
+        "d_amp",
+        "d_omega",
+        "d_phase",
+        "jitter",
+        "t_final",
+        "substeps",
+    ):
         out[key] = sc[key]
     for key in ("status", "samples", "t_end", "settling_time", "output_settling_time"):
         out[key] = m[key]
@@ -213,8 +277,11 @@ def columns(engine: Engine, sc: np.ndarray, m: np.ndarray) -> dict[str, np.ndarr
         out[f"max_z_over_kb_{i + 1}"] = m["max_z_over_kb"][:, i]
     for key in ("peak_u", "peak_u_after_1s", "tv_u", "violations", "t_violation"):
         out[key] = m[key]
-    out["violation"] = ((m["status"] == CONSTRAINT) | (m["violations"] > 0)
-                        | np.any(m["max_z_over_kb"] >= 1, axis=1))
+    out["violation"] = (
+        (m["status"] == CONSTRAINT)
+        | (m["violations"] > 0)
+        | np.any(m["max_z_over_kb"] >= 1, axis=1)
+    )
     out["fault"] = ~np.isin(m["status"], (0, CONSTRAINT))
     return {k: np.ascontiguousarray(v) for k, v in out.items()}
 
@@ -228,8 +295,17 @@ def scenario_from_row(engine: Engine, cols: dict[str, np.ndarray], k: int) -> np
     if mod.PARAMETERS:
         sc["p"][0] = [cols[f"p_{p}"][k] for p in mod.PARAMETERS]
     sc["noise"][0] = [cols[f"noise_{s}"][k] for s in mod.STATES]
-    for key in ("u_min", "u_max", "d_bias", "d_amp", "d_omega", "d_phase", "jitter",
-                "t_final", "substeps"):
+    for key in (
+        "u_min",
+        "u_max",
+        "d_bias",
+        "d_amp",
+        "d_omega",
+        "d_phase",
+        "jitter",
+        "t_final",
+        "substeps",
+    ):
         sc[key] = cols[key][k]
     return sc[0]
 
@@ -282,8 +358,7 @@ def read_results(directory: Path) -> dict[str, np.ndarray]:
         return {n: table.column(n).to_numpy() for n in table.column_names}
     path = directory / RESULTS[1]
     if not path.exists():
-        raise FxtError(f"{directory}: no {RESULTS[0]} or {RESULTS[1]} (not a campaign "
-                       f"directory?)")
+        raise FxtError(f"{directory}: no {RESULTS[0]} or {RESULTS[1]} (not a campaign directory?)")
     lines = path.read_text().splitlines()
     names = lines[0].split(",")
     cells = [line.split(",") for line in lines[1:]]
@@ -304,10 +379,14 @@ def read_results(directory: Path) -> dict[str, np.ndarray]:
 def check_out(directory: Path) -> None:
     """FxtError unless ``directory`` is absent, empty or an earlier campaign's."""
     directory = Path(directory)
-    if directory.exists() and (not directory.is_dir() or (
-            any(directory.iterdir()) and not (directory / "campaign.json").exists())):
-        raise FxtError(f"{directory} exists and is not a campaign directory: refusing to "
-                       f"overwrite it (choose another --out)")
+    if directory.exists() and (
+        not directory.is_dir()
+        or (any(directory.iterdir()) and not (directory / "campaign.json").exists())
+    ):
+        raise FxtError(
+            f"{directory} exists and is not a campaign directory: refusing to "
+            f"overwrite it (choose another --out)"
+        )
 
 
 def write_campaign(directory: Path, files: dict[str, bytes]) -> Path:
@@ -350,8 +429,14 @@ def error_time(cfg_t_final: float) -> float | None:
 
 def _worst(values: np.ndarray, cols: dict, count: int = WORST) -> list[dict]:
     order = sorted(range(values.size), key=lambda k: (-values[k], k))[:count]
-    return [{"index": int(cols["index"][k]), "seed": int(cols["seed"][k]),
-             "value": _json_float(values[k])} for k in order]
+    return [
+        {
+            "index": int(cols["index"][k]),
+            "seed": int(cols["seed"][k]),
+            "value": _json_float(values[k]),
+        }
+        for k in order
+    ]
 
 
 def _json_float(v) -> float | None:
@@ -368,17 +453,19 @@ def summarize(cols: dict[str, np.ndarray], t_final: float) -> dict:
     out: dict = {"samples": n}
     for key in ("violation", "fault"):
         k = int(np.sum(cols[key]))
-        out[key] = {"count": k, "probability": k / n,
-                    "upper_95": clopper_pearson_upper(k, n)}
+        out[key] = {"count": k, "probability": k / n, "upper_95": clopper_pearson_upper(k, n)}
     out["completed"] = int(np.sum(cols["status"] == 0))
-    status = {str(s): int(c) for s, c in zip(*np.unique(cols["status"], return_counts=True),
-                                              strict=True)}
+    status = {
+        str(s): int(c) for s, c in zip(*np.unique(cols["status"], return_counts=True), strict=True)
+    }
     out["status_counts"] = status
     T = error_time(t_final)
-    z = np.max(np.column_stack([v for k, v in cols.items() if k.startswith("max_z_over_kb_")]),
-               axis=1)
-    metrics = {k: cols[k] for k in ("settling_time", "output_settling_time", "peak_u", "tv_u")
-               if k in cols}
+    z = np.max(
+        np.column_stack([v for k, v in cols.items() if k.startswith("max_z_over_kb_")]), axis=1
+    )
+    metrics = {
+        k: cols[k] for k in ("settling_time", "output_settling_time", "peak_u", "tv_u") if k in cols
+    }
     # a violation: its z/kb >= 1 samples are not recorded (stop) or clipped (fallback)
     metrics["max_z_over_kb"] = np.where(cols["violation"], np.inf, z)
     if T is not None:
@@ -386,23 +473,29 @@ def summarize(cols: dict[str, np.ndarray], t_final: float) -> dict:
     out["quantiles"], out["worst"] = {}, {}
     for name, v in metrics.items():
         v = np.where(np.isfinite(v), v, np.inf)
-        out["quantiles"][name] = {f"{q:g}": _json_float(np.quantile(v, q,
-                                                                    method="inverted_cdf"))
-                                  for q in QUANTILES}
+        out["quantiles"][name] = {
+            f"{q:g}": _json_float(np.quantile(v, q, method="inverted_cdf")) for q in QUANTILES
+        }
         out["worst"][name] = _worst(v, cols)
     out["never_settled"] = int(np.sum(~np.isfinite(cols["settling_time"])))
     return out
 
 
 def format_summary(s: dict, timing: dict | None = None) -> str:
-    lines = [f"{s['samples']} scenarios: {s['completed']} completed; status counts "
-             f"{s['status_counts']} (0 done, 1 non-finite, 2 constraint, 3 Newton, "
-             f"{PLANT_NONFINITE} plant non-finite, {BAD_SCENARIO} invalid)"]
-    for key, what in (("violation", "constraint violation (some |z_i| >= kb_i)"),
-                      ("fault", "fault (non-finite, Newton, plant lost)")):
+    lines = [
+        f"{s['samples']} scenarios: {s['completed']} completed; status counts "
+        f"{s['status_counts']} (0 done, 1 non-finite, 2 constraint, 3 Newton, "
+        f"{PLANT_NONFINITE} plant non-finite, {BAD_SCENARIO} invalid)"
+    ]
+    for key, what in (
+        ("violation", "constraint violation (some |z_i| >= kb_i)"),
+        ("fault", "fault (non-finite, Newton, plant lost)"),
+    ):
         v = s[key]
-        lines.append(f"P({what}) = {v['count']}/{s['samples']} = {v['probability']:.4g}, "
-                     f"95 % upper bound {v['upper_95']:.4g}")
+        lines.append(
+            f"P({what}) = {v['count']}/{s['samples']} = {v['probability']:.4g}, "
+            f"95 % upper bound {v['upper_95']:.4g}"
+        )
     lines.append(f"never settled: {s['never_settled']}")
     head = "".join(f"{'q' + q:>11}" for q in s["quantiles"]["settling_time"])
     lines.append(f"{'metric':<21}{head}   worst (index: value)")
@@ -411,11 +504,13 @@ def format_summary(s: dict, timing: dict | None = None) -> str:
         worst = ", ".join(f"{w['index']}: {_num(w['value'])}" for w in s["worst"][name][:3])
         lines.append(f"{name:<21}{cells}   {worst}")
     if timing:
-        lines.append(f"{timing['wall_s']:.1f} s wall on {timing['workers']} worker(s) (after "
-                     f"{timing['startup_s']:.1f} s to start): "
-                     f"{timing['simulated_per_wall_s']:.0f} simulated s per wall s, "
-                     f"scheduling overhead {timing['overhead_per_scenario_ms']:.2f} ms per "
-                     f"scenario")
+        lines.append(
+            f"{timing['wall_s']:.1f} s wall on {timing['workers']} worker(s) (after "
+            f"{timing['startup_s']:.1f} s to start): "
+            f"{timing['simulated_per_wall_s']:.0f} simulated s per wall s, "
+            f"scheduling overhead {timing['overhead_per_scenario_ms']:.2f} ms per "
+            f"scenario"
+        )
     return "\n".join(lines)
 
 
@@ -423,16 +518,26 @@ def _num(v: float | None) -> str:
     return "inf" if v is None else f"{v:.4g}"
 
 
-def campaign_files(spec: Spec, cfg: Campaign, cols: dict, summary: dict,
-                   t_final: float) -> dict[str, bytes]:
+def campaign_files(
+    spec: Spec, cfg: Campaign, cols: dict, summary: dict, t_final: float
+) -> dict[str, bytes]:
     name, data = results_bytes(cols)
-    meta = {"generated_by": f"fxtgen {__version__}", "spec": spec.source,
-            "spec_sha256": spec.text_hash, "name": spec.name, "t_final": t_final,
-            "results": name, **cfg.settings()}
-    return {name: data,
-            "campaign.json": (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode(),
-            "summary.json": (json.dumps(summary, indent=2, sort_keys=True,
-                                        allow_nan=False) + "\n").encode()}
+    meta = {
+        "generated_by": f"fxtgen {__version__}",
+        "spec": spec.source,
+        "spec_sha256": spec.text_hash,
+        "name": spec.name,
+        "t_final": t_final,
+        "results": name,
+        **cfg.settings(),
+    }
+    return {
+        name: data,
+        "campaign.json": (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode(),
+        "summary.json": (
+            json.dumps(summary, indent=2, sort_keys=True, allow_nan=False) + "\n"
+        ).encode(),
+    }
 
 
 def replay(engine: Engine, spec: Spec, ref: str, bounds: dict | None = None):
@@ -445,9 +550,11 @@ def replay(engine: Engine, spec: Spec, ref: str, bounds: dict | None = None):
         raise FxtError(f"--scenario {ref}: {meta_path} not found (not a campaign directory)")
     meta = json.loads(meta_path.read_text())
     if meta.get("spec_sha256") != spec.text_hash:
-        raise FxtError(f"--scenario {ref}: the campaign was run on another version of the spec "
-                       f"(sha256 {meta.get('spec_sha256', '?')[:12]}.., this one "
-                       f"{spec.text_hash[:12]}..)")
+        raise FxtError(
+            f"--scenario {ref}: the campaign was run on another version of the spec "
+            f"(sha256 {meta.get('spec_sha256', '?')[:12]}.., this one "
+            f"{spec.text_hash[:12]}..)"
+        )
     cols = read_results(Path(directory))
     k = int(k_text)
     if k >= cols["index"].size:
@@ -459,62 +566,11 @@ def replay(engine: Engine, spec: Spec, ref: str, bounds: dict | None = None):
 # -- commands ---------------------------------------------------------------------------------
 
 
-def _engine(spec: Spec, law, spec_path: str) -> Engine:
+def build_engine(spec: Spec, law, spec_path: str) -> Engine:
     with progress.stage(f"build the simulator of {law.chain.name}"):
         return Engine.build(law, spec, Path(spec_path).name)
 
 
-def campaign_command(args) -> int:
-    """`fxtgen campaign SPEC ...` (arguments: see fxtgen.cli.main)."""
-    from fxtgen.cli.main import prepare
-
-    spec, _, law = prepare(args.spec)
-    cfg = Campaign.from_spec(spec, samples=args.samples, seed=args.seed, vary=args.vary,
-                             model=args.model, t_final=args.t_final, substeps=args.substeps,
-                             chunk=args.chunk)
-    out = Path(args.out or f"{spec.name}-campaign")
-    check_out(out)
-    engine = _engine(spec, law, args.spec)
-    t_final = cfg.t_final if cfg.t_final is not None else law.chain.t_final
-    cols, timing = run(engine, cfg, workers=args.workers, scheduler=args.scheduler)
-    summary = summarize(cols, t_final)
-    write_campaign(out, campaign_files(spec, cfg, cols, summary, t_final))
-    print(format_summary(summary, timing))
-    print(f"wrote {out}/ ({next(n for n in RESULTS if (out / n).exists())}, summary.json, "
-          f"campaign.json)")
-    if args.plot:
-        from fxtgen.report.campaign_plots import plot_campaign
-
-        T = error_time(t_final)
-        for p in plot_campaign(cols, args.plot, spec.states[0],
-                               None if T is None else f"err_after_{T:g}"):
-            print(f"wrote {p}")
-    return 0
-
-
-def replay_command(args):
-    """`fxtgen simulate SPEC --scenario DIR:K`: the trajectory, checked against the row."""
-    given = [f for f, on in (("--nominal", args.nominal), ("--no-adaptation", args.no_adaptation),
-                             ("--t-final", args.t_final is not None),
-                             ("--mode continuous", args.mode != "sampled"),
-                             ("--engine casadi", args.engine != "c")) if on]
-    if given:
-        raise FxtError(f"--scenario replays the campaign's own settings; drop {', '.join(given)}")
-    from fxtgen.cli.main import prepare
-
-    spec, an, law = prepare(args.spec)
-    engine = _engine(spec, law, args.spec)
-    traj, m, cols, k = replay(engine, spec, args.scenario, an.bounds)
-    same = all(_same(m[key], cols[key][k]) for key in ("status", "samples", "settling_time",
-                                                       "peak_u", "tv_u"))
-    verdict = "the same numbers as" if same else "DIFFERENT numbers than"
-    print(f"scenario {k} of {args.scenario.rpartition(':')[0]} (seed {int(cols['seed'][k])}): "
-          f"{verdict} the campaign")
-    if not same:
-        raise FxtError("the replay does not reproduce the campaign's row (another build?)")
-    return traj
-
-
-def _same(a, b) -> bool:
+def same_value(a, b) -> bool:
     a, b = float(a), float(b)
     return a == b or (math.isnan(a) and math.isnan(b))

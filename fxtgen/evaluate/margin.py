@@ -18,6 +18,7 @@ from dataclasses import replace
 
 from fxtgen.codegen.loader import build_temporary
 from fxtgen.derive.law import Law
+from fxtgen.model.problem import Chain
 from fxtgen.sim.closed_loop import Conditions, simulate
 
 #: sample times tried above the spec's: h, 2h, 4h, ... up to H_MAX (s)
@@ -26,6 +27,21 @@ H_MAX = 0.1
 HALVINGS = 4
 #: geometric bisections of the bracket [stable, unstable]: ratio 2^(1/2^REFINE)
 REFINE = 3
+
+#: a run diverged once some |x_j| exceeds ESCAPE times the larger end of x_j's box
+ESCAPE = 10.0
+#: the fine plant step (s) when the robustness section does not set plant_step
+PLANT_STEP = 1e-3
+
+
+def escape_bounds(chain: Chain) -> tuple[float, ...]:
+    """ESCAPE x max(|lo|, |hi|) of each plant state's box."""
+    return tuple(ESCAPE * max(abs(v) for v in chain.box[s]) for s in chain.plant_states)
+
+
+def substeps(h: float, plant_step: float) -> int:
+    """RK4 substeps per sample so that the plant step is at most ``plant_step``."""
+    return max(1, math.ceil(h / plant_step - 1e-9))
 
 
 Controllers = Callable[[float], object]
@@ -44,23 +60,34 @@ def fresh_controllers(law: Law, spec_file: str) -> Controllers:
     return controller
 
 
-def trial(law: Law, h: float, controllers: Controllers, horizon: float,
-          plant_step: float) -> dict:
+def trial(law: Law, h: float, controllers: Controllers, horizon: float, plant_step: float) -> dict:
     """One sampled loop of ``law.chain.plant`` at sample time h: {"h", "stable", "why"}."""
-    from fxtgen.evaluate.robustness import escape_bounds, substeps
 
     ch = replace(law.chain, sample_time=h)
     lw = replace(law, chain=ch)
-    traj = simulate(lw, t_final=horizon, controller=controllers(h), conditions=Conditions(
-        substeps=substeps(h, plant_step), escape=escape_bounds(ch)))
-    return {"h": h, "stable": traj.message is None,
-            "why": traj.message or f"{horizon:g} s without a fault"}
+    traj = simulate(
+        lw,
+        t_final=horizon,
+        controller=controllers(h),
+        conditions=Conditions(substeps=substeps(h, plant_step), escape=escape_bounds(ch)),
+    )
+    return {
+        "h": h,
+        "stable": traj.message is None,
+        "why": traj.message or f"{horizon:g} s without a fault",
+    }
 
 
-def sample_time_margin(law: Law, spec_file: str, *, plant: str = "nominal",
-                       horizon: float | None = None, plant_step: float | None = None,
-                       progress: Callable[[str], None] | None = None,
-                       controllers: Controllers | None = None) -> dict:
+def sample_time_margin(
+    law: Law,
+    spec_file: str,
+    *,
+    plant: str = "nominal",
+    horizon: float | None = None,
+    plant_step: float | None = None,
+    progress: Callable[[str], None] | None = None,
+    controllers: Controllers | None = None,
+) -> dict:
     """Bracket and bisect the largest stable sample time (see the module docstring) of the
     loop with the nominal model (``plant="nominal"``) or the spec's true plant (``"true"``).
 
@@ -68,7 +95,6 @@ def sample_time_margin(law: Law, spec_file: str, *, plant: str = "nominal",
     none), "unstable" (smallest h found unstable, None if none up to H_MAX), "trials"}.
     ``controllers`` (h -> controller) lets callers share C builds; default: fresh ones.
     """
-    from fxtgen.evaluate.robustness import PLANT_STEP
 
     ch = law.chain
     if plant == "nominal":
@@ -83,8 +109,10 @@ def sample_time_margin(law: Law, spec_file: str, *, plant: str = "nominal",
         r = trial(law, h, controllers, horizon, step)
         trials.append(r)
         if progress:
-            progress(f"margin ({plant} loop): h = {h * 1e3:.4g} ms: "
-                     f"{'stable' if r['stable'] else 'UNSTABLE'} ({r['why']})")
+            progress(
+                f"margin ({plant} loop): h = {h * 1e3:.4g} ms: "
+                f"{'stable' if r['stable'] else 'UNSTABLE'} ({r['why']})"
+            )
         return r["stable"]
 
     lo: float | None = None
@@ -111,8 +139,15 @@ def sample_time_margin(law: Law, spec_file: str, *, plant: str = "nominal",
                 lo = mid
             else:
                 hi = mid
-    return {"method": "bisection of sampled loops", "plant": plant, "horizon": horizon,
-            "spec_h": h0, "stable": lo, "unstable": hi, "trials": trials}
+    return {
+        "method": "bisection of sampled loops",
+        "plant": plant,
+        "horizon": horizon,
+        "spec_h": h0,
+        "stable": lo,
+        "unstable": hi,
+        "trials": trials,
+    }
 
 
 def describe(m: dict) -> str:
@@ -122,17 +157,19 @@ def describe(m: dict) -> str:
         return f"unstable down to {m['unstable'] * 1e3:.4g} ms {how}"
     if m["unstable"] is None:
         return f"stable up to at least {m['stable'] * 1e3:.4g} ms {how}"
-    return (f"stable up to {m['stable'] * 1e3:.4g} ms, unstable at {m['unstable'] * 1e3:.4g} ms "
-            f"{how}")
+    return (
+        f"stable up to {m['stable'] * 1e3:.4g} ms, unstable at {m['unstable'] * 1e3:.4g} ms {how}"
+    )
 
 
 def warning(m: dict) -> str | None:
     """The check's warning when the spec's sample time is above half the margin."""
     h0 = m["spec_h"]
     if m["stable"] is None or m["stable"] < h0:
-        return (f"the sampled nominal loop is unstable at the spec's sample_time "
-                f"{h0 * 1e3:.4g} ms: {describe(m)}")
+        return (
+            f"the sampled nominal loop is unstable at the spec's sample_time "
+            f"{h0 * 1e3:.4g} ms: {describe(m)}"
+        )
     if m["unstable"] is not None and h0 > m["stable"] / 2:
-        return (f"sample_time {h0 * 1e3:.4g} ms is above half the sample-time margin "
-                f"({describe(m)})")
+        return f"sample_time {h0 * 1e3:.4g} ms is above half the sample-time margin ({describe(m)})"
     return None

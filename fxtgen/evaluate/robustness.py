@@ -1,16 +1,17 @@
 """`fxtgen robustness`: the battery of sampled closed loops through the generated C.
 
-Every case (:mod:`fxtgen.model.cases`) is a sampled loop of the true plant (or the nominal model) with
+Every case (:mod:`fxtgen.model.cases`) is a sampled loop of the true plant (or the nominal model)
+with
 the generated C controller, built into a temporary directory and loaded through its binding,
 the plant integrated by RK4 substeps with the input held (:func:`fxtgen.sim.closed_loop.simulate`
-with :class:`~fxtgen.sim.closed_loop.Conditions`). The loop keeps going through controller faults with
+with :class:`~fxtgen.sim.closed_loop.Conditions`). The loop keeps going through controller faults
+with
 the output the C returns, as a deployed controller would, and stops only when the plant state
 diverges (leaves ten times its box). Definitions of every number: docs/robustness.md.
 """
 
 from __future__ import annotations
 
-import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -19,35 +20,27 @@ from pathlib import Path
 import numpy as np
 
 from fxtgen.analysis.analyze import analyze, inline_parameters
-from fxtgen.model.cases import PRESETS, Case, Settings
+from fxtgen.derive.law import Law
 from fxtgen.errors import FxtError
-from fxtgen.model.expr import Binary
-from fxtgen.derive.law import STATUS_CONSTRAINT, STATUS_NEWTON, STATUS_NONFINITE, Law
+from fxtgen.evaluate.margin import (
+    PLANT_STEP,
+    Controllers,
+    escape_bounds,
+    fresh_controllers,
+    substeps,
+)
 from fxtgen.laws import FAMILIES
-from fxtgen.evaluate.margin import Controllers, fresh_controllers
+from fxtgen.model.cases import PRESETS, Case, Settings
+from fxtgen.model.expr import Binary
 from fxtgen.model.problem import Chain, Spec
+from fxtgen.model.status import STATUS_CONSTRAINT, STATUS_NAMES, STATUS_OK
+from fxtgen.model.trajectory import Trajectory
 from fxtgen.report.metrics import _max_abs, input_activity, max_abs_error_window
 from fxtgen.sim.closed_loop import Conditions, simulate, yd_value
-from fxtgen.model.trajectory import Trajectory
 
-FAULT_NAMES = {STATUS_NONFINITE: "NONFINITE", STATUS_CONSTRAINT: "CONSTRAINT",
-               STATUS_NEWTON: "NEWTON"}
-#: a run diverged once some |x_j| exceeds ESCAPE times the larger end of x_j's box
-ESCAPE = 10.0
+FAULT_NAMES = {k: v for k, v in STATUS_NAMES.items() if k != STATUS_OK}
 #: the nominal loop's peak |u| over [SAT_FROM s, t_final] is the reference of saturation_factor
 SAT_FROM = 5.0
-#: the fine plant step (s) when the robustness section does not set plant_step
-PLANT_STEP = 1e-3
-
-
-def escape_bounds(chain: Chain) -> tuple[float, ...]:
-    """ESCAPE x max(|lo|, |hi|) of each plant state's box."""
-    return tuple(ESCAPE * max(abs(v) for v in chain.box[s]) for s in chain.plant_states)
-
-
-def substeps(h: float, plant_step: float) -> int:
-    """RK4 substeps per sample so that the plant step is at most ``plant_step``."""
-    return max(1, math.ceil(h / plant_step - 1e-9))
 
 
 def law_spec(spec: Spec, law: str) -> Spec:
@@ -55,8 +48,9 @@ def law_spec(spec: Spec, law: str) -> Spec:
     if law == spec.controller.get("law", "fxt"):
         return spec
     if law not in FAMILIES:
-        raise FxtError(f"law '{law}' is not available in this version of fxtgen (known: "
-                       f"{', '.join(FAMILIES)})")
+        raise FxtError(
+            f"law '{law}' is not available in this version of fxtgen (known: {', '.join(FAMILIES)})"
+        )
     return replace(spec, controller={**spec.controller, "law": law})
 
 
@@ -85,16 +79,22 @@ class LawUnderTest:
     def at(self, h: float) -> LawUnderTest:
         """The law for a row at sample time h: the spec re-analysed at h when `gains: auto`
         makes the gains depend on h (docs/spec.md), else this one (rebuilt in C at h)."""
-        if h == self.law.chain.sample_time or self.spec.controller.get("gains") != "auto" \
-                or not FAMILIES[self.name].adaptive:
+        if (
+            h == self.law.chain.sample_time
+            or self.spec.controller.get("gains") != "auto"
+            or not FAMILIES[self.name].adaptive
+        ):
             return self
-        return self._rebuilt(("h", h), replace(self.spec, controller={**self.spec.controller,
-                                                                      "sample_time": h}))
+        return self._rebuilt(
+            ("h", h), replace(self.spec, controller={**self.spec.controller, "sample_time": h})
+        )
 
-    def declaring(self, noise: tuple[float, ...] | None, u_max: float | None = None
-                  ) -> LawUnderTest:
+    def declaring(
+        self, noise: tuple[float, ...] | None, u_max: float | None = None
+    ) -> LawUnderTest:
         """The law rebuilt for a row that injects sensor noise, with the row's sigma declared
-        as `sensors.noise` (only adaptive families have noise bands, fxtgen.analysis.noise), and for a
+        as `sensors.noise` (only adaptive families have noise bands, fxtgen.analysis.noise), and
+        for a
         saturation row, with its clip level declared as `actuator.max` (docs/robustness.md);
         itself when the row declares nothing new."""
         if noise is not None and not FAMILIES[self.name].adaptive:
@@ -120,8 +120,7 @@ def case_plant(spec: Spec, chain: Chain, case: Case) -> tuple:
     plant = list(chain.nominal if nominal else chain.plant)
     if case.params is not None:
         exprs = spec.dynamics if nominal else (spec.plant or spec.dynamics)
-        values = dict(spec.parameters) if nominal else {**spec.parameters,
-                                                        **spec.plant_parameters}
+        values = dict(spec.parameters) if nominal else {**spec.parameters, **spec.plant_parameters}
         scaled = spec.plant_parameters if spec.plant_parameters and not nominal else values
         values.update({k: case.params * v for k, v in scaled.items()})
         plant = [inline_parameters(f, values) for f in exprs]
@@ -146,14 +145,16 @@ def rest_state(chain: Chain, x1: float) -> tuple[float, ...]:
     bisection on x_(i+1)'s box; the nearer end of the box when f_i has no root in it)."""
     from scipy.optimize import brentq
 
-    from fxtgen.reference import eval_float
+    from fxtgen.numeric.expressions import eval_float
 
     names = chain.plant_states
     x = [float(x1), *chain.initial_state[1:]]
     for i in range(1, len(names)):
+
         def f(v: float, i: int = i) -> float:
-            values = dict(zip(names, x[:i] + [v] + x[i + 1:], strict=True))
+            values = dict(zip(names, x[:i] + [v] + x[i + 1 :], strict=True))
             return eval_float(chain.nominal[i - 1], {**values, chain.input: chain.u0, "t": 0.0})
+
         lo, hi = chain.box[names[i]]
         f_lo, f_hi = f(lo), f(hi)
         if f_lo * f_hi <= 0.0:
@@ -163,8 +164,19 @@ def rest_state(chain: Chain, x1: float) -> tuple[float, ...]:
     return tuple(x)
 
 
-ROW_KEYS = ("completed", "constraint_held", "first_fault", "fault_samples", "message", "t_end",
-            "max_error_late", "peak_u", "peak_u_late", "tv_u_late", "freq_u_late")
+ROW_KEYS = (
+    "completed",
+    "constraint_held",
+    "first_fault",
+    "fault_samples",
+    "message",
+    "t_end",
+    "max_error_late",
+    "peak_u",
+    "peak_u_late",
+    "tv_u_late",
+    "freq_u_late",
+)
 
 
 def loop_row(traj: Trajectory, window: float) -> dict:
@@ -175,8 +187,13 @@ def loop_row(traj: Trajectory, window: float) -> dict:
     bad = np.flatnonzero(status != 0)
     e1 = np.abs(traj.y - traj.yd)
     z_ratio = np.abs(traj.z) / traj.kb if t.size else np.zeros((0, 1))
-    held = bool(t.size and traj.message is None and np.all(e1 < traj.kb[0])
-                and np.all(z_ratio < 1) and not np.any(status == STATUS_CONSTRAINT))
+    held = bool(
+        t.size
+        and traj.message is None
+        and np.all(e1 < traj.kb[0])
+        and np.all(z_ratio < 1)
+        and not np.any(status == STATUS_CONSTRAINT)
+    )
     if bad.size:
         fault = {"t": float(t[bad[0]]), "kind": FAULT_NAMES[int(status[bad[0]])]}
     elif traj.message is not None:
@@ -184,13 +201,19 @@ def loop_row(traj: Trajectory, window: float) -> dict:
     else:
         fault = None
     late = input_activity(traj, window)
-    return {"completed": traj.message is None, "constraint_held": held, "first_fault": fault,
-            "fault_samples": int(bad.size), "message": traj.message,
-            "t_end": float(t[-1]) if t.size else None,
-            "max_error_late": max_abs_error_window(traj, window) if traj.message is None
-            else None,
-            "peak_u": _max_abs(traj.u), "peak_u_late": late["peak_abs_u"],
-            "tv_u_late": late["tv_u_per_s"], "freq_u_late": late["freq_u_hz"]}
+    return {
+        "completed": traj.message is None,
+        "constraint_held": held,
+        "first_fault": fault,
+        "fault_samples": int(bad.size),
+        "message": traj.message,
+        "t_end": float(t[-1]) if t.size else None,
+        "max_error_late": max_abs_error_window(traj, window) if traj.message is None else None,
+        "peak_u": _max_abs(traj.u),
+        "peak_u_late": late["peak_abs_u"],
+        "tv_u_late": late["tv_u_per_s"],
+        "freq_u_late": late["freq_u_hz"],
+    }
 
 
 def _worst(values: list) -> float | None:
@@ -202,15 +225,19 @@ def sweep_row(rows: list[dict]) -> dict:
     """The x0-sweep's starts folded into one row: all must pass; worst numbers; earliest
     fault."""
     faults = [r["first_fault"] for r in rows if r["first_fault"]]
-    return {"completed": all(r["completed"] for r in rows),
-            "constraint_held": all(r["constraint_held"] for r in rows),
-            "first_fault": min(faults, key=lambda f: f["t"]) if faults else None,
-            "fault_samples": sum(r["fault_samples"] for r in rows),
-            "message": f"{sum(r['completed'] for r in rows)} of {len(rows)} starts completed, "
-                       f"{sum(r['constraint_held'] for r in rows)} held the constraint",
-            "t_end": min(r["t_end"] or 0.0 for r in rows),
-            **{k: _worst([r[k] for r in rows]) for k in (
-                "max_error_late", "peak_u", "peak_u_late", "tv_u_late", "freq_u_late")}}
+    return {
+        "completed": all(r["completed"] for r in rows),
+        "constraint_held": all(r["constraint_held"] for r in rows),
+        "first_fault": min(faults, key=lambda f: f["t"]) if faults else None,
+        "fault_samples": sum(r["fault_samples"] for r in rows),
+        "message": f"{sum(r['completed'] for r in rows)} of {len(rows)} starts completed, "
+        f"{sum(r['constraint_held'] for r in rows)} held the constraint",
+        "t_end": min(r["t_end"] or 0.0 for r in rows),
+        **{
+            k: _worst([r[k] for r in rows])
+            for k in ("max_error_late", "peak_u", "peak_u_late", "tv_u_late", "freq_u_late")
+        },
+    }
 
 
 @dataclass
@@ -242,30 +269,44 @@ def skip_reason(case: Case, lut: LawUnderTest, run: Run) -> str | None:
     """Why a case cannot run on this spec (its row is then n/a), or None."""
     if case.params is not None and not lut.spec.parameters:
         return "the spec has no parameters to scale"
-    if (case.saturation_factor is not None and run.sat_reference is None
-            and (case.actuator_factor is None or lut.law.chain.u_max is None)):
+    if (
+        case.saturation_factor is not None
+        and run.sat_reference is None
+        and (case.actuator_factor is None or lut.law.chain.u_max is None)
+    ):
         return "the nominal loop diverged: no peak |u| to scale the clip by"
     return None
 
 
-def run_case(lut: LawUnderTest, case: Case, run: Run,
-             keep: Callable[[str, Trajectory], None] | None = None) -> dict:
+def run_case(
+    lut: LawUnderTest, case: Case, run: Run, keep: Callable[[str, Trajectory], None] | None = None
+) -> dict:
     """One row of the battery for one law (``keep`` receives every trajectory)."""
     h = case.sample_time or lut.law.chain.sample_time
-    own = lut.at(h) is not lut          # `gains: auto` re-chose the gains for this h
+    own = lut.at(h) is not lut  # `gains: auto` re-chose the gains for this h
     lut = lut.at(h)
     ch = lut.law.chain
     why = skip_reason(case, lut, run)
     if why:
-        return {"case": case.name, "sample_time": h, "u_limit": None, "skipped": why,
-                **dict.fromkeys(ROW_KEYS)}
+        return {
+            "case": case.name,
+            "sample_time": h,
+            "u_limit": None,
+            "skipped": why,
+            **dict.fromkeys(ROW_KEYS),
+        }
     limit = clip_level(case, ch, run)
     noise = None
     if case.noise is not None:
         noise = case.noise if isinstance(case.noise, tuple) else (case.noise,) * ch.n
-    cond = Conditions(noise=noise, seed=run.seed, u_limit=limit,
-                      substeps=substeps(h, run.plant_step), hold=True,
-                      escape=escape_bounds(ch))
+    cond = Conditions(
+        noise=noise,
+        seed=run.seed,
+        u_limit=limit,
+        substeps=substeps(h, run.plant_step),
+        hold=True,
+        escape=escape_bounds(ch),
+    )
     declared = lut.declaring(noise, limit)
     lut, ch = declared, declared.law.chain
     chain = replace(ch, plant=case_plant(lut.spec, ch, case), sample_time=h)
@@ -273,22 +314,38 @@ def run_case(lut: LawUnderTest, case: Case, run: Run,
     rows = []
     for k, x1 in enumerate(starts):
         c = chain if x1 is None else replace(chain, initial_state=rest_state(chain, x1))
-        traj = simulate(replace(lut.law, chain=c), t_final=run.t_final,
-                        controller=lut.controller(h), conditions=cond)
+        traj = simulate(
+            replace(lut.law, chain=c),
+            t_final=run.t_final,
+            controller=lut.controller(h),
+            conditions=cond,
+        )
         if keep:
             keep(case.name if x1 is None else f"{case.name}_{k + 1:02d}", traj)
         rows.append({**loop_row(traj, run.window), **({} if x1 is None else {"x1_0": x1})})
     out = rows[0] if case.x0_sweep is None else {**sweep_row(rows), "starts": rows}
-    return {"case": case.name, "sample_time": h, "u_limit": limit,
-            "sensors_noise": list(ch.noise) if ch.noise else None, "actuator_max": ch.u_max,
-            "transition": ch.transition, "gains_auto": list(ch.gains_auto),
-            "own_gains": own, **out}
+    return {
+        "case": case.name,
+        "sample_time": h,
+        "u_limit": limit,
+        "sensors_noise": list(ch.noise) if ch.noise else None,
+        "actuator_max": ch.u_max,
+        "transition": ch.transition,
+        "gains_auto": list(ch.gains_auto),
+        "own_gains": own,
+        **out,
+    }
 
 
-def battery(spec: Spec, laws: list[str], spec_file: str, cases: list[str] | None = None,
-            progress: Callable[[str], None] | None = None,
-            keep: Callable[[str, str, Trajectory], None] | None = None,
-            margin: bool = True) -> dict:
+def battery(
+    spec: Spec,
+    laws: list[str],
+    spec_file: str,
+    cases: list[str] | None = None,
+    progress: Callable[[str], None] | None = None,
+    keep: Callable[[str, str, Trajectory], None] | None = None,
+    margin: bool = True,
+) -> dict:
     """Run the battery for each law; returns the JSON-ready result (docs/robustness.md)."""
     settings = spec.robustness or Settings()
     selected = list(settings.cases)
@@ -296,31 +353,50 @@ def battery(spec: Spec, laws: list[str], spec_file: str, cases: list[str] | None
         known = {c.name: c for c in selected}
         unknown = [n for n in cases if n not in known]
         if unknown:
-            raise FxtError(f"unknown case {', '.join(unknown)}; cases of this spec: "
-                           f"{', '.join(known)}")
+            raise FxtError(
+                f"unknown case {', '.join(unknown)}; cases of this spec: {', '.join(known)}"
+            )
         selected = [known[n] for n in cases]
     say = progress or (lambda _msg: None)
     t_final = float(settings.t_final or spec.simulation["t_final"])
     luts = {name: prepare_law(spec, name, spec_file) for name in laws}
     h0 = next(iter(luts.values())).law.chain.sample_time
-    run = Run(t_final=t_final, window=min(settings.window, t_final / 2),
-              plant_step=settings.plant_step or min(h0, PLANT_STEP), seed=settings.seed)
+    run = Run(
+        t_final=t_final,
+        window=min(settings.window, t_final / 2),
+        plant_step=settings.plant_step or min(h0, PLANT_STEP),
+        seed=settings.seed,
+    )
     u_max = next(iter(luts.values())).law.chain.u_max
-    if any(c.saturation_factor is not None and (c.actuator_factor is None or u_max is None)
-           for c in selected):
+    if any(
+        c.saturation_factor is not None and (c.actuator_factor is None or u_max is None)
+        for c in selected
+    ):
         run.sat_reference = saturation_reference(spec, spec_file, luts, run, say)
-    result = {"spec": spec.name, "t_final": t_final, "window": run.window,
-              "plant_step": run.plant_step, "seed": run.seed,
-              "sat_reference": run.sat_reference, "laws": {}}
+    result = {
+        "spec": spec.name,
+        "t_final": t_final,
+        "window": run.window,
+        "plant_step": run.plant_step,
+        "seed": run.seed,
+        "sat_reference": run.sat_reference,
+        "laws": {},
+    }
     for name, lut in luts.items():
         rows = []
         for k, case in enumerate(selected, 1):
             start = time.perf_counter()
-            row = run_case(lut, case, run, None if keep is None
-                           else lambda label, traj, name=name: keep(name, label, traj))
+            row = run_case(
+                lut,
+                case,
+                run,
+                None if keep is None else lambda label, traj, name=name: keep(name, label, traj),
+            )
             rows.append(row)
-            say(f"robustness: {name} {case.name} ({k}/{len(selected)}): {_verdict(row)} "
-                f"[{time.perf_counter() - start:.1f} s]")
+            say(
+                f"robustness: {name} {case.name} ({k}/{len(selected)}): {_verdict(row)} "
+                f"[{time.perf_counter() - start:.1f} s]"
+            )
         entry = {"rows": rows}
         if margin:
             entry["margins"] = margins(lut.law, spec_file, say, run.plant_step, lut.controller)
@@ -328,38 +404,60 @@ def battery(spec: Spec, laws: list[str], spec_file: str, cases: list[str] | None
     return result
 
 
-def margins(law: Law, spec_file: str, progress: Callable[[str], None] | None = None,
-            plant_step: float | None = None, controllers: Controllers | None = None
-            ) -> list[dict]:
+def margins(
+    law: Law,
+    spec_file: str,
+    progress: Callable[[str], None] | None = None,
+    plant_step: float | None = None,
+    controllers: Controllers | None = None,
+) -> list[dict]:
     """The sample-time margins of the nominal loop and, when the spec has a different true
     plant, of the true-plant loop (:mod:`fxtgen.evaluate.margin`), sharing the C builds."""
     from fxtgen.evaluate.margin import sample_time_margin
 
     controllers = controllers or fresh_controllers(law, spec_file)
     plants = ["nominal"] + (["true"] if law.chain.plant != law.chain.nominal else [])
-    return [sample_time_margin(law, spec_file, plant=p, progress=progress,
-                               plant_step=plant_step, controllers=controllers)
-            for p in plants]
+    return [
+        sample_time_margin(
+            law,
+            spec_file,
+            plant=p,
+            progress=progress,
+            plant_step=plant_step,
+            controllers=controllers,
+        )
+        for p in plants
+    ]
 
 
-def saturation_reference(spec: Spec, spec_file: str, luts: dict[str, LawUnderTest], run: Run,
-                         say: Callable[[str], None]) -> float | None:
+def saturation_reference(
+    spec: Spec, spec_file: str, luts: dict[str, LawUnderTest], run: Run, say: Callable[[str], None]
+) -> float | None:
     """The reference level of saturation_factor: the spec's own law's nominal loop, peak |u|
     over [SAT_FROM s, t_final], the same for every law under test."""
     own = spec.controller.get("law", "fxt")
     lut = luts.get(own) or prepare_law(spec, own, spec_file)
     ch = replace(lut.law.chain, plant=lut.law.chain.nominal)
-    cond = Conditions(substeps=substeps(ch.sample_time, run.plant_step), hold=True,
-                      escape=escape_bounds(ch))
-    traj = simulate(replace(lut.law, chain=ch), t_final=run.t_final,
-                    controller=lut.controller(ch.sample_time), conditions=cond)
+    cond = Conditions(
+        substeps=substeps(ch.sample_time, run.plant_step), hold=True, escape=escape_bounds(ch)
+    )
+    traj = simulate(
+        replace(lut.law, chain=ch),
+        t_final=run.t_final,
+        controller=lut.controller(ch.sample_time),
+        conditions=cond,
+    )
     peak = input_activity(traj, min(SAT_FROM, run.t_final / 2))["peak_abs_u"]
     if not peak or traj.message is not None:
-        say("robustness: the nominal loop diverged or its u is 0: no peak |u| to scale the "
-            "saturation cases by (they are skipped; give saturation: levels instead)")
+        say(
+            "robustness: the nominal loop diverged or its u is 0: no peak |u| to scale the "
+            "saturation cases by (they are skipped; give saturation: levels instead)"
+        )
         return None
-    say(f"robustness: saturation reference: the nominal loop's peak |u| over "
-        f"[{min(SAT_FROM, run.t_final / 2):g}, {run.t_final:g}] s = {peak:.4g}")
+    say(
+        f"robustness: saturation reference: the nominal loop's peak |u| over "
+        f"[{min(SAT_FROM, run.t_final / 2):g}, {run.t_final:g}] s = {peak:.4g}"
+    )
     return peak
 
 
@@ -376,9 +474,16 @@ def _verdict(row: dict) -> str:
 
 # ------------------------------------------------------------------------------------ output
 
-COLUMNS = (("done", "completed"), ("held", "constraint_held"), ("fault", "first_fault"),
-           ("err late", "max_error_late"), ("peak|u|", "peak_u"), ("|u| late", "peak_u_late"),
-           ("TV(u)/s", "tv_u_late"), ("f(u) Hz", "freq_u_late"))
+COLUMNS = (
+    ("done", "completed"),
+    ("held", "constraint_held"),
+    ("fault", "first_fault"),
+    ("err late", "max_error_late"),
+    ("peak|u|", "peak_u"),
+    ("|u| late", "peak_u_late"),
+    ("TV(u)/s", "tv_u_late"),
+    ("f(u) Hz", "freq_u_late"),
+)
 
 
 def cell(row: dict, key: str) -> str:
@@ -402,15 +507,23 @@ def format_table(result: dict) -> str:
     """The battery as a text table, the laws side by side, then the sample-time margins."""
     laws = list(result["laws"])
     widths = (5, 5, 17, 9, 9, 9, 9, 8)
-    head = " | ".join(" ".join(f"{c[0]:>{w}}" for c, w in zip(COLUMNS, widths, strict=True))
-                      for _ in laws)
-    lines = [f"{result['spec']}: {result['t_final']:g} s, late window [{result['window']:g}, "
-             f"{result['t_final']:g}] s, plant RK4 step {result['plant_step']:g} s; "
-             f"laws: {' | '.join(laws)}",
-             f"{'case':<12} {head}"]
+    head = " | ".join(
+        " ".join(f"{c[0]:>{w}}" for c, w in zip(COLUMNS, widths, strict=True)) for _ in laws
+    )
+    lines = [
+        f"{result['spec']}: {result['t_final']:g} s, late window [{result['window']:g}, "
+        f"{result['t_final']:g}] s, plant RK4 step {result['plant_step']:g} s; "
+        f"laws: {' | '.join(laws)}",
+        f"{'case':<12} {head}",
+    ]
     for k, row in enumerate(result["laws"][laws[0]]["rows"]):
-        cells = [" ".join(f"{cell(result['laws'][law]['rows'][k], key):>{w}}"
-                          for (_, key), w in zip(COLUMNS, widths, strict=True)) for law in laws]
+        cells = [
+            " ".join(
+                f"{cell(result['laws'][law]['rows'][k], key):>{w}}"
+                for (_, key), w in zip(COLUMNS, widths, strict=True)
+            )
+            for law in laws
+        ]
         lines.append(f"{row['case']:<12} {' | '.join(cells)}")
     return "\n".join(lines + footer(result))
 
@@ -443,12 +556,17 @@ def margin_agreement(entry: dict) -> str | None:
         m = margins.get(case.plant) or margins.get("nominal")
         if m is None:
             continue
-        if row.get("own_gains"):        # `gains: auto` chose this row's gains for its h
+        if row.get("own_gains"):  # `gains: auto` chose this row's gains for its h
             said.append(f"{row['case']} not judged (gains: auto for its h)")
             continue
         h = row["sample_time"]
-        expect = (True if m["stable"] is not None and h <= m["stable"] else
-                  False if m["unstable"] is not None and h >= m["unstable"] else None)
+        expect = (
+            True
+            if m["stable"] is not None and h <= m["stable"]
+            else False
+            if m["unstable"] is not None and h >= m["unstable"]
+            else None
+        )
         if expect is None:
             continue
         verdict = "held" if row["constraint_held"] else "not held"
@@ -462,16 +580,22 @@ def markdown_table(result: dict) -> str:
     laws = list(result["laws"])
     tag = (lambda law: f" ({law})") if len(laws) > 1 else (lambda law: "")
     head = ["case", *[f"{c[0]}{tag(law)}" for law in laws for c in COLUMNS]]
-    lines = ["| " + " | ".join(h.replace("|", "\\|") for h in head) + " |",
-             "|" + "---|" * len(head)]
+    lines = [
+        "| " + " | ".join(h.replace("|", "\\|") for h in head) + " |",
+        "|" + "---|" * len(head),
+    ]
     for k, row in enumerate(result["laws"][laws[0]]["rows"]):
         cells = [cell(result["laws"][law]["rows"][k], key) for law in laws for _, key in COLUMNS]
         lines.append(f"| {row['case']} | " + " | ".join(cells) + " |")
     return "\n".join([*lines, "", *(f"- {f}" for f in footer(result))]) + "\n"
 
 
-def write_outputs(result: dict, trajs: dict[tuple[str, str], Trajectory], csv_dir: str | None,
-                  plot_dir: str | None) -> list[Path]:
+def write_outputs(
+    result: dict,
+    trajs: dict[tuple[str, str], Trajectory],
+    csv_dir: str | None,
+    plot_dir: str | None,
+) -> list[Path]:
     """CSV of every run (``<law>_<case>.csv``) and a plot of u per case (laws overlaid)."""
     from fxtgen.report.metrics import write_csv
 
@@ -485,6 +609,7 @@ def write_outputs(result: dict, trajs: dict[tuple[str, str], Trajectory], csv_di
         labels = dict.fromkeys(label for _, label in trajs)
         for label in labels:
             runs = {law: traj for (law, lab), traj in trajs.items() if lab == label}
-            written.append(plot_inputs(runs, f"{result['spec']}: {label}",
-                                       Path(plot_dir) / f"{label}.png"))
+            written.append(
+                plot_inputs(runs, f"{result['spec']}: {label}", Path(plot_dir) / f"{label}.png")
+            )
     return written

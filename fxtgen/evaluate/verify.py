@@ -71,16 +71,28 @@ def admissible_points(law: Law, count: int, seed: int = 0, starts: bool = False)
         theta = rng.uniform(0, 1, ch.N)
         yd = rng.uniform(-1, 1, ch.N + 1) if ch.reference is None else None
         filt = rng.uniform(-1, 1, 2 * (ch.N - 1)) if ch.compensation == "filter" else None
-        start = None if law.start is None or not starts else np.array(
-            [t - rng.uniform(0, 1.2 * ch.transition),
-             *rng.uniform(-1, 1, ch.start_order) * ch.steps[0].kb,
-             *rng.uniform(1, START_MAX_RATE, ch.start_size - ch.start_order - 1)
-             / ch.transition])   # the rate r (K > 1)
+        start = (
+            None
+            if law.start is None or not starts
+            else np.array(
+                [
+                    t - rng.uniform(0, 1.2 * ch.transition),
+                    *rng.uniform(-1, 1, ch.start_order) * ch.steps[0].kb,
+                    *rng.uniform(1, START_MAX_RATE, ch.start_size - ch.start_order - 1)
+                    / ch.transition,
+                ]
+            )
+        )  # the rate r (K > 1)
         X = np.zeros(ch.N)
         ok = True
         for i in range(1, ch.N + 1):
-            alpha = (law.alpha_before(t, X, theta, yd, filt, i, start) if i > 1 else
-                     float(yd[0]) if yd is not None else ref.yd_derivatives(t, start)[0])
+            alpha = (
+                law.alpha_before(t, X, theta, yd, filt, i, start)
+                if i > 1
+                else float(yd[0])
+                if yd is not None
+                else ref.yd_derivatives(t, start)[0]
+            )
             if alpha is None:
                 ok = False
                 break
@@ -94,9 +106,17 @@ def admissible_points(law: Law, count: int, seed: int = 0, starts: bool = False)
             continue
         ev = law.evaluate(t, X, theta, yd=yd, filt=filt, start=start)
         if ev["status"] == 0 and np.all(np.abs(ev["z"]) <= 0.85 * law.kb):
-            pts.append({"t": t, "X": X.copy(), "theta": theta, "yd": yd, "filt": filt,
-                        "start": start,
-                        "warm": ev["a"] * (1 + 0.01 * rng.standard_normal(ev["a"].size))})
+            pts.append(
+                {
+                    "t": t,
+                    "X": X.copy(),
+                    "theta": theta,
+                    "yd": yd,
+                    "filt": filt,
+                    "start": start,
+                    "warm": ev["a"] * (1 + 0.01 * rng.standard_normal(ev["a"].size)),
+                }
+            )
     return pts
 
 
@@ -111,19 +131,44 @@ def _pointwise(law, binding, ref: Reference, points: int, tol: float) -> dict:
     ctrl = binding.Controller()
     pts = admissible_points(law, points, starts=True)
     if len(pts) < points:
-        return _point_row(points, len(pts), 0.0, tol, f"FAILED to find {points} admissible "
-                          f"points in {ATTEMPTS * points} draws (found {len(pts)})")
+        return _point_row(
+            points,
+            len(pts),
+            0.0,
+            tol,
+            f"FAILED to find {points} admissible "
+            f"points in {ATTEMPTS * points} draws (found {len(pts)})",
+        )
     pairs = []
     for pt in progress.bar(pts, "verify: pointwise", unit="point"):
         s = law.state_vector(pt["t"], pt["X"], pt["theta"], pt["yd"], pt["filt"], pt["start"])
         c = ctrl.evaluate(s, pt["warm"])
-        r = ref.evaluate(pt["t"], pt["X"], pt["theta"], yd=pt["yd"], filt=pt["filt"],
-                         warm=pt["warm"], start=pt["start"])
+        r = ref.evaluate(
+            pt["t"],
+            pt["X"],
+            pt["theta"],
+            yd=pt["yd"],
+            filt=pt["filt"],
+            warm=pt["warm"],
+            start=pt["start"],
+        )
         if c["status"] != r.status:
-            return _point_row(points, points, math.inf, tol, f"status C {c['status']} vs reference "
-                              f"{r.status} at {_where(pt)}")
-        pairs.append({key: (np.atleast_1d(np.asarray(c[key], float)),
-                            np.atleast_1d(np.asarray(getattr(r, key), float))) for key in KEYS})
+            return _point_row(
+                points,
+                points,
+                math.inf,
+                tol,
+                f"status C {c['status']} vs reference {r.status} at {_where(pt)}",
+            )
+        pairs.append(
+            {
+                key: (
+                    np.atleast_1d(np.asarray(c[key], float)),
+                    np.atleast_1d(np.asarray(getattr(r, key), float)),
+                )
+                for key in KEYS
+            }
+        )
     scale = {key: _scale([p[key][1] for p in pairs]) for key in KEYS}
     worst, detail = 0.0, "every quantity equal"
     for pt, p in zip(pts, pairs, strict=True):
@@ -135,9 +180,11 @@ def _pointwise(law, binding, ref: Reference, points: int, tol: float) -> dict:
             if e[j] > worst:
                 name = key if r.size == 1 else f"{key}[{j + 1}]"
                 worst = float(e[j])
-                detail = (f"{name} (output kernel) at {_where(pt)}: C {c[j]:.17g}, reference "
-                          f"{r[j]:.17g}, |diff| {abs(c[j] - r[j]):.3g}, scale of {key} on the "
-                          f"box {scale[key]:.3g}")
+                detail = (
+                    f"{name} (output kernel) at {_where(pt)}: C {c[j]:.17g}, reference "
+                    f"{r[j]:.17g}, |diff| {abs(c[j] - r[j]):.3g}, scale of {key} on the "
+                    f"box {scale[key]:.3g}"
+                )
     return _point_row(points, points, worst, tol, detail)
 
 
@@ -169,17 +216,24 @@ def horizon(chain, t_final: float | None = None, full: bool = False) -> float:
 def _where(pt: dict) -> str:
     def vec(v) -> str:
         return "[" + ", ".join(f"{x:.6g}" for x in v) + "]"
+
     start = "" if pt.get("start") is None else f", start={vec(pt['start'])}"
     return f"t={pt['t']:.6g}, X={vec(pt['X'])}, theta={vec(pt['theta'])}{start}"
 
 
 def _point_row(points: int, found: int, worst: float, tol: float, detail: str) -> dict:
-    return {"check": f"pointwise ({found} of {points} admissible points)", "max_error": worst,
-            "tolerance": tol, "pass": bool(worst <= tol and found == points), "detail": detail}
+    return {
+        "check": f"pointwise ({found} of {points} admissible points)",
+        "max_error": worst,
+        "tolerance": tol,
+        "pass": bool(worst <= tol and found == points),
+        "detail": detail,
+    }
 
 
-def _closed_loop(chain, first, second, t_final: float, x0_second=None
-                 ) -> tuple[float, float, int, str]:
+def _closed_loop(
+    chain, first, second, t_final: float, x0_second=None
+) -> tuple[float, float, int, str]:
     """Max |du| / max(1, |u|) and max |dy| between two controllers, each driving its own copy of
     the same plant integrator from the spec's x(0) (``x0_second`` for the second one), the
     number of samples compared and, where a loop stopped early, why."""
@@ -191,13 +245,20 @@ def _closed_loop(chain, first, second, t_final: float, x0_second=None
     total = sample_count(chain, t_final) + 1
     for k in progress.bar(range(total), "verify: closed loop", unit="sample"):
         t = k * h
-        yd = np.array([math.sin(t + j * math.pi / 2) for j in range(chain.N + 1)]) \
-            if chain.reference is None else None
+        yd = (
+            np.array([math.sin(t + j * math.pi / 2) for j in range(chain.N + 1)])
+            if chain.reference is None
+            else None
+        )
         ua, ub = first.step(t, xa, yd), second.step(t, xb, yd)
         if first.status != 0 or second.status != 0:
             if first.status != second.status:
-                return (math.inf, math.inf, k,
-                        f"status {first.status} vs {second.status} at t = {t:.4g} s")
+                return (
+                    math.inf,
+                    math.inf,
+                    k,
+                    f"status {first.status} vs {second.status} at t = {t:.4g} s",
+                )
             return du, dy, k, f"both stopped at t = {t:.4g} s with status {first.status}"
         du = max(du, abs(ua - ub) / max(1.0, abs(ub)))
         dy = max(dy, abs(xa[0] - xb[0]))
@@ -236,8 +297,9 @@ def _loop_rows(law, binding, label: str, horizon: float, tdu: float, tdy: float)
     pointwise they agree to 3.5e-15). A
     loop that stops before ``horizon`` fails: what was not compared was not verified."""
     ch = law.chain
-    du, dy, compared, stop = _closed_loop(ch, binding.Controller(), ReferenceController(ch),
-                                          horizon)
+    du, dy, compared, stop = _closed_loop(
+        ch, binding.Controller(), ReferenceController(ch), horizon
+    )
     total = sample_count(ch, horizon) + 1
     detail = f"{compared} of {total} samples compared over {horizon:g} s"
     if stop:
@@ -246,20 +308,36 @@ def _loop_rows(law, binding, label: str, horizon: float, tdu: float, tdy: float)
         x0 = np.array(ch.initial_state, float)
         moved = x0.copy()
         moved[0] = np.nextafter(x0[0], math.inf)
-        su, sy, _, _ = _closed_loop(ch, ReferenceController(ch), ReferenceController(ch),
-                                    horizon, moved)
-        ju, jy, _, _ = _closed_loop(ch, ReferenceController(ch),
-                                    _Jittered(ReferenceController(ch)), horizon)
+        su, sy, _, _ = _closed_loop(
+            ch, ReferenceController(ch), ReferenceController(ch), horizon, moved
+        )
+        ju, jy, _, _ = _closed_loop(
+            ch, ReferenceController(ch), _Jittered(ReferenceController(ch)), horizon
+        )
         tdu, tdy = max(tdu, 10 * su, 10 * ju), max(tdy, 10 * sy, 10 * jy)
-        detail += (f"; the loop is ill-conditioned here: the reference against itself from "
-                   f"x1(0) + 1 ulp differs by du {su:.3g}, dy {sy:.3g}, with its measurement "
-                   f"moved by 1 ulp every sample by du {ju:.3g}, dy {jy:.3g} (tolerance: 10x "
-                   "the larger)")
+        detail += (
+            f"; the loop is ill-conditioned here: the reference against itself from "
+            f"x1(0) + 1 ulp differs by du {su:.3g}, dy {sy:.3g}, with its measurement "
+            f"moved by 1 ulp every sample by du {ju:.3g}, dy {jy:.3g} (tolerance: 10x "
+            "the larger)"
+        )
     whole = compared == total
-    return [{"check": f"closed loop ({label}): max |du| / max(1, |u|)", "max_error": du,
-             "tolerance": tdu, "pass": bool(du <= tdu and whole), "detail": detail},
-            {"check": f"closed loop ({label}): max |dy|", "max_error": dy, "tolerance": tdy,
-             "pass": bool(dy <= tdy and whole), "detail": detail}]
+    return [
+        {
+            "check": f"closed loop ({label}): max |du| / max(1, |u|)",
+            "max_error": du,
+            "tolerance": tdu,
+            "pass": bool(du <= tdu and whole),
+            "detail": detail,
+        },
+        {
+            "check": f"closed loop ({label}): max |dy|",
+            "max_error": dy,
+            "tolerance": tdy,
+            "pass": bool(dy <= tdy and whole),
+            "detail": detail,
+        },
+    ]
 
 
 def _faults(law, binding, tol: float) -> list[dict]:
@@ -272,8 +350,7 @@ def _faults(law, binding, tol: float) -> list[dict]:
     def fresh():
         c = binding.Controller()
         for k in range(5):
-            c.step(k * ch.sample_time, x0, yd) if yd is not None else c.step(k * ch.sample_time,
-                                                                              x0)
+            c.step(k * ch.sample_time, x0, yd) if yd is not None else c.step(k * ch.sample_time, x0)
         return c
 
     def attempt(name: str, expect: int, x, corrupt=None):
@@ -285,13 +362,19 @@ def _faults(law, binding, tol: float) -> list[dict]:
         t = 5 * ch.sample_time
         u = c.step(t, x, yd) if yd is not None else c.step(t, x)
         after = bytes(memoryview(c.state))
-        same = before[:-ctypes.sizeof(ctypes.c_int)] == after[:-ctypes.sizeof(ctypes.c_int)]
+        same = before[: -ctypes.sizeof(ctypes.c_int)] == after[: -ctypes.sizeof(ctypes.c_int)]
         ok = c.status == expect and u == last and math.isfinite(u) and same
         states = "untouched" if same else "CHANGED"
-        rows.append({"check": f"fault: {name}", "max_error": 0.0 if ok else 1.0,
-                     "tolerance": 0.0, "pass": bool(ok),
-                     "detail": f"status {binding.STATUS_NAMES.get(c.status)}, u = {u:.6g} "
-                               f"(last good {last:.6g}), states {states}"})
+        rows.append(
+            {
+                "check": f"fault: {name}",
+                "max_error": 0.0 if ok else 1.0,
+                "tolerance": 0.0,
+                "pass": bool(ok),
+                "detail": f"status {binding.STATUS_NAMES.get(c.status)}, u = {u:.6g} "
+                f"(last good {last:.6g}), states {states}",
+            }
+        )
 
     bad = x0.copy()
     bad[0] = math.nan
@@ -304,9 +387,11 @@ def _faults(law, binding, tol: float) -> list[dict]:
     else:
         rows.append(_fallback_row(ch, fresh(), out, yd, tol))
     if law.na:
+
         def corrupt(c):
             for j in range(law.na):
                 c.state.a[j] = 1e300
+
         attempt("Newton cannot converge (warm start 1e300)", binding.NEWTON, x0, corrupt)
     return rows
 
@@ -323,20 +408,34 @@ def _fallback_row(ch, c, x, yd, tol: float) -> dict:
     u = c.step(t, x, yd) if yd is not None else c.step(t, x)
     ur = ref.step(t, x, yd)
     err = abs(u - ur) / max(1.0, abs(ur))
-    ok = (c.status == ref.status == 2 and math.isfinite(u) and err <= tol
-          and np.array_equal(theta, c.theta))
-    return {"check": "fault: state outside the constraint (fallback output)",
-            "max_error": err if ok else max(err, 1.0), "tolerance": tol, "pass": bool(ok),
-            "detail": f"status {c.status} vs reference {ref.status}, u = {u:.6g} vs {ur:.6g}, "
-                      f"theta {'held' if np.array_equal(theta, c.theta) else 'CHANGED'}"}
+    ok = (
+        c.status == ref.status == 2
+        and math.isfinite(u)
+        and err <= tol
+        and np.array_equal(theta, c.theta)
+    )
+    return {
+        "check": "fault: state outside the constraint (fallback output)",
+        "max_error": err if ok else max(err, 1.0),
+        "tolerance": tol,
+        "pass": bool(ok),
+        "detail": f"status {c.status} vs reference {ref.status}, u = {u:.6g} vs {ur:.6g}, "
+        f"theta {'held' if np.array_equal(theta, c.theta) else 'CHANGED'}",
+    }
 
 
 def _reference_value(chain, t: float) -> float:
     return Reference(chain).yd_derivatives(t)[0]
 
 
-def verify(law: Law, spec_file: str, precision: str = "double", points: int = 1000,
-           t_final: float | None = None, full: bool = False) -> list[dict]:
+def verify(
+    law: Law,
+    spec_file: str,
+    precision: str = "double",
+    points: int = 1000,
+    t_final: float | None = None,
+    full: bool = False,
+) -> list[dict]:
     """Build into a temporary directory, load the binding, run every check (closed loops over
     :func:`horizon` seconds)."""
     tol_point, tol_du, tol_dy = TOLERANCES[precision]
@@ -348,8 +447,10 @@ def verify(law: Law, spec_file: str, precision: str = "double", points: int = 10
     rows = [_pointwise(law, binding, ref, points, tol_point)]
     seconds = horizon(ch, t_final, full)
     nominal = replace(ch, plant=ch.nominal)
-    for label, chain, (tdu, tdy) in (("true plant", ch, (tol_du, tol_dy)),
-                                     ("nominal model", nominal, NOMINAL_TOLERANCES[precision])):
+    for label, chain, (tdu, tdy) in (
+        ("true plant", ch, (tol_du, tol_dy)),
+        ("nominal model", nominal, NOMINAL_TOLERANCES[precision]),
+    ):
         if label == "nominal model" and ch.plant == ch.nominal:
             continue
         rows += _loop_rows(replace(law, chain=chain), binding, label, seconds, tdu, tdy)
@@ -359,13 +460,21 @@ def verify(law: Law, spec_file: str, precision: str = "double", points: int = 10
 
 def json_rows(rows: list[dict]) -> list[dict]:
     """Rows with plain floats (an infinite error, from a status mismatch, becomes None)."""
-    return [{**r, "max_error": float(r["max_error"]) if math.isfinite(r["max_error"]) else None,
-             "tolerance": float(r["tolerance"])} for r in rows]
+    return [
+        {
+            **r,
+            "max_error": float(r["max_error"]) if math.isfinite(r["max_error"]) else None,
+            "tolerance": float(r["tolerance"]),
+        }
+        for r in rows
+    ]
 
 
 def format_table(rows: list[dict]) -> str:
     lines = [f"{'check':<52} {'max error':>11} {'tolerance':>10}  result"]
     for r in rows:
-        lines.append(f"{r['check']:<52} {r['max_error']:>11.3g} {r['tolerance']:>10.3g}  "
-                     f"{'pass' if r['pass'] else 'FAIL'}  {r['detail']}")
+        lines.append(
+            f"{r['check']:<52} {r['max_error']:>11.3g} {r['tolerance']:>10.3g}  "
+            f"{'pass' if r['pass'] else 'FAIL'}  {r['detail']}"
+        )
     return "\n".join(lines)

@@ -20,11 +20,11 @@ class Family:
     """A law family: its name, where its two implementations live, what applies to it."""
 
     name: str
-    title: str                      # what the generated header and `fxtgen check` call it
-    symbolic: str                   # module with the CasADi step hook (class Terms)
-    reference: str                  # module with the numpy step hook (class Terms)
-    fixed_time: bool                # the settling-time bounds (section 5) apply
-    adaptive: bool                  # theta_i' is not identically 0 (NN on/off makes sense)
+    title: str  # what the generated header and `fxtgen check` call it
+    symbolic: str  # module with the CasADi step hook (class Terms)
+    reference: str  # module with the numpy step hook (class Terms)
+    fixed_time: bool  # the settling-time bounds (section 5) apply
+    adaptive: bool  # theta_i' is not identically 0 (NN on/off makes sense)
     compensations: tuple[str, ...]  # admissible `compensation` options
     #: `controller:` keys (as written in the spec) that mean nothing for this family: a spec
     #: giving one is an error naming it, with the reason
@@ -34,25 +34,41 @@ class Family:
 _NOT_FIXED_TIME = "the fixed-time terms (S_p, S_q powers) are not part of the law"
 _NO_NN = "the law has no NN and no adaptation"
 FAMILIES: dict[str, Family] = {
-    "fxt": Family("fxt", "Adaptive fixed-time NN backstepping controller (Entropy 2022, 24(5), "
-                  "737)",
-                  "fxtgen.laws.fxt.symbolic", "fxtgen.laws.fxt.reference", fixed_time=True,
-                  adaptive=True, compensations=("model", "none", "filter")),
-    "blf": Family("blf", "Asymptotic log-barrier Lyapunov backstepping controller (Tee, Ge, "
-                  "Tay, Automatica 2009)",
-                  "fxtgen.laws.blf.symbolic", "fxtgen.laws.blf.reference", fixed_time=False,
-                  adaptive=False, compensations=("model",),
-                  excluded={"k": "its gains are `blf: {k: ..}`, apart from fxt's k",
-                            "k_rate": "its gains are `blf: {k: ..}`, apart from fxt's k",
-                            "p": _NOT_FIXED_TIME, "q": _NOT_FIXED_TIME, "kp": _NOT_FIXED_TIME,
-                            "kq": _NOT_FIXED_TIME, "nonsingular": _NOT_FIXED_TIME,
-                            "coupling": "its coupling is fixed: c_i = gbar_{i-1} d_{i-1} "
-                                        "(kb_i^2 - z_i^2), the exact cancellation",
-                            "robust": _NO_NN, "nn": _NO_NN, "adaptation": _NO_NN,
-                            "flow": "the law has no robust terms to estimate the model error "
-                                    "with",
-                            "gains": "its gains are `blf: {k: ..}` as written (the sample-time "
-                                     "limits of `gains: auto` are the fxt law's)"}),
+    "fxt": Family(
+        "fxt",
+        "Adaptive fixed-time NN backstepping controller (Entropy 2022, 24(5), 737)",
+        "fxtgen.laws.fxt.symbolic",
+        "fxtgen.laws.fxt.reference",
+        fixed_time=True,
+        adaptive=True,
+        compensations=("model", "none", "filter"),
+    ),
+    "blf": Family(
+        "blf",
+        "Asymptotic log-barrier Lyapunov backstepping controller (Tee, Ge, Tay, Automatica 2009)",
+        "fxtgen.laws.blf.symbolic",
+        "fxtgen.laws.blf.reference",
+        fixed_time=False,
+        adaptive=False,
+        compensations=("model",),
+        excluded={
+            "k": "its gains are `blf: {k: ..}`, apart from fxt's k",
+            "k_rate": "its gains are `blf: {k: ..}`, apart from fxt's k",
+            "p": _NOT_FIXED_TIME,
+            "q": _NOT_FIXED_TIME,
+            "kp": _NOT_FIXED_TIME,
+            "kq": _NOT_FIXED_TIME,
+            "nonsingular": _NOT_FIXED_TIME,
+            "coupling": "its coupling is fixed: c_i = gbar_{i-1} d_{i-1} "
+            "(kb_i^2 - z_i^2), the exact cancellation",
+            "robust": _NO_NN,
+            "nn": _NO_NN,
+            "adaptation": _NO_NN,
+            "flow": "the law has no robust terms to estimate the model error with",
+            "gains": "its gains are `blf: {k: ..}` as written (the sample-time "
+            "limits of `gains: auto` are the fxt law's)",
+        },
+    ),
 }
 
 

@@ -1,1 +1,2 @@
-"""Plain data shared by every stage: the spec as parsed, the resolved chain, expression trees, runs."""
+"""Plain data shared by every stage: the spec as parsed, the resolved chain, expression trees,
+runs."""

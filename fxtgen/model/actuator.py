@@ -42,8 +42,9 @@ def continuous_input_rate(chain: Chain, u: float, v: float) -> tuple[float, bool
     """Under extend, continuous time: |v| <= u_rate, and v = 0 where u sits on a bound and v
     would push it out."""
     vl = _clip(v, chain.u_rate)
-    if chain.u_max is not None and ((u >= chain.u_max and vl > 0) or
-                                    (u <= -chain.u_max and vl < 0)):
+    if chain.u_max is not None and (
+        (u >= chain.u_max and vl > 0) or (u <= -chain.u_max and vl < 0)
+    ):
         vl = 0.0
     return vl, vl != v
 

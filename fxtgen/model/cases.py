@@ -10,9 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from fxtgen.model.expr import Expr
-from fxtgen.spec.parser import parse_expr
-from fxtgen.model.problem import Where
+from fxtgen.model.expr import Binary, Call, Expr, Num, Var
 
 
 @dataclass(frozen=True)
@@ -45,24 +43,39 @@ class Case:
 
 
 #: keys of a case mapping in the spec besides ``name`` (the fields of :class:`Case`)
-CASE_KEYS = ("plant", "noise", "sample_time", "saturation", "saturation_factor",
-             "actuator_factor", "params", "disturbance", "x0_sweep")
+CASE_KEYS = (
+    "plant",
+    "noise",
+    "sample_time",
+    "saturation",
+    "saturation_factor",
+    "actuator_factor",
+    "params",
+    "disturbance",
+    "x0_sweep",
+)
 
-PRESETS: dict[str, Case] = {c.name: c for c in (
-    Case("nominal", plant="nominal"),
-    Case("true"),
-    Case("noise1e-3", noise=1e-3),
-    Case("noise1e-2", noise=1e-2),
-    Case("h5", sample_time=0.005),
-    Case("h10", sample_time=0.010),
-    Case("h20", sample_time=0.020),
-    Case("sat-hi", saturation_factor=10.0, actuator_factor=1.0),
-    Case("sat-lo", saturation_factor=3.0, actuator_factor=0.3),
-    Case("params+50", params=1.5),
-    Case("params-50", params=0.5),
-    Case("disturbance", disturbance=parse_expr("0.5*sin(3*t)", {"t"}, Where())),
-    Case("x0-sweep", x0_sweep=(13, 0.95)),
-)}
+PRESETS: dict[str, Case] = {
+    c.name: c
+    for c in (
+        Case("nominal", plant="nominal"),
+        Case("true"),
+        Case("noise1e-3", noise=1e-3),
+        Case("noise1e-2", noise=1e-2),
+        Case("h5", sample_time=0.005),
+        Case("h10", sample_time=0.010),
+        Case("h20", sample_time=0.020),
+        Case("sat-hi", saturation_factor=10.0, actuator_factor=1.0),
+        Case("sat-lo", saturation_factor=3.0, actuator_factor=0.3),
+        Case("params+50", params=1.5),
+        Case("params-50", params=0.5),
+        Case(
+            "disturbance",
+            disturbance=Binary("*", Num(0.5), Call("sin", (Binary("*", Num(3.0), Var("t")),))),
+        ),
+        Case("x0-sweep", x0_sweep=(13, 0.95)),
+    )
+}
 DEFAULT_CASES = tuple(PRESETS)
 
 

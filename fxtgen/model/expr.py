@@ -2,7 +2,8 @@
 
 A spec expression is parsed by :func:`fxtgen.spec.parser.parse_expr` into these nodes. They are the
 common currency between the front ends (YAML, Python/CasADi), the CasADi derivation
-(:mod:`fxtgen.derive.symbolic` turns them into SX) and the numpy reference (which evaluates them with
+(:mod:`fxtgen.derive.symbolic` turns them into SX) and the numpy reference (which evaluates them
+with
 its own numbers), so they carry no behaviour beyond structure.
 """
 
@@ -13,10 +14,26 @@ from dataclasses import dataclass, field
 
 #: Functions the spec language knows, with their arity.
 FUNCTIONS: dict[str, int] = {
-    "sin": 1, "cos": 1, "tan": 1, "exp": 1, "log": 1, "sqrt": 1,
-    "sinh": 1, "cosh": 1, "tanh": 1, "asin": 1, "acos": 1, "atan": 1,
-    "asinh": 1, "acosh": 1, "atanh": 1, "abs": 1, "sign": 1,
-    "atan2": 2, "min": 2, "max": 2,
+    "sin": 1,
+    "cos": 1,
+    "tan": 1,
+    "exp": 1,
+    "log": 1,
+    "sqrt": 1,
+    "sinh": 1,
+    "cosh": 1,
+    "tanh": 1,
+    "asin": 1,
+    "acos": 1,
+    "atan": 1,
+    "asinh": 1,
+    "acosh": 1,
+    "atanh": 1,
+    "abs": 1,
+    "sign": 1,
+    "atan2": 2,
+    "min": 2,
+    "max": 2,
 }
 
 #: Functions that are not smooth everywhere (contract A3: warn where differentiated).

@@ -1,7 +1,8 @@
 """Plain data describing a control problem: the parsed spec and the resolved chain.
 
 ``Spec`` is what a front end (YAML file or Python) produces: the user's words, unresolved.
-``Chain`` is what :func:`fxtgen.analysis.analyze.analyze` makes of it: chain length N, input handling,
+``Chain`` is what :func:`fxtgen.analysis.analyze.analyze` makes of it: chain length N, input
+handling,
 one fully resolved :class:`Step` per backstepping step. Both hold only Python data and
 :mod:`fxtgen.model.expr` trees, so the numpy reference can consume a ``Chain`` without CasADi.
 Equation numbers refer to the paper (Entropy 2022, 24(5), 737); section numbers to
@@ -21,8 +22,22 @@ if TYPE_CHECKING:
     from fxtgen.model.cases import Settings
 
 #: Controller settings that may be given per step (a scalar or one value per step).
-PER_STEP_KEYS = ("k", "kp", "kq", "kb", "mu", "rho_p", "rho_q", "eps", "a", "theta0",
-                 "nodes", "width", "blf_k", "theta_max")
+PER_STEP_KEYS = (
+    "k",
+    "kp",
+    "kq",
+    "kb",
+    "mu",
+    "rho_p",
+    "rho_q",
+    "eps",
+    "a",
+    "theta0",
+    "nodes",
+    "width",
+    "blf_k",
+    "theta_max",
+)
 
 
 @dataclass(frozen=True)
@@ -47,19 +62,19 @@ class Spec:
     states: tuple[str, ...]
     input: str
     parameters: dict[str, float]
-    dynamics: tuple[Expr, ...]              # nominal model f_i, one per state (eq. 1)
-    plant: tuple[Expr, ...] | None          # true plant for simulation (None: = dynamics)
-    plant_parameters: dict[str, float]      # parameter overrides for the true plant
-    reference: Expr | None                  # y_d(t); None means `reference: input`
+    dynamics: tuple[Expr, ...]  # nominal model f_i, one per state (eq. 1)
+    plant: tuple[Expr, ...] | None  # true plant for simulation (None: = dynamics)
+    plant_parameters: dict[str, float]  # parameter overrides for the true plant
+    reference: Expr | None  # y_d(t); None means `reference: input`
     initial_state: tuple[float, ...]
-    box: dict[str, tuple[float, float]]     # operating box per state name (and optionally yd)
-    controller: dict[str, object]           # the `controller:` mapping, values validated
-    simulation: dict[str, object]           # the `simulation:` mapping, values validated
-    source: str = "<python>"                # file the spec came from
-    text_hash: str = ""                     # sha256 of the spec text (or of its canonical dump)
+    box: dict[str, tuple[float, float]]  # operating box per state name (and optionally yd)
+    controller: dict[str, object]  # the `controller:` mapping, values validated
+    simulation: dict[str, object]  # the `simulation:` mapping, values validated
+    source: str = "<python>"  # file the spec came from
+    text_hash: str = ""  # sha256 of the spec text (or of its canonical dump)
     where: dict[str, Where] = field(default_factory=dict, compare=False)
     # where["dynamics.x2"], where["controller.kb"], ... : places for later error messages
-    robustness: Settings | None = None      # the `robustness:` section (None: the defaults)
+    robustness: Settings | None = None  # the `robustness:` section (None: the defaults)
     campaign: dict[str, object] = field(default_factory=dict)
     # the optional `campaign:` section (fxtgen campaign): samples, seed, ..., vary
     actuator: dict[str, float | None] = field(default_factory=dict)  # {max, rate} or None
@@ -70,30 +85,30 @@ class Spec:
 class Step:
     """Everything step i of the chain needs (docs/control-law.md section 2)."""
 
-    index: int                  # i, 1-based
-    state: str                  # x_i (chain state name; under `extend` x_{n+1} is the input)
-    next: str                   # last argument of f_i: x_{i+1}, the input u, or "v" (extend)
-    f: Expr                     # f_i of the nominal model, parameters inlined
-    affine: bool                # f_i affine in `next` (closed-form inversion)
-    k: float                    # k_i of the chain's law family (blf: controller.blf.k)
+    index: int  # i, 1-based
+    state: str  # x_i (chain state name; under `extend` x_{n+1} is the input)
+    next: str  # last argument of f_i: x_{i+1}, the input u, or "v" (extend)
+    f: Expr  # f_i of the nominal model, parameters inlined
+    affine: bool  # f_i affine in `next` (closed-form inversion)
+    k: float  # k_i of the chain's law family (blf: controller.blf.k)
     kp: float
     kq: float
     kb: float
     mu: float
     rho_p: float
     rho_q: float
-    eps: float                  # tanh robust term smoothing
-    a: float                    # young robust term constant
+    eps: float  # tanh robust term smoothing
+    a: float  # young robust term constant
     theta0: float
-    width: float                # RBF width b_i
-    features: tuple[str, ...]   # names of Z_i: chain states x_1..x_min(i,n) and "yd"
-    grid: tuple[tuple[float, ...], ...] | None     # tensor-grid nodes per feature, or
+    width: float  # RBF width b_i
+    features: tuple[str, ...]  # names of Z_i: chain states x_1..x_min(i,n) and "yd"
+    grid: tuple[tuple[float, ...], ...] | None  # tensor-grid nodes per feature, or
     centres: tuple[tuple[float, ...], ...] | None  # an explicit list of centres
-    robust: str                 # tanh | young | sign
-    patched: bool               # S_p, S_q patched near 0 at this step (section 4)
+    robust: str  # tanh | young | sign
+    patched: bool  # S_p, S_q patched near 0 at this step (section 4)
     theta_max: float | None = None  # smooth projection of theta_i onto [0, theta_max] (None: off)
     theta_cap: float | None = None  # `gains: auto`: theta_i clipped to it after each update
-    noise: float | None = None      # sensors.noise: std of the measured z_i (section 4, noise)
+    noise: float | None = None  # sensors.noise: std of the measured z_i (section 4, noise)
     dead_zone: float | None = None  # delta_i: theta_i adapts only where |z_i| > delta_i (None: off)
     patch_eps: float | None = None  # S_p, S_q of zeta_i patched at this width (None: the chain's)
 
@@ -113,9 +128,11 @@ def fade_peak(k: int) -> float:
     """max over [0, 1] of tau^k (1 - R(tau)), R the ramp's rise (docs/control-law.md section 2;
     0.279 for k = 1, 1/8 for k = 2): term k of the smooth start is at most |c_k| T_k^k fade_peak(k).
     On a grid of 4001 points (the maximum is smooth: relative error below 1e-6)."""
+
     def value(tau: float) -> float:
         e0, e1 = math.exp(-1.0 / tau), math.exp(-1.0 / (1.0 - tau))
-        return tau ** k * e1 / (e0 + e1)
+        return tau**k * e1 / (e0 + e1)
+
     return max(value(j / 4000) for j in range(1, 4000))
 
 
@@ -126,23 +143,23 @@ class Chain:
     name: str
     source: str
     spec_hash: str
-    plant_states: tuple[str, ...]          # x_1..x_n as the user named them
-    input: str                             # u
-    chain_states: tuple[str, ...]          # x_1..x_N (x_{n+1} = u under `extend`)
-    mode: str                              # affine | extend | invert
-    steps: tuple[Step, ...]                # N steps
+    plant_states: tuple[str, ...]  # x_1..x_n as the user named them
+    input: str  # u
+    chain_states: tuple[str, ...]  # x_1..x_N (x_{n+1} = u under `extend`)
+    mode: str  # affine | extend | invert
+    steps: tuple[Step, ...]  # N steps
     p: float
     q: float
-    coupling: str                          # exact | paper
-    compensation: str                      # model | none | filter
-    nonsingular_eps: float | None          # None: raw S_a (`nonsingular: none`)
-    quad_nodes: int                        # Gauss-Legendre nodes of the exact coupling
-    ramp: float                            # adaptation ramp duration, 0 = off
-    reference: Expr | None                 # y_d(t) or None for `reference: input`
-    nominal: tuple[Expr, ...]              # f_1..f_n of the model, parameters inlined
-    plant: tuple[Expr, ...]                # f_1..f_n of the true plant, parameters inlined
-    initial_state: tuple[float, ...]       # x(0) of the plant (n values)
-    u0: float                              # initial input (state x_{n+1} under `extend`)
+    coupling: str  # exact | paper
+    compensation: str  # model | none | filter
+    nonsingular_eps: float | None  # None: raw S_a (`nonsingular: none`)
+    quad_nodes: int  # Gauss-Legendre nodes of the exact coupling
+    ramp: float  # adaptation ramp duration, 0 = off
+    reference: Expr | None  # y_d(t) or None for `reference: input`
+    nominal: tuple[Expr, ...]  # f_1..f_n of the model, parameters inlined
+    plant: tuple[Expr, ...]  # f_1..f_n of the true plant, parameters inlined
+    initial_state: tuple[float, ...]  # x(0) of the plant (n values)
+    u0: float  # initial input (state x_{n+1} under `extend`)
     sample_time: float
     t_final: float
     newton_max_iter: int
@@ -150,17 +167,17 @@ class Chain:
     filter_omega: float
     filter_damping: float
     box: dict[str, tuple[float, float]]
-    law: str = "fxt"                       # law family (fxtgen.laws.FAMILIES)
-    fallback: float | None = None          # clipping margin delta of the fallback, None: hold
-    u_max: float | None = None             # actuator: |u| <= u_max (None: no limit)
-    u_rate: float | None = None            # actuator: |du/dt| <= u_rate (None: no limit)
-    transition: float = 0.0                # smooth start: blend duration T (0: off)
+    law: str = "fxt"  # law family (fxtgen.laws.FAMILIES)
+    fallback: float | None = None  # clipping margin delta of the fallback, None: hold
+    u_max: float | None = None  # actuator: |u| <= u_max (None: no limit)
+    u_rate: float | None = None  # actuator: |du/dt| <= u_rate (None: no limit)
+    transition: float = 0.0  # smooth start: blend duration T (0: off)
     transition_offset: tuple[float, ...] = ()  # c_0..c_(K-1) of the spec's initial state (the
     #                                        start `check` judges; the controller captures its own)
     noise: tuple[float, ...] | None = None  # sensors.noise: std of x_1..x_n as measured
-    flow: str = "nominal"                  # alpha' along: nominal | compensated (model plus
+    flow: str = "nominal"  # alpha' along: nominal | compensated (model plus
     #                                        the robust terms' estimate of its error)
-    gains_auto: tuple[str, ...] = ()       # what `gains: auto` changed (fxtgen.laws.fxt.gains)
+    gains_auto: tuple[str, ...] = ()  # what `gains: auto` changed (fxtgen.laws.fxt.gains)
 
     @property
     def N(self) -> int:

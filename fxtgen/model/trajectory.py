@@ -19,15 +19,15 @@ class Trajectory:
 
     name: str
     state_names: tuple[str, ...]
-    t: np.ndarray            # (K,)
-    x: np.ndarray            # (K, n)
-    u: np.ndarray            # (K,)
-    yd: np.ndarray           # (K,)
-    z: np.ndarray            # (K, N)
-    zeta: np.ndarray         # (K, N)
-    theta: np.ndarray        # (K, N)
-    kb: np.ndarray           # (N,)
-    settle_eps: float        # threshold on max_i |zeta_i| for the measured settling time
+    t: np.ndarray  # (K,)
+    x: np.ndarray  # (K, n)
+    u: np.ndarray  # (K,)
+    yd: np.ndarray  # (K,)
+    z: np.ndarray  # (K, N)
+    zeta: np.ndarray  # (K, N)
+    theta: np.ndarray  # (K, N)
+    kb: np.ndarray  # (N,)
+    settle_eps: float  # threshold on max_i |zeta_i| for the measured settling time
     bounds: dict[str, float] = field(default_factory=dict)  # {"paper": T, "exact": T} (s)
     message: str | None = None
     status: np.ndarray | None = None  # (K,) controller status per sample (0 = OK), if recorded

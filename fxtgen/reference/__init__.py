@@ -46,671 +46,26 @@ from __future__ import annotations
 
 import functools
 import math
-import operator
 from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from fxtgen.model import actuator
-from fxtgen.model.expr import Binary, Call, Expr, Neg, Num, Var, names
 from fxtgen.laws import reference_terms
-from fxtgen.model.problem import START_BISECTIONS, START_FLOOR, START_MAX_RATE, START_SHARE, Chain, Step, fade_peak
 from fxtgen.laws.fxt.gains import capped_rate, capped_update
-
-STATUS_OK = 0
-STATUS_NONFINITE = 1
-STATUS_CONSTRAINT = 2
-STATUS_NEWTON = 3
-
-
-# ---------------------------------------------------------------------------------------------
-# Truncated Taylor series
-# ---------------------------------------------------------------------------------------------
-
-
-class Series:
-    """Truncated Taylor series: coefficient k is q^(k)(t0)/k!, k = 0..len-1.
-
-    A series is the list ``co`` of its coefficients c_0, c_1, ..: plain floats, or arrays over
-    a batch (the RBF centres, the Gauss-Legendre nodes of the exact coupling), so that every
-    recurrence below is written once, order by order, for both. ``c`` is the same as a numpy
-    array (batch axes first, the coefficient axis last), made when asked for.
-
-    Binary operations keep the shorter length of their operands. A plain number in an
-    operation stands for its constant series (c_0 = the number, the other coefficients 0): + and
-    - with a number change c_0 only, * and / scale every coefficient, which is exactly what the
-    constant series would give.
-    """
-
-    __slots__ = ("co", "_c")
-    __array_priority__ = 1000  # ndarray (op) Series defers to Series
-
-    def __init__(self, coeffs: ArrayLike) -> None:
-        c = np.array(coeffs, dtype=float)
-        c = c.reshape(1) if c.ndim == 0 else c
-        self.co = c.tolist() if c.ndim == 1 else list(np.moveaxis(c, -1, 0))
-        self._c = c
-
-    @classmethod
-    def _of(cls, co: list) -> Series:
-        """The series with coefficient list ``co`` (taken as it is; internal)."""
-        s = object.__new__(cls)
-        s.co = co
-        s._c = None
-        return s
-
-    @property
-    def c(self) -> np.ndarray:
-        """The coefficients as an array, ``c[..., k]`` = c_k."""
-        if self._c is None:
-            shape = self._batch_shape()
-            if shape is None:
-                self._c = np.array(self.co, dtype=float)
-            else:
-                self._c = np.empty(shape + (len(self.co),))
-                for k, x in enumerate(self.co):
-                    self._c[..., k] = x  # a number is the same for the whole batch
-        return self._c
-
-    def _batch_shape(self) -> tuple | None:
-        return next((x.shape for x in self.co if isinstance(x, np.ndarray) and x.ndim), None)
-
-    @property
-    def batched(self) -> bool:
-        return self._batch_shape() is not None
-
-    @staticmethod
-    def constant(value: float, length: int) -> Series:
-        return Series._of([float(value)] + [0.0] * (length - 1))
-
-    @staticmethod
-    def variable(value: float, length: int) -> Series:
-        """The series of the time itself: t0 + tau."""
-        return Series._of(([float(value), 1.0] + [0.0] * (length - 2))[:length])
-
-    def __len__(self) -> int:
-        return len(self.co)
-
-    @property
-    def value(self):
-        return self.co[0]
-
-    def derivatives(self) -> np.ndarray:
-        """q, q', q'', ... (not normalised: c_k k!)."""
-        return self.c * _factorials(len(self))
-
-    def truncate(self, length: int) -> Series:
-        return Series._of(self.co[:length])
-
-    def deriv(self) -> Series:
-        """The series of q' (one coefficient shorter)."""
-        return Series._of([x * k for k, x in enumerate(self.co[1:], start=1)])
-
-    def integral(self, value: float) -> Series:
-        """The series of value + integral_0^tau q (one coefficient longer)."""
-        return Series._of([value] + [x / k for k, x in enumerate(self.co, start=1)])
-
-    def is_constant(self) -> bool:
-        return not any(np.any(x) for x in self.co[1:])
-
-    def __repr__(self) -> str:
-        return f"Series({self.c!r})"
-
-    # arithmetic ------------------------------------------------------------------------------
-    def __neg__(self) -> Series:
-        return Series._of([-x for x in self.co])
-
-    def __add__(self, other) -> Series:
-        if isinstance(other, Series):
-            return Series._of([x + y for x, y in zip(self.co, other.co, strict=False)])
-        co = self.co.copy()
-        co[0] = co[0] + float(other)
-        return Series._of(co)
-
-    __radd__ = __add__
-
-    def __sub__(self, other) -> Series:
-        if isinstance(other, Series):
-            return Series._of([x - y for x, y in zip(self.co, other.co, strict=False)])
-        co = self.co.copy()
-        co[0] = co[0] - float(other)
-        return Series._of(co)
-
-    def __rsub__(self, other) -> Series:  # other - self, other a number
-        co = [-x for x in self.co]
-        co[0] = co[0] + float(other)
-        return Series._of(co)
-
-    def __mul__(self, other) -> Series:
-        if isinstance(other, Series):
-            return Series._of(_cauchy(self.co, other.co, min(len(self.co), len(other.co))))
-        v = float(other)
-        return Series._of([x * v for x in self.co])
-
-    __rmul__ = __mul__
-
-    def __truediv__(self, other) -> Series:
-        if isinstance(other, Series):
-            return _divide(self, other)
-        v = float(other)
-        return Series._of([_numpy_div(x, v) for x in self.co])
-
-    def __rtruediv__(self, other) -> Series:  # other / self, other a number
-        return _divide(Series.constant(float(other), len(self)), self)
-
-    def __pow__(self, other) -> Series:
-        if isinstance(other, Series):
-            if not other.batched and other.is_constant():
-                return _pow_const(self, float(other.co[0]))
-            return exp(other * log(self))
-        return _pow_const(self, float(other))
-
-    def __rpow__(self, other) -> Series:
-        return exp(self * math.log(float(other)))
-
-
-@functools.cache
-def _factorials(n: int) -> np.ndarray:
-    return np.array([math.factorial(k) for k in range(n)], dtype=float)
-
-
-def _numpy_div(x, d):
-    """x / d by numpy's rules: inf or nan for d = 0, where Python floats would raise."""
-    try:
-        return x / d
-    except ZeroDivisionError:
-        return np.float64(x) / d
-
-
-def _plain(x):
-    """A numpy scalar as the Python float of the same value (cheaper arithmetic); arrays and
-    floats as they are."""
-    return float(x) if isinstance(x, np.floating) else x
-
-
-def _cauchy(a: list, b: list, n: int) -> list:
-    """Coefficients 0..n-1 of the product: sum_{j=0..k} a_j b_{k-j}."""
-    out = []
-    for k in range(n):
-        acc = 0.0
-        for j in range(k + 1):
-            acc = acc + a[j] * b[k - j]
-        out.append(acc)
-    return out
-
-
-def _horner(coeffs, x: Series) -> Series:
-    """sum_m coeffs[m] x^m by Horner's rule, as ``p = p * x + coeffs[m]`` from the constant
-    series of the last coefficient (coefficient lists only, no intermediate Series)."""
-    n = len(x)
-    p = [float(coeffs[-1])] + [0.0] * (n - 1)
-    for cm in coeffs[-2::-1]:
-        p = _cauchy(p, x.co, n)
-        p[0] = p[0] + float(cm)
-    return Series._of(p)
-
-
-def _divide(a: Series, b: Series) -> Series:
-    # y = a / b  <=>  b y = a:  y_k = (a_k - sum_{j=1..k} b_j y_{k-j}) / b_0
-    n = min(len(a), len(b))
-    a, b = a.co, b.co
-    b0 = b[0]
-    y = []
-    for k in range(n):
-        acc = 0.0
-        for j in range(1, k + 1):
-            acc = acc + b[j] * y[k - j]
-        y.append(_numpy_div(a[k] - acc, b0))
-    return Series._of(y)
-
-
-def _int_power(base, m: int):
-    """base^m for an integer m >= 1 by repeated squaring (Series or plain numbers)."""
-    result = None
-    while True:
-        if m & 1:
-            result = base if result is None else result * base
-        m >>= 1
-        if not m:
-            return result
-        base = base * base
-
-
-def _is_small_integer(a: float) -> bool:
-    return a == round(a) and abs(a) <= 64
-
-
-def _pow_const(u: Series, a: float) -> Series:
-    """u^a for a constant exponent a."""
-    if _is_small_integer(a):  # integer power: repeated squaring (any sign of u)
-        m = abs(int(round(a)))
-        result = _int_power(u, m) if m else Series.constant(1.0, len(u))
-        return result if a >= 0 else 1.0 / result
-    # y = u^a  <=>  u y' = a y u':  y_k = sum_{j=1..k} (a j - (k - j)) u_j y_{k-j} / (k u_0)
-    c = u.co
-    y = [_plain(np.power(c[0], a))]
-    for k in range(1, len(u)):
-        acc = 0.0
-        for j in range(1, k + 1):
-            acc = acc + (a * j - (k - j)) * c[j] * y[k - j]
-        y.append(_numpy_div(acc, k * c[0]))
-    return Series._of(y)
-
-
-def _by_chain_rule(u: Series, value, gprime) -> Series:
-    """y(u) from y(u0) = value and y' = g(u) u', g given as a function of the series u."""
-    if len(u) == 1:
-        return Series._of([value])
-    ut = u.truncate(len(u) - 1)  # g is multiplied by u' (one shorter)
-    return (gprime(ut) * u.deriv()).integral(value)
-
-
-def exp(u: Series) -> Series:
-    # y' = y u':  y_k = sum_{j=1..k} j u_j y_{k-j} / k
-    c = u.co
-    y = [_plain(np.exp(c[0]))]
-    for k in range(1, len(u)):
-        acc = 0.0
-        for j in range(1, k + 1):
-            acc = acc + j * c[j] * y[k - j]
-        y.append(acc / k)
-    return Series._of(y)
-
-
-def _sincos(u: Series, hyperbolic: bool) -> tuple[Series, Series]:
-    # s' = c u', c' = -s u' (trigonometric) or +s u' (hyperbolic)
-    c = u.co
-    s = [_plain(np.sinh(c[0]) if hyperbolic else np.sin(c[0]))]
-    co = [_plain(np.cosh(c[0]) if hyperbolic else np.cos(c[0]))]
-    sgn = 1.0 if hyperbolic else -1.0
-    for k in range(1, len(u)):
-        acc_s = acc_c = 0.0
-        for j in range(1, k + 1):
-            acc_s = acc_s + j * c[j] * co[k - j]
-        s.append(acc_s / k)
-        for j in range(1, k + 1):
-            acc_c = acc_c + j * c[j] * s[k - j]
-        co.append(sgn * acc_c / k)
-    return Series._of(s), Series._of(co)
-
-
-def sin(u: Series) -> Series:
-    return _sincos(u, False)[0]
-
-
-def cos(u: Series) -> Series:
-    return _sincos(u, False)[1]
-
-
-def tan(u: Series) -> Series:
-    s, c = _sincos(u, False)
-    return s / c
-
-
-def sinh(u: Series) -> Series:
-    return _sincos(u, True)[0]
-
-
-def cosh(u: Series) -> Series:
-    return _sincos(u, True)[1]
-
-
-def tanh(u: Series) -> Series:
-    # y' = (1 - y^2) u', built order by order (no overflow for large |u|)
-    c = u.co
-    y = [_plain(np.tanh(c[0]))]
-    g = []  # g = 1 - y^2
-    for k in range(1, len(u)):
-        m = k - 1
-        acc = 0.0
-        for q in range(m + 1):
-            acc = acc + y[q] * y[m - q]
-        g.append((1.0 if m == 0 else 0.0) - acc)
-        acc = 0.0
-        for j in range(1, k + 1):
-            acc = acc + j * c[j] * g[k - j]
-        y.append(acc / k)
-    return Series._of(y)
-
-
-def sqrt(u: Series) -> Series:
-    # y^2 = u:  y_k = (u_k - sum_{j=1..k-1} y_j y_{k-j}) / (2 y_0)
-    c = u.co
-    y = [_plain(np.sqrt(c[0]))]
-    for k in range(1, len(u)):
-        acc = 0.0
-        for j in range(1, k):
-            acc = acc + y[j] * y[k - j]
-        y.append(_numpy_div(c[k] - acc, 2.0 * y[0]))
-    return Series._of(y)
-
-
-def log(u: Series) -> Series:
-    return _by_chain_rule(u, np.log(u.value), lambda v: 1.0 / v)
-
-
-def atanh(u: Series) -> Series:
-    return _by_chain_rule(u, np.arctanh(u.value), lambda v: 1.0 / (1.0 - v * v))
-
-
-def asin(u: Series) -> Series:
-    return _by_chain_rule(u, np.arcsin(u.value), lambda v: 1.0 / sqrt(1.0 - v * v))
-
-
-def acos(u: Series) -> Series:
-    return _by_chain_rule(u, np.arccos(u.value), lambda v: -1.0 / sqrt(1.0 - v * v))
-
-
-def atan(u: Series) -> Series:
-    return _by_chain_rule(u, np.arctan(u.value), lambda v: 1.0 / (1.0 + v * v))
-
-
-def asinh(u: Series) -> Series:
-    return _by_chain_rule(u, np.arcsinh(u.value), lambda v: 1.0 / sqrt(v * v + 1.0))
-
-
-def acosh(u: Series) -> Series:
-    return _by_chain_rule(u, np.arccosh(u.value), lambda v: 1.0 / sqrt(v * v - 1.0))
-
-
-def atan2(y: Series, x: Series) -> Series:
-    # d atan2(y, x) = (x dy - y dx) / (x^2 + y^2)
-    n = min(len(x), len(y))
-    value = np.arctan2(y.value, x.value)
-    if n == 1:
-        return Series._of([value])
-    xt, yt = x.truncate(n - 1), y.truncate(n - 1)
-    d = (xt * y.truncate(n).deriv() - yt * x.truncate(n).deriv()) / (xt * xt + yt * yt)
-    return d.integral(value)
-
-
-def abs_(u: Series) -> Series:
-    """|u| = sign(u_0) u (derivative 0 where u_0 = 0, as sign(0) = 0)."""
-    s = _plain(np.sign(u.co[0]))
-    return Series._of([x * s for x in u.co])
-
-
-def sign(u: Series) -> Series:
-    return Series._of([np.sign(u.co[0])] + [0.0] * (len(u) - 1))
-
-
-def _branch(take_a, a: Series, b: Series) -> Series:
-    """a where take_a (decided on the values), else b; of the shorter length."""
-    n = min(len(a), len(b))
-    if np.ndim(take_a) == 0:
-        return (a if take_a else b).truncate(n)
-    return Series._of([np.where(take_a, x, y) for x, y in zip(a.co[:n], b.co[:n], strict=True)])
-
-
-def min_(a: Series, b: Series) -> Series:
-    """The branch with the smaller value (a at a tie)."""
-    return _branch(a.value <= b.value, a, b)
-
-
-def max_(a: Series, b: Series) -> Series:
-    return _branch(a.value >= b.value, a, b)
-
-
-FUNCTIONS = {
-    "sin": sin, "cos": cos, "tan": tan, "exp": exp, "log": log, "sqrt": sqrt,
-    "sinh": sinh, "cosh": cosh, "tanh": tanh, "asin": asin, "acos": acos, "atan": atan,
-    "asinh": asinh, "acosh": acosh, "atanh": atanh, "abs": abs_, "sign": sign,
-    "atan2": atan2, "min": min_, "max": max_,
-}
-
-
-# Values only: what each function above gives as coefficient 0, computed on plain numbers (a
-# Series of length 1, operation for operation: tan = sin / cos, |u| = u sign(u), ...). Newton
-# and constant folding use these.
-
-
-def _pow_value(u, a):
-    """u^a on numbers, as :func:`_pow_const` computes c_0 (also for a Series exponent, which
-    is constant at length 1)."""
-    u, a = np.float64(u), float(a)
-    if _is_small_integer(a):
-        m = abs(int(round(a)))
-        result = _int_power(u, m) if m else np.float64(1.0)
-        return result if a >= 0 else 1.0 / result
-    return np.power(u, a)
-
-
-VALUE_FUNCTIONS = {
-    "sin": np.sin, "cos": np.cos, "tan": lambda u: np.sin(u) / np.cos(u), "exp": np.exp,
-    "log": np.log, "sqrt": np.sqrt, "sinh": np.sinh, "cosh": np.cosh, "tanh": np.tanh,
-    "asin": np.arcsin, "acos": np.arccos, "atan": np.arctan, "asinh": np.arcsinh,
-    "acosh": np.arccosh, "atanh": np.arctanh, "abs": lambda u: u * np.sign(u),
-    "sign": np.sign, "atan2": np.arctan2,
-    "min": lambda a, b: a if a <= b else b, "max": lambda a, b: a if a >= b else b,
-}
-
-
-# ---------------------------------------------------------------------------------------------
-# Expression trees: compiled once into Python closures; symbolic first derivative
-# ---------------------------------------------------------------------------------------------
-
-
-def _series_power(a, b):
-    """a^b over Series. A number base is lifted to its constant series first (number ** Series
-    would take the exp/log route even for a constant exponent)."""
-    return a ** b if isinstance(a, Series) else Series.constant(float(a), len(b)) ** b
-
-
-@dataclass(frozen=True)
-class Numbers:
-    """What a compiled expression computes with: Series (Taylor) or plain numbers (values)."""
-
-    functions: dict
-    power: object      # (base, exponent) -> base^exponent
-    lift: object       # (number, like) -> the number as an operand next to ``like``
-
-
-SERIES = Numbers(FUNCTIONS, _series_power, lambda v, like: Series.constant(float(v), len(like)))
-VALUES = Numbers(VALUE_FUNCTIONS, _pow_value, lambda v, like: v)
-
-_OPERATORS = {"+": operator.add, "-": operator.sub, "*": operator.mul, "/": operator.truediv}
-
-
-def compile_expr(e: Expr, numbers: Numbers = SERIES):
-    """``e`` as a Python function of an environment {name: Series} (or {name: number} for
-    ``numbers=VALUES``), so that evaluating it does not walk the tree again.
-
-    A subtree without variables is folded to its value at compile time, computed on numbers:
-    that is coefficient 0 of its constant series, whose other coefficients are 0. The function
-    may therefore return a plain number (a constant expression); see :func:`_as_series`.
-    """
-    with np.errstate(all="ignore"):
-        value, fn = _compile(e, numbers)
-    return fn if fn is not None else (lambda env: value)
-
-
-def _compile(e: Expr, nb: Numbers):
-    """(value, None) for a subtree without variables, else (None, function of env)."""
-    if isinstance(e, Num):
-        return np.float64(e.value), None
-    if isinstance(e, Var):
-        name = e.name
-
-        def var(env):
-            try:
-                return env[name]
-            except KeyError:
-                raise ValueError(f"reference: no value for name {name!r}") from None
-        return None, var
-    if isinstance(e, Neg):
-        v, f = _compile(e.operand, nb)
-        return (-v, None) if f is None else (None, lambda env: -f(env))
-    if isinstance(e, Binary):
-        if e.op not in _OPERATORS and e.op != "^":
-            raise ValueError(f"reference: unknown operator {e.op!r}")
-        va, fa = _compile(e.left, nb)
-        vb, fb = _compile(e.right, nb)
-        if fa is None and fb is None:
-            return (_pow_value if e.op == "^" else _OPERATORS[e.op])(va, vb), None
-        op = nb.power if e.op == "^" else _OPERATORS[e.op]
-        if fa is None:
-            a = float(va)
-            return None, lambda env: op(a, fb(env))
-        if fb is None:
-            b = float(vb)
-            return None, lambda env: op(fa(env), b)
-        return None, lambda env: op(fa(env), fb(env))
-    if isinstance(e, Call):
-        parts = [_compile(arg, nb) for arg in e.args]
-        if all(f is None for _, f in parts):
-            return VALUE_FUNCTIONS[e.fn](*(v for v, _ in parts)), None
-        fn = nb.functions[e.fn]
-        if len(parts) == 1:
-            f = parts[0][1]
-            return None, lambda env: fn(f(env))
-        (va, fa), (vb, fb) = parts  # atan2, min, max: a number argument is lifted
-        lift = nb.lift
-        if fa is None:
-            a = float(va)
-            return None, lambda env: (lambda b: fn(lift(a, b), b))(fb(env))
-        if fb is None:
-            b = float(vb)
-            return None, lambda env: (lambda a: fn(a, lift(b, a)))(fa(env))
-        return None, lambda env: fn(fa(env), fb(env))
-    raise TypeError(f"reference: not an expression: {e!r}")
-
-
-def _as_series(x, env: dict[str, Series]) -> Series:
-    """A compiled expression's result as a Series (a number: constant, longest length in env)."""
-    if isinstance(x, Series):
-        return x
-    return Series.constant(float(x), max((len(v) for v in env.values()), default=1))
-
-
-def eval_expr(e: Expr, env: dict[str, Series]) -> Series:
-    """Value (as a Series) of an :mod:`fxtgen.model.expr` tree; constants get the longest length."""
-    return _as_series(compile_expr(e)(env), env)
-
-
-def eval_float(e: Expr, values: dict[str, float]) -> float:
-    return float(compile_expr(e, VALUES)({k: np.float64(v) for k, v in values.items()}))
-
-
-_ZERO, _ONE = Num(0.0), Num(1.0)
-
-
-def _is_num(e: Expr, v: float | None = None) -> bool:
-    return isinstance(e, Num) and (v is None or e.value == v)
-
-
-def _add(a: Expr, b: Expr) -> Expr:
-    if _is_num(a) and _is_num(b):
-        return Num(a.value + b.value)
-    if _is_num(a, 0.0):
-        return b
-    if _is_num(b, 0.0):
-        return a
-    return Binary("+", a, b)
-
-
-def _sub(a: Expr, b: Expr) -> Expr:
-    if _is_num(a) and _is_num(b):
-        return Num(a.value - b.value)
-    if _is_num(b, 0.0):
-        return a
-    if _is_num(a, 0.0):
-        return Neg(b)
-    return Binary("-", a, b)
-
-
-def _mul(a: Expr, b: Expr) -> Expr:
-    if _is_num(a, 0.0) or _is_num(b, 0.0):
-        return _ZERO
-    if _is_num(a, 1.0):
-        return b
-    if _is_num(b, 1.0):
-        return a
-    return Binary("*", a, b)
-
-
-def _div(a: Expr, b: Expr) -> Expr:
-    if _is_num(a, 0.0):
-        return _ZERO
-    if _is_num(b, 1.0):
-        return a
-    return Binary("/", a, b)
-
-
-def _call(fn: str, *args: Expr) -> Expr:
-    return Call(fn, tuple(args))
-
-
-def _unary_derivative(fn: str, u: Expr) -> Expr:
-    """d fn(u) / du as an expression."""
-    one_minus_u2 = Binary("-", _ONE, Binary("*", u, u))
-    u2_plus_one = Binary("+", Binary("*", u, u), _ONE)
-    table = {
-        "sin": lambda: _call("cos", u),
-        "cos": lambda: Neg(_call("sin", u)),
-        "tan": lambda: Binary("+", _ONE, Binary("^", _call("tan", u), Num(2.0))),
-        "exp": lambda: _call("exp", u),
-        "log": lambda: Binary("/", _ONE, u),
-        "sqrt": lambda: Binary("/", Num(0.5), _call("sqrt", u)),
-        "sinh": lambda: _call("cosh", u),
-        "cosh": lambda: _call("sinh", u),
-        "tanh": lambda: Binary("-", _ONE, Binary("^", _call("tanh", u), Num(2.0))),
-        "asin": lambda: Binary("/", _ONE, _call("sqrt", one_minus_u2)),
-        "acos": lambda: Neg(Binary("/", _ONE, _call("sqrt", one_minus_u2))),
-        "atan": lambda: Binary("/", _ONE, u2_plus_one),
-        "asinh": lambda: Binary("/", _ONE, _call("sqrt", u2_plus_one)),
-        "acosh": lambda: Binary("/", _ONE, _call("sqrt", Binary("-", Binary("*", u, u), _ONE))),
-        "atanh": lambda: Binary("/", _ONE, one_minus_u2),
-        "abs": lambda: _call("sign", u),
-        "sign": lambda: _ZERO,
-    }
-    return table[fn]()
-
-
-def diff(e: Expr, x: str) -> Expr:
-    """Symbolic d e / d x (first derivative only; zero terms folded)."""
-    if isinstance(e, Num):
-        return _ZERO
-    if isinstance(e, Var):
-        return _ONE if e.name == x else _ZERO
-    if x not in names(e):
-        return _ZERO
-    if isinstance(e, Neg):
-        d = diff(e.operand, x)
-        return _ZERO if _is_num(d, 0.0) else Neg(d)
-    if isinstance(e, Binary):
-        a, b = e.left, e.right
-        da, db = diff(a, x), diff(b, x)
-        if e.op == "+":
-            return _add(da, db)
-        if e.op == "-":
-            return _sub(da, db)
-        if e.op == "*":
-            return _add(_mul(da, b), _mul(a, db))
-        if e.op == "/":
-            return _sub(_div(da, b), _div(_mul(a, db), _mul(b, b)))
-        if e.op == "^":
-            if x not in names(b):  # a^b, b constant in x: b a^(b-1) a'
-                return _mul(_mul(b, Binary("^", a, _sub(b, _ONE))), da)
-            # a^b (a' b / a + b' log a)
-            return _mul(e, _add(_mul(db, _call("log", a)), _div(_mul(b, da), a)))
-    if isinstance(e, Call):
-        if e.fn == "atan2":
-            y, xx = e.args
-            dy, dx = diff(y, x), diff(xx, x)
-            den = Binary("+", Binary("*", xx, xx), Binary("*", y, y))
-            return _div(_sub(_mul(xx, dy), _mul(y, dx)), den)
-        if e.fn in ("min", "max"):
-            # min/max(a, b) = (a + b)/2 -/+ |a - b|/2 (the average at a tie)
-            a, b = e.args
-            da, db = diff(a, x), diff(b, x)
-            half_sum = _mul(Num(0.5), _add(da, db))
-            half_gap = _mul(_mul(Num(0.5), _call("sign", Binary("-", a, b))), _sub(da, db))
-            return _sub(half_sum, half_gap) if e.fn == "min" else _add(half_sum, half_gap)
-        (u,) = e.args
-        return _mul(_unary_derivative(e.fn, u), diff(u, x))
-    raise TypeError(f"reference: not an expression: {e!r}")
-
+from fxtgen.model import actuator
+from fxtgen.model.problem import (
+    START_BISECTIONS,
+    START_FLOOR,
+    START_MAX_RATE,
+    START_SHARE,
+    Chain,
+    fade_peak,
+)
+from fxtgen.model.status import STATUS_CONSTRAINT, STATUS_NEWTON, STATUS_NONFINITE, STATUS_OK
+from fxtgen.numeric.expressions import VALUES, as_series, compile_expr, diff
+from fxtgen.numeric.series import Series, numpy_div
+from fxtgen.reference.step import StepInput
 
 # ---------------------------------------------------------------------------------------------
 # The reference
@@ -736,58 +91,29 @@ class Evaluation:
     N - i + 1 entries under compensation `model`, only the value otherwise."""
 
     status: int
-    complete: bool                # the outputs hold: OK, or CONSTRAINT with a fallback output
-    control: float                # alpha_N: u (modes affine/invert) or v (extend)
-    alpha: np.ndarray             # (N,) alpha_1..alpha_N
-    z: np.ndarray                 # (N,)
-    zeta: np.ndarray              # (N,)
-    theta_dot: np.ndarray         # (N,)
-    filter_dot: np.ndarray        # (2(N-1),) ordered af_2', afd_2', af_3', ... or empty
-    a: np.ndarray                 # Newton solutions, one per implicit step
-    residual: float               # max |G| over the Newton solves (0 if none)
+    complete: bool  # the outputs hold: OK, or CONSTRAINT with a fallback output
+    control: float  # alpha_N: u (modes affine/invert) or v (extend)
+    alpha: np.ndarray  # (N,) alpha_1..alpha_N
+    z: np.ndarray  # (N,)
+    zeta: np.ndarray  # (N,)
+    theta_dot: np.ndarray  # (N,)
+    filter_dot: np.ndarray  # (2(N-1),) ordered af_2', afd_2', af_3', ... or empty
+    a: np.ndarray  # Newton solutions, one per implicit step
+    residual: float  # max |G| over the Newton solves (0 if none)
     alpha_derivs: list[np.ndarray]
     # extras (not part of the contract of the C side):
-    r: np.ndarray = field(default_factory=lambda: np.zeros(0))     # robust terms r_i
-    c: np.ndarray = field(default_factory=lambda: np.zeros(0))     # coupling terms c_i
-    nu: np.ndarray = field(default_factory=lambda: np.zeros(0))    # nu_i
-    w: np.ndarray = field(default_factory=lambda: np.zeros(0))     # w_i (NaN for `none`)
+    r: np.ndarray = field(default_factory=lambda: np.zeros(0))  # robust terms r_i
+    c: np.ndarray = field(default_factory=lambda: np.zeros(0))  # coupling terms c_i
+    nu: np.ndarray = field(default_factory=lambda: np.zeros(0))  # nu_i
+    w: np.ndarray = field(default_factory=lambda: np.zeros(0))  # w_i (NaN for `none`)
     newton_iters: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
-
-
-@dataclass
-class StepInput:
-    """What the chain hands a law family at step i (docs section 2, fxtgen.laws)."""
-
-    step: Step
-    z: Series                           # z_i = x_i - alpha_{i-1}
-    features: dict[str, Series]         # x_1..x_N and yd, by name
-    theta: float                        # theta_i at the sample
-    gbar: object                        # () -> secant slope of f_{i-1} in x_i; None at i = 1
-    prev: object                        # the family's carry from step i-1 (None at i = 1)
-
-
-@dataclass
-class StepTerms:
-    """A family's answer at step i: v_i with w_i = alpha_{i-1}' + v_i (alpha_i = v_i under
-    compensation `none`), the reported zeta_i, theta_i' (0 when the family does not adapt), the
-    values of r_i, c_i, nu_i for Evaluation, and what step i+1 gets as ``prev``."""
-
-    v: Series
-    zeta: Series
-    theta_dot: float
-    r: float
-    c: float
-    nu: float
-    carry: object
-    #: the family's estimate of the model's error in x_i' (`flow: compensated`, docs section
-    #: 3), added to x_i' = f_i in the Taylor method; None: the nominal flow
-    estimate: Series | None = None
 
 
 def _finite(*values) -> bool:
     """Every entry of every value (numbers, arrays, lists) is finite."""
-    return all(map(math.isfinite,
-                   [x for v in values for x in np.asarray(v, dtype=float).ravel().tolist()]))
+    return all(
+        map(math.isfinite, [x for v in values for x in np.asarray(v, dtype=float).ravel().tolist()])
+    )
 
 
 class Reference:
@@ -820,7 +146,7 @@ class Reference:
             start = (0.0, *self.chain.transition_offset)
         v = np.asarray(start, dtype=float).reshape(self.chain.start_size)
         K = self.chain.start_order
-        return float(v[0]), v[1:K + 1], float(v[K + 1]) if K > 1 else 1.0 / self.chain.transition
+        return float(v[0]), v[1 : K + 1], float(v[K + 1]) if K > 1 else 1.0 / self.chain.transition
 
     def start_at(self, t: float, X: ArrayLike) -> np.ndarray | None:
         """(t0, c[, r]) with t0 = t, c_k the k-th Taylor coefficient of x_1 - y_d at t (x_1's along
@@ -834,7 +160,7 @@ class Reference:
             return None
         x1 = self._state_series(np.asarray(X, dtype=float).reshape(self.N))[0]
         env = {"t": Series.variable(t, K)}
-        yd = _as_series(self._yd(env), env)
+        yd = as_series(self._yd(env), env)
         yd = yd if len(yd) == K else Series.constant(float(yd.co[0]), K)
         c = [float(x1.co[k]) - float(yd.co[k]) for k in range(K)]
         if K == 1:
@@ -843,7 +169,7 @@ class Reference:
         room = START_SHARE * max(kb - abs(c[0]), START_FLOOR * kb)
 
         def excess(span: float) -> float:
-            return sum(fade_peak(k) * abs(c[k]) * span ** k for k in range(1, K)) - room
+            return sum(fade_peak(k) * abs(c[k]) * span**k for k in range(1, K)) - room
 
         lo, hi = math.log(T / START_MAX_RATE), math.log(T)
         for _ in range(START_BISECTIONS):
@@ -852,8 +178,7 @@ class Reference:
         span = T if excess(T) <= 0.0 else math.exp(lo)
         return np.array([float(t), *c, 1.0 / span])
 
-    def _yd_series(self, t: float, yd: ArrayLike | None, start: ArrayLike | None = None
-                   ) -> Series:
+    def _yd_series(self, t: float, yd: ArrayLike | None, start: ArrayLike | None = None) -> Series:
         n = self.N + 1
         if self.chain.reference is None:
             if yd is None:
@@ -861,7 +186,7 @@ class Reference:
             yd = np.asarray(yd, dtype=float).reshape(n)
             return Series(yd / np.array([math.factorial(k) for k in range(n)], dtype=float))
         env = {"t": Series.variable(t, n)}
-        out = _as_series(self._yd(env), env)
+        out = as_series(self._yd(env), env)
         out = out if len(out) == n else Series.constant(float(out.co[0]), n)
         ch = self.chain
         if ch.transition > 0.0:  # smooth start: y_d + (1 - R((t - t0)/T)) c_0
@@ -893,17 +218,18 @@ class Reference:
         N = self.N
         xs = [[float(X[j])] for j in range(N)]
         if self.model:
-            for k in range(1, N):           # order k
-                for j in range(N - k):      # x_{j+1} (1-based) needs x_{j+2} up to order k-1
+            for k in range(1, N):  # order k
+                for j in range(N - k):  # x_{j+1} (1-based) needs x_{j+2} up to order k-1
                     env = {self.names[m]: Series(xs[m][:k]) for m in range(j + 2)}
-                    rhs = float(_as_series(self._f[j](env), env).co[k - 1])
+                    rhs = float(as_series(self._f[j](env), env).co[k - 1])
                     if estimates is not None and estimates[j] is not None:
                         rhs = rhs + float(estimates[j].co[k - 1])
                     xs[j].append(rhs / k)
         return [Series(c) for c in xs]
 
-    def _gbar(self, i: int, env: dict[str, Series], alpha_prev: Series, z: Series
-              ) -> Series | float:
+    def _gbar(
+        self, i: int, env: dict[str, Series], alpha_prev: Series, z: Series
+    ) -> Series | float:
         """Secant slope of f_{i-1} in its last argument between alpha_{i-1} and x_i
         (exact coupling): gbar = sum_q w_q df_{i-1}/dnext (.., alpha_{i-1} + s_q z_i), with the
         Gauss-Legendre nodes s_q, weights w_q on [0, 1]. df/dnext is evaluated once, on a batch
@@ -914,8 +240,11 @@ class Reference:
         g = self._g[i - 1]({**env, self.chain.steps[i - 1].next: nodes})
         gbar = None
         for q, wq in enumerate(w_q.tolist()):
-            gq = Series._of([x[q] if np.ndim(x) else x for x in g.co]) if isinstance(
-                g, Series) else g                                   # g at node q
+            gq = (
+                Series._of([x[q] if np.ndim(x) else x for x in g.co])
+                if isinstance(g, Series)
+                else g
+            )  # g at node q
             gbar = gq * wq if gbar is None else gbar + gq * wq
         return gbar
 
@@ -962,14 +291,22 @@ class Reference:
         for k in range(1, n):
             env_k = {nm: env[nm].truncate(k + 1) for nm in own}
             env_k[st.next] = Series(a[: k + 1])
-            F = _as_series(self._f[i](env_k), env_k)
-            a[k] = _numpy_div(w.co[k] - F.co[k], slope)
+            F = as_series(self._f[i](env_k), env_k)
+            a[k] = numpy_div(w.co[k] - F.co[k], slope)
         return Series(a)
 
     # the law --------------------------------------------------------------------------------
-    def evaluate(self, t: float, X: ArrayLike, theta: ArrayLike, *, yd: ArrayLike | None = None,
-                 filt: ArrayLike | None = None, warm: ArrayLike | None = None,
-                 start: ArrayLike | None = None) -> Evaluation:
+    def evaluate(
+        self,
+        t: float,
+        X: ArrayLike,
+        theta: ArrayLike,
+        *,
+        yd: ArrayLike | None = None,
+        filt: ArrayLike | None = None,
+        warm: ArrayLike | None = None,
+        start: ArrayLike | None = None,
+    ) -> Evaluation:
         """The law at (t, X, theta): docs sections 2 and 3.
 
         X: chain states x_1..x_N (plant states, plus u under extend); theta: (N,);
@@ -1003,12 +340,41 @@ class Reference:
         # each pass of the chain makes one more index + order exact: N - 1 passes (docs
         # section 3), then the final one.
         for _ in range(N - 1 if self.model and ch.flow == "compensated" else 0):
-            xs = self._state_series(X, self._steps(yds, step_terms, xs, theta, filt, warm,
-                                                   status)[-1])
-        (status, alphas, zs, zetas, thdots, rs, cs, nus, ws, a_sol, residuals, iters,
-         newton_ok, _) = self._steps(yds, step_terms, xs, theta, filt, warm, status)
-        return self._evaluation(status, alphas, zs, zetas, thdots, rs, cs, nus, ws, a_sol,
-                                residuals, iters, newton_ok, filt)
+            xs = self._state_series(
+                X, self._steps(yds, step_terms, xs, theta, filt, warm, status)[-1]
+            )
+        (
+            status,
+            alphas,
+            zs,
+            zetas,
+            thdots,
+            rs,
+            cs,
+            nus,
+            ws,
+            a_sol,
+            residuals,
+            iters,
+            newton_ok,
+            _,
+        ) = self._steps(yds, step_terms, xs, theta, filt, warm, status)
+        return self._evaluation(
+            status,
+            alphas,
+            zs,
+            zetas,
+            thdots,
+            rs,
+            cs,
+            nus,
+            ws,
+            a_sol,
+            residuals,
+            iters,
+            newton_ok,
+            filt,
+        )
 
     def _steps(self, yds: Series, step_terms, xs: list[Series], theta, filt, warm, status):
         """Steps 1..N along the state series ``xs``: (status, alphas, z, zeta, theta', r, c,
@@ -1020,14 +386,14 @@ class Reference:
         alphas, zs, zetas, thdots, rs, cs, nus, ws = [], [], [], [], [], [], [], []
         a_sol, residuals, iters, estimates = [], [], [], []
         newton_ok = True
-        alpha_prev = yds                                  # alpha_0 = y_d
+        alpha_prev = yds  # alpha_0 = y_d
         carry = None
         for i, st in enumerate(steps):
-            z = xs[i] - alpha_prev                                    # eq. 4, 24, 44
+            z = xs[i] - alpha_prev  # eq. 4, 24, 44
             if status == STATUS_OK and not abs(float(z.co[0])) < st.kb:
                 status = STATUS_CONSTRAINT
             gbar = None if i == 0 else functools.partial(self._gbar, i, env, alpha_prev, z)
-            zc = clipped_error(z, st.kb, ch.fallback)                 # = z inside the margin
+            zc = clipped_error(z, st.kb, ch.fallback)  # = z inside the margin
             terms = step_terms(StepInput(st, zc, features, float(theta[i]), gbar, carry))
             thdots.append(terms.theta_dot)
             estimates.append(terms.estimate)
@@ -1039,9 +405,9 @@ class Reference:
                 w = None
             else:
                 if ch.compensation == "model" or i == 0:
-                    w = alpha_prev.deriv() + terms.v                  # alpha_{i-1}' + v_i
+                    w = alpha_prev.deriv() + terms.v  # alpha_{i-1}' + v_i
                 elif ch.compensation == "filter":
-                    w = Series([filt[2 * (i - 1) + 1]]) + terms.v     # afd_i + v_i
+                    w = Series([filt[2 * (i - 1) + 1]]) + terms.v  # afd_i + v_i
                 else:
                     raise ValueError(f"reference: unknown compensation {ch.compensation!r}")
                 if st.affine:  # alpha = (w - f|next=0) / (df/dnext)
@@ -1068,11 +434,40 @@ class Reference:
             nus.append(terms.nu)
             ws.append(np.nan if w is None else float(w.co[0]))
             alpha_prev = alpha
-        return (status, alphas, zs, zetas, thdots, rs, cs, nus, ws, a_sol, residuals, iters,
-                newton_ok, estimates)
+        return (
+            status,
+            alphas,
+            zs,
+            zetas,
+            thdots,
+            rs,
+            cs,
+            nus,
+            ws,
+            a_sol,
+            residuals,
+            iters,
+            newton_ok,
+            estimates,
+        )
 
-    def _evaluation(self, status, alphas, zs, zetas, thdots, rs, cs, nus, ws, a_sol, residuals,
-                    iters, newton_ok, filt) -> Evaluation:
+    def _evaluation(
+        self,
+        status,
+        alphas,
+        zs,
+        zetas,
+        thdots,
+        rs,
+        cs,
+        nus,
+        ws,
+        a_sol,
+        residuals,
+        iters,
+        newton_ok,
+        filt,
+    ) -> Evaluation:
         """The Evaluation of the final pass (filter derivatives, finiteness, completeness)."""
         ch, N = self.chain, self.N
         alpha_values = np.array([float(al.co[0]) for al in alphas])
@@ -1082,21 +477,37 @@ class Reference:
             af, afd = filt[2 * (i - 2)], filt[2 * (i - 2) + 1]
             om, dz = ch.filter_omega, ch.filter_damping
             filter_dot[2 * (i - 2)] = afd
-            filter_dot[2 * (i - 2) + 1] = om ** 2 * (alpha_values[i - 2] - af) - 2 * dz * om * afd
+            filter_dot[2 * (i - 2) + 1] = om**2 * (alpha_values[i - 2] - af) - 2 * dz * om * afd
         alpha_derivs = [al.derivatives() for al in alphas]
         thdots = np.array(thdots)
         finite = _finite(alpha_values, thdots, filter_dot, *alpha_derivs)
         if status == STATUS_OK and not finite:
             status = STATUS_NONFINITE
         complete = status == STATUS_OK or (
-            status == STATUS_CONSTRAINT and ch.fallback is not None and finite
-            and len(a_sol) == len(self.implicit) and newton_ok)
+            status == STATUS_CONSTRAINT
+            and ch.fallback is not None
+            and finite
+            and len(a_sol) == len(self.implicit)
+            and newton_ok
+        )
         return Evaluation(
-            status=status, complete=complete, control=float(alpha_values[-1]), alpha=alpha_values,
-            z=np.array(zs), zeta=np.array(zetas), theta_dot=thdots, filter_dot=filter_dot,
-            a=np.array(a_sol, dtype=float), residual=float(max(residuals, default=0.0)),
-            alpha_derivs=alpha_derivs, r=np.array(rs), c=np.array(cs), nu=np.array(nus),
-            w=np.array(ws), newton_iters=np.array(iters, dtype=int))
+            status=status,
+            complete=complete,
+            control=float(alpha_values[-1]),
+            alpha=alpha_values,
+            z=np.array(zs),
+            zeta=np.array(zetas),
+            theta_dot=thdots,
+            filter_dot=filter_dot,
+            a=np.array(a_sol, dtype=float),
+            residual=float(max(residuals, default=0.0)),
+            alpha_derivs=alpha_derivs,
+            r=np.array(rs),
+            c=np.array(cs),
+            nu=np.array(nus),
+            w=np.array(ws),
+            newton_iters=np.array(iters, dtype=int),
+        )
 
 
 # ---------------------------------------------------------------------------------------------
@@ -1120,15 +531,14 @@ class ReferenceController:
         self.warm = np.zeros(len(ch.implicit_steps))
         self.filt = np.zeros(2 * (ch.N - 1) if ch.compensation == "filter" else 0)
         self.primed = False
-        self.start: np.ndarray | None = None    # smooth start (t0, c), captured when primed
+        self.start: np.ndarray | None = None  # smooth start (t0, c), captured when primed
         self.last_u = float(ch.u0) if ch.extended else 0.0
         self.applied_u = self.last_u
         self.status = STATUS_OK
 
     # internal state vector (theta, [u], [filter]) for continuous-time simulation ----------------
     def internal_state(self) -> np.ndarray:
-        return np.concatenate([self.theta, [self.u_ext] if self.chain.extended else [],
-                               self.filt])
+        return np.concatenate([self.theta, [self.u_ext] if self.chain.extended else [], self.filt])
 
     def set_internal_state(self, s: ArrayLike) -> None:
         s = np.asarray(s, dtype=float)
@@ -1150,8 +560,15 @@ class ReferenceController:
         gives the alpha_{i-1}."""
         if self.chain.compensation != "filter" or self.primed:
             return self.filt, None
-        probe = self.reference.evaluate(t, X, self.theta, yd=yd, filt=np.zeros(len(self.filt)),
-                                        warm=self.warm, start=self._start(t, X))
+        probe = self.reference.evaluate(
+            t,
+            X,
+            self.theta,
+            yd=yd,
+            filt=np.zeros(len(self.filt)),
+            warm=self.warm,
+            start=self._start(t, X),
+        )
         filt = np.zeros(len(self.filt))
         filt[0::2] = probe.alpha[:-1]
         return filt, probe
@@ -1163,23 +580,30 @@ class ReferenceController:
     def step(self, t: float, x: ArrayLike, yd: ArrayLike | None = None) -> float:
         """One sample: returns the applied input u (docs section 4, items 1-5)."""
         x = np.asarray(x, dtype=float)
-        if not _finite(t, x, [] if yd is None else yd):                       # 1.
+        if not _finite(t, x, [] if yd is None else yd):  # 1.
             self.status = STATUS_NONFINITE
             return self.last_u
-        X = self._chain_state(x)                                              # 2.
+        X = self._chain_state(x)  # 2.
         filt, probe = self._primed_filter(t, X, yd)
         if probe is not None and not probe.complete:
             self.status = probe.status
             return self.last_u
         start = self._start(t, X)
-        ev = self.reference.evaluate(t, X, self.theta, yd=yd, filt=filt, warm=self.warm,  # 3.
-                                     start=start)
+        ev = self.reference.evaluate(
+            t,
+            X,
+            self.theta,
+            yd=yd,
+            filt=filt,
+            warm=self.warm,  # 3.
+            start=start,
+        )
         self.last_evaluation = ev
         self.status = ev.status
         if not ev.complete:
             return self.last_u
         ch, h = self.chain, self.chain.sample_time
-        if ch.extended:                                                       # 4. (limits)
+        if ch.extended:  # 4. (limits)
             out = actuator.applied(ch, self.u_ext)
             self.u_ext, saturated = actuator.sampled_input_state(ch, self.u_ext, ev.control)
         else:
@@ -1192,8 +616,9 @@ class ReferenceController:
         self.last_u = float(out)
         return self.last_u
 
-    def internal_derivative(self, t: float, x: ArrayLike, yd: ArrayLike | None = None
-                            ) -> np.ndarray:
+    def internal_derivative(
+        self, t: float, x: ArrayLike, yd: ArrayLike | None = None
+    ) -> np.ndarray:
         """d/dt of (theta, [u], [filter]) at the current internal state, for continuous-time
         simulation. Primes the filter on first use; updates the warm starts when Newton
         succeeded. ``status`` and ``last_evaluation`` tell how it went; the applied input is
@@ -1205,8 +630,9 @@ class ReferenceController:
             self.filt = filt
         self.start = self._start(t, X)
         self.primed = True
-        ev = self.reference.evaluate(t, X, self.theta, yd=yd, filt=self.filt, warm=self.warm,
-                                     start=self.start)
+        ev = self.reference.evaluate(
+            t, X, self.theta, yd=yd, filt=self.filt, warm=self.warm, start=self.start
+        )
         self.last_evaluation = ev
         self.status = ev.status
         if ev.complete:

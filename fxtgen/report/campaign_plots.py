@@ -15,14 +15,21 @@ import numpy as np
 from fxtgen.report.plots import _figure, _mathname, _save
 
 #: (column, axis label) of the histogrammed metrics.
-HISTOGRAMS = (("settling_time", "settling time of zeta (s)"),
-              ("output_settling_time", "output settling time (s), |y - y_d| < 1e-3"),
-              ("peak_u", "peak |u|"), ("tv_u", "total variation of u"))
+HISTOGRAMS = (
+    ("settling_time", "settling time of zeta (s)"),
+    ("output_settling_time", "output settling time (s), |y - y_d| < 1e-3"),
+    ("peak_u", "peak |u|"),
+    ("tv_u", "total variation of u"),
+)
 SCATTERS = (("settling_time", "settling time (s)"), ("peak_u", "peak |u|"))
 
 
-def plot_campaign(cols: dict[str, np.ndarray], outdir: str | os.PathLike,
-                  first_state: str, error_key: str | None = "err_after_10") -> list[Path]:
+def plot_campaign(
+    cols: dict[str, np.ndarray],
+    outdir: str | os.PathLike,
+    first_state: str,
+    error_key: str | None = "err_after_10",
+) -> list[Path]:
     """hist_<metric>.png of settling time, peak |u|, TV(u) and ``error_key`` (err_after_<T>),
     and scatter_<metric>.png of settling time and peak |u| against x1(0) (non-finite values,
     e.g. never settled, are counted in the title, not drawn)."""
@@ -40,8 +47,10 @@ def plot_campaign(cols: dict[str, np.ndarray], outdir: str | os.PathLike,
             ax.hist(v[ok], bins=min(50, max(5, int(np.sqrt(max(ok.sum(), 1))))), color="C0")
             ax.set_xlabel(label)
             ax.set_ylabel("scenarios")
-            ax.set_title(f"{label}: {int(ok.sum())} of {v.size} scenarios"
-                         + (f" ({int((~ok).sum())} without a value)" if (~ok).any() else ""))
+            ax.set_title(
+                f"{label}: {int(ok.sum())} of {v.size} scenarios"
+                + (f" ({int((~ok).sum())} without a value)" if (~ok).any() else "")
+            )
             ax.grid(True, alpha=0.3)
             fig.tight_layout()
             paths.append(_save(fig, outdir / f"hist_{key}.png"))
@@ -53,8 +62,10 @@ def plot_campaign(cols: dict[str, np.ndarray], outdir: str | os.PathLike,
             ax.scatter(x0[ok], v[ok], s=6, color="C0")
             ax.set_xlabel(f"{_mathname(first_state)}(0)")
             ax.set_ylabel(label)
-            ax.set_title(f"{label} against the initial state"
-                         + (f" ({int((~ok).sum())} without a value)" if (~ok).any() else ""))
+            ax.set_title(
+                f"{label} against the initial state"
+                + (f" ({int((~ok).sum())} without a value)" if (~ok).any() else "")
+            )
             ax.grid(True, alpha=0.3)
             fig.tight_layout()
             paths.append(_save(fig, outdir / f"scatter_{key}.png"))

@@ -102,16 +102,25 @@ def box_exits(traj: Trajectory) -> list[dict]:
             k = int(np.argmax(outside))
             worst = x[outside, j]
             extreme = worst[np.argmax(np.abs(worst))] if np.all(np.isfinite(worst)) else math.nan
-            out.append({"state": name, "box": [float(lo), float(hi)], "first_t": float(t[k]),
-                        "extreme": _float(extreme)})
+            out.append(
+                {
+                    "state": name,
+                    "box": [float(lo), float(hi)],
+                    "first_t": float(t[k]),
+                    "extreme": _float(extreme),
+                }
+            )
     return out
 
 
 def box_warnings(m: dict) -> list[str]:
     """One line per state of a :func:`metrics` dict that left the box."""
-    return [f"{e['state']} left the box [{e['box'][0]:g}, {e['box'][1]:g}] at t = "
-            f"{e['first_t']:.4g} s (extreme {_fmt(e['extreme'])}): the controller's feasibility "
-            "and g_i checks (fxtgen check) covered the box only" for e in m.get("box_exits", [])]
+    return [
+        f"{e['state']} left the box [{e['box'][0]:g}, {e['box'][1]:g}] at t = "
+        f"{e['first_t']:.4g} s (extreme {_fmt(e['extreme'])}): the controller's feasibility "
+        "and g_i checks (fxtgen check) covered the box only"
+        for e in m.get("box_exits", [])
+    ]
 
 
 def max_abs_error_window(traj: Trajectory, t0: float, t1: float = math.inf) -> float | None:
@@ -197,8 +206,9 @@ def metrics(traj: Trajectory, output_tol: float = OUTPUT_TOL) -> dict:
         "zeta_settling_time": ts,
         "settling_time": ts,
         "settling_bounds": {str(k): _float(v) for k, v in traj.bounds.items()},
-        "settled_within_bound": {str(k): _settled_within(ts, v, completed)
-                                 for k, v in traj.bounds.items()},
+        "settled_within_bound": {
+            str(k): _settled_within(ts, v, completed) for k, v in traj.bounds.items()
+        },
         "peak_abs_u": _max_abs(u),
         "peak_abs_u_after_1s": _max_abs(u[t >= 1.0]) if u.size else None,
         "box_exits": box_exits(traj),
@@ -226,8 +236,12 @@ def format_metrics(m: dict) -> str:
         rows.append(("message", str(m["message"])))
     if "output_settling_time" in m:
         ts = m["output_settling_time"]
-        rows.append((f"output settled (s), |y - y_d| < {m['output_tol']:g}",
-                     "not settled" if ts is None else _fmt(ts)))
+        rows.append(
+            (
+                f"output settled (s), |y - y_d| < {m['output_tol']:g}",
+                "not settled" if ts is None else _fmt(ts),
+            )
+        )
     eps = m.get("settle_eps")
     label = "zeta settled (s)" if eps is None else f"zeta settled (s), all |zeta_i| < {eps:g}"
     ts = m.get("zeta_settling_time", m.get("settling_time"))
@@ -294,20 +308,27 @@ def csv_columns(traj: Trajectory) -> list[str]:
     """``t, y, y_d, <state names>, u, z_1..z_N, zeta_1..zeta_N, theta_1..theta_N``."""
     N = _2d(traj.z).shape[1]
     steps = range(1, N + 1)
-    return (["t", "y", "y_d", *traj.state_names, "u"] + [f"z_{i}" for i in steps]
-            + [f"zeta_{i}" for i in steps] + [f"theta_{i}" for i in steps])
+    return (
+        ["t", "y", "y_d", *traj.state_names, "u"]
+        + [f"z_{i}" for i in steps]
+        + [f"zeta_{i}" for i in steps]
+        + [f"theta_{i}" for i in steps]
+    )
 
 
 def write_csv(traj: Trajectory, path: str | os.PathLike) -> Path:
     """All samples as CSV: a header row of :func:`csv_columns`, then one row per sample with
     every value at full precision ('%.17g', round-trips exactly; 'nan'/'inf' as such)."""
-    cols = [_2d(a) for a in (traj.t, traj.y, traj.yd, traj.x, traj.u, traj.z, traj.zeta,
-                              traj.theta)]
+    cols = [
+        _2d(a) for a in (traj.t, traj.y, traj.yd, traj.x, traj.u, traj.z, traj.zeta, traj.theta)
+    ]
     data = np.hstack(cols)
     names = csv_columns(traj)
     if data.shape[1] != len(names):
-        raise ValueError(f"trajectory has {data.shape[1]} columns but {len(names)} names "
-                         f"(state_names {traj.state_names!r} vs x of width {traj.x.shape[1]})")
+        raise ValueError(
+            f"trajectory has {data.shape[1]} columns but {len(names)} names "
+            f"(state_names {traj.state_names!r} vs x of width {traj.x.shape[1]})"
+        )
     lines = [",".join(names)]
     lines.extend(",".join(f"{v:.17g}" for v in row) for row in data.tolist())
     return atomic_write(path, "\n".join(lines) + "\n")

@@ -20,18 +20,24 @@ import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
-from fxtgen.report.metrics import OUTPUT_TOL, atomic_write, output_settling_time, settling_time
 from fxtgen.model.trajectory import Trajectory
+from fxtgen.report.metrics import OUTPUT_TOL, atomic_write, output_settling_time, settling_time
 
 DPI = 120
-PANEL_W = 8.0   # in
-PANEL_H = 2.4   # in, per row of panels
+PANEL_W = 8.0  # in
+PANEL_H = 2.4  # in, per row of panels
 
 FIGURE_NAMES = ("output.png", "homeomorphism.png", "states.png", "control.png", "theta.png")
 
 
-def _figure(rows: int, cols: int = 1, *, height: float = PANEL_H, width: float = PANEL_W,
-            sharex: bool = True):
+def _figure(
+    rows: int,
+    cols: int = 1,
+    *,
+    height: float = PANEL_H,
+    width: float = PANEL_W,
+    sharex: bool = True,
+):
     fig = Figure(figsize=(width, max(1, rows) * height + 0.8), dpi=DPI)
     FigureCanvasAgg(fig)
     axes = fig.subplots(max(1, rows), cols, sharex=sharex, squeeze=False)
@@ -60,10 +66,40 @@ def _mathname(name: str) -> str:
     m = re.fullmatch(r"([A-Za-z]+)_?(\d+)", name)
     if m:
         base, idx = m.groups()
-        greek = {"alpha", "beta", "gamma", "delta", "epsilon", "zeta", "eta", "theta", "iota",
-                 "kappa", "lambda", "mu", "nu", "xi", "pi", "rho", "sigma", "tau", "phi",
-                 "chi", "psi", "omega", "Gamma", "Delta", "Theta", "Lambda", "Xi",
-                 "Pi", "Sigma", "Phi", "Psi", "Omega"}
+        greek = {
+            "alpha",
+            "beta",
+            "gamma",
+            "delta",
+            "epsilon",
+            "zeta",
+            "eta",
+            "theta",
+            "iota",
+            "kappa",
+            "lambda",
+            "mu",
+            "nu",
+            "xi",
+            "pi",
+            "rho",
+            "sigma",
+            "tau",
+            "phi",
+            "chi",
+            "psi",
+            "omega",
+            "Gamma",
+            "Delta",
+            "Theta",
+            "Lambda",
+            "Xi",
+            "Pi",
+            "Sigma",
+            "Phi",
+            "Psi",
+            "Omega",
+        }
         base = "\\" + base if base in greek else base
         return f"${base}_{{{idx}}}$"
     return name.replace("$", r"\$")
@@ -72,14 +108,13 @@ def _mathname(name: str) -> str:
 def _finish(fig: Figure, axes, title: str, *, xlabel_all: bool = False) -> None:
     for ax in axes.ravel():
         ax.grid(True, alpha=0.3)
-    for ax in (axes.ravel() if xlabel_all else axes[-1, :]):
+    for ax in axes.ravel() if xlabel_all else axes[-1, :]:
         ax.set_xlabel("$t$ (s)")
     fig.suptitle(title)
     fig.tight_layout()
 
 
-def _mark_settling(ax, ts: float | None, label: str = "zeta settled",
-                   color: str = "0.4") -> None:
+def _mark_settling(ax, ts: float | None, label: str = "zeta settled", color: str = "0.4") -> None:
     if ts is not None:
         ax.axvline(ts, color=color, lw=0.8, ls=":", label=f"{label} ({ts:.3g} s)")
 
@@ -102,8 +137,12 @@ def plot_output(traj: Trajectory, path: Path, output_tol: float = OUTPUT_TOL) ->
         ax.plot(t, e, color="C3")
     ax.set_ylabel("$|y - y_d|$")
     ax.axhline(output_tol, color="C2", lw=0.8, ls="--", label=f"tolerance {output_tol:g}")
-    _mark_settling(ax, output_settling_time(traj, output_tol),
-                   rf"output settled, $|y - y_d| < {output_tol:g}$", "C2")
+    _mark_settling(
+        ax,
+        output_settling_time(traj, output_tol),
+        rf"output settled, $|y - y_d| < {output_tol:g}$",
+        "C2",
+    )
     _mark_settling(ax, settling_time(traj), rf"zeta settled, all $|\zeta_i| < {traj.settle_eps:g}$")
     ax.legend(loc="upper right", fontsize="small")
     title = f"{traj.name}: output tracking"
@@ -154,8 +193,9 @@ def plot_states(traj: Trajectory, path: Path) -> Path:
             for v in (lo, hi):
                 ax.axhline(v, color="C3", lw=1.0, ls="--")
             if not np.all((x[:, j] >= lo) & (x[:, j] <= hi)):
-                ax.set_title(f"{name} leaves the box [{lo:g}, {hi:g}]", color="C3",
-                             fontsize="small")
+                ax.set_title(
+                    f"{name} leaves the box [{lo:g}, {hi:g}]", color="C3", fontsize="small"
+                )
     _finish(fig, axes, f"{traj.name}: plant states (dashed: the spec's box)")
     return _save(fig, path)
 
@@ -192,8 +232,9 @@ def plot_theta(traj: Trajectory, path: Path) -> Path:
     return _save(fig, path)
 
 
-def plot_trajectory(traj: Trajectory, outdir: str | os.PathLike,
-                    output_tol: float = OUTPUT_TOL) -> list[Path]:
+def plot_trajectory(
+    traj: Trajectory, outdir: str | os.PathLike, output_tol: float = OUTPUT_TOL
+) -> list[Path]:
     """Write the five figures of a run into ``outdir`` (created if missing); returns their
     paths in the order of ``FIGURE_NAMES``."""
     outdir = Path(outdir)
@@ -216,8 +257,7 @@ def plot_inputs(runs: dict[str, Trajectory], title: str, path: str | os.PathLike
             t = _finite(traj.t)
             axes[0, 0].plot(t, _finite(traj.u), color=f"C{k}", lw=0.8, label=label)
             e = np.abs(_finite(traj.y) - _finite(traj.yd))
-            axes[1, 0].semilogy(t, np.where(e > 0, e, np.nan), color=f"C{k}", lw=0.8,
-                                label=label)
+            axes[1, 0].semilogy(t, np.where(e > 0, e, np.nan), color=f"C{k}", lw=0.8, label=label)
         axes[0, 0].set_yscale("symlog", linthresh=1.0)
         axes[0, 0].set_ylabel("$u$")
         axes[1, 0].set_ylabel("$|y - y_d|$")
@@ -226,8 +266,9 @@ def plot_inputs(runs: dict[str, Trajectory], title: str, path: str | os.PathLike
         return _save(fig, Path(path))
 
 
-def plot_sweep(rows: Sequence[tuple[float, float | None, float | None, float | None]],
-               path: str | os.PathLike) -> Path:
+def plot_sweep(
+    rows: Sequence[tuple[float, float | None, float | None, float | None]], path: str | os.PathLike
+) -> Path:
     """Measured settling time vs x1(0) with the exact and paper bounds.
 
     ``rows``: (x1_0, measured settling time or None, bound_exact, bound_paper). Runs that did
@@ -239,8 +280,9 @@ def plot_sweep(rows: Sequence[tuple[float, float | None, float | None, float | N
     def num(v):
         return math.nan if v is None or not math.isfinite(float(v)) else float(v)
 
-    data = sorted(((float(r[0]), num(r[1]), num(r[2]), num(r[3])) for r in rows),
-                  key=lambda r: r[0])
+    data = sorted(
+        ((float(r[0]), num(r[1]), num(r[2]), num(r[3])) for r in rows), key=lambda r: r[0]
+    )
     with matplotlib.style.context("default"):
         fig = Figure(figsize=(PANEL_W, 4.5), dpi=DPI)
         FigureCanvasAgg(fig)
@@ -253,16 +295,26 @@ def plot_sweep(rows: Sequence[tuple[float, float | None, float | None, float | N
             top = float(finite_all.max()) if finite_all.size else 1.0
             ax.scatter(x0[ok], ts[ok], color="C0", zorder=3, label="measured")
             if np.any(~ok):
-                ax.scatter(x0[~ok], np.full(int(np.sum(~ok)), 1.1 * top), marker="x",
-                           color="C3", zorder=3, label="did not settle")
+                ax.scatter(
+                    x0[~ok],
+                    np.full(int(np.sum(~ok)), 1.1 * top),
+                    marker="x",
+                    color="C3",
+                    zorder=3,
+                    label="did not settle",
+                )
             for col, label, style in ((2, "bound (exact)", "--"), (3, "bound (paper)", ":")):
                 b = np.array([r[col] for r in data])
                 fin = b[np.isfinite(b)]
                 if fin.size == 0:
                     continue
                 if np.all(fin == fin[0]):
-                    ax.axhline(fin[0], ls=style, color="C1" if col == 2 else "C2",
-                               label=f"{label} = {fin[0]:.4g} s")
+                    ax.axhline(
+                        fin[0],
+                        ls=style,
+                        color="C1" if col == 2 else "C2",
+                        label=f"{label} = {fin[0]:.4g} s",
+                    )
                 else:
                     ax.plot(x0, b, ls=style, color="C1" if col == 2 else "C2", label=label)
             ax.set_ylim(0, 1.35 * top)

@@ -13,18 +13,22 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from fxtgen.model import actuator
-from fxtgen.spec import limits
 from fxtgen import progress
-from fxtgen.errors import FxtError
-from fxtgen.derive.law import STATUS_CONSTRAINT, STATUS_NONFINITE, STATUS_OK, Law
-from fxtgen.model.problem import Chain
-from fxtgen.laws.fxt.gains import capped_rate, capped_update
+from fxtgen.derive.law import Law
 from fxtgen.derive.symbolic import to_sx
+from fxtgen.errors import FxtError
+from fxtgen.laws.fxt.gains import capped_rate, capped_update
+from fxtgen.model import actuator
+from fxtgen.model.problem import Chain
+from fxtgen.model.status import STATUS_CONSTRAINT, STATUS_NONFINITE, STATUS_OK
 from fxtgen.model.trajectory import Trajectory
+from fxtgen.spec import limits
 
-STATUS_TEXT = {STATUS_NONFINITE: "non-finite state", STATUS_CONSTRAINT:
-               "state constraint |z_i| < kb_i violated", 3: "Newton solve failed"}
+STATUS_TEXT = {
+    STATUS_NONFINITE: "non-finite state",
+    STATUS_CONSTRAINT: "state constraint |z_i| < kb_i violated",
+    3: "Newton solve failed",
+}
 
 
 class LawController:
@@ -44,11 +48,11 @@ class LawController:
         ch = self.chain
         self.theta = np.array([s.theta0 for s in ch.steps])
         self.u_ext = ch.u0
-        self.warm = np.zeros(self.law.na)        # Newton solutions of the last step
-        self.warm_prev = np.zeros(self.law.na)   # .. of the step before (2 warm - warm_prev)
+        self.warm = np.zeros(self.law.na)  # Newton solutions of the last step
+        self.warm_prev = np.zeros(self.law.na)  # .. of the step before (2 warm - warm_prev)
         self.filt = np.zeros(2 * (ch.N - 1) if ch.compensation == "filter" else 0)
         self.primed = False
-        self.start = None       # smooth start (t0, c), captured by the first step with an output
+        self.start = None  # smooth start (t0, c), captured by the first step with an output
         self.last_u = ch.u0 if ch.extended else 0.0
         self.status = STATUS_OK
         self.last: dict = {}
@@ -64,14 +68,16 @@ class LawController:
         filt = self.filt
         start = self.start if self.primed else self.law.start_at(t, X)
         if self.chain.compensation == "filter" and not self.primed:
-            first = self.law.evaluate(t, X, self.theta, yd=yd, filt=filt, warm=self.warm_start,
-                                      start=start)
+            first = self.law.evaluate(
+                t, X, self.theta, yd=yd, filt=filt, warm=self.warm_start, start=start
+            )
             if not first["complete"]:
                 return first
             filt = np.zeros_like(filt)
             filt[0::2] = first["alpha"][:-1]
-        ev = self.law.evaluate(t, X, self.theta, yd=yd, filt=filt, warm=self.warm_start,
-                               start=start)
+        ev = self.law.evaluate(
+            t, X, self.theta, yd=yd, filt=filt, warm=self.warm_start, start=start
+        )
         ev["filt"], ev["start"] = filt, start
         return ev
 
@@ -85,8 +91,7 @@ class LawController:
 
     def internal_state(self) -> np.ndarray:
         """The integrated internal states (theta[, u][, filter]) as one vector."""
-        return np.concatenate([self.theta, [self.u_ext] if self.chain.extended else [],
-                               self.filt])
+        return np.concatenate([self.theta, [self.u_ext] if self.chain.extended else [], self.filt])
 
     def set_internal_state(self, values) -> None:
         v = np.asarray(values, dtype=float)
@@ -94,7 +99,7 @@ class LawController:
         self.theta = v[:N].copy()
         if self.chain.extended:
             self.u_ext = float(v[N])
-        self.filt = v[N + (1 if self.chain.extended else 0):].copy()
+        self.filt = v[N + (1 if self.chain.extended else 0) :].copy()
 
     def derivative(self, t: float, x, yd=None) -> tuple[np.ndarray, float]:
         """(d/dt of the internal states, applied input); updates only the warm starts."""
@@ -102,7 +107,7 @@ class LawController:
         self.status, self.last = ev["status"], ev
         if not ev["complete"]:
             return np.zeros(0), self.last_u
-        self.warm = self.warm_prev = ev["a"]    # no extrapolation between these calls
+        self.warm = self.warm_prev = ev["a"]  # no extrapolation between these calls
         ch = self.chain
         if not self.primed:
             self.filt, self.start, self.primed = ev["filt"], ev["start"], True
@@ -112,15 +117,17 @@ class LawController:
         else:
             u, saturated = actuator.continuous_output(ch, ev["control"])
         adapt = self.status == STATUS_OK and not saturated
-        theta_dot = capped_rate(ch.steps, self.theta, ev["theta_dot"]) if adapt else np.zeros(
-            ch.N)
+        theta_dot = capped_rate(ch.steps, self.theta, ev["theta_dot"]) if adapt else np.zeros(ch.N)
         d = np.concatenate([theta_dot, [rate] if ch.extended else [], ev["filter_dot"]])
         return d, u
 
     def step(self, t: float, x, yd=None) -> float:
         """One sample: the applied input; internal states advanced by forward Euler."""
-        ev = self.evaluate(t, x, yd) if np.all(np.isfinite(x)) and math.isfinite(t) else {
-            "status": STATUS_NONFINITE, "complete": False}
+        ev = (
+            self.evaluate(t, x, yd)
+            if np.all(np.isfinite(x)) and math.isfinite(t)
+            else {"status": STATUS_NONFINITE, "complete": False}
+        )
         self.status = ev["status"]
         self.last = ev
         if not ev["complete"]:
@@ -225,15 +232,22 @@ def sample_count(chain: Chain, t_final: float) -> int:
     :data:`limits.SAMPLES`), or FxtError."""
     steps = round(t_final / chain.sample_time) if math.isfinite(t_final) and t_final > 0 else 0
     if not 1 <= steps <= limits.SAMPLES:
-        raise FxtError(f"a closed loop over {t_final:g} s with sample time "
-                       f"{chain.sample_time:g} s has {steps:g} samples; it needs 1.."
-                       f"{limits.SAMPLES:g} (docs/spec.md, Limits)")
+        raise FxtError(
+            f"a closed loop over {t_final:g} s with sample time "
+            f"{chain.sample_time:g} s has {steps:g} samples; it needs 1.."
+            f"{limits.SAMPLES:g} (docs/spec.md, Limits)"
+        )
     return int(steps)
 
 
-def simulate(law: Law, t_final: float | None = None, mode: str = "sampled",
-             bounds: dict[str, float] | None = None, controller=None,
-             conditions: Conditions = IDEAL) -> Trajectory:
+def simulate(
+    law: Law,
+    t_final: float | None = None,
+    mode: str = "sampled",
+    bounds: dict[str, float] | None = None,
+    controller=None,
+    conditions: Conditions = IDEAL,
+) -> Trajectory:
     """Run the closed loop of the true plant from the spec's initial state.
 
     ``controller`` is anything with the step/derivative protocol of :class:`LawController`
@@ -243,8 +257,10 @@ def simulate(law: Law, t_final: float | None = None, mode: str = "sampled",
     """
     ch = law.chain
     if ch.reference is None:
-        raise FxtError("simulation needs a reference expression (`reference: input` "
-                       "supplies y_d only at run time)")
+        raise FxtError(
+            "simulation needs a reference expression (`reference: input` "
+            "supplies y_d only at run time)"
+        )
     if mode == "continuous" and conditions != IDEAL:
         raise ValueError("conditions apply to the sampled loop only")
     cond = conditions
@@ -256,10 +272,15 @@ def simulate(law: Law, t_final: float | None = None, mode: str = "sampled",
     plant_f = plant_rhs(ch)
     times = np.arange(steps + 1) * h
     yd = np.asarray(yd_value(ch).map(steps + 1)(times), dtype=float).ravel()
-    noise = (np.random.default_rng(cond.seed).standard_normal((steps + 1, ch.n))
-             * np.asarray(cond.noise, dtype=float) if cond.noise is not None else None)
-    escape = np.asarray(cond.escape if cond.escape is not None else np.finfo(float).max,
-                        dtype=float)  # |x| <= escape fails for inf and NaN
+    noise = (
+        np.random.default_rng(cond.seed).standard_normal((steps + 1, ch.n))
+        * np.asarray(cond.noise, dtype=float)
+        if cond.noise is not None
+        else None
+    )
+    escape = np.asarray(
+        cond.escape if cond.escape is not None else np.finfo(float).max, dtype=float
+    )  # |x| <= escape fails for inf and NaN
     rows: list[tuple] = []
     x = np.array(ch.initial_state, dtype=float)
     message = None
@@ -270,11 +291,17 @@ def simulate(law: Law, t_final: float | None = None, mode: str = "sampled",
             _, u = ctrl.derivative(t, x)
         else:
             u = ctrl.step(t, x if noise is None else x + noise[k])
-        if (ctrl.status == STATUS_CONSTRAINT and ch.fallback is not None and mode == "sampled"
-                and not cond.hold):
-            if message is None:     # the fallback output keeps the loop going (section 8)
-                message = (f"constraint violated at t = {t:.4f} s ({_violation(ch, ctrl.z)}): "
-                           f"fallback output while outside")
+        if (
+            ctrl.status == STATUS_CONSTRAINT
+            and ch.fallback is not None
+            and mode == "sampled"
+            and not cond.hold
+        ):
+            if message is None:  # the fallback output keeps the loop going (section 8)
+                message = (
+                    f"constraint violated at t = {t:.4f} s ({_violation(ch, ctrl.z)}): "
+                    f"fallback output while outside"
+                )
         elif ctrl.status != STATUS_OK and not (cond.hold and mode == "sampled"):
             message = f"stopped at t = {t:.4f} s: {STATUS_TEXT[ctrl.status]}"
             if ctrl.status == STATUS_CONSTRAINT:
@@ -282,8 +309,7 @@ def simulate(law: Law, t_final: float | None = None, mode: str = "sampled",
             break
         if cond.u_limit is not None:
             u = min(max(u, -cond.u_limit), cond.u_limit)
-        rows.append((t, x, u, yd[k], np.array(ctrl.z), np.array(ctrl.zeta), theta_k,
-                     ctrl.status))
+        rows.append((t, x, u, yd[k], np.array(ctrl.z), np.array(ctrl.zeta), theta_k, ctrl.status))
         if k == steps:
             break
         if mode == "continuous":
@@ -295,15 +321,23 @@ def simulate(law: Law, t_final: float | None = None, mode: str = "sampled",
             break
     cols = list(zip(*rows, strict=True)) if rows else [[]] * 8
     N, n = ch.N, ch.n
-    return Trajectory(box={k: tuple(v) for k, v in ch.box.items() if k in ch.plant_states},
-                      name=ch.name, state_names=ch.plant_states, t=np.array(cols[0]),
-                      x=np.array(cols[1]).reshape(-1, n), u=np.array(cols[2]),
-                      yd=np.array(cols[3]), z=np.array(cols[4]).reshape(-1, N),
-                      zeta=np.array(cols[5]).reshape(-1, N),
-                      theta=np.array(cols[6]).reshape(-1, N),
-                      kb=np.array([s.kb for s in ch.steps]),
-                      settle_eps=ch.nonsingular_eps or 0.05, bounds=dict(bounds or {}),
-                      message=message, status=np.array(cols[7], dtype=int))
+    return Trajectory(
+        box={k: tuple(v) for k, v in ch.box.items() if k in ch.plant_states},
+        name=ch.name,
+        state_names=ch.plant_states,
+        t=np.array(cols[0]),
+        x=np.array(cols[1]).reshape(-1, n),
+        u=np.array(cols[2]),
+        yd=np.array(cols[3]),
+        z=np.array(cols[4]).reshape(-1, N),
+        zeta=np.array(cols[5]).reshape(-1, N),
+        theta=np.array(cols[6]).reshape(-1, N),
+        kb=np.array([s.kb for s in ch.steps]),
+        settle_eps=ch.nonsingular_eps or 0.05,
+        bounds=dict(bounds or {}),
+        message=message,
+        status=np.array(cols[7], dtype=int),
+    )
 
 
 def _violation(ch: Chain, z) -> str:
@@ -314,8 +348,10 @@ def _violation(ch: Chain, z) -> str:
     if over.size == 0:
         return "z_i not reported by the controller"
     i = int(over[0])
-    return (f"step {i + 1} ({ch.steps[i].state}): |z_{i + 1}| = {abs(z[i]):.6g} >= kb_{i + 1} = "
-            f"{kb[i]:.6g}")
+    return (
+        f"step {i + 1} ({ch.steps[i].state}): |z_{i + 1}| = {abs(z[i]):.6g} >= kb_{i + 1} = "
+        f"{kb[i]:.6g}"
+    )
 
 
 def _escaped(ch: Chain, x: np.ndarray, escape: np.ndarray) -> str:
@@ -348,4 +384,3 @@ def _continuous_advance(ctrl, plant_f: ca.Function, t: float, x, h: float) -> np
     w1 = w0 + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
     ctrl.set_internal_state(w1[n:])
     return w1[:n]
-

@@ -25,27 +25,43 @@ from pathlib import Path
 import yaml
 from yaml.constructor import SafeConstructor
 
-from fxtgen.spec import limits
-from fxtgen.model.cases import CASE_KEYS, PRESETS, Case, Settings
 from fxtgen.errors import SpecError
-from fxtgen.model.expr import FUNCTIONS, Expr, Num, names, to_text
 from fxtgen.laws import FAMILIES
+from fxtgen.model.cases import CASE_KEYS, PRESETS, Case, Settings
+from fxtgen.model.expr import FUNCTIONS, Expr, Num, names, to_text
+from fxtgen.model.problem import PER_STEP_KEYS, Spec, Where
+from fxtgen.spec import limits
 from fxtgen.spec.names import controller_name_problem
 from fxtgen.spec.parser import constant_value, parse_expr
-from fxtgen.model.problem import PER_STEP_KEYS, Spec, Where
 
 _IDENT = re.compile(r"[A-Za-z_][A-Za-z0-9_]*\Z")
-_C_KEYWORDS = frozenset("""
+_C_KEYWORDS = frozenset(
+    """
     auto break case char const continue default do double else enum extern float for goto if
     inline int long register restrict return short signed sizeof static struct switch typedef
     union unsigned void volatile while _Alignas _Alignof _Atomic _Bool _Complex _Generic
     _Imaginary _Noreturn _Static_assert _Thread_local alignas alignof bool constexpr false
     nullptr static_assert thread_local true typeof typeof_unqual
-""".split())
+""".split()
+)
 _RESERVED = {"t": "time", "v": "the derivative of an extended input", "yd": "the reference"}
-_TOP_KEYS = ("name", "states", "input", "parameters", "dynamics", "plant", "reference",
-             "initial_state", "box", "controller", "simulation", "robustness", "campaign",
-             "actuator", "sensors")
+_TOP_KEYS = (
+    "name",
+    "states",
+    "input",
+    "parameters",
+    "dynamics",
+    "plant",
+    "reference",
+    "initial_state",
+    "box",
+    "controller",
+    "simulation",
+    "robustness",
+    "campaign",
+    "actuator",
+    "sensors",
+)
 _REQUIRED = ("name", "states", "input", "dynamics", "reference", "initial_state", "box")
 
 
@@ -59,19 +75,21 @@ class _Num:
     lo_open: bool = True
     hi_open: bool = True
     integer: bool = False
-    why: str = ""                  # reason quoted by range errors (default: the range)
-    lo_text: str = ""              # how to print lo ("1/2")
-    words: tuple[str, ...] = ()    # words accepted instead of a number
-    floor: float | None = None     # smallest admissible |value| (docs/spec.md, Limits)
-    cap: float | None = None       # largest admissible |value| (docs/spec.md, Limits)
+    why: str = ""  # reason quoted by range errors (default: the range)
+    lo_text: str = ""  # how to print lo ("1/2")
+    words: tuple[str, ...] = ()  # words accepted instead of a number
+    floor: float | None = None  # smallest admissible |value| (docs/spec.md, Limits)
+    cap: float | None = None  # largest admissible |value| (docs/spec.md, Limits)
 
     def describe(self) -> str:
         kind = "an integer" if self.integer else "a number"
         if self.lo is not None and self.hi is not None:
             if self.integer:
                 return f"{kind} in {self.lo:g}..{self.hi:g}"
-            return f"{kind} in {'(' if self.lo_open else '['}{self.lo:g}, {self.hi:g}" \
-                   f"{')' if self.hi_open else ']'}"
+            return (
+                f"{kind} in {'(' if self.lo_open else '['}{self.lo:g}, {self.hi:g}"
+                f"{')' if self.hi_open else ']'}"
+            )
         if self.lo is not None:
             return f"{kind} {'>' if self.lo_open else '>='} {self.lo_text or f'{self.lo:g}'}"
         return kind
@@ -85,8 +103,12 @@ class _Choice:
     options: tuple[str, ...]
 
 
-def _pos(default: object, words: tuple[str, ...] = (), cap: float = limits.GAIN,
-         floor: float | None = None) -> _Num:
+def _pos(
+    default: object,
+    words: tuple[str, ...] = (),
+    cap: float = limits.GAIN,
+    floor: float | None = None,
+) -> _Num:
     """A leaf that must be > 0 (and at most ``cap``, at least ``floor``: the limits)."""
     return _Num(default, lo=0.0, words=words, cap=cap, floor=floor)
 
@@ -99,8 +121,10 @@ _CONTROLLER: dict[str, object] = {
     "law": ("law", _Choice("fxt", tuple(FAMILIES))),
     "p": ("p", _Num(0.6, lo=0.0, hi=1.0, why="need 0 < p < 1 < q")),
     "q": ("q", _Num(5 / 3, lo=1.0, why="need 0 < p < 1 < q", cap=limits.Q_MAX)),
-    "k": ("k", _Num(1.0, lo=0.5, lo_text="1/2", why="the contract requires k_i > 1/2",
-                    cap=limits.GAIN)),
+    "k": (
+        "k",
+        _Num(1.0, lo=0.5, lo_text="1/2", why="the contract requires k_i > 1/2", cap=limits.GAIN),
+    ),
     "kp": ("kp", _pos(1.0)),
     "k_rate": ("k_rate", _Num(1.0, lo=0.0, lo_open=False, cap=limits.GAIN)),
     "kq": ("kq", _pos(1.0)),
@@ -108,8 +132,7 @@ _CONTROLLER: dict[str, object] = {
     "kb": ("kb", _pos("auto", words=("auto",), cap=limits.MAGNITUDE)),
     "kb_floor": ("kb_floor", _pos(0.1, cap=limits.MAGNITUDE)),
     "kb_box": ("kb_box", _Num(1.0, lo=0.0, lo_open=False, cap=limits.GAIN)),
-    "kb_ratio": ("kb_ratio", _Num(4.0, lo=1.0, why="kb_i must exceed |z_i(0)|",
-                                  cap=limits.GAIN)),
+    "kb_ratio": ("kb_ratio", _Num(4.0, lo=1.0, why="kb_i must exceed |z_i(0)|", cap=limits.GAIN)),
     "coupling": ("coupling", _Choice("exact", ("exact", "paper"))),
     "compensation": ("compensation", _Choice("model", ("model", "none", "filter"))),
     "robust": ("robust", _Choice("tanh", ("tanh", "young", "sign"))),
@@ -133,8 +156,10 @@ _CONTROLLER: dict[str, object] = {
     "sample_time": ("sample_time", _pos(0.001, floor=limits.SAMPLE_TIME_MIN)),
     "u0": ("u0", _Num(0.0, cap=limits.MAGNITUDE)),
     "newton": {
-        "max_iter": ("newton_max_iter", _Num(20, lo=1.0, lo_open=False, integer=True,
-                                             cap=limits.NEWTON_ITER)),
+        "max_iter": (
+            "newton_max_iter",
+            _Num(20, lo=1.0, lo_open=False, integer=True, cap=limits.NEWTON_ITER),
+        ),
         "tol": ("newton_tol", _pos(1e-12, floor=limits.NEWTON_TOL_MIN)),
     },
     "filter": {
@@ -144,37 +169,86 @@ _CONTROLLER: dict[str, object] = {
     "fallback": ("fallback", _Num(0.1, lo=0.0, hi=1.0, words=("hold",))),
     "transition": ("transition", _Num("auto", lo=0.0, lo_open=False, words=("auto",))),
     "flow": ("flow", _Choice("compensated", ("compensated", "nominal"))),
-    "quad_nodes": ("quad_nodes", _Num(4, lo=1.0, hi=10.0, lo_open=False, hi_open=False,
-                                      integer=True)),
+    "quad_nodes": (
+        "quad_nodes",
+        _Num(4, lo=1.0, hi=10.0, lo_open=False, hi_open=False, integer=True),
+    ),
     "blf": {  # the gains of law blf (kept apart from fxt's, so one spec serves both laws)
         "k": ("blf_k", _pos("auto", words=("auto",), cap=limits.GAIN)),
     },
 }
 #: Order of the flattened controller dict.
-CONTROLLER_KEYS = ("law", "p", "q", "k", "kp", "kq", "kb", "kb_floor", "kb_box",
-                   "kb_ratio", "coupling", "compensation",
-                   "robust", "nonsingular_eps", "nodes", "width", "centres", "mu", "rho_p",
-                   "rho_q", "eps", "a", "ramp", "theta0", "input_mode", "sample_time", "u0",
-                   "newton_max_iter", "newton_tol", "filter_omega", "filter_damping",
-                   "quad_nodes", "fallback", "blf_k", "transition", "theta_max", "flow",
-                   "gains", "k_rate")
+CONTROLLER_KEYS = (
+    "law",
+    "p",
+    "q",
+    "k",
+    "kp",
+    "kq",
+    "kb",
+    "kb_floor",
+    "kb_box",
+    "kb_ratio",
+    "coupling",
+    "compensation",
+    "robust",
+    "nonsingular_eps",
+    "nodes",
+    "width",
+    "centres",
+    "mu",
+    "rho_p",
+    "rho_q",
+    "eps",
+    "a",
+    "ramp",
+    "theta0",
+    "input_mode",
+    "sample_time",
+    "u0",
+    "newton_max_iter",
+    "newton_tol",
+    "filter_omega",
+    "filter_damping",
+    "quad_nodes",
+    "fallback",
+    "blf_k",
+    "transition",
+    "theta_max",
+    "flow",
+    "gains",
+    "k_rate",
+)
 #: actuator: section (docs/spec.md): magnitude and rate limits known to the law
 _ACTUATOR = {"max": _pos(None), "rate": _pos(None)}
-_SIMULATION = {"t_final": _pos(20.0), "mode": _Choice("sampled", ("sampled",
-                                                                        "continuous"))}
+_SIMULATION = {"t_final": _pos(20.0), "mode": _Choice("sampled", ("sampled", "continuous"))}
 #: robustness: section (docs/spec.md, docs/robustness.md): settings and case keys
-_ROBUSTNESS = {"window": _Num(10.0, lo=0.0, lo_open=False), "plant_step": _pos(None),
-               "seed": _Num(0, lo=0.0, lo_open=False, integer=True), "t_final": _pos(None)}
-_CASE = {"sample_time": _pos(None), "saturation": _pos(None), "saturation_factor": _pos(None),
-         "actuator_factor": _pos(None), "params": _pos(None)}
+_ROBUSTNESS = {
+    "window": _Num(10.0, lo=0.0, lo_open=False),
+    "plant_step": _pos(None),
+    "seed": _Num(0, lo=0.0, lo_open=False, integer=True),
+    "t_final": _pos(None),
+}
+_CASE = {
+    "sample_time": _pos(None),
+    "saturation": _pos(None),
+    "saturation_factor": _pos(None),
+    "actuator_factor": _pos(None),
+    "params": _pos(None),
+}
 _NOISE = _Num(None, lo=0.0, lo_open=False)
-_SWEEP = {"count": _Num(13, lo=1.0, lo_open=False, integer=True),
-          "span": _Num(0.95, lo=0.0, hi=1.0, hi_open=False)}
-_CAMPAIGN = {"samples": _Num(100, lo=1.0, lo_open=False, integer=True),
-             "seed": _Num(0, lo=0.0, lo_open=False, integer=True),
-             "t_final": _pos(None), "model": _Choice("true", ("true", "nominal")),
-             "substeps": _Num(1, lo=1.0, lo_open=False, integer=True),
-             "chunk": _Num(None, lo=1.0, lo_open=False, integer=True)}
+_SWEEP = {
+    "count": _Num(13, lo=1.0, lo_open=False, integer=True),
+    "span": _Num(0.95, lo=0.0, hi=1.0, hi_open=False),
+}
+_CAMPAIGN = {
+    "samples": _Num(100, lo=1.0, lo_open=False, integer=True),
+    "seed": _Num(0, lo=0.0, lo_open=False, integer=True),
+    "t_final": _pos(None),
+    "model": _Choice("true", ("true", "nominal")),
+    "substeps": _Num(1, lo=1.0, lo_open=False, integer=True),
+    "chunk": _Num(None, lo=1.0, lo_open=False, integer=True),
+}
 
 
 @dataclass
@@ -215,22 +289,31 @@ class _YamlTree:
             children: dict[str, _Item] = {}
             for knode, vnode in node.value:
                 if not isinstance(knode, yaml.ScalarNode):
-                    self.problems.append((self._at(knode.start_mark, path),
-                                          "a key must be a plain name"))
+                    self.problems.append(
+                        (self._at(knode.start_mark, path), "a key must be a plain name")
+                    )
                     continue
                 key = knode.value
                 child = f"{path}.{key}" if path else key
                 kw = self._at(knode.start_mark, child)
                 if key in children:
                     first = children[key].key_where
-                    self.problems.append((kw, f"duplicate key '{key}' (first given at line "
-                                          f"{first.line if first else '?'})"))
+                    self.problems.append(
+                        (
+                            kw,
+                            f"duplicate key '{key}' (first given at line "
+                            f"{first.line if first else '?'})",
+                        )
+                    )
                     continue
                 children[key] = self.item(vnode, child, kw)
             return _Item(children, where, key_where=key_where)
         if isinstance(node, yaml.SequenceNode):
-            return _Item([self.item(v, f"{path}[{i}]") for i, v in enumerate(node.value, 1)],
-                         where, key_where=key_where)
+            return _Item(
+                [self.item(v, f"{path}[{i}]") for i, v in enumerate(node.value, 1)],
+                where,
+                key_where=key_where,
+            )
         try:
             value = self.constructor.construct_object(node)
         except yaml.YAMLError as exc:
@@ -248,7 +331,7 @@ class _YamlTree:
         start, end = node.start_mark, node.end_mark
         if start.line == end.line and node.style is None:
             return node.value, self._at(start, path)
-        chunk = list(self.text[start.index:end.index])
+        chunk = list(self.text[start.index : end.index])
         if node.style in ('"', "'") and chunk:
             chunk[0] = " "
             if chunk[-1] == node.style:
@@ -277,8 +360,9 @@ def _python_item(value: object, path: str, source: str) -> _Item:
             children[name].key_where = Where(source, 0, 0, sub)
         return _Item(children, where)
     if isinstance(value, (list, tuple)):
-        return _Item([_python_item(v, f"{path}[{i}]", source) for i, v in enumerate(value, 1)],
-                     where)
+        return _Item(
+            [_python_item(v, f"{path}[{i}]", source) for i, v in enumerate(value, 1)], where
+        )
     if isinstance(value, str):
         return _Item(value, where, value, value, where)
     return _Item(value, where)
@@ -324,15 +408,17 @@ class _Checker:
 
     # generic leaves
 
-    def mapping(self, item: _Item, valid: Iterable[str], required: Iterable[str] = (),
-                what: str = "keys") -> dict[str, _Item] | None:
+    def mapping(
+        self, item: _Item, valid: Iterable[str], required: Iterable[str] = (), what: str = "keys"
+    ) -> dict[str, _Item] | None:
         """The known keys of a mapping (null = empty); unknown/missing keys are reported."""
         valid = list(valid)
         if item.value is None:
             item = _Item({}, item.where)
         if not isinstance(item.value, dict):
-            self.err(item.where, f"expected a mapping with {what} {', '.join(valid)}, "
-                                 f"got {_kind(item)}")
+            self.err(
+                item.where, f"expected a mapping with {what} {', '.join(valid)}, got {_kind(item)}"
+            )
             return None
         if item.where.key:
             self.at(item.where.key, item.where)
@@ -341,14 +427,17 @@ class _Checker:
             if key in valid:
                 known[key] = child
             else:
-                self.err(child.key_where or child.where,
-                         f"unknown key '{key}'{_suggest(key, valid)}; valid {what}: "
-                         f"{', '.join(valid)}")
+                self.err(
+                    child.key_where or child.where,
+                    f"unknown key '{key}'{_suggest(key, valid)}; valid {what}: {', '.join(valid)}",
+                )
         for key in required:
             if key not in item.value:
                 path = f"{item.where.key}.{key}" if item.where.key else key
-                self.err(Where(item.where.file, item.where.line, item.where.col, path),
-                         f"missing required key '{key}'")
+                self.err(
+                    Where(item.where.file, item.where.line, item.where.col, path),
+                    f"missing required key '{key}'",
+                )
         return known
 
     def number(self, item: _Item, leaf: _Num | None = None) -> float | int | str | None:
@@ -364,8 +453,11 @@ class _Checker:
             return None
         if isinstance(value, str):
             if leaf.words and _IDENT.match(value.strip()):
-                self.err(item.where, f"expected {leaf.describe()}{words}, got {value.strip()!r}"
-                                     f"{_suggest(value.strip(), leaf.words)}")
+                self.err(
+                    item.where,
+                    f"expected {leaf.describe()}{words}, got {value.strip()!r}"
+                    f"{_suggest(value.strip(), leaf.words)}",
+                )
                 return None
             try:
                 tree = parse_expr(item.text or value, set(), item.text_where or item.where)
@@ -388,8 +480,7 @@ class _Checker:
         reason = leaf.why or f"{short} must be {leaf.describe()}"
         if leaf.lo is not None and (value <= leaf.lo if leaf.lo_open else value < leaf.lo):
             op = ">" if leaf.lo_open else ">="
-            self.err(item.where, f"{shown} is not {op} {leaf.lo_text or _fmt(leaf.lo)} "
-                                 f"({reason})")
+            self.err(item.where, f"{shown} is not {op} {leaf.lo_text or _fmt(leaf.lo)} ({reason})")
             return None
         if leaf.hi is not None and (value >= leaf.hi if leaf.hi_open else value > leaf.hi):
             op = "<" if leaf.hi_open else "<="
@@ -397,12 +488,16 @@ class _Checker:
             return None
         if leaf.cap is not None and abs(value) > leaf.cap:
             size = short if leaf.lo is not None and leaf.lo >= 0 else f"|{short}|"
-            self.err(item.where, f"{shown} is beyond the limit {size} <= {_fmt(leaf.cap)} "
-                                 "(docs/spec.md, Limits)")
+            self.err(
+                item.where,
+                f"{shown} is beyond the limit {size} <= {_fmt(leaf.cap)} (docs/spec.md, Limits)",
+            )
             return None
         if leaf.floor is not None and abs(value) < leaf.floor:
-            self.err(item.where, f"{shown} is below the limit {short} >= {_fmt(leaf.floor)} "
-                                 "(docs/spec.md, Limits)")
+            self.err(
+                item.where,
+                f"{shown} is below the limit {short} >= {_fmt(leaf.floor)} (docs/spec.md, Limits)",
+            )
             return None
         self.at(item.where.key, item.where)
         return int(value) if leaf.integer else value
@@ -411,16 +506,22 @@ class _Checker:
         word = item.raw.strip() if isinstance(item.raw, str) else None
         if word not in leaf.options:
             got = repr(word) if word else _kind(item)
-            self.err(item.where, f"{got} is not one of {', '.join(leaf.options)}"
-                                 f"{_suggest(word or '', leaf.options)}")
+            self.err(
+                item.where,
+                f"{got} is not one of {', '.join(leaf.options)}"
+                f"{_suggest(word or '', leaf.options)}",
+            )
             return None
         self.at(item.where.key, item.where)
         return word
 
     def identifier(self, item: _Item, what: str, c_only: bool = False) -> str | None:
         """A name usable in expressions and in generated C (``c_only``: C rules only)."""
-        if not isinstance(item.raw, str) or item.value is None \
-                or isinstance(item.value, (list, dict)):
+        if (
+            not isinstance(item.raw, str)
+            or item.value is None
+            or isinstance(item.value, (list, dict))
+        ):
             self.err(item.where, f"expected {what} (a name such as x1), got {_kind(item)}")
             return None
         name = item.raw.strip()
@@ -431,15 +532,18 @@ class _Checker:
         self.at(item.where.key, item.where)
         return name
 
-    def expression(self, item: _Item, allowed: set[str],
-                   hints: dict[str, str] | None = None) -> Expr | None:
+    def expression(
+        self, item: _Item, allowed: set[str], hints: dict[str, str] | None = None
+    ) -> Expr | None:
         """An expression tree using only ``allowed`` names."""
         value = item.value
         if isinstance(value, Expr):
             bad = sorted(names(value) - allowed)
             if bad:
-                self.err(item.where, f"unknown name '{bad[0]}'; valid names here: "
-                                     f"{', '.join(sorted(allowed))}")
+                self.err(
+                    item.where,
+                    f"unknown name '{bad[0]}'; valid names here: {', '.join(sorted(allowed))}",
+                )
                 return None
             self.at(item.where.key, item.where)
             return value
@@ -462,8 +566,10 @@ class _Checker:
 
     def names_list(self, item: _Item) -> list[str] | None:
         if not isinstance(item.value, list) or not item.value:
-            self.err(item.where, f"expected a non-empty list of state names such as [x1, x2], "
-                                 f"got {_kind(item)}")
+            self.err(
+                item.where,
+                f"expected a non-empty list of state names such as [x1, x2], got {_kind(item)}",
+            )
             return None
         out: list[str] = []
         ok = True
@@ -479,8 +585,7 @@ class _Checker:
         self.at(item.where.key, item.where)
         return out if ok else None
 
-    def parameters(self, item: _Item | None, taken: set[str]) -> tuple[dict[str, float],
-                                                                       set[str]]:
+    def parameters(self, item: _Item | None, taken: set[str]) -> tuple[dict[str, float], set[str]]:
         """Parameter values, and every parameter name written (valid or not)."""
         if item is None:
             return {}, set()
@@ -502,20 +607,30 @@ class _Checker:
         self.at(item.where.key, item.where)
         return values, set(found)
 
-    def exprs_per_state(self, item: _Item, states: list[str], allowed: set[str],
-                        hints: dict[str, str], complete: bool) -> dict[str, Expr] | None:
+    def exprs_per_state(
+        self,
+        item: _Item,
+        states: list[str],
+        allowed: set[str],
+        hints: dict[str, str],
+        complete: bool,
+    ) -> dict[str, Expr] | None:
         """One expression per state (all of them when ``complete``)."""
         if not isinstance(item.value, dict):
-            self.err(item.where, f"expected a mapping state -> expression for "
-                                 f"{', '.join(states)}, got {_kind(item)}")
+            self.err(
+                item.where,
+                f"expected a mapping state -> expression for "
+                f"{', '.join(states)}, got {_kind(item)}",
+            )
             return None
         out: dict[str, Expr] = {}
         ok = True
         for key, child in item.value.items():
             if key not in states:
-                self.err(child.key_where or child.where,
-                         f"'{key}' is not a state{_suggest(key, states)}; states: "
-                         f"{', '.join(states)}")
+                self.err(
+                    child.key_where or child.where,
+                    f"'{key}' is not a state{_suggest(key, states)}; states: {', '.join(states)}",
+                )
                 ok = False
                 continue
             tree = self.expression(child, allowed, hints)
@@ -525,8 +640,11 @@ class _Checker:
                 out[key] = tree
         missing = [s for s in states if s not in item.value]
         if complete and missing:
-            self.err(item.where, f"missing an expression for {', '.join(missing)} (one entry "
-                                 f"per state: {', '.join(states)})")
+            self.err(
+                item.where,
+                f"missing an expression for {', '.join(missing)} (one entry "
+                f"per state: {', '.join(states)})",
+            )
             ok = False
         self.at(item.where.key, item.where)
         return out if ok else None
@@ -548,8 +666,9 @@ class _Checker:
             return out
         missing = [s for s in states if s not in found]
         if missing:
-            self.err(item.where, f"missing the box of {', '.join(missing)} (every state needs "
-                                 f"[lo, hi])")
+            self.err(
+                item.where, f"missing the box of {', '.join(missing)} (every state needs [lo, hi])"
+            )
         for key, child in found.items():
             pair = self.number_list(child, 2, "[lo, hi]")
             if pair is None:
@@ -564,8 +683,9 @@ class _Checker:
         flat: dict[str, object] = {}
         self._section(item, _CONTROLLER, "controller", flat)
         for key in CONTROLLER_KEYS:
-            self.where.setdefault(f"controller.{key}", Where(self.source, 0, 0,
-                                                             f"controller.{key}"))
+            self.where.setdefault(
+                f"controller.{key}", Where(self.source, 0, 0, f"controller.{key}")
+            )
         if item is not None and flat["law"] is not None:
             self._law_options(item, flat)
         return {key: flat[key] for key in CONTROLLER_KEYS}
@@ -576,16 +696,21 @@ class _Checker:
         given = item.value if isinstance(item.value, dict) else {}
         for key, why in family.excluded.items():
             if key in given:
-                self.err(given[key].key_where or given[key].where,
-                         f"does not apply to law {family.name}: {why}")
+                self.err(
+                    given[key].key_where or given[key].where,
+                    f"does not apply to law {family.name}: {why}",
+                )
         comp = flat["compensation"]
         if comp is not None and comp not in family.compensations:
-            self.err(self.where["controller.compensation"],
-                     f"{comp!r} is not available with law {family.name} (use "
-                     f"{', '.join(family.compensations)})")
+            self.err(
+                self.where["controller.compensation"],
+                f"{comp!r} is not available with law {family.name} (use "
+                f"{', '.join(family.compensations)})",
+            )
 
-    def _section(self, item: _Item | None, schema: dict[str, object], path: str,
-                 flat: dict[str, object]) -> None:
+    def _section(
+        self, item: _Item | None, schema: dict[str, object], path: str, flat: dict[str, object]
+    ) -> None:
         found = {} if item is None else self.mapping(item, schema) or {}
         for key, entry in schema.items():
             child = found.get(key)
@@ -605,8 +730,7 @@ class _Checker:
             return self.choice(item, leaf)
         if name in PER_STEP_KEYS and isinstance(item.value, list):
             if not item.value:
-                self.err(item.where, "expected a number or a non-empty list (one value per "
-                                     "step)")
+                self.err(item.where, "expected a number or a non-empty list (one value per step)")
                 return None
             values = [self.number(child, leaf) for child in item.value]
             for i, child in enumerate(item.value, 1):
@@ -626,8 +750,9 @@ class _Checker:
             flat["nonsingular_eps"] = None
             return
         if not isinstance(item.value, dict):
-            self.err(item.where, f"expected {{eps: <number > 0>}} or the word none, got "
-                                 f"{_kind(item)}")
+            self.err(
+                item.where, f"expected {{eps: <number > 0>}} or the word none, got {_kind(item)}"
+            )
             return
         found = self.mapping(item, ("eps",)) or {}
         if "eps" in found:
@@ -640,17 +765,26 @@ class _Checker:
             return
         self.where["controller.centres"] = item.where
         rows = item.value
-        if not isinstance(rows, list) or not rows or not all(
-                isinstance(r.value, list) and r.value for r in rows):
-            self.err(item.where, "expected a non-empty list of centres, each a non-empty list "
-                                 "of numbers (one coordinate per feature), e.g. [[0, 0], [1, 1]]")
+        if (
+            not isinstance(rows, list)
+            or not rows
+            or not all(isinstance(r.value, list) and r.value for r in rows)
+        ):
+            self.err(
+                item.where,
+                "expected a non-empty list of centres, each a non-empty list "
+                "of numbers (one coordinate per feature), e.g. [[0, 0], [1, 1]]",
+            )
             return
         width = len(rows[0].value)
         centres = []
         for row in rows:
             if len(row.value) != width:
-                self.err(row.where, f"this centre has {len(row.value)} coordinates, the first "
-                                    f"has {width}: all centres need the same number")
+                self.err(
+                    row.where,
+                    f"this centre has {len(row.value)} coordinates, the first "
+                    f"has {width}: all centres need the same number",
+                )
             centres.append([self.number(c, _SIZE) for c in row.value])
         self.at(item.where.key, item.where)
         if not any(v is None for row in centres for v in row):
@@ -658,10 +792,11 @@ class _Checker:
 
     def actuator(self, item: _Item | None) -> dict[str, float | None]:
         """The `actuator:` section: {max: U, rate: R}, both optional (None: no limit)."""
-        found = {} if item is None or item.value is None else (
-            self.mapping(item, _ACTUATOR) or {})
-        return {key: None if key not in found else self.number(found[key], leaf)
-                for key, leaf in _ACTUATOR.items()}
+        found = {} if item is None or item.value is None else (self.mapping(item, _ACTUATOR) or {})
+        return {
+            key: None if key not in found else self.number(found[key], leaf)
+            for key, leaf in _ACTUATOR.items()
+        }
 
     def sensors(self, item: _Item | None, states: list[str]) -> dict[str, object]:
         """The `sensors:` section: {noise: sigma or [sigma_1..sigma_n]} (absolute std of each
@@ -673,19 +808,23 @@ class _Checker:
             return {}
         noise = self._noise(found["noise"], states)
         if noise is None or not any(noise if isinstance(noise, tuple) else (noise,)):
-            return {}   # every sigma 0: no noise, the law of a spec without the section
+            return {}  # every sigma 0: no noise, the law of a spec without the section
         return {"noise": noise if isinstance(noise, tuple) else (noise,) * len(states)}
 
-    def simulation(self, item: _Item | None, schema: dict = _SIMULATION,
-                   path: str = "simulation", extra: tuple[str, ...] = ()) -> dict[str, object]:
+    def simulation(
+        self,
+        item: _Item | None,
+        schema: dict = _SIMULATION,
+        path: str = "simulation",
+        extra: tuple[str, ...] = (),
+    ) -> dict[str, object]:
         found = {} if item is None else self.mapping(item, [*schema, *extra]) or {}
         out: dict[str, object] = {}
         for key, leaf in schema.items():
             child = found.get(key)
             if child is None:
                 out[key] = leaf.default
-                self.where.setdefault(f"{path}.{key}", Where(self.source, 0, 0,
-                                                             f"{path}.{key}"))
+                self.where.setdefault(f"{path}.{key}", Where(self.source, 0, 0, f"{path}.{key}"))
             elif isinstance(leaf, _Choice):
                 out[key] = self.choice(child, leaf)
             else:
@@ -697,17 +836,22 @@ class _Checker:
         if item is None:
             return None
         found = self.mapping(item, [*_ROBUSTNESS, "cases"]) or {}
-        values = {key: self.number(found[key], leaf) if key in found else leaf.default
-                  for key, leaf in _ROBUSTNESS.items()}
+        values = {
+            key: self.number(found[key], leaf) if key in found else leaf.default
+            for key, leaf in _ROBUSTNESS.items()
+        }
         settings = Settings(**values)
         if "cases" not in found:
             return settings
         cases_item = found["cases"]
         if not isinstance(cases_item.value, list) or not cases_item.value:
-            self.err(cases_item.where, f"expected a non-empty list of cases (names of the "
-                                       f"defaults: {', '.join(PRESETS)}, or mappings with "
-                                       f"name: and {', '.join(CASE_KEYS)}), got "
-                                       f"{_kind(cases_item)}")
+            self.err(
+                cases_item.where,
+                f"expected a non-empty list of cases (names of the "
+                f"defaults: {', '.join(PRESETS)}, or mappings with "
+                f"name: and {', '.join(CASE_KEYS)}), got "
+                f"{_kind(cases_item)}",
+            )
             return settings
         cases: list[Case] = []
         for child in cases_item.value:
@@ -724,9 +868,12 @@ class _Checker:
         if not isinstance(item.value, (dict, list)):
             word = str(item.raw if item.raw is not None else item.value).strip()
             if word not in PRESETS:
-                self.err(item.where, f"unknown case '{word}'{_suggest(word, PRESETS)}; the "
-                                     f"default cases: {', '.join(PRESETS)} (or a mapping with "
-                                     f"name: and {', '.join(CASE_KEYS)})")
+                self.err(
+                    item.where,
+                    f"unknown case '{word}'{_suggest(word, PRESETS)}; the "
+                    f"default cases: {', '.join(PRESETS)} (or a mapping with "
+                    f"name: and {', '.join(CASE_KEYS)})",
+                )
                 return None
             return PRESETS[word]
         found = self.mapping(item, ["name", *CASE_KEYS], ["name"])
@@ -734,10 +881,8 @@ class _Checker:
             return None
         name_item = found["name"]
         name = str(name_item.raw if name_item.raw is not None else name_item.value).strip()
-        if isinstance(name_item.value, (dict, list)) or not re.fullmatch(r"[A-Za-z0-9_.+-]+",
-                                                                         name):
-            self.err(name_item.where, "a case name is letters, digits and _ . + - (it names "
-                                      "files)")
+        if isinstance(name_item.value, (dict, list)) or not re.fullmatch(r"[A-Za-z0-9_.+-]+", name):
+            self.err(name_item.where, "a case name is letters, digits and _ . + - (it names files)")
             return None
         out: dict[str, object] = {"name": name}
         ok = True
@@ -751,16 +896,18 @@ class _Checker:
             elif key == "noise":
                 value = self._noise(child, states)
             elif key == "disturbance":
-                value = self.expression(child, {"t"}, {s: "a disturbance depends on t only"
-                                                       for s in states})
+                value = self.expression(
+                    child, {"t"}, {s: "a disturbance depends on t only" for s in states}
+                )
             else:
                 value = self._sweep(child)
             ok = ok and value is not None
             out[key] = value
         given = [k for k in ("saturation", "saturation_factor", "actuator_factor") if k in out]
         if "saturation" in given and len(given) > 1:
-            self.err(item.where, f"give saturation (a level) or a factor, not both "
-                                 f"({', '.join(given)})")
+            self.err(
+                item.where, f"give saturation (a level) or a factor, not both ({', '.join(given)})"
+            )
             ok = False
         return Case(**out) if ok else None
 
@@ -769,8 +916,10 @@ class _Checker:
             value = self.number(item, _NOISE)
             return None if value is None else float(value)
         if len(item.value) != len(states):
-            self.err(item.where, f"expected one sigma per state ({', '.join(states)}), got "
-                                 f"{len(item.value)} values")
+            self.err(
+                item.where,
+                f"expected one sigma per state ({', '.join(states)}), got {len(item.value)} values",
+            )
             return None
         values = [self.number(child, _NOISE) for child in item.value]
         self.at(item.where.key, item.where)
@@ -780,12 +929,20 @@ class _Checker:
         found = self.mapping(item, _SWEEP)
         if found is None:
             return None
-        values = [self.number(found[k], leaf) if k in found else leaf.default
-                  for k, leaf in _SWEEP.items()]
+        values = [
+            self.number(found[k], leaf) if k in found else leaf.default
+            for k, leaf in _SWEEP.items()
+        ]
         return None if None in values else (int(values[0]), float(values[1]))
-    def campaign(self, item: _Item, states: list[str], params: dict[str, float],
-                 initial: list[float] | None, plant_params: dict[str, float]
-                 ) -> dict[str, object]:
+
+    def campaign(
+        self,
+        item: _Item,
+        states: list[str],
+        params: dict[str, float],
+        initial: list[float] | None,
+        plant_params: dict[str, float],
+    ) -> dict[str, object]:
         """The `campaign:` section: the settings of _CAMPAIGN and `vary: {name: law}`."""
         from fxtgen.spec.scenarios import check_varied, parse_distribution
 
@@ -795,24 +952,38 @@ class _Checker:
         if vary_item is None or vary_item.value is None:
             return out
         if not isinstance(vary_item.value, dict):
-            self.err(vary_item.where, f"expected a mapping name -> distribution, got "
-                                      f"{_kind(vary_item)}")
+            self.err(
+                vary_item.where, f"expected a mapping name -> distribution, got {_kind(vary_item)}"
+            )
             return out
         values = {**params, **plant_params} if out["model"] == "true" else params
         for key, child in vary_item.value.items():
             text = child.raw if isinstance(child.raw, str) else None
-            if text is None and isinstance(child.value, numbers.Real) \
-                    and not isinstance(child.value, bool):
+            if (
+                text is None
+                and isinstance(child.value, numbers.Real)
+                and not isinstance(child.value, bool)
+            ):
                 text = repr(float(child.value))
             where = child.text_where or child.where
             try:
                 if text is None:
-                    raise SpecError(child.where, f"expected a distribution such as "
-                                                 f"uniform(0, 1) or a number, got "
-                                                 f"{_kind(child)}")
+                    raise SpecError(
+                        child.where,
+                        f"expected a distribution such as "
+                        f"uniform(0, 1) or a number, got "
+                        f"{_kind(child)}",
+                    )
                 dist = parse_distribution(text, where)
-                check_varied(key, dist, states, params, initial or [0.0] * len(states),
-                             values, child.key_where or child.where)
+                check_varied(
+                    key,
+                    dist,
+                    states,
+                    params,
+                    initial or [0.0] * len(states),
+                    values,
+                    child.key_where or child.where,
+                )
             except SpecError as exc:
                 self.problems.extend(exc.problems)
                 continue
@@ -824,8 +995,7 @@ class _Checker:
 def _name_problem(name: str, c_only: bool) -> str | None:
     """Why ``name`` cannot name a state, input or parameter (or the problem: ``c_only``)."""
     if not _IDENT.match(name):
-        return (f"'{name}' is not a valid name (letters, digits and _, not starting with a "
-                "digit)")
+        return f"'{name}' is not a valid name (letters, digits and _, not starting with a digit)"
     if name in _C_KEYWORDS or keyword.iskeyword(name) or keyword.issoftkeyword(name):
         return f"'{name}' is a reserved word of C or Python"
     if c_only:
@@ -837,8 +1007,7 @@ def _name_problem(name: str, c_only: bool) -> str | None:
     return None
 
 
-def _check(root: _Item, problems: list[tuple[Where, str]], source: str,
-           text_hash: str) -> Spec:
+def _check(root: _Item, problems: list[tuple[Where, str]], source: str, text_hash: str) -> Spec:
     """Validate the whole tree; raise every problem at once."""
     ck = _Checker(problems, source)
     top = ck.mapping(root, _TOP_KEYS, _REQUIRED)
@@ -864,14 +1033,22 @@ def _check(root: _Item, problems: list[tuple[Where, str]], source: str,
     if states and inp:
         model = set(states) | {inp} | param_names
         if get("dynamics"):
-            dynamics = ck.exprs_per_state(get("dynamics"), states, model, {
-                "t": "the nominal model (dynamics) must be time-invariant; time-varying "
-                     "disturbances belong in plant:"}, complete=True)
+            dynamics = ck.exprs_per_state(
+                get("dynamics"),
+                states,
+                model,
+                {
+                    "t": "the nominal model (dynamics) must be time-invariant; time-varying "
+                    "disturbances belong in plant:"
+                },
+                complete=True,
+            )
         if get("plant") and get("plant").value is not None:
             plant, plant_params = _plant(ck, get("plant"), states, model | {"t"}, params)
         if get("initial_state"):
-            initial = ck.number_list(get("initial_state"), len(states),
-                                     f"one per state {', '.join(states)}")
+            initial = ck.number_list(
+                get("initial_state"), len(states), f"one per state {', '.join(states)}"
+            )
         if get("box"):
             box = ck.box(get("box"), states, inp)
     reference = None
@@ -889,23 +1066,38 @@ def _check(root: _Item, problems: list[tuple[Where, str]], source: str,
     sensors = ck.sensors(get("sensors"), states or [])
     _sampling(ck, controller, simulation)
     robustness = ck.robustness(get("robustness"), states or [])
-    campaign = ck.campaign(get("campaign"), states, params, initial, plant_params) \
-        if get("campaign") and states else {}
+    campaign = (
+        ck.campaign(get("campaign"), states, params, initial, plant_params)
+        if get("campaign") and states
+        else {}
+    )
     if problems:
         raise SpecError.many(problems)
     assert name and states and inp and dynamics is not None and initial is not None
-    return Spec(name=name, states=tuple(states), input=inp, parameters=params,
-                dynamics=tuple(dynamics[s] for s in states),
-                plant=None if plant is None else tuple(plant.get(s, dynamics[s])
-                                                       for s in states),
-                plant_parameters=plant_params, reference=reference,
-                initial_state=tuple(initial), box=box, controller=controller,
-                simulation=simulation, source=source, text_hash=text_hash, where=ck.where,
-                robustness=robustness, campaign=campaign, actuator=actuator, sensors=sensors)
+    return Spec(
+        name=name,
+        states=tuple(states),
+        input=inp,
+        parameters=params,
+        dynamics=tuple(dynamics[s] for s in states),
+        plant=None if plant is None else tuple(plant.get(s, dynamics[s]) for s in states),
+        plant_parameters=plant_params,
+        reference=reference,
+        initial_state=tuple(initial),
+        box=box,
+        controller=controller,
+        simulation=simulation,
+        source=source,
+        text_hash=text_hash,
+        where=ck.where,
+        robustness=robustness,
+        campaign=campaign,
+        actuator=actuator,
+        sensors=sensors,
+    )
 
 
-def _sampling(ck: _Checker, controller: dict[str, object],
-              simulation: dict[str, object]) -> None:
+def _sampling(ck: _Checker, controller: dict[str, object], simulation: dict[str, object]) -> None:
     """The closed loop has at least one and at most :data:`limits.SAMPLES` samples."""
     h, t_final = controller["sample_time"], simulation["t_final"]
     if not isinstance(h, float | int) or not isinstance(t_final, float | int):
@@ -914,19 +1106,29 @@ def _sampling(ck: _Checker, controller: dict[str, object],
     if not where.line:
         where = ck.where["simulation.t_final"]
     if h > t_final:
-        ck.err(where, f"sample_time = {_fmt(h)} is longer than simulation.t_final = "
-                      f"{_fmt(t_final)}: not one sample would be simulated")
+        ck.err(
+            where,
+            f"sample_time = {_fmt(h)} is longer than simulation.t_final = "
+            f"{_fmt(t_final)}: not one sample would be simulated",
+        )
     elif t_final / h > limits.SAMPLES:
-        ck.err(where, f"simulation.t_final / sample_time = {t_final / h:.3g} samples, beyond "
-                      f"the limit of {limits.SAMPLES:g} (docs/spec.md, Limits)")
+        ck.err(
+            where,
+            f"simulation.t_final / sample_time = {t_final / h:.3g} samples, beyond "
+            f"the limit of {limits.SAMPLES:g} (docs/spec.md, Limits)",
+        )
 
 
-def _plant(ck: _Checker, item: _Item, states: list[str], allowed: set[str],
-           params: dict[str, float]) -> tuple[dict[str, Expr] | None, dict[str, float]]:
+def _plant(
+    ck: _Checker, item: _Item, states: list[str], allowed: set[str], params: dict[str, float]
+) -> tuple[dict[str, Expr] | None, dict[str, float]]:
     """The `plant:` section: short form state -> expr, or {parameters, dynamics}."""
     if not isinstance(item.value, dict):
-        ck.err(item.where, f"expected a mapping (state -> expression, or parameters: and "
-                           f"dynamics:), got {_kind(item)}")
+        ck.err(
+            item.where,
+            f"expected a mapping (state -> expression, or parameters: and "
+            f"dynamics:), got {_kind(item)}",
+        )
         return None, {}
     if not ({"parameters", "dynamics"} & set(item.value)):
         return ck.exprs_per_state(item, states, allowed, {}, complete=False), {}
@@ -935,16 +1137,20 @@ def _plant(ck: _Checker, item: _Item, states: list[str], allowed: set[str],
     if "parameters" in found:
         p_item = found["parameters"]
         if not isinstance(p_item.value, dict):
-            ck.err(p_item.where, f"expected a mapping parameter -> number, got "
-                                 f"{_kind(p_item)}")
+            ck.err(p_item.where, f"expected a mapping parameter -> number, got {_kind(p_item)}")
         else:
             for key, child in p_item.value.items():
                 if key not in params:
-                    listing = (f"parameters: {', '.join(params)}" if params
-                               else "the model has no parameters")
-                    ck.err(child.key_where or child.where,
-                           f"'{key}' is not a parameter of the model{_suggest(key, params)}; "
-                           f"the plant can only override existing ones ({listing})")
+                    listing = (
+                        f"parameters: {', '.join(params)}"
+                        if params
+                        else "the model has no parameters"
+                    )
+                    ck.err(
+                        child.key_where or child.where,
+                        f"'{key}' is not a parameter of the model{_suggest(key, params)}; "
+                        f"the plant can only override existing ones ({listing})",
+                    )
                     continue
                 value = ck.number(child)
                 if value is not None:
@@ -965,8 +1171,8 @@ def _yaml_bounds(text: str, source: str) -> None:
     """Refuse YAML nesting deeper than :data:`limits.YAML_DEPTH` or expanding (aliases
     counted as the node they name) to more than :data:`limits.YAML_NODES` nodes, from the
     event stream, before anything is built."""
-    open_sizes: list[list] = []   # [anchor, expanded size] of each open collection
-    sizes: dict[str, int] = {}    # anchor -> expanded size of the node it names
+    open_sizes: list[list] = []  # [anchor, expanded size] of each open collection
+    sizes: dict[str, int] = {}  # anchor -> expanded size of the node it names
     expanded = 0
 
     def add(size: int, mark: yaml.Mark) -> None:
@@ -975,16 +1181,19 @@ def _yaml_bounds(text: str, source: str) -> None:
         if open_sizes:
             open_sizes[-1][1] += size
         if expanded > limits.YAML_NODES:
-            raise SpecError(Where(source, mark.line + 1, mark.column + 1),
-                            f"the YAML expands to more than {limits.YAML_NODES} nodes (aliases "
-                            "count as the node they name), the limit")
+            raise SpecError(
+                Where(source, mark.line + 1, mark.column + 1),
+                f"the YAML expands to more than {limits.YAML_NODES} nodes (aliases "
+                "count as the node they name), the limit",
+            )
 
     for ev in yaml.parse(text, Loader=yaml.SafeLoader):
         if isinstance(ev, yaml.CollectionStartEvent):
             if len(open_sizes) >= limits.YAML_DEPTH:
-                raise SpecError(Where(source, ev.start_mark.line + 1, ev.start_mark.column + 1),
-                                f"the YAML nests deeper than the limit of {limits.YAML_DEPTH} "
-                                "levels")
+                raise SpecError(
+                    Where(source, ev.start_mark.line + 1, ev.start_mark.column + 1),
+                    f"the YAML nests deeper than the limit of {limits.YAML_DEPTH} levels",
+                )
             add(1, ev.start_mark)
             open_sizes.append([ev.anchor, 1])
         elif isinstance(ev, yaml.CollectionEndEvent):
@@ -1004,8 +1213,10 @@ def _yaml_bounds(text: str, source: str) -> None:
 def spec_from_text(text: str, source: str = "<string>") -> Spec:
     """Parse and validate spec ``text``; ``source`` names the file in messages."""
     if len(text) > limits.SPEC_BYTES:
-        raise SpecError(Where(source), f"the spec has {len(text)} characters, more than the "
-                                       f"limit of {limits.SPEC_BYTES}")
+        raise SpecError(
+            Where(source),
+            f"the spec has {len(text)} characters, more than the limit of {limits.SPEC_BYTES}",
+        )
     try:
         _yaml_bounds(text, source)
         node = yaml.compose(text, Loader=yaml.SafeLoader)
@@ -1018,8 +1229,10 @@ def spec_from_text(text: str, source: str = "<string>") -> Spec:
         raise SpecError(Where(source), f"YAML error: {exc}") from None
     text_hash = hashlib.sha256(text.encode()).hexdigest()
     if node is None:
-        raise SpecError(Where(source, 1, 1), f"the spec is empty: expected a mapping with keys "
-                                             f"{', '.join(_TOP_KEYS)}")
+        raise SpecError(
+            Where(source, 1, 1),
+            f"the spec is empty: expected a mapping with keys {', '.join(_TOP_KEYS)}",
+        )
     problems: list[tuple[Where, str]] = []
     root = _YamlTree(text, source, problems).item(node, "")
     return _check(root, problems, source, text_hash)
@@ -1031,8 +1244,9 @@ def load_spec(path: str | Path) -> Spec:
         with open(path, "rb") as f:
             data = f.read(limits.SPEC_BYTES + 1)
         if len(data) > limits.SPEC_BYTES:
-            raise SpecError(Where(str(path)), f"the spec is larger than the limit of "
-                                              f"{limits.SPEC_BYTES} bytes")
+            raise SpecError(
+                Where(str(path)), f"the spec is larger than the limit of {limits.SPEC_BYTES} bytes"
+            )
         text = data.decode("utf-8")
     except (OSError, UnicodeDecodeError) as exc:
         raise SpecError(Where(str(path)), f"cannot read the spec: {exc}") from None
@@ -1051,5 +1265,6 @@ def spec_from_dict(data: dict, source: str = "<python>") -> Spec:
     """Validate a spec given as Python data (same schema; expressions as text or trees)."""
     dump = json.dumps(data, sort_keys=True, default=_json_default, separators=(",", ":"))
     problems: list[tuple[Where, str]] = []
-    return _check(_python_item(data, "", source), problems, source,
-                  hashlib.sha256(dump.encode()).hexdigest())
+    return _check(
+        _python_item(data, "", source), problems, source, hashlib.sha256(dump.encode()).hexdigest()
+    )

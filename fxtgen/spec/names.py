@@ -16,15 +16,17 @@ import re
 import sys
 
 from fxtgen.spec import limits
-from fxtgen.codegen.templating import template_root
+from fxtgen.templating import template_root
 
 #: The C standard library headers (C11 7.1.2): ``<name>.h`` next to the controller would shadow
 #: them for any `-I.` build.
-C_HEADERS = frozenset("""assert complex ctype errno fenv float inttypes iso646 limits locale math
+C_HEADERS = frozenset(
+    """assert complex ctype errno fenv float inttypes iso646 limits locale math
     setjmp signal stdalign stdarg stdatomic stdbool stddef stdint stdio stdlib stdnoreturn string
-    tgmath threads time uchar wchar wctype""".split())
+    tgmath threads time uchar wchar wctype""".split()
+)
 
-_NAME, _UPPER = "\x00", "\x01"   # stand-ins for {{ name }} and {{ NAME }} while scanning
+_NAME, _UPPER = "\x00", "\x01"  # stand-ins for {{ name }} and {{ NAME }} while scanning
 _JINJA = re.compile(r"\{\{.*?\}\}|\{%.*?%\}|\{#.*?#\}", re.S)
 _IDENT = re.compile(r"(?<![\w\x00\x01])[A-Za-z_]\w*")
 _PREFIXED = re.compile(r"([\x00\x01])(_\w+)")
@@ -57,30 +59,42 @@ def _template_symbols() -> tuple[frozenset[str], frozenset[str], frozenset[str]]
 def _python_modules() -> frozenset[str]:
     """Python's standard library and every installed top-level module."""
     return frozenset(sys.stdlib_module_names) | frozenset(
-        importlib.metadata.packages_distributions())
+        importlib.metadata.packages_distributions()
+    )
 
 
 def controller_name_problem(name: str) -> str | None:
     """Why ``name`` cannot name a generated controller (None: it can). ``name`` is already a
     C identifier that is no C or Python keyword."""
     if name.startswith("_"):
-        return (f"'{name}' starts with '_': the header guard {name.upper()}_H and the macros "
-                f"{name.upper()}_* would be identifiers reserved for the C implementation "
-                "(C11 7.1.3; glibc's math.h guard is _MATH_H)")
+        return (
+            f"'{name}' starts with '_': the header guard {name.upper()}_H and the macros "
+            f"{name.upper()}_* would be identifiers reserved for the C implementation "
+            "(C11 7.1.3; glibc's math.h guard is _MATH_H)"
+        )
     if len(name) > limits.NAME_CHARS:
-        return (f"'{name[:20]}...' has {len(name)} characters, more than the limit of "
-                f"{limits.NAME_CHARS} (file names such as .{{name}}.tmp-XXXXXXXX-previous must fit "
-                "the file system's 255 bytes)")
+        return (
+            f"'{name[:20]}...' has {len(name)} characters, more than the limit of "
+            f"{limits.NAME_CHARS} (file names such as .{{name}}.tmp-XXXXXXXX-previous must fit "
+            "the file system's 255 bytes)"
+        )
     if name in C_HEADERS:
         return f"{name}.h would shadow the C standard header <{name}.h>"
     lower, upper, own = _template_symbols()
     clash = sorted({name + s for s in lower} & own | {name.upper() + s for s in upper} & own)
     if clash:
-        return (f"the generated symbol {clash[0]} would collide with an identifier of the "
-                "generated code itself")
+        return (
+            f"the generated symbol {clash[0]} would collide with an identifier of the "
+            "generated code itself"
+        )
     if name in _python_modules():
-        where = "the Python standard library" if name in sys.stdlib_module_names else \
-            "an installed Python package"
-        return (f"the binding {name}.py would shadow the module '{name}' of {where} "
-                f"(`from {name} import Controller` would import the wrong one)")
+        where = (
+            "the Python standard library"
+            if name in sys.stdlib_module_names
+            else "an installed Python package"
+        )
+        return (
+            f"the binding {name}.py would shadow the module '{name}' of {where} "
+            f"(`from {name} import Controller` would import the wrong one)"
+        )
     return None

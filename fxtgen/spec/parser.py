@@ -18,23 +18,45 @@ import re
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
 
-from fxtgen.spec import limits
 from fxtgen.errors import SpecError
 from fxtgen.model.expr import ARITHMETIC, FUNCTIONS, Binary, Call, Expr, Neg, Num, Var, to_text
 from fxtgen.model.problem import Where
+from fxtgen.spec import limits
 
 _NUMBER = re.compile(r"(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?")
 _NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_]*")
 _OPERATORS = ("**", "+", "-", "*", "/", "^", "(", ")", ",")
 #: Tokens recognised only to be rejected with a precise reason.
 _REJECTED = {
-    "==": "comparison", "!=": "comparison", "<=": "comparison", ">=": "comparison",
-    "<": "comparison", ">": "comparison", ":=": "assignment", "=": "assignment",
-    "//": "floor division", "%": "modulo", "@": "matrix product", "&": "bit operation",
-    "|": "bit operation", "~": "bit operation", "<<": "bit shift", ">>": "bit shift",
-    "[": "indexing", "]": "indexing", "{": "braces", "}": "braces", ":": "colon",
-    ";": "statement separator", "!": "negation", "#": "comment", "\\": "backslash",
-    "$": "dollar sign", "`": "backquote", "?": "question mark", "\u2212": "use ASCII '-'",
+    "==": "comparison",
+    "!=": "comparison",
+    "<=": "comparison",
+    ">=": "comparison",
+    "<": "comparison",
+    ">": "comparison",
+    ":=": "assignment",
+    "=": "assignment",
+    "//": "floor division",
+    "%": "modulo",
+    "@": "matrix product",
+    "&": "bit operation",
+    "|": "bit operation",
+    "~": "bit operation",
+    "<<": "bit shift",
+    ">>": "bit shift",
+    "[": "indexing",
+    "]": "indexing",
+    "{": "braces",
+    "}": "braces",
+    ":": "colon",
+    ";": "statement separator",
+    "!": "negation",
+    "#": "comment",
+    "\\": "backslash",
+    "$": "dollar sign",
+    "`": "backquote",
+    "?": "question mark",
+    "\u2212": "use ASCII '-'",
 }
 _REJECTED_LONGEST_FIRST = sorted(_REJECTED, key=len, reverse=True)
 _ALLOWED_SYNTAX = "numbers, names, + - * / ^ (or **), parentheses and function calls"
@@ -45,16 +67,15 @@ _CONSTANT_NAMES = {"pi", "e", "inf", "nan"}
 
 @dataclass(frozen=True)
 class _Token:
-    kind: str      # num | name | op | end
+    kind: str  # num | name | op | end
     text: str
-    offset: int    # index of the first character in the expression text
+    offset: int  # index of the first character in the expression text
 
 
 class _Parser:
     """Tokenizes on construction; :meth:`parse` returns the tree or raises SpecError."""
 
-    def __init__(self, text: str, allowed: set[str], where: Where,
-                 hints: dict[str, str]) -> None:
+    def __init__(self, text: str, allowed: set[str], where: Where, hints: dict[str, str]) -> None:
         self.text = text
         self.allowed = allowed
         self.where = where
@@ -79,8 +100,7 @@ class _Parser:
         line, col = self._place(offset)
         if not line:
             message += f" (at column {col} of {self.text.strip()!r})"
-        return SpecError(Where(self.where.file, line, col if line else 0, self.where.key),
-                         message)
+        return SpecError(Where(self.where.file, line, col if line else 0, self.where.key), message)
 
     # -- tokenizer ------------------------------------------------------------------------
 
@@ -91,7 +111,7 @@ class _Parser:
             if ch.isspace():
                 i += 1
                 continue
-            if ch.isdigit() or (ch == "." and text[i + 1:i + 2].isdigit()):
+            if ch.isdigit() or (ch == "." and text[i + 1 : i + 2].isdigit()):
                 i = self._number(i, out)
                 continue
             m = _NAME.match(text, i)
@@ -104,22 +124,30 @@ class _Parser:
                 if out and out[-1].kind == "name" and out[-1].offset + len(out[-1].text) == i:
                     attr = _NAME.match(text, i + 1)
                     dotted = out[-1].text + "." + (attr.group() if attr else "")
-                    raise self._error(out[-1].offset, f"attribute access '{dotted}' is not "
-                                      f"allowed in an expression; use {_ALLOWED_SYNTAX}")
+                    raise self._error(
+                        out[-1].offset,
+                        f"attribute access '{dotted}' is not "
+                        f"allowed in an expression; use {_ALLOWED_SYNTAX}",
+                    )
                 raise self._error(i, f"'.' is not allowed in an expression; use {_ALLOWED_SYNTAX}")
             if ch in "'\"":
                 end = text.find(ch, i + 1)
-                literal = text[i:end + 1] if end >= 0 else text[i:]
-                raise self._error(i, f"string {literal} is not allowed in an expression; "
-                                  f"use {_ALLOWED_SYNTAX}")
+                literal = text[i : end + 1] if end >= 0 else text[i:]
+                raise self._error(
+                    i, f"string {literal} is not allowed in an expression; use {_ALLOWED_SYNTAX}"
+                )
             op = next((o for o in _OPERATORS if text.startswith(o, i)), None)
             bad = next((r for r in _REJECTED_LONGEST_FIRST if text.startswith(r, i)), None)
             if bad is not None and (op is None or len(bad) > len(op)):
-                raise self._error(i, f"'{bad}' ({_REJECTED[bad]}) is not allowed in an "
-                                  f"expression; use {_ALLOWED_SYNTAX}")
+                raise self._error(
+                    i,
+                    f"'{bad}' ({_REJECTED[bad]}) is not allowed in an "
+                    f"expression; use {_ALLOWED_SYNTAX}",
+                )
             if op is None:
-                raise self._error(i, f"'{ch}' is not allowed in an expression; "
-                                  f"use {_ALLOWED_SYNTAX}")
+                raise self._error(
+                    i, f"'{ch}' is not allowed in an expression; use {_ALLOWED_SYNTAX}"
+                )
             out.append(_Token("op", op, i))
             i += len(op)
         out.append(_Token("end", "", len(text.rstrip())))
@@ -129,13 +157,16 @@ class _Parser:
         m = _NUMBER.match(self.text, i)
         assert m is not None  # the caller saw a digit or '.digit'
         end = m.end()
-        after = self.text[end:end + 1]
+        after = self.text[end : end + 1]
         if after and (after.isalnum() or after in "._"):
             word = re.match(r"[A-Za-z0-9_.]*", self.text[end:])
             bad = m.group() + (word.group() if word else "")
             if (after.isalpha() and after not in "eE") or after == "_":
-                raise self._error(i, f"missing operator in '{bad}' (implicit multiplication "
-                                  f"is not allowed: write {m.group()}*{bad[len(m.group()):]})")
+                raise self._error(
+                    i,
+                    f"missing operator in '{bad}' (implicit multiplication "
+                    f"is not allowed: write {m.group()}*{bad[len(m.group()) :]})",
+                )
             raise self._error(i, f"malformed number '{bad}' (write e.g. 2, 0.5, .5, 1e-3)")
         value = float(m.group())
         if not math.isfinite(value):
@@ -145,9 +176,12 @@ class _Parser:
 
     def _reject_keyword(self, name: str, offset: int) -> None:
         if keyword.iskeyword(name) or keyword.issoftkeyword(name):
-            raise self._error(offset, f"'{name}' is not allowed in an expression (Python "
-                              f"keywords are not part of the spec language); use "
-                              f"{_ALLOWED_SYNTAX}")
+            raise self._error(
+                offset,
+                f"'{name}' is not allowed in an expression (Python "
+                f"keywords are not part of the spec language); use "
+                f"{_ALLOWED_SYNTAX}",
+            )
 
     # -- parser ---------------------------------------------------------------------------
 
@@ -162,8 +196,9 @@ class _Parser:
 
     def parse(self) -> Expr:
         if self._peek().kind == "end":
-            raise self._error(0, "empty expression: expected a number, a name, '(' or a "
-                              "function call")
+            raise self._error(
+                0, "empty expression: expected a number, a name, '(' or a function call"
+            )
         tree = self._expr(0)
         tok = self._peek()
         if tok.kind == "end":
@@ -171,17 +206,24 @@ class _Parser:
         if tok.text == ")":
             raise self._error(tok.offset, "unbalanced parenthesis: ')' has no matching '('")
         if tok.text == ",":
-            raise self._error(tok.offset, "',' is only allowed between the arguments of a "
-                              "function call")
-        raise self._error(tok.offset, f"missing operator before '{tok.text}' (implicit "
-                          "multiplication is not allowed): expected + - * / ^ or the end of "
-                          "the expression")
+            raise self._error(
+                tok.offset, "',' is only allowed between the arguments of a function call"
+            )
+        raise self._error(
+            tok.offset,
+            f"missing operator before '{tok.text}' (implicit "
+            "multiplication is not allowed): expected + - * / ^ or the end of "
+            "the expression",
+        )
 
     def _expr(self, rbp: int) -> Expr:
         self.level += 1
         if self.level > limits.EXPR_NESTING:
-            raise self._error(self._peek().offset, f"parentheses, calls, signs and powers nest "
-                              f"deeper than the limit of {limits.EXPR_NESTING} here")
+            raise self._error(
+                self._peek().offset,
+                f"parentheses, calls, signs and powers nest "
+                f"deeper than the limit of {limits.EXPR_NESTING} here",
+            )
         try:
             return self._operand(rbp)
         finally:
@@ -220,20 +262,27 @@ class _Parser:
         if tok.text == "+":
             return self._expr(_UNARY)
         if tok.kind == "end":
-            raise self._error(tok.offset, "expression ends unexpectedly: expected a number, a "
-                              "name, '(' or a function call")
-        raise self._error(tok.offset, f"expected a number, a name, '(' or a function call, "
-                          f"found '{tok.text}'")
+            raise self._error(
+                tok.offset,
+                "expression ends unexpectedly: expected a number, a name, '(' or a function call",
+            )
+        raise self._error(
+            tok.offset, f"expected a number, a name, '(' or a function call, found '{tok.text}'"
+        )
 
     def _unclosed(self, opener: _Token, what: str) -> None:
         tok = self._peek()
         if tok.kind == "end":
             raise self._error(opener.offset, f"unbalanced parenthesis: {what} is never closed")
         if tok.text == ",":
-            raise self._error(tok.offset, "',' is only allowed between the arguments of a "
-                              "function call")
-        raise self._error(tok.offset, f"missing operator before '{tok.text}' (implicit "
-                          f"multiplication is not allowed): expected + - * / ^ or ')'")
+            raise self._error(
+                tok.offset, "',' is only allowed between the arguments of a function call"
+            )
+        raise self._error(
+            tok.offset,
+            f"missing operator before '{tok.text}' (implicit "
+            f"multiplication is not allowed): expected + - * / ^ or ')'",
+        )
 
     def _variable(self, tok: _Token) -> Var:
         name = tok.text
@@ -256,11 +305,17 @@ class _Parser:
         name = tok.text
         if name not in FUNCTIONS:
             if name in self.allowed:
-                raise self._error(tok.offset, f"'{name}' is not a function (implicit "
-                                  f"multiplication is not allowed: write {name}*(...))")
-            raise self._error(tok.offset, f"unknown function '{name}'"
-                              + _suggest(name, FUNCTIONS)
-                              + f"; allowed functions: {', '.join(FUNCTIONS)}")
+                raise self._error(
+                    tok.offset,
+                    f"'{name}' is not a function (implicit "
+                    f"multiplication is not allowed: write {name}*(...))",
+                )
+            raise self._error(
+                tok.offset,
+                f"unknown function '{name}'"
+                + _suggest(name, FUNCTIONS)
+                + f"; allowed functions: {', '.join(FUNCTIONS)}",
+            )
         opener = self._advance()
         args: list[Expr] = []
         if self._peek().text != ")":
@@ -275,8 +330,7 @@ class _Parser:
         arity = FUNCTIONS[name]
         if len(args) != arity:
             plural = "" if arity == 1 else "s"
-            raise self._error(tok.offset, f"{name} takes {arity} argument{plural}, "
-                              f"got {len(args)}")
+            raise self._error(tok.offset, f"{name} takes {arity} argument{plural}, got {len(args)}")
         return Call(name, tuple(args), self._place(tok.offset))
 
 
@@ -285,8 +339,9 @@ def _suggest(name: str, candidates: Iterable[str]) -> str:
     return f" (did you mean '{close[0]}'?)" if close else ""
 
 
-def parse_expr(text: str, allowed: set[str], where: Where,
-               hints: dict[str, str] | None = None) -> Expr:
+def parse_expr(
+    text: str, allowed: set[str], where: Where, hints: dict[str, str] | None = None
+) -> Expr:
     """Parse ``text`` using only the names in ``allowed``.
 
     ``where`` is the file position of the first character of ``text`` (line 0: no file
@@ -294,16 +349,22 @@ def parse_expr(text: str, allowed: set[str], where: Where,
     deliberately not allowed to the explanation an error should give.
     """
     if len(text) > limits.EXPR_CHARS:
-        raise _Parser("", allowed, where, {})._error(0, f"the expression has {len(text)} "
-                                                     f"characters, more than the limit of "
-                                                     f"{limits.EXPR_CHARS}")
+        raise _Parser("", allowed, where, {})._error(
+            0,
+            f"the expression has {len(text)} "
+            f"characters, more than the limit of "
+            f"{limits.EXPR_CHARS}",
+        )
     parser = _Parser(text, allowed, where, hints or {})
     tree = parser.parse()
     count, depth = _size(tree)
     if count > limits.EXPR_NODES or depth > limits.EXPR_DEPTH:
-        raise parser._error(0, f"the expression has {count} nodes nested {depth} deep; the "
-                            f"limits are {limits.EXPR_NODES} nodes and depth "
-                            f"{limits.EXPR_DEPTH}")
+        raise parser._error(
+            0,
+            f"the expression has {count} nodes nested {depth} deep; the "
+            f"limits are {limits.EXPR_NODES} nodes and depth "
+            f"{limits.EXPR_DEPTH}",
+        )
     return tree
 
 
@@ -329,11 +390,26 @@ def _sign(x: float) -> float:
 
 
 _MATH: dict[str, Callable[..., float]] = {
-    "sin": math.sin, "cos": math.cos, "tan": math.tan, "exp": math.exp, "log": math.log,
-    "sqrt": math.sqrt, "sinh": math.sinh, "cosh": math.cosh, "tanh": math.tanh,
-    "asin": math.asin, "acos": math.acos, "atan": math.atan, "asinh": math.asinh,
-    "acosh": math.acosh, "atanh": math.atanh, "abs": abs, "sign": _sign,
-    "atan2": math.atan2, "min": min, "max": max,
+    "sin": math.sin,
+    "cos": math.cos,
+    "tan": math.tan,
+    "exp": math.exp,
+    "log": math.log,
+    "sqrt": math.sqrt,
+    "sinh": math.sinh,
+    "cosh": math.cosh,
+    "tanh": math.tanh,
+    "asin": math.asin,
+    "acos": math.acos,
+    "atan": math.atan,
+    "asinh": math.asinh,
+    "acosh": math.acosh,
+    "atanh": math.atanh,
+    "abs": abs,
+    "sign": _sign,
+    "atan2": math.atan2,
+    "min": min,
+    "max": max,
 }
 
 

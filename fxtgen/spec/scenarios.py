@@ -3,7 +3,8 @@
 A distribution is written ``uniform(lo, hi)``, ``normal(mean, std)``, ``normal(mean, std, lo,
 hi)`` (truncated to [lo, hi]), ``around(delta)`` (uniform within +-delta of the spec's value) or
 a constant; every argument is a constant expression of the spec language (parsed by
-:mod:`fxtgen.spec.parser`, never evaluated by Python). What it varies is named by a state (x_i(0)), a
+:mod:`fxtgen.spec.parser`, never evaluated by Python). What it varies is named by a state (x_i(0)),
+a
 parameter of the plant, ``noise`` / ``noise.<state>`` (standard deviation of the measurement
 noise), ``jitter`` (measurement delay, fraction of h), ``disturbance`` (amplitude of the input
 disturbance), ``disturbance.omega|phase|bias``, or ``saturation`` (|u| <= value).
@@ -24,27 +25,28 @@ import numpy as np
 
 from fxtgen.errors import SpecError
 from fxtgen.model.expr import FUNCTIONS
-from fxtgen.spec.parser import constant_value, parse_expr
 from fxtgen.model.problem import Where
+from fxtgen.spec.parser import constant_value, parse_expr
 
 _FORM = re.compile(r"\s*([A-Za-z_]+)\s*\((.*)\)\s*\Z", re.S)
 _ARITY = {"uniform": (2,), "normal": (2, 4), "around": (1,)}
 #: Names that are not states or parameters: (what, support lo, support hi, hi open).
-_SPECIAL = {"noise": ("the measurement noise std (all states)", 0.0, math.inf, False),
-            "jitter": ("the measurement delay as a fraction of h", 0.0, 1.0, True),
-            "disturbance": ("the input disturbance amplitude", -math.inf, math.inf, False),
-            "disturbance.omega": ("the disturbance frequency (rad/s)", -math.inf, math.inf,
-                                  False),
-            "disturbance.phase": ("the disturbance phase (rad)", -math.inf, math.inf, False),
-            "disturbance.bias": ("the disturbance bias", -math.inf, math.inf, False),
-            "saturation": ("the input saturation |u| <= value", 0.0, math.inf, False)}
+_SPECIAL = {
+    "noise": ("the measurement noise std (all states)", 0.0, math.inf, False),
+    "jitter": ("the measurement delay as a fraction of h", 0.0, 1.0, True),
+    "disturbance": ("the input disturbance amplitude", -math.inf, math.inf, False),
+    "disturbance.omega": ("the disturbance frequency (rad/s)", -math.inf, math.inf, False),
+    "disturbance.phase": ("the disturbance phase (rad)", -math.inf, math.inf, False),
+    "disturbance.bias": ("the disturbance bias", -math.inf, math.inf, False),
+    "saturation": ("the input saturation |u| <= value", 0.0, math.inf, False),
+}
 
 
 @dataclass(frozen=True)
 class Distribution:
     """One varied quantity's law; ``text`` is how it was written (canonical form)."""
 
-    kind: str                      # constant | uniform | normal | around
+    kind: str  # constant | uniform | normal | around
     args: tuple[float, ...]
     text: str
 
@@ -95,13 +97,17 @@ def parse_distribution(text: str, where: Where) -> Distribution:
         return Distribution("constant", (value,), text)
     kind, body = m.group(1), m.group(2)
     if kind not in _ARITY:
-        raise SpecError(where, f"unknown distribution '{kind}': write uniform(lo, hi), "
-                               f"normal(mean, std), normal(mean, std, lo, hi), around(delta) "
-                               f"or a number")
+        raise SpecError(
+            where,
+            f"unknown distribution '{kind}': write uniform(lo, hi), "
+            f"normal(mean, std), normal(mean, std, lo, hi), around(delta) "
+            f"or a number",
+        )
     args = tuple(constant_value(parse_expr(a, set(), where), where) for a in _split_args(body))
     if len(args) not in _ARITY[kind]:
-        raise SpecError(where, f"{kind} takes {' or '.join(map(str, _ARITY[kind]))} "
-                               f"arguments, got {len(args)}")
+        raise SpecError(
+            where, f"{kind} takes {' or '.join(map(str, _ARITY[kind]))} arguments, got {len(args)}"
+        )
     if kind == "uniform" and not args[0] < args[1]:
         raise SpecError(where, f"{text}: need lo < hi")
     if kind == "normal" and not args[1] > 0:
@@ -118,8 +124,9 @@ def varied_names(states, parameters) -> list[str]:
     return [*states, *parameters, *_SPECIAL, *(f"noise.{s}" for s in states)]
 
 
-def check_varied(name: str, dist: Distribution, states, parameters, x0, values,
-                 where: Where) -> None:
+def check_varied(
+    name: str, dist: Distribution, states, parameters, x0, values, where: Where
+) -> None:
     """SpecError unless ``name`` can be varied and ``dist`` stays in its admissible range."""
     import difflib
 
@@ -134,8 +141,10 @@ def check_varied(name: str, dist: Distribution, states, parameters, x0, values,
     what, lo, hi, hi_open = special
     a, b = dist.support(nominal_value(name, states, parameters, x0, values))
     if a < lo or b > hi or (hi_open and b >= hi):
-        raise SpecError(where, f"{dist.text} leaves the range of {what}: "
-                               f"[{lo:g}, {hi:g}{')' if hi_open else ']'}")
+        raise SpecError(
+            where,
+            f"{dist.text} leaves the range of {what}: [{lo:g}, {hi:g}{')' if hi_open else ']'}",
+        )
 
 
 def nominal_value(name: str, states, parameters, x0, values) -> float:
@@ -147,8 +156,17 @@ def nominal_value(name: str, states, parameters, x0, values) -> float:
     return {"disturbance.omega": 1.0, "saturation": math.inf}.get(name, 0.0)
 
 
-def draw(sim, seed: int, start: int, stop: int, vary: dict[str, Distribution], *,
-         model: str = "true", t_final: float | None = None, substeps: int = 1) -> np.ndarray:
+def draw(
+    sim,
+    seed: int,
+    start: int,
+    stop: int,
+    vary: dict[str, Distribution],
+    *,
+    model: str = "true",
+    t_final: float | None = None,
+    substeps: int = 1,
+) -> np.ndarray:
     """Scenarios ``start..stop-1`` of a campaign as the simulator's structured array."""
     mod = sim.module
     sc = sim.scenarios(stop - start, model)
@@ -161,7 +179,7 @@ def draw(sim, seed: int, start: int, stop: int, vary: dict[str, Distribution], *
     for row, k in enumerate(range(start, stop)):
         rng = np.random.default_rng([seed, k])
         r[row] = rng.random(len(names))
-        sc["seed"][row] = rng.integers(0, 2 ** 64, dtype=np.uint64)
+        sc["seed"][row] = rng.integers(0, 2**64, dtype=np.uint64)
     for j, name in enumerate(names):
         nominal = nominal_value(name, mod.STATES, mod.PARAMETERS, mod.X0, params)
         _assign(sc, name, vary[name].value(r[:, j], nominal), mod)
@@ -180,5 +198,12 @@ def _assign(sc: np.ndarray, name: str, values: np.ndarray, mod) -> None:
     elif name == "saturation":
         sc["u_min"], sc["u_max"] = -values, values
     else:
-        sc[{"jitter": "jitter", "disturbance": "d_amp", "disturbance.omega": "d_omega",
-            "disturbance.phase": "d_phase", "disturbance.bias": "d_bias"}[name]] = values
+        sc[
+            {
+                "jitter": "jitter",
+                "disturbance": "d_amp",
+                "disturbance.omega": "d_omega",
+                "disturbance.phase": "d_phase",
+                "disturbance.bias": "d_bias",
+            }[name]
+        ] = values

@@ -1,11 +1,13 @@
 """The closed-loop simulator target: ``<name>_sim.c/.h/.py`` beside the controller.
 
 The true plant and the nominal model (their parameters left as inputs, so that a scenario can
-override them) and y_d(t) are printed to C by :func:`fxtgen.codegen.printer.print_kernel`, the printer of
+override them) and y_d(t) are printed to C by :func:`fxtgen.codegen.printer.print_kernel`, the
+printer of
 the controller; ``templates/sim.c.j2`` closes the loop around the generated ``<name>_step``:
 RK4 with the input held over each sample (substeps configurable), measurement noise from a
 seeded xoshiro256** generator, sample-time jitter, input saturation and an input disturbance,
-all per scenario, and the figures of merit of :func:`fxtgen.report.metrics.metrics` computed on the fly.
+all per scenario, and the figures of merit of :func:`fxtgen.report.metrics.metrics` computed on the
+fly.
 ``lib<name>_sim.so`` links ``<name>_sim.c`` with ``<name>.c``; the firmware library never sees
 the simulator.
 
@@ -35,18 +37,21 @@ import numpy as np
 
 from fxtgen.codegen.build import Codegen, compile_shared
 from fxtgen.codegen.printer import print_kernel
-from fxtgen.errors import FxtError
 from fxtgen.derive.law import Law
+from fxtgen.derive.symbolic import to_sx
+from fxtgen.errors import FxtError
 from fxtgen.model.problem import Spec
+from fxtgen.model.status import BAD_SCENARIO, PLANT_NONFINITE
+from fxtgen.model.trajectory import Trajectory
 from fxtgen.report.metrics import ERROR_AFTER_TIMES, OUTPUT_TOL
 from fxtgen.sim.closed_loop import STATUS_TEXT as CONTROLLER_STATUS
-from fxtgen.derive.symbolic import to_sx
-from fxtgen.model.trajectory import Trajectory
 
 #: Status codes of a run beyond the controller's 0..3 (templates/sim.h.j2).
-PLANT_NONFINITE, BAD_SCENARIO = 4, 5
-STATUS_TEXT = {**CONTROLLER_STATUS, PLANT_NONFINITE: "the plant state became non-finite",
-               BAD_SCENARIO: "invalid scenario (t_final, substeps or jitter)"}
+STATUS_TEXT = {
+    **CONTROLLER_STATUS,
+    PLANT_NONFINITE: "the plant state became non-finite",
+    BAD_SCENARIO: "invalid scenario (t_final, substeps or jitter)",
+}
 MODELS = {"true": 0, "nominal": 1}
 
 
@@ -67,8 +72,10 @@ class SimCodegen(Codegen):
     def __init__(self, law: Law, spec: Spec, spec_file: str = "<python>"):
         super().__init__(law, "double", spec_file)
         if law.chain.reference is None:
-            raise FxtError("the simulator needs a reference expression (`reference: input` "
-                           "supplies y_d only at run time)")
+            raise FxtError(
+                "the simulator needs a reference expression (`reference: input` "
+                "supplies y_d only at run time)"
+            )
         self.spec = spec
 
     def sim_context(self) -> dict:
@@ -76,30 +83,54 @@ class SimCodegen(Codegen):
         real = "double"
         t = ca.SX.sym("t")
         yd = ca.Function("reference", [t], [to_sx(ch.reference, {"t": t})])
-        kernels = [print_kernel(_plant_function(spec, spec.plant or spec.dynamics, "plant_true"),
-                                "plant_true", real, "double", ("t", "x", "u", "p"), ("dx",)),
-                   print_kernel(_plant_function(spec, spec.dynamics, "plant_nominal"),
-                                "plant_nominal", real, "double", ("t", "x", "u", "p"), ("dx",)),
-                   print_kernel(yd, "reference", real, "double", ("t",), ("yd",))]
+        kernels = [
+            print_kernel(
+                _plant_function(spec, spec.plant or spec.dynamics, "plant_true"),
+                "plant_true",
+                real,
+                "double",
+                ("t", "x", "u", "p"),
+                ("dx",),
+            ),
+            print_kernel(
+                _plant_function(spec, spec.dynamics, "plant_nominal"),
+                "plant_nominal",
+                real,
+                "double",
+                ("t", "x", "u", "p"),
+                ("dx",),
+            ),
+            print_kernel(yd, "reference", real, "double", ("t",), ("yd",)),
+        ]
         lit = self.env.filters["lit"]
-        return {**self.context(), "kernels": kernels, "NP": len(spec.parameters),
-                "parameter_names": list(spec.parameters),
-                "true_parameters": {**spec.parameters, **spec.plant_parameters},
-                "nominal_parameters": dict(spec.parameters),
-                "error_after": list(ERROR_AFTER_TIMES),
-                "settle_eps": lit(ch.nonsingular_eps or 0.05),
-                "settle_eps_value": ch.nonsingular_eps or 0.05,
-                "output_tol": lit(OUTPUT_TOL), "output_tol_value": OUTPUT_TOL,
-                "box": {k: list(v) for k, v in ch.box.items() if k in ch.plant_states},
-                "kb_values": [s.kb for s in ch.steps], "states": list(ch.plant_states),
-                "x0": list(ch.initial_state), "h_value": ch.sample_time,
-                "t_final": ch.t_final}
+        return {
+            **self.context(),
+            "kernels": kernels,
+            "NP": len(spec.parameters),
+            "parameter_names": list(spec.parameters),
+            "true_parameters": {**spec.parameters, **spec.plant_parameters},
+            "nominal_parameters": dict(spec.parameters),
+            "error_after": list(ERROR_AFTER_TIMES),
+            "settle_eps": lit(ch.nonsingular_eps or 0.05),
+            "settle_eps_value": ch.nonsingular_eps or 0.05,
+            "output_tol": lit(OUTPUT_TOL),
+            "output_tol_value": OUTPUT_TOL,
+            "box": {k: list(v) for k, v in ch.box.items() if k in ch.plant_states},
+            "kb_values": [s.kb for s in ch.steps],
+            "states": list(ch.plant_states),
+            "x0": list(ch.initial_state),
+            "h_value": ch.sample_time,
+            "t_final": ch.t_final,
+        }
 
     def render(self) -> dict[str, str]:
         out = super().render()
         ctx = self.sim_context()
-        for suffix, template in (("_sim.h", "sim.h.j2"), ("_sim.c", "sim.c.j2"),
-                                 ("_sim.py", "sim_binding.py.j2")):
+        for suffix, template in (
+            ("_sim.h", "sim.h.j2"),
+            ("_sim.c", "sim.c.j2"),
+            ("_sim.py", "sim_binding.py.j2"),
+        ):
             c = ctx if suffix != "_sim.py" else {**ctx, "banner": self.banner("#")}
             out[self.name + suffix] = self.env.get_template(template).render(**c)
         out.pop("manifest.json")
@@ -129,8 +160,10 @@ class Sources:
 
 
 def _cache_root() -> Path:
-    return Path(os.environ.get("FXTGEN_SIM_CACHE") or
-                Path(tempfile.gettempdir()) / f"fxtgen-sim-{os.getuid()}")
+    return Path(
+        os.environ.get("FXTGEN_SIM_CACHE")
+        or Path(tempfile.gettempdir()) / f"fxtgen-sim-{os.getuid()}"
+    )
 
 
 def materialize(src: Sources) -> Path:
@@ -157,8 +190,9 @@ def materialize(src: Sources) -> Path:
 
 def load_module(directory: Path, name: str) -> ModuleType:
     """Import ``<name>_sim.py`` of a build directory."""
-    spec = importlib.util.spec_from_file_location(f"fxtgen_sim_{name}_{directory.name}",
-                                                  directory / f"{name}_sim.py")
+    spec = importlib.util.spec_from_file_location(
+        f"fxtgen_sim_{name}_{directory.name}", directory / f"{name}_sim.py"
+    )
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module
@@ -199,8 +233,9 @@ class Engine:
         """Metrics of every scenario (one C call; the GIL is released while it runs)."""
         return self.sim.run(scenarios)
 
-    def trajectory(self, scenario, bounds: dict[str, float] | None = None
-                   ) -> tuple[Trajectory, np.void]:
+    def trajectory(
+        self, scenario, bounds: dict[str, float] | None = None
+    ) -> tuple[Trajectory, np.void]:
         """One scenario with every sample: (Trajectory as :func:`fxtgen.sim.closed_loop.simulate`
         records it, the C's metrics)."""
         m, rows = self.sim.trajectory(scenario)
@@ -209,16 +244,29 @@ class Engine:
         status = int(m["status"])
         message = None
         if status != 0:  # a fault at sample k, or the plant lost after sample k - 1
-            message = (f"stopped at t = {int(m['samples']) * mod.SAMPLE_TIME:.4f} s: "
-                       f"{STATUS_TEXT.get(status, f'status {status}')}")
+            message = (
+                f"stopped at t = {int(m['samples']) * mod.SAMPLE_TIME:.4f} s: "
+                f"{STATUS_TEXT.get(status, f'status {status}')}"
+            )
         elif int(m["violations"]):  # the words of fxtgen.sim.closed_loop for the fallback
-            message = (f"constraint violated at t = {float(m['t_violation']):.4f} s "
-                       f"(|z_i| >= kb_i): fallback output while outside")
-        return Trajectory(name=mod.NAME, state_names=tuple(mod.STATES), t=rows[:, 0],
-                          x=rows[:, 1:1 + nx], u=rows[:, 1 + nx], yd=rows[:, 2 + nx],
-                          z=rows[:, 3 + nx:3 + nx + n], zeta=rows[:, 3 + nx + n:3 + nx + 2 * n],
-                          theta=rows[:, 3 + nx + 2 * n:3 + nx + 3 * n], kb=np.array(mod.KB),
-                          settle_eps=mod.SETTLE_EPS, bounds=dict(bounds or {}),
-                          status=rows[:, -1].astype(int),
-                          box={k: tuple(v) for k, v in mod.BOX.items()},
-                          message=message), m
+            message = (
+                f"constraint violated at t = {float(m['t_violation']):.4f} s "
+                f"(|z_i| >= kb_i): fallback output while outside"
+            )
+        return Trajectory(
+            name=mod.NAME,
+            state_names=tuple(mod.STATES),
+            t=rows[:, 0],
+            x=rows[:, 1 : 1 + nx],
+            u=rows[:, 1 + nx],
+            yd=rows[:, 2 + nx],
+            z=rows[:, 3 + nx : 3 + nx + n],
+            zeta=rows[:, 3 + nx + n : 3 + nx + 2 * n],
+            theta=rows[:, 3 + nx + 2 * n : 3 + nx + 3 * n],
+            kb=np.array(mod.KB),
+            settle_eps=mod.SETTLE_EPS,
+            bounds=dict(bounds or {}),
+            status=rows[:, -1].astype(int),
+            box={k: tuple(v) for k, v in mod.BOX.items()},
+            message=message,
+        ), m

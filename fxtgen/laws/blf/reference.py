@@ -8,7 +8,8 @@ law"), written against the docs independently of :mod:`fxtgen.laws.blf.symbolic`
 from __future__ import annotations
 
 from fxtgen.model.problem import Chain
-from fxtgen.reference import Series, StepInput, StepTerms, atanh
+from fxtgen.numeric.series import Series, atanh
+from fxtgen.reference.step import StepInput, StepTerms
 
 
 class Terms:

@@ -25,9 +25,9 @@ class Terms:
 
     def step(self, inp: StepInput) -> StepTerms:
         st, z = inp.step, inp.z
-        gap = st.kb ** 2 - z * z                         # kb_i^2 - z_i^2
+        gap = st.kb**2 - z * z  # kb_i^2 - z_i^2
         v = -st.k * z
         if inp.prev is not None:
-            v = v - inp.gbar() * inp.prev * gap          # c_i = gbar_{i-1} d_{i-1} (kb_i^2 - z_i^2)
+            v = v - inp.gbar() * inp.prev * gap  # c_i = gbar_{i-1} d_{i-1} (kb_i^2 - z_i^2)
         inp.theta.rhs = J.constant(0.0)
         return StepTerms(v, J.atanh(z * (1.0 / st.kb)), z / gap)

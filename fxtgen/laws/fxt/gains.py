@@ -47,7 +47,7 @@ def feature_peak(step: Step) -> float:
     """max over the feature box of P_i = ||Psi_i||^2 (docs/control-law.md section 2): the
     product over features of the peak of each 1-D sum on a tensor grid; for listed centres
     the largest sum at a centre (the sum is largest near the densest centre)."""
-    b2 = step.width ** 2
+    b2 = step.width**2
     if step.grid is not None:
         peak = 1.0
         for nodes in step.grid:
@@ -68,12 +68,13 @@ def theta_cap(step: Step, h: float) -> float | None:
     for `sign` (infinite slope whatever theta) and for a step without adaptation."""
     if step.mu == 0.0 or step.robust == "sign":
         return None
-    width = step.eps if step.robust == "tanh" else 2.0 * step.a ** 2
+    width = step.eps if step.robust == "tanh" else 2.0 * step.a**2
     return width / (feature_peak(step) * h)
 
 
-def auto_steps(steps: tuple[Step, ...], h: float, estimated: bool = False
-               ) -> tuple[tuple[Step, ...], list[str]]:
+def auto_steps(
+    steps: tuple[Step, ...], h: float, estimated: bool = False
+) -> tuple[tuple[Step, ...], list[str]]:
     """`gains: auto`, first part (before the derivation): each theta_i capped at
     :func:`theta_cap` at AUTO_TARGET x h (no cap where the spec's own theta_max_i is lower),
     and the last step's k_N at least K_RATE x h (the spec's kept where higher; only the last
@@ -87,13 +88,17 @@ def auto_steps(steps: tuple[Step, ...], h: float, estimated: bool = False
         target = AUTO_TARGET * (ESTIMATE_CAP if estimated and st.index < len(steps) else 1.0)
         cap = theta_cap(st, target * h)
         if cap is not None and (st.theta_max is None or cap < st.theta_max):
-            notes.append(f"theta_{st.index} <= {cap:.4g} (robust-term gain theta P/eps "
-                         f"<= 1/({target:g} h), P <= {feature_peak(st):.4g})")
+            notes.append(
+                f"theta_{st.index} <= {cap:.4g} (robust-term gain theta P/eps "
+                f"<= 1/({target:g} h), P <= {feature_peak(st):.4g})"
+            )
             st = replace(st, theta_cap=float(f"{cap:.6g}"))
         if st.index == len(steps) and st.mu != 0.0 and K_RATE * h > st.k:
-            notes.append(f"k_{st.index} = {K_RATE * h:.4g} (at least {K_RATE:g}/s x h: the "
-                         f"linear gain takes over what the capped theta no longer "
-                         f"compensates; spec: {st.k:.4g})")
+            notes.append(
+                f"k_{st.index} = {K_RATE * h:.4g} (at least {K_RATE:g}/s x h: the "
+                f"linear gain takes over what the capped theta no longer "
+                f"compensates; spec: {st.k:.4g})"
+            )
             st = replace(st, k=float(f"{K_RATE * h:.6g}"))
         out.append(st)
     return tuple(out), notes
@@ -121,26 +126,29 @@ def k_required(w: float, h: float) -> float:
     k > 1/h - sqrt(1/h^2 - w^2); 1/h (the best there is) when w >= 1/h."""
     if w * h >= 1.0:
         return 1.0 / h
-    return 1.0 / h - math.sqrt(1.0 / h ** 2 - w ** 2)
+    return 1.0 / h - math.sqrt(1.0 / h**2 - w**2)
 
 
 def coupling_rates(chain, X) -> list[float]:
     """w_i = g_i kb_(i+1) / kb_i (i < N) at the chain state X with every z_i = 0 (so
     m_i = 1 / kb_i, T(0) = 1): g_i = d f_i / d x_(i+1) by a central difference."""
-    from fxtgen.reference import eval_float
+    from fxtgen.numeric.expressions import eval_float
 
     out = []
     for i, st in enumerate(chain.steps[:-1]):
         env = {chain.chain_states[j]: float(X[j]) for j in range(i + 1)}
         d = 1e-6 * (1.0 + abs(float(X[i + 1])))
-        g = (eval_float(st.f, {**env, st.next: float(X[i + 1]) + d})
-             - eval_float(st.f, {**env, st.next: float(X[i + 1]) - d})) / (2 * d)
+        g = (
+            eval_float(st.f, {**env, st.next: float(X[i + 1]) + d})
+            - eval_float(st.f, {**env, st.next: float(X[i + 1]) - d})
+        ) / (2 * d)
         out.append(abs(g) * chain.steps[i + 1].kb / st.kb)
     return out
 
 
-def auto_k(steps: tuple[Step, ...], rates: list[float], h: float
-           ) -> tuple[tuple[Step, ...], list[str]]:
+def auto_k(
+    steps: tuple[Step, ...], rates: list[float], h: float
+) -> tuple[tuple[Step, ...], list[str]]:
     """`gains: auto`: k_i at least :func:`k_required` at AUTO_TARGET x h for the
     larger coupling rate of its two pairs (with steps i - 1 and i + 1; ``rates``: w_j of the
     pair j, j + 1, j < N, the largest along the reference); the spec's k_i kept where larger.
@@ -152,8 +160,10 @@ def auto_k(steps: tuple[Step, ...], rates: list[float], h: float
         w = max([rates[j] for j in (i - 1, i) if 0 <= j < len(rates)], default=0.0)
         need = k_required(w, h2)
         if need > st.k:
-            notes.append(f"k_{st.index} = {need:.4g} (coupling rotation with a neighbouring "
-                         f"step, w = {w:.4g} /s along the reference: the forward-Euler bound "
-                         f"at {AUTO_TARGET:g} h; spec: {st.k:.4g})")
+            notes.append(
+                f"k_{st.index} = {need:.4g} (coupling rotation with a neighbouring "
+                f"step, w = {w:.4g} /s along the reference: the forward-Euler bound "
+                f"at {AUTO_TARGET:g} h; spec: {st.k:.4g})"
+            )
             out[i] = replace(st, k=float(f"{need:.6g}"))
     return tuple(out), notes

@@ -15,7 +15,8 @@ from fractions import Fraction
 import numpy as np
 
 from fxtgen.model.problem import Chain, Step
-from fxtgen.reference import Series, StepInput, StepTerms, _cauchy, _horner, abs_, atanh, exp, sign, sqrt, tanh
+from fxtgen.numeric.series import Series, abs_, atanh, cauchy, exp, horner, sign, sqrt, tanh
+from fxtgen.reference.step import StepInput, StepTerms
 
 #: A grid with more centres than this uses the factorised RBF sum (docs section 2).
 PLAIN_RBF_LIMIT = 20000
@@ -42,7 +43,7 @@ def spow(s: Series, a: float) -> Series:
     (undefined) unless s is constant."""
     s0 = float(s.co[0])
     if s0 > 0.0:
-        return s ** a
+        return s**a
     if s0 < 0.0:
         return -((-s) ** a)
     out = np.zeros(len(s))
@@ -56,7 +57,7 @@ def patched_spow(s: Series, a: float, e: float, b: np.ndarray) -> Series:
     if not abs(float(s.co[0])) < e:
         return spow(s, a)
     u = s / e
-    return u * _horner(b, u * u) * (e ** a)  # polynomial in u^2
+    return u * horner(b, u * u) * (e**a)  # polynomial in u^2
 
 
 def _bernoulli_numbers(n: int) -> list[Fraction]:
@@ -69,8 +70,10 @@ def _bernoulli_numbers(n: int) -> list[Fraction]:
 
 #: T(s) = tanh(s)/s = sum_j T_j s^(2j),  T_j = 2^(2n) (2^(2n) - 1) B_(2n) / (2n)!,  n = j + 1.
 _B = _bernoulli_numbers(60)
-_T_COEFFS = [float(2 ** (2 * n) * (2 ** (2 * n) - 1) * _B[2 * n] / math.factorial(2 * n))
-             for n in range(1, 31)]
+_T_COEFFS = [
+    float(2 ** (2 * n) * (2 ** (2 * n) - 1) * _B[2 * n] / math.factorial(2 * n))
+    for n in range(1, 31)
+]
 #: Below this |s| the series of T is used: tanh(s)/s by series division would lose ~|s|^-k
 #: relative accuracy in the k-th coefficient. Truncation error at 0.5 is below 1e-16.
 _T_SERIES_BELOW = 0.5
@@ -80,7 +83,7 @@ def tanh_over(s: Series) -> Series:
     """T(s) = tanh(s)/s, T(0) = 1 (the z_i/zeta_i factor of the exact coupling, / kb_i)."""
     if abs(float(s.co[0])) >= _T_SERIES_BELOW:
         return tanh(s) / s
-    return _horner(_T_COEFFS, s * s)  # series in s^2
+    return horner(_T_COEFFS, s * s)  # series in s^2
 
 
 def ramp_series(t: Series, ramp: float) -> Series:
@@ -106,28 +109,31 @@ class Terms:
     def __init__(self, chain: Chain) -> None:
         self.chain = chain
         self.N = chain.N
-        self._patch = {chain.p: patch_coefficients(chain.p, self.N),
-                       chain.q: patch_coefficients(chain.q, self.N)}
+        self._patch = {
+            chain.p: patch_coefficients(chain.p, self.N),
+            chain.q: patch_coefficients(chain.q, self.N),
+        }
         self._rbf = [self._rbf_setup(st) for st in chain.steps]
 
     def sample(self, t: float):
         """The step hook at time t: StepInput -> StepTerms (R(t) computed once)."""
-        return functools.partial(self.step, ramp_series(Series.variable(t, self.N + 1),
-                                                        self.chain.ramp))
+        return functools.partial(
+            self.step, ramp_series(Series.variable(t, self.N + 1), self.chain.ramp)
+        )
 
     def step(self, R: Series, inp: StepInput) -> StepTerms:
         """v_i = nu_i / m_i with m_i = d zeta_i / d z_i (docs section 2)."""
         ch, st, z = self.chain, inp.step, inp.z
         i = st.index - 1
-        zeta = atanh(z / st.kb)                                   # eq. 5, 25, 46
-        m = st.kb / (st.kb ** 2 - z * z)                          # d zeta / d z
+        zeta = atanh(z / st.kb)  # eq. 5, 25, 46
+        m = st.kb / (st.kb**2 - z * z)  # d zeta / d z
         P = self._rbf_P(i, [inp.features[name] for name in st.features])
-        psi = None if P is None else sqrt(P)                      # ||Psi_i||
+        psi = None if P is None else sqrt(P)  # ||Psi_i||
 
         # adaptive law first: r_i needs the series of theta_i
         phi, r_of = self._robust(st, zeta, psi)
         if st.dead_zone is not None:  # phi_i weighted by D(z_i): 0 inside the noise band
-            phi = phi * ramp_series(z * z / st.dead_zone ** 2 - 1.0, 3.0)
+            phi = phi * ramp_series(z * z / st.dead_zone**2 - 1.0, 3.0)
         th, theta_dot = self._theta_series(st, inp.theta, phi, R)
         r = r_of(th)
 
@@ -136,7 +142,7 @@ class Terms:
             c = Series.constant(0.0, len(z))
         else:
             zeta_prev, m_prev = inp.prev
-            if ch.coupling == "paper":                            # eq. 31, 52
+            if ch.coupling == "paper":  # eq. 31, 52
                 c = zeta_prev
             elif ch.coupling == "exact":
                 c = m_prev * inp.gbar() * zeta_prev * (st.kb * tanh_over(zeta))
@@ -148,8 +154,16 @@ class Terms:
         # flow: compensated: r_i / m_i, what the robust term cancels, estimates the model's
         # error in x_i' (docs section 3); step N is never differentiated
         estimate = r / m if ch.flow == "compensated" and st.index < self.N else None
-        return StepTerms(nu / m, zeta, theta_dot, float(r.co[0]), float(c.co[0]),
-                         float(nu.co[0]), (zeta, m), estimate)
+        return StepTerms(
+            nu / m,
+            zeta,
+            theta_dot,
+            float(r.co[0]),
+            float(c.co[0]),
+            float(nu.co[0]),
+            (zeta, m),
+            estimate,
+        )
 
     # RBF -----------------------------------------------------------------------------------------
     @staticmethod
@@ -178,7 +192,7 @@ class Terms:
             depends on the node)."""
             dz = z.co[:n]
             dz[0] = dz[0] - nodes
-            return _cauchy(dz, dz, n)
+            return cauchy(dz, dz, n)
 
         def summed_exp(sq: list) -> Series:  # sum over the batch of exp(scale sq)
             return Series(exp(Series._of([x * scale for x in sq])).c.sum(axis=0))
@@ -215,8 +229,10 @@ class Terms:
             return zeta * psi * th, lambda theta: theta * psi * th
         if st.robust == "young":
             P = psi * psi
-            return (zeta * zeta * P / (2.0 * st.a ** 2),
-                    lambda theta: zeta * theta * P / (2.0 * st.a ** 2))
+            return (
+                zeta * zeta * P / (2.0 * st.a**2),
+                lambda theta: zeta * theta * P / (2.0 * st.a**2),
+            )
         if st.robust == "sign":
             return abs_(zeta) * psi, lambda theta: sign(zeta) * theta * psi
         raise ValueError(f"reference: unknown robust option {st.robust!r}")
@@ -226,16 +242,20 @@ class Terms:
         (eq. 19, 39, 58)."""
         ch = self.chain
         e = self._width(st)
-        tau = st.mu * R * (phi - st.rho_p * self._S(theta, ch.p, e)
-                           - st.rho_q * self._S(theta, ch.q, e))
+        tau = (
+            st.mu
+            * R
+            * (phi - st.rho_p * self._S(theta, ch.p, e) - st.rho_q * self._S(theta, ch.q, e))
+        )
         if st.theta_max is None or not float(tau.co[0]) > 0.0:
             return tau
         # smooth projection: an increasing update fades out over [0.9, 1] theta_max
         band = 0.1 * st.theta_max
         return tau * (1.0 - ramp_series(theta - (st.theta_max - band), band))
 
-    def _theta_series(self, st: Step, theta0: float, phi: Series, R: Series
-                      ) -> tuple[Series, float]:
+    def _theta_series(
+        self, st: Step, theta0: float, phi: Series, R: Series
+    ) -> tuple[Series, float]:
         """theta_i(t0 + tau) by the Taylor method on its adaptive law, with as many
         coefficients as phi_i (what r_i needs), and theta_i'(t0) (the value of the first
         right-hand side)."""

@@ -15,20 +15,22 @@ import casadi as ca
 import numpy as np
 
 from fxtgen.derive import jets as J
-from fxtgen.derive.jets import Series
+from fxtgen.derive.jets import Series, ramp
 from fxtgen.derive.law import StepInput, StepTerms
 from fxtgen.model.problem import Chain, Step
 
-TANH_RATIO_SWITCH = 0.5     # |zeta| below which tanh(zeta)/zeta uses its power series
+TANH_RATIO_SWITCH = 0.5  # |zeta| below which tanh(zeta)/zeta uses its power series
 
 
-PROJECTION_BAND = 0.1       # the projection's fade-out band, as a fraction of theta_max
+PROJECTION_BAND = 0.1  # the projection's fade-out band, as a fraction of theta_max
 
 
 def patch_coefficients(a: float, n: int) -> np.ndarray:
     """b_0..b_{n-1} of the odd polynomial of degree 2n-1 matching s^a at s = eps (section 4)."""
+
     def ff(x: float, j: int) -> float:
         return math.prod(x - r for r in range(j))
+
     mat = np.array([[ff(2 * m + 1, j) for m in range(n)] for j in range(n)])
     return np.linalg.solve(mat, np.array([ff(a, j) for j in range(n)]))
 
@@ -47,7 +49,7 @@ def spow(s: Series, a: float, eps: float | None, n: int) -> Series:
     poly: Series = J.constant(float(b[-1]))
     for bm in b[-2::-1]:
         poly = poly * u2 + float(bm)
-    return J.select(small, (eps ** a) * (poly * u), raw)
+    return J.select(small, (eps**a) * (poly * u), raw)
 
 
 @cache
@@ -55,13 +57,15 @@ def _tanh_ratio_coefficients(terms: int) -> list[float]:
     """Power series of tanh(x)/x = sum_n c_n x^(2n): c_n = 4^(n+1)(4^(n+1)-1) B_(2n+2)/(2n+2)!."""
     bern = [Fraction(0)] * (2 * terms + 3)
     a = [Fraction(0)] * (2 * terms + 3)
-    for m in range(2 * terms + 3):          # Akiyama-Tanigawa: B_m (B_1 = +1/2)
+    for m in range(2 * terms + 3):  # Akiyama-Tanigawa: B_m (B_1 = +1/2)
         a[m] = Fraction(1, m + 1)
         for j in range(m, 0, -1):
             a[j - 1] = j * (a[j - 1] - a[j])
         bern[m] = a[0]
-    return [float(4 ** (n + 1) * (4 ** (n + 1) - 1) * bern[2 * n + 2]
-                  / math.factorial(2 * n + 2)) for n in range(terms)]
+    return [
+        float(4 ** (n + 1) * (4 ** (n + 1) - 1) * bern[2 * n + 2] / math.factorial(2 * n + 2))
+        for n in range(terms)
+    ]
 
 
 def tanh_ratio(zeta: Series, n: int) -> Series:
@@ -74,23 +78,6 @@ def tanh_ratio(zeta: Series, n: int) -> Series:
     for c in coefs[-2::-1]:
         poly = poly * z2 + c
     return J.select(small, poly, J.tanh(safe) / safe)
-
-
-def ramp(ts: Series, duration: float) -> Series:
-    """R(t): C-infinity rise from 0 at t = 0 to 1 at t = duration (section 2)."""
-    if duration == 0:
-        return J.constant(1.0)
-    return rise(ts * (1.0 / duration))
-
-
-def rise(tau: Series) -> Series:
-    """R = E(tau) / (E(tau) + E(1 - tau)), E(x) = exp(-1/x): 0 for tau <= 0, 1 for tau >= 1."""
-    inside = J.step_const(lambda v: ca.logic_and(v > 0, v < 1), tau)
-    safe = J.select(inside, tau, J.constant(0.5))
-    e0 = J.exp(-1.0 / safe)
-    e1 = J.exp(-1.0 / (1.0 - safe))
-    outside = J.step_const(lambda v: ca.if_else(v >= 1, 1.0, 0.0), tau)
-    return J.select(inside, e0 / (e0 + e1), outside)
 
 
 #: |g| d^2 beyond which exp(g d^2) is 0 in float (and negligible in double).
@@ -119,8 +106,9 @@ def grid_gaussians(zd: Series, nodes: tuple[float, ...], g: float) -> list[Serie
     h = span / (n - 1) if n > 1 else 0.0
     reach = span / 2 + math.sqrt(NEGLIGIBLE / -g)
     even = n >= 3 and all(abs(nodes[k + 1] - nodes[k] - h) <= 1e-12 * span for k in range(n - 1))
-    narrow = (-2.0 * g * h * reach <= RATIO_MAX and
-              math.sqrt(-g) * span / 2 + math.sqrt(SIGNIFICANT) <= math.sqrt(FLOAT_NORMAL))
+    narrow = -2.0 * g * h * reach <= RATIO_MAX and math.sqrt(-g) * span / 2 + math.sqrt(
+        SIGNIFICANT
+    ) <= math.sqrt(FLOAT_NORMAL)
     if not (even and narrow):
         out = []
         for c in nodes:
@@ -144,14 +132,14 @@ def grid_gaussians(zd: Series, nodes: tuple[float, ...], g: float) -> list[Serie
 def rbf_energy(step: Step, features: list[Series], shared: dict | None = None) -> Series:
     """P_i = ||Psi_i||^2 = sum_c exp(-2 |Z_i - c|^2 / b^2), factorised on a tensor grid; the
     Gaussians of a (feature, grid, width) are computed once for all steps through ``shared``."""
-    g = -2.0 / step.width ** 2
+    g = -2.0 / step.width**2
     if step.grid is not None:
         shared = {} if shared is None else shared
         total: Series | None = None
         for zd, nodes in zip(features, step.grid, strict=True):
             key = (id(zd), nodes, g)
             if key not in shared:
-                shared[key] = (zd, grid_gaussians(zd, nodes, g))   # zd kept: its id stays
+                shared[key] = (zd, grid_gaussians(zd, nodes, g))  # zd kept: its id stays
             dim: Series = J.constant(0.0)
             for e in shared[key][1]:
                 dim = dim + e
@@ -170,7 +158,7 @@ def rbf_energy(step: Step, features: list[Series], shared: dict | None = None) -
 def robust_terms(step: Step, zeta: Series, theta: Series, energy: Series):
     """(r_i, phi_i) of the robust option (section 2)."""
     if step.robust == "young":
-        c = 1.0 / (2.0 * step.a ** 2)
+        c = 1.0 / (2.0 * step.a**2)
         return zeta * theta * energy * c, zeta * zeta * energy * c
     norm = J.sqrt(energy)
     if step.robust == "sign":
@@ -184,7 +172,7 @@ def dead_zone(z: Series, delta: float | None) -> Series | float:
     1 for |z_i| >= 2 delta_i, C-infinity in z_i (R the ramp, on z_i^2: no |z_i|); 1 when off."""
     if delta is None:
         return 1.0
-    return ramp(z * z * (1.0 / delta ** 2) - 1.0, 3.0)
+    return ramp(z * z * (1.0 / delta**2) - 1.0, 3.0)
 
 
 def project(tau: Series, theta: Series, theta_max: float | None) -> Series:
@@ -204,17 +192,17 @@ class Terms:
     def __init__(self, chain: Chain, ts: Series) -> None:
         self.chain = chain
         self.mu_ramp = ramp(ts, chain.ramp)
-        self.gaussians: dict = {}           # shared by the steps' RBF sums
+        self.gaussians: dict = {}  # shared by the steps' RBF sums
 
     def step(self, inp: StepInput) -> StepTerms:
         """v_i = nu_i / m_i with m_i = d zeta_i / d z_i; sets theta_i' on ``inp.theta``."""
         ch, step = self.chain, inp.step
         N, i, z = ch.N, step.index, inp.z
         n_patch = N if step.patched or step.patch_eps is not None else 0
-        eps_s = ch.nonsingular_eps if step.patched else None      # S_p, S_q of theta_i
+        eps_s = ch.nonsingular_eps if step.patched else None  # S_p, S_q of theta_i
         eps_z = eps_s if step.patch_eps is None else step.patch_eps  # ... of zeta_i
         zeta = J.atanh(z * (1.0 / step.kb))
-        m_inv = (step.kb ** 2 - z * z) * (1.0 / step.kb)
+        m_inv = (step.kb**2 - z * z) * (1.0 / step.kb)
         features = [inp.xs[j] for j in range(min(i, ch.n))] + [inp.yd]
         r, phi = robust_terms(step, zeta, inp.theta, rbf_energy(step, features, self.gaussians))
         if i == 1:
@@ -225,12 +213,19 @@ class Terms:
                 c = zeta_prev
             else:
                 c = inp.gbar() * zeta_prev / m_inv_prev * (step.kb * tanh_ratio(zeta, N))
-        nu = (-step.k * zeta - step.kp * spow(zeta, ch.p, eps_z, n_patch)
-              - step.kq * spow(zeta, ch.q, eps_z, n_patch) - c - r)
+        nu = (
+            -step.k * zeta
+            - step.kp * spow(zeta, ch.p, eps_z, n_patch)
+            - step.kq * spow(zeta, ch.q, eps_z, n_patch)
+            - c
+            - r
+        )
         th = inp.theta
         tau = (step.mu * self.mu_ramp) * (
-            dead_zone(z, step.dead_zone) * phi - step.rho_p * spow(th, ch.p, eps_s, n_patch)
-            - step.rho_q * spow(th, ch.q, eps_s, n_patch))
+            dead_zone(z, step.dead_zone) * phi
+            - step.rho_p * spow(th, ch.p, eps_s, n_patch)
+            - step.rho_q * spow(th, ch.q, eps_s, n_patch)
+        )
         th.rhs = project(tau, th, step.theta_max)
         # flow: compensated: r_i / m_i is what the robust term cancels, the estimate of the
         # model's error in x_i' (section 3)

@@ -44,5 +44,8 @@ class ResourceLoader(jinja2.BaseLoader):
 def environment(subdir: str = "") -> jinja2.Environment:
     """The strict environment every template is rendered with (``subdir``: e.g. ``pil``)."""
     root = template_root()
-    return jinja2.Environment(loader=ResourceLoader(root.joinpath(subdir) if subdir else root),
-                              keep_trailing_newline=True, undefined=jinja2.StrictUndefined)
+    return jinja2.Environment(
+        loader=ResourceLoader(root.joinpath(subdir) if subdir else root),
+        keep_trailing_newline=True,
+        undefined=jinja2.StrictUndefined,
+    )

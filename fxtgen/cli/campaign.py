@@ -1,0 +1,90 @@
+"""`fxtgen campaign` and `fxtgen simulate --scenario`: arguments in, the campaign's summary out."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from fxtgen.errors import FxtError
+from fxtgen.evaluate.campaign import (
+    RESULTS,
+    Campaign,
+    build_engine,
+    campaign_files,
+    check_out,
+    error_time,
+    format_summary,
+    replay,
+    run,
+    same_value,
+    summarize,
+    write_campaign,
+)
+from fxtgen.pipeline import prepare
+
+
+def campaign_command(args) -> int:
+    """`fxtgen campaign SPEC ...` (arguments: see fxtgen.cli.main)."""
+    spec, _, law = prepare(args.spec)
+    cfg = Campaign.from_spec(
+        spec,
+        samples=args.samples,
+        seed=args.seed,
+        vary=args.vary,
+        model=args.model,
+        t_final=args.t_final,
+        substeps=args.substeps,
+        chunk=args.chunk,
+    )
+    out = Path(args.out or f"{spec.name}-campaign")
+    check_out(out)
+    engine = build_engine(spec, law, args.spec)
+    t_final = cfg.t_final if cfg.t_final is not None else law.chain.t_final
+    cols, timing = run(engine, cfg, workers=args.workers, scheduler=args.scheduler)
+    summary = summarize(cols, t_final)
+    write_campaign(out, campaign_files(spec, cfg, cols, summary, t_final))
+    print(format_summary(summary, timing))
+    print(
+        f"wrote {out}/ ({next(n for n in RESULTS if (out / n).exists())}, summary.json, "
+        f"campaign.json)"
+    )
+    if args.plot:
+        from fxtgen.report.campaign_plots import plot_campaign
+
+        T = error_time(t_final)
+        for p in plot_campaign(
+            cols, args.plot, spec.states[0], None if T is None else f"err_after_{T:g}"
+        ):
+            print(f"wrote {p}")
+    return 0
+
+
+def replay_command(args):
+    """`fxtgen simulate SPEC --scenario DIR:K`: the trajectory, checked against the row."""
+    given = [
+        f
+        for f, on in (
+            ("--nominal", args.nominal),
+            ("--no-adaptation", args.no_adaptation),
+            ("--t-final", args.t_final is not None),
+            ("--mode continuous", args.mode != "sampled"),
+            ("--engine casadi", args.engine != "c"),
+        )
+        if on
+    ]
+    if given:
+        raise FxtError(f"--scenario replays the campaign's own settings; drop {', '.join(given)}")
+    spec, an, law = prepare(args.spec)
+    engine = build_engine(spec, law, args.spec)
+    traj, m, cols, k = replay(engine, spec, args.scenario, an.bounds)
+    same = all(
+        same_value(m[key], cols[key][k])
+        for key in ("status", "samples", "settling_time", "peak_u", "tv_u")
+    )
+    verdict = "the same numbers as" if same else "DIFFERENT numbers than"
+    print(
+        f"scenario {k} of {args.scenario.rpartition(':')[0]} (seed {int(cols['seed'][k])}): "
+        f"{verdict} the campaign"
+    )
+    if not same:
+        raise FxtError("the replay does not reproduce the campaign's row (another build?)")
+    return traj

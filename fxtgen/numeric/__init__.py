@@ -1,0 +1,1 @@
+"""Numbers without CasADi: truncated Taylor series and expression trees evaluated with numpy."""
