@@ -2,22 +2,34 @@ PYTHON ?= python3
 VENV := .venv
 STAMP := $(VENV)/.fxtgen-installed
 
-.PHONY: venv test lint demo clean bench
+.PHONY: help venv test test-fast lint format typecheck demo clean bench
 
-venv: $(STAMP)
+help:  ## this list
+	@grep -E '^[a-z-]+:.*## ' Makefile | sed 's/:.*## /\t/' | expand -t 12
+
+venv: $(STAMP)  ## the .venv with fxtgen (editable) and the dev tools
 
 $(STAMP): pyproject.toml
 	test -x $(VENV)/bin/python || $(PYTHON) -m venv $(VENV)
 	$(VENV)/bin/python -m pip install -q -e '.[dev]'
 	touch $(STAMP)
 
-test: venv
+test: venv  ## the whole suite (what CI runs)
 	$(VENV)/bin/python -m pytest -q
 
-lint: venv
-	$(VENV)/bin/ruff check fxtgen tests benchmarks
+test-fast: venv  ## the inner loop: every test not marked slow
+	$(VENV)/bin/python -m pytest -q -m 'not slow'
 
-demo: venv
+lint: venv  ## ruff check, ruff format --check, mypy
+	$(VENV)/bin/ruff check fxtgen tests benchmarks
+	$(VENV)/bin/ruff format --check fxtgen tests benchmarks
+	$(VENV)/bin/mypy fxtgen
+
+format: venv  ## ruff format and the fixable ruff checks
+	$(VENV)/bin/ruff format fxtgen tests benchmarks
+	$(VENV)/bin/ruff check --fix fxtgen tests benchmarks
+
+demo: venv  ## set up, then check, simulate, plot, build and verify the paper's example
 	mkdir -p out
 	$(VENV)/bin/fxtgen check examples/paper_example_a.yaml
 	$(VENV)/bin/fxtgen simulate examples/paper_example_a.yaml --nominal --plot out/paper_example_a \
@@ -27,9 +39,9 @@ demo: venv
 	$(VENV)/bin/fxtgen build examples/paper_example_a.yaml -o out/generated
 	$(VENV)/bin/fxtgen verify examples/paper_example_a.yaml --json out/paper_example_a_verify.json
 
-clean:
+clean:  ## remove build products (not .venv)
 	rm -rf out build *.egg-info .pytest_cache .ruff_cache $(STAMP)
 	find . -path ./$(VENV) -prune -o -name __pycache__ -type d -exec rm -rf {} +
 
-bench: venv
+bench: venv  ## the benchmarks into benchmarks/results.md
 	$(VENV)/bin/python benchmarks/run_all.py --out benchmarks/results.md --plot benchmarks/scaling.png

@@ -2,7 +2,8 @@
 
     python benchmarks/run_all.py [--quick] [--out benchmarks/results.md]
 
---quick: tiny sizes (the smoke test of tests/test_benchmarks.py), not for the committed results.
+--quick: tiny sizes (the smoke test of tests/release/test_benchmarks.py), not for the
+committed results.
 """
 
 from __future__ import annotations

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 
 def pytest_addoption(parser):
-    # tests/test_golden.py: rewrite generated/<name>/ from the current code instead of comparing
+    # tests/codegen/test_golden.py: rewrite generated/<name>/ from the current code, not compare
     parser.addoption(
         "--update-golden",
         action="store_true",

@@ -39,7 +39,7 @@ subtrees free of variables folded to numbers. A Series holds its coefficients as
 list (floats, or arrays over a batch); the exact-coupling quadrature and the RBF sum run as
 batches. All of this reorganises the arithmetic without changing it: each value is produced
 by the same floating-point operations, in the same order, as a plain walk of the tree over
-numpy arrays would produce it (tests/test_reference.py checks this bit for bit).
+numpy arrays would produce it (tests/derive/test_reference.py checks this bit for bit).
 """
 
 from __future__ import annotations

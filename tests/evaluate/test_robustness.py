@@ -1,0 +1,495 @@
+"""The robustness battery (`fxtgen robustness`), its metrics and the sample-time margin.
+
+Every row kind runs on a tiny plant over 1 s; each is checked against an independent
+construction: the same loop written by hand as a spec (parameters, disturbance), the existing
+ideal simulate() (true, nominal), a bound the row must respect (saturation), closed forms
+(input activity), and the CasADi-kernel controller for the margin (not the generated C).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import replace
+from functools import cache
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from specs import spec_text, write_spec
+
+from fxtgen.analysis.analyze import analyze
+from fxtgen.cli import main
+from fxtgen.codegen.loader import build_temporary
+from fxtgen.derive.law import derive
+from fxtgen.errors import FxtError, SpecError
+from fxtgen.evaluate.margin import sample_time_margin, warning
+from fxtgen.evaluate.robustness import (
+    battery,
+    format_table,
+    law_spec,
+    loop_row,
+    margin_agreement,
+    rest_state,
+    sweep_starts,
+)
+from fxtgen.model.cases import DEFAULT_CASES, PRESETS
+from fxtgen.model.trajectory import Trajectory
+from fxtgen.report.metrics import input_activity
+from fxtgen.sim.closed_loop import Conditions, plant_rk4, simulate
+from fxtgen.spec.load import spec_from_text
+
+T_FINAL = 1.0
+
+
+def tiny_doc(**robustness) -> dict:
+    """affine2 with a parameter the true plant changes, 1 s, every default case by name."""
+    doc = yaml.safe_load(spec_text("affine2", t_final=T_FINAL))
+    doc["parameters"] = {"a": 0.3}
+    doc["dynamics"]["x1"] = "x2 + a*sin(x1)"
+    doc["plant"] = {"parameters": {"a": 0.4}}
+    doc["robustness"] = {"window": 0.5, **robustness}
+    return doc
+
+
+def tiny_text(**robustness) -> str:
+    return yaml.safe_dump(tiny_doc(**robustness), sort_keys=False)
+
+
+@cache
+def tiny_battery():
+    """The default battery (x0-sweep with 3 starts) on the tiny spec, trajectories kept."""
+    cases = [
+        *[c for c in DEFAULT_CASES if c != "x0-sweep"],
+        {"name": "x0-sweep", "x0_sweep": {"count": 3}},
+    ]
+    spec = spec_from_text(tiny_text(cases=cases), "tiny.yaml")
+    trajs = {}
+    result = battery(
+        spec,
+        ["fxt"],
+        "tiny.yaml",
+        keep=lambda law, label, tr: trajs.__setitem__(label, tr),
+        margin=False,
+    )
+    return spec, result, {r["case"]: r for r in result["laws"]["fxt"]["rows"]}, trajs
+
+
+def ideal(text: str, nominal: bool = False, h: float | None = None) -> Trajectory:
+    """The plain loop of fxtgen simulate (generated C, no conditions) of a spec text."""
+    an = analyze(spec_from_text(text, "tiny.yaml"))
+    chain = an.chain
+    if nominal:
+        chain = replace(chain, plant=chain.nominal)
+    law = derive(chain)
+    return simulate(law, controller=build_temporary(law).Controller())
+
+
+def test_every_row_kind_runs():
+    _, result, rows, _ = tiny_battery()
+    assert list(rows) == list(DEFAULT_CASES)
+    for row in rows.values():
+        for key in (
+            "completed",
+            "constraint_held",
+            "first_fault",
+            "max_error_late",
+            "peak_u",
+            "peak_u_late",
+            "tv_u_late",
+            "freq_u_late",
+        ):
+            assert key in row
+    assert rows["h5"]["sample_time"] == 0.005 and rows["h20"]["sample_time"] == 0.02
+    assert rows["nominal"]["completed"] and rows["nominal"]["constraint_held"]
+    text = format_table(result)
+    assert all(name in text for name in DEFAULT_CASES)
+
+
+def test_true_and_nominal_rows_are_the_plain_loops():
+    """Holding through faults changes nothing in a loop without faults: the rows' numbers are
+    those of the ordinary simulate() of the spec (true plant) and of its model."""
+    _, _, rows, trajs = tiny_battery()
+    for case, nominal in (("true", False), ("nominal", True)):
+        ref = ideal(tiny_text(), nominal)
+        assert ref.message is None
+        np.testing.assert_array_equal(trajs[case].u, ref.u)
+        np.testing.assert_array_equal(trajs[case].x, ref.x)
+        assert rows[case]["peak_u"] == np.max(np.abs(ref.u))
+        late = ref.t >= 0.5
+        assert rows[case]["max_error_late"] == np.max(np.abs(ref.y - ref.yd)[late])
+
+
+def test_params_and_disturbance_rows_are_the_hand_written_plants():
+    _, _, _, trajs = tiny_battery()
+    for case, value in (("params+50", 1.5), ("params-50", 0.5)):
+        doc = tiny_doc()
+        doc["plant"] = {"parameters": {"a": 0.4 * value}}
+        ref = ideal(yaml.safe_dump(doc, sort_keys=False))
+        np.testing.assert_allclose(trajs[case].x, ref.x, rtol=0, atol=1e-12)
+    doc = tiny_doc()
+    doc["plant"] = {
+        "parameters": {"a": 0.4},
+        "dynamics": {"x2": "(2 + cos(x1))*u + x1*x2 + 0.5*sin(3*t)"},
+    }
+    ref = ideal(yaml.safe_dump(doc, sort_keys=False))
+    np.testing.assert_allclose(trajs["disturbance"].x, ref.x, rtol=0, atol=1e-12)
+
+
+def test_noise_and_saturation_rows():
+    _, result, rows, trajs = tiny_battery()
+    ref = result["sat_reference"]
+    nominal = trajs["nominal"]
+    assert ref == np.max(np.abs(nominal.u[nominal.t >= 0.5]))
+    for case, factor in (("sat-hi", 10), ("sat-lo", 3)):
+        assert rows[case]["u_limit"] == pytest.approx(factor * ref, rel=1e-15)
+        assert np.max(np.abs(trajs[case].u)) <= rows[case]["u_limit"]
+    # noise reaches the controller, not the plant's record: same start, different inputs
+    assert trajs["noise1e-2"].x[0].tolist() == trajs["true"].x[0].tolist()
+    assert not np.array_equal(trajs["noise1e-2"].u, trajs["true"].u)
+    spec = spec_from_text(tiny_text(cases=[{"name": "silent", "noise": [0, 0]}]), "t.yaml")
+    kept = {}
+    battery(
+        spec, ["fxt"], "t.yaml", keep=lambda law, lab, tr: kept.__setitem__(lab, tr), margin=False
+    )
+    np.testing.assert_array_equal(kept["silent"].u, trajs["true"].u)
+
+
+def test_saturation_from_actuator_max():
+    doc = tiny_doc(cases=["sat-hi", "sat-lo", {"name": "half", "actuator_factor": 0.5}])
+    doc["actuator"] = {"max": 2.0}
+    spec = spec_from_text(yaml.safe_dump(doc, sort_keys=False), "a.yaml")
+    result = battery(spec, ["fxt"], "a.yaml", margin=False)
+    assert result["sat_reference"] is None  # no nominal run needed
+    rows = result["laws"]["fxt"]["rows"]
+    assert [r["u_limit"] for r in rows] == [2.0, 0.6, 1.0]
+    assert [r["actuator_max"] for r in rows] == [2.0, 0.6, 1.0]  # declared: the C rebuilt
+    nolimit = spec_from_text(tiny_text(cases=[{"name": "half", "actuator_factor": 0.5}]), "b")
+    with pytest.raises(FxtError, match="case half: actuator_factor needs actuator"):
+        battery(nolimit, ["fxt"], "b", margin=False)
+
+
+def test_saturation_rows_skipped_when_the_nominal_loop_diverges():
+    doc = tiny_doc(cases=["sat-hi", "true"])
+    doc["box"]["x2"] = [-0.05, 0.05]  # the loop needs |x2| ~ 1: it leaves 10x this box
+    spec = spec_from_text(yaml.safe_dump(doc, sort_keys=False), "d.yaml")
+    result = battery(spec, ["fxt"], "d.yaml", margin=False)
+    sat, true = result["laws"]["fxt"]["rows"]
+    assert result["sat_reference"] is None and sat["completed"] is None
+    assert sat["skipped"] == "the nominal loop diverged: no peak |u| to scale the clip by"
+    assert not true["completed"] and "diverged, |x2| > 0.5" in true["message"]
+
+
+def test_sweep_starts_and_rows():
+    spec, _, rows, _ = tiny_battery()
+    chain = analyze(spec).chain
+    kb1 = chain.steps[0].kb
+    assert sweep_starts(chain, 3, 0.95) == pytest.approx([-0.95 * kb1, 0.0, 0.95 * kb1])
+    sweep = rows["x0-sweep"]
+    assert [s["x1_0"] for s in sweep["starts"]] == pytest.approx([-0.95 * kb1, 0, 0.95 * kb1])
+    assert sweep["completed"] == all(s["completed"] for s in sweep["starts"])
+    assert sweep["peak_u"] == max(s["peak_u"] for s in sweep["starts"])
+    # each start is the plain loop of the spec's controller started there, at rest (x2 from the
+    # model's x2 + a sin(x1) = 0, a = 0.3; kb and T as chosen at the spec's x(0); the smooth
+    # start blends from the state the C measures first, so one build serves every start)
+    _, _, _, trajs = tiny_battery()
+    x1 = float(sweep["starts"][0]["x1_0"])
+    x0 = rest_state(chain, x1)
+    assert x0 == pytest.approx((x1, -0.3 * math.sin(x1)), abs=1e-11)
+    law = derive(replace(chain, initial_state=x0))
+    ref = simulate(law, controller=build_temporary(law).Controller())
+    np.testing.assert_array_equal(trajs["x0-sweep_01"].u, ref.u)
+
+
+def test_fault_rows_hold_the_last_output():
+    """A loop clipped far below what it needs faults (CONSTRAINT); the row names the first
+    faulty sample, and from there the C keeps returning its last good output."""
+    doc = tiny_doc(t_final=3.0, cases=[{"name": "choke", "saturation": 0.05}])
+    doc["controller"]["transition"] = 0  # y_d from t = 0: the start's error needs far more
+    spec = spec_from_text(yaml.safe_dump(doc, sort_keys=False), "t.yaml")
+    kept = {}
+    result = battery(
+        spec, ["fxt"], "t.yaml", keep=lambda law, lab, tr: kept.__setitem__(lab, tr), margin=False
+    )
+    row = result["laws"]["fxt"]["rows"][0]
+    traj = kept["choke"]
+    k = int(np.flatnonzero(traj.status != 0)[0])
+    assert row["first_fault"] == {"t": traj.t[k], "kind": "CONSTRAINT"}
+    assert not row["constraint_held"] and np.max(np.abs(traj.u)) == 0.05
+    ok = np.flatnonzero(traj.status == 0)
+    for j in np.flatnonzero(traj.status != 0):
+        assert traj.u[j] == traj.u[ok[ok < j][-1]]  # the last good output, held
+    assert row["fault_samples"] == np.count_nonzero(traj.status) > 1
+    assert row["completed"] and traj.t[-1] == pytest.approx(3.0)  # ran on through the faults
+
+
+def test_escape_stops_a_diverging_run():
+    law = derive(analyze(spec_from_text(tiny_text(), "t.yaml")).chain)
+    traj = simulate(
+        law,
+        controller=build_temporary(law).Controller(),
+        conditions=Conditions(escape=(0.25, 10.0)),
+    )
+    assert traj.message is not None and "diverged, |x1| > 0.25" in traj.message
+    assert np.all(np.abs(traj.x[:, 0]) <= 0.25)
+    assert loop_row(traj, 0.5)["first_fault"]["kind"] == "diverged"
+
+
+def test_loop_row_verdicts_from_a_synthetic_run():
+    t = np.arange(6) * 0.1
+    tr = Trajectory(
+        name="s",
+        state_names=("x1",),
+        t=t,
+        x=np.array([[0], [0.1], [0.2], [0.9], [0.2], [0.1]]),
+        u=np.zeros(6),
+        yd=np.zeros(6),
+        z=np.full((6, 1), 0.1),
+        zeta=np.zeros((6, 1)),
+        theta=np.zeros((6, 1)),
+        kb=np.array([0.5]),
+        settle_eps=0.05,
+        status=np.array([0, 0, 0, 0, 2, 0]),
+    )
+    row = loop_row(tr, 0.3)
+    assert row["completed"] and not row["constraint_held"]  # the plant's z_1 reached 0.9
+    assert row["first_fault"] == {"t": 0.4, "kind": "CONSTRAINT"}
+    assert row["max_error_late"] == 0.9
+    clean = replace(tr, status=np.zeros(6, int), x=np.full((6, 1), 0.2))
+    assert loop_row(clean, 0.3)["constraint_held"]
+    gone = replace(clean, message="stopped at t = 0.5 s: diverged")
+    row = loop_row(gone, 0.3)
+    assert not row["completed"] and not row["constraint_held"]
+    assert row["first_fault"] == {"t": 0.5, "kind": "diverged"}
+
+
+def test_input_activity_closed_forms():
+    h, f, amp = 1e-3, 7.0, 2.0
+    t = np.arange(20001) * h
+    u = 3.0 + amp * np.sin(2 * math.pi * f * t)
+    tr = Trajectory(
+        name="s",
+        state_names=("x1",),
+        t=t,
+        x=np.zeros((t.size, 1)),
+        u=u,
+        yd=np.zeros(t.size),
+        z=np.zeros((t.size, 1)),
+        zeta=np.zeros((t.size, 1)),
+        theta=np.zeros((t.size, 1)),
+        kb=np.ones(1),
+        settle_eps=0.05,
+    )
+    act = input_activity(tr, 10.0)
+    assert act["freq_u_hz"] == pytest.approx(f, abs=0.1)
+    assert act["tv_u_per_s"] == pytest.approx(4 * amp * f, rel=1e-3)  # TV of A sin: 4 A f /s
+    assert act["peak_abs_u"] == pytest.approx(np.max(np.abs(u[t >= 10])))
+    assert input_activity(replace(tr, u=np.full(t.size, np.nan)), 10.0)["tv_u_per_s"] is None
+    flat = input_activity(replace(tr, u=np.full(t.size, 2.0)), 10.0)
+    assert flat["tv_u_per_s"] == 0 and flat["freq_u_hz"] == 0
+
+
+def test_plant_substeps_compose():
+    ch = analyze(spec_from_text(tiny_text(), "t.yaml")).chain
+    x = np.array([0.3, -0.2])
+    fine = plant_rk4(ch, 0.002)
+    y = x
+    for j in range(5):
+        y = np.asarray(fine(0.1 + 0.002 * j, y, 0.7), float).ravel()
+    np.testing.assert_allclose(
+        np.asarray(plant_rk4(ch, 0.01, 5)(0.1, x, 0.7)).ravel(), y, rtol=0, atol=1e-15
+    )
+
+
+@cache
+def margin_case():
+    """scalar1 with stiff gains at h = 20 ms: the margin lies inside the searched range."""
+    text = spec_text("scalar1", t_final=2.0, k=20, kp=10, kq=10, sample_time=0.02)
+    law = derive(analyze(spec_from_text(text, "m.yaml")).chain)
+    return law, sample_time_margin(law, "m.yaml")
+
+
+def test_margin_agrees_with_an_independent_sampled_loop():
+    """The margin (C builds) against the CasADi-kernel controller: stable below, unstable
+    above."""
+    law, m = margin_case()
+    assert m["stable"] is not None and m["unstable"] is not None
+    assert m["stable"] < m["unstable"] <= m["stable"] * 2 ** (1 / 8) * 1.0001
+    for h, stable in (
+        (0.5 * m["stable"], True),
+        (0.95 * m["stable"], True),
+        (1.1 * m["unstable"], False),
+        (1.5 * m["unstable"], False),
+    ):
+        ch = replace(law.chain, plant=law.chain.nominal, sample_time=h)
+        traj = simulate(replace(law, chain=ch))
+        assert (traj.message is None) == stable, (h, traj.message)
+    assert warning(m) is None if m["stable"] >= 0.04 else warning(m) is not None
+
+
+def test_margin_agreement_of_the_h_rows():
+    margins = [
+        {"plant": "nominal", "stable": 0.03, "unstable": 0.032},
+        {"plant": "true", "stable": 0.006, "unstable": 0.007},
+    ]
+    rows = [
+        {"case": "true", "sample_time": 0.001, "constraint_held": True},
+        {"case": "h5", "sample_time": 0.005, "constraint_held": True},
+        {"case": "h10", "sample_time": 0.01, "constraint_held": True},
+        {"case": "h20", "sample_time": 0.02, "constraint_held": False},
+    ]
+    assert (
+        margin_agreement({"rows": rows, "margins": margins})
+        == "h5 held (agrees), h10 held (DISAGREES), h20 not held (agrees)"
+    )
+    assert margin_agreement({"rows": rows}) is None
+
+
+def test_margin_warning():
+    m = {"method": "", "plant": "nominal", "horizon": 2.0, "trials": [{}] * 5}
+    assert "above half" in warning({**m, "spec_h": 0.02, "stable": 0.03, "unstable": 0.032})
+    assert warning({**m, "spec_h": 0.01, "stable": 0.03, "unstable": 0.032}) is None
+    assert warning({**m, "spec_h": 0.01, "stable": 0.1, "unstable": None}) is None
+    assert "unstable at the spec's" in warning(
+        {**m, "spec_h": 0.01, "stable": None, "unstable": 0.01 / 16}
+    )
+
+
+def test_both_laws_side_by_side():
+    """--law both: the same cases for fxt and blf, each law through its own generated C; the
+    blf rows are the plain loops of the spec with controller.law: blf."""
+    spec = spec_from_text(tiny_text(cases=["true", "h5"]), "t.yaml")
+    kept = {}
+    result = battery(
+        spec,
+        ["fxt", "blf"],
+        "t.yaml",
+        margin=False,
+        keep=lambda law, lab, tr: kept.__setitem__((law, lab), tr),
+    )
+    assert list(result["laws"]) == ["fxt", "blf"]
+    doc = tiny_doc()
+    doc["controller"] = {"law": "blf", "kb": doc["controller"]["kb"]}  # nn, adaptation: fxt's
+    ref = ideal(yaml.safe_dump(doc, sort_keys=False))
+    np.testing.assert_array_equal(kept[("blf", "true")].u, ref.u)
+    assert not np.array_equal(kept[("fxt", "true")].u, ref.u)
+    header = format_table(result).splitlines()[0]
+    assert header.endswith("laws: fxt | blf")
+
+
+def test_params_rows_without_parameters_are_skipped():
+    text = spec_text("scalar1", t_final=0.2)
+    spec = spec_from_text(
+        text.replace("controller:", 'robustness: {cases: [params+50, "true"]}\ncontroller:'),
+        "s.yaml",
+    )
+    rows = battery(spec, ["fxt"], "s.yaml", margin=False)["laws"]["fxt"]["rows"]
+    assert rows[0]["skipped"] == "the spec has no parameters to scale"
+    assert rows[0]["completed"] is None and rows[1]["completed"]
+
+
+def test_cli_check_reports_the_margin(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("FXTGEN_PROGRESS", "1")  # the trial lines are progress (stderr)
+    text = spec_text("scalar1", t_final=2.0, k=20, kp=10, kq=10, sample_time=0.02)
+    assert main(["check", str(write_spec(tmp_path, text))]) == 0
+    out = capsys.readouterr()
+    _, m = margin_case()
+    assert f"sample-time margin, nominal loop: stable up to {m['stable'] * 1e3:.4g} ms" in out.out
+    assert "margin (nominal loop): h = 20 ms: stable" in out.err
+
+
+def test_law_selection():
+    spec = spec_from_text(tiny_text(), "t.yaml")
+    assert law_spec(spec, "fxt") is spec
+    assert law_spec(spec, "blf").controller["law"] == "blf"
+    with pytest.raises(FxtError, match="law 'nonexistent' is not available"):
+        law_spec(spec, "nonexistent")
+
+
+def test_robustness_section_errors():
+    text = tiny_text(
+        window=-1,
+        cases=[
+            "tru",
+            {"name": "n", "noise": [1, 2, 3]},
+            {"name": "s", "saturation": 1, "saturation_factor": 2},
+        ],
+    )
+    with pytest.raises(SpecError) as err:
+        spec_from_text(text, "t.yaml")
+    msg = str(err.value)
+    lines = text.splitlines()
+    row = next(i for i, s in enumerate(lines, 1) if "window" in s)
+    assert f"t.yaml:{row}:" in msg and "robustness.window: -1 is not >= 0" in msg
+    assert "robustness.cases[1]: unknown case 'tru' (did you mean 'true'?)" in msg
+    assert "robustness.cases[2].noise: expected one sigma per state (x1, x2), got 3" in msg
+    assert (
+        "robustness.cases[3]: give saturation (a level) or a factor, not both "
+        "(saturation, saturation_factor)" in msg
+    )
+    assert spec_from_text(spec_text("affine2"), "t.yaml").robustness is None
+    assert spec_from_text(tiny_text(cases=["true", "h5"]), "t.yaml").robustness.cases == (
+        PRESETS["true"],
+        PRESETS["h5"],
+    )
+
+
+def test_cli_robustness_files(tmp_path, capsys, monkeypatch):
+    monkeypatch.setenv("FXTGEN_PROGRESS", "1")  # the per-case lines are progress (stderr)
+    path = write_spec(tmp_path, tiny_text(), "tiny.yaml")
+    assert (
+        main(
+            [
+                "robustness",
+                str(path),
+                "--cases",
+                "true,sat-lo",
+                "--no-margin",
+                "--json",
+                str(tmp_path / "r.json"),
+                "--markdown",
+                str(tmp_path / "r.md"),
+                "--csv-dir",
+                str(tmp_path / "csv"),
+                "--plot",
+                str(tmp_path / "png"),
+            ]
+        )
+        == 0
+    )
+    assert "robustness: fxt true (1/2)" in capsys.readouterr().err
+    data = json.loads((tmp_path / "r.json").read_text())
+    assert [r["case"] for r in data["laws"]["fxt"]["rows"]] == ["true", "sat-lo"]
+    assert (tmp_path / "r.md").read_text().startswith("| case | done | held |")
+    assert sorted(p.name for p in (tmp_path / "csv").iterdir()) == [
+        "fxt_sat-lo.csv",
+        "fxt_true.csv",
+    ]
+    assert sorted(p.name for p in (tmp_path / "png").iterdir()) == ["sat-lo.png", "true.png"]
+    assert main(["robustness", str(path), "--cases", "nope"]) == 1
+    err = capsys.readouterr().err
+    assert "error: unknown case nope" in err and "Traceback" not in err
+
+
+def test_saturation_row_declares_the_limit_and_holds():
+    """Issue 9's robot-link row: actuator.max = 2 (the example's), sat-lo clips at 0.6 and the
+    C is rebuilt with that limit declared: the row holds every constraint with a late error
+    within 1e-2 and below the blf law's in the same row, |u| never above 0.6."""
+    examples = Path(__file__).resolve().parents[2] / "examples"
+    text = (examples / "robot_link.yaml").read_text() + "robustness: {t_final: 12}\n"
+    spec = spec_from_text(text, "robot_link.yaml")
+    kept = {}
+    result = battery(
+        spec,
+        ["fxt", "blf"],
+        "robot_link.yaml",
+        cases=["sat-lo"],
+        margin=False,
+        keep=lambda law, label, tr: kept.__setitem__(law, tr),
+    )
+    fxt, blf = (result["laws"][law]["rows"][0] for law in ("fxt", "blf"))
+    assert fxt["u_limit"] == fxt["actuator_max"] == pytest.approx(0.6)
+    assert fxt["completed"] and fxt["constraint_held"] and blf["constraint_held"]
+    assert fxt["max_error_late"] <= min(1e-2, blf["max_error_late"])
+    assert np.max(np.abs(kept["fxt"].u)) <= 0.6

@@ -1,0 +1,128 @@
+"""fxtgen verify's pointwise check: points inside the box and admissible (checked with the
+reference's own z), the mixed absolute/relative error, failure rows that name the quantity,
+the point and the magnitudes; the default closed-loop window."""
+
+from __future__ import annotations
+
+import functools
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fxtgen.codegen.loader import build_temporary
+from fxtgen.evaluate import verify as V
+from fxtgen.pipeline import prepare
+from fxtgen.reference import Reference
+
+EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
+
+
+@functools.cache
+def law_of(example: str):
+    return prepare(str(EXAMPLES / f"{example}.yaml"))[2]
+
+
+@pytest.mark.parametrize("example", ["paper_example_a", "nonaffine_benchmark"])
+def test_points_inside_the_box_and_admissible(example):
+    law = law_of(example)
+    ch = law.chain
+    ref = Reference(ch)
+    pts = V.admissible_points(law, 80, seed=4, starts=True)
+    assert len(pts) == 80
+    for pt in pts:
+        for name, x in zip(ch.chain_states, pt["X"], strict=True):
+            lo, hi = ch.box.get(name, (-math.inf, math.inf))
+            assert lo <= x <= hi, (name, x, lo, hi)
+        r = ref.evaluate(
+            pt["t"], pt["X"], pt["theta"], yd=pt["yd"], filt=pt["filt"], start=pt["start"]
+        )
+        assert r.status == 0
+        assert np.all(np.abs(r.z) <= 0.85 * np.array([s.kb for s in ch.steps]) * (1 + 1e-12))
+    # the smooth start's (t0, c) is drawn too: inside the blend and after it
+    t0 = np.array([p["t"] - p["start"][0] for p in pts]) / ch.transition
+    assert np.all((t0 >= 0) & (t0 <= 1.2)) and 0 < np.mean(t0 < 1) < 1
+    # the points explore the box, not one corner of it
+    spread = np.ptp(np.array([p["X"] for p in pts]), axis=0)
+    widths = np.array([np.subtract(*ch.box[n][::-1]) for n in ch.plant_states])
+    assert np.all(spread[: ch.n] > 0.3 * widths)
+
+
+def test_mixed_errors():
+    r = np.array([1e3, 1e-20, 0.0, -2.0])
+    c = r + np.array([1e-10, 1e-14, 0.0, 0.0])
+    e = V.mixed_errors(c, r, scale=1e3)
+    assert e == pytest.approx([1e-10 / 2e3, 1e-14 / 1e3, 0.0, 0.0])
+    # a quantity that is zero at every point must be exactly zero in the C too
+    assert V.mixed_errors(np.array([0.0, 1e-300]), np.zeros(2), 0.0).tolist() == [0.0, math.inf]
+    assert V.mixed_errors(np.array([math.nan]), np.array([1.0]), 1.0).tolist() == [math.inf]
+
+
+def test_failure_row_names_quantity_point_and_magnitude():
+    law = law_of("robot_link")
+    binding = build_temporary(law, "double", "robot_link.yaml")
+
+    class Skewed(binding.Controller):
+        def evaluate(self, s, warm=None):
+            out = super().evaluate(s, warm)
+            out["control"] = out["control"] * (1 + 1e-9)
+            return out
+
+    row = V._pointwise(law, type("B", (), {"Controller": Skewed}), Reference(law.chain), 30, 1e-12)
+    assert not row["pass"] and 1e-10 < row["max_error"] < 1e-9, row
+    assert row["check"] == "pointwise (30 of 30 admissible points)"
+    d = row["detail"]
+    for part in (
+        "control (output kernel)",
+        "t=",
+        "X=[",
+        "theta=[",
+        "|diff|",
+        "scale of control on the box",
+    ):
+        assert part in d, d
+    good = V._pointwise(law, binding, Reference(law.chain), 30, 1e-12)
+    assert good["pass"] and good["max_error"] < 1e-14, good
+
+
+def test_closed_loop_window():
+    ch = law_of("robot_link").chain
+    assert ch.t_final == 20.0
+    assert V.horizon(ch) == V.WINDOW == 5.0
+    assert V.horizon(ch, full=True) == 20.0
+    assert V.horizon(ch, t_final=1.5, full=True) == 1.5
+
+
+@pytest.mark.slow
+def test_full_length_verify_robot_link():
+    rows = V.verify(law_of("robot_link"), "robot_link.yaml", points=100, full=True)
+    assert all(r["pass"] for r in rows), V.format_table(rows)
+    loops = [r for r in rows if r["check"].startswith("closed loop")]
+    full_length = "20001 of 20001 samples compared over 20 s"
+    assert len(loops) == 4 and all(full_length in r["detail"] for r in loops)
+
+
+def test_scale_ignores_non_finite_values():
+    assert V._scale([np.array([1.0, -3.0]), np.array([math.inf]), np.array([])]) == 3.0
+    assert V._scale([np.array([math.nan])]) == 0.0 and V._scale([]) == 0.0
+
+
+def test_conditioning_probe_moves_the_measurement_by_one_ulp():
+    """The ill-conditioning estimate's second probe: the wrapped controller sees x moved by
+    exactly one ulp per sample, up and down in turn, and passes output and status through."""
+    seen = []
+
+    class Echo:
+        status = 3
+
+        def step(self, t, x, yd=None):
+            seen.append(np.array(x))
+            return 0.5
+
+    probe = V._Jittered(Echo())
+    x = np.array([1.0, -2.0, 0.0])
+    assert probe.step(0.0, x) == 0.5 and probe.step(0.001, x) == 0.5 and probe.status == 3
+    np.testing.assert_array_equal(seen[0], np.nextafter(x, np.inf))
+    np.testing.assert_array_equal(seen[1], np.nextafter(x, -np.inf))
+    assert np.all(seen[0] != x) and np.all(seen[1] != x)

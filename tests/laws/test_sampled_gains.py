@@ -1,0 +1,215 @@
+"""`controller.gains: auto` (fxtgen/sampled_gains.py, issue 9 item 6): the closed-form
+sample-time limits against independent computations, the spec option, the header, and a
+sampled loop in C that the limits make stable."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+from specs import analyze_text, spec_text
+
+from fxtgen.errors import SpecError
+from fxtgen.laws.fxt import gains as S
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def test_feature_peak_is_the_maximum_of_P_over_the_feature_box():
+    an = analyze_text(spec_text("mixed3", kb="auto"))
+    rng = np.random.default_rng(1)
+    for st in an.chain.steps:
+        nodes = [np.asarray(g) for g in st.grid]
+        pts = [rng.uniform(g.min(), g.max(), 20000) for g in nodes]
+        pts = [np.concatenate([p, g]) for p, g in zip(pts, nodes, strict=True)]  # the nodes too
+        # P by its definition: sum over the tensor grid of exp(-2 |Z - c|^2 / b^2)
+        P = np.ones(pts[0].size)
+        for p, g in zip(pts, nodes, strict=True):
+            P *= np.exp(-2 * (p[:, None] - g) ** 2 / st.width**2).sum(axis=1)
+        peak = S.feature_peak(st)
+        assert P.max() <= peak * (1 + 1e-9)
+        assert P.max() >= 0.97 * peak
+
+
+@pytest.mark.parametrize("flow", ["nominal", "compensated"])
+def test_theta_cap_bounds_the_robust_term_slope_at_twice_h(flow):
+    an = analyze_text(spec_text("affine2", kb="auto", sample_time=0.01, flow=flow))
+    N = len(an.chain.steps)
+    for st in an.chain.steps:
+        # slope of theta ||Psi|| tanh(zeta ||Psi|| / eps) in zeta at 0 is theta P / eps; under
+        # flow: compensated a step i < N acts twice (v_i and the estimate): lowered
+        twice = S.ESTIMATE_CAP if flow == "compensated" and st.index < N else 1.0
+        assert st.theta_cap * S.feature_peak(st) / st.eps == pytest.approx(
+            1 / (twice * S.AUTO_TARGET * 0.01), rel=1e-5
+        )
+        assert st.theta_max is None
+    own = analyze_text(
+        spec_text("affine2", kb="auto", sample_time=0.01, adaptation={"theta_max": 1e-3})
+    )
+    assert [s.theta_cap for s in own.chain.steps] == [None, None]  # the spec's lower bound
+    off = analyze_text(spec_text("affine2", kb="auto", sample_time=0.01, gains="spec"))
+    assert [s.theta_cap for s in off.chain.steps] == [None, None] and not off.chain.gains_auto
+
+
+def test_the_cap_clips_the_update_in_c_as_in_the_reference():
+    """A loop whose theta runs into the cap: the generated C, the numpy reference and the
+    CasADi driver clip it alike (and it does reach the cap)."""
+    from fxtgen.codegen.loader import build_temporary
+    from fxtgen.reference import ReferenceController
+    from fxtgen.sim.closed_loop import Conditions, LawController, simulate
+
+    an = analyze_text(
+        spec_text(
+            "affine2",
+            kb="auto",
+            sample_time=0.01,
+            t_final=3.0,
+            adaptation={"mu": 200},
+            nn={"nodes": 3, "width": 0.3},
+        )
+    )
+    law = an.law
+    law = replace(law, chain=replace(law.chain, plant=law.chain.nominal))
+    cond = Conditions(noise=(0.05, 0.05), seed=3)
+    runs = {
+        name: simulate(law, controller=ctrl, conditions=cond)
+        for name, ctrl in (
+            ("c", build_temporary(law, "double", "tiny.yaml").Controller()),
+            ("casadi", LawController(law)),
+        )
+    }
+    cap = S.caps(law.chain.steps)
+    c = runs["c"]
+    assert np.all(c.theta <= cap * (1 + 1e-12)) and np.all(runs["casadi"].theta <= cap)
+    assert np.any(np.isclose(c.theta, cap, rtol=1e-12))  # the clip was active
+    np.testing.assert_allclose(runs["casadi"].theta, c.theta, rtol=1e-7, atol=1e-9)
+    np.testing.assert_allclose(runs["casadi"].u, c.u, rtol=1e-6, atol=1e-8)
+    # the numpy reference stepped on the C run's samples (its own clip) gives the same theta
+    ref = ReferenceController(law.chain)
+    noise = np.random.default_rng(3).standard_normal((c.t.size, 2)) * 0.05
+    for k, (t, x) in enumerate(zip(c.t, c.x, strict=True)):
+        np.testing.assert_allclose(ref.theta, c.theta[k], rtol=1e-7, atol=1e-9)
+        assert ref.step(t, x + noise[k]) == pytest.approx(c.u[k], rel=1e-6, abs=1e-8)
+
+
+def test_k_required_is_the_unit_circle_of_the_euler_map():
+    h, w = 0.02, 20.0
+    k = S.k_required(w, h)
+
+    def radius(kk):
+        A = np.array([[-kk, w], [-w, -kk]])
+        return max(abs(np.linalg.eigvals(np.eye(2) + h * A)))
+
+    assert radius(k) == pytest.approx(1.0, abs=1e-12)
+    assert radius(1.01 * k) < 1 < radius(0.99 * k)
+    assert S.k_required(60.0, h) == 1 / h  # w h >= 1: the best k there is
+
+
+def test_auto_k_raises_k_where_the_coupling_rate_needs_it():
+    an = analyze_text(spec_text("affine2", kb="auto"))
+    steps = an.chain.steps
+    raised, notes = S.auto_k(steps, [20.0], 0.01)
+    need = S.k_required(20.0, S.AUTO_TARGET * 0.01)
+    assert [s.k for s in raised] == pytest.approx([need, need], rel=1e-5)
+    assert len(notes) == 2 and "k_1 = " in notes[0]
+    kept, notes = S.auto_k(steps, [1.0], 0.001)
+    assert kept == steps and notes == []
+
+
+def test_spec_errors_are_located():
+    text = spec_text("affine2", gains="fixed")
+    with pytest.raises(SpecError) as info:
+        analyze_text(text)
+    msg = str(info.value)
+    assert "controller.gains" in msg and "'fixed' is not one of auto, spec" in msg
+    blf = spec_text("affine2", law="blf", gains="auto", nn=None, adaptation=None)
+    with pytest.raises(SpecError, match="controller.gains: does not apply to law blf"):
+        analyze_text(blf)
+
+
+def test_the_choice_is_stated_in_the_header():
+    from fxtgen.codegen.build import Codegen
+
+    an = analyze_text(spec_text("affine2", kb="auto", sample_time=0.01))
+    header = Codegen(an.law, "double").render()["tiny.h"]
+    for st in an.chain.steps:
+        assert f"step {st.index}: k {st.k:.6g}" in header
+        assert f"theta cap {st.theta_cap:.6g}" in header
+    assert "gains: auto, for this SAMPLE_TIME" in header
+    assert an.chain.gains_auto[0] in header
+
+
+def test_the_limits_make_the_robot_link_stable_at_20_ms():
+    """Robot link, true plant, h = 20 ms, 20 s in C: the spec's gains lose the constraint
+    (measured: CONSTRAINT at 4.3 s), gains: auto holds it (docs/robustness.md)."""
+    from fxtgen.analysis.analyze import analyze
+    from fxtgen.evaluate.margin import fresh_controllers, trial
+    from fxtgen.spec.load import load_spec
+
+    spec = load_spec(str(ROOT / "examples" / "robot_link.yaml"))
+    held = {}
+    for gains in ("spec", "auto"):
+        sp = replace(spec, controller={**spec.controller, "sample_time": 0.02, "gains": gains})
+        law = analyze(sp).law
+        held[gains] = trial(law, 0.02, fresh_controllers(law, "robot_link.yaml"), 20.0, 1e-3)[
+            "stable"
+        ]
+    assert held == {"spec": False, "auto": True}
+
+
+def test_the_gains_for_10_ms_keep_the_robot_link_stable_at_twice_that():
+    """The margin asked for: the C built with the gains `gains: auto` chooses for h = 10 ms,
+    run at 2 h = 20 ms (true plant, 20 s), completes without a fault; the spec's own gains
+    run at 20 ms do not (CONSTRAINT, the test above)."""
+    from fxtgen.analysis.analyze import analyze
+    from fxtgen.evaluate.margin import fresh_controllers, trial
+    from fxtgen.spec.load import load_spec
+
+    spec = load_spec(str(ROOT / "examples" / "robot_link.yaml"))
+    sp = replace(spec, controller={**spec.controller, "sample_time": 0.01})
+    law = analyze(sp).law
+    assert law.chain.gains_auto  # the 10 ms limits are in
+    assert trial(law, 0.02, fresh_controllers(law, "robot_link.yaml"), 20.0, 1e-3)["stable"]
+
+
+def test_battery_h_rows_get_the_gains_of_their_own_h():
+    """`fxtgen robustness`: a row at another sample time re-analyses the spec at that h (its
+    own caps and k), and is then not judged against the margin of the spec's h."""
+    from fxtgen.evaluate.robustness import Run, margin_agreement, prepare_law, run_case
+    from fxtgen.model.cases import Case
+    from fxtgen.spec.load import spec_from_text
+
+    spec = spec_from_text(spec_text("affine2", kb="auto", t_final=1.0), "tiny.yaml")
+    lut = prepare_law(spec, "fxt", "tiny.yaml")
+    run = Run(t_final=1.0, window=0.5, plant_step=1e-3, seed=0)
+    own = run_case(lut, Case("h20", sample_time=0.02), run)
+    same = run_case(lut, Case("true"), run)
+    want = analyze_text(spec_text("affine2", kb="auto", t_final=1.0, sample_time=0.02))
+    assert own["own_gains"] and own["gains_auto"] == list(want.chain.gains_auto)
+    assert not same["own_gains"] and same["gains_auto"] == list(lut.law.chain.gains_auto)
+    assert own["gains_auto"] != same["gains_auto"]
+    margins = [{"plant": "true", "stable": 0.003, "unstable": 0.004}]
+    assert (
+        margin_agreement({"rows": [own], "margins": margins})
+        == "h20 not judged (gains: auto for its h)"
+    )
+
+
+@pytest.mark.slow
+def test_the_estimate_cap_keeps_the_paper_example_at_20_ms_within_1e_2():
+    """Issue 9: the paper example's h20 row (the law rebuilt by `gains: auto` for 20 ms) keeps
+    max |y - y_d| on [10, 20] s <= 1e-2 with every constraint held (ESTIMATE_CAP 1.2; at the
+    earlier 1.4 it was 0.0111, docs/robustness.md "Paper example: params-50 and h20")."""
+    from fxtgen.evaluate.robustness import Run, prepare_law, run_case
+    from fxtgen.model.cases import Case
+    from fxtgen.spec.load import load_spec
+
+    path = ROOT / "examples" / "paper_example_a.yaml"
+    lut = prepare_law(load_spec(path), "fxt", str(path))
+    row = run_case(
+        lut, Case("h20", sample_time=0.02), Run(t_final=20.0, window=10.0, plant_step=1e-3, seed=0)
+    )
+    assert row["own_gains"] and row["constraint_held"]
+    assert row["max_error_late"] <= 1e-2
