@@ -54,7 +54,7 @@ FMI2_FUNCTIONS = (
 
 @functools.cache
 def law_of(spec: Path):
-    return prepare(str(spec))[2]
+    return prepare(str(spec)).law
 
 
 @pytest.fixture(scope="module")
@@ -310,7 +310,7 @@ def test_plant_substeps_and_initial_state(example_fmus):
 def test_reference_input_extended_matches_binding(tmp_path):
     """`reference: input` under `extend`: inputs x, y_d, y_d_der1.., equal to the binding."""
     text = spec_text("nonaffine2", name="refin", reference="input")
-    law = prepare(str(write_spec(tmp_path, text, "refin.yaml")))[2]
+    law = prepare(str(write_spec(tmp_path, text, "refin.yaml"))).law
     ch = law.chain
     (path,) = export(law, tmp_path, "refin.yaml", plant=False)
     assert validate_fmu(str(path)) == []
@@ -495,8 +495,8 @@ for k in range(60):
             fmu.freeFMUstate(state)
 plant.doStep(60 * h, 7.5 * h)
 for fmu in (ctrl, plant):
-    fmu.reset()
     fmu.terminate()
+    fmu.reset()
     fmu.freeInstance()
 print("clean")
 """

@@ -1,0 +1,194 @@
+"""The FMUs against a hostile FMI 2.0 master (templates/fmu/, docs/fmu.md "Refused calls"): a
+NULL or foreign component, another FMU's or a made-up FMU state, corrupt serialized states,
+calls out of the FMI state machine, communication points that go backwards or are NaN, a plant
+step of 1e9 h. Every such call returns fmi2Error, and nothing is read or written out of bounds:
+the FMUs and the master (tests/targets/fmi2_attack.c) are built with AddressSanitizer and
+UBSan, and the master allocates with calloc/free, which ASan intercepts (FMPy's default
+allocator looks calloc up inside libc, past ASan)."""
+
+from __future__ import annotations
+
+import shutil
+import subprocess
+import zipfile
+from pathlib import Path
+
+import fmpy
+import pytest
+from fmpy import read_model_description
+
+from fxtgen.cli.main import prepare
+from fxtgen.targets.fmu import export
+
+ROOT = Path(__file__).resolve().parents[2]
+EXAMPLE = ROOT / "examples" / "robot_link.yaml"
+DRIVER = Path(__file__).with_name("fmi2_attack.c")
+OK, ERROR = 0, 3
+SANITIZE = [
+    "-fsanitize=address,undefined",
+    "-fno-sanitize-recover=undefined",
+    "-fno-omit-frame-pointer",
+    "-g",
+    "-O1",
+]
+
+#: The status every call of the driver must return (fmi2OK 0, fmi2Error 3), or a flag (1 = yes).
+EXPECTED = {
+    **{
+        f"null_{w}": ERROR
+        for w in (
+            "setup",
+            "enter",
+            "exit",
+            "terminate",
+            "reset",
+            "get_real",
+            "set_real",
+            "get_integer",
+            "do_step",
+            "get_state",
+            "set_state",
+            "free_state",
+            "debug",
+            "real_status",
+            "cancel",
+            "plant_do_step",
+            "values",
+            "state_pointer",
+            "size_pointer",
+        )
+    },
+    "plant_component_to_ctrl_get_real": ERROR,
+    "plant_component_to_ctrl_do_step": ERROR,
+    "plant_get_state": OK,
+    "ctrl_set_plant_state": ERROR,
+    "ctrl_get_into_plant_state": ERROR,
+    "ctrl_size_of_plant_state": ERROR,
+    "ctrl_free_plant_state": ERROR,
+    "plant_free_state": OK,
+    "ctrl_get_state": OK,
+    "ctrl_size": OK,
+    "ctrl_serialize": OK,
+    "ctrl_deserialize_good": OK,
+    "ctrl_set_deserialized": OK,
+    "ctrl_get_real_after_restore": OK,
+    "u_after_restore_finite": 1,
+    "ctrl_flip_checked": 1,
+    "ctrl_deserialize_garbage": ERROR,
+    "ctrl_get_real_after_garbage": OK,
+    "u_after_garbage_finite": 1,
+    "plant_get_state2": OK,
+    "plant_size": OK,
+    "plant_serialize": OK,
+    "ctrl_deserialize_plant_blob": ERROR,
+    "ctrl_deserialize_into_plant_state": ERROR,
+    "plant_free_state2": OK,
+    "ctrl_free_state": OK,
+    "ctrl_free_state2": OK,
+    "setup_mid_run": ERROR,
+    "enter_mid_run": ERROR,
+    "ctrl_step": OK,
+    "plant_step": OK,
+    "plant_step_backwards": ERROR,
+    "plant_step_nan_point": ERROR,
+    "plant_step_1e9h": ERROR,
+    "plant_step_nan_size": ERROR,
+    "plant_step_on": OK,
+    "ctrl_terminate": OK,
+    "set_real_after_terminate": ERROR,
+    "do_step_after_terminate": ERROR,
+    "terminate_twice": ERROR,
+    "ctrl_reset": OK,
+    "exit_without_enter": ERROR,
+    "terminate_before_init": ERROR,
+    "fresh_exit_without_enter": ERROR,
+    "fresh_setup_nan": ERROR,
+    "ctrl_get_state_left": OK,
+}
+
+
+def _sanitizer_libs() -> list[str]:
+    if shutil.which("gcc") is None:
+        pytest.skip("gcc needed")
+    libs = [
+        subprocess.run(
+            ["gcc", f"-print-file-name={n}"], capture_output=True, text=True
+        ).stdout.strip()
+        for n in ("libasan.so", "libubsan.so")
+    ]
+    if not all(Path(p).is_absolute() for p in libs):
+        pytest.skip("gcc with libasan and libubsan needed")
+    return libs
+
+
+@pytest.fixture(scope="module")
+def attack_run(tmp_path_factory) -> tuple[dict[str, int], str]:
+    """(status per call, stderr) of the driver against both FMUs of the robot link."""
+    _sanitizer_libs()
+    tmp = tmp_path_factory.mktemp("hostile")
+    law = prepare(str(EXAMPLE)).law
+    include = Path(fmpy.__file__).parent / "c-code"
+    args = []
+    for fmu in export(law, tmp / "fmus", EXAMPLE.name):
+        out = tmp / fmu.stem
+        with zipfile.ZipFile(fmu) as z:
+            z.extractall(out)
+        lib = out / "asan.so"
+        subprocess.run(
+            [
+                "gcc",
+                "-std=c99",
+                "-fPIC",
+                "-shared",
+                "-fvisibility=hidden",
+                *SANITIZE,
+                f"-I{include}",
+                f"-I{out / 'sources'}",
+                "-o",
+                str(lib),
+                *sorted(str(p) for p in (out / "sources").glob("*.c")),
+                "-lm",
+            ],
+            check=True,
+            capture_output=True,
+        )
+        args += [str(lib), read_model_description(str(fmu)).guid]
+    ctrl_md = read_model_description(str(tmp / "fmus" / f"{law.chain.name}.fmu"))
+    vr_u = next(v.valueReference for v in ctrl_md.modelVariables if v.name == law.chain.input)
+    driver = tmp / "fmi2_attack"
+    subprocess.run(
+        [
+            "gcc",
+            "-std=c99",
+            *SANITIZE,
+            f"-I{include}",
+            str(DRIVER),
+            "-o",
+            str(driver),
+            "-ldl",
+            "-lm",
+        ],
+        check=True,
+        capture_output=True,
+    )
+    proc = subprocess.run(
+        [str(driver), *args, repr(law.chain.sample_time), str(vr_u)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={
+            "ASAN_OPTIONS": "detect_leaks=1:halt_on_error=1",
+            "UBSAN_OPTIONS": "halt_on_error=1:print_stacktrace=1",
+            "PATH": "/usr/bin:/bin",
+        },
+    )
+    assert proc.returncode == 0 and proc.stdout.strip().endswith("done"), proc.stderr[-3000:]
+    results = dict(line.rsplit(" ", 1) for line in proc.stdout.splitlines()[:-1])
+    return {k: int(v) for k, v in results.items()}, proc.stderr
+
+
+def test_every_hostile_call_refused_without_a_memory_error(attack_run):
+    results, stderr = attack_run
+    assert "AddressSanitizer" not in stderr and "runtime error" not in stderr
+    assert "LeakSanitizer" not in stderr  # states left to an instance are freed with it
+    assert results == EXPECTED
