@@ -37,7 +37,7 @@ STRICT = ["-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror", "-Wconversion
 
 @functools.cache
 def paper_law():
-    return prepare(str(PAPER))[2]
+    return prepare(str(PAPER)).law
 
 
 # ------------------------------------------------------------------ one derivation, kb: auto
@@ -171,7 +171,7 @@ def test_kernel_parts_misra_clean(monkeypatch):
         codegen, "print_kernel", functools.partial(cprint.print_kernel, part_size=40)
     )
     gen = Codegen(
-        prepare(str(ROOT / "examples" / "robot_link.yaml"))[2], "double", "robot_link.yaml"
+        prepare(str(ROOT / "examples" / "robot_link.yaml")).law, "double", "robot_link.yaml"
     )
     assert any("static void output_3(" in k for k in gen.context()["kernels"])
     res = misra.check_codegen(gen)

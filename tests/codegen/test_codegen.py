@@ -45,7 +45,7 @@ def spec_path(example: str) -> Path:
 
 @functools.cache
 def law_of(example: str):
-    return prepare(str(spec_path(example)))[2]
+    return prepare(str(spec_path(example))).law
 
 
 @functools.cache
@@ -289,7 +289,7 @@ def test_render_is_deterministic_in_process(example, precision):
     law = law_of(example)
     first = Codegen(law, precision, f"{example}.yaml").render()
     again = Codegen(law, precision, f"{example}.yaml").render()
-    fresh = Codegen(prepare(str(spec_path(example)))[2], precision, f"{example}.yaml").render()
+    fresh = Codegen(prepare(str(spec_path(example))).law, precision, f"{example}.yaml").render()
     for other in (again, fresh):
         assert set(other) == set(first)
         for name in first:
@@ -304,7 +304,7 @@ def test_render_is_deterministic_across_processes():
         from fxtgen.codegen.build import Codegen
         out = {}
         for ex in sys.argv[2:]:
-            law = prepare(sys.argv[1] + "/" + ex + ".yaml")[2]
+            law = prepare(sys.argv[1] + "/" + ex + ".yaml").law
             for p in ("double", "float"):
                 for name, text in Codegen(law, p, ex + ".yaml").render().items():
                     out[ex + "/" + p + "/" + name] = hashlib.sha256(text.encode()).hexdigest()

@@ -48,7 +48,7 @@ SAN_ENV = {
 
 @functools.cache
 def law_of(example: str):
-    return prepare(str(ROOT / "examples" / f"{example}.yaml"))[2]
+    return prepare(str(ROOT / "examples" / f"{example}.yaml")).law
 
 
 @functools.cache
@@ -370,7 +370,7 @@ def test_float_paper_example_tracks():
     from fxtgen.sim.closed_loop import simulate
 
     spec = str(ROOT / "examples" / "paper_example_a.yaml")
-    nominal = prepare(spec, nominal=True)[2]
+    nominal = prepare(spec, nominal=True).law
     traj = simulate(nominal, controller=build_temporary(nominal, "float").Controller())
     assert traj.message is None, traj.message
     late = traj.t >= 5.0

@@ -105,7 +105,7 @@ def test_grid_recurrence_is_safe_in_float(nodes, width, qualifies):
 def test_paper_example_call_counts():
     """47 exp and 12 pow per step before (issue 14); now the Gaussians are shared and three of
     the four grids recur, and each S_p, S_q pair is one log and two exp."""
-    law = prepare(str(ROOT / "examples" / "paper_example_a.yaml"))[2]
+    law = prepare(str(ROOT / "examples" / "paper_example_a.yaml")).law
     c = Codegen(law, "double", "paper_example_a.yaml").render()["paper_example_a.c"]
     kernels = c[: c.index("static void start_offset")]  # per step (not the first step's c)
     assert re.findall(r"\bpow\(", kernels) == []
@@ -159,9 +159,9 @@ def test_values_shared_across_kernels_bit_identical(monkeypatch):
     from fxtgen.derive import law as law_module
 
     spec = str(ROOT / "examples" / "paper_example_a.yaml")
-    shared = prepare(spec)[2]
+    shared = prepare(spec).law
     monkeypatch.setattr(law_module, "share", lambda s, a, head, st, res, out: (st, res, out))
-    plain = prepare(spec)[2]
+    plain = prepare(spec).law
     assert shared.nm > plain.nm
     rng = np.random.default_rng(3)
     for _ in range(20):
@@ -188,7 +188,7 @@ def test_smooth_start_blend_is_its_own_kernel_and_zero_after_the_start():
     """The smooth start's offset (1 - R_T(t - t0)) P(t - t0) is computed by its own kernel (the
     first memo entries), which the C skips from t0 + T on: there the kernel gives exactly 0 in
     every Taylor coefficient, so the skip changes nothing; before, it is the blend."""
-    law = prepare(str(ROOT / "examples" / "paper_example_a.yaml"))[2]
+    law = prepare(str(ROOT / "examples" / "paper_example_a.yaml")).law
     T = law.chain.transition
     assert law.blend is not None and law.nb == law.memo_offsets[0] >= 2
     X, theta = [0.3, -0.2, 0.1], [0.1, 0.2, 0.3]

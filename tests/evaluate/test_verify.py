@@ -21,7 +21,7 @@ EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 
 @functools.cache
 def law_of(example: str):
-    return prepare(str(EXAMPLES / f"{example}.yaml"))[2]
+    return prepare(str(EXAMPLES / f"{example}.yaml")).law
 
 
 @pytest.mark.parametrize("example", ["paper_example_a", "nonaffine_benchmark"])
