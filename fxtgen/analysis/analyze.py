@@ -81,7 +81,7 @@ def _open_loop_rates(sx: list[ca.SX], syms: dict[str, ca.SX], states: list[str])
 
 
 def _per_step(spec: Spec, key: str, n_steps: int) -> list:
-    value = spec.controller[key]
+    value = getattr(spec.controller, key)
     if isinstance(value, (list, tuple)):
         if len(value) != n_steps:
             raise SpecError(
@@ -123,7 +123,7 @@ def analyze(spec: Spec) -> Analysis:
             )
     # (A0) where the model is defined: the parsed trees on the whole box, and at x(0)
     box = {s: spec.box[s] for s in states} | {u: spec.box.get(u, DEFAULT_INPUT_RANGE)}
-    x0 = dict(zip(states, spec.initial_state, strict=True)) | {u: float(ctl["u0"])}
+    x0 = dict(zip(states, spec.initial_state, strict=True)) | {u: float(ctl.u0)}
     for j, s in enumerate(states):
         lo, hi = box[s]
         if not lo <= x0[s] <= hi:
@@ -141,7 +141,7 @@ def analyze(spec: Spec) -> Analysis:
         env,
     )
     if spec.plant is not None:
-        env["t"] = np.linspace(0.0, float(spec.simulation["t_final"]), env[u].size)
+        env["t"] = np.linspace(0.0, float(spec.simulation.t_final), env[u].size)
         domain.check_model(
             [
                 (
@@ -161,7 +161,7 @@ def analyze(spec: Spec) -> Analysis:
         for f, nx in zip(sx, nexts, strict=True)
     ]
 
-    mode = ctl["input_mode"]
+    mode = ctl.input_mode
     if mode == "auto":
         mode = "affine" if affine[-1] else "extend"
     chain_states = tuple(states + ([u] if mode == "extend" else []))
@@ -210,15 +210,15 @@ def analyze(spec: Spec) -> Analysis:
 
     # steps -------------------------------------------------------------------------------------
     per = {key: _per_step(spec, key, N) for key in PER_STEP_KEYS}
-    if FAMILIES[ctl["law"]].fixed_time:  # k_i >= k_rate |df_i/dx_i| at x(0) (section 6)
+    if FAMILIES[ctl.law].fixed_time:  # k_i >= k_rate |df_i/dx_i| at x(0) (section 6)
         rates = _open_loop_rates(sx, syms, states) + [0.0] * (N - n)
         per["k"] = [
-            max(float(k), float(ctl["k_rate"]) * r) for k, r in zip(per["k"], rates, strict=True)
+            max(float(k), float(ctl.k_rate) * r) for k, r in zip(per["k"], rates, strict=True)
         ]
-    if ctl["law"] == "blf":
+    if ctl.law == "blf":
         per["k"] = [BLF_K_AUTO[min(i, 1)] if k == "auto" else k for i, k in enumerate(per["blf_k"])]
-    comp = ctl["compensation"]
-    if ctl["robust"] == "sign" and comp == "model" and N > 1:
+    comp = ctl.compensation
+    if ctl.robust == "sign" and comp == "model" and N > 1:
         raise SpecError(
             _where(spec, "controller.robust"),
             "'sign' is discontinuous, and with compensation 'model' steps 1.."
@@ -235,7 +235,7 @@ def analyze(spec: Spec) -> Analysis:
             )
     yd_box = spec.box.get("yd", spec.box[states[0]])
     feature_box = [spec.box[s] for s in states] + [yd_box]
-    centres = ctl["centres"]
+    centres = ctl.centres
     steps = []
     for i in range(1, N + 1):
         dim = min(i, n)
@@ -294,15 +294,15 @@ def analyze(spec: Spec) -> Analysis:
                 features=feats,
                 grid=grid,
                 centres=cen,
-                robust=ctl["robust"],
-                patched=ctl["nonsingular_eps"] is not None and comp == "model" and i < N,
+                robust=ctl.robust,
+                patched=ctl.nonsingular_eps is not None and comp == "model" and i < N,
             )
         )
     gains_auto: list[str] = []
-    flow = ctl["flow"] if comp == "model" and FAMILIES[ctl["law"]].adaptive else "nominal"
-    if ctl["gains"] == "auto" and FAMILIES[ctl["law"]].adaptive:
+    flow = ctl.flow if comp == "model" and FAMILIES[ctl.law].adaptive else "nominal"
+    if ctl.gains == "auto" and FAMILIES[ctl.law].adaptive:
         steps, gains_auto = auto_steps(
-            tuple(steps), float(ctl["sample_time"]), estimated=flow == "compensated"
+            tuple(steps), float(ctl.sample_time), estimated=flow == "compensated"
         )
     chain = Chain(
         name=spec.name,
@@ -313,32 +313,32 @@ def analyze(spec: Spec) -> Analysis:
         chain_states=chain_states,
         mode=mode,
         steps=tuple(steps),
-        p=float(ctl["p"]),
-        q=float(ctl["q"]),
-        coupling=ctl["coupling"],
+        p=float(ctl.p),
+        q=float(ctl.q),
+        coupling=ctl.coupling,
         compensation=comp,
-        nonsingular_eps=ctl["nonsingular_eps"],
-        quad_nodes=int(ctl["quad_nodes"]),
-        ramp=float(ctl["ramp"]),
+        nonsingular_eps=ctl.nonsingular_eps,
+        quad_nodes=int(ctl.quad_nodes),
+        ramp=float(ctl.ramp),
         reference=spec.reference,
         nominal=tuple(nominal),
         plant=tuple(plant),
         initial_state=tuple(float(v) for v in spec.initial_state),
-        u0=float(ctl["u0"]),
-        sample_time=float(ctl["sample_time"]),
-        t_final=float(spec.simulation["t_final"]),
-        newton_max_iter=int(ctl["newton_max_iter"]),
-        newton_tol=float(ctl["newton_tol"]),
-        filter_omega=float(ctl["filter_omega"]),
-        filter_damping=float(ctl["filter_damping"]),
+        u0=float(ctl.u0),
+        sample_time=float(ctl.sample_time),
+        t_final=float(spec.simulation.t_final),
+        newton_max_iter=int(ctl.newton_max_iter),
+        newton_tol=float(ctl.newton_tol),
+        filter_omega=float(ctl.filter_omega),
+        filter_damping=float(ctl.filter_damping),
         box=dict(spec.box),
-        law=ctl["law"],
-        fallback=None if ctl["fallback"] == "hold" else float(ctl["fallback"]),
-        u_max=spec.actuator.get("max"),
-        u_rate=spec.actuator.get("rate"),
+        law=ctl.law,
+        fallback=None if ctl.fallback == "hold" else float(ctl.fallback),
+        u_max=spec.actuator.max,
+        u_rate=spec.actuator.rate,
         flow=flow,
         gains_auto=tuple(gains_auto),
-        **_transition(spec, ctl["transition"]),
+        **_transition(spec, ctl.transition),
     )
     chain = with_spec_start(chain)
     if chain.u_max is not None and chain.extended and not abs(chain.u0) <= chain.u_max:
@@ -354,12 +354,12 @@ def analyze(spec: Spec) -> Analysis:
             N,
             _where(spec, "reference"),
         )
-    rule = KbRule(float(ctl["kb_floor"]), float(ctl["kb_box"]), float(ctl["kb_ratio"]))
+    rule = KbRule(float(ctl.kb_floor), float(ctl.kb_box), float(ctl.kb_ratio))
     unresolved = chain
     chain, z0, parametric = _resolve_kb(spec, unresolved, rule)
     raised = (
         _auto_k(parametric.evaluator(chain))
-        if ctl["gains"] == "auto" and FAMILIES[ctl["law"]].adaptive
+        if ctl.gains == "auto" and FAMILIES[ctl.law].adaptive
         else None
     )
     if raised is not None:  # kb: auto chosen again with the raised k_i
@@ -374,10 +374,10 @@ def analyze(spec: Spec) -> Analysis:
             rule,
         )
     choice = ""
-    if ctl["transition"] == "auto" and chain.transition > 0.0:
+    if ctl.transition == "auto" and chain.transition > 0.0:
         chain, choice, parametric = auto_transition(parametric, chain)
     law = parametric.bind(chain)
-    if spec.sensors.get("noise") and FAMILIES[chain.law].adaptive:
+    if spec.sensors.noise and FAMILIES[chain.law].adaptive:
         chain, z0, law = _with_noise(spec, chain, law)
     for st in chain.steps:
         lo, hi = box[st.state]
@@ -633,7 +633,7 @@ def _with_noise(spec: Spec, chain: Chain, law: Law) -> tuple[Chain, np.ndarray, 
     section 4), derived again; the start checked again (the bands change alpha)."""
     from fxtgen.analysis.noise import with_noise
 
-    chain = with_noise(replace(chain, noise=tuple(spec.sensors["noise"])), law)
+    chain = with_noise(replace(chain, noise=tuple(spec.sensors.noise)), law)
     law = derive_parametric(chain).bind(chain)
     z0 = initial_errors(law)
     _check_start(spec, chain, z0)

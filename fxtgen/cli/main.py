@@ -59,7 +59,7 @@ def cmd_check(args) -> int:
         print(f"gains: k = {', '.join(f'{st.k:.6g}' for st in ch.steps)}")
         print(f"law {ch.law} is asymptotic: the fixed-time settling-time bounds do not apply")
     _print_actuator(ch, law)
-    _print_noise(spec.sensors.get("noise"), ch)
+    _print_noise(spec.sensors.noise, ch)
     if an.transition:
         print(an.transition)
     for w in an.warnings:
@@ -219,13 +219,13 @@ def cmd_sweep(args) -> int:
             f"{lo:g} {hi:g} {count:g}"
         )
     spec = load_spec(args.spec)
-    if not FAMILIES[spec.controller["law"]].fixed_time:
+    if not FAMILIES[spec.controller.law].fixed_time:
         raise FxtError(
             f"sweep measures the settling time against the fixed-time bounds; law "
-            f"{spec.controller['law']} is asymptotic and has none"
+            f"{spec.controller.law} is asymptotic and has none"
         )
     if args.kb_auto:
-        spec = replace(spec, controller={**spec.controller, "kb": "auto"})
+        spec = replace(spec, controller=replace(spec.controller, kb="auto"))
     print(
         f"{'x1(0)':>8} {'zeta settled':>12} {'bound (s)':>10} {'max |z|/kb':>11} "
         f"{'peak |u|':>10}  kb"

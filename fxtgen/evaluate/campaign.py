@@ -69,11 +69,11 @@ class Campaign:
     ) -> Campaign:
         """The spec's `campaign:` section, overridden by the command line's values and
         ``--vary NAME=LAW`` flags."""
-        c = spec.campaign or {}
-        laws = dict(c.get("vary", {}))
+        c = spec.campaign
+        laws = dict(c.vary)
         values = (
             {**spec.parameters, **spec.plant_parameters}
-            if (model or c.get("model", "true")) == "true"
+            if (model or c.model) == "true"
             else spec.parameters
         )
         for flag in vary:
@@ -96,19 +96,17 @@ class Campaign:
                 raise FxtError(str(exc)) from None
             laws[name.strip()] = law
 
-        def pick(given, key, default):
-            return (
-                given if given is not None else (c.get(key) if c.get(key) is not None else default)
-            )
+        def pick(given, own):
+            return given if given is not None else own
 
         cfg = cls(
-            samples=int(pick(samples, "samples", 100)),
-            seed=int(pick(seed, "seed", 0)),
+            samples=int(pick(samples, c.samples)),
+            seed=int(pick(seed, c.seed)),
             vary=laws,
-            model=pick(model, "model", "true"),
-            t_final=pick(t_final, "t_final", None),
-            substeps=int(pick(substeps, "substeps", 1)),
-            chunk=pick(chunk, "chunk", None),
+            model=pick(model, c.model),
+            t_final=pick(t_final, c.t_final),
+            substeps=int(pick(substeps, c.substeps)),
+            chunk=pick(chunk, c.chunk),
         )
         if cfg.samples < 1 or cfg.substeps < 1 or cfg.seed < 0 or (cfg.chunk or 1) < 1:
             raise FxtError("--samples, --substeps and --chunk must be >= 1, --seed >= 0")

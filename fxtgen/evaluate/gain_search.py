@@ -18,6 +18,7 @@ from dataclasses import replace
 
 from fxtgen.evaluate.margin import fresh_controllers, trial
 from fxtgen.model.problem import Spec
+from fxtgen.model.settings import Gain
 
 #: gain scales tried in turn: the spec's gains, then halved, doubled, quartered, quadrupled
 SCALES = (1.0, 0.5, 2.0, 0.25, 4.0)
@@ -27,7 +28,6 @@ TARGET = 2.0
 HORIZON = 5.0
 #: smallest k_i a scale may give (the contract needs k_i > 1/2)
 K_MIN = 0.6
-GAIN_KEYS = ("k", "kp", "kq")
 
 
 def scaled_spec(spec: Spec, scale: float) -> Spec:
@@ -37,11 +37,20 @@ def scaled_spec(spec: Spec, scale: float) -> Spec:
         w = float(v) * scale
         return max(w, K_MIN) if key == "k" and scale != 1.0 else w
 
-    ctl = dict(spec.controller)
-    for key in GAIN_KEYS:
-        v = ctl[key]
-        ctl[key] = [times(key, x) for x in v] if isinstance(v, (list, tuple)) else times(key, v)
-    return replace(spec, controller=ctl)
+    def scaled(key: str, v: Gain) -> Gain:
+        return tuple(times(key, x) for x in v) if isinstance(v, tuple) else times(key, v)
+
+    c = spec.controller
+    return replace(
+        spec,
+        controller=replace(c, k=scaled("k", c.k), kp=scaled("kp", c.kp), kq=scaled("kq", c.kq)),
+    )
+
+
+def _gains(spec: Spec) -> dict[str, Gain]:
+    """k, kp, kq of the spec's controller section, as written (one value or one per step)."""
+    c = spec.controller
+    return {"k": c.k, "kp": c.kp, "kq": c.kq}
 
 
 def choose_gains(
@@ -81,13 +90,13 @@ def choose_gains(
         if row["stable_h"] and row["stable_2h"]:
             return {
                 "scale": scale,
-                "gains": {k: sp.controller[k] for k in GAIN_KEYS},
+                "gains": _gains(sp),
                 "met": True,
                 "tried": tried,
             }
     return {
         "scale": 1.0,
-        "gains": {k: spec.controller[k] for k in GAIN_KEYS},
+        "gains": _gains(spec),
         "met": False,
         "tried": tried,
     }
@@ -107,7 +116,11 @@ def describe(choice: dict, h: float) -> str:
     """One line for `fxtgen check --gains`."""
 
     def show(v) -> str:
-        return "[" + ", ".join(f"{x:.4g}" for x in v) + "]" if isinstance(v, list) else f"{v:.4g}"
+        return (
+            "[" + ", ".join(f"{x:.4g}" for x in v) + "]"
+            if isinstance(v, (list, tuple))
+            else f"{v:.4g}"
+        )
 
     gains = ", ".join(f"{k}: {show(v)}" for k, v in choice["gains"].items())
     tried = "; ".join(f"x {r['scale']:g}: {r['why']}" for r in choice["tried"] if r["why"])

@@ -33,6 +33,7 @@ from fxtgen.laws import FAMILIES
 from fxtgen.model.cases import PRESETS, Case, Settings
 from fxtgen.model.expr import Binary
 from fxtgen.model.problem import Chain, Spec
+from fxtgen.model.settings import SensorSettings
 from fxtgen.model.status import STATUS_CONSTRAINT, STATUS_NAMES, STATUS_OK
 from fxtgen.model.trajectory import Trajectory
 from fxtgen.report.metrics import _max_abs, input_activity, max_abs_error_window
@@ -45,13 +46,13 @@ SAT_FROM = 5.0
 
 def law_spec(spec: Spec, law: str) -> Spec:
     """The spec with ``controller.law`` set to ``law`` (a clear error for an unknown law)."""
-    if law == spec.controller.get("law", "fxt"):
+    if law == spec.controller.law:
         return spec
     if law not in FAMILIES:
         raise FxtError(
             f"law '{law}' is not available in this version of fxtgen (known: {', '.join(FAMILIES)})"
         )
-    return replace(spec, controller={**spec.controller, "law": law})
+    return replace(spec, controller=replace(spec.controller, law=law))
 
 
 @dataclass
@@ -81,12 +82,12 @@ class LawUnderTest:
         makes the gains depend on h (docs/spec.md), else this one (rebuilt in C at h)."""
         if (
             h == self.law.chain.sample_time
-            or self.spec.controller.get("gains") != "auto"
+            or self.spec.controller.gains != "auto"
             or not FAMILIES[self.name].adaptive
         ):
             return self
         return self._rebuilt(
-            ("h", h), replace(self.spec, controller={**self.spec.controller, "sample_time": h})
+            ("h", h), replace(self.spec, controller=replace(self.spec.controller, sample_time=h))
         )
 
     def declaring(
@@ -103,9 +104,9 @@ class LawUnderTest:
             u_max = None
         if noise is None and u_max is None:
             return self
-        spec = self.spec if noise is None else replace(self.spec, sensors={"noise": noise})
+        spec = self.spec if noise is None else replace(self.spec, sensors=SensorSettings(noise))
         if u_max is not None:
-            spec = replace(spec, actuator={**spec.actuator, "max": u_max})
+            spec = replace(spec, actuator=replace(spec.actuator, max=u_max))
         return self._rebuilt(("declared", noise, u_max), spec)
 
 
@@ -358,7 +359,7 @@ def battery(
             )
         selected = [known[n] for n in cases]
     say = progress or (lambda _msg: None)
-    t_final = float(settings.t_final or spec.simulation["t_final"])
+    t_final = float(settings.t_final or spec.simulation.t_final)
     luts = {name: prepare_law(spec, name, spec_file) for name in laws}
     h0 = next(iter(luts.values())).law.chain.sample_time
     run = Run(
@@ -435,7 +436,7 @@ def saturation_reference(
 ) -> float | None:
     """The reference level of saturation_factor: the spec's own law's nominal loop, peak |u|
     over [SAT_FROM s, t_final], the same for every law under test."""
-    own = spec.controller.get("law", "fxt")
+    own = spec.controller.law
     lut = luts.get(own) or prepare_law(spec, own, spec_file)
     ch = replace(lut.law.chain, plant=lut.law.chain.nominal)
     cond = Conditions(

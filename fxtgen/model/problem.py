@@ -17,6 +17,13 @@ from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
 from fxtgen.model.expr import Expr
+from fxtgen.model.settings import (
+    ActuatorSettings,
+    CampaignSettings,
+    ControllerSettings,
+    SensorSettings,
+    SimulationSettings,
+)
 
 if TYPE_CHECKING:
     from fxtgen.model.cases import Settings
@@ -68,17 +75,16 @@ class Spec:
     reference: Expr | None  # y_d(t); None means `reference: input`
     initial_state: tuple[float, ...]
     box: dict[str, tuple[float, float]]  # operating box per state name (and optionally yd)
-    controller: dict[str, object]  # the `controller:` mapping, values validated
-    simulation: dict[str, object]  # the `simulation:` mapping, values validated
+    controller: ControllerSettings  # the `controller:` section, validated, defaults filled
+    simulation: SimulationSettings
+    actuator: ActuatorSettings
+    sensors: SensorSettings
+    campaign: CampaignSettings  # the `campaign:` section (fxtgen campaign); defaults if absent
     source: str = "<python>"  # file the spec came from
     text_hash: str = ""  # sha256 of the spec text (or of its canonical dump)
     where: dict[str, Where] = field(default_factory=dict, compare=False)
     # where["dynamics.x2"], where["controller.kb"], ... : places for later error messages
     robustness: Settings | None = None  # the `robustness:` section (None: the defaults)
-    campaign: dict[str, object] = field(default_factory=dict)
-    # the optional `campaign:` section (fxtgen campaign): samples, seed, ..., vary
-    actuator: dict[str, float | None] = field(default_factory=dict)  # {max, rate} or None
-    sensors: dict[str, object] = field(default_factory=dict)  # {noise: (sigma_1..sigma_n)}
 
 
 @dataclass(frozen=True)

@@ -19,8 +19,9 @@ import math
 import numbers
 import re
 from collections.abc import Iterable
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
+from typing import Any
 
 import yaml
 from yaml.constructor import SafeConstructor
@@ -30,6 +31,14 @@ from fxtgen.laws import FAMILIES
 from fxtgen.model.cases import CASE_KEYS, PRESETS, Case, Settings
 from fxtgen.model.expr import FUNCTIONS, Expr, Num, names, to_text
 from fxtgen.model.problem import PER_STEP_KEYS, Spec, Where
+from fxtgen.model.settings import (
+    ActuatorSettings,
+    CampaignSettings,
+    ControllerSettings,
+    Distribution,
+    SensorSettings,
+    SimulationSettings,
+)
 from fxtgen.spec import limits
 from fxtgen.spec.names import controller_name_problem
 from fxtgen.spec.parser import constant_value, parse_expr
@@ -177,48 +186,8 @@ _CONTROLLER: dict[str, object] = {
         "k": ("blf_k", _pos("auto", words=("auto",), cap=limits.GAIN)),
     },
 }
-#: Order of the flattened controller dict.
-CONTROLLER_KEYS = (
-    "law",
-    "p",
-    "q",
-    "k",
-    "kp",
-    "kq",
-    "kb",
-    "kb_floor",
-    "kb_box",
-    "kb_ratio",
-    "coupling",
-    "compensation",
-    "robust",
-    "nonsingular_eps",
-    "nodes",
-    "width",
-    "centres",
-    "mu",
-    "rho_p",
-    "rho_q",
-    "eps",
-    "a",
-    "ramp",
-    "theta0",
-    "input_mode",
-    "sample_time",
-    "u0",
-    "newton_max_iter",
-    "newton_tol",
-    "filter_omega",
-    "filter_damping",
-    "quad_nodes",
-    "fallback",
-    "blf_k",
-    "transition",
-    "theta_max",
-    "flow",
-    "gains",
-    "k_rate",
-)
+#: The flattened controller keys, in the order of :class:`ControllerSettings`.
+CONTROLLER_KEYS = tuple(f.name for f in fields(ControllerSettings))
 #: actuator: section (docs/spec.md): magnitude and rate limits known to the law
 _ACTUATOR = {"max": _pos(None), "rate": _pos(None)}
 _SIMULATION = {"t_final": _pos(20.0), "mode": _Choice("sampled", ("sampled", "continuous"))}
@@ -679,7 +648,8 @@ class _Checker:
             out[key] = (pair[0], pair[1])
         return out
 
-    def controller(self, item: _Item | None) -> dict[str, object]:
+    def controller(self, item: _Item | None) -> ControllerSettings:
+        """The `controller:` section, flattened (the keys of :class:`ControllerSettings`)."""
         flat: dict[str, object] = {}
         self._section(item, _CONTROLLER, "controller", flat)
         for key in CONTROLLER_KEYS:
@@ -688,7 +658,7 @@ class _Checker:
             )
         if item is not None and flat["law"] is not None:
             self._law_options(item, flat)
-        return {key: flat[key] for key in CONTROLLER_KEYS}
+        return ControllerSettings(**flat)  # type: ignore[arg-type]  # checked by the schema
 
     def _law_options(self, item: _Item, flat: dict[str, object]) -> None:
         """Keys the chosen law family has no use for are errors, not silently ignored."""
@@ -736,7 +706,7 @@ class _Checker:
             for i, child in enumerate(item.value, 1):
                 self.where[f"controller.{name}[{i}]"] = child.where
             self.at(item.where.key, item.where)
-            return values
+            return tuple(values)
         return self.number(item, leaf)
 
     def _nonsingular(self, item: _Item | None, flat: dict[str, object]) -> None:
@@ -785,41 +755,43 @@ class _Checker:
                     f"this centre has {len(row.value)} coordinates, the first "
                     f"has {width}: all centres need the same number",
                 )
-            centres.append([self.number(c, _SIZE) for c in row.value])
+            centres.append(tuple(self.number(c, _SIZE) for c in row.value))
         self.at(item.where.key, item.where)
         if not any(v is None for row in centres for v in row):
-            flat["centres"] = centres
+            flat["centres"] = tuple(centres)
 
-    def actuator(self, item: _Item | None) -> dict[str, float | None]:
+    def actuator(self, item: _Item | None) -> ActuatorSettings:
         """The `actuator:` section: {max: U, rate: R}, both optional (None: no limit)."""
         found = {} if item is None or item.value is None else (self.mapping(item, _ACTUATOR) or {})
-        return {
+        values = {
             key: None if key not in found else self.number(found[key], leaf)
             for key, leaf in _ACTUATOR.items()
         }
+        return ActuatorSettings(**values)  # type: ignore[arg-type]  # checked by the schema
 
-    def sensors(self, item: _Item | None, states: list[str]) -> dict[str, object]:
-        """The `sensors:` section: {noise: sigma or [sigma_1..sigma_n]} (absolute std of each
-        measured state); {} when absent."""
+    def sensors(self, item: _Item | None, states: list[str]) -> SensorSettings:
+        """The `sensors:` section: noise: sigma or [sigma_1..sigma_n] (absolute std of each
+        measured state); no noise when absent."""
         if item is None or item.value is None:
-            return {}
+            return SensorSettings()
         found = self.mapping(item, ["noise"]) or {}
         if "noise" not in found:
-            return {}
+            return SensorSettings()
         noise = self._noise(found["noise"], states)
         if noise is None or not any(noise if isinstance(noise, tuple) else (noise,)):
-            return {}  # every sigma 0: no noise, the law of a spec without the section
-        return {"noise": noise if isinstance(noise, tuple) else (noise,) * len(states)}
+            return SensorSettings()  # every sigma 0: no noise, the law of a spec without it
+        return SensorSettings(noise if isinstance(noise, tuple) else (noise,) * len(states))
 
-    def simulation(
-        self,
-        item: _Item | None,
-        schema: dict = _SIMULATION,
-        path: str = "simulation",
-        extra: tuple[str, ...] = (),
-    ) -> dict[str, object]:
+    def simulation(self, item: _Item | None) -> SimulationSettings:
+        """The `simulation:` section."""
+        return SimulationSettings(**self._settings(item, _SIMULATION, "simulation"))
+
+    def _settings(
+        self, item: _Item | None, schema: dict, path: str, extra: tuple[str, ...] = ()
+    ) -> dict[str, Any]:
+        """The leaves of a flat section, the schema's defaults for those not given."""
         found = {} if item is None else self.mapping(item, [*schema, *extra]) or {}
-        out: dict[str, object] = {}
+        out: dict[str, Any] = {}
         for key, leaf in schema.items():
             child = found.get(key)
             if child is None:
@@ -937,26 +909,39 @@ class _Checker:
 
     def campaign(
         self,
-        item: _Item,
+        item: _Item | None,
         states: list[str],
         params: dict[str, float],
         initial: list[float] | None,
         plant_params: dict[str, float],
-    ) -> dict[str, object]:
+    ) -> CampaignSettings:
         """The `campaign:` section: the settings of _CAMPAIGN and `vary: {name: law}`."""
+        out = self._settings(item, _CAMPAIGN, "campaign", ("vary",))
+        vary = self._vary(item, states, params, initial, plant_params, out["model"])
+        return CampaignSettings(**out, vary=vary)
+
+    def _vary(
+        self,
+        item: _Item | None,
+        states: list[str],
+        params: dict[str, float],
+        initial: list[float] | None,
+        plant_params: dict[str, float],
+        model: str | None,
+    ) -> dict[str, Distribution]:
+        """`campaign.vary: {name: law}`, each law checked against what it varies."""
         from fxtgen.spec.scenarios import check_varied, parse_distribution
 
-        out = self.simulation(item, _CAMPAIGN, "campaign", ("vary",))
-        vary_item = item.value.get("vary") if isinstance(item.value, dict) else None
-        out["vary"] = {}
-        if vary_item is None or vary_item.value is None:
+        vary_item = item.value.get("vary") if item and isinstance(item.value, dict) else None
+        out: dict[str, Distribution] = {}
+        if vary_item is None or vary_item.value is None or not states:
             return out
         if not isinstance(vary_item.value, dict):
             self.err(
                 vary_item.where, f"expected a mapping name -> distribution, got {_kind(vary_item)}"
             )
             return out
-        values = {**params, **plant_params} if out["model"] == "true" else params
+        values = {**params, **plant_params} if model == "true" else params
         for key, child in vary_item.value.items():
             text = child.raw if isinstance(child.raw, str) else None
             if (
@@ -988,7 +973,7 @@ class _Checker:
                 self.problems.extend(exc.problems)
                 continue
             self.at(child.where.key, child.where)
-            out["vary"][key] = dist
+            out[key] = dist
         return out
 
 
@@ -1066,11 +1051,7 @@ def _check(root: _Item, problems: list[tuple[Where, str]], source: str, text_has
     sensors = ck.sensors(get("sensors"), states or [])
     _sampling(ck, controller, simulation)
     robustness = ck.robustness(get("robustness"), states or [])
-    campaign = (
-        ck.campaign(get("campaign"), states, params, initial, plant_params)
-        if get("campaign") and states
-        else {}
-    )
+    campaign = ck.campaign(get("campaign"), states or [], params, initial, plant_params)
     if problems:
         raise SpecError.many(problems)
     assert name and states and inp and dynamics is not None and initial is not None
@@ -1097,9 +1078,9 @@ def _check(root: _Item, problems: list[tuple[Where, str]], source: str, text_has
     )
 
 
-def _sampling(ck: _Checker, controller: dict[str, object], simulation: dict[str, object]) -> None:
+def _sampling(ck: _Checker, controller: ControllerSettings, simulation: SimulationSettings) -> None:
     """The closed loop has at least one and at most :data:`limits.SAMPLES` samples."""
-    h, t_final = controller["sample_time"], simulation["t_final"]
+    h, t_final = controller.sample_time, simulation.t_final
     if not isinstance(h, float | int) or not isinstance(t_final, float | int):
         return
     where = ck.where["controller.sample_time"]

@@ -19,13 +19,13 @@ from __future__ import annotations
 
 import math
 import re
-from dataclasses import dataclass
 
 import numpy as np
 
 from fxtgen.errors import SpecError
 from fxtgen.model.expr import FUNCTIONS
 from fxtgen.model.problem import Where
+from fxtgen.model.settings import Distribution
 from fxtgen.spec.parser import constant_value, parse_expr
 
 _FORM = re.compile(r"\s*([A-Za-z_]+)\s*\((.*)\)\s*\Z", re.S)
@@ -40,41 +40,6 @@ _SPECIAL = {
     "disturbance.bias": ("the disturbance bias", -math.inf, math.inf, False),
     "saturation": ("the input saturation |u| <= value", 0.0, math.inf, False),
 }
-
-
-@dataclass(frozen=True)
-class Distribution:
-    """One varied quantity's law; ``text`` is how it was written (canonical form)."""
-
-    kind: str  # constant | uniform | normal | around
-    args: tuple[float, ...]
-    text: str
-
-    def support(self, nominal: float) -> tuple[float, float]:
-        a = self.args
-        if self.kind == "constant":
-            return a[0], a[0]
-        if self.kind == "uniform":
-            return a[0], a[1]
-        if self.kind == "around":
-            return nominal - a[0], nominal + a[0]
-        return (a[2], a[3]) if len(a) == 4 else (-math.inf, math.inf)
-
-    def value(self, r: np.ndarray, nominal: float) -> np.ndarray:
-        """The quantity at uniform draws r in [0, 1) (inverse CDF)."""
-        from scipy import special, stats
-
-        a, r = self.args, np.asarray(r, dtype=float)
-        if self.kind == "constant":
-            return np.full(r.shape, a[0])
-        if self.kind == "uniform":
-            return a[0] + (a[1] - a[0]) * r
-        if self.kind == "around":
-            return nominal - a[0] + 2 * a[0] * r
-        if len(a) == 2:
-            return a[0] + a[1] * special.ndtri(np.maximum(r, 1e-300))
-        lo, hi = (a[2] - a[0]) / a[1], (a[3] - a[0]) / a[1]
-        return np.clip(stats.truncnorm.ppf(r, lo, hi, loc=a[0], scale=a[1]), a[2], a[3])
 
 
 def _split_args(text: str) -> list[str]:

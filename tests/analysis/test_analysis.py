@@ -171,8 +171,9 @@ def test_infeasible_start_later_step():
 def test_kb_auto_is_max_floor_box_width_ratio_z0(text):
     an = analyze_text(text)
     spec = spec_from_text(text)
-    floor, box, ratio = (float(spec.controller[k]) for k in ("kb_floor", "kb_box", "kb_ratio"))
-    fixed = spec.controller["kb"]
+    c = spec.controller
+    floor, box, ratio = float(c.kb_floor), float(c.kb_box), float(c.kb_ratio)
+    fixed = c.kb
     ch = an.chain
     pt = initial_point(ch)
     ref = Reference(ch).evaluate(pt["t"], pt["X"], pt["theta"], yd=pt["yd"], filt=pt["filt"])
@@ -191,12 +192,12 @@ def test_kb_auto_is_max_floor_box_width_ratio_z0(text):
             + [1.0 / ch.transition],
         )
     for i, st in enumerate(ch.steps):
-        if fixed == "auto" or (isinstance(fixed, list) and fixed[i] == "auto"):
+        if fixed == "auto" or (isinstance(fixed, tuple) and fixed[i] == "auto"):
             lo, hi = spec.box.get(st.state, (-10.0, 10.0))
             want = max(floor, box * (hi - lo), ratio * abs(ref.z[i]))
             assert st.kb == pytest.approx(want, rel=1e-12, abs=0)
         else:
-            assert st.kb == float(fixed[i] if isinstance(fixed, list) else fixed)
+            assert st.kb == float(fixed[i] if isinstance(fixed, tuple) else fixed)
     assert np.all(np.abs(an.z0) < [s.kb for s in ch.steps])
 
 

@@ -39,9 +39,9 @@ def noisy_paper():
 
 def test_sensors_section_values_and_errors():
     spec = spec_from_text(with_sensors(PAPER, 0.01), "p.yaml")
-    assert spec.sensors == {"noise": (0.01, 0.01, 0.01)}
-    assert spec_from_text(with_sensors(PAPER, [0.0, 0.0, 0.0]), "p.yaml").sensors == {}
-    assert spec_from_text(PAPER, "p.yaml").sensors == {}
+    assert spec.sensors.noise == (0.01, 0.01, 0.01)
+    assert spec_from_text(with_sensors(PAPER, [0.0, 0.0, 0.0]), "p.yaml").sensors.noise is None
+    assert spec_from_text(PAPER, "p.yaml").sensors.noise is None
     for bad, message in (
         (-1, "is not >= 0"),
         ([0.1, 0.2], "expected one sigma per state"),
@@ -76,7 +76,7 @@ def test_python_door_declares_noise():
         initial_state=[0, 0],
     )
     ctrl = Controller(plant, reference=lambda t: 0.1 * ca.sin(t), sensors={"noise": [1e-3, 0]})
-    assert ctrl.spec.sensors == {"noise": (1e-3, 0.0)}
+    assert ctrl.spec.sensors.noise == (1e-3, 0.0)
     with pytest.raises(SpecError, match="sensors.noise: expected one sigma per state"):
         _ = Controller(plant, reference=lambda t: 0.1 * ca.sin(t), sensors={"noise": [1]}).spec
 

@@ -66,7 +66,7 @@ def spec_law(key: str):
 @cache
 def example_law(name: str, law: str = "blf"):
     spec = load_spec(EXAMPLES / f"{name}.yaml")
-    return derive(analyze(replace(spec, controller={**spec.controller, "law": law})).chain)
+    return derive(analyze(replace(spec, controller=replace(spec.controller, law=law))).chain)
 
 
 # ----------------------------------------------------------------- kernels vs the reference

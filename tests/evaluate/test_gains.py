@@ -29,13 +29,13 @@ def scripted(stable: dict[tuple[float, float], bool], seen: list):
 
 def test_first_scale_stable_at_h_and_twice_h_is_chosen():
     spec = spec_from_text(spec_text("affine2", kb="auto", kp=[1.0, 2.0], kq=1.0), "tiny.yaml")
-    h = spec.controller["sample_time"]
+    h = spec.controller.sample_time
     seen: list = []
     # x 1 unstable at 2 h, x 0.5 unstable at h, x 2 stable at both
     run = scripted({(1.0, h): True, (0.5, 2 * h): True, (2.0, h): True, (2.0, 2 * h): True}, seen)
     choice = G.choose_gains(spec, "tiny.yaml", run=run)
     assert choice["met"] and choice["scale"] == 2.0
-    assert choice["gains"] == {"k": 2.0, "kp": [2.0, 4.0], "kq": 2.0}
+    assert choice["gains"] == {"k": 2.0, "kp": (2.0, 4.0), "kq": 2.0}
     assert [r["scale"] for r in choice["tried"]] == [1.0, 0.5, 2.0]
     assert [k for k, _ in seen] == [
         (1.0, h),
@@ -53,13 +53,13 @@ def test_first_scale_stable_at_h_and_twice_h_is_chosen():
 
 def test_k_is_floored_and_none_met_keeps_the_spec():
     spec = spec_from_text(spec_text("affine2", k=1.0), "tiny.yaml")
-    assert G.scaled_spec(spec, 0.25).controller["k"] == G.K_MIN  # 0.25 < 1/2: floored
-    assert G.scaled_spec(spec, 4.0).controller["k"] == 4.0
+    assert G.scaled_spec(spec, 0.25).controller.k == G.K_MIN  # 0.25 < 1/2: floored
+    assert G.scaled_spec(spec, 4.0).controller.k == 4.0
     seen: list = []
     choice = G.choose_gains(spec, "tiny.yaml", run=scripted({}, seen))
     assert not choice["met"] and choice["gains"] == {"k": 1.0, "kp": 1.0, "kq": 1.0}
     assert [r["scale"] for r in choice["tried"]] == list(G.SCALES)
-    assert "the spec's gains are kept" in G.describe(choice, spec.controller["sample_time"])
+    assert "the spec's gains are kept" in G.describe(choice, spec.controller.sample_time)
 
 
 def test_check_gains_on_the_robot_link():

@@ -402,7 +402,7 @@ def test_cli_check_reports_the_margin(tmp_path, capsys, monkeypatch):
 def test_law_selection():
     spec = spec_from_text(tiny_text(), "t.yaml")
     assert law_spec(spec, "fxt") is spec
-    assert law_spec(spec, "blf").controller["law"] == "blf"
+    assert law_spec(spec, "blf").controller.law == "blf"
     with pytest.raises(FxtError, match="law 'nonexistent' is not available"):
         law_spec(spec, "nonexistent")
 

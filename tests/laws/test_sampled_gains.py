@@ -151,7 +151,7 @@ def test_the_limits_make_the_robot_link_stable_at_20_ms():
     spec = load_spec(str(ROOT / "examples" / "robot_link.yaml"))
     held = {}
     for gains in ("spec", "auto"):
-        sp = replace(spec, controller={**spec.controller, "sample_time": 0.02, "gains": gains})
+        sp = replace(spec, controller=replace(spec.controller, sample_time=0.02, gains=gains))
         law = analyze(sp).law
         held[gains] = trial(law, 0.02, fresh_controllers(law, "robot_link.yaml"), 20.0, 1e-3)[
             "stable"
@@ -168,7 +168,7 @@ def test_the_gains_for_10_ms_keep_the_robot_link_stable_at_twice_that():
     from fxtgen.spec.load import load_spec
 
     spec = load_spec(str(ROOT / "examples" / "robot_link.yaml"))
-    sp = replace(spec, controller={**spec.controller, "sample_time": 0.01})
+    sp = replace(spec, controller=replace(spec.controller, sample_time=0.01))
     law = analyze(sp).law
     assert law.chain.gains_auto  # the 10 ms limits are in
     assert trial(law, 0.02, fresh_controllers(law, "robot_link.yaml"), 20.0, 1e-3)["stable"]

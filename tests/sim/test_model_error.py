@@ -22,7 +22,7 @@ SPEC = Path(__file__).resolve().parents[2] / "examples" / "nonaffine_benchmark.y
 def params_run(flow: str, t_final: float):
     """The battery's params+50 row of the non-affine benchmark through the CasADi kernels."""
     spec = load_spec(SPEC)
-    spec = replace(spec, controller={**spec.controller, "flow": flow})
+    spec = replace(spec, controller=replace(spec.controller, flow=flow))
     law = analyze(spec).law
     ch = law.chain
     ch = replace(ch, plant=case_plant(spec, ch, PRESETS["params+50"]))
@@ -47,7 +47,7 @@ def test_reference_and_casadi_agree_on_the_compensated_flow():
     against the lazy CasADi series, and both against the nominal flow (which must differ)."""
     spec = load_spec(SPEC)
     laws = {
-        flow: analyze(replace(spec, controller={**spec.controller, "flow": flow})).law
+        flow: analyze(replace(spec, controller=replace(spec.controller, flow=flow))).law
         for flow in ("compensated", "nominal")
     }
     ref = Reference(laws["compensated"].chain)
@@ -76,7 +76,7 @@ FLEX = SPEC.parent / "flexible_joint.yaml"
 def flex_params_minus_50(k_rate: float, t_final: float):
     """The flexible joint's params-50 row (resistance halved) through the CasADi kernels."""
     spec = load_spec(FLEX)
-    spec = replace(spec, controller={**spec.controller, "k_rate": k_rate})
+    spec = replace(spec, controller=replace(spec.controller, k_rate=k_rate))
     law = analyze(spec).law
     ch = law.chain
     ch = replace(ch, plant=case_plant(spec, ch, PRESETS["params-50"]))

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+from dataclasses import asdict
 from pathlib import Path
 
 import pytest
@@ -10,6 +11,7 @@ import pytest
 from fxtgen.errors import FxtError, SpecError
 from fxtgen.model.expr import Binary, Call, Neg, Num, Var, to_text
 from fxtgen.model.problem import Where
+from fxtgen.model.settings import ActuatorSettings, SimulationSettings
 from fxtgen.spec.load import CONTROLLER_KEYS, load_spec, spec_from_dict, spec_from_text
 from fxtgen.spec.parser import constant_value, parse_expr
 
@@ -219,14 +221,14 @@ def test_example_spec_parses() -> None:
         to_text(spec.dynamics[1])
         == "(s2 * (((((2.0 * x1) * x2) * (sin(x1) + (x2 ^ 2.0))) + x3) + ((x3 ^ 3.0) / 7.0)))"
     )
-    assert spec.controller == {
+    assert asdict(spec.controller) == {
         "law": "fxt",
         "p": 0.6,
         "q": 1.6666666666666667,
         "k": 1.0,
         "kp": 1.0,
         "kq": 1.0,
-        "kb": [1.5, 5.0, 50.0],
+        "kb": (1.5, 5.0, 50.0),
         "kb_floor": 0.1,
         "kb_box": 1.0,
         "kb_ratio": 4.0,
@@ -260,8 +262,8 @@ def test_example_spec_parses() -> None:
         "gains": "auto",
         "k_rate": 1.0,
     }
-    assert spec.actuator == {"max": None, "rate": None}
-    assert spec.simulation == {"t_final": 20.0, "mode": "sampled"}
+    assert spec.actuator == ActuatorSettings(max=None, rate=None)
+    assert spec.simulation == SimulationSettings(t_final=20.0, mode="sampled")
     assert spec.text_hash == hashlib.sha256(path.read_bytes()).hexdigest()
     assert spec.source == str(path)
     assert str(spec.where["controller.kb"]).endswith("paper_example_a.yaml:27:7: controller.kb")
@@ -273,11 +275,11 @@ def test_example_spec_parses() -> None:
 def test_defaults(tmp_path: Path) -> None:
     path = write(tmp_path, BASE)
     spec = load_spec(path)
-    assert tuple(spec.controller) == CONTROLLER_KEYS
-    assert spec.controller["q"] == pytest.approx(5 / 3)
-    assert spec.controller["kb"] == "auto"
-    assert spec.controller["nonsingular_eps"] == 0.05
-    assert spec.simulation == {"t_final": 20.0, "mode": "sampled"}
+    assert tuple(asdict(spec.controller)) == CONTROLLER_KEYS
+    assert spec.controller.q == pytest.approx(5 / 3)
+    assert spec.controller.kb == "auto"
+    assert spec.controller.nonsingular_eps == 0.05
+    assert spec.simulation == SimulationSettings(t_final=20.0, mode="sampled")
     assert spec.dynamics == (Var("x2"), Binary("+", Binary("*", Var("a"), Var("x1")), Var("u")))
     assert spec.where["controller.kb"] == Where(str(path), 0, 0, "controller.kb")
     assert spec.where["initial_state"].line == 9 and spec.where["box.x2"].col == 24
@@ -304,16 +306,16 @@ simulation: {t_final: 1.5, mode: continuous}
     text = text.replace("  mu: 3\n", "")
     spec = load_spec(write(tmp_path, text))
     c = spec.controller
-    assert c["q"] == 5 / 3
-    assert c["kb"] == ["auto", 2.0]
-    assert c["nonsingular_eps"] is None
-    assert c["nodes"] == 3 and isinstance(c["nodes"], int)
-    assert c["centres"] == [[0.0, 0.0, 1.0], [1.0, 1.0, 2.0]]
-    assert c["mu"] == [1.0, 2.0] and c["theta0"] == 0.5
-    assert c["newton_max_iter"] == 5 and c["newton_tol"] == 1e-9
-    assert c["filter_omega"] == 32.0 and c["filter_damping"] == 0.9
-    assert c["input_mode"] == "extend" and c["compensation"] == "none"
-    assert spec.simulation == {"t_final": 1.5, "mode": "continuous"}
+    assert c.q == 5 / 3
+    assert c.kb == ("auto", 2.0)
+    assert c.nonsingular_eps is None
+    assert c.nodes == 3 and isinstance(c.nodes, int)
+    assert c.centres == ((0.0, 0.0, 1.0), (1.0, 1.0, 2.0))
+    assert c.mu == (1.0, 2.0) and c.theta0 == 0.5
+    assert c.newton_max_iter == 5 and c.newton_tol == 1e-9
+    assert c.filter_omega == 32.0 and c.filter_damping == 0.9
+    assert c.input_mode == "extend" and c.compensation == "none"
+    assert spec.simulation == SimulationSettings(t_final=1.5, mode="continuous")
 
 
 def test_plant_short_form_allows_t_and_reference_input(tmp_path: Path) -> None:
@@ -355,7 +357,7 @@ def test_spec_from_dict() -> None:
     spec = spec_from_dict(data)
     assert spec.dynamics == (Binary("+", Neg(Var("x")), Var("u")),)
     assert spec.reference == Num(0.0)
-    assert spec.controller["k"] == 1.5 and spec.controller["kb"] == [2.0]
+    assert spec.controller.k == 1.5 and spec.controller.kb == (2.0,)
     assert spec.source == "<python>" and len(spec.text_hash) == 64
     assert spec_from_dict(dict(data)).text_hash == spec.text_hash
     tree = spec_from_dict({**data, "dynamics": {"x": Neg(Var("u"))}}).dynamics[0]
@@ -588,4 +590,4 @@ def test_all_problems_reported_at_once(tmp_path: Path) -> None:
 
 def test_yaml_1_1_exponent_strings_are_numbers(tmp_path: Path) -> None:
     spec = load_spec(write(tmp_path, BASE + "controller: {sample_time: 1e-4, u0: -2}\n"))
-    assert spec.controller["sample_time"] == 1e-4 and spec.controller["u0"] == -2.0
+    assert spec.controller.sample_time == 1e-4 and spec.controller.u0 == -2.0
