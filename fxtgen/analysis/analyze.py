@@ -33,8 +33,6 @@ G_MIN = 1e-6  # |g_i| below this on the box counts as loss of controllability
 BOX_SAMPLES = 4096
 DEFAULT_INPUT_RANGE = (-10.0, 10.0)
 KB_WIDTHS = 100.0  # kb_i beyond this many box widths of x_i: warned as meaningless
-#: `blf: {k: auto}`: k_1, then k_i for i >= 2 (docs/control-law.md, "The `blf` law": gains)
-BLF_K_AUTO = (3.0, 10.0)
 
 
 @dataclass
@@ -210,13 +208,16 @@ def analyze(spec: Spec) -> Analysis:
 
     # steps -------------------------------------------------------------------------------------
     per = {key: _per_step(spec, key, N) for key in PER_STEP_KEYS}
-    if FAMILIES[ctl.law].fixed_time:  # k_i >= k_rate |df_i/dx_i| at x(0) (section 6)
+    family = FAMILIES[ctl.law]
+    per["k"] = [
+        family.k_auto[min(i, len(family.k_auto) - 1)] if k == "auto" else k
+        for i, k in enumerate(per[family.k_setting])
+    ]
+    if family.fixed_time:  # k_i >= k_rate |df_i/dx_i| at x(0) (section 6)
         rates = _open_loop_rates(sx, syms, states) + [0.0] * (N - n)
         per["k"] = [
             max(float(k), float(ctl.k_rate) * r) for k, r in zip(per["k"], rates, strict=True)
         ]
-    if ctl.law == "blf":
-        per["k"] = [BLF_K_AUTO[min(i, 1)] if k == "auto" else k for i, k in enumerate(per["blf_k"])]
     comp = ctl.compensation
     if ctl.robust == "sign" and comp == "model" and N > 1:
         raise SpecError(

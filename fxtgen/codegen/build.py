@@ -33,7 +33,7 @@ from fxtgen.derive.law import NEWTON_FAIL, Law
 from fxtgen.errors import FxtError
 from fxtgen.laws import FAMILIES
 from fxtgen.model.expr import to_text
-from fxtgen.report.metrics import current_umask as _umask
+from fxtgen.report.metrics import current_umask
 from fxtgen.templating import environment
 from fxtgen.version import __version__
 
@@ -654,7 +654,7 @@ def write_atomically(
             )
         tmp = Path(tempfile.mkdtemp(prefix=f".{target.name}{TMP_INFIX}", dir=parent))
         try:
-            os.chmod(tmp, 0o777 & ~_umask())
+            os.chmod(tmp, 0o777 & ~current_umask())
             for fname, text in files.items():
                 (tmp / fname).write_text(text)
             if compile_lib and measure is not None:

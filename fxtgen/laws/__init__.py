@@ -29,6 +29,10 @@ class Family:
     #: `controller:` keys (as written in the spec) that mean nothing for this family: a spec
     #: giving one is an error naming it, with the reason
     excluded: dict[str, str] = field(default_factory=dict)
+    #: the flattened `controller:` setting that holds k_i (blf keeps its own, `blf.k`)
+    k_setting: str = "k"
+    #: `k: auto` of this family: k_1, then k_i for i >= 2 (empty: k is never auto)
+    k_auto: tuple[float, ...] = ()
 
 
 _NOT_FIXED_TIME = "the fixed-time terms (S_p, S_q powers) are not part of the law"
@@ -51,6 +55,8 @@ FAMILIES: dict[str, Family] = {
         fixed_time=False,
         adaptive=False,
         compensations=("model",),
+        k_setting="blf_k",
+        k_auto=(3.0, 10.0),  # docs/control-law.md, "The `blf` law": gains
         excluded={
             "k": "its gains are `blf: {k: ..}`, apart from fxt's k",
             "k_rate": "its gains are `blf: {k: ..}`, apart from fxt's k",

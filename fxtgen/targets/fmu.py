@@ -21,10 +21,11 @@ from pathlib import Path
 
 import casadi as ca
 
-from fxtgen.codegen.build import STRICT_FLAGS, TMP_INFIX, Codegen, _umask, compile_shared
+from fxtgen.codegen.build import STRICT_FLAGS, TMP_INFIX, Codegen, compile_shared
 from fxtgen.codegen.printer import print_kernel
 from fxtgen.derive.law import Law
 from fxtgen.errors import FxtError
+from fxtgen.report.metrics import current_umask
 from fxtgen.sim.closed_loop import plant_rk4
 from fxtgen.version import __version__
 
@@ -347,7 +348,7 @@ def write_fmu(unit: Unit, directory: Path, cc: str | None = None) -> Path:
                 info.compress_type = zipfile.ZIP_DEFLATED
                 info.external_attr = 0o644 << 16
                 z.writestr(info, data)
-        os.chmod(part, 0o666 & ~_umask())
+        os.chmod(part, 0o666 & ~current_umask())
         os.replace(part, target)
     except BaseException:
         os.unlink(part)

@@ -18,7 +18,7 @@ from specs import PLANTS, write_spec
 from test_law import _flow_derivatives, compare
 from test_reference import f_nonlin_py, feasible_point, nonlin_chain
 
-from fxtgen.analysis.analyze import BLF_K_AUTO, analyze
+from fxtgen.analysis.analyze import analyze
 from fxtgen.cli import main
 from fxtgen.derive.law import derive
 from fxtgen.derive.symbolic import to_sx
@@ -87,7 +87,7 @@ def test_blf_examples_agree_with_reference(name):
 def test_blf_shapes_and_gains():
     ex = example_law("nonaffine_benchmark").chain
     assert (ex.mode, ex.N, ex.implicit_steps) == ("extend", 3, (1, 2))
-    assert [st.k for st in ex.steps] == [BLF_K_AUTO[0], BLF_K_AUTO[1], BLF_K_AUTO[1]]
+    assert [st.k for st in ex.steps] == [3.0, 10.0, 10.0]  # docs/control-law.md, blf gains
     assert [st.k for st in spec_law("mixed3").chain.steps] == [2.0, 5.0, 8.0]
     assert [st.k for st in example_law("robot_link_blf").chain.steps] == [10.0, 10.0]
     # fxt keeps its own k; blf.k is the other law's setting

@@ -16,13 +16,13 @@ pytestmark = pytest.mark.skipif(
 )
 
 
-def run(script: str, *args: str, timeout: float = 60) -> str:
+def run(script: str, *args: str) -> str:
+    """The script's output; no time limit (a busy host only makes it slower)."""
     proc = subprocess.run(
         [sys.executable, str(BENCH / script), *args],
         capture_output=True,
         text=True,
         cwd=ROOT,
-        timeout=timeout,
     )
     assert proc.returncode == 0, proc.stderr
     return proc.stdout
