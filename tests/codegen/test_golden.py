@@ -14,7 +14,8 @@ from fxtgen.cli import main
 
 ROOT = Path(__file__).resolve().parents[2]
 GOLDEN = ROOT / "generated"
-EXAMPLES = ("paper_example_a", "robot_link", "nonaffine_benchmark", "robot_link_blf")
+#: Every example has a golden build (a new example without one fails test_golden).
+EXAMPLES = tuple(sorted(p.stem for p in (ROOT / "examples").glob("*.yaml")))
 #: Build products next to the sources: never compared, never committed.
 IGNORED = ("lib*.so", "*.o", "*.a")
 
