@@ -285,6 +285,8 @@ def cmd_robustness(args) -> int:
         progress=None if args.quiet else progress.note,
         keep=keep,
         margin=not args.no_margin,
+        workers=args.workers,
+        scheduler=args.scheduler,
     )
     print(format_table(result))
     if args.json:
@@ -591,12 +593,26 @@ def parser() -> argparse.ArgumentParser:
         default="fxt",
         help="the law(s) under test; both: fxt and the BLF baseline side by side",
     )
-    p.add_argument("--cases", metavar="NAMES", help="comma-separated case names (default all)")
+    p.add_argument(
+        "--cases",
+        metavar="NAMES",
+        help="comma-separated case names or groups: default (the spec's battery, the default), "
+        "deploy (compute delay, actuator lag and gain, ADC, bias, undeclared noise, other "
+        "references, jitter), all",
+    )
     p.add_argument("--json", metavar="FILE", help="write every number as JSON")
     p.add_argument("--markdown", metavar="F", help="the table as markdown (docs/robustness.md)")
     p.add_argument("--csv-dir", metavar="D", help="one CSV per run: D/<law>_<case>.csv")
     p.add_argument("--plot", metavar="DIR", help="u and |y - y_d| per case: DIR/<case>.png")
     p.add_argument("--no-margin", action="store_true", help="skip the sample-time margin")
+    group = p.add_mutually_exclusive_group()
+    group.add_argument(
+        "--workers",
+        type=_workers,
+        default=None,
+        help="run the rows on this many local Dask worker processes (default: in this process)",
+    )
+    group.add_argument("--scheduler", metavar="ADDR", help="an existing Dask scheduler")
     p.set_defaults(func=cmd_robustness)
 
     p = sub.add_parser("build", help="generate the C controller and Python binding")

@@ -156,7 +156,7 @@ def _chunks(samples: int, workers: int, chunk: int | None) -> list[tuple[int, in
     return [(a, min(a + size, samples)) for a in range(0, samples, size)]
 
 
-def _client(workers: int | None, scheduler: str | None, timeout: float = 20):
+def dask_client(workers: int | None, scheduler: str | None, timeout: float = 20):
     """(client, cluster or None): a LocalCluster of worker processes, or the scheduler's."""
     import logging
 
@@ -203,7 +203,7 @@ def run(
         else:
             from distributed import as_completed
 
-            client, cluster = _client(workers, scheduler)
+            client, cluster = dask_client(workers, scheduler)
             try:
                 addresses = list(client.nthreads())
                 nworkers = max(1, len(addresses))

@@ -1,17 +1,19 @@
 """`fxtgen robustness`: the battery of sampled closed loops through the generated C.
 
-Every case (:mod:`fxtgen.model.cases`) is a sampled loop of the true plant (or the nominal model)
-with
-the generated C controller, built into a temporary directory and loaded through its binding,
-the plant integrated by RK4 substeps with the input held (:func:`fxtgen.sim.closed_loop.simulate`
-with :class:`~fxtgen.sim.closed_loop.Conditions`). The loop keeps going through controller faults
-with
-the output the C returns, as a deployed controller would, and stops only when the plant state
-diverges (leaves ten times its box). Definitions of every number: docs/robustness.md.
+Every case (:mod:`fxtgen.model.cases`) is a sampled loop of the true plant (or the nominal
+model) with the generated C controller, run by the closed-loop simulator in C
+(:mod:`fxtgen.targets.sim`: the controller's C linked with the plant printed to C, RK4 substeps
+with the input held, and the case's departures: noise, clipping, compute delay, actuator lag
+and gain, sensor resolution and bias, jitter), one build per law variant, cached by content;
+the rows on Dask workers when asked (``workers``). The loop keeps going through controller
+faults with the output the C returns, as a deployed controller would, and stops only when the
+plant state diverges (leaves ten times its box). Definitions of every number:
+docs/robustness.md.
 """
 
 from __future__ import annotations
 
+import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -30,14 +32,16 @@ from fxtgen.evaluate.margin import (
     substeps,
 )
 from fxtgen.laws import FAMILIES
-from fxtgen.model.cases import PRESETS, Case, Settings
-from fxtgen.model.expr import Binary
-from fxtgen.model.problem import Chain, Spec
+from fxtgen.model.cases import GROUPS, PRESETS, Case, Settings
+from fxtgen.model.expr import Binary, Expr
+from fxtgen.model.problem import Chain, Spec, Where
 from fxtgen.model.settings import SensorSettings
 from fxtgen.model.status import STATUS_CONSTRAINT, STATUS_NAMES, STATUS_OK
 from fxtgen.model.trajectory import Trajectory
-from fxtgen.report.metrics import _max_abs, input_activity, max_abs_error_window
-from fxtgen.sim.closed_loop import Conditions, simulate, yd_value
+from fxtgen.report.metrics import _max_abs, box_exits, input_activity, max_abs_error_window
+from fxtgen.sim.closed_loop import yd_value
+from fxtgen.spec.parser import parse_expr
+from fxtgen.targets.sim import Engine, Sources, sources
 
 FAULT_NAMES = {k: v for k, v in STATUS_NAMES.items() if k != STATUS_OK}
 #: the nominal loop's peak |u| over [SAT_FROM s, t_final] is the reference of saturation_factor
@@ -55,10 +59,20 @@ def law_spec(spec: Spec, law: str) -> Spec:
     return replace(spec, controller=replace(spec.controller, law=law))
 
 
+def expand_cases(names: list[str]) -> list[str]:
+    """Case names with the groups of :data:`fxtgen.model.cases.GROUPS` (``deploy``, ...)
+    replaced by their cases, each name once."""
+    out: list[str] = []
+    for name in names:
+        out.extend(GROUPS.get(name, (name,)))
+    return list(dict.fromkeys(out))
+
+
 @dataclass
 class LawUnderTest:
-    """One law of the battery: its derivation and its C builds (``controller(h)``: a new
-    controller of the C built at sample time h, one build per h, shared with the margins)."""
+    """One law of the battery: its derivation, its simulators (``engine(h, disturbance)``: the
+    closed-loop simulator of this law built at sample time h, rendered once) and, for the
+    sample-time margins, its controllers (``controller(h)``, one C build per h)."""
 
     name: str
     spec: Spec
@@ -67,6 +81,7 @@ class LawUnderTest:
     controller: Controllers = field(init=False)
 
     variants: dict = field(init=False, default_factory=dict)
+    rendered: dict = field(init=False, default_factory=dict)
 
     def __post_init__(self) -> None:
         self.controller = fresh_controllers(self.law, self.spec_file)
@@ -94,10 +109,9 @@ class LawUnderTest:
         self, noise: tuple[float, ...] | None, u_max: float | None = None
     ) -> LawUnderTest:
         """The law rebuilt for a row that injects sensor noise, with the row's sigma declared
-        as `sensors.noise` (only adaptive families have noise bands, fxtgen.analysis.noise), and
-        for a
-        saturation row, with its clip level declared as `actuator.max` (docs/robustness.md);
-        itself when the row declares nothing new."""
+        as `sensors.noise` (only adaptive families have noise bands, fxtgen.analysis.noise),
+        and for a saturation row, with its clip level declared as `actuator.max`
+        (docs/robustness.md); itself when the row declares nothing new."""
         if noise is not None and not FAMILIES[self.name].adaptive:
             noise = None
         if u_max == self.law.chain.u_max:
@@ -109,10 +123,36 @@ class LawUnderTest:
             spec = replace(spec, actuator=replace(spec.actuator, max=u_max))
         return self._rebuilt(("declared", noise, u_max), spec)
 
+    def tracking(self, reference: Expr | None) -> LawUnderTest:
+        """The law rebuilt for another y_d (a reference row), as a user would rebuild it."""
+        if reference is None:
+            return self
+        return self._rebuilt(("reference", str(reference)), replace(self.spec, reference=reference))
+
+    def sources(self, h: float, disturbance: Expr | None) -> Sources:
+        """The closed-loop simulator of this law at sample time h (rendered, not compiled),
+        with ``disturbance`` added to the last state equation."""
+        key = (h, None if disturbance is None else str(disturbance))
+        if key not in self.rendered:
+            law = replace(self.law, chain=replace(self.law.chain, sample_time=h))
+            self.rendered[key] = sources(law, self.spec, self.spec_file, disturbance)
+        return self.rendered[key]
+
 
 def prepare_law(spec: Spec, law: str, spec_file: str) -> LawUnderTest:
     s = law_spec(spec, law)
     return LawUnderTest(law, s, analyze(s).law, spec_file)
+
+
+def case_parameters(spec: Spec, case: Case) -> dict[str, float]:
+    """The parameter values of a case's plant: the true plant's (or the model's), with every
+    parameter the true plant sets (the model's, without a plant) scaled by ``case.params``."""
+    nominal = case.plant == "nominal"
+    values = dict(spec.parameters) if nominal else {**spec.parameters, **spec.plant_parameters}
+    if case.params is not None:
+        scaled = spec.plant_parameters if spec.plant_parameters and not nominal else values
+        values.update({k: case.params * v for k, v in scaled.items()})
+    return values
 
 
 def case_plant(spec: Spec, chain: Chain, case: Case) -> tuple:
@@ -121,13 +161,42 @@ def case_plant(spec: Spec, chain: Chain, case: Case) -> tuple:
     plant = list(chain.nominal if nominal else chain.plant)
     if case.params is not None:
         exprs = spec.dynamics if nominal else (spec.plant or spec.dynamics)
-        values = dict(spec.parameters) if nominal else {**spec.parameters, **spec.plant_parameters}
-        scaled = spec.plant_parameters if spec.plant_parameters and not nominal else values
-        values.update({k: case.params * v for k, v in scaled.items()})
-        plant = [inline_parameters(f, values) for f in exprs]
+        plant = [inline_parameters(f, case_parameters(spec, case)) for f in exprs]
     if case.disturbance is not None:
         plant[-1] = Binary("+", plant[-1], case.disturbance)
     return tuple(plant)
+
+
+def reference_scale(chain: Chain, t_final: float) -> tuple[float, float]:
+    """(centre c, half-range A) of the spec's y_d over [0, t_final] (1000 samples); A falls
+    back to a tenth of x_1's box half-width for a constant y_d."""
+    t = np.linspace(0.0, t_final, 1001)
+    yd = np.asarray(yd_value(chain).map(t.size)(t), dtype=float).ravel()
+    lo, hi = float(np.min(yd)), float(np.max(yd))
+    a = (hi - lo) / 2
+    if not a > 0:
+        box = chain.box[chain.plant_states[0]]
+        a = (box[1] - box[0]) / 20
+    return (lo + hi) / 2, a
+
+
+def case_reference(chain: Chain, shape: str | Expr | None, t_final: float) -> Expr | None:
+    """The y_d of a reference row: an expression as given, or a shape that starts where the
+    spec's y_d starts (y0 = y_d(0)), scaled to its half-range A (:func:`reference_scale`) and
+    heading for its centre c (s = +1 if y0 <= c, else -1): ``sin3t`` y0 + A sin(3 t);
+    ``step`` y0 + s A/2 (1 + tanh((t - T/4) / (T/40))), a smoothed step of A at a quarter of
+    the run T; ``setpoint`` the constant y0 + s A/2."""
+    if shape is None or not isinstance(shape, str):
+        return shape
+    c, a = reference_scale(chain, t_final)
+    y0 = float(yd_value(chain)(0.0))
+    s = a / 2 if y0 <= c else -a / 2
+    text = {
+        "sin3t": f"{y0!r} + {a!r}*sin(3*t)",
+        "step": f"{y0!r} + {s!r}*(1 + tanh((t - {t_final / 4!r})/{t_final / 40!r}))",
+        "setpoint": f"{y0 + s!r}",
+    }[shape]
+    return parse_expr(text, {"t"}, Where())
 
 
 def sweep_starts(chain: Chain, count: int, span: float) -> list[float]:
@@ -168,6 +237,7 @@ def rest_state(chain: Chain, x1: float) -> tuple[float, ...]:
 ROW_KEYS = (
     "completed",
     "constraint_held",
+    "box_held",
     "first_fault",
     "fault_samples",
     "message",
@@ -177,12 +247,26 @@ ROW_KEYS = (
     "peak_u_late",
     "tv_u_late",
     "freq_u_late",
+    "rms_u_hf_late",
+    "theta_end",
+    "theta_over_cap",
 )
 
 
-def loop_row(traj: Trajectory, window: float) -> dict:
-    """The figures of one run (docs/robustness.md): completed, constraint held, first fault,
-    errors and input activity overall and over [window, t_final]."""
+def theta_caps(chain: Chain) -> tuple[float | None, ...]:
+    """The cap of each theta_i: the smaller of `gains: auto`'s clip and the projection's
+    bound (None where theta_i has neither)."""
+    out = []
+    for s in chain.steps:
+        given = [c for c in (s.theta_cap, s.theta_max) if c is not None]
+        out.append(min(given) if given else None)
+    return tuple(out)
+
+
+def loop_row(traj: Trajectory, window: float, caps: tuple[float | None, ...] | None = None) -> dict:
+    """The figures of one run (docs/robustness.md): completed, constraint held, box held,
+    first fault, errors and input activity overall and over [window, t_final], theta at the
+    end against its cap (``caps``, per step)."""
     t = np.asarray(traj.t, dtype=float)
     status = np.zeros(t.size, int) if traj.status is None else np.asarray(traj.status)
     bad = np.flatnonzero(status != 0)
@@ -202,9 +286,16 @@ def loop_row(traj: Trajectory, window: float) -> dict:
     else:
         fault = None
     late = input_activity(traj, window)
+    theta = [float(v) for v in traj.theta[-1]] if t.size else None
+    ratios = (
+        []
+        if theta is None or caps is None
+        else [v / c for v, c in zip(theta, caps, strict=True) if c is not None and c > 0]
+    )
     return {
         "completed": traj.message is None,
         "constraint_held": held,
+        "box_held": bool(t.size and traj.message is None and not box_exits(traj)),
         "first_fault": fault,
         "fault_samples": int(bad.size),
         "message": traj.message,
@@ -214,6 +305,9 @@ def loop_row(traj: Trajectory, window: float) -> dict:
         "peak_u_late": late["peak_abs_u"],
         "tv_u_late": late["tv_u_per_s"],
         "freq_u_late": late["freq_u_hz"],
+        "rms_u_hf_late": late["rms_u_hf"],
+        "theta_end": theta,
+        "theta_over_cap": max(ratios) if ratios else None,
     }
 
 
@@ -229,14 +323,24 @@ def sweep_row(rows: list[dict]) -> dict:
     return {
         "completed": all(r["completed"] for r in rows),
         "constraint_held": all(r["constraint_held"] for r in rows),
+        "box_held": all(r["box_held"] for r in rows),
         "first_fault": min(faults, key=lambda f: f["t"]) if faults else None,
         "fault_samples": sum(r["fault_samples"] for r in rows),
         "message": f"{sum(r['completed'] for r in rows)} of {len(rows)} starts completed, "
         f"{sum(r['constraint_held'] for r in rows)} held the constraint",
         "t_end": min(r["t_end"] or 0.0 for r in rows),
+        "theta_end": None,
         **{
             k: _worst([r[k] for r in rows])
-            for k in ("max_error_late", "peak_u", "peak_u_late", "tv_u_late", "freq_u_late")
+            for k in (
+                "max_error_late",
+                "peak_u",
+                "peak_u_late",
+                "tv_u_late",
+                "freq_u_late",
+                "rms_u_hf_late",
+                "theta_over_cap",
+            )
         },
     }
 
@@ -279,14 +383,87 @@ def skip_reason(case: Case, lut: LawUnderTest, run: Run) -> str | None:
     return None
 
 
-def run_case(
-    lut: LawUnderTest, case: Case, run: Run, keep: Callable[[str, Trajectory], None] | None = None
+def box_widths(chain: Chain) -> np.ndarray:
+    """hi - lo of each plant state's box."""
+    return np.array([chain.box[s][1] - chain.box[s][0] for s in chain.plant_states])
+
+
+def sensor_noise(case: Case, chain: Chain) -> tuple[float, ...] | None:
+    """sigma per plant state: ``noise`` (absolute) or ``noise_box`` x the box half-width."""
+    if case.noise is not None:
+        return case.noise if isinstance(case.noise, tuple) else (case.noise,) * chain.n
+    if case.noise_box is not None:
+        return tuple(float(v) for v in case.noise_box * box_widths(chain) / 2)
+    return None
+
+
+def scenario_fields(
+    case: Case, spec: Spec, chain: Chain, run: Run, limit: float | None, h: float
 ) -> dict:
-    """One row of the battery for one law (``keep`` receives every trajectory)."""
+    """The simulator's scenario of a case (templates/sim.h.j2), as field -> value."""
+    width = box_widths(chain)
+    params = case_parameters(spec, case)
+    noise = sensor_noise(case, chain)
+    return {
+        "p": [params[k] for k in spec.parameters] or [0.0],
+        "noise": list(noise) if noise is not None else [0.0] * chain.n,
+        "noise_hz": case.noise_hz or 0.0,
+        "bias": list((case.bias or 0.0) * width),
+        "quant": list(width / 2.0**case.adc_bits) if case.adc_bits else [0.0] * chain.n,
+        "escape": list(escape_bounds(chain)),
+        "u_min": -limit if limit is not None else -math.inf,
+        "u_max": limit if limit is not None else math.inf,
+        "jitter": case.jitter or 0.0,
+        "delay": case.delay or 0,
+        "lag": case.lag or 0.0,
+        "gain_rate": (case.gain_drift or 0.0) / run.t_final,
+        "gain_step": case.gain_step or 0.0,
+        "gain_step_t": (case.gain_step_at if case.gain_step_at is not None else run.t_final / 4)
+        if case.gain_step
+        else 0.0,
+        "t_final": run.t_final,
+        "seed": run.seed,
+        "hold": 1,
+        "substeps": substeps(h, run.plant_step),
+    }
+
+
+@dataclass(frozen=True)
+class Loop:
+    """One closed loop of a row, ready for the simulator (on any Dask worker): the rendered
+    simulator, the scenario's fields, the caps of theta."""
+
+    label: str
+    src: Sources
+    model: str
+    fields: dict
+    caps: tuple[float | None, ...]
+    x1_0: float | None = None
+
+
+def run_loops(loops: list[Loop], window: float, keep: bool) -> list[tuple[dict, Trajectory | None]]:
+    """(row figures, the trajectory when ``keep``) of each loop (a Dask task; also in-process)."""
+    out = []
+    for lp in loops:
+        eng = Engine.from_sources(lp.src)
+        sc = eng.scenarios(1, lp.model)
+        for key, value in lp.fields.items():
+            sc[key] = value
+        traj, _ = eng.trajectory(sc[0])
+        row = loop_row(traj, window, lp.caps)
+        out.append(
+            ({**row, **({} if lp.x1_0 is None else {"x1_0": lp.x1_0})}, traj if keep else None)
+        )
+    return out
+
+
+def plan_case(lut: LawUnderTest, case: Case, run: Run) -> tuple[dict, list[Loop]]:
+    """The row's settings (what the table and JSON say besides the figures) and its loops
+    (none when the case cannot run on this spec: then the row says why)."""
     h = case.sample_time or lut.law.chain.sample_time
+    lut = lut.tracking(case_reference(lut.law.chain, case.reference, run.t_final))
     own = lut.at(h) is not lut  # `gains: auto` re-chose the gains for this h
     lut = lut.at(h)
-    ch = lut.law.chain
     why = skip_reason(case, lut, run)
     if why:
         return {
@@ -295,37 +472,30 @@ def run_case(
             "u_limit": None,
             "skipped": why,
             **dict.fromkeys(ROW_KEYS),
-        }
-    limit = clip_level(case, ch, run)
-    noise = None
-    if case.noise is not None:
-        noise = case.noise if isinstance(case.noise, tuple) else (case.noise,) * ch.n
-    cond = Conditions(
-        noise=noise,
-        seed=run.seed,
-        u_limit=limit,
-        substeps=substeps(h, run.plant_step),
-        hold=True,
-        escape=escape_bounds(ch),
+        }, []
+    limit = clip_level(case, lut.law.chain, run)
+    lut = lut.declaring(
+        sensor_noise(case, lut.law.chain) if case.noise is not None else None, limit
     )
-    declared = lut.declaring(noise, limit)
-    lut, ch = declared, declared.law.chain
-    chain = replace(ch, plant=case_plant(lut.spec, ch, case), sample_time=h)
-    starts = [None] if case.x0_sweep is None else sweep_starts(chain, *case.x0_sweep)
-    rows = []
-    for k, x1 in enumerate(starts):
-        c = chain if x1 is None else replace(chain, initial_state=rest_state(chain, x1))
-        traj = simulate(
-            replace(lut.law, chain=c),
-            t_final=run.t_final,
-            controller=lut.controller(h),
-            conditions=cond,
-        )
-        if keep:
-            keep(case.name if x1 is None else f"{case.name}_{k + 1:02d}", traj)
-        rows.append({**loop_row(traj, run.window), **({} if x1 is None else {"x1_0": x1})})
-    out = rows[0] if case.x0_sweep is None else {**sweep_row(rows), "starts": rows}
-    return {
+    ch = replace(lut.law.chain, sample_time=h)
+    src = lut.sources(h, case.disturbance)
+    fields = scenario_fields(case, lut.spec, ch, run, limit, h)
+    caps = theta_caps(ch)
+    if case.x0_sweep is None:
+        loops = [Loop(case.name, src, case.plant, {**fields, "x0": list(ch.initial_state)}, caps)]
+    else:
+        loops = [
+            Loop(
+                f"{case.name}_{k + 1:02d}",
+                src,
+                case.plant,
+                {**fields, "x0": list(rest_state(ch, x1))},
+                caps,
+                x1,
+            )
+            for k, x1 in enumerate(sweep_starts(ch, *case.x0_sweep))
+        ]
+    meta = {
         "case": case.name,
         "sample_time": h,
         "u_limit": limit,
@@ -334,8 +504,89 @@ def run_case(
         "transition": ch.transition,
         "gains_auto": list(ch.gains_auto),
         "own_gains": own,
-        **out,
+        "theta_cap": list(caps),
     }
+    return meta, loops
+
+
+def fold_row(
+    meta: dict,
+    case: Case,
+    loops: list[Loop],
+    results: list[tuple[dict, Trajectory | None]],
+    keep: Callable[[str, Trajectory], None] | None = None,
+) -> dict:
+    """A row from its settings and the figures of its loops (``keep`` receives each loop's
+    label and trajectory)."""
+    if keep is not None:
+        for lp, (_, traj) in zip(loops, results, strict=True):
+            keep(lp.label, traj)
+    if meta.get("skipped"):
+        return meta
+    rows = [r for r, _ in results]
+    out = rows[0] if case.x0_sweep is None else {**sweep_row(rows), "starts": rows}
+    return {**meta, **out}
+
+
+def run_case(
+    lut: LawUnderTest,
+    case: Case,
+    run: Run,
+    keep: Callable[[str, Trajectory], None] | None = None,
+) -> dict:
+    """One row of the battery for one law, in this process (``keep`` receives every
+    trajectory)."""
+    meta, loops = plan_case(lut, case, run)
+    results = run_loops(loops, run.window, keep is not None)
+    return fold_row(meta, case, loops, results, keep)
+
+
+def select_cases(settings: Settings, cases: list[str] | None) -> list[Case]:
+    """The cases to run: the spec's (or the default) battery, or those named (any preset or
+    case of the spec; groups expanded)."""
+    selected = list(settings.cases)
+    if not cases:
+        return selected
+    known = {**PRESETS, **{c.name: c for c in selected}}
+    names = expand_cases(cases)
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise FxtError(
+            f"unknown case {', '.join(unknown)}; cases of this spec: "
+            f"{', '.join(c.name for c in selected)}; presets: "
+            f"{', '.join(PRESETS)}; groups: {', '.join(GROUPS)}"
+        )
+    return [known[n] for n in names]
+
+
+class Executor:
+    """Runs the loops of each row: in this process, or on Dask (``workers`` local worker
+    processes, or the scheduler at ``scheduler``; the campaign's cluster): rows are submitted
+    as they are planned, so the workers compile and run while the next variants are analysed."""
+
+    def __init__(
+        self, window: float, keep: bool, workers: int | None = None, scheduler: str | None = None
+    ):
+        self.window, self.keep = window, keep
+        self.client = self.cluster = None
+        if workers or scheduler:
+            from fxtgen.evaluate.campaign import dask_client
+
+            self.client, self.cluster = dask_client(workers, scheduler)
+
+    def submit(self, loops: list[Loop]):
+        if self.client is None:
+            return run_loops(loops, self.window, self.keep)
+        return self.client.submit(run_loops, loops, self.window, self.keep, pure=False)
+
+    def result(self, pending) -> list[tuple[dict, Trajectory | None]]:
+        return pending if self.client is None else pending.result()
+
+    def close(self) -> None:
+        if self.client is not None:
+            self.client.close()
+        if self.cluster is not None:
+            self.cluster.close()
 
 
 def battery(
@@ -346,18 +597,14 @@ def battery(
     progress: Callable[[str], None] | None = None,
     keep: Callable[[str, str, Trajectory], None] | None = None,
     margin: bool = True,
+    workers: int | None = None,
+    scheduler: str | None = None,
 ) -> dict:
-    """Run the battery for each law; returns the JSON-ready result (docs/robustness.md)."""
+    """Run the battery for each law; returns the JSON-ready result (docs/robustness.md).
+    ``cases``: names (presets, the spec's cases, groups such as ``deploy``); ``workers`` /
+    ``scheduler``: run the loops on Dask."""
     settings = spec.robustness or Settings()
-    selected = list(settings.cases)
-    if cases:
-        known = {c.name: c for c in selected}
-        unknown = [n for n in cases if n not in known]
-        if unknown:
-            raise FxtError(
-                f"unknown case {', '.join(unknown)}; cases of this spec: {', '.join(known)}"
-            )
-        selected = [known[n] for n in cases]
+    selected = select_cases(settings, cases)
     say = progress or (lambda _msg: None)
     t_final = float(settings.t_final or spec.simulation.t_final)
     luts = {name: prepare_law(spec, name, spec_file) for name in laws}
@@ -383,25 +630,38 @@ def battery(
         "sat_reference": run.sat_reference,
         "laws": {},
     }
-    for name, lut in luts.items():
-        rows = []
-        for k, case in enumerate(selected, 1):
-            start = time.perf_counter()
-            row = run_case(
-                lut,
-                case,
-                run,
-                None if keep is None else lambda label, traj, name=name: keep(name, label, traj),
+    executor = Executor(run.window, keep is not None, workers, scheduler)
+
+    def finish(name: str, case: Case, meta: dict, loops: list[Loop], pending, start: float):
+        kept = None if keep is None else (lambda label, traj: keep(name, label, traj))
+        row = fold_row(meta, case, loops, executor.result(pending), kept)
+        rows = result["laws"].setdefault(name, {"rows": []})["rows"]
+        rows.append(row)
+        say(
+            f"robustness: {name} {case.name} ({len(rows)}/{len(selected)}): {_verdict(row)} "
+            f"[{time.perf_counter() - start:.1f} s]"
+        )
+
+    try:
+        planned = []
+        for name, lut in luts.items():
+            for case in selected:
+                start = time.perf_counter()
+                meta, loops = plan_case(lut, case, run)
+                item = (name, case, meta, loops, executor.submit(loops), start)
+                if executor.client is None:
+                    finish(*item)
+                else:
+                    planned.append(item)
+        for item in planned:
+            finish(*item)
+    finally:
+        executor.close()
+    if margin:
+        for name, lut in luts.items():
+            result["laws"][name]["margins"] = margins(
+                lut.law, spec_file, say, run.plant_step, lut.controller
             )
-            rows.append(row)
-            say(
-                f"robustness: {name} {case.name} ({k}/{len(selected)}): {_verdict(row)} "
-                f"[{time.perf_counter() - start:.1f} s]"
-            )
-        entry = {"rows": rows}
-        if margin:
-            entry["margins"] = margins(lut.law, spec_file, say, run.plant_step, lut.controller)
-        result["laws"][name] = entry
     return result
 
 
@@ -438,16 +698,8 @@ def saturation_reference(
     over [SAT_FROM s, t_final], the same for every law under test."""
     own = spec.controller.law
     lut = luts.get(own) or prepare_law(spec, own, spec_file)
-    ch = replace(lut.law.chain, plant=lut.law.chain.nominal)
-    cond = Conditions(
-        substeps=substeps(ch.sample_time, run.plant_step), hold=True, escape=escape_bounds(ch)
-    )
-    traj = simulate(
-        replace(lut.law, chain=ch),
-        t_final=run.t_final,
-        controller=lut.controller(ch.sample_time),
-        conditions=cond,
-    )
+    _, loops = plan_case(lut, PRESETS["nominal"], run)
+    ((_, traj),) = run_loops(loops, run.window, keep=True)
     peak = input_activity(traj, min(SAT_FROM, run.t_final / 2))["peak_abs_u"]
     if not peak or traj.message is not None:
         say(
@@ -478,13 +730,18 @@ def _verdict(row: dict) -> str:
 COLUMNS = (
     ("done", "completed"),
     ("held", "constraint_held"),
+    ("box", "box_held"),
     ("fault", "first_fault"),
     ("err late", "max_error_late"),
     ("peak|u|", "peak_u"),
     ("|u| late", "peak_u_late"),
     ("TV(u)/s", "tv_u_late"),
     ("f(u) Hz", "freq_u_late"),
+    ("u>2Hz", "rms_u_hf_late"),
+    ("th/cap", "theta_over_cap"),
 )
+#: the text table's width of each column
+WIDTHS = (5, 5, 5, 17, 9, 9, 9, 9, 8, 8, 6)
 
 
 def cell(row: dict, key: str) -> str:
@@ -495,8 +752,8 @@ def cell(row: dict, key: str) -> str:
         return "-" if v is None else f"{v['kind']} {v['t']:.3g}"
     if key == "completed" and "starts" in row:
         return f"{sum(r['completed'] for r in row['starts'])}/{len(row['starts'])}"
-    if key == "constraint_held" and "starts" in row:
-        return f"{sum(r['constraint_held'] for r in row['starts'])}/{len(row['starts'])}"
+    if key in ("constraint_held", "box_held") and "starts" in row:
+        return f"{sum(r[key] for r in row['starts'])}/{len(row['starts'])}"
     if isinstance(v, bool):
         return "yes" if v else "NO"
     if v is None:
@@ -507,25 +764,26 @@ def cell(row: dict, key: str) -> str:
 def format_table(result: dict) -> str:
     """The battery as a text table, the laws side by side, then the sample-time margins."""
     laws = list(result["laws"])
-    widths = (5, 5, 17, 9, 9, 9, 9, 8)
+    rows = result["laws"][laws[0]]["rows"]
+    name = max([4, *(len(r["case"]) for r in rows)])
     head = " | ".join(
-        " ".join(f"{c[0]:>{w}}" for c, w in zip(COLUMNS, widths, strict=True)) for _ in laws
+        " ".join(f"{c[0]:>{w}}" for c, w in zip(COLUMNS, WIDTHS, strict=True)) for _ in laws
     )
     lines = [
         f"{result['spec']}: {result['t_final']:g} s, late window [{result['window']:g}, "
         f"{result['t_final']:g}] s, plant RK4 step {result['plant_step']:g} s; "
         f"laws: {' | '.join(laws)}",
-        f"{'case':<12} {head}",
+        f"{'case':<{name}} {head}",
     ]
-    for k, row in enumerate(result["laws"][laws[0]]["rows"]):
+    for k, row in enumerate(rows):
         cells = [
             " ".join(
                 f"{cell(result['laws'][law]['rows'][k], key):>{w}}"
-                for (_, key), w in zip(COLUMNS, widths, strict=True)
+                for (_, key), w in zip(COLUMNS, WIDTHS, strict=True)
             )
             for law in laws
         ]
-        lines.append(f"{row['case']:<12} {' | '.join(cells)}")
+        lines.append(f"{row['case']:<{name}} {' | '.join(cells)}")
     return "\n".join(lines + footer(result))
 
 

@@ -23,3 +23,4 @@ STATUS_NAMES = {
 #: the C closed-loop simulator's own codes (fxtgen.targets.sim)
 PLANT_NONFINITE = 4  # the plant state became non-finite
 BAD_SCENARIO = 5  # a scenario the simulator refused
+ESCAPED = 6  # some |x_j| left the scenario's escape bound

@@ -134,23 +134,44 @@ def max_abs_error_window(traj: Trajectory, t0: float, t1: float = math.inf) -> f
     return _max_abs(e)
 
 
+#: input_activity's ``rms_u_hf``: the RMS of u's spectrum above this frequency (Hz)
+HF_HZ = 2.0
+
+
+def rms_above(u: np.ndarray, dt: float, hz: float) -> float:
+    """RMS of the part of the uniformly sampled ``u`` above ``hz``: Parseval over the bins
+    above hz of the FFT of (u - mean u) under a Hann window w (whose leakage falls as 1/f^3,
+    so that a smooth u's slow motion does not count), normalised by mean(w^2):
+    sqrt(sum c_k |V_k|^2 / (n^2 mean(w^2))), c_k = 2 (1 at Nyquist)."""
+    n = u.size
+    w = np.hanning(n)
+    power = np.abs(np.fft.rfft((u - np.mean(u)) * w)) ** 2
+    weight = np.full(power.size, 2.0)
+    if n % 2 == 0:
+        weight[-1] = 1.0
+    above = np.fft.rfftfreq(n, d=dt) > hz
+    return float(np.sqrt(np.sum(weight[above] * power[above]) / np.mean(w**2)) / n)
+
+
 def input_activity(traj: Trajectory, t0: float) -> dict:
     """The applied input over the samples with t >= t0 (uniformly spaced): ``peak_abs_u``,
-    ``tv_u_per_s`` (total variation sum |u_(k+1) - u_k| over the window's duration) and
+    ``tv_u_per_s`` (total variation sum |u_(k+1) - u_k| over the window's duration),
     ``freq_u_hz`` (dominant frequency: the largest non-DC bin of |FFT(u - mean u)|; 0 for a
-    constant u). Values are None when the window has fewer than three samples or u is
-    non-finite there."""
+    constant u) and ``rms_u_hf`` (RMS of u above :data:`HF_HZ`, :func:`rms_above`: chatter).
+    Values are None when the window has fewer than three samples or u is non-finite there."""
     t = np.asarray(traj.t, dtype=float)
     u = np.asarray(traj.u, dtype=float).ravel()[t >= t0]
     t = t[t >= t0]
-    out = {"peak_abs_u": _max_abs(u), "tv_u_per_s": None, "freq_u_hz": None}
+    out = {"peak_abs_u": _max_abs(u), "tv_u_per_s": None, "freq_u_hz": None, "rms_u_hf": None}
     if u.size < 3 or not np.all(np.isfinite(u)):
         return out
+    dt = (t[-1] - t[0]) / (u.size - 1)
     out["tv_u_per_s"] = _float(np.sum(np.abs(np.diff(u))) / (t[-1] - t[0]))
     spectrum = np.abs(np.fft.rfft(u - np.mean(u)))
-    freqs = np.fft.rfftfreq(u.size, d=(t[-1] - t[0]) / (u.size - 1))
+    freqs = np.fft.rfftfreq(u.size, d=dt)
     constant = np.all(u == u[0])
     out["freq_u_hz"] = 0.0 if constant else _float(freqs[1 + int(np.argmax(spectrum[1:]))])
+    out["rms_u_hf"] = _float(rms_above(u, dt, HF_HZ))
     return out
 
 

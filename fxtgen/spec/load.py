@@ -28,7 +28,7 @@ from yaml.constructor import SafeConstructor
 
 from fxtgen.errors import SpecError
 from fxtgen.laws import FAMILIES
-from fxtgen.model.cases import CASE_KEYS, PRESETS, Case, Settings
+from fxtgen.model.cases import CASE_KEYS, PRESETS, REFERENCE_SHAPES, Case, Settings
 from fxtgen.model.expr import FUNCTIONS, Expr, Num, names, to_text
 from fxtgen.model.problem import PER_STEP_KEYS, Spec, Where
 from fxtgen.model.settings import (
@@ -204,6 +204,16 @@ _CASE = {
     "saturation_factor": _pos(None),
     "actuator_factor": _pos(None),
     "params": _pos(None),
+    "noise_box": _Num(None, lo=0.0, lo_open=False),
+    "noise_hz": _pos(None),
+    "delay": _Num(None, lo=0.0, hi=64.0, lo_open=False, hi_open=False, integer=True),
+    "lag": _Num(None, lo=0.0, lo_open=False),
+    "adc_bits": _Num(None, lo=1.0, hi=52.0, lo_open=False, hi_open=False, integer=True),
+    "bias": _Num(None, cap=limits.MAGNITUDE),
+    "gain_drift": _Num(None, lo=-1.0, cap=limits.MAGNITUDE),
+    "gain_step": _Num(None, lo=-1.0, cap=limits.MAGNITUDE),
+    "gain_step_at": _Num(None, lo=0.0, lo_open=False),
+    "jitter": _Num(None, lo=0.0, hi=1.0, lo_open=False),
 }
 _NOISE = _Num(None, lo=0.0, lo_open=False)
 _SWEEP = {
@@ -870,6 +880,15 @@ class _Checker:
             elif key == "disturbance":
                 value = self.expression(
                     child, {"t"}, {s: "a disturbance depends on t only" for s in states}
+                )
+            elif key == "reference":
+                word = str(child.raw if child.raw is not None else child.value).strip()
+                value = (
+                    word
+                    if word in REFERENCE_SHAPES
+                    else self.expression(
+                        child, {"t"}, {s: "a reference depends on t only" for s in states}
+                    )
                 )
             else:
                 value = self._sweep(child)

@@ -40,8 +40,9 @@ from fxtgen.codegen.printer import print_kernel
 from fxtgen.derive.law import Law
 from fxtgen.derive.symbolic import to_sx
 from fxtgen.errors import FxtError
+from fxtgen.model.expr import Expr
 from fxtgen.model.problem import Spec
-from fxtgen.model.status import BAD_SCENARIO, PLANT_NONFINITE
+from fxtgen.model.status import BAD_SCENARIO, ESCAPED, PLANT_NONFINITE
 from fxtgen.model.trajectory import Trajectory
 from fxtgen.report.metrics import ERROR_AFTER_TIMES, OUTPUT_TOL
 from fxtgen.sim.closed_loop import STATUS_TEXT as CONTROLLER_STATUS
@@ -50,8 +51,11 @@ from fxtgen.sim.closed_loop import STATUS_TEXT as CONTROLLER_STATUS
 STATUS_TEXT = {
     **CONTROLLER_STATUS,
     PLANT_NONFINITE: "the plant state became non-finite",
-    BAD_SCENARIO: "invalid scenario (t_final, substeps or jitter)",
+    BAD_SCENARIO: "invalid scenario (t_final, substeps, jitter, delay, lag, noise_hz or gain)",
+    ESCAPED: "diverged (the plant state left its escape bounds)",
 }
+#: the longest compute delay of a scenario (samples; the ring buffer on the C's stack)
+DELAY_MAX = 64
 MODELS = {"true": 0, "nominal": 1}
 
 
@@ -69,7 +73,9 @@ def _plant_function(spec: Spec, exprs, name: str) -> ca.Function:
 class SimCodegen(Codegen):
     """The controller's files plus ``<name>_sim.c``, ``<name>_sim.h`` and ``<name>_sim.py``."""
 
-    def __init__(self, law: Law, spec: Spec, spec_file: str = "<python>"):
+    def __init__(
+        self, law: Law, spec: Spec, spec_file: str = "<python>", disturbance: Expr | None = None
+    ):
         super().__init__(law, "double", spec_file)
         if law.chain.reference is None:
             raise FxtError(
@@ -77,6 +83,7 @@ class SimCodegen(Codegen):
                 "supplies y_d only at run time)"
             )
         self.spec = spec
+        self.disturbance = disturbance  # an expression in t added to the last state equation
 
     def sim_context(self) -> dict:
         ch, spec = self.chain, self.spec
@@ -102,10 +109,15 @@ class SimCodegen(Codegen):
             ),
             print_kernel(yd, "reference", real, "double", ("t",), ("yd",)),
         ]
+        if self.disturbance is not None:
+            d = ca.Function("state_disturbance", [t], [to_sx(self.disturbance, {"t": t})])
+            kernels.append(print_kernel(d, "state_disturbance", real, "double", ("t",), ("d",)))
         lit = self.env.filters["lit"]
         return {
             **self.context(),
             "kernels": kernels,
+            "disturbance": self.disturbance is not None,
+            "delay_max": DELAY_MAX,
             "NP": len(spec.parameters),
             "parameter_names": list(spec.parameters),
             "true_parameters": {**spec.parameters, **spec.plant_parameters},
@@ -138,9 +150,16 @@ class SimCodegen(Codegen):
         return out
 
 
+#: the simulator's optimisation (the last -O on gcc's command line wins): as fast a loop as
+#: -O2 for a fraction of the compile, which a battery of a dozen builds pays each time
+#: (measured, gcc 12: paper example compile 1.26 -> 0.89 s CPU, 20 s loop 33 -> 30 ms;
+#: three-mass 7.4 -> 4.1 s, 123 -> 94 ms; the same bits)
+SIM_OPT = "-O1"
+
+
 def compile_sim(directory: Path, name: str) -> Path:
     """``lib<name>_sim.so`` from ``<name>.c`` and ``<name>_sim.c`` in ``directory``."""
-    return compile_shared(directory, f"{name}_sim", extra=(str(directory / f"{name}.c"),))
+    return compile_shared(directory, f"{name}_sim", extra=(str(directory / f"{name}.c"), SIM_OPT))
 
 
 @dataclass(frozen=True)
@@ -198,6 +217,13 @@ def load_module(directory: Path, name: str) -> ModuleType:
     return module
 
 
+def sources(
+    law: Law, spec: Spec, spec_file: str = "<python>", disturbance: Expr | None = None
+) -> Sources:
+    """The rendered simulator of ``law`` (not compiled: :func:`materialize` does that)."""
+    return Sources(law.chain.name, SimCodegen(law, spec, spec_file, disturbance).render())
+
+
 _ENGINES: dict[str, Engine] = {}
 
 
@@ -210,9 +236,10 @@ class Engine:
         self.sources = sources
 
     @classmethod
-    def build(cls, law: Law, spec: Spec, spec_file: str = "<python>") -> Engine:
-        files = SimCodegen(law, spec, spec_file).render()
-        return cls.from_sources(Sources(law.chain.name, files))
+    def build(
+        cls, law: Law, spec: Spec, spec_file: str = "<python>", disturbance: Expr | None = None
+    ) -> Engine:
+        return cls.from_sources(sources(law, spec, spec_file, disturbance))
 
     @classmethod
     def from_sources(cls, src: Sources) -> Engine:
@@ -248,7 +275,9 @@ class Engine:
                 f"stopped at t = {int(m['samples']) * mod.SAMPLE_TIME:.4f} s: "
                 f"{STATUS_TEXT.get(status, f'status {status}')}"
             )
-        elif int(m["violations"]):  # the words of fxtgen.sim.closed_loop for the fallback
+        elif int(m["violations"]) and not int(np.asarray(scenario)["hold"]):
+            # the words of fxtgen.sim.closed_loop for the fallback (a hold run records its
+            # faults in the status column instead)
             message = (
                 f"constraint violated at t = {float(m['t_violation']):.4f} s "
                 f"(|z_i| >= kb_i): fallback output while outside"

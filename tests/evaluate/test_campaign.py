@@ -300,4 +300,4 @@ def test_real_scheduler_and_two_workers(engine, spec_file, tmp_path):
                 p.kill()
     assert all(p.poll() is not None for p in procs)
     with pytest.raises(FxtError, match="cannot reach the Dask scheduler"):
-        C._client(None, "tcp://127.0.0.1:1", timeout=2)
+        C.dask_client(None, "tcp://127.0.0.1:1", timeout=2)

@@ -26,17 +26,19 @@ from fxtgen.derive.law import derive
 from fxtgen.errors import FxtError, SpecError
 from fxtgen.evaluate.margin import sample_time_margin, warning
 from fxtgen.evaluate.robustness import (
+    Run,
     battery,
     format_table,
     law_spec,
     loop_row,
     margin_agreement,
     rest_state,
+    scenario_fields,
     sweep_starts,
 )
-from fxtgen.model.cases import DEFAULT_CASES, PRESETS
+from fxtgen.model.cases import DEFAULT_CASES, DEPLOY_CASES, PRESETS
 from fxtgen.model.trajectory import Trajectory
-from fxtgen.report.metrics import input_activity
+from fxtgen.report.metrics import input_activity, rms_above
 from fxtgen.sim.closed_loop import Conditions, plant_rk4, simulate
 from fxtgen.spec.load import spec_from_text
 
@@ -178,7 +180,7 @@ def test_saturation_rows_skipped_when_the_nominal_loop_diverges():
     sat, true = result["laws"]["fxt"]["rows"]
     assert result["sat_reference"] is None and sat["completed"] is None
     assert sat["skipped"] == "the nominal loop diverged: no peak |u| to scale the clip by"
-    assert not true["completed"] and "diverged, |x2| > 0.5" in true["message"]
+    assert not true["completed"] and "diverged" in true["message"]
 
 
 def test_sweep_starts_and_rows():
@@ -288,6 +290,98 @@ def test_input_activity_closed_forms():
     assert input_activity(replace(tr, u=np.full(t.size, np.nan)), 10.0)["tv_u_per_s"] is None
     flat = input_activity(replace(tr, u=np.full(t.size, 2.0)), 10.0)
     assert flat["tv_u_per_s"] == 0 and flat["freq_u_hz"] == 0
+
+
+def test_rms_above_2hz_closed_form():
+    """A 5 Hz and a 25 Hz part count, the slow part (0.16 Hz, a window of no whole period)
+    does not: sqrt(a^2/2 + b^2/2) to the Hann window's leakage."""
+    t = 10.0 + np.arange(10001) * 1e-3
+    slow = 0.9 * np.sin(t + 0.3)
+    u = 3.0 + slow + 0.1 * np.sin(2 * math.pi * 5 * t) + 0.05 * np.cos(2 * math.pi * 25 * t)
+    assert rms_above(u, 1e-3, 2.0) == pytest.approx(math.sqrt(0.1**2 / 2 + 0.05**2 / 2), rel=1e-4)
+    assert rms_above(3.0 + slow, 1e-3, 2.0) <= 1e-4 * 0.9
+
+
+def test_deploy_rows_map_to_the_simulator_scenario():
+    """The faults' levels follow each state's box: ADC step = box width / 2^bits, bias 1 % of
+    the width, undeclared noise a fraction of the half-width; gain drift over the run."""
+    spec = spec_from_text(tiny_text(), "tiny.yaml")
+    chain = analyze(spec).chain
+    run = Run(t_final=2.0, window=1.0, plant_step=1e-3, seed=3)
+    width = np.array([4.0, 6.0])  # affine2's box: x1 [-2, 2], x2 [-3, 3]
+
+    def fields(name):
+        return scenario_fields(PRESETS[name], spec, chain, run, None, 0.001)
+
+    assert fields("adc12")["quant"] == pytest.approx(list(width / 4096), rel=1e-15)
+    assert fields("adc16")["quant"] == pytest.approx(list(width / 65536), rel=1e-15)
+    assert fields("bias")["bias"] == pytest.approx(list(0.01 * width), rel=1e-15)
+    assert fields("undeclared1e-2")["noise"] == pytest.approx(list(0.01 * width / 2))
+    col = fields("coloured1e-2")
+    assert col["noise"] == pytest.approx(list(0.01 * width / 2)) and col["noise_hz"] == 5.0
+    assert fields("gain-drift")["gain_rate"] == pytest.approx(0.5 / 2.0)
+    step = fields("gain-step")
+    assert step["gain_step"] == -0.4 and step["gain_step_t"] == 0.5
+    assert fields("delay8")["delay"] == 8 and fields("lag20ms")["lag"] == 0.02
+    assert fields("jitter")["jitter"] == 0.5
+    quiet = fields("true")
+    assert quiet["noise"] == [0, 0] and quiet["delay"] == 0 and quiet["gain_step_t"] == 0
+    assert quiet["hold"] == 1 and quiet["escape"] == [20.0, 30.0]
+
+
+@cache
+def deploy_battery():
+    spec = spec_from_text(tiny_text(), "tiny.yaml")
+    trajs = {}
+    result = battery(
+        spec,
+        ["fxt", "blf"],
+        "tiny.yaml",
+        cases=["deploy"],
+        keep=lambda law, label, tr: trajs.__setitem__((law, label), tr),
+        margin=False,
+    )
+    return spec, result, trajs
+
+
+def test_deploy_rows_run_for_both_laws():
+    spec, result, trajs = deploy_battery()
+    for law in ("fxt", "blf"):
+        rows = {r["case"]: r for r in result["laws"][law]["rows"]}
+        assert list(rows) == list(DEPLOY_CASES)
+        for row in rows.values():
+            for key in (
+                "completed",
+                "constraint_held",
+                "box_held",
+                "max_error_late",
+                "peak_u",
+                "peak_u_late",
+                "rms_u_hf_late",
+                "theta_over_cap",
+            ):
+                assert key in row
+        assert rows["h10+delay1"]["sample_time"] == 0.01
+    text = format_table(result)
+    assert all(name in text for name in DEPLOY_CASES)
+    # undeclared noise: the controller is the spec's (no sensors.noise declared)
+    fxt = {r["case"]: r for r in result["laws"]["fxt"]["rows"]}
+    assert fxt["undeclared1e-2"]["sensors_noise"] is None
+
+
+def test_reference_rows_track_their_scaled_shapes():
+    """ref-*: the law rebuilt for y0 + A sin(3t), a smoothed step of A and a set point A/2 away,
+    y0 the spec's y_d(0), A the half-range of its y_d (sin(t) over the 1 s run: y0 = 0 below
+    the centre, so both head up)."""
+    spec, result, trajs = deploy_battery()
+    t = np.linspace(0.0, T_FINAL, 1001)
+    a = np.sin(t).max() / 2  # the spec's reference (tests/specs.py) from 0 to sin(1)
+    tr = trajs[("fxt", "ref-sin3t")]
+    np.testing.assert_allclose(tr.yd, a * np.sin(3 * tr.t), rtol=0, atol=1e-12)
+    tr = trajs[("fxt", "ref-step")]
+    want = a / 2 * (1 + np.tanh((tr.t - T_FINAL / 4) / (T_FINAL / 40)))
+    np.testing.assert_allclose(tr.yd, want, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(trajs[("blf", "ref-setpoint")].yd, a / 2, rtol=1e-12)
 
 
 def test_plant_substeps_compose():
@@ -433,6 +527,33 @@ def test_robustness_section_errors():
         PRESETS["true"],
         PRESETS["h5"],
     )
+    # the keys of a real loop's faults: named presets, or mappings checked where they stand
+    ok = spec_from_text(
+        tiny_text(
+            cases=[
+                "lag10ms",
+                {
+                    "name": "board",
+                    "delay": 2,
+                    "adc_bits": 12,
+                    "reference": "0.2*cos(t)",
+                    "jitter": 0.25,
+                },
+            ]
+        ),
+        "t.yaml",
+    ).robustness.cases
+    assert ok[0] == PRESETS["lag10ms"] and (ok[1].delay, ok[1].adc_bits) == (2, 12)
+    from fxtgen.numeric.expressions import eval_float
+
+    assert eval_float(ok[1].reference, {"t": 0.7}) == pytest.approx(0.2 * math.cos(0.7))
+    bad = tiny_text(cases=[{"name": "b", "delay": 65, "jitter": 1, "reference": "x1*t"}])
+    with pytest.raises(SpecError) as err:
+        spec_from_text(bad, "t.yaml")
+    msg = str(err.value)
+    assert "robustness.cases[1].delay: 65 is not <= 64 (delay must be an integer in 0..64)" in msg
+    assert "robustness.cases[1].jitter: 1 is not < 1" in msg
+    assert "robustness.cases[1].reference: 'x1' is not allowed here" in msg
 
 
 def test_cli_robustness_files(tmp_path, capsys, monkeypatch):

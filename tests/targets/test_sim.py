@@ -113,48 +113,91 @@ class _Xoshiro:
         return math.sqrt(-2.0 * math.log(u1)) * math.cos(2 * math.pi * u2)
 
 
-def _python_loop(spec, law, binding, sc) -> tuple[np.ndarray, np.ndarray]:
-    """The scenario's closed loop in Python: (x at each sample, u), as templates/sim.h.j2
-    documents it."""
+def _python_loop(spec, law, binding, sc) -> tuple[np.ndarray, ...]:
+    """The scenario's closed loop in Python, as templates/sim.h.j2 documents it: (x at each
+    sample, u, the measurement y, the plant's input u_plant from each sample on)."""
     f = _plant_function(spec, spec.plant or spec.dynamics, "plant")
     h = law.chain.sample_time
     ctrl = binding.Controller()
     g = _Xoshiro(int(sc["seed"]))
     x = np.array(sc["x0"], float)
     p = np.array(sc["p"], float)
-    held = 0.0
+    u0 = min(max(0.0, sc["u_min"]), sc["u_max"])
+    act = {"cmd": u0, "a0": u0, "t0": 0.0}  # command since t0, the lag's output at t0
+    pending = [u0] * int(sc["delay"])
+    lag, c = float(sc["lag"]), math.exp(-2 * math.pi * sc["noise_hz"] * h)
+    n = np.zeros(x.size)
 
-    def rhs(t, x, u):
-        v = u + sc["d_bias"] + sc["d_amp"] * math.sin(sc["d_omega"] * t + sc["d_phase"])
+    def lagged(t):
+        if lag == 0:
+            return act["cmd"]
+        return act["cmd"] + (act["a0"] - act["cmd"]) * math.exp(-(t - act["t0"]) / lag)
+
+    def plant_input(t):
+        gain = (1 + sc["gain_rate"] * t) * (1 + sc["gain_step"] if t >= sc["gain_step_t"] else 1)
+        return gain * lagged(t)
+
+    def rhs(t, x):
+        v = (
+            plant_input(t)
+            + sc["d_bias"]
+            + sc["d_amp"] * math.sin(sc["d_omega"] * t + sc["d_phase"])
+        )
         return np.asarray(f(t, x, v, p), float).ravel()
 
-    def integrate(t0, span, u, x):
+    def integrate(t0, span, x):
         count = max(1, math.ceil(int(sc["substeps"]) * span / h))
         dt = span / count
         for j in range(count):
             t = t0 + j * dt
-            k1 = rhs(t, x, u)
-            k2 = rhs(t + dt / 2, x + dt / 2 * k1, u)
-            k3 = rhs(t + dt / 2, x + dt / 2 * k2, u)
-            k4 = rhs(t + dt, x + dt * k3, u)
+            k1 = rhs(t, x)
+            k2 = rhs(t + dt / 2, x + dt / 2 * k1)
+            k3 = rhs(t + dt / 2, x + dt / 2 * k2)
+            k4 = rhs(t + dt, x + dt * k3)
             x = x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
         return x
 
-    xs, us = [], []
+    xs, us, ys, ups = [], [], [], []
     steps = int(math.floor(sc["t_final"] / h + 0.5))
     for k in range(steps + 1):
         t = k * h
-        delay = sc["jitter"] * h * g.uniform()
-        if delay > 0:
-            x = integrate(t, delay, held, x)
-        y = x + np.array([s * g.normal() if s else 0.0 for s in sc["noise"]])
+        late = sc["jitter"] * h * g.uniform()
+        if late > 0:
+            x = integrate(t, late, x)
+        y = x.copy()
+        for j, sigma in enumerate(sc["noise"]):
+            if sigma:
+                w = sigma * g.normal()
+                n[j] = c * n[j] + math.sqrt(1 - c * c) * w if sc["noise_hz"] > 0 and k else w
+                y[j] += n[j]
+        y = y + sc["bias"]
+        q = np.asarray(sc["quant"], float)
+        y = np.where(q > 0, q * np.floor(y / np.where(q > 0, q, 1) + 0.5), y)
         u = ctrl.step(t, y)
-        assert ctrl.status in (0, 2)  # OK, or the fallback's output (CONSTRAINT): go on
-        held = min(max(u, sc["u_min"]), sc["u_max"])
+        assert sc["hold"] or ctrl.status in (0, 2)  # OK, or the fallback's output: go on
+        u = min(max(u, sc["u_min"]), sc["u_max"])
+        if pending:
+            pending.append(u)
+            u_new = pending.pop(0)
+        else:
+            u_new = u
+        act.update(a0=lagged(t + late), t0=t + late, cmd=u_new)
         xs.append(x.copy())
-        us.append(held)
-        x = integrate(t + delay, h - delay, held, x)
-    return np.array(xs), np.array(us)
+        us.append(u)
+        ys.append(y)
+        ups.append(plant_input(t + late))
+        x = integrate(t + late, h - late, x)
+    return np.array(xs), np.array(us), np.array(ys), np.array(ups)
+
+
+def _columns(eng, sc) -> dict[str, np.ndarray]:
+    """The C's trajectory rows of one scenario by column name (templates/sim.h.j2)."""
+    m, rows = eng.sim.trajectory(sc)
+    names = eng.module.COLUMNS
+    out = {name: rows[:, j] for j, name in enumerate(names)}
+    out["y"] = rows[:, [names.index(f"y_{s}") for s in eng.module.STATES]]
+    out["x"] = rows[:, [names.index(f"x_{s}") for s in eng.module.STATES]]
+    return {**out, "metrics": m}
 
 
 def test_noise_jitter_saturation_disturbance_overrides_against_python_loop():
@@ -172,7 +215,7 @@ def test_noise_jitter_saturation_disturbance_overrides_against_python_loop():
     sc["seed"] = 12345678901234567
     traj, m = eng.trajectory(sc[0])
     assert int(m["status"]) == 0
-    xs, us = _python_loop(spec, law, binding, sc[0])
+    xs, us, _, _ = _python_loop(spec, law, binding, sc[0])
     assert traj.x.shape == xs.shape
     assert np.max(np.abs(traj.x - xs)) <= 1e-9
     assert np.max(np.abs(traj.u - us) / np.maximum(1, np.abs(us))) <= 1e-9
@@ -208,6 +251,149 @@ def test_early_stops_and_invalid_scenarios():
     empty = sc[:1].copy()
     empty["t_final"] = -1.0
     assert math.isnan(eng.run(empty)[0]["peak_u"])  # no samples: no peak
+
+
+def _quiet(eng, t_final: float = 0.3) -> np.ndarray:
+    """One scenario of the paper example over t_final, every departure off."""
+    sc = eng.scenarios(1)
+    sc["t_final"] = t_final
+    return sc
+
+
+def test_delay_lag_gain_bias_adc_colour_hold_against_python_loop():
+    """Every fault of a real loop at once against the Python loop of the header's words."""
+    spec, an, law, eng, binding = setup()
+    sc = _quiet(eng)
+    sc["x0"] = [1.02, 0.05, -0.1]
+    sc["noise"] = [1e-3, 0.0, 2e-3]
+    sc["noise_hz"] = 5.0
+    sc["jitter"] = 0.3
+    sc["delay"] = 3
+    sc["lag"] = 0.004
+    sc["gain_rate"], sc["gain_step"], sc["gain_step_t"] = 0.5, -0.4, 0.15
+    sc["bias"] = [0.01, -0.02, 0.03]
+    sc["quant"] = [4 / 2**12, 4 / 2**12, 12 / 2**12]
+    sc["substeps"] = 2
+    sc["hold"] = 1
+    sc["seed"] = 7
+    c = _columns(eng, sc[0])
+    assert int(c["metrics"]["status"]) == 0 and c["t"].size == 301
+    xs, us, ys, ups = _python_loop(spec, law, binding, sc[0])
+    assert np.max(np.abs(c["x"] - xs)) <= 1e-9
+    assert np.max(np.abs(c["u"] - us) / np.maximum(1, np.abs(us))) <= 1e-9
+    assert np.max(np.abs(c["y"] - ys)) <= 1e-9
+    assert np.max(np.abs(c["u_plant"] - ups) / np.maximum(1, np.abs(ups))) <= 1e-9
+    # the faults act: without them the loop is another one
+    assert np.max(np.abs(c["x"] - _columns(eng, _quiet(eng)[0])["x"])) > 1e-3
+
+
+def test_delay_of_d_samples_shifts_the_plant_input_by_d():
+    spec, an, law, eng, binding = setup()
+    sc = _quiet(eng)
+    sc["delay"] = 5
+    c = _columns(eng, sc[0])
+    assert np.array_equal(c["u_plant"][5:], c["u"][:-5])
+    assert np.array_equal(c["u_plant"][:5], np.zeros(5))  # the output of the initial state
+    sc["delay"] = 0
+    c0 = _columns(eng, sc[0])
+    assert np.array_equal(c0["u_plant"], c0["u"])
+
+
+def test_lag_follows_each_held_command_by_exp_of_t_over_T():
+    """First-order lag: from a_k, a command held over one sample h gives
+    a_(k+1) = u_k + (a_k - u_k) exp(-h / T) (the exact step response)."""
+    spec, an, law, eng, binding = setup()
+    sc = _quiet(eng)
+    sc["lag"] = 0.01
+    c = _columns(eng, sc[0])
+    a, u = c["u_plant"], c["u"]
+    want = u[:-1] + (a[:-1] - u[:-1]) * math.exp(-0.001 / 0.01)
+    assert np.max(np.abs(a[1:] - want) / np.maximum(1, np.abs(want))) <= 1e-13
+    assert a[0] == 0.0 and np.max(np.abs(a - u)) > 0.1  # it lags
+
+
+def test_gain_drift_and_step_scale_the_plant_input():
+    spec, an, law, eng, binding = setup()
+    sc = _quiet(eng)
+    sc["gain_rate"], sc["gain_step"], sc["gain_step_t"] = 0.5 / 0.3, -0.4, 0.1
+    c = _columns(eng, sc[0])
+    t = c["t"]
+    gain = (1 + 0.5 / 0.3 * t) * np.where(t >= 0.1, 0.6, 1.0)
+    np.testing.assert_allclose(c["u_plant"], gain * c["u"], rtol=1e-15, atol=0)
+
+
+def test_adc_rounds_to_its_step_and_bias_offsets():
+    spec, an, law, eng, binding = setup()
+    sc = _quiet(eng)
+    q = np.array([4, 4, 12]) / 2.0**12  # the paper example's box widths over 12 bits
+    sc["quant"] = q
+    c = _columns(eng, sc[0])
+    codes = c["y"] / q
+    assert np.max(np.abs(codes - np.round(codes))) <= 1e-9
+    assert np.all(np.abs(c["y"] - c["x"]) <= q / 2 * (1 + 1e-12))
+    assert np.max(np.abs(c["y"] - c["x"]) / q) > 0.4  # the resolution shows
+    sc["quant"] = 0.0
+    sc["bias"] = [0.04, 0.0, -0.12]
+    c = _columns(eng, sc[0])
+    np.testing.assert_allclose(
+        c["y"] - c["x"], np.tile([0.04, 0.0, -0.12], (301, 1)), rtol=0, atol=1e-15
+    )
+
+
+def test_coloured_noise_is_the_white_draws_low_passed():
+    """noise_hz: n_k = c n_(k-1) + sqrt(1 - c^2) w_k over the very draws w_k of white noise
+    (same seed), c = exp(-2 pi f h); the same standard deviation."""
+    spec, an, law, eng, binding = setup()
+    sc = _quiet(eng, 20.0)
+    sc["noise"] = [1e-3, 1e-3, 3e-3]
+    white = _columns(eng, sc[0])
+    sc["noise_hz"] = 5.0
+    coloured = _columns(eng, sc[0])
+    w = white["y"] - white["x"]
+    n = coloured["y"] - coloured["x"]
+    c = math.exp(-2 * math.pi * 5.0 * 0.001)
+    want = np.empty_like(w)
+    want[0] = w[0]
+    for k in range(1, w.shape[0]):
+        want[k] = c * want[k - 1] + math.sqrt(1 - c * c) * w[k]
+    assert np.max(np.abs(n - want)) <= 1e-15
+    assert np.std(n, axis=0) == pytest.approx([1e-3, 1e-3, 3e-3], rel=0.15)
+    lag1 = [np.corrcoef(n[1:, j], n[:-1, j])[0, 1] for j in range(3)]
+    assert lag1 == pytest.approx([c] * 3, abs=0.01)
+
+
+def test_hold_goes_on_through_faults_and_escape_stops():
+    """hold = 1: a fault no longer stops the run; the plant gets the controller's output (its
+    last good one on a CONSTRAINT without the fallback). escape: status 6 once |x_j| > it."""
+    spec, an, law, eng, binding = setup()
+    strict = Engine.build(derive(replace(law.chain, fallback=None)), spec)
+    sc = _quiet(strict, 2.0)
+    sc["x0"] = [1.0, 0.0, 0.0]
+    sc["d_amp"], sc["d_omega"] = 100.0, 3.0  # pushes z_i past kb_i: CONSTRAINT
+    stopped = strict.run(sc)[0]
+    k = int(stopped["samples"])
+    assert stopped["status"] == 2 and 0 < k < 2000
+    sc["hold"] = 1
+    c = _columns(strict, sc[0])
+    status = c["status"].astype(int)
+    assert (
+        status[k] == 2
+        and c["t"].size > k + 1
+        and np.all(c["x"][:k] == _columns(strict, replace_field(sc, "hold", 0)[0])["x"][:k])
+    )
+    good = np.flatnonzero(status == 0)
+    for j in np.flatnonzero(status != 0):
+        assert c["u"][j] == c["u"][good[good < j][-1]]  # the last good output, held
+    sc["escape"] = [2.5, 2.5, 7.0]
+    c = _columns(strict, sc[0])
+    assert int(c["metrics"]["status"]) == 6 and c["t"].size < 2001
+    assert np.all(np.abs(c["x"]) <= [2.5, 2.5, 7.0])  # every sample before it left
+
+
+def replace_field(sc: np.ndarray, key: str, value) -> np.ndarray:
+    out = sc.copy()
+    out[key] = value
+    return out
 
 
 @pytest.mark.parametrize("cc", ["gcc", "clang"])
