@@ -11,6 +11,20 @@ from pathlib import Path
 
 import yaml
 
+#: The smallest usable spec (N = 1); tests change one line of it.
+TINY = """\
+name: tiny
+states: [x1]
+input: u
+dynamics:
+  x1: -x1 + (1 + 0.5*x1^2)*u
+reference: 0.5*sin(t)
+initial_state: [0.2]
+box: {x1: [-2, 2], u: [-10, 10]}
+controller: {kb: 1.5, nn: {nodes: 3}}
+simulation: {t_final: 1}
+"""
+
 #: plant fragments: states, input, dynamics (YAML lines), box, initial state
 PLANTS: dict[str, dict] = {
     # N = 2, affine everywhere
@@ -138,3 +152,19 @@ def line_of(text: str, needle: str) -> int:
         if needle in line:
             return k
     raise ValueError(needle)
+
+
+def write(path: Path, text: str) -> Path:
+    """``text`` into ``path`` (its folders created)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(text)
+    return path
+
+
+def snapshot(directory: Path) -> dict[str, bytes]:
+    """Every file below ``directory``: relative path -> bytes (to show nothing changed)."""
+    return {
+        p.relative_to(directory).as_posix(): p.read_bytes()
+        for p in sorted(directory.rglob("*"))
+        if p.is_file()
+    }

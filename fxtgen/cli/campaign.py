@@ -36,12 +36,12 @@ def campaign_command(args) -> int:
         chunk=args.chunk,
     )
     out = Path(args.out or f"{spec.name}-campaign")
-    check_out(out)
+    check_out(out, args.force)
     engine = build_engine(spec, law, args.spec)
     t_final = cfg.t_final if cfg.t_final is not None else law.chain.t_final
     cols, timing = run(engine, cfg, workers=args.workers, scheduler=args.scheduler)
     summary = summarize(cols, t_final)
-    write_campaign(out, campaign_files(spec, cfg, cols, summary, t_final))
+    write_campaign(out, campaign_files(spec, cfg, cols, summary, t_final), args.force)
     print(format_summary(summary, timing))
     print(
         f"wrote {out}/ ({next(n for n in RESULTS if (out / n).exists())}, summary.json, "

@@ -264,7 +264,8 @@ def cmd_sweep(args) -> int:
 
 def cmd_robustness(args) -> int:
     from fxtgen.evaluate.robustness import battery, format_table, markdown_table, write_outputs
-    from fxtgen.report.metrics import atomic_write, write_json
+    from fxtgen.output import MARKDOWN, MARKDOWN_MARK, write_file
+    from fxtgen.report.metrics import write_json
     from fxtgen.spec.load import load_spec
 
     spec = load_spec(args.spec)
@@ -292,7 +293,9 @@ def cmd_robustness(args) -> int:
     if args.json:
         write_json(result, args.json)
     if args.markdown:
-        atomic_write(args.markdown, markdown_table(result))
+        write_file(
+            args.markdown, f"{MARKDOWN_MARK} {__version__} -->\n" + markdown_table(result), MARKDOWN
+        )
     for path in write_outputs(result, trajs, args.csv_dir, args.plot):
         print(f"wrote {path}")
     return 0
@@ -327,7 +330,9 @@ def cmd_build(args) -> int:
 
         result = misra.check_files(files, gen.name, gen.context()["kernels"])
         files[misra.REPORT] = misra.format_report(result)
-    write_atomically(files, target, not args.no_compile, law.chain.name, also, measure=gen)
+    write_atomically(
+        files, target, not args.no_compile, law.chain.name, also, measure=gen, force=args.force
+    )
     sim = f", {law.chain.name}_sim.c/.h/.py (closed-loop simulator)" if args.sim else ""
     print(
         f"wrote {target}/ ({law.chain.name}.c, {law.chain.name}.h, {law.chain.name}.py, "
@@ -549,7 +554,18 @@ def parser() -> argparse.ArgumentParser:
         help="local worker processes (default: the CPU count; 0: no Dask)",
     )
     group.add_argument("--scheduler", metavar="ADDR", help="an existing Dask scheduler")
-    p.add_argument("--out", metavar="DIR", help="results directory (default <name>-campaign)")
+    p.add_argument(
+        "--out",
+        metavar="DIR",
+        help="results directory (default <name>-campaign); "
+        "replaced only if it holds nothing but an "
+        "earlier campaign's files",
+    )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace the earlier campaign's files even if they were edited",
+    )
     p.add_argument(
         "--plot", metavar="DIR", help="write the histograms and scatter plots (PNG) into DIR"
     )
@@ -622,7 +638,14 @@ def parser() -> argparse.ArgumentParser:
         "--output",
         default="generated",
         metavar="DIR",
-        help="write DIR/<name>/ (default: generated); replaced atomically",
+        help="write DIR/<name>/ (default: generated); replaced atomically, and "
+        "only if it holds nothing but an earlier build's files",
+    )
+    p.add_argument(
+        "--force",
+        action="store_true",
+        help="replace the earlier build's files even if they were edited (never a "
+        "file fxtgen did not write)",
     )
     p.add_argument(
         "--precision", choices=("double", "float"), default="double", help=PRECISION_HELP
@@ -707,7 +730,12 @@ def parser() -> argparse.ArgumentParser:
         help="replayed seconds (default: the spec's simulation.t_final)",
     )
     p.add_argument("--json", metavar="FILE", help="write the report as JSON")
-    p.add_argument("--keep", metavar="DIR", help="build and run in DIR and keep it")
+    p.add_argument(
+        "--keep",
+        metavar="DIR",
+        help="keep the target build and run in DIR (replaced only if it holds "
+        "nothing but an earlier kept run)",
+    )
     p.add_argument(
         "--timeout",
         type=_seconds,
@@ -719,10 +747,21 @@ def parser() -> argparse.ArgumentParser:
     return ap
 
 
+def check_outputs(args) -> None:
+    """Refuse now, before any work, an output file that would be refused at the end
+    (:func:`fxtgen.output.check_file`: e.g. ``--json SPEC``)."""
+    from fxtgen.output import CSV, JSON, MARKDOWN, check_file
+
+    for option, kind in (("json", JSON), ("csv", CSV), ("markdown", MARKDOWN)):
+        if getattr(args, option, None):
+            check_file(getattr(args, option), kind)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parser().parse_args(argv)
     progress.set_quiet(args.quiet)
     try:
+        check_outputs(args)
         with np.errstate(all="ignore"):
             return args.func(args)
     except BrokenPipeError:

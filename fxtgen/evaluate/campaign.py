@@ -20,8 +20,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
-import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,6 +29,7 @@ import numpy as np
 from fxtgen import progress
 from fxtgen.errors import FxtError, SpecError
 from fxtgen.model.problem import Spec, Where
+from fxtgen.output import Folder, check_folder, manifest_files, write_folder
 from fxtgen.report.metrics import ERROR_AFTER_TIMES
 from fxtgen.spec.scenarios import Distribution, check_varied, draw, parse_distribution
 from fxtgen.targets.sim import BAD_SCENARIO, PLANT_NONFINITE, Engine, Sources
@@ -374,39 +373,27 @@ def read_results(directory: Path) -> dict[str, np.ndarray]:
     return out
 
 
-def check_out(directory: Path) -> None:
-    """FxtError unless ``directory`` is absent, empty or an earlier campaign's."""
-    directory = Path(directory)
-    if directory.exists() and (
-        not directory.is_dir()
-        or (any(directory.iterdir()) and not (directory / "campaign.json").exists())
-    ):
-        raise FxtError(
-            f"{directory} exists and is not a campaign directory: refusing to "
-            f"overwrite it (choose another --out)"
-        )
+#: A campaign folder: campaign.json lists results and summary by sha256 (nothing else in it).
+FOLDER = Folder(
+    "an fxtgen campaign",
+    "campaign folder",
+    manifest="campaign.json",
+    option="--out",
+    force="--force",
+)
 
 
-def write_campaign(directory: Path, files: dict[str, bytes]) -> Path:
-    """Replace ``directory`` by one holding ``files``, atomically; refuses a directory that
-    is not empty and was not written by `fxtgen campaign` (no campaign.json)."""
-    directory = Path(directory)
-    check_out(directory)
-    directory.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{directory.name}.", dir=directory.parent))
-    old = directory.with_name(f".{directory.name}.old")
-    try:
-        for fname, data in files.items():
-            (tmp / fname).write_bytes(data)
-        os.chmod(tmp, 0o755)
-        if directory.exists():
-            shutil.rmtree(old, ignore_errors=True)
-            os.replace(directory, old)
-        os.replace(tmp, directory)
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-        shutil.rmtree(old, ignore_errors=True)
-    return directory
+def check_out(directory: Path, force: bool = False) -> None:
+    """FxtError unless ``directory`` is absent, empty or wholly an earlier campaign's (files
+    changed since: only with ``force``)."""
+    check_folder(directory, FOLDER, force)
+
+
+def write_campaign(directory: Path, files: dict[str, bytes], force: bool = False) -> Path:
+    """Replace ``directory`` by one holding ``files`` (:func:`campaign_files`), atomically;
+    refuses a folder that holds anything `fxtgen campaign` did not write
+    (:func:`fxtgen.output.write_folder`)."""
+    return write_folder(directory, files, FOLDER, force=force)
 
 
 # -- summary ----------------------------------------------------------------------------------
@@ -520,6 +507,12 @@ def campaign_files(
     spec: Spec, cfg: Campaign, cols: dict, summary: dict, t_final: float
 ) -> dict[str, bytes]:
     name, data = results_bytes(cols)
+    files = {
+        name: data,
+        "summary.json": (
+            json.dumps(summary, indent=2, sort_keys=True, allow_nan=False) + "\n"
+        ).encode(),
+    }
     meta = {
         "generated_by": f"fxtgen {__version__}",
         "spec": spec.source,
@@ -527,15 +520,10 @@ def campaign_files(
         "name": spec.name,
         "t_final": t_final,
         "results": name,
+        "files": manifest_files(files),
         **cfg.settings(),
     }
-    return {
-        name: data,
-        "campaign.json": (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode(),
-        "summary.json": (
-            json.dumps(summary, indent=2, sort_keys=True, allow_nan=False) + "\n"
-        ).encode(),
-    }
+    return {**files, "campaign.json": (json.dumps(meta, indent=2, sort_keys=True) + "\n").encode()}
 
 
 def replay(engine: Engine, spec: Spec, ref: str, bounds: dict | None = None):

@@ -1,7 +1,7 @@
 """PNG figures of a campaign: histograms of the metrics, scatter against x1(0).
 
-Same conventions as :mod:`fxtgen.report.plots` (Agg canvas, default style, no PNG metadata, atomic
-writes): the same results give byte-identical files.
+Same conventions as :mod:`fxtgen.report.plots` (Agg canvas, default style, the one PNG metadata
+'Software: fxtgen', atomic writes): the same results give byte-identical files.
 """
 
 from __future__ import annotations

@@ -11,12 +11,13 @@ from __future__ import annotations
 import json
 import math
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from fxtgen.model.trajectory import Trajectory
+from fxtgen.output import CSV, JSON, write_file
+from fxtgen.version import __version__
 
 #: the times T (s) for ``max_abs_error_after``: max |y - y_d| over t >= T
 ERROR_AFTER_TIMES = (1.0, 2.0, 5.0, 10.0)
@@ -286,45 +287,6 @@ def format_metrics(m: dict) -> str:
 # files
 
 
-def current_umask() -> int:
-    """The process umask (read without changing it for longer than the call)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def atomic_write(path: str | os.PathLike, data: bytes | str) -> Path:
-    """Write ``data`` to ``path`` via a temp file in the same directory and ``os.replace``
-    (readers never see a half-written file); parent directories are created. The file gets
-    the mode a plain open() would give it (0666 less the umask), not mkstemp's 0600. A path
-    that is not a regular file (a device, a FIFO) is written into, never replaced; a symbolic
-    link is followed."""
-    path = Path(path).resolve()  # through a symbolic link, not over it
-    path.parent.mkdir(parents=True, exist_ok=True)
-    if isinstance(data, str):
-        data = data.encode("utf-8")
-    if path.exists() and not path.is_file():  # /dev/stdout, a FIFO: written, never replaced
-        with open(path, "wb") as f:
-            f.write(data)
-        return path
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        mask = os.umask(0)
-        os.umask(mask)
-        os.fchmod(fd, 0o666 & ~mask)  # mkstemp's 0600 would make every output private
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            os.fchmod(f.fileno(), 0o666 & ~current_umask())
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    return path
-
-
 def csv_columns(traj: Trajectory) -> list[str]:
     """``t, y, y_d, <state names>, u, z_1..z_N, zeta_1..zeta_N, theta_1..theta_N``."""
     N = _2d(traj.z).shape[1]
@@ -352,11 +314,14 @@ def write_csv(traj: Trajectory, path: str | os.PathLike) -> Path:
         )
     lines = [",".join(names)]
     lines.extend(",".join(f"{v:.17g}" for v in row) for row in data.tolist())
-    return atomic_write(path, "\n".join(lines) + "\n")
+    return write_file(path, "\n".join(lines) + "\n", CSV)
 
 
-def write_json(obj, path: str | os.PathLike) -> Path:
-    """``obj`` as JSON: indent 2, sorted keys, trailing newline. Strict JSON: NaN/inf (and any
-    non-JSON type, e.g. numpy scalars) raise instead of being written."""
-    text = json.dumps(obj, indent=2, sort_keys=True, allow_nan=False)
-    return atomic_write(path, text + "\n")
+def write_json(obj: dict, path: str | os.PathLike) -> Path:
+    """``obj`` as JSON with ``generated_by`` (what marks the file as fxtgen's, so that a later
+    run may replace it): indent 2, sorted keys, trailing newline. Strict JSON: NaN/inf (and
+    any non-JSON type, e.g. numpy scalars) raise instead of being written."""
+    text = json.dumps(
+        {"generated_by": f"fxtgen {__version__}", **obj}, indent=2, sort_keys=True, allow_nan=False
+    )
+    return write_file(path, text + "\n", JSON)

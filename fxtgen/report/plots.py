@@ -2,8 +2,9 @@
 
 Figures are drawn on the Agg canvas directly (no pyplot, so no global figure state and no
 backend switching) under matplotlib's default style (a user matplotlibrc does not change
-them), at a fixed size and dpi, without the 'Software' PNG metadata: the same trajectory gives
-byte-identical files. Files are written atomically (temp file + os.replace).
+them), at a fixed size and dpi, with no PNG metadata but 'Software: fxtgen' (no version: it is what
+marks the file as fxtgen's, so that a later run may replace it): the same trajectory gives
+byte-identical files. Files are written by :func:`fxtgen.output.write_file`.
 """
 
 from __future__ import annotations
@@ -21,7 +22,8 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 
 from fxtgen.model.trajectory import Trajectory
-from fxtgen.report.metrics import OUTPUT_TOL, atomic_write, output_settling_time, settling_time
+from fxtgen.output import PNG, PNG_SOFTWARE, write_file
+from fxtgen.report.metrics import OUTPUT_TOL, output_settling_time, settling_time
 
 DPI = 120
 PANEL_W = 8.0  # in
@@ -46,8 +48,8 @@ def _figure(
 
 def _save(fig: Figure, path: Path) -> Path:
     buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=DPI, metadata={"Software": None})
-    return atomic_write(path, buf.getvalue())
+    fig.savefig(buf, format="png", dpi=DPI, metadata={"Software": PNG_SOFTWARE})
+    return write_file(path, buf.getvalue(), PNG)
 
 
 def _finite(a) -> np.ndarray:

@@ -12,7 +12,7 @@ this host and the sources; zip entries and texts are byte-for-byte deterministic
 from __future__ import annotations
 
 import hashlib
-import os
+import io
 import tempfile
 import uuid
 import zipfile
@@ -21,11 +21,11 @@ from pathlib import Path
 
 import casadi as ca
 
-from fxtgen.codegen.build import STRICT_FLAGS, TMP_INFIX, Codegen, compile_shared
+from fxtgen.codegen.build import STRICT_FLAGS, Codegen, compile_shared
 from fxtgen.codegen.printer import print_kernel
 from fxtgen.derive.law import Law
 from fxtgen.errors import FxtError
-from fxtgen.report.metrics import current_umask
+from fxtgen.output import MANIFEST_BYTES, FileKind, check_file, write_file
 from fxtgen.sim.closed_loop import plant_rk4
 from fxtgen.version import __version__
 
@@ -89,7 +89,7 @@ def _model_description(
     _check_names(ident, variables)
     ch = gen.chain
     return gen.env.get_template("fmu/modelDescription.xml.j2").render(
-        banner=gen.banner("#")[2:],
+        banner=gen.banner("xml"),
         model_name=ident,
         guid=_guid(ident, gen),
         description=description,
@@ -297,15 +297,18 @@ def _ours(path: Path) -> bool:
     """True when ``path`` is an FMU that fxtgen wrote (so it may be replaced)."""
     try:
         with zipfile.ZipFile(path) as z:
-            return b'generationTool="fxtgen ' in z.read("modelDescription.xml")
-    except (OSError, KeyError, zipfile.BadZipFile):
+            info = z.getinfo("modelDescription.xml")
+            return info.file_size <= MANIFEST_BYTES and b'generationTool="fxtgen ' in z.read(info)
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile, NotImplementedError):
         return False
+
+
+FMU = FileKind("an FMU", _ours)
 
 
 def _target(directory: Path, ident: str) -> Path:
     target = Path(directory) / f"{ident}.fmu"
-    if target.exists() and not _ours(target):
-        raise FxtError(f"refusing to overwrite {target}: not an FMU written by fxtgen")
+    check_file(target, FMU)
     return target
 
 
@@ -340,20 +343,14 @@ def write_fmu(unit: Unit, directory: Path, cc: str | None = None) -> Path:
             extra=tuple(str(tmp / f) for f in rest),
         )
         entries = zip_entries(unit, lib.read_bytes(), platform, suffix)
-    fd, part = tempfile.mkstemp(prefix=f".{target.name}{TMP_INFIX}", dir=directory)
-    try:
-        with os.fdopen(fd, "wb") as f, zipfile.ZipFile(f, "w", zipfile.ZIP_DEFLATED) as z:
-            for arcname, data in entries:
-                info = zipfile.ZipInfo(arcname, ZIP_TIME)
-                info.compress_type = zipfile.ZIP_DEFLATED
-                info.external_attr = 0o644 << 16
-                z.writestr(info, data)
-        os.chmod(part, 0o666 & ~current_umask())
-        os.replace(part, target)
-    except BaseException:
-        os.unlink(part)
-        raise
-    return target
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", zipfile.ZIP_DEFLATED) as z:
+        for arcname, data in entries:
+            info = zipfile.ZipInfo(arcname, ZIP_TIME)
+            info.compress_type = zipfile.ZIP_DEFLATED
+            info.external_attr = 0o644 << 16
+            z.writestr(info, data)
+    return write_file(target, buf.getvalue(), FMU)
 
 
 def export(

@@ -30,6 +30,7 @@ from fxtgen.codegen.build import STRICT_FLAGS, BuildError, Codegen
 from fxtgen.codegen.stack import static_stack
 from fxtgen.derive.law import Law
 from fxtgen.errors import FxtError
+from fxtgen.output import Folder, check_folder, seal, write_folder
 from fxtgen.reference import ReferenceController
 from fxtgen.sim.closed_loop import plant_rk4
 from fxtgen.templating import environment
@@ -333,6 +334,10 @@ def run_target(board: Board, work: Path, rec: dict, qemu: str, timeout: float) -
     }
 
 
+#: ``pil --keep DIR``: the target build and run, every file listed in its manifest.json
+KEPT = Folder("a PIL run of fxtgen", "PIL folder", fields={"kind": "pil"}, option="--keep")
+
+
 def pil(
     law: Law,
     spec_file: str,
@@ -347,6 +352,8 @@ def pil(
 
     if board not in BOARDS:
         raise FxtError(f"unknown board {board!r}; known: {', '.join(BOARDS)}")
+    if keep is not None:
+        check_folder(keep, KEPT)
     tools = check_toolchain()
     brd = BOARDS[board]
     ch = law.chain
@@ -361,27 +368,37 @@ def pil(
     u_ref, st_ref = reference_replay(law, rec)
     t_ref = time.perf_counter() - t0
     n = rec["t"].size
-    if keep is not None:
-        work = Path(keep)
-        work.mkdir(parents=True, exist_ok=True)
-        ctx = None
-    else:
-        ctx = tempfile.TemporaryDirectory(prefix="fxtgen-pil-")
-        work = Path(ctx.name)
-    try:
+    done: dict = {}
+
+    def on_target(work: Path) -> None:
         t0 = time.perf_counter()
-        build = cross_build(gen, brd, work, tools)
-        t_build = time.perf_counter() - t0
-        tgt = run_target(
+        done["build"] = cross_build(gen, brd, work, tools)
+        done["t_build"] = time.perf_counter() - t0
+        done["target"] = run_target(
             brd,
             work,
             rec,
             tools["qemu-system-arm"],
             timeout if timeout is not None else 60.0 + 5e-3 * n,
         )
-    finally:
-        if ctx is not None:
-            ctx.cleanup()
+
+    if keep is None:
+        with tempfile.TemporaryDirectory(prefix="fxtgen-pil-") as work:
+            on_target(Path(work))
+    else:  # kept even when the run fails: it is there to be looked at
+        failed: list[FxtError] = []
+
+        def kept(work: Path) -> None:
+            try:
+                on_target(work)
+            except FxtError as err:
+                failed.append(err)
+            seal(work, KEPT)
+
+        write_folder(keep, {}, KEPT, build=kept)
+        if failed:
+            raise failed[0]
+    build, t_build, tgt = done["build"], done["t_build"], done["target"]
     tol = TOLERANCES[precision]
     status_ok = {
         "host": bool(np.array_equal(tgt["status"], rec["status"])),

@@ -25,9 +25,6 @@ from __future__ import annotations
 import hashlib
 import importlib.util
 import json
-import os
-import shutil
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
@@ -46,6 +43,7 @@ from fxtgen.model.status import BAD_SCENARIO, ESCAPED, PLANT_NONFINITE
 from fxtgen.model.trajectory import Trajectory
 from fxtgen.report.metrics import ERROR_AFTER_TIMES, OUTPUT_TOL
 from fxtgen.sim.closed_loop import STATUS_TEXT as CONTROLLER_STATUS
+from fxtgen.targets import sim_cache
 
 #: Status codes of a run beyond the controller's 0..3 (templates/sim.h.j2).
 STATUS_TEXT = {
@@ -159,7 +157,7 @@ SIM_OPT = "-O1"
 
 def compile_sim(directory: Path, name: str) -> Path:
     """``lib<name>_sim.so`` from ``<name>.c`` and ``<name>_sim.c`` in ``directory``."""
-    return compile_shared(directory, f"{name}_sim", extra=(str(directory / f"{name}.c"), SIM_OPT))
+    return compile_shared(directory, f"{name}_sim", extra=(f"{name}.c", SIM_OPT))  # in directory
 
 
 @dataclass(frozen=True)
@@ -178,37 +176,9 @@ class Sources:
         return h.hexdigest()[:20]
 
 
-def _cache_root() -> Path:
-    return Path(
-        os.environ.get("FXTGEN_SIM_CACHE")
-        or Path(tempfile.gettempdir()) / f"fxtgen-sim-{os.getuid()}"
-    )
-
-
-def materialize(src: Sources) -> Path:
-    """The directory holding ``src`` compiled: a content-addressed cache entry, created
-    atomically (a half-built entry is never visible; concurrent builders agree)."""
-    target = _cache_root() / src.key
-    if (target / f"lib{src.name}_sim.so").exists():
-        return target
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{src.key}.", dir=target.parent))
-    try:
-        for fname, text in src.files.items():
-            (tmp / fname).write_text(text)
-        compile_sim(tmp, src.name)
-        try:
-            os.replace(tmp, target)
-        except OSError:  # another process got there first: its copy is the same
-            if not (target / f"lib{src.name}_sim.so").exists():
-                raise
-    finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-    return target
-
-
 def load_module(directory: Path, name: str) -> ModuleType:
-    """Import ``<name>_sim.py`` of a build directory."""
+    """Import ``<name>_sim.py`` of a build directory (the user's own ``fxtgen build --sim``;
+    fxtgen's own runs never import from a folder, see :mod:`fxtgen.targets.sim_cache`)."""
     spec = importlib.util.spec_from_file_location(
         f"fxtgen_sim_{name}_{directory.name}", directory / f"{name}_sim.py"
     )
@@ -230,9 +200,9 @@ _ENGINES: dict[str, Engine] = {}
 class Engine:
     """One compiled closed-loop simulator (see the module docstring)."""
 
-    def __init__(self, module: ModuleType, sources: Sources | None = None):
+    def __init__(self, module: ModuleType, sources: Sources | None = None, sim=None):
         self.module = module
-        self.sim = module.Simulator()
+        self.sim = module.Simulator() if sim is None else sim
         self.sources = sources
 
     @classmethod
@@ -243,9 +213,11 @@ class Engine:
 
     @classmethod
     def from_sources(cls, src: Sources) -> Engine:
-        """Compile (once per machine and content) and load; cached per process."""
+        """Compile (once per machine and content, :mod:`fxtgen.targets.sim_cache`) and load;
+        cached per process."""
         if src.key not in _ENGINES:
-            _ENGINES[src.key] = cls(load_module(materialize(src), src.name), src)
+            module, sim = sim_cache.load(src.key, src.name, src.files, compile_sim)
+            _ENGINES[src.key] = cls(module, src, sim)
         return _ENGINES[src.key]
 
     @property

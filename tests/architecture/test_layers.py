@@ -15,7 +15,14 @@ PACKAGE = Path(__file__).resolve().parents[2] / "fxtgen"
 
 #: the layers, lowest first; a module may import its own layer's modules and lower layers'
 LAYERS: list[tuple[str, ...]] = [
-    ("fxtgen.model", "fxtgen.errors", "fxtgen.progress", "fxtgen.version", "fxtgen.templating"),
+    (
+        "fxtgen.model",
+        "fxtgen.errors",
+        "fxtgen.progress",
+        "fxtgen.version",
+        "fxtgen.templating",
+        "fxtgen.output",
+    ),
     ("fxtgen.report",),  # reads plain data only: trajectories and metrics
     ("fxtgen.spec", "fxtgen.laws"),  # fxtgen.laws: the registry module only (plain data)
     ("fxtgen.numeric", "fxtgen.derive"),

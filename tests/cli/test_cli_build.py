@@ -4,6 +4,7 @@ the verification report, loading a build directory."""
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import re
@@ -15,6 +16,7 @@ import pytest
 
 import fxtgen
 import fxtgen.codegen.build as codegen
+import fxtgen.output as output
 from fxtgen.cli import main
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -120,8 +122,13 @@ def previous(tmp_path, capsys):
     target = out / "robot_link"
     before = snapshot(target)
     assert "librobot_link.so" in before and "robot_link.c" in before
-    # mark it, so that a rebuild that silently succeeded would be noticed
-    (target / "robot_link.c").write_text(before["robot_link.c"].decode() + "/* old */\n")
+    # mark it as an earlier fxtgen's (its manifest lists the marked text), so that a rebuild
+    # that silently succeeded would be noticed
+    marked = before["robot_link.c"].decode() + "/* old */\n"
+    (target / "robot_link.c").write_text(marked)
+    manifest = json.loads(before["manifest.json"])
+    manifest["files"]["robot_link.c"] = hashlib.sha256(marked.encode()).hexdigest()
+    (target / "manifest.json").write_text(json.dumps(manifest))
     return out, target, snapshot(target)
 
 
@@ -198,7 +205,7 @@ def test_interrupt_during_swap_keeps_previous(previous, monkeypatch):
     def exchange(a, b):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(codegen, "_exchange", exchange)
+    monkeypatch.setattr(output, "_exchange", exchange)
     with pytest.raises(KeyboardInterrupt):
         main(["build", str(ROBOT), "-o", str(out), "--no-compile"])
     assert target.is_dir() and snapshot(target) == before
@@ -208,7 +215,7 @@ def test_interrupt_during_swap_keeps_previous(previous, monkeypatch):
 def test_two_rename_swap_without_exchange(previous, monkeypatch, capsys):
     """Where the kernel has no atomic exchange: two renames, and the result is the same."""
     out, target, before = previous
-    monkeypatch.setattr(codegen, "_exchange", lambda a, b: False)
+    monkeypatch.setattr(output, "_exchange", lambda a, b: False)
     assert main(["build", str(ROBOT), "-o", str(out), "--no-compile"]) == 0, capsys.readouterr().err
     assert "/* old */" not in (target / "robot_link.c").read_text()
     assert strays(out, "robot_link") == []

@@ -14,21 +14,9 @@ import sys
 import time
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[2]
+from specs import TINY, snapshot, write
 
-#: The smallest usable spec (N = 1); tests change one line of it.
-TINY = """\
-name: tiny
-states: [x1]
-input: u
-dynamics:
-  x1: -x1 + (1 + 0.5*x1^2)*u
-reference: 0.5*sin(t)
-initial_state: [0.2]
-box: {x1: [-2, 2], u: [-10, 10]}
-controller: {kb: 1.5, nn: {nodes: 3}}
-simulation: {t_final: 1}
-"""
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def fxtgen(
@@ -62,20 +50,6 @@ def in_process(capsys, *args: str) -> subprocess.CompletedProcess:
     out, err = capsys.readouterr()
     assert "Traceback" not in out + err, err
     return subprocess.CompletedProcess(args, rc, out, err)
-
-
-def write(path: Path, text: str) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_text(text)
-    return path
-
-
-def snapshot(directory: Path) -> dict[str, bytes]:
-    return {
-        p.relative_to(directory).as_posix(): p.read_bytes()
-        for p in sorted(directory.rglob("*"))
-        if p.is_file()
-    }
 
 
 def leftovers(parent: Path) -> list[str]:

@@ -82,7 +82,8 @@ def test_golden_gitignore():
 
 def test_cli_build_replaces_golden_like_tree(tmp_path):
     """Building twice into the same place gives the same tree (no leftovers, no temp dirs); a
-    file fxtgen did not write makes the rebuild refuse (issue 10) and stays."""
+    file fxtgen did not write makes the rebuild refuse and stays; so does an edited one, unless
+    --force."""
     spec = str(ROOT / "examples" / "robot_link.yaml")
     assert main(["build", spec, "-o", str(tmp_path), "--no-compile"]) == 0
     first = tree(tmp_path / "robot_link")
@@ -91,7 +92,9 @@ def test_cli_build_replaces_golden_like_tree(tmp_path):
     assert (tmp_path / "robot_link" / "stale.txt").read_text() == "left over"
     (tmp_path / "robot_link" / "stale.txt").unlink()
     (tmp_path / "robot_link" / "robot_link.c").write_text("edited")
-    assert main(["build", spec, "-o", str(tmp_path), "--no-compile"]) == 0
+    assert main(["build", spec, "-o", str(tmp_path), "--no-compile"]) == 1
+    assert (tmp_path / "robot_link" / "robot_link.c").read_text() == "edited"
+    assert main(["build", spec, "-o", str(tmp_path), "--no-compile", "--force"]) == 0
     assert tree(tmp_path / "robot_link") == first
     assert sorted(p.name for p in tmp_path.iterdir()) == ["robot_link"]
     shutil.rmtree(tmp_path / "robot_link")

@@ -11,6 +11,7 @@ import stat
 import numpy as np
 import pytest
 
+import fxtgen
 from fxtgen.model.trajectory import Trajectory
 from fxtgen.report.metrics import (
     format_metrics,
@@ -151,8 +152,9 @@ def test_metrics_json_ready_and_write_json(tmp_path):
     p = write_json(m, tmp_path / "sub" / "metrics.json")
     text = p.read_text()
     assert text.endswith("}\n")
-    assert text == json.dumps(m, indent=2, sort_keys=True) + "\n"
-    assert json.loads(text) == m
+    marked = {"generated_by": f"fxtgen {fxtgen.__version__}", **m}  # what makes it fxtgen's
+    assert text == json.dumps(marked, indent=2, sort_keys=True) + "\n"
+    assert json.loads(text) == marked
     assert sorted(x.name for x in p.parent.iterdir()) == ["metrics.json"]  # no temp left
     with pytest.raises((TypeError, ValueError)):
         write_json({"a": np.float32(1.0)}, tmp_path / "bad.json")
@@ -194,7 +196,8 @@ def test_plot_trajectory_writes_deterministic_pngs(tmp_path):
         data = pa.read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000
         assert data == pb.read_bytes(), pa.name
-        assert b"Software" not in data and b"matplotlib" not in data
+        assert b"matplotlib" not in data  # no version: the bytes depend on the data only
+        assert data.count(b"tEXt") == 1 and b"tEXtSoftware\x00fxtgen" in data
     assert sorted(p.name for p in (tmp_path / "a").iterdir()) == sorted(FIGURE_NAMES)
 
 
