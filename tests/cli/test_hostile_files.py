@@ -19,7 +19,8 @@ import pytest
 from specs import TINY as SMALLEST
 from specs import snapshot, write
 
-from fxtgen.cli.main import main, prepare
+from fxtgen.cli.main import main
+from fxtgen.pipeline import prepare
 
 #: The smallest usable spec (N = 1), with a campaign of three short runs.
 TINY = SMALLEST.replace(
@@ -59,7 +60,8 @@ def tiny(tmp_path_factory):
     from fxtgen.targets.sim import SimCodegen, Sources
 
     path = write(tmp_path_factory.mktemp("tiny") / "tiny.yaml", TINY)
-    spec, _, law = prepare(str(path))
+    p = prepare(str(path))
+    spec, law = p.spec, p.law
     return path, Sources(law.chain.name, SimCodegen(law, spec, path.name).render())
 
 
@@ -258,7 +260,7 @@ def test_2_c_comments_hold_any_text_given_through_the_api(tmp_path):
     strictly and defines nothing it did not mean to."""
     from fxtgen.codegen.build import Codegen
 
-    _, _, law = prepare(str(write(tmp_path / "tiny.yaml", TINY)))
+    law = prepare(str(write(tmp_path / "tiny.yaml", TINY))).law
     d = tmp_path / "tiny"
     d.mkdir()
     for fname, text in Codegen(law, "double", "x */ int pwned = 1; /* ??/").render().items():
@@ -272,7 +274,7 @@ def test_2_fmu_model_description_is_valid_xml(tmp_path):
 
     for name in ("robot--v2.yaml", "tiny-.yaml", "a-->b.yaml", *ATTACKS.values()):
         spec = write(tmp_path / "specs" / name, TINY)
-        _, _, law = prepare(str(spec))
+        law = prepare(str(spec)).law
         gen = Codegen(law, "double", name)
         for unit in (controller_unit(gen), plant_unit(gen)):
             root = ET.fromstring(unit.model_description.encode())  # raises on a bad comment
