@@ -190,7 +190,7 @@ def load_module(directory: Path, name: str) -> ModuleType:
 def sources(
     law: Law, spec: Spec, spec_file: str = "<python>", disturbance: Expr | None = None
 ) -> Sources:
-    """The rendered simulator of ``law`` (not compiled: :func:`materialize` does that)."""
+    """The rendered simulator of ``law`` (not compiled: :meth:`Engine.from_sources` does that)."""
     return Sources(law.chain.name, SimCodegen(law, spec, spec_file, disturbance).render())
 
 
