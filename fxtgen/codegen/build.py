@@ -10,6 +10,7 @@ generated file edited since, is never replaced.
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import shlex
@@ -21,6 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import casadi as ca
+import jinja2
 
 from fxtgen import progress
 from fxtgen.codegen.escape import COMMENTS, c_comment
@@ -53,6 +55,18 @@ class Field:
     doc: str
 
 
+@functools.cache
+def _environment(precision: str) -> jinja2.Environment:
+    """The templates with the literal and libm-name filters of ``precision``, one environment per
+    process: jinja then parses each template once (half of a simulator's 0.2 s render, which a
+    robustness battery pays per law variant)."""
+    env = environment()
+    env.filters["lit"] = lambda v: literal(float(v), precision)
+    env.filters["fn"] = lambda op: function_name(getattr(ca, "OP_" + op.upper()), precision)
+    env.filters["c_comment"] = c_comment
+    return env
+
+
 class Codegen:
     """Renders one controller (SymForce-style: one object, templates, deterministic output)."""
 
@@ -64,12 +78,7 @@ class Codegen:
         self.precision = precision
         self.spec_file = spec_file
         self._context: dict | None = None
-        self.env = environment()
-        self.env.filters["lit"] = lambda v: literal(float(v), precision)
-        self.env.filters["fn"] = lambda op: function_name(
-            getattr(ca, "OP_" + op.upper()), precision
-        )
-        self.env.filters["c_comment"] = c_comment
+        self.env = _environment(precision)
 
     @property
     def name(self) -> str:

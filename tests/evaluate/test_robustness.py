@@ -369,6 +369,15 @@ def test_deploy_rows_run_for_both_laws():
     assert fxt["undeclared1e-2"]["sensors_noise"] is None
 
 
+def test_rows_on_dask_workers_are_the_rows_in_process():
+    """--workers: the same loops on a local Dask cluster give the same numbers."""
+    spec = spec_from_text(tiny_text(), "tiny.yaml")
+    cases = ["true", "delay2", "undeclared1e-2", "x0-sweep"]
+    here = battery(spec, ["fxt"], "tiny.yaml", cases=cases, margin=False)
+    there = battery(spec, ["fxt"], "tiny.yaml", cases=cases, margin=False, workers=2)
+    assert json.dumps(there, sort_keys=True) == json.dumps(here, sort_keys=True)
+
+
 def test_reference_rows_track_their_scaled_shapes():
     """ref-*: the law rebuilt for y0 + A sin(3t), a smoothed step of A and a set point A/2 away,
     y0 the spec's y_d(0), A the half-range of its y_d (sin(t) over the 1 s run: y0 = 0 below
