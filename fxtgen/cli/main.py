@@ -65,7 +65,7 @@ def cmd_check(args) -> int:
     for w in an.warnings:
         print(f"warning: {w}")
     if not args.no_margin:
-        _print_margins(an, law, args.spec, None if args.quiet else progress.note)
+        _print_margins(an, law, spec, args.spec, None if args.quiet else progress.note)
     if args.gains:
         _print_gains(args.spec, ch, None if args.quiet else progress.note)
     print("spec is usable")
@@ -82,7 +82,7 @@ def _print_auto_gains(ch) -> None:
         print(f"  {line}")
 
 
-def _print_margins(an, law, spec_path: str, say) -> None:
+def _print_margins(an, law, spec, spec_path: str, say) -> None:
     """The sample-time margins (nominal loop, true-plant loop), warning when the spec's h is
     above half the nominal loop's."""
     from fxtgen.codegen.build import BuildError
@@ -93,7 +93,7 @@ def _print_margins(an, law, spec_path: str, say) -> None:
         print("sample-time margin: not computed (`reference: input`: nothing to simulate)")
         return
     try:
-        found = margins(law, Path(spec_path).name, say)
+        found = margins(law, Path(spec_path).name, say, spec=spec)
     except BuildError as err:
         print(f"sample-time margin: not computed ({str(err).splitlines()[0]})")
         return

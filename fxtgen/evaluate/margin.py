@@ -1,11 +1,14 @@
 """The sample-time margin: the largest sample time at which the sampled nominal loop stays
 stable (`fxtgen check`, `fxtgen robustness`; docs/robustness.md).
 
-Method: a bracketing and bisection of simulations. A trial at sample time h rebuilds the
-generated C at h and runs the sampled loop of the nominal model (or of the true plant) from the
-spec's initial state over t_final (plant by RK4 substeps, input held); h is stable when that run
-completes without a controller fault (every |z_i| < kb_i, Newton converged, finite) and without
-the plant leaving ten times its box. Linearising instead is not possible: the last step's
+Method: a bracketing and bisection of simulations. A trial at sample time h runs the generated
+C at h in the sampled loop of the nominal model (or of the true plant) from the spec's initial
+state over t_final (plant by RK4 substeps, input held); h is stable when that run completes
+without a controller fault (every |z_i| < kb_i, Newton converged, finite) and without the plant
+leaving ten times its box. Given the spec, the loops run in the C closed-loop simulator linked
+at each h (:mod:`fxtgen.targets.sim_h`: one compile for every h); else each h is a C build
+driven through its Python binding (:func:`trial`, the same loop, ~40x slower). Linearising
+instead is not possible: the last step's
 S_p(zeta_N) = |zeta_N|^p is not Lipschitz at zeta_N = 0, so the Jacobian of the sampled loop
 along the converged trajectory is unbounded (docs/robustness.md).
 """
@@ -19,7 +22,9 @@ from dataclasses import replace
 from fxtgen.codegen.loader import build_temporary
 from fxtgen.derive.law import Law
 from fxtgen.model.problem import Chain
-from fxtgen.sim.closed_loop import Conditions, simulate
+from fxtgen.sim.closed_loop import Conditions, sample_count, simulate
+from fxtgen.targets.sim import STATUS_TEXT
+from fxtgen.targets.sim_h import SampleTimes
 
 #: sample times tried above the spec's: h, 2h, 4h, ... up to H_MAX (s)
 H_MAX = 0.1
@@ -78,6 +83,28 @@ def trial(law: Law, h: float, controllers: Controllers, horizon: float, plant_st
     }
 
 
+def simulated_trial(
+    loops: SampleTimes, chain: Chain, plant: str, h: float, horizon: float, plant_step: float
+) -> dict:
+    """:func:`trial` with the loop in the C simulator at h (``plant``: "nominal" or "true")."""
+    sample_count(replace(chain, sample_time=h), horizon)  # the same bounds on the samples
+    sc = loops.scenarios(1, plant)
+    sc["t_final"] = horizon
+    sc["substeps"] = substeps(h, plant_step)
+    sc["escape"] = escape_bounds(chain)
+    m = loops.run(h, sc)[0]
+    status = int(m["status"])
+    why = f"{horizon:g} s without a fault"
+    if status != 0:  # the words of fxtgen.sim.closed_loop.simulate
+        why = f"stopped at t = {int(m['samples']) * h:.4f} s: {STATUS_TEXT[status]}"
+    elif int(m["violations"]):
+        why = (
+            f"constraint violated at t = {float(m['t_violation']):.4f} s (|z_i| >= kb_i): "
+            "fallback output while outside"
+        )
+    return {"h": h, "stable": status == 0 and not int(m["violations"]), "why": why}
+
+
 def sample_time_margin(
     law: Law,
     spec_file: str,
@@ -87,13 +114,15 @@ def sample_time_margin(
     plant_step: float | None = None,
     progress: Callable[[str], None] | None = None,
     controllers: Controllers | None = None,
+    loops: SampleTimes | None = None,
 ) -> dict:
     """Bracket and bisect the largest stable sample time (see the module docstring) of the
     loop with the nominal model (``plant="nominal"``) or the spec's true plant (``"true"``).
 
     Returns {"method", "plant", "horizon", "spec_h", "stable" (largest h found stable, None if
     none), "unstable" (smallest h found unstable, None if none up to H_MAX), "trials"}.
-    ``controllers`` (h -> controller) lets callers share C builds; default: fresh ones.
+    ``loops``: the trials in the C simulator (:func:`simulated_trial`); else ``controllers``
+    (h -> controller, to share C builds; default: fresh ones) in Python loops (:func:`trial`).
     """
 
     ch = law.chain
@@ -102,11 +131,16 @@ def sample_time_margin(
     h0 = ch.sample_time
     horizon = horizon or ch.t_final
     step = plant_step or min(h0, PLANT_STEP)
-    controllers = controllers or fresh_controllers(law, spec_file)
+    if loops is None:
+        controllers = controllers or fresh_controllers(law, spec_file)
     trials: list[dict] = []
 
     def run(h: float) -> bool:
-        r = trial(law, h, controllers, horizon, step)
+        r = (
+            simulated_trial(loops, ch, plant, h, horizon, step)
+            if loops is not None
+            else trial(law, h, controllers, horizon, step)
+        )
         trials.append(r)
         if progress:
             progress(

@@ -24,13 +24,7 @@ import numpy as np
 from fxtgen.analysis.analyze import analyze, inline_parameters
 from fxtgen.derive.law import Law
 from fxtgen.errors import FxtError
-from fxtgen.evaluate.margin import (
-    PLANT_STEP,
-    Controllers,
-    escape_bounds,
-    fresh_controllers,
-    substeps,
-)
+from fxtgen.evaluate.margin import PLANT_STEP, escape_bounds, substeps
 from fxtgen.laws import FAMILIES
 from fxtgen.model.cases import GROUPS, PRESETS, Case, Settings
 from fxtgen.model.expr import Binary, Expr
@@ -42,6 +36,7 @@ from fxtgen.report.metrics import _max_abs, box_exits, input_activity, max_abs_e
 from fxtgen.sim.closed_loop import yd_value
 from fxtgen.spec.parser import parse_expr
 from fxtgen.targets.sim import Engine, Sources, sources
+from fxtgen.targets.sim_h import SampleTimes
 
 FAULT_NAMES = {k: v for k, v in STATUS_NAMES.items() if k != STATUS_OK}
 #: the nominal loop's peak |u| over [SAT_FROM s, t_final] is the reference of saturation_factor
@@ -70,21 +65,16 @@ def expand_cases(names: list[str]) -> list[str]:
 
 @dataclass
 class LawUnderTest:
-    """One law of the battery: its derivation, its simulators (``engine(h, disturbance)``: the
-    closed-loop simulator of this law built at sample time h, rendered once) and, for the
-    sample-time margins, its controllers (``controller(h)``, one C build per h)."""
+    """One law of the battery: its derivation and its simulators (``engine(h, disturbance)``:
+    the closed-loop simulator of this law built at sample time h, rendered once)."""
 
     name: str
     spec: Spec
     law: Law
     spec_file: str
-    controller: Controllers = field(init=False)
 
     variants: dict = field(init=False, default_factory=dict)
     rendered: dict = field(init=False, default_factory=dict)
-
-    def __post_init__(self) -> None:
-        self.controller = fresh_controllers(self.law, self.spec_file)
 
     def _rebuilt(self, key: tuple, spec: Spec) -> LawUnderTest:
         """This law re-analysed from ``spec``, once per distinct ``key``."""
@@ -660,7 +650,7 @@ def battery(
     if margin:
         for name, lut in luts.items():
             result["laws"][name]["margins"] = margins(
-                lut.law, spec_file, say, run.plant_step, lut.controller
+                lut.law, spec_file, say, run.plant_step, spec=lut.spec
             )
     return result
 
@@ -670,22 +660,19 @@ def margins(
     spec_file: str,
     progress: Callable[[str], None] | None = None,
     plant_step: float | None = None,
-    controllers: Controllers | None = None,
+    *,
+    spec: Spec,
 ) -> list[dict]:
     """The sample-time margins of the nominal loop and, when the spec has a different true
-    plant, of the true-plant loop (:mod:`fxtgen.evaluate.margin`), sharing the C builds."""
+    plant, of the true-plant loop (:mod:`fxtgen.evaluate.margin`), in one C simulator linked
+    at each h (:mod:`fxtgen.targets.sim_h`)."""
     from fxtgen.evaluate.margin import sample_time_margin
 
-    controllers = controllers or fresh_controllers(law, spec_file)
+    loops = SampleTimes(law, spec, spec_file)
     plants = ["nominal"] + (["true"] if law.chain.plant != law.chain.nominal else [])
     return [
         sample_time_margin(
-            law,
-            spec_file,
-            plant=p,
-            progress=progress,
-            plant_step=plant_step,
-            controllers=controllers,
+            law, spec_file, plant=p, progress=progress, plant_step=plant_step, loops=loops
         )
         for p in plants
     ]
