@@ -55,25 +55,20 @@ class Series:
         return Series(lambda k: -self[k])
 
     def __mul__(self, o: Series | Coef) -> Series:
-        if _factor(o):
+        if not isinstance(o, Series):  # a time-constant factor (a number, an SX scalar)
             return Series(lambda k: self[k] * o)
         return Series(lambda k: _cauchy(self, o, k))
 
     __rmul__ = __mul__
 
     def __truediv__(self, o: Series | Coef) -> Series:
-        if _factor(o):
+        if not isinstance(o, Series):
             return self * (1.0 / o)
         out = Series(lambda k: (self[k] - sum_(o[j] * out[k - j] for j in range(1, k + 1))) / o[0])
         return out
 
     def __rtruediv__(self, o: float) -> Series:
         return lift(o) / self
-
-
-def _factor(o) -> bool:
-    """A time-constant factor: a number, an SX scalar or something CasADi converts to one."""
-    return isinstance(o, (int, float, ca.SX)) or hasattr(o, "__SX__")
 
 
 def sum_(terms) -> Coef:
@@ -367,7 +362,8 @@ class Tape:
     def freeze(self, name: str) -> tuple[ca.SX, ca.SX]:
         """(symbols, values): every memoised non-constant, non-leaf coefficient is replaced by
         a symbol; ``values`` are the expressions they stand for."""
-        syms, vals = [], []
+        syms: list[ca.SX] = []
+        vals: list[ca.SX] = []
         seen: dict[int, ca.SX] = {}
         for s in self.series:
             for k, c in enumerate(s._c):

@@ -28,6 +28,7 @@ import threading
 from collections.abc import Callable
 from dataclasses import dataclass, replace
 from functools import cached_property, partial
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -64,7 +65,7 @@ class StepInput:
     yd: Series
     theta: J.Flow  # theta_i (the family sets its rhs theta_i')
     gbar: Callable[[], Series] | None  # secant slope of f_{i-1} in x_i (None at i = 1)
-    prev: object  # the family's carry from step i-1 (None at i = 1)
+    prev: Any  # the family's carry from step i-1, of the family's own type (None at i = 1)
 
 
 @dataclass
@@ -73,7 +74,7 @@ class StepTerms:
 
     v: Series  # w_i = alpha_{i-1}' + v_i (alpha_i = v_i under compensation `none`)
     zeta: Series  # reported as zeta_i
-    carry: object  # handed to step i+1 as StepInput.prev
+    carry: Any  # handed to step i+1 as StepInput.prev (of the family's own type)
     #: the family's estimate of the model's error in x_i' (added to the flow x_i' = f_i along
     #: which alpha_i' is taken, `flow: compensated`); None: the nominal flow
     estimate: Series | None = None
@@ -202,7 +203,8 @@ class Law:
         if status != 0:
             return None
         with np.errstate(all="ignore"):
-            alpha = self.split_output(numeric(self.output)(s, a, m)[0])["alpha"][i - 2]
+            alphas = self.split_output(numeric(self.output)(s, a, m)[0])["alpha"]
+        alpha = np.asarray(alphas)[i - 2]
         return float(alpha) if math.isfinite(alpha) else None
 
     def start_at(self, t: float, X) -> np.ndarray | None:
@@ -236,10 +238,10 @@ class Law:
         result = {"status": status, "a": a, "residual": residual, "complete": False}
         if status == STATUS_OK or (status == STATUS_CONSTRAINT and fallback):
             result.update(self.split_output(numeric(self.output)(s, a, m)[0]))
-            if not np.all(np.abs(result["z"]) < self.kb):
+            if not np.all(np.abs(np.asarray(result["z"])) < self.kb):
                 result["status"] = STATUS_CONSTRAINT
             finite = all(
-                np.all(np.isfinite(result[k]))
+                np.all(np.isfinite(np.asarray(result[k])))
                 for k in ("control", "theta_dot", "filter_dot", "z", "zeta", "alpha")
             )
             result["complete"] = bool(finite) and (fallback or status == STATUS_OK)

@@ -8,7 +8,9 @@
 from __future__ import annotations
 
 import operator
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 
@@ -31,7 +33,7 @@ def _pow_value(u, a):
     return np.power(u, a)
 
 
-VALUE_FUNCTIONS = {
+VALUE_FUNCTIONS: dict[str, Callable[..., Any]] = {
     "sin": np.sin,
     "cos": np.cos,
     "tan": lambda u: np.sin(u) / np.cos(u),
@@ -70,9 +72,9 @@ def _series_power(a, b):
 class Numbers:
     """What a compiled expression computes with: Series (Taylor) or plain numbers (values)."""
 
-    functions: dict
-    power: object  # (base, exponent) -> base^exponent
-    lift: object  # (number, like) -> the number as an operand next to ``like``
+    functions: dict[str, Callable[..., Any]]
+    power: Callable[[Any, Any], Any]  # (base, exponent) -> base^exponent
+    lift: Callable[[Any, Any], Any]  # (number, like) -> the number as an operand next to ``like``
 
 
 SERIES = Numbers(FUNCTIONS, _series_power, lambda v, like: Series.constant(float(v), len(like)))
@@ -94,7 +96,7 @@ def compile_expr(e: Expr, numbers: Numbers = SERIES):
     return fn if fn is not None else (lambda env: value)
 
 
-def _compile(e: Expr, nb: Numbers):
+def _compile(e: Expr, nb: Numbers) -> tuple[Any, Callable[[Any], Any] | None]:
     """(value, None) for a subtree without variables, else (None, function of env)."""
     if isinstance(e, Num):
         return np.float64(e.value), None
@@ -110,7 +112,10 @@ def _compile(e: Expr, nb: Numbers):
         return None, var
     if isinstance(e, Neg):
         v, f = _compile(e.operand, nb)
-        return (-v, None) if f is None else (None, lambda env: -f(env))
+        if f is None:
+            return -v, None
+        g = f
+        return None, lambda env: -g(env)
     if isinstance(e, Binary):
         if e.op not in _OPERATORS and e.op != "^":
             raise ValueError(f"reference: unknown operator {e.op!r}")
@@ -119,13 +124,7 @@ def _compile(e: Expr, nb: Numbers):
         if fa is None and fb is None:
             return (_pow_value if e.op == "^" else _OPERATORS[e.op])(va, vb), None
         op = nb.power if e.op == "^" else _OPERATORS[e.op]
-        if fa is None:
-            a = float(va)
-            return None, lambda env: op(a, fb(env))
-        if fb is None:
-            b = float(vb)
-            return None, lambda env: op(fa(env), b)
-        return None, lambda env: op(fa(env), fb(env))
+        return None, _lifted(op, va, fa, vb, fb, None)
     if isinstance(e, Call):
         parts = [_compile(arg, nb) for arg in e.args]
         if all(f is None for _, f in parts):
@@ -133,17 +132,39 @@ def _compile(e: Expr, nb: Numbers):
         fn = nb.functions[e.fn]
         if len(parts) == 1:
             f = parts[0][1]
+            assert f is not None
             return None, lambda env: fn(f(env))
         (va, fa), (vb, fb) = parts  # atan2, min, max: a number argument is lifted
-        lift = nb.lift
-        if fa is None:
-            a = float(va)
-            return None, lambda env: (lambda b: fn(lift(a, b), b))(fb(env))
-        if fb is None:
-            b = float(vb)
-            return None, lambda env: (lambda a: fn(a, lift(b, a)))(fa(env))
-        return None, lambda env: fn(fa(env), fb(env))
+        return None, _lifted(fn, va, fa, vb, fb, nb.lift)
     raise TypeError(f"reference: not an expression: {e!r}")
+
+
+def _lifted(
+    op: Callable[[Any, Any], Any],
+    va: Any,
+    fa: Callable[[Any], Any] | None,
+    vb: Any,
+    fb: Callable[[Any], Any] | None,
+    lift: Callable[[Any, Any], Any] | None,
+) -> Callable[[Any], Any]:
+    """op(a, b) of two compiled operands, at least one of them a function of env; a number
+    operand is ``lift(number, other operand)`` (None: as it is, as the operators take it)."""
+    if fa is None:
+        assert fb is not None
+        a, g = float(va), fb
+        if lift is None:
+            return lambda env: op(a, g(env))
+        up = lift
+        return lambda env: (lambda b: op(up(a, b), b))(g(env))
+    f = fa
+    if fb is None:
+        b = float(vb)
+        if lift is None:
+            return lambda env: op(f(env), b)
+        up = lift
+        return lambda env: (lambda x: op(x, up(b, x)))(f(env))
+    g = fb
+    return lambda env: op(f(env), g(env))
 
 
 def as_series(x, env: dict[str, Series]) -> Series:
@@ -170,7 +191,7 @@ def _is_num(e: Expr, v: float | None = None) -> bool:
 
 
 def _add(a: Expr, b: Expr) -> Expr:
-    if _is_num(a) and _is_num(b):
+    if isinstance(a, Num) and isinstance(b, Num):
         return Num(a.value + b.value)
     if _is_num(a, 0.0):
         return b
@@ -180,7 +201,7 @@ def _add(a: Expr, b: Expr) -> Expr:
 
 
 def _sub(a: Expr, b: Expr) -> Expr:
-    if _is_num(a) and _is_num(b):
+    if isinstance(a, Num) and isinstance(b, Num):
         return Num(a.value - b.value)
     if _is_num(b, 0.0):
         return a

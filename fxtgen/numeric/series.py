@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import functools
 import math
+from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -34,8 +36,8 @@ class Series:
     def __init__(self, coeffs: ArrayLike) -> None:
         c = np.array(coeffs, dtype=float)
         c = c.reshape(1) if c.ndim == 0 else c
-        self.co = c.tolist() if c.ndim == 1 else list(np.moveaxis(c, -1, 0))
-        self._c = c
+        self.co: list = c.tolist() if c.ndim == 1 else list(np.moveaxis(c, -1, 0))
+        self._c: np.ndarray | None = c
 
     @classmethod
     def _of(cls, co: list) -> Series:
@@ -199,14 +201,14 @@ def horner(coeffs, x: Series) -> Series:
 def _divide(a: Series, b: Series) -> Series:
     # y = a / b  <=>  b y = a:  y_k = (a_k - sum_{j=1..k} b_j y_{k-j}) / b_0
     n = min(len(a), len(b))
-    a, b = a.co, b.co
-    b0 = b[0]
-    y = []
+    ac, bc = a.co, b.co
+    b0 = bc[0]
+    y: list = []
     for k in range(n):
         acc = 0.0
         for j in range(1, k + 1):
-            acc = acc + b[j] * y[k - j]
-        y.append(numpy_div(a[k] - acc, b0))
+            acc = acc + bc[j] * y[k - j]
+        y.append(numpy_div(ac[k] - acc, b0))
     return Series._of(y)
 
 
@@ -397,7 +399,7 @@ def max_(a: Series, b: Series) -> Series:
     return _branch(a.value >= b.value, a, b)
 
 
-FUNCTIONS = {
+FUNCTIONS: dict[str, Callable[..., Any]] = {
     "sin": sin,
     "cos": cos,
     "tan": tan,

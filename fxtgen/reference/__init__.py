@@ -160,6 +160,7 @@ class Reference:
             return None
         x1 = self._state_series(np.asarray(X, dtype=float).reshape(self.N))[0]
         env = {"t": Series.variable(t, K)}
+        assert self._yd is not None  # a smooth start needs y_d(t) (docs section 2)
         yd = as_series(self._yd(env), env)
         yd = yd if len(yd) == K else Series.constant(float(yd.co[0]), K)
         c = [float(x1.co[k]) - float(yd.co[k]) for k in range(K)]
@@ -186,6 +187,7 @@ class Reference:
             yd = np.asarray(yd, dtype=float).reshape(n)
             return Series(yd / np.array([math.factorial(k) for k in range(n)], dtype=float))
         env = {"t": Series.variable(t, n)}
+        assert self._yd is not None  # chain.reference is not None here
         out = as_series(self._yd(env), env)
         out = out if len(out) == n else Series.constant(float(out.co[0]), n)
         ch = self.chain
@@ -238,7 +240,7 @@ class Reference:
         s_q, w_q = self._quad
         nodes = alpha_prev + Series._of([s_q * x for x in z.co])  # alpha_{i-1} + s_q z_i
         g = self._g[i - 1]({**env, self.chain.steps[i - 1].next: nodes})
-        gbar = None
+        gbar: Series | float | None = None
         for q, wq in enumerate(w_q.tolist()):
             gq = (
                 Series._of([x[q] if np.ndim(x) else x for x in g.co])
@@ -246,6 +248,7 @@ class Reference:
                 else g
             )  # g at node q
             gbar = gq * wq if gbar is None else gbar + gq * wq
+        assert gbar is not None  # quad_nodes >= 1
         return gbar
 
     # Newton and the implicit function theorem ---------------------------------------------------

@@ -3,7 +3,9 @@ what the reference's chain hands a family at step i, and what the family answers
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 from fxtgen.model.problem import Step
 from fxtgen.numeric.series import Series
@@ -17,8 +19,8 @@ class StepInput:
     z: Series  # z_i = x_i - alpha_{i-1}
     features: dict[str, Series]  # x_1..x_N and yd, by name
     theta: float  # theta_i at the sample
-    gbar: object  # () -> secant slope of f_{i-1} in x_i; None at i = 1
-    prev: object  # the family's carry from step i-1 (None at i = 1)
+    gbar: Callable[[], Series | float] | None  # secant slope of f_{i-1} in x_i; None at i = 1
+    prev: Any  # the family's carry from step i-1, of the family's own type (None at i = 1)
 
 
 @dataclass
@@ -33,7 +35,7 @@ class StepTerms:
     r: float
     c: float
     nu: float
-    carry: object
+    carry: Any  # of the family's own type
     #: the family's estimate of the model's error in x_i' (`flow: compensated`, docs section
     #: 3), added to x_i' = f_i in the Taylor method; None: the nominal flow
     estimate: Series | None = None

@@ -30,6 +30,7 @@ class Terms:
         if inp.prev is None:
             c = Series.constant(0.0, len(z))
         else:
+            assert inp.gbar is not None  # i > 1
             c = inp.gbar() * inp.prev * kb2_minus_z2
         v = -st.k * z - c
         return StepTerms(v, atanh(z / st.kb), 0.0, 0.0, float(c.co[0]), float(v.co[0]), d)

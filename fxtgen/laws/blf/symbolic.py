@@ -28,6 +28,7 @@ class Terms:
         gap = st.kb**2 - z * z  # kb_i^2 - z_i^2
         v = -st.k * z
         if inp.prev is not None:
+            assert inp.gbar is not None  # i > 1
             v = v - inp.gbar() * inp.prev * gap  # c_i = gbar_{i-1} d_{i-1} (kb_i^2 - z_i^2)
         inp.theta.rhs = J.constant(0.0)
         return StepTerms(v, J.atanh(z * (1.0 / st.kb)), z / gap)

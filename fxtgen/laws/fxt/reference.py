@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import math
+import operator
 from fractions import Fraction
 
 import numpy as np
@@ -64,7 +65,7 @@ def _bernoulli_numbers(n: int) -> list[Fraction]:
     """B_0..B_n from sum_{k=0..m} C(m+1, k) B_k = 0 (m >= 1), B_0 = 1."""
     B = [Fraction(1)]
     for m in range(1, n + 1):
-        B.append(-sum(math.comb(m + 1, k) * B[k] for k in range(m)) / (m + 1))
+        B.append(-sum((math.comb(m + 1, k) * B[k] for k in range(m)), Fraction(0)) / (m + 1))
     return B
 
 
@@ -145,6 +146,7 @@ class Terms:
             if ch.coupling == "paper":  # eq. 31, 52
                 c = zeta_prev
             elif ch.coupling == "exact":
+                assert inp.gbar is not None  # i > 1
                 c = m_prev * inp.gbar() * zeta_prev * (st.kb * tanh_over(zeta))
             else:
                 raise ValueError(f"reference: unknown coupling {ch.coupling!r}")
@@ -198,16 +200,15 @@ class Terms:
             return Series(exp(Series._of([x * scale for x in sq])).c.sum(axis=0))
 
         if kind == "plain":  # the plain sum over all centres
-            sq = None
-            for d, z in enumerate(Z):
-                dz2 = squared_offsets(z, data[:, d])
-                sq = dz2 if sq is None else [a + b for a, b in zip(sq, dz2, strict=True)]
+            sq = functools.reduce(
+                lambda s, dz2: [a + b for a, b in zip(s, dz2, strict=True)],
+                (squared_offsets(z, data[:, d]) for d, z in enumerate(Z)),
+            )
             return summed_exp(sq)
-        P = None  # factorised: prod_d sum_j exp(-2 (Z_d - g_dj)^2 / b^2)
-        for d, z in enumerate(Z):
-            factor = summed_exp(squared_offsets(z, data[d]))
-            P = factor if P is None else P * factor
-        return P
+        # factorised: prod_d sum_j exp(-2 (Z_d - g_dj)^2 / b^2)
+        return functools.reduce(
+            operator.mul, (summed_exp(squared_offsets(z, data[d])) for d, z in enumerate(Z))
+        )
 
     # small pieces ------------------------------------------------------------------------------
     def _width(self, st: Step) -> float | None:

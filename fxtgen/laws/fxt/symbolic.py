@@ -143,8 +143,10 @@ def rbf_energy(step: Step, features: list[Series], shared: dict | None = None) -
             dim: Series = J.constant(0.0)
             for e in shared[key][1]:
                 dim = dim + e
-            total = dim if total is None else total * dim
+            total = dim if total is None else total * dim  # in this order: the memo order
+        assert total is not None  # Z_i has at least one feature
         return total
+    assert step.centres is not None  # no grid: explicit centres
     total = J.constant(0.0)
     for centre in step.centres:
         dist: Series = J.constant(0.0)
@@ -212,6 +214,7 @@ class Terms:
             if ch.coupling == "paper":
                 c = zeta_prev
             else:
+                assert inp.gbar is not None  # i > 1
                 c = inp.gbar() * zeta_prev / m_inv_prev * (step.kb * tanh_ratio(zeta, N))
         nu = (
             -step.k * zeta
