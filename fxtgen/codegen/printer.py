@@ -76,7 +76,8 @@ def print_kernel(
     work = f"{real} w[{max(f.sz_w(), 1)}];"
     if len(body) <= part_size:
         return _function(cname, params, [work], body, set().union(*used), args) + "\n"
-    texts, calls = [], []
+    texts: list[str] = []
+    calls: list[str] = []
     for start in range(0, len(body), part_size):
         part = range(start, min(start + part_size, len(body)))
         names = set().union(*(used[k] for k in part))

@@ -37,7 +37,9 @@ _COMMENT = re.compile(r"/\*.*?\*/|//[^\n]*", re.S)
 def _template_symbols() -> tuple[frozenset[str], frozenset[str], frozenset[str]]:
     """(suffixes after {{ name }}, suffixes after {{ NAME }}, every other identifier) of the
     C templates."""
-    lower, upper, own = set(), set(), set()
+    lower: set[str] = set()
+    upper: set[str] = set()
+    own: set[str] = set()
 
     def scan(folder) -> None:
         for node in folder.iterdir():

@@ -105,7 +105,8 @@ class _Parser:
     # -- tokenizer ------------------------------------------------------------------------
 
     def _tokenize(self) -> list[_Token]:
-        text, i, out = self.text, 0, []
+        text, i = self.text, 0
+        out: list[_Token] = []
         while i < len(text):
             ch = text[i]
             if ch.isspace():

@@ -1,0 +1,325 @@
+"""Checking a spec's sections (docs/spec.md) into a :class:`~fxtgen.model.problem.Spec`: the
+model (states, input, parameters, dynamics, plant, box, reference) and the typed settings
+(controller, simulation, actuator, sensors, robustness, campaign). All problems found in one
+pass are raised together.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from fxtgen.errors import SpecError
+from fxtgen.model.expr import Expr
+from fxtgen.model.problem import Spec, Where
+from fxtgen.model.settings import (
+    ControllerSettings,
+    SimulationSettings,
+)
+from fxtgen.spec import limits
+from fxtgen.spec.leaves import fmt, kind_of, suggest
+from fxtgen.spec.names import controller_name_problem
+from fxtgen.spec.schema import (
+    REQUIRED,
+    SIZE,
+    TOP_KEYS,
+    name_problem,
+)
+from fxtgen.spec.settings import SettingsChecker
+from fxtgen.spec.tree import Item
+
+
+class Checker(SettingsChecker):
+    """The model sections of a spec (states, input, parameters, dynamics, box), each from its
+    :class:`Item`; the settings sections from :class:`SettingsChecker`."""
+
+    def names_list(self, item: Item) -> list[str] | None:
+        if not isinstance(item.value, list) or not item.value:
+            self.err(
+                item.where,
+                f"expected a non-empty list of state names such as [x1, x2], got {kind_of(item)}",
+            )
+            return None
+        out: list[str] = []
+        ok = True
+        for child in item.value:
+            name = self.identifier(child, "state name")
+            if name is None:
+                ok = False
+            elif name in out:
+                self.err(child.where, f"duplicate state '{name}'")
+                ok = False
+            else:
+                out.append(name)
+        self.at(item.where.key, item.where)
+        return out if ok else None
+
+    def parameters(self, item: Item | None, taken: set[str]) -> tuple[dict[str, float], set[str]]:
+        """Parameter values, and every parameter name written (valid or not)."""
+        if item is None:
+            return {}, set()
+        found = {} if item.value is None else item.value
+        if not isinstance(found, dict):
+            self.err(item.where, f"expected a mapping name -> number, got {kind_of(item)}")
+            return {}, set()
+        values: dict[str, float] = {}
+        for key, child in found.items():
+            kw = child.key_where or child.where
+            problem = name_problem(key, False)
+            if problem:
+                self.err(kw, f"parameter name: {problem}")
+            elif key in taken:
+                self.err(kw, f"parameter '{key}' has the name of a state or of the input")
+            value = self.real(child)
+            if value is not None and not problem and key not in taken:
+                values[key] = value
+        self.at(item.where.key, item.where)
+        return values, set(found)
+
+    def exprs_per_state(
+        self,
+        item: Item,
+        states: list[str],
+        allowed: set[str],
+        hints: dict[str, str],
+        complete: bool,
+    ) -> dict[str, Expr] | None:
+        """One expression per state (all of them when ``complete``)."""
+        if not isinstance(item.value, dict):
+            self.err(
+                item.where,
+                f"expected a mapping state -> expression for "
+                f"{', '.join(states)}, got {kind_of(item)}",
+            )
+            return None
+        out: dict[str, Expr] = {}
+        ok = True
+        for key, child in item.value.items():
+            if key not in states:
+                self.err(
+                    child.key_where or child.where,
+                    f"'{key}' is not a state{suggest(key, states)}; states: {', '.join(states)}",
+                )
+                ok = False
+                continue
+            tree = self.expression(child, allowed, hints)
+            if tree is None:
+                ok = False
+            else:
+                out[key] = tree
+        missing = [s for s in states if s not in item.value]
+        if complete and missing:
+            self.err(
+                item.where,
+                f"missing an expression for {', '.join(missing)} (one entry "
+                f"per state: {', '.join(states)})",
+            )
+            ok = False
+        self.at(item.where.key, item.where)
+        return out if ok else None
+
+    def number_list(self, item: Item, count: int, what: str) -> list[float] | None:
+        if not isinstance(item.value, list) or len(item.value) != count:
+            got = f"{len(item.value)} values" if isinstance(item.value, list) else kind_of(item)
+            self.err(item.where, f"expected {count} numbers ({what}), got {got}")
+            return None
+        values = [self.real(child, SIZE) for child in item.value]
+        self.at(item.where.key, item.where)
+        return [v for v in values if v is not None] if None not in values else None
+
+    def box(self, item: Item, states: list[str], inp: str) -> dict[str, tuple[float, float]]:
+        valid = [*states, "yd", inp]
+        found = self.mapping(item, valid, what="keys (the states, yd, the input)")
+        out: dict[str, tuple[float, float]] = {}
+        if found is None:
+            return out
+        missing = [s for s in states if s not in found]
+        if missing:
+            self.err(
+                item.where, f"missing the box of {', '.join(missing)} (every state needs [lo, hi])"
+            )
+        for key, child in found.items():
+            pair = self.number_list(child, 2, "[lo, hi]")
+            if pair is None:
+                continue
+            if not pair[0] < pair[1]:
+                self.err(child.where, f"[{fmt(pair[0])}, {fmt(pair[1])}]: need lo < hi")
+                continue
+            out[key] = (pair[0], pair[1])
+        return out
+
+
+@dataclass
+class _Model:
+    """The model sections as checked (None / empty where a problem was reported)."""
+
+    name: str | None = None
+    states: list[str] | None = None
+    input: str | None = None
+    parameters: dict[str, float] = field(default_factory=dict)
+    parameter_names: set[str] = field(default_factory=set)  # every name written, valid or not
+    dynamics: dict[str, Expr] | None = None
+    plant: dict[str, Expr] | None = None
+    plant_parameters: dict[str, float] = field(default_factory=dict)
+    initial: list[float] | None = None
+    box: dict[str, tuple[float, float]] = field(default_factory=dict)
+    reference: Expr | None = None
+
+
+def _model(ck: Checker, top: dict[str, Item]) -> _Model:
+    """name, states, input, parameters, dynamics, plant, initial_state, box, reference."""
+    m = _Model()
+    if (item := top.get("name")) is not None:
+        m.name = ck.identifier(item, "name", c_only=True)
+        if m.name and controller_name_problem(m.name):
+            ck.err(item.where, f"name: {controller_name_problem(m.name)}")
+            m.name = None
+    if (item := top.get("states")) is not None:
+        m.states = ck.names_list(item)
+    if (item := top.get("input")) is not None:
+        m.input = ck.identifier(item, "input name")
+        if m.states and m.input in m.states:
+            ck.err(item.where, f"the input '{m.input}' has the name of a state")
+            m.input = None
+    taken = set(m.states or ()) | ({m.input} if m.input else set())
+    m.parameters, m.parameter_names = ck.parameters(top.get("parameters"), taken)
+    if m.states and m.input:
+        _equations(ck, top, m, m.states, m.input)
+    if (ref := top.get("reference")) is not None:
+        if not (isinstance(ref.raw, str) and ref.raw.strip() == "input"):
+            why = "the reference may depend only on t and the parameters"
+            hints = {s: why for s in [*(m.states or ()), m.input] if s}
+            m.reference = ck.expression(ref, {"t"} | m.parameter_names, hints)
+        else:
+            ck.at("reference", ref.where)
+    return m
+
+
+def _equations(ck: Checker, top: dict[str, Item], m: _Model, states: list[str], inp: str) -> None:
+    """dynamics, plant, initial_state and box, once the states and the input are known."""
+    model = set(states) | {inp} | m.parameter_names
+    if (item := top.get("dynamics")) is not None:
+        m.dynamics = ck.exprs_per_state(
+            item,
+            states,
+            model,
+            {
+                "t": "the nominal model (dynamics) must be time-invariant; time-varying "
+                "disturbances belong in plant:"
+            },
+            complete=True,
+        )
+    if (item := top.get("plant")) is not None and item.value is not None:
+        m.plant, m.plant_parameters = _plant(ck, item, states, model | {"t"}, m.parameters)
+    if (item := top.get("initial_state")) is not None:
+        m.initial = ck.number_list(item, len(states), f"one per state {', '.join(states)}")
+    if (item := top.get("box")) is not None:
+        m.box = ck.box(item, states, inp)
+
+
+def check(root: Item, problems: list[tuple[Where, str]], source: str, text_hash: str) -> Spec:
+    """Validate the whole tree; raise every problem at once."""
+    ck = Checker(problems, source)
+    top = ck.mapping(root, TOP_KEYS, REQUIRED)
+    if top is None:
+        raise SpecError.many(problems)
+    m = _model(ck, top)
+    states = m.states or []
+    controller = ck.controller(top.get("controller"))
+    simulation = ck.simulation(top.get("simulation"))
+    actuator = ck.actuator(top.get("actuator"))
+    sensors = ck.sensors(top.get("sensors"), states)
+    _sampling(ck, controller, simulation)
+    robustness = ck.robustness(top.get("robustness"), states)
+    campaign = ck.campaign(top.get("campaign"), states, m.parameters, m.initial, m.plant_parameters)
+    if problems:
+        raise SpecError.many(problems)
+    name, inp, dynamics, initial, plant = m.name, m.input, m.dynamics, m.initial, m.plant
+    assert name and states and inp and dynamics is not None and initial is not None
+    return Spec(
+        name=name,
+        states=tuple(states),
+        input=inp,
+        parameters=m.parameters,
+        dynamics=tuple(dynamics[s] for s in states),
+        plant=None if plant is None else tuple(plant.get(s, dynamics[s]) for s in states),
+        plant_parameters=m.plant_parameters,
+        reference=m.reference,
+        initial_state=tuple(initial),
+        box=m.box,
+        controller=controller,
+        simulation=simulation,
+        source=source,
+        text_hash=text_hash,
+        where=ck.where,
+        robustness=robustness,
+        campaign=campaign,
+        actuator=actuator,
+        sensors=sensors,
+    )
+
+
+def _sampling(ck: Checker, controller: ControllerSettings, simulation: SimulationSettings) -> None:
+    """The closed loop has at least one and at most :data:`limits.SAMPLES` samples."""
+    h, t_final = controller.sample_time, simulation.t_final
+    if not isinstance(h, float | int) or not isinstance(t_final, float | int):
+        return
+    where = ck.where["controller.sample_time"]
+    if not where.line:
+        where = ck.where["simulation.t_final"]
+    if h > t_final:
+        ck.err(
+            where,
+            f"sample_time = {fmt(h)} is longer than simulation.t_final = "
+            f"{fmt(t_final)}: not one sample would be simulated",
+        )
+    elif t_final / h > limits.SAMPLES:
+        ck.err(
+            where,
+            f"simulation.t_final / sample_time = {t_final / h:.3g} samples, beyond "
+            f"the limit of {limits.SAMPLES:g} (docs/spec.md, Limits)",
+        )
+
+
+def _plant(
+    ck: Checker, item: Item, states: list[str], allowed: set[str], params: dict[str, float]
+) -> tuple[dict[str, Expr] | None, dict[str, float]]:
+    """The `plant:` section: short form state -> expr, or {parameters, dynamics}."""
+    if not isinstance(item.value, dict):
+        ck.err(
+            item.where,
+            f"expected a mapping (state -> expression, or parameters: and "
+            f"dynamics:), got {kind_of(item)}",
+        )
+        return None, {}
+    if not ({"parameters", "dynamics"} & set(item.value)):
+        return ck.exprs_per_state(item, states, allowed, {}, complete=False), {}
+    found = ck.mapping(item, ("parameters", "dynamics")) or {}
+    overrides: dict[str, float] = {}
+    if "parameters" in found:
+        p_item = found["parameters"]
+        if not isinstance(p_item.value, dict):
+            ck.err(p_item.where, f"expected a mapping parameter -> number, got {kind_of(p_item)}")
+        else:
+            for key, child in p_item.value.items():
+                if key not in params:
+                    listing = (
+                        f"parameters: {', '.join(params)}"
+                        if params
+                        else "the model has no parameters"
+                    )
+                    ck.err(
+                        child.key_where or child.where,
+                        f"'{key}' is not a parameter of the model{suggest(key, params)}; "
+                        f"the plant can only override existing ones ({listing})",
+                    )
+                    continue
+                value = ck.real(child)
+                if value is not None:
+                    overrides[key] = value
+            ck.at(p_item.where.key, p_item.where)
+    plant = None
+    if "dynamics" in found:
+        plant = ck.exprs_per_state(found["dynamics"], states, allowed, {}, complete=False)
+        for key in plant or {}:
+            ck.where[f"plant.{key}"] = ck.where[f"plant.dynamics.{key}"]
+    return plant, overrides
