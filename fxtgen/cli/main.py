@@ -168,9 +168,15 @@ def _print_noise(declared, ch) -> None:
 
 
 def cmd_simulate(args) -> int:
+    from fxtgen.output import PNG, check_file
     from fxtgen.report.metrics import box_warnings, format_metrics, metrics, write_csv, write_json
     from fxtgen.sim.closed_loop import simulate
 
+    if args.plot:
+        from fxtgen.report.plots import FIGURE_NAMES
+
+        for fname in FIGURE_NAMES:  # refused now rather than after the run
+            check_file(Path(args.plot) / fname, PNG)
     if args.scenario:
         from fxtgen.cli.campaign import replay_command
 
@@ -206,10 +212,13 @@ def cmd_simulate(args) -> int:
 
 def cmd_sweep(args) -> int:
     from fxtgen.analysis.analyze import analyze
+    from fxtgen.output import PNG, check_file
     from fxtgen.report.metrics import settling_time
     from fxtgen.spec.load import load_spec
     from fxtgen.targets.sim import Engine
 
+    if args.plot:
+        check_file(args.plot, PNG)  # refused now rather than after the sweep
     lo, hi, count = args.x1
     if not (
         math.isfinite(lo) and math.isfinite(hi) and float(count).is_integer() and 1 <= count <= 1000

@@ -6,6 +6,7 @@ exit status 1 with one located line and no traceback, or the documented safe beh
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import shutil
@@ -376,6 +377,13 @@ def test_4_single_outputs_never_overwrite_an_input_or_a_user_file(tmp_path, caps
             else f"refusing to overwrite {mine}",
             "written by fxtgen",
         )
+    for command in (
+        ["simulate", str(spec), "--plot", str(tmp_path)],  # tmp_path/output.png is the user's
+        ["sweep", str(spec), "--x1", "0.2", "0.3", "2", "--plot", str(spec)],
+    ):
+        write(tmp_path / "output.png", "my picture\n")
+        one_error(run(capsys, *command), "refusing to overwrite", "not a PNG plot written by")
+    assert (tmp_path / "output.png").read_text() == "my picture\n"
     assert spec.read_text() == TINY and mine.read_text() == '{"my": "data"}\n'
     # fxtgen's own outputs are replaced; an empty file is filled
     write(tmp_path / "empty.csv", "")
@@ -459,3 +467,46 @@ def test_4_a_file_added_while_building_is_never_lost(tmp_path):
     assert (target / "a.txt").read_text() == "one"
     assert (target / "note.md").read_text() == "written during the build\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out"]
+
+
+def test_2_the_compiler_s_words_stay_inside_the_header_comment(tmp_path, capsys, monkeypatch):
+    """The header quotes the compiler's name and version (the stack measurement): a compiler
+    wrapper whose version text closes the comment defines nothing."""
+    cc = write(
+        tmp_path / "wrapcc",
+        '#!/bin/sh\ncase "$1" in -dumpfullversion|-dumpversion) '
+        'echo "12 */ int pwned = 1; /* ??/"; exit 0;; esac\nexec cc "$@"\n',
+    )
+    cc.chmod(0o755)
+    monkeypatch.setenv("CC", str(cc))
+    spec = write(tmp_path / "tiny.yaml", TINY)
+    rc, _, err = run(capsys, "build", str(spec), "-o", str(tmp_path / "out"))
+    assert rc == 0, err
+    d = tmp_path / "out" / "tiny"
+    assert (
+        "(wrapcc 12 *\\/ int pwned = 1; /\\* ?\\?/, -O2 -fstack-usage" in (d / "tiny.h").read_text()
+    )
+    _inert("tiny.c", d, tmp_path)
+
+
+def test_6_a_relative_output_folder_is_built_in_an_absolute_temporary(tmp_path, monkeypatch):
+    """What broke `build --sim` and `pil --keep` with a relative folder: the build step runs
+    tools in the temporary folder, so the path it is given must hold from any directory."""
+    from fxtgen.output import Folder, seal, write_folder
+
+    monkeypatch.chdir(tmp_path)
+    folder = Folder("a test folder of fxtgen", "test folder")
+    seen: list[Path] = []
+
+    def build(tmp: Path) -> None:
+        seen.append(tmp)
+        subprocess.run(["sh", "-c", "echo made > made.txt"], cwd=tmp, check=True)
+        assert (tmp / "made.txt").is_file()
+        seal(tmp, folder)
+
+    for _ in range(2):  # the second replaces the first (its manifest lists made.txt)
+        write_folder("rel/out", {}, folder, build=build)
+    assert all(p.is_absolute() for p in seen)
+    assert json.loads((tmp_path / "rel" / "out" / "manifest.json").read_text())["files"] == {
+        "made.txt": hashlib.sha256(b"made\n").hexdigest()
+    }
