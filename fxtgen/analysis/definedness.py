@@ -108,7 +108,9 @@ def check_reference(reference: Expr, t_final: float, order: int, where: Where) -
     series of the reference's evaluator) finite there."""
     times = np.linspace(0.0, t_final, TIMES)
     for call in _nonsmooth(reference):
-        arg = call.args[0] if call.fn in ("abs", "sign") else Binary("-", call.args[0], call.args[1])
+        arg = (
+            call.args[0] if call.fn in ("abs", "sign") else Binary("-", call.args[0], call.args[1])
+        )
         s = evaluate(arg, {"t": times})
         flips = np.flatnonzero((np.sign(s[:-1]) != np.sign(s[1:])) | (s[:-1] == 0))
         if flips.size:
