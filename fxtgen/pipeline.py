@@ -10,13 +10,16 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from dataclasses import dataclass, replace
+from typing import TYPE_CHECKING
 
-from fxtgen.analysis.analyze import Analysis, analyze, check_chain
-from fxtgen.derive.law import Law, derive
 from fxtgen.errors import FxtError
 from fxtgen.laws import FAMILIES
 from fxtgen.model.problem import Spec
 from fxtgen.spec.load import load_spec
+
+if TYPE_CHECKING:  # CasADi loads with the first prepare, not with the import (the CLI's Ctrl-C)
+    from fxtgen.analysis.analyze import Analysis
+    from fxtgen.derive.law import Law
 
 
 @dataclass
@@ -39,6 +42,9 @@ def prepare(spec_path: str, *, nominal: bool = False, adaptation: bool = True) -
 def prepare_spec(spec: Spec, *, nominal: bool = False, adaptation: bool = True) -> Pipeline:
     """Spec -> :class:`Pipeline`; the options change the chain, not the spec: ``nominal``
     runs the nominal model as the plant, ``adaptation=False`` sets every mu_i = 0 (NN off)."""
+    from fxtgen.analysis.analyze import analyze, check_chain
+    from fxtgen.derive.law import derive
+
     analysis = analyze(spec)
     chain = analysis.chain
     if nominal:
