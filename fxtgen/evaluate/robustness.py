@@ -54,12 +54,14 @@ def law_spec(spec: Spec, law: str) -> Spec:
     return replace(spec, controller=replace(spec.controller, law=law))
 
 
-def expand_cases(names: list[str]) -> list[str]:
-    """Case names with the groups of :data:`fxtgen.model.cases.GROUPS` (``deploy``, ...)
-    replaced by their cases, each name once."""
+def expand_cases(names: list[str], battery: tuple[str, ...]) -> list[str]:
+    """Case names with the groups replaced by their cases, each name once: ``default`` the
+    spec's battery (``battery``), ``deploy`` :data:`fxtgen.model.cases.DEPLOY_CASES`, ``all``
+    both."""
+    groups = {**GROUPS, "default": battery, "all": (*battery, *GROUPS["deploy"])}
     out: list[str] = []
     for name in names:
-        out.extend(GROUPS.get(name, (name,)))
+        out.extend(groups.get(name, (name,)))
     return list(dict.fromkeys(out))
 
 
@@ -538,7 +540,7 @@ def select_cases(settings: Settings, cases: list[str] | None) -> list[Case]:
     if not cases:
         return selected
     known = {**PRESETS, **{c.name: c for c in selected}}
-    names = expand_cases(cases)
+    names = expand_cases(cases, tuple(c.name for c in selected))
     unknown = [n for n in names if n not in known]
     if unknown:
         raise FxtError(

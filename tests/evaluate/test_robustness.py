@@ -28,6 +28,7 @@ from fxtgen.evaluate.margin import sample_time_margin, warning
 from fxtgen.evaluate.robustness import (
     Run,
     battery,
+    expand_cases,
     format_table,
     law_spec,
     loop_row,
@@ -327,6 +328,16 @@ def test_deploy_rows_map_to_the_simulator_scenario():
     quiet = fields("true")
     assert quiet["noise"] == [0, 0] and quiet["delay"] == 0 and quiet["gain_step_t"] == 0
     assert quiet["hold"] == 1 and quiet["escape"] == [20.0, 30.0]
+
+
+def test_case_groups_expand_to_the_spec_battery_and_deploy():
+    mine = ("true", "board")
+    assert expand_cases(["default"], mine) == ["true", "board"]
+    assert expand_cases(["delay1", "all", "true"], mine) == ["delay1", "true", "board"] + [
+        c for c in DEPLOY_CASES if c != "delay1"
+    ]
+    with pytest.raises(FxtError, match="unknown case nope; cases of this spec: "):
+        battery(spec_from_text(tiny_text(), "t.yaml"), ["fxt"], "t.yaml", cases=["nope"])
 
 
 @cache
