@@ -201,6 +201,7 @@ class Controller:
             points=points,
             t_final=t_final,
             full=full,
+            spec=self.spec,
         )
         return Verification(rows, all(r["pass"] for r in rows))
 

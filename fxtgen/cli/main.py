@@ -375,7 +375,7 @@ def cmd_verify(args) -> int:
     from fxtgen.evaluate.verify import format_table, json_rows, verify
     from fxtgen.report.metrics import write_json
 
-    _, _, law = prepare(args.spec)
+    spec, _, law = prepare(args.spec)
     rows = verify(
         law,
         Path(args.spec).name,
@@ -383,6 +383,7 @@ def cmd_verify(args) -> int:
         points=args.points,
         t_final=args.t_final,
         full=args.full,
+        spec=spec,
     )
     print(format_table(rows))
     if args.json:

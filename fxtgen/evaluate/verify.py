@@ -19,9 +19,10 @@ import numpy as np
 from fxtgen import progress
 from fxtgen.codegen.loader import build_temporary
 from fxtgen.derive.law import Law
-from fxtgen.model.problem import START_MAX_RATE
+from fxtgen.model.problem import START_MAX_RATE, Spec
 from fxtgen.reference import Reference, ReferenceController
-from fxtgen.sim.closed_loop import plant_rk4, sample_count
+from fxtgen.sim.closed_loop import buffered, plant_rk4, sample_count
+from fxtgen.targets.sim import Engine
 
 #: Tolerances per precision: (pointwise, closed-loop du relative, closed-loop dy); measurements
 #: in docs/verification.md. Pointwise errors are mixed absolute/relative, |c - r| / (|r| + S_q)
@@ -238,7 +239,7 @@ def _closed_loop(
     the same plant integrator from the spec's x(0) (``x0_second`` for the second one), the
     number of samples compared and, where a loop stopped early, why."""
     h = chain.sample_time
-    rk4 = plant_rk4(chain, h)
+    rk4 = buffered(plant_rk4(chain, h))
     xa = np.array(chain.initial_state, float)
     xb = np.array(x0_second if x0_second is not None else xa, float)
     du = dy = 0.0
@@ -262,9 +263,29 @@ def _closed_loop(
             return du, dy, k, f"both stopped at t = {t:.4g} s with status {first.status}"
         du = max(du, abs(ua - ub) / max(1.0, abs(ub)))
         dy = max(dy, abs(xa[0] - xb[0]))
-        xa = np.asarray(rk4(t, xa, ua), float).ravel()
-        xb = np.asarray(rk4(t, xb, ub), float).ravel()
+        xa, xb = rk4(t, xa, ua), rk4(t, xb, ub)
     return du, dy, total, ""
+
+
+class _Replay:
+    """The C's side of a closed loop run beforehand in the C closed-loop simulator, replayed
+    sample by sample: its outputs and statuses (its plant is the same RK4 as
+    :func:`_closed_loop`'s, bit for bit: tests/evaluate/test_verify.py)."""
+
+    def __init__(self, engine: Engine, model: str, seconds: float) -> None:
+        sc = engine.scenarios(1, model)
+        sc["t_final"] = seconds
+        traj, m = engine.trajectory(sc[0])
+        self.u, self.codes, self.final = traj.u, traj.status, int(m["status"])
+        self.k, self.status = 0, 0
+
+    def step(self, t, x, yd=None) -> float:
+        k, self.k = self.k, self.k + 1
+        if k < self.u.size:
+            self.status = int(self.codes[k])
+            return float(self.u[k])
+        self.status = self.final  # the fault that stopped the C's run at this sample
+        return math.nan
 
 
 class _Jittered:
@@ -285,11 +306,16 @@ class _Jittered:
         return self.ctrl.step(t, np.nextafter(x, math.inf if self.k % 2 else -math.inf), yd)
 
 
-def _loop_rows(law, binding, label: str, horizon: float, tdu: float, tdy: float) -> list[dict]:
-    """The C against the reference in closed loop. Where that misses the fixed tolerance, the
-    loop's own conditioning is measured (the reference against itself from x(0) moved by one
-    ulp, and with its measurement moved by one ulp at every sample, a stronger perturbation than
-    two implementations' rounding); 10x the larger of the two is the floor of what any two
+def _loop_rows(
+    law, c_side, probe, label: str, horizon: float, tdu: float, tdy: float
+) -> list[dict]:
+    """The C (``c_side``: a controller, or a :class:`_Replay` of the C simulator) against the
+    reference in closed loop. Where that misses the fixed tolerance, the loop's own
+    conditioning is measured (``probe()``, a new double-precision C controller, against itself
+    from x(0) moved by one ulp, and with its measurement moved by one ulp at every sample, a
+    stronger perturbation than two implementations' rounding: the loop's amplification, which
+    any correct implementation shares, measured where it is cheap, docs/verification.md); 10x
+    the larger of the two is the floor of what any two
     correct implementations can agree to (each probe is one pattern of one-ulp differences,
     while C and reference differ by up to ~16 ulp per evaluation: paper example's nominal
     loop, where the smooth start leaves zeta_N ~ 1e-9 from t = 0 and the unpatched S_p(zeta_N)
@@ -297,9 +323,7 @@ def _loop_rows(law, binding, label: str, horizon: float, tdu: float, tdy: float)
     pointwise they agree to 3.5e-15). A
     loop that stops before ``horizon`` fails: what was not compared was not verified."""
     ch = law.chain
-    du, dy, compared, stop = _closed_loop(
-        ch, binding.Controller(), ReferenceController(ch), horizon
-    )
+    du, dy, compared, stop = _closed_loop(ch, c_side, ReferenceController(ch), horizon)
     total = sample_count(ch, horizon) + 1
     detail = f"{compared} of {total} samples compared over {horizon:g} s"
     if stop:
@@ -308,15 +332,11 @@ def _loop_rows(law, binding, label: str, horizon: float, tdu: float, tdy: float)
         x0 = np.array(ch.initial_state, float)
         moved = x0.copy()
         moved[0] = np.nextafter(x0[0], math.inf)
-        su, sy, _, _ = _closed_loop(
-            ch, ReferenceController(ch), ReferenceController(ch), horizon, moved
-        )
-        ju, jy, _, _ = _closed_loop(
-            ch, ReferenceController(ch), _Jittered(ReferenceController(ch)), horizon
-        )
+        su, sy, _, _ = _closed_loop(ch, probe(), probe(), horizon, moved)
+        ju, jy, _, _ = _closed_loop(ch, probe(), _Jittered(probe()), horizon)
         tdu, tdy = max(tdu, 10 * su, 10 * ju), max(tdy, 10 * sy, 10 * jy)
         detail += (
-            f"; the loop is ill-conditioned here: the reference against itself from "
+            f"; the loop is ill-conditioned here: the C (double) against itself from "
             f"x1(0) + 1 ulp differs by du {su:.3g}, dy {sy:.3g}, with its measurement "
             f"moved by 1 ulp every sample by du {ju:.3g}, dy {jy:.3g} (tolerance: 10x "
             "the larger)"
@@ -435,12 +455,26 @@ def verify(
     points: int = 1000,
     t_final: float | None = None,
     full: bool = False,
+    spec: Spec | None = None,
 ) -> list[dict]:
     """Build into a temporary directory, load the binding, run every check (closed loops over
-    :func:`horizon` seconds)."""
+    :func:`horizon` seconds). With ``spec``, a double build and a reference expression, the
+    C's closed loops run in the C closed-loop simulator (:mod:`fxtgen.targets.sim`)."""
     tol_point, tol_du, tol_dy = TOLERANCES[precision]
     ch = law.chain
     binding = build_temporary(law, precision, spec_file)
+    doubles = [binding] if precision == "double" else []
+
+    def probe():
+        if not doubles:
+            doubles.append(build_temporary(law, "double", spec_file))
+        return doubles[0].Controller()
+
+    engine = (
+        Engine.build(law, spec, spec_file)
+        if spec is not None and precision == "double" and ch.reference is not None
+        else None
+    )
     ref = Reference(ch)
     if points < 1:
         raise ValueError(f"points must be >= 1, not {points}")
@@ -453,7 +487,9 @@ def verify(
     ):
         if label == "nominal model" and ch.plant == ch.nominal:
             continue
-        rows += _loop_rows(replace(law, chain=chain), binding, label, seconds, tdu, tdy)
+        model = "nominal" if chain is nominal else "true"
+        c_side = binding.Controller() if engine is None else _Replay(engine, model, seconds)
+        rows += _loop_rows(replace(law, chain=chain), c_side, probe, label, seconds, tdu, tdy)
     rows += _faults(law, binding, tol_point)
     return rows
 

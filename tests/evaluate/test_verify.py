@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import functools
 import math
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -15,6 +16,7 @@ from fxtgen.codegen.loader import build_temporary
 from fxtgen.evaluate import verify as V
 from fxtgen.pipeline import prepare
 from fxtgen.reference import Reference
+from fxtgen.targets.sim import Engine
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 
@@ -126,3 +128,53 @@ def test_conditioning_probe_moves_the_measurement_by_one_ulp():
     np.testing.assert_array_equal(seen[0], np.nextafter(x, np.inf))
     np.testing.assert_array_equal(seen[1], np.nextafter(x, -np.inf))
     assert np.all(seen[0] != x) and np.all(seen[1] != x)
+
+
+@functools.cache
+def paper_sim():
+    spec, _, law = prepare(str(EXAMPLES / "paper_example_a.yaml"))
+    return law, build_temporary(law), Engine.build(law, spec)
+
+
+def test_replayed_simulator_loop_is_the_binding_loop():
+    """verify's C side in the C simulator: outputs and plant bit for bit those of the binding
+    driven from Python with verify's own RK4, on both plants."""
+    law, binding, engine = paper_sim()
+    ch = law.chain
+    for model, chain in (("true", ch), ("nominal", replace(ch, plant=ch.nominal))):
+        du, dy, compared, stop = V._closed_loop(
+            chain, V._Replay(engine, model, 1.0), binding.Controller(), 1.0
+        )
+        assert (du, dy, compared, stop) == (0.0, 0.0, 1001, ""), model
+
+
+class _Scaled:
+    """A deliberately wrong C: its output times (1 + error)."""
+
+    def __init__(self, ctrl, error: float) -> None:
+        self.ctrl, self.error = ctrl, error
+
+    @property
+    def status(self) -> int:
+        return self.ctrl.status
+
+    def step(self, t, x, yd=None) -> float:
+        return self.ctrl.step(t, x, yd) * (1.0 + self.error)
+
+
+@pytest.mark.parametrize("model, error", [("true", 1e-6), ("nominal", 1e-2)])
+def test_derived_tolerance_does_not_absorb_a_wrong_c(model, error):
+    """The closed-loop rows against a C whose output is off by ``error`` (relative): both fail,
+    also where the loop's conditioning is measured (nominal: ill-conditioned, so the tolerance
+    is derived from the probes, which run on a correct C), while the correct C passes."""
+    law, binding, engine = paper_sim()
+    ch = law.chain
+    chain = ch if model == "true" else replace(ch, plant=ch.nominal)
+    lw = replace(law, chain=chain)
+    tdu, tdy = (1e-8, 1e-8) if model == "true" else V.NOMINAL_TOLERANCES["double"]
+    good = V._loop_rows(lw, V._Replay(engine, model, 0.5), binding.Controller, model, 0.5, tdu, tdy)
+    bad = V._loop_rows(
+        lw, _Scaled(binding.Controller(), error), binding.Controller, model, 0.5, tdu, tdy
+    )
+    assert all(r["pass"] for r in good), good
+    assert not bad[0]["pass"] and bad[0]["max_error"] > 10 * bad[0]["tolerance"], bad[0]
