@@ -1,40 +1,106 @@
-"""The Python front door: plants and controllers written with CasADi SX directly.
+"""The Python front door: plants and controllers written with CasADi SX directly, or read from
+a spec file; every command of the CLI as a call that returns typed data.
 
     import casadi as ca
     from fxtgen import Plant, Controller
 
-    x1, x2, u = ca.SX.sym("x1"), ca.SX.sym("x2"), ca.SX.sym("u")
+    x1, x2, u, M = ca.SX.sym("x1"), ca.SX.sym("x2"), ca.SX.sym("u"), ca.SX.sym("M")
     plant = Plant("robot", states=[x1, x2], input=u,
-                  dynamics=[x2, 2 * u - 9.8 * ca.sin(x1)],
+                  dynamics=[x2, u / M - 9.8 * ca.sin(x1)], parameters={"M": 0.5},
+                  true_parameters={"M": 0.55},
                   box={"x1": (-0.5, 0.5), "x2": (-1, 1)}, initial_state=[0, 0])
-    ctrl = Controller(plant, reference=lambda t: 0.1 * ca.sin(t), kb="auto")
-    ctrl.build("generated")          # same output as `fxtgen build` on the equivalent YAML
+    ctrl = Controller(plant, reference=lambda t: 0.1 * ca.sin(t), kb="auto",
+                      actuator={"max": 2})
     report = ctrl.check()            # what `fxtgen check` prints, as data
-    run = ctrl.simulate(t_final=5, noise=1e-4, saturation=5)   # trajectory + metrics
-    result = ctrl.verify(points=200)                            # rows + passed
+    run = ctrl.simulate(t_final=5)   # trajectory + metrics
+    same = Controller.from_yaml("examples/robot_link.yaml").simulate(t_final=5)
 
 The SX expressions are turned into the spec language's trees and validated by the same code as
 a YAML file (:func:`fxtgen.spec.load.spec_from_dict`), so both doors produce the same ``Spec``.
+Anything that is not what a call expects (None, an MX, a string where SX is expected, a
+symbol that is neither a state, the input, t nor a parameter) is an
+:class:`~fxtgen.errors.FxtError` naming the argument, never a CasADi traceback.
 """
 
 from __future__ import annotations
 
+import numbers
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import casadi as ca
+import numpy as np
 
 from fxtgen.analysis.analyze import Analysis
+from fxtgen.derive.law import Law
 from fxtgen.derive.symbolic import from_sx
+from fxtgen.errors import FxtError
 from fxtgen.model.problem import Spec
 from fxtgen.model.trajectory import Trajectory
-from fxtgen.spec.load import spec_from_dict
+from fxtgen.spec.load import load_spec, spec_from_dict
+
+
+def _symbol(value, what: str) -> ca.SX:
+    """A scalar SX symbol (``ca.SX.sym``), or FxtError."""
+    if not (isinstance(value, ca.SX) and value.is_scalar() and value.is_symbolic()):
+        raise FxtError(f"{what}: expected a scalar symbol ca.SX.sym(name), got {_kind(value)}")
+    return value
+
+
+def _kind(value) -> str:
+    if isinstance(value, ca.SX):
+        return f"the SX expression {value}" if value.is_scalar() else f"an SX of {value.shape}"
+    if isinstance(value, ca.MX):
+        return "an MX (fxtgen reads SX only: build the expressions from ca.SX.sym)"
+    if isinstance(value, str):
+        return f"the string {value!r} (a string is a spec expression only for `reference`)"
+    return "None" if value is None else f"a {type(value).__name__}"
+
+
+def _expression(value, what: str, allowed: Mapping[str, ca.SX]) -> ca.SX:
+    """A scalar SX expression over the ``allowed`` symbols (a plain number is a constant)."""
+    if isinstance(value, numbers.Real) and not isinstance(value, bool):
+        return ca.SX(float(value))
+    if not (isinstance(value, ca.SX) and value.is_scalar()):
+        raise FxtError(f"{what}: expected a scalar CasADi SX expression, got {_kind(value)}")
+    symbols = ca.symvar(value)
+    free = sorted({s.name() for s in symbols} - set(allowed))
+    if free:
+        raise FxtError(
+            f"{what}: uses {', '.join(free)}, which is not a state, the input, t or a parameter "
+            f"(known: {', '.join(allowed)}; give its value in Plant(parameters={{...}}))"
+        )
+    twins = sorted({s.name() for s in symbols if not ca.is_equal(s, allowed[s.name()])})
+    if twins:
+        raise FxtError(
+            f"{what}: uses a second symbol named {', '.join(twins)} (ca.SX.sym called twice "
+            "with one name): build the expressions from the symbols given to Plant"
+        )
+    return value
+
+
+def _plain(value, what: str):
+    """Settings as YAML would give them: numpy arrays and scalars as lists and floats."""
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, Mapping):
+        return {str(k): _plain(v, f"{what}.{k}") for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v, f"{what}[{i}]") for i, v in enumerate(value, 1)]
+    if isinstance(value, (ca.SX, ca.MX, ca.DM)):
+        raise FxtError(f"{what}: expected numbers or words, got {_kind(value)}")
+    return value
 
 
 @dataclass
 class Plant:
-    """A pure-feedback plant (eq. 1): one SX expression f_i per state, in states and input."""
+    """A pure-feedback plant (eq. 1): one SX expression f_i per state, in the states, the input
+    and the named ``parameters`` (SX symbols of those names, as `parameters:` in YAML). The
+    simulated plant (`plant:`): ``true_dynamics`` (may use t) and/or ``true_parameters`` (the
+    parameters it changes)."""
 
     name: str
     states: Sequence[ca.SX]
@@ -42,82 +108,173 @@ class Plant:
     dynamics: Sequence[ca.SX]
     box: Mapping[str, tuple[float, float]]
     initial_state: Sequence[float]
-    true_dynamics: Sequence[ca.SX] | None = None  # true plant for simulation (may use t)
+    true_dynamics: Sequence[ca.SX] | None = None
+    parameters: Mapping[str, float] = field(default_factory=dict)
+    true_parameters: Mapping[str, float] | None = None
     t: ca.SX = field(default_factory=lambda: ca.SX.sym("t"))
 
     def symbols(self) -> dict[str, ca.SX]:
-        out = {s.name(): s for s in self.states}
-        out[self.input.name()] = self.input
-        out["t"] = self.t
+        """Every symbol an expression may use, by name: states, input, t, parameters."""
+        states = self.states if isinstance(self.states, Sequence) else None
+        if not states or isinstance(states, str):
+            raise FxtError(f"Plant.states: expected a list of ca.SX.sym, got {_kind(states)}")
+        out = {}
+        for i, s in enumerate(states, 1):
+            out[_symbol(s, f"Plant.states[{i}]").name()] = s
+        out[_symbol(self.input, "Plant.input").name()] = self.input
+        out["t"] = _symbol(self.t, "Plant.t")
+        used = {}  # the parameters' symbols as the expressions hold them (by name)
+        for e in [*_sequence(self.dynamics), *_sequence(self.true_dynamics)]:
+            if isinstance(e, ca.SX):
+                used.update({s.name(): s for s in ca.symvar(e) if s.name() in self.parameters})
+        for name in self.parameters:
+            out[str(name)] = used.get(str(name), ca.SX.sym(str(name)))
         return out
 
+    def spec_data(self) -> dict:
+        """The plant's part of a spec mapping (docs/spec.md): name .. box, parameters, plant."""
+        syms = self.symbols()
+        names = [s.name() for s in self.states]
+        model = {k: v for k, v in syms.items() if k != "t"}
 
-@dataclass
+        def exprs(values, what: str, allowed) -> list:
+            if (
+                values is None
+                or isinstance(values, (str, ca.SX, ca.MX))
+                or not isinstance(values, Sequence)
+            ):
+                raise FxtError(
+                    f"Plant.{what}: expected one SX expression per state, got {_kind(values)}"
+                )
+            if len(values) != len(names):
+                raise FxtError(f"Plant.{what}: {len(values)} expressions for {len(names)} states")
+            checked = [
+                _expression(v, f"Plant.{what}[{i}] ({names[i - 1]}')", allowed)
+                for i, v in enumerate(values, 1)
+            ]
+            return _from_sx(checked, syms, f"Plant.{what}")
+
+        data = {
+            "name": self.name,
+            "states": names,
+            "input": self.input.name(),
+            "dynamics": dict(zip(names, exprs(self.dynamics, "dynamics", model), strict=True)),
+            "initial_state": _plain(self.initial_state, "Plant.initial_state"),
+            "box": {str(k): _plain(v, f"Plant.box.{k}") for k, v in dict(self.box).items()},
+        }
+        if self.parameters:
+            data["parameters"] = _plain(dict(self.parameters), "Plant.parameters")
+        plant: dict = {}
+        if self.true_dynamics is not None:
+            plant["dynamics"] = dict(
+                zip(names, exprs(self.true_dynamics, "true_dynamics", syms), strict=True)
+            )
+        if self.true_parameters:
+            plant["parameters"] = _plain(dict(self.true_parameters), "Plant.true_parameters")
+        if plant:
+            data["plant"] = plant
+        return data
+
+
+def _sequence(values) -> list:
+    """The items of a list or tuple (nothing for anything else)."""
+    return list(values) if isinstance(values, (list, tuple)) else []
+
+
+def _from_sx(exprs: list[ca.SX], syms: Mapping[str, ca.SX], what: str) -> list:
+    try:
+        return from_sx(exprs, syms)
+    except ValueError as err:
+        raise FxtError(f"{what}: {err}") from None
+
+
 class Controller:
-    """Controller settings for a :class:`Plant` (keys as under `controller:` in YAML;
-    ``sensors`` as the `sensors:` section, e.g. {"noise": 1e-3})."""
-
-    plant: Plant
-    reference: Callable[[ca.SX], ca.SX] | str
-    settings: dict = field(default_factory=dict)
-    t_final: float = 20.0
-    sensors: Mapping | None = None
+    """Controller settings for a :class:`Plant`: the keys of `controller:` as keywords, the
+    other sections (`actuator:`, `sensors:`, `robustness:`, `campaign:`, `units:`) as
+    mappings written as in YAML (docs/spec.md). :meth:`from_yaml` reads a spec file instead."""
 
     def __init__(
         self,
         plant: Plant,
-        reference,
+        reference: Callable[[ca.SX], ca.SX] | str,
         t_final: float = 20.0,
+        *,
+        actuator: Mapping | None = None,
         sensors: Mapping | None = None,
+        robustness: Mapping | None = None,
+        campaign: Mapping | None = None,
+        units: Mapping[str, str] | None = None,
         **settings,
     ):
-        self.plant, self.reference, self.t_final, self.settings = (
-            plant,
-            reference,
-            t_final,
-            settings,
-        )
-        self.sensors = sensors
+        if not isinstance(plant, Plant):
+            raise FxtError(f"Controller: expected a fxtgen.Plant, got {_kind(plant)}")
+        self.plant, self.reference, self.t_final = plant, reference, t_final
+        self.settings = settings
+        self.sections = {
+            k: v
+            for k, v in (
+                ("actuator", actuator),
+                ("sensors", sensors),
+                ("robustness", robustness),
+                ("campaign", campaign),
+                ("units", units),
+            )
+            if v is not None
+        }
+        self._spec: Spec | None = None
+        self._source = f"<python: {plant.name}>"
+
+    @classmethod
+    def from_yaml(cls, path: str | Path) -> Controller:
+        """The controller of a spec file (what every CLI command reads); ``plant`` is None,
+        the spec is the whole problem."""
+        ctrl = cls.__new__(cls)
+        ctrl.plant, ctrl.reference, ctrl.settings, ctrl.sections = None, None, {}, {}
+        ctrl._spec = load_spec(path)
+        ctrl._source = Path(path).name
+        ctrl.t_final = float(ctrl._spec.simulation.t_final)
+        return ctrl
 
     @property
     def spec(self) -> Spec:
-        p = self.plant
-        syms = p.symbols()
-        names = [s.name() for s in p.states]
-        dyn = from_sx(list(p.dynamics), syms)
-        ref = (
-            self.reference
-            if isinstance(self.reference, str)
-            else from_sx([self.reference(p.t)], syms)[0]
-        )
-        data = {
-            "name": p.name,
-            "states": names,
-            "input": p.input.name(),
-            "dynamics": dict(zip(names, dyn, strict=True)),
-            "reference": ref,
-            "initial_state": list(p.initial_state),
-            "box": {k: list(v) for k, v in p.box.items()},
-            "controller": dict(self.settings),
-            "simulation": {"t_final": self.t_final},
-        }
-        if self.sensors is not None:
-            data["sensors"] = dict(self.sensors)
-        if p.true_dynamics is not None:
-            data["plant"] = dict(zip(names, from_sx(list(p.true_dynamics), syms), strict=True))
-        return spec_from_dict(data, source=f"<python: {p.name}>")
+        if self._spec is not None:
+            return self._spec
+        data = self.plant.spec_data()
+        data["reference"] = self._reference(self.plant.symbols())
+        data["controller"] = _plain(dict(self.settings), "controller")
+        data["simulation"] = {"t_final": _plain(self.t_final, "t_final")}
+        for key, value in self.sections.items():
+            data[key] = _plain(value, key)
+        return spec_from_dict(data, source=self._source)
+
+    def _reference(self, syms: dict[str, ca.SX]):
+        if isinstance(self.reference, str):
+            return self.reference
+        if not callable(self.reference):
+            raise FxtError(
+                f"Controller.reference: expected a function of t returning SX, or a spec "
+                f"expression (string), got {_kind(self.reference)}"
+            )
+        t = syms["t"]
+        allowed = {"t": t, **{k: v for k, v in syms.items() if k in self.plant.parameters}}
+        value = _expression(self.reference(t), "Controller.reference(t)", allowed)
+        return _from_sx([value], syms, "Controller.reference")[0]
 
     @property
     def source(self) -> str:
-        return f"<python: {self.plant.name}>"
+        return self._source
+
+    def prepare(self, *, nominal: bool = False, adaptation: bool = True):
+        """spec -> analysis -> law (fxtgen.pipeline), as every command starts."""
+        from fxtgen.pipeline import prepare_spec
+
+        return prepare_spec(self.spec, nominal=nominal, adaptation=adaptation)
 
     def analyze(self) -> Analysis:
-        from fxtgen.analysis.analyze import analyze
+        return self.prepare().analysis
 
-        return analyze(self.spec)
-
-    def derive(self):
-        return self.analyze().law
+    def derive(self) -> Law:
+        return self.prepare().law
 
     def check(self) -> CheckReport:
         """What `fxtgen check` reports (without the sample-time margins); a spec mistake
@@ -153,21 +310,28 @@ class Controller:
         if given) or "nominal"; sensor ``noise`` (std, one value or one per state, seeded by
         ``seed``) and input ``saturation`` (|u| clipped) as in the robustness battery
         (:class:`fxtgen.sim.closed_loop.Conditions`); ``engine`` "c" (the generated C) or
-        "casadi"."""
-        from fxtgen.pipeline import prepare_spec
-        from fxtgen.report.metrics import metrics
+        "casadi". ``warnings``: what `fxtgen simulate` warns about (chatter, theta at its
+        cap, a state leaving the box)."""
+        from fxtgen.report.metrics import box_warnings, metrics, run_warnings
         from fxtgen.sim.closed_loop import Conditions, simulate
 
-        if model not in ("true", "nominal"):
-            raise ValueError(f"model must be 'true' or 'nominal', not {model!r}")
-        if engine not in ("c", "casadi"):
-            raise ValueError(f"engine must be 'c' or 'casadi', not {engine!r}")
-        _, an, law = prepare_spec(self.spec, nominal=model == "nominal", adaptation=adaptation)
-        n = len(self.plant.states)
+        for name, value, valid in (
+            ("model", model, ("true", "nominal")),
+            ("mode", mode, ("sampled", "continuous")),
+            ("engine", engine, ("c", "casadi")),
+        ):
+            if value not in valid:
+                raise FxtError(
+                    f"simulate: {name} must be {' or '.join(map(repr, valid))}, not {value!r}"
+                )
+        _, an, law = self.prepare(nominal=model == "nominal", adaptation=adaptation)
+        n = law.chain.n
         if noise is not None:
-            noise = tuple(float(v) for v in (noise if isinstance(noise, Sequence) else [noise] * n))
-            if len(noise) != n:
-                raise ValueError(f"noise needs 1 or {n} values, not {len(noise)}")
+            values = _plain(noise, "noise")
+            values = values if isinstance(values, list) else [values] * n
+            if len(values) != n or not all(isinstance(v, numbers.Real) for v in values):
+                raise FxtError(f"simulate: noise needs 1 or {n} numbers, got {noise!r}")
+            noise = tuple(float(v) for v in values)
         conditions = Conditions(noise=noise, seed=seed, u_limit=saturation)
         controller = None
         if engine == "c":
@@ -182,7 +346,8 @@ class Controller:
             controller=controller,
             conditions=conditions,
         )
-        return Simulation(traj, metrics(traj))
+        m = metrics(traj)
+        return Simulation(traj, m, [*box_warnings(m), *run_warnings(traj)])
 
     def verify(
         self,
@@ -207,15 +372,65 @@ class Controller:
 
     def robustness(
         self, cases: Sequence[str] | None = None, law: str = "fxt", margin: bool = False
-    ) -> dict:
-        """The robustness battery (`fxtgen robustness`, docs/robustness.md) for one law family
-        (``law``: "fxt", "blf"); its JSON-ready result. ``margin``: also the sample-time
-        margins (slow)."""
-        from fxtgen.evaluate.robustness import battery
+    ) -> Robustness:
+        """The robustness battery (`fxtgen robustness`, docs/robustness.md) for ``law`` "fxt",
+        "blf" or "both"; ``margin``: also the sample-time margins (slow)."""
+        from fxtgen.evaluate.robustness import battery, row_warnings
 
-        return battery(
-            self.spec, [law], self.source, cases=list(cases) if cases else None, margin=margin
+        if law not in ("fxt", "blf", "both"):
+            raise FxtError(f"robustness: law must be 'fxt', 'blf' or 'both', not {law!r}")
+        laws = ["fxt", "blf"] if law == "both" else [law]
+        data = battery(
+            self.spec, laws, self.source, cases=list(cases) if cases else None, margin=margin
         )
+        return Robustness(
+            rows={k: v["rows"] for k, v in data["laws"].items()},
+            margins={k: v.get("margins", []) for k, v in data["laws"].items()},
+            warnings=row_warnings(data),
+            data=data,
+        )
+
+    def campaign(
+        self,
+        samples: int | None = None,
+        *,
+        vary: Mapping[str, str] | Sequence[str] = (),
+        seed: int | None = None,
+        model: str | None = None,
+        t_final: float | None = None,
+        substeps: int | None = None,
+        workers: int | None = 0,
+        out: str | Path | None = None,
+    ) -> CampaignResult:
+        """Monte-Carlo closed loops in C (`fxtgen campaign`, docs/campaign.md): the spec's
+        `campaign:` section overridden by the arguments (``vary``: {name: law} or
+        "NAME=LAW" strings); ``workers`` 0 runs in this process, None on a local Dask
+        cluster; ``out``: also write the results folder as the CLI does."""
+        from fxtgen.evaluate.campaign import (
+            Campaign,
+            campaign_files,
+            check_out,
+            run_campaign,
+            write_campaign,
+        )
+
+        flags = [f"{k}={v}" for k, v in vary.items()] if isinstance(vary, Mapping) else list(vary)
+        spec, _, law = self.prepare()
+        cfg = Campaign.from_spec(
+            spec,
+            samples=samples,
+            seed=seed,
+            vary=flags,
+            model=model,
+            t_final=t_final,
+            substeps=substeps,
+        )
+        if out is not None:
+            check_out(Path(out))
+        cols, summary, t_end, _ = run_campaign(spec, law, self.source, cfg, workers=workers)
+        if out is not None:
+            write_campaign(Path(out), campaign_files(spec, cfg, cols, summary, t_end))
+        return CampaignResult(cols, summary, None if out is None else Path(out))
 
     def build(
         self,
@@ -223,7 +438,7 @@ class Controller:
         precision: str = "double",
         compile_lib: bool = True,
     ) -> Path:
-        """Generate (and compile) the controller into ``directory/<name>/``."""
+        """Generate (and compile) the controller into ``directory/<name>/`` (`fxtgen build`)."""
         from fxtgen.codegen.build import Codegen, write_atomically
 
         law = self.derive()
@@ -231,6 +446,12 @@ class Controller:
         return write_atomically(
             gen.render(), Path(directory) / law.chain.name, compile_lib, law.chain.name, measure=gen
         )
+
+    def fmu(self, directory: str | Path = ".", plant: bool = True) -> list[Path]:
+        """``<name>.fmu`` (and ``<name>_plant.fmu``) in ``directory`` (`fxtgen fmu`)."""
+        from fxtgen.targets.fmu import export
+
+        return list(export(self.derive(), Path(directory), self.source, plant=plant))
 
 
 @dataclass(frozen=True)
@@ -252,11 +473,12 @@ class CheckReport:
 
 @dataclass(frozen=True)
 class Simulation:
-    """:meth:`Controller.simulate`: the trajectory and its metrics
-    (fxtgen.report.metrics.metrics)."""
+    """:meth:`Controller.simulate`: the trajectory, its metrics
+    (fxtgen.report.metrics.metrics, what `--json` writes) and the warnings."""
 
     trajectory: Trajectory
     metrics: dict
+    warnings: list[str] = field(default_factory=list)
 
 
 @dataclass(frozen=True)
@@ -266,6 +488,32 @@ class Verification:
 
     rows: list[dict]
     passed: bool
+
+
+@dataclass(frozen=True)
+class Robustness:
+    """:meth:`Controller.robustness`: per law, its rows (one dict per case, the keys of
+    docs/robustness.md) and sample-time margins; the warnings; ``data``: what `--json`
+    writes."""
+
+    rows: dict[str, list[dict]]
+    margins: dict[str, list[dict]]
+    warnings: list[str]
+    data: dict
+
+    def held(self, law: str = "fxt") -> int:
+        """Rows of ``law`` whose constraint held throughout."""
+        return sum(bool(r.get("constraint_held")) for r in self.rows[law])
+
+
+@dataclass(frozen=True)
+class CampaignResult:
+    """:meth:`Controller.campaign`: one column per scenario input and metric (the Parquet
+    file's), the summary (summary.json) and the folder written (None without ``out``)."""
+
+    columns: dict[str, np.ndarray]
+    summary: dict
+    directory: Path | None
 
 
 def step_rows(an: Analysis) -> list[dict]:

@@ -91,6 +91,18 @@ class Folder:
     products: frozenset[str] = frozenset()
     option: str = "-o"
     force: str | None = None
+    keeps_cmake: bool = False  # a user's CMake build tree inside it is kept (moved over)
+
+    def kept(self, directory: Path) -> list[Path]:
+        """The user's CMake build trees in ``directory`` that a rewrite keeps (``cmake -B
+        build`` inside a build folder): real folders holding a ``CMakeCache.txt``."""
+        if not self.keeps_cmake or not directory.is_dir():
+            return []
+        return [
+            e
+            for e in sorted(directory.iterdir())
+            if e.is_dir() and not e.is_symlink() and (e / "CMakeCache.txt").is_file()
+        ]
 
     def read_manifest(self, directory: Path) -> dict | None:
         """The manifest of ``directory`` if it is fxtgen's and says ``fields`` (else None)."""
@@ -123,8 +135,11 @@ class Folder:
         listed: dict[str, str] = manifest["files"]
         modules = {n[:-3] for n in listed if n.endswith(".py")}
         foreign, changed = [], []
+        kept = set(self.kept(directory))
         for entry in sorted(directory.iterdir()):
             n = entry.name
+            if entry in kept and n not in listed:
+                continue
             if entry.is_symlink():
                 foreign.append(n)
             elif n == self.manifest or (n in self.products and entry.is_file()):
@@ -171,7 +186,13 @@ class Folder:
             ), None
         foreign, changed = found
         if foreign:
-            return f"it holds files fxtgen did not write: {_some(foreign)}", None
+            beside = (
+                f" (a CMake build tree there is kept; put anything else beside it, e.g. "
+                f"cmake -S {target} -B {target}-build)"
+                if self.keeps_cmake
+                else ""
+            )
+            return f"it holds files fxtgen did not write: {_some(foreign)}{beside}", None
         if changed and not force:
             one = len(changed) == 1
             how = (
@@ -189,8 +210,8 @@ class Folder:
     def is_leftover(self, entry: Path) -> bool:
         """Whether ``entry`` is the temporary folder of a dead writer (marked as fxtgen's, or
         complete and wholly fxtgen's)."""
-        if entry.is_symlink() or not entry.is_dir():
-            return False
+        if entry.is_symlink() or not entry.is_dir() or self.kept(entry):
+            return False  # (a user's build tree caught mid-move is never removed)
         marker = entry / MARKER
         try:
             if not marker.is_symlink() and marker.is_file() and marker.read_bytes() == MARKER_TEXT:
@@ -199,6 +220,13 @@ class Folder:
             return False
         found = self.inspect(entry)
         return found is not None and not found[0] and not found[1]
+
+
+def _move_back(kept: list[Path], tmp: Path) -> None:
+    """Put the user's folders moved into ``tmp`` back where they were."""
+    for p in kept:
+        if (tmp / p.name).exists() and not p.exists():
+            os.rename(tmp / p.name, p)
 
 
 def _some(names: list[str]) -> str:
@@ -365,10 +393,19 @@ def write_folder(
                 build(tmp)
             (tmp / MARKER).unlink()
             check_folder(target, folder, force)  # a file added while this one was built
-            if _swap_in(tmp, target):
+            kept = [p for p in folder.kept(target) if not (tmp / p.name).exists()]
+            for p in kept:  # the user's CMake build trees move into the new folder
+                os.rename(p, tmp / p.name)
+            try:
+                swapped = _swap_in(tmp, target)
+            except BaseException:
+                _move_back(kept, tmp)
+                raise
+            if swapped:
                 why = folder.refusal(tmp, force)  # ... or in the instant before the exchange
                 if why:
                     _exchange(tmp, target)
+                    _move_back(kept, tmp)
                     raise OutputError(
                         f"refusing to replace {target}: {why} (added while "
                         "fxtgen wrote it; nothing was changed)"

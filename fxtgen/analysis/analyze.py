@@ -339,6 +339,7 @@ def analyze(spec: Spec) -> Analysis:
         u_rate=spec.actuator.rate,
         flow=flow,
         gains_auto=tuple(gains_auto),
+        units=dict(spec.units),
         **_transition(spec, ctl.transition),
     )
     chain = with_spec_start(chain)

@@ -14,9 +14,8 @@ from fxtgen.evaluate.campaign import (
     error_time,
     format_summary,
     replay,
-    run,
+    run_campaign,
     same_value,
-    summarize,
     write_campaign,
 )
 from fxtgen.pipeline import prepare
@@ -37,10 +36,9 @@ def campaign_command(args) -> int:
     )
     out = Path(args.out or f"{spec.name}-campaign")
     check_out(out, args.force)
-    engine = build_engine(spec, law, args.spec)
-    t_final = cfg.t_final if cfg.t_final is not None else law.chain.t_final
-    cols, timing = run(engine, cfg, workers=args.workers, scheduler=args.scheduler)
-    summary = summarize(cols, t_final)
+    cols, summary, t_final, timing = run_campaign(
+        spec, law, args.spec, cfg, workers=args.workers, scheduler=args.scheduler
+    )
     write_campaign(out, campaign_files(spec, cfg, cols, summary, t_final), args.force)
     print(format_summary(summary, timing))
     print(
@@ -52,7 +50,12 @@ def campaign_command(args) -> int:
 
         T = error_time(t_final)
         for p in plot_campaign(
-            cols, args.plot, spec.states[0], None if T is None else f"err_after_{T:g}"
+            cols,
+            args.plot,
+            spec.states[0],
+            None if T is None else f"err_after_{T:g}",
+            spec.name,
+            spec.units.get(spec.states[0], ""),
         ):
             print(f"wrote {p}")
     return 0

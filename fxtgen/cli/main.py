@@ -1,4 +1,4 @@
-"""The `fxtgen` command: check, simulate, build, verify."""
+"""The `fxtgen` command: one subcommand per job (`fxtgen -h` lists them all)."""
 
 from __future__ import annotations
 
@@ -169,7 +169,14 @@ def _print_noise(declared, ch) -> None:
 
 def cmd_simulate(args) -> int:
     from fxtgen.output import PNG, check_file
-    from fxtgen.report.metrics import box_warnings, format_metrics, metrics, write_csv, write_json
+    from fxtgen.report.metrics import (
+        box_warnings,
+        format_metrics,
+        metrics,
+        run_warnings,
+        write_csv,
+        write_json,
+    )
     from fxtgen.sim.closed_loop import simulate
 
     if args.plot:
@@ -193,7 +200,7 @@ def cmd_simulate(args) -> int:
         )
     m = metrics(traj, args.output_tol)
     print(format_metrics(m))
-    for w in box_warnings(m):
+    for w in [*box_warnings(m), *run_warnings(traj)]:
         print(f"fxtgen: warning: {w}", file=sys.stderr)
     if args.csv:
         write_csv(traj, args.csv)
@@ -205,7 +212,7 @@ def cmd_simulate(args) -> int:
         for p in plot_trajectory(traj, args.plot, args.output_tol):
             print(f"wrote {p}")
     if traj.message:
-        print(f"error: {traj.message}", file=sys.stderr)
+        print(f"fxtgen: error: {traj.message}", file=sys.stderr)
         return 1
     return 0
 
@@ -214,6 +221,7 @@ def cmd_sweep(args) -> int:
     from fxtgen.analysis.analyze import analyze
     from fxtgen.output import PNG, check_file
     from fxtgen.report.metrics import settling_time
+    from fxtgen.report.plots import SweepPoint, plot_sweep
     from fxtgen.spec.load import load_spec
     from fxtgen.targets.sim import Engine
 
@@ -246,8 +254,10 @@ def cmd_sweep(args) -> int:
         try:
             an = analyze(replace(spec, initial_state=(float(x1), *spec.initial_state[1:])))
         except FxtError as err:
-            print(f"{x1:>8.3f} infeasible: {str(err).splitlines()[0]}")
+            why = str(err).splitlines()[0]
+            print(f"{x1:>8.3f} infeasible: {why}")
             ok = False
+            rows.append(SweepPoint(float(x1), outcome="infeasible", why=why))
             continue
         law = an.law  # the loop in C (a build per distinct controller, cached)
         engine = Engine.build(law, spec, Path(args.spec).name)
@@ -263,16 +273,27 @@ def cmd_sweep(args) -> int:
             f"{np.max(np.abs(traj.u)):>10.3g}  [{kb}]{note}"
         )
         ok = ok and ts is not None and ts <= an.bounds["exact"]
-        rows.append((float(x1), ts, an.bounds["exact"], an.bounds["paper"]))
+        outcome = "fault" if traj.message else ("unsettled" if ts is None else "settled")
+        rows.append(
+            SweepPoint(
+                float(x1), ts, an.bounds["exact"], an.bounds["paper"], outcome, traj.message or ""
+            )
+        )
     if args.plot:
-        from fxtgen.report.plots import plot_sweep
-
-        print(f"wrote {plot_sweep(rows, args.plot)}")
+        about = f"{spec.name} (law fxt, {'true plant' if args.true_plant else 'nominal model'})"
+        unit = spec.units.get(spec.states[0], "")
+        print(f"wrote {plot_sweep(rows, args.plot, unit, about)}")
     return 0 if ok else 1
 
 
 def cmd_robustness(args) -> int:
-    from fxtgen.evaluate.robustness import battery, format_table, markdown_table, write_outputs
+    from fxtgen.evaluate.robustness import (
+        battery,
+        format_table,
+        markdown_table,
+        row_warnings,
+        write_outputs,
+    )
     from fxtgen.output import MARKDOWN, MARKDOWN_MARK, write_file
     from fxtgen.report.metrics import write_json
     from fxtgen.spec.load import load_spec
@@ -299,6 +320,8 @@ def cmd_robustness(args) -> int:
         scheduler=args.scheduler,
     )
     print(format_table(result))
+    for w in row_warnings(result):
+        print(f"fxtgen: warning: {w}", file=sys.stderr)
     if args.json:
         write_json(result, args.json)
     if args.markdown:
@@ -452,7 +475,7 @@ def _workers(text: str) -> int:
 
 def parser() -> argparse.ArgumentParser:
     """The whole command line (every flag with its help text)."""
-    ap = _Parser(prog="fxtgen", description=__doc__)
+    ap = _Parser(prog="fxtgen")
     ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     ap.add_argument(
         "-q",
@@ -754,6 +777,10 @@ def parser() -> argparse.ArgumentParser:
         help="seconds for the QEMU run (default 60 + 5 ms per sample)",
     )
     p.set_defaults(func=cmd_pil)
+    ap.description = (
+        f"fxtgen turns a plant spec into a verified C controller. Commands: "
+        f"{', '.join(sub.choices)} (fxtgen COMMAND -h for each)."
+    )
     return ap
 
 

@@ -468,6 +468,7 @@ def build_folder(name: str) -> Folder:
         f"an fxtgen build of '{name}'",
         "build folder",
         fields={"name": name},
+        keeps_cmake=True,
         products=frozenset(
             {
                 REPORT,

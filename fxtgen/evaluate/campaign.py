@@ -557,6 +557,22 @@ def build_engine(spec: Spec, law, spec_path: str) -> Engine:
         return Engine.build(law, spec, Path(spec_path).name)
 
 
+def run_campaign(
+    spec: Spec,
+    law,
+    spec_path: str,
+    cfg: Campaign,
+    workers: int | None = None,
+    scheduler: str | None = None,
+) -> tuple[dict[str, np.ndarray], dict, float, dict]:
+    """Build the simulator and run ``cfg``: (columns, summary, t_final, timing), what
+    `fxtgen campaign` and :meth:`fxtgen.api.Controller.campaign` report."""
+    engine = build_engine(spec, law, spec_path)
+    t_final = cfg.t_final if cfg.t_final is not None else law.chain.t_final
+    cols, timing = run(engine, cfg, workers=workers, scheduler=scheduler)
+    return cols, summarize(cols, t_final), t_final, timing
+
+
 def same_value(a, b) -> bool:
     a, b = float(a), float(b)
     return a == b or (math.isnan(a) and math.isnan(b))

@@ -31,9 +31,16 @@ from fxtgen.model.expr import Binary, Expr
 from fxtgen.model.problem import Chain, Spec, Where
 from fxtgen.model.settings import SensorSettings
 from fxtgen.model.status import STATUS_CONSTRAINT, STATUS_NAMES, STATUS_OK
-from fxtgen.model.trajectory import Trajectory
-from fxtgen.report.metrics import _max_abs, box_exits, input_activity, max_abs_error_window
-from fxtgen.sim.closed_loop import yd_value
+from fxtgen.model.trajectory import RunContext, Trajectory
+from fxtgen.report.metrics import (
+    _max_abs,
+    box_exits,
+    chatter_share,
+    input_activity,
+    max_abs_error_window,
+    run_warnings,
+)
+from fxtgen.sim.closed_loop import run_context, yd_value
 from fxtgen.spec.parser import parse_expr
 from fxtgen.targets.sim import Engine, Sources, sources
 from fxtgen.targets.sim_h import SampleTimes
@@ -242,17 +249,15 @@ ROW_KEYS = (
     "rms_u_hf_late",
     "theta_end",
     "theta_over_cap",
+    "u_chatter",
+    "warnings",
 )
 
 
 def theta_caps(chain: Chain) -> tuple[float | None, ...]:
     """The cap of each theta_i: the smaller of `gains: auto`'s clip and the projection's
     bound (None where theta_i has neither)."""
-    out = []
-    for s in chain.steps:
-        given = [c for c in (s.theta_cap, s.theta_max) if c is not None]
-        out.append(min(given) if given else None)
-    return tuple(out)
+    return tuple(None if math.isinf(c) else c for c in run_context(chain).theta_cap)
 
 
 def loop_row(traj: Trajectory, window: float, caps: tuple[float | None, ...] | None = None) -> dict:
@@ -300,6 +305,8 @@ def loop_row(traj: Trajectory, window: float, caps: tuple[float | None, ...] | N
         "rms_u_hf_late": late["rms_u_hf"],
         "theta_end": theta,
         "theta_over_cap": max(ratios) if ratios else None,
+        "u_chatter": chatter_share(traj, window),
+        "warnings": run_warnings(traj, window),
     }
 
 
@@ -332,8 +339,10 @@ def sweep_row(rows: list[dict]) -> dict:
                 "freq_u_late",
                 "rms_u_hf_late",
                 "theta_over_cap",
+                "u_chatter",
             )
         },
+        "warnings": [f"start {k}: {w}" for k, r in enumerate(rows, 1) for w in r["warnings"]],
     }
 
 
@@ -431,6 +440,7 @@ class Loop:
     fields: dict
     caps: tuple[float | None, ...]
     x1_0: float | None = None
+    context: RunContext | None = None  # what the figures and warnings say about the run
 
 
 def run_loops(loops: list[Loop], window: float, keep: bool) -> list[tuple[dict, Trajectory | None]]:
@@ -441,7 +451,7 @@ def run_loops(loops: list[Loop], window: float, keep: bool) -> list[tuple[dict, 
         sc = eng.scenarios(1, lp.model)
         for key, value in lp.fields.items():
             sc[key] = value
-        traj, _ = eng.trajectory(sc[0])
+        traj, _ = eng.trajectory(sc[0], context=lp.context)
         row = loop_row(traj, window, lp.caps)
         out.append(
             ({**row, **({} if lp.x1_0 is None else {"x1_0": lp.x1_0})}, traj if keep else None)
@@ -473,8 +483,18 @@ def plan_case(lut: LawUnderTest, case: Case, run: Run) -> tuple[dict, list[Loop]
     src = lut.sources(h, case.disturbance)
     fields = scenario_fields(case, lut.spec, ch, run, limit, h)
     caps = theta_caps(ch)
+    context = run_context(ch)
     if case.x0_sweep is None:
-        loops = [Loop(case.name, src, case.plant, {**fields, "x0": list(ch.initial_state)}, caps)]
+        loops = [
+            Loop(
+                case.name,
+                src,
+                case.plant,
+                {**fields, "x0": list(ch.initial_state)},
+                caps,
+                context=context,
+            )
+        ]
     else:
         loops = [
             Loop(
@@ -484,6 +504,7 @@ def plan_case(lut: LawUnderTest, case: Case, run: Run) -> tuple[dict, list[Loop]
                 {**fields, "x0": list(rest_state(ch, x1))},
                 caps,
                 x1,
+                context,
             )
             for k, x1 in enumerate(sweep_starts(ch, *case.x0_sweep))
         ]
@@ -857,7 +878,18 @@ def write_outputs(
         labels = dict.fromkeys(label for _, label in trajs)
         for label in labels:
             runs = {law: traj for (law, lab), traj in trajs.items() if lab == label}
-            written.append(
-                plot_inputs(runs, f"{result['spec']}: {label}", Path(plot_dir) / f"{label}.png")
-            )
+            plants = sorted({traj.context.plant for traj in runs.values() if traj.context.plant})
+            title = f"{result['spec']}: case {label} (laws {' | '.join(runs)}"
+            title += f", {' / '.join(plants)})" if plants else ")"
+            written.append(plot_inputs(runs, title, Path(plot_dir) / f"{label}.png"))
     return written
+
+
+def row_warnings(result: dict) -> list[str]:
+    """Every row's warnings (chatter, theta at its cap), prefixed with its law and case."""
+    return [
+        f"{law} {row['case']}: {w}"
+        for law, entry in result["laws"].items()
+        for row in entry["rows"]
+        for w in row.get("warnings") or ()
+    ]

@@ -85,6 +85,7 @@ class Spec:
     where: dict[str, Where] = field(default_factory=dict, compare=False)
     # where["dynamics.x2"], where["controller.kb"], ... : places for later error messages
     robustness: Settings | None = None  # the `robustness:` section (None: the defaults)
+    units: dict[str, str] = field(default_factory=dict)  # `units:`: state or input -> unit
 
 
 @dataclass(frozen=True)
@@ -184,6 +185,7 @@ class Chain:
     flow: str = "nominal"  # alpha' along: nominal | compensated (model plus
     #                                        the robust terms' estimate of its error)
     gains_auto: tuple[str, ...] = ()  # what `gains: auto` changed (fxtgen.laws.fxt.gains)
+    units: dict[str, str] = field(default_factory=dict)  # the spec's `units:` (figures only)
 
     @property
     def N(self) -> int:

@@ -7,6 +7,22 @@ from dataclasses import dataclass, field
 import numpy as np
 
 
+@dataclass(frozen=True)
+class RunContext:
+    """What a figure or a warning says about a run besides its samples: the law family, which
+    plant was simulated, the spec's `units:`, the chain's input name (x_(n+1) under
+    `extend`), the smooth start's duration T, each step's cap of theta_i (inf: none) and
+    `actuator.max` (None: none)."""
+
+    law: str = ""
+    plant: str = ""  # "true plant" | "nominal model" | ""
+    units: dict[str, str] = field(default_factory=dict)
+    input: str = "u"
+    transition: float = 0.0
+    theta_cap: tuple[float, ...] = ()
+    u_max: float | None = None
+
+
 @dataclass
 class Trajectory:
     """Samples of one closed-loop run (row k is time t[k]).
@@ -32,10 +48,18 @@ class Trajectory:
     message: str | None = None
     status: np.ndarray | None = None  # (K,) controller status per sample (0 = OK), if recorded
     box: dict[str, tuple[float, float]] = field(default_factory=dict)  # spec box per state
+    context: RunContext = field(default_factory=RunContext)
 
     @property
     def y(self) -> np.ndarray:
         return self.x[:, 0]
+
+    @property
+    def tracked(self) -> np.ndarray:
+        """The reference the chain tracks, y - z_1: y_d blended from the plant's output over
+        the smooth start (docs/control-law.md section 2), y_d itself after it (exact without
+        sensor noise; with noise it is off by the noise on x_1)."""
+        return self.x[:, 0] - self.z[:, 0]
 
     @property
     def N(self) -> int:

@@ -12,7 +12,7 @@ from pathlib import Path
 import matplotlib.style
 import numpy as np
 
-from fxtgen.report.plots import _figure, _mathname, _save
+from fxtgen.report.plots import _figure, _mathname, _save, _text
 
 #: (column, axis label) of the histogrammed metrics.
 HISTOGRAMS = (
@@ -22,6 +22,12 @@ HISTOGRAMS = (
     ("tv_u", "total variation of u"),
 )
 SCATTERS = (("settling_time", "settling time (s)"), ("peak_u", "peak |u|"))
+#: how a scenario ended, as drawn in the scatter plots: (mask, marker, colour, legend)
+OUTCOMES = (
+    ("clean", "o", "C0", "completed, constraint held"),
+    ("violation", "^", "C1", "constraint violated (fallback)"),
+    ("fault", "x", "C3", "fault (stopped)"),
+)
 
 
 def plot_campaign(
@@ -29,10 +35,13 @@ def plot_campaign(
     outdir: str | os.PathLike,
     first_state: str,
     error_key: str | None = "err_after_10",
+    name_of: str = "campaign",
+    unit: str = "",
 ) -> list[Path]:
     """hist_<metric>.png of settling time, peak |u|, TV(u) and ``error_key`` (err_after_<T>),
-    and scatter_<metric>.png of settling time and peak |u| against x1(0) (non-finite values,
-    e.g. never settled, are counted in the title, not drawn)."""
+    and scatter_<metric>.png of settling time and peak |u| against x1(0) (``unit``: its unit),
+    every scenario drawn by how it ended (:data:`OUTCOMES`; one without a value, e.g. never
+    settled, in a band above the data). ``name_of``: the spec's name, for the titles."""
     outdir, paths = Path(outdir), []
     x0 = cols[f"x0_{first_state}"]
     hists = list(HISTOGRAMS)
@@ -54,18 +63,53 @@ def plot_campaign(
             ax.grid(True, alpha=0.3)
             fig.tight_layout()
             paths.append(_save(fig, outdir / f"hist_{key}.png"))
+        fault = np.asarray(cols.get("fault", np.zeros(x0.size, bool)), dtype=bool)
+        violation = np.asarray(cols.get("violation", np.zeros(x0.size, bool)), dtype=bool)
+        masks = {"clean": ~fault & ~violation, "violation": violation & ~fault, "fault": fault}
         for key, label in SCATTERS:
             v = np.asarray(cols[key], dtype=float)
             ok = np.isfinite(v)
+            top = float(v[ok].max()) if ok.any() else 1.0
             fig, axes = _figure(1, height=3.6)
             ax = axes[0, 0]
-            ax.scatter(x0[ok], v[ok], s=6, color="C0")
-            ax.set_xlabel(f"{_mathname(first_state)}(0)")
+            for name, marker, color, text in OUTCOMES:
+                m = masks[name]
+                if not m.any():
+                    continue
+                ax.scatter(
+                    x0[m & ok],
+                    v[m & ok],
+                    s=10 if marker == "o" else 22,
+                    marker=marker,
+                    color=color,
+                    label=f"{text} ({int(m.sum())})",
+                )
+                if (m & ~ok).any():  # no value (never settled, stopped): a band above the data
+                    ax.scatter(
+                        x0[m & ~ok],
+                        np.full(int((m & ~ok).sum()), 1.12 * top),
+                        s=22,
+                        marker=marker,
+                        color=color,
+                    )
+            if (~ok).any():
+                ax.axhline(1.06 * top, color="0.6", lw=0.6)
+                ax.text(
+                    0.01,
+                    0.97,
+                    f"above the line: {int((~ok).sum())} without a value",
+                    transform=ax.transAxes,
+                    va="top",
+                    fontsize="small",
+                    color="0.25",
+                )
+                ax.set_ylim(top=1.25 * top)
+            ax.set_xlabel(f"{_mathname(first_state)}(0){f' ({_text(unit)})' if unit else ''}")
             ax.set_ylabel(label)
             ax.set_title(
-                f"{label} against the initial state"
-                + (f" ({int((~ok).sum())} without a value)" if (~ok).any() else "")
+                f"{_text(name_of)}: {label} against the initial state ({x0.size} scenarios)"
             )
+            ax.legend(loc="upper right", fontsize="small")
             ax.grid(True, alpha=0.3)
             fig.tight_layout()
             paths.append(_save(fig, outdir / f"scatter_{key}.png"))

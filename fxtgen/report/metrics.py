@@ -201,7 +201,8 @@ def metrics(traj: Trajectory, output_tol: float = OUTPUT_TOL) -> dict:
     ``settling_time``), ``settling_bounds`` (``traj.bounds``: bounds on the zeta settling
     time), ``settled_within_bound`` (per bound: zeta settling time <= bound, None when the run
     stopped early or the bound is not finite), ``box_exits`` (:func:`box_exits`),
-    ``peak_abs_u``, ``peak_abs_u_after_1s``.
+    ``peak_abs_u``, ``peak_abs_u_after_1s``, ``u_chatter`` (:func:`chatter_share`) and
+    ``theta_at_cap`` (:func:`cap_shares`).
     """
     t = np.asarray(traj.t, dtype=float)
     t_end = float(t[-1]) if t.size else None
@@ -234,6 +235,8 @@ def metrics(traj: Trajectory, output_tol: float = OUTPUT_TOL) -> dict:
         "peak_abs_u": _max_abs(u),
         "peak_abs_u_after_1s": _max_abs(u[t >= 1.0]) if u.size else None,
         "box_exits": box_exits(traj),
+        "u_chatter": chatter_share(traj),
+        "theta_at_cap": cap_shares(traj),
     }
 
 
@@ -279,6 +282,8 @@ def format_metrics(m: dict) -> str:
         rows.append((f"max |z_{i}|/kb_{i}", _fmt(v)))
     rows.append(("peak |u|", _fmt(m.get("peak_abs_u"))))
     rows.append(("peak |u|, t >= 1 s", _fmt(m.get("peak_abs_u_after_1s"))))
+    if m.get("u_chatter") is not None:
+        rows.append((f"RMS of u above {HF_HZ:g} Hz / RMS of u", _fmt(m["u_chatter"])))
     w = max(len(k) for k, _ in rows)
     return "\n".join(f"{k:<{w}}  {v}" for k, v in rows)
 
@@ -325,3 +330,76 @@ def write_json(obj: dict, path: str | os.PathLike) -> Path:
         {"generated_by": f"fxtgen {__version__}", **obj}, indent=2, sort_keys=True, allow_nan=False
     )
     return write_file(path, text + "\n", JSON)
+
+
+#: chatter: u's RMS above HF_HZ over the window, as a share of u's RMS there, above
+#: CHATTER_SHARE (measured on the paper example over [2, 20] s, after the smooth start: 0.07 %
+#: nominal, 0.4 % true plant, blf 0.01-0.07 %; fxt at h = 20 ms 35 %, under noise 1e-2 99.9 %)
+CHATTER_SHARE = 0.05
+#: theta_i "at its cap": within CAP_TOL of it; warned when so for CAP_SHARE of the samples
+CAP_TOL = 0.01
+CAP_SHARE = 0.5
+
+
+def chatter_start(traj: Trajectory) -> float:
+    """Where the chatter window starts: after the smooth start (its T), else after 2 s; at most
+    half the run."""
+    t = np.asarray(traj.t, dtype=float)
+    end = float(t[-1]) if t.size else 0.0
+    start = traj.context.transition if traj.context.transition > 0.0 else 2.0
+    return min(start, end / 2)
+
+
+def chatter_share(traj: Trajectory, t0: float | None = None) -> float | None:
+    """u's RMS above :data:`HF_HZ` (:func:`rms_above`) over t >= ``t0`` (default
+    :func:`chatter_start`) as a share of u's RMS there. None without at least one second of
+    finite samples, or for u identically 0."""
+    t = np.asarray(traj.t, dtype=float)
+    t0 = chatter_start(traj) if t0 is None else t0
+    keep = t >= t0
+    u, t = np.asarray(traj.u, dtype=float).ravel()[keep], t[keep]
+    if u.size < 8 or t[-1] - t[0] < 1.0 or not np.all(np.isfinite(u)):
+        return None
+    rms = float(np.sqrt(np.mean(u**2)))
+    if rms == 0.0:
+        return None
+    return rms_above(u, (t[-1] - t[0]) / (u.size - 1), HF_HZ) / rms
+
+
+def cap_shares(traj: Trajectory) -> list[float | None]:
+    """Per step, the share of the samples with theta_i within :data:`CAP_TOL` of its cap
+    (None where the step has no cap)."""
+    th = _2d(traj.theta)
+    caps = traj.context.theta_cap
+    out: list[float | None] = []
+    for i in range(th.shape[1]):
+        cap = caps[i] if i < len(caps) else math.inf
+        if not math.isfinite(cap) or cap <= 0 or th.shape[0] == 0:
+            out.append(None)
+            continue
+        out.append(float(np.mean(th[:, i] >= (1.0 - CAP_TOL) * cap)))
+    return out
+
+
+def run_warnings(traj: Trajectory, t0: float | None = None) -> list[str]:
+    """The run's symptoms worth a warning line: u chatters (:func:`chatter_share` above
+    :data:`CHATTER_SHARE`), adaptive parameters sit at their caps (:func:`cap_shares` at least
+    :data:`CAP_SHARE`)."""
+    out = []
+    share = chatter_share(traj, t0)
+    if share is not None and share > CHATTER_SHARE:
+        start = chatter_start(traj) if t0 is None else t0
+        out.append(
+            f"u chatters: {100 * share:.3g} % of its RMS over [{start:g}, {float(traj.t[-1]):g}] s "
+            f"is above {HF_HZ:g} Hz (warned above {100 * CHATTER_SHARE:g} %): a loop gain "
+            "too high for the sample time, the sensor noise or the actuator"
+        )
+    capped = [(i, s) for i, s in enumerate(cap_shares(traj), start=1) if s and s >= CAP_SHARE]
+    if capped:
+        caps = traj.context.theta_cap
+        out.append(
+            "adaptation at its cap: "
+            + ", ".join(f"theta_{i} at {caps[i - 1]:.4g} for {100 * s:.3g} %" for i, s in capped)
+            + " of the run (the model error needs more than the cap allows at this h)"
+        )
+    return out

@@ -21,7 +21,7 @@ from fxtgen.laws.fxt.gains import capped_rate, capped_update
 from fxtgen.model import actuator
 from fxtgen.model.problem import Chain
 from fxtgen.model.status import STATUS_CONSTRAINT, STATUS_NONFINITE, STATUS_OK
-from fxtgen.model.trajectory import Trajectory
+from fxtgen.model.trajectory import RunContext, Trajectory
 from fxtgen.spec import limits
 
 STATUS_TEXT = {
@@ -337,6 +337,26 @@ def simulate(
         bounds=dict(bounds or {}),
         message=message,
         status=np.array(cols[7], dtype=int),
+        context=run_context(ch),
+    )
+
+
+def run_context(ch: Chain) -> RunContext:
+    """What the figures say about a run of ``ch``: the law, the plant simulated (the nominal
+    model when the chain's plant is its model: ``--nominal``, or a spec without `plant:`),
+    the spec's units, the smooth start, the caps of theta_i (the smaller of `gains: auto`'s
+    clip and `theta_max`) and `actuator.max`."""
+    caps = tuple(
+        min(math.inf if v is None else v for v in (s.theta_cap, s.theta_max)) for s in ch.steps
+    )
+    return RunContext(
+        law=ch.law,
+        plant="nominal model" if ch.plant == ch.nominal else "true plant",
+        units=dict(ch.units),
+        input=ch.input,
+        transition=ch.transition,
+        theta_cap=caps,
+        u_max=ch.u_max,
     )
 
 

@@ -45,7 +45,10 @@ TOP_KEYS = (
     "campaign",
     "actuator",
     "sensors",
+    "units",
 )
+#: longest text of one unit in `units:`
+UNIT_LENGTH = 32
 REQUIRED = ("name", "states", "input", "dynamics", "reference", "initial_state", "box")
 
 

@@ -228,6 +228,7 @@ def check(root: Item, problems: list[tuple[Where, str]], source: str, text_hash:
     simulation = ck.simulation(top.get("simulation"))
     actuator = ck.actuator(top.get("actuator"))
     sensors = ck.sensors(top.get("sensors"), states)
+    units = ck.units(top.get("units"), [*states, *([m.input] if m.input else [])])
     _sampling(ck, controller, simulation)
     robustness = ck.robustness(top.get("robustness"), states)
     campaign = ck.campaign(top.get("campaign"), states, m.parameters, m.initial, m.plant_parameters)
@@ -255,6 +256,7 @@ def check(root: Item, problems: list[tuple[Where, str]], source: str, text_hash:
         campaign=campaign,
         actuator=actuator,
         sensors=sensors,
+        units=units,
     )
 
 

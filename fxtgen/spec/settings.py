@@ -35,6 +35,7 @@ from fxtgen.spec.schema import (
     SIMULATION,
     SIZE,
     SWEEP,
+    UNIT_LENGTH,
     ChoiceLeaf,
     Entry,
     NumLeaf,
@@ -179,6 +180,29 @@ class SettingsChecker(LeafChecker):
         if noise is None or not any(noise if isinstance(noise, tuple) else (noise,)):
             return SensorSettings()  # every sigma 0: no noise, the law of a spec without it
         return SensorSettings(noise if isinstance(noise, tuple) else (noise,) * len(states))
+
+    def units(self, item: Item | None, names: list[str]) -> dict[str, str]:
+        """The `units:` section: {state or input: unit text}, for figures and tables only
+        (nothing is converted); {} when absent."""
+        if item is None or item.value is None:
+            return {}
+        found = self.mapping(item, names, what="states or input") or {}
+        out = {}
+        for key, child in found.items():
+            text = child.raw if isinstance(child.raw, str) else None
+            if text is None or isinstance(child.value, (dict, list)):
+                self.err(
+                    child.where,
+                    f"a unit is a short text such as m, rad/s or V, got {kind_of(child)}",
+                )
+            elif not (0 < len(text.strip()) <= UNIT_LENGTH and text.isprintable()):
+                self.err(
+                    child.where,
+                    f"a unit is 1..{UNIT_LENGTH} printable characters, got {len(text.strip())}",
+                )
+            else:
+                out[key] = text.strip()
+        return out
 
     def simulation(self, item: Item | None) -> SimulationSettings:
         """The `simulation:` section."""

@@ -25,7 +25,7 @@ from __future__ import annotations
 import hashlib
 import importlib.util
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from types import ModuleType
 
@@ -40,9 +40,10 @@ from fxtgen.errors import FxtError
 from fxtgen.model.expr import Expr
 from fxtgen.model.problem import Spec
 from fxtgen.model.status import BAD_SCENARIO, ESCAPED, PLANT_NONFINITE
-from fxtgen.model.trajectory import Trajectory
+from fxtgen.model.trajectory import RunContext, Trajectory
 from fxtgen.report.metrics import ERROR_AFTER_TIMES, OUTPUT_TOL
 from fxtgen.sim.closed_loop import STATUS_TEXT as CONTROLLER_STATUS
+from fxtgen.sim.closed_loop import run_context
 from fxtgen.targets import sim_cache
 
 #: Status codes of a run beyond the controller's 0..3 (templates/sim.h.j2).
@@ -204,12 +205,15 @@ class Engine:
         self.module = module
         self.sim = module.Simulator() if sim is None else sim
         self.sources = sources
+        self.context = RunContext()  # what the figures say about its runs (set by build)
 
     @classmethod
     def build(
         cls, law: Law, spec: Spec, spec_file: str = "<python>", disturbance: Expr | None = None
     ) -> Engine:
-        return cls.from_sources(sources(law, spec, spec_file, disturbance))
+        engine = cls.from_sources(sources(law, spec, spec_file, disturbance))
+        engine.context = run_context(law.chain)
+        return engine
 
     @classmethod
     def from_sources(cls, src: Sources) -> Engine:
@@ -232,11 +236,23 @@ class Engine:
         """Metrics of every scenario (one C call; the GIL is released while it runs)."""
         return self.sim.run(scenarios)
 
+    def _context(self, scenario, context: RunContext | None) -> RunContext:
+        """The run's context (``context``, else the engine's): the simulated model is the
+        scenario's (a spec without `plant:` has only the nominal one)."""
+        context = context or self.context
+        if int(scenario["model"]) == MODELS["nominal"]:
+            return replace(context, plant="nominal model")
+        return context
+
     def trajectory(
-        self, scenario, bounds: dict[str, float] | None = None
+        self,
+        scenario,
+        bounds: dict[str, float] | None = None,
+        context: RunContext | None = None,
     ) -> tuple[Trajectory, np.void]:
         """One scenario with every sample: (Trajectory as :func:`fxtgen.sim.closed_loop.simulate`
-        records it, the C's metrics)."""
+        records it, the C's metrics); ``context``: what its figures say (default: the
+        engine's, from :meth:`build`)."""
         m, rows = self.sim.trajectory(scenario)
         mod = self.module
         nx, n = mod.NX, mod.N
@@ -270,4 +286,5 @@ class Engine:
             status=rows[:, -1].astype(int),
             box={k: tuple(v) for k, v in mod.BOX.items()},
             message=message,
+            context=self._context(scenario, context),
         ), m

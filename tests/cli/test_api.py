@@ -13,7 +13,7 @@ import pytest
 from fxtgen import Controller, Plant
 from fxtgen.analysis.analyze import analyze
 from fxtgen.derive.law import derive
-from fxtgen.errors import SpecError
+from fxtgen.errors import FxtError, SpecError
 from fxtgen.spec.load import load_spec
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
@@ -93,7 +93,7 @@ def test_simulate_engines_agree_and_conditions_apply():
     b = ctrl.simulate(t_final=0.2, noise=[1e-3, 1e-3], seed=4)
     assert np.array_equal(a.trajectory.u, b.trajectory.u)
     assert not np.array_equal(a.trajectory.u, ctrl.simulate(t_final=0.2).trajectory.u)
-    with pytest.raises(ValueError, match="noise needs 1 or 2"):
+    with pytest.raises(FxtError, match="noise needs 1 or 2"):
         ctrl.simulate(t_final=0.2, noise=[1e-3] * 3)
 
 
@@ -117,3 +117,154 @@ def test_docs_example_runs(tmp_path):
     assert out[0].startswith("2 [") and out[3].startswith("True [")
     assert float(out[2]) <= 2.0
     assert (tmp_path / "generated" / "robot" / "robot.h").is_file()
+
+
+def robot_link_plant() -> Plant:
+    """examples/robot_link.yaml written in CasADi: parameters by name, the true plant's."""
+    x1, x2, u = ca.SX.sym("x1"), ca.SX.sym("x2"), ca.SX.sym("u")
+    M, m, g, length = (ca.SX.sym(n) for n in ("M", "m", "g", "l"))
+    return Plant(
+        "robot_link",
+        states=[x1, x2],
+        input=u,
+        dynamics=[x2, u / M - 0.5 * m * g * length * ca.sin(x1) / M],
+        parameters={"M": 0.5, "m": 1.0, "l": 1.0, "g": 9.8},
+        true_parameters={"M": 0.55, "m": 1.2},
+        box={"x1": (-0.5, 0.5), "x2": (-1, 1), "u": (-5, 5)},
+        initial_state=[0, 0],
+    )
+
+
+def close(a, b) -> bool:
+    """Numbers (in dicts, lists) equal within 1e-9 relative; None only where the other is."""
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(close(a[k], b[k]) for k in a)
+    if isinstance(a, list):
+        return len(a) == len(b) and all(close(x, y) for x, y in zip(a, b, strict=True))
+    if a is None or b is None:
+        return a is b
+    return abs(a - b) <= 1e-9 * max(abs(a), abs(b)) + 1e-15
+
+
+def test_every_section_and_from_yaml_equal_the_cli(tmp_path):
+    """The example written in Python (parameters, true parameters, actuator, units) and
+    Controller.from_yaml give the same metrics as `fxtgen simulate --json` of the file."""
+    import json
+
+    from fxtgen.cli.main import main
+
+    yml = EXAMPLES / "robot_link.yaml"
+    assert (
+        main(["-q", "simulate", str(yml), "--t-final", "2", "--json", str(tmp_path / "m.json")])
+        == 0
+    )
+    cli = json.loads((tmp_path / "m.json").read_text())
+    from_file = Controller.from_yaml(yml)
+    assert from_file.spec == load_spec(yml) and from_file.plant is None
+    a = from_file.simulate(t_final=2.0)
+    nn = {"nodes": 5, "width": 0.5}
+    py = Controller(
+        robot_link_plant(),
+        "0.1*sin(t)",
+        kb=[0.1, 0.2],
+        kp=2,
+        nn=nn,
+        blf={"k": 10},
+        actuator={"max": 2},
+        units={"x1": "rad", "u": "N m"},
+    )
+    b = py.simulate(t_final=2.0)
+    assert py.spec.plant_parameters == {"M": 0.55, "m": 1.2} and py.spec.actuator.max == 2
+    assert b.trajectory.context.units == {"x1": "rad", "u": "N m"}
+    assert b.trajectory.context.plant == "true plant"
+    for key in ("max_abs_error_after", "max_z_over_kb", "peak_abs_u", "output_settling_time"):
+        assert a.metrics[key] == cli[key], key
+        assert close(b.metrics[key], cli[key]), key
+    assert a.metrics["name"] == cli["name"] == "robot_link"
+
+
+@pytest.mark.parametrize(
+    "bad, message",
+    [
+        ({"dynamics": None}, "Plant.dynamics: expected one SX expression per state, got None"),
+        ({"dynamics": "x2"}, "got the string 'x2'"),
+        (
+            {"dyn2": "none"},
+            r"Plant.dynamics\[2\] \(x2'\): expected a scalar CasADi SX expression, got None",
+        ),
+        ({"dyn2": "MX"}, "got an MX"),
+        ({"dyn2": "u - sin(x1)"}, "got the string 'u - sin"),
+        ({"dyn2": "free"}, "uses w, which is not a state, the input, t or a parameter"),
+        ({"dyn2": "twin"}, "a second symbol named x1"),
+        ({"states": None}, "Plant.states: expected a list of ca.SX.sym, got None"),
+        ({"input": "u"}, "Plant.input: expected a scalar symbol"),
+        ({"reference": None}, "Controller.reference: expected a function of t"),
+        ({"reference": lambda t: ca.MX.sym("t")}, r"Controller.reference\(t\): expected a scalar"),
+        ({"kb": ca.DM([1, 2])}, "controller.kb: expected numbers or words, got a DM"),
+    ],
+)
+def test_type_errors_are_one_fxt_error(bad, message):
+    x1, x2, u = ca.SX.sym("x1"), ca.SX.sym("x2"), ca.SX.sym("u")
+    special = {
+        "none": None,
+        "MX": ca.MX.sym("u"),
+        "free": u + ca.SX.sym("w"),
+        "twin": u + ca.SX.sym("x1"),
+    }
+    second = special.get(bad.get("dyn2"), bad.get("dyn2", u - ca.sin(x1)))
+    plant = dict(
+        states=[x1, x2],
+        input=u,
+        dynamics=[x2, second],
+        box={"x1": (-1, 1), "x2": (-1, 1)},
+        initial_state=[0, 0],
+    )
+    plant.update({k: v for k, v in bad.items() if k in ("dynamics", "states", "input")})
+    ref = bad.get("reference", lambda t: 0.1 * ca.sin(t))
+    settings = {"kb": bad["kb"]} if "kb" in bad else {}
+    with pytest.raises(FxtError, match=message):
+        Controller(Plant("p", **plant), reference=ref, **settings).check()
+
+
+def test_numpy_settings_are_plain_numbers():
+    """kb (or any setting) as a numpy array or numpy scalars means the same as the list."""
+    a = robot(kb=np.array([0.1, 0.2]), k=np.float64(1.0)).check()
+    b = robot(kb=[0.1, 0.2]).check()
+    assert [r["kb"] for r in a.steps] == [r["kb"] for r in b.steps] == [0.1, 0.2]
+
+
+@pytest.mark.slow
+def test_campaign_and_fmu_calls(tmp_path):
+    """Controller.campaign equals `fxtgen campaign --workers 0` row for row; .fmu writes both
+    FMUs as `fxtgen fmu` does."""
+    from fxtgen.cli.main import main
+    from fxtgen.evaluate.campaign import read_results
+
+    yml = EXAMPLES / "robot_link.yaml"
+    ctrl = Controller.from_yaml(yml)
+    res = ctrl.campaign(
+        4, vary={"x1": "uniform(-0.05, 0.05)"}, t_final=0.5, workers=0, out=tmp_path / "api"
+    )
+    argv = [
+        "-q",
+        "campaign",
+        str(yml),
+        "--samples",
+        "4",
+        "--vary",
+        "x1=uniform(-0.05, 0.05)",
+        "--t-final",
+        "0.5",
+        "--workers",
+        "0",
+        "--out",
+        str(tmp_path / "cli"),
+    ]
+    assert main(argv) == 0
+    cli = read_results(tmp_path / "cli")
+    assert set(res.columns) == set(cli)
+    for key, col in cli.items():
+        assert np.array_equal(res.columns[key], col, equal_nan=col.dtype.kind == "f"), key
+    assert res.summary["samples"] == 4 and res.directory == tmp_path / "api"
+    paths = ctrl.fmu(tmp_path / "fmus")
+    assert sorted(p.name for p in paths) == ["robot_link.fmu", "robot_link_plant.fmu"]

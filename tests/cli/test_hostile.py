@@ -14,6 +14,7 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
 from specs import TINY, snapshot, write
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -89,12 +90,36 @@ def test_1_build_never_replaces_what_fxtgen_did_not_write(tmp_path):
         "fxtgen: error: refusing to replace out/tiny:",
     )
     assert err.endswith(
-        "it holds files fxtgen did not write: mine.txt; move it away or choose "
-        "another output folder (-o)"
+        "it holds files fxtgen did not write: mine.txt (a CMake build tree there is kept; put "
+        "anything else beside it, e.g. cmake -S out/tiny -B out/tiny-build); move it away or "
+        "choose another output folder (-o)"
     )
     assert snapshot(tmp_path / "out") == before
     (tmp_path / "out" / "tiny" / "mine.txt").unlink()
     assert fxtgen("build", str(spec), "-o", "out", "--no-compile", cwd=tmp_path).returncode == 0
+
+
+def test_1_a_users_cmake_build_tree_inside_a_build_is_kept(tmp_path):
+    """`cmake -B build` inside a generated folder: the next `fxtgen build` keeps that tree
+    (moved into the new build, byte for byte) and it builds the new sources."""
+    import shutil
+
+    if shutil.which("cmake") is None:
+        pytest.skip("cmake not installed")
+    spec = write(tmp_path / "t.yaml", TINY)
+    assert fxtgen("build", str(spec), "-o", "out", "--no-compile", cwd=tmp_path).returncode == 0
+    src = tmp_path / "out" / "tiny"
+    run = dict(capture_output=True, text=True, timeout=120, check=True)
+    subprocess.run(["cmake", "-S", str(src), "-B", str(src / "build")], **run)
+    subprocess.run(["cmake", "--build", str(src / "build")], **run)
+    write(src / "build" / "mine.txt", "keep\n")
+    before, old = snapshot(src / "build"), (src / "tiny.c").read_text()
+    spec.write_text(TINY.replace("kb: 1.5", "kb: 1.4"))  # a different controller
+    assert fxtgen("build", str(spec), "-o", "out", "--no-compile", cwd=tmp_path).returncode == 0
+    assert snapshot(src / "build") == before and leftovers(tmp_path / "out") == []
+    assert (src / "tiny.c").read_text() != old
+    subprocess.run(["cmake", "--build", str(src / "build")], **run)  # rebuilds the new C
+    assert (src / "build" / "libtiny.a").is_file()
 
 
 # ------------------------------------------------------------------ 6: an unsafe swap of builds

@@ -21,7 +21,7 @@ from fxtgen.report.metrics import (
     write_csv,
     write_json,
 )
-from fxtgen.report.plots import FIGURE_NAMES, plot_sweep, plot_trajectory
+from fxtgen.report.plots import FIGURE_NAMES, SweepPoint, plot_sweep, plot_trajectory
 
 H = 1.0 / 64  # exact in binary: every sample time k*H is exact, so t >= T masks are exact
 EPS = 0.05
@@ -219,7 +219,13 @@ def test_plot_trajectory_survives_nonfinite_and_short_runs(tmp_path):
 
 
 def test_plot_sweep(tmp_path):
-    rows = [(0.5, 1.2, 3.0, 5.0), (1.0, 1.4, 3.0, 5.0), (2.0, None, 3.0, 5.0)]
+    rows = [
+        SweepPoint(0.5, 1.2, 3.0, 5.0),
+        SweepPoint(1.0, 1.4, 3.0, 5.0),
+        SweepPoint(2.0, None, 3.0, 5.0, "unsettled"),
+        SweepPoint(2.5, None, 3.0, 5.0, "fault", "stopped at t = 0.1 s"),
+        SweepPoint(3.0, outcome="infeasible", why="kb_1 < |z_1(0)|"),
+    ]
     p = plot_sweep(rows, tmp_path / "sweep" / "sweep.png")
     q = plot_sweep(rows, tmp_path / "sweep2.png")
     assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -274,3 +280,129 @@ def test_written_files_honour_the_umask(tmp_path):
     finally:
         os.umask(old)
     assert stat.S_IMODE(p.stat().st_mode) == 0o640 == stat.S_IMODE(q.stat().st_mode)
+
+
+# --------------------------------------------------------------------------------------------
+# what the figures say: context, faults, readable scales; chatter and cap warnings
+# --------------------------------------------------------------------------------------------
+
+
+def test_chatter_share_matches_the_closed_form():
+    """u = sin(2 pi 0.5 t) + a sin(2 pi 10 t): the share of u's RMS above 2 Hz is
+    a / sqrt(1 + a^2) (the two tones are orthogonal over whole periods)."""
+    from dataclasses import replace
+
+    from fxtgen.report.metrics import CHATTER_SHARE, chatter_share, run_warnings
+
+    tr = make_traj(t_end=20.0)
+    for a in (0.0, 0.02, 0.1, 1.0):
+        tr = replace(tr, u=np.sin(np.pi * tr.t) + a * np.sin(20 * np.pi * tr.t))
+        share = chatter_share(tr, 2.0)
+        assert share == pytest.approx(a / np.hypot(1.0, a), abs=2e-3), a
+        warned = any("u chatters" in w for w in run_warnings(tr, 2.0))
+        assert warned == (a / np.hypot(1.0, a) > CHATTER_SHARE), a
+    assert chatter_share(replace(tr, u=np.zeros_like(tr.u))) is None
+
+
+def test_cap_shares_and_the_cap_warning():
+    from dataclasses import replace
+
+    from fxtgen.model.trajectory import RunContext
+    from fxtgen.report.metrics import cap_shares, run_warnings
+
+    tr = make_traj()  # theta_1 = 1 - e^-t, theta_2 = t/2, theta_3 = 0.25
+    tr = replace(tr, context=RunContext(theta_cap=(0.9, np.inf, 0.25)))
+    shares = cap_shares(tr)
+    t = tr.t  # theta_1 >= 0.99 * 0.9 once e^-t <= 0.109, theta_3 at its cap throughout
+    assert shares[0] == pytest.approx(np.mean(t >= -np.log(1 - 0.891)), abs=1e-3)
+    assert shares[1] is None and shares[2] == 1.0
+    (line,) = run_warnings(tr)
+    assert line.startswith("adaptation at its cap: theta_1 at 0.9 for 81.") and "theta_3" in line
+
+
+def test_view_keeps_the_data_readable():
+    """A kb far outside the data is left out of the view (and reported), one near it is kept;
+    a diverging tail after a fault widens the view by at most VIEW_SPANS spans."""
+    from fxtgen.report.plots import VIEW_SPANS, _figure, _view
+
+    fig, axes = _figure(1)
+    ax = axes[0, 0]
+    z = 0.01 * np.sin(np.linspace(0, 6, 200))
+    assert _view(ax, [z], [50.0, -50.0]) == [50.0, -50.0]
+    lo, hi = ax.get_ylim()
+    assert -0.0115 < lo < -0.0099 and 0.0099 < hi < 0.0115
+    assert _view(ax, [z], [0.03, -0.03]) == [] and ax.get_ylim()[1] > 0.03
+    tail = np.concatenate([z, [1e187]])
+    focus = np.arange(tail.size) < z.size
+    _view(ax, [tail], focus=focus)
+    assert ax.get_ylim()[1] < 0.01 + 1.1 * VIEW_SPANS * 0.02
+
+
+def test_figures_mark_faults_and_say_which_run(tmp_path):
+    """Titles name the law and the plant; a fault changes every figure (marked); the same
+    trajectory with its context still gives byte-identical files."""
+    from dataclasses import replace
+
+    from fxtgen.model.trajectory import RunContext
+    from fxtgen.report.plots import Faults, _title
+
+    ctx = RunContext(
+        law="fxt",
+        plant="true plant",
+        units={"x1": "m"},
+        transition=2.0,
+        theta_cap=(2.0, 2.0, 2.0),
+        u_max=4.0,
+    )
+    clean = replace(make_traj(), context=ctx, status=np.zeros(make_traj().t.size, int))
+    assert _title(clean, "output tracking") == "synthetic: output tracking (law fxt, true plant)"
+    status = clean.status.copy()
+    status[300:320] = 2
+    faulty = replace(clean, status=status)
+    f = Faults.of(faulty)
+    assert f.first == (pytest.approx(clean.t[300]), "CONSTRAINT") and f.bad.sum() == 20
+    assert Faults.of(clean).first is None and not Faults.of(clean).any
+    a = plot_trajectory(clean, tmp_path / "a")
+    b = plot_trajectory(faulty, tmp_path / "b")
+    c = plot_trajectory(faulty, tmp_path / "c")
+    for pa, pb, pc in zip(a, b, c, strict=True):
+        assert pa.read_bytes() != pb.read_bytes(), pa.name
+        assert pb.read_bytes() == pc.read_bytes(), pb.name
+
+
+def test_plot_inputs_and_campaign_scatter_show_every_run(tmp_path):
+    """Two laws get a u panel each; campaign scatters draw faulted and violating scenarios
+    (also those without a value) instead of dropping them."""
+    from dataclasses import replace
+
+    from fxtgen.report.campaign_plots import plot_campaign
+    from fxtgen.report.plots import plot_inputs
+
+    tr = make_traj()
+    p = plot_inputs({"fxt": tr, "blf": replace(tr, u=tr.u * 3)}, "case", tmp_path / "i.png")
+    assert p.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    n = 40
+    x0 = np.linspace(-1, 1, n)
+    settle = np.where(x0 > 0.5, np.nan, 1 + x0**2)
+    base = {
+        "x0_x1": x0,
+        "settling_time": settle,
+        "peak_u": 2 + x0,
+        "tv_u": x0**2,
+        "output_settling_time": settle,
+        "fault": x0 > 0.5,
+        "violation": x0 > 0.3,
+    }
+    ok = {
+        **base,
+        "fault": np.zeros(n, bool),
+        "violation": np.zeros(n, bool),
+        "settling_time": 1 + x0**2,
+    }
+    one = plot_campaign(base, tmp_path / "a", "x1", None, "demo", "m")
+    two = plot_campaign(ok, tmp_path / "b", "x1", None, "demo", "m")
+    scatter = [p.name for p in one if p.name.startswith("scatter_")]
+    assert scatter == ["scatter_settling_time.png", "scatter_peak_u.png"]
+    for pa, pb in zip(one, two, strict=True):
+        if pa.name == "scatter_peak_u.png":  # same values: only the outcome markers differ
+            assert pa.read_bytes() != pb.read_bytes()

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 
+from fxtgen.analysis.analyze import analyze
 from fxtgen.errors import FxtError, SpecError
 from fxtgen.model.expr import Binary, Call, Neg, Num, Var, to_text
 from fxtgen.model.problem import Where
@@ -388,9 +389,21 @@ def test_empty_and_non_mapping_spec(tmp_path: Path) -> None:
     assert (
         error(tmp_path, "") == "F:1:1: the spec is empty: expected a mapping with keys "
         "name, states, input, parameters, dynamics, plant, reference, initial_state, box, "
-        "controller, simulation, robustness, campaign, actuator, sensors"
+        "controller, simulation, robustness, campaign, actuator, sensors, units"
     )
     assert error(tmp_path, "- 1\n").startswith("F:1:1: expected a mapping with keys name,")
+
+
+def test_units(tmp_path: Path) -> None:
+    """`units:` maps states and the input to short texts; anything else is a placed error."""
+    p = tmp_path / "u.yaml"
+    p.write_text(BASE + "units: {x1: rad, x2: rad/s, u: N m}\n")
+    assert load_spec(p).units == {"x1": "rad", "x2": "rad/s", "u": "N m"}
+    assert load_spec(p).units == analyze(load_spec(p)).chain.units
+    msg = error(tmp_path, BASE + "units: {x1: rad, v: m}\n")
+    assert ":11:" in msg and "units.v: unknown key 'v'; valid states or input: x1, x2, u" in msg
+    assert "units.x2: a unit is a short text" in error(tmp_path, BASE + "units: {x2: [1]}\n")
+    assert "1..32 printable" in error(tmp_path, BASE + f"units: {{x1: {'m' * 33}}}\n")
 
 
 def test_unknown_and_missing_top_keys(tmp_path: Path) -> None:

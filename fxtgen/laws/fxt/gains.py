@@ -97,7 +97,7 @@ def auto_steps(
             notes.append(
                 f"k_{st.index} = {K_RATE * h:.4g} (at least {K_RATE:g}/s x h: the "
                 f"linear gain takes over what the capped theta no longer "
-                f"compensates; spec: {st.k:.4g})"
+                f"compensates; was {st.k:.4g})"
             )
             st = replace(st, k=float(f"{K_RATE * h:.6g}"))
         out.append(st)
@@ -163,7 +163,7 @@ def auto_k(
             notes.append(
                 f"k_{st.index} = {need:.4g} (coupling rotation with a neighbouring "
                 f"step, w = {w:.4g} /s along the reference: the forward-Euler bound "
-                f"at {AUTO_TARGET:g} h; spec: {st.k:.4g})"
+                f"at {AUTO_TARGET:g} h; was {st.k:.4g})"
             )
             out[i] = replace(st, k=float(f"{need:.6g}"))
     return tuple(out), notes
