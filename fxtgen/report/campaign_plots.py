@@ -109,7 +109,7 @@ def plot_campaign(
             ax.set_title(
                 f"{_text(name_of)}: {label} against the initial state ({x0.size} scenarios)"
             )
-            ax.legend(loc="upper right", fontsize="small")
+            ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.16), ncols=3, fontsize="small")
             ax.grid(True, alpha=0.3)
             fig.tight_layout()
             paths.append(_save(fig, outdir / f"scatter_{key}.png"))

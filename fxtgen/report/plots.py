@@ -690,7 +690,7 @@ def plot_sweep(
                     ax.plot(x0, b, ls=style, color=color, label=label)
             ax.axhline(1.08 * top, color="0.6", lw=0.6)
             ax.set_ylim(0, 1.4 * top)
-            ax.legend(loc="upper left", ncols=2, fontsize="small")
+            ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.13), ncols=3, fontsize="small")
         else:
             ax.text(0.5, 0.5, "no runs", transform=ax.transAxes, ha="center")
         ax.set_xlabel(f"$x_1(0)${f' ({_text(unit)})' if unit else ''}")
