@@ -182,14 +182,15 @@ def reference_scale(chain: Chain, t_final: float) -> tuple[float, float]:
 def case_reference(chain: Chain, shape: str | Expr | None, t_final: float) -> Expr | None:
     """The y_d of a reference row: an expression as given, or a shape that starts where the
     spec's y_d starts (y0 = y_d(0)), scaled to its half-range A (:func:`reference_scale`) and
-    heading for its centre c (s = +1 if y0 <= c, else -1): ``sin3t`` y0 + A sin(3 t);
+    heading towards the plant's initial output (s = +1 if x_1(0) >= y0, else -1), so that the
+    spec's start is as far from the new y_d as from its own: ``sin3t`` y0 + A sin(3 t);
     ``step`` y0 + s A/2 (1 + tanh((t - T/4) / (T/40))), a smoothed step of A at a quarter of
     the run T; ``setpoint`` the constant y0 + s A/2."""
     if shape is None or not isinstance(shape, str):
         return shape
-    c, a = reference_scale(chain, t_final)
+    _, a = reference_scale(chain, t_final)
     y0 = float(yd_value(chain)(0.0))
-    s = a / 2 if y0 <= c else -a / 2
+    s = a / 2 if chain.initial_state[0] >= y0 else -a / 2
     text = {
         "sin3t": f"{y0!r} + {a!r}*sin(3*t)",
         "step": f"{y0!r} + {s!r}*(1 + tanh((t - {t_final / 4!r})/{t_final / 40!r}))",

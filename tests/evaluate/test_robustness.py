@@ -391,8 +391,8 @@ def test_rows_on_dask_workers_are_the_rows_in_process():
 
 def test_reference_rows_track_their_scaled_shapes():
     """ref-*: the law rebuilt for y0 + A sin(3t), a smoothed step of A and a set point A/2 away,
-    y0 the spec's y_d(0), A the half-range of its y_d (sin(t) over the 1 s run: y0 = 0 below
-    the centre, so both head up)."""
+    y0 the spec's y_d(0), A the half-range of its y_d (sin(t) over the 1 s run; x_1(0) = 0.2
+    above y0 = 0: both head up)."""
     spec, result, trajs = deploy_battery()
     t = np.linspace(0.0, T_FINAL, 1001)
     a = np.sin(t).max() / 2  # the spec's reference (tests/specs.py) from 0 to sin(1)
