@@ -735,7 +735,7 @@ def parser() -> argparse.ArgumentParser:
         type=_seconds,
         default=None,
         metavar="S",
-        help="closed-loop seconds (default: the first 5 s, or the spec's "
+        help="closed-loop seconds (default: the first 1 s, or the spec's "
         "simulation.t_final if shorter)",
     )
     p.add_argument(

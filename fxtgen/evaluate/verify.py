@@ -45,9 +45,10 @@ NOMINAL_TOLERANCES = {"double": (1e-5, 1e-8), "float": (0.1, 1e-4)}
 #: Random draws per admissible point before the pointwise check gives up (and fails).
 ATTEMPTS = 100
 KEYS = ("control", "theta_dot", "filter_dot", "z", "zeta", "alpha")
-#: default closed-loop seconds (or the spec's t_final if shorter); verify(full=True) / --full:
-#: the spec's whole t_final
-WINDOW = 5.0
+#: default closed-loop seconds (or the spec's t_final if shorter): the transient, where every
+#: example's worst C-vs-reference difference at the fixed tolerances lies (docs/verification.md);
+#: verify(full=True) / --full: the spec's whole t_final
+WINDOW = 1.0
 
 
 def admissible_points(law: Law, count: int, seed: int = 0, starts: bool = False) -> list[dict]:

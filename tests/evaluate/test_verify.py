@@ -91,7 +91,7 @@ def test_failure_row_names_quantity_point_and_magnitude():
 def test_closed_loop_window():
     ch = law_of("robot_link").chain
     assert ch.t_final == 20.0
-    assert V.horizon(ch) == V.WINDOW == 5.0
+    assert V.horizon(ch) == V.WINDOW == 1.0
     assert V.horizon(ch, full=True) == 20.0
     assert V.horizon(ch, t_final=1.5, full=True) == 1.5
 
