@@ -98,3 +98,17 @@ def test_sim_throughput_tiny():
     out = run("sim_throughput.py", "--t-final", "0.02", "--reps", "1")
     for row in ("| C binding |", "| numpy reference |", "| CasADi LawController |"):
         assert row in out
+
+
+def test_robustness_bench_tiny():
+    out = run(
+        "robustness_bench.py",
+        "--spec",
+        str(ROOT / "examples" / "robot_link.yaml"),
+        "--cases",
+        "true,delay2",
+        "--law",
+        "fxt",
+        "--no-margin",
+    )
+    assert "| cold cache |" in out and "| warm cache |" in out
