@@ -345,12 +345,13 @@ def plot_output(traj: Trajectory, path: Path, output_tol: float = OUTPUT_TOL) ->
         )
     focus = faults.focus(t)
     hidden = _view(ax, [y, yd, yr], _band_edges(yr, kb1, focus), focus=focus)
-    if hidden:
-        _note(
-            ax,
+    if hidden:  # above the panel: the legend has its top right
+        ax.set_title(
             rf"the constraint band $y_r \pm k_{{b,1}}$ ($k_{{b,1}}$ = {kb1:.3g}) reaches "
             "beyond the view",
-            0.08,
+            loc="left",
+            fontsize="small",
+            color="0.25",
         )
     faults.mark(ax, t)
     ax.set_ylabel(f"output {_mathname(traj.state_names[0])}{unit}")
@@ -442,7 +443,7 @@ def plot_states(traj: Trajectory, path: Path) -> Path:
         box = traj.box.get(name)
         centre = x[:, j] - z[:, j] if j < z.shape[1] else None  # alpha_(j-1), alpha_0 = y_r
         edges = [] if centre is None else _band_edges(centre, kb[j], focus)
-        hidden = _view(ax, [x[:, j]], [*edges, *(box or ())], room=0.3, focus=focus)
+        hidden = _view(ax, [x[:, j]], [*edges, *(box or ())], room=0.2, focus=focus)
         if centre is not None:
             ax.fill_between(
                 t,
@@ -472,8 +473,8 @@ def plot_states(traj: Trajectory, path: Path) -> Path:
                 notes.append(f"{_text(name)} leaves the box [{lo:g}, {hi:g}]")
         if any(v in hidden for v in edges):
             notes.append("the constraint band reaches beyond the view")
-        if notes:
-            _note(ax, "; ".join(notes))
+        if notes:  # above the panel: the legend has its top right
+            ax.set_title("; ".join(notes), loc="left", fontsize="small", color="0.25")
         faults.mark(ax, t)
         ax.set_ylabel(f"{_mathname(name)}{_unit(traj, name)}")
         ax.legend(loc="upper right", fontsize="x-small", ncols=3)
