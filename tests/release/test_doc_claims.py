@@ -164,3 +164,11 @@ def test_every_printed_claim_is_covered():
         rel = path.relative_to(ROOT).as_posix()
         for m in re.finditer(r"prints `[^`]*\d[^`]*`", path.read_text()):
             assert any(c in m.group() for c in covered.get(rel, [])), (rel, m.group())
+
+
+def test_cited_source_and_test_files_exist():
+    """Every fxtgen/... or tests/... file the user docs point to is there (they went stale when
+    the modules moved into packages)."""
+    for path in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]:
+        for cited in set(re.findall(r"(?<![\w/.])((?:fxtgen|tests)/[\w/]+\.py)", path.read_text())):
+            assert (ROOT / cited).is_file(), f"{path.name} cites {cited}, which does not exist"
