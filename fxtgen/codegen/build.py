@@ -161,6 +161,19 @@ class Codegen:
         ]
         return out
 
+    def start_box(self) -> list[tuple[int, str, str]]:
+        """(index, lo, hi) of each measured state with a box, when the first sample anchors
+        something (the smooth start, the command filter): a first sample outside is refused
+        (docs/control-law.md section 4)."""
+        ch, lit = self.chain, self.env.filters["lit"]
+        if self.law.start is None and ch.compensation != "filter":
+            return []
+        return [
+            (j, lit(ch.box[x][0]), lit(ch.box[x][1]))
+            for j, x in enumerate(ch.plant_states)
+            if x in ch.box
+        ]
+
     def context(self) -> dict:
         """The templates' variables (the kernels printed once per Codegen)."""
         if self._context is None:
@@ -209,6 +222,7 @@ class Codegen:
             "filter": ch.compensation == "filter",
             "fallback": ch.fallback is not None,
             "transition": None if law.start is None else lit(ch.transition),
+            "start_box": self.start_box(),
             "s_start": law.ns - ch.start_size,
             "nstart": ch.start_size,
             "NB": law.nb,

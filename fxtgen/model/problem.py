@@ -208,6 +208,19 @@ class Chain:
             return 0
         return self.N if self.compensation == "model" else 1
 
+    def outside_first(self, x) -> bool:
+        """True when x (the plant state measured) may not be the first sample after a reset:
+        it would anchor the smooth start or prime the command filter, and some measured state
+        is outside its box (docs/control-law.md section 4). NaN is not outside (the
+        finiteness test reports it)."""
+        if self.start_order == 0 and self.compensation != "filter":
+            return False
+        return any(
+            float(v) < self.box[s][0] or float(v) > self.box[s][1]
+            for s, v in zip(self.plant_states, x, strict=True)
+            if s in self.box
+        )
+
     @property
     def start_size(self) -> int:
         """Entries of the smooth start's state: (t0, c_0..c_(K-1)[, r]), r only for K > 1."""

@@ -586,6 +586,9 @@ class ReferenceController:
         if not _finite(t, x, [] if yd is None else yd):  # 1.
             self.status = STATUS_NONFINITE
             return self.last_u
+        if not self.primed and self.chain.outside_first(x):  # nothing anchored outside
+            self.status = STATUS_CONSTRAINT
+            return self.last_u
         X = self._chain_state(x)  # 2.
         filt, probe = self._primed_filter(t, X, yd)
         if probe is not None and not probe.complete:
@@ -627,6 +630,9 @@ class ReferenceController:
         succeeded. ``status`` and ``last_evaluation`` tell how it went; the applied input is
         ``applied_u`` (``last_evaluation.control`` or ``u_ext`` within the actuator limits;
         while a limit is active theta' is 0, the anti-windup of docs section 4)."""
+        if not self.primed and self.chain.outside_first(np.asarray(x, dtype=float)):
+            self.status, self.applied_u = STATUS_CONSTRAINT, self.last_u
+            return np.zeros(self.internal_state().size)
         X = self._chain_state(x)
         filt, _ = self._primed_filter(t, X, yd)
         if not self.primed and self.chain.compensation == "filter":

@@ -64,6 +64,8 @@ class LawController:
     def evaluate(self, t: float, x, yd=None) -> dict:
         """Evaluate the law at (t, x) with the current internal states (priming the filter and
         capturing the smooth start until primed)."""
+        if not self.primed and self.chain.outside_first(x):  # nothing anchored outside
+            return {"status": STATUS_CONSTRAINT, "complete": False}
         X = self.chain_state(x)
         filt = self.filt
         start = self.start if self.primed else self.law.start_at(t, X)

@@ -3087,6 +3087,21 @@ static nonaffine_benchmark_real fault_output(const nonaffine_benchmark_state *st
     return u;
 }
 
+/* 1 when a measured state is outside the spec's box: such a first sample anchors nothing
+ * (docs/control-law.md section 4). NaN is not outside (the finiteness test reports it). */
+static int outside_box(const nonaffine_benchmark_real *x)
+{
+    int outside = 0;
+
+    if ((x[0] < (-2.0)) || (x[0] > 2.0)) {
+        outside = 1;
+    }
+    if ((x[1] < (-3.0)) || (x[1] > 3.0)) {
+        outside = 1;
+    }
+    return outside;
+}
+
 /* Fill s[] from (t, x) and the internal states, priming the command filter and capturing the
  * smooth start (t0, c) = (t, Taylor coefficients of x_1 - y_d(t)) on first use, and evaluate the law with a copy of the
  * warm starts. */
@@ -3119,6 +3134,22 @@ static int load_and_evaluate(const nonaffine_benchmark_state *st, nonaffine_benc
     return evaluate_law(s, a, out, residual, complete);
 }
 
+/* load_and_evaluate, except on a first sample outside the box: CONSTRAINT without an output,
+ * and nothing anchored (the next sample is a first sample again). */
+static int box_then_evaluate(const nonaffine_benchmark_state *st, nonaffine_benchmark_real t,
+                             const nonaffine_benchmark_real *x, nonaffine_benchmark_real *s, nonaffine_benchmark_real *a, nonaffine_benchmark_real *out,
+                             nonaffine_benchmark_real *residual, int *complete)
+{
+    int status = NONAFFINE_BENCHMARK_CONSTRAINT;
+
+    *complete = 0;
+    if ((st->primed != 0) || (outside_box(x) == 0)) {
+        status = load_and_evaluate(st, t, x, s, a, out, residual,
+                                   complete);
+    }
+    return status;
+}
+
 static int advance(nonaffine_benchmark_state *st, nonaffine_benchmark_real t, const nonaffine_benchmark_real *x,
                    nonaffine_benchmark_real *u)
 {
@@ -3131,7 +3162,7 @@ static int advance(nonaffine_benchmark_state *st, nonaffine_benchmark_real t, co
     int complete;
 
     *u = fault_output(st);
-    status = load_and_evaluate(st, t, x, s, a, out, &residual,
+    status = box_then_evaluate(st, t, x, s, a, out, &residual,
                                &complete);
     st->status = status;
     if (complete != 0) {
@@ -3196,7 +3227,7 @@ int nonaffine_benchmark_derivative(nonaffine_benchmark_state *st, nonaffine_benc
     int complete;
 
     *u = fault_output(st);
-    status = load_and_evaluate(st, t, x, s, a, out, &residual,
+    status = box_then_evaluate(st, t, x, s, a, out, &residual,
                                &complete);
     st->status = status;
     if (complete != 0) {

@@ -3276,6 +3276,24 @@ static paper_example_a_real fault_output(const paper_example_a_state *st)
     return u;
 }
 
+/* 1 when a measured state is outside the spec's box: such a first sample anchors nothing
+ * (docs/control-law.md section 4). NaN is not outside (the finiteness test reports it). */
+static int outside_box(const paper_example_a_real *x)
+{
+    int outside = 0;
+
+    if ((x[0] < (-2.0)) || (x[0] > 2.0)) {
+        outside = 1;
+    }
+    if ((x[1] < (-2.0)) || (x[1] > 2.0)) {
+        outside = 1;
+    }
+    if ((x[2] < (-6.0)) || (x[2] > 6.0)) {
+        outside = 1;
+    }
+    return outside;
+}
+
 /* Fill s[] from (t, x) and the internal states, priming the command filter and capturing the
  * smooth start (t0, c) = (t, Taylor coefficients of x_1 - y_d(t)) on first use, and evaluate the law with a copy of the
  * warm starts. */
@@ -3308,6 +3326,22 @@ static int load_and_evaluate(const paper_example_a_state *st, paper_example_a_re
     return evaluate_law(s, a, out, residual, complete);
 }
 
+/* load_and_evaluate, except on a first sample outside the box: CONSTRAINT without an output,
+ * and nothing anchored (the next sample is a first sample again). */
+static int box_then_evaluate(const paper_example_a_state *st, paper_example_a_real t,
+                             const paper_example_a_real *x, paper_example_a_real *s, paper_example_a_real *a, paper_example_a_real *out,
+                             paper_example_a_real *residual, int *complete)
+{
+    int status = PAPER_EXAMPLE_A_CONSTRAINT;
+
+    *complete = 0;
+    if ((st->primed != 0) || (outside_box(x) == 0)) {
+        status = load_and_evaluate(st, t, x, s, a, out, residual,
+                                   complete);
+    }
+    return status;
+}
+
 static int advance(paper_example_a_state *st, paper_example_a_real t, const paper_example_a_real *x,
                    paper_example_a_real *u)
 {
@@ -3320,7 +3354,7 @@ static int advance(paper_example_a_state *st, paper_example_a_real t, const pape
     int complete;
 
     *u = fault_output(st);
-    status = load_and_evaluate(st, t, x, s, a, out, &residual,
+    status = box_then_evaluate(st, t, x, s, a, out, &residual,
                                &complete);
     st->status = status;
     if (complete != 0) {
@@ -3371,7 +3405,7 @@ int paper_example_a_derivative(paper_example_a_state *st, paper_example_a_real t
     int complete;
 
     *u = fault_output(st);
-    status = load_and_evaluate(st, t, x, s, a, out, &residual,
+    status = box_then_evaluate(st, t, x, s, a, out, &residual,
                                &complete);
     st->status = status;
     if (complete != 0) {

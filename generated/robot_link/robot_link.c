@@ -1201,6 +1201,21 @@ static robot_link_real fault_output(const robot_link_state *st)
     return u;
 }
 
+/* 1 when a measured state is outside the spec's box: such a first sample anchors nothing
+ * (docs/control-law.md section 4). NaN is not outside (the finiteness test reports it). */
+static int outside_box(const robot_link_real *x)
+{
+    int outside = 0;
+
+    if ((x[0] < (-0.5)) || (x[0] > 0.5)) {
+        outside = 1;
+    }
+    if ((x[1] < (-1.0)) || (x[1] > 1.0)) {
+        outside = 1;
+    }
+    return outside;
+}
+
 /* Fill s[] from (t, x) and the internal states, priming the command filter and capturing the
  * smooth start (t0, c) = (t, Taylor coefficients of x_1 - y_d(t)) on first use, and evaluate the law with a copy of the
  * warm starts. */
@@ -1226,6 +1241,22 @@ static int load_and_evaluate(const robot_link_state *st, robot_link_real t,
     return evaluate_law(s, a, out, residual, complete);
 }
 
+/* load_and_evaluate, except on a first sample outside the box: CONSTRAINT without an output,
+ * and nothing anchored (the next sample is a first sample again). */
+static int box_then_evaluate(const robot_link_state *st, robot_link_real t,
+                             const robot_link_real *x, robot_link_real *s, robot_link_real *a, robot_link_real *out,
+                             robot_link_real *residual, int *complete)
+{
+    int status = ROBOT_LINK_CONSTRAINT;
+
+    *complete = 0;
+    if ((st->primed != 0) || (outside_box(x) == 0)) {
+        status = load_and_evaluate(st, t, x, s, a, out, residual,
+                                   complete);
+    }
+    return status;
+}
+
 static int advance(robot_link_state *st, robot_link_real t, const robot_link_real *x,
                    robot_link_real *u)
 {
@@ -1238,7 +1269,7 @@ static int advance(robot_link_state *st, robot_link_real t, const robot_link_rea
     int complete;
 
     *u = fault_output(st);
-    status = load_and_evaluate(st, t, x, s, a, out, &residual,
+    status = box_then_evaluate(st, t, x, s, a, out, &residual,
                                &complete);
     st->status = status;
     if (complete != 0) {
@@ -1294,7 +1325,7 @@ int robot_link_derivative(robot_link_state *st, robot_link_real t,
     int complete;
 
     *u = fault_output(st);
-    status = load_and_evaluate(st, t, x, s, a, out, &residual,
+    status = box_then_evaluate(st, t, x, s, a, out, &residual,
                                &complete);
     st->status = status;
     if (complete != 0) {
