@@ -24,6 +24,7 @@ symbol that is neither a state, the input, t nor a parameter) is an
 
 from __future__ import annotations
 
+import math
 import numbers
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -324,6 +325,10 @@ class Controller:
                 raise FxtError(
                     f"simulate: {name} must be {' or '.join(map(repr, valid))}, not {value!r}"
                 )
+        if saturation is not None and not (
+            isinstance(saturation, numbers.Real) and math.isfinite(saturation) and saturation > 0
+        ):
+            raise FxtError(f"simulate: saturation is a level > 0 (|u| clipped), got {saturation!r}")
         _, an, law = self.prepare(nominal=model == "nominal", adaptation=adaptation)
         n = law.chain.n
         if noise is not None:
@@ -332,6 +337,10 @@ class Controller:
             if len(values) != n or not all(isinstance(v, numbers.Real) for v in values):
                 raise FxtError(f"simulate: noise needs 1 or {n} numbers, got {noise!r}")
             noise = tuple(float(v) for v in values)
+            if not all(math.isfinite(v) and v >= 0 for v in noise):
+                raise FxtError(
+                    f"simulate: noise needs finite standard deviations >= 0, got {noise}"
+                )
         conditions = Conditions(noise=noise, seed=seed, u_limit=saturation)
         controller = None
         if engine == "c":

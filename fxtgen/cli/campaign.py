@@ -11,8 +11,10 @@ from fxtgen.evaluate.campaign import (
     build_engine,
     campaign_files,
     check_out,
+    check_workers,
     error_time,
     format_summary,
+    probe_scheduler,
     replay,
     run_campaign,
     same_value,
@@ -36,6 +38,10 @@ def campaign_command(args) -> int:
     )
     out = Path(args.out or f"{spec.name}-campaign")
     check_out(out, args.force)
+    if args.scheduler:  # before building the simulator: the address, the server's answer
+        probe_scheduler(args.scheduler)
+    elif args.workers:
+        check_workers(args.workers)
     cols, summary, t_final, timing = run_campaign(
         spec, law, args.spec, cfg, workers=args.workers, scheduler=args.scheduler
     )

@@ -6,6 +6,7 @@ import argparse
 import math
 import os
 import re
+import signal
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -300,7 +301,14 @@ def cmd_robustness(args) -> int:
 
     spec = load_spec(args.spec)
     laws = ["fxt", "blf"] if args.law == "both" else [args.law]
-    cases = [c.strip() for c in args.cases.split(",") if c.strip()] if args.cases else None
+    cases = None
+    if args.cases is not None:
+        cases = [c.strip() for c in args.cases.split(",")]
+        if not all(cases):
+            raise FxtError(
+                f"--cases {args.cases!r}: an empty case name; give comma-separated names, "
+                f"e.g. --cases nominal,h10 (or leave --cases out for every case)"
+            )
     trajs: dict = {}
     keep = None
     if args.csv_dir or args.plot:
@@ -844,6 +852,7 @@ def run() -> None:
         if "--debug" in sys.argv[1:]:
             raise
         print("fxtgen: interrupted", file=sys.stderr)
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # a second Ctrl-C: not into the cleanup
         code = 130
     except BrokenPipeError:
         # Python flushes stdout again at exit: point it at /dev/null so that cannot fail too

@@ -20,6 +20,8 @@ from __future__ import annotations
 import json
 import math
 import os
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,14 +33,17 @@ from fxtgen.errors import FxtError, SpecError
 from fxtgen.model.problem import Spec, Where
 from fxtgen.output import Folder, check_folder, manifest_files, write_folder
 from fxtgen.report.metrics import ERROR_AFTER_TIMES
+from fxtgen.spec import limits
 from fxtgen.spec.scenarios import Distribution, check_varied, draw, parse_distribution
-from fxtgen.targets.sim import BAD_SCENARIO, PLANT_NONFINITE, Engine, Sources
+from fxtgen.targets.sim import BAD_SCENARIO, PLANT_NONFINITE, STATUS_TEXT, Engine, Sources
 from fxtgen.version import __version__
 
 CONSTRAINT = 2
 RESULTS = ("results.parquet", "results.csv")
 QUANTILES = (0.5, 0.9, 0.95, 0.99, 1.0)
 WORST = 5
+#: Seconds a Dask scheduler has to answer (connection and handshake).
+SCHEDULER_TIMEOUT = 20.0
 
 
 @dataclass(frozen=True)
@@ -111,6 +116,15 @@ class Campaign:
             raise FxtError("--samples, --substeps and --chunk must be >= 1, --seed >= 0")
         if cfg.t_final is not None and not (math.isfinite(cfg.t_final) and cfg.t_final > 0):
             raise FxtError(f"--t-final {cfg.t_final}: must be a number > 0")
+        t_run = cfg.t_final if cfg.t_final is not None else spec.simulation.t_final
+        problem = limits.run_cost_problem(
+            cfg.samples, t_run, spec.controller.sample_time, cfg.substeps
+        )
+        if problem is not None:
+            raise FxtError(
+                f"campaign: {problem} (docs/spec.md, Limits): lower --samples, --t-final or "
+                f"--substeps"
+            )
         return cfg
 
     def settings(self) -> dict:
@@ -155,24 +169,85 @@ def _chunks(samples: int, workers: int, chunk: int | None) -> list[tuple[int, in
     return [(a, min(a + size, samples)) for a in range(0, samples, size)]
 
 
-def dask_client(workers: int | None, scheduler: str | None, timeout: float = 20):
+def check_workers(workers: int | None) -> None:
+    """FxtError unless ``workers`` local processes are at most
+    :data:`limits.WORKERS_PER_CPU` per CPU of this machine."""
+    cap = limits.WORKERS_PER_CPU * (os.cpu_count() or 1)
+    if workers is not None and workers > cap:
+        raise FxtError(
+            f"--workers {workers}: at most {cap} local worker processes on this machine "
+            f"({limits.WORKERS_PER_CPU} per CPU; docs/campaign.md)"
+        )
+
+
+def probe_scheduler(address: str, timeout: float = SCHEDULER_TIMEOUT) -> None:
+    """FxtError unless a Dask scheduler answers at ``address`` within ``timeout`` seconds,
+    handshake included (distributed's connect timeout does not cover the handshake: a server
+    that accepts and stays silent would hang the client forever)."""
+    import asyncio
+
+    from distributed.comm import connect
+    from distributed.comm.addressing import parse_address
+
+    try:
+        parse_address(address, strict=True)
+    except ValueError as exc:
+        raise FxtError(
+            f"--scheduler {address}: not a Dask address (e.g. tcp://host:8786): {exc}"
+        ) from None
+
+    async def identity() -> object:
+        comm = await connect(address, timeout=timeout)
+        try:
+            await comm.write({"op": "identity"})
+            return await comm.read()
+        finally:
+            comm.abort()
+
+    try:
+        answer = asyncio.run(asyncio.wait_for(identity(), timeout))
+    except (OSError, TimeoutError) as exc:  # refused, unreachable, or silent
+        why = str(exc) or f"no answer within {timeout:g} s (connection and handshake)"
+        raise FxtError(f"cannot reach the Dask scheduler at {address}: {why}") from None
+    except Exception as exc:  # anything a server that is not a scheduler makes the client raise
+        raise FxtError(
+            f"--scheduler {address}: not a Dask scheduler ({type(exc).__name__}: {exc})"
+        ) from None
+    if not (isinstance(answer, dict) and answer.get("type") == "Scheduler"):
+        raise FxtError(f"--scheduler {address}: the server there is not a Dask scheduler")
+
+
+def dask_client(workers: int | None, scheduler: str | None, timeout: float = SCHEDULER_TIMEOUT):
     """(client, cluster or None): a LocalCluster of worker processes, or the scheduler's."""
     import logging
 
     from distributed import Client, LocalCluster
 
     if scheduler:
+        probe_scheduler(scheduler, timeout)
         try:
             return Client(scheduler, timeout=timeout), None
         except (OSError, TimeoutError) as exc:
             raise FxtError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from None
-    cluster = LocalCluster(
-        n_workers=workers or os.cpu_count() or 1,
-        threads_per_worker=1,
-        processes=True,
-        dashboard_address=None,
-        silence_logs=logging.ERROR,
-    )
+    check_workers(workers)
+    # Ctrl-C sends SIGINT to the whole process group. It is ignored while the cluster starts:
+    # the worker processes inherit it ignored (Python keeps an ignored SIGINT), so only this
+    # process ends them, without their tracebacks (a Ctrl-C during those seconds is lost:
+    # docs/campaign.md). A task exception the interrupted client leaves behind is not logged.
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+    try:
+        cluster = LocalCluster(
+            n_workers=workers or os.cpu_count() or 1,
+            threads_per_worker=1,
+            processes=True,
+            dashboard_address=None,
+            silence_logs=logging.ERROR,
+        )
+    finally:
+        if main:
+            signal.signal(signal.SIGINT, previous)
+    logging.getLogger("asyncio").setLevel(logging.CRITICAL)
     return Client(cluster), cluster
 
 
@@ -190,12 +265,14 @@ def run(
     t0 = t_ready = time.perf_counter()
     sc = np.zeros(cfg.samples, dtype=engine.module.SCENARIO)
     m = np.zeros(cfg.samples, dtype=engine.module.METRICS)
+    filled = np.zeros(cfg.samples, dtype=bool)
     compute = cpu = 0.0
     with progress.bar(total=cfg.samples, desc="campaign", unit="scenario") as bar:
         if workers == 0:
             nworkers = 1
             for a, b in _chunks(cfg.samples, 1, cfg.chunk):
                 _, sc[a:b], m[a:b], (dt, dc) = run_chunk(engine.sources, cfg, a, b)
+                filled[a:b] = True
                 compute, cpu = compute + dt, cpu + dc
                 bar.update(b - a)
             t_done = time.perf_counter()
@@ -218,6 +295,7 @@ def run(
                 for fut in as_completed(futures):
                     a, s_chunk, m_chunk, (dt, dc) = fut.result()
                     sc[a : a + s_chunk.size], m[a : a + m_chunk.size] = s_chunk, m_chunk
+                    filled[a : a + m_chunk.size] = True
                     compute, cpu = compute + dt, cpu + dc
                     bar.update(s_chunk.size)
                 t_done = time.perf_counter()  # before the cluster's shutdown
@@ -225,6 +303,7 @@ def run(
                 client.close()
                 if cluster is not None:
                     cluster.close()
+    check_complete(engine, sc, m, filled)
     wall = t_done - t_ready
     simulated = float(np.sum(m["t_end"][np.isfinite(m["t_end"])]))
     timing = {
@@ -238,6 +317,33 @@ def run(
         "overhead_per_scenario_ms": 1e3 * max(0.0, wall * nworkers - compute) / cfg.samples,
     }
     return columns(engine, sc, m), timing
+
+
+def check_complete(engine: Engine, sc: np.ndarray, m: np.ndarray, filled: np.ndarray) -> None:
+    """FxtError unless every scenario came back and ran what it was asked: no invalid
+    scenario (nothing simulated), and every run that ended DONE holds all of its samples,
+    round(t_final / h) + 1. A result covering fewer scenarios, samples or less time than
+    asked is never summarised as a success."""
+    missing = np.flatnonzero(~filled)
+    if missing.size:
+        raise FxtError(f"campaign: {missing.size} scenarios never came back (first {missing[0]})")
+    bad = np.flatnonzero(m["status"] == BAD_SCENARIO)
+    if bad.size:
+        k = int(bad[0])
+        raise FxtError(
+            f"campaign: scenario {k} was refused by the simulator ({STATUS_TEXT[BAD_SCENARIO]}:"
+            f" t_final {float(sc['t_final'][k]):g}, substeps {int(sc['substeps'][k])}, jitter "
+            f"{float(sc['jitter'][k]):g}, u in [{float(sc['u_min'][k]):g}, "
+            f"{float(sc['u_max'][k]):g}]); nothing of {bad.size} scenarios was simulated"
+        )
+    expected = np.floor(sc["t_final"] / engine.module.SAMPLE_TIME + 0.5) + 1
+    short = np.flatnonzero((m["status"] == 0) & (m["samples"] != expected))
+    if short.size:
+        k = int(short[0])
+        raise FxtError(
+            f"campaign: scenario {k} ended with {int(m['samples'][k])} of "
+            f"{int(expected[k])} samples yet reports success (a simulator fault)"
+        )
 
 
 def columns(engine: Engine, sc: np.ndarray, m: np.ndarray) -> dict[str, np.ndarray]:

@@ -45,3 +45,49 @@ NEWTON_TOL_MIN = 1e-15
 #: RBF grid nodes per feature, and listed centres (a grid is summed factorised, see law.py).
 NODES = 50
 CENTRES = 10_000
+
+# -- costs of the evaluation tools (robustness, campaign: spec sections and command line) ----
+
+#: RK4 steps per sample of a simulated run (campaign substeps, robustness h / plant_step).
+SUBSTEPS = 1_000_000
+#: RK4 steps of one simulated run: (t_final / h) x substeps, t_final / plant_step.
+RUN_STEPS = 100_000_000
+#: Scenarios of one campaign (campaign.samples, --samples).
+CAMPAIGN_SAMPLES = 1_000_000
+#: RK4 steps of a whole campaign: samples x (t_final / h) x substeps (hours of one core).
+CAMPAIGN_STEPS = 10_000_000_000
+#: Starts of one x0_sweep case.
+SWEEP_COUNT = 1_000
+#: Local Dask worker processes per CPU of this machine (--workers).
+WORKERS_PER_CPU = 4
+#: Smallest actuator.max, actuator.rate (a smaller one pins u where it starts) and
+#: controller.fallback delta (1 - delta must stay below 1 in float).
+ACTUATOR_MIN = 1e-6
+FALLBACK_MIN = 1e-6
+
+
+def run_cost_problem(samples: int, t_final: float, h: float, substeps: int) -> str | None:
+    """Why ``samples`` runs of ``t_final`` s at sample time ``h`` with ``substeps`` RK4 steps
+    per sample cost too much (or None): the limits above, in the words of docs/spec.md."""
+    per_run = t_final / h
+    if per_run > SAMPLES:
+        return (
+            f"t_final / sample_time = {per_run:.3g} samples per run, beyond the limit of "
+            f"{SAMPLES:g}"
+        )
+    if substeps > SUBSTEPS:
+        return f"substeps = {substeps:g}, beyond the limit of {SUBSTEPS:g}"
+    if per_run * substeps > RUN_STEPS:
+        return (
+            f"(t_final / sample_time) x substeps = {per_run * substeps:.3g} RK4 steps per "
+            f"run, beyond the limit of {RUN_STEPS:g}"
+        )
+    if samples > CAMPAIGN_SAMPLES:
+        return f"samples = {samples:g}, beyond the limit of {CAMPAIGN_SAMPLES:g}"
+    if samples * per_run * substeps > CAMPAIGN_STEPS:
+        return (
+            f"samples x (t_final / sample_time) x substeps = "
+            f"{samples * per_run * substeps:.3g} RK4 steps, beyond the limit of "
+            f"{CAMPAIGN_STEPS:g}"
+        )
+    return None

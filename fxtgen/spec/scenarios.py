@@ -26,6 +26,7 @@ from fxtgen.errors import SpecError
 from fxtgen.model.expr import FUNCTIONS
 from fxtgen.model.problem import Where
 from fxtgen.model.settings import Distribution
+from fxtgen.spec import limits
 from fxtgen.spec.parser import constant_value, parse_expr
 
 _FORM = re.compile(r"\s*([A-Za-z_]+)\s*\((.*)\)\s*\Z", re.S)
@@ -53,13 +54,25 @@ def _split_args(text: str) -> list[str]:
     return out
 
 
+def _bounded(args: tuple[float, ...], text: str, where: Where) -> tuple[float, ...]:
+    """``args`` unless one is beyond :data:`limits.MAGNITUDE` (then every draw of
+    uniform(-1e308, 1e308) would be non-finite, and a wider start overflows the plant)."""
+    if any(not abs(a) <= limits.MAGNITUDE for a in args):
+        raise SpecError(
+            where,
+            f"{text}: every argument must be finite with |value| <= {limits.MAGNITUDE:g} "
+            f"(docs/spec.md, Limits)",
+        )
+    return args
+
+
 def parse_distribution(text: str, where: Where) -> Distribution:
     """A :class:`Distribution` from its text, or SpecError at ``where``."""
     text = str(text).strip()
     m = _FORM.match(text)
     if m is None or m.group(1) in FUNCTIONS:
         value = constant_value(parse_expr(text, set(), where), where)
-        return Distribution("constant", (value,), text)
+        return Distribution("constant", _bounded((value,), text, where), text)
     kind, body = m.group(1), m.group(2)
     if kind not in _ARITY:
         raise SpecError(
@@ -69,6 +82,7 @@ def parse_distribution(text: str, where: Where) -> Distribution:
             f"or a number",
         )
     args = tuple(constant_value(parse_expr(a, set(), where), where) for a in _split_args(body))
+    _bounded(args, text, where)
     if len(args) not in _ARITY[kind]:
         raise SpecError(
             where, f"{kind} takes {' or '.join(map(str, _ARITY[kind]))} arguments, got {len(args)}"

@@ -161,8 +161,14 @@ CONTROLLER: dict[str, Entry] = {
         "omega": ("filter_omega", positive(50.0)),
         "damping": ("filter_damping", positive(0.9)),
     },
-    "fallback": ("fallback", NumLeaf(0.1, lo=0.0, hi=1.0, words=("hold",))),
-    "transition": ("transition", NumLeaf("auto", lo=0.0, lo_open=False, words=("auto",))),
+    "fallback": (
+        "fallback",
+        NumLeaf(0.1, lo=0.0, hi=1.0, words=("hold",), floor=limits.FALLBACK_MIN),
+    ),
+    "transition": (
+        "transition",
+        NumLeaf("auto", lo=0.0, lo_open=False, words=("auto",), cap=limits.GAIN),
+    ),
     "flow": ("flow", ChoiceLeaf("compensated", ("compensated", "nominal"))),
     "quad_nodes": (
         "quad_nodes",
@@ -175,7 +181,10 @@ CONTROLLER: dict[str, Entry] = {
 #: The flattened controller keys, in the order of :class:`ControllerSettings`.
 CONTROLLER_KEYS = tuple(f.name for f in fields(ControllerSettings))
 #: actuator: section (docs/spec.md): magnitude and rate limits known to the law
-ACTUATOR = {"max": positive(None), "rate": positive(None)}
+ACTUATOR = {
+    "max": positive(None, floor=limits.ACTUATOR_MIN),
+    "rate": positive(None, floor=limits.ACTUATOR_MIN),
+}
 SIMULATION = {"t_final": positive(20.0), "mode": ChoiceLeaf("sampled", ("sampled", "continuous"))}
 #: robustness: section (docs/spec.md, docs/robustness.md): settings and case keys
 ROBUSTNESS = {
@@ -201,17 +210,17 @@ CASE = {
     "gain_step_at": NumLeaf(None, lo=0.0, lo_open=False),
     "jitter": NumLeaf(None, lo=0.0, hi=1.0, lo_open=False),
 }
-NOISE = NumLeaf(None, lo=0.0, lo_open=False)
+NOISE = NumLeaf(None, lo=0.0, lo_open=False, cap=limits.MAGNITUDE)
 SWEEP = {
-    "count": NumLeaf(13, lo=1.0, lo_open=False, integer=True),
+    "count": NumLeaf(13, lo=1.0, lo_open=False, integer=True, cap=limits.SWEEP_COUNT),
     "span": NumLeaf(0.95, lo=0.0, hi=1.0, hi_open=False),
 }
 CAMPAIGN = {
-    "samples": NumLeaf(100, lo=1.0, lo_open=False, integer=True),
+    "samples": NumLeaf(100, lo=1.0, lo_open=False, integer=True, cap=limits.CAMPAIGN_SAMPLES),
     "seed": NumLeaf(0, lo=0.0, lo_open=False, integer=True),
     "t_final": positive(None),
     "model": ChoiceLeaf("true", ("true", "nominal")),
-    "substeps": NumLeaf(1, lo=1.0, lo_open=False, integer=True),
+    "substeps": NumLeaf(1, lo=1.0, lo_open=False, integer=True, cap=limits.SUBSTEPS),
     "chunk": NumLeaf(None, lo=1.0, lo_open=False, integer=True),
 }
 

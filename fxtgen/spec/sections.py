@@ -6,13 +6,17 @@ pass are raised together.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from fxtgen.errors import SpecError
+from fxtgen.model.cases import Settings as RobustnessSettings
 from fxtgen.model.expr import Expr
 from fxtgen.model.problem import Spec, Where
 from fxtgen.model.settings import (
+    CampaignSettings,
     ControllerSettings,
+    SensorSettings,
     SimulationSettings,
 )
 from fxtgen.spec import limits
@@ -232,6 +236,8 @@ def check(root: Item, problems: list[tuple[Where, str]], source: str, text_hash:
     _sampling(ck, controller, simulation)
     robustness = ck.robustness(top.get("robustness"), states)
     campaign = ck.campaign(top.get("campaign"), states, m.parameters, m.initial, m.plant_parameters)
+    _costs(ck, controller, simulation, sensors, m.box, states, robustness, campaign,
+           top.get("campaign"))  # fmt: skip
     if problems:
         raise SpecError.many(problems)
     name, inp, dynamics, initial, plant = m.name, m.input, m.dynamics, m.initial, m.plant
@@ -280,6 +286,56 @@ def _sampling(ck: Checker, controller: ControllerSettings, simulation: Simulatio
             f"simulation.t_final / sample_time = {t_final / h:.3g} samples, beyond "
             f"the limit of {limits.SAMPLES:g} (docs/spec.md, Limits)",
         )
+
+
+def _costs(
+    ck: Checker,
+    controller: ControllerSettings,
+    simulation: SimulationSettings,
+    sensors: SensorSettings,
+    box: dict[str, tuple[float, float]],
+    states: list[str],
+    rob: RobustnessSettings | None,
+    c: CampaignSettings | None,
+    campaign_item: Item | None,
+) -> None:
+    """Values each valid alone that together fail or cost without bound: a transition longer
+    than the run, sensor noise as wide as a state's box, a robustness plant step or a campaign
+    beyond the run limits (docs/spec.md, Limits)."""
+    h, t_final = controller.sample_time, simulation.t_final
+    if not isinstance(h, float | int) or not isinstance(t_final, float | int):
+        return
+    T = controller.transition
+    if isinstance(T, float | int) and not isinstance(T, bool) and T > t_final:
+        ck.err(
+            ck.where["controller.transition"],
+            f"transition = {fmt(T)} s is longer than simulation.t_final = {fmt(t_final)} s: "
+            f"the loop would never leave the smooth start",
+        )
+    for s, sigma in zip(states, sensors.noise or (), strict=False):
+        if s in box and sigma >= box[s][1] - box[s][0]:
+            ck.err(
+                ck.where["sensors.noise"],
+                f"noise {fmt(sigma)} on {s} is as wide as its box [{fmt(box[s][0])}, "
+                f"{fmt(box[s][1])}]: the measurement would carry no information",
+            )
+    if rob is not None and rob.plant_step is not None:
+        t_run = rob.t_final or t_final
+        if t_run / rob.plant_step > limits.RUN_STEPS or h / rob.plant_step > limits.SUBSTEPS:
+            ck.err(
+                ck.where["robustness.plant_step"],
+                f"plant_step = {fmt(rob.plant_step)}: {t_run / rob.plant_step:.3g} RK4 steps "
+                f"per run, {math.ceil(h / rob.plant_step - 1e-9):g} per sample, beyond the "
+                f"limits {limits.RUN_STEPS:g} and {limits.SUBSTEPS:g} (docs/spec.md, Limits)",
+            )
+    if (
+        c is not None
+        and campaign_item is not None
+        and all(isinstance(v, float | int) for v in (c.samples, c.substeps))
+    ):
+        problem = limits.run_cost_problem(c.samples, c.t_final or t_final, h, c.substeps)
+        if problem is not None:
+            ck.err(campaign_item.where, f"{problem} (docs/spec.md, Limits)")
 
 
 def _plant(

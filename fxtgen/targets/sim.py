@@ -44,13 +44,15 @@ from fxtgen.model.trajectory import RunContext, Trajectory
 from fxtgen.report.metrics import ERROR_AFTER_TIMES, OUTPUT_TOL
 from fxtgen.sim.closed_loop import STATUS_TEXT as CONTROLLER_STATUS
 from fxtgen.sim.closed_loop import run_context
+from fxtgen.spec import limits
 from fxtgen.targets import sim_cache
 
 #: Status codes of a run beyond the controller's 0..3 (templates/sim.h.j2).
 STATUS_TEXT = {
     **CONTROLLER_STATUS,
     PLANT_NONFINITE: "the plant state became non-finite",
-    BAD_SCENARIO: "invalid scenario (t_final, substeps, jitter, delay, lag, noise_hz or gain)",
+    BAD_SCENARIO: "invalid scenario (t_final, substeps, jitter, u_min > u_max, delay, lag, "
+    "noise_hz or gain), nothing run",
     ESCAPED: "diverged (the plant state left its escape bounds)",
 }
 #: the longest compute delay of a scenario (samples; the ring buffer on the C's stack)
@@ -132,6 +134,8 @@ class SimCodegen(Codegen):
             "x0": list(ch.initial_state),
             "h_value": ch.sample_time,
             "t_final": ch.t_final,
+            "max_samples": repr(float(limits.SAMPLES)),
+            "max_substeps": limits.SUBSTEPS,
         }
 
     def render(self) -> dict[str, str]:

@@ -73,3 +73,42 @@ def test_errors_still_reported(tmp_path):
     assert proc.returncode == 1
     assert len(err.strip().splitlines()) == 1 and "missing.yaml" in err
     assert "Traceback" not in err
+
+
+def test_ctrl_c_of_the_process_group_ends_dask_workers_quietly(tmp_path):
+    """A terminal's Ctrl-C reaches every process of the group: the campaign's local Dask
+    worker processes too. They ignore it (only fxtgen ends them), so the one line
+    `fxtgen: interrupted` is all that is printed (they printed a KeyboardInterrupt traceback
+    each, and the client a `Task exception was never retrieved`)."""
+    proc = _fxtgen(
+        "campaign",
+        str(EXAMPLES / "robot_link.yaml"),
+        "--samples",
+        "2000",
+        "--workers",
+        "2",
+        "--out",
+        str(tmp_path / "c"),
+        stdout=subprocess.DEVNULL,
+        cwd=tmp_path,
+        start_new_session=True,
+    )
+    end = time.monotonic() + 180
+    while time.monotonic() < end and proc.poll() is None:  # the cluster's workers are up
+        group = subprocess.run(["pgrep", "-g", str(proc.pid)], capture_output=True, text=True)
+        if len(group.stdout.split()) >= 4:
+            break
+        time.sleep(0.2)
+    assert proc.poll() is None
+    err = None
+    for _ in range(60):  # pressed again until it ends (one press while the cluster starts is lost)
+        os.killpg(proc.pid, signal.SIGINT)
+        try:
+            _, err = proc.communicate(timeout=3)
+            break
+        except subprocess.TimeoutExpired:
+            pass
+    assert proc.returncode == 130, err
+    assert "Traceback" not in err and "never retrieved" not in err, err[-3000:]
+    assert err.strip().splitlines()[-1] == "fxtgen: interrupted"
+    assert not (tmp_path / "c").exists()
