@@ -7003,6 +7003,30 @@ static flexible_joint_real fault_output(const flexible_joint_state *st)
     return u;
 }
 
+/* 1 when a measured state is outside the spec's box: such a first sample anchors nothing
+ * (docs/control-law.md section 4). NaN is not outside (the finiteness test reports it). */
+static int outside_box(const flexible_joint_real *x)
+{
+    int outside = 0;
+
+    if ((x[0] < (-1.0)) || (x[0] > 1.0)) {
+        outside = 1;
+    }
+    if ((x[1] < (-2.0)) || (x[1] > 2.0)) {
+        outside = 1;
+    }
+    if ((x[2] < (-1.5)) || (x[2] > 1.5)) {
+        outside = 1;
+    }
+    if ((x[3] < (-5.0)) || (x[3] > 5.0)) {
+        outside = 1;
+    }
+    if ((x[4] < (-5.0)) || (x[4] > 5.0)) {
+        outside = 1;
+    }
+    return outside;
+}
+
 /* Fill s[] from (t, x) and the internal states, priming the command filter and capturing the
  * smooth start (t0, c) = (t, Taylor coefficients of x_1 - y_d(t)) on first use, and evaluate the law with a copy of the
  * warm starts. */
@@ -7041,6 +7065,22 @@ static int load_and_evaluate(const flexible_joint_state *st, flexible_joint_real
     return evaluate_law(s, a, out, residual, complete);
 }
 
+/* load_and_evaluate, except on a first sample outside the box: CONSTRAINT without an output,
+ * and nothing anchored (the next sample is a first sample again). */
+static int box_then_evaluate(const flexible_joint_state *st, flexible_joint_real t,
+                             const flexible_joint_real *x, flexible_joint_real *s, flexible_joint_real *a, flexible_joint_real *out,
+                             flexible_joint_real *residual, int *complete)
+{
+    int status = FLEXIBLE_JOINT_CONSTRAINT;
+
+    *complete = 0;
+    if ((st->primed != 0) || (outside_box(x) == 0)) {
+        status = load_and_evaluate(st, t, x, s, a, out, residual,
+                                   complete);
+    }
+    return status;
+}
+
 static int advance(flexible_joint_state *st, flexible_joint_real t, const flexible_joint_real *x,
                    flexible_joint_real *u)
 {
@@ -7053,7 +7093,7 @@ static int advance(flexible_joint_state *st, flexible_joint_real t, const flexib
     int complete;
 
     *u = fault_output(st);
-    status = load_and_evaluate(st, t, x, s, a, out, &residual,
+    status = box_then_evaluate(st, t, x, s, a, out, &residual,
                                &complete);
     st->status = status;
     if (complete != 0) {
@@ -7104,7 +7144,7 @@ int flexible_joint_derivative(flexible_joint_state *st, flexible_joint_real t,
     int complete;
 
     *u = fault_output(st);
-    status = load_and_evaluate(st, t, x, s, a, out, &residual,
+    status = box_then_evaluate(st, t, x, s, a, out, &residual,
                                &complete);
     st->status = status;
     if (complete != 0) {

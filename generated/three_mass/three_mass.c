@@ -11896,6 +11896,33 @@ static three_mass_real fault_output(const three_mass_state *st)
     return u;
 }
 
+/* 1 when a measured state is outside the spec's box: such a first sample anchors nothing
+ * (docs/control-law.md section 4). NaN is not outside (the finiteness test reports it). */
+static int outside_box(const three_mass_real *x)
+{
+    int outside = 0;
+
+    if ((x[0] < (-1.0)) || (x[0] > 1.0)) {
+        outside = 1;
+    }
+    if ((x[1] < (-2.0)) || (x[1] > 2.0)) {
+        outside = 1;
+    }
+    if ((x[2] < (-1.5)) || (x[2] > 1.5)) {
+        outside = 1;
+    }
+    if ((x[3] < (-3.0)) || (x[3] > 3.0)) {
+        outside = 1;
+    }
+    if ((x[4] < (-2.0)) || (x[4] > 2.0)) {
+        outside = 1;
+    }
+    if ((x[5] < (-4.0)) || (x[5] > 4.0)) {
+        outside = 1;
+    }
+    return outside;
+}
+
 /* Fill s[] from (t, x) and the internal states, priming the command filter and capturing the
  * smooth start (t0, c) = (t, Taylor coefficients of x_1 - y_d(t)) on first use, and evaluate the law with a copy of the
  * warm starts. */
@@ -11937,6 +11964,22 @@ static int load_and_evaluate(const three_mass_state *st, three_mass_real t,
     return evaluate_law(s, a, out, residual, complete);
 }
 
+/* load_and_evaluate, except on a first sample outside the box: CONSTRAINT without an output,
+ * and nothing anchored (the next sample is a first sample again). */
+static int box_then_evaluate(const three_mass_state *st, three_mass_real t,
+                             const three_mass_real *x, three_mass_real *s, three_mass_real *a, three_mass_real *out,
+                             three_mass_real *residual, int *complete)
+{
+    int status = THREE_MASS_CONSTRAINT;
+
+    *complete = 0;
+    if ((st->primed != 0) || (outside_box(x) == 0)) {
+        status = load_and_evaluate(st, t, x, s, a, out, residual,
+                                   complete);
+    }
+    return status;
+}
+
 static int advance(three_mass_state *st, three_mass_real t, const three_mass_real *x,
                    three_mass_real *u)
 {
@@ -11949,7 +11992,7 @@ static int advance(three_mass_state *st, three_mass_real t, const three_mass_rea
     int complete;
 
     *u = fault_output(st);
-    status = load_and_evaluate(st, t, x, s, a, out, &residual,
+    status = box_then_evaluate(st, t, x, s, a, out, &residual,
                                &complete);
     st->status = status;
     if (complete != 0) {
@@ -12000,7 +12043,7 @@ int three_mass_derivative(three_mass_state *st, three_mass_real t,
     int complete;
 
     *u = fault_output(st);
-    status = load_and_evaluate(st, t, x, s, a, out, &residual,
+    status = box_then_evaluate(st, t, x, s, a, out, &residual,
                                &complete);
     st->status = status;
     if (complete != 0) {
