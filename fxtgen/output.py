@@ -26,6 +26,7 @@ import hashlib
 import json
 import os
 import shutil
+import stat
 import sys
 import tempfile
 from collections.abc import Callable, Iterator, Mapping
@@ -438,8 +439,7 @@ def write_file(path: str | os.PathLike, data: bytes | str, kind: FileKind) -> Pa
     if isinstance(data, str):
         data = data.encode("utf-8")
     if path.exists() and not path.is_file():  # /dev/stdout, /dev/null: written, never replaced
-        with open(path, "wb") as f:
-            f.write(data)
+        _write_into(path, data)
         return path
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}{TMP_INFIX}")
@@ -455,6 +455,20 @@ def write_file(path: str | os.PathLike, data: bytes | str, kind: FileKind) -> Pa
             pass
         raise
     return path
+
+
+def _write_into(path: Path, data: bytes) -> None:
+    """Write ``data`` into a device or a FIFO. A FIFO is opened without waiting: one that
+    nobody reads is an error (opening it for writing would wait for a reader for ever)."""
+    fifo = stat.S_ISFIFO(path.stat().st_mode)
+    try:
+        fd = os.open(path, os.O_WRONLY | (os.O_NONBLOCK if fifo else 0))
+    except OSError as err:
+        why = "a FIFO that nobody reads" if err.errno == errno.ENXIO else err.strerror
+        raise OutputError(f"cannot write {path}: {why}") from None
+    os.set_blocking(fd, True)
+    with os.fdopen(fd, "wb") as f:
+        f.write(data)
 
 
 def check_file(path: str | os.PathLike, kind: FileKind) -> Path:

@@ -38,6 +38,8 @@ def campaign_command(args) -> int:
     )
     out = Path(args.out or f"{spec.name}-campaign")
     check_out(out, args.force)
+    if args.plot:  # the plots are written after the run: their places are checked now
+        check_plots(Path(args.plot), cfg.t_final or spec.simulation.t_final)
     if args.scheduler:  # before building the simulator: the address, the server's answer
         probe_scheduler(args.scheduler)
     elif args.workers:
@@ -65,6 +67,18 @@ def campaign_command(args) -> int:
         ):
             print(f"wrote {p}")
     return 0
+
+
+def check_plots(directory: Path, t_final: float) -> None:
+    """FxtError unless ``--plot DIRECTORY`` can take every plot of the campaign."""
+    from fxtgen.output import PNG, check_file
+    from fxtgen.report.campaign_plots import plot_files
+
+    if directory.exists() and not directory.is_dir():
+        raise FxtError(f"--plot {directory}: exists and is not a folder")
+    T = error_time(t_final)
+    for name in plot_files(None if T is None else f"err_after_{T:g}"):
+        check_file(directory / name, PNG)
 
 
 def replay_command(args):

@@ -223,6 +223,7 @@ def cmd_sweep(args) -> int:
     from fxtgen.output import PNG, check_file
     from fxtgen.report.metrics import settling_time
     from fxtgen.report.plots import SweepPoint, plot_sweep
+    from fxtgen.spec import limits
     from fxtgen.spec.load import load_spec
     from fxtgen.targets.sim import Engine
 
@@ -237,6 +238,10 @@ def cmd_sweep(args) -> int:
             f"{lo:g} {hi:g} {count:g}"
         )
     spec = load_spec(args.spec)
+    t_run = args.t_final if args.t_final is not None else spec.simulation.t_final
+    problem = limits.run_cost_problem(1, t_run, spec.controller.sample_time, 1)
+    if problem is not None:  # the C would refuse every run (nothing simulated)
+        raise FxtError(f"--t-final {t_run:g}: {problem} (docs/spec.md, Limits)")
     if not FAMILIES[spec.controller.law].fixed_time:
         raise FxtError(
             f"sweep measures the settling time against the fixed-time bounds; law "

@@ -31,7 +31,7 @@ import numpy as np
 from fxtgen import progress
 from fxtgen.errors import FxtError, SpecError
 from fxtgen.model.problem import Spec, Where
-from fxtgen.output import Folder, check_folder, manifest_files, write_folder
+from fxtgen.output import Folder, check_folder, manifest_files, sha256_of, write_folder
 from fxtgen.report.metrics import ERROR_AFTER_TIMES
 from fxtgen.spec import limits
 from fxtgen.spec.scenarios import Distribution, check_varied, draw, parse_distribution
@@ -637,17 +637,33 @@ def replay(engine: Engine, spec: Spec, ref: str, bounds: dict | None = None):
     directory, sep, k_text = ref.rpartition(":")
     if not sep or not directory or not k_text.strip().isdigit():
         raise FxtError(f"--scenario {ref}: expected DIR:K, e.g. out/campaign:17")
-    meta_path = Path(directory) / "campaign.json"
-    if not meta_path.exists():
-        raise FxtError(f"--scenario {ref}: {meta_path} not found (not a campaign directory)")
-    meta = json.loads(meta_path.read_text())
+    folder = Path(directory)
+    meta = FOLDER.read_manifest(folder)
+    if meta is None:
+        raise FxtError(
+            f"--scenario {ref}: {folder} is not a campaign folder of fxtgen (no readable "
+            f"campaign.json listing its files)"
+        )
+    results, listed = meta.get("results"), meta["files"]
+    path = folder / str(results)
+    if results not in RESULTS or results not in listed or not path.is_file():
+        raise FxtError(f"--scenario {ref}: campaign.json lists no results file of {folder}")
+    if sha256_of(path) != listed[results]:
+        raise FxtError(
+            f"--scenario {ref}: {path} was changed or truncated since fxtgen wrote it (its "
+            f"sha256 differs from campaign.json); run the campaign again"
+        )
     if meta.get("spec_sha256") != spec.text_hash:
         raise FxtError(
             f"--scenario {ref}: the campaign was run on another version of the spec "
             f"(sha256 {meta.get('spec_sha256', '?')[:12]}.., this one "
             f"{spec.text_hash[:12]}..)"
         )
-    cols = read_results(Path(directory))
+    try:
+        cols = read_results(folder)
+        scenario_from_row(engine, cols, 0)  # every column the replay needs is there
+    except (ValueError, KeyError, IndexError, OSError) as exc:
+        raise FxtError(f"--scenario {ref}: {path} cannot be read ({exc})") from None
     k = int(k_text)
     if k >= cols["index"].size:
         raise FxtError(f"--scenario {ref}: the campaign has scenarios 0..{cols['index'].size - 1}")

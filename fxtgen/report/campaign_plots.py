@@ -30,6 +30,12 @@ OUTCOMES = (
 )
 
 
+def plot_files(error_key: str | None = "err_after_10") -> list[str]:
+    """The names :func:`plot_campaign` may write (so that a command can check them first)."""
+    keys = [k for k, _ in HISTOGRAMS] + ([error_key] if error_key else [])
+    return [f"hist_{k}.png" for k in keys] + [f"scatter_{k}.png" for k, _ in SCATTERS]
+
+
 def plot_campaign(
     cols: dict[str, np.ndarray],
     outdir: str | os.PathLike,

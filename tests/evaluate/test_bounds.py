@@ -222,3 +222,93 @@ def test_empty_case_list_is_an_error_not_every_case(capsys):
     assert main(["-q", "robustness", str(EXAMPLE), "--cases", ",,,"]) == 1
     err = capsys.readouterr().err
     assert "an empty case name" in err and "Traceback" not in err
+
+
+def test_sweep_t_final_beyond_the_limit(capsys):
+    """The sweep's C runs would each be refused (and an empty trajectory crashed the table)."""
+    code = main(["-q", "sweep", str(EXAMPLE), "--x1", "0", "0.1", "1", "--t-final", "1e300"])
+    err = capsys.readouterr().err
+    assert code == 1 and "1e+303 samples per run" in err and "internal error" not in err
+
+
+def test_fifo_without_a_reader_is_an_error_not_a_hang(tmp_path):
+    """An output named like a FIFO nobody reads: opening it to write would wait for ever."""
+    import os
+
+    fifo = tmp_path / "out.csv"
+    os.mkfifo(fifo)
+    args = [sys.executable, "-m", "fxtgen.cli", "-q", "simulate", str(EXAMPLE), "--t-final",
+            "0.01", "--csv", str(fifo)]  # fmt: skip
+    proc = subprocess.run(args, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 1 and "a FIFO that nobody reads" in proc.stderr
+    assert "Traceback" not in proc.stderr and fifo.exists()  # still the FIFO, not replaced
+
+
+@pytest.fixture(scope="module")
+def private_campaign(tmp_path_factory) -> Path:
+    """A 2-scenario campaign folder written under umask 077."""
+    import os
+
+    out = tmp_path_factory.mktemp("campaign") / "c"
+    old = os.umask(0o077)
+    try:
+        code = main(["-q", "campaign", str(EXAMPLE), "--samples", "2", "--workers", "0",
+                     "--t-final", "0.05", "--out", str(out)])  # fmt: skip
+    finally:
+        os.umask(old)
+    assert code == 0
+    return out
+
+
+def test_campaign_folder_honours_umask_077(private_campaign):
+    modes = {
+        p.name: p.stat().st_mode & 0o777 for p in [private_campaign, *private_campaign.iterdir()]
+    }
+    assert modes.pop("c") == 0o700 and set(modes.values()) == {0o600}, modes
+
+
+def test_replay_of_a_tampered_or_truncated_campaign_is_refused(private_campaign, tmp_path, capsys):
+    import hashlib
+    import json
+    import shutil
+
+    def replay(folder: Path) -> str:
+        code = main(["-q", "simulate", str(EXAMPLE), "--scenario", f"{folder}:1"])
+        err = capsys.readouterr().err
+        assert code == 1 and "Traceback" not in err and "internal error" not in err, err
+        return err
+
+    assert main(["-q", "simulate", str(EXAMPLE), "--scenario", f"{private_campaign}:1"]) == 0
+    capsys.readouterr()
+    (results,) = [p.name for p in private_campaign.iterdir() if p.name.startswith("results.")]
+    cut = tmp_path / "cut"
+    shutil.copytree(private_campaign, cut)
+    data = (cut / results).read_bytes()
+    (cut / results).write_bytes(data[: len(data) // 2])
+    assert "changed or truncated since fxtgen wrote it" in replay(cut)
+    broken = tmp_path / "broken"
+    shutil.copytree(private_campaign, broken)
+    (broken / "campaign.json").write_text('{"files": ')
+    assert "not a campaign folder of fxtgen" in replay(broken)
+    # a consistent forgery (sha256 updated) whose results miss a column: unreadable, not a crash
+    forged = tmp_path / "forged"
+    shutil.copytree(private_campaign, forged)
+    (forged / results).write_bytes(b"index,seed\n0,1\n1,2\n")
+    meta = json.loads((forged / "campaign.json").read_text())
+    meta["files"][results] = hashlib.sha256((forged / results).read_bytes()).hexdigest()
+    (forged / "campaign.json").write_text(json.dumps(meta))
+    assert "cannot be read" in replay(forged)
+
+
+def test_campaign_plot_places_checked_before_the_run(tmp_path, capsys):
+    """A plot that could not be written was found only after the whole campaign had run."""
+    plots = tmp_path / "plots"
+    plots.mkdir()
+    (plots / "hist_peak_u.png").write_bytes(b"the user's own picture")
+    out = tmp_path / "c"
+    code = main(["-q", "campaign", str(EXAMPLE), "--samples", "2", "--workers", "0",
+                 "--t-final", "0.05", "--out", str(out), "--plot", str(plots)])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == 1 and "refusing to overwrite" in err and "hist_peak_u.png" in err
+    assert not out.exists()  # nothing ran, nothing written
+    assert (plots / "hist_peak_u.png").read_bytes() == b"the user's own picture"
