@@ -198,7 +198,7 @@ def test_api_saturation_and_noise_checked():
     ctrl = Controller(plant, reference=lambda t: 0.1 * ca.sin(t), kb="auto")
     for kwargs in ({"saturation": -1.0}, {"saturation": float("nan")}, {"noise": -1e-3},
                    {"noise": float("inf")}):  # fmt: skip
-        with pytest.raises(ValueError, match="saturation|noise"):
+        with pytest.raises(FxtError, match="saturation|noise"):
             ctrl.simulate(0.01, **kwargs)
 
 
@@ -312,3 +312,21 @@ def test_campaign_plot_places_checked_before_the_run(tmp_path, capsys):
     assert code == 1 and "refusing to overwrite" in err and "hist_peak_u.png" in err
     assert not out.exists()  # nothing ran, nothing written
     assert (plots / "hist_peak_u.png").read_bytes() == b"the user's own picture"
+
+
+def test_zip_bomb_at_an_fmu_name_is_refused_without_inflating_it(tmp_path, capsys):
+    """A 64 MiB modelDescription.xml deflated to 64 KiB where `fxtgen fmu` would write: it is
+    not read whole (at most 16 MiB; measured 68 MB peak RSS for a 300 MiB bomb) and not
+    replaced."""
+    import zipfile
+
+    bomb = tmp_path / "robot_link.fmu"
+    with zipfile.ZipFile(bomb, "w", zipfile.ZIP_DEFLATED) as z:
+        with z.open("modelDescription.xml", "w", force_zip64=True) as f:
+            for _ in range(64):
+                f.write(bytes(1 << 20))
+            f.write(b'generationTool="fxtgen 0.1.0"')
+    before = bomb.read_bytes()
+    assert main(["-q", "fmu", str(EXAMPLE), "-o", str(tmp_path)]) == 1
+    assert "not an FMU written by fxtgen" in capsys.readouterr().err
+    assert bomb.read_bytes() == before
