@@ -823,6 +823,8 @@ def margin_agreement(entry: dict) -> str | None:
         case = PRESETS.get(row["case"])
         if case is None or case.sample_time is None or row.get("skipped"):
             continue
+        if replace(case, sample_time=None, plant="true") != Case(case.name):
+            continue  # another departure too (h10+delay1): the margin does not speak of it
         m = margins.get(case.plant) or margins.get("nominal")
         if m is None:
             continue

@@ -452,6 +452,7 @@ def test_margin_agreement_of_the_h_rows():
         {"case": "h5", "sample_time": 0.005, "constraint_held": True},
         {"case": "h10", "sample_time": 0.01, "constraint_held": True},
         {"case": "h20", "sample_time": 0.02, "constraint_held": False},
+        {"case": "h10+delay1", "sample_time": 0.01, "constraint_held": False},  # not by h alone
     ]
     assert (
         margin_agreement({"rows": rows, "margins": margins})
