@@ -194,7 +194,7 @@ ROBUSTNESS = {
     "t_final": positive(None),
 }
 CASE = {
-    "sample_time": positive(None),
+    "sample_time": positive(None, floor=limits.SAMPLE_TIME_MIN),
     "saturation": positive(None),
     "saturation_factor": positive(None),
     "actuator_factor": positive(None),

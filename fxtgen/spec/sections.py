@@ -328,6 +328,14 @@ def _costs(
                 f"per run, {math.ceil(h / rob.plant_step - 1e-9):g} per sample, beyond the "
                 f"limits {limits.RUN_STEPS:g} and {limits.SUBSTEPS:g} (docs/spec.md, Limits)",
             )
+    for i, case in enumerate(rob.cases if rob is not None else (), 1):
+        t_run = (rob.t_final if rob is not None else None) or t_final
+        if case.sample_time is not None and t_run / case.sample_time > limits.SAMPLES:
+            ck.err(
+                ck.where.get(f"robustness.cases[{i}].sample_time", ck.where["robustness"]),
+                f"sample_time = {fmt(case.sample_time)}: {t_run / case.sample_time:.3g} "
+                f"samples per run, beyond the limit of {limits.SAMPLES:g} (docs/spec.md, Limits)",
+            )
     if (
         c is not None
         and campaign_item is not None
