@@ -330,7 +330,15 @@ def _costs(
             )
     for i, case in enumerate(rob.cases if rob is not None else (), 1):
         t_run = (rob.t_final if rob is not None else None) or t_final
-        if case.sample_time is not None and t_run / case.sample_time > limits.SAMPLES:
+        step = rob.plant_step if rob is not None else None
+        if case.sample_time is not None and step and case.sample_time / step > limits.SUBSTEPS:
+            ck.err(
+                ck.where.get(f"robustness.cases[{i}].sample_time", ck.where["robustness"]),
+                f"sample_time = {fmt(case.sample_time)}: {case.sample_time / step:.3g} plant "
+                f"steps per sample, beyond the limit of {limits.SUBSTEPS:g} (docs/spec.md, "
+                f"Limits)",
+            )
+        elif case.sample_time is not None and t_run / case.sample_time > limits.SAMPLES:
             ck.err(
                 ck.where.get(f"robustness.cases[{i}].sample_time", ck.where["robustness"]),
                 f"sample_time = {fmt(case.sample_time)}: {t_run / case.sample_time:.3g} "

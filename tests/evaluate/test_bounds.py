@@ -102,6 +102,8 @@ def test_campaign_flags_beyond_the_limits(flags, words):
         ("campaign: {samples: 1e12}\n", ":21: campaign.samples: 1e12 is beyond the limit"),
         ("campaign: {substeps: 100000}\n", ":11: campaign: (t_final / sample_time) x substeps"),
         ("robustness: {plant_step: 1e-12}\n", "robustness.plant_step: plant_step = 1e-12: 2e+13"),
+        ("robustness:\n  plant_step: 2e-7\n  cases:\n    - {name: f, sample_time: 1}\n",
+         "robustness.cases[1].sample_time: sample_time = 1: 5e+06 plant steps per sample"),
         ("robustness:\n  cases:\n    - {name: f, sample_time: 1e-6}\n",
          "robustness.cases[1].sample_time: sample_time = 1e-06: 2e+07 samples per run"),
         ("robustness:\n  cases:\n    - {name: s, x0_sweep: {count: 1000000}}\n",
