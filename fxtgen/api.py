@@ -191,7 +191,8 @@ def _from_sx(exprs: list[ca.SX], syms: Mapping[str, ca.SX], what: str) -> list:
 
 class Controller:
     """Controller settings for a :class:`Plant`: the keys of `controller:` as keywords, the
-    other sections (`actuator:`, `sensors:`, `robustness:`, `campaign:`, `units:`) as
+    other sections (`actuator:`, `sensors:`, `robustness:`, `campaign:`, `units:`,
+    `simulation:`, whose `t_final` the argument of that name sets unless given there) as
     mappings written as in YAML (docs/spec.md). :meth:`from_yaml` reads a spec file instead."""
 
     def __init__(
@@ -205,12 +206,13 @@ class Controller:
         robustness: Mapping | None = None,
         campaign: Mapping | None = None,
         units: Mapping[str, str] | None = None,
+        simulation: Mapping | None = None,
         **settings,
     ):
         if not isinstance(plant, Plant):
             raise FxtError(f"Controller: expected a fxtgen.Plant, got {_kind(plant)}")
         self.plant, self.reference, self.t_final = plant, reference, t_final
-        self.settings = settings
+        self.settings, self.simulation = settings, dict(simulation or {})
         self.sections = {
             k: v
             for k, v in (
@@ -231,6 +233,7 @@ class Controller:
         the spec is the whole problem."""
         ctrl = cls.__new__(cls)
         ctrl.plant, ctrl.reference, ctrl.settings, ctrl.sections = None, None, {}, {}
+        ctrl.simulation = {}
         ctrl._spec = load_spec(path)
         ctrl._source = Path(path).name
         ctrl.t_final = float(ctrl._spec.simulation.t_final)
@@ -243,7 +246,8 @@ class Controller:
         data = self.plant.spec_data()
         data["reference"] = self._reference(self.plant.symbols())
         data["controller"] = _plain(dict(self.settings), "controller")
-        data["simulation"] = {"t_final": _plain(self.t_final, "t_final")}
+        data["simulation"] = {"t_final": self.t_final, **_plain(self.simulation, "simulation")}
+        data["simulation"]["t_final"] = _plain(data["simulation"]["t_final"], "t_final")
         for key, value in self.sections.items():
             data[key] = _plain(value, key)
         return spec_from_dict(data, source=self._source)

@@ -226,6 +226,25 @@ def test_type_errors_are_one_fxt_error(bad, message):
         Controller(Plant("p", **plant), reference=ref, **settings).check()
 
 
+def test_every_section_reaches_the_spec():
+    sections = dict(
+        actuator={"max": 3, "rate": 50},
+        sensors={"noise": [1e-4, 0]},
+        units={"x1": "rad"},
+        simulation={"mode": "continuous", "t_final": 4},
+        robustness={"window": 1, "cases": ["nominal", {"name": "wind", "disturbance": "0.1"}]},
+        campaign={"samples": 7, "vary": {"x1": "uniform(-0.01, 0.01)"}},
+    )
+    spec = Controller(robot_link_plant(), "0.1*sin(t)", kb=[0.1, 0.2], **sections).spec
+    assert (spec.actuator.max, spec.actuator.rate) == (3, 50)
+    assert spec.sensors.noise == (1e-4, 0.0) and spec.units == {"x1": "rad"}
+    assert (spec.simulation.mode, spec.simulation.t_final) == ("continuous", 4.0)
+    assert [c.name for c in spec.robustness.cases] == ["nominal", "wind"]
+    assert spec.campaign.samples == 7 and set(spec.campaign.vary) == {"x1"}
+    with pytest.raises(SpecError, match="actuator.max"):
+        Controller(robot_link_plant(), "0.1*sin(t)", actuator={"max": -1}).check()
+
+
 def test_numpy_settings_are_plain_numbers():
     """kb (or any setting) as a numpy array or numpy scalars means the same as the list."""
     a = robot(kb=np.array([0.1, 0.2]), k=np.float64(1.0)).check()
