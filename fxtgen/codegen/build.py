@@ -217,6 +217,8 @@ class Codegen:
             "u0": lit(ch.u0),
             "safe_u": lit(ch.u0 if ch.extended else 0.0),
             "theta0": [lit(s.theta0) for s in ch.steps],
+            "newton_start": [lit(v) for v in ch.newton_start],
+            "newton_start_py": [repr(float(v)) for v in ch.newton_start],
             "kb": [lit(s.kb) for s in ch.steps],
             "extended": ch.extended,
             "filter": ch.compensation == "filter",

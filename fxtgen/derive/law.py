@@ -39,6 +39,7 @@ from fxtgen.derive.jets import Series
 from fxtgen.derive.share import Stage, share
 from fxtgen.derive.symbolic import to_sx
 from fxtgen.laws import symbolic_terms
+from fxtgen.model import scale
 from fxtgen.model.expr import hoist
 from fxtgen.model.problem import (
     START_BISECTIONS,
@@ -52,6 +53,7 @@ from fxtgen.model.problem import (
 from fxtgen.model.status import STATUS_CONSTRAINT, STATUS_NEWTON, STATUS_NONFINITE, STATUS_OK
 
 NEWTON_FAIL = 1e-8  # |G| <= NEWTON_FAIL (1 + |w|) after the last iteration
+ROOT_SCAN = 401  # points of the unknown's box scanned for a root when Newton fails
 
 
 # ---------------------------------------------------------------- the per-step hook
@@ -81,6 +83,14 @@ class StepTerms:
 
 
 # --------------------------------------------------------------------------- the law
+@dataclass(frozen=True)
+class NewtonFailure:
+    """Which implicit step's Newton solve fails, and why (one line: :meth:`Law.newton_failure`)."""
+
+    step: int
+    text: str
+
+
 @dataclass
 class Law:
     """The derived chain: kernels plus the layout of their inputs and outputs."""
@@ -159,7 +169,7 @@ class Law:
         then every step is solved and CONSTRAINT is returned with a complete solution.
         """
         ch = self.chain
-        a = np.array(warm if warm is not None else np.zeros(self.na), dtype=float)
+        a = np.array(warm if warm is not None else ch.newton_start, dtype=float).reshape(self.na)
         m = np.zeros(self.nm)
         if self.blend is not None:
             m[: self.nb] = numeric(self.blend)(s)[0]
@@ -195,6 +205,65 @@ class Law:
                 return STATUS_NEWTON, a, abs(g), z, m
             worst = max(worst, abs(g))
         return STATUS_CONSTRAINT if outside else STATUS_OK, a, worst, z, m
+
+    def newton_failure(self, s: np.ndarray, warm=None) -> NewtonFailure | None:
+        """Why Newton fails at s (None: it does not): the first implicit step i
+        whose solve fails, where the iteration started and stopped, why (a zero or non-finite
+        slope, or no convergence in newton.max_iter), and whether f_i = w_i has a root on the
+        box of the unknown (:data:`ROOT_SCAN` points; `fxtgen check`, docs/control-law.md
+        section 4)."""
+        ch = self.chain
+        start = np.array(warm if warm is not None else ch.newton_start, dtype=float)
+        for j, i in enumerate(ch.implicit_steps):
+            status, a, _, _, m = self.solve(s, start.reshape(self.na), upto=i + 1)
+            if status != STATUS_NEWTON:
+                if status == STATUS_OK:
+                    continue
+                return None  # a constraint before step i: not Newton's failure
+            res = numeric(self.residuals[j])
+            w = float(np.asarray(numeric(self.stages[j])(s, a, m)[0]).ravel()[0])
+            unknown = ch.steps[i - 1].next
+
+            def G(value: float, j=j, a=a, m=m, res=res, w=w) -> tuple[float, float]:
+                trial = a.copy()
+                trial[j] = value
+                fv, slope = res(s, trial, m)[0]
+                return float(fv) - w, float(slope)
+
+            x, why = float(start[j]), f"no convergence in {ch.newton_max_iter} iterations"
+            for _ in range(ch.newton_max_iter):
+                g, slope = G(x)
+                if not (math.isfinite(g) and math.isfinite(slope)):
+                    why = f"f_{i} or its slope is not finite at {unknown} = {x:.4g}"
+                    break
+                if abs(g) <= ch.newton_tol * (1 + abs(w)):
+                    break
+                if slope == 0:
+                    why = f"the slope d f_{i}/d {unknown} is 0 at {unknown} = {x:.4g}"
+                    break
+                lim = 10 * (1 + abs(x))
+                x -= min(max(g / slope, -lim), lim)
+            box = scale.of(ch.box, unknown)
+            lo, hi = box.lo, box.hi
+            grid = np.linspace(lo, hi, ROOT_SCAN)
+            values = np.array([G(v)[0] for v in grid])
+            finite = np.isfinite(values)
+            signs = np.flatnonzero((np.diff(np.sign(values)) != 0) & finite[1:] & finite[:-1])
+            if signs.size:
+                roots = f"a root lies in the box near {unknown} = {grid[signs[0]]:.4g}"
+            elif finite.any():
+                roots = (
+                    f"no root in the box {unknown} in [{lo:g}, {hi:g}]: f_{i} - w_{i} runs from "
+                    f"{np.min(values[finite]):.4g} to {np.max(values[finite]):.4g} there"
+                )
+            else:
+                roots = f"f_{i} is not finite anywhere on the box {unknown} in [{lo:g}, {hi:g}]"
+            return NewtonFailure(
+                i,
+                f"Newton for alpha_{i} (the {unknown} with f_{i} = w_{i} = {w:.4g}) fails: "
+                f"started at {unknown} = {start[j]:.4g}, {why}; {roots}",
+            )
+        return None
 
     def alpha_before(self, t: float, X, theta, yd, filt, i: int, start=None) -> float | None:
         """alpha_{i-1} at a point whose first i-1 errors are admissible (later X ignored)."""

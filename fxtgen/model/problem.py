@@ -16,6 +16,7 @@ import math
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING
 
+from fxtgen.model import scale
 from fxtgen.model.expr import Expr
 from fxtgen.model.settings import (
     ActuatorSettings,
@@ -86,6 +87,9 @@ class Spec:
     # where["dynamics.x2"], where["controller.kb"], ... : places for later error messages
     robustness: Settings | None = None  # the `robustness:` section (None: the defaults)
     units: dict[str, str] = field(default_factory=dict)  # `units:`: state or input -> unit
+    # what the loop must hold (`constraints:`): x_1 a band b (|x_1 - y_d| < b), any state an
+    # interval (lo, hi); mapped to kb by the analysis
+    constraints: dict[str, float | tuple[float, float]] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -179,6 +183,7 @@ class Chain:
     u_max: float | None = None  # actuator: |u| <= u_max (None: no limit)
     u_rate: float | None = None  # actuator: |du/dt| <= u_rate (None: no limit)
     transition: float = 0.0  # smooth start: blend duration T (0: off)
+    transition_match: str = "derivatives"  # smooth start: derivatives | value (y only)
     transition_offset: tuple[float, ...] = ()  # c_0..c_(K-1) of the spec's initial state (the
     #                                        start `check` judges; the controller captures its own)
     noise: tuple[float, ...] | None = None  # sensors.noise: std of x_1..x_n as measured
@@ -206,7 +211,7 @@ class Chain:
         flow, a function of X), the value only otherwise; 0 without a smooth start."""
         if self.transition == 0.0:
             return 0
-        return self.N if self.compensation == "model" else 1
+        return self.N if self.compensation == "model" and self.transition_match != "value" else 1
 
     def outside_first(self, x) -> bool:
         """True when x (the plant state measured) may not be the first sample after a reset:
@@ -233,3 +238,12 @@ class Chain:
         if self.compensation == "none":
             return ()
         return tuple(s.index for s in self.steps if not s.affine)
+
+    @property
+    def newton_start(self) -> tuple[float, ...]:
+        """Newton's start of each implicit step before there is a solution to warm-start from
+        (after init, and at every point evaluation): the centre of the box of the step's
+        unknown x_{i+1} (or u), where the spec's checks hold. 0 may lie outside that box, where
+        the slope can vanish (a coil current of 0 A: d f/d i = 0) or f be undefined (sqrt of a
+        level)."""
+        return tuple(scale.of(self.box, self.steps[i - 1].next).centre for i in self.implicit_steps)

@@ -315,7 +315,8 @@ class Reference:
         X: chain states x_1..x_N (plant states, plus u under extend); theta: (N,);
         yd: (y_d, .., y_d^(N)) for `reference: input`; filt: (af_2, afd_2, af_3, ..) for
         compensation `filter` (default zeros); warm: Newton starts, one per implicit step (default
-        zeros); start: the smooth start's (t0, c) (default: the spec's). Computes everything it can;
+        the chain's newton_start, the centres of the unknowns' boxes); start: the smooth start's
+        (t0, c) (default: the spec's). Computes everything it can;
         status is the first failure in step order (CONSTRAINT when |z_i| >= kb_i, checked before the
         Newton solve of step i; NEWTON),
         NONFINITE for non-finite inputs or results.
@@ -326,7 +327,7 @@ class Reference:
         nf = 2 * (N - 1) if ch.compensation == "filter" else 0
         filt = np.zeros(nf) if filt is None or nf == 0 else np.asarray(filt, float).reshape(nf)
         nimp = len(self.implicit)
-        warm = np.zeros(nimp) if warm is None else np.asarray(warm, float).reshape(nimp)
+        warm = np.asarray(ch.newton_start if warm is None else warm, float).reshape(nimp)
         status = STATUS_OK
         if not _finite(t, X, theta, filt, warm, [] if yd is None else yd):
             status = STATUS_NONFINITE
@@ -531,7 +532,7 @@ class ReferenceController:
         ch = self.chain
         self.theta = np.array([st.theta0 for st in ch.steps], dtype=float)
         self.u_ext = float(ch.u0) if ch.extended else 0.0
-        self.warm = np.zeros(len(ch.implicit_steps))
+        self.warm = np.array(ch.newton_start, dtype=float)
         self.filt = np.zeros(2 * (ch.N - 1) if ch.compensation == "filter" else 0)
         self.primed = False
         self.start: np.ndarray | None = None  # smooth start (t0, c), captured when primed

@@ -48,8 +48,8 @@ class LawController:
         ch = self.chain
         self.theta = np.array([s.theta0 for s in ch.steps])
         self.u_ext = ch.u0
-        self.warm = np.zeros(self.law.na)  # Newton solutions of the last step
-        self.warm_prev = np.zeros(self.law.na)  # .. of the step before (2 warm - warm_prev)
+        self.warm = np.array(ch.newton_start, dtype=float)  # Newton solutions of the last step
+        self.warm_prev = self.warm.copy()  # .. of the step before (2 warm - warm_prev)
         self.filt = np.zeros(2 * (ch.N - 1) if ch.compensation == "filter" else 0)
         self.primed = False
         self.start = None  # smooth start (t0, c), captured by the first step with an output

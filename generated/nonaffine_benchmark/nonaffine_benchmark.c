@@ -3049,10 +3049,10 @@ int nonaffine_benchmark_init(nonaffine_benchmark_state *st)
     st->theta[1] = 0.0;
     st->theta[2] = 0.0;
     st->u = 0.0;
-    for (k = 0; k < NONAFFINE_BENCHMARK_NA; ++k) {
-        st->a[k] = 0.0;
-        st->a_prev[k] = 0.0;
-    }
+    st->a[0] = 0.0;  /* Newton's first start: the centre of the unknown's box */
+    st->a_prev[0] = 0.0;
+    st->a[1] = 0.0;  /* Newton's first start: the centre of the unknown's box */
+    st->a_prev[1] = 0.0;
     for (k = 0; k < NSTART; ++k) {
         st->start[k] = 0.0;
     }

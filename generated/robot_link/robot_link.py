@@ -16,6 +16,7 @@ import numpy as np
 NAME = "robot_link"
 PRECISION = "double"
 NX, N, NS, NA, NOUT, NI = 2, 2, 9, 0, 9, 2
+NEWTON_START = []  # Newton's first start: the unknowns' box centres
 NF = 0
 EXTENDED = False
 REFERENCE_INPUT = False
@@ -103,7 +104,7 @@ class Controller:
     def evaluate(self, s, warm=None) -> dict:
         """The law at augmented state s (layout in robot_link.h): status, outputs, solutions."""
         sv = _vec(s, NS)
-        a = _vec(warm if warm is not None else np.zeros(NA), NA) if NA else np.zeros(1, _dtype)
+        a = _vec(warm if warm is not None else NEWTON_START, NA) if NA else np.zeros(1, _dtype)
         out = np.zeros(NOUT, dtype=_dtype)
         res = _real()
         status = self.lib.robot_link_evaluate(_ptr(sv), _ptr(a), _ptr(out), ctypes.byref(res))
