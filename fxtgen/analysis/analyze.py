@@ -15,23 +15,28 @@ import casadi as ca
 import numpy as np
 
 from fxtgen import progress
+from fxtgen.analysis import constraints
 from fxtgen.analysis import definedness as domain
 from fxtgen.derive.law import Law, ParametricLaw, derive_parametric, numeric
 from fxtgen.derive.symbolic import to_sx
 from fxtgen.errors import SpecError
 from fxtgen.laws import FAMILIES
 from fxtgen.laws.fxt.gains import auto_k, auto_steps, coupling_rates
+from fxtgen.model import scale
 from fxtgen.model.expr import NONSMOOTH, Expr, Num, Var, calls, names, substitute
 from fxtgen.model.problem import PER_STEP_KEYS, Chain, Spec, Step, Where
+from fxtgen.model.scale import DEFAULT_INPUT_RANGE
 from fxtgen.spec import limits
 
 #: `gains: auto`: the reference path's points for the coupling rates, and the one-point
 #: test's margin (docs/spec.md)
 PATH_POINTS = 41
+#: points of the reference path over [0, t_final] that `constraints:` intervals are sized on
+CONSTRAINT_POINTS = 401
 AUTO_GATE = 4.0
-G_MIN = 1e-6  # |g_i| below this on the box counts as loss of controllability
+G_MIN = 1e-6  # |g_i| below this share of its largest |g_i| on the box: controllability lost
 BOX_SAMPLES = 4096
-DEFAULT_INPUT_RANGE = (-10.0, 10.0)
+WIDTH_WIDTHS = 10.0  # an RBF width beyond this many box widths of a feature: warned as flat
 KB_WIDTHS = 100.0  # kb_i beyond this many box widths of x_i: warned as meaningless
 
 
@@ -47,6 +52,7 @@ class Analysis:
     law: Law  # the derived kernels of ``chain``
     warnings: list[str] = field(default_factory=list)
     transition: str = ""  # how `transition: auto` chose T ("": not auto)
+    constraints: list[str] = field(default_factory=list)  # what `constraints:` became, why
 
 
 def _where(spec: Spec, key: str) -> Where:
@@ -120,7 +126,11 @@ def analyze(spec: Spec) -> Analysis:
                 f"{', '.join(states[: i + 1] + ([u] if i == n else []))}",
             )
     # (A0) where the model is defined: the parsed trees on the whole box, and at x(0)
-    box = {s: spec.box[s] for s in states} | {u: spec.box.get(u, DEFAULT_INPUT_RANGE)}
+    u_max = spec.actuator.max
+    spec_box = dict(spec.box)
+    if u not in spec_box and u_max is not None:  # the input's box follows its limit
+        spec_box[u] = (-float(u_max), float(u_max))
+    box = {s: spec_box[s] for s in states} | {u: spec_box.get(u, DEFAULT_INPUT_RANGE)}
     x0 = dict(zip(states, spec.initial_state, strict=True)) | {u: float(ctl.u0)}
     for j, s in enumerate(states):
         lo, hi = box[s]
@@ -166,7 +176,7 @@ def analyze(spec: Spec) -> Analysis:
     N = len(chain_states)
 
     # (A2) controllability on the box ---------------------------------------------------------
-    ranges = [spec.box[s] for s in states] + [spec.box.get(u, DEFAULT_INPUT_RANGE)]
+    ranges = [spec_box[s] for s in states] + [spec_box.get(u, DEFAULT_INPUT_RANGE)]
     slopes: list[tuple[float, float]] = []
     for i, (f, nx) in enumerate(zip(sx, nexts, strict=True), start=1):
         g = ca.jacobian(f, syms[nx])
@@ -198,10 +208,12 @@ def analyze(spec: Spec) -> Analysis:
                 "needs one sign (shrink the box or change the model)",
             )
         k_min = int(np.argmin(np.abs(vals)))
-        if abs(vals[k_min]) < G_MIN:
+        g_scale = float(np.max(np.abs(vals)))  # g_i has units: f_i's over x_(i+1)'s
+        if abs(vals[k_min]) < G_MIN * g_scale:
             raise SpecError(
                 _where(spec, key),
-                f"|g_{i}| = |d f_{i}/d {nx}| = {abs(vals[k_min]):.3g} < {G_MIN} at "
+                f"|g_{i}| = |d f_{i}/d {nx}| = {abs(vals[k_min]):.3g} < {G_MIN:g} x its "
+                f"largest {g_scale:.3g} on the box, at "
                 f"{at(k_min)}: controllability is lost there",
             )
         slopes.append((float(vals[lo_k]), float(vals[hi_k])))
@@ -332,7 +344,7 @@ def analyze(spec: Spec) -> Analysis:
         newton_tol=float(ctl.newton_tol),
         filter_omega=float(ctl.filter_omega),
         filter_damping=float(ctl.filter_damping),
-        box=dict(spec.box),
+        box=spec_box,
         law=ctl.law,
         fallback=None if ctl.fallback == "hold" else float(ctl.fallback),
         u_max=spec.actuator.max,
@@ -356,25 +368,22 @@ def analyze(spec: Spec) -> Analysis:
             N,
             _where(spec, "reference"),
         )
-    rule = KbRule(float(ctl.kb_floor), float(ctl.kb_box), float(ctl.kb_ratio))
-    unresolved = chain
-    chain, z0, parametric = _resolve_kb(spec, unresolved, rule)
-    raised = (
-        _auto_k(parametric.evaluator(chain))
-        if ctl.gains == "auto" and FAMILIES[ctl.law].adaptive
-        else None
-    )
-    if raised is not None:  # kb: auto chosen again with the raised k_i
-        ks, notes = raised
-        chain, z0, parametric = _resolve_kb(
-            spec,
-            replace(
-                unresolved,
-                steps=tuple(replace(s, k=k) for s, k in zip(unresolved.steps, ks, strict=True)),
-                gains_auto=unresolved.gains_auto + tuple(notes),
-            ),
-            rule,
-        )
+    floor = None if ctl.kb_floor == "auto" else float(ctl.kb_floor)
+    rule = KbRule(floor, float(ctl.kb_box), float(ctl.kb_ratio))
+    unresolved = constraints.with_band(spec, chain)
+    chain, z0, parametric = _resolve_with_gains(spec, unresolved, rule)
+    times = np.linspace(0.0, chain.t_final, CONSTRAINT_POINTS)
+    if constraints.intervals(spec):  # kb_i from the reference path, then kb: auto again
+        path = steady_state_path(parametric.evaluator(chain), times)
+        if path is None:
+            raise SpecError(
+                _where(spec, "constraints"),
+                "an interval needs the reference path (every z_i = 0), not defined for this "
+                "chain (reference: input, compensation other than model, or a step failing "
+                "along it)",
+            )
+        unresolved = constraints.with_intervals(spec, unresolved, times, path)
+        chain, z0, parametric = _resolve_with_gains(spec, unresolved, rule)
     choice = ""
     if ctl.transition == "auto" and chain.transition > 0.0:
         chain, choice, parametric = auto_transition(parametric, chain)
@@ -391,6 +400,12 @@ def analyze(spec: Spec) -> Analysis:
                 "nothing there; the chain is badly scaled (check the model, the box "
                 "and x(0))"
             )
+    warnings += _width_warnings(spec, chain)
+    explained: list[str] = []
+    if spec.constraints:
+        path = steady_state_path(law, times) or []
+        explained, more = constraints.explain(spec, chain, times, path)
+        warnings += more
     bounds = (
         settling_bounds(
             chain.p, chain.q, min(s.kp for s in chain.steps), min(s.kq for s in chain.steps), N
@@ -398,7 +413,57 @@ def analyze(spec: Spec) -> Analysis:
         if FAMILIES[chain.law].fixed_time
         else {}
     )
-    return Analysis(chain, slopes, z0, bounds, law, warnings, choice)
+    return Analysis(chain, slopes, z0, bounds, law, warnings, choice, explained)
+
+
+def _width_warnings(spec: Spec, chain: Chain) -> list[str]:
+    """The RBF width b_i against the box of each feature (one width serves every feature, in
+    each one's units): more than :data:`WIDTH_WIDTHS` box widths, the features are flat in it."""
+    flat = []
+    for feature in chain.plant_states + ("yd",):
+        width = scale.of(
+            chain.box, feature if feature in chain.box else chain.plant_states[0]
+        ).width
+        b = max((st.width for st in chain.steps if feature in st.features), default=0.0)
+        if b > WIDTH_WIDTHS * width:
+            flat.append(f"{feature} ({b / width:.3g} x its box width {width:g})")
+    if not flat:
+        return []
+    given = spec.where.get("controller.width")
+    where = replace(given, key="controller.nn.width") if given else Where(spec.source)
+    return [
+        f"{where}: the RBF width b = {max(st.width for st in chain.steps):g} is more than "
+        f"{WIDTH_WIDTHS:g} box widths of {', '.join(flat)}: the NN features are flat there, so "
+        "the NN cannot learn how the model's error depends on those states; write them in units "
+        "where their box is of order 1 (mm, not m), or list nn.centres (docs/spec.md, Units and "
+        "scaling)"
+    ]
+
+
+def _resolve_with_gains(
+    spec: Spec, unresolved: Chain, rule: KbRule
+) -> tuple[Chain, np.ndarray, ParametricLaw]:
+    """`kb: auto` (:func:`_resolve_kb`) and, under `gains: auto`, kb chosen again with the k_i
+    the coupling rates raise."""
+    ctl = spec.controller
+    chain, z0, parametric = _resolve_kb(spec, unresolved, rule)
+    raised = (
+        _auto_k(parametric.evaluator(chain))
+        if ctl.gains == "auto" and FAMILIES[ctl.law].adaptive
+        else None
+    )
+    if raised is None:
+        return chain, z0, parametric
+    ks, notes = raised
+    return _resolve_kb(
+        spec,
+        replace(
+            unresolved,
+            steps=tuple(replace(s, k=k) for s, k in zip(unresolved.steps, ks, strict=True)),
+            gains_auto=unresolved.gains_auto + tuple(notes),
+        ),
+        rule,
+    )
 
 
 def check_chain(spec: Spec, law) -> None:
@@ -446,8 +511,11 @@ def _z_sequence(law, s: np.ndarray) -> np.ndarray:
 
 
 #: `transition: auto`: the durations tried, shortest first (2 s: the measured default of
-#: docs/control-law.md section 6), and the share of the actuator limit the predicted need may take
+#: docs/control-law.md section 6), for runs up to LADDER_HORIZON; a longer simulation.t_final
+#: (a slower plant) stretches them in proportion (docs/spec.md, "Units and scaling"); and the
+#: share of the actuator limit the predicted need may take
 TRANSITION_LADDER = (2.0, 3.0, 4.0, 6.0, 8.0)
+LADDER_HORIZON = 20.0
 NEED_SHARE = 0.5
 #: samples per second of the predicted need over [0, T + 1 s] (the blend varies on ~T/10)
 NEED_RATE = 50
@@ -460,7 +528,18 @@ def _transition(spec: Spec, duration: float | str) -> dict[str, float]:
     `auto` starts from the shortest duration of :data:`TRANSITION_LADDER`."""
     if spec.reference is None:
         return {"transition": 0.0}
-    return {"transition": TRANSITION_LADDER[0] if duration == "auto" else float(duration)}
+    first = transition_ladder(float(spec.simulation.t_final))[0]
+    return {
+        "transition": first if duration == "auto" else float(duration),
+        "transition_match": str(spec.controller.transition_match),
+    }
+
+
+def transition_ladder(t_final: float) -> tuple[float, ...]:
+    """The durations `transition: auto` tries: :data:`TRANSITION_LADDER`, stretched by
+    t_final / LADDER_HORIZON where the run is longer (a 200 s run: 20 .. 80 s)."""
+    stretch = max(1.0, t_final / LADDER_HORIZON)
+    return tuple(stretch * T for T in TRANSITION_LADDER)
 
 
 def input_limit(chain: Chain) -> float | None:
@@ -487,7 +566,7 @@ def auto_transition(parametric: ParametricLaw, chain: Chain) -> tuple[Chain, str
         )
         return chain, why, parametric
     needs, laws = {}, {chain.transition: parametric}
-    for T in TRANSITION_LADDER:
+    for T in transition_ladder(chain.t_final):
         trial = with_spec_start(replace(chain, transition=T))
         end = min(chain.t_final, T + 1.0)
         if T not in laws:  # T is a constant of the kernels
@@ -499,7 +578,7 @@ def auto_transition(parametric: ParametricLaw, chain: Chain) -> tuple[Chain, str
     if not finite:
         return (
             chain,
-            "transition: auto: the predicted need is not defined; T = 2 s kept",
+            f"transition: auto: the predicted need is not defined; T = {chain.transition:g} s kept",
             parametric,
         )
     fits = [T for T, v in finite.items() if v <= NEED_SHARE * limit]
@@ -587,15 +666,17 @@ def _auto_k(law: Law) -> tuple[tuple[float, ...], list[str]] | None:
 @dataclass(frozen=True)
 class KbRule:
     """`kb: auto` (docs/control-law.md section 6): kb_i = max(floor, box x width of the box of
-    the step's state, ratio x |z_i(0)|)."""
+    the step's state, ratio x |z_i(0)|); floor None (`kb_floor: auto`, the default): the share
+    scale.KB_FLOOR_SHARE of that width (docs/spec.md, "Units and scaling")."""
 
-    floor: float
+    floor: float | None
     box: float
     ratio: float
 
     def kb(self, chain: Chain, i: int, z0: float) -> float:
-        lo, hi = chain.box.get(chain.chain_states[i], DEFAULT_INPUT_RANGE)
-        return max(self.floor, self.box * (hi - lo), self.ratio * abs(z0))
+        width = scale.of(chain.box, chain.chain_states[i]).width
+        floor = scale.KB_FLOOR_SHARE * width if self.floor is None else self.floor
+        return max(floor, self.box * width, self.ratio * abs(z0))
 
 
 def _resolve_kb(spec: Spec, chain: Chain, rule: KbRule) -> tuple[Chain, np.ndarray, ParametricLaw]:
@@ -625,8 +706,9 @@ def _resolve_kb(spec: Spec, chain: Chain, rule: KbRule) -> tuple[Chain, np.ndarr
             )
             steps[i] = replace(st, kb=rule.kb(chain, i, float(z[i])))
     chain = with_spec_start(replace(chain, steps=tuple(steps)))  # its rates read kb_1
-    z0 = initial_errors(parametric.evaluator(chain))
-    _check_start(spec, chain, z0)
+    law = parametric.evaluator(chain)
+    z0 = initial_errors(law)
+    _check_start(spec, law, z0)
     return chain, z0, parametric
 
 
@@ -638,12 +720,28 @@ def _with_noise(spec: Spec, chain: Chain, law: Law) -> tuple[Chain, np.ndarray, 
     chain = with_noise(replace(chain, noise=tuple(spec.sensors.noise)), law)
     law = derive_parametric(chain).bind(chain)
     z0 = initial_errors(law)
-    _check_start(spec, chain, z0)
+    _check_start(spec, law, z0)
     return chain, z0, law
 
 
-def _check_start(spec: Spec, chain: Chain, z0: np.ndarray) -> None:
-    """|z_i(0)| < kb_i at the spec's start, else a spec error at controller.kb."""
+def _check_start(spec: Spec, law: Law, z0: np.ndarray) -> None:
+    """|z_i(0)| < kb_i at the spec's start, else a spec error: at the dynamics of the step whose
+    Newton solve fails there (which step, from where, why), else at controller.kb."""
+    chain = law.chain
+    if not np.all(np.isfinite(z0)):
+        pt = initial_point(chain)
+        with np.errstate(all="ignore"):
+            why = law.newton_failure(
+                law.state_vector(pt["t"], pt["X"], pt["theta"], pt["yd"], pt["filt"])
+            )
+        if why is not None:
+            at = ", ".join(
+                f"{name} = {v:.4g}" for name, v in zip(chain.chain_states, pt["X"], strict=True)
+            )
+            raise SpecError(
+                _where(spec, f"dynamics.{chain.plant_states[min(why.step, chain.n) - 1]}"),
+                f"at the spec's start (t = 0, {at}): {why.text}",
+            )
     for i, st in enumerate(chain.steps):
         if not abs(z0[i]) < st.kb:
             zi = "undefined (an earlier step failed)" if math.isnan(z0[i]) else f"{abs(z0[i]):.6g}"

@@ -16,8 +16,8 @@ import numpy as np
 from fxtgen import progress
 from fxtgen.errors import FxtError, SpecError
 from fxtgen.laws import FAMILIES
+from fxtgen.model import scale
 from fxtgen.pipeline import prepare
-from fxtgen.report.metrics import OUTPUT_TOL
 from fxtgen.version import __version__
 
 
@@ -59,18 +59,38 @@ def cmd_check(args) -> int:
     else:
         print(f"gains: k = {', '.join(f'{st.k:.6g}' for st in ch.steps)}")
         print(f"law {ch.law} is asymptotic: the fixed-time settling-time bounds do not apply")
-    _print_actuator(ch, law)
+    warnings = _print_actuator(ch, law) + _print_start(law)
     _print_noise(spec.sensors.noise, ch)
     if an.transition:
         print(an.transition)
+    for line in an.constraints:
+        print(line)
     for w in an.warnings:
         print(f"warning: {w}")
+    warnings += an.warnings
     if not args.no_margin:
-        _print_margins(an, law, spec, args.spec, None if args.quiet else progress.note)
+        warnings += _print_margins(an, law, spec, args.spec, None if args.quiet else progress.note)
     if args.gains:
         _print_gains(args.spec, ch, None if args.quiet else progress.note)
-    print("spec is usable")
-    return 0
+    return check_verdict(len(warnings), args.strict)
+
+
+#: `fxtgen check`'s exit statuses (docs/spec.md, "The verdict of `fxtgen check`")
+EXIT_USABLE, EXIT_NOT_USABLE, EXIT_WARNINGS = 0, 1, 3
+
+
+def check_verdict(warnings: int, strict: bool) -> int:
+    """The verdict line and exit status: usable (0), usable with warnings (3), not usable (1:
+    an error, or a warning under --strict)."""
+    if not warnings:
+        print("spec is usable")
+        return EXIT_USABLE
+    count = f"{warnings} warning{'s' if warnings > 1 else ''}"
+    if strict:
+        print(f"spec is not usable: {count} (--strict counts warnings as errors)")
+        return EXIT_NOT_USABLE
+    print(f"spec is usable with {count} (exit status {EXIT_WARNINGS}; --strict makes them errors)")
+    return EXIT_WARNINGS
 
 
 def _print_auto_gains(ch) -> None:
@@ -83,26 +103,27 @@ def _print_auto_gains(ch) -> None:
         print(f"  {line}")
 
 
-def _print_margins(an, law, spec, spec_path: str, say) -> None:
+def _print_margins(an, law, spec, spec_path: str, say) -> list[str]:
     """The sample-time margins (nominal loop, true-plant loop), warning when the spec's h is
-    above half the nominal loop's."""
+    above half either loop's margin; returns the warnings."""
     from fxtgen.codegen.build import BuildError
     from fxtgen.evaluate.margin import describe, warning
     from fxtgen.evaluate.robustness import margins
 
     if an.chain.reference is None:
         print("sample-time margin: not computed (`reference: input`: nothing to simulate)")
-        return
+        return []
     try:
         found = margins(law, Path(spec_path).name, say, spec=spec)
     except BuildError as err:
         print(f"sample-time margin: not computed ({str(err).splitlines()[0]})")
-        return
+        return []
     for m in found:
         print(f"sample-time margin, {m['plant']} loop: {describe(m)}")
-    w = warning(found[0])
-    if w:
+    found_warnings = [w for w in map(warning, found) if w]
+    for w in found_warnings:
         print(f"warning: {w}")
+    return found_warnings
 
 
 def _print_gains(spec_path: str, ch, say) -> None:
@@ -119,15 +140,16 @@ def _print_gains(spec_path: str, ch, say) -> None:
     print(describe(choose_gains(load_spec(spec_path), Path(spec_path).name, say), ch.sample_time))
 
 
-def _print_actuator(ch, law) -> None:
-    """The reference's steady-state need against the actuator limit (docs/spec.md)."""
+def _print_actuator(ch, law) -> list[str]:
+    """The reference's steady-state need against the actuator limit (docs/spec.md); returns
+    the warning when the need is above it."""
     from fxtgen.analysis.analyze import steady_state_need
 
     need = steady_state_need(law)
     limit = f"actuator.max = {ch.u_max:g}" if ch.u_max is not None else "no actuator.max"
     if need is None:
         print(f"actuator: {limit}; steady-state need not defined for this chain")
-        return
+        return []
     verdict = ""
     if ch.u_max is not None:
         verdict = (
@@ -140,7 +162,20 @@ def _print_actuator(ch, law) -> None:
         f"(every z_i = 0), {limit}{verdict}"
     )
     if ch.u_max is not None and need > ch.u_max:
-        print(f"warning: the reference needs |u| up to {need:.4g} > actuator.max = {ch.u_max:g}")
+        text = f"the reference needs |u| up to {need:.4g} > actuator.max = {ch.u_max:g}"
+        print(f"warning: {text}")
+        return [text]
+    return []
+
+
+def _print_start(law) -> list[str]:
+    """The smooth start's predicted path from x(0) against the box and kb_1
+    (fxtgen.analysis.start); returns the warning when it leaves them."""
+    from fxtgen.analysis.start import describe
+
+    text, warned = describe(law)
+    print(f"warning: {text}" if warned else text)
+    return [text] if warned else []
 
 
 def _print_noise(declared, ch) -> None:
@@ -218,8 +253,13 @@ def cmd_simulate(args) -> int:
     return 0
 
 
+#: `fxtgen sweep`'s default number of starts (over scale.sweep_range of the box of x_1)
+SWEEP_COUNT = 14
+
+
 def cmd_sweep(args) -> int:
     from fxtgen.analysis.analyze import analyze
+    from fxtgen.analysis.start import describe as describe_start
     from fxtgen.output import PNG, check_file
     from fxtgen.report.metrics import settling_time
     from fxtgen.report.plots import SweepPoint, plot_sweep
@@ -229,7 +269,9 @@ def cmd_sweep(args) -> int:
 
     if args.plot:
         check_file(args.plot, PNG)  # refused now rather than after the sweep
-    lo, hi, count = args.x1
+    spec = load_spec(args.spec)
+    y = spec.states[0]
+    lo, hi, count = args.x1 or (*scale.sweep_range(spec.box, y), SWEEP_COUNT)
     if not (
         math.isfinite(lo) and math.isfinite(hi) and float(count).is_integer() and 1 <= count <= 1000
     ):
@@ -237,7 +279,6 @@ def cmd_sweep(args) -> int:
             f"--x1 LO HI COUNT: need finite LO, HI and a whole COUNT in 1..1000, got "
             f"{lo:g} {hi:g} {count:g}"
         )
-    spec = load_spec(args.spec)
     t_run = args.t_final if args.t_final is not None else spec.simulation.t_final
     problem = limits.run_cost_problem(1, t_run, spec.controller.sample_time, 1)
     if problem is not None:  # the C would refuse every run (nothing simulated)
@@ -254,9 +295,7 @@ def cmd_sweep(args) -> int:
         f"{'peak |u|':>10}  kb"
     )
     ok, rows = True, []
-    for x1 in progress.bar(
-        np.linspace(args.x1[0], args.x1[1], int(args.x1[2])), "sweep", unit="start"
-    ):
+    for x1 in progress.bar(np.linspace(lo, hi, int(count)), "sweep", unit="start"):
         try:
             an = analyze(replace(spec, initial_state=(float(x1), *spec.initial_state[1:])))
         except FxtError as err:
@@ -273,6 +312,8 @@ def cmd_sweep(args) -> int:
         ts = settling_time(traj) if traj.message is None else None
         kb = ", ".join(f"{s.kb:.3g}" for s in an.chain.steps)
         note = f"  {traj.message}" if traj.message else ""
+        start, warned = describe_start(law)
+        note += f"  warning: {start}" if warned else ""
         print(
             f"{x1:>8.3f} {'never' if ts is None else f'{ts:.3f}':>12} "
             f"{an.bounds['exact']:>10.3g} {np.max(np.abs(traj.z) / traj.kb):>11.3f} "
@@ -344,6 +385,12 @@ def cmd_robustness(args) -> int:
     for path in write_outputs(result, trajs, args.csv_dir, args.plot):
         print(f"wrote {path}")
     return 0
+
+
+def cmd_init(args) -> int:
+    from fxtgen.cli.init import cmd_init as init
+
+    return init(args)
 
 
 def cmd_campaign(args) -> int:
@@ -502,8 +549,31 @@ def parser() -> argparse.ArgumentParser:
         help="show the Python traceback of an error instead of one line",
     )
     sub = ap.add_subparsers(dest="command", required=True)
-    p = sub.add_parser("check", help="analyse a spec: chain, feasibility, bounds, h margin")
+    p = sub.add_parser(
+        "init",
+        help="start a new plant: a commented starter spec, a main.c and a Makefile",
+        description="Write NAME/ (or DIR/) with NAME.yaml, a commented starter spec, main.c, "
+        "which runs the generated controller against the plant, and a Makefile: `make run` "
+        "(docs/getting-started.md). Never replaces an existing file or folder.",
+    )
+    p.add_argument("name", metavar="NAME", help="the controller's name (a C identifier)")
+    p.add_argument("-o", "--output", metavar="DIR", help="the new folder (default: NAME)")
+    p.set_defaults(func=cmd_init)
+    p = sub.add_parser(
+        "check",
+        help="analyse a spec: chain, feasibility, bounds, h margin",
+        description="Analyse a spec: chain, feasibility, bounds, sample-time margin; warns "
+        "where the spec is usable but something will not work as written (docs/spec.md).",
+        epilog=f"exit status: {EXIT_USABLE} usable; {EXIT_WARNINGS} usable with warnings (each "
+        f"printed as 'warning: ...'); {EXIT_NOT_USABLE} not usable (an error, or a warning "
+        "under --strict)",
+    )
     p.add_argument("spec", help=SPEC_HELP)
+    p.add_argument(
+        "--strict",
+        action="store_true",
+        help=f"count warnings as errors: exit status {EXIT_NOT_USABLE} instead of {EXIT_WARNINGS}",
+    )
     p.add_argument(
         "--no-margin",
         action="store_true",
@@ -552,10 +622,10 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--output-tol",
         type=_positive,
-        default=OUTPUT_TOL,
+        default=None,
         metavar="TOL",
-        help="output settling time: |y - y_d| < TOL from then on (default "
-        f"{OUTPUT_TOL:g}, units of y)",
+        help="output settling time: |y - y_d| < TOL from then on (units of y; default 1e-3 of "
+        "the half-width of the box of y, docs/spec.md 'Units and scaling')",
     )
     p.add_argument("--plot", metavar="DIR", help="write the paper-style figures (PNG) into DIR")
     p.add_argument(
@@ -624,8 +694,9 @@ def parser() -> argparse.ArgumentParser:
         type=float,
         nargs=3,
         metavar=("LO", "HI", "COUNT"),
-        default=(-1.2, 1.4, 14),
-        help="COUNT starts x1(0) evenly in [LO, HI] (default -1.2 1.4 14)",
+        default=None,
+        help="COUNT starts x1(0) evenly in [LO, HI] (default: 14 starts over the middle 60 %% "
+        "of the box of x1)",
     )
     p.add_argument(
         "--t-final",

@@ -197,11 +197,12 @@ def describe(m: dict) -> str:
 
 
 def warning(m: dict) -> str | None:
-    """The check's warning when the spec's sample time is above half the margin."""
+    """The check's warning when the spec's sample time is above half the margin (of the
+    nominal or the true-plant loop)."""
     h0 = m["spec_h"]
     if m["stable"] is None or m["stable"] < h0:
         return (
-            f"the sampled nominal loop is unstable at the spec's sample_time "
+            f"the sampled {m['plant']} loop is unstable at the spec's sample_time "
             f"{h0 * 1e3:.4g} ms: {describe(m)}"
         )
     if m["unstable"] is not None and h0 > m["stable"] / 2:

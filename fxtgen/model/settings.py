@@ -31,7 +31,7 @@ class ControllerSettings:
     kp: Gain
     kq: Gain
     kb: GainOrWord  # kb_i of eq. 4, or auto
-    kb_floor: float
+    kb_floor: float | str  # the smallest kb_i of kb: auto, or auto (0.1 box widths)
     kb_box: float
     kb_ratio: float
     coupling: str  # exact | paper
@@ -59,6 +59,7 @@ class ControllerSettings:
     fallback: float | str  # clipping margin delta, or hold
     blf_k: GainOrWord  # k_i of law blf, or auto
     transition: float | str  # smooth start duration T, or auto
+    transition_match: str  # derivatives | value: what the smooth start matches at t0
     theta_max: GainOrWord  # projection bound, or none
     flow: str  # compensated | nominal
     gains: str  # auto | spec

@@ -15,14 +15,16 @@ from pathlib import Path
 
 import numpy as np
 
+from fxtgen.model import scale
 from fxtgen.model.trajectory import Trajectory
 from fxtgen.output import CSV, JSON, write_file
 from fxtgen.version import __version__
 
 #: the times T (s) for ``max_abs_error_after``: max |y - y_d| over t >= T
 ERROR_AFTER_TIMES = (1.0, 2.0, 5.0, 10.0)
-#: default tolerance of the output settling time: |y - y_d| < OUTPUT_TOL (units of y)
-OUTPUT_TOL = 1e-3
+#: tolerance of the output settling time |y - y_d| < tol without a box of y (units of y); with
+#: one, the default follows it (fxtgen.model.scale.output_tolerance)
+OUTPUT_TOL = scale.OUTPUT_TOL_SHARE
 
 
 # ---------------------------------------------------------------------------------------------
@@ -75,10 +77,17 @@ def settling_time(traj: Trajectory) -> float | None:
     return float(t[bad[-1] + 1])
 
 
-def output_settling_time(traj: Trajectory, tol: float = OUTPUT_TOL) -> float | None:
-    """First sample time after which |y - y_d| < ``tol`` for the rest of the run (t[0] if from
-    the start, None if the last sample is not below or there are no samples): what "settled"
-    means for the output, unlike :func:`settling_time`, which is about every zeta_i."""
+def output_tolerance(traj: Trajectory) -> float:
+    """The default output tolerance of ``traj``: scale.output_tolerance of its box of y."""
+    return scale.output_tolerance(traj.box, traj.state_names[0]) if traj.state_names else OUTPUT_TOL
+
+
+def output_settling_time(traj: Trajectory, tol: float | None = None) -> float | None:
+    """First sample time after which |y - y_d| < ``tol`` (default :func:`output_tolerance`)
+    for the rest of the run (t[0] if from the start, None if the last sample is not below or
+    there are no samples): what "settled" means for the output, unlike
+    :func:`settling_time`, which is about every zeta_i."""
+    tol = output_tolerance(traj) if tol is None else tol
     t = np.asarray(traj.t, dtype=float)
     if t.size == 0:
         return None
@@ -189,21 +198,22 @@ def _settled_within(measured: float | None, bound, completed: bool) -> bool | No
     return measured is not None and measured <= b
 
 
-def metrics(traj: Trajectory, output_tol: float = OUTPUT_TOL) -> dict:
+def metrics(traj: Trajectory, output_tol: float | None = None) -> dict:
     """The run's figures of merit as a JSON-ready dict (see module docstring).
 
     Keys: ``name``, ``settle_eps``, ``t_final`` (last sample time reached), ``completed``,
     ``message``, ``max_abs_error_after`` ({"1", "2", "5", "10"} -> max |y - y_d| over t >= T,
     None when the run ends before T), ``max_z_over_kb`` (per step, max over time of
     |z_i|/kb_i), ``output_settling_time`` (|y - y_d| < ``output_tol`` from then on,
-    :func:`output_settling_time`) with ``output_tol``, ``zeta_settling_time`` (every |zeta_i|
-    < settle_eps from then on, :func:`settling_time`; also under its old key
-    ``settling_time``), ``settling_bounds`` (``traj.bounds``: bounds on the zeta settling
-    time), ``settled_within_bound`` (per bound: zeta settling time <= bound, None when the run
-    stopped early or the bound is not finite), ``box_exits`` (:func:`box_exits`),
-    ``peak_abs_u``, ``peak_abs_u_after_1s``, ``u_chatter`` (:func:`chatter_share`) and
-    ``theta_at_cap`` (:func:`cap_shares`).
+    :func:`output_settling_time`) with ``output_tol`` (default :func:`output_tolerance`),
+    ``zeta_settling_time`` (every |zeta_i| < settle_eps from then on, :func:`settling_time`;
+    also under its old key ``settling_time``), ``settling_bounds`` (``traj.bounds``: bounds on
+    the zeta settling time), ``settled_within_bound`` (per bound: zeta settling time <= bound,
+    None when the run stopped early or the bound is not finite), ``box_exits``
+    (:func:`box_exits`), ``peak_abs_u``, ``peak_abs_u_after_1s``, ``u_chatter``
+    (:func:`chatter_share`) and ``theta_at_cap`` (:func:`cap_shares`).
     """
+    output_tol = output_tolerance(traj) if output_tol is None else output_tol
     t = np.asarray(traj.t, dtype=float)
     t_end = float(t[-1]) if t.size else None
     completed = traj.message is None

@@ -36,10 +36,10 @@ from fxtgen.output import PNG, PNG_SOFTWARE, write_file
 from fxtgen.report.metrics import (
     CHATTER_SHARE,
     HF_HZ,
-    OUTPUT_TOL,
     cap_shares,
     chatter_share,
     output_settling_time,
+    output_tolerance,
     settling_time,
 )
 
@@ -313,7 +313,8 @@ def _note(ax, text: str, y: float = 0.96) -> None:
     )
 
 
-def plot_output(traj: Trajectory, path: Path, output_tol: float = OUTPUT_TOL) -> Path:
+def plot_output(traj: Trajectory, path: Path, output_tol: float | None = None) -> Path:
+    output_tol = output_tolerance(traj) if output_tol is None else output_tol
     t = _finite(traj.t)
     y, yd = _finite(traj.y), _finite(traj.yd)
     yr = _finite(traj.tracked)
@@ -556,7 +557,7 @@ def plot_theta(traj: Trajectory, path: Path) -> Path:
 
 
 def plot_trajectory(
-    traj: Trajectory, outdir: str | os.PathLike, output_tol: float = OUTPUT_TOL
+    traj: Trajectory, outdir: str | os.PathLike, output_tol: float | None = None
 ) -> list[Path]:
     """Write the five figures of a run into ``outdir`` (created if missing); returns their
     paths in the order of ``FIGURE_NAMES``."""

@@ -46,6 +46,7 @@ TOP_KEYS = (
     "actuator",
     "sensors",
     "units",
+    "constraints",
 )
 #: longest text of one unit in `units:`
 UNIT_LENGTH = 32
@@ -122,7 +123,7 @@ CONTROLLER: dict[str, Entry] = {
     "kq": ("kq", positive(1.0)),
     "gains": ("gains", ChoiceLeaf("auto", ("auto", "spec"))),
     "kb": ("kb", positive("auto", words=("auto",), cap=limits.MAGNITUDE)),
-    "kb_floor": ("kb_floor", positive(0.1, cap=limits.MAGNITUDE)),
+    "kb_floor": ("kb_floor", positive("auto", words=("auto",), cap=limits.MAGNITUDE)),
     "kb_box": ("kb_box", NumLeaf(1.0, lo=0.0, lo_open=False, cap=limits.GAIN)),
     "kb_ratio": (
         "kb_ratio",
@@ -168,6 +169,10 @@ CONTROLLER: dict[str, Entry] = {
     "transition": (
         "transition",
         NumLeaf("auto", lo=0.0, lo_open=False, words=("auto",), cap=limits.GAIN),
+    ),
+    "transition_match": (
+        "transition_match",
+        ChoiceLeaf("derivatives", ("derivatives", "value")),
     ),
     "flow": ("flow", ChoiceLeaf("compensated", ("compensated", "nominal"))),
     "quad_nodes": (

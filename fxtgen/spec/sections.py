@@ -27,6 +27,7 @@ from fxtgen.spec.schema import (
     SIZE,
     TOP_KEYS,
     name_problem,
+    positive,
 )
 from fxtgen.spec.settings import SettingsChecker
 from fxtgen.spec.tree import Item
@@ -129,6 +130,35 @@ class Checker(SettingsChecker):
         values = [self.real(child, SIZE) for child in item.value]
         self.at(item.where.key, item.where)
         return [v for v in values if v is not None] if None not in values else None
+
+    def constraints(
+        self, item: Item | None, states: list[str]
+    ) -> dict[str, float | tuple[float, float]]:
+        """The `constraints:` section: what the loop must hold, per state: the output x_1 a band
+        b > 0 (|x_1 - y_d| < b), any state an interval [lo, hi]; mapped to kb by the analysis
+        (docs/spec.md, "constraints:"). {} when absent."""
+        if item is None or item.value is None or not states:
+            return {}
+        found = self.mapping(item, states, what="keys (the states)") or {}
+        out: dict[str, float | tuple[float, float]] = {}
+        for key, child in found.items():
+            if isinstance(child.value, list):
+                pair = self.number_list(child, 2, "[lo, hi]")
+                if pair is not None and not pair[0] < pair[1]:
+                    self.err(child.where, f"[{fmt(pair[0])}, {fmt(pair[1])}]: need lo < hi")
+                elif pair is not None:
+                    out[key] = (float(pair[0]), float(pair[1]))
+            elif key != states[0]:
+                self.err(
+                    child.where,
+                    f"a band (one number) bounds the output's error |{states[0]} - y_d| only; "
+                    f"give {key} an interval [lo, hi]",
+                )
+            else:
+                band = self.real(child, positive(None, cap=limits.MAGNITUDE))
+                if band is not None:
+                    out[key] = float(band)
+        return out
 
     def box(self, item: Item, states: list[str], inp: str) -> dict[str, tuple[float, float]]:
         valid = [*states, "yd", inp]
@@ -233,6 +263,7 @@ def check(root: Item, problems: list[tuple[Where, str]], source: str, text_hash:
     actuator = ck.actuator(top.get("actuator"))
     sensors = ck.sensors(top.get("sensors"), states)
     units = ck.units(top.get("units"), [*states, *([m.input] if m.input else [])])
+    constraints = ck.constraints(top.get("constraints"), states)
     _sampling(ck, controller, simulation)
     robustness = ck.robustness(top.get("robustness"), states)
     campaign = ck.campaign(top.get("campaign"), states, m.parameters, m.initial, m.plant_parameters)
@@ -263,6 +294,7 @@ def check(root: Item, problems: list[tuple[Where, str]], source: str, text_hash:
         actuator=actuator,
         sensors=sensors,
         units=units,
+        constraints=constraints,
     )
 
 

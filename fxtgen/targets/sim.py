@@ -37,11 +37,12 @@ from fxtgen.codegen.printer import print_kernel
 from fxtgen.derive.law import Law
 from fxtgen.derive.symbolic import to_sx
 from fxtgen.errors import FxtError
+from fxtgen.model import scale
 from fxtgen.model.expr import Expr
 from fxtgen.model.problem import Spec
 from fxtgen.model.status import BAD_SCENARIO, ESCAPED, PLANT_NONFINITE
 from fxtgen.model.trajectory import RunContext, Trajectory
-from fxtgen.report.metrics import ERROR_AFTER_TIMES, OUTPUT_TOL
+from fxtgen.report.metrics import ERROR_AFTER_TIMES
 from fxtgen.sim.closed_loop import STATUS_TEXT as CONTROLLER_STATUS
 from fxtgen.sim.closed_loop import run_context
 from fxtgen.spec import limits
@@ -126,8 +127,8 @@ class SimCodegen(Codegen):
             "error_after": list(ERROR_AFTER_TIMES),
             "settle_eps": lit(ch.nonsingular_eps or 0.05),
             "settle_eps_value": ch.nonsingular_eps or 0.05,
-            "output_tol": lit(OUTPUT_TOL),
-            "output_tol_value": OUTPUT_TOL,
+            "output_tol": lit(scale.output_tolerance(ch.box, ch.plant_states[0])),
+            "output_tol_value": scale.output_tolerance(ch.box, ch.plant_states[0]),
             "box": {k: list(v) for k, v in ch.box.items() if k in ch.plant_states},
             "kb_values": [s.kb for s in ch.steps],
             "states": list(ch.plant_states),

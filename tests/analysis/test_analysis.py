@@ -96,18 +96,30 @@ def test_g_changes_sign_in_the_input():
 
 
 def test_g_tiny():
-    err = error_of(plant(f1="1e-7*x2"))
+    """|g_1| = 1e-7 at the corner x1 = -2 against 4 + 1e-7 at x1 = 2: relative to its own scale
+    (g has units), controllability is lost there."""
+    err = error_of(plant(f1="(x1 + 2 + 1e-7)*x2"))
     assert err.where.key == "dynamics.x1"
-    assert err.message.startswith("|g_1| = |d f_1/d x2| = 1e-07 < 1e-06 at (x1=")
+    assert err.message.startswith(
+        "|g_1| = |d f_1/d x2| = 1e-07 < 1e-06 x its largest 4 on the box, at (x1=-2"
+    )
     assert err.message.endswith("controllability is lost there")
     assert G_MIN == 1e-6
+
+
+def test_g_small_in_its_units_is_not_a_loss_of_control():
+    """A constant g_1 = 1e-7 (a plant in units where f_1 is small) is as controllable as 1."""
+    an = analyze_text(plant(f1="1e-7*x2", kb="auto"))
+    assert an.slopes[0] == pytest.approx((1e-7, 1e-7))
 
 
 def test_g_tiny_at_a_box_corner():
     # g_1 = x1^2 >= 0, zero at the corner x1 = 0 of the box [0, 2]
     text = plant(f1="x1^2*x2").replace("x1: [-2, 2]", "x1: [0, 2]")
     err = error_of(text)
-    assert err.message.startswith("|g_1| = |d f_1/d x2| = 0 < 1e-06 at (x1=0, x2=")
+    assert err.message.startswith(
+        "|g_1| = |d f_1/d x2| = 0 < 1e-06 x its largest 4 on the box, at (x1=0, x2="
+    )
 
 
 def test_g_not_finite():
@@ -172,7 +184,8 @@ def test_kb_auto_is_max_floor_box_width_ratio_z0(text):
     an = analyze_text(text)
     spec = spec_from_text(text)
     c = spec.controller
-    floor, box, ratio = float(c.kb_floor), float(c.kb_box), float(c.kb_ratio)
+    box, ratio = float(c.kb_box), float(c.kb_ratio)
+    given_floor = c.kb_floor
     fixed = c.kb
     ch = an.chain
     pt = initial_point(ch)
@@ -194,6 +207,7 @@ def test_kb_auto_is_max_floor_box_width_ratio_z0(text):
     for i, st in enumerate(ch.steps):
         if fixed == "auto" or (isinstance(fixed, tuple) and fixed[i] == "auto"):
             lo, hi = spec.box.get(st.state, (-10.0, 10.0))
+            floor = 0.1 * (hi - lo) if given_floor == "auto" else float(given_floor)
             want = max(floor, box * (hi - lo), ratio * abs(ref.z[i]))
             assert st.kb == pytest.approx(want, rel=1e-12, abs=0)
         else:

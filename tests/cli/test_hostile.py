@@ -501,7 +501,8 @@ def test_3_check_evaluates_the_model_and_reference_on_the_box(tmp_path, capsys, 
         controller="controller: {kb: 1e9, nn: {nodes: 3}}",
     )
     proc = in_process(capsys, "check", "warn.yaml")
-    assert proc.returncode == 0 and "spec is usable" in proc.stdout, proc.stderr
+    assert proc.returncode == 3, proc.stderr  # usable with warnings (docs/spec.md)
+    assert "spec is usable with " in proc.stdout and "warnings (exit status 3;" in proc.stdout
     warnings = [ln for ln in proc.stdout.splitlines() if ln.startswith("warning: warn.yaml")]
     assert warnings[:2] == [
         "warning: warn.yaml:7:17: initial_state[1]: x(0) has x1 = 2.5, outside its box [-2, 2]: "

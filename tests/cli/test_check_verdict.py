@@ -1,0 +1,96 @@
+"""`fxtgen check`'s verdict: usable (0), usable with warnings (3), not usable (1; a warning
+under --strict), on a plant the examples do not contain (tests/plants/maglev.yaml)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from fxtgen.cli.main import EXIT_NOT_USABLE, EXIT_USABLE, EXIT_WARNINGS, main
+from fxtgen.evaluate.margin import warning
+
+ROOT = Path(__file__).resolve().parent.parent.parent
+MAGLEV = ROOT / "tests" / "plants" / "maglev.yaml"
+
+
+def run(capsys, *args):
+    rc = main(["--quiet", "check", "--no-margin", *args])
+    out = capsys.readouterr()
+    return rc, out.out, out.err
+
+
+def test_exit_statuses_are_documented_and_distinct():
+    assert (EXIT_USABLE, EXIT_NOT_USABLE, EXIT_WARNINGS) == (0, 1, 3)
+    text = (ROOT / "docs" / "spec.md").read_text()
+    assert "| 3 | usable with warnings" in text and "`--strict`" in text
+
+
+def test_a_clean_example_is_usable(capsys):
+    rc, out, _ = run(capsys, str(ROOT / "examples" / "robot_link.yaml"))
+    assert rc == EXIT_USABLE
+    assert out.splitlines()[-1] == "spec is usable" and "warning:" not in out
+
+
+def test_maglev_start_leaving_the_box_is_a_warning_not_usable_under_strict(capsys):
+    """The derivative-matching start follows the ball's free fall out of the 16 mm box: a
+    warning (exit 3) that names the value-only blend; --strict makes it an error (exit 1)."""
+    rc, out, _ = run(capsys, str(MAGLEV))
+    assert rc == EXIT_WARNINGS
+    line = next(ln for ln in out.splitlines() if ln.startswith("warning: the smooth start"))
+    assert "x1 = " in line and "outside [0.004, 0.02]" in line
+    assert "`transition_match: value` (the value-only blend) keeps it inside" in line
+    assert out.splitlines()[-1] == (
+        "spec is usable with 2 warnings (exit status 3; --strict makes them errors)"
+    )
+    rc, out, _ = run(capsys, "--strict", str(MAGLEV))
+    assert rc == EXIT_NOT_USABLE
+    assert (
+        out.splitlines()[-1]
+        == "spec is not usable: 2 warnings (--strict counts warnings as errors)"
+    )
+
+
+def test_need_above_the_actuator_limit_is_a_warning(tmp_path, capsys):
+    """At 12 V the coil cannot hold the ball at 1 A (R = 10 ohm) and follow y_d: the need along
+    the reference is a warning, not 'spec is usable'."""
+    spec = tmp_path / "weak.yaml"
+    text = (
+        MAGLEV.read_text().replace("  max: 24", "  max: 12").replace("u: [-24, 24]", "u: [-12, 12]")
+    )
+    spec.write_text(
+        text.replace("  sample_time: 0.001", "  sample_time: 0.001\n  transition_match: value")
+    )
+    rc, out, _ = run(capsys, str(spec))
+    assert rc == EXIT_WARNINGS
+    need = next(ln for ln in out.splitlines() if ln.startswith("warning: the reference needs"))
+    assert need.endswith("> actuator.max = 12")
+
+
+@pytest.mark.parametrize("plant", ["nominal", "true"])
+def test_a_margin_below_h_warns_for_either_loop(plant):
+    m = {
+        "plant": plant,
+        "spec_h": 1e-3,
+        "stable": None,
+        "unstable": 6.25e-5,
+        "horizon": 20.0,
+        "trials": [{}] * 5,
+    }
+    assert warning(m).startswith(
+        f"the sampled {plant} loop is unstable at the spec's sample_time 1 ms"
+    )
+    ok = {**m, "stable": 0.016, "unstable": 0.0175}
+    assert warning(ok) is None
+    assert "above half the sample-time margin" in warning(
+        {**ok, "stable": 1.5e-3, "unstable": 2e-3}
+    )
+
+
+def test_help_states_the_exit_statuses(capsys):
+    with pytest.raises(SystemExit):
+        main(["check", "-h"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "exit status: 0 usable; 3 usable with warnings" in text
+    assert "1 not usable (an error, or a warning under --strict)" in text
+    assert "--strict" in text
