@@ -6979,10 +6979,8 @@ int flexible_joint_init(flexible_joint_state *st)
     st->theta[2] = 0.0;
     st->theta[3] = 0.0;
     st->theta[4] = 0.0;
-    for (k = 0; k < FLEXIBLE_JOINT_NA; ++k) {
-        st->a[k] = 0.0;
-        st->a_prev[k] = 0.0;
-    }
+    st->a[0] = 0.0;  /* Newton's first start: the centre of the unknown's box */
+    st->a_prev[0] = 0.0;
     for (k = 0; k < NSTART; ++k) {
         st->start[k] = 0.0;
     }

@@ -16,6 +16,7 @@ import numpy as np
 NAME = "three_mass"
 PRECISION = "double"
 NX, N, NS, NA, NOUT, NI = 6, 6, 21, 1, 25, 6
+NEWTON_START = [0.0]  # Newton's first start: the unknowns' box centres
 NF = 0
 EXTENDED = False
 REFERENCE_INPUT = False
@@ -105,7 +106,7 @@ class Controller:
     def evaluate(self, s, warm=None) -> dict:
         """The law at augmented state s (layout in three_mass.h): status, outputs, solutions."""
         sv = _vec(s, NS)
-        a = _vec(warm if warm is not None else np.zeros(NA), NA) if NA else np.zeros(1, _dtype)
+        a = _vec(warm if warm is not None else NEWTON_START, NA) if NA else np.zeros(1, _dtype)
         out = np.zeros(NOUT, dtype=_dtype)
         res = _real()
         status = self.lib.three_mass_evaluate(_ptr(sv), _ptr(a), _ptr(out), ctypes.byref(res))
