@@ -631,12 +631,13 @@ def steady_state_path(law, times) -> list[tuple[np.ndarray, float]] | None:
         return None
     ref = Reference(ch)
     theta = np.zeros(ch.N)
+    warm = np.array(ch.newton_start, dtype=float)  # then each point's solutions, as at run time
     path = []
     for t in times:
         X = np.zeros(ch.N)
         X[0] = ref.yd_derivatives(float(t))[0]
         for i in range(2, ch.N + 2):
-            alpha = law.alpha_before(float(t), X, theta, None, None, i)
+            alpha = law.alpha_before(float(t), X, theta, None, None, i, warm=warm)
             if alpha is None:
                 return None
             if i <= ch.N:

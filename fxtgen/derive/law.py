@@ -265,12 +265,18 @@ class Law:
             )
         return None
 
-    def alpha_before(self, t: float, X, theta, yd, filt, i: int, start=None) -> float | None:
-        """alpha_{i-1} at a point whose first i-1 errors are admissible (later X ignored)."""
+    def alpha_before(
+        self, t: float, X, theta, yd, filt, i: int, start=None, warm: np.ndarray | None = None
+    ) -> float | None:
+        """alpha_{i-1} at a point whose first i-1 errors are admissible (later X ignored).
+        ``warm``: Newton's starts (default :attr:`Chain.newton_start`), overwritten with the
+        solutions found, so that a path of points warm-starts like the controller does."""
         s = self.state_vector(t, X, theta, yd, filt, start)
-        status, a, _, _, m = self.solve(s, None, upto=i)
+        status, a, _, _, m = self.solve(s, warm, upto=i)
         if status != 0:
             return None
+        if warm is not None:
+            warm[:] = a
         with np.errstate(all="ignore"):
             alphas = self.split_output(numeric(self.output)(s, a, m)[0])["alpha"]
         alpha = np.asarray(alphas)[i - 2]

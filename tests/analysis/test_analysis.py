@@ -413,7 +413,7 @@ def test_cli_check_infeasible_and_entry_point(tmp_path):
 def test_cli_check_report_lines(tmp_path):
     path = write_spec(tmp_path, plant(f1="x2 + 0.1*abs(x1)"), "warn.yaml")
     out = run_cli("check", "--no-margin", str(path))
-    assert out.returncode == 0
+    assert out.returncode == 3  # usable with warnings (docs/spec.md, the verdict)
     assert f"warning: {path}:5:" in out.stdout
     assert "chain length N = 3, input handling: affine" in out.stdout
     assert math.isfinite(

@@ -94,3 +94,15 @@ def test_help_states_the_exit_statuses(capsys):
     assert "exit status: 0 usable; 3 usable with warnings" in text
     assert "1 not usable (an error, or a warning under --strict)" in text
     assert "--strict" in text
+
+
+def test_tanks_need_is_found_along_the_warm_started_path(capsys):
+    """The coupled tanks' reference path needs Newton on the upper level under a square root:
+    cold-started at every point from the box centre it leaves the box at t = 45.75 s (the need
+    read 'not defined' and check passed); warm-started along the path, as the controller runs,
+    the need is found and is above the pump's limit."""
+    rc, out, _ = run(capsys, str(ROOT / "tests" / "plants" / "tanks.yaml"))
+    assert rc == EXIT_WARNINGS
+    need = next(ln for ln in out.splitlines() if ln.startswith("warning: the reference needs"))
+    assert need.endswith("> actuator.max = 0.0002")
+    assert float(need.split("up to ")[1].split(" ")[0]) > 1e-3

@@ -34,7 +34,8 @@ def analysis(name: str, old_rule: bool = False):
         return analyze(load_spec(path))
     text = path.read_text().replace(  # the start and the gains of that time too
         "  kb: auto\n",
-        "  kb: auto\n  kb_box: 0\n  kb_ratio: 2\n  transition: 0\n  k_rate: 0\n  gains: spec\n",
+        "  kb: auto\n  kb_floor: 0.1\n  kb_box: 0\n  kb_ratio: 2\n  transition: 0\n  k_rate: 0\n"
+        "  gains: spec\n",
     )
     return analyze(spec_from_text(text, source=str(path)))
 
