@@ -362,18 +362,21 @@ def chatter_start(traj: Trajectory) -> float:
 
 def chatter_share(traj: Trajectory, t0: float | None = None) -> float | None:
     """u's RMS above :data:`HF_HZ` (:func:`rms_above`) over t >= ``t0`` (default
-    :func:`chatter_start`) as a share of u's RMS there. None without at least one second of
-    finite samples, or for u identically 0."""
+    :func:`chatter_start`) as a share of u's RMS there (in [0, 1]). None without at least one
+    second of finite samples, or for u identically 0."""
     t = np.asarray(traj.t, dtype=float)
     t0 = chatter_start(traj) if t0 is None else t0
     keep = t >= t0
     u, t = np.asarray(traj.u, dtype=float).ravel()[keep], t[keep]
     if u.size < 8 or t[-1] - t[0] < 1.0 or not np.all(np.isfinite(u)):
         return None
-    rms = float(np.sqrt(np.mean(u**2)))
+    dt = (t[-1] - t[0]) / (u.size - 1)
+    # u's RMS by the same windowed estimate (its fluctuation, every bin, and its mean), so that
+    # the share is at most 1 even for u that is all noise
+    rms = math.hypot(rms_above(u, dt, -1.0), float(np.mean(u)))
     if rms == 0.0:
         return None
-    return rms_above(u, (t[-1] - t[0]) / (u.size - 1), HF_HZ) / rms
+    return rms_above(u, dt, HF_HZ) / rms
 
 
 def cap_shares(traj: Trajectory) -> list[float | None]:

@@ -581,8 +581,9 @@ OVERLAY = (
 
 
 def plot_inputs(runs: dict[str, Trajectory], title: str, path: str | os.PathLike) -> Path:
-    """One robustness case: the applied u of each law in a panel of its own (symmetric-log
-    axis, shared: bursts and divergence stay readable, one law cannot hide another), then
+    """One robustness case: the applied u of each law in a panel of its own, scaled to that
+    law's run before its first fault (a diverging tail leaves the view instead of flattening
+    the run; one law cannot hide another), then
     |y - y_d| of all laws overlaid in distinct line styles; faults marked in each law's
     colour."""
     with matplotlib.style.context("default"):
@@ -596,7 +597,7 @@ def plot_inputs(runs: dict[str, Trajectory], title: str, path: str | os.PathLike
             faults = Faults.of(traj)
             ax = axes[k, 0]
             ax.plot(t, _finite(traj.u), color=color, lw=0.8)
-            ax.set_yscale("symlog", linthresh=1.0)
+            _view(ax, [_finite(traj.u)], focus=faults.focus(t))
             ax.set_ylabel(f"$u$ ({_text(label)}){unit}")
             faults.mark(ax, t, label=True, color=color)
             if faults.any:
@@ -606,9 +607,6 @@ def plot_inputs(runs: dict[str, Trajectory], title: str, path: str | os.PathLike
                 t, np.where(e > 0, e, np.nan), color=color, label=label, **OVERLAY[k % len(OVERLAY)]
             )
             faults.mark(err_ax, t, color=color)
-        if len(runs) > 1:
-            for ax in axes[1:-1, 0]:
-                ax.sharey(axes[0, 0])
         err_ax.set_ylabel(
             "$|y - y_d|$" + ("" if first is None else _unit(first, first.state_names[0]))
         )
