@@ -8,6 +8,7 @@ import os
 import re
 import signal
 import sys
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -422,15 +423,20 @@ def cmd_build(args) -> int:
 
         result = misra.check_files(files, gen.name, gen.context()["kernels"])
         files[misra.REPORT] = misra.format_report(result)
-    write_atomically(
-        files, target, not args.no_compile, law.chain.name, also, measure=gen, force=args.force
-    )
+    with ThreadPoolExecutor(1) as pool:  # the cross-compile beside the host compile
+        size = None if args.no_compile else pool.submit(board_footprint, law, args)
+        write_atomically(
+            files, target, not args.no_compile, law.chain.name, also, measure=gen, force=args.force
+        )
+        size_line = None if size is None else size.result()
     sim = f", {law.chain.name}_sim.c/.h/.py (closed-loop simulator)" if args.sim else ""
     print(
         f"wrote {target}/ ({law.chain.name}.c, {law.chain.name}.h, {law.chain.name}.py, "
         f"Makefile, CMakeLists.txt, manifest.json{', ' + misra.REPORT if args.misra else ''}"
         f"{sim})"
     )
+    if size_line:
+        print(size_line)
     if args.misra:
         print(
             f"MISRA C 2012 (cppcheck): {len(result.of('template'))} findings in the template "
@@ -439,6 +445,20 @@ def cmd_build(args) -> int:
     if args.fmu:
         write_fmus(law, target, Path(args.spec).name, plant=True)
     return 0
+
+
+def board_footprint(law, args) -> str:
+    """Flash and RAM of the controller object on a Cortex-M4F at -Os (`fxtgen pil`'s
+    cross-compile), or a note when arm-none-eabi-gcc is not installed."""
+    from fxtgen.codegen.build import Codegen
+    from fxtgen.targets.pil import ToolchainMissing, footprint
+
+    try:
+        return footprint(Codegen(law, args.precision, Path(args.spec).name), "-Os").line()
+    except ToolchainMissing:
+        return "(flash and RAM on a Cortex-M4F: skipped, arm-none-eabi-gcc not on PATH)"
+    except FxtError as err:  # the host build stands; the size is not known
+        return f"(flash and RAM on a Cortex-M4F: not measured, {str(err).splitlines()[0]})"
 
 
 def write_fmus(law, directory: Path, spec_file: str, plant: bool) -> None:

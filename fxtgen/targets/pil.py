@@ -10,17 +10,20 @@
    (:class:`fxtgen.reference.ReferenceController` stepping the same samples); code size and the
    step function's stack (static call chain of the .su/.ci files, and measured by stack
    painting) are reported. See docs/pil.md.
+
+:func:`footprint` is the same cross-compile of the controller object alone (flash and static
+RAM per precision and optimisation level; `fxtgen build` and `fxtgen pil` print it).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import shutil
 import struct
 import subprocess
 import tempfile
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -43,9 +46,10 @@ INPUT_FILE, OUTPUT_FILE = "pil_in.bin", "pil_out.bin"
 PAINT_BYTES = 32768
 
 
-@dataclass(frozen=True)
+@dataclasses.dataclass(frozen=True)
 class Board:
     machine: str
+    cpu: str
     cflags: tuple[str, ...]
     linker_script: str
 
@@ -53,6 +57,7 @@ class Board:
 BOARDS = {
     "mps2-an386": Board(
         "mps2-an386",
+        "Cortex-M4F",
         ("-mcpu=cortex-m4", "-mthumb", "-mfloat-abi=hard", "-mfpu=fpv4-sp-d16"),
         "mps2.ld.j2",
     ),
@@ -80,9 +85,9 @@ class PilError(FxtError):
     """The target run failed (timeout, fault, bad exit status, short output)."""
 
 
-def check_toolchain() -> dict[str, str]:
+def check_toolchain(tools: tuple[str, ...] = TOOLS) -> dict[str, str]:
     """Path of every tool, or a ToolchainMissing naming the Debian packages to install."""
-    found = {tool: shutil.which(tool) for tool in TOOLS}
+    found = {tool: shutil.which(tool) for tool in tools}
     missing = [tool for tool, path in found.items() if path is None]
     if missing:
         raise ToolchainMissing(
@@ -195,40 +200,103 @@ def render_harness(gen: Codegen) -> dict[str, str]:
     }
 
 
-def _sizes(size_tool: str, path: Path, cwd: Path) -> dict[str, int]:
+def object_size(size_tool: str, path: Path, cwd: Path) -> dict[str, int]:
+    """text, data and bss bytes of an object or image (arm-none-eabi-size, Berkeley format:
+    text is every read-only allocated section, code and constants)."""
     line = _run([size_tool, str(path)], cwd, "arm-none-eabi-size").strip().splitlines()[-1]
     text, data, bss = (int(v) for v in line.split()[:3])
     return {"text": text, "data": data, "bss": bss}
+
+
+_STRICT = [*STRICT_FLAGS, "-Wdouble-promotion", "-Wshadow"]
+_SECTIONS = ["-ffunction-sections", "-fdata-sections"]
+
+
+def _write_controller(gen: Codegen, work: Path) -> None:
+    for fname, text in gen.render().items():
+        if fname.endswith((".c", ".h")):
+            (work / fname).write_text(text)
+
+
+def _compile_controller(gen: Codegen, board: Board, work: Path, cc: str, opt: str) -> dict:
+    """``<name>.o`` for ``board`` at ``opt`` (its C written in ``work`` before); the step's
+    static stack from the compile's .su/.ci files."""
+    name = gen.name
+    _run(
+        [cc, *board.cflags, opt, *_SECTIONS, *_STRICT, "-fstack-usage", "-fcallgraph-info=su"]
+        + ["-c", f"{name}.c", "-o", f"{name}.o"],
+        work,
+        f"cross-compiling {name}.c ({opt})",
+    )
+    return static_stack(work / f"{name}.su", work / f"{name}.ci", gen.step_function)
+
+
+@dataclasses.dataclass(frozen=True)
+class Footprint:
+    """The controller object on the board: flash = text + data, static RAM = data + bss (the
+    caller's state struct and the step's stack come on top)."""
+
+    cpu: str
+    precision: str
+    opt: str
+    text: int
+    data: int
+    bss: int
+    #: the step's static call chain in bytes (libm/libgcc frames excluded)
+    stack_static: int
+    #: painted on the target by `fxtgen pil`, with libm/libgcc; None when not run
+    stack_measured: int | None = None
+
+    @property
+    def flash(self) -> int:
+        return self.text + self.data
+
+    @property
+    def ram(self) -> int:
+        return self.data + self.bss
+
+    def line(self) -> str:
+        stack = f"step stack {self.stack_static} B static call chain"
+        if self.stack_measured is not None:
+            stack += f", {self.stack_measured} B measured"
+        return (
+            f"{self.cpu} {self.precision} {self.opt}: flash {self.flash / 1024:.1f} KiB "
+            f"(text {self.text} B + data {self.data} B), RAM {self.ram} B static "
+            f"(data + bss) + {stack}"
+        )
+
+
+def _footprint(gen: Codegen, board: Board, work: Path, size: str, opt: str, stack: dict):
+    sz = object_size(size, work / f"{gen.name}.o", work)
+    return Footprint(
+        board.cpu, gen.precision, opt, sz["text"], sz["data"], sz["bss"], stack["bytes"]
+    )
+
+
+def footprint(gen: Codegen, opt: str = "-Os", board: str = "mps2-an386") -> Footprint:
+    """Flash and static RAM of ``gen``'s controller object cross-compiled for ``board`` at
+    ``opt`` (pil's compile and flags; arm-none-eabi-size); ToolchainMissing without the tools."""
+    tools = check_toolchain(("arm-none-eabi-gcc", "arm-none-eabi-size"))
+    brd = BOARDS[board]
+    with tempfile.TemporaryDirectory(prefix="fxtgen-size-") as tmp:
+        work = Path(tmp)
+        _write_controller(gen, work)
+        stack = _compile_controller(gen, brd, work, tools["arm-none-eabi-gcc"], opt)
+        return _footprint(gen, brd, work, tools["arm-none-eabi-size"], opt, stack)
 
 
 def cross_build(gen: Codegen, board: Board, work: Path, tools: dict[str, str]) -> dict:
     """Write and cross-compile controller + harness in ``work``; sizes and static stack."""
     cc = tools["arm-none-eabi-gcc"]
     name = gen.name
-    files = {k: v for k, v in gen.render().items() if k.endswith((".c", ".h"))}
-    files.update(render_harness(gen))
-    for fname, text in files.items():
+    _write_controller(gen, work)
+    for fname, text in render_harness(gen).items():
         (work / fname).write_text(text)
     arch = list(board.cflags)
-    strict = [*STRICT_FLAGS, "-Wdouble-promotion", "-Wshadow"]
-    common = [*arch, "-O2", "-ffunction-sections", "-fdata-sections"]
+    common = [*arch, "-O2", *_SECTIONS]
+    stack = _compile_controller(gen, board, work, cc, "-O2")
     _run(
-        [
-            cc,
-            *common,
-            *strict,
-            "-fstack-usage",
-            "-fcallgraph-info=su",
-            "-c",
-            f"{name}.c",
-            "-o",
-            f"{name}.o",
-        ],
-        work,
-        f"cross-compiling {name}.c",
-    )
-    _run(
-        [cc, *common, *strict, "-c", "pil_main.c", "-o", "pil_main.o"],
+        [cc, *common, *_STRICT, "-c", "pil_main.c", "-o", "pil_main.o"],
         work,
         "cross-compiling the PIL harness",
     )
@@ -268,12 +336,11 @@ def cross_build(gen: Codegen, board: Board, work: Path, tools: dict[str, str]) -
         "linking pil.elf",
     )
     size = tools["arm-none-eabi-size"]
-    step = f"{name}_step_ref" if gen.chain.reference is None else f"{name}_step"
     return {
-        "controller_object": _sizes(size, work / f"{name}.o", work),
-        "image": _sizes(size, work / "pil.elf", work),
-        "stack_static": static_stack(work / f"{name}.su", work / f"{name}.ci", step),
-        "step_function": step,
+        "controller_object": object_size(size, work / f"{name}.o", work),
+        "image": object_size(size, work / "pil.elf", work),
+        "stack_static": stack,
+        "step_function": gen.step_function,
     }
 
 
@@ -374,6 +441,9 @@ def pil(
         t0 = time.perf_counter()
         done["build"] = cross_build(gen, brd, work, tools)
         done["t_build"] = time.perf_counter() - t0
+        done["footprint_O2"] = _footprint(
+            gen, brd, work, tools["arm-none-eabi-size"], "-O2", done["build"]["stack_static"]
+        )
         done["target"] = run_target(
             brd,
             work,
@@ -399,6 +469,10 @@ def pil(
         if failed:
             raise failed[0]
     build, t_build, tgt = done["build"], done["t_build"], done["target"]
+    footprints = [
+        dataclasses.replace(done["footprint_O2"], stack_measured=tgt["stack_measured"]),
+        footprint(gen, "-Os", board),
+    ]
     tol = TOLERANCES[precision]
     status_ok = {
         "host": bool(np.array_equal(tgt["status"], rec["status"])),
@@ -445,6 +519,10 @@ def pil(
         "tolerances": tol,
         "checks": checks,
         "size": {"controller_object": build["controller_object"], "image": build["image"]},
+        "footprint": [
+            {**dataclasses.asdict(f), "flash": f.flash, "ram": f.ram, "line": f.line()}
+            for f in footprints
+        ],
         "stack": {
             "step_function": build["step_function"],
             "static_bytes": build["stack_static"]["bytes"],
@@ -474,6 +552,7 @@ def format_report(r: dict) -> str:
         f"{r['t_final']:g} s (host loop: {r['host_loop']})",
         f"  controller object: {sz(r['size']['controller_object'])} bytes",
         f"  whole image:       {sz(r['size']['image'])} bytes",
+        *(f"  {f['line']}" for f in r["footprint"]),
         f"  step stack: static call chain {st['static_bytes']} bytes "
         f"({' -> '.join(st['static_path'])}; excludes {len(st['external_calls'])} library "
         f"functions), measured {st['measured_bytes']} bytes (with libm/libgcc)",

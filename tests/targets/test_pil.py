@@ -85,6 +85,13 @@ def test_pil_example(tmp_path, capsys, example, precision, t_final):
     # libm's frames on top of a small controller): painted within [0.75, 1.5] x static
     assert 0.75 * st["static_bytes"] <= st["measured_bytes"] <= 1.5 * st["static_bytes"]
     assert "controller object: text" in text and "step stack: static call chain" in text
+    # flash and static RAM of the same object (-O2, with the painted stack) and at -Os
+    o2, os_ = r["footprint"]
+    obj = r["size"]["controller_object"]
+    assert (o2["opt"], o2["flash"], o2["ram"]) == ("-O2", obj["text"] + obj["data"], 0)
+    assert (o2["stack_static"], o2["stack_measured"]) == (st["static_bytes"], st["measured_bytes"])
+    assert os_["opt"] == "-Os" and os_["flash"] > 0 and os_["ram"] == 0  # not always smaller
+    assert f"Cortex-M4F {precision} -Os: flash {os_['flash'] / 1024:.1f} KiB" in text
 
 
 @pytest.mark.slow
