@@ -17,6 +17,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import campaign_bench  # noqa: E402
+import footprint  # noqa: E402
 import scaling  # noqa: E402
 import sim_throughput  # noqa: E402
 import step_cost  # noqa: E402
@@ -63,6 +64,7 @@ def main(argv=None) -> None:
         s2 = scaling.main(scale_args + ["--json", str(cj), "--plot", args.plot])
         s3 = sim_throughput.main(sim_args)
         s4 = campaign_bench.main(["--quick"] if args.quick else [])
+        s5 = footprint.main(["--examples", "robot_link.yaml"] if args.quick else [])
         step = json.loads(sj.read_text())["results"]
         scal = json.loads(cj.read_text())
 
@@ -112,8 +114,11 @@ def main(argv=None) -> None:
             f"- paper example <= 6000 instructions per step: {ir:.0f} -> {verdict(ir <= 6000)}"
         )
     targets += scaling.target_lines(scal["fxtgen"])
+    targets += [ln for ln in s5 if ln.startswith("- flash")]
     print("\n".join(targets))
-    text = "\n".join(head + targets + [""] + s1 + s2 + ["![scaling](scaling.png)", ""] + s3 + s4)
+    text = "\n".join(
+        head + targets + [""] + s1 + s2 + ["![scaling](scaling.png)", ""] + s3 + s4 + s5
+    )
     Path(args.out).write_text(text)
     print(f"wrote {args.out}  ({machine_line()})")
 

@@ -424,7 +424,8 @@ def cmd_build(args) -> int:
         result = misra.check_files(files, gen.name, gen.context()["kernels"])
         files[misra.REPORT] = misra.format_report(result)
     with ThreadPoolExecutor(1) as pool:  # the cross-compile beside the host compile
-        size = None if args.no_compile else pool.submit(board_footprint, law, args)
+        skip = args.no_compile or args.no_footprint
+        size = None if skip else pool.submit(board_footprint, law, args)
         write_atomically(
             files, target, not args.no_compile, law.chain.name, also, measure=gen, force=args.force
         )
@@ -791,6 +792,12 @@ def parser() -> argparse.ArgumentParser:
         "--no-compile",
         action="store_true",
         help="only write the files; do not compile lib<name>.so for the binding",
+    )
+    p.add_argument(
+        "--no-footprint",
+        action="store_true",
+        help="skip the Cortex-M4F cross-compile that prints the controller's flash and RAM "
+        "(done when arm-none-eabi-gcc is on PATH; also skipped by --no-compile)",
     )
     p.add_argument(
         "--misra",
