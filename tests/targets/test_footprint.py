@@ -90,3 +90,15 @@ def test_build_notes_a_missing_toolchain(tmp_path, capsys, monkeypatch):
     text = capsys.readouterr().out
     assert "(flash and RAM on a Cortex-M4F: skipped, arm-none-eabi-gcc not on PATH)" in text
     assert (out / "robot_link" / "robot_link.c").exists()
+
+
+def test_no_footprint_skips_the_cross_compile(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(cli, "board_footprint", ORIGINAL)
+
+    def refuse(*args, **kw):
+        raise AssertionError("cross-compiled under --no-footprint")
+
+    monkeypatch.setattr(pil, "footprint", refuse)
+    spec = ROOT / "examples" / "robot_link.yaml"
+    assert cli.main(["build", str(spec), "-o", str(tmp_path / "gen"), "--no-footprint"]) == 0
+    assert "Cortex-M4F" not in capsys.readouterr().out
