@@ -3,14 +3,20 @@
 A synthetic pure-feedback chain of order N with non-affine middle steps (Newton + implicit
 function theorem) and the full law (exact coupling, patched powers, tanh NN terms, ramp):
 
-    x_i' = x_{i+1} + x_{i+1}^3 / 5 + 0.1 x_i sin(x_1)     (i < N)
-    x_N' = x_1 x_N + u
+    x_i' = x_{i+1} + x_{i+1}^3 / 20 + 0.05 x_i sin(x_1)     (i < N)
+    x_N' = 0.2 x_1 x_N + u
+
+(the former coupling x_{i+1}^3 / 5, 0.1 x_i sin(x_1), x_1 x_N diverged in closed loop from N = 7
+on, at 1.78 s; this gentler one holds N = 7 over t_final = 10 s; where a longer chain loses its
+loop the table says when: benchmarks/results.md section 2)
 
 For each N and each derivation (fxtgen: lazy Taylor series + graph cut + CSE; naive: nested
 ``jtimes`` along the flow, no cut, no CSE, see benchmarks/naive.py): derivation time (analysis
 excluded), CasADi instructions of all kernels, generated C lines, build time (fxtgen: the whole
 `fxtgen build` in a subprocess, wall and CPU; naive: derive + render + gcc -O2 -c) and ns per
-successful controller step in a tight C loop (with the count of steps that returned OK). Each
+successful controller step in a tight C loop (with the count of steps that returned OK), and the
+closed loop of the built library on the plant over t_final (reached or where it stopped, and the
+late error max |y - y_d| over the last half). Each
 (N, derivation) runs
 in a child process with a time limit; the naive sweep stops at the first N over the limit.
 Fits instructions(N) with a power law and an exponential and plots both derivations.
@@ -43,13 +49,16 @@ from fxtgen.codegen.build import Codegen, write_atomically  # noqa: E402
 from fxtgen.derive.law import derive
 from fxtgen.spec.load import spec_from_dict  # noqa: E402
 
+#: seconds of the closed loop each chain must hold
+T_FINAL = 10.0
+
 
 def synthetic_spec(order: int) -> dict:
     states = [f"x{i}" for i in range(1, order + 1)]
     dyn = {}
     for i in range(1, order):
-        dyn[f"x{i}"] = f"x{i + 1} + x{i + 1}^3/5 + 0.1*x{i}*sin(x1)"
-    dyn[f"x{order}"] = f"x1*x{order} + u"
+        dyn[f"x{i}"] = f"x{i + 1} + x{i + 1}^3/20 + 0.05*x{i}*sin(x1)"
+    dyn[f"x{order}"] = f"0.2*x1*x{order} + u"
     return {
         "name": f"chain{order}",
         "states": states,
@@ -59,6 +68,7 @@ def synthetic_spec(order: int) -> dict:
         "initial_state": [0.0] * order,
         "box": {s: [-2, 2] for s in states},
         "controller": {"kb": "auto", "nn": {"nodes": 3}},
+        "simulation": {"t_final": T_FINAL},
     }
 
 
@@ -87,18 +97,37 @@ int main(void) {{
 
 def fxtgen_build(spec: Path, out: Path) -> tuple[float, float, float]:
     """(wall s, CPU s of the process and its children, 1-minute load average before it) of
-    `fxtgen build SPEC -o OUT`, as a user runs it (check, kb: auto, derive, render, compile)."""
+    `fxtgen build SPEC -o OUT --no-footprint`, as a user runs it (check, kb: auto, derive,
+    render, compile; not the Cortex-M4F size, benchmarks/footprint.py)."""
     load = os.getloadavg()[0]
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     subprocess.run(
-        [sys.executable, "-m", "fxtgen.cli", "--quiet", "build", str(spec), "-o", str(out)],
+        [sys.executable, "-m", "fxtgen.cli", "--quiet", "build", str(spec), "-o", str(out)]
+        + ["--no-footprint"],
         check=True,
         capture_output=True,
     )
     wall = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     return wall, (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime), load
+
+
+def closed_loop(law, directory: Path) -> dict:
+    """The built library (``directory``) driving the plant over t_final: how far it got, why it
+    stopped, the late error max |y - y_d| over the last half of the run."""
+    from fxtgen.codegen.loader import load
+    from fxtgen.sim.closed_loop import simulate
+
+    traj = simulate(law, controller=load(directory).Controller())
+    late = traj.t >= 0.5 * law.chain.t_final
+    err = np.abs(traj.x[late, 0] - traj.yd[late])
+    return {
+        "loop_t": float(traj.t[-1]),
+        "loop_message": traj.message,
+        "late_error": float(err.max()) if err.size and traj.message is None else None,
+        "peak_u": float(np.max(np.abs(traj.u))),
+    }
 
 
 def measure(order: int, reps: int, engine: str = "fxtgen", compile_limit: float = 120.0) -> dict:
@@ -132,6 +161,10 @@ def measure(order: int, reps: int, engine: str = "fxtgen", compile_limit: float 
         "load": None,
         "steps_ok": None,
         "steps": None,
+        "loop_t": None,
+        "loop_message": None,
+        "late_error": None,
+        "peak_u": None,
     }
     name = chain.name
     with tempfile.TemporaryDirectory() as tmp:
@@ -156,6 +189,7 @@ def measure(order: int, reps: int, engine: str = "fxtgen", compile_limit: float 
             row["build_s"], row["build_cpu_s"], row["load"] = fxtgen_build(spec, Path(tmp) / "out")
             d = Path(tmp) / "out" / name
             link = [f"-L{d}", f"-Wl,-rpath,{d}", f"-l{name}"]
+            row.update(closed_loop(law, d))
         (d / "bench.c").write_text(
             HARNESS.format(name=name, NAME=name.upper(), nx=order, reps=reps)
         )
@@ -298,6 +332,15 @@ def _ok(r: dict) -> str:
     return "-" if r["steps"] is None else f"{r['steps_ok']}/{r['steps']}"
 
 
+def _loop(r: dict) -> str:
+    """How far the closed loop got: 'held 10 s', or where and why it stopped."""
+    if r.get("loop_t") is None:
+        return "-"
+    if r["loop_message"] is None:
+        return f"held {r['loop_t']:g} s"
+    return f"stopped: {r['loop_message']}"
+
+
 def report(ours: list[dict], naive: list[dict], naive_stop: str | None, limit: float) -> list[str]:
     lines = [
         "## 2. Derivation and code size against chain length",
@@ -310,7 +353,10 @@ def report(ours: list[dict], naive: list[dict], naive_stop: str | None, limit: f
         "(`ca.jtimes` along the nominal flow), no graph cut, no CSE (benchmarks/naive.py), "
         "built as derive + render + gcc -O2 -c. ns/step: tight C loop (the library as built) "
         "at t = 0 with x = (1e-9 (k mod 10), 0, ..): steps ok counts the steps that returned "
-        "OK (all timed steps are successful steps when it is complete).",
+        "OK (all timed steps are successful steps when it is complete). closed loop: the "
+        "built library (`fxtgen build`'s lib<name>.so through its binding) driving the plant "
+        "from x = 0 along y_d = 0.5 sin(t), h = 1 ms; late: over the second half of the run. "
+        "load: the 1-minute load average of the host's 2 cores just before that build.",
         "",
     ]
     naive_by = {r["N"]: r for r in naive}
@@ -329,6 +375,9 @@ def report(ours: list[dict], naive: list[dict], naive_stop: str | None, limit: f
                 r["c_lines"],
                 _fmt(r["ns_per_step"], ".0f"),
                 _ok(r),
+                _loop(r),
+                _fmt(r.get("late_error"), ".2g"),
+                _fmt(r.get("peak_u"), ".3g"),
                 _fmt(nv["derive_s"], ".3f") if nv else "-",
                 _fmt(nv["build_s"], ".2f") if nv else "-",
                 nv["instructions"] if nv else "-",
@@ -348,6 +397,9 @@ def report(ours: list[dict], naive: list[dict], naive_stop: str | None, limit: f
             "C lines",
             "ns/step",
             "steps ok",
+            f"closed loop (t_final {T_FINAL:g} s)",
+            "late max abs(y - y_d)",
+            "peak abs(u)",
             "naive derive (s)",
             "naive build (s)",
             "naive instructions",
@@ -379,6 +431,15 @@ def target_lines(ours: list[dict]) -> list[str]:
                 f"{'met' if r['build_s'] < target else 'MISSED'} (wall), "
                 f"{'met' if r['build_cpu_s'] < target else 'MISSED'} (CPU)"
             )
+    held = [r for r in ours if r.get("loop_t") is not None]
+    if held:
+        lost = [r["N"] for r in held if r["loop_message"] is not None]
+        out.append(
+            f"- every synthetic chain holds its closed loop over {T_FINAL:g} s "
+            f"(N = {held[0]['N']}..{held[-1]['N']}): "
+            + (f"lost at N = {', '.join(map(str, lost))} -> MISSED" if lost else "-> met")
+            + f"; worst late error {max(r['late_error'] or 0 for r in held):.2g}"
+        )
     f = fits(ours)["power"]["slope"] if len(ours) >= 3 else None
     if f is not None:
         out.append(
@@ -434,7 +495,7 @@ def main(argv=None) -> list[str]:
                 f"{engine:6s} N={r['N']:2d} derive {r['derive_s']:7.3f} s  instr "
                 f"{r['instructions']:9d}  C lines {r['c_lines']:8d}  build "
                 f"{_fmt(r['build_s'], '.2f')} s  {_fmt(r['ns_per_step'], '.0f')} ns/step "
-                f"ok {_ok(r)}",
+                f"ok {_ok(r)}  loop {_loop(r)}",
                 flush=True,
             )
             if (

@@ -68,6 +68,8 @@ def test_scaling_tiny(tmp_path):
     assert "Machine:" in out
     for n in (2, 3):
         assert f"\n| {n} | " in out
+    assert out.count("| held 10 s |") == 2  # the built library tracked over t_final at each N
+    assert "holds its closed loop over 10 s (N = 2..3): -> met" in out
     assert "power law" in out and "exponential" in out
     assert (tmp_path / "s.png").stat().st_size > 0
 
