@@ -24,7 +24,7 @@ from fxtgen.laws import FAMILIES
 from fxtgen.laws.fxt.gains import auto_k, auto_steps, coupling_rates
 from fxtgen.model import scale
 from fxtgen.model.expr import NONSMOOTH, Expr, Num, Var, calls, names, substitute
-from fxtgen.model.problem import PER_STEP_KEYS, Chain, Spec, Step, Where
+from fxtgen.model.problem import PER_STEP_KEYS, Budget, Chain, Spec, Step, Where
 from fxtgen.model.scale import DEFAULT_INPUT_RANGE
 from fxtgen.spec import limits
 
@@ -38,6 +38,10 @@ G_MIN = 1e-6  # |g_i| below this share of its largest |g_i| on the box: controll
 BOX_SAMPLES = 4096
 WIDTH_WIDTHS = 10.0  # an RBF width beyond this many box widths of a feature: warned as flat
 KB_WIDTHS = 100.0  # kb_i beyond this many box widths of x_i: warned as meaningless
+#: the default loop-gain budget's sensor resolution: the box of each state at this many bits
+DEFAULT_BITS = 16
+#: the patch width that sizes the fixed-time terms' slope at rest under `nonsingular: none`
+PATCH_DEFAULT = 0.05
 
 
 @dataclass
@@ -313,9 +317,21 @@ def analyze(spec: Spec) -> Analysis:
         )
     gains_auto: list[str] = []
     flow = ctl.flow if comp == "model" and FAMILIES[ctl.law].adaptive else "nominal"
+    budget = loop_budget(spec, float(ctl.sample_time))
+    shape = auto_shape(ctl.p, ctl.q, ctl.nonsingular_eps)
+    spec_steps = tuple(steps)
+
+    def retune(current: tuple[Step, ...], ks) -> tuple[tuple[Step, ...], list[str]]:
+        """auto_steps again for raised k_i, from the spec's eps, rho and theta cap."""
+        base = tuple(
+            replace(s, k=k, eps=o.eps, rho_p=o.rho_p, rho_q=o.rho_q, theta_cap=o.theta_cap)
+            for s, o, k in zip(current, spec_steps, ks, strict=True)
+        )
+        return auto_steps(base, float(ctl.sample_time), budget, shape, flow == "compensated")
+
     if ctl.gains == "auto" and FAMILIES[ctl.law].adaptive:
         steps, gains_auto = auto_steps(
-            tuple(steps), float(ctl.sample_time), estimated=flow == "compensated"
+            spec_steps, float(ctl.sample_time), budget, shape, flow == "compensated"
         )
     chain = Chain(
         name=spec.name,
@@ -352,6 +368,7 @@ def analyze(spec: Spec) -> Analysis:
         flow=flow,
         gains_auto=tuple(gains_auto),
         units=dict(spec.units),
+        budget=budget,
         **_transition(spec, ctl.transition),
     )
     chain = with_spec_start(chain)
@@ -371,7 +388,7 @@ def analyze(spec: Spec) -> Analysis:
     floor = None if ctl.kb_floor == "auto" else float(ctl.kb_floor)
     rule = KbRule(floor, float(ctl.kb_box), float(ctl.kb_ratio))
     unresolved = constraints.with_band(spec, chain)
-    chain, z0, parametric = _resolve_with_gains(spec, unresolved, rule)
+    chain, z0, parametric = _resolve_with_gains(spec, unresolved, rule, retune)
     times = np.linspace(0.0, chain.t_final, CONSTRAINT_POINTS)
     if constraints.intervals(spec):  # kb_i from the reference path, then kb: auto again
         path = steady_state_path(parametric.evaluator(chain), times)
@@ -383,7 +400,7 @@ def analyze(spec: Spec) -> Analysis:
                 "along it)",
             )
         unresolved = constraints.with_intervals(spec, unresolved, times, path)
-        chain, z0, parametric = _resolve_with_gains(spec, unresolved, rule)
+        chain, z0, parametric = _resolve_with_gains(spec, unresolved, rule, retune)
     choice = ""
     if ctl.transition == "auto" and chain.transition > 0.0:
         chain, choice, parametric = auto_transition(parametric, chain)
@@ -441,10 +458,11 @@ def _width_warnings(spec: Spec, chain: Chain) -> list[str]:
 
 
 def _resolve_with_gains(
-    spec: Spec, unresolved: Chain, rule: KbRule
+    spec: Spec, unresolved: Chain, rule: KbRule, retune=None
 ) -> tuple[Chain, np.ndarray, ParametricLaw]:
     """`kb: auto` (:func:`_resolve_kb`) and, under `gains: auto`, kb chosen again with the k_i
-    the coupling rates raise."""
+    the coupling rates raise (``retune(steps, ks)``: the loop-gain budget's caps, widths and
+    leakage for those k_i, fxtgen.laws.fxt.gains.auto_steps)."""
     ctl = spec.controller
     chain, z0, parametric = _resolve_kb(spec, unresolved, rule)
     raised = (
@@ -455,14 +473,9 @@ def _resolve_with_gains(
     if raised is None:
         return chain, z0, parametric
     ks, notes = raised
+    steps, tuned = retune(unresolved.steps, ks)
     return _resolve_kb(
-        spec,
-        replace(
-            unresolved,
-            steps=tuple(replace(s, k=k) for s, k in zip(unresolved.steps, ks, strict=True)),
-            gains_auto=unresolved.gains_auto + tuple(notes),
-        ),
-        rule,
+        spec, replace(unresolved, steps=steps, gains_auto=tuple(tuned) + tuple(notes)), rule
     )
 
 
@@ -646,21 +659,51 @@ def steady_state_path(law, times) -> list[tuple[np.ndarray, float]] | None:
     return path
 
 
+def auto_shape(p, q, eps) -> tuple[float, float, float]:
+    """(p, q, patch width) that size the fixed-time terms' slope at rest (gains: auto)."""
+    return (float(p), float(q), float(eps or PATCH_DEFAULT))
+
+
+def loop_budget(spec: Spec, h: float) -> Budget:
+    """The loop-gain budget (docs/spec.md, `actuator`, `sensors`): the dead time
+    actuator.delay + sensors.delay (one sample h when neither is given), the lag actuator.lag
+    (h when not given), the resolution sensors.resolution (each state's box over
+    2^DEFAULT_BITS when not given)."""
+    act, sen = spec.actuator, spec.sensors
+    delays = [v for v in (act.delay, sen.delay) if v is not None]
+    width = tuple((hi - lo) / 2.0**DEFAULT_BITS for lo, hi in (spec.box[x] for x in spec.states))
+    given = (
+        ("actuator.delay", act.delay),
+        ("sensors.delay", sen.delay),
+        ("actuator.lag", act.lag),
+        ("sensors.resolution", sen.resolution),
+    )
+    return Budget(
+        delay=float(sum(delays)) if delays else h,
+        lag=h if act.lag is None else float(act.lag),
+        resolution=width if sen.resolution is None else tuple(sen.resolution),
+        declared=tuple(k for k, v in given if v is not None),
+    )
+
+
 def _auto_k(law: Law) -> tuple[tuple[float, ...], list[str]] | None:
     """`gains: auto`, the coupling part (fxtgen.laws.fxt.gains.auto_k): k_i for the coupling
     rates along the reference (None: no k_i changes). A one-point test at t = 0 with
-    AUTO_GATE times the sample time spares the path on fast sample times."""
+    AUTO_GATE times the sample time and the rates spares the path where no k_i is near a
+    bound."""
     chain = law.chain
     h = chain.sample_time
     first = steady_state_path(law, [0.0])
     if first is None:
         return None
-    _, notes = auto_k(chain.steps, coupling_rates(chain, first[0][0]), AUTO_GATE * h)
+    rates = [AUTO_GATE * w for w in coupling_rates(chain, first[0][0])]
+    tau, shape = chain.budget.tau(h), auto_shape(chain.p, chain.q, chain.nonsingular_eps)
+    _, notes = auto_k(chain.steps, rates, AUTO_GATE * h, tau, shape)
     if not notes:
         return None
     path = steady_state_path(law, np.linspace(0.0, chain.t_final, PATH_POINTS))
     rates = np.max([coupling_rates(chain, X) for X, _ in path], axis=0).tolist()
-    steps, notes = auto_k(chain.steps, rates, h)
+    steps, notes = auto_k(chain.steps, rates, h, tau, shape)
     return (tuple(s.k for s in steps), notes) if notes else None
 
 

@@ -29,7 +29,6 @@ from fxtgen.laws import FAMILIES
 from fxtgen.model.cases import GROUPS, PRESETS, Case, Settings
 from fxtgen.model.expr import Binary, Expr
 from fxtgen.model.problem import Chain, Spec, Where
-from fxtgen.model.settings import SensorSettings
 from fxtgen.model.status import STATUS_CONSTRAINT, STATUS_NAMES, STATUS_OK
 from fxtgen.model.trajectory import RunContext, Trajectory
 from fxtgen.report.metrics import (
@@ -117,7 +116,11 @@ class LawUnderTest:
             u_max = None
         if noise is None and u_max is None:
             return self
-        spec = self.spec if noise is None else replace(self.spec, sensors=SensorSettings(noise))
+        spec = (
+            self.spec
+            if noise is None
+            else replace(self.spec, sensors=replace(self.spec.sensors, noise=noise))
+        )
         if u_max is not None:
             spec = replace(spec, actuator=replace(spec.actuator, max=u_max))
         return self._rebuilt(("declared", noise, u_max), spec)

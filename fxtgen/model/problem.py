@@ -148,6 +148,23 @@ def fade_peak(k: int) -> float:
 
 
 @dataclass(frozen=True)
+class Budget:
+    """The loop the law is designed for (docs/spec.md `actuator`, `sensors`; docs/control-law.md
+    section 4, loop-gain budget): dead time between the measurement and the input acting
+    (compute, sensor and actuator delays), the actuator's first-order lag, the sensor quantum of
+    each measured state; ``declared``: which of them the spec states (the rest are defaults)."""
+
+    delay: float  # s
+    lag: float  # s
+    resolution: tuple[float, ...]  # quantum of x_1..x_n as measured
+    declared: tuple[str, ...] = ()
+
+    def tau(self, h: float) -> float:
+        """The loop's effective dead time: h / 2 of the zero-order hold, the delays, the lag."""
+        return 0.5 * h + self.delay + self.lag
+
+
+@dataclass(frozen=True)
 class Chain:
     """A resolved backstepping chain, ready for derivation, reference and code generation."""
 
@@ -191,6 +208,7 @@ class Chain:
     #                                        the robust terms' estimate of its error)
     gains_auto: tuple[str, ...] = ()  # what `gains: auto` changed (fxtgen.laws.fxt.gains)
     units: dict[str, str] = field(default_factory=dict)  # the spec's `units:` (figures only)
+    budget: Budget | None = None  # the loop-gain budget `gains: auto` designs to
 
     @property
     def N(self) -> int:

@@ -80,6 +80,8 @@ class ActuatorSettings:
 
     max: float | None = None
     rate: float | None = None
+    lag: float | None = None  # first-order lag time constant (s), the loop-gain budget's
+    delay: float | None = None  # dead time (s), the loop-gain budget's
 
 
 @dataclass(frozen=True)
@@ -88,6 +90,8 @@ class SensorSettings:
     a section whose sigmas are all 0 reads as None)."""
 
     noise: tuple[float, ...] | None = None
+    resolution: tuple[float, ...] | None = None  # quantum of each measured state (budget)
+    delay: float | None = None  # sensor and compute dead time (s), the loop-gain budget's
 
 
 @dataclass(frozen=True)

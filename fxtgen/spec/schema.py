@@ -189,6 +189,8 @@ CONTROLLER_KEYS = tuple(f.name for f in fields(ControllerSettings))
 ACTUATOR = {
     "max": positive(None, floor=limits.ACTUATOR_MIN),
     "rate": positive(None, floor=limits.ACTUATOR_MIN),
+    "lag": NumLeaf(None, lo=0.0, lo_open=False, cap=limits.GAIN),
+    "delay": NumLeaf(None, lo=0.0, lo_open=False, cap=limits.GAIN),
 }
 SIMULATION = {"t_final": positive(20.0), "mode": ChoiceLeaf("sampled", ("sampled", "continuous"))}
 #: robustness: section (docs/spec.md, docs/robustness.md): settings and case keys
@@ -216,6 +218,8 @@ CASE = {
     "jitter": NumLeaf(None, lo=0.0, hi=1.0, lo_open=False),
 }
 NOISE = NumLeaf(None, lo=0.0, lo_open=False, cap=limits.MAGNITUDE)
+RESOLUTION = positive(None)  # sensors.resolution: the quantum of a measured state
+DELAY = NumLeaf(None, lo=0.0, lo_open=False, cap=limits.GAIN)  # sensors.delay (s)
 SWEEP = {
     "count": NumLeaf(13, lo=1.0, lo_open=False, integer=True, cap=limits.SWEEP_COUNT),
     "span": NumLeaf(0.95, lo=0.0, hi=1.0, hi_open=False),

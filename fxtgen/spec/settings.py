@@ -30,7 +30,9 @@ from fxtgen.spec.schema import (
     CASE,
     CONTROLLER,
     CONTROLLER_KEYS,
+    DELAY,
     NOISE,
+    RESOLUTION,
     ROBUSTNESS,
     SIMULATION,
     SIZE,
@@ -170,16 +172,22 @@ class SettingsChecker(LeafChecker):
 
     def sensors(self, item: Item | None, states: list[str]) -> SensorSettings:
         """The `sensors:` section: noise: sigma or [sigma_1..sigma_n] (absolute std of each
-        measured state); no noise when absent."""
+        measured state; no noise when absent or every sigma 0), resolution (the quantum, one
+        or one per state) and delay (s) of the loop-gain budget."""
         if item is None or item.value is None:
             return SensorSettings()
-        found = self.mapping(item, ["noise"]) or {}
-        if "noise" not in found:
-            return SensorSettings()
-        noise = self._noise(found["noise"], states)
-        if noise is None or not any(noise if isinstance(noise, tuple) else (noise,)):
-            return SensorSettings()  # every sigma 0: no noise, the law of a spec without it
-        return SensorSettings(noise if isinstance(noise, tuple) else (noise,) * len(states))
+        found = self.mapping(item, ["noise", "resolution", "delay"]) or {}
+        noise = res = delay = None
+        if "noise" in found:
+            sigma = self._noise(found["noise"], states)
+            if sigma is not None and any(sigma if isinstance(sigma, tuple) else (sigma,)):
+                noise = sigma if isinstance(sigma, tuple) else (sigma,) * len(states)
+        if "resolution" in found:
+            q = self._noise(found["resolution"], states, RESOLUTION)
+            res = None if q is None else q if isinstance(q, tuple) else (q,) * len(states)
+        if "delay" in found:
+            delay = self.real(found["delay"], DELAY)
+        return SensorSettings(noise, res, delay)
 
     def units(self, item: Item | None, names: list[str]) -> dict[str, str]:
         """The `units:` section: {state or input: unit text}, for figures and tables only
@@ -315,16 +323,19 @@ class SettingsChecker(LeafChecker):
             ok = False
         return Case(**out) if ok else None
 
-    def _noise(self, item: Item, states: list[str]) -> float | tuple[float, ...] | None:
+    def _noise(
+        self, item: Item, states: list[str], leaf: NumLeaf = NOISE
+    ) -> float | tuple[float, ...] | None:
+        """One value per state, or one for all, of ``leaf`` (sigma, or a resolution)."""
         if not isinstance(item.value, list):
-            return self.real(item, NOISE)
+            return self.real(item, leaf)
         if len(item.value) != len(states):
             self.err(
                 item.where,
                 f"expected one sigma per state ({', '.join(states)}), got {len(item.value)} values",
             )
             return None
-        values = [self.real(child, NOISE) for child in item.value]
+        values = [self.real(child, leaf) for child in item.value]
         self.at(item.where.key, item.where)
         return tuple(v for v in values if v is not None) if None not in values else None
 

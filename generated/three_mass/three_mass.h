@@ -23,19 +23,30 @@
  */
 
 /* Gains
- *   step 1: k 1, kp 1, kq 1, mu 1, theta_max none, theta cap 2.58061
- *   step 2: k 1, kp 1, kq 1, mu 1, theta_max none, theta cap 2.57888
- *   step 3: k 1, kp 1, kq 1, mu 1, theta_max none, theta cap 2.52283
- *   step 4: k 10, kp 1, kq 1, mu 1, theta_max none, theta cap 2.52283
- *   step 5: k 10, kp 1, kq 1, mu 1, theta_max none, theta cap 2.52114
- *   step 6: k 10, kp 1, kq 1, mu 1, theta_max none, theta cap 3.02537
+ *   step 1: k 1.1547, kp 1, kq 1, mu 1, theta_max none, theta cap 1.03225
+ *   step 2: k 4.33013, kp 1, kq 1, mu 1, theta_max none, theta cap 1.03155
+ *   step 3: k 4.33013, kp 1, kq 1, mu 1, theta_max none, theta cap 1.00913
+ *   step 4: k 10, kp 1, kq 1, mu 1, theta_max none, theta cap 1.00913
+ *   step 5: k 13.9281, kp 1, kq 1, mu 1, theta_max none, theta cap 1.00846
+ *   step 6: k 13.9281, kp 1, kq 1, mu 1, theta_max none, theta cap 1.21015
  *   gains: auto, for this SAMPLE_TIME (docs/spec.md):
- *   theta_1 <= 2.581 (robust-term gain theta P/eps <= 1/(2.4 h), P <= 1.615)
- *   theta_2 <= 2.579 (robust-term gain theta P/eps <= 1/(2.4 h), P <= 1.616)
- *   theta_3 <= 2.523 (robust-term gain theta P/eps <= 1/(2.4 h), P <= 1.652)
- *   theta_4 <= 2.523 (robust-term gain theta P/eps <= 1/(2.4 h), P <= 1.652)
- *   theta_5 <= 2.521 (robust-term gain theta P/eps <= 1/(2.4 h), P <= 1.653)
- *   theta_6 <= 3.025 (robust-term gain theta P/eps <= 1/(2 h), P <= 1.653) */
+ *   theta_1 <= 1.032, eps_1 = 0.5648 (robust-term gain theta P/eps <= 2.951/s: 0.468 x the step's 6.308/s at theta = 0, at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.615)
+ *   rho_1 = 0.06026 (leakage that holds theta_1 below half its cap while |zeta_1| < 0.333333 x the robust term's width)
+ *   theta_2 <= 1.032, eps_2 = 0.3757 (robust-term gain theta P/eps <= 4.436/s: 0.468 x the step's 9.484/s at theta = 0, at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.616)
+ *   rho_2 = 0.04011 (leakage that holds theta_2 below half its cap while |zeta_2| < 0.333333 x the robust term's width)
+ *   theta_3 <= 1.009, eps_3 = 0.3757 (robust-term gain theta P/eps <= 4.436/s: 0.468 x the step's 9.484/s at theta = 0, at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.652)
+ *   rho_3 = 0.04095 (leakage that holds theta_3 below half its cap while |zeta_3| < 0.333333 x the robust term's width)
+ *   theta_4 <= 1.009, eps_4 = 0.2351 (robust-term gain theta P/eps <= 7.089/s: 0.468 x the step's 15.15/s at theta = 0, at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.652)
+ *   rho_4 = 0.02563 (leakage that holds theta_4 below half its cap while |zeta_4| < 0.333333 x the robust term's width)
+ *   theta_5 <= 1.008, eps_5 = 0.1867 (robust-term gain theta P/eps <= 8.926/s: 0.468 x the step's 19.08/s at theta = 0, at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.653)
+ *   rho_5 = 0.02037 (leakage that holds theta_5 below half its cap while |zeta_5| < 0.333333 x the robust term's width)
+ *   theta_6 <= 1.21, eps_6 = 0.2241 (robust-term gain theta P/eps <= 8.926/s: 0.468 x the step's 19.08/s at theta = 0, at most 1/(2 tau), tau = 2.5 ms; P <= 1.653)
+ *   rho_6 = 0.02048 (leakage that holds theta_6 below half its cap while |zeta_6| < 0.333333 x the robust term's width)
+ *   k_1 = 1.155 (coupling rotation with a neighbouring step, w = 2 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1)
+ *   k_2 = 4.33 (coupling rotation with a neighbouring step, w = 7.5 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1)
+ *   k_3 = 4.33 (coupling rotation with a neighbouring step, w = 7.5 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1)
+ *   k_5 = 13.93 (coupling rotation with a neighbouring step, w = 24.12 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 10)
+ *   k_6 = 13.93 (coupling rotation with a neighbouring step, w = 24.12 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 10) */
 
 #ifdef __cplusplus
 extern "C" {

@@ -155,9 +155,11 @@ def test_infeasible_start_fixed_kb():
 
 
 def test_infeasible_start_later_step():
-    # transition: 0 (the smooth start matches y' and y'' as well: every z_i(0) = 0)
-    text = plant(kb="[1, 0.01, 50]", extra="  transition: 0\n")
-    an_ok = analyze_text(plant(kb="[1, 5, 50]", extra="  transition: 0\n"))
+    # transition: 0 (the smooth start matches y' and y'' as well: every z_i(0) = 0); gains:
+    # spec (gains: auto's damping floor on k_1 depends on kb_2 / kb_1, and z_2(0) on k_1)
+    extra = "  transition: 0\n  gains: spec\n"
+    text = plant(kb="[1, 0.01, 50]", extra=extra)
+    an_ok = analyze_text(plant(kb="[1, 5, 50]", extra=extra))
     z2 = an_ok.z0[1]
     assert abs(z2) > 0.01
     err = error_of(text)
@@ -248,7 +250,7 @@ def test_per_step_list_counts_extended_step():
     text = spec_text("nonaffine2", k=[1, 1])  # input auto -> extend, N = 3
     with pytest.raises(SpecError, match=r"2 values given but the chain has N = 3 steps"):
         analyze_text(text)
-    an = analyze_text(spec_text("nonaffine2", k=[1, 2, 3]))
+    an = analyze_text(spec_text("nonaffine2", k=[1, 2, 3], gains="spec"))  # as written
     assert [s.k for s in an.chain.steps] == [1, 2, 3]
 
 

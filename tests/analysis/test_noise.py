@@ -121,9 +121,9 @@ def test_noise_bands_closed_form():
         assert st.noise == pytest.approx(s, rel=1e-5)
         assert st.dead_zone == pytest.approx(2.5 * s, rel=1e-5)
         assert st.patch_eps == pytest.approx(max(0.05, 3 * s / st.kb), rel=1e-5)
-        assert st.eps == pytest.approx(max(0.01, 3 * s / st.kb), rel=1e-5)
-        # the leakage floor of a noisy step (the example's own rho is below it)
-        assert st.rho_p == st.rho_q == max(plain.steps[i].rho_p, 0.005) == 0.005
+        # the width and leakage of gains: auto (the loop-gain budget) without noise, raised
+        assert st.eps == pytest.approx(max(plain.steps[i].eps, 3 * s / st.kb), rel=1e-5)
+        assert st.rho_p == st.rho_q == max(plain.steps[i].rho_p, 0.005)
     assert chain.steps[2].eps > 0.01  # the noise of z_3 widens its tanh
 
 
@@ -148,23 +148,27 @@ def test_noise_bands_at_theta_max(capsys):
         assert st.noise == pytest.approx(s, rel=1e-5)
         assert st.dead_zone == pytest.approx(2.5 * s, rel=1e-5)
         assert st.patch_eps == pytest.approx(max(0.05, min(1.0, 3 * s / st.kb)), rel=1e-5)
-        assert st.eps == pytest.approx(max(0.01, 3 * s / st.kb), rel=1e-5)
+        # the width gains: auto gives for theta_max without noise, raised by the noise
+        assert st.eps == pytest.approx(max(plain.steps[i].eps, 3 * s / st.kb), rel=1e-5)
         assert st.theta_max == theta_max[i]
-    assert chain.steps[2].patch_eps == 1.0 < 3 * chain.steps[2].noise / chain.steps[2].kb
+    # (the patch's cap at 1 is not reached here: gains: auto's widths keep alpha's gains at
+    # theta_max small, s_3 = 0.35 kb_3 / 3)
     from fxtgen.cli.main import _print_noise
 
     _print_noise(SIGMA, chain)
     assert "sized at theta = (1, 0.5, 2):" in capsys.readouterr().out
     assert chain.steps[0].noise == at_theta0.steps[0].noise == SIGMA[0]
-    assert chain.steps[1].noise > 3 * at_theta0.steps[1].noise  # theta_1 = 1: 18 x the slope
-    assert chain.steps[2].noise > 10 * at_theta0.steps[2].noise
+    assert chain.steps[1].noise > at_theta0.steps[1].noise  # alpha's gains grow with theta
+    assert chain.steps[2].noise > at_theta0.steps[2].noise
 
 
 def test_paper_noise_row_with_theta_max_chatters_less():
     """The paper's example under noise 1e-3 (declared), 8 s: bands at theta_max = 1 stop the
     noise driving theta_2, theta_3 (docs/robustness.md, "Declared sensor noise": at theta0 the
-    bands see a tenth of z_3's noise) and the input's activity over [4, 8] s drops (measured
-    |u| 36, TV 1.0e4 /s against 53, 1.7e4 /s), the error staying below 1e-2."""
+    bands see a tenth of z_3's noise). Under the loop-gain budget (docs/control-law.md section
+    4) both already keep the input calm (measured over [4, 8] s: |u| 10.6, TV 3.1e3 /s with
+    theta_max against 10.9, 3.2e3 /s; before the budget 36, 1.0e4 /s against 53, 1.7e4 /s),
+    the error 0.026 (before 9e-3)."""
     from fxtgen.evaluate.robustness import battery
 
     rows = {}
@@ -175,9 +179,9 @@ def test_paper_noise_row_with_theta_max_chatters_less():
         )
         rows[name] = battery(spec, ["fxt"], "paper.yaml", margin=False)["laws"]["fxt"]["rows"][0]
     row = rows["theta_max"]
-    assert row["constraint_held"] and row["max_error_late"] < 1e-2, row
-    assert row["peak_u_late"] < 42 and row["tv_u_late"] < 1.2e4, row
-    assert row["tv_u_late"] < 0.75 * rows["theta0"]["tv_u_late"], rows
+    assert row["constraint_held"] and row["max_error_late"] < 3e-2, row
+    assert row["peak_u_late"] < 15 and row["tv_u_late"] < 4e3, row
+    assert row["tv_u_late"] <= rows["theta0"]["tv_u_late"], rows
 
 
 def _ramp(x: float) -> float:

@@ -34,17 +34,43 @@ def test_feature_peak_is_the_maximum_of_P_over_the_feature_box():
 
 
 @pytest.mark.parametrize("flow", ["nominal", "compensated"])
-def test_theta_cap_bounds_the_robust_term_slope_at_twice_h(flow):
-    an = analyze_text(spec_text("affine2", kb="auto", sample_time=0.01, flow=flow))
-    N = len(an.chain.steps)
-    for st in an.chain.steps:
+def test_the_robust_term_slope_at_the_cap_is_its_share_of_the_budget(flow):
+    from fxtgen.laws.fxt.symbolic import patch_coefficients  # the CasADi side's own
+
+    h = 0.01
+    spec = analyze_text(spec_text("affine2", kb="auto", sample_time=h, flow=flow, gains="spec"))
+    an = analyze_text(spec_text("affine2", kb="auto", sample_time=h, flow=flow))
+    N, ch = len(an.chain.steps), an.chain
+    # the default budget: one sample of delay, a lag of h, h / 2 of the hold
+    assert ch.budget.delay == ch.budget.lag == h
+    tau = 2.5 * h
+    e = ch.nonsingular_eps
+    for st, raw in zip(ch.steps, spec.chain.steps, strict=True):
+        # slope at 0 of k zeta + kp S_p + kq S_q (patched): k + kp e^(p-1) b_0(p) + ...
+        rest = st.k + sum(
+            g * e ** (a - 1) * patch_coefficients(a, N)[0]
+            for g, a in ((st.kp, ch.p), (st.kq, ch.q))
+        )
         # slope of theta ||Psi|| tanh(zeta ||Psi|| / eps) in zeta at 0 is theta P / eps; under
         # flow: compensated a step i < N acts twice (v_i and the estimate): lowered
         twice = S.ESTIMATE_CAP if flow == "compensated" and st.index < N else 1.0
-        assert st.theta_cap * S.feature_peak(st) / st.eps == pytest.approx(
-            1 / (twice * S.AUTO_TARGET * 0.01), rel=1e-5
+        # the adaptation's share of a 10x gain, within the delay budget for the whole step
+        room = 1 / (twice * S.AUTO_TARGET * tau) - rest
+        share = max(min((10 ** (1 / N) - 1) * rest, room), 0.05 * rest)
+        assert st.theta_cap * S.feature_peak(st) / st.eps == pytest.approx(share, rel=1e-5)
+        # the bias theta ||Psi|| the spec's eps gives at the delay budget
+        assert st.theta_cap * S.feature_peak(st) / raw.eps == pytest.approx(
+            1 / (twice * S.AUTO_TARGET * tau), rel=1e-5
         )
-        assert st.theta_max is None
+        assert st.eps >= raw.eps and st.theta_max is None
+    # a declared loop: the delays add up, the lag replaces the default's
+    loop = analyze_text(
+        spec_text("affine2", kb="auto", sample_time=0.01, flow=flow)
+        + "actuator: {lag: 0.02, delay: 0.003}\n"
+        + "sensors: {delay: 0.002, resolution: [0.001, 0.002]}\n"
+    ).chain.budget
+    assert (loop.delay, loop.lag, loop.resolution) == (0.005, 0.02, (1e-3, 2e-3))
+    assert loop.tau(0.01) == pytest.approx(0.03)
     own = analyze_text(
         spec_text("affine2", kb="auto", sample_time=0.01, adaptation={"theta_max": 1e-3})
     )
@@ -108,13 +134,24 @@ def test_k_required_is_the_unit_circle_of_the_euler_map():
 
 
 def test_auto_k_raises_k_where_the_coupling_rate_needs_it():
-    an = analyze_text(spec_text("affine2", kb="auto"))
-    steps = an.chain.steps
-    raised, notes = S.auto_k(steps, [20.0], 0.01)
-    need = S.k_required(20.0, S.AUTO_TARGET * 0.01)
-    assert [s.k for s in raised] == pytest.approx([need, need], rel=1e-5)
-    assert len(notes) == 2 and "k_1 = " in notes[0]
-    kept, notes = S.auto_k(steps, [1.0], 0.001)
+    an = analyze_text(spec_text("affine2", kb="auto", gains="spec"))
+    steps, ch = an.chain.steps, an.chain
+    shape = (ch.p, ch.q, ch.nonsingular_eps)
+    # h = 10 ms, tau = 25 ms: the damping floor k = w / sqrt(3) (eigenvalues -k +- i w of the
+    # rotation at damping ratio 1/2) is above the forward-Euler bound and within the budget
+    raised, notes = S.auto_k(steps, [20.0], 0.01, 0.025, shape)
+    k = raised[0].k
+    lam = np.linalg.eigvals(np.array([[-k, 20.0], [-20.0, -k]]))
+    assert -lam[0].real / abs(lam[0]) == pytest.approx(0.5, rel=1e-5)
+    assert k > S.k_required(20.0, S.AUTO_TARGET * 0.01)
+    assert [s.k for s in raised] == pytest.approx([k, k], rel=1e-9)
+    assert len(notes) == 2 and "k_1 = " in notes[0] and "damping ratio 0.5" in notes[0]
+    # a budget too small for that damping: k stops where the step's slope at rest reaches
+    # 1 / (2 tau), never below the forward-Euler bound
+    tight, _ = S.auto_k(steps, [20.0], 0.01, 0.05, shape)
+    rest = S.slope_at_rest(replace(steps[0], k=tight[0].k), 2, shape)
+    assert rest == pytest.approx(1 / (S.AUTO_TARGET * 0.05), rel=1e-5)
+    kept, notes = S.auto_k(steps, [1.0], 0.001, 0.0025, shape)
     assert kept == steps and notes == []
 
 
@@ -213,3 +250,71 @@ def test_the_estimate_cap_keeps_the_paper_example_at_20_ms_within_1e_2():
     )
     assert row["own_gains"] and row["constraint_held"]
     assert row["max_error_late"] <= 1e-2
+
+
+def _gain_in_x1(ctrl, t: float, x, theta) -> float:
+    """d u / d x_1 of one step of the compiled C at its current state with theta replaced,
+    by a central difference on copies of the state struct (the state is restored)."""
+    import ctypes
+
+    saved = bytes(ctrl.state)
+    out = []
+    for sign in (1.0, -1.0):
+        ctypes.memmove(ctypes.addressof(ctrl.state), saved, len(saved))
+        for k, v in enumerate(theta):
+            ctrl.state.theta[k] = v
+        xs = np.array(x, dtype=float)
+        xs[0] += sign * 1e-6
+        out.append(ctrl.step(t, xs))
+    ctypes.memmove(ctypes.addressof(ctrl.state), saved, len(saved))
+    return (out[0] - out[1]) / 2e-6
+
+
+def test_the_adapted_theta_raises_the_gain_of_u_in_x1_at_most_adapt_gain_times():
+    """The loop-gain budget in the compiled C: after 10 s of the true plant's loop (theta
+    adapted), |du/dx_1| of the next step, by finite differences on the C's state, is at most
+    ADAPT_GAIN times its value at theta = 0 at the same state, and more than that with the
+    spec's own gains and the cap for h alone (1/(2 h), the rule this replaced): the bound is the
+    budget's doing (the issue measured 1390x on the paper example)."""
+    from fxtgen.codegen.loader import build_temporary
+    from fxtgen.pipeline import prepare_spec
+    from fxtgen.sim.closed_loop import simulate
+    from fxtgen.spec.load import load_spec
+
+    example = "paper_example_a"
+    spec = load_spec(str(ROOT / "examples" / f"{example}.yaml"))
+    h = spec.controller.sample_time
+    own = prepare_spec(replace(spec, controller=replace(spec.controller, gains="spec"))).law
+    former = tuple(replace(s, theta_cap=S.theta_cap(s, S.AUTO_TARGET * h)) for s in own.chain.steps)
+    laws = {
+        "budget": prepare_spec(spec).law,
+        "h only": replace(own, chain=replace(own.chain, steps=former)),  # the cap is C only
+    }
+    ratios = {}
+    for name, lw in laws.items():
+        ctrl = build_temporary(lw, "double", f"{example}.yaml").Controller()
+        tr = simulate(lw, t_final=10.0, controller=ctrl)
+        assert tr.message is None
+        t, x = tr.t[-1] + h, tr.x[-1]
+        adapted = _gain_in_x1(ctrl, t, x, ctrl.theta)
+        rest = _gain_in_x1(ctrl, t, x, np.zeros(lw.chain.N))
+        ratios[name] = abs(adapted / rest)
+    assert 1.0 < ratios["budget"] <= S.ADAPT_GAIN < ratios["h only"], ratios
+
+
+def test_the_leakage_holds_theta_below_half_its_cap_near_the_reference():
+    """The sigma-modification `gains: auto` sizes (docs/control-law.md section 4): at theta_i =
+    cap_i / 2 and any |zeta_i| up to a third of the robust term's width eps_i / ||Psi_i|| (the
+    largest ||Psi_i|| on the box), the adaptation rate mu (phi - rho_p S_p - rho_q S_q) is <= 0,
+    so drift on small errors (the Rohrs effect of an unmodelled lag) stops below half the cap;
+    with the spec's leakage alone it would not."""
+    raw = analyze_text(spec_text("affine2", kb="auto", gains="spec")).chain
+    ch = analyze_text(spec_text("affine2", kb="auto")).chain
+    for st, own in zip(ch.steps, raw.steps, strict=True):
+        norm = np.sqrt(np.linspace(0.05, 1.0, 40) * S.feature_peak(st))  # ||Psi|| on the box
+        zeta = np.linspace(0.0, 1.0, 60)[:, None] * st.eps / np.sqrt(S.feature_peak(st)) / 3
+        phi = zeta * norm * np.tanh(zeta * norm / st.eps)  # by its definition (section 2)
+        half = st.theta_cap / 2
+        rate = phi - st.rho_p * half**ch.p - st.rho_q * half**ch.q
+        assert rate.max() <= 1e-12 and rate.max() >= -1e-4 * st.rho_p  # tight at the edge
+        assert (phi - own.rho_p * half**ch.p - own.rho_q * half**ch.q).max() > 0

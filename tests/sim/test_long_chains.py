@@ -100,3 +100,23 @@ def test_steady_state_need_through_an_implicit_step():
     at = np.interp(np.linspace(0.0, an.chain.t_final, 401), t, u)
     flat = replace(an.chain, transition=0.0, transition_offset=())  # y_r = y_d
     assert steady_state_need(derive(flat)) == pytest.approx(float(np.max(np.abs(at))), rel=1e-4)
+
+
+@pytest.mark.slow
+def test_a_five_state_chain_with_model_error_on_every_step_completes_where_blf_does():
+    """examples/chain5_model_error.yaml: every coefficient of the true plant 10-25 % off its
+    model's. Both laws through the generated C, 20 s of the true plant: blf completes, and so
+    must fxt, with every |z_i| < kb_i and an error after 10 s no larger than blf's."""
+    from fxtgen.evaluate.robustness import law_spec
+
+    spec = load_spec(EXAMPLES / "chain5_model_error.yaml")
+    runs = {}
+    for name in ("blf", "fxt"):
+        law = analyze(law_spec(spec, name)).law
+        runs[name] = simulate(law, t_final=20.0, controller=build_temporary(law).Controller())
+    for name, traj in runs.items():
+        assert traj.message is None, (name, traj.message)
+        assert traj.t[-1] == pytest.approx(20.0)
+        assert np.max(np.abs(traj.z) / traj.kb) < 1.0, name
+    late = {name: max_abs_error_window(traj, 10.0, 20.0) for name, traj in runs.items()}
+    assert late["fxt"] <= late["blf"], late

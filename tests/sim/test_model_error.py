@@ -22,7 +22,8 @@ SPEC = Path(__file__).resolve().parents[2] / "examples" / "nonaffine_benchmark.y
 def params_run(flow: str, t_final: float):
     """The battery's params+50 row of the non-affine benchmark through the CasADi kernels."""
     spec = load_spec(SPEC)
-    spec = replace(spec, controller=replace(spec.controller, flow=flow))
+    # the gains as written: the flows compared, not gains: auto's floors on top
+    spec = replace(spec, controller=replace(spec.controller, flow=flow, gains="spec"))
     law = analyze(spec).law
     ch = law.chain
     ch = replace(ch, plant=case_plant(spec, ch, PRESETS["params+50"]))
@@ -74,9 +75,10 @@ FLEX = SPEC.parent / "flexible_joint.yaml"
 
 
 def flex_params_minus_50(k_rate: float, t_final: float):
-    """The flexible joint's params-50 row (resistance halved) through the CasADi kernels."""
+    """The flexible joint's params-50 row (resistance halved) through the CasADi kernels, with
+    the gains as k_rate makes them (gains: spec: no damping floor of gains: auto on top)."""
     spec = load_spec(FLEX)
-    spec = replace(spec, controller=replace(spec.controller, k_rate=k_rate))
+    spec = replace(spec, controller=replace(spec.controller, k_rate=k_rate, gains="spec"))
     law = analyze(spec).law
     ch = law.chain
     ch = replace(ch, plant=case_plant(spec, ch, PRESETS["params-50"]))
@@ -98,6 +100,7 @@ def test_k_rate_floors_the_current_loop_gain_and_holds_the_resistance_error():
 
 def test_k_rate_leaves_state_dependent_slopes_alone():
     spec = load_spec(SPEC.parent / "paper_example_a.yaml")  # d f_2/d x_2 = 2 sin(1) at x(0)
+    spec = replace(spec, controller=replace(spec.controller, gains="spec"))  # k_rate alone
     assert [st.k for st in analyze(spec).law.chain.steps] == [1.0, 1.0, 1.0]
 
 

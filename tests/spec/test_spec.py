@@ -7,6 +7,7 @@ from dataclasses import asdict
 from pathlib import Path
 
 import pytest
+from specs import spec_text
 
 from fxtgen.analysis.analyze import analyze
 from fxtgen.errors import FxtError, SpecError
@@ -264,7 +265,7 @@ def test_example_spec_parses() -> None:
         "gains": "auto",
         "k_rate": 1.0,
     }
-    assert spec.actuator == ActuatorSettings(max=None, rate=None)
+    assert spec.actuator == ActuatorSettings(max=None, rate=None, lag=None, delay=None)
     assert spec.simulation == SimulationSettings(t_final=20.0, mode="sampled")
     assert spec.text_hash == hashlib.sha256(path.read_bytes()).hexdigest()
     assert spec.source == str(path)
@@ -605,3 +606,22 @@ def test_all_problems_reported_at_once(tmp_path: Path) -> None:
 def test_yaml_1_1_exponent_strings_are_numbers(tmp_path: Path) -> None:
     spec = load_spec(write(tmp_path, BASE + "controller: {sample_time: 1e-4, u0: -2}\n"))
     assert spec.controller.sample_time == 1e-4 and spec.controller.u0 == -2.0
+
+
+def test_the_loop_budget_keys_are_read_and_checked():
+    """`actuator: {lag, delay}`, `sensors: {resolution, delay}` (docs/spec.md, loop-gain
+    budget): read as given (one resolution for every state, or one per state), and a bad value
+    is reported at its place."""
+    base = spec_text("affine2")
+    spec = spec_from_text(
+        base + "actuator: {lag: 0.02, delay: 0.004}\nsensors: {resolution: 0.001, delay: 0.001}\n",
+        "tiny.yaml",
+    )
+    assert (spec.actuator.lag, spec.actuator.delay) == (0.02, 0.004)
+    assert (spec.sensors.noise, spec.sensors.resolution) == (None, (0.001, 0.001))
+    assert spec.sensors.delay == 0.001
+    with pytest.raises(SpecError) as info:
+        spec_from_text(base + "sensors: {resolution: [0.001, 0]}\n", "tiny.yaml")
+    assert "tiny.yaml:" in str(info.value) and "sensors.resolution" in str(info.value)
+    with pytest.raises(SpecError, match="actuator.lag"):
+        spec_from_text(base + "actuator: {lag: -1}\n", "tiny.yaml")

@@ -28,7 +28,7 @@ from dataclasses import replace
 
 import numpy as np
 
-from fxtgen.model.problem import Step
+from fxtgen.model.problem import Budget, Step
 
 #: the sampled loop must stay stable at this multiple of the spec's h (issue 9 item 6)
 AUTO_TARGET = 2.0
@@ -37,6 +37,17 @@ AUTO_TARGET = 2.0
 #: 0.0059, 0.0088 there and 0.0100, 0.0111, 0.0136 on the paper's example: only 1.2 keeps both
 #: within issue 9's 1e-2)
 ESTIMATE_CAP = 1.2
+#: the adapted theta may raise the law's gain of u in x_1 (the product of the steps' slopes in
+#: zeta) at most this many times over its value at theta = 0 (the loop-gain budget)
+ADAPT_GAIN = 10.0
+#: k_i >= DAMPING x the coupling rate w of its pairs: the rotation -k +- i w of the exact
+#: coupling damped to the ratio k / sqrt(k^2 + w^2) = 1/2 (paper example, NN off, 20 ms actuator
+#: lag: k = 1 diverges at 1.2 s, k >= w / sqrt(3) = (11.4, 11.4, 6.3) holds, error 0.030)
+DAMPING = 1.0 / math.sqrt(3.0)
+#: the leakage holds theta_i below half its cap while |zeta_i| is within this fraction of the
+#: robust term's width eps_i / ||Psi_i|| (paper example, 20 ms actuator lag: the cap alone lets
+#: theta_2 drift to it and the loop diverges at 9.4 s; this leakage, 0.0098 at step 1, holds it)
+LEAK_ZONE = 1.0 / 3.0
 #: points per feature at which the 1-D RBF sums are maximised
 PEAK_POINTS = 401
 #: k_i is at least this many per second times h (measured, docs/control-law.md section 6)
@@ -72,34 +83,107 @@ def theta_cap(step: Step, h: float) -> float | None:
     return width / (feature_peak(step) * h)
 
 
+def patch_slope(a: float, N: int, e: float) -> float:
+    """The slope at 0 of the patch of S_a of width e, e^(a-1) b_0 (docs/control-law.md
+    section 2: the odd polynomial sum_m b_m (s/e)^(2m+1) e^a matching s^a and its first N - 1
+    derivatives at e)."""
+    falling = [
+        [math.prod(x - r for r in range(j)) for x in (2 * m + 1 for m in range(N))]
+        for j in range(N)
+    ]
+    rhs = [math.prod(a - r for r in range(j)) for j in range(N)]
+    return e ** (a - 1.0) * float(np.linalg.solve(np.array(falling), np.array(rhs))[0])
+
+
+def slope_at_rest(step: Step, N: int, shape: tuple[float, float, float]) -> float:
+    """s0_i: the slope in zeta_i at 0 of step i's fixed-time terms k zeta + kp S_p + kq S_q
+    with theta_i = 0, ``shape`` = (p, q, patch width e)."""
+    p, q, e = shape
+    return step.k + step.kp * patch_slope(p, N, e) + step.kq * patch_slope(q, N, e)
+
+
+def robust_slope(step: Step, N: int, shape: tuple[float, float, float], dead: float) -> float:
+    """G_i, the largest slope theta P / eps the robust term may reach: the share
+    ADAPT_GAIN^(1/N) - 1 of the step's own slope at rest (so that the product over the chain,
+    the gain of u in x_1, grows at most ADAPT_GAIN times with theta), and at most 1 / ``dead``
+    (the loop-delay budget)."""
+    rest = slope_at_rest(step, N, shape)
+    return max(min((ADAPT_GAIN ** (1.0 / N) - 1.0) * rest, 1.0 / dead - rest), 0.05 * rest)
+
+
+def _leakage_for_the_cap(
+    st: Step, P: float, shape: tuple[float, float, float], notes: list[str], bound: float
+) -> Step:
+    """rho_p,i = rho_q,i at least the sigma-modification that holds theta_i below half its cap
+    while |zeta_i| stays within LEAK_ZONE of the robust term's width eps_i / ||Psi_i||: there
+    phi_i <= LEAK_ZONE eps_i tanh(LEAK_ZONE) (tanh), and rho (S_p + S_q)(cap / 2) >= that makes
+    theta_i' < 0 above cap / 2 (the Rohrs drift of an unmodelled lag stops there)."""
+    p, q, _ = shape
+    half = 0.5 * bound
+    if st.robust == "tanh":
+        phi = LEAK_ZONE * st.eps * math.tanh(LEAK_ZONE)
+    else:  # young: phi = zeta^2 P / (2 a^2) at zeta = LEAK_ZONE
+        phi = LEAK_ZONE**2 * P / (2.0 * st.a**2)
+    rho = float(f"{phi / (half**p + half**q) * (1.0 + 1e-5):.6g}")  # rounded up
+    if rho <= min(st.rho_p, st.rho_q):
+        return st
+    notes.append(
+        f"rho_{st.index} = {rho:.4g} (leakage that holds theta_{st.index} below half its cap "
+        f"while |zeta_{st.index}| < {LEAK_ZONE:g} x the robust term's width)"
+    )
+    return replace(
+        st, rho_p=max(st.rho_p, float(f"{rho:.6g}")), rho_q=max(st.rho_q, float(f"{rho:.6g}"))
+    )
+
+
 def auto_steps(
-    steps: tuple[Step, ...], h: float, estimated: bool = False
+    steps: tuple[Step, ...],
+    h: float,
+    budget: Budget,
+    shape: tuple[float, float, float],
+    estimated: bool = False,
 ) -> tuple[tuple[Step, ...], list[str]]:
-    """`gains: auto`, first part (before the derivation): each theta_i capped at
-    :func:`theta_cap` at AUTO_TARGET x h (no cap where the spec's own theta_max_i is lower),
-    and the last step's k_N at least K_RATE x h (the spec's kept where higher; only the last
-    step: its z_N(0) sets no kb, so `kb: auto` and the coupling rates are unchanged). With
+    """`gains: auto`, first part (before the derivation), for the loop-gain budget (dead time
+    tau = :meth:`Budget.tau`): the last step's k_N at least K_RATE x h (the spec's kept where
+    higher; only the last step: its z_N(0) sets no kb, so `kb: auto` and the coupling rates
+    are unchanged); then each theta_i capped at :func:`theta_cap` at AUTO_TARGET x tau (the
+    bias theta ||Psi|| the spec's eps would allow at the delay budget; no cap where the spec's
+    own theta_max_i is lower) and the tanh width eps_i widened so that the slope at the cap,
+    theta_cap P / eps, is :func:`robust_slope` (`young`: the cap itself from it). With
     ``estimated`` (`flow: compensated`) the robust term of a step i < N acts twice, in v_i and
-    as the estimate r_i/m_i in the flow: its cap is taken at ESTIMATE_CAP x the target
+    as the estimate r_i/m_i in the flow: its budget is taken at ESTIMATE_CAP x the target
     (measured: docs/control-law.md section 6, `flow` row). Returns the steps and one line
     per change."""
     out, notes = [], []
+    N, tau = len(steps), budget.tau(h)
     for st in steps:
-        target = AUTO_TARGET * (ESTIMATE_CAP if estimated and st.index < len(steps) else 1.0)
-        cap = theta_cap(st, target * h)
-        if cap is not None and (st.theta_max is None or cap < st.theta_max):
-            notes.append(
-                f"theta_{st.index} <= {cap:.4g} (robust-term gain theta P/eps "
-                f"<= 1/({target:g} h), P <= {feature_peak(st):.4g})"
-            )
-            st = replace(st, theta_cap=float(f"{cap:.6g}"))
-        if st.index == len(steps) and st.mu != 0.0 and K_RATE * h > st.k:
+        if st.index == N and st.mu != 0.0 and K_RATE * h > st.k:
             notes.append(
                 f"k_{st.index} = {K_RATE * h:.4g} (at least {K_RATE:g}/s x h: the "
                 f"linear gain takes over what the capped theta no longer "
                 f"compensates; was {st.k:.4g})"
             )
             st = replace(st, k=float(f"{K_RATE * h:.6g}"))
+        dead = AUTO_TARGET * tau * (ESTIMATE_CAP if estimated and st.index < N else 1.0)
+        cap = theta_cap(st, dead)
+        if cap is not None:
+            P, G = feature_peak(st), robust_slope(st, N, shape, dead)
+            if st.robust == "young":
+                cap = G * 2.0 * st.a**2 / P
+            own = st.theta_max is not None and st.theta_max <= cap  # the spec's bound rules
+            bound = st.theta_max if own else cap
+            eps = max(st.eps, bound * P / G) if st.robust == "tanh" else st.eps
+            notes.append(
+                f"theta_{st.index} <= {bound:.4g}{' (theta_max)' if own else ''}, "
+                f"eps_{st.index} = {eps:.4g} (robust-term "
+                f"gain theta P/eps <= {G:.4g}/s: {ADAPT_GAIN ** (1.0 / N) - 1.0:.3g} x the "
+                f"step's {slope_at_rest(st, N, shape):.4g}/s at theta = 0, at most "
+                f"1/({dead / tau:g} tau), tau = {tau * 1e3:.4g} ms; P <= {P:.4g})"
+            )
+            st = replace(
+                st, theta_cap=None if own else float(f"{cap:.6g}"), eps=float(f"{eps:.6g}")
+            )
+            st = _leakage_for_the_cap(st, P, shape, notes, bound)
         out.append(st)
     return tuple(out), notes
 
@@ -147,23 +231,38 @@ def coupling_rates(chain, X) -> list[float]:
 
 
 def auto_k(
-    steps: tuple[Step, ...], rates: list[float], h: float
+    steps: tuple[Step, ...],
+    rates: list[float],
+    h: float,
+    tau: float,
+    shape: tuple[float, float, float],
 ) -> tuple[tuple[Step, ...], list[str]]:
-    """`gains: auto`: k_i at least :func:`k_required` at AUTO_TARGET x h for the
-    larger coupling rate of its two pairs (with steps i - 1 and i + 1; ``rates``: w_j of the
-    pair j, j + 1, j < N, the largest along the reference); the spec's k_i kept where larger.
-    Measured on the paper example at 20 ms (w = 20.1, 11.5 /s): k = 1 diverges at 0.46 s, this
-    bound (10.2, 10.2, 2.8) holds, 1.5 x it diverges at 0.18 s (docs/robustness.md)."""
+    """`gains: auto`: k_i at least :func:`k_required` at AUTO_TARGET x h for the larger
+    coupling rate w of its two pairs (with steps i - 1 and i + 1; ``rates``: w_j of the pair
+    j, j + 1, j < N, the largest along the reference), and at least DAMPING x w as far as the
+    loop-delay budget allows (the step's whole slope at rest, :func:`slope_at_rest`, at most
+    1 / (AUTO_TARGET tau)); the spec's k_i kept where larger. The first keeps the
+    forward-Euler map of the rotation inside the unit circle (paper example at 20 ms, w = 20.1,
+    11.5 /s: k = 1 diverges at 0.46 s, this bound (10.2, 10.2, 2.8) holds, 1.5 x it diverges
+    at 0.18 s; docs/robustness.md); the second damps the rotation -k +- i w itself to the
+    ratio k / sqrt(k^2 + w^2) = 1/2, whatever h (docs/control-law.md section 4)."""
     h2 = AUTO_TARGET * h
     out, notes = list(steps), []
     for i, st in enumerate(steps):
         w = max([rates[j] for j in (i - 1, i) if 0 <= j < len(rates)], default=0.0)
-        need = k_required(w, h2)
+        room = 1.0 / (AUTO_TARGET * tau) - (slope_at_rest(st, len(steps), shape) - st.k)
+        euler, damped = k_required(w, h2), min(DAMPING * w, room)
+        need = max(euler, damped)
         if need > st.k:
+            why = (
+                f"the forward-Euler bound at {AUTO_TARGET:g} h"
+                if euler >= damped
+                else f"damping ratio {DAMPING / math.sqrt(1 + DAMPING**2):.2g} of the rotation, "
+                f"within 1/({AUTO_TARGET:g} tau)"
+            )
             notes.append(
                 f"k_{st.index} = {need:.4g} (coupling rotation with a neighbouring "
-                f"step, w = {w:.4g} /s along the reference: the forward-Euler bound "
-                f"at {AUTO_TARGET:g} h; was {st.k:.4g})"
+                f"step, w = {w:.4g} /s along the reference: {why}; was {st.k:.4g})"
             )
             out[i] = replace(st, k=float(f"{need:.6g}"))
     return tuple(out), notes
