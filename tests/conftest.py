@@ -23,4 +23,4 @@ def _no_board_footprint(monkeypatch):
     import importlib
 
     cli = importlib.import_module("fxtgen.cli.main")
-    monkeypatch.setattr(cli, "board_footprint", lambda law, args: None)
+    monkeypatch.setattr(cli, "board_footprint", lambda law, args, c_lines: None)

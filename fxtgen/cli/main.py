@@ -425,7 +425,8 @@ def cmd_build(args) -> int:
         files[misra.REPORT] = misra.format_report(result)
     with ThreadPoolExecutor(1) as pool:  # the cross-compile beside the host compile
         skip = args.no_compile or args.no_footprint
-        size = None if skip else pool.submit(board_footprint, law, args)
+        lines = files[f"{law.chain.name}.c"].count("\n")
+        size = None if skip else pool.submit(board_footprint, law, args, lines)
         write_atomically(
             files, target, not args.no_compile, law.chain.name, also, measure=gen, force=args.force
         )
@@ -448,14 +449,21 @@ def cmd_build(args) -> int:
     return 0
 
 
-def board_footprint(law, args) -> str:
+def board_footprint(law, args, c_lines: int) -> str:
     """Flash and RAM of the controller object on a Cortex-M4F at -Os (`fxtgen pil`'s
-    cross-compile), or a note when arm-none-eabi-gcc is not installed."""
-    from fxtgen.codegen.build import Codegen
+    cross-compile), or a note when arm-none-eabi-gcc is not installed or the C is beyond
+    LARGE_C_LINES (its cross-compile would cost more than the whole build)."""
+    from fxtgen.codegen.build import LARGE_C_LINES, Codegen
     from fxtgen.targets.pil import ToolchainMissing, footprint
 
+    gen = Codegen(law, args.precision, Path(args.spec).name)
+    if c_lines > LARGE_C_LINES:
+        return (
+            f"(flash and RAM on a Cortex-M4F: skipped, {gen.name}.c is over {LARGE_C_LINES} "
+            "lines; benchmarks/footprint.py --examples SPEC measures it)"
+        )
     try:
-        return footprint(Codegen(law, args.precision, Path(args.spec).name), "-Os").line()
+        return footprint(gen, "-Os").line()
     except ToolchainMissing:
         return "(flash and RAM on a Cortex-M4F: skipped, arm-none-eabi-gcc not on PATH)"
     except FxtError as err:  # the host build stands; the size is not known

@@ -10,6 +10,7 @@ from pathlib import Path
 
 import pytest
 
+import fxtgen.codegen.build as codegen_build
 from fxtgen.targets import pil
 
 cli = importlib.import_module("fxtgen.cli.main")  # the module (fxtgen.cli.main is also the entry)
@@ -92,13 +93,21 @@ def test_build_notes_a_missing_toolchain(tmp_path, capsys, monkeypatch):
     assert (out / "robot_link" / "robot_link.c").exists()
 
 
-def test_no_footprint_skips_the_cross_compile(tmp_path, capsys, monkeypatch):
+@pytest.mark.parametrize("why", ["--no-footprint", "large"])
+def test_no_footprint_skips_the_cross_compile(tmp_path, capsys, monkeypatch, why):
+    """--no-footprint, or a <name>.c beyond LARGE_C_LINES (a note then): no cross-compile."""
     monkeypatch.setattr(cli, "board_footprint", ORIGINAL)
 
     def refuse(*args, **kw):
-        raise AssertionError("cross-compiled under --no-footprint")
+        raise AssertionError("cross-compiled")
 
     monkeypatch.setattr(pil, "footprint", refuse)
+    if why == "large":
+        monkeypatch.setattr(codegen_build, "LARGE_C_LINES", 100)
     spec = ROOT / "examples" / "robot_link.yaml"
-    assert cli.main(["build", str(spec), "-o", str(tmp_path / "gen"), "--no-footprint"]) == 0
-    assert "Cortex-M4F" not in capsys.readouterr().out
+    flags = ["--no-footprint"] if why == "--no-footprint" else []
+    assert cli.main(["build", str(spec), "-o", str(tmp_path / "gen"), *flags]) == 0
+    out = capsys.readouterr().out
+    assert not any(line.startswith("Cortex-M4F ") for line in out.splitlines())
+    note = "(flash and RAM on a Cortex-M4F: skipped, robot_link.c is over 100 lines;"
+    assert (note in out) == (why == "large")
