@@ -271,7 +271,7 @@ def _closed_loop(
 class _Replay:
     """The C's side of a closed loop run beforehand in the C closed-loop simulator, replayed
     sample by sample: its outputs and statuses (its plant is the same RK4 as
-    :func:`_closed_loop`'s, bit for bit: tests/evaluate/test_verify.py)."""
+    :func:`_closed_loop`'s, to rounding: tests/evaluate/test_verify.py)."""
 
     def __init__(self, engine: Engine, model: str, seconds: float) -> None:
         sc = engine.scenarios(1, model)

@@ -137,15 +137,20 @@ def paper_sim():
 
 
 def test_replayed_simulator_loop_is_the_binding_loop():
-    """verify's C side in the C simulator: outputs and plant bit for bit those of the binding
-    driven from Python with verify's own RK4, on both plants."""
+    """verify's C side in the C simulator: outputs and plant those of the binding driven from
+    Python with verify's own RK4, on both plants, to rounding: the simulator's plant is the C
+    print of the RK4 step and the binding's is CasADi's evaluation of the same expressions, so a
+    sample can differ by an ulp (measured on the paper example's true plant: x_2 by 1 ulp from
+    sample 7 on, u by 1 ulp at one sample of 1001, u = 13.9); anything larger is a real
+    difference between the two."""
     law, binding, engine = paper_sim()
     ch = law.chain
     for model, chain in (("true", ch), ("nominal", replace(ch, plant=ch.nominal))):
         du, dy, compared, stop = V._closed_loop(
             chain, V._Replay(engine, model, 1.0), binding.Controller(), 1.0
         )
-        assert (du, dy, compared, stop) == (0.0, 0.0, 1001, ""), model
+        ulps = 4 * np.finfo(float).eps
+        assert du <= ulps and dy <= ulps and (compared, stop) == (1001, ""), (model, du, dy)
 
 
 class _Scaled:
