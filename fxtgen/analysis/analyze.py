@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -182,8 +183,8 @@ def analyze(spec: Spec) -> Analysis:
     # (A2) controllability on the box ---------------------------------------------------------
     ranges = [spec_box[s] for s in states] + [spec_box.get(u, DEFAULT_INPUT_RANGE)]
     slopes: list[tuple[float, float]] = []
-    for i, (f, nx) in enumerate(zip(sx, nexts, strict=True), start=1):
-        g = ca.jacobian(f, syms[nx])
+    for i, (f_sx, nx) in enumerate(zip(sx, nexts, strict=True), start=1):
+        g = ca.jacobian(f_sx, syms[nx])
         key = f"dynamics.{states[i - 1]}"
         if g.is_zero():
             raise SpecError(
@@ -192,8 +193,8 @@ def analyze(spec: Spec) -> Analysis:
                 f"{nx} does not enter d{states[i - 1]}/dt, so the chain breaks",
             )
         args = states[:i] + [nx]
-        bounds = np.array([ranges[states.index(a)] if a in states else ranges[-1] for a in args])
-        pts = _sample_box(bounds[:, 0], bounds[:, 1], BOX_SAMPLES)
+        arg_box = np.array([ranges[states.index(a)] if a in states else ranges[-1] for a in args])
+        pts = _sample_box(arg_box[:, 0], arg_box[:, 1], BOX_SAMPLES)
         gf = ca.Function("g", [ca.vertcat(*[syms[a] for a in args])], [g])
         vals = np.asarray(gf.map(pts.shape[0])(pts.T)).ravel()
         lo_k, hi_k = int(np.argmin(vals)), int(np.argmax(vals))
@@ -330,9 +331,10 @@ def analyze(spec: Spec) -> Analysis:
         return auto_steps(base, float(ctl.sample_time), budget, shape, flow == "compensated")
 
     if ctl.gains == "auto" and FAMILIES[ctl.law].adaptive:
-        steps, gains_auto = auto_steps(
+        capped, gains_auto = auto_steps(
             spec_steps, float(ctl.sample_time), budget, shape, flow == "compensated"
         )
+        steps = list(capped)
     chain = Chain(
         name=spec.name,
         source=spec.source,
@@ -534,7 +536,7 @@ NEED_SHARE = 0.5
 NEED_RATE = 50
 
 
-def _transition(spec: Spec, duration: float | str) -> dict[str, float]:
+def _transition(spec: Spec, duration: float | str) -> dict[str, Any]:
     """The smooth start's duration (docs/control-law.md section 2): the chain tracks
     y_d + (1 - R((t - t0)/T)) P(t - t0), P the Taylor polynomial of x_1 - y_d at t0 captured
     by the controller's first step, so z_i(t0) = 0 from any start. Off for `reference: input`;
@@ -584,8 +586,9 @@ def auto_transition(parametric: ParametricLaw, chain: Chain) -> tuple[Chain, str
         end = min(chain.t_final, T + 1.0)
         if T not in laws:  # T is a constant of the kernels
             laws[T] = derive_parametric(trial)
-        needs[T] = steady_state_need(laws[T].evaluator(trial), int(NEED_RATE * end) + 1, end)
-        if needs[T] is not None and needs[T] <= NEED_SHARE * limit:
+        need = steady_state_need(laws[T].evaluator(trial), int(NEED_RATE * end) + 1, end)
+        needs[T] = need
+        if need is not None and need <= NEED_SHARE * limit:
             break
     finite = {T: v for T, v in needs.items() if v is not None}
     if not finite:
@@ -618,6 +621,7 @@ def with_spec_start(chain: Chain) -> Chain:
     X0 = np.array(chain.initial_state + ((chain.u0,) if chain.extended else ()), dtype=float)
     with np.errstate(all="ignore"):
         start = Reference(chain).start_at(0.0, X0)
+    assert start is not None  # the chain has a smooth start (start_order > 0)
     return replace(chain, transition_offset=tuple(float(c) for c in start[1:]))
 
 
@@ -702,6 +706,8 @@ def _auto_k(law: Law) -> tuple[tuple[float, ...], list[str]] | None:
     if not notes:
         return None
     path = steady_state_path(law, np.linspace(0.0, chain.t_final, PATH_POINTS))
+    if path is None:  # no reference path to take the coupling rates along
+        return None
     rates = np.max([coupling_rates(chain, X) for X, _ in path], axis=0).tolist()
     steps, notes = auto_k(chain.steps, rates, h, tau, shape)
     return (tuple(s.k for s in steps), notes) if notes else None
@@ -761,6 +767,7 @@ def _with_noise(spec: Spec, chain: Chain, law: Law) -> tuple[Chain, np.ndarray, 
     section 4), derived again; the start checked again (the bands change alpha)."""
     from fxtgen.analysis.noise import with_noise
 
+    assert spec.sensors.noise is not None  # called for a spec with sensor noise
     chain = with_noise(replace(chain, noise=tuple(spec.sensors.noise)), law)
     law = derive_parametric(chain).bind(chain)
     z0 = initial_errors(law)

@@ -36,6 +36,8 @@ def load(directory: str | Path) -> ModuleType:
     spec = importlib.util.spec_from_file_location(
         f"fxtgen_binding_{name}", directory / f"{name}.py"
     )
+    if spec is None or spec.loader is None:
+        raise ImportError(f"cannot load {name} from {directory}")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module

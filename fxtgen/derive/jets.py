@@ -38,13 +38,13 @@ class Series:
         return self._c[k]
 
     # arithmetic ---------------------------------------------------------------------------
-    def __add__(self, o: Series | float) -> Series:
+    def __add__(self, o: Series | Coef) -> Series:
         o = lift(o)
         return Series(lambda k: self[k] + o[k])
 
     __radd__ = __add__
 
-    def __sub__(self, o: Series | float) -> Series:
+    def __sub__(self, o: Series | Coef) -> Series:
         o = lift(o)
         return Series(lambda k: self[k] - o[k])
 
@@ -118,9 +118,13 @@ class Flow(Series):
     def _coef(self, k: int) -> Coef:
         if k == 0:
             return self._value
+        return self.slope()[k - 1] / k
+
+    def slope(self) -> Series:
+        """rhs, the state's derivative (an error while it is not set)."""
         if self.rhs is None:
             raise RuntimeError(f"internal: derivative of {self.label} requested but undefined")
-        return self.rhs[k - 1] / k
+        return self.rhs
 
 
 def derivative(s: Series) -> Series:

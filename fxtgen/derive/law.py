@@ -25,10 +25,10 @@ from __future__ import annotations
 import math
 import operator
 import threading
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from functools import cached_property, partial
-from typing import Any
+from typing import Any, TypeAlias, cast
 
 import casadi as ca
 import numpy as np
@@ -63,7 +63,7 @@ class StepInput:
 
     step: Step
     z: Series  # z_i = x_i - alpha_{i-1} (eq. 4)
-    xs: list[Series]  # x_1..x_N along the nominal flow
+    xs: Sequence[Series]  # x_1..x_N along the nominal flow
     yd: Series
     theta: J.Flow  # theta_i (the family sets its rhs theta_i')
     gbar: Callable[[], Series] | None  # secant slope of f_{i-1} in x_i (None at i = 1)
@@ -91,19 +91,32 @@ class NewtonFailure:
     text: str
 
 
+#: a kernel of a Law: a CasADi Function, or (:meth:`ParametricLaw.evaluator`) a parametric one
+#: bound to its parameter values, for numerical evaluation only
+Kernel: TypeAlias = "ca.Function | _At"
+
+
+def function(kernel: Kernel) -> ca.Function:
+    """The CasADi Function of a kernel (what codegen prints); an evaluator's bound kernels
+    have none."""
+    if not isinstance(kernel, ca.Function):
+        raise TypeError("a Law from ParametricLaw.evaluator is for evaluation, not codegen")
+    return kernel
+
+
 @dataclass
 class Law:
     """The derived chain: kernels plus the layout of their inputs and outputs."""
 
     chain: Chain
-    stages: list[ca.Function]  # per implicit step: (s, a, m) -> ([w_i, z_1..z_i], memo)
-    residuals: list[ca.Function]  # per implicit step: (s, a, m) -> [f_i, df_i/da_i]
-    output: ca.Function  # (s, a, m) -> [control, theta'(N), filter', z, zeta, alpha]
+    stages: Sequence[Kernel]  # per implicit step: (s, a, m) -> ([w_i, z_1..z_i], memo)
+    residuals: Sequence[Kernel]  # per implicit step: (s, a, m) -> [f_i, df_i/da_i]
+    output: Kernel  # (s, a, m) -> [control, theta'(N), filter', z, zeta, alpha]
     ns: int
     na: int
     nm: int  # memo: stage values passed on to later kernels
     memo_offsets: list[int]  # where stage j writes its memo values
-    start: ca.Function | None = None  # smooth start: s -> c_0..c_(K-1) of x_1 - y_d(t)
+    start: Kernel | None = None  # smooth start: s -> c_0..c_(K-1) of x_1 - y_d(t)
     blend: ca.Function | None = None  # smooth start: s -> the blend's coefficients, memo[:nb]
 
     @property
@@ -356,8 +369,10 @@ def derive_parametric(chain: Chain) -> ParametricLaw:
     s = ca.vertcat(*parts)
     a = ca.SX.sym("a", len(chain.implicit_steps))
     table = Parameters()
+    # kb_i traced: a Parameter stands for the number (it converts to its SX symbol)
+    kbs = [cast(float, table.entry(j)) for j in range(len(chain.steps))]
     traced = replace(
-        chain, steps=tuple(replace(st, kb=table.entry(j)) for j, st in enumerate(chain.steps))
+        chain, steps=tuple(replace(st, kb=kb) for st, kb in zip(chain.steps, kbs, strict=True))
     )
 
     tape = J.Tape()
@@ -419,7 +434,8 @@ class Parameter:
     Series, through CasADi's ``__SX__`` conversion) it becomes its symbol."""
 
     def __init__(self, table: Parameters, rule: Callable[[list[float]], float]):
-        self._table, self._rule, self._sym = table, rule, None
+        self._table, self._rule = table, rule
+        self._sym: ca.SX | None = None
 
     def __SX__(self) -> ca.SX:  # noqa: N802 (CasADi's conversion hook)
         if self._sym is None:
@@ -629,14 +645,15 @@ class _Buffers:
         self.buffer, self.run = f.buffer()
         self.out = [np.zeros(f.nnz_out(k)) for k in range(f.n_out())]
         for k, o in enumerate(self.out):
-            self.buffer.set_res(k, memoryview(o))
+            self.buffer.set_res(k, memoryview(o))  # type: ignore[call-arg, arg-type]  # see below
 
     def __call__(self, *args) -> tuple[np.ndarray, ...]:
         arrays = [np.ascontiguousarray(x, dtype=float).ravel() for x in args]
         if [x.size for x in arrays] != self.sizes:
             raise ValueError(f"kernel inputs of sizes {[x.size for x in arrays]}, not {self.sizes}")
         for k, x in enumerate(arrays):
-            self.buffer.set_arg(k, memoryview(x))
+            # the stub's size argument is the buffer typemap's own (a size given is refused)
+            self.buffer.set_arg(k, memoryview(x))  # type: ignore[call-arg, arg-type]
         self.run()
         return tuple(o.copy() for o in self.out)
 
@@ -763,7 +780,7 @@ def _derive(
 
     out = ca.vertcat(
         alphas[-1][0],
-        *[th.rhs[0] for th in thetas],
+        *[th.slope()[0] for th in thetas],
         *filter_dot,
         *[zz[0] for zz in zs],
         *[ze[0] for ze in zetas],
@@ -828,7 +845,7 @@ def _used_memo(outputs: list[ca.SX], segments: list[tuple[ca.SX, ca.SX]]) -> np.
     return used
 
 
-def start_offsets(c: list[ca.SX], kb: float, duration: float) -> ca.SX:
+def start_offsets(c: list[J.Coef], kb: float, duration: float) -> ca.SX:
     """What the first step captures besides t0: c_0..c_(K-1) and, for K > 1, the rate r = 1 / T_d
     of the terms k >= 1 (docs/control-law.md section 2): T_d the largest in [T / START_MAX_RATE,
     T] with sum_k m_k |c_k| T_d^k <= A, m_k = fade_peak(k), A = START_SHARE (kb_1 - |c_0|) (at
@@ -882,14 +899,19 @@ def clip_error(z: Series, kb: float, delta: float | None) -> Series:
 
 
 def _secant_slope(
-    chain: Chain, fn: ca.Function, xs_prev: list[Series], alpha_prev: Series, z: Series, prev: Step
+    chain: Chain,
+    fn: ca.Function,
+    xs_prev: Sequence[Series],
+    alpha_prev: Series,
+    z: Series,
+    prev: Step,
 ) -> Series:
     """gbar_{i-1}: mean of d f_{i-1}/d x_i between alpha_{i-1} and x_i (Gauss-Legendre)."""
     if prev.affine:
-        return J.interpret(fn, xs_prev + [alpha_prev])[-1]
+        return J.interpret(fn, [*xs_prev, alpha_prev])[-1]
     nodes, weights = np.polynomial.legendre.leggauss(chain.quad_nodes)
     total: Series = J.constant(0.0)
     for node, weight in zip(nodes, weights, strict=True):
         sq = 0.5 * (node + 1.0)
-        total = total + (0.5 * weight) * J.interpret(fn, xs_prev + [alpha_prev + sq * z])[-1]
+        total = total + (0.5 * weight) * J.interpret(fn, [*xs_prev, alpha_prev + sq * z])[-1]
     return total

@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 
 import casadi as ca
 
 from fxtgen.model.expr import ARITHMETIC, Binary, Call, Expr, Neg, Num, Var
 
-_SX_FUNCTIONS = {
+_SX_FUNCTIONS: dict[str, Callable[..., ca.SX]] = {
     "sin": ca.sin,
     "cos": ca.cos,
     "tan": ca.tan,

@@ -23,6 +23,7 @@ import os
 import signal
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -65,7 +66,7 @@ class Campaign:
         *,
         samples: int | None = None,
         seed: int | None = None,
-        vary: list[str] = (),
+        vary: Sequence[str] = (),
         model: str | None = None,
         t_final: float | None = None,
         substeps: int | None = None,
@@ -554,7 +555,7 @@ def summarize(cols: dict[str, np.ndarray], t_final: float) -> dict:
     z = np.max(
         np.column_stack([v for k, v in cols.items() if k.startswith("max_z_over_kb_")]), axis=1
     )
-    metrics = {
+    metrics: dict[str, np.ndarray] = {
         k: cols[k] for k in ("settling_time", "output_settling_time", "peak_u", "tv_u") if k in cols
     }
     # a violation: its z/kb >= 1 samples are not recorded (stop) or clipped (fallback)

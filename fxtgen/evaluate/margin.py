@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import replace
+from typing import Any
 
 from fxtgen.codegen.loader import build_temporary
 from fxtgen.derive.law import Law
@@ -54,7 +55,7 @@ Controllers = Callable[[float], object]
 
 def fresh_controllers(law: Law, spec_file: str) -> Controllers:
     """h -> a new controller of the generated C rebuilt at sample time h (one build per h)."""
-    builds: dict[float, object] = {}
+    builds: dict[float, Any] = {}  # the loaded bindings (modules made at run time)
 
     def controller(h: float):
         if h not in builds:
@@ -136,11 +137,11 @@ def sample_time_margin(
     trials: list[dict] = []
 
     def run(h: float) -> bool:
-        r = (
-            simulated_trial(loops, ch, plant, h, horizon, step)
-            if loops is not None
-            else trial(law, h, controllers, horizon, step)
-        )
+        if loops is not None:
+            r = simulated_trial(loops, ch, plant, h, horizon, step)
+        else:
+            assert controllers is not None  # made above when loops is None
+            r = trial(law, h, controllers, horizon, step)
         trials.append(r)
         if progress:
             progress(

@@ -18,6 +18,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -369,6 +370,7 @@ def clip_level(case: Case, chain: Chain, run: Run) -> float | None:
     if case.actuator_factor is not None and chain.u_max is not None:
         return case.actuator_factor * chain.u_max
     if case.saturation_factor is not None:
+        assert run.sat_reference is not None  # else skip_reason() skipped the row
         return case.saturation_factor * run.sat_reference
     if case.actuator_factor is not None:
         raise FxtError(f"case {case.name}: actuator_factor needs actuator: {{max: ...}}")
@@ -537,6 +539,7 @@ def fold_row(
     label and trajectory)."""
     if keep is not None:
         for lp, (_, traj) in zip(loops, results, strict=True):
+            assert traj is not None  # the loops were run with keep
             keep(lp.label, traj)
     if meta.get("skipped"):
         return meta
@@ -638,7 +641,7 @@ def battery(
         for c in selected
     ):
         run.sat_reference = saturation_reference(spec, spec_file, luts, run, say)
-    result = {
+    result: dict[str, Any] = {
         "spec": spec.name,
         "t_final": t_final,
         "window": run.window,
@@ -714,6 +717,7 @@ def saturation_reference(
     lut = luts.get(own) or prepare_law(spec, own, spec_file)
     _, loops = plan_case(lut, PRESETS["nominal"], run)
     ((_, traj),) = run_loops(loops, run.window, keep=True)
+    assert traj is not None  # keep=True
     peak = input_activity(traj, min(SAT_FROM, run.t_final / 2))["peak_abs_u"]
     if not peak or traj.message is not None:
         say(

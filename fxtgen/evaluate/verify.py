@@ -65,7 +65,7 @@ def admissible_points(law: Law, count: int, seed: int = 0, starts: bool = False)
     box = [ch.box.get(name, (-math.inf, math.inf)) for name in ch.chain_states]
     ref = Reference(ch)
     t_final = ch.t_final
-    pts = []
+    pts: list[dict] = []
     for _ in range(ATTEMPTS * count):
         if len(pts) == count:
             break
@@ -174,17 +174,17 @@ def _pointwise(law, binding, ref: Reference, points: int, tol: float) -> dict:
     scale = {key: _scale([p[key][1] for p in pairs]) for key in KEYS}
     worst, detail = 0.0, "every quantity equal"
     for pt, p in zip(pts, pairs, strict=True):
-        for key, (c, r) in p.items():
-            if not r.size:
+        for key, (cv, rv) in p.items():
+            if not rv.size:
                 continue
-            e = mixed_errors(c, r, scale[key])
+            e = mixed_errors(cv, rv, scale[key])
             j = int(np.argmax(e))
             if e[j] > worst:
-                name = key if r.size == 1 else f"{key}[{j + 1}]"
+                name = key if rv.size == 1 else f"{key}[{j + 1}]"
                 worst = float(e[j])
                 detail = (
-                    f"{name} (output kernel) at {_where(pt)}: C {c[j]:.17g}, reference "
-                    f"{r[j]:.17g}, |diff| {abs(c[j] - r[j]):.3g}, scale of {key} on the "
+                    f"{name} (output kernel) at {_where(pt)}: C {cv[j]:.17g}, reference "
+                    f"{rv[j]:.17g}, |diff| {abs(cv[j] - rv[j]):.3g}, scale of {key} on the "
                     f"box {scale[key]:.3g}"
                 )
     return _point_row(points, points, worst, tol, detail)

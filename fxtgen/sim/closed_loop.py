@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -125,7 +126,7 @@ class LawController:
 
     def step(self, t: float, x, yd=None) -> float:
         """One sample: the applied input; internal states advanced by forward Euler."""
-        ev = (
+        ev: dict[str, Any] = (
             self.evaluate(t, x, yd)
             if np.all(np.isfinite(x)) and math.isfinite(t)
             else {"status": STATUS_NONFINITE, "complete": False}
@@ -167,10 +168,13 @@ def plant_rk4(chain: Chain, h: float | None = None, substeps: int = 1) -> ca.Fun
     u = ca.SX.sym("u")
     t0 = ca.SX.sym("t")
     args = [t0, x0, u]
+    step: ca.SX | float
     if h is None:
-        h = ca.SX.sym("h")
-        args.append(h)
-    x, d = x0, h / substeps
+        step = ca.SX.sym("h")
+        args.append(step)
+    else:
+        step = h
+    x, d = x0, step / substeps
     for j in range(substeps):
         t = t0 + j * d
         k1 = f(t, x, u)
@@ -188,20 +192,24 @@ def buffered(fn: ca.Function):
     res = np.zeros(fn.nnz_out(0))
     buf, trigger = fn.buffer()
     for i, a in enumerate(args):
-        buf.set_arg(i, memoryview(a))
-    buf.set_res(0, memoryview(res))
+        # the stub's size argument is the buffer typemap's own (a size given is refused)
+        buf.set_arg(i, memoryview(a))  # type: ignore[call-arg, arg-type]
+    buf.set_res(0, memoryview(res))  # type: ignore[call-arg, arg-type]
+    keep = (fn, buf, trigger)  # the buffer points into these arrays: keep all alive
 
     def call(*values) -> np.ndarray:
         for a, v in zip(args, values, strict=True):
             a[:] = v
-        trigger()
+        keep[2]()
         return res.copy()
 
-    call.keep = (fn, buf, trigger)  # the buffer points into these arrays: keep all alive
     return call
 
 
 def yd_value(chain: Chain) -> ca.Function:
+    """y_d(t) of a chain with a reference (not `reference: input`)."""
+    if chain.reference is None:
+        raise ValueError("the chain has `reference: input`: no y_d(t) to evaluate")
     t = ca.SX.sym("t")
     return ca.Function("yd", [t], [to_sx(chain.reference, {"t": t})])
 
@@ -321,10 +329,10 @@ def simulate(
         if not (np.abs(x) <= escape).all():  # also False for NaN
             message = f"stopped at t = {t + h:.4f} s: " + _escaped(ch, x, escape)
             break
-    cols = list(zip(*rows, strict=True)) if rows else [[]] * 8
+    cols: list[tuple] = list(zip(*rows, strict=True)) if rows else [()] * 8
     N, n = ch.N, ch.n
     return Trajectory(
-        box={k: tuple(v) for k, v in ch.box.items() if k in ch.plant_states},
+        box={k: (v[0], v[1]) for k, v in ch.box.items() if k in ch.plant_states},
         name=ch.name,
         state_names=ch.plant_states,
         t=np.array(cols[0]),

@@ -19,9 +19,7 @@ import zipfile
 from dataclasses import dataclass
 from pathlib import Path
 
-import casadi as ca
-
-from fxtgen.codegen.build import STRICT_FLAGS, Codegen, compile_shared
+from fxtgen.codegen.build import CASADI_VERSION, STRICT_FLAGS, Codegen, compile_shared
 from fxtgen.codegen.printer import print_kernel
 from fxtgen.derive.law import Law
 from fxtgen.errors import FxtError
@@ -62,7 +60,7 @@ def _real(value: float) -> str:
 
 
 def _guid(ident: str, gen: Codegen) -> str:
-    key = f"{ident}\0{gen.chain.spec_hash}\0fxtgen {__version__}\0casadi {ca.__version__}"
+    key = f"{ident}\0{gen.chain.spec_hash}\0fxtgen {__version__}\0casadi {CASADI_VERSION}"
     return "{" + str(uuid.UUID(bytes=hashlib.sha256(key.encode()).digest()[:16])) + "}"
 
 
@@ -193,7 +191,7 @@ def controller_unit(gen: Codegen) -> Unit:
         fallback=ch.fallback is not None,
         n_in=n_in,
         vr_u=n_in,
-        input_start=[lit(float(v.start)) for v in inputs],
+        input_start=[lit(float(str(v.start))) for v in inputs],  # every input has a start
         guid=_guid(name, gen),
         ident=name,
     )

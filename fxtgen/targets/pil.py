@@ -95,7 +95,7 @@ def check_toolchain(tools: tuple[str, ...] = TOOLS) -> dict[str, str]:
             f"packages {' '.join(PACKAGES)}:\n"
             f"    apt-get update && apt-get install -y {' '.join(PACKAGES)}"
         )
-    return found
+    return {tool: path for tool, path in found.items() if path is not None}
 
 
 def _rel(a: np.ndarray, b: np.ndarray) -> float:

@@ -91,6 +91,7 @@ class SimCodegen(Codegen):
         ch, spec = self.chain, self.spec
         real = "double"
         t = ca.SX.sym("t")
+        assert ch.reference is not None  # refused in __init__
         yd = ca.Function("reference", [t], [to_sx(ch.reference, {"t": t})])
         kernels = [
             print_kernel(
@@ -188,6 +189,8 @@ def load_module(directory: Path, name: str) -> ModuleType:
     spec = importlib.util.spec_from_file_location(
         f"fxtgen_sim_{name}_{directory.name}", directory / f"{name}_sim.py"
     )
+    if spec is None or spec.loader is None:
+        raise ImportError(f"cannot load {name} from {directory}")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module

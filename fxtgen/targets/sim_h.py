@@ -21,6 +21,7 @@ import subprocess
 import tempfile
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 import numpy as np
 
@@ -101,7 +102,7 @@ class SampleTimes:
         compile_objects(self.directory, name)
         self.module = ModuleType(f"fxtgen_sim_h_{name}")  # the binding rendered here
         exec(compile(files[f"{name}_sim.py"], f"<{name}_sim.py>", "exec"), self.module.__dict__)
-        self._sims: dict[float, object] = {}
+        self._sims: dict[float, Any] = {}  # h -> Simulator of the generated module
 
     def scenarios(self, count: int, model: str = "true") -> np.ndarray:
         """``count`` scenarios at the spec's defaults on ``model`` ("true" or "nominal")."""
