@@ -563,7 +563,8 @@ def _workers(text: str) -> int:
 
 
 def parser() -> argparse.ArgumentParser:
-    """The whole command line (every flag with its help text)."""
+    """The whole command line (every flag with its help text). Long by design: a flat,
+    declarative list of add_argument calls, one per flag, read top to bottom like `--help`."""
     ap = _Parser(prog="fxtgen")
     ap.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     ap.add_argument(

@@ -693,6 +693,11 @@ def _nominal_flow(chain: Chain, X: ca.SX, fns: list[ca.Function]) -> list[J.Flow
 def _derive(
     chain: Chain, tape: J.Tape, t, X, theta, yd_in, filt, start, s, a, params: Parameters
 ) -> ParametricLaw:
+    """The chain of docs/control-law.md sections 2-3 in one pass over the steps: the reference
+    and smooth start, then per step z_i, the family's v_i, alpha_i (closed form or a Newton
+    stage cut from the tape) and alpha_i', then the output and the memo. One function on
+    purpose: every step reads the series the earlier steps left on the same tape, and the
+    kernels are cut from that tape in step order (the memo layout follows it)."""
     N = chain.N
     implicit = chain.implicit_steps
     ts = J.time(t)

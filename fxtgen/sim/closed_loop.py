@@ -263,7 +263,9 @@ def simulate(
     ``controller`` is anything with the step/derivative protocol of :class:`LawController`
     (the generated C binding has it too); default: the CasADi kernels. Stops early, keeping
     what it has, on a fault (unless ``conditions.hold``) or a non-finite or escaped plant
-    state. ``conditions`` apply to the sampled mode only.
+    state. ``conditions`` apply to the sampled mode only. One loop on purpose: the sampled
+    and continuous modes, the conditions (noise, delay, saturation, plant substeps) and the
+    recording share every sample's state, so the loop reads top to bottom as one sample.
     """
     ch = law.chain
     if ch.reference is None:

@@ -108,7 +108,9 @@ def reference_inputs(N: int) -> list[str]:
 
 
 def controller_unit(gen: Codegen) -> Unit:
-    """The controller FMU ``<name>``: inputs x (and y_d, ..), outputs u, status, z, zeta, theta."""
+    """The controller FMU ``<name>``: inputs x (and y_d, ..), outputs u, status, z, zeta, theta.
+    Long by design: the declarative list of the FMU's variables (valueReference order) and the
+    one template render that uses them."""
     if gen.precision != "double":
         raise FxtError("an FMU exchanges fmi2Real (double): build it with precision double")
     ch, name = gen.chain, gen.name

@@ -414,7 +414,9 @@ def pil(
     keep: str | Path | None = None,
     timeout: float | None = None,
 ) -> dict:
-    """The whole PIL run; a JSON-ready result with ``passed``."""
+    """The whole PIL run; a JSON-ready result with ``passed``. One function on purpose: the
+    host loop, the cross build, the QEMU run and the comparisons are the steps of docs/pil.md
+    in that order, each a few lines over the helpers above."""
     from fxtgen.codegen.loader import build_temporary
 
     if board not in BOARDS:
