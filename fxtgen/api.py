@@ -211,7 +211,9 @@ class Controller:
     ):
         if not isinstance(plant, Plant):
             raise FxtError(f"Controller: expected a fxtgen.Plant, got {_kind(plant)}")
-        self.plant, self.reference, self.t_final = plant, reference, t_final
+        self.plant: Plant | None = plant  # None: from_yaml (the spec is the whole problem)
+        self.reference: Callable[[ca.SX], ca.SX] | str | None = reference
+        self.t_final = t_final
         self.settings, self.simulation = settings, dict(simulation or {})
         self.sections = {
             k: v
@@ -243,8 +245,9 @@ class Controller:
     def spec(self) -> Spec:
         if self._spec is not None:
             return self._spec
+        assert self.plant is not None  # only from_yaml leaves it out, with its _spec
         data = self.plant.spec_data()
-        data["reference"] = self._reference(self.plant.symbols())
+        data["reference"] = self._reference(self.plant, self.plant.symbols())
         data["controller"] = _plain(dict(self.settings), "controller")
         data["simulation"] = {"t_final": self.t_final, **_plain(self.simulation, "simulation")}
         data["simulation"]["t_final"] = _plain(data["simulation"]["t_final"], "t_final")
@@ -252,7 +255,7 @@ class Controller:
             data[key] = _plain(value, key)
         return spec_from_dict(data, source=self._source)
 
-    def _reference(self, syms: dict[str, ca.SX]):
+    def _reference(self, plant: Plant, syms: dict[str, ca.SX]):
         if isinstance(self.reference, str):
             return self.reference
         if not callable(self.reference):
@@ -261,7 +264,7 @@ class Controller:
                 f"expression (string), got {_kind(self.reference)}"
             )
         t = syms["t"]
-        allowed = {"t": t, **{k: v for k, v in syms.items() if k in self.plant.parameters}}
+        allowed = {"t": t, **{k: v for k, v in syms.items() if k in plant.parameters}}
         value = _expression(self.reference(t), "Controller.reference(t)", allowed)
         return _from_sx([value], syms, "Controller.reference")[0]
 

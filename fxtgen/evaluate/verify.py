@@ -277,6 +277,7 @@ class _Replay:
         sc = engine.scenarios(1, model)
         sc["t_final"] = seconds
         traj, m = engine.trajectory(sc[0])
+        assert traj.status is not None  # the simulator records every sample's status
         self.u, self.codes, self.final = traj.u, traj.status, int(m["status"])
         self.k, self.status = 0, 0
 

@@ -539,7 +539,7 @@ def plot_theta(traj: Trajectory, path: Path) -> Path:
         cap = caps[i] if i < len(caps) else math.inf
         capped = math.isfinite(cap)
         hidden = _view(
-            ax, [th[:, i], [0.0]], [cap] if capped else [], room=0.2 * capped, focus=focus
+            ax, [th[:, i], np.zeros(1)], [cap] if capped else [], room=0.2 * capped, focus=focus
         )
         if capped:
             if not hidden:
@@ -548,7 +548,11 @@ def plot_theta(traj: Trajectory, path: Path) -> Path:
                 ax,
                 f"cap {cap:.4g}"
                 + (" (off-scale)" if hidden else "")
-                + (f": at the cap for {100 * shares[i]:.3g} % of the run" if shares[i] else ""),
+                + (
+                    f": at the cap for {100 * share:.3g} % of the run"
+                    if (share := shares[i])
+                    else ""
+                ),
             )
         faults.mark(ax, t)
         ax.set_ylabel(rf"$\hat\theta_{{{i + 1}}}$")
