@@ -182,6 +182,7 @@ def test_infeasible_start_later_step():
         spec_text("nonaffine2", kb="auto", reference="input"),
     ],
 )
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_kb_auto_is_max_floor_box_width_ratio_z0(text):
     an = analyze_text(text)
     spec = spec_from_text(text)
@@ -341,6 +342,7 @@ def test_settling_bounds_use_smallest_gains():
         ("scalar1", "auto", "affine", 1, [True], ()),
     ],
 )
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_affine_detection_and_mode(plant_name, mode, want_mode, N, affine, implicit):
     ch = analyze_text(spec_text(plant_name, input=mode)).chain
     assert ch.mode == want_mode and ch.N == N
@@ -371,7 +373,12 @@ def run_cli(*args):
     )
 
 
-@pytest.mark.parametrize("path", EXAMPLES, ids=lambda p: p.stem)
+@pytest.mark.parametrize(
+    "path",
+    # one example in the fast set; `fxtgen check` of a whole example is 5-11 s on a busy host
+    [p if p.stem == "robot_link" else pytest.param(p, marks=pytest.mark.slow) for p in EXAMPLES],
+    ids=lambda p: p.stem,
+)
 def test_cli_check_examples(path):
     out = run_cli("check", "--no-margin", str(path))
     assert out.returncode == 0, out.stderr
@@ -398,6 +405,7 @@ def test_cli_check_bad_spec(tmp_path):
     assert "dynamics.x1: f_1 depends on x3" in out.stderr
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_cli_check_infeasible_and_entry_point(tmp_path):
     path = write_spec(
         tmp_path, plant(kb="[0.1, 5, 50]", extra="  transition: 0\n"), "infeasible.yaml"
@@ -412,6 +420,7 @@ def test_cli_check_infeasible_and_entry_point(tmp_path):
     assert "Traceback" not in out.stderr
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_cli_check_report_lines(tmp_path):
     path = write_spec(tmp_path, plant(f1="x2 + 0.1*abs(x1)"), "warn.yaml")
     out = run_cli("check", "--no-margin", str(path))

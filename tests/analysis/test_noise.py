@@ -107,6 +107,7 @@ def _manifold_gradients(ref: Reference, theta: np.ndarray | None = None) -> np.n
     return G
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_noise_bands_closed_form():
     """s_1 = sigma_1, s_i = sqrt(sigma_i^2 + sum_j (G_ij sigma_j)^2); delta_i = 2.5 s_i, the
     patch max(nonsingular.eps, 3 s_i / kb_i), the tanh width max(eps, 3 s_i / kb_i), the
@@ -133,6 +134,7 @@ def with_theta_max(text: str, theta_max) -> str:
     return yaml.safe_dump(doc, default_flow_style=None, sort_keys=False)
 
 
+@pytest.mark.slow  # closed loops or the CLI on the paper example
 def test_noise_bands_at_theta_max(capsys):
     """With `adaptation.theta_max` the gradients are taken at theta = theta_max (the largest
     theta the projection lets the loop reach, where alpha's gains are the largest): s_i against
@@ -162,6 +164,7 @@ def test_noise_bands_at_theta_max(capsys):
     assert chain.steps[2].noise > at_theta0.steps[2].noise
 
 
+@pytest.mark.slow  # closed loops or the CLI on the paper example
 def test_paper_noise_row_with_theta_max_chatters_less():
     """The paper's example under noise 1e-3 (declared), 8 s: bands at theta_max = 1 stop the
     noise driving theta_2, theta_3 (docs/robustness.md, "Declared sensor noise": at theta0 the
@@ -267,6 +270,7 @@ def test_without_noise_the_law_is_unchanged():
     assert all(st.dead_zone is None and st.patch_eps is None for st in plain.steps)
 
 
+@pytest.mark.slow  # closed loops or the CLI on the paper example
 def test_noise_row_declares_its_noise_and_holds():
     """The robot link under sensor noise 1e-3: without the bands its theta_2 drifts and z_2
     leaves kb_2 at 3.4 s (docs/robustness.md); the row rebuilds the law with sensors.noise =
@@ -285,6 +289,7 @@ def test_noise_row_declares_its_noise_and_holds():
     assert row["max_error_late"] < 2e-3
 
 
+@pytest.mark.slow  # closed loops or the CLI on the paper example
 def test_check_prints_the_bands(tmp_path, capsys):
     from fxtgen.cli import main
 
@@ -316,6 +321,7 @@ def test_check_prints_the_bands(tmp_path, capsys):
         ("affine2", {"reference_input": True}),
     ],
 )
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_options_with_noise_match_reference(plant, opts):
     """The CasADi law against the reference with wide bands (sigma 0.2: the dead zone's blend
     covers much of |z_i| <= 0.85 kb_i) over every option the bands touch."""

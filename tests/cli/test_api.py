@@ -78,6 +78,7 @@ def test_check_report_matches_the_yaml_door():
         robot(kb=[1.0, 0.05], transition=0).check()  # |z_2(0)| = 0.1 > kb_2
 
 
+@pytest.mark.slow  # C builds and closed loops through the API
 def test_simulate_engines_agree_and_conditions_apply():
     ctrl = robot()
     c = ctrl.simulate(t_final=0.3)
@@ -105,6 +106,7 @@ def test_verify_returns_rows():
 
 
 @pytest.mark.slow
+@pytest.mark.slow  # C builds and closed loops through the API
 def test_docs_example_runs(tmp_path):
     text = (EXAMPLES.parent / "docs" / "api.md").read_text()
     code = text.split("```python\n", 1)[1].split("```", 1)[0]

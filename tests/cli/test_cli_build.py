@@ -82,6 +82,7 @@ def test_build_bad_spec_in_process(kind, tmp_path, capsys):
 
 
 @pytest.mark.parametrize("kind", sorted(BAD_SPECS))
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_build_bad_spec_subprocess(kind, tmp_path):
     """The real command line: exit status 1, one located message, nothing written."""
     spec, line, col, message = BAD_SPECS[kind](tmp_path)
@@ -221,6 +222,7 @@ def test_two_rename_swap_without_exchange(previous, monkeypatch, capsys):
     assert strays(out, "robot_link") == []
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_successful_rebuild_replaces_previous(previous, capsys):
     out, target, before = previous
     assert main(["build", str(ROBOT), "-o", str(out)]) == 0, capsys.readouterr().err
@@ -236,6 +238,7 @@ def test_successful_rebuild_replaces_previous(previous, capsys):
 
 
 @pytest.mark.slow
+@pytest.mark.slow  # a whole fxtgen verify
 def test_verify_cli_json(tmp_path, capsys):
     out = tmp_path / "out.json"
     rc = main(["verify", str(ROBOT), "--points", "100", "--t-final", "1", "--json", str(out)])

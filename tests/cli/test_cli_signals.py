@@ -9,6 +9,10 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
+pytestmark = pytest.mark.slow  # signals to fxtgen subprocesses mid-run
+
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 
 

@@ -17,6 +17,9 @@ from pathlib import Path
 import pytest
 from specs import TINY, snapshot, write
 
+# the fxtgen command in subprocesses on whole specs (15-24 s a test on a loaded host)
+pytestmark = pytest.mark.slow
+
 ROOT = Path(__file__).resolve().parents[2]
 
 

@@ -358,6 +358,7 @@ def test_4_build_keeps_user_folders_and_edits(tmp_path, capsys):
     assert "my fix" not in c.read_text()
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_4_single_outputs_never_overwrite_an_input_or_a_user_file(tmp_path, capsys):
     spec = write(tmp_path / "tiny.yaml", TINY)
     mine = write(tmp_path / "mine.json", '{"my": "data"}\n')

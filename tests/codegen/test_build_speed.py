@@ -195,6 +195,7 @@ def _steps(binding, count: int = 300) -> np.ndarray:
 
 
 @pytest.mark.parametrize("cc", ("lto", "no-lto"))
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_large_file_path_gives_the_same_controller(cc, tmp_path, monkeypatch):
     """The -O1 (parallel LTO, or one process when the compiler refuses -flto=jobs) library
     steps bit for bit like the -O2 one."""
@@ -221,6 +222,7 @@ def test_large_file_path_gives_the_same_controller(cc, tmp_path, monkeypatch):
 
 
 @pytest.mark.parametrize("plan", [("-O2", 1, ()), ("-O1", 2, codegen.LARGE_C_TUNING)])
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_one_compile_builds_and_measures(plan, tmp_path, monkeypatch):
     """The controller is compiled once (one process, or parallel LTO): the library and the
     header's stack quote come from that compile, and the library is the one the final

@@ -68,6 +68,7 @@ def write_files(files: dict[str, str], directory: Path) -> Path:
 @pytest.mark.parametrize("compiler", COMPILERS)
 @pytest.mark.parametrize("precision", PRECISIONS)
 @pytest.mark.parametrize("example", EXAMPLES)
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_compiles_strictly(example, precision, compiler, tmp_path):
     if shutil.which(compiler) is None:
         pytest.skip(f"{compiler} not installed")
@@ -285,6 +286,7 @@ def test_manifest_hashes_match_files(example, precision):
 
 @pytest.mark.parametrize("precision", PRECISIONS)
 @pytest.mark.parametrize("example", EXAMPLES)
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_render_is_deterministic_in_process(example, precision):
     law = law_of(example)
     first = Codegen(law, precision, f"{example}.yaml").render()
@@ -296,6 +298,7 @@ def test_render_is_deterministic_in_process(example, precision):
             assert other[name].encode() == first[name].encode(), name
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_render_is_deterministic_across_processes():
     """Another interpreter with another hash seed renders the same bytes."""
     script = textwrap.dedent("""\
@@ -429,6 +432,7 @@ def _warm(example, binding, steps: int = 20):
 
 
 @pytest.mark.parametrize("example", EXAMPLES)
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_binding_standalone_without_fxtgen(example, built, tmp_path):
     ch = law_of(example).chain
     x = list(ch.initial_state)
@@ -646,6 +650,7 @@ def test_cmake_build(example, tmp_path):
 
 
 @pytest.mark.parametrize("example", ["robot_link", "nonaffine_benchmark"])
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_make_builds_and_binding_loads_it(example, tmp_path):
     if shutil.which("make") is None:
         pytest.skip("make not installed")
@@ -667,6 +672,7 @@ def test_make_builds_and_binding_loads_it(example, tmp_path):
 @pytest.mark.parametrize(
     "x0, t0", [((1.8, 0.0, 0.0), 0.0), ((-0.6, 0.5, 0.0), 0.25), ((0.4, -0.8, 2.5), 1.1)]
 )
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_smooth_start_captured_from_the_measurement(bindings, x0, t0):
     """One build, started from x(0) other than the spec's (1.8 is beyond kb_1 = 1.5 from y_d),
     late (t0 = 0.25, 1.1) and off rest: the first step captures (t0, c_0, c_1, c_2), the Taylor

@@ -13,6 +13,8 @@ import pytest
 import fxtgen
 from fxtgen.cli import main
 
+pytestmark = pytest.mark.slow  # g++ and CMake builds of the generated code
+
 ROOT = Path(__file__).resolve().parents[2]
 ROBOT = ROOT / "examples" / "robot_link.yaml"
 

@@ -34,6 +34,8 @@ from fxtgen.codegen import misra
 from fxtgen.codegen.build import Codegen
 from fxtgen.pipeline import prepare
 
+pytestmark = pytest.mark.slow  # cppcheck with the MISRA addon, libFuzzer builds and runs
+
 ROOT = Path(__file__).resolve().parents[2]
 FUZZ = ROOT / "tests" / "codegen" / "fuzz"
 EXAMPLES = ("paper_example_a", "robot_link", "nonaffine_benchmark", "robot_link_blf")

@@ -71,6 +71,7 @@ def example_law(name: str, law: str = "blf"):
 
 # ----------------------------------------------------------------- kernels vs the reference
 @pytest.mark.parametrize("key", list(SPECS))
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_blf_kernels_agree_with_reference(key):
     law = spec_law(key)
     assert law.chain.law == "blf"
@@ -80,6 +81,7 @@ def test_blf_kernels_agree_with_reference(key):
 @pytest.mark.parametrize(
     "name", ["paper_example_a", "robot_link", "nonaffine_benchmark", "robot_link_blf"]
 )
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_blf_examples_agree_with_reference(name):
     assert max(compare(example_law(name), 60, seed=4).values()) <= 1e-10
 
@@ -206,6 +208,7 @@ def test_blf_spec_errors(ctl, key, needle):
     assert f"s.yaml:{line}:" in msg, (msg, line)
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_check_reports_law(capsys):
     assert main(["check", str(EXAMPLES / "robot_link_blf.yaml")]) == 0
     out = capsys.readouterr().out
@@ -223,6 +226,7 @@ def test_fixed_time_only_commands_refuse_blf(argv, capsys):
     assert err.startswith("fxtgen: error: ") and "blf" in err and "\n" not in err
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_verify_blf(tmp_path, capsys):
     """C (built from the blf spec) against the numpy reference: points, closed loops, faults."""
     spec = write_spec(tmp_path, (EXAMPLES / "robot_link_blf.yaml").read_text(), "rl.yaml")

@@ -72,6 +72,7 @@ CASES = {
 
 @pytest.mark.parametrize("t0", [0.1, 0.4, 2.1])
 @pytest.mark.parametrize("name", list(CASES))
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_interpret_matches_nested_jacobians(name, t0):
     check_case(name, t0)
 

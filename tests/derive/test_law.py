@@ -87,6 +87,7 @@ def compare(law, count: int, seed: int = 0, points=None) -> dict:
 
 # -------------------------------------------------------------------------------- examples
 @pytest.mark.parametrize("name", ["paper_example_a", "robot_link", "nonaffine_benchmark"])
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_examples_200_points(name):
     worst = compare(example_law(name), 200, seed=1)
     assert max(worst.values()) <= TOL
@@ -205,6 +206,7 @@ def _options_law(key):
 
 
 @pytest.mark.parametrize("key", list(OPTIONS))
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_options_agree_with_reference(key):
     law = _options_law(key)
     worst = compare(law, 100, seed=3)
@@ -443,12 +445,14 @@ LYAP = {
 
 
 @pytest.mark.parametrize("key", list(LYAP))
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_lyapunov_identity_on_casadi_law(key):
     plant, opts = LYAP[key]
     law = text_law(spec_text(plant, coupling="exact", compensation="model", t_final=4.0, **opts))
     assert lyapunov_residual(law, 12, seed=5) <= 1e-9
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_lyapunov_identity_discriminates_paper_coupling():
     law = text_law(spec_text("mixed3", coupling="paper", compensation="model"))
     assert lyapunov_residual(law, 4, seed=5) > 1e-3
@@ -458,6 +462,7 @@ def test_lyapunov_identity_on_example():
     assert lyapunov_residual(example_law("paper_example_a"), 8, seed=6) <= 1e-9
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_projection_keeps_theta_below_theta_max():
     """`adaptation.theta_max`: the smooth projection holds theta_i near theta_max in a closed
     loop where the unprojected theta grows past it (numpy reference step semantics)."""

@@ -27,6 +27,8 @@ from fxtgen.spec.load import spec_from_text
 from fxtgen.spec.scenarios import draw, parse_distribution
 from fxtgen.targets.sim import Engine
 
+pytestmark = pytest.mark.slow  # Dask clusters and C simulator builds
+
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 SPEC = EXAMPLES / "paper_example_a.yaml"
 CAMPAIGN = """

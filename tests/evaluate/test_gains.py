@@ -7,6 +7,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 from specs import spec_text
 
 from fxtgen.evaluate import gain_search as G
@@ -62,6 +63,7 @@ def test_k_is_floored_and_none_met_keeps_the_spec():
     assert "the spec's gains are kept" in G.describe(choice, spec.controller.sample_time)
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_check_gains_on_the_robot_link():
     """h = 1 ms: the spec's gains already give a margin >= 2 ms (measured 22.6 ms)."""
     out = subprocess.run(

@@ -89,6 +89,7 @@ def ideal(text: str, nominal: bool = False, h: float | None = None) -> Trajector
     return simulate(law, controller=build_temporary(law).Controller())
 
 
+@pytest.mark.slow  # battery rows through C builds
 def test_every_row_kind_runs():
     _, result, rows, _ = tiny_battery()
     assert list(rows) == list(DEFAULT_CASES)
@@ -110,6 +111,7 @@ def test_every_row_kind_runs():
     assert all(name in text for name in DEFAULT_CASES)
 
 
+@pytest.mark.slow  # battery rows through C builds
 def test_true_and_nominal_rows_are_the_plain_loops():
     """Holding through faults changes nothing in a loop without faults: the rows' numbers are
     those of the ordinary simulate() of the spec (true plant) and of its model."""
@@ -124,6 +126,7 @@ def test_true_and_nominal_rows_are_the_plain_loops():
         assert rows[case]["max_error_late"] == np.max(np.abs(ref.y - ref.yd)[late])
 
 
+@pytest.mark.slow  # battery rows through C builds
 def test_params_and_disturbance_rows_are_the_hand_written_plants():
     _, _, _, trajs = tiny_battery()
     for case, value in (("params+50", 1.5), ("params-50", 0.5)):
@@ -140,6 +143,7 @@ def test_params_and_disturbance_rows_are_the_hand_written_plants():
     np.testing.assert_allclose(trajs["disturbance"].x, ref.x, rtol=0, atol=1e-12)
 
 
+@pytest.mark.slow  # battery rows through C builds
 def test_noise_and_saturation_rows():
     _, result, rows, trajs = tiny_battery()
     ref = result["sat_reference"]
@@ -159,6 +163,7 @@ def test_noise_and_saturation_rows():
     np.testing.assert_array_equal(kept["silent"].u, trajs["true"].u)
 
 
+@pytest.mark.slow  # battery rows through C builds
 def test_saturation_from_actuator_max():
     doc = tiny_doc(cases=["sat-hi", "sat-lo", {"name": "half", "actuator_factor": 0.5}])
     doc["actuator"] = {"max": 2.0}
@@ -173,6 +178,7 @@ def test_saturation_from_actuator_max():
         battery(nolimit, ["fxt"], "b", margin=False)
 
 
+@pytest.mark.slow  # battery rows through C builds
 def test_saturation_rows_skipped_when_the_nominal_loop_diverges():
     doc = tiny_doc(cases=["sat-hi", "true"])
     doc["box"]["x2"] = [-0.05, 0.05]  # the loop needs |x2| ~ 1: it leaves 10x this box
@@ -184,6 +190,7 @@ def test_saturation_rows_skipped_when_the_nominal_loop_diverges():
     assert not true["completed"] and "diverged" in true["message"]
 
 
+@pytest.mark.slow  # battery rows through C builds
 def test_sweep_starts_and_rows():
     spec, _, rows, _ = tiny_battery()
     chain = analyze(spec).chain
@@ -205,6 +212,7 @@ def test_sweep_starts_and_rows():
     np.testing.assert_array_equal(trajs["x0-sweep_01"].u, ref.u)
 
 
+@pytest.mark.slow  # battery rows through C builds
 def test_fault_rows_hold_the_last_output():
     """A loop clipped far below what it needs faults (CONSTRAINT); the row names the first
     faulty sample, and from there the C keeps returning its last good output."""
@@ -227,6 +235,7 @@ def test_fault_rows_hold_the_last_output():
     assert row["completed"] and traj.t[-1] == pytest.approx(3.0)  # ran on through the faults
 
 
+@pytest.mark.slow  # battery rows through C builds
 def test_escape_stops_a_diverging_run():
     law = derive(analyze(spec_from_text(tiny_text(), "t.yaml")).chain)
     traj = simulate(
@@ -355,6 +364,7 @@ def deploy_battery():
     return spec, result, trajs
 
 
+@pytest.mark.slow  # battery rows through C builds
 def test_deploy_rows_run_for_both_laws():
     spec, result, trajs = deploy_battery()
     for law in ("fxt", "blf"):
@@ -380,6 +390,7 @@ def test_deploy_rows_run_for_both_laws():
     assert fxt["undeclared1e-2"]["sensors_noise"] is None
 
 
+@pytest.mark.slow  # battery rows through C builds
 def test_rows_on_dask_workers_are_the_rows_in_process():
     """--workers: the same loops on a local Dask cluster give the same numbers."""
     spec = spec_from_text(tiny_text(), "tiny.yaml")
@@ -389,6 +400,7 @@ def test_rows_on_dask_workers_are_the_rows_in_process():
     assert json.dumps(there, sort_keys=True) == json.dumps(here, sort_keys=True)
 
 
+@pytest.mark.slow  # battery rows through C builds
 def test_reference_rows_track_their_scaled_shapes():
     """ref-*: the law rebuilt for y0 + A sin(3t), a smoothed step of A and a set point A/2 away,
     y0 the spec's y_d(0), A the half-range of its y_d (sin(t) over the 1 s run; x_1(0) = 0.2
@@ -404,6 +416,7 @@ def test_reference_rows_track_their_scaled_shapes():
     np.testing.assert_allclose(trajs[("blf", "ref-setpoint")].yd, a / 2, rtol=1e-12)
 
 
+@pytest.mark.slow  # battery rows through C builds
 def test_plant_substeps_compose():
     ch = analyze(spec_from_text(tiny_text(), "t.yaml")).chain
     x = np.array([0.3, -0.2])
@@ -424,6 +437,7 @@ def margin_case():
     return law, sample_time_margin(law, "m.yaml")
 
 
+@pytest.mark.slow  # battery rows through C builds
 def test_margin_agrees_with_an_independent_sampled_loop():
     """The margin (C builds) against the CasADi-kernel controller: stable below, unstable
     above."""
@@ -442,6 +456,7 @@ def test_margin_agrees_with_an_independent_sampled_loop():
     assert warning(m) is None if m["stable"] >= 0.04 else warning(m) is not None
 
 
+@pytest.mark.slow  # battery rows through C builds
 def test_margin_agreement_of_the_h_rows():
     margins = [
         {"plant": "nominal", "stable": 0.03, "unstable": 0.032},
@@ -461,6 +476,7 @@ def test_margin_agreement_of_the_h_rows():
     assert margin_agreement({"rows": rows}) is None
 
 
+@pytest.mark.slow  # battery rows through C builds
 def test_margin_warning():
     m = {"method": "", "plant": "nominal", "horizon": 2.0, "trials": [{}] * 5}
     assert "above half" in warning({**m, "spec_h": 0.02, "stable": 0.03, "unstable": 0.032})
@@ -471,6 +487,7 @@ def test_margin_warning():
     )
 
 
+@pytest.mark.slow  # battery rows through C builds
 def test_both_laws_side_by_side():
     """--law both: the same cases for fxt and blf, each law through its own generated C; the
     blf rows are the plain loops of the spec with controller.law: blf."""
@@ -504,6 +521,7 @@ def test_params_rows_without_parameters_are_skipped():
     assert rows[0]["completed"] is None and rows[1]["completed"]
 
 
+@pytest.mark.slow  # battery rows through C builds
 def test_cli_check_reports_the_margin(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("FXTGEN_PROGRESS", "1")  # the trial lines are progress (stderr)
     text = spec_text("scalar1", t_final=2.0, k=20, kp=10, kq=10, sample_time=0.02)
@@ -577,6 +595,7 @@ def test_robustness_section_errors():
     assert "robustness.cases[1].reference: 'x1' is not allowed here" in msg
 
 
+@pytest.mark.slow  # battery rows through C builds
 def test_cli_robustness_files(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("FXTGEN_PROGRESS", "1")  # the per-case lines are progress (stderr)
     path = write_spec(tmp_path, tiny_text(), "tiny.yaml")
@@ -616,6 +635,7 @@ def test_cli_robustness_files(tmp_path, capsys, monkeypatch):
     assert "error: unknown case nope" in err and "Traceback" not in err
 
 
+@pytest.mark.slow  # battery rows through C builds
 def test_saturation_row_declares_the_limit_and_holds():
     """Issue 9's robot-link row: actuator.max = 2 (the example's), sat-lo clips at 0.6 and the
     C is rebuilt with that limit declared: the row holds every constraint with a late error

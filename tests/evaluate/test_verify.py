@@ -27,6 +27,7 @@ def law_of(example: str):
 
 
 @pytest.mark.parametrize("example", ["paper_example_a", "nonaffine_benchmark"])
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_points_inside_the_box_and_admissible(example):
     law = law_of(example)
     ch = law.chain

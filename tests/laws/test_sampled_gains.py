@@ -178,6 +178,7 @@ def test_the_choice_is_stated_in_the_header():
     assert an.chain.gains_auto[0] in header
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_the_limits_make_the_robot_link_stable_at_20_ms():
     """Robot link, true plant, h = 20 ms, 20 s in C: the spec's gains lose the constraint
     (measured: CONSTRAINT at 4.3 s), gains: auto holds it (docs/robustness.md)."""
@@ -211,6 +212,7 @@ def test_the_gains_for_10_ms_keep_the_robot_link_stable_at_twice_that():
     assert trial(law, 0.02, fresh_controllers(law, "robot_link.yaml"), 20.0, 1e-3)["stable"]
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_battery_h_rows_get_the_gains_of_their_own_h():
     """`fxtgen robustness`: a row at another sample time re-analyses the spec at that h (its
     own caps and k), and is then not judged against the margin of the spec's h."""

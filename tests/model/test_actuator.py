@@ -49,6 +49,7 @@ def _loop(chain, ctrl, seconds: float = 1.5):
 
 @pytest.mark.parametrize("precision", ["double", "float"])
 @pytest.mark.parametrize("case", sorted(CASES))
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_limits_hold_in_c(case, precision):
     plant, act = CASES[case]
     chain = _chain(plant, act)
@@ -111,6 +112,7 @@ def _smooth_chain(actuator: dict, x0=(1.3, 0.0), t_final: float = 3.0):
 
 
 @pytest.mark.parametrize("precision", ["double", "float"])
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_limit_holds_through_the_smooth_start(precision):
     """A start the limit cannot follow (x1(0) = 1.3 against kb_1 = 1.5: the derivative terms
     fade fast to keep y_r within kb_1, predicted need 5.9 > max = 3): the C never outputs

@@ -11,9 +11,12 @@ import pytest
 ROOT = Path(__file__).resolve().parents[2]
 BENCH = ROOT / "benchmarks"
 
-pytestmark = pytest.mark.skipif(
-    subprocess.run(["which", "gcc"], capture_output=True).returncode, reason="needs gcc"
-)
+pytestmark = [
+    pytest.mark.slow,  # the benchmark scripts, each a subprocess
+    pytest.mark.skipif(
+        subprocess.run(["which", "gcc"], capture_output=True).returncode, reason="needs gcc"
+    ),
+]
 
 
 def run(script: str, *args: str) -> str:

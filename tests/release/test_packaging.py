@@ -15,6 +15,8 @@ import fxtgen
 from fxtgen import templating
 from fxtgen.cli.main import main, parser
 
+pytestmark = pytest.mark.slow  # wheel and sdist builds into fresh venvs
+
 ROOT = Path(__file__).resolve().parents[2]
 
 

@@ -100,6 +100,7 @@ def test_cli_quiet_flag(tty, tmp_path):
     assert progress.enabled()
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_simulate_reports_derive_compile_and_samples(tty, monkeypatch, tmp_path):
     tty = tty()
     out = io.StringIO()

@@ -187,6 +187,7 @@ def test_csv_header_and_round_trip(tmp_path):
 # --------------------------------------------------------------------------- plots
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_plot_trajectory_writes_deterministic_pngs(tmp_path):
     tr = make_traj(message="stopped at t = 12.0000 s: synthetic stop")
     a = plot_trajectory(tr, tmp_path / "a")
@@ -201,6 +202,7 @@ def test_plot_trajectory_writes_deterministic_pngs(tmp_path):
     assert sorted(p.name for p in (tmp_path / "a").iterdir()) == sorted(FIGURE_NAMES)
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_plot_trajectory_content_changes_with_data(tmp_path):
     tr = make_traj()
     a = plot_trajectory(tr, tmp_path / "a")
@@ -210,6 +212,7 @@ def test_plot_trajectory_content_changes_with_data(tmp_path):
     assert same == {"output.png", "homeomorphism.png", "states.png", "theta.png"}
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_plot_trajectory_survives_nonfinite_and_short_runs(tmp_path):
     tr = make_traj(t_end=0.5)
     tr.x[-1, :] = np.nan

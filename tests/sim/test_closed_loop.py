@@ -57,6 +57,7 @@ def run(
 
 
 @pytest.mark.parametrize("name", NAMES)
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_nominal_tracking_constraints_and_settling(name):
     """Default (smooth start): tracks y_d after 5 s within the constraints. Fixed-time
     settling below the bound is the paper's claim for tracking y_d from the first sample, so
@@ -78,6 +79,7 @@ def test_nominal_tracking_constraints_and_settling(name):
 @pytest.mark.parametrize(
     "name, goal", [("paper_example_a", 0.03), ("robot_link", 1e-3), ("nonaffine_benchmark", 0.045)]
 )
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_model_error_nn_on_beats_off(name, goal):
     """Under the loop-gain budget (docs/control-law.md section 4) the NN's slope is bounded, so
     its gain over the NN off is small (measured error after 10 s: 0.026 / 6.9e-4 / 0.039, blf
@@ -104,6 +106,7 @@ def test_model_error_long_run(name):
     assert e_on < 0.5 * max_abs_error_window(off, 110, 120)
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_casadi_and_c_controllers_give_the_same_closed_loop():
     an, law, binding = setup("nonaffine_benchmark", nominal=True)
     a = simulate(law, t_final=0.5, controller=binding.Controller())
@@ -112,6 +115,7 @@ def test_casadi_and_c_controllers_give_the_same_closed_loop():
     assert np.max(np.abs(a.x - b.x)) <= 1e-10
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_continuous_mode_is_the_limit_of_sampled():
     """Halving h roughly halves the sampled-vs-continuous gap (Euler on the internal states)."""
     an = analyze(load_spec(EXAMPLES / "robot_link.yaml"))
@@ -126,6 +130,7 @@ def test_continuous_mode_is_the_limit_of_sampled():
     assert gaps[1] < 1e-3
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_constraint_violation_stops_with_message():
     """A start outside the constraint set of a tightened kb_2: with `fallback: hold` the run
     stops with a message; with the default fallback it goes on (message noting the violation)

@@ -23,6 +23,8 @@ from fxtgen.report.metrics import max_abs_error_window
 from fxtgen.sim.closed_loop import simulate
 from fxtgen.spec.load import load_spec, spec_from_text
 
+pytestmark = pytest.mark.slow  # N = 5 and 6 chains, derived and run
+
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 T_FINAL = 4.0
 

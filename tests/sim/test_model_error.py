@@ -30,6 +30,7 @@ def params_run(flow: str, t_final: float):
     return simulate(replace(law, chain=ch), t_final=t_final, conditions=Conditions(hold=True))
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_params_plus_50_holds_with_the_compensated_flow_only():
     before = params_run("nominal", 2.2)
     after = params_run("compensated", 2.2)
@@ -87,6 +88,7 @@ def flex_params_minus_50(k_rate: float, t_final: float):
     )
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_k_rate_floors_the_current_loop_gain_and_holds_the_resistance_error():
     k_off, before = flex_params_minus_50(0.0, 0.6)
     k_on, after = flex_params_minus_50(1.0, 0.6)
@@ -104,6 +106,7 @@ def test_k_rate_leaves_state_dependent_slopes_alone():
     assert [st.k for st in analyze(spec).law.chain.steps] == [1.0, 1.0, 1.0]
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_rest_state_is_the_models_equilibrium_through_x1():
     """x0-sweep starts (docs/robustness.md): the flexible joint at rest through x_1(0), against
     the closed form (link at rest: spring torque = m g l sin x_1; motor at rest: K_t x_5 =

@@ -454,6 +454,8 @@ from fmpy import read_model_description
 from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import FMU2Slave
 
+pytestmark = pytest.mark.slow  # FMU builds and FMPy co-simulations
+
 def start(directory):
     md = read_model_description(directory + "/modelDescription.xml")
     fmu = FMU2Slave(guid=md.guid, unzipDirectory=directory,

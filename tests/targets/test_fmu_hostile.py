@@ -20,6 +20,8 @@ from fmpy import read_model_description
 from fxtgen.cli.main import prepare
 from fxtgen.targets.fmu import export
 
+pytestmark = pytest.mark.slow  # a hostile C master under ASan/UBSan
+
 ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE = ROOT / "examples" / "robot_link.yaml"
 DRIVER = Path(__file__).with_name("fmi2_attack.c")

@@ -18,6 +18,8 @@ from fxtgen.cli import main
 from fxtgen.codegen.stack import StackError, static_stack
 from fxtgen.targets import pil as pilmod
 
+pytestmark = pytest.mark.slow  # cross builds and QEMU runs
+
 ROOT = Path(__file__).resolve().parents[2]
 HAVE_TOOLS = all(shutil.which(t) for t in pilmod.TOOLS)
 needs_tools = pytest.mark.skipif(

@@ -200,6 +200,7 @@ def _columns(eng, sc) -> dict[str, np.ndarray]:
     return {**out, "metrics": m}
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_noise_jitter_saturation_disturbance_overrides_against_python_loop():
     spec, an, law, eng, binding = setup()
     sc = eng.scenarios(1)
@@ -397,6 +398,7 @@ def replace_field(sc: np.ndarray, key: str, value) -> np.ndarray:
 
 
 @pytest.mark.parametrize("cc", ["gcc", "clang"])
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_sim_c_is_strict_c99(cc, tmp_path):
     if shutil.which(cc) is None:
         pytest.skip(f"{cc} not installed")
@@ -417,6 +419,7 @@ def test_sim_c_is_strict_c99(cc, tmp_path):
     assert files == SimCodegen(law, spec, SPEC.name).render()  # deterministic bytes
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_sweep_runs_on_the_c_simulator(capsys):
     """`fxtgen sweep` (now the loop in C) prints what the binding-driven loop measures."""
     from fxtgen.analysis.analyze import analyze
@@ -435,6 +438,7 @@ def test_sweep_runs_on_the_c_simulator(capsys):
         assert float(cells[4]) == float(f"{np.max(np.abs(ref.u)):.3g}")
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_build_sim_writes_a_loadable_simulator(tmp_path, capsys):
     from fxtgen.targets.sim import load_module
 

@@ -27,6 +27,7 @@ def case():
 
 
 @pytest.mark.parametrize("h", [0.02, 0.0137, 0.051])
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_linked_at_h_is_the_c_built_at_h(h):
     """Every metric bit for bit as the simulator compiled at h (h 0.051: a fault), both
     models; two sample times in one process do not share their constant."""
@@ -42,6 +43,7 @@ def test_linked_at_h_is_the_c_built_at_h(h):
         assert other.tobytes() != ours.tobytes()
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_margin_in_c_agrees_with_the_binding_loops():
     """The whole bisection: the same trials and verdicts, the same fault at the same time (the
     Python loop also names the step), the same bracket."""
