@@ -164,6 +164,7 @@ def test_kernel_parts_compute_the_same_bits(compiler, tmp_path):
     ).stdout.split() == ["0"]
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_kernel_parts_misra_clean(monkeypatch):
     if shutil.which("cppcheck") is None:
         pytest.skip("cppcheck not installed (.ci/run installs it)")

@@ -86,6 +86,7 @@ def test_blf_examples_agree_with_reference(name):
     assert max(compare(example_law(name), 60, seed=4).values()) <= 1e-10
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_blf_shapes_and_gains():
     ex = example_law("nonaffine_benchmark").chain
     assert (ex.mode, ex.N, ex.implicit_steps) == ("extend", 3, (1, 2))

@@ -213,6 +213,7 @@ def test_options_agree_with_reference(key):
     assert max(worst.values()) <= TOL
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host (91 s)
 def test_option_layouts():
     """The option specs resolve to what their names claim (so the coverage is real)."""
     ch = {k: _options_law(k).chain for k in OPTIONS}

@@ -169,6 +169,7 @@ class _Scaled:
 
 
 @pytest.mark.parametrize("model, error", [("true", 1e-6), ("nominal", 1e-2)])
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_derived_tolerance_does_not_absorb_a_wrong_c(model, error):
     """The closed-loop rows against a C whose output is off by ``error`` (relative): both fail,
     also where the loop's conditioning is measured (nominal: ill-conditioned, so the tolerance

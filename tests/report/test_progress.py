@@ -47,8 +47,10 @@ def test_quick_work_draws_nothing_slow_stage_ticks(tty, monkeypatch):
     tty = tty()
     monkeypatch.setattr(progress, "DELAY", 0.2)
     assert run() == 22 and tty.getvalue() == ""
-    with progress.stage("slow"):
-        time.sleep(0.5)
+    with progress.stage("slow"):  # the stage ticks every DELAY; a busy host only delays them
+        deadline = time.monotonic() + 60.0
+        while tty.getvalue().count("slow: 00:00") < 2 and time.monotonic() < deadline:
+            time.sleep(0.05)
     assert tty.getvalue().count("slow: 00:00") >= 2
 
 

@@ -341,6 +341,7 @@ def test_view_keeps_the_data_readable():
     assert ax.get_ylim()[1] < 0.01 + 1.1 * VIEW_SPANS * 0.02
 
 
+@pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_figures_mark_faults_and_say_which_run(tmp_path):
     """Titles name the law and the plant; a fault changes every figure (marked); the same
     trajectory with its context still gives byte-identical files."""

@@ -38,6 +38,8 @@ from fxtgen.pipeline import prepare
 from fxtgen.sim.closed_loop import plant_rk4, simulate
 from fxtgen.targets.fmu import export
 
+pytestmark = pytest.mark.slow  # FMU builds and FMPy co-simulations
+
 ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE = ROOT / "examples" / "paper_example_a.yaml"
 T_FINAL = 0.3
@@ -453,8 +455,6 @@ import numpy as np
 from fmpy import read_model_description
 from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import FMU2Slave
-
-pytestmark = pytest.mark.slow  # FMU builds and FMPy co-simulations
 
 def start(directory):
     md = read_model_description(directory + "/modelDescription.xml")
