@@ -24,6 +24,7 @@ def tty(monkeypatch):
     """A terminal as stderr (set in the test itself: pytest's capture swaps sys.stderr between
     fixture setup and the test call)."""
     monkeypatch.delenv("FXTGEN_PROGRESS", raising=False)
+    progress.set_quiet(False)  # an in-process `fxtgen -q` run of an earlier test leaves it set
     err = FakeTty()
     yield lambda: monkeypatch.setattr(sys, "stderr", err) or err
     progress.set_quiet(False)
