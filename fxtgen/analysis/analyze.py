@@ -701,6 +701,7 @@ def _auto_k(law: Law) -> tuple[tuple[float, ...], list[str]] | None:
     if first is None:
         return None
     rates = [AUTO_GATE * w for w in coupling_rates(chain, first[0][0])]
+    assert chain.budget is not None  # the chain of a spec: analyze sets its budget
     tau, shape = chain.budget.tau(h), auto_shape(chain.p, chain.q, chain.nonsingular_eps)
     _, notes = auto_k(chain.steps, rates, AUTO_GATE * h, tau, shape)
     if not notes:

@@ -171,7 +171,7 @@ def auto_steps(
             if st.robust == "young":
                 cap = G * 2.0 * st.a**2 / P
             own = st.theta_max is not None and st.theta_max <= cap  # the spec's bound rules
-            bound = st.theta_max if own else cap
+            bound = st.theta_max if own and st.theta_max is not None else cap
             eps = max(st.eps, bound * P / G) if st.robust == "tanh" else st.eps
             notes.append(
                 f"theta_{st.index} <= {bound:.4g}{' (theta_max)' if own else ''}, "
