@@ -45,14 +45,14 @@ from common import (  # noqa: E402
 
 from fxtgen.codegen.build import Codegen, write_atomically  # noqa: E402
 from fxtgen.codegen.loader import load  # noqa: E402
-from fxtgen.codegen.printer import _CALL  # noqa: E402
+from fxtgen.derive.symbolic import LIBM_CALLS  # noqa: E402
 from fxtgen.pipeline import prepare  # noqa: E402
 from fxtgen.reference import ReferenceController
 from fxtgen.sim.closed_loop import LawController, simulate  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 DEFAULT_EXAMPLES = ["paper_example_a.yaml", "robot_link.yaml", "nonaffine_benchmark.yaml"]
-CALL_NAMES = {op: name for op, name in _CALL.items()}
+CALL_NAMES = dict(LIBM_CALLS)
 
 
 # ------------------------------------------------------------------ machine throughput
@@ -188,6 +188,11 @@ def callgrind(
     return {"ir_per_step": step_ir / calls, "functions": funcs[:8], "calls": calls}
 
 
+#: CasADi's C in float: its calls made type-generic and its constants single (else every exp
+#: is the double one and every constant promotes the expression to double)
+CG_FLOAT_FLAGS = ("-include", "tgmath.h", "-fsingle-precision-constant")
+
+
 def _pair(law, kernels_law, precision: str, spec_name: str, tmp: Path, tag: str) -> Path:
     """The pair executable: fxtgen's C of ``law`` and CasADi's C of ``kernels_law``."""
     name = law.chain.name
@@ -202,57 +207,65 @@ def _pair(law, kernels_law, precision: str, spec_name: str, tmp: Path, tag: str)
         .replace("NAME", name)
     )
     (d / "pair.c").write_text(harness)
+    cg_flags = CG_FLOAT_FLAGS if precision == "float" else ()
+    cg_obj = d / f"{name}_cg.o"
+    cmd = ["gcc", *CFLAGS, "-g", *cg_flags, "-I", str(d), "-c", str(d / f"{name}_cg.c")]
+    subprocess.run([*cmd, "-o", str(cg_obj)], check=True)
     exe = d / "pair"
-    compile_c(
-        [d / "pair.c", d / f"{name}.c", d / f"{name}_cg.c"], exe, include=d, flags=[*CFLAGS, "-g"]
-    )
+    compile_c([d / "pair.c", d / f"{name}.c", cg_obj], exe, include=d, flags=[*CFLAGS, "-g"])
     return exe
+
+
+def _race(
+    exe: Path, name: str, traj_file: Path, rows: int, start: int, end: int, passes: int, tmp: Path
+) -> dict:
+    """Both sides of one pair executable: median ns per step over alternating passes of the
+    window, callgrind instructions per step over the whole loop, largest |du|."""
+    lines = subprocess.run(
+        [str(exe), str(traj_file), str(end), str(passes), str(start), "both"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.splitlines()
+    ns = {
+        w: median([float(ln.split()[2]) for ln in lines if ln.startswith(f"pass {w}")])
+        for w in ("fx", "cg")
+    }
+    whole = subprocess.run(
+        [str(exe), str(traj_file), str(rows), "1", "0", "both"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout
+    maxdu = float(next(ln for ln in whole.splitlines() if ln.startswith("maxdu")).split()[1])
+    ir = {
+        w: callgrind(exe, traj_file, rows, cname, tmp, ("0", w))["ir_per_step"]
+        for w, cname in (("fx", name), ("cg", f"{name}_cg"))
+    }
+    return {"ns": ns["fx"], "ns_cg": ns["cg"], "ir": ir["fx"], "ir_cg": ir["cg"], "maxdu": maxdu}
 
 
 def against_casadi_codegen(
     law, spec_name: str, traj_file: Path, rows: int, start: int, end: int, passes: int, tmp: Path
 ) -> dict:
-    """fxtgen's C vs CasADi's C of the baseline kernels (casadi_peer.baseline_law) in the same
-    template, per precision: both in one executable, alternating passes over the window
-    [start, end) of the recorded loop (median ns per step), callgrind instructions per step over
-    the whole loop, largest |du|; plus (double) CasADi's C of fxtgen's own kernels."""
+    """fxtgen's C vs two CasADi-codegen peers in the same template, per precision, each pair in
+    one executable (:func:`_race`): the baseline peer, CasADi's C of the baseline kernels
+    (casadi_peer.baseline_law), and the strong peer, CasADi's C of fxtgen's own kernels (the
+    printers on equal work); float: CasADi's C with CG_FLOAT_FLAGS."""
     name = law.chain.name
     base = baseline_law(law.chain)
     out = {}
     for precision in ("double", "float"):
-        exe = _pair(law, base, precision, spec_name, tmp, "base")
-        lines = subprocess.run(
-            [str(exe), str(traj_file), str(end), str(passes), str(start), "both"],
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout.splitlines()
-        ns = {
-            w: median([float(ln.split()[2]) for ln in lines if ln.startswith(f"pass {w}")])
-            for w in ("fx", "cg")
-        }
-        whole = subprocess.run(
-            [str(exe), str(traj_file), str(rows), "1", "0", "both"],
-            capture_output=True,
-            text=True,
-            check=True,
-        ).stdout
-        maxdu = float(next(ln for ln in whole.splitlines() if ln.startswith("maxdu")).split()[1])
-        ir = {
-            w: callgrind(exe, traj_file, rows, cname, tmp, ("0", w))["ir_per_step"]
-            for w, cname in (("fx", name), ("cg", f"{name}_cg"))
-        }
+        args = (name, traj_file, rows, start, end, passes, tmp)
+        b = _race(_pair(law, base, precision, spec_name, tmp, "base"), *args)
+        s = _race(_pair(law, law, precision, spec_name, tmp, "same"), *args)
         out[precision] = {
-            "ns": ns["fx"],
-            "ns_cg": ns["cg"],
-            "ir": ir["fx"],
-            "ir_cg": ir["cg"],
-            "maxdu": maxdu,
+            **b,
+            "ns_strong_fx": s["ns"],
+            "ns_strong": s["ns_cg"],
+            "ir_strong": s["ir_cg"],
+            "maxdu_strong": s["maxdu"],
         }
-    same = _pair(law, law, "double", spec_name, tmp, "same")
-    out["double"]["ir_same"] = callgrind(same, traj_file, rows, f"{name}_cg", tmp, ("0", "cg"))[
-        "ir_per_step"
-    ]
     return out
 
 
@@ -395,14 +408,17 @@ def report(results: list[dict], tp: dict[str, float]) -> list[str]:
         "(Newton, faults, state) and linked into the same executable as `<name>_cg` "
         "(pair_harness.c); alternating passes over the same window, median ns per step; "
         "instructions per step by callgrind over the whole recorded loop (independent of "
-        "the load on the host); max |du| between the two over the whole loop. Last "
-        "column: CasADi's C of fxtgen's own kernels (the printers on equal work).",
+        "the load on the host); max |du| between the two over the whole loop. The strong "
+        "peer: CasADi's C of fxtgen's own kernels (the printers on equal work: same "
+        "Functions, template, Newton loop, compiler and flags; float: CasADi's C compiled "
+        "with `-include tgmath.h -fsingle-precision-constant`), in its own pair executable "
+        "(its time ratio against fxtgen's passes in that executable). Each ratio names its "
+        "peer; above 1: fxtgen ahead.",
         "",
     ]
     rows = []
     for r in results:
         for prec, p in r["peer"].items():
-            same = p.get("ir_same")
             rows.append(
                 [
                     r["name"],
@@ -414,7 +430,11 @@ def report(results: list[dict], tp: dict[str, float]) -> list[str]:
                     f"{p['ns_cg']:.0f}",
                     f"{p['ns_cg'] / p['ns']:.2f}x",
                     f"{p['maxdu']:.2g}",
-                    "-" if same is None else f"{same:.0f}",
+                    f"{p['ir_strong']:.0f}",
+                    f"{p['ir_strong'] / p['ir']:.2f}x",
+                    f"{p['ns_strong']:.0f}",
+                    f"{p['ns_strong'] / p['ns_strong_fx']:.2f}x",
+                    f"{p['maxdu_strong']:.2g}",
                 ]
             )
     lines += table(
@@ -422,13 +442,17 @@ def report(results: list[dict], tp: dict[str, float]) -> list[str]:
             "example",
             "precision",
             "fxtgen instr/step",
-            "CasADi-codegen instr/step",
-            "instr ratio",
+            "baseline peer instr/step",
+            "instr ratio vs baseline peer",
             "fxtgen ns/step",
-            "CasADi-codegen ns/step",
-            "time ratio",
-            "max |du|",
-            "CasADi's C of fxtgen's kernels, instr/step",
+            "baseline peer ns/step",
+            "time ratio vs baseline peer",
+            "max |du| vs baseline peer",
+            "strong peer instr/step",
+            "instr ratio vs strong peer",
+            "strong peer ns/step",
+            "time ratio vs strong peer",
+            "max |du| vs strong peer",
         ],
         rows,
     )

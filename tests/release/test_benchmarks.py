@@ -97,6 +97,7 @@ def test_step_cost_tiny():
     assert "Machine:" in out
     assert "| robot_link | 2 |" in out
     assert "instructions/step (callgrind)" in out and "| muladd |" in out
+    assert "| instr ratio vs baseline peer |" in out and "| instr ratio vs strong peer |" in out
 
 
 def test_sim_throughput_tiny():
