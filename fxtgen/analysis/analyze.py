@@ -672,7 +672,7 @@ def loop_budget(spec: Spec, h: float) -> Budget:
     """The loop-gain budget (docs/spec.md, `actuator`, `sensors`): the dead time
     actuator.delay + sensors.delay (one sample h when neither is given), the lag actuator.lag
     (h when not given), the resolution sensors.resolution (each state's box over
-    2^DEFAULT_BITS when not given)."""
+    2^DEFAULT_BITS when not given) and how much finer than that default it is."""
     act, sen = spec.actuator, spec.sensors
     delays = [v for v in (act.delay, sen.delay) if v is not None]
     width = tuple((hi - lo) / 2.0**DEFAULT_BITS for lo, hi in (spec.box[x] for x in spec.states))
@@ -682,11 +682,13 @@ def loop_budget(spec: Spec, h: float) -> Budget:
         ("actuator.lag", act.lag),
         ("sensors.resolution", sen.resolution),
     )
+    resolution = width if sen.resolution is None else tuple(float(q) for q in sen.resolution)
     return Budget(
         delay=float(sum(delays)) if delays else h,
         lag=h if act.lag is None else float(act.lag),
-        resolution=width if sen.resolution is None else tuple(sen.resolution),
+        resolution=resolution,
         declared=tuple(k for k, v in given if v is not None),
+        fineness=min(w / q for w, q in zip(width, resolution, strict=True)),
     )
 
 

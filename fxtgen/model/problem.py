@@ -152,12 +152,16 @@ class Budget:
     """The loop the law is designed for (docs/spec.md `actuator`, `sensors`; docs/control-law.md
     section 4, loop-gain budget): dead time between the measurement and the input acting
     (compute, sensor and actuator delays), the actuator's first-order lag, the sensor quantum of
-    each measured state; ``declared``: which of them the spec states (the rest are defaults)."""
+    each measured state; ``declared``: which of them the spec states (the rest are defaults);
+    ``fineness``: how many times finer than the default (each box at 16 bit) the coarsest
+    quantum is, the factor by which the robust terms may raise the loop gain beyond the
+    default's (quantisation chatter is |du/dx| q / sqrt(12))."""
 
     delay: float  # s
     lag: float  # s
     resolution: tuple[float, ...]  # quantum of x_1..x_n as measured
     declared: tuple[str, ...] = ()
+    fineness: float = 1.0  # min_j (box_j / 2^16) / resolution_j; 1 for the default
 
     def tau(self, h: float) -> float:
         """The loop's effective dead time: h / 2 of the zero-order hold, the delays, the lag."""

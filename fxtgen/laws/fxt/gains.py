@@ -38,7 +38,8 @@ AUTO_TARGET = 2.0
 #: within issue 9's 1e-2)
 ESTIMATE_CAP = 1.2
 #: the adapted theta may raise the law's gain of u in x_1 (the product of the steps' slopes in
-#: zeta) at most this many times over its value at theta = 0 (the loop-gain budget)
+#: zeta) at most this many times over its value at theta = 0 at the default 16-bit sensors
+#: (the loop-gain budget; :func:`adapt_gain` for declared ones)
 ADAPT_GAIN = 10.0
 #: k_i >= DAMPING x the coupling rate w of its pairs: the rotation -k +- i w of the exact
 #: coupling damped to the ratio k / sqrt(k^2 + w^2) = 1/2 (paper example, NN off, 20 ms actuator
@@ -102,13 +103,23 @@ def slope_at_rest(step: Step, N: int, shape: tuple[float, float, float]) -> floa
     return step.k + step.kp * patch_slope(p, N, e) + step.kq * patch_slope(q, N, e)
 
 
-def robust_slope(step: Step, N: int, shape: tuple[float, float, float], dead: float) -> float:
+def robust_slope(
+    step: Step, N: int, shape: tuple[float, float, float], dead: float, growth: float
+) -> float:
     """G_i, the largest slope theta P / eps the robust term may reach: the share
-    ADAPT_GAIN^(1/N) - 1 of the step's own slope at rest (so that the product over the chain,
-    the gain of u in x_1, grows at most ADAPT_GAIN times with theta), and at most 1 / ``dead``
-    (the loop-delay budget)."""
+    growth^(1/N) - 1 of the step's own slope at rest (so that the product over the chain,
+    the gain of u in x_1, grows at most ``growth`` times with theta: ADAPT_GAIN x the budget's
+    fineness, :func:`adapt_gain`), and at most 1 / ``dead`` (the loop-delay budget)."""
     rest = slope_at_rest(step, N, shape)
-    return max(min((ADAPT_GAIN ** (1.0 / N) - 1.0) * rest, 1.0 / dead - rest), 0.05 * rest)
+    return max(min((growth ** (1.0 / N) - 1.0) * rest, 1.0 / dead - rest), 0.05 * rest)
+
+
+def adapt_gain(budget: Budget) -> float:
+    """How many times the adapted theta may raise the gain of u in x_1: ADAPT_GAIN at the
+    default 16-bit sensors, times the declared sensors' fineness (the chatter a quantum q
+    leaves is |du/dx| q / sqrt(12): a sensor 2^8 times finer carries 2^8 times the gain; the
+    delay budget 1 / (AUTO_TARGET tau) bounds each step's slope on top)."""
+    return ADAPT_GAIN * budget.fineness
 
 
 def _leakage_for_the_cap(
@@ -155,7 +166,7 @@ def auto_steps(
     (measured: docs/control-law.md section 6, `flow` row). Returns the steps and one line
     per change."""
     out, notes = [], []
-    N, tau = len(steps), budget.tau(h)
+    N, tau, growth = len(steps), budget.tau(h), adapt_gain(budget)
     for st in steps:
         if st.index == N and st.mu != 0.0 and K_RATE * h > st.k:
             notes.append(
@@ -167,7 +178,7 @@ def auto_steps(
         dead = AUTO_TARGET * tau * (ESTIMATE_CAP if estimated and st.index < N else 1.0)
         cap = theta_cap(st, dead)
         if cap is not None:
-            P, G = feature_peak(st), robust_slope(st, N, shape, dead)
+            P, G = feature_peak(st), robust_slope(st, N, shape, dead, growth)
             if st.robust == "young":
                 cap = G * 2.0 * st.a**2 / P
             own = st.theta_max is not None and st.theta_max <= cap  # the spec's bound rules
@@ -176,7 +187,7 @@ def auto_steps(
             notes.append(
                 f"theta_{st.index} <= {bound:.4g}{' (theta_max)' if own else ''}, "
                 f"eps_{st.index} = {eps:.4g} (robust-term "
-                f"gain theta P/eps <= {G:.4g}/s: {ADAPT_GAIN ** (1.0 / N) - 1.0:.3g} x the "
+                f"gain theta P/eps <= {G:.4g}/s: {growth ** (1.0 / N) - 1.0:.3g} x the "
                 f"step's {slope_at_rest(st, N, shape):.4g}/s at theta = 0, at most "
                 f"1/({dead / tau:g} tau), tau = {tau * 1e3:.4g} ms; P <= {P:.4g})"
             )
