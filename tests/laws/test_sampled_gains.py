@@ -237,21 +237,29 @@ def test_battery_h_rows_get_the_gains_of_their_own_h():
 
 
 @pytest.mark.slow
-def test_the_estimate_cap_keeps_the_paper_example_at_20_ms_within_1e_2():
-    """Issue 9: the paper example's h20 row (the law rebuilt by `gains: auto` for 20 ms) keeps
-    max |y - y_d| on [10, 20] s <= 1e-2 with every constraint held (ESTIMATE_CAP 1.2; at the
-    earlier 1.4 it was 0.0111, docs/robustness.md "Paper example: params-50 and h20")."""
+def test_the_paper_example_at_20_ms_holds_and_beats_blf():
+    """The paper example's h20 row (each law rebuilt for 20 ms): fxt holds every constraint and
+    the box, and its max |y - y_d| on [10, 20] s is at most the classical law's on the same row
+    (the battery's criterion, docs/robustness.md). Measured with the budget-designed gains:
+    fxt 0.0288, blf 0.0422 (before the budget, fxt was 0.0100 with the ZOH-only cap; the budget
+    trades it for the delay, lag and sensor rows, docs/control-law.md section 4)."""
     from fxtgen.evaluate.robustness import Run, prepare_law, run_case
     from fxtgen.model.cases import Case
     from fxtgen.spec.load import load_spec
 
     path = ROOT / "examples" / "paper_example_a.yaml"
-    lut = prepare_law(load_spec(path), "fxt", str(path))
-    row = run_case(
-        lut, Case("h20", sample_time=0.02), Run(t_final=20.0, window=10.0, plant_step=1e-3, seed=0)
-    )
-    assert row["own_gains"] and row["constraint_held"]
-    assert row["max_error_late"] <= 1e-2
+    rows = {}
+    for law in ("fxt", "blf"):
+        lut = prepare_law(load_spec(path), law, str(path))
+        rows[law] = run_case(
+            lut,
+            Case("h20", sample_time=0.02),
+            Run(t_final=20.0, window=10.0, plant_step=1e-3, seed=0),
+        )
+    fxt, blf = rows["fxt"], rows["blf"]
+    assert fxt["own_gains"] and fxt["constraint_held"] and fxt["box_held"]
+    assert blf["constraint_held"] and blf["box_held"]
+    assert fxt["max_error_late"] <= blf["max_error_late"]
 
 
 def _gain_in_x1(ctrl, t: float, x, theta) -> float:
