@@ -19,6 +19,7 @@ import numpy as np
 from fxtgen import progress
 from fxtgen.codegen.loader import build_temporary
 from fxtgen.derive.law import Law
+from fxtgen.evaluate import rounding
 from fxtgen.model.problem import START_MAX_RATE, Spec
 from fxtgen.reference import Reference, ReferenceController
 from fxtgen.sim.closed_loop import buffered, plant_rk4, sample_count
@@ -42,6 +43,18 @@ TOLERANCES = {"double": (1e-12, 1e-8, 1e-8), "float": (1e-3, 1e3, 1e-2)}
 #: patched) amplifies rounding-level differences by p |zeta_N|^(p-1) ~ 1e5: paper_example_a
 #: 2.9e-6 from t = 1.61 s on while dy stays 8.7e-14; the other examples 3e-14.
 NOMINAL_TOLERANCES = {"double": (1e-5, 1e-8), "float": (0.1, 1e-4)}
+#: Pointwise (double) at a point above the fixed tolerance: the tolerance of each component is
+#: FLOOR_K x its measured rounding floor (:func:`_floors`), never below the fixed tolerance and
+#: never above FLOOR_CEILING; the floor's probes move every input by up to FLOOR_ULPS ulp,
+#: FLOOR_RUNS times, at the FLOOR_POINTS worst points. Measured on three-mass (N = 6, 1000
+#: points): the error is at most 2.6x the floor; docs/verification.md.
+FLOOR_K = 10.0
+FLOOR_CEILING = 1e-9
+FLOOR_ULPS = 2
+FLOOR_RUNS = 3
+#: at most this many points (the worst) are probed, so that a wrong C, above the fixed
+#: tolerance everywhere, costs at most FLOOR_POINTS x (FLOOR_RUNS + 1) more evaluations
+FLOOR_POINTS = 100
 #: Random draws per admissible point before the pointwise check gives up (and fails).
 ATTEMPTS = 100
 KEYS = ("control", "theta_dot", "filter_dot", "z", "zeta", "alpha")
@@ -122,14 +135,16 @@ def admissible_points(law: Law, count: int, seed: int = 0, starts: bool = False)
     return pts
 
 
-def _pointwise(law, binding, ref: Reference, points: int, tol: float) -> dict:
+def _pointwise(law, binding, ref: Reference, points: int, tol: float, floors: bool = False) -> dict:
     """The C's output kernel (after its Newton solves) against the reference at every point.
 
     Error of component j of quantity q at a point: |c - r| / (|r| + S_q), S_q = max over all
     points of |r| of that quantity (its scale on the box): relative where |r| is large, and
     absolute (relative to the quantity's own scale) where it crosses zero, since a rounding
     error is relative to the magnitudes the value is computed from, not to the value itself.
-    The row names the worst component, its point and the magnitudes."""
+    With ``floors`` (double), a component above ``tol`` is judged against its measured rounding
+    floor instead (:func:`_floors`). The row names the worst component, its point and the
+    magnitudes."""
     ctrl = binding.Controller()
     pts = admissible_points(law, points, starts=True)
     if len(pts) < points:
@@ -143,17 +158,7 @@ def _pointwise(law, binding, ref: Reference, points: int, tol: float) -> dict:
         )
     pairs = []
     for pt in progress.bar(pts, "verify: pointwise", unit="point"):
-        s = law.state_vector(pt["t"], pt["X"], pt["theta"], pt["yd"], pt["filt"], pt["start"])
-        c = ctrl.evaluate(s, pt["warm"])
-        r = ref.evaluate(
-            pt["t"],
-            pt["X"],
-            pt["theta"],
-            yd=pt["yd"],
-            filt=pt["filt"],
-            warm=pt["warm"],
-            start=pt["start"],
-        )
+        c, r = _both(law, ctrl, ref, pt)
         if c["status"] != r.status:
             return _point_row(
                 points,
@@ -162,32 +167,123 @@ def _pointwise(law, binding, ref: Reference, points: int, tol: float) -> dict:
                 tol,
                 f"status C {c['status']} vs reference {r.status} at {_where(pt)}",
             )
-        pairs.append(
-            {
-                key: (
-                    np.atleast_1d(np.asarray(c[key], float)),
-                    np.atleast_1d(np.asarray(getattr(r, key), float)),
-                )
-                for key in KEYS
-            }
-        )
+        pairs.append(_quantities(c, r))
     scale = {key: _scale([p[key][1] for p in pairs]) for key in KEYS}
-    worst, detail = 0.0, "every quantity equal"
-    for pt, p in zip(pts, pairs, strict=True):
+    errors = [{key: mixed_errors(cv, rv, scale[key]) for key, (cv, rv) in p.items()} for p in pairs]
+    worst_at = [max(float(np.max(v, initial=0.0)) for v in e.values()) for e in errors]
+    over = sorted((k for k, w in enumerate(worst_at) if w > tol), key=lambda k: -worst_at[k])
+    over = over[:FLOOR_POINTS]
+    limits = [dict.fromkeys(KEYS, tol) for _ in pts]
+    note = ""
+    if floors and over:
+        for k, lim in zip(
+            over, _floors(law, ctrl, ref, [pts[k] for k in over], scale), strict=True
+        ):
+            limits[k] = {key: np.clip(FLOOR_K * f, tol, FLOOR_CEILING) for key, f in lim.items()}
+        note = (
+            f"; {sum(w > tol for w in worst_at)} of {points} points above {tol:g}, the worst "
+            f"{len(over)} judged against {FLOOR_K:g}x "
+            f"their measured rounding floor (at most {FLOOR_CEILING:g})"
+        )
+    worst, limit, detail = 0.0, tol, "every quantity equal"
+    for pt, p, e, lim in zip(pts, pairs, errors, limits, strict=True):
         for key, (cv, rv) in p.items():
             if not rv.size:
                 continue
-            e = mixed_errors(cv, rv, scale[key])
-            j = int(np.argmax(e))
-            if e[j] > worst:
+            ratio = e[key] / lim[key]
+            j = int(np.argmax(ratio))
+            if ratio[j] > worst / limit:
                 name = key if rv.size == 1 else f"{key}[{j + 1}]"
-                worst = float(e[j])
+                worst, limit = float(e[key][j]), float(np.broadcast_to(lim[key], rv.shape)[j])
                 detail = (
                     f"{name} (output kernel) at {_where(pt)}: C {cv[j]:.17g}, reference "
                     f"{rv[j]:.17g}, |diff| {abs(cv[j] - rv[j]):.3g}, scale of {key} on the "
                     f"box {scale[key]:.3g}"
                 )
-    return _point_row(points, points, worst, tol, detail)
+    return _point_row(points, points, worst, limit, detail + note)
+
+
+def _both(law, ctrl, ref: Reference, pt: dict):
+    """The C's and the reference's evaluation at a point (the same warm starts)."""
+    c = ctrl.evaluate(_state(law, pt), pt["warm"])
+    r = ref.evaluate(
+        pt["t"],
+        pt["X"],
+        pt["theta"],
+        yd=pt["yd"],
+        filt=pt["filt"],
+        warm=pt["warm"],
+        start=pt["start"],
+    )
+    return c, r
+
+
+def _quantities(c: dict, r) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    return {
+        key: (
+            np.atleast_1d(np.asarray(c[key], float)),
+            np.atleast_1d(np.asarray(getattr(r, key), float)),
+        )
+        for key in KEYS
+    }
+
+
+def _floors(law, ctrl, ref: Reference, pts: list[dict], scale: dict) -> list[dict]:
+    """The rounding floor of every output component at each point, in the mixed error's units:
+    the largest of (1) the formula's own rounding in double, the kernels the C is printed from
+    evaluated in double by CasADi (not the compiled C: a C that is off its formula is not
+    measured against itself) against the same kernels in long double
+    (:mod:`fxtgen.evaluate.rounding`), and how far the reference (2) and the C (3) move when
+    every input (t, X, theta, y_d, the filter, the smooth start and Newton's warm starts) is
+    moved by up to :data:`FLOOR_ULPS` ulp, :data:`FLOOR_RUNS` times: the conditioning both
+    implementations share. docs/verification.md."""
+    rng = np.random.default_rng(0)
+    evs = [
+        law.evaluate(
+            pt["t"],
+            pt["X"],
+            pt["theta"],
+            yd=pt["yd"],
+            filt=pt["filt"],
+            warm=pt["warm"],
+            start=pt["start"],
+        )
+        for pt in pts
+    ]
+    exact = rounding.exact(law, [_state(law, pt) for pt in pts], [ev["a"] for ev in evs])
+    out = []
+    for pt, ev, ld in zip(pts, evs, exact, strict=True):
+        floor = {
+            key: np.abs(
+                np.atleast_1d(np.asarray(ev[key], float))
+                - np.atleast_1d(np.asarray(ld[key], float))
+            )
+            for key in KEYS
+        }
+        c0, r0 = _both(law, ctrl, ref, pt)
+        base = _quantities(c0, r0)
+        for _ in range(FLOOR_RUNS):
+            moved = {k: None if v is None else _moved(rng, v) for k, v in pt.items()}
+            c, r = _both(law, ctrl, ref, moved)
+            if c["status"] != 0 or r.status != 0:
+                continue
+            for key, (cv, rv) in _quantities(c, r).items():
+                floor[key] = np.maximum.reduce(
+                    [floor[key], np.abs(cv - base[key][0]), np.abs(rv - base[key][1])]
+                )
+        out.append({key: f / (np.abs(base[key][1]) + scale[key]) for key, f in floor.items()})
+    return out
+
+
+def _state(law, pt: dict) -> np.ndarray:
+    return law.state_vector(pt["t"], pt["X"], pt["theta"], pt["yd"], pt["filt"], pt["start"])
+
+
+def _moved(rng, v):
+    """``v`` with every entry moved by a random whole number of ulp in +-FLOOR_ULPS."""
+    a = np.asarray(v, float)
+    moved = a * (1 + rng.integers(-FLOOR_ULPS, FLOOR_ULPS + 1, a.shape) * np.finfo(float).eps)
+    return float(moved) if np.ndim(v) == 0 else moved
 
 
 def _scale(values: list[np.ndarray]) -> float:
@@ -480,7 +576,7 @@ def verify(
     ref = Reference(ch)
     if points < 1:
         raise ValueError(f"points must be >= 1, not {points}")
-    rows = [_pointwise(law, binding, ref, points, tol_point)]
+    rows = [_pointwise(law, binding, ref, points, tol_point, floors=precision == "double")]
     seconds = horizon(ch, t_final, full)
     nominal = replace(ch, plant=ch.nominal)
     for label, chain, (tdu, tdy) in (
