@@ -251,7 +251,8 @@ def _floors(law, ctrl, ref: Reference, pts: list[dict], scale: dict) -> list[dic
         )
         for pt in pts
     ]
-    exact = rounding.exact(law, [_state(law, pt) for pt in pts], [ev["a"] for ev in evs])
+    states = np.array([_state(law, pt) for pt in pts])
+    exact = rounding.exact(law, states, np.array([ev["a"] for ev in evs]))
     out = []
     for pt, ev, ld in zip(pts, evs, exact, strict=True):
         floor = {
