@@ -39,16 +39,19 @@ def test_long_double_kernel_agrees_with_casadi_and_resolves_cancellation():
 
 @pytest.mark.slow
 def test_derived_pointwise_tolerance_on_a_long_chain():
-    """three-mass (N = 6): its first 260 points include two above the fixed 1e-12 by rounding
-    (z_6 off by 1.8e-9, u by 7.7e-7 at u = 3344); with the measured floor the true C passes,
-    and a control off by 1e-9 relative still fails (at the points whose floor is small)."""
+    """three-mass (N = 6), its first 80 points against a fixed tolerance of 1e-15, below what
+    double rounding delivers on this chain (17 points above it, up to 1.5e-15; with today's
+    gains every point is below the real 1e-12): the fixed tolerance fails the true C, the
+    measured floor passes it (each error at most 0.6x its floor), and a C whose control is
+    off by 1e-9 relative still fails by more than 10x its tolerance."""
     spec = EXAMPLES / "three_mass.yaml"
     law = prepare(str(spec)).law
     binding = build_temporary(law, "double", str(spec))
     ref = Reference(law.chain)
-    fixed = V._pointwise(law, binding, ref, 260, 1e-12)
-    assert not fixed["pass"] and fixed["max_error"] > 5e-12, fixed
-    good = V._pointwise(law, binding, ref, 260, 1e-12, floors=True)
+    tol = 1e-15
+    fixed = V._pointwise(law, binding, ref, 80, tol)
+    assert not fixed["pass"], fixed
+    good = V._pointwise(law, binding, ref, 80, tol, floors=True)
     assert good["pass"], good
     assert "judged against 10x their measured rounding floor" in good["detail"], good
 
@@ -58,5 +61,5 @@ def test_derived_pointwise_tolerance_on_a_long_chain():
             out["control"] = out["control"] * (1 + 1e-9)
             return out
 
-    bad = V._pointwise(law, type("B", (), {"Controller": Skewed}), ref, 260, 1e-12, floors=True)
+    bad = V._pointwise(law, type("B", (), {"Controller": Skewed}), ref, 80, tol, floors=True)
     assert not bad["pass"] and bad["max_error"] > 10 * bad["tolerance"], bad
