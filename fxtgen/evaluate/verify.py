@@ -46,9 +46,9 @@ NOMINAL_TOLERANCES = {"double": (1e-5, 1e-8), "float": (0.1, 1e-4)}
 #: Pointwise (double) at a point above the fixed tolerance: the tolerance of each component is
 #: FLOOR_K x its measured rounding floor (:func:`_floors`), never below the fixed tolerance and
 #: never above FLOOR_CEILING; the floor's probes move every input by up to FLOOR_ULPS ulp,
-#: FLOOR_RUNS times, at the FLOOR_POINTS worst points. Measured on three-mass (N = 6, 1000
-#: points): 12 points above 1e-12, each error at most 2.1x its floor (flexible joint, 300
-#: points: 2, at most 3.7x); docs/verification.md.
+#: FLOOR_RUNS times, at the FLOOR_POINTS worst points. Measured on three-mass (N = 6, the gains
+#: before the loop-gain budget, 1000 points): 12 points above 1e-12, each error at most 2.1x its
+#: floor (flexible joint, 300 points: 2, at most 3.7x); docs/verification.md.
 FLOOR_K = 10.0
 FLOOR_CEILING = 1e-9
 FLOOR_ULPS = 2
