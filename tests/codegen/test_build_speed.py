@@ -42,18 +42,21 @@ def paper_law():
 
 # ------------------------------------------------------------------ one derivation, kb: auto
 @pytest.mark.parametrize(
-    "text",
+    "text, derivations",
     [
-        spec_text("mixed3", kb="auto"),
-        spec_text("nonaffine2", kb="auto", reference="input"),
+        (spec_text("mixed3", kb="auto", gains="spec"), 1),
+        (spec_text("nonaffine2", kb="auto", reference="input", gains="spec"), 1),
+        # gains: auto raises k_i for the coupling's damping (a k the parametric law does not
+        # carry), and kb: auto is chosen again with them: one more derivation, never more
+        (spec_text("mixed3", kb="auto"), 2),
     ],
 )
-def test_kb_auto_derives_once(text, monkeypatch):
+def test_kb_auto_derives_once(text, derivations, monkeypatch):
     calls = []
     real = law_module._derive
     monkeypatch.setattr(law_module, "_derive", lambda *a: calls.append(1) or real(*a))
     an = analyze_text(text)
-    assert len(calls) == 1
+    assert len(calls) == derivations
     # the bound kernels give exactly the z(0) the trials were judged with
     np.testing.assert_array_equal(initial_errors(an.law), an.z0)
     assert [s.kb for s in an.law.chain.steps] == [s.kb for s in an.chain.steps]
