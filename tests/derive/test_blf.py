@@ -93,8 +93,12 @@ def test_blf_shapes_and_gains():
     assert [st.k for st in ex.steps] == [3.0, 10.0, 10.0]  # docs/control-law.md, blf gains
     assert [st.k for st in spec_law("mixed3").chain.steps] == [2.0, 5.0, 8.0]
     assert [st.k for st in example_law("robot_link_blf").chain.steps] == [10.0, 10.0]
-    # fxt keeps its own k; blf.k is the other law's setting
-    assert [st.k for st in example_law("robot_link", "fxt").chain.steps] == [1.0, 1.0]
+    # fxt keeps its own k (the spec's 1, as gains: spec leaves it; gains: auto's damping floor
+    # raises it to w / sqrt(3)); blf.k is the other law's setting
+    spec = load_spec(EXAMPLES / "robot_link.yaml")
+    own = replace(spec.controller, law="fxt", gains="spec")
+    assert [st.k for st in analyze(replace(spec, controller=own)).chain.steps] == [1.0, 1.0]
+    assert all(st.k < 10.0 for st in example_law("robot_link", "fxt").chain.steps)
 
 
 def test_blf_is_not_adaptive_and_differs_from_fxt():

@@ -173,6 +173,7 @@ OPTIONS = {
     "per-step-lists": (
         "mixed3",
         {
+            "gains": "spec",  # the lists as written (gains: auto would raise k for damping)
             "k": [1, 2, 1.5],
             "kp": [0.5, 1, 2],
             "kq": [2, 1, 0.5],
