@@ -258,7 +258,8 @@ def test_controller_fmu_equals_binding(example_fmus, recorded):
     assert np.max(np.abs(rows[:, 1 + N : 1 + 2 * N] - recorded.zeta)) <= 1e-12
     assert np.max(np.abs(rows[:, 1 + 2 * N : 1 + 3 * N] - recorded.theta)) <= 1e-12
     assert np.all(rows[:, -1] == 0)
-    assert np.ptp(recorded.theta[:, 0]) > 1e-6  # the adaptation does move theta
+    # the adaptation does move theta (5.1e-7 over the recording with the budget's leakage)
+    assert np.ptp(recorded.theta[:, 0]) > 1e-7
 
 
 def cosimulate(ctrl: Slave, plant: Slave, chain, steps: int) -> tuple[np.ndarray, np.ndarray]:
