@@ -66,10 +66,11 @@ def test_pil_example(tmp_path, capsys, example, precision, t_final):
     assert 0 <= r["errors"]["target_vs_host"] <= tol["target_vs_host"]
     assert 0 <= r["errors"]["target_vs_reference"] <= tol["target_vs_reference"]
     # short horizons are far tighter than the whole-horizon tolerances (docs/pil.md); double
-    # target vs reference 1e-9, float 5e-3 / 1e-2: the derivative-matching start begins at every
+    # target vs reference 1e-9, float 5e-3 / 2e-2: the derivative-matching start begins at every
     # z_i = 0, where the last step's unpatched S_p amplifies rounding and libm differences from
-    # the first sample (paper example over 1 s: double 3.4e-10, float 1.3e-3 / 5.6e-3)
-    short = {"double": (1e-12, 1e-9), "float": (5e-3, 1e-2)}[precision]
+    # the first sample (paper example over 1 s: double 3.4e-10, float 1.3e-3 / 5.6e-3; float vs
+    # reference 1.06e-2 with the budget-designed gains' larger k)
+    short = {"double": (1e-12, 1e-9), "float": (5e-3, 2e-2)}[precision]
     assert r["errors"]["target_vs_host"] < short[0]
     assert r["errors"]["target_vs_reference"] < short[1]
     for part in ("controller_object", "image"):
