@@ -33,11 +33,14 @@ def load(directory: str | Path) -> ModuleType:
     name = json.loads((directory / "manifest.json").read_text())["name"]
     if not (directory / f"lib{name}.so").exists():
         compile_shared(directory, name)
-    spec = importlib.util.spec_from_file_location(
-        f"fxtgen_binding_{name}", directory / f"{name}.py"
-    )
+    return import_file(directory / f"{name}.py", f"fxtgen_binding_{name}")
+
+
+def import_file(path: Path, module_name: str) -> ModuleType:
+    """Import the Python file ``path`` as a module called ``module_name``."""
+    spec = importlib.util.spec_from_file_location(module_name, path)
     if spec is None or spec.loader is None:
-        raise ImportError(f"cannot load {name} from {directory}")
+        raise ImportError(f"cannot load {path}")
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     return module

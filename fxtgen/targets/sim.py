@@ -23,7 +23,6 @@ the simulator.
 from __future__ import annotations
 
 import hashlib
-import importlib.util
 import json
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -33,6 +32,7 @@ import casadi as ca
 import numpy as np
 
 from fxtgen.codegen.build import Codegen, compile_shared
+from fxtgen.codegen.loader import import_file
 from fxtgen.codegen.printer import print_kernel
 from fxtgen.derive.law import Law
 from fxtgen.derive.symbolic import to_sx
@@ -186,14 +186,7 @@ class Sources:
 def load_module(directory: Path, name: str) -> ModuleType:
     """Import ``<name>_sim.py`` of a build directory (the user's own ``fxtgen build --sim``;
     fxtgen's own runs never import from a folder, see :mod:`fxtgen.targets.sim_cache`)."""
-    spec = importlib.util.spec_from_file_location(
-        f"fxtgen_sim_{name}_{directory.name}", directory / f"{name}_sim.py"
-    )
-    if spec is None or spec.loader is None:
-        raise ImportError(f"cannot load {name} from {directory}")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+    return import_file(directory / f"{name}_sim.py", f"fxtgen_sim_{name}_{directory.name}")
 
 
 def sources(
