@@ -109,6 +109,27 @@ class Evaluation:
     newton_iters: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
 
 
+@dataclass
+class _Pass:
+    """One pass of steps 1..N (:meth:`Reference._steps`): per step, in step order."""
+
+    status: int
+    alphas: list[Series] = field(default_factory=list)
+    z: list[float] = field(default_factory=list)
+    zeta: list[float] = field(default_factory=list)
+    theta_dot: list[float] = field(default_factory=list)
+    r: list[float] = field(default_factory=list)
+    c: list[float] = field(default_factory=list)
+    nu: list[float] = field(default_factory=list)
+    w: list[float] = field(default_factory=list)  # NaN for `none`
+    a: list[float] = field(default_factory=list)  # Newton solutions, one per implicit step
+    residuals: list[float] = field(default_factory=list)
+    iters: list[int] = field(default_factory=list)
+    newton_ok: bool = True
+    #: the steps' estimates of the model's error (`flow: compensated`), None where there is none
+    estimates: list[Series | None] = field(default_factory=list)
+
+
 def _finite(*values) -> bool:
     """Every entry of every value (numbers, arrays, lists) is finite."""
     return all(
@@ -345,62 +366,28 @@ class Reference:
         # section 3), then the final one.
         for _ in range(N - 1 if self.model and ch.flow == "compensated" else 0):
             xs = self._state_series(
-                X, self._steps(yds, step_terms, xs, theta, filt, warm, status)[-1]
+                X, self._steps(yds, step_terms, xs, theta, filt, warm, status).estimates
             )
-        (
-            status,
-            alphas,
-            zs,
-            zetas,
-            thdots,
-            rs,
-            cs,
-            nus,
-            ws,
-            a_sol,
-            residuals,
-            iters,
-            newton_ok,
-            _,
-        ) = self._steps(yds, step_terms, xs, theta, filt, warm, status)
-        return self._evaluation(
-            status,
-            alphas,
-            zs,
-            zetas,
-            thdots,
-            rs,
-            cs,
-            nus,
-            ws,
-            a_sol,
-            residuals,
-            iters,
-            newton_ok,
-            filt,
-        )
+        return self._evaluation(self._steps(yds, step_terms, xs, theta, filt, warm, status), filt)
 
-    def _steps(self, yds: Series, step_terms, xs: list[Series], theta, filt, warm, status):
-        """Steps 1..N along the state series ``xs``: (status, alphas, z, zeta, theta', r, c,
-        nu, w, Newton solutions, residuals, iterations, Newton ok, the steps' estimates)."""
+    def _steps(self, yds: Series, step_terms, xs: list[Series], theta, filt, warm, status) -> _Pass:
+        """Steps 1..N along the state series ``xs``."""
         ch, steps = self.chain, self.chain.steps
         env = dict(zip(self.names, xs, strict=True))
         features = dict(env, yd=yds)
 
-        alphas, zs, zetas, thdots, rs, cs, nus, ws = [], [], [], [], [], [], [], []
-        a_sol, residuals, iters, estimates = [], [], [], []
-        newton_ok = True
+        out = _Pass(status)
         alpha_prev = yds  # alpha_0 = y_d
         carry = None
         for i, st in enumerate(steps):
             z = xs[i] - alpha_prev  # eq. 4, 24, 44
-            if status == STATUS_OK and not abs(float(z.co[0])) < st.kb:
-                status = STATUS_CONSTRAINT
+            if out.status == STATUS_OK and not abs(float(z.co[0])) < st.kb:
+                out.status = STATUS_CONSTRAINT
             gbar = None if i == 0 else functools.partial(self._gbar, i, env, alpha_prev, z)
             zc = clipped_error(z, st.kb, ch.fallback)  # = z inside the margin
             terms = step_terms(StepInput(st, zc, features, float(theta[i]), gbar, carry))
-            thdots.append(terms.theta_dot)
-            estimates.append(terms.estimate)
+            out.theta_dot.append(terms.theta_dot)
+            out.estimates.append(terms.estimate)
             zeta, carry = terms.zeta, terms.carry
 
             # virtual control alpha_i by the compensation option
@@ -422,59 +409,28 @@ class Reference:
                     base = {nm: np.float64(env[nm].co[0]) for nm in self.names[: i + 1]}
                     w0 = float(w.co[0])
                     a, res, ok, it = self._newton(i, base, w0, float(warm[j]))
-                    a_sol.append(a)
-                    residuals.append(res)
-                    iters.append(it)
-                    if status == STATUS_OK and not ok:
-                        status = STATUS_NEWTON
-                    newton_ok = newton_ok and ok
+                    out.a.append(a)
+                    out.residuals.append(res)
+                    out.iters.append(it)
+                    if out.status == STATUS_OK and not ok:
+                        out.status = STATUS_NEWTON
+                    out.newton_ok = out.newton_ok and ok
                     alpha = self._implicit_series(i, env, w, a)
 
-            alphas.append(alpha)
-            zs.append(float(z.co[0]))
-            zetas.append(float(zeta.co[0]))
-            rs.append(terms.r)
-            cs.append(terms.c)
-            nus.append(terms.nu)
-            ws.append(np.nan if w is None else float(w.co[0]))
+            out.alphas.append(alpha)
+            out.z.append(float(z.co[0]))
+            out.zeta.append(float(zeta.co[0]))
+            out.r.append(terms.r)
+            out.c.append(terms.c)
+            out.nu.append(terms.nu)
+            out.w.append(np.nan if w is None else float(w.co[0]))
             alpha_prev = alpha
-        return (
-            status,
-            alphas,
-            zs,
-            zetas,
-            thdots,
-            rs,
-            cs,
-            nus,
-            ws,
-            a_sol,
-            residuals,
-            iters,
-            newton_ok,
-            estimates,
-        )
+        return out
 
-    def _evaluation(
-        self,
-        status,
-        alphas,
-        zs,
-        zetas,
-        thdots,
-        rs,
-        cs,
-        nus,
-        ws,
-        a_sol,
-        residuals,
-        iters,
-        newton_ok,
-        filt,
-    ) -> Evaluation:
+    def _evaluation(self, p: _Pass, filt: np.ndarray) -> Evaluation:
         """The Evaluation of the final pass (filter derivatives, finiteness, completeness)."""
         ch, N = self.chain, self.N
-        alpha_values = np.array([float(al.co[0]) for al in alphas])
+        alpha_values = np.array([float(al.co[0]) for al in p.alphas])
         filter_dot = np.zeros(len(filt))
         # af_i' = afd_i, afd_i' = omega^2 (alpha_{i-1} - af_i) - 2 damping omega afd_i
         for i in range(2, N + 1 if len(filt) else 2):
@@ -482,35 +438,36 @@ class Reference:
             om, dz = ch.filter_omega, ch.filter_damping
             filter_dot[2 * (i - 2)] = afd
             filter_dot[2 * (i - 2) + 1] = om**2 * (alpha_values[i - 2] - af) - 2 * dz * om * afd
-        alpha_derivs = [al.derivatives() for al in alphas]
-        thdots = np.array(thdots)
+        alpha_derivs = [al.derivatives() for al in p.alphas]
+        thdots = np.array(p.theta_dot)
         finite = _finite(alpha_values, thdots, filter_dot, *alpha_derivs)
+        status = p.status
         if status == STATUS_OK and not finite:
             status = STATUS_NONFINITE
         complete = status == STATUS_OK or (
             status == STATUS_CONSTRAINT
             and ch.fallback is not None
             and finite
-            and len(a_sol) == len(self.implicit)
-            and newton_ok
+            and len(p.a) == len(self.implicit)
+            and p.newton_ok
         )
         return Evaluation(
             status=status,
             complete=complete,
             control=float(alpha_values[-1]),
             alpha=alpha_values,
-            z=np.array(zs),
-            zeta=np.array(zetas),
+            z=np.array(p.z),
+            zeta=np.array(p.zeta),
             theta_dot=thdots,
             filter_dot=filter_dot,
-            a=np.array(a_sol, dtype=float),
-            residual=float(max(residuals, default=0.0)),
+            a=np.array(p.a, dtype=float),
+            residual=float(max(p.residuals, default=0.0)),
             alpha_derivs=alpha_derivs,
-            r=np.array(rs),
-            c=np.array(cs),
-            nu=np.array(nus),
-            w=np.array(ws),
-            newton_iters=np.array(iters, dtype=int),
+            r=np.array(p.r),
+            c=np.array(p.c),
+            nu=np.array(p.nu),
+            w=np.array(p.w),
+            newton_iters=np.array(p.iters, dtype=int),
         )
 
 
