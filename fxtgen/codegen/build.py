@@ -26,7 +26,7 @@ import jinja2
 
 from fxtgen import progress
 from fxtgen.codegen.escape import COMMENTS, c_comment
-from fxtgen.codegen.printer import count_flops, function_name, literal, print_kernel
+from fxtgen.codegen.printer import PART_SIZE, count_flops, function_name, literal, print_kernel
 from fxtgen.derive.law import NEWTON_FAIL, Law, function
 from fxtgen.errors import FxtError
 from fxtgen.laws import FAMILIES
@@ -191,16 +191,16 @@ class Codegen:
         lit = self.env.filters["lit"]
         tol, fail = (ch.newton_tol, NEWTON_FAIL) if p == "double" else FLOAT_NEWTON
         real = f"{self.name}_real"
+        kernel = functools.partial(print_kernel, real=real, precision=p, part_size=self.part_size())
         kernels = []
         if law.blend is not None:
-            kernels.append(print_kernel(law.blend, "blend", real, p, ("s",), ("m",)))
+            kernels.append(kernel(law.blend, "blend", args=("s",), results=("m",)))
         for stage, res in zip(map(function, law.stages), map(function, law.residuals), strict=True):
-            kernels.append(print_kernel(stage, stage.name(), real, p, results=("out", "mw")))
-            kernels.append(print_kernel(res, res.name(), real, p))
-        kernels.append(print_kernel(function(law.output), "output", real, p))
+            kernels.append(kernel(stage, stage.name(), results=("out", "mw")))
+            kernels.append(kernel(res, res.name()))
+        kernels.append(kernel(function(law.output), "output"))
         if law.start is not None:
-            start = function(law.start)
-            kernels.append(print_kernel(start, "start_offset", real, p, ("s",), ("c",)))
+            kernels.append(kernel(function(law.start), "start_offset", args=("s",), results=("c",)))
         return {
             "banner": self.banner("c"),
             "name": self.name,
@@ -264,6 +264,14 @@ class Codegen:
             if all(s.theta_cap is None for s in ch.steps)
             else [lit(UNCAPPED if s.theta_cap is None else s.theta_cap) for s in ch.steps],
         }
+
+    def part_size(self) -> int | None:
+        """Statements per printed function: kernels whole while the C compiles at -O2
+        (:func:`compile_plan`; split kernels share their work array through a pointer, so gcc
+        keeps values in memory: three-mass -21.6 % instructions per step unsplit), in parts of
+        :data:`PART_SIZE` beyond."""
+        statements = sum(f.n_instructions() for f in self.kernels())
+        return PART_SIZE if statements > LARGE_C_LINES else None
 
     def gain_lines(self) -> list[str]:
         """The header's statement of the gains per step and of what `gains: auto` chose."""

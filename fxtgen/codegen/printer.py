@@ -16,7 +16,7 @@ from fxtgen.derive.symbolic import LIBM_CALLS
 
 _INFIX = {ca.OP_ADD: "+", ca.OP_SUB: "-", ca.OP_MUL: "*", ca.OP_DIV: "/"}
 _COMPARE = {ca.OP_LT: "<", ca.OP_LE: "<=", ca.OP_EQ: "==", ca.OP_NE: "!="}
-#: Statements per printed function (a longer kernel is printed in parts).
+#: Statements per printed function of a kernel printed in parts (fxtgen.codegen.build).
 PART_SIZE = 2000
 
 
@@ -60,21 +60,21 @@ def print_kernel(
     precision: str,
     args: tuple[str, ...] = ("s", "a", "m"),
     results: tuple[str, ...] = ("out",),
-    part_size: int = PART_SIZE,
+    part_size: int | None = PART_SIZE,
 ) -> str:
     """``static void cname(const real *s, .., real *out, ..)`` computing ``f``: one pointer per
     input (``args``) and output (``results``) of the Function.
 
-    A kernel of more than ``part_size`` statements is printed as consecutive parts of at most
-    that many, ``cname_0``, ``cname_1``, .., each a function over the kernel's work array, called
-    in turn by ``cname``: the same operations in the same order, in functions small enough for
-    the compiler's time to stay linear in the code (and to compile on several cores, see
-    fxtgen.codegen.build.compile_plan).
+    A kernel of more than ``part_size`` statements (None: no limit) is printed as consecutive
+    parts of at most that many, ``cname_0``, ``cname_1``, .., each a function over the kernel's
+    work array, called in turn by ``cname``: the same operations in the same order, in functions
+    small enough for the compiler's time to stay linear in the code (and to compile on several
+    cores, see fxtgen.codegen.build.compile_plan).
     """
     params = [f"const {real} *{a}" for a in args] + [f"{real} *{r}" for r in results]
     body, used = _statements(f, args, results, precision)
     work = f"{real} w[{max(f.sz_w(), 1)}];"
-    if len(body) <= part_size:
+    if part_size is None or len(body) <= part_size:
         return _function(cname, params, [work], body, set().union(*used), args) + "\n"
     texts: list[str] = []
     calls: list[str] = []

@@ -453,8 +453,10 @@ static void blend(const chain5_model_error_real *s, chain5_model_error_real *m)
     m[5] = w[5];
 }
 
-static void output_0(const chain5_model_error_real *s, const chain5_model_error_real *m, chain5_model_error_real *w)
+static void output(const chain5_model_error_real *s, const chain5_model_error_real *a, const chain5_model_error_real *m, chain5_model_error_real *out)
 {
+    chain5_model_error_real w[654];
+    (void)a;
     w[0] = 3.0;
     w[1] = 4.0;
     w[2] = 5.0;
@@ -2455,9 +2457,6 @@ static void output_0(const chain5_model_error_real *s, const chain5_model_error_
     w[634] = w[375] * w[366];
     w[633] = w[633] + w[634];
     w[634] = w[160] * w[624];
-}
-static void output_1(const chain5_model_error_real *m, chain5_model_error_real *w)
-{
     w[635] = w[365] * w[366];
     w[634] = w[634] + w[635];
     w[635] = w[94] * w[624];
@@ -4458,9 +4457,6 @@ static void output_1(const chain5_model_error_real *m, chain5_model_error_real *
     w[227] = ((w[284] != 0.0) ? w[227] : 0.0);
     w[497] = w[497] + w[227];
     w[496] = w[496] * w[115];
-}
-static void output_2(const chain5_model_error_real *s, chain5_model_error_real *out, chain5_model_error_real *w)
-{
     w[11] = w[11] * w[416];
     w[11] = ((w[284] != 0.0) ? w[11] : 0.0);
     w[11] = ((w[284] != 0.0) ? w[11] : 0.0);
@@ -5384,14 +5380,6 @@ static void output_2(const chain5_model_error_real *s, chain5_model_error_real *
     out[18] = w[510];
     out[19] = w[0];
     out[20] = w[8];
-}
-static void output(const chain5_model_error_real *s, const chain5_model_error_real *a, const chain5_model_error_real *m, chain5_model_error_real *out)
-{
-    chain5_model_error_real w[654];
-    (void)a;
-    output_0(s, m, w);
-    output_1(m, w);
-    output_2(s, out, w);
 }
 
 static void start_offset(const chain5_model_error_real *s, chain5_model_error_real *c)

@@ -1352,8 +1352,9 @@ static void residual2(const flexible_joint_real *s, const flexible_joint_real *a
     out[1] = w[0];
 }
 
-static void output_0(const flexible_joint_real *s, const flexible_joint_real *a, const flexible_joint_real *m, flexible_joint_real *w)
+static void output(const flexible_joint_real *s, const flexible_joint_real *a, const flexible_joint_real *m, flexible_joint_real *out)
 {
+    flexible_joint_real w[745];
     w[0] = 3.0;
     w[1] = 4.0;
     w[2] = 5.0;
@@ -3354,9 +3355,6 @@ static void output_0(const flexible_joint_real *s, const flexible_joint_real *a,
     w[36] = ((w[13] != 0.0) ? w[36] : 0.0);
     w[6] = w[6] + w[36];
     w[27] = w[27] + w[27];
-}
-static void output_1(flexible_joint_real *w)
-{
     w[27] = w[27] * w[9];
     w[27] = ((w[13] != 0.0) ? w[27] : 0.0);
     w[6] = w[6] + w[27];
@@ -5357,9 +5355,6 @@ static void output_1(flexible_joint_real *w)
     w[652] = w[652] + w[632];
     w[632] = w[590] * w[677];
     w[456] = w[456] + w[632];
-}
-static void output_2(const flexible_joint_real *s, const flexible_joint_real *m, flexible_joint_real *out, flexible_joint_real *w)
-{
     w[456] = w[456] - w[38];
     w[38] = w[596] * w[456];
     w[38] = w[38] + w[38];
@@ -6233,13 +6228,6 @@ static void output_2(const flexible_joint_real *s, const flexible_joint_real *m,
     out[18] = w[653];
     out[19] = w[24];
     out[20] = w[3];
-}
-static void output(const flexible_joint_real *s, const flexible_joint_real *a, const flexible_joint_real *m, flexible_joint_real *out)
-{
-    flexible_joint_real w[745];
-    output_0(s, a, m, w);
-    output_1(w);
-    output_2(s, m, out, w);
 }
 
 static void start_offset(const flexible_joint_real *s, flexible_joint_real *c)

@@ -582,8 +582,10 @@ static void blend(const three_mass_real *s, three_mass_real *m)
     m[6] = w[5];
 }
 
-static void stage4_0(const three_mass_real *s, const three_mass_real *m, three_mass_real *w)
+static void stage4(const three_mass_real *s, const three_mass_real *a, const three_mass_real *m, three_mass_real *out, three_mass_real *mw)
 {
+    three_mass_real w[784];
+    (void)a;
     w[0] = 3.0;
     w[1] = 4.0;
     w[2] = 0.5;
@@ -2584,9 +2586,6 @@ static void stage4_0(const three_mass_real *s, const three_mass_real *m, three_m
     w[585] = w[263] * w[508];
     w[586] = w[560] * w[536];
     w[586] = ((w[117] != 0.0) ? w[586] : 0.0);
-}
-static void stage4_1(const three_mass_real *s, three_mass_real *out, three_mass_real *mw, three_mass_real *w)
-{
     w[586] = ((w[117] != 0.0) ? w[586] : 0.0);
     w[585] = w[585] + w[586];
     w[586] = w[261] * w[508];
@@ -4587,9 +4586,6 @@ static void stage4_1(const three_mass_real *s, three_mass_real *out, three_mass_
     mw[856] = w[95];
     mw[857] = w[767];
     mw[858] = w[769];
-}
-static void stage4_2(three_mass_real *mw, three_mass_real *w)
-{
     mw[859] = w[770];
     mw[860] = w[771];
     mw[861] = w[100];
@@ -4649,14 +4645,6 @@ static void stage4_2(three_mass_real *mw, three_mass_real *w)
     mw[907] = w[395];
     mw[908] = w[603];
 }
-static void stage4(const three_mass_real *s, const three_mass_real *a, const three_mass_real *m, three_mass_real *out, three_mass_real *mw)
-{
-    three_mass_real w[784];
-    (void)a;
-    stage4_0(s, m, w);
-    stage4_1(s, out, mw, w);
-    stage4_2(mw, w);
-}
 
 static void residual4(const three_mass_real *s, const three_mass_real *a, const three_mass_real *m, three_mass_real *out)
 {
@@ -4683,8 +4671,9 @@ static void residual4(const three_mass_real *s, const three_mass_real *a, const 
     out[1] = w[0];
 }
 
-static void output_0(const three_mass_real *s, const three_mass_real *a, const three_mass_real *m, three_mass_real *w)
+static void output(const three_mass_real *s, const three_mass_real *a, const three_mass_real *m, three_mass_real *out)
 {
+    three_mass_real w[831];
     w[0] = 3.0;
     w[1] = 4.0;
     w[2] = 5.0;
@@ -6685,9 +6674,6 @@ static void output_0(const three_mass_real *s, const three_mass_real *a, const t
     w[790] = w[790] * w[786];
     w[779] = w[779] + w[790];
     w[790] = w[788] * w[9];
-}
-static void output_1(const three_mass_real *m, three_mass_real *w)
-{
     w[785] = w[786] * w[727];
     w[790] = w[790] + w[785];
     w[785] = w[784] * w[782];
@@ -8688,9 +8674,6 @@ static void output_1(const three_mass_real *m, three_mass_real *w)
     w[387] = m[718];
     w[398] = w[387] * w[400];
     w[399] = w[399] + w[398];
-}
-static void output_2(const three_mass_real *m, three_mass_real *w)
-{
     w[398] = m[715];
     w[396] = w[398] * w[394];
     w[395] = m[716];
@@ -10691,9 +10674,6 @@ static void output_2(const three_mass_real *m, three_mass_real *w)
     w[53] = w[100] * w[53];
     w[86] = w[11] * w[90];
     w[404] = w[404] * w[86];
-}
-static void output_3(const three_mass_real *s, const three_mass_real *m, three_mass_real *out, three_mass_real *w)
-{
     w[90] = w[90] + w[90];
     w[90] = w[90] * w[16];
     w[404] = w[404] + w[90];
@@ -11081,14 +11061,6 @@ static void output_3(const three_mass_real *s, const three_mass_real *m, three_m
     out[22] = w[32];
     out[23] = w[0];
     out[24] = w[3];
-}
-static void output(const three_mass_real *s, const three_mass_real *a, const three_mass_real *m, three_mass_real *out)
-{
-    three_mass_real w[831];
-    output_0(s, a, m, w);
-    output_1(m, w);
-    output_2(m, w);
-    output_3(s, m, out, w);
 }
 
 static void start_offset(const three_mass_real *s, three_mass_real *c)

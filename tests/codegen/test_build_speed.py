@@ -171,9 +171,7 @@ def test_kernel_parts_compute_the_same_bits(compiler, tmp_path):
 def test_kernel_parts_misra_clean(monkeypatch):
     if shutil.which("cppcheck") is None:
         pytest.skip("cppcheck not installed (.ci/run installs it)")
-    monkeypatch.setattr(
-        codegen, "print_kernel", functools.partial(cprint.print_kernel, part_size=40)
-    )
+    monkeypatch.setattr(Codegen, "part_size", lambda self: 40)
     gen = Codegen(
         prepare(str(ROOT / "examples" / "robot_link.yaml")).law, "double", "robot_link.yaml"
     )
@@ -182,6 +180,19 @@ def test_kernel_parts_misra_clean(monkeypatch):
     report = misra.format_report(res)
     assert res.of("template") == [], report
     assert res.undocumented() == [], report
+
+
+def test_kernels_split_only_where_compiled_at_o1(monkeypatch):
+    """Kernels are printed whole while the C compiles at -O2, in parts beyond LARGE_C_LINES."""
+    gen = Codegen(paper_law(), "double", "paper_example_a.yaml")
+    assert gen.part_size() is None
+    assert not any(re.search(r"static void \w+_0\(", k) for k in gen.context()["kernels"])
+    statements = sum(f.n_instructions() for f in gen.kernels())
+    monkeypatch.setattr(codegen, "LARGE_C_LINES", statements - 1)
+    monkeypatch.setattr(codegen, "PART_SIZE", 500)  # the output kernel: ~1250 statements
+    split = Codegen(paper_law(), "double", "paper_example_a.yaml")
+    assert split.part_size() == 500
+    assert "static void output_0(" in "".join(split.context()["kernels"])
 
 
 # ------------------------------------------------------------------ compile plan
