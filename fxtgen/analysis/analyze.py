@@ -23,10 +23,11 @@ from fxtgen.derive.symbolic import to_sx
 from fxtgen.errors import SpecError
 from fxtgen.laws import FAMILIES
 from fxtgen.laws.fxt.gains import auto_k, auto_steps, coupling_rates
-from fxtgen.model import scale
+from fxtgen.model import scale, tunable
 from fxtgen.model.expr import NONSMOOTH, Expr, Num, Var, calls, names, substitute
 from fxtgen.model.problem import PER_STEP_KEYS, Budget, Chain, Spec, Step, Where
 from fxtgen.model.scale import DEFAULT_INPUT_RANGE
+from fxtgen.model.tunable import Tunable
 from fxtgen.spec import limits
 
 #: `gains: auto`: the reference path's points for the coupling rates, and the one-point
@@ -371,6 +372,7 @@ def analyze(spec: Spec) -> Analysis:
         gains_auto=tuple(gains_auto),
         units=dict(spec.units),
         budget=budget,
+        tunables=_tunables(spec, N),
         **_transition(spec, ctl.transition),
     )
     chain = with_spec_start(chain)
@@ -406,6 +408,7 @@ def analyze(spec: Spec) -> Analysis:
     choice = ""
     if ctl.transition == "auto" and chain.transition > 0.0:
         chain, choice, parametric = auto_transition(parametric, chain)
+    _check_defaults(spec, chain)
     law = parametric.bind(chain)
     if spec.sensors.noise and FAMILIES[chain.law].adaptive:
         chain, z0, law = _with_noise(spec, chain, law)
@@ -433,6 +436,35 @@ def analyze(spec: Spec) -> Analysis:
         else {}
     )
     return Analysis(chain, slopes, z0, bounds, law, warnings, choice, explained)
+
+
+def _tunables(spec: Spec, N: int) -> tuple[Tunable, ...]:
+    """The run-time parameters of `tunable:` (docs/spec.md): one per step of a gain, in the
+    order of the section; a gain the law family does not have is an error."""
+    excluded = FAMILIES[spec.controller.law].excluded
+    out: list[Tunable] = []
+    for key, rng in spec.tunable.items():
+        if key in excluded:
+            raise SpecError(
+                _where(spec, f"tunable.{key}" if f"tunable.{key}" in spec.where else "tunable"),
+                f"{key} cannot be tunable under law {spec.controller.law}: {excluded[key]}",
+            )
+        steps = (0,) if key in tunable.ACTUATOR else range(1, N + 1)
+        out += [Tunable(key, i, rng) for i in steps]
+    return tuple(out)
+
+
+def _check_defaults(spec: Spec, chain: Chain) -> None:
+    """Each run-time parameter's default (the spec's value, or what `gains: auto` or `kb: auto`
+    chose) within the range its setter accepts."""
+    for t in chain.tunables:
+        value = chain.parameter_value(t)
+        if not t.range.holds(value):
+            raise SpecError(
+                _where(spec, f"tunable.{t.key}" if f"tunable.{t.key}" in spec.where else "tunable"),
+                f"{t.name}'s default {value:.6g} (the value the chain uses) is outside the "
+                f"range {t.range} given for it",
+            )
 
 
 def _width_warnings(spec: Spec, chain: Chain) -> list[str]:

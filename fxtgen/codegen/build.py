@@ -30,7 +30,9 @@ from fxtgen.codegen.printer import PART_SIZE, count_flops, function_name, litera
 from fxtgen.derive.law import NEWTON_FAIL, Law, function
 from fxtgen.errors import FxtError
 from fxtgen.laws import FAMILIES
+from fxtgen.model import tunable
 from fxtgen.model.expr import to_text
+from fxtgen.model.status import STATUS_PARAM_RANGE, STATUS_PARAM_RULE
 from fxtgen.output import Folder, OutputError, manifest_files, write_folder
 from fxtgen.templating import environment
 from fxtgen.version import __version__
@@ -148,6 +150,16 @@ class Codegen:
                     "command filter states af_i, afd_i, i = 2..N",
                 )
             )
+        if ch.tunables:
+            out.append(
+                Field(
+                    "params",
+                    f"{self.name}_params",
+                    1,
+                    False,
+                    f"run-time parameters: set them by {self.name}_set_parameter",
+                )
+            )
         out += [
             Field("last_u", real, 1, False, "last output (returned on a fault)"),
             Field("residual", real, 1, False, "largest Newton residual of the last step"),
@@ -224,12 +236,13 @@ class Codegen:
             "newton_start": [lit(v) for v in ch.newton_start],
             "newton_start_py": [repr(float(v)) for v in ch.newton_start],
             "kb": [lit(s.kb) for s in ch.steps],
+            **self.parameter_context(),
             "extended": ch.extended,
             "filter": ch.compensation == "filter",
             "fallback": ch.fallback is not None,
             "transition": None if law.start is None else lit(ch.transition),
             "start_box": self.start_box(),
-            "s_start": law.ns - ch.start_size,
+            "s_start": law.ns - ch.start_size - len(ch.tunables),
             "nstart": ch.start_size,
             "NB": law.nb,
             "blend_rate": None if law.blend is None else lit(1.0 / ch.transition),
@@ -272,6 +285,55 @@ class Codegen:
         :data:`PART_SIZE` beyond."""
         statements = sum(f.n_instructions() for f in self.kernels())
         return PART_SIZE if statements > LARGE_C_LINES else None
+
+    def parameter_context(self) -> dict:
+        """The run-time parameters (`tunable:`) for the templates: their table and what reads
+        them (kb_i in the constraint test, the actuator limits in the step); without any, the
+        constants of the spec (and nothing else changes in the generated files)."""
+        ch, NAME, lit = self.chain, self.name.upper(), self.env.filters["lit"]
+        params = [
+            {
+                "index": j,
+                "name": t.name,
+                "macro": f"{NAME}_P_{t.name.upper()}",
+                "default": lit(ch.parameter_value(t)),
+                "lo": lit(t.range.lo),
+                "hi": lit(t.range.hi),
+                "lo_open": t.range.lo_open,
+                "range": str(t.range),
+                "default_text": repr(ch.parameter_value(t)),
+                "bound": t.key == tunable.BOUND,
+                "step": t.step,
+                "py": repr((j, ch.parameter_value(t), t.range.lo, t.range.hi, t.range.lo_open)),
+            }
+            for j, t in enumerate(ch.tunables)
+        ]
+        by_name = {p["name"]: p for p in params}
+        s_p = self.law.ns - len(params)
+        kb = [
+            f"s[{s_p + by_name[f'kb_{s.index}']['index']}]" if f"kb_{s.index}" in by_name else None
+            for s in ch.steps
+        ]
+        limits = {
+            key: (
+                f"st->params.value[{by_name[key]['macro']}]"
+                if key in by_name
+                else f"{NAME}_{key.upper()}"
+            )
+            for key in ("u_max", "u_rate")
+        }
+        return {
+            "NP": len(params),
+            "params": params,
+            "s_p": s_p,
+            "kb_read": kb if any(v is not None for v in kb) else None,
+            "U_MAX": limits["u_max"],
+            "U_RATE": limits["u_rate"],
+            "u_max_fixed": "u_max" not in by_name,
+            "u_rate_fixed": "u_rate" not in by_name,
+            "PARAM_RANGE": STATUS_PARAM_RANGE,
+            "PARAM_RULE": STATUS_PARAM_RULE,
+        }
 
     def gain_lines(self) -> list[str]:
         """The header's statement of the gains per step and of what `gains: auto` chose."""

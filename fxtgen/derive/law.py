@@ -143,6 +143,8 @@ class Law:
             parts.append(filt)
         if self.start is not None:
             parts.append((0.0, *self.chain.transition_offset) if start is None else start)
+        if self.chain.tunables:
+            parts.append(self.chain.parameter_values())
         return np.concatenate([np.asarray(p, dtype=float).ravel() for p in parts])
 
     def split_output(self, out: np.ndarray) -> dict[str, np.ndarray | float]:
@@ -365,15 +367,20 @@ def derive_parametric(chain: Chain) -> ParametricLaw:
     yd_in = ca.SX.sym("yd", N + 1) if chain.reference is None else None
     filt = ca.SX.sym("filt", 2 * (N - 1)) if chain.compensation == "filter" else None
     start = ca.SX.sym("start", chain.start_size) if chain.transition > 0.0 else None
-    parts += [p for p in (yd_in, filt, start) if p is not None]
+    P = ca.SX.sym("P", len(chain.tunables)) if chain.tunables else None
+    parts += [p for p in (yd_in, filt, start, P) if p is not None]
     s = ca.vertcat(*parts)
     a = ca.SX.sym("a", len(chain.implicit_steps))
     table = Parameters()
     # kb_i traced: a Parameter stands for the number (it converts to its SX symbol)
-    kbs = [cast(float, table.entry(j)) for j in range(len(chain.steps))]
-    traced = replace(
-        chain, steps=tuple(replace(st, kb=kb) for st, kb in zip(chain.steps, kbs, strict=True))
-    )
+    steps = [replace(st, kb=cast(float, table.entry(j))) for j, st in enumerate(chain.steps)]
+    # run-time parameters (`tunable:`): the kernels read P, the end of s
+    for j, par in enumerate(chain.tunables):
+        if par.step:
+            assert P is not None  # chain.tunables is not empty
+            change: dict[str, Any] = {par.key: P[j]}
+            steps[par.step - 1] = replace(steps[par.step - 1], **change)
+    traced = replace(chain, steps=tuple(steps))
 
     tape = J.Tape()
     with tape, progress.stage(f"derive {chain.name}"):

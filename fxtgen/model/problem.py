@@ -13,10 +13,11 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from collections.abc import Mapping
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING, Any
 
-from fxtgen.model import scale
+from fxtgen.model import scale, tunable
 from fxtgen.model.expr import Expr
 from fxtgen.model.settings import (
     ActuatorSettings,
@@ -25,6 +26,7 @@ from fxtgen.model.settings import (
     SensorSettings,
     SimulationSettings,
 )
+from fxtgen.model.tunable import Range, Tunable
 
 if TYPE_CHECKING:
     from fxtgen.model.cases import Settings
@@ -90,6 +92,8 @@ class Spec:
     # what the loop must hold (`constraints:`): x_1 a band b (|x_1 - y_d| < b), any state an
     # interval (lo, hi); mapped to kb by the analysis
     constraints: dict[str, float | tuple[float, float]] = field(default_factory=dict)
+    # `tunable:`: spec key (k, kb, actuator.max, ..) -> the values its setter accepts
+    tunable: dict[str, Range] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -213,10 +217,47 @@ class Chain:
     gains_auto: tuple[str, ...] = ()  # what `gains: auto` changed (fxtgen.laws.fxt.gains)
     units: dict[str, str] = field(default_factory=dict)  # the spec's `units:` (figures only)
     budget: Budget | None = None  # the loop-gain budget `gains: auto` designs to
+    #: run-time parameters (`tunable:`): read by the kernels from the end of s, not folded
+    tunables: tuple[Tunable, ...] = ()
 
     @property
     def N(self) -> int:
         return len(self.steps)
+
+    def parameter_value(self, t: Tunable) -> float:
+        """The value of run-time parameter ``t`` in this chain."""
+        if t.key in tunable.ACTUATOR:
+            v = getattr(self, tunable.ACTUATOR[t.key][0])
+            assert v is not None  # an actuator limit is tunable only when declared
+            return float(v)
+        return float(getattr(self.steps[t.step - 1], t.key))
+
+    def parameter_values(self) -> list[float]:
+        """The parameter block (`tunable:`) of this chain, in its order."""
+        return [self.parameter_value(t) for t in self.tunables]
+
+    def with_parameters(self, new: Mapping[str, float]) -> Chain:
+        """This chain with the run-time parameters named in ``new`` (:attr:`Tunable.name`)
+        set; a name that is not one of its parameters, or a value outside its range, is a
+        ValueError."""
+        known = {t.name: t for t in self.tunables}
+        steps = list(self.steps)
+        fields: dict[str, Any] = {}
+        for name, value in new.items():
+            if name not in known:
+                raise ValueError(
+                    f"'{name}' is not a run-time parameter of {self.name}; they are: "
+                    f"{', '.join(known) or 'none (the spec has no tunable: section)'}"
+                )
+            t = known[name]
+            if not t.range.holds(float(value)):
+                raise ValueError(f"{name} = {value!r} is outside its range {t.range}")
+            if t.key in tunable.ACTUATOR:
+                fields[tunable.ACTUATOR[t.key][0]] = float(value)
+            else:
+                change: dict[str, Any] = {t.key: float(value)}
+                steps[t.step - 1] = replace(steps[t.step - 1], **change)
+        return replace(self, steps=tuple(steps), **fields)
 
     @property
     def n(self) -> int:

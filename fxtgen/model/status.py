@@ -12,6 +12,10 @@ STATUS_NONFINITE = 1  # non-finite t, x or intermediate value
 STATUS_CONSTRAINT = 2  # some |z_i| >= kb_i: outside the constrained set
 STATUS_NEWTON = 3  # an implicit virtual control did not converge
 
+#: what `<name>_set_parameter` returns besides OK (docs/spec.md, "tunable:")
+STATUS_PARAM_RANGE = 7  # an unknown parameter, or a value non-finite or outside its range
+STATUS_PARAM_RULE = 8  # a value its mid-run rule refuses now (kb_i not above |z_i|)
+
 #: the controller codes by value, as the generated header names them
 STATUS_NAMES = {
     STATUS_OK: "OK",

@@ -47,6 +47,7 @@ TOP_KEYS = (
     "sensors",
     "units",
     "constraints",
+    "tunable",
 )
 #: longest text of one unit in `units:`
 UNIT_LENGTH = 32

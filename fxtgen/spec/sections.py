@@ -10,10 +10,12 @@ import math
 from dataclasses import dataclass, field
 
 from fxtgen.errors import SpecError
+from fxtgen.model import tunable as tun
 from fxtgen.model.cases import Settings as RobustnessSettings
 from fxtgen.model.expr import Expr
 from fxtgen.model.problem import Spec, Where
 from fxtgen.model.settings import (
+    ActuatorSettings,
     CampaignSettings,
     ControllerSettings,
     SensorSettings,
@@ -31,6 +33,19 @@ from fxtgen.spec.schema import (
 )
 from fxtgen.spec.settings import SettingsChecker
 from fxtgen.spec.tree import Item
+
+#: `tunable:`: each key's admissible values (its range in `controller:` or `actuator:`), the
+#: default range of a setter
+TUNABLE_RANGES = {
+    "k": tun.Range(0.5, limits.GAIN, lo_open=True),
+    **{
+        key: tun.Range(0.0, limits.GAIN, lo_open=True)
+        for key in ("kp", "kq", "mu", "rho_p", "rho_q")
+    },
+    "kb": tun.Range(0.0, limits.MAGNITUDE, lo_open=True),
+    "actuator.max": tun.Range(limits.ACTUATOR_MIN, limits.MAGNITUDE),
+    "actuator.rate": tun.Range(limits.ACTUATOR_MIN, limits.MAGNITUDE),
+}
 
 
 class Checker(SettingsChecker):
@@ -160,6 +175,52 @@ class Checker(SettingsChecker):
                     out[key] = float(band)
         return out
 
+    def tunable(self, item: Item | None, actuator: ActuatorSettings) -> dict[str, tun.Range]:
+        """The `tunable:` section: which quantities stay run-time parameters (docs/spec.md,
+        "tunable:"): a list of keys, or a mapping key -> [lo, hi] (null: the key's default
+        range, :data:`TUNABLE_RANGES`); {} when absent."""
+        if item is None or item.value is None:
+            return {}
+        if isinstance(item.value, list):
+            found: dict[str, Item | None] = {}
+            for child in item.value:
+                key = child.raw.strip() if isinstance(child.raw, str) else None
+                if key not in tun.KEYS:
+                    got = repr(key) if key else kind_of(child)
+                    self.err(
+                        child.where,
+                        f"{got} cannot be tunable{suggest(key or '', tun.KEYS)}; tunable keys: "
+                        f"{', '.join(tun.KEYS)}",
+                    )
+                elif key in found:
+                    self.err(child.where, f"'{key}' is listed twice")
+                else:
+                    found[key] = None
+        else:
+            found = dict(self.mapping(item, tun.KEYS, what="tunable keys") or {})
+        self.at(item.where.key, item.where)
+        out: dict[str, tun.Range] = {}
+        for key, child in found.items():
+            if key in tun.ACTUATOR and getattr(actuator, key.split(".")[1]) is None:
+                where = item.where if child is None else child.key_where or child.where
+                self.err(where, f"{key} is tunable but not declared: give {key} its default")
+                continue
+            default = TUNABLE_RANGES[key]
+            if child is None or child.value is None:
+                out[key] = default
+                continue
+            pair = self.number_list(child, 2, "[lo, hi]")
+            if pair is None:
+                continue
+            lo, hi = float(pair[0]), float(pair[1])
+            if not lo < hi:
+                self.err(child.where, f"[{fmt(lo)}, {fmt(hi)}]: need lo < hi")
+            elif not (default.holds(lo) and default.holds(hi)):
+                self.err(child.where, f"[{fmt(lo)}, {fmt(hi)}] is not within {key}'s {default}")
+            else:
+                out[key] = tun.Range(lo, hi)
+        return out
+
     def box(self, item: Item, states: list[str], inp: str) -> dict[str, tuple[float, float]]:
         valid = [*states, "yd", inp]
         found = self.mapping(item, valid, what="keys (the states, yd, the input)")
@@ -264,6 +325,7 @@ def check(root: Item, problems: list[tuple[Where, str]], source: str, text_hash:
     sensors = ck.sensors(top.get("sensors"), states)
     units = ck.units(top.get("units"), [*states, *([m.input] if m.input else [])])
     constraints = ck.constraints(top.get("constraints"), states)
+    tunable = ck.tunable(top.get("tunable"), actuator)
     _sampling(ck, controller, simulation)
     robustness = ck.robustness(top.get("robustness"), states)
     campaign = ck.campaign(top.get("campaign"), states, m.parameters, m.initial, m.plant_parameters)
@@ -295,6 +357,7 @@ def check(root: Item, problems: list[tuple[Where, str]], source: str, text_hash:
         sensors=sensors,
         units=units,
         constraints=constraints,
+        tunable=tunable,
     )
 
 

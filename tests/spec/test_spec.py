@@ -391,7 +391,8 @@ def test_empty_and_non_mapping_spec(tmp_path: Path) -> None:
     assert (
         error(tmp_path, "") == "F:1:1: the spec is empty: expected a mapping with keys "
         "name, states, input, parameters, dynamics, plant, reference, initial_state, box, "
-        "controller, simulation, robustness, campaign, actuator, sensors, units, constraints"
+        "controller, simulation, robustness, campaign, actuator, sensors, units, constraints, "
+        "tunable"
     )
     assert error(tmp_path, "- 1\n").startswith("F:1:1: expected a mapping with keys name,")
 

@@ -1,0 +1,199 @@
+"""Run-time parameters (`tunable:`, docs/spec.md): the spec section, the kernels reading them
+from s, and the generated C's parameter block, setter and binding, judged against the numpy
+reference evaluated at the same values (a chain with those values folded in)."""
+
+from __future__ import annotations
+
+import functools
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fxtgen.codegen.build import Codegen
+from fxtgen.codegen.loader import build_temporary
+from fxtgen.derive.law import derive
+from fxtgen.errors import SpecError
+from fxtgen.model import tunable
+from fxtgen.pipeline import prepare_spec
+from fxtgen.reference import Reference, ReferenceController
+from fxtgen.sim.closed_loop import plant_rk4
+from fxtgen.spec.load import spec_from_text
+
+ROOT = Path(__file__).resolve().parents[2]
+ROBOT = (ROOT / "examples" / "robot_link.yaml").read_text()
+PAPER = (ROOT / "examples" / "paper_example_a.yaml").read_text()
+GAINS = "tunable: [k, kp, kq, mu, rho_p, rho_q, kb, actuator.max]\n"
+#: values other than the defaults, inside the ranges
+OTHER = {"k_1": 3.0, "kp_2": 0.7, "kq_1": 1.8, "mu_2": 4.0, "rho_p_1": 0.01, "kb_1": 0.3}
+
+
+def spec_of(text: str, extra: str):
+    return spec_from_text(text + "\n" + extra, "tuned.yaml")
+
+
+@functools.cache
+def law_of(name: str):
+    text = {"robot": ROBOT, "paper": PAPER}[name]
+    extra = GAINS if name == "robot" else "tunable: [k, kb, mu]\n"
+    return prepare_spec(spec_of(text, extra)).law
+
+
+@functools.cache
+def binding(name: str):
+    return build_temporary(law_of(name), "double", "tuned.yaml")
+
+
+def test_spec_section_forms_and_defaults():
+    spec = spec_of(ROBOT, "tunable: {k: [0.6, 20], kb: null}\n")
+    assert spec.tunable == {"k": tunable.Range(0.6, 20.0), "kb": tunable.Range(0.0, 1e12, True)}
+    chain = law_of("robot").chain
+    names = [t.name for t in chain.tunables]
+    assert names[:4] == ["k_1", "k_2", "kp_1", "kp_2"] and names[-1] == "u_max"
+    # the defaults are the chain's values: gains: auto's k, the spec's kb and actuator.max
+    values = dict(zip(names, chain.parameter_values(), strict=True))
+    assert values["kb_1"] == 0.1 and values["kb_2"] == 0.2 and values["u_max"] == 2.0
+    assert values["k_1"] == chain.steps[0].k
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        ("tunable: [k, gain]\n", "tuned.yaml:43:14: tunable[2]: 'gain' cannot be tunable"),
+        ("tunable: [k, k]\n", "'k' is listed twice"),
+        ("tunable: {k: [0.1, 3]}\n", "[0.1, 3] is not within k's (0.5, 1e+06]"),
+        ("tunable: {kp: [3, 1]}\n", "need lo < hi"),
+        ("tunable: [actuator.rate]\n", "actuator.rate is tunable but not declared"),
+        ("tunable: {k: [5, 9]}\n", "k_1's default 1.1547"),
+    ],
+)
+def test_spec_errors_name_the_place(extra, message):
+    with pytest.raises(SpecError) as info:
+        prepare_spec(spec_of(ROBOT, extra))
+    assert message in str(info.value)
+
+
+def test_blf_refuses_a_gain_it_does_not_have():
+    blf = (ROOT / "examples" / "robot_link_blf.yaml").read_text()
+    with pytest.raises(SpecError, match="kp cannot be tunable under law blf"):
+        prepare_spec(spec_of(blf, "tunable: [kp]\n"))
+
+
+@pytest.mark.parametrize("name", ["robot", "paper"])
+def test_kernels_at_other_values_match_the_reference(name):
+    """The kernels reading P at values other than the defaults = the numpy reference of the
+    chain with those values; and = a derivation with them folded in as constants."""
+    law = law_of(name)
+    chosen = {k: v for k, v in OTHER.items() if k in {t.name for t in law.chain.tunables}}
+    chain = law.chain.with_parameters(chosen)
+    at = replace(law, chain=chain)
+    folded = derive(replace(chain, tunables=()))
+    ref = Reference(chain)
+    rng = np.random.default_rng(1)
+    checked = 0
+    for _ in range(200):
+        X = [rng.uniform(*chain.box[s]) * 0.2 for s in chain.chain_states]
+        theta = rng.uniform(0.0, 0.5, chain.N)
+        t = float(rng.uniform(0.0, 5.0))
+        a, b = at.evaluate(t, X, theta), folded.evaluate(t, X, theta)
+        r = ref.evaluate(t, X, theta)
+        assert a["status"] == b["status"] == r.status
+        if not a["complete"]:
+            continue
+        checked += 1
+        scale = 1.0 + abs(r.control)
+        assert abs(a["control"] - r.control) <= 1e-9 * scale
+        assert abs(a["control"] - b["control"]) <= 1e-12 * scale
+        assert np.allclose(a["theta_dot"], r.theta_dot, rtol=1e-9, atol=1e-12)
+    assert checked >= 20
+
+
+def test_the_defaults_change_nothing():
+    """A tunable chain at its defaults = the chain built without `tunable:`."""
+    law = law_of("paper")
+    plain = prepare_spec(spec_from_text(PAPER, "tuned.yaml")).law
+    X, theta = [1.0, 0.1, -0.2], [0.3, 0.1, 0.0]
+    a, b = law.evaluate(0.5, X, theta), plain.evaluate(0.5, X, theta)
+    assert a["control"] == pytest.approx(b["control"], rel=1e-13)
+
+
+def test_c_setter_checks_range_and_the_kb_rule():
+    mod = binding("robot")
+    c = mod.Controller()
+    defaults = dict(c.parameters)
+    assert defaults == dict(
+        zip(mod.PARAMETERS, law_of("robot").chain.parameter_values(), strict=True)
+    )
+    for name, value in [("k_1", 0.5), ("k_1", float("nan")), ("kb_2", 0.0), ("u_max", 1e13)]:
+        with pytest.raises(ValueError, match="outside"):
+            c.set_parameter(name, value)
+    assert c.parameters == defaults  # a refused value changes nothing
+    with pytest.raises(ValueError, match="not a run-time parameter"):
+        c.set_parameter("eps_1", 1.0)
+    for k in range(300):
+        c.step(k * 1e-3, [0.05, 0.0])
+    z1 = abs(c.z[0])
+    assert z1 > 1e-3
+    with pytest.raises(ValueError, match=r"\|z_1\|"):
+        c.set_parameter("kb_1", 0.9 * z1)
+    c.set_parameter("kb_1", 1.1 * z1)
+    assert c.parameters["kb_1"] == 1.1 * z1
+    with pytest.raises(ValueError):  # atomic: k_2 fine, kp_1 not: neither is set
+        c.set_parameters({"k_2": 5.0, "kp_1": -1.0})
+    assert c.parameters["k_2"] == defaults["k_2"]
+    c.set_parameters({"k_2": 5.0, "kp_1": 3.0})
+    assert c.parameters["k_2"] == 5.0 and c.parameters["kp_1"] == 3.0
+    c.reset()
+    assert c.parameters == defaults  # init restores the defaults
+
+
+@pytest.mark.parametrize("name", ["robot", "paper"])
+def test_c_loop_with_a_mid_run_change_matches_the_reference(name):
+    """The C and the numpy reference controller in the same loop on the true plant, the
+    gains changed at t = 0.5 s to other values (on both): u the same at every sample."""
+    law = law_of(name)
+    chain = law.chain
+    chosen = {k: v for k, v in OTHER.items() if k in {t.name for t in chain.tunables}}
+    chosen.pop("kb_1", None)  # kb: its own test (the rule)
+    other = chain.with_parameters(chosen)
+    c, unchanged = binding(name).Controller(), binding(name).Controller()
+    rc = ReferenceController(chain)
+    step = plant_rk4(chain, chain.sample_time)
+    x = np.array(chain.initial_state)
+    h = chain.sample_time
+    worst = moved = 0.0
+    for k in range(1000):
+        t = k * h
+        if k == 500:
+            c.set_parameters(chosen)
+            rc.chain, rc.reference = other, Reference(other)
+        u_c, u_r = c.step(t, x), rc.step(t, x)
+        assert c.status == rc.status
+        worst = max(worst, abs(u_c - u_r) / max(1.0, abs(u_r)))
+        moved = max(moved, abs(u_c - unchanged.step(t, x)))
+        x = np.asarray(step(t, x, u_c)).ravel()
+    assert worst <= 1e-8
+    assert moved > 1e-3  # the change does change u
+
+
+def test_u_max_is_read_at_run_time():
+    mod = binding("robot")
+    c = mod.Controller()
+    c.set_parameter("u_max", 0.01)
+    u = c.step(0.0, [0.09, 0.5])
+    assert abs(u) == pytest.approx(0.01)
+    c.set_parameter("u_max", 2.0)
+    assert abs(c.step(1e-3, [0.09, 0.5])) > 0.01
+
+
+def test_header_documents_each_parameter():
+    files = Codegen(law_of("robot"), "double", "tuned.yaml").render()
+    h = files["robot_link.h"]
+    assert (
+        "#define ROBOT_LINK_P_KB_1 12  /* kb_1: default 0.1, range (0, 1e+12], above |z_1| */" in h
+    )
+    assert (
+        "int robot_link_set_parameter(robot_link_state *st, int index, robot_link_real value);" in h
+    )
+    assert "ROBOT_LINK_U_MAX" not in h  # the limit is a parameter, not a constant
