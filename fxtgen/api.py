@@ -463,11 +463,13 @@ class Controller:
             gen.render(), Path(directory) / law.chain.name, compile_lib, law.chain.name, measure=gen
         )
 
-    def fmu(self, directory: str | Path = ".", plant: bool = True) -> list[Path]:
-        """``<name>.fmu`` (and ``<name>_plant.fmu``) in ``directory`` (`fxtgen fmu`)."""
-        from fxtgen.targets.fmu import export
+    def fmu(self, directory: str | Path = ".", plant: bool = True, fmi: str = "2") -> list[Path]:
+        """``<name>.fmu`` (and ``<name>_plant.fmu``) in ``directory`` (`fxtgen fmu`); ``fmi``:
+        "2", "3" (``<name>_fmi3.fmu``, ..) or "both"."""
+        from fxtgen.targets.fmu import export, standards_of
 
-        return list(export(self.derive(), Path(directory), self.source, plant=plant))
+        standards = standards_of(fmi)
+        return list(export(self.derive(), Path(directory), self.source, plant, standards=standards))
 
 
 @dataclass(frozen=True)

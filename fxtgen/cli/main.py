@@ -445,7 +445,7 @@ def cmd_build(args) -> int:
             f"parts, {len(result.of('kernel'))} in the printed kernels"
         )
     if args.fmu:
-        write_fmus(law, target, Path(args.spec).name, plant=True)
+        write_fmus(law, target, Path(args.spec).name, plant=True, fmi=args.fmi)
     return 0
 
 
@@ -470,16 +470,17 @@ def board_footprint(law, args, c_lines: int) -> str:
         return f"(flash and RAM on a Cortex-M4F: not measured, {str(err).splitlines()[0]})"
 
 
-def write_fmus(law, directory: Path, spec_file: str, plant: bool) -> None:
-    from fxtgen.targets.fmu import export
+def write_fmus(law, directory: Path, spec_file: str, plant: bool, fmi: str) -> None:
+    """The FMUs of ``fmi`` ("2", "3" or "both") into ``directory``."""
+    from fxtgen.targets.fmu import export, standards_of
 
-    for path in export(law, directory, spec_file, plant=plant):
+    for path in export(law, directory, spec_file, plant=plant, standards=standards_of(fmi)):
         print(f"wrote {path}")
 
 
 def cmd_fmu(args) -> int:
     _, _, law = prepare(args.spec)
-    write_fmus(law, Path(args.output), Path(args.spec).name, plant=not args.no_plant)
+    write_fmus(law, Path(args.output), Path(args.spec).name, not args.no_plant, args.fmi)
     return 0
 
 
@@ -525,6 +526,10 @@ def cmd_pil(args) -> int:
 
 SPEC_HELP = "the plant spec (YAML, docs/spec.md)"
 PRECISION_HELP = "C floating-point type of the generated controller (default double)"
+FMI_CHOICES = ("2", "3", "both")
+FMI_HELP = (
+    "FMI version of the FMUs: 2 (<name>.fmu, default), 3 (<name>_fmi3.fmu) or both (docs/fmu.md)"
+)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -816,8 +821,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--fmu",
         action="store_true",
-        help="also write <name>.fmu and <name>_plant.fmu there (docs/fmu.md)",
+        help="also write <name>.fmu and <name>_plant.fmu there (docs/fmu.md; --fmi)",
     )
+    p.add_argument("--fmi", choices=FMI_CHOICES, default="2", help=FMI_HELP)
     p.add_argument(
         "--sim",
         action="store_true",
@@ -826,7 +832,9 @@ def parser() -> argparse.ArgumentParser:
     )
     p.set_defaults(func=cmd_build)
 
-    p = sub.add_parser("fmu", help="FMI 2.0 co-simulation FMUs of the controller and the plant")
+    p = sub.add_parser(
+        "fmu", help="FMI 2.0 / 3.0 co-simulation FMUs of the controller and the plant"
+    )
     p.add_argument("spec", help=SPEC_HELP)
     p.add_argument(
         "-o",
@@ -836,6 +844,7 @@ def parser() -> argparse.ArgumentParser:
         help="directory for <name>.fmu and <name>_plant.fmu (default: .)",
     )
     p.add_argument("--no-plant", action="store_true", help="only the controller FMU")
+    p.add_argument("--fmi", choices=FMI_CHOICES, default="2", help=FMI_HELP)
     p.set_defaults(func=cmd_fmu)
 
     p = sub.add_parser("verify", help="compare the generated C with the numpy reference")

@@ -569,6 +569,8 @@ def build_folder(name: str) -> Folder:
                 f"lib{name}_sim.so",
                 f"{name}.fmu",
                 f"{name}_plant.fmu",
+                f"{name}_fmi3.fmu",
+                f"{name}_plant_fmi3.fmu",
             }
         ),
         option="-o",

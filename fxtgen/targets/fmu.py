@@ -1,12 +1,16 @@
-"""FMI 2.0 co-simulation FMUs of a controller and of its true plant (`fxtgen fmu`, docs/fmu.md).
+"""FMI 2.0 and FMI 3.0 co-simulation FMUs of a controller and of its true plant (`fxtgen fmu`,
+docs/fmu.md).
 
-The controller FMU wraps the generated C of :mod:`fxtgen.codegen.build` unchanged: at the FMU's time
-t_k = t0 + k h its outputs are those of one controller sample (docs/control-law.md section 4)
-at the current inputs (direct feedthrough), and ``fmi2DoStep`` over exactly h commits it. The
-plant FMU integrates the spec's true plant by the RK4 step of
-:func:`fxtgen.sim.closed_loop.plant_rk4`
-printed by :mod:`fxtgen.codegen.printer`. Each ``.fmu`` holds the model description, the binary for
-this host and the sources; zip entries and texts are byte-for-byte deterministic.
+What the two standards share (the model part of each FMU, its variables, the FMU state
+machine and serialization, the zip) is written once; a :class:`Standard` in :data:`STANDARDS`
+holds what differs (the C templates ``fmu/<fmi>_*.c.j2``, the model description, the platform
+folder, the file names). The controller FMU wraps the generated C of
+:mod:`fxtgen.codegen.build` unchanged: at the FMU's time t_k = t0 + k h its outputs are those
+of one controller sample (docs/control-law.md section 4) at the current inputs (direct
+feedthrough), and a DoStep over exactly h commits it. The plant FMU integrates the spec's
+true plant by the RK4 step of :func:`fxtgen.sim.closed_loop.plant_rk4` printed by
+:mod:`fxtgen.codegen.printer`. Each ``.fmu`` holds the model description, the binary for this
+host and the sources; zip entries and texts are byte-for-byte deterministic.
 """
 
 from __future__ import annotations
@@ -32,6 +36,63 @@ ZIP_TIME = (1980, 1, 1, 0, 0, 0)
 
 
 @dataclass(frozen=True)
+class Standard:
+    """One FMI version: its C templates (``fmu/<fmi>_types|head|api.c.j2``), model description
+    template, type names, how value references and dependencies are numbered, file names."""
+
+    fmi: str  # "fmi2": prefix of the C templates and of the FMI functions
+    version: str  # fmiVersion
+    model_description: str  # template of modelDescription.xml
+    types: dict[str, str]  # the model's kinds (Real, Integer) as this standard's XML elements
+    platform_attr: str  # the attribute of fmpy naming this host's binaries folder
+    suffix: str  # appended to the model identifiers (and the .fmu names)
+    wrapper: str  # the controller's wrapper source is <name><wrapper>.c
+    shared_vrs: bool  # FMI 2: value references per type (status is Integer 0); FMI 3: one space
+    time_variable: bool  # FMI 3: the independent variable `time` is declared
+    by_vr: bool  # dependencies by value reference (FMI 3), else by variable index (FMI 2)
+    build_description: bool  # sources/buildDescription.xml (FMI 3) instead of <SourceFiles>
+
+
+FMI2 = Standard(
+    "fmi2",
+    "2.0",
+    "fmu/modelDescription.xml.j2",
+    {"Real": "Real", "Integer": "Integer"},
+    "platform",
+    "",
+    "_fmu",
+    shared_vrs=False,
+    time_variable=False,
+    by_vr=False,
+    build_description=False,
+)
+FMI3 = Standard(
+    "fmi3",
+    "3.0",
+    "fmu/modelDescription3.xml.j2",
+    {"Real": "Float64", "Integer": "Int32"},
+    "platform_tuple",
+    "_fmi3",
+    "_fmi3",
+    shared_vrs=True,
+    time_variable=True,
+    by_vr=True,
+    build_description=True,
+)
+#: The FMI versions `fxtgen fmu --fmi` writes, by their number.
+STANDARDS = {"2": FMI2, "3": FMI3}
+
+
+def standards_of(fmi: str) -> tuple[Standard, ...]:
+    """The standards of `--fmi`: "2", "3" or "both"."""
+    if fmi == "both":
+        return tuple(STANDARDS.values())
+    if fmi not in STANDARDS:
+        raise FxtError(f"fmi: {fmi!r} is not an FMI version fxtgen writes (2, 3 or both)")
+    return (STANDARDS[fmi],)
+
+
+@dataclass(frozen=True)
 class Variable:
     """One ScalarVariable of a model description."""
 
@@ -49,6 +110,7 @@ class Variable:
 class Unit:
     """An FMU before compilation: model description, sources, and which sources to compile."""
 
+    standard: Standard
     ident: str
     model_description: str
     sources: dict[str, str]
@@ -75,31 +137,67 @@ def _check_names(ident: str, variables: list[Variable]) -> None:
         seen.add(v.name)
 
 
+def _with_time(std: Standard, variables: list[Variable]) -> tuple[list[Variable], int]:
+    """The variables with FMI 3's independent variable `time` first (its value reference
+    after all others), and that value reference (unused under FMI 2)."""
+    vr_time = max(v.vr for v in variables) + 1
+    if not std.time_variable:
+        return variables, vr_time
+    time = Variable("time", vr_time, "independent", "continuous", "the FMU's time")
+    return [time, *variables], vr_time
+
+
 def _model_description(
     gen: Codegen,
-    ident: str,
+    unit: tuple[Standard, str],
     description: str,
     variables: list[Variable],
-    outputs: list[tuple[int, list[int]]],
+    outputs: list[tuple[Variable, list[Variable]]],
     sources: tuple[str, ...],
     variable_step: bool,
-) -> str:
+) -> dict[str, str]:
+    """modelDescription.xml (and FMI 3's sources/buildDescription.xml) of the FMU ``unit``
+    (standard, identifier); ``outputs``: each output with the inputs it depends on."""
+    std, ident = unit
     _check_names(ident, variables)
     ch = gen.chain
-    return gen.env.get_template("fmu/modelDescription.xml.j2").render(
-        banner=gen.banner("xml"),
-        model_name=ident,
-        guid=_guid(ident, gen),
-        description=description,
-        version=__version__,
-        ident=ident,
-        variable_step="true" if variable_step else "false",
-        source_files=sources,
-        stop_time=_real(ch.t_final),
-        step_size=_real(ch.sample_time),
-        variables=variables,
-        outputs=outputs,
-    )
+    position = {v.name: k + 1 for k, v in enumerate(variables)}  # FMI 2 indices
+
+    def ref(v: Variable) -> int:
+        return v.vr if std.by_vr else position[v.name]
+
+    context = {
+        "banner": gen.banner("xml"),
+        "model_name": ident,
+        "guid": _guid(ident, gen),
+        "description": description,
+        "version": __version__,
+        "ident": ident,
+        "variable_step": "true" if variable_step else "false",
+        "source_files": sources,
+        "stop_time": _real(ch.t_final),
+        "step_size": _real(ch.sample_time),
+        "variables": variables,
+        "types": std.types,
+        "outputs": [(ref(o), [ref(d) for d in deps]) for o, deps in outputs],
+    }
+    texts = {"modelDescription.xml": gen.env.get_template(std.model_description).render(context)}
+    if std.build_description:
+        template = gen.env.get_template("fmu/buildDescription.xml.j2")
+        texts["buildDescription.xml"] = template.render(context)
+    return texts
+
+
+def _c_context(gen: Codegen, std: Standard, ident: str, vr_time: int) -> dict[str, object]:
+    """What every FMU wrapper template needs besides the model's own values."""
+    return {
+        "banner": gen.banner("c"),
+        "fmi": std.fmi,
+        "fmi_version": std.version,
+        "guid": _guid(ident, gen),
+        "ident": ident,
+        "vr_time": vr_time,
+    }
 
 
 def reference_inputs(N: int) -> list[str]:
@@ -107,13 +205,14 @@ def reference_inputs(N: int) -> list[str]:
     return ["y_d"] + [f"y_d_der{k}" for k in range(1, N + 1)]
 
 
-def controller_unit(gen: Codegen) -> Unit:
+def controller_unit(gen: Codegen, std: Standard = FMI2) -> Unit:
     """The controller FMU ``<name>``: inputs x (and y_d, ..), outputs u, status, z, zeta, theta.
     Long by design: the declarative list of the FMU's variables (valueReference order) and the
     one template render that uses them."""
     if gen.precision != "double":
-        raise FxtError("an FMU exchanges fmi2Real (double): build it with precision double")
+        raise FxtError("an FMU exchanges 64-bit floats (double): build it with precision double")
     ch, name = gen.chain, gen.name
+    ident = name + std.suffix
     N = ch.N
     inputs = [
         Variable(x, k, "input", "continuous", f"plant state {x}, sampled at t_k", start=_real(x0))
@@ -165,26 +264,24 @@ def controller_unit(gen: Codegen) -> Unit:
         )
         for i in range(1, N + 1)
     ]
+    vr_status = n_in + 1 + 3 * N if std.shared_vrs else 0
     outs.append(
         Variable(
             "status",
-            0,
+            vr_status,
             "output",
             "discrete",
             "controller status of the sample at t_k: 0 OK, 1 NONFINITE, 2 CONSTRAINT, 3 NEWTON",
             kind="Integer",
         )
     )
-    variables = inputs + outs
-    feed = list(range(1, n_in + 1))
-    outputs = [
-        (n_in + 1 + j, [] if v.name.startswith("theta_") else feed) for j, v in enumerate(outs)
-    ]
+    variables, vr_time = _with_time(std, inputs + outs)
+    outputs = [(v, [] if v.name.startswith("theta_") else inputs) for v in outs]
     sources = gen.render()
-    wrapper = f"{name}_fmu.c"
+    wrapper = f"{name}{std.wrapper}.c"
     lit = gen.env.filters["lit"]
     text = gen.env.get_template("fmu/controller.c.j2").render(
-        banner=gen.banner("c"),
+        _c_context(gen, std, ident, vr_time),
         name=name,
         NAME=name.upper(),
         N=N,
@@ -193,42 +290,40 @@ def controller_unit(gen: Codegen) -> Unit:
         fallback=ch.fallback is not None,
         n_in=n_in,
         vr_u=n_in,
+        vr_status=vr_status,
         input_start=[lit(float(str(v.start))) for v in inputs],  # every input has a start
-        guid=_guid(name, gen),
-        ident=name,
     )
     files = {f"{name}.h": sources[f"{name}.h"], f"{name}.c": sources[f"{name}.c"], wrapper: text}
     description = (
         f"fxtgen controller {name}: adaptive fixed-time NN backstepping (Entropy "
         f"2022, 24(5), 737), N = {N}, fixed communication step {ch.sample_time} s"
     )
+    compiled = (f"{name}.c", wrapper)  # the compile plan follows <name>.c
     md = _model_description(
-        gen, name, description, variables, outputs, (f"{name}.c", wrapper), variable_step=False
+        gen, (std, ident), description, variables, outputs, compiled, variable_step=False
     )
-    return Unit(name, md, files, (f"{name}.c", wrapper))  # the compile plan follows <name>.c
+    return Unit(std, ident, md.pop("modelDescription.xml"), {**files, **md}, compiled)
 
 
-def plant_unit(gen: Codegen) -> Unit:
+def plant_unit(gen: Codegen, std: Standard = FMI2) -> Unit:
     """The plant FMU ``<name>_plant``: input u, outputs x, parameters x(0)."""
     ch = gen.chain
-    ident = f"{ch.name}_plant"
+    ident = f"{ch.name}_plant{std.suffix}"
     n = ch.n
     u0 = ch.u0 if ch.extended else 0.0
-    variables = [
-        Variable(
-            ch.input,
-            0,
-            "input",
-            "continuous",
-            "plant input, held over each communication step",
-            start=_real(u0),
-        )
-    ]
-    variables += [
+    u = Variable(
+        ch.input,
+        0,
+        "input",
+        "continuous",
+        "plant input, held over each communication step",
+        start=_real(u0),
+    )
+    xs = [
         Variable(x, 1 + k, "output", "continuous", f"plant state {x}")
         for k, x in enumerate(ch.plant_states)
     ]
-    variables += [
+    x0s = [
         Variable(
             f"{x}_0",
             1 + n + k,
@@ -240,6 +335,7 @@ def plant_unit(gen: Codegen) -> Unit:
         )
         for k, (x, x0) in enumerate(zip(ch.plant_states, ch.initial_state, strict=True))
     ]
+    variables, vr_time = _with_time(std, [u, *xs, *x0s])
     lit = gen.env.filters["lit"]
     # the step of exactly h is printed from plant_rk4(ch, h) itself: CasADi folds the constant
     # h into the plant's constants, so that only it gives `fxtgen simulate`'s plant bit for bit
@@ -247,23 +343,21 @@ def plant_unit(gen: Codegen) -> Unit:
         print_kernel(
             plant_rk4(ch, ch.sample_time),
             "plant_rk4_fixed",
-            "fmi2Real",
+            "fmu_real",
             "double",
             args=("t", "x", "u"),
         ),
-        print_kernel(plant_rk4(ch), "plant_rk4", "fmi2Real", "double", args=("t", "x", "u", "h")),
+        print_kernel(plant_rk4(ch), "plant_rk4", "fmu_real", "double", args=("t", "x", "u", "h")),
     ]
     wrapper = f"{ident}.c"
     text = gen.env.get_template("fmu/plant.c.j2").render(
-        banner=gen.banner("c"),
+        _c_context(gen, std, ident, vr_time),
         name=ch.name,
         input=ch.input,
         n=n,
         h=lit(ch.sample_time),
         kernels=kernels,
         x_start=[lit(v) for v in ch.initial_state],
-        guid=_guid(ident, gen),
-        ident=ident,
     )
     description = (
         f"fxtgen true plant of {ch.name}: RK4 with the input held, sub-steps of at "
@@ -271,26 +365,27 @@ def plant_unit(gen: Codegen) -> Unit:
     )
     md = _model_description(
         gen,
-        ident,
+        (std, ident),
         description,
         variables,
-        [(2 + k, []) for k in range(n)],
+        [(x, []) for x in xs],
         (wrapper,),
         variable_step=True,
     )
-    return Unit(ident, md, {wrapper: text}, (wrapper,))
+    return Unit(std, ident, md.pop("modelDescription.xml"), {wrapper: text, **md}, (wrapper,))
 
 
-def fmi_platform() -> tuple[str, str, Path]:
-    """(FMI 2.0 platform folder, shared library suffix, FMI 2.0 header folder) of this host."""
+def fmi_platform(std: Standard = FMI2) -> tuple[str, str, Path]:
+    """(platform folder of ``std``, shared library suffix, FMI header folder) of this host."""
     try:
         import fmpy
     except ImportError as err:
         raise FxtError(
-            "FMU export compiles against the FMI 2.0 headers that FMPy ships: "
+            "FMU export compiles against the FMI 2.0 and 3.0 headers that FMPy ships: "
             "pip install fmpy (or fxtgen[fmu])"
         ) from err
-    return fmpy.platform, fmpy.sharedLibraryExtension, Path(fmpy.__file__).parent / "c-code"
+    folder = getattr(fmpy, std.platform_attr)
+    return folder, fmpy.sharedLibraryExtension, Path(fmpy.__file__).parent / "c-code"
 
 
 def _ours(path: Path) -> bool:
@@ -329,7 +424,7 @@ def write_fmu(unit: Unit, directory: Path, cc: str | None = None) -> Path:
     except OSError as err:
         raise FxtError(f"cannot write the FMU into {directory}: {err.strerror}") from err
     target = _target(directory, unit.ident)
-    platform, suffix, include = fmi_platform()
+    platform, suffix, include = fmi_platform(unit.standard)
     with tempfile.TemporaryDirectory(prefix=f"fxtgen-{unit.ident}-") as tmp_name:
         tmp = Path(tmp_name)
         for fname, text in unit.sources.items():
@@ -359,10 +454,16 @@ def export(
     spec_file: str = "<python>",
     plant: bool = True,
     cc: str | None = None,
+    standards: tuple[Standard, ...] = (FMI2,),
 ) -> list[Path]:
-    """Write ``<name>.fmu`` (and ``<name>_plant.fmu``) into ``directory``."""
+    """Write ``<name>.fmu`` (and ``<name>_plant.fmu``) into ``directory`` for each of
+    ``standards`` (FMI 3: ``<name>_fmi3.fmu``, ``<name>_plant_fmi3.fmu``)."""
     gen = Codegen(law, "double", spec_file)
-    units = [controller_unit(gen)] + ([plant_unit(gen)] if plant else [])
+    units = [
+        unit(gen, std)
+        for std in standards
+        for unit in ((controller_unit, plant_unit) if plant else (controller_unit,))
+    ]
     for u in units:  # refuse before writing anything
         _target(directory, u.ident)
     return [write_fmu(u, directory, cc) for u in units]

@@ -289,3 +289,7 @@ def test_campaign_and_fmu_calls(tmp_path):
     assert res.summary["samples"] == 4 and res.directory == tmp_path / "api"
     paths = ctrl.fmu(tmp_path / "fmus")
     assert sorted(p.name for p in paths) == ["robot_link.fmu", "robot_link_plant.fmu"]
+    (path,) = ctrl.fmu(tmp_path / "fmus", plant=False, fmi="3")
+    assert path.name == "robot_link_fmi3.fmu"
+    with pytest.raises(FxtError, match="fmi: '4' is not an FMI version"):
+        ctrl.fmu(tmp_path / "fmus", fmi="4")

@@ -1,8 +1,9 @@
-"""Tests of the FMI 2.0 co-simulation FMUs (fxtgen/targets/fmu.py, templates/fmu/, docs/fmu.md),
-run by FMPy: model descriptions valid, contents deterministic and rebuildable from the sources,
-the controller FMU equal to the ctypes binding, controller + plant FMUs coupled by a master
-written against FMU2Slave equal to `fxtgen simulate`, and the documented behaviour on a wrong
-step size, NaN inputs, reset and FMU state save/restore."""
+"""Tests of the FMI 2.0 and FMI 3.0 co-simulation FMUs (fxtgen/targets/fmu.py, templates/fmu/,
+docs/fmu.md), run by FMPy, each test for both standards: model descriptions valid, contents
+deterministic and rebuildable from the sources, the controller FMU equal to the ctypes
+binding, controller + plant FMUs coupled by a master written against FMU2Slave / FMU3Slave
+equal to `fxtgen simulate`, and the documented behaviour on a wrong step size, NaN inputs,
+reset and FMU state save/restore."""
 
 from __future__ import annotations
 
@@ -27,6 +28,7 @@ from fmpy.fmi2 import (
     fmi2CallbackFunctions,
     fmi2CallbackLoggerTYPE,
 )
+from fmpy.fmi3 import FMU3Slave
 from fmpy.logging import addLoggerProxy
 from fmpy.validation import validate_fmu
 from specs import analyze_text, spec_text, write_spec
@@ -36,7 +38,7 @@ from fxtgen.codegen.build import Codegen
 from fxtgen.codegen.loader import build_temporary
 from fxtgen.pipeline import prepare
 from fxtgen.sim.closed_loop import plant_rk4, simulate
-from fxtgen.targets.fmu import export
+from fxtgen.targets.fmu import STANDARDS, export
 
 pytestmark = pytest.mark.slow  # FMU builds and FMPy co-simulations
 
@@ -52,6 +54,31 @@ FMI2_FUNCTIONS = (
     "GetDirectionalDerivative SetRealInputDerivatives GetRealOutputDerivatives DoStep "
     "CancelStep GetStatus GetRealStatus GetIntegerStatus GetBooleanStatus GetStringStatus"
 ).split()
+#: The 75 functions of FMI 3.0 (FMI 3.0.1 standard, section 2.3; fmi3Functions.h).
+FMI3_FUNCTIONS = (
+    "GetVersion SetDebugLogging InstantiateModelExchange InstantiateCoSimulation "
+    "InstantiateScheduledExecution FreeInstance EnterInitializationMode ExitInitializationMode "
+    "EnterEventMode Terminate Reset "
+    + " ".join(
+        f"{io}{t}"
+        for io in ("Get", "Set")
+        for t in (
+            "Float32 Float64 Int8 UInt8 Int16 UInt16 Int32 UInt32 Int64 UInt64 Boolean String "
+            "Binary Clock"
+        ).split()
+    )
+    + " GetNumberOfVariableDependencies GetVariableDependencies GetFMUState SetFMUState "
+    "FreeFMUState SerializedFMUStateSize SerializeFMUState DeserializeFMUState "
+    "GetDirectionalDerivative GetAdjointDerivative EnterConfigurationMode "
+    "ExitConfigurationMode GetIntervalDecimal GetIntervalFraction GetShiftDecimal "
+    "GetShiftFraction SetIntervalDecimal SetIntervalFraction SetShiftDecimal SetShiftFraction "
+    "EvaluateDiscreteStates UpdateDiscreteStates EnterContinuousTimeMode "
+    "CompletedIntegratorStep SetTime SetContinuousStates GetContinuousStateDerivatives "
+    "GetEventIndicators GetContinuousStates GetNominalsOfContinuousStates "
+    "GetNumberOfEventIndicators GetNumberOfContinuousStates EnterStepMode "
+    "GetOutputDerivatives DoStep ActivateModelPartition"
+).split()
+FUNCTIONS = {"2": FMI2_FUNCTIONS, "3": FMI3_FUNCTIONS}
 
 
 @functools.cache
@@ -59,9 +86,17 @@ def law_of(spec: Path):
     return prepare(str(spec)).law
 
 
+@pytest.fixture(scope="module", params=sorted(STANDARDS))
+def fmi(request) -> str:
+    """The FMI version under test: "2" or "3"."""
+    return request.param
+
+
 @pytest.fixture(scope="module")
-def example_fmus(tmp_path_factory) -> tuple[Path, Path]:
-    ctrl, plant = export(law_of(EXAMPLE), tmp_path_factory.mktemp("fmu"), EXAMPLE.name)
+def example_fmus(tmp_path_factory, fmi) -> tuple[Path, Path]:
+    ctrl, plant = export(
+        law_of(EXAMPLE), tmp_path_factory.mktemp("fmu"), EXAMPLE.name, standards=(STANDARDS[fmi],)
+    )
     return ctrl, plant
 
 
@@ -74,44 +109,68 @@ def recorded():
 
 
 class Slave:
-    """An FMU2Slave instantiated with a logger that keeps the messages, plus name lookup."""
+    """An FMU2Slave or FMU3Slave instantiated with a logger that keeps the messages, plus name
+    lookup and the calls both standards have, under one name."""
 
     def __init__(self, path: Path, directory: Path | None = None):
         self.md = read_model_description(str(path))
+        self.fmi3 = self.md.fmiVersion.startswith("3")
         self.unzipped = directory or extract(str(path))
         ident = self.md.coSimulation.modelIdentifier
         self.vr = {v.name: v.valueReference for v in self.md.modelVariables}
         self.messages: list[tuple[int, str]] = []
-        self.callbacks = fmi2CallbackFunctions()
-        self.callbacks.logger = fmi2CallbackLoggerTYPE(self._log)
-        self.callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(fmpy.calloc)
-        self.callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(fmpy.free)
-        addLoggerProxy(ctypes.byref(self.callbacks))
-        self.fmu = FMU2Slave(
-            guid=self.md.guid,
-            unzipDirectory=self.unzipped,
-            modelIdentifier=ident,
-            instanceName=ident,
-        )
-        self.fmu.instantiate(callbacks=self.callbacks)
+        args = {"guid": self.md.guid, "unzipDirectory": self.unzipped, "modelIdentifier": ident}
+        if self.fmi3:
+            self.fmu = FMU3Slave(instanceName=ident, **args)
+            self.fmu.instantiate(logMessage=self._log3)
+        else:
+            self.callbacks = fmi2CallbackFunctions()
+            self.callbacks.logger = fmi2CallbackLoggerTYPE(self._log)
+            self.callbacks.allocateMemory = fmi2CallbackAllocateMemoryTYPE(fmpy.calloc)
+            self.callbacks.freeMemory = fmi2CallbackFreeMemoryTYPE(fmpy.free)
+            addLoggerProxy(ctypes.byref(self.callbacks))
+            self.fmu = FMU2Slave(instanceName=ident, **args)
+            self.fmu.instantiate(callbacks=self.callbacks)
         self.start()
 
     def _log(self, env, name, status, category, message):
         self.messages.append((status, message.decode()))
 
+    def _log3(self, env, status, category, message):
+        self.messages.append((status, message.decode()))
+
+    def enter(self, start_time: float = 0.0) -> None:
+        """Into initialization mode at start_time."""
+        if self.fmi3:
+            self.fmu.enterInitializationMode(startTime=start_time)
+        else:
+            self.fmu.setupExperiment(startTime=start_time)
+            self.fmu.enterInitializationMode()
+
     def start(self, start_time: float = 0.0) -> None:
-        self.fmu.setupExperiment(startTime=start_time)
-        self.fmu.enterInitializationMode()
+        self.enter(start_time)
         self.fmu.exitInitializationMode()
 
     def get(self, *names: str) -> list[float]:
-        return self.fmu.getReal([self.vr[n] for n in names])
+        refs = [self.vr[n] for n in names]
+        return self.fmu.getFloat64(refs) if self.fmi3 else self.fmu.getReal(refs)
 
     def set(self, names, values) -> None:
-        self.fmu.setReal([self.vr[n] for n in names], [float(v) for v in values])
+        refs, values = [self.vr[n] for n in names], [float(v) for v in values]
+        if self.fmi3:
+            self.fmu.setFloat64(refs, values)
+        else:
+            self.fmu.setReal(refs, values)
 
     def status(self) -> int:
-        return self.fmu.getInteger([self.vr["status"]])[0]
+        refs = [self.vr["status"]]
+        return (self.fmu.getInt32(refs) if self.fmi3 else self.fmu.getInteger(refs))[0]
+
+    def state(self, call: str, *args):
+        """An FMU state function by its FMI 3 name (getFMUState, serializeFMUState, ..)."""
+        if not self.fmi3:
+            call = call.replace("FMUState", "FMUstate").replace("deserialize", "deSerialize")
+        return getattr(self.fmu, call)(*args)
 
 
 def controller_outputs(chain) -> tuple[str, ...]:
@@ -139,13 +198,14 @@ def drive(slave: Slave, chain, xs, t0: float = 0.0, k0: int = 0, yds=None) -> np
 # --------------------------------------------------------------------------------------------
 
 
-def test_model_descriptions_valid(example_fmus, capsys):
+def test_model_descriptions_valid(example_fmus, fmi, capsys):
     ctrl, plant = example_fmus
     assert validate_fmu(str(ctrl)) == []
     assert validate_fmu(str(plant)) == []
     fmpy.dump(str(ctrl))
     fmpy.dump(str(plant))
-    assert capsys.readouterr().out.count("Co-Simulation") == 2
+    out = capsys.readouterr().out
+    assert out.count("Co-Simulation") == 2 and out.count(f"FMI Version        {fmi}.0") == 2
     ch = law_of(EXAMPLE).chain
     md = read_model_description(str(ctrl))
     by = {v.name: v for v in md.modelVariables}
@@ -155,24 +215,28 @@ def test_model_descriptions_valid(example_fmus, capsys):
         "status",
     ]
     assert not [v for v in md.modelVariables if v.causality == "parameter"]
-    assert by["status"].type == "Integer"
-    for m in (md, read_model_description(str(plant))):  # no aliases: one reference each
-        keys = [(v.type, v.valueReference) for v in m.modelVariables]
+    assert by["status"].type == {"2": "Integer", "3": "Int32"}[fmi]
+    assert by["u"].type == {"2": "Real", "3": "Float64"}[fmi]
+    pmd = read_model_description(str(plant))
+    for m in (md, pmd):  # no aliases: one reference each (FMI 3: one across all types)
+        keys = [(fmi == "2" and v.type, v.valueReference) for v in m.modelVariables]
         assert len(set(keys)) == len(keys)
+        time = [v.name for v in m.modelVariables if v.causality == "independent"]
+        assert time == (["time"] if fmi == "3" else [])
     assert md.coSimulation.canGetAndSetFMUstate and md.coSimulation.canSerializeFMUstate
     assert not md.coSimulation.canHandleVariableCommunicationStepSize
     assert float(md.defaultExperiment.stepSize) == ch.sample_time
     feed = {o.variable.name: {d.name for d in o.dependencies} for o in md.outputs}
     assert feed["u"] == {"x1", "x2", "x3"} and feed["theta_1"] == set()
-    pmd = read_model_description(str(plant))
-    assert [v.name for v in pmd.modelVariables] == ["u", "x1", "x2", "x3", "x1_0", "x2_0", "x3_0"]
+    names = ["u", "x1", "x2", "x3", "x1_0", "x2_0", "x3_0"]
+    assert [v.name for v in pmd.modelVariables] == (["time"] if fmi == "3" else []) + names
     assert pmd.coSimulation.canHandleVariableCommunicationStepSize
     assert all(not o.dependencies for o in pmd.outputs)  # no direct feedthrough of u
 
 
-def test_contents_deterministic_and_sources_are_the_build(example_fmus, tmp_path):
+def test_contents_deterministic_and_sources_are_the_build(example_fmus, fmi, tmp_path):
     ctrl, plant = example_fmus
-    again = export(law_of(EXAMPLE), tmp_path, EXAMPLE.name)
+    again = export(law_of(EXAMPLE), tmp_path, EXAMPLE.name, standards=(STANDARDS[fmi],))
     built = Codegen(law_of(EXAMPLE), "double", EXAMPLE.name).render()
     for first, second in zip((ctrl, plant), again, strict=True):
         with zipfile.ZipFile(first) as a, zipfile.ZipFile(second) as b:
@@ -185,15 +249,17 @@ def test_contents_deterministic_and_sources_are_the_build(example_fmus, tmp_path
     with zipfile.ZipFile(ctrl) as z:
         for n in ("paper_example_a.c", "paper_example_a.h"):
             assert z.read(f"sources/{n}").decode() == built[n]
-        assert (
-            f"binaries/{fmpy.platform}/paper_example_a{fmpy.sharedLibraryExtension}" in z.namelist()
-        )
+        folder, ident = {"2": (fmpy.platform, ctrl.stem), "3": (fmpy.platform_tuple, ctrl.stem)}[
+            fmi
+        ]
+        assert f"binaries/{folder}/{ident}{fmpy.sharedLibraryExtension}" in z.namelist()
 
 
 @pytest.mark.parametrize("compiler", ["gcc", "clang"])
-def test_rebuild_from_sources_strict(example_fmus, compiler, tmp_path):
+def test_rebuild_from_sources_strict(example_fmus, fmi, compiler, tmp_path):
     """The sources inside each FMU are complete: they build with the FMI headers alone (and
-    math.h), strictly, and the library exports all 34 FMI 2.0 co-simulation functions."""
+    math.h; FMI 3: stdarg.h, and stdlib.h for calloc), strictly, and the library exports all 34
+    FMI 2.0 co-simulation functions, or all 75 of FMI 3.0."""
     if shutil.which(compiler) is None:
         pytest.skip(f"{compiler} not installed")
     include = Path(fmpy.__file__).parent / "c-code"
@@ -211,9 +277,18 @@ def test_rebuild_from_sources_strict(example_fmus, compiler, tmp_path):
         }
         assert includes <= {
             "#include <math.h>",
-            '#include "fmi2Functions.h"',
+            f'#include "fmi{fmi}Functions.h"',
             '#include "paper_example_a.h"',
+            # FMI 3: stdio.h only under -DFMU_LOG_VSNPRINTF, stdlib.h unless FMU_CALLOC is given
+            *(["#include <stdarg.h>", "#include <stdlib.h>", "#include <stdio.h>"] * (fmi == "3")),
         }, includes
+        headers = subprocess.run(
+            [compiler, "-M", f"-I{include}", f"-I{out / 'sources'}", *sources],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout
+        assert "stdio.h" not in headers
         cmd = [
             compiler,
             "-std=c99",
@@ -239,7 +314,7 @@ def test_rebuild_from_sources_strict(example_fmus, compiler, tmp_path):
         proc = subprocess.run(cmd, capture_output=True, text=True)
         assert proc.returncode == 0, proc.stderr
         so = ctypes.CDLL(str(lib))
-        missing = [f for f in FMI2_FUNCTIONS if not hasattr(so, "fmi2" + f)]
+        missing = [f for f in FUNCTIONS[fmi] if not hasattr(so, f"fmi{fmi}{f}")]
         assert missing == []
 
 
@@ -294,8 +369,7 @@ def test_plant_substeps_and_initial_state(example_fmus):
     h = ch.sample_time
     plant = Slave(example_fmus[1])
     plant.fmu.reset()
-    plant.fmu.setupExperiment(startTime=0.0)
-    plant.fmu.enterInitializationMode()
+    plant.enter()
     plant.set(["x1_0", "x2_0"], [0.5, -0.25])
     plant.fmu.exitInitializationMode()
     x = np.array(plant.get(*ch.plant_states))
@@ -310,12 +384,12 @@ def test_plant_substeps_and_initial_state(example_fmus):
         plant.set(["x1_0"], [1.0])  # a parameter only before the end of initialization
 
 
-def test_reference_input_extended_matches_binding(tmp_path):
+def test_reference_input_extended_matches_binding(tmp_path, fmi):
     """`reference: input` under `extend`: inputs x, y_d, y_d_der1.., equal to the binding."""
     text = spec_text("nonaffine2", name="refin", reference="input")
     law = prepare(str(write_spec(tmp_path, text, "refin.yaml"))).law
     ch = law.chain
-    (path,) = export(law, tmp_path, "refin.yaml", plant=False)
+    (path,) = export(law, tmp_path, "refin.yaml", plant=False, standards=(STANDARDS[fmi],))
     assert validate_fmu(str(path)) == []
     md = read_model_description(str(path))
     assert [v.name for v in md.modelVariables if v.causality == "input"] == [
@@ -354,7 +428,10 @@ def test_wrong_step_size_refused_state_unchanged(example_fmus, recorded):
         with pytest.raises(FMICallException, match="error"):
             s.fmu.doStep(t, step)
     errors = [m for st, m in s.messages if st == 3]
-    assert "communication step size" in errors[0] and "sample time" in errors[0]
+    assert errors[0] == (
+        f"fmi{s.md.fmiVersion[0]}DoStep: communication step size {2 * h:.17g} is not the "
+        f"controller's sample time {h:.17g} (fixed step, no sub-stepping)"
+    )
     assert "currentCommunicationPoint" in errors[2]
     rows = drive(s, ch, recorded.x[:20])  # the refused steps changed nothing
     assert np.array_equal(rows[:, 0], recorded.u[:20])
@@ -401,21 +478,73 @@ def test_fmu_state_get_set_serialize(example_fmus, recorded):
     ch = law_of(EXAMPLE).chain
     s = Slave(example_fmus[0])
     drive(s, ch, recorded.x[:40])
-    state = s.fmu.getFMUstate()
-    blob = s.fmu.serializeFMUstate(state)
+    state = s.state("getFMUState")
+    blob = s.state("serializeFMUState", state)
     tail = drive(s, ch, recorded.x[40:80], k0=40)
-    s.fmu.setFMUstate(state)
+    s.state("setFMUState", state)
     assert np.array_equal(drive(s, ch, recorded.x[40:80], k0=40), tail)
-    s.fmu.freeFMUstate(state)
+    s.state("freeFMUState", state)
     other = Slave(example_fmus[0])  # a fresh instance continues from the serialized state
-    restored = other.fmu.deSerializeFMUstate(blob)
-    other.fmu.setFMUstate(restored)
+    restored = other.state("deserializeFMUState", blob)
+    other.state("setFMUState", restored)
     assert np.array_equal(drive(other, ch, recorded.x[40:80], k0=40), tail)
     assert np.array_equal(tail[:, 0], recorded.u[40:80])
     with pytest.raises(FMICallException):
-        other.fmu.deSerializeFMUstate(blob[:-1])
+        other.state("deserializeFMUState", blob[:-1])
     with pytest.raises(FMICallException):
-        other.fmu.deSerializeFMUstate(b"x" * len(blob))
+        other.state("deserializeFMUState", b"x" * len(blob))
+
+
+def _doubles() -> np.ndarray:
+    """Doubles that exercise %.17g: every binade by random bits, the specials, subnormals,
+    powers of ten at the switch between fixed and scientific notation, carries and ties."""
+    bits = np.random.default_rng(7).integers(0, 2**63, 6000, dtype=np.uint64) * np.uint64(2)
+    special = [0.0, -0.0, 5e-324, -5e-324, 2.2250738585072014e-308, 1.7976931348623157e308]
+    special += [1e-5, 1e-4, 9.9999999999999995e-5, 1e16, 1e17, 99999999999999999.0, 0.1, 0.5]
+    special += [2.0**k for k in range(-1074, 1024, 37)] + [10.0**k for k in range(-320, 309, 7)]
+    special += [123456789012345678.0, 1.0000000000000002, 0.9999999999999999, 2.5, 0.003]
+    values = np.concatenate([bits.view(np.float64), special, -np.asarray(special)])
+    return values[np.isfinite(values)]
+
+
+def test_fmi3_log_formatter_is_printf(tmp_path):
+    """FMI 3's logger takes a finished string: the FMU formats its messages itself, without
+    stdio.h. Every number of 6000 random-bit doubles and the edge cases, logged through the
+    controller FMU (a refused step logs the step size), reads as Python's (and C's) %.17g;
+    the build with -DFMU_LOG_VSNPRINTF (the platform's vsnprintf) logs the same bytes."""
+    (path,) = export(
+        law_of(EXAMPLE), tmp_path, EXAMPLE.name, plant=False, standards=(STANDARDS["3"],)
+    )
+    h = law_of(EXAMPLE).chain.sample_time
+    values = [v for v in _doubles() if v != h]
+    unzipped = tmp_path / "unzipped"
+    logged = {}
+    for flag in ("", "-DFMU_LOG_VSNPRINTF"):
+        with zipfile.ZipFile(path) as z:
+            z.extractall(unzipped)
+        if flag:
+            sources = unzipped / "sources"
+            (lib,) = (unzipped / "binaries").glob("*/*")
+            cmd = ["gcc", "-std=c99", "-O2", "-fPIC", "-shared", "-fvisibility=hidden", flag]
+            cmd += [f"-I{Path(fmpy.__file__).parent / 'c-code'}", f"-I{sources}", "-o", str(lib)]
+            subprocess.run([*cmd, *map(str, sources.glob("*.c")), "-lm"], check=True)
+        s = Slave(path, unzipped)
+        for v in values:
+            with pytest.raises(FMICallException):
+                s.fmu.doStep(0.0, float(v))
+        logged[flag] = [m for _, m in s.messages]
+        s.fmu.freeInstance()
+    expected = [
+        f"fmi3DoStep: communication step size {v:.17g} is not the controller's sample time "
+        f"{h:.17g} (fixed step, no sub-stepping)"
+        for v in values
+    ]
+    assert logged[""] == expected
+    assert logged["-DFMU_LOG_VSNPRINTF"] == expected
+    s = Slave(path, unzipped)
+    with pytest.raises(FMICallException):
+        s.fmu.doStep(0.0, float("nan"))
+    assert "step size nan is not" in s.messages[-1][1]
 
 
 # --------------------------------------------------------------------------------------------
@@ -448,6 +577,20 @@ def test_cli_fmu_and_build_fmu(tmp_path, capsys):
     # the FMUs are fxtgen's files of the build folder: a rebuild replaces it (and drops them)
     assert main(["build", str(spec), "-o", str(tmp_path / "gen"), "--no-compile"]) == 0
     assert not (tmp_path / "gen" / "one" / "one.fmu").exists()
+    assert main(["fmu", str(spec), "-o", str(tmp_path / "both"), "--fmi", "both"]) == 0
+    assert sorted(p.name for p in (tmp_path / "both").iterdir()) == [
+        "one.fmu",
+        "one_fmi3.fmu",
+        "one_plant.fmu",
+        "one_plant_fmi3.fmu",
+    ]
+    gen = ["build", str(spec), "-o", str(tmp_path / "gen"), "--no-compile", "--fmu"]
+    assert main([*gen, "--fmi", "3"]) == 0
+    assert validate_fmu(str(tmp_path / "gen" / "one" / "one_fmi3.fmu")) == []
+    assert not (tmp_path / "gen" / "one" / "one.fmu").exists()
+    assert main([*gen, "--fmi", "both"]) == 0  # the FMI 3 FMUs are fxtgen's too: replaced
+    assert (tmp_path / "gen" / "one" / "one_plant_fmi3.fmu").exists()
+    assert (tmp_path / "gen" / "one" / "one_plant.fmu").exists()
 
 
 SANITIZED_RUN = """
@@ -456,14 +599,24 @@ import numpy as np
 from fmpy import read_model_description
 from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import FMU2Slave
+from fmpy.fmi3 import FMU3Slave
 
 def start(directory):
     md = read_model_description(directory + "/modelDescription.xml")
-    fmu = FMU2Slave(guid=md.guid, unzipDirectory=directory,
-                    modelIdentifier=md.coSimulation.modelIdentifier, instanceName="x" * 100)
+    fmi3 = md.fmiVersion.startswith("3")
+    fmu = (FMU3Slave if fmi3 else FMU2Slave)(
+        guid=md.guid, unzipDirectory=directory,
+        modelIdentifier=md.coSimulation.modelIdentifier, instanceName="x" * 100)
     fmu.instantiate()
-    fmu.setupExperiment(startTime=0.0)
-    fmu.enterInitializationMode()
+    if fmi3:  # FMI 3 names under the FMI 2 ones
+        fmu.enterInitializationMode(startTime=0.0)
+        fmu.getReal, fmu.setReal, fmu.getInteger = fmu.getFloat64, fmu.setFloat64, fmu.getInt32
+        fmu.getFMUstate, fmu.setFMUstate = fmu.getFMUState, fmu.setFMUState
+        fmu.freeFMUstate, fmu.serializeFMUstate = fmu.freeFMUState, fmu.serializeFMUState
+        fmu.deSerializeFMUstate = fmu.deserializeFMUState
+    else:
+        fmu.setupExperiment(startTime=0.0)
+        fmu.enterInitializationMode()
     fmu.exitInitializationMode()
     return fmu, {v.name: v.valueReference for v in md.modelVariables}
 
@@ -508,7 +661,8 @@ print("clean")
 @pytest.mark.slow
 def test_sanitized_run(example_fmus, tmp_path):
     """Both FMUs rebuilt with AddressSanitizer and UBSan (aborting on the first report) and run
-    through faults, refused steps, FMU state round trips, reset and free, under FMPy."""
+    through faults, refused steps, FMU state round trips, reset and free, under FMPy (FMI 3:
+    the refused steps log numbers through the FMU's own formatter)."""
     libs = [
         subprocess.run(
             ["gcc", f"-print-file-name={n}"], capture_output=True, text=True

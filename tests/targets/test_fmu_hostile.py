@@ -1,10 +1,12 @@
-"""The FMUs against a hostile FMI 2.0 master (templates/fmu/, docs/fmu.md "Refused calls"): a
-NULL or foreign component, another FMU's or a made-up FMU state, corrupt serialized states,
-calls out of the FMI state machine, communication points that go backwards or are NaN, a plant
-step of 1e9 h. Every such call returns fmi2Error, and nothing is read or written out of bounds:
-the FMUs and the master (tests/targets/fmi2_attack.c) are built with AddressSanitizer and
-UBSan, and the master allocates with calloc/free, which ASan intercepts (FMPy's default
-allocator looks calloc up inside libc, past ASan)."""
+"""The FMUs against a hostile FMI 2.0 / FMI 3.0 master (templates/fmu/, docs/fmu.md "Refused
+calls"): a NULL or foreign component, another FMU's or a made-up FMU state, corrupt serialized
+states, calls out of the FMI state machine, communication points that go backwards or are NaN,
+a plant step of 1e9 h; FMI 3 also value counts that do not match, NULL result pointers of
+fmi3DoStep, event mode and model exchange. Every such call returns an error, and nothing is
+read or written out of bounds: the FMUs and the master (tests/targets/fmi_attack.c) are built
+with AddressSanitizer and UBSan, and the master allocates with calloc/free, which ASan
+intercepts (FMPy's default allocator looks calloc up inside libc, past ASan); FMI 3 FMUs
+allocate with calloc themselves."""
 
 from __future__ import annotations
 
@@ -18,13 +20,13 @@ import pytest
 from fmpy import read_model_description
 
 from fxtgen.cli.main import prepare
-from fxtgen.targets.fmu import export
+from fxtgen.targets.fmu import STANDARDS, export
 
 pytestmark = pytest.mark.slow  # a hostile C master under ASan/UBSan
 
 ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE = ROOT / "examples" / "robot_link.yaml"
-DRIVER = Path(__file__).with_name("fmi2_attack.c")
+DRIVER = Path(__file__).with_name("fmi_attack.c")
 OK, ERROR = 0, 3
 SANITIZE = [
     "-fsanitize=address,undefined",
@@ -106,6 +108,15 @@ EXPECTED = {
     "fresh_exit_without_enter": ERROR,
     "fresh_setup_nan": ERROR,
     "ctrl_get_state_left": OK,
+    "wrong_guid_refused": 1,
+}
+#: FMI 3 only: the calls FMI 2 has no counterpart of.
+EXPECTED_FMI3 = {
+    "values_count_mismatch": ERROR,
+    "set_values_count_mismatch": ERROR,
+    "do_step_null_results": ERROR,
+    "model_exchange_refused": 1,
+    "event_mode_refused": 1,
 }
 
 
@@ -123,15 +134,18 @@ def _sanitizer_libs() -> list[str]:
     return libs
 
 
-@pytest.fixture(scope="module")
-def attack_run(tmp_path_factory) -> tuple[dict[str, int], str]:
-    """(status per call, stderr) of the driver against both FMUs of the robot link."""
+@pytest.fixture(scope="module", params=sorted(STANDARDS))
+def attack_run(tmp_path_factory, request) -> tuple[dict[str, int], str, str]:
+    """(status per call, stderr, FMI version) of the driver against both FMUs of the robot
+    link."""
     _sanitizer_libs()
+    fmi = request.param
     tmp = tmp_path_factory.mktemp("hostile")
     law = prepare(str(EXAMPLE)).law
     include = Path(fmpy.__file__).parent / "c-code"
     args = []
-    for fmu in export(law, tmp / "fmus", EXAMPLE.name):
+    fmus = export(law, tmp / "fmus", EXAMPLE.name, standards=(STANDARDS[fmi],))
+    for fmu in fmus:
         out = tmp / fmu.stem
         with zipfile.ZipFile(fmu) as z:
             z.extractall(out)
@@ -155,13 +169,14 @@ def attack_run(tmp_path_factory) -> tuple[dict[str, int], str]:
             capture_output=True,
         )
         args += [str(lib), read_model_description(str(fmu)).guid]
-    ctrl_md = read_model_description(str(tmp / "fmus" / f"{law.chain.name}.fmu"))
+    ctrl_md = read_model_description(str(fmus[0]))
     vr_u = next(v.valueReference for v in ctrl_md.modelVariables if v.name == law.chain.input)
-    driver = tmp / "fmi2_attack"
+    driver = tmp / "fmi_attack"
     subprocess.run(
         [
             "gcc",
             "-std=c99",
+            f"-DFMI_VERSION={fmi}",
             *SANITIZE,
             f"-I{include}",
             str(DRIVER),
@@ -186,11 +201,11 @@ def attack_run(tmp_path_factory) -> tuple[dict[str, int], str]:
     )
     assert proc.returncode == 0 and proc.stdout.strip().endswith("done"), proc.stderr[-3000:]
     results = dict(line.rsplit(" ", 1) for line in proc.stdout.splitlines()[:-1])
-    return {k: int(v) for k, v in results.items()}, proc.stderr
+    return {k: int(v) for k, v in results.items()}, proc.stderr, fmi
 
 
 def test_every_hostile_call_refused_without_a_memory_error(attack_run):
-    results, stderr = attack_run
+    results, stderr, fmi = attack_run
     assert "AddressSanitizer" not in stderr and "runtime error" not in stderr
     assert "LeakSanitizer" not in stderr  # states left to an instance are freed with it
-    assert results == EXPECTED
+    assert results == {**EXPECTED, **(EXPECTED_FMI3 if fmi == "3" else {})}
