@@ -158,8 +158,7 @@ def _pointwise(law, binding, ref: Reference, points: int, tol: float, floors: bo
             f"points in {ATTEMPTS * points} draws (found {len(pts)})",
         )
     pairs = []
-    for pt in progress.bar(pts, "verify: pointwise", unit="point"):
-        c, r = _both(law, ctrl, ref, pt)
+    for pt, c, r in zip(pts, *_both(law, ctrl, ref, pts), strict=True):
         if c["status"] != r.status:
             return _point_row(
                 points,
@@ -204,19 +203,28 @@ def _pointwise(law, binding, ref: Reference, points: int, tol: float, floors: bo
     return _point_row(points, points, worst, limit, detail + note)
 
 
-def _both(law, ctrl, ref: Reference, pt: dict):
-    """The C's and the reference's evaluation at a point (the same warm starts)."""
-    c = ctrl.evaluate(_state(law, pt), pt["warm"])
-    r = ref.evaluate(
-        pt["t"],
-        pt["X"],
-        pt["theta"],
-        yd=pt["yd"],
-        filt=pt["filt"],
-        warm=pt["warm"],
-        start=pt["start"],
+def _both(law, ctrl, ref: Reference, pts: list[dict]) -> tuple[list[dict], list]:
+    """The C's and the reference's evaluations at the points (the same warm starts): the C one
+    point at a time, the reference on all of them in one batch
+    (:meth:`~fxtgen.reference.Reference.evaluate_batch`, the same as one at a time)."""
+    cs = [
+        ctrl.evaluate(_state(law, pt), pt["warm"])
+        for pt in progress.bar(pts, "verify: pointwise", unit="point")
+    ]
+
+    def rows(key: str):
+        return None if pts[0][key] is None else np.array([pt[key] for pt in pts])
+
+    rs = ref.evaluate_batch(
+        rows("t"),
+        rows("X"),
+        rows("theta"),
+        yd=rows("yd"),
+        filt=rows("filt"),
+        warm=rows("warm"),
+        start=rows("start"),
     )
-    return c, r
+    return cs, rs
 
 
 def _quantities(c: dict, r) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -253,28 +261,30 @@ def _floors(law, ctrl, ref: Reference, pts: list[dict], scale: dict) -> list[dic
     ]
     states = np.array([_state(law, pt) for pt in pts])
     exact = rounding.exact(law, states, np.array([ev["a"] for ev in evs]))
-    out = []
-    for pt, ev, ld in zip(pts, evs, exact, strict=True):
-        floor = {
+    floors = [
+        {
             key: np.abs(
                 np.atleast_1d(np.asarray(ev[key], float))
                 - np.atleast_1d(np.asarray(ld[key], float))
             )
             for key in KEYS
         }
-        c0, r0 = _both(law, ctrl, ref, pt)
-        base = _quantities(c0, r0)
-        for _ in range(FLOOR_RUNS):
-            moved = {k: None if v is None else _moved(rng, v) for k, v in pt.items()}
-            c, r = _both(law, ctrl, ref, moved)
+        for ev, ld in zip(evs, exact, strict=True)
+    ]
+    bases = [_quantities(c, r) for c, r in zip(*_both(law, ctrl, ref, pts), strict=True)]
+    for _ in range(FLOOR_RUNS):
+        moved = [{k: None if v is None else _moved(rng, v) for k, v in pt.items()} for pt in pts]
+        for floor, base, c, r in zip(floors, bases, *_both(law, ctrl, ref, moved), strict=True):
             if c["status"] != 0 or r.status != 0:
                 continue
             for key, (cv, rv) in _quantities(c, r).items():
                 floor[key] = np.maximum.reduce(
                     [floor[key], np.abs(cv - base[key][0]), np.abs(rv - base[key][1])]
                 )
-        out.append({key: f / (np.abs(base[key][1]) + scale[key]) for key, f in floor.items()})
-    return out
+    return [
+        {key: f / (np.abs(base[key][1]) + scale[key]) for key, f in floor.items()}
+        for floor, base in zip(floors, bases, strict=True)
+    ]
 
 
 def _state(law, pt: dict) -> np.ndarray:

@@ -33,6 +33,13 @@ def _pow_value(u, a):
     return np.power(u, a)
 
 
+def _pick(take_a, a, b):
+    """a where take_a else b: on numbers, or per row of a batch of values."""
+    if np.ndim(take_a):
+        return np.where(take_a, a, b)
+    return a if take_a else b
+
+
 VALUE_FUNCTIONS: dict[str, Callable[..., Any]] = {
     "sin": np.sin,
     "cos": np.cos,
@@ -52,8 +59,8 @@ VALUE_FUNCTIONS: dict[str, Callable[..., Any]] = {
     "abs": lambda u: u * np.sign(u),
     "sign": np.sign,
     "atan2": np.arctan2,
-    "min": lambda a, b: a if a <= b else b,
-    "max": lambda a, b: a if a >= b else b,
+    "min": lambda a, b: _pick(a <= b, a, b),
+    "max": lambda a, b: _pick(a >= b, a, b),
 }
 
 

@@ -20,14 +20,16 @@ class Series:
     """Truncated Taylor series: coefficient k is q^(k)(t0)/k!, k = 0..len-1.
 
     A series is the list ``co`` of its coefficients c_0, c_1, ..: plain floats, or arrays over
-    a batch (the RBF centres, the Gauss-Legendre nodes of the exact coupling), so that every
-    recurrence below is written once, order by order, for both. ``c`` is the same as a numpy
-    array (batch axes first, the coefficient axis last), made when asked for.
+    a batch (the RBF centres, the Gauss-Legendre nodes of the exact coupling, the samples of
+    :meth:`fxtgen.reference.Reference.evaluate_batch`, which is always the last batch axis), so
+    that every recurrence below is written once, order by order, for both. ``c`` is the same as
+    a numpy array (batch axes first, the coefficient axis last), made when asked for. A choice
+    made on the values (:func:`branch`) is made per row of the batch.
 
-    Binary operations keep the shorter length of their operands. A plain number in an
-    operation stands for its constant series (c_0 = the number, the other coefficients 0): + and
-    - with a number change c_0 only, * and / scale every coefficient, which is exactly what the
-    constant series would give.
+    Binary operations keep the shorter length of their operands. A plain number (or an array
+    over the batch) in an operation stands for its constant series (c_0 = the number, the other
+    coefficients 0): + and - with a number change c_0 only, * and / scale every coefficient,
+    which is exactly what the constant series would give.
     """
 
     __slots__ = ("co", "_c")
@@ -69,12 +71,12 @@ class Series:
 
     @staticmethod
     def constant(value: float, length: int) -> Series:
-        return Series._of([float(value)] + [0.0] * (length - 1))
+        return Series._of([_number(value)] + [0.0] * (length - 1))
 
     @staticmethod
     def variable(value: float, length: int) -> Series:
         """The series of the time itself: t0 + tau."""
-        return Series._of(([float(value), 1.0] + [0.0] * (length - 2))[:length])
+        return Series._of(([_number(value), 1.0] + [0.0] * (length - 2))[:length])
 
     def __len__(self) -> int:
         return len(self.co)
@@ -112,7 +114,7 @@ class Series:
         if isinstance(other, Series):
             return Series._of([x + y for x, y in zip(self.co, other.co, strict=False)])
         co = self.co.copy()
-        co[0] = co[0] + float(other)
+        co[0] = co[0] + _number(other)
         return Series._of(co)
 
     __radd__ = __add__
@@ -121,18 +123,18 @@ class Series:
         if isinstance(other, Series):
             return Series._of([x - y for x, y in zip(self.co, other.co, strict=False)])
         co = self.co.copy()
-        co[0] = co[0] - float(other)
+        co[0] = co[0] - _number(other)
         return Series._of(co)
 
     def __rsub__(self, other) -> Series:  # other - self, other a number
         co = [-x for x in self.co]
-        co[0] = co[0] + float(other)
+        co[0] = co[0] + _number(other)
         return Series._of(co)
 
     def __mul__(self, other) -> Series:
         if isinstance(other, Series):
             return Series._of(cauchy(self.co, other.co, min(len(self.co), len(other.co))))
-        v = float(other)
+        v = _number(other)
         return Series._of([x * v for x in self.co])
 
     __rmul__ = __mul__
@@ -140,11 +142,11 @@ class Series:
     def __truediv__(self, other) -> Series:
         if isinstance(other, Series):
             return _divide(self, other)
-        v = float(other)
+        v = _number(other)
         return Series._of([numpy_div(x, v) for x in self.co])
 
     def __rtruediv__(self, other) -> Series:  # other / self, other a number
-        return _divide(Series.constant(float(other), len(self)), self)
+        return _divide(Series.constant(_number(other), len(self)), self)
 
     def __pow__(self, other) -> Series:
         if isinstance(other, Series):
@@ -170,10 +172,42 @@ def numpy_div(x, d):
         return np.float64(x) / d
 
 
-def _plain(x):
+def plain(x):
     """A numpy scalar as the Python float of the same value (cheaper arithmetic); arrays and
     floats as they are."""
     return float(x) if isinstance(x, np.floating) else x
+
+
+def _number(x):
+    """A number operand: a Python float, or an array over the batch as it is."""
+    return x if isinstance(x, np.ndarray) and x.ndim else float(x)
+
+
+def select(cond, a: Series, b: Series) -> Series:
+    """a in the rows where ``cond``, else b (of the shorter length): the same values, row by
+    row, as evaluating each row alone."""
+    n = min(len(a), len(b))
+    return Series._of([np.where(cond, x, y) for x, y in zip(a.co[:n], b.co[:n], strict=True)])
+
+
+def branch(cond, then: Callable[[], Series], other: Callable[[], Series]) -> Series:
+    """``then()`` where ``cond`` holds, else ``other()``: ``cond`` is a bool, or an array of
+    bools over the batch (then each branch is computed where some row takes it, and the rows
+    are put together by :func:`select`)."""
+    if np.ndim(cond) == 0:
+        return then() if cond else other()
+    if cond.all():
+        return then()
+    if not cond.any():
+        return other()
+    return select(cond, then(), other())
+
+
+def constant_rows(s: Series):
+    """Whether s is constant (every coefficient k >= 1 zero): a bool, or per row of the batch."""
+    if not s.batched:
+        return s.is_constant()
+    return functools.reduce(np.logical_and, [np.equal(x, 0.0) for x in s.co[1:]], True)
 
 
 def cauchy(a: list, b: list, n: int) -> list:
@@ -236,7 +270,7 @@ def _pow_const(u: Series, a: float) -> Series:
         return result if a >= 0 else 1.0 / result
     # y = u^a  <=>  u y' = a y u':  y_k = sum_{j=1..k} (a j - (k - j)) u_j y_{k-j} / (k u_0)
     c = u.co
-    y = [_plain(np.power(c[0], a))]
+    y = [plain(np.power(c[0], a))]
     for k in range(1, len(u)):
         acc = 0.0
         for j in range(1, k + 1):
@@ -256,7 +290,7 @@ def _by_chain_rule(u: Series, value, gprime) -> Series:
 def exp(u: Series) -> Series:
     # y' = y u':  y_k = sum_{j=1..k} j u_j y_{k-j} / k
     c = u.co
-    y = [_plain(np.exp(c[0]))]
+    y = [plain(np.exp(c[0]))]
     for k in range(1, len(u)):
         acc = 0.0
         for j in range(1, k + 1):
@@ -268,8 +302,8 @@ def exp(u: Series) -> Series:
 def _sincos(u: Series, hyperbolic: bool) -> tuple[Series, Series]:
     # s' = c u', c' = -s u' (trigonometric) or +s u' (hyperbolic)
     c = u.co
-    s = [_plain(np.sinh(c[0]) if hyperbolic else np.sin(c[0]))]
-    co = [_plain(np.cosh(c[0]) if hyperbolic else np.cos(c[0]))]
+    s = [plain(np.sinh(c[0]) if hyperbolic else np.sin(c[0]))]
+    co = [plain(np.cosh(c[0]) if hyperbolic else np.cos(c[0]))]
     sgn = 1.0 if hyperbolic else -1.0
     for k in range(1, len(u)):
         acc_s = acc_c = 0.0
@@ -306,7 +340,7 @@ def cosh(u: Series) -> Series:
 def tanh(u: Series) -> Series:
     # y' = (1 - y^2) u', built order by order (no overflow for large |u|)
     c = u.co
-    y = [_plain(np.tanh(c[0]))]
+    y = [plain(np.tanh(c[0]))]
     g = []  # g = 1 - y^2
     for k in range(1, len(u)):
         m = k - 1
@@ -324,7 +358,7 @@ def tanh(u: Series) -> Series:
 def sqrt(u: Series) -> Series:
     # y^2 = u:  y_k = (u_k - sum_{j=1..k-1} y_j y_{k-j}) / (2 y_0)
     c = u.co
-    y = [_plain(np.sqrt(c[0]))]
+    y = [plain(np.sqrt(c[0]))]
     for k in range(1, len(u)):
         acc = 0.0
         for j in range(1, k):
@@ -374,7 +408,7 @@ def atan2(y: Series, x: Series) -> Series:
 
 def abs_(u: Series) -> Series:
     """|u| = sign(u_0) u (derivative 0 where u_0 = 0, as sign(0) = 0)."""
-    s = _plain(np.sign(u.co[0]))
+    s = plain(np.sign(u.co[0]))
     return Series._of([x * s for x in u.co])
 
 

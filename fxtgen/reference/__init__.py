@@ -40,6 +40,9 @@ list (floats, or arrays over a batch); the exact-coupling quadrature and the RBF
 batches. All of this reorganises the arithmetic without changing it: each value is produced
 by the same floating-point operations, in the same order, as a plain walk of the tree over
 numpy arrays would produce it (tests/derive/test_reference.py checks this bit for bit).
+:meth:`Reference.evaluate_batch` runs the same code on arrays over many samples at once (the
+choices made on values, per row: :func:`fxtgen.numeric.series.branch`), giving bit for bit
+what one sample at a time gives, at ~1/20 of the cost per sample (`fxtgen verify`'s points).
 """
 
 from __future__ import annotations
@@ -64,7 +67,7 @@ from fxtgen.model.problem import (
 )
 from fxtgen.model.status import STATUS_CONSTRAINT, STATUS_NEWTON, STATUS_NONFINITE, STATUS_OK
 from fxtgen.numeric.expressions import VALUES, as_series, compile_expr, diff
-from fxtgen.numeric.series import Series, numpy_div
+from fxtgen.numeric.series import Series, branch, numpy_div, plain
 from fxtgen.reference.step import StepInput
 
 # ---------------------------------------------------------------------------------------------
@@ -78,10 +81,8 @@ def clipped_error(z: Series, kb: float, delta: float | None) -> Series:
     if delta is None:
         return z
     edge = (1.0 - delta) * kb
-    z0 = float(z.co[0])
-    if abs(z0) < edge:
-        return z
-    return Series.constant(math.copysign(edge, z0), len(z))
+    z0 = z.co[0]
+    return branch(abs(z0) < edge, lambda: z, lambda: Series.constant(np.copysign(edge, z0), len(z)))
 
 
 @dataclass
@@ -130,11 +131,47 @@ class _Pass:
     estimates: list[Series | None] = field(default_factory=list)
 
 
+def _row(p: _Pass, b: int) -> _Pass:
+    """Sample b of a pass over a batch (the samples the last axis of every value)."""
+
+    def at(x):
+        return float(x[..., b]) if np.ndim(x) else x
+
+    numbers = ("z", "zeta", "theta_dot", "r", "c", "nu", "w", "a", "residuals")
+    return _Pass(
+        status=int(at(p.status)),
+        alphas=[Series._of([at(x) for x in al.co]) for al in p.alphas],
+        iters=[int(at(x)) for x in p.iters],
+        newton_ok=bool(at(p.newton_ok)),
+        **{k: [at(x) for x in getattr(p, k)] for k in numbers},
+    )
+
+
 def _finite(*values) -> bool:
     """Every entry of every value (numbers, arrays, lists) is finite."""
     return all(
         map(math.isfinite, [x for v in values for x in np.asarray(v, dtype=float).ravel().tolist()])
     )
+
+
+def _finite_rows(B: int, *values) -> np.ndarray:
+    """Per sample of a batch: every entry of every value (arrays, the samples last) finite."""
+    ok = np.ones(B, dtype=bool)
+    for v in values:
+        ok &= np.isfinite(np.asarray(v, dtype=float).reshape(-1, B)).all(axis=0)
+    return ok
+
+
+def _flag(status, cond, code: int):
+    """``code`` where the status is still OK and ``cond`` holds (a number, or per row)."""
+    if np.ndim(status) == 0 and np.ndim(cond) == 0:
+        return code if status == STATUS_OK and cond else status
+    return np.where((status == STATUS_OK) & cond, code, status)
+
+
+def _value(x):
+    """A computed value as a float, or as a float array over the batch."""
+    return float(x) if np.ndim(x) == 0 else np.asarray(x, dtype=float)
 
 
 class Reference:
@@ -160,14 +197,15 @@ class Reference:
         self.terms = reference_terms(chain.law)(chain)
 
     # reference ---------------------------------------------------------------------------------
-    def start(self, start: ArrayLike | None) -> tuple[float, np.ndarray, float]:
+    def start(self, start: ArrayLike | None) -> tuple:
         """The smooth start (t0, c_0..c_(K-1), r): given, or the spec's (t0 = 0); r = 1 / T when
-        K = 1 (no terms k >= 1)."""
+        K = 1 (no terms k >= 1). A batch of starts has the samples on its last axis."""
         if start is None:
             start = (0.0, *self.chain.transition_offset)
-        v = np.asarray(start, dtype=float).reshape(self.chain.start_size)
+        v = np.asarray(start, dtype=float)
+        v = v.reshape((self.chain.start_size,) + v.shape[1:])
         K = self.chain.start_order
-        return float(v[0]), v[1 : K + 1], float(v[K + 1]) if K > 1 else 1.0 / self.chain.transition
+        return plain(v[0]), v[1 : K + 1], plain(v[K + 1]) if K > 1 else 1.0 / self.chain.transition
 
     def start_at(self, t: float, X: ArrayLike) -> np.ndarray | None:
         """(t0, c[, r]) with t0 = t, c_k the k-th Taylor coefficient of x_1 - y_d at t (x_1's along
@@ -205,7 +243,8 @@ class Reference:
         if self.chain.reference is None:
             if yd is None:
                 raise ValueError("reference: `reference: input` needs yd = (y_d, .., y_d^(N))")
-            yd = np.asarray(yd, dtype=float).reshape(n)
+            yd = np.asarray(yd, dtype=float)
+            yd = yd.reshape(yd.shape[:-1] + (n,) if yd.ndim > 1 else n)  # a batch: (B, N + 1)
             return Series(yd / np.array([math.factorial(k) for k in range(n)], dtype=float))
         env = {"t": Series.variable(t, n)}
         assert self._yd is not None  # chain.reference is not None here
@@ -218,10 +257,10 @@ class Reference:
 
             t0, c, r = self.start(start)
             tau = env["t"] - t0
-            out = out + (1.0 - ramp_series(tau, ch.transition)) * float(c[0])
+            out = out + (1.0 - ramp_series(tau, ch.transition)) * plain(c[0])
             power, poly = tau, Series.constant(0.0, n)
             for k in range(1, len(c)):
-                poly = poly + power * float(c[k])
+                poly = poly + power * plain(c[k])
                 power = power * tau
             out = out + (1.0 - ramp_series(tau, 1.0 / r)) * poly
         return out
@@ -239,16 +278,16 @@ class Reference:
         coefficients under `model`, only its value otherwise); with ``estimates`` (one Series
         or None per step, `flow: compensated`) along x_j' = f_j + estimate_j."""
         N = self.N
-        xs = [[float(X[j])] for j in range(N)]
+        xs = [[plain(X[j])] for j in range(N)]
         if self.model:
             for k in range(1, N):  # order k
                 for j in range(N - k):  # x_{j+1} (1-based) needs x_{j+2} up to order k-1
-                    env = {self.names[m]: Series(xs[m][:k]) for m in range(j + 2)}
-                    rhs = float(as_series(self._f[j](env), env).co[k - 1])
+                    env = {self.names[m]: Series._of(xs[m][:k]) for m in range(j + 2)}
+                    rhs = _value(as_series(self._f[j](env), env).co[k - 1])
                     if estimates is not None and estimates[j] is not None:
-                        rhs = rhs + float(estimates[j].co[k - 1])
+                        rhs = rhs + _value(estimates[j].co[k - 1])
                     xs[j].append(rhs / k)
-        return [Series(c) for c in xs]
+        return [Series._of(c) for c in xs]
 
     def _gbar(
         self, i: int, env: dict[str, Series], alpha_prev: Series, z: Series
@@ -257,14 +296,16 @@ class Reference:
         (exact coupling): gbar = sum_q w_q df_{i-1}/dnext (.., alpha_{i-1} + s_q z_i), with the
         Gauss-Legendre nodes s_q, weights w_q on [0, 1]. df/dnext is evaluated once, on a batch
         of series over the nodes; the weighted sum runs node by node. A number if df/dnext is
-        constant."""
+        constant. Over a batch of samples the nodes are the first axis, the samples the last."""
         s_q, w_q = self._quad
+        nd = np.ndim(z.co[0])  # 1 over a batch of samples
+        s_q = s_q.reshape(s_q.shape + (1,) * nd)
         nodes = alpha_prev + Series._of([s_q * x for x in z.co])  # alpha_{i-1} + s_q z_i
         g = self._g[i - 1]({**env, self.chain.steps[i - 1].next: nodes})
         gbar: Series | float | None = None
         for q, wq in enumerate(w_q.tolist()):
             gq = (
-                Series._of([x[q] if np.ndim(x) else x for x in g.co])
+                Series._of([x[q] if np.ndim(x) > nd else x for x in g.co])
                 if isinstance(g, Series)
                 else g
             )  # g at node q
@@ -273,31 +314,41 @@ class Reference:
         return gbar
 
     # Newton and the implicit function theorem ---------------------------------------------------
-    def _newton(self, i: int, env0: dict[str, float], w: float, a: float):
-        """Solve G(a) = f_i(x_1..x_i, a) - w = 0 (docs section 4). Returns (a, |G|, ok, iters)."""
+    def _newton(self, i: int, env0: dict, w, a):
+        """Solve G(a) = f_i(x_1..x_i, a) - w = 0 (docs section 4). Returns (a, |G|, ok, iters).
+
+        On numbers, or on a batch (one w, start and env0 value per row): each row takes the
+        steps it would take alone and stops where it would stop alone."""
         ch, st = self.chain, self.chain.steps[i]
         f, g = self._f_value[i], self._g_value[i]  # on numbers (env0: numpy floats)
+        w, a = np.asarray(w, dtype=float), np.asarray(a, dtype=float)
 
         def G(a):
-            return float(f({**env0, st.next: np.float64(a)})) - w
+            return np.asarray(f({**env0, st.next: a}), dtype=float) - w
 
-        tol = ch.newton_tol * (1.0 + abs(w))
-        iters = 0
+        tol = ch.newton_tol * (1.0 + np.abs(w))
+        done = np.zeros(w.shape, dtype=bool)
+        ok, res, iters = done.copy(), np.zeros(w.shape), np.zeros(w.shape, dtype=int)
         for _ in range(ch.newton_max_iter):
             r = G(a)
-            if not math.isfinite(r):
-                return a, abs(r), False, iters
-            if abs(r) <= tol:
-                return a, abs(r), True, iters
-            slope = float(g({**env0, st.next: np.float64(a)}))
-            if slope == 0.0 or not math.isfinite(slope):
-                return a, abs(r), False, iters
-            limit = 10.0 * (1.0 + abs(a))
-            a = a - min(max(r / slope, -limit), limit)
-            iters += 1
-        r = G(a)
-        ok = math.isfinite(r) and math.isfinite(a) and abs(r) <= 1e-8 * (1.0 + abs(w))
-        return a, abs(r), ok, iters
+            converged = ~done & (np.abs(r) <= tol)
+            stop = converged | (~done & ~np.isfinite(r))
+            ok, res, done = ok | converged, np.where(stop, np.abs(r), res), done | stop
+            if done.all():
+                break
+            slope = np.asarray(g({**env0, st.next: a}), dtype=float)
+            stop = ~done & ((slope == 0.0) | ~np.isfinite(slope))
+            res, done = np.where(stop, np.abs(r), res), done | stop
+            limit = 10.0 * (1.0 + np.abs(a))
+            a = np.where(done, a, a - np.minimum(np.maximum(r / slope, -limit), limit))
+            iters = iters + ~done
+        if not done.all():  # out of iterations
+            r = G(a)
+            last = np.isfinite(r) & np.isfinite(a) & (np.abs(r) <= 1e-8 * (1.0 + np.abs(w)))
+            ok, res = np.where(done, ok, last), np.where(done, res, np.abs(r))
+        if a.ndim == 0:
+            return float(a), float(res), bool(ok), int(iters)
+        return a, res, ok, iters
 
     def _implicit_series(self, i: int, env: dict[str, Series], w: Series, a0: float) -> Series:
         """Taylor coefficients of a(t) with f_i(x_1(t)..x_i(t), a(t)) = w(t) + const, a(0) = a0.
@@ -309,15 +360,14 @@ class Reference:
         own = self.names[: i + 1]  # x_1..x_i
         n = min([len(w)] + [len(env[nm]) for nm in own])
         base = {nm: np.float64(env[nm].co[0]) for nm in own}
-        slope = float(self._g_value[i]({**base, st.next: np.float64(a0)}))
-        a = np.zeros(n)
-        a[0] = a0
+        slope = _value(self._g_value[i]({**base, st.next: np.float64(a0)}))
+        a = [a0]
         for k in range(1, n):
             env_k = {nm: env[nm].truncate(k + 1) for nm in own}
-            env_k[st.next] = Series(a[: k + 1])
+            env_k[st.next] = Series._of(a + [0.0])
             F = as_series(self._f[i](env_k), env_k)
-            a[k] = numpy_div(w.co[k] - F.co[k], slope)
-        return Series(a)
+            a.append(_value(numpy_div(w.co[k] - F.co[k], slope)))
+        return Series._of(a)
 
     # the law --------------------------------------------------------------------------------
     def evaluate(
@@ -353,9 +403,45 @@ class Reference:
         if not _finite(t, X, theta, filt, warm, [] if yd is None else yd):
             status = STATUS_NONFINITE
         with np.errstate(all="ignore"):
-            return self._evaluate(t, X, theta, yd, filt, warm, status, start)
+            return self._evaluation(self._pass(t, X, theta, yd, filt, warm, status, start), filt)
 
-    def _evaluate(self, t, X, theta, yd, filt, warm, status, start) -> Evaluation:
+    def evaluate_batch(
+        self, t: ArrayLike, X: ArrayLike, theta: ArrayLike, **rows
+    ) -> list[Evaluation]:
+        """:meth:`evaluate` at B samples at once: row b of t (B,), X (B, N), theta (B, N), yd
+        (B, N + 1), filt (B, 2(N - 1)), warm (B, one per implicit step) and start (B, its size;
+        or None, the spec's). The same Evaluations, bit for bit, as B calls of :meth:`evaluate`
+        (tests/derive/test_reference.py): the same arithmetic runs on numpy arrays over the
+        samples, and every choice the law makes on a value (a branch of S_a, the ramp, the
+        fallback, Newton's stop) is made per row. ``rows``: yd, filt, warm, start (each None or
+        one row per sample), as the keywords of :meth:`evaluate`."""
+        unknown = set(rows) - {"yd", "filt", "warm", "start"}
+        if unknown:
+            raise TypeError(f"evaluate_batch: unknown keywords {sorted(unknown)}")
+        yd, filt, warm, start = (rows.get(k) for k in ("yd", "filt", "warm", "start"))
+        ch, N = self.chain, self.N
+        t = np.asarray(t, dtype=float).reshape(-1)
+        B = t.size
+        X = np.asarray(X, dtype=float).reshape(B, N).T  # the samples last
+        theta = np.asarray(theta, dtype=float).reshape(B, N).T
+        nf = 2 * (N - 1) if ch.compensation == "filter" else 0
+        filt = np.zeros((nf, B)) if filt is None else np.asarray(filt, float).reshape(B, nf).T
+        nimp = len(self.implicit)
+        warm = np.broadcast_to(
+            np.asarray(ch.newton_start if warm is None else warm, float), (B, nimp)
+        ).T
+        if yd is not None:
+            yd = np.asarray(yd, dtype=float).reshape(B, N + 1)
+        if start is not None:
+            start = np.asarray(start, dtype=float).reshape(B, ch.start_size).T
+        finite = _finite_rows(B, t, X, theta, filt, warm, *([] if yd is None else [yd.T]))
+        status = np.where(finite, STATUS_OK, STATUS_NONFINITE)
+        with np.errstate(all="ignore"):
+            p = self._pass(t, X, theta, yd, filt, warm, status, start)
+            return [self._evaluation(_row(p, b), filt[:, b]) for b in range(B)]
+
+    def _pass(self, t, X, theta, yd, filt, warm, status, start) -> _Pass:
+        """The final pass of steps 1..N at (t, X, theta) (numbers, or the samples of a batch)."""
         ch, N = self.chain, self.N
         yds = self._yd_series(t, yd, start)
         step_terms = self.terms.sample(t)
@@ -368,7 +454,7 @@ class Reference:
             xs = self._state_series(
                 X, self._steps(yds, step_terms, xs, theta, filt, warm, status).estimates
             )
-        return self._evaluation(self._steps(yds, step_terms, xs, theta, filt, warm, status), filt)
+        return self._steps(yds, step_terms, xs, theta, filt, warm, status)
 
     def _steps(self, yds: Series, step_terms, xs: list[Series], theta, filt, warm, status) -> _Pass:
         """Steps 1..N along the state series ``xs``."""
@@ -381,11 +467,10 @@ class Reference:
         carry = None
         for i, st in enumerate(steps):
             z = xs[i] - alpha_prev  # eq. 4, 24, 44
-            if out.status == STATUS_OK and not abs(float(z.co[0])) < st.kb:
-                out.status = STATUS_CONSTRAINT
+            out.status = _flag(out.status, np.logical_not(abs(z.co[0]) < st.kb), STATUS_CONSTRAINT)
             gbar = None if i == 0 else functools.partial(self._gbar, i, env, alpha_prev, z)
             zc = clipped_error(z, st.kb, ch.fallback)  # = z inside the margin
-            terms = step_terms(StepInput(st, zc, features, float(theta[i]), gbar, carry))
+            terms = step_terms(StepInput(st, zc, features, plain(theta[i]), gbar, carry))
             out.theta_dot.append(terms.theta_dot)
             out.estimates.append(terms.estimate)
             zeta, carry = terms.zeta, terms.carry
@@ -398,7 +483,7 @@ class Reference:
                 if ch.compensation == "model" or i == 0:
                     w = alpha_prev.deriv() + terms.v  # alpha_{i-1}' + v_i
                 elif ch.compensation == "filter":
-                    w = Series([filt[2 * (i - 1) + 1]]) + terms.v  # afd_i + v_i
+                    w = Series._of([plain(filt[2 * (i - 1) + 1])]) + terms.v  # afd_i + v_i
                 else:
                     raise ValueError(f"reference: unknown compensation {ch.compensation!r}")
                 if st.affine:  # alpha = (w - f|next=0) / (df/dnext)
@@ -407,23 +492,21 @@ class Reference:
                 else:
                     j = self.implicit.index(st.index)
                     base = {nm: np.float64(env[nm].co[0]) for nm in self.names[: i + 1]}
-                    w0 = float(w.co[0])
-                    a, res, ok, it = self._newton(i, base, w0, float(warm[j]))
+                    a, res, ok, it = self._newton(i, base, w.co[0], warm[j])
                     out.a.append(a)
                     out.residuals.append(res)
                     out.iters.append(it)
-                    if out.status == STATUS_OK and not ok:
-                        out.status = STATUS_NEWTON
-                    out.newton_ok = out.newton_ok and ok
+                    out.status = _flag(out.status, np.logical_not(ok), STATUS_NEWTON)
+                    out.newton_ok = out.newton_ok & ok
                     alpha = self._implicit_series(i, env, w, a)
 
             out.alphas.append(alpha)
-            out.z.append(float(z.co[0]))
-            out.zeta.append(float(zeta.co[0]))
+            out.z.append(_value(z.co[0]))
+            out.zeta.append(_value(zeta.co[0]))
             out.r.append(terms.r)
             out.c.append(terms.c)
             out.nu.append(terms.nu)
-            out.w.append(np.nan if w is None else float(w.co[0]))
+            out.w.append(np.nan if w is None else _value(w.co[0]))
             alpha_prev = alpha
         return out
 
@@ -441,7 +524,7 @@ class Reference:
         alpha_derivs = [al.derivatives() for al in p.alphas]
         thdots = np.array(p.theta_dot)
         finite = _finite(alpha_values, thdots, filter_dot, *alpha_derivs)
-        status = p.status
+        status = int(p.status)
         if status == STATUS_OK and not finite:
             status = STATUS_NONFINITE
         complete = status == STATUS_OK or (
@@ -449,7 +532,7 @@ class Reference:
             and ch.fallback is not None
             and finite
             and len(p.a) == len(self.implicit)
-            and p.newton_ok
+            and bool(p.newton_ok)
         )
         return Evaluation(
             status=status,

@@ -874,3 +874,101 @@ def test_controller_extend_and_filter():
     assert state.shape == (3 + 4,)
     ctl.set_internal_state(state)
     np.testing.assert_array_equal(ctl.internal_state(), state)
+
+
+# --------------------------------------------------------------------------------------------
+# a batch of samples: the same Evaluations, bit for bit, as one sample at a time
+# --------------------------------------------------------------------------------------------
+
+
+def _batch_rows(R: Reference, rng, count: int, starts: bool = False):
+    """Samples near the chain's errors' centre, with one of each kind the law branches on: z_1
+    outside kb_1, a NaN measurement, a Newton start that cannot converge, zeta_i inside the
+    patch, theta near its cap."""
+    ch = R.chain
+    rows = []
+    for b in range(count):
+        t = float(rng.uniform(0.0, 2.0))
+        theta = rng.uniform(0.0, 1.0, ch.N)
+        X = feasible_point(R, t, theta, rng, small=b % 3 == 0)
+        warm = np.array(R.evaluate(t, X, theta).a, float)
+        start = None
+        if starts and ch.start_order:
+            start = np.array(
+                [
+                    t - rng.uniform(0.0, 1.2 * ch.transition),
+                    *rng.uniform(-1, 1, ch.start_order) * ch.steps[0].kb,
+                    *rng.uniform(1, 3, ch.start_size - ch.start_order - 1) / ch.transition,
+                ]
+            )
+        if b == 1:
+            X[0] += 2.0 * ch.steps[0].kb  # CONSTRAINT (or the fallback)
+        if b == 2:
+            X[-1] = math.nan
+        if b == 3 and warm.size:
+            warm[:] = 1e300  # NEWTON
+        if b == 4:
+            theta[:] = 5.0  # past every theta cap
+        rows.append((t, X, theta, warm, start))
+    return rows
+
+
+def _assert_same_evaluations(R: Reference, rows):
+    t, X, theta, warm, start = (list(v) for v in zip(*rows, strict=True))
+    starts = None if start[0] is None else np.array(start)
+    batch = R.evaluate_batch(
+        np.array(t), np.array(X), np.array(theta), warm=np.array(warm), start=starts
+    )
+    assert len(batch) == len(rows)
+    seen = set()
+    for got, (tb, Xb, thb, wb, sb) in zip(batch, rows, strict=True):
+        want = R.evaluate(tb, Xb, thb, warm=wb, start=sb)
+        seen.add(want.status)
+        for key, value in vars(want).items():
+            other = getattr(got, key)
+            if key == "alpha_derivs":
+                assert len(other) == len(value)
+                for g, w in zip(other, value, strict=True):
+                    np.testing.assert_array_equal(g, w)
+            else:
+                np.testing.assert_array_equal(other, value, err_msg=key)
+    return seen
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        {},  # Newton at steps 1 and 3, exact coupling, patched S_p, S_q, the ramp R(t)
+        {"coupling": "paper", "robust": "sign"},
+        {"compensation": "filter", "eps": None},
+        {"compensation": "none", "eps": None, "robust": "young"},
+        {"mode": "extend", "kb": (0.8, 2.0, 5.0, 50.0)},
+        {"flow": "compensated"},
+    ],
+)
+def test_batch_equals_one_sample_at_a_time(kw):
+    R = Reference(nonlin_chain(**kw))
+    seen = _assert_same_evaluations(R, _batch_rows(R, np.random.default_rng(11), 12))
+    assert {STATUS_OK, STATUS_CONSTRAINT, STATUS_NONFINITE} <= seen
+    if R.implicit:
+        assert STATUS_NEWTON in seen
+
+
+def test_batch_equals_one_sample_at_a_time_fallback_caps_and_filter_rows():
+    from dataclasses import replace
+
+    chain = nonlin_chain()
+    steps = tuple(replace(st, theta_max=0.8, dead_zone=0.05) for st in chain.steps)
+    R = Reference(replace(chain, steps=steps, fallback=0.05))
+    rows = _batch_rows(R, np.random.default_rng(12), 10)
+    assert STATUS_CONSTRAINT in _assert_same_evaluations(R, rows)
+    chain = nonlin_chain(compensation="filter", eps=None)
+    R = Reference(chain)
+    rows = _batch_rows(R, np.random.default_rng(13), 6)
+    t, X, theta, warm, _ = (list(v) for v in zip(*rows, strict=True))
+    filt = np.random.default_rng(14).uniform(-1, 1, (6, 2 * (chain.N - 1)))
+    batch = R.evaluate_batch(np.array(t), np.array(X), np.array(theta), filt=filt, warm=warm)
+    for b, got in enumerate(batch):
+        want = R.evaluate(t[b], X[b], theta[b], filt=filt[b], warm=warm[b])
+        np.testing.assert_array_equal(got.filter_dot, want.filter_dot)
+        np.testing.assert_array_equal(got.alpha, want.alpha)

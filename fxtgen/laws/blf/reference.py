@@ -8,7 +8,7 @@ law"), written against the docs independently of :mod:`fxtgen.laws.blf.symbolic`
 from __future__ import annotations
 
 from fxtgen.model.problem import Chain
-from fxtgen.numeric.series import Series, atanh
+from fxtgen.numeric.series import Series, atanh, plain
 from fxtgen.reference.step import StepInput, StepTerms
 
 
@@ -33,4 +33,4 @@ class Terms:
             assert inp.gbar is not None  # i > 1
             c = inp.gbar() * inp.prev * kb2_minus_z2
         v = -st.k * z - c
-        return StepTerms(v, atanh(z / st.kb), 0.0, 0.0, float(c.co[0]), float(v.co[0]), d)
+        return StepTerms(v, atanh(z / st.kb), 0.0, 0.0, plain(c.co[0]), plain(v.co[0]), d)

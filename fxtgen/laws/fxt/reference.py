@@ -16,7 +16,20 @@ from fractions import Fraction
 import numpy as np
 
 from fxtgen.model.problem import Chain, Step
-from fxtgen.numeric.series import Series, abs_, atanh, cauchy, exp, horner, sign, sqrt, tanh
+from fxtgen.numeric.series import (
+    Series,
+    abs_,
+    atanh,
+    branch,
+    cauchy,
+    constant_rows,
+    exp,
+    horner,
+    plain,
+    sign,
+    sqrt,
+    tanh,
+)
 from fxtgen.reference.step import StepInput, StepTerms
 
 #: A grid with more centres than this uses the factorised RBF sum (docs section 2).
@@ -42,23 +55,23 @@ def patch_coefficients(a: float, N: int) -> np.ndarray:
 def spow(s: Series, a: float) -> Series:
     """S_a(s) = sign(s) |s|^a, raw. At s_0 = 0 the value is 0 and the derivatives are NaN
     (undefined) unless s is constant."""
-    s0 = float(s.co[0])
-    if s0 > 0.0:
-        return s**a
-    if s0 < 0.0:
-        return -((-s) ** a)
-    out = np.zeros(len(s))
-    if not s.is_constant():
-        out[1:] = np.nan
-    return Series(out)
+    s0 = s.co[0]
+
+    def at_zero() -> Series:
+        undefined = np.where(constant_rows(s), 0.0, np.nan)
+        return Series._of([0.0] + [plain(undefined)] * (len(s) - 1))
+
+    return branch(s0 > 0.0, lambda: s**a, lambda: branch(s0 < 0.0, lambda: -((-s) ** a), at_zero))
 
 
 def patched_spow(s: Series, a: float, e: float, b: np.ndarray) -> Series:
     """S_a with the odd polynomial P_a inside |s| < e (raw branch at |s| = e)."""
-    if not abs(float(s.co[0])) < e:
-        return spow(s, a)
-    u = s / e
-    return u * horner(b, u * u) * (e**a)  # polynomial in u^2
+
+    def inside() -> Series:
+        u = s / e
+        return u * horner(b, u * u) * (e**a)  # polynomial in u^2
+
+    return branch(abs(s.co[0]) < e, inside, lambda: spow(s, a))
 
 
 def _bernoulli_numbers(n: int) -> list[Fraction]:
@@ -82,26 +95,38 @@ _T_SERIES_BELOW = 0.5
 
 def tanh_over(s: Series) -> Series:
     """T(s) = tanh(s)/s, T(0) = 1 (the z_i/zeta_i factor of the exact coupling, / kb_i)."""
-    if abs(float(s.co[0])) >= _T_SERIES_BELOW:
-        return tanh(s) / s
-    return horner(_T_COEFFS, s * s)  # series in s^2
+    return branch(
+        abs(s.co[0]) >= _T_SERIES_BELOW,
+        lambda: tanh(s) / s,
+        lambda: horner(_T_COEFFS, s * s),  # series in s^2
+    )
 
 
-def ramp_series(t: Series, ramp: float) -> Series:
+def ramp_series(t: Series, ramp) -> Series:
     """R(t) (docs section 2, "Ramp"): 1 if ramp = 0, else E(tau)/(E(tau) + E(1-tau)),
-    tau = t/ramp, E(x) = exp(-1/x), flat 0 for tau <= 0 and 1 for tau >= 1."""
+    tau = t/ramp, E(x) = exp(-1/x), flat 0 for tau <= 0 and 1 for tau >= 1 (``ramp`` a number,
+    or one per row of a batch)."""
     n = len(t)
-    if ramp == 0.0:
+
+    def one() -> Series:
         return Series.constant(1.0, n)
-    tau = t / ramp
-    tau0 = float(tau.co[0])
-    if tau0 <= 0.0:
-        return Series.constant(0.0, n)
-    if tau0 >= 1.0:
-        return Series.constant(1.0, n)
-    e1 = exp(-1.0 / tau)
-    e2 = exp(-1.0 / (1.0 - tau))
-    return e1 / (e1 + e2)
+
+    def ramped() -> Series:
+        tau = t / ramp
+        tau0 = tau.co[0]
+
+        def blend() -> Series:
+            e1 = exp(-1.0 / tau)
+            e2 = exp(-1.0 / (1.0 - tau))
+            return e1 / (e1 + e2)
+
+        return branch(
+            tau0 <= 0.0,
+            lambda: Series.constant(0.0, n),
+            lambda: branch(tau0 >= 1.0, one, blend),
+        )
+
+    return branch(np.equal(ramp, 0.0), one, ramped)
 
 
 class Terms:
@@ -160,9 +185,9 @@ class Terms:
             nu / m,
             zeta,
             theta_dot,
-            float(r.co[0]),
-            float(c.co[0]),
-            float(nu.co[0]),
+            plain(r.co[0]),
+            plain(c.co[0]),
+            plain(nu.co[0]),
             (zeta, m),
             estimate,
         )
@@ -170,15 +195,19 @@ class Terms:
     # RBF -----------------------------------------------------------------------------------------
     @staticmethod
     def _rbf_setup(st: Step):
+        """("plain", per feature: its distinct centre coordinates and, per centre, which one)
+        or ("factorised", the grid's coordinates per feature); None without centres."""
         if st.centres is not None:
-            return ("plain", np.array(st.centres, dtype=float).reshape(len(st.centres), -1))
-        if st.grid is not None:
+            centres = np.array(st.centres, dtype=float).reshape(len(st.centres), -1)
+        elif st.grid is not None:
             count = int(np.prod([len(g) for g in st.grid]))
-            if count <= PLAIN_RBF_LIMIT:
-                mesh = np.meshgrid(*[np.asarray(g, dtype=float) for g in st.grid], indexing="ij")
-                return ("plain", np.stack([m.ravel() for m in mesh], axis=1))
-            return ("factorised", [np.asarray(g, dtype=float) for g in st.grid])
-        return None
+            if count > PLAIN_RBF_LIMIT:
+                return ("factorised", [(np.asarray(g, dtype=float), None) for g in st.grid])
+            mesh = np.meshgrid(*[np.asarray(g, dtype=float) for g in st.grid], indexing="ij")
+            centres = np.stack([m.ravel() for m in mesh], axis=1)
+        else:
+            return None
+        return ("plain", [np.unique(col, return_inverse=True) for col in centres.T])
 
     def _rbf_P(self, i: int, Z: list[Series]) -> Series | None:
         """P_i = sum over centres c of exp(-2 |Z_i - c|^2 / b_i^2) (= ||Psi_i||^2)."""
@@ -189,25 +218,29 @@ class Terms:
         scale = -2.0 / self.chain.steps[i].width ** 2
         n = min(len(z) for z in Z)
 
-        def squared_offsets(z: Series, nodes: np.ndarray) -> list:
-            """(z - node)^2 order by order, batch over the nodes (only c_0 of z - node
-            depends on the node)."""
+        def squared_offsets(z: Series, nodes: np.ndarray, which: np.ndarray | None) -> list:
+            """(z - node)^2 order by order, batch over the distinct nodes (only c_0 of z - node
+            depends on the node), then per centre (``which``: its node; None: the nodes)."""
             dz = z.co[:n]
-            dz[0] = dz[0] - nodes
-            return cauchy(dz, dz, n)
+            nd = np.ndim(dz[0])  # 1 over a batch of samples (the last axis)
+            dz[0] = dz[0] - nodes.reshape(nodes.shape + (1,) * nd)
+            sq = cauchy(dz, dz, n)
+            return sq if which is None else [x[which] if np.ndim(x) > nd else x for x in sq]
 
-        def summed_exp(sq: list) -> Series:  # sum over the batch of exp(scale sq)
-            return Series(exp(Series._of([x * scale for x in sq])).c.sum(axis=0))
+        def summed_exp(sq: list) -> Series:  # sum over the centres of exp(scale sq)
+            c = exp(Series._of([x * scale for x in sq])).c
+            # summed along a contiguous last axis: the same order for every sample of a batch
+            return Series(np.ascontiguousarray(np.moveaxis(c, 0, -1)).sum(axis=-1))
 
         if kind == "plain":  # the plain sum over all centres
             sq = functools.reduce(
                 lambda s, dz2: [a + b for a, b in zip(s, dz2, strict=True)],
-                (squared_offsets(z, data[:, d]) for d, z in enumerate(Z)),
+                (squared_offsets(z, *data[d]) for d, z in enumerate(Z)),
             )
             return summed_exp(sq)
         # factorised: prod_d sum_j exp(-2 (Z_d - g_dj)^2 / b^2)
         return functools.reduce(
-            operator.mul, (summed_exp(squared_offsets(z, data[d])) for d, z in enumerate(Z))
+            operator.mul, (summed_exp(squared_offsets(z, *data[d])) for d, z in enumerate(Z))
         )
 
     # small pieces ------------------------------------------------------------------------------
@@ -248,11 +281,15 @@ class Terms:
             * R
             * (phi - st.rho_p * self._S(theta, ch.p, e) - st.rho_q * self._S(theta, ch.q, e))
         )
-        if st.theta_max is None or not float(tau.co[0]) > 0.0:
+        if st.theta_max is None:
             return tau
         # smooth projection: an increasing update fades out over [0.9, 1] theta_max
-        band = 0.1 * st.theta_max
-        return tau * (1.0 - ramp_series(theta - (st.theta_max - band), band))
+        band, cap = 0.1 * st.theta_max, st.theta_max
+        return branch(
+            tau.co[0] > 0.0,
+            lambda: tau * (1.0 - ramp_series(theta - (cap - band), band)),
+            lambda: tau,
+        )
 
     def _theta_series(
         self, st: Step, theta0: float, phi: Series, R: Series
@@ -260,9 +297,9 @@ class Terms:
         """theta_i(t0 + tau) by the Taylor method on its adaptive law, with as many
         coefficients as phi_i (what r_i needs), and theta_i'(t0) (the value of the first
         right-hand side)."""
-        th = Series._of([float(theta0)])
+        th = Series._of([plain(theta0)])
         rhs = self._theta_rhs(st, th, phi.truncate(1), R)
-        theta_dot = float(rhs.co[0])
+        theta_dot = plain(rhs.co[0])
         for k in range(1, len(phi)):  # coefficient k = (rhs)_{k-1} / k, needs th up to k-1
             if k > 1:
                 rhs = self._theta_rhs(st, th, phi.truncate(k), R)
