@@ -1,12 +1,14 @@
 """Hostile and careless inputs (issue 10): one test per family, each asserting the exact
 behaviour of the real command line: exit status, the message and the key it names, no
-traceback, a time bound (the subprocess timeout) and, where files are at stake, that nothing
-fxtgen did not write was touched."""
+traceback, a time bound (the CPU seconds the command may cost; the wall clock of a busy host
+is only a hang guard) and, where files are at stake, that nothing fxtgen did not write was
+touched."""
 
 from __future__ import annotations
 
 import os
 import re
+import resource
 import signal
 import stat
 import subprocess
@@ -23,21 +25,34 @@ pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[2]
 
 
+def cpu_seconds() -> float:
+    """CPU seconds of this process and of its children waited for so far."""
+    own, children = (
+        resource.getrusage(who) for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN)
+    )
+    return own.ru_utime + own.ru_stime + children.ru_utime + children.ru_stime
+
+
 def fxtgen(
     *args: str,
     cwd: Path,
     timeout: float = 60,
     env: dict | None = None,
 ) -> subprocess.CompletedProcess:
-    """The real command line, bounded in time; never a traceback."""
+    """The real command line, bounded in time (``timeout`` CPU seconds, compilers included;
+    the wall clock only as a hang guard, since a busy host stretches it); never a traceback."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     proc = subprocess.run(
         [sys.executable, "-m", "fxtgen.cli", *args],
         capture_output=True,
         text=True,
         cwd=cwd,
-        timeout=timeout,
+        timeout=max(600, 10 * timeout),
         env={**os.environ, **(env or {})},
     )
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cpu = after.ru_utime + after.ru_stime - before.ru_utime - before.ru_stime
+    assert cpu < timeout, f"fxtgen {' '.join(args)}: {cpu:.1f} s CPU, the bound {timeout} s"
     assert "Traceback" not in proc.stderr + proc.stdout, proc.stderr
     return proc
 
@@ -194,7 +209,7 @@ def test_6_swap_survives_kills_races_and_odd_targets(tmp_path, capsys, monkeypat
         )
         for _ in range(3)
     ]
-    results = [p.communicate(timeout=60) for p in procs]
+    results = [p.communicate(timeout=600) for p in procs]
     assert [p.returncode for p in procs] == [0, 0, 0], results
     assert snapshot(out / "tiny") == good and leftovers(out) == []
 
@@ -275,14 +290,14 @@ def test_2_huge_deep_and_exploding_inputs_stop_at_the_limits(tmp_path, capsys, m
     for name, (text, message) in cases.items():
         spec = write(tmp_path / name / "s.yaml", text)
         monkeypatch.chdir(spec.parent)
-        t0 = time.monotonic()
+        t0 = cpu_seconds()
         proc = (
             fxtgen("check", "s.yaml", cwd=spec.parent, timeout=20)
             if name in ("sin.yaml", "bomb.yaml")
             else in_process(capsys, "check", "s.yaml")
         )
         assert one_error(proc, "s.yaml:") == message, name
-        assert time.monotonic() - t0 < 20
+        assert cpu_seconds() - t0 < 20
     line = one_error(fxtgen("check", "/dev/zero", cwd=tmp_path, timeout=20), "/dev/zero: ")
     assert line == "/dev/zero: the spec is larger than the limit of 1048576 bytes"
 

@@ -46,8 +46,9 @@ def run(n: int = 7) -> int:
 
 def test_quick_work_draws_nothing_slow_stage_ticks(tty, monkeypatch):
     tty = tty()
-    monkeypatch.setattr(progress, "DELAY", 0.2)
+    monkeypatch.setattr(progress, "DELAY", 30.0)  # quick however busy the host is
     assert run() == 22 and tty.getvalue() == ""
+    monkeypatch.setattr(progress, "DELAY", 0.2)
     with progress.stage("slow"):  # the stage ticks every DELAY; a busy host only delays them
         deadline = time.monotonic() + 60.0
         while tty.getvalue().count("slow: 00:00") < 2 and time.monotonic() < deadline:
