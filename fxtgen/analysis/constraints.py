@@ -8,7 +8,7 @@ The law holds |z_i| < kb_i (eq. 5), not the box: z_1 = x_1 - y_r (y_r the smooth
   |x_1 - y_r| < b);
 - an interval [lo, hi] on a state x_i is kb_i = the least distance from alpha_{i-1} to the
   interval's ends along the reference path (every z_j = 0, theta = 0:
-  :func:`fxtgen.analysis.analyze.steady_state_path`): x_i = alpha_{i-1} + z_i stays inside
+  :func:`fxtgen.analysis.path.steady_state_path`): x_i = alpha_{i-1} + z_i stays inside
   while the earlier errors are 0; alpha_{i-1} moves with z_<i, so it is not a hard bound
   during transients (for x_1 it is: alpha_0 = y_r).
 """
@@ -26,7 +26,7 @@ from fxtgen.model.problem import Chain, Spec, Where
 
 
 def _where(spec: Spec, state: str) -> Where:
-    return spec.where.get(f"constraints.{state}", Where(spec.source, key=f"constraints.{state}"))
+    return spec.place(f"constraints.{state}")
 
 
 def _check_auto(spec: Spec, chain: Chain, state: str) -> int:

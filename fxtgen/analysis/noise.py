@@ -34,7 +34,9 @@ from dataclasses import replace
 import numpy as np
 
 from fxtgen import progress
-from fxtgen.model.problem import Chain, Step
+from fxtgen.analysis.kb import check_start, initial_errors
+from fxtgen.derive.law import Law, derive_parametric
+from fxtgen.model.problem import Chain, Spec, Step
 
 #: where the dead zone starts (it is complete at twice that), in standard deviations of z_i
 #: (measured, docs/robustness.md "Declared sensor noise": 2.5 against 2 and 3)
@@ -146,3 +148,14 @@ def with_noise(chain: Chain, law) -> Chain:
             for st, si in zip(chain.steps, s, strict=True)
         ),
     )
+
+
+def resolve_noise(spec: Spec, chain: Chain, law: Law) -> tuple[Chain, np.ndarray, Law]:
+    """The chain with the noise bands of `sensors.noise`, derived again; the start checked
+    again (the bands change alpha)."""
+    assert spec.sensors.noise is not None  # called for a spec with sensor noise
+    chain = with_noise(replace(chain, noise=tuple(spec.sensors.noise)), law)
+    law = derive_parametric(chain).bind(chain)
+    z0 = initial_errors(law)
+    check_start(spec, law, z0)
+    return chain, z0, law

@@ -3,7 +3,7 @@ smooth start, checked").
 
 From a start x(0), the chain tracks the blend y_r (docs/control-law.md section 2); with every
 z_i = 0 and theta = 0 the plant then follows x_1 = y_r and x_i = alpha_{i-1}
-(:func:`fxtgen.analysis.analyze.steady_state_path`). Over the blend and one second after it,
+(:func:`fxtgen.analysis.path.steady_state_path`). Over the blend and one second after it,
 that path must stay in the box of every chain state (where the checks and the NN hold), and
 y_r within kb_1 of y_d (else |x_1 - y_r| < kb_1, what the law holds, does not bound the error
 to y_d during the start). Matching the plant's derivatives at t0 follows wherever the plant
@@ -17,7 +17,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from fxtgen.analysis.analyze import steady_state_path, with_spec_start
+from fxtgen.analysis.path import steady_state_path, with_spec_start
 from fxtgen.derive.law import Law, derive_parametric
 from fxtgen.model import scale
 

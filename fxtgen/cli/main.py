@@ -144,7 +144,7 @@ def _print_gains(spec_path: str, ch, say) -> None:
 def _print_actuator(ch, law) -> list[str]:
     """The reference's steady-state need against the actuator limit (docs/spec.md); returns
     the warning when the need is above it."""
-    from fxtgen.analysis.analyze import steady_state_need
+    from fxtgen.analysis.path import steady_state_need
 
     need = steady_state_need(law)
     limit = f"actuator.max = {ch.u_max:g}" if ch.u_max is not None else "no actuator.max"

@@ -22,7 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from fxtgen.analysis.analyze import analyze, inline_parameters
+from fxtgen.analysis.analyze import analyze
+from fxtgen.analysis.structure import inline_parameters
 from fxtgen.derive.law import Law
 from fxtgen.errors import FxtError
 from fxtgen.evaluate.margin import PLANT_STEP, escape_bounds, substeps

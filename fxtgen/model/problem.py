@@ -14,7 +14,7 @@ from __future__ import annotations
 import functools
 import math
 from collections.abc import Mapping
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field, fields, replace
 from typing import TYPE_CHECKING, Any
 
 from fxtgen.model import scale, tunable
@@ -95,6 +95,10 @@ class Spec:
     # `tunable:`: spec key (k, kb, actuator.max, ..) -> the values its setter accepts
     tunable: dict[str, Range] = field(default_factory=dict)
 
+    def place(self, key: str) -> Where:
+        """Where ``key`` is written in the spec (the file alone, named ``key``, where not)."""
+        return self.where.get(key, Where(self.source, key=key))
+
 
 @dataclass(frozen=True)
 class Step:
@@ -126,6 +130,11 @@ class Step:
     noise: float | None = None  # sensors.noise: std of the measured z_i (section 4, noise)
     dead_zone: float | None = None  # delta_i: theta_i adapts only where |z_i| > delta_i (None: off)
     patch_eps: float | None = None  # S_p, S_q of zeta_i patched at this width (None: the chain's)
+
+
+#: The per-step settings that are a plain number of each :class:`Step` (the rest: ``nodes``
+#: sizes the grid, ``blf_k`` is the blf family's k, ``theta_max`` may be ``none``).
+STEP_NUMBERS = tuple(f.name for f in fields(Step) if f.name in PER_STEP_KEYS and f.type == "float")
 
 
 #: The smooth start's terms k >= 1, c_k (t - t0)^k, fade out together over T_d = 1 / r <= T

@@ -12,7 +12,10 @@ import pytest
 import yaml
 from specs import analyze_text, line_of, spec_text, write_spec
 
-from fxtgen.analysis.analyze import G_MIN, analyze, initial_point, settling_bounds
+from fxtgen.analysis.analyze import analyze
+from fxtgen.analysis.bounds import settling_bounds
+from fxtgen.analysis.controllability import G_MIN
+from fxtgen.analysis.kb import initial_point
 from fxtgen.errors import SpecError
 from fxtgen.reference import Reference
 from fxtgen.spec.load import load_spec, spec_from_text
@@ -192,17 +195,17 @@ def test_kb_auto_is_max_floor_box_width_ratio_z0(text):
     fixed = c.kb
     ch = an.chain
     pt = initial_point(ch)
-    ref = Reference(ch).evaluate(pt["t"], pt["X"], pt["theta"], yd=pt["yd"], filt=pt["filt"])
+    ref = Reference(ch).evaluate(pt.t, pt.X, pt.theta, yd=pt.yd, filt=pt.filt)
     assert ref.status == 0
     np.testing.assert_allclose(an.z0, ref.z, rtol=1e-12, atol=1e-14)
     if ch.start_order > 1:  # the smooth start matches y', ..: kb is sized by the value blend's
         assert np.all(np.abs(an.z0) <= 1e-12)
         ref = Reference(ch).evaluate(
-            pt["t"],
-            pt["X"],
-            pt["theta"],
-            yd=pt["yd"],
-            filt=pt["filt"],
+            pt.t,
+            pt.X,
+            pt.theta,
+            yd=pt.yd,
+            filt=pt.filt,
             start=[0.0, ch.transition_offset[0]]
             + [0.0] * (ch.start_order - 1)
             + [1.0 / ch.transition],

@@ -10,7 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fxtgen.analysis.analyze import analyze, initial_point
+from fxtgen.analysis.analyze import analyze
+from fxtgen.analysis.kb import initial_point
 from fxtgen.analysis.start import excursions
 from fxtgen.codegen.loader import build_temporary
 from fxtgen.errors import SpecError
@@ -59,7 +60,7 @@ def test_kb_floor_auto_is_a_tenth_of_the_box_width():
 
 def _at(ch):
     pt = initial_point(ch)
-    return {"t": pt["t"], "X": pt["X"], "theta": pt["theta"]}
+    return {"t": pt.t, "X": pt.X, "theta": pt.theta}
 
 
 def test_derivative_matching_start_follows_the_free_fall_out_of_the_box():

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from fxtgen.analysis.analyze import analyze, initial_point
+from fxtgen.analysis.analyze import analyze
+from fxtgen.analysis.kb import initial_point
 from fxtgen.codegen.loader import build_temporary
 from fxtgen.errors import SpecError
 from fxtgen.reference import Reference, ReferenceController
@@ -37,11 +38,11 @@ def test_maglev_newton_converges_inside_the_box_in_law_reference_and_c(maglev):
     default start; the C state after init holds that start."""
     ch, law = maglev.chain, maglev.law
     pt = initial_point(ch)
-    ev = law.evaluate(pt["t"], pt["X"], pt["theta"])
+    ev = law.evaluate(pt.t, pt.X, pt.theta)
     assert ev["status"] == 0
     a = ev["a"][0]
     assert 0.05 < a < 2.0
-    ref = Reference(ch).evaluate(pt["t"], pt["X"], pt["theta"])
+    ref = Reference(ch).evaluate(pt.t, pt.X, pt.theta)
     assert ref.status == 0
     assert ref.a[0] == pytest.approx(a, rel=1e-10)
     # the positive root of f_2 = g - kf/m x3^2/x1^2 = w_2, by hand: x3 = x1 sqrt(m (g - w_2)/kf)

@@ -19,7 +19,8 @@ import numpy as np
 import pytest
 from specs import analyze_text, spec_text
 
-from fxtgen.analysis.analyze import analyze, initial_errors, initial_point
+from fxtgen.analysis.analyze import analyze
+from fxtgen.analysis.kb import initial_errors, initial_point
 from fxtgen.codegen import build as codegen
 from fxtgen.codegen import misra
 from fxtgen.codegen import printer as cprint
@@ -280,7 +281,7 @@ def test_initial_point_unchanged_by_parametric_path():
     """z(0) of the paper example from the bound kernels equals the pointwise evaluation."""
     law = paper_law()
     pt = initial_point(law.chain)
-    res = law.evaluate(pt["t"], pt["X"], pt["theta"], yd=pt["yd"], filt=pt["filt"])
+    res = law.evaluate(pt.t, pt.X, pt.theta, yd=pt.yd, filt=pt.filt)
     np.testing.assert_array_equal(res["z"], initial_errors(law))
 
 

@@ -75,7 +75,7 @@ def test_limits_hold_in_c(case, precision):
 def test_check_reports_feasibility():
     from dataclasses import replace
 
-    from fxtgen.analysis.analyze import steady_state_need
+    from fxtgen.analysis.path import steady_state_need
 
     chain = replace(_chain("affine2", {"max": 1.5}), transition=0.0)  # y_r = y_d = sin t
     need = steady_state_need(derive(chain))
@@ -139,7 +139,8 @@ def test_transition_auto_from_the_limit():
     """`transition: auto`: the shortest T of the ladder whose predicted need fits half the limit
     (affine2 from x(0) = (0.2, 0): 1.45 at T = 2 s), else the T of the smallest need (limit 1:
     T = 3 s, 1.16); the need printed is steady_state_need over [0, T + 1 s]."""
-    from fxtgen.analysis.analyze import NEED_RATE, steady_state_need
+    from fxtgen.analysis.path import steady_state_need
+    from fxtgen.analysis.transition import NEED_RATE
 
     fits = _smooth_chain({"max": 3.0}, x0=(0.2, 0.0), t_final=6.0)
     assert fits.chain.transition == 2.0 and "fits" in fits.transition

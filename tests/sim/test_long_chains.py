@@ -81,7 +81,7 @@ def test_steady_state_need_through_an_implicit_step():
     inverse: x1 = y_d, spring deflection d from K d + K3 d^3 = I y_d'' + m g l sin y_d,
     x3 = y_d + d, x5 = (J x3'' + K d + K3 d^3 + B x3') / Kt, u = L x5' + R x5 + Ke x3'
     (derivatives by central differences on a 1e-3 s grid)."""
-    from fxtgen.analysis.analyze import steady_state_need
+    from fxtgen.analysis.path import steady_state_need
 
     an = analysis("flexible_joint")
     p = load_spec(EXAMPLES / "flexible_joint.yaml").parameters

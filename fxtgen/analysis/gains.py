@@ -1,0 +1,139 @@
+"""`gains: auto` for a spec (docs/spec.md, `gains`; docs/control-law.md sections 4 and 6): the
+loop-gain budget of the declared loop, the caps, widths and leakage it sets
+(fxtgen.laws.fxt.gains.auto_steps), the k_i the coupling rates along the reference raise
+(fxtgen.laws.fxt.gains.auto_k), and kb chosen again with them."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from fxtgen.analysis.kb import KbRule, resolve_kb
+from fxtgen.analysis.path import steady_state_path
+from fxtgen.derive.law import Law, ParametricLaw
+from fxtgen.laws import FAMILIES
+from fxtgen.laws.fxt.gains import auto_k, auto_steps, coupling_rates
+from fxtgen.model.problem import Budget, Chain, Spec, Step
+
+#: `gains: auto`: the reference path's points for the coupling rates, and the one-point
+#: test's margin (docs/spec.md)
+PATH_POINTS = 41
+AUTO_GATE = 4.0
+#: the default loop-gain budget's sensor resolution: the box of each state at this many bits
+DEFAULT_BITS = 16
+#: the patch width that sizes the fixed-time terms' slope at rest under `nonsingular: none`
+PATCH_DEFAULT = 0.05
+
+
+def auto_shape(p, q, eps) -> tuple[float, float, float]:
+    """(p, q, patch width) that size the fixed-time terms' slope at rest (gains: auto)."""
+    return (float(p), float(q), float(eps or PATCH_DEFAULT))
+
+
+def loop_budget(spec: Spec, h: float) -> Budget:
+    """The loop-gain budget (docs/spec.md, `actuator`, `sensors`): the dead time
+    actuator.delay + sensors.delay (one sample h when neither is given), the lag actuator.lag
+    (h when not given), the resolution sensors.resolution (each state's box over
+    2^DEFAULT_BITS when not given) and how much finer than that default it is."""
+    act, sen = spec.actuator, spec.sensors
+    delays = [v for v in (act.delay, sen.delay) if v is not None]
+    width = tuple((hi - lo) / 2.0**DEFAULT_BITS for lo, hi in (spec.box[x] for x in spec.states))
+    given = (
+        ("actuator.delay", act.delay),
+        ("sensors.delay", sen.delay),
+        ("actuator.lag", act.lag),
+        ("sensors.resolution", sen.resolution),
+    )
+    resolution = width if sen.resolution is None else tuple(float(q) for q in sen.resolution)
+    return Budget(
+        delay=float(sum(delays)) if delays else h,
+        lag=h if act.lag is None else float(act.lag),
+        resolution=resolution,
+        declared=tuple(k for k, v in given if v is not None),
+        fineness=min(w / q for w, q in zip(width, resolution, strict=True)),
+    )
+
+
+@dataclass(frozen=True)
+class GainDesign:
+    """What `gains: auto` designs the steps for: the spec's steps (their eps, rho and theta
+    cap, before any budget), the sample time, the loop-gain budget, the shape of the
+    fixed-time terms and whether alpha' follows the compensated flow; ``active``: `gains:
+    auto` under an adaptive law family (else the spec's gains stand)."""
+
+    spec_steps: tuple[Step, ...]
+    h: float
+    budget: Budget
+    shape: tuple[float, float, float]
+    compensated: bool
+    active: bool
+
+    @classmethod
+    def of(cls, spec: Spec, steps: tuple[Step, ...], flow: str) -> GainDesign:
+        ctl = spec.controller
+        h = float(ctl.sample_time)
+        return cls(
+            spec_steps=steps,
+            h=h,
+            budget=loop_budget(spec, h),
+            shape=auto_shape(ctl.p, ctl.q, ctl.nonsingular_eps),
+            compensated=flow == "compensated",
+            active=ctl.gains == "auto" and FAMILIES[ctl.law].adaptive,
+        )
+
+    def initial(self) -> tuple[tuple[Step, ...], list[str]]:
+        """The budget's steps from the spec's (auto_steps), or the spec's when not active."""
+        if not self.active:
+            return self.spec_steps, []
+        return auto_steps(self.spec_steps, self.h, self.budget, self.shape, self.compensated)
+
+    def retune(self, current: tuple[Step, ...], ks) -> tuple[tuple[Step, ...], list[str]]:
+        """auto_steps again for the raised k_i ``ks`` of ``current`` (its kb kept), from the
+        spec's eps, rho and theta cap."""
+        base = tuple(
+            replace(s, k=k, eps=o.eps, rho_p=o.rho_p, rho_q=o.rho_q, theta_cap=o.theta_cap)
+            for s, o, k in zip(current, self.spec_steps, ks, strict=True)
+        )
+        return auto_steps(base, self.h, self.budget, self.shape, self.compensated)
+
+
+def coupling_k(law: Law) -> tuple[tuple[float, ...], list[str]] | None:
+    """`gains: auto`, the coupling part (fxtgen.laws.fxt.gains.auto_k): k_i for the coupling
+    rates along the reference (None: no k_i changes). A one-point test at t = 0 with
+    AUTO_GATE times the sample time and the rates spares the path where no k_i is near a
+    bound."""
+    chain = law.chain
+    h = chain.sample_time
+    first = steady_state_path(law, [0.0])
+    if first is None:
+        return None
+    rates = [AUTO_GATE * w for w in coupling_rates(chain, first[0][0])]
+    assert chain.budget is not None  # the chain of a spec: analyze sets its budget
+    tau, shape = chain.budget.tau(h), auto_shape(chain.p, chain.q, chain.nonsingular_eps)
+    _, notes = auto_k(chain.steps, rates, AUTO_GATE * h, tau, shape)
+    if not notes:
+        return None
+    path = steady_state_path(law, np.linspace(0.0, chain.t_final, PATH_POINTS))
+    if path is None:  # no reference path to take the coupling rates along
+        return None
+    rates = np.max([coupling_rates(chain, X) for X, _ in path], axis=0).tolist()
+    steps, notes = auto_k(chain.steps, rates, h, tau, shape)
+    return (tuple(s.k for s in steps), notes) if notes else None
+
+
+def resolve_gains(
+    spec: Spec, unresolved: Chain, rule: KbRule, design: GainDesign
+) -> tuple[Chain, np.ndarray, ParametricLaw]:
+    """`kb: auto` (:func:`fxtgen.analysis.kb.resolve_kb`) and, under `gains: auto`, kb chosen
+    again with the k_i the coupling rates raise (:func:`coupling_k`; the budget's caps, widths
+    and leakage redone for those k_i, :meth:`GainDesign.retune`)."""
+    chain, z0, parametric = resolve_kb(spec, unresolved, rule)
+    raised = coupling_k(parametric.evaluator(chain)) if design.active else None
+    if raised is None:
+        return chain, z0, parametric
+    ks, notes = raised
+    steps, tuned = design.retune(unresolved.steps, ks)
+    return resolve_kb(
+        spec, replace(unresolved, steps=steps, gains_auto=tuple(tuned) + tuple(notes)), rule
+    )

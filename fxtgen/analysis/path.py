@@ -1,0 +1,72 @@
+"""The reference path of a chain (docs/control-law.md section 2): the plant with every z_i = 0
+and theta = 0, x_1 = y_r and x_i = alpha_{i-1} in turn, and the input it needs; and the smooth
+start of the spec's own x(0) that the path starts from."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from fxtgen.model.problem import Chain
+
+
+def with_spec_start(chain: Chain) -> Chain:
+    """``chain`` with the smooth start of its own x(0) at t0 = 0 (the start `check` judges and
+    point evaluations use by default)."""
+    from fxtgen.reference import Reference
+
+    if chain.start_order == 0:
+        return chain
+    X0 = np.array(chain.initial_state + ((chain.u0,) if chain.extended else ()), dtype=float)
+    with np.errstate(all="ignore"):
+        start = Reference(chain).start_at(0.0, X0)
+    assert start is not None  # the chain has a smooth start (start_order > 0)
+    return replace(chain, transition_offset=tuple(float(c) for c in start[1:]))
+
+
+def steady_state_need(law, count: int = 401, t_end: float | None = None) -> float | None:
+    """max |u| the plant needs to follow the chain's reference exactly (every z_i = 0, theta =
+    0) over [0, t_end] (default t_final), along :func:`steady_state_path` (u = alpha_N, the
+    state X_N = alpha_{N-1} under extend). None where that path is not defined."""
+    end = law.chain.t_final if t_end is None else t_end
+    path = steady_state_path(law, np.linspace(0.0, end, count))
+    if path is None:
+        return None
+    return max(abs(X[-1] if law.chain.extended else control) for X, control in path)
+
+
+def steady_state_path(law, times) -> list[tuple[np.ndarray, float]] | None:
+    """(X, control) at each t of ``times`` along the chain's reference with every z_i = 0 and
+    theta = 0: X_1 = y_r, X_i = alpha_{i-1} in turn, control = alpha_N; y_r the smooth start's
+    blend from the spec's x(0). None where that is not defined (`reference: input`,
+    compensation other than `model`: alpha_{i-1}' then is not the exact derivative)."""
+    from fxtgen.reference import Reference
+
+    ch = law.chain
+    if ch.reference is None or ch.compensation != "model":
+        return None
+    ref = Reference(ch)
+    theta = np.zeros(ch.N)
+    warm = np.array(ch.newton_start, dtype=float)  # then each point's solutions, as at run time
+    path = []
+    for t in times:
+        X = np.zeros(ch.N)
+        X[0] = ref.yd_derivatives(float(t))[0]
+        for i in range(2, ch.N + 2):
+            alpha = law.alpha_before(float(t), X, theta, None, None, i, warm=warm)
+            if alpha is None:
+                return None
+            if i <= ch.N:
+                X[i - 1] = alpha
+        path.append((X, alpha))
+    return path
+
+
+def input_limit(chain: Chain) -> float | None:
+    """The |u| the law must stay within: actuator.max, else the box of u, else None."""
+    if chain.u_max is not None:
+        return chain.u_max
+    if chain.input in chain.box:
+        return max(abs(v) for v in chain.box[chain.input])
+    return None
