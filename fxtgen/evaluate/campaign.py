@@ -96,6 +96,7 @@ class Campaign:
                     spec.initial_state,
                     values,
                     where,
+                    spec.tunable,
                 )
             except SpecError as exc:
                 raise FxtError(str(exc)) from None
@@ -320,6 +321,15 @@ def run(
     return columns(engine, sc, m), timing
 
 
+def _parameters_text(engine: Engine, scenario) -> str:
+    """A scenario's run-time parameters, for the message of a refused one ("" without)."""
+    names = list(getattr(engine.module, "CONTROLLER_PARAMETERS", {}))
+    if not names:
+        return ""
+    values = ", ".join(f"{n} {float(v):g}" for n, v in zip(names, scenario["params"], strict=True))
+    return f", run-time parameters {values} (each within its range of `tunable:`?)"
+
+
 def check_complete(engine: Engine, sc: np.ndarray, m: np.ndarray, filled: np.ndarray) -> None:
     """FxtError unless every scenario came back and ran what it was asked: no invalid
     scenario (nothing simulated), and every run that ended DONE holds all of its samples,
@@ -335,7 +345,8 @@ def check_complete(engine: Engine, sc: np.ndarray, m: np.ndarray, filled: np.nda
             f"campaign: scenario {k} was refused by the simulator ({STATUS_TEXT[BAD_SCENARIO]}:"
             f" t_final {float(sc['t_final'][k]):g}, substeps {int(sc['substeps'][k])}, jitter "
             f"{float(sc['jitter'][k]):g}, u in [{float(sc['u_min'][k]):g}, "
-            f"{float(sc['u_max'][k]):g}]); nothing of {bad.size} scenarios was simulated"
+            f"{float(sc['u_max'][k]):g}]{_parameters_text(engine, sc[k])}); nothing of "
+            f"{bad.size} scenarios was simulated"
         )
     expected = np.floor(sc["t_final"] / engine.module.SAMPLE_TIME + 0.5) + 1
     short = np.flatnonzero((m["status"] == 0) & (m["samples"] != expected))
@@ -379,6 +390,8 @@ def columns(engine: Engine, sc: np.ndarray, m: np.ndarray) -> dict[str, np.ndarr
         out[f"err_after_{T:g}"] = m["err_after"][:, j]
     for i in range(mod.N):
         out[f"max_z_over_kb_{i + 1}"] = m["max_z_over_kb"][:, i]
+    for j, p in enumerate(getattr(mod, "CONTROLLER_PARAMETERS", {})):
+        out[f"tunable_{p}"] = sc["params"][:, j]
     for key in ("peak_u", "peak_u_after_1s", "tv_u", "violations", "t_violation"):
         out[key] = m[key]
     out["violation"] = (
@@ -399,6 +412,8 @@ def scenario_from_row(engine: Engine, cols: dict[str, np.ndarray], k: int) -> np
     if mod.PARAMETERS:
         sc["p"][0] = [cols[f"p_{p}"][k] for p in mod.PARAMETERS]
     sc["noise"][0] = [cols[f"noise_{s}"][k] for s in mod.STATES]
+    if getattr(mod, "CONTROLLER_PARAMETERS", None):
+        sc["params"][0] = [cols[f"tunable_{p}"][k] for p in mod.CONTROLLER_PARAMETERS]
     for key in (
         "u_min",
         "u_max",

@@ -56,6 +56,10 @@ FLOOR_RUNS = 3
 #: at most this many points (the worst) are probed, so that a wrong C, above the fixed
 #: tolerance everywhere, costs at most FLOOR_POINTS x (FLOOR_RUNS + 1) more evaluations
 FLOOR_POINTS = 100
+#: A controller with run-time parameters (`tunable:`) is verified again with every parameter at
+#: PARAMETER_SHIFT x its default (1 / PARAMETER_SHIFT where that leaves its range): the C's
+#: parameter block set by <name>_set_parameters, the reference's chain holding the same values.
+PARAMETER_SHIFT = 1.25
 #: Random draws per admissible point before the pointwise check gives up (and fails).
 ATTEMPTS = 100
 KEYS = ("control", "theta_dot", "filter_dot", "z", "zeta", "alpha")
@@ -600,8 +604,58 @@ def verify(
         model = "nominal" if chain is nominal else "true"
         c_side = binding.Controller() if engine is None else _Replay(engine, model, seconds)
         rows += _loop_rows(replace(law, chain=chain), c_side, probe, label, seconds, tdu, tdy)
+    if ch.tunables:
+        rows += _moved_rows(law, binding, probe, points, seconds, precision)
     rows += _faults(law, binding, tol_point)
     return rows
+
+
+def moved_parameters(chain) -> dict[str, float]:
+    """Every run-time parameter moved by :data:`PARAMETER_SHIFT` (within its range)."""
+    out = {}
+    for t in chain.tunables:
+        v = chain.parameter_value(t)
+        out[t.name] = (
+            v * PARAMETER_SHIFT if t.range.holds(v * PARAMETER_SHIFT) else v / PARAMETER_SHIFT
+        )
+    return out
+
+
+class _Tuned:
+    """A C controller whose run-time parameters are set after every reset."""
+
+    def __init__(self, ctrl, values: dict[str, float]) -> None:
+        self.ctrl = ctrl
+        ctrl.set_parameters(values)
+
+    @property
+    def status(self) -> int:
+        return self.ctrl.status
+
+    def step(self, t, x, yd=None) -> float:
+        return self.ctrl.step(t, x, yd)
+
+
+def _moved_rows(law, binding, probe, points: int, seconds: float, precision: str) -> list[dict]:
+    """Pointwise and the true plant's closed loop again, every run-time parameter moved
+    (:func:`moved_parameters`): the reference evaluates the chain holding the moved values."""
+    tol_point, tol_du, tol_dy = TOLERANCES[precision]
+    values = moved_parameters(law.chain)
+    moved = replace(law, chain=law.chain.with_parameters(values))
+    label = f"run-time parameters at {PARAMETER_SHIFT:g} x their defaults"
+    row = _pointwise(
+        moved, binding, Reference(moved.chain), points, tol_point, precision == "double"
+    )
+    row["check"] = f"{row['check']}, {label}"
+    return [row] + _loop_rows(
+        moved,
+        _Tuned(binding.Controller(), values),
+        lambda: _Tuned(probe(), values),
+        f"true plant, {label}",
+        seconds,
+        tol_du,
+        tol_dy,
+    )
 
 
 def json_rows(rows: list[dict]) -> list[dict]:

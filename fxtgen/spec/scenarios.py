@@ -7,7 +7,8 @@ a constant; every argument is a constant expression of the spec language (parsed
 a
 parameter of the plant, ``noise`` / ``noise.<state>`` (standard deviation of the measurement
 noise), ``jitter`` (measurement delay, fraction of h), ``disturbance`` (amplitude of the input
-disturbance), ``disturbance.omega|phase|bias``, or ``saturation`` (|u| <= value).
+disturbance), ``disturbance.omega|phase|bias``, ``saturation`` (|u| <= value), or a run-time
+parameter of the controller, ``tunable.<key>`` (every step's) or ``tunable.<key>_<i>``.
 
 Scenario k of a campaign with seed S depends only on (S, k): its own generator
 ``numpy.random.default_rng([S, k])`` gives one uniform per varied name in sorted order (a
@@ -19,13 +20,15 @@ from __future__ import annotations
 
 import math
 import re
+from collections.abc import Mapping
 
 import numpy as np
 
-from fxtgen.errors import SpecError
+from fxtgen.errors import FxtError, SpecError
 from fxtgen.model.expr import FUNCTIONS
 from fxtgen.model.problem import Where
 from fxtgen.model.settings import Distribution
+from fxtgen.model.tunable import ACTUATOR, Range
 from fxtgen.spec import limits
 from fxtgen.spec.parser import constant_value, parse_expr
 
@@ -98,18 +101,60 @@ def parse_distribution(text: str, where: Where) -> Distribution:
     return Distribution(kind, args, text)
 
 
-def varied_names(states, parameters) -> list[str]:
-    """Every name a campaign can vary, for messages."""
-    return [*states, *parameters, *_SPECIAL, *(f"noise.{s}" for s in states)]
+def varied_names(states, parameters, tunable: Mapping[str, Range] | None = None) -> list[str]:
+    """Every name a campaign can vary, for messages: ``tunable.<key>`` sets a run-time
+    parameter of every step (``tunable.<key>_<i>``: of step i; ``tunable.u_max``)."""
+    keys = [_TUNABLE_NAMES.get(k, k) for k in tunable or {}]
+    return [
+        *states,
+        *parameters,
+        *_SPECIAL,
+        *(f"noise.{s}" for s in states),
+        *(f"tunable.{k}" for k in keys),
+    ]
+
+
+#: `tunable:` keys by their names in a campaign (those of the C parameters)
+_TUNABLE_NAMES = {key: names[1] for key, names in ACTUATOR.items()}
+_STEP_SUFFIX = re.compile(r"_([1-9][0-9]{0,3})\Z")
+
+
+def tunable_key(name: str, tunable: Mapping[str, Range]) -> str | None:
+    """The `tunable:` key a varied ``tunable.<..>`` name sets (None: no such parameter)."""
+    rest = name[len("tunable.") :]
+    by_name = {_TUNABLE_NAMES.get(k, k): k for k in tunable}
+    if rest in by_name:
+        return by_name[rest]
+    m = _STEP_SUFFIX.search(rest)
+    if m is not None and rest[: m.start()] in tunable and rest[: m.start()] not in ACTUATOR:
+        return rest[: m.start()]
+    return None
 
 
 def check_varied(
-    name: str, dist: Distribution, states, parameters, x0, values, where: Where
+    name: str,
+    dist: Distribution,
+    states,
+    parameters,
+    x0,
+    values,
+    where: Where,
+    tunable: Mapping[str, Range] | None = None,
 ) -> None:
-    """SpecError unless ``name`` can be varied and ``dist`` stays in its admissible range."""
+    """SpecError unless ``name`` can be varied and ``dist`` stays in its admissible range (a
+    run-time parameter's: the range of `tunable:`; ``around`` is centred on a default the
+    analysis chooses, so the C's setter judges it: a refused value is an invalid scenario)."""
     import difflib
 
-    valid = varied_names(states, parameters)
+    valid = varied_names(states, parameters, tunable)
+    if name.startswith("tunable.") and tunable:
+        key = tunable_key(name, tunable)
+        if key is not None:
+            a, b = dist.support(math.nan)
+            rng = tunable[key]
+            if not (math.isnan(a) or (rng.holds(a) and rng.holds(b))):
+                raise SpecError(where, f"{dist.text} leaves the range of {name}: {rng}")
+            return
     if name not in valid:
         close = difflib.get_close_matches(name, valid, n=1)
         hint = f" (did you mean '{close[0]}'?)" if close else ""
@@ -133,6 +178,20 @@ def nominal_value(name: str, states, parameters, x0, values) -> float:
     if name in parameters:
         return float(values[name])
     return {"disturbance.omega": 1.0, "saturation": math.inf}.get(name, 0.0)
+
+
+def _parameter_columns(name: str, mod) -> list[int]:
+    """The columns of SCENARIO["params"] a varied ``tunable.<..>`` name sets: one parameter,
+    or a key's parameter of every step."""
+    names = list(getattr(mod, "CONTROLLER_PARAMETERS", {}))
+    rest = name[len("tunable.") :]
+    cols = [j for j, p in enumerate(names) if p == rest or _STEP_SUFFIX.sub("", p) == rest]
+    if not cols:
+        raise FxtError(
+            f"campaign: cannot vary {name}: the controller's run-time parameters are "
+            f"{', '.join(names) or 'none (the spec has no tunable: section)'}"
+        )
+    return cols
 
 
 def draw(
@@ -160,13 +219,20 @@ def draw(
         r[row] = rng.random(len(names))
         sc["seed"][row] = rng.integers(0, 2**64, dtype=np.uint64)
     for j, name in enumerate(names):
-        nominal = nominal_value(name, mod.STATES, mod.PARAMETERS, mod.X0, params)
+        if name.startswith("tunable."):
+            nominal = mod.CONTROLLER_PARAMETERS[
+                list(mod.CONTROLLER_PARAMETERS)[_parameter_columns(name, mod)[0]]
+            ]
+        else:
+            nominal = nominal_value(name, mod.STATES, mod.PARAMETERS, mod.X0, params)
         _assign(sc, name, vary[name].value(r[:, j], nominal), mod)
     return sc
 
 
 def _assign(sc: np.ndarray, name: str, values: np.ndarray, mod) -> None:
-    if name in mod.STATES:
+    if name.startswith("tunable."):
+        sc["params"][:, _parameter_columns(name, mod)] = values[:, None]
+    elif name in mod.STATES:
         sc["x0"][:, mod.STATES.index(name)] = values
     elif name in mod.PARAMETERS:
         sc["p"][:, mod.PARAMETERS.index(name)] = values

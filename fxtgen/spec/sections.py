@@ -328,7 +328,9 @@ def check(root: Item, problems: list[tuple[Where, str]], source: str, text_hash:
     tunable = ck.tunable(top.get("tunable"), actuator)
     _sampling(ck, controller, simulation)
     robustness = ck.robustness(top.get("robustness"), states)
-    campaign = ck.campaign(top.get("campaign"), states, m.parameters, m.initial, m.plant_parameters)
+    campaign = ck.campaign(
+        top.get("campaign"), states, m.parameters, m.initial, m.plant_parameters, tunable
+    )
     _costs(ck, controller, simulation, sensors, m.box, states, robustness, campaign,
            top.get("campaign"))  # fmt: skip
     if problems:

@@ -22,6 +22,7 @@ from fxtgen.model.settings import (
     SensorSettings,
     SimulationSettings,
 )
+from fxtgen.model.tunable import Range
 from fxtgen.spec import limits
 from fxtgen.spec.leaves import LeafChecker, kind_of, suggest
 from fxtgen.spec.schema import (
@@ -356,10 +357,11 @@ class SettingsChecker(LeafChecker):
         params: dict[str, float],
         initial: list[float] | None,
         plant_params: dict[str, float],
+        tunable: dict[str, Range] | None = None,
     ) -> CampaignSettings:
         """The `campaign:` section: the settings of CAMPAIGN and `vary: {name: law}`."""
         out = self._settings(item, CAMPAIGN, "campaign", ("vary",))
-        vary = self._vary(item, states, params, initial, plant_params, out["model"])
+        vary = self._vary(item, states, params, initial, plant_params, out["model"], tunable)
         return CampaignSettings(**out, vary=vary)
 
     def _vary(
@@ -370,6 +372,7 @@ class SettingsChecker(LeafChecker):
         initial: list[float] | None,
         plant_params: dict[str, float],
         model: str | None,
+        tunable: dict[str, Range] | None = None,
     ) -> dict[str, Distribution]:
         """`campaign.vary: {name: law}`, each law checked against what it varies."""
         from fxtgen.spec.scenarios import check_varied, parse_distribution
@@ -411,6 +414,7 @@ class SettingsChecker(LeafChecker):
                     initial or [0.0] * len(states),
                     values,
                     child.key_where or child.where,
+                    tunable,
                 )
             except SpecError as exc:
                 self.problems.extend(exc.problems)

@@ -53,7 +53,7 @@ STATUS_TEXT = {
     **CONTROLLER_STATUS,
     PLANT_NONFINITE: "the plant state became non-finite",
     BAD_SCENARIO: "invalid scenario (t_final, substeps, jitter, u_min > u_max, delay, lag, "
-    "noise_hz or gain), nothing run",
+    "noise_hz, gain or a run-time parameter refused), nothing run",
     ESCAPED: "diverged (the plant state left its escape bounds)",
 }
 #: the longest compute delay of a scenario (samples; the ring buffer on the C's stack)
@@ -138,6 +138,26 @@ class SimCodegen(Codegen):
             "t_final": ch.t_final,
             "max_samples": repr(float(limits.SAMPLES)),
             "max_substeps": limits.SUBSTEPS,
+            **self.scenario_parameters(),
+        }
+
+    def scenario_parameters(self) -> dict:
+        """The controller's run-time parameters as scenario fields (`tunable:`): their names
+        and defaults, and the kb_i the metrics divide |z_i| by (the scenario's own where kb
+        is a parameter)."""
+        params = self.parameter_context()["params"]
+        macro = {p["name"]: p["macro"] for p in params}
+        kb = [
+            f"st->params.value[{macro[f'kb_{s.index}']}]"
+            if f"kb_{s.index}" in macro
+            else self.env.filters["lit"](s.kb)
+            for s in self.chain.steps
+        ]
+        return {
+            "NCP": len(params),
+            "controller_parameters": {p["name"]: float(p["default_text"]) for p in params},
+            "sim_kb": kb,
+            "sim_kb_tunable": any(f"kb_{s.index}" in macro for s in self.chain.steps),
         }
 
     def render(self) -> dict[str, str]:
@@ -245,6 +265,16 @@ class Engine:
             return replace(context, plant="nominal model")
         return context
 
+    def kb_of(self, scenario) -> np.ndarray:
+        """kb_1..kb_N of a scenario: the spec's, or its run-time parameters' (`tunable: [kb]`)."""
+        mod = self.module
+        kb = np.array(mod.KB, dtype=float)
+        names = list(getattr(mod, "CONTROLLER_PARAMETERS", {}))
+        for i in range(mod.N):
+            if f"kb_{i + 1}" in names:
+                kb[i] = float(np.asarray(scenario)["params"][names.index(f"kb_{i + 1}")])
+        return kb
+
     def trajectory(
         self,
         scenario,
@@ -281,7 +311,7 @@ class Engine:
             z=rows[:, 3 + nx : 3 + nx + n],
             zeta=rows[:, 3 + nx + n : 3 + nx + 2 * n],
             theta=rows[:, 3 + nx + 2 * n : 3 + nx + 3 * n],
-            kb=np.array(mod.KB),
+            kb=self.kb_of(scenario),
             settle_eps=mod.SETTLE_EPS,
             bounds=dict(bounds or {}),
             status=rows[:, -1].astype(int),

@@ -185,3 +185,28 @@ def test_derived_tolerance_does_not_absorb_a_wrong_c(model, error):
     )
     assert all(r["pass"] for r in good), good
     assert not bad[0]["pass"] and bad[0]["max_error"] > 10 * bad[0]["tolerance"], bad[0]
+
+
+@functools.cache
+def tuned_law():
+    from fxtgen.pipeline import prepare_spec
+    from fxtgen.spec.load import spec_from_text
+
+    text = (EXAMPLES / "robot_link.yaml").read_text() + "\ntunable: [k, kp, mu, kb, actuator.max]\n"
+    return prepare_spec(spec_from_text(text, "tuned.yaml")).law
+
+
+def test_verify_covers_moved_run_time_parameters():
+    """With `tunable:`, verify checks pointwise and the closed loop again with every parameter
+    at 1.25 x its default (the reference's chain holding them); a C left at its defaults
+    fails that loop."""
+    law = tuned_law()
+    rows = V.verify(law, "tuned.yaml", points=60, t_final=1.0)
+    moved = [r for r in rows if "run-time parameters at 1.25 x" in r["check"]]
+    assert len(moved) == 3 and all(r["pass"] for r in rows), V.format_table(rows)
+    values = V.moved_parameters(law.chain)
+    assert values["k_1"] == 1.25 * law.chain.steps[0].k and values["u_max"] == 2.5
+    at = replace(law, chain=law.chain.with_parameters(values))
+    binding = build_temporary(law)
+    wrong = V._loop_rows(at, binding.Controller(), binding.Controller, "x", 1.0, 1e-8, 1e-8)
+    assert not wrong[0]["pass"] and wrong[0]["max_error"] > 1e-4
