@@ -275,7 +275,23 @@ def controller_unit(gen: Codegen, std: Standard = FMI2) -> Unit:
             kind="Integer",
         )
     )
-    variables, vr_time = _with_time(std, inputs + outs)
+    params = gen.parameter_context()["params"]
+    vr_param = n_in + 1 + 3 * N + (1 if std.shared_vrs else 0)  # after status in one space
+    tunables = [
+        Variable(
+            p["name"],
+            vr_param + p["index"],
+            "parameter",
+            "tunable",
+            f"run-time parameter {p['name']} (`tunable:`), in {p['range']}"
+            + (f" and above |z_{p['step']}|" if p["bound"] else "")
+            + "; settable between steps",
+            initial="exact",
+            start=_real(float(p["default_text"])),
+        )
+        for p in params
+    ]
+    variables, vr_time = _with_time(std, inputs + outs + tunables)
     outputs = [(v, [] if v.name.startswith("theta_") else inputs) for v in outs]
     sources = gen.render()
     wrapper = f"{name}{std.wrapper}.c"
@@ -292,6 +308,9 @@ def controller_unit(gen: Codegen, std: Standard = FMI2) -> Unit:
         vr_u=n_in,
         vr_status=vr_status,
         input_start=[lit(float(str(v.start))) for v in inputs],  # every input has a start
+        params=params,
+        NP=len(params),
+        vr_param=vr_param,
     )
     files = {f"{name}.h": sources[f"{name}.h"], f"{name}.c": sources[f"{name}.c"], wrapper: text}
     description = (

@@ -716,3 +716,63 @@ def test_sanitized_run(example_fmus, tmp_path):
     )
     assert proc.returncode == 0 and proc.stdout.strip().endswith("clean"), proc.stderr[-3000:]
     assert "AddressSanitizer" not in proc.stderr and "runtime error" not in proc.stderr
+
+
+# --------------------------------------------------------------------------------------------
+# run-time parameters (`tunable:`)
+# --------------------------------------------------------------------------------------------
+
+
+@functools.cache
+def tuned_law():
+    from fxtgen.pipeline import prepare_spec
+    from fxtgen.spec.load import spec_from_text
+
+    text = (ROOT / "examples" / "robot_link.yaml").read_text()
+    return prepare_spec(spec_from_text(text + "\ntunable: [k, kb, mu]\n", "tuned.yaml")).law
+
+
+def test_tunable_parameters_of_the_fmu(tmp_path, fmi):
+    """The run-time parameters are FMI tunable parameters (defaults, ranges): set between steps
+    through fmi2SetReal, the FMU's u is the binding's with the same change; a value the setter
+    refuses is fmi2Error, logged, nothing changed."""
+    law = tuned_law()
+    ch = law.chain
+    (path,) = export(law, tmp_path, "tuned.yaml", plant=False, standards=(STANDARDS[fmi],))
+    assert validate_fmu(str(path)) == []
+    md = read_model_description(str(path))
+    params = [v for v in md.modelVariables if v.causality == "parameter"]
+    names = [t.name for t in ch.tunables]
+    assert [v.name for v in params] == names
+    assert {v.variability for v in params} == {"tunable"}
+    assert [float(v.start) for v in params] == ch.parameter_values()
+    assert "in (0, 1e+12] and above |z_1|" in {v.name: v for v in params}["kb_1"].description
+    # a recorded loop in which the binding's gains change at sample 150
+    binding = build_temporary(law, "double", "tuned.yaml").Controller()
+    step = plant_rk4(ch, ch.sample_time)
+    x, xs, us = np.array(ch.initial_state), [], []
+    change = {"k_1": 2.0, "mu_2": 5.0, "kb_2": 0.3}
+    for k in range(300):
+        if k == 150:
+            binding.set_parameters(change)
+        xs.append(x)
+        us.append(binding.step(k * ch.sample_time, x))
+        x = np.asarray(step(k * ch.sample_time, x, us[-1])).ravel()
+    slave = Slave(path)
+    first = drive(slave, ch, xs[:150])
+    slave.set(list(change), list(change.values()))
+    assert slave.get(*change) == list(change.values())
+    second = drive(slave, ch, xs[150:], k0=150)
+    u = np.concatenate([first[:, 0], second[:, 0]])
+    assert np.max(np.abs(u - np.array(us))) <= 1e-12
+    # refused: out of range, and kb_1 not above |z_1|
+    z1 = abs(slave.get("z_1")[0])
+    for name, value in (("k_2", 0.1), ("kb_1", 0.5 * z1)):
+        with pytest.raises(FMICallException):
+            slave.set([name], [value])
+    assert slave.get("k_2", "kb_1") == [ch.steps[1].k, ch.steps[0].kb]
+    assert any("kb_1" in m and "refused" in m for _, m in slave.messages)
+    # reset restores the defaults
+    slave.fmu.reset()
+    slave.start()
+    assert slave.get(*names) == ch.parameter_values()
