@@ -106,7 +106,9 @@ def _chain(
         nonsingular_eps=ctl.nonsingular_eps,
         quad_nodes=int(ctl.quad_nodes),
         ramp=float(ctl.ramp),
-        reference=spec.reference,
+        reference=None
+        if spec.reference is None
+        else inline_parameters(spec.reference, spec.parameters),
         nominal=st.nominal,
         plant=st.plant,
         initial_state=tuple(float(v) for v in spec.initial_state),

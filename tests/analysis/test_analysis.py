@@ -433,3 +433,19 @@ def test_cli_check_report_lines(tmp_path):
     assert math.isfinite(
         float(out.stdout.split("exact coupling (docs section 5): ")[1].split(" s")[0])
     )
+
+
+def test_reference_reading_a_parameter():
+    """`reference:` may use the spec's parameters: the chain's y_d has them inlined, the same law
+    as with the number written (was: the numpy reference's 'no value for name' traceback)."""
+    text = (ROOT / "examples" / "robot_link.yaml").read_text()
+    named = text.replace("parameters: {M: 0.5,", "parameters: {A: 0.1, M: 0.5,").replace(
+        "reference: 0.1*sin(t)", "reference: A*sin(t)"
+    )
+    a = analyze(spec_from_text(named, "a.yaml")).law
+    b = analyze(spec_from_text(text, "b.yaml")).law
+    X, theta = [0.01, 0.02], [0.1, 0.1]
+    assert a.evaluate(0.3, X, theta)["control"] == b.evaluate(0.3, X, theta)["control"]
+    assert Reference(a.chain).evaluate(0.3, X, theta).control == pytest.approx(
+        b.evaluate(0.3, X, theta)["control"], rel=1e-12
+    )
