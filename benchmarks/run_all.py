@@ -18,6 +18,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import campaign_bench  # noqa: E402
 import footprint  # noqa: E402
+import param_cost  # noqa: E402
 import scaling  # noqa: E402
 import sim_throughput  # noqa: E402
 import step_cost  # noqa: E402
@@ -65,6 +66,9 @@ def main(argv=None) -> None:
         s3 = sim_throughput.main(sim_args)
         s4 = campaign_bench.main(["--quick"] if args.quick else [])
         s5 = footprint.main(["--examples", "robot_link.yaml"] if args.quick else [])
+        s6 = param_cost.main(
+            ["--examples", "robot_link.yaml", "--rows", "60"] if args.quick else []
+        )
         step = json.loads(sj.read_text())["results"]
         scal = json.loads(cj.read_text())
 
@@ -117,7 +121,7 @@ def main(argv=None) -> None:
     targets += [ln for ln in s5 if ln.startswith("- flash")]
     print("\n".join(targets))
     text = "\n".join(
-        head + targets + [""] + s1 + s2 + ["![scaling](scaling.png)", ""] + s3 + s4 + s5
+        head + targets + [""] + s1 + s2 + ["![scaling](scaling.png)", ""] + s3 + s4 + s5 + s6
     )
     Path(args.out).write_text(text)
     print(f"wrote {args.out}  ({machine_line()})")

@@ -100,6 +100,16 @@ def test_step_cost_tiny():
     assert "| instr ratio vs baseline peer |" in out and "| instr ratio vs strong peer |" in out
 
 
+def test_param_cost_tiny():
+    out = run("param_cost.py", "--examples", "robot_link.yaml", "--rows", "40")
+    rows = [ln.split("|") for ln in out.splitlines() if ln.startswith("| ") and "---" not in ln]
+    by = {r[1].strip(): r for r in rows[1:]}
+    assert by["(none)"][2].strip() == "0" and by["kb"][2].strip() == "2"
+    assert by["k, kp, kq, mu, rho_p, kb, actuator.max"][2].strip() == "13"
+    # every variant at its defaults computes the folded build's u (to rounding)
+    assert all(float(r[5]) <= 1e-12 for r in rows[1:])
+
+
 def test_sim_throughput_tiny():
     out = run("sim_throughput.py", "--t-final", "0.02", "--reps", "1")
     for row in ("| C binding |", "| numpy reference |", "| CasADi LawController |"):
