@@ -4,11 +4,18 @@ A synthetic pure-feedback chain of order N with non-affine middle steps (Newton 
 function theorem) and the full law (exact coupling, patched powers, tanh NN terms, ramp):
 
     x_i' = x_{i+1} + x_{i+1}^3 / 20 + 0.05 x_i sin(x_1)     (i < N)
-    x_N' = 0.2 x_1 x_N + u
+    x_N' = 0.2 x_1 x_N + u,     y_d = 0.5 sin(t / 2),     box [-2, 2] per state
 
-(the former coupling x_{i+1}^3 / 5, 0.1 x_i sin(x_1), x_1 x_N diverged in closed loop from N = 7
-on, at 1.78 s; this gentler one holds N = 7 over t_final = 10 s; where a longer chain loses its
-loop the table says when: benchmarks/results.md section 2)
+started on its reference path: x(0) is the state whose output and first N - 1 derivatives
+are y_d's at t = 0 (the chain's flat inverse, by truncated power series: :func:`on_reference`),
+so the law starts with every z_i(0) = 0 and `transition: 0` (nothing to blend). What holds
+the loop for N up to 12 (benchmarks/results.md section 2, each measured with `fxtgen
+simulate` over 20 s): y_d = 0.5 sin(t) drives the path out of the box from N = 10 on (|x_12|
+up to 10: the cubic terms' harmonics), 0.5 sin(t / 2) keeps it within 0.5; from x(0) = 0
+the start's blend must build y'..y^(N-1) itself (N = 8: |x_7| = 17 at 0.08 s, the sampled
+loop diverged at 0.2 s); the default `transition: auto` with x(0) on the path holds N = 8
+but not N = 12, where the blend's derivative terms turn x(0)'s 1e-11 rounding into |x_12| =
+12 at 0.07 s.
 
 For each N and each derivation (fxtgen: lazy Taylor series + graph cut + CSE; naive: nested
 ``jtimes`` along the flow, no cut, no CSE, see benchmarks/naive.py): derivation time (analysis
@@ -29,6 +36,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import resource
 import statistics
@@ -50,24 +58,71 @@ from fxtgen.derive.law import derive
 from fxtgen.spec.load import spec_from_dict  # noqa: E402
 
 #: seconds of the closed loop each chain must hold
-T_FINAL = 10.0
+T_FINAL = 20.0
+#: y_d = AMPLITUDE sin(OMEGA t)
+AMPLITUDE, OMEGA = 0.5, 0.5
+#: x_i' = x_(i+1) + CUBIC x_(i+1)^3 + SWAY x_i sin(x_1) (i < N), x_N' = LAST x_1 x_N + u
+CUBIC, SWAY, LAST = 1.0 / 20.0, 0.05, 0.2
+
+
+def _times(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Product of two truncated power series (coefficients of t^0, t^1, ..)."""
+    return np.convolve(a, b)[: len(a)]
+
+
+def _sin(s: np.ndarray) -> np.ndarray:
+    """sin of a truncated power series: S' = C s', C' = -S s' coefficient by coefficient."""
+    S, C = np.zeros(len(s)), np.zeros(len(s))
+    S[0], C[0] = np.sin(s[0]), np.cos(s[0])
+    for k in range(1, len(s)):
+        j = np.arange(1, k + 1)
+        S[k] = np.sum(j * s[j] * C[k - j]) / k
+        C[k] = -np.sum(j * s[j] * S[k - j]) / k
+    return S
+
+
+def _solve_cubic(r: np.ndarray) -> np.ndarray:
+    """The series x with x + CUBIC x^3 = r: Newton on the constant term, then each
+    coefficient from the one linear equation it enters."""
+    x = np.zeros(len(r))
+    for _ in range(60):
+        x[0] -= (x[0] + CUBIC * x[0] ** 3 - r[0]) / (1 + 3 * CUBIC * x[0] ** 2)
+    for k in range(1, len(r)):
+        x[k] = 0.0
+        rest = _times(_times(x, x), x)[k]  # without the 3 x_0^2 x_k term
+        x[k] = (r[k] - CUBIC * rest) / (1 + 3 * CUBIC * x[0] ** 2)
+    return x
+
+
+def on_reference(order: int) -> list[float]:
+    """x(0) on the reference path: x_1 = y_d and, step by step, the x_(i+1) with
+    f_i(x_1..x_(i+1)) = x_i' along it (t = 0; the flat inverse of the chain)."""
+    terms = order + 1
+    x = AMPLITUDE * np.array(
+        [OMEGA**k * (0, 1, 0, -1)[k % 4] / math.factorial(k) for k in range(terms)]
+    )
+    path, s1 = [x], _sin(x)
+    for _ in range(order - 1):
+        dx = np.append(path[-1][1:] * np.arange(1, terms), 0.0)
+        path.append(_solve_cubic(dx - SWAY * _times(path[-1], s1)))
+    return [float(f"{p[0]:.15g}") for p in path]
 
 
 def synthetic_spec(order: int) -> dict:
     states = [f"x{i}" for i in range(1, order + 1)]
     dyn = {}
     for i in range(1, order):
-        dyn[f"x{i}"] = f"x{i + 1} + x{i + 1}^3/20 + 0.05*x{i}*sin(x1)"
-    dyn[f"x{order}"] = f"0.2*x1*x{order} + u"
+        dyn[f"x{i}"] = f"x{i + 1} + {CUBIC:g}*x{i + 1}^3 + {SWAY:g}*x{i}*sin(x1)"
+    dyn[f"x{order}"] = f"{LAST:g}*x1*x{order} + u"
     return {
         "name": f"chain{order}",
         "states": states,
         "input": "u",
         "dynamics": dyn,
-        "reference": "0.5*sin(t)",
-        "initial_state": [0.0] * order,
+        "reference": f"{AMPLITUDE:g}*sin({OMEGA:g}*t)",
+        "initial_state": on_reference(order),
         "box": {s: [-2, 2] for s in states},
-        "controller": {"kb": "auto", "nn": {"nodes": 3}},
+        "controller": {"kb": "auto", "nn": {"nodes": 3}, "transition": 0},
         "simulation": {"t_final": T_FINAL},
     }
 
@@ -78,12 +133,12 @@ HARNESS = r"""
 #include <time.h>
 #include "{name}.h"
 int main(void) {{
-    {name}_state st; {name}_real x[{nx}] = {{0}}; {name}_real u = 0; double acc = 0;
+    {name}_state st; {name}_real x[{nx}] = {{{x0}}}; {name}_real u = 0; double acc = 0;
     long k, ok = 0, reps = {reps}; struct timespec a, b;
     {name}_init(&st);
     clock_gettime(CLOCK_MONOTONIC, &a);
     for (k = 0; k < reps; ++k) {{
-        x[0] = 1e-9 * (double)(k % 10);   /* near the start state: every step can succeed */
+        x[0] = 1e-9 * (double)(k % 10);   /* near x(0): every step can succeed */
         ok += {name}_step(&st, 0.0, x, &u) == {NAME}_OK;
         acc += u;
     }}
@@ -191,7 +246,13 @@ def measure(order: int, reps: int, engine: str = "fxtgen", compile_limit: float 
             link = [f"-L{d}", f"-Wl,-rpath,{d}", f"-l{name}"]
             row.update(closed_loop(law, d))
         (d / "bench.c").write_text(
-            HARNESS.format(name=name, NAME=name.upper(), nx=order, reps=reps)
+            HARNESS.format(
+                name=name,
+                NAME=name.upper(),
+                nx=order,
+                x0=", ".join(map(repr, on_reference(order))),
+                reps=reps,
+            )
         )
         subprocess.run(
             ["gcc", "-O2", "-o", str(d / "bench"), str(d / "bench.c"), *link, "-I", str(d), "-lm"],
@@ -333,7 +394,7 @@ def _ok(r: dict) -> str:
 
 
 def _loop(r: dict) -> str:
-    """How far the closed loop got: 'held 10 s', or where and why it stopped."""
+    """How far the closed loop got: 'held 20 s', or where and why it stopped."""
     if r.get("loop_t") is None:
         return "-"
     if r["loop_message"] is None:
@@ -352,10 +413,11 @@ def report(ours: list[dict], naive: list[dict], naive_stop: str | None, limit: f
         "number). naive: the same law with alpha_{i-1}' by nested forward-mode products "
         "(`ca.jtimes` along the nominal flow), no graph cut, no CSE (benchmarks/naive.py), "
         "built as derive + render + gcc -O2 -c. ns/step: tight C loop (the library as built) "
-        "at t = 0 with x = (1e-9 (k mod 10), 0, ..): steps ok counts the steps that returned "
-        "OK (all timed steps are successful steps when it is complete). closed loop: the "
+        "at t = 0 with x = x(0) + (1e-9 (k mod 10), 0, ..): steps ok counts the steps that "
+        "returned OK (all timed steps are successful steps when it is complete). closed loop: the "
         "built library (`fxtgen build`'s lib<name>.so through its binding) driving the plant "
-        "from x = 0 along y_d = 0.5 sin(t), h = 1 ms; late: over the second half of the run. "
+        "from x(0) on the reference path along y_d = 0.5 sin(t / 2), h = 1 ms; late: over the "
+        "second half of the run. "
         "load: the 1-minute load average of the host's 2 cores just before that build.",
         "",
     ]

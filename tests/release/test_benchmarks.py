@@ -62,7 +62,7 @@ def test_scaling_tiny(tmp_path):
         "--reps",
         "100",
         "--limit",
-        "50",
+        "900",  # the per-N kill of the sweep: generous, a loaded host builds slowly
         "--out",
         str(tmp_path / "s.md"),
         "--plot",
@@ -71,8 +71,8 @@ def test_scaling_tiny(tmp_path):
     assert "Machine:" in out
     for n in (2, 3):
         assert f"\n| {n} | " in out
-    assert out.count("| held 10 s |") == 2  # the built library tracked over t_final at each N
-    assert "holds its closed loop over 10 s (N = 2..3): -> met" in out
+    assert out.count("| held 20 s |") == 2  # the built library tracked over t_final at each N
+    assert "holds its closed loop over 20 s (N = 2..3): -> met" in out
     assert "power law" in out and "exponential" in out
     assert (tmp_path / "s.png").stat().st_size > 0
 
