@@ -418,6 +418,9 @@ def cmd_build(args) -> int:
             return compile_sim(tmp, law.chain.name)
 
     files = gen.render()
+    mex_note = None
+    if args.mex:
+        files, also, mex_note = _with_mex(gen, files, also, compiled=not args.no_compile)
     if args.misra:
         from fxtgen.codegen import misra
 
@@ -439,6 +442,8 @@ def cmd_build(args) -> int:
     )
     if size_line:
         print(size_line)
+    if mex_note:
+        print(mex_note)
     if args.misra:
         print(
             f"MISRA C 2012 (cppcheck): {len(result.of('template'))} findings in the template "
@@ -447,6 +452,27 @@ def cmd_build(args) -> int:
     if args.fmu:
         write_fmus(law, target, Path(args.spec).name, plant=True, fmi=args.fmi)
     return 0
+
+
+def _with_mex(gen, files: dict[str, str], also, compiled: bool):
+    """`build --mex`: (``files`` with the MEX gateway and the example script, the build's
+    ``also`` with `mkoctfile --mex` after it when it is on PATH, what to tell the user)."""
+    from fxtgen.targets.mex import compile_mex, mex_files, mkoctfile
+
+    name = gen.name
+    files = gen.with_files(files, mex_files(gen))
+    wrote = f"wrote {name}_mex.c and {name}_example.m"
+    if compiled and mkoctfile() is not None:
+
+        def build(tmp):
+            if also is not None:
+                also(tmp)
+            compile_mex(tmp, name)
+
+        return files, build, f"{wrote}; {name}_mex.mex built by Octave's mkoctfile --mex"
+    how = f"mkoctfile --mex {name}_mex.c {name}.c (Octave) or mex {name}_mex.c {name}.c (MATLAB)"
+    why = "--no-compile" if not compiled else "mkoctfile is not on PATH"
+    return files, also, f"{wrote} ({why}: build the MEX function there with {how})"
 
 
 def board_footprint(law, args, c_lines: int) -> str:
@@ -824,6 +850,12 @@ def parser() -> argparse.ArgumentParser:
         help="also write <name>.fmu and <name>_plant.fmu there (docs/fmu.md; --fmi)",
     )
     p.add_argument("--fmi", choices=FMI_CHOICES, default="2", help=FMI_HELP)
+    p.add_argument(
+        "--mex",
+        action="store_true",
+        help="also <name>_mex.c (MATLAB/Octave MEX gateway), <name>_example.m and, with "
+        "Octave's mkoctfile on PATH, <name>_mex.mex (docs/fmu.md)",
+    )
     p.add_argument(
         "--sim",
         action="store_true",

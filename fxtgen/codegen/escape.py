@@ -58,4 +58,4 @@ def xml_comment(text: str) -> str:
 
 
 #: comment style of a generated file -> the escaping of text inside such a comment
-COMMENTS = {"c": c_comment, "#": hash_comment, "xml": xml_comment}
+COMMENTS = {"c": c_comment, "#": hash_comment, "%": hash_comment, "xml": xml_comment}
