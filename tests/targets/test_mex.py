@@ -9,6 +9,7 @@ Skipped (with the reason) where Octave is not installed; CI installs it (.ci/run
 from __future__ import annotations
 
 import functools
+import os
 import shutil
 import subprocess
 from pathlib import Path
@@ -311,3 +312,50 @@ def test_example_script_and_info(robot, tuned):
     assert info.strip() == "robot_link|0.001|2|2|x1,x2|u|0|OK,NONFINITE,CONSTRAINT,NEWTON"
     tuned_out = octave(tuned, "robot_tuned_example").strip().splitlines()
     assert tuned_out[-1] == "refused: fxtgen:robot_tuned:paramRange"
+
+
+def test_sanitized_gateway(robot, tuned, recorded, tmp_path):
+    """Both gateways rebuilt with AddressSanitizer and UBSan (aborting on the first report;
+    Octave's own allocations, the mxArrays, are then checked too) through every misuse above,
+    a closed loop with a saved state, and the parameters mid-run: no report, the same
+    answers."""
+    if shutil.which("gcc") is None:
+        pytest.skip("gcc needed")
+    libs = [
+        subprocess.run(
+            ["gcc", f"-print-file-name={n}"], capture_output=True, text=True
+        ).stdout.strip()
+        for n in ("libasan.so", "libubsan.so")
+    ]
+    if not all(Path(p).is_absolute() for p in libs):
+        pytest.skip("gcc with libasan and libubsan needed")
+    flags = "-g -O1 -fsanitize=address,undefined -fno-sanitize-recover=undefined"
+    for folder, name in ((robot, "robot_link"), (tuned, "robot_tuned")):
+        for f in (f"{name}_mex.c", f"{name}.c", f"{name}.h"):
+            shutil.copy(folder / f, tmp_path / f)
+        subprocess.run(
+            ["mkoctfile", "--mex", "-o", f"{name}_mex.mex", f"{name}_mex.c", f"{name}.c"],
+            cwd=tmp_path,
+            env={**os.environ, "CFLAGS": flags, "LDFLAGS": "-fsanitize=address,undefined"},
+            check=True,
+            capture_output=True,
+        )
+    np.savetxt(tmp_path / "x.txt", recorded.x, fmt="%.17g")
+    script = MISUSE + CLOSED_LOOP % ("0; 0", 300) + PARAMETERS
+    proc = subprocess.run(
+        ["octave-cli", "--no-gui", "--norc", "-q", "--eval", script],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env={
+            **os.environ,
+            "LD_PRELOAD": ":".join(libs),  # the .mex files need the runtimes: they are active
+            "ASAN_OPTIONS": "detect_leaks=0:halt_on_error=1",
+            "UBSAN_OPTIONS": "halt_on_error=1:print_stacktrace=1",
+        },
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "AddressSanitizer" not in proc.stderr and "runtime error" not in proc.stderr
+    out = proc.stdout.splitlines()
+    assert out[: len(EXPECTED_MISUSE)] == [f"fxtgen:{n}:{w}" for n, w in EXPECTED_MISUSE]
