@@ -137,20 +137,26 @@ def test_auto_k_raises_k_where_the_coupling_rate_needs_it():
     an = analyze_text(spec_text("affine2", kb="auto", gains="spec"))
     steps, ch = an.chain.steps, an.chain
     shape = (ch.p, ch.q, ch.nonsingular_eps)
-    # h = 10 ms, tau = 25 ms: the damping floor k = w / sqrt(3) (eigenvalues -k +- i w of the
+    # h = 10 ms, tau = 10 ms: the damping floor k = w / sqrt(3) (eigenvalues -k +- i w of the
     # rotation at damping ratio 1/2) is above the forward-Euler bound and within the budget
-    raised, notes = S.auto_k(steps, [20.0], 0.01, 0.025, shape)
+    raised, notes = S.auto_k(steps, [20.0], 0.01, 0.01, shape)
     k = raised[0].k
     lam = np.linalg.eigvals(np.array([[-k, 20.0], [-20.0, -k]]))
     assert -lam[0].real / abs(lam[0]) == pytest.approx(0.5, rel=1e-5)
     assert k > S.k_required(20.0, S.AUTO_TARGET * 0.01)
     assert [s.k for s in raised] == pytest.approx([k, k], rel=1e-9)
     assert len(notes) == 2 and "k_1 = " in notes[0] and "damping ratio 0.5" in notes[0]
-    # a budget too small for that damping: k stops where the step's slope at rest reaches
-    # 1 / (2 tau), never below the forward-Euler bound
+    # tau = 25 ms: the chain's slopes at rest would sum to more than 1 / (2 tau) with that
+    # floor: the raise is shared down to that sum, still above the forward-Euler bound
+    shared, notes = S.auto_k(steps, [20.0], 0.01, 0.025, shape)
+    total = sum(S.slope_at_rest(s, 2, shape) for s in shared)
+    assert total == pytest.approx(1 / (S.AUTO_TARGET * 0.025), rel=1e-5)
+    assert S.k_required(20.0, S.AUTO_TARGET * 0.01) < shared[0].k < k
+    assert "of that raise" in notes[0]
+    # tau = 50 ms: no room for the floor at all: the forward-Euler bound alone
     tight, _ = S.auto_k(steps, [20.0], 0.01, 0.05, shape)
-    rest = S.slope_at_rest(replace(steps[0], k=tight[0].k), 2, shape)
-    assert rest == pytest.approx(1 / (S.AUTO_TARGET * 0.05), rel=1e-5)
+    euler = S.k_required(20.0, S.AUTO_TARGET * 0.01)
+    assert [s.k for s in tight] == pytest.approx([euler, euler], rel=1e-5)
     kept, notes = S.auto_k(steps, [1.0], 0.001, 0.0025, shape)
     assert kept == steps and notes == []
 
@@ -328,3 +334,25 @@ def test_the_leakage_holds_theta_below_half_its_cap_near_the_reference():
         rate = phi - st.rho_p * half**ch.p - st.rho_q * half**ch.q
         assert rate.max() <= 1e-12 and rate.max() >= -1e-4 * st.rho_p  # tight at the edge
         assert (phi - own.rho_p * half**ch.p - own.rho_q * half**ch.q).max() > 0
+
+
+@pytest.mark.slow  # two builds of the three-mass rig at 10 ms and two 20 s loops in C
+def test_the_three_mass_rig_holds_10_ms_with_one_sample_of_delay():
+    """The damping floor within the chain's delay budget (gains.damping_share): at h = 10 ms
+    (tau = 25 ms) the three-mass rig keeps the spec's k_i, and the loop tolerates h = 10 ms plus
+    one sample of delay (with the whole floor, k_5 = k_6 = 13.9, it diverged at 0.56 s); the late
+    error within max(1e-2, 2 x the h = 10 ms row's) (issue's target), and below blf's 0.0055."""
+    from fxtgen.evaluate.robustness import Run, prepare_law, run_case
+    from fxtgen.model.cases import PRESETS
+    from fxtgen.spec.load import load_spec
+
+    spec = load_spec(str(ROOT / "examples" / "three_mass.yaml"))
+    lut = prepare_law(spec, "fxt", "three_mass.yaml")
+    run = Run(t_final=20.0, window=10.0, plant_step=1e-3, seed=0)
+    h10 = run_case(lut, PRESETS["h10"], run)
+    delayed = run_case(lut, PRESETS["h10+delay1"], run)
+    assert delayed["completed"] and delayed["constraint_held"] and delayed["box_held"]
+    assert delayed["max_error_late"] <= max(1e-2, 2.0 * h10["max_error_late"])
+    assert delayed["max_error_late"] < 0.0055
+    # the spec's k_i already take the chain's 1 / (2 tau) = 20 /s: none is raised
+    assert not any(note.startswith("k_") for note in delayed["gains_auto"])

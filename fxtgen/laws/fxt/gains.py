@@ -250,26 +250,37 @@ def auto_k(
 ) -> tuple[tuple[Step, ...], list[str]]:
     """`gains: auto`: k_i at least :func:`k_required` at AUTO_TARGET x h for the larger
     coupling rate w of its two pairs (with steps i - 1 and i + 1; ``rates``: w_j of the pair
-    j, j + 1, j < N, the largest along the reference), and at least DAMPING x w as far as the
-    loop-delay budget allows (the step's whole slope at rest, :func:`slope_at_rest`, at most
-    1 / (AUTO_TARGET tau)); the spec's k_i kept where larger. The first keeps the
-    forward-Euler map of the rotation inside the unit circle (paper example at 20 ms, w = 20.1,
-    11.5 /s: k = 1 diverges at 0.46 s, this bound (10.2, 10.2, 2.8) holds, 1.5 x it diverges
-    at 0.18 s; docs/robustness.md); the second damps the rotation -k +- i w itself to the
-    ratio k / sqrt(k^2 + w^2) = 1/2, whatever h (docs/control-law.md section 4)."""
-    h2 = AUTO_TARGET * h
+    j, j + 1, j < N, the largest along the reference), and raised towards DAMPING x w as far as
+    the loop-delay budget allows: the sum over the chain of the steps' slopes at rest
+    (:func:`slope_at_rest`) at most 1 / (AUTO_TARGET tau) (:func:`damping_share`); the spec's
+    k_i kept where larger. The first keeps the forward-Euler map of the rotation inside
+    the unit circle (paper example at 20 ms, w = 20.1, 11.5 /s: k = 1 diverges at 0.46 s, this
+    bound (10.2, 10.2, 2.8) holds, 1.5 x it diverges at 0.18 s; docs/robustness.md); the
+    second damps the rotation -k +- i w itself to the ratio k / sqrt(k^2 + w^2) = 1/2,
+    whatever h (docs/control-law.md section 4)."""
+    h2, N = AUTO_TARGET * h, len(steps)
     out, notes = list(steps), []
+    rest = [slope_at_rest(st, N, shape) for st in steps]
+    euler, damped = [], []
     for i, st in enumerate(steps):
         w = max([rates[j] for j in (i - 1, i) if 0 <= j < len(rates)], default=0.0)
-        room = 1.0 / (AUTO_TARGET * tau) - (slope_at_rest(st, len(steps), shape) - st.k)
-        euler, damped = k_required(w, h2), min(DAMPING * w, room)
-        need = max(euler, damped)
+        euler.append((w, k_required(w, h2)))
+        damped.append(max(DAMPING * w - st.k, 0.0))
+    share = damping_share(sum(rest), sum(damped), tau)
+    for i, st in enumerate(steps):
+        (w, bound), floor = euler[i], st.k + share * damped[i]
+        need = max(bound, floor)
         if need > st.k:
             why = (
                 f"the forward-Euler bound at {AUTO_TARGET:g} h"
-                if euler >= damped
-                else f"damping ratio {DAMPING / math.sqrt(1 + DAMPING**2):.2g} of the rotation, "
-                f"within 1/({AUTO_TARGET:g} tau)"
+                if bound >= floor
+                else f"damping ratio {DAMPING / math.sqrt(1 + DAMPING**2):.2g} of the rotation"
+                + (
+                    f", {share:.3g} of that raise: the chain's slopes at rest sum to "
+                    if share < 1.0
+                    else ", within "
+                )
+                + f"1/({AUTO_TARGET:g} tau)"
             )
             notes.append(
                 f"k_{st.index} = {need:.4g} (coupling rotation with a neighbouring "
@@ -277,3 +288,15 @@ def auto_k(
             )
             out[i] = replace(st, k=float(f"{need:.6g}"))
     return tuple(out), notes
+
+
+def damping_share(rest: float, raise_: float, tau: float) -> float:
+    """The share of the damping raise of the k_i that the chain's delay budget allows: the sum
+    of the steps' slopes at rest, rest + share x raise_, at most 1 / (AUTO_TARGET tau) (that
+    sum is about the loop's crossover frequency: paper example 42 /s with the whole raise,
+    crossovers 37-48 rad/s of the linearised loop after 10 s of its true plant, 16 /s and
+    19-24 rad/s without it; three-mass rig 79 /s, 72-77 rad/s and 64 /s, 57-65 rad/s;
+    docs/design/loop-gain.md). 1 without a raise."""
+    if raise_ <= 0.0:
+        return 1.0
+    return min(max((1.0 / (AUTO_TARGET * tau) - rest) / raise_, 0.0), 1.0)
