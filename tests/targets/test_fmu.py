@@ -467,6 +467,11 @@ def test_reset_mid_run_restarts(example_fmus, recorded):
     ch = law_of(EXAMPLE).chain
     s = Slave(example_fmus[0])
     drive(s, ch, recorded.x[:50])
+    h = ch.sample_time
+    if s.fmi3:  # the independent variable `time` and fmi3DoStep's lastSuccessfulTime
+        assert s.get("time") == [49 * h + h]
+        *flags, last = s.fmu.doStep(50 * h, h)
+        assert flags == [False, False, False] and last == 50 * h + h == s.get("time")[0]
     s.fmu.reset()
     s.start()
     rows = drive(s, ch, recorded.x[:30])
