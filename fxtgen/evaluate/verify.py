@@ -13,6 +13,7 @@ from __future__ import annotations
 import ctypes
 import math
 from dataclasses import replace
+from typing import Any
 
 import numpy as np
 
@@ -20,6 +21,8 @@ from fxtgen import progress
 from fxtgen.codegen.loader import build_temporary
 from fxtgen.derive.law import Law
 from fxtgen.evaluate import rounding
+from fxtgen.laws.fxt.gains import capped_update
+from fxtgen.model import actuator
 from fxtgen.model.problem import START_MAX_RATE, Spec
 from fxtgen.reference import Reference, ReferenceController
 from fxtgen.sim.closed_loop import buffered, plant_rk4, sample_count
@@ -60,6 +63,8 @@ FLOOR_POINTS = 100
 #: PARAMETER_SHIFT x its default (1 / PARAMETER_SHIFT where that leaves its range): the C's
 #: parameter block set by <name>_set_parameters, the reference's chain holding the same values.
 PARAMETER_SHIFT = 1.25
+#: Replayed closed loop (double): a sample's tolerance is at most this, whatever its floor
+LOOP_CEILING = 1e-6
 #: Random draws per admissible point before the pointwise check gives up (and fails).
 ATTEMPTS = 100
 KEYS = ("control", "theta_dot", "filter_dot", "z", "zeta", "alpha")
@@ -392,6 +397,7 @@ class _Replay:
         assert traj.status is not None  # the simulator records every sample's status
         self.u, self.codes, self.final = traj.u, traj.status, int(m["status"])
         self.k, self.status = 0, 0
+        self.traj = traj
 
     def step(self, t, x, yd=None) -> float:
         k, self.k = self.k, self.k + 1
@@ -420,6 +426,130 @@ class _Jittered:
         return self.ctrl.step(t, np.nextafter(x, math.inf if self.k % 2 else -math.inf), yd)
 
 
+def _replayed(ch, replay: _Replay, label: str, horizon: float) -> list[dict] | None:
+    """The reference at every sample the C's closed loop recorded (t_k, x_k and the C's
+    theta_k; the smooth start captured by the reference itself from (t_0, x_0); the warm starts
+    the reference's own solutions at the sample before), three rows: |du| / max(1, |u|) of the
+    C's output against the reference's (after the actuator limits from the C's previous
+    output), |dtheta| / max(1, |theta|) of the C's theta_(k+1) against the reference's update
+    of theta_k (forward Euler, caps, anti-windup), and |dy| of the C's x_1(t_(k+1)) against the
+    plant's RK4 step from x_k under the reference's u. The reference runs on all samples in
+    batches (:meth:`~fxtgen.reference.Reference.evaluate_batch`): its C side does not depend on
+    it. A sample above the fixed tolerance (du near a zero crossing of zeta_N, where S_p
+    turns a rounding-level delta into delta^p) is judged against FLOOR_K x how far the
+    reference moves there when its inputs move by up to FLOOR_ULPS ulp (FLOOR_RUNS times),
+    at most LOOP_CEILING. None where the replay does not apply (an internal state the
+    simulator does not record: extend's u, the command filter; or a C loop that did not run
+    the whole horizon with status OK): the reference then runs its own loop."""
+    total = sample_count(ch, horizon) + 1
+    traj = replay.traj
+    assert traj.status is not None  # the simulator records every sample's status
+    if ch.extended or ch.compensation == "filter" or traj.u.size < total:
+        return None
+    if np.any(traj.status[:total] != 0):
+        return None
+    pts: dict[str, Any] = {
+        "t": traj.t[:total],
+        "X": traj.x[:total],
+        "theta": traj.theta[:total],
+    }
+    uc = traj.u[:total]
+    ref = Reference(ch)
+    start = ref.start_at(float(pts["t"][0]), pts["X"][0])
+    pts["start"] = None if start is None else np.tile(start, (total, 1))
+    pts["warm"] = np.tile(np.asarray(ch.newton_start, float), (total, 1))
+    evs = _batched(ref, pts)
+    if ref.implicit:  # again from the solutions at the sample before, as the C starts Newton
+        prev = pts["warm"][0]
+        for k, ev in enumerate(evs):
+            pts["warm"][k], prev = prev, ev.a if ev.complete else prev
+        evs = _batched(ref, pts)
+    if any(ev.status != 0 for ev in evs):
+        return None  # the reference's own loop says where and why
+    last = np.r_[0.0, uc[:-1]]  # the C's output before each sample
+    u, theta = _outputs(ch, evs, pts["theta"], last)
+    rk4 = buffered(plant_rk4(ch, ch.sample_time))
+    x = pts["X"]
+    errors = {
+        "du": np.abs(uc - u) / np.maximum(1.0, np.abs(u)),
+        "dtheta": np.r_[_relative(pts["theta"][1:], theta[:-1]), 0.0],
+        "dy": np.r_[
+            [abs(x[k + 1, 0] - rk4(pts["t"][k], x[k], u[k])[0]) for k in range(total - 1)], 0.0
+        ],
+    }
+    # theta_(k+1) = theta_k + h theta_k' amplifies nothing: the pointwise tolerance
+    tol_th, tol_du, tol_dy = TOLERANCES["double"]
+    tols = {"du": tol_du, "dtheta": tol_th, "dy": tol_dy}
+    limits = {key: np.full(total, tol) for key, tol in tols.items()}
+    over = np.flatnonzero((errors["du"] > tol_du) | (errors["dtheta"] > tol_th))
+    note = ""
+    if over.size:
+        rng = np.random.default_rng(0)
+        floor = {"du": np.zeros(over.size), "dtheta": np.zeros(over.size)}
+        for _ in range(FLOOR_RUNS):
+            moved: dict[str, Any] = {
+                k: None if v is None else _moved(rng, v[over]) for k, v in pts.items()
+            }
+            mu, mtheta = _outputs(ch, _batched(ref, moved), moved["theta"], last[over])
+            floor["du"] = np.maximum(floor["du"], _relative(mu, u[over]))
+            floor["dtheta"] = np.maximum(floor["dtheta"], _relative(mtheta, theta[over]))
+        for key, f in floor.items():
+            limits[key][over] = np.clip(FLOOR_K * f, limits[key][over], LOOP_CEILING)
+        note = (
+            f"; {over.size} samples above the fixed tolerance judged against {FLOOR_K:g}x "
+            f"how far the reference moves there when its inputs move by {FLOOR_ULPS} ulp "
+            f"(at most {LOOP_CEILING:g})"
+        )
+    rows = []
+    names = {
+        "du": "max |du| / max(1, |u|)",
+        "dtheta": "max |dtheta| / max(1, |theta|)",
+        "dy": "max |dy|",
+    }
+    for key, e in errors.items():
+        j = int(np.argmax(e / limits[key]))
+        detail = (
+            f"{total} of {total} samples compared over {horizon:g} s, the reference at the "
+            f"C's recorded state and theta; worst at t = {pts['t'][j]:.4g} s{note}"
+        )
+        rows.append(_loop_row(label, names[key], float(e[j]), float(limits[key][j]), True, detail))
+    return rows
+
+
+def _outputs(ch, evs: list, theta: np.ndarray, last: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The reference controller's applied output and next theta at each evaluation (docs
+    section 4, items 4 and 5), from theta and the previous output ``last`` given per sample."""
+    h = ch.sample_time
+    u, nxt = np.zeros(len(evs)), np.array(theta, dtype=float)
+    for k, ev in enumerate(evs):
+        u[k], saturated = actuator.sampled_output(ch, ev.control, float(last[k]))
+        if ev.status == 0 and not saturated:
+            nxt[k] = capped_update(ch.steps, theta[k], h * ev.theta_dot)
+    return u, nxt
+
+
+def _relative(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """|a - b| / max(1, |b|), the largest over the last axis if there is one."""
+    e = np.abs(a - b) / np.maximum(1.0, np.abs(b))
+    return e.max(axis=-1) if e.ndim > 1 else e
+
+
+#: samples of a replayed closed loop per batch of the reference (a progress step)
+REPLAY_BATCH = 250
+
+
+def _batched(ref: Reference, pts: dict) -> list:
+    """The reference at the rows of ``pts`` (t, X, theta, warm, start), REPLAY_BATCH at a time."""
+    out: list = []
+    for lo in progress.bar(range(0, len(pts["t"]), REPLAY_BATCH), "verify: closed loop"):
+        part: dict[str, Any] = {
+            k: None if v is None else v[lo : lo + REPLAY_BATCH] for k, v in pts.items()
+        }
+        t, X, theta = part.pop("t"), part.pop("X"), part.pop("theta")
+        out += ref.evaluate_batch(t, X, theta, **part)
+    return out
+
+
 def _loop_rows(
     law, c_side, probe, label: str, horizon: float, tdu: float, tdy: float
 ) -> list[dict]:
@@ -435,10 +565,17 @@ def _loop_rows(
     loop, where the smooth start leaves zeta_N ~ 1e-9 from t = 0 and the unpatched S_p(zeta_N)
     amplifies: C vs reference 1.4e-4 at zeta_N's zero crossings, 1 ulp per sample 7.7e-5;
     pointwise they agree to 3.5e-15). A
-    loop that stops before ``horizon`` fails: what was not compared was not verified."""
+    loop that stops before ``horizon`` fails: what was not compared was not verified.
+
+    A replay of the C simulator is judged sample by sample where it can be
+    (:func:`_replayed`): no loop's conditioning enters, so the fixed double tolerances hold
+    on both plants, and theta's update is a row of its own."""
     ch = law.chain
-    du, dy, compared, stop = _closed_loop(ch, c_side, ReferenceController(ch), horizon)
     total = sample_count(ch, horizon) + 1
+    replayed = _replayed(ch, c_side, label, horizon) if isinstance(c_side, _Replay) else None
+    if replayed is not None:
+        return replayed
+    du, dy, compared, stop = _closed_loop(ch, c_side, ReferenceController(ch), horizon)
     detail = f"{compared} of {total} samples compared over {horizon:g} s"
     if stop:
         detail += f"; FAILED to compare the rest: {stop}"
@@ -457,21 +594,19 @@ def _loop_rows(
         )
     whole = compared == total
     return [
-        {
-            "check": f"closed loop ({label}): max |du| / max(1, |u|)",
-            "max_error": du,
-            "tolerance": tdu,
-            "pass": bool(du <= tdu and whole),
-            "detail": detail,
-        },
-        {
-            "check": f"closed loop ({label}): max |dy|",
-            "max_error": dy,
-            "tolerance": tdy,
-            "pass": bool(dy <= tdy and whole),
-            "detail": detail,
-        },
+        _loop_row(label, "max |du| / max(1, |u|)", du, tdu, whole, detail),
+        _loop_row(label, "max |dy|", dy, tdy, whole, detail),
     ]
+
+
+def _loop_row(label: str, what: str, error: float, tol: float, whole: bool, detail: str) -> dict:
+    return {
+        "check": f"closed loop ({label}): {what}",
+        "max_error": error,
+        "tolerance": tol,
+        "pass": bool(error <= tol and whole),
+        "detail": detail,
+    }
 
 
 def _faults(law, binding, tol: float) -> list[dict]:

@@ -248,8 +248,9 @@ def test_verify_cli_json(tmp_path, capsys):
     checks = report["checks"]
     names = [c["check"] for c in checks]
     assert "pointwise (100 of 100 admissible points)" in names, names
-    assert sum(n.startswith("closed loop (true plant)") for n in names) == 2
-    assert sum(n.startswith("closed loop (nominal model)") for n in names) == 2
+    # du, dtheta, dy: the C simulator's loop replayed against the reference
+    assert sum(n.startswith("closed loop (true plant)") for n in names) == 3
+    assert sum(n.startswith("closed loop (nominal model)") for n in names) == 3
     assert sum(n.startswith("fault") for n in names) >= 2
     for c in checks:
         assert c["pass"] is True, c

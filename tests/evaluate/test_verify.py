@@ -210,3 +210,37 @@ def test_verify_covers_moved_run_time_parameters():
     binding = build_temporary(law)
     wrong = V._loop_rows(at, binding.Controller(), binding.Controller, "x", 1.0, 1e-8, 1e-8)
     assert not wrong[0]["pass"] and wrong[0]["max_error"] > 1e-4
+
+
+@pytest.mark.parametrize(
+    "field, error, row",
+    [("k", 1e-6, "max |du| / max(1, |u|)"), ("mu", 1e-5, "max |dtheta| / max(1, |theta|)")],
+)
+@pytest.mark.slow  # a C simulator build
+def test_replayed_loop_fails_a_perturbed_c_constant(field, error, row):
+    """The reference replaying the C simulator's samples of the true plant's loop against a C
+    built with one constant off by ``error`` relative (k_1: the output; mu_1: theta's update,
+    which the output at the same sample does not show; 1e-6 fails it by 7x): the row that sees
+    it fails by more than 10x (k_1 also moves z_2, hence theta_2', by less), the correct C
+    passes every row. On the
+    nominal model the smooth start keeps z_1 at rounding level, where k_1 z_1 and theta_1'
+    vanish: a C whose output is off by 1e-6 fails there."""
+    from fxtgen.derive.law import derive
+
+    law, _, engine = paper_sim()
+    spec = prepare(str(EXAMPLES / "paper_example_a.yaml")).spec
+    ch = law.chain
+    first = replace(ch.steps[0], **{field: getattr(ch.steps[0], field) * (1 + error)})
+    wrong = Engine.build(derive(replace(ch, steps=(first, *ch.steps[1:]))), spec)
+    good = V._loop_rows(law, V._Replay(engine, "true", 0.5), None, "true", 0.5, 1e-8, 1e-8)
+    assert len(good) == 3 and all(r["pass"] for r in good), good
+    bad = V._loop_rows(law, V._Replay(wrong, "true", 0.5), None, "true", 0.5, 1e-8, 1e-8)
+    seen = {r["check"].split(": ", 1)[1]: r for r in bad}
+    assert seen[row]["max_error"] > 10 * seen[row]["tolerance"], bad
+    nominal = replace(law, chain=replace(ch, plant=ch.nominal))
+    good = V._loop_rows(nominal, V._Replay(engine, "nominal", 0.5), None, "n", 0.5, 1e-5, 1e-8)
+    assert len(good) == 3 and all(r["pass"] for r in good), good
+    off = V._Replay(engine, "nominal", 0.5)
+    off.traj.u = off.traj.u * (1 + 1e-6)
+    bad = V._loop_rows(nominal, off, None, "n", 0.5, 1e-5, 1e-8)
+    assert bad[0]["max_error"] > 10 * bad[0]["tolerance"], bad
