@@ -191,7 +191,7 @@ def _from_sx(exprs: list[ca.SX], syms: Mapping[str, ca.SX], what: str) -> list:
 
 class Controller:
     """Controller settings for a :class:`Plant`: the keys of `controller:` as keywords, the
-    other sections (`actuator:`, `sensors:`, `robustness:`, `campaign:`, `units:`,
+    other sections (`actuator:`, `sensors:`, `robustness:`, `campaign:`, `units:`, `tunable:`,
     `simulation:`, whose `t_final` the argument of that name sets unless given there) as
     mappings written as in YAML (docs/spec.md). :meth:`from_yaml` reads a spec file instead."""
 
@@ -207,6 +207,7 @@ class Controller:
         campaign: Mapping | None = None,
         units: Mapping[str, str] | None = None,
         simulation: Mapping | None = None,
+        tunable: Sequence[str] | Mapping | None = None,
         **settings,
     ):
         if not isinstance(plant, Plant):
@@ -223,6 +224,7 @@ class Controller:
                 ("robustness", robustness),
                 ("campaign", campaign),
                 ("units", units),
+                ("tunable", tunable),
             )
             if v is not None
         }

@@ -23,7 +23,7 @@ from fxtgen.analysis.scaling import kb_warnings, width_warnings
 from fxtgen.analysis.steps import smoothness_warnings, spec_steps
 from fxtgen.analysis.structure import Structure, inline_parameters, structure
 from fxtgen.analysis.transition import auto_transition, spec_transition
-from fxtgen.analysis.tunables import check_defaults, spec_tunables
+from fxtgen.analysis.tunables import check_defaults, law_reference, spec_tunables
 from fxtgen.derive.law import Law, ParametricLaw
 from fxtgen.errors import SpecError
 from fxtgen.laws import FAMILIES
@@ -106,9 +106,7 @@ def _chain(
         nonsingular_eps=ctl.nonsingular_eps,
         quad_nodes=int(ctl.quad_nodes),
         ramp=float(ctl.ramp),
-        reference=None
-        if spec.reference is None
-        else inline_parameters(spec.reference, spec.parameters),
+        reference=None if spec.reference is None else law_reference(spec),
         nominal=st.nominal,
         plant=st.plant,
         initial_state=tuple(float(v) for v in spec.initial_state),
@@ -129,6 +127,7 @@ def _chain(
         units=dict(spec.units),
         budget=design.budget,
         tunables=spec_tunables(spec, len(st.chain_states)),
+        model_parameters={k: float(v) for k, v in spec.parameters.items() if k in spec.tunable},
         transition=transition,
         transition_match=match,
     )

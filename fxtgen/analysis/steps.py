@@ -137,7 +137,7 @@ def spec_steps(spec: Spec, st: Structure) -> tuple[Step, ...]:
                 index=i,
                 state=st.chain_states[i - 1],
                 next=st.nexts[i - 1] if i <= n else "v",
-                f=st.nominal[i - 1] if i <= n else Var("v"),
+                f=st.law[i - 1] if i <= n else Var("v"),
                 affine=st.affine[i - 1] if i <= n else True,
                 **{k: math.nan if v == "auto" else float(v) for k, v in numbers.items()},
                 theta_max=None if theta_max == "none" else float(theta_max),

@@ -30,6 +30,7 @@ class Structure:
     states: tuple[str, ...]  # x_1..x_n
     input: str  # u
     nominal: tuple[Expr, ...]  # f_1..f_n of the model
+    law: tuple[Expr, ...]  # ... as the law reads it: the tunable parameters kept by name
     plant: tuple[Expr, ...]  # f_1..f_n of the true plant
     box: dict[str, tuple[float, float]]  # the spec's box, the input's following its limit
     operating: dict[str, tuple[float, float]]  # x_1..x_n and u (u's default range if unboxed)
@@ -61,9 +62,13 @@ def structure(spec: Spec) -> Structure:
     syms = {name: ca.SX.sym(name) for name in states + (u,)}
     sx = tuple(to_sx(f, syms) for f in nominal)
     nexts = states[1:] + (u,)
+    # affine for every value of the tunable parameters (`tunable:`): they stay symbols here
+    free = {k: ca.SX.sym(k) for k in spec.parameters if k in spec.tunable}
+    fixed = {k: v for k, v in spec.parameters.items() if k not in free}
+    law = tuple(inline_parameters(f, fixed) for f in spec.dynamics)
     affine = tuple(
         not ca.depends_on(ca.jacobian(f, syms[nx]), syms[nx])
-        for f, nx in zip(sx, nexts, strict=True)
+        for f, nx in zip((to_sx(f, {**syms, **free}) for f in law), nexts, strict=True)
     )
     mode = spec.controller.input_mode
     if mode == "auto":
@@ -73,6 +78,7 @@ def structure(spec: Spec) -> Structure:
         states=states,
         input=u,
         nominal=nominal,
+        law=law,
         plant=plant,
         box=box,
         operating=operating,

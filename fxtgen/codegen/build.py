@@ -31,7 +31,7 @@ from fxtgen.derive.law import NEWTON_FAIL, Law, function
 from fxtgen.errors import FxtError
 from fxtgen.laws import FAMILIES
 from fxtgen.model import tunable
-from fxtgen.model.expr import to_text
+from fxtgen.model.expr import names, to_text
 from fxtgen.model.status import STATUS_PARAM_RANGE, STATUS_PARAM_RULE
 from fxtgen.output import Folder, OutputError, manifest_files, write_folder
 from fxtgen.templating import environment
@@ -295,7 +295,7 @@ class Codegen:
             {
                 "index": j,
                 "name": t.name,
-                "macro": f"{NAME}_P_{t.name.upper()}",
+                "macro": f"{NAME}_P_{t.macro}",
                 "default": lit(ch.parameter_value(t)),
                 "lo": lit(t.range.lo),
                 "hi": lit(t.range.hi),
@@ -323,6 +323,9 @@ class Codegen:
             for key in ("u_max", "u_rate")
         }
         return {
+            "reference_tuned": sorted(names(ch.reference) & set(ch.model_parameters))
+            if ch.reference is not None
+            else [],
             "NP": len(params),
             "params": params,
             "s_p": s_p,

@@ -340,14 +340,51 @@ class Law:
         return result
 
 
-def _step_function(chain: Chain, step: Step) -> ca.Function:
+@dataclass
+class _Model:
+    """An SX Function of some series and then of the tunable model parameters (`tunable:`),
+    interpreted on series with the parameters held: ``model(args)`` (jets.interpret)."""
+
+    fn: ca.Function
+    held: list[Series]
+
+    def __call__(self, args: Sequence[Series]) -> list[Series]:
+        return J.interpret(self.fn, [*args, *self.held])
+
+
+def model_values(chain: Chain, s: ca.SX) -> dict[str, ca.SX]:
+    """The tunable parameters of the model and the reference by name: their entries of s."""
+    first = s.numel() - len(chain.tunables)
+    return {
+        t.key: s[first + j] for j, t in enumerate(chain.tunables) if t.key in chain.model_parameters
+    }
+
+
+def _model(
+    name: str, args: list[ca.SX], exprs, env: dict[str, ca.SX], values: dict[str, ca.SX]
+) -> _Model:
+    """``exprs(env + parameter symbols)`` as a :class:`_Model` of ``args`` then the tunable
+    model parameters (``values``: their entries of s)."""
+    syms = {k: ca.SX.sym(k) for k in values}
+    out = exprs({**env, **syms})
+    return _Model(
+        ca.Function(name, [ca.vertcat(*args, *syms.values())], [out]),
+        [J.constant(values[k]) for k in syms],
+    )
+
+
+def _step_function(chain: Chain, step: Step, values: dict[str, ca.SX]) -> _Model:
     """f_i and its gradient in (x_1..x_i, next) as one SX Function (for Taylor interpretation)."""
     args = [ca.SX.sym(name) for name in chain.chain_states[: step.index]] + [ca.SX.sym(step.next)]
     env: dict[str, ca.SX] = dict(zip(chain.chain_states[: step.index], args, strict=False))
     env[step.next] = args[-1]
-    f = to_sx(step.f, env)
     v = ca.vertcat(*args)
-    return ca.Function(f"f{step.index}", [v], [ca.densify(ca.vertcat(f, ca.jacobian(f, v).T))])
+
+    def exprs(names: dict[str, ca.SX]) -> ca.SX:
+        f = to_sx(step.f, names)
+        return ca.densify(ca.vertcat(f, ca.jacobian(f, v).T))
+
+    return _model(f"f{step.index}", args, exprs, env, values)
 
 
 def derive(chain: Chain) -> Law:
@@ -689,11 +726,11 @@ def _pick(v: ca.SX, rows: list[int]) -> ca.SX:
     return ca.vertcat(*[v[k] for k in rows]) if rows else ca.SX(0, 1)
 
 
-def _nominal_flow(chain: Chain, X: ca.SX, fns: list[ca.Function]) -> list[J.Flow]:
+def _nominal_flow(chain: Chain, X: ca.SX, fns: list[_Model]) -> list[J.Flow]:
     """x_1..x_N along x_j' = f_j(x_1..x_{j+1}) (j < N; x_N' is never needed): section 3."""
     xs = [J.Flow(X[j], chain.chain_states[j]) for j in range(chain.N)]
     for j in range(chain.N - 1):
-        xs[j].rhs = J.interpret(fns[j], xs[: j + 2])[0]
+        xs[j].rhs = fns[j](xs[: j + 2])[0]
     return xs
 
 
@@ -709,12 +746,15 @@ def _derive(
     implicit = chain.implicit_steps
     ts = J.time(t)
     thetas = [J.Flow(theta[j], f"theta{j + 1}") for j in range(N)]
-    fns = [_step_function(chain, st) for st in chain.steps]
+    tuned = model_values(chain, s)
+    fns = [_step_function(chain, st, tuned) for st in chain.steps]
     xs = _nominal_flow(chain, X, fns)  # flow: compensated adds the estimates below
     start_kernel = blend = None
     if chain.reference is not None:
-        expr = ca.densify(to_sx(chain.reference, {"t": t}))
-        yd = J.interpret(ca.Function("yd", [t], [expr]), [ts])[0]
+        reference = chain.reference
+        yd = _model("yd", [t], lambda env: ca.densify(to_sx(reference, env)), {"t": t}, tuned)(
+            [ts]
+        )[0]
         if start is not None:  # the start matches x_1's derivatives along the nominal flow
             x1 = (xs if chain.flow == "nominal" else _nominal_flow(chain, X, fns))[0]
             start_kernel = start_offsets(
@@ -766,7 +806,7 @@ def _derive(
             w = lead + out_i.v
             ws[i] = w
             if step.affine:
-                vals = J.interpret(fns[i - 1], xs[:i] + [J.constant(0.0)])
+                vals = fns[i - 1](xs[:i] + [J.constant(0.0)])
                 alpha = (w - vals[0]) / vals[-1]
             else:
                 # cut the graph: the stage kernel ends here, Newton solves step i in between
@@ -774,7 +814,7 @@ def _derive(
                 segments.append(tape.freeze(f"m{i}"))
                 alpha = J.Flow(a[implicit.index(i)], f"alpha{i}")
                 if chain.compensation == "model":
-                    vals = J.interpret(fns[i - 1], xs[:i] + [alpha])
+                    vals = fns[i - 1](xs[:i] + [alpha])
                     along = J.derivative(w)
                     for j in range(i):
                         along = along - vals[1 + j] * J.derivative(xs[j])
@@ -805,6 +845,7 @@ def _derive(
     for j, i in enumerate(implicit):
         st = chain.steps[i - 1]
         env = dict(zip(chain.chain_states[:i], [X[q] for q in range(i)], strict=False))
+        env.update(tuned)
         env[st.next] = a[j]
         # the parts of f_i free of a_i: computed once by the stage, read by every Newton step
         body, free = hoist(st.f, st.next)
@@ -912,7 +953,7 @@ def clip_error(z: Series, kb: float, delta: float | None) -> Series:
 
 def _secant_slope(
     chain: Chain,
-    fn: ca.Function,
+    fn: _Model,
     xs_prev: Sequence[Series],
     alpha_prev: Series,
     z: Series,
@@ -920,10 +961,10 @@ def _secant_slope(
 ) -> Series:
     """gbar_{i-1}: mean of d f_{i-1}/d x_i between alpha_{i-1} and x_i (Gauss-Legendre)."""
     if prev.affine:
-        return J.interpret(fn, [*xs_prev, alpha_prev])[-1]
+        return fn([*xs_prev, alpha_prev])[-1]
     nodes, weights = np.polynomial.legendre.leggauss(chain.quad_nodes)
     total: Series = J.constant(0.0)
     for node, weight in zip(nodes, weights, strict=True):
         sq = 0.5 * (node + 1.0)
-        total = total + (0.5 * weight) * J.interpret(fn, [*xs_prev, alpha_prev + sq * z])[-1]
+        total = total + (0.5 * weight) * fn([*xs_prev, alpha_prev + sq * z])[-1]
     return total

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field, fields, replace
 from typing import TYPE_CHECKING, Any
 
 from fxtgen.model import scale, tunable
-from fxtgen.model.expr import Expr
+from fxtgen.model.expr import Expr, Num, substitute
 from fxtgen.model.settings import (
     ActuatorSettings,
     CampaignSettings,
@@ -228,13 +228,24 @@ class Chain:
     budget: Budget | None = None  # the loop-gain budget `gains: auto` designs to
     #: run-time parameters (`tunable:`): read by the kernels from the end of s, not folded
     tunables: tuple[Tunable, ...] = ()
+    #: the tunable parameters of the model and the reference: their values (the steps' f_i and
+    #: the reference keep their names; :meth:`fold` puts the values in)
+    model_parameters: dict[str, float] = field(default_factory=dict)
 
     @property
     def N(self) -> int:
         return len(self.steps)
 
+    def fold(self, e: Expr) -> Expr:
+        """``e`` with the tunable model parameters (:attr:`model_parameters`) at their values."""
+        if not self.model_parameters:
+            return e
+        return substitute(e, {k: Num(v) for k, v in self.model_parameters.items()})
+
     def parameter_value(self, t: Tunable) -> float:
         """The value of run-time parameter ``t`` in this chain."""
+        if t.key in self.model_parameters:
+            return self.model_parameters[t.key]
         if t.key in tunable.ACTUATOR:
             v = getattr(self, tunable.ACTUATOR[t.key][0])
             assert v is not None  # an actuator limit is tunable only when declared
@@ -251,6 +262,7 @@ class Chain:
         ValueError."""
         known = {t.name: t for t in self.tunables}
         steps = list(self.steps)
+        model = dict(self.model_parameters)
         fields: dict[str, Any] = {}
         for name, value in new.items():
             if name not in known:
@@ -261,12 +273,14 @@ class Chain:
             t = known[name]
             if not t.range.holds(float(value)):
                 raise ValueError(f"{name} = {value!r} is outside its range {t.range}")
-            if t.key in tunable.ACTUATOR:
+            if t.key in model:
+                model[t.key] = float(value)
+            elif t.key in tunable.ACTUATOR:
                 fields[tunable.ACTUATOR[t.key][0]] = float(value)
             else:
                 change: dict[str, Any] = {t.key: float(value)}
                 steps[t.step - 1] = replace(steps[t.step - 1], **change)
-        return replace(self, steps=tuple(steps), **fields)
+        return replace(self, steps=tuple(steps), model_parameters=model, **fields)
 
     @property
     def n(self) -> int:

@@ -2,7 +2,8 @@
 caller-owned parameter block instead of folding them into the kernels as constants.
 
 A :class:`Tunable` names one entry of that block: a per-step gain (k_i, kp_i, kq_i, mu_i,
-rho_p_i, rho_q_i, kb_i of eq. 4-19) or an actuator limit, with its admissible range. Its value
+rho_p_i, rho_q_i, kb_i of eq. 4-19), an actuator limit or a parameter of the model f_i or of
+y_d (kept by name in the chain's expressions), with its admissible range. Its value
 is always the chain's own (``Step.k``, ``Chain.u_max``: :meth:`Chain.parameter_values`), so a
 chain with other values (:meth:`Chain.with_parameters`) is what the numpy reference and the
 derived kernels both evaluate. Pure Python.
@@ -41,8 +42,9 @@ class Range:
 
 @dataclass(frozen=True)
 class Tunable:
-    """One run-time parameter: spec ``key``, its ``step`` (1-based; 0 for a chain-wide one)
-    and the values a setter accepts."""
+    """One run-time parameter: spec ``key`` (a gain, kb, an actuator limit, or a parameter of
+    the model or the reference by its name), its ``step`` (1-based; 0 for a chain-wide one) and
+    the values a setter accepts."""
 
     key: str
     step: int
@@ -53,4 +55,10 @@ class Tunable:
         """How the C header, the binding and the FMU call it: k_1, kb_2, u_max."""
         if self.key in ACTUATOR:
             return ACTUATOR[self.key][1]
-        return f"{self.key}_{self.step}"
+        return f"{self.key}_{self.step}" if self.step else self.key
+
+    @property
+    def macro(self) -> str:
+        """Its index macro's suffix in the C header (<NAME>_P_<macro>): a gain's or a limit's
+        name in capitals (K_1, U_MAX), a parameter's as the spec writes it (M and m differ)."""
+        return self.name.upper() if self.step or self.key in ACTUATOR else self.name

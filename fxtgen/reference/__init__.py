@@ -183,14 +183,16 @@ class Reference:
         self.names = tuple(chain.chain_states)
         self.implicit = tuple(chain.implicit_steps)
         self.model = chain.compensation == "model"
+        # f_i with the run-time model parameters (`tunable:`) at the chain's values
+        fs = [chain.fold(st.f) for st in chain.steps]
         # d f_i / d next_i, symbolic (affine closed form, Newton slope, gbar of step i+1)
-        self._dfdnext = [diff(st.f, st.next) for st in chain.steps]
+        self._dfdnext = [diff(f, st.next) for f, st in zip(fs, chain.steps, strict=True)]
         # every expression compiled once: over Series (Taylor) and over numbers (Newton)
-        self._f = [compile_expr(st.f) for st in chain.steps]
+        self._f = [compile_expr(f) for f in fs]
         self._g = [compile_expr(d) for d in self._dfdnext]
-        self._f_value = [compile_expr(st.f, VALUES) for st in chain.steps]
+        self._f_value = [compile_expr(f, VALUES) for f in fs]
         self._g_value = [compile_expr(d, VALUES) for d in self._dfdnext]
-        self._yd = None if chain.reference is None else compile_expr(chain.reference)
+        self._yd = None if chain.reference is None else compile_expr(chain.fold(chain.reference))
         s, w = np.polynomial.legendre.leggauss(chain.quad_nodes)
         self._quad = ((s + 1.0) / 2.0, w / 2.0)  # Gauss-Legendre on [0, 1]
         #: the law family's step terms (fxtgen.laws): nu_i, zeta_i, theta_i', ...

@@ -211,7 +211,7 @@ def yd_value(chain: Chain) -> ca.Function:
     if chain.reference is None:
         raise ValueError("the chain has `reference: input`: no y_d(t) to evaluate")
     t = ca.SX.sym("t")
-    return ca.Function("yd", [t], [to_sx(chain.reference, {"t": t})])
+    return ca.Function("yd", [t], [to_sx(chain.fold(chain.reference), {"t": t})])
 
 
 @dataclass(frozen=True)

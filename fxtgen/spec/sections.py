@@ -48,6 +48,19 @@ TUNABLE_RANGES = {
 }
 
 
+def parameter_range(value: float) -> tun.Range:
+    """The default range of a tunable parameter of the model or the reference: a factor of
+    PARAMETER_FACTOR either way of its value, keeping its sign ([-1, 1] for 0)."""
+    if value == 0.0:
+        return tun.Range(-1.0, 1.0)
+    a, b = value / PARAMETER_FACTOR, value * PARAMETER_FACTOR
+    return tun.Range(min(a, b), max(a, b))
+
+
+#: a tunable parameter's default range spans this factor either way of its value
+PARAMETER_FACTOR = 10.0
+
+
 class Checker(SettingsChecker):
     """The model sections of a spec (states, input, parameters, dynamics, box), each from its
     :class:`Item`; the settings sections from :class:`SettingsChecker`."""
@@ -175,37 +188,45 @@ class Checker(SettingsChecker):
                     out[key] = float(band)
         return out
 
-    def tunable(self, item: Item | None, actuator: ActuatorSettings) -> dict[str, tun.Range]:
+    def tunable(
+        self, item: Item | None, actuator: ActuatorSettings, parameters: dict[str, float]
+    ) -> dict[str, tun.Range]:
         """The `tunable:` section: which quantities stay run-time parameters (docs/spec.md,
-        "tunable:"): a list of keys, or a mapping key -> [lo, hi] (null: the key's default
-        range, :data:`TUNABLE_RANGES`); {} when absent."""
+        "tunable:"): gains, kb, actuator limits and the spec's parameters (of the model and the
+        reference), as a list of keys or a mapping key -> [lo, hi] (null: the key's default
+        range, :data:`TUNABLE_RANGES`, :func:`parameter_range`); {} when absent."""
         if item is None or item.value is None:
             return {}
+        valid = [*tun.KEYS, *(k for k in parameters if k not in tun.KEYS)]
+        what = "tunable keys (and the parameters)"
         if isinstance(item.value, list):
             found: dict[str, Item | None] = {}
             for child in item.value:
                 key = child.raw.strip() if isinstance(child.raw, str) else None
-                if key not in tun.KEYS:
+                if key not in valid:
                     got = repr(key) if key else kind_of(child)
                     self.err(
                         child.where,
-                        f"{got} cannot be tunable{suggest(key or '', tun.KEYS)}; tunable keys: "
-                        f"{', '.join(tun.KEYS)}",
+                        f"{got} cannot be tunable{suggest(key or '', valid)}; {what}: "
+                        f"{', '.join(valid)}",
                     )
                 elif key in found:
                     self.err(child.where, f"'{key}' is listed twice")
                 else:
                     found[key] = None
         else:
-            found = dict(self.mapping(item, tun.KEYS, what="tunable keys") or {})
+            found = dict(self.mapping(item, valid, what=what) or {})
         self.at(item.where.key, item.where)
         out: dict[str, tun.Range] = {}
         for key, child in found.items():
+            where = item.where if child is None else child.key_where or child.where
+            if key in tun.KEYS and key in parameters:
+                self.err(where, f"'{key}' names both a gain and a parameter: rename the parameter")
+                continue
             if key in tun.ACTUATOR and getattr(actuator, key.split(".")[1]) is None:
-                where = item.where if child is None else child.key_where or child.where
                 self.err(where, f"{key} is tunable but not declared: give {key} its default")
                 continue
-            default = TUNABLE_RANGES[key]
+            default = TUNABLE_RANGES.get(key) or parameter_range(parameters[key])
             if child is None or child.value is None:
                 out[key] = default
                 continue
@@ -213,10 +234,11 @@ class Checker(SettingsChecker):
             if pair is None:
                 continue
             lo, hi = float(pair[0]), float(pair[1])
+            within = TUNABLE_RANGES.get(key, tun.Range(-limits.MAGNITUDE, limits.MAGNITUDE))
             if not lo < hi:
                 self.err(child.where, f"[{fmt(lo)}, {fmt(hi)}]: need lo < hi")
-            elif not (default.holds(lo) and default.holds(hi)):
-                self.err(child.where, f"[{fmt(lo)}, {fmt(hi)}] is not within {key}'s {default}")
+            elif not (within.holds(lo) and within.holds(hi)):
+                self.err(child.where, f"[{fmt(lo)}, {fmt(hi)}] is not within {key}'s {within}")
             else:
                 out[key] = tun.Range(lo, hi)
         return out
@@ -325,7 +347,7 @@ def check(root: Item, problems: list[tuple[Where, str]], source: str, text_hash:
     sensors = ck.sensors(top.get("sensors"), states)
     units = ck.units(top.get("units"), [*states, *([m.input] if m.input else [])])
     constraints = ck.constraints(top.get("constraints"), states)
-    tunable = ck.tunable(top.get("tunable"), actuator)
+    tunable = ck.tunable(top.get("tunable"), actuator, m.parameters)
     _sampling(ck, controller, simulation)
     robustness = ck.robustness(top.get("robustness"), states)
     campaign = ck.campaign(

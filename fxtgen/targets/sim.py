@@ -92,7 +92,12 @@ class SimCodegen(Codegen):
         real = "double"
         t = ca.SX.sym("t")
         assert ch.reference is not None  # refused in __init__
-        yd = ca.Function("reference", [t], [to_sx(ch.reference, {"t": t})])
+        # y_d of the scenario: its tunable parameters (`tunable:`) from the scenario's params
+        cp = ca.SX.sym("cp", max(len(ch.tunables), 1))
+        tuned = {tn.key: cp[j] for j, tn in enumerate(ch.tunables) if tn.key in ch.model_parameters}
+        yd_expr = to_sx(ch.reference, {"t": t, **tuned})
+        reads = bool(tuned) and ca.depends_on(yd_expr, cp)
+        yd = ca.Function("reference", [t, cp] if reads else [t], [yd_expr])
         kernels = [
             print_kernel(
                 _plant_function(spec, spec.plant or spec.dynamics, "plant_true"),
@@ -110,7 +115,9 @@ class SimCodegen(Codegen):
                 ("t", "x", "u", "p"),
                 ("dx",),
             ),
-            print_kernel(yd, "reference", real, "double", ("t",), ("yd",)),
+            print_kernel(
+                yd, "reference", real, "double", ("t", "cp") if reads else ("t",), ("yd",)
+            ),
         ]
         if self.disturbance is not None:
             d = ca.Function("state_disturbance", [t], [to_sx(self.disturbance, {"t": t})])
@@ -119,6 +126,7 @@ class SimCodegen(Codegen):
         return {
             **self.context(),
             "kernels": kernels,
+            "reference_params": reads,
             "disturbance": self.disturbance is not None,
             "delay_max": DELAY_MAX,
             "NP": len(spec.parameters),

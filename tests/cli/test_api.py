@@ -10,7 +10,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from fxtgen import Controller, Plant
+from fxtgen import Controller, Plant, load
 from fxtgen.analysis.analyze import analyze
 from fxtgen.derive.law import derive
 from fxtgen.errors import FxtError, SpecError
@@ -53,6 +53,28 @@ def test_python_door_matches_yaml_door():
 def test_python_door_validates_like_yaml():
     with pytest.raises(SpecError, match="controller.k"):
         _ = robot(k=0.2).spec
+
+
+def test_python_door_tunable(tmp_path):
+    """`tunable=` as the YAML section: the build's binding sets the gains at run time."""
+    x1, x2, u = ca.SX.sym("x1"), ca.SX.sym("x2"), ca.SX.sym("u")
+    plant = Plant(
+        "robot_link",
+        states=[x1, x2],
+        input=u,
+        dynamics=[x2, u / 0.5 - 9.8 * ca.sin(x1)],
+        box={"x1": (-0.5, 0.5), "x2": (-1, 1), "u": (-5, 5)},
+        initial_state=[0, 0],
+    )
+    ctrl = Controller(plant, reference="0.1*sin(t)", kb=[0.1, 0.2], tunable={"k": [0.6, 9]})
+    assert [t.name for t in ctrl.analyze().chain.tunables] == ["k_1", "k_2"]
+    c = load(ctrl.build(tmp_path)).Controller()
+    c.set_parameter("k_2", 9.0)
+    assert c.parameters["k_2"] == 9.0
+    with pytest.raises(ValueError, match="outside"):
+        c.set_parameter("k_1", 10.0)
+    with pytest.raises(SpecError, match="tunable"):
+        _ = Controller(plant, reference="0.1*sin(t)", tunable=["gain"]).spec
 
 
 def test_python_door_builds(tmp_path):

@@ -16,6 +16,7 @@ from fxtgen.codegen.loader import build_temporary
 from fxtgen.derive.law import derive
 from fxtgen.errors import SpecError
 from fxtgen.model import tunable
+from fxtgen.model.expr import to_text
 from fxtgen.pipeline import prepare_spec
 from fxtgen.reference import Reference, ReferenceController
 from fxtgen.sim.closed_loop import plant_rk4
@@ -78,6 +79,15 @@ def test_blf_refuses_a_gain_it_does_not_have():
     blf = (ROOT / "examples" / "robot_link_blf.yaml").read_text()
     with pytest.raises(SpecError, match="kp cannot be tunable under law blf"):
         prepare_spec(spec_of(blf, "tunable: [kp]\n"))
+    with pytest.raises(SpecError, match="mu cannot be tunable under law blf: the law has no"):
+        prepare_spec(spec_of(blf, "tunable: [mu]\n"))
+    # its k (blf.k) is: the kernels read it at run time, as the reference at the same value
+    law = prepare_spec(spec_of(blf, "tunable: [k, kb]\n")).law
+    chain = law.chain.with_parameters({"k_1": 7.0, "kb_2": 0.25})
+    a = replace(law, chain=chain).evaluate(0.2, [0.02, 0.05], [0.0, 0.0])
+    r = Reference(chain).evaluate(0.2, [0.02, 0.05], [0.0, 0.0])
+    assert a["control"] == pytest.approx(r.control, rel=1e-12)
+    assert a["control"] != pytest.approx(law.evaluate(0.2, [0.02, 0.05], [0.0, 0.0])["control"])
 
 
 @pytest.mark.parametrize("name", ["robot", "paper"])
@@ -197,3 +207,79 @@ def test_header_documents_each_parameter():
         "int robot_link_set_parameter(robot_link_state *st, int index, robot_link_real value);" in h
     )
     assert "ROBOT_LINK_U_MAX" not in h  # the limit is a parameter, not a constant
+
+
+# -- parameters of the model and the reference ---------------------------------------------
+
+MODEL = "tunable: {M: [0.3, 1.0], m: null, A: null, k: null}\n"
+
+
+def robot_with_amplitude() -> str:
+    return ROBOT.replace("parameters: {M: 0.5,", "parameters: {A: 0.1, M: 0.5,").replace(
+        "reference: 0.1*sin(t)", "reference: A*sin(t)"
+    )
+
+
+@functools.cache
+def model_law():
+    return prepare_spec(spec_of(robot_with_amplitude(), MODEL)).law
+
+
+@functools.cache
+def model_binding():
+    return build_temporary(model_law(), "double", "tuned.yaml")
+
+
+def test_model_parameters_spec():
+    law = model_law()
+    chain = law.chain
+    assert chain.model_parameters == {"M": 0.5, "m": 1.0, "A": 0.1}
+    ranges = {t.name: t.range for t in chain.tunables}
+    assert ranges["M"] == tunable.Range(0.3, 1.0)
+    assert ranges["m"] == tunable.Range(0.1, 10.0) and ranges["A"] == tunable.Range(0.01, 1.0)
+    # the law reads them by name; the simulated plant keeps its own values
+    assert "M" in to_text(chain.steps[1].f) and "A" in to_text(chain.reference)
+    assert "M" not in to_text(chain.plant[1])
+    header = Codegen(law, "double", "tuned.yaml").render()["robot_link.h"]
+    assert "#define ROBOT_LINK_P_M 0  /* M: default 0.5, range [0.3, 1] */" in header
+    with pytest.raises(SpecError, match="two run-time parameters named k_1"):
+        prepare_spec(spec_of(ROBOT.replace("{M: 0.5,", "{k_1: 2, M: 0.5,"), "tunable: [k, k_1]"))
+
+
+def test_model_parameters_at_other_values_match_the_reference():
+    law = model_law()
+    chain = law.chain.with_parameters({"M": 0.8, "m": 1.4, "A": 0.15, "k_2": 2.0})
+    at, ref = replace(law, chain=chain), Reference(chain)
+    rng = np.random.default_rng(3)
+    for _ in range(50):
+        X = [rng.uniform(-0.1, 0.1), rng.uniform(-0.2, 0.2)]
+        theta, t = rng.uniform(0, 0.5, 2), float(rng.uniform(0, 5))
+        a, r = at.evaluate(t, X, theta), ref.evaluate(t, X, theta)
+        assert a["status"] == r.status
+        if a["complete"]:
+            assert abs(a["control"] - r.control) <= 1e-9 * (1 + abs(r.control))
+
+
+def test_c_loop_with_model_parameters_changed_mid_run():
+    """The controller's model mass and inertia and the reference's amplitude changed at
+    t = 0.5 s: the C and the numpy reference controller in the same loop, u equal to 1e-8;
+    the change moves u."""
+    law = model_law()
+    chain = law.chain
+    change = {"M": 0.55, "m": 1.2, "A": 0.12}
+    other = chain.with_parameters(change)
+    c, unchanged = model_binding().Controller(), model_binding().Controller()
+    rc = ReferenceController(chain)
+    step = plant_rk4(chain, chain.sample_time)
+    x, worst, moved = np.array(chain.initial_state), 0.0, 0.0
+    for k in range(1000):
+        t = k * chain.sample_time
+        if k == 500:
+            c.set_parameters(change)
+            rc.chain, rc.reference = other, Reference(other)
+        u_c, u_r = c.step(t, x), rc.step(t, x)
+        assert c.status == rc.status
+        worst = max(worst, abs(u_c - u_r) / max(1.0, abs(u_r)))
+        moved = max(moved, abs(u_c - unchanged.step(t, x)))
+        x = np.asarray(step(t, x, u_c)).ravel()
+    assert worst <= 1e-8 and moved > 1e-3

@@ -106,3 +106,25 @@ def test_campaign_flags_checked(flag, message):
 def test_spec_vary_of_a_parameter_not_tunable_is_an_error():
     with pytest.raises(SpecError, match="cannot vary 'tunable.kq'"):
         spec_of("campaign: {vary: {tunable.kq: 'uniform(1, 2)'}}\n")
+
+
+def test_scenario_model_and_reference_parameters():
+    """A scenario setting the controller's model mass M and the reference's amplitude A: the
+    C loop = the Python loop of the chain holding them, and y_d of the run is A sin t."""
+    text = ROBOT.replace("parameters: {M: 0.5,", "parameters: {A: 0.1, M: 0.5,").replace(
+        "reference: 0.1*sin(t)", "reference: A*sin(t)"
+    )
+    spec = spec_from_text(text + "\ntunable: [M, A]\n", "tuned.yaml")
+    law = prepare_spec(spec).law
+    eng = Engine.build(law, spec, "tuned.yaml")
+    assert list(eng.module.CONTROLLER_PARAMETERS) == ["M", "A"]
+    sc = eng.scenarios(1)
+    sc["params"][0] = [0.6, 0.2]
+    sc["t_final"] = 1.0
+    traj, _ = eng.trajectory(sc[0])
+    chain = law.chain.with_parameters({"M": 0.6, "A": 0.2})
+    ref = simulate(replace(law, chain=chain), t_final=1.0)
+    assert np.max(np.abs(traj.yd - 0.2 * np.sin(traj.t))) <= 1e-15
+    for key in ("x", "u", "yd"):
+        a, b = getattr(traj, key), getattr(ref, key)
+        assert np.max(np.abs(a - b) / np.maximum(1, np.abs(b))) <= 1e-8, key

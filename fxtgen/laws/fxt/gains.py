@@ -232,6 +232,7 @@ def coupling_rates(chain, X) -> list[float]:
     out = []
     for i, st in enumerate(chain.steps[:-1]):
         env = {chain.chain_states[j]: float(X[j]) for j in range(i + 1)}
+        env.update(chain.model_parameters)
         d = 1e-6 * (1.0 + abs(float(X[i + 1])))
         g = (
             eval_float(st.f, {**env, st.next: float(X[i + 1]) + d})
