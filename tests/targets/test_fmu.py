@@ -316,6 +316,24 @@ def test_rebuild_from_sources_strict(example_fmus, fmi, compiler, tmp_path):
         so = ctypes.CDLL(str(lib))
         missing = [f for f in FUNCTIONS[fmi] if not hasattr(so, f"fmi{fmi}{f}")]
         assert missing == []
+        if fmi == "3":  # FMI 3: the allocator of your own, by -DFMU_CALLOC / -DFMU_FREE
+            mine = out / "mine.c"
+            mine.write_text(
+                "#include <stdlib.h>\nvoid *my_calloc(size_t n, size_t size);\n"
+                "void my_free(void *p);\n"
+                "void *my_calloc(size_t n, size_t size) { return calloc(n, size); }\n"
+                "void my_free(void *p) { free(p); }\n"
+            )
+            own = ["-DFMU_CALLOC=my_calloc", "-DFMU_FREE=my_free", "-Wredundant-decls"]
+            cmd = [*cmd[: cmd.index("-o")], *own, "-o", str(out / "own.so"), *sources, str(mine)]
+            proc = subprocess.run([*cmd, "-lm"], capture_output=True, text=True)
+            assert proc.returncode == 0, proc.stderr
+            assert (
+                "my_calloc"
+                in subprocess.run(
+                    ["nm", str(out / "own.so")], capture_output=True, text=True
+                ).stdout
+            )
 
 
 # --------------------------------------------------------------------------------------------
