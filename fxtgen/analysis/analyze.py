@@ -162,7 +162,7 @@ def _resolve_constrained(
             "along it)",
         )
     unresolved = constraints.with_intervals(spec, unresolved, times, path)
-    return resolve_gains(spec, unresolved, rule, design)
+    return resolve_gains(spec, unresolved, rule, design, parametric)
 
 
 def check_chain(spec: Spec, law) -> None:

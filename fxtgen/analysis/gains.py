@@ -123,17 +123,21 @@ def coupling_k(law: Law) -> tuple[tuple[float, ...], list[str]] | None:
 
 
 def resolve_gains(
-    spec: Spec, unresolved: Chain, rule: KbRule, design: GainDesign
+    spec: Spec,
+    unresolved: Chain,
+    rule: KbRule,
+    design: GainDesign,
+    parametric: ParametricLaw | None = None,
 ) -> tuple[Chain, np.ndarray, ParametricLaw]:
     """`kb: auto` (:func:`fxtgen.analysis.kb.resolve_kb`) and, under `gains: auto`, kb chosen
     again with the k_i the coupling rates raise (:func:`coupling_k`; the budget's caps, widths
-    and leakage redone for those k_i, :meth:`GainDesign.retune`)."""
-    chain, z0, parametric = resolve_kb(spec, unresolved, rule)
+    and leakage redone for those k_i, :meth:`GainDesign.retune`). One derivation for both (or
+    ``parametric``'s): k_i, eps_i and rho_i are parameters of it, like kb_i."""
+    chain, z0, parametric = resolve_kb(spec, unresolved, rule, parametric)
     raised = coupling_k(parametric.evaluator(chain)) if design.active else None
     if raised is None:
         return chain, z0, parametric
     ks, notes = raised
     steps, tuned = design.retune(unresolved.steps, ks)
-    return resolve_kb(
-        spec, replace(unresolved, steps=steps, gains_auto=tuple(tuned) + tuple(notes)), rule
-    )
+    retuned = replace(unresolved, steps=steps, gains_auto=tuple(tuned) + tuple(notes))
+    return resolve_kb(spec, retuned, rule, parametric)

@@ -90,9 +90,9 @@ def resolve_kb(
 ) -> tuple[Chain, np.ndarray, ParametricLaw]:
     """Pick kb_i for `kb: auto` in turn (z_i(0) depends only on kb_<i); check feasibility.
 
-    One derivation with kb as parameters (``parametric``, derived here when not given) serves
-    every trial and the final kernels."""
-    if parametric is None:
+    One derivation with kb as parameters serves every trial and the final kernels: ``parametric``
+    where it serves ``chain`` (:meth:`ParametricLaw.serves`), else derived here."""
+    if parametric is None or not parametric.serves(chain):
         parametric = derive_parametric(chain)
     steps = list(chain.steps)
     value_start = _value_start(chain)

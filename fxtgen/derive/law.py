@@ -28,7 +28,7 @@ import threading
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from functools import cached_property, partial
-from typing import Any, TypeAlias, cast
+from typing import Any, TypeAlias
 
 import casadi as ca
 import numpy as np
@@ -392,10 +392,34 @@ def derive(chain: Chain) -> Law:
     return derive_parametric(chain).bind(chain)
 
 
+#: the numbers of each step a derivation keeps symbolic (:class:`ParametricLaw`): kb_i, of
+#: which `kb: auto` tries N, and the gains `gains: auto` raises once the law is derived (the
+#: coupling rates along its reference path: fxtgen.analysis.gains)
+TRACED = ("kb", "k", "eps", "rho_p", "rho_q")
+
+
+def traced_numbers(chain: Chain) -> list[float]:
+    """The :data:`TRACED` numbers of ``chain``'s steps: every kb_i, then every k_i, ..."""
+    return [float(getattr(st, name)) for name in TRACED for st in chain.steps]
+
+
+def untraced(chain: Chain) -> Chain:
+    """``chain`` as a derivation reads it: the :data:`TRACED` numbers (and what only the
+    evaluation reads: the smooth start of x(0), the theta caps, the notes of `gains: auto`)
+    left out, so that two chains alike here have the same parametric law."""
+    blank: dict[str, Any] = dict.fromkeys(TRACED, 0.0) | {"theta_cap": None}
+    return replace(
+        chain,
+        steps=tuple(replace(st, **blank) for st in chain.steps),
+        transition_offset=(),
+        gains_auto=(),
+    )
+
+
 def derive_parametric(chain: Chain) -> ParametricLaw:
-    """The kernels of ``chain`` with kb_1..kb_N left as parameters (the steps' kb are not read):
-    one derivation for every choice of kb (``kb: auto`` tries N of them,
-    fxtgen.analysis.analyze)."""
+    """The kernels of ``chain`` with the :data:`TRACED` numbers (kb_i, k_i, eps_i, rho_i) left
+    as parameters (the steps' values are not read): one derivation for every choice of them
+    (``kb: auto`` tries N, ``gains: auto`` raises k_i: fxtgen.analysis)."""
     N = chain.N
     t = ca.SX.sym("t")
     X = ca.SX.sym("X", N)
@@ -409,8 +433,13 @@ def derive_parametric(chain: Chain) -> ParametricLaw:
     s = ca.vertcat(*parts)
     a = ca.SX.sym("a", len(chain.implicit_steps))
     table = Parameters()
-    # kb_i traced: a Parameter stands for the number (it converts to its SX symbol)
-    steps = [replace(st, kb=cast(float, table.entry(j))) for j, st in enumerate(chain.steps)]
+    # the TRACED numbers, in traced_numbers' order: a Parameter stands for each (it converts to
+    # its SX symbol)
+    entries = [table.entry(j) for j in range(len(TRACED) * N)]
+    steps = []
+    for j, st in enumerate(chain.steps):
+        numbers: dict[str, Any] = {name: entries[r * N + j] for r, name in enumerate(TRACED)}
+        steps.append(replace(st, **numbers))
     # run-time parameters (`tunable:`): the kernels read P, the end of s
     for j, par in enumerate(chain.tunables):
         if par.step:
@@ -421,7 +450,8 @@ def derive_parametric(chain: Chain) -> ParametricLaw:
 
     tape = J.Tape()
     with tape, progress.stage(f"derive {chain.name}"):
-        return _derive(traced, tape, t, X, theta, yd_in, filt, start, s, a, table)
+        law = _derive(traced, tape, t, X, theta, yd_in, filt, start, s, a, table)
+    return replace(law, derived_for=untraced(chain))
 
 
 def cut_series(
@@ -449,26 +479,27 @@ def cut_series(
 
 
 class Parameters:
-    """Numbers a derivation keeps symbolic (kb_1..kb_N): entry j stands for kb_j. Arithmetic of
-    entries with plain numbers is recorded, not done, so that each constant a law family computes
-    from kb (1/kb_i, kb_i^2, ..) becomes one SX symbol whose value is later computed by the same
-    float operations as with a numeric kb; the bound kernels are then the numeric derivation's."""
+    """Numbers a derivation keeps symbolic (:func:`traced_numbers`): entry j stands for number j.
+    Arithmetic of entries with plain numbers is recorded, not done, so that each constant a law
+    family computes from them (1/kb_i, kb_i^2, -k_i, 1/eps_i, ..) becomes one SX symbol whose
+    value is later computed by the same float operations as with the plain numbers; the bound
+    kernels are then the numeric derivation's."""
 
     def __init__(self) -> None:
         self.symbols: list[ca.SX] = []
         self._rules: list[Callable[[list[float]], float]] = []
 
     def entry(self, j: int) -> Parameter:
-        return Parameter(self, lambda kb: kb[j])
+        return Parameter(self, lambda v: v[j])
 
     def vector(self) -> ca.SX:
         return ca.vertcat(*self.symbols) if self.symbols else ca.SX(0, 1)
 
-    def values(self, kb: list[float]) -> np.ndarray:
-        return np.array([rule(kb) for rule in self._rules], dtype=float)
+    def values(self, numbers: list[float]) -> np.ndarray:
+        return np.array([rule(numbers) for rule in self._rules], dtype=float)
 
     def symbol(self, rule: Callable[[list[float]], float]) -> ca.SX:
-        self.symbols.append(ca.SX.sym(f"kb_{len(self.symbols)}"))
+        self.symbols.append(ca.SX.sym(f"p_{len(self.symbols)}"))
         self._rules.append(rule)
         return self.symbols[-1]
 
@@ -489,12 +520,12 @@ class Parameter:
     def _apply(self, other, op, flip: bool = False):
         if isinstance(other, Parameter):
             r1, r2 = (other._rule, self._rule) if flip else (self._rule, other._rule)
-            return Parameter(self._table, lambda kb: op(r1(kb), r2(kb)))
+            return Parameter(self._table, lambda v: op(r1(v), r2(v)))
         if isinstance(other, (int, float)):
             rule = self._rule
             return Parameter(
                 self._table,
-                (lambda kb: op(other, rule(kb))) if flip else (lambda kb: op(rule(kb), other)),
+                (lambda v: op(other, rule(v))) if flip else (lambda v: op(rule(v), other)),
             )
         if isinstance(other, ca.SX):
             return op(other, self.__SX__()) if flip else op(self.__SX__(), other)
@@ -545,9 +576,15 @@ class ParametricLaw:
     out: ca.SX  # the output kernel's vector
     start: ca.SX | None  # smooth start: c_0..c_(K-1), r_1..r_(K-1) at s (r reads kb_1)
     blend: tuple[ca.SX, ca.SX] | None = None  # smooth start: (memo symbols, their values in s)
+    derived_for: Chain | None = None  # the chain derived, :func:`untraced`
+
+    def serves(self, chain: Chain) -> bool:
+        """True when ``chain`` differs from the chain derived only in the traced numbers (its
+        kernels are these, bound at its numbers)."""
+        return self.derived_for == untraced(chain)
 
     def _parameter_values(self, chain: Chain) -> np.ndarray:
-        return self.params.values([st.kb for st in chain.steps])
+        return self.params.values(traced_numbers(chain))
 
     @property
     def _head(self) -> ca.SX:

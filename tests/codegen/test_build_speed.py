@@ -1,7 +1,7 @@
-"""Build-time machinery (issue 14): one derivation for `kb: auto` (fxtgen.derive.law.ParametricLaw),
-kernels printed in parts (fxtgen.codegen.printer), large files compiled at -O1 on several cores
-(fxtgen.codegen.build.compile_plan). Each is checked against the plain way of doing the same thing:
-the same bits, the same kb, the same controller output."""
+"""Build-time machinery: one derivation for `kb: auto` and `gains: auto`
+(fxtgen.derive.law.ParametricLaw), kernels printed in parts (fxtgen.codegen.printer), large files
+compiled at -O1 on several cores (fxtgen.codegen.build.compile_plan). Each is checked against the
+plain way of doing the same thing: the same bits, the same kb, the same controller output."""
 
 from __future__ import annotations
 
@@ -13,6 +13,7 @@ import os
 import re
 import shutil
 import subprocess
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -47,9 +48,9 @@ def paper_law():
     [
         (spec_text("mixed3", kb="auto", gains="spec"), 1),
         (spec_text("nonaffine2", kb="auto", reference="input", gains="spec"), 1),
-        # gains: auto raises k_i for the coupling's damping (a k the parametric law does not
-        # carry), and kb: auto is chosen again with them: one more derivation, never more
-        (spec_text("mixed3", kb="auto"), 2),
+        # gains: auto raises k_i for the coupling's damping and kb: auto is chosen again with
+        # them: k_i, eps_i, rho_i are parameters of the same derivation, as kb_i
+        (spec_text("mixed3", kb="auto"), 1),
     ],
 )
 def test_kb_auto_derives_once(text, derivations, monkeypatch):
@@ -86,6 +87,25 @@ def test_bound_kernels_are_the_numeric_derivation():
         strict=True,
     ):
         assert _program(f) == _program(g), f.name()
+
+
+def test_parametric_law_serves_only_chains_alike_but_for_the_traced_numbers():
+    """A parametric law is reused for a chain with other kb, k, eps, rho (its parameters) and
+    never for one that differs in anything its kernels are built from."""
+    chain = analyze(load_spec(PAPER)).chain
+    law = law_module.derive_parametric(chain)
+    gains = tuple(
+        replace(st, kb=2 * st.kb, k=st.k + 1, eps=3 * st.eps, rho_p=0.1, rho_q=0.2, theta_cap=None)
+        for st in chain.steps
+    )
+    assert law.serves(replace(chain, steps=gains, gains_auto=("other notes",)))
+    for other in (
+        replace(chain, steps=tuple(replace(st, kp=st.kp + 1) for st in chain.steps)),
+        replace(chain, steps=tuple(replace(st, dead_zone=0.01) for st in chain.steps)),
+        replace(chain, transition=chain.transition + 1.0),
+        replace(chain, p=chain.p / 2),
+    ):
+        assert not law.serves(other)
 
 
 def _program(f) -> list[tuple]:
