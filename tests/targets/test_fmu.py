@@ -381,6 +381,55 @@ def test_cosimulation_reproduces_simulate(example_fmus, recorded):
     assert np.max(np.abs(recorded.x[-1] - recorded.x[0])) > 0.05  # the plant did move
 
 
+def test_loop_with_delay_lag_and_coarse_sensor(tmp_path, fmi):
+    """A plant the examples do not have (N = 3, a non-affine step solved by Newton) in a loop
+    with a sensor delayed by 2 samples and quantised to 1e-3 and an actuator lag of 5 ms,
+    mastered around both FMUs: u and x equal the same loop run by the binding and CasADi's
+    RK4 step (measured: 0)."""
+    text = spec_text("mixed3", name="rig3", reference="0.3*sin(t)", t_final=0.5)
+    law = prepare(str(write_spec(tmp_path, text, "rig3.yaml"))).law
+    ch, h = law.chain, law.chain.sample_time
+    ctrl_path, plant_path = export(law, tmp_path, "rig3.yaml", standards=(STANDARDS[fmi],))
+    ctrl, plant = Slave(ctrl_path), Slave(plant_path)
+    binding = build_temporary(law, "double", "rig3.yaml").Controller()
+    rk4 = plant_rk4(ch, h)
+    steps, delay, tau, q = 500, 2, 0.005, 1e-3
+
+    def loop(measure, control, advance):
+        history, lag, us, xs = [], 0.0, [], []
+        for k in range(steps):
+            history.append(measure())
+            sensed = np.round(np.asarray(history[max(0, k - delay)]) / q) * q
+            u = control(k, sensed)
+            lag += (h / tau) * (u - lag)
+            advance(k, lag)
+            us.append(u)
+            xs.append(history[-1])
+        return np.array(us), np.array(xs)
+
+    def fmu_control(k, sensed):
+        ctrl.set(ch.plant_states, sensed)
+        (u,) = ctrl.get(ch.input)
+        ctrl.fmu.doStep(k * h, h)
+        return u
+
+    def fmu_advance(k, lag):
+        plant.set([ch.input], [lag])
+        plant.fmu.doStep(k * h, h)
+
+    x_ref = [np.array(ch.initial_state, dtype=float)]
+
+    def ref_advance(k, lag):
+        x_ref[0] = np.asarray(rk4(k * h, x_ref[0], lag), dtype=float).ravel()
+
+    u_fmu, x_fmu = loop(lambda: plant.get(*ch.plant_states), fmu_control, fmu_advance)
+    u_ref, x_ref_run = loop(
+        lambda: x_ref[0].tolist(), lambda k, x: binding.step(k * h, x), ref_advance
+    )
+    assert np.max(np.abs(u_fmu - u_ref)) <= 1e-9 and np.max(np.abs(x_fmu - x_ref_run)) <= 1e-9
+    assert np.ptp(x_fmu[:, 0]) > 0.05 and len(set(np.round(u_fmu, 12))) > 100
+
+
 def test_plant_substeps_and_initial_state(example_fmus):
     """A step of 3 h is three RK4 sub-steps (against CasADi's RK4); x(0) is a parameter."""
     ch = law_of(EXAMPLE).chain
