@@ -60,6 +60,7 @@ def cmd_check(args) -> int:
     else:
         print(f"gains: k = {', '.join(f'{st.k:.6g}' for st in ch.steps)}")
         print(f"law {ch.law} is asymptotic: the fixed-time settling-time bounds do not apply")
+    _print_tunables(ch)
     warnings = _print_actuator(ch, law) + _print_start(law)
     _print_noise(spec.sensors.noise, ch)
     if an.transition:
@@ -92,6 +93,15 @@ def check_verdict(warnings: int, strict: bool) -> int:
         return EXIT_NOT_USABLE
     print(f"spec is usable with {count} (exit status {EXIT_WARNINGS}; --strict makes them errors)")
     return EXIT_WARNINGS
+
+
+def _print_tunables(ch) -> None:
+    """The run-time parameters of `tunable:`, each with its default and range (docs/spec.md)."""
+    if ch.tunables:
+        print(
+            "run-time parameters (tunable:, default in range): "
+            + ", ".join(f"{t.name} = {ch.parameter_value(t):.6g} in {t.range}" for t in ch.tunables)
+        )
 
 
 def _print_auto_gains(ch) -> None:

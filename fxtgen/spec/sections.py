@@ -199,6 +199,7 @@ class Checker(SettingsChecker):
             return {}
         valid = [*tun.KEYS, *(k for k in parameters if k not in tun.KEYS)]
         what = "tunable keys (and the parameters)"
+        places: dict[str, Where] = {}
         if isinstance(item.value, list):
             found: dict[str, Item | None] = {}
             for child in item.value:
@@ -213,13 +214,13 @@ class Checker(SettingsChecker):
                 elif key in found:
                     self.err(child.where, f"'{key}' is listed twice")
                 else:
-                    found[key] = None
+                    found[key], places[key] = None, child.where
         else:
             found = dict(self.mapping(item, valid, what=what) or {})
         self.at(item.where.key, item.where)
         out: dict[str, tun.Range] = {}
         for key, child in found.items():
-            where = item.where if child is None else child.key_where or child.where
+            where = places.get(key, item.where) if child is None else child.key_where or child.where
             if key in tun.KEYS and key in parameters:
                 self.err(where, f"'{key}' names both a gain and a parameter: rename the parameter")
                 continue

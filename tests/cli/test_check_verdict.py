@@ -106,3 +106,12 @@ def test_tanks_need_is_found_along_the_warm_started_path(capsys):
     need = next(ln for ln in out.splitlines() if ln.startswith("warning: the reference needs"))
     assert need.endswith("> actuator.max = 0.0002")
     assert float(need.split("up to ")[1].split(" ")[0]) > 1e-3
+
+
+def test_check_lists_the_run_time_parameters(capsys, tmp_path):
+    spec = tmp_path / "maglev.yaml"
+    spec.write_text(MAGLEV.read_text() + "\ntunable: {k: null, m: [0.04, 0.08]}\n")
+    rc, out, _ = run(capsys, str(spec))
+    line = next(ln for ln in out.splitlines() if ln.startswith("run-time parameters"))
+    assert "k_1 = " in line and "in (0.5, 1e+06]" in line and "m = 0.05 in [0.04, 0.08]" in line
+    assert rc == EXIT_WARNINGS  # the maglev's own warnings; the parameters add none

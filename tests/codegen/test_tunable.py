@@ -283,3 +283,29 @@ def test_c_loop_with_model_parameters_changed_mid_run():
         moved = max(moved, abs(u_c - unchanged.step(t, x)))
         x = np.asarray(step(t, x, u_c)).ravel()
     assert worst <= 1e-8 and moved > 1e-3
+
+
+def test_newton_step_with_model_parameters_on_maglev():
+    """A plant the examples do not contain (tests/plants/maglev.yaml: f_2 non-affine in the
+    coil current, solved by Newton): its mass m and force constant kf run-time parameters,
+    changed mid-run with k_1: the C = the numpy reference controller in the same loop."""
+    text = (ROOT / "tests" / "plants" / "maglev.yaml").read_text()
+    law = prepare_spec(spec_of(text, "tunable: [k, m, kf]\n")).law
+    chain = law.chain
+    assert chain.implicit_steps == (2,) and "kf" in to_text(chain.steps[1].f)
+    change = {"m": 0.055, "kf": 7.5e-5, "k_1": 2 * chain.steps[0].k}
+    other = chain.with_parameters(change)
+    c = build_temporary(law, "double", "maglev.yaml").Controller()
+    rc = ReferenceController(chain)
+    step = plant_rk4(chain, chain.sample_time)
+    x, worst = np.array(chain.initial_state), 0.0
+    for k in range(1200):
+        t = k * chain.sample_time
+        if k == 600:
+            c.set_parameters(change)
+            rc.chain, rc.reference = other, Reference(other)
+        u_c, u_r = c.step(t, x), rc.step(t, x)
+        assert c.status == rc.status == 0
+        worst = max(worst, abs(u_c - u_r) / max(1.0, abs(u_r)))
+        x = np.asarray(step(t, x, u_c)).ravel()
+    assert worst <= 1e-8
