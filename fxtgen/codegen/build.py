@@ -25,8 +25,16 @@ import casadi as ca
 import jinja2
 
 from fxtgen import progress
+from fxtgen.codegen.branches import common_prefix
 from fxtgen.codegen.escape import COMMENTS, c_comment
-from fxtgen.codegen.printer import PART_SIZE, count_flops, function_name, literal, print_kernel
+from fxtgen.codegen.printer import (
+    PART_SIZE,
+    count_flops,
+    function_name,
+    input_paths,
+    literal,
+    print_kernel,
+)
 from fxtgen.derive.law import NEWTON_FAIL, Law, function
 from fxtgen.errors import FxtError
 from fxtgen.laws import FAMILIES
@@ -207,8 +215,10 @@ class Codegen:
         kernels = []
         if law.blend is not None:
             kernels.append(kernel(law.blend, "blend", args=("s",), results=("m",)))
-        for stage, res in zip(map(function, law.stages), map(function, law.residuals), strict=True):
-            kernels.append(kernel(stage, stage.name(), results=("out", "mw")))
+        stages = zip(map(function, law.stages), map(function, law.residuals), strict=True)
+        for j, (stage, res) in enumerate(stages):
+            lazy = self.memo_paths(j)
+            kernels.append(kernel(stage, stage.name(), results=("out", "mw"), lazy=lazy))
             kernels.append(kernel(res, res.name()))
         kernels.append(kernel(function(law.output), "output"))
         if law.start is not None:
@@ -277,6 +287,42 @@ class Codegen:
             if all(s.theta_cap is None for s in ch.steps)
             else [lit(UNCAPPED if s.theta_cap is None else s.theta_cap) for s in ch.steps],
         }
+
+    @functools.cached_property
+    def _memo_reads(self) -> list[dict[int, list[tuple[tuple[int, bool], ...]]]]:
+        """Per kernel reading the memo m (stages, residuals, output): m index -> the
+        conditions on memo entries under which it reads that entry."""
+        law = self.law
+        out = []
+        for f in map(function, [*law.stages, *law.residuals, law.output]):
+            reads: dict[int, list[tuple[tuple[int, bool], ...]]] = {}
+            for (arg, i), path in input_paths(f, ("s", "a", "m")).items():
+                if arg == "m":
+                    tests = [(index, pos) for name, index, pos in path]
+                    cut = next((n for n, (name, _, _) in enumerate(path) if name != "m"), None)
+                    reads.setdefault(i, []).append(tuple(tests[:cut]))
+            out.append(reads)
+        return out
+
+    def memo_paths(self, j: int) -> dict[tuple[str, int], tuple[tuple[str, int, bool], ...]]:
+        """The ``lazy`` of implicit step j's stage kernel (:func:`print_kernel`): each memo
+        value it writes, with the conditions (on its own memo values) under which the other
+        kernels read it. The stages' memo hands raw values on, e.g. |s|^a of a patched power:
+        the later kernels read them only on their side of the branch."""
+        law = self.law
+        lo = law.memo_offsets[j]
+        hi = lo + function(law.stages[j]).nnz_out(1)
+        others = [r for n, r in enumerate(self._memo_reads) if n != j]
+        out = {}
+        for i in range(lo, hi):
+            paths = [p for r in others for p in r.get(i, [])]
+            if not paths:
+                continue
+            path = common_prefix(paths)
+            mine = next((n for n, (index, _) in enumerate(path) if not lo <= index < hi), None)
+            if path[:mine]:
+                out[("mw", i - lo)] = tuple(("mw", index - lo, pos) for index, pos in path[:mine])
+        return out
 
     def part_size(self) -> int | None:
         """Statements per printed function: kernels whole while the C compiles at -O2

@@ -9,9 +9,11 @@ double. Output depends only on the Function, hence the same spec gives the same 
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 
 import casadi as ca
 
+from fxtgen.codegen.branches import Node, common_prefix, guards, hoisted, schedule
 from fxtgen.derive.symbolic import LIBM_CALLS
 
 _INFIX = {ca.OP_ADD: "+", ca.OP_SUB: "-", ca.OP_MUL: "*", ca.OP_DIV: "/"}
@@ -61,21 +63,26 @@ def print_kernel(
     args: tuple[str, ...] = ("s", "a", "m"),
     results: tuple[str, ...] = ("out",),
     part_size: int | None = PART_SIZE,
+    lazy: Mapping[Entry, Path] | None = None,
 ) -> str:
     """``static void cname(const real *s, .., real *out, ..)`` computing ``f``: one pointer per
-    input (``args``) and output (``results``) of the Function.
+    input (``args``) and output (``results``) of the Function, over scalar locals with its
+    branches evaluated lazily (:mod:`fxtgen.codegen.branches`). ``lazy``: output entry -> the
+    conditions (on output entries of the same kernel) under which any later kernel reads it
+    (:func:`input_paths`): it is computed only then, and written as 0 otherwise.
 
     A kernel of more than ``part_size`` statements (None: no limit) is printed as consecutive
     parts of at most that many, ``cname_0``, ``cname_1``, .., each a function over the kernel's
-    work array, called in turn by ``cname``: the same operations in the same order, in functions
+    work array (computing everything), called in turn by ``cname``: the same operations in the
+    same order, in functions
     small enough for the compiler's time to stay linear in the code (and to compile on several
     cores, see fxtgen.codegen.build.compile_plan).
     """
+    if part_size is None or f.n_instructions() <= part_size:
+        return _whole(f, cname, real, precision, args, results, lazy or {})
     params = [f"const {real} *{a}" for a in args] + [f"{real} *{r}" for r in results]
     body, used = _statements(f, args, results, precision)
     work = f"{real} w[{max(f.sz_w(), 1)}];"
-    if part_size is None or len(body) <= part_size:
-        return _function(cname, params, [work], body, set().union(*used), args) + "\n"
     texts: list[str] = []
     calls: list[str] = []
     for start in range(0, len(body), part_size):
@@ -119,15 +126,14 @@ def _function(
 def _statements(
     f: ca.Function, args: tuple[str, ...], results: tuple[str, ...], precision: str
 ) -> tuple[list[str], list[set[str]]]:
-    """The C statements of ``f``'s instructions, with the argument/result names each uses."""
-    one, zero = literal(1.0, precision), literal(0.0, precision)
+    """The C statements of ``f``'s instructions over the work array ``w``, with the
+    argument/result names each uses."""
     body: list[str] = []
     used: list[set[str]] = []
     for k in range(f.n_instructions()):
         op = f.instruction_id(k)
         i = f.instruction_input(k)
         o = f.instruction_output(k)
-        x = [f"w[{j}]" for j in i]
         if op == ca.OP_INPUT:
             used.append({args[i[0]]})
             body.append(f"w[{o[0]}] = {args[i[0]]}[{i[1]}];")
@@ -139,33 +145,196 @@ def _statements(
         used.append(set())
         if op == ca.OP_CONST:
             rhs = literal(float(f.instruction_constant(k)), precision)
-        elif op in _INFIX:
-            rhs = f"{x[0]} {_INFIX[op]} {x[1]}"
-        elif op == ca.OP_NEG:
-            rhs = f"-{x[0]}"
-        elif op == ca.OP_SQ:
-            rhs = f"{x[0]} * {x[0]}"
-        elif op == ca.OP_TWICE:
-            rhs = f"{x[0]} + {x[0]}"
-        elif op == ca.OP_INV:
-            rhs = f"{one} / {x[0]}"
-        elif op == ca.OP_ASSIGN:
-            rhs = x[0]
-        elif op in LIBM_CALLS:
-            rhs = f"{function_name(op, precision)}({', '.join(x)})"
-        elif op == ca.OP_SIGN:
-            rhs = f"(({x[0]} > {zero}) ? {one} : (({x[0]} < {zero}) ? -{one} : {x[0]}))"
-        elif op == ca.OP_IF_ELSE_ZERO:
-            rhs = f"(({x[0]} != {zero}) ? {x[1]} : {zero})"
-        elif op in _COMPARE:
-            rhs = f"(({x[0]} {_COMPARE[op]} {x[1]}) ? {one} : {zero})"
-        elif op == ca.OP_NOT:
-            rhs = f"(({x[0]} == {zero}) ? {one} : {zero})"
-        elif op == ca.OP_AND:
-            rhs = f"((({x[0]} != {zero}) && ({x[1]} != {zero})) ? {one} : {zero})"
-        elif op == ca.OP_OR:
-            rhs = f"((({x[0]} != {zero}) || ({x[1]} != {zero})) ? {one} : {zero})"
         else:
-            raise NotImplementedError(f"no C printer for CasADi operation {op} in {f.name()}")
+            rhs = _rhs(f, k, [f"w[{j}]" for j in i], precision)
         body.append(f"w[{o[0]}] = {rhs};")
     return body, used
+
+
+def _rhs(f: ca.Function, k: int, x: list[str], precision: str) -> str:
+    """The C expression of instruction ``k`` of ``f`` (not an input, output or constant) over
+    the operand expressions ``x``."""
+    one, zero = literal(1.0, precision), literal(0.0, precision)
+    op = f.instruction_id(k)
+    if op in _INFIX:
+        return f"{x[0]} {_INFIX[op]} {x[1]}"
+    if op == ca.OP_NEG:
+        return f"-{x[0]}"
+    if op == ca.OP_SQ:
+        return f"{x[0]} * {x[0]}"
+    if op == ca.OP_TWICE:
+        return f"{x[0]} + {x[0]}"
+    if op == ca.OP_INV:
+        return f"{one} / {x[0]}"
+    if op == ca.OP_ASSIGN:
+        return x[0]
+    if op in LIBM_CALLS:
+        return f"{function_name(op, precision)}({', '.join(x)})"
+    if op == ca.OP_SIGN:
+        return f"(({x[0]} > {zero}) ? {one} : (({x[0]} < {zero}) ? -{one} : {x[0]}))"
+    if op == ca.OP_IF_ELSE_ZERO:
+        return f"(({x[0]} != {zero}) ? {x[1]} : {zero})"
+    if op in _COMPARE:
+        return f"(({x[0]} {_COMPARE[op]} {x[1]}) ? {one} : {zero})"
+    if op == ca.OP_NOT:
+        return f"(({x[0]} == {zero}) ? {one} : {zero})"
+    if op == ca.OP_AND:
+        return f"((({x[0]} != {zero}) && ({x[1]} != {zero})) ? {one} : {zero})"
+    if op == ca.OP_OR:
+        return f"((({x[0]} != {zero}) || ({x[1]} != {zero})) ? {one} : {zero})"
+    raise NotImplementedError(f"no C printer for CasADi operation {op} in {f.name()}")
+
+
+#: libm calls worth a branch of their own (not the single machine instructions)
+_EXPENSIVE = frozenset(LIBM_CALLS) - {
+    ca.OP_FABS,
+    ca.OP_FLOOR,
+    ca.OP_CEIL,
+    ca.OP_FMIN,
+    ca.OP_FMAX,
+    ca.OP_COPYSIGN,
+    ca.OP_SQRT,
+}
+
+
+#: (argument or result name, element): an entry of a kernel's input or output vectors
+Entry = tuple[str, int]
+#: the conditions under which an entry is read: (entry, True) for ``entry != 0``, (entry,
+#: False) for ``entry == 0``, outermost first
+Path = tuple[tuple[str, int, bool], ...]
+
+
+def _graph(f: ca.Function, precision: str) -> tuple[dict[int, Node], dict[int, str]]:
+    """``f``'s instructions as nodes (constants left out) and the C name of each value: an
+    element of the work array ``w`` of its own per computed value (in order), the literal of a
+    constant."""
+    names: dict[int, str] = {}
+    nodes: dict[int, Node] = {}
+    slot: dict[int, int] = {}  # CasADi work slot -> the instruction whose value it holds
+    constants = 0
+    for k in range(f.n_instructions()):
+        op = f.instruction_id(k)
+        i, o = f.instruction_input(k), f.instruction_output(k)
+        if op == ca.OP_CONST:
+            names[k] = literal(float(f.instruction_constant(k)), precision)
+        elif op == ca.OP_INPUT:
+            nodes[k] = Node(k, op, ())
+        else:
+            nodes[k] = Node(k, op, tuple(slot[j] for j in i))
+        if op != ca.OP_OUTPUT:
+            slot[o[0]] = k
+            if k in nodes:
+                names[k] = f"w[{len(names) - constants}]"
+        constants += op == ca.OP_CONST
+    return nodes, names
+
+
+def input_paths(f: ca.Function, args: tuple[str, ...]) -> dict[Entry, Path]:
+    """Input entry -> the conditions on input entries under which ``f`` reads it (the outer
+    part of its guard that tests inputs directly: what a kernel filling those inputs can test
+    too, see :func:`print_kernel`'s ``lazy``)."""
+    nodes, _ = _graph(f, "double")
+    guard = guards(nodes, lambda n: True)
+
+    def entry(k: int) -> Entry:
+        i = f.instruction_input(k)
+        return args[i[0]], i[1]
+
+    def test(c: int) -> tuple[str, int, bool] | None:
+        n = nodes[c]
+        if n.op == ca.OP_INPUT:
+            return (*entry(c), True)
+        if n.op == ca.OP_NOT and nodes[n.operands[0]].op == ca.OP_INPUT:
+            return (*entry(n.operands[0]), False)
+        return None
+
+    found: dict[Entry, list[Path]] = {}
+    for k, n in nodes.items():
+        if n.op == ca.OP_INPUT:
+            tests = [test(c) for c in guard[k]]
+            cut = tests.index(None) if None in tests else len(tests)
+            found.setdefault(entry(k), []).append(tuple(t for t in tests[:cut] if t))
+    return {e: common_prefix(ps) for e, ps in found.items()}
+
+
+def _lazy_outputs(
+    f: ca.Function, nodes: dict[int, Node], results: tuple[str, ...], lazy: Mapping[Entry, Path]
+) -> dict[int, tuple[int, ...]]:
+    """``lazy`` (output entry -> conditions on output entries) as output node -> condition
+    nodes, each an earlier node (a condition not computed before the output ends the path)."""
+    writes = {
+        (results[f.instruction_output(k)[0]], f.instruction_output(k)[1]): k
+        for k, n in nodes.items()
+        if n.op == ca.OP_OUTPUT
+    }
+    negation = {n.operands[0]: k for k, n in nodes.items() if n.op == ca.OP_NOT}
+    out: dict[int, tuple[int, ...]] = {}
+    for e, path in lazy.items():
+        k = writes.get(e)
+        conds: list[int] = []
+        for name, index, positive in path:
+            w = writes.get((name, index))
+            c = None if w is None else nodes[w].operands[0]
+            if c is not None and not positive:
+                c = negation.get(c)
+            if k is None or c is None or c >= k:
+                break
+            conds.append(c)
+        if k is not None and conds:
+            out[k] = tuple(conds)
+    return out
+
+
+def _whole(
+    f: ca.Function,
+    cname: str,
+    real: str,
+    precision: str,
+    args: tuple[str, ...],
+    results: tuple[str, ...],
+    lazy: Mapping[Entry, Path],
+) -> str:
+    """``f`` as one function over a work array with one element per value (none reused, so
+    the statements can be reordered: gcc keeps them in registers all the same; constants
+    inlined), its branches evaluated lazily
+    (:mod:`fxtgen.codegen.branches`). Inside ``if (c != 0)``, ``c ? x : 0`` is ``x`` and
+    ``!c`` is 0."""
+    nodes, names = _graph(f, precision)
+    events = schedule(
+        nodes,
+        guards(nodes, lambda n: n.op in _EXPENSIVE, _lazy_outputs(f, nodes, results, lazy)),
+    )
+    late = hoisted(nodes, events)
+    zero = literal(0.0, precision)
+    size = sum(1 for n in nodes.values() if n.op != ca.OP_OUTPUT)
+    decls = [f"{real} w[{max(size, 1)}];"] + [f"{names[k]} = {zero};" for k in sorted(late)]
+    body: list[str] = []
+    held: list[int] = []  # the conditions of the open blocks
+    for kind, k in events:
+        pad = "    " * len(held)
+        if kind == "open":
+            body.append(f"{pad}if ({names[k]} != {zero}) {{")
+            held.append(k)
+            continue
+        if kind == "close":
+            held.pop()
+            body.append(f"{'    ' * len(held)}}}")
+            continue
+        op = f.instruction_id(k)
+        i, o = f.instruction_input(k), f.instruction_output(k)
+        x = nodes[k].operands
+        if op == ca.OP_OUTPUT:
+            body.append(f"{pad}{results[o[0]]}[{o[1]}] = {names[x[0]]};")
+            continue
+        if op == ca.OP_INPUT:
+            rhs = f"{args[i[0]]}[{i[1]}]"
+        elif op == ca.OP_IF_ELSE_ZERO and x[0] in held:
+            rhs = names[x[1]]
+        elif op == ca.OP_NOT and x[0] in held:
+            rhs = zero
+        else:
+            rhs = _rhs(f, k, [names[v] for v in x], precision)
+        body.append(f"{pad}{names[k]} = {rhs};")
+    used = {args[f.instruction_input(k)[0]] for k, n in nodes.items() if n.op == ca.OP_INPUT}
+    params = [f"const {real} *{a}" for a in args] + [f"{real} *{r}" for r in results]
+    return _function(cname, params, decls, body, used, args) + "\n"
