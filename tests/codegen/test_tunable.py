@@ -5,12 +5,15 @@ reference evaluated at the same values (a chain with those values folded in)."""
 from __future__ import annotations
 
 import functools
+import shutil
+import subprocess
 from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from fxtgen.codegen import misra
 from fxtgen.codegen.build import Codegen
 from fxtgen.codegen.loader import build_temporary
 from fxtgen.derive.law import derive
@@ -309,3 +312,29 @@ def test_newton_step_with_model_parameters_on_maglev():
         worst = max(worst, abs(u_c - u_r) / max(1.0, abs(u_r)))
         x = np.asarray(step(t, x, u_c)).ravel()
     assert worst <= 1e-8
+
+
+@pytest.mark.slow  # cppcheck over the whole controller
+def test_tunable_build_misra_clean():
+    """The parameter block, its setters and the kernels reading it add no MISRA finding."""
+    if shutil.which("cppcheck") is None:
+        pytest.skip("cppcheck not installed (.ci/run installs it)")
+    res = misra.check_codegen(Codegen(law_of("robot"), "double", "tuned.yaml"))
+    assert res.of("template") == [], misra.format_report(res)
+    assert res.undocumented() == [], misra.format_report(res)
+
+
+@pytest.mark.parametrize("compiler", ["gcc", "clang"])
+@pytest.mark.parametrize("precision", ["double", "float"])
+@pytest.mark.slow  # four strict compiles
+def test_tunable_build_compiles_strictly(compiler, precision, tmp_path):
+    if shutil.which(compiler) is None:
+        pytest.skip(f"{compiler} not installed")
+    flags = ["-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror", "-Wconversion", "-Wshadow"]
+    flags += ["-Wdouble-promotion", "-Wfloat-conversion"] if precision == "float" else []
+    for law in (law_of("robot"), model_law()):  # gains, kb, u_max; M, m, A, k
+        for name, text in Codegen(law, precision, "tuned.yaml").render().items():
+            (tmp_path / name).write_text(text)
+        cmd = [compiler, *flags, "-O2", "-c", str(tmp_path / "robot_link.c"), "-o", "c.o"]
+        proc = subprocess.run(cmd, capture_output=True, text=True, cwd=tmp_path)
+        assert proc.returncode == 0 and proc.stderr == "", proc.stderr
