@@ -21,6 +21,36 @@ Coef = ca.SX | float
 #: Series created while a :class:`Tape` is recording (so their memos can be cut, see freeze).
 _recording: list[list[Series]] = []
 
+_BINARY_OP = ca.SX.binary
+_NUMBER = (int, float)
+
+
+def _op(op: int, x: Coef, y: Coef) -> ca.SX:
+    """``x op y`` as CasADi's operators build it (the same node, operands in the same order),
+    through ``SX.binary`` directly: the generic operators' overload dispatch costs 3-10x the
+    operation itself (measured: x * y 20 us, SX.binary 2.3 us on this host's loaded cores)."""
+    return _BINARY_OP(op, x, y)
+
+
+def add(x: Coef, y: Coef) -> Coef:
+    return x + y if isinstance(x, _NUMBER) and isinstance(y, _NUMBER) else _op(ca.OP_ADD, x, y)
+
+
+def sub(x: Coef, y: Coef) -> Coef:
+    return x - y if isinstance(x, _NUMBER) and isinstance(y, _NUMBER) else _op(ca.OP_SUB, x, y)
+
+
+def mul(x: Coef, y: Coef) -> Coef:
+    return x * y if isinstance(x, _NUMBER) and isinstance(y, _NUMBER) else _op(ca.OP_MUL, x, y)
+
+
+def div(x: Coef, y: Coef) -> Coef:
+    return x / y if isinstance(x, _NUMBER) and isinstance(y, _NUMBER) else _op(ca.OP_DIV, x, y)
+
+
+def neg(x: Coef) -> Coef:
+    return -x if isinstance(x, _NUMBER) else ca.SX.unary(ca.OP_NEG, x)
+
 
 class Series:
     """A lazily expanded Taylor series; ``s[k]`` is the k-th normalised coefficient."""
@@ -40,23 +70,23 @@ class Series:
     # arithmetic ---------------------------------------------------------------------------
     def __add__(self, o: Series | Coef) -> Series:
         o = lift(o)
-        return Series(lambda k: self[k] + o[k])
+        return Series(lambda k: add(self[k], o[k]))
 
     __radd__ = __add__
 
     def __sub__(self, o: Series | Coef) -> Series:
         o = lift(o)
-        return Series(lambda k: self[k] - o[k])
+        return Series(lambda k: sub(self[k], o[k]))
 
     def __rsub__(self, o: float) -> Series:
         return lift(o) - self
 
     def __neg__(self) -> Series:
-        return Series(lambda k: -self[k])
+        return Series(lambda k: neg(self[k]))
 
     def __mul__(self, o: Series | Coef) -> Series:
         if not isinstance(o, Series):  # a time-constant factor (a number, an SX scalar)
-            return Series(lambda k: self[k] * o)
+            return Series(lambda k: mul(self[k], o))
         return Series(lambda k: _cauchy(self, o, k))
 
     __rmul__ = __mul__
@@ -64,7 +94,9 @@ class Series:
     def __truediv__(self, o: Series | Coef) -> Series:
         if not isinstance(o, Series):
             return self * (1.0 / o)
-        out = Series(lambda k: (self[k] - sum_(o[j] * out[k - j] for j in range(1, k + 1))) / o[0])
+        out = Series(
+            lambda k: div(sub(self[k], sum_(mul(o[j], out[k - j]) for j in range(1, k + 1))), o[0])
+        )
         return out
 
     def __rtruediv__(self, o: float) -> Series:
@@ -77,7 +109,7 @@ def sum_(terms) -> Coef:
     total: Coef = 0.0
     for t in terms:
         if not (isinstance(t, float) and t == 0.0):
-            total = t if isinstance(total, float) and total == 0.0 else total + t
+            total = t if isinstance(total, float) and total == 0.0 else add(total, t)
     return total
 
 
@@ -89,7 +121,7 @@ def _product(x: Coef, y: Coef) -> Coef:
     """x y, 0.0 without an operation when either is the number 0.0."""
     if (isinstance(x, float) and x == 0.0) or (isinstance(y, float) and y == 0.0):
         return 0.0
-    return x * y
+    return mul(x, y)
 
 
 def constant(value: Coef) -> Series:
@@ -118,7 +150,7 @@ class Flow(Series):
     def _coef(self, k: int) -> Coef:
         if k == 0:
             return self._value
-        return self.slope()[k - 1] / k
+        return div(self.slope()[k - 1], k)
 
     def slope(self) -> Series:
         """rhs, the state's derivative (an error while it is not set)."""
@@ -129,7 +161,7 @@ class Flow(Series):
 
 def derivative(s: Series) -> Series:
     """d/dt of a series: (s')_k = (k + 1) s_{k+1}."""
-    return Series(lambda k: (k + 1) * s[k + 1])
+    return Series(lambda k: mul(k + 1, s[k + 1]))
 
 
 # elementary functions ---------------------------------------------------------------------
@@ -142,7 +174,7 @@ def _integral(fn0: Callable[[Coef], Coef], a: Series, slope: Callable[[], Series
             return fn0(a[0])
         if not g:
             g.append(slope())
-        return sum_(j * a[j] * g[0][k - j] for j in range(1, k + 1)) / k
+        return div(sum_(mul(mul(j, a[j]), g[0][k - j]) for j in range(1, k + 1)), k)
 
     return Series(rule)
 
@@ -150,7 +182,9 @@ def _integral(fn0: Callable[[Coef], Coef], a: Series, slope: Callable[[], Series
 def exp(a: Series) -> Series:
     out = Series(
         lambda k: (
-            ca.exp(a[0]) if k == 0 else sum_(j * a[j] * out[k - j] for j in range(1, k + 1)) / k
+            ca.exp(a[0])
+            if k == 0
+            else div(sum_(mul(mul(j, a[j]), out[k - j]) for j in range(1, k + 1)), k)
         )
     )
     return out
@@ -158,11 +192,17 @@ def exp(a: Series) -> Series:
 
 def _sincos(a: Series) -> tuple[Series, Series]:
     s = Series(
-        lambda k: ca.sin(a[0]) if k == 0 else sum_(j * a[j] * c[k - j] for j in range(1, k + 1)) / k
+        lambda k: (
+            ca.sin(a[0])
+            if k == 0
+            else div(sum_(mul(mul(j, a[j]), c[k - j]) for j in range(1, k + 1)), k)
+        )
     )
     c = Series(
         lambda k: (
-            ca.cos(a[0]) if k == 0 else -sum_(j * a[j] * s[k - j] for j in range(1, k + 1)) / k
+            ca.cos(a[0])
+            if k == 0
+            else div(neg(sum_(mul(mul(j, a[j]), s[k - j]) for j in range(1, k + 1))), k)
         )
     )
     return s, c
@@ -179,12 +219,16 @@ def cos(a: Series) -> Series:
 def _sinhcosh(a: Series) -> tuple[Series, Series]:
     s = Series(
         lambda k: (
-            ca.sinh(a[0]) if k == 0 else sum_(j * a[j] * c[k - j] for j in range(1, k + 1)) / k
+            ca.sinh(a[0])
+            if k == 0
+            else div(sum_(mul(mul(j, a[j]), c[k - j]) for j in range(1, k + 1)), k)
         )
     )
     c = Series(
         lambda k: (
-            ca.cosh(a[0]) if k == 0 else sum_(j * a[j] * s[k - j] for j in range(1, k + 1)) / k
+            ca.cosh(a[0])
+            if k == 0
+            else div(sum_(mul(mul(j, a[j]), s[k - j]) for j in range(1, k + 1)), k)
         )
     )
     return s, c

@@ -624,7 +624,7 @@ class ParametricLaw:
         )
         m = ca.vertcat(head, *memo)
         offsets = np.cumsum([head.numel()] + [v.numel() for v in values]).tolist()
-        opts = {"cse": True}
+        opts = {"cse": False}  # share's kernels are built one SX per node of a CSE'd graph
         args = [self.s, self.a, m]
         stages = [
             ca.Function(f"stage{i}", args, [o, v], opts)

@@ -11,6 +11,7 @@ on the same operands, so the values are bit-identical.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -80,13 +81,12 @@ def share(
     scalars = [ca.vertsplit(x) for x in args]
     new_stages = []
     for st, g in zip(stages, stage_graphs, strict=True):
-        w, vals = _rebuild(g, scalars, [st.out, st.vals])
-        extra = _values(g, scalars, list(g.exports))
+        (w, vals), extra = _rebuild(g, scalars, list(g.exports))
         new_stages.append(
             Stage(w, ca.vertcat(st.syms, *g.exports.values()), ca.vertcat(vals, *extra))
         )
-    new_res = [_rebuild(g, scalars, [r])[0] for g, r in zip(graphs[1:-1:2], residuals, strict=True)]
-    return new_stages, new_res, _rebuild(graphs[-1], scalars, [out])[0]
+    new_res = [_rebuild(g, scalars)[0][0] for g in graphs[1:-1:2]]
+    return new_stages, new_res, _rebuild(graphs[-1], scalars)[0][0]
 
 
 def _intern(table: dict[tuple, int], key: tuple) -> int:
@@ -175,15 +175,16 @@ def _values(g: _Graph, scalars: list[list[ca.SX]], nodes: list[int]) -> list[ca.
     return [sx[k] for k in nodes]
 
 
-def _rebuild(g: _Graph, scalars: list[list[ca.SX]], given: list[ca.SX]) -> list[ca.SX]:
-    """The kernel's outputs (their sparsity kept): ``given`` when it reads nothing from the
-    memo, else from its rebuilt nodes."""
-    if not g.reads:
-        return given
-    flat = _values(g, scalars, [k for outs in g.outputs for k in outs])
+def _rebuild(
+    g: _Graph, scalars: list[list[ca.SX]], extra: Sequence[int] = ()
+) -> tuple[list[ca.SX], list[ca.SX]]:
+    """(the kernel's outputs, their sparsity kept; the SX of the ``extra`` nodes), one SX per
+    node of its common-subexpression-eliminated graph: what is built from them needs no CSE
+    of its own (the Functions of :meth:`fxtgen.derive.law.ParametricLaw.bind`)."""
+    flat = _values(g, scalars, [k for outs in g.outputs for k in outs] + list(extra))
     out, at = [], 0
     for i, nodes in enumerate(g.outputs):
         sp = g.f.sparsity_out(i)
         out.append(ca.SX(sp, ca.vertcat(*flat[at : at + len(nodes)])) if nodes else ca.SX(sp))
         at += len(nodes)
-    return out
+    return out, flat[at:]
