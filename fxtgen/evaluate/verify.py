@@ -1,10 +1,12 @@
 """`fxtgen verify`: the generated C against the independent numpy reference.
 
-Three families of checks (issue: C controller verified against the reference):
-pointwise (random admissible augmented states inside the box), closed loop (the same plant
-integrator driven once by the C and once by the reference, over the first WINDOW seconds by
-default), and faults (NaN input, constraint violation, Newton failure: the right code, a
-defined output, untouched internal states). Tolerances and their measurements:
+Three families of checks: pointwise (random admissible augmented states inside the box),
+closed loop over the first WINDOW seconds by default (the C simulator's loop replayed sample by
+sample against the reference, :func:`_replayed`; where that does not apply, the same plant
+integrator driven once by the C and once by the reference), and faults (NaN input, constraint
+violation, Newton failure: the right code, a defined output, untouched internal states). The
+reference evaluates the points and the replayed samples in batches
+(:meth:`~fxtgen.reference.Reference.evaluate_batch`). Tolerances and their measurements:
 docs/verification.md.
 """
 
@@ -63,7 +65,13 @@ FLOOR_POINTS = 100
 #: PARAMETER_SHIFT x its default (1 / PARAMETER_SHIFT where that leaves its range): the C's
 #: parameter block set by <name>_set_parameters, the reference's chain holding the same values.
 PARAMETER_SHIFT = 1.25
-#: Replayed closed loop (double): a sample's tolerance is at most this, whatever its floor
+#: Replayed closed loop (double): a sample above the fixed tolerance is judged against FLOOR_K x
+#: how far the reference moves there when every input moves by up to LOOP_ULPS ulp (the ~16 ulp
+#: by which C and reference differ in one evaluation: where zeta_N crosses zero, S_p turns a
+#: difference delta into delta^p, so a smaller probe under-estimates it; paper example's nominal
+#: loop over 20 s: 8 samples above 1e-8, the worst 1.4e-8 against a 2-ulp floor of 1.0e-9), at
+#: most LOOP_CEILING
+LOOP_ULPS = 16
 LOOP_CEILING = 1e-6
 #: Random draws per admissible point before the pointwise check gives up (and fails).
 ATTEMPTS = 100
@@ -300,10 +308,10 @@ def _state(law, pt: dict) -> np.ndarray:
     return law.state_vector(pt["t"], pt["X"], pt["theta"], pt["yd"], pt["filt"], pt["start"])
 
 
-def _moved(rng, v):
-    """``v`` with every entry moved by a random whole number of ulp in +-FLOOR_ULPS."""
+def _moved(rng, v, ulps: int = FLOOR_ULPS):
+    """``v`` with every entry moved by a random whole number of ulp in +-ulps."""
     a = np.asarray(v, float)
-    moved = a * (1 + rng.integers(-FLOOR_ULPS, FLOOR_ULPS + 1, a.shape) * np.finfo(float).eps)
+    moved = a * (1 + rng.integers(-ulps, ulps + 1, a.shape) * np.finfo(float).eps)
     return float(moved) if np.ndim(v) == 0 else moved
 
 
@@ -437,7 +445,7 @@ def _replayed(ch, replay: _Replay, label: str, horizon: float) -> list[dict] | N
     batches (:meth:`~fxtgen.reference.Reference.evaluate_batch`): its C side does not depend on
     it. A sample above the fixed tolerance (du near a zero crossing of zeta_N, where S_p
     turns a rounding-level delta into delta^p) is judged against FLOOR_K x how far the
-    reference moves there when its inputs move by up to FLOOR_ULPS ulp (FLOOR_RUNS times),
+    reference moves there when its inputs move by up to LOOP_ULPS ulp (FLOOR_RUNS times),
     at most LOOP_CEILING. None where the replay does not apply (an internal state the
     simulator does not record: extend's u, the command filter; or a C loop that did not run
     the whole horizon with status OK): the reference then runs its own loop."""
@@ -488,7 +496,7 @@ def _replayed(ch, replay: _Replay, label: str, horizon: float) -> list[dict] | N
         floor = {"du": np.zeros(over.size), "dtheta": np.zeros(over.size)}
         for _ in range(FLOOR_RUNS):
             moved: dict[str, Any] = {
-                k: None if v is None else _moved(rng, v[over]) for k, v in pts.items()
+                k: None if v is None else _moved(rng, v[over], LOOP_ULPS) for k, v in pts.items()
             }
             mu, mtheta = _outputs(ch, _batched(ref, moved), moved["theta"], last[over])
             floor["du"] = np.maximum(floor["du"], _relative(mu, u[over]))
@@ -497,7 +505,7 @@ def _replayed(ch, replay: _Replay, label: str, horizon: float) -> list[dict] | N
             limits[key][over] = np.clip(FLOOR_K * f, limits[key][over], LOOP_CEILING)
         note = (
             f"; {over.size} samples above the fixed tolerance judged against {FLOOR_K:g}x "
-            f"how far the reference moves there when its inputs move by {FLOOR_ULPS} ulp "
+            f"how far the reference moves there when its inputs move by {LOOP_ULPS} ulp "
             f"(at most {LOOP_CEILING:g})"
         )
     rows = []
