@@ -445,10 +445,10 @@ class Controller:
         )
         if out is not None:
             check_out(Path(out))
-        cols, summary, t_end, _ = run_campaign(spec, law, self.source, cfg, workers=workers)
+        result = run_campaign(spec, law, self.source, cfg, workers=workers)
         if out is not None:
-            write_campaign(Path(out), campaign_files(spec, cfg, cols, summary, t_end))
-        return CampaignResult(cols, summary, None if out is None else Path(out))
+            write_campaign(Path(out), campaign_files(spec, cfg, result))
+        return CampaignResult(result.columns, result.summary, None if out is None else Path(out))
 
     def build(
         self,

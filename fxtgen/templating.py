@@ -14,6 +14,8 @@ from typing import TYPE_CHECKING
 
 import jinja2
 
+from fxtgen.model.status import CODES
+
 if TYPE_CHECKING:
     from importlib.abc import Traversable
 
@@ -42,10 +44,13 @@ class ResourceLoader(jinja2.BaseLoader):
 
 
 def environment(subdir: str = "") -> jinja2.Environment:
-    """The strict environment every template is rendered with (``subdir``: e.g. ``pil``)."""
+    """The strict environment every template is rendered with (``subdir``: e.g. ``pil``); every
+    template reads the status codes as ``status`` (:data:`fxtgen.model.status.CODES`)."""
     root = template_root()
-    return jinja2.Environment(
+    env = jinja2.Environment(
         loader=ResourceLoader(root.joinpath(subdir) if subdir else root),
         keep_trailing_newline=True,
         undefined=jinja2.StrictUndefined,
     )
+    env.globals["status"] = CODES
+    return env

@@ -44,11 +44,9 @@ def campaign_command(args) -> int:
         probe_scheduler(args.scheduler)
     elif args.workers:
         check_workers(args.workers)
-    cols, summary, t_final, timing = run_campaign(
-        spec, law, args.spec, cfg, workers=args.workers, scheduler=args.scheduler
-    )
-    write_campaign(out, campaign_files(spec, cfg, cols, summary, t_final), args.force)
-    print(format_summary(summary, timing))
+    result = run_campaign(spec, law, args.spec, cfg, workers=args.workers, scheduler=args.scheduler)
+    write_campaign(out, campaign_files(spec, cfg, result), args.force)
+    print(format_summary(result.summary, result.timing))
     print(
         f"wrote {out}/ ({next(n for n in RESULTS if (out / n).exists())}, summary.json, "
         f"campaign.json)"
@@ -56,9 +54,9 @@ def campaign_command(args) -> int:
     if args.plot:
         from fxtgen.report.campaign_plots import plot_campaign
 
-        T = error_time(t_final)
+        T = error_time(result.t_final)
         for p in plot_campaign(
-            cols,
+            result.columns,
             args.plot,
             spec.states[0],
             None if T is None else f"err_after_{T:g}",

@@ -40,7 +40,6 @@ from fxtgen.errors import FxtError
 from fxtgen.laws import FAMILIES
 from fxtgen.model import tunable
 from fxtgen.model.expr import names, to_text
-from fxtgen.model.status import STATUS_PARAM_RANGE, STATUS_PARAM_RULE
 from fxtgen.output import Folder, OutputError, manifest_files, write_folder
 from fxtgen.templating import environment
 from fxtgen.version import __version__
@@ -380,8 +379,6 @@ class Codegen:
             "U_RATE": limits["u_rate"],
             "u_max_fixed": "u_max" not in by_name,
             "u_rate_fixed": "u_rate" not in by_name,
-            "PARAM_RANGE": STATUS_PARAM_RANGE,
-            "PARAM_RULE": STATUS_PARAM_RULE,
         }
 
     def gain_lines(self) -> list[str]:

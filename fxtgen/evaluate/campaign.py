@@ -32,15 +32,23 @@ import numpy as np
 from fxtgen import progress
 from fxtgen.errors import FxtError, SpecError
 from fxtgen.model.problem import Spec, Where
+from fxtgen.model.status import (
+    BAD_SCENARIO,
+    CODES,
+    STATUS_CONSTRAINT,
+    STATUS_OK,
+    STATUS_TEXT,
+)
 from fxtgen.output import Folder, check_folder, manifest_files, sha256_of, write_folder
 from fxtgen.report.metrics import ERROR_AFTER_TIMES
 from fxtgen.spec import limits
 from fxtgen.spec.scenarios import Distribution, check_varied, draw, parse_distribution
-from fxtgen.targets.sim import BAD_SCENARIO, PLANT_NONFINITE, STATUS_TEXT, Engine, Sources
+from fxtgen.targets.sim import Engine, Sources
 from fxtgen.version import __version__
 
-CONSTRAINT = 2
 RESULTS = ("results.parquet", "results.csv")
+#: what the status column's values are (the step's codes, then the simulator's own)
+STATUS_LEGEND = ", ".join(f"{c.value} {c.name}" for c in CODES.step + CODES.simulator[1:])
 QUANTILES = (0.5, 0.9, 0.95, 0.99, 1.0)
 WORST = 5
 #: Seconds a Dask scheduler has to answer (connection and handshake).
@@ -358,6 +366,20 @@ def check_complete(engine: Engine, sc: np.ndarray, m: np.ndarray, filled: np.nda
         )
 
 
+#: the scenario's scalar fields, one result column each (templates/sim.h.j2, the scenario struct)
+SCENARIO_SCALARS = (
+    "u_min",
+    "u_max",
+    "d_bias",
+    "d_amp",
+    "d_omega",
+    "d_phase",
+    "jitter",
+    "t_final",
+    "substeps",
+)
+
+
 def columns(engine: Engine, sc: np.ndarray, m: np.ndarray) -> dict[str, np.ndarray]:
     """Flat named columns: index, the scenario's inputs, its metrics, violation and fault."""
     mod = engine.module
@@ -372,17 +394,7 @@ def columns(engine: Engine, sc: np.ndarray, m: np.ndarray) -> dict[str, np.ndarr
         out[f"p_{p}"] = sc["p"][:, j]
     for j, s in enumerate(mod.STATES):
         out[f"noise_{s}"] = sc["noise"][:, j]
-    for key in (
-        "u_min",
-        "u_max",
-        "d_bias",
-        "d_amp",
-        "d_omega",
-        "d_phase",
-        "jitter",
-        "t_final",
-        "substeps",
-    ):
+    for key in SCENARIO_SCALARS:
         out[key] = sc[key]
     for key in ("status", "samples", "t_end", "settling_time", "output_settling_time"):
         out[key] = m[key]
@@ -395,11 +407,11 @@ def columns(engine: Engine, sc: np.ndarray, m: np.ndarray) -> dict[str, np.ndarr
     for key in ("peak_u", "peak_u_after_1s", "tv_u", "violations", "t_violation"):
         out[key] = m[key]
     out["violation"] = (
-        (m["status"] == CONSTRAINT)
+        (m["status"] == STATUS_CONSTRAINT)
         | (m["violations"] > 0)
         | np.any(m["max_z_over_kb"] >= 1, axis=1)
     )
-    out["fault"] = ~np.isin(m["status"], (0, CONSTRAINT))
+    out["fault"] = ~np.isin(m["status"], (STATUS_OK, STATUS_CONSTRAINT))
     return {k: np.ascontiguousarray(v) for k, v in out.items()}
 
 
@@ -414,17 +426,7 @@ def scenario_from_row(engine: Engine, cols: dict[str, np.ndarray], k: int) -> np
     sc["noise"][0] = [cols[f"noise_{s}"][k] for s in mod.STATES]
     if getattr(mod, "CONTROLLER_PARAMETERS", None):
         sc["params"][0] = [cols[f"tunable_{p}"][k] for p in mod.CONTROLLER_PARAMETERS]
-    for key in (
-        "u_min",
-        "u_max",
-        "d_bias",
-        "d_amp",
-        "d_omega",
-        "d_phase",
-        "jitter",
-        "t_final",
-        "substeps",
-    ):
+    for key in SCENARIO_SCALARS:
         sc[key] = cols[key][k]
     return sc[0]
 
@@ -591,8 +593,7 @@ def summarize(cols: dict[str, np.ndarray], t_final: float) -> dict:
 def format_summary(s: dict, timing: dict | None = None) -> str:
     lines = [
         f"{s['samples']} scenarios: {s['completed']} completed; status counts "
-        f"{s['status_counts']} (0 done, 1 non-finite, 2 constraint, 3 Newton, "
-        f"{PLANT_NONFINITE} plant non-finite, {BAD_SCENARIO} invalid)"
+        f"{s['status_counts']} ({STATUS_LEGEND})"
     ]
     for key, what in (
         ("violation", "constraint violation (some |z_i| >= kb_i)"),
@@ -625,14 +626,13 @@ def _num(v: float | None) -> str:
     return "inf" if v is None else f"{v:.4g}"
 
 
-def campaign_files(
-    spec: Spec, cfg: Campaign, cols: dict, summary: dict, t_final: float
-) -> dict[str, bytes]:
-    name, data = results_bytes(cols)
+def campaign_files(spec: Spec, cfg: Campaign, result: CampaignRun) -> dict[str, bytes]:
+    """The campaign folder's files: the results, summary.json and campaign.json (the manifest)."""
+    name, data = results_bytes(result.columns)
     files = {
         name: data,
         "summary.json": (
-            json.dumps(summary, indent=2, sort_keys=True, allow_nan=False) + "\n"
+            json.dumps(result.summary, indent=2, sort_keys=True, allow_nan=False) + "\n"
         ).encode(),
     }
     meta = {
@@ -640,7 +640,7 @@ def campaign_files(
         "spec": spec.source,
         "spec_sha256": spec.text_hash,
         "name": spec.name,
-        "t_final": t_final,
+        "t_final": result.t_final,
         "results": name,
         "files": manifest_files(files),
         **cfg.settings(),
@@ -695,6 +695,18 @@ def build_engine(spec: Spec, law, spec_path: str) -> Engine:
         return Engine.build(law, spec, Path(spec_path).name)
 
 
+@dataclass(frozen=True)
+class CampaignRun:
+    """What `fxtgen campaign` and :meth:`fxtgen.api.Controller.campaign` report: the result
+    columns (index order), their :func:`summarize` (summary.json), the simulated horizon and
+    the timing of :func:`run`."""
+
+    columns: dict[str, np.ndarray]
+    summary: dict
+    t_final: float
+    timing: dict
+
+
 def run_campaign(
     spec: Spec,
     law,
@@ -702,13 +714,12 @@ def run_campaign(
     cfg: Campaign,
     workers: int | None = None,
     scheduler: str | None = None,
-) -> tuple[dict[str, np.ndarray], dict, float, dict]:
-    """Build the simulator and run ``cfg``: (columns, summary, t_final, timing), what
-    `fxtgen campaign` and :meth:`fxtgen.api.Controller.campaign` report."""
+) -> CampaignRun:
+    """Build the simulator and run ``cfg``."""
     engine = build_engine(spec, law, spec_path)
     t_final = cfg.t_final if cfg.t_final is not None else law.chain.t_final
     cols, timing = run(engine, cfg, workers=workers, scheduler=scheduler)
-    return cols, summarize(cols, t_final), t_final, timing
+    return CampaignRun(cols, summarize(cols, t_final), t_final, timing)
 
 
 def same_value(a, b) -> bool:

@@ -23,8 +23,8 @@ from typing import Any
 from fxtgen.codegen.loader import build_temporary
 from fxtgen.derive.law import Law
 from fxtgen.model.problem import Chain
+from fxtgen.model.status import STATUS_TEXT
 from fxtgen.sim.closed_loop import Conditions, sample_count, simulate
-from fxtgen.targets.sim import STATUS_TEXT
 from fxtgen.targets.sim_h import SampleTimes
 
 #: sample times tried above the spec's: h, 2h, 4h, ... up to H_MAX (s)

@@ -21,15 +21,9 @@ from fxtgen.errors import FxtError
 from fxtgen.laws.fxt.gains import capped_rate, capped_update
 from fxtgen.model import actuator
 from fxtgen.model.problem import Chain
-from fxtgen.model.status import STATUS_CONSTRAINT, STATUS_NONFINITE, STATUS_OK
+from fxtgen.model.status import STATUS_CONSTRAINT, STATUS_NONFINITE, STATUS_OK, STATUS_TEXT
 from fxtgen.model.trajectory import RunContext, Trajectory
 from fxtgen.spec import limits
-
-STATUS_TEXT = {
-    STATUS_NONFINITE: "non-finite state",
-    STATUS_CONSTRAINT: "state constraint |z_i| < kb_i violated",
-    3: "Newton solve failed",
-}
 
 
 class LawController:

@@ -27,6 +27,7 @@ from fxtgen.codegen.build import CASADI_VERSION, STRICT_FLAGS, Codegen, compile_
 from fxtgen.codegen.printer import print_kernel
 from fxtgen.derive.law import Law
 from fxtgen.errors import FxtError
+from fxtgen.model.status import CODES
 from fxtgen.output import MANIFEST_BYTES, FileKind, check_file, write_file
 from fxtgen.sim.closed_loop import plant_rk4
 from fxtgen.version import __version__
@@ -271,7 +272,8 @@ def controller_unit(gen: Codegen, std: Standard = FMI2) -> Unit:
             vr_status,
             "output",
             "discrete",
-            "controller status of the sample at t_k: 0 OK, 1 NONFINITE, 2 CONSTRAINT, 3 NEWTON",
+            "controller status of the sample at t_k: "
+            + ", ".join(f"{c.value} {c.name}" for c in CODES.step),
             kind="Integer",
         )
     )

@@ -40,22 +40,13 @@ from fxtgen.errors import FxtError
 from fxtgen.model import scale
 from fxtgen.model.expr import Expr
 from fxtgen.model.problem import Spec
-from fxtgen.model.status import BAD_SCENARIO, ESCAPED, PLANT_NONFINITE
+from fxtgen.model.status import STATUS_TEXT
 from fxtgen.model.trajectory import RunContext, Trajectory
 from fxtgen.report.metrics import ERROR_AFTER_TIMES
-from fxtgen.sim.closed_loop import STATUS_TEXT as CONTROLLER_STATUS
 from fxtgen.sim.closed_loop import run_context
 from fxtgen.spec import limits
 from fxtgen.targets import sim_cache
 
-#: Status codes of a run beyond the controller's 0..3 (templates/sim.h.j2).
-STATUS_TEXT = {
-    **CONTROLLER_STATUS,
-    PLANT_NONFINITE: "the plant state became non-finite",
-    BAD_SCENARIO: "invalid scenario (t_final, substeps, jitter, u_min > u_max, delay, lag, "
-    "noise_hz, gain or a run-time parameter refused), nothing run",
-    ESCAPED: "diverged (the plant state left its escape bounds)",
-}
 #: the longest compute delay of a scenario (samples; the ring buffer on the C's stack)
 DELAY_MAX = 64
 MODELS = {"true": 0, "nominal": 1}

@@ -69,7 +69,7 @@ typedef double chain5_model_error_real;
  *   untouched (but for st->status).
  * The output is always finite: should st->last_u itself not be finite (a corrupted or never
  * initialised state), the output on a fault is the safe value 0.0 instead. */
-#define CHAIN5_MODEL_ERROR_OK 0
+#define CHAIN5_MODEL_ERROR_OK 0          /* a fresh output */
 #define CHAIN5_MODEL_ERROR_NONFINITE 1   /* non-finite t, x or intermediate value */
 #define CHAIN5_MODEL_ERROR_CONSTRAINT 2  /* some |z_i| >= kb_i: outside the constrained set */
 /* (code 3, NEWTON, is never returned: this controller has no implicit step) */

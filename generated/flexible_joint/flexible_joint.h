@@ -69,7 +69,7 @@ typedef double flexible_joint_real;
  *   untouched (but for st->status).
  * The output is always finite: should st->last_u itself not be finite (a corrupted or never
  * initialised state), the output on a fault is the safe value 0.0 instead. */
-#define FLEXIBLE_JOINT_OK 0
+#define FLEXIBLE_JOINT_OK 0          /* a fresh output */
 #define FLEXIBLE_JOINT_NONFINITE 1   /* non-finite t, x or intermediate value */
 #define FLEXIBLE_JOINT_CONSTRAINT 2  /* some |z_i| >= kb_i: outside the constrained set */
 #define FLEXIBLE_JOINT_NEWTON 3      /* an implicit virtual control did not converge */

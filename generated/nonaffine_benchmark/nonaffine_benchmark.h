@@ -67,7 +67,7 @@ typedef double nonaffine_benchmark_real;
  *   untouched (but for st->status).
  * The output is always finite: should st->last_u itself not be finite (a corrupted or never
  * initialised state), the output on a fault is the safe value 0.0 instead. */
-#define NONAFFINE_BENCHMARK_OK 0
+#define NONAFFINE_BENCHMARK_OK 0          /* a fresh output */
 #define NONAFFINE_BENCHMARK_NONFINITE 1   /* non-finite t, x or intermediate value */
 #define NONAFFINE_BENCHMARK_CONSTRAINT 2  /* some |z_i| >= kb_i: outside the constrained set */
 #define NONAFFINE_BENCHMARK_NEWTON 3      /* an implicit virtual control did not converge */

@@ -63,7 +63,7 @@ typedef double paper_example_a_real;
  *   untouched (but for st->status).
  * The output is always finite: should st->last_u itself not be finite (a corrupted or never
  * initialised state), the output on a fault is the safe value 0.0 instead. */
-#define PAPER_EXAMPLE_A_OK 0
+#define PAPER_EXAMPLE_A_OK 0          /* a fresh output */
 #define PAPER_EXAMPLE_A_NONFINITE 1   /* non-finite t, x or intermediate value */
 #define PAPER_EXAMPLE_A_CONSTRAINT 2  /* some |z_i| >= kb_i: outside the constrained set */
 #define PAPER_EXAMPLE_A_NEWTON 3      /* an implicit virtual control did not converge */

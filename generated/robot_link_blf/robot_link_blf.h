@@ -50,7 +50,7 @@ typedef double robot_link_blf_real;
  *   untouched (but for st->status).
  * The output is always finite: should st->last_u itself not be finite (a corrupted or never
  * initialised state), the output on a fault is the safe value 0.0 instead. */
-#define ROBOT_LINK_BLF_OK 0
+#define ROBOT_LINK_BLF_OK 0          /* a fresh output */
 #define ROBOT_LINK_BLF_NONFINITE 1   /* non-finite t, x or intermediate value */
 #define ROBOT_LINK_BLF_CONSTRAINT 2  /* some |z_i| >= kb_i: outside the constrained set */
 /* (code 3, NEWTON, is never returned: this controller has no implicit step) */

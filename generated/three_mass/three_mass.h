@@ -74,7 +74,7 @@ typedef double three_mass_real;
  *   untouched (but for st->status).
  * The output is always finite: should st->last_u itself not be finite (a corrupted or never
  * initialised state), the output on a fault is the safe value 0.0 instead. */
-#define THREE_MASS_OK 0
+#define THREE_MASS_OK 0          /* a fresh output */
 #define THREE_MASS_NONFINITE 1   /* non-finite t, x or intermediate value */
 #define THREE_MASS_CONSTRAINT 2  /* some |z_i| >= kb_i: outside the constrained set */
 #define THREE_MASS_NEWTON 3      /* an implicit virtual control did not converge */

@@ -16,9 +16,10 @@ import pytest
 from fxtgen.cli.main import main
 from fxtgen.errors import FxtError, SpecError
 from fxtgen.evaluate import campaign as C
+from fxtgen.model.status import BAD_SCENARIO
 from fxtgen.pipeline import prepare
 from fxtgen.spec.load import load_spec, spec_from_text
-from fxtgen.targets.sim import BAD_SCENARIO, Engine
+from fxtgen.targets.sim import Engine
 
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "robot_link.yaml"
 TEXT = EXAMPLE.read_text()

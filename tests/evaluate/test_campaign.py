@@ -194,9 +194,8 @@ def test_campaign_replay_and_csv_fallback(engine, spec_file, tmp_path, capsys, m
     out2 = tmp_path / "run_csv"
     meta = json.loads((out / "campaign.json").read_text())
     spec, eng = engine
-    C.write_campaign(
-        out2, C.campaign_files(spec, C.Campaign.from_spec(spec), cols, summary, meta["t_final"])
-    )
+    result = C.CampaignRun(cols, summary, meta["t_final"], {})
+    C.write_campaign(out2, C.campaign_files(spec, C.Campaign.from_spec(spec), result))
     assert (out2 / "results.csv").exists() and not (out2 / "results.parquet").exists()
     cols2 = C.read_results(out2)
     for key, v in cols.items():

@@ -25,10 +25,11 @@ from fxtgen.cli import main
 from fxtgen.codegen.build import STRICT_FLAGS
 from fxtgen.codegen.loader import build_temporary
 from fxtgen.derive.law import derive
+from fxtgen.model.status import BAD_SCENARIO
 from fxtgen.pipeline import prepare
 from fxtgen.report.metrics import metrics
 from fxtgen.sim.closed_loop import simulate
-from fxtgen.targets.sim import BAD_SCENARIO, Engine, SimCodegen, _plant_function
+from fxtgen.targets.sim import Engine, SimCodegen, _plant_function
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 SPEC = EXAMPLES / "paper_example_a.yaml"

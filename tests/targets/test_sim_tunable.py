@@ -14,10 +14,11 @@ import pytest
 
 from fxtgen.errors import FxtError, SpecError
 from fxtgen.evaluate.campaign import Campaign, run
+from fxtgen.model.status import BAD_SCENARIO
 from fxtgen.pipeline import prepare_spec
 from fxtgen.sim.closed_loop import simulate
 from fxtgen.spec.load import spec_from_text
-from fxtgen.targets.sim import BAD_SCENARIO, Engine
+from fxtgen.targets.sim import Engine
 
 ROBOT = (Path(__file__).resolve().parents[2] / "examples" / "robot_link.yaml").read_text()
 TUNABLE = "tunable: [k, kp, kb, mu]\n"
