@@ -522,42 +522,49 @@ def cmd_fmu(args) -> int:
 
 def cmd_verify(args) -> int:
     from fxtgen.evaluate.verify import format_table, json_rows, verify
-    from fxtgen.report.metrics import write_json
 
     spec, _, law = prepare(args.spec)
-    rows = verify(
-        law,
-        Path(args.spec).name,
-        precision=args.precision,
-        points=args.points,
-        t_final=args.t_final,
-        full=args.full,
-        spec=spec,
-    )
-    print(format_table(rows))
-    if args.json:
-        write_json({"checks": json_rows(rows), "passed": all(r["pass"] for r in rows)}, args.json)
-    return 0 if all(r["pass"] for r in rows) else 1
+    options = _options(args, "precision", "points", "t_final", "full")
+    rows = verify(law, Path(args.spec).name, spec=spec, **options)
+    passed = all(r["pass"] for r in rows)
+    return _report(format_table(rows), {"checks": json_rows(rows), "passed": passed}, args, passed)
 
 
 def cmd_pil(args) -> int:
-    from fxtgen.report.metrics import write_json
     from fxtgen.targets.pil import format_report, json_ready, pil
 
     _, _, law = prepare(args.spec)
-    result = pil(
-        law,
-        Path(args.spec).name,
-        precision=args.precision,
-        board=args.board,
-        t_final=args.t_final,
-        keep=args.keep,
-        timeout=args.timeout,
-    )
-    print(format_report(result))
+    options = _options(args, "precision", "board", "t_final", "keep", "timeout")
+    result = pil(law, Path(args.spec).name, **options)
+    return _report(format_report(result), json_ready(result), args, result["passed"])
+
+
+def _options(args, *names: str) -> dict:
+    """The arguments ``names`` as keyword arguments (each option's dest is the parameter's)."""
+    return {name: getattr(args, name) for name in names}
+
+
+def _report(text: str, data: dict, args, passed: bool) -> int:
+    """A check's report on stdout and, with --json, its data; exit status 0 when it passed."""
+    from fxtgen.report.metrics import write_json
+
+    print(text)
     if args.json:
-        write_json(json_ready(result), args.json)
-    return 0 if result["passed"] else 1
+        write_json(data, args.json)
+    return 0 if passed else 1
+
+
+def _precision_option(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--precision", choices=("double", "float"), default="double", help=PRECISION_HELP
+    )
+
+
+def _dask_options(p: argparse.ArgumentParser, workers: str) -> None:
+    """--workers N (help ``workers``) or --scheduler ADDR: where a command's runs go."""
+    group = p.add_mutually_exclusive_group()
+    group.add_argument("--workers", type=_workers, default=None, help=workers)
+    group.add_argument("--scheduler", metavar="ADDR", help="an existing Dask scheduler")
 
 
 SPEC_HELP = "the plant spec (YAML, docs/spec.md)"
@@ -733,14 +740,7 @@ def parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--substeps", type=_count, help="RK4 steps per sample (default 1)")
     p.add_argument("--chunk", type=_count, help="scenarios per Dask task (default: automatic)")
-    group = p.add_mutually_exclusive_group()
-    group.add_argument(
-        "--workers",
-        type=_workers,
-        default=None,
-        help="local worker processes (default: the CPU count; 0: no Dask)",
-    )
-    group.add_argument("--scheduler", metavar="ADDR", help="an existing Dask scheduler")
+    _dask_options(p, "local worker processes (default: the CPU count; 0: no Dask)")
     p.add_argument(
         "--out",
         metavar="DIR",
@@ -809,14 +809,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--csv-dir", metavar="D", help="one CSV per run: D/<law>_<case>.csv")
     p.add_argument("--plot", metavar="DIR", help="u and |y - y_d| per case: DIR/<case>.png")
     p.add_argument("--no-margin", action="store_true", help="skip the sample-time margin")
-    group = p.add_mutually_exclusive_group()
-    group.add_argument(
-        "--workers",
-        type=_workers,
-        default=None,
-        help="run the rows on this many local Dask worker processes (default: in this process)",
+    _dask_options(
+        p, "run the rows on this many local Dask worker processes (default: in this process)"
     )
-    group.add_argument("--scheduler", metavar="ADDR", help="an existing Dask scheduler")
     p.set_defaults(func=cmd_robustness)
 
     p = sub.add_parser("build", help="generate the C controller and Python binding")
@@ -835,9 +830,7 @@ def parser() -> argparse.ArgumentParser:
         help="replace the earlier build's files even if they were edited (never a "
         "file fxtgen did not write)",
     )
-    p.add_argument(
-        "--precision", choices=("double", "float"), default="double", help=PRECISION_HELP
-    )
+    _precision_option(p)
     p.add_argument(
         "--no-compile",
         action="store_true",
@@ -891,9 +884,7 @@ def parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("verify", help="compare the generated C with the numpy reference")
     p.add_argument("spec", help=SPEC_HELP)
-    p.add_argument(
-        "--precision", choices=("double", "float"), default="double", help=PRECISION_HELP
-    )
+    _precision_option(p)
     p.add_argument(
         "--points",
         type=_count,
@@ -917,9 +908,7 @@ def parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("pil", help="processor-in-the-loop: the C on an emulated Cortex-M4F")
     p.add_argument("spec", help=SPEC_HELP)
-    p.add_argument(
-        "--precision", choices=("double", "float"), default="double", help=PRECISION_HELP
-    )
+    _precision_option(p)
     p.add_argument(
         "--board",
         choices=("mps2-an386",),
