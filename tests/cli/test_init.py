@@ -50,7 +50,7 @@ def test_the_starter_spec_is_commented_and_checks_clean(starter, capsys):
 def test_main_c_compiles_strictly_and_its_loop_tracks(starter, compiler, tmp_path):
     """The closed loop of main.c (the generated C against the spec's true plant, RK4 with the
     input held, 10 s at 1 ms): every sample OK, |y - y_d| over the last 2 s within 1e-4 m
-    (measured 6.5e-6; the band the spec asks for is 2e-2)."""
+    (measured 9.1e-6; the band the spec asks for is 2e-2)."""
     exe = tmp_path / "demo"
     subprocess.run(
         [
