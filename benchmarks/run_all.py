@@ -29,6 +29,33 @@ HERE = Path(__file__).resolve().parent
 
 #: issue 14: speed-up over CasADi's C of the same kernels, per example
 PEER_TARGETS = {"paper_example_a": 1.4, "robot_link": 1.1, "nonaffine_benchmark": 1.4}
+#: instructions per step at most (gcc -O2, double): 1.4x fewer than the strong peer measured
+#: when the target was set (CasADi's C of fxtgen's own kernels)
+STRONG_TARGETS = {
+    "paper_example_a": 4636,
+    "robot_link": 1566,
+    "nonaffine_benchmark": 4295,
+    "three_mass": 14450,
+}
+
+
+def strong_peer_lines(step: list[dict]) -> list[str]:
+    """The targets against the strong peer: instructions per step (double), and float ahead
+    of the tgmath peer."""
+    lines = []
+    for r in step:
+        want = STRONG_TARGETS.get(r["name"])
+        if want is None:
+            continue
+        d, f = r["peer"]["double"], r["peer"]["float"]
+        lines.append(
+            f"- {r['name']} <= {want} instructions per step (1.4x the strong peer): "
+            f"{d['ir']:.0f}, {d['ir_strong'] / d['ir']:.2f}x the strong peer's "
+            f"{d['ir_strong']:.0f} (time {d['ns_strong'] / d['ns_strong_fx']:.2f}x) -> "
+            f"{verdict(d['ir'] <= want)}; float ahead of the tgmath peer: "
+            f"{f['ir_strong'] / f['ir']:.2f}x -> {verdict(f['ir'] < f['ir_strong'])}"
+        )
+    return lines
 
 
 def verdict(ok: bool) -> str:
@@ -117,6 +144,7 @@ def main(argv=None) -> None:
         targets.append(
             f"- paper example <= 6000 instructions per step: {ir:.0f} -> {verdict(ir <= 6000)}"
         )
+    targets += strong_peer_lines(step)
     targets += scaling.target_lines(scal["fxtgen"])
     targets += [ln for ln in s5 if ln.startswith("- flash")]
     print("\n".join(targets))

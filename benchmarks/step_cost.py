@@ -51,7 +51,12 @@ from fxtgen.reference import ReferenceController
 from fxtgen.sim.closed_loop import LawController, simulate  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
-DEFAULT_EXAMPLES = ["paper_example_a.yaml", "robot_link.yaml", "nonaffine_benchmark.yaml"]
+DEFAULT_EXAMPLES = [
+    "paper_example_a.yaml",
+    "robot_link.yaml",
+    "nonaffine_benchmark.yaml",
+    "three_mass.yaml",
+]
 CALL_NAMES = dict(LIBM_CALLS)
 
 
