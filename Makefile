@@ -14,11 +14,15 @@ $(STAMP): pyproject.toml
 	$(VENV)/bin/python -m pip install -q -e '.[dev]'
 	touch $(STAMP)
 
+# one pytest-xdist worker per core, idle workers stealing queued tests (every test writes only
+# under its tmp_path; the simulator cache is keyed by content and built by atomic rename)
+PYTEST := $(VENV)/bin/python -m pytest -q -n auto --dist worksteal
+
 test: venv  ## the whole suite (what CI runs)
-	$(VENV)/bin/python -m pytest -q
+	$(PYTEST)
 
 test-fast: venv  ## the inner loop: every test not marked slow
-	$(VENV)/bin/python -m pytest -q -m 'not slow'
+	$(PYTEST) -m 'not slow'
 
 lint: venv  ## ruff check, ruff format --check, mypy
 	$(VENV)/bin/ruff check fxtgen tests benchmarks
