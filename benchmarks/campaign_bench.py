@@ -18,7 +18,9 @@ On the paper example (h = 1 ms), all in one run:
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -81,6 +83,52 @@ def throughput(law, engine, binding, t_final: float, reps: int) -> tuple[list, d
     return rows, r
 
 
+def startup_once(spec_path: str) -> dict:
+    """One campaign start-up in this (fresh) process, the simulator cached (what `fxtgen
+    campaign` costs before its first scenario, analysis aside): ``Engine.build`` (render,
+    content key, the cache entry verified and loaded), then the 2-worker local cluster's start
+    and warm-up (``startup_s`` of a one-scenario campaign)."""
+    spec, _, law = prepare(spec_path)
+    load = os.getloadavg()[0]
+    w, c = time.perf_counter(), time.process_time()
+    engine = Engine.build(law, spec, Path(spec_path).name)
+    build, cpu = time.perf_counter() - w, time.process_time() - c
+    one = C.Campaign.from_spec(spec, samples=1, seed=1, t_final=law.chain.sample_time)
+    cluster = C.run(engine, one, workers=2)[1]["startup_s"]
+    return {"build": build, "build_cpu": cpu, "cluster": cluster, "load": load}
+
+
+def startup(spec_path: str, reps: int) -> dict:
+    """Medians of :func:`startup_once` over ``reps`` fresh processes (the simulator cached by
+    a first one), and the range of the load."""
+    runs = []
+    for k in range(reps + 1):
+        cmd = [sys.executable, __file__, "--startup", spec_path]
+        out = subprocess.run(cmd, capture_output=True, text=True, check=True).stdout
+        if k:  # the first one fills the cache
+            runs.append(json.loads(out.strip().splitlines()[-1]))
+    total = [r["build"] + r["cluster"] for r in runs]
+    return {
+        "build": median(r["build"] for r in runs),
+        "build_cpu": median(r["build_cpu"] for r in runs),
+        "cluster": median(r["cluster"] for r in runs),
+        "total": median(total),
+        "load": (min(r["load"] for r in runs), max(r["load"] for r in runs)),
+    }
+
+
+def startup_lines(s: dict, name: str) -> list[str]:
+    return [
+        f"- campaign start-up with the simulator cached ({name}, 2 local workers; median of "
+        f"fresh processes): simulator build {s['build']:.2f} s ({s['build_cpu']:.2f} s "
+        f"CPU: render, content key, cache entry verified and loaded) + cluster start and "
+        f"warm-up {s['cluster']:.2f} s = {s['total']:.2f} s at load "
+        f"{s['load'][0]:.1f}-{s['load'][1]:.1f} (target <= 3 s -> "
+        f"{_verdict(s['total'] <= 3.0)})",
+        "",
+    ]
+
+
 def main(argv=None) -> list[str]:
     ap = argparse.ArgumentParser()
     ap.add_argument("--spec", default=str(EXAMPLES / "paper_example_a.yaml"))
@@ -90,7 +138,11 @@ def main(argv=None) -> list[str]:
     ap.add_argument("--reps", type=int, default=3)
     ap.add_argument("--quick", action="store_true", help="tiny sizes (smoke test)")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--startup", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
+    if args.startup:
+        print(json.dumps(startup_once(args.startup)))
+        return []
     if args.quick:
         args.samples, args.big, args.t_final, args.reps = 8, 8, 0.05, 1
     print(machine_line(), flush=True)
@@ -136,6 +188,7 @@ def main(argv=None) -> list[str]:
         f"{_verdict(target)}; {r['c_cpu'] / r['b_cpu']:.0f}x the binding-driven loop",
         "",
     ]
+    lines += startup_lines(startup(args.spec, args.reps), law.chain.name)
     cfg = C.Campaign.from_spec(spec, samples=args.samples, seed=1, vary=VARY, t_final=args.t_final)
     res = {}
     for w in (1, 2):

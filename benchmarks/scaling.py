@@ -385,8 +385,8 @@ def _fmt(v, spec: str) -> str:
     return format(v, spec) if isinstance(v, float) else str(v)
 
 
-#: whole `fxtgen build` targets (issue 14): N -> seconds
-BUILD_TARGETS = {8: 8.0, 12: 30.0}
+#: whole `fxtgen build` targets: N -> seconds (wall and CPU judged apart)
+BUILD_TARGETS = {8: 8.0, 12: 25.0}
 
 
 def _ok(r: dict) -> str:
