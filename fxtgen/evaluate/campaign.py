@@ -243,7 +243,10 @@ def dask_client(workers: int | None, scheduler: str | None, timeout: float = SCH
     # Ctrl-C sends SIGINT to the whole process group. It is ignored while the cluster starts:
     # the worker processes inherit it ignored (Python keeps an ignored SIGINT), so only this
     # process ends them, without their tracebacks (a Ctrl-C during those seconds is lost:
-    # docs/campaign.md). A task exception the interrupted client leaves behind is not logged.
+    # docs/campaign.md). A task exception the interrupted client leaves behind is not logged,
+    # nor are the workers' own logs below CRITICAL: a failing task reaches the client as its
+    # exception, and an interrupted cluster's workers log a traceback for the heartbeat that
+    # meets the closed scheduler (CommClosedError, seen under load).
     main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
     try:
@@ -252,7 +255,7 @@ def dask_client(workers: int | None, scheduler: str | None, timeout: float = SCH
             threads_per_worker=1,
             processes=True,
             dashboard_address=None,
-            silence_logs=logging.ERROR,
+            silence_logs=logging.CRITICAL,
         )
     finally:
         if main:
