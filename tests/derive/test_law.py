@@ -47,26 +47,31 @@ def law_of(plant="affine2", **opts):
     return text_law(spec_text(plant, **opts))
 
 
-def evaluate_both(law, ref: Reference, pt: dict):
-    c = law.evaluate(
-        pt["t"],
-        pt["X"],
-        pt["theta"],
-        yd=pt["yd"],
-        filt=pt["filt"],
-        warm=pt["warm"],
-        start=pt.get("start"),
+def point_args(pt: dict) -> tuple[tuple, dict]:
+    """(t, X, theta), {yd, filt, warm, start} of a point, as evaluate takes them."""
+    return (pt["t"], pt["X"], pt["theta"]), {
+        "yd": pt["yd"],
+        "filt": pt["filt"],
+        "warm": pt["warm"],
+        "start": pt.get("start"),
+    }
+
+
+#: the keywords of the points that evaluate_batch takes one row per point of
+ROWS = ("yd", "filt", "warm", "start")
+
+
+def reference_rows(ref: Reference, pts: list[dict]) -> list:
+    """The reference's Evaluation at every point: one :meth:`Reference.evaluate_batch` (bit for
+    bit the per-point :meth:`Reference.evaluate`, tests/derive/test_reference.py) when the
+    points agree on which keywords they give, else one call a point."""
+    given = {k: [pt.get(k) is not None for pt in pts] for k in ROWS}
+    if not all(all(g) or not any(g) for g in given.values()):
+        return [ref.evaluate(*args, **kw) for args, kw in map(point_args, pts)]
+    rows = {k: [pt[k] for pt in pts] if all(g) else None for k, g in given.items()}
+    return ref.evaluate_batch(
+        [pt["t"] for pt in pts], [pt["X"] for pt in pts], [pt["theta"] for pt in pts], **rows
     )
-    r = ref.evaluate(
-        pt["t"],
-        pt["X"],
-        pt["theta"],
-        yd=pt["yd"],
-        filt=pt["filt"],
-        warm=pt["warm"],
-        start=pt.get("start"),
-    )
-    return c, r
 
 
 def compare(law, count: int, seed: int = 0, points=None) -> dict:
@@ -75,8 +80,9 @@ def compare(law, count: int, seed: int = 0, points=None) -> dict:
     worst = dict.fromkeys(KEYS, 0.0)
     pts = admissible_points(law, count, seed, starts=True) if points is None else points
     assert len(pts) == count
-    for pt in pts:
-        c, r = evaluate_both(law, ref, pt)
+    for pt, r in zip(pts, reference_rows(ref, pts), strict=True):
+        args, kw = point_args(pt)
+        c = law.evaluate(*args, **kw)
         assert c["status"] == r.status == 0, (c["status"], r.status, pt)
         for key in KEYS:
             e = rel(c[key], getattr(r, key))

@@ -56,7 +56,16 @@ def controllers():
     }
 
 
-@pytest.mark.parametrize("first", [(1e308, -1e308), (5.0, 0.0), (0.0, float("nan"))])
+#: 3000 samples through the numpy reference and the CasADi driver each (~5 s CPU a glitch):
+#: the inner loop keeps the state outside the box, the far and non-finite glitches are slow
+@pytest.mark.parametrize(
+    "first",
+    [
+        pytest.param((1e308, -1e308), marks=pytest.mark.slow),
+        (5.0, 0.0),
+        pytest.param((0.0, float("nan")), marks=pytest.mark.slow),
+    ],
+)
 def test_glitch_at_the_first_sample_anchors_nothing(first):
     box = law().chain.box["x1"]
     assert box == (-0.5, 0.5) and law().chain.start_order > 0
