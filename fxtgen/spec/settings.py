@@ -331,9 +331,11 @@ class SettingsChecker(LeafChecker):
         if not isinstance(item.value, list):
             return self.real(item, leaf)
         if len(item.value) != len(states):
+            what = "quantum" if leaf is RESOLUTION else "sigma"
             self.err(
                 item.where,
-                f"expected one sigma per state ({', '.join(states)}), got {len(item.value)} values",
+                f"expected one {what} per state ({', '.join(states)}), "
+                f"got {len(item.value)} values",
             )
             return None
         values = [self.real(child, leaf) for child in item.value]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import re
 from dataclasses import asdict
 from pathlib import Path
 
@@ -624,5 +625,13 @@ def test_the_loop_budget_keys_are_read_and_checked():
     with pytest.raises(SpecError) as info:
         spec_from_text(base + "sensors: {resolution: [0.001, 0]}\n", "tiny.yaml")
     assert "tiny.yaml:" in str(info.value) and "sensors.resolution" in str(info.value)
+    # a list of the wrong length names what each entry is: a quantum (the noise's: a sigma)
+    with pytest.raises(SpecError) as info:
+        spec_from_text(base + "sensors: {resolution: [0.001, 0.001, 0.001]}\n", "tiny.yaml")
+    assert re.search(
+        r"tiny\.yaml:\d+:\d+: sensors\.resolution: expected one quantum per state \(x1, x2\), "
+        r"got 3 values",
+        str(info.value),
+    ), str(info.value)
     with pytest.raises(SpecError, match="actuator.lag"):
         spec_from_text(base + "actuator: {lag: -1}\n", "tiny.yaml")
