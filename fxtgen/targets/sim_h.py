@@ -6,17 +6,17 @@ where the loop itself takes milliseconds. Here the controller and the simulator
 (:mod:`fxtgen.targets.sim`) are compiled once into objects with h an external constant
 ``<name>_sample_time`` (the header's ``<NAME>_SAMPLE_TIME`` names it; nothing else of the C
 changes), and each h is one link of those objects with a one-line file defining the constant
-(~30 ms): ``lib<name>_sim_h<bits>.so`` beside the objects, in a private temporary folder of
-this process (removed with the :class:`SampleTimes`; not the shared simulator cache, whose
-entries hold one verified library each, :mod:`fxtgen.targets.sim_cache`). The constant is
+(~30 ms). Each linked library is an entry of the shared simulator cache
+(:mod:`fxtgen.targets.sim_cache`: private, verified by sha256, keyed by the sources and the
+one-line file), so a second `check` of the same spec loads its margin's libraries without
+compiling; the objects are compiled, on the first miss only, in a private temporary folder of
+this process (removed with the :class:`SampleTimes`). The constant is
 read-only and per library, so loops at different h never share state; the same arithmetic runs
 as in the C built at that h (tests/targets/test_sim_h.py compares them bit for bit).
 """
 
 from __future__ import annotations
 
-import os
-import struct
 import subprocess
 import tempfile
 from pathlib import Path
@@ -28,7 +28,8 @@ import numpy as np
 from fxtgen.codegen.build import STRICT_FLAGS, BuildError, _compiler
 from fxtgen.derive.law import Law
 from fxtgen.model.problem import Spec
-from fxtgen.targets.sim import MODELS, SimCodegen
+from fxtgen.targets import sim_cache
+from fxtgen.targets.sim import MODELS, SimCodegen, Sources
 
 
 class LinkTimeCodegen(SimCodegen):
@@ -52,39 +53,36 @@ def compile_objects(directory: Path, name: str) -> None:
         raise BuildError(f"compiling {name}.c failed ({' '.join(cmd)}):\n{proc.stderr}")
 
 
-def link_at(directory: Path, name: str, h: float) -> Path:
-    """``lib<name>_sim_h<bits>.so``: the objects of ``directory`` with the sample time h
-    (linked once per h)."""
-    bits = struct.pack(">d", h).hex()
-    lib = directory / f"lib{name}_sim_h{bits}.so"
-    if lib.exists():
-        return lib
-    with tempfile.TemporaryDirectory(prefix=f".h{bits}.", dir=directory) as tmp:
-        source = Path(tmp) / "sample_time.c"
-        source.write_text(
-            f'#include "{name}.h"\n'
-            f"/* the sample time of this library (fxtgen.targets.sim_h) */\n"
-            f"const double {name}_sample_time = {h!r};\n"
-        )
-        out = Path(tmp) / lib.name
-        cmd = [
-            _compiler(None),
-            *STRICT_FLAGS,
-            "-I.",
-            "-fPIC",
-            "-shared",
-            "-Wl,-Bsymbolic",
-            "-o",
-            str(out),
-            f"{name}.o",
-            f"{name}_sim.o",
-            str(source),
-            "-lm",
-        ]
-        proc = subprocess.run(cmd, cwd=directory, capture_output=True, text=True)
-        if proc.returncode != 0:
-            raise BuildError(f"linking {lib.name} failed ({' '.join(cmd)}):\n{proc.stderr}")
-        os.replace(out, lib)
+def sample_time_source(name: str, h: float) -> str:
+    """The one-line C file defining the sample time h of a library."""
+    return (
+        f'#include "{name}.h"\n'
+        f"/* the sample time of this library (fxtgen.targets.sim_h) */\n"
+        f"const double {name}_sample_time = {h!r};\n"
+    )
+
+
+def link_at(objects: Path, directory: Path, name: str) -> Path:
+    """``lib<name>_sim.so`` in ``directory``: the objects of ``objects`` with
+    ``directory/sample_time.c`` (one link per h)."""
+    lib = directory / f"lib{name}_sim.so"
+    cmd = [
+        _compiler(None),
+        *STRICT_FLAGS,
+        "-I.",
+        "-fPIC",
+        "-shared",
+        "-Wl,-Bsymbolic",
+        "-o",
+        lib.name,
+        str(objects / f"{name}.o"),
+        str(objects / f"{name}_sim.o"),
+        "sample_time.c",
+        "-lm",
+    ]
+    proc = subprocess.run(cmd, cwd=directory, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise BuildError(f"linking {lib.name} failed ({' '.join(cmd)}):\n{proc.stderr}")
     return lib
 
 
@@ -93,16 +91,26 @@ class SampleTimes:
     structured arrays of :class:`fxtgen.targets.sim.Engine`)."""
 
     def __init__(self, law: Law, spec: Spec, spec_file: str = "<python>"):
-        name = law.chain.name
+        self.name = law.chain.name
         files = LinkTimeCodegen(law, spec, spec_file).render()
-        self._folder = tempfile.TemporaryDirectory(prefix="fxtgen-sim-h-")  # 0700
-        self.directory = Path(self._folder.name)
-        for fname in (f"{name}.c", f"{name}.h", f"{name}_sim.c", f"{name}_sim.h"):
-            (self.directory / fname).write_text(files[fname])
-        compile_objects(self.directory, name)
-        self.module = ModuleType(f"fxtgen_sim_h_{name}")  # the binding rendered here
-        exec(compile(files[f"{name}_sim.py"], f"<{name}_sim.py>", "exec"), self.module.__dict__)
+        self.files = {
+            f: files[f] for f in (f"{self.name}{ext}" for ext in (".c", ".h", "_sim.c", "_sim.h"))
+        }
+        self.module = ModuleType(f"fxtgen_sim_h_{self.name}")  # the binding rendered here
+        code = compile(files[f"{self.name}_sim.py"], f"<{self.name}_sim.py>", "exec")
+        exec(code, self.module.__dict__)
+        self._objects: tempfile.TemporaryDirectory | None = None  # compiled on the first miss
         self._sims: dict[float, Any] = {}  # h -> Simulator of the generated module
+
+    def _link(self, directory: Path, name: str) -> Path:
+        """The cache's build of one entry: the objects (compiled once, privately), linked with
+        the entry's sample_time.c."""
+        if self._objects is None:
+            self._objects = tempfile.TemporaryDirectory(prefix="fxtgen-sim-h-")  # 0700
+            for fname, text in self.files.items():
+                (Path(self._objects.name) / fname).write_text(text)
+            compile_objects(Path(self._objects.name), name)
+        return link_at(Path(self._objects.name), directory, name)
 
     def scenarios(self, count: int, model: str = "true") -> np.ndarray:
         """``count`` scenarios at the spec's defaults on ``model`` ("true" or "nominal")."""
@@ -111,6 +119,9 @@ class SampleTimes:
     def run(self, h: float, scenarios: np.ndarray) -> np.ndarray:
         """Metrics of every scenario with the controller and the loop at sample time h."""
         if h not in self._sims:
-            lib = link_at(self.directory, self.module.NAME, h)
-            self._sims[h] = self.module.Simulator(str(lib))
+            src = Sources(
+                self.name, {**self.files, "sample_time.c": sample_time_source(self.name, h)}
+            )
+            lib = sim_cache.library(src.key, self.name, src.files, self._link)
+            self._sims[h] = self.module.Simulator(lib)
         return self._sims[h].run(scenarios)

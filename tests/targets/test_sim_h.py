@@ -60,3 +60,25 @@ def test_margin_in_c_agrees_with_the_binding_loops():
 
     assert verdicts(c) == verdicts(python)
     assert sum(not r["stable"] for r in c["trials"]) >= 2
+
+
+def test_linked_libraries_come_from_the_simulator_cache(tmp_path, monkeypatch):
+    """A second SampleTimes of the same law (a second `check`) loads every h from the cache,
+    compiling and linking nothing, with the same metrics; each h is its own verified entry."""
+    import fxtgen.targets.sim_h as sim_h
+
+    monkeypatch.setenv("FXTGEN_SIM_CACHE", str(tmp_path / "cache"))
+    spec, law = case()
+    first = SampleTimes(law, spec, "m.yaml")
+    sc = first.scenarios(1, "nominal")
+    runs = {h: first.run(h, sc).tobytes() for h in (0.02, 0.04)}
+    assert len(list((tmp_path / "cache").iterdir())) == 2
+
+    def refuse(*_args):
+        raise AssertionError("compiled or linked although the cache holds the library")
+
+    monkeypatch.setattr(sim_h, "compile_objects", refuse)
+    monkeypatch.setattr(sim_h, "link_at", refuse)
+    second = SampleTimes(law, spec, "m.yaml")
+    assert {h: second.run(h, sc).tobytes() for h in runs} == runs
+    assert runs[0.02] != runs[0.04]
