@@ -251,7 +251,9 @@ def _view(
     it, ``room`` (a share of the height) left free at the top for a note; with ``focus`` (a
     mask of the samples, e.g. those before a fault) the range is that of the focused samples,
     the others widening it by at most VIEW_SPANS spans (a diverging tail leaves the view
-    instead of flattening the run before it). Returns the lines left out of view."""
+    instead of flattening the run before it; a span at least that of ``lines``, so that a tail
+    within the box or the band after an early fault stays in view). Returns the lines left
+    out of view."""
 
     def values(select: bool) -> np.ndarray:
         parts = [np.asarray(d, dtype=float).ravel() for d in data]
@@ -268,8 +270,10 @@ def _view(
     lo, hi = float(finite.min()), float(finite.max())
     span = hi - lo if hi > lo else max(abs(hi), 1e-12)
     if every.size:
-        lo = max(float(every.min()), lo - VIEW_SPANS * span)
-        hi = min(float(every.max()), hi + VIEW_SPANS * span)
+        edges = [v for v in lines if math.isfinite(v)]
+        reach = VIEW_SPANS * max(span, max(edges, default=0.0) - min(edges, default=0.0))
+        lo = max(float(every.min()), lo - reach)
+        hi = min(float(every.max()), hi + reach)
         span = hi - lo if hi > lo else span
     shown = [v for v in lines if lo - VIEW_SPANS * span <= v <= hi + VIEW_SPANS * span]
     lo, hi = min([lo, *shown]), max([hi, *shown])

@@ -339,6 +339,16 @@ def test_view_keeps_the_data_readable():
     focus = np.arange(tail.size) < z.size
     _view(ax, [tail], focus=focus)
     assert ax.get_ylim()[1] < 0.01 + 1.1 * VIEW_SPANS * 0.02
+    # a fault at the 2nd of 200 samples, the run going on inside its box [5, 40]: the view is
+    # the whole run [14, 22] (it was the first two samples' 0.12 wide range); the edge 40,
+    # more than VIEW_SPANS data spans away, is left out as any far line is
+    level = 18.0 + 4.0 * np.sin(np.linspace(0, 6, 200))
+    early = np.arange(level.size) < 2
+    assert _view(ax, [level], [5.0, 40.0], focus=early) == [40.0]
+    lo, hi = ax.get_ylim()
+    assert lo < 5.0 and level.max() < hi < 40.0
+    _view(ax, [np.concatenate([level, [1e187]])], [5.0, 40.0], focus=np.arange(201) < 200)
+    assert ax.get_ylim()[1] < 40.0 + 1.1 * VIEW_SPANS * 35.0  # still no diverging tail
 
 
 @pytest.mark.slow  # over 6 s on a busy 2-core host
