@@ -307,7 +307,8 @@ def _whole(
     late = hoisted(nodes, events)
     zero = literal(0.0, precision)
     size = sum(1 for n in nodes.values() if n.op != ca.OP_OUTPUT)
-    decls = [f"{real} w[{max(size, 1)}];"] + [f"{names[k]} = {zero};" for k in sorted(late)]
+    work = [f"{real} w[{size}];"] if size else []  # a kernel of constants only has none
+    decls = work + [f"{names[k]} = {zero};" for k in sorted(late)]
     body: list[str] = []
     held: list[int] = []  # the conditions of the open blocks
     for kind, k in events:

@@ -104,6 +104,33 @@ def test_lazy_kernel_gives_casadis_bits(compiler, precision, tmp_path):
                 np.testing.assert_allclose(got, want, rtol=2e-6, atol=2e-6)
 
 
+@pytest.mark.parametrize("compiler", ("gcc", "clang"))
+def test_kernel_of_constants_only_compiles_strictly(compiler, tmp_path):
+    """A kernel whose outputs are all constants (a set-point reference) has no work array:
+    an unused ``w`` fails ``-Werror`` (the battery's set-point row did)."""
+    if shutil.which(compiler) is None:
+        pytest.skip(f"{compiler} not installed")
+    t = ca.SX.sym("t")
+    f = ca.Function("reference", [t], [ca.vertcat(1.0, 0.0)])
+    text = print_kernel(f, "reference", "double", "double", ("t",), ("yd",))
+    assert "w[" not in text
+    src = tmp_path / "r.c"
+    src.write_text(
+        f"#include <math.h>\n{text}\ndouble run(double t) {{ double y[2]; "
+        "reference(&t, y); return y[0] + 2.0 * y[1]; }\n"
+    )
+    lib = tmp_path / "r.so"
+    proc = subprocess.run(
+        [compiler, *STRICT, "-fPIC", "-shared", str(src), "-o", str(lib), "-lm"],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+    run = ctypes.CDLL(str(lib)).run
+    run.restype, run.argtypes = ctypes.c_double, [ctypes.c_double]
+    assert run(0.5) == 1.0
+
+
 @functools.cache
 def _paper():
     return prepare(str(ROOT / "examples" / "paper_example_a.yaml")).law
