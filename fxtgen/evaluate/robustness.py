@@ -43,8 +43,8 @@ from fxtgen.report.metrics import (
 )
 from fxtgen.sim.closed_loop import run_context, yd_value
 from fxtgen.spec.parser import parse_expr
-from fxtgen.targets.sim import Engine, Sources, sources
-from fxtgen.targets.sim_h import SampleTimes
+from fxtgen.targets.sim import Engine, Sources
+from fxtgen.targets.sim_h import SampleTimes, link_time_sources
 
 FAULT_NAMES = {k: v for k, v in STATUS_NAMES.items() if k != STATUS_OK}
 #: the nominal loop's peak |u| over [SAT_FROM s, t_final] is the reference of saturation_factor
@@ -134,12 +134,13 @@ class LawUnderTest:
         return self._rebuilt(("reference", str(reference)), replace(self.spec, reference=reference))
 
     def sources(self, h: float, disturbance: Expr | None) -> Sources:
-        """The closed-loop simulator of this law at sample time h (rendered, not compiled),
+        """The closed-loop simulator of this law at sample time h, a link-time constant
+        (rendered, not compiled: the rows of one law share the compile of its C),
         with ``disturbance`` added to the last state equation."""
         key = (h, None if disturbance is None else str(disturbance))
         if key not in self.rendered:
             law = replace(self.law, chain=replace(self.law.chain, sample_time=h))
-            self.rendered[key] = sources(law, self.spec, self.spec_file, disturbance)
+            self.rendered[key] = link_time_sources(law, self.spec, self.spec_file, disturbance)
         return self.rendered[key]
 
 

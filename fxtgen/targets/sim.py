@@ -24,6 +24,9 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
+import subprocess
+import tempfile
 from dataclasses import dataclass, replace
 from pathlib import Path
 from types import ModuleType
@@ -31,7 +34,15 @@ from types import ModuleType
 import casadi as ca
 import numpy as np
 
-from fxtgen.codegen.build import Codegen, compile_shared
+from fxtgen import progress
+from fxtgen.codegen.build import (
+    STRICT_FLAGS,
+    BuildError,
+    Codegen,
+    _compiler,
+    compile_plan,
+    compile_shared,
+)
 from fxtgen.codegen.loader import import_file
 from fxtgen.codegen.printer import print_kernel
 from fxtgen.derive.law import Law
@@ -181,9 +192,57 @@ class SimCodegen(Codegen):
 SIM_OPT = "-O1"
 
 
+#: the objects this process compiled, by the sha256 of what each includes (a battery's rows
+#: whose simulators differ only in the loop or only in a link-time h share one compile of the
+#: controller), in a private temporary folder removed at exit
+_OBJECTS: dict[str, Path] = {}
+_OBJECT_DIR: list[tempfile.TemporaryDirectory] = []
+
+
+def compile_object(directory: Path, source: str, headers: tuple[str, ...]) -> Path:
+    """``source`` of ``directory`` compiled (position independent, :data:`SIM_OPT`) once per
+    process and content of it and ``headers``."""
+    h = hashlib.sha256()
+    for fname in (source, *headers):
+        h.update(fname.encode() + b"\0" + (directory / fname).read_bytes() + b"\0")
+    key = h.hexdigest()
+    if key not in _OBJECTS:
+        if not _OBJECT_DIR:
+            _OBJECT_DIR.append(tempfile.TemporaryDirectory(prefix="fxtgen-objects-"))  # 0700
+        folder = Path(_OBJECT_DIR[0].name) / key[:20]
+        folder.mkdir()
+        for fname in (source, *headers):
+            shutil.copyfile(directory / fname, folder / fname)
+        cmd = [_compiler(None), *STRICT_FLAGS, SIM_OPT, "-fPIC", "-c", source]
+        with progress.stage(f"compile {source} ({SIM_OPT})"):
+            proc = subprocess.run(cmd, cwd=folder, capture_output=True, text=True)
+        if proc.returncode != 0:
+            raise BuildError(f"compiling {source} failed ({' '.join(cmd)}):\n{proc.stderr}")
+        _OBJECTS[key] = folder / (Path(source).stem + ".o")
+    return _OBJECTS[key]
+
+
 def compile_sim(directory: Path, name: str) -> Path:
-    """``lib<name>_sim.so`` from ``<name>.c`` and ``<name>_sim.c`` in ``directory``."""
-    return compile_shared(directory, f"{name}_sim", extra=(f"{name}.c", SIM_OPT))  # in directory
+    """``lib<name>_sim.so`` from ``<name>.c`` and ``<name>_sim.c`` in ``directory``, and its
+    ``sample_time.c`` when the sample time is a link-time constant
+    (:mod:`fxtgen.targets.sim_h`): each object compiled once per process and content
+    (:func:`compile_object`; the same bytes as one command), then linked; a simulator large
+    enough for gcc's parallel LTO (:func:`fxtgen.codegen.build.compile_plan`) in one command."""
+    with open(directory / f"{name}_sim.c", "rb") as f:
+        if compile_plan(sum(1 for _ in f))[1] > 1:
+            return compile_shared(directory, f"{name}_sim", extra=(f"{name}.c", SIM_OPT))
+    objects = [
+        compile_object(directory, f"{name}_sim.c", (f"{name}_sim.h", f"{name}.h")),
+        compile_object(directory, f"{name}.c", (f"{name}.h",)),
+    ]
+    h = ["sample_time.c", "-Wl,-Bsymbolic"] if (directory / "sample_time.c").exists() else []
+    lib = directory / f"lib{name}_sim.so"
+    cmd = [_compiler(None), *STRICT_FLAGS, "-I.", "-fPIC", "-shared", "-o", lib.name]
+    cmd += [*map(str, objects), *h, "-lm"]
+    proc = subprocess.run(cmd, cwd=directory, capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise BuildError(f"linking {lib.name} failed ({' '.join(cmd)}):\n{proc.stderr}")
+    return lib
 
 
 @dataclass(frozen=True)

@@ -9,27 +9,24 @@ changes), and each h is one link of those objects with a one-line file defining 
 (~30 ms). Each linked library is an entry of the shared simulator cache
 (:mod:`fxtgen.targets.sim_cache`: private, verified by sha256, keyed by the sources and the
 one-line file), so a second `check` of the same spec loads its margin's libraries without
-compiling; the objects are compiled, on the first miss only, in a private temporary folder of
-this process (removed with the :class:`SampleTimes`). The constant is
+compiling; the objects are compiled on the first miss only, once per process
+(:func:`fxtgen.targets.sim.compile_sim`, shared with the battery's rows). The constant is
 read-only and per library, so loops at different h never share state; the same arithmetic runs
 as in the C built at that h (tests/targets/test_sim_h.py compares them bit for bit).
 """
 
 from __future__ import annotations
 
-import subprocess
-import tempfile
-from pathlib import Path
 from types import ModuleType
 from typing import Any
 
 import numpy as np
 
-from fxtgen.codegen.build import STRICT_FLAGS, BuildError, _compiler
 from fxtgen.derive.law import Law
+from fxtgen.model.expr import Expr
 from fxtgen.model.problem import Spec
 from fxtgen.targets import sim_cache
-from fxtgen.targets.sim import MODELS, SimCodegen, Sources
+from fxtgen.targets.sim import MODELS, SimCodegen, Sources, compile_sim
 
 
 class LinkTimeCodegen(SimCodegen):
@@ -38,19 +35,6 @@ class LinkTimeCodegen(SimCodegen):
 
     def context(self) -> dict:
         return {**super().context(), "link_time_h": True}
-
-
-#: the objects' optimisation: gcc -O1 runs these loops as fast as -O2 for 70 % of the compile
-#: (paper example: objects 1.3 -> 0.9 s CPU; the same metrics bit for bit)
-OPT = "-O1"
-
-
-def compile_objects(directory: Path, name: str) -> None:
-    """``<name>.o`` and ``<name>_sim.o`` (position independent) in ``directory``."""
-    cmd = [_compiler(None), *STRICT_FLAGS, OPT, "-fPIC", "-c", f"{name}.c", f"{name}_sim.c"]
-    proc = subprocess.run(cmd, cwd=directory, capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise BuildError(f"compiling {name}.c failed ({' '.join(cmd)}):\n{proc.stderr}")
 
 
 def sample_time_source(name: str, h: float) -> str:
@@ -62,28 +46,17 @@ def sample_time_source(name: str, h: float) -> str:
     )
 
 
-def link_at(objects: Path, directory: Path, name: str) -> Path:
-    """``lib<name>_sim.so`` in ``directory``: the objects of ``objects`` with
-    ``directory/sample_time.c`` (one link per h)."""
-    lib = directory / f"lib{name}_sim.so"
-    cmd = [
-        _compiler(None),
-        *STRICT_FLAGS,
-        "-I.",
-        "-fPIC",
-        "-shared",
-        "-Wl,-Bsymbolic",
-        "-o",
-        lib.name,
-        str(objects / f"{name}.o"),
-        str(objects / f"{name}_sim.o"),
-        "sample_time.c",
-        "-lm",
-    ]
-    proc = subprocess.run(cmd, cwd=directory, capture_output=True, text=True)
-    if proc.returncode != 0:
-        raise BuildError(f"linking {lib.name} failed ({' '.join(cmd)}):\n{proc.stderr}")
-    return lib
+def link_time_sources(
+    law: Law, spec: Spec, spec_file: str = "<python>", disturbance: Expr | None = None
+) -> Sources:
+    """:func:`fxtgen.targets.sim.sources` with the sample time ``law.chain.sample_time`` a
+    link-time constant: simulators of one law at several h (a battery's rows) share the
+    compile of the controller and of the loop, each h one link."""
+    name = law.chain.name
+    files = LinkTimeCodegen(law, spec, spec_file, disturbance).render()
+    return Sources(
+        name, {**files, "sample_time.c": sample_time_source(name, law.chain.sample_time)}
+    )
 
 
 class SampleTimes:
@@ -99,18 +72,7 @@ class SampleTimes:
         self.module = ModuleType(f"fxtgen_sim_h_{self.name}")  # the binding rendered here
         code = compile(files[f"{self.name}_sim.py"], f"<{self.name}_sim.py>", "exec")
         exec(code, self.module.__dict__)
-        self._objects: tempfile.TemporaryDirectory | None = None  # compiled on the first miss
         self._sims: dict[float, Any] = {}  # h -> Simulator of the generated module
-
-    def _link(self, directory: Path, name: str) -> Path:
-        """The cache's build of one entry: the objects (compiled once, privately), linked with
-        the entry's sample_time.c."""
-        if self._objects is None:
-            self._objects = tempfile.TemporaryDirectory(prefix="fxtgen-sim-h-")  # 0700
-            for fname, text in self.files.items():
-                (Path(self._objects.name) / fname).write_text(text)
-            compile_objects(Path(self._objects.name), name)
-        return link_at(Path(self._objects.name), directory, name)
 
     def scenarios(self, count: int, model: str = "true") -> np.ndarray:
         """``count`` scenarios at the spec's defaults on ``model`` ("true" or "nominal")."""
@@ -122,6 +84,6 @@ class SampleTimes:
             src = Sources(
                 self.name, {**self.files, "sample_time.c": sample_time_source(self.name, h)}
             )
-            lib = sim_cache.library(src.key, self.name, src.files, self._link)
+            lib = sim_cache.library(src.key, self.name, src.files, compile_sim)
             self._sims[h] = self.module.Simulator(lib)
         return self._sims[h].run(scenarios)

@@ -77,8 +77,7 @@ def test_linked_libraries_come_from_the_simulator_cache(tmp_path, monkeypatch):
     def refuse(*_args):
         raise AssertionError("compiled or linked although the cache holds the library")
 
-    monkeypatch.setattr(sim_h, "compile_objects", refuse)
-    monkeypatch.setattr(sim_h, "link_at", refuse)
+    monkeypatch.setattr(sim_h, "compile_sim", refuse)
     second = SampleTimes(law, spec, "m.yaml")
     assert {h: second.run(h, sc).tobytes() for h in runs} == runs
     assert runs[0.02] != runs[0.04]
