@@ -16,11 +16,18 @@ pytestmark = pytest.mark.slow  # signals to fxtgen subprocesses mid-run
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 
 
+def _as_from_a_terminal() -> None:
+    """A shell's foreground command starts with SIGINT at its default; a test runner started
+    in the background (`make test &`) has it ignored, and Python keeps an ignored SIGINT."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _fxtgen(*args: str, **kwargs) -> subprocess.Popen:
     return subprocess.Popen(
         [sys.executable, "-m", "fxtgen.cli", *args],
         stderr=subprocess.PIPE,
         text=True,
+        preexec_fn=_as_from_a_terminal,
         **kwargs,
     )
 
