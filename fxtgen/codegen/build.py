@@ -79,6 +79,13 @@ def _environment(precision: str) -> jinja2.Environment:
     return env
 
 
+#: the printed kernels of the laws rendered last, by the identity of their kernel objects and
+#: the printing options: one law rendered at several sample times or with several simulators
+#: (a battery's rows: `replace` of the chain keeps the kernels) prints them once
+_PRINTED: dict[tuple, tuple[tuple, list[str]]] = {}
+PRINTED_MAX = 8
+
+
 class Codegen:
     """Renders one controller (SymForce-style: one object, templates, deterministic output)."""
 
@@ -210,18 +217,7 @@ class Codegen:
         lit = self.env.filters["lit"]
         tol, fail = (ch.newton_tol, NEWTON_FAIL) if p == "double" else FLOAT_NEWTON
         real = f"{self.name}_real"
-        kernel = functools.partial(print_kernel, real=real, precision=p, part_size=self.part_size())
-        kernels = []
-        if law.blend is not None:
-            kernels.append(kernel(law.blend, "blend", args=("s",), results=("m",)))
-        stages = zip(map(function, law.stages), map(function, law.residuals), strict=True)
-        for j, (stage, res) in enumerate(stages):
-            lazy = self.memo_paths(j)
-            kernels.append(kernel(stage, stage.name(), results=("out", "mw"), lazy=lazy))
-            kernels.append(kernel(res, res.name()))
-        kernels.append(kernel(function(law.output), "output"))
-        if law.start is not None:
-            kernels.append(kernel(function(law.start), "start_offset", args=("s",), results=("c",)))
+        kernels = self._printed(real, p, self.part_size())
         return {
             "banner": self.banner("c"),
             "name": self.name,
@@ -302,6 +298,31 @@ class Codegen:
                     reads.setdefault(i, []).append(tuple(tests[:cut]))
             out.append(reads)
         return out
+
+    def _printed(self, real: str, p: str, part: int | None) -> list[str]:
+        """The law's kernels in C, printed once per kernel objects and printing options
+        (:data:`_PRINTED`)."""
+        law = self.law
+        parts = (law.blend, *law.stages, *law.residuals, law.output, law.start)
+        key = (tuple(map(id, parts)), real, p, part)
+        if key in _PRINTED:
+            return list(_PRINTED[key][1])
+        kernel = functools.partial(print_kernel, real=real, precision=p, part_size=part)
+        kernels = []
+        if law.blend is not None:
+            kernels.append(kernel(law.blend, "blend", args=("s",), results=("m",)))
+        stages = zip(map(function, law.stages), map(function, law.residuals), strict=True)
+        for j, (stage, res) in enumerate(stages):
+            lazy = self.memo_paths(j)
+            kernels.append(kernel(stage, stage.name(), results=("out", "mw"), lazy=lazy))
+            kernels.append(kernel(res, res.name()))
+        kernels.append(kernel(function(law.output), "output"))
+        if law.start is not None:
+            kernels.append(kernel(function(law.start), "start_offset", args=("s",), results=("c",)))
+        _PRINTED[key] = (parts, kernels)  # parts held: their ids stay theirs
+        while len(_PRINTED) > PRINTED_MAX:
+            del _PRINTED[next(iter(_PRINTED))]
+        return list(kernels)
 
     def memo_paths(self, j: int) -> dict[tuple[str, int], tuple[tuple[str, int, bool], ...]]:
         """The ``lazy`` of implicit step j's stage kernel (:func:`print_kernel`): each memo

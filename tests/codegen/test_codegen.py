@@ -725,3 +725,25 @@ def test_transition_0_compiles_no_smooth_start():
     smooth = rendered("robot_link", "double")
     assert "start_offset(s, &s[S_START + 1]);" in smooth["robot_link.c"]
     assert "start[4]" in smooth["robot_link.h"]  # (t0, c_0, c_1, r): value and slope matched
+
+
+def test_kernels_printed_once_per_law_render_as_printed_afresh(monkeypatch):
+    """A law rendered at another sample time reuses its printed kernels (codegen.build._PRINTED):
+    the files equal a render with nothing remembered; another precision is printed anew."""
+    import fxtgen.codegen.build as build
+
+    law = law_of("paper_example_a")
+    other = replace(law, chain=replace(law.chain, sample_time=0.004))
+    Codegen(law, "double", "a.yaml").render()
+    calls, printer = [], build.print_kernel
+    monkeypatch.setattr(
+        build, "print_kernel", lambda *a, **k: calls.append(a[1]) or printer(*a, **k)
+    )
+    remembered = Codegen(other, "double", "a.yaml").render()
+    assert calls == []
+    build._PRINTED.clear()
+    assert Codegen(other, "double", "a.yaml").render() == remembered
+    assert calls  # printed again once forgotten
+    calls.clear()
+    Codegen(other, "float", "a.yaml").render()
+    assert calls
