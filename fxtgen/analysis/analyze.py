@@ -47,6 +47,7 @@ class Analysis:
     warnings: list[str] = field(default_factory=list)
     transition: str = ""  # how `transition: auto` chose T ("": not auto)
     constraints: list[str] = field(default_factory=list)  # what `constraints:` became, why
+    k_floors: list[str] = field(default_factory=list)  # the k_i that k_rate raised, why
 
 
 def analyze(spec: Spec) -> Analysis:
@@ -54,7 +55,7 @@ def analyze(spec: Spec) -> Analysis:
     ctl = spec.controller
     st = structure(spec)
     slopes = controllability.slopes(spec, st)
-    steps = spec_steps(spec, st)
+    steps, floors = spec_steps(spec, st)
     warnings = list(st.warnings) + smoothness_warnings(spec, st)
     flow = ctl.flow if ctl.compensation == "model" and FAMILIES[ctl.law].adaptive else "nominal"
     design = GainDesign.of(spec, steps, flow)
@@ -75,7 +76,9 @@ def analyze(spec: Spec) -> Analysis:
         path = steady_state_path(law, times) or []
         explained, more = constraints.explain(spec, chain, times, path)
         warnings += more
-    return Analysis(chain, slopes, z0, chain_bounds(chain), law, warnings, choice, explained)
+    return Analysis(
+        chain, slopes, z0, chain_bounds(chain), law, warnings, choice, explained, floors
+    )
 
 
 def _chain(

@@ -42,19 +42,27 @@ def open_loop_rates(st: Structure) -> list[float]:
     return rates
 
 
-def _gains_k(spec: Spec, st: Structure, per: dict[str, list]) -> list:
+def _gains_k(spec: Spec, st: Structure, per: dict[str, list]) -> tuple[list, list[str]]:
     """k_i: the family's setting (its `auto` values where `auto`), at least k_rate x the
-    open-loop rate of step i for a fixed-time family (section 6)."""
+    open-loop rate of step i for a fixed-time family (section 6); and a line for each k_i
+    that floor raised (printed by `fxtgen check`)."""
     ctl, N = spec.controller, len(st.chain_states)
     family = FAMILIES[ctl.law]
     k = [
         family.k_auto[min(i, len(family.k_auto) - 1)] if v == "auto" else v
         for i, v in enumerate(per[family.k_setting])
     ]
-    if family.fixed_time:
-        rates = open_loop_rates(st) + [0.0] * (N - len(st.states))
-        k = [max(float(v), float(ctl.k_rate) * r) for v, r in zip(k, rates, strict=True)]
-    return k
+    if not family.fixed_time:
+        return k, []
+    rates = open_loop_rates(st) + [0.0] * (N - len(st.states))
+    floors = [float(ctl.k_rate) * r for r in rates]
+    notes = [
+        f"k_{i} = {f:.4g} (k_rate {float(ctl.k_rate):g} x the model's open-loop rate "
+        f"|d f_{i}/d {st.chain_states[i - 1]}| = {r:.4g}/s; was {float(v):.4g})"
+        for i, (v, f, r) in enumerate(zip(k, floors, rates, strict=True), start=1)
+        if f > float(v)
+    ]
+    return [max(float(v), f) for v, f in zip(k, floors, strict=True)], notes
 
 
 def _check_robust(spec: Spec, n_steps: int) -> None:
@@ -121,11 +129,12 @@ def _nn_layout(spec: Spec, i: int, nodes) -> tuple[tuple | None, tuple | None]:
     return grid, None
 
 
-def spec_steps(spec: Spec, st: Structure) -> tuple[Step, ...]:
-    """The N steps as the spec sets them (kb NaN where `auto`, before any `gains: auto`)."""
+def spec_steps(spec: Spec, st: Structure) -> tuple[tuple[Step, ...], list[str]]:
+    """The N steps as the spec sets them (kb NaN where `auto`, before any `gains: auto`), and
+    the lines saying which k_i the k_rate floor raised."""
     ctl, n, N = spec.controller, len(st.states), len(st.chain_states)
     per = {key: per_step(spec, key, N) for key in PER_STEP_KEYS}
-    per["k"] = _gains_k(spec, st, per)
+    per["k"], floors = _gains_k(spec, st, per)
     _check_robust(spec, N)
     steps = []
     for i in range(1, N + 1):
@@ -148,4 +157,4 @@ def spec_steps(spec: Spec, st: Structure) -> tuple[Step, ...]:
                 patched=ctl.nonsingular_eps is not None and ctl.compensation == "model" and i < N,
             )
         )
-    return tuple(steps)
+    return tuple(steps), floors

@@ -56,6 +56,8 @@ def cmd_check(args) -> int:
             f"settling-time bound, paper eq. 63: {an.bounds['paper']:.4g} s; "
             f"exact coupling (docs section 5): {an.bounds['exact']:.4g} s"
         )
+        for line in an.k_floors:
+            print(f"gains: {line}")
         _print_auto_gains(ch)
     else:
         print(f"gains: k = {', '.join(f'{st.k:.6g}' for st in ch.steps)}")

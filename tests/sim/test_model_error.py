@@ -100,6 +100,17 @@ def test_k_rate_floors_the_current_loop_gain_and_holds_the_resistance_error():
     assert (np.abs(after.z) / after.kb).max() < 0.5
 
 
+def test_k_rate_floor_is_said_with_its_rate():
+    """`fxtgen check` prints which k_i the floor raised and from what (Analysis.k_floors)."""
+    spec = replace(load_spec(FLEX), controller=replace(load_spec(FLEX).controller, gains="spec"))
+    an = analyze(spec)
+    assert [st.k for st in an.chain.steps][4] == pytest.approx(100.0)
+    assert len(an.k_floors) == 1 and an.k_floors[0].startswith("k_5 = 100 (k_rate 1 x")
+    assert "= 100/s; was 1)" in an.k_floors[0]
+    off = analyze(replace(spec, controller=replace(spec.controller, k_rate=0.0)))
+    assert off.k_floors == []
+
+
 def test_k_rate_leaves_state_dependent_slopes_alone():
     spec = load_spec(SPEC.parent / "paper_example_a.yaml")  # d f_2/d x_2 = 2 sin(1) at x(0)
     spec = replace(spec, controller=replace(spec.controller, gains="spec"))  # k_rate alone
