@@ -150,7 +150,7 @@ def test_constraint_violation_stops_with_message():
     hold = derive(replace(tight, fallback=None))
     traj = simulate(hold, t_final=1.0, controller=build_temporary(hold).Controller())
     assert traj.message is not None and "t = 0.0000 s" in traj.message
-    assert "constraint" in traj.message and traj.t.size == 0
+    assert "|z_i| >= kb_i" in traj.message and traj.t.size == 0
     law = derive(tight)
     traj = simulate(law, t_final=1.0, controller=build_temporary(law).Controller())
     assert traj.message is not None and "t = 0.0000 s" in traj.message
