@@ -11,7 +11,7 @@ LONGEST = 80
 REASON = ("on purpose", "by design")
 #: long functions whose split (or stated reason) is still to come; the test fails when one of
 #: them is no longer long, so that the list only shrinks
-PENDING = {"fxtgen/codegen/build.py:_make_context", "fxtgen/evaluate/verify.py:_replayed"}
+PENDING = {"fxtgen/evaluate/verify.py:_replayed"}
 
 
 def _long_functions() -> dict[str, str]:

@@ -162,6 +162,7 @@ def test_lazy_memo_controller_steps_like_the_eager_one(tmp_path, monkeypatch):
         )
     )
     monkeypatch.setattr(codegen.Codegen, "memo_paths", lambda self, j: {})
+    monkeypatch.setattr(codegen, "_PRINTED", {})  # the lazy render's kernels are remembered
     eager_files = Codegen(_paper(), "double", f"{name}.yaml").render()
     assert eager_files[f"{name}.c"] != (tmp_path / "a" / name / f"{name}.c").read_text()
     eager = load(write_atomically(eager_files, tmp_path / "b" / name, True, name))
