@@ -25,6 +25,16 @@ ROOT = Path(__file__).resolve().parents[2]
 STRICT = ["-std=c99", "-Wall", "-Wextra", "-Wpedantic", "-Werror", "-O2"]
 
 
+def _compile_strictly(compiler: str, src: Path, lib: Path) -> None:
+    """``src`` into the shared library ``lib`` under STRICT: no diagnostic at all."""
+    proc = subprocess.run(
+        [compiler, *STRICT, "-fPIC", "-shared", str(src), "-o", str(lib), "-lm"],
+        capture_output=True,
+        text=True,
+    )
+    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+
+
 def _patched() -> ca.Function:
     """Shapes of the law's branches: a patched power, a nested select, a shared side."""
     x = ca.SX.sym("x", 2)
@@ -81,12 +91,7 @@ def test_lazy_kernel_gives_casadis_bits(compiler, precision, tmp_path):
         f"void run(const real *x, real *y) {{ k(x, y); }}\n"
     )
     lib = tmp_path / "k.so"
-    proc = subprocess.run(
-        [compiler, *STRICT, "-fPIC", "-shared", str(src), "-o", str(lib), "-lm"],
-        capture_output=True,
-        text=True,
-    )
-    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+    _compile_strictly(compiler, src, lib)
     run = ctypes.CDLL(str(lib)).run
     ctype = ctypes.c_double if precision == "double" else ctypes.c_float
     dtype = np.float64 if precision == "double" else np.float32
@@ -120,12 +125,7 @@ def test_kernel_of_constants_only_compiles_strictly(compiler, tmp_path):
         "reference(&t, y); return y[0] + 2.0 * y[1]; }\n"
     )
     lib = tmp_path / "r.so"
-    proc = subprocess.run(
-        [compiler, *STRICT, "-fPIC", "-shared", str(src), "-o", str(lib), "-lm"],
-        capture_output=True,
-        text=True,
-    )
-    assert proc.returncode == 0 and proc.stderr == "", proc.stderr
+    _compile_strictly(compiler, src, lib)
     run = ctypes.CDLL(str(lib)).run
     run.restype, run.argtypes = ctypes.c_double, [ctypes.c_double]
     assert run(0.5) == 1.0
