@@ -32,6 +32,7 @@ from fmpy.fmi3 import FMU3Slave
 from fmpy.logging import addLoggerProxy
 from fmpy.validation import validate_fmu
 from specs import analyze_text, spec_text, write_spec
+from toolchain import sanitizer_libs
 
 from fxtgen.cli import main
 from fxtgen.codegen.build import Codegen
@@ -735,14 +736,7 @@ def test_sanitized_run(example_fmus, tmp_path):
     """Both FMUs rebuilt with AddressSanitizer and UBSan (aborting on the first report) and run
     through faults, refused steps, FMU state round trips, reset and free, under FMPy (FMI 3:
     the refused steps log numbers through the FMU's own formatter)."""
-    libs = [
-        subprocess.run(
-            ["gcc", f"-print-file-name={n}"], capture_output=True, text=True
-        ).stdout.strip()
-        for n in ("libasan.so", "libubsan.so")
-    ]
-    if shutil.which("gcc") is None or not all(Path(p).is_absolute() for p in libs):
-        pytest.skip("gcc with libasan and libubsan needed")
+    libs = sanitizer_libs()
     include = Path(fmpy.__file__).parent / "c-code"
     dirs = []
     for path in example_fmus:

@@ -10,7 +10,6 @@ allocate with calloc themselves."""
 
 from __future__ import annotations
 
-import shutil
 import subprocess
 import zipfile
 from pathlib import Path
@@ -18,8 +17,9 @@ from pathlib import Path
 import fmpy
 import pytest
 from fmpy import read_model_description
+from toolchain import sanitizer_libs
 
-from fxtgen.cli.main import prepare
+from fxtgen.pipeline import prepare
 from fxtgen.targets.fmu import STANDARDS, export
 
 pytestmark = pytest.mark.slow  # a hostile C master under ASan/UBSan
@@ -120,25 +120,11 @@ EXPECTED_FMI3 = {
 }
 
 
-def _sanitizer_libs() -> list[str]:
-    if shutil.which("gcc") is None:
-        pytest.skip("gcc needed")
-    libs = [
-        subprocess.run(
-            ["gcc", f"-print-file-name={n}"], capture_output=True, text=True
-        ).stdout.strip()
-        for n in ("libasan.so", "libubsan.so")
-    ]
-    if not all(Path(p).is_absolute() for p in libs):
-        pytest.skip("gcc with libasan and libubsan needed")
-    return libs
-
-
 @pytest.fixture(scope="module", params=sorted(STANDARDS))
 def attack_run(tmp_path_factory, request) -> tuple[dict[str, int], str, str]:
     """(status per call, stderr, FMI version) of the driver against both FMUs of the robot
     link."""
-    _sanitizer_libs()
+    sanitizer_libs()
     fmi = request.param
     tmp = tmp_path_factory.mktemp("hostile")
     law = prepare(str(EXAMPLE)).law

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from specs import spec_text, write_spec
+from toolchain import sanitizer_libs
 
 from fxtgen.cli import main
 from fxtgen.codegen.loader import build_temporary
@@ -319,16 +320,7 @@ def test_sanitized_gateway(robot, tuned, recorded, tmp_path):
     Octave's own allocations, the mxArrays, are then checked too) through every misuse above,
     a closed loop with a saved state, and the parameters mid-run: no report, the same
     answers."""
-    if shutil.which("gcc") is None:
-        pytest.skip("gcc needed")
-    libs = [
-        subprocess.run(
-            ["gcc", f"-print-file-name={n}"], capture_output=True, text=True
-        ).stdout.strip()
-        for n in ("libasan.so", "libubsan.so")
-    ]
-    if not all(Path(p).is_absolute() for p in libs):
-        pytest.skip("gcc with libasan and libubsan needed")
+    libs = sanitizer_libs()
     flags = "-g -O1 -fsanitize=address,undefined -fno-sanitize-recover=undefined"
     for folder, name in ((robot, "robot_link"), (tuned, "robot_tuned")):
         for f in (f"{name}_mex.c", f"{name}.c", f"{name}.h"):
