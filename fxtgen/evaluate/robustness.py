@@ -270,16 +270,22 @@ def theta_caps(chain: Chain) -> tuple[float | None, ...]:
 def loop_row(traj: Trajectory, window: float, caps: tuple[float | None, ...] | None = None) -> dict:
     """The figures of one run (docs/robustness.md): completed, constraint held, box held,
     first fault, errors and input activity overall and over [window, t_final], theta at the
-    end against its cap (``caps``, per step)."""
+    end against its cap (``caps``, per step).
+
+    Held: from the first sample on, every |z_i| the controller reports < kb_i (z_1 against
+    the reference it tracks, y_d blended from the plant's output over the smooth start) and
+    no CONSTRAINT fault; the plant's own |y - y_d| < kb_1 from the end of the smooth start on
+    (t >= t_0 + T, where that reference is y_d itself: docs/spec.md `constraints`)."""
     t = np.asarray(traj.t, dtype=float)
     status = np.zeros(t.size, int) if traj.status is None else np.asarray(traj.status)
     bad = np.flatnonzero(status != 0)
     e1 = np.abs(traj.y - traj.yd)
     z_ratio = np.abs(traj.z) / traj.kb if t.size else np.zeros((0, 1))
+    blended = t < t[0] + traj.context.transition if t.size else np.zeros(0, bool)
     held = bool(
         t.size
         and traj.message is None
-        and np.all(e1 < traj.kb[0])
+        and np.all((e1 < traj.kb[0]) | blended)
         and np.all(z_ratio < 1)
         and not np.any(status == STATUS_CONSTRAINT)
     )

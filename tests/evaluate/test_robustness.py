@@ -38,7 +38,7 @@ from fxtgen.evaluate.robustness import (
     sweep_starts,
 )
 from fxtgen.model.cases import DEFAULT_CASES, DEPLOY_CASES, PRESETS
-from fxtgen.model.trajectory import Trajectory
+from fxtgen.model.trajectory import RunContext, Trajectory
 from fxtgen.report.metrics import input_activity, rms_above
 from fxtgen.sim.closed_loop import Conditions, plant_rk4, simulate
 from fxtgen.spec.load import spec_from_text
@@ -274,6 +274,41 @@ def test_loop_row_verdicts_from_a_synthetic_run():
     row = loop_row(gone, 0.3)
     assert not row["completed"] and not row["constraint_held"]
     assert row["first_fault"] == {"t": 0.5, "kind": "diverged"}
+
+
+def test_loop_row_judges_the_plant_against_y_d_after_the_smooth_start():
+    """Over the smooth start [0, T) the loop tracks y_d blended from the plant's output, so the
+    plant's |y - y_d| may reach kb_1 there (docs/spec.md `constraints`); the controller's
+    reported |z_i| < kb_i and the box are judged from t = 0."""
+    t = np.arange(6) * 0.1
+    tr = Trajectory(
+        name="s",
+        state_names=("x1",),
+        t=t,
+        x=np.array([[0.6], [0.55], [0.3], [0.2], [0.1], [0.1]]),
+        u=np.zeros(6),
+        yd=np.zeros(6),
+        z=np.full((6, 1), 0.1),
+        zeta=np.zeros((6, 1)),
+        theta=np.zeros((6, 1)),
+        kb=np.array([0.5]),
+        settle_eps=0.05,
+        status=np.zeros(6, int),
+        box={"x1": (-1.0, 1.0)},
+        context=RunContext(transition=0.25),
+    )
+    assert loop_row(tr, 0.3)["constraint_held"]  # |y - y_d| = 0.6 > kb_1 only before T
+    assert not loop_row(replace(tr, context=RunContext()), 0.3)["constraint_held"]  # no blend
+    late = tr.x.copy()
+    late[3] = 0.5  # |y - y_d| = kb_1 at t = 0.3 >= T
+    assert not loop_row(replace(tr, x=late), 0.3)["constraint_held"]
+    z = tr.z.copy()
+    z[0] = 0.5  # the controller's own |z_1| = kb_1 at t = 0, inside the blend
+    assert not loop_row(replace(tr, z=z), 0.3)["constraint_held"]
+    out = tr.x.copy()
+    out[1] = 1.2  # outside the box at t = 0.1, inside the blend
+    row = loop_row(replace(tr, x=out), 0.3)
+    assert row["constraint_held"] and not row["box_held"]
 
 
 def test_input_activity_closed_forms():
