@@ -10,6 +10,9 @@ from fxtgen.model.problem import Chain, Spec, Where
 
 WIDTH_WIDTHS = 10.0  # an RBF width beyond this many box widths of a feature: warned as flat
 KB_WIDTHS = 100.0  # kb_i beyond this many box widths of x_i: warned as meaningless
+#: -log of the smallest exp(-a) whose jets a double still holds: beyond it ||Psi_i||^2
+#: underflows between the nodes (or its derivatives overflow) and the law is 0/0 there
+DOUBLE_EXP = 700.0
 
 
 def kb_warnings(spec: Spec, chain: Chain, operating: dict[str, tuple[float, float]]) -> list[str]:
@@ -27,6 +30,39 @@ def kb_warnings(spec: Spec, chain: Chain, operating: dict[str, tuple[float, floa
                 "and x(0))"
             )
     return warnings
+
+
+def narrow_warnings(spec: Spec, chain: Chain) -> list[str]:
+    """The RBF width b_i against the node spacing s_f of each feature of a step i < N (whose
+    terms the later steps differentiate): midway between the nodes ||Psi_i||^2 =
+    exp(-a_i), a_i = sum_f s_f^2 / (2 b_i^2) (section 2), and the k = N - i derivatives of
+    its square root carry exp(a_i (k - 1/2)): beyond :data:`DOUBLE_EXP` a double holds
+    neither, and the law is not finite there (NONFINITE in the C)."""
+    for st in chain.steps[:-1]:
+        if st.grid is None or st.mu == 0.0:
+            continue
+        spacing = {
+            f: (nodes[-1] - nodes[0]) / (len(nodes) - 1)
+            for f, nodes in zip(st.features, st.grid, strict=True)
+            if len(nodes) > 1
+        }
+        a = sum(s**2 for s in spacing.values()) / (2.0 * st.width**2)
+        if a * max(1.0, chain.N - st.index - 0.5) <= DOUBLE_EXP:
+            continue
+        widest = max(spacing, key=spacing.__getitem__)
+        given = spec.where.get("controller.width")
+        where = replace(given, key="controller.nn.width") if given else Where(spec.source)
+        return [
+            f"{where}: the RBF width b = {st.width:g} is narrow for the node spacing of "
+            f"{widest} ({spacing[widest]:.4g} = {spacing[widest] / st.width:.3g} b; "
+            f"{', '.join(f'{f}: {v:.4g}' for f, v in spacing.items())}): midway between the "
+            f"nodes the features of step {st.index} fall to exp(-{a:.4g}), which a double does "
+            "not hold with its derivatives, and the law is not finite there (the C returns "
+            f"NONFINITE); write {widest} in units where its box is of order 1 (one width serves "
+            "every feature: docs/spec.md, Units and scaling), or give more nodes, or nn: "
+            f"{{width: {spacing[widest]:.3g}}} where no feature's box is then much narrower"
+        ]
+    return []
 
 
 def width_warnings(spec: Spec, chain: Chain) -> list[str]:

@@ -17,7 +17,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from fxtgen.analysis.path import steady_state_path, with_spec_start
+from fxtgen.analysis.path import path_failure, steady_state_path, with_spec_start
 from fxtgen.derive.law import Law, derive_parametric
 from fxtgen.model import scale
 
@@ -38,12 +38,9 @@ class Excursion:
         return f"{self.what} = {self.value:.4g} at t = {self.t:.3g} s, outside {self.bound}"
 
 
-def excursions(law: Law, x0=None) -> list[Excursion] | None:
-    """The first excursion of each quantity along the predicted start from ``x0`` (default
-    the spec's x(0)); [] when it stays inside, None where the path is not defined (no
-    reference expression, compensation other than `model`, a Newton step failing on it)."""
-    from fxtgen.reference import Reference
-
+def _start_path(law: Law, x0=None) -> tuple[Law, np.ndarray] | None:
+    """``law`` with the smooth start of ``x0`` (default the spec's x(0)) and the times of its
+    predicted start; None without a reference expression."""
     ch = law.chain
     if x0 is not None:
         ch = with_spec_start(replace(ch, initial_state=tuple(float(v) for v in x0)))
@@ -51,7 +48,20 @@ def excursions(law: Law, x0=None) -> list[Excursion] | None:
     if ch.reference is None:
         return None
     end = min(ch.t_final, ch.transition + 1.0)
-    times = np.linspace(0.0, end, int(PATH_RATE * end) + 1)
+    return law, np.linspace(0.0, end, int(PATH_RATE * end) + 1)
+
+
+def excursions(law: Law, x0=None) -> list[Excursion] | None:
+    """The first excursion of each quantity along the predicted start from ``x0`` (default
+    the spec's x(0)); [] when it stays inside, None where the path is not defined (no
+    reference expression, compensation other than `model`, a Newton step failing on it)."""
+    from fxtgen.reference import Reference
+
+    start = _start_path(law, x0)
+    if start is None:
+        return None
+    law, times = start
+    ch = law.chain
     with np.errstate(all="ignore"):
         path = steady_state_path(law, times)
     if path is None:
@@ -92,7 +102,11 @@ def describe(law: Law, x0=None) -> tuple[str, bool]:
     found = excursions(law, x0)
     span = f"[0, {min(ch.t_final, ch.transition + 1.0):g}] s"
     if found is None:
-        return f"start: the predicted path from {where} is not defined for this chain", False
+        start = _start_path(law, x0)
+        why = path_failure(*start) if start is not None else None
+        return f"start: the predicted path from {where} is not defined" + (
+            f": {why}" if why else " (no reference expression, or compensation other than model)"
+        ), False
     if not found:
         return (
             f"start: the predicted path from {where} (every z_i = 0) stays in the box and "

@@ -60,7 +60,9 @@ def auto_transition(parametric: ParametricLaw, chain: Chain) -> tuple[Chain, str
     if not finite:
         return (
             chain,
-            f"transition: auto: the predicted need is not defined; T = {chain.transition:g} s kept",
+            f"transition: auto: the predicted need is not defined at any T of "
+            f"{', '.join(f'{T:g}' for T in needs)} s (the reference path fails: check's "
+            f"warning says where); T = {chain.transition:g} s kept",
             parametric,
         )
     fits = [T for T, v in finite.items() if v <= NEED_SHARE * limit]

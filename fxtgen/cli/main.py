@@ -156,13 +156,21 @@ def _print_gains(spec_path: str, ch, say) -> None:
 def _print_actuator(ch, law) -> list[str]:
     """The reference's steady-state need against the actuator limit (docs/spec.md); returns
     the warning when the need is above it."""
-    from fxtgen.analysis.path import steady_state_need
+    from fxtgen.analysis.path import need_times, path_failure, steady_state_need
 
     need = steady_state_need(law)
     limit = f"actuator.max = {ch.u_max:g}" if ch.u_max is not None else "no actuator.max"
     if need is None:
-        print(f"actuator: {limit}; steady-state need not defined for this chain")
-        return []
+        why = path_failure(law, need_times(law))
+        if why is None:
+            print(
+                f"actuator: {limit}; steady-state need not defined for this chain (no "
+                "reference expression, or compensation other than model)"
+            )
+            return []
+        text = f"the reference cannot be followed exactly (every z_i = 0): {why}"
+        print(f"warning: {text}")
+        return [text]
     verdict = ""
     if ch.u_max is not None:
         verdict = (

@@ -238,6 +238,13 @@ class Law:
             res = numeric(self.residuals[j])
             w = float(np.asarray(numeric(self.stages[j])(s, a, m)[0]).ravel()[0])
             unknown = ch.steps[i - 1].next
+            if not math.isfinite(w):
+                return NewtonFailure(
+                    i,
+                    f"Newton for alpha_{i} (the {unknown} with f_{i} = w_{i}) cannot start: "
+                    f"w_{i} = {w:g}, the law's terms of steps 1..{i} are not finite at this "
+                    f"point (not f_{i}: see check's warnings on the RBF width, nn.width)",
+                )
 
             def G(value: float, j=j, a=a, m=m, res=res, w=w) -> tuple[float, float]:
                 trial = a.copy()

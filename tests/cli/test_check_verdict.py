@@ -115,3 +115,60 @@ def test_check_lists_the_run_time_parameters(capsys, tmp_path):
     line = next(ln for ln in out.splitlines() if ln.startswith("run-time parameters"))
     assert "k_1 = " in line and "in (0.5, 1e+06]" in line and "m = 0.05 in [0.04, 0.08]" in line
     assert rc == EXIT_WARNINGS  # the maglev's own warnings; the parameters add none
+
+
+SATURATING = """\
+name: sat
+states: [x1, x2]
+input: u
+dynamics:
+  x1: 2*tanh(x2)
+  x2: u
+reference: 3*sin(t)
+initial_state: [0, 0]
+box: {x1: [-4, 4], x2: [-3, 3]}
+"""
+
+
+def test_a_reference_path_newton_cannot_follow_is_a_warning_naming_the_step(tmp_path, capsys):
+    """x1' = 2 tanh(x2) < 2 cannot follow y_d' = 3 cos(t): along the reference Newton for
+    alpha_1 has no root. check said `steady-state need not defined for this chain` and `spec is
+    usable` (exit 0); now a warning names the time, the step and why."""
+    spec = tmp_path / "sat.yaml"
+    spec.write_text(SATURATING)
+    rc, out, _ = run(capsys, str(spec))
+    assert rc == EXIT_WARNINGS
+    line = next(ln for ln in out.splitlines() if ln.startswith("warning: the reference cannot"))
+    assert "along the reference at t = 0.75 s (x1 = 0.371, every z_j = 0)" in line
+    assert "Newton for alpha_1 (the x2 with f_1 = w_1 = 2.036) fails" in line
+    assert "no root in the box x2 in [-3, 3]" in line
+    start = next(ln for ln in out.splitlines() if ln.startswith("start: "))
+    assert "is not defined: along the reference at t = 0.76 s" in start
+
+
+def test_an_rbf_width_narrow_for_the_node_spacing_is_a_warning(tmp_path, capsys):
+    """A box of 120 with the default 5 nodes and width 1: midway between the nodes step 1's
+    ||Psi||^2 = exp(-900), and the control along the reference is not finite (the loop stops at
+    t = 1 s: NONFINITE); the warning names nn.width and the spacing, and width 30 cures it."""
+    from fxtgen.analysis.path import path_failure, steady_state_path
+    from fxtgen.pipeline import prepare
+
+    text = SATURATING.replace("2*tanh(x2)", "x2").replace("3*sin(t)", "40*sin(t)")
+    text = text.replace("box: {x1: [-4, 4], x2: [-3, 3]}", "box: {x1: [-60, 60], x2: [-60, 60]}")
+    spec = tmp_path / "wide.yaml"
+    spec.write_text(text)
+    rc, out, _ = run(capsys, str(spec))
+    assert rc == EXIT_WARNINGS
+    line = next(ln for ln in out.splitlines() if "controller.nn.width: the RBF width" in ln)
+    assert "b = 1 is narrow for the node spacing of x1 (30 = 30 b" in line
+    assert "exp(-900)" in line and "nn: {width: 30}" in line
+    path = next(ln for ln in out.splitlines() if ln.startswith("warning: the reference cannot"))
+    assert "at t = 1 s (x1 = 13.66, x2 = 41.61, every z_j = 0): the control u is not finite" in path
+    times = [0.0, 0.5, 1.0]
+    _, _, law = prepare(str(spec))
+    assert steady_state_path(law, times) is None and path_failure(law, times) is not None
+    spec.write_text(text + "controller: {nn: {width: 30}}\n")
+    _, _, law = prepare(str(spec))
+    assert steady_state_path(law, times) is not None and path_failure(law, times) is None
+    rc, out, _ = run(capsys, str(spec))
+    assert "narrow" not in out and "the reference cannot" not in out
