@@ -48,6 +48,8 @@ TOLERANCES = {"double": (1e-12, 1e-8, 1e-8), "float": (1e-3, 1e3, 1e-2)}
 #: patched) amplifies rounding-level differences by p |zeta_N|^(p-1) ~ 1e5: paper_example_a
 #: 2.9e-6 from t = 1.61 s on while dy stays 8.7e-14; the other examples 3e-14.
 NOMINAL_TOLERANCES = {"double": (1e-5, 1e-8), "float": (0.1, 1e-4)}
+#: the C's floating type per precision: the ulp of the closed loops' conditioning probes
+REAL = {"double": np.float64, "float": np.float32}
 #: Pointwise (double) at a point above the fixed tolerance: the tolerance of each component is
 #: FLOOR_K x its measured rounding floor (:func:`_floors`), never below the fixed tolerance and
 #: never above FLOOR_CEILING; the floor's probes move every input by up to FLOOR_ULPS ulp,
@@ -417,12 +419,13 @@ class _Replay:
 
 
 class _Jittered:
-    """A controller that reads its measurement moved by one ulp every sample, alternately up and
-    down: the rounding-level difference two correct implementations make in the errors z_i at
-    every step (not only in x(0)), for the conditioning estimate of :func:`_loop_rows`."""
+    """A controller that reads its measurement moved by one ulp of ``real`` (the C's floating
+    type) every sample, alternately up and down: the rounding-level difference two correct
+    implementations make in the errors z_i at every step (not only in x(0)), for the
+    conditioning estimate of :func:`_loop_rows`."""
 
-    def __init__(self, ctrl) -> None:
-        self.ctrl, self.k = ctrl, 0
+    def __init__(self, ctrl, real: type = np.float64) -> None:
+        self.ctrl, self.k, self.real = ctrl, 0, real
 
     @property
     def status(self) -> int:
@@ -430,8 +433,9 @@ class _Jittered:
 
     def step(self, t, x, yd=None) -> float:
         self.k += 1
-        x = np.asarray(x, dtype=float)
-        return self.ctrl.step(t, np.nextafter(x, math.inf if self.k % 2 else -math.inf), yd)
+        x = np.asarray(x, dtype=self.real)
+        moved = np.nextafter(x, self.real(math.inf if self.k % 2 else -math.inf))
+        return self.ctrl.step(t, moved.astype(float), yd)
 
 
 def _replayed(ch, replay: _Replay, label: str, horizon: float) -> list[dict] | None:
@@ -559,12 +563,20 @@ def _batched(ref: Reference, pts: dict) -> list:
 
 
 def _loop_rows(
-    law, c_side, probe, label: str, horizon: float, tdu: float, tdy: float
+    law,
+    c_side,
+    probe,
+    label: str,
+    horizon: float,
+    tdu: float,
+    tdy: float,
+    real: type = np.float64,
 ) -> list[dict]:
     """The C (``c_side``: a controller, or a :class:`_Replay` of the C simulator) against the
     reference in closed loop. Where that misses the fixed tolerance, the loop's own
-    conditioning is measured (``probe()``, a new double-precision C controller, against itself
-    from x(0) moved by one ulp, and with its measurement moved by one ulp at every sample, a
+    conditioning is measured (``probe()``, a new C controller of the precision under test,
+    whose floating type is ``real``, against itself from x(0) moved by one ulp of ``real``, and
+    with its measurement moved by one such ulp at every sample, a
     stronger perturbation than two implementations' rounding: the loop's amplification, which
     any correct implementation shares, measured where it is cheap, docs/verification.md); 10x
     the larger of the two is the floor of what any two
@@ -590,13 +602,13 @@ def _loop_rows(
     if (du > tdu or dy > tdy) and math.isfinite(du):
         x0 = np.array(ch.initial_state, float)
         moved = x0.copy()
-        moved[0] = np.nextafter(x0[0], math.inf)
+        moved[0] = float(np.nextafter(real(x0[0]), real(math.inf)))
         su, sy, _, _ = _closed_loop(ch, probe(), probe(), horizon, moved)
-        ju, jy, _, _ = _closed_loop(ch, probe(), _Jittered(probe()), horizon)
+        ju, jy, _, _ = _closed_loop(ch, probe(), _Jittered(probe(), real), horizon)
         tdu, tdy = max(tdu, 10 * su, 10 * ju), max(tdy, 10 * sy, 10 * jy)
         detail += (
-            f"; the loop is ill-conditioned here: the C (double) against itself from "
-            f"x1(0) + 1 ulp differs by du {su:.3g}, dy {sy:.3g}, with its measurement "
+            f"; the loop is ill-conditioned here: the C ({np.dtype(real).name}) against itself "
+            f"from x1(0) + 1 ulp differs by du {su:.3g}, dy {sy:.3g}, with its measurement "
             f"moved by 1 ulp every sample by du {ju:.3g}, dy {jy:.3g} (tolerance: 10x "
             "the larger)"
         )
@@ -720,13 +732,7 @@ def verify(
     tol_point, tol_du, tol_dy = TOLERANCES[precision]
     ch = law.chain
     binding = build_temporary(law, precision, spec_file)
-    doubles = [binding] if precision == "double" else []
-
-    def probe():
-        if not doubles:
-            doubles.append(build_temporary(law, "double", spec_file))
-        return doubles[0].Controller()
-
+    probe, real = binding.Controller, REAL[precision]
     engine = (
         Engine.build(law, spec, spec_file)
         if spec is not None and precision == "double" and ch.reference is not None
@@ -746,7 +752,7 @@ def verify(
             continue
         model = "nominal" if chain is nominal else "true"
         c_side = binding.Controller() if engine is None else _Replay(engine, model, seconds)
-        rows += _loop_rows(replace(law, chain=chain), c_side, probe, label, seconds, tdu, tdy)
+        rows += _loop_rows(replace(law, chain=chain), c_side, probe, label, seconds, tdu, tdy, real)
     if ch.tunables:
         rows += _moved_rows(law, binding, probe, points, seconds, precision)
     rows += _faults(law, binding, tol_point)
@@ -798,6 +804,7 @@ def _moved_rows(law, binding, probe, points: int, seconds: float, precision: str
         seconds,
         tol_du,
         tol_dy,
+        REAL[precision],
     )
 
 

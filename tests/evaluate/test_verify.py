@@ -133,6 +133,14 @@ def test_conditioning_probe_moves_the_measurement_by_one_ulp():
     np.testing.assert_array_equal(seen[0], np.nextafter(x, np.inf))
     np.testing.assert_array_equal(seen[1], np.nextafter(x, -np.inf))
     assert np.all(seen[0] != x) and np.all(seen[1] != x)
+    seen.clear()
+    single = V._Jittered(Echo(), np.float32)  # a float C: one ulp of float, not of double
+    x = np.array([1.0, -2.0, 0.1])
+    single.step(0.0, x), single.step(0.001, x)
+    x32 = x.astype(np.float32)
+    np.testing.assert_array_equal(seen[0], np.nextafter(x32, np.float32(np.inf)).astype(float))
+    np.testing.assert_array_equal(seen[1], np.nextafter(x32, np.float32(-np.inf)).astype(float))
+    assert np.all(seen[0].astype(np.float32) != x32) and np.all(seen[1].astype(np.float32) != x32)
 
 
 @functools.cache
@@ -198,6 +206,24 @@ def tuned_law():
 
     text = (EXAMPLES / "robot_link.yaml").read_text() + "\ntunable: [k, kp, mu, kb, actuator.max]\n"
     return prepare_spec(spec_from_text(text, "tuned.yaml")).law
+
+
+@pytest.mark.slow  # a float build and three 0.5 s loops
+def test_float_loop_tolerance_is_derived_in_float():
+    """A float C's closed loop past its fixed tolerance is judged against how far the float C
+    moves itself under one ulp of float (not of double: 2^29 times smaller, under which the
+    three-mass nominal du tolerance stayed at 0.1 against a measured 0.129): the correct float C
+    passes, one whose output is doubled fails."""
+    law, _, _ = paper_sim()
+    single = build_temporary(law, "float")
+    lw = replace(law, chain=replace(law.chain, plant=law.chain.nominal))
+    good = V._loop_rows(lw, single.Controller(), single.Controller, "n", 0.5, 0.0, 0.0, np.float32)
+    assert all(r["pass"] for r in good) and "C (float32)" in good[0]["detail"], good
+    assert 1e-3 < good[0]["tolerance"] < 0.5, good[0]  # 10x the float probes' du
+    bad = V._loop_rows(
+        lw, _Scaled(single.Controller(), 1.0), single.Controller, "n", 0.5, 0.0, 0.0, np.float32
+    )
+    assert not bad[0]["pass"] and bad[0]["max_error"] > 2 * bad[0]["tolerance"], bad[0]
 
 
 def test_verify_covers_moved_run_time_parameters():
