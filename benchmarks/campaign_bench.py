@@ -91,6 +91,7 @@ def startup_once(spec_path: str) -> dict:
     spec, _, law = prepare(spec_path)
     load = os.getloadavg()[0]
     w, c = time.perf_counter(), time.process_time()
+    C.start_worker_server()  # as `fxtgen campaign` does, before the simulator's build
     engine = Engine.build(law, spec, Path(spec_path).name)
     build, cpu = time.perf_counter() - w, time.process_time() - c
     one = C.Campaign.from_spec(spec, samples=1, seed=1, t_final=law.chain.sample_time)

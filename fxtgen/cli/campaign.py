@@ -18,6 +18,7 @@ from fxtgen.evaluate.campaign import (
     replay,
     run_campaign,
     same_value,
+    start_worker_server,
     write_campaign,
 )
 from fxtgen.pipeline import prepare
@@ -25,6 +26,8 @@ from fxtgen.pipeline import prepare
 
 def campaign_command(args) -> int:
     """`fxtgen campaign SPEC ...` (arguments: see fxtgen.cli.main)."""
+    if not args.scheduler and args.workers != 0:  # the local workers' imports, beside analysis
+        start_worker_server(main_imports=("fxtgen.cli",))
     spec, _, law = prepare(args.spec)
     cfg = Campaign.from_spec(
         spec,

@@ -428,7 +428,8 @@ def cmd_build(args) -> int:
     target = Path(args.output) / law.chain.name
     also = None
     if args.sim:
-        from fxtgen.targets.sim import SimCodegen, compile_sim
+        from fxtgen.targets.sim import compile_sim
+        from fxtgen.targets.sim_codegen import SimCodegen
 
         if args.precision != "double":
             raise FxtError("--sim: the closed-loop simulator is built in double precision only")

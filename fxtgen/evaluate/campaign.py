@@ -167,11 +167,12 @@ def run_chunk(src: Sources, cfg: Campaign, start: int, stop: int) -> tuple:
     return start, sc, m, (time.perf_counter() - t0, time.process_time() - c0)
 
 
-def warm_up(src: Sources) -> None:
-    """Compile or load the simulator and import what drawing needs (once per worker)."""
-    from scipy import special, stats  # noqa: F401
-
+def warm_up(src: Sources, cfg: Campaign) -> None:
+    """Compile or load the simulator and import what drawing ``cfg``'s scenarios needs (scipy
+    for the normal laws only), once per worker."""
     Engine.from_sources(src)
+    for law in cfg.vary.values():
+        law.value(np.full(1, 0.5), 0.0)
 
 
 def _chunks(samples: int, workers: int, chunk: int | None) -> list[tuple[int, int]]:
@@ -227,10 +228,43 @@ def probe_scheduler(address: str, timeout: float = SCHEDULER_TIMEOUT) -> None:
         raise FxtError(f"--scheduler {address}: the server there is not a Dask scheduler")
 
 
+#: what the server the local workers are forked from imports once for all of them: Dask and
+#: the module of a campaign's tasks
+WORKER_PRELOAD = ("distributed", "fxtgen.evaluate.campaign")
+
+
+def start_worker_server(main_imports: tuple[str, ...] = ()) -> bool:
+    """Start this process's forkserver (:mod:`multiprocessing`'s; once per process) with
+    :data:`WORKER_PRELOAD` and ``main_imports`` imported (what the main script imports: each
+    forked worker runs the script again, as a spawned one does), SIGINT ignored like the
+    workers it forks; False where the platform has none. The local workers are forked from it,
+    not from this process: it is single-threaded, so a fork cannot inherit a lock held by
+    another thread (this process runs Dask's event loop and the client's threads), and its
+    imports are done once for every worker. Started early (before the analysis or the
+    simulator's build), it imports them while this process works."""
+    import multiprocessing
+    from multiprocessing import forkserver
+
+    if "forkserver" not in multiprocessing.get_all_start_methods():
+        return False
+    main = threading.current_thread() is threading.main_thread()
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+    try:
+        preload = [*WORKER_PRELOAD, *main_imports]
+        multiprocessing.get_context("forkserver").set_forkserver_preload(preload)
+        forkserver.ensure_running()
+    finally:
+        if main:
+            signal.signal(signal.SIGINT, previous)
+    return True
+
+
 def dask_client(workers: int | None, scheduler: str | None, timeout: float = SCHEDULER_TIMEOUT):
-    """(client, cluster or None): a LocalCluster of worker processes, or the scheduler's."""
+    """(client, cluster or None): a LocalCluster of worker processes forked from the worker
+    server (:func:`start_worker_server`), or the scheduler's."""
     import logging
 
+    import dask
     from distributed import Client, LocalCluster
 
     if scheduler:
@@ -249,14 +283,16 @@ def dask_client(workers: int | None, scheduler: str | None, timeout: float = SCH
     # meets the closed scheduler (CommClosedError, seen under load).
     main = threading.current_thread() is threading.main_thread()
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+    method = "forkserver" if start_worker_server() else "spawn"
     try:
-        cluster = LocalCluster(
-            n_workers=workers or os.cpu_count() or 1,
-            threads_per_worker=1,
-            processes=True,
-            dashboard_address=None,
-            silence_logs=logging.CRITICAL,
-        )
+        with dask.config.set({"distributed.worker.multiprocessing-method": method}):
+            cluster = LocalCluster(
+                n_workers=workers or os.cpu_count() or 1,
+                threads_per_worker=1,
+                processes=True,
+                dashboard_address=None,
+                silence_logs=logging.CRITICAL,
+            )
     finally:
         if main:
             signal.signal(signal.SIGINT, previous)
@@ -298,7 +334,7 @@ def run(
                 nworkers = max(1, len(addresses))
                 src = client.scatter(engine.sources, broadcast=True)
                 client.gather(
-                    [client.submit(warm_up, src, workers=[a], pure=False) for a in addresses]
+                    [client.submit(warm_up, src, cfg, workers=[a], pure=False) for a in addresses]
                 )
                 t_ready = time.perf_counter()
                 futures = [
@@ -718,7 +754,10 @@ def run_campaign(
     workers: int | None = None,
     scheduler: str | None = None,
 ) -> CampaignRun:
-    """Build the simulator and run ``cfg``."""
+    """Build the simulator and run ``cfg`` (the local workers' server started first: it
+    imports their modules while the simulator is built)."""
+    if scheduler is None and workers != 0:
+        start_worker_server()
     engine = build_engine(spec, law, spec_path)
     t_final = cfg.t_final if cfg.t_final is not None else law.chain.t_final
     cols, timing = run(engine, cfg, workers=workers, scheduler=scheduler)

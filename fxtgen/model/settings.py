@@ -113,9 +113,8 @@ class Distribution:
         return (a[2], a[3]) if len(a) == 4 else (-math.inf, math.inf)
 
     def value(self, r: np.ndarray, nominal: float) -> np.ndarray:
-        """The quantity at uniform draws r in [0, 1) (inverse CDF)."""
-        from scipy import special, stats
-
+        """The quantity at uniform draws r in [0, 1) (inverse CDF; scipy imported by the
+        normal laws only)."""
         a, r = self.args, np.asarray(r, dtype=float)
         if self.kind == "constant":
             return np.full(r.shape, a[0])
@@ -124,7 +123,11 @@ class Distribution:
         if self.kind == "around":
             return nominal - a[0] + 2 * a[0] * r
         if len(a) == 2:
+            from scipy import special
+
             return np.asarray(a[0] + a[1] * special.ndtri(np.maximum(r, 1e-300)))
+        from scipy import stats
+
         lo, hi = (a[2] - a[0]) / a[1], (a[3] - a[0]) / a[1]
         return np.clip(stats.truncnorm.ppf(r, lo, hi, loc=a[0], scale=a[1]), a[2], a[3])
 

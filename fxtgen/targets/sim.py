@@ -1,15 +1,15 @@
 """The closed-loop simulator target: ``<name>_sim.c/.h/.py`` beside the controller.
 
-The true plant and the nominal model (their parameters left as inputs, so that a scenario can
-override them) and y_d(t) are printed to C by :func:`fxtgen.codegen.printer.print_kernel`, the
-printer of
-the controller; ``templates/sim.c.j2`` closes the loop around the generated ``<name>_step``:
-RK4 with the input held over each sample (substeps configurable), measurement noise from a
-seeded xoshiro256** generator, sample-time jitter, input saturation and an input disturbance,
-all per scenario, and the figures of merit of :func:`fxtgen.report.metrics.metrics` computed on the
-fly.
-``lib<name>_sim.so`` links ``<name>_sim.c`` with ``<name>.c``; the firmware library never sees
-the simulator.
+The true plant, the nominal model and y_d(t) are printed to C beside the controller
+(:mod:`fxtgen.targets.sim_codegen`); ``templates/sim.c.j2`` closes the loop around the
+generated ``<name>_step``: RK4 with the input held over each sample (substeps configurable),
+measurement noise from a seeded xoshiro256** generator, sample-time jitter, input saturation
+and an input disturbance, all per scenario, and the figures of merit of
+:func:`fxtgen.report.metrics.metrics` computed on the fly. ``lib<name>_sim.so`` links
+``<name>_sim.c`` with ``<name>.c``; the firmware library never sees the simulator. Loading a
+compiled simulator (:meth:`Engine.from_sources`, what a campaign's Dask workers do) imports
+numpy and the binding only: the code generator and CasADi are imported when a simulator is
+rendered or compiled.
 
 :class:`Engine` is the Python API (what ``fxtgen campaign`` and the robustness tools use)::
 
@@ -23,167 +23,28 @@ the simulator.
 from __future__ import annotations
 
 import hashlib
-import json
 import shutil
 import subprocess
 import tempfile
 from dataclasses import dataclass, replace
 from pathlib import Path
 from types import ModuleType
+from typing import TYPE_CHECKING
 
-import casadi as ca
 import numpy as np
 
 from fxtgen import progress
-from fxtgen.codegen.build import (
-    STRICT_FLAGS,
-    BuildError,
-    Codegen,
-    _compiler,
-    compile_plan,
-    compile_shared,
-)
 from fxtgen.codegen.loader import import_file
-from fxtgen.codegen.printer import print_kernel
-from fxtgen.derive.law import Law
-from fxtgen.derive.symbolic import to_sx
-from fxtgen.errors import FxtError
-from fxtgen.model import scale
-from fxtgen.model.expr import Expr
-from fxtgen.model.problem import Spec
 from fxtgen.model.status import STATUS_TEXT
 from fxtgen.model.trajectory import RunContext, Trajectory
-from fxtgen.report.metrics import ERROR_AFTER_TIMES
-from fxtgen.sim.closed_loop import run_context
-from fxtgen.spec import limits
 from fxtgen.targets import sim_cache
 
-#: the longest compute delay of a scenario (samples; the ring buffer on the C's stack)
-DELAY_MAX = 64
+if TYPE_CHECKING:
+    from fxtgen.derive.law import Law
+    from fxtgen.model.expr import Expr
+    from fxtgen.model.problem import Spec
+
 MODELS = {"true": 0, "nominal": 1}
-
-
-def _plant_function(spec: Spec, exprs, name: str) -> ca.Function:
-    """(t, x, u, p) -> x' of ``exprs`` with the spec's parameters as the inputs p."""
-    t, u = ca.SX.sym("t"), ca.SX.sym("u")
-    x = ca.SX.sym("x", len(spec.states))
-    p = ca.SX.sym("p", max(len(spec.parameters), 1))
-    env: dict[str, ca.SX] = {s: x[j] for j, s in enumerate(spec.states)}
-    env.update({k: p[j] for j, k in enumerate(spec.parameters)})
-    env.update({spec.input: u, "t": t})
-    return ca.Function(name, [t, x, u, p], [ca.vertcat(*[to_sx(f, env) for f in exprs])])
-
-
-class SimCodegen(Codegen):
-    """The controller's files plus ``<name>_sim.c``, ``<name>_sim.h`` and ``<name>_sim.py``."""
-
-    def __init__(
-        self, law: Law, spec: Spec, spec_file: str = "<python>", disturbance: Expr | None = None
-    ):
-        super().__init__(law, "double", spec_file)
-        if law.chain.reference is None:
-            raise FxtError(
-                "the simulator needs a reference expression (`reference: input` "
-                "supplies y_d only at run time)"
-            )
-        self.spec = spec
-        self.disturbance = disturbance  # an expression in t added to the last state equation
-
-    def sim_context(self) -> dict:
-        ch, spec = self.chain, self.spec
-        real = "double"
-        t = ca.SX.sym("t")
-        assert ch.reference is not None  # refused in __init__
-        # y_d of the scenario: its tunable parameters (`tunable:`) from the scenario's params
-        cp = ca.SX.sym("cp", max(len(ch.tunables), 1))
-        tuned = {tn.key: cp[j] for j, tn in enumerate(ch.tunables) if tn.key in ch.model_parameters}
-        yd_expr = to_sx(ch.reference, {"t": t, **tuned})
-        reads = bool(tuned) and ca.depends_on(yd_expr, cp)
-        yd = ca.Function("reference", [t, cp] if reads else [t], [yd_expr])
-        kernels = [
-            print_kernel(
-                _plant_function(spec, spec.plant or spec.dynamics, "plant_true"),
-                "plant_true",
-                real,
-                "double",
-                ("t", "x", "u", "p"),
-                ("dx",),
-            ),
-            print_kernel(
-                _plant_function(spec, spec.dynamics, "plant_nominal"),
-                "plant_nominal",
-                real,
-                "double",
-                ("t", "x", "u", "p"),
-                ("dx",),
-            ),
-            print_kernel(
-                yd, "reference", real, "double", ("t", "cp") if reads else ("t",), ("yd",)
-            ),
-        ]
-        if self.disturbance is not None:
-            d = ca.Function("state_disturbance", [t], [to_sx(self.disturbance, {"t": t})])
-            kernels.append(print_kernel(d, "state_disturbance", real, "double", ("t",), ("d",)))
-        lit = self.env.filters["lit"]
-        return {
-            **self.context(),
-            "kernels": kernels,
-            "reference_params": reads,
-            "disturbance": self.disturbance is not None,
-            "delay_max": DELAY_MAX,
-            "NP": len(spec.parameters),
-            "parameter_names": list(spec.parameters),
-            "true_parameters": {**spec.parameters, **spec.plant_parameters},
-            "nominal_parameters": dict(spec.parameters),
-            "error_after": list(ERROR_AFTER_TIMES),
-            "settle_eps": lit(ch.nonsingular_eps or 0.05),
-            "settle_eps_value": ch.nonsingular_eps or 0.05,
-            "output_tol": lit(scale.output_tolerance(ch.box, ch.plant_states[0])),
-            "output_tol_value": scale.output_tolerance(ch.box, ch.plant_states[0]),
-            "box": {k: list(v) for k, v in ch.box.items() if k in ch.plant_states},
-            "kb_values": [s.kb for s in ch.steps],
-            "states": list(ch.plant_states),
-            "x0": list(ch.initial_state),
-            "h_value": ch.sample_time,
-            "t_final": ch.t_final,
-            "max_samples": repr(float(limits.SAMPLES)),
-            "max_substeps": limits.SUBSTEPS,
-            **self.scenario_parameters(),
-        }
-
-    def scenario_parameters(self) -> dict:
-        """The controller's run-time parameters as scenario fields (`tunable:`): their names
-        and defaults, and the kb_i the metrics divide |z_i| by (the scenario's own where kb
-        is a parameter)."""
-        params = self.parameter_context()["params"]
-        macro = {p["name"]: p["macro"] for p in params}
-        kb = [
-            f"st->params.value[{macro[f'kb_{s.index}']}]"
-            if f"kb_{s.index}" in macro
-            else self.env.filters["lit"](s.kb)
-            for s in self.chain.steps
-        ]
-        return {
-            "NCP": len(params),
-            "controller_parameters": {p["name"]: float(p["default_text"]) for p in params},
-            "sim_kb": kb,
-            "sim_kb_tunable": any(f"kb_{s.index}" in macro for s in self.chain.steps),
-        }
-
-    def render(self) -> dict[str, str]:
-        out = super().render()
-        ctx = self.sim_context()
-        for suffix, template in (
-            ("_sim.h", "sim.h.j2"),
-            ("_sim.c", "sim.c.j2"),
-            ("_sim.py", "sim_binding.py.j2"),
-        ):
-            c = ctx if suffix != "_sim.py" else {**ctx, "banner": self.banner("#")}
-            out[self.name + suffix] = self.env.get_template(template).render(**c)
-        out.pop("manifest.json")
-        out["manifest.json"] = json.dumps(self.manifest(out), indent=2, sort_keys=True) + "\n"
-        return out
-
 
 #: the simulator's optimisation (the last -O on gcc's command line wins): as fast a loop as
 #: -O2 for a fraction of the compile, which a battery of a dozen builds pays each time
@@ -207,6 +68,8 @@ def compile_object(directory: Path, source: str, headers: tuple[str, ...]) -> Pa
         h.update(fname.encode() + b"\0" + (directory / fname).read_bytes() + b"\0")
     key = h.hexdigest()
     if key not in _OBJECTS:
+        from fxtgen.codegen.build import STRICT_FLAGS, BuildError, _compiler
+
         if not _OBJECT_DIR:
             _OBJECT_DIR.append(tempfile.TemporaryDirectory(prefix="fxtgen-objects-"))  # 0700
         folder = Path(_OBJECT_DIR[0].name) / key[:20]
@@ -228,6 +91,14 @@ def compile_sim(directory: Path, name: str) -> Path:
     (:mod:`fxtgen.targets.sim_h`): each object compiled once per process and content
     (:func:`compile_object`; the same bytes as one command), then linked; a simulator large
     enough for gcc's parallel LTO (:func:`fxtgen.codegen.build.compile_plan`) in one command."""
+    from fxtgen.codegen.build import (
+        STRICT_FLAGS,
+        BuildError,
+        _compiler,
+        compile_plan,
+        compile_shared,
+    )
+
     with open(directory / f"{name}_sim.c", "rb") as f:
         if compile_plan(sum(1 for _ in f))[1] > 1:
             return compile_shared(directory, f"{name}_sim", extra=(f"{name}.c", SIM_OPT))
@@ -271,6 +142,8 @@ def sources(
     law: Law, spec: Spec, spec_file: str = "<python>", disturbance: Expr | None = None
 ) -> Sources:
     """The rendered simulator of ``law`` (not compiled: :meth:`Engine.from_sources` does that)."""
+    from fxtgen.targets.sim_codegen import SimCodegen
+
     return Sources(law.chain.name, SimCodegen(law, spec, spec_file, disturbance).render())
 
 
@@ -291,6 +164,8 @@ class Engine:
         cls, law: Law, spec: Spec, spec_file: str = "<python>", disturbance: Expr | None = None
     ) -> Engine:
         engine = cls.from_sources(sources(law, spec, spec_file, disturbance))
+        from fxtgen.sim.closed_loop import run_context
+
         engine.context = run_context(law.chain)
         return engine
 

@@ -26,7 +26,8 @@ from fxtgen.derive.law import Law
 from fxtgen.model.expr import Expr
 from fxtgen.model.problem import Spec
 from fxtgen.targets import sim_cache
-from fxtgen.targets.sim import MODELS, SimCodegen, Sources, compile_sim
+from fxtgen.targets.sim import MODELS, Sources, compile_sim
+from fxtgen.targets.sim_codegen import SimCodegen
 
 
 class LinkTimeCodegen(SimCodegen):

@@ -58,7 +58,8 @@ def one_error(result: tuple[int, str, str], *parts: str) -> str:
 @pytest.fixture(scope="module")
 def tiny(tmp_path_factory):
     """(spec path, simulator Sources) of TINY."""
-    from fxtgen.targets.sim import SimCodegen, Sources
+    from fxtgen.targets.sim import Sources
+    from fxtgen.targets.sim_codegen import SimCodegen
 
     path = write(tmp_path_factory.mktemp("tiny") / "tiny.yaml", TINY)
     p = prepare(str(path))

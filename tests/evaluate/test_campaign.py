@@ -213,6 +213,52 @@ def test_campaign_replay_and_csv_fallback(engine, spec_file, tmp_path, capsys, m
     assert "scenarios 0..5" in capsys.readouterr().err
 
 
+HEAVY = ("casadi", "scipy", "fxtgen.codegen.build", "fxtgen.derive.law")
+
+
+def test_the_task_module_imports_no_casadi_nor_scipy():
+    """What a worker imports to run a campaign's tasks: numpy and the simulator's loader, not
+    the code generator, CasADi or scipy (a second each of every worker's start)."""
+    code = (
+        f"import sys, fxtgen.evaluate.campaign; print([n for n in {HEAVY!r} if n in sys.modules])"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+
+
+@pytest.mark.slow
+def test_local_workers_load_the_simulator_without_casadi(engine):
+    """The local workers (forked from the worker server, C.start_worker_server) load the
+    cached simulator and draw uniform laws with none of HEAVY imported; a normal law's draw
+    imports scipy where it runs."""
+
+    def loaded(names: tuple[str, ...]) -> list[str]:  # sent by value: not this module's import
+        import sys
+
+        return [n for n in names if n in sys.modules]
+
+    spec, eng = engine
+
+    def law(text: str) -> dict:  # the spec's own campaign section has a truncated normal
+        return {"x1": parse_distribution(text, Where("test"))}
+
+    uniform = C.Campaign(samples=4, vary=law("uniform(0.5, 1.5)"), t_final=0.01)
+    client, cluster = C.dask_client(2, None)
+    try:
+        src = client.scatter(eng.sources, broadcast=True)
+        client.gather([client.submit(C.warm_up, src, uniform, pure=False) for _ in range(2)])
+        assert list(client.run(loaded, HEAVY).values()) == [[], []]
+        cols = C.run(eng, uniform, workers=0)[0]
+        chunk = client.submit(C.run_chunk, src, uniform, 0, 4, pure=False).result()
+        assert np.array_equal(chunk[2]["t_end"], cols["t_end"])
+        normal = C.Campaign(samples=2, vary=law("normal(1, 0.1)"), t_final=0.01)
+        client.gather([client.submit(C.warm_up, src, normal, pure=False) for _ in range(2)])
+        assert ["scipy"] in client.run(loaded, ("scipy",)).values()
+    finally:
+        client.close()
+        cluster.close()
+
+
 @pytest.mark.slow
 def test_one_and_two_workers_give_identical_parquet(engine):
     spec, eng = engine

@@ -29,7 +29,8 @@ from fxtgen.model.status import BAD_SCENARIO
 from fxtgen.pipeline import prepare
 from fxtgen.report.metrics import metrics
 from fxtgen.sim.closed_loop import simulate
-from fxtgen.targets.sim import Engine, SimCodegen, _plant_function
+from fxtgen.targets.sim import Engine
+from fxtgen.targets.sim_codegen import SimCodegen, _plant_function
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 SPEC = EXAMPLES / "paper_example_a.yaml"
