@@ -23,6 +23,7 @@ rendered or compiled.
 from __future__ import annotations
 
 import hashlib
+import re
 import shutil
 import subprocess
 import tempfile
@@ -53,19 +54,48 @@ MODELS = {"true": 0, "nominal": 1}
 SIM_OPT = "-O1"
 
 
-#: the objects this process compiled, by the sha256 of what each includes (a battery's rows
+#: the objects this process compiled, by the sha256 of the code each includes (a battery's rows
 #: whose simulators differ only in the loop or only in a link-time h share one compile of the
-#: controller), in a private temporary folder removed at exit
+#: controller, and law variants whose headers differ only in comments one of the loop), in a
+#: private temporary folder removed at exit
 _OBJECTS: dict[str, Path] = {}
 _OBJECT_DIR: list[tempfile.TemporaryDirectory] = []
 
 
+#: a string or character literal (kept), a block comment, a line comment
+_TOKENS = re.compile(r'"(?:\\.|[^"\\\n])*"|\'(?:\\.|[^\'\\\n])*\'|/\*.*?\*/|//[^\n]*', re.DOTALL)
+
+
+def code_of(text: str) -> str:
+    """C ``text`` with every comment replaced by one space: two files equal here compile to
+    the same object (the battery's law variants print their gains into the header's comments,
+    which the loop includes; no debug information is compiled in, so lines may move). ``text``
+    itself where a comment holds what gcc warns about (``/*`` inside a block comment, a line
+    comment continued by a backslash) or does not end, or where ``__LINE__`` is used."""
+    warned = False
+
+    def blank(m: re.Match) -> str:
+        nonlocal warned
+        token = m.group()
+        if token.startswith("/*"):
+            warned = warned or "/*" in token[2:-2]
+            return " "
+        if token.startswith("//"):
+            warned = warned or token.endswith("\\")
+            return " "
+        return token
+
+    code = _TOKENS.sub(blank, text)
+    return text if warned or "/*" in code or "__LINE__" in code else code
+
+
 def compile_object(directory: Path, source: str, headers: tuple[str, ...]) -> Path:
     """``source`` of ``directory`` compiled (position independent, :data:`SIM_OPT`) once per
-    process and content of it and ``headers``."""
+    process and code (:func:`code_of`) of it and ``headers``."""
     h = hashlib.sha256()
     for fname in (source, *headers):
-        h.update(fname.encode() + b"\0" + (directory / fname).read_bytes() + b"\0")
+        code = code_of((directory / fname).read_text())
+        h.update(fname.encode() + b"\0" + code.encode() + b"\0")
     key = h.hexdigest()
     if key not in _OBJECTS:
         from fxtgen.codegen.build import STRICT_FLAGS, BuildError, _compiler

@@ -29,7 +29,7 @@ from fxtgen.model.status import BAD_SCENARIO
 from fxtgen.pipeline import prepare
 from fxtgen.report.metrics import metrics
 from fxtgen.sim.closed_loop import simulate
-from fxtgen.targets.sim import Engine
+from fxtgen.targets.sim import SIM_OPT, Engine, code_of, compile_object
 from fxtgen.targets.sim_codegen import SimCodegen, _plant_function
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
@@ -470,3 +470,34 @@ def test_other_examples_equal_python_loop(example):
     ref = simulate(nominal, t_final=1.0, controller=build_temporary(law).Controller())
     assert traj.t.size == ref.t.size == 1001
     assert np.max(np.abs(traj.x - ref.x)) <= 1e-9 and np.max(np.abs(traj.u - ref.u)) <= 1e-9
+
+
+def test_code_of_blanks_comments_only():
+    """The object key's text: comments become one space, literals stay; a comment gcc warns
+    about, an open comment or __LINE__ keep the text whole (it must reach the compiler)."""
+    assert code_of("a /* x\ny */ b // c\nd \"/*\" '/'") == "a /* x\ny */ b // c\nd \"/*\" '/'"
+    assert code_of("a /* x\ny */ b // c\nd '\"'") == "a   b  \nd '\"'"
+    for whole in ("/* a /* b */ x", "x // y \\\nz", "x /* open", "int n = __LINE__; /* c */"):
+        assert code_of(whole) == whole
+
+
+def test_objects_shared_by_headers_that_differ_in_comments(tmp_path):
+    """Two loops whose headers differ only in comments (the battery's law variants' gain notes)
+    compile once: the object is what gcc gives the second one's files; a header that differs in
+    code compiles its own."""
+    source = '#include "k.h"\ndouble f(double x) { return K_GAIN * x; }\n'
+    headers = {
+        "a": "/* gains: k 1.5\n   (from the budget) */\n#define K_GAIN 1.5\n",
+        "b": "/* gains: k 1.5 (the spec's) */\n#define K_GAIN 1.5\n",
+        "c": "/* gains: k 1.5 */\n#define K_GAIN 2.5\n",
+    }
+    objects = {}
+    for name, header in headers.items():
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "k.c").write_text(source)
+        (tmp_path / name / "k.h").write_text(header)
+        objects[name] = compile_object(tmp_path / name, "k.c", ("k.h",))
+    assert objects["a"] == objects["b"] != objects["c"]
+    fresh = [*STRICT_FLAGS, SIM_OPT, "-fPIC", "-c", "k.c"]
+    subprocess.run(["cc", *fresh], cwd=tmp_path / "b", check=True)
+    assert (tmp_path / "b" / "k.o").read_bytes() == objects["a"].read_bytes()
