@@ -19,7 +19,12 @@ from fxtgen.analysis.gains import GainDesign, resolve_gains
 from fxtgen.analysis.kb import KbRule
 from fxtgen.analysis.noise import resolve_noise
 from fxtgen.analysis.path import steady_state_path, with_spec_start
-from fxtgen.analysis.scaling import kb_warnings, narrow_warnings, width_warnings
+from fxtgen.analysis.scaling import (
+    budget_warnings,
+    kb_warnings,
+    narrow_warnings,
+    width_warnings,
+)
 from fxtgen.analysis.steps import smoothness_warnings, spec_steps
 from fxtgen.analysis.structure import Structure, inline_parameters, structure
 from fxtgen.analysis.transition import auto_transition, spec_transition
@@ -72,7 +77,7 @@ def analyze(spec: Spec) -> Analysis:
         chain, z0, law = resolve_noise(spec, chain, law)
     warnings += kb_warnings(spec, chain, st.operating) + width_warnings(spec, chain)
     if FAMILIES[chain.law].adaptive:
-        warnings += narrow_warnings(spec, chain)
+        warnings += narrow_warnings(spec, chain) + budget_warnings(spec, chain.sample_time)
     explained: list[str] = []
     if spec.constraints:
         path = steady_state_path(law, times) or []

@@ -10,6 +10,10 @@ from fxtgen.model.problem import Chain, Spec, Where
 
 WIDTH_WIDTHS = 10.0  # an RBF width beyond this many box widths of a feature: warned as flat
 KB_WIDTHS = 100.0  # kb_i beyond this many box widths of x_i: warned as meaningless
+#: a declared delay or lag beyond this many samples h: warned as a likely slip of units
+BUDGET_SAMPLES = 100.0
+#: a declared sensor quantum beyond the box width / this: warned as coarser than any sensor
+COARSEST = 16.0
 #: -log of the smallest exp(-a) whose jets a double still holds: beyond it ||Psi_i||^2
 #: underflows between the nodes (or its derivatives overflow) and the law is 0/0 there
 DOUBLE_EXP = 700.0
@@ -87,3 +91,42 @@ def width_warnings(spec: Spec, chain: Chain) -> list[str]:
         "where their box is of order 1 (mm, not m), or list nn.centres (docs/spec.md, Units and "
         "scaling)"
     ]
+
+
+def budget_warnings(spec: Spec, h: float) -> list[str]:
+    """The declared loop (`actuator: {delay, lag}`, `sensors: {delay, resolution}`) against
+    the sample time and the boxes: a dead time or lag of more than :data:`BUDGET_SAMPLES`
+    samples (`delay: 1` meant as one sample is one second), a quantum coarser than the box
+    over :data:`COARSEST` (`resolution: 12` meant as 12 bits); `gains: auto` designs the law
+    for what is written, so a slip makes it needlessly soft."""
+    warnings = []
+    for key, value in (
+        ("actuator.delay", spec.actuator.delay),
+        ("actuator.lag", spec.actuator.lag),
+        ("sensors.delay", spec.sensors.delay),
+    ):
+        if value is not None and value > BUDGET_SAMPLES * h:
+            warnings.append(
+                f"{spec.place(key)}: {value:g} s is {value / h:.4g} samples of h = "
+                f"{h * 1e3:g} ms: gains: auto designs the law for that dead time or lag (times "
+                f"are in seconds: one sample is {h:g})"
+            )
+    if spec.sensors.resolution is not None:
+        coarse = [
+            f"{x}: {q:g} against its box width {hi - lo:g}"
+            for x, q, (lo, hi) in zip(
+                spec.states,
+                spec.sensors.resolution,
+                (spec.box[x] for x in spec.states),
+                strict=True,
+            )
+            if q > (hi - lo) / COARSEST
+        ]
+        if coarse:
+            warnings.append(
+                f"{spec.place('sensors.resolution')}: a quantum coarser than the box / "
+                f"{COARSEST:g} ({'; '.join(coarse)}): the resolution is the sensor's step in "
+                "the state's units, not a number of bits (12 bits over the box: its width / "
+                "4096)"
+            )
+    return warnings

@@ -65,6 +65,48 @@ _UNARY = 30
 _CONSTANT_NAMES = {"pi", "e", "inf", "nan"}
 
 
+#: seconds per time unit a number may be written with by mistake ("10ms")
+_TIME_UNITS = {"s": 1.0, "ms": 1e-3, "us": 1e-6, "ns": 1e-9, "min": 60.0}
+#: other unit suffixes recognised as such (the spec's numbers carry no units)
+_UNITS = set(_TIME_UNITS) | {
+    "m",
+    "mm",
+    "cm",
+    "um",
+    "km",
+    "rad",
+    "mrad",
+    "deg",
+    "V",
+    "mV",
+    "A",
+    "mA",
+    "K",
+    "N",
+    "Nm",
+    "Hz",
+    "kHz",
+    "W",
+    "kW",
+    "kg",
+    "g",
+    "bit",
+    "bits",
+}
+
+
+def _unit_message(number: str, unit: str) -> str:
+    """A number written with a unit ("10ms"): numbers carry none, and what to write."""
+    text = f"'{number}{unit}': numbers in a spec carry no unit"
+    if unit in _TIME_UNITS:
+        seconds = float(number) * _TIME_UNITS[unit]
+        return f"{text}; times are in seconds: write {seconds:g}"
+    return (
+        f"{text}; write {number} in the model's own units (those of its box and dynamics: "
+        "docs/spec.md, Units and scaling)"
+    )
+
+
 @dataclass(frozen=True)
 class _Token:
     kind: str  # num | name | op | end
@@ -162,6 +204,9 @@ class _Parser:
         if after and (after.isalnum() or after in "._"):
             word = re.match(r"[A-Za-z0-9_.]*", self.text[end:])
             bad = m.group() + (word.group() if word else "")
+            unit = bad[len(m.group()) :]
+            if unit in _UNITS and unit not in self.allowed:
+                raise self._error(i, _unit_message(m.group(), unit))
             if (after.isalpha() and after not in "eE") or after == "_":
                 raise self._error(
                     i,
@@ -210,6 +255,15 @@ class _Parser:
             raise self._error(
                 tok.offset, "',' is only allowed between the arguments of a function call"
             )
+        before = self.tokens[self.i - 1] if self.i else None
+        if (
+            before is not None
+            and before.kind == "num"
+            and tok.text in _UNITS
+            and tok.text not in self.allowed
+            and self.tokens[self.i + 1].kind == "end"
+        ):
+            raise self._error(before.offset, _unit_message(before.text, tok.text))
         raise self._error(
             tok.offset,
             f"missing operator before '{tok.text}' (implicit "

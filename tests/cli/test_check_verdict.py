@@ -172,3 +172,27 @@ def test_an_rbf_width_narrow_for_the_node_spacing_is_a_warning(tmp_path, capsys)
     assert steady_state_path(law, times) is not None and path_failure(law, times) is None
     rc, out, _ = run(capsys, str(spec))
     assert "narrow" not in out and "the reference cannot" not in out
+
+
+def test_a_declared_loop_out_of_scale_is_a_warning_naming_the_key(tmp_path, capsys):
+    """`sensors: {delay: 1}` (one sample meant, one second written) and `resolution: [12, ...]`
+    (12 bits meant): gains: auto would design for them silently ('spec is usable'); check now
+    names the key, the number of samples or the box, and the units expected."""
+    text = SATURATING.replace("2*tanh(x2)", "x2")
+    spec = tmp_path / "loop.yaml"
+    spec.write_text(text + "sensors: {delay: 1, resolution: [12, 0.001]}\n")
+    rc, out, _ = run(capsys, str(spec))
+    assert rc == EXIT_WARNINGS
+    assert (
+        f"warning: {spec}:10:18: sensors.delay: 1 s is 1000 samples of h = 1 ms: gains: auto "
+        "designs the law for that dead time or lag (times are in seconds: one sample is 0.001)"
+    ) in out
+    assert (
+        f"warning: {spec}:10:33: sensors.resolution: a quantum coarser than the box / 16 (x1: 12 "
+        "against its box width 8): the resolution is the sensor's step in the state's units"
+    ) in out
+    spec.write_text(
+        text + "actuator: {lag: 0.01, delay: 0.001}\nsensors: {resolution: [0.002, 0.001]}\n"
+    )
+    rc, out, _ = run(capsys, str(spec))
+    assert "samples of h" not in out and "coarser than the box" not in out

@@ -170,6 +170,28 @@ def test_parse_errors(text: str, expected: str) -> None:
     assert expected in parse_error(text)
 
 
+@pytest.mark.parametrize(
+    ("text", "allowed", "expected"),
+    [
+        (
+            "10ms",
+            set(),
+            "'10ms': numbers in a spec carry no unit; times are in seconds: write 0.01",
+        ),
+        ("1 ms", set(), "f.yaml:3:7: dynamics.x1: '1ms': numbers in a spec carry no unit; times "),
+        ("2min", set(), "times are in seconds: write 120"),
+        ("12V", set(), "'12V': numbers in a spec carry no unit; write 12 in the model's own units"),
+        ("2m", {"x"}, "'2m': numbers in a spec carry no unit"),
+        # a name of the spec is a missing operator, not a unit
+        ("2m", {"m"}, "missing operator in '2m' (implicit multiplication is not allowed"),
+        ("1 ms + 2", set(), "missing operator before 'ms'"),
+    ],
+)
+def test_a_number_with_a_unit_says_numbers_carry_none(text, allowed, expected) -> None:
+    """`lag: 10ms` said `write 10*ms`, which then failed on the unknown name 'ms'."""
+    assert expected in parse_error(text, allowed)
+
+
 def test_parse_error_without_file_line_quotes_the_column() -> None:
     with pytest.raises(SpecError) as info:
         parse_expr("x + y", {"x"}, Where("<python>", key="dynamics.x1"))
