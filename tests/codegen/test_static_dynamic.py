@@ -8,7 +8,8 @@
   input, state outside the constraint, warm start 1e300, NaN theta / last_u).
 * libFuzzer (clang -fsanitize=fuzzer,address,undefined) on the step function with arbitrary
   bytes as t, x and the whole state struct: no crash, no UB, u finite, status in range.
-  Bounded by FXT_FUZZ_SECONDS (default 20 s per target); longer runs:
+  Bounded by FXT_FUZZ_SECONDS (default 5 s per target, ~10^5 inputs; a bug planted in the fault
+  path is found within ~2 10^4, test_fuzz_finds_a_planted_bug); longer runs:
   tests/codegen/fuzz/fuzz_step.c.
 * The float build of the paper example still meets its tracking criterion.
 
@@ -41,7 +42,7 @@ FUZZ = ROOT / "tests" / "codegen" / "fuzz"
 EXAMPLES = ("paper_example_a", "robot_link", "nonaffine_benchmark", "robot_link_blf")
 PRECISIONS = ("double", "float")
 SANITIZE = ["-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-fno-omit-frame-pointer"]
-FUZZ_SECONDS = int(os.environ.get("FXT_FUZZ_SECONDS", "20"))
+FUZZ_SECONDS = int(os.environ.get("FXT_FUZZ_SECONDS", "5"))
 SAN_ENV = {
     "ASAN_OPTIONS": "detect_leaks=1:abort_on_error=1",
     "UBSAN_OPTIONS": "print_stacktrace=1:halt_on_error=1",
@@ -228,11 +229,13 @@ def test_sanitizers_closed_loop_and_faults(example, precision, tmp_path):
     cc = shutil.which("clang") or need("gcc")
     d = write_build(example, precision, tmp_path / example)
     exe = tmp_path / "driver"
+    # -O0: the sanitizers instrument every access and operation at any level; -O1 made the
+    # compile 4x the CPU (paper example 12.7 s -> 3.2 s) for a script that runs in 0.5 s
     cmd = [
         cc,
         "-std=c99",
         "-g",
-        "-O1",
+        "-O0",
         *SANITIZE,
         "-Wall",
         "-Wextra",
@@ -295,15 +298,18 @@ def _libfuzzer_works(tmp_path: Path) -> bool:
     return proc.returncode == 0
 
 
-@pytest.mark.slow
-@pytest.mark.parametrize("precision", PRECISIONS)
-@pytest.mark.parametrize("example", ["paper_example_a", "robot_link"])
-def test_fuzz_step(example, precision, tmp_path):
-    """Bounded libFuzzer run (FXT_FUZZ_SECONDS, default 20 s); a random driver without it."""
+def _fuzz(example: str, precision: str, tmp_path: Path, plant=None):
+    """Build the fuzz target of ``example`` (its .c passed through ``plant`` first, if given)
+    and run it for FXT_FUZZ_SECONDS (libFuzzer; a random driver without it): the finished run,
+    whether libFuzzer ran it."""
     d = write_build(example, precision, tmp_path / example)
+    if plant is not None:
+        c = d / f"{example}.c"
+        c.write_text(plant(c.read_text()))
     exe = tmp_path / "fuzz"
     env = {**os.environ, **SAN_ENV}
-    if shutil.which("clang") and _libfuzzer_works(tmp_path):
+    libfuzzer = bool(shutil.which("clang")) and _libfuzzer_works(tmp_path)
+    if libfuzzer:
         cmd = [
             "clang",
             "-std=c99",
@@ -348,6 +354,15 @@ def test_fuzz_step(example, precision, tmp_path):
     run = subprocess.run(
         run_cmd, capture_output=True, text=True, env=env, timeout=FUZZ_SECONDS + 300
     )
+    return run, libfuzzer
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("precision", PRECISIONS)
+@pytest.mark.parametrize("example", ["paper_example_a", "robot_link"])
+def test_fuzz_step(example, precision, tmp_path):
+    """Bounded libFuzzer run (FXT_FUZZ_SECONDS, default 5 s); a random driver without it."""
+    run, _ = _fuzz(example, precision, tmp_path)
     execs = re.search(r"stat::number_of_executed_units:\s*(\d+)", run.stderr)
     print(
         f"\nfuzz {example} {precision}: {execs.group(1) if execs else 'random driver'} "
@@ -355,6 +370,23 @@ def test_fuzz_step(example, precision, tmp_path):
     )
     assert run.returncode == 0 and sanitizer_findings(run.stderr) == [], run.stderr[-6000:]
     assert not list(tmp_path.glob("crash-*")), run.stderr[-6000:]
+
+
+@pytest.mark.slow
+def test_fuzz_finds_a_planted_bug(tmp_path):
+    """The budget still finds a real bug: the fault output returning last_u unchecked (a NaN
+    last_u in the state struct, then any faulting input: a non-finite u) is caught within
+    FXT_FUZZ_SECONDS (measured: ~2 10^4 inputs, 0.3 s of CPU)."""
+    guard = "    if (isfinite(st->last_u) != 0) {\n        u = st->last_u;"
+
+    def plant(c: str) -> str:
+        assert guard in c
+        return c.replace(guard, "    if (1) {\n        u = st->last_u;")
+
+    run, libfuzzer = _fuzz("robot_link", "double", tmp_path, plant)
+    assert run.returncode != 0, run.stderr[-3000:]
+    if libfuzzer:
+        assert list(tmp_path.glob("crash-*")), run.stderr[-3000:]
 
 
 # --------------------------------------------------------------------------------------------
