@@ -749,7 +749,11 @@ class _Buffers:
 def numeric(f: Callable) -> Callable[..., tuple[np.ndarray, ...]]:
     """``f(*arrays)`` -> its outputs as flat float arrays (one tuple entry per output): a dense
     SX kernel through :class:`_Buffers` (one set per kernel and thread), anything else (a
-    wrapped kernel) called as it is."""
+    wrapped kernel) called as it is. A kernel's buffers are looked up first: the sparsity test
+    costs more than an evaluation of a small kernel (a reference path calls them ~10^4 times)."""
+    kernel = getattr(getattr(f, "__dict__", {}).get("_fxtgen_buffers"), "kernel", None)
+    if kernel is not None:
+        return kernel
     if not (
         isinstance(f, ca.Function) and all(f.sparsity_in(k).is_dense() for k in range(f.n_in()))
     ):
