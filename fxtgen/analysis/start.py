@@ -21,6 +21,8 @@ from fxtgen.analysis.path import path_failure, steady_state_path, with_spec_star
 from fxtgen.derive.law import Law, derive_parametric
 from fxtgen.model import scale
 
+#: a start already beyond kb_1 of y_d: how far (in kb_1) the blend may move farther away
+START_SLACK = 0.1
 #: samples per second of the predicted path over [0, min(T + 1 s, t_final)]
 PATH_RATE = 25
 
@@ -69,14 +71,24 @@ def excursions(law: Law, x0=None) -> list[Excursion] | None:
     plain = Reference(replace(ch, transition=0.0, transition_offset=()))
     boxes = [scale.of(input_box(ch), s) for s in ch.chain_states]
     kb1 = ch.steps[0].kb
+    # y_r starts at x_1(0): a start already beyond kb_1 of y_d is where the blend begins, not
+    # an excursion (the band holds from its end on); the blend moving farther away is one
+    start = abs(float(path[0][0][0] - plain.yd_derivatives(float(times[0]))[0]))
+    allowed, bound = kb1, f"+-kb_1 = {kb1:.4g}"
+    if start >= kb1:
+        allowed = start + START_SLACK * kb1
+        bound = (
+            f"+-(|x1(0) - y_d(0)| + {START_SLACK:g} kb_1) = {allowed:.4g} (x(0) itself is "
+            f"beyond kb_1 = {kb1:.4g})"
+        )
     found: dict[str, Excursion] = {}
     for t, (X, _) in zip(times, path, strict=True):
         for name, value, box in zip(ch.chain_states, X, boxes, strict=True):
             if name not in found and not box.lo <= value <= box.hi:
                 found[name] = Excursion(name, float(t), float(value), f"[{box.lo:g}, {box.hi:g}]")
         gap = float(X[0] - plain.yd_derivatives(float(t))[0])
-        if "y_r - y_d" not in found and not abs(gap) < kb1:
-            found["y_r - y_d"] = Excursion("y_r - y_d", float(t), gap, f"+-kb_1 = {kb1:.4g}")
+        if "y_r - y_d" not in found and not abs(gap) < allowed:
+            found["y_r - y_d"] = Excursion("y_r - y_d", float(t), gap, bound)
     return list(found.values())
 
 
@@ -108,9 +120,20 @@ def describe(law: Law, x0=None) -> tuple[str, bool]:
             f": {why}" if why else " (no reference expression, or compensation other than model)"
         ), False
     if not found:
+        from fxtgen.reference import Reference
+
+        x1 = ch.initial_state[0] if x0 is None else float(x0[0])
+        plain = Reference(replace(ch, transition=0.0, transition_offset=()))
+        gap = abs(x1 - float(plain.yd_derivatives(0.0)[0]))
+        near = (
+            f"within kb_1 of y_d over {span}"
+            if gap < ch.steps[0].kb
+            else f"approaches y_d from x1(0), {gap:.4g} away (beyond kb_1 = "
+            f"{ch.steps[0].kb:.4g}: the band on y_d holds from the end of the smooth start, "
+            f"{ch.transition:g} s, on), over {span}"
+        )
         return (
-            f"start: the predicted path from {where} (every z_i = 0) stays in the box and "
-            f"within kb_1 of y_d over {span}",
+            f"start: the predicted path from {where} (every z_i = 0) stays in the box and {near}",
             False,
         )
     text = f"the smooth start from {where} leaves its bounds: " + "; ".join(map(str, found))

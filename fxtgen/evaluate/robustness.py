@@ -355,8 +355,32 @@ def sweep_row(rows: list[dict]) -> dict:
                 "u_chatter",
             )
         },
-        "warnings": [f"start {k}: {w}" for k, r in enumerate(rows, 1) for w in r["warnings"]],
+        "warnings": _sweep_warnings(rows),
     }
+
+
+def _sweep_warnings(rows: list[dict]) -> list[str]:
+    """The starts' warnings, one line per kind (chatter, cap): which starts, then the first
+    one's text (13 lines of the same cap warning were printed for a sweep of 13)."""
+    kinds: dict[str, list[tuple[int, str]]] = {}
+    for k, r in enumerate(rows, 1):
+        for w in r["warnings"]:
+            kinds.setdefault(w.split(":")[0], []).append((k, w))
+    out = []
+    for found in kinds.values():
+        k, w = found[0]
+        if len(found) == 1:
+            out.append(f"start {k}: {w}")
+            continue
+        runs: list[list[int]] = []
+        for j, _ in found:
+            if runs and runs[-1][-1] == j - 1:
+                runs[-1].append(j)
+            else:
+                runs.append([j])
+        starts = ", ".join(f"{r[0]}-{r[-1]}" if len(r) > 1 else f"{r[0]}" for r in runs)
+        out.append(f"starts {starts} ({len(found)} of {len(rows)}), the first: {w}")
+    return out
 
 
 @dataclass

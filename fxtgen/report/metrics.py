@@ -346,6 +346,9 @@ def write_json(obj: dict, path: str | os.PathLike) -> Path:
 #: CHATTER_SHARE (measured on the paper example over [2, 20] s, after the smooth start: 0.07 %
 #: nominal, 0.4 % true plant, blf 0.01-0.07 %; fxt at h = 20 ms 35 %, under noise 1e-2 99.9 %)
 CHATTER_SHARE = 0.05
+#: ... and above this share of actuator.max (where the spec has one): u's ripple of 1e-7 V on a
+#: 12 V actuator (a DC motor held at a set point) is no chatter, whatever its share of u
+CHATTER_FLOOR = 1e-4
 #: theta_i "at its cap": within CAP_TOL of it; warned when so for CAP_SHARE of the samples
 CAP_TOL = 0.01
 CAP_SHARE = 0.5
@@ -364,6 +367,12 @@ def chatter_share(traj: Trajectory, t0: float | None = None) -> float | None:
     """u's RMS above :data:`HF_HZ` (:func:`rms_above`) over t >= ``t0`` (default
     :func:`chatter_start`) as a share of u's RMS there (in [0, 1]). None without at least one
     second of finite samples, or for u identically 0."""
+    found = _chatter(traj, t0)
+    return None if found is None else found[0] / found[1]
+
+
+def _chatter(traj: Trajectory, t0: float | None) -> tuple[float, float] | None:
+    """(u's RMS above :data:`HF_HZ`, u's RMS) over t >= ``t0`` (:func:`chatter_share`)."""
     t = np.asarray(traj.t, dtype=float)
     t0 = chatter_start(traj) if t0 is None else t0
     keep = t >= t0
@@ -376,7 +385,7 @@ def chatter_share(traj: Trajectory, t0: float | None = None) -> float | None:
     rms = math.hypot(rms_above(u, dt, -1.0), float(np.mean(u)))
     if rms == 0.0:
         return None
-    return rms_above(u, dt, HF_HZ) / rms
+    return rms_above(u, dt, HF_HZ), rms
 
 
 def cap_shares(traj: Trajectory) -> list[float | None]:
@@ -396,11 +405,13 @@ def cap_shares(traj: Trajectory) -> list[float | None]:
 
 def run_warnings(traj: Trajectory, t0: float | None = None) -> list[str]:
     """The run's symptoms worth a warning line: u chatters (:func:`chatter_share` above
-    :data:`CHATTER_SHARE`), adaptive parameters sit at their caps (:func:`cap_shares` at least
-    :data:`CAP_SHARE`)."""
+    :data:`CHATTER_SHARE`, its RMS above 2 Hz above :data:`CHATTER_FLOOR` of actuator.max),
+    adaptive parameters sit at their caps (:func:`cap_shares` at least :data:`CAP_SHARE`)."""
     out = []
-    share = chatter_share(traj, t0)
-    if share is not None and share > CHATTER_SHARE:
+    found = _chatter(traj, t0)
+    share = None if found is None else found[0] / found[1]
+    floor = CHATTER_FLOOR * (traj.context.u_max or 0.0)
+    if found is not None and share is not None and share > CHATTER_SHARE and found[0] > floor:
         start = chatter_start(traj) if t0 is None else t0
         out.append(
             f"u chatters: {100 * share:.3g} % of its RMS over [{start:g}, {float(traj.t[-1]):g}] s "

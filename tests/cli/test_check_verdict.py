@@ -196,3 +196,25 @@ def test_a_declared_loop_out_of_scale_is_a_warning_naming_the_key(tmp_path, caps
     )
     rc, out, _ = run(capsys, str(spec))
     assert "samples of h" not in out and "coarser than the box" not in out
+
+
+def test_a_start_beyond_the_band_warns_only_where_the_blend_moves_farther(tmp_path, capsys):
+    """x1(0) = 0.5 against y_d(0) = 0 and a band of 0.1: the blend starts at x1(0), so its
+    first gap (0.5) was warned although the band holds only from the end of the start on;
+    now the start line says so, and only a blend moving farther from y_d (y_d running away
+    from x1(0): y_d = -0.5 sin t) is warned, against |x1(0) - y_d(0)| + 0.1 kb_1."""
+    base = SATURATING.replace("2*tanh(x2)", "x2").replace("[0, 0]", "[0.5, 0]")
+    base += "constraints: {x1: 0.1}\n"
+    spec = tmp_path / "band.yaml"
+    spec.write_text(base.replace("3*sin(t)", "0.5*sin(t)"))
+    rc, out, _ = run(capsys, str(spec))
+    assert rc == EXIT_USABLE, out
+    line = next(ln for ln in out.splitlines() if ln.startswith("start: "))
+    assert "approaches y_d from x1(0), 0.5 away (beyond kb_1 = 0.1: the band on y_d holds" in line
+    spec.write_text(base.replace("3*sin(t)", "-0.5*sin(t)"))
+    rc, out, _ = run(capsys, str(spec))
+    assert rc == EXIT_WARNINGS
+    line = next(ln for ln in out.splitlines() if ln.startswith("warning: the smooth start"))
+    assert (
+        "outside +-(|x1(0) - y_d(0)| + 0.1 kb_1) = 0.51 (x(0) itself is beyond kb_1 = 0.1)" in line
+    )

@@ -692,3 +692,34 @@ def test_saturation_row_declares_the_limit_and_holds():
     assert fxt["completed"] and fxt["constraint_held"] and blf["constraint_held"]
     assert fxt["max_error_late"] <= min(1e-2, blf["max_error_late"])
     assert np.max(np.abs(kept["fxt"].u)) <= 0.6
+
+
+def test_the_sweep_row_folds_its_starts_warnings_one_line_per_kind():
+    """13 starts with the same cap warning printed 13 lines; now one line per kind naming the
+    starts (ranges) and the first one's text; a warning of one start stays as it was."""
+    from fxtgen.evaluate.robustness import sweep_row
+
+    def start(warnings):
+        return {
+            "completed": True,
+            "constraint_held": True,
+            "box_held": True,
+            "first_fault": None,
+            "fault_samples": 0,
+            "t_end": 20.0,
+            **dict.fromkeys(
+                ("max_error_late", "peak_u", "peak_u_late", "tv_u_late", "freq_u_late"), 1.0
+            ),
+            **dict.fromkeys(("rms_u_hf_late", "theta_over_cap", "u_chatter"), 0.0),
+            "warnings": warnings,
+        }
+
+    cap = "adaptation at its cap: theta_1 at 0.07 for {} % of the run"
+    rows = [start([cap.format(90 + k)]) for k in range(1, 6)]
+    rows[3]["warnings"] = []
+    rows[4]["warnings"].append("u chatters: 7 % of its RMS")
+    assert sweep_row(rows)["warnings"] == [
+        "starts 1-3, 5 (4 of 5), the first: adaptation at its cap: theta_1 at 0.07 for 91 % of "
+        "the run",
+        "start 5: u chatters: 7 % of its RMS",
+    ]

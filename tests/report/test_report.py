@@ -307,6 +307,24 @@ def test_chatter_share_matches_the_closed_form():
     assert chatter_share(replace(tr, u=np.zeros_like(tr.u))) is None
 
 
+def test_a_ripple_negligible_against_the_actuator_is_no_chatter():
+    """A DC motor held at a set point: u ~ 1e-7 V, all of it above 2 Hz, on a 12 V actuator
+    was warned as chatter (100 % of its RMS); below CHATTER_FLOOR x actuator.max it is not,
+    and the same shape at 1e-2 V still is."""
+    from dataclasses import replace
+
+    from fxtgen.model.trajectory import RunContext
+    from fxtgen.report.metrics import CHATTER_FLOOR, run_warnings
+
+    tr = make_traj(t_end=20.0)
+    tr = replace(tr, context=RunContext(u_max=12.0), theta=np.zeros_like(tr.theta))
+    for level, warned in ((1e-7, False), (0.5 * CHATTER_FLOOR * 12.0, False), (1e-2, True)):
+        ripple = replace(tr, u=level * np.sin(20 * np.pi * tr.t))
+        assert any("u chatters: 100 %" in w for w in run_warnings(ripple, 2.0)) == warned, level
+    tiny = replace(tr, u=1e-7 * np.sin(20 * np.pi * tr.t), context=RunContext())
+    assert any("u chatters" in w for w in run_warnings(tiny, 2.0))  # no actuator.max: no floor
+
+
 def test_cap_shares_and_the_cap_warning():
     from dataclasses import replace
 
