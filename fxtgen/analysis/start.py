@@ -73,10 +73,10 @@ def excursions(law: Law, x0=None) -> list[Excursion] | None:
     kb1 = ch.steps[0].kb
     # y_r starts at x_1(0): a start already beyond kb_1 of y_d is where the blend begins, not
     # an excursion (the band holds from its end on); the blend moving farther away is one
-    start = abs(float(path[0][0][0] - plain.yd_derivatives(float(times[0]))[0]))
+    offset = abs(float(path[0][0][0] - plain.yd_derivatives(float(times[0]))[0]))
     allowed, bound = kb1, f"+-kb_1 = {kb1:.4g}"
-    if start >= kb1:
-        allowed = start + START_SLACK * kb1
+    if offset >= kb1:
+        allowed = offset + START_SLACK * kb1
         bound = (
             f"+-(|x1(0) - y_d(0)| + {START_SLACK:g} kb_1) = {allowed:.4g} (x(0) itself is "
             f"beyond kb_1 = {kb1:.4g})"
