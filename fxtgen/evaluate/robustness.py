@@ -427,6 +427,16 @@ def box_widths(chain: Chain) -> np.ndarray:
     return np.array([chain.box[s][1] - chain.box[s][0] for s in chain.plant_states])
 
 
+def sensor_quanta(case: Case, width: np.ndarray) -> list[float]:
+    """Each measurement's rounding step: the box over 2^adc_bits, or the case's resolution
+    (one quantum for all states, or one each), else 0 (none)."""
+    if case.adc_bits:
+        return list(width / 2.0**case.adc_bits)
+    if case.resolution is not None:
+        return list(np.broadcast_to(np.asarray(case.resolution, dtype=float), width.shape))
+    return [0.0] * width.size
+
+
 def sensor_noise(case: Case, chain: Chain) -> tuple[float, ...] | None:
     """sigma per plant state: ``noise`` (absolute) or ``noise_box`` x the box half-width."""
     if case.noise is not None:
@@ -448,7 +458,7 @@ def scenario_fields(
         "noise": list(noise) if noise is not None else [0.0] * chain.n,
         "noise_hz": case.noise_hz or 0.0,
         "bias": list((case.bias or 0.0) * width),
-        "quant": list(width / 2.0**case.adc_bits) if case.adc_bits else [0.0] * chain.n,
+        "quant": sensor_quanta(case, width),
         "escape": list(escape_bounds(chain)),
         "u_min": -limit if limit is not None else -math.inf,
         "u_max": limit if limit is not None else math.inf,

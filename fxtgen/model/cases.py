@@ -33,15 +33,16 @@ class Case:
     (:func:`fxtgen.evaluate.robustness.rest_state`), the spec's kb kept.
 
     Faults of a real loop, none of them declared to the controller (its build is the spec's):
-    ``noise_box``: sensor noise sigma_j = noise_box x the half-width of x_j's box;
-    ``noise_hz``: the noise (either kind) low-passed at this corner (Hz; None: white);
-    ``delay``: compute delay, the output reaches the actuator this many samples late;
-    ``lag``: first-order actuator lag of this time constant (s); ``adc_bits``: every
-    measurement rounded to a step of (its box width) / 2^adc_bits; ``bias``: every measurement
-    offset by bias x its box width; ``gain_drift``: the actuator gain grows linearly by this
-    fraction over the run; ``gain_step``: the actuator gain steps by this fraction at
-    ``gain_step_at`` (s; None: a quarter of the run); ``reference``: the law rebuilt for
-    another y_d, ``sin3t``, ``step`` or ``setpoint`` scaled to the spec's reference
+    ``noise_box``: sensor noise sigma_j = noise_box x the half-width of x_j's box; ``noise_hz``:
+    the noise (either kind) low-passed at this corner (Hz; None: white); ``delay``: compute
+    delay, the output reaches the actuator this many samples late; ``lag``: first-order actuator
+    lag of this time constant (s); ``adc_bits``: every measurement rounded to a step of (its box
+    width) / 2^adc_bits; ``resolution``: to a step of this quantum (one per state, in its units:
+    the sensor of `sensors.resolution`); ``bias``: every measurement offset by bias x its box
+    width; ``gain_drift``: the actuator gain grows linearly by this fraction over the run;
+    ``gain_step``: the actuator gain steps by this fraction at ``gain_step_at`` (s; None: a
+    quarter of the run); ``reference``: the law rebuilt for another y_d, ``sin3t``, ``step`` or
+    ``setpoint`` scaled to the spec's reference
     (:func:`fxtgen.evaluate.robustness.case_reference`) or an expression in t; ``jitter``: each
     measurement taken late by jitter x h x a uniform draw in [0, 1).
     """
@@ -61,6 +62,7 @@ class Case:
     delay: int | None = None
     lag: float | None = None
     adc_bits: int | None = None
+    resolution: float | tuple[float, ...] | None = None
     bias: float | None = None
     gain_drift: float | None = None
     gain_step: float | None = None
@@ -85,6 +87,7 @@ CASE_KEYS = (
     "delay",
     "lag",
     "adc_bits",
+    "resolution",
     "bias",
     "gain_drift",
     "gain_step",

@@ -299,6 +299,8 @@ class SettingsChecker(LeafChecker):
                 value = self.choice(child, ChoiceLeaf("true", ("true", "nominal")))
             elif key == "noise":
                 value = self._noise(child, states)
+            elif key == "resolution":
+                value = self._noise(child, states, RESOLUTION)
             elif key == "disturbance":
                 value = self.expression(
                     child, {"t"}, {s: "a disturbance depends on t only" for s in states}
@@ -316,6 +318,9 @@ class SettingsChecker(LeafChecker):
                 value = self._sweep(child)
             ok = ok and value is not None
             out[key] = value
+        if "adc_bits" in out and "resolution" in out:
+            self.err(item.where, "give adc_bits (over the box) or resolution (a quantum), not both")
+            ok = False
         given = [k for k in ("saturation", "saturation_factor", "actuator_factor") if k in out]
         if "saturation" in given and len(given) > 1:
             self.err(

@@ -723,3 +723,37 @@ def test_the_sweep_row_folds_its_starts_warnings_one_line_per_kind():
         "the run",
         "start 5: u chatters: 7 % of its RMS",
     ]
+
+
+def test_a_case_rounds_each_measurement_to_its_own_quantum():
+    """`resolution:` in a case: the sensors a spec declares (a 12-bit encoder on a 0.1 rad box
+    is no number of bits over the box) run as the simulator's rounding step, one quantum per
+    state or one for all; with adc_bits too, or of the wrong length, an error at the case."""
+    from fxtgen.model.cases import Case
+
+    spec = spec_from_text(tiny_text(), "tiny.yaml")
+    chain = analyze(spec).chain
+    run = Run(t_final=2.0, window=1.0, plant_step=1e-3, seed=3)
+
+    def quant(case):
+        return scenario_fields(case, spec, chain, run, None, 0.001)["quant"]
+
+    assert quant(Case("q", resolution=(0.001534, 0.01))) == [0.001534, 0.01]
+    assert quant(Case("q", resolution=0.002)) == [0.002, 0.002]
+    assert quant(Case("q")) == [0.0, 0.0]
+    parsed = spec_from_text(
+        tiny_text(cases=[{"name": "board", "delay": 1, "lag": 0.01, "resolution": [1e-3, 2e-3]}]),
+        "t.yaml",
+    ).robustness.cases[0]
+    assert parsed.resolution == (1e-3, 2e-3) and parsed.delay == 1
+    bad = tiny_text(
+        cases=[
+            {"name": "a", "resolution": [1e-3]},
+            {"name": "b", "resolution": 1e-3, "adc_bits": 12},
+        ]
+    )
+    with pytest.raises(SpecError) as err:
+        spec_from_text(bad, "t.yaml")
+    msg = str(err.value)
+    assert "robustness.cases[1].resolution: expected one quantum per state (x1, x2), got 1" in msg
+    assert "robustness.cases[2]: give adc_bits (over the box) or resolution (a quantum)" in msg

@@ -156,6 +156,40 @@ def test_readme_pointwise_bound(tmp_path):
     assert claim / 10 <= row["max_error"] <= claim, row
 
 
+@pytest.mark.slow
+def test_getting_started_real_board(tmp_path):
+    """docs/getting-started.md, "Declare the loop it will run in": the DC motor's declared
+    board (tests/plants/dcpos.yaml) run as a battery case of the same numbers, both laws, and
+    the same board against the undeclared build."""
+    name = "docs/getting-started.md"
+    fxt = quoted(name, "holds the real board with fxt (error after 5 s\n2.8e-4 rad")
+    hf = quoted(name, "10.5 mV of u's RMS above 2 Hz")
+    blf = quoted(name, "where blf leaves its bound at 0.56 s")
+    bare = quoted(name, "without the\ndeclaration: 3.2e-4 rad and 13 mV")
+    spec = ROOT / "tests" / "plants" / "dcpos.yaml"
+
+    def board(path, law):
+        out = tmp_path / f"{path.stem}.json"
+        argv = ["-q", "robustness", str(path), "--law", law, "--no-margin", "--json", str(out)]
+        assert main(argv) == 0
+        rows = json.loads(out.read_text())["laws"]
+        return {law: {r["case"]: r for r in e["rows"]}["real-board"] for law, e in rows.items()}
+
+    rows = board(spec, "both")
+    assert close(rows["fxt"]["max_error_late"], number(fxt.split("(error after 5 s")[1]))
+    assert close(rows["fxt"]["rms_u_hf_late"], 1e-3 * number(hf))
+    assert rows["blf"]["first_fault"]["kind"] == "CONSTRAINT"
+    assert abs(rows["blf"]["first_fault"]["t"] - number(blf.split("at ")[1])) <= 0.005
+    text = spec.read_text().replace("  lag: 0.01 ", "  # lag: 0.01 ")
+    text = text[: text.index("sensors:")] + text[text.index("controller:") :]
+    undeclared = tmp_path / "undeclared.yaml"
+    undeclared.write_text(text)
+    row = board(undeclared, "fxt")["fxt"]
+    err, mv = bare.split("declaration: ")[1].split(" rad and ")
+    assert close(row["max_error_late"], number(err))
+    assert close(row["rms_u_hf_late"], 1e-3 * number(mv), rel=0.1)  # 13 mV: two digits
+
+
 def test_every_printed_claim_is_covered():
     """A doc line saying a command or block `prints` a number is one of the claims above."""
     covered = {"docs/fmu.md": ["0.025926"]}
