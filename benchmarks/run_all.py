@@ -18,6 +18,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import campaign_bench  # noqa: E402
 import footprint  # noqa: E402
+import instruction_mix  # noqa: E402
 import param_cost  # noqa: E402
 import scaling  # noqa: E402
 import sim_throughput  # noqa: E402
@@ -89,6 +90,7 @@ def main(argv=None) -> None:
         else:
             step_args, scale_args, sim_args = [], [], ["--t-final", "5", "--reps", "3"]
         s1 = step_cost.main(step_args + ["--json", str(sj)])
+        s1b = instruction_mix.main(["--examples", "robot_link.yaml"] if args.quick else [])
         s2 = scaling.main(scale_args + ["--json", str(cj), "--plot", args.plot])
         s3 = sim_throughput.main(sim_args)
         s4 = campaign_bench.main(["--quick"] if args.quick else [])
@@ -149,7 +151,7 @@ def main(argv=None) -> None:
     targets += [ln for ln in s5 if ln.startswith("- flash")]
     print("\n".join(targets))
     text = "\n".join(
-        head + targets + [""] + s1 + s2 + ["![scaling](scaling.png)", ""] + s3 + s4 + s5 + s6
+        head + targets + [""] + s1 + s1b + s2 + ["![scaling](scaling.png)", ""] + s3 + s4 + s5 + s6
     )
     Path(args.out).write_text(text)
     print(f"wrote {args.out}  ({machine_line()})")

@@ -128,3 +128,14 @@ def test_robustness_bench_tiny():
         "--no-margin",
     )
     assert "| cold cache |" in out and "| warm cache |" in out
+
+
+def test_instruction_mix_tiny():
+    """Both sides' instruction classes add up to callgrind's inclusive count of the step."""
+    out = run("instruction_mix.py", "--examples", "robot_link.yaml")
+    rows = [ln.split("|") for ln in out.splitlines() if ln.startswith("| robot_link (double)")]
+    assert [r[2].strip() for r in rows] == ["fxtgen", "strong peer"]
+    for r in rows:
+        step, classed = float(r[3]), float(r[4])
+        assert abs(classed - step) <= 0.01 * step, r
+    assert "libm calls per step: exp" in out
