@@ -291,13 +291,43 @@ class Codegen:
         out = []
         for f in map(function, [*law.stages, *law.residuals, law.output]):
             reads: dict[int, list[tuple[tuple[int, bool], ...]]] = {}
-            for (arg, i), path in input_paths(f, ("s", "a", "m")).items():
+            for (arg, i), path in input_paths(f, ("s", "a", "m"), self.memo_alias).items():
                 if arg == "m":
                     tests = [(index, pos) for name, index, pos in path]
                     cut = next((n for n, (name, _, _) in enumerate(path) if name != "m"), None)
                     reads.setdefault(i, []).append(tuple(tests[:cut]))
             out.append(reads)
         return out
+
+    @functools.cached_property
+    def memo_alias(self) -> dict[tuple[str, int], tuple[str, int]]:
+        """Memo entry -> an entry known to hold the same value: the stages' memo slots written
+        from a value an earlier slot holds, or straight from an entry of s or m, stand for that
+        entry, which the kernels reading the memo read instead (one value then, so a
+        computation repeated on the two in a later kernel is done once:
+        fxtgen.codegen.printer)."""
+        law = self.law
+        alias: dict[tuple[str, int], tuple[str, int]] = {}
+        for j, stage in enumerate(map(function, law.stages)):
+            slot: dict[int, int] = {}  # work slot -> the instruction whose value it holds
+            first: dict[int, tuple[str, int]] = {}  # instruction -> the first slot written from it
+            for k in range(stage.n_instructions()):
+                i, o = stage.instruction_input(k), stage.instruction_output(k)
+                if stage.instruction_id(k) != ca.OP_OUTPUT:
+                    slot[o[0]] = k
+                    continue
+                if o[0] != 1:  # out, not the memo
+                    continue
+                me, v = ("m", law.memo_offsets[j] + o[1]), slot[i[0]]
+                if stage.instruction_id(v) == ca.OP_INPUT and stage.instruction_input(v)[0] != 1:
+                    arg, index = stage.instruction_input(v)  # s or m: fixed during a step
+                    same = ("s", index) if arg == 0 else ("m", index)
+                    alias[me] = alias.get(same, same)
+                elif v in first:
+                    alias[me] = first[v]
+                else:
+                    first[v] = me
+        return alias
 
     def _printed(self, real: str, p: str, part: int | None) -> list[str]:
         """The law's kernels in C, printed once per kernel objects and printing options
@@ -308,21 +338,39 @@ class Codegen:
         if key in _PRINTED:
             return list(_PRINTED[key][1])
         kernel = functools.partial(print_kernel, real=real, precision=p, part_size=part)
+        alias = self.memo_alias
         kernels = []
         if law.blend is not None:
             kernels.append(kernel(law.blend, "blend", args=("s",), results=("m",)))
         stages = zip(map(function, law.stages), map(function, law.residuals), strict=True)
         for j, (stage, res) in enumerate(stages):
             lazy = self.memo_paths(j)
-            kernels.append(kernel(stage, stage.name(), results=("out", "mw"), lazy=lazy))
-            kernels.append(kernel(res, res.name()))
-        kernels.append(kernel(function(law.output), "output"))
+            unread = frozenset(("mw", i) for i in self.unread_memo(j))
+            kernels.append(
+                kernel(
+                    stage,
+                    stage.name(),
+                    results=("out", "mw"),
+                    lazy=lazy,
+                    alias=alias,
+                    unread=unread,
+                )
+            )
+            kernels.append(kernel(res, res.name(), alias=alias))
+        kernels.append(kernel(function(law.output), "output", alias=alias))
         if law.start is not None:
             kernels.append(kernel(function(law.start), "start_offset", args=("s",), results=("c",)))
         _PRINTED[key] = (parts, kernels)  # parts held: their ids stay theirs
         while len(_PRINTED) > PRINTED_MAX:
             del _PRINTED[next(iter(_PRINTED))]
         return list(kernels)
+
+    def unread_memo(self, j: int) -> list[int]:
+        """The memo slots of implicit step j's stage kernel (from 0) no kernel reads (those
+        that stand for another entry, :attr:`memo_alias`, among them): not written."""
+        lo = self.law.memo_offsets[j]
+        read = {i for r in self._memo_reads for i in r}
+        return [i for i in range(function(self.law.stages[j]).nnz_out(1)) if lo + i not in read]
 
     def memo_paths(self, j: int) -> dict[tuple[str, int], tuple[tuple[str, int, bool], ...]]:
         """The ``lazy`` of implicit step j's stage kernel (:func:`print_kernel`): each memo

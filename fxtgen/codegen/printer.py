@@ -64,12 +64,16 @@ def print_kernel(
     results: tuple[str, ...] = ("out",),
     part_size: int | None = PART_SIZE,
     lazy: Mapping[Entry, Path] | None = None,
+    alias: Mapping[Entry, Entry] | None = None,
+    unread: frozenset[Entry] = frozenset(),
 ) -> str:
     """``static void cname(const real *s, .., real *out, ..)`` computing ``f``: one pointer per
     input (``args``) and output (``results``) of the Function, over scalar locals with its
     branches evaluated lazily (:mod:`fxtgen.codegen.branches`). ``lazy``: output entry -> the
     conditions (on output entries of the same kernel) under which any later kernel reads it
-    (:func:`input_paths`): it is computed only then, and written as 0 otherwise.
+    (:func:`input_paths`): it is computed only then, and written as 0 otherwise. ``alias``:
+    input entry -> an entry holding the same value (:func:`_graph`); ``unread``: output entries
+    no kernel reads (not written).
 
     A kernel of more than ``part_size`` statements (None: no limit) is printed as consecutive
     parts of at most that many, ``cname_0``, ``cname_1``, .., each a function over the kernel's
@@ -79,9 +83,9 @@ def print_kernel(
     cores, see fxtgen.codegen.build.compile_plan).
     """
     if part_size is None or f.n_instructions() <= part_size:
-        return _whole(f, cname, real, precision, args, results, lazy or {})
+        return _whole(f, cname, real, precision, args, results, lazy or {}, alias or {}, unread)
     params = [f"const {real} *{a}" for a in args] + [f"{real} *{r}" for r in results]
-    body, used = _statements(f, args, results, precision)
+    body, used = _statements(f, args, results, precision, alias or {})
     work = f"{real} w[{max(f.sz_w(), 1)}];"
     texts: list[str] = []
     calls: list[str] = []
@@ -124,10 +128,15 @@ def _function(
 
 
 def _statements(
-    f: ca.Function, args: tuple[str, ...], results: tuple[str, ...], precision: str
+    f: ca.Function,
+    args: tuple[str, ...],
+    results: tuple[str, ...],
+    precision: str,
+    alias: Mapping[Entry, Entry],
 ) -> tuple[list[str], list[set[str]]]:
     """The C statements of ``f``'s instructions over the work array ``w``, with the
-    argument/result names each uses."""
+    argument/result names each uses; an input with an ``alias`` read from the entry it stands
+    for."""
     body: list[str] = []
     used: list[set[str]] = []
     for k in range(f.n_instructions()):
@@ -135,8 +144,9 @@ def _statements(
         i = f.instruction_input(k)
         o = f.instruction_output(k)
         if op == ca.OP_INPUT:
-            used.append({args[i[0]]})
-            body.append(f"w[{o[0]}] = {args[i[0]]}[{i[1]}];")
+            name, index = alias.get((args[i[0]], i[1]), (args[i[0]], i[1]))
+            used.append({name})
+            body.append(f"w[{o[0]}] = {name}[{index}];")
             continue
         if op == ca.OP_OUTPUT:
             used.append({results[o[0]]})
@@ -204,41 +214,60 @@ Entry = tuple[str, int]
 Path = tuple[tuple[str, int, bool], ...]
 
 
-def _graph(f: ca.Function, precision: str) -> tuple[dict[int, Node], dict[int, str]]:
-    """``f``'s instructions as nodes (constants left out) and the C name of each value: an
-    element of the work array ``w`` of its own per computed value (in order), the literal of a
-    constant."""
+def _graph(
+    f: ca.Function, precision: str, args: tuple[str, ...], alias: Mapping[Entry, Entry]
+) -> tuple[dict[int, Node], dict[int, str], dict[int, Entry]]:
+    """``f``'s instructions as nodes (constants left out), the C name of each value (an element
+    of the work array ``w`` of its own per computed value, in order; the literal of a
+    constant) and the entry each input node reads. ``alias``: input entry -> an entry known to
+    hold the same value (a memo slot another kernel wrote from the same value): inputs read
+    the entry they stand for, and an instruction repeating an earlier one (same operation,
+    same operands) is that one (one node: the value is computed once, as the same bits)."""
     names: dict[int, str] = {}
     nodes: dict[int, Node] = {}
-    slot: dict[int, int] = {}  # CasADi work slot -> the instruction whose value it holds
-    constants = 0
+    entries: dict[int, Entry] = {}
+    slot: dict[int, int] = {}  # CasADi work slot -> the node (or constant) whose value it holds
+    seen: dict[tuple, int] = {}  # (operation, operands) -> its first node
+    computed = 0
     for k in range(f.n_instructions()):
         op = f.instruction_id(k)
         i, o = f.instruction_input(k), f.instruction_output(k)
         if op == ca.OP_CONST:
             names[k] = literal(float(f.instruction_constant(k)), precision)
-        elif op == ca.OP_INPUT:
-            nodes[k] = Node(k, op, ())
-        else:
-            nodes[k] = Node(k, op, tuple(slot[j] for j in i))
-        if op != ca.OP_OUTPUT:
             slot[o[0]] = k
-            if k in nodes:
-                names[k] = f"w[{len(names) - constants}]"
-        constants += op == ca.OP_CONST
-    return nodes, names
+            continue
+        if op == ca.OP_INPUT:
+            entry = (args[i[0]], i[1])
+            entry = alias.get(entry, entry)
+            key: tuple = (op, entry)
+        else:
+            operands = tuple(slot[j] for j in i)
+            key = (op, *(names[v] if v not in nodes else v for v in operands))
+        if op != ca.OP_OUTPUT and key in seen:
+            slot[o[0]] = seen[key]
+            continue
+        if op == ca.OP_INPUT:
+            nodes[k] = Node(k, op, ())
+            entries[k] = entry
+        else:
+            nodes[k] = Node(k, op, operands)
+        if op != ca.OP_OUTPUT:
+            seen[key] = k
+            slot[o[0]] = k
+            names[k] = f"w[{computed}]"
+            computed += 1
+    return nodes, names, entries
 
 
-def input_paths(f: ca.Function, args: tuple[str, ...]) -> dict[Entry, Path]:
+def input_paths(
+    f: ca.Function, args: tuple[str, ...], alias: Mapping[Entry, Entry] | None = None
+) -> dict[Entry, Path]:
     """Input entry -> the conditions on input entries under which ``f`` reads it (the outer
     part of its guard that tests inputs directly: what a kernel filling those inputs can test
-    too, see :func:`print_kernel`'s ``lazy``)."""
-    nodes, _ = _graph(f, "double")
+    too, see :func:`print_kernel`'s ``lazy``), printed with ``alias`` (:func:`_graph`)."""
+    nodes, _, entries = _graph(f, "double", args, alias or {})
     guard = guards(nodes, lambda n: True)
-
-    def entry(k: int) -> Entry:
-        i = f.instruction_input(k)
-        return args[i[0]], i[1]
+    entry = entries.__getitem__
 
     def test(c: int) -> tuple[str, int, bool] | None:
         n = nodes[c]
@@ -293,13 +322,19 @@ def _whole(
     args: tuple[str, ...],
     results: tuple[str, ...],
     lazy: Mapping[Entry, Path],
+    alias: Mapping[Entry, Entry],
+    unread: frozenset[Entry],
 ) -> str:
     """``f`` as one function over a work array with one element per value (none reused, so
     the statements can be reordered: gcc keeps them in registers all the same; constants
     inlined), its branches evaluated lazily
     (:mod:`fxtgen.codegen.branches`). Inside ``if (c != 0)``, ``c ? x : 0`` is ``x`` and
     ``!c`` is 0."""
-    nodes, names = _graph(f, precision)
+    nodes, names, entries = _graph(f, precision, args, alias)
+    for k in [k for k, n in nodes.items() if n.op == ca.OP_OUTPUT]:
+        o = f.instruction_output(k)
+        if (results[o[0]], o[1]) in unread:
+            del nodes[k]
     events = schedule(
         nodes,
         guards(nodes, lambda n: n.op in _EXPENSIVE, _lazy_outputs(f, nodes, results, lazy)),
@@ -322,13 +357,13 @@ def _whole(
             body.append(f"{'    ' * len(held)}}}")
             continue
         op = f.instruction_id(k)
-        i, o = f.instruction_input(k), f.instruction_output(k)
+        o = f.instruction_output(k)
         x = nodes[k].operands
         if op == ca.OP_OUTPUT:
             body.append(f"{pad}{results[o[0]]}[{o[1]}] = {names[x[0]]};")
             continue
         if op == ca.OP_INPUT:
-            rhs = f"{args[i[0]]}[{i[1]}]"
+            rhs = "{}[{}]".format(*entries[k])
         elif op == ca.OP_IF_ELSE_ZERO and x[0] in held:
             rhs = names[x[1]]
         elif op == ca.OP_NOT and x[0] in held:
@@ -336,6 +371,6 @@ def _whole(
         else:
             rhs = _rhs(f, k, [names[v] for v in x], precision)
         body.append(f"{pad}{names[k]} = {rhs};")
-    used = {args[f.instruction_input(k)[0]] for k, n in nodes.items() if n.op == ca.OP_INPUT}
+    used = {e[0] for e in entries.values()}
     params = [f"const {real} *{a}" for a in args] + [f"{real} *{r}" for r in results]
     return _function(cname, params, decls, body, used, args) + "\n"

@@ -1,6 +1,7 @@
 """Lazy branches (fxtgen.codegen.branches, fxtgen.codegen.printer): each side of an if_else is
 computed only where it is taken, the memo values later kernels read inside a branch only
-there, and the compiled kernels give the bits CasADi's own evaluation gives."""
+there, memo slots holding one value read from one of them, and the compiled kernels give the
+bits CasADi's own evaluation gives."""
 
 from __future__ import annotations
 
@@ -149,6 +150,15 @@ def test_memo_read_inside_a_branch_is_computed_there():
     assert len(top) > len(inner)
 
 
+def _sweep(binding) -> list[float]:
+    """u of ``binding``'s controller over a closed-loop-like sweep of the paper's states."""
+    ctrl = binding.Controller()
+    x = np.array([0.3, -0.2, 0.1])
+    return [
+        ctrl.step(0.001 * k, x * np.cos(0.004 * k) + 1e-3 * np.sin(0.01 * k)) for k in range(2000)
+    ]
+
+
 @pytest.mark.slow  # two compiles of the paper example
 def test_lazy_memo_controller_steps_like_the_eager_one(tmp_path, monkeypatch):
     """The whole controller with the lazy memo steps bit for bit like the one that computes
@@ -166,14 +176,37 @@ def test_lazy_memo_controller_steps_like_the_eager_one(tmp_path, monkeypatch):
     eager_files = Codegen(_paper(), "double", f"{name}.yaml").render()
     assert eager_files[f"{name}.c"] != (tmp_path / "a" / name / f"{name}.c").read_text()
     eager = load(write_atomically(eager_files, tmp_path / "b" / name, True, name))
-    out = []
-    for binding in (lazy, eager):
-        ctrl = binding.Controller()
-        x = np.array([0.3, -0.2, 0.1])
-        out.append(
-            [
-                ctrl.step(0.001 * k, x * np.cos(0.004 * k) + 1e-3 * np.sin(0.01 * k))
-                for k in range(2000)
-            ]
-        )
-    np.testing.assert_array_equal(out[0], out[1])
+    np.testing.assert_array_equal(_sweep(lazy), _sweep(eager))
+
+
+def test_same_values_are_read_from_one_slot(monkeypatch):
+    """The paper example's stage 1 writes |zeta_1| (patched) into two slots the stage 2 kernel
+    raises to p and to q: with the alias one log serves both; no kernel reads an aliased slot
+    and the stages do not write the slots nobody reads."""
+    gen = Codegen(_paper(), "double", "paper_example_a.yaml")
+    alias = gen.memo_alias
+    assert len(alias) >= 20
+    assert all(e not in alias for e in alias.values())  # resolved to the entry itself
+    text = "\n".join(gen.context()["kernels"])
+    assert all(f"= m[{i}];" not in text for _, i in alias), "an aliased slot is read"
+    monkeypatch.setattr(codegen.Codegen, "memo_alias", {})
+    monkeypatch.setattr(codegen, "_PRINTED", {})
+    plain = "\n".join(Codegen(_paper(), "double", "paper_example_a.yaml").context()["kernels"])
+    assert text.count("log(") < plain.count("log(")
+    assert text.count("mw[") < plain.count("mw[")
+
+
+@pytest.mark.slow  # two compiles of the paper example
+def test_aliased_controller_steps_like_the_plain_one(tmp_path, monkeypatch):
+    """With the memo alias the controller steps bit for bit like the one without."""
+    if shutil.which("gcc") is None:
+        pytest.skip("gcc not installed")
+    name = "paper_example_a"
+    aliased_files = Codegen(_paper(), "double", f"{name}.yaml").render()
+    aliased = load(write_atomically(aliased_files, tmp_path / "a" / name, True, name))
+    monkeypatch.setattr(codegen.Codegen, "memo_alias", {})
+    monkeypatch.setattr(codegen, "_PRINTED", {})
+    plain_files = Codegen(_paper(), "double", f"{name}.yaml").render()
+    assert plain_files[f"{name}.c"] != aliased_files[f"{name}.c"]
+    plain = load(write_atomically(plain_files, tmp_path / "b" / name, True, name))
+    np.testing.assert_array_equal(_sweep(aliased), _sweep(plain))
