@@ -93,7 +93,7 @@ def test_blf_refuses_a_gain_it_does_not_have():
     assert a["control"] != pytest.approx(law.evaluate(0.2, [0.02, 0.05], [0.0, 0.0])["control"])
 
 
-@pytest.mark.parametrize("name", ["robot", "paper"])
+@pytest.mark.parametrize("name", ["robot", pytest.param("paper", marks=pytest.mark.slow)])
 def test_kernels_at_other_values_match_the_reference(name):
     """The kernels reading P at values other than the defaults = the numpy reference of the
     chain with those values; and = a derivation with them folded in as constants."""
@@ -161,31 +161,39 @@ def test_c_setter_checks_range_and_the_kb_rule():
     assert c.parameters == defaults  # init restores the defaults
 
 
-@pytest.mark.parametrize("name", ["robot", "paper"])
-def test_c_loop_with_a_mid_run_change_matches_the_reference(name):
-    """The C and the numpy reference controller in the same loop on the true plant, the
-    gains changed at t = 0.5 s to other values (on both): u the same at every sample."""
-    law = law_of(name)
-    chain = law.chain
-    chosen = {k: v for k, v in OTHER.items() if k in {t.name for t in chain.tunables}}
-    chosen.pop("kb_1", None)  # kb: its own test (the rule)
-    other = chain.with_parameters(chosen)
-    c, unchanged = binding(name).Controller(), binding(name).Controller()
+def mid_run(binding, chain, change: dict, steps: int) -> tuple[float, float, set[int]]:
+    """The C (``binding``) and the numpy reference controller in the same loop on the true
+    plant, the parameters ``change`` set at sample steps // 2 on both (the reference's chain
+    holding them): the worst |u_c - u_r| / max(1, |u_r|) and how far u moved from a C
+    controller left at the defaults, and the statuses seen (equal at every sample)."""
+    other = chain.with_parameters(change)
+    c, unchanged = binding.Controller(), binding.Controller()
     rc = ReferenceController(chain)
     step = plant_rk4(chain, chain.sample_time)
-    x = np.array(chain.initial_state)
-    h = chain.sample_time
-    worst = moved = 0.0
-    for k in range(1000):
-        t = k * h
-        if k == 500:
-            c.set_parameters(chosen)
+    x, worst, moved, codes = np.array(chain.initial_state), 0.0, 0.0, set()
+    for k in range(steps):
+        t = k * chain.sample_time
+        if k == steps // 2:
+            c.set_parameters(change)
             rc.chain, rc.reference = other, Reference(other)
         u_c, u_r = c.step(t, x), rc.step(t, x)
-        assert c.status == rc.status
+        assert c.status == rc.status, (k, c.status, rc.status)
+        codes.add(c.status)
         worst = max(worst, abs(u_c - u_r) / max(1.0, abs(u_r)))
         moved = max(moved, abs(u_c - unchanged.step(t, x)))
         x = np.asarray(step(t, x, u_c)).ravel()
+    return worst, moved, codes
+
+
+#: the paper example's reference costs ~15 ms a sample: its loop is slow, robot's stays fast
+@pytest.mark.parametrize("name", ["robot", pytest.param("paper", marks=pytest.mark.slow)])
+def test_c_loop_with_a_mid_run_change_matches_the_reference(name):
+    """The C and the numpy reference controller in the same loop on the true plant, the
+    gains changed at t = 0.5 s to other values (on both): u the same at every sample."""
+    chain = law_of(name).chain
+    chosen = {k: v for k, v in OTHER.items() if k in {t.name for t in chain.tunables}}
+    chosen.pop("kb_1", None)  # kb: its own test (the rule)
+    worst, moved, _ = mid_run(binding(name), chain, chosen, 1000)
     assert worst <= 1e-8
     assert moved > 1e-3  # the change does change u
 
@@ -267,27 +275,12 @@ def test_c_loop_with_model_parameters_changed_mid_run():
     """The controller's model mass and inertia and the reference's amplitude changed at
     t = 0.5 s: the C and the numpy reference controller in the same loop, u equal to 1e-8;
     the change moves u."""
-    law = model_law()
-    chain = law.chain
     change = {"M": 0.55, "m": 1.2, "A": 0.12}
-    other = chain.with_parameters(change)
-    c, unchanged = model_binding().Controller(), model_binding().Controller()
-    rc = ReferenceController(chain)
-    step = plant_rk4(chain, chain.sample_time)
-    x, worst, moved = np.array(chain.initial_state), 0.0, 0.0
-    for k in range(1000):
-        t = k * chain.sample_time
-        if k == 500:
-            c.set_parameters(change)
-            rc.chain, rc.reference = other, Reference(other)
-        u_c, u_r = c.step(t, x), rc.step(t, x)
-        assert c.status == rc.status
-        worst = max(worst, abs(u_c - u_r) / max(1.0, abs(u_r)))
-        moved = max(moved, abs(u_c - unchanged.step(t, x)))
-        x = np.asarray(step(t, x, u_c)).ravel()
+    worst, moved, _ = mid_run(model_binding(), model_law().chain, change, 1000)
     assert worst <= 1e-8 and moved > 1e-3
 
 
+@pytest.mark.slow  # 1200 samples of a Newton step through the numpy reference (~10 s CPU)
 def test_newton_step_with_model_parameters_on_maglev():
     """A plant the examples do not contain (tests/plants/maglev.yaml: f_2 non-affine in the
     coil current, solved by Newton): its mass m and force constant kf run-time parameters,
@@ -297,21 +290,8 @@ def test_newton_step_with_model_parameters_on_maglev():
     chain = law.chain
     assert chain.implicit_steps == (2,) and "kf" in to_text(chain.steps[1].f)
     change = {"m": 0.055, "kf": 7.5e-5, "k_1": 2 * chain.steps[0].k}
-    other = chain.with_parameters(change)
-    c = build_temporary(law, "double", "maglev.yaml").Controller()
-    rc = ReferenceController(chain)
-    step = plant_rk4(chain, chain.sample_time)
-    x, worst = np.array(chain.initial_state), 0.0
-    for k in range(1200):
-        t = k * chain.sample_time
-        if k == 600:
-            c.set_parameters(change)
-            rc.chain, rc.reference = other, Reference(other)
-        u_c, u_r = c.step(t, x), rc.step(t, x)
-        assert c.status == rc.status == 0
-        worst = max(worst, abs(u_c - u_r) / max(1.0, abs(u_r)))
-        x = np.asarray(step(t, x, u_c)).ravel()
-    assert worst <= 1e-8
+    worst, _, codes = mid_run(build_temporary(law, "double", "maglev.yaml"), chain, change, 1200)
+    assert worst <= 1e-8 and codes == {0}
 
 
 @pytest.mark.slow  # cppcheck over the whole controller
