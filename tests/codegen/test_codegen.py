@@ -44,8 +44,12 @@ def spec_path(example: str) -> Path:
 
 
 @functools.cache
+def pipeline_of(example: str):
+    return prepare(str(spec_path(example)))
+
+
 def law_of(example: str):
-    return prepare(str(spec_path(example))).law
+    return pipeline_of(example).law
 
 
 @functools.cache
@@ -338,9 +342,17 @@ def test_render_is_deterministic_across_processes():
 
 
 def _rows(example: str, precision: str) -> list[dict]:
+    """verify as `fxtgen verify` runs it (given the spec: the double build's closed loops run
+    in the C simulator and are replayed against the reference in batches, 2 s of loop; the
+    float build's loop steps the binding beside the reference's own, sample by sample, over
+    verify's default window: the 1 s transient, where the worst differences lie), 200 points."""
     from fxtgen.evaluate.verify import format_table, verify
 
-    rows = verify(law_of(example), f"{example}.yaml", precision=precision, points=200, t_final=2.0)
+    p = pipeline_of(example)
+    seconds = 2.0 if precision == "double" else None
+    rows = verify(
+        p.law, f"{example}.yaml", precision=precision, points=200, t_final=seconds, spec=p.spec
+    )
     print(f"\n{example} ({precision}):\n{format_table(rows)}")
     return rows
 
