@@ -190,6 +190,44 @@ def test_getting_started_real_board(tmp_path):
     assert close(row["rms_u_hf_late"], 1e-3 * number(mv), rel=0.1)  # 13 mV: two digits
 
 
+def hours(text: str) -> str:
+    """tests/plants/chiller.yaml with its time in units of 100 s (docs/tuning.md, "a slow
+    plant"): every f_i times ts, the reference in t / ts, the sample time and t_final in units."""
+    text = text.replace("  eta: 3 ", "  ts: 100\n  eta: 3 ")
+    text = text.replace("  T: (UA", "  T: ts*(UA").replace("  Tw: (UA", "  Tw: ts*(UA")
+    text = text.replace("sin(0.01*t)", "sin(0.01*ts*t)").replace("t_final: 200", "t_final: 6")
+    return text.replace("sample_time: 0.1", "sample_time: 0.001")
+
+
+@pytest.mark.slow
+def test_tuning_slow_plant_in_slower_time_units(tmp_path, capsys):
+    """docs/tuning.md, "a slow plant": the chiller in seconds (need above the limit, the
+    constraint lost) and in units of 100 s (usable, the need, the error after 5 units, peak)."""
+    row = quoted(
+        "docs/tuning.md",
+        "in seconds a need of 1.66e4 W against 3000 W, constraint lost at 13.2 s; in units of "
+        "100 s usable, need 1436 W, error 1.4e-7 K after 500 s, peak 1437 W",
+    )
+    plant = ROOT / "tests" / "plants" / "chiller.yaml"
+    scaled = tmp_path / "chiller_h.yaml"
+    scaled.write_text(hours(plant.read_text()))
+    figures = [number(part) for part in re.split(r"need of |lost at |need |error |peak ", row)[1:]]
+    assert main(["-q", "check", "--no-margin", str(plant)]) == 3
+    need = re.search(r"need max \|u\| = (\S+) ", capsys.readouterr().out).group(1)
+    assert close(float(need), figures[0])
+    out = tmp_path / "s.json"
+    assert main(["-q", "simulate", str(plant), "--json", str(out)]) == 1
+    m = json.loads(out.read_text())
+    assert m["message"].startswith(f"constraint violated at t = {figures[1]:.4f} s"), m["message"]
+    assert main(["-q", "check", "--no-margin", str(scaled)]) == 0
+    need = re.search(r"need max \|u\| = (\S+) ", capsys.readouterr().out).group(1)
+    assert close(float(need), figures[2])
+    assert main(["-q", "simulate", str(scaled), "--json", str(out)]) == 0
+    m = json.loads(out.read_text())
+    assert close(m["max_abs_error_after"]["5"], figures[3]), m["max_abs_error_after"]
+    assert close(m["peak_abs_u"], figures[4]), m["peak_abs_u"]
+
+
 def test_every_printed_claim_is_covered():
     """A doc line saying a command or block `prints` a number is one of the claims above."""
     covered = {"docs/fmu.md": ["0.025926"]}
