@@ -20,13 +20,15 @@ from fxtgen.derive.law import derive
 from fxtgen.report.metrics import max_abs_error_window, metrics, settling_time
 from fxtgen.sim.closed_loop import LawController, simulate
 from fxtgen.spec.load import load_spec
+from fxtgen.targets.sim import Engine
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples"
 NAMES = ["paper_example_a", "robot_link", "nonaffine_benchmark"]
 
 
-@cache
-def setup(name: str, nominal: bool, adaptation: bool = True, smooth_start: bool = True):
+def variant(name: str, nominal: bool, adaptation: bool = True, smooth_start: bool = True):
+    """(spec, analysis, law) of an example: the nominal model as the plant, NN off (mu_i = 0),
+    or the paper's hard start, as asked."""
     spec = load_spec(EXAMPLES / f"{name}.yaml")
     if not smooth_start:  # the paper's gains too: gains: auto's damping floor (k_1 = 11.4 on
         # the paper example) takes its hard start, z_1(0) = 2/3 kb_1, to a non-finite plant
@@ -40,7 +42,12 @@ def setup(name: str, nominal: bool, adaptation: bool = True, smooth_start: bool 
         chain = replace(chain, plant=chain.nominal)
     if not adaptation:
         chain = replace(chain, steps=tuple(replace(s, mu=0.0) for s in chain.steps))
-    law = derive(chain)
+    return spec, an, derive(chain)
+
+
+@cache
+def setup(name: str, nominal: bool, adaptation: bool = True, smooth_start: bool = True):
+    _, an, law = variant(name, nominal, adaptation, smooth_start)
     return an, law, build_temporary(law, "double", f"{name}.yaml")
 
 
@@ -52,8 +59,14 @@ def run(
     t_final: float = 20.0,
     smooth_start: bool = True,
 ):
-    an, law, binding = setup(name, nominal, adaptation, smooth_start)
-    return simulate(law, t_final=t_final, controller=binding.Controller(), bounds=an.bounds)
+    """The closed loop in the C closed-loop simulator (the generated controller and the RK4
+    plant compiled together; the same loop as :func:`simulate` with the binding, to rounding:
+    tests/targets/test_sim.py), every sample recorded."""
+    spec, an, law = variant(name, nominal, adaptation, smooth_start)
+    engine = Engine.build(law, spec, f"{name}.yaml")
+    scenario = engine.scenarios(1, "nominal" if nominal else "true")
+    scenario["t_final"] = t_final
+    return engine.trajectory(scenario[0], bounds=an.bounds)[0]
 
 
 @pytest.mark.parametrize("name", NAMES)
