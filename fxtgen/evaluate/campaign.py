@@ -259,6 +259,20 @@ def start_worker_server(main_imports: tuple[str, ...] = ()) -> bool:
     return True
 
 
+#: a local cluster's housekeeping at the pace of tasks that take seconds, not milliseconds: no
+#: statistical profiler (every 10 ms in each worker) nor GIL monitor, the system monitor every
+#: 2 s (0.5), the memory thresholds every 1 s (0.1), the event loop's health every 0.2 s (0.02);
+#: measured, 2 local workers idle for 30 s: 0.148 -> 0.019 s CPU per second; the paper
+#: example's battery on 2 workers, warm cache, load 11-12: 15.3 / 14.5 -> 12.4 / 13.4 s CPU
+QUIET = {
+    "distributed.worker.profile.enabled": False,
+    "distributed.admin.system-monitor.interval": "2s",
+    "distributed.admin.system-monitor.gil.enabled": False,
+    "distributed.worker.memory.monitor-interval": "1s",
+    "distributed.admin.tick.interval": "200ms",
+}
+
+
 def dask_client(workers: int | None, scheduler: str | None, timeout: float = SCHEDULER_TIMEOUT):
     """(client, cluster or None): a LocalCluster of worker processes forked from the worker
     server (:func:`start_worker_server`), or the scheduler's."""
@@ -285,7 +299,7 @@ def dask_client(workers: int | None, scheduler: str | None, timeout: float = SCH
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
     method = "forkserver" if start_worker_server() else "spawn"
     try:
-        with dask.config.set({"distributed.worker.multiprocessing-method": method}):
+        with dask.config.set({"distributed.worker.multiprocessing-method": method, **QUIET}):
             cluster = LocalCluster(
                 n_workers=workers or os.cpu_count() or 1,
                 threads_per_worker=1,
