@@ -21,7 +21,13 @@ from fxtgen.errors import FxtError
 from fxtgen.laws.fxt.gains import capped_rate, capped_update
 from fxtgen.model import actuator
 from fxtgen.model.problem import Chain
-from fxtgen.model.status import STATUS_CONSTRAINT, STATUS_NONFINITE, STATUS_OK, STATUS_TEXT
+from fxtgen.model.status import (
+    STATUS_CONSTRAINT,
+    STATUS_NEWTON,
+    STATUS_NONFINITE,
+    STATUS_OK,
+    STATUS_TEXT,
+)
 from fxtgen.model.trajectory import RunContext, Trajectory
 from fxtgen.spec import limits
 
@@ -142,6 +148,29 @@ class LawController:
         self.primed, self.start = True, ev["start"]
         self.last_u = u
         return u
+
+
+def newton_failure(law: Law, ctrl, t: float, x) -> str | None:
+    """Why ``ctrl`` (a :class:`LawController` or the generated C's binding, its states as they
+    were before the failing sample: a fault leaves them untouched) fails Newton at (t, x): the
+    first failing implicit step, from where, why (:meth:`fxtgen.derive.law.Law.newton_failure`).
+    None where that cannot be told (a controller without these states, or no failure)."""
+    ch = law.chain
+    try:
+        X = np.asarray(x, dtype=float)
+        if ch.extended:
+            X = np.append(X, float(ctrl.u_ext))
+        warm = np.asarray(ctrl.warm, dtype=float)
+        warm = warm + (warm - np.asarray(ctrl.warm_prev, dtype=float))
+        filt = getattr(ctrl, "filt", None) if ch.compensation == "filter" else None
+        start = getattr(ctrl, "start", None)
+        if start is None and law.start is not None:
+            start = law.start_at(t, X)
+        with np.errstate(all="ignore"):
+            found = law.newton_failure(law.state_vector(t, X, ctrl.theta, None, filt, start), warm)
+    except AttributeError:  # a controller that does not expose its states
+        return None
+    return None if found is None else found.text
 
 
 def plant_rhs(chain: Chain) -> ca.Function:
@@ -312,6 +341,8 @@ def simulate(
             message = f"stopped at t = {t:.4f} s: {STATUS_TEXT[ctrl.status]}"
             if ctrl.status == STATUS_CONSTRAINT:
                 message += f" ({_violation(ch, ctrl.z)})"
+            if ctrl.status == STATUS_NEWTON and (text := newton_failure(law, ctrl, t, x)):
+                message += f" ({text})"
             break
         if cond.u_limit is not None:
             u = min(max(u, -cond.u_limit), cond.u_limit)

@@ -218,3 +218,24 @@ def test_a_start_beyond_the_band_warns_only_where_the_blend_moves_farther(tmp_pa
     assert (
         "outside +-(|x1(0) - y_d(0)| + 0.1 kb_1) = 0.51 (x(0) itself is beyond kb_1 = 0.1)" in line
     )
+
+
+@pytest.mark.parametrize("engine", ["c", "casadi"])
+def test_a_run_stopped_by_newton_says_which_step_and_why(tmp_path, capsys, engine):
+    """The saturating plant in a closed loop: `stopped at t = 0.7440 s: an implicit virtual
+    control did not converge` said nothing of which step or why (check predicts the same
+    step at 0.75 s); now the generated C and the CasADi kernels alike name it, from the
+    controller's own states before the failing sample."""
+    spec = tmp_path / "sat.yaml"
+    spec.write_text(SATURATING)
+    rc = main(["--quiet", "simulate", str(spec), "--t-final", "1", "--engine", engine])
+    err = capsys.readouterr().err
+    assert rc == 1
+    line = next(ln for ln in err.splitlines() if ln.startswith("fxtgen: error: stopped at"))
+    assert line.startswith(
+        "fxtgen: error: stopped at t = 0.7440 s: an implicit virtual control did not converge "
+        "(Newton for alpha_1 (the x2 with f_1 = w_1 = 2.005) fails: started at x2 = 6.03, "
+    )
+    assert line.endswith(
+        "no root in the box x2 in [-3, 3]: f_1 - w_1 runs from -3.995 to -0.01477 there)"
+    )
