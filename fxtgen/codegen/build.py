@@ -344,7 +344,8 @@ class Codegen:
             kernels.append(kernel(law.blend, "blend", args=("s",), results=("m",)))
         stages = zip(map(function, law.stages), map(function, law.residuals), strict=True)
         for j, (stage, res) in enumerate(stages):
-            lazy = self.memo_paths(j)
+            whole = part is None or stage.n_instructions() <= part  # parts compute everything
+            lazy = self.memo_paths(j) if whole else {}
             unread = frozenset(("mw", i) for i in self.unread_memo(j))
             kernels.append(
                 kernel(

@@ -39,11 +39,35 @@ def function_name(op: int, precision: str) -> str:
     return base + "f" if precision == "float" else base
 
 
+#: one instruction of a kernel: (operation, input operands, output operands, the constant of
+#: an OP_CONST, else 0)
+Instruction = tuple[int, tuple[int, ...], tuple[int, ...], float]
+
+
+def instructions(f: ca.Function) -> list[Instruction]:
+    """``f``'s instruction list, read from CasADi once per Function (kept on it): each of
+    CasADi's per-instruction accessors is a call through SWIG (~1-2 us), and a build reads
+    every kernel's list several times (flops, memo reads, statements): 1.6 s of an N = 12
+    chain's render."""
+    table = f.__dict__.get("_fxtgen_instructions")
+    if table is None:
+        table = [
+            (
+                op := f.instruction_id(k),
+                tuple(f.instruction_input(k)),
+                tuple(f.instruction_output(k)),
+                float(f.instruction_constant(k)) if op == ca.OP_CONST else 0.0,
+            )
+            for k in range(f.n_instructions())
+        ]
+        f.__dict__["_fxtgen_instructions"] = table
+    return table
+
+
 def count_flops(f: ca.Function) -> dict[str, int]:
     """Arithmetic operations of a kernel by kind (for the arithmetic-limit estimate)."""
     counts = {"add/sub/mul": 0, "div": 0, "call": 0, "other": 0}
-    for k in range(f.n_instructions()):
-        op = f.instruction_id(k)
+    for op, _, _, _ in instructions(f):
         if op in (ca.OP_ADD, ca.OP_SUB, ca.OP_MUL, ca.OP_NEG, ca.OP_SQ, ca.OP_TWICE):
             counts["add/sub/mul"] += 1
         elif op in (ca.OP_DIV, ca.OP_INV):
@@ -139,10 +163,7 @@ def _statements(
     for."""
     body: list[str] = []
     used: list[set[str]] = []
-    for k in range(f.n_instructions()):
-        op = f.instruction_id(k)
-        i = f.instruction_input(k)
-        o = f.instruction_output(k)
+    for k, (op, i, o, c) in enumerate(instructions(f)):
         if op == ca.OP_INPUT:
             name, index = alias.get((args[i[0]], i[1]), (args[i[0]], i[1]))
             used.append({name})
@@ -154,7 +175,7 @@ def _statements(
             continue
         used.append(set())
         if op == ca.OP_CONST:
-            rhs = literal(float(f.instruction_constant(k)), precision)
+            rhs = literal(c, precision)
         else:
             rhs = _rhs(f, k, [f"w[{j}]" for j in i], precision)
         body.append(f"w[{o[0]}] = {rhs};")
@@ -165,7 +186,7 @@ def _rhs(f: ca.Function, k: int, x: list[str], precision: str) -> str:
     """The C expression of instruction ``k`` of ``f`` (not an input, output or constant) over
     the operand expressions ``x``."""
     one, zero = literal(1.0, precision), literal(0.0, precision)
-    op = f.instruction_id(k)
+    op = instructions(f)[k][0]
     if op in _INFIX:
         return f"{x[0]} {_INFIX[op]} {x[1]}"
     if op == ca.OP_NEG:
@@ -229,11 +250,9 @@ def _graph(
     slot: dict[int, int] = {}  # CasADi work slot -> the node (or constant) whose value it holds
     seen: dict[tuple, int] = {}  # (operation, operands) -> its first node
     computed = 0
-    for k in range(f.n_instructions()):
-        op = f.instruction_id(k)
-        i, o = f.instruction_input(k), f.instruction_output(k)
+    for k, (op, i, o, c) in enumerate(instructions(f)):
         if op == ca.OP_CONST:
-            names[k] = literal(float(f.instruction_constant(k)), precision)
+            names[k] = literal(c, precision)
             slot[o[0]] = k
             continue
         if op == ca.OP_INPUT:
@@ -291,8 +310,9 @@ def _lazy_outputs(
 ) -> dict[int, tuple[int, ...]]:
     """``lazy`` (output entry -> conditions on output entries) as output node -> condition
     nodes, each an earlier node (a condition not computed before the output ends the path)."""
+    table = instructions(f)
     writes = {
-        (results[f.instruction_output(k)[0]], f.instruction_output(k)[1]): k
+        (results[table[k][2][0]], table[k][2][1]): k
         for k, n in nodes.items()
         if n.op == ca.OP_OUTPUT
     }
@@ -331,8 +351,9 @@ def _whole(
     (:mod:`fxtgen.codegen.branches`). Inside ``if (c != 0)``, ``c ? x : 0`` is ``x`` and
     ``!c`` is 0."""
     nodes, names, entries = _graph(f, precision, args, alias)
+    table = instructions(f)
     for k in [k for k, n in nodes.items() if n.op == ca.OP_OUTPUT]:
-        o = f.instruction_output(k)
+        o = table[k][2]
         if (results[o[0]], o[1]) in unread:
             del nodes[k]
     events = schedule(
@@ -356,8 +377,7 @@ def _whole(
             held.pop()
             body.append(f"{'    ' * len(held)}}}")
             continue
-        op = f.instruction_id(k)
-        o = f.instruction_output(k)
+        op, _, o, _ = table[k]
         x = nodes[k].operands
         if op == ca.OP_OUTPUT:
             body.append(f"{pad}{results[o[0]]}[{o[1]}] = {names[x[0]]};")
