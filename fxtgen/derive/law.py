@@ -607,11 +607,12 @@ class ParametricLaw:
         head = self._head
         for syms, vals, o in zip(self.memo, self.values, self.stage_out, strict=True):
             o, vals = ca.substitute([o, vals], known, folded)
-            const = [k for k in range(vals.numel()) if vals[k].is_constant()]
+            const = [k for k, v in enumerate(ca.vertsplit(vals)) if v.is_constant()]
             if const:
-                known.append(ca.vertcat(*[syms[k] for k in const]))
-                folded.append(ca.vertcat(*[vals[k] for k in const]))
-            keep = [k for k in range(vals.numel()) if k not in set(const)]
+                known.append(_pick(syms, const))
+                folded.append(_pick(vals, const))
+            dropped = set(const)
+            keep = [k for k in range(vals.numel()) if k not in dropped]
             outs.append(o)
             memo.append(_pick(syms, keep))
             values.append(_pick(vals, keep))
@@ -771,7 +772,11 @@ def _outputs(result) -> tuple:
 
 
 def _pick(v: ca.SX, rows: list[int]) -> ca.SX:
-    return ca.vertcat(*[v[k] for k in rows]) if rows else ca.SX(0, 1)
+    """The ``rows`` of column ``v`` (split once: an SX index is a SWIG call of ~10 us)."""
+    if not rows:
+        return ca.SX(0, 1)
+    elems = ca.vertsplit(v)
+    return ca.vertcat(*[elems[k] for k in rows])
 
 
 def _nominal_flow(chain: Chain, X: ca.SX, fns: list[_Model]) -> list[J.Flow]:
