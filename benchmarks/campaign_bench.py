@@ -83,15 +83,29 @@ def throughput(law, engine, binding, t_final: float, reps: int) -> tuple[list, d
     return rows, r
 
 
+#: the modules this script imports at its top
+SCRIPT_IMPORTS = (
+    "common",
+    "fxtgen.codegen.loader",
+    "fxtgen.evaluate.campaign",
+    "fxtgen.pipeline",
+    "fxtgen.sim.closed_loop",
+    "fxtgen.targets.sim",
+)
+
+
 def startup_once(spec_path: str) -> dict:
     """One campaign start-up in this (fresh) process, the simulator cached (what `fxtgen
-    campaign` costs before its first scenario, analysis aside): ``Engine.build`` (render,
+    campaign` costs before its first scenario, analysis aside; the workers' server started
+    before the analysis, as the command does): ``Engine.build`` (render,
     content key, the cache entry verified and loaded), then the 2-worker local cluster's start
     and warm-up (``startup_s`` of a one-scenario campaign)."""
+    # as `fxtgen campaign` does, before the analysis, with what this script imports (each
+    # forked worker runs it again, as the command's do with fxtgen.cli)
+    C.start_worker_server(main_imports=SCRIPT_IMPORTS)
     spec, _, law = prepare(spec_path)
     load = os.getloadavg()[0]
     w, c = time.perf_counter(), time.process_time()
-    C.start_worker_server()  # as `fxtgen campaign` does, before the simulator's build
     engine = Engine.build(law, spec, Path(spec_path).name)
     build, cpu = time.perf_counter() - w, time.process_time() - c
     one = C.Campaign.from_spec(spec, samples=1, seed=1, t_final=law.chain.sample_time)
