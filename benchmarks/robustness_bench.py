@@ -2,7 +2,8 @@
 
 Each run is the command itself in a subprocess (``fxtgen -q robustness SPEC --law both ...``)
 with ``FXTGEN_SIM_CACHE`` a fresh folder; CPU is user + system of the process and everything
-it waited for (gcc, Dask workers), from ``resource.getrusage(RUSAGE_CHILDREN)``.
+under it (gcc, Dask's workers and their forkserver, which this script reaps as a child
+subreaper on Linux), from ``resource.getrusage(RUSAGE_CHILDREN)``.
 
     python benchmarks/robustness_bench.py [--spec examples/paper_example_a.yaml]
         [--cases default] [--no-margin] [--workers K] [--out F]
@@ -11,6 +12,7 @@ it waited for (gcc, Dask workers), from ``resource.getrusage(RUSAGE_CHILDREN)``.
 from __future__ import annotations
 
 import argparse
+import ctypes
 import os
 import resource
 import subprocess
@@ -23,12 +25,38 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from common import EXAMPLES, table, write_report  # noqa: E402
 
 
+def _subreaper() -> bool:
+    """Make this process the reaper of its orphaned descendants (Linux): Dask's workers are
+    forked from a forkserver that the command does not wait for, so their CPU reaches
+    RUSAGE_CHILDREN only when this process waits for them."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(36, 1, 0, 0, 0) == 0  # PR_SET_CHILD_SUBREAPER
+    except (OSError, AttributeError):
+        return False
+
+
+def _reap(seconds: float = 60.0) -> None:
+    """Wait for every descendant left behind (the forkserver and its workers)."""
+    deadline = time.monotonic() + seconds
+    while time.monotonic() < deadline:
+        try:
+            pid, _ = os.waitpid(-1, os.WNOHANG)
+        except ChildProcessError:
+            return
+        if pid == 0:
+            time.sleep(0.05)
+
+
 def _run(cmd: list[str], cache: str) -> tuple[float, float]:
-    """(CPU s, wall s) of one command run to completion."""
+    """(CPU s, wall s) of one command run to completion, with every process under it."""
+    reaper = _subreaper()
     before = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     env = {**os.environ, "FXTGEN_SIM_CACHE": cache}
     subprocess.run(cmd, check=True, stdout=subprocess.DEVNULL, env=env)
+    if reaper:
+        _reap()
     wall = time.perf_counter() - t0
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
