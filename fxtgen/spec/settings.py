@@ -207,7 +207,9 @@ class SettingsChecker(LeafChecker):
             elif not (0 < len(text.strip()) <= UNIT_LENGTH and text.isprintable()):
                 self.err(
                     child.where,
-                    f"a unit is 1..{UNIT_LENGTH} printable characters, got {len(text.strip())}",
+                    f"a unit is 1..{UNIT_LENGTH} printable characters, got {text!r} "
+                    f"({len(text.strip())} after trimming"
+                    f"{'' if text.isprintable() else ', with a non-printable character'})",
                 )
             else:
                 out[key] = text.strip()

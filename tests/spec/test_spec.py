@@ -430,6 +430,11 @@ def test_units(tmp_path: Path) -> None:
     assert ":11:" in msg and "units.v: unknown key 'v'; valid states or input: x1, x2, u" in msg
     assert "units.x2: a unit is a short text" in error(tmp_path, BASE + "units: {x2: [1]}\n")
     assert "1..32 printable" in error(tmp_path, BASE + f"units: {{x1: {'m' * 33}}}\n")
+    # a control character: it said 'got 3' for "rad\n" (its length after trimming)
+    assert (
+        "units.x1: a unit is 1..32 printable characters, got 'rad\\n' (3 after trimming, with a "
+        "non-printable character)"
+    ) in error(tmp_path, BASE + 'units: {x1: "rad\\n"}\n')
 
 
 def test_unknown_and_missing_top_keys(tmp_path: Path) -> None:
