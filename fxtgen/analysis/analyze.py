@@ -83,6 +83,7 @@ def analyze(spec: Spec) -> Analysis:
         path = steady_state_path(law, times) or []
         explained, more = constraints.explain(spec, chain, times, path)
         warnings += more
+    explained += constraints.default_band(spec, chain, times)
     return Analysis(
         chain, slopes, z0, chain_bounds(chain), law, warnings, choice, explained, floors
     )

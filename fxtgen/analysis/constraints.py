@@ -112,3 +112,27 @@ def explain(spec: Spec, chain: Chain, times, path) -> tuple[list[str], list[str]
                 f"reaches beyond its box [{box.lo:g}, {box.hi:g}], where the checks hold"
             )
     return lines, warnings
+
+
+def default_band(spec: Spec, chain: Chain, times) -> list[str]:
+    """Without a constraint on x_1: what kb_1 (`kb: auto`, or the spec's number) holds, where
+    that band reaches beyond the box of x_1 (the law does not keep the output in its box: a
+    DC motor's +-0.05 rad box, kb_1 = 0.1 rad, one box width)."""
+    from fxtgen.reference import Reference
+
+    name = chain.chain_states[0]
+    if name in spec.constraints or chain.reference is None:
+        return []
+    kb = chain.steps[0].kb
+    plain = Reference(replace(chain, transition=0.0, transition_offset=()))
+    yd = np.array([plain.yd_derivatives(float(t))[0] for t in times])
+    box = scale.of(chain.box, name)
+    lo, hi = float(np.min(yd)) - kb, float(np.max(yd)) + kb
+    if box.lo <= lo and hi <= box.hi:
+        return []
+    return [
+        f"kb_1 = {kb:.4g} (not a constraint of the spec): the law keeps |{name} - y_r| < "
+        f"{kb:.4g}, so from the end of the smooth start {name} stays in [{lo:.4g}, {hi:.4g}], "
+        f"beyond its box [{box.lo:g}, {box.hi:g}]; say what must hold with constraints: "
+        f"{{{name}: ...}} (docs/spec.md)"
+    ]

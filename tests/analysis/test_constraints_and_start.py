@@ -21,6 +21,7 @@ from fxtgen.report.metrics import metrics
 from fxtgen.sim.closed_loop import simulate
 from fxtgen.spec.load import spec_from_text
 
+ROOT = Path(__file__).resolve().parent.parent.parent
 MAGLEV = (Path(__file__).resolve().parent.parent / "plants" / "maglev.yaml").read_text()
 
 
@@ -157,3 +158,22 @@ def test_the_input_box_follows_the_actuator_limit():
     an = analyze(spec_from_text(text, source="m.yaml"))
     assert an.chain.box["u"] == (-24.0, 24.0)
     assert replace(an.chain, u_max=None).box["u"] == (-24.0, 24.0)
+
+
+def test_without_a_constraint_check_says_where_kb_1_lets_the_output_go():
+    """A DC motor's +-0.05 rad box and kb_1 = 0.1 rad (kb: auto, one box width): the law lets
+    x1 reach 0.13 rad, beyond the box, and check said nothing of it; now a line says so and
+    points to constraints:. With constraints: {x1: 0.005} (inside the box) or a kb_1 whose band
+    stays in the box (the robot link), no such line."""
+    text = (ROOT / "tests" / "plants" / "dcpos.yaml").read_text()
+    (line,) = analyze(spec_from_text(text, "dcpos.yaml")).constraints
+    assert line == (
+        "kb_1 = 0.1 (not a constraint of the spec): the law keeps |x1 - y_r| < 0.1, so from the "
+        "end of the smooth start x1 stays in [-0.13, 0.13], beyond its box [-0.05, 0.05]; say "
+        "what must hold with constraints: {x1: ...} (docs/spec.md)"
+    )
+    banded = text.replace("simulation:", "constraints: {x1: 0.005}\nsimulation:")
+    (line,) = analyze(spec_from_text(banded, "dcpos.yaml")).constraints
+    assert line.startswith("constraints.x1 = 0.005: kb_1 = 0.005")
+    robot = (ROOT / "examples" / "robot_link.yaml").read_text()
+    assert analyze(spec_from_text(robot, "robot_link.yaml")).constraints == []
