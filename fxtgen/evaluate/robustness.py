@@ -16,6 +16,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -624,27 +625,47 @@ def select_cases(settings: Settings, cases: list[str] | None) -> list[Case]:
 class Executor:
     """Runs the loops of each row: in this process, or on Dask (``workers`` local worker
     processes, or the scheduler at ``scheduler``; the campaign's cluster): rows are submitted
-    as they are planned, so the workers compile and run while the next variants are analysed."""
+    as they are planned, so the workers run while the next variants are analysed. With local
+    workers, each row's simulator is compiled into the machine's simulator cache by one thread
+    of this process before the row is submitted (the objects of a law variant's rows, and of
+    the margins' and saturation reference's loops, then compiled once, as in one process:
+    paper example 22 -> 15 compiles on 2 workers); the workers load it."""
 
     def __init__(
         self, window: float, keep: bool, workers: int | None = None, scheduler: str | None = None
     ):
         self.window, self.keep = window, keep
-        self.client = self.cluster = None
+        self.client = self.cluster = self.compiler = None
         if workers or scheduler:
             from fxtgen.evaluate.campaign import dask_client
 
             self.client, self.cluster = dask_client(workers, scheduler)
+        if self.cluster is not None:
+            self.compiler = ThreadPoolExecutor(1, thread_name_prefix="fxtgen-compile")
 
     def submit(self, loops: list[Loop]):
         if self.client is None:
             return run_loops(loops, self.window, self.keep)
+        if self.compiler is None or not loops:
+            return self._submitted(loops)
+        return self.compiler.submit(self._submitted, loops, compile_first=True)
+
+    def _submitted(self, loops: list[Loop], compile_first: bool = False):
+        if compile_first:
+            Engine.compile(loops[0].src)
+        assert self.client is not None  # submit() runs in this process without a client
         return self.client.submit(run_loops, loops, self.window, self.keep, pure=False)
 
     def result(self, pending) -> list[tuple[dict, Trajectory | None]]:
-        return pending if self.client is None else pending.result()
+        if self.client is None:
+            return pending
+        if self.compiler is not None and isinstance(pending, Future):
+            pending = pending.result()  # the compile, then the row's task
+        return pending.result()
 
     def close(self) -> None:
+        if self.compiler is not None:
+            self.compiler.shutdown(wait=True, cancel_futures=True)
         if self.client is not None:
             self.client.close()
         if self.cluster is not None:

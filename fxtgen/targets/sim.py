@@ -199,6 +199,12 @@ class Engine:
         engine.context = run_context(law.chain)
         return engine
 
+    @staticmethod
+    def compile(src: Sources) -> None:
+        """Build ``src``'s cache entry (:mod:`fxtgen.targets.sim_cache`) without loading it:
+        local workers then only load it, and the objects stay shared in this process."""
+        sim_cache.library(src.key, src.name, src.files, compile_sim)
+
     @classmethod
     def from_sources(cls, src: Sources) -> Engine:
         """Compile (once per machine and content, :mod:`fxtgen.targets.sim_cache`) and load;
