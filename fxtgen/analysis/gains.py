@@ -13,7 +13,7 @@ from fxtgen.analysis.kb import KbRule, resolve_kb
 from fxtgen.analysis.path import steady_state_path
 from fxtgen.derive.law import Law, ParametricLaw
 from fxtgen.laws import FAMILIES
-from fxtgen.laws.fxt.gains import auto_k, auto_steps, coupling_rates
+from fxtgen.laws.fxt.gains import auto_k, auto_steps, coupling_rates, patch_last
 from fxtgen.model.problem import Budget, Chain, Spec, Step
 
 #: `gains: auto`: the reference path's points for the coupling rates, and the one-point
@@ -122,6 +122,22 @@ def coupling_k(law: Law) -> tuple[tuple[float, ...], list[str]] | None:
     return (tuple(s.k for s in steps), notes) if notes else None
 
 
+def last_patch(law: Law, design: GainDesign) -> tuple[Step, str] | None:
+    """fxtgen.laws.fxt.gains.patch_last for the chain of ``law``: the sensor quantum of x_N from
+    the budget, |u| the largest along the reference path after the smooth start (it does not
+    depend on the gains: every z_i = 0 there). None under `extend` (z_N's state is the
+    controller's own u, not measured) or without a path."""
+    ch = law.chain
+    if ch.extended:
+        return None
+    start = min(ch.transition, ch.t_final / 2)
+    path = steady_state_path(law, np.linspace(start, ch.t_final, PATH_POINTS))
+    if path is None:
+        return None
+    need = max(abs(control) for _, control in path)
+    return patch_last(ch.steps[-1], design.shape, design.budget.resolution[ch.N - 1], need)
+
+
 def resolve_gains(
     spec: Spec,
     unresolved: Chain,
@@ -130,14 +146,25 @@ def resolve_gains(
     parametric: ParametricLaw | None = None,
 ) -> tuple[Chain, np.ndarray, ParametricLaw]:
     """`kb: auto` (:func:`fxtgen.analysis.kb.resolve_kb`) and, under `gains: auto`, kb chosen
-    again with the k_i the coupling rates raise (:func:`coupling_k`; the budget's caps, widths
-    and leakage redone for those k_i, :meth:`GainDesign.retune`). One derivation for both (or
-    ``parametric``'s): k_i, eps_i and rho_i are parameters of it, like kb_i."""
+    again with the last step patched where a sensor quantum needs it (:func:`last_patch`) and
+    the k_i the coupling rates raise (:func:`coupling_k`; the budget's caps, widths and leakage
+    redone for those k_i, :meth:`GainDesign.retune`). One derivation for all (or
+    ``parametric``'s): k_i, eps_i and rho_i are parameters of it, like kb_i (the patch is not:
+    a patched last step is derived again)."""
     chain, z0, parametric = resolve_kb(spec, unresolved, rule, parametric)
-    raised = coupling_k(parametric.evaluator(chain)) if design.active else None
-    if raised is None:
+    if not design.active:
         return chain, z0, parametric
-    ks, notes = raised
-    steps, tuned = design.retune(unresolved.steps, ks)
-    retuned = replace(unresolved, steps=steps, gains_auto=tuple(tuned) + tuple(notes))
+    law = parametric.evaluator(chain)
+    patched, raised = last_patch(law, design), coupling_k(law)
+    if patched is None and raised is None:
+        return chain, z0, parametric
+    steps, notes = unresolved.steps, list(unresolved.gains_auto)
+    if patched is not None:  # on the unresolved step: its kb is chosen again
+        steps = steps[:-1] + (replace(steps[-1], patch_eps=patched[0].patch_eps),)
+        notes.append(patched[1])
+    if raised is not None:
+        ks, raise_notes = raised
+        steps, tuned = design.retune(steps, ks)
+        notes = tuned + notes[len(unresolved.gains_auto) :] + raise_notes
+    retuned = replace(unresolved, steps=steps, gains_auto=tuple(notes))
     return resolve_kb(spec, retuned, rule, parametric)

@@ -38,6 +38,7 @@
  *   rho_4 = 0.03334 (leakage that holds theta_4 below half its cap while |zeta_4| < 0.333333 x the robust term's width)
  *   theta_5 <= 1.238, eps_5 = 0.4257 (robust-term gain theta P/eps <= 4.698/s: 0.585 x the step's 8.033/s at theta = 0, at most 1/(2 tau), tau = 2.5 ms; P <= 1.616)
  *   rho_5 = 0.03804 (leakage that holds theta_5 below half its cap while |zeta_5| < 0.333333 x the robust term's width)
+ *   S_p, S_q of zeta_5 patched at 0.05 (their swing over one sensor quantum 0.00122 is 0.249, 11 % of the reference's |u| 2.32)
  *   k_1 = 1.155 (coupling rotation with a neighbouring step, w = 2 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1)
  *   k_2 = 2.733 (coupling rotation with a neighbouring step, w = 4.734 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1)
  *   k_3 = 4.164 (coupling rotation with a neighbouring step, w = 7.212 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1)

@@ -38,6 +38,7 @@
  *   theta_4 <= 1.009, eps_4 = 0.2694 (robust-term gain theta P/eps <= 6.187/s: 0.585 x the step's 10.58/s at theta = 0, at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.652)
  *   rho_4 = 0.02936 (leakage that holds theta_4 below half its cap while |zeta_4| < 0.333333 x the robust term's width)
  *   theta_5 <= 1.211, eps_5 = 0.03258 (robust-term gain theta P/eps <= 61.39/s: 0.585 x the step's 105/s at theta = 0, at most 1/(2 tau), tau = 2.5 ms; P <= 1.652)
+ *   S_p, S_q of zeta_5 patched at 0.05 (their swing over one sensor quantum 0.000153 is 0.0256, 3.9 % of the reference's |u| 0.652)
  *   k_1 = 1.155 (coupling rotation with a neighbouring step, w = 2 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1)
  *   k_2 = 8.89 (coupling rotation with a neighbouring step, w = 15.4 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1)
  *   k_3 = 8.89 (coupling rotation with a neighbouring step, w = 15.4 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1)

@@ -33,6 +33,7 @@
  *   rho_2 = 0.01215 (leakage that holds theta_2 below half its cap while |zeta_2| < 0.333333 x the robust term's width)
  *   theta_3 <= 0.9733, eps_3 = 0.1605 (robust-term gain theta P/eps <= 12.46/s: 1.15 x the step's 10.8/s at theta = 0, at most 1/(2 tau), tau = 2.5 ms; P <= 2.055)
  *   rho_3 = 0.0181 (leakage that holds theta_3 below half its cap while |zeta_3| < 0.333333 x the robust term's width)
+ *   S_p, S_q of zeta_3 patched at 0.05 (their swing over one sensor quantum 0.000183 is 0.0274, 3.4 % of the reference's |u| 0.811)
  *   k_1 = 11.38 (coupling rotation with a neighbouring step, w = 19.72 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1)
  *   k_2 = 11.38 (coupling rotation with a neighbouring step, w = 19.72 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1)
  *   k_3 = 6.346 (coupling rotation with a neighbouring step, w = 10.99 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1) */

@@ -42,6 +42,7 @@
  *   rho_5 = 0.02037 (leakage that holds theta_5 below half its cap while |zeta_5| < 0.333333 x the robust term's width)
  *   theta_6 <= 1.21, eps_6 = 0.2241 (robust-term gain theta P/eps <= 8.926/s: 0.468 x the step's 19.08/s at theta = 0, at most 1/(2 tau), tau = 2.5 ms; P <= 1.653)
  *   rho_6 = 0.02048 (leakage that holds theta_6 below half its cap while |zeta_6| < 0.333333 x the robust term's width)
+ *   S_p, S_q of zeta_6 patched at 0.05 (their swing over one sensor quantum 0.000122 is 0.0351, 2.7 % of the reference's |u| 1.32)
  *   k_1 = 1.155 (coupling rotation with a neighbouring step, w = 2 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1)
  *   k_2 = 4.33 (coupling rotation with a neighbouring step, w = 7.5 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1)
  *   k_3 = 4.33 (coupling rotation with a neighbouring step, w = 7.5 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1)

@@ -267,7 +267,10 @@ def test_without_noise_the_law_is_unchanged():
     plain = analyze(spec_from_text(PAPER, "paper.yaml")).chain
     zero = analyze(spec_from_text(with_sensors(PAPER, 0), "paper.yaml")).chain
     assert zero.steps == plain.steps and zero.noise is None
-    assert all(st.dead_zone is None and st.patch_eps is None for st in plain.steps)
+    assert all(st.dead_zone is None for st in plain.steps)
+    # no noise bands: the only patch is the last step's from the sensor quantum (gains: auto)
+    assert all(st.patch_eps is None for st in plain.steps[:-1])
+    assert plain.steps[-1].patch_eps in (None, plain.nonsingular_eps)
 
 
 @pytest.mark.slow  # closed loops or the CLI on the paper example

@@ -356,3 +356,40 @@ def test_the_three_mass_rig_holds_10_ms_with_one_sample_of_delay():
     assert delayed["max_error_late"] < 0.0055
     # the spec's k_i already take the chain's 1 / (2 tau) = 20 /s: none is raised
     assert not any(note.startswith("k_") for note in delayed["gains_auto"])
+
+
+@pytest.mark.slow  # two analyses and a derivation of the paper example, the robot link's
+def test_the_last_step_is_patched_where_one_sensor_quantum_swings_u():
+    """gains.quantum_swing is how far step N's unpatched fixed-time terms move the law's u over
+    one sensor quantum q of x_N on the reference path: the CasADi laws without and with the
+    patch differ there by m_inv(q) (kp (S_p - P_p) + kq (S_q - P_q))(atanh(q / kb_N)); gains:
+    auto patches step N where the swing is above 1 % of the reference's |u| (paper example:
+    3.4 %), not on the robot link (0.47 %)."""
+    from fxtgen.analysis.analyze import analyze
+    from fxtgen.analysis.path import steady_state_path
+    from fxtgen.derive.law import derive
+    from fxtgen.spec.load import load_spec
+
+    spec = load_spec(str(ROOT / "examples" / "paper_example_a.yaml"))
+    plain = analyze(replace(spec, controller=replace(spec.controller, gains="spec"))).law
+    ch = plain.chain
+    st, N, q, e = ch.steps[-1], ch.N, ch.budget.resolution[-1], 0.05
+    patched = derive(replace(ch, steps=ch.steps[:-1] + (replace(st, patch_eps=e),)))
+
+    def kick(law):
+        ((X, u0),) = steady_state_path(law, [5.0])
+        up = X.copy()
+        up[N - 1] += q
+        return law.alpha_before(5.0, up, np.zeros(N), None, None, N + 1) - u0
+
+    zeta = np.arctanh(q / st.kb)
+    raw = st.kp * zeta**ch.p + st.kq * zeta**ch.q
+    poly = (st.kp * S.patch_slope(ch.p, N, e) + st.kq * S.patch_slope(ch.q, N, e)) * zeta
+    m_inv = (st.kb**2 - q**2) / st.kb
+    assert kick(plain) - kick(patched) == pytest.approx(-m_inv * (raw - poly), rel=1e-6)
+    assert S.quantum_swing(st, ch.p, ch.q, q) == pytest.approx(m_inv * raw, rel=1e-6)
+    auto = analyze(spec).law.chain
+    assert auto.steps[-1].patch_eps == e
+    assert any(f"zeta_{N} patched at 0.05" in note for note in auto.gains_auto)
+    robot = analyze(load_spec(str(ROOT / "examples" / "robot_link.yaml"))).law.chain
+    assert robot.steps[-1].patch_eps is None

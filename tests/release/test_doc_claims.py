@@ -63,11 +63,11 @@ def test_paper_example_true_plant_error():
     m = simulated("paper_example_a")
     row = quoted(
         "README.md",
-        "| paper's example A (eq. 69) | 3 | 5.3e-9 | 1.73 s (zeta: 0 s) / 4.59 s | 0.026 / 0.030 |",
+        "| paper's example A (eq. 69) | 3 | 6.3e-7 | 1.73 s (zeta: 0 s) / 4.59 s | 0.026 / 0.030 |",
     )
     nn_on = number(row.split("|")[5])
     assert close(m["max_abs_error_after"]["10"], nn_on), (m["max_abs_error_after"], nn_on)
-    claim = quoted("docs/fmu.md", "`fxtgen\nsimulate` reports the same 0.025926")
+    claim = quoted("docs/fmu.md", "`fxtgen\nsimulate` reports the same 0.026028")
     assert abs(m["max_abs_error_after"]["5"] - number(claim)) <= 5e-7  # printed to 4 digits
 
 
@@ -115,7 +115,7 @@ def test_fmu_master_example(tmp_path):
     pytest.importorskip("fmpy")
     text = doc("docs/fmu.md")
     block = re.search(r"```python\n(.*?def start.*?)```", text, re.S).group(1)
-    claim = quoted("docs/fmu.md", "prints `max |x1 - sin t| for t >= 5 s: 0.025926`")
+    claim = quoted("docs/fmu.md", "prints `max |x1 - sin t| for t >= 5 s: 0.026028`")
     spec = EXAMPLES / "paper_example_a.yaml"
     assert main(["-q", "fmu", str(spec), "-o", str(tmp_path / "fmus")]) == 0
     (tmp_path / "master.py").write_text(block)
@@ -230,7 +230,7 @@ def test_tuning_slow_plant_in_slower_time_units(tmp_path, capsys):
 
 def test_every_printed_claim_is_covered():
     """A doc line saying a command or block `prints` a number is one of the claims above."""
-    covered = {"docs/fmu.md": ["0.025926"]}
+    covered = {"docs/fmu.md": ["0.026028"]}
     for path in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]:
         rel = path.relative_to(ROOT).as_posix()
         for m in re.finditer(r"prints `[^`]*\d[^`]*`", path.read_text()):

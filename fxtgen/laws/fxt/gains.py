@@ -49,6 +49,9 @@ DAMPING = 1.0 / math.sqrt(3.0)
 #: robust term's width eps_i / ||Psi_i|| (paper example, 20 ms actuator lag: the cap alone lets
 #: theta_2 drift to it and the loop diverges at 9.4 s; this leakage, 0.0098 at step 1, holds it)
 LEAK_ZONE = 1.0 / 3.0
+#: the last step is patched when its fixed-time terms swing u by more than this share of the
+#: reference's |u| over one sensor quantum (:func:`patch_last`)
+QUANTUM_SWING = 0.01
 #: points per feature at which the 1-D RBF sums are maximised
 PEAK_POINTS = 401
 #: k_i is at least this many per second times h (measured, docs/control-law.md section 6)
@@ -82,6 +85,37 @@ def theta_cap(step: Step, h: float) -> float | None:
         return None
     width = step.eps if step.robust == "tanh" else 2.0 * step.a**2
     return width / (feature_peak(step) * h)
+
+
+def quantum_swing(step: Step, p: float, q: float, quantum: float) -> float:
+    """kb_N (kp S_p + kq S_q)(quantum / kb_N): how far the unpatched fixed-time terms of the
+    last step move u between z_N = 0 and one sensor quantum of its state (their slope is
+    infinite at z_N = 0, so this swing is the chatter floor of a quantised sensor)."""
+    z = quantum / step.kb
+    return step.kb * (step.kp * z**p + step.kq * z**q)
+
+
+def patch_last(
+    step: Step, shape: tuple[float, float, float], quantum: float, need: float
+) -> tuple[Step, str] | None:
+    """Step N patched like steps i < N (S_p, S_q of zeta_N replaced by the odd polynomial at
+    the chain's patch width, the width the budget's slopes at rest are sized at) when
+    :func:`quantum_swing` is above QUANTUM_SWING x ``need``, the reference's |u| after the
+    smooth start; None when it is not, or already patched. Paper example at 16 bit: swing
+    0.027 = 3.4 % of 0.81; RMS of u above 2 Hz over |u| late 5.6 % -> 4.5 %, true plant 3.7 %
+    -> 0.02 % (the unpatched S_p(zeta_3) kicks u by 0.25 at each zero crossing of zeta_3), 20 ms
+    lag 27 % -> 0.2 %; nominal error 5.3e-9 -> 6.3e-7 (robot link, swing 0.47 %: unpatched, its
+    nominal 2.4e-7 would be 4.9e-6; docs/design/loop-gain.md)."""
+    p, q, e = shape
+    swing = quantum_swing(step, p, q, quantum)
+    if step.patch_eps is not None or not swing > QUANTUM_SWING * need:
+        return None
+    note = (
+        f"S_p, S_q of zeta_{step.index} patched at {e:g} (their swing over one sensor quantum "
+        f"{quantum:.3g} is {swing:.3g}, {100 * swing / need:.2g} % of the reference's |u| "
+        f"{need:.3g})"
+    )
+    return replace(step, patch_eps=e), note
 
 
 def patch_slope(a: float, N: int, e: float) -> float:
