@@ -372,8 +372,9 @@ def test_hold_goes_on_through_faults_and_escape_stops():
     strict = Engine.build(derive(replace(law.chain, fallback=None)), spec)
     sc = _quiet(strict, 2.0)
     sc["x0"] = [1.0, 0.0, 0.0]
-    # pushes z_i past kb_i: CONSTRAINT (100 no longer does since gains: auto damps the coupling)
-    sc["d_amp"], sc["d_omega"] = 1000.0, 3.0
+    # pushes z_i past kb_i: CONSTRAINT (100 no longer does since gains: auto damps the coupling;
+    # 1000 drives the plant out at the fault's own sample since the last step is patched)
+    sc["d_amp"], sc["d_omega"] = 400.0, 3.0
     stopped = strict.run(sc)[0]
     k = int(stopped["samples"])
     assert stopped["status"] == 2 and 0 < k < 2000
