@@ -149,8 +149,8 @@ def resolve_gains(
     again with the last step patched where a sensor quantum needs it (:func:`last_patch`) and
     the k_i the coupling rates raise (:func:`coupling_k`; the budget's caps, widths and leakage
     redone for those k_i, :meth:`GainDesign.retune`). One derivation for all (or
-    ``parametric``'s): k_i, eps_i and rho_i are parameters of it, like kb_i (the patch is not:
-    a patched last step is derived again)."""
+    ``parametric``'s): k_i, eps_i, rho_i and the last step's patch are parameters of it, like
+    kb_i."""
     chain, z0, parametric = resolve_kb(spec, unresolved, rule, parametric)
     if not design.active:
         return chain, z0, parametric

@@ -403,11 +403,36 @@ def derive(chain: Chain) -> Law:
 #: which `kb: auto` tries N, and the gains `gains: auto` raises once the law is derived (the
 #: coupling rates along its reference path: fxtgen.analysis.gains)
 TRACED = ("kb", "k", "eps", "rho_p", "rho_q")
+#: the traced patch width of an unpatched last step (never read: its switch is 0)
+UNPATCHED_WIDTH = 1.0
+
+
+@dataclass(frozen=True)
+class PatchSwitch:
+    """The last step's patch of S_p, S_q of zeta_N as numbers of the derivation (its
+    ``patch_eps`` while derived): ``on`` 1, patched at ``width``; 0, not patched. `gains: auto`
+    decides it on the derived law's reference path (fxtgen.analysis.gains.last_patch), so it is
+    traced like kb_i: both choices are the same derivation."""
+
+    on: Any
+    width: Any
+
+
+def zeta_patch_width(chain: Chain, step: Step) -> float | None:
+    """The width inside which S_p, S_q of zeta_i are patched (docs/control-law.md section 4):
+    the step's own ``patch_eps`` (noise bands, `gains: auto`'s last step), else the chain's
+    eps at a patched step; None: unpatched."""
+    if step.patch_eps is not None:
+        return step.patch_eps
+    return chain.nonsingular_eps if step.patched else None
 
 
 def traced_numbers(chain: Chain) -> list[float]:
-    """The :data:`TRACED` numbers of ``chain``'s steps: every kb_i, then every k_i, ..."""
-    return [float(getattr(st, name)) for name in TRACED for st in chain.steps]
+    """The :data:`TRACED` numbers of ``chain``'s steps (every kb_i, then every k_i, ...), then
+    the last step's :class:`PatchSwitch` (on, width)."""
+    width = zeta_patch_width(chain, chain.steps[-1])
+    switch = [0.0, UNPATCHED_WIDTH] if width is None else [1.0, float(width)]
+    return [float(getattr(st, name)) for name in TRACED for st in chain.steps] + switch
 
 
 def untraced(chain: Chain) -> Chain:
@@ -415,18 +440,21 @@ def untraced(chain: Chain) -> Chain:
     evaluation reads: the smooth start of x(0), the theta caps, the notes of `gains: auto`)
     left out, so that two chains alike here have the same parametric law."""
     blank: dict[str, Any] = dict.fromkeys(TRACED, 0.0) | {"theta_cap": None}
+    steps = [replace(st, **blank) for st in chain.steps]
+    steps[-1] = replace(steps[-1], patch_eps=None)  # the last step's PatchSwitch
     return replace(
         chain,
-        steps=tuple(replace(st, **blank) for st in chain.steps),
+        steps=tuple(steps),
         transition_offset=(),
         gains_auto=(),
     )
 
 
 def derive_parametric(chain: Chain) -> ParametricLaw:
-    """The kernels of ``chain`` with the :data:`TRACED` numbers (kb_i, k_i, eps_i, rho_i) left
-    as parameters (the steps' values are not read): one derivation for every choice of them
-    (``kb: auto`` tries N, ``gains: auto`` raises k_i: fxtgen.analysis)."""
+    """The kernels of ``chain`` with the :data:`TRACED` numbers (kb_i, k_i, eps_i, rho_i) and
+    the last step's :class:`PatchSwitch` left as parameters (the steps' values are not read):
+    one derivation for every choice of them (``kb: auto`` tries N, ``gains: auto`` raises k_i
+    and may patch step N: fxtgen.analysis)."""
     N = chain.N
     t = ca.SX.sym("t")
     X = ca.SX.sym("X", N)
@@ -442,11 +470,13 @@ def derive_parametric(chain: Chain) -> ParametricLaw:
     table = Parameters()
     # the TRACED numbers, in traced_numbers' order: a Parameter stands for each (it converts to
     # its SX symbol)
-    entries = [table.entry(j) for j in range(len(TRACED) * N)]
+    entries = [table.entry(j) for j in range(len(TRACED) * N + 2)]
     steps = []
     for j, st in enumerate(chain.steps):
         numbers: dict[str, Any] = {name: entries[r * N + j] for r, name in enumerate(TRACED)}
         steps.append(replace(st, **numbers))
+    switch: dict[str, Any] = {"patch_eps": PatchSwitch(entries[-2], entries[-1])}
+    steps[-1] = replace(steps[-1], **switch)
     # run-time parameters (`tunable:`): the kernels read P, the end of s
     for j, par in enumerate(chain.tunables):
         if par.step:

@@ -44,21 +44,23 @@ def paper_law():
 
 # ------------------------------------------------------------------ one derivation, kb: auto
 @pytest.mark.parametrize(
-    "text, derivations",
+    "text, derivations, patched",
     [
-        (spec_text("mixed3", kb="auto", gains="spec"), 1),
-        (spec_text("nonaffine2", kb="auto", reference="input", gains="spec"), 1),
-        # gains: auto raises k_i for the coupling's damping and kb: auto is chosen again with
-        # them: k_i, eps_i, rho_i are parameters of the same derivation, as kb_i
-        (spec_text("mixed3", kb="auto"), 1),
+        (spec_text("mixed3", kb="auto", gains="spec"), 1, None),
+        (spec_text("nonaffine2", kb="auto", reference="input", gains="spec"), 1, None),
+        # gains: auto raises k_i for the coupling's damping, patches the last step for the
+        # sensor quantum, and kb: auto is chosen again with them: k_i, eps_i, rho_i and the
+        # last step's patch are parameters of the same derivation, as kb_i
+        (spec_text("mixed3", kb="auto"), 1, 0.05),
     ],
 )
-def test_kb_auto_derives_once(text, derivations, monkeypatch):
+def test_kb_auto_derives_once(text, derivations, patched, monkeypatch):
     calls = []
     real = law_module._derive
     monkeypatch.setattr(law_module, "_derive", lambda *a: calls.append(1) or real(*a))
     an = analyze_text(text)
     assert len(calls) == derivations
+    assert an.chain.steps[-1].patch_eps == patched
     # the bound kernels give exactly the z(0) the trials were judged with
     np.testing.assert_array_equal(initial_errors(an.law), an.z0)
     assert [s.kb for s in an.law.chain.steps] == [s.kb for s in an.chain.steps]

@@ -361,10 +361,12 @@ def test_nonsingular_none_away_from_zero():
 
 # ------------------------------------------------------------------- the Lyapunov identity
 def S(st, s: float, a: float, eps, N: int) -> float:
-    """S_a, patched like the law at a patched step (docs section 4)."""
+    """S_a, patched like the law where it patches zeta_i (docs section 4): inside the step's own
+    patch_eps (noise bands, gains: auto's last step) or the chain's eps at a patched step."""
     from fxtgen.laws.fxt.symbolic import patch_coefficients
 
-    if st.patched and abs(s) < eps:
+    eps = st.patch_eps if st.patch_eps is not None else (eps if st.patched else None)
+    if eps is not None and abs(s) < eps:
         b = patch_coefficients(a, N)
         return eps**a * sum(bm * (s / eps) ** (2 * m + 1) for m, bm in enumerate(b))
     return math.copysign(abs(s) ** a, s)
@@ -388,8 +390,9 @@ def _flow_derivatives(law):
     return ca.Function("d", [s, a, sdot], [d])
 
 
-def lyapunov_residual(law, count: int, seed: int) -> float:
-    """max over points of |V' - rhs| / scale with V' along the nominal closed loop."""
+def lyapunov_residual(law, count: int, seed: int, power=S) -> float:
+    """max over points of |V' - rhs| / scale with V' along the nominal closed loop, rhs with
+    the fixed-time terms ``power`` (S: patched as the law's)."""
     ch = law.chain
     N = ch.N
     ref = Reference(ch)
@@ -432,8 +435,8 @@ def lyapunov_residual(law, count: int, seed: int) -> float:
             assert abs(dout["zeta"][i] - dzeta) <= 1e-8 * (1 + abs(dzeta))
             term = zeta * (
                 st.k * zeta
-                + st.kp * S(st, zeta, ch.p, ch.nonsingular_eps, N)
-                + st.kq * S(st, zeta, ch.q, ch.nonsingular_eps, N)
+                + st.kp * power(st, zeta, ch.p, ch.nonsingular_eps, N)
+                + st.kq * power(st, zeta, ch.q, ch.nonsingular_eps, N)
                 + (0.0 if cancelled[i] else r[i])
             )
             Vdot += zeta * dzeta
@@ -468,6 +471,21 @@ def test_lyapunov_identity_discriminates_paper_coupling():
 
 def test_lyapunov_identity_on_example():
     assert lyapunov_residual(example_law("paper_example_a"), 8, seed=6) <= 1e-9
+
+
+@pytest.mark.slow  # 24 points of the paper example, twice
+def test_lyapunov_identity_holds_with_the_last_steps_patch():
+    """gains: auto patches the paper example's step N (its sensor quantum): the identity holds
+    with the patched powers of zeta_N and not with the raw ones (points inside the patch)."""
+    law = example_law("paper_example_a")
+    assert law.chain.steps[-1].patch_eps == 0.05
+    N = law.chain.N
+
+    def raw_last(st, s, a, eps, n):
+        return S(replace(st, patch_eps=None) if st.index == N else st, s, a, eps, n)
+
+    assert lyapunov_residual(law, 24, seed=6) <= 1e-9
+    assert lyapunov_residual(law, 24, seed=6, power=raw_last) > 1e-6
 
 
 @pytest.mark.slow  # over 6 s on a busy 2-core host

@@ -393,3 +393,19 @@ def test_the_last_step_is_patched_where_one_sensor_quantum_swings_u():
     assert any(f"zeta_{N} patched at 0.05" in note for note in auto.gains_auto)
     robot = analyze(load_spec(str(ROOT / "examples" / "robot_link.yaml"))).law.chain
     assert robot.steps[-1].patch_eps is None
+
+
+def test_a_reference_that_needs_no_u_patches_the_last_step():
+    """patch_last at the rule's limit: against a reference |u| of 0 (a set point at an
+    equilibrium) any swing of the quantum is more than 1 % of it, so step N is patched; a zero
+    quantum (an ideal sensor) swings nothing and leaves it unpatched."""
+    st = analyze_text(spec_text("mixed3", kb="auto", gains="spec")).chain.steps[-1]
+    shape, q = (0.6, 5.0 / 3.0, 0.05), 1e-4
+    assert S.quantum_swing(st, 0.6, 5.0 / 3.0, q) > 0.0
+    patched, note = S.patch_last(st, shape, q, 0.0)
+    assert patched.patch_eps == 0.05 and "more than 1 % of the reference's |u| 0" in note
+    assert S.patch_last(st, shape, 0.0, 0.0) is None
+    # the finite case states the share: swing / need
+    swing = S.quantum_swing(st, 0.6, 5.0 / 3.0, q)
+    assert f"{100 * swing / (10 * swing):.2g} % of" in S.patch_last(st, shape, q, 10 * swing)[1]
+    assert S.patch_last(st, shape, q, 200 * swing) is None  # 0.5 %: not patched

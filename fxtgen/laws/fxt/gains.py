@@ -105,15 +105,17 @@ def patch_last(
     0.027 = 3.4 % of 0.81; RMS of u above 2 Hz over |u| late 5.6 % -> 4.5 %, true plant 3.7 %
     -> 0.02 % (the unpatched S_p(zeta_3) kicks u by 0.25 at each zero crossing of zeta_3), 20 ms
     lag 27 % -> 0.2 %; nominal error 5.3e-9 -> 6.3e-7 (robot link, swing 0.47 %: unpatched, its
-    nominal 2.4e-7 would be 4.9e-6; docs/design/loop-gain.md)."""
+    nominal 2.4e-7 would be 4.9e-6; docs/design/loop-gain.md). A reference that needs |u| = 0
+    (a set point at an equilibrium) is the rule's limit: any swing is more than 1 % of it, so
+    step N is patched unless the quantum is 0 (the chatter would be all of u late)."""
     p, q, e = shape
     swing = quantum_swing(step, p, q, quantum)
     if step.patch_eps is not None or not swing > QUANTUM_SWING * need:
         return None
+    share = f"{100 * swing / need:.2g} % of" if need > 0 else "more than 1 % of"
     note = (
         f"S_p, S_q of zeta_{step.index} patched at {e:g} (their swing over one sensor quantum "
-        f"{quantum:.3g} is {swing:.3g}, {100 * swing / need:.2g} % of the reference's |u| "
-        f"{need:.3g})"
+        f"{quantum:.3g} is {swing:.3g}, {share} the reference's |u| {need:.3g})"
     )
     return replace(step, patch_eps=e), note
 

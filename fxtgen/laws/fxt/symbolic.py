@@ -16,7 +16,7 @@ import numpy as np
 
 from fxtgen.derive import jets as J
 from fxtgen.derive.jets import Series, ramp
-from fxtgen.derive.law import StepInput, StepTerms
+from fxtgen.derive.law import PatchSwitch, StepInput, StepTerms, zeta_patch_width
 from fxtgen.model.problem import Chain, Step
 
 TANH_RATIO_SWITCH = 0.5  # |zeta| below which tanh(zeta)/zeta uses its power series
@@ -35,12 +35,13 @@ def patch_coefficients(a: float, n: int) -> np.ndarray:
     return np.linalg.solve(mat, np.array([ff(a, j) for j in range(n)]))
 
 
-def spow(s: Series, a: float, eps: float | None, n: int) -> Series:
-    """S_a(s) = sign(s)|s|^a, patched by the odd polynomial inside |s| < eps when eps is set;
+def spow(s: Series, a: float, eps, n: int, on=1.0) -> Series:
+    """S_a(s) = sign(s)|s|^a, patched by the odd polynomial inside |s| < eps when eps is set
+    and ``on`` is 1 (a number, or the last step's traced switch: derive.law.PatchSwitch);
     |s|^a as exp(a log|s|), so that S_p(s) and S_q(s) share the log."""
     if eps is None:
         return J.step_const(ca.sign, s) * J.powc(J.fabs(s), a, by_log=True)
-    small = J.step_const(lambda v: ca.fabs(v) < eps, s)
+    small = J.step_const(lambda v: on * (ca.fabs(v) < eps), s)
     safe = J.select(small, J.constant(eps), s)
     raw = J.step_const(ca.sign, safe) * J.powc(J.fabs(safe), a, by_log=True)
     u = s * (1.0 / eps)
@@ -188,6 +189,14 @@ def project(tau: Series, theta: Series, theta_max: float | None) -> Series:
     return J.select(up, tau * (1.0 - ramp(theta - (theta_max - band), band)), tau)
 
 
+def zeta_patch(chain: Chain, step: Step) -> tuple:
+    """(switch, width) of the patch of S_p, S_q of zeta_i: the last step's traced numbers while
+    it is derived (PatchSwitch), else 1 and derive.law.zeta_patch_width (None: unpatched)."""
+    if isinstance(step.patch_eps, PatchSwitch):
+        return step.patch_eps.on, step.patch_eps.width
+    return 1.0, zeta_patch_width(chain, step)
+
+
 class Terms:
     """nu_i, zeta_i and theta_i' of step i (section 2); one instance per derivation."""
 
@@ -200,9 +209,9 @@ class Terms:
         """v_i = nu_i / m_i with m_i = d zeta_i / d z_i; sets theta_i' on ``inp.theta``."""
         ch, step = self.chain, inp.step
         N, i, z = ch.N, step.index, inp.z
-        n_patch = N if step.patched or step.patch_eps is not None else 0
         eps_s = ch.nonsingular_eps if step.patched else None  # S_p, S_q of theta_i
-        eps_z = eps_s if step.patch_eps is None else step.patch_eps  # ... of zeta_i
+        on, eps_z = zeta_patch(ch, step)  # ... of zeta_i
+        n_patch = N if step.patched or eps_z is not None else 0
         zeta = J.atanh(z * (1.0 / step.kb))
         m_inv = (step.kb**2 - z * z) * (1.0 / step.kb)
         features = [inp.xs[j] for j in range(min(i, ch.n))] + [inp.yd]
@@ -218,8 +227,8 @@ class Terms:
                 c = inp.gbar() * zeta_prev / m_inv_prev * (step.kb * tanh_ratio(zeta, N))
         nu = (
             -step.k * zeta
-            - step.kp * spow(zeta, ch.p, eps_z, n_patch)
-            - step.kq * spow(zeta, ch.q, eps_z, n_patch)
+            - step.kp * spow(zeta, ch.p, eps_z, n_patch, on)
+            - step.kq * spow(zeta, ch.q, eps_z, n_patch, on)
             - c
             - r
         )
