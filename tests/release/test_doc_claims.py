@@ -162,10 +162,10 @@ def test_getting_started_real_board(tmp_path):
     board (tests/plants/dcpos.yaml) run as a battery case of the same numbers, both laws, and
     the same board against the undeclared build."""
     name = "docs/getting-started.md"
-    fxt = quoted(name, "holds the real board with fxt (error after 5 s\n2.8e-4 rad")
-    hf = quoted(name, "10.5 mV of u's RMS above 2 Hz")
+    fxt = quoted(name, "holds the real board with fxt (error after 5 s\n2.1e-4 rad")
+    hf = quoted(name, "10.2 mV of u's RMS above 2 Hz")
     blf = quoted(name, "where blf leaves its bound at 0.56 s")
-    bare = quoted(name, "without the\ndeclaration: 3.2e-4 rad and 13 mV")
+    bare = quoted(name, "without the\ndeclaration: 2.6e-4 rad and 14 mV")
     spec = ROOT / "tests" / "plants" / "dcpos.yaml"
 
     def board(path, law):
@@ -187,7 +187,7 @@ def test_getting_started_real_board(tmp_path):
     row = board(undeclared, "fxt")["fxt"]
     err, mv = bare.split("declaration: ")[1].split(" rad and ")
     assert close(row["max_error_late"], number(err))
-    assert close(row["rms_u_hf_late"], 1e-3 * number(mv), rel=0.1)  # 13 mV: two digits
+    assert close(row["rms_u_hf_late"], 1e-3 * number(mv), rel=0.1)  # 14 mV: two digits
 
 
 def hours(text: str) -> str:
