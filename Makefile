@@ -15,7 +15,8 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 # one pytest-xdist worker per core, idle workers stealing queued tests (every test writes only
-# under its tmp_path; the simulator cache is keyed by content and built by atomic rename)
+# under its tmp_path; the simulator cache and the run's compiled controllers, tests/conftest.py,
+# are keyed by content and built by atomic rename)
 PYTEST := $(VENV)/bin/python -m pytest -q -n auto --dist worksteal
 
 test: venv  ## the whole suite (what CI runs)

@@ -2,6 +2,14 @@
 
 from __future__ import annotations
 
+import hashlib
+import json
+import os
+import shutil
+import sys
+import tempfile
+from pathlib import Path
+
 import pytest
 
 
@@ -24,3 +32,47 @@ def _no_board_footprint(monkeypatch):
 
     cli = importlib.import_module("fxtgen.cli.main")
     monkeypatch.setattr(cli, "board_footprint", lambda law, args, c_lines: None)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _shared_bindings(tmp_path_factory):
+    """Compile each controller once per test run: ``build_temporary`` (render, compile, load in
+    a throw-away folder) keeps its libraries in a folder of this run, keyed by the sha256 of
+    the rendered files, the precision and $CC, shared by the pytest-xdist workers (an entry is
+    built in a private folder and renamed into place whole; a concurrent identical build loses
+    the rename and is dropped). The rendering still runs every time, so a test that changes
+    what is printed gets its own entry; one that replaces the compiler step builds afresh."""
+    from fxtgen.codegen import build, loader
+
+    original, compile_step = loader.build_temporary, build._compile
+    base = tmp_path_factory.getbasetemp()
+    root = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "bindings"
+    root.mkdir(exist_ok=True)
+
+    def shared(law, precision: str = "double", spec_file: str = "<python>"):
+        if build._compile is not compile_step:
+            return original(law, precision, spec_file)
+        files = build.Codegen(law, precision, spec_file).render()
+        key = hashlib.sha256(
+            json.dumps([sorted(files.items()), precision, os.environ.get("CC")]).encode()
+        ).hexdigest()[:32]
+        entry, name = root / key, law.chain.name
+        if not entry.exists():
+            tmp = Path(tempfile.mkdtemp(prefix=f".{key}.", dir=root))
+            build.write_atomically(files, tmp / name, True, name)
+            try:
+                os.rename(tmp, entry)
+            except OSError:  # another worker got there first
+                shutil.rmtree(tmp, ignore_errors=True)
+        module = loader.load(entry / name)
+        module.load_library()
+        return module
+
+    shared.__doc__ = original.__doc__
+    for module in list(sys.modules.values()):  # the modules that imported it by name
+        if getattr(module, "build_temporary", None) is original:
+            module.build_temporary = shared
+    yield
+    for module in list(sys.modules.values()):
+        if getattr(module, "build_temporary", None) is shared:
+            module.build_temporary = original
