@@ -56,27 +56,36 @@ def controllers():
     }
 
 
-#: 3000 samples through the numpy reference and the CasADi driver each (~5 s CPU a glitch):
-#: the inner loop keeps the state outside the box, the far and non-finite glitches are slow
-@pytest.mark.parametrize(
-    "first",
-    [
-        pytest.param((1e308, -1e308), marks=pytest.mark.slow),
-        (5.0, 0.0),
-        pytest.param((0.0, float("nan")), marks=pytest.mark.slow),
-    ],
-)
+GLITCHES = [(1e308, -1e308), (5.0, 0.0), (0.0, float("nan"))]
+
+
+def check_refused(name: str, first, statuses: list[int], us: np.ndarray) -> None:
+    """The glitch refused (CONSTRAINT, or NONFINITE for a non-finite one) with the safe output,
+    and the smooth start anchored on the first good sample: every later sample OK."""
+    expected = STATUS_NONFINITE if not np.all(np.isfinite(first)) else STATUS_CONSTRAINT
+    assert statuses[0] == expected, name
+    assert us[0] == 0.0, name  # the safe output, nothing anchored
+    # (was 2354 CONSTRAINT of the next 2999 with the glitch as the anchor)
+    assert statuses[1:].count(STATUS_OK) == GOOD - 1, (name, statuses[1:].count(2))
+
+
+@pytest.mark.parametrize("first", GLITCHES)
+def test_the_c_refuses_a_glitch_at_the_first_sample(first):
+    """The generated C alone (3000 samples in ~0.1 s): the make test-fast check."""
+    ctrl = build_temporary(law(), "double", EXAMPLE.name).Controller()
+    check_refused("C", first, *feed(ctrl, first))
+
+
+#: 3000 samples through the numpy reference and the CasADi driver each (~5 s CPU a glitch)
+@pytest.mark.slow
+@pytest.mark.parametrize("first", GLITCHES)
 def test_glitch_at_the_first_sample_anchors_nothing(first):
+    """The C, the numpy reference and the CasADi driver alike; the same outputs after it."""
     box = law().chain.box["x1"]
     assert box == (-0.5, 0.5) and law().chain.start_order > 0
     runs = {name: feed(ctrl, first) for name, ctrl in controllers().items()}
-    expected = STATUS_NONFINITE if not np.all(np.isfinite(first)) else STATUS_CONSTRAINT
     for name, (statuses, us) in runs.items():
-        assert statuses[0] == expected, name
-        assert us[0] == 0.0, name  # the safe output, nothing anchored
-        # the smooth start anchors on the first good sample: every later sample is OK (was
-        # 2354 CONSTRAINT of the next 2999 with the glitch as the anchor)
-        assert statuses[1:].count(STATUS_OK) == GOOD - 1, (name, statuses[1:].count(2))
+        check_refused(name, first, statuses, us)
     c, casadi, ref = (runs[n][1] for n in ("C", "casadi", "reference"))
     assert np.max(np.abs(c - casadi)) <= 1e-9
     assert np.max(np.abs(c - ref)) <= 1e-6 * max(1.0, np.max(np.abs(ref)))
