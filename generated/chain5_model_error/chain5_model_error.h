@@ -28,15 +28,15 @@
  *   step 4: k 4.16379, kp 1, kq 1, mu 1, theta_max none, theta cap 1.03155
  *   step 5: k 3.07099, kp 1, kq 1, mu 1, theta_max none, theta cap 1.23786
  *   gains: auto, for this SAMPLE_TIME (docs/spec.md):
- *   theta_1 <= 1.032, eps_1 = 0.4659 (robust-term gain theta P/eps <= 3.577/s: 0.585 x the step's 6.116/s at theta = 0, at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.615)
+ *   theta_1 <= 1.032, eps_1 = 0.4659 (robust-term gain theta P/eps <= 3.577/s: 0.585 x the step's 6.116/s at theta = 0, A^(1/5) - 1 with A = 10; at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.615)
  *   rho_1 = 0.04971 (leakage that holds theta_1 below half its cap while |zeta_1| < 0.333333 x the robust term's width)
- *   theta_2 <= 1.032, eps_2 = 0.3703 (robust-term gain theta P/eps <= 4.501/s: 0.585 x the step's 7.695/s at theta = 0, at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.616)
+ *   theta_2 <= 1.032, eps_2 = 0.3703 (robust-term gain theta P/eps <= 4.501/s: 0.585 x the step's 7.695/s at theta = 0, A^(1/5) - 1 with A = 10; at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.616)
  *   rho_2 = 0.03953 (leakage that holds theta_2 below half its cap while |zeta_2| < 0.333333 x the robust term's width)
- *   theta_3 <= 1.032, eps_3 = 0.3123 (robust-term gain theta P/eps <= 5.337/s: 0.585 x the step's 9.125/s at theta = 0, at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.616)
+ *   theta_3 <= 1.032, eps_3 = 0.3123 (robust-term gain theta P/eps <= 5.337/s: 0.585 x the step's 9.125/s at theta = 0, A^(1/5) - 1 with A = 10; at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.616)
  *   rho_3 = 0.03334 (leakage that holds theta_3 below half its cap while |zeta_3| < 0.333333 x the robust term's width)
- *   theta_4 <= 1.032, eps_4 = 0.3123 (robust-term gain theta P/eps <= 5.337/s: 0.585 x the step's 9.125/s at theta = 0, at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.616)
+ *   theta_4 <= 1.032, eps_4 = 0.3123 (robust-term gain theta P/eps <= 5.337/s: 0.585 x the step's 9.125/s at theta = 0, A^(1/5) - 1 with A = 10; at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.616)
  *   rho_4 = 0.03334 (leakage that holds theta_4 below half its cap while |zeta_4| < 0.333333 x the robust term's width)
- *   theta_5 <= 1.238, eps_5 = 0.4257 (robust-term gain theta P/eps <= 4.698/s: 0.585 x the step's 8.033/s at theta = 0, at most 1/(2 tau), tau = 2.5 ms; P <= 1.616)
+ *   theta_5 <= 1.238, eps_5 = 0.4257 (robust-term gain theta P/eps <= 4.698/s: 0.585 x the step's 8.033/s at theta = 0, A^(1/5) - 1 with A = 10; at most 1/(2 tau), tau = 2.5 ms; P <= 1.616)
  *   rho_5 = 0.03804 (leakage that holds theta_5 below half its cap while |zeta_5| < 0.333333 x the robust term's width)
  *   S_p, S_q of zeta_5 patched at 0.05 (their swing over one sensor quantum 0.00122 is 0.249, 11 % of the reference's |u| 2.32)
  *   k_1 = 1.155 (coupling rotation with a neighbouring step, w = 2 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1)

@@ -30,17 +30,17 @@
  *   step 5: k 13.9281, kp 1, kq 1, mu 1, theta_max none, theta cap 1.00846
  *   step 6: k 13.9281, kp 1, kq 1, mu 1, theta_max none, theta cap 1.21015
  *   gains: auto, for this SAMPLE_TIME (docs/spec.md):
- *   theta_1 <= 1.032, eps_1 = 0.5648 (robust-term gain theta P/eps <= 2.951/s: 0.468 x the step's 6.308/s at theta = 0, at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.615)
+ *   theta_1 <= 1.032, eps_1 = 0.5648 (robust-term gain theta P/eps <= 2.951/s: 0.468 x the step's 6.308/s at theta = 0, A^(1/6) - 1 with A = 10; at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.615)
  *   rho_1 = 0.06026 (leakage that holds theta_1 below half its cap while |zeta_1| < 0.333333 x the robust term's width)
- *   theta_2 <= 1.032, eps_2 = 0.3757 (robust-term gain theta P/eps <= 4.436/s: 0.468 x the step's 9.484/s at theta = 0, at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.616)
+ *   theta_2 <= 1.032, eps_2 = 0.3757 (robust-term gain theta P/eps <= 4.436/s: 0.468 x the step's 9.484/s at theta = 0, A^(1/6) - 1 with A = 10; at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.616)
  *   rho_2 = 0.04011 (leakage that holds theta_2 below half its cap while |zeta_2| < 0.333333 x the robust term's width)
- *   theta_3 <= 1.009, eps_3 = 0.3757 (robust-term gain theta P/eps <= 4.436/s: 0.468 x the step's 9.484/s at theta = 0, at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.652)
+ *   theta_3 <= 1.009, eps_3 = 0.3757 (robust-term gain theta P/eps <= 4.436/s: 0.468 x the step's 9.484/s at theta = 0, A^(1/6) - 1 with A = 10; at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.652)
  *   rho_3 = 0.04095 (leakage that holds theta_3 below half its cap while |zeta_3| < 0.333333 x the robust term's width)
- *   theta_4 <= 1.009, eps_4 = 0.2351 (robust-term gain theta P/eps <= 7.089/s: 0.468 x the step's 15.15/s at theta = 0, at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.652)
+ *   theta_4 <= 1.009, eps_4 = 0.2351 (robust-term gain theta P/eps <= 7.089/s: 0.468 x the step's 15.15/s at theta = 0, A^(1/6) - 1 with A = 10; at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.652)
  *   rho_4 = 0.02563 (leakage that holds theta_4 below half its cap while |zeta_4| < 0.333333 x the robust term's width)
- *   theta_5 <= 1.008, eps_5 = 0.1867 (robust-term gain theta P/eps <= 8.926/s: 0.468 x the step's 19.08/s at theta = 0, at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.653)
+ *   theta_5 <= 1.008, eps_5 = 0.1867 (robust-term gain theta P/eps <= 8.926/s: 0.468 x the step's 19.08/s at theta = 0, A^(1/6) - 1 with A = 10; at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.653)
  *   rho_5 = 0.02037 (leakage that holds theta_5 below half its cap while |zeta_5| < 0.333333 x the robust term's width)
- *   theta_6 <= 1.21, eps_6 = 0.2241 (robust-term gain theta P/eps <= 8.926/s: 0.468 x the step's 19.08/s at theta = 0, at most 1/(2 tau), tau = 2.5 ms; P <= 1.653)
+ *   theta_6 <= 1.21, eps_6 = 0.2241 (robust-term gain theta P/eps <= 8.926/s: 0.468 x the step's 19.08/s at theta = 0, A^(1/6) - 1 with A = 10; at most 1/(2 tau), tau = 2.5 ms; P <= 1.653)
  *   rho_6 = 0.02048 (leakage that holds theta_6 below half its cap while |zeta_6| < 0.333333 x the robust term's width)
  *   S_p, S_q of zeta_6 patched at 0.05 (their swing over one sensor quantum 0.000122 is 0.0351, 2.7 % of the reference's |u| 1.32)
  *   k_1 = 1.155 (coupling rotation with a neighbouring step, w = 2 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1)

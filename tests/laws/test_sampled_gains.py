@@ -58,6 +58,9 @@ def test_the_robust_term_slope_at_the_cap_is_its_share_of_the_budget(flow):
         room = 1 / (twice * S.AUTO_TARGET * tau) - rest
         share = max(min((10 ** (1 / N) - 1) * rest, room), 0.05 * rest)
         assert st.theta_cap * S.feature_peak(st) / st.eps == pytest.approx(share, rel=1e-5)
+        # check prints the factor applied (share / rest), not the growth's share alone
+        note = next(n for n in ch.gains_auto if n.startswith(f"theta_{st.index} <="))
+        assert f"{share / rest:.3g} x the step's {rest:.4g}/s" in note, note
         # the bias theta ||Psi|| the spec's eps gives at the delay budget
         assert st.theta_cap * S.feature_peak(st) / raw.eps == pytest.approx(
             1 / (twice * S.AUTO_TARGET * tau), rel=1e-5
@@ -409,3 +412,20 @@ def test_a_reference_that_needs_no_u_patches_the_last_step():
     swing = S.quantum_swing(st, 0.6, 5.0 / 3.0, q)
     assert f"{100 * swing / (10 * swing):.2g} % of" in S.patch_last(st, shape, q, 10 * swing)[1]
     assert S.patch_last(st, shape, q, 200 * swing) is None  # 0.5 %: not patched
+
+
+def test_check_prints_the_robust_slope_factor_applied():
+    """Sensors coarser than 10 x the default quantum (12 bit: A = 10/16 < 1, so A^(1/N) - 1 is
+    negative) hold each robust slope at its floor: the note says 0.05 x, and why."""
+    import yaml
+
+    doc = yaml.safe_load(spec_text("affine2", kb="auto"))
+    doc["sensors"] = {
+        "resolution": [(hi - lo) / 2**12 for lo, hi in (doc["box"][x] for x in doc["states"])]
+    }
+    ch = analyze_text(yaml.safe_dump(doc, sort_keys=False)).chain
+    N = ch.N
+    assert (10 / 16) ** (1 / N) - 1 < 0
+    for st in ch.steps:
+        note = next(n for n in ch.gains_auto if n.startswith(f"theta_{st.index} <="))
+        assert f": {S.ROBUST_FLOOR:g} x the step's" in note and "floor: A = 0.625" in note, note

@@ -52,6 +52,9 @@ LEAK_ZONE = 1.0 / 3.0
 #: the last step is patched when its fixed-time terms swing u by more than this share of the
 #: reference's |u| over one sensor quantum (:func:`patch_last`)
 QUANTUM_SWING = 0.01
+#: the robust term's slope at the cap is at least this share of the step's slope at rest
+#: (docs/control-law.md section 4: sensors coarser than 10 x the default quantum)
+ROBUST_FLOOR = 0.05
 #: points per feature at which the 1-D RBF sums are maximised
 PEAK_POINTS = 401
 #: k_i is at least this many per second times h (measured, docs/control-law.md section 6)
@@ -141,13 +144,20 @@ def slope_at_rest(step: Step, N: int, shape: tuple[float, float, float]) -> floa
 
 def robust_slope(
     step: Step, N: int, shape: tuple[float, float, float], dead: float, growth: float
-) -> float:
-    """G_i, the largest slope theta P / eps the robust term may reach: the share
-    growth^(1/N) - 1 of the step's own slope at rest (so that the product over the chain,
-    the gain of u in x_1, grows at most ``growth`` times with theta: ADAPT_GAIN x the budget's
-    fineness, :func:`adapt_gain`), and at most 1 / ``dead`` (the loop-delay budget)."""
+) -> tuple[float, str]:
+    """G_i, the largest slope theta P / eps the robust term may reach, and what set it: the
+    share growth^(1/N) - 1 of the step's own slope at rest (so that the product over the
+    chain, the gain of u in x_1, grows at most ``growth`` times with theta: ADAPT_GAIN x the
+    budget's fineness, :func:`adapt_gain`), within the room 1 / ``dead`` - rest of the
+    loop-delay budget, and at least ROBUST_FLOOR x rest (a growth below 1, sensors coarser
+    than 10 x the default's quantum, leaves no share)."""
     rest = slope_at_rest(step, N, shape)
-    return max(min((growth ** (1.0 / N) - 1.0) * rest, 1.0 / dead - rest), 0.05 * rest)
+    share, room = (growth ** (1.0 / N) - 1.0) * rest, 1.0 / dead - rest
+    if min(share, room) <= ROBUST_FLOOR * rest:
+        return ROBUST_FLOOR * rest, f"the {ROBUST_FLOOR:g} floor: A = {growth:.3g} leaves less"
+    if share <= room:
+        return share, f"A^(1/{N}) - 1 with A = {growth:.3g}"
+    return room, "the delay budget less the slope at rest"
 
 
 def adapt_gain(budget: Budget) -> float:
@@ -214,7 +224,8 @@ def auto_steps(
         dead = AUTO_TARGET * tau * (ESTIMATE_CAP if estimated and st.index < N else 1.0)
         cap = theta_cap(st, dead)
         if cap is not None:
-            P, G = feature_peak(st), robust_slope(st, N, shape, dead, growth)
+            P, (G, why) = feature_peak(st), robust_slope(st, N, shape, dead, growth)
+            rest = slope_at_rest(st, N, shape)
             if st.robust == "young":
                 cap = G * 2.0 * st.a**2 / P
             own = st.theta_max is not None and st.theta_max <= cap  # the spec's bound rules
@@ -223,9 +234,9 @@ def auto_steps(
             notes.append(
                 f"theta_{st.index} <= {bound:.4g}{' (theta_max)' if own else ''}, "
                 f"eps_{st.index} = {eps:.4g} (robust-term "
-                f"gain theta P/eps <= {G:.4g}/s: {growth ** (1.0 / N) - 1.0:.3g} x the "
-                f"step's {slope_at_rest(st, N, shape):.4g}/s at theta = 0, at most "
-                f"1/({dead / tau:g} tau), tau = {tau * 1e3:.4g} ms; P <= {P:.4g})"
+                f"gain theta P/eps <= {G:.4g}/s: {G / rest:.3g} x the step's {rest:.4g}/s "
+                f"at theta = 0, {why}; at most 1/({dead / tau:g} tau), tau = "
+                f"{tau * 1e3:.4g} ms; P <= {P:.4g})"
             )
             st = replace(
                 st, theta_cap=None if own else float(f"{cap:.6g}"), eps=float(f"{eps:.6g}")
