@@ -167,24 +167,25 @@ def _pointwise(law, binding, ref: Reference, points: int, tol: float, floors: bo
     magnitudes."""
     ctrl = binding.Controller()
     pts = admissible_points(law, points, starts=True)
-    if len(pts) < points:
-        return _point_row(
-            points,
-            len(pts),
-            0.0,
-            tol,
-            f"FAILED to find {points} admissible "
-            f"points in {ATTEMPTS * points} draws (found {len(pts)})",
-        )
+    short = (
+        ""
+        if len(pts) == points
+        else f"; FAILED to find {points} admissible points in {ATTEMPTS * points} draws (found "
+        f"{len(pts)}, {100 * len(pts) / (ATTEMPTS * points):.2g} % of the draws: some alpha_i "
+        "leaves the box of x_(i+1) over most of |z| <= 0.85 kb; a smaller kb_i or a wider box "
+        "makes the constraint set one the controller can hold)"
+    )
+    if not pts:
+        return _point_row(points, 0, 0.0, tol, short[2:])
     pairs = []
     for pt, c, r in zip(pts, *_both(law, ctrl, ref, pts), strict=True):
         if c["status"] != r.status:
             return _point_row(
                 points,
-                points,
+                len(pts),
                 math.inf,
                 tol,
-                f"status C {c['status']} vs reference {r.status} at {_where(pt)}",
+                f"status C {c['status']} vs reference {r.status} at {_where(pt)}{short}",
             )
         pairs.append(_quantities(c, r))
     scale = {key: _scale([p[key][1] for p in pairs]) for key in KEYS}
@@ -200,7 +201,7 @@ def _pointwise(law, binding, ref: Reference, points: int, tol: float, floors: bo
         ):
             limits[k] = {key: np.clip(FLOOR_K * f, tol, FLOOR_CEILING) for key, f in lim.items()}
         note = (
-            f"; {sum(w > tol for w in worst_at)} of {points} points above {tol:g}, the worst "
+            f"; {sum(w > tol for w in worst_at)} of {len(pts)} points above {tol:g}, the worst "
             f"{len(over)} judged against {FLOOR_K:g}x "
             f"their measured rounding floor (at most {FLOOR_CEILING:g})"
         )
@@ -219,7 +220,7 @@ def _pointwise(law, binding, ref: Reference, points: int, tol: float, floors: bo
                     f"{rv[j]:.17g}, |diff| {abs(cv[j] - rv[j]):.3g}, scale of {key} on the "
                     f"box {scale[key]:.3g}"
                 )
-    return _point_row(points, points, worst, limit, detail + note)
+    return _point_row(points, len(pts), worst, limit, detail + note + short)
 
 
 def _both(law, ctrl, ref: Reference, pts: list[dict]) -> tuple[list[dict], list]:
@@ -705,7 +706,7 @@ def _fallback_row(ch, c, x, yd, tol: float) -> dict:
     )
     return {
         "check": "fault: state outside the constraint (fallback output)",
-        "max_error": err if ok else max(err, 1.0),
+        "max_error": err if c.status == ref.status == 2 and math.isfinite(u) else math.inf,
         "tolerance": tol,
         "pass": bool(ok),
         "detail": f"status {c.status} vs reference {ref.status}, u = {u:.6g} vs {ur:.6g}, "

@@ -89,6 +89,32 @@ def test_failure_row_names_quantity_point_and_magnitude():
     assert good["pass"] and good["max_error"] < 1e-14, good
 
 
+def test_scarce_points_are_compared_and_the_shortfall_explained(monkeypatch):
+    """Where the sampler finds fewer admissible points than asked (a plant whose alpha_i leaves
+    the box over most of the constraint set), the row still fails, but it compares the points
+    it found (a skewed C is seen on them) and says why the rest are missing."""
+    law = law_of("robot_link")
+    binding = build_temporary(law, "double", "robot_link.yaml")
+    found = V.admissible_points(law, 12, starts=True)
+    monkeypatch.setattr(V, "admissible_points", lambda law, count, **kw: found[: count // 3])
+
+    class Skewed(binding.Controller):
+        def evaluate(self, s, warm=None):
+            out = super().evaluate(s, warm)
+            out["control"] = out["control"] * (1 + 1e-9)
+            return out
+
+    good = V._pointwise(law, binding, Reference(law.chain), 12, 1e-12)
+    assert good["check"] == "pointwise (4 of 12 admissible points)" and not good["pass"], good
+    assert good["max_error"] < 1e-14 and "FAILED to find 12 admissible points" in good["detail"]
+    assert "a smaller kb_i or a wider box" in good["detail"], good
+    bad = V._pointwise(law, type("B", (), {"Controller": Skewed}), Reference(law.chain), 12, 1e-12)
+    assert 1e-10 < bad["max_error"] < 1e-9 and "control (output kernel)" in bad["detail"], bad
+    monkeypatch.setattr(V, "admissible_points", lambda law, count, **kw: [])
+    none = V._pointwise(law, binding, Reference(law.chain), 12, 1e-12)
+    assert not none["pass"] and none["detail"].startswith("FAILED to find 12"), none
+
+
 def test_closed_loop_window():
     ch = law_of("robot_link").chain
     assert ch.t_final == 20.0
@@ -274,3 +300,28 @@ def test_replayed_loop_fails_a_perturbed_c_constant(field, error, row):
     off.traj.u = off.traj.u * (1 + 1e-6)
     bad = V._loop_rows(nominal, off, None, "n", 0.5, 1e-5, 1e-8)
     assert bad[0]["max_error"] > 10 * bad[0]["tolerance"], bad
+
+
+def test_fallback_row_reports_the_measured_difference():
+    """The fallback row's error is the measured |du| / max(1, |u|) whenever both sides fall
+    back (status 2, a finite u): a C off by 1e-9 there reads 1e-9, not a flat 1."""
+    law = law_of("robot_link")
+    ch = law.chain
+    assert ch.fallback is not None
+    binding = build_temporary(law, "double", "robot_link.yaml")
+
+    class Skewed(binding.Controller):
+        def step(self, *args):
+            return super().step(*args) * (1 + 1e-9)
+
+    x0 = np.array(ch.initial_state, float)
+    out = x0.copy()
+    out[0] = V._reference_value(ch, 5 * ch.sample_time) + 1.5 * ch.steps[0].kb
+    rows = []
+    for cls in (binding.Controller, Skewed):
+        c = cls()
+        for k in range(5):
+            c.step(k * ch.sample_time, x0)
+        rows.append(V._fallback_row(ch, c, out, None, 1e-12))
+    assert rows[0]["pass"] and rows[0]["max_error"] <= 1e-12, rows[0]
+    assert not rows[1]["pass"] and 1e-10 < rows[1]["max_error"] < 1e-8, rows[1]
