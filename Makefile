@@ -48,5 +48,5 @@ clean:  ## remove build products (not .venv)
 	rm -rf out build *.egg-info .pytest_cache .ruff_cache $(STAMP)
 	find . -path ./$(VENV) -prune -o -name __pycache__ -type d -exec rm -rf {} +
 
-bench: venv  ## the benchmarks into benchmarks/results.md
-	$(VENV)/bin/python benchmarks/run_all.py --out benchmarks/results.md --plot benchmarks/scaling.png
+bench: venv  ## every benchmark in one run, into benchmarks/run.md (results.md: the curated log)
+	$(VENV)/bin/python benchmarks/run_all.py --out benchmarks/run.md --plot benchmarks/run-scaling.png

@@ -3,7 +3,7 @@ wrapped in the same template (Newton, faults, state) under the controller name `
 that one executable can step both (benchmarks/pair_harness.c).
 
 The kernels are either fxtgen's own (the printers compared on equal work) or the baseline: the
-same law derived without the step-cost economies of issue 14 (each step's RBF Gaussians by one
+same law derived without the step-cost economies of the generator (each step's RBF Gaussians by one
 exp per node, pow for S_p and S_q, f_i evaluated whole in every Newton residual, the smooth
 start's blend computed in the first kernel at every step, a value two kernels need computed by
 both), i.e. what
@@ -34,7 +34,7 @@ def _direct_gaussians(zd, nodes, g):
 
 
 def baseline_law(chain):
-    """``chain`` derived without the step-cost economies (the kernels before issue 14)."""
+    """``chain`` derived without the step-cost economies (the kernels of a plain derivation)."""
     plain_pow = jets.powc
     unshared = fxt.rbf_energy
     with ExitStack() as stack:

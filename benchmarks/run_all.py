@@ -1,6 +1,8 @@
-"""`make bench`: every benchmark in one run, written to benchmarks/results.md.
+"""`make bench`: every benchmark in one run, written to benchmarks/run.md (a fresh file each
+run; benchmarks/results.md is the curated log whose sections quote such runs and say what
+changed between them, so a run never overwrites its notes).
 
-    python benchmarks/run_all.py [--quick] [--out benchmarks/results.md]
+    python benchmarks/run_all.py [--quick] [--out benchmarks/run.md]
 
 --quick: tiny sizes (the smoke test of tests/release/test_benchmarks.py), not for the
 committed results.
@@ -28,7 +30,7 @@ from common import machine, machine_line  # noqa: E402
 HERE = Path(__file__).resolve().parent
 
 
-#: issue 14: speed-up over CasADi's C of the same kernels, per example
+#: speed-up over CasADi's C of the same kernels, per example
 PEER_TARGETS = {"paper_example_a": 1.4, "robot_link": 1.1, "nonaffine_benchmark": 1.4}
 #: instructions per step at most (gcc -O2, double): 1.4x fewer than the strong peer measured
 #: when the target was set (CasADi's C of fxtgen's own kernels)
@@ -66,8 +68,8 @@ def verdict(ok: bool) -> str:
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--quick", action="store_true")
-    ap.add_argument("--out", default=str(HERE / "results.md"))
-    ap.add_argument("--plot", default=str(HERE / "scaling.png"))
+    ap.add_argument("--out", default=str(HERE / "run.md"))
+    ap.add_argument("--plot", default=str(HERE / "run-scaling.png"))
     args = ap.parse_args(argv)
     t_start = time.perf_counter()
     with tempfile.TemporaryDirectory() as tmp:
@@ -129,7 +131,7 @@ def main(argv=None) -> None:
         f"{pa['c_ns'] / pa['limit_ind_ns']:.2f}x -> "
         f"{verdict(pa['c_ns'] / pa['limit_ind_ns'] <= 3)}",
     ]
-    # issue 14: against CasADi's C of the baseline kernels (time ratio, double; instructions too)
+    # against CasADi's C of the baseline kernels (time ratio, double; instructions too)
     for r in step:
         want = PEER_TARGETS.get(r["name"])
         if want is None:
@@ -151,7 +153,17 @@ def main(argv=None) -> None:
     targets += [ln for ln in s5 if ln.startswith("- flash")]
     print("\n".join(targets))
     text = "\n".join(
-        head + targets + [""] + s1 + s1b + s2 + ["![scaling](scaling.png)", ""] + s3 + s4 + s5 + s6
+        head
+        + targets
+        + [""]
+        + s1
+        + s1b
+        + s2
+        + [f"![scaling]({Path(args.plot).name})", ""]
+        + s3
+        + s4
+        + s5
+        + s6
     )
     Path(args.out).write_text(text)
     print(f"wrote {args.out}  ({machine_line()})")

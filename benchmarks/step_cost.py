@@ -405,7 +405,7 @@ def report(results: list[dict], tp: dict[str, float]) -> list[str]:
         "",
         "fxtgen's C against the fair peer: CasADi's own C code generator applied to the "
         "kernel Functions of the same law derived without the step-cost economies of "
-        "issue 14 (one exp per RBF node and step, pow for S_p and S_q, f_i whole in every "
+        "the generator (one exp per RBF node and step, pow for S_p and S_q, f_i whole in every "
         "Newton residual, the smooth start's blend in the first kernel at every step, no "
         "value handed from kernel to kernel beyond the memo of the Taylor series: "
         "benchmarks/casadi_peer.py; the template's Newton and finiteness tests and the "

@@ -1,4 +1,4 @@
-"""Where a spec's expressions are defined (issue 10; contract A2, A3).
+"""Where a spec's expressions are defined (contract A2, A3).
 
 `fxtgen check` used to look at the model only through CasADi, which simplifies what it parses
 (``0*sqrt(x2 - 2)`` becomes 0) and only at x(0). Here the parsed trees themselves are evaluated

@@ -250,14 +250,14 @@ def tan(a: Series) -> Series:
 def tanh_value(x: Coef) -> Coef:
     """tanh(x) = -e / (e + 2), e = expm1(-2|x|), with the sign of x: one expm1 (the argument is
     <= 0, nothing overflows), within a few ulp of tanh everywhere, and cheaper than libm's
-    tanh, which calls expm1 itself (issue 14)."""
+    tanh, which calls expm1 itself."""
     e = ca.expm1(-2.0 * ca.fabs(x))
     return ca.copysign(-e / (e + 2.0), x)
 
 
 def atanh_value(x: Coef) -> Coef:
     """atanh(x) = log1p(2|x| / (1 - |x|)) / 2 with the sign of x: one log1p, within a few ulp
-    of atanh (libm's atanh computes the same log1p behind a wrapper; issue 14)."""
+    of atanh (libm's atanh computes the same log1p behind a wrapper)."""
     ax = ca.fabs(x)
     return ca.copysign(0.5 * ca.log1p((2.0 * ax) / (1.0 - ax)), x)
 

@@ -757,7 +757,7 @@ class _At:
 class _Buffers:
     """A kernel evaluated on float arrays through CasADi's zero-copy buffers: converting an
     array to a DM costs ~0.1 us per entry, 0.4 ms per call of a kernel reading the 3580-entry
-    memo of the N = 8 chain (issue 14), against ~10 us for the evaluation itself."""
+    memo of the N = 8 chain, against ~10 us for the evaluation itself."""
 
     def __init__(self, f: ca.Function):
         self.sizes = [f.nnz_in(k) for k in range(f.n_in())]

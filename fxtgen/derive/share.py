@@ -1,4 +1,4 @@
-"""Values computed once per step across the kernels (issue 14; docs/codegen.md, work per step).
+"""Values computed once per step across the kernels (docs/codegen.md, work per step).
 
 The kernels are cut apart for Newton (fxtgen.derive.law), and CasADi's common-subexpression
 elimination works inside one kernel only: a value that a later kernel builds again from the same

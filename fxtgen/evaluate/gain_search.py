@@ -1,4 +1,4 @@
-"""Sample-time-aware gains (`fxtgen check --gains`, docs/spec.md; issue 9 item 6).
+"""Sample-time-aware gains (`fxtgen check --gains`, docs/spec.md).
 
 The fixed-time gains k_i, kp_i, kq_i are scaled together by the factors of :data:`SCALES`, in
 that order (the spec's own gains first, then the closest changes), and the first scale whose

@@ -1,5 +1,5 @@
 """Limits on what a spec may ask for, so that every command ends in bounded time and memory
-(issue 10; each is listed in docs/spec.md, section Limits). Exceeding one is a spec mistake,
+(each is listed in docs/spec.md, section Limits). Exceeding one is a spec mistake,
 reported at its place like any other."""
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Whether a spec's ``name`` can name a generated controller (issue 10).
+"""Whether a spec's ``name`` can name a generated controller.
 
 The name becomes C identifiers (``<name>_step``, the macros ``<NAME>_N``, the header guard
 ``<NAME>_H``), file names (``<name>.h``, ``lib<name>.so``, ``.<name>.tmp-XXXXXXXX``) and a Python

@@ -1,4 +1,4 @@
-"""Hostile and careless inputs (issue 10): one test per family, each asserting the exact
+"""Hostile and careless inputs: one test per family, each asserting the exact
 behaviour of the real command line: exit status, the message and the key it names, no
 traceback, a time bound (the CPU seconds the command may cost; the wall clock of a busy host
 is only a hang guard) and, where files are at stake, that nothing fxtgen did not write was

@@ -1,4 +1,4 @@
-"""Static and dynamic checks of the generated C (issue 4).
+"""Static and dynamic checks of the generated C.
 
 * cppcheck + MISRA C 2012 addon (fxtgen/misra.py): the hand-written template parts have no
   finding at all; findings inside the printed kernels only in rules of the deviation record

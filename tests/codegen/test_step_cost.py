@@ -1,4 +1,4 @@
-"""Less work per step (issue 14): shared RBF Gaussians with the grid recurrence, the powers of
+"""Less work per step: shared RBF Gaussians with the grid recurrence, the powers of
 one base from one log, the a_i-free parts of f_i hoisted out of Newton's residual. Each is
 checked against the direct computation (the numpy reference stays the independent check of the
 whole law: tests/derive/test_law.py, fxtgen verify)."""
@@ -103,7 +103,7 @@ def test_grid_recurrence_is_safe_in_float(nodes, width, qualifies):
 
 
 def test_paper_example_call_counts():
-    """47 exp and 12 pow per step before (issue 14); now the Gaussians are shared and three of
+    """47 exp and 12 pow per step in a plain derivation; now the Gaussians are shared and three of
     the four grids recur, and each S_p, S_q pair is one log and two exp."""
     law = prepare(str(ROOT / "examples" / "paper_example_a.yaml")).law
     c = Codegen(law, "double", "paper_example_a.yaml").render()["paper_example_a.c"]

@@ -1,4 +1,4 @@
-"""`fxtgen check --gains` (fxtgen/gains.py, issue 9 item 6): the first gain scale whose nominal
+"""`fxtgen check --gains` (fxtgen/evaluate/gain_search.py): the first gain scale whose nominal
 loop is stable at h and 2 h; the search logic with scripted trials, and one real search in C."""
 
 from __future__ import annotations

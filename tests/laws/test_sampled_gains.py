@@ -1,4 +1,4 @@
-"""`controller.gains: auto` (fxtgen/sampled_gains.py, issue 9 item 6): the closed-form
+"""`controller.gains: auto` (fxtgen/laws/fxt/gains.py): the closed-form
 sample-time limits against independent computations, the spec option, the header, and a
 sampled loop in C that the limits make stable."""
 

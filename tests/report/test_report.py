@@ -236,7 +236,7 @@ def test_plot_sweep(tmp_path):
 
 
 # --------------------------------------------------------------------------------------------
-# output vs zeta settling, the box, constraint stops, file modes (issue 11)
+# output vs zeta settling, the box, constraint stops, file modes
 # --------------------------------------------------------------------------------------------
 
 

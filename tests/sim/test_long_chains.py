@@ -1,4 +1,4 @@
-"""Long chains written as users write them (`kb: auto`), through the generated C (issue 9 item 7):
+"""Long chains written as users write them (`kb: auto`), through the generated C:
 the 5-state flexible joint and the 6-state three-mass rig (examples/, one non-affine step each).
 
 The former `kb: auto` rule, kb_i = max(0.1, 2 |z_i(0)|), made z_i(0) and kb_i grow together

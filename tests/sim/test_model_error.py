@@ -1,5 +1,5 @@
 """`flow: compensated` under model error (docs/control-law.md sections 3 and 6): the loop
-that used to leave its constraint holds it (issue 9, the params+-50 rows of the battery)."""
+that used to leave its constraint holds it (the params+-50 rows of the battery)."""
 
 from __future__ import annotations
 

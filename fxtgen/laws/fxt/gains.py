@@ -1,4 +1,4 @@
-"""`controller.gains: auto` (docs/spec.md, docs/control-law.md section 6; issue 9 item 6):
+"""`controller.gains: auto` (docs/spec.md, docs/control-law.md section 6):
 closed-form sample-time limits that every build applies to the fixed-time law's gains, so that
 the sampled loop stays stable at AUTO_TARGET x the spec's sample time h.
 
@@ -30,12 +30,12 @@ import numpy as np
 
 from fxtgen.model.problem import Budget, Step
 
-#: the sampled loop must stay stable at this multiple of the spec's h (issue 9 item 6)
+#: the sampled loop must stay stable at this multiple of the spec's h
 AUTO_TARGET = 2.0
 #: under `flow: compensated`, the theta cap of steps i < N at this multiple of AUTO_TARGET x h
 #: (measured, h = 20 ms: 1 -> the non-affine benchmark faults at 8.1 s; 1.2, 1.4, 2 -> 0.0083,
 #: 0.0059, 0.0088 there and 0.0100, 0.0111, 0.0136 on the paper's example: only 1.2 keeps both
-#: within issue 9's 1e-2)
+#: within the 1e-2 late error asked of a design at h = 20 ms)
 ESTIMATE_CAP = 1.2
 #: the adapted theta may raise the law's gain of u in x_1 (the product of the steps' slopes in
 #: zeta) at most this many times over its value at theta = 0 at the default 16-bit sensors
