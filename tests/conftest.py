@@ -68,7 +68,7 @@ def _shared_bindings(tmp_path_factory):
         module.load_library()
         return module
 
-    shared.__doc__ = original.__doc__
+    shared.__doc__, shared.__wrapped__ = original.__doc__, original  # a test of the compile
     for module in list(sys.modules.values()):  # the modules that imported it by name
         if getattr(module, "build_temporary", None) is original:
             module.build_temporary = shared

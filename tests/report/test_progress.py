@@ -106,6 +106,11 @@ def test_cli_quiet_flag(tty, tmp_path):
 
 @pytest.mark.slow  # over 6 s on a busy 2-core host
 def test_simulate_reports_derive_compile_and_samples(tty, monkeypatch, tmp_path):
+    from fxtgen.codegen import loader
+
+    # a real compile (not the test run's shared one, tests/conftest.py), whose progress it reads
+    real = getattr(loader.build_temporary, "__wrapped__", loader.build_temporary)
+    monkeypatch.setattr(loader, "build_temporary", real)
     tty = tty()
     out = io.StringIO()
     monkeypatch.setattr(sys, "stdout", out)
