@@ -248,21 +248,28 @@ def test_escape_stops_a_diverging_run():
     assert loop_row(traj, 0.5)["first_fault"]["kind"] == "diverged"
 
 
-def test_loop_row_verdicts_from_a_synthetic_run():
-    t = np.arange(6) * 0.1
-    tr = Trajectory(
-        name="s",
-        state_names=("x1",),
-        t=t,
-        x=np.array([[0], [0.1], [0.2], [0.9], [0.2], [0.1]]),
-        u=np.zeros(6),
-        yd=np.zeros(6),
-        z=np.full((6, 1), 0.1),
-        zeta=np.zeros((6, 1)),
-        theta=np.zeros((6, 1)),
+def _one_state_run(t, x, **fields) -> Trajectory:
+    """A synthetic one-state run at t (x the plant's x1 per sample): y_d = 0, u = 0, z_1 = 0.1,
+    zeta = theta = 0, kb_1 = 0.5, unless ``fields`` says otherwise."""
+    n = t.size
+    base = dict(
+        u=np.zeros(n),
+        yd=np.zeros(n),
+        z=np.full((n, 1), 0.1),
+        zeta=np.zeros((n, 1)),
+        theta=np.zeros((n, 1)),
         kb=np.array([0.5]),
         settle_eps=0.05,
-        status=np.array([0, 0, 0, 0, 2, 0]),
+    )
+    return Trajectory(
+        name="s", state_names=("x1",), t=t, x=np.asarray(x, float), **{**base, **fields}
+    )
+
+
+def test_loop_row_verdicts_from_a_synthetic_run():
+    t = np.arange(6) * 0.1
+    tr = _one_state_run(
+        t, [[0], [0.1], [0.2], [0.9], [0.2], [0.1]], status=np.array([0, 0, 0, 0, 2, 0])
     )
     row = loop_row(tr, 0.3)
     assert row["completed"] and not row["constraint_held"]  # the plant's z_1 reached 0.9
@@ -281,18 +288,9 @@ def test_loop_row_judges_the_plant_against_y_d_after_the_smooth_start():
     plant's |y - y_d| may reach kb_1 there (docs/spec.md `constraints`); the controller's
     reported |z_i| < kb_i and the box are judged from t = 0."""
     t = np.arange(6) * 0.1
-    tr = Trajectory(
-        name="s",
-        state_names=("x1",),
-        t=t,
-        x=np.array([[0.6], [0.55], [0.3], [0.2], [0.1], [0.1]]),
-        u=np.zeros(6),
-        yd=np.zeros(6),
-        z=np.full((6, 1), 0.1),
-        zeta=np.zeros((6, 1)),
-        theta=np.zeros((6, 1)),
-        kb=np.array([0.5]),
-        settle_eps=0.05,
+    tr = _one_state_run(
+        t,
+        [[0.6], [0.55], [0.3], [0.2], [0.1], [0.1]],
         status=np.zeros(6, int),
         box={"x1": (-1.0, 1.0)},
         context=RunContext(transition=0.25),
@@ -315,19 +313,7 @@ def test_input_activity_closed_forms():
     h, f, amp = 1e-3, 7.0, 2.0
     t = np.arange(20001) * h
     u = 3.0 + amp * np.sin(2 * math.pi * f * t)
-    tr = Trajectory(
-        name="s",
-        state_names=("x1",),
-        t=t,
-        x=np.zeros((t.size, 1)),
-        u=u,
-        yd=np.zeros(t.size),
-        z=np.zeros((t.size, 1)),
-        zeta=np.zeros((t.size, 1)),
-        theta=np.zeros((t.size, 1)),
-        kb=np.ones(1),
-        settle_eps=0.05,
-    )
+    tr = _one_state_run(t, np.zeros((t.size, 1)), u=u, z=np.zeros((t.size, 1)), kb=np.ones(1))
     act = input_activity(tr, 10.0)
     assert act["freq_u_hz"] == pytest.approx(f, abs=0.1)
     assert act["tv_u_per_s"] == pytest.approx(4 * amp * f, rel=1e-3)  # TV of A sin: 4 A f /s
