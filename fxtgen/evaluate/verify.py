@@ -448,12 +448,10 @@ def _replayed(ch, replay: _Replay, label: str, horizon: float) -> list[dict] | N
     of theta_k (forward Euler, caps, anti-windup), and |dy| of the C's x_1(t_(k+1)) against the
     plant's RK4 step from x_k under the reference's u. The reference runs on all samples in
     batches (:meth:`~fxtgen.reference.Reference.evaluate_batch`): its C side does not depend on
-    it. A sample above the fixed tolerance (du near a zero crossing of zeta_N, where S_p
-    turns a rounding-level delta into delta^p) is judged against FLOOR_K x how far the
-    reference moves there when its inputs move by up to LOOP_ULPS ulp (FLOOR_RUNS times),
-    at most LOOP_CEILING. None where the replay does not apply (an internal state the
-    simulator does not record: extend's u, the command filter; or a C loop that did not run
-    the whole horizon with status OK): the reference then runs its own loop."""
+    it. A sample above the fixed tolerance is judged by :func:`_replay_floor`. None where the
+    replay does not apply (an internal state the simulator does not record: extend's u, the
+    command filter; or a C loop that did not run the whole horizon with status OK): the
+    reference then runs its own loop."""
     total = sample_count(ch, horizon) + 1
     traj = replay.traj
     assert traj.status is not None  # the simulator records every sample's status
@@ -495,24 +493,7 @@ def _replayed(ch, replay: _Replay, label: str, horizon: float) -> list[dict] | N
     tols = {"du": tol_du, "dtheta": tol_th, "dy": tol_dy}
     limits = {key: np.full(total, tol) for key, tol in tols.items()}
     over = np.flatnonzero((errors["du"] > tol_du) | (errors["dtheta"] > tol_th))
-    note = ""
-    if over.size:
-        rng = np.random.default_rng(0)
-        floor = {"du": np.zeros(over.size), "dtheta": np.zeros(over.size)}
-        for _ in range(FLOOR_RUNS):
-            moved: dict[str, Any] = {
-                k: None if v is None else _moved(rng, v[over], LOOP_ULPS) for k, v in pts.items()
-            }
-            mu, mtheta = _outputs(ch, _batched(ref, moved), moved["theta"], last[over])
-            floor["du"] = np.maximum(floor["du"], _relative(mu, u[over]))
-            floor["dtheta"] = np.maximum(floor["dtheta"], _relative(mtheta, theta[over]))
-        for key, f in floor.items():
-            limits[key][over] = np.clip(FLOOR_K * f, limits[key][over], LOOP_CEILING)
-        note = (
-            f"; {over.size} samples above the fixed tolerance judged against {FLOOR_K:g}x "
-            f"how far the reference moves there when its inputs move by {LOOP_ULPS} ulp "
-            f"(at most {LOOP_CEILING:g})"
-        )
+    note = _replay_floor(ch, ref, pts, last[over], (u, theta), over, limits) if over.size else ""
     rows = []
     names = {
         "du": "max |du| / max(1, |u|)",
@@ -527,6 +508,39 @@ def _replayed(ch, replay: _Replay, label: str, horizon: float) -> list[dict] | N
         )
         rows.append(_loop_row(label, names[key], float(e[j]), float(limits[key][j]), True, detail))
     return rows
+
+
+def _replay_floor(
+    ch,
+    ref: Reference,
+    pts: dict[str, Any],
+    last: np.ndarray,
+    outputs: tuple[np.ndarray, np.ndarray],
+    over: np.ndarray,
+    limits: dict[str, np.ndarray],
+) -> str:
+    """Raise the du and dtheta ``limits`` of the replayed samples ``over`` the fixed tolerance
+    (du near a zero crossing of zeta_N, where S_p turns a rounding-level delta into delta^p) to
+    FLOOR_K x how far the reference's ``outputs`` (u, theta) move there when its inputs
+    ``pts`` move by up to LOOP_ULPS ulp (FLOOR_RUNS times), at most LOOP_CEILING; ``last``:
+    the C's output before each of those samples. Returns the rows' note."""
+    u, theta = outputs
+    rng = np.random.default_rng(0)
+    floor = {"du": np.zeros(over.size), "dtheta": np.zeros(over.size)}
+    for _ in range(FLOOR_RUNS):
+        moved: dict[str, Any] = {
+            k: None if v is None else _moved(rng, v[over], LOOP_ULPS) for k, v in pts.items()
+        }
+        mu, mtheta = _outputs(ch, _batched(ref, moved), moved["theta"], last)
+        floor["du"] = np.maximum(floor["du"], _relative(mu, u[over]))
+        floor["dtheta"] = np.maximum(floor["dtheta"], _relative(mtheta, theta[over]))
+    for key, f in floor.items():
+        limits[key][over] = np.clip(FLOOR_K * f, limits[key][over], LOOP_CEILING)
+    return (
+        f"; {over.size} samples above the fixed tolerance judged against {FLOOR_K:g}x "
+        f"how far the reference moves there when its inputs move by {LOOP_ULPS} ulp "
+        f"(at most {LOOP_CEILING:g})"
+    )
 
 
 def _outputs(ch, evs: list, theta: np.ndarray, last: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
