@@ -81,7 +81,10 @@ def _environment(precision: str) -> jinja2.Environment:
 
 #: the printed kernels of the laws rendered last, by the identity of their kernel objects and
 #: the printing options: one law rendered at several sample times or with several simulators
-#: (a battery's rows: `replace` of the chain keeps the kernels) prints them once
+#: (a battery's rows: `replace` of the chain keeps the kernels) prints them once. The key holds
+#: all the print reads: the memo alias, lazy paths and unread slots are read from the kernels
+#: (the memo offsets follow from their output sizes), the rest is the real type, precision
+#: and part size
 _PRINTED: dict[tuple, tuple[tuple, list[str]]] = {}
 PRINTED_MAX = 8
 

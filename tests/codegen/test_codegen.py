@@ -759,3 +759,31 @@ def test_kernels_printed_once_per_law_render_as_printed_afresh(monkeypatch):
     calls.clear()
     Codegen(other, "float", "a.yaml").render()
     assert calls
+
+
+def test_printed_kernel_memo_never_serves_another_print(monkeypatch):
+    """Renders that share kernel objects but not the printing options (another name, so
+    another real type; another precision; another sample time, the same print) and another
+    law's kernels, interleaved through codegen.build._PRINTED, give the files of each render
+    with nothing remembered: the key holds everything the print reads (the memo alias, lazy
+    paths and unread slots are read from the kernels, the memo offsets follow from their
+    output sizes)."""
+    import fxtgen.codegen.build as build
+
+    paper, robot = law_of("paper_example_a"), law_of("robot_link")
+    renamed = replace(paper, chain=replace(paper.chain, name="renamed"))
+    slower = replace(paper, chain=replace(paper.chain, sample_time=0.004))
+    renders = [
+        (paper, "double"),
+        (renamed, "double"),
+        (robot, "double"),
+        (paper, "float"),
+        (slower, "double"),
+        (robot, "float"),
+    ]
+    monkeypatch.setattr(build, "_PRINTED", {})
+    through = [Codegen(law, p, "a.yaml").render() for law, p in renders]
+    assert len(build._PRINTED) == 5  # slower's render is paper's print
+    for (law, p), files in zip(renders, through, strict=True):
+        build._PRINTED.clear()
+        assert Codegen(law, p, "a.yaml").render() == files
