@@ -185,35 +185,30 @@ def _statements(
 def _rhs(f: ca.Function, k: int, x: list[str], precision: str) -> str:
     """The C expression of instruction ``k`` of ``f`` (not an input, output or constant) over
     the operand expressions ``x``."""
-    one, zero = literal(1.0, precision), literal(0.0, precision)
     op = instructions(f)[k][0]
-    if op in _INFIX:
-        return f"{x[0]} {_INFIX[op]} {x[1]}"
-    if op == ca.OP_NEG:
-        return f"-{x[0]}"
-    if op == ca.OP_SQ:
-        return f"{x[0]} * {x[0]}"
-    if op == ca.OP_TWICE:
-        return f"{x[0]} + {x[0]}"
-    if op == ca.OP_INV:
-        return f"{one} / {x[0]}"
-    if op == ca.OP_ASSIGN:
-        return x[0]
     if op in LIBM_CALLS:
         return f"{function_name(op, precision)}({', '.join(x)})"
-    if op == ca.OP_SIGN:
-        return f"(({x[0]} > {zero}) ? {one} : (({x[0]} < {zero}) ? -{one} : {x[0]}))"
-    if op == ca.OP_IF_ELSE_ZERO:
-        return f"(({x[0]} != {zero}) ? {x[1]} : {zero})"
-    if op in _COMPARE:
-        return f"(({x[0]} {_COMPARE[op]} {x[1]}) ? {one} : {zero})"
-    if op == ca.OP_NOT:
-        return f"(({x[0]} == {zero}) ? {one} : {zero})"
-    if op == ca.OP_AND:
-        return f"((({x[0]} != {zero}) && ({x[1]} != {zero})) ? {one} : {zero})"
-    if op == ca.OP_OR:
-        return f"((({x[0]} != {zero}) || ({x[1]} != {zero})) ? {one} : {zero})"
-    raise NotImplementedError(f"no C printer for CasADi operation {op} in {f.name()}")
+    form = _FORMS.get(op)
+    if form is None:
+        raise NotImplementedError(f"no C printer for CasADi operation {op} in {f.name()}")
+    return form.format(*x, one=literal(1.0, precision), zero=literal(0.0, precision))
+
+
+#: the C expression of each operation that is not a libm call, over its operands {0}, {1}
+_FORMS = {
+    **{op: f"{{0}} {sign} {{1}}" for op, sign in _INFIX.items()},
+    ca.OP_NEG: "-{0}",
+    ca.OP_SQ: "{0} * {0}",
+    ca.OP_TWICE: "{0} + {0}",
+    ca.OP_INV: "{one} / {0}",
+    ca.OP_ASSIGN: "{0}",
+    ca.OP_SIGN: "(({0} > {zero}) ? {one} : (({0} < {zero}) ? -{one} : {0}))",
+    ca.OP_IF_ELSE_ZERO: "(({0} != {zero}) ? {1} : {zero})",
+    **{op: f"(({{0}} {sign} {{1}}) ? {{one}} : {{zero}})" for op, sign in _COMPARE.items()},
+    ca.OP_NOT: "(({0} == {zero}) ? {one} : {zero})",
+    ca.OP_AND: "((({0} != {zero}) && ({1} != {zero})) ? {one} : {zero})",
+    ca.OP_OR: "((({0} != {zero}) || ({1} != {zero})) ? {one} : {zero})",
+}
 
 
 #: libm calls worth a branch of their own (not the single machine instructions)
