@@ -190,56 +190,37 @@ def exp(a: Series) -> Series:
     return out
 
 
-def _sincos(a: Series) -> tuple[Series, Series]:
-    s = Series(
-        lambda k: (
-            ca.sin(a[0])
-            if k == 0
-            else div(sum_(mul(mul(j, a[j]), c[k - j]) for j in range(1, k + 1)), k)
-        )
-    )
+def _sincos(a: Series, hyperbolic: bool) -> tuple[Series, Series]:
+    """(sin, cos) of ``a``, or (sinh, cosh): s' = c a', c' = -s a' (trigonometric) or +s a'
+    (hyperbolic), coefficient by coefficient."""
+    f, g = (ca.sinh, ca.cosh) if hyperbolic else (ca.sin, ca.cos)
+
+    def times_da(k: int, b: Series) -> Coef:  # k x coefficient k of the integral of b a'
+        return sum_(mul(mul(j, a[j]), b[k - j]) for j in range(1, k + 1))
+
+    s = Series(lambda k: f(a[0]) if k == 0 else div(times_da(k, c), k))
     c = Series(
         lambda k: (
-            ca.cos(a[0])
-            if k == 0
-            else div(neg(sum_(mul(mul(j, a[j]), s[k - j]) for j in range(1, k + 1))), k)
+            g(a[0]) if k == 0 else div(times_da(k, s) if hyperbolic else neg(times_da(k, s)), k)
         )
     )
     return s, c
 
 
 def sin(a: Series) -> Series:
-    return _sincos(a)[0]
+    return _sincos(a, False)[0]
 
 
 def cos(a: Series) -> Series:
-    return _sincos(a)[1]
-
-
-def _sinhcosh(a: Series) -> tuple[Series, Series]:
-    s = Series(
-        lambda k: (
-            ca.sinh(a[0])
-            if k == 0
-            else div(sum_(mul(mul(j, a[j]), c[k - j]) for j in range(1, k + 1)), k)
-        )
-    )
-    c = Series(
-        lambda k: (
-            ca.cosh(a[0])
-            if k == 0
-            else div(sum_(mul(mul(j, a[j]), s[k - j]) for j in range(1, k + 1)), k)
-        )
-    )
-    return s, c
+    return _sincos(a, False)[1]
 
 
 def sinh(a: Series) -> Series:
-    return _sinhcosh(a)[0]
+    return _sincos(a, True)[0]
 
 
 def cosh(a: Series) -> Series:
-    return _sinhcosh(a)[1]
+    return _sincos(a, True)[1]
 
 
 def tan(a: Series) -> Series:
