@@ -32,7 +32,7 @@ from fmpy.fmi3 import FMU3Slave
 from fmpy.logging import addLoggerProxy
 from fmpy.validation import validate_fmu
 from specs import analyze_text, spec_text, write_spec
-from toolchain import sanitizer_libs
+from toolchain import SANITIZE, fmu_build, sanitizer_libs
 
 from fxtgen.cli import main
 from fxtgen.codegen.build import Codegen
@@ -290,29 +290,9 @@ def test_rebuild_from_sources_strict(example_fmus, fmi, compiler, tmp_path):
             check=True,
         ).stdout
         assert "stdio.h" not in headers
-        cmd = [
-            compiler,
-            "-std=c99",
-            "-Wall",
-            "-Wextra",
-            "-Wpedantic",
-            "-Werror",
-            "-Wshadow",
-            "-Wconversion",
-            "-Wcast-qual",
-            "-Wmissing-prototypes",
-            "-O2",
-            "-fPIC",
-            "-shared",
-            "-fvisibility=hidden",
-            f"-I{include}",
-            f"-I{out / 'sources'}",
-            "-o",
-            str(lib),
-            *sources,
-            "-lm",
-        ]
-        proc = subprocess.run(cmd, capture_output=True, text=True)
+        strict = ["-Wall", "-Wextra", "-Wpedantic", "-Werror", "-Wshadow", "-Wconversion"]
+        strict += ["-Wcast-qual", "-Wmissing-prototypes", "-O2"]
+        proc = subprocess.run(fmu_build(out, lib, strict, compiler), capture_output=True, text=True)
         assert proc.returncode == 0, proc.stderr
         so = ctypes.CDLL(str(lib))
         missing = [f for f in FUNCTIONS[fmi] if not hasattr(so, f"fmi{fmi}{f}")]
@@ -326,8 +306,8 @@ def test_rebuild_from_sources_strict(example_fmus, fmi, compiler, tmp_path):
                 "void my_free(void *p) { free(p); }\n"
             )
             own = ["-DFMU_CALLOC=my_calloc", "-DFMU_FREE=my_free", "-Wredundant-decls"]
-            cmd = [*cmd[: cmd.index("-o")], *own, "-o", str(out / "own.so"), *sources, str(mine)]
-            proc = subprocess.run([*cmd, "-lm"], capture_output=True, text=True)
+            cmd = fmu_build(out, out / "own.so", [*strict, *own], compiler, extra=[mine])
+            proc = subprocess.run(cmd, capture_output=True, text=True)
             assert proc.returncode == 0, proc.stderr
             assert (
                 "my_calloc"
@@ -596,11 +576,8 @@ def test_fmi3_log_formatter_is_printf(tmp_path):
         with zipfile.ZipFile(path) as z:
             z.extractall(unzipped)
         if flag:
-            sources = unzipped / "sources"
             (lib,) = (unzipped / "binaries").glob("*/*")
-            cmd = ["gcc", "-std=c99", "-O2", "-fPIC", "-shared", "-fvisibility=hidden", flag]
-            cmd += [f"-I{Path(fmpy.__file__).parent / 'c-code'}", f"-I{sources}", "-o", str(lib)]
-            subprocess.run([*cmd, *map(str, sources.glob("*.c")), "-lm"], check=True)
+            subprocess.run(fmu_build(unzipped, lib, ["-O2", flag]), check=True)
         s = Slave(path, unzipped)
         for v in values:
             with pytest.raises(FMICallException):
@@ -737,32 +714,13 @@ def test_sanitized_run(example_fmus, tmp_path):
     through faults, refused steps, FMU state round trips, reset and free, under FMPy (FMI 3:
     the refused steps log numbers through the FMU's own formatter)."""
     libs = sanitizer_libs()
-    include = Path(fmpy.__file__).parent / "c-code"
     dirs = []
     for path in example_fmus:
         out = tmp_path / path.stem
         with zipfile.ZipFile(path) as z:
             z.extractall(out)
         (lib,) = (out / "binaries").glob("*/*")
-        cmd = [
-            "gcc",
-            "-std=c99",
-            "-g",
-            "-O1",
-            "-fPIC",
-            "-shared",
-            "-fvisibility=hidden",
-            "-fsanitize=address,undefined",
-            "-fno-sanitize-recover=undefined",
-            "-fno-omit-frame-pointer",
-            f"-I{include}",
-            f"-I{out / 'sources'}",
-            "-o",
-            str(lib),
-            *sorted(str(p) for p in (out / "sources").glob("*.c")),
-            "-lm",
-        ]
-        subprocess.run(cmd, check=True, capture_output=True)
+        subprocess.run(fmu_build(out, lib, SANITIZE), check=True, capture_output=True)
         dirs.append(str(out))
     # PYTHONMALLOC=malloc: FMPy's buffers (the serialized state) from malloc, seen by ASan
     env = {

@@ -17,7 +17,7 @@ from pathlib import Path
 import fmpy
 import pytest
 from fmpy import read_model_description
-from toolchain import sanitizer_libs
+from toolchain import SANITIZE, fmu_build, sanitizer_libs
 
 from fxtgen.pipeline import prepare
 from fxtgen.targets.fmu import STANDARDS, export
@@ -28,13 +28,6 @@ ROOT = Path(__file__).resolve().parents[2]
 EXAMPLE = ROOT / "examples" / "robot_link.yaml"
 DRIVER = Path(__file__).with_name("fmi_attack.c")
 OK, ERROR = 0, 3
-SANITIZE = [
-    "-fsanitize=address,undefined",
-    "-fno-sanitize-recover=undefined",
-    "-fno-omit-frame-pointer",
-    "-g",
-    "-O1",
-]
 
 #: The status every call of the driver must return (fmi2OK 0, fmi2Error 3), or a flag (1 = yes).
 EXPECTED = {
@@ -136,24 +129,7 @@ def attack_run(tmp_path_factory, request) -> tuple[dict[str, int], str, str]:
         with zipfile.ZipFile(fmu) as z:
             z.extractall(out)
         lib = out / "asan.so"
-        subprocess.run(
-            [
-                "gcc",
-                "-std=c99",
-                "-fPIC",
-                "-shared",
-                "-fvisibility=hidden",
-                *SANITIZE,
-                f"-I{include}",
-                f"-I{out / 'sources'}",
-                "-o",
-                str(lib),
-                *sorted(str(p) for p in (out / "sources").glob("*.c")),
-                "-lm",
-            ],
-            check=True,
-            capture_output=True,
-        )
+        subprocess.run(fmu_build(out, lib, SANITIZE), check=True, capture_output=True)
         args += [str(lib), read_model_description(str(fmu)).guid]
     ctrl_md = read_model_description(str(fmus[0]))
     vr_u = next(v.valueReference for v in ctrl_md.modelVariables if v.name == law.chain.input)
