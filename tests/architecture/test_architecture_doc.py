@@ -72,3 +72,19 @@ def test_a_module_left_out_is_found(tmp_path):
     text = DOC.read_text().replace("`bounds.py` (settling bounds)", "settling bounds")
     assert text != DOC.read_text()
     assert _listed(text)["analysis/"] == _tree()["analysis/"] - {"bounds.py"}
+
+
+def test_readme_layout_names_every_package_and_module():
+    """The README's layout section names each package (`name/`, or a folder inside it) and
+    each top-level module of fxtgen/."""
+    section = (PACKAGE.parent / "README.md").read_text().split("## Layout", 1)[1]
+    section = section.split("\n## ", 1)[0]
+    names = {m for m in re.findall(r"`([^`]+)`", section)}
+    missing = [
+        p.name
+        for p in sorted(PACKAGE.iterdir())
+        if (p.is_dir() and (p / "__init__.py").exists())
+        and not any(n.startswith(p.name + "/") for n in names)
+        or (p.suffix == ".py" and not p.name.startswith("__") and p.name not in names)
+    ]
+    assert missing == []
