@@ -210,6 +210,10 @@ def object_size(size_tool: str, path: Path, cwd: Path) -> dict[str, int]:
 
 _STRICT = [*STRICT_FLAGS, "-Wdouble-promotion", "-Wshadow"]
 _SECTIONS = ["-ffunction-sections", "-fdata-sections"]
+#: the compile options an optimisation level stands for: -Os without gcc's tree sinking and
+#: second scheduling pass, which grow the generated straight-line kernels (float -Os flash of
+#: the paper example 20006 -> 19266 B, three-mass 99194 -> 95054 B; every example 2-4 %)
+OPT_FLAGS = {"-Os": ("-Os", "-fno-tree-sink", "-fno-schedule-insns2")}
 
 
 def _write_controller(gen: Codegen, work: Path) -> None:
@@ -223,7 +227,8 @@ def _compile_controller(gen: Codegen, board: Board, work: Path, cc: str, opt: st
     static stack from the compile's .su/.ci files."""
     name = gen.name
     _run(
-        [cc, *board.cflags, opt, *_SECTIONS, *_STRICT, "-fstack-usage", "-fcallgraph-info=su"]
+        [cc, *board.cflags, *OPT_FLAGS.get(opt, (opt,)), *_SECTIONS, *_STRICT]
+        + ["-fstack-usage", "-fcallgraph-info=su"]
         + ["-c", f"{name}.c", "-o", f"{name}.o"],
         work,
         f"cross-compiling {name}.c ({opt})",

@@ -62,7 +62,8 @@ def test_object_size_against_arm_size(tmp_path):
 @needs_tools
 def test_build_prints_the_footprint(tmp_path, capsys, monkeypatch):
     """`fxtgen build` prints the -Os footprint of the controller object it wrote: the same
-    object compiled here with the board's flags, sized by arm-none-eabi-size."""
+    object compiled here with the board's flags and the -Os recipe (without tree sinking and
+    the second scheduling pass: smaller than plain -Os), sized by arm-none-eabi-size."""
     monkeypatch.setattr(cli, "board_footprint", ORIGINAL)
     spec = ROOT / "examples" / "robot_link.yaml"
     out = tmp_path / "gen"
@@ -70,9 +71,15 @@ def test_build_prints_the_footprint(tmp_path, capsys, monkeypatch):
     lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("Cortex-M4F")]
     d = out / "robot_link"
     board = pil.BOARDS["mps2-an386"]
-    cmd = ["arm-none-eabi-gcc", *board.cflags, "-Os", "-ffunction-sections", "-fdata-sections"]
-    subprocess.run([*cmd, "-c", "robot_link.c", "-o", str(tmp_path / "r.o")], cwd=d, check=True)
+    cmd = ["arm-none-eabi-gcc", *board.cflags, "-ffunction-sections", "-fdata-sections"]
+    recipe = ["-Os", "-fno-tree-sink", "-fno-schedule-insns2"]
+    for obj, opt in (("r.o", recipe), ("plain.o", ["-Os"])):
+        subprocess.run(
+            [*cmd, *opt, "-c", "robot_link.c", "-o", str(tmp_path / obj)], cwd=d, check=True
+        )
     sec = sysv_sections(tmp_path / "r.o")
+    plain = sysv_sections(tmp_path / "plain.o")
+    assert sum(sec.values()) < sum(plain.values())
     flash = sum(v for k, v in sec.items() if k.startswith((".text", ".rodata", ".data")))
     ram = sum(v for k, v in sec.items() if k.startswith((".data", ".bss")))
     assert len(lines) == 1, lines
