@@ -32,6 +32,7 @@ import numpy as np
 from fxtgen import progress
 from fxtgen.errors import FxtError, SpecError
 from fxtgen.model.problem import Spec, Where
+from fxtgen.model.settings import Distribution
 from fxtgen.model.status import (
     BAD_SCENARIO,
     CODES,
@@ -42,7 +43,7 @@ from fxtgen.model.status import (
 from fxtgen.output import Folder, check_folder, manifest_files, sha256_of, write_folder
 from fxtgen.report.metrics import ERROR_AFTER_TIMES
 from fxtgen.spec import limits
-from fxtgen.spec.scenarios import Distribution, check_varied, draw, parse_distribution
+from fxtgen.spec.scenarios import check_varied, draw, parse_distribution
 from fxtgen.targets.sim import Engine, Sources
 from fxtgen.version import __version__
 
@@ -197,8 +198,8 @@ def probe_scheduler(address: str, timeout: float = SCHEDULER_TIMEOUT) -> None:
     that accepts and stays silent would hang the client forever)."""
     import asyncio
 
-    from distributed.comm import connect
     from distributed.comm.addressing import parse_address
+    from distributed.comm.core import connect
 
     try:
         parse_address(address, strict=True)
