@@ -206,6 +206,15 @@ def reference_inputs(N: int) -> list[str]:
     return ["y_d"] + [f"y_d_der{k}" for k in range(1, N + 1)]
 
 
+#: the controller FMU's outputs per step i after u, in valueReference order: name, variability,
+#: description
+STEP_OUTPUTS = (
+    ("z", "continuous", "z_{i} of the sample at t_k (eq. 4)"),
+    ("zeta", "continuous", "zeta_{i} of the sample at t_k (eq. 5)"),
+    ("theta", "discrete", "adaptive parameter theta_{i} at t_k (eq. 19, 39, 58)"),
+)
+
+
 def controller_unit(gen: Codegen, std: Standard = FMI2) -> Unit:
     """The controller FMU ``<name>``: inputs x (and y_d, ..), outputs u, status, z, zeta, theta.
     Long by design: the declarative list of the FMU's variables (valueReference order) and the
@@ -241,30 +250,11 @@ def controller_unit(gen: Codegen, std: Standard = FMI2) -> Unit:
             "control input for [t_k, t_k + h) (on a fault: as the status says)",
         )
     ]
-    outs += [
-        Variable(f"z_{i}", n_in + i, "output", "continuous", f"z_{i} of the sample at t_k (eq. 4)")
-        for i in range(1, N + 1)
-    ]
-    outs += [
-        Variable(
-            f"zeta_{i}",
-            n_in + N + i,
-            "output",
-            "continuous",
-            f"zeta_{i} of the sample at t_k (eq. 5)",
-        )
-        for i in range(1, N + 1)
-    ]
-    outs += [
-        Variable(
-            f"theta_{i}",
-            n_in + 2 * N + i,
-            "output",
-            "discrete",
-            f"adaptive parameter theta_{i} at t_k (eq. 19, 39, 58)",
-        )
-        for i in range(1, N + 1)
-    ]
+    for first, (q, variability, what) in enumerate(STEP_OUTPUTS):
+        outs += [
+            Variable(f"{q}_{i}", n_in + first * N + i, "output", variability, what.format(i=i))
+            for i in range(1, N + 1)
+        ]
     vr_status = n_in + 1 + 3 * N if std.shared_vrs else 0
     outs.append(
         Variable(
