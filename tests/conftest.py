@@ -11,6 +11,7 @@ import tempfile
 from pathlib import Path
 
 import pytest
+import run_cache
 
 
 def pytest_addoption(parser):
@@ -46,8 +47,11 @@ def _shared_bindings(tmp_path_factory):
 
     original, compile_step = loader.build_temporary, build._compile
     base = tmp_path_factory.getbasetemp()
-    root = (base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base) / "bindings"
+    run = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
+    root = run / "bindings"
     root.mkdir(exist_ok=True)
+    run_cache.ROOT = run / "shared"  # tests/run_cache.py: results computed once per run
+    run_cache.ROOT.mkdir(exist_ok=True)
 
     def shared(law, precision: str = "double", spec_file: str = "<python>"):
         if build._compile is not compile_step:
@@ -73,6 +77,7 @@ def _shared_bindings(tmp_path_factory):
         if getattr(module, "build_temporary", None) is original:
             module.build_temporary = shared
     yield
+    run_cache.ROOT = None
     for module in list(sys.modules.values()):
         if getattr(module, "build_temporary", None) is shared:
             module.build_temporary = original

@@ -25,6 +25,7 @@ import os
 import re
 import shutil
 import subprocess
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +43,9 @@ FUZZ = ROOT / "tests" / "codegen" / "fuzz"
 EXAMPLES = ("paper_example_a", "robot_link", "nonaffine_benchmark", "robot_link_blf")
 PRECISIONS = ("double", "float")
 SANITIZE = ["-fsanitize=address,undefined", "-fno-sanitize-recover=all", "-fno-omit-frame-pointer"]
+#: file:line in the sanitizers' reports; full -g doubled the CPU of the -O1 fuzz build of the
+#: paper example (measured 15 s, 10 s with line tables only, 7 s without)
+DEBUG = "-gline-tables-only"
 FUZZ_SECONDS = int(os.environ.get("FXT_FUZZ_SECONDS", "5"))
 SAN_ENV = {
     "ASAN_OPTIONS": "detect_leaks=1:abort_on_error=1",
@@ -234,7 +238,7 @@ def test_sanitizers_closed_loop_and_faults(example, precision, tmp_path):
     cmd = [
         cc,
         "-std=c99",
-        "-g",
+        DEBUG,
         "-O0",
         *SANITIZE,
         "-Wall",
@@ -282,19 +286,22 @@ def test_sanitizers_closed_loop_and_faults(example, precision, tmp_path):
 # --------------------------------------------------------------------------------------------
 
 
-def _libfuzzer_works(tmp_path: Path) -> bool:
-    src = tmp_path / "probe.c"
-    src.write_text(
-        "#include <stddef.h>\n#include <stdint.h>\n"
-        "int LLVMFuzzerTestOneInput(const uint8_t *d, size_t n);\n"
-        "int LLVMFuzzerTestOneInput(const uint8_t *d, size_t n)"
-        "{ (void)d; (void)n; return 0; }\n"
-    )
-    proc = subprocess.run(
-        ["clang", "-fsanitize=fuzzer", str(src), "-o", str(tmp_path / "p")],
-        capture_output=True,
-        text=True,
-    )
+@functools.cache
+def _libfuzzer_works() -> bool:
+    """Whether clang links a libFuzzer target (probed once per process)."""
+    with tempfile.TemporaryDirectory(prefix="fxt-probe-") as tmp:
+        src = Path(tmp) / "probe.c"
+        src.write_text(
+            "#include <stddef.h>\n#include <stdint.h>\n"
+            "int LLVMFuzzerTestOneInput(const uint8_t *d, size_t n);\n"
+            "int LLVMFuzzerTestOneInput(const uint8_t *d, size_t n)"
+            "{ (void)d; (void)n; return 0; }\n"
+        )
+        proc = subprocess.run(
+            ["clang", "-fsanitize=fuzzer", str(src), "-o", str(Path(tmp) / "p")],
+            capture_output=True,
+            text=True,
+        )
     return proc.returncode == 0
 
 
@@ -308,12 +315,12 @@ def _fuzz(example: str, precision: str, tmp_path: Path, plant=None):
         c.write_text(plant(c.read_text()))
     exe = tmp_path / "fuzz"
     env = {**os.environ, **SAN_ENV}
-    libfuzzer = bool(shutil.which("clang")) and _libfuzzer_works(tmp_path)
+    libfuzzer = bool(shutil.which("clang")) and _libfuzzer_works()
     if libfuzzer:
         cmd = [
             "clang",
             "-std=c99",
-            "-g",
+            DEBUG,
             "-O1",
             "-fsanitize=fuzzer,address,undefined",
             "-fno-sanitize-recover=all",
@@ -337,7 +344,7 @@ def _fuzz(example: str, precision: str, tmp_path: Path, plant=None):
         cmd = [
             cc,
             "-std=c99",
-            "-g",
+            DEBUG,
             "-O1",
             *SANITIZE,
             "-DFXT_RANDOM_DRIVER",

@@ -7,13 +7,13 @@ from __future__ import annotations
 
 import json
 from dataclasses import replace
-from functools import cache
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 import pytest
 import yaml
+from run_cache import per_run
 from specs import PLANTS, write_spec
 from test_law import _flow_derivatives, compare
 from test_reference import f_nonlin_py, feasible_point, nonlin_chain
@@ -57,13 +57,13 @@ SPECS = {
 }
 
 
-@cache
+@per_run
 def spec_law(key: str):
     plant, ctl = SPECS[key]
     return derive(analyze(spec_from_text(blf_text(plant, **ctl), "tinyblf.yaml")).chain)
 
 
-@cache
+@per_run
 def example_law(name: str, law: str = "blf"):
     spec = load_spec(EXAMPLES / f"{name}.yaml")
     return derive(analyze(replace(spec, controller=replace(spec.controller, law=law))).chain)

@@ -6,12 +6,12 @@ from __future__ import annotations
 
 import math
 from dataclasses import replace
-from functools import cache
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 import pytest
+from run_cache import per_run
 from specs import analyze_text, spec_text
 
 from fxtgen.analysis.analyze import analyze
@@ -32,13 +32,13 @@ def rel(c, r) -> float:
     return float(np.max(np.abs(c - r) / np.maximum(1.0, np.abs(r))))
 
 
-@cache
+@per_run
 def example_law(name: str):
     an = analyze(load_spec(EXAMPLES / f"{name}.yaml"))
     return derive(an.chain)
 
 
-@cache
+@per_run  # the option laws: each derived once for all workers (tests/run_cache.py)
 def text_law(text: str):
     return derive(analyze_text(text).chain)
 

@@ -11,12 +11,12 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import replace
-from functools import cache
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
+from run_cache import per_run
 from specs import spec_text, write_spec
 
 from fxtgen.analysis.analyze import analyze
@@ -60,7 +60,7 @@ def tiny_text(**robustness) -> str:
     return yaml.safe_dump(tiny_doc(**robustness), sort_keys=False)
 
 
-@cache
+@per_run  # shared by the workers (tests/run_cache.py)
 def tiny_battery():
     """The default battery (x0-sweep with 3 starts) on the tiny spec, trajectories kept."""
     cases = [
@@ -370,7 +370,7 @@ def test_case_groups_expand_to_the_spec_battery_and_deploy():
         battery(spec_from_text(tiny_text(), "t.yaml"), ["fxt"], "t.yaml", cases=["nope"])
 
 
-@cache
+@per_run  # shared by the workers (tests/run_cache.py)
 def deploy_battery():
     spec = spec_from_text(tiny_text(), "tiny.yaml")
     trajs = {}
@@ -450,7 +450,7 @@ def test_plant_substeps_compose():
     )
 
 
-@cache
+@per_run  # shared by the workers (tests/run_cache.py)
 def margin_case():
     """scalar1 with stiff gains at h = 20 ms: the margin lies inside the searched range."""
     text = spec_text("scalar1", t_final=2.0, k=20, kp=10, kq=10, sample_time=0.02)

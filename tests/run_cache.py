@@ -1,0 +1,56 @@
+"""Work shared by the tests of one run (not a test module).
+
+``shared(kind, key, make)`` computes ``make()`` once per test run for every pytest-xdist worker:
+the first worker to need it pickles it into the run's folder under the sha256 of ``kind`` and
+``key`` (written to a private file and renamed into place whole, so a reader never sees half of
+it; a worker that computed the same result meanwhile renames its identical copy over it), the
+others load it. A derived law loads bit for bit (its
+CasADi Functions serialize): the same evaluations and the same printed C. tests/conftest.py
+sets the folder at the start of the run; without it (a test module imported outside pytest)
+``make()`` runs every time.
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import os
+import pickle
+import tempfile
+from collections.abc import Callable
+from pathlib import Path
+from typing import TypeVar
+
+T = TypeVar("T")
+
+#: the run's folder of shared results (tests/conftest.py), None outside a pytest run
+ROOT: Path | None = None
+
+
+def shared(kind: str, key: str, make: Callable[[], T]) -> T:
+    """``make()``, computed once in this run for all workers (keyed by ``kind`` and ``key``)."""
+    if ROOT is None:
+        return make()
+    digest = hashlib.sha256(f"{kind}\0{key}".encode()).hexdigest()[:32]
+    entry = ROOT / f"{kind}-{digest}.pickle"
+    if entry.exists():
+        with entry.open("rb") as f:
+            return pickle.load(f)
+    value = make()
+    fd, tmp = tempfile.mkstemp(prefix=f".{digest}.", dir=ROOT)
+    with os.fdopen(fd, "wb") as f:
+        pickle.dump(value, f, protocol=pickle.HIGHEST_PROTOCOL)
+    os.replace(tmp, entry)  # whole or not at all; an identical result may replace it
+    return value
+
+
+def per_run(fn: Callable[..., T]) -> Callable[..., T]:
+    """``functools.cache`` of ``fn`` whose results are also :func:`shared` by the workers of the
+    run (keyed by the function's module, name and the repr of its arguments)."""
+
+    @functools.cache
+    def wrapper(*args, **kwargs):
+        key = repr((args, sorted(kwargs.items())))
+        return shared(f"{fn.__module__}.{fn.__qualname__}", key, lambda: fn(*args, **kwargs))
+
+    return functools.update_wrapper(wrapper, fn)
