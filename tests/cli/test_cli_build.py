@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from specs import snapshot
 
 import fxtgen
 import fxtgen.codegen.build as codegen
@@ -22,14 +23,6 @@ from fxtgen.cli import main
 ROOT = Path(__file__).resolve().parents[2]
 ROBOT = ROOT / "examples" / "robot_link.yaml"
 PAPER = ROOT / "examples" / "paper_example_a.yaml"
-
-
-def snapshot(directory: Path) -> dict[str, bytes]:
-    return {
-        p.relative_to(directory).as_posix(): p.read_bytes()
-        for p in sorted(directory.rglob("*"))
-        if p.is_file()
-    }
 
 
 def strays(parent: Path, name: str) -> list[str]:

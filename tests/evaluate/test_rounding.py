@@ -38,7 +38,7 @@ def test_long_double_kernel_agrees_with_casadi_and_resolves_cancellation():
 
 
 @pytest.mark.slow
-def test_derived_pointwise_tolerance_on_a_long_chain():
+def test_derived_pointwise_tolerance_on_a_long_chain(skewed):
     """three-mass (N = 6), its first 80 points against a fixed tolerance of 1e-15, below what
     double rounding delivers on this chain (17 points above it, up to 1.5e-15; with today's
     gains every point is below the real 1e-12): the fixed tolerance fails the true C, the
@@ -55,11 +55,5 @@ def test_derived_pointwise_tolerance_on_a_long_chain():
     assert good["pass"], good
     assert "judged against 10x their measured rounding floor" in good["detail"], good
 
-    class Skewed(binding.Controller):
-        def evaluate(self, s, warm=None):
-            out = super().evaluate(s, warm)
-            out["control"] = out["control"] * (1 + 1e-9)
-            return out
-
-    bad = V._pointwise(law, type("B", (), {"Controller": Skewed}), ref, 80, tol, floors=True)
+    bad = V._pointwise(law, skewed(binding), ref, 80, tol, floors=True)
     assert not bad["pass"] and bad["max_error"] > 10 * bad["tolerance"], bad

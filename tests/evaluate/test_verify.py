@@ -62,17 +62,11 @@ def test_mixed_errors():
     assert V.mixed_errors(np.array([math.nan]), np.array([1.0]), 1.0).tolist() == [math.inf]
 
 
-def test_failure_row_names_quantity_point_and_magnitude():
+def test_failure_row_names_quantity_point_and_magnitude(skewed):
     law = law_of("robot_link")
     binding = build_temporary(law, "double", "robot_link.yaml")
 
-    class Skewed(binding.Controller):
-        def evaluate(self, s, warm=None):
-            out = super().evaluate(s, warm)
-            out["control"] = out["control"] * (1 + 1e-9)
-            return out
-
-    row = V._pointwise(law, type("B", (), {"Controller": Skewed}), Reference(law.chain), 30, 1e-12)
+    row = V._pointwise(law, skewed(binding), Reference(law.chain), 30, 1e-12)
     assert not row["pass"] and 1e-10 < row["max_error"] < 1e-9, row
     assert row["check"] == "pointwise (30 of 30 admissible points)"
     d = row["detail"]
@@ -89,7 +83,7 @@ def test_failure_row_names_quantity_point_and_magnitude():
     assert good["pass"] and good["max_error"] < 1e-14, good
 
 
-def test_scarce_points_are_compared_and_the_shortfall_explained(monkeypatch):
+def test_scarce_points_are_compared_and_the_shortfall_explained(monkeypatch, skewed):
     """Where the sampler finds fewer admissible points than asked (a plant whose alpha_i leaves
     the box over most of the constraint set), the row still fails, but it compares the points
     it found (a skewed C is seen on them) and says why the rest are missing."""
@@ -98,17 +92,11 @@ def test_scarce_points_are_compared_and_the_shortfall_explained(monkeypatch):
     found = V.admissible_points(law, 12, starts=True)
     monkeypatch.setattr(V, "admissible_points", lambda law, count, **kw: found[: count // 3])
 
-    class Skewed(binding.Controller):
-        def evaluate(self, s, warm=None):
-            out = super().evaluate(s, warm)
-            out["control"] = out["control"] * (1 + 1e-9)
-            return out
-
     good = V._pointwise(law, binding, Reference(law.chain), 12, 1e-12)
     assert good["check"] == "pointwise (4 of 12 admissible points)" and not good["pass"], good
     assert good["max_error"] < 1e-14 and "FAILED to find 12 admissible points" in good["detail"]
     assert "a smaller kb_i or a wider box" in good["detail"], good
-    bad = V._pointwise(law, type("B", (), {"Controller": Skewed}), Reference(law.chain), 12, 1e-12)
+    bad = V._pointwise(law, skewed(binding), Reference(law.chain), 12, 1e-12)
     assert 1e-10 < bad["max_error"] < 1e-9 and "control (output kernel)" in bad["detail"], bad
     monkeypatch.setattr(V, "admissible_points", lambda law, count, **kw: [])
     none = V._pointwise(law, binding, Reference(law.chain), 12, 1e-12)
