@@ -621,20 +621,22 @@ class _Parser(argparse.ArgumentParser):
         self.exit(1, f"fxtgen: error: {message} (see {self.prog} --help)\n")
 
 
-def _seconds(text: str) -> float:
-    """A command-line duration: a finite number > 0."""
+def _above_zero(text: str, what: str) -> float:
+    """A finite number > 0 from the command line, or an error saying it expected ``what``."""
     value = float(text) if re.fullmatch(r"[-+0-9.eE]+", text.strip()) else math.nan
     if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected a finite number of seconds > 0, got {text!r}")
+        raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}")
     return value
+
+
+def _seconds(text: str) -> float:
+    """A command-line duration."""
+    return _above_zero(text, "a finite number of seconds > 0")
 
 
 def _positive(text: str) -> float:
-    """A command-line tolerance: a finite number > 0."""
-    value = float(text) if re.fullmatch(r"[-+0-9.eE]+", text.strip()) else math.nan
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
-    return value
+    """A command-line tolerance."""
+    return _above_zero(text, "a finite number > 0")
 
 
 def _count(text: str) -> int:

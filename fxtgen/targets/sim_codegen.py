@@ -64,27 +64,20 @@ class SimCodegen(Codegen):
         yd_expr = to_sx(ch.reference, {"t": t, **tuned})
         reads = bool(tuned) and ca.depends_on(yd_expr, cp)
         yd = ca.Function("reference", [t, cp] if reads else [t], [yd_expr])
+        plants = {"plant_true": spec.plant or spec.dynamics, "plant_nominal": spec.dynamics}
         kernels = [
             print_kernel(
-                _plant_function(spec, spec.plant or spec.dynamics, "plant_true"),
-                "plant_true",
+                _plant_function(spec, exprs, name),
+                name,
                 real,
                 "double",
                 ("t", "x", "u", "p"),
                 ("dx",),
-            ),
-            print_kernel(
-                _plant_function(spec, spec.dynamics, "plant_nominal"),
-                "plant_nominal",
-                real,
-                "double",
-                ("t", "x", "u", "p"),
-                ("dx",),
-            ),
-            print_kernel(
-                yd, "reference", real, "double", ("t", "cp") if reads else ("t",), ("yd",)
-            ),
+            )
+            for name, exprs in plants.items()
         ]
+        args = ("t", "cp") if reads else ("t",)
+        kernels.append(print_kernel(yd, "reference", real, "double", args, ("yd",)))
         if self.disturbance is not None:
             d = ca.Function("state_disturbance", [t], [to_sx(self.disturbance, {"t": t})])
             kernels.append(print_kernel(d, "state_disturbance", real, "double", ("t",), ("d",)))
