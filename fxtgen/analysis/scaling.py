@@ -54,8 +54,7 @@ def narrow_warnings(spec: Spec, chain: Chain) -> list[str]:
         if a * max(1.0, chain.N - st.index - 0.5) <= DOUBLE_EXP:
             continue
         widest = max(spacing, key=spacing.__getitem__)
-        given = spec.where.get("controller.width")
-        where = replace(given, key="controller.nn.width") if given else Where(spec.source)
+        where = _width_place(spec)
         return [
             f"{where}: the RBF width b = {st.width:g} is narrow for the node spacing of "
             f"{widest} ({spacing[widest]:.4g} = {spacing[widest] / st.width:.3g} b; "
@@ -67,6 +66,12 @@ def narrow_warnings(spec: Spec, chain: Chain) -> list[str]:
             f"{{width: {spacing[widest]:.3g}}} where no feature's box is then much narrower"
         ]
     return []
+
+
+def _width_place(spec: Spec) -> Where:
+    """Where a warning on the RBF width points: the spec's `nn.width`, else the spec file."""
+    given = spec.where.get("controller.width")
+    return replace(given, key="controller.nn.width") if given else Where(spec.source)
 
 
 def width_warnings(spec: Spec, chain: Chain) -> list[str]:
@@ -82,8 +87,7 @@ def width_warnings(spec: Spec, chain: Chain) -> list[str]:
             flat.append(f"{feature} ({b / width:.3g} x its box width {width:g})")
     if not flat:
         return []
-    given = spec.where.get("controller.width")
-    where = replace(given, key="controller.nn.width") if given else Where(spec.source)
+    where = _width_place(spec)
     return [
         f"{where}: the RBF width b = {max(st.width for st in chain.steps):g} is more than "
         f"{WIDTH_WIDTHS:g} box widths of {', '.join(flat)}: the NN features are flat there, so "
