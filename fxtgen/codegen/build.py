@@ -40,6 +40,7 @@ from fxtgen.errors import FxtError
 from fxtgen.laws import FAMILIES
 from fxtgen.model import tunable
 from fxtgen.model.expr import names, to_text
+from fxtgen.model.problem import START_BISECTIONS
 from fxtgen.output import Folder, OutputError, manifest_files, write_folder
 from fxtgen.templating import environment
 from fxtgen.version import __version__
@@ -252,6 +253,9 @@ class Codegen:
             "start_box": self.start_box(),
             "s_start": law.ns - ch.start_size - len(ch.tunables),
             "nstart": ch.start_size,
+            "start_loop": None
+            if law.start_head is None
+            else {"K": ch.start_order, "bisections": START_BISECTIONS - 1},
             "NB": law.nb,
             "blend_rate": None if law.blend is None else lit(1.0 / ch.transition),
             "limited": ch.u_max is not None or ch.u_rate is not None,
@@ -336,7 +340,7 @@ class Codegen:
         """The law's kernels in C, printed once per kernel objects and printing options
         (:data:`_PRINTED`)."""
         law = self.law
-        parts = (law.blend, *law.stages, *law.residuals, law.output, law.start)
+        parts = (law.blend, *law.stages, *law.residuals, law.output, law.start, law.start_head)
         key = (tuple(map(id, parts)), real, p, part)
         if key in _PRINTED:
             return list(_PRINTED[key][1])
@@ -362,7 +366,9 @@ class Codegen:
             )
             kernels.append(kernel(res, res.name(), alias=alias))
         kernels.append(kernel(function(law.output), "output", alias=alias))
-        if law.start is not None:
+        if law.start_head is not None:  # the rest of start_offset: the template's loop
+            kernels.append(kernel(law.start_head, "start_head", args=("s",), results=("h",)))
+        elif law.start is not None:
             kernels.append(kernel(function(law.start), "start_offset", args=("s",), results=("c",)))
         _PRINTED[key] = (parts, kernels)  # parts held: their ids stay theirs
         while len(_PRINTED) > PRINTED_MAX:

@@ -118,6 +118,9 @@ class Law:
     memo_offsets: list[int]  # where stage j writes its memo values
     start: Kernel | None = None  # smooth start: s -> c_0..c_(K-1) of x_1 - y_d(t)
     blend: ca.Function | None = None  # smooth start: s -> the blend's coefficients, memo[:nb]
+    #: smooth start with K > 1: s -> :func:`start_offsets`' head, what the C's start_offset
+    #: finishes by :func:`start_rate`'s bisections in a loop (codegen only)
+    start_head: ca.Function | None = None
 
     @property
     def nb(self) -> int:
@@ -613,6 +616,7 @@ class ParametricLaw:
     out: ca.SX  # the output kernel's vector
     start: ca.SX | None  # smooth start: c_0..c_(K-1), r_1..r_(K-1) at s (r reads kb_1)
     blend: tuple[ca.SX, ca.SX] | None = None  # smooth start: (memo symbols, their values in s)
+    start_head: ca.SX | None = None  # smooth start with K > 1: start_offsets' head at s
     derived_for: Chain | None = None  # the chain derived, :func:`untraced`
 
     def serves(self, chain: Chain) -> bool:
@@ -673,15 +677,13 @@ class ParametricLaw:
             for i, r in zip(chain.implicit_steps, res, strict=True)
         ]
         output = ca.Function("output", args, [out], opts)
-        start = (
+        start, start_head = (
             None
-            if self.start is None
+            if e is None
             else ca.Function(
-                "start",
-                [self.s],
-                [ca.substitute([self.start], known[:1], folded[:1])[0]],
-                {"cse": True},
+                name, [self.s], [ca.substitute([e], known[:1], folded[:1])[0]], {"cse": True}
             )
+            for name, e in (("start", self.start), ("start_head", self.start_head))
         )
         return Law(
             chain,
@@ -694,6 +696,7 @@ class ParametricLaw:
             offsets[:-1],
             start,
             self._blend_kernel,
+            start_head,
         )
 
     @cached_property
@@ -832,7 +835,7 @@ def _derive(
     tuned = model_values(chain, s)
     fns = [_step_function(chain, st, tuned) for st in chain.steps]
     xs = _nominal_flow(chain, X, fns)  # flow: compensated adds the estimates below
-    start_kernel = blend = None
+    start_kernel = start_head = blend = None
     if chain.reference is not None:
         reference = chain.reference
         yd = _model("yd", [t], lambda env: ca.densify(to_sx(reference, env)), {"t": t}, tuned)(
@@ -840,11 +843,12 @@ def _derive(
         )[0]
         if start is not None:  # the start matches x_1's derivatives along the nominal flow
             x1 = (xs if chain.flow == "nominal" else _nominal_flow(chain, X, fns))[0]
-            start_kernel = start_offsets(
+            start_head = start_offsets(
                 [x1[k] - yd[k] for k in range(chain.start_order)],
                 chain.steps[0].kb,
                 chain.transition,
             )
+            start_kernel = start_rate(start_head, chain.start_order, chain.transition)
             offset, blend = cut_series(lambda: smooth_start(ts, start, chain.transition), "blend")
             yd = yd + offset
     else:
@@ -948,6 +952,7 @@ def _derive(
         out,
         start_kernel,
         None if blend is None else blend(),
+        start_head=None if chain.start_order == 1 else start_head,
     )
 
 
@@ -982,28 +987,51 @@ def _used_memo(outputs: list[ca.SX], segments: list[tuple[ca.SX, ca.SX]]) -> np.
 
 
 def start_offsets(c: list[J.Coef], kb: float, duration: float) -> ca.SX:
-    """What the first step captures besides t0: c_0..c_(K-1) and, for K > 1, the rate r = 1 / T_d
-    of the terms k >= 1 (docs/control-law.md section 2): T_d the largest in [T / START_MAX_RATE,
-    T] with sum_k m_k |c_k| T_d^k <= A, m_k = fade_peak(k), A = START_SHARE (kb_1 - |c_0|) (at
-    least START_FLOOR kb_1), by START_BISECTIONS bisections of log T_d."""
+    """The head of what the first step captures besides t0 (docs/control-law.md section 2):
+    c_0..c_(K-1) and, for K > 1, what the rate r = 1 / T_d of the terms k >= 1 takes
+    (:func:`start_rate`): T_d the largest in [T / START_MAX_RATE, T] with
+    sum_k m_k |c_k| T_d^k <= A, m_k = fade_peak(k), A = START_SHARE (kb_1 - |c_0|) (at least
+    START_FLOOR kb_1), by START_BISECTIONS bisections of log T_d. The head holds after c the
+    weights m_k |c_k| (k = K-1..1), A, (lo, hi) after the first bisection and whether T itself
+    fits (1 or 0): the first bisection's log T_d is a constant, folded into its test here."""
     K = len(c)
     if K == 1:
         return ca.vertcat(*c)
     room = ca.fmax(kb - ca.fabs(c[0]), START_FLOOR * kb) * START_SHARE
+    weights = [fade_peak(k) * ca.fabs(c[k]) for k in range(K - 1, 0, -1)]
+    lo, hi = _bisect(weights, room, math.log(duration / START_MAX_RATE), math.log(duration))
+    fits = _excess(weights, room, duration) <= 0.0
+    return ca.vertcat(*c, *weights, room, lo, hi, fits)
 
-    def excess(span):  # sum_k m_k |c_k| span^k - A, increasing in span
-        total = fade_peak(K - 1) * ca.fabs(c[K - 1])
-        for k in range(K - 2, 0, -1):
-            total = total * span + fade_peak(k) * ca.fabs(c[k])
-        return total * span - room
 
-    lo, hi = math.log(duration / START_MAX_RATE), math.log(duration)
-    for _ in range(START_BISECTIONS):
-        mid = 0.5 * (lo + hi)
-        fits = excess(ca.exp(mid)) <= 0.0
-        lo, hi = ca.if_else(fits, mid, lo), ca.if_else(fits, hi, mid)
-    span = ca.if_else(excess(duration) <= 0.0, duration, ca.exp(lo))
-    return ca.vertcat(*c, 1.0 / span)
+def start_rate(head: ca.SX, K: int, duration: float) -> ca.SX:
+    """c_0..c_(K-1) and, for K > 1, r = 1 / T_d from :func:`start_offsets`' ``head``: the
+    other START_BISECTIONS - 1 bisections (the generated C's start_offset does the same
+    operations in a loop)."""
+    if K == 1:
+        return head
+    part = ca.vertsplit(head)
+    weights, room = part[K : 2 * K - 1], part[2 * K - 1]
+    lo, hi = part[2 * K], part[2 * K + 1]
+    for _ in range(START_BISECTIONS - 1):
+        lo, hi = _bisect(weights, room, lo, hi)
+    span = ca.if_else(part[2 * K + 2], duration, ca.exp(lo))
+    return ca.vertcat(*part[:K], 1.0 / span)
+
+
+def _excess(weights: list, room, span):
+    """sum_k m_k |c_k| span^k - A (``weights`` m_k |c_k| for k = K-1..1), increasing in span."""
+    total = weights[0]
+    for w in weights[1:]:
+        total = total * span + w
+    return total * span - room
+
+
+def _bisect(weights: list, room, lo, hi) -> tuple:
+    """One bisection of log T_d in [lo, hi]: the half whose lower end still fits."""
+    mid = 0.5 * (lo + hi)
+    fits = _excess(weights, room, ca.exp(mid)) <= 0.0
+    return ca.if_else(fits, mid, lo), ca.if_else(fits, hi, mid)
 
 
 def smooth_start(ts: Series, start: ca.SX, duration: float) -> Series:

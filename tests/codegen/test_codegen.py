@@ -724,6 +724,25 @@ def test_smooth_start_captured_from_the_measurement(bindings, x0, t0):
     assert np.max(np.abs(c.z)) <= 1e-12
 
 
+def test_start_offset_loop_is_the_kernel_bit_for_bit(bindings):
+    """The C's start_offset (the start_head kernel, then the other bisections of log T_d in a
+    loop of the template) captures what fxtgen.derive.law.start_rate computes in CasADi, bit
+    for bit, on first samples where T itself fits (r = 1 / T) and where the bisection picks a
+    shorter T_d."""
+    law = law_of("paper_example_a")
+    lo, hi = np.array([law.chain.box[x] for x in law.chain.plant_states]).T
+    rng = np.random.default_rng(7)
+    rates = set()
+    for _ in range(200):
+        x, t = rng.uniform(lo, hi) * rng.choice([1e-3, 0.1, 1.0]), rng.uniform(0.0, 5.0)
+        c = bindings["paper_example_a"].Controller()
+        c.step(t, x)
+        want = law.start_at(t, x)
+        np.testing.assert_array_equal(c.start, want)
+        rates.add(want[-1] == 1.0 / law.chain.transition)
+    assert rates == {True, False}
+
+
 def test_transition_0_compiles_no_smooth_start():
     """`transition: 0`: s, the state struct and the kernels are the paper's (nothing captured)."""
     from fxtgen.derive.law import derive
