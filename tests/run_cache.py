@@ -27,20 +27,39 @@ T = TypeVar("T")
 ROOT: Path | None = None
 
 
-def shared(kind: str, key: str, make: Callable[[], T]) -> T:
-    """``make()``, computed once in this run for all workers (keyed by ``kind`` and ``key``)."""
+def _entry(kind: str, key: str) -> Path | None:
     if ROOT is None:
-        return make()
+        return None
     digest = hashlib.sha256(f"{kind}\0{key}".encode()).hexdigest()[:32]
-    entry = ROOT / f"{kind}-{digest}.pickle"
-    if entry.exists():
-        with entry.open("rb") as f:
-            return pickle.load(f)
-    value = make()
-    fd, tmp = tempfile.mkstemp(prefix=f".{digest}.", dir=ROOT)
+    return ROOT / f"{kind}-{digest}.pickle"
+
+
+def load(kind: str, key: str):
+    """What :func:`store` left under ``kind`` and ``key`` in this run, or None."""
+    entry = _entry(kind, key)
+    if entry is None or not entry.exists():
+        return None
+    with entry.open("rb") as f:
+        return pickle.load(f)
+
+
+def store(kind: str, key: str, value) -> None:
+    """Keep ``value`` under ``kind`` and ``key`` for the run's workers (none outside a run)."""
+    entry = _entry(kind, key)
+    if entry is None:
+        return
+    fd, tmp = tempfile.mkstemp(prefix=f".{entry.name}.", dir=entry.parent)
     with os.fdopen(fd, "wb") as f:
         pickle.dump(value, f, protocol=pickle.HIGHEST_PROTOCOL)
-    os.replace(tmp, entry)  # whole or not at all; an identical result may replace it
+    os.replace(tmp, entry)  # whole or not at all
+
+
+def shared(kind: str, key: str, make: Callable[[], T]) -> T:
+    """``make()``, computed once in this run for all workers (keyed by ``kind`` and ``key``)."""
+    value = load(kind, key)
+    if value is None:
+        value = make()
+        store(kind, key, value)
     return value
 
 

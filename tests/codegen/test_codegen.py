@@ -12,6 +12,7 @@ import hashlib
 import json
 import math
 import os
+import pickle
 import re
 import shutil
 import subprocess
@@ -19,9 +20,11 @@ import sys
 import textwrap
 from dataclasses import replace
 from pathlib import Path
+from unittest import mock
 
 import numpy as np
 import pytest
+import run_cache
 
 from fxtgen.codegen.build import Codegen, write_atomically
 from fxtgen.pipeline import prepare
@@ -341,20 +344,112 @@ def test_render_is_deterministic_across_processes():
 # --------------------------------------------------------------------------------------------
 
 
+class RecordedReference:
+    """verify's reference controller, its steps recorded per chain and replayed when a later
+    loop gives it the same inputs bit for bit: the reference's own closed loop (its own plant
+    copy from x(0)) depends on the chain alone, so the double and the float verify of an example
+    step it once (the non-affine benchmark's 1 s loops: ~20 s CPU). At the first input that
+    differs, a real :class:`~fxtgen.reference.ReferenceController` is stepped through the
+    recorded inputs and takes over. The records are shared by the run's workers
+    (tests/run_cache.py)."""
+
+    logs: dict[str, list] = {}
+    grown: set[str] = set()
+
+    def __init__(self, chain) -> None:
+        self.chain, self.k, self.real, self.status = chain, 0, None, 0
+        self.key = hashlib.sha256(pickle.dumps(chain)).hexdigest()
+        if self.key not in self.logs:
+            self.logs[self.key] = run_cache.load("reference-loop", self.key) or []
+        self.log, self.on_log = self.logs[self.key], True
+
+    def step(self, t, x, yd=None) -> float:
+        seen = (float(t), np.array(x, float), None if yd is None else np.array(yd, float))
+        if self.real is None and self.on_log and self.k < len(self.log):
+            (t0, x0, yd0), u, status = self.log[self.k]
+            if t0 == seen[0] and x0.tobytes() == seen[1].tobytes() and _same(yd0, seen[2]):
+                self.k, self.status = self.k + 1, status
+                return u
+            self.on_log = False
+        if self.real is None:
+            from fxtgen.reference import ReferenceController
+
+            self.real = ReferenceController(self.chain)
+            for (tk, xk, ydk), _, _ in self.log[: self.k]:
+                self.real.step(tk, xk.copy(), None if ydk is None else ydk.copy())
+        u = self.real.step(t, x, yd)
+        self.status = self.real.status
+        self.on_log = self.on_log and self.k == len(self.log)
+        if self.on_log:
+            self.log.append((seen, u, self.status))
+            self.grown.add(self.key)
+        self.k += 1
+        return u
+
+    @classmethod
+    def keep(cls) -> None:
+        """Store the records that grew for the other workers."""
+        for key in cls.grown:
+            run_cache.store("reference-loop", key, cls.logs[key])
+        cls.grown.clear()
+
+
+def _same(a, b) -> bool:
+    return (a is None and b is None) or (
+        a is not None and b is not None and a.tobytes() == b.tobytes()
+    )
+
+
 def _rows(example: str, precision: str) -> list[dict]:
     """verify as `fxtgen verify` runs it (given the spec: the double build's closed loops run
     in the C simulator and are replayed against the reference in batches, 2 s of loop; the
     float build's loop steps the binding beside the reference's own, sample by sample, over
-    verify's default window: the 1 s transient, where the worst differences lie), 200 points."""
-    from fxtgen.evaluate.verify import format_table, verify
+    verify's default window: the 1 s transient, where the worst differences lie; so does the
+    double build where the replay does not apply, the extended input of the non-affine
+    benchmark, whose reference loop cost 2 x 24 s CPU over 2 s), 200 points."""
+    from fxtgen.evaluate import verify as V
 
     p = pipeline_of(example)
-    seconds = 2.0 if precision == "double" else None
-    rows = verify(
-        p.law, f"{example}.yaml", precision=precision, points=200, t_final=seconds, spec=p.spec
-    )
-    print(f"\n{example} ({precision}):\n{format_table(rows)}")
+    replayed = not (p.law.chain.extended or p.law.chain.compensation == "filter")
+    seconds = 2.0 if precision == "double" and replayed else None
+    with mock.patch.object(V, "ReferenceController", RecordedReference):
+        rows = V.verify(
+            p.law, f"{example}.yaml", precision=precision, points=200, t_final=seconds, spec=p.spec
+        )
+    RecordedReference.keep()
+    print(f"\n{example} ({precision}):\n{V.format_table(rows)}")
     return rows
+
+
+def test_recorded_reference_replays_and_takes_over():
+    """The recorder gives verify the real reference's outputs: replayed on the same inputs,
+    computed afresh (after the recorded prefix) from the first input that differs."""
+    from fxtgen.reference import ReferenceController
+
+    ch = law_of("robot_link").chain
+    ch = replace(ch, t_final=ch.t_final + 1e-3)  # a chain of its own: nothing recorded yet
+    h, x0 = ch.sample_time, np.array(ch.initial_state, float)
+
+    def loop(ctrl, kick: int | None = None) -> list:
+        x, out = x0.copy(), []
+        for k in range(40):
+            if k == kick:
+                x = x + 1e-3
+            out.append((ctrl.step(k * h, x), ctrl.status))
+            x = x + h * np.r_[x[1:], 0.0]
+        return out
+
+    first = loop(RecordedReference(ch))
+    assert first == loop(ReferenceController(ch))
+    log = RecordedReference.logs[RecordedReference(ch).key]
+    assert len(log) == 40
+    log[5] = (log[5][0], log[5][1] + 1.0, log[5][2])  # a replayed sample is the record's
+    replayed = loop(RecordedReference(ch))
+    assert replayed[5][0] == first[5][0] + 1.0 and replayed[:5] == first[:5]
+    log[5] = (log[5][0], first[5][0], log[5][2])
+    assert loop(RecordedReference(ch), kick=20) == loop(ReferenceController(ch), kick=20)
+    assert len(log) == 40  # the diverged loop recorded nothing
+    RecordedReference.grown.clear()
 
 
 @pytest.mark.slow
