@@ -38,7 +38,7 @@ controller:
   input: auto
   sample_time: 0.001
 simulation: {t_final: 20}
-# The default battery, with the saturation rows at issue 9's level: the C rebuilt with
+# The default battery, with the saturation rows at the deployment targets' level: the C rebuilt with
 # actuator.max = 50 / 15 declared (and the applied u clipped there). The other rows have no limit.
 robustness:
   cases: [nominal, "true", noise1e-3, noise1e-2, h5, h10, h20,

@@ -37,5 +37,5 @@ controller:
   adaptation: {mu: 10, rho_p: 0.003, rho_q: 0.003, eps: 0.01, ramp: 2, theta0: 0}
   sample_time: 0.001
   blf: {k: 10}
-actuator: {max: 2}   # |u| <= 2 in the C (issue 9's saturation level), anti-windup while limited
+actuator: {max: 2}   # |u| <= 2 in the C, anti-windup while limited
 simulation: {t_final: 20}
