@@ -128,3 +128,23 @@ def test_the_checks_catch_a_broken_rule(tmp_path, bad, monkeypatch):
     check = test_no_upward_import if bad == "up" else test_no_import_cycle
     with pytest.raises(AssertionError):
         check()
+
+
+#: the modules that load modules by name (docs/architecture.md, import rule 6)
+BY_NAME = {"fxtgen.laws", "fxtgen"}
+
+
+def test_modules_load_by_name_only_in_the_registry_and_the_package():
+    """An ``importlib.import_module`` or ``__import__`` call is a dependency the checks above
+    cannot see: only the law registry and the package's lazy names make one."""
+    found = {
+        m
+        for m, path in modules().items()
+        for node in ast.walk(ast.parse(path.read_text()))
+        if isinstance(node, ast.Call)
+        and (
+            (isinstance(node.func, ast.Attribute) and node.func.attr == "import_module")
+            or (isinstance(node.func, ast.Name) and node.func.id in ("import_module", "__import__"))
+        )
+    }
+    assert found == BY_NAME
