@@ -32,6 +32,7 @@ from fxtgen.codegen.printer import (
     count_flops,
     function_name,
     input_paths,
+    kernel_parts,
     literal,
     print_kernel,
 )
@@ -253,9 +254,7 @@ class Codegen:
             "start_box": self.start_box(),
             "s_start": law.ns - ch.start_size - len(ch.tunables),
             "nstart": ch.start_size,
-            "start_loop": None
-            if law.start_head is None
-            else {"K": ch.start_order, "bisections": START_BISECTIONS - 1},
+            "start_loop": self.start_loop(),
             "NB": law.nb,
             "blend_rate": None if law.blend is None else lit(1.0 / ch.transition),
             "limited": ch.u_max is not None or ch.u_rate is not None,
@@ -366,14 +365,26 @@ class Codegen:
             )
             kernels.append(kernel(res, res.name(), alias=alias))
         kernels.append(kernel(function(law.output), "output", alias=alias))
-        if law.start_head is not None:  # the rest of start_offset: the template's loop
-            kernels.append(kernel(law.start_head, "start_head", args=("s",), results=("h",)))
-        elif law.start is not None:
+        if law.start is not None and law.start_head is None:  # else the template's loop
             kernels.append(kernel(function(law.start), "start_offset", args=("s",), results=("c",)))
         _PRINTED[key] = (parts, kernels)  # parts held: their ids stay theirs
         while len(_PRINTED) > PRINTED_MAX:
             del _PRINTED[next(iter(_PRINTED))]
         return list(kernels)
+
+    def start_loop(self) -> dict | None:
+        """What the template's start_offset takes when the law's start has a head
+        (fxtgen.derive.law.start_offsets): the head kernel's declarations and statements,
+        printed into start_offset itself (a function of its own kept start_offset small enough
+        for gcc to inline it with its scratch array into the per-step path: +47 instructions
+        per step on the paper example), and the bisections left to its loop."""
+        law = self.law
+        if law.start_head is None:
+            return None
+        real = f"{self.name}_real"
+        decls, body = kernel_parts(law.start_head, real, self.precision, ("s",), ("h",))
+        K = self.chain.start_order
+        return {"K": K, "bisections": START_BISECTIONS - 1, "decls": decls, "body": body}
 
     def unread_memo(self, j: int) -> list[int]:
         """The memo slots of implicit step j's stage kernel (from 0) no kernel reads (those

@@ -329,6 +329,16 @@ def _lazy_outputs(
     return out
 
 
+def kernel_parts(
+    f: ca.Function, real: str, precision: str, args: tuple[str, ...], results: tuple[str, ...]
+) -> tuple[list[str], list[str]]:
+    """The declarations and statements of ``f`` printed whole (:func:`print_kernel`'s body)
+    over the arrays ``args`` and ``results``, for a template's function that declares those
+    and goes on after them."""
+    decls, body, _ = _whole_parts(f, real, precision, args, results, {}, {}, frozenset())
+    return decls, body
+
+
 def _whole(
     f: ca.Function,
     cname: str,
@@ -340,9 +350,25 @@ def _whole(
     alias: Mapping[Entry, Entry],
     unread: frozenset[Entry],
 ) -> str:
-    """``f`` as one function over a work array with one element per value (none reused, so
-    the statements can be reordered: gcc keeps them in registers all the same; constants
-    inlined), its branches evaluated lazily
+    """``f`` as one C function (:func:`_whole_parts`)."""
+    decls, body, used = _whole_parts(f, real, precision, args, results, lazy, alias, unread)
+    params = [f"const {real} *{a}" for a in args] + [f"{real} *{r}" for r in results]
+    return _function(cname, params, decls, body, used, args) + "\n"
+
+
+def _whole_parts(
+    f: ca.Function,
+    real: str,
+    precision: str,
+    args: tuple[str, ...],
+    results: tuple[str, ...],
+    lazy: Mapping[Entry, Path],
+    alias: Mapping[Entry, Entry],
+    unread: frozenset[Entry],
+) -> tuple[list[str], list[str], set[str]]:
+    """``f``'s declarations, statements and the arguments they read: a work array with one
+    element per value (none reused, so the statements can be reordered: gcc keeps them in
+    registers all the same; constants inlined), its branches evaluated lazily
     (:mod:`fxtgen.codegen.branches`). Inside ``if (c != 0)``, ``c ? x : 0`` is ``x`` and
     ``!c`` is 0."""
     nodes, names, entries = _graph(f, precision, args, alias)
@@ -386,6 +412,4 @@ def _whole(
         else:
             rhs = _rhs(f, k, [names[v] for v in x], precision)
         body.append(f"{pad}{names[k]} = {rhs};")
-    used = {e[0] for e in entries.values()}
-    params = [f"const {real} *{a}" for a in args] + [f"{real} *{r}" for r in results]
-    return _function(cname, params, decls, body, used, args) + "\n"
+    return decls, body, {e[0] for e in entries.values()}

@@ -5729,9 +5729,23 @@ static void output(const chain5_model_error_real *s, const chain5_model_error_re
     out[20] = w[4798];
 }
 
-static void start_head(const chain5_model_error_real *s, chain5_model_error_real *h)
+
+/* The smooth start's c_0..c_4 and rate r = 1 / T_d into c (docs/control-law.md section 2):
+ * the start_head kernel (fxtgen.derive.law.start_offsets: c, weights m_k |c_k| (k = 4..1) and A,
+ * (lo, hi) after the first bisection of log T_d, whether T fits) into h, then the other
+ * bisections (fxtgen.derive.law.start_rate). */
+static void start_offset(const chain5_model_error_real *s, chain5_model_error_real *c)
 {
+    chain5_model_error_real h[13];
+    chain5_model_error_real lo;
+    chain5_model_error_real hi;
+    chain5_model_error_real mid;
+    chain5_model_error_real span;
+    chain5_model_error_real excess;
+    int j;
+    int k;
     chain5_model_error_real w[106];
+
     w[0] = s[1];
     w[1] = s[0];
     w[2] = sin(w[1]);
@@ -5851,24 +5865,6 @@ static void start_head(const chain5_model_error_real *s, chain5_model_error_real
     w[104] = w[103] - w[80];
     w[105] = ((w[104] <= 0.0) ? 1.0 : 0.0);
     h[12] = w[105];
-}
-
-
-/* The smooth start's c_0..c_4 and rate r = 1 / T_d into c (docs/control-law.md section 2):
- * start_head's c, weights m_k |c_k| (k = 4..1) and A, (lo, hi) after the first bisection of
- * log T_d and whether T fits; the other bisections here (fxtgen.derive.law.start_rate). */
-static void start_offset(const chain5_model_error_real *s, chain5_model_error_real *c)
-{
-    chain5_model_error_real h[13];
-    chain5_model_error_real lo;
-    chain5_model_error_real hi;
-    chain5_model_error_real mid;
-    chain5_model_error_real span;
-    chain5_model_error_real excess;
-    int j;
-    int k;
-
-    start_head(s, h);
     for (k = 0; k < 5; ++k) {
         c[k] = h[k];
     }

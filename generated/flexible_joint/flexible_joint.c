@@ -6215,9 +6215,23 @@ static void output(const flexible_joint_real *s, const flexible_joint_real *a, c
     out[20] = w[4626];
 }
 
-static void start_head(const flexible_joint_real *s, flexible_joint_real *h)
+
+/* The smooth start's c_0..c_4 and rate r = 1 / T_d into c (docs/control-law.md section 2):
+ * the start_head kernel (fxtgen.derive.law.start_offsets: c, weights m_k |c_k| (k = 4..1) and A,
+ * (lo, hi) after the first bisection of log T_d, whether T fits) into h, then the other
+ * bisections (fxtgen.derive.law.start_rate). */
+static void start_offset(const flexible_joint_real *s, flexible_joint_real *c)
 {
+    flexible_joint_real h[13];
+    flexible_joint_real lo;
+    flexible_joint_real hi;
+    flexible_joint_real mid;
+    flexible_joint_real span;
+    flexible_joint_real excess;
+    int j;
+    int k;
     flexible_joint_real w[119];
+
     w[0] = s[1];
     w[1] = s[0];
     w[2] = sin(w[1]);
@@ -6350,24 +6364,6 @@ static void start_head(const flexible_joint_real *s, flexible_joint_real *h)
     w[117] = w[116] - w[93];
     w[118] = ((w[117] <= 0.0) ? 1.0 : 0.0);
     h[12] = w[118];
-}
-
-
-/* The smooth start's c_0..c_4 and rate r = 1 / T_d into c (docs/control-law.md section 2):
- * start_head's c, weights m_k |c_k| (k = 4..1) and A, (lo, hi) after the first bisection of
- * log T_d and whether T fits; the other bisections here (fxtgen.derive.law.start_rate). */
-static void start_offset(const flexible_joint_real *s, flexible_joint_real *c)
-{
-    flexible_joint_real h[13];
-    flexible_joint_real lo;
-    flexible_joint_real hi;
-    flexible_joint_real mid;
-    flexible_joint_real span;
-    flexible_joint_real excess;
-    int j;
-    int k;
-
-    start_head(s, h);
     for (k = 0; k < 5; ++k) {
         c[k] = h[k];
     }

@@ -2264,9 +2264,23 @@ static void output(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     out[12] = w[961];
 }
 
-static void start_head(const nonaffine_benchmark_real *s, nonaffine_benchmark_real *h)
+
+/* The smooth start's c_0..c_2 and rate r = 1 / T_d into c (docs/control-law.md section 2):
+ * the start_head kernel (fxtgen.derive.law.start_offsets: c, weights m_k |c_k| (k = 2..1) and A,
+ * (lo, hi) after the first bisection of log T_d, whether T fits) into h, then the other
+ * bisections (fxtgen.derive.law.start_rate). */
+static void start_offset(const nonaffine_benchmark_real *s, nonaffine_benchmark_real *c)
 {
+    nonaffine_benchmark_real h[9];
+    nonaffine_benchmark_real lo;
+    nonaffine_benchmark_real hi;
+    nonaffine_benchmark_real mid;
+    nonaffine_benchmark_real span;
+    nonaffine_benchmark_real excess;
+    int j;
+    int k;
     nonaffine_benchmark_real w[55];
+
     w[0] = s[1];
     w[1] = s[0];
     w[2] = sin(w[1]);
@@ -2331,24 +2345,6 @@ static void start_head(const nonaffine_benchmark_real *s, nonaffine_benchmark_re
     w[53] = w[52] - w[37];
     w[54] = ((w[53] <= 0.0) ? 1.0 : 0.0);
     h[8] = w[54];
-}
-
-
-/* The smooth start's c_0..c_2 and rate r = 1 / T_d into c (docs/control-law.md section 2):
- * start_head's c, weights m_k |c_k| (k = 2..1) and A, (lo, hi) after the first bisection of
- * log T_d and whether T fits; the other bisections here (fxtgen.derive.law.start_rate). */
-static void start_offset(const nonaffine_benchmark_real *s, nonaffine_benchmark_real *c)
-{
-    nonaffine_benchmark_real h[9];
-    nonaffine_benchmark_real lo;
-    nonaffine_benchmark_real hi;
-    nonaffine_benchmark_real mid;
-    nonaffine_benchmark_real span;
-    nonaffine_benchmark_real excess;
-    int j;
-    int k;
-
-    start_head(s, h);
     for (k = 0; k < 3; ++k) {
         c[k] = h[k];
     }

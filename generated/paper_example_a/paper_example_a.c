@@ -2468,9 +2468,23 @@ static void output(const paper_example_a_real *s, const paper_example_a_real *a,
     out[12] = w[1102];
 }
 
-static void start_head(const paper_example_a_real *s, paper_example_a_real *h)
+
+/* The smooth start's c_0..c_2 and rate r = 1 / T_d into c (docs/control-law.md section 2):
+ * the start_head kernel (fxtgen.derive.law.start_offsets: c, weights m_k |c_k| (k = 2..1) and A,
+ * (lo, hi) after the first bisection of log T_d, whether T fits) into h, then the other
+ * bisections (fxtgen.derive.law.start_rate). */
+static void start_offset(const paper_example_a_real *s, paper_example_a_real *c)
 {
+    paper_example_a_real h[9];
+    paper_example_a_real lo;
+    paper_example_a_real hi;
+    paper_example_a_real mid;
+    paper_example_a_real span;
+    paper_example_a_real excess;
+    int j;
+    int k;
     paper_example_a_real w[71];
+
     w[0] = s[1];
     w[1] = s[0];
     w[2] = sin(w[1]);
@@ -2551,24 +2565,6 @@ static void start_head(const paper_example_a_real *s, paper_example_a_real *h)
     w[69] = w[68] - w[53];
     w[70] = ((w[69] <= 0.0) ? 1.0 : 0.0);
     h[8] = w[70];
-}
-
-
-/* The smooth start's c_0..c_2 and rate r = 1 / T_d into c (docs/control-law.md section 2):
- * start_head's c, weights m_k |c_k| (k = 2..1) and A, (lo, hi) after the first bisection of
- * log T_d and whether T fits; the other bisections here (fxtgen.derive.law.start_rate). */
-static void start_offset(const paper_example_a_real *s, paper_example_a_real *c)
-{
-    paper_example_a_real h[9];
-    paper_example_a_real lo;
-    paper_example_a_real hi;
-    paper_example_a_real mid;
-    paper_example_a_real span;
-    paper_example_a_real excess;
-    int j;
-    int k;
-
-    start_head(s, h);
     for (k = 0; k < 3; ++k) {
         c[k] = h[k];
     }

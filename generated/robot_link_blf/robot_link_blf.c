@@ -290,9 +290,23 @@ static void output(const robot_link_blf_real *s, const robot_link_blf_real *a, c
     out[8] = w[52];
 }
 
-static void start_head(const robot_link_blf_real *s, robot_link_blf_real *h)
+
+/* The smooth start's c_0..c_1 and rate r = 1 / T_d into c (docs/control-law.md section 2):
+ * the start_head kernel (fxtgen.derive.law.start_offsets: c, weights m_k |c_k| (k = 1..1) and A,
+ * (lo, hi) after the first bisection of log T_d, whether T fits) into h, then the other
+ * bisections (fxtgen.derive.law.start_rate). */
+static void start_offset(const robot_link_blf_real *s, robot_link_blf_real *c)
 {
+    robot_link_blf_real h[7];
+    robot_link_blf_real lo;
+    robot_link_blf_real hi;
+    robot_link_blf_real mid;
+    robot_link_blf_real span;
+    robot_link_blf_real excess;
+    int j;
+    int k;
     robot_link_blf_real w[28];
+
     w[0] = s[1];
     w[1] = s[0];
     w[2] = sin(w[1]);
@@ -328,24 +342,6 @@ static void start_head(const robot_link_blf_real *s, robot_link_blf_real *h)
     w[26] = w[25] - w[14];
     w[27] = ((w[26] <= 0.0) ? 1.0 : 0.0);
     h[6] = w[27];
-}
-
-
-/* The smooth start's c_0..c_1 and rate r = 1 / T_d into c (docs/control-law.md section 2):
- * start_head's c, weights m_k |c_k| (k = 1..1) and A, (lo, hi) after the first bisection of
- * log T_d and whether T fits; the other bisections here (fxtgen.derive.law.start_rate). */
-static void start_offset(const robot_link_blf_real *s, robot_link_blf_real *c)
-{
-    robot_link_blf_real h[7];
-    robot_link_blf_real lo;
-    robot_link_blf_real hi;
-    robot_link_blf_real mid;
-    robot_link_blf_real span;
-    robot_link_blf_real excess;
-    int j;
-    int k;
-
-    start_head(s, h);
     for (k = 0; k < 2; ++k) {
         c[k] = h[k];
     }

@@ -10946,9 +10946,23 @@ static void output(const three_mass_real *s, const three_mass_real *a, const thr
     out[24] = w[5976];
 }
 
-static void start_head(const three_mass_real *s, three_mass_real *h)
+
+/* The smooth start's c_0..c_5 and rate r = 1 / T_d into c (docs/control-law.md section 2):
+ * the start_head kernel (fxtgen.derive.law.start_offsets: c, weights m_k |c_k| (k = 5..1) and A,
+ * (lo, hi) after the first bisection of log T_d, whether T fits) into h, then the other
+ * bisections (fxtgen.derive.law.start_rate). */
+static void start_offset(const three_mass_real *s, three_mass_real *c)
 {
+    three_mass_real h[15];
+    three_mass_real lo;
+    three_mass_real hi;
+    three_mass_real mid;
+    three_mass_real span;
+    three_mass_real excess;
+    int j;
+    int k;
     three_mass_real w[118];
+
     w[0] = s[1];
     w[1] = s[0];
     w[2] = sin(w[1]);
@@ -11082,24 +11096,6 @@ static void start_head(const three_mass_real *s, three_mass_real *h)
     w[116] = w[115] - w[88];
     w[117] = ((w[116] <= 0.0) ? 1.0 : 0.0);
     h[14] = w[117];
-}
-
-
-/* The smooth start's c_0..c_5 and rate r = 1 / T_d into c (docs/control-law.md section 2):
- * start_head's c, weights m_k |c_k| (k = 5..1) and A, (lo, hi) after the first bisection of
- * log T_d and whether T fits; the other bisections here (fxtgen.derive.law.start_rate). */
-static void start_offset(const three_mass_real *s, three_mass_real *c)
-{
-    three_mass_real h[15];
-    three_mass_real lo;
-    three_mass_real hi;
-    three_mass_real mid;
-    three_mass_real span;
-    three_mass_real excess;
-    int j;
-    int k;
-
-    start_head(s, h);
     for (k = 0; k < 6; ++k) {
         c[k] = h[k];
     }

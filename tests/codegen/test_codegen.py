@@ -820,10 +820,10 @@ def test_smooth_start_captured_from_the_measurement(bindings, x0, t0):
 
 
 def test_start_offset_loop_is_the_kernel_bit_for_bit(bindings):
-    """The C's start_offset (the start_head kernel, then the other bisections of log T_d in a
-    loop of the template) captures what fxtgen.derive.law.start_rate computes in CasADi, bit
-    for bit, on first samples where T itself fits (r = 1 / T) and where the bisection picks a
-    shorter T_d."""
+    """The C's start_offset (the start's head kernel printed into it, then the other bisections
+    of log T_d in a loop of the template) captures what fxtgen.derive.law.start_rate computes
+    in CasADi, bit for bit, on first samples where T itself fits (r = 1 / T) and where the
+    bisection picks a shorter T_d."""
     law = law_of("paper_example_a")
     lo, hi = np.array([law.chain.box[x] for x in law.chain.plant_states]).T
     rng = np.random.default_rng(7)

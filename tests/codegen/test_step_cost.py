@@ -107,7 +107,7 @@ def test_paper_example_call_counts():
     the four grids recur, and each S_p, S_q pair is one log and two exp."""
     law = prepare(str(ROOT / "examples" / "paper_example_a.yaml")).law
     c = Codegen(law, "double", "paper_example_a.yaml").render()["paper_example_a.c"]
-    kernels = c[: c.index("static void start_head")]  # per step (not the first step's c)
+    kernels = c[: c.index("static void start_offset")]  # per step (not the first step's c)
     assert re.findall(r"\bpow\(", kernels) == []
     # Gaussians: x1, x2, y_d by recurrence (2 each), x3 directly (5); the adaptation ramp 2;
     # the smooth start's blend (skipped after t0 + T) 4: its ramp and its fade; 6 pairs of
@@ -176,7 +176,7 @@ def test_values_shared_across_kernels_bit_identical(monkeypatch):
             for key in ("control", "theta_dot", "z", "zeta", "alpha"):
                 assert np.array_equal(a[key], b[key]), key
     c = Codegen(shared, "double", "paper_example_a.yaml").render()["paper_example_a.c"]
-    kernels = c[: c.index("static void start_head")]  # the first step's c: sin(t) too
+    kernels = c[: c.index("static void start_offset")]  # the first step's c: sin(t) too
     # sin(x1), sin(t), cos(t) in stage 1, cos(x1) (first needed by x1'') in stage 2, once each
     assert len(re.findall(r"\b(sin|cos)\(", kernels)) == 4
     ops = sum(sum(count_flops(f).values()) for f in [*shared.stages, shared.output])
