@@ -129,6 +129,18 @@ def ramp_series(t: Series, ramp) -> Series:
     return branch(np.equal(ramp, 0.0), one, ramped)
 
 
+def rbf_norm(P: Series) -> Series:
+    """||Psi_i|| = sqrt(P_i) (docs section 2); 0 to every order where P_i is exactly 0 (every
+    Gaussian underflowed, and with it every derivative of P_i: sqrt's series would divide 0 by
+    0 there). NaN counts as live, so a non-finite input stays non-finite."""
+    live = P.co[0] != 0
+
+    def root() -> Series:  # over a batch, the rows at 0 take sqrt(1): no 0/0 computed
+        return sqrt(branch(live, lambda: P, lambda: Series.constant(1.0, len(P))))
+
+    return branch(live, root, lambda: Series.constant(0.0, len(P)))
+
+
 class Terms:
     """nu_i, zeta_i and theta_i' of step i (docs section 2); one instance per chain."""
 
@@ -154,7 +166,7 @@ class Terms:
         zeta = atanh(z / st.kb)  # eq. 5, 25, 46
         m = st.kb / (st.kb**2 - z * z)  # d zeta / d z
         P = self._rbf_P(i, [inp.features[name] for name in st.features])
-        psi = None if P is None else sqrt(P)  # ||Psi_i||
+        psi = None if P is None else rbf_norm(P)  # ||Psi_i||
 
         # adaptive law first: r_i needs the series of theta_i
         phi, r_of = self._robust(st, zeta, psi)

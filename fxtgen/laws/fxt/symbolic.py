@@ -158,12 +158,20 @@ def rbf_energy(step: Step, features: list[Series], shared: dict | None = None) -
     return total
 
 
+def rbf_norm(energy: Series) -> Series:
+    """||Psi_i|| = sqrt(P_i) (section 2), 0 to every order where P_i is exactly 0: there every
+    Gaussian has underflowed (a width far too narrow for its grid) and so has every derivative
+    of P_i, where sqrt's series would divide 0 by 0. Exact wherever P_i is not 0."""
+    live = J.step_const(lambda v: v != 0, energy)  # NaN passes: a non-finite input stays so
+    return J.select(live, J.sqrt(J.select(live, energy, J.constant(1.0))), J.constant(0.0))
+
+
 def robust_terms(step: Step, zeta: Series, theta: Series, energy: Series):
     """(r_i, phi_i) of the robust option (section 2)."""
     if step.robust == "young":
         c = 1.0 / (2.0 * step.a**2)
         return zeta * theta * energy * c, zeta * zeta * energy * c
-    norm = J.sqrt(energy)
+    norm = rbf_norm(energy)
     if step.robust == "sign":
         return J.step_const(ca.sign, zeta) * theta * norm, J.fabs(zeta) * norm
     th = J.tanh(zeta * norm * (1.0 / step.eps))
