@@ -658,8 +658,8 @@ def test_cli_robustness_files(tmp_path, capsys, monkeypatch):
 
 @pytest.mark.slow  # battery rows through C builds
 def test_saturation_row_declares_the_limit_and_holds():
-    """The robot link's saturation row: actuator.max = 2 (the example's), sat-lo clips at 0.6 and the
-    C is rebuilt with that limit declared: the row holds every constraint with a late error
+    """The robot link's saturation row: actuator.max = 2 (the example's), sat-lo clips at 0.6 and
+    the C is rebuilt with that limit declared: the row holds every constraint with a late error
     within 1e-2 and below the blf law's in the same row, |u| never above 0.6."""
     examples = Path(__file__).resolve().parents[2] / "examples"
     text = (examples / "robot_link.yaml").read_text() + "robustness: {t_final: 12}\n"
