@@ -86,7 +86,8 @@ def one_error(proc: subprocess.CompletedProcess, start: str) -> str:
 # ---------------------------------------------------------------- 1: a build deletes user data
 
 
-def test_1_build_never_replaces_what_fxtgen_did_not_write(tmp_path):
+def test_1_build_never_replaces_what_fxtgen_did_not_write(tmp_path, capsys, monkeypatch):
+    monkeypatch.chdir(tmp_path)
     user = write(tmp_path / "docs" / "notes.md", "my notes\n").parent
     write(user / "sub" / "data.csv", "1,2\n")
     spec = write(tmp_path / "s.yaml", TINY.replace("name: tiny", "name: docs"))
@@ -98,13 +99,14 @@ def test_1_build_never_replaces_what_fxtgen_did_not_write(tmp_path):
     assert "no manifest.json of an fxtgen build of 'docs'" in err
     assert snapshot(user) == before and leftovers(tmp_path) == []
 
-    # a real build of it is replaced; one with a user's file added is not
+    # a real build of it is replaced; one with a user's file added is not (in this process:
+    # the real command line refused above, test_6 swaps through it)
     spec = write(tmp_path / "t.yaml", TINY)
-    assert fxtgen("build", str(spec), "-o", "out", "--no-compile", cwd=tmp_path).returncode == 0
+    assert in_process(capsys, "build", str(spec), "-o", "out", "--no-compile").returncode == 0
     write(tmp_path / "out" / "tiny" / "mine.txt", "keep\n")
     before = snapshot(tmp_path / "out")
     err = one_error(
-        fxtgen("build", str(spec), "-o", "out", "--no-compile", cwd=tmp_path),
+        in_process(capsys, "build", str(spec), "-o", "out", "--no-compile"),
         "fxtgen: error: refusing to replace out/tiny:",
     )
     assert err.endswith(
@@ -114,18 +116,19 @@ def test_1_build_never_replaces_what_fxtgen_did_not_write(tmp_path):
     )
     assert snapshot(tmp_path / "out") == before
     (tmp_path / "out" / "tiny" / "mine.txt").unlink()
-    assert fxtgen("build", str(spec), "-o", "out", "--no-compile", cwd=tmp_path).returncode == 0
+    assert in_process(capsys, "build", str(spec), "-o", "out", "--no-compile").returncode == 0
 
 
-def test_1_a_users_cmake_build_tree_inside_a_build_is_kept(tmp_path):
+def test_1_a_users_cmake_build_tree_inside_a_build_is_kept(tmp_path, capsys, monkeypatch):
     """`cmake -B build` inside a generated folder: the next `fxtgen build` keeps that tree
     (moved into the new build, byte for byte) and it builds the new sources."""
     import shutil
 
     if shutil.which("cmake") is None:
         pytest.skip("cmake not installed")
+    monkeypatch.chdir(tmp_path)
     spec = write(tmp_path / "t.yaml", TINY)
-    assert fxtgen("build", str(spec), "-o", "out", "--no-compile", cwd=tmp_path).returncode == 0
+    assert in_process(capsys, "build", str(spec), "-o", "out", "--no-compile").returncode == 0
     src = tmp_path / "out" / "tiny"
     run = dict(capture_output=True, text=True, timeout=120, check=True)
     subprocess.run(["cmake", "-S", str(src), "-B", str(src / "build")], **run)
@@ -133,7 +136,7 @@ def test_1_a_users_cmake_build_tree_inside_a_build_is_kept(tmp_path):
     write(src / "build" / "mine.txt", "keep\n")
     before, old = snapshot(src / "build"), (src / "tiny.c").read_text()
     spec.write_text(TINY.replace("kb: 1.5", "kb: 1.4"))  # a different controller
-    assert fxtgen("build", str(spec), "-o", "out", "--no-compile", cwd=tmp_path).returncode == 0
+    assert in_process(capsys, "build", str(spec), "-o", "out", "--no-compile").returncode == 0
     assert snapshot(src / "build") == before and leftovers(tmp_path / "out") == []
     assert (src / "tiny.c").read_text() != old
     subprocess.run(["cmake", "--build", str(src / "build")], **run)  # rebuilds the new C
@@ -305,7 +308,7 @@ def test_2_huge_deep_and_exploding_inputs_stop_at_the_limits(tmp_path, capsys, m
 # ------------------------------------------------------------------- 5: unbounded options
 
 
-def test_5_options_beyond_their_limits_are_spec_errors(tmp_path):
+def test_5_options_beyond_their_limits_are_spec_errors(tmp_path, capsys, monkeypatch):
     ctl = "controller: {kb: 1.5, nn: {nodes: 3}}"
     write(
         tmp_path / "bad.yaml",
@@ -353,7 +356,10 @@ def test_5_options_beyond_their_limits_are_spec_errors(tmp_path):
                 "t_final: 1}", "t_final: 20}" if message == "" else "t_final: 1}"
             ),
         )
-        line = one_error(fxtgen("check", "h.yaml", cwd=tmp_path, timeout=20), "h.yaml:9:")
+        monkeypatch.chdir(tmp_path)
+        t0 = cpu_seconds()
+        line = one_error(in_process(capsys, "check", "h.yaml"), "h.yaml:9:")
+        assert cpu_seconds() - t0 < 20
         assert line.endswith(
             message
             or "controller.sample_time: simulation.t_final / "

@@ -13,12 +13,14 @@ import os
 import shutil
 import subprocess
 import sys
+import tempfile
 import zipfile
 from pathlib import Path
 
 import fmpy
 import numpy as np
 import pytest
+import run_cache
 from fmpy import extract, read_model_description
 from fmpy.fmi1 import FMICallException
 from fmpy.fmi2 import (
@@ -95,9 +97,19 @@ def fmi(request) -> str:
 
 @pytest.fixture(scope="module")
 def example_fmus(tmp_path_factory, fmi) -> tuple[Path, Path]:
-    ctrl, plant = export(
-        law_of(EXAMPLE), tmp_path_factory.mktemp("fmu"), EXAMPLE.name, standards=(STANDARDS[fmi],)
-    )
+    """The example's controller and plant FMUs, exported once per run for all workers (into
+    the run's folder, tests/run_cache.py: a private folder renamed into place whole); the
+    tests only read them."""
+    base = run_cache.ROOT or tmp_path_factory.mktemp("fmu")
+    folder = base / f"fmus-{EXAMPLE.stem}-fmi{fmi}"
+    if not folder.exists():
+        tmp = Path(tempfile.mkdtemp(prefix=f".{folder.name}.", dir=base))
+        export(law_of(EXAMPLE), tmp, EXAMPLE.name, standards=(STANDARDS[fmi],))
+        try:
+            os.rename(tmp, folder)
+        except OSError:  # another worker got there first
+            shutil.rmtree(tmp, ignore_errors=True)
+    ctrl, plant = sorted(folder.glob("*.fmu"), key=lambda p: "_plant" in p.name)
     return ctrl, plant
 
 
