@@ -15,10 +15,10 @@ import re
 import subprocess
 import sys
 import tempfile
-from functools import cache
 from pathlib import Path
 
 import pytest
+from run_cache import per_run
 
 from fxtgen.cli.main import main
 
@@ -43,9 +43,10 @@ def number(text: str) -> float:
     return float(re.search(r"[-+]?\d+(?:\.\d+)?(?:e[-+]?\d+)?", text).group())
 
 
-@cache
+@per_run
 def simulated(example: str, *flags: str) -> dict:
-    """`fxtgen simulate EXAMPLE FLAGS --json`: the metrics (one run per distinct call)."""
+    """`fxtgen simulate EXAMPLE FLAGS --json`: the metrics (one run per distinct call in the
+    whole run, tests/run_cache.py)."""
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "metrics.json"
         argv = ["-q", "simulate", str(EXAMPLES / f"{example}.yaml"), *flags, "--json", str(out)]
