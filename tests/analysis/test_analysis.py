@@ -16,6 +16,7 @@ from fxtgen.analysis.analyze import analyze
 from fxtgen.analysis.bounds import settling_bounds
 from fxtgen.analysis.controllability import G_MIN
 from fxtgen.analysis.kb import initial_point
+from fxtgen.cli import main
 from fxtgen.errors import SpecError
 from fxtgen.reference import Reference
 from fxtgen.spec.load import load_spec, spec_from_text
@@ -382,8 +383,15 @@ def run_cli(*args):
     [p if p.stem == "robot_link" else pytest.param(p, marks=pytest.mark.slow) for p in EXAMPLES],
     ids=lambda p: p.stem,
 )
-def test_cli_check_examples(path):
-    out = run_cli("check", "--no-margin", str(path))
+def test_cli_check_examples(path, capsys):
+    """`fxtgen check` of every example: the real command line on the robot link, the others
+    through the same entry point in this process (the interpreter's start is all a subprocess
+    adds)."""
+    out = run_cli("check", "--no-margin", str(path)) if path.stem == "robot_link" else None
+    if out is None:
+        rc = main(["check", "--no-margin", str(path)])
+        captured = capsys.readouterr()
+        out = subprocess.CompletedProcess([], rc, captured.out, captured.err)
     assert out.returncode == 0, out.stderr
     assert "spec is usable" in out.stdout
     if "law: blf" in path.read_text():  # asymptotic: no bound (tests/derive/test_blf.py)
