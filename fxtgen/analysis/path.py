@@ -29,10 +29,20 @@ def steady_state_need(law, count: int = 401, t_end: float | None = None) -> floa
     """max |u| the plant needs to follow the chain's reference exactly (every z_i = 0, theta =
     0) over [0, t_end] (default t_final), along :func:`steady_state_path` (u = alpha_N, the
     state X_N = alpha_{N-1} under extend). None where that path is not defined."""
-    path = steady_state_path(law, need_times(law, count, t_end))
+    profile = need_profile(law, count, t_end)
+    return None if profile is None else float(profile[1].max())
+
+
+def need_profile(
+    law, count: int = 401, t_end: float | None = None
+) -> tuple[np.ndarray, np.ndarray] | None:
+    """(times, |u| needed at each) of :func:`steady_state_need`; None where it is not defined."""
+    times = need_times(law, count, t_end)
+    path = steady_state_path(law, times)
     if path is None:
         return None
-    return max(abs(X[-1] if law.chain.extended else control) for X, control in path)
+    need = [abs(X[-1] if law.chain.extended else control) for X, control in path]
+    return times, np.array(need, dtype=float)
 
 
 def need_times(law, count: int = 401, t_end: float | None = None) -> np.ndarray:

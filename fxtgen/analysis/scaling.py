@@ -41,7 +41,8 @@ def narrow_warnings(spec: Spec, chain: Chain) -> list[str]:
     terms the later steps differentiate): midway between the nodes ||Psi_i||^2 =
     exp(-a_i), a_i = sum_f s_f^2 / (2 b_i^2) (section 2), and the k = N - i derivatives of
     its square root carry exp(a_i (k - 1/2)): beyond :data:`DOUBLE_EXP` a double holds
-    neither, and the law is not finite there (NONFINITE in the C)."""
+    neither, and the NN of step i is blind there (||Psi_i|| = 0 where P_i underflows:
+    laws/fxt/symbolic.rbf_norm)."""
     for st in chain.steps[:-1]:
         if st.grid is None or st.mu == 0.0:
             continue
@@ -60,8 +61,9 @@ def narrow_warnings(spec: Spec, chain: Chain) -> list[str]:
             f"{widest} ({spacing[widest]:.4g} = {spacing[widest] / st.width:.3g} b; "
             f"{', '.join(f'{f}: {v:.4g}' for f, v in spacing.items())}): midway between the "
             f"nodes the features of step {st.index} fall to exp(-{a:.4g}), which a double does "
-            "not hold with its derivatives, and the law is not finite there (the C returns "
-            f"NONFINITE); write {widest} in units where its box is of order 1 (one width serves "
+            "not hold with its derivatives: the NN term and its adaptation signal are 0 there (the "
+            f"law stays finite, the NN blind between its nodes); write {widest} in units where "
+            "its box is of order 1 (one width serves "
             "every feature: docs/spec.md, Units and scaling), or give more nodes, or nn: "
             f"{{width: {spacing[widest]:.3g}}} where no feature's box is then much narrower"
         ]

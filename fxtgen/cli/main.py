@@ -156,9 +156,10 @@ def _print_gains(spec_path: str, ch, say) -> None:
 def _print_actuator(ch, law) -> list[str]:
     """The reference's steady-state need against the actuator limit (docs/spec.md); returns
     the warning when the need is above it."""
-    from fxtgen.analysis.path import need_times, path_failure, steady_state_need
+    from fxtgen.analysis.path import need_profile, need_times, path_failure
 
-    need = steady_state_need(law)
+    profile = need_profile(law)
+    need = None if profile is None else float(profile[1].max())
     limit = f"actuator.max = {ch.u_max:g}" if ch.u_max is not None else "no actuator.max"
     if need is None:
         why = path_failure(law, need_times(law))
@@ -171,22 +172,54 @@ def _print_actuator(ch, law) -> list[str]:
         text = f"the reference cannot be followed exactly (every z_i = 0): {why}"
         print(f"warning: {text}")
         return [text]
+    assert profile is not None  # need is its peak
+    over = ch.u_max is not None and need > ch.u_max
+    start = _start_need(ch, *profile) if over else None
     verdict = ""
     if ch.u_max is not None:
-        verdict = (
-            ": feasible"
-            if need <= ch.u_max
-            else ": INFEASIBLE, the reference cannot be followed under the limit"
-        )
+        verdict = ": feasible"
+        if over:
+            verdict = ": INFEASIBLE" + (
+                " during the smooth start"
+                if start
+                else ", the reference cannot be followed under the limit"
+            )
     print(
         f"actuator: steady-state need max |u| = {need:.4g} over [0, {ch.t_final:g}] s "
         f"(every z_i = 0), {limit}{verdict}"
     )
-    if ch.u_max is not None and need > ch.u_max:
-        text = f"the reference needs |u| up to {need:.4g} > actuator.max = {ch.u_max:g}"
-        print(f"warning: {text}")
-        return [text]
-    return []
+    if not over:
+        return []
+    text = start or f"the reference needs |u| up to {need:.4g} > actuator.max = {ch.u_max:g}"
+    print(f"warning: {text}")
+    return [text]
+
+
+def _start_need(ch, times, need) -> str | None:
+    """The need warning when only the smooth start asks more than actuator.max (the reference
+    after it does not): when it peaks, what the reference needs after it, and why the start
+    is that steep; None otherwise (docs/spec.md, "The smooth start, checked")."""
+    import numpy as np
+
+    T = ch.transition
+    after = need[times >= T]
+    if T == 0.0 or not after.size or after.max() > ch.u_max:
+        return None
+    peak = int(np.argmax(need))
+    text = (
+        f"the smooth start needs |u| up to {need[peak]:.4g} at t = {times[peak]:.3g} s > "
+        f"actuator.max = {ch.u_max:g}; the reference after it (t >= {T:g} s) needs "
+        f"{after.max():.4g}: "
+    )
+    value = "" if ch.transition_match == "value" else " or `transition_match: value`"
+    fade = 1.0 / ch.transition_offset[-1] if ch.start_order > 1 else T
+    if fade < 0.99 * T:  # Reference.start_at shortened the fade of the derivative terms
+        return text + (
+            f"its derivative terms fade within {fade:.3g} s, not T = {T:g} s, so that y_r stays "
+            f"within kb_1 = {ch.steps[0].kb:.4g} of y_d: a wider kb_1 (`constraints:` on "
+            f"{ch.plant_states[0]}, or `kb`){value}"
+        )
+    return text + f"a longer `transition`{value} (tuning.md: need above actuator.max)"
 
 
 def _print_start(law) -> list[str]:

@@ -188,8 +188,10 @@ def sample_time_margin(
 def describe(m: dict) -> str:
     """One line: the margin, the bracket, how it was found."""
     how = f"(bisection of {m['horizon']:g} s {m['plant']} loops, {len(m['trials'])} trials)"
-    if m["stable"] is None:
-        return f"unstable down to {m['unstable'] * 1e3:.4g} ms {how}"
+    if m["stable"] is None:  # what stopped the shortest h: a fault at every h tried
+        h = f"{m['unstable'] * 1e3:.4g} ms"
+        last = min(m["trials"], key=lambda r: r["h"])["why"]
+        return f"unstable down to {h} {how}; at {h}: {last}"
     if m["unstable"] is None:
         return f"stable up to at least {m['stable'] * 1e3:.4g} ms {how}"
     return (

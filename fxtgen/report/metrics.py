@@ -203,7 +203,9 @@ def metrics(traj: Trajectory, output_tol: float | None = None) -> dict:
 
     Keys: ``name``, ``settle_eps``, ``t_final`` (last sample time reached), ``completed``,
     ``message``, ``max_abs_error_after`` ({"1", "2", "5", "10"} -> max |y - y_d| over t >= T,
-    None when the run ends before T), ``max_z_over_kb`` (per step, max over time of
+    None when the run ends before T), ``start_end`` (t0 + T of the smooth start; None
+    without one) and ``max_abs_error_after_start`` (max |y - y_d| from then on; None without
+    a start or when the run ends before it), ``max_z_over_kb`` (per step, max over time of
     |z_i|/kb_i), ``output_settling_time`` (|y - y_d| < ``output_tol`` from then on,
     :func:`output_settling_time`) with ``output_tol`` (default :func:`output_tolerance`),
     ``zeta_settling_time`` (every |zeta_i| < settle_eps from then on, :func:`settling_time`;
@@ -221,6 +223,10 @@ def metrics(traj: Trajectory, output_tol: float | None = None) -> dict:
     for T in ERROR_AFTER_TIMES:
         key = f"{T:g}"
         err_after[key] = None if t_end is None or t_end < T else max_abs_error_window(traj, T)
+    start_end = float(t[0]) + traj.context.transition if t.size else None
+    after_start = None
+    if traj.context.transition > 0.0 and start_end is not None and start_end <= (t_end or 0.0):
+        after_start = max_abs_error_window(traj, start_end)
     z = _2d(traj.z)
     kb = np.asarray(traj.kb, dtype=float).ravel()
     z_over_kb = [_max_abs(z[:, i] / kb[i]) for i in range(z.shape[1])]
@@ -233,6 +239,8 @@ def metrics(traj: Trajectory, output_tol: float | None = None) -> dict:
         "completed": bool(completed),
         "message": None if traj.message is None else str(traj.message),
         "max_abs_error_after": err_after,
+        "start_end": _float(start_end) if traj.context.transition > 0.0 else None,
+        "max_abs_error_after_start": after_start,
         "max_z_over_kb": z_over_kb,
         "output_tol": float(output_tol),
         "output_settling_time": output_settling_time(traj, output_tol),
@@ -288,6 +296,10 @@ def format_metrics(m: dict) -> str:
         rows.append((f"  bound {k} on zeta settling (s)", _fmt(b) + flag))
     for k, v in m.get("max_abs_error_after", {}).items():
         rows.append((f"max |y - y_d|, t >= {k} s", _fmt(v)))
+    end = m.get("start_end")
+    if end is not None and not any(math.isclose(end, T) for T in ERROR_AFTER_TIMES):
+        label = f"max |y - y_d|, t >= {end:g} s (after the smooth start)"
+        rows.append((label, _fmt(m.get("max_abs_error_after_start"))))
     for i, v in enumerate(m.get("max_z_over_kb", []), start=1):
         rows.append((f"max |z_{i}|/kb_{i}", _fmt(v)))
     rows.append(("peak |u|", _fmt(m.get("peak_abs_u"))))

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from fxtgen.cli.main import EXIT_NOT_USABLE, EXIT_USABLE, EXIT_WARNINGS, main
@@ -52,8 +53,9 @@ def test_maglev_start_leaving_the_box_is_a_warning_not_usable_under_strict(capsy
 
 
 def test_need_above_the_actuator_limit_is_a_warning(tmp_path, capsys):
-    """At 12 V the coil cannot hold the ball at 1 A (R = 10 ohm) and follow y_d: the need along
-    the reference is a warning, not 'spec is usable'."""
+    """At 12 V the coil barely holds the ball (R = 10 ohm): the reference after the 2 s start
+    needs 11.67 V (its feedforward in closed form below), the value-only start 12.4 V at
+    0.65 s: a warning that names the start, not 'spec is usable'."""
     spec = tmp_path / "weak.yaml"
     text = (
         MAGLEV.read_text().replace("  max: 24", "  max: 12").replace("u: [-24, 24]", "u: [-12, 12]")
@@ -63,8 +65,20 @@ def test_need_above_the_actuator_limit_is_a_warning(tmp_path, capsys):
     )
     rc, out, _ = run(capsys, str(spec))
     assert rc == EXIT_WARNINGS
-    need = next(ln for ln in out.splitlines() if ln.startswith("warning: the reference needs"))
-    assert need.endswith("> actuator.max = 12")
+    need = next(ln for ln in out.splitlines() if ln.startswith("warning: the smooth start"))
+    assert need.startswith("warning: the smooth start needs |u| up to 12.4 at t = 0.65 s > ")
+    # x3 = x1 s, s = sqrt(m (g - x1'') / kf) (x2' = 0 exactly), u = R x3 + L x3' along y_d
+    t = np.linspace(0.0, 20.0, 401)
+    t = t[t >= 2.0]
+    x1, x1d = 0.012 + 0.002 * np.sin(t), 0.002 * np.cos(t)
+    a, ad = -0.002 * np.sin(t), -0.002 * np.cos(t)
+    s = np.sqrt(0.05 * (9.81 - a) / 7.06e-5)
+    x3 = x1 * s
+    x3d = x1d * s - x1 * 0.05 * ad / (2 * 7.06e-5 * s)
+    after = np.max(np.abs(10 * x3 + 0.1 * x3d))
+    assert 11 < after < 12
+    assert f"> actuator.max = 12; the reference after it (t >= 2 s) needs {after:.4g}: " in need
+    assert need.endswith(": a longer `transition` (tuning.md: need above actuator.max)")
 
 
 @pytest.mark.parametrize("plant", ["nominal", "true"])
@@ -75,11 +89,16 @@ def test_a_margin_below_h_warns_for_either_loop(plant):
         "stable": None,
         "unstable": 6.25e-5,
         "horizon": 20.0,
-        "trials": [{}] * 5,
+        "trials": [
+            {"h": 1e-3 / 2**j, "stable": False, "why": f"stopped at t = 0.{j}2 s: fault {j}"}
+            for j in range(5)
+        ],
     }
     assert warning(m).startswith(
         f"the sampled {plant} loop is unstable at the spec's sample_time 1 ms"
     )
+    # unstable at every h tried: what stopped the shortest, so a fault is not read as h's
+    assert warning(m).endswith("trials); at 0.0625 ms: stopped at t = 0.42 s: fault 4")
     ok = {**m, "stable": 0.016, "unstable": 0.0175}
     assert warning(ok) is None
     assert "above half the sample-time margin" in warning(
@@ -148,8 +167,9 @@ def test_a_reference_path_newton_cannot_follow_is_a_warning_naming_the_step(tmp_
 
 def test_an_rbf_width_narrow_for_the_node_spacing_is_a_warning(tmp_path, capsys):
     """A box of 120 with the default 5 nodes and width 1: midway between the nodes step 1's
-    ||Psi||^2 = exp(-900), and the control along the reference is not finite (the loop stops at
-    t = 1 s: NONFINITE); the warning names nn.width and the spacing, and width 30 cures it."""
+    ||Psi||^2 = exp(-900) = 0 in a double, the NN blind there (||Psi|| = 0 to every order: the
+    control along the reference stays finite); the warning names nn.width and the spacing, and
+    width 30 cures it."""
     from fxtgen.analysis.path import path_failure, steady_state_path
     from fxtgen.pipeline import prepare
 
@@ -162,11 +182,11 @@ def test_an_rbf_width_narrow_for_the_node_spacing_is_a_warning(tmp_path, capsys)
     line = next(ln for ln in out.splitlines() if "controller.nn.width: the RBF width" in ln)
     assert "b = 1 is narrow for the node spacing of x1 (30 = 30 b" in line
     assert "exp(-900)" in line and "nn: {width: 30}" in line
-    path = next(ln for ln in out.splitlines() if ln.startswith("warning: the reference cannot"))
-    assert "at t = 1 s (x1 = 13.66, x2 = 41.61, every z_j = 0): the control u is not finite" in path
-    times = [0.0, 0.5, 1.0]
+    assert "the NN term and its adaptation signal are 0 there" in line
+    assert "the reference cannot" not in out
+    times = [0.0, 0.5, 1.0]  # at t = 1 s, x1 = 13.66: every Gaussian of step 1 is 0
     _, _, law = prepare(str(spec))
-    assert steady_state_path(law, times) is None and path_failure(law, times) is not None
+    assert steady_state_path(law, times) is not None and path_failure(law, times) is None
     spec.write_text(text + "controller: {nn: {width: 30}}\n")
     _, _, law = prepare(str(spec))
     assert steady_state_path(law, times) is not None and path_failure(law, times) is None
@@ -258,3 +278,37 @@ def test_the_battery_warns_of_absolute_noise_out_of_scale_for_the_box():
     ]
     assert _noise_scale_warnings(load_spec(MAGLEV), ["deploy"]) == []
     assert _noise_scale_warnings(load_spec(ROOT / "examples" / "paper_example_a.yaml"), None) == []
+
+
+def test_a_need_only_the_smooth_start_has_is_named_as_the_start(tmp_path, capsys):
+    """The ship of tests/plants held within 0.05 rad, its reference 0.3 sin(0.2 t) moving at
+    t = 0 while the ship is at rest: to stay within kb_1 of y_d the start's derivative terms
+    fade within about 1.5 s (not T = 24 s) and need ~9 rad of rudder against 0.6; the reference
+    after the start needs its feedforward, in closed form below. The warning names the start,
+    not the reference."""
+    text = (ROOT / "tests" / "plants" / "ship.yaml").read_text()
+    spec = tmp_path / "ship.yaml"
+    spec.write_text(
+        text.replace("0.3*(1 - cos(0.2*t))", "0.3*sin(0.2*t)")
+        .replace("[-0.5, 1]", "[-1, 1]")
+        .replace("transition_match: value", "transition: 24")
+    )
+    rc, out, _ = run(capsys, str(spec))
+    assert rc == EXIT_WARNINGS
+    assert "actuator.max = 0.6: INFEASIBLE during the smooth start" in out
+    line = next(ln for ln in out.splitlines() if ln.startswith("warning: the smooth start needs"))
+    # u = delta + Tr delta', delta = (T r' + r + n3 r^3) / K, r = y_d' (the model's values)
+    t = np.linspace(0.0, 60.0, 401)
+    t = t[t >= 24.0]
+    r, r1, r2 = 0.06 * np.cos(0.2 * t), -0.012 * np.sin(0.2 * t), -0.0024 * np.cos(0.2 * t)
+    delta = (5 * r1 + r + 2 * r**3) / 0.3
+    delta1 = (5 * r2 + r1 + 6 * r**2 * r1) / 0.3
+    after = f"{np.max(np.abs(delta + 0.3 * delta1)):.4g}"
+    assert f"; the reference after it (t >= 24 s) needs {after}: " in line
+    fade = float(line.split("fade within ")[1].split(" s,")[0])
+    assert 0.5 < fade < 3.0
+    assert line.endswith(
+        "y_d: a wider kb_1 (`constraints:` on psi, or `kb`) or `transition_match: value`"
+    )
+    peak = float(line.split("needs |u| up to ")[1].split(" ")[0])
+    assert peak > 10 * 0.6

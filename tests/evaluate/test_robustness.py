@@ -499,7 +499,8 @@ def test_margin_agreement_of_the_h_rows():
 
 @pytest.mark.slow  # battery rows through C builds
 def test_margin_warning():
-    m = {"method": "", "plant": "nominal", "horizon": 2.0, "trials": [{}] * 5}
+    runs = [{"h": 0.01 / 2**j, "stable": False, "why": "diverged"} for j in range(5)]
+    m = {"method": "", "plant": "nominal", "horizon": 2.0, "trials": runs}
     assert "above half" in warning({**m, "spec_h": 0.02, "stable": 0.03, "unstable": 0.032})
     assert warning({**m, "spec_h": 0.01, "stable": 0.03, "unstable": 0.032}) is None
     assert warning({**m, "spec_h": 0.01, "stable": 0.1, "unstable": None}) is None

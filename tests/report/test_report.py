@@ -168,6 +168,34 @@ def test_format_metrics():
     assert len(s.splitlines()) < 30
 
 
+@pytest.mark.parametrize("T", [0.0, 2.0, 3.5, 11.0, 24.0])
+def test_error_after_the_smooth_start(T):
+    """A smooth start of T s: the error from its end (t0 + T) on, e = e^-t (decreasing: its
+    value at the first sample at or after T), and a row of its own unless one of the fixed
+    rows (1, 2, 5, 10 s) already starts there; none without a start or past the run's end."""
+    from dataclasses import replace
+
+    from fxtgen.model.trajectory import RunContext
+
+    tr = make_traj()
+    tr.context = replace(RunContext(), transition=T)
+    m = metrics(tr)
+    rows = [ln for ln in format_metrics(m).splitlines() if "after the smooth start" in ln]
+    if T == 0.0:
+        assert m["start_end"] is None and m["max_abs_error_after_start"] is None and not rows
+        return
+    assert m["start_end"] == T
+    if T > 12.0:  # the run ends at 12 s
+        assert m["max_abs_error_after_start"] is None
+        assert rows == [f"max |y - y_d|, t >= {T:g} s (after the smooth start)  -"]
+        return
+    e = math.exp(-math.ceil(T / H) * H)
+    assert m["max_abs_error_after_start"] == pytest.approx(e, rel=1e-12)
+    assert len(rows) == (0 if T == 2.0 else 1)
+    if rows:
+        assert rows[0].split()[-1] == f"{e:.4g}"
+
+
 # --------------------------------------------------------------------------- CSV
 
 
