@@ -5891,9 +5891,6 @@ static void start_offset(const chain5_model_error_real *s, chain5_model_error_re
     chain5_model_error_real h[13];
     chain5_model_error_real lo;
     chain5_model_error_real hi;
-    chain5_model_error_real mid;
-    chain5_model_error_real span;
-    chain5_model_error_real excess;
     int j;
     int k;
     chain5_model_error_real w[106];
@@ -6023,9 +6020,9 @@ static void start_offset(const chain5_model_error_real *s, chain5_model_error_re
     lo = h[10];
     hi = h[11];
     for (j = 0; j < 19; ++j) {
-        mid = 0.5 * (lo + hi);
-        span = exp(mid);
-        excess = h[5];
+        const chain5_model_error_real mid = 0.5 * (lo + hi);
+        const chain5_model_error_real span = exp(mid);
+        chain5_model_error_real excess = h[5];
         for (k = 6; k < 9; ++k) {
             excess = (excess * span) + h[k];
         }

@@ -6344,9 +6344,6 @@ static void start_offset(const flexible_joint_real *s, flexible_joint_real *c)
     flexible_joint_real h[13];
     flexible_joint_real lo;
     flexible_joint_real hi;
-    flexible_joint_real mid;
-    flexible_joint_real span;
-    flexible_joint_real excess;
     int j;
     int k;
     flexible_joint_real w[119];
@@ -6489,9 +6486,9 @@ static void start_offset(const flexible_joint_real *s, flexible_joint_real *c)
     lo = h[10];
     hi = h[11];
     for (j = 0; j < 19; ++j) {
-        mid = 0.5 * (lo + hi);
-        span = exp(mid);
-        excess = h[5];
+        const flexible_joint_real mid = 0.5 * (lo + hi);
+        const flexible_joint_real span = exp(mid);
+        flexible_joint_real excess = h[5];
         for (k = 6; k < 9; ++k) {
             excess = (excess * span) + h[k];
         }

@@ -2333,9 +2333,6 @@ static void start_offset(const nonaffine_benchmark_real *s, nonaffine_benchmark_
     nonaffine_benchmark_real h[9];
     nonaffine_benchmark_real lo;
     nonaffine_benchmark_real hi;
-    nonaffine_benchmark_real mid;
-    nonaffine_benchmark_real span;
-    nonaffine_benchmark_real excess;
     int j;
     int k;
     nonaffine_benchmark_real w[55];
@@ -2410,9 +2407,9 @@ static void start_offset(const nonaffine_benchmark_real *s, nonaffine_benchmark_
     lo = h[6];
     hi = h[7];
     for (j = 0; j < 19; ++j) {
-        mid = 0.5 * (lo + hi);
-        span = exp(mid);
-        excess = h[3];
+        const nonaffine_benchmark_real mid = 0.5 * (lo + hi);
+        const nonaffine_benchmark_real span = exp(mid);
+        nonaffine_benchmark_real excess = h[3];
         for (k = 4; k < 5; ++k) {
             excess = (excess * span) + h[k];
         }

@@ -2534,9 +2534,6 @@ static void start_offset(const paper_example_a_real *s, paper_example_a_real *c)
     paper_example_a_real h[9];
     paper_example_a_real lo;
     paper_example_a_real hi;
-    paper_example_a_real mid;
-    paper_example_a_real span;
-    paper_example_a_real excess;
     int j;
     int k;
     paper_example_a_real w[71];
@@ -2627,9 +2624,9 @@ static void start_offset(const paper_example_a_real *s, paper_example_a_real *c)
     lo = h[6];
     hi = h[7];
     for (j = 0; j < 19; ++j) {
-        mid = 0.5 * (lo + hi);
-        span = exp(mid);
-        excess = h[3];
+        const paper_example_a_real mid = 0.5 * (lo + hi);
+        const paper_example_a_real span = exp(mid);
+        paper_example_a_real excess = h[3];
         for (k = 4; k < 5; ++k) {
             excess = (excess * span) + h[k];
         }

@@ -300,9 +300,6 @@ static void start_offset(const robot_link_blf_real *s, robot_link_blf_real *c)
     robot_link_blf_real h[7];
     robot_link_blf_real lo;
     robot_link_blf_real hi;
-    robot_link_blf_real mid;
-    robot_link_blf_real span;
-    robot_link_blf_real excess;
     int j;
     int k;
     robot_link_blf_real w[28];
@@ -348,9 +345,9 @@ static void start_offset(const robot_link_blf_real *s, robot_link_blf_real *c)
     lo = h[4];
     hi = h[5];
     for (j = 0; j < 19; ++j) {
-        mid = 0.5 * (lo + hi);
-        span = exp(mid);
-        excess = h[2];
+        const robot_link_blf_real mid = 0.5 * (lo + hi);
+        const robot_link_blf_real span = exp(mid);
+        robot_link_blf_real excess = h[2];
         for (k = 3; k < 3; ++k) {
             excess = (excess * span) + h[k];
         }

@@ -11158,9 +11158,6 @@ static void start_offset(const three_mass_real *s, three_mass_real *c)
     three_mass_real h[15];
     three_mass_real lo;
     three_mass_real hi;
-    three_mass_real mid;
-    three_mass_real span;
-    three_mass_real excess;
     int j;
     int k;
     three_mass_real w[118];
@@ -11304,9 +11301,9 @@ static void start_offset(const three_mass_real *s, three_mass_real *c)
     lo = h[12];
     hi = h[13];
     for (j = 0; j < 19; ++j) {
-        mid = 0.5 * (lo + hi);
-        span = exp(mid);
-        excess = h[6];
+        const three_mass_real mid = 0.5 * (lo + hi);
+        const three_mass_real span = exp(mid);
+        three_mass_real excess = h[6];
         for (k = 7; k < 11; ++k) {
             excess = (excess * span) + h[k];
         }
