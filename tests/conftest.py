@@ -2,13 +2,8 @@
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
-import shutil
 import sys
-import tempfile
-from pathlib import Path
 
 import pytest
 import run_cache
@@ -48,8 +43,6 @@ def _shared_bindings(tmp_path_factory):
     original, compile_step = loader.build_temporary, build._compile
     base = tmp_path_factory.getbasetemp()
     run = base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
-    root = run / "bindings"
-    root.mkdir(exist_ok=True)
     run_cache.ROOT = run / "shared"  # tests/run_cache.py: results computed once per run
     run_cache.ROOT.mkdir(exist_ok=True)
 
@@ -57,18 +50,7 @@ def _shared_bindings(tmp_path_factory):
         if build._compile is not compile_step:
             return original(law, precision, spec_file)
         files = build.Codegen(law, precision, spec_file).render()
-        key = hashlib.sha256(
-            json.dumps([sorted(files.items()), precision, os.environ.get("CC")]).encode()
-        ).hexdigest()[:32]
-        entry, name = root / key, law.chain.name
-        if not entry.exists():
-            tmp = Path(tempfile.mkdtemp(prefix=f".{key}.", dir=root))
-            build.write_atomically(files, tmp / name, True, name)
-            try:
-                os.rename(tmp, entry)
-            except OSError:  # another worker got there first
-                shutil.rmtree(tmp, ignore_errors=True)
-        module = loader.load(entry / name)
+        module = loader.load(run_cache.compiled(files, law.chain.name, precision))
         module.load_library()
         return module
 

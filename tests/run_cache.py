@@ -14,8 +14,10 @@ from __future__ import annotations
 
 import functools
 import hashlib
+import json
 import os
 import pickle
+import shutil
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
@@ -73,3 +75,27 @@ def per_run(fn: Callable[..., T]) -> Callable[..., T]:
         return shared(f"{fn.__module__}.{fn.__qualname__}", key, lambda: fn(*args, **kwargs))
 
     return functools.update_wrapper(wrapper, fn)
+
+
+def compiled(files: dict[str, str], name: str, precision: str) -> Path:
+    """The folder of a rendered controller (``files``) written and compiled (``lib<name>.so``)
+    once per run for all workers, keyed by the sha256 of the files, the precision and $CC
+    (built in a private folder and renamed into place whole; a concurrent identical build
+    loses the rename and is dropped). Read it, never write into it."""
+    from fxtgen.codegen.build import write_atomically
+
+    if ROOT is None:  # outside a run: a folder of its own
+        return write_atomically(files, Path(tempfile.mkdtemp(prefix="fxt-")) / name, True, name)
+    key = hashlib.sha256(
+        json.dumps([sorted(files.items()), precision, os.environ.get("CC")]).encode()
+    ).hexdigest()[:32]
+    (ROOT / "builds").mkdir(exist_ok=True)
+    entry = ROOT / "builds" / key
+    if not entry.exists():
+        tmp = Path(tempfile.mkdtemp(prefix=f".{key}.", dir=entry.parent))
+        write_atomically(files, tmp / name, True, name)
+        try:
+            os.rename(tmp, entry)
+        except OSError:  # another worker got there first
+            shutil.rmtree(tmp, ignore_errors=True)
+    return entry / name

@@ -26,7 +26,7 @@ import numpy as np
 import pytest
 import run_cache
 
-from fxtgen.codegen.build import Codegen, write_atomically
+from fxtgen.codegen.build import Codegen
 from fxtgen.pipeline import prepare
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -491,10 +491,10 @@ def test_verify_float_errors_bounded(example):
 
 
 @pytest.fixture(scope="module")
-def built(tmp_path_factory):
-    """example -> directory with the double build compiled (lib<name>.so)."""
-    base = tmp_path_factory.mktemp("built")
-    return {ex: write_atomically(rendered(ex, "double"), base / ex, True, ex) for ex in EXAMPLES}
+def built():
+    """example -> directory with the double build compiled (lib<name>.so): the run's shared
+    build of that content (tests/run_cache.py), the one verify's build_temporary loads too."""
+    return {ex: run_cache.compiled(rendered(ex, "double"), ex, "double") for ex in EXAMPLES}
 
 
 @pytest.fixture(scope="module")
