@@ -26,7 +26,7 @@ import numpy as np
 from fxtgen.analysis.analyze import analyze
 from fxtgen.analysis.structure import inline_parameters
 from fxtgen.derive.law import Law
-from fxtgen.errors import FxtError
+from fxtgen.errors import FxtError, SpecError
 from fxtgen.evaluate.margin import PLANT_STEP, escape_bounds, substeps
 from fxtgen.laws import FAMILIES
 from fxtgen.model.cases import GROUPS, PRESETS, Case, Settings
@@ -512,11 +512,8 @@ def plan_case(lut: LawUnderTest, case: Case, run: Run) -> tuple[dict, list[Loop]
     """The row's settings (what the table and JSON say besides the figures) and its loops
     (none when the case cannot run on this spec: then the row says why)."""
     h = case.sample_time or lut.law.chain.sample_time
-    lut = lut.tracking(case_reference(lut.law.chain, case.reference, run.t_final))
-    own = lut.at(h) is not lut  # `gains: auto` re-chose the gains for this h
-    lut = lut.at(h)
-    why = skip_reason(case, lut, run)
-    if why:
+
+    def skipped(why: str) -> tuple[dict, list[Loop]]:
         return {
             "case": case.name,
             "sample_time": h,
@@ -524,10 +521,20 @@ def plan_case(lut: LawUnderTest, case: Case, run: Run) -> tuple[dict, list[Loop]
             "skipped": why,
             **dict.fromkeys(ROW_KEYS),
         }, []
-    limit = clip_level(case, lut.law.chain, run)
-    lut = lut.declaring(
-        sensor_noise(case, lut.law.chain) if case.noise is not None else None, limit
-    )
+
+    try:  # the rebuilds a row asks for, as a user would make them, may refuse the spec
+        lut = lut.tracking(case_reference(lut.law.chain, case.reference, run.t_final))
+        own = lut.at(h) is not lut  # `gains: auto` re-chose the gains for this h
+        lut = lut.at(h)
+        why = skip_reason(case, lut, run)
+        if why:
+            return skipped(why)
+        limit = clip_level(case, lut.law.chain, run)
+        lut = lut.declaring(
+            sensor_noise(case, lut.law.chain) if case.noise is not None else None, limit
+        )
+    except SpecError as e:  # one row's rebuild, not the battery (a reference kb_2 cannot start)
+        return skipped(f"the spec as written does not build for this row: {e}")
     ch = replace(lut.law.chain, sample_time=h)
     src = lut.sources(h, case.disturbance)
     fields = scenario_fields(case, lut.spec, ch, run, limit, h)
@@ -869,13 +876,17 @@ def format_table(result: dict) -> str:
 
 
 def footer(result: dict) -> list[str]:
-    """The clip levels of the saturation cases and the sample-time margins."""
+    """The clip levels of the saturation cases, why a row is n/a, and the sample-time
+    margins."""
     from fxtgen.evaluate.margin import describe
 
     rows = next(iter(result["laws"].values()))["rows"]
     clips = [f"{r['case']} |u| <= {r['u_limit']:.4g}" for r in rows if r.get("u_limit")]
     lines = [f"clipped: {', '.join(clips)}"] if clips else []
     for law, entry in result["laws"].items():
+        lines += [
+            f"n/a: {r['case']} ({law}): {r['skipped']}" for r in entry["rows"] if r.get("skipped")
+        ]
         for m in entry.get("margins", []):
             lines.append(f"sample-time margin ({law}, {m['plant']} loop): {describe(m)}")
         check = margin_agreement(entry)

@@ -543,6 +543,24 @@ def test_params_rows_without_parameters_are_skipped():
     assert rows[0]["completed"] is None and rows[1]["completed"]
 
 
+def test_a_row_whose_rebuild_the_spec_refuses_is_na_with_the_reason():
+    """The ship of tests/plants (kb_2 = 0.1 rad/s, a value-only start): the deploy row
+    ref-sin3t (over 10 s) starts turning at 0.64 rad/s, which that kb_2 cannot start (the rebuilt
+    spec's own error); the row is n/a saying so, and the other rows run (it stopped the whole
+    battery with the error before)."""
+    text = (Path(__file__).resolve().parents[1] / "plants" / "ship.yaml").read_text()
+    text = (
+        text[: text.index("robustness:")]
+        + 'robustness: {t_final: 10, cases: [ref-sin3t, "true"]}\n'
+    )
+    result = battery(spec_from_text(text, "ship.yaml"), ["fxt"], "ship.yaml", margin=False)
+    na, true = result["laws"]["fxt"]["rows"]
+    assert na["skipped"].startswith("the spec as written does not build for this row: ship.yaml:")
+    assert "controller.kb: infeasible start: |z_2(0)| = 0.637" in na["skipped"]
+    assert na["completed"] is None and true["completed"] and true["constraint_held"]
+    assert f"n/a: ref-sin3t (fxt): {na['skipped']}" in format_table(result).splitlines()
+
+
 @pytest.mark.slow  # battery rows through C builds
 def test_cli_check_reports_the_margin(tmp_path, capsys, monkeypatch):
     monkeypatch.setenv("FXTGEN_PROGRESS", "1")  # the trial lines are progress (stderr)
