@@ -13,7 +13,14 @@ from fxtgen.analysis.kb import KbRule, resolve_kb
 from fxtgen.analysis.path import steady_state_path
 from fxtgen.derive.law import Law, ParametricLaw
 from fxtgen.laws import FAMILIES
-from fxtgen.laws.fxt.gains import auto_k, auto_steps, coupling_rates, patch_last
+from fxtgen.laws.fxt.gains import (
+    CHATTER_TARGET,
+    auto_k,
+    auto_steps,
+    chatter_room,
+    coupling_rates,
+    patch_last,
+)
 from fxtgen.model.problem import Budget, Chain, Spec, Step
 
 #: `gains: auto`: the reference path's points for the coupling rates, and the one-point
@@ -24,11 +31,18 @@ AUTO_GATE = 4.0
 DEFAULT_BITS = 16
 #: the patch width that sizes the fixed-time terms' slope at rest under `nonsingular: none`
 PATCH_DEFAULT = 0.05
+#: the reference path's points at which the law's chatter at rest is predicted
+ROOM_POINTS = 11
 
 
 def auto_shape(p, q, eps) -> tuple[float, float, float]:
     """(p, q, patch width) that size the fixed-time terms' slope at rest (gains: auto)."""
     return (float(p), float(q), float(eps or PATCH_DEFAULT))
+
+
+def default_quantum(spec: Spec) -> tuple[float, ...]:
+    """The default budget's sensor quantum: each state's box over 2^DEFAULT_BITS."""
+    return tuple((hi - lo) / 2.0**DEFAULT_BITS for lo, hi in (spec.box[x] for x in spec.states))
 
 
 def loop_budget(spec: Spec, h: float) -> Budget:
@@ -38,7 +52,7 @@ def loop_budget(spec: Spec, h: float) -> Budget:
     2^DEFAULT_BITS when not given) and how much finer than that default it is."""
     act, sen = spec.actuator, spec.sensors
     delays = [v for v in (act.delay, sen.delay) if v is not None]
-    width = tuple((hi - lo) / 2.0**DEFAULT_BITS for lo, hi in (spec.box[x] for x in spec.states))
+    width = default_quantum(spec)
     given = (
         ("actuator.delay", act.delay),
         ("sensors.delay", sen.delay),
@@ -138,6 +152,33 @@ def last_patch(law: Law, design: GainDesign) -> tuple[Step, str] | None:
     return patch_last(ch.steps[-1], design.shape, design.budget.resolution[ch.N - 1], need)
 
 
+def rest_chatter(law: Law, quantum: tuple[float, ...]) -> float | None:
+    """The chatter a sensor ``quantum`` on each measured state leaves in the control of ``law``
+    at theta = 0, predicted as sqrt(sum_j (du/dx_j q_j)^2 / 12) over the reference's |u| (the
+    largest over ROOM_POINTS of the reference path after the smooth start; du/dx_j the
+    difference of the control over +-q_j, what a quantised sensor sees; paper example 4.6 %
+    predicted, 4.5 % measured at 16 bit). None without a path."""
+    ch = law.chain
+    start = min(ch.transition, ch.t_final / 2)
+    times = np.linspace(start, ch.t_final, ROOM_POINTS)
+    path = steady_state_path(law, times)
+    if path is None:
+        return None
+    need = max(abs(control) for _, control in path)
+    theta, worst = np.zeros(ch.N), 0.0
+    for t, (X, _) in zip(times, path, strict=True):
+        swing = []
+        for j, q in enumerate(quantum):
+            dx = np.zeros(ch.N)
+            dx[j] = q
+            up, down = (law.evaluate(float(t), X + s * dx, theta) for s in (1.0, -1.0))
+            if not (up["complete"] and down["complete"]):
+                return None
+            swing.append(0.5 * float(np.ravel(up["control"])[0] - np.ravel(down["control"])[0]))
+        worst = max(worst, float(np.sqrt(np.sum(np.square(swing)) / 12.0)))
+    return worst / need if need > 0.0 else float("inf")
+
+
 def resolve_gains(
     spec: Spec,
     unresolved: Chain,
@@ -156,15 +197,27 @@ def resolve_gains(
         return chain, z0, parametric
     law = parametric.evaluator(chain)
     patched, raised = last_patch(law, design), coupling_k(law)
-    if patched is None and raised is None:
-        return chain, z0, parametric
     steps, notes = unresolved.steps, list(unresolved.gains_auto)
     if patched is not None:  # on the unresolved step: its kb is chosen again
         steps = steps[:-1] + (replace(steps[-1], patch_eps=patched[0].patch_eps),)
         notes.append(patched[1])
-    if raised is not None:
-        ks, raise_notes = raised
-        steps, tuned = design.retune(steps, ks)
+    ks, raise_notes = raised if raised is not None else (tuple(s.k for s in steps), [])
+    rest = tuple(
+        replace(c, k=k, patch_eps=s.patch_eps)
+        for c, s, k in zip(chain.steps, steps, ks, strict=True)
+    )
+    chatter = rest_chatter(parametric.evaluator(replace(chain, steps=rest)), default_quantum(spec))
+    room = 1.0 if chatter is None else chatter_room(chatter)
+    if patched is None and raised is None and room == 1.0:
+        return chain, z0, parametric
+    budget = replace(design.budget, headroom=room)
+    if raised is not None or room != 1.0:
+        steps, tuned = replace(design, budget=budget).retune(steps, ks)
         notes = tuned + notes[len(unresolved.gains_auto) :] + raise_notes
-    retuned = replace(unresolved, steps=steps, gains_auto=tuple(notes))
+    if room != 1.0 and chatter is not None:
+        notes.append(
+            f"growth A x {room:.3g} (the law at theta = 0 leaves {100 * chatter:.2g} % of the "
+            f"reference's |u| as chatter at 16-bit sensors, the target {100 * CHATTER_TARGET:g} %)"
+        )
+    retuned = replace(unresolved, steps=steps, gains_auto=tuple(notes), budget=budget)
     return resolve_kb(spec, retuned, rule, parametric)

@@ -440,8 +440,9 @@ def traced_numbers(chain: Chain) -> list[float]:
 
 def untraced(chain: Chain) -> Chain:
     """``chain`` as a derivation reads it: the :data:`TRACED` numbers (and what only the
-    evaluation reads: the smooth start of x(0), the theta caps, the notes of `gains: auto`)
-    left out, so that two chains alike here have the same parametric law."""
+    evaluation reads: the smooth start of x(0), the theta caps, the notes of `gains: auto` and
+    its budget's headroom) left out, so that two chains alike here have the same parametric
+    law."""
     blank: dict[str, Any] = dict.fromkeys(TRACED, 0.0) | {"theta_cap": None}
     steps = [replace(st, **blank) for st in chain.steps]
     steps[-1] = replace(steps[-1], patch_eps=None)  # the last step's PatchSwitch
@@ -450,6 +451,7 @@ def untraced(chain: Chain) -> Chain:
         steps=tuple(steps),
         transition_offset=(),
         gains_auto=(),
+        budget=None if chain.budget is None else replace(chain.budget, headroom=1.0),
     )
 
 

@@ -168,13 +168,17 @@ class Budget:
     each measured state; ``declared``: which of them the spec states (the rest are defaults);
     ``fineness``: how many times finer than the default (each box at 16 bit) the coarsest
     quantum is, the factor by which the robust terms may raise the loop gain beyond the
-    default's (quantisation chatter is |du/dx| q / sqrt(12))."""
+    default's (quantisation chatter is |du/dx| q / sqrt(12)); ``headroom``: how many times
+    the law at theta = 0 leaves that chatter under its target at the default quantum, the
+    further factor the robust terms may raise the loop gain by (docs/control-law.md section 4,
+    loop-gain budget)."""
 
     delay: float  # s
     lag: float  # s
     resolution: tuple[float, ...]  # quantum of x_1..x_n as measured
     declared: tuple[str, ...] = ()
     fineness: float = 1.0  # min_j (box_j / 2^16) / resolution_j; 1 for the default
+    headroom: float = 1.0  # in [1, ROOM_MAX] (fxtgen.laws.fxt.gains.chatter_room)
 
     def tau(self, h: float) -> float:
         """The loop's effective dead time: h / 2 of the zero-order hold, the delays, the lag."""

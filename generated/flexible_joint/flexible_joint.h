@@ -29,20 +29,21 @@
  *   step 4: k 5.61711, kp 1, kq 1, mu 1, theta_max none, theta cap 1.00913
  *   step 5: k 100, kp 1, kq 1, mu 1, theta_max none, theta cap 1.21096
  *   gains: auto, for this SAMPLE_TIME (docs/spec.md):
- *   theta_1 <= 1.032, eps_1 = 0.4659 (robust-term gain theta P/eps <= 3.577/s: 0.585 x the step's 6.116/s at theta = 0, A^(1/5) - 1 with A = 10; at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.615)
- *   rho_1 = 0.04971 (leakage that holds theta_1 below half its cap while |zeta_1| < 0.333333 x the robust term's width)
- *   theta_2 <= 1.032, eps_2 = 0.2057 (robust-term gain theta P/eps <= 8.102/s: 0.585 x the step's 13.85/s at theta = 0, A^(1/5) - 1 with A = 10; at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.616)
- *   rho_2 = 0.02196 (leakage that holds theta_2 below half its cap while |zeta_2| < 0.333333 x the robust term's width)
- *   theta_3 <= 1.009, eps_3 = 0.2057 (robust-term gain theta P/eps <= 8.102/s: 0.585 x the step's 13.85/s at theta = 0, A^(1/5) - 1 with A = 10; at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.652)
- *   rho_3 = 0.02243 (leakage that holds theta_3 below half its cap while |zeta_3| < 0.333333 x the robust term's width)
- *   theta_4 <= 1.009, eps_4 = 0.2694 (robust-term gain theta P/eps <= 6.187/s: 0.585 x the step's 10.58/s at theta = 0, A^(1/5) - 1 with A = 10; at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.652)
- *   rho_4 = 0.02936 (leakage that holds theta_4 below half its cap while |zeta_4| < 0.333333 x the robust term's width)
- *   theta_5 <= 1.211, eps_5 = 0.03258 (robust-term gain theta P/eps <= 61.39/s: 0.585 x the step's 105/s at theta = 0, A^(1/5) - 1 with A = 10; at most 1/(2 tau), tau = 2.5 ms; P <= 1.652)
+ *   theta_1 <= 1.032, eps_1 = 0.2797 (robust-term gain theta P/eps <= 5.959/s: 0.974 x the step's 6.116/s at theta = 0, A^(1/5) - 1 with A = 30; at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.615)
+ *   rho_1 = 0.02984 (leakage that holds theta_1 below half its cap while |zeta_1| < 0.333333 x the robust term's width)
+ *   theta_2 <= 1.032, eps_2 = 0.1235 (robust-term gain theta P/eps <= 13.5/s: 0.974 x the step's 13.85/s at theta = 0, A^(1/5) - 1 with A = 30; at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.616)
+ *   rho_2 = 0.01318 (leakage that holds theta_2 below half its cap while |zeta_2| < 0.333333 x the robust term's width)
+ *   theta_3 <= 1.009, eps_3 = 0.1235 (robust-term gain theta P/eps <= 13.5/s: 0.974 x the step's 13.85/s at theta = 0, A^(1/5) - 1 with A = 30; at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.652)
+ *   rho_3 = 0.01346 (leakage that holds theta_3 below half its cap while |zeta_3| < 0.333333 x the robust term's width)
+ *   theta_4 <= 1.009, eps_4 = 0.1617 (robust-term gain theta P/eps <= 10.31/s: 0.974 x the step's 10.58/s at theta = 0, A^(1/5) - 1 with A = 30; at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.652)
+ *   rho_4 = 0.01763 (leakage that holds theta_4 below half its cap while |zeta_4| < 0.333333 x the robust term's width)
+ *   theta_5 <= 1.211, eps_5 = 0.02104 (robust-term gain theta P/eps <= 95.04/s: 0.905 x the step's 105/s at theta = 0, the delay budget less the slope at rest; at most 1/(2 tau), tau = 2.5 ms; P <= 1.652)
  *   S_p, S_q of zeta_5 patched at 0.05 (their swing over one sensor quantum 0.000153 is 0.0256, 3.9 % of the reference's |u| 0.652)
  *   k_1 = 1.155 (coupling rotation with a neighbouring step, w = 2 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1)
  *   k_2 = 8.89 (coupling rotation with a neighbouring step, w = 15.4 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1)
  *   k_3 = 8.89 (coupling rotation with a neighbouring step, w = 15.4 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1)
- *   k_4 = 5.617 (coupling rotation with a neighbouring step, w = 9.729 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1) */
+ *   k_4 = 5.617 (coupling rotation with a neighbouring step, w = 9.729 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1)
+ *   growth A x 3 (the law at theta = 0 leaves 0.58 % of the reference's |u| as chatter at 16-bit sensors, the target 5 %) */
 
 #ifdef __cplusplus
 extern "C" {

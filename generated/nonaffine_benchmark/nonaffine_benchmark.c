@@ -443,7 +443,7 @@ static void stage1(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[119] = sqrt(w[118]);
     w[120] = w[114] * w[119];
     w[121] = w[23] * w[119];
-    w[122] = 4.140101018464851 * w[121];
+    w[122] = 7.557093843991355 * w[121];
     w[123] = ((w[113] != 0.0) ? w[122] : 0.0);
     w[124] = fabs(w[123]);
     w[125] = (-2.0) * w[124];
@@ -753,7 +753,7 @@ static void stage2(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[178] = w[18] * w[177];
     w[179] = ((w[4] != 0.0) ? w[178] : 0.0);
     w[180] = w[176] + w[179];
-    w[181] = 4.140101018464851 * w[180];
+    w[181] = 7.557093843991355 * w[180];
     w[182] = m[45];
     w[183] = w[182] * w[182];
     w[184] = 1.0 - w[183];
@@ -809,7 +809,7 @@ static void stage2(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[232] = w[227] * w[231];
     w[233] = ((w[225] != 0.0) ? w[232] : 0.0);
     w[234] = w[224] + w[233];
-    w[235] = 0.0257956 * w[234];
+    w[235] = 0.0141319 * w[234];
     w[236] = w[214] - w[235];
     w[237] = (-0.11111111111111113) * w[217];
     w[238] = w[237] + 0.5555555555555557;
@@ -823,7 +823,7 @@ static void stage2(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[246] = w[227] * w[245];
     w[247] = ((w[225] != 0.0) ? w[246] : 0.0);
     w[248] = w[243] + w[247];
-    w[249] = 0.0257956 * w[248];
+    w[249] = 0.0141319 * w[248];
     w[250] = w[236] - w[249];
     w[251] = w[212] * w[250];
     w[252] = w[251] * w[177];
@@ -1046,7 +1046,7 @@ static void stage2(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[463] = sqrt(w[462]);
     w[464] = w[458] * w[463];
     w[465] = w[291] * w[463];
-    w[466] = 5.832944470368642 * w[465];
+    w[466] = 10.647087382775567 * w[465];
     w[467] = ((w[457] != 0.0) ? w[466] : 0.0);
     w[468] = fabs(w[467]);
     w[469] = (-2.0) * w[468];
@@ -1623,7 +1623,7 @@ static void output(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[319] = m[44];
     w[320] = w[65] * w[319];
     w[321] = w[318] + w[320];
-    w[322] = 8.280202036929701 * w[321];
+    w[322] = 15.11418768798271 * w[321];
     w[323] = m[251];
     w[324] = w[322] * w[323];
     w[325] = m[126];
@@ -1683,7 +1683,7 @@ static void output(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[379] = w[369] * w[378];
     w[380] = ((w[368] != 0.0) ? w[379] : 0.0);
     w[381] = w[367] + w[380];
-    w[382] = 0.0257956 * w[381];
+    w[382] = 0.0141319 * w[381];
     w[383] = w[350] - w[382];
     w[384] = m[158];
     w[385] = w[384] * w[353];
@@ -1705,7 +1705,7 @@ static void output(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[401] = w[369] * w[400];
     w[402] = ((w[368] != 0.0) ? w[401] : 0.0);
     w[403] = w[394] + w[402];
-    w[404] = 0.0257956 * w[403];
+    w[404] = 0.0141319 * w[403];
     w[405] = w[383] - w[404];
     w[406] = w[343] * w[405];
     w[407] = m[80];
@@ -2044,7 +2044,7 @@ static void output(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[738] = w[466] * w[737];
     w[739] = ((w[460] != 0.0) ? w[738] : 0.0);
     w[740] = w[736] + w[739];
-    w[741] = 5.832944470368642 * w[740];
+    w[741] = 10.647087382775567 * w[740];
     w[742] = m[187];
     w[743] = w[742] * w[742];
     w[744] = 1.0 - w[743];
@@ -2081,7 +2081,7 @@ static void output(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     }
     w[772] = ((w[764] != 0.0) ? w[771] : 0.0);
     w[773] = w[763] + w[772];
-    w[774] = 0.0186953 * w[773];
+    w[774] = 0.0102421 * w[773];
     w[775] = w[753] - w[774];
     w[776] = (-0.11111111111111113) * w[756];
     w[777] = w[776] + 0.5555555555555557;
@@ -2097,7 +2097,7 @@ static void output(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     }
     w[786] = ((w[764] != 0.0) ? w[785] : 0.0);
     w[787] = w[782] + w[786];
-    w[788] = 0.0186953 * w[787];
+    w[788] = 0.0102421 * w[787];
     w[789] = w[775] - w[788];
     w[790] = w[751] * w[789];
     w[791] = w[790] * w[737];
@@ -2270,7 +2270,7 @@ static void output(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     if (w[695] != 0.0) {
         w[956] = w[955] * w[732];
         w[957] = w[834] * w[732];
-        w[958] = 4.860787058640535 * w[957];
+        w[958] = 8.872563372283887 * w[957];
         w[959] = w[958];
         w[960] = fabs(w[959]);
         w[961] = (-2.0) * w[960];
@@ -2301,12 +2301,12 @@ static void output(const nonaffine_benchmark_real *s, const nonaffine_benchmark_
     w[980] = 0.6 * w[979];
     w[981] = exp(w[980]);
     w[982] = w[977] * w[981];
-    w[983] = 0.0187974 * w[982];
+    w[983] = 0.0102981 * w[982];
     w[984] = w[976] - w[983];
     w[985] = 1.6666666666666667 * w[979];
     w[986] = exp(w[985]);
     w[987] = w[977] * w[986];
-    w[988] = 0.0187974 * w[987];
+    w[988] = 0.0102981 * w[987];
     w[989] = w[984] - w[988];
     w[990] = w[751] * w[989];
     out[3] = w[990];

@@ -28,15 +28,16 @@
  *   step 2: k 3.97059, kp 1, kq 1, mu 10, theta_max none, theta cap 1.00874
  *   step 3: k 3.97059, kp 1, kq 1, mu 10, theta_max none, theta cap 1.21049
  *   gains: auto, for this SAMPLE_TIME (docs/spec.md):
- *   theta_1 <= 1.031, eps_1 = 0.2415 (robust-term gain theta P/eps <= 6.9/s: 1.15 x the step's 5.977/s at theta = 0, A^(1/3) - 1 with A = 10; at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.616)
- *   rho_1 = 0.0258 (leakage that holds theta_1 below half its cap while |zeta_1| < 0.333333 x the robust term's width)
- *   theta_2 <= 1.009, eps_2 = 0.1714 (robust-term gain theta P/eps <= 9.722/s: 1.15 x the step's 8.421/s at theta = 0, A^(1/3) - 1 with A = 10; at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.652)
- *   rho_2 = 0.0187 (leakage that holds theta_2 below half its cap while |zeta_2| < 0.333333 x the robust term's width)
- *   theta_3 <= 1.21, eps_3 = 0.2057 (robust-term gain theta P/eps <= 9.722/s: 1.15 x the step's 8.421/s at theta = 0, A^(1/3) - 1 with A = 10; at most 1/(2 tau), tau = 2.5 ms; P <= 1.652)
- *   rho_3 = 0.0188 (leakage that holds theta_3 below half its cap while |zeta_3| < 0.333333 x the robust term's width)
+ *   theta_1 <= 1.031, eps_1 = 0.1323 (robust-term gain theta P/eps <= 12.6/s: 2.11 x the step's 5.977/s at theta = 0, A^(1/3) - 1 with A = 30; at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.616)
+ *   rho_1 = 0.01413 (leakage that holds theta_1 below half its cap while |zeta_1| < 0.333333 x the robust term's width)
+ *   theta_2 <= 1.009, eps_2 = 0.09392 (robust-term gain theta P/eps <= 17.75/s: 2.11 x the step's 8.421/s at theta = 0, A^(1/3) - 1 with A = 30; at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.652)
+ *   rho_2 = 0.01024 (leakage that holds theta_2 below half its cap while |zeta_2| < 0.333333 x the robust term's width)
+ *   theta_3 <= 1.21, eps_3 = 0.1127 (robust-term gain theta P/eps <= 17.75/s: 2.11 x the step's 8.421/s at theta = 0, A^(1/3) - 1 with A = 30; at most 1/(2 tau), tau = 2.5 ms; P <= 1.652)
+ *   rho_3 = 0.0103 (leakage that holds theta_3 below half its cap while |zeta_3| < 0.333333 x the robust term's width)
  *   k_1 = 1.527 (coupling rotation with a neighbouring step, w = 2.644 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1)
  *   k_2 = 3.971 (coupling rotation with a neighbouring step, w = 6.877 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1)
- *   k_3 = 3.971 (coupling rotation with a neighbouring step, w = 6.877 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1) */
+ *   k_3 = 3.971 (coupling rotation with a neighbouring step, w = 6.877 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1)
+ *   growth A x 3 (the law at theta = 0 leaves 1.4 % of the reference's |u| as chatter at 16-bit sensors, the target 5 %) */
 
 #ifdef __cplusplus
 extern "C" {

@@ -27,16 +27,17 @@
  *   step 2: k 11.3828, kp 1, kq 1, mu 30, theta_max none, theta cap 0.811077
  *   step 3: k 6.34622, kp 1, kq 1, mu 30, theta_max none, theta cap 0.973292
  *   gains: auto, for this SAMPLE_TIME (docs/spec.md):
- *   theta_1 <= 1.031, eps_1 = 0.09118 (robust-term gain theta P/eps <= 18.28/s: 1.15 x the step's 15.83/s at theta = 0, A^(1/3) - 1 with A = 10; at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.616)
- *   rho_1 = 0.009738 (leakage that holds theta_1 below half its cap while |zeta_1| < 0.333333 x the robust term's width)
- *   theta_2 <= 0.8111, eps_2 = 0.09118 (robust-term gain theta P/eps <= 18.28/s: 1.15 x the step's 15.83/s at theta = 0, A^(1/3) - 1 with A = 10; at most 1/(2.4 tau), tau = 2.5 ms; P <= 2.055)
- *   rho_2 = 0.01215 (leakage that holds theta_2 below half its cap while |zeta_2| < 0.333333 x the robust term's width)
- *   theta_3 <= 0.9733, eps_3 = 0.1605 (robust-term gain theta P/eps <= 12.46/s: 1.15 x the step's 10.8/s at theta = 0, A^(1/3) - 1 with A = 10; at most 1/(2 tau), tau = 2.5 ms; P <= 2.055)
- *   rho_3 = 0.0181 (leakage that holds theta_3 below half its cap while |zeta_3| < 0.333333 x the robust term's width)
+ *   theta_1 <= 1.031, eps_1 = 0.08664 (robust-term gain theta P/eps <= 19.24/s: 1.21 x the step's 15.83/s at theta = 0, A^(1/3) - 1 with A = 10.9; at most 1/(2.4 tau), tau = 2.5 ms; P <= 1.616)
+ *   rho_1 = 0.009253 (leakage that holds theta_1 below half its cap while |zeta_1| < 0.333333 x the robust term's width)
+ *   theta_2 <= 0.8111, eps_2 = 0.08664 (robust-term gain theta P/eps <= 19.24/s: 1.21 x the step's 15.83/s at theta = 0, A^(1/3) - 1 with A = 10.9; at most 1/(2.4 tau), tau = 2.5 ms; P <= 2.055)
+ *   rho_2 = 0.01155 (leakage that holds theta_2 below half its cap while |zeta_2| < 0.333333 x the robust term's width)
+ *   theta_3 <= 0.9733, eps_3 = 0.1525 (robust-term gain theta P/eps <= 13.12/s: 1.21 x the step's 10.8/s at theta = 0, A^(1/3) - 1 with A = 10.9; at most 1/(2 tau), tau = 2.5 ms; P <= 2.055)
+ *   rho_3 = 0.0172 (leakage that holds theta_3 below half its cap while |zeta_3| < 0.333333 x the robust term's width)
  *   S_p, S_q of zeta_3 patched at 0.05 (their swing over one sensor quantum 0.000183 is 0.0274, 3.4 % of the reference's |u| 0.811)
  *   k_1 = 11.38 (coupling rotation with a neighbouring step, w = 19.72 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1)
  *   k_2 = 11.38 (coupling rotation with a neighbouring step, w = 19.72 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1)
- *   k_3 = 6.346 (coupling rotation with a neighbouring step, w = 10.99 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1) */
+ *   k_3 = 6.346 (coupling rotation with a neighbouring step, w = 10.99 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1)
+ *   growth A x 1.09 (the law at theta = 0 leaves 4.6 % of the reference's |u| as chatter at 16-bit sensors, the target 5 %) */
 
 #ifdef __cplusplus
 extern "C" {

@@ -333,7 +333,7 @@ static void output(const robot_link_real *s, const robot_link_real *a, const rob
         w[72] = sqrt(w[71]);
         w[73] = w[67] * w[72];
         w[88] = w[87] * w[72];
-        w[89] = 11.935609772399857 * w[88];
+        w[89] = 24.71393618861676 * w[88];
         w[90] = w[89];
         w[91] = fabs(w[90]);
         w[92] = (-2.0) * w[91];
@@ -513,7 +513,7 @@ static void output(const robot_link_real *s, const robot_link_real *a, const rob
         w[240] = w[113] * w[72];
         w[241] = ((w[13] != 0.0) ? w[240] : 0.0);
         w[242] = w[239] + w[241];
-        w[243] = 11.935609772399857 * w[242];
+        w[243] = 24.71393618861676 * w[242];
         w[244] = w[97] * w[97];
         w[245] = 1.0 - w[244];
         w[246] = w[243] * w[245];
@@ -546,7 +546,7 @@ static void output(const robot_link_real *s, const robot_link_real *a, const rob
     }
     w[292] = ((w[282] != 0.0) ? w[291] : 0.0);
     w[293] = w[281] + w[292];
-    w[294] = 0.02669 * w[293];
+    w[294] = 0.0128899 * w[293];
     w[295] = w[272] - w[294];
     w[296] = 0.33333333333333337 * w[276];
     w[297] = w[296] + 0.6666666666666666;
@@ -560,7 +560,7 @@ static void output(const robot_link_real *s, const robot_link_real *a, const rob
     }
     w[304] = ((w[282] != 0.0) ? w[303] : 0.0);
     w[305] = w[300] + w[304];
-    w[306] = 0.02669 * w[305];
+    w[306] = 0.0128899 * w[305];
     w[307] = w[295] - w[306];
     w[308] = w[270] * w[307];
     if (w[66] != 0.0) {
@@ -731,7 +731,7 @@ static void output(const robot_link_real *s, const robot_link_real *a, const rob
         w[465] = sqrt(w[464]);
         w[466] = w[460] * w[465];
         w[467] = w[358] * w[465];
-        w[468] = 9.946290033817386 * w[467];
+        w[468] = 20.5949468238473 * w[467];
         w[469] = w[468];
         w[470] = fabs(w[469]);
         w[471] = (-2.0) * w[470];
@@ -765,12 +765,12 @@ static void output(const robot_link_real *s, const robot_link_real *a, const rob
     w[494] = 0.6 * w[493];
     w[495] = exp(w[494]);
     w[496] = w[491] * w[495];
-    w[497] = 0.0333681 * w[496];
+    w[497] = 0.0161151 * w[496];
     w[498] = w[490] - w[497];
     w[499] = 1.6666666666666667 * w[493];
     w[500] = exp(w[499]);
     w[501] = w[491] * w[500];
-    w[502] = 0.0333681 * w[501];
+    w[502] = 0.0161151 * w[501];
     w[503] = w[498] - w[502];
     w[504] = w[270] * w[503];
     out[2] = w[504];

@@ -25,12 +25,13 @@
  *   step 1: k 1.1547, kp 2, kq 1, mu 10, theta_max none, theta cap 0.270171
  *   step 2: k 1.1547, kp 2, kq 1, mu 10, theta_max none, theta cap 0.255011
  *   gains: auto, for this SAMPLE_TIME (docs/spec.md):
- *   theta_1 <= 0.2702, eps_1 = 0.08378 (robust-term gain theta P/eps <= 19.89/s: 2.16 x the step's 9.2/s at theta = 0, A^(1/2) - 1 with A = 10; at most 1/(2.4 tau), tau = 2.5 ms; P <= 6.169)
- *   rho_1 = 0.02669 (leakage that holds theta_1 below half its cap while |zeta_1| < 0.333333 x the robust term's width)
- *   theta_2 <= 0.255, eps_2 = 0.1005 (robust-term gain theta P/eps <= 19.89/s: 2.16 x the step's 9.2/s at theta = 0, A^(1/2) - 1 with A = 10; at most 1/(2 tau), tau = 2.5 ms; P <= 7.843)
- *   rho_2 = 0.03337 (leakage that holds theta_2 below half its cap while |zeta_2| < 0.333333 x the robust term's width)
+ *   theta_1 <= 0.2702, eps_1 = 0.04046 (robust-term gain theta P/eps <= 41.19/s: 4.48 x the step's 9.2/s at theta = 0, A^(1/2) - 1 with A = 30; at most 1/(2.4 tau), tau = 2.5 ms; P <= 6.169)
+ *   rho_1 = 0.01289 (leakage that holds theta_1 below half its cap while |zeta_1| < 0.333333 x the robust term's width)
+ *   theta_2 <= 0.255, eps_2 = 0.04856 (robust-term gain theta P/eps <= 41.19/s: 4.48 x the step's 9.2/s at theta = 0, A^(1/2) - 1 with A = 30; at most 1/(2 tau), tau = 2.5 ms; P <= 7.843)
+ *   rho_2 = 0.01612 (leakage that holds theta_2 below half its cap while |zeta_2| < 0.333333 x the robust term's width)
  *   k_1 = 1.155 (coupling rotation with a neighbouring step, w = 2 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1)
- *   k_2 = 1.155 (coupling rotation with a neighbouring step, w = 2 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1) */
+ *   k_2 = 1.155 (coupling rotation with a neighbouring step, w = 2 /s along the reference: damping ratio 0.5 of the rotation, within 1/(2 tau); was 1)
+ *   growth A x 3 (the law at theta = 0 leaves 0.19 % of the reference's |u| as chatter at 16-bit sensors, the target 5 %) */
 
 #ifdef __cplusplus
 extern "C" {

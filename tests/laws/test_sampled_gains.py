@@ -54,9 +54,11 @@ def test_the_robust_term_slope_at_the_cap_is_its_share_of_the_budget(flow):
         # slope of theta ||Psi|| tanh(zeta ||Psi|| / eps) in zeta at 0 is theta P / eps; under
         # flow: compensated a step i < N acts twice (v_i and the estimate): lowered
         twice = S.ESTIMATE_CAP if flow == "compensated" and st.index < N else 1.0
-        # the adaptation's share of a 10x gain, within the delay budget for the whole step
+        # the adaptation's share of a gain of 10 x the headroom the law leaves at rest, within
+        # the delay budget for the whole step
+        growth = S.ADAPT_GAIN * ch.budget.headroom
         room = 1 / (twice * S.AUTO_TARGET * tau) - rest
-        share = max(min((10 ** (1 / N) - 1) * rest, room), 0.05 * rest)
+        share = max(min((growth ** (1 / N) - 1) * rest, room), 0.05 * rest)
         assert st.theta_cap * S.feature_peak(st) / st.eps == pytest.approx(share, rel=1e-5)
         # check prints the factor applied (share / rest), not the growth's share alone
         note = next(n for n in ch.gains_auto if n.startswith(f"theta_{st.index} <="))
@@ -415,17 +417,19 @@ def test_a_reference_that_needs_no_u_patches_the_last_step():
 
 
 def test_check_prints_the_robust_slope_factor_applied():
-    """Sensors coarser than 10 x the default quantum (12 bit: A = 10/16 < 1, so A^(1/N) - 1 is
-    negative) hold each robust slope at its floor: the note says 0.05 x, and why."""
+    """Sensors coarser than 10 x the headroom x the default quantum (10 bit: A = 10 x 3 / 64 <
+    1, so A^(1/N) - 1 is negative) hold each robust slope at its floor: the note says 0.05 x,
+    and why."""
     import yaml
 
     doc = yaml.safe_load(spec_text("affine2", kb="auto"))
     doc["sensors"] = {
-        "resolution": [(hi - lo) / 2**12 for lo, hi in (doc["box"][x] for x in doc["states"])]
+        "resolution": [(hi - lo) / 2**10 for lo, hi in (doc["box"][x] for x in doc["states"])]
     }
     ch = analyze_text(yaml.safe_dump(doc, sort_keys=False)).chain
-    N = ch.N
-    assert (10 / 16) ** (1 / N) - 1 < 0
+    growth = S.adapt_gain(ch.budget)
+    assert growth == pytest.approx(10 / 64 * ch.budget.headroom) and growth < 1.0
     for st in ch.steps:
         note = next(n for n in ch.gains_auto if n.startswith(f"theta_{st.index} <="))
-        assert f": {S.ROBUST_FLOOR:g} x the step's" in note and "floor: A = 0.625" in note, note
+        assert f": {S.ROBUST_FLOOR:g} x the step's" in note, note
+        assert f"floor: A = {growth:.3g}" in note, note

@@ -64,11 +64,12 @@ def test_paper_example_true_plant_error():
     m = simulated("paper_example_a")
     row = quoted(
         "README.md",
-        "| paper's example A (eq. 69) | 3 | 6.3e-7 | 1.73 s (zeta: 0 s) / 4.59 s | 0.026 / 0.030 |",
+        "| paper's example A (eq. 69) | 3 | 6.3e-7 | 1.73 s (zeta: 0 s) / 4.59 s "
+        "| 0.0255 / 0.030 |",
     )
     nn_on = number(row.split("|")[5])
     assert close(m["max_abs_error_after"]["10"], nn_on), (m["max_abs_error_after"], nn_on)
-    claim = quoted("docs/fmu.md", "`fxtgen\nsimulate` reports the same 0.026028")
+    claim = quoted("docs/fmu.md", "`fxtgen\nsimulate` reports the same 0.025541")
     assert abs(m["max_abs_error_after"]["5"] - number(claim)) <= 5e-7  # printed to 4 digits
 
 
@@ -116,7 +117,7 @@ def test_fmu_master_example(tmp_path):
     pytest.importorskip("fmpy")
     text = doc("docs/fmu.md")
     block = re.search(r"```python\n(.*?def start.*?)```", text, re.S).group(1)
-    claim = quoted("docs/fmu.md", "prints `max |x1 - sin t| for t >= 5 s: 0.026028`")
+    claim = quoted("docs/fmu.md", "prints `max |x1 - sin t| for t >= 5 s: 0.025541`")
     spec = EXAMPLES / "paper_example_a.yaml"
     assert main(["-q", "fmu", str(spec), "-o", str(tmp_path / "fmus")]) == 0
     (tmp_path / "master.py").write_text(block)
@@ -166,7 +167,7 @@ def test_getting_started_real_board(tmp_path):
     fxt = quoted(name, "holds the real board with fxt (error after 5 s\n2.1e-4 rad")
     hf = quoted(name, "10.2 mV of u's RMS above 2 Hz")
     blf = quoted(name, "where blf leaves its bound at 0.56 s")
-    bare = quoted(name, "without the\ndeclaration: 2.6e-4 rad and 14 mV")
+    bare = quoted(name, "without the\ndeclaration: 3.0e-4 rad and 15 mV")
     spec = ROOT / "tests" / "plants" / "dcpos.yaml"
 
     def board(path, law):
@@ -188,7 +189,7 @@ def test_getting_started_real_board(tmp_path):
     row = board(undeclared, "fxt")["fxt"]
     err, mv = bare.split("declaration: ")[1].split(" rad and ")
     assert close(row["max_error_late"], number(err))
-    assert close(row["rms_u_hf_late"], 1e-3 * number(mv), rel=0.1)  # 14 mV: two digits
+    assert close(row["rms_u_hf_late"], 1e-3 * number(mv), rel=0.1)  # 15 mV: two digits
 
 
 def hours(text: str) -> str:
@@ -231,7 +232,7 @@ def test_tuning_slow_plant_in_slower_time_units(tmp_path, capsys):
 
 def test_every_printed_claim_is_covered():
     """A doc line saying a command or block `prints` a number is one of the claims above."""
-    covered = {"docs/fmu.md": ["0.026028"]}
+    covered = {"docs/fmu.md": ["0.025541"]}
     for path in [ROOT / "README.md", *sorted((ROOT / "docs").glob("*.md"))]:
         rel = path.relative_to(ROOT).as_posix()
         for m in re.finditer(r"prints `[^`]*\d[^`]*`", path.read_text()):

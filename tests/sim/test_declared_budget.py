@@ -31,15 +31,19 @@ def declared(bits: int = BITS):
 
 
 def test_a_finer_sensor_buys_adaptation_gain_and_the_default_keeps_its_own():
-    """The robust terms' slope at the cap: the share (10 x fineness)^(1/N) - 1 of the step's own
-    slope at rest, fineness = (box / 2^16) / resolution (2^8 at 24 bit), within the delay budget
-    1 / (2 tau), tau = h / 2; without the declaration the share of 10x and tau = 2.5 h."""
+    """The robust terms' slope at the cap: the share (10 x fineness x headroom)^(1/N) - 1 of the
+    step's own slope at rest, fineness = (box / 2^16) / resolution (2^8 at 24 bit), within the
+    delay budget 1 / (2 tau), tau = h / 2; without the declaration the share of 10x the
+    headroom and tau = 2.5 h."""
     default, tight = analyze(load_spec(EXAMPLE)).chain, analyze(declared()).chain
     h, N = default.sample_time, default.N
     assert default.budget.fineness == 1.0 and tight.budget.fineness == pytest.approx(2.0**8)
     assert tight.budget.tau(h) == pytest.approx(h / 2) and default.budget.tau(h) == 2.5 * h
     shape = (default.p, default.q, default.nonsingular_eps)
-    for chain, growth in ((default, 10.0), (tight, 10.0 * 2**8)):
+    for chain, fineness in ((default, 1.0), (tight, 2.0**8)):
+        room = chain.budget.headroom  # of each law at rest (the tight loop's k_i are its own)
+        assert 1.0 <= room <= S.ROOM_MAX
+        growth = 10.0 * fineness * room
         tau = chain.budget.tau(h)
         for st in chain.steps:
             rest = S.slope_at_rest(st, N, shape)

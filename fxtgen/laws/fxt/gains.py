@@ -41,6 +41,13 @@ ESTIMATE_CAP = 1.2
 #: zeta) at most this many times over its value at theta = 0 at the default 16-bit sensors
 #: (the loop-gain budget; :func:`adapt_gain` for declared ones)
 ADAPT_GAIN = 10.0
+#: the 16-bit chatter target (RMS of u above 2 Hz over the reference's |u|) that the law at
+#: theta = 0 is measured against, and the most the room under it may raise ADAPT_GAIN by
+#: (:func:`chatter_room`; measured: robot link and non-affine benchmark at 3 x ADAPT_GAIN hold
+#: every row they held, true-plant error 0.40 -> 0.22 and 0.65 -> 0.47 of blf's, the robot
+#: link's 12-bit row 4.6 x blf's; at 10 x, 10 x blf's; docs/design/loop-gain.md)
+CHATTER_TARGET = 0.05
+ROOM_MAX = 3.0
 #: k_i >= DAMPING x the coupling rate w of its pairs: the rotation -k +- i w of the exact
 #: coupling damped to the ratio k / sqrt(k^2 + w^2) = 1/2 (paper example, NN off, 20 ms actuator
 #: lag: k = 1 diverges at 1.2 s, k >= w / sqrt(3) = (11.4, 11.4, 6.3) holds, error 0.030)
@@ -164,8 +171,20 @@ def adapt_gain(budget: Budget) -> float:
     """How many times the adapted theta may raise the gain of u in x_1: ADAPT_GAIN at the
     default 16-bit sensors, times the declared sensors' fineness (the chatter a quantum q
     leaves is |du/dx| q / sqrt(12): a sensor 2^8 times finer carries 2^8 times the gain; the
-    delay budget 1 / (AUTO_TARGET tau) bounds each step's slope on top)."""
-    return ADAPT_GAIN * budget.fineness
+    delay budget 1 / (AUTO_TARGET tau) bounds each step's slope on top), times the budget's
+    headroom (:func:`chatter_room`)."""
+    return ADAPT_GAIN * budget.fineness * budget.headroom
+
+
+def chatter_room(chatter: float) -> float:
+    """The budget's headroom from ``chatter``, the 16-bit chatter of the law at theta = 0
+    predicted along the reference (RMS over |u|): CHATTER_TARGET / chatter within [1,
+    ROOM_MAX]. A law already near the target at rest (paper example 4.6 %) keeps ADAPT_GAIN;
+    a quiet one (robot link 0.19 %, non-affine benchmark 1.4 %) may let theta raise its gain
+    further, which is its accuracy under model error."""
+    if not chatter > 0.0:
+        return ROOM_MAX
+    return min(max(CHATTER_TARGET / chatter, 1.0), ROOM_MAX)
 
 
 def _leakage_for_the_cap(
