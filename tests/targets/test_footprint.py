@@ -63,7 +63,9 @@ def test_object_size_against_arm_size(tmp_path):
 def test_build_prints_the_footprint(tmp_path, capsys, monkeypatch):
     """`fxtgen build` prints the -Os footprint of the controller object it wrote: the same
     object compiled here with the board's flags and the -Os recipe (without tree sinking and
-    the second scheduling pass: smaller than plain -Os), sized by arm-none-eabi-size."""
+    the second scheduling pass: smaller than plain -Os) as C99, as pil compiles it (gcc's GNU
+    modes fuse a * b + c into vfma, a different object), sized by arm-none-eabi-size: the
+    same bytes."""
     monkeypatch.setattr(cli, "board_footprint", ORIGINAL)
     spec = ROOT / "examples" / "robot_link.yaml"
     out = tmp_path / "gen"
@@ -71,7 +73,7 @@ def test_build_prints_the_footprint(tmp_path, capsys, monkeypatch):
     lines = [ln for ln in capsys.readouterr().out.splitlines() if ln.startswith("Cortex-M4F")]
     d = out / "robot_link"
     board = pil.BOARDS["mps2-an386"]
-    cmd = ["arm-none-eabi-gcc", *board.cflags, "-ffunction-sections", "-fdata-sections"]
+    cmd = ["arm-none-eabi-gcc", "-std=c99", *board.cflags, "-ffunction-sections", "-fdata-sections"]
     recipe = ["-Os", "-fno-tree-sink", "-fno-schedule-insns2"]
     for obj, opt in (("r.o", recipe), ("plain.o", ["-Os"])):
         subprocess.run(
@@ -80,10 +82,14 @@ def test_build_prints_the_footprint(tmp_path, capsys, monkeypatch):
     sec = sysv_sections(tmp_path / "r.o")
     plain = sysv_sections(tmp_path / "plain.o")
     assert sum(sec.values()) < sum(plain.values())
-    flash = sum(v for k, v in sec.items() if k.startswith((".text", ".rodata", ".data")))
+    text = sum(v for k, v in sec.items() if k.startswith((".text", ".rodata")))
+    data = sum(v for k, v in sec.items() if k.startswith(".data"))
     ram = sum(v for k, v in sec.items() if k.startswith((".data", ".bss")))
     assert len(lines) == 1, lines
-    assert lines[0].startswith(f"Cortex-M4F float -Os: flash {flash / 1024:.1f} KiB")
+    assert lines[0].startswith(
+        f"Cortex-M4F float -Os: flash {(text + data) / 1024:.1f} KiB "
+        f"(text {text} B + data {data} B)"
+    ), (lines[0], text, data)
     assert f"RAM {ram} B static" in lines[0] and ram == 0  # no globals in the controller
     stack = int(lines[0].split("step stack ")[1].split()[0])
     assert 64 <= stack <= 8192
