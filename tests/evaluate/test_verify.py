@@ -113,14 +113,15 @@ def test_closed_loop_window():
 
 @pytest.mark.slow
 def test_full_length_verify_robot_link():
-    """--full compares every sample of the spec's whole t_final (4 s here, 4x the default
-    window: the robot link's 20 s cost 44 s CPU in the reference's loops for the same check)."""
+    """--full compares every sample of the spec's whole t_final (2 s here, twice the default
+    window, so a --full that stopped at the window is caught: the robot link's 20 s cost 44 s
+    CPU in the reference's loops for the same check, 4 s 11 s)."""
     law = law_of("robot_link")
-    law = replace(law, chain=replace(law.chain, t_final=4.0))
+    law = replace(law, chain=replace(law.chain, t_final=2.0))
     rows = V.verify(law, "robot_link.yaml", points=100, full=True)
     assert all(r["pass"] for r in rows), V.format_table(rows)
     loops = [r for r in rows if r["check"].startswith("closed loop")]
-    full_length = "4001 of 4001 samples compared over 4 s"
+    full_length = "2001 of 2001 samples compared over 2 s"
     assert len(loops) == 4 and all(full_length in r["detail"] for r in loops)
 
 
