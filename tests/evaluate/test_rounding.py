@@ -46,7 +46,7 @@ def test_derived_pointwise_tolerance_on_a_long_chain(skewed):
     off by 1e-9 relative still fails by more than 10x its tolerance."""
     spec = EXAMPLES / "three_mass.yaml"
     law = prepare(str(spec)).law
-    binding = build_temporary(law, "double", str(spec))
+    binding = build_temporary(law, "double", spec.name)  # `fxtgen simulate`'s C (one compile)
     ref = Reference(law.chain)
     tol = 1e-15
     fixed = V._pointwise(law, binding, ref, 80, tol)

@@ -46,7 +46,10 @@ def loop(name: str, plant: str, t_final: float = T_FINAL, old_rule: bool = False
     an = analysis(name, old_rule)
     ch = an.chain
     law = an.law if plant == "true" else replace(an.law, chain=replace(ch, plant=ch.nominal))
-    return simulate(law, t_final=t_final, controller=build_temporary(law).Controller())
+    # named after its spec as `fxtgen simulate` names it: the same C, compiled once per run
+    # for both plants here and tests/release/test_doc_claims.py's rows (tests/conftest.py)
+    binding = build_temporary(law, "double", f"{name}.yaml")
+    return simulate(law, t_final=t_final, controller=binding.Controller())
 
 
 @pytest.mark.slow
