@@ -199,8 +199,6 @@ def _start_need(ch, times, need) -> str | None:
     """The need warning when only the smooth start asks more than actuator.max (the reference
     after it does not): when it peaks, what the reference needs after it, and why the start
     is that steep; None otherwise (docs/spec.md, "The smooth start, checked")."""
-    import numpy as np
-
     T = ch.transition
     after = need[times >= T]
     if T == 0.0 or not after.size or after.max() > ch.u_max:
@@ -392,6 +390,7 @@ def cmd_robustness(args) -> int:
         battery,
         format_table,
         markdown_table,
+        noise_scale_warnings,
         row_warnings,
         write_outputs,
     )
@@ -428,7 +427,7 @@ def cmd_robustness(args) -> int:
         scheduler=args.scheduler,
     )
     print(format_table(result))
-    for w in [*row_warnings(result), *_noise_scale_warnings(spec, cases)]:
+    for w in [*row_warnings(result), *noise_scale_warnings(spec, cases)]:
         print(f"fxtgen: warning: {w}", file=sys.stderr)
     if args.json:
         write_json(result, args.json)
@@ -439,34 +438,6 @@ def cmd_robustness(args) -> int:
     for path in write_outputs(result, trajs, args.csv_dir, args.plot):
         print(f"wrote {path}")
     return 0
-
-
-#: a case's absolute noise beyond this share of a state's half-width: warned as out of scale
-NOISE_SHARE = 0.05
-
-
-def _noise_scale_warnings(spec, cases: list[str] | None) -> list[str]:
-    """Cases whose absolute sensor noise (`noise:`, the default rows noise1e-3 and noise1e-2)
-    is more than :data:`NOISE_SHARE` of a state's half-width: in a small box (SI units) they
-    measure a sensor no one would fit; the deploy rows scale with the box."""
-    from fxtgen.evaluate.robustness import select_cases
-    from fxtgen.model.cases import Settings
-
-    out = []
-    for case in select_cases(spec.robustness or Settings(), cases):
-        if case.noise is None:
-            continue
-        sigma = np.broadcast_to(np.asarray(case.noise, dtype=float), (len(spec.states),))
-        half = np.array([(hi - lo) / 2.0 for lo, hi in (spec.box[x] for x in spec.states)])
-        j = int(np.argmax(sigma / half))
-        if sigma[j] > NOISE_SHARE * half[j]:
-            out.append(
-                f"case {case.name}: its noise sigma {sigma[j]:g} (absolute, in the states' units) "
-                f"is {100 * sigma[j] / half[j]:.3g} % of the half-width of {spec.states[j]}'s box "
-                f"({half[j]:g}): out of scale for this box; the rows undeclared1e-3, "
-                "undeclared1e-2 and coloured1e-2 (--cases deploy) scale with each box"
-            )
-    return out
 
 
 def cmd_init(args) -> int:

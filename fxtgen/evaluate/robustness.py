@@ -629,6 +629,31 @@ def select_cases(settings: Settings, cases: list[str] | None) -> list[Case]:
     return [known[n] for n in names]
 
 
+#: a case's absolute noise beyond this share of a state's half-width: warned as out of scale
+NOISE_SHARE = 0.05
+
+
+def noise_scale_warnings(spec: Spec, cases: list[str] | None) -> list[str]:
+    """Cases whose absolute sensor noise (`noise:`, the default rows noise1e-3 and noise1e-2)
+    is more than :data:`NOISE_SHARE` of a state's half-width: in a small box (SI units) they
+    measure a sensor no one would fit; the deploy rows scale with the box."""
+    half = np.array([(hi - lo) / 2.0 for lo, hi in (spec.box[x] for x in spec.states)])
+    out = []
+    for case in select_cases(spec.robustness or Settings(), cases):
+        if case.noise is None:
+            continue
+        sigma = np.broadcast_to(np.asarray(case.noise, dtype=float), (len(spec.states),))
+        j = int(np.argmax(sigma / half))
+        if sigma[j] > NOISE_SHARE * half[j]:
+            out.append(
+                f"case {case.name}: its noise sigma {sigma[j]:g} (absolute, in the states' units) "
+                f"is {100 * sigma[j] / half[j]:.3g} % of the half-width of {spec.states[j]}'s box "
+                f"({half[j]:g}): out of scale for this box; the rows undeclared1e-3, "
+                "undeclared1e-2 and coloured1e-2 (--cases deploy) scale with each box"
+            )
+    return out
+
+
 class Executor:
     """Runs the loops of each row: in this process, or on Dask (``workers`` local worker
     processes, or the scheduler at ``scheduler``; the campaign's cluster): rows are submitted

@@ -266,18 +266,18 @@ def test_the_battery_warns_of_absolute_noise_out_of_scale_for_the_box():
     they are 12.5 % and 125 % of the half-width, a sensor no one would fit; `robustness` says
     so and names the rows that scale with the box. The paper example's box (+-2) is not
     warned; nor a case list without absolute noise."""
-    from fxtgen.cli.main import _noise_scale_warnings
+    from fxtgen.evaluate.robustness import noise_scale_warnings
     from fxtgen.spec.load import load_spec
 
-    found = _noise_scale_warnings(load_spec(MAGLEV), None)
+    found = noise_scale_warnings(load_spec(MAGLEV), None)
     assert found == [
         f"case {name}: its noise sigma {sigma:g} (absolute, in the states' units) is {share} % of "
         "the half-width of x1's box (0.008): out of scale for this box; the rows undeclared1e-3, "
         "undeclared1e-2 and coloured1e-2 (--cases deploy) scale with each box"
         for name, sigma, share in (("noise1e-3", 1e-3, "12.5"), ("noise1e-2", 1e-2, "125"))
     ]
-    assert _noise_scale_warnings(load_spec(MAGLEV), ["deploy"]) == []
-    assert _noise_scale_warnings(load_spec(ROOT / "examples" / "paper_example_a.yaml"), None) == []
+    assert noise_scale_warnings(load_spec(MAGLEV), ["deploy"]) == []
+    assert noise_scale_warnings(load_spec(ROOT / "examples" / "paper_example_a.yaml"), None) == []
 
 
 def test_a_need_only_the_smooth_start_has_is_named_as_the_start(tmp_path, capsys):
