@@ -136,19 +136,28 @@ def coupling_k(law: Law) -> tuple[tuple[float, ...], list[str]] | None:
     return (tuple(s.k for s in steps), notes) if notes else None
 
 
+def _settled_path(law: Law, count: int) -> tuple[np.ndarray, list, float] | None:
+    """(times, :func:`steady_state_path` at them, the largest |control| there) at ``count``
+    points from the end of the smooth start (at most t_final / 2) to t_final; None without a
+    path."""
+    ch = law.chain
+    times = np.linspace(min(ch.transition, ch.t_final / 2), ch.t_final, count)
+    path = steady_state_path(law, times)
+    if path is None:
+        return None
+    return times, path, max(abs(control) for _, control in path)
+
+
 def last_patch(law: Law, design: GainDesign) -> tuple[Step, str] | None:
     """fxtgen.laws.fxt.gains.patch_last for the chain of ``law``: the sensor quantum of x_N from
     the budget, |u| the largest along the reference path after the smooth start (it does not
     depend on the gains: every z_i = 0 there). None under `extend` (z_N's state is the
     controller's own u, not measured) or without a path."""
     ch = law.chain
-    if ch.extended:
+    settled = None if ch.extended else _settled_path(law, PATH_POINTS)
+    if settled is None:
         return None
-    start = min(ch.transition, ch.t_final / 2)
-    path = steady_state_path(law, np.linspace(start, ch.t_final, PATH_POINTS))
-    if path is None:
-        return None
-    need = max(abs(control) for _, control in path)
+    need = settled[2]
     return patch_last(ch.steps[-1], design.shape, design.budget.resolution[ch.N - 1], need)
 
 
@@ -159,12 +168,10 @@ def rest_chatter(law: Law, quantum: tuple[float, ...]) -> float | None:
     difference of the control over +-q_j, what a quantised sensor sees; paper example 4.6 %
     predicted, 4.5 % measured at 16 bit). None without a path."""
     ch = law.chain
-    start = min(ch.transition, ch.t_final / 2)
-    times = np.linspace(start, ch.t_final, ROOM_POINTS)
-    path = steady_state_path(law, times)
-    if path is None:
+    settled = _settled_path(law, ROOM_POINTS)
+    if settled is None:
         return None
-    need = max(abs(control) for _, control in path)
+    times, path, need = settled
     theta, worst = np.zeros(ch.N), 0.0
     for t, (X, _) in zip(times, path, strict=True):
         swing = []
